@@ -1,0 +1,1 @@
+//! Headset thin client. See ARCHITECTURE.md.

@@ -1,0 +1,575 @@
+//! Conversions between `surgnav.v1` wire types and domain types.
+//!
+//! Wire → domain is `TryFrom` and checks everything a peer could get wrong;
+//! every error names the failing field by its full protobuf path
+//! (`surgnav.v1.CameraFrame.hmd_from_camera: rotation not orthonormal …`).
+//! Domain → wire is `From` and cannot fail: domain values are valid by
+//! construction.
+
+use bytes::Bytes;
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use surgnav_core::camera::{Distortion, Intrinsics, IntrinsicsError, RadialTangential};
+use surgnav_core::frame::{
+    CameraFrame, FrameImage, HeadPose, ImageEncoding, ImageError, PixelFormat,
+};
+use surgnav_core::update::{
+    BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
+};
+
+use crate::v1;
+
+/// Largest |RᵀR − I| entry accepted as a rotation. Headsets compute their
+/// poses in f32 (≈ 1e-7 relative error, accumulated over a few products);
+/// anything past this is a wrong matrix, not rounding. Accepted matrices are
+/// projected onto the nearest rotation.
+pub const ORTHONORMALITY_TOLERANCE: f64 = 1e-5;
+
+/// A wire value that does not make a valid domain value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {fault}")]
+pub struct ConversionError {
+    /// Full protobuf path of the failing field, e.g.
+    /// `surgnav.v1.TrackingUpdate.bodies[2].hmd_from_body`.
+    pub field: String,
+    pub fault: Fault,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Fault {
+    #[error("missing")]
+    Missing,
+    #[error("expected {expected} values, got {actual}")]
+    WrongLength { expected: usize, actual: usize },
+    #[error("value [{index}] is not finite")]
+    NotFinite { index: usize },
+    #[error("rotation not orthonormal (largest |RᵀR − I| entry {deviation:.3e})")]
+    NotOrthonormal { deviation: f64 },
+    #[error("rotation is a reflection (determinant {determinant:.3})")]
+    Reflection { determinant: f64 },
+    #[error("last row must be 0 0 0 1, got {row:?}")]
+    NotRigid { row: [f64; 4] },
+    #[error("{value} is out of range: expected {expected}")]
+    OutOfRange { value: f64, expected: &'static str },
+    #[error("unknown enum value {value}")]
+    UnknownEnum { value: i32 },
+    #[error("must be set (UNSPECIFIED is not a value)")]
+    Unspecified,
+    #[error("{0}")]
+    Intrinsics(#[from] IntrinsicsError),
+    #[error("{0}")]
+    Image(#[from] ImageError),
+}
+
+impl ConversionError {
+    fn new(field: impl Into<String>, fault: Fault) -> Self {
+        Self {
+            field: field.into(),
+            fault,
+        }
+    }
+
+    /// Prefix the field path with the enclosing field.
+    fn within(mut self, outer: &str) -> Self {
+        self.field = if self.field.is_empty() {
+            outer.to_owned()
+        } else if self.field.starts_with('[') {
+            format!("{outer}{}", self.field)
+        } else {
+            format!("{outer}.{}", self.field)
+        };
+        self
+    }
+}
+
+/// Lifts a leaf fault to an error at `field`.
+trait At<T> {
+    fn at(self, field: &str) -> Result<T, ConversionError>;
+}
+
+impl<T> At<T> for Result<T, Fault> {
+    fn at(self, field: &str) -> Result<T, ConversionError> {
+        self.map_err(|fault| ConversionError::new(field, fault))
+    }
+}
+
+impl<T> At<T> for Result<T, ConversionError> {
+    fn at(self, field: &str) -> Result<T, ConversionError> {
+        self.map_err(|e| e.within(field))
+    }
+}
+
+fn required<'a, T>(value: &'a Option<T>, field: &str) -> Result<&'a T, ConversionError> {
+    value
+        .as_ref()
+        .ok_or_else(|| ConversionError::new(field, Fault::Missing))
+}
+
+fn finite(values: &[f64]) -> Result<(), Fault> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(Fault::NotFinite { index }),
+        None => Ok(()),
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Geometry
+
+impl TryFrom<&v1::RigidTransform> for Isometry3<f64> {
+    type Error = ConversionError;
+
+    fn try_from(wire: &v1::RigidTransform) -> Result<Self, ConversionError> {
+        rigid(&wire.row_major).at("row_major")
+    }
+}
+
+fn rigid(m: &[f64]) -> Result<Isometry3<f64>, Fault> {
+    if m.len() != 16 {
+        return Err(Fault::WrongLength {
+            expected: 16,
+            actual: m.len(),
+        });
+    }
+    finite(m)?;
+    let row = [m[12], m[13], m[14], m[15]];
+    if row != [0.0, 0.0, 0.0, 1.0] {
+        return Err(Fault::NotRigid { row });
+    }
+    let r = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
+    let deviation = (r.transpose() * r - Matrix3::identity()).amax();
+    if deviation > ORTHONORMALITY_TOLERANCE {
+        return Err(Fault::NotOrthonormal { deviation });
+    }
+    let determinant = r.determinant();
+    if determinant < 0.0 {
+        return Err(Fault::Reflection { determinant });
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+    Ok(Isometry3::from_parts(
+        Translation3::new(m[3], m[7], m[11]),
+        rotation,
+    ))
+}
+
+impl From<&Isometry3<f64>> for v1::RigidTransform {
+    fn from(pose: &Isometry3<f64>) -> Self {
+        let m = pose.to_homogeneous();
+        Self {
+            row_major: (0..4)
+                .flat_map(|r| (0..4).map(move |c| (r, c)))
+                .map(|(r, c)| m[(r, c)])
+                .collect(),
+        }
+    }
+}
+
+impl TryFrom<&v1::Vec3> for Point3<f64> {
+    type Error = ConversionError;
+
+    fn try_from(v: &v1::Vec3) -> Result<Self, ConversionError> {
+        finite(&[v.x, v.y, v.z]).at("")?;
+        Ok(Point3::new(v.x, v.y, v.z))
+    }
+}
+
+impl TryFrom<&v1::Vec3> for Vector3<f64> {
+    type Error = ConversionError;
+
+    fn try_from(v: &v1::Vec3) -> Result<Self, ConversionError> {
+        Point3::try_from(v).map(|p| p.coords)
+    }
+}
+
+impl From<&Point3<f64>> for v1::Vec3 {
+    fn from(p: &Point3<f64>) -> Self {
+        Self {
+            x: p.x,
+            y: p.y,
+            z: p.z,
+        }
+    }
+}
+
+impl From<&Vector3<f64>> for v1::Vec3 {
+    fn from(v: &Vector3<f64>) -> Self {
+        Self {
+            x: v.x,
+            y: v.y,
+            z: v.z,
+        }
+    }
+}
+
+fn pose_field(
+    value: &Option<v1::RigidTransform>,
+    field: &str,
+) -> Result<Isometry3<f64>, ConversionError> {
+    Isometry3::try_from(required(value, field)?).at(field)
+}
+
+// ---------------------------------------------------------------------------
+// Camera
+
+impl TryFrom<&v1::CameraIntrinsics> for Intrinsics {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::CameraIntrinsics) -> Result<Self, ConversionError> {
+        let distortion = match &w.distortion {
+            None => Distortion::None,
+            Some(d) => distortion(d).at("distortion")?,
+        };
+        Intrinsics::new(
+            w.width_px,
+            w.height_px,
+            [w.fx_px, w.fy_px],
+            [w.cx_px, w.cy_px],
+            distortion,
+        )
+        .map_err(Fault::from)
+        .at("")
+    }
+}
+
+fn distortion(d: &v1::Distortion) -> Result<Distortion, ConversionError> {
+    match v1::DistortionModel::try_from(d.model) {
+        Ok(v1::DistortionModel::None) if d.coefficients.is_empty() => Ok(Distortion::None),
+        Ok(v1::DistortionModel::None) => Err(Fault::WrongLength {
+            expected: 0,
+            actual: d.coefficients.len(),
+        })
+        .at("coefficients"),
+        Ok(v1::DistortionModel::RadialTangential) => RadialTangential::from_opencv(&d.coefficients)
+            .map(Distortion::RadialTangential)
+            .map_err(Fault::from)
+            .at("coefficients"),
+        Ok(v1::DistortionModel::Unspecified) => Err(Fault::Unspecified).at("model"),
+        Err(_) => Err(Fault::UnknownEnum { value: d.model }).at("model"),
+    }
+}
+
+impl From<&Intrinsics> for v1::CameraIntrinsics {
+    fn from(k: &Intrinsics) -> Self {
+        let [fx_px, fy_px] = k.focal_px();
+        let [cx_px, cy_px] = k.principal_point_px();
+        let distortion = match k.distortion() {
+            Distortion::None => v1::Distortion {
+                model: v1::DistortionModel::None.into(),
+                coefficients: Vec::new(),
+            },
+            Distortion::RadialTangential(rt) => v1::Distortion {
+                model: v1::DistortionModel::RadialTangential.into(),
+                coefficients: rt.to_opencv(),
+            },
+        };
+        Self {
+            width_px: k.width_px(),
+            height_px: k.height_px(),
+            fx_px,
+            fy_px,
+            cx_px,
+            cy_px,
+            distortion: Some(distortion),
+        }
+    }
+}
+
+fn pixel_format(value: i32) -> Result<PixelFormat, Fault> {
+    use v1::PixelFormat as W;
+    match W::try_from(value) {
+        Ok(W::Gray8) => Ok(PixelFormat::Gray8),
+        Ok(W::Rgb8) => Ok(PixelFormat::Rgb8),
+        Ok(W::Bgr8) => Ok(PixelFormat::Bgr8),
+        Ok(W::Rgba8) => Ok(PixelFormat::Rgba8),
+        Ok(W::Bgra8) => Ok(PixelFormat::Bgra8),
+        Ok(W::Nv12) => Ok(PixelFormat::Nv12),
+        Ok(W::Unspecified) => Err(Fault::Unspecified),
+        Err(_) => Err(Fault::UnknownEnum { value }),
+    }
+}
+
+fn wire_pixel_format(format: PixelFormat) -> v1::PixelFormat {
+    use v1::PixelFormat as W;
+    match format {
+        PixelFormat::Gray8 => W::Gray8,
+        PixelFormat::Rgb8 => W::Rgb8,
+        PixelFormat::Bgr8 => W::Bgr8,
+        PixelFormat::Rgba8 => W::Rgba8,
+        PixelFormat::Bgra8 => W::Bgra8,
+        PixelFormat::Nv12 => W::Nv12,
+    }
+}
+
+fn encoding(value: i32, stride_bytes: u32) -> Result<ImageEncoding, ConversionError> {
+    use v1::ImageEncoding as W;
+    match W::try_from(value) {
+        Ok(W::Raw) => Ok(ImageEncoding::Raw { stride_bytes }),
+        Ok(W::Png | W::Jpeg) if stride_bytes != 0 => Err(Fault::WrongLength {
+            expected: 0,
+            actual: stride_bytes as usize,
+        })
+        .at("stride_bytes"),
+        Ok(W::Png) => Ok(ImageEncoding::Png),
+        Ok(W::Jpeg) => Ok(ImageEncoding::Jpeg),
+        Ok(W::Unspecified) => Err(Fault::Unspecified).at("encoding"),
+        Err(_) => Err(Fault::UnknownEnum { value }).at("encoding"),
+    }
+}
+
+const CAMERA_FRAME: &str = "surgnav.v1.CameraFrame";
+
+impl TryFrom<v1::CameraFrame> for CameraFrame {
+    type Error = ConversionError;
+
+    /// By value, so the pixel payload moves instead of being copied.
+    fn try_from(w: v1::CameraFrame) -> Result<Self, ConversionError> {
+        let in_frame = |e: ConversionError| e.within(CAMERA_FRAME);
+        let hmd_from_camera =
+            pose_field(&w.hmd_from_camera, "hmd_from_camera").map_err(in_frame)?;
+        let intrinsics_override = w
+            .intrinsics_override
+            .as_ref()
+            .map(|k| Intrinsics::try_from(k).at("intrinsics_override"))
+            .transpose()
+            .map_err(in_frame)?;
+        let format = pixel_format(w.pixel_format)
+            .at("pixel_format")
+            .map_err(in_frame)?;
+        let encoding = encoding(w.encoding, w.stride_bytes).map_err(in_frame)?;
+        let image = FrameImage::new(format, encoding, w.width_px, w.height_px, w.data)
+            .map_err(Fault::from)
+            .at("data")
+            .map_err(in_frame)?;
+        Ok(Self {
+            sequence: w.sequence,
+            capture_time_ns: w.capture_time_ns,
+            hmd_from_camera,
+            camera_id: w.camera_id,
+            intrinsics_override,
+            image,
+        })
+    }
+}
+
+impl From<&CameraFrame> for v1::CameraFrame {
+    fn from(f: &CameraFrame) -> Self {
+        let (encoding, stride_bytes) = match f.image.encoding() {
+            ImageEncoding::Raw { stride_bytes } => (v1::ImageEncoding::Raw, stride_bytes),
+            ImageEncoding::Png => (v1::ImageEncoding::Png, 0),
+            ImageEncoding::Jpeg => (v1::ImageEncoding::Jpeg, 0),
+        };
+        Self {
+            sequence: f.sequence,
+            capture_time_ns: f.capture_time_ns,
+            hmd_from_camera: Some((&f.hmd_from_camera).into()),
+            camera_id: f.camera_id,
+            intrinsics_override: f.intrinsics_override.as_ref().map(Into::into),
+            pixel_format: wire_pixel_format(f.image.format()).into(),
+            encoding: encoding.into(),
+            width_px: f.image.width_px(),
+            height_px: f.image.height_px(),
+            stride_bytes,
+            data: Bytes::clone(f.image.data()),
+        }
+    }
+}
+
+impl TryFrom<&v1::HeadPose> for HeadPose {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::HeadPose) -> Result<Self, ConversionError> {
+        Ok(Self {
+            timestamp_ns: w.timestamp_ns,
+            hmd_from_head: pose_field(&w.hmd_from_head, "hmd_from_head")
+                .map_err(|e| e.within("surgnav.v1.HeadPose"))?,
+        })
+    }
+}
+
+impl From<&HeadPose> for v1::HeadPose {
+    fn from(p: &HeadPose) -> Self {
+        Self {
+            timestamp_ns: p.timestamp_ns,
+            hmd_from_head: Some((&p.hmd_from_head).into()),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Tracking updates
+
+fn state(value: i32, age_s: f64) -> Result<TrackingState, ConversionError> {
+    use v1::TrackingState as W;
+    // +inf is allowed: a body lost since the start was never seen.
+    if age_s.is_nan() || age_s < 0.0 {
+        return Err(Fault::OutOfRange {
+            value: age_s,
+            expected: "a non-negative number of seconds",
+        })
+        .at("age_s");
+    }
+    match W::try_from(value) {
+        Ok(W::Tracked) => Ok(TrackingState::Tracked),
+        Ok(W::Extended) => Ok(TrackingState::Extended { age_s }),
+        Ok(W::Lost) => Ok(TrackingState::Lost { age_s }),
+        Ok(W::Unspecified) => Err(Fault::Unspecified).at("state"),
+        Err(_) => Err(Fault::UnknownEnum { value }).at("state"),
+    }
+}
+
+fn wire_state(state: TrackingState) -> (v1::TrackingState, f64) {
+    match state {
+        TrackingState::Tracked => (v1::TrackingState::Tracked, 0.0),
+        TrackingState::Extended { age_s } => (v1::TrackingState::Extended, age_s),
+        TrackingState::Lost { age_s } => (v1::TrackingState::Lost, age_s),
+    }
+}
+
+/// A pose that must be present unless the state is lost.
+fn state_pose(
+    state: TrackingState,
+    value: &Option<v1::RigidTransform>,
+    field: &str,
+) -> Result<Option<Isometry3<f64>>, ConversionError> {
+    match (state, value) {
+        // A lost body has no pose, whatever the sender attached.
+        (TrackingState::Lost { .. }, _) => Ok(None),
+        (_, None) => Err(ConversionError::new(field, Fault::Missing)),
+        (_, Some(pose)) => Isometry3::try_from(pose).at(field).map(Some),
+    }
+}
+
+fn body(w: &v1::BodyState) -> Result<BodyUpdate, ConversionError> {
+    let state = state(w.state, w.age_s)?;
+    let q = w.quality.unwrap_or_default();
+    finite(&[
+        q.reprojection_rms_px,
+        q.position_sigma_mm,
+        q.rotation_sigma_deg,
+    ])
+    .at("quality")?;
+    Ok(BodyUpdate {
+        body_id: w.body_id.clone(),
+        state,
+        hmd_from_body: state_pose(state, &w.hmd_from_body, "hmd_from_body")?,
+        quality: PoseQuality {
+            reprojection_rms_px: q.reprojection_rms_px,
+            position_sigma_mm: q.position_sigma_mm,
+            rotation_sigma_deg: q.rotation_sigma_deg,
+            markers_used: q.markers_used,
+            corners_used: q.corners_used,
+        },
+    })
+}
+
+fn tool(w: &v1::ToolState) -> Result<ToolUpdate, ConversionError> {
+    let state = state(w.state, w.age_s)?;
+    Ok(ToolUpdate {
+        tool_id: w.tool_id.clone(),
+        body_id: w.body_id.clone(),
+        state,
+        // Optional even while tracked: an uncalibrated tool has no tip.
+        hmd_from_tip: match (state, &w.hmd_from_tip) {
+            (TrackingState::Lost { .. }, _) | (_, None) => None,
+            (_, Some(pose)) => Some(Isometry3::try_from(pose).at("hmd_from_tip")?),
+        },
+    })
+}
+
+fn indexed<W, T>(
+    items: &[W],
+    field: &str,
+    convert: impl Fn(&W) -> Result<T, ConversionError>,
+) -> Result<Vec<T>, ConversionError> {
+    items
+        .iter()
+        .enumerate()
+        .map(|(i, item)| convert(item).at(&format!("{field}[{i}]")))
+        .collect()
+}
+
+impl TryFrom<&v1::TrackingUpdate> for TrackingUpdate {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::TrackingUpdate) -> Result<Self, ConversionError> {
+        let convert = || -> Result<Self, ConversionError> {
+            let t = w.timings.unwrap_or_default();
+            Ok(Self {
+                frame_sequence: w.frame_sequence,
+                capture_time_ns: w.capture_time_ns,
+                bodies: indexed(&w.bodies, "bodies", body)?,
+                tools: indexed(&w.tools, "tools", tool)?,
+                hmd_from_image: match &w.hmd_from_image {
+                    None => None,
+                    Some(pose) => Some(Isometry3::try_from(pose).at("hmd_from_image")?),
+                },
+                timings: StageTimings {
+                    decode_us: t.decode_us,
+                    detect_us: t.detect_us,
+                    pose_us: t.pose_us,
+                    track_us: t.track_us,
+                    total_us: t.total_us,
+                },
+                frames_dropped: w.frames_dropped,
+                server_receive_ns: w.server_receive_ns,
+                server_send_ns: w.server_send_ns,
+            })
+        };
+        convert().map_err(|e| e.within("surgnav.v1.TrackingUpdate"))
+    }
+}
+
+impl From<&TrackingUpdate> for v1::TrackingUpdate {
+    fn from(u: &TrackingUpdate) -> Self {
+        let bodies = u
+            .bodies
+            .iter()
+            .map(|b| {
+                let (state, age_s) = wire_state(b.state);
+                v1::BodyState {
+                    body_id: b.body_id.clone(),
+                    state: state.into(),
+                    age_s,
+                    hmd_from_body: b.hmd_from_body.as_ref().map(Into::into),
+                    quality: Some(v1::PoseQuality {
+                        reprojection_rms_px: b.quality.reprojection_rms_px,
+                        position_sigma_mm: b.quality.position_sigma_mm,
+                        rotation_sigma_deg: b.quality.rotation_sigma_deg,
+                        markers_used: b.quality.markers_used,
+                        corners_used: b.quality.corners_used,
+                    }),
+                }
+            })
+            .collect();
+        let tools = u
+            .tools
+            .iter()
+            .map(|t| {
+                let (state, age_s) = wire_state(t.state);
+                v1::ToolState {
+                    tool_id: t.tool_id.clone(),
+                    body_id: t.body_id.clone(),
+                    state: state.into(),
+                    hmd_from_tip: t.hmd_from_tip.as_ref().map(Into::into),
+                    age_s,
+                }
+            })
+            .collect();
+        let t = u.timings;
+        Self {
+            frame_sequence: u.frame_sequence,
+            capture_time_ns: u.capture_time_ns,
+            bodies,
+            tools,
+            hmd_from_image: u.hmd_from_image.as_ref().map(Into::into),
+            timings: Some(v1::StageTimings {
+                decode_us: t.decode_us,
+                detect_us: t.detect_us,
+                pose_us: t.pose_us,
+                track_us: t.track_us,
+                total_us: t.total_us,
+            }),
+            frames_dropped: u.frames_dropped,
+            server_receive_ns: u.server_receive_ns,
+            server_send_ns: u.server_send_ns,
+        }
+    }
+}

@@ -1,0 +1,19 @@
+//! The surgnav wire protocol, package `surgnav.v1`.
+//!
+//! [`v1`] holds the generated prost messages and the tonic `Control`
+//! service; [`convert`] holds every conversion between them and domain
+//! types. **Invariant:** no other crate converts wire types by hand.
+
+pub mod convert;
+
+/// Generated from `proto/surgnav/v1/*.proto`.
+#[allow(clippy::all, clippy::pedantic, missing_docs)] // generated code
+pub mod v1 {
+    include!(concat!(env!("OUT_DIR"), "/surgnav.v1.rs"));
+}
+
+/// The protocol version a Hello must carry. Bumped on any change a peer of
+/// the previous version would misread.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+pub use convert::{ConversionError, Fault};

@@ -1,0 +1,485 @@
+//! Wire round trips and conversion errors: every error names its field.
+
+use bytes::Bytes;
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use proptest::prelude::*;
+use prost::Message;
+use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
+use surgnav_core::frame::{CameraFrame, FrameImage, HeadPose, ImageEncoding, PixelFormat};
+use surgnav_core::update::{
+    BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
+};
+use surgnav_proto::v1;
+use surgnav_proto::{ConversionError, Fault};
+
+/// f64 survives protobuf bit-exactly; the only loss is the quaternion ↔
+/// matrix round trip, a few ulps.
+const POSE_TOLERANCE: f64 = 1e-12;
+
+fn pose(axis: [f64; 3], angle_deg: f64, translation_mm: [f64; 3]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(Vector3::from(translation_mm)),
+        UnitQuaternion::from_scaled_axis(Vector3::from(axis).normalize() * angle_deg.to_radians()),
+    )
+}
+
+fn assert_pose_eq(a: &Isometry3<f64>, b: &Isometry3<f64>) {
+    let d = (a.to_homogeneous() - b.to_homogeneous()).amax();
+    assert!(d < POSE_TOLERANCE, "poses differ by {d}: {a} vs {b}");
+}
+
+fn hololens_intrinsics() -> Intrinsics {
+    let rt = RadialTangential::from_opencv(&[-0.01, 0.002, 1e-4, -2e-4, 0.0005]).unwrap();
+    Intrinsics::new(
+        1280,
+        720,
+        [1010.5, 1011.2],
+        [640.2, 359.7],
+        Distortion::RadialTangential(rt),
+    )
+    .unwrap()
+}
+
+fn gray_frame() -> CameraFrame {
+    let (w, h, stride) = (8u32, 4u32, 10u32);
+    let data: Vec<u8> = (0..stride * h).map(|i| i as u8).collect();
+    CameraFrame {
+        sequence: 42,
+        capture_time_ns: 1_700_000_000_123_456_789,
+        hmd_from_camera: pose([0.2, 1.0, -0.3], 37.0, [12.5, -300.0, 1500.25]),
+        camera_id: 1,
+        intrinsics_override: Some(hololens_intrinsics()),
+        image: FrameImage::new(
+            PixelFormat::Gray8,
+            ImageEncoding::Raw {
+                stride_bytes: stride,
+            },
+            w,
+            h,
+            Bytes::from(data),
+        )
+        .unwrap(),
+    }
+}
+
+/// Encodes and decodes through protobuf bytes, as the wire does.
+fn through_bytes<M: Message + Default>(message: &M) -> M {
+    M::decode(message.encode_to_vec().as_slice()).unwrap()
+}
+
+fn expect_error(result: Result<impl std::fmt::Debug, ConversionError>, field: &str) -> Fault {
+    let error = result.expect_err("conversion should fail");
+    assert_eq!(error.field, field, "wrong field in: {error}");
+    assert!(
+        error.to_string().starts_with(field),
+        "message must lead with the field: {error}"
+    );
+    error.fault
+}
+
+#[test]
+fn camera_frame_round_trips_through_bytes() {
+    let frame = gray_frame();
+    let wire = through_bytes(&v1::CameraFrame::from(&frame));
+    let back = CameraFrame::try_from(wire).unwrap();
+    assert_pose_eq(&back.hmd_from_camera, &frame.hmd_from_camera);
+    assert_eq!(back.sequence, frame.sequence);
+    assert_eq!(back.capture_time_ns, frame.capture_time_ns);
+    assert_eq!(back.camera_id, frame.camera_id);
+    assert_eq!(back.intrinsics_override, frame.intrinsics_override);
+    assert_eq!(back.image, frame.image);
+}
+
+#[test]
+fn head_pose_round_trips_through_bytes() {
+    let head = HeadPose {
+        timestamp_ns: -5,
+        hmd_from_head: pose([1.0, 0.0, 0.0], 179.9, [0.0, 1.6e3, 0.0]),
+    };
+    let back = HeadPose::try_from(&through_bytes(&v1::HeadPose::from(&head))).unwrap();
+    assert_eq!(back.timestamp_ns, head.timestamp_ns);
+    assert_pose_eq(&back.hmd_from_head, &head.hmd_from_head);
+}
+
+fn tracking_update() -> TrackingUpdate {
+    TrackingUpdate {
+        frame_sequence: 7,
+        capture_time_ns: 123,
+        bodies: vec![
+            BodyUpdate {
+                body_id: "pointer".into(),
+                state: TrackingState::Tracked,
+                hmd_from_body: Some(pose([0.0, 0.0, 1.0], 90.0, [1.0, 2.0, 3.0])),
+                quality: PoseQuality {
+                    reprojection_rms_px: 0.21,
+                    position_sigma_mm: 0.3,
+                    rotation_sigma_deg: 0.12,
+                    markers_used: 1,
+                    corners_used: 4,
+                },
+            },
+            BodyUpdate {
+                body_id: "reference".into(),
+                state: TrackingState::Extended { age_s: 0.75 },
+                hmd_from_body: Some(pose([1.0, 1.0, 0.0], 10.0, [-1.0, 0.0, 700.0])),
+                quality: PoseQuality::default(),
+            },
+            BodyUpdate {
+                body_id: "calibrator".into(),
+                state: TrackingState::Lost {
+                    age_s: f64::INFINITY,
+                },
+                hmd_from_body: None,
+                quality: PoseQuality::default(),
+            },
+        ],
+        tools: vec![ToolUpdate {
+            tool_id: "needle".into(),
+            body_id: "pointer".into(),
+            state: TrackingState::Extended { age_s: 0.5 },
+            hmd_from_tip: Some(pose([0.0, 1.0, 0.0], 5.0, [0.0, 0.0, -150.0])),
+        }],
+        hmd_from_image: Some(pose([0.3, 0.3, 0.3], 45.0, [10.0, 20.0, 600.0])),
+        timings: StageTimings {
+            decode_us: 1,
+            detect_us: 2,
+            pose_us: 3,
+            track_us: 4,
+            total_us: 10,
+        },
+        frames_dropped: 2,
+        server_receive_ns: 1_000,
+        server_send_ns: 2_000,
+    }
+}
+
+#[test]
+fn tracking_update_round_trips_through_bytes() {
+    let update = tracking_update();
+    let back =
+        TrackingUpdate::try_from(&through_bytes(&v1::TrackingUpdate::from(&update))).unwrap();
+    // Poses round-trip within POSE_TOLERANCE, everything else exactly.
+    let strip = |mut u: TrackingUpdate| {
+        u.bodies.iter_mut().for_each(|b| b.hmd_from_body = None);
+        u.tools.iter_mut().for_each(|t| t.hmd_from_tip = None);
+        u.hmd_from_image = None;
+        u
+    };
+    for (a, b) in update.bodies.iter().zip(&back.bodies) {
+        match (&a.hmd_from_body, &b.hmd_from_body) {
+            (Some(a), Some(b)) => assert_pose_eq(a, b),
+            (None, None) => {}
+            other => panic!("pose presence changed: {other:?}"),
+        }
+    }
+    assert_pose_eq(
+        back.tools[0].hmd_from_tip.as_ref().unwrap(),
+        update.tools[0].hmd_from_tip.as_ref().unwrap(),
+    );
+    assert_pose_eq(
+        back.hmd_from_image.as_ref().unwrap(),
+        update.hmd_from_image.as_ref().unwrap(),
+    );
+    assert_eq!(strip(back), strip(update));
+}
+
+#[test]
+fn control_envelopes_round_trip_through_bytes() {
+    let hello = v1::ControlMessage {
+        message: Some(v1::control_message::Message::Hello(v1::Hello {
+            device_id: "hl2-0042".into(),
+            kind: v1::DeviceKind::Hololens2.into(),
+            protocol_version: surgnav_proto::PROTOCOL_VERSION,
+            cameras: vec![v1::CameraDescription {
+                camera_id: 1,
+                name: "pv".into(),
+                intrinsics: Some((&hololens_intrinsics()).into()),
+            }],
+            auth_token: "secret".into(),
+            session_id: String::new(),
+            software_version: "0.1.0".into(),
+        })),
+    };
+    assert_eq!(through_bytes(&hello), hello);
+    let command = v1::ControlMessage {
+        message: Some(v1::control_message::Message::Command(v1::HeadsetCommand {
+            command_id: 9,
+            command: Some(v1::headset_command::Command::NudgeRegistration(
+                v1::NudgeRegistration {
+                    session_id: "s".into(),
+                    adjustment: Some(v1::nudge_registration::Adjustment::SingleAxis(
+                        v1::SingleAxis {
+                            axis: v1::NudgeAxis::Z.into(),
+                            amount: Some(v1::single_axis::Amount::TranslateMm(-0.5)),
+                        },
+                    )),
+                },
+            )),
+        })),
+    };
+    assert_eq!(through_bytes(&command), command);
+    let datagram = v1::Datagram {
+        payload: Some(v1::datagram::Payload::Pong(v1::ClockPong {
+            id: 3,
+            client_send_ns: 1,
+            server_receive_ns: 2,
+            server_send_ns: 3,
+        })),
+    };
+    assert_eq!(through_bytes(&datagram), datagram);
+}
+
+#[test]
+fn scene_update_round_trips_through_bytes() {
+    let scene = v1::SceneUpdate {
+        revision: 4,
+        change: Some(v1::scene_update::Change::Full(v1::Scene {
+            models: vec![v1::Model {
+                id: "head".into(),
+                mesh: Some(v1::Mesh {
+                    positions_mm_f32le: [0f32, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect(),
+                    triangle_indices_u32le: [0u32, 1, 2]
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect(),
+                }),
+                appearance: Some(v1::Appearance {
+                    red: 0.9,
+                    green: 0.8,
+                    blue: 0.7,
+                    opacity: 0.5,
+                    material: v1::Material::Transparent.into(),
+                    visible: true,
+                }),
+            }],
+            trajectories: vec![v1::Trajectory {
+                id: "kocher-1".into(),
+                entry_image_mm: Some((&Point3::new(1.0, 2.0, 3.0)).into()),
+                exit_image_mm: Some((&Point3::new(4.0, 5.0, 6.0)).into()),
+                guide_disk_fractions: vec![0.25, 0.5],
+                appearance: None,
+            }],
+            ..Default::default()
+        })),
+    };
+    assert_eq!(through_bytes(&scene), scene);
+}
+
+fn wire_pose(row_major: Vec<f64>) -> v1::RigidTransform {
+    v1::RigidTransform { row_major }
+}
+
+fn identity_values() -> Vec<f64> {
+    v1::RigidTransform::from(&Isometry3::identity()).row_major
+}
+
+#[test]
+fn rigid_transform_rejects_wrong_length() {
+    let fault = expect_error(Isometry3::try_from(&wire_pose(vec![1.0; 12])), "row_major");
+    assert_eq!(
+        fault,
+        Fault::WrongLength {
+            expected: 16,
+            actual: 12
+        }
+    );
+}
+
+#[test]
+fn rigid_transform_rejects_nan() {
+    let mut m = identity_values();
+    m[7] = f64::NAN;
+    let fault = expect_error(Isometry3::try_from(&wire_pose(m)), "row_major");
+    assert_eq!(fault, Fault::NotFinite { index: 7 });
+}
+
+#[test]
+fn rigid_transform_rejects_non_orthonormal_rotation() {
+    let mut m = identity_values();
+    m[0] = 1.01; // a 1 % scale, as a wrong-unit or scaled matrix would carry
+    let fault = expect_error(Isometry3::try_from(&wire_pose(m)), "row_major");
+    assert!(matches!(fault, Fault::NotOrthonormal { deviation } if deviation > 0.01));
+}
+
+#[test]
+fn rigid_transform_rejects_reflection() {
+    let mut m = identity_values();
+    m[10] = -1.0;
+    let fault = expect_error(Isometry3::try_from(&wire_pose(m)), "row_major");
+    assert!(matches!(fault, Fault::Reflection { .. }));
+}
+
+#[test]
+fn rigid_transform_rejects_projective_last_row() {
+    let mut m = identity_values();
+    m[14] = 0.001;
+    let fault = expect_error(Isometry3::try_from(&wire_pose(m)), "row_major");
+    assert_eq!(
+        fault,
+        Fault::NotRigid {
+            row: [0.0, 0.0, 0.001, 1.0]
+        }
+    );
+}
+
+#[test]
+fn rigid_transform_accepts_f32_rounded_rotation() {
+    let p = pose([0.3, -0.5, 0.8], 63.0, [100.0, 200.0, 300.0]);
+    let m: Vec<f64> = v1::RigidTransform::from(&p)
+        .row_major
+        .iter()
+        .map(|&v| f64::from(v as f32))
+        .collect();
+    let back = Isometry3::try_from(&wire_pose(m)).unwrap();
+    assert!((back.rotation.angle_to(&p.rotation)).to_degrees() < 1e-4);
+}
+
+#[test]
+fn camera_frame_error_names_missing_pose() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.hmd_from_camera = None;
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.hmd_from_camera",
+    );
+    assert_eq!(fault, Fault::Missing);
+}
+
+#[test]
+fn camera_frame_error_names_non_orthonormal_pose() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    if let Some(p) = wire.hmd_from_camera.as_mut() {
+        p.row_major[1] += 0.2;
+    }
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.hmd_from_camera.row_major",
+    );
+    assert!(matches!(fault, Fault::NotOrthonormal { .. }));
+}
+
+#[test]
+fn camera_frame_error_names_short_payload() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.data = wire.data.slice(..10);
+    let fault = expect_error(CameraFrame::try_from(wire), "surgnav.v1.CameraFrame.data");
+    assert!(fault.to_string().contains("needs 40 B"), "{fault}");
+}
+
+#[test]
+fn camera_frame_error_names_stride_below_row() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.pixel_format = v1::PixelFormat::Rgb8.into();
+    let fault = expect_error(CameraFrame::try_from(wire), "surgnav.v1.CameraFrame.data");
+    assert!(
+        fault
+            .to_string()
+            .contains("stride 10 B is less than a row (24 B)"),
+        "{fault}"
+    );
+}
+
+#[test]
+fn camera_frame_error_names_unspecified_pixel_format() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.pixel_format = 0;
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.pixel_format",
+    );
+    assert_eq!(fault, Fault::Unspecified);
+}
+
+#[test]
+fn camera_frame_error_names_unknown_encoding() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.encoding = 99;
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.encoding",
+    );
+    assert_eq!(fault, Fault::UnknownEnum { value: 99 });
+}
+
+#[test]
+fn intrinsics_errors_name_their_field() {
+    let check = |edit: fn(&mut v1::CameraIntrinsics), field: &str, needle: &str| {
+        let mut wire = v1::CameraFrame::from(&gray_frame());
+        if let Some(k) = wire.intrinsics_override.as_mut() {
+            edit(k);
+        }
+        let fault = expect_error(CameraFrame::try_from(wire), field);
+        assert!(fault.to_string().contains(needle), "{field}: {fault}");
+    };
+    let field = "surgnav.v1.CameraFrame.intrinsics_override";
+    check(|k| k.fx_px = 0.0, field, "focal length must be positive");
+    check(|k| k.cy_px = f64::NAN, field, "not finite");
+    check(|k| k.cx_px = 5000.0, field, "outside the 1280x720 image");
+    check(|k| k.width_px = 0, field, "non-zero");
+    check(
+        |k| {
+            if let Some(d) = k.distortion.as_mut() {
+                d.coefficients.truncate(3);
+            }
+        },
+        "surgnav.v1.CameraFrame.intrinsics_override.distortion.coefficients",
+        "4, 5 or 8 coefficients, got 3",
+    );
+}
+
+#[test]
+fn tracking_update_error_names_body_index() {
+    let mut wire = v1::TrackingUpdate::from(&tracking_update());
+    wire.bodies[1].hmd_from_body = None;
+    let fault = expect_error(
+        TrackingUpdate::try_from(&wire),
+        "surgnav.v1.TrackingUpdate.bodies[1].hmd_from_body",
+    );
+    assert_eq!(fault, Fault::Missing);
+
+    let mut wire = v1::TrackingUpdate::from(&tracking_update());
+    wire.bodies[0].age_s = -1.0;
+    let fault = expect_error(
+        TrackingUpdate::try_from(&wire),
+        "surgnav.v1.TrackingUpdate.bodies[0].age_s",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { .. }));
+
+    let mut wire = v1::TrackingUpdate::from(&tracking_update());
+    wire.tools[0].state = 0;
+    let fault = expect_error(
+        TrackingUpdate::try_from(&wire),
+        "surgnav.v1.TrackingUpdate.tools[0].state",
+    );
+    assert_eq!(fault, Fault::Unspecified);
+}
+
+#[test]
+fn vec3_rejects_infinity() {
+    let v = v1::Vec3 {
+        x: 0.0,
+        y: f64::INFINITY,
+        z: 0.0,
+    };
+    assert_eq!(
+        Point3::try_from(&v).unwrap_err().fault,
+        Fault::NotFinite { index: 1 }
+    );
+}
+
+proptest! {
+    #[test]
+    fn random_rigid_transforms_round_trip(
+        axis in prop::array::uniform3(-1.0f64..1.0),
+        angle_deg in -180.0f64..180.0,
+        t in prop::array::uniform3(-5e3f64..5e3),
+    ) {
+        prop_assume!(Vector3::from(axis).norm() > 1e-3);
+        let p = pose(axis, angle_deg, t);
+        let back = Isometry3::try_from(&through_bytes(&v1::RigidTransform::from(&p))).unwrap();
+        assert_pose_eq(&back, &p);
+    }
+}

@@ -1,0 +1,28 @@
+//! IO-free navigation core of surgnav: calibration, registration, manual positioning and
+//! guidance geometry (detection, pose, tracking and session state join it later).
+//!
+//! **Invariant:** this crate does no IO. It knows nothing of tokio, QUIC, gRPC, files, sockets
+//! or the system clock; time, when needed, comes in as an argument. Every function is a pure
+//! computation on its inputs, so the shells can drive it and tests can run it deterministically.
+//!
+//! Conventions: f64 throughout; lengths in mm; transforms named `a_from_b` (so
+//! `a_from_b * point_in_b = point_in_a`); results are plain structs whose docs state frames and
+//! units; refusals are `thiserror` enums with structured fields.
+//!
+//! Modules:
+//! - [`geometry`]: finiteness checks, rotation angles, Markley quaternion average, rigid fit.
+//! - [`calibration`]: pivot, spin, calibrator and marker-to-marker tool calibration.
+//! - [`registration`]: landmark capture, paired-point registration, FLE/TRE prediction.
+//! - [`manual`]: manual model positioning with undo/redo.
+//! - [`guidance`]: trajectory and incision-line figures.
+//! - [`camera`], [`frame`], [`update`]: camera model, decoded frames and per-frame updates
+//!   (owned by the tracking work).
+
+pub mod calibration;
+pub mod camera;
+pub mod frame;
+pub mod geometry;
+pub mod guidance;
+pub mod manual;
+pub mod registration;
+pub mod update;
