@@ -260,7 +260,7 @@ fn pivot_rejects_more_outliers_than_allowed() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    #![proptest_config(ProptestConfig { cases: 64, failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn pivot_recovers_random_tip_offsets(

@@ -197,7 +197,9 @@ pub fn calibrate_pivot(
             });
         }
         let solution = solve(&used);
-        if !(solution.condition_number <= config.max_condition_number) {
+        if solution.condition_number.is_nan()
+            || solution.condition_number > config.max_condition_number
+        {
             return Err(PivotError::IllConditioned {
                 condition_number: solution.condition_number,
                 max_condition_number: config.max_condition_number,
@@ -217,13 +219,11 @@ pub fn calibrate_pivot(
         let sigma = (residuals.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / count).sqrt();
         let threshold = config.outlier_threshold_sigma * sigma;
         let mut rejected_any = false;
-        let mut used_index = 0;
-        for flag in kept.iter_mut().filter(|k| **k) {
+        for (used_index, flag) in kept.iter_mut().filter(|k| **k).enumerate() {
             if (residuals[used_index] - mean).abs() > threshold {
                 *flag = false;
                 rejected_any = true;
             }
-            used_index += 1;
         }
         if !rejected_any {
             break solution;
@@ -257,7 +257,7 @@ pub fn calibrate_pivot(
         .filter_map(|(r, &k)| k.then_some(r * r))
         .sum();
     let rms_residual_mm = (kept_sq / samples_used as f64).sqrt();
-    if !(rms_residual_mm <= config.max_rms_residual_mm) {
+    if rms_residual_mm.is_nan() || rms_residual_mm > config.max_rms_residual_mm {
         return Err(PivotError::TipSlid {
             rms_residual_mm,
             max_rms_residual_mm: config.max_rms_residual_mm,

@@ -155,13 +155,13 @@ pub fn calibrate_spin(
     let off_axis_rms_deg = (off_axis_sq / rotation_vectors.len() as f64)
         .sqrt()
         .to_degrees();
-    if !(spin_range_deg >= config.min_spin_range_deg) {
+    if spin_range_deg.is_nan() || spin_range_deg < config.min_spin_range_deg {
         return Err(SpinError::TooLittleSpin {
             spin_range_deg,
             required_deg: config.min_spin_range_deg,
         });
     }
-    if !(off_axis_rms_deg <= config.max_off_axis_rms_deg) {
+    if off_axis_rms_deg.is_nan() || off_axis_rms_deg > config.max_off_axis_rms_deg {
         return Err(SpinError::NotASpin {
             off_axis_rms_deg,
             max_off_axis_rms_deg: config.max_off_axis_rms_deg,

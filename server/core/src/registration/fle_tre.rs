@@ -43,7 +43,7 @@ impl FiducialConfiguration {
         let total: f64 = variances.iter().sum();
         // Mean squared distance from axis k = total variance minus the variance along k.
         let rms = variances.map(|v| (total - v).max(0.0).sqrt());
-        if rms.iter().any(|f| !(*f > 0.0)) {
+        if rms.iter().any(|f| f.is_nan() || *f <= 0.0) {
             return None;
         }
         Some(Self {

@@ -162,13 +162,15 @@ pub fn register_paired_points(
             return Err(RegistrationError::NonFinite { set, index });
         }
     }
+    // NaN-safe: a NaN ratio is not acceptable.
+    let acceptable = |ratio: f64| ratio >= config.min_singular_value_ratio;
     let image_ratio = singular_value_ratio(image_points_mm);
     let reference_ratio = singular_value_ratio(reference_points_mm);
     for (set, ratio) in [
         (PointSet::Image, image_ratio),
         (PointSet::Reference, reference_ratio),
     ] {
-        if !(ratio >= config.min_singular_value_ratio) {
+        if !acceptable(ratio) {
             return Err(RegistrationError::Degenerate {
                 set,
                 singular_value_ratio: ratio,
@@ -202,8 +204,8 @@ pub fn register_paired_points(
             }
             let image: Vec<Point3<f64>> = skip_index(image_points_mm, held_out);
             let reference: Vec<Point3<f64>> = skip_index(reference_points_mm, held_out);
-            if !(singular_value_ratio(&image) >= config.min_singular_value_ratio
-                && singular_value_ratio(&reference) >= config.min_singular_value_ratio)
+            if !(acceptable(singular_value_ratio(&image))
+                && acceptable(singular_value_ratio(&reference)))
             {
                 return None;
             }
