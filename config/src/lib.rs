@@ -1,0 +1,50 @@
+//! Application configuration: one TOML file per surgical application.
+//!
+//! The file describes the markers, the rigid bodies that carry them, the tools and how their
+//! tips are known, the preoperative models, landmarks, trajectories, incision lines and capture
+//! durations (the paper's "configuration manager"). It is versioned (`schema = 1`) and strict:
+//! an unknown key is an error, lengths, angles and durations carry their unit in the key name
+//! (`_mm`, `_deg`, `_s`), relative paths are resolved against the file's directory, and every
+//! problem is reported as `FILE:LINE:COL: key.path: message`. The program only reads this file;
+//! results (calibrations, registrations) are written elsewhere, so the author's comments stay.
+//!
+//! [`load`] is the entry point; [`Application`] the validated result, with poses as
+//! `nalgebra::Isometry3<f64>` in millimetres and image-space coordinates in LPS (see [`mesh`]).
+//! The file format is documented in `config/README.md`.
+
+mod diagnostic;
+mod family;
+mod landmarks_file;
+pub mod mesh;
+mod parse;
+mod reader;
+mod schema;
+mod summary;
+
+use std::path::Path;
+
+pub use diagnostic::{ConfigError, Diagnostic};
+pub use family::{CodeSet, MarkerFamily};
+pub use mesh::Convention;
+pub use reader::pose_from_euler_deg;
+pub use schema::{
+    Application, BodyKind, BodyMarker, Capture, Colour, Cylinder, Hole, IncisionLine, Landmark,
+    Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
+    TrackingPolicy, Trajectory,
+};
+
+/// Reads, parses strictly, validates and loads (meshes, landmarks file) the configuration at
+/// `path`. Relative paths in it are resolved against `path`'s directory.
+pub fn load(path: &Path) -> Result<Application, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    parse_str(&text, path)
+}
+
+/// Like [`load`], for text already in memory; `origin` is the path used in messages and to
+/// resolve relative paths (it need not exist, but the files it names must).
+pub fn parse_str(text: &str, origin: &Path) -> Result<Application, ConfigError> {
+    parse::parse(text, origin)
+}
