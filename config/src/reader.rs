@@ -288,7 +288,12 @@ impl<'t, 'i> Table<'t, 'i> {
         key: &'static str,
     ) -> Option<Node<'t, 'i>> {
         let node = self.optional(key);
-        if node.is_none() {
+        // `edge = 50` for `edge_mm` is reported once, by `finish`, as a missing unit suffix.
+        let written_without_unit = UNIT_SUFFIXES
+            .iter()
+            .find_map(|(suffix, _)| key.strip_suffix(suffix))
+            .is_some_and(|stem| self.entries.get(stem).is_some());
+        if node.is_none() && !written_without_unit {
             sink.error(&self.span, &self.path, format!("missing key `{key}`"));
         }
         node

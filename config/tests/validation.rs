@@ -508,8 +508,9 @@ fn reports_every_problem_not_only_the_first() {
         found.iter().any(|d| d.key_path == "models[0].opacity"),
         "{found:?}"
     );
+    // The missing `edge_mm` is reported once, as the missing unit suffix of `edge`.
     assert!(
-        found
+        !found
             .iter()
             .any(|d| d.message.contains("missing key `edge_mm`")),
         "{found:?}"
