@@ -217,20 +217,27 @@ impl Builder<'_> {
                 _ => false,
             };
             invalid.extend(name.map(str::to_owned));
+            // Checked whatever else in the table is wrong, so one pass reports both.
+            let id = match (family, &id_node, id) {
+                (Some(family), Some(id_node), Some(id)) => {
+                    let in_dictionary = u32::try_from(id).ok().filter(|_| family.contains(id));
+                    if in_dictionary.is_none() {
+                        sink.error(
+                            &id_node.span(),
+                            &id_node.path,
+                            format!(
+                                "id {id} is outside dictionary {family} (valid ids 0..={})",
+                                family.marker_count() - 1
+                            ),
+                        );
+                    }
+                    in_dictionary
+                }
+                _ => None,
+            };
             let (Some(name), Some(family), Some(id_node), Some(id), Some(edge_mm)) =
                 (name, family, id_node, id, edge_mm)
             else {
-                return;
-            };
-            let Some(id) = u32::try_from(id).ok().filter(|_| family.contains(id)) else {
-                sink.error(
-                    &id_node.span(),
-                    &id_node.path,
-                    format!(
-                        "id {id} is outside dictionary {family} (valid ids 0..={})",
-                        family.marker_count() - 1
-                    ),
-                );
                 return;
             };
             if let Some((twin, span)) = markers

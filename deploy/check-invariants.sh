@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Checks the architecture's dependency invariants (ARCHITECTURE.md):
+#  - surgnav-core does no IO: no async runtime, network or RPC crate in its
+#    dependency tree;
+#  - only surgnav-proto knows protobuf: neither surgnav-core nor
+#    surgnav-config depends on prost or tonic.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+status=0
+check() {
+  local crate=$1 pattern=$2 why=$3
+  local tree found
+  tree=$(cargo tree --locked -p "$crate" -e normal --prefix none --format '{p}')
+  found=$(awk '{print $1}' <<<"$tree" | sort -u | grep -E "^($pattern)\$" || true)
+  if [ -n "$found" ]; then
+    echo "invariant broken: $crate depends on $(echo "$found" | tr '\n' ' ')($why)" >&2
+    status=1
+  fi
+}
+
+io_crates='tokio|mio|quinn|quinn-proto|tonic|hyper|h2|socket2|async-std|smol|reqwest'
+check surgnav-core "$io_crates|prost" "the navigation core does no IO and knows no wire format"
+check surgnav-config "$io_crates|prost" "configuration knows no network and no wire format"
+
+if [ $status -eq 0 ]; then
+  echo "invariants hold: surgnav-core and surgnav-config are free of IO runtimes and protobuf"
+fi
+exit $status

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Installs every Debian package that building and testing surgnav needs.
+# Idempotent: installs only what is missing, and runs `apt-get update` only
+# when something is. Run as root (or with sudo available).
+set -euo pipefail
+
+# Keep one package per line, with the reason.
+packages=(
+  ca-certificates   # crates.io over TLS
+  pkg-config        # -sys crates find their C libraries
+  build-essential   # C toolchain for -sys crates
+)
+
+missing=()
+for package in "${packages[@]}"; do
+  if ! dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed"; then
+    missing+=("$package")
+  fi
+done
+
+if ((${#missing[@]})); then
+  sudo=""
+  if [ "$(id -u)" -ne 0 ]; then sudo="sudo"; fi
+  echo "install-deps: installing ${missing[*]}"
+  $sudo apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q --no-install-recommends "${missing[@]}"
+fi
+
+# The Rust toolchain comes with the machine (rustup); make sure the
+# components the test command uses are there.
+if ! command -v cargo >/dev/null; then
+  echo "install-deps: cargo not found; install Rust with rustup first" >&2
+  exit 1
+fi
+for component in rustfmt clippy; do
+  if ! cargo "${component/rustfmt/fmt}" --version >/dev/null 2>&1; then
+    rustup component add "$component"
+  fi
+done
+if ! command -v cargo-nextest >/dev/null; then
+  cargo install --locked cargo-nextest
+fi
