@@ -22,8 +22,9 @@ check() {
 io_crates='tokio|mio|quinn|quinn-proto|tonic|hyper|h2|socket2|async-std|smol|reqwest'
 check surgnav-core "$io_crates|prost" "the navigation core does no IO and knows no wire format"
 check surgnav-config "$io_crates|prost" "configuration knows no network and no wire format"
+check surgnav-vision "$io_crates|prost" "detection and pose do no IO and know no wire format"
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core and surgnav-config are free of IO runtimes and protobuf"
+  echo "invariants hold: surgnav-core, surgnav-config and surgnav-vision are free of IO runtimes and protobuf"
 fi
 exit $status

@@ -9,6 +9,10 @@ packages=(
   ca-certificates   # crates.io over TLS
   pkg-config        # -sys crates find their C libraries
   build-essential   # C toolchain for -sys crates
+  libopencv-dev           # OpenCV 4.6: imgproc, calib3d (PnP), imgcodecs
+  libopencv-contrib-dev   # OpenCV's contrib aruco module (ArUco, ChArUco)
+  clang                   # the opencv crate generates its bindings with libclang
+  libclang-dev
 )
 
 missing=()
