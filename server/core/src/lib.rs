@@ -26,3 +26,4 @@ pub mod guidance;
 pub mod manual;
 pub mod registration;
 pub mod update;
+pub mod tracking;
