@@ -13,7 +13,9 @@
 //!
 //! Assumptions: all quantities are f64; lengths in mm where they are lengths.
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion,
+};
 
 /// True when every component of the isometry is finite.
 #[must_use]
@@ -102,8 +104,12 @@ pub fn fit_rigid(source: &[Point3<f64>], target: &[Point3<f64>]) -> Option<Isome
             .0;
         correction[(smallest, smallest)] = -1.0;
     }
-    let rotation_matrix = u * correction * v_t;
-    let rotation = UnitQuaternion::from_matrix(&rotation_matrix);
+    // U·D·Vᵀ is orthonormal with det +1 by construction; convert directly. (The iterative
+    // `UnitQuaternion::from_matrix` never terminates on an improper matrix, so it is avoided.)
+    let rotation_matrix = Rotation3::from_matrix_unchecked(u * correction * v_t);
+    let rotation = UnitQuaternion::from_quaternion(
+        *UnitQuaternion::from_rotation_matrix(&rotation_matrix).quaternion(),
+    );
     let translation = target_centroid.coords - rotation * source_centroid.coords;
     Some(Isometry3::from_parts(
         Translation3::from(translation),

@@ -287,17 +287,41 @@ proptest! {
     }
 
     #[test]
-    fn registration_never_returns_a_reflection(
-        truth in rigid_transform(), image in point_set(), planar in any::<bool>(), mirror in any::<bool>(),
+    fn registration_of_planar_points_recovers_the_off_plane_direction(
+        truth in rigid_transform(), image in point_set(),
     ) {
-        let image: Vec<_> = image.iter().map(|p| if planar { Point3::new(p.x, p.y, 0.0) } else { *p }).collect();
-        let reference: Vec<_> = image
-            .iter()
-            .map(|p| truth * if mirror { Point3::new(-p.x, p.y, p.z) } else { *p })
-            .collect();
+        // Planar sets admit an exact-fitting reflection; only the det fix picks the rotation.
+        let image: Vec<_> = image.iter().map(|p| Point3::new(p.x, p.y, 0.0)).collect();
+        let reference: Vec<_> = image.iter().map(|p| truth * p).collect();
+        if let Ok(result) = register(&image, &reference) {
+            let off_plane = Point3::new(0.0, 0.0, 100.0);
+            let error = (result.reference_from_image * off_plane - truth * off_plane).norm();
+            prop_assert!(error < EXACT_TOLERANCE_MM, "off-plane error {error}");
+        }
+    }
+
+    #[test]
+    fn registration_of_mirrored_points_returns_the_best_proper_rotation(
+        truth in rigid_transform(), image in point_set(),
+    ) {
+        // A mirror image has no exact rigid fit; the result must still be a proper rotation and
+        // a least-squares optimum: no small rotation about the centroid lowers the FRE.
+        let reference: Vec<_> = image.iter().map(|p| truth * Point3::new(-p.x, p.y, p.z)).collect();
         if let Ok(result) = register(&image, &reference) {
             let det = result.reference_from_image.rotation.to_rotation_matrix().matrix().determinant();
             prop_assert!((det - 1.0).abs() < 1e-9, "det {det}");
+            let centre = surgnav_core::geometry::centroid(&reference).unwrap();
+            let sum_sq = |pose: &Isometry3<f64>| -> f64 {
+                image.iter().zip(&reference).map(|(i, r)| (pose * i - r).norm_squared()).sum()
+            };
+            let best = sum_sq(&result.reference_from_image);
+            for axis in [Vector3::x(), Vector3::y(), Vector3::z(), -Vector3::x(), -Vector3::y(), -Vector3::z()] {
+                let nudge = Isometry3::translation(centre.x, centre.y, centre.z)
+                    * Isometry3::rotation(axis * 1e-3)
+                    * Isometry3::translation(-centre.x, -centre.y, -centre.z);
+                let nudged = sum_sq(&(nudge * result.reference_from_image));
+                prop_assert!(nudged >= best - 1e-6 * best.max(1.0), "nudge lowers FRE: {nudged} < {best}");
+            }
         }
     }
 }
