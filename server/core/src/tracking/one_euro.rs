@@ -114,7 +114,10 @@ impl OneEuroPoseFilter {
             step_mm.norm() / dt_s,
             alpha(self.position.derivative_cutoff_hz, dt_s),
         );
-        let a = alpha(self.position.min_cutoff_hz + self.position.beta * speed_mm_s, dt_s);
+        let a = alpha(
+            self.position.min_cutoff_hz + self.position.beta * speed_mm_s,
+            dt_s,
+        );
         let translation = last.pose.translation.vector + step_mm * a;
 
         let turn_deg = last.pose.rotation.angle_to(&pose.rotation).to_degrees();
@@ -123,7 +126,10 @@ impl OneEuroPoseFilter {
             turn_deg / dt_s,
             alpha(self.rotation.derivative_cutoff_hz, dt_s),
         );
-        let a = alpha(self.rotation.min_cutoff_hz + self.rotation.beta * angular_speed_deg_s, dt_s);
+        let a = alpha(
+            self.rotation.min_cutoff_hz + self.rotation.beta * angular_speed_deg_s,
+            dt_s,
+        );
         // Half-turn ambiguity cannot arise between consecutive samples a
         // fraction of a second apart; fall back to the sample if it does.
         let rotation: UnitQuaternion<f64> = last
@@ -168,14 +174,22 @@ mod tests {
         let (mut raw, mut smoothed) = (Vec::new(), Vec::new());
         for i in 0..300 {
             let x_mm = 0.5 * jitter(i);
-            let out = filter.filter(i as i64 * FRAME_NS, Isometry3::translation(x_mm, 0.0, 500.0));
+            let out = filter.filter(
+                i as i64 * FRAME_NS,
+                Isometry3::translation(x_mm, 0.0, 500.0),
+            );
             if i >= 30 {
                 raw.push(x_mm);
                 smoothed.push(out.translation.vector.x);
             }
         }
         // At 1 Hz cutoff and 30 Hz sampling the noise power falls ~ 5x.
-        assert!(rms(&smoothed) < 0.5 * rms(&raw), "{} vs {}", rms(&smoothed), rms(&raw));
+        assert!(
+            rms(&smoothed) < 0.5 * rms(&raw),
+            "{} vs {}",
+            rms(&smoothed),
+            rms(&raw)
+        );
     }
 
     #[test]

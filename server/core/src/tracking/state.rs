@@ -156,7 +156,9 @@ mod tests {
         check(
             ExtendedTrackingPolicy::Hold,
             &[(0, false)],
-            &[TrackingState::Lost { age_s: f64::INFINITY }],
+            &[TrackingState::Lost {
+                age_s: f64::INFINITY,
+            }],
         );
     }
 
@@ -164,7 +166,12 @@ mod tests {
     fn hold_policy_extends_indefinitely_with_growing_age() {
         check(
             ExtendedTrackingPolicy::Hold,
-            &[(0, true), (500 * MS, false), (60_000 * MS, false), (60_100 * MS, true)],
+            &[
+                (0, true),
+                (500 * MS, false),
+                (60_000 * MS, false),
+                (60_100 * MS, true),
+            ],
             &[
                 TrackingState::Tracked,
                 TrackingState::Extended { age_s: 0.5 },
@@ -178,7 +185,12 @@ mod tests {
     fn hold_for_policy_turns_lost_after_its_duration() {
         check(
             ExtendedTrackingPolicy::HoldFor { duration_s: 0.5 },
-            &[(0, true), (400 * MS, false), (500 * MS, false), (501 * MS, false)],
+            &[
+                (0, true),
+                (400 * MS, false),
+                (500 * MS, false),
+                (501 * MS, false),
+            ],
             &[
                 TrackingState::Tracked,
                 TrackingState::Extended { age_s: 0.4 },
@@ -203,7 +215,10 @@ mod tests {
         track.advance(0, seen(1.0));
         track.advance(10 * MS, seen(2.0));
         let held = track.advance(20 * MS, None);
-        assert_eq!(held.hmd_from_body.map(|p| p.translation.vector), Some(Vector3::new(2.0, 0.0, 500.0)));
+        assert_eq!(
+            held.hmd_from_body.map(|p| p.translation.vector),
+            Some(Vector3::new(2.0, 0.0, 500.0))
+        );
         assert_eq!(held.quality.corners_used, 4);
     }
 
