@@ -1,0 +1,355 @@
+//! Square-marker detection: OpenCV's ArUco module (every ArUco and AprilTag dictionary) and the
+//! AprilTag 3 C library (`apriltag` crate), selectable per marker family.
+//!
+//! Both return corners in one convention: OpenCV's corner order (top-left, top-right,
+//! bottom-right, bottom-left of the marker as printed) and pixel centres at integer
+//! coordinates. AprilTag 3 reports corners with pixel centres at half-integer coordinates and
+//! in its own order; [`apriltag_to_opencv_corners`] converts, checked against OpenCV and ground
+//! truth on the same drawn markers by the tests.
+//!
+//! Only configured `(family, id)` pairs leave this module: everything else a detector reports is
+//! dropped here.
+
+use std::collections::HashSet;
+
+use opencv::core::{Point2f, Ptr, Vector};
+use opencv::prelude::*;
+use surgnav_config::MarkerFamily;
+
+use crate::image::{GrayImageView, PixelRect};
+
+/// Which detector finds markers of a family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DetectorBackend {
+    /// `cv::aruco::detectMarkers` with the family's predefined dictionary.
+    OpenCvAruco,
+    /// The AprilTag 3 detector (AprilTag families only).
+    AprilTag3,
+}
+
+impl DetectorBackend {
+    /// AprilTag 3 for AprilTag families (it finds tag36h11 tags OpenCV misses and invents fewer;
+    /// see the real-photo tests), OpenCV for ArUco families.
+    pub fn default_for(family: MarkerFamily) -> Self {
+        if apriltag_family(family).is_some() {
+            DetectorBackend::AprilTag3
+        } else {
+            DetectorBackend::OpenCvAruco
+        }
+    }
+}
+
+/// Detector settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorOptions {
+    /// Per-family backend choice, overriding [`DetectorBackend::default_for`].
+    pub backend_overrides: Vec<(MarkerFamily, DetectorBackend)>,
+    /// AprilTag 3 `quad_decimate` on full frames (1 = none); `None`: the image width over
+    /// 960 px, rounded down, at least 1 (2 for 1920x1080; 1 for small images, whose markers
+    /// are small). Corners are refined at full resolution afterwards, so decimation costs
+    /// little accuracy, but it loses markers under about 15 decimated pixels.
+    pub apriltag_full_frame_decimate: Option<f32>,
+    /// AprilTag 3 `quad_decimate` in search regions.
+    pub apriltag_region_decimate: f32,
+    /// Bit errors AprilTag 3 corrects; `None`: 0 for 16h5, 1 for 25h9, 2 for 36h11.
+    pub apriltag_max_hamming: Option<u8>,
+    /// OpenCV's own `cornerRefinementMethod` (`CORNER_REFINE_NONE` = 0, `_SUBPIX` = 1): used by
+    /// the plain-OpenCV baseline; the tracker refines corners itself.
+    pub opencv_corner_refinement: i32,
+}
+
+impl Default for DetectorOptions {
+    fn default() -> Self {
+        Self {
+            backend_overrides: Vec::new(),
+            apriltag_full_frame_decimate: None,
+            apriltag_region_decimate: 1.0,
+            apriltag_max_hamming: None,
+            opencv_corner_refinement: 0,
+        }
+    }
+}
+
+impl DetectorOptions {
+    pub fn backend_for(&self, family: MarkerFamily) -> DetectorBackend {
+        self.backend_overrides
+            .iter()
+            .rev()
+            .find(|(f, _)| *f == family)
+            .map(|(_, b)| *b)
+            .unwrap_or_else(|| DetectorBackend::default_for(family))
+    }
+}
+
+/// A configured marker found in an image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawDetection {
+    pub family: MarkerFamily,
+    pub id: u32,
+    /// Full-image px, OpenCV order and pixel convention.
+    pub corners_px: [[f64; 2]; 4],
+    pub backend: DetectorBackend,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DetectorError {
+    #[error("marker family {family} cannot be detected by {backend:?}")]
+    UnsupportedFamily {
+        family: MarkerFamily,
+        backend: DetectorBackend,
+    },
+    #[error("OpenCV: {0}")]
+    OpenCv(String),
+    #[error("AprilTag 3: {0}")]
+    AprilTag(String),
+}
+
+impl From<opencv::Error> for DetectorError {
+    fn from(e: opencv::Error) -> Self {
+        DetectorError::OpenCv(e.to_string())
+    }
+}
+
+struct ArucoDictionary {
+    family: MarkerFamily,
+    dictionary: Ptr<opencv::aruco::Dictionary>,
+    /// Configured ids, with the configured family each belongs to.
+    ids: Vec<(u32, MarkerFamily)>,
+}
+
+struct AprilTagDetector {
+    family: MarkerFamily,
+    detector: apriltag::Detector,
+    ids: HashSet<u32>,
+}
+
+/// Detects the configured markers. Not `Send`: the AprilTag 3 detector holds C pointers, so
+/// build it on the thread that uses it.
+pub struct MarkerDetector {
+    aruco: Vec<ArucoDictionary>,
+    aruco_parameters: Ptr<opencv::aruco::DetectorParameters>,
+    apriltag: Vec<AprilTagDetector>,
+    options: DetectorOptions,
+}
+
+impl std::fmt::Debug for MarkerDetector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MarkerDetector")
+            .field(
+                "aruco",
+                &self.aruco.iter().map(|d| d.family).collect::<Vec<_>>(),
+            )
+            .field(
+                "apriltag",
+                &self.apriltag.iter().map(|d| d.family).collect::<Vec<_>>(),
+            )
+            .field("options", &self.options)
+            .finish()
+    }
+}
+
+/// The AprilTag 3 family for a configured family, if it is one.
+fn apriltag_family(family: MarkerFamily) -> Option<(apriltag::Family, u8)> {
+    match family {
+        MarkerFamily::AprilTag16h5 => Some((apriltag::Family::tag_16h5(), 0)),
+        MarkerFamily::AprilTag25h9 => Some((apriltag::Family::tag_25h9(), 1)),
+        MarkerFamily::AprilTag36h11 => Some((apriltag::Family::tag_36h11(), 2)),
+        _ => None,
+    }
+}
+
+/// OpenCV's predefined dictionary for a family.
+pub fn opencv_dictionary(
+    family: MarkerFamily,
+) -> Result<Ptr<opencv::aruco::Dictionary>, opencv::Error> {
+    use opencv::aruco::PREDEFINED_DICTIONARY_NAME as D;
+    let name = match family {
+        MarkerFamily::ArucoOriginal => D::DICT_ARUCO_ORIGINAL,
+        MarkerFamily::AprilTag16h5 => D::DICT_APRILTAG_16h5,
+        MarkerFamily::AprilTag25h9 => D::DICT_APRILTAG_25h9,
+        MarkerFamily::AprilTag36h11 => D::DICT_APRILTAG_36h11,
+        MarkerFamily::Aruco { bits, count } => {
+            // OpenCV numbers them DICT_4X4_50 = 0, _100, _250, _1000, DICT_5X5_50 = 4, ...
+            let size_index = i32::from(bits.clamp(4, 7)) - 4;
+            let count_index = match count {
+                50 => 0,
+                100 => 1,
+                250 => 2,
+                _ => 3,
+            };
+            return opencv::aruco::get_predefined_dictionary_i32(size_index * 4 + count_index);
+        }
+    };
+    opencv::aruco::get_predefined_dictionary(name)
+}
+
+/// AprilTag 3 corners to OpenCV's convention. AprilTag's `p[0..4]` wrap counter-clockwise in
+/// the image starting at the printed top-right (top-right, top-left, bottom-left, bottom-right
+/// of an upright tag, measured on OpenCV-drawn tags, which both libraries decode to the same
+/// id), with pixel centres at half-integers; OpenCV's order is top-left, top-right,
+/// bottom-right, bottom-left with centres at integers.
+pub fn apriltag_to_opencv_corners(p: [[f64; 2]; 4]) -> [[f64; 2]; 4] {
+    let f = |q: [f64; 2]| [q[0] - 0.5, q[1] - 0.5];
+    [f(p[1]), f(p[0]), f(p[3]), f(p[2])]
+}
+
+impl MarkerDetector {
+    /// A detector for the given configured markers `(family, id)`.
+    pub fn new(
+        markers: &[(MarkerFamily, u32)],
+        options: DetectorOptions,
+    ) -> Result<Self, DetectorError> {
+        let mut aruco: Vec<ArucoDictionary> = Vec::new();
+        let mut apriltag: Vec<AprilTagDetector> = Vec::new();
+        for &(family, id) in markers {
+            match options.backend_for(family) {
+                DetectorBackend::OpenCvAruco => {
+                    // Families sharing codes (DICT_4X4_50 and DICT_4X4_1000) share one
+                    // dictionary, the largest configured.
+                    let set = family.code_set();
+                    if let Some(d) = aruco.iter_mut().find(|d| d.family.code_set() == set) {
+                        if family.marker_count() > d.family.marker_count() {
+                            d.family = family;
+                            d.dictionary = opencv_dictionary(family)?;
+                        }
+                        d.ids.push((id, family));
+                    } else {
+                        aruco.push(ArucoDictionary {
+                            family,
+                            dictionary: opencv_dictionary(family)?,
+                            ids: vec![(id, family)],
+                        });
+                    }
+                }
+                DetectorBackend::AprilTag3 => {
+                    let Some((tag_family, default_hamming)) = apriltag_family(family) else {
+                        return Err(DetectorError::UnsupportedFamily {
+                            family,
+                            backend: DetectorBackend::AprilTag3,
+                        });
+                    };
+                    if let Some(d) = apriltag.iter_mut().find(|d| d.family == family) {
+                        d.ids.insert(id);
+                        continue;
+                    }
+                    let hamming = options.apriltag_max_hamming.unwrap_or(default_hamming);
+                    let detector = apriltag::Detector::builder()
+                        .add_family_bits(tag_family, usize::from(hamming))
+                        .build()
+                        .map_err(|e| DetectorError::AprilTag(e.to_string()))?;
+                    apriltag.push(AprilTagDetector {
+                        family,
+                        detector,
+                        ids: HashSet::from([id]),
+                    });
+                }
+            }
+        }
+        let mut aruco_parameters = opencv::aruco::DetectorParameters::create()?;
+        aruco_parameters.set_corner_refinement_method(options.opencv_corner_refinement);
+        Ok(Self {
+            aruco,
+            aruco_parameters,
+            apriltag,
+            options,
+        })
+    }
+
+    pub fn options(&self) -> &DetectorOptions {
+        &self.options
+    }
+
+    /// Detects configured markers in `rect` of `image`; `full_frame` selects the full-frame
+    /// AprilTag decimation. Corners are in full-image coordinates.
+    pub fn detect(
+        &mut self,
+        image: &GrayImageView<'_>,
+        rect: PixelRect,
+        full_frame: bool,
+    ) -> Result<Vec<RawDetection>, DetectorError> {
+        let mut out = Vec::new();
+        let (ox, oy) = (f64::from(rect.x), f64::from(rect.y));
+        if !self.aruco.is_empty() {
+            let mat = image.copy_to_mat(rect)?;
+            for dict in &self.aruco {
+                let mut corners = Vector::<Vector<Point2f>>::new();
+                let mut ids = Vector::<i32>::new();
+                let mut rejected = Vector::<Vector<Point2f>>::new();
+                opencv::aruco::detect_markers(
+                    &mat,
+                    &dict.dictionary,
+                    &mut corners,
+                    &mut ids,
+                    &self.aruco_parameters,
+                    &mut rejected,
+                )?;
+                for (quad, id) in corners.iter().zip(ids.iter()) {
+                    let Ok(id) = u32::try_from(id) else { continue };
+                    let Some(&(_, family)) = dict.ids.iter().find(|(i, _)| *i == id) else {
+                        continue;
+                    };
+                    if quad.len() != 4 {
+                        continue;
+                    }
+                    let mut c = [[0.0; 2]; 4];
+                    for (k, p) in quad.iter().enumerate().take(4) {
+                        c[k] = [f64::from(p.x) + ox, f64::from(p.y) + oy];
+                    }
+                    out.push(RawDetection {
+                        family,
+                        id,
+                        corners_px: c,
+                        backend: DetectorBackend::OpenCvAruco,
+                    });
+                }
+            }
+        }
+        if !self.apriltag.is_empty() {
+            let mut buffer = apriltag::Image::zeros_with_stride(
+                rect.width as usize,
+                rect.height as usize,
+                rect.width as usize,
+            )
+            .map_err(|e| DetectorError::AprilTag(e.to_string()))?;
+            {
+                let stride = buffer.stride();
+                let dst = buffer.as_slice_mut();
+                let w = rect.width as usize;
+                for row in 0..rect.height as usize {
+                    let src = &image.row(rect.y + row as u32)[rect.x as usize..rect.x as usize + w];
+                    dst[row * stride..row * stride + w].copy_from_slice(src);
+                }
+            }
+            let decimate = if full_frame {
+                self.options
+                    .apriltag_full_frame_decimate
+                    .unwrap_or((image.width() / 960).max(1) as f32)
+            } else {
+                self.options.apriltag_region_decimate
+            };
+            for d in &mut self.apriltag {
+                d.detector.set_decimation(decimate.max(1.0));
+                // AprilTag's own edge refinement is for decimated quads; without decimation it
+                // loses a real-photo tag (24 of 25 found) and our edge fit follows anyway.
+                d.detector.set_refine_edges(decimate > 1.0);
+                for det in d.detector.detect(&buffer) {
+                    let Ok(id) = u32::try_from(det.id()) else {
+                        continue;
+                    };
+                    if !d.ids.contains(&id) {
+                        continue;
+                    }
+                    let c =
+                        apriltag_to_opencv_corners(det.corners()).map(|p| [p[0] + ox, p[1] + oy]);
+                    out.push(RawDetection {
+                        family: d.family,
+                        id,
+                        corners_px: c,
+                        backend: DetectorBackend::AprilTag3,
+                    });
+                }
+            }
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,197 @@
+//! Sub-pixel corner refinement by edge fitting.
+//!
+//! Method: each of the four outer edges of the black square is sampled along its length; at
+//! each sample the grey-level profile across the edge (bilinear, from `w` px inside to `w` px
+//! outside) locates the edge where the profile crosses midway between the local dark and light
+//! levels, measured as the area under the normalised profile (robust to noise, unbiased for a
+//! symmetric blur). A total-least-squares line is fitted to each edge's points with MAD outlier
+//! rejection, and the corners are the intersections of adjacent lines. Two passes, the second
+//! with a narrower window around the first pass's lines.
+//!
+//! Like the edge refinement of AprilTag 3 (`refine_edges`) and the line fitting of ArUco's
+//! `CORNER_REFINE_CONTOUR`, it uses the whole edge rather than a window at the corner, which is
+//! why it beats `cornerSubPix` (a saddle/gradient-orthogonality fit on a few pixels around each
+//! corner, which a corner that is not a saddle — the marker's outer corner — biases).
+//!
+//! Assumes dark square on a lighter quiet zone at least `w` px wide, and straight edges: with
+//! strong lens distortion the lines bend; distortion here is small (HoloLens 2, Magic Leap 2
+//! after factory calibration) and is not modelled.
+
+use nalgebra::{Matrix2, Vector2};
+
+use crate::image::GrayImageView;
+
+/// How to refine detected corners to sub-pixel precision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CornerRefinement {
+    /// The detector's corners as they are.
+    None,
+    /// OpenCV `cornerSubPix` with a `(2 half_window + 1)²` window.
+    OpenCvSubPix { half_window: i32 },
+    /// Edge fitting (this module).
+    EdgeFit,
+}
+
+/// Minimum dark-to-light contrast (grey levels) of a profile used for fitting.
+const MIN_CONTRAST: f64 = 12.0;
+/// Profile sample spacing, px.
+const PROFILE_STEP_PX: f64 = 0.5;
+/// Fewest points on one edge to fit a line.
+const MIN_EDGE_POINTS: usize = 4;
+
+/// Refines the four corners (image px, OpenCV order: clockwise in the image) of a dark square
+/// whose data cells are `edge_cells` (= bits + 2) per side. Returns `None` if an edge lacks
+/// contrast or the result moved further than a third of a cell from the input.
+pub fn edge_fit(
+    image: &GrayImageView<'_>,
+    corners: &[[f64; 2]; 4],
+    edge_cells: u32,
+) -> Option<[[f64; 2]; 4]> {
+    let c: Vec<Vector2<f64>> = corners.iter().map(|p| Vector2::new(p[0], p[1])).collect();
+    let mean_edge = (0..4).map(|i| (c[(i + 1) % 4] - c[i]).norm()).sum::<f64>() / 4.0;
+    let cell = mean_edge / f64::from(edge_cells.max(3));
+    if cell.is_nan() || cell < 2.0 {
+        return None;
+    }
+    let mut current = [c[0], c[1], c[2], c[3]];
+    let passes = [(0.45 * cell).clamp(1.5, 8.0), (0.3 * cell).clamp(1.5, 3.0)];
+    for half_width in passes {
+        let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
+        for (i, line) in lines.iter_mut().enumerate() {
+            *line = fit_edge(image, &current, i, half_width)?;
+        }
+        let mut next = current;
+        for (i, corner) in next.iter_mut().enumerate() {
+            *corner = intersect(lines[(i + 3) % 4], lines[i])?;
+        }
+        current = next;
+    }
+    let max_shift = (0..4)
+        .map(|i| (current[i] - c[i]).norm())
+        .fold(0.0, f64::max);
+    if max_shift.is_nan() || max_shift > (cell / 3.0).max(1.5) {
+        return None;
+    }
+    Some(current.map(|p| [p.x, p.y]))
+}
+
+/// Fits edge `i` (from corner `i` to corner `i + 1`): returns a point on the line and its unit
+/// direction.
+fn fit_edge(
+    image: &GrayImageView<'_>,
+    corners: &[Vector2<f64>; 4],
+    i: usize,
+    half_width: f64,
+) -> Option<(Vector2<f64>, Vector2<f64>)> {
+    let a = corners[i];
+    let b = corners[(i + 1) % 4];
+    let centre = corners.iter().sum::<Vector2<f64>>() / 4.0;
+    let length = (b - a).norm();
+    let d = (b - a) / length;
+    let mut n = Vector2::new(-d.y, d.x);
+    if n.dot(&((a + b) / 2.0 - centre)) < 0.0 {
+        n = -n;
+    }
+    // Keep clear of the corners, where the neighbouring edge's blur reaches.
+    let skip = (half_width + 1.5) / length;
+    if skip >= 0.4 {
+        return None;
+    }
+    let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, 200);
+    let steps = (half_width / PROFILE_STEP_PX).round() as i32;
+    let ends = 2.min(steps as usize);
+    let mut points = Vec::with_capacity(samples);
+    let mut profile = Vec::with_capacity(2 * steps as usize + 1);
+    for k in 0..samples {
+        let t = skip + (1.0 - 2.0 * skip) * (k as f64 + 0.5) / samples as f64;
+        let p = a + (b - a) * t;
+        profile.clear();
+        let mut inside = true;
+        for j in -steps..=steps {
+            let q = p + n * (f64::from(j) * PROFILE_STEP_PX);
+            match image.bilinear(q.x, q.y) {
+                Some(v) => profile.push(v),
+                None => {
+                    inside = false;
+                    break;
+                }
+            }
+        }
+        if !inside {
+            continue;
+        }
+        let dark = profile[..ends].iter().sum::<f64>() / ends as f64;
+        let light = profile[profile.len() - ends..].iter().sum::<f64>() / ends as f64;
+        let contrast = light - dark;
+        if contrast < MIN_CONTRAST {
+            continue;
+        }
+        // Area under the normalised profile from -w to +w (midpoint rule over bins of one
+        // step) is w - s_edge for an ideal step at s_edge.
+        let area: f64 =
+            profile.iter().map(|v| (v - dark) / contrast).sum::<f64>() * PROFILE_STEP_PX;
+        let span = (f64::from(steps) + 0.5) * PROFILE_STEP_PX;
+        let s_edge = span - area;
+        if s_edge.abs() > half_width {
+            continue;
+        }
+        points.push(p + n * s_edge);
+    }
+    let mut line = fit_line(&points)?;
+    // One round of outlier rejection (occlusion, glare, neighbouring structure).
+    let residuals: Vec<f64> = points.iter().map(|p| distance(line, p)).collect();
+    let mut sorted = residuals.clone();
+    sorted.sort_by(f64::total_cmp);
+    let mad = sorted[sorted.len() / 2] * 1.4826;
+    let limit = (3.0 * mad).max(0.05);
+    let kept: Vec<Vector2<f64>> = points
+        .iter()
+        .zip(&residuals)
+        .filter(|(_, r)| **r <= limit)
+        .map(|(p, _)| *p)
+        .collect();
+    if kept.len() < points.len() {
+        line = fit_line(&kept)?;
+    }
+    Some(line)
+}
+
+fn distance((p0, d): (Vector2<f64>, Vector2<f64>), p: &Vector2<f64>) -> f64 {
+    let v = p - p0;
+    (v.x * d.y - v.y * d.x).abs()
+}
+
+/// Total-least-squares line: centroid and principal direction.
+fn fit_line(points: &[Vector2<f64>]) -> Option<(Vector2<f64>, Vector2<f64>)> {
+    if points.len() < MIN_EDGE_POINTS {
+        return None;
+    }
+    let mean = points.iter().sum::<Vector2<f64>>() / points.len() as f64;
+    let mut scatter = Matrix2::zeros();
+    for p in points {
+        let v = p - mean;
+        scatter += v * v.transpose();
+    }
+    let eig = scatter.symmetric_eigen();
+    let k = if eig.eigenvalues[0] > eig.eigenvalues[1] {
+        0
+    } else {
+        1
+    };
+    let d = eig.eigenvectors.column(k).into_owned();
+    Some((mean, d))
+}
+
+fn intersect(
+    (p, d): (Vector2<f64>, Vector2<f64>),
+    (q, e): (Vector2<f64>, Vector2<f64>),
+) -> Option<Vector2<f64>> {
+    // p + s d = q + t e
+    let m = Matrix2::new(d.x, -e.x, d.y, -e.y);
+    let det = m.determinant();
+    if det.abs() < 1e-6 {
+        return None;
+    }
+    let st = m.try_inverse()? * (q - p);
+    Some(p + d * st.x)
+}

@@ -1,0 +1,864 @@
+//! Per-frame measurement of every configured rigid body: detection (full frame or predicted
+//! regions), corner refinement, per-body pose with the planar ambiguity resolved.
+//!
+//! Temporal coherence: once a body is seen, the next frame searches only the regions where its
+//! markers are predicted (the previous pose, moved with the head if the frame's
+//! `hmd_from_camera` is given, else with the body's last image motion, projected and widened by
+//! a margin). A full-frame search runs every `full_search_interval_frames`, whenever a
+//! configured body was not seen in the previous frame (every `missing_body_search_interval_frames`),
+//! and at once in the same frame when a region search loses a body that was seen.
+//!
+//! Tracking state over time (tracked/extended/lost) is not kept here: the tracker returns
+//! measurements; `surgnav-core` decides what to show. The only state is what prediction and
+//! ambiguity resolution need: each body's last two observations.
+//!
+//! Stage timings use `std::time::Instant`: they are measurements reported to the caller and
+//! never steer the computation, so the result for a given input sequence is deterministic.
+//! Time that matters (the age of a prior) comes in as `frame_time_ns`.
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Matrix6, Point2, Point3};
+use opencv::core::{Mat, Point2d, Size, TermCriteria, Vector};
+use surgnav_config::{Application, MarkerFamily, RigidBody};
+use surgnav_core::camera::{Distortion, Intrinsics};
+use surgnav_core::update::PoseQuality;
+
+use crate::detect::{DetectorError, DetectorOptions, MarkerDetector, RawDetection};
+use crate::image::{GrayImageView, PixelRect};
+use crate::pose::{self, Correspondence, Pinhole, PoseFit};
+use crate::refine::{self, CornerRefinement};
+
+/// Tracker settings. Defaults are those the benchmark measures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackerOptions {
+    pub detector: DetectorOptions,
+    pub refinement: CornerRefinement,
+    /// Full-frame search at least every this many frames (1 = every frame).
+    pub full_search_interval_frames: u32,
+    /// While a configured body is unseen, a full-frame search every this many frames.
+    pub missing_body_search_interval_frames: u32,
+    /// Search-region margin around a predicted marker, as a fraction of its size in px.
+    pub region_margin_fraction: f64,
+    /// Smallest search-region margin, px.
+    pub region_min_margin_px: f64,
+    /// Floor of the corner noise σ used for pose uncertainty, px.
+    pub corner_sigma_floor_px: f64,
+    /// Two pose minima whose costs differ by less than this many σ² are indistinguishable by
+    /// the data; the prior decides between them.
+    pub ambiguity_chi2: f64,
+    /// A body pose with a larger reprojection RMS is not reported, px.
+    pub max_reprojection_rms_px: f64,
+    /// A previous observation older than this is no prior, ns.
+    pub prior_max_age_ns: i64,
+}
+
+impl Default for TrackerOptions {
+    fn default() -> Self {
+        Self {
+            detector: DetectorOptions::default(),
+            refinement: CornerRefinement::EdgeFit,
+            full_search_interval_frames: 30,
+            missing_body_search_interval_frames: 1,
+            region_margin_fraction: 0.6,
+            region_min_margin_px: 24.0,
+            corner_sigma_floor_px: 0.05,
+            ambiguity_chi2: 9.0,
+            max_reprojection_rms_px: 3.0,
+            prior_max_age_ns: 500_000_000,
+        }
+    }
+}
+
+/// Why a tracker could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TrackerError {
+    #[error("no rigid body has markers to track")]
+    NoBodies,
+    #[error("marker {family} id {id} is on body {first} and on body {second}")]
+    MarkerOnTwoBodies {
+        family: MarkerFamily,
+        id: u32,
+        first: String,
+        second: String,
+    },
+    #[error("marker {marker} has edge {edge_mm} mm; it must be positive and finite")]
+    BadEdge { marker: String, edge_mm: f64 },
+    #[error(transparent)]
+    Detector(#[from] DetectorError),
+}
+
+/// Why one frame could not be processed. The tracker is unchanged and takes the next frame.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error(
+        "image is {image_width}x{image_height} px but the intrinsics are for {intrinsics_width}x{intrinsics_height}"
+    )]
+    SizeMismatch {
+        image_width: u32,
+        image_height: u32,
+        intrinsics_width: u32,
+        intrinsics_height: u32,
+    },
+    #[error(
+        "intrinsics give a horizontal field of view of {fov_deg:.3}°, outside {min_deg}..{max_deg}°"
+    )]
+    AbsurdFieldOfView {
+        fov_deg: f64,
+        min_deg: f64,
+        max_deg: f64,
+    },
+    #[error("intrinsics have pixel aspect fy/fx = {aspect:.3}, outside {min}..{max}")]
+    AbsurdAspect { aspect: f64, min: f64, max: f64 },
+    #[error("hmd_from_camera is not finite")]
+    BadCameraPose,
+    #[error(transparent)]
+    Detector(#[from] DetectorError),
+    #[error("OpenCV: {0}")]
+    OpenCv(String),
+}
+
+impl From<opencv::Error> for FrameError {
+    fn from(e: opencv::Error) -> Self {
+        FrameError::OpenCv(e.to_string())
+    }
+}
+
+/// Plausible horizontal fields of view of a headset camera, degrees.
+const FOV_RANGE_DEG: (f64, f64) = (5.0, 170.0);
+/// Plausible pixel aspect ratios.
+const ASPECT_RANGE: (f64, f64) = (0.5, 2.0);
+/// Region seeds closer than this in rotation (deg) and translation (mm) are one seed.
+const SEED_DEDUP: (f64, f64) = (0.5, 1.0);
+/// Two minima further apart than this in rotation (deg) are distinct solutions.
+const DISTINCT_MINIMUM_DEG: f64 = 1.0;
+
+/// How the choice between the two planar solutions was made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ambiguity {
+    /// Only one minimum, or one fits clearly better.
+    ResolvedByFit,
+    /// Two minima fit equally; the one nearer the previous pose was taken.
+    ResolvedByPrior,
+    /// Two minima fit equally and there is no prior: the better-fitting one, which may be wrong.
+    Unresolved,
+}
+
+/// Corners of one marker as measured in this frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MarkerMeasurement {
+    pub marker: String,
+    pub family: MarkerFamily,
+    pub id: u32,
+    /// Image px (distorted, as seen), OpenCV order, pixel centres at integers.
+    pub corners_px: [[f64; 2]; 4],
+    /// Whether sub-pixel refinement succeeded (else the detector's corners).
+    pub refined: bool,
+}
+
+/// One body's pose in this frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BodyMeasurement {
+    pub body: String,
+    /// Maps body coordinates (mm) to camera coordinates (mm, OpenCV camera frame).
+    pub camera_from_body: Isometry3<f64>,
+    /// `hmd_from_camera · camera_from_body` when the frame's camera pose was given.
+    pub hmd_from_body: Option<Isometry3<f64>>,
+    pub quality: PoseQuality,
+    /// Covariance of `[δθ (rad); δt (mm)]`, camera frame, left perturbation.
+    pub covariance: Matrix6<f64>,
+    pub ambiguity: Ambiguity,
+    pub markers: Vec<MarkerMeasurement>,
+}
+
+/// Where this frame was searched.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Search {
+    FullFrame,
+    Regions(Vec<PixelRect>),
+    /// Regions, then the full frame because a body seen before was lost.
+    RegionsThenFullFrame(Vec<PixelRect>),
+}
+
+/// Stage times of one frame, µs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct VisionTimings {
+    pub detect_us: u64,
+    pub refine_us: u64,
+    pub pose_us: u64,
+    pub total_us: u64,
+}
+
+/// Everything measured in one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameResult {
+    pub frame_index: u64,
+    pub frame_time_ns: i64,
+    pub search: Search,
+    /// Bodies seen, in configuration order.
+    pub bodies: Vec<BodyMeasurement>,
+    /// Configured bodies not seen (or rejected by `max_reprojection_rms_px`).
+    pub missing: Vec<String>,
+    /// Extra instances of a configured marker that were dropped (one physical marker per id).
+    pub duplicate_markers: u32,
+    pub timings: VisionTimings,
+}
+
+struct TrackedMarker {
+    name: String,
+    family: MarkerFamily,
+    id: u32,
+    edge_mm: f64,
+    body_from_marker: Isometry3<f64>,
+}
+
+struct Observation {
+    time_ns: i64,
+    frame_index: u64,
+    camera_from_body: Isometry3<f64>,
+    hmd_from_body: Option<Isometry3<f64>>,
+}
+
+struct BodyTrack {
+    name: String,
+    markers: Vec<TrackedMarker>,
+    last: Option<Observation>,
+    previous: Option<Observation>,
+}
+
+/// The per-frame measurement pipeline. Not `Send` (see [`MarkerDetector`]).
+#[derive(Debug)]
+pub struct Tracker {
+    detector: MarkerDetector,
+    bodies: Vec<BodyTrack>,
+    options: TrackerOptions,
+    frame_index: u64,
+    last_full_search: Option<u64>,
+    last_missing_search: Option<u64>,
+}
+
+impl BodyTrack {
+    /// Whether the body was seen in frame `index`.
+    fn seen_in(&self, index: u64) -> bool {
+        self.last.as_ref().is_some_and(|o| o.frame_index == index)
+    }
+}
+
+impl std::fmt::Debug for BodyTrack {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BodyTrack")
+            .field("name", &self.name)
+            .field("markers", &self.markers.len())
+            .field("seen", &self.last.is_some())
+            .finish()
+    }
+}
+
+struct Located {
+    detection: RawDetection,
+    body: usize,
+    marker: usize,
+    corners_px: [[f64; 2]; 4],
+    refined: bool,
+}
+
+impl Tracker {
+    /// A tracker for every body of the application.
+    pub fn new(app: &Application, options: TrackerOptions) -> Result<Self, TrackerError> {
+        Self::from_bodies(&app.bodies, options)
+    }
+
+    /// A tracker for the given bodies.
+    pub fn from_bodies(
+        bodies: &[RigidBody],
+        options: TrackerOptions,
+    ) -> Result<Self, TrackerError> {
+        let mut tracks: Vec<BodyTrack> = Vec::new();
+        let mut configured: Vec<(MarkerFamily, u32)> = Vec::new();
+        for body in bodies {
+            if body.markers.is_empty() {
+                continue;
+            }
+            let mut markers = Vec::new();
+            for bm in &body.markers {
+                let m = &bm.marker;
+                if !(m.edge_mm.is_finite() && m.edge_mm > 0.0) {
+                    return Err(TrackerError::BadEdge {
+                        marker: m.name.clone(),
+                        edge_mm: m.edge_mm,
+                    });
+                }
+                for other in &tracks {
+                    if let Some(o) = other
+                        .markers
+                        .iter()
+                        .find(|o| o.family.code_set() == m.family.code_set() && o.id == m.id)
+                    {
+                        return Err(TrackerError::MarkerOnTwoBodies {
+                            family: o.family,
+                            id: o.id,
+                            first: other.name.clone(),
+                            second: body.name.clone(),
+                        });
+                    }
+                }
+                configured.push((m.family, m.id));
+                markers.push(TrackedMarker {
+                    name: m.name.clone(),
+                    family: m.family,
+                    id: m.id,
+                    edge_mm: m.edge_mm,
+                    body_from_marker: bm.body_from_marker,
+                });
+            }
+            tracks.push(BodyTrack {
+                name: body.name.clone(),
+                markers,
+                last: None,
+                previous: None,
+            });
+        }
+        if tracks.is_empty() {
+            return Err(TrackerError::NoBodies);
+        }
+        let detector = MarkerDetector::new(&configured, options.detector.clone())?;
+        Ok(Self {
+            detector,
+            bodies: tracks,
+            options,
+            frame_index: 0,
+            last_full_search: None,
+            last_missing_search: None,
+        })
+    }
+
+    pub fn options(&self) -> &TrackerOptions {
+        &self.options
+    }
+
+    /// Forgets every body's history: the next frame is searched in full.
+    pub fn reset(&mut self) {
+        for b in &mut self.bodies {
+            b.last = None;
+            b.previous = None;
+        }
+        self.last_full_search = None;
+        self.last_missing_search = None;
+    }
+
+    /// Measures every body in one frame. `hmd_from_camera`, when given, predicts static bodies
+    /// through head motion and yields `hmd_from_body`.
+    pub fn process(
+        &mut self,
+        image: &GrayImageView<'_>,
+        intrinsics: &Intrinsics,
+        frame_time_ns: i64,
+        hmd_from_camera: Option<&Isometry3<f64>>,
+    ) -> Result<FrameResult, FrameError> {
+        let start = Instant::now();
+        let pinhole = check_intrinsics(image, intrinsics)?;
+        let finite = |p: &Isometry3<f64>| {
+            p.translation.vector.iter().all(|v| v.is_finite())
+                && p.rotation.coords.iter().all(|v| v.is_finite())
+        };
+        if hmd_from_camera.is_some_and(|p| !finite(p)) {
+            return Err(FrameError::BadCameraPose);
+        }
+        let index = self.frame_index;
+        self.frame_index += 1;
+
+        // Where to search.
+        let predictions = self.predict(&pinhole, frame_time_ns, index, hmd_from_camera);
+        let any_unseen = self
+            .bodies
+            .iter()
+            .any(|b| !b.seen_in(index.wrapping_sub(1)));
+        let full_due = self.last_full_search.is_none_or(|f| {
+            index - f >= u64::from(self.options.full_search_interval_frames.max(1))
+        });
+        let missing_due = any_unseen
+            && self.last_missing_search.is_none_or(|f| {
+                index - f >= u64::from(self.options.missing_body_search_interval_frames.max(1))
+            });
+        let regions = merge_regions(predictions);
+        let full = full_due || missing_due || regions.is_empty();
+
+        let t_detect = Instant::now();
+        let mut detections = Vec::new();
+        let mut search;
+        if full {
+            detections = self.detector.detect(image, image.full_rect(), true)?;
+            search = Search::FullFrame;
+        } else {
+            for r in &regions {
+                detections.extend(self.detector.detect(image, *r, false)?);
+            }
+            search = Search::Regions(regions.clone());
+        }
+        let mut located = self.locate(detections);
+        if !full {
+            let lost = self.bodies.iter().enumerate().any(|(bi, b)| {
+                b.seen_in(index.wrapping_sub(1)) && !located.iter().any(|l| l.body == bi)
+            });
+            if lost {
+                let all = self.detector.detect(image, image.full_rect(), true)?;
+                located = self.locate(all);
+                search = Search::RegionsThenFullFrame(regions);
+            }
+        }
+        if matches!(search, Search::FullFrame | Search::RegionsThenFullFrame(_)) {
+            self.last_full_search = Some(index);
+            if any_unseen {
+                self.last_missing_search = Some(index);
+            }
+        }
+        let detect_us = t_detect.elapsed().as_micros() as u64;
+
+        // Refine.
+        let t_refine = Instant::now();
+        let (located, duplicates) = dedupe(located);
+        let mut located = located;
+        self.refine(image, &mut located)?;
+        let refine_us = t_refine.elapsed().as_micros() as u64;
+
+        // Pose.
+        let t_pose = Instant::now();
+        let undistorted = undistort(&located, intrinsics)?;
+        let mut bodies = Vec::new();
+        let mut missing = Vec::new();
+        for bi in 0..self.bodies.len() {
+            let observed: Vec<(usize, &Located, [Point2<f64>; 4])> = located
+                .iter()
+                .zip(&undistorted)
+                .filter(|(l, _)| l.body == bi)
+                .map(|(l, u)| (l.marker, l, *u))
+                .collect();
+            let prior = self.prior(bi, frame_time_ns, hmd_from_camera);
+            let fit = if observed.is_empty() {
+                None
+            } else {
+                self.body_pose(bi, &pinhole, &observed, prior.as_ref())?
+            };
+            let track = &mut self.bodies[bi];
+            match fit {
+                Some((fit, ambiguity))
+                    if fit.reprojection_rms_px <= self.options.max_reprojection_rms_px =>
+                {
+                    let hmd_from_body = hmd_from_camera.map(|h| h * fit.camera_from_body);
+                    track.previous = track.last.take();
+                    track.last = Some(Observation {
+                        time_ns: frame_time_ns,
+                        frame_index: index,
+                        camera_from_body: fit.camera_from_body,
+                        hmd_from_body,
+                    });
+                    bodies.push(BodyMeasurement {
+                        body: track.name.clone(),
+                        camera_from_body: fit.camera_from_body,
+                        hmd_from_body,
+                        quality: PoseQuality {
+                            reprojection_rms_px: fit.reprojection_rms_px,
+                            position_sigma_mm: fit.position_sigma_mm(),
+                            rotation_sigma_deg: fit.rotation_sigma_deg(),
+                            markers_used: observed.len() as u32,
+                            corners_used: 4 * observed.len() as u32,
+                        },
+                        covariance: fit.covariance,
+                        ambiguity,
+                        markers: observed
+                            .iter()
+                            .map(|(mi, l, _)| {
+                                let m = &track.markers[*mi];
+                                MarkerMeasurement {
+                                    marker: m.name.clone(),
+                                    family: m.family,
+                                    id: m.id,
+                                    corners_px: l.corners_px,
+                                    refined: l.refined,
+                                }
+                            })
+                            .collect(),
+                    });
+                }
+                _ => missing.push(track.name.clone()),
+            }
+        }
+        let pose_us = t_pose.elapsed().as_micros() as u64;
+        Ok(FrameResult {
+            frame_index: index,
+            frame_time_ns,
+            search,
+            bodies,
+            missing,
+            duplicate_markers: duplicates,
+            timings: VisionTimings {
+                detect_us,
+                refine_us,
+                pose_us,
+                total_us: start.elapsed().as_micros() as u64,
+            },
+        })
+    }
+
+    /// Search regions around every marker of every body seen in the previous frame.
+    fn predict(
+        &self,
+        pinhole: &Pinhole,
+        time_ns: i64,
+        index: u64,
+        hmd_from_camera: Option<&Isometry3<f64>>,
+    ) -> Vec<PixelRect> {
+        let mut out = Vec::new();
+        for (bi, b) in self.bodies.iter().enumerate() {
+            if !b.seen_in(index.wrapping_sub(1)) {
+                continue;
+            }
+            let Some(pred) = self.prior(bi, time_ns, hmd_from_camera) else {
+                continue;
+            };
+            for m in &b.markers {
+                let camera_from_marker = pred * m.body_from_marker;
+                let px: Option<Vec<Point2<f64>>> = pose::marker_object_points(m.edge_mm)
+                    .iter()
+                    .map(|o| pinhole.project(&(camera_from_marker * o)))
+                    .collect();
+                let Some(px) = px else { continue };
+                let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+                for p in &px {
+                    x0 = x0.min(p.x);
+                    y0 = y0.min(p.y);
+                    x1 = x1.max(p.x);
+                    y1 = y1.max(p.y);
+                }
+                let size = (x1 - x0).max(y1 - y0);
+                let margin = (self.options.region_margin_fraction * size)
+                    .max(self.options.region_min_margin_px);
+                let rect = PixelRect::clipped(
+                    x0 - margin,
+                    y0 - margin,
+                    x1 + margin,
+                    y1 + margin,
+                    pinhole.width,
+                    pinhole.height,
+                );
+                out.extend(rect.filter(|r| r.width >= 16 && r.height >= 16));
+            }
+        }
+        out
+    }
+
+    /// The pose this body is expected to have now, from its last sightings.
+    fn prior(
+        &self,
+        bi: usize,
+        time_ns: i64,
+        hmd_from_camera: Option<&Isometry3<f64>>,
+    ) -> Option<Isometry3<f64>> {
+        let b = &self.bodies[bi];
+        let last = b.last.as_ref()?;
+        if (time_ns - last.time_ns).abs() > self.options.prior_max_age_ns {
+            return None;
+        }
+        if let (Some(h), Some(hmd_from_body)) = (hmd_from_camera, last.hmd_from_body) {
+            // The body is assumed static in the headset's world; the head's motion is known.
+            return Some(h.inverse() * hmd_from_body);
+        }
+        match &b.previous {
+            Some(prev) if prev.frame_index + 1 == last.frame_index => {
+                // Constant velocity in the camera frame.
+                let step = last.camera_from_body * prev.camera_from_body.inverse();
+                Some(step * last.camera_from_body)
+            }
+            _ => Some(last.camera_from_body),
+        }
+    }
+
+    /// Assigns detections to configured markers.
+    fn locate(&self, detections: Vec<RawDetection>) -> Vec<Located> {
+        let mut out = Vec::new();
+        for d in detections {
+            for (bi, b) in self.bodies.iter().enumerate() {
+                if let Some(mi) = b
+                    .markers
+                    .iter()
+                    .position(|m| m.family.code_set() == d.family.code_set() && m.id == d.id)
+                {
+                    out.push(Located {
+                        detection: d,
+                        body: bi,
+                        marker: mi,
+                        corners_px: d.corners_px,
+                        refined: false,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    fn refine(&self, image: &GrayImageView<'_>, located: &mut [Located]) -> Result<(), FrameError> {
+        match self.options.refinement {
+            CornerRefinement::None => {}
+            CornerRefinement::EdgeFit => {
+                for l in located.iter_mut() {
+                    let cells = u32::from(l.detection.family.bits_per_side()) + 2;
+                    if let Some(c) = refine::edge_fit(image, &l.corners_px, cells) {
+                        l.corners_px = c;
+                        l.refined = true;
+                    }
+                }
+            }
+            CornerRefinement::OpenCvSubPix { half_window } => {
+                if located.is_empty() {
+                    return Ok(());
+                }
+                let mat = image.copy_to_mat(image.full_rect())?;
+                for l in located.iter_mut() {
+                    let mut pts: Vector<opencv::core::Point2f> = l
+                        .corners_px
+                        .iter()
+                        .map(|p| opencv::core::Point2f::new(p[0] as f32, p[1] as f32))
+                        .collect();
+                    opencv::imgproc::corner_sub_pix(
+                        &mat,
+                        &mut pts,
+                        Size::new(half_window, half_window),
+                        Size::new(-1, -1),
+                        TermCriteria::new(
+                            opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+                            30,
+                            0.01,
+                        )?,
+                    )?;
+                    for (k, p) in pts.iter().enumerate().take(4) {
+                        l.corners_px[k] = [f64::from(p.x), f64::from(p.y)];
+                    }
+                    l.refined = true;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// One pose from all corners of the body's visible markers, ambiguity resolved.
+    fn body_pose(
+        &self,
+        bi: usize,
+        pinhole: &Pinhole,
+        observed: &[(usize, &Located, [Point2<f64>; 4])],
+        prior: Option<&Isometry3<f64>>,
+    ) -> Result<Option<(PoseFit, Ambiguity)>, FrameError> {
+        let body = &self.bodies[bi];
+        let mut correspondences = Vec::with_capacity(4 * observed.len());
+        for (mi, _, px) in observed {
+            let m = &body.markers[*mi];
+            for (o, p) in pose::marker_object_points(m.edge_mm).iter().zip(px) {
+                correspondences.push(Correspondence {
+                    point_in_body: m.body_from_marker * o,
+                    image_px: *p,
+                });
+            }
+        }
+        let mut seeds: Vec<Isometry3<f64>> = Vec::new();
+        for (mi, _, px) in observed {
+            let m = &body.markers[*mi];
+            for c in pose::ippe_square(pinhole, m.edge_mm, px)? {
+                seeds.push(c.camera_from_marker * m.body_from_marker.inverse());
+            }
+        }
+        if let Some(p) = prior {
+            seeds.push(*p);
+        }
+        let mut unique: Vec<Isometry3<f64>> = Vec::new();
+        for s in seeds {
+            if !unique
+                .iter()
+                .any(|u| close(u, &s, SEED_DEDUP.0, SEED_DEDUP.1))
+            {
+                unique.push(s);
+            }
+        }
+        let mut fits: Vec<PoseFit> = unique
+            .iter()
+            .filter_map(|s| {
+                pose::refine_pose(
+                    pinhole,
+                    &correspondences,
+                    s,
+                    self.options.corner_sigma_floor_px,
+                )
+            })
+            .collect();
+        fits.sort_by(|a, b| a.cost_px2.total_cmp(&b.cost_px2));
+        let Some(best) = fits.first().copied() else {
+            return Ok(None);
+        };
+        let rival = fits.iter().skip(1).find(|f| {
+            pose::rotation_angle_deg(
+                &f.camera_from_body.rotation,
+                &best.camera_from_body.rotation,
+            ) > DISTINCT_MINIMUM_DEG
+        });
+        let sigma2 = best.corner_sigma_px * best.corner_sigma_px;
+        match rival {
+            Some(r) if r.cost_px2 - best.cost_px2 < self.options.ambiguity_chi2 * sigma2 => {
+                match prior {
+                    Some(p) => {
+                        let d_best =
+                            pose::rotation_angle_deg(&best.camera_from_body.rotation, &p.rotation);
+                        let d_rival =
+                            pose::rotation_angle_deg(&r.camera_from_body.rotation, &p.rotation);
+                        let chosen = if d_rival < d_best { *r } else { best };
+                        Ok(Some((chosen, Ambiguity::ResolvedByPrior)))
+                    }
+                    None => Ok(Some((best, Ambiguity::Unresolved))),
+                }
+            }
+            _ => Ok(Some((best, Ambiguity::ResolvedByFit))),
+        }
+    }
+}
+
+fn close(a: &Isometry3<f64>, b: &Isometry3<f64>, deg: f64, mm: f64) -> bool {
+    pose::rotation_angle_deg(&a.rotation, &b.rotation) < deg
+        && (a.translation.vector - b.translation.vector).norm() < mm
+}
+
+/// Keeps one instance per configured marker: the first of detections of the same marker whose
+/// centres nearly coincide (two backends, overlapping regions), and of distinct instances the
+/// largest.
+fn dedupe(located: Vec<Located>) -> (Vec<Located>, u32) {
+    let mut out: Vec<Located> = Vec::new();
+    let mut duplicates = 0;
+    for l in located {
+        if let Some(existing) = out
+            .iter_mut()
+            .find(|o| o.body == l.body && o.marker == l.marker)
+        {
+            let same_place = distance(&centre(&existing.corners_px), &centre(&l.corners_px))
+                < 0.25 * size(&l.corners_px);
+            if !same_place {
+                duplicates += 1;
+                if size(&l.corners_px) > size(&existing.corners_px) {
+                    *existing = l;
+                }
+            }
+        } else {
+            out.push(l);
+        }
+    }
+    (out, duplicates)
+}
+
+fn centre(c: &[[f64; 2]; 4]) -> [f64; 2] {
+    [
+        c.iter().map(|p| p[0]).sum::<f64>() / 4.0,
+        c.iter().map(|p| p[1]).sum::<f64>() / 4.0,
+    ]
+}
+fn distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+fn size(c: &[[f64; 2]; 4]) -> f64 {
+    (0..4)
+        .map(|i| distance(&c[i], &c[(i + 1) % 4]))
+        .sum::<f64>()
+        / 4.0
+}
+
+/// Merges overlapping regions until none overlap.
+fn merge_regions(mut rects: Vec<PixelRect>) -> Vec<PixelRect> {
+    loop {
+        let mut merged = false;
+        'outer: for i in 0..rects.len() {
+            for j in i + 1..rects.len() {
+                if rects[i].intersects(&rects[j]) {
+                    let u = rects[i].union(&rects[j]);
+                    rects[i] = u;
+                    rects.swap_remove(j);
+                    merged = true;
+                    break 'outer;
+                }
+            }
+        }
+        if !merged {
+            return rects;
+        }
+    }
+}
+
+/// Pinhole parameters after checking the intrinsics against the image.
+fn check_intrinsics(
+    image: &GrayImageView<'_>,
+    intrinsics: &Intrinsics,
+) -> Result<Pinhole, FrameError> {
+    if (image.width(), image.height()) != (intrinsics.width_px(), intrinsics.height_px()) {
+        return Err(FrameError::SizeMismatch {
+            image_width: image.width(),
+            image_height: image.height(),
+            intrinsics_width: intrinsics.width_px(),
+            intrinsics_height: intrinsics.height_px(),
+        });
+    }
+    let [fx, fy] = intrinsics.focal_px();
+    let [cx, cy] = intrinsics.principal_point_px();
+    let fov_deg = 2.0 * (f64::from(image.width()) / 2.0 / fx).atan().to_degrees();
+    if !(FOV_RANGE_DEG.0..=FOV_RANGE_DEG.1).contains(&fov_deg) {
+        return Err(FrameError::AbsurdFieldOfView {
+            fov_deg,
+            min_deg: FOV_RANGE_DEG.0,
+            max_deg: FOV_RANGE_DEG.1,
+        });
+    }
+    let aspect = fy / fx;
+    if !(ASPECT_RANGE.0..=ASPECT_RANGE.1).contains(&aspect) {
+        return Err(FrameError::AbsurdAspect {
+            aspect,
+            min: ASPECT_RANGE.0,
+            max: ASPECT_RANGE.1,
+        });
+    }
+    Ok(Pinhole {
+        fx,
+        fy,
+        cx,
+        cy,
+        width: image.width(),
+        height: image.height(),
+    })
+}
+
+/// Corners in undistorted pixel coordinates (the pinhole model the pose uses).
+fn undistort(
+    located: &[Located],
+    intrinsics: &Intrinsics,
+) -> Result<Vec<[Point2<f64>; 4]>, FrameError> {
+    let to_points = |l: &Located| l.corners_px.map(|p| Point2::new(p[0], p[1]));
+    let Distortion::RadialTangential(rt) = intrinsics.distortion() else {
+        return Ok(located.iter().map(to_points).collect());
+    };
+    if located.is_empty() {
+        return Ok(Vec::new());
+    }
+    let [fx, fy] = intrinsics.focal_px();
+    let [cx, cy] = intrinsics.principal_point_px();
+    let k = Mat::from_slice_2d(&[[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])?;
+    let coefficients = rt.to_opencv();
+    let d = Mat::from_slice(&coefficients)?;
+    let src: Vector<Point2d> = located
+        .iter()
+        .flat_map(|l| l.corners_px.map(|p| Point2d::new(p[0], p[1])))
+        .collect();
+    let mut dst = Vector::<Point2d>::new();
+    opencv::calib3d::undistort_points(&src, &mut dst, &k, &d, &Mat::default(), &k)?;
+    let pts: Vec<Point2<f64>> = dst.iter().map(|p| Point2::new(p.x, p.y)).collect();
+    Ok(pts
+        .chunks_exact(4)
+        .map(|c| [c[0], c[1], c[2], c[3]])
+        .collect())
+}
+
+/// A point on a marker, for callers that want to project configured geometry.
+pub fn marker_corners_in_body(body_from_marker: &Isometry3<f64>, edge_mm: f64) -> [Point3<f64>; 4] {
+    pose::marker_object_points(edge_mm).map(|o| body_from_marker * o)
+}

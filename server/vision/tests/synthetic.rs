@@ -1,0 +1,507 @@
+//! Detection, corner and pose accuracy, search regions and ambiguity resolution on synthetic
+//! frames with exact ground truth (see `common`: OpenCV-drawn markers, anti-aliased, σ = 2 grey
+//! levels of noise). Cameras are crops of the HoloLens 2 1080p camera (same focal length, a
+//! smaller image around the optical axis) so the geometry is the benchmark's and tests are fast.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests
+
+mod common;
+
+use common::*;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use surgnav_config::MarkerFamily;
+use surgnav_core::camera::Intrinsics;
+use surgnav_vision::{
+    Ambiguity, CornerRefinement, DetectorBackend, DetectorOptions, GrayImageView, MarkerDetector,
+    Search, Tracker, TrackerOptions,
+};
+
+/// Issue #3 target for corner RMS against ground truth.
+const CORNER_RMS_TARGET_PX: f64 = 0.1;
+/// Issue #3 target: single 80 mm marker at 0.5 m.
+const SINGLE_MARKER_ROTATION_RMS_TARGET_DEG: f64 = 0.5;
+/// Issue #3 target: 3-marker body.
+const BODY_TRANSLATION_RMS_TARGET_MM: f64 = 0.3;
+/// AprilTag 3's own corners (no refinement) are within this of the truth when the corner order
+/// and pixel convention are right; a half-pixel convention error alone gives 0.71 px.
+const APRILTAG_RAW_CORNER_TOLERANCE_PX: f64 = 0.45;
+/// OpenCV's unrefined corners are integer contour points: up to √2/2 px off, plus noise.
+const OPENCV_RAW_CORNER_TOLERANCE_PX: f64 = 0.8;
+const FRAME_NS: i64 = 33_333_333;
+
+const ARUCO: MarkerFamily = MarkerFamily::Aruco { bits: 4, count: 50 };
+const TAG36: MarkerFamily = MarkerFamily::AprilTag36h11;
+
+/// A crop of the HoloLens 2 1080p camera (64.69° over 1920 px), centred.
+fn crop_camera(width: u32, height: u32) -> Intrinsics {
+    let f = hololens_1080p().focal_px()[0];
+    Intrinsics::new(
+        width,
+        height,
+        [f, f],
+        [
+            (f64::from(width) - 1.0) / 2.0,
+            (f64::from(height) - 1.0) / 2.0,
+        ],
+        surgnav_core::camera::Distortion::None,
+    )
+    .unwrap()
+}
+
+fn frame(
+    intrinsics: &Intrinsics,
+    markers: &[SceneMarker],
+    seed: u64,
+) -> (Vec<u8>, Vec<[[f64; 2]; 4]>) {
+    let bg = flat_background(
+        intrinsics.width_px() as i32,
+        intrinsics.height_px() as i32,
+        110,
+    );
+    render(intrinsics, &bg, markers, RenderOptions::default(), seed)
+}
+
+fn view<'a>(intrinsics: &Intrinsics, data: &'a [u8]) -> GrayImageView<'a> {
+    GrayImageView::new(
+        intrinsics.width_px(),
+        intrinsics.height_px(),
+        intrinsics.width_px() as usize,
+        data,
+    )
+    .unwrap()
+}
+
+fn scene(family: MarkerFamily, id: u32, edge_mm: f64, pose: Isometry3<f64>) -> SceneMarker {
+    SceneMarker {
+        family,
+        id,
+        edge_mm,
+        camera_from_marker: pose,
+    }
+}
+
+/// Poses for corner tests: 0.4–0.7 m, tilts up to 40°, some roll, off-axis.
+fn corner_test_poses() -> Vec<(f64, Isometry3<f64>)> {
+    vec![
+        (80.0, marker_pose(500.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+        (80.0, marker_pose(500.0, 25.0, -10.0, 20.0, 10.0, -5.0)),
+        (80.0, marker_pose(650.0, -35.0, 20.0, -70.0, -20.0, 10.0)),
+        (50.0, marker_pose(400.0, 10.0, 35.0, 45.0, 5.0, 5.0)),
+        (50.0, marker_pose(700.0, -15.0, -25.0, 150.0, 0.0, -10.0)),
+    ]
+}
+
+fn corner_rms(family: MarkerFamily, refinement: CornerRefinement) -> f64 {
+    let camera = crop_camera(480, 400);
+    let mut sum = 0.0;
+    let mut n = 0;
+    for (k, (edge, pose)) in corner_test_poses().into_iter().enumerate() {
+        let body = single_marker_body("m", family, 3, edge);
+        let options = TrackerOptions {
+            refinement,
+            ..TrackerOptions::default()
+        };
+        let mut tracker = Tracker::from_bodies(&[body], options).unwrap();
+        let (data, truth) = frame(&camera, &[scene(family, 3, edge, pose)], 100 + k as u64);
+        let result = tracker
+            .process(&view(&camera, &data), &camera, 0, None)
+            .unwrap();
+        assert_eq!(result.bodies.len(), 1, "{family} pose {k}: {result:?}");
+        let corners = result.bodies[0].markers[0].corners_px;
+        sum += corner_sq_error(&corners, &truth[0]);
+        n += 4;
+    }
+    (sum / f64::from(n)).sqrt()
+}
+
+#[test]
+fn edge_fit_corners_meet_the_tenth_pixel_target_and_beat_corner_subpix() {
+    for family in [ARUCO, TAG36] {
+        let none = corner_rms(family, CornerRefinement::None);
+        let subpix = corner_rms(family, CornerRefinement::OpenCvSubPix { half_window: 5 });
+        let edge = corner_rms(family, CornerRefinement::EdgeFit);
+        println!(
+            "{family}: corner RMS none {none:.3} px, cornerSubPix(5) {subpix:.3} px, edge fit {edge:.3} px"
+        );
+        assert!(
+            edge <= CORNER_RMS_TARGET_PX,
+            "{family}: edge fit {edge:.3} px"
+        );
+        assert!(
+            edge <= subpix,
+            "{family}: edge fit {edge:.3} px, subpix {subpix:.3} px"
+        );
+    }
+}
+
+#[test]
+fn both_backends_report_corners_in_opencv_order_and_pixel_convention() {
+    let camera = crop_camera(560, 480);
+    let pose = marker_pose(450.0, 15.0, -10.0, 30.0, 0.0, 0.0);
+    let (data, truth) = frame(&camera, &[scene(TAG36, 5, 80.0, pose)], 7);
+    for backend in [DetectorBackend::OpenCvAruco, DetectorBackend::AprilTag3] {
+        let options = DetectorOptions {
+            backend_overrides: vec![(TAG36, backend)],
+            apriltag_full_frame_decimate: Some(1.0),
+            ..DetectorOptions::default()
+        };
+        let mut detector = MarkerDetector::new(&[(TAG36, 5)], options).unwrap();
+        let v = view(&camera, &data);
+        let found = detector.detect(&v, v.full_rect(), true).unwrap();
+        assert_eq!(found.len(), 1, "{backend:?}: {found:?}");
+        let error = max_corner_error(&found[0].corners_px, &truth[0]);
+        let tolerance = match backend {
+            DetectorBackend::AprilTag3 => APRILTAG_RAW_CORNER_TOLERANCE_PX,
+            DetectorBackend::OpenCvAruco => OPENCV_RAW_CORNER_TOLERANCE_PX,
+        };
+        assert!(
+            error < tolerance,
+            "{backend:?}: corners {:?} truth {:?}",
+            found[0].corners_px,
+            truth[0]
+        );
+    }
+}
+
+#[test]
+fn only_configured_ids_are_reported() {
+    let camera = crop_camera(640, 320);
+    let markers = [
+        scene(
+            ARUCO,
+            3,
+            50.0,
+            marker_pose(500.0, 0.0, 0.0, 0.0, -70.0, 0.0),
+        ),
+        scene(ARUCO, 7, 50.0, marker_pose(500.0, 0.0, 0.0, 0.0, 70.0, 0.0)),
+    ];
+    let (data, truth) = frame(&camera, &markers, 3);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("seven", ARUCO, 7, 50.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let result = tracker
+        .process(&view(&camera, &data), &camera, 0, None)
+        .unwrap();
+    assert_eq!(result.bodies.len(), 1);
+    assert_eq!(result.bodies[0].markers.len(), 1);
+    assert_eq!(result.bodies[0].markers[0].id, 7);
+    assert!(max_corner_error(&result.bodies[0].markers[0].corners_px, &truth[1]) < 0.3);
+}
+
+/// A sweep through face-on (tilt about y from -12° to +12°) at 0.5 m, 30 frames/s.
+fn face_on_sweep(frames: usize) -> Vec<Isometry3<f64>> {
+    (0..frames)
+        .map(|i| {
+            let s = i as f64 / (frames - 1) as f64;
+            marker_pose(
+                500.0,
+                3.0 * (s * 6.0).sin(),
+                -12.0 + 24.0 * s,
+                10.0,
+                5.0,
+                -5.0,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn single_80mm_marker_at_half_metre_meets_rotation_target_through_face_on_views() {
+    let camera = crop_camera(400, 400);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("m", ARUCO, 1, 80.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let baseline = Baseline::new(&[ARUCO]);
+    let (mut sq, mut sq_base, mut n) = (0.0, 0.0, 0);
+    let mut worst: f64 = 0.0;
+    let mut worst_base: f64 = 0.0;
+    for (i, pose) in face_on_sweep(24).into_iter().enumerate() {
+        let (data, _) = frame(&camera, &[scene(ARUCO, 1, 80.0, pose)], 1000 + i as u64);
+        let result = tracker
+            .process(&view(&camera, &data), &camera, i as i64 * FRAME_NS, None)
+            .unwrap();
+        assert_eq!(result.bodies.len(), 1, "frame {i}");
+        let (rot, _) = pose_error(&result.bodies[0].camera_from_body, &pose);
+        let b = baseline.frame(&data, 400, 400, &camera, &|_, id| (id == 1).then_some(80.0));
+        let (rot_base, _) = pose_error(&b[0].camera_from_marker.unwrap(), &pose);
+        sq += rot * rot;
+        sq_base += rot_base * rot_base;
+        worst = worst.max(rot);
+        worst_base = worst_base.max(rot_base);
+        n += 1;
+    }
+    let rms = (sq / f64::from(n)).sqrt();
+    let rms_base = (sq_base / f64::from(n)).sqrt();
+    println!(
+        "single 80 mm at 0.5 m through face-on: rotation RMS {rms:.3}° (worst {worst:.3}°); baseline {rms_base:.3}° (worst {worst_base:.3}°)"
+    );
+    assert!(rms <= SINGLE_MARKER_ROTATION_RMS_TARGET_DEG, "{rms:.3}°");
+}
+
+fn three_marker_body() -> Vec<(MarkerFamily, u32, f64, Isometry3<f64>)> {
+    let tilt = |deg: f64| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), deg.to_radians());
+    vec![
+        (
+            ARUCO,
+            10,
+            50.0,
+            Isometry3::from_parts(Translation3::new(-60.0, 0.0, 0.0), tilt(15.0)),
+        ),
+        (
+            ARUCO,
+            11,
+            50.0,
+            Isometry3::from_parts(Translation3::new(60.0, 0.0, 0.0), tilt(-15.0)),
+        ),
+        (
+            ARUCO,
+            12,
+            50.0,
+            Isometry3::from_parts(Translation3::new(0.0, 70.0, 10.0), tilt(0.0)),
+        ),
+    ]
+}
+
+#[test]
+fn three_marker_body_meets_translation_target() {
+    let camera = crop_camera(960, 800);
+    let markers = three_marker_body();
+    let mut tracker =
+        Tracker::from_bodies(&[body("ref", &markers)], TrackerOptions::default()).unwrap();
+    let (mut sq_t, mut sq_r, mut n) = (0.0, 0.0, 0);
+    for i in 0..12 {
+        let s = f64::from(i) / 11.0;
+        let camera_from_body = marker_pose(
+            450.0 + 200.0 * s,
+            10.0 * (s * 4.0).sin(),
+            -20.0 + 40.0 * s,
+            5.0,
+            0.0,
+            15.0,
+        );
+        let scene_markers: Vec<_> = markers
+            .iter()
+            .map(|(f, id, e, body_from_marker)| {
+                scene(*f, *id, *e, camera_from_body * body_from_marker)
+            })
+            .collect();
+        let (data, _) = frame(&camera, &scene_markers, 2000 + i as u64);
+        let result = tracker
+            .process(
+                &view(&camera, &data),
+                &camera,
+                i64::from(i) * FRAME_NS,
+                None,
+            )
+            .unwrap();
+        assert_eq!(result.bodies.len(), 1, "frame {i}: {result:?}");
+        assert_eq!(result.bodies[0].quality.markers_used, 3);
+        let (r, t) = pose_error(&result.bodies[0].camera_from_body, &camera_from_body);
+        sq_t += t * t;
+        sq_r += r * r;
+        n += 1;
+    }
+    let t_rms = (sq_t / f64::from(n)).sqrt();
+    let r_rms = (sq_r / f64::from(n)).sqrt();
+    println!(
+        "3-marker body at 0.45-0.65 m: translation RMS {t_rms:.3} mm, rotation RMS {r_rms:.3}°"
+    );
+    assert!(t_rms <= BODY_TRANSLATION_RMS_TARGET_MM, "{t_rms:.3} mm");
+}
+
+#[test]
+fn regions_follow_a_tracked_marker_and_full_search_runs_at_the_interval() {
+    let camera = crop_camera(640, 400);
+    let options = TrackerOptions {
+        full_search_interval_frames: 4,
+        ..TrackerOptions::default()
+    };
+    let mut tracker =
+        Tracker::from_bodies(&[single_marker_body("m", ARUCO, 2, 50.0)], options).unwrap();
+    let mut kinds = Vec::new();
+    for i in 0..9 {
+        let pose = marker_pose(500.0, 10.0, 5.0, 0.0, -60.0 + 12.0 * f64::from(i), 0.0);
+        let (data, _) = frame(&camera, &[scene(ARUCO, 2, 50.0, pose)], i as u64);
+        let result = tracker
+            .process(
+                &view(&camera, &data),
+                &camera,
+                i64::from(i) * FRAME_NS,
+                None,
+            )
+            .unwrap();
+        assert_eq!(result.bodies.len(), 1, "frame {i}");
+        kinds.push(match result.search {
+            Search::FullFrame => 'F',
+            Search::Regions(_) => 'R',
+            Search::RegionsThenFullFrame(_) => 'X',
+        });
+    }
+    assert_eq!(kinds.iter().collect::<String>(), "FRRRFRRRF");
+}
+
+#[test]
+fn a_body_lost_by_its_region_is_found_by_a_full_search_in_the_same_frame() {
+    let camera = crop_camera(640, 400);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("m", ARUCO, 2, 50.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    // The marker (152 px) jumps 300 px, out of its search region (margin 91 px).
+    let left = marker_pose(500.0, 0.0, 0.0, 0.0, -50.0, 0.0);
+    let right = marker_pose(500.0, 0.0, 0.0, 0.0, 50.0, 0.0);
+    let (a, _) = frame(&camera, &[scene(ARUCO, 2, 50.0, left)], 1);
+    let (b, _) = frame(&camera, &[scene(ARUCO, 2, 50.0, right)], 2);
+    tracker
+        .process(&view(&camera, &a), &camera, 0, None)
+        .unwrap();
+    let result = tracker
+        .process(&view(&camera, &b), &camera, FRAME_NS, None)
+        .unwrap();
+    assert!(
+        matches!(result.search, Search::RegionsThenFullFrame(_)),
+        "{:?}",
+        result.search
+    );
+    let (_, t) = pose_error(&result.bodies[0].camera_from_body, &right);
+    assert!(t < 2.0, "{t} mm");
+}
+
+#[test]
+fn a_configured_body_that_is_missing_makes_every_frame_a_full_search() {
+    let camera = crop_camera(480, 320);
+    let bodies = [
+        single_marker_body("seen", ARUCO, 2, 50.0),
+        single_marker_body("absent", ARUCO, 4, 50.0),
+    ];
+    let mut tracker = Tracker::from_bodies(&bodies, TrackerOptions::default()).unwrap();
+    let pose = marker_pose(500.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..3 {
+        let (data, _) = frame(&camera, &[scene(ARUCO, 2, 50.0, pose)], i);
+        let result = tracker
+            .process(&view(&camera, &data), &camera, i as i64 * FRAME_NS, None)
+            .unwrap();
+        assert_eq!(result.search, Search::FullFrame, "frame {i}");
+        assert_eq!(result.missing, vec!["absent".to_owned()]);
+    }
+}
+
+#[test]
+fn head_motion_from_hmd_from_camera_predicts_the_region_and_gives_hmd_from_body() {
+    let camera = crop_camera(960, 400);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("m", ARUCO, 2, 50.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let hmd_from_body = marker_pose(500.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..3 {
+        // The head turns 5° a frame about its vertical axis (the marker moves ~130 px, beyond
+        // the region margin); the body stays put in the world.
+        let hmd_from_camera = Isometry3::rotation(Vector3::y() * (5.0 * f64::from(i)).to_radians());
+        let camera_from_body = hmd_from_camera.inverse() * hmd_from_body;
+        let (data, _) = frame(
+            &camera,
+            &[scene(ARUCO, 2, 50.0, camera_from_body)],
+            50 + i as u64,
+        );
+        let result = tracker
+            .process(
+                &view(&camera, &data),
+                &camera,
+                i64::from(i) * FRAME_NS,
+                Some(&hmd_from_camera),
+            )
+            .unwrap();
+        if i > 0 {
+            assert!(
+                matches!(result.search, Search::Regions(_)),
+                "frame {i}: {:?}",
+                result.search
+            );
+        }
+        let (r, t) = pose_error(
+            result.bodies[0].hmd_from_body.as_ref().unwrap(),
+            &hmd_from_body,
+        );
+        assert!(r < 1.0 && t < 1.0, "frame {i}: {r}° {t} mm");
+    }
+}
+
+#[test]
+fn reported_uncertainty_matches_the_scatter_of_repeated_measurements() {
+    // A 3-marker body: 24 residuals for 6 parameters, so the measured corner noise is a fair
+    // estimate (a single marker leaves 2 degrees of freedom; there the floor decides).
+    let camera = crop_camera(960, 800);
+    let markers = three_marker_body();
+    let camera_from_body = marker_pose(550.0, 10.0, 15.0, 5.0, 0.0, 15.0);
+    let scene_markers: Vec<_> = markers
+        .iter()
+        .map(|(f, id, e, body_from_marker)| scene(*f, *id, *e, camera_from_body * body_from_marker))
+        .collect();
+    let options = TrackerOptions {
+        corner_sigma_floor_px: 0.0,
+        ..TrackerOptions::default()
+    };
+    let (mut sq_r, mut sq_t, mut sigma_r, mut sigma_t) = (0.0, 0.0, 0.0, 0.0);
+    let n = 12;
+    for i in 0..n {
+        // A fresh tracker per frame: no prior, each frame independent.
+        let mut tracker = Tracker::from_bodies(&[body("ref", &markers)], options.clone()).unwrap();
+        let (data, _) = frame(&camera, &scene_markers, 300 + i);
+        let result = tracker
+            .process(&view(&camera, &data), &camera, 0, None)
+            .unwrap();
+        let b = &result.bodies[0];
+        assert_eq!(
+            b.ambiguity,
+            Ambiguity::ResolvedByFit,
+            "three tilted markers are unambiguous"
+        );
+        let (r, t) = pose_error(&b.camera_from_body, &camera_from_body);
+        sq_r += r * r;
+        sq_t += t * t;
+        sigma_r += b.quality.rotation_sigma_deg;
+        sigma_t += b.quality.position_sigma_mm;
+    }
+    let n = n as f64;
+    let (rms_r, rms_t) = ((sq_r / n).sqrt(), (sq_t / n).sqrt());
+    let (mean_sigma_r, mean_sigma_t) = (sigma_r / n, sigma_t / n);
+    println!(
+        "3-marker body: rotation RMS error {rms_r:.4}°, mean σ {mean_sigma_r:.4}°; position RMS {rms_t:.4} mm, mean σ {mean_sigma_t:.4} mm"
+    );
+    // Twelve samples of a 3-d error: agreement within a factor of 3 either way.
+    assert!(
+        mean_sigma_r >= rms_r / 3.0 && mean_sigma_r <= rms_r * 3.0,
+        "{mean_sigma_r} vs {rms_r}"
+    );
+    assert!(
+        mean_sigma_t >= rms_t / 3.0 && mean_sigma_t <= rms_t * 3.0,
+        "{mean_sigma_t} vs {rms_t}"
+    );
+}
+
+#[test]
+fn reprojection_rms_is_reported_per_body() {
+    let camera = crop_camera(400, 400);
+    let pose = marker_pose(500.0, 20.0, 10.0, 0.0, 0.0, 0.0);
+    let (data, _) = frame(&camera, &[scene(TAG36, 0, 80.0, pose)], 9);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("m", TAG36, 0, 80.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let result = tracker
+        .process(&view(&camera, &data), &camera, 0, None)
+        .unwrap();
+    let q = result.bodies[0].quality;
+    assert!(
+        q.reprojection_rms_px > 0.0 && q.reprojection_rms_px < 0.2,
+        "{q:?}"
+    );
+    assert_eq!((q.markers_used, q.corners_used), (1, 4));
+}
