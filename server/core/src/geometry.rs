@@ -155,6 +155,66 @@ pub(crate) fn principal_axes(points: &[Point3<f64>]) -> Option<([f64; 3], Matrix
     Some((extents, axes))
 }
 
+/// Largest |RᵀR − I| entry accepted as a rotation. Headsets and trackers
+/// compute poses in f32 (≈ 1e-7 relative error, accumulated over a few
+/// products) and files print a limited number of digits; anything past this
+/// is a wrong matrix, not rounding. Accepted matrices are projected onto the
+/// nearest rotation.
+pub const ORTHONORMALITY_TOLERANCE: f64 = 1e-5;
+
+/// Why 16 numbers are not a rigid transform.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RigidMatrixError {
+    #[error("expected 16 values, got {actual}")]
+    WrongLength { actual: usize },
+    #[error("value [{index}] is not finite")]
+    NotFinite { index: usize },
+    #[error("rotation not orthonormal (largest |RᵀR − I| entry {deviation:.3e})")]
+    NotOrthonormal { deviation: f64 },
+    #[error("rotation is a reflection (determinant {determinant:.3})")]
+    Reflection { determinant: f64 },
+    #[error("last row must be 0 0 0 1, got {row:?}")]
+    NotRigid { row: [f64; 4] },
+}
+
+/// A rigid transform from a row-major 4x4 homogeneous matrix (translation
+/// in the matrix's unit), checked: 16 finite values, last row 0 0 0 1, a
+/// proper rotation within [`ORTHONORMALITY_TOLERANCE`].
+pub fn rigid_from_row_major(m: &[f64]) -> Result<Isometry3<f64>, RigidMatrixError> {
+    if m.len() != 16 {
+        return Err(RigidMatrixError::WrongLength { actual: m.len() });
+    }
+    if let Some(index) = m.iter().position(|v| !v.is_finite()) {
+        return Err(RigidMatrixError::NotFinite { index });
+    }
+    let row = [m[12], m[13], m[14], m[15]];
+    if row != [0.0, 0.0, 0.0, 1.0] {
+        return Err(RigidMatrixError::NotRigid { row });
+    }
+    let r = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
+    let deviation = (r.transpose() * r - Matrix3::identity()).amax();
+    if deviation > ORTHONORMALITY_TOLERANCE {
+        return Err(RigidMatrixError::NotOrthonormal { deviation });
+    }
+    let determinant = r.determinant();
+    if determinant < 0.0 {
+        return Err(RigidMatrixError::Reflection { determinant });
+    }
+    // Near-orthonormal and proper: the quaternion of the nearest rotation.
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    Ok(Isometry3::from_parts(
+        Translation3::new(m[3], m[7], m[11]),
+        rotation,
+    ))
+}
+
+/// The row-major 4x4 homogeneous matrix of a rigid transform.
+#[must_use]
+pub fn rigid_to_row_major(pose: &Isometry3<f64>) -> [f64; 16] {
+    let m = pose.to_homogeneous();
+    std::array::from_fn(|i| m[(i / 4, i % 4)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
