@@ -38,7 +38,7 @@ impl fmt::Display for Diagnostic {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The configuration file itself could not be read.
-    #[error("{}: cannot read configuration: {source}", path.display())]
+    #[error("{}: cannot read: {source}", path.display())]
     Io {
         /// The configuration file.
         path: PathBuf,

@@ -1,6 +1,9 @@
 //! Landmarks read from a separate file, as exported by planning software.
 //!
-//! Two formats, chosen by extension:
+//! Three formats, chosen by extension:
+//! - `.mrk.json`: 3D Slicer Markups JSON (schema v1): the control points of every markup, with
+//!   each markup's `coordinateSystem` (LPS or RAS; Slicer writes LPS by default) and
+//!   `coordinateUnits` (must be `mm` when present). Labels are the names.
 //! - `.fcsv`: 3D Slicer Markups fiducial CSV. The `# CoordinateSystem = LPS|RAS` header (also
 //!   the legacy numeric `1`|`0`) gives the convention; without it Slicer's default, RAS, applies.
 //!   The `# columns = ...` header, when present, locates the `label`, `x`, `y`, `z` columns;
@@ -49,9 +52,20 @@ pub(crate) fn read(
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
-    let slicer = match extension.as_deref() {
-        Some("fcsv") => true,
-        Some("csv") => false,
+    let is_markups_json = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .is_some_and(|n| n.to_ascii_lowercase().ends_with(".mrk.json"));
+    #[derive(PartialEq)]
+    enum Format {
+        SlicerCsv,
+        SlicerJson,
+        Csv,
+    }
+    let format = match extension.as_deref() {
+        _ if is_markups_json => Format::SlicerJson,
+        Some("fcsv") => Format::SlicerCsv,
+        Some("csv") => Format::Csv,
         _ => return Err(LandmarksFileError::UnsupportedFormat),
     };
     let text = std::fs::read_to_string(path).map_err(LandmarksFileError::Io)?;
@@ -59,10 +73,10 @@ pub(crate) fn read(
         path,
         diagnostics: Vec::new(),
     };
-    let landmarks = if slicer {
-        reader.slicer(&text)
-    } else {
-        reader.csv(&text, csv_convention)
+    let landmarks = match format {
+        Format::SlicerCsv => reader.slicer(&text),
+        Format::SlicerJson => reader.markups_json(&text),
+        Format::Csv => reader.csv(&text, csv_convention),
     };
     reader.check_unique(&landmarks);
     if reader.diagnostics.is_empty() {
@@ -99,6 +113,88 @@ fn split_fields(line: &str) -> Vec<Field<'_>> {
 }
 
 impl Reader<'_> {
+    /// 3D Slicer Markups JSON. Positions are located by the line of their
+    /// control point's `"position"` key when errors need a place.
+    fn markups_json(&mut self, text: &str) -> Vec<(FileLandmark, usize)> {
+        let document: serde_json::Value = match serde_json::from_str(text) {
+            Ok(document) => document,
+            Err(e) => {
+                self.error(e.line(), e.column(), format!("not valid JSON: {e}"));
+                return Vec::new();
+            }
+        };
+        let Some(markups) = document.get("markups").and_then(|m| m.as_array()) else {
+            self.error(1, 1, "no `markups` array: not a 3D Slicer markups file");
+            return Vec::new();
+        };
+        // Lines of the `"position"` keys, in order, for locating problems.
+        let mut position_lines = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| l.contains("\"position\""))
+            .map(|(i, _)| i + 1);
+        let mut landmarks = Vec::new();
+        for (m, markup) in markups.iter().enumerate() {
+            let convention = match markup.get("coordinateSystem").and_then(|c| c.as_str()) {
+                None | Some("LPS") => Convention::Lps,
+                Some("RAS") => Convention::Ras,
+                Some(other) => {
+                    self.error(
+                        1,
+                        1,
+                        format!(
+                            "markups[{m}]: unknown coordinateSystem `{other}`, expected LPS or RAS"
+                        ),
+                    );
+                    continue;
+                }
+            };
+            if let Some(units) = markup.get("coordinateUnits").and_then(|u| u.as_str())
+                && units != "mm"
+            {
+                self.error(
+                    1,
+                    1,
+                    format!("markups[{m}]: coordinateUnits `{units}`, expected mm"),
+                );
+                continue;
+            }
+            let points = markup
+                .get("controlPoints")
+                .and_then(|p| p.as_array())
+                .cloned()
+                .unwrap_or_default();
+            for (p, point) in points.iter().enumerate() {
+                let line = position_lines.next().unwrap_or(1);
+                let label = point
+                    .get("label")
+                    .and_then(|l| l.as_str())
+                    .map_or_else(|| format!("markups[{m}].controlPoints[{p}]"), str::to_owned);
+                let position: Option<Vec<f64>> = point
+                    .get("position")
+                    .and_then(|v| v.as_array())
+                    .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect());
+                match position.as_deref() {
+                    Some(&[x, y, z]) if [x, y, z].iter().all(|v| v.is_finite()) => {
+                        landmarks.push((
+                            FileLandmark {
+                                name: label,
+                                position_mm: convention.to_lps(Point3::new(x, y, z)),
+                            },
+                            line,
+                        ))
+                    }
+                    _ => self.error(
+                        line,
+                        1,
+                        format!("`{label}`: position must be 3 finite numbers"),
+                    ),
+                }
+            }
+        }
+        landmarks
+    }
+
     fn error(&mut self, line: usize, column: usize, message: impl Into<String>) {
         self.diagnostics.push(Diagnostic {
             file: self.path.to_owned(),
@@ -283,6 +379,53 @@ mod tests {
         assert_eq!(landmarks.len(), 1);
         assert_eq!(landmarks[0].name, "nasion");
         assert_eq!(landmarks[0].position_mm, Point3::new(-1.5, 2.0, 3.0));
+    }
+
+    const MARKUPS_JSON: &str = r#"{
+    "@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#",
+    "markups": [
+        {
+            "type": "Fiducial",
+            "coordinateSystem": "RAS",
+            "coordinateUnits": "mm",
+            "controlPoints": [
+                { "id": "1", "label": "nasion", "position": [1.5, -2.0, 3.0] },
+                { "id": "2", "label": "inion", "position": [0.0, 180.0, 10.0] }
+            ]
+        }
+    ]
+}"#;
+
+    #[test]
+    fn reads_slicer_markups_json_and_converts_ras_to_lps() {
+        let landmarks = read_text("points.mrk.json", MARKUPS_JSON).unwrap();
+        let names: Vec<&str> = landmarks.iter().map(|l| l.name.as_str()).collect();
+        assert_eq!(names, ["nasion", "inion"]);
+        assert_eq!(landmarks[0].position_mm, Point3::new(-1.5, 2.0, 3.0));
+        assert_eq!(landmarks[1].position_mm, Point3::new(0.0, -180.0, 10.0));
+    }
+
+    #[test]
+    fn locates_a_bad_markups_position_at_its_line() {
+        let text = MARKUPS_JSON.replace("[0.0, 180.0, 10.0]", "[0.0, 180.0]");
+        let Err(LandmarksFileError::Invalid(diagnostics)) = read_text("p.mrk.json", &text) else {
+            panic!("expected invalid");
+        };
+        assert_eq!(diagnostics[0].line, 10);
+        assert!(
+            diagnostics[0].message.contains("`inion`"),
+            "{}",
+            diagnostics[0].message
+        );
+    }
+
+    #[test]
+    fn rejects_markups_in_other_units() {
+        let text = MARKUPS_JSON.replace("\"mm\"", "\"um\"");
+        let Err(LandmarksFileError::Invalid(diagnostics)) = read_text("p.mrk.json", &text) else {
+            panic!("expected invalid");
+        };
+        assert!(diagnostics[0].message.contains("expected mm"));
     }
 
     #[test]

@@ -23,6 +23,8 @@ mod summary;
 
 use std::path::Path;
 
+use nalgebra::Point3;
+
 pub use diagnostic::{ConfigError, Diagnostic};
 pub use family::{CodeSet, MarkerFamily};
 pub use mesh::Convention;
@@ -47,4 +49,36 @@ pub fn load(path: &Path) -> Result<Application, ConfigError> {
 /// resolve relative paths (it need not exist, but the files it names must).
 pub fn parse_str(text: &str, origin: &Path) -> Result<Application, ConfigError> {
     parse::parse(text, origin)
+}
+
+/// Named points — landmarks, fiducials, pointer captures — from a file, as
+/// labs export them: 3D Slicer markups (`.mrk.json`, `.fcsv`) or a plain
+/// `.csv` (`name,x_mm,y_mm,z_mm`, coordinates in `csv_convention`).
+/// Returned in LPS, millimetres, in file order; problems are located at the
+/// file's line and column.
+pub fn read_points(
+    path: &Path,
+    csv_convention: Convention,
+) -> Result<Vec<(String, Point3<f64>)>, ConfigError> {
+    use landmarks_file::LandmarksFileError as E;
+    match landmarks_file::read(path, csv_convention) {
+        Ok(points) => Ok(points
+            .into_iter()
+            .map(|p| (p.name, p.position_mm))
+            .collect()),
+        Err(E::Io(source)) => Err(ConfigError::Io {
+            path: path.to_owned(),
+            source,
+        }),
+        Err(E::Invalid(diagnostics)) => Err(ConfigError::Invalid { diagnostics }),
+        Err(E::UnsupportedFormat) => Err(ConfigError::Invalid {
+            diagnostics: vec![Diagnostic {
+                file: path.to_owned(),
+                line: 1,
+                column: 1,
+                key_path: String::new(),
+                message: "unsupported point file: expected .mrk.json, .fcsv or .csv".into(),
+            }],
+        }),
+    }
 }
