@@ -261,6 +261,10 @@ struct Stats {
     corners: usize,
     rot_sq: Vec<f64>,
     trans_sq: Vec<f64>,
+    /// Frames searched in full (including region misses), of all frames.
+    full_searches: usize,
+    frames: usize,
+    stage_us: [u64; 3],
 }
 
 impl Stats {
@@ -279,8 +283,12 @@ impl Stats {
 }
 
 fn run_tracker(s: &Scenario, passes: usize, stats: &mut Stats) {
+    run_tracker_with(s, passes, stats, TrackerOptions::default())
+}
+
+fn run_tracker_with(s: &Scenario, passes: usize, stats: &mut Stats, options: TrackerOptions) {
     for pass in 0..passes {
-        let mut tracker = Tracker::from_bodies(&s.bodies, TrackerOptions::default()).unwrap();
+        let mut tracker = Tracker::from_bodies(&s.bodies, options.clone()).unwrap();
         let (w, h) = (s.intrinsics.width_px(), s.intrinsics.height_px());
         for (i, f) in s.frames.iter().enumerate() {
             let view = GrayImageView::new(w, h, w as usize, &f.data).unwrap();
@@ -294,6 +302,12 @@ fn run_tracker(s: &Scenario, passes: usize, stats: &mut Stats) {
                 )
                 .unwrap();
             stats.times_us.push(start.elapsed().as_secs_f64() * 1e6);
+            stats.frames += 1;
+            stats.full_searches +=
+                usize::from(!matches!(result.search, surgnav_vision::Search::Regions(_)));
+            stats.stage_us[0] += result.timings.detect_us;
+            stats.stage_us[1] += result.timings.refine_us;
+            stats.stage_us[2] += result.timings.pose_us;
             if pass > 0 {
                 continue;
             }
@@ -411,6 +425,15 @@ fn main() {
     run_tracker(&speed, SPEED_PASSES, &mut t);
     run_baseline(&speed, SPEED_PASSES, &mut b);
     report(&speed.name, &t, &b, true);
+    let n = t.frames.max(1) as u64;
+    println!(
+        "\ntracker: {} of {} frames searched in full; mean stage times detect {} µs, refine {} µs, pose {} µs",
+        t.full_searches,
+        t.frames,
+        t.stage_us[0] / n,
+        t.stage_us[1] / n,
+        t.stage_us[2] / n
+    );
     println!(
         "\nmedian ratio tracker/baseline: {:.3}",
         t.percentile(50.0) / b.percentile(50.0)

@@ -40,34 +40,15 @@ impl DetectorBackend {
 }
 
 /// Detector settings.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct DetectorOptions {
     /// Per-family backend choice, overriding [`DetectorBackend::default_for`].
     pub backend_overrides: Vec<(MarkerFamily, DetectorBackend)>,
-    /// AprilTag 3 `quad_decimate` on full frames (1 = none); `None`: the image width over
-    /// 960 px, rounded down, at least 1 (2 for 1920x1080; 1 for small images, whose markers
-    /// are small). Corners are refined at full resolution afterwards, so decimation costs
-    /// little accuracy, but it loses markers under about 15 decimated pixels.
-    pub apriltag_full_frame_decimate: Option<f32>,
-    /// AprilTag 3 `quad_decimate` in search regions.
-    pub apriltag_region_decimate: f32,
     /// Bit errors AprilTag 3 corrects; `None`: 0 for 16h5, 1 for 25h9, 2 for 36h11.
     pub apriltag_max_hamming: Option<u8>,
     /// OpenCV's own `cornerRefinementMethod` (`CORNER_REFINE_NONE` = 0, `_SUBPIX` = 1): used by
     /// the plain-OpenCV baseline; the tracker refines corners itself.
     pub opencv_corner_refinement: i32,
-}
-
-impl Default for DetectorOptions {
-    fn default() -> Self {
-        Self {
-            backend_overrides: Vec::new(),
-            apriltag_full_frame_decimate: None,
-            apriltag_region_decimate: 1.0,
-            apriltag_max_hamming: None,
-            opencv_corner_refinement: 0,
-        }
-    }
 }
 
 impl DetectorOptions {
@@ -259,18 +240,41 @@ impl MarkerDetector {
         &self.options
     }
 
-    /// Detects configured markers in `rect` of `image`; `full_frame` selects the full-frame
-    /// AprilTag decimation. Corners are in full-image coordinates.
+    /// Detects configured markers in `rect` of `image`, searching quads at `1/downscale` of
+    /// the resolution (OpenCV: the region reduced with `INTER_AREA`; AprilTag 3: its
+    /// `quad_decimate`, decoding at full resolution). Corners are in full-image coordinates,
+    /// as precise as the reduced image allows: refine them afterwards.
     pub fn detect(
         &mut self,
         image: &GrayImageView<'_>,
         rect: PixelRect,
-        full_frame: bool,
+        downscale: u32,
     ) -> Result<Vec<RawDetection>, DetectorError> {
         let mut out = Vec::new();
         let (ox, oy) = (f64::from(rect.x), f64::from(rect.y));
+        let k = downscale.clamp(1, 8);
         if !self.aruco.is_empty() {
-            let mat = image.copy_to_mat(rect)?;
+            let full = image.copy_to_mat(rect)?;
+            let (small_w, small_h) = ((rect.width / k).max(1), (rect.height / k).max(1));
+            let mat = if k > 1 {
+                let mut small = opencv::core::Mat::default();
+                opencv::imgproc::resize(
+                    &full,
+                    &mut small,
+                    opencv::core::Size::new(small_w as i32, small_h as i32),
+                    0.0,
+                    0.0,
+                    opencv::imgproc::INTER_AREA,
+                )?;
+                small
+            } else {
+                full
+            };
+            // Reduced pixel centres sit at k (u + ½) − ½ in the full grid (exact when the
+            // region's size is a multiple of k; otherwise off by under a pixel, which the
+            // refinement absorbs).
+            let sx = f64::from(rect.width) / f64::from(small_w);
+            let sy = f64::from(rect.height) / f64::from(small_h);
             for dict in &self.aruco {
                 let mut corners = Vector::<Vector<Point2f>>::new();
                 let mut ids = Vector::<i32>::new();
@@ -292,8 +296,11 @@ impl MarkerDetector {
                         continue;
                     }
                     let mut c = [[0.0; 2]; 4];
-                    for (k, p) in quad.iter().enumerate().take(4) {
-                        c[k] = [f64::from(p.x) + ox, f64::from(p.y) + oy];
+                    for (j, p) in quad.iter().enumerate().take(4) {
+                        c[j] = [
+                            (f64::from(p.x) + 0.5) * sx - 0.5 + ox,
+                            (f64::from(p.y) + 0.5) * sy - 0.5 + oy,
+                        ];
                     }
                     out.push(RawDetection {
                         family,
@@ -320,13 +327,7 @@ impl MarkerDetector {
                     dst[row * stride..row * stride + w].copy_from_slice(src);
                 }
             }
-            let decimate = if full_frame {
-                self.options
-                    .apriltag_full_frame_decimate
-                    .unwrap_or((image.width() / 960).max(1) as f32)
-            } else {
-                self.options.apriltag_region_decimate
-            };
+            let decimate = k as f32;
             for d in &mut self.apriltag {
                 d.detector.set_decimation(decimate.max(1.0));
                 // AprilTag's own edge refinement is for decimated quads; without decimation it

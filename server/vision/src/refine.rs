@@ -38,6 +38,9 @@ const MIN_CONTRAST: f64 = 12.0;
 const PROFILE_STEP_PX: f64 = 0.5;
 /// Fewest points on one edge to fit a line.
 const MIN_EDGE_POINTS: usize = 4;
+/// Most profiles per edge: one per pixel of edge up to this (more buys little: the line error
+/// falls as 1/√n and is already far below the corner target).
+const MAX_EDGE_POINTS: usize = 96;
 
 /// Refines the four corners (image px, OpenCV order: clockwise in the image) of a dark square
 /// whose data cells are `edge_cells` (= bits + 2) per side. Returns `None` if an edge lacks
@@ -97,7 +100,7 @@ fn fit_edge(
     if skip >= 0.4 {
         return None;
     }
-    let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, 200);
+    let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, MAX_EDGE_POINTS);
     let steps = (half_width / PROFILE_STEP_PX).round() as i32;
     let ends = 2.min(steps as usize);
     let mut points = Vec::with_capacity(samples);

@@ -38,6 +38,14 @@ pub struct TrackerOptions {
     pub full_search_interval_frames: u32,
     /// While a configured body is unseen, a full-frame search every this many frames.
     pub missing_body_search_interval_frames: u32,
+    /// Full frames are searched at `1/full_frame_downscale` of the resolution (corners are
+    /// then refined at full resolution); `None`: the image width over 960 px, rounded down, at
+    /// least 1 (2 for 1920x1080, 1 for small images). A marker must span about 20 reduced
+    /// pixels to be found.
+    pub full_frame_downscale: Option<u32>,
+    /// A search region is reduced so that its smallest predicted marker spans at least this
+    /// many pixels (at most 4x), px.
+    pub region_marker_min_px: f64,
     /// Search-region margin around a predicted marker, as a fraction of its size in px.
     pub region_margin_fraction: f64,
     /// Smallest search-region margin, px.
@@ -60,7 +68,9 @@ impl Default for TrackerOptions {
             refinement: CornerRefinement::EdgeFit,
             full_search_interval_frames: 30,
             missing_body_search_interval_frames: 1,
-            region_margin_fraction: 0.6,
+            full_frame_downscale: None,
+            region_marker_min_px: 48.0,
+            region_margin_fraction: 0.4,
             region_min_margin_px: 24.0,
             corner_sigma_floor_px: 0.05,
             ambiguity_chi2: 9.0,
@@ -381,19 +391,27 @@ impl Tracker {
                 index - f >= u64::from(self.options.missing_body_search_interval_frames.max(1))
             });
         let regions = merge_regions(predictions);
+        let full_downscale = self
+            .options
+            .full_frame_downscale
+            .unwrap_or(image.width() / 960)
+            .max(1);
         let full = full_due || missing_due || regions.is_empty();
 
         let t_detect = Instant::now();
         let mut detections = Vec::new();
         let mut search;
         if full {
-            detections = self.detector.detect(image, image.full_rect(), true)?;
+            detections = self
+                .detector
+                .detect(image, image.full_rect(), full_downscale)?;
             search = Search::FullFrame;
         } else {
-            for r in &regions {
-                detections.extend(self.detector.detect(image, *r, false)?);
+            for (r, smallest_px) in &regions {
+                let k = (smallest_px / self.options.region_marker_min_px).floor() as u32;
+                detections.extend(self.detector.detect(image, *r, k.clamp(1, 4))?);
             }
-            search = Search::Regions(regions.clone());
+            search = Search::Regions(regions.iter().map(|(r, _)| *r).collect());
         }
         let mut located = self.locate(detections);
         if !full {
@@ -401,9 +419,11 @@ impl Tracker {
                 b.seen_in(index.wrapping_sub(1)) && !located.iter().any(|l| l.body == bi)
             });
             if lost {
-                let all = self.detector.detect(image, image.full_rect(), true)?;
+                let all = self
+                    .detector
+                    .detect(image, image.full_rect(), full_downscale)?;
                 located = self.locate(all);
-                search = Search::RegionsThenFullFrame(regions);
+                search = Search::RegionsThenFullFrame(regions.iter().map(|(r, _)| *r).collect());
             }
         }
         if matches!(search, Search::FullFrame | Search::RegionsThenFullFrame(_)) {
@@ -507,7 +527,7 @@ impl Tracker {
         time_ns: i64,
         index: u64,
         hmd_from_camera: Option<&Isometry3<f64>>,
-    ) -> Vec<PixelRect> {
+    ) -> Vec<(PixelRect, f64)> {
         let mut out = Vec::new();
         for (bi, b) in self.bodies.iter().enumerate() {
             if !b.seen_in(index.wrapping_sub(1)) {
@@ -541,7 +561,10 @@ impl Tracker {
                     pinhole.width,
                     pinhole.height,
                 );
-                out.extend(rect.filter(|r| r.width >= 16 && r.height >= 16));
+                out.extend(
+                    rect.filter(|r| r.width >= 16 && r.height >= 16)
+                        .map(|r| (r, size)),
+                );
             }
         }
         out
@@ -766,15 +789,15 @@ fn size(c: &[[f64; 2]; 4]) -> f64 {
         / 4.0
 }
 
-/// Merges overlapping regions until none overlap.
-fn merge_regions(mut rects: Vec<PixelRect>) -> Vec<PixelRect> {
+/// Merges overlapping regions until none overlap, keeping the smallest marker size of each.
+fn merge_regions(mut rects: Vec<(PixelRect, f64)>) -> Vec<(PixelRect, f64)> {
     loop {
         let mut merged = false;
         'outer: for i in 0..rects.len() {
             for j in i + 1..rects.len() {
-                if rects[i].intersects(&rects[j]) {
-                    let u = rects[i].union(&rects[j]);
-                    rects[i] = u;
+                if rects[i].0.intersects(&rects[j].0) {
+                    let u = rects[i].0.union(&rects[j].0);
+                    rects[i] = (u, rects[i].1.min(rects[j].1));
                     rects.swap_remove(j);
                     merged = true;
                     break 'outer;

@@ -173,7 +173,7 @@ fn apriltag3_finds_every_reference_tag_with_corners_within_one_pixel() {
         assert_eq!(references.len(), count, "{name}");
         let mut detector = product_detector(DetectorBackend::AprilTag3);
         let view = gray.view();
-        let detections: Vec<_> = detector.detect(&view, view.full_rect(), true).unwrap();
+        let detections: Vec<_> = detector.detect(&view, view.full_rect(), 1).unwrap();
         let raw: Vec<_> = detections.iter().map(|d| d.corners_px).collect();
         let s = score(&references, &raw);
         println!("{name}: AprilTag 3 (product settings) {s:?}");
@@ -214,7 +214,7 @@ fn no_detection_where_there_is_no_tag() {
         for backend in [DetectorBackend::AprilTag3, DetectorBackend::OpenCvAruco] {
             let mut detector = product_detector(backend);
             let found = detector
-                .detect(&masked.view(), masked.view().full_rect(), true)
+                .detect(&masked.view(), masked.view().full_rect(), 1)
                 .unwrap();
             assert!(
                 found.is_empty(),

@@ -91,6 +91,14 @@ fn corner_test_poses() -> Vec<(f64, Isometry3<f64>)> {
 }
 
 fn corner_rms(family: MarkerFamily, refinement: CornerRefinement) -> f64 {
+    corner_rms_with(family, refinement, RenderOptions::default())
+}
+
+fn corner_rms_with(
+    family: MarkerFamily,
+    refinement: CornerRefinement,
+    render_options: RenderOptions,
+) -> f64 {
     let camera = crop_camera(480, 400);
     let mut sum = 0.0;
     let mut n = 0;
@@ -101,7 +109,14 @@ fn corner_rms(family: MarkerFamily, refinement: CornerRefinement) -> f64 {
             ..TrackerOptions::default()
         };
         let mut tracker = Tracker::from_bodies(&[body], options).unwrap();
-        let (data, truth) = frame(&camera, &[scene(family, 3, edge, pose)], 100 + k as u64);
+        let bg = flat_background(camera.width_px() as i32, camera.height_px() as i32, 110);
+        let (data, truth) = render(
+            &camera,
+            &bg,
+            &[scene(family, 3, edge, pose)],
+            render_options,
+            100 + k as u64,
+        );
         let result = tracker
             .process(&view(&camera, &data), &camera, 0, None)
             .unwrap();
@@ -134,6 +149,23 @@ fn edge_fit_corners_meet_the_tenth_pixel_target_and_beat_corner_subpix() {
 }
 
 #[test]
+fn edge_fit_corners_stay_within_target_on_optically_blurred_frames() {
+    // A Gaussian blur of σ = 1 px (a slightly soft lens or focus) on top of the anti-aliasing.
+    let blurred = RenderOptions {
+        blur_sigma: 1.0,
+        ..RenderOptions::default()
+    };
+    let edge = corner_rms_with(ARUCO, CornerRefinement::EdgeFit, blurred);
+    let subpix = corner_rms_with(
+        ARUCO,
+        CornerRefinement::OpenCvSubPix { half_window: 5 },
+        blurred,
+    );
+    println!("blur σ = 1 px: corner RMS edge fit {edge:.3} px, cornerSubPix(5) {subpix:.3} px");
+    assert!(edge <= CORNER_RMS_TARGET_PX, "{edge:.3} px");
+}
+
+#[test]
 fn both_backends_report_corners_in_opencv_order_and_pixel_convention() {
     let camera = crop_camera(560, 480);
     let pose = marker_pose(450.0, 15.0, -10.0, 30.0, 0.0, 0.0);
@@ -141,12 +173,11 @@ fn both_backends_report_corners_in_opencv_order_and_pixel_convention() {
     for backend in [DetectorBackend::OpenCvAruco, DetectorBackend::AprilTag3] {
         let options = DetectorOptions {
             backend_overrides: vec![(TAG36, backend)],
-            apriltag_full_frame_decimate: Some(1.0),
             ..DetectorOptions::default()
         };
         let mut detector = MarkerDetector::new(&[(TAG36, 5)], options).unwrap();
         let v = view(&camera, &data);
-        let found = detector.detect(&v, v.full_rect(), true).unwrap();
+        let found = detector.detect(&v, v.full_rect(), 1).unwrap();
         assert_eq!(found.len(), 1, "{backend:?}: {found:?}");
         let error = max_corner_error(&found[0].corners_px, &truth[0]);
         let tolerance = match backend {
@@ -504,4 +535,65 @@ fn reprojection_rms_is_reported_per_body() {
         "{q:?}"
     );
     assert_eq!((q.markers_used, q.corners_used), (1, 4));
+}
+
+/// Rotation error above which a pose counts as the flipped planar solution, deg.
+const FLIP_DEG: f64 = 1.0;
+
+#[test]
+fn other_markers_of_a_body_resolve_the_planar_flip_without_a_prior() {
+    // Nearly face-on (2°), far (0.7 m), noisy (σ = 8 grey levels) and blurred: the two planar
+    // solutions of each marker alone are about 4° apart and fit nearly equally well.
+    let camera = crop_camera(640, 400);
+    let noisy = RenderOptions {
+        noise_sigma: 8.0,
+        blur_sigma: 0.8,
+        ..RenderOptions::default()
+    };
+    let offset =
+        |x: f64| Isometry3::from_parts(Translation3::new(x, 0.0, 0.0), UnitQuaternion::identity());
+    let markers = vec![
+        (ARUCO, 20, 50.0, offset(-60.0)),
+        (ARUCO, 21, 50.0, offset(60.0)),
+    ];
+    let camera_from_body = marker_pose(700.0, 2.0, 1.0, 0.0, 0.0, 0.0);
+    let scene_markers: Vec<_> = markers
+        .iter()
+        .map(|(f, id, e, m)| scene(*f, *id, *e, camera_from_body * m))
+        .collect();
+    let bg = flat_background(640, 400, 110);
+    let (mut worst_body, mut worst_single, mut unresolved_single): (f64, f64, usize) =
+        (0.0, 0.0, 0);
+    for seed in 0..8 {
+        let (data, _) = render(&camera, &bg, &scene_markers, noisy, 500 + seed);
+        // Each frame from a fresh tracker: no prior.
+        let mut two =
+            Tracker::from_bodies(&[body("two", &markers)], TrackerOptions::default()).unwrap();
+        let result = two
+            .process(&view(&camera, &data), &camera, 0, None)
+            .unwrap();
+        assert_eq!(
+            result.bodies[0].ambiguity,
+            Ambiguity::ResolvedByFit,
+            "seed {seed}"
+        );
+        worst_body =
+            worst_body.max(pose_error(&result.bodies[0].camera_from_body, &camera_from_body).0);
+        let mut one = Tracker::from_bodies(
+            &[single_marker_body("one", ARUCO, 20, 50.0)],
+            TrackerOptions::default(),
+        )
+        .unwrap();
+        let single = one
+            .process(&view(&camera, &data), &camera, 0, None)
+            .unwrap();
+        let truth_single = camera_from_body * markers[0].3;
+        worst_single =
+            worst_single.max(pose_error(&single.bodies[0].camera_from_body, &truth_single).0);
+        unresolved_single += usize::from(single.bodies[0].ambiguity == Ambiguity::Unresolved);
+    }
+    println!(
+        "2° from face-on at 0.7 m, σ = 8, 8 frames without prior: two-marker body worst {worst_body:.3}°; one marker worst {worst_single:.3}°, unresolved {unresolved_single}"
+    );
+    assert!(worst_body < FLIP_DEG, "{worst_body:.3}°");
 }
