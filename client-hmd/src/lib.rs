@@ -1,6 +1,22 @@
-//! Headset thin client. Camera sources, QUIC streaming and display-rate
-//! rendering land here with the streaming and rendering issues; [`frames`]
-//! already holds the one conversion between platform and surgnav frames.
-//! See ARCHITECTURE.md.
+//! Headset thin client: camera sources, frame encodings and the QUIC
+//! streaming client; [`frames`] holds the one conversion between platform
+//! and surgnav frames. See ARCHITECTURE.md.
+//!
+//! **Invariant:** nothing here waits on the network on the render path:
+//! sends return at once, the newest update is read from a `watch`.
 
+pub mod client;
+pub mod encode;
 pub mod frames;
+pub mod framing;
+pub mod pairing;
+pub mod pin;
+pub mod runner;
+pub mod source;
+
+pub use client::{
+    ConnectError, FrameSend, Headset, HeadsetClock, HeadsetConfig, HeadsetEvent, ReceivedUpdate,
+    client_endpoint, connect,
+};
+pub use pairing::Pairing;
+pub use pin::Fingerprint;

@@ -566,6 +566,8 @@ impl From<&TrackingUpdate> for v1::TrackingUpdate {
                 pose_us: t.pose_us,
                 track_us: t.track_us,
                 total_us: t.total_us,
+                // receive, queue and reply are measured by the server shell.
+                ..Default::default()
             }),
             frames_dropped: u.frames_dropped,
             server_receive_ns: u.server_receive_ns,

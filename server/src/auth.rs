@@ -11,6 +11,10 @@ use tonic::{Request, Status};
 /// Bytes of entropy in a generated token (hex-encoded to twice as many chars).
 const TOKEN_BYTES: usize = 32;
 
+/// Headsets join with a token of the same kind, kept in its own file
+/// (`device.token` in the state directory) and copied to each headset.
+pub type DeviceToken = OperatorToken;
+
 #[derive(Clone)]
 pub struct OperatorToken {
     secret: String,
@@ -82,6 +86,11 @@ impl OperatorToken {
 
     pub fn origin(&self) -> &str {
         &self.origin
+    }
+
+    /// Whether `presented` is the token, compared in constant time.
+    pub fn matches(&self, presented: &str) -> bool {
+        bool::from(presented.as_bytes().ct_eq(self.secret.as_bytes()))
     }
 
     /// Checks `authorization: Bearer <token>` in constant time.

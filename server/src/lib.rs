@@ -1,6 +1,8 @@
-//! The edge server's shells: the operator's gRPC control service, and (with
-//! the streaming issue) the QUIC headset endpoint. They move bytes and hold
-//! connections; every navigation decision is made in `surgnav-core`.
+//! The edge server's shells: the operator's gRPC control service and the
+//! QUIC headset endpoint. They move bytes and hold connections; every
+//! navigation decision is made in `surgnav-core`, every frame is processed
+//! behind [`stream::FrameProcessor`].
 
 pub mod auth;
 pub mod control;
+pub mod stream;

@@ -6,9 +6,15 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use surgnav_server::auth::OperatorToken;
+use surgnav_core::stream::limits::StreamLimits;
+use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
-use tracing::info;
+use surgnav_server::stream::{
+    FrameProcessor, NoPipeline, ServerIdentity, StreamConfig, StreamServer, pairing_string,
+    server_endpoint,
+};
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
 
 #[derive(Parser)]
 #[command(name = "surgnav-server", version, about = "surgnav edge server")]
@@ -33,10 +39,27 @@ enum Command {
         /// default: the server listens only where it is told to.
         #[arg(long, default_value = "127.0.0.1:7100")]
         control_listen: SocketAddr,
-        /// Where the server keeps its state (operator token, later
-        /// calibrations, registrations, certificates).
+        /// Where the server keeps its state (operator and device tokens,
+        /// the QUIC certificate; later calibrations and registrations).
         #[arg(long, default_value = "surgnav-state")]
         state_dir: PathBuf,
+        /// Address of the QUIC headset endpoint (UDP). Loopback by default;
+        /// give the OR network's address to serve headsets.
+        #[arg(long, default_value = "127.0.0.1:7200")]
+        quic_listen: SocketAddr,
+        /// The token headsets join with; created in the state directory on
+        /// first start. Copy it to each headset.
+        #[arg(long)]
+        device_token_file: Option<PathBuf>,
+        /// Headsets connected at once.
+        #[arg(long, default_value_t = StreamLimits::DEFAULT.max_headsets)]
+        max_headsets: u32,
+        /// Largest encoded camera frame, bytes.
+        #[arg(long, default_value_t = StreamLimits::DEFAULT.max_frame_bytes)]
+        max_frame_bytes: u32,
+        /// Frame streams in flight per headset.
+        #[arg(long, default_value_t = StreamLimits::DEFAULT.max_frames_in_flight)]
+        max_frames_in_flight: u32,
     },
 }
 
@@ -72,7 +95,30 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             config,
             control_listen,
             state_dir,
-        } => serve(&config, control_listen, &state_dir).map(|()| ExitCode::SUCCESS),
+            quic_listen,
+            device_token_file,
+            max_headsets,
+            max_frame_bytes,
+            max_frames_in_flight,
+        } => {
+            let limits = StreamLimits {
+                max_headsets,
+                max_frame_bytes,
+                max_frames_in_flight,
+                ..StreamLimits::DEFAULT
+            };
+            let device_token_file =
+                device_token_file.unwrap_or_else(|| state_dir.join("device.token"));
+            serve(Serve {
+                config,
+                control_listen,
+                state_dir,
+                quic_listen,
+                device_token_file,
+                limits,
+            })
+            .map(|()| ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -90,38 +136,64 @@ fn config_check(file: &std::path::Path) -> ExitCode {
     }
 }
 
-fn serve(
-    config: &std::path::Path,
+struct Serve {
+    config: PathBuf,
     control_listen: SocketAddr,
-    state_dir: &std::path::Path,
-) -> anyhow::Result<()> {
-    let application = surgnav_config::load(config).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let token = OperatorToken::load_or_create(&state_dir.join("operator.token"))?;
+    state_dir: PathBuf,
+    quic_listen: SocketAddr,
+    device_token_file: PathBuf,
+    limits: StreamLimits,
+}
+
+fn serve(args: Serve) -> anyhow::Result<()> {
+    let application = surgnav_config::load(&args.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let token = OperatorToken::load_or_create(&args.state_dir.join("operator.token"))?;
+    let device_token = DeviceToken::load_or_create(&args.device_token_file)?;
+    let identity = ServerIdentity::load_or_create(&args.state_dir)?;
+    let fingerprint = identity.fingerprint();
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
-        let listener = tokio::net::TcpListener::bind(control_listen)
+        let listener = tokio::net::TcpListener::bind(args.control_listen)
             .await
-            .with_context(|| format!("binding the control service to {control_listen}"))?;
+            .with_context(|| format!("binding the control service to {}", args.control_listen))?;
+        let endpoint = server_endpoint(args.quic_listen, &identity, &args.limits)
+            .with_context(|| format!("binding the headset endpoint to {}", args.quic_listen))?;
+        let quic_address = endpoint.local_addr()?;
+        let mut stream_config = StreamConfig::new(application.name.clone(), device_token.clone());
+        stream_config.limits = args.limits;
+        // The tracking pipeline (surgnav-vision) plugs in at this seam; until
+        // it lands, every frame is answered with an update that has no
+        // bodies: nothing is detected because nothing looks.
+        let streaming = StreamServer::new(stream_config, |_device: &str| {
+            Box::new(NoPipeline) as Box<dyn FrameProcessor>
+        });
+        let service = ControlService::new(application.name.clone())
+            .with_streaming(streaming.handle(), fingerprint);
+        println!("certificate sha256: {fingerprint}");
+        println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
             application = %application.name,
             control = %listener.local_addr()?,
+            headsets = %quic_address,
             operator_token = %token.origin(),
+            device_token = %device_token.origin(),
             "surgnav-server ready; stop with Ctrl-C"
         );
-        let shutdown = async {
+        warn!("no tracking pipeline is built into this server yet: updates carry no bodies");
+        let stop = CancellationToken::new();
+        let signal = stop.clone();
+        tokio::spawn(async move {
             // If the signal handler cannot be installed, run until killed.
-            if tokio::signal::ctrl_c().await.is_err() {
-                std::future::pending::<()>().await;
+            if tokio::signal::ctrl_c().await.is_ok() {
+                info!("shutting down: draining headsets and control calls");
+                signal.cancel();
             }
-            info!("shutting down: draining control calls");
-        };
-        control::serve(
-            listener,
-            ControlService::new(application.name.clone()),
-            token,
-            shutdown,
-        )
-        .await
-        .context("control service")
+        });
+        let headsets = tokio::spawn(streaming.run(endpoint, stop.clone().cancelled_owned()));
+        let control =
+            control::serve(listener, service, token, stop.clone().cancelled_owned()).await;
+        stop.cancel();
+        headsets.await.context("headset endpoint")?;
+        control.context("control service")
     })
 }

@@ -1,1 +1,398 @@
-//! Shared helpers for the cross-crate integration tests in `tests/tests/`.
+//! Shared helpers for the cross-crate integration tests in `tests/tests/`:
+//! a streaming server on 127.0.0.1:0, headset configurations, frames, and
+//! test doubles for the frame pipeline (clearly not a pipeline: they echo
+//! the frame's sequence and detect nothing).
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test harness: a failed setup should fail loudly
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::Mutex;
+use std::sync::mpsc as std_mpsc;
+use std::time::Duration;
+
+use bytes::Bytes;
+use nalgebra::Isometry3;
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::CameraFrame;
+use surgnav_core::update::{StageTimings, TrackingUpdate};
+use surgnav_hmd::client::{Headset, HeadsetConfig, HeadsetEvent, ReceivedUpdate};
+use surgnav_hmd::encode::{Encoding, encode};
+use surgnav_hmd::source::CapturedFrame;
+use surgnav_proto::v1;
+use surgnav_server::auth::DeviceToken;
+use surgnav_server::stream::{
+    FrameError, FrameProcessor, ProcessorFactory, ServerIdentity, StreamConfig, StreamEvent,
+    StreamHandle, StreamServer, server_endpoint,
+};
+use tokio::sync::{broadcast, oneshot};
+
+pub const TOKEN: &str = "test-device-token-0123456789";
+/// Safety net for every wait: generous, since a test never sleeps on it
+/// unless something is broken.
+pub const WAIT: Duration = Duration::from_secs(10);
+pub const WIDTH: u32 = 64;
+pub const HEIGHT: u32 = 48;
+
+pub struct TestServer {
+    pub address: SocketAddr,
+    pub fingerprint: surgnav_hmd::Fingerprint,
+    pub handle: StreamHandle,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+/// A config with the test token and short timeouts.
+pub fn config() -> StreamConfig {
+    let mut config = StreamConfig::new("streaming tests", DeviceToken::from_secret(TOKEN, "test"));
+    config.frame_timeout = Duration::from_millis(500);
+    config.drain_timeout = Duration::from_secs(2);
+    config
+}
+
+pub async fn start(config: StreamConfig, factory: impl ProcessorFactory) -> TestServer {
+    start_with(
+        config,
+        factory,
+        &ServerIdentity::generate().unwrap(),
+        "127.0.0.1:0".parse().unwrap(),
+    )
+    .await
+    .unwrap()
+}
+
+pub async fn start_in(
+    config: StreamConfig,
+    factory: impl ProcessorFactory,
+    state_dir: &Path,
+    address: SocketAddr,
+) -> TestServer {
+    try_start_in(config, factory, state_dir, address)
+        .await
+        .unwrap()
+}
+
+/// `None` when `address` cannot be bound (yet).
+pub async fn try_start_in(
+    config: StreamConfig,
+    factory: impl ProcessorFactory,
+    state_dir: &Path,
+    address: SocketAddr,
+) -> Option<TestServer> {
+    let identity = ServerIdentity::load_or_create(state_dir).unwrap();
+    start_with(config, factory, &identity, address).await
+}
+
+async fn start_with(
+    config: StreamConfig,
+    factory: impl ProcessorFactory,
+    identity: &ServerIdentity,
+    address: SocketAddr,
+) -> Option<TestServer> {
+    let endpoint = server_endpoint(address, identity, &config.limits).ok()?;
+    let address = endpoint.local_addr().unwrap();
+    let server = StreamServer::new(config, factory);
+    let handle = server.handle();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(server.run(endpoint, async {
+        let _ = stopped.await;
+    }));
+    Some(TestServer {
+        address,
+        fingerprint: surgnav_hmd::Fingerprint(identity.fingerprint().0),
+        handle,
+        stop: Some(stop),
+        task,
+    })
+}
+
+impl TestServer {
+    /// Graceful shutdown; returns when the server has drained.
+    pub async fn stop(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        tokio::time::timeout(WAIT, &mut self.task)
+            .await
+            .expect("server did not drain in time")
+            .unwrap();
+    }
+
+    pub fn headset(&self, device_id: &str) -> HeadsetConfig {
+        let mut config = HeadsetConfig::new(self.address, self.fingerprint, TOKEN, device_id);
+        config.cameras = vec![camera()];
+        config
+    }
+
+    pub fn events(&self) -> broadcast::Receiver<StreamEvent> {
+        self.handle.subscribe()
+    }
+}
+
+pub fn endpoint() -> quinn::Endpoint {
+    surgnav_hmd::client_endpoint("127.0.0.1:0".parse().unwrap()).unwrap()
+}
+
+pub fn intrinsics() -> Intrinsics {
+    Intrinsics::from_horizontal_fov(WIDTH, HEIGHT, 60.0).unwrap()
+}
+
+pub fn camera() -> v1::CameraDescription {
+    v1::CameraDescription {
+        camera_id: 0,
+        name: "test".to_owned(),
+        intrinsics: Some((&intrinsics()).into()),
+    }
+}
+
+/// A raw grey frame numbered `sequence`, captured now on `headset`'s clock.
+pub fn frame(headset: &Headset, sequence: u64) -> v1::CameraFrame {
+    sized_frame(headset, sequence, WIDTH, HEIGHT)
+}
+
+pub fn sized_frame(
+    headset: &Headset,
+    sequence: u64,
+    width_px: u32,
+    height_px: u32,
+) -> v1::CameraFrame {
+    let gray: Vec<u8> = (0..width_px * height_px).map(|i| (i % 251) as u8).collect();
+    let captured = CapturedFrame {
+        capture_time_ns: headset.clock().now_ns(),
+        hmd_from_camera: Isometry3::identity(),
+        width_px,
+        height_px,
+        gray: Bytes::from(gray),
+    };
+    encode(&captured, 0, sequence, Encoding::RawGray).unwrap()
+}
+
+/// Waits for the first event matching `want`.
+pub async fn wait_for(
+    events: &mut broadcast::Receiver<StreamEvent>,
+    want: impl Fn(&StreamEvent) -> bool,
+) -> StreamEvent {
+    tokio::time::timeout(WAIT, async {
+        loop {
+            match events.recv().await {
+                Ok(event) if want(&event) => return event,
+                Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
+                Err(broadcast::error::RecvError::Closed) => panic!("server gone"),
+            }
+        }
+    })
+    .await
+    .expect("event did not come")
+}
+
+/// The headset's next event matching `want`.
+pub async fn next_matching(
+    headset: &mut Headset,
+    want: impl Fn(&HeadsetEvent) -> bool,
+) -> HeadsetEvent {
+    tokio::time::timeout(WAIT, async {
+        loop {
+            match headset.next_event().await {
+                Some(event) if want(&event) => return event,
+                Some(_) => {}
+                None => panic!("headset connection ended"),
+            }
+        }
+    })
+    .await
+    .expect("headset event did not come")
+}
+
+pub async fn next_update(headset: &mut Headset) -> ReceivedUpdate {
+    match next_matching(headset, |e| matches!(e, HeadsetEvent::Update(_))).await {
+        HeadsetEvent::Update(update) => *update,
+        _ => unreachable!(),
+    }
+}
+
+pub async fn next_error(headset: &mut Headset) -> v1::ErrorReport {
+    match next_matching(headset, |e| matches!(e, HeadsetEvent::Error(_))).await {
+        HeadsetEvent::Error(report) => report,
+        _ => unreachable!(),
+    }
+}
+
+fn empty_update(frame: &CameraFrame) -> TrackingUpdate {
+    TrackingUpdate {
+        frame_sequence: frame.sequence,
+        capture_time_ns: frame.capture_time_ns,
+        bodies: Vec::new(),
+        tools: Vec::new(),
+        hmd_from_image: None,
+        timings: StageTimings::default(),
+        frames_dropped: 0,
+        server_receive_ns: 0,
+        server_send_ns: 0,
+    }
+}
+
+/// Test double: answers each frame at once with an update for its sequence
+/// and nothing detected.
+pub struct Echo;
+
+impl FrameProcessor for Echo {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        _: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        Ok(empty_update(&frame))
+    }
+}
+
+pub fn echo() -> impl ProcessorFactory {
+    |_: &str| Box::new(Echo) as Box<dyn FrameProcessor>
+}
+
+/// Test double: tells the test which frame it started on, then holds it
+/// until the test releases it; lets a test keep the pipeline busy without
+/// sleeping.
+pub struct Gated {
+    started: std_mpsc::Sender<u64>,
+    release: std_mpsc::Receiver<()>,
+}
+
+impl FrameProcessor for Gated {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        _: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        let _ = self.started.send(frame.sequence);
+        // A dropped gate releases every frame.
+        let _ = self.release.recv_timeout(WAIT);
+        Ok(empty_update(&frame))
+    }
+}
+
+/// The test's side of a [`Gated`] processor.
+pub struct Gate {
+    pub started: std_mpsc::Receiver<u64>,
+    pub release: std_mpsc::Sender<()>,
+}
+
+impl Gate {
+    /// The sequence of the next frame the pipeline starts on.
+    pub async fn started(&self) -> u64 {
+        let started = &self.started;
+        tokio::task::block_in_place(|| started.recv_timeout(WAIT).expect("pipeline did not start"))
+    }
+    pub fn release(&self) {
+        self.release.send(()).unwrap();
+    }
+}
+
+/// A factory giving device `gated_device` a [`Gated`] processor and every
+/// other device an [`Echo`].
+pub fn gated(gated_device: &str) -> (impl ProcessorFactory, Gate) {
+    let (started_tx, started) = std_mpsc::channel();
+    let (release, release_rx) = std_mpsc::channel();
+    let slot = Mutex::new(Some(Gated {
+        started: started_tx,
+        release: release_rx,
+    }));
+    let gated_device = gated_device.to_owned();
+    let factory = move |device: &str| -> Box<dyn FrameProcessor> {
+        if device == gated_device {
+            if let Some(gated) = slot.lock().unwrap().take() {
+                return Box::new(gated);
+            }
+        }
+        Box::new(Echo)
+    };
+    (factory, Gate { started, release })
+}
+
+/// A headset speaking the protocol by hand (fault injection): the QUIC
+/// connection and its control stream, after `hello` was sent.
+pub struct RawHeadset {
+    pub connection: quinn::Connection,
+    pub send: quinn::SendStream,
+    pub recv: quinn::RecvStream,
+}
+
+pub fn hello(device_id: &str) -> v1::Hello {
+    v1::Hello {
+        device_id: device_id.to_owned(),
+        kind: v1::DeviceKind::Simulated.into(),
+        protocol_version: surgnav_proto::PROTOCOL_VERSION,
+        cameras: vec![camera()],
+        auth_token: TOKEN.to_owned(),
+        session_id: String::new(),
+        software_version: "test".to_owned(),
+    }
+}
+
+pub async fn raw_connect(
+    server: &TestServer,
+    endpoint: &quinn::Endpoint,
+    hello: v1::Hello,
+) -> RawHeadset {
+    use prost::Message;
+    let config = surgnav_hmd::client::pinned_client_config(server.fingerprint).unwrap();
+    let connection = endpoint
+        .connect_with(config, server.address, "surgnav-server")
+        .unwrap()
+        .await
+        .unwrap();
+    let (mut send, recv) = connection.open_bi().await.unwrap();
+    let message = v1::ControlMessage {
+        message: Some(v1::control_message::Message::Hello(hello)),
+    };
+    send.write_all(&message.encode_length_delimited_to_vec())
+        .await
+        .unwrap();
+    RawHeadset {
+        connection,
+        send,
+        recv,
+    }
+}
+
+impl RawHeadset {
+    /// The next control message from the server.
+    pub async fn read(&mut self) -> v1::ControlMessage {
+        tokio::time::timeout(
+            WAIT,
+            surgnav_hmd::framing::read_message(&mut self.recv, 1 << 20, "ControlMessage"),
+        )
+        .await
+        .expect("no control message")
+        .unwrap()
+    }
+
+    pub async fn welcome(&mut self) -> v1::Welcome {
+        match self.read().await.message {
+            Some(v1::control_message::Message::Welcome(welcome)) => welcome,
+            other => panic!("expected Welcome, got {other:?}"),
+        }
+    }
+
+    pub async fn refused(&mut self) -> v1::Refused {
+        match self.read().await.message {
+            Some(v1::control_message::Message::Refused(refused)) => refused,
+            other => panic!("expected Refused, got {other:?}"),
+        }
+    }
+
+    pub async fn error_report(&mut self) -> v1::ErrorReport {
+        loop {
+            if let Some(v1::control_message::Message::Error(report)) = self.read().await.message {
+                return report;
+            }
+        }
+    }
+
+    /// Sends `bytes` as a frame stream.
+    pub async fn send_frame_bytes(&self, bytes: &[u8]) {
+        let mut stream = self.connection.open_uni().await.unwrap();
+        // The server may stop the stream (size limit): not an error here.
+        let _ = stream.write_all(bytes).await;
+        let _ = stream.finish();
+    }
+}

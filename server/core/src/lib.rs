@@ -25,5 +25,6 @@ pub mod geometry;
 pub mod guidance;
 pub mod manual;
 pub mod registration;
+pub mod stream;
 pub mod update;
 pub mod tracking;

@@ -1,0 +1,233 @@
+//! The headset's streaming loop: capture at a fixed rate on a thread of its
+//! own, send each frame as it comes (dropping, never queueing, when the
+//! server is behind or unreachable), record every update's end-to-end
+//! latency, and reconnect, resuming the same session, when the connection
+//! drops.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use surgnav_core::stream::stats::{LatencyWindow, Percentiles};
+use surgnav_proto::v1;
+use tokio::sync::mpsc;
+use tracing::{info, warn};
+
+use crate::client::{ConnectError, FrameSend, HeadsetClock, HeadsetConfig, HeadsetEvent, connect};
+use crate::encode::{Encoding, encode};
+use crate::source::{CameraSource, CameraSpec};
+
+#[derive(Debug, Clone, Copy)]
+pub struct StreamOptions {
+    pub fps: f64,
+    pub encoding: Encoding,
+    /// Stop after this many frames captured.
+    pub max_frames: Option<u64>,
+    /// After the source ends (or `max_frames`), wait this long for the last
+    /// updates.
+    pub linger: Duration,
+}
+
+/// What a streaming run did.
+#[derive(Debug, Clone, Default)]
+pub struct StreamReport {
+    pub frames_captured: u64,
+    pub frames_sent: u64,
+    /// Dropped on the headset: server behind (in flight), disconnected, or
+    /// capture faster than sending.
+    pub frames_dropped: u64,
+    pub updates: u64,
+    /// Frames the server reported dropping (latest wins).
+    pub frames_dropped_by_server: u64,
+    pub bytes_sent: u64,
+    pub reconnects: u64,
+    pub resumed: bool,
+    /// Capture to update received.
+    pub end_to_end: Option<Percentiles>,
+    /// Server time per frame (queue + pipeline + reply), as reported.
+    pub server: Option<Percentiles>,
+    pub duration: Duration,
+    pub clock_uncertainty_ns: Option<i64>,
+}
+
+pub fn camera_description(camera: &CameraSpec) -> v1::CameraDescription {
+    v1::CameraDescription {
+        camera_id: camera.camera_id,
+        name: camera.name.clone(),
+        intrinsics: Some((&camera.intrinsics).into()),
+    }
+}
+
+/// Streams `source` to the server until it ends, `max_frames` are captured
+/// or `shutdown` resolves. Gives up only on a permanent refusal (wrong
+/// token, fingerprint, protocol version or session).
+pub async fn stream(
+    endpoint: &quinn::Endpoint,
+    mut config: HeadsetConfig,
+    source: Box<dyn CameraSource>,
+    options: StreamOptions,
+    shutdown: impl Future<Output = ()>,
+) -> Result<StreamReport, ConnectError> {
+    let camera = source.camera().clone();
+    if config.cameras.is_empty() {
+        config.cameras.push(camera_description(&camera));
+    }
+    let clock = HeadsetClock::new();
+    let dropped_at_capture = Arc::new(AtomicU64::new(0));
+    let (frames_tx, mut frames) = mpsc::channel::<v1::CameraFrame>(1);
+    let capture = std::thread::spawn({
+        let dropped = Arc::clone(&dropped_at_capture);
+        move || {
+            capture_loop(
+                source,
+                camera.camera_id,
+                options,
+                clock,
+                &frames_tx,
+                &dropped,
+            )
+        }
+    });
+    let started = Instant::now();
+    let mut report = StreamReport::default();
+    let mut end_to_end = LatencyWindow::new(100_000);
+    let mut server = LatencyWindow::new(100_000);
+    let mut backoff = Duration::from_millis(50);
+    let mut source_done = false;
+    tokio::pin!(shutdown);
+    'connections: loop {
+        let connected = tokio::select! {
+            connected = connect(endpoint, &config) => connected,
+            () = &mut shutdown => break 'connections,
+        };
+        let mut headset = match connected {
+            Ok(headset) => headset,
+            Err(e) if e.is_permanent() => return Err(e),
+            Err(e) => {
+                warn!("cannot join the server, retrying in {backoff:?}: {e}");
+                tokio::select! {
+                    () = tokio::time::sleep(backoff) => {}
+                    () = &mut shutdown => break 'connections,
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+                continue;
+            }
+        };
+        backoff = Duration::from_millis(50);
+        let welcome = headset.welcome().clone();
+        info!(session = %welcome.session_id, resumed = welcome.resumed, "joined");
+        report.resumed |= welcome.resumed;
+        // Reconnect into the same session.
+        config.session_id = welcome.session_id.clone();
+        let linger = tokio::time::sleep(Duration::MAX);
+        tokio::pin!(linger);
+        loop {
+            tokio::select! {
+                frame = frames.recv(), if !source_done => match frame {
+                    Some(frame) => {
+                        let bytes = frame.data.len() as u64;
+                        match headset.send_frame(&frame) {
+                            FrameSend::Sent => {
+                                report.frames_sent += 1;
+                                report.bytes_sent += bytes;
+                            }
+                            FrameSend::DroppedInFlight | FrameSend::TooLarge { .. } => {
+                                report.frames_dropped += 1;
+                            }
+                        }
+                    }
+                    None => {
+                        source_done = true;
+                        linger.as_mut().reset(tokio::time::Instant::now() + options.linger);
+                    }
+                },
+                event = headset.next_event() => match event {
+                    Some(HeadsetEvent::Update(update)) => {
+                        report.updates += 1;
+                        report.frames_dropped_by_server += update.update.frames_dropped;
+                        end_to_end.record(u64::try_from(update.end_to_end_ns() / 1000).unwrap_or(0));
+                        let t = update.timings;
+                        server.record(t.queue_us + t.total_us + t.reply_us);
+                    }
+                    Some(HeadsetEvent::Error(error)) => warn!("server: {}", error.message),
+                    Some(HeadsetEvent::Closed(reason)) | Some(HeadsetEvent::Goodbye(reason)) => {
+                        warn!("disconnected: {reason}; reconnecting");
+                        report.reconnects += 1;
+                        continue 'connections;
+                    }
+                    Some(_) => {}
+                    None => {
+                        report.reconnects += 1;
+                        continue 'connections;
+                    }
+                },
+                () = &mut linger => {
+                    report.clock_uncertainty_ns = headset.clock_offset().map(|o| o.uncertainty_ns);
+                    headset.close("source ended").await;
+                    break 'connections;
+                }
+                () = &mut shutdown => {
+                    headset.close("headset stopping").await;
+                    break 'connections;
+                }
+            }
+        }
+    }
+    drop(frames);
+    let captured = tokio::task::spawn_blocking(move || capture.join().unwrap_or(0))
+        .await
+        .unwrap_or(0);
+    report.frames_captured = captured;
+    report.frames_dropped += dropped_at_capture.load(Ordering::Relaxed);
+    report.end_to_end = end_to_end.percentiles();
+    report.server = server.percentiles();
+    report.duration = started.elapsed();
+    Ok(report)
+}
+
+/// Captures at `fps` until the source ends, `max_frames`, or the receiver
+/// goes; returns the frames captured. A frame the sender has not taken by
+/// the next capture is dropped (latest wins on the headset too).
+fn capture_loop(
+    mut source: Box<dyn CameraSource>,
+    camera_id: u32,
+    options: StreamOptions,
+    clock: HeadsetClock,
+    frames: &mpsc::Sender<v1::CameraFrame>,
+    dropped: &AtomicU64,
+) -> u64 {
+    let period = Duration::from_secs_f64(1.0 / options.fps.max(0.1));
+    let start = Instant::now();
+    let mut captured = 0u64;
+    loop {
+        if options.max_frames.is_some_and(|max| captured >= max) || frames.is_closed() {
+            return captured;
+        }
+        // Pace the capture: the camera's frame clock, not synchronisation.
+        let due = start + period.mul_f64(captured as f64);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let frame = match source.next_frame(clock.now_ns()) {
+            Ok(Some(frame)) => frame,
+            Ok(None) => return captured,
+            Err(e) => {
+                warn!("camera source: {e}");
+                return captured;
+            }
+        };
+        captured += 1;
+        match encode(&frame, camera_id, captured, options.encoding) {
+            Ok(wire) => {
+                if frames.try_send(wire).is_err() {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Err(e) => {
+                warn!("encoding frame {captured}: {e}");
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}

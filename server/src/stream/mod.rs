@@ -1,0 +1,11 @@
+//! The QUIC headset endpoint (issue 4): TLS identity and pinning material,
+//! stream framing, the pipeline seam and the server itself.
+
+pub mod framing;
+pub mod processor;
+pub mod server;
+pub mod tls;
+
+pub use processor::{FrameError, FrameProcessor, NoPipeline, ProcessorFactory};
+pub use server::{HeadsetStatus, StreamConfig, StreamEvent, StreamHandle, StreamServer};
+pub use tls::{Fingerprint, ServerIdentity, pairing_string, server_endpoint};

@@ -1,0 +1,75 @@
+//! The seam between the transport shell and the frame pipeline.
+//!
+//! The shell runs one [`FrameProcessor`] per headset on tokio's blocking
+//! pool, one frame at a time, so the async shell never blocks on detection
+//! and a slow headset's pipeline never delays another's. The real pipeline
+//! (surgnav-vision: decode, detection, pose, tracking) plugs in here through
+//! a [`ProcessorFactory`].
+
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::CameraFrame;
+use surgnav_core::update::{StageTimings, TrackingUpdate};
+
+/// Turns one headset's frames into updates in that headset's world.
+///
+/// Called with the headset's newest frame only (latest wins) and the
+/// intrinsics that apply to it (the frame's override, else those of its
+/// camera in the Hello). `Err` answers the frame with an error report; the
+/// headset's stream goes on.
+pub trait FrameProcessor: Send + 'static {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError>;
+}
+
+/// Why a frame could not be processed, for the headset to print.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("frame {sequence}: {message}")]
+pub struct FrameError {
+    pub sequence: u64,
+    pub message: String,
+}
+
+/// Makes the processor of each headset that joins (a headset's pipeline
+/// holds its own tracking state: its world is its own).
+pub trait ProcessorFactory: Send + Sync + 'static {
+    fn create(&self, device_id: &str) -> Box<dyn FrameProcessor>;
+}
+
+impl<F> ProcessorFactory for F
+where
+    F: Fn(&str) -> Box<dyn FrameProcessor> + Send + Sync + 'static,
+{
+    fn create(&self, device_id: &str) -> Box<dyn FrameProcessor> {
+        self(device_id)
+    }
+}
+
+/// What the server binary answers until the tracking pipeline lands: an
+/// update for each frame with no bodies and no tools (honestly: nothing was
+/// detected, since nothing looks). surgnav-vision's pipeline replaces it at
+/// this seam.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct NoPipeline;
+
+impl FrameProcessor for NoPipeline {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        _intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        Ok(TrackingUpdate {
+            frame_sequence: frame.sequence,
+            capture_time_ns: frame.capture_time_ns,
+            bodies: Vec::new(),
+            tools: Vec::new(),
+            hmd_from_image: None,
+            timings: StageTimings::default(),
+            frames_dropped: 0,
+            server_receive_ns: 0,
+            server_send_ns: 0,
+        })
+    }
+}

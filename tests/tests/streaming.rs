@@ -1,0 +1,284 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests
+
+//! Headset ↔ server streaming over QUIC on loopback: joining, latest wins,
+//! clock offset, sessions and resumption, graceful shutdown, status.
+
+use surgnav_hmd::client::{FrameSend, HeadsetEvent, connect};
+use surgnav_proto::v1;
+use surgnav_server::stream::StreamEvent;
+use surgnav_tests::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn headset_joins_and_every_frame_is_answered_in_order() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let welcome = headset.welcome().clone();
+    assert_eq!(welcome.protocol_version, surgnav_proto::PROTOCOL_VERSION);
+    assert_eq!(welcome.session_id, "default");
+    assert!(!welcome.resumed);
+    assert_eq!(welcome.application_name, "streaming tests");
+    let limits = welcome.limits.unwrap();
+    assert!(limits.max_frame_bytes > 0 && limits.max_frames_in_flight > 0);
+    for sequence in 1..=5 {
+        assert_eq!(
+            headset.send_frame(&frame(&headset, sequence)),
+            FrameSend::Sent
+        );
+        let update = next_update(&mut headset).await;
+        assert_eq!(update.update.frame_sequence, sequence);
+        assert!(update.update.bodies.is_empty());
+        assert!(update.end_to_end_ns() > 0);
+        let t = update.timings;
+        assert!(update.update.server_send_ns >= update.update.server_receive_ns);
+        // Server stages are bounded by the end-to-end time they are part of.
+        let server_us = t.queue_us + t.total_us + t.reply_us;
+        assert!(server_us * 1000 <= update.end_to_end_ns() as u64, "{t:?}");
+    }
+    assert_eq!(
+        headset
+            .latest()
+            .borrow()
+            .as_ref()
+            .map(|u| u.update.frame_sequence),
+        Some(5)
+    );
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn latest_frame_wins_when_the_server_is_busy() {
+    let (factory, gate) = gated("hl2-a");
+    let server = start(config(), factory).await;
+    let mut events = server.events();
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    assert_eq!(gate.started().await, 1);
+    // The pipeline is busy with 1: 2, 3 and 4 arrive; only 4 may survive.
+    for sequence in 2..=4 {
+        let frame = frame(&headset, sequence);
+        // Sequentially, so that arrival order is known.
+        wait_until_sent(&mut headset, &frame).await;
+        wait_for(
+            &mut events,
+            |e| matches!(e, StreamEvent::FrameQueued { sequence: s, .. } if *s == sequence),
+        )
+        .await;
+    }
+    gate.release();
+    let first = next_update(&mut headset).await;
+    assert_eq!(
+        (first.update.frame_sequence, first.update.frames_dropped),
+        (1, 0)
+    );
+    assert_eq!(gate.started().await, 4);
+    gate.release();
+    let second = next_update(&mut headset).await;
+    assert_eq!(second.update.frame_sequence, 4);
+    assert_eq!(
+        second.update.frames_dropped, 2,
+        "frames 2 and 3 dropped, never processed"
+    );
+    let status = server.handle.headsets();
+    let stats = &status[0].stats;
+    assert_eq!(
+        (
+            stats.frames_received,
+            stats.frames_processed,
+            stats.frames_dropped
+        ),
+        (4, 2, 2)
+    );
+    headset.close("done").await;
+    server.stop().await;
+}
+
+/// Sends `frame`, retrying while the client's in-flight limit says no.
+async fn wait_until_sent(headset: &mut surgnav_hmd::Headset, frame: &v1::CameraFrame) {
+    tokio::time::timeout(WAIT, async {
+        while headset.send_frame(frame) != FrameSend::Sent {
+            tokio::task::yield_now().await;
+        }
+    })
+    .await
+    .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clock_offset_is_estimated_over_datagrams() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut config = server.headset("hl2-a");
+    config.clock_probe_interval = std::time::Duration::from_millis(5);
+    let headset = connect(&endpoint, &config).await.unwrap();
+    let estimate = tokio::time::timeout(WAIT, async {
+        loop {
+            if let Some(estimate) = headset.clock_offset() {
+                return estimate;
+            }
+            tokio::task::yield_now().await;
+        }
+    })
+    .await
+    .unwrap();
+    // Both clocks read the same machine's clock, started ms apart: the
+    // offset is what separates their bases, within the probe's bound plus
+    // the difference between the two clocks' starts (tests start both
+    // within WAIT, far less in practice).
+    assert!(estimate.round_trip_ns >= 0);
+    assert!(estimate.uncertainty_ns < 50_000_000, "{estimate:?}");
+    assert!(estimate.offset_ns.abs() < 1_000_000_000, "{estimate:?}");
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn several_headsets_share_a_session_and_each_gets_its_own_updates() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut a = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let mut b = connect(&endpoint, &server.headset("ml2-b")).await.unwrap();
+    assert_eq!(a.welcome().session_id, b.welcome().session_id);
+    a.send_frame(&frame(&a, 10));
+    b.send_frame(&frame(&b, 20));
+    assert_eq!(next_update(&mut a).await.update.frame_sequence, 10);
+    assert_eq!(next_update(&mut b).await.update.frame_sequence, 20);
+    let sessions = server.handle.sessions();
+    assert_eq!(
+        sessions,
+        vec![(
+            "default".to_owned(),
+            vec!["hl2-a".to_owned(), "ml2-b".to_owned()]
+        )]
+    );
+    a.close("done").await;
+    b.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_headset_that_reconnects_resumes_with_its_counters() {
+    let server = start(config(), echo()).await;
+    let mut events = server.events();
+    let endpoint = endpoint();
+    let mut first = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    first.send_frame(&frame(&first, 1));
+    next_update(&mut first).await;
+    // The app restarts without a goodbye: the new connection replaces the
+    // old one at once, without waiting for it to time out.
+    let mut second = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    assert!(second.welcome().resumed);
+    assert_eq!(second.welcome().session_id, "default");
+    next_matching(
+        &mut first,
+        |e| matches!(e, HeadsetEvent::Closed(r) if r.contains("replaced")),
+    )
+    .await;
+    wait_for(&mut events, |e| matches!(e, StreamEvent::Left { .. })).await;
+    second.send_frame(&frame(&second, 2));
+    assert_eq!(next_update(&mut second).await.update.frame_sequence, 2);
+    let status = server.handle.headsets();
+    assert_eq!(status.len(), 1);
+    assert!(
+        status[0].connected,
+        "the old connection's end leaves the new one connected"
+    );
+    assert_eq!(status[0].stats.frames_processed, 2);
+    second.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn graceful_shutdown_answers_the_frame_in_the_pipeline_then_says_goodbye() {
+    let (factory, gate) = gated("hl2-a");
+    let server = start(config(), factory).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 7));
+    assert_eq!(gate.started().await, 7);
+    let stopping = tokio::spawn(server.stop());
+    // Release only once the server is draining: the frame must still be answered.
+    gate.release();
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 7);
+    let goodbye = next_matching(&mut headset, |e| matches!(e, HeadsetEvent::Goodbye(_))).await;
+    assert_eq!(
+        goodbye,
+        HeadsetEvent::Goodbye("server shutting down".to_owned())
+    );
+    tokio::time::timeout(WAIT, stopping).await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_reports_counts_and_stage_percentiles() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    for sequence in 1..=20 {
+        headset.send_frame(&frame(&headset, sequence));
+        next_update(&mut headset).await;
+    }
+    let status = server.handle.headsets();
+    let s = &status[0].stats;
+    assert_eq!(
+        (s.frames_received, s.frames_processed, s.frames_dropped),
+        (20, 20, 0)
+    );
+    use surgnav_core::stream::stats::Stage;
+    let server_share = s.percentiles(Stage::Server).unwrap();
+    assert_eq!(server_share.samples, 20);
+    assert!(
+        server_share.p50_us <= server_share.p95_us && server_share.p95_us <= server_share.p99_us
+    );
+    assert!(status[0].round_trip.is_some());
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn updates_too_large_for_a_datagram_come_on_a_stream() {
+    use surgnav_core::update::{BodyUpdate, PoseQuality, TrackingState};
+    struct ManyBodies;
+    impl surgnav_server::stream::FrameProcessor for ManyBodies {
+        fn process(
+            &mut self,
+            frame: surgnav_core::frame::CameraFrame,
+            _: &surgnav_core::camera::Intrinsics,
+        ) -> Result<surgnav_core::update::TrackingUpdate, surgnav_server::stream::FrameError>
+        {
+            // Test double: 200 bodies at the origin, far over ~1200 bytes.
+            let bodies = (0..200)
+                .map(|i| BodyUpdate {
+                    body_id: format!("body-{i:03}"),
+                    state: TrackingState::Tracked,
+                    hmd_from_body: Some(nalgebra::Isometry3::identity()),
+                    quality: PoseQuality::default(),
+                })
+                .collect();
+            Ok(surgnav_core::update::TrackingUpdate {
+                frame_sequence: frame.sequence,
+                capture_time_ns: frame.capture_time_ns,
+                bodies,
+                tools: Vec::new(),
+                hmd_from_image: None,
+                timings: Default::default(),
+                frames_dropped: 0,
+                server_receive_ns: 0,
+                server_send_ns: 0,
+            })
+        }
+    }
+    let server = start(config(), |_: &str| {
+        Box::new(ManyBodies) as Box<dyn surgnav_server::stream::FrameProcessor>
+    })
+    .await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    let update = next_update(&mut headset).await;
+    assert!(update.via_stream);
+    assert_eq!(update.update.bodies.len(), 200);
+    headset.close("done").await;
+    server.stop().await;
+}

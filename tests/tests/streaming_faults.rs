@@ -1,0 +1,497 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests
+
+//! Faults and bad input on the headset endpoint. Each gives a clear error or
+//! recovers; never a panic; other headsets are unaffected.
+
+use std::time::Duration;
+
+use bytes::Bytes;
+use prost::Message;
+use surgnav_hmd::client::{ConnectError, FrameSend, HeadsetEvent, connect};
+use surgnav_proto::v1;
+use surgnav_server::stream::StreamEvent;
+use surgnav_tests::*;
+
+/// Another headset streams normally: the fault did not reach it.
+async fn other_headset_is_fine(server: &TestServer, endpoint: &quinn::Endpoint) {
+    let mut other = connect(endpoint, &server.headset("bystander"))
+        .await
+        .unwrap();
+    for sequence in 1..=3 {
+        other.send_frame(&frame(&other, sequence));
+        assert_eq!(
+            next_update(&mut other).await.update.frame_sequence,
+            sequence
+        );
+    }
+    other.close("done").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_token_is_refused_with_a_reason() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut config = server.headset("hl2-a");
+    config.token = "not-the-token-0000000000".to_owned();
+    let error = connect(&endpoint, &config).await.err().unwrap();
+    match &error {
+        ConnectError::Refused { reason, message } => {
+            assert_eq!(*reason, v1::RefusalReason::BadToken);
+            assert!(message.contains("device token"), "{message}");
+        }
+        other => panic!("{other}"),
+    }
+    assert!(error.is_permanent());
+    other_headset_is_fine(&server, &endpoint).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unknown_protocol_version_is_refused_with_a_reason() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut hello = hello("hl2-a");
+    hello.protocol_version = 99;
+    let mut raw = raw_connect(&server, &endpoint, hello).await;
+    let refused = raw.refused().await;
+    assert_eq!(
+        refused.reason,
+        v1::RefusalReason::UnsupportedProtocolVersion as i32
+    );
+    assert!(
+        refused.message.contains("99") && refused.message.contains("surgnav.v1"),
+        "{}",
+        refused.message
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_hello_is_refused_naming_the_field() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut hello = hello("hl2-a");
+    hello.cameras[0].intrinsics.as_mut().unwrap().fx_px = -1.0;
+    let mut raw = raw_connect(&server, &endpoint, hello).await;
+    let refused = raw.refused().await;
+    assert_eq!(refused.reason, v1::RefusalReason::BadHello as i32);
+    assert!(
+        refused
+            .message
+            .contains("surgnav.v1.Hello.cameras[0].intrinsics"),
+        "{}",
+        refused.message
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_fingerprint_is_refused_by_the_headset_and_the_server_goes_on() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut config = server.headset("hl2-a");
+    config.fingerprint = surgnav_hmd::Fingerprint([7; 32]);
+    let error = connect(&endpoint, &config).await.err().unwrap();
+    let text = error.to_string();
+    assert!(
+        matches!(error, ConnectError::WrongFingerprint { .. }),
+        "{text}"
+    );
+    assert!(
+        text.contains(&server.fingerprint.to_string()) && text.contains(&"07".repeat(32)),
+        "{text}"
+    );
+    assert!(error.is_permanent());
+    other_headset_is_fine(&server, &endpoint).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_headset_past_the_limit_is_refused_as_server_full() {
+    let mut config = config();
+    config.limits.max_headsets = 1;
+    let server = start(config, echo()).await;
+    let endpoint = endpoint();
+    let first = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let error = connect(&endpoint, &server.headset("ml2-b"))
+        .await
+        .err()
+        .unwrap();
+    match &error {
+        ConnectError::Refused { reason, message } => {
+            assert_eq!(*reason, v1::RefusalReason::ServerFull);
+            assert!(message.contains("at most 1 headsets"), "{message}");
+        }
+        other => panic!("{other}"),
+    }
+    assert!(!error.is_permanent(), "a full server may have room later");
+    first.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unknown_session_is_refused_with_the_known_ones() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut config = server.headset("hl2-a");
+    config.session_id = "or-3".to_owned();
+    match connect(&endpoint, &config).await.err().unwrap() {
+        ConnectError::Refused { reason, message } => {
+            assert_eq!(reason, v1::RefusalReason::UnknownSession);
+            assert!(
+                message.contains("\"or-3\"") && message.contains("default"),
+                "{message}"
+            );
+        }
+        other => panic!("{other}"),
+    }
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_frame_protobuf_is_reported_and_the_stream_goes_on() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let mut garbage = headset.connection().open_uni().await.unwrap();
+    garbage.write_all(&[0xff; 64]).await.unwrap();
+    garbage.finish().unwrap();
+    let report = next_error(&mut headset).await;
+    assert!(
+        report.message.contains("malformed surgnav.v1.CameraFrame"),
+        "{}",
+        report.message
+    );
+    // A well-formed frame with a bad field: the error names it.
+    let mut bad = frame(&headset, 3);
+    bad.stride_bytes = 1;
+    headset.send_frame(&bad);
+    let report = next_error(&mut headset).await;
+    assert_eq!(report.frame_sequence, 3);
+    assert!(
+        report.message.contains("surgnav.v1.CameraFrame.data"),
+        "{}",
+        report.message
+    );
+    headset.send_frame(&frame(&headset, 4));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 4);
+    assert_eq!(server.handle.headsets()[0].stats.frames_refused, 2);
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_control_message_is_reported_and_the_headset_stays() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut raw = raw_connect(&server, &endpoint, hello("hl2-a")).await;
+    raw.welcome().await;
+    // A correctly framed message that is not a ControlMessage.
+    raw.send.write_all(&[3, 0xff, 0xff, 0xff]).await.unwrap();
+    let report = raw.error_report().await;
+    assert!(
+        report
+            .message
+            .contains("malformed surgnav.v1.ControlMessage"),
+        "{}",
+        report.message
+    );
+    // Still served.
+    let mut events = server.events();
+    let headset_frame = {
+        let endpoint2 = endpoint.clone();
+        let tmp = connect(&endpoint2, &server.headset("clock-source"))
+            .await
+            .unwrap();
+        let f = frame(&tmp, 1);
+        tmp.close("done").await;
+        f
+    };
+    raw.send_frame_bytes(&headset_frame.encode_to_vec()).await;
+    wait_for(
+        &mut events,
+        |e| matches!(e, StreamEvent::UpdateSent { device_id, .. } if device_id == "hl2-a"),
+    )
+    .await;
+    // A length prefix past the limit loses the framing: the connection is closed with the reason.
+    raw.send
+        .write_all(&[0xff, 0xff, 0xff, 0xff, 0x0f])
+        .await
+        .unwrap();
+    let closed = tokio::time::timeout(WAIT, raw.connection.closed())
+        .await
+        .unwrap();
+    assert!(closed.to_string().contains("over the"), "{closed}");
+    other_headset_is_fine(&server, &endpoint).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frame_stream_that_stops_midway_is_reported_and_the_next_frame_is_served() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let bytes = frame(&headset, 1).encode_to_vec();
+    // Reset half-way.
+    let mut stream = headset.connection().open_uni().await.unwrap();
+    stream.write_all(&bytes[..bytes.len() / 2]).await.unwrap();
+    stream.reset(quinn::VarInt::from_u32(9)).unwrap();
+    let report = next_error(&mut headset).await;
+    assert!(
+        report.message.contains("reset by the headset"),
+        "{}",
+        report.message
+    );
+    // Stalled half-way: stopped after the frame timeout.
+    let mut stalled = headset.connection().open_uni().await.unwrap();
+    stalled.write_all(&bytes[..bytes.len() / 2]).await.unwrap();
+    let report = next_error(&mut headset).await;
+    assert!(report.message.contains("incomplete"), "{}", report.message);
+    // Cut short and finished: malformed.
+    let mut cut = headset.connection().open_uni().await.unwrap();
+    cut.write_all(&bytes[..bytes.len() / 2]).await.unwrap();
+    cut.finish().unwrap();
+    let report = next_error(&mut headset).await;
+    assert!(report.message.contains("malformed"), "{}", report.message);
+    headset.send_frame(&frame(&headset, 2));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 2);
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frame_over_the_size_limit_is_refused_with_the_limit() {
+    let mut config = config();
+    config.limits.max_frame_bytes = 8 * 1024;
+    let server = start(config, echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let large = sized_frame(&headset, 1, 128, 128);
+    // The client knows the limit and does not send it...
+    assert!(matches!(
+        headset.send_frame(&large),
+        FrameSend::TooLarge { limit: 8192, .. }
+    ));
+    // ...and the server refuses one sent anyway.
+    let mut stream = headset.connection().open_uni().await.unwrap();
+    let _ = stream.write_all(&large.encode_to_vec()).await;
+    let _ = stream.finish();
+    let report = next_error(&mut headset).await;
+    assert!(
+        report.message.contains("size limit") && report.message.contains("8192"),
+        "{}",
+        report.message
+    );
+    headset.send_frame(&frame(&headset, 2));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 2);
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn datagram_flood_is_counted_and_other_headsets_are_unaffected() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut flooder = connect(&endpoint, &server.headset("flooder"))
+        .await
+        .unwrap();
+    let connection = flooder.connection().clone();
+    let flood = tokio::spawn(async move {
+        let garbage = Bytes::from_static(&[0xff; 200]);
+        let mut sent = 0u64;
+        for _ in 0..20_000 {
+            if connection.send_datagram(garbage.clone()).is_ok() {
+                sent += 1;
+            }
+            tokio::task::yield_now().await;
+        }
+        sent
+    });
+    other_headset_is_fine(&server, &endpoint).await;
+    assert!(flood.await.unwrap() > 0);
+    let report = next_error(&mut flooder).await;
+    assert!(
+        report.message.contains("malformed surgnav.v1.Datagram"),
+        "{}",
+        report.message
+    );
+    let malformed = server
+        .handle
+        .headsets()
+        .into_iter()
+        .find(|h| h.device_id == "flooder")
+        .unwrap()
+        .stats
+        .datagrams_malformed;
+    assert!(malformed > 0);
+    // The flooder itself is still served.
+    flooder.send_frame(&frame(&flooder, 1));
+    assert_eq!(next_update(&mut flooder).await.update.frame_sequence, 1);
+    flooder.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_headset_that_never_reads_does_not_stall_the_server() {
+    let server = start(config(), echo()).await;
+    let mut events = server.events();
+    let endpoint = endpoint();
+    // Joins, then sends frames and bad datagrams, never reading anything.
+    let mut raw = raw_connect(&server, &endpoint, hello("deaf")).await;
+    raw.welcome().await;
+    let template = {
+        let tmp = connect(&endpoint, &server.headset("clock-source"))
+            .await
+            .unwrap();
+        let f = frame(&tmp, 0);
+        tmp.close("done").await;
+        f
+    };
+    for sequence in 1..=30 {
+        let mut f = template.clone();
+        f.sequence = sequence;
+        raw.send_frame_bytes(&f.encode_to_vec()).await;
+        let _ = raw
+            .connection
+            .send_datagram(Bytes::from_static(&[0xff; 16]));
+        raw.send_frame_bytes(&[0xff; 32]).await;
+    }
+    wait_for(
+        &mut events,
+        |e| matches!(e, StreamEvent::UpdateSent { device_id, .. } if device_id == "deaf"),
+    )
+    .await;
+    other_headset_is_fine(&server, &endpoint).await;
+    // Shutdown drains without waiting on it forever.
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pipeline_that_panics_closes_only_its_headset() {
+    struct Panics;
+    impl surgnav_server::stream::FrameProcessor for Panics {
+        fn process(
+            &mut self,
+            _: surgnav_core::frame::CameraFrame,
+            _: &surgnav_core::camera::Intrinsics,
+        ) -> Result<surgnav_core::update::TrackingUpdate, surgnav_server::stream::FrameError>
+        {
+            panic!("test double: a pipeline bug");
+        }
+    }
+    let server = start(
+        config(),
+        |device: &str| -> Box<dyn surgnav_server::stream::FrameProcessor> {
+            if device == "unlucky" {
+                Box::new(Panics)
+            } else {
+                Box::new(Echo)
+            }
+        },
+    )
+    .await;
+    let endpoint = endpoint();
+    let mut unlucky = connect(&endpoint, &server.headset("unlucky"))
+        .await
+        .unwrap();
+    unlucky.send_frame(&frame(&unlucky, 1));
+    let closed = next_matching(&mut unlucky, |e| matches!(e, HeadsetEvent::Closed(_))).await;
+    assert!(
+        format!("{closed:?}").contains("pipeline failed on frame 1"),
+        "{closed:?}"
+    );
+    other_headset_is_fine(&server, &endpoint).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn server_restart_headset_reconnects_into_its_session() {
+    use surgnav_hmd::encode::Encoding;
+    use surgnav_hmd::runner::{StreamOptions, stream};
+    use surgnav_hmd::source::{CameraSpec, ReplayFrame, ReplayPixels, ReplaySource};
+
+    let state = tempfile::tempdir().unwrap();
+    let first = start_in(
+        config(),
+        echo(),
+        state.path(),
+        "127.0.0.1:0".parse().unwrap(),
+    )
+    .await;
+    let address = first.address;
+    let mut events = first.events();
+    let source = ReplaySource::from_frames(
+        CameraSpec {
+            camera_id: 0,
+            name: "replay".to_owned(),
+            intrinsics: intrinsics(),
+        },
+        vec![ReplayFrame {
+            hmd_from_camera: nalgebra::Isometry3::identity(),
+            pixels: ReplayPixels::InMemory(Bytes::from(vec![128u8; (WIDTH * HEIGHT) as usize])),
+        }],
+        true,
+    )
+    .unwrap();
+    let (stop_headset, headset_stopped) = tokio::sync::oneshot::channel::<()>();
+    let config_a = first.headset("hl2-a");
+    let headset = tokio::spawn(async move {
+        let endpoint = endpoint();
+        stream(
+            &endpoint,
+            config_a,
+            Box::new(source),
+            StreamOptions {
+                fps: 200.0,
+                encoding: Encoding::Jpeg { quality: 80 },
+                max_frames: None,
+                linger: Duration::from_millis(100),
+            },
+            async {
+                let _ = headset_stopped.await;
+            },
+        )
+        .await
+    });
+    for _ in 0..3 {
+        wait_for(&mut events, |e| matches!(e, StreamEvent::UpdateSent { .. })).await;
+    }
+    first.stop().await;
+    // Same state directory, same address: same certificate, so the pinned
+    // fingerprint still holds. The port may take a moment to be free.
+    let second = tokio::time::timeout(WAIT, async {
+        loop {
+            match try_start_in(config(), echo(), state.path(), address).await {
+                Some(server) => return server,
+                None => tokio::task::yield_now().await,
+            }
+        }
+    })
+    .await
+    .expect("the port did not come free");
+    let mut events = second.events();
+    let joined = wait_for(&mut events, |e| matches!(e, StreamEvent::Joined { .. })).await;
+    // Back in the same (default) session. The restarted server does not
+    // remember the device (sessions are not persisted yet), so not "resumed".
+    assert_eq!(
+        joined,
+        StreamEvent::Joined {
+            device_id: "hl2-a".to_owned(),
+            session_id: "default".to_owned(),
+            resumed: false
+        }
+    );
+    for _ in 0..3 {
+        wait_for(&mut events, |e| matches!(e, StreamEvent::UpdateSent { .. })).await;
+    }
+    stop_headset.send(()).unwrap();
+    let report = tokio::time::timeout(WAIT, headset)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert!(report.reconnects >= 1, "{report:?}");
+    // Updates are datagrams: one may be lost, not most.
+    assert!(report.updates >= 4, "{report:?}");
+    second.stop().await;
+}
