@@ -282,111 +282,116 @@ impl Stats {
     }
 }
 
-fn run_tracker(s: &Scenario, passes: usize, stats: &mut Stats) {
-    run_tracker_with(s, passes, stats, TrackerOptions::default())
-}
-
-fn run_tracker_with(s: &Scenario, passes: usize, stats: &mut Stats, options: TrackerOptions) {
-    for pass in 0..passes {
-        let mut tracker = Tracker::from_bodies(&s.bodies, options.clone()).unwrap();
-        let (w, h) = (s.intrinsics.width_px(), s.intrinsics.height_px());
-        for (i, f) in s.frames.iter().enumerate() {
-            let view = GrayImageView::new(w, h, w as usize, &f.data).unwrap();
-            let start = Instant::now();
-            let result = tracker
-                .process(
-                    &view,
-                    &s.intrinsics,
-                    i as i64 * FRAME_NS,
-                    Some(&f.hmd_from_camera),
-                )
-                .unwrap();
-            stats.times_us.push(start.elapsed().as_secs_f64() * 1e6);
-            stats.frames += 1;
-            stats.full_searches +=
-                usize::from(!matches!(result.search, surgnav_vision::Search::Regions(_)));
-            stats.stage_us[0] += result.timings.detect_us;
-            stats.stage_us[1] += result.timings.refine_us;
-            stats.stage_us[2] += result.timings.pose_us;
-            if pass > 0 {
-                continue;
-            }
-            stats.visible += f.markers.len();
-            for (family, id, truth) in &f.markers {
-                if let Some(m) = result
-                    .bodies
-                    .iter()
-                    .flat_map(|b| &b.markers)
-                    .find(|m| m.family.code_set() == family.code_set() && m.id == *id)
-                {
-                    stats.found += 1;
-                    stats.corner_sq += corner_sq_error(&m.corners_px, truth);
-                    stats.corners += 4;
-                }
-            }
-            for b in &result.bodies {
-                let bi = s.bodies.iter().position(|x| x.name == b.body).unwrap();
-                let (r, t) = pose_error(&b.camera_from_body, &f.camera_from_body[bi]);
-                stats.rot_sq.push(r * r);
-                stats.trans_sq.push(t * t);
-            }
+/// One tracker frame: timed, and scored against the truth when `score`.
+fn tracker_step(tracker: &mut Tracker, s: &Scenario, i: usize, score: bool, stats: &mut Stats) {
+    let f = &s.frames[i];
+    let (w, h) = (s.intrinsics.width_px(), s.intrinsics.height_px());
+    let view = GrayImageView::new(w, h, w as usize, &f.data).unwrap();
+    let start = Instant::now();
+    let result = tracker
+        .process(
+            &view,
+            &s.intrinsics,
+            i as i64 * FRAME_NS,
+            Some(&f.hmd_from_camera),
+        )
+        .unwrap();
+    stats.times_us.push(start.elapsed().as_secs_f64() * 1e6);
+    stats.frames += 1;
+    stats.full_searches +=
+        usize::from(!matches!(result.search, surgnav_vision::Search::Regions(_)));
+    stats.stage_us[0] += result.timings.detect_us;
+    stats.stage_us[1] += result.timings.refine_us;
+    stats.stage_us[2] += result.timings.pose_us;
+    if !score {
+        return;
+    }
+    stats.visible += f.markers.len();
+    for (family, id, truth) in &f.markers {
+        if let Some(m) = result
+            .bodies
+            .iter()
+            .flat_map(|b| &b.markers)
+            .find(|m| m.family.code_set() == family.code_set() && m.id == *id)
+        {
+            stats.found += 1;
+            stats.corner_sq += corner_sq_error(&m.corners_px, truth);
+            stats.corners += 4;
         }
+    }
+    for b in &result.bodies {
+        let bi = s.bodies.iter().position(|x| x.name == b.body).unwrap();
+        let (r, t) = pose_error(&b.camera_from_body, &f.camera_from_body[bi]);
+        stats.rot_sq.push(r * r);
+        stats.trans_sq.push(t * t);
     }
 }
 
-fn run_baseline(s: &Scenario, passes: usize, stats: &mut Stats) {
-    let families: Vec<MarkerFamily> = vec![ARUCO];
-    let baseline = Baseline::new(&families);
+/// One baseline frame: timed (detection and per-marker pose, and the body pose as the mean of
+/// its markers' body poses), and scored when `score`.
+fn baseline_step(baseline: &Baseline, s: &Scenario, i: usize, score: bool, stats: &mut Stats) {
+    let f = &s.frames[i];
     let (w, h) = (
         s.intrinsics.width_px() as i32,
         s.intrinsics.height_px() as i32,
     );
-    for pass in 0..passes {
-        for f in &s.frames {
-            let start = Instant::now();
-            let found = baseline.frame(&f.data, w, h, &s.intrinsics, &|fam, id| {
-                edge_of(&s.bodies, fam, id)
-            });
-            // The baseline's body pose: the mean of its markers' body poses.
-            let body_poses: Vec<Option<Isometry3<f64>>> = s
-                .bodies
+    let start = Instant::now();
+    let found = baseline.frame(&f.data, w, h, &s.intrinsics, &|fam, id| {
+        edge_of(&s.bodies, fam, id)
+    });
+    let body_poses: Vec<Option<Isometry3<f64>>> = s
+        .bodies
+        .iter()
+        .map(|b| {
+            let poses: Vec<_> = b
+                .markers
                 .iter()
-                .map(|b| {
-                    let poses: Vec<_> = b
-                        .markers
+                .filter_map(|bm| {
+                    found
                         .iter()
-                        .filter_map(|bm| {
-                            found
-                                .iter()
-                                .find(|m| m.id == bm.marker.id)
-                                .and_then(|m| m.camera_from_marker)
-                                .map(|p| p * bm.body_from_marker.inverse())
-                        })
-                        .collect();
-                    mean_pose(&poses)
+                        .find(|m| m.id == bm.marker.id)
+                        .and_then(|m| m.camera_from_marker)
+                        .map(|p| p * bm.body_from_marker.inverse())
                 })
                 .collect();
-            stats.times_us.push(start.elapsed().as_secs_f64() * 1e6);
-            if pass > 0 {
-                continue;
-            }
-            stats.visible += f.markers.len();
-            for (_, id, truth) in &f.markers {
-                if let Some(m) = found.iter().find(|m| m.id == *id) {
-                    stats.found += 1;
-                    stats.corner_sq += corner_sq_error(&m.corners_px, truth);
-                    stats.corners += 4;
-                }
-            }
-            for (bi, p) in body_poses.iter().enumerate() {
-                if let Some(p) = p {
-                    let (r, t) = pose_error(p, &f.camera_from_body[bi]);
-                    stats.rot_sq.push(r * r);
-                    stats.trans_sq.push(t * t);
-                }
-            }
+            mean_pose(&poses)
+        })
+        .collect();
+    stats.times_us.push(start.elapsed().as_secs_f64() * 1e6);
+    stats.frames += 1;
+    if !score {
+        return;
+    }
+    stats.visible += f.markers.len();
+    for (_, id, truth) in &f.markers {
+        if let Some(m) = found.iter().find(|m| m.id == *id) {
+            stats.found += 1;
+            stats.corner_sq += corner_sq_error(&m.corners_px, truth);
+            stats.corners += 4;
         }
     }
+    for (bi, p) in body_poses.iter().enumerate() {
+        if let Some(p) = p {
+            let (r, t) = pose_error(p, &f.camera_from_body[bi]);
+            stats.rot_sq.push(r * r);
+            stats.trans_sq.push(t * t);
+        }
+    }
+}
+
+/// Tracker and baseline on the same frames, interleaved frame by frame so that both see the
+/// same machine load; the first pass is scored.
+fn run_both(s: &Scenario, passes: usize) -> (Stats, Stats) {
+    let (mut t, mut b) = (Stats::default(), Stats::default());
+    let baseline = Baseline::new(&[ARUCO]);
+    for pass in 0..passes {
+        let mut tracker = Tracker::from_bodies(&s.bodies, TrackerOptions::default()).unwrap();
+        for i in 0..s.frames.len() {
+            tracker_step(&mut tracker, s, i, pass == 0, &mut t);
+            baseline_step(&baseline, s, i, pass == 0, &mut b);
+        }
+    }
+    (t, b)
 }
 
 fn report(name: &str, tracker: &Stats, baseline: &Stats, timing: bool) {
@@ -420,10 +425,7 @@ fn report(name: &str, tracker: &Stats, baseline: &Stats, timing: bool) {
 
 fn main() {
     let speed = speed_scenario();
-    let mut t = Stats::default();
-    let mut b = Stats::default();
-    run_tracker(&speed, SPEED_PASSES, &mut t);
-    run_baseline(&speed, SPEED_PASSES, &mut b);
+    let (t, b) = run_both(&speed, SPEED_PASSES);
     report(&speed.name, &t, &b, true);
     let n = t.frames.max(1) as u64;
     println!(
@@ -445,10 +447,7 @@ fn main() {
         single_sweep(50.0, 700.0, 20),
         three_marker_sweep(30),
     ] {
-        let mut t = Stats::default();
-        let mut b = Stats::default();
-        run_tracker(&s, 1, &mut t);
-        run_baseline(&s, 1, &mut b);
+        let (t, b) = run_both(&s, 1);
         report(&s.name, &t, &b, false);
     }
 
