@@ -1,0 +1,337 @@
+//! The frame-sequence folder (see `FORMAT.md` beside this crate): record types, their
+//! conversions, and the writer. Real recordings use the same records, so they live here with
+//! `Deserialize` as well as `Serialize`.
+
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
+use serde::{Deserialize, Serialize};
+use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
+
+use crate::SimError;
+use crate::sim::{FrameTruth, SimFrame, Simulator};
+
+/// Format name in `sequence.json`.
+pub const FORMAT_NAME: &str = "surgnav-frame-sequence";
+/// Format version in `sequence.json`.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// A rigid transform as a 4x4 matrix, row-major (`m[row][col]`), translation in mm.
+pub type Matrix4Record = [[f64; 4]; 4];
+
+pub fn matrix_from_isometry(pose: &Isometry3<f64>) -> Matrix4Record {
+    let m = pose.to_homogeneous();
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+}
+
+/// Orthonormality tolerance of [`isometry_from_matrix`].
+pub const RIGID_TOLERANCE: f64 = 1e-6;
+
+/// The rigid transform a record holds; `None` if it is not rigid (bottom row, orthonormality
+/// within [`RIGID_TOLERANCE`], determinant +1) or not finite.
+pub fn isometry_from_matrix(m: &Matrix4Record) -> Option<Isometry3<f64>> {
+    let m = Matrix4::from_fn(|r, c| m[r][c]);
+    if m.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
+    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs())
+        > RIGID_TOLERANCE
+    {
+        return None;
+    }
+    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    if (r.transpose() * r - Matrix3::identity()).abs().max() > RIGID_TOLERANCE
+        || r.determinant() < 0.0
+    {
+        return None;
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    Some(Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        rotation,
+    ))
+}
+
+/// Pinhole intrinsics, px (pixel centres at integer coordinates).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IntrinsicsRecord {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+}
+
+/// Lens distortion.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "snake_case")]
+pub enum DistortionRecord {
+    None,
+    /// OpenCV's coefficient vector: `k1 k2 p1 p2 k3` or `k1 k2 p1 p2 k3 k4 k5 k6`.
+    RadialTangential {
+        coefficients: Vec<f64>,
+    },
+}
+
+pub fn intrinsics_records(k: &Intrinsics) -> (IntrinsicsRecord, DistortionRecord) {
+    let [fx, fy] = k.focal_px();
+    let [cx, cy] = k.principal_point_px();
+    let d = match k.distortion() {
+        Distortion::None => DistortionRecord::None,
+        Distortion::RadialTangential(rt) => DistortionRecord::RadialTangential {
+            coefficients: rt.to_opencv(),
+        },
+    };
+    (
+        IntrinsicsRecord {
+            width_px: k.width_px(),
+            height_px: k.height_px(),
+            fx_px: fx,
+            fy_px: fy,
+            cx_px: cx,
+            cy_px: cy,
+        },
+        d,
+    )
+}
+
+pub fn intrinsics_from_records(
+    k: &IntrinsicsRecord,
+    d: &DistortionRecord,
+) -> Result<Intrinsics, surgnav_core::camera::IntrinsicsError> {
+    let distortion = match d {
+        DistortionRecord::None => Distortion::None,
+        DistortionRecord::RadialTangential { coefficients } => {
+            Distortion::RadialTangential(RadialTangential::from_opencv(coefficients)?)
+        }
+    };
+    Intrinsics::new(
+        k.width_px,
+        k.height_px,
+        [k.fx_px, k.fy_px],
+        [k.cx_px, k.cy_px],
+        distortion,
+    )
+}
+
+/// One line of `frames.jsonl`: what the headset sent with the frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    pub index: usize,
+    /// Image path relative to the sequence folder (8-bit grey PNG).
+    pub file: String,
+    pub timestamp_ns: i64,
+    pub intrinsics: IntrinsicsRecord,
+    pub distortion: DistortionRecord,
+    pub hmd_from_camera: Matrix4Record,
+}
+
+/// One line of `ground_truth.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundTruthRecord {
+    pub index: usize,
+    pub timestamp_ns: i64,
+    /// The camera's true pose.
+    pub hmd_from_camera: Matrix4Record,
+    /// The camera's true intrinsics.
+    pub intrinsics: IntrinsicsRecord,
+    pub distortion: DistortionRecord,
+    pub bodies: Vec<BodyRecord>,
+    #[serde(default)]
+    pub occluders: Vec<OccluderRecord>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BodyRecord {
+    pub name: String,
+    pub hmd_from_body: Matrix4Record,
+    /// Tool tip in the headset's world, mm.
+    #[serde(default)]
+    pub tip_mm: Option<[f64; 3]>,
+    /// What the scripted motion is doing (landmark touched, calibrator hole, trajectory).
+    #[serde(default)]
+    pub label: Option<String>,
+    pub markers: Vec<MarkerRecord>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MarkerRecord {
+    pub name: String,
+    /// Configuration name of the dictionary, e.g. `aruco_4x4_50`.
+    pub family: String,
+    pub id: u32,
+    /// Top-left, top-right, bottom-right, bottom-left of the printed marker, px.
+    pub corners_px: [[f64; 2]; 4],
+    pub corners_visible: [bool; 4],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OccluderRecord {
+    pub center_px: [f64; 2],
+    pub radius_px: f64,
+}
+
+/// The frame's line of `frames.jsonl`.
+pub fn frame_record(frame: &SimFrame, file: &str) -> FrameRecord {
+    let (intrinsics, distortion) = intrinsics_records(&frame.reported_intrinsics);
+    FrameRecord {
+        index: frame.index,
+        file: file.to_owned(),
+        timestamp_ns: frame.capture_time_ns,
+        intrinsics,
+        distortion,
+        hmd_from_camera: matrix_from_isometry(&frame.reported_hmd_from_camera),
+    }
+}
+
+/// The frame's line of `ground_truth.jsonl`.
+pub fn ground_truth_record(
+    index: usize,
+    timestamp_ns: i64,
+    hmd_from_camera: &Isometry3<f64>,
+    intrinsics: &Intrinsics,
+    truth: &FrameTruth,
+) -> GroundTruthRecord {
+    let (k, d) = intrinsics_records(intrinsics);
+    GroundTruthRecord {
+        index,
+        timestamp_ns,
+        hmd_from_camera: matrix_from_isometry(hmd_from_camera),
+        intrinsics: k,
+        distortion: d,
+        bodies: truth
+            .bodies
+            .iter()
+            .map(|b| BodyRecord {
+                name: b.name.clone(),
+                hmd_from_body: matrix_from_isometry(&b.hmd_from_body),
+                tip_mm: b.tip_mm.map(|p| [p.x, p.y, p.z]),
+                label: b.label.clone(),
+                markers: b
+                    .markers
+                    .iter()
+                    .map(|m| MarkerRecord {
+                        name: m.name.clone(),
+                        family: m.family.config_name(),
+                        id: m.id,
+                        corners_px: m.corners_px,
+                        corners_visible: m.corners_visible,
+                    })
+                    .collect(),
+            })
+            .collect(),
+        occluders: truth
+            .occluders
+            .iter()
+            .map(|o| OccluderRecord {
+                center_px: o.center_px,
+                radius_px: o.radius_px,
+            })
+            .collect(),
+    }
+}
+
+/// `sequence.json`: what made the sequence. Only `format`, `version` and `frame_count` are
+/// required of a real recording; the rest describes a simulated one.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SequenceRecord {
+    pub format: String,
+    pub version: u32,
+    pub frame_count: usize,
+    #[serde(default)]
+    pub generator: Option<String>,
+    /// Everything else (scenario, seed, settings, error model, scene).
+    #[serde(default, flatten)]
+    pub details: serde_json::Map<String, serde_json::Value>,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> SimError + '_ {
+    move |source| SimError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn json_line<T: Serialize>(out: &mut impl Write, value: &T, path: &Path) -> Result<(), SimError> {
+    serde_json::to_writer(&mut *out, value).map_err(|e| SimError::Encode {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })?;
+    out.write_all(b"\n").map_err(io(path))
+}
+
+/// Writes every frame of `sim` to `dir` (created if needed): `sequence.json` with `details`,
+/// `frames/NNNNNN.png`, `frames.jsonl`, `ground_truth.jsonl`. Returns the folder.
+pub fn write_sequence(
+    sim: &Simulator,
+    details: serde_json::Map<String, serde_json::Value>,
+    dir: &Path,
+) -> Result<PathBuf, SimError> {
+    let frames_dir = dir.join("frames");
+    fs::create_dir_all(&frames_dir).map_err(io(&frames_dir))?;
+    let sequence = SequenceRecord {
+        format: FORMAT_NAME.to_owned(),
+        version: FORMAT_VERSION,
+        frame_count: sim.frame_count(),
+        generator: Some(format!("surgnav-sim {}", env!("CARGO_PKG_VERSION"))),
+        details,
+    };
+    let seq_path = dir.join("sequence.json");
+    let text = serde_json::to_string_pretty(&sequence).map_err(|e| SimError::Encode {
+        path: seq_path.clone(),
+        message: e.to_string(),
+    })?;
+    fs::write(&seq_path, text + "\n").map_err(io(&seq_path))?;
+
+    let frames_path = dir.join("frames.jsonl");
+    let truth_path = dir.join("ground_truth.jsonl");
+    let mut frames = BufWriter::new(fs::File::create(&frames_path).map_err(io(&frames_path))?);
+    let mut truth = BufWriter::new(fs::File::create(&truth_path).map_err(io(&truth_path))?);
+    for frame in sim.frames() {
+        let file = format!("frames/{:06}.png", frame.index);
+        let png_path = dir.join(&file);
+        let png = frame.image.to_png().map_err(|e| SimError::Encode {
+            path: png_path.clone(),
+            message: e.to_string(),
+        })?;
+        fs::write(&png_path, png).map_err(io(&png_path))?;
+        json_line(&mut frames, &frame_record(&frame, &file), &frames_path)?;
+        let gt = ground_truth_record(
+            frame.index,
+            frame.capture_time_ns,
+            &frame.true_hmd_from_camera,
+            &frame.true_intrinsics,
+            &frame.truth,
+        );
+        json_line(&mut truth, &gt, &truth_path)?;
+    }
+    frames.flush().map_err(io(&frames_path))?;
+    truth.flush().map_err(io(&truth_path))?;
+    Ok(dir.to_owned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrices_round_trip_and_refuse_non_rigid() {
+        let pose = Isometry3::new(
+            nalgebra::Vector3::new(1.0, -2.0, 300.0),
+            nalgebra::Vector3::new(0.3, -0.2, 0.1),
+        );
+        let m = matrix_from_isometry(&pose);
+        let back = isometry_from_matrix(&m).unwrap();
+        assert!((back.to_homogeneous() - pose.to_homogeneous()).abs().max() < 1e-12);
+        let mut scaled = m;
+        scaled[0][0] *= 1.01;
+        assert!(isometry_from_matrix(&scaled).is_none());
+        let mut nan = m;
+        nan[1][3] = f64::NAN;
+        assert!(isometry_from_matrix(&nan).is_none());
+    }
+}
