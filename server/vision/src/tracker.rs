@@ -18,7 +18,7 @@
 
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Matrix6, Point2, Point3};
+use nalgebra::{Isometry3, Matrix6, Point2};
 use opencv::core::{Mat, Point2d, Size, TermCriteria, Vector};
 use surgnav_config::{Application, MarkerFamily, RigidBody};
 use surgnav_core::camera::{Distortion, Intrinsics};
@@ -879,9 +879,4 @@ fn undistort(
         .chunks_exact(4)
         .map(|c| [c[0], c[1], c[2], c[3]])
         .collect())
-}
-
-/// A point on a marker, for callers that want to project configured geometry.
-pub fn marker_corners_in_body(body_from_marker: &Isometry3<f64>, edge_mm: f64) -> [Point3<f64>; 4] {
-    pose::marker_object_points(edge_mm).map(|o| body_from_marker * o)
 }

@@ -26,6 +26,10 @@ const BODY_TRANSLATION_RMS_TARGET_MM: f64 = 0.3;
 const APRILTAG_RAW_CORNER_TOLERANCE_PX: f64 = 0.45;
 /// OpenCV's unrefined corners are integer contour points: up to √2/2 px off, plus noise.
 const OPENCV_RAW_CORNER_TOLERANCE_PX: f64 = 0.8;
+/// Edges are fitted as straight lines in the distorted image (then the corners are undistorted):
+/// with ~2 px of distortion at the marker that costs a scale bias, measured 0.24 mm at 0.5 m.
+/// Pinned so that fitting in undistorted coordinates shows up as an improvement.
+const DISTORTED_TRANSLATION_TOLERANCE_MM: f64 = 0.5;
 const FRAME_NS: i64 = 33_333_333;
 
 const ARUCO: MarkerFamily = MarkerFamily::Aruco { bits: 4, count: 50 };
@@ -596,4 +600,83 @@ fn other_markers_of_a_body_resolve_the_planar_flip_without_a_prior() {
         "2° from face-on at 0.7 m, σ = 8, 8 frames without prior: two-marker body worst {worst_body:.3}°; one marker worst {worst_single:.3}°, unresolved {unresolved_single}"
     );
     assert!(worst_body < FLIP_DEG, "{worst_body:.3}°");
+}
+
+#[test]
+fn lens_distortion_is_undone_before_the_pose() {
+    use opencv::core::{Mat, Scalar};
+    use opencv::prelude::*;
+    use surgnav_core::camera::{Distortion, RadialTangential};
+    let pinhole = crop_camera(960, 720);
+    let [f, _] = pinhole.focal_px();
+    let [cx, cy] = pinhole.principal_point_px();
+    // Radial distortion of a typical headset camera's size: ~2 px at the marker.
+    let rt = RadialTangential {
+        k1: 0.12,
+        k2: -0.05,
+        p1: 0.0005,
+        p2: -0.0003,
+        ..RadialTangential::default()
+    };
+    let distorted =
+        Intrinsics::new(960, 720, [f, f], [cx, cy], Distortion::RadialTangential(rt)).unwrap();
+    let truth = marker_pose(500.0, 10.0, 15.0, 0.0, 70.0, 45.0);
+    let (ideal, _) = frame(&pinhole, &[scene(ARUCO, 1, 80.0, truth)], 77);
+    // Distort: each pixel of the distorted image samples the ideal image where its ray lands.
+    let k = Mat::from_slice_2d(&[[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]]).unwrap();
+    let coefficients = rt.to_opencv();
+    let d = Mat::from_slice(&coefficients).unwrap();
+    // For every distorted pixel, where it lies in the ideal image: undistortPoints on the grid.
+    let grid: opencv::core::Vector<opencv::core::Point2f> = (0..720)
+        .flat_map(|y| (0..960).map(move |x| opencv::core::Point2f::new(x as f32, y as f32)))
+        .collect();
+    let mut ideal_positions = opencv::core::Vector::<opencv::core::Point2f>::new();
+    opencv::calib3d::undistort_points(&grid, &mut ideal_positions, &k, &d, &Mat::default(), &k)
+        .unwrap();
+    let xs: Vec<f32> = ideal_positions.iter().map(|p| p.x).collect();
+    let ys: Vec<f32> = ideal_positions.iter().map(|p| p.y).collect();
+    let map1 = Mat::new_rows_cols_with_data(720, 960, &xs).unwrap();
+    let map2 = Mat::new_rows_cols_with_data(720, 960, &ys).unwrap();
+    let src = Mat::new_rows_cols_with_data(720, 960, &ideal).unwrap();
+    let mut out = Mat::default();
+    opencv::imgproc::remap(
+        &src,
+        &mut out,
+        &map1,
+        &map2,
+        opencv::imgproc::INTER_LINEAR,
+        opencv::core::BORDER_CONSTANT,
+        Scalar::all(110.0),
+    )
+    .unwrap();
+    let data = out.data_bytes().unwrap().to_vec();
+    let measure = |intrinsics: &Intrinsics| {
+        let mut tracker = Tracker::from_bodies(
+            &[single_marker_body("m", ARUCO, 1, 80.0)],
+            TrackerOptions::default(),
+        )
+        .unwrap();
+        let result = tracker
+            .process(&view(intrinsics, &data), intrinsics, 0, None)
+            .unwrap();
+        assert_eq!(
+            result.bodies.len(),
+            1,
+            "{:?} {:?}",
+            intrinsics.distortion(),
+            result.missing
+        );
+        pose_error(&result.bodies[0].camera_from_body, &truth)
+    };
+    let (r_model, t_model) = measure(&distorted);
+    let (r_ignored, t_ignored) = measure(&pinhole);
+    println!(
+        "distorted frame: with the model {r_model:.3}° {t_model:.3} mm; ignoring it {r_ignored:.3}° {t_ignored:.3} mm"
+    );
+    assert!(
+        r_model < SINGLE_MARKER_ROTATION_RMS_TARGET_DEG
+            && t_model < DISTORTED_TRANSLATION_TOLERANCE_MM,
+        "{r_model}° {t_model} mm"
+    );
+    assert!(t_model < t_ignored / 3.0, "{t_model} vs {t_ignored} mm");
 }
