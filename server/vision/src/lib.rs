@@ -6,12 +6,13 @@
 //!
 //! - [`image`]: checked grey views; conversion of [`surgnav_core::frame::FrameImage`] to grey.
 //! - [`detect`]: OpenCV ArUco and AprilTag 3 detectors behind one interface, configured ids only.
-//! - [`refine`]: sub-pixel corners by edge fitting.
+//! - [`refine`]: sub-pixel corners by edge fitting; [`lens`]: the distortion model it fits through.
 //! - [`pose`]: IPPE-square candidates, Levenberg–Marquardt body pose, covariance.
 //! - [`tracker`]: the per-frame pipeline with search regions and ambiguity resolution.
 
 pub mod detect;
 pub mod image;
+pub mod lens;
 pub mod pose;
 pub mod refine;
 pub mod tracker;

@@ -13,13 +13,14 @@
 //! why it beats `cornerSubPix` (a saddle/gradient-orthogonality fit on a few pixels around each
 //! corner, which a corner that is not a saddle — the marker's outer corner — biases).
 //!
-//! Assumes dark square on a lighter quiet zone at least `w` px wide, and straight edges: with
-//! strong lens distortion the lines bend; distortion here is small (HoloLens 2, Magic Leap 2
-//! after factory calibration) and is not modelled.
+//! Assumes a dark square on a lighter quiet zone at least `w` px wide. Edges are straight in the
+//! ideal pinhole image, so with a [`Lens`] the profiles are sampled in the real image but the
+//! lines are fitted, and the corners returned, in ideal (undistorted) pixel coordinates.
 
 use nalgebra::{Matrix2, Vector2};
 
 use crate::image::GrayImageView;
+use crate::lens::Lens;
 
 /// How to refine detected corners to sub-pixel precision.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -50,7 +51,25 @@ pub fn edge_fit(
     corners: &[[f64; 2]; 4],
     edge_cells: u32,
 ) -> Option<[[f64; 2]; 4]> {
-    let c: Vec<Vector2<f64>> = corners.iter().map(|p| Vector2::new(p[0], p[1])).collect();
+    edge_fit_ideal(image, None, corners, edge_cells)
+}
+
+/// Like [`edge_fit`] for a camera with lens distortion: `corners` in image px, the result in
+/// ideal pinhole px of the same camera matrix (`lens.distort` maps it back to the image).
+pub fn edge_fit_ideal(
+    image: &GrayImageView<'_>,
+    lens: Option<&Lens>,
+    corners: &[[f64; 2]; 4],
+    edge_cells: u32,
+) -> Option<[[f64; 2]; 4]> {
+    let lens = lens.filter(|l| !l.is_identity());
+    let c: Vec<Vector2<f64>> = corners
+        .iter()
+        .map(|p| {
+            let v = Vector2::new(p[0], p[1]);
+            lens.map_or(v, |l| l.undistort(v))
+        })
+        .collect();
     let mean_edge = (0..4).map(|i| (c[(i + 1) % 4] - c[i]).norm()).sum::<f64>() / 4.0;
     let cell = mean_edge / f64::from(edge_cells.max(3));
     if cell.is_nan() || cell < 2.0 {
@@ -61,7 +80,7 @@ pub fn edge_fit(
     for half_width in passes {
         let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
         for (i, line) in lines.iter_mut().enumerate() {
-            *line = fit_edge(image, &current, i, half_width)?;
+            *line = fit_edge(image, lens, &current, i, half_width)?;
         }
         let mut next = current;
         for (i, corner) in next.iter_mut().enumerate() {
@@ -78,10 +97,11 @@ pub fn edge_fit(
     Some(current.map(|p| [p.x, p.y]))
 }
 
-/// Fits edge `i` (from corner `i` to corner `i + 1`): returns a point on the line and its unit
-/// direction.
+/// Fits edge `i` (from corner `i` to corner `i + 1`, ideal px): returns a point on the line and
+/// its unit direction, ideal px.
 fn fit_edge(
     image: &GrayImageView<'_>,
+    lens: Option<&Lens>,
     corners: &[Vector2<f64>; 4],
     i: usize,
     half_width: f64,
@@ -107,7 +127,16 @@ fn fit_edge(
     let mut profile = Vec::with_capacity(2 * steps as usize + 1);
     for k in 0..samples {
         let t = skip + (1.0 - 2.0 * skip) * (k as f64 + 0.5) / samples as f64;
-        let p = a + (b - a) * t;
+        let ideal = a + (b - a) * t;
+        // Where the sample and its normal fall in the real image.
+        let (p, n) = match lens {
+            None => (ideal, n),
+            Some(l) => {
+                let p = l.distort(ideal);
+                let along = l.distort(ideal + n) - p;
+                (p, along / along.norm())
+            }
+        };
         profile.clear();
         let mut inside = true;
         for j in -steps..=steps {
@@ -138,7 +167,8 @@ fn fit_edge(
         if s_edge.abs() > half_width {
             continue;
         }
-        points.push(p + n * s_edge);
+        let found = p + n * s_edge;
+        points.push(lens.map_or(found, |l| l.undistort(found)));
     }
     let mut line = fit_line(&points)?;
     // One round of outlier rejection (occlusion, glare, neighbouring structure).

@@ -19,13 +19,14 @@
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Matrix6, Point2};
-use opencv::core::{Mat, Point2d, Size, TermCriteria, Vector};
+use opencv::core::{Size, TermCriteria, Vector};
 use surgnav_config::{Application, MarkerFamily, RigidBody};
-use surgnav_core::camera::{Distortion, Intrinsics};
+use surgnav_core::camera::Intrinsics;
 use surgnav_core::update::PoseQuality;
 
 use crate::detect::{DetectorError, DetectorOptions, MarkerDetector, RawDetection};
 use crate::image::{GrayImageView, PixelRect};
+use crate::lens::Lens;
 use crate::pose::{self, Correspondence, Pinhole, PoseFit};
 use crate::refine::{self, CornerRefinement};
 
@@ -268,7 +269,10 @@ struct Located {
     detection: RawDetection,
     body: usize,
     marker: usize,
+    /// Image px.
     corners_px: [[f64; 2]; 4],
+    /// Ideal (undistorted) pinhole px, when the refinement produced them.
+    ideal_px: Option<[[f64; 2]; 4]>,
     refined: bool,
 }
 
@@ -438,12 +442,13 @@ impl Tracker {
         let t_refine = Instant::now();
         let (located, duplicates) = dedupe(located);
         let mut located = located;
-        self.refine(image, &mut located)?;
+        let lens = Lens::new(intrinsics);
+        self.refine(image, &lens, &mut located)?;
         let refine_us = t_refine.elapsed().as_micros() as u64;
 
         // Pose.
         let t_pose = Instant::now();
-        let undistorted = undistort(&located, intrinsics)?;
+        let undistorted = undistort(&located, &lens);
         let mut bodies = Vec::new();
         let mut missing = Vec::new();
         for bi in 0..self.bodies.len() {
@@ -611,6 +616,7 @@ impl Tracker {
                         body: bi,
                         marker: mi,
                         corners_px: d.corners_px,
+                        ideal_px: None,
                         refined: false,
                     });
                 }
@@ -619,14 +625,25 @@ impl Tracker {
         out
     }
 
-    fn refine(&self, image: &GrayImageView<'_>, located: &mut [Located]) -> Result<(), FrameError> {
+    fn refine(
+        &self,
+        image: &GrayImageView<'_>,
+        lens: &Lens,
+        located: &mut [Located],
+    ) -> Result<(), FrameError> {
         match self.options.refinement {
             CornerRefinement::None => {}
             CornerRefinement::EdgeFit => {
                 for l in located.iter_mut() {
                     let cells = u32::from(l.detection.family.bits_per_side()) + 2;
-                    if let Some(c) = refine::edge_fit(image, &l.corners_px, cells) {
-                        l.corners_px = c;
+                    if let Some(ideal) =
+                        refine::edge_fit_ideal(image, Some(lens), &l.corners_px, cells)
+                    {
+                        l.corners_px = ideal.map(|p| {
+                            let d = lens.distort(nalgebra::Vector2::new(p[0], p[1]));
+                            [d.x, d.y]
+                        });
+                        l.ideal_px = Some(ideal);
                         l.refined = true;
                     }
                 }
@@ -852,31 +869,17 @@ fn check_intrinsics(
 }
 
 /// Corners in undistorted pixel coordinates (the pinhole model the pose uses).
-fn undistort(
-    located: &[Located],
-    intrinsics: &Intrinsics,
-) -> Result<Vec<[Point2<f64>; 4]>, FrameError> {
-    let to_points = |l: &Located| l.corners_px.map(|p| Point2::new(p[0], p[1]));
-    let Distortion::RadialTangential(rt) = intrinsics.distortion() else {
-        return Ok(located.iter().map(to_points).collect());
-    };
-    if located.is_empty() {
-        return Ok(Vec::new());
-    }
-    let [fx, fy] = intrinsics.focal_px();
-    let [cx, cy] = intrinsics.principal_point_px();
-    let k = Mat::from_slice_2d(&[[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])?;
-    let coefficients = rt.to_opencv();
-    let d = Mat::from_slice(&coefficients)?;
-    let src: Vector<Point2d> = located
+fn undistort(located: &[Located], lens: &Lens) -> Vec<[Point2<f64>; 4]> {
+    located
         .iter()
-        .flat_map(|l| l.corners_px.map(|p| Point2d::new(p[0], p[1])))
-        .collect();
-    let mut dst = Vector::<Point2d>::new();
-    opencv::calib3d::undistort_points(&src, &mut dst, &k, &d, &Mat::default(), &k)?;
-    let pts: Vec<Point2<f64>> = dst.iter().map(|p| Point2::new(p.x, p.y)).collect();
-    Ok(pts
-        .chunks_exact(4)
-        .map(|c| [c[0], c[1], c[2], c[3]])
-        .collect())
+        .map(|l| {
+            let ideal = l.ideal_px.unwrap_or_else(|| {
+                l.corners_px.map(|p| {
+                    let u = lens.undistort(nalgebra::Vector2::new(p[0], p[1]));
+                    [u.x, u.y]
+                })
+            });
+            ideal.map(|p| Point2::new(p[0], p[1]))
+        })
+        .collect()
 }

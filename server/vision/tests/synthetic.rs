@@ -26,10 +26,10 @@ const BODY_TRANSLATION_RMS_TARGET_MM: f64 = 0.3;
 const APRILTAG_RAW_CORNER_TOLERANCE_PX: f64 = 0.45;
 /// OpenCV's unrefined corners are integer contour points: up to √2/2 px off, plus noise.
 const OPENCV_RAW_CORNER_TOLERANCE_PX: f64 = 0.8;
-/// Edges are fitted as straight lines in the distorted image (then the corners are undistorted):
-/// with ~2 px of distortion at the marker that costs a scale bias, measured 0.24 mm at 0.5 m.
-/// Pinned so that fitting in undistorted coordinates shows up as an improvement.
-const DISTORTED_TRANSLATION_TOLERANCE_MM: f64 = 0.5;
+/// Edges are fitted as straight lines in ideal (undistorted) coordinates: measured 0.009 mm at
+/// 0.5 m with ~2 px of distortion at the marker; fitting them in the distorted image instead
+/// gave a 0.24 mm scale bias, which this bound catches.
+const DISTORTED_TRANSLATION_TOLERANCE_MM: f64 = 0.05;
 const FRAME_NS: i64 = 33_333_333;
 
 const ARUCO: MarkerFamily = MarkerFamily::Aruco { bits: 4, count: 50 };
