@@ -297,3 +297,33 @@ fn a_tracker_needs_bodies_and_one_body_per_marker() {
         Err(TrackerError::BadEdge { .. })
     ));
 }
+
+#[test]
+fn a_view_with_padded_rows_gives_the_same_measurement_as_a_packed_one() {
+    let camera = small_camera(320, 240);
+    let packed = good_frame(&camera);
+    let stride = 320 + 13;
+    let mut padded = vec![0xAAu8; stride * 239 + 320];
+    for y in 0..240 {
+        padded[y * stride..y * stride + 320].copy_from_slice(&packed[y * 320..(y + 1) * 320]);
+    }
+    let a = tracker()
+        .process(
+            &GrayImageView::new(320, 240, 320, &packed).unwrap(),
+            &camera,
+            0,
+            None,
+        )
+        .unwrap();
+    let b = tracker()
+        .process(
+            &GrayImageView::new(320, 240, stride, &padded).unwrap(),
+            &camera,
+            0,
+            None,
+        )
+        .unwrap();
+    assert_eq!(a.bodies.len(), 1);
+    assert_eq!(a.bodies[0].camera_from_body, b.bodies[0].camera_from_body);
+    assert_eq!(a.bodies[0].markers, b.bodies[0].markers);
+}
