@@ -6,8 +6,9 @@
 //! bounding box contains the pixel (a plane; with a flatness error, the bowed surface by
 //! fixed-point iteration on the ray parameter), and the nearest hit is shaded by looking up the
 //! printed cell. Rays that hit no plate see the background plane. Pixels far from every plate and
-//! occluder (most of a frame) see only the smooth background texture and take a single sample
-//! per time slice at the pixel centre, through a precomputed undistortion map.
+//! occluder (most of a frame) see only the smooth background texture and take one sample at the
+//! pixel centre (through a precomputed undistortion map) per instant: every time slice, or the
+//! first, middle and last of them when there are more than three.
 //!
 //! Samples sit on a rotated `n × n` grid inside the pixel (`[i − ½, i + ½]`): sample `(a, b)` at
 //! `((a + (b + ½)/n)/n, (b + (a + ½)/n)/n)`, so that the `n²` samples have `n²` distinct x and
@@ -255,13 +256,22 @@ impl Renderer<'_> {
                 .iter()
                 .any(|o| (x as f64 - o.center_px[0]).abs() <= o.radius_px + 1.0);
             if plates.is_empty() && !near_occluder {
+                // The background is smooth (features of 10 px and more): the first, middle and
+                // last instants of the exposure are enough to blur it.
                 *px = match self.centre_ray(x as u32, y) {
-                    Some(ray) => {
+                    Some(ray) if m <= 3 => {
                         slices
                             .iter()
                             .map(|sl| self.background(&ray, &sl.hmd_from_camera))
                             .sum::<f32>()
                             / m as f32
+                    }
+                    Some(ray) => {
+                        [0, m / 2, m - 1]
+                            .iter()
+                            .map(|&j| self.background(&ray, &slices[j].hmd_from_camera))
+                            .sum::<f32>()
+                            / 3.0
                     }
                     None => 0.0,
                 };

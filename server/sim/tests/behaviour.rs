@@ -653,3 +653,41 @@ fn rendered_edges_meet_at_the_true_corners() {
         eprintln!("{n}x{n} samples: worst corner from rendered edges {worst:.4} px");
     }
 }
+
+#[test]
+fn rolling_shutter_rows_show_the_scene_at_their_own_time() {
+    // Row 0 is exposed readout/2 before the timestamp, the last row readout/2 after it.
+    let readout_ms = 20.0;
+    let mut settings = clean_settings(1);
+    settings.render.rolling_shutter_ms = readout_ms;
+    // Flat: far from plates a pixel takes one sample, near them n², and the plates' boxes differ
+    // between the two renders.
+    settings.render.background_texture = false;
+    settings.start_time_ns = 500_000_000;
+    let rolling = simulator(moving_scene(), settings.clone());
+    let image = rolling.frame(0).image;
+    let w = image.width as usize;
+    let h = image.height as usize;
+    for (row, shift_ns) in [(0, -10_000_000), (h - 1, 10_000_000)] {
+        let mut global = settings.clone();
+        global.render.rolling_shutter_ms = 0.0;
+        global.start_time_ns += shift_ns;
+        let at_row_time = simulator(moving_scene(), global).frame(0).image;
+        let (a, b) = (
+            &image.data[row * w..(row + 1) * w],
+            &at_row_time.data[row * w..(row + 1) * w],
+        );
+        let differing = a.iter().zip(b).filter(|(x, y)| x != y).count();
+        assert!(
+            a.iter().zip(b).all(|(x, y)| x.abs_diff(*y) <= 1),
+            "row {row}"
+        );
+        assert!(
+            differing <= w / 100,
+            "row {row}: {differing} pixels differ by one level"
+        );
+    }
+    let mut global = settings;
+    global.render.rolling_shutter_ms = 0.0;
+    assert_ne!(simulator(moving_scene(), global).frame(0).image, image);
+}
