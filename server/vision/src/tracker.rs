@@ -3,10 +3,13 @@
 //!
 //! Temporal coherence: once a body is seen, the next frame searches only the regions where its
 //! markers are predicted (the previous pose, moved with the head if the frame's
-//! `hmd_from_camera` is given, else with the body's last image motion, projected and widened by
+//! `hmd_from_camera` is given, else at its last velocity in the camera frame; projected, widened by
 //! a margin). A full-frame search runs every `full_search_interval_frames`, whenever a
 //! configured body was not seen in the previous frame (every `missing_body_search_interval_frames`),
-//! and at once in the same frame when a region search loses a body that was seen.
+//! and at once in the same frame when a region search loses a body that was seen. Full frames
+//! are searched at reduced resolution (half for 1920x1080), regions at a reduction that keeps
+//! their smallest predicted marker above `region_marker_min_px`; corners are always refined at
+//! full resolution.
 //!
 //! Tracking state over time (tracked/extended/lost) is not kept here: the tracker returns
 //! measurements; `surgnav-core` decides what to show. The only state is what prediction and
