@@ -10,6 +10,7 @@
 //! Only configured `(family, id)` pairs leave this module: everything else a detector reports is
 //! dropped here.
 
+use std::cell::RefCell;
 use std::collections::HashSet;
 
 use opencv::core::{Point2f, Ptr, Vector};
@@ -100,12 +101,54 @@ struct ArucoDictionary {
 
 struct AprilTagDetector {
     family: MarkerFamily,
-    detector: apriltag::Detector,
+    hamming: u8,
     ids: HashSet<u32>,
 }
 
-/// Detects the configured markers. Not `Send`: the AprilTag 3 detector holds C pointers, so
-/// build it on the thread that uses it.
+thread_local! {
+    /// AprilTag 3 detectors, one per (family, corrected bits) and thread. The C detector is not
+    /// `Send` (raw pointers), so it lives with its thread and [`MarkerDetector`] stays `Send`
+    /// (the server moves one per headset onto its blocking pool). Building one costs a few ms
+    /// (the quick-decode table), once per thread.
+    static APRILTAG_DETECTORS: RefCell<Vec<(MarkerFamily, u8, apriltag::Detector)>> =
+        const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with this thread's AprilTag 3 detector for `family`, building it on first use.
+fn with_apriltag_detector<R>(
+    family: MarkerFamily,
+    hamming: u8,
+    f: impl FnOnce(&mut apriltag::Detector) -> R,
+) -> Result<R, DetectorError> {
+    APRILTAG_DETECTORS.with(|cell| {
+        let mut detectors = cell
+            .try_borrow_mut()
+            .map_err(|_| DetectorError::AprilTag("detector re-entered".to_owned()))?;
+        let index = match detectors
+            .iter()
+            .position(|(f, h, _)| *f == family && *h == hamming)
+        {
+            Some(i) => i,
+            None => {
+                let Some((tag_family, _)) = apriltag_family(family) else {
+                    return Err(DetectorError::UnsupportedFamily {
+                        family,
+                        backend: DetectorBackend::AprilTag3,
+                    });
+                };
+                let detector = apriltag::Detector::builder()
+                    .add_family_bits(tag_family, usize::from(hamming))
+                    .build()
+                    .map_err(|e| DetectorError::AprilTag(e.to_string()))?;
+                detectors.push((family, hamming, detector));
+                detectors.len() - 1
+            }
+        };
+        Ok(f(&mut detectors[index].2))
+    })
+}
+
+/// Detects the configured markers.
 pub struct MarkerDetector {
     aruco: Vec<ArucoDictionary>,
     aruco_parameters: Ptr<opencv::aruco::DetectorParameters>,
@@ -203,7 +246,7 @@ impl MarkerDetector {
                     }
                 }
                 DetectorBackend::AprilTag3 => {
-                    let Some((tag_family, default_hamming)) = apriltag_family(family) else {
+                    let Some((_, default_hamming)) = apriltag_family(family) else {
                         return Err(DetectorError::UnsupportedFamily {
                             family,
                             backend: DetectorBackend::AprilTag3,
@@ -214,13 +257,11 @@ impl MarkerDetector {
                         continue;
                     }
                     let hamming = options.apriltag_max_hamming.unwrap_or(default_hamming);
-                    let detector = apriltag::Detector::builder()
-                        .add_family_bits(tag_family, usize::from(hamming))
-                        .build()
-                        .map_err(|e| DetectorError::AprilTag(e.to_string()))?;
+                    // Build this thread's detector now, so that a bad family fails here.
+                    with_apriltag_detector(family, hamming, |_| ())?;
                     apriltag.push(AprilTagDetector {
                         family,
-                        detector,
+                        hamming,
                         ids: HashSet::from([id]),
                     });
                 }
@@ -328,20 +369,26 @@ impl MarkerDetector {
                 }
             }
             let decimate = k as f32;
-            for d in &mut self.apriltag {
-                d.detector.set_decimation(decimate.max(1.0));
-                // AprilTag's own edge refinement is for decimated quads; without decimation it
-                // loses a real-photo tag (24 of 25 found) and our edge fit follows anyway.
-                d.detector.set_refine_edges(decimate > 1.0);
-                for det in d.detector.detect(&buffer) {
-                    let Ok(id) = u32::try_from(det.id()) else {
+            for d in &self.apriltag {
+                let detections = with_apriltag_detector(d.family, d.hamming, |detector| {
+                    detector.set_decimation(decimate.max(1.0));
+                    // AprilTag's own edge refinement is for decimated quads; without decimation
+                    // it loses a real-photo tag (24 of 25 found) and our edge fit follows anyway.
+                    detector.set_refine_edges(decimate > 1.0);
+                    detector
+                        .detect(&buffer)
+                        .iter()
+                        .map(|det| (det.id(), det.corners()))
+                        .collect::<Vec<_>>()
+                })?;
+                for (id, corners) in detections {
+                    let Ok(id) = u32::try_from(id) else {
                         continue;
                     };
                     if !d.ids.contains(&id) {
                         continue;
                     }
-                    let c =
-                        apriltag_to_opencv_corners(det.corners()).map(|p| [p[0] + ox, p[1] + oy]);
+                    let c = apriltag_to_opencv_corners(corners).map(|p| [p[0] + ox, p[1] + oy]);
                     out.push(RawDetection {
                         family: d.family,
                         id,

@@ -24,3 +24,13 @@ pub use tracker::{
     Ambiguity, BodyMeasurement, FrameError, FrameResult, MarkerMeasurement, Search, Tracker,
     TrackerError, TrackerOptions, VisionTimings,
 };
+
+#[cfg(test)]
+mod tests {
+    /// The server runs one tracker per headset on its blocking pool.
+    #[test]
+    fn a_tracker_can_move_to_another_thread() {
+        fn assert_send<T: Send>() {}
+        assert_send::<crate::Tracker>();
+    }
+}

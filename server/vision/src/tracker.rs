@@ -240,7 +240,7 @@ struct BodyTrack {
     previous: Option<Observation>,
 }
 
-/// The per-frame measurement pipeline. Not `Send` (see [`MarkerDetector`]).
+/// The per-frame measurement pipeline. `Send`: one per headset can move to a worker thread.
 #[derive(Debug)]
 pub struct Tracker {
     detector: MarkerDetector,

@@ -680,3 +680,25 @@ fn lens_distortion_is_undone_before_the_pose() {
     );
     assert!(t_model < t_ignored / 3.0, "{t_model} vs {t_ignored} mm");
 }
+
+#[test]
+fn a_tracker_moved_to_another_thread_still_finds_apriltags() {
+    // The AprilTag 3 detector is per thread; the tracker builds one where it runs.
+    let camera = crop_camera(400, 400);
+    let pose = marker_pose(500.0, 20.0, 10.0, 0.0, 0.0, 0.0);
+    let (data, _) = frame(&camera, &[scene(TAG36, 4, 80.0, pose)], 19);
+    let mut tracker = Tracker::from_bodies(
+        &[single_marker_body("m", TAG36, 4, 80.0)],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let found = std::thread::spawn(move || {
+        let result = tracker
+            .process(&view(&camera, &data), &camera, 0, None)
+            .unwrap();
+        result.bodies.len()
+    })
+    .join()
+    .unwrap();
+    assert_eq!(found, 1);
+}
