@@ -691,3 +691,42 @@ fn rolling_shutter_rows_show_the_scene_at_their_own_time() {
     global.render.rolling_shutter_ms = 0.0;
     assert_ne!(simulator(moving_scene(), global).frame(0).image, image);
 }
+
+mod properties {
+    use nalgebra::{Point3, Unit, Vector3};
+    use proptest::prelude::*;
+    use surgnav_core::camera::{Distortion, RadialTangential};
+    use surgnav_sim::camera::{distort_normalized, undistort_normalized};
+    use surgnav_sim::motion::{ToolState, tool_pose};
+
+    proptest! {
+        #[test]
+        fn undistortion_inverts_distortion(
+            k1 in -0.3f64..0.3, k2 in -0.1f64..0.1, p1 in -0.002f64..0.002, p2 in -0.002f64..0.002,
+            x in -0.6f64..0.6, y in -0.35f64..0.35,
+        ) {
+            let d = Distortion::RadialTangential(RadialTangential { k1, k2, p1, p2, ..RadialTangential::default() });
+            let back = undistort_normalized(&d, distort_normalized(&d, [x, y])).unwrap();
+            prop_assert!((back[0] - x).abs() < 1e-12 && (back[1] - y).abs() < 1e-12);
+        }
+
+        #[test]
+        fn tool_pose_puts_the_tip_and_shaft_exactly(
+            tip in prop::array::uniform3(-200.0f64..200.0),
+            axis in prop::array::uniform3(-1.0f64..1.0),
+            shaft in prop::array::uniform3(-1.0f64..1.0),
+            spin in -3.0f64..3.0,
+        ) {
+            let (Some(axis), Some(shaft)) =
+                (Unit::try_new(Vector3::from(axis), 0.1), Unit::try_new(Vector3::from(shaft), 0.1))
+            else {
+                return Ok(());
+            };
+            let state = ToolState { tip_mm: Point3::new(10.0, -20.0, 450.0), axis, spin_rad: spin };
+            let tip_b = Vector3::from(tip);
+            let pose = tool_pose(&state, &tip_b, &shaft, &Vector3::z_axis(), &-Vector3::z_axis());
+            prop_assert!((pose * Point3::from(tip_b) - state.tip_mm).norm() < 1e-9);
+            prop_assert!((pose.rotation * shaft.into_inner() - axis.into_inner()).norm() < 1e-9);
+        }
+    }
+}
