@@ -23,7 +23,7 @@ use surgnav_core::update::TrackingUpdate;
 use surgnav_proto::v1;
 use surgnav_proto::v1::control_message::Message as Control;
 use surgnav_proto::v1::datagram::Payload;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 
 use crate::framing::{read_message, write_message};
@@ -52,6 +52,9 @@ pub struct HeadsetConfig {
     pub clock_probe_interval: Duration,
     /// The handshake (QUIC, TLS, Hello → Welcome) must finish within this.
     pub connect_timeout: Duration,
+    /// The headset's clock: capture times, clock probes and update arrival
+    /// are all read from it, across reconnects.
+    pub clock: HeadsetClock,
 }
 
 impl HeadsetConfig {
@@ -71,6 +74,7 @@ impl HeadsetConfig {
             cameras: Vec::new(),
             clock_probe_interval: Duration::from_millis(200),
             connect_timeout: Duration::from_secs(5),
+            clock: HeadsetClock::new(),
         }
     }
 }
@@ -291,7 +295,7 @@ pub async fn connect(
             }
         };
         let (mut send, mut recv) = connection.open_bi().await?;
-        let clock = HeadsetClock::new();
+        let clock = config.clock;
         let hello = v1::ControlMessage {
             message: Some(Control::Hello(v1::Hello {
                 device_id: config.device_id.clone(),
@@ -364,13 +368,20 @@ impl Headset {
             counters: Arc::clone(&counters),
             clock,
         };
+        let (goodbye_tx, goodbye_rx) = oneshot::channel();
         let tasks = vec![
-            tokio::spawn(read_control(connection.clone(), recv, sink.clone())),
+            tokio::spawn(read_control(
+                connection.clone(),
+                recv,
+                sink.clone(),
+                goodbye_tx,
+            )),
             tokio::spawn(write_control(send, control_rx)),
             tokio::spawn(read_datagrams(
                 connection.clone(),
                 sink.clone(),
                 Arc::clone(&offset),
+                goodbye_rx,
             )),
             tokio::spawn(read_streams(connection.clone(), sink)),
             tokio::spawn(probe_clock(
@@ -571,7 +582,12 @@ fn close_description(connection: &quinn::Connection) -> String {
     }
 }
 
-async fn read_control(connection: quinn::Connection, mut recv: quinn::RecvStream, sink: Sink) {
+async fn read_control(
+    connection: quinn::Connection,
+    mut recv: quinn::RecvStream,
+    sink: Sink,
+    goodbye_tx: oneshot::Sender<String>,
+) {
     loop {
         let message = read_message::<v1::ControlMessage>(
             &mut recv,
@@ -587,11 +603,9 @@ async fn read_control(connection: quinn::Connection, mut recv: quinn::RecvStream
                 Control::Tracking(update) => sink.update(&update, true),
                 Control::Goodbye(goodbye) => {
                     sink.event(HeadsetEvent::Goodbye(goodbye.reason.clone()));
-                    connection.close(VarInt::from_u32(0), b"goodbye");
-                    sink.event(HeadsetEvent::Closed(format!(
-                        "server said goodbye: {}",
-                        goodbye.reason
-                    )));
+                    // The datagram reader takes the updates already here,
+                    // then closes.
+                    let _ = goodbye_tx.send(goodbye.reason);
                     return;
                 }
                 Control::Hello(_)
@@ -631,8 +645,35 @@ async fn read_datagrams(
     connection: quinn::Connection,
     sink: Sink,
     offset: Arc<Mutex<ClockOffsetEstimator>>,
+    goodbye: oneshot::Receiver<String>,
 ) {
-    while let Ok(bytes) = connection.read_datagram().await {
+    tokio::pin!(goodbye);
+    loop {
+        let bytes = tokio::select! {
+            bytes = connection.read_datagram() => match bytes {
+                Ok(bytes) => bytes,
+                Err(_) => return,
+            },
+            reason = &mut goodbye => {
+                // Updates that arrived before the Goodbye still count.
+                while let Ok(Ok(bytes)) =
+                    tokio::time::timeout(Duration::ZERO, connection.read_datagram()).await
+                {
+                    handle_datagram(bytes, &sink, &offset);
+                }
+                connection.close(VarInt::from_u32(0), b"goodbye");
+                if let Ok(reason) = reason {
+                    sink.event(HeadsetEvent::Closed(format!("server said goodbye: {reason}")));
+                }
+                return;
+            }
+        };
+        handle_datagram(bytes, &sink, &offset);
+    }
+}
+
+fn handle_datagram(bytes: Bytes, sink: &Sink, offset: &Mutex<ClockOffsetEstimator>) {
+    {
         let received_ns = sink.clock.now_ns();
         match v1::Datagram::decode(bytes) {
             Ok(v1::Datagram {

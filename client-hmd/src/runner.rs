@@ -47,6 +47,15 @@ pub struct StreamReport {
     pub end_to_end: Option<Percentiles>,
     /// Server time per frame (queue + pipeline + reply), as reported.
     pub server: Option<Percentiles>,
+    /// Capture to the frame handed to QUIC (encoding included).
+    pub capture_to_send: Option<Percentiles>,
+    /// Frame handed to QUIC to update received, less the server's time
+    /// (queue + pipeline + reply): both directions on the network, and the
+    /// server receiving the frame's bytes.
+    pub network: Option<Percentiles>,
+    /// End-to-end less the pipeline (decode, detect, pose, track): what
+    /// the protocol costs.
+    pub overhead: Option<Percentiles>,
     pub duration: Duration,
     pub clock_uncertainty_ns: Option<i64>,
 }
@@ -73,7 +82,7 @@ pub async fn stream(
     if config.cameras.is_empty() {
         config.cameras.push(camera_description(&camera));
     }
-    let clock = HeadsetClock::new();
+    let clock = config.clock;
     let dropped_at_capture = Arc::new(AtomicU64::new(0));
     let (frames_tx, mut frames) = mpsc::channel::<v1::CameraFrame>(1);
     let capture = std::thread::spawn({
@@ -93,6 +102,12 @@ pub async fn stream(
     let mut report = StreamReport::default();
     let mut end_to_end = LatencyWindow::new(100_000);
     let mut server = LatencyWindow::new(100_000);
+    let mut capture_to_send = LatencyWindow::new(100_000);
+    let mut network = LatencyWindow::new(100_000);
+    let mut overhead = LatencyWindow::new(100_000);
+    // (sequence, headset clock when handed to QUIC) of recent frames.
+    let mut sent_at: std::collections::VecDeque<(u64, i64)> = std::collections::VecDeque::new();
+    let us = |ns: i64| u64::try_from(ns / 1000).unwrap_or(0);
     let mut backoff = Duration::from_millis(50);
     let mut source_done = false;
     tokio::pin!(shutdown);
@@ -129,6 +144,12 @@ pub async fn stream(
                         let bytes = frame.data.len() as u64;
                         match headset.send_frame(&frame) {
                             FrameSend::Sent => {
+                                let now_ns = clock.now_ns();
+                                capture_to_send.record(us(now_ns - frame.capture_time_ns));
+                                if sent_at.len() == 64 {
+                                    sent_at.pop_front();
+                                }
+                                sent_at.push_back((frame.sequence, now_ns));
                                 report.frames_sent += 1;
                                 report.bytes_sent += bytes;
                             }
@@ -146,9 +167,16 @@ pub async fn stream(
                     Some(HeadsetEvent::Update(update)) => {
                         report.updates += 1;
                         report.frames_dropped_by_server += update.update.frames_dropped;
-                        end_to_end.record(u64::try_from(update.end_to_end_ns() / 1000).unwrap_or(0));
+                        let e2e_us = us(update.end_to_end_ns());
+                        end_to_end.record(e2e_us);
                         let t = update.timings;
-                        server.record(t.queue_us + t.total_us + t.reply_us);
+                        let server_us = t.queue_us + t.total_us + t.reply_us;
+                        server.record(server_us);
+                        overhead.record(e2e_us.saturating_sub(t.total_us));
+                        let sequence = update.update.frame_sequence;
+                        if let Some(&(_, sent_ns)) = sent_at.iter().find(|(s, _)| *s == sequence) {
+                            network.record(us(update.received_ns - sent_ns).saturating_sub(server_us));
+                        }
                     }
                     Some(HeadsetEvent::Error(error)) => warn!("server: {}", error.message),
                     Some(HeadsetEvent::Closed(reason)) | Some(HeadsetEvent::Goodbye(reason)) => {
@@ -182,6 +210,9 @@ pub async fn stream(
     report.frames_dropped += dropped_at_capture.load(Ordering::Relaxed);
     report.end_to_end = end_to_end.percentiles();
     report.server = server.percentiles();
+    report.capture_to_send = capture_to_send.percentiles();
+    report.network = network.percentiles();
+    report.overhead = overhead.percentiles();
     report.duration = started.elapsed();
     Ok(report)
 }

@@ -136,6 +136,9 @@ async fn scenario(headsets: usize, width: u32, height: u32, encoding: Encoding, 
     let p50 = worst(|r| r.end_to_end.map(|p| p.p50_us));
     let p99 = worst(|r| r.end_to_end.map(|p| p.p99_us));
     let server_p50 = worst(|r| r.server.map(|p| p.p50_us));
+    let overhead_p50 = worst(|r| r.overhead.map(|p| p.p50_us));
+    let network_p50 = worst(|r| r.network.map(|p| p.p50_us));
+    let send_p50 = worst(|r| r.capture_to_send.map(|p| p.p50_us));
     let sent: u64 = reports.iter().map(|r| r.frames_sent).sum();
     let updates: u64 = reports.iter().map(|r| r.updates).sum();
     let dropped_here: u64 = reports.iter().map(|r| r.frames_dropped).sum();
@@ -154,7 +157,7 @@ async fn scenario(headsets: usize, width: u32, height: u32, encoding: Encoding, 
         Encoding::Jpeg { quality } => format!("JPEG q{quality}"),
     };
     println!(
-        "| {headsets} | {width}x{height} | {encoding} | {seconds:.0} | {sent} | {updates} | {p50:.2} | {p99:.2} | {server_p50:.2} | {dropped_here} / {dropped_server} | {mbit:.1} | {:.1} | {rss_before:.0} → {rss_after:.0} |",
+        "| {headsets} | {width}x{height} | {encoding} | {seconds:.0} | {sent} | {updates} | {p50:.2} | {p99:.2} | {overhead_p50:.2} | {send_p50:.2} | {network_p50:.2} | {server_p50:.2} | {dropped_here} / {dropped_server} | {mbit:.1} | {:.1} | {rss_before:.0} → {rss_after:.0} |",
         cpu * 1e3 / updates.max(1) as f64
     );
 }
@@ -171,9 +174,9 @@ fn main() {
         .build()
         .unwrap();
     println!(
-        "| headsets | size | encoding | s | frames sent | updates | e2e p50 ms | e2e p99 ms | server p50 ms | dropped headset / server | Mbit/s per headset | process CPU ms per frame | RSS MiB |"
+        "| headsets | size | encoding | s | frames sent | updates | e2e p50 ms | e2e p99 ms | overhead p50 ms | capture→send p50 ms | network p50 ms | server p50 ms | dropped headset / server | Mbit/s per headset | process CPU ms per frame | RSS MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for headsets in [1usize, 4] {
         for (width, height) in [(1280, 720), (1920, 1080)] {
             for encoding in [Encoding::RawGray, Encoding::Jpeg { quality: 90 }] {

@@ -1163,7 +1163,14 @@ async fn dispatch(
             pipeline_us,
             reply_us,
         };
-        let sent = send_update(&link, wire);
+        let sent = if draining.is_cancelled() {
+            // The last update before the Goodbye goes on the control stream,
+            // so it cannot arrive after the Goodbye (a datagram could).
+            link.send_control(Control::Tracking(wire));
+            true
+        } else {
+            send_update(&link, wire)
+        };
         link.shared.with_stats(&link.device_id, |s| {
             s.record(times);
             s.updates_lost += u64::from(!sent);
