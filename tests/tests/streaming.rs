@@ -282,3 +282,91 @@ async fn updates_too_large_for_a_datagram_come_on_a_stream() {
     headset.close("done").await;
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn operator_status_call_lists_devices_with_counts_and_latencies() {
+    use surgnav_proto::v1::control_client::ControlClient;
+    use surgnav_server::auth::OperatorToken;
+    use surgnav_server::control::{self, ControlService};
+    use surgnav_server::stream::Fingerprint;
+
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    for sequence in 1..=3 {
+        headset.send_frame(&frame(&headset, sequence));
+        next_update(&mut headset).await;
+    }
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let service = ControlService::new("streaming tests")
+        .with_streaming(server.handle.clone(), Fingerprint(server.fingerprint.0));
+    let control = tokio::spawn(control::serve(
+        listener,
+        service,
+        OperatorToken::from_secret("operator-token-0123456789", "test"),
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let mut client = ControlClient::connect(format!("http://{address}"))
+        .await
+        .unwrap();
+    let authorised = |message| {
+        let mut request = tonic::Request::new(message);
+        request.metadata_mut().insert(
+            "authorization",
+            "Bearer operator-token-0123456789".parse().unwrap(),
+        );
+        request
+    };
+    let info = client
+        .get_server_info(authorised(v1::GetServerInfoRequest {}))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.certificate_sha256, server.fingerprint.to_string());
+    let devices = client
+        .list_devices(tonic::Request::new(v1::ListDevicesRequest::default()))
+        .await;
+    assert!(devices.is_err(), "the status call needs the operator token");
+    let mut request = tonic::Request::new(v1::ListDevicesRequest::default());
+    request.metadata_mut().insert(
+        "authorization",
+        "Bearer operator-token-0123456789".parse().unwrap(),
+    );
+    let devices = client
+        .list_devices(request)
+        .await
+        .unwrap()
+        .into_inner()
+        .devices;
+    assert_eq!(devices.len(), 1);
+    let device = &devices[0];
+    assert_eq!(
+        (device.device_id.as_str(), device.session_id.as_str()),
+        ("hl2-a", "default")
+    );
+    assert!(device.connected);
+    assert_eq!(
+        (
+            device.frames_received,
+            device.frames_processed,
+            device.frames_dropped
+        ),
+        (3, 3, 0)
+    );
+    let stages: Vec<&str> = device.latencies.iter().map(|l| l.stage.as_str()).collect();
+    assert_eq!(stages, ["receive", "queue", "pipeline", "reply", "server"]);
+    assert!(
+        device
+            .latencies
+            .iter()
+            .all(|l| l.samples == 3 && l.p50_us <= l.p99_us)
+    );
+    stop.send(()).unwrap();
+    control.await.unwrap().unwrap();
+    headset.close("done").await;
+    server.stop().await;
+}
