@@ -1,0 +1,113 @@
+//! Cross-check on an independent renderer: `surgnav-sim` (exact ray-cast rendering, its own
+//! marker patterns and ground truth), head-motion scenario of the minimal example configuration,
+//! noise σ = 2 grey levels, no headset errors.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests
+
+use std::path::Path;
+
+use surgnav_core::camera::{Distortion, Intrinsics};
+use surgnav_sim::{RenderSettings, ScenarioKind, ScenarioSettings, Scene, SimSettings, Simulator};
+use surgnav_vision::{GrayImageView, Tracker, TrackerOptions};
+
+/// Issue #3 target for corner RMS.
+const CORNER_RMS_TARGET_PX: f64 = 0.1;
+/// Issue #3 rotation target for a single marker at 0.5 m.
+const ROTATION_TARGET_DEG: f64 = 0.5;
+/// Single markers at 0.5 m: depth is their weakest direction; well under the clinical 2 mm.
+const TRANSLATION_BOUND_MM: f64 = 0.5;
+
+/// Runs the head-motion scenario; returns (found, visible, corner RMS px, worst rotation deg,
+/// worst translation mm).
+fn run(render: RenderSettings, frames: usize) -> (usize, usize, f64, f64, f64) {
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/minimal.toml");
+    let app = surgnav_config::load(&config).unwrap();
+    let scene =
+        Scene::from_application(&app, ScenarioKind::HeadMotion, &ScenarioSettings::default())
+            .unwrap();
+    // A 960x540 crop of the HoloLens 2 1080p camera (same focal length): fast, same geometry.
+    let f = 960.0 / (64.69f64.to_radians() / 2.0).tan();
+    let intrinsics = Intrinsics::new(960, 540, [f, f], [479.5, 269.5], Distortion::None).unwrap();
+    let settings = SimSettings {
+        frames,
+        render,
+        ..SimSettings::default()
+    };
+    let sim = Simulator::new(scene, intrinsics, settings).unwrap();
+    let mut tracker = Tracker::new(&app, TrackerOptions::default()).unwrap();
+    let (mut corner_sq, mut corners, mut visible, mut found) = (0.0, 0, 0, 0);
+    let (mut worst_rot, mut worst_trans): (f64, f64) = (0.0, 0.0);
+    for frame in sim.frames() {
+        let image = &frame.image;
+        let view = GrayImageView::new(image.width, image.height, image.width as usize, &image.data)
+            .unwrap();
+        let result = tracker
+            .process(
+                &view,
+                &frame.reported_intrinsics,
+                frame.capture_time_ns,
+                Some(&frame.reported_hmd_from_camera),
+            )
+            .unwrap();
+        for body in &frame.truth.bodies {
+            let seen_markers: Vec<_> = body.markers.iter().filter(|m| m.fully_visible()).collect();
+            visible += seen_markers.len();
+            let Some(measured) = result.bodies.iter().find(|b| b.body == body.name) else {
+                continue;
+            };
+            for truth in seen_markers {
+                if let Some(m) = measured.markers.iter().find(|m| m.id == truth.id) {
+                    found += 1;
+                    for (p, q) in m.corners_px.iter().zip(&truth.corners_px) {
+                        corner_sq += (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+                        corners += 1;
+                    }
+                }
+            }
+            let hmd_from_body = measured.hmd_from_body.unwrap();
+            worst_rot = worst_rot.max(
+                hmd_from_body
+                    .rotation
+                    .angle_to(&body.hmd_from_body.rotation)
+                    .to_degrees(),
+            );
+            worst_trans = worst_trans.max(
+                (hmd_from_body.translation.vector - body.hmd_from_body.translation.vector).norm(),
+            );
+        }
+    }
+    let rms = (corner_sq / f64::from(corners.max(1))).sqrt();
+    (found, visible, rms, worst_rot, worst_trans)
+}
+
+#[test]
+fn tracker_meets_the_corner_and_pose_targets_on_surgnav_sim_frames() {
+    let render = RenderSettings {
+        noise_sigma: 2.0,
+        ..RenderSettings::default()
+    };
+    let (found, visible, rms, worst_rot, worst_trans) = run(render, 6);
+    println!(
+        "surgnav-sim head motion: {found}/{visible} markers, corner RMS {rms:.4} px, worst body error {worst_rot:.3}° {worst_trans:.3} mm"
+    );
+    assert!(visible > 0);
+    assert_eq!(found, visible);
+    assert!(rms <= CORNER_RMS_TARGET_PX, "{rms:.4} px");
+    assert!(worst_rot <= ROTATION_TARGET_DEG, "{worst_rot:.3}°");
+    assert!(worst_trans <= TRANSLATION_BOUND_MM, "{worst_trans:.3} mm");
+}
+
+#[test]
+fn blur_and_an_illumination_gradient_keep_corners_within_target() {
+    let render = RenderSettings {
+        noise_sigma: 2.0,
+        blur_sigma_px: 1.0,
+        illumination_gradient: 0.4,
+        ..RenderSettings::default()
+    };
+    let (found, visible, rms, worst_rot, worst_trans) = run(render, 4);
+    println!(
+        "surgnav-sim, blur σ 1 px, gradient 0.4: {found}/{visible} markers, corner RMS {rms:.4} px, worst body error {worst_rot:.3}° {worst_trans:.3} mm"
+    );
+    assert_eq!(found, visible);
+    assert!(rms <= CORNER_RMS_TARGET_PX, "{rms:.4} px");
+}
