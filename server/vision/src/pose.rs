@@ -15,8 +15,8 @@
 //! maps body coordinates (mm) to camera coordinates (mm): `camera_from_body`.
 
 use nalgebra::{
-    Isometry3, Matrix3, Matrix6, Point2, Point3, Rotation3, SMatrix, Translation3, UnitQuaternion,
-    Vector3, Vector6,
+    Isometry3, Matrix3, Matrix6, Point2, Point3, SMatrix, Translation3, UnitQuaternion, Vector3,
+    Vector6,
 };
 use opencv::core::{Mat, Point2d, Point3d, Vector};
 use opencv::prelude::*;
@@ -333,11 +333,6 @@ pub fn mean_pose(poses: &[Isometry3<f64>]) -> Option<Isometry3<f64>> {
     let n = poses.len() as f64;
     let rotation = UnitQuaternion::try_new(nalgebra::Quaternion::from(q), 1e-12)?;
     Some(Isometry3::from_parts(Translation3::from(t / n), rotation))
-}
-
-/// Rotation matrix helper for tests and benches.
-pub fn rotation_from_euler_deg(rx: f64, ry: f64, rz: f64) -> Rotation3<f64> {
-    Rotation3::from_euler_angles(rx.to_radians(), ry.to_radians(), rz.to_radians())
 }
 
 #[cfg(test)]
