@@ -185,6 +185,7 @@ impl SimArgs {
                 motion_samples: self.motion_samples,
                 background_texture: !self.flat_background,
                 threads: self.threads,
+                adaptive: true,
             },
             errors: HeadsetErrors {
                 slam_jitter_mm: self.slam_jitter_mm,

@@ -175,7 +175,8 @@ impl Renderer<'_> {
         (40.0 + 150.0 * n) as f32
     }
 
-    fn sample(&self, ray: &Vector3<f64>, slice: &Slice, plates: &[usize]) -> f32 {
+    /// Grey level of the nearest plate hit by `ray`, `None` if it hits none.
+    fn hit_value(&self, ray: &Vector3<f64>, slice: &Slice, plates: &[usize]) -> Option<f32> {
         let mut best: Option<(f64, u8, f32)> = None;
         for &i in plates {
             let plate = &self.sim.plates[i];
@@ -197,10 +198,41 @@ impl Renderer<'_> {
                 }
             }
         }
-        match best {
-            Some((_, _, v)) => v,
-            None => self.background(ray, &slice.hmd_from_camera),
+        best.map(|(_, _, v)| v)
+    }
+
+    /// The convex piece of plate `i` that `ray` hits: a code cell, one of the four bands of the
+    /// quiet zone or of the plate margin, or the back. Pixels whose four corners fall in the
+    /// same piece are uniform (see [`Renderer::render_row`]).
+    fn region(&self, ray: &Vector3<f64>, slice: &Slice, i: usize) -> Option<(u8, u32)> {
+        let plate = &self.sim.plates[i];
+        let pfc = &slice.plate_from_camera[i];
+        let (_, x, y) = intersect(plate, pfc, ray)?;
+        if pfc.translation.vector.z <= 0.0 {
+            return Some((3, 0));
         }
+        let h = plate.edge_mm / 2.0;
+        if x.abs() < h && y.abs() < h {
+            let n = plate.pattern.cells();
+            let col = (((x + h) / plate.cell_mm) as usize).min(n - 1);
+            let row = (((h - y) / plate.cell_mm) as usize).min(n - 1);
+            return Some((0, (row * n + col) as u32));
+        }
+        let (kind, inner) = if x.abs() <= plate.quiet_half_mm && y.abs() <= plate.quiet_half_mm {
+            (1, h)
+        } else {
+            (2, plate.quiet_half_mm)
+        };
+        let band = if y >= inner {
+            0
+        } else if y <= -inner {
+            1
+        } else if x >= inner {
+            2
+        } else {
+            3
+        };
+        Some((kind, band))
     }
 
     fn centre_ray(&self, x: u32, y: u32) -> Option<Vector3<f64>> {
@@ -240,6 +272,11 @@ impl Renderer<'_> {
             .filter(|o| (f64::from(y) - o.center_px[1]).abs() <= o.radius_px + 1.0)
             .collect();
         let mut plates = Vec::with_capacity(row_plates.len());
+        let mut background: Vec<Option<f32>> = vec![None; m];
+        type Corner = Option<((u8, u32), Vector3<f64>)>;
+        let mut cached: Option<(usize, usize, (Corner, Corner))> = None;
+        let bowed = self.sim.settings.errors.flatness_mm != 0.0;
+        let adaptive = self.sim.settings.render.adaptive;
         let distorted = !self.sim.ray_map.is_empty();
         let [fx, fy] = k.focal_px();
         let [cx, cy] = k.principal_point_px();
@@ -277,6 +314,44 @@ impl Renderer<'_> {
                 };
                 continue;
             }
+            // A pixel whose four corners fall in the same convex piece of its only plate is
+            // uniform: under a homography the pixel maps to the quadrilateral of its corners,
+            // which a convex piece containing them contains. (Lens distortion bends the pixel's
+            // sides by ~1e-4 px, negligible; a bowed plate and motion blur take every sample.)
+            if adaptive && plates.len() == 1 && !near_occluder && m == 1 && !bowed {
+                let i = plates[0];
+                let corner = |cu: f64, cv: f64| {
+                    let ray = if distorted {
+                        crate::camera::pixel_ray(k, [cu, cv])
+                    } else {
+                        Some(Vector3::new((cu - cx) / fx, (cv - cy) / fy, 1.0))
+                    }?;
+                    self.region(&ray, &slices[0], i).map(|r| (r, ray))
+                };
+                let (xf, yf) = (x as f64, f64::from(y));
+                let right = (corner(xf + 0.5, yf - 0.5), corner(xf + 0.5, yf + 0.5));
+                let left = match cached.take() {
+                    Some((cx_, ci, l)) if cx_ + 1 == x && ci == i => l,
+                    _ => (corner(xf - 0.5, yf - 0.5), corner(xf - 0.5, yf + 0.5)),
+                };
+                cached = Some((x, i, right));
+                if let (Some((a, ray)), Some((b, _)), Some((c, _)), Some((d, _))) =
+                    (left.0, left.1, right.0, right.1)
+                {
+                    if a == b && a == c && a == d {
+                        if let Some(v) = self.hit_value(&ray, &slices[0], &plates) {
+                            *px = v;
+                            continue;
+                        }
+                    }
+                }
+            } else {
+                cached = None;
+            }
+            // Rays that miss every plate see the smooth background; it is evaluated once per
+            // pixel and instant, at the pixel centre.
+            background.iter_mut().for_each(|b| *b = None);
+            let centre = self.centre_ray(x as u32, y);
             let mut sum = 0.0f32;
             for sy in 0..s {
                 for sx in 0..s {
@@ -298,7 +373,14 @@ impl Renderer<'_> {
                     };
                     let Some(ray) = ray else { continue };
                     let q = sy * s + sx;
-                    sum += self.sample(&ray, &slices[(q * 5) % m], &plates);
+                    let j = (q * 5) % m;
+                    sum += match self.hit_value(&ray, &slices[j], &plates) {
+                        Some(v) => v,
+                        None => *background[j].get_or_insert_with(|| match &centre {
+                            Some(c) => self.background(c, &slices[j].hmd_from_camera),
+                            None => 0.0,
+                        }),
+                    };
                 }
             }
             *px = sum / (s * s) as f32;

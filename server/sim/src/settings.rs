@@ -30,6 +30,9 @@ pub struct RenderSettings {
     pub background_texture: bool,
     /// Rendering threads (0: all available). Results do not depend on it.
     pub threads: usize,
+    /// Skip the samples of pixels that lie inside one printed cell (exact; `false` takes every
+    /// sample of every pixel near a plate, as a reference).
+    pub adaptive: bool,
 }
 
 impl Default for RenderSettings {
@@ -46,6 +49,7 @@ impl Default for RenderSettings {
             motion_samples: 8,
             background_texture: true,
             threads: 0,
+            adaptive: true,
         }
     }
 }

@@ -730,3 +730,27 @@ mod properties {
         }
     }
 }
+
+#[test]
+fn skipping_uniform_pixels_changes_no_byte() {
+    let mut settings = clean_settings(2);
+    settings.render.background_texture = false;
+    let fast = simulator(moving_scene(), settings.clone());
+    settings.render.adaptive = false;
+    let reference = simulator(moving_scene(), settings);
+    assert_eq!(fast.frame(1).image, reference.frame(1).image);
+    let mut settings = clean_settings(1);
+    settings.render.background_texture = false;
+    let distorted = surgnav_core::camera::Distortion::RadialTangential(
+        surgnav_core::camera::RadialTangential {
+            k1: -0.2,
+            k2: 0.05,
+            ..Default::default()
+        },
+    );
+    let k = surgnav_sim::camera::with_distortion(&small_camera(), distorted).unwrap();
+    let fast = Simulator::new(two_marker_scene(), k, settings.clone()).unwrap();
+    settings.render.adaptive = false;
+    let reference = Simulator::new(two_marker_scene(), k, settings).unwrap();
+    assert_eq!(fast.frame(0).image, reference.frame(0).image);
+}
