@@ -282,3 +282,61 @@ fn distorted_projection_matches_opencv_project_points() {
         assert!(err < DETECTED_CORNER_TOLERANCE_PX);
     }
 }
+
+/// The AprilTag 3 detector (C library) finds the rendered tags with the ids printed, and two
+/// conventions of its output are pinned here: its corners run from the printed tag's bottom-left
+/// (AprilTag's corner `i` is the truth's, OpenCV-order, corner `3 − i`), and its pixel
+/// coordinates put pixel centres at `i + ½` (its corners are the truth's plus (½, ½) px).
+#[test]
+fn apriltag3_finds_the_rendered_tags_with_their_printed_orientation() {
+    /// AprilTag's pixel-centre convention, px.
+    const APRILTAG_PIXEL_OFFSET: f64 = 0.5;
+    /// Its corners (edge refinement on, no decimation) on this clean frame, once offset.
+    const APRILTAG_CORNER_TOLERANCE_PX: f64 = 0.3;
+    let mut scene = two_marker_scene();
+    // The body named "aruco" carries a tag16h5 here.
+    scene.bodies[0].markers[0].family = surgnav_config::MarkerFamily::AprilTag16h5;
+    scene.bodies[0].markers[0].id = 4;
+    let frame = simulator(scene, clean_settings(1)).frame(0);
+    let mut image = apriltag::Image::zeros_with_alignment(
+        frame.image.width as usize,
+        frame.image.height as usize,
+        96,
+    )
+    .unwrap();
+    for y in 0..frame.image.height {
+        for x in 0..frame.image.width {
+            image[(x as usize, y as usize)] = frame.image.get(x, y).unwrap();
+        }
+    }
+    for (name, family, id) in [
+        ("aruco", apriltag::Family::tag_16h5(), 4),
+        ("apriltag", apriltag::Family::tag_36h11(), 17),
+    ] {
+        let mut detector = apriltag::DetectorBuilder::new()
+            .add_family_bits(family, 1)
+            .build()
+            .unwrap();
+        detector.set_decimation(1.0);
+        let found = detector.detect(&image);
+        let tag = found
+            .iter()
+            .find(|d| d.id() == id)
+            .unwrap_or_else(|| panic!("{name}: none with id {id}"));
+        let truth = truth_of(&frame.truth, name).corners_px;
+        let corners = tag.corners();
+        let err = (0..4)
+            .map(|i| {
+                let (x, y) = (
+                    corners[i][0] - APRILTAG_PIXEL_OFFSET,
+                    corners[i][1] - APRILTAG_PIXEL_OFFSET,
+                );
+                (x - truth[3 - i][0]).hypot(y - truth[3 - i][1])
+            })
+            .fold(0.0, f64::max);
+        eprintln!(
+            "AprilTag 3, {name} id {id}: largest corner error {err:.3} px ({corners:?} vs {truth:?})"
+        );
+        assert!(err < APRILTAG_CORNER_TOLERANCE_PX, "{name}");
+    }
+}
