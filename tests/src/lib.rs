@@ -396,3 +396,42 @@ impl RawHeadset {
         let _ = stream.finish();
     }
 }
+
+/// A UDP relay between one headset and the server that drops every
+/// `drop_every`-th packet in each direction (deterministic loss). Returns
+/// the address headsets connect to.
+pub async fn lossy_relay(server: SocketAddr, drop_every: u64) -> SocketAddr {
+    use std::sync::Arc;
+    use tokio::net::UdpSocket;
+    let front = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    back.connect(server).await.unwrap();
+    let address = front.local_addr().unwrap();
+    let (client_tx, mut client_rx) = tokio::sync::watch::channel(None::<SocketAddr>);
+    let (f, b) = (Arc::clone(&front), Arc::clone(&back));
+    tokio::spawn(async move {
+        let mut buffer = vec![0u8; 65536];
+        for n in 1u64.. {
+            let Ok((len, from)) = f.recv_from(&mut buffer).await else {
+                return;
+            };
+            client_tx.send_replace(Some(from));
+            if n % drop_every != 0 {
+                let _ = b.send(&buffer[..len]).await;
+            }
+        }
+    });
+    tokio::spawn(async move {
+        let mut buffer = vec![0u8; 65536];
+        for n in 1u64.. {
+            let Ok(len) = back.recv(&mut buffer).await else {
+                return;
+            };
+            let to = *client_rx.borrow_and_update();
+            if let Some(to) = to.filter(|_| n % drop_every != 0) {
+                let _ = front.send_to(&buffer[..len], to).await;
+            }
+        }
+    });
+    address
+}

@@ -495,3 +495,35 @@ async fn server_restart_headset_reconnects_into_its_session() {
     assert!(report.updates >= 4, "{report:?}");
     second.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lossy_link_still_joins_and_delivers_updates() {
+    let server = start(config(), echo()).await;
+    // 1 packet in 7 lost each way.
+    let relay = lossy_relay(server.address, 7).await;
+    let endpoint = endpoint();
+    let mut config = server.headset("hl2-lossy");
+    config.server = relay;
+    let mut headset = connect(&endpoint, &config).await.unwrap();
+    // Frames travel on reliable streams; updates are datagrams, so some are
+    // lost: send until ten have come back (a lost update only costs a retry).
+    let mut received = 0;
+    let mut sequence = 0;
+    tokio::time::timeout(WAIT, async {
+        while received < 10 {
+            sequence += 1;
+            headset.send_frame(&frame(&headset, sequence));
+            let got =
+                tokio::time::timeout(Duration::from_millis(300), next_update(&mut headset)).await;
+            if let Ok(update) = got {
+                assert!(update.update.frame_sequence <= sequence);
+                received += 1;
+            }
+        }
+    })
+    .await
+    .expect("too few updates over the lossy link");
+    other_headset_is_fine(&server, &endpoint).await;
+    headset.close("done").await;
+    server.stop().await;
+}
