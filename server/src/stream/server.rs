@@ -352,7 +352,12 @@ impl StreamHandle {
 
 fn log_stats(shared: &Shared) {
     let state = shared.state();
-    for (device_id, headset) in &state.headsets {
+    // Departed headsets were logged when they left.
+    for (device_id, headset) in state
+        .headsets
+        .iter()
+        .filter(|(_, h)| h.connection.is_some())
+    {
         log_headset(device_id, headset, "headset statistics");
     }
 }
