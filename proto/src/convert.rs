@@ -7,7 +7,7 @@
 //! construction.
 
 use bytes::Bytes;
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use surgnav_core::camera::{Distortion, Intrinsics, IntrinsicsError, RadialTangential};
 use surgnav_core::frame::{
     CameraFrame, FrameImage, HeadPose, ImageEncoding, ImageError, PixelFormat,
@@ -18,11 +18,8 @@ use surgnav_core::update::{
 
 use crate::v1;
 
-/// Largest |RᵀR − I| entry accepted as a rotation. Headsets compute their
-/// poses in f32 (≈ 1e-7 relative error, accumulated over a few products);
-/// anything past this is a wrong matrix, not rounding. Accepted matrices are
-/// projected onto the nearest rotation.
-pub const ORTHONORMALITY_TOLERANCE: f64 = 1e-5;
+/// Largest |RᵀR − I| entry accepted as a rotation (see the core's reason).
+pub use surgnav_core::geometry::ORTHONORMALITY_TOLERANCE;
 
 /// A wire value that does not make a valid domain value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -123,41 +120,23 @@ impl TryFrom<&v1::RigidTransform> for Isometry3<f64> {
 }
 
 fn rigid(m: &[f64]) -> Result<Isometry3<f64>, Fault> {
-    if m.len() != 16 {
-        return Err(Fault::WrongLength {
+    use surgnav_core::geometry::{RigidMatrixError as E, rigid_from_row_major};
+    rigid_from_row_major(m).map_err(|e| match e {
+        E::WrongLength { actual } => Fault::WrongLength {
             expected: 16,
-            actual: m.len(),
-        });
-    }
-    finite(m)?;
-    let row = [m[12], m[13], m[14], m[15]];
-    if row != [0.0, 0.0, 0.0, 1.0] {
-        return Err(Fault::NotRigid { row });
-    }
-    let r = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
-    let deviation = (r.transpose() * r - Matrix3::identity()).amax();
-    if deviation > ORTHONORMALITY_TOLERANCE {
-        return Err(Fault::NotOrthonormal { deviation });
-    }
-    let determinant = r.determinant();
-    if determinant < 0.0 {
-        return Err(Fault::Reflection { determinant });
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
-    Ok(Isometry3::from_parts(
-        Translation3::new(m[3], m[7], m[11]),
-        rotation,
-    ))
+            actual,
+        },
+        E::NotFinite { index } => Fault::NotFinite { index },
+        E::NotOrthonormal { deviation } => Fault::NotOrthonormal { deviation },
+        E::Reflection { determinant } => Fault::Reflection { determinant },
+        E::NotRigid { row } => Fault::NotRigid { row },
+    })
 }
 
 impl From<&Isometry3<f64>> for v1::RigidTransform {
     fn from(pose: &Isometry3<f64>) -> Self {
-        let m = pose.to_homogeneous();
         Self {
-            row_major: (0..4)
-                .flat_map(|r| (0..4).map(move |c| (r, c)))
-                .map(|(r, c)| m[(r, c)])
-                .collect(),
+            row_major: surgnav_core::geometry::rigid_to_row_major(pose).to_vec(),
         }
     }
 }

@@ -1,8 +1,11 @@
 //! The edge server's shells: the operator's gRPC control service and the
 //! QUIC headset endpoint. They move bytes and hold connections; every
-//! navigation decision is made in `surgnav-core`, every frame is processed
-//! behind [`stream::FrameProcessor`].
+//! navigation decision is made in `surgnav-core` and `surgnav-vision`, and
+//! every frame goes through [`pipeline::Pipeline`] behind
+//! [`stream::FrameProcessor`].
 
 pub mod auth;
 pub mod control;
+pub mod pipeline;
 pub mod stream;
+pub mod track;

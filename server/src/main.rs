@@ -9,12 +9,13 @@ use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
+use surgnav_server::pipeline::{self, Pipeline};
 use surgnav_server::stream::{
-    FrameProcessor, NoPipeline, ServerIdentity, StreamConfig, StreamServer, pairing_string,
-    server_endpoint,
+    ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
 };
+use surgnav_vision::TrackerOptions;
 use tokio_util::sync::CancellationToken;
-use tracing::{info, warn};
+use tracing::info;
 
 #[derive(Parser)]
 #[command(name = "surgnav-server", version, about = "surgnav edge server")]
@@ -61,6 +62,20 @@ enum Command {
         #[arg(long, default_value_t = StreamLimits::DEFAULT.max_frames_in_flight)]
         max_frames_in_flight: u32,
     },
+    /// Write a synthetic headset camera sequence (frame-sequence folder).
+    Sim(surgnav_sim::cli::SimArgs),
+    /// Run the live pipeline over a recorded frame-sequence folder.
+    Track {
+        /// The application's configuration (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// The frame-sequence folder (frames.jsonl and its PNG frames).
+        #[arg(long)]
+        frames: PathBuf,
+        /// Where to write the poses, one JSON line per frame and body.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -91,6 +106,32 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Config {
             command: ConfigCommand::Check { file },
         } => Ok(config_check(&file)),
+        Command::Sim(args) => surgnav_sim::cli::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Track {
+            config,
+            frames,
+            out,
+        } => {
+            let application = surgnav_config::load(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let summary = surgnav_server::track::track(&application, &frames, &out)?;
+            println!(
+                "{}: {} frames, {} failed",
+                out.display(),
+                summary.frames,
+                summary.frames_failed
+            );
+            for (body, tracked) in &summary.tracked {
+                println!(
+                    "  {body}: tracked in {tracked} of {} frames",
+                    summary.frames
+                );
+            }
+            Ok(if summary.frames_failed == 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
         Command::Serve {
             config,
             control_listen,
@@ -147,6 +188,9 @@ struct Serve {
 
 fn serve(args: Serve) -> anyhow::Result<()> {
     let application = surgnav_config::load(&args.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let tracker_options = TrackerOptions::default();
+    // Fail at start-up, not per headset, if the application cannot be tracked.
+    Pipeline::new(&application, tracker_options.clone())?;
     let token = OperatorToken::load_or_create(&args.state_dir.join("operator.token"))?;
     let device_token = DeviceToken::load_or_create(&args.device_token_file)?;
     let identity = ServerIdentity::load_or_create(&args.state_dir)?;
@@ -161,11 +205,9 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let quic_address = endpoint.local_addr()?;
         let mut stream_config = StreamConfig::new(application.name.clone(), device_token.clone());
         stream_config.limits = args.limits;
-        // The tracking pipeline (surgnav-vision) plugs in at this seam; until
-        // it lands, every frame is answered with an update that has no
-        // bodies: nothing is detected because nothing looks.
-        let streaming = StreamServer::new(stream_config, |_device: &str| {
-            Box::new(NoPipeline) as Box<dyn FrameProcessor>
+        let pipeline_application = application.clone();
+        let streaming = StreamServer::new(stream_config, move |_device: &str| {
+            pipeline::processor_for(&pipeline_application, &tracker_options)
         });
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint);
@@ -179,7 +221,6 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             device_token = %device_token.origin(),
             "surgnav-server ready; stop with Ctrl-C"
         );
-        warn!("no tracking pipeline is built into this server yet: updates carry no bodies");
         let stop = CancellationToken::new();
         let signal = stop.clone();
         tokio::spawn(async move {

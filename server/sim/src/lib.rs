@@ -25,6 +25,7 @@ pub mod format;
 mod image;
 pub mod markers;
 pub mod motion;
+pub mod read;
 mod render;
 pub mod scene;
 mod settings;

@@ -1,0 +1,113 @@
+//! Reading a frame-sequence folder (`FORMAT.md`): what the offline tracker
+//! and the headset's replay source consume, from the simulator or from a
+//! real recording. Every problem names the file and, for `frames.jsonl`,
+//! the line.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Isometry3;
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::geometry::rigid_from_row_major;
+
+use crate::format::{FrameRecord, intrinsics_from_records};
+
+/// One frame as recorded: what the headset sent with it, and where its
+/// pixels are.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFrame {
+    pub index: usize,
+    pub timestamp_ns: i64,
+    pub intrinsics: Intrinsics,
+    pub hmd_from_camera: Isometry3<f64>,
+    /// The frame's 8-bit grey PNG.
+    pub image_path: PathBuf,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SequenceError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}:{line}: {message}", path.display())]
+    Line {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{}: no frames", path.display())]
+    Empty { path: PathBuf },
+    #[error("{}: {message}", path.display())]
+    Image { path: PathBuf, message: String },
+}
+
+/// Reads `frames.jsonl` of the folder, in order. Images are not opened.
+pub fn read_frames(folder: &Path) -> Result<Vec<RecordedFrame>, SequenceError> {
+    let path = folder.join("frames.jsonl");
+    let text = fs::read_to_string(&path).map_err(|source| SequenceError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let line_error = |line: usize, message: String| SequenceError::Line {
+        path: path.clone(),
+        line,
+        message,
+    };
+    let mut frames = Vec::new();
+    for (index, raw) in text.lines().enumerate() {
+        let line = index + 1;
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let record: FrameRecord =
+            serde_json::from_str(raw).map_err(|e| line_error(line, e.to_string()))?;
+        let intrinsics = intrinsics_from_records(&record.intrinsics, &record.distortion)
+            .map_err(|e| line_error(line, format!("intrinsics: {e}")))?;
+        let hmd_from_camera = rigid_from_row_major(&record.hmd_from_camera.concat())
+            .map_err(|e| line_error(line, format!("hmd_from_camera: {e}")))?;
+        if let Some(previous) = frames.last().map(|f: &RecordedFrame| f.timestamp_ns)
+            && record.timestamp_ns <= previous
+        {
+            return Err(line_error(
+                line,
+                format!(
+                    "timestamp_ns {} is not after the previous frame's {previous}",
+                    record.timestamp_ns
+                ),
+            ));
+        }
+        frames.push(RecordedFrame {
+            index: record.index,
+            timestamp_ns: record.timestamp_ns,
+            intrinsics,
+            hmd_from_camera,
+            image_path: folder.join(&record.file),
+        });
+    }
+    if frames.is_empty() {
+        return Err(SequenceError::Empty { path });
+    }
+    Ok(frames)
+}
+
+/// Loads a frame's image as 8-bit grey: `(width, height, pixels)`, row-major
+/// without padding. Checks the size against the frame's intrinsics.
+pub fn load_gray(frame: &RecordedFrame) -> Result<(u32, u32, Vec<u8>), SequenceError> {
+    let path = &frame.image_path;
+    let image_error = |message: String| SequenceError::Image {
+        path: path.clone(),
+        message,
+    };
+    let decoded = image::open(path).map_err(|e| image_error(e.to_string()))?;
+    let gray = decoded.into_luma8();
+    let (width, height) = gray.dimensions();
+    let (expected_w, expected_h) = (frame.intrinsics.width_px(), frame.intrinsics.height_px());
+    if (width, height) != (expected_w, expected_h) {
+        return Err(image_error(format!(
+            "image is {width}x{height}, its intrinsics say {expected_w}x{expected_h}"
+        )));
+    }
+    Ok((width, height, gray.into_raw()))
+}

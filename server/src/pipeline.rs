@@ -1,0 +1,308 @@
+//! The per-frame pipeline, shared by the live server and the offline
+//! tracker (`surgnav-server track`): pixels → markers and body poses
+//! (`surgnav-vision`) → tracking state per body (`surgnav-core`) → tool tips
+//! and the registered model → one `TrackingUpdate` in the headset's world.
+//!
+//! No IO: frames come in decoded from the wire, results go out as values.
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use surgnav_config::{Application, Shaft, Tip, TrackingPolicy};
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::{CameraFrame, ImageEncoding, PixelFormat};
+use surgnav_core::tracking::state::{BodyTrack, ExtendedTrackingPolicy};
+use surgnav_core::update::{BodyUpdate, StageTimings, ToolUpdate, TrackingState, TrackingUpdate};
+use surgnav_vision::{FrameResult, GrayImageView, Tracker, TrackerOptions};
+
+use crate::stream::{FrameError, FrameProcessor};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("cannot set up marker tracking: {0}")]
+    Setup(#[from] surgnav_vision::TrackerError),
+    #[error("frame {sequence}: cannot decode the image: {source}")]
+    Decode {
+        sequence: u64,
+        source: surgnav_vision::ImageError,
+    },
+    #[error("frame {sequence}: {source}")]
+    Frame {
+        sequence: u64,
+        source: surgnav_vision::FrameError,
+    },
+    #[error("unknown tool `{0}`")]
+    UnknownTool(String),
+}
+
+/// A tool's tip on its body, once known (by design or by calibration).
+#[derive(Debug, Clone)]
+struct ToolTip {
+    tool_id: String,
+    body_id: String,
+    /// Tip frame: origin at the tip, +z along the shaft towards the handle.
+    /// With the shaft unknown the tip frame keeps the body's axes.
+    body_from_tip: Option<Isometry3<f64>>,
+}
+
+/// What one frame produced: the update the headset receives, and the raw
+/// measurements (corners, covariances) for calibration and recording.
+#[derive(Debug, Clone)]
+pub struct PipelineOutput {
+    pub update: TrackingUpdate,
+    pub measurements: FrameResult,
+}
+
+pub struct Pipeline {
+    tracker: Tracker,
+    bodies: Vec<(String, BodyTrack)>,
+    tools: Vec<ToolTip>,
+    /// The patient reference body and `reference_from_image`, once registered.
+    registration: Option<(String, Isometry3<f64>)>,
+}
+
+fn policy(tracking: &TrackingPolicy) -> ExtendedTrackingPolicy {
+    match *tracking {
+        TrackingPolicy::Hold => ExtendedTrackingPolicy::Hold,
+        TrackingPolicy::HoldFor { duration_s } => ExtendedTrackingPolicy::HoldFor { duration_s },
+        TrackingPolicy::Drop => ExtendedTrackingPolicy::Drop,
+    }
+}
+
+/// The tip frame on a body: at `tip_in_body_mm`, +z along `shaft` when known.
+pub fn body_from_tip(
+    tip_in_body_mm: Vector3<f64>,
+    shaft: Option<&nalgebra::Unit<Vector3<f64>>>,
+) -> Isometry3<f64> {
+    let rotation = match shaft {
+        None => UnitQuaternion::identity(),
+        // `None` only when antiparallel to +z: then a half turn about x.
+        Some(s) => UnitQuaternion::rotation_between(&Vector3::z(), s).unwrap_or_else(|| {
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+        }),
+    };
+    Isometry3::from_parts(Translation3::from(tip_in_body_mm), rotation)
+}
+
+impl Pipeline {
+    pub fn new(application: &Application, options: TrackerOptions) -> Result<Self, PipelineError> {
+        let tracker = Tracker::new(application, options)?;
+        let bodies = application
+            .bodies
+            .iter()
+            .map(|b| (b.name.clone(), BodyTrack::new(policy(&b.tracking))))
+            .collect();
+        let tools = application
+            .tools
+            .iter()
+            .map(|t| {
+                let shaft = match &t.shaft {
+                    Shaft::Design { direction_in_body } => Some(direction_in_body),
+                    _ => None,
+                };
+                ToolTip {
+                    tool_id: t.name.clone(),
+                    body_id: t.body.clone(),
+                    body_from_tip: match &t.tip {
+                        Tip::Design { tip_in_body_mm } => {
+                            Some(body_from_tip(tip_in_body_mm.coords, shaft))
+                        }
+                        Tip::Calibrate(_) => None,
+                    },
+                }
+            })
+            .collect();
+        Ok(Self {
+            tracker,
+            bodies,
+            tools,
+            registration: None,
+        })
+    }
+
+    /// Installs a tool's calibrated tip frame (e.g. from a pivot calibration).
+    pub fn set_tool_tip(
+        &mut self,
+        tool_id: &str,
+        body_from_tip: Isometry3<f64>,
+    ) -> Result<(), PipelineError> {
+        let tool = self
+            .tools
+            .iter_mut()
+            .find(|t| t.tool_id == tool_id)
+            .ok_or_else(|| PipelineError::UnknownTool(tool_id.to_owned()))?;
+        tool.body_from_tip = Some(body_from_tip);
+        Ok(())
+    }
+
+    /// Installs the registration, held relative to the patient reference body.
+    pub fn set_registration(&mut self, reference_body: &str, reference_from_image: Isometry3<f64>) {
+        self.registration = Some((reference_body.to_owned(), reference_from_image));
+    }
+
+    /// Runs one frame. `intrinsics` are the ones that apply to this frame
+    /// (the device's, or the frame's override).
+    pub fn process(
+        &mut self,
+        frame: &CameraFrame,
+        intrinsics: &Intrinsics,
+    ) -> Result<PipelineOutput, PipelineError> {
+        let start = Instant::now();
+        let sequence = frame.sequence;
+        let image = &frame.image;
+        // Grey raw frames are read in place; anything else is converted.
+        let converted;
+        let view = if let (PixelFormat::Gray8, ImageEncoding::Raw { stride_bytes }) =
+            (image.format(), image.encoding())
+        {
+            GrayImageView::new(
+                image.width_px(),
+                image.height_px(),
+                stride_bytes as usize,
+                image.data(),
+            )
+        } else {
+            match surgnav_vision::to_gray(image) {
+                Ok(gray) => {
+                    converted = gray;
+                    Ok(converted.view())
+                }
+                Err(e) => Err(e),
+            }
+        }
+        .map_err(|source| PipelineError::Decode { sequence, source })?;
+        let decode_us = elapsed_us(start);
+
+        let measurements = self
+            .tracker
+            .process(
+                &view,
+                intrinsics,
+                frame.capture_time_ns,
+                Some(&frame.hmd_from_camera),
+            )
+            .map_err(|source| PipelineError::Frame { sequence, source })?;
+
+        let track_start = Instant::now();
+        let bodies: Vec<BodyUpdate> = self
+            .bodies
+            .iter_mut()
+            .map(|(name, track)| {
+                let observed = measurements
+                    .bodies
+                    .iter()
+                    .find(|m| &m.body == name)
+                    .and_then(|m| m.hmd_from_body.map(|pose| (pose, m.quality)));
+                let estimate = track.advance(frame.capture_time_ns, observed);
+                BodyUpdate {
+                    body_id: name.clone(),
+                    state: estimate.state,
+                    hmd_from_body: estimate.hmd_from_body,
+                    quality: estimate.quality,
+                }
+            })
+            .collect();
+        let body = |id: &str| bodies.iter().find(|b| b.body_id == id);
+        let tools = self
+            .tools
+            .iter()
+            .map(|tool| {
+                let carrier = body(&tool.body_id);
+                let state = carrier.map_or(
+                    TrackingState::Lost {
+                        age_s: f64::INFINITY,
+                    },
+                    |b| b.state,
+                );
+                let hmd_from_tip = carrier
+                    .and_then(|b| b.hmd_from_body)
+                    .zip(tool.body_from_tip)
+                    .map(|(hmd_from_body, body_from_tip)| hmd_from_body * body_from_tip);
+                ToolUpdate {
+                    tool_id: tool.tool_id.clone(),
+                    body_id: tool.body_id.clone(),
+                    state,
+                    hmd_from_tip,
+                }
+            })
+            .collect();
+        let hmd_from_image =
+            self.registration
+                .as_ref()
+                .and_then(|(reference, reference_from_image)| {
+                    body(reference)
+                        .and_then(|b| b.hmd_from_body)
+                        .map(|hmd_from_reference| hmd_from_reference * reference_from_image)
+                });
+        let timings = StageTimings {
+            decode_us,
+            detect_us: measurements.timings.detect_us + measurements.timings.refine_us,
+            pose_us: measurements.timings.pose_us,
+            track_us: elapsed_us(track_start),
+            total_us: elapsed_us(start),
+        };
+        Ok(PipelineOutput {
+            update: TrackingUpdate {
+                frame_sequence: sequence,
+                capture_time_ns: frame.capture_time_ns,
+                bodies,
+                tools,
+                hmd_from_image,
+                timings,
+                frames_dropped: 0,
+                server_receive_ns: 0,
+                server_send_ns: 0,
+            },
+            measurements,
+        })
+    }
+}
+
+fn elapsed_us(since: Instant) -> u64 {
+    u64::try_from(since.elapsed().as_micros()).unwrap_or(u64::MAX)
+}
+
+impl FrameProcessor for Pipeline {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        Pipeline::process(self, &frame, intrinsics)
+            .map(|output| output.update)
+            .map_err(|e| FrameError {
+                sequence: frame.sequence,
+                message: e.to_string(),
+            })
+    }
+}
+
+/// Answers every frame with the reason the pipeline could not be built, so
+/// a headset learns why it gets no tracking (the server checks at start-up
+/// that it can be built, so this is for the unexpected).
+struct Unavailable(String);
+
+impl FrameProcessor for Unavailable {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        _intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        Err(FrameError {
+            sequence: frame.sequence,
+            message: self.0.clone(),
+        })
+    }
+}
+
+/// One pipeline per headset: each headset's world, and so its tracking
+/// state, is its own.
+pub fn processor_for(
+    application: &Application,
+    options: &TrackerOptions,
+) -> Box<dyn FrameProcessor> {
+    match Pipeline::new(application, options.clone()) {
+        Ok(pipeline) => Box::new(pipeline),
+        Err(e) => Box::new(Unavailable(e.to_string())),
+    }
+}
