@@ -6,7 +6,7 @@ use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 
@@ -26,33 +26,10 @@ pub fn matrix_from_isometry(pose: &Isometry3<f64>) -> Matrix4Record {
     std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
 }
 
-/// Orthonormality tolerance of [`isometry_from_matrix`].
-pub const RIGID_TOLERANCE: f64 = 1e-6;
-
-/// The rigid transform a record holds; `None` if it is not rigid (bottom row, orthonormality
-/// within [`RIGID_TOLERANCE`], determinant +1) or not finite.
+/// The rigid transform a record holds; `None` if it is not rigid or not
+/// finite (the core's one check, `geometry::rigid_from_row_major`).
 pub fn isometry_from_matrix(m: &Matrix4Record) -> Option<Isometry3<f64>> {
-    let m = Matrix4::from_fn(|r, c| m[r][c]);
-    if m.iter().any(|v| !v.is_finite()) {
-        return None;
-    }
-    let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs())
-        > RIGID_TOLERANCE
-    {
-        return None;
-    }
-    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-    if (r.transpose() * r - Matrix3::identity()).abs().max() > RIGID_TOLERANCE
-        || r.determinant() < 0.0
-    {
-        return None;
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Some(Isometry3::from_parts(
-        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-        rotation,
-    ))
+    surgnav_core::geometry::rigid_from_row_major(&m.concat()).ok()
 }
 
 /// Pinhole intrinsics, px (pixel centres at integer coordinates).
