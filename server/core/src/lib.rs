@@ -26,5 +26,5 @@ pub mod guidance;
 pub mod manual;
 pub mod registration;
 pub mod stream;
-pub mod update;
 pub mod tracking;
+pub mod update;
