@@ -1,4 +1,5 @@
 //! Wire round trips and conversion errors: every error names its field.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a failed setup fails the test
 
 use bytes::Bytes;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};

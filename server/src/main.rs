@@ -61,9 +61,13 @@ enum Command {
         /// Frame streams in flight per headset.
         #[arg(long, default_value_t = StreamLimits::DEFAULT.max_frames_in_flight)]
         max_frames_in_flight: u32,
+        /// Smooth the poses headsets draw (One Euro filter). Calibration and
+        /// registration always use the raw poses.
+        #[arg(long)]
+        display_smoothing: bool,
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
-    Sim(surgnav_sim::cli::SimArgs),
+    Sim(Box<surgnav_sim::cli::SimArgs>),
     /// Run the live pipeline over a recorded frame-sequence folder.
     Track {
         /// The application's configuration (TOML).
@@ -141,6 +145,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             max_headsets,
             max_frame_bytes,
             max_frames_in_flight,
+            display_smoothing,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -157,6 +162,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 quic_listen,
                 device_token_file,
                 limits,
+                display_smoothing,
             })
             .map(|()| ExitCode::SUCCESS)
         }
@@ -184,6 +190,7 @@ struct Serve {
     quic_listen: SocketAddr,
     device_token_file: PathBuf,
     limits: StreamLimits,
+    display_smoothing: bool,
 }
 
 fn serve(args: Serve) -> anyhow::Result<()> {
@@ -206,8 +213,9 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let mut stream_config = StreamConfig::new(application.name.clone(), device_token.clone());
         stream_config.limits = args.limits;
         let pipeline_application = application.clone();
+        let display_smoothing = args.display_smoothing;
         let streaming = StreamServer::new(stream_config, move |_device: &str| {
-            pipeline::processor_for(&pipeline_application, &tracker_options)
+            pipeline::processor_for(&pipeline_application, &tracker_options, display_smoothing)
         });
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint);

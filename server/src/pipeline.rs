@@ -11,6 +11,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use surgnav_config::{Application, Shaft, Tip, TrackingPolicy};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::{CameraFrame, ImageEncoding, PixelFormat};
+use surgnav_core::tracking::one_euro::OneEuroPoseFilter;
 use surgnav_core::tracking::state::{BodyTrack, ExtendedTrackingPolicy};
 use surgnav_core::update::{BodyUpdate, StageTimings, ToolUpdate, TrackingState, TrackingUpdate};
 use surgnav_vision::{FrameResult, GrayImageView, Tracker, TrackerOptions};
@@ -56,6 +57,10 @@ pub struct PipelineOutput {
 pub struct Pipeline {
     tracker: Tracker,
     bodies: Vec<(String, BodyTrack)>,
+    /// Display smoothing per body (same order as `bodies`), when enabled.
+    /// It changes what the headset draws only: `PipelineOutput::measurements`
+    /// stay raw for calibration and registration.
+    smoothing: Option<Vec<OneEuroPoseFilter>>,
     tools: Vec<ToolTip>,
     /// The patient reference body and `reference_from_image`, once registered.
     registration: Option<(String, Isometry3<f64>)>,
@@ -115,9 +120,17 @@ impl Pipeline {
         Ok(Self {
             tracker,
             bodies,
+            smoothing: None,
             tools,
             registration: None,
         })
+    }
+
+    /// Smooths the poses the headset draws with a One Euro filter per body
+    /// (default parameters of `surgnav_core::tracking::one_euro`).
+    pub fn with_display_smoothing(mut self) -> Self {
+        self.smoothing = Some(vec![OneEuroPoseFilter::default(); self.bodies.len()]);
+        self
     }
 
     /// Installs a tool's calibrated tip frame (e.g. from a pivot calibration).
@@ -184,6 +197,7 @@ impl Pipeline {
             .map_err(|source| PipelineError::Frame { sequence, source })?;
 
         let track_start = Instant::now();
+        let mut smoothing = self.smoothing.as_mut().map(|filters| filters.iter_mut());
         let bodies: Vec<BodyUpdate> = self
             .bodies
             .iter_mut()
@@ -194,10 +208,21 @@ impl Pipeline {
                     .find(|m| &m.body == name)
                     .and_then(|m| m.hmd_from_body.map(|pose| (pose, m.quality)));
                 let estimate = track.advance(frame.capture_time_ns, observed);
+                let mut hmd_from_body = estimate.hmd_from_body;
+                if let Some(filter) = smoothing.as_mut().and_then(Iterator::next) {
+                    match (estimate.state, hmd_from_body) {
+                        (TrackingState::Tracked, Some(pose)) => {
+                            hmd_from_body = Some(filter.filter(frame.capture_time_ns, pose));
+                        }
+                        // A held or lost pose is not a new sample.
+                        (TrackingState::Lost { .. }, _) => filter.reset(),
+                        _ => {}
+                    }
+                }
                 BodyUpdate {
                     body_id: name.clone(),
                     state: estimate.state,
-                    hmd_from_body: estimate.hmd_from_body,
+                    hmd_from_body,
                     quality: estimate.quality,
                 }
             })
@@ -300,8 +325,10 @@ impl FrameProcessor for Unavailable {
 pub fn processor_for(
     application: &Application,
     options: &TrackerOptions,
+    display_smoothing: bool,
 ) -> Box<dyn FrameProcessor> {
     match Pipeline::new(application, options.clone()) {
+        Ok(pipeline) if display_smoothing => Box::new(pipeline.with_display_smoothing()),
         Ok(pipeline) => Box::new(pipeline),
         Err(e) => Box::new(Unavailable(e.to_string())),
     }

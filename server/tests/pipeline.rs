@@ -1,0 +1,117 @@
+//! The per-frame pipeline on simulated frames: display smoothing changes
+//! what the headset draws and never the raw measurements.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: setup failures fail the test
+
+use std::path::Path;
+
+use bytes::Bytes;
+use clap::Parser;
+use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
+use surgnav_server::pipeline::Pipeline;
+use surgnav_sim::cli::SimArgs;
+use surgnav_sim::read::{load_gray, read_frames};
+use surgnav_vision::TrackerOptions;
+
+#[derive(Parser)]
+struct Sim {
+    #[command(flatten)]
+    args: SimArgs,
+}
+
+fn frames(dir: &Path, config: &Path) -> Vec<(CameraFrame, surgnav_core::camera::Intrinsics)> {
+    let sim = Sim::parse_from([
+        "sim",
+        "head-motion",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--frames",
+        "6",
+        "--camera",
+        "hl2-760x428",
+        "--supersample",
+        "2",
+        "--noise-sigma",
+        "2",
+    ]);
+    surgnav_sim::cli::run(&sim.args).unwrap();
+    read_frames(dir)
+        .unwrap()
+        .iter()
+        .map(|recorded| {
+            let (width, height, pixels) = load_gray(recorded).unwrap();
+            let image = FrameImage::new(
+                PixelFormat::Gray8,
+                ImageEncoding::Raw {
+                    stride_bytes: width,
+                },
+                width,
+                height,
+                Bytes::from(pixels),
+            )
+            .unwrap();
+            let frame = CameraFrame {
+                sequence: recorded.index as u64,
+                capture_time_ns: recorded.timestamp_ns,
+                hmd_from_camera: recorded.hmd_from_camera,
+                camera_id: 0,
+                intrinsics_override: None,
+                image,
+            };
+            (frame, recorded.intrinsics)
+        })
+        .collect()
+}
+
+#[test]
+fn display_smoothing_changes_drawn_poses_but_not_raw_measurements() {
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/examples/minimal.toml");
+    let application = surgnav_config::load(&config).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let frames = frames(dir.path(), &config);
+    let mut raw = Pipeline::new(&application, TrackerOptions::default()).unwrap();
+    let mut smoothed = Pipeline::new(&application, TrackerOptions::default())
+        .unwrap()
+        .with_display_smoothing();
+    let mut differed = false;
+    for (index, (frame, intrinsics)) in frames.iter().enumerate() {
+        let a = raw.process(frame, intrinsics).unwrap();
+        let b = smoothed.process(frame, intrinsics).unwrap();
+        for (ma, mb) in a.measurements.bodies.iter().zip(&b.measurements.bodies) {
+            assert_eq!(
+                ma.hmd_from_body, mb.hmd_from_body,
+                "raw measurements must not be smoothed"
+            );
+        }
+        let drawn = |o: &surgnav_server::pipeline::PipelineOutput| {
+            o.update
+                .bodies
+                .iter()
+                .map(|b| b.hmd_from_body)
+                .collect::<Vec<_>>()
+        };
+        if index == 0 {
+            assert_eq!(
+                drawn(&a),
+                drawn(&b),
+                "the first sample passes through the filter"
+            );
+        } else {
+            differed |= drawn(&a) != drawn(&b);
+        }
+        // The raw update carries exactly the raw measurement.
+        for body in &a.update.bodies {
+            let measured = a
+                .measurements
+                .bodies
+                .iter()
+                .find(|m| m.body == body.body_id);
+            assert_eq!(body.hmd_from_body, measured.and_then(|m| m.hmd_from_body));
+        }
+    }
+    assert!(
+        differed,
+        "smoothing had no effect on a moving head's frames"
+    );
+}
