@@ -1,5 +1,8 @@
-//! `surgnav-hmd`: the headset thin client, here as a headless streamer
-//! (a replay folder as its camera) for tests, benchmarks and the demo.
+//! `surgnav-hmd`: the headset thin client, here as a headless streamer for
+//! tests, benchmarks and the demo. Its camera is a frame-sequence folder
+//! (`--replay DIR`, server/sim/FORMAT.md) or the synthetic headset camera
+//! (`--sim SCENARIO --config APP.toml [-- SIMULATOR OPTIONS]`), rendered in
+//! memory by surgnav-sim.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -7,12 +10,15 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{Parser, ValueEnum};
+use clap::{CommandFactory, FromArgMatches, Parser, ValueEnum};
+use surgnav_core::camera::{Distortion, RadialTangential};
 use surgnav_hmd::client::{HeadsetConfig, client_endpoint};
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, stream};
-use surgnav_hmd::source::ReplaySource;
+use surgnav_hmd::source::{CameraSource, ReplaySource, SimSource};
 use surgnav_hmd::{Fingerprint, Pairing};
+use surgnav_sim::ScenarioKind;
+use surgnav_sim::cli::SimArgs;
 
 #[derive(Parser)]
 #[command(name = "surgnav-hmd", version, about = "surgnav headset thin client")]
@@ -35,22 +41,37 @@ struct Cli {
     /// Session to join; empty: the server's default.
     #[arg(long, default_value = "")]
     session: String,
-    /// Camera: a frame-sequence folder (camera.json and PNG frames).
-    #[arg(long)]
+    /// Camera: a frame-sequence folder (frames.jsonl and PNG frames,
+    /// server/sim/FORMAT.md), each frame sent with its recorded pose.
+    #[arg(long, conflicts_with = "sim")]
     replay: Option<PathBuf>,
-    /// Run a simulated headset (synthetic camera).
-    #[arg(long)]
-    sim: bool,
-    /// Replay the folder in a loop.
+    /// Camera: the synthetic headset camera playing this scenario (with
+    /// --config), sending the pose and intrinsics the simulated headset
+    /// reports. Frames are rendered on a thread, in order, at most two
+    /// ahead; when rendering is slower than --fps the stream is too.
+    #[arg(long, value_enum, value_name = "SCENARIO", requires = "config")]
+    sim: Option<ScenarioKind>,
+    /// Application configuration of the --sim scene (markers, bodies, tools).
+    #[arg(long, requires = "sim")]
+    config: Option<PathBuf>,
+    /// Simulator options after `--`, as `surgnav-server sim` takes them
+    /// (e.g. `-- --camera hl2-760x428 --seed 3 --slam-jitter-mm 0.5`; see
+    /// `-- --help`). --frames and --fps go on either side of `--`, not both.
+    #[arg(last = true, value_name = "SIMULATOR OPTIONS", requires = "sim")]
+    sim_options: Vec<String>,
+    /// Play the folder or the scenario in a loop.
     #[arg(long)]
     r#loop: bool,
-    #[arg(long, default_value_t = 30.0)]
-    fps: f64,
+    /// Capture rate, Hz; default: the recording's rate (mean spacing of its
+    /// timestamps), else 30.
+    #[arg(long)]
+    fps: Option<f64>,
     #[arg(long, value_enum, default_value_t = EncodingArg::Jpeg)]
     encoding: EncodingArg,
     #[arg(long, default_value_t = 90)]
     jpeg_quality: u8,
-    /// Stop after this many frames.
+    /// Stop after this many frames. With --sim, also the length of the
+    /// scenario (default 60 frames; --loop repeats it).
     #[arg(long)]
     frames: Option<u64>,
 }
@@ -84,15 +105,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         (None, Some(server), Some(fingerprint)) => (server, fingerprint),
         _ => anyhow::bail!("give --pair, or --server with --fingerprint"),
     };
-    if cli.sim {
-        anyhow::bail!(
-            "--sim needs the synthetic headset camera (surgnav-sim), which is not built into this client yet; use --replay FOLDER"
-        );
-    }
-    let folder = cli
-        .replay
-        .context("give a camera: --replay FOLDER (camera.json and PNG frames)")?;
-    let source = ReplaySource::open(&folder, cli.r#loop)?;
+    let source: Box<dyn CameraSource> = match (cli.sim, &cli.config, &cli.replay) {
+        (Some(scenario), Some(config), _) => Box::new(sim_source(
+            scenario,
+            config,
+            cli.frames,
+            cli.fps,
+            &cli.sim_options,
+            cli.r#loop,
+        )?),
+        (_, _, Some(folder)) => Box::new(
+            ReplaySource::open(folder, cli.r#loop)
+                .with_context(|| format!("opening the replay {}", folder.display()))?,
+        ),
+        _ => anyhow::bail!(
+            "give a camera: --replay FOLDER (frames.jsonl and PNG frames) or --sim SCENARIO --config APP.toml"
+        ),
+    };
+    let fps = cli.fps.or(source.frame_rate_hz()).unwrap_or(30.0);
     let token = std::fs::read_to_string(&cli.token_file)
         .with_context(|| format!("reading the device token {}", cli.token_file.display()))?
         .trim()
@@ -106,7 +136,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         },
     };
     let options = StreamOptions {
-        fps: cli.fps,
+        fps,
         encoding,
         max_frames: cli.frames,
         linger: Duration::from_millis(500),
@@ -124,7 +154,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 std::future::pending::<()>().await;
             }
         };
-        let report = stream(&endpoint, config, Box::new(source), options, shutdown).await?;
+        let report = stream(&endpoint, config, source, options, shutdown).await?;
         let ms = |p: Option<surgnav_core::stream::stats::Percentiles>| {
             p.map(|p| {
                 format!(
@@ -150,4 +180,74 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         endpoint.wait_idle().await;
         Ok(())
     })
+}
+
+/// The synthetic headset camera: `scenario` of `config`, with the simulator
+/// options `surgnav-server sim` takes (parsed by its own `SimArgs`, so names,
+/// defaults and checks are the same), `frames` long at `fps`.
+fn sim_source(
+    scenario: ScenarioKind,
+    config: &std::path::Path,
+    frames: Option<u64>,
+    fps: Option<f64>,
+    options: &[String],
+    looping: bool,
+) -> anyhow::Result<SimSource> {
+    #[derive(Parser)]
+    #[command(
+        name = "surgnav-hmd",
+        about = "Simulator options of surgnav-hmd --sim (those of surgnav-server sim)",
+        override_usage = "surgnav-hmd --sim SCENARIO --config APP.toml [OPTIONS] -- [SIMULATOR OPTIONS]"
+    )]
+    struct SimCommand {
+        #[command(flatten)]
+        args: SimArgs,
+    }
+    // The scenario, configuration, length and rate are this command's;
+    // --out has no use (frames stay in memory).
+    let command = ["scenario", "config", "out", "frames", "fps"]
+        .into_iter()
+        .fold(SimCommand::command(), |command, id| {
+            command.mut_arg(id, |arg| arg.hide(true))
+        });
+    let mut argv: Vec<std::ffi::OsString> = vec![
+        "surgnav-hmd".into(),
+        scenario.name().into(),
+        "--config".into(),
+        config.into(),
+        "--out".into(),
+        "unused".into(),
+    ];
+    if let Some(frames) = frames {
+        argv.extend(["--frames".into(), frames.to_string().into()]);
+    }
+    if let Some(fps) = fps {
+        argv.extend(["--fps".into(), fps.to_string().into()]);
+    }
+    argv.extend(options.iter().map(Into::into));
+    let parsed = command
+        .try_get_matches_from(argv)
+        .and_then(|matches| SimArgs::from_arg_matches(&matches));
+    let args = match parsed {
+        Ok(args) => args,
+        Err(e) if !e.use_stderr() => e.exit(),
+        Err(e) => anyhow::bail!("simulator options: {e}"),
+    };
+    // The same steps as `surgnav_sim::cli::run`, short of writing files.
+    let app = surgnav_config::load(&args.config)
+        .with_context(|| format!("loading {}", args.config.display()))?;
+    let scene = surgnav_sim::Scene::from_application(&app, scenario, &args.scenario_settings())?;
+    let mut intrinsics = args.camera.intrinsics()?;
+    if let Some(d) = &args.distortion {
+        let rt = RadialTangential::from_opencv(d).context("--distortion")?;
+        intrinsics =
+            surgnav_sim::camera::with_distortion(&intrinsics, Distortion::RadialTangential(rt))?;
+    }
+    let simulator = surgnav_sim::Simulator::new(scene, intrinsics, args.sim_settings()?)?;
+    let camera = args
+        .camera
+        .to_possible_value()
+        .map_or_else(String::new, |v| v.get_name().to_owned());
+    let name = format!("sim {} {camera}", scenario.name());
+    Ok(SimSource::new(simulator, name, looping)?)
 }

@@ -1,18 +1,28 @@
 //! Camera sources: where a headset's frames come from.
 //!
-//! - [`ReplaySource`]: a frame-sequence folder (PNG frames and a
-//!   `camera.json`), or frames already in memory; loops if asked.
-//! - The synthetic headset camera (surgnav-sim) plugs in here when that
-//!   crate lands.
+//! - [`ReplaySource`]: a frame-sequence folder (`server/sim/FORMAT.md`:
+//!   `frames.jsonl` and 8-bit grey PNGs, read by `surgnav_sim::read`), or
+//!   frames already in memory; loops if asked.
+//! - [`SimSource`]: the synthetic headset camera, rendered in memory by
+//!   `surgnav_sim` on a thread of its own.
 //! - A V4L2 webcam source is not built: it needs a camera to test against.
+//!
+//! Every source sends what a real headset knows: the *reported* pose and
+//! intrinsics (for a recording, what was recorded), never the simulator's
+//! truth. Frames are stamped with the headset clock when the streaming loop
+//! takes them (`next_frame(now_ns)`), as a live camera would be; a
+//! recording's own timestamps only set its frame rate
+//! ([`CameraSource::frame_rate_hz`]).
 
-use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use std::sync::mpsc;
+use std::thread::JoinHandle;
 
 use bytes::Bytes;
-use nalgebra::{Isometry3, Matrix4};
-use serde::Deserialize;
-use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
+use nalgebra::Isometry3;
+use surgnav_core::camera::Intrinsics;
+use surgnav_sim::Simulator;
+use surgnav_sim::read::{RecordedFrame, SequenceError, load_gray, read_frames};
 
 /// A camera as the Hello announces it.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,20 +47,34 @@ pub struct CapturedFrame {
 
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    #[error("{path}: {message}")]
-    File { path: PathBuf, message: String },
+    /// A frame-sequence folder that cannot be read: names the file and, in
+    /// `frames.jsonl`, the line. Not a `source`: its message already says
+    /// all (an IO error's included), so an error chain does not repeat it.
+    #[error("{0}")]
+    Sequence(SequenceError),
     #[error("{0}")]
     Invalid(String),
 }
 
+impl From<SequenceError> for SourceError {
+    fn from(error: SequenceError) -> Self {
+        SourceError::Sequence(error)
+    }
+}
+
 /// A camera the headset streams from. `next_frame` may block (a real
-/// camera waits for its next exposure); the streaming loop runs it on a
-/// thread of its own.
+/// camera waits for its next exposure, the simulator for its render); the
+/// streaming loop runs it on a thread of its own.
 pub trait CameraSource: Send + 'static {
     fn camera(&self) -> &CameraSpec;
     /// The next frame, captured at `now_ns` (headset clock); `None` when the
     /// source has ended.
     fn next_frame(&mut self, now_ns: i64) -> Result<Option<CapturedFrame>, SourceError>;
+    /// The rate the source was recorded or scripted at, Hz, if it has one:
+    /// the streaming rate when none is asked for.
+    fn frame_rate_hz(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// One frame of a replay: its pose and where its pixels are.
@@ -64,8 +88,9 @@ pub struct ReplayFrame {
 pub enum ReplayPixels {
     /// Grey, row-major, `width_px` per row.
     InMemory(Bytes),
-    /// A PNG file, decoded (to grey) when its turn comes.
-    Png(PathBuf),
+    /// A recorded frame's PNG, decoded (to grey, its size checked against
+    /// its intrinsics) when its turn comes.
+    Recorded(Box<RecordedFrame>),
 }
 
 /// Replays a fixed sequence of frames.
@@ -75,36 +100,7 @@ pub struct ReplaySource {
     frames: Vec<ReplayFrame>,
     next: usize,
     looping: bool,
-}
-
-/// `camera.json` of a frame-sequence folder.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct FolderDescription {
-    #[serde(default)]
-    name: Option<String>,
-    width_px: u32,
-    height_px: u32,
-    fx_px: f64,
-    fy_px: f64,
-    cx_px: f64,
-    cy_px: f64,
-    /// OpenCV radial-tangential coefficients; empty for none.
-    #[serde(default)]
-    distortion: Vec<f64>,
-    /// In order; when absent, every `*.png` of the folder by name, with
-    /// the camera at the world origin.
-    #[serde(default)]
-    frames: Option<Vec<FolderFrame>>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct FolderFrame {
-    file: String,
-    /// Row-major 4x4 `hmd_from_camera`, mm.
-    #[serde(default)]
-    hmd_from_camera: Option<[f64; 16]>,
+    frame_rate_hz: Option<f64>,
 }
 
 impl ReplaySource {
@@ -123,102 +119,69 @@ impl ReplaySource {
             frames,
             next: 0,
             looping,
+            frame_rate_hz: None,
         })
     }
 
-    /// Opens a frame-sequence folder: `camera.json` (intrinsics, optional
-    /// frame list with poses) and its PNG frames.
+    /// Opens a frame-sequence folder (`server/sim/FORMAT.md`): each frame
+    /// goes out with its recorded `hmd_from_camera`; the camera announced is
+    /// the first frame's intrinsics, named for the folder.
+    ///
+    /// A sequence whose intrinsics change from frame to frame is refused
+    /// (naming the first frame that differs): a replay announces one camera,
+    /// and per-frame `intrinsics_override` is not sent by this client.
     pub fn open(folder: &Path, looping: bool) -> Result<Self, SourceError> {
-        let path = folder.join("camera.json");
-        let file_error = |path: &Path, message: String| SourceError::File {
-            path: path.to_owned(),
-            message,
+        let recorded = read_frames(folder)?;
+        let (Some(first), Some(last)) = (recorded.first(), recorded.last()) else {
+            // read_frames refuses an empty sequence.
+            return Err(SourceError::Invalid(format!(
+                "{}: no frames",
+                folder.display()
+            )));
         };
-        let text = fs::read_to_string(&path).map_err(|e| file_error(&path, e.to_string()))?;
-        let description: FolderDescription =
-            serde_json::from_str(&text).map_err(|e| file_error(&path, e.to_string()))?;
-        let distortion = if description.distortion.is_empty() {
-            Distortion::None
-        } else {
-            Distortion::RadialTangential(
-                RadialTangential::from_opencv(&description.distortion)
-                    .map_err(|e| file_error(&path, format!("distortion: {e}")))?,
-            )
-        };
-        let intrinsics = Intrinsics::new(
-            description.width_px,
-            description.height_px,
-            [description.fx_px, description.fy_px],
-            [description.cx_px, description.cy_px],
-            distortion,
-        )
-        .map_err(|e| file_error(&path, e.to_string()))?;
-        let frames = match description.frames {
-            Some(frames) => frames
-                .into_iter()
-                .map(|f| {
-                    let hmd_from_camera = match f.hmd_from_camera {
-                        None => Isometry3::identity(),
-                        Some(m) => isometry(&m).ok_or_else(|| {
-                            file_error(&path, format!("{}: hmd_from_camera is not rigid", f.file))
-                        })?,
-                    };
-                    Ok(ReplayFrame {
-                        hmd_from_camera,
-                        pixels: ReplayPixels::Png(folder.join(f.file)),
-                    })
-                })
-                .collect::<Result<Vec<_>, SourceError>>()?,
-            None => {
-                let mut files: Vec<PathBuf> = fs::read_dir(folder)
-                    .map_err(|e| file_error(folder, e.to_string()))?
-                    .filter_map(|entry| entry.ok().map(|e| e.path()))
-                    .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
-                    .collect();
-                files.sort();
-                files
-                    .into_iter()
-                    .map(|file| ReplayFrame {
-                        hmd_from_camera: Isometry3::identity(),
-                        pixels: ReplayPixels::Png(file),
-                    })
-                    .collect()
-            }
-        };
+        let intrinsics = first.intrinsics;
+        if let Some(other) = recorded.iter().find(|f| f.intrinsics != intrinsics) {
+            return Err(SourceError::Invalid(format!(
+                "{}: frame {} ({}) has other intrinsics than frame {}; a replay streams one camera",
+                folder.join("frames.jsonl").display(),
+                other.index,
+                other.image_path.display(),
+                first.index,
+            )));
+        }
+        // Mean spacing of the recorded timestamps (read_frames checks they
+        // increase).
+        let frame_rate_hz = (recorded.len() > 1).then(|| {
+            (recorded.len() - 1) as f64 * 1e9 / (last.timestamp_ns - first.timestamp_ns) as f64
+        });
+        let name = folder
+            .file_name()
+            .map_or_else(|| "replay".to_owned(), |n| n.to_string_lossy().into_owned());
         let camera = CameraSpec {
             camera_id: 0,
-            name: description.name.unwrap_or_else(|| "replay".to_owned()),
+            name,
             intrinsics,
         };
-        Self::from_frames(camera, frames, looping)
+        let frames = recorded
+            .into_iter()
+            .map(|frame| ReplayFrame {
+                hmd_from_camera: frame.hmd_from_camera,
+                pixels: ReplayPixels::Recorded(Box::new(frame)),
+            })
+            .collect();
+        let mut source = Self::from_frames(camera, frames, looping)?;
+        source.frame_rate_hz = frame_rate_hz;
+        Ok(source)
     }
-}
-
-/// A row-major 4x4 rigid transform, if it is one (tolerance for values
-/// written with ~7 significant digits).
-fn isometry(m: &[f64; 16]) -> Option<Isometry3<f64>> {
-    let matrix = Matrix4::from_row_slice(m);
-    let rotation = matrix.fixed_view::<3, 3>(0, 0).into_owned();
-    let deviation = (rotation.transpose() * rotation - nalgebra::Matrix3::identity())
-        .abs()
-        .max();
-    let bottom = [
-        matrix[(3, 0)],
-        matrix[(3, 1)],
-        matrix[(3, 2)],
-        matrix[(3, 3)],
-    ];
-    if !(deviation < 1e-5 && rotation.determinant() > 0.0 && bottom == [0.0, 0.0, 0.0, 1.0]) {
-        return None;
-    }
-    let rotation = nalgebra::UnitQuaternion::from_matrix(&rotation);
-    let translation = nalgebra::Translation3::new(matrix[(0, 3)], matrix[(1, 3)], matrix[(2, 3)]);
-    Some(Isometry3::from_parts(translation, rotation))
 }
 
 impl CameraSource for ReplaySource {
     fn camera(&self) -> &CameraSpec {
         &self.camera
+    }
+
+    fn frame_rate_hz(&self) -> Option<f64> {
+        self.frame_rate_hz
     }
 
     fn next_frame(&mut self, now_ns: i64) -> Result<Option<CapturedFrame>, SourceError> {
@@ -238,25 +201,7 @@ impl CameraSource for ReplaySource {
         );
         let gray = match &frame.pixels {
             ReplayPixels::InMemory(gray) => gray.clone(),
-            ReplayPixels::Png(path) => {
-                let image = image::open(path)
-                    .map_err(|e| SourceError::File {
-                        path: path.clone(),
-                        message: e.to_string(),
-                    })?
-                    .to_luma8();
-                if image.dimensions() != (width_px, height_px) {
-                    return Err(SourceError::File {
-                        path: path.clone(),
-                        message: format!(
-                            "frame is {}x{}, the camera is {width_px}x{height_px}",
-                            image.width(),
-                            image.height()
-                        ),
-                    });
-                }
-                Bytes::from(image.into_raw())
-            }
+            ReplayPixels::Recorded(recorded) => Bytes::from(load_gray(recorded)?.2),
         };
         if gray.len() != width_px as usize * height_px as usize {
             return Err(SourceError::Invalid(format!(
@@ -275,43 +220,185 @@ impl CameraSource for ReplaySource {
     }
 }
 
+/// Frames the render thread may have ready ahead of the streaming loop.
+pub const SIM_RENDER_AHEAD_FRAMES: usize = 2;
+
+/// The synthetic headset camera: frame `k` of a [`Simulator`] (its scripted
+/// motion at `k / fps`), with the pose and intrinsics the simulated headset
+/// *reports*.
+///
+/// A thread renders frames in order, up to [`SIM_RENDER_AHEAD_FRAMES`]
+/// ahead of the streaming loop, so rendering overlaps encoding and
+/// sending. Rendering is not sped up: when a frame takes longer than the
+/// streaming period (a 1280x720 frame takes 100–300 ms on a loaded 2-core
+/// machine), `next_frame` waits for it and the stream runs below the asked
+/// rate, the scripted motion in slow motion — no frame is skipped, so a
+/// seed and a frame count give the same frames at any speed.
+#[derive(Debug)]
+pub struct SimSource {
+    camera: CameraSpec,
+    frame_rate_hz: f64,
+    rendered: mpsc::Receiver<RenderedFrame>,
+    /// Frames in one pass of the sequence, and whether it repeats: a render
+    /// thread that stops before the end has failed.
+    frame_count: usize,
+    looping: bool,
+    delivered: usize,
+    /// Kept to show the thread's lifetime: it ends at its next send once the
+    /// receiver is dropped.
+    _renderer: JoinHandle<()>,
+}
+
+#[derive(Debug)]
+struct RenderedFrame {
+    reported_hmd_from_camera: Isometry3<f64>,
+    width_px: u32,
+    height_px: u32,
+    gray: Vec<u8>,
+}
+
+impl SimSource {
+    /// Streams `simulator`'s frames `0..frame_count`, again from 0 if
+    /// `looping`; announces its reported intrinsics as camera 0, `name`.
+    pub fn new(simulator: Simulator, name: String, looping: bool) -> Result<Self, SourceError> {
+        let count = simulator.frame_count();
+        if count == 0 {
+            return Err(SourceError::Invalid(
+                "a simulated camera needs at least one frame".to_owned(),
+            ));
+        }
+        let camera = CameraSpec {
+            camera_id: 0,
+            name,
+            intrinsics: *simulator.reported_intrinsics(),
+        };
+        let frame_rate_hz = simulator.settings().fps;
+        let (tx, rendered) = mpsc::sync_channel(SIM_RENDER_AHEAD_FRAMES.saturating_sub(1));
+        let renderer = std::thread::Builder::new()
+            .name("sim-camera".to_owned())
+            .spawn(move || {
+                let indices = (0..count)
+                    .cycle()
+                    .take(if looping { usize::MAX } else { count });
+                for index in indices {
+                    let frame = simulator.frame(index);
+                    let rendered = RenderedFrame {
+                        reported_hmd_from_camera: frame.reported_hmd_from_camera,
+                        width_px: frame.image.width,
+                        height_px: frame.image.height,
+                        gray: frame.image.data,
+                    };
+                    if tx.send(rendered).is_err() {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| SourceError::Invalid(format!("starting the render thread: {e}")))?;
+        Ok(Self {
+            camera,
+            frame_rate_hz,
+            rendered,
+            frame_count: count,
+            looping,
+            delivered: 0,
+            _renderer: renderer,
+        })
+    }
+}
+
+impl CameraSource for SimSource {
+    fn camera(&self) -> &CameraSpec {
+        &self.camera
+    }
+
+    fn frame_rate_hz(&self) -> Option<f64> {
+        Some(self.frame_rate_hz)
+    }
+
+    fn next_frame(&mut self, now_ns: i64) -> Result<Option<CapturedFrame>, SourceError> {
+        let Ok(frame) = self.rendered.recv() else {
+            if self.looping || self.delivered < self.frame_count {
+                return Err(SourceError::Invalid(format!(
+                    "the simulator's render thread stopped after {} frames",
+                    self.delivered
+                )));
+            }
+            return Ok(None);
+        };
+        self.delivered += 1;
+        Ok(Some(CapturedFrame {
+            capture_time_ns: now_ns,
+            hmd_from_camera: frame.reported_hmd_from_camera,
+            width_px: frame.width_px,
+            height_px: frame.height_px,
+            gray: Bytes::from(frame.gray),
+        }))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn replays_a_folder_in_order_and_loops() {
-        let dir = tempfile::tempdir().unwrap();
-        for (i, value) in [10u8, 20, 30].iter().enumerate() {
-            image::GrayImage::from_pixel(4, 2, image::Luma([*value]))
-                .save(dir.path().join(format!("{i:06}.png")))
-                .unwrap();
-        }
-        fs::write(
-            dir.path().join("camera.json"),
-            r#"{"width_px": 4, "height_px": 2, "fx_px": 3.0, "fy_px": 3.0, "cx_px": 1.5, "cy_px": 0.5}"#,
+    fn camera(width_px: u32, height_px: u32) -> CameraSpec {
+        let intrinsics = Intrinsics::new(
+            width_px,
+            height_px,
+            [3.0, 3.0],
+            [1.5, 0.5],
+            surgnav_core::camera::Distortion::None,
         )
         .unwrap();
-        let mut source = ReplaySource::open(dir.path(), true).unwrap();
-        let firsts: Vec<u8> = (0..4)
-            .map(|t| source.next_frame(t).unwrap().unwrap().gray[0])
-            .collect();
-        assert_eq!(firsts, [10, 20, 30, 10]);
+        CameraSpec {
+            camera_id: 0,
+            name: "test".to_owned(),
+            intrinsics,
+        }
+    }
+
+    fn in_memory(value: u8, x_mm: f64) -> ReplayFrame {
+        ReplayFrame {
+            hmd_from_camera: Isometry3::translation(x_mm, 0.0, 0.0),
+            pixels: ReplayPixels::InMemory(Bytes::from(vec![value; 8])),
+        }
     }
 
     #[test]
-    fn a_frame_of_the_wrong_size_is_refused_with_its_path() {
-        let dir = tempfile::tempdir().unwrap();
-        image::GrayImage::new(5, 5)
-            .save(dir.path().join("a.png"))
-            .unwrap();
-        fs::write(
-            dir.path().join("camera.json"),
-            r#"{"width_px": 4, "height_px": 2, "fx_px": 3.0, "fy_px": 3.0, "cx_px": 1.5, "cy_px": 0.5}"#,
-        )
-        .unwrap();
-        let mut source = ReplaySource::open(dir.path(), false).unwrap();
+    fn replays_frames_in_order_with_their_poses_and_loops() {
+        let frames = vec![in_memory(10, 1.0), in_memory(20, 2.0), in_memory(30, 3.0)];
+        let mut source = ReplaySource::from_frames(camera(4, 2), frames, true).unwrap();
+        let sent: Vec<(u8, f64, i64)> = (0..4)
+            .map(|t| {
+                let frame = source.next_frame(t).unwrap().unwrap();
+                (
+                    frame.gray[0],
+                    frame.hmd_from_camera.translation.x,
+                    frame.capture_time_ns,
+                )
+            })
+            .collect();
+        assert_eq!(
+            sent,
+            [(10, 1.0, 0), (20, 2.0, 1), (30, 3.0, 2), (10, 1.0, 3)]
+        );
+    }
+
+    #[test]
+    fn a_replay_without_loop_ends_after_its_last_frame() {
+        let mut source =
+            ReplaySource::from_frames(camera(4, 2), vec![in_memory(10, 0.0)], false).unwrap();
+        assert!(source.next_frame(0).unwrap().is_some());
+        assert!(source.next_frame(1).unwrap().is_none());
+    }
+
+    #[test]
+    fn an_in_memory_frame_of_the_wrong_size_is_refused() {
+        let mut source =
+            ReplaySource::from_frames(camera(5, 5), vec![in_memory(10, 0.0)], false).unwrap();
         let error = source.next_frame(0).unwrap_err().to_string();
-        assert!(error.contains("a.png") && error.contains("5x5"), "{error}");
+        assert!(
+            error.contains("8 bytes") && error.contains("5x5"),
+            "{error}"
+        );
     }
 }
