@@ -11,7 +11,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser, ValueEnum};
-use surgnav_core::camera::{Distortion, RadialTangential};
 use surgnav_hmd::client::{HeadsetConfig, client_endpoint};
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, stream};
@@ -233,21 +232,11 @@ fn sim_source(
         Err(e) if !e.use_stderr() => e.exit(),
         Err(e) => anyhow::bail!("simulator options: {e}"),
     };
-    // The same steps as `surgnav_sim::cli::run`, short of writing files.
-    let app = surgnav_config::load(&args.config)
-        .with_context(|| format!("loading {}", args.config.display()))?;
-    let scene = surgnav_sim::Scene::from_application(&app, scenario, &args.scenario_settings())?;
-    let mut intrinsics = args.camera.intrinsics()?;
-    if let Some(d) = &args.distortion {
-        let rt = RadialTangential::from_opencv(d).context("--distortion")?;
-        intrinsics =
-            surgnav_sim::camera::with_distortion(&intrinsics, Distortion::RadialTangential(rt))?;
-    }
-    let simulator = surgnav_sim::Simulator::new(scene, intrinsics, args.sim_settings()?)?;
+    let simulator = args.simulator()?;
     let camera = args
         .camera
         .to_possible_value()
         .map_or_else(String::new, |v| v.get_name().to_owned());
-    let name = format!("sim {} {camera}", scenario.name());
+    let name = format!("sim {} {camera}", args.scenario.name());
     Ok(SimSource::new(simulator, name, looping)?)
 }

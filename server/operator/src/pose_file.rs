@@ -23,10 +23,12 @@ const MATRIX_KEYS: [&str; 4] = ["matrix", "pose", "world_from_tool", "hmd_from_b
 
 #[derive(Debug, thiserror::Error)]
 pub enum PoseFileError {
-    #[error("{}: {source}", path.display())]
+    /// Not a `source`: the message already says it, and error chains would
+    /// print it twice.
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{}:{line}: {message}", path.display())]
     Line {
@@ -48,9 +50,9 @@ pub enum PoseFileError {
 
 /// Reads every pose of `path` (of `body` only, for JSONL objects that name one).
 pub fn read_poses(path: &Path, body: Option<&str>) -> Result<Vec<Isometry3<f64>>, PoseFileError> {
-    let text = std::fs::read_to_string(path).map_err(|source| PoseFileError::Io {
+    let text = std::fs::read_to_string(path).map_err(|error| PoseFileError::Io {
         path: path.to_owned(),
-        source,
+        error,
     })?;
     let extension = path
         .extension()

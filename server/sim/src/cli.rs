@@ -206,19 +206,26 @@ impl SimArgs {
     }
 }
 
+impl SimArgs {
+    /// The simulator these arguments describe (configuration, scenario,
+    /// camera, settings), rendering nothing yet.
+    pub fn simulator(&self) -> anyhow::Result<Simulator> {
+        let app = surgnav_config::load(&self.config)
+            .with_context(|| format!("loading {}", self.config.display()))?;
+        let scene = Scene::from_application(&app, self.scenario, &self.scenario_settings())?;
+        let mut intrinsics = self.camera.intrinsics()?;
+        if let Some(d) = &self.distortion {
+            let rt = RadialTangential::from_opencv(d).context("--distortion")?;
+            intrinsics = with_distortion(&intrinsics, Distortion::RadialTangential(rt))?;
+        }
+        Ok(Simulator::new(scene, intrinsics, self.sim_settings()?)?)
+    }
+}
+
 /// Runs the command: loads the configuration, builds the scenario, writes the folder.
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
-    let app = surgnav_config::load(&args.config)
-        .with_context(|| format!("loading {}", args.config.display()))?;
     let scenario_settings = args.scenario_settings();
-    let scene = Scene::from_application(&app, args.scenario, &scenario_settings)?;
-    let mut intrinsics = args.camera.intrinsics()?;
-    if let Some(d) = &args.distortion {
-        let rt = RadialTangential::from_opencv(d).context("--distortion")?;
-        intrinsics = with_distortion(&intrinsics, Distortion::RadialTangential(rt))?;
-    }
-    let settings = args.sim_settings()?;
-    let sim = Simulator::new(scene, intrinsics, settings)?;
+    let sim = args.simulator()?;
     let mut details = crate::sequence_details(&sim)?;
     details.insert("scenario".into(), serde_json::to_value(args.scenario)?);
     details.insert("config".into(), serde_json::to_value(&args.config)?);

@@ -26,10 +26,12 @@ pub struct RecordedFrame {
 
 #[derive(Debug, thiserror::Error)]
 pub enum SequenceError {
-    #[error("{}: {source}", path.display())]
+    /// Not a `source`: the message already says it, and error chains would
+    /// print it twice.
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{}:{line}: {message}", path.display())]
     Line {
@@ -46,9 +48,9 @@ pub enum SequenceError {
 /// Reads `frames.jsonl` of the folder, in order. Images are not opened.
 pub fn read_frames(folder: &Path) -> Result<Vec<RecordedFrame>, SequenceError> {
     let path = folder.join("frames.jsonl");
-    let text = fs::read_to_string(&path).map_err(|source| SequenceError::Io {
+    let text = fs::read_to_string(&path).map_err(|error| SequenceError::Io {
         path: path.clone(),
-        source,
+        error,
     })?;
     let line_error = |line: usize, message: String| SequenceError::Line {
         path: path.clone(),
