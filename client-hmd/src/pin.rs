@@ -4,62 +4,14 @@
 //! certificate's key can complete the handshake.
 
 use std::fmt;
-use std::str::FromStr;
 use std::sync::{Arc, Mutex, PoisonError};
 
 use rustls::DigitallySignedStruct;
 use rustls::client::danger::{HandshakeSignatureValid, ServerCertVerified, ServerCertVerifier};
 use rustls::crypto::{CryptoProvider, WebPkiSupportedAlgorithms};
 use rustls::pki_types::{CertificateDer, ServerName, UnixTime};
-use sha2::{Digest, Sha256};
 
-/// ALPN of the headset protocol (the server's `surgnav_server::stream::tls::ALPN`).
-pub const ALPN: &[u8] = b"surgnav/1";
-
-/// SHA-256 of a certificate's DER encoding, written as 64 hex digits
-/// (colons and upper case accepted when parsing).
-#[derive(Clone, Copy, PartialEq, Eq)]
-pub struct Fingerprint(pub [u8; 32]);
-
-impl Fingerprint {
-    pub fn of(der: &[u8]) -> Self {
-        Self(Sha256::digest(der).into())
-    }
-}
-
-impl fmt::Display for Fingerprint {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.iter().try_for_each(|b| write!(f, "{b:02x}"))
-    }
-}
-
-impl fmt::Debug for Fingerprint {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "Fingerprint({self})")
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("a certificate fingerprint is 64 hex digits (SHA-256), got {0:?}")]
-pub struct BadFingerprint(pub String);
-
-impl FromStr for Fingerprint {
-    type Err = BadFingerprint;
-
-    fn from_str(text: &str) -> Result<Self, BadFingerprint> {
-        let digits: String = text.chars().filter(|&c| c != ':').collect();
-        let bad = || BadFingerprint(text.to_owned());
-        if digits.len() != 64 || !digits.is_ascii() {
-            return Err(bad());
-        }
-        let mut bytes = [0u8; 32];
-        for (i, byte) in bytes.iter_mut().enumerate() {
-            let pair = digits.get(2 * i..2 * i + 2).ok_or_else(bad)?;
-            *byte = u8::from_str_radix(pair, 16).map_err(|_| bad())?;
-        }
-        Ok(Self(bytes))
-    }
-}
+pub use surgnav_proto::quic::{ALPN, BadFingerprint, Fingerprint};
 
 /// Accepts only the pinned certificate; remembers what a wrong server
 /// presented so the headset can say so.

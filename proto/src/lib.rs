@@ -5,6 +5,8 @@
 //! types. **Invariant:** no other crate converts wire types by hand.
 
 pub mod convert;
+#[cfg(feature = "quic")]
+pub mod quic;
 
 /// Generated from `proto/surgnav/v1/*.proto`.
 #[allow(clippy::all, clippy::pedantic, missing_docs)] // generated code

@@ -11,41 +11,15 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rustls::pki_types::{CertificateDer, PrivateKeyDer, PrivatePkcs8KeyDer};
-use sha2::{Digest, Sha256};
 use surgnav_core::stream::limits::StreamLimits;
 
-/// ALPN of the headset protocol; a peer speaking anything else fails the
-/// TLS handshake.
-pub const ALPN: &[u8] = b"surgnav/1";
+pub use surgnav_proto::quic::{ALPN, Fingerprint};
 
 /// The name in the certificate (headsets pin the fingerprint, not the name).
 pub const SERVER_NAME: &str = "surgnav-server";
 
 const CERT_FILE: &str = "quic-cert.der";
 const KEY_FILE: &str = "quic-key.der";
-
-/// SHA-256 of a certificate's DER encoding.
-#[derive(Clone, Copy, PartialEq, Eq)]
-pub struct Fingerprint(pub [u8; 32]);
-
-impl Fingerprint {
-    pub fn of(der: &[u8]) -> Self {
-        Self(Sha256::digest(der).into())
-    }
-}
-
-/// 64 lowercase hex digits, the form headsets are given.
-impl fmt::Display for Fingerprint {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.iter().try_for_each(|b| write!(f, "{b:02x}"))
-    }
-}
-
-impl fmt::Debug for Fingerprint {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "Fingerprint({self})")
-    }
-}
 
 /// The pairing string a headset takes (`surgnav-hmd --pair …`): where the
 /// server listens and which certificate it must present. It holds no

@@ -1,0 +1,122 @@
+//! The QUIC side of the wire protocol, shared by the server and the headset
+//! (feature `quic`): the ALPN both must speak, length-delimited protobuf
+//! messages on QUIC streams (a varint length, then the message: prost's
+//! `encode_length_delimited` format), and the certificate fingerprint a
+//! headset pins.
+
+use std::fmt;
+use std::str::FromStr;
+
+use prost::Message;
+use sha2::{Digest, Sha256};
+
+/// ALPN of the headset protocol; a peer speaking anything else fails the
+/// TLS handshake.
+pub const ALPN: &[u8] = b"surgnav/1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum FramingError {
+    #[error("stream closed")]
+    Closed,
+    #[error("read: {0}")]
+    Read(#[from] quinn::ReadExactError),
+    #[error("write: {0}")]
+    Write(#[from] quinn::WriteError),
+    #[error("message length prefix is not a valid varint")]
+    BadLength,
+    #[error("message of {actual} bytes is over the {limit}-byte limit")]
+    TooLong { actual: u64, limit: u32 },
+    #[error("malformed {what}: {source}")]
+    Decode {
+        what: &'static str,
+        source: prost::DecodeError,
+    },
+}
+
+/// Reads one message; `Closed` when the peer finished the stream between
+/// messages.
+pub async fn read_message<M: Message + Default>(
+    recv: &mut quinn::RecvStream,
+    limit: u32,
+    what: &'static str,
+) -> Result<M, FramingError> {
+    let mut length: u64 = 0;
+    for index in 0..10 {
+        let mut byte = [0u8; 1];
+        match recv.read_exact(&mut byte).await {
+            Ok(()) => {}
+            Err(quinn::ReadExactError::FinishedEarly(_)) if index == 0 => {
+                return Err(FramingError::Closed);
+            }
+            Err(e) => return Err(e.into()),
+        }
+        length |= u64::from(byte[0] & 0x7f) << (7 * index);
+        if byte[0] & 0x80 == 0 {
+            if length > u64::from(limit) {
+                return Err(FramingError::TooLong {
+                    actual: length,
+                    limit,
+                });
+            }
+            let mut body = vec![0u8; length as usize];
+            recv.read_exact(&mut body).await?;
+            return M::decode(body.as_slice())
+                .map_err(|source| FramingError::Decode { what, source });
+        }
+    }
+    Err(FramingError::BadLength)
+}
+
+pub async fn write_message<M: Message>(
+    send: &mut quinn::SendStream,
+    message: &M,
+) -> Result<(), FramingError> {
+    send.write_all(&message.encode_length_delimited_to_vec())
+        .await?;
+    Ok(())
+}
+
+/// SHA-256 of a certificate's DER encoding, written as 64 hex digits
+/// (colons and upper case accepted when parsing).
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct Fingerprint(pub [u8; 32]);
+
+impl Fingerprint {
+    pub fn of(der: &[u8]) -> Self {
+        Self(Sha256::digest(der).into())
+    }
+}
+
+impl fmt::Display for Fingerprint {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.0.iter().try_for_each(|b| write!(f, "{b:02x}"))
+    }
+}
+
+impl fmt::Debug for Fingerprint {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Fingerprint({self})")
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("a certificate fingerprint is 64 hex digits (SHA-256), got {0:?}")]
+pub struct BadFingerprint(pub String);
+
+impl FromStr for Fingerprint {
+    type Err = BadFingerprint;
+
+    fn from_str(text: &str) -> Result<Self, BadFingerprint> {
+        let digits: String = text.chars().filter(|&c| c != ':').collect();
+        let bad = || BadFingerprint(text.to_owned());
+        if digits.len() != 64 || !digits.is_ascii() {
+            return Err(bad());
+        }
+        let mut bytes = [0u8; 32];
+        for (i, byte) in bytes.iter_mut().enumerate() {
+            let pair = digits.get(2 * i..2 * i + 2).ok_or_else(bad)?;
+            *byte = u8::from_str_radix(pair, 16).map_err(|_| bad())?;
+        }
+        Ok(Self(bytes))
+    }
+}
