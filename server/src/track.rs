@@ -15,13 +15,11 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use anyhow::Context;
-use bytes::Bytes;
 use serde_json::{Value, json};
 use surgnav_config::Application;
-use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
 use surgnav_core::update::TrackingState;
 use surgnav_sim::format::matrix_from_isometry;
-use surgnav_sim::read::{RecordedFrame, load_gray, read_frames};
+use surgnav_sim::read::{RecordedFrame, load_camera_frame, read_frames};
 use surgnav_vision::TrackerOptions;
 
 use crate::pipeline::{Pipeline, PipelineOutput};
@@ -88,24 +86,7 @@ pub fn track(
 }
 
 fn process(pipeline: &mut Pipeline, recorded: &RecordedFrame) -> anyhow::Result<PipelineOutput> {
-    let (width, height, pixels) = load_gray(recorded)?;
-    let image = FrameImage::new(
-        PixelFormat::Gray8,
-        ImageEncoding::Raw {
-            stride_bytes: width,
-        },
-        width,
-        height,
-        Bytes::from(pixels),
-    )?;
-    let frame = CameraFrame {
-        sequence: recorded.index as u64,
-        capture_time_ns: recorded.timestamp_ns,
-        hmd_from_camera: recorded.hmd_from_camera,
-        camera_id: 0,
-        intrinsics_override: None,
-        image,
-    };
+    let frame = load_camera_frame(recorded)?;
     Ok(pipeline.process(&frame, &recorded.intrinsics)?)
 }
 

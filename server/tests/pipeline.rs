@@ -4,12 +4,11 @@
 
 use std::path::Path;
 
-use bytes::Bytes;
 use clap::Parser;
-use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
+use surgnav_core::frame::CameraFrame;
 use surgnav_server::pipeline::Pipeline;
 use surgnav_sim::cli::SimArgs;
-use surgnav_sim::read::{load_gray, read_frames};
+use surgnav_sim::read::{load_camera_frame, read_frames};
 use surgnav_vision::TrackerOptions;
 
 #[derive(Parser)]
@@ -39,28 +38,7 @@ fn frames(dir: &Path, config: &Path) -> Vec<(CameraFrame, surgnav_core::camera::
     read_frames(dir)
         .unwrap()
         .iter()
-        .map(|recorded| {
-            let (width, height, pixels) = load_gray(recorded).unwrap();
-            let image = FrameImage::new(
-                PixelFormat::Gray8,
-                ImageEncoding::Raw {
-                    stride_bytes: width,
-                },
-                width,
-                height,
-                Bytes::from(pixels),
-            )
-            .unwrap();
-            let frame = CameraFrame {
-                sequence: recorded.index as u64,
-                capture_time_ns: recorded.timestamp_ns,
-                hmd_from_camera: recorded.hmd_from_camera,
-                camera_id: 0,
-                intrinsics_override: None,
-                image,
-            };
-            (frame, recorded.intrinsics)
-        })
+        .map(|recorded| (load_camera_frame(recorded).unwrap(), recorded.intrinsics))
         .collect()
 }
 

@@ -6,8 +6,10 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use bytes::Bytes;
 use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
 use surgnav_core::geometry::rigid_from_row_major;
 
 use crate::format::{FrameRecord, intrinsics_from_records};
@@ -112,4 +114,32 @@ pub fn load_gray(frame: &RecordedFrame) -> Result<(u32, u32, Vec<u8>), SequenceE
         )));
     }
     Ok((width, height, gray.into_raw()))
+}
+
+/// A recorded frame as the server receives it: raw 8-bit grey pixels with
+/// the recorded capture time and `hmd_from_camera`; `sequence` is the
+/// frame's index.
+pub fn load_camera_frame(frame: &RecordedFrame) -> Result<CameraFrame, SequenceError> {
+    let (width, height, pixels) = load_gray(frame)?;
+    let image = FrameImage::new(
+        PixelFormat::Gray8,
+        ImageEncoding::Raw {
+            stride_bytes: width,
+        },
+        width,
+        height,
+        Bytes::from(pixels),
+    )
+    .map_err(|e| SequenceError::Image {
+        path: frame.image_path.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(CameraFrame {
+        sequence: frame.index as u64,
+        capture_time_ns: frame.timestamp_ns,
+        hmd_from_camera: frame.hmd_from_camera,
+        camera_id: 0,
+        intrinsics_override: None,
+        image,
+    })
 }
