@@ -232,11 +232,9 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let stop = CancellationToken::new();
         let signal = stop.clone();
         tokio::spawn(async move {
-            // If the signal handler cannot be installed, run until killed.
-            if tokio::signal::ctrl_c().await.is_ok() {
-                info!("shutting down: draining headsets and control calls");
-                signal.cancel();
-            }
+            stop_requested().await;
+            info!("shutting down: draining headsets and control calls");
+            signal.cancel();
         });
         let headsets = tokio::spawn(streaming.run(endpoint, stop.clone().cancelled_owned()));
         let control =
@@ -245,4 +243,29 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         headsets.await.context("headset endpoint")?;
         control.context("control service")
     })
+}
+
+/// Ctrl-C, or SIGTERM (how systemd stops the service). If no handler can be
+/// installed, never: the server then runs until killed.
+async fn stop_requested() {
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut stream) => {
+                stream.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    let interrupt = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    tokio::select! {
+        () = interrupt => {}
+        () = terminate => {}
+    }
 }
