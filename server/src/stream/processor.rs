@@ -47,10 +47,10 @@ where
     }
 }
 
-/// What the server binary answers until the tracking pipeline lands: an
-/// update for each frame with no bodies and no tools (honestly: nothing was
-/// detected, since nothing looks). surgnav-vision's pipeline replaces it at
-/// this seam.
+/// Answers each frame with an update that has no bodies and no tools
+/// (nothing looks, so nothing is detected): for measuring the transport
+/// alone, as the streaming latency benchmark does. The server binary runs
+/// `crate::pipeline::Pipeline` at this seam.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct NoPipeline;
 
