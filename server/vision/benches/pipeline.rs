@@ -214,27 +214,7 @@ fn single_sweep(edge_mm: f64, distance_mm: f64, frames: usize) -> Scenario {
 }
 
 fn three_marker_sweep(frames: usize) -> Scenario {
-    let tilt = |deg: f64| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), deg.to_radians());
-    let markers = vec![
-        (
-            ARUCO,
-            10,
-            50.0,
-            Isometry3::from_parts(Translation3::new(-60.0, 0.0, 0.0), tilt(15.0)),
-        ),
-        (
-            ARUCO,
-            11,
-            50.0,
-            Isometry3::from_parts(Translation3::new(60.0, 0.0, 0.0), tilt(-15.0)),
-        ),
-        (
-            ARUCO,
-            12,
-            50.0,
-            Isometry3::from_parts(Translation3::new(0.0, 70.0, 10.0), tilt(0.0)),
-        ),
-    ];
+    let markers = three_marker_body();
     render_scenario(
         "3-marker body (50 mm) at 0.4-0.7 m",
         hololens_1080p(),

@@ -276,30 +276,6 @@ fn single_80mm_marker_at_half_metre_meets_rotation_target_through_face_on_views(
     assert!(rms <= SINGLE_MARKER_ROTATION_RMS_TARGET_DEG, "{rms:.3}°");
 }
 
-fn three_marker_body() -> Vec<(MarkerFamily, u32, f64, Isometry3<f64>)> {
-    let tilt = |deg: f64| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), deg.to_radians());
-    vec![
-        (
-            ARUCO,
-            10,
-            50.0,
-            Isometry3::from_parts(Translation3::new(-60.0, 0.0, 0.0), tilt(15.0)),
-        ),
-        (
-            ARUCO,
-            11,
-            50.0,
-            Isometry3::from_parts(Translation3::new(60.0, 0.0, 0.0), tilt(-15.0)),
-        ),
-        (
-            ARUCO,
-            12,
-            50.0,
-            Isometry3::from_parts(Translation3::new(0.0, 70.0, 10.0), tilt(0.0)),
-        ),
-    ]
-}
-
 #[test]
 fn three_marker_body_meets_translation_target() {
     let camera = crop_camera(960, 800);

@@ -459,3 +459,29 @@ impl Baseline {
         out
     }
 }
+
+/// The 3-marker body of the accuracy test and the benchmark: three 50 mm
+/// ArUco 4x4 markers (ids 10–12), two tilted ±15° about y.
+pub fn three_marker_body() -> Vec<(MarkerFamily, u32, f64, Isometry3<f64>)> {
+    let tilt = |deg: f64| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), deg.to_radians());
+    vec![
+        (
+            MarkerFamily::Aruco { bits: 4, count: 50 },
+            10,
+            50.0,
+            Isometry3::from_parts(Translation3::new(-60.0, 0.0, 0.0), tilt(15.0)),
+        ),
+        (
+            MarkerFamily::Aruco { bits: 4, count: 50 },
+            11,
+            50.0,
+            Isometry3::from_parts(Translation3::new(60.0, 0.0, 0.0), tilt(-15.0)),
+        ),
+        (
+            MarkerFamily::Aruco { bits: 4, count: 50 },
+            12,
+            50.0,
+            Isometry3::from_parts(Translation3::new(0.0, 70.0, 10.0), tilt(0.0)),
+        ),
+    ]
+}
