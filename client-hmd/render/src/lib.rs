@@ -1,0 +1,1 @@
+//! Headset rendering (wgpu): the scene the wearer sees, drawn at display rate.

@@ -1,0 +1,1 @@
+//! The published framework's experiments on the synthetic headset camera.
