@@ -1,1 +1,3 @@
 //! The published framework's experiments on the synthetic headset camera.
+
+pub mod systematic;
