@@ -554,3 +554,237 @@ impl From<&TrackingUpdate> for v1::TrackingUpdate {
         }
     }
 }
+
+// ---------------------------------------------------------------------------
+// Session: calibrations, captures, registration, verification
+
+mod session {
+    use nalgebra::Isometry3;
+    use surgnav_core::manual::Axis;
+    use surgnav_core::session::{
+        ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
+        RegistrationRecord, StepKind, StepStatus, VerificationRecord,
+    };
+
+    use super::{At, ConversionError, Fault, rigid};
+    use crate::v1;
+
+    fn wire_method(method: Method) -> v1::CalibrationMethod {
+        match method {
+            Method::Pivot => v1::CalibrationMethod::Pivot,
+            Method::Spin => v1::CalibrationMethod::Spin,
+            Method::Calibrator => v1::CalibrationMethod::Calibrator,
+            Method::MarkerToMarker => v1::CalibrationMethod::MarkerToMarker,
+        }
+    }
+
+    /// `surgnav.v1.CalibrationMethod` (an enum field's raw value).
+    pub fn method(value: i32) -> Result<Method, Fault> {
+        match v1::CalibrationMethod::try_from(value) {
+            Ok(v1::CalibrationMethod::Pivot) => Ok(Method::Pivot),
+            Ok(v1::CalibrationMethod::Spin) => Ok(Method::Spin),
+            Ok(v1::CalibrationMethod::Calibrator) => Ok(Method::Calibrator),
+            Ok(v1::CalibrationMethod::MarkerToMarker) => Ok(Method::MarkerToMarker),
+            Ok(v1::CalibrationMethod::Unspecified) => Err(Fault::Unspecified),
+            Err(_) => Err(Fault::UnknownEnum { value }),
+        }
+    }
+
+    impl From<&CalibrationRecord> for v1::CalibrationResult {
+        fn from(r: &CalibrationRecord) -> Self {
+            Self {
+                calibration_id: r.calibration_id.clone(),
+                tool_id: r.tool_id.clone(),
+                method: wire_method(r.method).into(),
+                tip_offset_mm: Some(v1::Vec3::from(&r.tip_offset())),
+                shaft_direction: r.shaft().map(|s| v1::Vec3::from(&s.into_inner())),
+                rms_residual_mm: r.rms_residual_mm,
+                angular_spread_deg: r.angular_spread_deg,
+                samples_used: r.samples_used,
+                samples_rejected: r.samples_rejected,
+                rotation_range_deg: r.rotation_range_deg,
+                device_id: r.device_id.clone(),
+                completed_unix_ms: r.completed_unix_ms,
+            }
+        }
+    }
+
+    impl From<&StepStatus> for v1::CalibrationProgress {
+        fn from(s: &StepStatus) -> Self {
+            let phase = match s.phase {
+                Phase::WaitingForTool => v1::CalibrationPhase::WaitingForTool,
+                Phase::Capturing => v1::CalibrationPhase::Capturing,
+                Phase::Done => v1::CalibrationPhase::Done,
+                Phase::Failed(_) => v1::CalibrationPhase::Failed,
+                Phase::Cancelled => v1::CalibrationPhase::Cancelled,
+            };
+            let method = match &s.kind {
+                StepKind::Calibration { method, .. } => wire_method(*method),
+                _ => v1::CalibrationMethod::Unspecified,
+            };
+            let result = match &s.outcome {
+                Some(Outcome::Calibration(record)) => Some(v1::CalibrationResult::from(record)),
+                _ => None,
+            };
+            Self {
+                calibration_id: s.step_id.clone(),
+                phase: phase.into(),
+                samples: s.samples,
+                elapsed_s: s.elapsed_s,
+                rotation_range_deg: s.rotation_range_deg,
+                failure: match &s.phase {
+                    Phase::Failed(reason) => reason.clone(),
+                    _ => String::new(),
+                },
+                tool_id: s.kind.tool_id().to_owned(),
+                method: method.into(),
+                device_id: s.device_id.clone().unwrap_or_default(),
+                duration_s: s.duration_s,
+                result,
+            }
+        }
+    }
+
+    impl From<&LandmarkRecord> for v1::LandmarkCapture {
+        fn from(r: &LandmarkRecord) -> Self {
+            Self {
+                landmark_id: r.landmark_id.clone(),
+                tip_in_reference_mm: Some(v1::Vec3::from(&r.position())),
+                spread_mm: r.spread_mm,
+                samples: r.samples,
+                tool_id: r.tool_id.clone(),
+                device_id: r.device_id.clone(),
+            }
+        }
+    }
+
+    impl From<&VerificationRecord> for v1::Verification {
+        fn from(r: &VerificationRecord) -> Self {
+            Self {
+                landmark_id: r.landmark_id.clone(),
+                error_mm: r.error_mm,
+                within_tolerance: r.within_tolerance,
+                tolerance_mm: r.tolerance_mm,
+                tool_id: r.tool_id.clone(),
+                device_id: r.device_id.clone(),
+                completed_unix_ms: r.completed_unix_ms,
+            }
+        }
+    }
+
+    impl From<&RegistrationRecord> for v1::RegistrationResult {
+        fn from(r: &RegistrationRecord) -> Self {
+            Self {
+                registration_id: r.registration_id.clone(),
+                reference_from_image: Some(v1::RigidTransform {
+                    row_major: r.reference_from_image.to_vec(),
+                }),
+                fre_mm: r.fre_mm,
+                points: r
+                    .points
+                    .iter()
+                    .map(|p| v1::PointResidual {
+                        landmark_id: p.landmark_id.clone(),
+                        residual_mm: p.residual_mm,
+                        leave_one_out_error_mm: p.leave_one_out_error_mm.unwrap_or(f64::NAN),
+                        outlier: p.outlier,
+                    })
+                    .collect(),
+                estimated_fle_mm: r.estimated_fle_mm,
+                predicted_tre: r
+                    .targets
+                    .iter()
+                    .map(|t| v1::TargetPrediction {
+                        target_id: t.target_id.clone(),
+                        predicted_tre_mm: t.predicted_tre_mm,
+                        measured: t.measured_error_mm.is_some(),
+                        measured_error_mm: t.measured_error_mm.unwrap_or(0.0),
+                    })
+                    .collect(),
+                accepted: r.accepted,
+                reference_body: r.reference_body.clone(),
+                nudges: 0,
+            }
+        }
+    }
+
+    /// The registration in force: its pose includes the manual nudges.
+    impl From<&ActiveRegistration> for v1::RegistrationResult {
+        fn from(a: &ActiveRegistration) -> Self {
+            Self {
+                reference_from_image: Some(v1::RigidTransform {
+                    row_major: a.reference_from_image.to_vec(),
+                }),
+                nudges: u32::try_from(a.undo.len()).unwrap_or(u32::MAX),
+                ..Self::from(&a.registration)
+            }
+        }
+    }
+
+    fn axis(value: i32) -> Result<Axis, Fault> {
+        match v1::NudgeAxis::try_from(value) {
+            Ok(v1::NudgeAxis::X) => Ok(Axis::X),
+            Ok(v1::NudgeAxis::Y) => Ok(Axis::Y),
+            Ok(v1::NudgeAxis::Z) => Ok(Axis::Z),
+            Ok(v1::NudgeAxis::Unspecified) => Err(Fault::Unspecified),
+            Err(_) => Err(Fault::UnknownEnum { value }),
+        }
+    }
+
+    fn finite_amount(value: f64, limit: f64, expected: &'static str) -> Result<f64, Fault> {
+        if !value.is_finite() {
+            return Err(Fault::NotFinite { index: 0 });
+        }
+        if value.abs() > limit {
+            return Err(Fault::OutOfRange { value, expected });
+        }
+        Ok(value)
+    }
+
+    impl TryFrom<&v1::NudgeRegistration> for Nudge {
+        type Error = ConversionError;
+
+        fn try_from(wire: &v1::NudgeRegistration) -> Result<Self, ConversionError> {
+            use v1::nudge_registration::Adjustment;
+            use v1::single_axis::Amount;
+            let at = |field: &str| format!("surgnav.v1.NudgeRegistration.{field}");
+            match &wire.adjustment {
+                None => Err(ConversionError::new(at("adjustment"), Fault::Missing)),
+                Some(Adjustment::Undo(true)) => Ok(Nudge::Undo),
+                Some(Adjustment::Undo(false)) => Err(ConversionError::new(
+                    at("undo"),
+                    Fault::OutOfRange {
+                        value: 0.0,
+                        expected: "true (false asks for nothing)",
+                    },
+                )),
+                Some(Adjustment::DeltaImageFromImage(delta)) => {
+                    let delta: Isometry3<f64> =
+                        rigid(&delta.row_major).at(&at("delta_image_from_image.row_major"))?;
+                    Ok(Nudge::SixDof(delta))
+                }
+                Some(Adjustment::SingleAxis(single)) => {
+                    let axis = axis(single.axis).at(&at("single_axis.axis"))?;
+                    match single.amount {
+                        Some(Amount::TranslateMm(mm)) => Ok(Nudge::Translate {
+                            axis,
+                            distance_mm: finite_amount(mm, 50.0, "|translate_mm| <= 50")
+                                .at(&at("single_axis.translate_mm"))?,
+                        }),
+                        Some(Amount::RotateDeg(deg)) => Ok(Nudge::Rotate {
+                            axis,
+                            angle_deg: finite_amount(deg, 45.0, "|rotate_deg| <= 45")
+                                .at(&at("single_axis.rotate_deg"))?,
+                        }),
+                        None => Err(ConversionError::new(
+                            at("single_axis.amount"),
+                            Fault::Missing,
+                        )),
+                    }
+                }
+            }
+        }
+    }
+}
+
+pub use session::method as calibration_method;

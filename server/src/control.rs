@@ -1,9 +1,14 @@
 //! The operator's gRPC control service (`surgnav.v1.Control`).
 //!
-//! Calls whose feature has not landed answer UNIMPLEMENTED through tonic's
-//! generated default stubs: never a made-up result.
+//! Session calls (calibrations, captures, registration, verification, save
+//! and load) go to the [`SessionHub`], the same code that answers a
+//! wearer's commands. A refusal maps to a status the operator's tool
+//! prints: INVALID_ARGUMENT (the request names something wrong),
+//! FAILED_PRECONDITION (not ready: tool not calibrated, capture moved…),
+//! NOT_FOUND.
 
 use std::future::Future;
+use std::time::{Duration, Instant};
 
 use surgnav_proto::v1;
 use surgnav_proto::v1::control_server::{Control, ControlServer};
@@ -13,7 +18,10 @@ use tonic::{Request, Response, Status};
 
 use surgnav_core::stream::stats::Stage;
 
+use tonic::codegen::BoxStream;
+
 use crate::auth::OperatorToken;
+use crate::session::{SessionError, SessionHub};
 use crate::stream::{Fingerprint, HeadsetStatus, StreamHandle};
 
 #[derive(Clone)]
@@ -22,6 +30,18 @@ pub struct ControlService {
     /// SHA-256 of the QUIC endpoint's certificate; empty without one.
     certificate_sha256: String,
     streaming: Option<StreamHandle>,
+    sessions: Option<SessionHub>,
+}
+
+/// Messages queued for a slow watcher before the oldest are skipped.
+const WATCH_QUEUE: usize = 64;
+
+fn status(e: SessionError) -> Status {
+    match e {
+        SessionError::Invalid(m) => Status::invalid_argument(m),
+        SessionError::NotReady(m) => Status::failed_precondition(m),
+        SessionError::NotFound(m) => Status::not_found(m),
+    }
 }
 
 impl std::fmt::Debug for ControlService {
@@ -40,7 +60,20 @@ impl ControlService {
             application_name: application_name.into(),
             certificate_sha256: String::new(),
             streaming: None,
+            sessions: None,
         }
+    }
+
+    /// Serves the session calls from `hub`.
+    pub fn with_sessions(mut self, hub: SessionHub) -> Self {
+        self.sessions = Some(hub);
+        self
+    }
+
+    fn sessions(&self) -> Result<&SessionHub, Status> {
+        self.sessions
+            .as_ref()
+            .ok_or_else(|| Status::unavailable("this server runs no navigation sessions"))
     }
 
     /// Reports the headset endpoint: its certificate and its headsets.
@@ -134,6 +167,239 @@ impl Control for ControlService {
             .map(device_info)
             .collect();
         Ok(Response::new(v1::ListDevicesResponse { devices }))
+    }
+
+    async fn watch_tracking(
+        &self,
+        request: Request<v1::WatchTrackingRequest>,
+    ) -> Result<Response<BoxStream<v1::TrackingEvent>>, Status> {
+        let request = request.into_inner();
+        let mut updates = self
+            .sessions()?
+            .watch_tracking(&request.session_id)
+            .map_err(status)?;
+        if !(request.max_rate_hz.is_finite() && request.max_rate_hz >= 0.0) {
+            return Err(Status::invalid_argument(format!(
+                "surgnav.v1.WatchTrackingRequest.max_rate_hz: {} must be 0 or more",
+                request.max_rate_hz
+            )));
+        }
+        let interval = (request.max_rate_hz > 0.0)
+            .then(|| Duration::from_secs_f64(1.0 / request.max_rate_hz));
+        let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
+        tokio::spawn(async move {
+            let mut last_sent: std::collections::HashMap<String, Instant> = Default::default();
+            loop {
+                let (device_id, update) = match updates.recv().await {
+                    Ok(item) => item,
+                    // A slow watcher skips updates, it never slows headsets.
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                };
+                if !request.device_id.is_empty() && device_id != request.device_id {
+                    continue;
+                }
+                if let Some(interval) = interval {
+                    let now = Instant::now();
+                    if last_sent
+                        .get(&device_id)
+                        .is_some_and(|t| now.duration_since(*t) < interval)
+                    {
+                        continue;
+                    }
+                    last_sent.insert(device_id.clone(), now);
+                }
+                let event = v1::TrackingEvent {
+                    device_id,
+                    update: Some(v1::TrackingUpdate::from(&update)),
+                };
+                match send.try_send(Ok(event)) {
+                    Ok(()) | Err(tokio::sync::mpsc::error::TrySendError::Full(_)) => {}
+                    Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(receive),
+        )))
+    }
+
+    async fn start_calibration(
+        &self,
+        request: Request<v1::StartCalibration>,
+    ) -> Result<Response<v1::CalibrationProgress>, Status> {
+        self.sessions()?
+            .start_calibration(request.get_ref(), None)
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn watch_calibration(
+        &self,
+        request: Request<v1::CalibrationRef>,
+    ) -> Result<Response<BoxStream<v1::CalibrationProgress>>, Status> {
+        let hub = self.sessions()?.clone();
+        let request = request.into_inner();
+        let mut progress = hub.watch_steps(&request.session_id).map_err(status)?;
+        // Refuse an unknown calibration now rather than in the stream.
+        hub.calibration_progress(&request).map_err(status)?;
+        let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
+        tokio::spawn(async move {
+            let mut last = None;
+            loop {
+                let current = hub.calibration_progress(&request).map_err(status);
+                let terminal = current.as_ref().map_or(true, |p| {
+                    !matches!(
+                        p.phase(),
+                        v1::CalibrationPhase::WaitingForTool | v1::CalibrationPhase::Capturing
+                    )
+                });
+                let fresh = match (&last, &current) {
+                    (Some(previous), Ok(now)) => previous != now,
+                    _ => true,
+                };
+                if fresh {
+                    if let Ok(now) = &current {
+                        last = Some(now.clone());
+                    }
+                    if send.send(current).await.is_err() {
+                        return;
+                    }
+                }
+                if terminal || progress.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(receive),
+        )))
+    }
+
+    async fn cancel_calibration(
+        &self,
+        request: Request<v1::CalibrationRef>,
+    ) -> Result<Response<v1::CalibrationProgress>, Status> {
+        self.sessions()?
+            .cancel_calibration(request.get_ref())
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn get_calibration_result(
+        &self,
+        request: Request<v1::CalibrationRef>,
+    ) -> Result<Response<v1::CalibrationResult>, Status> {
+        self.sessions()?
+            .calibration_result(request.get_ref())
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn capture_landmark(
+        &self,
+        request: Request<v1::CaptureLandmark>,
+    ) -> Result<Response<v1::LandmarkCapture>, Status> {
+        self.sessions()?
+            .capture_landmark_command(request.get_ref(), None)
+            .await
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn undo_landmark(
+        &self,
+        request: Request<v1::UndoLandmark>,
+    ) -> Result<Response<v1::Ack>, Status> {
+        let request = request.into_inner();
+        let landmark = (!request.landmark_id.is_empty()).then_some(request.landmark_id.as_str());
+        self.sessions()?
+            .undo_landmark(&request.session_id, landmark)
+            .map(|_| Response::new(v1::Ack {}))
+            .map_err(status)
+    }
+
+    async fn compute_registration(
+        &self,
+        request: Request<v1::ComputeRegistration>,
+    ) -> Result<Response<v1::RegistrationResult>, Status> {
+        self.sessions()?
+            .compute_registration(&request.get_ref().session_id)
+            .map(|r| Response::new(v1::RegistrationResult::from(&r)))
+            .map_err(status)
+    }
+
+    async fn accept_registration(
+        &self,
+        request: Request<v1::RegistrationRef>,
+    ) -> Result<Response<v1::RegistrationResult>, Status> {
+        let request = request.get_ref();
+        self.sessions()?
+            .accept_registration(&request.session_id, &request.registration_id)
+            .map(|r| Response::new(v1::RegistrationResult::from(&r)))
+            .map_err(status)
+    }
+
+    async fn reject_registration(
+        &self,
+        request: Request<v1::RegistrationRef>,
+    ) -> Result<Response<v1::Ack>, Status> {
+        let request = request.get_ref();
+        self.sessions()?
+            .reject_registration(&request.session_id, &request.registration_id)
+            .map(|()| Response::new(v1::Ack {}))
+            .map_err(status)
+    }
+
+    async fn nudge_registration(
+        &self,
+        request: Request<v1::NudgeRegistration>,
+    ) -> Result<Response<v1::RegistrationResult>, Status> {
+        self.sessions()?
+            .nudge_command(request.get_ref())
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn verify_landmark(
+        &self,
+        request: Request<v1::VerifyLandmark>,
+    ) -> Result<Response<v1::Verification>, Status> {
+        self.sessions()?
+            .verify_landmark_command(request.get_ref(), None)
+            .await
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn get_session(
+        &self,
+        request: Request<v1::GetSessionRequest>,
+    ) -> Result<Response<v1::SessionSnapshot>, Status> {
+        self.sessions()?
+            .snapshot(&request.get_ref().session_id)
+            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map_err(status)
+    }
+
+    async fn save_session(
+        &self,
+        request: Request<v1::SaveSessionRequest>,
+    ) -> Result<Response<v1::SessionSnapshot>, Status> {
+        self.sessions()?
+            .save(&request.get_ref().session_id)
+            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map_err(status)
+    }
+
+    async fn load_session(
+        &self,
+        request: Request<v1::LoadSessionRequest>,
+    ) -> Result<Response<v1::SessionSnapshot>, Status> {
+        self.sessions()?
+            .load(&request.get_ref().session_id)
+            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map_err(status)
     }
 }
 

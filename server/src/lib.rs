@@ -7,5 +7,6 @@
 pub mod auth;
 pub mod control;
 pub mod pipeline;
+pub mod session;
 pub mod stream;
 pub mod track;

@@ -9,7 +9,8 @@ use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
-use surgnav_server::pipeline::{self, Pipeline};
+use surgnav_server::pipeline::Pipeline;
+use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
 };
@@ -41,7 +42,8 @@ enum Command {
         #[arg(long, default_value = "127.0.0.1:7100")]
         control_listen: SocketAddr,
         /// Where the server keeps its state (operator and device tokens,
-        /// the QUIC certificate; later calibrations and registrations).
+        /// the QUIC certificate, and each session's calibrations and
+        /// registration in `sessions/<session>.json`).
         #[arg(long, default_value = "surgnav-state")]
         state_dir: PathBuf,
         /// Address of the QUIC headset endpoint (UDP). Loopback by default;
@@ -65,6 +67,14 @@ enum Command {
         /// registration always use the raw poses.
         #[arg(long)]
         display_smoothing: bool,
+        /// A verified tool tip further than this from its landmark is
+        /// flagged for re-calibration (mm).
+        #[arg(long, default_value_t = SessionConfig::default().verification_tolerance_mm)]
+        verification_tolerance_mm: f64,
+        /// A calibration or capture fails when the bodies it needs are not
+        /// seen for this long (s).
+        #[arg(long, default_value_t = SessionConfig::default().wait_timeout_s)]
+        step_timeout_s: f64,
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
     Sim(Box<surgnav_sim::cli::SimArgs>),
@@ -146,6 +156,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             max_frame_bytes,
             max_frames_in_flight,
             display_smoothing,
+            verification_tolerance_mm,
+            step_timeout_s,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -163,6 +175,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 device_token_file,
                 limits,
                 display_smoothing,
+                session: SessionConfig {
+                    verification_tolerance_mm,
+                    wait_timeout_s: step_timeout_s,
+                    ..SessionConfig::default()
+                },
             })
             .map(|()| ExitCode::SUCCESS)
         }
@@ -191,6 +208,7 @@ struct Serve {
     device_token_file: PathBuf,
     limits: StreamLimits,
     display_smoothing: bool,
+    session: SessionConfig,
 }
 
 fn serve(args: Serve) -> anyhow::Result<()> {
@@ -212,13 +230,22 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let quic_address = endpoint.local_addr()?;
         let mut stream_config = StreamConfig::new(application.name.clone(), device_token.clone());
         stream_config.limits = args.limits;
-        let pipeline_application = application.clone();
-        let display_smoothing = args.display_smoothing;
-        let streaming = StreamServer::new(stream_config, move |_device: &str| {
-            pipeline::processor_for(&pipeline_application, &tracker_options, display_smoothing)
-        });
+        // Sessions keep their calibrations and registration in the state
+        // directory; the default session resumes from its file.
+        let hub = SessionHub::new(
+            std::sync::Arc::new(application.clone()),
+            args.session,
+            tracker_options,
+            args.display_smoothing,
+            Some(&args.state_dir),
+            &stream_config.default_session,
+        );
+        hub.spawn_ticker(std::time::Duration::from_millis(250));
+        let streaming = StreamServer::new(stream_config, hub.clone())
+            .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
-            .with_streaming(streaming.handle(), fingerprint);
+            .with_streaming(streaming.handle(), fingerprint)
+            .with_sessions(hub);
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(

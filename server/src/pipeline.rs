@@ -44,6 +44,8 @@ struct ToolTip {
     /// Tip frame: origin at the tip, +z along the shaft towards the handle.
     /// With the shaft unknown the tip frame keeps the body's axes.
     body_from_tip: Option<Isometry3<f64>>,
+    /// The tip by design, restored when a session's calibration is withdrawn.
+    design: Option<Isometry3<f64>>,
 }
 
 /// What one frame produced: the update the headset receives, and the raw
@@ -105,15 +107,17 @@ impl Pipeline {
                     Shaft::Design { direction_in_body } => Some(direction_in_body),
                     _ => None,
                 };
+                let design = match &t.tip {
+                    Tip::Design { tip_in_body_mm } => {
+                        Some(body_from_tip(tip_in_body_mm.coords, shaft))
+                    }
+                    Tip::Calibrate(_) => None,
+                };
                 ToolTip {
                     tool_id: t.name.clone(),
                     body_id: t.body.clone(),
-                    body_from_tip: match &t.tip {
-                        Tip::Design { tip_in_body_mm } => {
-                            Some(body_from_tip(tip_in_body_mm.coords, shaft))
-                        }
-                        Tip::Calibrate(_) => None,
-                    },
+                    body_from_tip: design,
+                    design,
                 }
             })
             .collect();
@@ -151,6 +155,20 @@ impl Pipeline {
     /// Installs the registration, held relative to the patient reference body.
     pub fn set_registration(&mut self, reference_body: &str, reference_from_image: Isometry3<f64>) {
         self.registration = Some((reference_body.to_owned(), reference_from_image));
+    }
+
+    /// Applies what a session established: each tool's tip (a tool the
+    /// session has none for falls back to its design tip) and the
+    /// registration (none: the model is not placed).
+    pub fn apply_navigation(&mut self, navigation: &crate::session::state::Navigation) {
+        for tool in &mut self.tools {
+            tool.body_from_tip = navigation
+                .body_from_tip
+                .get(&tool.tool_id)
+                .copied()
+                .or(tool.design);
+        }
+        self.registration = navigation.registration.clone();
     }
 
     /// Runs one frame. `intrinsics` are the ones that apply to this frame

@@ -14,6 +14,8 @@
 //! - [`calibration`]: pivot, spin, calibrator and marker-to-marker tool calibration.
 //! - [`registration`]: landmark capture, paired-point registration, FLE/TRE prediction.
 //! - [`manual`]: manual model positioning with undo/redo.
+//! - [`session`]: what a navigation session keeps (calibrations, captures, registration) and
+//!   its steps' progress, as plain data.
 //! - [`guidance`]: trajectory and incision-line figures.
 //! - [`camera`], [`frame`], [`update`]: camera model, decoded frames and per-frame updates
 //!   (owned by the tracking work).
@@ -25,6 +27,7 @@ pub mod geometry;
 pub mod guidance;
 pub mod manual;
 pub mod registration;
+pub mod session;
 pub mod stream;
 pub mod tracking;
 pub mod update;

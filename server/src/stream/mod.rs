@@ -6,6 +6,6 @@ pub mod processor;
 pub mod server;
 pub mod tls;
 
-pub use processor::{FrameError, FrameProcessor, NoPipeline, ProcessorFactory};
+pub use processor::{CommandHandler, FrameError, FrameProcessor, NoPipeline, ProcessorFactory};
 pub use server::{HeadsetStatus, StreamConfig, StreamEvent, StreamHandle, StreamServer};
 pub use tls::{Fingerprint, ServerIdentity, pairing_string, server_endpoint};

@@ -36,6 +36,23 @@ pub struct FrameError {
 /// holds its own tracking state: its world is its own).
 pub trait ProcessorFactory: Send + Sync + 'static {
     fn create(&self, device_id: &str) -> Box<dyn FrameProcessor>;
+
+    /// The processor of a headset that joined `session_id`. By default the
+    /// session does not matter.
+    fn create_in_session(&self, device_id: &str, _session_id: &str) -> Box<dyn FrameProcessor> {
+        self.create(device_id)
+    }
+}
+
+/// Answers a headset's commands (calibrations, captures, registration).
+/// Runs off the connection's tasks: a slow command never delays frames.
+pub trait CommandHandler: Send + Sync + 'static {
+    fn handle(
+        &self,
+        device_id: &str,
+        session_id: &str,
+        command: surgnav_proto::v1::HeadsetCommand,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = surgnav_proto::v1::CommandResult> + Send>>;
 }
 
 impl<F> ProcessorFactory for F

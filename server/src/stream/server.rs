@@ -42,7 +42,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{debug, error, info, warn};
 
 use super::framing::{FramingError, read_message, write_message};
-use super::processor::{FrameProcessor, ProcessorFactory};
+use super::processor::{CommandHandler, FrameProcessor, ProcessorFactory};
 use crate::auth::DeviceToken;
 
 /// QUIC application close codes (the reason travels with them as text).
@@ -187,6 +187,7 @@ struct State {
 struct Shared {
     config: StreamConfig,
     factory: Box<dyn ProcessorFactory>,
+    commands: Option<Arc<dyn CommandHandler>>,
     state: Mutex<State>,
     events: broadcast::Sender<StreamEvent>,
     clock: Clock,
@@ -230,6 +231,7 @@ impl StreamServer {
             shared: Arc::new(Shared {
                 config,
                 factory: Box::new(factory),
+                commands: None,
                 state: Mutex::new(State {
                     sessions,
                     headsets: BTreeMap::new(),
@@ -238,6 +240,15 @@ impl StreamServer {
                 clock: Clock::new(),
             }),
         }
+    }
+
+    /// Answers headset commands with `handler` (without one, each command
+    /// is answered with an error saying so).
+    pub fn with_commands(mut self, handler: Arc<dyn CommandHandler>) -> Self {
+        if let Some(shared) = Arc::get_mut(&mut self.shared) {
+            shared.commands = Some(handler);
+        }
+        self
     }
 
     pub fn handle(&self) -> StreamHandle {
@@ -667,6 +678,7 @@ struct Pending {
 struct Link {
     shared: Arc<Shared>,
     device_id: String,
+    session_id: String,
     connection: quinn::Connection,
     control: mpsc::Sender<v1::ControlMessage>,
     cameras: HashMap<u32, Intrinsics>,
@@ -749,6 +761,7 @@ async fn serve_headset(
     let link = Arc::new(Link {
         shared: Arc::clone(&shared),
         device_id: device_id.clone(),
+        session_id: session_id.clone(),
         connection: connection.clone(),
         control,
         cameras,
@@ -762,7 +775,7 @@ async fn serve_headset(
     readers.spawn(read_control(Arc::clone(&link), recv));
     readers.spawn(accept_frames(Arc::clone(&link)));
     readers.spawn(read_datagrams(Arc::clone(&link)));
-    let processor = shared.factory.create(&device_id);
+    let processor = shared.factory.create_in_session(&device_id, &session_id);
     let draining = CancellationToken::new();
     let mut dispatcher = tokio::spawn(dispatch(Arc::clone(&link), processor, draining.clone()));
     // A finished JoinHandle must not be polled again: remember which ended.
@@ -878,16 +891,23 @@ async fn read_control(link: Arc<Link>, mut recv: quinn::RecvStream) -> End {
         match read_message::<v1::ControlMessage>(&mut recv, limit, "surgnav.v1.ControlMessage").await {
             Ok(v1::ControlMessage {
                 message: Some(Control::Command(command)),
-            }) => {
-                // Calibration and registration commands run in the session
-                // core, which has not landed on this server yet.
-                link.send_control(Control::Result(v1::CommandResult {
+            }) => match &link.shared.commands {
+                Some(handler) => {
+                    // A capture takes seconds: answer from its own task.
+                    let answer = handler.handle(&link.device_id, &link.session_id, command);
+                    let link = Arc::clone(&link);
+                    tokio::spawn(async move {
+                        let result = answer.await;
+                        link.send_control(Control::Result(result));
+                    });
+                }
+                None => link.send_control(Control::Result(v1::CommandResult {
                     command_id: command.command_id,
                     outcome: Some(v1::command_result::Outcome::Error(
-                        "headset commands are not available on this server yet".to_owned(),
+                        "this server takes no headset commands".to_owned(),
                     )),
-                }));
-            }
+                })),
+            },
             Ok(v1::ControlMessage {
                 message: Some(Control::Goodbye(goodbye)),
             }) => return End::Goodbye(goodbye.reason),

@@ -1,0 +1,9 @@
+//! What a navigation session keeps and how its steps progress, as plain
+//! data: the shells' session state machine produces these, `surgnav-proto`
+//! converts them to the wire, the session file stores them.
+
+mod record;
+mod step;
+
+pub use record::*;
+pub use step::*;

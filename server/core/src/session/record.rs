@@ -1,0 +1,186 @@
+//! What a session establishes and keeps: tool calibrations, landmark
+//! captures, the registration and verifications. Serialised as the
+//! session file (`<state-dir>/sessions/<session>.json`), which survives a
+//! server restart.
+//!
+//! Poses are stored as row-major 4x4 matrices (mm), readable and checked on
+//! load (a non-rigid matrix is refused, never silently orthonormalised).
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Isometry3, Point3, Unit, Vector3};
+use serde::{Deserialize, Serialize};
+use crate::geometry::{rigid_from_row_major, rigid_to_row_major};
+
+/// Version of the session file format.
+pub const SESSION_FILE_SCHEMA: u32 = 1;
+
+/// How a tool's tip (and shaft) became known.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    Pivot,
+    Spin,
+    Calibrator,
+    MarkerToMarker,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Pivot => "pivot",
+            Method::Spin => "spin",
+            Method::Calibrator => "calibrator",
+            Method::MarkerToMarker => "marker-to-marker",
+        }
+    }
+}
+
+/// A completed calibration of one tool, with its error figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationRecord {
+    pub calibration_id: String,
+    pub tool_id: String,
+    pub method: Method,
+    /// Tip in the tool body's frame (mm).
+    pub tip_offset_mm: [f64; 3],
+    /// Unit shaft direction in the tool body's frame, tip towards handle;
+    /// `None` when the method cannot tell it and none was known.
+    pub shaft_direction: Option<[f64; 3]>,
+    pub rms_residual_mm: f64,
+    pub angular_spread_deg: f64,
+    pub samples_used: u32,
+    pub samples_rejected: u32,
+    pub rotation_range_deg: f64,
+    /// The headset whose frames were used.
+    pub device_id: String,
+    pub completed_unix_ms: u64,
+}
+
+impl CalibrationRecord {
+    pub fn tip_offset(&self) -> Vector3<f64> {
+        Vector3::from(self.tip_offset_mm)
+    }
+    pub fn shaft(&self) -> Option<Unit<Vector3<f64>>> {
+        self.shaft_direction
+            .map(|d| Unit::new_normalize(Vector3::from(d)))
+    }
+}
+
+/// A landmark touched with the pointer and held still.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LandmarkRecord {
+    pub landmark_id: String,
+    pub tool_id: String,
+    /// Averaged over the still window, patient reference body's frame (mm).
+    pub tip_in_reference_mm: [f64; 3],
+    pub spread_mm: f64,
+    pub samples: u32,
+    pub device_id: String,
+}
+
+impl LandmarkRecord {
+    pub fn position(&self) -> Point3<f64> {
+        Point3::from(self.tip_in_reference_mm)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointResidualRecord {
+    pub landmark_id: String,
+    pub residual_mm: f64,
+    pub leave_one_out_error_mm: Option<f64>,
+    pub outlier: bool,
+}
+
+/// Error figures at a target: predicted from the fiducial configuration,
+/// and measured where the target was touched (a held-out landmark).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetRecord {
+    pub target_id: String,
+    pub predicted_tre_mm: f64,
+    pub measured_error_mm: Option<f64>,
+}
+
+/// A paired-point registration, computed and (once accepted) in force.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegistrationRecord {
+    pub registration_id: String,
+    /// The patient reference body the registration is held relative to.
+    pub reference_body: String,
+    /// Image space (LPS, mm) to the reference body's frame, row-major 4x4,
+    /// as computed (before manual nudges).
+    pub reference_from_image: [f64; 16],
+    pub fre_mm: f64,
+    pub points: Vec<PointResidualRecord>,
+    pub estimated_fle_mm: f64,
+    pub targets: Vec<TargetRecord>,
+    pub accepted: bool,
+}
+
+impl RegistrationRecord {
+    pub fn pose(&self) -> Result<Isometry3<f64>, String> {
+        rigid_from_row_major(&self.reference_from_image)
+            .map_err(|e| format!("registration {}: {e}", self.registration_id))
+    }
+}
+
+/// The registration in force, with the operator's manual adjustments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActiveRegistration {
+    pub registration: RegistrationRecord,
+    /// The pose after nudges (row-major 4x4); equals the computed pose
+    /// until the first nudge.
+    pub reference_from_image: [f64; 16],
+    /// Earlier poses, oldest first, for undo.
+    pub undo: Vec<[f64; 16]>,
+}
+
+/// The tool's tip touched to a known landmark after registration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VerificationRecord {
+    pub landmark_id: String,
+    pub tool_id: String,
+    pub error_mm: f64,
+    pub tolerance_mm: f64,
+    pub within_tolerance: bool,
+    pub device_id: String,
+    pub completed_unix_ms: u64,
+}
+
+/// Everything a session keeps; the session file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionRecord {
+    pub schema: u32,
+    pub session_id: String,
+    pub application_name: String,
+    /// Per tool, the calibration in force.
+    pub calibrations: BTreeMap<String, CalibrationRecord>,
+    /// In capture order (undo takes the last).
+    pub landmarks: Vec<LandmarkRecord>,
+    pub registration: Option<ActiveRegistration>,
+    /// Every verification, in order: the session's log of tool checks.
+    pub verifications: Vec<VerificationRecord>,
+}
+
+impl SessionRecord {
+    pub fn empty(session_id: &str, application_name: &str) -> Self {
+        Self {
+            schema: SESSION_FILE_SCHEMA,
+            session_id: session_id.to_owned(),
+            application_name: application_name.to_owned(),
+            calibrations: BTreeMap::new(),
+            landmarks: Vec::new(),
+            registration: None,
+            verifications: Vec::new(),
+        }
+    }
+}
+
+pub fn pose_to_row_major(pose: &Isometry3<f64>) -> [f64; 16] {
+    rigid_to_row_major(pose)
+}
+
+pub fn vector_to_array(v: &Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}

@@ -1,0 +1,619 @@
+//! The session shell: each session's [`NavigationSession`] behind a lock,
+//! the per-headset processor that feeds it raw measurements and applies
+//! what it established, watchers of steps and tracking, persistence, and
+//! the commands operators (gRPC) and wearers (control stream) send.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use nalgebra::Isometry3;
+use surgnav_config::Application;
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::CameraFrame;
+use surgnav_core::session::{
+    ActiveRegistration, LandmarkRecord, Nudge, Outcome, Phase, RegistrationRecord, SessionRecord,
+    StepKind, StepStatus, VerificationRecord,
+};
+use surgnav_core::update::TrackingUpdate;
+use surgnav_vision::TrackerOptions;
+use tokio::sync::{broadcast, watch};
+use tracing::{error, info, warn};
+
+use super::state::{NavigationSession, Observation, SessionConfig, SessionError};
+use super::store::SessionStore;
+use crate::pipeline::{Pipeline, PipelineError};
+use crate::stream::{FrameError, FrameProcessor};
+
+/// Tracking updates kept for a slow watcher before it lags.
+const UPDATE_QUEUE: usize = 256;
+
+/// A monotonic clock that reads like Unix time (ns).
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    base: Instant,
+    base_ns: i64,
+}
+
+impl Clock {
+    fn new() -> Self {
+        let base_ns = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
+            .unwrap_or(0);
+        Self {
+            base: Instant::now(),
+            base_ns,
+        }
+    }
+    fn now_ns(&self) -> i64 {
+        let elapsed = i64::try_from(self.base.elapsed().as_nanos()).unwrap_or(i64::MAX);
+        self.base_ns.saturating_add(elapsed)
+    }
+}
+
+/// One session: its state, its watchers, its file.
+pub struct SessionCell {
+    state: Mutex<NavigationSession>,
+    /// Bumped whenever a step progresses or something is established.
+    progress: watch::Sender<u64>,
+    updates: broadcast::Sender<(String, TrackingUpdate)>,
+    store: Option<SessionStore>,
+    /// What was last written, to write only changes.
+    saved: Mutex<Option<SessionRecord>>,
+    clock: Clock,
+}
+
+impl SessionCell {
+    fn state(&self) -> MutexGuard<'_, NavigationSession> {
+        self.state.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn changed(&self) {
+        self.progress.send_modify(|n| *n += 1);
+    }
+
+    /// Writes the session file when what the session keeps changed.
+    /// A failed write is logged; the state in memory stays in force.
+    fn persist(&self) {
+        let Some(store) = &self.store else {
+            return;
+        };
+        let record = self.state().record().clone();
+        let mut saved = self.saved.lock().unwrap_or_else(PoisonError::into_inner);
+        if saved.as_ref() == Some(&record) {
+            return;
+        }
+        match store.save(&record) {
+            Ok(_) => *saved = Some(record),
+            Err(e) => error!(session = %record.session_id, "session not saved: {e}"),
+        }
+    }
+
+    fn observe(&self, device_id: &str, capture_time_ns: i64, bodies: &[(String, Isometry3<f64>)]) {
+        let changed = {
+            let mut state = self.state();
+            let observation = Observation {
+                device_id,
+                capture_time_ns,
+                bodies,
+            };
+            state.observe(&observation, self.clock.now_ns())
+        };
+        if changed {
+            self.persist();
+            self.changed();
+        }
+    }
+}
+
+struct Inner {
+    application: Arc<Application>,
+    config: SessionConfig,
+    tracker_options: TrackerOptions,
+    display_smoothing: bool,
+    store: Option<SessionStore>,
+    default_session: String,
+    sessions: Mutex<BTreeMap<String, Arc<SessionCell>>>,
+    clock: Clock,
+}
+
+/// All sessions of the server; cheap to clone.
+#[derive(Clone)]
+pub struct SessionHub {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for SessionHub {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionHub")
+            .field("application", &self.inner.application.name)
+            .field("default_session", &self.inner.default_session)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The state of one session as the operator sees it.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    pub record: SessionRecord,
+    pub pending: Option<RegistrationRecord>,
+    pub active: Vec<StepStatus>,
+    pub file: Option<std::path::PathBuf>,
+}
+
+impl SessionHub {
+    /// Sessions of `application`, kept under `state_dir` (none: in memory
+    /// only, for tests). The default session is loaded from its file if
+    /// one was saved; an unreadable file is set aside and reported.
+    pub fn new(
+        application: Arc<Application>,
+        config: SessionConfig,
+        tracker_options: TrackerOptions,
+        display_smoothing: bool,
+        state_dir: Option<&std::path::Path>,
+        default_session: &str,
+    ) -> Self {
+        let hub = Self {
+            inner: Arc::new(Inner {
+                application,
+                config,
+                tracker_options,
+                display_smoothing,
+                store: state_dir.map(SessionStore::new),
+                default_session: default_session.to_owned(),
+                sessions: Mutex::new(BTreeMap::new()),
+                clock: Clock::new(),
+            }),
+        };
+        let cell = hub.open(default_session);
+        if let Some(store) = &hub.inner.store {
+            match store.load(default_session) {
+                Ok(None) => {}
+                Ok(Some(record)) => {
+                    let restored = cell.state().restore(record.clone());
+                    match restored {
+                        Ok(()) => {
+                            *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) =
+                                Some(record.clone());
+                            info!(
+                                session = default_session,
+                                calibrations = record.calibrations.len(),
+                                landmarks = record.landmarks.len(),
+                                registration = record.registration.is_some(),
+                                "session resumed from its file"
+                            );
+                        }
+                        Err(e) => hub.set_aside(store, default_session, &e.to_string()),
+                    }
+                }
+                Err(e) => hub.set_aside(store, default_session, &e.to_string()),
+            }
+        }
+        hub
+    }
+
+    fn set_aside(&self, store: &SessionStore, session_id: &str, why: &str) {
+        let unix_ms = u64::try_from(self.inner.clock.now_ns() / 1_000_000).unwrap_or(0);
+        match store.set_aside(session_id, unix_ms) {
+            Ok(aside) => error!(
+                session = session_id,
+                "{why}: the file is kept as {} and the session starts empty",
+                aside.display()
+            ),
+            Err(e) => error!(session = session_id, "{why}; and it could not be set aside: {e}"),
+        }
+    }
+
+    pub fn application(&self) -> &Application {
+        &self.inner.application
+    }
+
+    pub fn default_session(&self) -> &str {
+        &self.inner.default_session
+    }
+
+    fn open(&self, session_id: &str) -> Arc<SessionCell> {
+        let mut sessions = self
+            .inner
+            .sessions
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        Arc::clone(sessions.entry(session_id.to_owned()).or_insert_with(|| {
+            Arc::new(SessionCell {
+                state: Mutex::new(NavigationSession::new(
+                    session_id,
+                    Arc::clone(&self.inner.application),
+                    self.inner.config,
+                )),
+                progress: watch::channel(0).0,
+                updates: broadcast::channel(UPDATE_QUEUE).0,
+                store: self.inner.store.clone(),
+                saved: Mutex::new(None),
+                clock: self.inner.clock,
+            })
+        }))
+    }
+
+    /// The named session (empty: the default one).
+    pub fn session(&self, session_id: &str) -> Result<Arc<SessionCell>, SessionError> {
+        let id = if session_id.is_empty() {
+            self.inner.default_session.as_str()
+        } else {
+            session_id
+        };
+        let sessions = self
+            .inner
+            .sessions
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        sessions.get(id).cloned().ok_or_else(|| {
+            SessionError::NotFound(format!(
+                "unknown session {id:?}; this server has {:?}",
+                sessions.keys().collect::<Vec<_>>()
+            ))
+        })
+    }
+
+    /// The frame processor of a headset in `session_id`: the tracking
+    /// pipeline, fed with what the session established, feeding the
+    /// session with its raw measurements.
+    pub fn processor(&self, device_id: &str, session_id: &str) -> Box<dyn FrameProcessor> {
+        let cell = match self.session(session_id) {
+            Ok(cell) => cell,
+            Err(e) => return Box::new(Refusing(e.to_string())),
+        };
+        match Pipeline::new(&self.inner.application, self.inner.tracker_options.clone()) {
+            Ok(pipeline) => {
+                let pipeline = if self.inner.display_smoothing {
+                    pipeline.with_display_smoothing()
+                } else {
+                    pipeline
+                };
+                Box::new(SessionProcessor {
+                    pipeline,
+                    cell,
+                    device_id: device_id.to_owned(),
+                    applied_version: 0,
+                })
+            }
+            Err(e) => Box::new(Refusing(e.to_string())),
+        }
+    }
+
+    /// Fails steps that waited too long; call periodically.
+    pub fn tick(&self) {
+        let cells: Vec<Arc<SessionCell>> = self
+            .inner
+            .sessions
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .values()
+            .cloned()
+            .collect();
+        let now_ns = self.inner.clock.now_ns();
+        for cell in cells {
+            if cell.state().tick(now_ns) {
+                cell.changed();
+            }
+        }
+    }
+
+    /// Runs [`Self::tick`] every `period` until the hub is dropped.
+    pub fn spawn_ticker(&self, period: Duration) {
+        let weak = Arc::downgrade(&self.inner);
+        tokio::spawn(async move {
+            let mut interval = tokio::time::interval(period);
+            loop {
+                interval.tick().await;
+                match weak.upgrade() {
+                    Some(inner) => SessionHub { inner }.tick(),
+                    None => return,
+                }
+            }
+        });
+    }
+
+    pub fn start_step(
+        &self,
+        session_id: &str,
+        kind: StepKind,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+    ) -> Result<StepStatus, SessionError> {
+        let cell = self.session(session_id)?;
+        let status = cell
+            .state()
+            .start(kind, duration_s, device_id, self.inner.clock.now_ns())?;
+        info!(session = %cell.state().session_id(), step = %status.step_id, "{}", super::state::describe(&status.kind));
+        cell.changed();
+        Ok(status)
+    }
+
+    pub fn step_status(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.session(session_id)?.state().status(step_id)
+    }
+
+    pub fn cancel_step(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        let cell = self.session(session_id)?;
+        let status = cell.state().cancel(step_id)?;
+        cell.changed();
+        Ok(status)
+    }
+
+    /// A receiver woken whenever a step of the session changes.
+    pub fn watch_steps(&self, session_id: &str) -> Result<watch::Receiver<u64>, SessionError> {
+        Ok(self.session(session_id)?.progress.subscribe())
+    }
+
+    /// Waits for a step to finish (done, failed or cancelled).
+    pub async fn finished(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        let mut progress = self.watch_steps(session_id)?;
+        loop {
+            let status = self.step_status(session_id, step_id)?;
+            if status.phase.is_terminal() {
+                return Ok(status);
+            }
+            if progress.changed().await.is_err() {
+                return Err(SessionError::NotFound("the session closed".to_owned()));
+            }
+        }
+    }
+
+    /// Runs a landmark capture or verification to its end.
+    async fn run_capture(
+        &self,
+        session_id: &str,
+        kind: StepKind,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+    ) -> Result<Outcome, SessionError> {
+        let status = self.start_step(session_id, kind, duration_s, device_id)?;
+        let status = self.finished(session_id, &status.step_id).await?;
+        match (status.phase, status.outcome) {
+            (Phase::Done, Some(outcome)) => {
+                self.session(session_id)?.persist();
+                Ok(outcome)
+            }
+            (Phase::Failed(reason), _) => Err(SessionError::NotReady(reason)),
+            (Phase::Cancelled, _) => Err(SessionError::NotReady(format!(
+                "step {} was cancelled; nothing changed",
+                status.step_id
+            ))),
+            _ => Err(SessionError::NotReady("the step ended without a result".to_owned())),
+        }
+    }
+
+    /// The application's pointer: the tool on a pointer body (the first).
+    pub fn default_pointer(&self) -> Result<String, SessionError> {
+        let app = &self.inner.application;
+        app.tools
+            .iter()
+            .find(|t| {
+                app.bodies
+                    .iter()
+                    .any(|b| b.name == t.body && matches!(b.kind, surgnav_config::BodyKind::Pointer))
+            })
+            .map(|t| t.name.clone())
+            .ok_or_else(|| {
+                SessionError::Invalid("this application has no pointer tool: name the tool".to_owned())
+            })
+    }
+
+    pub async fn capture_landmark(
+        &self,
+        session_id: &str,
+        landmark_id: &str,
+        tool_id: Option<&str>,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+    ) -> Result<LandmarkRecord, SessionError> {
+        let tool_id = match tool_id {
+            Some(t) => t.to_owned(),
+            None => self.default_pointer()?,
+        };
+        let kind = StepKind::Landmark {
+            landmark_id: landmark_id.to_owned(),
+            tool_id,
+        };
+        match self.run_capture(session_id, kind, duration_s, device_id).await? {
+            Outcome::Landmark(record) => Ok(record),
+            _ => Err(SessionError::NotReady("the capture gave no landmark".to_owned())),
+        }
+    }
+
+    pub async fn verify_landmark(
+        &self,
+        session_id: &str,
+        landmark_id: &str,
+        tool_id: Option<&str>,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+    ) -> Result<VerificationRecord, SessionError> {
+        let tool_id = match tool_id {
+            Some(t) => t.to_owned(),
+            None => self.default_pointer()?,
+        };
+        let kind = StepKind::Verification {
+            landmark_id: landmark_id.to_owned(),
+            tool_id,
+        };
+        match self.run_capture(session_id, kind, duration_s, device_id).await? {
+            Outcome::Verification(record) => {
+                if !record.within_tolerance {
+                    warn!(tool = %record.tool_id, landmark = %record.landmark_id, error_mm = record.error_mm,
+                        tolerance_mm = record.tolerance_mm, "tool verification failed: re-calibrate the tool");
+                }
+                Ok(record)
+            }
+            _ => Err(SessionError::NotReady("the verification gave no result".to_owned())),
+        }
+    }
+
+    /// Applies a change to the session's state and saves it.
+    fn change<T>(
+        &self,
+        session_id: &str,
+        f: impl FnOnce(&mut NavigationSession) -> Result<T, SessionError>,
+    ) -> Result<T, SessionError> {
+        let cell = self.session(session_id)?;
+        let result = f(&mut cell.state())?;
+        cell.persist();
+        cell.changed();
+        Ok(result)
+    }
+
+    pub fn undo_landmark(&self, session_id: &str, landmark_id: Option<&str>) -> Result<String, SessionError> {
+        self.change(session_id, |s| s.undo_landmark(landmark_id))
+    }
+
+    pub fn compute_registration(&self, session_id: &str) -> Result<RegistrationRecord, SessionError> {
+        self.change(session_id, NavigationSession::compute_registration)
+    }
+
+    pub fn accept_registration(
+        &self,
+        session_id: &str,
+        registration_id: &str,
+    ) -> Result<RegistrationRecord, SessionError> {
+        self.change(session_id, |s| s.accept_registration(registration_id))
+    }
+
+    pub fn reject_registration(&self, session_id: &str, registration_id: &str) -> Result<(), SessionError> {
+        self.change(session_id, |s| s.reject_registration(registration_id))
+    }
+
+    pub fn nudge(&self, session_id: &str, nudge: Nudge) -> Result<ActiveRegistration, SessionError> {
+        self.change(session_id, |s| s.nudge(nudge))
+    }
+
+    pub fn snapshot(&self, session_id: &str) -> Result<Snapshot, SessionError> {
+        let cell = self.session(session_id)?;
+        let state = cell.state();
+        Ok(Snapshot {
+            record: state.record().clone(),
+            pending: state.pending_registration().cloned(),
+            active: state.active_steps(),
+            file: cell.store.as_ref().and_then(|s| s.path(state.session_id()).ok()),
+        })
+    }
+
+    /// Writes the session file now.
+    pub fn save(&self, session_id: &str) -> Result<Snapshot, SessionError> {
+        let cell = self.session(session_id)?;
+        let store = cell.store.as_ref().ok_or_else(|| {
+            SessionError::NotReady("this server keeps no state directory".to_owned())
+        })?;
+        let record = cell.state().record().clone();
+        store
+            .save(&record)
+            .map_err(|e| SessionError::NotReady(format!("session not saved: {e}")))?;
+        *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
+        self.snapshot(session_id)
+    }
+
+    /// Replaces the session's state with its file. A missing, unreadable
+    /// or mismatched file is refused and the state stays as it was.
+    pub fn load(&self, session_id: &str) -> Result<Snapshot, SessionError> {
+        let cell = self.session(session_id)?;
+        let store = cell.store.as_ref().ok_or_else(|| {
+            SessionError::NotReady("this server keeps no state directory".to_owned())
+        })?;
+        let id = cell.state().session_id().to_owned();
+        let record = store
+            .load(&id)
+            .map_err(|e| SessionError::Invalid(e.to_string()))?
+            .ok_or_else(|| SessionError::NotFound(format!("session {id:?} has no saved file")))?;
+        cell.state().restore(record.clone())?;
+        *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
+        cell.changed();
+        self.snapshot(session_id)
+    }
+
+    /// Every tracking update of the session's headsets, as produced.
+    pub fn watch_tracking(
+        &self,
+        session_id: &str,
+    ) -> Result<broadcast::Receiver<(String, TrackingUpdate)>, SessionError> {
+        Ok(self.session(session_id)?.updates.subscribe())
+    }
+}
+
+/// A headset's processor: the pipeline, kept in step with the session.
+pub struct SessionProcessor {
+    pipeline: Pipeline,
+    cell: Arc<SessionCell>,
+    device_id: String,
+    applied_version: u64,
+}
+
+impl SessionProcessor {
+    fn sync(&mut self) {
+        let navigation = {
+            let state = self.cell.state();
+            if state.version() == self.applied_version {
+                return;
+            }
+            state.navigation()
+        };
+        self.pipeline.apply_navigation(&navigation);
+        self.applied_version = navigation.version;
+    }
+}
+
+impl FrameProcessor for SessionProcessor {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        self.sync();
+        let output = self
+            .pipeline
+            .process(&frame, intrinsics)
+            .map_err(|e: PipelineError| FrameError {
+                sequence: frame.sequence,
+                message: e.to_string(),
+            })?;
+        let measured: Vec<(String, Isometry3<f64>)> = output
+            .measurements
+            .bodies
+            .iter()
+            .filter_map(|m| m.hmd_from_body.map(|pose| (m.body.clone(), pose)))
+            .collect();
+        self.cell
+            .observe(&self.device_id, frame.capture_time_ns, &measured);
+        // No watcher is fine.
+        let _ = self
+            .cell
+            .updates
+            .send((self.device_id.clone(), output.update.clone()));
+        Ok(output.update)
+    }
+}
+
+/// Answers every frame with why the headset's processor could not be made.
+struct Refusing(String);
+
+impl FrameProcessor for Refusing {
+    fn process(
+        &mut self,
+        frame: CameraFrame,
+        _intrinsics: &Intrinsics,
+    ) -> Result<TrackingUpdate, FrameError> {
+        Err(FrameError {
+            sequence: frame.sequence,
+            message: self.0.clone(),
+        })
+    }
+}
+
+impl crate::stream::ProcessorFactory for SessionHub {
+    fn create(&self, device_id: &str) -> Box<dyn FrameProcessor> {
+        self.processor(device_id, "")
+    }
+
+    fn create_in_session(&self, device_id: &str, session_id: &str) -> Box<dyn FrameProcessor> {
+        self.processor(device_id, session_id)
+    }
+}

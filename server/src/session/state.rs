@@ -1,0 +1,1159 @@
+//! One navigation session's state: calibrations and captures in progress,
+//! what they established, and the registration. Pure: fed with each
+//! headset's raw (unsmoothed) body measurements and the time, it never
+//! reads a clock or a socket, so it is tested without either.
+//!
+//! **Invariant:** a refused or failed step leaves what is in force as it
+//! was; nothing is replaced except by a result that passed its checks.
+//!
+//! Frames: every headset measures in its own world (`hmd_from_body`). What
+//! a session keeps is device-independent, so it applies to every headset:
+//! tool tips in their tool body's frame, landmark captures and the
+//! registration in the patient reference body's frame
+//! (`reference_from_image`). Time: `now_ns` is the server's clock (it reads
+//! like Unix time); capture windows are measured on the capturing headset's
+//! own frame timestamps.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Point3, Unit, UnitQuaternion, Vector3};
+use surgnav_config::{Application, BodyKind, Shaft, Tip};
+use surgnav_core::calibration::averaging::{StillnessLimits, ToolTipCalibration};
+use surgnav_core::calibration::calibrator::{CalibratorSample, calibrate_with_calibrator};
+use surgnav_core::calibration::marker_to_marker::{
+    MarkerToMarkerSample, calibrate_marker_to_marker,
+};
+use surgnav_core::calibration::pivot::{PivotConfig, calibrate_pivot};
+use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
+use surgnav_core::geometry::{isometry_is_finite, rotation_angle_between_deg};
+use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
+use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
+use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
+
+use surgnav_core::session::{
+    ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
+    PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
+    StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
+};
+use crate::pipeline::body_from_tip;
+
+/// Thresholds of a session's steps.
+#[derive(Debug, Clone, Copy)]
+pub struct SessionConfig {
+    /// A step fails when the bodies it needs are not seen for this long
+    /// (before it starts capturing, or during its window).
+    pub wait_timeout_s: f64,
+    /// A verified tool tip further than this from its landmark is flagged.
+    pub verification_tolerance_mm: f64,
+    pub pivot: PivotConfig,
+    pub spin: SpinConfig,
+    pub stillness: StillnessLimits,
+    pub capture: CaptureConfig,
+    pub registration: RegistrationConfig,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        Self {
+            wait_timeout_s: 30.0,
+            verification_tolerance_mm: 2.0,
+            pivot: PivotConfig::default(),
+            spin: SpinConfig::default(),
+            stillness: StillnessLimits::default(),
+            capture: CaptureConfig::default(),
+            registration: RegistrationConfig::default(),
+        }
+    }
+}
+
+/// Why a request was refused. The message names what was wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SessionError {
+    /// The request names something this application does not have, or
+    /// cannot serve that request.
+    #[error("{0}")]
+    Invalid(String),
+    /// The request is valid but the session is not ready for it.
+    #[error("{0}")]
+    NotReady(String),
+    #[error("{0}")]
+    NotFound(String),
+}
+
+/// One headset frame's raw measurements.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    pub device_id: &'a str,
+    /// The frame's capture time on the headset's clock.
+    pub capture_time_ns: i64,
+    /// Bodies measured in this frame: `(body, hmd_from_body)`, unsmoothed.
+    pub bodies: &'a [(String, Isometry3<f64>)],
+}
+
+/// What the headsets' pipelines apply: device-independent, versioned.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Navigation {
+    /// Increases whenever a tool tip or the registration changes.
+    pub version: u64,
+    /// Tip frame on the tool body, per tool with a known tip.
+    pub body_from_tip: BTreeMap<String, Isometry3<f64>>,
+    /// `(reference body, reference_from_image)` once a registration is in force.
+    pub registration: Option<(String, Isometry3<f64>)>,
+}
+
+#[derive(Debug, Clone)]
+enum Samples {
+    /// `hmd_from_tool`.
+    Tool(Vec<Isometry3<f64>>),
+    /// `(hmd_from_tool, hmd_from_other)`: calibrator or static reference.
+    ToolAndBody(Vec<(Isometry3<f64>, Isometry3<f64>)>),
+    /// Tip in the reference body's frame (mm).
+    Tip(Vec<Point3<f64>>),
+}
+
+impl Samples {
+    fn len(&self) -> usize {
+        match self {
+            Samples::Tool(v) => v.len(),
+            Samples::ToolAndBody(v) => v.len(),
+            Samples::Tip(v) => v.len(),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Step {
+    status: StepStatus,
+    tool_body: String,
+    /// The second body the step needs in the same frame, if any.
+    other_body: Option<String>,
+    /// For landmark steps: the tip on the tool body, fixed at the start.
+    tip_in_tool_mm: Point3<f64>,
+    samples: Samples,
+    started_ns: i64,
+    first_capture_ns: Option<i64>,
+    last_sample_ns: i64,
+    first_rotation: Option<UnitQuaternion<f64>>,
+}
+
+/// A session's state; see the module documentation.
+#[derive(Debug)]
+pub struct NavigationSession {
+    session_id: String,
+    application: Arc<Application>,
+    config: SessionConfig,
+    record: SessionRecord,
+    pending: Option<RegistrationRecord>,
+    manual: Option<ManualPositioning>,
+    steps: BTreeMap<String, Step>,
+    /// Step ids in start order (to forget the oldest finished ones).
+    step_order: Vec<String>,
+    next_id: u64,
+    version: u64,
+}
+
+/// Finished steps kept for their results.
+const FINISHED_STEPS_KEPT: usize = 64;
+
+impl NavigationSession {
+    pub fn new(session_id: &str, application: Arc<Application>, config: SessionConfig) -> Self {
+        let record = SessionRecord::empty(session_id, &application.name);
+        Self {
+            session_id: session_id.to_owned(),
+            application,
+            config,
+            record,
+            pending: None,
+            manual: None,
+            steps: BTreeMap::new(),
+            step_order: Vec::new(),
+            next_id: 1,
+            version: 1,
+        }
+    }
+
+    pub fn session_id(&self) -> &str {
+        &self.session_id
+    }
+
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
+    /// What the session keeps (for saving).
+    pub fn record(&self) -> &SessionRecord {
+        &self.record
+    }
+
+    /// The registration computed but not yet accepted or rejected.
+    pub fn pending_registration(&self) -> Option<&RegistrationRecord> {
+        self.pending.as_ref()
+    }
+
+    /// Replaces what the session keeps with a saved record, after checking
+    /// it against this application. On error nothing changes.
+    pub fn restore(&mut self, record: SessionRecord) -> Result<(), SessionError> {
+        let invalid = |what: String| SessionError::Invalid(format!("session file: {what}"));
+        if record.schema != SESSION_FILE_SCHEMA {
+            return Err(invalid(format!(
+                "schema {} is not supported (this server reads schema {SESSION_FILE_SCHEMA})",
+                record.schema
+            )));
+        }
+        if record.application_name != self.application.name {
+            return Err(invalid(format!(
+                "it belongs to application {:?}, this server runs {:?}",
+                record.application_name, self.application.name
+            )));
+        }
+        for (tool_id, calibration) in &record.calibrations {
+            if self.tool(tool_id).is_none() || calibration.tool_id != *tool_id {
+                return Err(invalid(format!(
+                    "calibrations.{tool_id}: no such tool in this application"
+                )));
+            }
+            let tip = calibration.tip_offset();
+            let shaft_ok = calibration
+                .shaft_direction
+                .is_none_or(|d| Vector3::from(d).norm() > 0.5 && d.iter().all(|v| v.is_finite()));
+            if !tip.iter().all(|v| v.is_finite()) || !shaft_ok {
+                return Err(invalid(format!(
+                    "calibrations.{tool_id}: tip or shaft is not a finite vector"
+                )));
+            }
+        }
+        for (i, landmark) in record.landmarks.iter().enumerate() {
+            if self.landmark(&landmark.landmark_id).is_none() {
+                return Err(invalid(format!(
+                    "landmarks[{i}]: no landmark {:?} in this application",
+                    landmark.landmark_id
+                )));
+            }
+            if !landmark.tip_in_reference_mm.iter().all(|v| v.is_finite()) {
+                return Err(invalid(format!("landmarks[{i}]: position is not finite")));
+            }
+        }
+        let manual = match &record.registration {
+            None => None,
+            Some(active) => {
+                if self.body(&active.registration.reference_body).is_none() {
+                    return Err(invalid(format!(
+                        "registration: no reference body {:?} in this application",
+                        active.registration.reference_body
+                    )));
+                }
+                let mut poses = Vec::with_capacity(active.undo.len() + 1);
+                for (i, m) in active.undo.iter().enumerate() {
+                    poses.push(
+                        surgnav_core::geometry::rigid_from_row_major(m)
+                            .map_err(|e| invalid(format!("registration.undo[{i}]: {e}")))?,
+                    );
+                }
+                poses.push(
+                    surgnav_core::geometry::rigid_from_row_major(&active.reference_from_image)
+                        .map_err(|e| invalid(format!("registration.reference_from_image: {e}")))?,
+                );
+                active.registration.pose().map_err(invalid)?;
+                let mut manual = ManualPositioning::new(poses[0]);
+                for pose in &poses[1..] {
+                    manual
+                        .set(*pose)
+                        .map_err(|e| invalid(format!("registration: {e}")))?;
+                }
+                Some(manual)
+            }
+        };
+        self.next_id = self.next_id.max(next_free_id(&record));
+        self.record = SessionRecord {
+            session_id: self.session_id.clone(),
+            ..record
+        };
+        self.manual = manual;
+        self.pending = None;
+        self.version += 1;
+        Ok(())
+    }
+
+    /// What the headsets' pipelines apply.
+    pub fn navigation(&self) -> Navigation {
+        let body_from_tip = self
+            .application
+            .tools
+            .iter()
+            .filter_map(|tool| {
+                let (tip, shaft) = self.tip_and_shaft(&tool.name)?;
+                Some((tool.name.clone(), body_from_tip(tip, shaft.as_ref())))
+            })
+            .collect();
+        let registration = self
+            .record
+            .registration
+            .as_ref()
+            .zip(self.manual.as_ref())
+            .map(|(active, manual)| {
+                (
+                    active.registration.reference_body.clone(),
+                    manual.reference_from_image(),
+                )
+            });
+        Navigation {
+            version: self.version,
+            body_from_tip,
+            registration,
+        }
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Starts a step; it captures from the first headset that sees what it
+    /// needs (or only from `device_id`, when given).
+    pub fn start(
+        &mut self,
+        kind: StepKind,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+        now_ns: i64,
+    ) -> Result<StepStatus, SessionError> {
+        let tool_id = kind.tool_id().to_owned();
+        let tool = self.tool(&tool_id).ok_or_else(|| {
+            SessionError::Invalid(format!(
+                "unknown tool {tool_id:?}; this application has {:?}",
+                self.application
+                    .tools
+                    .iter()
+                    .map(|t| &t.name)
+                    .collect::<Vec<_>>()
+            ))
+        })?;
+        let tool_body = tool.body.clone();
+        if let Some(busy) = self
+            .steps
+            .values()
+            .find(|s| !s.status.phase.is_terminal() && s.status.kind.tool_id() == tool_id)
+        {
+            return Err(SessionError::NotReady(format!(
+                "tool {tool_id:?} is busy with step {} ({}); cancel it or wait",
+                busy.status.step_id,
+                describe(&busy.status.kind)
+            )));
+        }
+        if let Some(d) = duration_s {
+            if !(d.is_finite() && d > 0.0 && d <= 600.0) {
+                return Err(SessionError::Invalid(format!(
+                    "duration_s {d} must be between 0 and 600 s (0 uses the application's)"
+                )));
+            }
+        }
+        let capture = &self.application.capture;
+        let (default_s, other_body, samples, tip_in_tool_mm, prefix) = match &kind {
+            StepKind::Calibration { method, hole, .. } => {
+                let (default_s, other, samples) = self.calibration_needs(&tool_id, *method, hole)?;
+                (default_s, other, samples, Point3::origin(), "cal")
+            }
+            StepKind::Landmark { landmark_id, .. } | StepKind::Verification { landmark_id, .. } => {
+                if self.landmark(landmark_id).is_none() {
+                    return Err(SessionError::Invalid(format!(
+                        "unknown landmark {landmark_id:?}; this application has {:?}",
+                        self.application
+                            .landmarks
+                            .iter()
+                            .map(|l| &l.name)
+                            .collect::<Vec<_>>()
+                    )));
+                }
+                let verification = matches!(kind, StepKind::Verification { .. });
+                if verification && self.record.registration.is_none() {
+                    return Err(SessionError::NotReady(
+                        "no registration is in force: register (and accept) before verifying"
+                            .to_owned(),
+                    ));
+                }
+                let (tip, _) = self.tip_and_shaft(&tool_id).ok_or_else(|| {
+                    SessionError::NotReady(format!(
+                        "tool {tool_id:?} has no tip yet: calibrate it first"
+                    ))
+                })?;
+                let reference = self.patient_reference()?;
+                (
+                    capture.landmark_s,
+                    Some(reference),
+                    Samples::Tip(Vec::new()),
+                    Point3::from(tip),
+                    if verification { "ver" } else { "cap" },
+                )
+            }
+        };
+        let step_id = format!("{prefix}-{}", self.next_id);
+        self.next_id += 1;
+        let status = StepStatus {
+            step_id: step_id.clone(),
+            kind,
+            phase: Phase::WaitingForTool,
+            samples: 0,
+            elapsed_s: 0.0,
+            duration_s: duration_s.unwrap_or(default_s),
+            rotation_range_deg: 0.0,
+            device_id: device_id.map(str::to_owned),
+            outcome: None,
+        };
+        self.steps.insert(
+            step_id.clone(),
+            Step {
+                status: status.clone(),
+                tool_body,
+                other_body,
+                tip_in_tool_mm,
+                samples,
+                started_ns: now_ns,
+                first_capture_ns: None,
+                last_sample_ns: now_ns,
+                first_rotation: None,
+            },
+        );
+        self.step_order.push(step_id);
+        self.forget_old_steps();
+        Ok(status)
+    }
+
+    fn calibration_needs(
+        &self,
+        tool_id: &str,
+        method: Method,
+        hole: &Option<String>,
+    ) -> Result<(f64, Option<String>, Samples), SessionError> {
+        let capture = &self.application.capture;
+        Ok(match method {
+            Method::Pivot => (capture.pivot_s, None, Samples::Tool(Vec::new())),
+            Method::Spin => {
+                if self.tip_and_shaft(tool_id).is_none() {
+                    return Err(SessionError::NotReady(format!(
+                        "spin calibration orients the shaft through the tip: pivot-calibrate {tool_id:?} first"
+                    )));
+                }
+                (capture.spin_s, None, Samples::Tool(Vec::new()))
+            }
+            Method::Calibrator => {
+                let (calibrator, holes) = self
+                    .application
+                    .bodies
+                    .iter()
+                    .find_map(|b| match &b.kind {
+                        BodyKind::Calibrator { holes } => Some((b.name.clone(), holes)),
+                        _ => None,
+                    })
+                    .ok_or_else(|| {
+                        SessionError::Invalid("this application has no calibrator body".to_owned())
+                    })?;
+                let names: Vec<&String> = holes.iter().map(|h| &h.name).collect();
+                match hole {
+                    Some(h) if holes.iter().any(|x| &x.name == h) => {}
+                    Some(h) => {
+                        return Err(SessionError::Invalid(format!(
+                            "calibrator {calibrator:?} has no hole {h:?}; it has {names:?}"
+                        )));
+                    }
+                    None => {
+                        return Err(SessionError::Invalid(format!(
+                            "a calibrator calibration names its hole: one of {names:?}"
+                        )));
+                    }
+                }
+                (
+                    capture.calibrator_s,
+                    Some(calibrator),
+                    Samples::ToolAndBody(Vec::new()),
+                )
+            }
+            Method::MarkerToMarker => {
+                let reference = self
+                    .application
+                    .bodies
+                    .iter()
+                    .find(|b| {
+                        matches!(
+                            &b.kind,
+                            BodyKind::StaticReference {
+                                cylinder: Some(_),
+                                ..
+                            }
+                        )
+                    })
+                    .ok_or_else(|| {
+                        SessionError::Invalid(
+                            "marker-to-marker calibration needs a static reference body with a cylinder; this application has none"
+                                .to_owned(),
+                        )
+                    })?;
+                (
+                    capture.marker_to_marker_s,
+                    Some(reference.name.clone()),
+                    Samples::ToolAndBody(Vec::new()),
+                )
+            }
+        })
+    }
+
+    pub fn status(&self, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.steps
+            .get(step_id)
+            .map(|s| s.status.clone())
+            .ok_or_else(|| SessionError::NotFound(format!("no step {step_id:?} in this session")))
+    }
+
+    /// Steps not yet finished.
+    pub fn active_steps(&self) -> Vec<StepStatus> {
+        self.steps
+            .values()
+            .filter(|s| !s.status.phase.is_terminal())
+            .map(|s| s.status.clone())
+            .collect()
+    }
+
+    pub fn cancel(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
+        let step = self
+            .steps
+            .get_mut(step_id)
+            .ok_or_else(|| SessionError::NotFound(format!("no step {step_id:?} in this session")))?;
+        if !step.status.phase.is_terminal() {
+            step.status.phase = Phase::Cancelled;
+        }
+        Ok(step.status.clone())
+    }
+
+    /// Feeds one frame's raw measurements. Returns whether any step
+    /// progressed (so watchers are woken).
+    pub fn observe(&mut self, observation: &Observation<'_>, now_ns: i64) -> bool {
+        let find = |body: &str| {
+            observation
+                .bodies
+                .iter()
+                .find(|(b, pose)| b == body && isometry_is_finite(pose))
+                .map(|(_, pose)| *pose)
+        };
+        let mut finished = Vec::new();
+        let mut changed = false;
+        for (id, step) in &mut self.steps {
+            if step.status.phase.is_terminal() {
+                continue;
+            }
+            if step
+                .status
+                .device_id
+                .as_deref()
+                .is_some_and(|d| d != observation.device_id)
+            {
+                continue;
+            }
+            let Some(hmd_from_tool) = find(&step.tool_body) else {
+                continue;
+            };
+            let other = match &step.other_body {
+                Some(body) => match find(body) {
+                    Some(pose) => Some(pose),
+                    None => continue,
+                },
+                None => None,
+            };
+            match (&mut step.samples, other) {
+                (Samples::Tool(v), _) => v.push(hmd_from_tool),
+                (Samples::ToolAndBody(v), Some(other)) => v.push((hmd_from_tool, other)),
+                (Samples::Tip(v), Some(hmd_from_reference)) => {
+                    v.push(hmd_from_reference.inverse() * (hmd_from_tool * step.tip_in_tool_mm));
+                }
+                _ => continue,
+            }
+            changed = true;
+            step.last_sample_ns = now_ns;
+            let first = *step
+                .first_capture_ns
+                .get_or_insert(observation.capture_time_ns);
+            let first_rotation = *step.first_rotation.get_or_insert(hmd_from_tool.rotation);
+            let status = &mut step.status;
+            status.device_id = Some(observation.device_id.to_owned());
+            status.phase = Phase::Capturing;
+            status.samples = u32::try_from(step.samples.len()).unwrap_or(u32::MAX);
+            status.elapsed_s = (observation.capture_time_ns - first) as f64 * 1e-9;
+            status.rotation_range_deg = status
+                .rotation_range_deg
+                .max(rotation_angle_between_deg(&first_rotation, &hmd_from_tool.rotation));
+            if status.elapsed_s >= status.duration_s {
+                finished.push(id.clone());
+            }
+        }
+        for id in finished {
+            self.finish(&id, now_ns);
+        }
+        changed
+    }
+
+    /// Fails steps whose bodies have not been seen for the wait timeout.
+    /// Returns whether any step changed.
+    pub fn tick(&mut self, now_ns: i64) -> bool {
+        let timeout_ns = (self.config.wait_timeout_s * 1e9) as i64;
+        let mut changed = false;
+        for step in self.steps.values_mut() {
+            if step.status.phase.is_terminal() {
+                continue;
+            }
+            let since = if step.first_capture_ns.is_some() {
+                step.last_sample_ns
+            } else {
+                step.started_ns
+            };
+            if now_ns.saturating_sub(since) > timeout_ns {
+                let bodies = match &step.other_body {
+                    Some(other) => format!("bodies {:?} and {other:?}", step.tool_body),
+                    None => format!("body {:?}", step.tool_body),
+                };
+                let when = if step.first_capture_ns.is_some() {
+                    "stopped being tracked during the capture"
+                } else {
+                    "was not seen by any headset of the session"
+                };
+                step.status.phase = Phase::Failed(format!(
+                    "{bodies} {when} for {:.0} s: nothing changed",
+                    self.config.wait_timeout_s
+                ));
+                changed = true;
+            }
+        }
+        changed
+    }
+
+    fn finish(&mut self, step_id: &str, now_ns: i64) {
+        let Some(step) = self.steps.get(step_id).cloned() else {
+            return;
+        };
+        let device_id = step.status.device_id.clone().unwrap_or_default();
+        let completed_unix_ms = u64::try_from(now_ns / 1_000_000).unwrap_or(0);
+        let result = match &step.status.kind {
+            StepKind::Calibration {
+                tool_id,
+                method,
+                hole,
+            } => self
+                .compute_calibration(tool_id, *method, hole.as_deref(), &step.samples)
+                .map(|mut record| {
+                    record.calibration_id = step.status.step_id.clone();
+                    record.device_id = device_id.clone();
+                    record.completed_unix_ms = completed_unix_ms;
+                    record.rotation_range_deg =
+                        record.rotation_range_deg.max(step.status.rotation_range_deg);
+                    Outcome::Calibration(record)
+                }),
+            StepKind::Landmark {
+                landmark_id,
+                tool_id,
+            }
+            | StepKind::Verification {
+                landmark_id,
+                tool_id,
+            } => match &step.samples {
+                Samples::Tip(tips) => capture_landmark(tips, &self.config.capture)
+                    .map_err(|e| e.to_string())
+                    .and_then(|capture| {
+                        let record = LandmarkRecord {
+                            landmark_id: landmark_id.clone(),
+                            tool_id: tool_id.clone(),
+                            tip_in_reference_mm: vector_to_array(&capture.position_mm.coords),
+                            spread_mm: capture.spread_rms_mm,
+                            samples: u32::try_from(capture.sample_count).unwrap_or(u32::MAX),
+                            device_id: device_id.clone(),
+                        };
+                        if matches!(step.status.kind, StepKind::Landmark { .. }) {
+                            return Ok(Outcome::Landmark(record));
+                        }
+                        let expected = self.expected_in_reference(landmark_id)?;
+                        let error_mm = (record.position() - expected).norm();
+                        let tolerance_mm = self.config.verification_tolerance_mm;
+                        Ok(Outcome::Verification(VerificationRecord {
+                            landmark_id: landmark_id.clone(),
+                            tool_id: tool_id.clone(),
+                            error_mm,
+                            tolerance_mm,
+                            within_tolerance: error_mm <= tolerance_mm,
+                            device_id: device_id.clone(),
+                            completed_unix_ms,
+                        }))
+                    }),
+                _ => Err("internal: landmark step without tip samples".to_owned()),
+            },
+        };
+        let phase = match &result {
+            Ok(outcome) => {
+                self.install(outcome.clone());
+                Phase::Done
+            }
+            Err(reason) => Phase::Failed(format!("{reason}; nothing changed")),
+        };
+        if let Some(step) = self.steps.get_mut(step_id) {
+            step.status.phase = phase;
+            step.status.outcome = result.ok();
+        }
+    }
+
+    fn install(&mut self, outcome: Outcome) {
+        match outcome {
+            Outcome::Calibration(record) => {
+                self.record
+                    .calibrations
+                    .insert(record.tool_id.clone(), record);
+                self.version += 1;
+            }
+            Outcome::Landmark(record) => {
+                // A recapture replaces the earlier capture of that landmark.
+                self.record
+                    .landmarks
+                    .retain(|l| l.landmark_id != record.landmark_id);
+                self.record.landmarks.push(record);
+            }
+            Outcome::Verification(record) => self.record.verifications.push(record),
+        }
+    }
+
+    fn compute_calibration(
+        &self,
+        tool_id: &str,
+        method: Method,
+        hole: Option<&str>,
+        samples: &Samples,
+    ) -> Result<CalibrationRecord, String> {
+        let known_shaft = self.tip_and_shaft(tool_id).and_then(|(_, shaft)| shaft);
+        let base = |tip: Vector3<f64>, shaft: Option<Unit<Vector3<f64>>>| CalibrationRecord {
+            calibration_id: String::new(),
+            tool_id: tool_id.to_owned(),
+            method,
+            tip_offset_mm: vector_to_array(&tip),
+            shaft_direction: shaft.map(|s| vector_to_array(&s)),
+            rms_residual_mm: 0.0,
+            angular_spread_deg: 0.0,
+            samples_used: 0,
+            samples_rejected: 0,
+            rotation_range_deg: 0.0,
+            device_id: String::new(),
+            completed_unix_ms: 0,
+        };
+        let averaged = |c: ToolTipCalibration| CalibrationRecord {
+            rms_residual_mm: c.spread.translation_rms_mm,
+            angular_spread_deg: c.spread.angular_rms_deg,
+            samples_used: u32::try_from(c.spread.sample_count).unwrap_or(u32::MAX),
+            ..base(c.tip_offset_mm, Some(c.shaft_direction_in_tool))
+        };
+        match (method, samples) {
+            (Method::Pivot, Samples::Tool(poses)) => {
+                let pivot = calibrate_pivot(poses, &self.config.pivot).map_err(|e| e.to_string())?;
+                Ok(CalibrationRecord {
+                    rms_residual_mm: pivot.rms_residual_mm,
+                    samples_used: u32::try_from(pivot.samples_used).unwrap_or(u32::MAX),
+                    samples_rejected: u32::try_from(pivot.samples_rejected).unwrap_or(u32::MAX),
+                    rotation_range_deg: pivot.rotation_coverage.max_angle_deg,
+                    ..base(pivot.tip_offset_mm, known_shaft)
+                })
+            }
+            (Method::Spin, Samples::Tool(poses)) => {
+                let (tip, _) = self
+                    .tip_and_shaft(tool_id)
+                    .ok_or_else(|| "the tool has no tip to spin about".to_owned())?;
+                let spin = calibrate_spin(poses, &tip, &self.config.spin).map_err(|e| e.to_string())?;
+                Ok(CalibrationRecord {
+                    angular_spread_deg: spin.off_axis_rms_deg,
+                    samples_used: u32::try_from(spin.sample_count).unwrap_or(u32::MAX),
+                    rotation_range_deg: spin.spin_range_deg,
+                    ..base(tip, Some(spin.shaft_direction_in_tool))
+                })
+            }
+            (Method::Calibrator, Samples::ToolAndBody(pairs)) => {
+                let body_from_hole = self
+                    .application
+                    .bodies
+                    .iter()
+                    .find_map(|b| match &b.kind {
+                        BodyKind::Calibrator { holes } => holes
+                            .iter()
+                            .find(|h| Some(h.name.as_str()) == hole)
+                            .map(|h| h.body_from_hole),
+                        _ => None,
+                    })
+                    .ok_or_else(|| format!("calibrator hole {hole:?} vanished"))?;
+                let samples: Vec<CalibratorSample> = pairs
+                    .iter()
+                    .map(|(hmd_from_tool, hmd_from_calibrator)| CalibratorSample {
+                        world_from_tool: *hmd_from_tool,
+                        world_from_hole: hmd_from_calibrator * body_from_hole,
+                    })
+                    .collect();
+                calibrate_with_calibrator(&samples, &self.config.stillness)
+                    .map(averaged)
+                    .map_err(|e| e.to_string())
+            }
+            (Method::MarkerToMarker, Samples::ToolAndBody(pairs)) => {
+                let reference_from_cylinder = self
+                    .application
+                    .bodies
+                    .iter()
+                    .find_map(|b| match &b.kind {
+                        BodyKind::StaticReference {
+                            cylinder: Some(c), ..
+                        } => Some(c.body_from_cylinder),
+                        _ => None,
+                    })
+                    .ok_or_else(|| "the static reference's cylinder vanished".to_owned())?;
+                let samples: Vec<MarkerToMarkerSample> = pairs
+                    .iter()
+                    .map(|(tool, reference)| MarkerToMarkerSample {
+                        world_from_tool: *tool,
+                        world_from_reference: *reference,
+                    })
+                    .collect();
+                calibrate_marker_to_marker(
+                    &samples,
+                    &reference_from_cylinder,
+                    &self.config.stillness,
+                )
+                .map(averaged)
+                .map_err(|e| e.to_string())
+            }
+            _ => Err("internal: calibration samples of the wrong kind".to_owned()),
+        }
+    }
+
+    /// Drops a landmark capture (the last one when `landmark_id` is `None`).
+    pub fn undo_landmark(&mut self, landmark_id: Option<&str>) -> Result<String, SessionError> {
+        let index = match landmark_id {
+            None => self.record.landmarks.len().checked_sub(1),
+            Some(id) => self
+                .record
+                .landmarks
+                .iter()
+                .position(|l| l.landmark_id == id),
+        }
+        .ok_or_else(|| {
+            SessionError::NotFound(match landmark_id {
+                None => "no landmark has been captured".to_owned(),
+                Some(id) => format!("landmark {id:?} has not been captured"),
+            })
+        })?;
+        Ok(self.record.landmarks.remove(index).landmark_id)
+    }
+
+    /// Registers the model to the captured landmarks marked `register`; the
+    /// other captured landmarks measure the error at held-out points. The
+    /// result is pending until accepted; what is in force stays.
+    pub fn compute_registration(&mut self) -> Result<RegistrationRecord, SessionError> {
+        let reference_body = self.patient_reference()?;
+        let mut image = Vec::new();
+        let mut reference = Vec::new();
+        let mut ids = Vec::new();
+        let mut held_out = Vec::new();
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if landmark.register {
+                image.push(landmark.position_mm);
+                reference.push(capture.position());
+                ids.push(capture.landmark_id.clone());
+            } else {
+                held_out.push((landmark.position_mm, capture.position(), &landmark.name));
+            }
+        }
+        let result = register_paired_points(&image, &reference, &self.config.registration)
+            .map_err(|e| {
+                SessionError::NotReady(format!(
+                    "registration refused: {e} (captured registration landmarks: {ids:?}); what is in force stays"
+                ))
+            })?;
+        let points = ids
+            .iter()
+            .enumerate()
+            .map(|(i, id)| PointResidualRecord {
+                landmark_id: id.clone(),
+                residual_mm: result.residuals_mm[i],
+                leave_one_out_error_mm: result.leave_one_out_errors_mm[i],
+                outlier: result.outliers.contains(&i),
+            })
+            .collect();
+        let mut targets: Vec<TargetRecord> = Vec::new();
+        for landmark in self.application.landmarks.iter().filter(|l| !l.register) {
+            let measured = held_out
+                .iter()
+                .find(|(_, _, name)| **name == landmark.name)
+                .map(|(image_mm, reference_mm, _)| {
+                    (result.reference_from_image * image_mm - reference_mm).norm()
+                });
+            targets.push(TargetRecord {
+                target_id: landmark.name.clone(),
+                predicted_tre_mm: result.predicted_tre_mm(&landmark.position_mm),
+                measured_error_mm: measured,
+            });
+        }
+        for trajectory in &self.application.trajectories {
+            for (end, point) in [("entry", trajectory.entry_mm), ("exit", trajectory.exit_mm)] {
+                targets.push(TargetRecord {
+                    target_id: format!("{}.{end}", trajectory.name),
+                    predicted_tre_mm: result.predicted_tre_mm(&point),
+                    measured_error_mm: None,
+                });
+            }
+        }
+        let record = RegistrationRecord {
+            registration_id: format!("reg-{}", self.next_id),
+            reference_body,
+            reference_from_image: pose_to_row_major(&result.reference_from_image),
+            fre_mm: result.fre_mm,
+            points,
+            estimated_fle_mm: result.estimated_fle_mm,
+            targets,
+            accepted: false,
+        };
+        self.next_id += 1;
+        self.pending = Some(record.clone());
+        Ok(record)
+    }
+
+    /// Puts the pending registration in force.
+    pub fn accept_registration(
+        &mut self,
+        registration_id: &str,
+    ) -> Result<RegistrationRecord, SessionError> {
+        let pending = self.take_pending(registration_id)?;
+        let pose = pending.pose().map_err(SessionError::Invalid)?;
+        let mut record = pending;
+        record.accepted = true;
+        self.record.registration = Some(ActiveRegistration {
+            registration: record.clone(),
+            reference_from_image: pose_to_row_major(&pose),
+            undo: Vec::new(),
+        });
+        self.manual = Some(ManualPositioning::new(pose));
+        self.version += 1;
+        Ok(record)
+    }
+
+    /// Discards the pending registration, or, when `registration_id` names
+    /// the one in force, withdraws it (the model is no longer shown).
+    pub fn reject_registration(&mut self, registration_id: &str) -> Result<(), SessionError> {
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|p| p.registration_id == registration_id)
+        {
+            self.pending = None;
+            return Ok(());
+        }
+        if self
+            .record
+            .registration
+            .as_ref()
+            .is_some_and(|a| a.registration.registration_id == registration_id)
+        {
+            self.record.registration = None;
+            self.manual = None;
+            self.version += 1;
+            return Ok(());
+        }
+        Err(SessionError::NotFound(format!(
+            "no registration {registration_id:?} is pending or in force"
+        )))
+    }
+
+    fn take_pending(&mut self, registration_id: &str) -> Result<RegistrationRecord, SessionError> {
+        match &self.pending {
+            Some(p) if p.registration_id == registration_id => {}
+            Some(p) => {
+                return Err(SessionError::NotFound(format!(
+                    "registration {registration_id:?} is not pending (pending: {:?})",
+                    p.registration_id
+                )));
+            }
+            None => {
+                return Err(SessionError::NotFound(format!(
+                    "registration {registration_id:?} is not pending: compute one first"
+                )));
+            }
+        }
+        self.pending
+            .take()
+            .ok_or_else(|| SessionError::NotFound("no pending registration".to_owned()))
+    }
+
+    /// Adjusts the registration in force by hand (or undoes the last nudge).
+    pub fn nudge(&mut self, nudge: Nudge) -> Result<ActiveRegistration, SessionError> {
+        let centre_mm = self.registration_centre();
+        let (Some(manual), Some(active)) = (self.manual.as_mut(), self.record.registration.as_mut())
+        else {
+            return Err(SessionError::NotReady(
+                "no registration is in force to nudge".to_owned(),
+            ));
+        };
+        let adjustment = match nudge {
+            Nudge::Undo => {
+                if !manual.undo() {
+                    return Err(SessionError::NotReady("no nudge to undo".to_owned()));
+                }
+                None
+            }
+            Nudge::SixDof(delta) => Some(Adjustment::SixDof {
+                delta,
+                frame: AdjustmentFrame::Model,
+            }),
+            Nudge::Translate { axis, distance_mm } => Some(Adjustment::Translate {
+                axis,
+                distance_mm,
+                frame: AdjustmentFrame::Model,
+            }),
+            Nudge::Rotate { axis, angle_deg } => Some(Adjustment::Rotate {
+                axis,
+                angle_deg,
+                centre_mm,
+                frame: AdjustmentFrame::Model,
+            }),
+        };
+        if let Some(adjustment) = adjustment {
+            manual
+                .apply(&adjustment)
+                .map_err(|e| SessionError::Invalid(format!("nudge refused: {e}")))?;
+        }
+        let previous = active.reference_from_image;
+        let current = pose_to_row_major(&manual.reference_from_image());
+        if matches!(nudge, Nudge::Undo) {
+            active.undo.pop();
+        } else {
+            active.undo.push(previous);
+        }
+        active.reference_from_image = current;
+        self.version += 1;
+        Ok(active.clone())
+    }
+
+    /// Centre for single-axis rotations: the registration landmarks' centroid
+    /// (image space), so a small turn does not swing the model away.
+    fn registration_centre(&self) -> Point3<f64> {
+        let points: Vec<Point3<f64>> = self
+            .application
+            .landmarks
+            .iter()
+            .filter(|l| l.register)
+            .map(|l| l.position_mm)
+            .collect();
+        surgnav_core::geometry::centroid(&points).unwrap_or_else(Point3::origin)
+    }
+
+    fn expected_in_reference(&self, landmark_id: &str) -> Result<Point3<f64>, String> {
+        let landmark = self
+            .landmark(landmark_id)
+            .ok_or_else(|| format!("unknown landmark {landmark_id:?}"))?;
+        let manual = self
+            .manual
+            .as_ref()
+            .ok_or_else(|| "the registration was withdrawn during the capture".to_owned())?;
+        Ok(manual.reference_from_image() * landmark.position_mm)
+    }
+
+    /// The tip (tool body frame, mm) and shaft of a tool: calibrated, else by design.
+    fn tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Unit<Vector3<f64>>>)> {
+        let tool = self.tool(tool_id)?;
+        let design_shaft = match &tool.shaft {
+            Shaft::Design { direction_in_body } => Some(*direction_in_body),
+            _ => None,
+        };
+        if let Some(calibration) = self.record.calibrations.get(tool_id) {
+            return Some((
+                calibration.tip_offset(),
+                calibration.shaft().or(design_shaft),
+            ));
+        }
+        match &tool.tip {
+            Tip::Design { tip_in_body_mm } => Some((tip_in_body_mm.coords, design_shaft)),
+            Tip::Calibrate(_) => None,
+        }
+    }
+
+    fn patient_reference(&self) -> Result<String, SessionError> {
+        self.application
+            .bodies
+            .iter()
+            .find(|b| matches!(b.kind, BodyKind::PatientReference))
+            .map(|b| b.name.clone())
+            .ok_or_else(|| {
+                SessionError::Invalid(
+                    "this application has no patient reference body to register to".to_owned(),
+                )
+            })
+    }
+
+    fn tool(&self, tool_id: &str) -> Option<&surgnav_config::Tool> {
+        self.application.tools.iter().find(|t| t.name == tool_id)
+    }
+
+    fn body(&self, body_id: &str) -> Option<&surgnav_config::RigidBody> {
+        self.application.bodies.iter().find(|b| b.name == body_id)
+    }
+
+    fn landmark(&self, landmark_id: &str) -> Option<&surgnav_config::Landmark> {
+        self.application
+            .landmarks
+            .iter()
+            .find(|l| l.name == landmark_id)
+    }
+
+    fn forget_old_steps(&mut self) {
+        while self.step_order.len() > FINISHED_STEPS_KEPT {
+            let Some(position) = self.step_order.iter().position(|id| {
+                self.steps
+                    .get(id)
+                    .is_none_or(|s| s.status.phase.is_terminal())
+            }) else {
+                break;
+            };
+            let id = self.step_order.remove(position);
+            self.steps.remove(&id);
+        }
+    }
+}
+
+pub fn describe(kind: &StepKind) -> String {
+    match kind {
+        StepKind::Calibration {
+            tool_id, method, ..
+        } => format!("{} calibration of {tool_id}", method.name()),
+        StepKind::Landmark {
+            landmark_id,
+            tool_id,
+        } => format!("capture of landmark {landmark_id} with {tool_id}"),
+        StepKind::Verification {
+            landmark_id,
+            tool_id,
+        } => format!("verification of {tool_id} at landmark {landmark_id}"),
+    }
+}
+
+/// The first id number not used by a saved record's steps.
+fn next_free_id(record: &SessionRecord) -> u64 {
+    let number = |id: &str| {
+        id.rsplit('-')
+            .next()
+            .and_then(|n| n.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    record
+        .calibrations
+        .values()
+        .map(|c| number(&c.calibration_id))
+        .chain(
+            record
+                .registration
+                .iter()
+                .map(|r| number(&r.registration.registration_id)),
+        )
+        .max()
+        .unwrap_or(0)
+        + 1
+}
+
+#[cfg(test)]
+#[path = "state_tests.rs"]
+mod tests;

@@ -1,0 +1,570 @@
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use surgnav_core::manual::Axis;
+use surgnav_core::session::{Method, Nudge, Outcome, Phase, StepKind};
+
+use super::*;
+
+const S: i64 = 1_000_000_000;
+/// Frames at 30 Hz.
+const FRAME_NS: i64 = S / 30;
+/// Geometry built from exact poses: only floating-point error remains.
+const EXACT_MM: f64 = 1e-6;
+
+fn application() -> Arc<Application> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/examples/ventricular_catheter.toml"
+    );
+    Arc::new(surgnav_config::load(std::path::Path::new(path)).unwrap())
+}
+
+fn session() -> NavigationSession {
+    NavigationSession::new("or-1", application(), SessionConfig::default())
+}
+
+fn pose(t: [f64; 3], r_deg: [f64; 3]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_euler_angles(
+            r_deg[0].to_radians(),
+            r_deg[1].to_radians(),
+            r_deg[2].to_radians(),
+        ),
+    )
+}
+
+/// Feeds one frame; returns the new time.
+fn feed(s: &mut NavigationSession, device: &str, t_ns: i64, bodies: &[(&str, Isometry3<f64>)]) {
+    let bodies: Vec<(String, Isometry3<f64>)> =
+        bodies.iter().map(|(b, p)| ((*b).to_owned(), *p)).collect();
+    s.observe(
+        &Observation {
+            device_id: device,
+            capture_time_ns: t_ns,
+            bodies: &bodies,
+        },
+        t_ns,
+    );
+}
+
+/// `hmd_from_tool` poses pivoting a tip at `tip_in_tool` about `pivot_in_hmd`.
+fn pivoting(tip_in_tool: Vector3<f64>, pivot_in_hmd: Point3<f64>, n: usize) -> Vec<Isometry3<f64>> {
+    (0..n)
+        .map(|i| {
+            let a = i as f64 / n as f64 * std::f64::consts::TAU;
+            let r = UnitQuaternion::from_euler_angles(
+                (30.0 * a.sin()).to_radians(),
+                (30.0 * a.cos()).to_radians(),
+                (10.0 * (2.0 * a).sin()).to_radians(),
+            );
+            Isometry3::from_parts(Translation3::from(pivot_in_hmd.coords - r * tip_in_tool), r)
+        })
+        .collect()
+}
+
+fn calibration(tool: &str, method: Method) -> StepKind {
+    StepKind::Calibration {
+        tool_id: tool.to_owned(),
+        method,
+        hole: None,
+    }
+}
+
+fn run_pivot(s: &mut NavigationSession, device: &str, tip: Vector3<f64>, t0: i64) -> StepStatus {
+    let started = s
+        .start(calibration("pointer_80", Method::Pivot), Some(2.0), None, t0)
+        .unwrap();
+    for (i, p) in pivoting(tip, Point3::new(10.0, -20.0, 450.0), 70)
+        .iter()
+        .enumerate()
+    {
+        feed(s, device, t0 + i as i64 * FRAME_NS, &[("pointer_80", *p)]);
+    }
+    s.status(&started.step_id).unwrap()
+}
+
+#[test]
+fn pivot_calibration_installs_the_tip_for_every_headset() {
+    let mut s = session();
+    assert!(!s.navigation().body_from_tip.contains_key("pointer_80"));
+    let version = s.version();
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    let status = run_pivot(&mut s, "hmd-a", tip, 0);
+    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    assert_eq!(status.device_id.as_deref(), Some("hmd-a"));
+    let Some(Outcome::Calibration(record)) = &status.outcome else {
+        panic!("no calibration: {status:?}");
+    };
+    assert!((record.tip_offset() - tip).norm() < EXACT_MM);
+    assert!(record.rotation_range_deg > 30.0);
+    let navigation = s.navigation();
+    assert!(navigation.version > version);
+    let body_from_tip = navigation.body_from_tip["pointer_80"];
+    assert!((body_from_tip.translation.vector - tip).norm() < EXACT_MM);
+}
+
+#[test]
+fn a_failed_calibration_keeps_the_one_in_force() {
+    let mut s = session();
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    run_pivot(&mut s, "hmd-a", tip, 0);
+    let before = s.navigation();
+    let step = s
+        .start(calibration("pointer_80", Method::Pivot), Some(1.0), None, 10 * S)
+        .unwrap();
+    // Held still: no rotation at all.
+    let still = pose([0.0, 0.0, 400.0], [0.0, 0.0, 0.0]);
+    for i in 0..40 {
+        feed(&mut s, "hmd-a", 10 * S + i * FRAME_NS, &[("pointer_80", still)]);
+    }
+    let status = s.status(&step.step_id).unwrap();
+    let Phase::Failed(reason) = &status.phase else {
+        panic!("expected a refusal: {status:?}");
+    };
+    assert!(reason.contains("rotation"), "{reason}");
+    assert!(reason.contains("nothing changed"), "{reason}");
+    assert_eq!(s.navigation(), before);
+}
+
+#[test]
+fn a_step_for_one_headset_ignores_the_others() {
+    let mut s = session();
+    let step = s
+        .start(
+            calibration("pointer_80", Method::Pivot),
+            Some(1.0),
+            Some("hmd-b"),
+            0,
+        )
+        .unwrap();
+    for (i, p) in pivoting(Vector3::new(0.0, -150.0, 0.0), Point3::new(0.0, 0.0, 400.0), 40)
+        .iter()
+        .enumerate()
+    {
+        feed(&mut s, "hmd-a", i as i64 * FRAME_NS, &[("pointer_80", *p)]);
+    }
+    let status = s.status(&step.step_id).unwrap();
+    assert_eq!(status.phase, Phase::WaitingForTool);
+    assert_eq!(status.samples, 0);
+}
+
+#[test]
+fn a_step_whose_tool_is_never_seen_fails_after_the_timeout() {
+    let mut s = session();
+    let step = s
+        .start(calibration("pointer_80", Method::Pivot), None, None, 0)
+        .unwrap();
+    assert!(!s.tick(29 * S));
+    assert!(s.tick(31 * S));
+    let Phase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
+        panic!("expected a failure");
+    };
+    assert!(reason.contains("pointer_80") && reason.contains("not seen"), "{reason}");
+}
+
+#[test]
+fn requests_naming_what_the_application_lacks_are_refused() {
+    let mut s = session();
+    let check = |result: Result<StepStatus, SessionError>, expected: &str| {
+        let error = result.unwrap_err().to_string();
+        assert!(error.contains(expected), "{error:?} should mention {expected:?}");
+    };
+    check(
+        s.start(calibration("scalpel", Method::Pivot), None, None, 0),
+        "unknown tool \"scalpel\"",
+    );
+    check(
+        s.start(calibration("pointer_80", Method::Spin), None, None, 0),
+        "pivot-calibrate",
+    );
+    check(
+        s.start(calibration("catheter", Method::Calibrator), None, None, 0),
+        "names its hole",
+    );
+    check(
+        s.start(
+            StepKind::Calibration {
+                tool_id: "catheter".to_owned(),
+                method: Method::Calibrator,
+                hole: Some("hole_9mm".to_owned()),
+            },
+            None,
+            None,
+            0,
+        ),
+        "no hole \"hole_9mm\"",
+    );
+    check(
+        s.start(
+            StepKind::Landmark {
+                landmark_id: "chin".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            None,
+            None,
+            0,
+        ),
+        "unknown landmark \"chin\"",
+    );
+    check(
+        s.start(
+            StepKind::Landmark {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_80".to_owned(),
+            },
+            None,
+            None,
+            0,
+        ),
+        "no tip yet",
+    );
+    check(
+        s.start(
+            StepKind::Verification {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            None,
+            None,
+            0,
+        ),
+        "no registration",
+    );
+    check(
+        s.start(calibration("pointer_80", Method::Pivot), Some(-1.0), None, 0),
+        "duration_s",
+    );
+    s.start(calibration("pointer_80", Method::Pivot), None, None, 0)
+        .unwrap();
+    check(
+        s.start(calibration("pointer_80", Method::Pivot), None, None, 0),
+        "busy",
+    );
+}
+
+/// The patient: `hmd_from_reference`, and the true `reference_from_image`.
+struct Patient {
+    hmd_from_reference: Isometry3<f64>,
+    reference_from_image: Isometry3<f64>,
+}
+
+fn patient() -> Patient {
+    Patient {
+        hmd_from_reference: pose([40.0, -30.0, 500.0], [170.0, 10.0, 5.0]),
+        reference_from_image: pose([5.0, 120.0, -60.0], [0.0, 90.0, 20.0]),
+    }
+}
+
+/// The design-tip pointer (`pointer_50`, tip [0, -130, -5]) touching `point_in_image`.
+fn touching(patient: &Patient, point_in_image: Point3<f64>, tilt_deg: f64) -> Isometry3<f64> {
+    let tip = Vector3::new(0.0, -130.0, -5.0);
+    let target = patient.hmd_from_reference * (patient.reference_from_image * point_in_image);
+    let r = UnitQuaternion::from_euler_angles(tilt_deg.to_radians(), 0.3, 0.0);
+    Isometry3::from_parts(Translation3::from(target.coords - r * tip), r)
+}
+
+fn capture(
+    s: &mut NavigationSession,
+    patient: &Patient,
+    landmark: &str,
+    t0: i64,
+    offset_mm: Vector3<f64>,
+) -> StepStatus {
+    let position = s
+        .application
+        .landmarks
+        .iter()
+        .find(|l| l.name == landmark)
+        .unwrap()
+        .position_mm;
+    let step = s
+        .start(
+            StepKind::Landmark {
+                landmark_id: landmark.to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(0.5),
+            None,
+            t0,
+        )
+        .unwrap();
+    for i in 0..20 {
+        let pointer = touching(patient, position + offset_mm, 0.0);
+        feed(
+            s,
+            "hmd-a",
+            t0 + i * FRAME_NS,
+            &[
+                ("pointer_50", pointer),
+                ("head_reference", patient.hmd_from_reference),
+            ],
+        );
+    }
+    s.status(&step.step_id).unwrap()
+}
+
+fn registered(s: &mut NavigationSession, patient: &Patient) -> RegistrationRecord {
+    let mut t = 0;
+    for landmark in ["nasion", "vertex", "inion", "tragus_left", "tragus_right", "frontal_left"] {
+        let status = capture(s, patient, landmark, t, Vector3::zeros());
+        assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
+        t += S;
+    }
+    s.compute_registration().unwrap()
+}
+
+#[test]
+fn registration_from_captured_landmarks_recovers_the_patient_pose() {
+    let mut s = session();
+    let patient = patient();
+    // A held-out landmark, touched 1 mm off: its measured error shows it.
+    let held_out = s
+        .application
+        .landmarks
+        .iter()
+        .find(|l| !l.register)
+        .unwrap()
+        .name
+        .clone();
+    let status = capture(&mut s, &patient, &held_out, 0, Vector3::new(1.0, 0.0, 0.0));
+    assert_eq!(status.phase, Phase::Done);
+    let pending = registered(&mut s, &patient);
+    assert!(pending.fre_mm < EXACT_MM, "FRE {}", pending.fre_mm);
+    assert_eq!(pending.points.len(), 6);
+    let target = pending
+        .targets
+        .iter()
+        .find(|t| t.target_id == held_out)
+        .unwrap();
+    let measured = target.measured_error_mm.unwrap();
+    assert!((measured - 1.0).abs() < 1e-3, "{measured}");
+    assert!(pending.targets.iter().any(|t| t.target_id == "kocher_standard.exit"));
+    // Pending: nothing is shown until it is accepted.
+    assert!(s.navigation().registration.is_none());
+    let accepted = s.accept_registration(&pending.registration_id).unwrap();
+    assert!(accepted.accepted);
+    let (body, reference_from_image) = s.navigation().registration.unwrap();
+    assert_eq!(body, "head_reference");
+    let error = (reference_from_image.inverse() * patient.reference_from_image)
+        .translation
+        .vector
+        .norm();
+    assert!(error < EXACT_MM, "{error}");
+}
+
+#[test]
+fn a_capture_while_the_pointer_moves_is_refused_and_not_kept() {
+    let mut s = session();
+    let patient = patient();
+    let step = s
+        .start(
+            StepKind::Landmark {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(0.5),
+            None,
+            0,
+        )
+        .unwrap();
+    let nasion = s.application.landmarks[0].position_mm;
+    for i in 0..20 {
+        // Sliding 0.5 mm per frame.
+        let p = nasion + Vector3::new(0.5 * i as f64, 0.0, 0.0);
+        feed(
+            &mut s,
+            "hmd-a",
+            i * FRAME_NS,
+            &[
+                ("pointer_50", touching(&patient, p, 0.0)),
+                ("head_reference", patient.hmd_from_reference),
+            ],
+        );
+    }
+    let Phase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
+        panic!("expected a refusal");
+    };
+    assert!(reason.contains("moved"), "{reason}");
+    assert!(s.record().landmarks.is_empty());
+}
+
+#[test]
+fn a_capture_needs_the_patient_reference_in_the_same_frame() {
+    let mut s = session();
+    let patient = patient();
+    let step = s
+        .start(
+            StepKind::Landmark {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(0.5),
+            None,
+            0,
+        )
+        .unwrap();
+    let nasion = s.application.landmarks[0].position_mm;
+    for i in 0..20 {
+        feed(
+            &mut s,
+            "hmd-a",
+            i * FRAME_NS,
+            &[("pointer_50", touching(&patient, nasion, 0.0))],
+        );
+    }
+    assert_eq!(s.status(&step.step_id).unwrap().phase, Phase::WaitingForTool);
+}
+
+#[test]
+fn too_few_landmarks_refuse_registration_and_keep_the_one_in_force() {
+    let mut s = session();
+    let patient = patient();
+    let first = registered(&mut s, &patient);
+    s.accept_registration(&first.registration_id).unwrap();
+    let before = s.navigation();
+    for _ in 0..5 {
+        s.undo_landmark(None).unwrap();
+    }
+    let error = s.compute_registration().unwrap_err().to_string();
+    assert!(error.contains("too few point pairs"), "{error}");
+    assert_eq!(s.navigation(), before);
+    assert!(s.undo_landmark(Some("vertex")).is_err());
+}
+
+#[test]
+fn nudges_move_the_registration_and_undo_restores_it() {
+    let mut s = session();
+    let patient = patient();
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id).unwrap();
+    let (_, before) = s.navigation().registration.unwrap();
+    let active = s
+        .nudge(Nudge::Translate {
+            axis: Axis::X,
+            distance_mm: 2.0,
+        })
+        .unwrap();
+    assert_eq!(active.undo.len(), 1);
+    let (_, after) = s.navigation().registration.unwrap();
+    // 2 mm along the model's own x axis.
+    let moved = after.translation.vector - before.translation.vector;
+    assert!((moved - before.rotation * Vector3::new(2.0, 0.0, 0.0)).norm() < EXACT_MM);
+    s.nudge(Nudge::Rotate {
+        axis: Axis::Z,
+        angle_deg: 1.0,
+    })
+    .unwrap();
+    s.nudge(Nudge::Undo).unwrap();
+    s.nudge(Nudge::Undo).unwrap();
+    let (_, undone) = s.navigation().registration.unwrap();
+    assert!((undone.translation.vector - before.translation.vector).norm() < EXACT_MM);
+    assert!(s.nudge(Nudge::Undo).is_err());
+}
+
+#[test]
+fn rejecting_a_pending_registration_keeps_the_one_in_force() {
+    let mut s = session();
+    let patient = patient();
+    let first = registered(&mut s, &patient);
+    s.accept_registration(&first.registration_id).unwrap();
+    let before = s.navigation();
+    let second = s.compute_registration().unwrap();
+    assert!(s.accept_registration("reg-999").is_err());
+    s.reject_registration(&second.registration_id).unwrap();
+    assert_eq!(s.navigation(), before);
+    assert!(s.pending_registration().is_none());
+}
+
+#[test]
+fn verification_reports_the_tip_error_against_the_tolerance() {
+    let mut s = session();
+    let patient = patient();
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id).unwrap();
+    let vertex = s
+        .application
+        .landmarks
+        .iter()
+        .find(|l| l.name == "vertex")
+        .unwrap()
+        .position_mm;
+    for (offset_mm, within) in [(0.5, true), (3.0, false)] {
+        let step = s
+            .start(
+                StepKind::Verification {
+                    landmark_id: "vertex".to_owned(),
+                    tool_id: "pointer_50".to_owned(),
+                },
+                Some(0.5),
+                None,
+                100 * S,
+            )
+            .unwrap();
+        for i in 0..20 {
+            let p = vertex + Vector3::new(0.0, offset_mm, 0.0);
+            feed(
+                &mut s,
+                "hmd-a",
+                100 * S + i * FRAME_NS,
+                &[
+                    ("pointer_50", touching(&patient, p, 5.0)),
+                    ("head_reference", patient.hmd_from_reference),
+                ],
+            );
+        }
+        let status = s.status(&step.step_id).unwrap();
+        let Some(Outcome::Verification(v)) = status.outcome else {
+            panic!("no verification: {status:?}");
+        };
+        assert!((v.error_mm - offset_mm).abs() < 1e-3, "{v:?}");
+        assert_eq!(v.within_tolerance, within);
+    }
+    assert_eq!(s.record().verifications.len(), 2);
+}
+
+#[test]
+fn a_saved_record_restores_what_the_session_established() {
+    let mut s = session();
+    let patient = patient();
+    run_pivot(&mut s, "hmd-a", Vector3::new(0.0, -150.0, -5.0), 0);
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id).unwrap();
+    s.nudge(Nudge::Translate {
+        axis: Axis::Y,
+        distance_mm: 1.0,
+    })
+    .unwrap();
+    let record = s.record().clone();
+    let text = serde_json::to_string(&record).unwrap();
+
+    let mut restarted = session();
+    restarted
+        .restore(serde_json::from_str(&text).unwrap())
+        .unwrap();
+    let (a, b) = (s.navigation(), restarted.navigation());
+    assert_eq!(a.body_from_tip.keys().collect::<Vec<_>>(), b.body_from_tip.keys().collect::<Vec<_>>());
+    let (_, pose_a) = a.registration.unwrap();
+    let (_, pose_b) = b.registration.unwrap();
+    assert!((pose_a.translation.vector - pose_b.translation.vector).norm() < 1e-9);
+    // The nudge survives, and so does its undo.
+    restarted.nudge(Nudge::Undo).unwrap();
+    // New ids do not collide with saved ones.
+    let next = restarted.compute_registration().unwrap();
+    assert_ne!(next.registration_id, pending.registration_id);
+}
+
+#[test]
+fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
+    let mut s = session();
+    run_pivot(&mut s, "hmd-a", Vector3::new(0.0, -150.0, -5.0), 0);
+    let before = s.navigation();
+    let mut record = s.record().clone();
+    let mut calibration = record.calibrations["pointer_80"].clone();
+    calibration.tool_id = "scalpel".to_owned();
+    record.calibrations.insert("scalpel".to_owned(), calibration);
+    let error = s.restore(record).unwrap_err().to_string();
+    assert!(error.contains("calibrations.scalpel"), "{error}");
+    assert_eq!(s.navigation(), before);
+}

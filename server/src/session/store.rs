@@ -1,0 +1,142 @@
+//! Session files: `<state-dir>/sessions/<session>.json`, written atomically
+//! (temporary file, fsync, rename) so a crash mid-write never loses the
+//! previous file. A file that cannot be read is kept aside, never
+//! overwritten.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use surgnav_core::session::SessionRecord;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error(
+        "session id {0:?} cannot name a file: use letters, digits, '-', '_' or '.' (not starting with '.')"
+    )]
+    BadSessionId(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not a session file: {source}")]
+    Parse {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+}
+
+#[derive(Debug, Clone)]
+pub struct SessionStore {
+    dir: PathBuf,
+}
+
+impl SessionStore {
+    /// Session files under `state_dir/sessions` (created on first save).
+    pub fn new(state_dir: &Path) -> Self {
+        Self {
+            dir: state_dir.join("sessions"),
+        }
+    }
+
+    pub fn path(&self, session_id: &str) -> Result<PathBuf, StoreError> {
+        let safe = !session_id.is_empty()
+            && !session_id.starts_with('.')
+            && session_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+        if !safe {
+            return Err(StoreError::BadSessionId(session_id.to_owned()));
+        }
+        Ok(self.dir.join(format!("{session_id}.json")))
+    }
+
+    /// The saved record, or `None` when the session was never saved.
+    pub fn load(&self, session_id: &str) -> Result<Option<SessionRecord>, StoreError> {
+        let path = self.path(session_id)?;
+        let text = match fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(source) => return Err(StoreError::Io { path, source }),
+        };
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|source| StoreError::Parse { path, source })
+    }
+
+    /// Moves an unreadable session file aside (`.unreadable-<unix ms>`),
+    /// so the next save does not destroy what an operator may recover.
+    pub fn set_aside(&self, session_id: &str, unix_ms: u64) -> Result<PathBuf, StoreError> {
+        let path = self.path(session_id)?;
+        let aside = path.with_extension(format!("json.unreadable-{unix_ms}"));
+        fs::rename(&path, &aside).map_err(|source| StoreError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        Ok(aside)
+    }
+
+    pub fn save(&self, record: &SessionRecord) -> Result<PathBuf, StoreError> {
+        let path = self.path(&record.session_id)?;
+        let io = |path: &Path| {
+            let path = path.to_owned();
+            move |source| StoreError::Io { path, source }
+        };
+        fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
+        let text = serde_json::to_string_pretty(record).map_err(|source| StoreError::Parse {
+            path: path.clone(),
+            source,
+        })?;
+        let temporary = path.with_extension("json.tmp");
+        {
+            let mut file = fs::File::create(&temporary).map_err(io(&temporary))?;
+            file.write_all(text.as_bytes()).map_err(io(&temporary))?;
+            file.write_all(b"\n").map_err(io(&temporary))?;
+            file.sync_all().map_err(io(&temporary))?;
+        }
+        fs::rename(&temporary, &path).map_err(io(&path))?;
+        Ok(path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn save_then_load_round_trips_and_leaves_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SessionStore::new(dir.path());
+        assert!(store.load("or-1").unwrap().is_none());
+        let record = SessionRecord::empty("or-1", "Demo");
+        let path = store.save(&record).unwrap();
+        assert_eq!(store.load("or-1").unwrap(), Some(record));
+        assert!(!path.with_extension("json.tmp").exists());
+    }
+
+    #[test]
+    fn session_ids_that_escape_the_folder_are_refused() {
+        let store = SessionStore::new(Path::new("/state"));
+        for bad in ["", "../etc", ".hidden", "a/b", "a b"] {
+            assert!(
+                matches!(store.path(bad), Err(StoreError::BadSessionId(_))),
+                "{bad:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_corrupt_file_is_reported_with_its_path_and_can_be_set_aside() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SessionStore::new(dir.path());
+        let path = store.path("s").unwrap();
+        fs::create_dir_all(path.parent().unwrap()).unwrap();
+        fs::write(&path, "{ not json").unwrap();
+        let error = store.load("s").unwrap_err().to_string();
+        assert!(error.contains("s.json"), "{error}");
+        let aside = store.set_aside("s", 42).unwrap();
+        assert!(aside.exists() && !path.exists());
+        assert_eq!(fs::read_to_string(aside).unwrap(), "{ not json");
+    }
+}
