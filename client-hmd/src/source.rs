@@ -5,7 +5,10 @@
 //!   frames already in memory; loops if asked.
 //! - [`SimSource`]: the synthetic headset camera, rendered in memory by
 //!   `surgnav_sim` on a thread of its own.
-//! - A V4L2 webcam source is not built: it needs a camera to test against.
+//! - [`WebcamSource`] (Linux): a V4L2 webcam, GREY, YUYV, UYVY, NV12,
+//!   YU12, YV12 or MJPG converted to grey ([`convert`]); intrinsics from a
+//!   calibration file or a field of view, identity `hmd_from_camera`
+//!   (a webcam has no head pose; see [`webcam`]).
 //!
 //! Every source sends what a real headset knows: the *reported* pose and
 //! intrinsics (for a recording, what was recorded), never the simulator's
@@ -23,6 +26,18 @@ use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
 use surgnav_sim::Simulator;
 use surgnav_sim::read::{RecordedFrame, SequenceError, load_gray, read_frames};
+
+pub mod convert;
+#[cfg(target_os = "linux")]
+pub mod webcam;
+
+pub use convert::{CaptureFormat, ConvertError};
+/// The simulator crate [`SimSource`] renders with, so a caller builds its
+/// [`Simulator`] (e.g. through `surgnav_sim::cli::SimArgs`) against the same
+/// version.
+pub use surgnav_sim;
+#[cfg(target_os = "linux")]
+pub use webcam::{WebcamError, WebcamIntrinsics, WebcamOptions, WebcamSource};
 
 /// A camera as the Hello announces it.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,6 +69,10 @@ pub enum SourceError {
     Sequence(SequenceError),
     #[error("{0}")]
     Invalid(String),
+    /// A V4L2 webcam that cannot be opened or read (boxed: it is large).
+    #[cfg(target_os = "linux")]
+    #[error(transparent)]
+    Webcam(Box<WebcamError>),
 }
 
 impl From<SequenceError> for SourceError {
