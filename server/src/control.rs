@@ -23,6 +23,8 @@ use tonic::codegen::BoxStream;
 use crate::auth::OperatorToken;
 use crate::session::{SessionError, SessionHub};
 use crate::stream::{Fingerprint, HeadsetStatus, StreamHandle};
+#[allow(unused_imports)] // named in the docs
+use crate::stream::ServerIdentity;
 
 #[derive(Clone)]
 pub struct ControlService {
@@ -403,17 +405,21 @@ impl Control for ControlService {
     }
 }
 
-/// Serves the control service on `listener` until `shutdown` resolves, then
-/// drains in-flight calls. Every call must carry the operator token.
+/// Serves the control service on `listener` over TLS with `identity` (the
+/// server's certificate: [`ServerIdentity::tonic_identity`]) until
+/// `shutdown` resolves, then drains in-flight calls. Every call must carry
+/// the operator token.
 pub async fn serve(
     listener: TcpListener,
     service: ControlService,
     token: OperatorToken,
+    identity: tonic::transport::Identity,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), tonic::transport::Error> {
     let authenticated =
         ControlServer::with_interceptor(service, move |request| token.check(request));
     tonic::transport::Server::builder()
+        .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?
         .add_service(authenticated)
         .serve_with_incoming_shutdown(TcpIncoming::from(listener), shutdown)
         .await

@@ -265,7 +265,14 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         });
         let headsets = tokio::spawn(streaming.run(endpoint, stop.clone().cancelled_owned()));
         let control =
-            control::serve(listener, service, token, stop.clone().cancelled_owned()).await;
+            control::serve(
+            listener,
+            service,
+            token,
+            identity.tonic_identity(),
+            stop.clone().cancelled_owned(),
+        )
+        .await;
         stop.cancel();
         headsets.await.context("headset endpoint")?;
         control.context("control service")

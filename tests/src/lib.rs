@@ -435,3 +435,5 @@ pub async fn lossy_relay(server: SocketAddr, drop_every: u64) -> SocketAddr {
     });
     address
 }
+
+pub mod operator;

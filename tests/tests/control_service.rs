@@ -1,59 +1,19 @@
 #![allow(clippy::unwrap_used)] // test code: a failed setup should fail the test loudly
 
-//! The operator's control service over a real loopback socket: it answers
-//! the calls that exist, refuses the unauthenticated, and says
-//! UNIMPLEMENTED for calls whose feature has not landed.
+//! The operator's control service over a real loopback socket and TLS: it
+//! answers the calls that exist, refuses the unauthenticated and clients
+//! that do not trust its certificate, and says UNAVAILABLE for session
+//! calls when it runs no sessions.
 
 use surgnav_proto::v1;
-use surgnav_proto::v1::control_client::ControlClient;
-use surgnav_server::auth::OperatorToken;
-use surgnav_server::control::{self, ControlService};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
-use tonic::metadata::MetadataValue;
-use tonic::transport::Channel;
+use surgnav_server::control::ControlService;
+use surgnav_server::stream::ServerIdentity;
+use surgnav_tests::operator::{authorised, start_control};
 use tonic::{Code, Request};
-
-const SECRET: &str = "test-operator-token-0123456789";
-
-struct Running {
-    client: ControlClient<Channel>,
-    stop: oneshot::Sender<()>,
-    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
-}
-
-async fn start() -> Running {
-    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let address = listener.local_addr().unwrap();
-    let (stop, stopped) = oneshot::channel::<()>();
-    let server = tokio::spawn(control::serve(
-        listener,
-        ControlService::new("ventricular catheter placement"),
-        OperatorToken::from_secret(SECRET, "test"),
-        async {
-            let _ = stopped.await;
-        },
-    ));
-    let client = ControlClient::connect(format!("http://{address}"))
-        .await
-        .unwrap();
-    Running {
-        client,
-        stop,
-        server,
-    }
-}
-
-fn authorised<T>(message: T) -> Request<T> {
-    let mut request = Request::new(message);
-    let value: MetadataValue<_> = format!("Bearer {SECRET}").parse().unwrap();
-    request.metadata_mut().insert("authorization", value);
-    request
-}
 
 #[tokio::test]
 async fn server_info_names_application_and_protocol() {
-    let mut running = start().await;
+    let mut running = start_control(ControlService::new("ventricular catheter placement")).await;
     let info = running
         .client
         .get_server_info(authorised(v1::GetServerInfoRequest {}))
@@ -62,13 +22,12 @@ async fn server_info_names_application_and_protocol() {
         .into_inner();
     assert_eq!(info.application_name, "ventricular catheter placement");
     assert_eq!(info.protocol_version, surgnav_proto::PROTOCOL_VERSION);
-    running.stop.send(()).unwrap();
-    running.server.await.unwrap().unwrap();
+    running.stop().await;
 }
 
 #[tokio::test]
 async fn calls_without_or_with_a_wrong_token_are_refused() {
-    let mut running = start().await;
+    let mut running = start_control(ControlService::new("test")).await;
     let missing = running
         .client
         .get_server_info(Request::new(v1::GetServerInfoRequest {}))
@@ -87,11 +46,44 @@ async fn calls_without_or_with_a_wrong_token_are_refused() {
         .insert("authorization", "Bearer not-the-token".parse().unwrap());
     let wrong = running.client.get_server_info(wrong).await.unwrap_err();
     assert_eq!(wrong.code(), Code::Unauthenticated);
+    running.stop().await;
 }
 
 #[tokio::test]
-async fn calls_whose_feature_has_not_landed_answer_unimplemented() {
-    let mut running = start().await;
+async fn a_client_that_trusts_another_certificate_cannot_connect() {
+    let running = start_control(ControlService::new("test")).await;
+    let stranger = ServerIdentity::generate().unwrap();
+    let refused = surgnav_proto::control_client::connect(
+        &running.address.to_string(),
+        stranger.certificate().as_ref(),
+    )
+    .await;
+    assert!(refused.is_err(), "TLS to an untrusted certificate must fail");
+    running.stop().await;
+}
+
+#[tokio::test]
+async fn plaintext_grpc_is_not_served() {
+    let running = start_control(ControlService::new("test")).await;
+    let plaintext = async {
+        let mut client = surgnav_proto::v1::control_client::ControlClient::connect(format!(
+            "http://{}",
+            running.address
+        ))
+        .await?;
+        client
+            .get_server_info(authorised(v1::GetServerInfoRequest {}))
+            .await
+            .map_err(Into::into)
+    };
+    let result: Result<_, Box<dyn std::error::Error>> = plaintext.await;
+    assert!(result.is_err(), "a plaintext call must not be answered");
+    running.stop().await;
+}
+
+#[tokio::test]
+async fn session_calls_without_sessions_answer_unavailable() {
+    let mut running = start_control(ControlService::new("test")).await;
     let status = running
         .client
         .compute_registration(authorised(v1::ComputeRegistration {
@@ -99,11 +91,12 @@ async fn calls_whose_feature_has_not_landed_answer_unimplemented() {
         }))
         .await
         .unwrap_err();
-    assert_eq!(status.code(), Code::Unimplemented);
+    assert_eq!(status.code(), Code::Unavailable);
     let status = running
         .client
         .start_calibration(authorised(v1::StartCalibration::default()))
         .await
         .unwrap_err();
-    assert_eq!(status.code(), Code::Unimplemented);
+    assert_eq!(status.code(), Code::Unavailable);
+    running.stop().await;
 }

@@ -285,10 +285,9 @@ async fn updates_too_large_for_a_datagram_come_on_a_stream() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn operator_status_call_lists_devices_with_counts_and_latencies() {
-    use surgnav_proto::v1::control_client::ControlClient;
-    use surgnav_server::auth::OperatorToken;
-    use surgnav_server::control::{self, ControlService};
+    use surgnav_server::control::ControlService;
     use surgnav_server::stream::Fingerprint;
+    use surgnav_tests::operator::{authorised, start_control};
 
     let server = start(config(), echo()).await;
     let endpoint = endpoint();
@@ -297,30 +296,10 @@ async fn operator_status_call_lists_devices_with_counts_and_latencies() {
         headset.send_frame(&frame(&headset, sequence));
         next_update(&mut headset).await;
     }
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let address = listener.local_addr().unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let service = ControlService::new("streaming tests")
         .with_streaming(server.handle.clone(), Fingerprint(server.fingerprint.0));
-    let control = tokio::spawn(control::serve(
-        listener,
-        service,
-        OperatorToken::from_secret("operator-token-0123456789", "test"),
-        async {
-            let _ = stopped.await;
-        },
-    ));
-    let mut client = ControlClient::connect(format!("http://{address}"))
-        .await
-        .unwrap();
-    let authorised = |message| {
-        let mut request = tonic::Request::new(message);
-        request.metadata_mut().insert(
-            "authorization",
-            "Bearer operator-token-0123456789".parse().unwrap(),
-        );
-        request
-    };
+    let mut control = start_control(service).await;
+    let client = &mut control.client;
     let info = client
         .get_server_info(authorised(v1::GetServerInfoRequest {}))
         .await
@@ -331,13 +310,8 @@ async fn operator_status_call_lists_devices_with_counts_and_latencies() {
         .list_devices(tonic::Request::new(v1::ListDevicesRequest::default()))
         .await;
     assert!(devices.is_err(), "the status call needs the operator token");
-    let mut request = tonic::Request::new(v1::ListDevicesRequest::default());
-    request.metadata_mut().insert(
-        "authorization",
-        "Bearer operator-token-0123456789".parse().unwrap(),
-    );
     let devices = client
-        .list_devices(request)
+        .list_devices(authorised(v1::ListDevicesRequest::default()))
         .await
         .unwrap()
         .into_inner()
@@ -365,8 +339,7 @@ async fn operator_status_call_lists_devices_with_counts_and_latencies() {
             .iter()
             .all(|l| l.samples == 3 && l.p50_us <= l.p99_us)
     );
-    stop.send(()).unwrap();
-    control.await.unwrap().unwrap();
+    control.stop().await;
     headset.close("done").await;
     server.stop().await;
 }

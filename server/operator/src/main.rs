@@ -8,7 +8,6 @@ use clap::{Parser, Subcommand};
 use surgnav_config::Convention;
 use surgnav_operator::{offline, pose_file};
 use surgnav_proto::v1;
-use surgnav_proto::v1::control_client::ControlClient;
 
 #[derive(Parser)]
 #[command(name = "surgnav", version, about = "surgnav operator command line")]
@@ -79,6 +78,11 @@ struct ServerArgs {
     /// File holding the operator token (the server creates it in its state directory).
     #[arg(long, default_value = "surgnav-state/operator.token")]
     token_file: PathBuf,
+    /// The server's certificate (DER or PEM), the only one trusted; by
+    /// default `quic-cert.der` beside the token file (the server's state
+    /// directory).
+    #[arg(long)]
+    server_cert: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -173,9 +177,19 @@ fn server_info(server: &ServerArgs) -> anyhow::Result<v1::ServerInfo> {
         .build()
         .context("starting the async runtime")?;
     runtime.block_on(async {
-        let mut client = ControlClient::connect(format!("http://{}", server.server))
+        let cert_path = server.server_cert.clone().unwrap_or_else(|| {
+            server
+                .token_file
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .join("quic-cert.der")
+        });
+        let certificate = std::fs::read(&cert_path).with_context(|| {
+            format!("reading the server certificate {}", cert_path.display())
+        })?;
+        let mut client = surgnav_proto::control_client::connect(&server.server, &certificate)
             .await
-            .with_context(|| format!("connecting to {}", server.server))?;
+            .with_context(|| format!("connecting to {} over TLS", server.server))?;
         let mut request = tonic::Request::new(v1::GetServerInfoRequest {});
         let value = format!("Bearer {}", token.trim())
             .parse()

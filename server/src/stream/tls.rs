@@ -107,6 +107,17 @@ impl ServerIdentity {
         &self.certificate
     }
 
+    /// The same identity for the operator's gRPC service (TLS through
+    /// tonic, which takes PEM).
+    pub fn tonic_identity(&self) -> tonic::transport::Identity {
+        let cert = pem::encode(&pem::Pem::new("CERTIFICATE", self.certificate.to_vec()));
+        let key = pem::encode(&pem::Pem::new(
+            "PRIVATE KEY",
+            self.key.secret_pkcs8_der().to_vec(),
+        ));
+        tonic::transport::Identity::from_pem(cert, key)
+    }
+
     /// The quinn server configuration: TLS 1.3 only (ring), ALPN
     /// [`ALPN`], one control stream and `max_frames_in_flight` frame streams
     /// per headset.
