@@ -1,0 +1,927 @@
+//! The end-to-end demo: the edge server, simulated headsets and a scripted
+//! operator on one machine, through the real paths — QUIC with TLS and a
+//! pinned certificate for the headsets, gRPC with TLS and the operator token
+//! for the operator. Nothing is shortcut: frames are rendered by the
+//! synthetic camera, tracked by the server's pipeline, and every figure in
+//! the report is measured against the simulator's ground truth in this run.
+//!
+//! The procedure (ventricular catheter application):
+//! 1. pivot-calibrate the pointer (`pointer_80`) in a divot;
+//! 2. calibrate the catheter's tip in a calibrator hole;
+//! 3. touch each landmark with the pointer, register the head model, accept;
+//! 4. insert the catheter along each planned trajectory, watched by every
+//!    headset; the registration done through the first headset applies to
+//!    the others, each in its own world.
+
+use std::collections::{BTreeMap, HashMap};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow, bail};
+use bytes::Bytes;
+use clap::Parser;
+use nalgebra::{Isometry3, Point3, Vector3};
+use serde::Serialize;
+use surgnav_config::Application;
+use surgnav_hmd::client::{Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect};
+use surgnav_hmd::encode::{Encoding, encode};
+use surgnav_hmd::runner::camera_description;
+use surgnav_hmd::source::{CameraSpec, CapturedFrame};
+use surgnav_proto::v1;
+use surgnav_proto::v1::control_client::ControlClient;
+use surgnav_server::auth::{DeviceToken, OperatorToken};
+use surgnav_server::control::{self, ControlService};
+use surgnav_server::session::{SessionConfig, SessionHub};
+use surgnav_server::stream::{ServerIdentity, StreamConfig, StreamServer, server_endpoint};
+use surgnav_sim::Simulator;
+use surgnav_sim::cli::SimArgs;
+use tokio::task::JoinHandle;
+use tokio_util_free::Stop;
+use tonic::transport::Channel;
+use tracing::info;
+
+/// A cancellation flag without another dependency.
+mod tokio_util_free {
+    use std::sync::Arc;
+    use tokio::sync::watch;
+
+    #[derive(Clone)]
+    pub struct Stop(Arc<watch::Sender<bool>>);
+
+    impl Stop {
+        pub fn new() -> Self {
+            Self(Arc::new(watch::channel(false).0))
+        }
+        pub fn stop(&self) {
+            self.0.send_replace(true);
+        }
+        pub async fn stopped(self) {
+            let mut receiver = self.0.subscribe();
+            let _ = receiver.wait_for(|stopped| *stopped).await;
+        }
+    }
+}
+
+/// How the demo runs.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The application (the ventricular catheter example).
+    pub config: PathBuf,
+    /// Simulated headsets in the session (at least 1).
+    pub headsets: usize,
+    /// Trajectories to insert along (`None`: all).
+    pub trajectories: Option<usize>,
+    /// The synthetic camera (a `surgnav-server sim --camera` preset).
+    pub camera: String,
+    pub fps: f64,
+    pub supersample: u32,
+    pub seed: u64,
+    /// Scripted durations, s.
+    pub pivot_s: f64,
+    pub calibrator_s: f64,
+    pub landmark_dwell_s: f64,
+    pub insertion_s: f64,
+    /// Sensor noise of the synthetic camera (grey levels, σ).
+    pub noise_sigma: f64,
+}
+
+impl DemoOptions {
+    pub fn new(config: PathBuf) -> Self {
+        Self {
+            config,
+            headsets: 2,
+            trajectories: None,
+            camera: "hl2-760x428".to_owned(),
+            fps: 15.0,
+            supersample: 2,
+            seed: 7,
+            pivot_s: 12.0,
+            calibrator_s: 12.0,
+            landmark_dwell_s: 3.0,
+            insertion_s: 4.0,
+            noise_sigma: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stat {
+    pub n: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub max: f64,
+}
+
+impl Stat {
+    fn of(values: &[f64]) -> Self {
+        let n = values.len();
+        if n == 0 {
+            return Self::default();
+        }
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+        Self {
+            n,
+            mean,
+            std: var.sqrt(),
+            max: values.iter().copied().fold(0.0, f64::max),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationFigures {
+    pub tool: String,
+    pub method: String,
+    pub tip_error_mm: f64,
+    pub rms_residual_mm: f64,
+    pub samples_used: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetingFigures {
+    pub device_id: String,
+    pub trajectory: String,
+    pub entry_mm: Stat,
+    pub exit_mm: Stat,
+    pub axis_mm: Stat,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LatencyFigures {
+    pub updates: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+}
+
+/// What the run measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub calibrations: Vec<CalibrationFigures>,
+    pub landmarks_captured: Vec<String>,
+    pub landmarks_refused: Vec<(String, String)>,
+    pub fre_mm: f64,
+    /// Measured at the held-out landmarks by the server (touch error, mm).
+    pub held_out_tre_mm: Vec<(String, f64)>,
+    /// Against the simulator's truth at the trajectories' entry and exit points.
+    pub registration_error_at_targets_mm: Stat,
+    pub predicted_tre_mm: Stat,
+    pub targeting: Vec<TargetingFigures>,
+    /// Per headset: updates that carried the registered model.
+    pub registered_updates: BTreeMap<String, usize>,
+    pub latency: LatencyFigures,
+    pub elapsed_s: f64,
+    pub options: String,
+}
+
+struct System {
+    control: ControlClient<Channel>,
+    quic: SocketAddr,
+    fingerprint: surgnav_proto::quic::Fingerprint,
+    device_token: String,
+    operator_token: String,
+    stop: Stop,
+    tasks: Vec<JoinHandle<()>>,
+    _state: tempfile::TempDir,
+}
+
+async fn start_system(application: &Application) -> anyhow::Result<System> {
+    let state = tempfile::tempdir().context("making the demo's state directory")?;
+    let operator_token = "demo-operator-token-0123456789abcdef".to_owned();
+    let device_token = "demo-device-token-0123456789abcdef".to_owned();
+    let identity = ServerIdentity::load_or_create(state.path())?;
+    let fingerprint = identity.fingerprint();
+    let hub = SessionHub::new(
+        Arc::new(application.clone()),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        Some(state.path()),
+        "default",
+    );
+    hub.spawn_ticker(Duration::from_millis(250));
+    let limits = surgnav_core::stream::limits::StreamLimits::DEFAULT;
+    let endpoint = server_endpoint("127.0.0.1:0".parse()?, &identity, &limits)?;
+    let quic = endpoint.local_addr()?;
+    let mut stream_config = StreamConfig::new(
+        application.name.clone(),
+        DeviceToken::from_secret(&device_token, "demo"),
+    );
+    stream_config.limits = limits;
+    let streaming =
+        StreamServer::new(stream_config, hub.clone()).with_commands(Arc::new(hub.clone()));
+    let service = ControlService::new(application.name.clone())
+        .with_streaming(streaming.handle(), fingerprint)
+        .with_sessions(hub);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let control_address = listener.local_addr()?;
+    let stop = Stop::new();
+    let mut tasks = Vec::new();
+    tasks.push(tokio::spawn(streaming.run(endpoint, stop.clone().stopped())));
+    let token = OperatorToken::from_secret(&operator_token, "demo");
+    let tls = identity.tonic_identity();
+    let control_stop = stop.clone();
+    tasks.push(tokio::spawn(async move {
+        if let Err(e) = control::serve(listener, service, token, tls, control_stop.stopped()).await {
+            tracing::error!("control service: {e}");
+        }
+    }));
+    let control = surgnav_proto::control_client::connect(
+        &control_address.to_string(),
+        identity.certificate().as_ref(),
+    )
+    .await
+    .context("connecting the operator to the control service")?;
+    Ok(System {
+        control,
+        quic,
+        fingerprint,
+        device_token,
+        operator_token,
+        stop,
+        tasks,
+        _state: state,
+    })
+}
+
+impl System {
+    fn request<T>(&self, message: T) -> tonic::Request<T> {
+        let mut request = tonic::Request::new(message);
+        if let Ok(value) = format!("Bearer {}", self.operator_token).parse() {
+            request.metadata_mut().insert("authorization", value);
+        }
+        request
+    }
+
+    async fn shutdown(self) {
+        self.stop.stop();
+        for task in self.tasks {
+            let _ = task.await;
+        }
+    }
+}
+
+fn grpc(status: tonic::Status) -> anyhow::Error {
+    anyhow!("{:?}: {}", status.code(), status.message())
+}
+
+/// The simulator of one scripted scenario.
+fn simulator(
+    options: &DemoOptions,
+    scenario: &str,
+    seconds: f64,
+    seed: u64,
+    extra: &[&str],
+) -> anyhow::Result<Simulator> {
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        sim: SimArgs,
+    }
+    let frames = (seconds * options.fps).round().max(1.0) as usize;
+    let mut args: Vec<String> = [
+        "sim",
+        scenario,
+        "--out",
+        "unused",
+        "--config",
+    ]
+    .iter()
+    .map(|s| (*s).to_owned())
+    .collect();
+    args.push(options.config.display().to_string());
+    for (flag, value) in [
+        ("--frames", frames.to_string()),
+        ("--fps", options.fps.to_string()),
+        ("--seed", seed.to_string()),
+        ("--camera", options.camera.clone()),
+        ("--supersample", options.supersample.to_string()),
+        ("--noise-sigma", options.noise_sigma.to_string()),
+    ] {
+        args.push(flag.to_owned());
+        args.push(value);
+    }
+    args.extend(extra.iter().map(|s| (*s).to_owned()));
+    let cli = Cli::try_parse_from(&args).map_err(|e| anyhow!("simulator settings: {e}"))?;
+    cli.sim.simulator()
+}
+
+fn body_index(sim: &Simulator, name: &str) -> anyhow::Result<usize> {
+    sim.scene()
+        .bodies
+        .iter()
+        .position(|b| b.name == name)
+        .ok_or_else(|| anyhow!("the simulated scene has no body {name:?}"))
+}
+
+/// One simulated headset connected to the server.
+struct SimHeadset {
+    device_id: String,
+    headset: Headset,
+    sequence: u64,
+    latencies_ns: Vec<i64>,
+}
+
+impl SimHeadset {
+    async fn connect(system: &System, device_id: &str, camera: &CameraSpec) -> anyhow::Result<Self> {
+        let endpoint = client_endpoint("127.0.0.1:0".parse()?)?;
+        let mut config = HeadsetConfig::new(
+            system.quic,
+            system.fingerprint,
+            system.device_token.clone(),
+            device_id,
+        );
+        config.cameras.push(camera_description(camera));
+        let headset = connect(&endpoint, &config)
+            .await
+            .with_context(|| format!("headset {device_id} joining"))?;
+        Ok(Self {
+            device_id: device_id.to_owned(),
+            headset,
+            sequence: 0,
+            latencies_ns: Vec::new(),
+        })
+    }
+
+    /// Streams every frame of `sim` at `fps` (as fast as rendering allows
+    /// when slower). `on_frame(frame index, truth)` runs as each frame is
+    /// sent; `on_update(update, truth of its frame)` as each update arrives.
+    async fn play(
+        &mut self,
+        sim: &Arc<Simulator>,
+        fps: f64,
+        mut on_frame: impl FnMut(usize, &surgnav_sim::FrameTruth),
+        mut on_update: impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
+    ) -> anyhow::Result<()> {
+        let period = Duration::from_secs_f64(1.0 / fps);
+        let clock = self.headset.clock();
+        let mut truths: HashMap<u64, surgnav_sim::FrameTruth> = HashMap::new();
+        let started = Instant::now();
+        let count = sim.frame_count();
+        let render = |index: usize| {
+            let sim = Arc::clone(sim);
+            tokio::task::spawn_blocking(move || sim.frame(index))
+        };
+        // Rendering runs one frame ahead of sending.
+        let mut next = Some(render(0));
+        for index in 0..count {
+            let Some(rendering) = next.take() else {
+                break;
+            };
+            let frame = rendering.await.context("rendering a frame")?;
+            if index + 1 < count {
+                next = Some(render(index + 1));
+            }
+            let due = started + period.mul_f64(index as f64);
+            self.pump_until(due, &truths, &mut on_update).await?;
+            self.sequence += 1;
+            let captured = CapturedFrame {
+                capture_time_ns: clock.now_ns(),
+                hmd_from_camera: frame.reported_hmd_from_camera,
+                width_px: frame.image.width,
+                height_px: frame.image.height,
+                gray: Bytes::from(frame.image.data),
+            };
+            let wire = encode(&captured, 0, self.sequence, Encoding::RawGray)?;
+            on_frame(index, &frame.truth);
+            truths.insert(self.sequence, frame.truth);
+            truths.retain(|s, _| *s + 64 > self.sequence);
+            self.headset.send_frame(&wire);
+        }
+        // The last updates.
+        let linger = Instant::now() + Duration::from_millis(400);
+        self.pump_until(linger, &truths, &mut on_update).await
+    }
+
+    async fn pump_until(
+        &mut self,
+        until: Instant,
+        truths: &HashMap<u64, surgnav_sim::FrameTruth>,
+        on_update: &mut impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
+    ) -> anyhow::Result<()> {
+        loop {
+            let now = Instant::now();
+            if now >= until {
+                return Ok(());
+            }
+            match tokio::time::timeout(until - now, self.headset.next_event()).await {
+                Err(_) => return Ok(()),
+                Ok(Some(HeadsetEvent::Update(update))) => {
+                    self.latencies_ns.push(update.end_to_end_ns());
+                    if let Some(truth) = truths.get(&update.update.frame_sequence) {
+                        on_update(&update.update, truth);
+                    }
+                }
+                Ok(Some(HeadsetEvent::Closed(reason) | HeadsetEvent::Goodbye(reason))) => {
+                    bail!("headset {}: disconnected: {reason}", self.device_id)
+                }
+                Ok(Some(HeadsetEvent::Error(e))) => {
+                    tracing::debug!(device = %self.device_id, "server: {}", e.message);
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => bail!("headset {}: connection gone", self.device_id),
+            }
+        }
+    }
+}
+
+fn tip_truth(truth: &surgnav_sim::FrameTruth, body: &str) -> Option<Point3<f64>> {
+    truth.bodies.iter().find(|b| b.name == body)?.tip_mm
+}
+
+fn label(truth: &surgnav_sim::FrameTruth, body: &str) -> Option<String> {
+    truth.bodies.iter().find(|b| b.name == body)?.label.clone()
+}
+
+async fn watch_to_end(
+    control: &mut ControlClient<Channel>,
+    system: &System,
+    calibration_id: &str,
+) -> anyhow::Result<v1::CalibrationProgress> {
+    let mut stream = control
+        .watch_calibration(system.request(v1::CalibrationRef {
+            session_id: String::new(),
+            calibration_id: calibration_id.to_owned(),
+        }))
+        .await
+        .map_err(grpc)?
+        .into_inner();
+    let mut last = None;
+    while let Some(progress) = stream.message().await.map_err(grpc)? {
+        last = Some(progress);
+    }
+    last.ok_or_else(|| anyhow!("calibration {calibration_id}: no progress reported"))
+}
+
+/// Runs a calibration while `headset` plays `sim`; starts it when
+/// `start_when(truth)` first holds. Returns the finished progress.
+async fn calibrate_during(
+    system: &System,
+    headset: &mut SimHeadset,
+    sim: Arc<Simulator>,
+    fps: f64,
+    request: v1::StartCalibration,
+    start_when: impl Fn(&surgnav_sim::FrameTruth) -> bool,
+) -> anyhow::Result<v1::CalibrationProgress> {
+    let mut control = system.control.clone();
+    let (started_tx, started_rx) = tokio::sync::oneshot::channel::<()>();
+    let mut started_tx = Some(started_tx);
+    let operator = {
+        let mut control = control.clone();
+        let start = system.request(request);
+        let watch_request = |id: String| v1::CalibrationRef {
+            session_id: String::new(),
+            calibration_id: id,
+        };
+        let token = format!("Bearer {}", system.operator_token);
+        tokio::spawn(async move {
+            if started_rx.await.is_err() {
+                return Err(anyhow!("the scenario ended before the calibration could start"));
+            }
+            let progress = control.start_calibration(start).await.map_err(grpc)?.into_inner();
+            let mut watch = tonic::Request::new(watch_request(progress.calibration_id.clone()));
+            if let Ok(value) = token.parse() {
+                watch.metadata_mut().insert("authorization", value);
+            }
+            let mut stream = control.watch_calibration(watch).await.map_err(grpc)?.into_inner();
+            let mut last = progress;
+            while let Some(p) = stream.message().await.map_err(grpc)? {
+                last = p;
+            }
+            Ok(last)
+        })
+    };
+    headset
+        .play(
+            &sim,
+            fps,
+            |_, truth| {
+                if start_when(truth) {
+                    if let Some(tx) = started_tx.take() {
+                        let _ = tx.send(());
+                    }
+                }
+            },
+            |_, _| {},
+        )
+        .await?;
+    drop(started_tx);
+    let progress = operator.await.context("operator task")??;
+    if matches!(
+        progress.phase(),
+        v1::CalibrationPhase::WaitingForTool | v1::CalibrationPhase::Capturing
+    ) {
+        // The scenario ended before the window did: wait for the verdict.
+        return watch_to_end(&mut control, system, &progress.calibration_id).await;
+    }
+    Ok(progress)
+}
+
+fn tip_error(progress: &v1::CalibrationProgress, truth_tip_in_body: Option<Vector3<f64>>) -> anyhow::Result<(f64, v1::CalibrationResult)> {
+    let result = progress.result.clone().ok_or_else(|| {
+        anyhow!(
+            "calibration {} of {} failed: {}",
+            progress.calibration_id,
+            progress.tool_id,
+            progress.failure
+        )
+    })?;
+    let tip = result
+        .tip_offset_mm
+        .as_ref()
+        .ok_or_else(|| anyhow!("calibration result without a tip"))?;
+    let truth = truth_tip_in_body.ok_or_else(|| anyhow!("the simulator has no true tip"))?;
+    Ok(((Vector3::new(tip.x, tip.y, tip.z) - truth).norm(), result))
+}
+
+/// Runs the whole procedure and measures it.
+pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
+    let began = Instant::now();
+    if options.headsets == 0 {
+        bail!("the demo needs at least one headset");
+    }
+    let application = surgnav_config::load(&options.config).map_err(|e| anyhow!("{e}"))?;
+    let system = start_system(&application).await?;
+    let camera_sim = simulator(options, "head-motion", 0.1, options.seed, &[])?;
+    let camera = CameraSpec {
+        camera_id: 0,
+        name: options.camera.clone(),
+        intrinsics: *camera_sim.reported_intrinsics(),
+    };
+    let mut headsets = Vec::new();
+    for i in 0..options.headsets {
+        headsets.push(SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera).await?);
+    }
+    let mut report = Report {
+        calibrations: Vec::new(),
+        landmarks_captured: Vec::new(),
+        landmarks_refused: Vec::new(),
+        fre_mm: f64::NAN,
+        held_out_tre_mm: Vec::new(),
+        registration_error_at_targets_mm: Stat::default(),
+        predicted_tre_mm: Stat::default(),
+        targeting: Vec::new(),
+        registered_updates: BTreeMap::new(),
+        latency: LatencyFigures::default(),
+        elapsed_s: 0.0,
+        options: format!("{options:?}"),
+    };
+
+    // 1. Pivot calibration of the pointer.
+    info!("step 1: pivot calibration of pointer_80");
+    let sim = Arc::new(simulator(options, "pivot", options.pivot_s, options.seed, &["--tool", "pointer_80"])?);
+    let truth_tip = sim.scene().bodies[body_index(&sim, "pointer_80")?].tip_in_body_mm;
+    let progress = calibrate_during(
+        &system,
+        &mut headsets[0],
+        Arc::clone(&sim),
+        options.fps,
+        v1::StartCalibration {
+            tool_id: "pointer_80".to_owned(),
+            method: v1::CalibrationMethod::Pivot.into(),
+            duration_s: options.pivot_s * 0.8,
+            ..Default::default()
+        },
+        |_| true,
+    )
+    .await?;
+    let (error, result) = tip_error(&progress, truth_tip)?;
+    report.calibrations.push(CalibrationFigures {
+        tool: "pointer_80".to_owned(),
+        method: "pivot".to_owned(),
+        tip_error_mm: error,
+        rms_residual_mm: result.rms_residual_mm,
+        samples_used: result.samples_used,
+    });
+
+    // 2. Calibrator calibration of the catheter.
+    info!("step 2: calibrator calibration of the catheter");
+    let sim = Arc::new(simulator(options, "calibrator", options.calibrator_s, options.seed + 1, &["--tool", "catheter"])?);
+    let truth_tip = sim.scene().bodies[body_index(&sim, "catheter")?].tip_in_body_mm;
+    let hole = application
+        .bodies
+        .iter()
+        .find_map(|b| match &b.kind {
+            surgnav_config::BodyKind::Calibrator { holes } => holes.first().map(|h| h.name.clone()),
+            _ => None,
+        })
+        .ok_or_else(|| anyhow!("the application has no calibrator hole"))?;
+    let hole_label = hole.clone();
+    let progress = calibrate_during(
+        &system,
+        &mut headsets[0],
+        Arc::clone(&sim),
+        options.fps,
+        v1::StartCalibration {
+            tool_id: "catheter".to_owned(),
+            method: v1::CalibrationMethod::Calibrator.into(),
+            calibrator_hole_id: hole.clone(),
+            duration_s: (options.calibrator_s / 3.0 * 0.35).max(0.8),
+            ..Default::default()
+        },
+        move |truth| label(truth, "catheter").as_deref() == Some(hole_label.as_str()),
+    )
+    .await?;
+    let (error, result) = tip_error(&progress, truth_tip)?;
+    report.calibrations.push(CalibrationFigures {
+        tool: "catheter".to_owned(),
+        method: format!("calibrator ({hole})"),
+        tip_error_mm: error,
+        rms_residual_mm: result.rms_residual_mm,
+        samples_used: result.samples_used,
+    });
+
+    // 3. Landmarks and registration.
+    info!("step 3: landmark capture and registration");
+    let landmarks = application.landmarks.len() as f64;
+    let sim = Arc::new(simulator(
+        options,
+        "landmarks",
+        options.landmark_dwell_s * landmarks,
+        options.seed + 2,
+        &["--tool", "pointer_80"],
+    )?);
+    let reference = application
+        .bodies
+        .iter()
+        .find(|b| matches!(b.kind, surgnav_config::BodyKind::PatientReference))
+        .map(|b| b.name.clone())
+        .ok_or_else(|| anyhow!("the application has no patient reference"))?;
+    let names: Vec<String> = application.landmarks.iter().map(|l| l.name.clone()).collect();
+    let captures = {
+        let mut tasks: Vec<(String, JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>)> = Vec::new();
+        let mut current: Option<String> = None;
+        let capture_s = (options.landmark_dwell_s * 0.3).max(0.6);
+        let settle = Duration::from_secs_f64(options.landmark_dwell_s * 0.1);
+        let control = system.control.clone();
+        let token = format!("Bearer {}", system.operator_token);
+        headsets[0]
+            .play(
+                &sim,
+                options.fps,
+                |_, truth| {
+                    let now = label(truth, "pointer_80").filter(|l| names.contains(l));
+                    if now.is_some() && now != current {
+                        let landmark = now.clone().unwrap_or_default();
+                        let mut control = control.clone();
+                        let mut request = tonic::Request::new(v1::CaptureLandmark {
+                            landmark_id: landmark.clone(),
+                            tool_id: "pointer_80".to_owned(),
+                            device_id: "hmd-1".to_owned(),
+                            duration_s: capture_s,
+                            ..Default::default()
+                        });
+                        if let Ok(value) = token.parse() {
+                            request.metadata_mut().insert("authorization", value);
+                        }
+                        tasks.push((
+                            landmark,
+                            tokio::spawn(async move {
+                                tokio::time::sleep(settle).await;
+                                control.capture_landmark(request).await.map(tonic::Response::into_inner)
+                            }),
+                        ));
+                    }
+                    current = now;
+                },
+                |_, _| {},
+            )
+            .await?;
+        let mut results = Vec::new();
+        for (landmark, task) in tasks {
+            results.push((landmark, task.await.context("capture task")?));
+        }
+        results
+    };
+    for (landmark, result) in captures {
+        match result {
+            Ok(_) => report.landmarks_captured.push(landmark),
+            Err(status) => report
+                .landmarks_refused
+                .push((landmark, status.message().to_owned())),
+        }
+    }
+    let mut control = system.control.clone();
+    let registration = control
+        .compute_registration(system.request(v1::ComputeRegistration::default()))
+        .await
+        .map_err(grpc)
+        .context("computing the registration")?
+        .into_inner();
+    control
+        .accept_registration(system.request(v1::RegistrationRef {
+            session_id: String::new(),
+            registration_id: registration.registration_id.clone(),
+        }))
+        .await
+        .map_err(grpc)?;
+    report.fre_mm = registration.fre_mm;
+    report.held_out_tre_mm = registration
+        .predicted_tre
+        .iter()
+        .filter(|t| t.measured)
+        .map(|t| (t.target_id.clone(), t.measured_error_mm))
+        .collect();
+    report.predicted_tre_mm = Stat::of(
+        &registration
+            .predicted_tre
+            .iter()
+            .map(|t| t.predicted_tre_mm)
+            .collect::<Vec<_>>(),
+    );
+    let reference_from_image: Isometry3<f64> = registration
+        .reference_from_image
+        .as_ref()
+        .ok_or_else(|| anyhow!("registration without a pose"))
+        .and_then(|t| Isometry3::try_from(t).map_err(|e| anyhow!("{e}")))?;
+    let ref_index = body_index(&sim, &reference)?;
+    let true_reference_from_image = sim
+        .true_hmd_from_body(ref_index, 0)
+        .zip(sim.scene().hmd_from_image)
+        .map(|(hmd_from_reference, hmd_from_image)| hmd_from_reference.inverse() * hmd_from_image)
+        .ok_or_else(|| anyhow!("the simulator has no true registration"))?;
+    let target_points: Vec<Point3<f64>> = application
+        .trajectories
+        .iter()
+        .flat_map(|t| [t.entry_mm, t.exit_mm])
+        .collect();
+    report.registration_error_at_targets_mm = Stat::of(
+        &target_points
+            .iter()
+            .map(|p| (reference_from_image * p - true_reference_from_image * p).norm())
+            .collect::<Vec<_>>(),
+    );
+
+    // 4. Insertions along the trajectories, seen by every headset.
+    info!("step 4: guided insertions");
+    let trajectories: Vec<&surgnav_config::Trajectory> = application
+        .trajectories
+        .iter()
+        .take(options.trajectories.unwrap_or(usize::MAX))
+        .collect();
+    for trajectory in trajectories {
+        let mut plays = Vec::new();
+        for (i, mut headset) in std::mem::take(&mut headsets).into_iter().enumerate() {
+            let sim = Arc::new(simulator(
+                options,
+                "insertion",
+                options.insertion_s,
+                options.seed + 10 + i as u64,
+                &["--trajectory", &trajectory.name],
+            )?);
+            let hmd_from_image_true = sim
+                .scene()
+                .hmd_from_image
+                .ok_or_else(|| anyhow!("the insertion scene has no image pose"))?;
+            let entry = trajectory.entry_mm;
+            let exit = trajectory.exit_mm;
+            let fps = options.fps;
+            plays.push(tokio::spawn(async move {
+                let mut entry_errors = Vec::new();
+                let mut exit_errors = Vec::new();
+                let mut axis_errors = Vec::new();
+                let mut registered = 0usize;
+                let result = headset
+                    .play(&sim, fps, |_, _| {}, |update, truth| {
+                        let Some(hmd_from_image) = update.hmd_from_image else {
+                            return;
+                        };
+                        registered += 1;
+                        let Some(tip) = update
+                            .tools
+                            .iter()
+                            .find(|t| t.tool_id == "catheter")
+                            .and_then(|t| t.hmd_from_tip)
+                        else {
+                            return;
+                        };
+                        let Some(true_tip) = tip_truth(truth, "catheter") else {
+                            return;
+                        };
+                        let shown_tip = Point3::from(tip.translation.vector);
+                        // What a hand that lines up the shown tip with the
+                        // shown target misses by: the relative display error.
+                        let miss = |target: &Point3<f64>| {
+                            ((shown_tip - hmd_from_image * target)
+                                - (true_tip - hmd_from_image_true * target))
+                                .norm()
+                        };
+                        entry_errors.push(miss(&entry));
+                        exit_errors.push(miss(&exit));
+                        let axis = |tip: &Point3<f64>, a: Point3<f64>, b: Point3<f64>| {
+                            let d = (b - a).normalize();
+                            let v = tip - a;
+                            (v - d * v.dot(&d)).norm()
+                        };
+                        let shown = axis(&shown_tip, hmd_from_image * entry, hmd_from_image * exit);
+                        let real = axis(&true_tip, hmd_from_image_true * entry, hmd_from_image_true * exit);
+                        axis_errors.push((shown - real).abs());
+                    })
+                    .await;
+                (headset, result, entry_errors, exit_errors, axis_errors, registered)
+            }));
+        }
+        for play in plays {
+            let (headset, result, entry, exit, axis, registered) = play.await.context("insertion task")?;
+            result?;
+            *report
+                .registered_updates
+                .entry(headset.device_id.clone())
+                .or_default() += registered;
+            report.targeting.push(TargetingFigures {
+                device_id: headset.device_id.clone(),
+                trajectory: trajectory.name.clone(),
+                entry_mm: Stat::of(&entry),
+                exit_mm: Stat::of(&exit),
+                axis_mm: Stat::of(&axis),
+            });
+            headsets.push(headset);
+        }
+        headsets.sort_by(|a, b| a.device_id.cmp(&b.device_id));
+    }
+
+    let mut latencies: Vec<i64> = headsets.iter().flat_map(|h| h.latencies_ns.clone()).collect();
+    latencies.sort_unstable();
+    let pick = |q: f64| {
+        latencies
+            .get(((latencies.len() as f64 - 1.0) * q).round() as usize)
+            .map_or(f64::NAN, |ns| *ns as f64 / 1e6)
+    };
+    report.latency = LatencyFigures {
+        updates: latencies.len(),
+        p50_ms: pick(0.5),
+        p99_ms: pick(0.99),
+    };
+    for headset in headsets {
+        headset.headset.close("demo finished").await;
+    }
+    system.shutdown().await;
+    report.elapsed_s = began.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+impl Report {
+    /// The report as text.
+    pub fn text(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let _ = writeln!(s, "surgnav demo report (measured in this run against the simulator's truth)");
+        let _ = writeln!(s, "\nTool calibration");
+        for c in &self.calibrations {
+            let _ = writeln!(
+                s,
+                "  {:<10} {:<22} tip error {:.2} mm   (residual {:.2} mm, {} samples)",
+                c.tool, c.method, c.tip_error_mm, c.rms_residual_mm, c.samples_used
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\nRegistration: {} landmarks captured, {} refused; FRE {:.2} mm",
+            self.landmarks_captured.len(),
+            self.landmarks_refused.len(),
+            self.fre_mm
+        );
+        for (l, why) in &self.landmarks_refused {
+            let _ = writeln!(s, "  refused {l}: {why}");
+        }
+        for (l, e) in &self.held_out_tre_mm {
+            let _ = writeln!(s, "  held-out landmark {l}: touched {e:.2} mm from the registered model");
+        }
+        let r = &self.registration_error_at_targets_mm;
+        let _ = writeln!(
+            s,
+            "  true registration error at the trajectories' entries and exits: {:.2} ({:.2}) mm, max {:.2} mm; predicted TRE {:.2} mm",
+            r.mean, r.std, r.max, self.predicted_tre_mm.mean
+        );
+        let _ = writeln!(s, "\nGuided insertion (targeting error if the hand lines up the shown tip with the shown target)");
+        let _ = writeln!(s, "  {:<8} {:<18} {:>14} {:>14} {:>14}", "headset", "trajectory", "entry mm", "exit mm", "axis mm");
+        for t in &self.targeting {
+            let _ = writeln!(
+                s,
+                "  {:<8} {:<18} {:>6.2} ({:.2}) {:>6.2} ({:.2}) {:>6.2} ({:.2})",
+                t.device_id, t.trajectory, t.entry_mm.mean, t.entry_mm.std, t.exit_mm.mean, t.exit_mm.std,
+                t.axis_mm.mean, t.axis_mm.std
+            );
+        }
+        for (device, n) in &self.registered_updates {
+            let _ = writeln!(s, "  {device}: {n} updates carried the registered model");
+        }
+        let _ = writeln!(
+            s,
+            "\nEnd-to-end latency (capture to update on the headset): p50 {:.1} ms, p99 {:.1} ms over {} updates",
+            self.latency.p50_ms, self.latency.p99_ms, self.latency.updates
+        );
+        let _ = writeln!(s, "Run took {:.1} s", self.elapsed_s);
+        s
+    }
+}
+
+/// Writes `report.txt` and `report.json` into `out`.
+pub fn write_report(report: &Report, out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("report.txt"), report.text())?;
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(report)?)?;
+    Ok(())
+}
