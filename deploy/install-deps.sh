@@ -13,6 +13,10 @@ packages=(
   libopencv-contrib-dev   # OpenCV's contrib aruco module (ArUco, ChArUco)
   clang                   # the opencv crate generates its bindings with libclang
   libclang-dev
+  mesa-vulkan-drivers     # surgnav-render: lavapipe, the software Vulkan driver (headless tests, benchmarks)
+  libvulkan1              # surgnav-render: the Vulkan loader wgpu opens at run time
+  libopenxr-loader1       # surgnav-render (feature openxr): the OpenXR loader, loaded at run time
+  xvfb                    # surgnav-render: a virtual X display for the window smoke test
 )
 
 missing=()

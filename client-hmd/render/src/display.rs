@@ -1,0 +1,464 @@
+//! The display-rate loop's inputs and its per-frame step.
+//!
+//! The network side and the head tracker *write* the newest value into [`Latest`] cells (an
+//! atomic pointer swap, `arc-swap`); the render loop *reads* the newest value at the start of
+//! each frame. Nothing the render loop does can wait on the network: reading a cell never
+//! blocks, and operator changes are taken with `try_lock` (a change that finds the queue busy
+//! is applied on a later frame).
+//!
+//! Server answers age on the headset: an update says what was true at its frame's capture time.
+//! [`age_update`] turns it into what is true *now* (headset clock): a body reported tracked stays
+//! tracked while the update is fresh (`stale_after_s`), then counts as extended, with its age
+//! since it was last seen, and is dropped to lost as its configured policy says. So a network
+//! stall shows as extended, then lost, exactly as a hidden marker would, while head motion (the
+//! newest head pose) keeps the world-fixed overlay in place.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+
+use arc_swap::ArcSwapOption;
+use nalgebra::Isometry3;
+use surgnav_config::TrackingPolicy;
+use surgnav_core::update::{TrackingState, TrackingUpdate};
+
+use crate::scene::{Appearance, GuidanceTolerance, ItemKind, SceneState};
+
+const NS_PER_S: f64 = 1e9;
+
+/// Default freshness of an update: about three camera frames at 30 Hz. Past it, bodies the update
+/// reported tracked are shown as extended.
+pub const DEFAULT_STALE_AFTER_S: f64 = 0.1;
+
+/// A latest-value cell: writers replace, readers take the newest, nobody waits.
+#[derive(Debug)]
+pub struct Latest<T> {
+    cell: ArcSwapOption<T>,
+}
+
+impl<T> Default for Latest<T> {
+    fn default() -> Self {
+        Self {
+            cell: ArcSwapOption::empty(),
+        }
+    }
+}
+
+impl<T> Latest<T> {
+    /// Replaces the value.
+    pub fn store(&self, value: T) {
+        self.cell.store(Some(Arc::new(value)));
+    }
+
+    /// The newest value, if any was stored.
+    pub fn load(&self) -> Option<Arc<T>> {
+        self.cell.load_full()
+    }
+}
+
+/// A head pose and the headset-clock time it is for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeadPose {
+    /// Headset clock, ns (the clock of `capture_time_ns`).
+    pub time_ns: i64,
+    /// The head (OpenCV axes: +x towards the right eye, +y down, +z forward) in the headset's
+    /// world, mm.
+    pub hmd_from_head: Isometry3<f64>,
+}
+
+/// A change to the scene's appearance, from the operator or the wearer.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SceneChange {
+    /// Replace an item's appearance.
+    Appearance {
+        /// The item's kind.
+        kind: ItemKind,
+        /// The item's name.
+        name: String,
+        /// Its new appearance.
+        appearance: Appearance,
+    },
+    /// Show or hide an item.
+    Visible {
+        /// The item's kind.
+        kind: ItemKind,
+        /// The item's name.
+        name: String,
+        /// Shown.
+        visible: bool,
+    },
+    /// Guide to this trajectory (`None`: the nearest).
+    ActiveTrajectory(Option<String>),
+    /// The guidance tolerance.
+    Tolerance(GuidanceTolerance),
+}
+
+/// What the render loop reads each frame; shared (`Arc`) with the network side, the head tracker
+/// and the operator.
+#[derive(Debug, Default)]
+pub struct SharedInputs {
+    /// The newest head pose.
+    pub head: Latest<HeadPose>,
+    /// The newest tracking update from the server.
+    pub tracking: Latest<TrackingUpdate>,
+    changes: Mutex<Vec<SceneChange>>,
+}
+
+impl SharedInputs {
+    /// A new shared handle.
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self::default())
+    }
+
+    /// Queues a scene change for the next frame that can take it.
+    pub fn push_change(&self, change: SceneChange) {
+        match self.changes.lock() {
+            Ok(mut queue) => queue.push(change),
+            Err(poisoned) => poisoned.into_inner().push(change),
+        }
+    }
+
+    /// Takes the queued changes if the queue is free right now (never waits).
+    fn try_take_changes(&self) -> Vec<SceneChange> {
+        match self.changes.try_lock() {
+            Ok(mut queue) => std::mem::take(&mut *queue),
+            Err(_) => Vec::new(),
+        }
+    }
+
+    /// The change queue's lock, for tests that stall a writer.
+    #[doc(hidden)]
+    pub fn changes_lock(&self) -> std::sync::MutexGuard<'_, Vec<SceneChange>> {
+        match self.changes.lock() {
+            Ok(guard) => guard,
+            Err(poisoned) => poisoned.into_inner(),
+        }
+    }
+}
+
+/// A headset clock.
+pub trait Clock: Send {
+    /// Now, headset clock, ns.
+    fn now_ns(&self) -> i64;
+}
+
+/// The process's monotonic clock, offset to the headset clock's epoch.
+#[derive(Debug, Clone, Copy)]
+pub struct MonotonicClock {
+    start: std::time::Instant,
+    start_ns: i64,
+}
+
+impl MonotonicClock {
+    /// A clock reading `start_ns` now.
+    pub fn starting_at(start_ns: i64) -> Self {
+        Self {
+            start: std::time::Instant::now(),
+            start_ns,
+        }
+    }
+}
+
+impl Clock for MonotonicClock {
+    fn now_ns(&self) -> i64 {
+        let elapsed = i64::try_from(self.start.elapsed().as_nanos()).unwrap_or(i64::MAX);
+        self.start_ns.saturating_add(elapsed)
+    }
+}
+
+/// The state a body had at `update`'s capture, aged to `now_ns` under its policy.
+fn aged_state(
+    state: TrackingState,
+    capture_time_ns: i64,
+    now_ns: i64,
+    policy: TrackingPolicy,
+    stale_after_s: f64,
+) -> TrackingState {
+    let since_capture_s = (now_ns.saturating_sub(capture_time_ns)).max(0) as f64 / NS_PER_S;
+    let age_s = match state {
+        TrackingState::Tracked if since_capture_s <= stale_after_s => {
+            return TrackingState::Tracked;
+        }
+        TrackingState::Tracked => since_capture_s,
+        TrackingState::Extended { age_s } => age_s + since_capture_s,
+        TrackingState::Lost { age_s } => {
+            return TrackingState::Lost {
+                age_s: age_s + since_capture_s,
+            };
+        }
+    };
+    let held = match policy {
+        TrackingPolicy::Hold => true,
+        TrackingPolicy::HoldFor { duration_s } => age_s <= duration_s,
+        TrackingPolicy::Drop => false,
+    };
+    if held {
+        TrackingState::Extended { age_s }
+    } else {
+        TrackingState::Lost { age_s }
+    }
+}
+
+/// `update` as it stands at `now_ns` (see the module documentation): states aged under each
+/// body's policy (`Hold` for bodies not in `policies`), poses dropped where a body turned lost,
+/// tools following their body, and the registration dropped when `image_body` turned lost.
+pub fn age_update(
+    update: &TrackingUpdate,
+    now_ns: i64,
+    policies: &BTreeMap<String, TrackingPolicy>,
+    image_body: Option<&str>,
+    stale_after_s: f64,
+) -> TrackingUpdate {
+    let mut aged = update.clone();
+    let mut states: BTreeMap<&str, TrackingState> = BTreeMap::new();
+    for body in &mut aged.bodies {
+        let policy = policies
+            .get(&body.body_id)
+            .copied()
+            .unwrap_or(TrackingPolicy::Hold);
+        body.state = aged_state(
+            body.state,
+            update.capture_time_ns,
+            now_ns,
+            policy,
+            stale_after_s,
+        );
+        if matches!(body.state, TrackingState::Lost { .. }) {
+            body.hmd_from_body = None;
+        }
+    }
+    for body in &aged.bodies {
+        states.insert(body.body_id.as_str(), body.state);
+    }
+    for tool in &mut aged.tools {
+        let policy = policies
+            .get(&tool.body_id)
+            .copied()
+            .unwrap_or(TrackingPolicy::Hold);
+        tool.state = states
+            .get(tool.body_id.as_str())
+            .copied()
+            .unwrap_or_else(|| {
+                aged_state(
+                    tool.state,
+                    update.capture_time_ns,
+                    now_ns,
+                    policy,
+                    stale_after_s,
+                )
+            });
+        if matches!(tool.state, TrackingState::Lost { .. }) {
+            tool.hmd_from_tip = None;
+        }
+    }
+    if let Some(image_body) = image_body {
+        if matches!(states.get(image_body), Some(TrackingState::Lost { .. })) {
+            aged.hmd_from_image = None;
+        }
+    }
+    aged
+}
+
+/// What one frame used.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameInputs {
+    /// The frame's time, headset clock, ns.
+    pub now_ns: i64,
+    /// The head pose drawn with (the newest), if any has arrived.
+    pub head: Option<HeadPose>,
+    /// Sequence of the tracking update drawn with (the newest), if any has arrived.
+    pub update_sequence: Option<u64>,
+    /// Changes applied this frame.
+    pub changes_applied: usize,
+}
+
+/// The per-frame step of the display loop: reads the newest inputs, ages the tracking, applies
+/// queued changes, and leaves the scene ready to draw. Renderer-agnostic (the window, OpenXR and
+/// benchmarks all use it).
+pub struct FrameLoop {
+    scene: SceneState,
+    inputs: Arc<SharedInputs>,
+    clock: Box<dyn Clock>,
+    policies: BTreeMap<String, TrackingPolicy>,
+    image_body: Option<String>,
+    /// Freshness of an update (s); see [`DEFAULT_STALE_AFTER_S`].
+    pub stale_after_s: f64,
+}
+
+impl std::fmt::Debug for FrameLoop {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameLoop")
+            .field("stale_after_s", &self.stale_after_s)
+            .finish_non_exhaustive()
+    }
+}
+
+impl FrameLoop {
+    /// A loop over `scene` (its bodies' policies and registration body are taken from it).
+    pub fn new(scene: SceneState, inputs: Arc<SharedInputs>, clock: Box<dyn Clock>) -> Self {
+        let policies = scene.bodies().map(|b| (b.name.clone(), b.policy)).collect();
+        let image_body = scene
+            .bodies()
+            .find(|b| b.kind == "patient_reference")
+            .map(|b| b.name.clone());
+        Self {
+            scene,
+            inputs,
+            clock,
+            policies,
+            image_body,
+            stale_after_s: DEFAULT_STALE_AFTER_S,
+        }
+    }
+
+    /// The shared inputs.
+    pub fn inputs(&self) -> &Arc<SharedInputs> {
+        &self.inputs
+    }
+
+    /// The scene as of the last [`FrameLoop::step`].
+    pub fn scene(&self) -> &SceneState {
+        &self.scene
+    }
+
+    /// The scene, for changes made on the render thread itself.
+    pub fn scene_mut(&mut self) -> &mut SceneState {
+        &mut self.scene
+    }
+
+    /// Starts a frame: newest head pose and update, aged to now; queued changes applied.
+    pub fn step(&mut self) -> FrameInputs {
+        let now_ns = self.clock.now_ns();
+        let head = self.inputs.head.load().map(|h| *h);
+        let update = self.inputs.tracking.load();
+        if let Some(update) = &update {
+            let aged = age_update(
+                update,
+                now_ns,
+                &self.policies,
+                self.image_body.as_deref(),
+                self.stale_after_s,
+            );
+            self.scene.apply_update(&aged);
+        }
+        let changes = self.inputs.try_take_changes();
+        let changes_applied = changes.len();
+        for change in changes {
+            self.apply_change(change);
+        }
+        FrameInputs {
+            now_ns,
+            head,
+            update_sequence: update.map(|u| u.frame_sequence),
+            changes_applied,
+        }
+    }
+
+    fn apply_change(&mut self, change: SceneChange) {
+        let result = match change {
+            SceneChange::Appearance {
+                kind,
+                name,
+                appearance,
+            } => match self.scene.find(kind, &name) {
+                Some(id) => self.scene.set_appearance(id, appearance),
+                None => {
+                    tracing::warn!(?kind, name, "appearance change for an unknown item");
+                    Ok(())
+                }
+            },
+            SceneChange::Visible {
+                kind,
+                name,
+                visible,
+            } => match self.scene.find(kind, &name) {
+                Some(id) => self.scene.update_appearance(id, |a| a.visible = visible),
+                None => {
+                    tracing::warn!(?kind, name, "visibility change for an unknown item");
+                    Ok(())
+                }
+            },
+            SceneChange::ActiveTrajectory(name) => {
+                let id = name.and_then(|n| self.scene.find(ItemKind::Trajectory, &n));
+                self.scene.set_active_trajectory(id)
+            }
+            SceneChange::Tolerance(tolerance) => {
+                self.scene.set_tolerance(tolerance);
+                Ok(())
+            }
+        };
+        if let Err(error) = result {
+            tracing::warn!(%error, "scene change refused");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: i64 = 1_000_000;
+
+    fn check(state: TrackingState, since_ms: i64, policy: TrackingPolicy, expected: TrackingState) {
+        let aged = aged_state(state, 1_000 * MS, 1_000 * MS + since_ms * MS, policy, 0.1);
+        match (aged, expected) {
+            (TrackingState::Extended { age_s: a }, TrackingState::Extended { age_s: b })
+            | (TrackingState::Lost { age_s: a }, TrackingState::Lost { age_s: b }) => {
+                assert!((a - b).abs() < 1e-9, "{aged:?} vs {expected:?}");
+            }
+            _ => assert_eq!(aged, expected),
+        }
+    }
+
+    #[test]
+    fn fresh_tracked_stays_tracked_then_ages_under_its_policy() {
+        let hold_for = TrackingPolicy::HoldFor { duration_s: 0.2 };
+        check(TrackingState::Tracked, 50, hold_for, TrackingState::Tracked);
+        check(
+            TrackingState::Tracked,
+            150,
+            hold_for,
+            TrackingState::Extended { age_s: 0.15 },
+        );
+        check(
+            TrackingState::Tracked,
+            250,
+            hold_for,
+            TrackingState::Lost { age_s: 0.25 },
+        );
+        check(
+            TrackingState::Tracked,
+            60_000,
+            TrackingPolicy::Hold,
+            TrackingState::Extended { age_s: 60.0 },
+        );
+        check(
+            TrackingState::Tracked,
+            150,
+            TrackingPolicy::Drop,
+            TrackingState::Lost { age_s: 0.15 },
+        );
+    }
+
+    #[test]
+    fn reported_ages_keep_growing_on_the_headset() {
+        let hold_for = TrackingPolicy::HoldFor { duration_s: 0.5 };
+        check(
+            TrackingState::Extended { age_s: 0.3 },
+            100,
+            hold_for,
+            TrackingState::Extended { age_s: 0.4 },
+        );
+        check(
+            TrackingState::Extended { age_s: 0.3 },
+            300,
+            hold_for,
+            TrackingState::Lost { age_s: 0.6 },
+        );
+        check(
+            TrackingState::Lost { age_s: 1.0 },
+            10,
+            TrackingPolicy::Hold,
+            TrackingState::Lost { age_s: 1.01 },
+        );
+    }
+}
