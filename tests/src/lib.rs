@@ -436,4 +436,159 @@ pub async fn lossy_relay(server: SocketAddr, drop_every: u64) -> SocketAddr {
     address
 }
 
+/// What an [`impaired_relay`] does to each UDP packet, each direction on
+/// its own: lost with probability `loss`, else delivered after `delay` plus
+/// a uniform `0..jitter` (so packets also reorder).
+#[derive(Debug, Clone, Copy)]
+pub struct Impairment {
+    pub loss: f64,
+    pub delay: Duration,
+    pub jitter: Duration,
+    /// Seeds the loss and jitter draws: the n-th packet of a direction
+    /// always gets the same fate.
+    pub seed: u64,
+}
+
+/// Packets an [`impaired_relay`] forwarded and dropped, both directions.
+#[derive(Debug, Default)]
+pub struct RelayCounters {
+    pub forwarded: std::sync::atomic::AtomicU64,
+    pub dropped: std::sync::atomic::AtomicU64,
+    /// Signalled on every drop, so a test can wait for a blackout to bite.
+    pub dropped_signal: tokio::sync::Notify,
+}
+
+/// A running impaired relay: where headsets connect, its counters, and a
+/// switch that drops everything (a link that goes dark) while on.
+pub struct ImpairedRelay {
+    pub address: SocketAddr,
+    pub counters: std::sync::Arc<RelayCounters>,
+    blackout: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl ImpairedRelay {
+    pub fn set_blackout(&self, on: bool) {
+        self.blackout.store(on, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.counters
+            .dropped
+            .load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Waits until at least `count` packets have been dropped in all.
+    pub async fn wait_dropped(&self, count: u64) {
+        tokio::time::timeout(WAIT, async {
+            loop {
+                let signalled = self.counters.dropped_signal.notified();
+                if self.dropped() >= count {
+                    return;
+                }
+                signalled.await;
+            }
+        })
+        .await
+        .expect("the relay did not drop that many packets");
+    }
+}
+
+/// SplitMix64: a tiny seeded generator, enough for test impairments.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// A UDP relay between one headset and the server that loses, delays and
+/// reorders packets as `impairment` says (see [`Impairment`]). The delay is
+/// the simulated network, not synchronisation: each delivered packet waits
+/// on its own timer.
+pub async fn impaired_relay(server: SocketAddr, impairment: Impairment) -> ImpairedRelay {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use tokio::net::UdpSocket;
+    let front = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    back.connect(server).await.unwrap();
+    let address = front.local_addr().unwrap();
+    let counters = Arc::new(RelayCounters::default());
+    let blackout = Arc::new(AtomicBool::new(false));
+    let (client_tx, client_rx) = tokio::sync::watch::channel(None::<SocketAddr>);
+    // The fate of one packet: `None` dropped, else its delay.
+    let fate = {
+        let counters = Arc::clone(&counters);
+        let blackout = Arc::clone(&blackout);
+        move |rng: &mut SplitMix| {
+            let lost = rng.next_f64() < impairment.loss;
+            let delay = impairment.delay + impairment.jitter.mul_f64(rng.next_f64());
+            if lost || blackout.load(Ordering::SeqCst) {
+                counters.dropped.fetch_add(1, Ordering::SeqCst);
+                counters.dropped_signal.notify_waiters();
+                None
+            } else {
+                counters.forwarded.fetch_add(1, Ordering::SeqCst);
+                Some(delay)
+            }
+        }
+    };
+    // Headset → server.
+    {
+        let (front, back, fate) = (Arc::clone(&front), Arc::clone(&back), fate.clone());
+        tokio::spawn(async move {
+            let mut rng = SplitMix(impairment.seed);
+            let mut buffer = vec![0u8; 65536];
+            loop {
+                let Ok((len, from)) = front.recv_from(&mut buffer).await else {
+                    return;
+                };
+                client_tx.send_replace(Some(from));
+                if let Some(delay) = fate(&mut rng) {
+                    let packet = buffer[..len].to_vec();
+                    let back = Arc::clone(&back);
+                    tokio::spawn(async move {
+                        tokio::time::sleep(delay).await;
+                        let _ = back.send(&packet).await;
+                    });
+                }
+            }
+        });
+    }
+    // Server → headset.
+    tokio::spawn(async move {
+        let mut rng = SplitMix(impairment.seed ^ 0x5eed_5eed_5eed_5eed);
+        let mut buffer = vec![0u8; 65536];
+        loop {
+            let Ok(len) = back.recv(&mut buffer).await else {
+                return;
+            };
+            let to = *client_rx.borrow();
+            if let (Some(to), Some(delay)) = (to, fate(&mut rng)) {
+                let packet = buffer[..len].to_vec();
+                let front = Arc::clone(&front);
+                tokio::spawn(async move {
+                    tokio::time::sleep(delay).await;
+                    let _ = front.send_to(&packet, to).await;
+                });
+            }
+        }
+    });
+    ImpairedRelay {
+        address,
+        counters,
+        blackout,
+    }
+}
+
 pub mod operator;
