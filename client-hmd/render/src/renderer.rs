@@ -6,7 +6,9 @@
 //! twice, back faces then front faces, depth-tested without writing depth, so a closed
 //! transparent surface blends correctly over itself and over what is behind it; then the
 //! overlay without depth. Lines (incision lines, tool extensions) are thin tubes, so they are
-//! depth tested like every surface. Transforms are composed in `f64` on the CPU
+//! depth tested like every surface. Items of a simulated world ([`ItemKind::World`]) are drawn
+//! first in a pass of their own; the overlay items then get a fresh depth buffer, as an optical
+//! see-through display draws over reality and is never hidden by it. Transforms are composed in `f64` on the CPU
 //! (`eye_from_item = eye_from_hmd * hmd_from_anchor`) and only the result is cast to `f32`,
 //! so large world coordinates lose no precision.
 //!
@@ -22,7 +24,7 @@ use wgpu::util::DeviceExt;
 use crate::camera::View;
 use crate::mesh::RenderMesh;
 use crate::overlay::{OverlayOptions, OverlayVertex, build_overlay, linear_rgba};
-use crate::scene::SceneState;
+use crate::scene::{ItemKind, SceneState};
 use crate::text::{ATLAS_SIZE, TextAtlas, TextError};
 
 /// Depth buffer format.
@@ -193,6 +195,8 @@ struct PlannedDraw {
     mesh_id: u64,
     uniform_index: u32,
     blended: bool,
+    /// Part of the simulated world (drawn first, in its own depth pass).
+    world: bool,
 }
 
 /// Draws scenes with wgpu into caller-owned colour targets.
@@ -657,6 +661,7 @@ impl SceneRenderer {
                     mesh_id: item.mesh.id(),
                     uniform_index,
                     blended: appearance.is_blended(),
+                    world: item.kind == ItemKind::World,
                 };
                 if draw.blended {
                     let depth = (eye_from_item * item.mesh.centroid_mm.to_homogeneous()).z;
@@ -670,6 +675,9 @@ impl SceneRenderer {
             report.items_drawn.push(opaque.len() + blended.len());
             report.triangles.push(triangles);
             opaque.extend(blended.into_iter().map(|(_, d)| d));
+            // The simulated world first; the stable sort keeps opaque-then-sorted-blended order
+            // within each layer.
+            opaque.sort_by_key(|d| !d.world);
             plans.push(opaque);
             let (width, height) = target.size_px;
             let overlay = build_overlay(
@@ -719,58 +727,78 @@ impl SceneRenderer {
         let [r, g, b, a] = self.background;
         for (index, (target, plan)) in targets.iter().zip(&plans).enumerate() {
             let depth = self.depth_view(target.size_px);
-            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("view"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: target.colour,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
-                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &depth,
-                    depth_ops: Some(wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(1.0),
-                        store: wgpu::StoreOp::Discard,
-                    }),
-                    stencil_ops: None,
-                }),
-                timestamp_writes: None,
-                occlusion_query_set: None,
-                multiview_mask: None,
-            });
-            for draw in plan {
-                let Some(mesh) = self.meshes.get(&draw.mesh_id) else {
-                    continue;
-                };
-                let offset = u32::try_from(u64::from(draw.uniform_index) * self.uniform_stride)
-                    .unwrap_or(u32::MAX);
-                pass.set_bind_group(0, &self.draw_bind_group, &[offset]);
-                pass.set_vertex_buffer(0, mesh.vertices.slice(..));
-                pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
-                let pipelines: &[&wgpu::RenderPipeline] = if draw.blended {
-                    &[&self.blended_back, &self.blended_front]
+            // Two layers: the simulated world, then the overlay on top of it with a fresh depth
+            // buffer (an optical see-through display draws over reality, it cannot be hidden by
+            // it). Without world items, one pass.
+            let world_count = plan.iter().take_while(|d| d.world).count();
+            let (world, overlay_items) = plan.split_at(world_count);
+            let layers: Vec<(&[PlannedDraw], bool)> = if world.is_empty() {
+                vec![(overlay_items, true)]
+            } else {
+                vec![(world, false), (overlay_items, true)]
+            };
+            for (layer_index, (draws, last)) in layers.into_iter().enumerate() {
+                let colour_load = if layer_index == 0 {
+                    wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a })
                 } else {
-                    &[&self.opaque]
+                    wgpu::LoadOp::Load
                 };
-                for pipeline in pipelines {
-                    pass.set_pipeline(pipeline);
-                    pass.draw_indexed(0..mesh.index_count, 0, 0..1);
+                let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                    label: Some("view"),
+                    color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                        view: target.colour,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: colour_load,
+                            store: wgpu::StoreOp::Store,
+                        },
+                    })],
+                    depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                        view: &depth,
+                        depth_ops: Some(wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(1.0),
+                            store: wgpu::StoreOp::Discard,
+                        }),
+                        stencil_ops: None,
+                    }),
+                    timestamp_writes: None,
+                    occlusion_query_set: None,
+                    multiview_mask: None,
+                });
+                for draw in draws {
+                    let Some(mesh) = self.meshes.get(&draw.mesh_id) else {
+                        continue;
+                    };
+                    let offset = u32::try_from(u64::from(draw.uniform_index) * self.uniform_stride)
+                        .unwrap_or(u32::MAX);
+                    pass.set_bind_group(0, &self.draw_bind_group, &[offset]);
+                    pass.set_vertex_buffer(0, mesh.vertices.slice(..));
+                    pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
+                    let pipelines: &[&wgpu::RenderPipeline] = if draw.blended {
+                        &[&self.blended_back, &self.blended_front]
+                    } else {
+                        &[&self.opaque]
+                    };
+                    for pipeline in pipelines {
+                        pass.set_pipeline(pipeline);
+                        pass.draw_indexed(0..mesh.index_count, 0, 0..1);
+                    }
                 }
-            }
-            if let (Some((buffer, _)), Some(range)) =
-                (&self.overlay_buffer, overlay_ranges.get(index))
-            {
-                if !range.is_empty() {
-                    let offset =
-                        u32::try_from(index as u64 * self.uniform_stride).unwrap_or(u32::MAX);
-                    pass.set_pipeline(&self.overlay_pipeline);
-                    pass.set_bind_group(0, &self.overlay_bind_group, &[offset]);
-                    pass.set_vertex_buffer(0, buffer.slice(..));
-                    pass.draw(range.clone(), 0..1);
+                if !last {
+                    continue;
+                }
+                if let (Some((buffer, _)), Some(range)) =
+                    (&self.overlay_buffer, overlay_ranges.get(index))
+                {
+                    if !range.is_empty() {
+                        let offset =
+                            u32::try_from(index as u64 * self.uniform_stride).unwrap_or(u32::MAX);
+                        pass.set_pipeline(&self.overlay_pipeline);
+                        pass.set_bind_group(0, &self.overlay_bind_group, &[offset]);
+                        pass.set_vertex_buffer(0, buffer.slice(..));
+                        pass.draw(range.clone(), 0..1);
+                    }
                 }
             }
         }

@@ -80,7 +80,7 @@ pub struct XrOptions {
 pub fn create_instance() -> Result<xr::Instance, XrError> {
     // SAFETY: the library loaded is the system's OpenXR loader (libopenxr_loader.so.1), which
     // implements the OpenXR specification's entry points that `Entry` calls.
-    let entry = unsafe { xr::Entry::load() }.map_err(|e| XrError::NoRuntime {
+    let entry = unsafe { xr::Entry::load(&()) }.map_err(|e| XrError::NoRuntime {
         reason: format!(
             "the OpenXR loader libopenxr_loader.so.1 could not be loaded ({e}); install libopenxr-loader1 and a runtime such as Monado"
         ),

@@ -112,6 +112,7 @@ fn silhouette_iou(convention: Convention) -> f64 {
 #[test]
 fn model_silhouette_matches_an_independent_cpu_rasterisation() {
     let iou = silhouette_iou(Convention::Lps);
+    eprintln!("LPS silhouette IoU {iou:.4}");
     assert!(iou >= MIN_SILHOUETTE_IOU, "IoU {iou}");
 }
 
@@ -120,6 +121,7 @@ fn ras_models_are_converted_before_placement() {
     // The same file read as RAS is a different (mirrored) object in LPS; it must still match
     // the CPU projection of the converted points.
     let iou = silhouette_iou(Convention::Ras);
+    eprintln!("RAS silhouette IoU {iou:.4}");
     assert!(iou >= MIN_SILHOUETTE_IOU, "IoU {iou}");
 }
 
