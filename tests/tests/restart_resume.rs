@@ -34,14 +34,15 @@ fn replay() -> ReplaySource {
     .unwrap()
 }
 
-/// Waits until the server has sent an update to every device in `DEVICES`.
-async fn every_device_served(events: &mut broadcast::Receiver<StreamEvent>) {
-    let mut served = BTreeSet::new();
-    while served.len() < DEVICES.len() {
+/// Waits until the server has sent `count` updates to every device in
+/// `DEVICES`.
+async fn every_device_served(events: &mut broadcast::Receiver<StreamEvent>, count: usize) {
+    let mut served = std::collections::BTreeMap::<String, usize>::new();
+    while served.len() < DEVICES.len() || served.values().any(|&n| n < count) {
         if let StreamEvent::UpdateSent { device_id, .. } =
             wait_for(events, |e| matches!(e, StreamEvent::UpdateSent { .. })).await
         {
-            served.insert(device_id);
+            *served.entry(device_id).or_default() += 1;
         }
     }
 }
@@ -83,7 +84,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             .await
         }));
     }
-    every_device_served(&mut events).await;
+    every_device_served(&mut events, 3).await;
     assert_eq!(
         first.handle.sessions(),
         [(
@@ -124,7 +125,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             joined.insert(device_id);
         }
     }
-    every_device_served(&mut events).await;
+    every_device_served(&mut events, 3).await;
     for stop in stops {
         stop.send(()).unwrap();
     }
@@ -135,7 +136,9 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             .unwrap()
             .unwrap();
         assert!(report.reconnects >= 1, "{report:?}");
-        assert!(report.updates >= 2, "{report:?}");
+        // Updates are datagrams: one may be lost, not most of six.
+        assert!(report.updates >= 3, "{report:?}");
+        assert!(!report.resumed, "{report:?}");
     }
     assert!(
         second
