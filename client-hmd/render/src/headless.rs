@@ -13,6 +13,15 @@ pub const HEADLESS_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm
 
 const BYTES_PER_PIXEL: u32 = 4;
 
+/// When a frame left the CPU and when the GPU had finished it, from the start of the call (s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTimes {
+    /// Until `queue.submit` returned.
+    pub submit_s: f64,
+    /// Until the GPU reported the frame complete.
+    pub complete_s: f64,
+}
+
 /// Renders scenes into images of a fixed size.
 #[derive(Debug)]
 pub struct HeadlessRenderer {
@@ -133,14 +142,21 @@ impl HeadlessRenderer {
         }
     }
 
-    /// Renders without reading back (what a display does); returns once the GPU finished, so
-    /// timings measure the whole frame.
+    /// Renders without reading back (what a display does) and waits until the GPU finished, so
+    /// timings measure the whole frame. Returns when the frame was submitted and when it was
+    /// complete, measured from the call.
     ///
     /// # Errors
     /// [`RenderError::Readback`] if waiting for the device fails.
-    pub fn render_only(&mut self, scene: &SceneState, views: &[View]) -> Result<(), RenderError> {
+    pub fn render_only(
+        &mut self,
+        scene: &SceneState,
+        views: &[View],
+    ) -> Result<FrameTimes, RenderError> {
+        let start = std::time::Instant::now();
         let targets = targets_for(&self.targets, views, (self.width, self.height));
         let (report, submission) = self.renderer.render(scene, &targets);
+        let submitted = start.elapsed();
         self.last_report = report;
         self.gpu
             .device
@@ -149,7 +165,10 @@ impl HeadlessRenderer {
                 timeout: None,
             })
             .map_err(|e| RenderError::Readback(e.to_string()))?;
-        Ok(())
+        Ok(FrameTimes {
+            submit_s: submitted.as_secs_f64(),
+            complete_s: start.elapsed().as_secs_f64(),
+        })
     }
 
     fn render_views(

@@ -1,7 +1,8 @@
 //! A desktop window (winit) showing one eye of a (simulated) headset: each redraw takes the
 //! newest head pose and tracking from the [`FrameLoop`]'s shared inputs and draws the scene
 //! with its overlay. Presentation is FIFO (vsync), so the loop runs at the display's rate and
-//! never waits for anything but the display.
+//! never waits for anything but the display. Keys: `m` models on/off, `o` model opacity,
+//! `n` next trajectory, `a` nearest trajectory, Esc closes.
 
 use std::sync::Arc;
 
@@ -14,6 +15,7 @@ use winit::window::{Window, WindowId};
 use crate::camera::{DEFAULT_FAR_MM, DEFAULT_NEAR_MM, Projection, View};
 use crate::display::FrameLoop;
 use crate::renderer::{Gpu, RenderError, SceneRenderer, Target};
+use crate::scene::{ItemId, ItemKind};
 
 /// How the window looks.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,6 +59,7 @@ struct App {
     running: Option<Running>,
     error: Option<RenderError>,
     frames: u64,
+    active_trajectory: usize,
 }
 
 impl App {
@@ -173,6 +176,45 @@ impl App {
         Ok(())
     }
 
+    /// The wearer's controls: `m` shows or hides the models, `o` cycles their opacity,
+    /// `n` guides to the next trajectory, `a` back to the nearest one.
+    fn key(&mut self, key: &str) {
+        let scene = self.frame_loop.scene_mut();
+        let models: Vec<ItemId> = scene
+            .items()
+            .filter(|(_, item)| item.kind == ItemKind::Model)
+            .map(|(id, _)| id)
+            .collect();
+        let trajectories: Vec<ItemId> = scene
+            .items()
+            .filter(|(_, item)| item.kind == ItemKind::Trajectory)
+            .map(|(id, _)| id)
+            .collect();
+        let result = match key {
+            "m" => models
+                .iter()
+                .try_for_each(|&id| scene.update_appearance(id, |a| a.visible = !a.visible)),
+            "o" => models.iter().try_for_each(|&id| {
+                scene.update_appearance(id, |a| {
+                    a.opacity = match a.opacity {
+                        o if o > 0.75 => 0.5,
+                        o if o > 0.35 => 0.2,
+                        _ => 1.0,
+                    };
+                })
+            }),
+            "n" if !trajectories.is_empty() => {
+                self.active_trajectory = (self.active_trajectory + 1) % trajectories.len();
+                scene.set_active_trajectory(trajectories.get(self.active_trajectory).copied())
+            }
+            "a" => scene.set_active_trajectory(None),
+            _ => Ok(()),
+        };
+        if let Err(error) = result {
+            tracing::warn!(%error, key, "key refused");
+        }
+    }
+
     fn fail(&mut self, event_loop: &ActiveEventLoop, error: RenderError) {
         self.error = Some(error);
         event_loop.exit();
@@ -205,6 +247,15 @@ impl ApplicationHandler for App {
                     },
                 ..
             } => event_loop.exit(),
+            WindowEvent::KeyboardInput {
+                event:
+                    KeyEvent {
+                        logical_key: Key::Character(key),
+                        state: ElementState::Pressed,
+                        ..
+                    },
+                ..
+            } => self.key(key.as_str()),
             WindowEvent::Resized(size) => {
                 if let Some(running) = &mut self.running {
                     running.config.width = size.width.max(1);
@@ -241,6 +292,7 @@ pub fn run_window(frame_loop: FrameLoop, options: WindowOptions) -> Result<u64, 
         running: None,
         error: None,
         frames: 0,
+        active_trajectory: 0,
     };
     event_loop
         .run_app(&mut app)

@@ -199,3 +199,109 @@ fn transparent_items_blend_in_depth_order_whatever_their_insertion_order() {
     // Red in front over blue behind: more red than blue at the centre.
     assert!(centre[0] > centre[2] && centre[2] > 0, "centre {centre:?}");
 }
+
+#[test]
+fn incision_lines_are_depth_tested_against_the_model() {
+    // An opaque plate at 500 mm; one incision line 10 mm in front of it, one 10 mm behind.
+    let mut r = geometry_renderer();
+    let mut scene = SceneState::new();
+    let hmd_from_image = hmd_from_eye(); // image space = eye frame
+    let plate = surgnav_config::mesh::TriangleMesh {
+        positions_mm: vec![
+            Point3::new(-100.0, -100.0, 500.0),
+            Point3::new(100.0, -100.0, 500.0),
+            Point3::new(100.0, 100.0, 500.0),
+            Point3::new(-100.0, 100.0, 500.0),
+        ],
+        triangles: vec![[0, 1, 2], [0, 2, 3]],
+    };
+    let grey = Colour {
+        r: 128,
+        g: 128,
+        b: 128,
+    };
+    scene
+        .add_model("plate", &plate, Appearance::unlit(grey))
+        .unwrap();
+    let front = [
+        Point3::new(-40.0, -20.0, 490.0),
+        Point3::new(40.0, -20.0, 490.0),
+    ];
+    let behind = [
+        Point3::new(-40.0, 20.0, 510.0),
+        Point3::new(40.0, 20.0, 510.0),
+    ];
+    scene
+        .add_incision("front", &front, Appearance::unlit(MAGENTA))
+        .unwrap();
+    scene
+        .add_incision(
+            "behind",
+            &behind,
+            Appearance::unlit(Colour {
+                r: 0,
+                g: 255,
+                b: 255,
+            }),
+        )
+        .unwrap();
+    scene.apply_update(&update(Some(hmd_from_image), &[], &[]));
+    let image = r.render(&scene, &view()).unwrap();
+    let drawn = mask_of(&image, [255, 0, 255], 8);
+    assert!(count(&drawn) > 50, "the line in front is drawn");
+    let [_, v] = centroid(&drawn);
+    assert!(
+        (v - pinhole_px(&front[0])[1]).abs() < 0.5,
+        "at its projection"
+    );
+    assert_eq!(
+        count(&mask_of(&image, [0, 255, 255], 8)),
+        0,
+        "the line behind is hidden"
+    );
+}
+
+#[test]
+fn overlay_items_are_drawn_over_the_simulated_world() {
+    use surgnav_render::scene::{Anchor, ItemKind};
+    let mut r = geometry_renderer();
+    let mut scene = SceneState::new();
+    let near_plate = surgnav_config::mesh::TriangleMesh {
+        positions_mm: vec![
+            Point3::new(-100.0, -100.0, 300.0),
+            Point3::new(100.0, -100.0, 300.0),
+            Point3::new(100.0, 100.0, 300.0),
+            Point3::new(-100.0, 100.0, 300.0),
+        ],
+        triangles: vec![[0, 1, 2], [0, 2, 3]],
+    };
+    // The world's plate is nearer than the model, yet the model shows: a see-through display
+    // draws over reality.
+    scene
+        .add_mesh(
+            "world plate",
+            ItemKind::World,
+            Anchor::World {
+                hmd_from_item: hmd_from_eye(),
+            },
+            &near_plate,
+            Appearance::unlit(Colour {
+                r: 128,
+                g: 128,
+                b: 128,
+            }),
+        )
+        .unwrap();
+    scene
+        .add_landmark(
+            "target",
+            Point3::new(0.0, 0.0, 600.0),
+            20.0,
+            Appearance::unlit(MAGENTA),
+        )
+        .unwrap();
+    scene.apply_update(&update(Some(hmd_from_eye()), &[], &[]));
+    let image = r.render(&scene, &view()).unwrap();
+    assert_eq!(image.get_pixel(WIDTH / 2, HEIGHT / 2).0, [255, 0, 255, 255]);
+    assert_eq!(image.get_pixel(40, 20).0, [128, 128, 128, 255], "the world is drawn");
+}
