@@ -122,18 +122,6 @@ impl App {
         let Some(running) = &mut self.running else {
             return Ok(());
         };
-        let inputs = self.frame_loop.step();
-        let hmd_from_eye = inputs
-            .head
-            .map_or_else(nalgebra::Isometry3::identity, |h| h.hmd_from_head);
-        let (width, height) = (running.config.width, running.config.height);
-        let projection = Projection::symmetric(
-            self.options.horizontal_fov_deg,
-            f64::from(width) / f64::from(height),
-            DEFAULT_NEAR_MM,
-            DEFAULT_FAR_MM,
-        )
-        .map_err(|e| RenderError::Surface(e.to_string()))?;
         let frame = match running.surface.get_current_texture() {
             wgpu::CurrentSurfaceTexture::Success(frame)
             | wgpu::CurrentSurfaceTexture::Suboptimal(frame) => frame,
@@ -151,6 +139,20 @@ impl App {
                 return Ok(());
             }
         };
+        // The newest head pose and tracking, read after the (possibly waiting) acquire, as late
+        // as possible before drawing.
+        let inputs = self.frame_loop.step();
+        let hmd_from_eye = inputs
+            .head
+            .map_or_else(nalgebra::Isometry3::identity, |h| h.hmd_from_head);
+        let (width, height) = (running.config.width, running.config.height);
+        let projection = Projection::symmetric(
+            self.options.horizontal_fov_deg,
+            f64::from(width) / f64::from(height),
+            DEFAULT_NEAR_MM,
+            DEFAULT_FAR_MM,
+        )
+        .map_err(|e| RenderError::Surface(e.to_string()))?;
         let colour = frame.texture.create_view(&Default::default());
         let target = Target {
             view: View {

@@ -303,5 +303,9 @@ fn overlay_items_are_drawn_over_the_simulated_world() {
     scene.apply_update(&update(Some(hmd_from_eye()), &[], &[]));
     let image = r.render(&scene, &view()).unwrap();
     assert_eq!(image.get_pixel(WIDTH / 2, HEIGHT / 2).0, [255, 0, 255, 255]);
-    assert_eq!(image.get_pixel(40, 20).0, [128, 128, 128, 255], "the world is drawn");
+    assert_eq!(
+        image.get_pixel(40, 20).0,
+        [128, 128, 128, 255],
+        "the world is drawn"
+    );
 }
