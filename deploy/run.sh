@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# The main job on an embedded default: the edge server with the ventricular
-# catheter placement application, control service on loopback.
-# Extra arguments go to `surgnav-server serve`.
+# The main job on an embedded default: the whole system on this machine, with
+# no hardware. The edge server (ventricular catheter application), two
+# simulated headsets and a scripted operator run through the real QUIC and
+# gRPC paths: pivot calibration, calibrator calibration, landmark capture and
+# registration, guided insertions; the report (measured in this run) is
+# printed and written to demo-out/. Extra arguments go to `surgnav-demo`
+# (e.g. --trajectories 2). To run only the server: `bash deploy/serve.sh`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 bash deploy/install-deps.sh
-cargo build --release --locked -p surgnav-server
-exec target/release/surgnav-server serve \
-  --config config/examples/ventricular_catheter.toml "$@"
+cargo build --release --locked -p surgnav-demo
+exec target/release/surgnav-demo --config config/examples/ventricular_catheter.toml "$@"

@@ -33,6 +33,9 @@ pub struct ControlService {
     certificate_sha256: String,
     streaming: Option<StreamHandle>,
     sessions: Option<SessionHub>,
+    /// Cancelled when the service shuts down: ends the watch streams, so
+    /// a watching operator never holds up a graceful shutdown.
+    shutdown: tokio_util::sync::CancellationToken,
 }
 
 /// Messages queued for a slow watcher before the oldest are skipped.
@@ -63,6 +66,7 @@ impl ControlService {
             certificate_sha256: String::new(),
             streaming: None,
             sessions: None,
+            shutdown: tokio_util::sync::CancellationToken::new(),
         }
     }
 
@@ -189,10 +193,15 @@ impl Control for ControlService {
         let interval = (request.max_rate_hz > 0.0)
             .then(|| Duration::from_secs_f64(1.0 / request.max_rate_hz));
         let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
+        let shutdown = self.shutdown.clone();
         tokio::spawn(async move {
             let mut last_sent: std::collections::HashMap<String, Instant> = Default::default();
             loop {
-                let (device_id, update) = match updates.recv().await {
+                let received = tokio::select! {
+                    received = updates.recv() => received,
+                    () = shutdown.cancelled() => return,
+                };
+                let (device_id, update) = match received {
                     Ok(item) => item,
                     // A slow watcher skips updates, it never slows headsets.
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
@@ -246,6 +255,7 @@ impl Control for ControlService {
         // Refuse an unknown calibration now rather than in the stream.
         hub.calibration_progress(&request).map_err(status)?;
         let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
+        let shutdown = self.shutdown.clone();
         tokio::spawn(async move {
             let mut last = None;
             loop {
@@ -268,8 +278,12 @@ impl Control for ControlService {
                         return;
                     }
                 }
-                if terminal || progress.changed().await.is_err() {
+                if terminal {
                     return;
+                }
+                tokio::select! {
+                    changed = progress.changed() => if changed.is_err() { return },
+                    () = shutdown.cancelled() => return,
                 }
             }
         });
@@ -416,8 +430,13 @@ pub async fn serve(
     identity: tonic::transport::Identity,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), tonic::transport::Error> {
+    let stop = service.shutdown.clone();
     let authenticated =
         ControlServer::with_interceptor(service, move |request| token.check(request));
+    let shutdown = async move {
+        shutdown.await;
+        stop.cancel();
+    };
     tonic::transport::Server::builder()
         .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?
         .add_service(authenticated)

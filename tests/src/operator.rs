@@ -69,3 +69,33 @@ pub fn authorised<T>(message: T) -> Request<T> {
     request.metadata_mut().insert("authorization", value);
     request
 }
+
+/// A streaming server whose headsets join `hub`'s sessions and whose
+/// headset commands `hub` answers.
+pub async fn start_with_sessions(
+    config: surgnav_server::stream::StreamConfig,
+    hub: surgnav_server::session::SessionHub,
+) -> crate::TestServer {
+    let identity = ServerIdentity::generate().unwrap();
+    let endpoint = surgnav_server::stream::server_endpoint(
+        "127.0.0.1:0".parse().unwrap(),
+        &identity,
+        &config.limits,
+    )
+    .unwrap();
+    let address = endpoint.local_addr().unwrap();
+    let server = surgnav_server::stream::StreamServer::new(config, hub.clone())
+        .with_commands(std::sync::Arc::new(hub));
+    let handle = server.handle();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(server.run(endpoint, async {
+        let _ = stopped.await;
+    }));
+    crate::TestServer {
+        address,
+        fingerprint: surgnav_hmd::Fingerprint(identity.fingerprint().0),
+        handle,
+        stop: Some(stop),
+        task,
+    }
+}

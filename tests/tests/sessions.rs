@@ -1,0 +1,228 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+//! Navigation sessions through the real paths: a wearer's commands over the
+//! QUIC control stream, the operator's calls over gRPC + TLS, tracking
+//! watched live, and a session that survives a restart through its file.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use surgnav_core::session::{CalibrationRecord, Method, SessionRecord};
+use surgnav_hmd::HeadsetEvent;
+use surgnav_proto::v1;
+use surgnav_server::control::ControlService;
+use surgnav_server::session::store::SessionStore;
+use surgnav_server::session::{SessionConfig, SessionHub};
+use surgnav_tests::operator::{authorised, start_control, start_with_sessions};
+use surgnav_tests::{WAIT, config, endpoint, frame, next_matching};
+
+fn application() -> surgnav_config::Application {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/examples/ventricular_catheter.toml"
+    );
+    surgnav_config::load(Path::new(path)).unwrap()
+}
+
+fn hub(state_dir: Option<&Path>) -> SessionHub {
+    SessionHub::new(
+        Arc::new(application()),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        state_dir,
+        "default",
+    )
+}
+
+async fn command_result(headset: &mut surgnav_hmd::Headset, command_id: u64) -> v1::CommandResult {
+    match next_matching(headset, |e| {
+        matches!(e, HeadsetEvent::CommandResult(r) if r.command_id == command_id)
+    })
+    .await
+    {
+        HeadsetEvent::CommandResult(result) => result,
+        other => panic!("not a command result: {other:?}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wearers_commands_act_in_the_session_the_operator_sees() {
+    let hub = hub(None);
+    let server = start_with_sessions(config(), hub.clone()).await;
+    let endpoint = endpoint();
+    let mut headset = surgnav_hmd::connect(&endpoint, &server.headset("hl2-a"))
+        .await
+        .unwrap();
+
+    // Refused with the reason, nothing changed.
+    assert!(headset.send_command(v1::HeadsetCommand {
+        command_id: 1,
+        command: Some(v1::headset_command::Command::ComputeRegistration(
+            v1::ComputeRegistration::default()
+        )),
+    }));
+    let result = command_result(&mut headset, 1).await;
+    let Some(v1::command_result::Outcome::Error(reason)) = result.outcome else {
+        panic!("expected a refusal: {result:?}");
+    };
+    assert!(reason.contains("too few point pairs"), "{reason}");
+
+    // A calibration the wearer starts captures from the wearer's headset.
+    assert!(headset.send_command(v1::HeadsetCommand {
+        command_id: 2,
+        command: Some(v1::headset_command::Command::StartCalibration(
+            v1::StartCalibration {
+                tool_id: "pointer_80".into(),
+                method: v1::CalibrationMethod::Pivot.into(),
+                ..Default::default()
+            }
+        )),
+    }));
+    let result = command_result(&mut headset, 2).await;
+    let Some(v1::command_result::Outcome::Calibration(progress)) = result.outcome else {
+        panic!("expected progress: {result:?}");
+    };
+    assert_eq!(progress.phase(), v1::CalibrationPhase::WaitingForTool);
+    assert_eq!(progress.device_id, "hl2-a");
+
+    let mut control = start_control(ControlService::new("test").with_sessions(hub.clone())).await;
+    let session = control
+        .client
+        .get_session(authorised(v1::GetSessionRequest::default()))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(session.active.len(), 1);
+    assert_eq!(session.active[0].calibration_id, progress.calibration_id);
+    let cancelled = control
+        .client
+        .cancel_calibration(authorised(v1::CalibrationRef {
+            session_id: String::new(),
+            calibration_id: progress.calibration_id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cancelled.phase(), v1::CalibrationPhase::Cancelled);
+    let missing = control
+        .client
+        .get_calibration_result(authorised(v1::CalibrationRef {
+            session_id: String::new(),
+            calibration_id: progress.calibration_id,
+        }))
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::FailedPrecondition);
+    control.stop().await;
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_operator_watches_a_headsets_tracking_live() {
+    let hub = hub(None);
+    let server = start_with_sessions(config(), hub.clone()).await;
+    let mut control = start_control(ControlService::new("test").with_sessions(hub)).await;
+    let mut watch = control
+        .client
+        .watch_tracking(authorised(v1::WatchTrackingRequest {
+            device_id: "hl2-a".into(),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    let endpoint = endpoint();
+    let headset = surgnav_hmd::connect(&endpoint, &server.headset("hl2-a"))
+        .await
+        .unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    let event = tokio::time::timeout(WAIT, watch.message())
+        .await
+        .expect("no tracking event")
+        .unwrap()
+        .unwrap();
+    assert_eq!(event.device_id, "hl2-a");
+    let update = event.update.unwrap();
+    assert_eq!(update.frame_sequence, 1);
+    // Every configured body is reported (none is in this blank frame).
+    assert_eq!(update.bodies.len(), application().bodies.len());
+    control.stop().await;
+    headset.close("done").await;
+    server.stop().await;
+}
+
+fn calibrated_record() -> SessionRecord {
+    let mut record = SessionRecord::empty("default", &application().name);
+    record.calibrations.insert(
+        "pointer_80".into(),
+        CalibrationRecord {
+            calibration_id: "cal-7".into(),
+            tool_id: "pointer_80".into(),
+            method: Method::Pivot,
+            tip_offset_mm: [0.0, -150.0, -5.0],
+            shaft_direction: None,
+            rms_residual_mm: 0.2,
+            angular_spread_deg: 0.0,
+            samples_used: 300,
+            samples_rejected: 2,
+            rotation_range_deg: 55.0,
+            device_id: "hl2-a".into(),
+            completed_unix_ms: 1,
+        },
+    );
+    record
+}
+
+#[tokio::test]
+async fn a_restarted_server_resumes_the_session_from_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    SessionStore::new(dir.path())
+        .save(&calibrated_record())
+        .unwrap();
+    let restarted = hub(Some(dir.path()));
+    let snapshot = restarted.snapshot("").unwrap();
+    assert_eq!(snapshot.record.calibrations["pointer_80"].calibration_id, "cal-7");
+    // Through the operator's call too, and a reload keeps it.
+    let mut control = start_control(ControlService::new("test").with_sessions(restarted)).await;
+    let loaded = control
+        .client
+        .load_session(authorised(v1::LoadSessionRequest::default()))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(loaded.calibrations.len(), 1);
+    assert!(loaded.file.ends_with("default.json"), "{}", loaded.file);
+    control.stop().await;
+}
+
+#[tokio::test]
+async fn an_unreadable_session_file_is_set_aside_and_a_bad_load_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = SessionStore::new(dir.path());
+    let path = store.path("default").unwrap();
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, "{ truncated").unwrap();
+    let hub = hub(Some(dir.path()));
+    // Started empty; the bad file kept aside for the operator.
+    assert!(hub.snapshot("").unwrap().record.calibrations.is_empty());
+    let aside: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains("unreadable"))
+        .collect();
+    assert_eq!(aside.len(), 1, "{aside:?}");
+
+    // A good state, then a file naming a tool this application lacks.
+    store.save(&calibrated_record()).unwrap();
+    hub.load("").unwrap();
+    let mut bad = calibrated_record();
+    let mut scalpel = bad.calibrations["pointer_80"].clone();
+    scalpel.tool_id = "scalpel".into();
+    bad.calibrations.insert("scalpel".into(), scalpel);
+    store.save(&bad).unwrap();
+    let error = hub.load("").unwrap_err().to_string();
+    assert!(error.contains("scalpel"), "{error}");
+    assert_eq!(hub.snapshot("").unwrap().record.calibrations.len(), 1);
+}
