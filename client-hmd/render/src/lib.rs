@@ -10,6 +10,33 @@
 //! - [`overlay`], [`text`]: state list, numeric guidance and the held-pose warning, with real
 //!   glyphs from an embedded font.
 //! - [`mesh`]: render meshes from configuration meshes and generated shapes.
+//! - [`display`]: the display-rate loop: [`SharedInputs`] (latest-value cells the network side
+//!   and the head tracker write, never waited on), [`FrameLoop`] (newest inputs per frame, server
+//!   answers aged on the headset: tracked → extended → lost by each body's policy).
+//! - [`window`]: a desktop window (winit) showing a (simulated) headset's view; [`sim`]: the
+//!   simulated world for it. `xr` (feature `openxr`): the OpenXR backend.
+//!
+//! Frames and units: millimetres; eyes in the OpenCV frame (`hmd_from_eye`); models, landmarks,
+//! trajectories and incision lines in image space (LPS), placed by `hmd_from_image`; tool
+//! extensions in the tip frame, placed by `hmd_from_tip`.
+//!
+//! Use from the headset client:
+//!
+//! ```no_run
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! use surgnav_render::display::{FrameLoop, MonotonicClock, SharedInputs};
+//! use surgnav_render::{SceneState, WindowOptions, run_window};
+//!
+//! let app = surgnav_config::load(std::path::Path::new("config/examples/minimal.toml"))?;
+//! let scene = SceneState::from_application(&app); // scene.rejected(): items left out, and why
+//! let inputs = SharedInputs::new();
+//! // Network thread: inputs.tracking.store(update); head tracker: inputs.head.store(pose);
+//! // operator: inputs.push_change(SceneChange::Visible { .. }).
+//! let frame_loop = FrameLoop::new(scene, inputs.clone(), Box::new(MonotonicClock::starting_at(0)));
+//! run_window(frame_loop, WindowOptions::default())?; // on the main thread
+//! # Ok(())
+//! # }
+//! ```
 
 pub mod camera;
 pub mod display;

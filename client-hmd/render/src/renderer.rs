@@ -642,7 +642,7 @@ impl SceneRenderer {
             for (item, hmd_from_anchor) in &placed {
                 let eye_from_item = (eye_from_hmd * hmd_from_anchor).to_homogeneous();
                 let clip_from_item = clip_from_eye * eye_from_item;
-                let appearance = item.appearance;
+                let appearance = scene.display_appearance(item);
                 let lit = appearance.material != Material::Unlit;
                 let alpha = if appearance.is_blended() {
                     appearance.opacity as f32

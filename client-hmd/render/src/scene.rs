@@ -41,6 +41,13 @@ pub const EXTENSION_RADIUS_MM: f64 = 0.6;
 /// Default length of a tool's virtual extension beyond its tip (mm).
 pub const DEFAULT_EXTENSION_LENGTH_MM: f64 = 150.0;
 
+/// The colour of a tool extension while its tool's pose is held (the overlay's amber).
+pub const HELD_COLOUR: Colour = Colour {
+    r: 255,
+    g: 171,
+    b: 0,
+};
+
 /// Identifies an item of one scene.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct ItemId(u32);
@@ -852,6 +859,23 @@ impl SceneState {
             Anchor::Body { body } => self.bodies.get(body).and_then(|b| b.hmd_from_body),
             Anchor::World { hmd_from_item } => Some(*hmd_from_item),
         }
+    }
+
+    /// The appearance an item is drawn with now: its own, except that a tool extension whose
+    /// tool is held (extended) turns amber, so the state shows at the tool itself.
+    pub fn display_appearance(&self, item: &SceneItem) -> Appearance {
+        if let (ItemKind::ToolExtension, Anchor::Tip { tool }) = (item.kind, &item.anchor) {
+            if matches!(
+                self.tools.get(tool).map(|t| t.state),
+                Some(TrackingState::Extended { .. })
+            ) {
+                return Appearance {
+                    colour: HELD_COLOUR,
+                    ..item.appearance
+                };
+            }
+        }
+        item.appearance
     }
 
     fn held(&self, body: &str) -> Option<HeldBody> {

@@ -293,8 +293,15 @@ fn tracking_state_changes_show_and_held_guidance_warns() {
         WIDTH as usize,
         "a red frame across the whole top"
     );
-    // The extension is still drawn while extended.
+    // The extension is still drawn while extended, in amber at the tool itself.
     let extension_drawn = report.items_drawn[0];
+    let extension = scene.find(ItemKind::ToolExtension, "catheter").unwrap();
+    assert_eq!(
+        scene
+            .display_appearance(scene.item(extension).unwrap())
+            .colour,
+        surgnav_render::scene::HELD_COLOUR
+    );
 
     // Lost: no pose, no extension, no guidance, no warning (nothing is shown as if it were
     // known), and the state says so.
