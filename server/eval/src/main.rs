@@ -1,0 +1,156 @@
+//! `surgnav-eval`: the published framework's experiments on the synthetic headset camera,
+//! ours beside the published method on the same frames; tables as text, CSV per table.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Parser;
+use surgnav_eval::params::EvalParams;
+use surgnav_eval::report::Table;
+use surgnav_eval::{catheter, paper, protocols, rib, tables};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Suite {
+    /// The paper's tables: calibration, registration, catheter placement, rib incisions.
+    Paper,
+    /// Issue #5's whole-pipeline measurements: calibration protocols, registration, TRE
+    /// prediction.
+    CalibrationProtocols,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Experiment {
+    Calibration,
+    Registration,
+    Catheter,
+    Rib,
+}
+
+/// Runs the SurgNavAR experiments on the synthetic headset camera and prints the tables.
+#[derive(Debug, Parser)]
+#[command(name = "surgnav-eval", version)]
+struct Args {
+    /// Which set of tables.
+    #[arg(long, value_enum, default_value = "paper")]
+    suite: Suite,
+    /// With `--suite paper`: only these experiments (comma-separated). Registration and the
+    /// catheter use the calibration's pivot and calibrator trials, and run them if needed.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    only: Option<Vec<Experiment>>,
+    /// Folder for the CSV files and `report.md` (created).
+    #[arg(long, default_value = "eval-out")]
+    out: PathBuf,
+    /// With `--suite calibration-protocols`: random registration trials of the TRE
+    /// prediction study.
+    #[arg(long, default_value_t = 100)]
+    prediction_trials: usize,
+    /// With `--suite calibration-protocols`: frames per second of the prediction study's
+    /// landmark captures.
+    #[arg(long, default_value_t = 2.5)]
+    prediction_landmark_fps: f64,
+    #[command(flatten)]
+    params: EvalParams,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let start = Instant::now();
+    let p = &args.params;
+    let mut out: Vec<Table> = Vec::new();
+    match args.suite {
+        Suite::Paper => {
+            let wanted = |e: Experiment| args.only.as_ref().is_none_or(|o| o.contains(&e));
+            let mut cells = Vec::new();
+            if wanted(Experiment::Calibration) {
+                cells = surgnav_eval::calibration::default_cells();
+                cells.extend(tables::multi_marker_cells());
+            } else if wanted(Experiment::Registration) || wanted(Experiment::Catheter) {
+                cells = vec![tables::registration_pivot_cell()];
+            }
+            let calibration = tables::run_calibration(p, &cells);
+            if wanted(Experiment::Calibration) {
+                out.extend(tables::calibration_tables(p, &calibration));
+            }
+            let mut registration = None;
+            if wanted(Experiment::Registration) || wanted(Experiment::Catheter) {
+                let run = tables::run_registration(
+                    p,
+                    &calibration.pivot_tip_errors(surgnav_eval::scenes::Headset::Hl2),
+                )?;
+                if wanted(Experiment::Registration) {
+                    out.extend(tables::registration_tables(p, &run));
+                }
+                registration = Some(run);
+            }
+            if wanted(Experiment::Catheter) {
+                if let Some(reg) = &registration {
+                    let run = catheter::run(p, reg)?;
+                    out.extend(catheter::tables(p, &run));
+                }
+            }
+            if wanted(Experiment::Rib) {
+                let run = rib::run(p)?;
+                out.extend(rib::tables(p, &run));
+            }
+        }
+        Suite::CalibrationProtocols => {
+            let cells = protocols::protocol_cells();
+            let with_errors = tables::run_calibration(p, &cells);
+            out.push(protocols::protocol_table(
+                "protocol_calibration",
+                "Calibration protocols through the pipeline, default headset error model",
+                p,
+                &with_errors,
+            ));
+            let clean_params = p.without_headset_errors();
+            let clean = tables::run_calibration(&clean_params, &cells);
+            out.push(protocols::protocol_table(
+                "protocol_calibration_clean",
+                "Calibration protocols through the pipeline, no headset errors (noise and blur only)",
+                &clean_params,
+                &clean,
+            ));
+            let registration = tables::run_registration(
+                p,
+                &with_errors.pivot_tip_errors(surgnav_eval::scenes::Headset::Hl2),
+            )?;
+            out.push(protocols::registration_protocol_table(&registration));
+            let study = protocols::prediction_study(p, args.prediction_trials, args.prediction_landmark_fps)?;
+            out.push(protocols::prediction_table(&study));
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+
+    let mut text = String::from("# surgnav-eval\n\n");
+    text.push_str(&format!(
+        "Command: `{}`\n\n",
+        std::env::args().collect::<Vec<_>>().join(" ")
+    ));
+    text.push_str("Parameters:\n\n");
+    for line in p.describe() {
+        text.push_str(&format!("- {line}\n"));
+    }
+    text.push_str("\nPaper figures (source):\n\n");
+    for line in paper::sources() {
+        text.push_str(&format!("- {line}\n"));
+    }
+    text.push('\n');
+    for t in &out {
+        text.push_str(&t.render());
+        text.push('\n');
+    }
+    text.push_str(&format!("Total run time: {elapsed:.0} s\n"));
+    print!("{text}");
+
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    for t in &out {
+        let path = args.out.join(format!("{}.csv", t.id));
+        std::fs::write(&path, t.csv()).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let path = args.out.join("report.md");
+    std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+    eprintln!("[surgnav-eval] tables written to {}", args.out.display());
+    Ok(())
+}

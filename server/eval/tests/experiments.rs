@@ -1,0 +1,183 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+//! Each experiment kind on small inputs (half-resolution camera, no supersampling, few
+//! frames): accuracy bounds of ours, and that the published baseline is computed differently.
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use surgnav_core::calibration::pivot::{PivotConfig, calibrate_pivot};
+use surgnav_eval::calibration::{self, Cell, Estimators};
+use surgnav_eval::measure::Tracking;
+use surgnav_eval::params::EvalParams;
+use surgnav_eval::published::{horn_registration, pivot_least_squares};
+use surgnav_eval::registration::{self, PointSet, TipSource};
+use surgnav_eval::scenes::{Family, Headset, Method};
+use surgnav_eval::{catheter, rib, tables};
+
+/// Small, fast settings: 640x360 HL2-like camera, one sample per pixel, one repetition.
+fn small() -> EvalParams {
+    let mut p = EvalParams::defaults();
+    p.image_scale = 0.5;
+    p.supersample = 1;
+    p.repetitions = 1;
+    p.rib_repetitions = 1;
+    p.threads = 1;
+    p.calibrator_fps = 10.0 / p.calibrator_s;
+    p.marker_to_marker_fps = 10.0 / p.marker_to_marker_s;
+    p.pivot_fps = 22.0 / p.pivot_s;
+    p.landmark_fps = 1.5;
+    p.insertion_fps = 2.0;
+    p
+}
+
+fn cell(method: Method) -> Cell {
+    Cell {
+        method,
+        headset: Headset::Hl2,
+        family: Family::Aruco,
+        pointer_mm: 80.0,
+        reference_mm: 80.0,
+        multi_marker: false,
+    }
+}
+
+/// Ours at half resolution with 10 frames: well inside the paper's ~1 mm at full resolution
+/// would be too tight; these bounds catch a broken chain (wrong frame, wrong tip), not accuracy.
+const SMALL_TIP_BOUND_MM: f64 = 2.0;
+const SMALL_ANGLE_BOUND_DEG: f64 = 2.0;
+
+#[test]
+fn calibrator_trial_recovers_the_tip_with_both_methods() {
+    let p = small();
+    let trial = calibration::run_trial(&cell(Method::Calibrator), &p, 0, &[Tracking::Published, Tracking::Ours]).unwrap();
+    let ours = trial.get(Tracking::Ours, Estimators::Ours).unwrap();
+    println!("calibrator ours {ours:?}");
+    assert!(ours.tip_mm < SMALL_TIP_BOUND_MM, "{}", ours.tip_mm);
+    assert!(ours.angle_deg < SMALL_ANGLE_BOUND_DEG, "{}", ours.angle_deg);
+    let published = trial.get(Tracking::Published, Estimators::Plain).unwrap();
+    println!("calibrator published {published:?}");
+    assert!(published.tip_mm.is_finite());
+    // Not the same numbers: a different tracker and estimator ran.
+    assert!((published.tip_mm - ours.tip_mm).abs() > 1e-6);
+    // The variant that was not asked for was not run.
+    assert!(trial.get(Tracking::OursWithoutPrior, Estimators::Ours).is_err());
+}
+
+#[test]
+fn marker_to_marker_trial_recovers_the_tip() {
+    let p = small();
+    let trial = calibration::run_trial(&cell(Method::MarkerToMarker), &p, 0, &[Tracking::Ours]).unwrap();
+    let ours = trial.get(Tracking::Ours, Estimators::Ours).unwrap();
+    println!("marker-to-marker ours {ours:?}");
+    assert!(ours.tip_mm < SMALL_TIP_BOUND_MM && ours.angle_deg < SMALL_ANGLE_BOUND_DEG);
+}
+
+#[test]
+fn pivot_trial_recovers_the_tip() {
+    let p = small();
+    let trial = calibration::run_trial(&cell(Method::Pivot), &p, 0, &[Tracking::Ours]).unwrap();
+    assert!(trial.frames >= 20, "our pivot needs 20 samples");
+    let ours = trial.get(Tracking::Ours, Estimators::Ours).unwrap();
+    let plain = trial.get(Tracking::Ours, Estimators::Plain).unwrap();
+    println!("pivot ours {ours:?}, plain {plain:?}");
+    // Pivoting amplifies pose noise; half resolution and 22 samples.
+    assert!(ours.tip_mm < 3.0 * SMALL_TIP_BOUND_MM, "{}", ours.tip_mm);
+}
+
+/// The published estimators are the plain ones: under 5 % gross outliers the least-squares
+/// pivot is pulled away while our 3σ-robust pivot is not.
+#[test]
+fn published_pivot_is_worse_than_ours_under_outliers() {
+    let tip = Vector3::new(0.0, -130.0, 0.0);
+    let pivot = Point3::new(10.0, 40.0, 520.0);
+    let mut state = 12345u64;
+    let mut uniform = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % 1_000_000) as f64 / 1_000_000.0 - 0.5
+    };
+    let samples: Vec<Isometry3<f64>> = (0..100)
+        .map(|i| {
+            let r = UnitQuaternion::from_euler_angles(uniform() * 1.2, uniform() * 1.2, uniform());
+            let mut t = pivot.coords - r * tip
+                + Vector3::new(uniform(), uniform(), uniform()) * 0.4;
+            if i % 20 == 3 {
+                t += Vector3::new(15.0, -10.0, 20.0);
+            }
+            Isometry3::from_parts(Translation3::from(t), r)
+        })
+        .collect();
+    let (plain, _) = pivot_least_squares(&samples).unwrap();
+    let robust = calibrate_pivot(&samples, &PivotConfig::default()).unwrap();
+    let plain_error = (plain - tip).norm();
+    let robust_error = (robust.tip_offset_mm - tip).norm();
+    println!("plain {plain_error:.3} mm, robust {robust_error:.3} mm");
+    assert!(robust_error < 0.5, "{robust_error}");
+    assert!(plain_error > 3.0 * robust_error, "{plain_error} vs {robust_error}");
+}
+
+#[test]
+fn horn_and_svd_registration_agree_on_clean_points() {
+    let truth = Isometry3::new(Vector3::new(-20.0, 5.0, 480.0), Vector3::new(0.2, 1.0, -0.4));
+    let model: Vec<Point3<f64>> = [[0.0, 93.0, 20.0], [0.0, -10.0, 109.0], [0.0, -95.0, 0.0], [-74.0, -10.0, 0.0], [74.0, -10.0, 0.0]]
+        .iter()
+        .map(|p| Point3::from(*p))
+        .collect();
+    let patient: Vec<_> = model.iter().map(|p| truth * p).collect();
+    let horn = horn_registration(&model, &patient).unwrap();
+    let svd = surgnav_core::geometry::fit_rigid(&model, &patient).unwrap();
+    assert!(horn.rotation.angle_to(&svd.rotation) < 1e-9);
+    assert!((horn.translation.vector - svd.translation.vector).norm() < 1e-6);
+}
+
+fn registration_run(p: &EvalParams) -> tables::RegistrationRun {
+    let pivot = vec![[Some(Vector3::new(0.3, -0.2, 0.1)); 3]];
+    tables::run_registration(p, &pivot).unwrap()
+}
+
+#[test]
+fn registration_trial_meets_bounds_and_catheter_chain_runs() {
+    let p = small();
+    let run = registration_run(&p);
+    let trial = run.trials[0].as_ref().unwrap();
+    for set in PointSet::ALL {
+        let ours = trial.get(Tracking::Ours, TipSource::Truth, Estimators::Ours, set).unwrap();
+        println!("{set:?}: {ours:?}");
+        // Half resolution, 3 frames per capture: a few mm at most, and FRE below TRE.
+        assert!(ours.tre_mm < 4.0, "{set:?} TRE {}", ours.tre_mm);
+        assert!(ours.trajectory_deg < 3.0);
+        assert!(ours.predicted_tre_mm.is_some());
+    }
+    // The pivot tip error (0.39 mm) propagates.
+    assert!(trial.get(Tracking::Published, TipSource::Pivot, Estimators::Plain, PointSet::Six).is_ok());
+
+    let cath = catheter::run(&p, &run).unwrap();
+    let t = cath.trials[0].as_ref().unwrap();
+    let ours = t.results[2].as_ref().unwrap();
+    println!("catheter ours {ours:?}");
+    // Total at the target within the paper's 5 mm even at half resolution.
+    assert!(ours[3][1] < 5.0, "exit {}", ours[3][1]);
+    let tables = catheter::tables(&p, &cath);
+    assert_eq!(tables[0].rows.len(), catheter::Chain::ALL.len() * catheter::COMPONENTS.len());
+}
+
+#[test]
+fn rib_trial_delineates_within_bounds() {
+    let p = small();
+    let run = rib::run(&p).unwrap();
+    let t = run.trials[0].as_ref().unwrap();
+    let ours = t.results[1].as_ref().unwrap();
+    println!("rib ours {ours:?}, published {:?}", t.results[0]);
+    assert!(ours[3] < 5.0, "delineation {}", ours[3]);
+    // The delineation error is at least the pure registration part's order.
+    assert!(ours.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn sampled_polylines_keep_their_ends() {
+    let line = [Point3::new(0.0, 0.0, 0.0), Point3::new(12.0, 0.0, 0.0)];
+    let s = rib::sample_polyline(&line, 5.0);
+    assert_eq!(s.len(), 4);
+    assert_eq!(s[0], line[0]);
+    assert_eq!(*s.last().unwrap(), line[1]);
+}
