@@ -378,6 +378,50 @@ fn calibrator_recovers_tip_offset_and_shaft_direction() {
     assert_eq!(result.spread.sample_count, 60);
 }
 
+/// The tool turned about its shaft (roll) or tilted, by up to `amplitude_deg`, tip seated.
+fn turned_in_hole(about_shaft: bool, amplitude_deg: f64) -> (Vec<CalibratorSample>, Isometry3<f64>) {
+    let tool_from_hole =
+        Isometry3::new(Vector3::new(5.0, -3.0, 190.0), Vector3::new(0.4, -0.2, 0.9));
+    let world_from_hole = Isometry3::new(Vector3::new(90.0, 40.0, 500.0), Vector3::new(0.2, 0.3, -0.1));
+    let samples = (0..60)
+        .map(|i| {
+            let angle = (amplitude_deg * (i as f64 * 0.3).sin()).to_radians();
+            let axis = if about_shaft { Vector3::z_axis() } else { Vector3::x_axis() };
+            // Rotating about the hole frame's own axis through its origin (the tip).
+            let hole_from_turned = Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_axis_angle(&axis, angle),
+            );
+            let world_from_tool = world_from_hole * hole_from_turned * tool_from_hole.inverse();
+            CalibratorSample {
+                world_from_tool,
+                world_from_hole,
+            }
+        })
+        .collect();
+    (samples, tool_from_hole)
+}
+
+#[test]
+fn calibrator_accepts_a_tool_turned_about_its_shaft_in_the_hole() {
+    let (samples, truth) = turned_in_hole(true, 15.0);
+    let result = calibrate_with_calibrator(&samples, &StillnessLimits::default()).unwrap();
+    assert!((result.tip_offset_mm - truth.translation.vector).norm() < EXACT_TOLERANCE_MM);
+    let truth_shaft = truth.rotation * Vector3::z();
+    assert!(angle_between_deg(&result.shaft_direction_in_tool, &truth_shaft) < 1e-6);
+    assert!(result.spread.angular_rms_deg < 1e-6);
+}
+
+#[test]
+fn calibrator_rejects_a_tool_tilted_in_the_hole() {
+    let (samples, _) = turned_in_hole(false, 5.0);
+    let error = calibrate_with_calibrator(&samples, &StillnessLimits::default()).unwrap_err();
+    assert!(
+        matches!(error, AveragingError::Moved { angular_rms_deg, .. } if angular_rms_deg > 1.0),
+        "{error:?}"
+    );
+}
+
 #[test]
 fn calibrator_rejects_tool_that_moved() {
     let mut rng = TestRng::new(9);

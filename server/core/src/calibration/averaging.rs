@@ -195,3 +195,28 @@ pub fn average_tool_tip(
         spread: average.spread,
     })
 }
+
+/// Like [`average_tool_tip`], for tips seated in a hole or aligned to a cylinder: the roll about
+/// the shaft is whatever the user held and may change during the window (turning the tool in a
+/// hole is natural), so it is removed before averaging — each sample's tip frame is replaced by
+/// the one with the same origin and shaft whose rotation from the tool frame is the smallest
+/// that takes +z to the shaft. The spread then measures translation and shaft tilt only.
+///
+/// # Errors
+/// [`AveragingError`] from [`average_poses`].
+pub fn average_tool_tip_any_roll(
+    tool_from_tip_samples: &[Isometry3<f64>],
+    limits: &StillnessLimits,
+) -> Result<ToolTipCalibration, AveragingError> {
+    let canonical: Vec<Isometry3<f64>> = tool_from_tip_samples
+        .iter()
+        .map(|p| {
+            let shaft = p.rotation * Vector3::z();
+            let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &shaft)
+                // Antiparallel: a half turn about x.
+                .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+            Isometry3::from_parts(p.translation, rotation)
+        })
+        .collect();
+    average_tool_tip(&canonical, limits)
+}

@@ -8,13 +8,18 @@
 //! direction. This is the "calibrator" step of SurgNavAR-style workflows; unlike pivoting it
 //! needs one still window and gives the shaft direction directly.
 //!
-//! Assumes the tip is fully seated (the hole's resting point is the tip) and the tool's roll
-//! about the shaft is whatever the user held; the roll is arbitrary but harmless.
+//! Assumes the tip is fully seated (the hole's resting point is the tip). The tool's roll about
+//! the shaft is whatever the user held and may change during the window (turning a tool in a
+//! hole is natural): it is removed before averaging
+//! ([`super::averaging::average_tool_tip_any_roll`]), so only tip motion and shaft tilt count as
+//! moving.
 
 use nalgebra::Isometry3;
 use serde::Serialize;
 
-use super::averaging::{AveragingError, StillnessLimits, ToolTipCalibration, average_tool_tip};
+use super::averaging::{
+    AveragingError, StillnessLimits, ToolTipCalibration, average_tool_tip_any_roll,
+};
 use crate::geometry::isometry_is_finite;
 
 /// One synchronised tracking sample during calibrator capture.
@@ -44,5 +49,5 @@ pub fn calibrate_with_calibrator(
         .iter()
         .map(|s| s.world_from_tool.inverse() * s.world_from_hole)
         .collect();
-    average_tool_tip(&tool_from_hole, limits)
+    average_tool_tip_any_roll(&tool_from_hole, limits)
 }

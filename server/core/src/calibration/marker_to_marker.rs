@@ -15,7 +15,9 @@
 use nalgebra::Isometry3;
 use serde::Serialize;
 
-use super::averaging::{AveragingError, StillnessLimits, ToolTipCalibration, average_tool_tip};
+use super::averaging::{
+    AveragingError, StillnessLimits, ToolTipCalibration, average_tool_tip_any_roll,
+};
 use crate::geometry::isometry_is_finite;
 
 /// One synchronised tracking sample during marker-to-marker calibration.
@@ -49,5 +51,5 @@ pub fn calibrate_marker_to_marker(
         .iter()
         .map(|s| s.world_from_tool.inverse() * s.world_from_reference * reference_from_cylinder)
         .collect();
-    average_tool_tip(&tool_from_tip, limits)
+    average_tool_tip_any_roll(&tool_from_tip, limits)
 }
