@@ -19,9 +19,35 @@ const FRAMES: u64 = 20;
 /// Set in the child process that opens the window.
 const CHILD: &str = "SURGNAV_RENDER_WINDOW_TEST_CHILD";
 
+/// The one test, under the name test runners list and filter by.
+const NAME: &str = "window_shows_the_simulated_headset_view_on_a_virtual_display";
+
 fn main() {
     if std::env::var_os(CHILD).is_some() {
         run_child();
+        return;
+    }
+    // Speak enough of libtest's command line for cargo test and cargo nextest: `--list`
+    // (`--format terse`; nothing under `--ignored`), and a name filter (`--exact` or substring).
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--list") {
+        if !args.iter().any(|a| a == "--ignored") {
+            println!("{NAME}: test");
+        }
+        return;
+    }
+    let exact = args.iter().any(|a| a == "--exact");
+    let filters: Vec<&String> = args.iter().filter(|a| !a.starts_with("--")).collect();
+    let selected = filters.is_empty()
+        || filters.iter().any(|f| {
+            if exact {
+                f.as_str() == NAME
+            } else {
+                NAME.contains(f.as_str())
+            }
+        });
+    if !selected {
+        println!("running 0 tests");
         return;
     }
     // Xvfb prints its display number on the descriptor given to -displayfd once it accepts
@@ -52,7 +78,7 @@ fn main() {
         status.unwrap().success(),
         "the window process failed (see its output above)"
     );
-    println!("test window_shows_the_simulated_headset_view_on_a_virtual_display ... ok");
+    println!("test {NAME} ... ok");
 }
 
 fn run_child() {
