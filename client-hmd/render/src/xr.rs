@@ -140,9 +140,10 @@ fn hmd_from_xr_pose_m(pose: &xr::Posef) -> Isometry3<f64> {
     )
 }
 
+/// Fields drop in order: the wgpu views of the runtime's images before the swapchain.
 struct EyeSwapchain {
-    handle: xr::Swapchain<xr::Vulkan>,
     views: Vec<wgpu::TextureView>,
+    handle: xr::Swapchain<xr::Vulkan>,
     size_px: (u32, u32),
 }
 
@@ -241,8 +242,8 @@ fn create_swapchains(
         for image in images {
             // SAFETY: `image` is a VkImage the runtime created for this session's device with
             // the format, size and colour-attachment usage described here; `External` memory
-            // leaves it to the runtime, and the texture is dropped before the swapchain (the
-            // `EyeSwapchain` drops its views after the handle is no longer used).
+            // and the drop callback leave image and memory to the runtime, and the textures are
+            // dropped before the swapchain (`run_openxr` drops the eyes first).
             let texture = unsafe {
                 let hal_device = gpu
                     .device
@@ -261,7 +262,9 @@ fn create_swapchains(
                         memory_flags: wgpu::hal::MemoryFlags::empty(),
                         view_formats: vec![],
                     },
-                    None,
+                    // A drop callback marks the image as not wgpu's: without one wgpu-hal would
+                    // destroy the runtime's image when the texture goes.
+                    Some(Box::new(|| {})),
                     wgpu::hal::vulkan::TextureMemory::External,
                 );
                 drop(hal_device);
@@ -283,8 +286,8 @@ fn create_swapchains(
             views.push(texture.create_view(&Default::default()));
         }
         eyes.push(EyeSwapchain {
-            handle,
             views,
+            handle,
             size_px: (width, height),
         });
     }
