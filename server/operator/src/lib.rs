@@ -1,6 +1,50 @@
-//! The operator's command line, `surgnav`: offline calibration and
-//! registration from files (for labs and for checking a system against
-//! another), and calls to a running server's control service.
+//! The operator's command line, `surgnav`: calls to a running server's
+//! control service (`surgnav.v1.Control`, TLS with the server's own
+//! certificate, operator token), and offline calibration and registration
+//! from files (for labs and for checking a system against another).
+//!
+//! # Commands
+//!
+//! Server commands are nouns with verbs, one per call; offline commands
+//! are verbs that take files. Every command prints text, or JSON with
+//! `--json` (streams: one object per line). A refusal prints
+//! `error: <CODE>: <server's message>` (e.g. `FAILED_PRECONDITION`) and
+//! exits with status 1; a verification over its tolerance exits with 3.
+//!
+//! | command | call |
+//! |---|---|
+//! | `server-info` | GetServerInfo |
+//! | `sessions` | ListSessions |
+//! | `devices [--session S]` | ListDevices |
+//! | `watch [--device D] [--rate HZ] [--count N]` | WatchTracking |
+//! | `calibration start --tool T --method pivot\|spin\|calibrator\|marker-to-marker [--hole H] [--duration S] [--device D] [--wait]` | StartCalibration (+ WatchCalibration with `--wait`) |
+//! | `calibration watch ID` | WatchCalibration |
+//! | `calibration cancel ID` | CancelCalibration |
+//! | `calibration result ID` | GetCalibrationResult |
+//! | `landmark capture NAME [--tool T] [--device D] [--duration S]` | CaptureLandmark |
+//! | `landmark undo [NAME]` | UndoLandmark |
+//! | `registration compute` | ComputeRegistration |
+//! | `registration accept ID` / `reject ID` | AcceptRegistration / RejectRegistration |
+//! | `registration nudge --axis x\|y\|z (--translate-mm V \| --rotate-deg V)`, `--delta M00,…,M33`, `--undo` | NudgeRegistration |
+//! | `verify NAME [--tool T] [--device D] [--duration S]` | VerifyLandmark |
+//! | `session show\|save\|load` | GetSession / SaveSession / LoadSession |
+//! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
+//! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
+//!
+//! Global options: `--server HOST:PORT` (default `127.0.0.1:7100`),
+//! `--token-file F` (default `surgnav-state/operator.token`),
+//! `--server-cert F` (default `quic-cert.der` beside the token file),
+//! `--session S` (default: the server's default session), `--json`.
+//!
+//! # Modules
+//!
+//! - [`cli`]: the clap definitions.
+//! - [`client`]: all gRPC plumbing (connect, token, status → error).
+//! - [`report`]: wire messages → JSON views and text, pure and unit-tested.
+//! - [`offline`], [`pose_file`]: the offline commands.
 
+pub mod cli;
+pub mod client;
 pub mod offline;
 pub mod pose_file;
+pub mod report;

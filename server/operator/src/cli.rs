@@ -1,0 +1,406 @@
+//! The command line's shape (clap). Offline commands are verbs that take
+//! files (`calibrate`, `register`); server commands are nouns with verbs
+//! (`calibration start`, `registration compute`), one per call of the
+//! control service. The connection options and `--session` are global, so
+//! they may come before or after the command.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::client::ServerTarget;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "surgnav",
+    version,
+    about = "surgnav operator command line",
+    long_about = "surgnav operator command line.\n\nServer commands call a running \
+                  surgnav-server's control service over TLS with the operator token; \
+                  `calibrate` and `register` work offline on files."
+)]
+pub struct Cli {
+    /// Print results as JSON instead of text (streams: one JSON object per line).
+    #[arg(long, global = true)]
+    pub json: bool,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServerArgs {
+    /// Address of the server's control service.
+    #[arg(
+        long,
+        global = true,
+        default_value = "127.0.0.1:7100",
+        help_heading = "Server"
+    )]
+    pub server: String,
+    /// File holding the operator token (the server creates it in its state directory).
+    #[arg(
+        long,
+        global = true,
+        default_value = "surgnav-state/operator.token",
+        help_heading = "Server"
+    )]
+    pub token_file: PathBuf,
+    /// The server's certificate (DER or PEM), the only one trusted; by
+    /// default `quic-cert.der` beside the token file (the server's state
+    /// directory).
+    #[arg(long, global = true, help_heading = "Server")]
+    pub server_cert: Option<PathBuf>,
+    /// The session to act on; by default the server's default session.
+    #[arg(
+        long,
+        global = true,
+        default_value = "",
+        hide_default_value = true,
+        help_heading = "Server"
+    )]
+    pub session: String,
+}
+
+impl ServerArgs {
+    pub fn target(&self) -> ServerTarget {
+        ServerTarget {
+            address: self.server.clone(),
+            token_file: self.token_file.clone(),
+            server_cert: self.server_cert.clone(),
+        }
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// [offline] Tool calibration from a pose file.
+    Calibrate {
+        #[command(subcommand)]
+        method: CalibrateMethod,
+    },
+    /// [offline] Paired-point registration from two point files (matched by name).
+    Register(RegisterArgs),
+    /// Who the server is: version, protocol, application, certificate.
+    ServerInfo,
+    /// The server's sessions and their headsets.
+    Sessions,
+    /// Headsets: connection, frame counters, round trip, server latency (of `--session`, or all).
+    Devices,
+    /// Live tracking, one line per update: bodies, tool tips, latency.
+    Watch(WatchArgs),
+    /// Tool calibrations run by the server on live tracking.
+    Calibration {
+        #[command(subcommand)]
+        action: CalibrationAction,
+    },
+    /// Landmark captures with the pointer, for registration.
+    Landmark {
+        #[command(subcommand)]
+        action: LandmarkAction,
+    },
+    /// Paired-point registration of the captured landmarks.
+    Registration {
+        #[command(subcommand)]
+        action: RegistrationAction,
+    },
+    /// Verify a tool by touching a landmark: error against the tolerance
+    /// (exit status 3 when FLAGGED).
+    Verify(VerifyArgs),
+    /// The session's calibrations, landmarks, registration and verifications.
+    Session {
+        #[command(subcommand)]
+        action: SessionAction,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum CalibrateMethod {
+    /// Pivot calibration (tip offset), optionally followed by spin calibration (shaft axis).
+    Pivot {
+        /// Poses of the tool pivoting about its tip (.csv/.txt 16 numbers a line, or .jsonl).
+        #[arg(long)]
+        poses: PathBuf,
+        /// Poses of the tool spinning about its shaft with the tip in the pivot.
+        #[arg(long)]
+        spin_poses: Option<PathBuf>,
+        /// For .jsonl objects that name a body: use only this body's lines.
+        #[arg(long)]
+        body: Option<String>,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct RegisterArgs {
+    /// Model landmarks in image space (.mrk.json, .fcsv, or .csv `name,x_mm,y_mm,z_mm`).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The same landmarks as touched on the patient (same formats).
+    #[arg(long)]
+    pub patient: PathBuf,
+    /// Targets in image space for predicted TRE (same formats).
+    #[arg(long)]
+    pub targets: Option<PathBuf>,
+    /// Convention of coordinates in plain .csv point files.
+    #[arg(long, value_enum, default_value = "lps")]
+    pub csv_coordinates: CsvConvention,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum CsvConvention {
+    Lps,
+    Ras,
+}
+
+#[derive(Debug, Args)]
+pub struct WatchArgs {
+    /// Only this headset's updates.
+    #[arg(long)]
+    pub device: Option<String>,
+    /// At most this many updates per second per headset (0: every one).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub rate: f64,
+    /// Stop after this many updates (default: until the server ends the stream or Ctrl-C).
+    #[arg(long)]
+    pub count: Option<u64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Method {
+    Pivot,
+    Spin,
+    Calibrator,
+    MarkerToMarker,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum CalibrationAction {
+    /// Start a calibration; prints its id and first status.
+    Start {
+        /// The tool to calibrate.
+        #[arg(long)]
+        tool: String,
+        #[arg(long, value_enum)]
+        method: Method,
+        /// For `--method calibrator`: the calibrator hole the tip is in.
+        #[arg(long)]
+        hole: Option<String>,
+        /// Capture window in seconds (default: the application's).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Capture only from this headset (default: the first that sees the tool).
+        #[arg(long)]
+        device: Option<String>,
+        /// Follow the calibration to its end and print the result or the failure.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Follow a calibration to its end.
+    Watch { id: String },
+    /// Cancel a calibration in progress; what was in force stays.
+    Cancel { id: String },
+    /// The result of a finished calibration.
+    Result { id: String },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum LandmarkAction {
+    /// Capture a landmark with the pointer tip (waits for the still window).
+    Capture {
+        /// The landmark's name in the application.
+        name: String,
+        /// The pointer tool (default: the application's pointer).
+        #[arg(long)]
+        tool: Option<String>,
+        /// Capture only from this headset.
+        #[arg(long)]
+        device: Option<String>,
+        /// Still window in seconds (default: the application's).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
+    /// Undo a capture (default: the most recent).
+    Undo { name: Option<String> },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Axis {
+    X,
+    Y,
+    Z,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum RegistrationAction {
+    /// Register the captured landmarks: FRE, residuals, leave-one-out, predicted TRE.
+    /// The result is pending until accepted.
+    Compute,
+    /// Put a computed registration in force.
+    Accept { id: String },
+    /// Discard a computed registration; what is in force stays.
+    Reject { id: String },
+    /// Adjust the registration in force by hand (image space), or undo the last adjustment.
+    Nudge(NudgeArgs),
+}
+
+#[derive(Debug, Args)]
+#[command(group(
+    clap::ArgGroup::new("adjustment")
+        .required(true)
+        .args(["translate_mm", "rotate_deg", "undo", "delta"])
+))]
+pub struct NudgeArgs {
+    /// The image axis of a single-axis adjustment.
+    #[arg(long, value_enum, required_unless_present_any = ["undo", "delta"], conflicts_with_all = ["undo", "delta"])]
+    pub axis: Option<Axis>,
+    /// Translate along `--axis` by this many mm (|v| <= 50).
+    #[arg(long, allow_negative_numbers = true)]
+    pub translate_mm: Option<f64>,
+    /// Rotate about `--axis` by this many degrees (|v| <= 45).
+    #[arg(long, allow_negative_numbers = true)]
+    pub rotate_deg: Option<f64>,
+    /// A full 6-DoF delta, 16 comma-separated numbers (row-major 4x4, mm),
+    /// applied as reference_from_image * delta.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, num_args = 1)]
+    pub delta: Option<Vec<f64>>,
+    /// Undo the last nudge.
+    #[arg(long)]
+    pub undo: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// The landmark touched.
+    pub name: String,
+    /// The tool touching it (default: the application's pointer).
+    #[arg(long)]
+    pub tool: Option<String>,
+    /// Capture only from this headset.
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Still window in seconds (default: the application's).
+    #[arg(long)]
+    pub duration: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, Subcommand)]
+pub enum SessionAction {
+    /// What the session holds, and where its file is.
+    Show,
+    /// Write the session file now.
+    Save,
+    /// Replace the session's state with its file (refused if missing or unreadable).
+    Load,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Result<Cli, clap::Error> {
+        Cli::try_parse_from(std::iter::once("surgnav").chain(args.iter().copied()))
+    }
+
+    #[test]
+    fn the_command_line_is_consistent() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn server_options_may_follow_the_command() {
+        let cli = parse(&[
+            "session",
+            "show",
+            "--server",
+            "10.0.0.2:7100",
+            "--session",
+            "or-2",
+        ])
+        .unwrap();
+        assert_eq!(cli.server.server, "10.0.0.2:7100");
+        assert_eq!(cli.server.session, "or-2");
+    }
+
+    #[test]
+    fn a_nudge_takes_exactly_one_adjustment() {
+        let cli = parse(&[
+            "registration",
+            "nudge",
+            "--axis",
+            "x",
+            "--translate-mm",
+            "-1.5",
+        ])
+        .unwrap();
+        let Command::Registration {
+            action: RegistrationAction::Nudge(nudge),
+        } = cli.command
+        else {
+            panic!("not a nudge");
+        };
+        assert_eq!(nudge.axis, Some(Axis::X));
+        assert_eq!(nudge.translate_mm, Some(-1.5));
+        assert!(parse(&["registration", "nudge", "--undo"]).is_ok());
+        for refused in [
+            &["registration", "nudge"][..],
+            &["registration", "nudge", "--translate-mm", "1"],
+            &[
+                "registration",
+                "nudge",
+                "--axis",
+                "x",
+                "--translate-mm",
+                "1",
+                "--rotate-deg",
+                "2",
+            ],
+            &["registration", "nudge", "--axis", "x", "--undo"],
+        ] {
+            assert!(parse(refused).is_err(), "{refused:?} was accepted");
+        }
+    }
+
+    #[test]
+    fn a_delta_is_a_comma_separated_matrix() {
+        let cli = parse(&[
+            "registration",
+            "nudge",
+            "--delta",
+            "1,0,0,-2.5,0,1,0,0,0,0,1,0,0,0,0,1",
+        ])
+        .unwrap();
+        let Command::Registration {
+            action: RegistrationAction::Nudge(nudge),
+        } = cli.command
+        else {
+            panic!("not a nudge");
+        };
+        let delta = nudge.delta.unwrap();
+        assert_eq!(delta.len(), 16);
+        assert_eq!(delta[3], -2.5);
+    }
+
+    #[test]
+    fn methods_are_spelled_as_documented() {
+        let cli = parse(&[
+            "calibration",
+            "start",
+            "--tool",
+            "catheter",
+            "--method",
+            "marker-to-marker",
+        ])
+        .unwrap();
+        assert!(matches!(
+            cli.command,
+            Command::Calibration {
+                action: CalibrationAction::Start {
+                    method: Method::MarkerToMarker,
+                    ..
+                }
+            }
+        ));
+    }
+}

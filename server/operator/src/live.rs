@@ -1,0 +1,432 @@
+//! The server commands: build the wire request from the arguments, make
+//! the call through [`Client`], print the [`report`] view.
+
+use std::io::{IsTerminal, Write};
+use std::process::ExitCode;
+
+use surgnav_operator::cli::{
+    Axis, CalibrationAction, Command, LandmarkAction, Method, NudgeArgs, RegistrationAction,
+    ServerArgs, SessionAction, VerifyArgs, WatchArgs,
+};
+use surgnav_operator::client::Client;
+use surgnav_operator::report::{
+    CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, RegistrationReport,
+    RejectReport, ServerInfoReport, SessionReport, SessionsReport, TrackingLine, UndoReport,
+    VerificationReport,
+};
+use surgnav_proto::v1;
+
+/// Exit status of a verification that completed but exceeded its tolerance.
+const EXIT_FLAGGED: u8 = 3;
+
+fn print<T: serde::Serialize>(json: bool, report: &T, text: impl FnOnce(&T) -> String) {
+    if json {
+        match serde_json::to_string_pretty(report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => eprintln!("error: the result could not be written as JSON: {e}"),
+        }
+    } else {
+        print!("{}", text(report));
+    }
+}
+
+/// One JSON object on one line (streams).
+fn print_json_line<T: serde::Serialize>(report: &T) {
+    match serde_json::to_string(report) {
+        Ok(s) => println!("{s}"),
+        Err(e) => eprintln!("error: the result could not be written as JSON: {e}"),
+    }
+}
+
+fn seconds(duration_s: Option<f64>) -> f64 {
+    // 0 on the wire asks for the application's duration.
+    duration_s.unwrap_or(0.0)
+}
+
+fn method(method: Method) -> v1::CalibrationMethod {
+    match method {
+        Method::Pivot => v1::CalibrationMethod::Pivot,
+        Method::Spin => v1::CalibrationMethod::Spin,
+        Method::Calibrator => v1::CalibrationMethod::Calibrator,
+        Method::MarkerToMarker => v1::CalibrationMethod::MarkerToMarker,
+    }
+}
+
+/// Runs a server command (`main` runs the offline ones).
+pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::Result<ExitCode> {
+    let mut client = Client::connect(&server.target()).await?;
+    let session_id = server.session.clone();
+    match command {
+        Command::Calibrate { .. } | Command::Register(_) => {
+            anyhow::bail!("`calibrate` and `register` are offline commands; they call no server")
+        }
+        Command::ServerInfo => {
+            let info = client.server_info().await?;
+            print(
+                json,
+                &ServerInfoReport::from(&info),
+                ServerInfoReport::to_text,
+            );
+        }
+        Command::Sessions => {
+            let sessions = client.list_sessions().await?;
+            print(
+                json,
+                &SessionsReport::from(&sessions),
+                SessionsReport::to_text,
+            );
+        }
+        Command::Devices => {
+            let devices = client
+                .list_devices(v1::ListDevicesRequest { session_id })
+                .await?;
+            print(json, &DevicesReport::from(&devices), DevicesReport::to_text);
+        }
+        Command::Watch(args) => watch(&mut client, session_id, args, json).await?,
+        Command::Calibration { action } => {
+            return calibration(&mut client, session_id, action, json).await;
+        }
+        Command::Landmark { action } => landmark(&mut client, session_id, action, json).await?,
+        Command::Registration { action } => {
+            registration(&mut client, session_id, action, json).await?;
+        }
+        Command::Verify(args) => return verify(&mut client, session_id, args, json).await,
+        Command::Session { action } => {
+            let snapshot = match action {
+                SessionAction::Show => {
+                    client
+                        .get_session(v1::GetSessionRequest { session_id })
+                        .await?
+                }
+                SessionAction::Save => {
+                    client
+                        .save_session(v1::SaveSessionRequest { session_id })
+                        .await?
+                }
+                SessionAction::Load => {
+                    client
+                        .load_session(v1::LoadSessionRequest { session_id })
+                        .await?
+                }
+            };
+            let report = SessionReport::from(&snapshot);
+            let file = report.file.clone().unwrap_or_default();
+            print(json, &report, |r| {
+                let heading = match action {
+                    SessionAction::Show => String::new(),
+                    SessionAction::Save => format!("saved session {} to {file}\n", r.session_id),
+                    SessionAction::Load => {
+                        format!("loaded session {} from {file}\n", r.session_id)
+                    }
+                };
+                heading + &r.to_text()
+            });
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn watch(
+    client: &mut Client,
+    session_id: String,
+    args: &WatchArgs,
+    json: bool,
+) -> anyhow::Result<()> {
+    if args.count == Some(0) {
+        return Ok(());
+    }
+    let mut stream = client
+        .watch_tracking(v1::WatchTrackingRequest {
+            session_id,
+            device_id: args.device.clone().unwrap_or_default(),
+            max_rate_hz: args.rate,
+        })
+        .await?;
+    if std::io::stderr().is_terminal() {
+        eprintln!("watching tracking; Ctrl-C stops");
+    }
+    let mut received = 0u64;
+    while let Some(event) = stream
+        .message()
+        .await
+        .map_err(surgnav_operator::client::ClientError::from)?
+    {
+        let line = TrackingLine::from(&event);
+        if json {
+            print_json_line(&line);
+        } else {
+            print!("{}", line.to_text());
+        }
+        received += 1;
+        if args.count.is_some_and(|n| received >= n) {
+            break;
+        }
+    }
+    Ok(())
+}
+
+async fn calibration(
+    client: &mut Client,
+    session_id: String,
+    action: &CalibrationAction,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    let reference = |id: &str| v1::CalibrationRef {
+        session_id: session_id.clone(),
+        calibration_id: id.to_owned(),
+    };
+    match action {
+        CalibrationAction::Start {
+            tool,
+            method: m,
+            hole,
+            duration,
+            device,
+            wait,
+        } => {
+            let progress = client
+                .start_calibration(v1::StartCalibration {
+                    session_id: session_id.clone(),
+                    tool_id: tool.clone(),
+                    method: method(*m).into(),
+                    duration_s: seconds(*duration),
+                    calibrator_hole_id: hole.clone().unwrap_or_default(),
+                    device_id: device.clone().unwrap_or_default(),
+                })
+                .await?;
+            if *wait {
+                return follow(client, reference(&progress.calibration_id), json).await;
+            }
+            let report = ProgressReport::from(&progress);
+            print(json, &report, |r| {
+                format!(
+                    "{}follow: surgnav calibration watch {id}; cancel: surgnav calibration cancel {id}\n",
+                    r.to_text(),
+                    id = r.calibration_id
+                )
+            });
+        }
+        CalibrationAction::Watch { id } => return follow(client, reference(id), json).await,
+        CalibrationAction::Cancel { id } => {
+            let progress = client.cancel_calibration(reference(id)).await?;
+            print(
+                json,
+                &ProgressReport::from(&progress),
+                ProgressReport::to_text,
+            );
+        }
+        CalibrationAction::Result { id } => {
+            let result = client.calibration_result(reference(id)).await?;
+            print(
+                json,
+                &CalibrationReport::from(&result),
+                CalibrationReport::to_text,
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Follows a calibration: one updating line on a terminal, a line per
+/// change otherwise (JSON: an object per change); then the result, or an
+/// error naming why it failed.
+async fn follow(
+    client: &mut Client,
+    reference: v1::CalibrationRef,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    let id = reference.calibration_id.clone();
+    let in_place = !json && std::io::stdout().is_terminal();
+    let last = client
+        .follow_calibration(reference, |progress| {
+            let report = ProgressReport::from(progress);
+            if json {
+                print_json_line(&report);
+            } else if in_place {
+                // Carriage return and erase-line: rewrite the status in place.
+                print!("\r\x1b[2K{}", report.to_line());
+                let _ = std::io::stdout().flush();
+            } else {
+                println!("{}", report.to_line());
+            }
+        })
+        .await;
+    if in_place {
+        println!();
+    }
+    let last = last?;
+    match last.phase() {
+        v1::CalibrationPhase::Done => {
+            if !json {
+                if let Some(result) = &last.result {
+                    print!("{}", CalibrationReport::from(result).to_text());
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        v1::CalibrationPhase::Failed => anyhow::bail!(
+            "calibration {id} failed: {}; the calibration in force (if any) stays",
+            last.failure
+        ),
+        v1::CalibrationPhase::Cancelled => {
+            anyhow::bail!("calibration {id} was cancelled; the calibration in force (if any) stays")
+        }
+        phase => anyhow::bail!("calibration {id} ended in phase {phase:?}"),
+    }
+}
+
+async fn landmark(
+    client: &mut Client,
+    session_id: String,
+    action: &LandmarkAction,
+    json: bool,
+) -> anyhow::Result<()> {
+    match action {
+        LandmarkAction::Capture {
+            name,
+            tool,
+            device,
+            duration,
+        } => {
+            if std::io::stderr().is_terminal() {
+                eprintln!("capturing {name}: hold the pointer tip still on it");
+            }
+            let capture = client
+                .capture_landmark(v1::CaptureLandmark {
+                    session_id,
+                    landmark_id: name.clone(),
+                    tool_id: tool.clone().unwrap_or_default(),
+                    device_id: device.clone().unwrap_or_default(),
+                    duration_s: seconds(*duration),
+                })
+                .await?;
+            print(
+                json,
+                &LandmarkReport::from(&capture),
+                LandmarkReport::to_text,
+            );
+        }
+        LandmarkAction::Undo { name } => {
+            client
+                .undo_landmark(v1::UndoLandmark {
+                    session_id,
+                    landmark_id: name.clone().unwrap_or_default(),
+                })
+                .await?;
+            let report = UndoReport {
+                landmark_id: name.clone(),
+                undone: true,
+            };
+            print(json, &report, UndoReport::to_text);
+        }
+    }
+    Ok(())
+}
+
+async fn registration(
+    client: &mut Client,
+    session_id: String,
+    action: &RegistrationAction,
+    json: bool,
+) -> anyhow::Result<()> {
+    let reference = |id: &str| v1::RegistrationRef {
+        session_id: session_id.clone(),
+        registration_id: id.to_owned(),
+    };
+    let result = match action {
+        RegistrationAction::Compute => {
+            client
+                .compute_registration(v1::ComputeRegistration {
+                    session_id: session_id.clone(),
+                })
+                .await?
+        }
+        RegistrationAction::Accept { id } => client.accept_registration(reference(id)).await?,
+        RegistrationAction::Reject { id } => {
+            client.reject_registration(reference(id)).await?;
+            let report = RejectReport {
+                registration_id: id.clone(),
+                rejected: true,
+            };
+            print(json, &report, RejectReport::to_text);
+            return Ok(());
+        }
+        RegistrationAction::Nudge(args) => {
+            client
+                .nudge_registration(v1::NudgeRegistration {
+                    session_id: session_id.clone(),
+                    adjustment: Some(adjustment(args)?),
+                })
+                .await?
+        }
+    };
+    print(
+        json,
+        &RegistrationReport::from(&result),
+        RegistrationReport::to_text,
+    );
+    Ok(())
+}
+
+/// The wire adjustment of `surgnav registration nudge`; the server checks
+/// the amounts and the matrix.
+fn adjustment(args: &NudgeArgs) -> anyhow::Result<v1::nudge_registration::Adjustment> {
+    use v1::nudge_registration::Adjustment;
+    use v1::single_axis::Amount;
+    if args.undo {
+        return Ok(Adjustment::Undo(true));
+    }
+    if let Some(delta) = &args.delta {
+        if delta.len() != 16 {
+            anyhow::bail!(
+                "--delta: a row-major 4x4 matrix is 16 comma-separated numbers, got {}",
+                delta.len()
+            );
+        }
+        return Ok(Adjustment::DeltaImageFromImage(v1::RigidTransform {
+            row_major: delta.clone(),
+        }));
+    }
+    let axis = match args.axis {
+        Some(Axis::X) => v1::NudgeAxis::X,
+        Some(Axis::Y) => v1::NudgeAxis::Y,
+        Some(Axis::Z) => v1::NudgeAxis::Z,
+        None => anyhow::bail!("--axis: name the axis of the adjustment (x, y or z)"),
+    };
+    let amount = match (args.translate_mm, args.rotate_deg) {
+        (Some(mm), None) => Amount::TranslateMm(mm),
+        (None, Some(deg)) => Amount::RotateDeg(deg),
+        _ => anyhow::bail!("give exactly one of --translate-mm and --rotate-deg"),
+    };
+    Ok(Adjustment::SingleAxis(v1::SingleAxis {
+        axis: axis.into(),
+        amount: Some(amount),
+    }))
+}
+
+async fn verify(
+    client: &mut Client,
+    session_id: String,
+    args: &VerifyArgs,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    if std::io::stderr().is_terminal() {
+        eprintln!("verifying at {}: hold the tip still on it", args.name);
+    }
+    let verification = client
+        .verify_landmark(v1::VerifyLandmark {
+            session_id,
+            landmark_id: args.name.clone(),
+            tool_id: args.tool.clone().unwrap_or_default(),
+            device_id: args.device.clone().unwrap_or_default(),
+            duration_s: seconds(args.duration),
+        })
+        .await?;
+    let report = VerificationReport::from(&verification);
+    print(json, &report, VerificationReport::to_text);
+    Ok(if report.within_tolerance {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_FLAGGED)
+    })
+}

@@ -1,0 +1,1254 @@
+//! What the server commands print: a serialisable view of each wire
+//! message (the `--json` output, with frames and units in the field
+//! names) and its text form. Pure: no calls, no IO, so every format is
+//! unit-tested here.
+//!
+//! Conventions: lengths in mm, angles in degrees, transforms row-major
+//! 4x4 named for what they map (`reference_from_image`), times since the
+//! Unix epoch in ms (`completed_unix_ms`, shown as UTC in text).
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+use surgnav_proto::v1;
+
+fn vec3(v: Option<&v1::Vec3>) -> Option<[f64; 3]> {
+    v.map(|v| [v.x, v.y, v.z])
+}
+
+/// The translation of a row-major rigid transform (None when absent or malformed).
+fn translation(t: Option<&v1::RigidTransform>) -> Option<[f64; 3]> {
+    let m = &t?.row_major;
+    (m.len() == 16).then(|| [m[3], m[7], m[11]])
+}
+
+fn mm3(v: &[f64; 3]) -> String {
+    format!("[{:.2}, {:.2}, {:.2}]", v[0], v[1], v[2])
+}
+
+fn or_dash(value: Option<String>) -> String {
+    value.unwrap_or_else(|| "-".to_owned())
+}
+
+/// `2026-12-14 19:20:05 UTC` from Unix ms (civil-from-days, H. Hinnant);
+/// `-` for 0 (not recorded).
+pub fn utc(unix_ms: u64) -> String {
+    if unix_ms == 0 {
+        return "-".to_owned();
+    }
+    let secs = unix_ms / 1000;
+    let days = i64::try_from(secs / 86_400).unwrap_or(i64::MAX / 2);
+    let rem = secs % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02} UTC",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+pub fn method_name(method: v1::CalibrationMethod) -> &'static str {
+    match method {
+        v1::CalibrationMethod::Unspecified => "unspecified",
+        v1::CalibrationMethod::Pivot => "pivot",
+        v1::CalibrationMethod::Spin => "spin",
+        v1::CalibrationMethod::Calibrator => "calibrator",
+        v1::CalibrationMethod::MarkerToMarker => "marker-to-marker",
+    }
+}
+
+/// Phases as JSON names them; text shows them upper-case (`WAITING_FOR_TOOL`).
+pub fn phase_name(phase: v1::CalibrationPhase) -> &'static str {
+    match phase {
+        v1::CalibrationPhase::Unspecified => "unspecified",
+        v1::CalibrationPhase::WaitingForTool => "waiting_for_tool",
+        v1::CalibrationPhase::Capturing => "capturing",
+        v1::CalibrationPhase::Computing => "computing",
+        v1::CalibrationPhase::Done => "done",
+        v1::CalibrationPhase::Failed => "failed",
+        v1::CalibrationPhase::Cancelled => "cancelled",
+    }
+}
+
+fn tracking_name(state: v1::TrackingState) -> &'static str {
+    match state {
+        v1::TrackingState::Unspecified => "unspecified",
+        v1::TrackingState::Tracked => "tracked",
+        v1::TrackingState::Extended => "extended",
+        v1::TrackingState::Lost => "lost",
+    }
+}
+
+fn device_kind_name(kind: v1::DeviceKind) -> &'static str {
+    match kind {
+        v1::DeviceKind::Unspecified => "unspecified",
+        v1::DeviceKind::Hololens2 => "hololens2",
+        v1::DeviceKind::MagicLeap2 => "magic_leap2",
+        v1::DeviceKind::Simulated => "simulated",
+        v1::DeviceKind::Webcam => "webcam",
+    }
+}
+
+// ---------------------------------------------------------------- server
+
+#[derive(Debug, Serialize)]
+pub struct ServerInfoReport {
+    pub server_version: String,
+    pub protocol_version: u32,
+    pub application_name: String,
+    /// Hex; empty when the server runs no headset endpoint.
+    pub certificate_sha256: String,
+}
+
+impl From<&v1::ServerInfo> for ServerInfoReport {
+    fn from(i: &v1::ServerInfo) -> Self {
+        Self {
+            server_version: i.server_version.clone(),
+            protocol_version: i.protocol_version,
+            application_name: i.application_name.clone(),
+            certificate_sha256: i.certificate_sha256.clone(),
+        }
+    }
+}
+
+impl ServerInfoReport {
+    pub fn to_text(&self) -> String {
+        format!(
+            "server {} (protocol v{}), application: {}\ncertificate SHA-256: {}\n",
+            self.server_version,
+            self.protocol_version,
+            self.application_name,
+            if self.certificate_sha256.is_empty() {
+                "none"
+            } else {
+                &self.certificate_sha256
+            }
+        )
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct SessionsReport {
+    pub sessions: Vec<SessionEntry>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SessionEntry {
+    pub session_id: String,
+    pub application_name: String,
+    pub device_ids: Vec<String>,
+}
+
+impl From<&v1::ListSessionsResponse> for SessionsReport {
+    fn from(r: &v1::ListSessionsResponse) -> Self {
+        Self {
+            sessions: r
+                .sessions
+                .iter()
+                .map(|s| SessionEntry {
+                    session_id: s.session_id.clone(),
+                    application_name: s.application_name.clone(),
+                    device_ids: s.device_ids.clone(),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl SessionsReport {
+    pub fn to_text(&self) -> String {
+        if self.sessions.is_empty() {
+            return "no sessions\n".to_owned();
+        }
+        let mut out = format!("{:<20} {:<32} devices\n", "session", "application");
+        for s in &self.sessions {
+            let devices = if s.device_ids.is_empty() {
+                "none".to_owned()
+            } else {
+                s.device_ids.join(", ")
+            };
+            let _ = writeln!(
+                out,
+                "{:<20} {:<32} {devices}",
+                s.session_id, s.application_name
+            );
+        }
+        out
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct DevicesReport {
+    pub devices: Vec<DeviceEntry>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct DeviceEntry {
+    pub device_id: String,
+    pub kind: &'static str,
+    pub session_id: String,
+    pub connected: bool,
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub frames_dropped: u64,
+    pub frames_refused: u64,
+    pub round_trip_ms: f64,
+    pub latencies: Vec<LatencyEntry>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct LatencyEntry {
+    pub stage: String,
+    pub p50_us: u64,
+    pub p95_us: u64,
+    pub p99_us: u64,
+    pub max_us: u64,
+    pub samples: u64,
+}
+
+impl From<&v1::ListDevicesResponse> for DevicesReport {
+    fn from(r: &v1::ListDevicesResponse) -> Self {
+        Self {
+            devices: r
+                .devices
+                .iter()
+                .map(|d| DeviceEntry {
+                    device_id: d.device_id.clone(),
+                    kind: device_kind_name(d.kind()),
+                    session_id: d.session_id.clone(),
+                    connected: d.connected,
+                    frames_received: d.frames_received,
+                    frames_processed: d.frames_processed,
+                    frames_dropped: d.frames_dropped,
+                    frames_refused: d.frames_refused,
+                    round_trip_ms: d.round_trip_ms,
+                    latencies: d
+                        .latencies
+                        .iter()
+                        .map(|l| LatencyEntry {
+                            stage: l.stage.clone(),
+                            p50_us: l.p50_us,
+                            p95_us: l.p95_us,
+                            p99_us: l.p99_us,
+                            max_us: l.max_us,
+                            samples: l.samples,
+                        })
+                        .collect(),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl DevicesReport {
+    pub fn to_text(&self) -> String {
+        if self.devices.is_empty() {
+            return "no devices\n".to_owned();
+        }
+        let mut out = format!(
+            "{:<20} {:<11} {:<14} {:<12} {:>9} {:>9} {:>8} {:>8} {:>8}  server p50/p95/p99\n",
+            "device",
+            "kind",
+            "session",
+            "state",
+            "received",
+            "processed",
+            "dropped",
+            "refused",
+            "rtt"
+        );
+        for d in &self.devices {
+            let server = d
+                .latencies
+                .iter()
+                .find(|l| l.stage == "server")
+                .map_or_else(
+                    || "-".to_owned(),
+                    |l| {
+                        format!(
+                            "{:.1}/{:.1}/{:.1} ms",
+                            l.p50_us as f64 / 1e3,
+                            l.p95_us as f64 / 1e3,
+                            l.p99_us as f64 / 1e3
+                        )
+                    },
+                );
+            let rtt = if d.connected {
+                format!("{:.1} ms", d.round_trip_ms)
+            } else {
+                "-".to_owned()
+            };
+            let _ = writeln!(
+                out,
+                "{:<20} {:<11} {:<14} {:<12} {:>9} {:>9} {:>8} {:>8} {:>8}  {server}",
+                d.device_id,
+                d.kind,
+                d.session_id,
+                if d.connected {
+                    "connected"
+                } else {
+                    "disconnected"
+                },
+                d.frames_received,
+                d.frames_processed,
+                d.frames_dropped,
+                d.frames_refused,
+                rtt,
+            );
+        }
+        out
+    }
+}
+
+// -------------------------------------------------------------- tracking
+
+/// One tracking update, one line (`surgnav watch`). Positions in the
+/// headset frame (hmd), mm.
+#[derive(Debug, Serialize)]
+pub struct TrackingLine {
+    pub device_id: String,
+    pub frame_sequence: u64,
+    pub capture_time_ns: i64,
+    pub bodies: Vec<BodyEntry>,
+    pub tools: Vec<ToolEntry>,
+    /// Whether the registered model is placed (`hmd_from_image` sent).
+    pub registered: bool,
+    /// Frames of this headset dropped since the previous update.
+    pub frames_dropped: u64,
+    /// Server time from the frame's last byte to the update leaving.
+    pub server_latency_ms: Option<f64>,
+    /// The tracking pipeline's part of it.
+    pub pipeline_ms: Option<f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BodyEntry {
+    pub body_id: String,
+    pub state: &'static str,
+    pub age_s: f64,
+    pub origin_in_hmd_mm: Option<[f64; 3]>,
+    pub position_sigma_mm: Option<f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ToolEntry {
+    pub tool_id: String,
+    pub state: &'static str,
+    pub age_s: f64,
+    /// Absent when lost or not calibrated.
+    pub tip_in_hmd_mm: Option<[f64; 3]>,
+}
+
+impl From<&v1::TrackingEvent> for TrackingLine {
+    fn from(event: &v1::TrackingEvent) -> Self {
+        let default = v1::TrackingUpdate::default();
+        let u = event.update.as_ref().unwrap_or(&default);
+        let server_ns = u.server_send_ns.saturating_sub(u.server_receive_ns);
+        Self {
+            device_id: event.device_id.clone(),
+            frame_sequence: u.frame_sequence,
+            capture_time_ns: u.capture_time_ns,
+            bodies: u
+                .bodies
+                .iter()
+                .map(|b| BodyEntry {
+                    body_id: b.body_id.clone(),
+                    state: tracking_name(b.state()),
+                    age_s: b.age_s,
+                    origin_in_hmd_mm: translation(b.hmd_from_body.as_ref()),
+                    position_sigma_mm: b.quality.as_ref().map(|q| q.position_sigma_mm),
+                })
+                .collect(),
+            tools: u
+                .tools
+                .iter()
+                .map(|t| ToolEntry {
+                    tool_id: t.tool_id.clone(),
+                    state: tracking_name(t.state()),
+                    age_s: t.age_s,
+                    tip_in_hmd_mm: translation(t.hmd_from_tip.as_ref()),
+                })
+                .collect(),
+            registered: u.hmd_from_image.is_some(),
+            frames_dropped: u.frames_dropped,
+            server_latency_ms: (u.server_send_ns > 0 && u.server_receive_ns > 0 && server_ns >= 0)
+                .then(|| server_ns as f64 / 1e6),
+            pipeline_ms: u.timings.as_ref().map(|t| t.total_us as f64 / 1e3),
+        }
+    }
+}
+
+impl TrackingLine {
+    pub fn to_text(&self) -> String {
+        let mut out = format!("{} #{}", self.device_id, self.frame_sequence);
+        for b in &self.bodies {
+            let _ = write!(out, "  {} {}", b.body_id, b.state);
+            if b.state == "extended" {
+                let _ = write!(out, " {:.1}s", b.age_s);
+            }
+        }
+        for t in &self.tools {
+            match &t.tip_in_hmd_mm {
+                Some(tip) => {
+                    let _ = write!(out, "  tip {} {} mm", t.tool_id, mm3(tip));
+                }
+                None => {
+                    let _ = write!(out, "  tip {} {}", t.tool_id, t.state);
+                }
+            }
+        }
+        if self.registered {
+            out.push_str("  model placed");
+        }
+        let _ = write!(
+            out,
+            "  server {} (pipeline {})",
+            or_dash(self.server_latency_ms.map(|v| format!("{v:.1} ms"))),
+            or_dash(self.pipeline_ms.map(|v| format!("{v:.1} ms")))
+        );
+        if self.frames_dropped > 0 {
+            let _ = write!(out, "  {} dropped", self.frames_dropped);
+        }
+        out.push('\n');
+        out
+    }
+}
+
+// ----------------------------------------------------------- calibration
+
+#[derive(Debug, Serialize)]
+pub struct CalibrationReport {
+    pub calibration_id: String,
+    pub tool_id: String,
+    pub method: &'static str,
+    pub tip_offset_in_tool_mm: Option<[f64; 3]>,
+    /// Unit vector in the tool frame, from the tip towards the handle;
+    /// absent when the method cannot tell it (pivot alone).
+    pub shaft_direction_in_tool: Option<[f64; 3]>,
+    pub rms_residual_mm: f64,
+    pub angular_spread_deg: f64,
+    pub samples_used: u32,
+    pub samples_rejected: u32,
+    pub rotation_range_deg: f64,
+    pub device_id: String,
+    pub completed_unix_ms: u64,
+}
+
+impl From<&v1::CalibrationResult> for CalibrationReport {
+    fn from(r: &v1::CalibrationResult) -> Self {
+        Self {
+            calibration_id: r.calibration_id.clone(),
+            tool_id: r.tool_id.clone(),
+            method: method_name(r.method()),
+            tip_offset_in_tool_mm: vec3(r.tip_offset_mm.as_ref()),
+            shaft_direction_in_tool: vec3(r.shaft_direction.as_ref()),
+            rms_residual_mm: r.rms_residual_mm,
+            angular_spread_deg: r.angular_spread_deg,
+            samples_used: r.samples_used,
+            samples_rejected: r.samples_rejected,
+            rotation_range_deg: r.rotation_range_deg,
+            device_id: r.device_id.clone(),
+            completed_unix_ms: r.completed_unix_ms,
+        }
+    }
+}
+
+impl CalibrationReport {
+    pub fn to_text(&self) -> String {
+        let shaft = self.shaft_direction_in_tool.map_or_else(
+            || "unknown (pivot alone; add a spin calibration)".to_owned(),
+            |d| format!("[{:.4}, {:.4}, {:.4}]", d[0], d[1], d[2]),
+        );
+        format!(
+            "calibration {} of {} ({})\n  tip offset (tool)  {}\n  shaft (tool)       {shaft}\n  RMS residual       {:.3} mm\n  angular spread     {:.2}°\n  samples            {} used, {} rejected\n  rotation range     {:.1}°\n  headset            {}\n  completed          {}\n",
+            self.calibration_id,
+            self.tool_id,
+            self.method,
+            or_dash(
+                self.tip_offset_in_tool_mm
+                    .map(|t| format!("{} mm", mm3(&t)))
+            ),
+            self.rms_residual_mm,
+            self.angular_spread_deg,
+            self.samples_used,
+            self.samples_rejected,
+            self.rotation_range_deg,
+            if self.device_id.is_empty() {
+                "-"
+            } else {
+                &self.device_id
+            },
+            utc(self.completed_unix_ms),
+        )
+    }
+
+    /// One line, for session listings.
+    fn to_line(&self) -> String {
+        format!(
+            "{:<14} {:<17} tip {} mm  RMS {:.3} mm  ({}, {})",
+            self.tool_id,
+            self.method,
+            or_dash(self.tip_offset_in_tool_mm.map(|t| mm3(&t))),
+            self.rms_residual_mm,
+            self.calibration_id,
+            utc(self.completed_unix_ms)
+        )
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct ProgressReport {
+    pub calibration_id: String,
+    pub tool_id: String,
+    pub method: &'static str,
+    pub phase: &'static str,
+    pub samples: u32,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub rotation_range_deg: f64,
+    pub device_id: String,
+    /// Why it failed, when the phase is `failed`.
+    pub failure: Option<String>,
+    /// When the phase is `done`.
+    pub result: Option<CalibrationReport>,
+}
+
+impl From<&v1::CalibrationProgress> for ProgressReport {
+    fn from(p: &v1::CalibrationProgress) -> Self {
+        Self {
+            calibration_id: p.calibration_id.clone(),
+            tool_id: p.tool_id.clone(),
+            method: method_name(p.method()),
+            phase: phase_name(p.phase()),
+            samples: p.samples,
+            elapsed_s: p.elapsed_s,
+            duration_s: p.duration_s,
+            rotation_range_deg: p.rotation_range_deg,
+            device_id: p.device_id.clone(),
+            failure: (!p.failure.is_empty()).then(|| p.failure.clone()),
+            result: p.result.as_ref().map(CalibrationReport::from),
+        }
+    }
+}
+
+impl ProgressReport {
+    /// The status on one line, without a newline (the caller rewrites it
+    /// in place on a terminal).
+    pub fn to_line(&self) -> String {
+        let mut out = format!(
+            "{} {} {}: {}",
+            self.calibration_id,
+            self.tool_id,
+            self.method,
+            self.phase.to_ascii_uppercase()
+        );
+        let _ = write!(
+            out,
+            "  {:.1}/{:.1} s  {} samples",
+            self.elapsed_s, self.duration_s, self.samples
+        );
+        if self.rotation_range_deg > 0.0 {
+            let _ = write!(out, "  rotation {:.0}°", self.rotation_range_deg);
+        }
+        if !self.device_id.is_empty() {
+            let _ = write!(out, "  from {}", self.device_id);
+        }
+        if let Some(failure) = &self.failure {
+            let _ = write!(out, "  ({failure})");
+        }
+        out
+    }
+
+    /// The status line, then the result when there is one.
+    pub fn to_text(&self) -> String {
+        let mut out = self.to_line();
+        out.push('\n');
+        if let Some(result) = &self.result {
+            out.push_str(&result.to_text());
+        }
+        out
+    }
+}
+
+// -------------------------------------------------------------- landmarks
+
+#[derive(Debug, Serialize)]
+pub struct LandmarkReport {
+    pub landmark_id: String,
+    /// Averaged over the still window, in the patient reference body's frame.
+    pub tip_in_reference_mm: Option<[f64; 3]>,
+    pub spread_mm: f64,
+    pub samples: u32,
+    pub tool_id: String,
+    pub device_id: String,
+}
+
+impl From<&v1::LandmarkCapture> for LandmarkReport {
+    fn from(c: &v1::LandmarkCapture) -> Self {
+        Self {
+            landmark_id: c.landmark_id.clone(),
+            tip_in_reference_mm: vec3(c.tip_in_reference_mm.as_ref()),
+            spread_mm: c.spread_mm,
+            samples: c.samples,
+            tool_id: c.tool_id.clone(),
+            device_id: c.device_id.clone(),
+        }
+    }
+}
+
+impl LandmarkReport {
+    fn to_line(&self) -> String {
+        format!(
+            "{:<18} {} mm (reference)  spread {:.2} mm  {} samples  {} via {}",
+            self.landmark_id,
+            or_dash(self.tip_in_reference_mm.map(|p| mm3(&p))),
+            self.spread_mm,
+            self.samples,
+            self.tool_id,
+            if self.device_id.is_empty() {
+                "-"
+            } else {
+                &self.device_id
+            },
+        )
+    }
+
+    pub fn to_text(&self) -> String {
+        format!("captured {}\n", self.to_line())
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct UndoReport {
+    /// The landmark named, or `None` for the most recent capture.
+    pub landmark_id: Option<String>,
+    pub undone: bool,
+}
+
+impl UndoReport {
+    pub fn to_text(&self) -> String {
+        match &self.landmark_id {
+            Some(id) => format!("undid the capture of {id}\n"),
+            None => "undid the most recent landmark capture\n".to_owned(),
+        }
+    }
+}
+
+// ----------------------------------------------------------- registration
+
+#[derive(Debug, Serialize)]
+pub struct RegistrationReport {
+    pub registration_id: String,
+    pub accepted: bool,
+    /// The patient reference body the registration is held relative to.
+    pub reference_body: String,
+    /// Image space (LPS, mm) to the reference body's frame, nudges included.
+    pub reference_from_image: Option<Vec<f64>>,
+    pub fre_mm: f64,
+    pub estimated_fle_mm: f64,
+    pub nudges: u32,
+    pub points: Vec<PointEntry>,
+    pub targets: Vec<TargetEntry>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PointEntry {
+    pub landmark_id: String,
+    pub residual_mm: f64,
+    /// Absent when it cannot be computed (3 points, or the rest degenerate).
+    pub leave_one_out_error_mm: Option<f64>,
+    pub outlier: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct TargetEntry {
+    pub target_id: String,
+    /// Fitzpatrick, West & Maurer (1998), from the estimated FLE.
+    pub predicted_tre_mm: f64,
+    /// Where the target was touched (a held-out landmark).
+    pub measured_error_mm: Option<f64>,
+}
+
+impl From<&v1::RegistrationResult> for RegistrationReport {
+    fn from(r: &v1::RegistrationResult) -> Self {
+        Self {
+            registration_id: r.registration_id.clone(),
+            accepted: r.accepted,
+            reference_body: r.reference_body.clone(),
+            reference_from_image: r.reference_from_image.as_ref().map(|t| t.row_major.clone()),
+            fre_mm: r.fre_mm,
+            estimated_fle_mm: r.estimated_fle_mm,
+            nudges: r.nudges,
+            points: r
+                .points
+                .iter()
+                .map(|p| PointEntry {
+                    landmark_id: p.landmark_id.clone(),
+                    residual_mm: p.residual_mm,
+                    leave_one_out_error_mm: p
+                        .leave_one_out_error_mm
+                        .is_finite()
+                        .then_some(p.leave_one_out_error_mm),
+                    outlier: p.outlier,
+                })
+                .collect(),
+            targets: r
+                .predicted_tre
+                .iter()
+                .map(|t| TargetEntry {
+                    target_id: t.target_id.clone(),
+                    predicted_tre_mm: t.predicted_tre_mm,
+                    measured_error_mm: t.measured.then_some(t.measured_error_mm),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl RegistrationReport {
+    pub fn to_text(&self) -> String {
+        let state = if self.accepted {
+            "in force".to_owned()
+        } else {
+            format!(
+                "pending: `surgnav registration accept {id}` or `reject {id}`",
+                id = self.registration_id
+            )
+        };
+        let mut out = format!(
+            "registration {} ({state})\n  held relative to  {}\n  FRE (RMS)         {:.3} mm over {} points\n  estimated FLE     {:.3} mm\n",
+            self.registration_id,
+            if self.reference_body.is_empty() {
+                "-"
+            } else {
+                &self.reference_body
+            },
+            self.fre_mm,
+            self.points.len(),
+            self.estimated_fle_mm,
+        );
+        if self.nudges > 0 {
+            let _ = writeln!(out, "  manual nudges     {}", self.nudges);
+        }
+        if let Some(m) = self.reference_from_image.as_ref().filter(|m| m.len() == 16) {
+            out.push_str("  reference_from_image (row-major, mm):\n");
+            for row in m.chunks(4) {
+                let _ = writeln!(
+                    out,
+                    "    {:>10.4} {:>10.4} {:>10.4} {:>10.3}",
+                    row[0], row[1], row[2], row[3]
+                );
+            }
+        }
+        let _ = writeln!(
+            out,
+            "  {:<24} {:>11} {:>14}",
+            "point", "residual", "leave-one-out"
+        );
+        for p in &self.points {
+            let loo = or_dash(p.leave_one_out_error_mm.map(|e| format!("{e:.3} mm")));
+            let flag = if p.outlier { "  OUTLIER" } else { "" };
+            let _ = writeln!(
+                out,
+                "  {:<24} {:>8.3} mm {:>14}{flag}",
+                p.landmark_id, p.residual_mm, loo
+            );
+        }
+        if !self.targets.is_empty() {
+            let _ = writeln!(
+                out,
+                "  {:<24} {:>14} {:>14}",
+                "target", "predicted TRE", "measured"
+            );
+            for t in &self.targets {
+                let measured = or_dash(t.measured_error_mm.map(|e| format!("{e:.3} mm")));
+                let _ = writeln!(
+                    out,
+                    "  {:<24} {:>11.3} mm {:>14}",
+                    t.target_id, t.predicted_tre_mm, measured
+                );
+            }
+        }
+        out
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct RejectReport {
+    pub registration_id: String,
+    pub rejected: bool,
+}
+
+impl RejectReport {
+    pub fn to_text(&self) -> String {
+        format!(
+            "registration {} rejected; the registration in force (if any) stays\n",
+            self.registration_id
+        )
+    }
+}
+
+// ----------------------------------------------------------- verification
+
+#[derive(Debug, Serialize)]
+pub struct VerificationReport {
+    pub landmark_id: String,
+    pub error_mm: f64,
+    pub tolerance_mm: f64,
+    pub within_tolerance: bool,
+    /// `PASS` or `FLAGGED`.
+    pub verdict: &'static str,
+    pub tool_id: String,
+    pub device_id: String,
+    pub completed_unix_ms: u64,
+}
+
+impl From<&v1::Verification> for VerificationReport {
+    fn from(v: &v1::Verification) -> Self {
+        Self {
+            landmark_id: v.landmark_id.clone(),
+            error_mm: v.error_mm,
+            tolerance_mm: v.tolerance_mm,
+            within_tolerance: v.within_tolerance,
+            verdict: if v.within_tolerance {
+                "PASS"
+            } else {
+                "FLAGGED"
+            },
+            tool_id: v.tool_id.clone(),
+            device_id: v.device_id.clone(),
+            completed_unix_ms: v.completed_unix_ms,
+        }
+    }
+}
+
+impl VerificationReport {
+    fn to_line(&self) -> String {
+        format!(
+            "{:<7} {:<18} {:.2} mm (tolerance {:.2} mm) with {}  {}",
+            self.verdict,
+            self.landmark_id,
+            self.error_mm,
+            self.tolerance_mm,
+            self.tool_id,
+            utc(self.completed_unix_ms)
+        )
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut out = self.to_line();
+        out.push('\n');
+        if !self.within_tolerance {
+            let _ = writeln!(
+                out,
+                "the error exceeds the tolerance: re-calibrate {} before navigating",
+                self.tool_id
+            );
+        }
+        out
+    }
+}
+
+// ---------------------------------------------------------------- session
+
+#[derive(Debug, Serialize)]
+pub struct SessionReport {
+    pub session_id: String,
+    /// Where the session is kept on the server; absent without a state directory.
+    pub file: Option<String>,
+    pub calibrations: Vec<CalibrationReport>,
+    pub landmarks: Vec<LandmarkReport>,
+    pub registration: Option<RegistrationReport>,
+    pub pending_registration: Option<RegistrationReport>,
+    pub verifications: Vec<VerificationReport>,
+    pub active: Vec<ProgressReport>,
+}
+
+impl From<&v1::SessionSnapshot> for SessionReport {
+    fn from(s: &v1::SessionSnapshot) -> Self {
+        Self {
+            session_id: s.session_id.clone(),
+            file: (!s.file.is_empty()).then(|| s.file.clone()),
+            calibrations: s.calibrations.iter().map(CalibrationReport::from).collect(),
+            landmarks: s.landmarks.iter().map(LandmarkReport::from).collect(),
+            registration: s.registration.as_ref().map(RegistrationReport::from),
+            pending_registration: s
+                .pending_registration
+                .as_ref()
+                .map(RegistrationReport::from),
+            verifications: s
+                .verifications
+                .iter()
+                .map(VerificationReport::from)
+                .collect(),
+            active: s.active.iter().map(ProgressReport::from).collect(),
+        }
+    }
+}
+
+impl SessionReport {
+    fn is_empty(&self) -> bool {
+        self.calibrations.is_empty()
+            && self.landmarks.is_empty()
+            && self.registration.is_none()
+            && self.pending_registration.is_none()
+            && self.verifications.is_empty()
+            && self.active.is_empty()
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut out = format!(
+            "session {}\n  file            {}\n",
+            self.session_id,
+            self.file
+                .as_deref()
+                .unwrap_or("none (the server keeps no state directory)")
+        );
+        if self.is_empty() {
+            out.push_str("  empty: no calibrations, landmarks, registration or verifications\n");
+            return out;
+        }
+        let mut section = |title: &str, lines: Vec<String>| {
+            if lines.is_empty() {
+                let _ = writeln!(out, "  {title:<15} none");
+            } else {
+                let _ = writeln!(out, "  {title}");
+                for line in lines {
+                    let _ = writeln!(out, "    {line}");
+                }
+            }
+        };
+        section(
+            "calibrations",
+            self.calibrations
+                .iter()
+                .map(CalibrationReport::to_line)
+                .collect(),
+        );
+        section(
+            "landmarks",
+            self.landmarks.iter().map(LandmarkReport::to_line).collect(),
+        );
+        section(
+            "verifications",
+            self.verifications
+                .iter()
+                .map(VerificationReport::to_line)
+                .collect(),
+        );
+        section(
+            "in progress",
+            self.active.iter().map(ProgressReport::to_line).collect(),
+        );
+        for (title, registration) in [
+            ("registration", &self.registration),
+            ("pending", &self.pending_registration),
+        ] {
+            match registration {
+                None => {
+                    let _ = writeln!(out, "  {title:<15} none");
+                }
+                Some(r) => {
+                    let _ = writeln!(out, "  {title}");
+                    for line in r.to_text().lines() {
+                        let _ = writeln!(out, "    {line}");
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn identity() -> v1::RigidTransform {
+        v1::RigidTransform {
+            row_major: vec![
+                1.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 20.0, 0.0, 0.0, 1.0, 30.0, 0.0, 0.0, 0.0, 1.0,
+            ],
+        }
+    }
+
+    #[test]
+    fn utc_dates_match_known_instants() {
+        for (ms, expected) in [
+            (0, "-"),
+            (1, "1970-01-01 00:00:00 UTC"),
+            (951_782_400_000, "2000-02-29 00:00:00 UTC"),
+            (1_797_275_045_000, "2026-12-14 19:04:05 UTC"),
+        ] {
+            assert_eq!(utc(ms), expected, "{ms}");
+        }
+    }
+
+    #[test]
+    fn progress_shows_phase_time_and_failure_on_one_line() {
+        let progress = v1::CalibrationProgress {
+            calibration_id: "cal-3".into(),
+            phase: v1::CalibrationPhase::Failed.into(),
+            samples: 12,
+            elapsed_s: 2.5,
+            duration_s: 40.0,
+            rotation_range_deg: 9.0,
+            failure: "too little rotation: 9° of 30°".into(),
+            tool_id: "pointer_50".into(),
+            method: v1::CalibrationMethod::Pivot.into(),
+            ..Default::default()
+        };
+        let report = ProgressReport::from(&progress);
+        let line = report.to_line();
+        assert!(!line.contains('\n'));
+        assert_eq!(
+            line,
+            "cal-3 pointer_50 pivot: FAILED  2.5/40.0 s  12 samples  rotation 9°  (too little rotation: 9° of 30°)"
+        );
+        let json = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["phase"], "failed");
+        assert_eq!(json["failure"], "too little rotation: 9° of 30°");
+    }
+
+    #[test]
+    fn a_done_calibration_prints_its_result() {
+        let progress = v1::CalibrationProgress {
+            calibration_id: "cal-1".into(),
+            phase: v1::CalibrationPhase::Done.into(),
+            method: v1::CalibrationMethod::Pivot.into(),
+            result: Some(v1::CalibrationResult {
+                calibration_id: "cal-1".into(),
+                tool_id: "pointer_50".into(),
+                method: v1::CalibrationMethod::Pivot.into(),
+                tip_offset_mm: Some(v1::Vec3 {
+                    x: 0.0,
+                    y: 0.0,
+                    z: -150.25,
+                }),
+                rms_residual_mm: 0.31,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let text = ProgressReport::from(&progress).to_text();
+        assert!(text.contains("DONE"), "{text}");
+        assert!(text.contains("[0.00, 0.00, -150.25] mm"), "{text}");
+        assert!(text.contains("unknown (pivot alone"), "{text}");
+        assert!(text.contains("0.310 mm"), "{text}");
+    }
+
+    #[test]
+    fn registration_table_flags_outliers_and_shows_measured_targets() {
+        let result = v1::RegistrationResult {
+            registration_id: "reg-2".into(),
+            reference_from_image: Some(identity()),
+            fre_mm: 0.8,
+            estimated_fle_mm: 0.9,
+            reference_body: "head_reference".into(),
+            points: vec![
+                v1::PointResidual {
+                    landmark_id: "nasion".into(),
+                    residual_mm: 0.5,
+                    leave_one_out_error_mm: 0.75,
+                    outlier: false,
+                },
+                v1::PointResidual {
+                    landmark_id: "tragus_left".into(),
+                    residual_mm: 2.5,
+                    leave_one_out_error_mm: f64::NAN,
+                    outlier: true,
+                },
+            ],
+            predicted_tre: vec![
+                v1::TargetPrediction {
+                    target_id: "kocher.entry".into(),
+                    predicted_tre_mm: 1.1,
+                    measured: false,
+                    measured_error_mm: 0.0,
+                },
+                v1::TargetPrediction {
+                    target_id: "check_point".into(),
+                    predicted_tre_mm: 1.2,
+                    measured: true,
+                    measured_error_mm: 1.4,
+                },
+            ],
+            ..Default::default()
+        };
+        let report = RegistrationReport::from(&result);
+        let text = report.to_text();
+        assert!(
+            text.contains("pending: `surgnav registration accept reg-2`"),
+            "{text}"
+        );
+        assert!(
+            text.contains("FRE (RMS)         0.800 mm over 2 points"),
+            "{text}"
+        );
+        let outlier_line = text.lines().find(|l| l.contains("tragus_left")).unwrap();
+        assert!(outlier_line.ends_with("OUTLIER"), "{outlier_line}");
+        assert!(
+            outlier_line.contains(" - "),
+            "NaN leave-one-out shows as -: {outlier_line}"
+        );
+        let nasion = text.lines().find(|l| l.contains("nasion")).unwrap();
+        assert!(
+            nasion.contains("0.500 mm") && nasion.contains("0.750 mm"),
+            "{nasion}"
+        );
+        let measured = text.lines().find(|l| l.contains("check_point")).unwrap();
+        assert!(
+            measured.contains("1.200 mm") && measured.contains("1.400 mm"),
+            "{measured}"
+        );
+        let json = serde_json::to_value(&report).unwrap();
+        assert!(json["points"][1]["leave_one_out_error_mm"].is_null());
+        assert!(json["targets"][0]["measured_error_mm"].is_null());
+        assert_eq!(json["targets"][1]["measured_error_mm"], 1.4);
+    }
+
+    #[test]
+    fn verification_says_pass_or_flagged() {
+        let mut v = v1::Verification {
+            landmark_id: "divot_3".into(),
+            error_mm: 0.84,
+            tolerance_mm: 2.0,
+            within_tolerance: true,
+            tool_id: "pointer_50".into(),
+            ..Default::default()
+        };
+        let pass = VerificationReport::from(&v).to_text();
+        assert!(pass.starts_with("PASS    divot_3"), "{pass}");
+        assert!(pass.contains("0.84 mm (tolerance 2.00 mm)"), "{pass}");
+        v.within_tolerance = false;
+        v.error_mm = 3.1;
+        let flagged = VerificationReport::from(&v).to_text();
+        assert!(flagged.starts_with("FLAGGED divot_3"), "{flagged}");
+        assert!(flagged.contains("re-calibrate pointer_50"), "{flagged}");
+    }
+
+    #[test]
+    fn tracking_line_shows_states_tips_and_latency() {
+        let event = v1::TrackingEvent {
+            device_id: "hl2-a".into(),
+            update: Some(v1::TrackingUpdate {
+                frame_sequence: 812,
+                bodies: vec![
+                    v1::BodyState {
+                        body_id: "head_reference".into(),
+                        state: v1::TrackingState::Tracked.into(),
+                        hmd_from_body: Some(identity()),
+                        ..Default::default()
+                    },
+                    v1::BodyState {
+                        body_id: "pointer_50".into(),
+                        state: v1::TrackingState::Extended.into(),
+                        age_s: 0.3,
+                        ..Default::default()
+                    },
+                ],
+                tools: vec![v1::ToolState {
+                    tool_id: "pointer_50".into(),
+                    state: v1::TrackingState::Tracked.into(),
+                    hmd_from_tip: Some(identity()),
+                    ..Default::default()
+                }],
+                timings: Some(v1::StageTimings {
+                    total_us: 8_100,
+                    ..Default::default()
+                }),
+                server_receive_ns: 1_000_000_000,
+                server_send_ns: 1_012_300_000,
+                ..Default::default()
+            }),
+        };
+        let line = TrackingLine::from(&event);
+        assert_eq!(
+            line.to_text(),
+            "hl2-a #812  head_reference tracked  pointer_50 extended 0.3s  tip pointer_50 [10.00, 20.00, 30.00] mm  server 12.3 ms (pipeline 8.1 ms)\n"
+        );
+        let json = serde_json::to_string(&line).unwrap();
+        assert!(!json.contains('\n'), "JSON lines are single lines");
+        let value: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert_eq!(value["tools"][0]["tip_in_hmd_mm"][2], 30.0);
+    }
+
+    #[test]
+    fn an_empty_session_says_so_and_names_its_file() {
+        let snapshot = v1::SessionSnapshot {
+            session_id: "default".into(),
+            file: "/var/lib/surgnav/sessions/default.json".into(),
+            ..Default::default()
+        };
+        let text = SessionReport::from(&snapshot).to_text();
+        assert!(text.contains("empty"), "{text}");
+        assert!(
+            text.contains("/var/lib/surgnav/sessions/default.json"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_session_lists_what_it_holds() {
+        let snapshot = v1::SessionSnapshot {
+            session_id: "or-2".into(),
+            calibrations: vec![v1::CalibrationResult {
+                calibration_id: "cal-1".into(),
+                tool_id: "pointer_50".into(),
+                method: v1::CalibrationMethod::Calibrator.into(),
+                tip_offset_mm: Some(v1::Vec3::default()),
+                ..Default::default()
+            }],
+            landmarks: vec![v1::LandmarkCapture {
+                landmark_id: "nasion".into(),
+                tip_in_reference_mm: Some(v1::Vec3::default()),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let text = SessionReport::from(&snapshot).to_text();
+        assert!(text.contains("pointer_50     calibrator"), "{text}");
+        assert!(text.contains("nasion"), "{text}");
+        assert!(text.contains("registration    none"), "{text}");
+    }
+
+    #[test]
+    fn devices_table_shows_counters_and_server_latency() {
+        let response = v1::ListDevicesResponse {
+            devices: vec![v1::DeviceInfo {
+                device_id: "hl2-a".into(),
+                kind: v1::DeviceKind::Hololens2.into(),
+                session_id: "default".into(),
+                connected: true,
+                frames_received: 300,
+                frames_processed: 298,
+                round_trip_ms: 4.25,
+                latencies: vec![v1::StageLatency {
+                    stage: "server".into(),
+                    p50_us: 9_000,
+                    p95_us: 14_000,
+                    p99_us: 20_500,
+                    ..Default::default()
+                }],
+                ..Default::default()
+            }],
+        };
+        let text = DevicesReport::from(&response).to_text();
+        let row = text.lines().nth(1).unwrap();
+        assert!(row.starts_with("hl2-a"), "{row}");
+        assert!(
+            row.contains("hololens2") && row.contains("connected"),
+            "{row}"
+        );
+        assert!(row.contains("9.0/14.0/20.5 ms"), "{row}");
+    }
+}
