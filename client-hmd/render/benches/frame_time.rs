@@ -120,29 +120,39 @@ fn application_inputs(path: &Path) -> anyhow::Result<(SceneState, TrackingUpdate
     Ok((scene, update, triangles))
 }
 
-/// A closed sphere-like mesh of about `triangles` triangles, 80 mm radius.
+/// A closed, outward-wound sphere-like mesh of about `triangles` triangles, 80 mm radius (one
+/// vertex per pole, so it is edge-manifold like the example meshes).
 fn synthetic_mesh(triangles: usize) -> TriangleMesh {
     let segments = ((triangles as f64 / 2.0).sqrt().ceil() as u32).max(4);
-    let rings = segments;
-    let mut positions_mm = Vec::new();
-    for r in 0..=rings {
+    let rings = segments; // latitude bands; rings - 1 vertex rings between the poles
+    let point = |theta: f64, phi: f64| {
+        let bump = 1.0 + 0.05 * (7.0 * phi).sin() * (5.0 * theta).sin();
+        Point3::new(
+            80.0 * bump * theta.sin() * phi.cos(),
+            80.0 * bump * theta.sin() * phi.sin(),
+            80.0 * bump * theta.cos(),
+        )
+    };
+    let mut positions_mm = vec![Point3::new(0.0, 0.0, 80.0), Point3::new(0.0, 0.0, -80.0)];
+    for r in 1..rings {
         let theta = std::f64::consts::PI * f64::from(r) / f64::from(rings);
         for s in 0..segments {
-            let phi = std::f64::consts::TAU * f64::from(s) / f64::from(segments);
-            let bump = 1.0 + 0.05 * (7.0 * phi).sin() * (5.0 * theta).sin();
-            positions_mm.push(Point3::new(
-                80.0 * bump * theta.sin() * phi.cos(),
-                80.0 * bump * theta.sin() * phi.sin(),
-                80.0 * bump * theta.cos(),
+            positions_mm.push(point(
+                theta,
+                std::f64::consts::TAU * f64::from(s) / f64::from(segments),
             ));
         }
     }
+    let vertex = |r: u32, s: u32| 2 + (r - 1) * segments + s % segments;
     let mut tris = Vec::new();
-    for r in 0..rings {
+    for s in 0..segments {
+        tris.push([0, vertex(1, s), vertex(1, s + 1)]);
+        tris.push([1, vertex(rings - 1, s + 1), vertex(rings - 1, s)]);
+    }
+    for r in 1..rings - 1 {
         for s in 0..segments {
-            let n = (s + 1) % segments;
-            let (a, b) = (r * segments + s, r * segments + n);
-            let (c, d) = ((r + 1) * segments + s, (r + 1) * segments + n);
+            let (a, b) = (vertex(r, s), vertex(r, s + 1));
+            let (c, d) = (vertex(r + 1, s), vertex(r + 1, s + 1));
             tris.push([a, c, b]);
             tris.push([b, c, d]);
         }

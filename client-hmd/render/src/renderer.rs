@@ -1,7 +1,8 @@
 //! The GPU half: draws a [`SceneState`] for one or more [`View`]s into colour targets the caller
 //! owns (an offscreen texture, a window's surface, an OpenXR swapchain image).
 //!
-//! Per view, in one render pass: opaque items with depth writes; then blended items (transparent
+//! Per view, in one render pass: opaque items with depth writes (back faces culled only for
+//! meshes found closed and outward-wound, see [`RenderMesh::closed_outward`]); then blended items (transparent
 //! material or opacity below 1) sorted back to front by their centroid's depth, each drawn
 //! twice, back faces then front faces, depth-tested without writing depth, so a closed
 //! transparent surface blends correctly over itself and over what is behind it; then the
@@ -197,6 +198,8 @@ struct PlannedDraw {
     blended: bool,
     /// Part of the simulated world (drawn first, in its own depth pass).
     world: bool,
+    /// Back faces may be culled (closed, outward mesh).
+    cull: bool,
 }
 
 /// Draws scenes with wgpu into caller-owned colour targets.
@@ -205,6 +208,7 @@ pub struct SceneRenderer {
     queue: wgpu::Queue,
     colour_format: wgpu::TextureFormat,
     opaque: wgpu::RenderPipeline,
+    opaque_culled: wgpu::RenderPipeline,
     blended_back: wgpu::RenderPipeline,
     blended_front: wgpu::RenderPipeline,
     overlay_pipeline: wgpu::RenderPipeline,
@@ -378,6 +382,8 @@ impl SceneRenderer {
         // Opaque meshes are not culled: a mesh file's winding is not always consistent, and the
         // depth test hides back faces anyway.
         let opaque = mesh_pipeline("opaque", None, false);
+        // Closed, outward meshes never show their back faces: skip them.
+        let opaque_culled = mesh_pipeline("opaque culled", Some(wgpu::Face::Back), false);
         let blended_back = mesh_pipeline("blended back faces", Some(wgpu::Face::Front), true);
         let blended_front = mesh_pipeline("blended front faces", Some(wgpu::Face::Back), true);
         let overlay_attributes = wgpu::vertex_attr_array![
@@ -457,6 +463,7 @@ impl SceneRenderer {
             queue: queue.clone(),
             colour_format,
             opaque,
+            opaque_culled,
             blended_back,
             blended_front,
             overlay_pipeline,
@@ -662,6 +669,7 @@ impl SceneRenderer {
                     uniform_index,
                     blended: appearance.is_blended(),
                     world: item.kind == ItemKind::World,
+                    cull: item.mesh.closed_outward,
                 };
                 if draw.blended {
                     let depth = (eye_from_item * item.mesh.centroid_mm.to_homogeneous()).z;
@@ -777,6 +785,8 @@ impl SceneRenderer {
                     pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
                     let pipelines: &[&wgpu::RenderPipeline] = if draw.blended {
                         &[&self.blended_back, &self.blended_front]
+                    } else if draw.cull {
+                        &[&self.opaque_culled]
                     } else {
                         &[&self.opaque]
                     };

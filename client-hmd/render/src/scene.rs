@@ -602,7 +602,8 @@ impl SceneState {
             });
         }
         let mut builder = MeshBuilder::new();
-        builder.sphere(position_mm, radius_mm);
+        // A landmark is a few millimetres: 12 x 8 is round at any size it is seen at.
+        builder.resolution(12, 8).sphere(position_mm, radius_mm);
         Ok(self.push(SceneItem {
             name: name.to_owned(),
             kind: ItemKind::Landmark,
