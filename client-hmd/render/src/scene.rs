@@ -4,7 +4,7 @@
 //!
 //! A [`SceneState`] is plain data: built from an [`Application`], changed by
 //! [`SceneState::apply_update`] (server answers, or their aged form from
-//! [`crate::display::TrackingAger`]) and by appearance changes, and read by the renderers. It does
+//! [`crate::display::age_update`]) and by appearance changes, and read by the renderers. It does
 //! no IO except [`SceneState::add_model_file`], which reads one mesh file.
 //!
 //! Frames: models, landmarks, trajectories and incision lines live in image space (LPS, mm) and

@@ -280,3 +280,52 @@ impl SimulatedWorld {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+    use super::*;
+
+    fn world() -> (SimulatedWorld, SceneState) {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../config/examples/ventricular_catheter.toml");
+        let app = surgnav_config::load(&path).unwrap();
+        let mut scene = SceneState::from_application(&app);
+        let world = SimulatedWorld::new(&app, &mut scene).unwrap();
+        (world, scene)
+    }
+
+    #[test]
+    fn the_head_looks_at_the_phantom_with_its_y_axis_down() {
+        let (world, _) = world();
+        for t_s in [0.0, 1.3, 4.0, 7.7] {
+            let head = world.head_pose(t_s).hmd_from_head;
+            let centre =
+                head.inverse() * Point3::from(world.hmd_from_image_true.translation.vector);
+            assert!(centre.z > 500.0, "phantom ahead: {centre:?}");
+            assert!(
+                centre.x.abs() < 1e-6 && centre.y.abs() < 1e-6,
+                "on the view axis: {centre:?}"
+            );
+            // World "up" is −y; the head's +y (down in the image) points away from it.
+            let down = head.rotation * Vector3::y();
+            assert!(down.dot(&Vector3::new(0.0, -1.0, 0.0)) < 0.0);
+        }
+    }
+
+    #[test]
+    fn the_tool_is_held_while_its_marker_is_hidden() {
+        let (world, _) = world();
+        let state = |t_s: f64| {
+            let update = world.update_at(t_s, 0);
+            update.tools.first().map(|t| t.state).unwrap()
+        };
+        assert_eq!(state(3.0), TrackingState::Tracked);
+        let TrackingState::Extended { age_s } = state(HIDDEN_S.start + 0.4) else {
+            panic!("expected extended");
+        };
+        assert!((age_s - 0.4).abs() < 1e-9);
+        assert_eq!(state(HIDDEN_S.end + 0.1), TrackingState::Tracked);
+    }
+}
