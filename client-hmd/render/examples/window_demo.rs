@@ -4,7 +4,7 @@
 //!
 //! `cargo run -p surgnav-render --example window_demo -- config/examples/ventricular_catheter.toml`
 //! (Esc closes). With `--png OUT_DIR` it renders frames of the same script headless instead
-//! (t = 0, 3, 8.1 and 8.5 s: tracked, tracked, tool marker hidden and held, then lost).
+//! (t = 0, 3, 8.1 and 8.7 s: tracked, tracked, the tool marker hidden and its pose held, then past its 0.5 s hold and lost).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -50,7 +50,7 @@ fn main() -> anyhow::Result<()> {
         let mut renderer = HeadlessRenderer::new(960, 540)?;
         renderer.renderer_mut().background = [0.02, 0.02, 0.025, 1.0];
         let projection = Projection::symmetric(60.0, 960.0 / 540.0, 50.0, 10_000.0)?;
-        for t_s in [0.0, 3.0, 8.1, 8.5] {
+        for t_s in [0.0, 3.0, 8.1, 8.7] {
             // Updates up to t, as the server would have sent them.
             let sequence = (t_s * UPDATE_HZ) as u64;
             inputs
