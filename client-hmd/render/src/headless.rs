@@ -51,11 +51,36 @@ impl HeadlessRenderer {
     /// # Errors
     /// [`RenderError::TargetSize`], [`RenderError::Text`].
     pub fn with_gpu(gpu: Gpu, width: u32, height: u32) -> Result<Self, RenderError> {
+        Self::with_gpu_samples(gpu, width, height, 1)
+    }
+
+    /// A renderer with 4x multisampling where the adapter supports it (as the window and the
+    /// OpenXR backend use), for reports that should look like the headset.
+    ///
+    /// # Errors
+    /// As [`HeadlessRenderer::new`].
+    pub fn new_multisampled(width: u32, height: u32) -> Result<Self, RenderError> {
+        let gpu = Gpu::new(Gpu::default_instance(), None)?;
+        let samples = if gpu.supports_msaa4(HEADLESS_FORMAT) {
+            4
+        } else {
+            1
+        };
+        Self::with_gpu_samples(gpu, width, height, samples)
+    }
+
+    fn with_gpu_samples(
+        gpu: Gpu,
+        width: u32,
+        height: u32,
+        samples: u32,
+    ) -> Result<Self, RenderError> {
         let max = gpu.device.limits().max_texture_dimension_2d;
         if width == 0 || height == 0 || width > max || height > max {
             return Err(RenderError::TargetSize { width, height, max });
         }
-        let renderer = SceneRenderer::new(&gpu.device, &gpu.queue, HEADLESS_FORMAT)?;
+        let renderer =
+            SceneRenderer::with_samples(&gpu.device, &gpu.queue, HEADLESS_FORMAT, samples)?;
         let target = || {
             let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
                 label: Some("headless colour"),

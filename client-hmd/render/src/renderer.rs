@@ -131,6 +131,16 @@ impl Gpu {
         wgpu::Instance::new(descriptor)
     }
 
+    /// Whether 4x multisampling works with this colour format (and the depth format).
+    pub fn supports_msaa4(&self, colour_format: wgpu::TextureFormat) -> bool {
+        [colour_format, DEPTH_FORMAT].iter().all(|&format| {
+            self.adapter
+                .get_texture_format_features(format)
+                .flags
+                .sample_count_supported(4)
+        })
+    }
+
     /// The adapter's name and driver, for reports.
     pub fn adapter_description(&self) -> String {
         let info = self.adapter.get_info();
@@ -227,6 +237,9 @@ pub struct SceneRenderer {
     overlay_buffer: Option<(wgpu::Buffer, u64)>,
     meshes: HashMap<u64, GpuMesh>,
     depth: HashMap<(u32, u32), wgpu::TextureView>,
+    /// Multisampled colour buffers per target size (only with `samples > 1`).
+    msaa: HashMap<(u32, u32), wgpu::TextureView>,
+    samples: u32,
     text: TextAtlas,
     frame: u64,
     /// Background (linear RGBA). Black is see-through on an optical see-through display.
@@ -265,6 +278,26 @@ impl SceneRenderer {
         queue: &wgpu::Queue,
         colour_format: wgpu::TextureFormat,
     ) -> Result<Self, RenderError> {
+        Self::with_samples(device, queue, colour_format, 1)
+    }
+
+    /// Like [`SceneRenderer::new`], multisampled with `samples` per pixel (1 or 4; resolved into
+    /// the targets). Thin tubes and glyph edges are smoother; headless tests use 1, where
+    /// coverage is exact.
+    ///
+    /// # Errors
+    /// [`RenderError::Text`] if the embedded font does not load.
+    pub fn with_samples(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        colour_format: wgpu::TextureFormat,
+        samples: u32,
+    ) -> Result<Self, RenderError> {
+        let samples = if samples >= 4 { 4 } else { 1 };
+        let multisample = wgpu::MultisampleState {
+            count: samples,
+            ..Default::default()
+        };
         let text = TextAtlas::new()?;
         let mesh_shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("mesh.wgsl"),
@@ -364,7 +397,7 @@ impl SceneRenderer {
                     stencil: Default::default(),
                     bias: Default::default(),
                 }),
-                multisample: Default::default(),
+                multisample,
                 fragment: Some(wgpu::FragmentState {
                     module: &mesh_shader,
                     entry_point: Some("fs"),
@@ -410,7 +443,7 @@ impl SceneRenderer {
                 stencil: Default::default(),
                 bias: Default::default(),
             }),
-            multisample: Default::default(),
+            multisample,
             fragment: Some(wgpu::FragmentState {
                 module: &overlay_shader,
                 entry_point: Some("fs"),
@@ -482,6 +515,8 @@ impl SceneRenderer {
             overlay_buffer: None,
             meshes: HashMap::new(),
             depth: HashMap::new(),
+            msaa: HashMap::new(),
+            samples,
             text,
             frame: 0,
             background: [0.0, 0.0, 0.0, 1.0],
@@ -603,7 +638,7 @@ impl SceneRenderer {
                             depth_or_array_layers: 1,
                         },
                         mip_level_count: 1,
-                        sample_count: 1,
+                        sample_count: self.samples,
                         dimension: wgpu::TextureDimension::D2,
                         format: DEPTH_FORMAT,
                         usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
@@ -612,6 +647,35 @@ impl SceneRenderer {
                     .create_view(&Default::default())
             })
             .clone()
+    }
+
+    fn msaa_view(&mut self, (width, height): (u32, u32)) -> Option<wgpu::TextureView> {
+        if self.samples <= 1 {
+            return None;
+        }
+        Some(
+            self.msaa
+                .entry((width, height))
+                .or_insert_with(|| {
+                    self.device
+                        .create_texture(&wgpu::TextureDescriptor {
+                            label: Some("multisampled colour"),
+                            size: wgpu::Extent3d {
+                                width,
+                                height,
+                                depth_or_array_layers: 1,
+                            },
+                            mip_level_count: 1,
+                            sample_count: self.samples,
+                            dimension: wgpu::TextureDimension::D2,
+                            format: self.colour_format,
+                            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+                            view_formats: &[],
+                        })
+                        .create_view(&Default::default())
+                })
+                .clone(),
+        )
     }
 
     /// Draws `scene` into every target (one render pass each) and submits one command buffer.
@@ -735,6 +799,7 @@ impl SceneRenderer {
         let [r, g, b, a] = self.background;
         for (index, (target, plan)) in targets.iter().zip(&plans).enumerate() {
             let depth = self.depth_view(target.size_px);
+            let msaa = self.msaa_view(target.size_px);
             // Two layers: the simulated world, then the overlay on top of it with a fresh depth
             // buffer (an optical see-through display draws over reality, it cannot be hidden by
             // it). Without world items, one pass.
@@ -754,9 +819,9 @@ impl SceneRenderer {
                 let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                     label: Some("view"),
                     color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                        view: target.colour,
+                        view: msaa.as_ref().unwrap_or(target.colour),
                         depth_slice: None,
-                        resolve_target: None,
+                        resolve_target: msaa.as_ref().map(|_| target.colour),
                         ops: wgpu::Operations {
                             load: colour_load,
                             store: wgpu::StoreOp::Store,
@@ -813,6 +878,10 @@ impl SceneRenderer {
             }
         }
         let submission = self.queue.submit([encoder.finish()]);
+        // Buffers of sizes no target has now (a resized window) are let go.
+        let sizes: Vec<(u32, u32)> = targets.iter().map(|t| t.size_px).collect();
+        self.depth.retain(|size, _| sizes.contains(size));
+        self.msaa.retain(|size, _| sizes.contains(size));
         (report, submission)
     }
 

@@ -102,7 +102,8 @@ impl App {
             view_formats: vec![],
         };
         surface.configure(&gpu.device, &config);
-        let mut renderer = SceneRenderer::new(&gpu.device, &gpu.queue, format)?;
+        let samples = if gpu.supports_msaa4(format) { 4 } else { 1 };
+        let mut renderer = SceneRenderer::with_samples(&gpu.device, &gpu.queue, format, samples)?;
         renderer.background = self.options.background;
         tracing::info!(
             adapter = gpu.adapter_description(),

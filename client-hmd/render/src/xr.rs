@@ -352,7 +352,8 @@ pub fn run_openxr(
         .copied()
         .unwrap_or(xr::EnvironmentBlendMode::ADDITIVE);
     let (mut eyes, format) = create_swapchains(&instance, system, &session, &gpu)?;
-    let mut renderer = SceneRenderer::new(&gpu.device, &gpu.queue, format)?;
+    let samples = if gpu.supports_msaa4(format) { 4 } else { 1 };
+    let mut renderer = SceneRenderer::with_samples(&gpu.device, &gpu.queue, format, samples)?;
     let mut events = xr::EventDataBuffer::new();
     let mut running = false;
     let mut frames = 0u64;

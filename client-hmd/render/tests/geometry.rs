@@ -309,3 +309,38 @@ fn overlay_items_are_drawn_over_the_simulated_world() {
         "the world is drawn"
     );
 }
+
+#[test]
+fn multisampling_smooths_edges_without_moving_them() {
+    let scene_for = || {
+        let mut scene = SceneState::new();
+        let mesh_lps = load_mesh(&example("meshes/head_skin.obj")).unwrap();
+        let (lo, hi) = mesh_lps.bounds_mm().unwrap();
+        let centre = Point3::from((lo.coords + hi.coords) / 2.0);
+        scene
+            .add_model("skin", &mesh_lps, Appearance::unlit(MAGENTA))
+            .unwrap();
+        scene.apply_update(&update(
+            Some(hmd_from_image_placing(centre, Point3::new(0.0, 0.0, 600.0))),
+            &[],
+            &[],
+        ));
+        scene
+    };
+    let scene = scene_for();
+    let exact = geometry_renderer().render(&scene, &view()).unwrap();
+    let mut r = surgnav_render::HeadlessRenderer::new_multisampled(WIDTH, HEIGHT).unwrap();
+    r.renderer_mut().overlay_options = geometry_renderer().renderer_mut().overlay_options;
+    let smooth = r.render(&scene, &view()).unwrap();
+    let half: Vec<bool> = smooth.pixels().map(|p| p.0[0] >= 128).collect();
+    let iou = iou(&half, &mask(&exact));
+    assert!(iou >= MIN_SILHOUETTE_IOU, "IoU {iou}");
+    let partial = smooth
+        .pixels()
+        .filter(|p| p.0[0] > 20 && p.0[0] < 235)
+        .count();
+    assert!(
+        partial > 50,
+        "only {partial} partially covered edge pixels: not multisampled"
+    );
+}
