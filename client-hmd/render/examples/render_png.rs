@@ -85,7 +85,7 @@ fn main() -> anyhow::Result<()> {
         server_send_ns: 0,
     };
     scene.apply_update(&make_update(TrackingState::Tracked));
-    let mut renderer = HeadlessRenderer::new(width, height)?;
+    let mut renderer = HeadlessRenderer::new_multisampled(width, height)?;
     eprintln!("adapter: {}", renderer.adapter_description());
     let projection =
         Projection::symmetric(43.0, f64::from(width) / f64::from(height), 50.0, 5000.0)?;
