@@ -227,6 +227,60 @@ fn calibration_start_waits_for_the_tool_and_cancel_cancels_it() {
     );
 }
 
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn start_with_wait_follows_the_calibration_until_it_is_cancelled() {
+    use std::io::BufRead;
+    let server = Server::start();
+    let child = Command::new(env!("CARGO_BIN_EXE_surgnav"))
+        .args([
+            "calibration",
+            "start",
+            "--tool",
+            "pointer_80",
+            "--method",
+            "pivot",
+            "--wait",
+            "--json",
+            "--server",
+            &server.address,
+            "--token-file",
+        ])
+        .arg(server.token_file())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Killed if an assertion fails, so the server's drain never waits on it.
+    let mut child = KillOnDrop(child);
+    let mut lines = std::io::BufReader::new(child.0.stdout.take().unwrap()).lines();
+    // The first progress line is printed once the watch is open: the signal
+    // that the calibration runs and is followed.
+    let first: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+    assert_eq!(first["phase"], "waiting_for_tool");
+    let id = first["calibration_id"].as_str().unwrap().to_owned();
+    server.ok(&["calibration", "cancel", &id]);
+    let last: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+    assert_eq!(last["phase"], "cancelled");
+    assert!(lines.next().is_none(), "nothing follows the terminal phase");
+    let status = child.0.wait().unwrap();
+    assert_eq!(status.code(), Some(1));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.0.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(
+        stderr.contains(&format!("calibration {id} was cancelled")),
+        "{stderr}"
+    );
+}
+
 #[test]
 fn a_calibration_of_an_unknown_tool_is_an_invalid_argument() {
     let server = Server::start();
