@@ -418,3 +418,41 @@ fn watch_with_a_negative_rate_is_an_invalid_argument() {
     assert!(stderr.starts_with("error: INVALID_ARGUMENT:"), "{stderr}");
     assert!(stderr.contains("max_rate_hz"), "{stderr}");
 }
+
+#[test]
+fn a_server_with_another_certificate_is_not_trusted() {
+    let server = Server::start();
+    let other = tempfile::tempdir().unwrap();
+    let impostor = other.path().join("impostor.der");
+    let certificate = ServerIdentity::generate().unwrap().certificate().to_vec();
+    std::fs::write(&impostor, certificate).unwrap();
+    let output = server.surgnav(&["server-info", "--server-cert", impostor.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.starts_with(&format!("error: connecting to {} over TLS", server.address)),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn an_unreachable_server_is_named() {
+    let server = Server::start();
+    // A port that was just free: nothing listens there.
+    let closed = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .to_string();
+    let output = Command::new(env!("CARGO_BIN_EXE_surgnav"))
+        .args(["sessions", "--server", &closed, "--token-file"])
+        .arg(server.token_file())
+        .output()
+        .unwrap();
+    assert_eq!(output.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.starts_with(&format!("error: connecting to {closed} over TLS")),
+        "{stderr}"
+    );
+}
