@@ -29,5 +29,6 @@ pub mod manual;
 pub mod registration;
 pub mod session;
 pub mod stream;
+pub mod systematic;
 pub mod tracking;
 pub mod update;
