@@ -18,6 +18,7 @@
 //! what is printed do. **Invariant:** nothing reads a clock or the thread's RNG: a seed and a
 //! frame index determine every byte.
 
+pub mod board;
 pub mod camera;
 pub mod cli;
 mod error;

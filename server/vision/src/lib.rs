@@ -10,6 +10,7 @@
 //! - [`pose`]: IPPE-square candidates, Levenberg–Marquardt body pose, covariance.
 //! - [`tracker`]: the per-frame pipeline with search regions and ambiguity resolution.
 
+pub mod camera_calibration;
 pub mod detect;
 pub mod image;
 pub mod lens;
