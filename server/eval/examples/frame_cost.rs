@@ -12,7 +12,12 @@ fn main() -> anyhow::Result<()> {
     let scene = scenes::calibration_scene(&app, Method::Pivot, &params, 3, 40.0)?;
     let sim = scenes::simulator(scene, Headset::Hl2.intrinsics(&params)?, &params, 3, 40.0)?;
     let frames = scenes::frames_between(0.0, 40.0, 8);
-    for (flat, ss, blur, noise) in [(false, 3, 0.6, 2.0), (true, 3, 0.6, 2.0), (true, 2, 0.6, 2.0), (true, 2, 0.0, 0.0)] {
+    for (flat, ss, blur, noise) in [
+        (false, 3, 0.6, 2.0),
+        (true, 3, 0.6, 2.0),
+        (true, 2, 0.6, 2.0),
+        (true, 2, 0.0, 0.0),
+    ] {
         let mut s = params.sim_settings(3, sim.frame_count(), scenes::SIM_FPS);
         s.render.background_texture = !flat;
         s.render.supersample = ss;
@@ -23,18 +28,28 @@ fn main() -> anyhow::Result<()> {
         for &f in &frames[..4] {
             std::hint::black_box(sim2.frame(f));
         }
-        println!("flat {flat} ss {ss} blur {blur} noise {noise}: {:.1} ms/frame", t.elapsed().as_secs_f64() * 1e3 / 4.0);
+        println!(
+            "flat {flat} ss {ss} blur {blur} noise {noise}: {:.1} ms/frame",
+            t.elapsed().as_secs_f64() * 1e3 / 4.0
+        );
     }
     let t = Instant::now();
     for &f in &frames {
         std::hint::black_box(sim.frame(f));
     }
-    println!("render: {:.1} ms/frame", t.elapsed().as_secs_f64() * 1e3 / 8.0);
+    println!(
+        "render: {:.1} ms/frame",
+        t.elapsed().as_secs_f64() * 1e3 / 8.0
+    );
     for tracking in Tracking::ALL {
         let t = Instant::now();
         let obs = observe(&sim, &app, &frames, &params, &[tracking])?;
         let seen = obs.iter().filter(|o| o.pose(tracking, 0).is_some()).count();
-        println!("render + {}: {:.1} ms/frame, pointer seen {seen}/8", tracking.name(), t.elapsed().as_secs_f64() * 1e3 / 8.0);
+        println!(
+            "render + {}: {:.1} ms/frame, pointer seen {seen}/8",
+            tracking.name(),
+            t.elapsed().as_secs_f64() * 1e3 / 8.0
+        );
     }
     Ok(())
 }

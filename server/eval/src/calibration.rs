@@ -259,8 +259,10 @@ pub fn calibrate(
 ) -> Result<TipAndShaft, String> {
     match method {
         Method::Pivot => {
-            let samples: Vec<Isometry3<f64>> =
-                observations.iter().filter_map(|o| o.pose(t, pointer)).collect();
+            let samples: Vec<Isometry3<f64>> = observations
+                .iter()
+                .filter_map(|o| o.pose(t, pointer))
+                .collect();
             match e {
                 Estimators::Plain => pivot_least_squares(&samples)
                     .map(|(tip, _)| (tip, None))

@@ -152,12 +152,21 @@ fn calibrate_catheter(
     let body_from_hole = cal_app
         .body(CALIBRATOR)
         .and_then(|b| match &b.kind {
-            surgnav_config::BodyKind::Calibrator { holes } => holes.first().map(|h| h.body_from_hole),
+            surgnav_config::BodyKind::Calibrator { holes } => {
+                holes.first().map(|h| h.body_from_hole)
+            }
             _ => None,
         })
         .ok_or_else(|| EvalError::Setup("the calibrator has no hole".into()))?;
-    let sim = scenes::simulator(scene, Headset::Hl2.intrinsics(params)?, params, seed, duration)?;
-    let frames = scenes::frames_between(0.0, duration, frame_count(duration, params.calibrator_fps));
+    let sim = scenes::simulator(
+        scene,
+        Headset::Hl2.intrinsics(params)?,
+        params,
+        seed,
+        duration,
+    )?;
+    let frames =
+        scenes::frames_between(0.0, duration, frame_count(duration, params.calibrator_fps));
     let obs = observe(&sim, &cal_app, &frames, params, &Tracking::ALL)?;
     let cath = body_index(&cal_app, CATHETER)?;
     let cal = body_index(&cal_app, CALIBRATOR)?;
@@ -231,24 +240,29 @@ fn trial(
         .ok_or_else(|| EvalError::Setup("the head reference is not static".into()))?;
     let (tip_true, _) = scenes::true_tip(&scene, CATHETER)
         .ok_or_else(|| EvalError::Setup("the catheter does not move".into()))?;
-    let sim = scenes::simulator(scene, Headset::Hl2.intrinsics(params)?, params, seed ^ 1, duration)?;
-    let frames =
-        scenes::frames_between(0.0, duration, frame_count(duration, params.insertion_fps));
+    let sim = scenes::simulator(
+        scene,
+        Headset::Hl2.intrinsics(params)?,
+        params,
+        seed ^ 1,
+        duration,
+    )?;
+    let frames = scenes::frames_between(0.0, duration, frame_count(duration, params.insertion_fps));
     let obs = observe(&sim, &ins_app, &frames, params, &Tracking::ALL)?;
     let cath = body_index(&ins_app, CATHETER)?;
     let reference = body_index(&ins_app, REFERENCE)?;
 
     let image_from_reference = (hmd_from_reference.inverse() * hmd_from_image).inverse();
-    let reg_trial = registration
-        .trials
-        .get(r)
-        .and_then(|t| t.as_ref().ok());
+    let reg_trial = registration.trials.get(r).and_then(|t| t.as_ref().ok());
     let mut results = Vec::new();
     for chain in Chain::ALL {
         let t = chain.tracking();
         let tip = tips[t.index()];
         let image_error = reg_trial
-            .and_then(|rt| rt.get(t, TipSource::Pivot, estimators_of(t), PointSet::Six).ok())
+            .and_then(|rt| {
+                rt.get(t, TipSource::Pivot, estimators_of(t), PointSet::Six)
+                    .ok()
+            })
             .map(|o| o.image_error);
         let (Some((tip_est, tip_cal_true)), Some(image_error)) = (tip, image_error) else {
             results.push(Err("calibration or registration failed".to_owned()));
@@ -343,7 +357,12 @@ fn figures(
         let e_cal = g.image_from_reference * (reference_from_cath * tip_est) - p_true;
         let e_reg = g.image_from_reference_est * (reference_from_cath * tip_true) - p_true;
         let e_all = g.image_from_reference_est * (m * tip_est) - p_true;
-        rows.push((o.time_ns as f64 * 1e-9, depth, tremor, [e_track, e_cal, e_reg, e_all]));
+        rows.push((
+            o.time_ns as f64 * 1e-9,
+            depth,
+            tremor,
+            [e_track, e_cal, e_reg, e_all],
+        ));
     }
     let mut out = [[f64::NAN; 3]; 4];
     for (c, figure) in out.iter_mut().enumerate() {
@@ -390,7 +409,14 @@ pub fn tables(params: &EvalParams, run: &Run) -> Vec<Table> {
     let mut t = Table::new(
         "catheter",
         "Ventricular catheter placement error by source, mm, mean (std) over repetitions",
-        &["method", "source", "entry mm", "exit (target) mm", "path mm", "paper"],
+        &[
+            "method",
+            "source",
+            "entry mm",
+            "exit (target) mm",
+            "path mm",
+            "paper",
+        ],
     );
     for (ci, chain) in Chain::ALL.iter().enumerate() {
         for (k, component) in COMPONENTS.iter().enumerate() {

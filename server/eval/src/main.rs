@@ -116,7 +116,11 @@ fn main() -> anyhow::Result<()> {
                 &with_errors.pivot_tip_errors(surgnav_eval::scenes::Headset::Hl2),
             )?;
             out.push(protocols::registration_protocol_table(&registration));
-            let study = protocols::prediction_study(p, args.prediction_trials, args.prediction_landmark_fps)?;
+            let study = protocols::prediction_study(
+                p,
+                args.prediction_trials,
+                args.prediction_landmark_fps,
+            )?;
             out.push(protocols::prediction_table(&study));
         }
     }

@@ -160,7 +160,12 @@ pub fn observe(
         }
         if let Some(t) = without_prior.as_mut() {
             let result = t
-                .process(&view, &intrinsics, frame.capture_time_ns, Some(&hmd_from_camera))
+                .process(
+                    &view,
+                    &intrinsics,
+                    frame.capture_time_ns,
+                    Some(&hmd_from_camera),
+                )
                 .map_err(|e| EvalError::Frame {
                     index,
                     message: e.to_string(),
@@ -189,12 +194,13 @@ pub fn observe(
                 intrinsics_override: None,
                 image,
             };
-            let output = pipeline
-                .process(&camera_frame, &intrinsics)
-                .map_err(|e| EvalError::Frame {
-                    index,
-                    message: e.to_string(),
-                })?;
+            let output =
+                pipeline
+                    .process(&camera_frame, &intrinsics)
+                    .map_err(|e| EvalError::Frame {
+                        index,
+                        message: e.to_string(),
+                    })?;
             let found: Vec<(String, Option<Isometry3<f64>>)> = output
                 .measurements
                 .bodies
@@ -215,11 +221,7 @@ pub fn observe(
 }
 
 /// Runs `job(i)` for `i in 0..count` on `threads` worker threads; results in order.
-pub fn parallel<T: Send>(
-    count: usize,
-    threads: usize,
-    job: impl Fn(usize) -> T + Sync,
-) -> Vec<T> {
+pub fn parallel<T: Send>(count: usize, threads: usize, job: impl Fn(usize) -> T + Sync) -> Vec<T> {
     let threads = threads.clamp(1, count.max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
     let mut results: Vec<(usize, T)> = std::thread::scope(|s| {

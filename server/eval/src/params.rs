@@ -262,7 +262,11 @@ impl EvalParams {
                 "render: {}x{} supersampling near markers, {} background, noise σ {} grey levels, blur σ {} px, exposure {} ms, rolling shutter {} ms",
                 self.supersample,
                 self.supersample,
-                if self.textured_background { "textured" } else { "flat" },
+                if self.textured_background {
+                    "textured"
+                } else {
+                    "flat"
+                },
                 self.noise_sigma,
                 self.blur_sigma_px,
                 self.exposure_ms,

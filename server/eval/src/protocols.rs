@@ -175,42 +175,53 @@ pub fn prediction_study(
     };
     let pointer = body_index(&input.app, registration::POINTER)?;
     let reference = body_index(&input.app, registration::REFERENCE)?;
-    let results = parallel(trials, params.threads, |k| -> Result<(Vec<f64>, Vec<f64>), String> {
-        let seed = derive_seed(params.seed, &[0xF1E, k as u64]);
-        let s = registration::session(&input, params, seed).map_err(|e| e.to_string())?;
-        let captures: Vec<_> = s
-            .windows
-            .iter()
-            .map(|(_, w)| {
-                let tips =
-                    registration::window_tips(&s, w, Tracking::Ours, pointer, reference, &s.true_tip);
-                surgnav_core::registration::capture::capture_landmark(&tips, &capture)
-                .ok()
-                .map(|c| c.position_mm)
-            })
-            .collect();
-        let n = PointSet::Six.count();
-        let mut model = Vec::new();
-        let mut patient = Vec::new();
-        for (l, c) in input.app.landmarks.iter().zip(&captures).take(n) {
-            model.push(l.position_mm);
-            patient.push(c.ok_or_else(|| format!("capture of {} refused", l.name))?);
-        }
-        let r = surgnav_core::registration::paired_point::register_paired_points(
-            &model,
-            &patient,
-            &surgnav_core::registration::paired_point::RegistrationConfig::default(),
-        )
-        .map_err(|e| e.to_string())?;
-        let mut measured = Vec::new();
-        let mut predicted = Vec::new();
-        for l in input.app.landmarks.iter().skip(n) {
-            let p = l.position_mm;
-            measured.push((r.reference_from_image * p - s.true_reference_from_image * p).norm());
-            predicted.push(r.predicted_tre_mm(&p));
-        }
-        Ok((measured, predicted))
-    });
+    let results = parallel(
+        trials,
+        params.threads,
+        |k| -> Result<(Vec<f64>, Vec<f64>), String> {
+            let seed = derive_seed(params.seed, &[0xF1E, k as u64]);
+            let s = registration::session(&input, params, seed).map_err(|e| e.to_string())?;
+            let captures: Vec<_> = s
+                .windows
+                .iter()
+                .map(|(_, w)| {
+                    let tips = registration::window_tips(
+                        &s,
+                        w,
+                        Tracking::Ours,
+                        pointer,
+                        reference,
+                        &s.true_tip,
+                    );
+                    surgnav_core::registration::capture::capture_landmark(&tips, &capture)
+                        .ok()
+                        .map(|c| c.position_mm)
+                })
+                .collect();
+            let n = PointSet::Six.count();
+            let mut model = Vec::new();
+            let mut patient = Vec::new();
+            for (l, c) in input.app.landmarks.iter().zip(&captures).take(n) {
+                model.push(l.position_mm);
+                patient.push(c.ok_or_else(|| format!("capture of {} refused", l.name))?);
+            }
+            let r = surgnav_core::registration::paired_point::register_paired_points(
+                &model,
+                &patient,
+                &surgnav_core::registration::paired_point::RegistrationConfig::default(),
+            )
+            .map_err(|e| e.to_string())?;
+            let mut measured = Vec::new();
+            let mut predicted = Vec::new();
+            for l in input.app.landmarks.iter().skip(n) {
+                let p = l.position_mm;
+                measured
+                    .push((r.reference_from_image * p - s.true_reference_from_image * p).norm());
+                predicted.push(r.predicted_tre_mm(&p));
+            }
+            Ok((measured, predicted))
+        },
+    );
     let mut measured = Vec::new();
     let mut predicted = Vec::new();
     let mut failed = 0;
@@ -239,7 +250,15 @@ pub fn registration_protocol_table(run: &tables::RegistrationRun) -> Table {
     let mut t = Table::new(
         "protocol_registration",
         "Registration through the pipeline (ours), head example's 10 divots",
-        &["tip", "points", "FRE mm", "TRE mm", "trajectory mm", "trajectory °", "target TRE ≤ 1 mm"],
+        &[
+            "tip",
+            "points",
+            "FRE mm",
+            "TRE mm",
+            "trajectory mm",
+            "trajectory °",
+            "target TRE ≤ 1 mm",
+        ],
     );
     for tip in TipSource::ALL {
         for set in PointSet::ALL {
@@ -278,7 +297,13 @@ pub fn prediction_table(study: &PredictionStudy) -> Table {
     let mut t = Table::new(
         "protocol_tre_prediction",
         "Predicted (Fitzpatrick–West–Maurer) against measured TRE, 6-point registration, 4 held-out divots",
-        &["trials", "measured TRE RMS mm", "predicted TRE RMS mm", "predicted / measured − 1", "target (within 30 %)"],
+        &[
+            "trials",
+            "measured TRE RMS mm",
+            "predicted TRE RMS mm",
+            "predicted / measured − 1",
+            "target (within 30 %)",
+        ],
     );
     let rel = study.relative_error();
     t.push(vec![

@@ -26,10 +26,10 @@ use nalgebra::{
 };
 use surgnav_config::{Application, MarkerFamily};
 use surgnav_core::camera::Intrinsics;
+use surgnav_vision::GrayImageView;
 use surgnav_vision::detect::{DetectorBackend, DetectorError, DetectorOptions, MarkerDetector};
 use surgnav_vision::lens::Lens;
 use surgnav_vision::pose::{Pinhole, ippe_square};
-use surgnav_vision::GrayImageView;
 
 use crate::params::PublishedCorners;
 
@@ -149,7 +149,9 @@ impl PublishedTracker {
 
 /// Plain least-squares pivot calibration: `(tip_in_tool, pivot_in_world)`, every sample kept.
 /// `None` with fewer than 3 samples or a failed solve.
-pub fn pivot_least_squares(world_from_tool: &[Isometry3<f64>]) -> Option<(Vector3<f64>, Point3<f64>)> {
+pub fn pivot_least_squares(
+    world_from_tool: &[Isometry3<f64>],
+) -> Option<(Vector3<f64>, Point3<f64>)> {
     let n = world_from_tool.len();
     if n < 3 {
         return None;
@@ -197,16 +199,15 @@ pub fn mean_point(points: &[Point3<f64>]) -> Option<Point3<f64>> {
     if points.is_empty() {
         return None;
     }
-    let sum = points.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords);
+    let sum = points
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + p.coords);
     Some(Point3::from(sum / points.len() as f64))
 }
 
 /// Horn's quaternion registration: `target_from_source` minimising `Σ |R s + t − q|²`.
 /// `None` with fewer than 3 pairs, mismatched counts or a failed eigen-solve.
-pub fn horn_registration(
-    source: &[Point3<f64>],
-    target: &[Point3<f64>],
-) -> Option<Isometry3<f64>> {
+pub fn horn_registration(source: &[Point3<f64>], target: &[Point3<f64>]) -> Option<Isometry3<f64>> {
     if source.len() != target.len() || source.len() < 3 {
         return None;
     }
@@ -237,7 +238,10 @@ pub fn horn_registration(
     let q = nalgebra::Quaternion::new(v[0], v[1], v[2], v[3]);
     let rotation = UnitQuaternion::try_new(q, 1e-12)?;
     let translation = ct.coords - rotation * cs.coords;
-    Some(Isometry3::from_parts(Translation3::from(translation), rotation))
+    Some(Isometry3::from_parts(
+        Translation3::from(translation),
+        rotation,
+    ))
 }
 
 #[cfg(test)]
@@ -246,7 +250,10 @@ mod tests {
 
     #[test]
     fn horn_recovers_a_rigid_transform() {
-        let truth = Isometry3::new(Vector3::new(10.0, -5.0, 300.0), Vector3::new(0.3, -0.2, 1.1));
+        let truth = Isometry3::new(
+            Vector3::new(10.0, -5.0, 300.0),
+            Vector3::new(0.3, -0.2, 1.1),
+        );
         let source = [
             Point3::new(0.0, 0.0, 0.0),
             Point3::new(100.0, 0.0, 10.0),

@@ -122,11 +122,17 @@ impl Trial {
 
 /// The head example's application with every divot touched, and the divots' order.
 pub fn head_app() -> Result<Application, EvalError> {
-    let mut app = scenes::keep_bodies(&scenes::load_example("ventricular_catheter.toml")?, &[
-        POINTER, REFERENCE,
-    ]);
+    let mut app = scenes::keep_bodies(
+        &scenes::load_example("ventricular_catheter.toml")?,
+        &[POINTER, REFERENCE],
+    );
     // The registration list first (its order defines the 5- and 6-point sets), then the rest.
-    let mut ordered: Vec<_> = app.landmarks.iter().filter(|l| l.register).cloned().collect();
+    let mut ordered: Vec<_> = app
+        .landmarks
+        .iter()
+        .filter(|l| l.register)
+        .cloned()
+        .collect();
     ordered.extend(app.landmarks.iter().filter(|l| !l.register).cloned());
     for l in &mut ordered {
         l.register = true;
@@ -189,11 +195,7 @@ pub struct Session {
 }
 
 /// Renders and measures one landmark session.
-pub fn session(
-    input: &TrialInput,
-    params: &EvalParams,
-    seed: u64,
-) -> Result<Session, EvalError> {
+pub fn session(input: &TrialInput, params: &EvalParams, seed: u64) -> Result<Session, EvalError> {
     let app = &input.app;
     let n = app.landmarks.len();
     // Hold = 70 % of each landmark's slot (30 % transit), the first slot all hold.
@@ -209,8 +211,9 @@ pub fn session(
         reference: Some(input.reference.clone()),
         ..surgnav_sim::ScenarioSettings::default()
     };
-    let mut scene = surgnav_sim::Scene::from_application(app, surgnav_sim::ScenarioKind::Landmarks, &settings)
-        .map_err(|e| EvalError::Setup(format!("landmark scene: {e}")))?;
+    let mut scene =
+        surgnav_sim::Scene::from_application(app, surgnav_sim::ScenarioKind::Landmarks, &settings)
+            .map_err(|e| EvalError::Setup(format!("landmark scene: {e}")))?;
     scenes::look_up(&mut scene, params.look_up_mm);
 
     let hmd_from_image = scene
@@ -273,16 +276,14 @@ pub fn run_trial(
     let reference = body_index(app, &input.reference)?;
     let capture_config = capture_config(params);
     let mut refused = [0usize; 3];
-    let mut outcomes: Outcomes = vec![
+    let mut outcomes: Outcomes =
         vec![
             vec![
-                vec![Err("not run".to_owned()); PointSet::ALL.len()];
-                Estimators::ALL.len()
+                vec![vec![Err("not run".to_owned()); PointSet::ALL.len()]; Estimators::ALL.len()];
+                TipSource::ALL.len()
             ];
-            TipSource::ALL.len()
+            3
         ];
-        3
-    ];
     for &t in &input.trackings {
         for tip_source in TipSource::ALL {
             let tip = match tip_source {
@@ -306,17 +307,15 @@ pub fn run_trial(
                         let tips = window_tips(&s, w, t, pointer, reference, &tip);
                         match e {
                             Estimators::Plain => mean_point(&tips),
-                            Estimators::Ours => {
-                                match capture_landmark(&tips, &capture_config) {
-                                    Ok(c) => Some(c.position_mm),
-                                    Err(_) => {
-                                        if tip_source == TipSource::Truth {
-                                            refused[t.index()] += 1;
-                                        }
-                                        None
+                            Estimators::Ours => match capture_landmark(&tips, &capture_config) {
+                                Ok(c) => Some(c.position_mm),
+                                Err(_) => {
+                                    if tip_source == TipSource::Truth {
+                                        refused[t.index()] += 1;
                                     }
+                                    None
                                 }
-                            }
+                            },
                         }
                     })
                     .collect();
@@ -370,13 +369,28 @@ pub fn register(
         .map(|(m, p)| (estimate * m - p).norm())
         .collect::<Vec<_>>());
     let deviation = |p: &Point3<f64>| (estimate * p - truth * p).norm();
-    let held_out: Vec<&Point3<f64>> = app.landmarks.iter().skip(n).map(|l| &l.position_mm).collect();
+    let held_out: Vec<&Point3<f64>> = app
+        .landmarks
+        .iter()
+        .skip(n)
+        .map(|l| &l.position_mm)
+        .collect();
     let tre = if held_out.is_empty() {
         // Leave-one-out: register without each point, error at it (true position).
         let errors: Vec<f64> = (0..n)
             .filter_map(|k| {
-                let m: Vec<_> = model.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, p)| *p).collect();
-                let p: Vec<_> = patient.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, p)| *p).collect();
+                let m: Vec<_> = model
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| *i != k)
+                    .map(|(_, p)| *p)
+                    .collect();
+                let p: Vec<_> = patient
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| *i != k)
+                    .map(|(_, p)| *p)
+                    .collect();
                 let fit = match e {
                     Estimators::Plain => horn_registration(&m, &p)?,
                     Estimators::Ours => surgnav_core::geometry::fit_rigid(&m, &p)?,
@@ -394,7 +408,10 @@ pub fn register(
         } else {
             held_out.iter().map(|p| **p).collect()
         };
-        rms(&targets.iter().map(|p| r.predicted_tre_mm(p)).collect::<Vec<_>>())
+        rms(&targets
+            .iter()
+            .map(|p| r.predicted_tre_mm(p))
+            .collect::<Vec<_>>())
     });
     let mut traj_mm = Vec::new();
     let mut traj_deg = Vec::new();

@@ -59,14 +59,20 @@ pub struct Run {
     pub seconds: f64,
 }
 
-const CHAINS: [(Tracking, &str); 2] = [(Tracking::Published, "published"), (Tracking::Ours, "ours")];
+const CHAINS: [(Tracking, &str); 2] =
+    [(Tracking::Published, "published"), (Tracking::Ours, "ours")];
 
 /// Runs every trial.
 pub fn run(params: &EvalParams) -> Result<Run, EvalError> {
     let start = std::time::Instant::now();
     let example = scenes::load_example("rib_fracture.toml")?;
     let mut app = scenes::keep_bodies(&example, &[POINTER, REFERENCE]);
-    let mut ordered: Vec<_> = app.landmarks.iter().filter(|l| l.register).cloned().collect();
+    let mut ordered: Vec<_> = app
+        .landmarks
+        .iter()
+        .filter(|l| l.register)
+        .cloned()
+        .collect();
     ordered.extend(app.landmarks.iter().filter(|l| !l.register).cloned());
     for l in &mut ordered {
         l.register = true;
@@ -90,7 +96,11 @@ pub fn run(params: &EvalParams) -> Result<Run, EvalError> {
     })
 }
 
-fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Result<Trial, EvalError> {
+fn trial(
+    params: &EvalParams,
+    app: &surgnav_config::Application,
+    r: usize,
+) -> Result<Trial, EvalError> {
     // Marker-to-marker calibration of a 50 mm pointer against the 80 mm block.
     let cell = Cell {
         method: Method::MarkerToMarker,
@@ -103,9 +113,10 @@ fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Re
     let cal = calibration::run_trial(&cell, params, r, &[Tracking::Published, Tracking::Ours])?;
     let mut tip_error = [None; 3];
     for (t, _) in CHAINS {
-        tip_error[t.index()] = cal.get(t, estimators_of(t)).ok().map(|c| {
-            c.tip_in_body_mm - Vector3::from(scenes::POINTER_TIP_IN_BODY_MM)
-        });
+        tip_error[t.index()] = cal
+            .get(t, estimators_of(t))
+            .ok()
+            .map(|c| c.tip_in_body_mm - Vector3::from(scenes::POINTER_TIP_IN_BODY_MM));
     }
     let input = TrialInput {
         app: app.clone(),
@@ -120,8 +131,7 @@ fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Re
     let s = registration::session(&input, params, seed)?;
     let pointer = body_index(app, POINTER)?;
     let reference = body_index(app, REFERENCE)?;
-    let mut results: [Result<[f64; 4], String>; 2] =
-        [Err("not run".into()), Err("not run".into())];
+    let mut results: [Result<[f64; 4], String>; 2] = [Err("not run".into()), Err("not run".into())];
     let mut calibration_tip_mm = [None; 2];
     let mut tre_mm = [None; 2];
     for (ci, (t, _)) in CHAINS.iter().enumerate() {
@@ -146,7 +156,8 @@ fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Re
                 }
             })
             .collect();
-        let outcome = match registration::register(app, &s, &captures, e, REGISTRATION_POINTS, &[]) {
+        let outcome = match registration::register(app, &s, &captures, e, REGISTRATION_POINTS, &[])
+        {
             Ok(o) => o,
             Err(why) => {
                 results[ci] = Err(why);
@@ -159,7 +170,9 @@ fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Re
         let mut image_from_pointer_rotation = None;
         for (_, w) in &s.windows {
             for &i in w {
-                let Some(o) = s.observations.get(i) else { continue };
+                let Some(o) = s.observations.get(i) else {
+                    continue;
+                };
                 let (Some(ref_true), Some(ptr_true)) =
                     (o.true_pose(REFERENCE), o.true_pose(POINTER))
                 else {
@@ -246,10 +259,7 @@ fn trial(params: &EvalParams, app: &surgnav_config::Application, r: usize) -> Re
 }
 
 /// A reference-frame vector in image coordinates.
-fn s_rotate(
-    reference_from_image: &nalgebra::Isometry3<f64>,
-    v: &Vector3<f64>,
-) -> Vector3<f64> {
+fn s_rotate(reference_from_image: &nalgebra::Isometry3<f64>, v: &Vector3<f64>) -> Vector3<f64> {
     reference_from_image.rotation.inverse() * v
 }
 
@@ -275,7 +285,8 @@ fn tremor_at(amplitude_mm: f64, t_s: f64, seed: u64) -> Vector3<f64> {
     let tau = std::f64::consts::TAU;
     let axis = |k: u64, f1: f64, f2: f64| {
         amplitude_mm
-            * (0.7 * (tau * f1 * t_s + phase(k)).sin() + 0.3 * (tau * f2 * t_s + phase(k + 7)).sin())
+            * (0.7 * (tau * f1 * t_s + phase(k)).sin()
+                + 0.3 * (tau * f2 * t_s + phase(k + 7)).sin())
     };
     Vector3::new(axis(1, 2.3, 5.9), axis(2, 3.1, 4.7), axis(3, 2.7, 5.3)) / 3f64.sqrt()
 }
@@ -315,7 +326,11 @@ pub fn tables(params: &EvalParams, run: &Run) -> Vec<Table> {
         }
     }
     let col = |f: &dyn Fn(&Trial) -> Option<f64>| {
-        let v: Vec<f64> = run.trials.iter().filter_map(|t| f(t.as_ref().ok()?)).collect();
+        let v: Vec<f64> = run
+            .trials
+            .iter()
+            .filter_map(|t| f(t.as_ref().ok()?))
+            .collect();
         Summary::of(&v).cell(2)
     };
     t.note(format!(

@@ -43,7 +43,10 @@ impl Family {
         match self {
             Family::Aruco => MarkerFamily::Aruco { bits: 4, count: 50 },
             Family::AprilTag => MarkerFamily::AprilTag36h11,
-            Family::Aruco5x5 => MarkerFamily::Aruco { bits: 5, count: 100 },
+            Family::Aruco5x5 => MarkerFamily::Aruco {
+                bits: 5,
+                count: 100,
+            },
         }
     }
     pub fn name(self) -> &'static str {
@@ -295,8 +298,9 @@ pub fn calibration_scene(
         Method::Pivot | Method::MarkerToMarker => ScenarioKind::Pivot,
         Method::Calibrator => ScenarioKind::Calibrator,
     };
-    let mut scene = Scene::from_application(app, kind, &scenario_settings(params, seed, duration_s))
-        .map_err(scene_error)?;
+    let mut scene =
+        Scene::from_application(app, kind, &scenario_settings(params, seed, duration_s))
+            .map_err(scene_error)?;
     if method == Method::Calibrator {
         still_hold(&mut scene, "pointer", params.hold_roll_deg, 0.0);
     }
@@ -381,7 +385,9 @@ pub fn tracker_app(app: &Application) -> Application {
         for m in &mut b.markers {
             if matches!(
                 m.marker.family,
-                MarkerFamily::AprilTag16h5 | MarkerFamily::AprilTag25h9 | MarkerFamily::AprilTag36h11
+                MarkerFamily::AprilTag16h5
+                    | MarkerFamily::AprilTag25h9
+                    | MarkerFamily::AprilTag36h11
             ) {
                 m.body_from_marker *= half_turn;
             }
@@ -419,8 +425,12 @@ pub fn simulator(
     last_time_s: f64,
 ) -> Result<Simulator, crate::EvalError> {
     let frames = (last_time_s * SIM_FPS).ceil() as usize + 1;
-    Simulator::new(scene, intrinsics, params.sim_settings(seed, frames, SIM_FPS))
-        .map_err(|e| crate::EvalError::Setup(format!("simulator: {e}")))
+    Simulator::new(
+        scene,
+        intrinsics,
+        params.sim_settings(seed, frames, SIM_FPS),
+    )
+    .map_err(|e| crate::EvalError::Setup(format!("simulator: {e}")))
 }
 
 /// Frame indices (at [`SIM_FPS`]) of `count` instants spread evenly over `[start_s, end_s]`.

@@ -153,7 +153,11 @@ pub fn run_calibration(params: &EvalParams, cells: &[Cell]) -> CalibrationRun {
                 cell.family.name(),
                 cell.pointer_mm,
                 cell.reference_mm,
-                if cell.multi_marker { " (3 markers)" } else { "" },
+                if cell.multi_marker {
+                    " (3 markers)"
+                } else {
+                    ""
+                },
                 r + 1,
                 t0.elapsed().as_secs_f64()
             ));
@@ -451,7 +455,13 @@ pub fn registration_tables(params: &EvalParams, run: &RegistrationRun) -> Vec<Ta
     let mut ablation = Table::new(
         "registration_ablation",
         "Registration ablation, 6 points, pivot-calibrated tip: TRE mm / trajectory mm",
-        &["variant", "TRE mm", "trajectory mm", "trajectory °", "captures refused"],
+        &[
+            "variant",
+            "TRE mm",
+            "trajectory mm",
+            "trajectory °",
+            "captures refused",
+        ],
     );
     for (t, e, name) in LADDER {
         let (s, failed) = registration_summaries(run, t, TipSource::Pivot, e, PointSet::Six);

@@ -48,7 +48,13 @@ const SMALL_ANGLE_BOUND_DEG: f64 = 2.0;
 #[test]
 fn calibrator_trial_recovers_the_tip_with_both_methods() {
     let p = small();
-    let trial = calibration::run_trial(&cell(Method::Calibrator), &p, 0, &[Tracking::Published, Tracking::Ours]).unwrap();
+    let trial = calibration::run_trial(
+        &cell(Method::Calibrator),
+        &p,
+        0,
+        &[Tracking::Published, Tracking::Ours],
+    )
+    .unwrap();
     let ours = trial.get(Tracking::Ours, Estimators::Ours).unwrap();
     println!("calibrator ours {ours:?}");
     assert!(ours.tip_mm < SMALL_TIP_BOUND_MM, "{}", ours.tip_mm);
@@ -59,13 +65,18 @@ fn calibrator_trial_recovers_the_tip_with_both_methods() {
     // Not the same numbers: a different tracker and estimator ran.
     assert!((published.tip_mm - ours.tip_mm).abs() > 1e-6);
     // The variant that was not asked for was not run.
-    assert!(trial.get(Tracking::OursWithoutPrior, Estimators::Ours).is_err());
+    assert!(
+        trial
+            .get(Tracking::OursWithoutPrior, Estimators::Ours)
+            .is_err()
+    );
 }
 
 #[test]
 fn marker_to_marker_trial_recovers_the_tip() {
     let p = small();
-    let trial = calibration::run_trial(&cell(Method::MarkerToMarker), &p, 0, &[Tracking::Ours]).unwrap();
+    let trial =
+        calibration::run_trial(&cell(Method::MarkerToMarker), &p, 0, &[Tracking::Ours]).unwrap();
     let ours = trial.get(Tracking::Ours, Estimators::Ours).unwrap();
     println!("marker-to-marker ours {ours:?}");
     assert!(ours.tip_mm < SMALL_TIP_BOUND_MM && ours.angle_deg < SMALL_ANGLE_BOUND_DEG);
@@ -99,8 +110,8 @@ fn published_pivot_is_worse_than_ours_under_outliers() {
     let samples: Vec<Isometry3<f64>> = (0..100)
         .map(|i| {
             let r = UnitQuaternion::from_euler_angles(uniform() * 1.2, uniform() * 1.2, uniform());
-            let mut t = pivot.coords - r * tip
-                + Vector3::new(uniform(), uniform(), uniform()) * 0.4;
+            let mut t =
+                pivot.coords - r * tip + Vector3::new(uniform(), uniform(), uniform()) * 0.4;
             if i % 20 == 3 {
                 t += Vector3::new(15.0, -10.0, 20.0);
             }
@@ -113,16 +124,28 @@ fn published_pivot_is_worse_than_ours_under_outliers() {
     let robust_error = (robust.tip_offset_mm - tip).norm();
     println!("plain {plain_error:.3} mm, robust {robust_error:.3} mm");
     assert!(robust_error < 0.5, "{robust_error}");
-    assert!(plain_error > 3.0 * robust_error, "{plain_error} vs {robust_error}");
+    assert!(
+        plain_error > 3.0 * robust_error,
+        "{plain_error} vs {robust_error}"
+    );
 }
 
 #[test]
 fn horn_and_svd_registration_agree_on_clean_points() {
-    let truth = Isometry3::new(Vector3::new(-20.0, 5.0, 480.0), Vector3::new(0.2, 1.0, -0.4));
-    let model: Vec<Point3<f64>> = [[0.0, 93.0, 20.0], [0.0, -10.0, 109.0], [0.0, -95.0, 0.0], [-74.0, -10.0, 0.0], [74.0, -10.0, 0.0]]
-        .iter()
-        .map(|p| Point3::from(*p))
-        .collect();
+    let truth = Isometry3::new(
+        Vector3::new(-20.0, 5.0, 480.0),
+        Vector3::new(0.2, 1.0, -0.4),
+    );
+    let model: Vec<Point3<f64>> = [
+        [0.0, 93.0, 20.0],
+        [0.0, -10.0, 109.0],
+        [0.0, -95.0, 0.0],
+        [-74.0, -10.0, 0.0],
+        [74.0, -10.0, 0.0],
+    ]
+    .iter()
+    .map(|p| Point3::from(*p))
+    .collect();
     let patient: Vec<_> = model.iter().map(|p| truth * p).collect();
     let horn = horn_registration(&model, &patient).unwrap();
     let svd = surgnav_core::geometry::fit_rigid(&model, &patient).unwrap();
@@ -141,7 +164,9 @@ fn registration_trial_meets_bounds_and_catheter_chain_runs() {
     let run = registration_run(&p);
     let trial = run.trials[0].as_ref().unwrap();
     for set in PointSet::ALL {
-        let ours = trial.get(Tracking::Ours, TipSource::Truth, Estimators::Ours, set).unwrap();
+        let ours = trial
+            .get(Tracking::Ours, TipSource::Truth, Estimators::Ours, set)
+            .unwrap();
         println!("{set:?}: {ours:?}");
         // Half resolution, 3 frames per capture: a few mm at most, and FRE below TRE.
         assert!(ours.tre_mm < 4.0, "{set:?} TRE {}", ours.tre_mm);
@@ -149,7 +174,16 @@ fn registration_trial_meets_bounds_and_catheter_chain_runs() {
         assert!(ours.predicted_tre_mm.is_some());
     }
     // The pivot tip error (0.39 mm) propagates.
-    assert!(trial.get(Tracking::Published, TipSource::Pivot, Estimators::Plain, PointSet::Six).is_ok());
+    assert!(
+        trial
+            .get(
+                Tracking::Published,
+                TipSource::Pivot,
+                Estimators::Plain,
+                PointSet::Six
+            )
+            .is_ok()
+    );
 
     let cath = catheter::run(&p, &run).unwrap();
     let t = cath.trials[0].as_ref().unwrap();
@@ -158,7 +192,10 @@ fn registration_trial_meets_bounds_and_catheter_chain_runs() {
     // Total at the target within the paper's 5 mm even at half resolution.
     assert!(ours[3][1] < 5.0, "exit {}", ours[3][1]);
     let tables = catheter::tables(&p, &cath);
-    assert_eq!(tables[0].rows.len(), catheter::Chain::ALL.len() * catheter::COMPONENTS.len());
+    assert_eq!(
+        tables[0].rows.len(),
+        catheter::Chain::ALL.len() * catheter::COMPONENTS.len()
+    );
 }
 
 #[test]
