@@ -347,7 +347,7 @@ pub fn register(
     let mut model = Vec::new();
     let mut patient = Vec::new();
     for (l, c) in app.landmarks.iter().zip(captures).take(n) {
-        let c = c.ok_or_else(|| format!("capture of {} refused", l.name))?;
+        let c = c.ok_or_else(|| format!("capture of {} refused (or no sample)", l.name))?;
         model.push(l.position_mm);
         patient.push(c);
     }
