@@ -5,7 +5,7 @@ use surgnav_eval::registration;
 use surgnav_eval::scenes::Headset;
 
 fn main() -> anyhow::Result<()> {
-    let mut params = EvalParams::defaults();
+    let params = EvalParams::defaults();
 
     let app = registration::head_app()?;
     let input = registration::TrialInput {

@@ -117,12 +117,19 @@ pub fn run(params: &EvalParams, registration: &RegistrationRun) -> Result<Run, E
     })
 }
 
+/// (estimated tip, true tip), body frame, mm.
+type TipPair = (Vector3<f64>, Vector3<f64>);
+
+/// One frame of an insertion: time s, depth along the plan mm, tremor, display errors per
+/// component.
+type InsertionRow = (f64, f64, Vector3<f64>, [Vector3<f64>; 4]);
+
 /// The catheter's calibrator calibration, per tracking: (estimated tip, true tip), body frame.
 fn calibrate_catheter(
     params: &EvalParams,
     app: &surgnav_config::Application,
     seed: u64,
-) -> Result<Vec<Option<(Vector3<f64>, Vector3<f64>)>>, EvalError> {
+) -> Result<Vec<Option<TipPair>>, EvalError> {
     let mut cal_app = scenes::keep_bodies(app, &[CATHETER, CALIBRATOR]);
     for b in &mut cal_app.bodies {
         if let surgnav_config::BodyKind::Calibrator { holes } = &mut b.kind {
@@ -343,7 +350,7 @@ fn figures(
     let tip_true = Point3::from(g.tip_true);
     let tip_est = Point3::from(g.tip_est);
     // Per frame: time, depth along the plan, tremor, and each component's display error.
-    let mut rows: Vec<(f64, f64, Vector3<f64>, [Vector3<f64>; 4])> = Vec::new();
+    let mut rows: Vec<InsertionRow> = Vec::new();
     for (o, m) in obs.iter().zip(measured) {
         let (Some(true_cath), Some(m)) = (o.true_pose(CATHETER), m) else {
             continue;

@@ -51,6 +51,9 @@ struct TrackedBody {
     marker_from_body: Isometry3<f64>,
 }
 
+/// A body's name and its `camera_from_body`, `None` when not found.
+pub type BodyPose = (String, Option<Isometry3<f64>>);
+
 /// The published per-frame tracker: one marker per body, IPPE per frame.
 pub struct PublishedTracker {
     detector: MarkerDetector,
@@ -111,7 +114,7 @@ impl PublishedTracker {
         &mut self,
         image: &GrayImageView<'_>,
         intrinsics: &Intrinsics,
-    ) -> Result<Vec<(String, Option<Isometry3<f64>>)>, PublishedError> {
+    ) -> Result<Vec<BodyPose>, PublishedError> {
         let detections = self.detector.detect(image, image.full_rect(), 1)?;
         let lens = Lens::new(intrinsics);
         let [fx, fy] = intrinsics.focal_px();

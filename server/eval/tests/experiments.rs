@@ -9,7 +9,7 @@ use surgnav_eval::calibration::{self, Cell, Estimators};
 use surgnav_eval::measure::Tracking;
 use surgnav_eval::params::EvalParams;
 use surgnav_eval::published::{horn_registration, pivot_least_squares};
-use surgnav_eval::registration::{self, PointSet, TipSource};
+use surgnav_eval::registration::{PointSet, TipSource};
 use surgnav_eval::scenes::{Family, Headset, Method};
 use surgnav_eval::{catheter, rib, tables};
 
