@@ -22,9 +22,9 @@ use tonic::codegen::BoxStream;
 
 use crate::auth::OperatorToken;
 use crate::session::{SessionError, SessionHub};
-use crate::stream::{Fingerprint, HeadsetStatus, StreamHandle};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;
+use crate::stream::{Fingerprint, HeadsetStatus, StreamHandle};
 
 #[derive(Clone)]
 pub struct ControlService {
@@ -190,8 +190,8 @@ impl Control for ControlService {
                 request.max_rate_hz
             )));
         }
-        let interval = (request.max_rate_hz > 0.0)
-            .then(|| Duration::from_secs_f64(1.0 / request.max_rate_hz));
+        let interval =
+            (request.max_rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / request.max_rate_hz));
         let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
         let shutdown = self.shutdown.clone();
         tokio::spawn(async move {

@@ -264,8 +264,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             signal.cancel();
         });
         let headsets = tokio::spawn(streaming.run(endpoint, stop.clone().cancelled_owned()));
-        let control =
-            control::serve(
+        let control = control::serve(
             listener,
             service,
             token,

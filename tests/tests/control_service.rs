@@ -58,7 +58,10 @@ async fn a_client_that_trusts_another_certificate_cannot_connect() {
         stranger.certificate().as_ref(),
     )
     .await;
-    assert!(refused.is_err(), "TLS to an untrusted certificate must fail");
+    assert!(
+        refused.is_err(),
+        "TLS to an untrusted certificate must fail"
+    );
     running.stop().await;
 }
 

@@ -36,9 +36,10 @@ fn hub(state_dir: Option<&Path>) -> SessionHub {
 }
 
 async fn command_result(headset: &mut surgnav_hmd::Headset, command_id: u64) -> v1::CommandResult {
-    match next_matching(headset, |e| {
-        matches!(e, HeadsetEvent::CommandResult(r) if r.command_id == command_id)
-    })
+    match next_matching(
+        headset,
+        |e| matches!(e, HeadsetEvent::CommandResult(r) if r.command_id == command_id),
+    )
     .await
     {
         HeadsetEvent::CommandResult(result) => result,
@@ -183,7 +184,10 @@ async fn a_restarted_server_resumes_the_session_from_its_file() {
         .unwrap();
     let restarted = hub(Some(dir.path()));
     let snapshot = restarted.snapshot("").unwrap();
-    assert_eq!(snapshot.record.calibrations["pointer_80"].calibration_id, "cal-7");
+    assert_eq!(
+        snapshot.record.calibrations["pointer_80"].calibration_id,
+        "cal-7"
+    );
     // Through the operator's call too, and a reload keeps it.
     let mut control = start_control(ControlService::new("test").with_sessions(restarted)).await;
     let loaded = control

@@ -379,14 +379,24 @@ fn calibrator_recovers_tip_offset_and_shaft_direction() {
 }
 
 /// The tool turned about its shaft (roll) or tilted, by up to `amplitude_deg`, tip seated.
-fn turned_in_hole(about_shaft: bool, amplitude_deg: f64) -> (Vec<CalibratorSample>, Isometry3<f64>) {
+fn turned_in_hole(
+    about_shaft: bool,
+    amplitude_deg: f64,
+) -> (Vec<CalibratorSample>, Isometry3<f64>) {
     let tool_from_hole =
         Isometry3::new(Vector3::new(5.0, -3.0, 190.0), Vector3::new(0.4, -0.2, 0.9));
-    let world_from_hole = Isometry3::new(Vector3::new(90.0, 40.0, 500.0), Vector3::new(0.2, 0.3, -0.1));
+    let world_from_hole = Isometry3::new(
+        Vector3::new(90.0, 40.0, 500.0),
+        Vector3::new(0.2, 0.3, -0.1),
+    );
     let samples = (0..60)
         .map(|i| {
             let angle = (amplitude_deg * (i as f64 * 0.3).sin()).to_radians();
-            let axis = if about_shaft { Vector3::z_axis() } else { Vector3::x_axis() };
+            let axis = if about_shaft {
+                Vector3::z_axis()
+            } else {
+                Vector3::x_axis()
+            };
             // Rotating about the hole frame's own axis through its origin (the tip).
             let hole_from_turned = Isometry3::from_parts(
                 Translation3::identity(),

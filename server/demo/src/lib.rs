@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 use bytes::Bytes;
 use clap::Parser;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use surgnav_config::Application;
 use surgnav_hmd::client::{Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect};
@@ -41,6 +41,8 @@ use tokio::task::JoinHandle;
 use tokio_util_free::Stop;
 use tonic::transport::Channel;
 use tracing::info;
+
+mod snapshot;
 
 /// A cancellation flag without another dependency.
 mod tokio_util_free {
@@ -64,6 +66,10 @@ mod tokio_util_free {
     }
 }
 
+/// The pointer that touches the landmarks: the small one, whose plate hides less of the patient
+/// reference in the simulated scene.
+const LANDMARK_POINTER: &str = "pointer_50";
+
 /// How the demo runs.
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
@@ -85,6 +91,8 @@ pub struct DemoOptions {
     pub insertion_s: f64,
     /// Sensor noise of the synthetic camera (grey levels, σ).
     pub noise_sigma: f64,
+    /// Where PNG snapshots of the headsets' views go (`None`: none taken).
+    pub snapshots: Option<PathBuf>,
 }
 
 impl DemoOptions {
@@ -102,6 +110,7 @@ impl DemoOptions {
             landmark_dwell_s: 3.0,
             insertion_s: 4.0,
             noise_sigma: 1.0,
+            snapshots: None,
         }
     }
 }
@@ -135,7 +144,8 @@ impl Stat {
 pub struct CalibrationFigures {
     pub tool: String,
     pub method: String,
-    pub tip_error_mm: f64,
+    /// |shown tip − true tip| in the headset's world over the frames after calibration.
+    pub tip_error_mm: Stat,
     pub rms_residual_mm: f64,
     pub samples_used: u32,
 }
@@ -172,6 +182,13 @@ pub struct Report {
     /// Per headset: updates that carried the registered model.
     pub registered_updates: BTreeMap<String, usize>,
     pub latency: LatencyFigures,
+    /// Per step and headset: updates, and the fraction with each body tracked.
+    pub tracking: Vec<(String, String, PhaseTracking)>,
+    /// Why the registration was refused, if it was.
+    pub registration_refused: Option<String>,
+    /// PNG snapshots written, or why none could be.
+    pub snapshots: Vec<PathBuf>,
+    pub snapshots_unavailable: Option<String>,
     pub elapsed_s: f64,
     pub options: String,
 }
@@ -219,12 +236,15 @@ async fn start_system(application: &Application) -> anyhow::Result<System> {
     let control_address = listener.local_addr()?;
     let stop = Stop::new();
     let mut tasks = Vec::new();
-    tasks.push(tokio::spawn(streaming.run(endpoint, stop.clone().stopped())));
+    tasks.push(tokio::spawn(
+        streaming.run(endpoint, stop.clone().stopped()),
+    ));
     let token = OperatorToken::from_secret(&operator_token, "demo");
     let tls = identity.tonic_identity();
     let control_stop = stop.clone();
     tasks.push(tokio::spawn(async move {
-        if let Err(e) = control::serve(listener, service, token, tls, control_stop.stopped()).await {
+        if let Err(e) = control::serve(listener, service, token, tls, control_stop.stopped()).await
+        {
             tracing::error!("control service: {e}");
         }
     }));
@@ -281,16 +301,10 @@ fn simulator(
         sim: SimArgs,
     }
     let frames = (seconds * options.fps).round().max(1.0) as usize;
-    let mut args: Vec<String> = [
-        "sim",
-        scenario,
-        "--out",
-        "unused",
-        "--config",
-    ]
-    .iter()
-    .map(|s| (*s).to_owned())
-    .collect();
+    let mut args: Vec<String> = ["sim", scenario, "--out", "unused", "--config"]
+        .iter()
+        .map(|s| (*s).to_owned())
+        .collect();
     args.push(options.config.display().to_string());
     for (flag, value) in [
         ("--frames", frames.to_string()),
@@ -316,16 +330,32 @@ fn body_index(sim: &Simulator, name: &str) -> anyhow::Result<usize> {
         .ok_or_else(|| anyhow!("the simulated scene has no body {name:?}"))
 }
 
+/// What a headset last saw and was told: for snapshots.
+#[derive(Clone)]
+struct LastView {
+    update: surgnav_core::update::TrackingUpdate,
+    hmd_from_camera: Isometry3<f64>,
+    gray: Bytes,
+}
+
 /// One simulated headset connected to the server.
 struct SimHeadset {
     device_id: String,
     headset: Headset,
     sequence: u64,
     latencies_ns: Vec<i64>,
+    last_view: Option<LastView>,
+    /// Per body, updates in which it was tracked, since the last `take_tracking`.
+    tracked: BTreeMap<String, usize>,
+    updates: usize,
 }
 
 impl SimHeadset {
-    async fn connect(system: &System, device_id: &str, camera: &CameraSpec) -> anyhow::Result<Self> {
+    async fn connect(
+        system: &System,
+        device_id: &str,
+        camera: &CameraSpec,
+    ) -> anyhow::Result<Self> {
         let endpoint = client_endpoint("127.0.0.1:0".parse()?)?;
         let mut config = HeadsetConfig::new(
             system.quic,
@@ -342,6 +372,9 @@ impl SimHeadset {
             headset,
             sequence: 0,
             latencies_ns: Vec::new(),
+            last_view: None,
+            tracked: BTreeMap::new(),
+            updates: 0,
         })
     }
 
@@ -357,7 +390,8 @@ impl SimHeadset {
     ) -> anyhow::Result<()> {
         let period = Duration::from_secs_f64(1.0 / fps);
         let clock = self.headset.clock();
-        let mut truths: HashMap<u64, surgnav_sim::FrameTruth> = HashMap::new();
+        let mut truths: HashMap<u64, (surgnav_sim::FrameTruth, Isometry3<f64>, Bytes)> =
+            HashMap::new();
         let started = Instant::now();
         let count = sim.frame_count();
         let render = |index: usize| {
@@ -377,16 +411,20 @@ impl SimHeadset {
             let due = started + period.mul_f64(index as f64);
             self.pump_until(due, &truths, &mut on_update).await?;
             self.sequence += 1;
+            let gray = Bytes::from(frame.image.data);
             let captured = CapturedFrame {
                 capture_time_ns: clock.now_ns(),
                 hmd_from_camera: frame.reported_hmd_from_camera,
                 width_px: frame.image.width,
                 height_px: frame.image.height,
-                gray: Bytes::from(frame.image.data),
+                gray: gray.clone(),
             };
             let wire = encode(&captured, 0, self.sequence, Encoding::RawGray)?;
             on_frame(index, &frame.truth);
-            truths.insert(self.sequence, frame.truth);
+            truths.insert(
+                self.sequence,
+                (frame.truth, frame.reported_hmd_from_camera, gray),
+            );
             truths.retain(|s, _| *s + 64 > self.sequence);
             self.headset.send_frame(&wire);
         }
@@ -398,7 +436,7 @@ impl SimHeadset {
     async fn pump_until(
         &mut self,
         until: Instant,
-        truths: &HashMap<u64, surgnav_sim::FrameTruth>,
+        truths: &HashMap<u64, (surgnav_sim::FrameTruth, Isometry3<f64>, Bytes)>,
         on_update: &mut impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
     ) -> anyhow::Result<()> {
         loop {
@@ -410,8 +448,21 @@ impl SimHeadset {
                 Err(_) => return Ok(()),
                 Ok(Some(HeadsetEvent::Update(update))) => {
                     self.latencies_ns.push(update.end_to_end_ns());
-                    if let Some(truth) = truths.get(&update.update.frame_sequence) {
+                    self.updates += 1;
+                    for body in &update.update.bodies {
+                        if body.state == surgnav_core::update::TrackingState::Tracked {
+                            *self.tracked.entry(body.body_id.clone()).or_default() += 1;
+                        }
+                    }
+                    if let Some((truth, hmd_from_camera, gray)) =
+                        truths.get(&update.update.frame_sequence)
+                    {
                         on_update(&update.update, truth);
+                        self.last_view = Some(LastView {
+                            update: update.update.clone(),
+                            hmd_from_camera: *hmd_from_camera,
+                            gray: gray.clone(),
+                        });
                     }
                 }
                 Ok(Some(HeadsetEvent::Closed(reason) | HeadsetEvent::Goodbye(reason))) => {
@@ -425,6 +476,25 @@ impl SimHeadset {
             }
         }
     }
+}
+
+impl SimHeadset {
+    /// `(updates, per body: fraction of them in which it was tracked)`, and resets.
+    fn take_tracking(&mut self) -> PhaseTracking {
+        let updates = std::mem::take(&mut self.updates);
+        let tracked = std::mem::take(&mut self.tracked)
+            .into_iter()
+            .map(|(body, n)| (body, n as f64 / updates.max(1) as f64))
+            .collect();
+        PhaseTracking { updates, tracked }
+    }
+}
+
+/// How well the bodies were seen during a step.
+#[derive(Debug, Clone, Serialize)]
+pub struct PhaseTracking {
+    pub updates: usize,
+    pub tracked: BTreeMap<String, f64>,
 }
 
 fn tip_truth(truth: &surgnav_sim::FrameTruth, body: &str) -> Option<Point3<f64>> {
@@ -464,7 +534,9 @@ async fn calibrate_during(
     fps: f64,
     request: v1::StartCalibration,
     start_when: impl Fn(&surgnav_sim::FrameTruth) -> bool,
-) -> anyhow::Result<v1::CalibrationProgress> {
+) -> anyhow::Result<(v1::CalibrationProgress, Vec<f64>)> {
+    let tool_id = request.tool_id.clone();
+    let mut tip_errors = Vec::new();
     let mut control = system.control.clone();
     let (started_tx, started_rx) = tokio::sync::oneshot::channel::<()>();
     let mut started_tx = Some(started_tx);
@@ -478,14 +550,24 @@ async fn calibrate_during(
         let token = format!("Bearer {}", system.operator_token);
         tokio::spawn(async move {
             if started_rx.await.is_err() {
-                return Err(anyhow!("the scenario ended before the calibration could start"));
+                return Err(anyhow!(
+                    "the scenario ended before the calibration could start"
+                ));
             }
-            let progress = control.start_calibration(start).await.map_err(grpc)?.into_inner();
+            let progress = control
+                .start_calibration(start)
+                .await
+                .map_err(grpc)?
+                .into_inner();
             let mut watch = tonic::Request::new(watch_request(progress.calibration_id.clone()));
             if let Ok(value) = token.parse() {
                 watch.metadata_mut().insert("authorization", value);
             }
-            let mut stream = control.watch_calibration(watch).await.map_err(grpc)?.into_inner();
+            let mut stream = control
+                .watch_calibration(watch)
+                .await
+                .map_err(grpc)?
+                .into_inner();
             let mut last = progress;
             while let Some(p) = stream.message().await.map_err(grpc)? {
                 last = p;
@@ -504,7 +586,18 @@ async fn calibrate_during(
                     }
                 }
             },
-            |_, _| {},
+            |update, truth| {
+                // Once calibrated, the tip the headset is shown against the true tip, both in
+                // the headset's world: what the calibration is worth, in any body frame.
+                let shown = update
+                    .tools
+                    .iter()
+                    .find(|t| t.tool_id == tool_id)
+                    .and_then(|t| t.hmd_from_tip);
+                if let (Some(shown), Some(true_tip)) = (shown, tip_truth(truth, &tool_id)) {
+                    tip_errors.push((Point3::from(shown.translation.vector) - true_tip).norm());
+                }
+            },
         )
         .await?;
     drop(started_tx);
@@ -514,26 +607,21 @@ async fn calibrate_during(
         v1::CalibrationPhase::WaitingForTool | v1::CalibrationPhase::Capturing
     ) {
         // The scenario ended before the window did: wait for the verdict.
-        return watch_to_end(&mut control, system, &progress.calibration_id).await;
+        let progress = watch_to_end(&mut control, system, &progress.calibration_id).await?;
+        return Ok((progress, tip_errors));
     }
-    Ok(progress)
+    Ok((progress, tip_errors))
 }
 
-fn tip_error(progress: &v1::CalibrationProgress, truth_tip_in_body: Option<Vector3<f64>>) -> anyhow::Result<(f64, v1::CalibrationResult)> {
-    let result = progress.result.clone().ok_or_else(|| {
+fn calibration_result(progress: &v1::CalibrationProgress) -> anyhow::Result<v1::CalibrationResult> {
+    progress.result.clone().ok_or_else(|| {
         anyhow!(
             "calibration {} of {} failed: {}",
             progress.calibration_id,
             progress.tool_id,
             progress.failure
         )
-    })?;
-    let tip = result
-        .tip_offset_mm
-        .as_ref()
-        .ok_or_else(|| anyhow!("calibration result without a tip"))?;
-    let truth = truth_tip_in_body.ok_or_else(|| anyhow!("the simulator has no true tip"))?;
-    Ok(((Vector3::new(tip.x, tip.y, tip.z) - truth).norm(), result))
+    })
 }
 
 /// Runs the whole procedure and measures it.
@@ -554,6 +642,27 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     for i in 0..options.headsets {
         headsets.push(SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera).await?);
     }
+    let mut snapshots = options
+        .snapshots
+        .as_ref()
+        .map(|out| snapshot::Snapshots::new(&application, camera.intrinsics, out));
+    let mut snap = |name: &str, headset: &SimHeadset, report: &mut Report| {
+        let Some(snapshots) = snapshots.as_mut() else {
+            return;
+        };
+        if let Some(why) = snapshots.unavailable() {
+            report.snapshots_unavailable = Some(why.to_owned());
+            return;
+        }
+        let Some(view) = &headset.last_view else {
+            return;
+        };
+        let name = format!("{name}-{}", headset.device_id);
+        match snapshots.take(&name, &view.update, &view.hmd_from_camera, &view.gray) {
+            Ok(()) => report.snapshots = snapshots.written.clone(),
+            Err(e) => report.snapshots_unavailable = Some(e),
+        }
+    };
     let mut report = Report {
         calibrations: Vec::new(),
         landmarks_captured: Vec::new(),
@@ -565,15 +674,24 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         targeting: Vec::new(),
         registered_updates: BTreeMap::new(),
         latency: LatencyFigures::default(),
+        tracking: Vec::new(),
+        registration_refused: None,
+        snapshots: Vec::new(),
+        snapshots_unavailable: None,
         elapsed_s: 0.0,
         options: format!("{options:?}"),
     };
 
     // 1. Pivot calibration of the pointer.
     info!("step 1: pivot calibration of pointer_80");
-    let sim = Arc::new(simulator(options, "pivot", options.pivot_s, options.seed, &["--tool", "pointer_80"])?);
-    let truth_tip = sim.scene().bodies[body_index(&sim, "pointer_80")?].tip_in_body_mm;
-    let progress = calibrate_during(
+    let sim = Arc::new(simulator(
+        options,
+        "pivot",
+        options.pivot_s,
+        options.seed,
+        &["--tool", "pointer_80"],
+    )?);
+    let (progress, tip_errors) = calibrate_during(
         &system,
         &mut headsets[0],
         Arc::clone(&sim),
@@ -587,19 +705,31 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         |_| true,
     )
     .await?;
-    let (error, result) = tip_error(&progress, truth_tip)?;
+    let result = calibration_result(&progress)?;
     report.calibrations.push(CalibrationFigures {
         tool: "pointer_80".to_owned(),
         method: "pivot".to_owned(),
-        tip_error_mm: error,
+        tip_error_mm: Stat::of(&tip_errors),
         rms_residual_mm: result.rms_residual_mm,
         samples_used: result.samples_used,
     });
 
+    snap("1-pivot", &headsets[0], &mut report);
+    report.tracking.push((
+        "pivot".into(),
+        headsets[0].device_id.clone(),
+        headsets[0].take_tracking(),
+    ));
+
     // 2. Calibrator calibration of the catheter.
     info!("step 2: calibrator calibration of the catheter");
-    let sim = Arc::new(simulator(options, "calibrator", options.calibrator_s, options.seed + 1, &["--tool", "catheter"])?);
-    let truth_tip = sim.scene().bodies[body_index(&sim, "catheter")?].tip_in_body_mm;
+    let sim = Arc::new(simulator(
+        options,
+        "calibrator",
+        options.calibrator_s,
+        options.seed + 1,
+        &["--tool", "catheter"],
+    )?);
     let hole = application
         .bodies
         .iter()
@@ -609,7 +739,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         })
         .ok_or_else(|| anyhow!("the application has no calibrator hole"))?;
     let hole_label = hole.clone();
-    let progress = calibrate_during(
+    let (progress, tip_errors) = calibrate_during(
         &system,
         &mut headsets[0],
         Arc::clone(&sim),
@@ -624,14 +754,21 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         move |truth| label(truth, "catheter").as_deref() == Some(hole_label.as_str()),
     )
     .await?;
-    let (error, result) = tip_error(&progress, truth_tip)?;
+    let result = calibration_result(&progress)?;
     report.calibrations.push(CalibrationFigures {
         tool: "catheter".to_owned(),
         method: format!("calibrator ({hole})"),
-        tip_error_mm: error,
+        tip_error_mm: Stat::of(&tip_errors),
         rms_residual_mm: result.rms_residual_mm,
         samples_used: result.samples_used,
     });
+
+    snap("2-calibrator", &headsets[0], &mut report);
+    report.tracking.push((
+        "calibrator".into(),
+        headsets[0].device_id.clone(),
+        headsets[0].take_tracking(),
+    ));
 
     // 3. Landmarks and registration.
     info!("step 3: landmark capture and registration");
@@ -641,7 +778,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         "landmarks",
         options.landmark_dwell_s * landmarks,
         options.seed + 2,
-        &["--tool", "pointer_80"],
+        &["--tool", "pointer_50", "--distance-mm", "650"],
     )?);
     let reference = application
         .bodies
@@ -649,10 +786,18 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         .find(|b| matches!(b.kind, surgnav_config::BodyKind::PatientReference))
         .map(|b| b.name.clone())
         .ok_or_else(|| anyhow!("the application has no patient reference"))?;
-    let names: Vec<String> = application.landmarks.iter().map(|l| l.name.clone()).collect();
+    let names: Vec<String> = application
+        .landmarks
+        .iter()
+        .map(|l| l.name.clone())
+        .collect();
     let captures = {
-        let mut tasks: Vec<(String, JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>)> = Vec::new();
+        let mut tasks: Vec<(
+            String,
+            JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>,
+        )> = Vec::new();
         let mut current: Option<String> = None;
+        let mut skipped: Vec<String> = Vec::new();
         let capture_s = (options.landmark_dwell_s * 0.3).max(0.6);
         let settle = Duration::from_secs_f64(options.landmark_dwell_s * 0.1);
         let control = system.control.clone();
@@ -662,13 +807,19 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                 &sim,
                 options.fps,
                 |_, truth| {
-                    let now = label(truth, "pointer_80").filter(|l| names.contains(l));
-                    if now.is_some() && now != current {
+                    let now = label(truth, LANDMARK_POINTER).filter(|l| names.contains(l));
+                    // One capture at a time, as an operator does: a landmark reached while the
+                    // previous capture still runs is skipped (and reported).
+                    let idle = tasks.last().is_none_or(|(_, t)| t.is_finished());
+                    if now.is_some() && now != current && !idle {
+                        skipped.push(now.clone().unwrap_or_default());
+                    }
+                    if now.is_some() && now != current && idle {
                         let landmark = now.clone().unwrap_or_default();
                         let mut control = control.clone();
                         let mut request = tonic::Request::new(v1::CaptureLandmark {
                             landmark_id: landmark.clone(),
-                            tool_id: "pointer_80".to_owned(),
+                            tool_id: LANDMARK_POINTER.to_owned(),
                             device_id: "hmd-1".to_owned(),
                             duration_s: capture_s,
                             ..Default::default()
@@ -680,7 +831,10 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                             landmark,
                             tokio::spawn(async move {
                                 tokio::time::sleep(settle).await;
-                                control.capture_landmark(request).await.map(tonic::Response::into_inner)
+                                control
+                                    .capture_landmark(request)
+                                    .await
+                                    .map(tonic::Response::into_inner)
                             }),
                         ));
                     }
@@ -690,6 +844,14 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
             )
             .await?;
         let mut results = Vec::new();
+        for landmark in skipped {
+            results.push((
+                landmark,
+                Err(tonic::Status::aborted(
+                    "skipped: the previous capture was still running",
+                )),
+            ));
+        }
         for (landmark, task) in tasks {
             results.push((landmark, task.await.context("capture task")?));
         }
@@ -704,55 +866,66 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         }
     }
     let mut control = system.control.clone();
-    let registration = control
+    let computed = control
         .compute_registration(system.request(v1::ComputeRegistration::default()))
-        .await
-        .map_err(grpc)
-        .context("computing the registration")?
-        .into_inner();
-    control
-        .accept_registration(system.request(v1::RegistrationRef {
-            session_id: String::new(),
-            registration_id: registration.registration_id.clone(),
-        }))
-        .await
-        .map_err(grpc)?;
-    report.fre_mm = registration.fre_mm;
-    report.held_out_tre_mm = registration
-        .predicted_tre
-        .iter()
-        .filter(|t| t.measured)
-        .map(|t| (t.target_id.clone(), t.measured_error_mm))
-        .collect();
-    report.predicted_tre_mm = Stat::of(
-        &registration
-            .predicted_tre
-            .iter()
-            .map(|t| t.predicted_tre_mm)
-            .collect::<Vec<_>>(),
-    );
-    let reference_from_image: Isometry3<f64> = registration
-        .reference_from_image
-        .as_ref()
-        .ok_or_else(|| anyhow!("registration without a pose"))
-        .and_then(|t| Isometry3::try_from(t).map_err(|e| anyhow!("{e}")))?;
-    let ref_index = body_index(&sim, &reference)?;
-    let true_reference_from_image = sim
-        .true_hmd_from_body(ref_index, 0)
-        .zip(sim.scene().hmd_from_image)
-        .map(|(hmd_from_reference, hmd_from_image)| hmd_from_reference.inverse() * hmd_from_image)
-        .ok_or_else(|| anyhow!("the simulator has no true registration"))?;
-    let target_points: Vec<Point3<f64>> = application
-        .trajectories
-        .iter()
-        .flat_map(|t| [t.entry_mm, t.exit_mm])
-        .collect();
-    report.registration_error_at_targets_mm = Stat::of(
-        &target_points
-            .iter()
-            .map(|p| (reference_from_image * p - true_reference_from_image * p).norm())
-            .collect::<Vec<_>>(),
-    );
+        .await;
+    match computed {
+        Err(status) => report.registration_refused = Some(status.message().to_owned()),
+        Ok(registration) => {
+            let registration = registration.into_inner();
+            control
+                .accept_registration(system.request(v1::RegistrationRef {
+                    session_id: String::new(),
+                    registration_id: registration.registration_id.clone(),
+                }))
+                .await
+                .map_err(grpc)?;
+            report.fre_mm = registration.fre_mm;
+            report.held_out_tre_mm = registration
+                .predicted_tre
+                .iter()
+                .filter(|t| t.measured)
+                .map(|t| (t.target_id.clone(), t.measured_error_mm))
+                .collect();
+            report.predicted_tre_mm = Stat::of(
+                &registration
+                    .predicted_tre
+                    .iter()
+                    .map(|t| t.predicted_tre_mm)
+                    .collect::<Vec<_>>(),
+            );
+            let reference_from_image: Isometry3<f64> = registration
+                .reference_from_image
+                .as_ref()
+                .ok_or_else(|| anyhow!("registration without a pose"))
+                .and_then(|t| Isometry3::try_from(t).map_err(|e| anyhow!("{e}")))?;
+            let ref_index = body_index(&sim, &reference)?;
+            let true_reference_from_image = sim
+                .true_hmd_from_body(ref_index, 0)
+                .zip(sim.scene().hmd_from_image)
+                .map(|(hmd_from_reference, hmd_from_image)| {
+                    hmd_from_reference.inverse() * hmd_from_image
+                })
+                .ok_or_else(|| anyhow!("the simulator has no true registration"))?;
+            let target_points: Vec<Point3<f64>> = application
+                .trajectories
+                .iter()
+                .flat_map(|t| [t.entry_mm, t.exit_mm])
+                .collect();
+            report.registration_error_at_targets_mm = Stat::of(
+                &target_points
+                    .iter()
+                    .map(|p| (reference_from_image * p - true_reference_from_image * p).norm())
+                    .collect::<Vec<_>>(),
+            );
+        }
+    }
+    snap("3-landmarks", &headsets[0], &mut report);
+    report.tracking.push((
+        "landmarks".into(),
+        headsets[0].device_id.clone(),
+        headsets[0].take_tracking(),
+    ));
 
     // 4. Insertions along the trajectories, seen by every headset.
     info!("step 4: guided insertions");
@@ -784,47 +957,65 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                 let mut axis_errors = Vec::new();
                 let mut registered = 0usize;
                 let result = headset
-                    .play(&sim, fps, |_, _| {}, |update, truth| {
-                        let Some(hmd_from_image) = update.hmd_from_image else {
-                            return;
-                        };
-                        registered += 1;
-                        let Some(tip) = update
-                            .tools
-                            .iter()
-                            .find(|t| t.tool_id == "catheter")
-                            .and_then(|t| t.hmd_from_tip)
-                        else {
-                            return;
-                        };
-                        let Some(true_tip) = tip_truth(truth, "catheter") else {
-                            return;
-                        };
-                        let shown_tip = Point3::from(tip.translation.vector);
-                        // What a hand that lines up the shown tip with the
-                        // shown target misses by: the relative display error.
-                        let miss = |target: &Point3<f64>| {
-                            ((shown_tip - hmd_from_image * target)
-                                - (true_tip - hmd_from_image_true * target))
-                                .norm()
-                        };
-                        entry_errors.push(miss(&entry));
-                        exit_errors.push(miss(&exit));
-                        let axis = |tip: &Point3<f64>, a: Point3<f64>, b: Point3<f64>| {
-                            let d = (b - a).normalize();
-                            let v = tip - a;
-                            (v - d * v.dot(&d)).norm()
-                        };
-                        let shown = axis(&shown_tip, hmd_from_image * entry, hmd_from_image * exit);
-                        let real = axis(&true_tip, hmd_from_image_true * entry, hmd_from_image_true * exit);
-                        axis_errors.push((shown - real).abs());
-                    })
+                    .play(
+                        &sim,
+                        fps,
+                        |_, _| {},
+                        |update, truth| {
+                            let Some(hmd_from_image) = update.hmd_from_image else {
+                                return;
+                            };
+                            registered += 1;
+                            let Some(tip) = update
+                                .tools
+                                .iter()
+                                .find(|t| t.tool_id == "catheter")
+                                .and_then(|t| t.hmd_from_tip)
+                            else {
+                                return;
+                            };
+                            let Some(true_tip) = tip_truth(truth, "catheter") else {
+                                return;
+                            };
+                            let shown_tip = Point3::from(tip.translation.vector);
+                            // What a hand that lines up the shown tip with the
+                            // shown target misses by: the relative display error.
+                            let miss = |target: &Point3<f64>| {
+                                ((shown_tip - hmd_from_image * target)
+                                    - (true_tip - hmd_from_image_true * target))
+                                    .norm()
+                            };
+                            entry_errors.push(miss(&entry));
+                            exit_errors.push(miss(&exit));
+                            let axis = |tip: &Point3<f64>, a: Point3<f64>, b: Point3<f64>| {
+                                let d = (b - a).normalize();
+                                let v = tip - a;
+                                (v - d * v.dot(&d)).norm()
+                            };
+                            let shown =
+                                axis(&shown_tip, hmd_from_image * entry, hmd_from_image * exit);
+                            let real = axis(
+                                &true_tip,
+                                hmd_from_image_true * entry,
+                                hmd_from_image_true * exit,
+                            );
+                            axis_errors.push((shown - real).abs());
+                        },
+                    )
                     .await;
-                (headset, result, entry_errors, exit_errors, axis_errors, registered)
+                (
+                    headset,
+                    result,
+                    entry_errors,
+                    exit_errors,
+                    axis_errors,
+                    registered,
+                )
             }));
         }
         for play in plays {
-            let (headset, result, entry, exit, axis, registered) = play.await.context("insertion task")?;
+            let (headset, result, entry, exit, axis, registered) =
+                play.await.context("insertion task")?;
             result?;
             *report
                 .registered_updates
@@ -840,9 +1031,25 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
             headsets.push(headset);
         }
         headsets.sort_by(|a, b| a.device_id.cmp(&b.device_id));
+        for headset in &mut headsets {
+            snap(
+                &format!("4-insertion-{}", trajectory.name),
+                headset,
+                &mut report,
+            );
+            let tracking = headset.take_tracking();
+            report.tracking.push((
+                format!("insertion {}", trajectory.name),
+                headset.device_id.clone(),
+                tracking,
+            ));
+        }
     }
 
-    let mut latencies: Vec<i64> = headsets.iter().flat_map(|h| h.latencies_ns.clone()).collect();
+    let mut latencies: Vec<i64> = headsets
+        .iter()
+        .flat_map(|h| h.latencies_ns.clone())
+        .collect();
     latencies.sort_unstable();
     let pick = |q: f64| {
         latencies
@@ -867,14 +1074,39 @@ impl Report {
     pub fn text(&self) -> String {
         use std::fmt::Write;
         let mut s = String::new();
-        let _ = writeln!(s, "surgnav demo report (measured in this run against the simulator's truth)");
+        let _ = writeln!(
+            s,
+            "surgnav demo report (measured in this run against the simulator's truth)"
+        );
         let _ = writeln!(s, "\nTool calibration");
         for c in &self.calibrations {
             let _ = writeln!(
                 s,
-                "  {:<10} {:<22} tip error {:.2} mm   (residual {:.2} mm, {} samples)",
-                c.tool, c.method, c.tip_error_mm, c.rms_residual_mm, c.samples_used
+                "  {:<10} {:<22} tip error {:.2} ({:.2}) mm over {} frames   (residual {:.2} mm, {} samples)",
+                c.tool,
+                c.method,
+                c.tip_error_mm.mean,
+                c.tip_error_mm.std,
+                c.tip_error_mm.n,
+                c.rms_residual_mm,
+                c.samples_used
             );
+        }
+        for (step, device, tracking) in &self.tracking {
+            let bodies: Vec<String> = tracking
+                .tracked
+                .iter()
+                .map(|(b, f)| format!("{b} {:.0}%", f * 100.0))
+                .collect();
+            let _ = writeln!(
+                s,
+                "  seen during {step} by {device} ({} updates): {}",
+                tracking.updates,
+                bodies.join(", ")
+            );
+        }
+        if let Some(why) = &self.registration_refused {
+            let _ = writeln!(s, "\nRegistration refused: {why}");
         }
         let _ = writeln!(
             s,
@@ -887,7 +1119,10 @@ impl Report {
             let _ = writeln!(s, "  refused {l}: {why}");
         }
         for (l, e) in &self.held_out_tre_mm {
-            let _ = writeln!(s, "  held-out landmark {l}: touched {e:.2} mm from the registered model");
+            let _ = writeln!(
+                s,
+                "  held-out landmark {l}: touched {e:.2} mm from the registered model"
+            );
         }
         let r = &self.registration_error_at_targets_mm;
         let _ = writeln!(
@@ -895,14 +1130,27 @@ impl Report {
             "  true registration error at the trajectories' entries and exits: {:.2} ({:.2}) mm, max {:.2} mm; predicted TRE {:.2} mm",
             r.mean, r.std, r.max, self.predicted_tre_mm.mean
         );
-        let _ = writeln!(s, "\nGuided insertion (targeting error if the hand lines up the shown tip with the shown target)");
-        let _ = writeln!(s, "  {:<8} {:<18} {:>14} {:>14} {:>14}", "headset", "trajectory", "entry mm", "exit mm", "axis mm");
+        let _ = writeln!(
+            s,
+            "\nGuided insertion (targeting error if the hand lines up the shown tip with the shown target)"
+        );
+        let _ = writeln!(
+            s,
+            "  {:<8} {:<18} {:>14} {:>14} {:>14}",
+            "headset", "trajectory", "entry mm", "exit mm", "axis mm"
+        );
         for t in &self.targeting {
             let _ = writeln!(
                 s,
                 "  {:<8} {:<18} {:>6.2} ({:.2}) {:>6.2} ({:.2}) {:>6.2} ({:.2})",
-                t.device_id, t.trajectory, t.entry_mm.mean, t.entry_mm.std, t.exit_mm.mean, t.exit_mm.std,
-                t.axis_mm.mean, t.axis_mm.std
+                t.device_id,
+                t.trajectory,
+                t.entry_mm.mean,
+                t.entry_mm.std,
+                t.exit_mm.mean,
+                t.exit_mm.std,
+                t.axis_mm.mean,
+                t.axis_mm.std
             );
         }
         for (device, n) in &self.registered_updates {
@@ -913,6 +1161,16 @@ impl Report {
             "\nEnd-to-end latency (capture to update on the headset): p50 {:.1} ms, p99 {:.1} ms over {} updates",
             self.latency.p50_ms, self.latency.p99_ms, self.latency.updates
         );
+        if !self.snapshots.is_empty() {
+            let _ = writeln!(
+                s,
+                "Snapshots of the headsets' views: {} PNG files",
+                self.snapshots.len()
+            );
+        }
+        if let Some(why) = &self.snapshots_unavailable {
+            let _ = writeln!(s, "Snapshots not taken: {why}");
+        }
         let _ = writeln!(s, "Run took {:.1} s", self.elapsed_s);
         s
     }
@@ -922,6 +1180,9 @@ impl Report {
 pub fn write_report(report: &Report, out: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     std::fs::write(out.join("report.txt"), report.text())?;
-    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(report)?)?;
+    std::fs::write(
+        out.join("report.json"),
+        serde_json::to_string_pretty(report)?,
+    )?;
     Ok(())
 }

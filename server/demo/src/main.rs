@@ -8,7 +8,11 @@ use clap::Parser;
 use surgnav_demo::{DemoOptions, run, write_report};
 
 #[derive(Parser)]
-#[command(name = "surgnav-demo", version, about = "surgnav end-to-end demo (simulated headsets, real network paths)")]
+#[command(
+    name = "surgnav-demo",
+    version,
+    about = "surgnav end-to-end demo (simulated headsets, real network paths)"
+)]
 struct Cli {
     /// The application (default: the ventricular catheter example).
     #[arg(long, default_value = "config/examples/ventricular_catheter.toml")]
@@ -46,6 +50,7 @@ fn main() -> ExitCode {
     options.camera = cli.camera;
     options.fps = cli.fps;
     options.seed = cli.seed;
+    options.snapshots = Some(cli.out.join("snapshots"));
     let runtime = match tokio::runtime::Runtime::new() {
         Ok(runtime) => runtime,
         Err(e) => {

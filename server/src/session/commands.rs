@@ -133,8 +133,7 @@ impl SessionHub {
         &self,
         request: &v1::NudgeRegistration,
     ) -> Result<v1::RegistrationResult, SessionError> {
-        let nudge =
-            Nudge::try_from(request).map_err(|e| SessionError::Invalid(e.to_string()))?;
+        let nudge = Nudge::try_from(request).map_err(|e| SessionError::Invalid(e.to_string()))?;
         self.nudge(&request.session_id, nudge)
             .map(|active| v1::RegistrationResult::from(&active))
     }

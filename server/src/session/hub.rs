@@ -201,7 +201,10 @@ impl SessionHub {
                 "{why}: the file is kept as {} and the session starts empty",
                 aside.display()
             ),
-            Err(e) => error!(session = session_id, "{why}; and it could not be set aside: {e}"),
+            Err(e) => error!(
+                session = session_id,
+                "{why}; and it could not be set aside: {e}"
+            ),
         }
     }
 
@@ -347,7 +350,11 @@ impl SessionHub {
     }
 
     /// Waits for a step to finish (done, failed or cancelled).
-    pub async fn finished(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+    pub async fn finished(
+        &self,
+        session_id: &str,
+        step_id: &str,
+    ) -> Result<StepStatus, SessionError> {
         let mut progress = self.watch_steps(session_id)?;
         loop {
             let status = self.step_status(session_id, step_id)?;
@@ -380,7 +387,9 @@ impl SessionHub {
                 "step {} was cancelled; nothing changed",
                 status.step_id
             ))),
-            _ => Err(SessionError::NotReady("the step ended without a result".to_owned())),
+            _ => Err(SessionError::NotReady(
+                "the step ended without a result".to_owned(),
+            )),
         }
     }
 
@@ -390,13 +399,15 @@ impl SessionHub {
         app.tools
             .iter()
             .find(|t| {
-                app.bodies
-                    .iter()
-                    .any(|b| b.name == t.body && matches!(b.kind, surgnav_config::BodyKind::Pointer))
+                app.bodies.iter().any(|b| {
+                    b.name == t.body && matches!(b.kind, surgnav_config::BodyKind::Pointer)
+                })
             })
             .map(|t| t.name.clone())
             .ok_or_else(|| {
-                SessionError::Invalid("this application has no pointer tool: name the tool".to_owned())
+                SessionError::Invalid(
+                    "this application has no pointer tool: name the tool".to_owned(),
+                )
             })
     }
 
@@ -416,9 +427,14 @@ impl SessionHub {
             landmark_id: landmark_id.to_owned(),
             tool_id,
         };
-        match self.run_capture(session_id, kind, duration_s, device_id).await? {
+        match self
+            .run_capture(session_id, kind, duration_s, device_id)
+            .await?
+        {
             Outcome::Landmark(record) => Ok(record),
-            _ => Err(SessionError::NotReady("the capture gave no landmark".to_owned())),
+            _ => Err(SessionError::NotReady(
+                "the capture gave no landmark".to_owned(),
+            )),
         }
     }
 
@@ -438,7 +454,10 @@ impl SessionHub {
             landmark_id: landmark_id.to_owned(),
             tool_id,
         };
-        match self.run_capture(session_id, kind, duration_s, device_id).await? {
+        match self
+            .run_capture(session_id, kind, duration_s, device_id)
+            .await?
+        {
             Outcome::Verification(record) => {
                 if !record.within_tolerance {
                     warn!(tool = %record.tool_id, landmark = %record.landmark_id, error_mm = record.error_mm,
@@ -446,7 +465,9 @@ impl SessionHub {
                 }
                 Ok(record)
             }
-            _ => Err(SessionError::NotReady("the verification gave no result".to_owned())),
+            _ => Err(SessionError::NotReady(
+                "the verification gave no result".to_owned(),
+            )),
         }
     }
 
@@ -463,11 +484,18 @@ impl SessionHub {
         Ok(result)
     }
 
-    pub fn undo_landmark(&self, session_id: &str, landmark_id: Option<&str>) -> Result<String, SessionError> {
+    pub fn undo_landmark(
+        &self,
+        session_id: &str,
+        landmark_id: Option<&str>,
+    ) -> Result<String, SessionError> {
         self.change(session_id, |s| s.undo_landmark(landmark_id))
     }
 
-    pub fn compute_registration(&self, session_id: &str) -> Result<RegistrationRecord, SessionError> {
+    pub fn compute_registration(
+        &self,
+        session_id: &str,
+    ) -> Result<RegistrationRecord, SessionError> {
         self.change(session_id, NavigationSession::compute_registration)
     }
 
@@ -479,11 +507,19 @@ impl SessionHub {
         self.change(session_id, |s| s.accept_registration(registration_id))
     }
 
-    pub fn reject_registration(&self, session_id: &str, registration_id: &str) -> Result<(), SessionError> {
+    pub fn reject_registration(
+        &self,
+        session_id: &str,
+        registration_id: &str,
+    ) -> Result<(), SessionError> {
         self.change(session_id, |s| s.reject_registration(registration_id))
     }
 
-    pub fn nudge(&self, session_id: &str, nudge: Nudge) -> Result<ActiveRegistration, SessionError> {
+    pub fn nudge(
+        &self,
+        session_id: &str,
+        nudge: Nudge,
+    ) -> Result<ActiveRegistration, SessionError> {
         self.change(session_id, |s| s.nudge(nudge))
     }
 
@@ -494,7 +530,10 @@ impl SessionHub {
             record: state.record().clone(),
             pending: state.pending_registration().cloned(),
             active: state.active_steps(),
-            file: cell.store.as_ref().and_then(|s| s.path(state.session_id()).ok()),
+            file: cell
+                .store
+                .as_ref()
+                .and_then(|s| s.path(state.session_id()).ok()),
         })
     }
 
@@ -575,10 +614,14 @@ impl FrameProcessor for SessionProcessor {
                 sequence: frame.sequence,
                 message: e.to_string(),
             })?;
+        // Calibrations and captures take raw poses, and only those the vision is sure of: a
+        // single marker seen face-on has two poses that fit equally (IPPE's ambiguity); when no
+        // prior told them apart, the pose may be the wrong one and is left out.
         let measured: Vec<(String, Isometry3<f64>)> = output
             .measurements
             .bodies
             .iter()
+            .filter(|m| m.ambiguity != surgnav_vision::Ambiguity::Unresolved)
             .filter_map(|m| m.hmd_from_body.map(|pose| (m.body.clone(), pose)))
             .collect();
         self.cell

@@ -31,12 +31,12 @@ use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
 use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
 use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
 
+use crate::pipeline::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
     PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
     StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
 };
-use crate::pipeline::body_from_tip;
 
 /// Thresholds of a session's steps.
 #[derive(Debug, Clone, Copy)]
@@ -350,7 +350,8 @@ impl NavigationSession {
         let capture = &self.application.capture;
         let (default_s, other_body, samples, tip_in_tool_mm, prefix) = match &kind {
             StepKind::Calibration { method, hole, .. } => {
-                let (default_s, other, samples) = self.calibration_needs(&tool_id, *method, hole)?;
+                let (default_s, other, samples) =
+                    self.calibration_needs(&tool_id, *method, hole)?;
                 (default_s, other, samples, Point3::origin(), "cal")
             }
             StepKind::Landmark { landmark_id, .. } | StepKind::Verification { landmark_id, .. } => {
@@ -513,10 +514,9 @@ impl NavigationSession {
     }
 
     pub fn cancel(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
-        let step = self
-            .steps
-            .get_mut(step_id)
-            .ok_or_else(|| SessionError::NotFound(format!("no step {step_id:?} in this session")))?;
+        let step = self.steps.get_mut(step_id).ok_or_else(|| {
+            SessionError::NotFound(format!("no step {step_id:?} in this session"))
+        })?;
         if !step.status.phase.is_terminal() {
             step.status.phase = Phase::Cancelled;
         }
@@ -576,9 +576,10 @@ impl NavigationSession {
             status.phase = Phase::Capturing;
             status.samples = u32::try_from(step.samples.len()).unwrap_or(u32::MAX);
             status.elapsed_s = (observation.capture_time_ns - first) as f64 * 1e-9;
-            status.rotation_range_deg = status
-                .rotation_range_deg
-                .max(rotation_angle_between_deg(&first_rotation, &hmd_from_tool.rotation));
+            status.rotation_range_deg = status.rotation_range_deg.max(rotation_angle_between_deg(
+                &first_rotation,
+                &hmd_from_tool.rotation,
+            ));
             if status.elapsed_s >= status.duration_s {
                 finished.push(id.clone());
             }
@@ -640,8 +641,9 @@ impl NavigationSession {
                     record.calibration_id = step.status.step_id.clone();
                     record.device_id = device_id.clone();
                     record.completed_unix_ms = completed_unix_ms;
-                    record.rotation_range_deg =
-                        record.rotation_range_deg.max(step.status.rotation_range_deg);
+                    record.rotation_range_deg = record
+                        .rotation_range_deg
+                        .max(step.status.rotation_range_deg);
                     Outcome::Calibration(record)
                 }),
             StepKind::Landmark {
@@ -744,7 +746,8 @@ impl NavigationSession {
         };
         match (method, samples) {
             (Method::Pivot, Samples::Tool(poses)) => {
-                let pivot = calibrate_pivot(poses, &self.config.pivot).map_err(|e| e.to_string())?;
+                let pivot =
+                    calibrate_pivot(poses, &self.config.pivot).map_err(|e| e.to_string())?;
                 Ok(CalibrationRecord {
                     rms_residual_mm: pivot.rms_residual_mm,
                     samples_used: u32::try_from(pivot.samples_used).unwrap_or(u32::MAX),
@@ -757,7 +760,8 @@ impl NavigationSession {
                 let (tip, _) = self
                     .tip_and_shaft(tool_id)
                     .ok_or_else(|| "the tool has no tip to spin about".to_owned())?;
-                let spin = calibrate_spin(poses, &tip, &self.config.spin).map_err(|e| e.to_string())?;
+                let spin =
+                    calibrate_spin(poses, &tip, &self.config.spin).map_err(|e| e.to_string())?;
                 Ok(CalibrationRecord {
                     angular_spread_deg: spin.off_axis_rms_deg,
                     samples_used: u32::try_from(spin.sample_count).unwrap_or(u32::MAX),
@@ -983,7 +987,8 @@ impl NavigationSession {
     /// Adjusts the registration in force by hand (or undoes the last nudge).
     pub fn nudge(&mut self, nudge: Nudge) -> Result<ActiveRegistration, SessionError> {
         let centre_mm = self.registration_centre();
-        let (Some(manual), Some(active)) = (self.manual.as_mut(), self.record.registration.as_mut())
+        let (Some(manual), Some(active)) =
+            (self.manual.as_mut(), self.record.registration.as_mut())
         else {
             return Err(SessionError::NotReady(
                 "no registration is in force to nudge".to_owned(),

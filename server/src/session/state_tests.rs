@@ -74,7 +74,12 @@ fn calibration(tool: &str, method: Method) -> StepKind {
 
 fn run_pivot(s: &mut NavigationSession, device: &str, tip: Vector3<f64>, t0: i64) -> StepStatus {
     let started = s
-        .start(calibration("pointer_80", Method::Pivot), Some(2.0), None, t0)
+        .start(
+            calibration("pointer_80", Method::Pivot),
+            Some(2.0),
+            None,
+            t0,
+        )
         .unwrap();
     for (i, p) in pivoting(tip, Point3::new(10.0, -20.0, 450.0), 70)
         .iter()
@@ -112,12 +117,22 @@ fn a_failed_calibration_keeps_the_one_in_force() {
     run_pivot(&mut s, "hmd-a", tip, 0);
     let before = s.navigation();
     let step = s
-        .start(calibration("pointer_80", Method::Pivot), Some(1.0), None, 10 * S)
+        .start(
+            calibration("pointer_80", Method::Pivot),
+            Some(1.0),
+            None,
+            10 * S,
+        )
         .unwrap();
     // Held still: no rotation at all.
     let still = pose([0.0, 0.0, 400.0], [0.0, 0.0, 0.0]);
     for i in 0..40 {
-        feed(&mut s, "hmd-a", 10 * S + i * FRAME_NS, &[("pointer_80", still)]);
+        feed(
+            &mut s,
+            "hmd-a",
+            10 * S + i * FRAME_NS,
+            &[("pointer_80", still)],
+        );
     }
     let status = s.status(&step.step_id).unwrap();
     let Phase::Failed(reason) = &status.phase else {
@@ -139,9 +154,13 @@ fn a_step_for_one_headset_ignores_the_others() {
             0,
         )
         .unwrap();
-    for (i, p) in pivoting(Vector3::new(0.0, -150.0, 0.0), Point3::new(0.0, 0.0, 400.0), 40)
-        .iter()
-        .enumerate()
+    for (i, p) in pivoting(
+        Vector3::new(0.0, -150.0, 0.0),
+        Point3::new(0.0, 0.0, 400.0),
+        40,
+    )
+    .iter()
+    .enumerate()
     {
         feed(&mut s, "hmd-a", i as i64 * FRAME_NS, &[("pointer_80", *p)]);
     }
@@ -161,7 +180,10 @@ fn a_step_whose_tool_is_never_seen_fails_after_the_timeout() {
     let Phase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
         panic!("expected a failure");
     };
-    assert!(reason.contains("pointer_80") && reason.contains("not seen"), "{reason}");
+    assert!(
+        reason.contains("pointer_80") && reason.contains("not seen"),
+        "{reason}"
+    );
 }
 
 #[test]
@@ -169,7 +191,10 @@ fn requests_naming_what_the_application_lacks_are_refused() {
     let mut s = session();
     let check = |result: Result<StepStatus, SessionError>, expected: &str| {
         let error = result.unwrap_err().to_string();
-        assert!(error.contains(expected), "{error:?} should mention {expected:?}");
+        assert!(
+            error.contains(expected),
+            "{error:?} should mention {expected:?}"
+        );
     };
     check(
         s.start(calibration("scalpel", Method::Pivot), None, None, 0),
@@ -233,7 +258,12 @@ fn requests_naming_what_the_application_lacks_are_refused() {
         "no registration",
     );
     check(
-        s.start(calibration("pointer_80", Method::Pivot), Some(-1.0), None, 0),
+        s.start(
+            calibration("pointer_80", Method::Pivot),
+            Some(-1.0),
+            None,
+            0,
+        ),
         "duration_s",
     );
     s.start(calibration("pointer_80", Method::Pivot), None, None, 0)
@@ -307,7 +337,14 @@ fn capture(
 
 fn registered(s: &mut NavigationSession, patient: &Patient) -> RegistrationRecord {
     let mut t = 0;
-    for landmark in ["nasion", "vertex", "inion", "tragus_left", "tragus_right", "frontal_left"] {
+    for landmark in [
+        "nasion",
+        "vertex",
+        "inion",
+        "tragus_left",
+        "tragus_right",
+        "frontal_left",
+    ] {
         let status = capture(s, patient, landmark, t, Vector3::zeros());
         assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
         t += S;
@@ -340,7 +377,12 @@ fn registration_from_captured_landmarks_recovers_the_patient_pose() {
         .unwrap();
     let measured = target.measured_error_mm.unwrap();
     assert!((measured - 1.0).abs() < 1e-3, "{measured}");
-    assert!(pending.targets.iter().any(|t| t.target_id == "kocher_standard.exit"));
+    assert!(
+        pending
+            .targets
+            .iter()
+            .any(|t| t.target_id == "kocher_standard.exit")
+    );
     // Pending: nothing is shown until it is accepted.
     assert!(s.navigation().registration.is_none());
     let accepted = s.accept_registration(&pending.registration_id).unwrap();
@@ -414,7 +456,10 @@ fn a_capture_needs_the_patient_reference_in_the_same_frame() {
             &[("pointer_50", touching(&patient, nasion, 0.0))],
         );
     }
-    assert_eq!(s.status(&step.step_id).unwrap().phase, Phase::WaitingForTool);
+    assert_eq!(
+        s.status(&step.step_id).unwrap().phase,
+        Phase::WaitingForTool
+    );
 }
 
 #[test]
@@ -544,7 +589,10 @@ fn a_saved_record_restores_what_the_session_established() {
         .restore(serde_json::from_str(&text).unwrap())
         .unwrap();
     let (a, b) = (s.navigation(), restarted.navigation());
-    assert_eq!(a.body_from_tip.keys().collect::<Vec<_>>(), b.body_from_tip.keys().collect::<Vec<_>>());
+    assert_eq!(
+        a.body_from_tip.keys().collect::<Vec<_>>(),
+        b.body_from_tip.keys().collect::<Vec<_>>()
+    );
     let (_, pose_a) = a.registration.unwrap();
     let (_, pose_b) = b.registration.unwrap();
     assert!((pose_a.translation.vector - pose_b.translation.vector).norm() < 1e-9);
@@ -563,7 +611,9 @@ fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
     let mut record = s.record().clone();
     let mut calibration = record.calibrations["pointer_80"].clone();
     calibration.tool_id = "scalpel".to_owned();
-    record.calibrations.insert("scalpel".to_owned(), calibration);
+    record
+        .calibrations
+        .insert("scalpel".to_owned(), calibration);
     let error = s.restore(record).unwrap_err().to_string();
     assert!(error.contains("calibrations.scalpel"), "{error}");
     assert_eq!(s.navigation(), before);

@@ -214,7 +214,9 @@ pub fn average_tool_tip_any_roll(
             let shaft = p.rotation * Vector3::z();
             let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &shaft)
                 // Antiparallel: a half turn about x.
-                .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+                .unwrap_or_else(|| {
+                    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+                });
             Isometry3::from_parts(p.translation, rotation)
         })
         .collect();

@@ -8,9 +8,9 @@
 
 use std::collections::BTreeMap;
 
+use crate::geometry::{rigid_from_row_major, rigid_to_row_major};
 use nalgebra::{Isometry3, Point3, Unit, Vector3};
 use serde::{Deserialize, Serialize};
-use crate::geometry::{rigid_from_row_major, rigid_to_row_major};
 
 /// Version of the session file format.
 pub const SESSION_FILE_SCHEMA: u32 = 1;

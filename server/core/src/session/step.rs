@@ -78,9 +78,14 @@ pub enum Nudge {
     /// `reference_from_image * delta_image_from_image`.
     SixDof(Isometry3<f64>),
     /// Along an image (model) axis.
-    Translate { axis: Axis, distance_mm: f64 },
+    Translate {
+        axis: Axis,
+        distance_mm: f64,
+    },
     /// About an image (model) axis through the registration landmarks' centroid.
-    Rotate { axis: Axis, angle_deg: f64 },
+    Rotate {
+        axis: Axis,
+        angle_deg: f64,
+    },
     Undo,
 }
-
