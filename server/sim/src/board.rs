@@ -2,10 +2,11 @@
 //!
 //! The print is OpenCV's own (`cv::aruco::CharucoBoard::draw`, contrib `aruco` of OpenCV 4.6)
 //! at a whole number of texels per marker cell, so the squares and the marker bits are OpenCV's
-//! by construction; a white paper margin of one square surrounds it. Board frame: OpenCV's
-//! object frame of the board — origin at the bottom-left outer corner of the chessboard, +x to
-//! the right and +y up on the print, +z out of the printed face; chessboard corner `i` is
-//! OpenCV's `chessboardCorners[i]`, `((x+1)·L, (y+1)·L, 0)` for `i = y·(nx−1) + x`.
+//! by construction; a white paper margin of one square surrounds it. Board frame: OpenCV 4.6's
+//! object frame of the board — origin at the top-left outer corner of the chessboard as
+//! printed, +x to the right and +y down on the print, +z into the board (away from the printed
+//! face); chessboard corner `i` is OpenCV's `chessboardCorners[i]`, `((x+1)·L, (y+1)·L, 0)` for
+//! `i = y·(nx−1) + x` (checked against OpenCV's detector in the tests).
 //!
 //! Rendering: per pixel, the ray of each supersample (distortion inverted exactly,
 //! [`crate::camera::pixel_ray`]) meets the board plane (with a flatness error, a cylindrical
@@ -201,7 +202,8 @@ impl BoardRenderer {
         }
         let half = f64::from(self.spec.squares_x) * self.spec.square_mm / 2.0;
         let u = (x - half) / half;
-        bow_mm * (1.0 - u * u)
+        // Towards the viewer: −z in the board frame.
+        -bow_mm * (1.0 - u * u)
     }
 
     /// Grey level where `ray` (camera frame) meets the board; `None` if it misses the sheet.
@@ -238,7 +240,7 @@ impl BoardRenderer {
             return Some(PAPER);
         }
         let col = ((x * self.texels_per_mm) as usize).min(self.texture_w - 1);
-        let row = (((h_mm - y) * self.texels_per_mm) as usize).min(self.texture_h - 1);
+        let row = ((y * self.texels_per_mm) as usize).min(self.texture_h - 1);
         Some(if self.texture[row * self.texture_w + col] > 127 {
             PAPER
         } else {
@@ -352,17 +354,16 @@ pub fn facing_pose(
     tilt_x_deg: f64,
     tilt_y_deg: f64,
 ) -> Isometry3<f64> {
-    let face = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-    let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt_x_deg.to_radians())
+    // Facing the camera, the board's axes are the camera's (x right, y down, z away).
+    let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt_x_deg.to_radians())
         * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), tilt_y_deg.to_radians());
-    let r = tilt * face;
     Isometry3::from_parts(
         Translation3::from(centre_in_camera_mm.coords - r * spec.centre_mm().coords),
         r,
     )
 }
 
-/// A calibration session's views: the board at `distance_mm`, its centre on a 3x3 grid over
+/// A calibration session's views: the board at about `distance_mm` (±15 % by round), its centre on a 3x3 grid over
 /// the image, and tilted up, down, left and right by `tilt_deg` (plus a frontal view), in the
 /// order a wearer would look about: `count` views (cycling when more than 45).
 pub fn calibration_poses(
@@ -391,11 +392,9 @@ pub fn calibration_poses(
         let cell = k % 9;
         let tilt = tilts[(k / 9 + cell) % 5];
         let (gx, gy) = (grid[cell % 3], grid[cell / 3]);
-        let centre = Point3::new(
-            (gx - 0.5) * w / fx * distance_mm,
-            (gy - 0.5) * h / fy * distance_mm,
-            distance_mm,
-        );
+        // Each round of the grid a little nearer or farther, so that no two views repeat.
+        let d = distance_mm * [1.0, 0.85, 1.15][(k / 9) % 3];
+        let centre = Point3::new((gx - 0.5) * w / fx * d, (gy - 0.5) * h / fy * d, d);
         out.push(facing_pose(spec, centre, tilt.0, tilt.1));
         k += 1;
     }

@@ -338,8 +338,9 @@ pub struct CollectorConfig {
     /// A view whose shared corners moved less than this fraction of the image diagonal on
     /// average from an earlier view is too like it. Default 0.015 (33 px at 1920x1080).
     pub min_motion_fraction: f64,
-    /// Largest accepted reprojection RMS, px. Default 0.5 px: a flat, well-printed board gives
-    /// a tenth of that on sharp frames.
+    /// Largest accepted reprojection RMS, px. Default 0.25 px: a flat, well-printed board gives
+    /// well under that on sharp frames; a board bowed by 4 mm over 210 mm gives 0.4 px (and
+    /// focal lengths 8 % off, so the limit must stay tight).
     pub max_rms_px: f64,
     /// A view whose error exceeds this factor times the median is dropped once. Default 3.
     pub outlier_factor: f64,
@@ -356,7 +357,7 @@ impl Default for CollectorConfig {
             min_coverage: 0.75,
             min_tilt_deg: 15.0,
             min_motion_fraction: 0.015,
-            max_rms_px: 0.5,
+            max_rms_px: 0.25,
             outlier_factor: 3.0,
         }
     }
@@ -512,8 +513,9 @@ impl ViewCollector {
             *rvec.at::<f64>(2).map_err(cv("reading rvec"))?,
         ];
         let rotation = Rotation3::new(Vector3::new(r[0], r[1], r[2]));
-        // The board's face normal in the camera, pointing towards the camera when frontal.
-        let n = rotation * Vector3::z();
+        // The board's face normal in the camera (board +z points into the board), pointing
+        // towards the camera when frontal.
+        let n = -(rotation * Vector3::z());
         let toward = -n.z;
         let ax = n.x.atan2(toward).to_degrees();
         let ay = n.y.atan2(toward).to_degrees();
