@@ -1,0 +1,163 @@
+//! `surgnav-systematic`: issue 8's measurements of systematic headset errors on the synthetic
+//! camera: each error alone (the reproduction), then the combined error model without and with
+//! each remedy and with all, on the same frames.
+//!
+//! Run in release (a few minutes on 2 cores):
+//! `cargo run --release -p surgnav-eval --bin surgnav-systematic`
+
+use std::time::Instant;
+
+use clap::Parser;
+use surgnav_eval::systematic::experiments::{self, Remedies};
+
+#[derive(Parser, Debug)]
+#[command(about = "Systematic headset errors: each alone, and the remedies")]
+struct Args {
+    /// Seed of the scene, head motion, noise and jitter.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Frames of the pivot capture.
+    #[arg(long, default_value_t = experiments::PIVOT_FRAMES)]
+    pivot_frames: usize,
+    /// Frames of the survey capture (time offset, print scale).
+    #[arg(long, default_value_t = experiments::SURVEY_FRAMES)]
+    survey_frames: usize,
+    /// Skip the each-error-alone reproduction.
+    #[arg(long)]
+    skip_reproduce: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let start = Instant::now();
+    if !args.skip_reproduce {
+        println!(
+            "## Each systematic error alone (pivot, 80 mm marker, 1920x1080, {} frames, surgnav tracker + surgnav pivot)\n",
+            args.pivot_frames
+        );
+        println!("| condition | tip error mm | RMS residual mm | frames used |");
+        println!("|---|---|---|---|");
+        for o in experiments::reproduce(args.seed, args.pivot_frames)? {
+            println!(
+                "| {} | {:.3} | {:.3} | {} |",
+                o.label, o.tip_error_mm, o.rms_residual_mm, o.frames_used
+            );
+        }
+        println!("\n({:.0} s so far)\n", start.elapsed().as_secs_f64());
+    }
+
+    let errors = experiments::combined_error();
+    let captures = experiments::render_captures(
+        args.seed,
+        errors.clone(),
+        args.survey_frames,
+        args.pivot_frames,
+    )?;
+    println!(
+        "## Combined error model: focal +{} %, principal point +{:?} px, print scale {}, jitter {} mm / {}°, offset {} ms\n",
+        errors.focal_error_pct,
+        errors.principal_point_error_px,
+        errors.print_scale,
+        errors.slam_jitter_mm,
+        errors.slam_jitter_deg,
+        errors.time_offset_ms
+    );
+    println!(
+        "Captures: {} ChArUco views, survey {} frames, pivot {} frames, 2 x {} divot frames (rendered in {:.0} s)\n",
+        captures.board.len(),
+        captures.survey.len(),
+        captures.pivot.len(),
+        captures.touch[0].len(),
+        start.elapsed().as_secs_f64()
+    );
+    let all = experiments::estimate_all(&captures)?;
+    let truth_k = surgnav_eval::systematic::bench::true_intrinsics();
+    println!("### Estimates against the truth\n");
+    if let Some(cam) = &all.camera {
+        let [fx, fy] = cam.intrinsics.focal_px();
+        let [cx, cy] = cam.intrinsics.principal_point_px();
+        let [tfx, tfy] = truth_k.focal_px();
+        let [tcx, tcy] = truth_k.principal_point_px();
+        println!(
+            "- intrinsics: fx {:+.3} %, fy {:+.3} % of the truth; principal point ({:+.2}, {:+.2}) px; reprojection RMS {:.3} px over {} views; reported intrinsics were off by focal ({:.2}, {:.2}) %, principal point ({:.2}, {:.2}) px",
+            (fx / tfx - 1.0) * 100.0,
+            (fy / tfy - 1.0) * 100.0,
+            cx - tcx,
+            cy - tcy,
+            cam.reprojection_rms_px,
+            cam.views_used,
+            cam.reported_focal_error_pct[0],
+            cam.reported_focal_error_pct[1],
+            cam.reported_principal_point_error_px[0],
+            cam.reported_principal_point_error_px[1],
+        );
+    }
+    if let Some(s) = &all.print_scale {
+        println!(
+            "- print scale: {:.5} ± {:.5} (truth {}; error {:+.3} %), {} frames",
+            s.scale,
+            s.uncertainty,
+            errors.print_scale,
+            (s.scale / errors.print_scale - 1.0) * 100.0,
+            s.samples_used
+        );
+    }
+    if let Some(t) = &all.time_offset {
+        println!(
+            "- time offset: {:.2} ± {:.2} ms (truth {} ms; error {:+.2} ms), world scatter {:.2} mm → {:.2} mm RMS, {} frames",
+            t.offset_ms,
+            t.uncertainty_ms,
+            errors.time_offset_ms,
+            t.offset_ms - errors.time_offset_ms,
+            t.uncompensated_residual_rms_mm,
+            t.residual_rms_mm,
+            t.samples_used
+        );
+    }
+    println!("\n### Tip and pointing errors, same frames\n");
+    println!(
+        "| remedies | pivot tip error mm | pivot RMS residual mm | calibrator tip error mm | pointing error at divot B mm |"
+    );
+    println!("|---|---|---|---|---|");
+    let conditions = [
+        Remedies::NONE,
+        Remedies {
+            intrinsics: true,
+            ..Remedies::NONE
+        },
+        Remedies {
+            print_scale: true,
+            ..Remedies::NONE
+        },
+        Remedies {
+            time_offset: true,
+            ..Remedies::NONE
+        },
+        Remedies::ALL,
+    ];
+    let mut none_tip = f64::NAN;
+    let mut all_tip = f64::NAN;
+    for remedies in conditions {
+        let (o, _) = experiments::run_condition(&captures, remedies, &all)?;
+        println!(
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            remedies.label(),
+            o.pivot.tip_error_mm,
+            o.pivot.rms_residual_mm,
+            o.calibrator_tip_error_mm,
+            o.pointing_error_mm
+        );
+        if remedies == Remedies::NONE {
+            none_tip = o.pivot.tip_error_mm;
+        }
+        if remedies == Remedies::ALL {
+            all_tip = o.pivot.tip_error_mm;
+        }
+    }
+    println!(
+        "\nAll remedies cut the pivot tip error {:.1}x. Total {:.0} s.",
+        none_tip / all_tip,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
