@@ -171,7 +171,7 @@ pub enum HeadsetEvent {
     Update(Box<ReceivedUpdate>),
     /// The server's report on something this headset sent.
     Error(v1::ErrorReport),
-    CommandResult(v1::CommandResult),
+    CommandResult(Box<v1::CommandResult>),
     Scene(v1::SceneUpdate),
     /// The server is going away (it closes the connection next).
     Goodbye(String),
@@ -598,7 +598,7 @@ async fn read_control(
         match message {
             Ok(v1::ControlMessage { message: Some(m) }) => match m {
                 Control::Error(report) => sink.event(HeadsetEvent::Error(report)),
-                Control::Result(result) => sink.event(HeadsetEvent::CommandResult(result)),
+                Control::Result(result) => sink.event(HeadsetEvent::CommandResult(Box::new(result))),
                 Control::Scene(scene) => sink.event(HeadsetEvent::Scene(scene)),
                 Control::Tracking(update) => sink.update(&update, true),
                 Control::Goodbye(goodbye) => {

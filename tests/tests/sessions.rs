@@ -42,7 +42,7 @@ async fn command_result(headset: &mut surgnav_hmd::Headset, command_id: u64) -> 
     )
     .await
     {
-        HeadsetEvent::CommandResult(result) => result,
+        HeadsetEvent::CommandResult(result) => *result,
         other => panic!("not a command result: {other:?}"),
     }
 }

@@ -369,31 +369,10 @@ pub fn look_up(scene: &mut Scene, up_mm: f64) {
     scene.head.target_mm.y -= up_mm;
 }
 
-/// The application the trackers are given: AprilTag markers turned by half a turn about
-/// their normal. The simulator prints AprilTags as the AprilTag library draws them (the
-/// official images); both OpenCV's detector and ours (AprilTag 3 with `surgnav-vision`'s
-/// corner conversion, which was measured on OpenCV-drawn tags) report such a print's corners
-/// rotated by half a turn (see `server/sim/FORMAT.md`), so without this every AprilTag pose
-/// is off by 180° about the marker normal. The truth is untouched.
+/// The application the trackers are given: the same as the simulator's. (AprilTag prints once
+/// needed a half turn here; the tracker now reads official prints as printed.)
 pub fn tracker_app(app: &Application) -> Application {
-    let half_turn = Isometry3::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
-    );
-    let mut out = app.clone();
-    for b in &mut out.bodies {
-        for m in &mut b.markers {
-            if matches!(
-                m.marker.family,
-                MarkerFamily::AprilTag16h5
-                    | MarkerFamily::AprilTag25h9
-                    | MarkerFamily::AprilTag36h11
-            ) {
-                m.body_from_marker *= half_turn;
-            }
-        }
-    }
-    out
+    app.clone()
 }
 
 /// Replaces the scripted segments of a tool's motion.

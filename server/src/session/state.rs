@@ -38,6 +38,9 @@ use surgnav_core::session::{
     StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
+/// A unit shaft direction (tool body frame).
+type Shaft3 = Unit<Vector3<f64>>;
+
 /// Thresholds of a session's steps.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionConfig {
@@ -1059,7 +1062,7 @@ impl NavigationSession {
     }
 
     /// The tip (tool body frame, mm) and shaft of a tool: calibrated, else by design.
-    fn tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Unit<Vector3<f64>>>)> {
+    fn tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Shaft3>)> {
         let tool = self.tool(tool_id)?;
         let design_shaft = match &tool.shaft {
             Shaft::Design { direction_in_body } => Some(*direction_in_body),

@@ -207,14 +207,28 @@ pub fn opencv_dictionary(
     opencv::aruco::get_predefined_dictionary(name)
 }
 
-/// AprilTag 3 corners to OpenCV's convention. AprilTag's `p[0..4]` wrap counter-clockwise in
-/// the image starting at the printed top-right (top-right, top-left, bottom-left, bottom-right
-/// of an upright tag, measured on OpenCV-drawn tags, which both libraries decode to the same
-/// id), with pixel centres at half-integers; OpenCV's order is top-left, top-right,
-/// bottom-right, bottom-left with centres at integers.
+/// AprilTag 3 corners to OpenCV's convention. AprilTag's `p[0..4]` are the printed tag's
+/// bottom-left, bottom-right, top-right and top-left corners (tag coordinates (−1, 1), (1, 1),
+/// (1, −1), (−1, −1), with the tag's y along its bit rows, down the official image), with pixel
+/// centres at half-integers; OpenCV's order is top-left, top-right, bottom-right, bottom-left
+/// with centres at integers. "Printed" means the official AprilTag images
+/// (AprilRobotics/apriltag-imgs), which `surgnav-sim` prints too.
 pub fn apriltag_to_opencv_corners(p: [[f64; 2]; 4]) -> [[f64; 2]; 4] {
     let f = |q: [f64; 2]| [q[0] - 0.5, q[1] - 0.5];
-    [f(p[1]), f(p[0]), f(p[3]), f(p[2])]
+    [f(p[3]), f(p[2]), f(p[1]), f(p[0])]
+}
+
+/// OpenCV 4's AprilTag dictionaries are the official tags turned by a half turn (OpenCV draws
+/// them so, and reports an official print's top-left corner third; fixed only in OpenCV 5,
+/// opencv/opencv#28823). Turns OpenCV's corners of an AprilTag family back to the printed
+/// order; other families pass unchanged.
+pub fn opencv_to_printed_corners(family: MarkerFamily, c: [[f64; 2]; 4]) -> [[f64; 2]; 4] {
+    match family {
+        MarkerFamily::AprilTag16h5 | MarkerFamily::AprilTag25h9 | MarkerFamily::AprilTag36h11 => {
+            [c[2], c[3], c[0], c[1]]
+        }
+        _ => c,
+    }
 }
 
 impl MarkerDetector {
@@ -346,7 +360,7 @@ impl MarkerDetector {
                     out.push(RawDetection {
                         family,
                         id,
-                        corners_px: c,
+                        corners_px: opencv_to_printed_corners(family, c),
                         backend: DetectorBackend::OpenCvAruco,
                     });
                 }

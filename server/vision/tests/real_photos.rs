@@ -140,7 +140,11 @@ fn opencv_all_ids(gray: &GrayImage) -> Vec<[[f64; 2]; 4]> {
         .iter()
         .map(|q| {
             let v: Vec<Point2f> = q.to_vec();
-            [0, 1, 2, 3].map(|k| [f64::from(v[k].x), f64::from(v[k].y)])
+            // OpenCV 4 reports AprilTags turned by a half turn: back to the printed order.
+            surgnav_vision::detect::opencv_to_printed_corners(
+                MarkerFamily::AprilTag36h11,
+                [0, 1, 2, 3].map(|k| [f64::from(v[k].x), f64::from(v[k].y)]),
+            )
         })
         .collect()
 }
