@@ -94,7 +94,7 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(s) = &all.print_scale {
         println!(
-            "- print scale: {:.5} ± {:.5} (truth {}; error {:+.3} %), {} frames",
+            "- print scale: {:.5} ± {:.6} (truth {}; error {:+.3} %), {} frames",
             s.scale,
             s.uncertainty,
             errors.print_scale,

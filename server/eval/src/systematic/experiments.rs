@@ -535,7 +535,8 @@ pub fn run_condition(
     // Verification at divot B with the pivot-calibrated tip.
     let at_b = touch(1, &tip)?;
     let d = bench::DIVOTS_IN_REFERENCE_MM[1];
-    let v = surgnav_core::systematic::verification::verify_tool(
+    // A refusal (the pointer not tracked at divot B) shows as NaN in the table.
+    let pointing_error_mm = surgnav_core::systematic::verification::verify_tool(
         POINTER,
         "divot B",
         &at_b,
@@ -545,13 +546,14 @@ pub fn run_condition(
             max_spread_rms_mm: 5.0,
             ..surgnav_core::systematic::verification::VerificationConfig::with_tolerance_mm(2.0)
         },
-    )?;
+    )
+    .map_or(f64::NAN, |v| v.tip_error_mm);
     Ok((
         ConditionOutcome {
             remedies,
             pivot,
             calibrator_tip_error_mm,
-            pointing_error_mm: v.tip_error_mm,
+            pointing_error_mm,
         },
         Estimates {
             camera: remedies.intrinsics.then(|| all.camera.clone()).flatten(),
