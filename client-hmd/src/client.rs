@@ -598,7 +598,9 @@ async fn read_control(
         match message {
             Ok(v1::ControlMessage { message: Some(m) }) => match m {
                 Control::Error(report) => sink.event(HeadsetEvent::Error(report)),
-                Control::Result(result) => sink.event(HeadsetEvent::CommandResult(Box::new(result))),
+                Control::Result(result) => {
+                    sink.event(HeadsetEvent::CommandResult(Box::new(result)))
+                }
                 Control::Scene(scene) => sink.event(HeadsetEvent::Scene(scene)),
                 Control::Tracking(update) => sink.update(&update, true),
                 Control::Goodbye(goodbye) => {

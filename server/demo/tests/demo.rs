@@ -23,7 +23,7 @@ async fn two_headsets_through_the_network_calibrate_and_stream_an_insertion() {
     options.headsets = 2;
     options.trajectories = Some(1);
     options.fps = 10.0;
-    options.supersample = 1;
+    options.supersample = 2;
     options.pivot_s = 6.0;
     options.calibrator_s = 9.0;
     options.landmark_dwell_s = 2.0;

@@ -135,6 +135,16 @@ pub fn render(
         let mut square = Mat::default();
         opencv::aruco::draw_marker(&dict, m.id as i32, cells * BITMAP_CELL_PX, &mut square, 1)
             .unwrap();
+        if matches!(
+            m.family,
+            MarkerFamily::AprilTag16h5 | MarkerFamily::AprilTag25h9 | MarkerFamily::AprilTag36h11
+        ) {
+            // OpenCV 4 draws AprilTags turned by a half turn from the official images: print the
+            // official tag, as users do (and as the detector's corner order assumes).
+            let mut official = Mat::default();
+            opencv::core::rotate(&square, &mut official, opencv::core::ROTATE_180).unwrap();
+            square = official;
+        }
         let q = options.quiet_zone_cells * BITMAP_CELL_PX;
         let mut bitmap = Mat::default();
         opencv::core::copy_make_border(
