@@ -42,8 +42,20 @@ struct Cli {
     session: String,
     /// Camera: a frame-sequence folder (frames.jsonl and PNG frames,
     /// server/sim/FORMAT.md), each frame sent with its recorded pose.
-    #[arg(long, conflicts_with = "sim")]
+    #[arg(long, conflicts_with_all = ["sim", "webcam"])]
     replay: Option<PathBuf>,
+    /// Camera: a V4L2 webcam (e.g. /dev/video0), for bench tests without a
+    /// headset. A webcam has no pose: frames go out with identity
+    /// hmd_from_camera. Give its intrinsics with --intrinsics or --hfov-deg.
+    #[arg(long, conflicts_with = "sim")]
+    webcam: Option<PathBuf>,
+    /// The webcam's calibration file (`{"intrinsics": …, "distortion": …}`).
+    #[arg(long, requires = "webcam", conflicts_with = "hfov_deg")]
+    intrinsics: Option<PathBuf>,
+    /// Uncalibrated webcam: a centred pinhole of this horizontal field of
+    /// view, degrees.
+    #[arg(long, requires = "webcam")]
+    hfov_deg: Option<f64>,
     /// Camera: the synthetic headset camera playing this scenario (with
     /// --config), sending the pose and intrinsics the simulated headset
     /// reports. Frames are rendered on a thread, in order, at most two
@@ -117,8 +129,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             ReplaySource::open(folder, cli.r#loop)
                 .with_context(|| format!("opening the replay {}", folder.display()))?,
         ),
+        #[cfg(target_os = "linux")]
+        _ if cli.webcam.is_some() => {
+            use surgnav_hmd::source::{WebcamIntrinsics, WebcamOptions, WebcamSource};
+            let device = cli.webcam.clone().unwrap_or_default();
+            let intrinsics = match (&cli.intrinsics, cli.hfov_deg) {
+                (Some(file), _) => WebcamIntrinsics::File(file.clone()),
+                (None, Some(deg)) => WebcamIntrinsics::HorizontalFovDeg(deg),
+                (None, None) => anyhow::bail!(
+                    "a webcam has no intrinsics of its own: give --intrinsics FILE or --hfov-deg DEG"
+                ),
+            };
+            let mut options = WebcamOptions::new(&device, intrinsics);
+            options.fps = cli.fps;
+            Box::new(
+                WebcamSource::open(&options)
+                    .with_context(|| format!("opening the webcam {}", device.display()))?,
+            )
+        }
         _ => anyhow::bail!(
-            "give a camera: --replay FOLDER (frames.jsonl and PNG frames) or --sim SCENARIO --config APP.toml"
+            "give a camera: --replay FOLDER (frames.jsonl and PNG frames), --sim SCENARIO --config APP.toml, or --webcam /dev/videoN"
         ),
     };
     let fps = cli.fps.or(source.frame_rate_hz()).unwrap_or(30.0);

@@ -1,0 +1,55 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+//! `surgnav-hmd` refuses a camera it cannot open with a message naming it, before it connects.
+
+use std::process::Command;
+
+const FINGERPRINT: &str = "0000000000000000000000000000000000000000000000000000000000000000";
+
+fn hmd(args: &[&str]) -> (bool, String) {
+    let output = Command::new(env!("CARGO_BIN_EXE_surgnav-hmd"))
+        .args([
+            "--server",
+            "127.0.0.1:9",
+            "--fingerprint",
+            FINGERPRINT,
+            "--token-file",
+            "/nonexistent/token",
+        ])
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        output.status.success(),
+        String::from_utf8_lossy(&output.stderr).into_owned(),
+    )
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_missing_webcam_is_named() {
+    let (ok, stderr) = hmd(&["--webcam", "/dev/video-surgnav-none", "--hfov-deg", "60"]);
+    assert!(!ok);
+    assert!(stderr.contains("/dev/video-surgnav-none"), "{stderr}");
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_webcam_without_intrinsics_is_refused_with_what_to_give() {
+    let (ok, stderr) = hmd(&["--webcam", "/dev/video-surgnav-none"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("--intrinsics") && stderr.contains("--hfov-deg"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn no_camera_is_refused_with_the_choices() {
+    let (ok, stderr) = hmd(&[]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("--replay") && stderr.contains("--webcam"),
+        "{stderr}"
+    );
+}
