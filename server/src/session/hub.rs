@@ -626,11 +626,13 @@ impl FrameProcessor for SessionProcessor {
             .collect();
         self.cell
             .observe(&self.device_id, frame.capture_time_ns, &measured);
-        // No watcher is fine.
-        let _ = self
-            .cell
-            .updates
-            .send((self.device_id.clone(), output.update.clone()));
+        // Copied for watchers only when there are some: this runs on every frame.
+        if self.cell.updates.receiver_count() > 0 {
+            let _ = self
+                .cell
+                .updates
+                .send((self.device_id.clone(), output.update.clone()));
+        }
         Ok(output.update)
     }
 }
