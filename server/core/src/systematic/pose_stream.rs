@@ -140,6 +140,89 @@ impl PoseStream {
     }
 }
 
+impl PoseStream {
+    /// Median spacing of consecutive samples, ns (`None` with fewer than two samples).
+    pub fn median_spacing_ns(&self) -> Option<i64> {
+        let mut gaps: Vec<i64> = self
+            .samples
+            .iter()
+            .zip(self.samples.iter().skip(1))
+            .map(|(a, b)| b.0 - a.0)
+            .collect();
+        if gaps.is_empty() {
+            return None;
+        }
+        let mid = gaps.len() / 2;
+        Some(*gaps.select_nth_unstable(mid).1)
+    }
+
+    /// `hmd_from_camera` at `time_ns`, smoothed: a local-linear fit (Gaussian weights of
+    /// standard deviation `sigma_ns` in time, cut at ±3σ) of the translation and of the rotation
+    /// (in the tangent space at the sample nearest `time_ns`), evaluated at `time_ns`.
+    ///
+    /// Why: per-sample pose jitter, *interpolated* between two samples, has a variance that
+    /// depends on where between them the time falls (at half-way the two samples' jitter
+    /// averages to half the variance). Anything that compares poses at shifted times (the
+    /// time-offset estimate) is then pulled toward half a sample period. With `sigma_ns` of
+    /// at least one sample spacing the smoothed pose's noise no longer depends on that phase
+    /// (the modulation falls as `exp(−2π²σ²/Δ²)`, 3·10⁻⁹ at σ = Δ) and white jitter is
+    /// averaged over a few samples. The price: motion faster than about `1/(2πσ)` (5 Hz at
+    /// σ = 33 ms) is attenuated, without phase shift (the kernel is symmetric away from the
+    /// ends of the stream). `sigma_ns <= 0` is plain interpolation.
+    ///
+    /// # Errors
+    /// As [`Self::interpolate`].
+    pub fn smoothed(&self, time_ns: i64, sigma_ns: f64) -> Result<Isometry3<f64>, PoseStreamError> {
+        let nearest = self.interpolate(time_ns)?;
+        if sigma_ns.is_nan() || sigma_ns <= 0.0 {
+            return Ok(nearest);
+        }
+        let reach = (3.0 * sigma_ns).ceil() as i64;
+        let lo = self
+            .samples
+            .partition_point(|(t, _)| *t < time_ns.saturating_sub(reach));
+        let hi = self
+            .samples
+            .partition_point(|(t, _)| *t <= time_ns.saturating_add(reach));
+        let window = self.samples.range(lo..hi.max(lo));
+        let reference = nearest.rotation;
+        // Weighted sums for the local-linear fit y(u) = a + b·u, u = (t_i − t)/σ.
+        let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+        let (mut y0, mut y1) = ([0.0; 6], [0.0; 6]);
+        for (t, pose) in window {
+            let u = (*t - time_ns) as f64 / sigma_ns;
+            let w = (-0.5 * u * u).exp();
+            let v = pose.translation.vector;
+            let r = (reference.inverse() * pose.rotation).scaled_axis();
+            let y = [v.x, v.y, v.z, r.x, r.y, r.z];
+            s0 += w;
+            s1 += w * u;
+            s2 += w * u * u;
+            for j in 0..6 {
+                y0[j] += w * y[j];
+                y1[j] += w * u * y[j];
+            }
+        }
+        let det = s0 * s2 - s1 * s1;
+        if s0 <= 0.0 {
+            return Ok(nearest);
+        }
+        let fit = |j: usize| {
+            if det > 1e-9 * s0 * s0 {
+                (s2 * y0[j] - s1 * y1[j]) / det
+            } else {
+                y0[j] / s0
+            }
+        };
+        let t = nalgebra::Vector3::new(fit(0), fit(1), fit(2));
+        let r = nalgebra::Vector3::new(fit(3), fit(4), fit(5));
+        Ok(Isometry3::from_parts(
+            Translation3::from(t),
+            reference * nalgebra::UnitQuaternion::from_scaled_axis(r),
+        ))
+    }
+}
+
 /// `a` at `s = 0`, `b` at `s = 1`: translation lerp, rotation slerp along the shortest arc.
 pub fn interpolate_pose(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
     let t = a.translation.vector.lerp(&b.translation.vector, s);

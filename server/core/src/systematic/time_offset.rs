@@ -1,20 +1,31 @@
 //! Frame-to-pose time offset from natural head motion while a static body is in view.
 //!
 //! Method: a static body's world pose `hmd_from_body_k = H(t_k − τ) · camera_from_body_k`,
-//! with `H` the head pose stream interpolated at the frame's capture time less the candidate
-//! offset `τ`, is constant only for the right `τ`; for a wrong one it moves with head velocity.
-//! We track a few points of the body (its origin and points `lever_mm` along its axes, so that
-//! rotation counts) and minimise the scatter of their world positions about their means over
-//! `τ`: a coarse grid over `±max_offset`, then Gauss–Newton on the linearisation
+//! with `H` the head pose stream at the frame's capture time less the candidate offset `τ`, is
+//! constant only for the right `τ`; for a wrong one it moves with head velocity. We track a few
+//! points of the body (its origin and points `lever_mm` along its axes, so that rotation
+//! counts) and minimise the scatter of their world positions about their means over `τ`: a
+//! coarse grid over `±max_offset`, then Gauss–Newton on the linearisation
 //! `p_kj(τ + δ) ≈ p_kj(τ) + δ · ∂p_kj/∂τ` (central differences), i.e. the regression of the
-//! world-pose residual on the (head-)velocity it would have. The uncertainty is the
-//! heteroscedasticity-robust (sandwich) standard error of that regression, with each frame's
-//! residuals as one unit (points of one frame share its noise).
+//! world-pose residual on the (head-)velocity it would have.
+//!
+//! The head pose stream is read *smoothed* (a local-linear Gaussian kernel of one sample
+//! spacing, [`PoseStream::smoothed`]), not interpolated: a headset's per-sample pose jitter,
+//! interpolated between two samples, has a variance that depends on where between them the
+//! shifted time falls (lowest half-way), and with jitter of 0.5 mm / 0.1° that term dominated
+//! the scatter, pulling the estimate toward half a sample period (16.7 ms at 30 Hz: a true
+//! 0 ms read +13 ms, a true 20 ms 17.7 ms). The velocity the residual is regressed on is read
+//! from a stream smoothed four times more (an instrument: the jitter's own τ-derivative would
+//! otherwise inflate the apparent information, and the standard error with it would be too
+//! small). The uncertainty is the heteroscedasticity-robust (sandwich) standard error of that
+//! regression, with blocks of consecutive frames of at least a second as units (neighbouring
+//! frames share smoothed jitter and slow systematic errors).
 //!
 //! Assumes the body does not move, the head does (the information is the spread of the
-//! velocities), and the offset is constant over the window. Pose jitter and detection noise
-//! average out; systematic errors that are not correlated with velocity (a wrong scale or focal
-//! length correlates with head *position*) do not bias it over a long enough window.
+//! velocities), the offset is constant over the window, and the stream's jitter is not
+//! correlated over much more than a sample. Pose jitter and detection noise average out;
+//! systematic errors that are not correlated with velocity (a wrong scale or focal length
+//! correlates with head *position*) do not bias it over a long enough window.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -123,6 +134,14 @@ pub enum TimeOffsetError {
     AtSearchEdge { max_offset_ms: f64 },
 }
 
+/// Smoothing of the velocity the residual is regressed on, in units of the stream's
+/// smoothing: see the module docs.
+const INSTRUMENT_SMOOTHING: f64 = 4.0;
+/// Shortest block of consecutive frames in the standard error, s.
+const BLOCK_S: f64 = 1.0;
+/// Fewest blocks in the standard error.
+const MIN_BLOCKS: usize = 8;
+
 /// Per frame, the four tracked points' residuals (or velocities), mm (or mm/ns).
 type PerFrame = Vec<[Vector3<f64>; 4]>;
 
@@ -130,23 +149,39 @@ struct Problem<'a> {
     samples: Vec<StaticBodySample>,
     stream: &'a PoseStream,
     points: [Point3<f64>; 4],
+    /// Smoothing of the head pose stream, ns (see [`PoseStream::smoothed`]).
+    smoothing_ns: f64,
 }
 
 impl Problem<'_> {
     /// World points of frame `k` for offset `tau_ns`.
-    fn world(&self, k: usize, tau_ns: f64) -> Result<[Vector3<f64>; 4], PoseStreamError> {
+    fn world(
+        &self,
+        k: usize,
+        tau_ns: f64,
+        smoothing_ns: f64,
+    ) -> Result<[Vector3<f64>; 4], PoseStreamError> {
         let s = &self.samples[k];
         let h = self
             .stream
-            .interpolate(s.capture_time_ns - tau_ns.round() as i64)?;
+            .smoothed(s.capture_time_ns - tau_ns.round() as i64, smoothing_ns)?;
         let m = h * s.camera_from_body;
         Ok(self.points.map(|p| (m * p).coords))
     }
 
     /// Per-frame residuals from the means and the total squared scatter.
     fn residuals(&self, tau_ns: f64) -> Result<(PerFrame, f64), PoseStreamError> {
+        self.residuals_smoothed(tau_ns, self.smoothing_ns)
+    }
+
+    /// As [`Self::residuals`] with another smoothing of the head pose stream.
+    fn residuals_smoothed(
+        &self,
+        tau_ns: f64,
+        smoothing_ns: f64,
+    ) -> Result<(PerFrame, f64), PoseStreamError> {
         let world = (0..self.samples.len())
-            .map(|k| self.world(k, tau_ns))
+            .map(|k| self.world(k, tau_ns, smoothing_ns))
             .collect::<Result<Vec<_>, _>>()?;
         let n = world.len().max(1) as f64;
         let mut mean = [Vector3::zeros(); 4];
@@ -191,7 +226,10 @@ pub fn estimate_time_offset(
     }
     let max_ns = config.max_offset_ms.abs() * 1e6;
     let h_ns = 1e6; // central-difference step, 1 ms
-    let reach = max_ns as i64 + 2 * h_ns as i64;
+    // One sample spacing of smoothing: the jitter of the stream no longer depends on where
+    // between two samples a shifted time falls (module docs).
+    let smoothing_ns = stream.median_spacing_ns().unwrap_or(0) as f64;
+    let reach = max_ns as i64 + 2 * h_ns as i64 + (3.0 * smoothing_ns).ceil() as i64;
     let usable: Vec<StaticBodySample> = samples
         .iter()
         .filter(|s| {
@@ -217,6 +255,7 @@ pub fn estimate_time_offset(
             Point3::new(0.0, l, 0.0),
             Point3::new(0.0, 0.0, l),
         ],
+        smoothing_ns,
     };
     let fail = |_: PoseStreamError| TimeOffsetError::TooFewSamples {
         required,
@@ -226,9 +265,13 @@ pub fn estimate_time_offset(
     let points = (n * 4) as f64;
 
     // Information: spread of the velocities at τ = 0.
-    let velocity = |tau: f64| -> Result<PerFrame, TimeOffsetError> {
-        let (plus, _) = problem.residuals(tau + h_ns).map_err(fail)?;
-        let (minus, _) = problem.residuals(tau - h_ns).map_err(fail)?;
+    let velocity_smoothed = |tau: f64, smoothing: f64| -> Result<PerFrame, TimeOffsetError> {
+        let (plus, _) = problem
+            .residuals_smoothed(tau + h_ns, smoothing)
+            .map_err(fail)?;
+        let (minus, _) = problem
+            .residuals_smoothed(tau - h_ns, smoothing)
+            .map_err(fail)?;
         Ok(plus
             .iter()
             .zip(&minus)
@@ -242,6 +285,7 @@ pub fn estimate_time_offset(
             })
             .collect())
     };
+    let velocity = |tau: f64| velocity_smoothed(tau, smoothing_ns);
     let g0 = velocity(0.0)?;
     let speed_sq: f64 = g0.iter().flatten().map(|g| g.norm_squared()).sum::<f64>() / points;
     let rms_speed_mm_per_s = speed_sq.sqrt() * 1e9;
@@ -264,17 +308,43 @@ pub fn estimate_time_offset(
             best = (tau, s);
         }
     }
+    // Blocks of the sandwich variance: at least `BLOCK_S` and 10 samples long, at least
+    // `MIN_BLOCKS` of them.
+    let t0 = problem
+        .samples
+        .iter()
+        .map(|s| s.capture_time_ns)
+        .min()
+        .unwrap_or(0);
+    let t1 = problem
+        .samples
+        .iter()
+        .map(|s| s.capture_time_ns)
+        .max()
+        .unwrap_or(0);
+    let span_ns = (t1 - t0).max(1) as f64;
+    let block_ns = (BLOCK_S * 1e9)
+        .max(10.0 * span_ns / n as f64)
+        .min(span_ns / MIN_BLOCKS as f64)
+        .max(1.0);
+    let blocks = (span_ns / block_ns).floor() as usize + 1;
+    let block_of: Vec<usize> = problem
+        .samples
+        .iter()
+        .map(|s| (((s.capture_time_ns - t0) as f64 / block_ns) as usize).min(blocks - 1))
+        .collect();
     // Gauss–Newton.
     let mut tau = best.0;
     let mut sigma_ns = f64::INFINITY;
     for _ in 0..20 {
         let (r, _) = problem.residuals(tau).map_err(fail)?;
         let g = velocity(tau)?;
+        let z = velocity_smoothed(tau, INSTRUMENT_SMOOTHING * smoothing_ns)?;
         let (mut num, mut den) = (0.0, 0.0);
-        for (rk, gk) in r.iter().zip(&g) {
-            for (rj, gj) in rk.iter().zip(gk) {
-                num += rj.dot(gj);
-                den += gj.norm_squared();
+        for ((rk, gk), zk) in r.iter().zip(&g).zip(&z) {
+            for ((rj, gj), zj) in rk.iter().zip(gk).zip(zk) {
+                num += rj.dot(zj);
+                den += gj.dot(zj);
             }
         }
         if den <= 0.0 {
@@ -282,17 +352,23 @@ pub fn estimate_time_offset(
         }
         let delta = -num / den;
         tau = (tau + delta).clamp(-max_ns, max_ns);
-        // Sandwich variance with the residuals after the step (linearised).
-        let mut meat = 0.0;
-        for (rk, gk) in r.iter().zip(&g) {
+        // Sandwich variance with the residuals after the step (linearised), the scores summed
+        // over blocks of consecutive frames (batch means): neighbouring frames share the
+        // smoothed head-pose jitter and slow systematic errors, so single frames are not
+        // independent units.
+        let mut block_scores = vec![0.0; blocks];
+        for (((rk, gk), zk), b) in r.iter().zip(&g).zip(&z).zip(&block_of) {
             let e: f64 = rk
                 .iter()
                 .zip(gk)
-                .map(|(rj, gj)| (rj + gj * delta).dot(gj))
+                .zip(zk)
+                .map(|((rj, gj), zj)| (rj + gj * delta).dot(zj))
                 .sum();
-            meat += e * e;
+            block_scores[*b] += e;
         }
-        sigma_ns = meat.sqrt() / den * (n as f64 / (n as f64 - 1.0)).sqrt();
+        let used = block_scores.iter().filter(|e| **e != 0.0).count().max(2) as f64;
+        let meat: f64 = block_scores.iter().map(|e| e * e).sum();
+        sigma_ns = meat.sqrt() / den * (used / (used - 1.0)).sqrt();
         if delta.abs() < 1e3 {
             break;
         }
@@ -327,4 +403,144 @@ pub fn estimate_time_offset(
         rms_speed_mm_per_s,
         samples_used: n,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    /// Deterministic Gaussian noise (SplitMix64 and Box–Muller; the core has no RNG dependency).
+    struct Noise(u64);
+
+    impl Noise {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self, sigma: f64) -> f64 {
+            let (u, v) = (self.uniform().max(1e-300), self.uniform());
+            sigma * (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        }
+        fn vector(&mut self, sigma: f64) -> Vector3<f64> {
+            Vector3::new(self.gauss(sigma), self.gauss(sigma), self.gauss(sigma))
+        }
+    }
+
+    /// Slow head sway (0.1–0.4 Hz, 30 mm, a few degrees), as the simulator's head model.
+    fn head(t_s: f64) -> Isometry3<f64> {
+        let tau = std::f64::consts::TAU;
+        Isometry3::from_parts(
+            Translation3::new(
+                18.0 * (tau * 0.11 * t_s).sin() + 12.0 * (tau * 0.37 * t_s + 1.0).sin(),
+                18.0 * (tau * 0.07 * t_s + 2.0).sin() + 12.0 * (tau * 0.29 * t_s).sin(),
+                9.0 * (tau * 0.05 * t_s).sin() + 6.0 * (tau * 0.23 * t_s + 0.5).sin(),
+            ),
+            UnitQuaternion::from_euler_angles(
+                0.05 * (tau * 0.09 * t_s + 0.3).sin() + 0.02 * (tau * 0.31 * t_s).sin(),
+                0.05 * (tau * 0.06 * t_s + 1.3).sin() + 0.02 * (tau * 0.27 * t_s).sin(),
+                0.02 * (tau * 0.13 * t_s).sin(),
+            ),
+        )
+    }
+
+    /// A static body 500 mm away, seen exactly, by a head whose reported pose (30 Hz, stamped
+    /// with the frame) is `offset_ms` late and carries per-frame jitter in the camera frame, as
+    /// the simulator's headset error model does.
+    fn capture(
+        offset_ms: f64,
+        jitter_mm: f64,
+        jitter_deg: f64,
+        frames: usize,
+        seed: u64,
+    ) -> (Vec<StaticBodySample>, PoseStream) {
+        let hmd_from_body = Isometry3::translation(-170.0, 20.0, 520.0);
+        let mut noise = Noise(seed);
+        let mut stamped = Vec::new();
+        let mut samples = Vec::new();
+        for k in 0..frames {
+            let t_ns = (k as f64 * 1e9 / 30.0).round() as i64;
+            let t_s = t_ns as f64 * 1e-9;
+            let jitter = Isometry3::new(
+                noise.vector(jitter_mm),
+                noise.vector(jitter_deg.to_radians()),
+            );
+            stamped.push((t_ns, head(t_s + offset_ms * 1e-3) * jitter));
+            samples.push(StaticBodySample {
+                capture_time_ns: t_ns,
+                camera_from_body: head(t_s).inverse() * hmd_from_body,
+            });
+        }
+        let stream = PoseStream::from_samples(&stamped, 0).unwrap();
+        (samples, stream)
+    }
+
+    /// Bias bound of the mean over `SEEDS` captures, ms: the spread of one 600-frame estimate
+    /// under this jitter is ≈1.3 ms, of the mean ≈0.5 ms; the bias this guards against (the
+    /// estimate pulled toward half a frame, 16.7 ms at 30 Hz) was +13 ms at a true 0 ms.
+    const MEAN_BIAS_BOUND_MS: f64 = 1.5;
+    const SEEDS: u64 = 8;
+
+    fn estimates(offset_ms: f64) -> Vec<TimeOffsetEstimate> {
+        (0..SEEDS)
+            .map(|seed| {
+                let (s, st) = capture(offset_ms, 0.5, 0.1, 600, 100 + seed);
+                estimate_time_offset(&s, &st, &TimeOffsetConfig::default()).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn head_pose_jitter_does_not_pull_the_offset_toward_half_a_frame() {
+        for offset_ms in [0.0, 20.0, -15.0] {
+            let e = estimates(offset_ms);
+            let mean = e.iter().map(|e| e.offset_ms).sum::<f64>() / e.len() as f64;
+            assert!(
+                (mean - offset_ms).abs() < MEAN_BIAS_BOUND_MS,
+                "{offset_ms} ms: mean {mean:.2} ms over {SEEDS} seeds"
+            );
+        }
+    }
+
+    #[test]
+    fn uncertainty_under_head_pose_jitter_matches_the_spread() {
+        // The standard error is used as such: the RMS of error / σ over seeds stays near 1
+        // (1.15 over 30 seeds of 900 frames; per-frame units gave 1.4, and without the
+        // instrument 1.4 too).
+        let e = estimates(20.0);
+        let z_rms = (e
+            .iter()
+            .map(|e| ((e.offset_ms - 20.0) / e.uncertainty_ms).powi(2))
+            .sum::<f64>()
+            / e.len() as f64)
+            .sqrt();
+        assert!(z_rms > 0.5 && z_rms < 1.8, "z RMS {z_rms:.2}");
+    }
+
+    #[test]
+    fn smoothed_stream_follows_smooth_motion_and_averages_jitter() {
+        let (_, exact) = capture(0.0, 0.0, 0.0, 90, 1);
+        let (_, noisy) = capture(0.0, 0.5, 0.0, 90, 1);
+        let sigma = exact.median_spacing_ns().unwrap() as f64;
+        assert!((sigma - 1e9 / 30.0).abs() < 1.0);
+        let (mut bias, mut raw, mut smooth) = (0.0f64, 0.0, 0.0);
+        let times: Vec<i64> = (20..70).map(|k| k * 33_333_333 + 11_000_000).collect();
+        for &t in &times {
+            let truth = head(t as f64 * 1e-9).translation.vector;
+            let s = exact.smoothed(t, sigma).unwrap();
+            bias = bias.max((s.translation.vector - truth).norm());
+            raw += (noisy.interpolate(t).unwrap().translation.vector - truth).norm_squared();
+            smooth += (noisy.smoothed(t, sigma).unwrap().translation.vector - truth).norm_squared();
+        }
+        // Sway acceleration ≤ 70 mm/s², σ = 33 ms: bias ≈ a·σ²/2 < 0.05 mm.
+        assert!(bias < 0.05, "bias {bias} mm");
+        // White jitter: variance at σ = Δ about 0.28 of one sample's (interpolated: 0.5–1).
+        assert!(
+            smooth < 0.6 * raw,
+            "smoothed {smooth} vs interpolated {raw}"
+        );
+    }
 }
