@@ -788,3 +788,140 @@ mod session {
 }
 
 pub use session::method as calibration_method;
+
+/// A device's record and calibration steps (surgnav.v1 device.proto): server → operator only.
+mod device {
+    use surgnav_core::session::{
+        CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, DeviceRecord,
+        TimeOffsetRecord, TimeOffsetStatus,
+    };
+
+    use crate::v1;
+
+    fn phase(p: &DevicePhase) -> (v1::DeviceStepPhase, String) {
+        match p {
+            DevicePhase::Collecting => (v1::DeviceStepPhase::Collecting, String::new()),
+            DevicePhase::Pending => (v1::DeviceStepPhase::Pending, String::new()),
+            DevicePhase::Accepted => (v1::DeviceStepPhase::Accepted, String::new()),
+            DevicePhase::Rejected => (v1::DeviceStepPhase::Rejected, String::new()),
+            DevicePhase::Failed(why) => (v1::DeviceStepPhase::Failed, why.clone()),
+            DevicePhase::Cancelled => (v1::DeviceStepPhase::Cancelled, String::new()),
+        }
+    }
+
+    impl From<&CameraIntrinsicsRecord> for v1::CameraIntrinsicsEstimate {
+        fn from(r: &CameraIntrinsicsRecord) -> Self {
+            Self {
+                camera_id: r.camera_id,
+                intrinsics: Some(v1::CameraIntrinsics::from(&r.intrinsics)),
+                method: r.method.name().to_owned(),
+                board: r.board.clone(),
+                reprojection_rms_px: r.reprojection_rms_px,
+                views_used: r.views_used,
+                intrinsics_std_px: r.intrinsics_std_px.to_vec(),
+                announced: Some(v1::CameraIntrinsics::from(&r.announced)),
+                announced_focal_error_pct: r.announced_focal_error_pct.to_vec(),
+                announced_principal_point_error_px: r.announced_principal_point_error_px.to_vec(),
+                estimated_unix_ms: r.estimated_unix_ms,
+                accepted_unix_ms: r.accepted_unix_ms,
+            }
+        }
+    }
+
+    impl From<&TimeOffsetRecord> for v1::TimeOffsetEstimate {
+        fn from(r: &TimeOffsetRecord) -> Self {
+            Self {
+                offset_ms: r.offset_ms,
+                uncertainty_ms: r.uncertainty_ms,
+                residual_rms_mm: r.residual_rms_mm,
+                uncompensated_residual_rms_mm: r.uncompensated_residual_rms_mm,
+                rms_speed_mm_per_s: r.rms_speed_mm_per_s,
+                samples_used: r.samples_used,
+                body_id: r.body_id.clone(),
+                estimated_unix_ms: r.estimated_unix_ms,
+                accepted_unix_ms: r.accepted_unix_ms,
+            }
+        }
+    }
+
+    impl From<&CameraCalibrationStatus> for v1::CameraCalibrationStatus {
+        fn from(s: &CameraCalibrationStatus) -> Self {
+            let (phase, failure) = phase(&s.phase);
+            Self {
+                calibration_id: s.calibration_id.clone(),
+                device_id: s.device_id.clone(),
+                camera_id: s.camera_id,
+                phase: phase.into(),
+                failure,
+                frames_seen: s.frames_seen,
+                views_accepted: s.views_accepted,
+                views_required: s.views_required,
+                views_refused: s.views_refused,
+                recent_refusals: s
+                    .recent_refusals
+                    .iter()
+                    .map(|r| v1::RefusedView {
+                        frame_sequence: r.frame_sequence,
+                        reason: r.reason.clone(),
+                    })
+                    .collect(),
+                covered_cells: s.covered_cells.clone(),
+                grid_cols: s.grid_cols,
+                grid_rows: s.grid_rows,
+                coverage: s.coverage,
+                required_coverage: s.required_coverage,
+                missing_tilts: s.missing_tilts.clone(),
+                elapsed_s: s.elapsed_s,
+                duration_s: s.duration_s,
+                result: s.result.as_ref().map(v1::CameraIntrinsicsEstimate::from),
+            }
+        }
+    }
+
+    impl From<&TimeOffsetStatus> for v1::TimeOffsetStatus {
+        fn from(s: &TimeOffsetStatus) -> Self {
+            let (phase, failure) = phase(&s.phase);
+            Self {
+                estimate_id: s.estimate_id.clone(),
+                device_id: s.device_id.clone(),
+                body_id: s.body_id.clone(),
+                phase: phase.into(),
+                failure,
+                samples: s.samples,
+                samples_required: s.samples_required,
+                elapsed_s: s.elapsed_s,
+                duration_s: s.duration_s,
+                result: s.result.as_ref().map(v1::TimeOffsetEstimate::from),
+            }
+        }
+    }
+
+    impl From<&DeviceRecord> for v1::DeviceRecord {
+        /// The record alone: `file` and the steps are the server's to fill in.
+        fn from(r: &DeviceRecord) -> Self {
+            Self {
+                device_id: r.device_id.clone(),
+                sessions: r
+                    .sessions
+                    .values()
+                    .map(|j| v1::SessionJoin {
+                        session_id: j.session_id.clone(),
+                        first_joined_unix_ms: j.first_joined_unix_ms,
+                        last_joined_unix_ms: j.last_joined_unix_ms,
+                        joins: j.joins,
+                    })
+                    .collect(),
+                last_session: r.last_session.clone().unwrap_or_default(),
+                cameras: r
+                    .cameras
+                    .values()
+                    .map(v1::CameraIntrinsicsEstimate::from)
+                    .collect(),
+                time_offset: r.time_offset.as_ref().map(v1::TimeOffsetEstimate::from),
+                file: String::new(),
+                camera_calibration: None,
+                time_offset_estimate: None,
+            }
+        }
+    }
+}

@@ -417,6 +417,198 @@ impl Control for ControlService {
             .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
             .map_err(status)
     }
+
+    async fn get_device_record(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::DeviceRecord>, Status> {
+        wire_device(self.sessions()?, &request.get_ref().device_id).map(Response::new)
+    }
+
+    async fn start_camera_calibration(
+        &self,
+        request: Request<v1::StartCameraCalibration>,
+    ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
+        self.sessions()?
+            .start_camera_calibration_command(request.get_ref(), None)
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn watch_camera_calibration(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<BoxStream<v1::CameraCalibrationStatus>>, Status> {
+        let device_id = request.into_inner().device_id;
+        let hub = self.sessions()?.clone();
+        let id = device_id.clone();
+        self.watch_device_step(&device_id, move || {
+            hub.camera_calibration_status(&id).map(|s| {
+                let terminal = s.phase.is_terminal();
+                (v1::CameraCalibrationStatus::from(&s), terminal)
+            })
+        })
+    }
+
+    async fn finish_camera_calibration(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
+        self.sessions()?
+            .finish_camera_calibration(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn cancel_camera_calibration(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
+        self.sessions()?
+            .cancel_camera_calibration(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn accept_camera_calibration(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::DeviceRecord>, Status> {
+        let hub = self.sessions()?;
+        let device_id = &request.get_ref().device_id;
+        hub.accept_camera_calibration(device_id).map_err(status)?;
+        wire_device(hub, device_id).map(Response::new)
+    }
+
+    async fn reject_camera_calibration(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
+        self.sessions()?
+            .reject_camera_calibration(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn start_time_offset(
+        &self,
+        request: Request<v1::StartTimeOffset>,
+    ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
+        self.sessions()?
+            .start_time_offset_command(request.get_ref(), None)
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    async fn watch_time_offset(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<BoxStream<v1::TimeOffsetStatus>>, Status> {
+        let device_id = request.into_inner().device_id;
+        let hub = self.sessions()?.clone();
+        let id = device_id.clone();
+        self.watch_device_step(&device_id, move || {
+            hub.time_offset_status(&id).map(|s| {
+                let terminal = s.phase.is_terminal();
+                (v1::TimeOffsetStatus::from(&s), terminal)
+            })
+        })
+    }
+
+    async fn cancel_time_offset(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
+        self.sessions()?
+            .cancel_time_offset(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::TimeOffsetStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn accept_time_offset(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::DeviceRecord>, Status> {
+        let hub = self.sessions()?;
+        let device_id = &request.get_ref().device_id;
+        hub.accept_time_offset(device_id).map_err(status)?;
+        wire_device(hub, device_id).map(Response::new)
+    }
+
+    async fn reject_time_offset(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
+        self.sessions()?
+            .reject_time_offset(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::TimeOffsetStatus::from(&s)))
+            .map_err(status)
+    }
+}
+
+/// The device's record on the wire, with its file and latest steps.
+fn wire_device(hub: &SessionHub, device_id: &str) -> Result<v1::DeviceRecord, Status> {
+    let snapshot = hub.device_snapshot(device_id).map_err(status)?;
+    let mut wire = v1::DeviceRecord::from(&snapshot.record);
+    wire.file = snapshot
+        .file
+        .map(|f| f.display().to_string())
+        .unwrap_or_default();
+    wire.camera_calibration = snapshot
+        .camera_calibration
+        .as_ref()
+        .map(v1::CameraCalibrationStatus::from);
+    wire.time_offset_estimate = snapshot
+        .time_offset
+        .as_ref()
+        .map(v1::TimeOffsetStatus::from);
+    Ok(wire)
+}
+
+impl ControlService {
+    /// Streams a device step's status on every change until it ends (the last message is
+    /// the terminal status). `current` gives (status, terminal).
+    fn watch_device_step<T: Clone + PartialEq + Send + 'static>(
+        &self,
+        device_id: &str,
+        current: impl Fn() -> Result<(T, bool), SessionError> + Send + 'static,
+    ) -> Result<Response<BoxStream<T>>, Status> {
+        let mut progress = self.sessions()?.watch_device(device_id).map_err(status)?;
+        // Refuse a device without a step now rather than in the stream.
+        current().map_err(status)?;
+        let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
+        let shutdown = self.shutdown.clone();
+        tokio::spawn(async move {
+            let mut last: Option<T> = None;
+            loop {
+                let now = current().map_err(status);
+                let terminal = now.as_ref().map_or(true, |(_, t)| *t);
+                let item = now.map(|(s, _)| s);
+                let fresh = match (&last, &item) {
+                    (Some(previous), Ok(now)) => previous != now,
+                    _ => true,
+                };
+                if fresh {
+                    if let Ok(now) = &item {
+                        last = Some(now.clone());
+                    }
+                    if send.send(item).await.is_err() {
+                        return;
+                    }
+                }
+                if terminal {
+                    return;
+                }
+                tokio::select! {
+                    changed = progress.changed() => if changed.is_err() { return },
+                    () = shutdown.cancelled() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(receive),
+        )))
+    }
 }
 
 /// Serves the control service on `listener` over TLS with `identity` (the

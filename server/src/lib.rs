@@ -5,6 +5,7 @@
 //! [`stream::FrameProcessor`].
 
 pub mod auth;
+pub mod calibration_views;
 pub mod control;
 pub mod pipeline;
 pub mod session;

@@ -3,7 +3,8 @@
 //! The server restarts (graceful: it drains and says Goodbye) while several
 //! headsets stream through the headset's own reconnect loop
 //! (`surgnav_hmd::runner::stream`): every one of them comes back to the
-//! new server, into the session it was in, and is served again.
+//! new server, into the session it was in, and is served again. The new server knows them
+//! from their device records (`<state-dir>/devices/`), so its Welcome says `resumed`.
 
 use std::collections::BTreeSet;
 use std::time::Duration;
@@ -12,7 +13,8 @@ use bytes::Bytes;
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, StreamReport, stream};
 use surgnav_hmd::source::{CameraSpec, ReplayFrame, ReplayPixels, ReplaySource};
-use surgnav_server::stream::StreamEvent;
+use surgnav_server::session::devices::DeviceRegistry;
+use surgnav_server::stream::{StreamConfig, StreamEvent};
 use surgnav_tests::*;
 use tokio::sync::broadcast;
 
@@ -34,6 +36,13 @@ fn replay() -> ReplaySource {
     .unwrap()
 }
 
+/// The test config, keeping device records under `state`.
+fn config_in(state: &std::path::Path) -> StreamConfig {
+    let mut config = config();
+    config.devices = Some(DeviceRegistry::open(state));
+    config
+}
+
 /// Waits until the server has sent `count` updates to every device in
 /// `DEVICES`.
 async fn every_device_served(events: &mut broadcast::Receiver<StreamEvent>, count: usize) {
@@ -51,7 +60,7 @@ async fn every_device_served(events: &mut broadcast::Receiver<StreamEvent>, coun
 async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
     let state = tempfile::tempdir().unwrap();
     let first = start_in(
-        config(),
+        config_in(state.path()),
         echo(),
         state.path(),
         "127.0.0.1:0".parse().unwrap(),
@@ -98,7 +107,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
     // fingerprint holds. The port may take a moment to come free.
     let second = tokio::time::timeout(WAIT, async {
         loop {
-            match try_start_in(config(), echo(), state.path(), address).await {
+            match try_start_in(config_in(state.path()), echo(), state.path(), address).await {
                 Some(server) => return server,
                 None => tokio::task::yield_now().await,
             }
@@ -117,11 +126,8 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
         {
             // The session it was in (the headset names it on reconnect).
             assert_eq!(session_id, "default", "{device_id}");
-            // Known limit: the stream server's join registry
-            // (surgnav_core::stream::sessions) lives in memory, so a new
-            // server process has not seen the device and says so. The
-            // session's own state is kept by the session store.
-            assert!(!resumed, "{device_id}");
+            // The new server process read the device's record.
+            assert!(resumed, "{device_id}");
             joined.insert(device_id);
         }
     }
@@ -138,7 +144,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
         assert!(report.reconnects >= 1, "{report:?}");
         // Updates are datagrams: one may be lost, not most of six.
         assert!(report.updates >= 3, "{report:?}");
-        assert!(!report.resumed, "{report:?}");
+        assert!(report.resumed, "{report:?}");
     }
     assert!(
         second

@@ -113,6 +113,117 @@ pub enum Command {
         #[command(subcommand)]
         action: SessionAction,
     },
+    /// What the server keeps for a headset across sessions and restarts: sessions joined,
+    /// accepted camera intrinsics and time offset, its latest device steps.
+    Device {
+        /// The headset's device id.
+        device: String,
+    },
+    /// A headset's own camera calibration from a printed ChArUco board (kept per device).
+    CameraCalibration {
+        #[command(subcommand)]
+        action: CameraCalibrationAction,
+    },
+    /// A headset's frame-to-pose time offset, from a static body in view while the wearer
+    /// moves the head (kept per device).
+    TimeOffset {
+        #[command(subcommand)]
+        action: TimeOffsetAction,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum CameraCalibrationAction {
+    /// Start collecting board views from the headset's frames; prints the first status.
+    Start {
+        /// The headset.
+        #[arg(long)]
+        device: String,
+        /// Its camera (default: its only camera).
+        #[arg(long)]
+        camera: Option<u32>,
+        /// Longest collection, seconds (default: the server's, 120 s).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Follow it until it has a result or fails.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Follow it: views, coverage, missing tilts, refusals; then the result.
+    Watch {
+        #[arg(long)]
+        device: String,
+    },
+    /// Calibrate now with the views so far.
+    Finish {
+        #[arg(long)]
+        device: String,
+    },
+    /// Stop collecting; the intrinsics in force stay.
+    Cancel {
+        #[arg(long)]
+        device: String,
+    },
+    /// Put the pending intrinsics in force for the headset (kept in its device record).
+    Accept {
+        #[arg(long)]
+        device: String,
+    },
+    /// Discard the pending intrinsics; those in force stay.
+    Reject {
+        #[arg(long)]
+        device: String,
+    },
+    /// The latest camera calibration's status.
+    Show {
+        #[arg(long)]
+        device: String,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TimeOffsetAction {
+    /// Start collecting the static body's poses from the headset's frames.
+    Start {
+        #[arg(long)]
+        device: String,
+        /// The static body (default: the application's static reference, else its
+        /// patient reference).
+        #[arg(long)]
+        body: Option<String>,
+        /// Span of headset time to collect, seconds (default 6 s).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Follow it until it has a result or fails.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Follow it to its result or refusal.
+    Watch {
+        #[arg(long)]
+        device: String,
+    },
+    /// Stop collecting; the offset in force stays.
+    Cancel {
+        #[arg(long)]
+        device: String,
+    },
+    /// Put the pending offset in force: the headset's frames are re-stamped from its pose
+    /// stream (kept in its device record).
+    Accept {
+        #[arg(long)]
+        device: String,
+    },
+    /// Discard the pending offset; the one in force stays.
+    Reject {
+        #[arg(long)]
+        device: String,
+    },
+    /// The latest estimate's status.
+    Show {
+        #[arg(long)]
+        device: String,
+    },
 }
 
 #[derive(Debug, Subcommand)]

@@ -301,6 +301,161 @@ impl Client {
         Ok(self.inner.verify_landmark(request).await?.into_inner())
     }
 
+    pub async fn get_device_record(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::DeviceRecord, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.get_device_record(request).await?.into_inner())
+    }
+
+    pub async fn start_camera_calibration(
+        &mut self,
+        message: v1::StartCameraCalibration,
+    ) -> Result<v1::CameraCalibrationStatus, ClientError> {
+        let request = self.request(message);
+        Ok(self
+            .inner
+            .start_camera_calibration(request)
+            .await?
+            .into_inner())
+    }
+
+    /// Follows the device's camera calibration until it leaves collecting, calling
+    /// `on_status` with every change; returns the last status.
+    pub async fn follow_camera_calibration(
+        &mut self,
+        device_id: &str,
+        mut on_status: impl FnMut(&v1::CameraCalibrationStatus),
+    ) -> Result<v1::CameraCalibrationStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        let mut stream = self
+            .inner
+            .watch_camera_calibration(request)
+            .await?
+            .into_inner();
+        let mut last = None;
+        while let Some(status) = stream.message().await? {
+            on_status(&status);
+            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
+            last = Some(status);
+            if ended {
+                break;
+            }
+        }
+        match last {
+            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
+            _ => Err(ClientError::WatchEnded {
+                calibration_id: format!("camera calibration of {device_id}"),
+            }),
+        }
+    }
+
+    pub async fn finish_camera_calibration(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::CameraCalibrationStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self
+            .inner
+            .finish_camera_calibration(request)
+            .await?
+            .into_inner())
+    }
+
+    pub async fn cancel_camera_calibration(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::CameraCalibrationStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self
+            .inner
+            .cancel_camera_calibration(request)
+            .await?
+            .into_inner())
+    }
+
+    pub async fn accept_camera_calibration(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::DeviceRecord, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self
+            .inner
+            .accept_camera_calibration(request)
+            .await?
+            .into_inner())
+    }
+
+    pub async fn reject_camera_calibration(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::CameraCalibrationStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self
+            .inner
+            .reject_camera_calibration(request)
+            .await?
+            .into_inner())
+    }
+
+    pub async fn start_time_offset(
+        &mut self,
+        message: v1::StartTimeOffset,
+    ) -> Result<v1::TimeOffsetStatus, ClientError> {
+        let request = self.request(message);
+        Ok(self.inner.start_time_offset(request).await?.into_inner())
+    }
+
+    /// Follows the device's time-offset estimate until it leaves collecting.
+    pub async fn follow_time_offset(
+        &mut self,
+        device_id: &str,
+        mut on_status: impl FnMut(&v1::TimeOffsetStatus),
+    ) -> Result<v1::TimeOffsetStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        let mut stream = self.inner.watch_time_offset(request).await?.into_inner();
+        let mut last = None;
+        while let Some(status) = stream.message().await? {
+            on_status(&status);
+            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
+            last = Some(status);
+            if ended {
+                break;
+            }
+        }
+        match last {
+            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
+            _ => Err(ClientError::WatchEnded {
+                calibration_id: format!("time-offset estimate of {device_id}"),
+            }),
+        }
+    }
+
+    pub async fn cancel_time_offset(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::TimeOffsetStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.cancel_time_offset(request).await?.into_inner())
+    }
+
+    pub async fn accept_time_offset(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::DeviceRecord, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.accept_time_offset(request).await?.into_inner())
+    }
+
+    pub async fn reject_time_offset(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::TimeOffsetStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.reject_time_offset(request).await?.into_inner())
+    }
+
     pub async fn get_session(
         &mut self,
         message: v1::GetSessionRequest,
@@ -334,6 +489,12 @@ pub fn is_terminal(phase: v1::CalibrationPhase) -> bool {
             | v1::CalibrationPhase::Capturing
             | v1::CalibrationPhase::Computing
     )
+}
+
+fn device_ref(device_id: &str) -> v1::DeviceRef {
+    v1::DeviceRef {
+        device_id: device_id.to_owned(),
+    }
 }
 
 #[cfg(test)]

@@ -28,6 +28,11 @@
 //! | `registration nudge --axis x\|y\|z (--translate-mm V \| --rotate-deg V)`, `--delta M00,…,M33`, `--undo` | NudgeRegistration |
 //! | `verify NAME [--tool T] [--device D] [--duration S]` | VerifyLandmark |
 //! | `session show\|save\|load` | GetSession / SaveSession / LoadSession |
+//! | `device D` | GetDeviceRecord |
+//! | `camera-calibration start --device D [--camera N] [--duration S] [--wait]` | StartCameraCalibration (+ WatchCameraCalibration) |
+//! | `camera-calibration watch\|finish\|cancel\|accept\|reject\|show --device D` | WatchCameraCalibration / FinishCameraCalibration / CancelCameraCalibration / AcceptCameraCalibration / RejectCameraCalibration / GetDeviceRecord |
+//! | `time-offset start --device D [--body B] [--duration S] [--wait]` | StartTimeOffset (+ WatchTimeOffset) |
+//! | `time-offset watch\|cancel\|accept\|reject\|show --device D` | WatchTimeOffset / CancelTimeOffset / AcceptTimeOffset / RejectTimeOffset / GetDeviceRecord |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
 //!
@@ -40,11 +45,12 @@
 //!
 //! - [`cli`]: the clap definitions.
 //! - [`client`]: all gRPC plumbing (connect, token, status → error).
-//! - [`report`]: wire messages → JSON views and text, pure and unit-tested.
+//! - [`report`], [`device_report`]: wire messages → JSON views and text, pure and unit-tested.
 //! - [`offline`], [`pose_file`]: the offline commands.
 
 pub mod cli;
 pub mod client;
+pub mod device_report;
 pub mod offline;
 pub mod pose_file;
 pub mod report;

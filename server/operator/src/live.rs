@@ -5,10 +5,13 @@ use std::io::{IsTerminal, Write};
 use std::process::ExitCode;
 
 use surgnav_operator::cli::{
-    Axis, CalibrationAction, Command, LandmarkAction, Method, NudgeArgs, RegistrationAction,
-    ServerArgs, SessionAction, VerifyArgs, WatchArgs,
+    Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
+    RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs, WatchArgs,
 };
 use surgnav_operator::client::Client;
+use surgnav_operator::device_report::{
+    CameraCalibrationReport, DeviceRecordReport, TimeOffsetReport,
+};
 use surgnav_operator::report::{
     CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, RegistrationReport,
     RejectReport, ServerInfoReport, SessionReport, SessionsReport, TrackingLine, UndoReport,
@@ -91,6 +94,18 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
             registration(&mut client, session_id, action, json).await?;
         }
         Command::Verify(args) => return verify(&mut client, session_id, args, json).await,
+        Command::Device { device } => {
+            let record = client.get_device_record(device).await?;
+            print(
+                json,
+                &DeviceRecordReport::from(&record),
+                DeviceRecordReport::to_text,
+            );
+        }
+        Command::CameraCalibration { action } => {
+            return camera_calibration(&mut client, action, json).await;
+        }
+        Command::TimeOffset { action } => return time_offset(&mut client, action, json).await,
         Command::Session { action } => {
             let snapshot = match action {
                 SessionAction::Show => {
@@ -429,4 +444,222 @@ async fn verify(
     } else {
         ExitCode::from(EXIT_FLAGGED)
     })
+}
+
+/// Prints a stream of statuses: JSON lines, one line rewritten in place on a terminal, or a
+/// line per change.
+struct Lines {
+    json: bool,
+    in_place: bool,
+}
+
+impl Lines {
+    fn new(json: bool) -> Self {
+        Self {
+            json,
+            in_place: !json && std::io::stdout().is_terminal(),
+        }
+    }
+    fn show<T: serde::Serialize>(&self, report: &T, line: String) {
+        if self.json {
+            print_json_line(report);
+        } else if self.in_place {
+            print!("\r\x1b[2K{line}");
+            let _ = std::io::stdout().flush();
+        } else {
+            println!("{line}");
+        }
+    }
+    fn end(&self) {
+        if self.in_place {
+            println!();
+        }
+    }
+}
+
+async fn camera_calibration(
+    client: &mut Client,
+    action: &CameraCalibrationAction,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use CameraCalibrationAction as A;
+    let status = match action {
+        A::Start {
+            device,
+            camera,
+            duration,
+            wait,
+        } => {
+            let status = client
+                .start_camera_calibration(v1::StartCameraCalibration {
+                    device_id: device.clone(),
+                    camera_id: *camera,
+                    duration_s: seconds(*duration),
+                })
+                .await?;
+            if !*wait {
+                print(json, &CameraCalibrationReport::from(&status), |r| {
+                    format!(
+                        "{}show the board from several sides; follow: surgnav camera-calibration watch --device {device}\n",
+                        r.to_text()
+                    )
+                });
+                return Ok(ExitCode::SUCCESS);
+            }
+            return follow_camera(client, device, json).await;
+        }
+        A::Watch { device } => return follow_camera(client, device, json).await,
+        A::Finish { device } => client.finish_camera_calibration(device).await?,
+        A::Cancel { device } => client.cancel_camera_calibration(device).await?,
+        A::Reject { device } => client.reject_camera_calibration(device).await?,
+        A::Accept { device } => {
+            let record = client.accept_camera_calibration(device).await?;
+            print(json, &DeviceRecordReport::from(&record), |r| {
+                format!("accepted: in force for {device}'s frames\n{}", r.to_text())
+            });
+            return Ok(ExitCode::SUCCESS);
+        }
+        A::Show { device } => {
+            let record = client.get_device_record(device).await?;
+            let status = record.camera_calibration.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "device {device} has had no camera calibration since the server started"
+                )
+            })?;
+            print(
+                json,
+                &CameraCalibrationReport::from(&status),
+                CameraCalibrationReport::to_text,
+            );
+            return Ok(ExitCode::SUCCESS);
+        }
+    };
+    print(
+        json,
+        &CameraCalibrationReport::from(&status),
+        CameraCalibrationReport::to_text,
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn follow_camera(client: &mut Client, device: &str, json: bool) -> anyhow::Result<ExitCode> {
+    let lines = Lines::new(json);
+    let last = client
+        .follow_camera_calibration(device, |s| {
+            let report = CameraCalibrationReport::from(s);
+            lines.show(&report, report.to_line());
+        })
+        .await;
+    lines.end();
+    let last = last?;
+    let report = CameraCalibrationReport::from(&last);
+    if !json {
+        print!("{}", report.to_text());
+    }
+    match last.phase() {
+        v1::DeviceStepPhase::Failed => anyhow::bail!(
+            "camera calibration {} failed: {}",
+            last.calibration_id,
+            last.failure
+        ),
+        v1::DeviceStepPhase::Cancelled => anyhow::bail!(
+            "camera calibration {} was cancelled; the intrinsics in force stay",
+            last.calibration_id
+        ),
+        _ => Ok(ExitCode::SUCCESS),
+    }
+}
+
+async fn time_offset(
+    client: &mut Client,
+    action: &TimeOffsetAction,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use TimeOffsetAction as A;
+    let status = match action {
+        A::Start {
+            device,
+            body,
+            duration,
+            wait,
+        } => {
+            let status = client
+                .start_time_offset(v1::StartTimeOffset {
+                    device_id: device.clone(),
+                    body_id: body.clone().unwrap_or_default(),
+                    duration_s: seconds(*duration),
+                })
+                .await?;
+            if !*wait {
+                print(json, &TimeOffsetReport::from(&status), |r| {
+                    format!(
+                        "{}look at the static body and move the head naturally; follow: surgnav time-offset watch --device {device}\n",
+                        r.to_text()
+                    )
+                });
+                return Ok(ExitCode::SUCCESS);
+            }
+            return follow_offset(client, device, json).await;
+        }
+        A::Watch { device } => return follow_offset(client, device, json).await,
+        A::Cancel { device } => client.cancel_time_offset(device).await?,
+        A::Reject { device } => client.reject_time_offset(device).await?,
+        A::Accept { device } => {
+            let record = client.accept_time_offset(device).await?;
+            print(json, &DeviceRecordReport::from(&record), |r| {
+                format!(
+                    "accepted: {device}'s frames are re-stamped from its pose stream\n{}",
+                    r.to_text()
+                )
+            });
+            return Ok(ExitCode::SUCCESS);
+        }
+        A::Show { device } => {
+            let record = client.get_device_record(device).await?;
+            let status = record.time_offset_estimate.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "device {device} has had no time-offset estimate since the server started"
+                )
+            })?;
+            print(
+                json,
+                &TimeOffsetReport::from(&status),
+                TimeOffsetReport::to_text,
+            );
+            return Ok(ExitCode::SUCCESS);
+        }
+    };
+    print(
+        json,
+        &TimeOffsetReport::from(&status),
+        TimeOffsetReport::to_text,
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn follow_offset(client: &mut Client, device: &str, json: bool) -> anyhow::Result<ExitCode> {
+    let lines = Lines::new(json);
+    let last = client
+        .follow_time_offset(device, |s| {
+            let report = TimeOffsetReport::from(s);
+            lines.show(&report, report.to_line());
+        })
+        .await;
+    lines.end();
+    let last = last?;
+    if !json {
+        print!("{}", TimeOffsetReport::from(&last).to_text());
+    }
+    match last.phase() {
+        v1::DeviceStepPhase::Failed => anyhow::bail!(
+            "time-offset estimate {} failed: {}",
+            last.estimate_id,
+            last.failure
+        ),
+        v1::DeviceStepPhase::Cancelled => anyhow::bail!(
+            "time-offset estimate {} was cancelled; the offset in force stays",
+            last.estimate_id
+        ),
+        _ => Ok(ExitCode::SUCCESS),
+    }
 }

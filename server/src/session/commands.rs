@@ -179,6 +179,42 @@ impl SessionHub {
         }
     }
 
+    /// `device_id`: the headset sending the command, calibrated unless the request names
+    /// another.
+    pub fn start_camera_calibration_command(
+        &self,
+        request: &v1::StartCameraCalibration,
+        device_id: Option<&str>,
+    ) -> Result<v1::CameraCalibrationStatus, SessionError> {
+        let device = optional(&request.device_id).or(device_id).ok_or_else(|| {
+            invalid(
+                "surgnav.v1.StartCameraCalibration.device_id",
+                "missing (name the headset)",
+            )
+        })?;
+        self.start_camera_calibration(device, request.camera_id, duration(request.duration_s))
+            .map(|s| v1::CameraCalibrationStatus::from(&s))
+    }
+
+    pub fn start_time_offset_command(
+        &self,
+        request: &v1::StartTimeOffset,
+        device_id: Option<&str>,
+    ) -> Result<v1::TimeOffsetStatus, SessionError> {
+        let device = optional(&request.device_id).or(device_id).ok_or_else(|| {
+            invalid(
+                "surgnav.v1.StartTimeOffset.device_id",
+                "missing (name the headset)",
+            )
+        })?;
+        self.start_time_offset(
+            device,
+            optional(&request.body_id),
+            duration(request.duration_s),
+        )
+        .map(|s| v1::TimeOffsetStatus::from(&s))
+    }
+
     /// One headset command, answered as the wearer's headset shows it.
     pub async fn headset_command(
         &self,
@@ -231,6 +267,12 @@ impl SessionHub {
                     .await
                     .map(Out::Verification)
             }
+            Some(C::StartCameraCalibration(r)) => self
+                .start_camera_calibration_command(&r, device)
+                .map(Out::CameraCalibration),
+            Some(C::StartTimeOffset(r)) => self
+                .start_time_offset_command(&r, device)
+                .map(Out::TimeOffset),
             Some(C::SetAppearance(_)) => Err(SessionError::NotReady(
                 "appearance changes are applied on the headset itself; the server does not relay them to other headsets".to_owned(),
             )),

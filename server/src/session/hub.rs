@@ -20,6 +20,8 @@ use surgnav_vision::TrackerOptions;
 use tokio::sync::{broadcast, watch};
 use tracing::{error, info, warn};
 
+use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
+use super::devices::DeviceRegistry;
 use super::state::{NavigationSession, Observation, SessionConfig, SessionError};
 use super::store::SessionStore;
 use crate::pipeline::{Pipeline, PipelineError};
@@ -116,6 +118,7 @@ struct Inner {
     default_session: String,
     sessions: Mutex<BTreeMap<String, Arc<SessionCell>>>,
     clock: Clock,
+    devices: Devices,
 }
 
 /// All sessions of the server; cheap to clone.
@@ -164,6 +167,11 @@ impl SessionHub {
                 default_session: default_session.to_owned(),
                 sessions: Mutex::new(BTreeMap::new()),
                 clock: Clock::new(),
+                // Device records live beside the session files.
+                devices: Devices::new(
+                    state_dir.map_or_else(DeviceRegistry::in_memory, DeviceRegistry::open),
+                    DeviceStepConfig::default(),
+                ),
             }),
         };
         let cell = hub.open(default_session);
@@ -210,6 +218,24 @@ impl SessionHub {
 
     pub fn application(&self) -> &Application {
         &self.inner.application
+    }
+
+    /// Sets up the device steps (board, collector, time-offset limits). Call right after
+    /// [`Self::new`], before the hub is cloned; on a shared hub it is refused (logged).
+    pub fn with_device_steps(mut self, config: DeviceStepConfig) -> Self {
+        match Arc::get_mut(&mut self.inner) {
+            Some(inner) => inner.devices.config = config,
+            None => error!("device step settings ignored: the session hub is already shared"),
+        }
+        self
+    }
+
+    pub(crate) fn devices(&self) -> &Devices {
+        &self.inner.devices
+    }
+
+    pub(crate) fn now_ns(&self) -> i64 {
+        self.inner.clock.now_ns()
     }
 
     pub fn default_session(&self) -> &str {
@@ -276,6 +302,7 @@ impl SessionHub {
                 Box::new(SessionProcessor {
                     pipeline,
                     cell,
+                    device: self.device(device_id),
                     device_id: device_id.to_owned(),
                     applied_version: 0,
                 })
@@ -300,6 +327,7 @@ impl SessionHub {
                 cell.changed();
             }
         }
+        self.inner.devices.tick(now_ns);
     }
 
     /// Runs [`Self::tick`] every `period` until the hub is dropped.
@@ -582,6 +610,8 @@ impl SessionHub {
 pub struct SessionProcessor {
     pipeline: Pipeline,
     cell: Arc<SessionCell>,
+    /// The headset's own state: accepted intrinsics and time offset, its steps.
+    device: Arc<DeviceCell>,
     device_id: String,
     applied_version: u64,
 }
@@ -603,13 +633,18 @@ impl SessionProcessor {
 impl FrameProcessor for SessionProcessor {
     fn process(
         &mut self,
-        frame: CameraFrame,
-        intrinsics: &Intrinsics,
+        mut frame: CameraFrame,
+        announced: &Intrinsics,
     ) -> Result<TrackingUpdate, FrameError> {
         self.sync();
+        let now_ns = self.cell.clock.now_ns();
+        // The stream server already gave it the frame's pose; a processor driven directly
+        // (tests, the offline tracker) gives it here (a repeated stamp is left out).
+        self.device.frame_received(&frame);
+        let intrinsics = self.device.prepare(&mut frame, announced, now_ns);
         let output = self
             .pipeline
-            .process(&frame, intrinsics)
+            .process(&frame, &intrinsics)
             .map_err(|e: PipelineError| FrameError {
                 sequence: frame.sequence,
                 message: e.to_string(),
@@ -626,6 +661,15 @@ impl FrameProcessor for SessionProcessor {
             .collect();
         self.cell
             .observe(&self.device_id, frame.capture_time_ns, &measured);
+        let camera_from_bodies: Vec<(String, Isometry3<f64>)> = output
+            .measurements
+            .bodies
+            .iter()
+            .filter(|m| m.ambiguity != surgnav_vision::Ambiguity::Unresolved)
+            .map(|m| (m.body.clone(), m.camera_from_body))
+            .collect();
+        self.device
+            .observe(frame.capture_time_ns, &camera_from_bodies, now_ns);
         // Copied for watchers only when there are some: this runs on every frame.
         if self.cell.updates.receiver_count() > 0 {
             let _ = self
@@ -660,5 +704,13 @@ impl crate::stream::ProcessorFactory for SessionHub {
 
     fn create_in_session(&self, device_id: &str, session_id: &str) -> Box<dyn FrameProcessor> {
         self.processor(device_id, session_id)
+    }
+
+    fn frame_received(&self, device_id: &str, frame: &CameraFrame) {
+        self.device(device_id).frame_received(frame);
+    }
+
+    fn devices(&self) -> Option<DeviceRegistry> {
+        Some(self.inner.devices.registry.clone())
     }
 }

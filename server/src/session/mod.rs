@@ -4,10 +4,15 @@
 //!
 //! - [`state`]: the pure session state machine, fed with raw measurements.
 //! - [`store`]: session files, written atomically.
+//! - [`devices`]: device files (sessions joined, accepted intrinsics and time offset), written
+//!   atomically, and the registry the stream server and the hub share.
 //! - [`hub`]: the shell: sessions behind locks, the per-headset processor
 //!   that feeds them, watchers, persistence, headset commands.
 
 mod commands;
+pub mod device_hub;
+pub mod device_steps;
+pub mod devices;
 pub mod hub;
 pub mod state;
 pub mod store;

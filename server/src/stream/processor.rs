@@ -42,6 +42,17 @@ pub trait ProcessorFactory: Send + Sync + 'static {
     fn create_in_session(&self, device_id: &str, _session_id: &str) -> Box<dyn FrameProcessor> {
         self.create(device_id)
     }
+
+    /// Sees every decoded frame of a headset as it arrives, before latest wins drops any (the
+    /// session hub keeps each device's stream of stamped camera poses from it). Must be
+    /// quick: it runs on the frame's receiving task. By default nothing.
+    fn frame_received(&self, _device_id: &str, _frame: &CameraFrame) {}
+
+    /// The device records this factory keeps, if any: the stream server notes joins in them
+    /// when its config names none, so a device resumes across restarts.
+    fn devices(&self) -> Option<crate::session::devices::DeviceRegistry> {
+        None
+    }
 }
 
 /// Answers a headset's commands (calibrations, captures, registration).

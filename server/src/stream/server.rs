@@ -80,6 +80,10 @@ pub struct StreamConfig {
     pub drain_timeout: Duration,
     /// How often per-headset statistics are logged.
     pub stats_interval: Duration,
+    /// The device records (state directory): a device that joined a session in an earlier
+    /// run of the server resumes there and its Welcome says `resumed`. `None`: joins are
+    /// remembered for this run only.
+    pub devices: Option<crate::session::devices::DeviceRegistry>,
 }
 
 impl StreamConfig {
@@ -93,6 +97,7 @@ impl StreamConfig {
             frame_timeout: Duration::from_secs(2),
             drain_timeout: Duration::from_secs(3),
             stats_interval: Duration::from_secs(10),
+            devices: None,
         }
     }
 }
@@ -224,9 +229,17 @@ pub struct StreamHandle {
 }
 
 impl StreamServer {
-    pub fn new(config: StreamConfig, factory: impl ProcessorFactory) -> Self {
+    pub fn new(mut config: StreamConfig, factory: impl ProcessorFactory) -> Self {
+        if config.devices.is_none() {
+            config.devices = factory.devices();
+        }
         let (events, _) = broadcast::channel(EVENT_QUEUE);
-        let sessions = Sessions::new(config.default_session.clone());
+        let mut sessions = Sessions::new(config.default_session.clone());
+        if let Some(devices) = &config.devices {
+            for (device_id, session_id) in devices.last_sessions() {
+                sessions.remember(&device_id, &session_id);
+            }
+        }
         Self {
             shared: Arc::new(Shared {
                 config,
@@ -612,6 +625,11 @@ fn check_hello(
     headset.session_id = joined.session_id.clone();
     let replaced = headset.connection.replace(connection.clone());
     drop(state);
+    let known = shared
+        .config
+        .devices
+        .as_ref()
+        .is_some_and(|devices| devices.joined(&hello.device_id, &joined.session_id));
     if let Some(old) = replaced {
         info!(device = %hello.device_id, "a new connection of this device replaces its old one");
         old.close(
@@ -620,7 +638,11 @@ fn check_hello(
         );
     }
     Ok((
-        (joined.session_id, joined.connection, joined.resumed),
+        (
+            joined.session_id,
+            joined.connection,
+            joined.resumed || known,
+        ),
         cameras,
     ))
 }
@@ -992,6 +1014,8 @@ async fn read_frame(link: Arc<Link>, mut recv: quinn::RecvStream) {
         Ok(frame) => frame,
         Err(e) => return link.refuse_frame(sequence, format!("frame {sequence}: {e}")),
     };
+    // Every frame's stamped pose, dropped or not, feeds the device's pose stream.
+    link.shared.factory.frame_received(&link.device_id, &frame);
     let intrinsics = match frame
         .intrinsics_override
         .or_else(|| link.cameras.get(&frame.camera_id).copied())

@@ -2,8 +2,10 @@
 //! data: the shells' session state machine produces these, `surgnav-proto`
 //! converts them to the wire, the session file stores them.
 
+mod device;
 mod record;
 mod step;
 
+pub use device::*;
 pub use record::*;
 pub use step::*;

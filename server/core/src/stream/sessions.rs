@@ -135,6 +135,27 @@ impl Sessions {
         })
     }
 
+    /// Seeds the registry with a device that joined `session_id` in an earlier run of the
+    /// server (from its device record): it resumes there, unconnected until it joins. Returns
+    /// whether the session exists here (an unknown one is not made up).
+    pub fn remember(&mut self, device_id: &str, session_id: &str) -> bool {
+        if device_id.is_empty() || self.session_of(device_id).is_some() {
+            return false;
+        }
+        let Some(session) = self.sessions.get_mut(session_id) else {
+            return false;
+        };
+        session.devices.insert(
+            device_id.to_owned(),
+            DeviceEntry {
+                device_id: device_id.to_owned(),
+                connection: None,
+                joins: 1,
+            },
+        );
+        true
+    }
+
     /// Marks the device gone if `connection` is still its connection.
     /// Returns whether it was.
     pub fn leave(&mut self, device_id: &str, connection: ConnectionId) -> bool {
@@ -235,6 +256,21 @@ mod tests {
         let third = sessions.join("hl2-a", "", &LIMITS).unwrap();
         assert!(third.resumed);
         assert_eq!(third.replaces, None);
+    }
+
+    #[test]
+    fn a_remembered_device_resumes_without_counting_as_connected() {
+        let mut sessions = Sessions::new("default");
+        assert!(sessions.remember("hl2-a", "default"));
+        assert!(
+            !sessions.remember("hl2-b", "or-9"),
+            "unknown sessions are not made up"
+        );
+        assert_eq!(sessions.connected(), 0);
+        let joined = sessions.join("hl2-a", "", &LIMITS).unwrap();
+        assert!(joined.resumed);
+        assert_eq!(joined.replaces, None);
+        assert!(!sessions.join("hl2-b", "", &LIMITS).unwrap().resumed);
     }
 
     #[test]

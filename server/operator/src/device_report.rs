@@ -1,0 +1,571 @@
+//! Views of a headset's device record and device steps (camera calibration, time offset):
+//! wire messages → JSON-serialisable reports and text. Pure, unit-tested.
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+use surgnav_proto::v1;
+
+/// An announced focal length off by more than this is worth a warning, percent (as issue 8
+/// warns for print scale).
+const FOCAL_WARN_PCT: f64 = 0.5;
+
+pub fn device_phase_name(phase: v1::DeviceStepPhase) -> &'static str {
+    match phase {
+        v1::DeviceStepPhase::Unspecified => "unspecified",
+        v1::DeviceStepPhase::Collecting => "collecting",
+        v1::DeviceStepPhase::Pending => "pending",
+        v1::DeviceStepPhase::Accepted => "accepted",
+        v1::DeviceStepPhase::Rejected => "rejected",
+        v1::DeviceStepPhase::Failed => "failed",
+        v1::DeviceStepPhase::Cancelled => "cancelled",
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IntrinsicsView {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    pub distortion: Vec<f64>,
+}
+
+impl From<&v1::CameraIntrinsics> for IntrinsicsView {
+    fn from(k: &v1::CameraIntrinsics) -> Self {
+        Self {
+            width_px: k.width_px,
+            height_px: k.height_px,
+            fx_px: k.fx_px,
+            fy_px: k.fy_px,
+            cx_px: k.cx_px,
+            cy_px: k.cy_px,
+            distortion: k
+                .distortion
+                .as_ref()
+                .map(|d| d.coefficients.clone())
+                .unwrap_or_default(),
+        }
+    }
+}
+
+impl IntrinsicsView {
+    fn to_text(&self) -> String {
+        let mut out = format!(
+            "{}x{} px, f ({:.2}, {:.2}) px, c ({:.2}, {:.2}) px",
+            self.width_px, self.height_px, self.fx_px, self.fy_px, self.cx_px, self.cy_px
+        );
+        if !self.distortion.is_empty() {
+            let d: Vec<String> = self.distortion.iter().map(|v| format!("{v:.4}")).collect();
+            let _ = write!(out, ", distortion [{}]", d.join(", "));
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IntrinsicsEstimateReport {
+    pub camera_id: u32,
+    pub intrinsics: Option<IntrinsicsView>,
+    pub announced: Option<IntrinsicsView>,
+    pub method: String,
+    pub board: String,
+    pub reprojection_rms_px: f64,
+    pub views_used: u32,
+    pub intrinsics_std_px: Vec<f64>,
+    pub announced_focal_error_pct: Vec<f64>,
+    pub announced_principal_point_error_px: Vec<f64>,
+    pub estimated_unix_ms: u64,
+    pub accepted_unix_ms: Option<u64>,
+}
+
+impl From<&v1::CameraIntrinsicsEstimate> for IntrinsicsEstimateReport {
+    fn from(e: &v1::CameraIntrinsicsEstimate) -> Self {
+        Self {
+            camera_id: e.camera_id,
+            intrinsics: e.intrinsics.as_ref().map(IntrinsicsView::from),
+            announced: e.announced.as_ref().map(IntrinsicsView::from),
+            method: e.method.clone(),
+            board: e.board.clone(),
+            reprojection_rms_px: e.reprojection_rms_px,
+            views_used: e.views_used,
+            intrinsics_std_px: e.intrinsics_std_px.clone(),
+            announced_focal_error_pct: e.announced_focal_error_pct.clone(),
+            announced_principal_point_error_px: e.announced_principal_point_error_px.clone(),
+            estimated_unix_ms: e.estimated_unix_ms,
+            accepted_unix_ms: (e.accepted_unix_ms != 0).then_some(e.accepted_unix_ms),
+        }
+    }
+}
+
+fn pair(v: &[f64], digits: usize) -> String {
+    match v {
+        [a, b] => format!("({a:+.digits$}, {b:+.digits$})"),
+        _ => "-".to_owned(),
+    }
+}
+
+impl IntrinsicsEstimateReport {
+    pub fn to_text(&self) -> String {
+        let mut out = String::new();
+        let _ = writeln!(
+            out,
+            "camera {}: {} from {} views, reprojection {:.3} px RMS ({})",
+            self.camera_id, self.method, self.views_used, self.reprojection_rms_px, self.board
+        );
+        if let Some(k) = &self.intrinsics {
+            let _ = writeln!(out, "  estimated: {}", k.to_text());
+        }
+        if let Some(k) = &self.announced {
+            let _ = writeln!(out, "  announced: {}", k.to_text());
+        }
+        let _ = writeln!(
+            out,
+            "  announced off by: focal {} %, principal point {} px",
+            pair(&self.announced_focal_error_pct, 2),
+            pair(&self.announced_principal_point_error_px, 1)
+        );
+        if self
+            .announced_focal_error_pct
+            .iter()
+            .any(|e| e.abs() > FOCAL_WARN_PCT)
+        {
+            let _ = writeln!(
+                out,
+                "  warning: the headset's own focal length is off by more than {FOCAL_WARN_PCT} %"
+            );
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefusalView {
+    pub frame_sequence: u64,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CameraCalibrationReport {
+    pub calibration_id: String,
+    pub device_id: String,
+    pub camera_id: u32,
+    pub phase: &'static str,
+    pub failure: Option<String>,
+    pub frames_seen: u64,
+    pub views_accepted: u32,
+    pub views_required: u32,
+    pub views_refused: u32,
+    pub recent_refusals: Vec<RefusalView>,
+    /// Rows of the coverage grid, top first: `#` covered, `.` not yet.
+    pub coverage_grid: Vec<String>,
+    pub coverage: f64,
+    pub required_coverage: f64,
+    pub missing_tilts: Vec<String>,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub result: Option<IntrinsicsEstimateReport>,
+}
+
+impl From<&v1::CameraCalibrationStatus> for CameraCalibrationReport {
+    fn from(s: &v1::CameraCalibrationStatus) -> Self {
+        let cols = s.grid_cols.max(1) as usize;
+        let coverage_grid = s
+            .covered_cells
+            .chunks(cols)
+            .map(|row| row.iter().map(|&c| if c { '#' } else { '.' }).collect())
+            .collect();
+        Self {
+            calibration_id: s.calibration_id.clone(),
+            device_id: s.device_id.clone(),
+            camera_id: s.camera_id,
+            phase: device_phase_name(s.phase()),
+            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            frames_seen: s.frames_seen,
+            views_accepted: s.views_accepted,
+            views_required: s.views_required,
+            views_refused: s.views_refused,
+            recent_refusals: s
+                .recent_refusals
+                .iter()
+                .map(|r| RefusalView {
+                    frame_sequence: r.frame_sequence,
+                    reason: r.reason.clone(),
+                })
+                .collect(),
+            coverage_grid,
+            coverage: s.coverage,
+            required_coverage: s.required_coverage,
+            missing_tilts: s.missing_tilts.clone(),
+            elapsed_s: s.elapsed_s,
+            duration_s: s.duration_s,
+            result: s.result.as_ref().map(IntrinsicsEstimateReport::from),
+        }
+    }
+}
+
+impl CameraCalibrationReport {
+    /// One line, without a newline (rewritten in place on a terminal).
+    pub fn to_line(&self) -> String {
+        let mut out = format!(
+            "{} {} camera {}: {}, {}/{} views, coverage {:.0}/{:.0} %, {} refused, {:.0}/{:.0} s",
+            self.calibration_id,
+            self.device_id,
+            self.camera_id,
+            self.phase,
+            self.views_accepted,
+            self.views_required,
+            self.coverage * 100.0,
+            self.required_coverage * 100.0,
+            self.views_refused,
+            self.elapsed_s,
+            self.duration_s
+        );
+        if !self.missing_tilts.is_empty() && self.phase == "collecting" {
+            let _ = write!(out, ", tilts missing: {}", self.missing_tilts.join(" "));
+        }
+        out
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut out = self.to_line();
+        out.push('\n');
+        if !self.coverage_grid.is_empty() {
+            out.push_str("  coverage of the image (# seen):\n");
+            for row in &self.coverage_grid {
+                let _ = writeln!(out, "    {row}");
+            }
+        }
+        if !self.missing_tilts.is_empty() {
+            let _ = writeln!(
+                out,
+                "  tilts still missing: {} (turn the board or the head so its face points that way)",
+                self.missing_tilts.join(", ")
+            );
+        }
+        for r in &self.recent_refusals {
+            let _ = writeln!(out, "  refused frame {}: {}", r.frame_sequence, r.reason);
+        }
+        if let Some(why) = &self.failure {
+            let _ = writeln!(out, "  failed: {why}");
+        }
+        if let Some(result) = &self.result {
+            out.push_str(&result.to_text());
+            if self.phase == "pending" {
+                let _ = writeln!(
+                    out,
+                    "  pending: `surgnav camera-calibration accept --device {}` puts it in force",
+                    self.device_id
+                );
+            }
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TimeOffsetEstimateReport {
+    pub offset_ms: f64,
+    pub uncertainty_ms: f64,
+    pub residual_rms_mm: f64,
+    pub uncompensated_residual_rms_mm: f64,
+    pub rms_speed_mm_per_s: f64,
+    pub samples_used: u32,
+    pub body_id: String,
+    pub estimated_unix_ms: u64,
+    pub accepted_unix_ms: Option<u64>,
+}
+
+impl From<&v1::TimeOffsetEstimate> for TimeOffsetEstimateReport {
+    fn from(e: &v1::TimeOffsetEstimate) -> Self {
+        Self {
+            offset_ms: e.offset_ms,
+            uncertainty_ms: e.uncertainty_ms,
+            residual_rms_mm: e.residual_rms_mm,
+            uncompensated_residual_rms_mm: e.uncompensated_residual_rms_mm,
+            rms_speed_mm_per_s: e.rms_speed_mm_per_s,
+            samples_used: e.samples_used,
+            body_id: e.body_id.clone(),
+            estimated_unix_ms: e.estimated_unix_ms,
+            accepted_unix_ms: (e.accepted_unix_ms != 0).then_some(e.accepted_unix_ms),
+        }
+    }
+}
+
+impl TimeOffsetEstimateReport {
+    pub fn to_text(&self) -> String {
+        format!(
+            "time offset {:+.2} ± {:.2} ms (pose late when positive), from {} frames of {}; static body scatter {:.2} mm RMS with it, {:.2} mm without; head speed {:.0} mm/s RMS\n",
+            self.offset_ms,
+            self.uncertainty_ms,
+            self.samples_used,
+            self.body_id,
+            self.residual_rms_mm,
+            self.uncompensated_residual_rms_mm,
+            self.rms_speed_mm_per_s
+        )
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TimeOffsetReport {
+    pub estimate_id: String,
+    pub device_id: String,
+    pub body_id: String,
+    pub phase: &'static str,
+    pub failure: Option<String>,
+    pub samples: u32,
+    pub samples_required: u32,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub result: Option<TimeOffsetEstimateReport>,
+}
+
+impl From<&v1::TimeOffsetStatus> for TimeOffsetReport {
+    fn from(s: &v1::TimeOffsetStatus) -> Self {
+        Self {
+            estimate_id: s.estimate_id.clone(),
+            device_id: s.device_id.clone(),
+            body_id: s.body_id.clone(),
+            phase: device_phase_name(s.phase()),
+            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            samples: s.samples,
+            samples_required: s.samples_required,
+            elapsed_s: s.elapsed_s,
+            duration_s: s.duration_s,
+            result: s.result.as_ref().map(TimeOffsetEstimateReport::from),
+        }
+    }
+}
+
+impl TimeOffsetReport {
+    pub fn to_line(&self) -> String {
+        format!(
+            "{} {} on {}: {}, {} frames ({} required), {:.1}/{:.1} s",
+            self.estimate_id,
+            self.device_id,
+            self.body_id,
+            self.phase,
+            self.samples,
+            self.samples_required,
+            self.elapsed_s,
+            self.duration_s
+        )
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut out = self.to_line();
+        out.push('\n');
+        if let Some(why) = &self.failure {
+            let _ = writeln!(out, "  failed: {why}");
+        }
+        if let Some(result) = &self.result {
+            out.push_str("  ");
+            out.push_str(&result.to_text());
+            if self.phase == "pending" {
+                let _ = writeln!(
+                    out,
+                    "  pending: `surgnav time-offset accept --device {}` puts it in force",
+                    self.device_id
+                );
+            }
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SessionJoinView {
+    pub session_id: String,
+    pub first_joined_unix_ms: u64,
+    pub last_joined_unix_ms: u64,
+    pub joins: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DeviceRecordReport {
+    pub device_id: String,
+    pub file: Option<String>,
+    pub last_session: Option<String>,
+    pub sessions: Vec<SessionJoinView>,
+    /// Accepted, in force.
+    pub cameras: Vec<IntrinsicsEstimateReport>,
+    /// Accepted, in force.
+    pub time_offset: Option<TimeOffsetEstimateReport>,
+    pub camera_calibration: Option<CameraCalibrationReport>,
+    pub time_offset_estimate: Option<TimeOffsetReport>,
+}
+
+impl From<&v1::DeviceRecord> for DeviceRecordReport {
+    fn from(r: &v1::DeviceRecord) -> Self {
+        Self {
+            device_id: r.device_id.clone(),
+            file: (!r.file.is_empty()).then(|| r.file.clone()),
+            last_session: (!r.last_session.is_empty()).then(|| r.last_session.clone()),
+            sessions: r
+                .sessions
+                .iter()
+                .map(|j| SessionJoinView {
+                    session_id: j.session_id.clone(),
+                    first_joined_unix_ms: j.first_joined_unix_ms,
+                    last_joined_unix_ms: j.last_joined_unix_ms,
+                    joins: j.joins,
+                })
+                .collect(),
+            cameras: r
+                .cameras
+                .iter()
+                .map(IntrinsicsEstimateReport::from)
+                .collect(),
+            time_offset: r.time_offset.as_ref().map(TimeOffsetEstimateReport::from),
+            camera_calibration: r
+                .camera_calibration
+                .as_ref()
+                .map(CameraCalibrationReport::from),
+            time_offset_estimate: r.time_offset_estimate.as_ref().map(TimeOffsetReport::from),
+        }
+    }
+}
+
+impl DeviceRecordReport {
+    pub fn to_text(&self) -> String {
+        let mut out = format!(
+            "device {} ({})\n",
+            self.device_id,
+            self.file
+                .as_deref()
+                .unwrap_or("no state directory: in memory")
+        );
+        let sessions: Vec<String> = self
+            .sessions
+            .iter()
+            .map(|j| format!("{} ({} joins)", j.session_id, j.joins))
+            .collect();
+        let _ = writeln!(
+            out,
+            "sessions: {}{}",
+            if sessions.is_empty() {
+                "-".to_owned()
+            } else {
+                sessions.join(", ")
+            },
+            self.last_session
+                .as_ref()
+                .map(|s| format!("; last {s}"))
+                .unwrap_or_default()
+        );
+        if self.cameras.is_empty() {
+            out.push_str("intrinsics: as the headset announces them (none accepted)\n");
+        }
+        for camera in &self.cameras {
+            out.push_str("intrinsics in force: ");
+            out.push_str(&camera.to_text());
+        }
+        match &self.time_offset {
+            Some(t) => {
+                out.push_str("in force: ");
+                out.push_str(&t.to_text());
+            }
+            None => out.push_str("time offset: none accepted (frames keep their stamped pose)\n"),
+        }
+        if let Some(c) = &self.camera_calibration {
+            out.push_str("latest camera calibration: ");
+            out.push_str(&c.to_line());
+            out.push('\n');
+        }
+        if let Some(t) = &self.time_offset_estimate {
+            out.push_str("latest time-offset estimate: ");
+            out.push_str(&t.to_line());
+            out.push('\n');
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status() -> v1::CameraCalibrationStatus {
+        v1::CameraCalibrationStatus {
+            calibration_id: "camera-1".to_owned(),
+            device_id: "hl2-a".to_owned(),
+            camera_id: 0,
+            phase: v1::DeviceStepPhase::Collecting.into(),
+            views_accepted: 3,
+            views_required: 12,
+            views_refused: 2,
+            recent_refusals: vec![v1::RefusedView {
+                frame_sequence: 7,
+                reason: "only 4 board corners found".to_owned(),
+            }],
+            covered_cells: vec![true, false, false, true, true, true],
+            grid_cols: 3,
+            grid_rows: 2,
+            coverage: 4.0 / 6.0,
+            required_coverage: 0.75,
+            missing_tilts: vec!["left".to_owned(), "up".to_owned()],
+            duration_s: 120.0,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn camera_calibration_text_shows_the_grid_the_tilts_and_the_refusals() {
+        let text = CameraCalibrationReport::from(&status()).to_text();
+        assert!(text.contains("3/12 views"), "{text}");
+        assert!(text.contains("    #..\n    ###\n"), "{text}");
+        assert!(text.contains("tilts still missing: left, up"), "{text}");
+        assert!(
+            text.contains("refused frame 7: only 4 board corners"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_pending_result_says_how_far_the_headset_was_off_and_how_to_accept() {
+        let mut s = status();
+        s.phase = v1::DeviceStepPhase::Pending.into();
+        s.result = Some(v1::CameraIntrinsicsEstimate {
+            camera_id: 0,
+            reprojection_rms_px: 0.12,
+            views_used: 12,
+            announced_focal_error_pct: vec![1.5, 1.4],
+            announced_principal_point_error_px: vec![5.0, -5.0],
+            method: "charuco".to_owned(),
+            ..Default::default()
+        });
+        let text = CameraCalibrationReport::from(&s).to_text();
+        assert!(text.contains("focal (+1.50, +1.40) %"), "{text}");
+        assert!(
+            text.contains("warning: the headset's own focal length"),
+            "{text}"
+        );
+        assert!(
+            text.contains("camera-calibration accept --device hl2-a"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_device_without_anything_accepted_says_so() {
+        let record = v1::DeviceRecord {
+            device_id: "hl2-a".to_owned(),
+            sessions: vec![v1::SessionJoin {
+                session_id: "default".to_owned(),
+                joins: 2,
+                ..Default::default()
+            }],
+            last_session: "default".to_owned(),
+            ..Default::default()
+        };
+        let text = DeviceRecordReport::from(&record).to_text();
+        assert!(
+            text.contains("sessions: default (2 joins); last default"),
+            "{text}"
+        );
+        assert!(text.contains("none accepted"), "{text}");
+    }
+}
