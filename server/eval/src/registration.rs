@@ -194,8 +194,23 @@ pub struct Session {
     pub true_tip: Vector3<f64>,
 }
 
-/// Renders and measures one landmark session.
-pub fn session(input: &TrialInput, params: &EvalParams, seed: u64) -> Result<Session, EvalError> {
+/// The simulated landmark session of one trial, before rendering: the simulator, the
+/// rendered frames' indices per capture window (label, frame indices at the simulator's rate),
+/// and the truths a registration is judged by.
+pub struct LandmarkScene {
+    pub sim: surgnav_sim::Simulator,
+    pub windows: Vec<(String, Vec<usize>)>,
+    pub true_reference_from_image: Isometry3<f64>,
+    pub true_tip: Vector3<f64>,
+}
+
+/// Lays out one landmark session: the pointer touches each divot in turn, each capture window
+/// starting once the tip has settled.
+pub fn landmark_scene(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+) -> Result<LandmarkScene, EvalError> {
     let app = &input.app;
     let n = app.landmarks.len();
     // Hold = 70 % of each landmark's slot (30 % transit), the first slot all hold.
@@ -224,24 +239,40 @@ pub fn session(input: &TrialInput, params: &EvalParams, seed: u64) -> Result<Ses
     let (true_tip, _) = scenes::true_tip(&scene, &input.pointer)
         .ok_or_else(|| EvalError::Setup("the pointer does not move".into()))?;
     let count = frame_count(params.landmark_s, params.landmark_fps);
+    let windows = scenes::hold_windows(&scene, &input.pointer)
+        .into_iter()
+        .map(|(label, start, end)| {
+            // The capture starts once the tip has settled and lasts `landmark_s`.
+            let begin = (end - params.landmark_s).max(start);
+            (label, scenes::frames_between(begin, end - 0.01, count))
+        })
+        .collect();
+    let intrinsics = input.headset.intrinsics(params)?;
+    let sim = scenes::simulator(scene, intrinsics, params, seed, duration)?;
+    Ok(LandmarkScene {
+        sim,
+        windows,
+        true_reference_from_image: hmd_from_reference.inverse() * hmd_from_image,
+        true_tip,
+    })
+}
+
+/// Renders and measures one landmark session.
+pub fn session(input: &TrialInput, params: &EvalParams, seed: u64) -> Result<Session, EvalError> {
+    let scene = landmark_scene(input, params, seed)?;
     let mut frames = Vec::new();
     let mut windows = Vec::new();
-    for (label, start, end) in scenes::hold_windows(&scene, &input.pointer) {
-        // The capture starts once the tip has settled and lasts `landmark_s`.
-        let begin = (end - params.landmark_s).max(start);
-        let f = scenes::frames_between(begin, end - 0.01, count);
+    for (label, f) in scene.windows {
         let first = frames.len();
         frames.extend(f);
         windows.push((label, (first..frames.len()).collect()));
     }
-    let intrinsics = input.headset.intrinsics(params)?;
-    let sim = scenes::simulator(scene, intrinsics, params, seed, duration)?;
-    let observations = observe(&sim, app, &frames, params, &input.trackings)?;
+    let observations = observe(&scene.sim, &input.app, &frames, params, &input.trackings)?;
     Ok(Session {
         observations,
         windows,
-        true_reference_from_image: hmd_from_reference.inverse() * hmd_from_image,
-        true_tip,
+        true_reference_from_image: scene.true_reference_from_image,
+        true_tip: scene.true_tip,
     })
 }
 

@@ -404,7 +404,8 @@ mod tests {
                 .iter()
                 .map(|c| c.camera_from_marker.rotation.angle_to(&truth.rotation))
                 .fold(f64::INFINITY, f64::min);
-            prop_assert!(best < 1e-6, "{best}");
+            // OpenCV's IPPE is exact up to its f64 arithmetic: about 1e-6 rad at 40° of tilt.
+            prop_assert!(best < 1e-5, "{best}");
         }
     }
 

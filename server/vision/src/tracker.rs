@@ -4,10 +4,10 @@
 //! Temporal coherence: once a body is seen, the next frame searches only the regions where its
 //! markers are predicted (the previous pose, moved with the head if the frame's
 //! `hmd_from_camera` is given, else at its last velocity in the camera frame; projected, widened by
-//! a margin). A full-frame search runs every `full_search_interval_frames`, whenever a
-//! configured body was not seen in the previous frame (every `missing_body_search_interval_frames`),
+//! a margin). A full-frame search runs every `full_search_interval_frames`, while a
+//! configured body was not seen in the previous frame (every `missing_body_search_interval_ms`),
 //! and at once in the same frame when a region search loses a body that was seen. Full frames
-//! are searched at reduced resolution (half for 1920x1080), regions at a reduction that keeps
+//! are searched at reduced resolution (half for 1280x720 and 1920x1080), regions at a reduction that keeps
 //! their smallest predicted marker above `region_marker_min_px`; corners are always refined at
 //! full resolution.
 //!
@@ -40,12 +40,17 @@ pub struct TrackerOptions {
     pub refinement: CornerRefinement,
     /// Full-frame search at least every this many frames (1 = every frame).
     pub full_search_interval_frames: u32,
-    /// While a configured body is unseen, a full-frame search every this many frames.
-    pub missing_body_search_interval_frames: u32,
+    /// While a configured body is unseen, a full-frame search at most this often, ms of frame
+    /// time (0: every frame). An application configures more bodies than are in view at once
+    /// (both pointers, the calibrator, the table reference), so searching every frame makes
+    /// every frame a full search; 150 ms finds a body that comes into view within 5 frames at
+    /// 30 fps. A body seen within `prior_max_age_ns` is searched where it is predicted in
+    /// every frame regardless.
+    pub missing_body_search_interval_ms: f64,
     /// Full frames are searched at `1/full_frame_downscale` of the resolution (corners are
-    /// then refined at full resolution); `None`: the image width over 960 px, rounded down, at
-    /// least 1 (2 for 1920x1080, 1 for small images). A marker must span about 20 reduced
-    /// pixels to be found.
+    /// then refined at full resolution); `None`: the image width over 640 px, rounded down, from
+    /// 1 to 2 (2 for 1280x720 and 1920x1080, 1 below 1280 px). A marker must span about 20
+    /// reduced pixels to be found.
     pub full_frame_downscale: Option<u32>,
     /// A search region is reduced so that its smallest predicted marker spans at least this
     /// many pixels (at most 4x), px.
@@ -59,10 +64,18 @@ pub struct TrackerOptions {
     /// Two pose minima whose costs differ by less than this many σ² are indistinguishable by
     /// the data; the prior decides between them.
     pub ambiguity_chi2: f64,
-    /// A body pose with a larger reprojection RMS is not reported, px.
+    /// A body pose with a larger reprojection RMS is not reported, px; in a multi-marker body
+    /// the marker that disagrees most is left out first. Edge-fitted corners fit a pose to
+    /// 0.01–0.1 px; a corner hidden under another plate shows as 2–3 px.
     pub max_reprojection_rms_px: f64,
     /// A previous observation older than this is no prior, ns.
     pub prior_max_age_ns: i64,
+    /// With [`CornerRefinement::EdgeFit`]: a marker whose edges could not be fitted is left out
+    /// of its body's pose. A failed fit means an edge is hidden or has no contrast; the
+    /// detector's quad is then often the outline of the marker merged with what hides it, off
+    /// by a third of a cell at every corner while still fitting a single-marker pose to 2 px
+    /// (a plate covering one corner of an 80 mm reference moved its pose 47 mm / 12°).
+    pub drop_unrefined_markers: bool,
 }
 
 impl Default for TrackerOptions {
@@ -71,15 +84,16 @@ impl Default for TrackerOptions {
             detector: DetectorOptions::default(),
             refinement: CornerRefinement::EdgeFit,
             full_search_interval_frames: 30,
-            missing_body_search_interval_frames: 1,
+            missing_body_search_interval_ms: 150.0,
             full_frame_downscale: None,
             region_marker_min_px: 48.0,
             region_margin_fraction: 0.4,
             region_min_margin_px: 24.0,
             corner_sigma_floor_px: 0.05,
             ambiguity_chi2: 9.0,
-            max_reprojection_rms_px: 3.0,
+            max_reprojection_rms_px: 1.5,
             prior_max_age_ns: 500_000_000,
+            drop_unrefined_markers: true,
         }
     }
 }
@@ -215,6 +229,12 @@ pub struct FrameResult {
     pub missing: Vec<String>,
     /// Extra instances of a configured marker that were dropped (one physical marker per id).
     pub duplicate_markers: u32,
+    /// Configured markers detected but left out because their edges could not be fitted
+    /// ([`TrackerOptions::drop_unrefined_markers`]): hidden in part, or without contrast.
+    pub unrefined_markers: Vec<String>,
+    /// Markers left out of a multi-marker body's pose because their corners disagreed with the
+    /// body's other markers beyond `max_reprojection_rms_px`.
+    pub inconsistent_markers: Vec<String>,
     pub timings: VisionTimings,
 }
 
@@ -248,7 +268,8 @@ pub struct Tracker {
     options: TrackerOptions,
     frame_index: u64,
     last_full_search: Option<u64>,
-    last_missing_search: Option<u64>,
+    /// Frame time of the last full search made while a body was unseen, ns.
+    last_missing_search_ns: Option<i64>,
 }
 
 impl BodyTrack {
@@ -345,7 +366,7 @@ impl Tracker {
             options,
             frame_index: 0,
             last_full_search: None,
-            last_missing_search: None,
+            last_missing_search_ns: None,
         })
     }
 
@@ -360,7 +381,7 @@ impl Tracker {
             b.previous = None;
         }
         self.last_full_search = None;
-        self.last_missing_search = None;
+        self.last_missing_search_ns = None;
     }
 
     /// Measures every body in one frame. `hmd_from_camera`, when given, predicts static bodies
@@ -385,7 +406,7 @@ impl Tracker {
         self.frame_index += 1;
 
         // Where to search.
-        let predictions = self.predict(&pinhole, frame_time_ns, index, hmd_from_camera);
+        let predictions = self.predict(&pinhole, frame_time_ns, hmd_from_camera);
         let any_unseen = self
             .bodies
             .iter()
@@ -394,14 +415,15 @@ impl Tracker {
             index - f >= u64::from(self.options.full_search_interval_frames.max(1))
         });
         let missing_due = any_unseen
-            && self.last_missing_search.is_none_or(|f| {
-                index - f >= u64::from(self.options.missing_body_search_interval_frames.max(1))
+            && self.last_missing_search_ns.is_none_or(|t| {
+                (frame_time_ns - t) as f64 >= self.options.missing_body_search_interval_ms * 1e6
+                    || frame_time_ns < t
             });
         let regions = merge_regions(predictions);
         let full_downscale = self
             .options
             .full_frame_downscale
-            .unwrap_or(image.width() / 960)
+            .unwrap_or((image.width() / 640).clamp(1, 2))
             .max(1);
         let full = full_due || missing_due || regions.is_empty();
 
@@ -436,7 +458,7 @@ impl Tracker {
         if matches!(search, Search::FullFrame | Search::RegionsThenFullFrame(_)) {
             self.last_full_search = Some(index);
             if any_unseen {
-                self.last_missing_search = Some(index);
+                self.last_missing_search_ns = Some(frame_time_ns);
             }
         }
         let detect_us = t_detect.elapsed().as_micros() as u64;
@@ -447,6 +469,17 @@ impl Tracker {
         let mut located = located;
         let lens = Lens::new(intrinsics);
         self.refine(image, &lens, &mut located)?;
+        let mut unrefined_markers = Vec::new();
+        if self.options.drop_unrefined_markers
+            && self.options.refinement == CornerRefinement::EdgeFit
+        {
+            located.retain(|l| {
+                if !l.refined {
+                    unrefined_markers.push(self.bodies[l.body].markers[l.marker].name.clone());
+                }
+                l.refined
+            });
+        }
         let refine_us = t_refine.elapsed().as_micros() as u64;
 
         // Pose.
@@ -454,19 +487,35 @@ impl Tracker {
         let undistorted = undistort(&located, &lens);
         let mut bodies = Vec::new();
         let mut missing = Vec::new();
+        let mut inconsistent_markers = Vec::new();
         for bi in 0..self.bodies.len() {
-            let observed: Vec<(usize, &Located, [Point2<f64>; 4])> = located
+            let mut observed: Vec<(usize, &Located, [Point2<f64>; 4])> = located
                 .iter()
                 .zip(&undistorted)
                 .filter(|(l, _)| l.body == bi)
                 .map(|(l, u)| (l.marker, l, *u))
                 .collect();
             let prior = self.prior(bi, frame_time_ns, hmd_from_camera);
-            let fit = if observed.is_empty() {
+            let mut fit = if observed.is_empty() {
                 None
             } else {
                 self.body_pose(bi, &pinhole, &observed, prior.as_ref())?
             };
+            // A marker that does not agree with the others (hidden in part, its corners
+            // wrong) is left out, worst first, while more than one remains.
+            while let Some((f, _)) = fit
+                && f.reprojection_rms_px > self.options.max_reprojection_rms_px
+                && observed.len() > 1
+            {
+                let worst = (0..observed.len()).max_by(|&a, &b| {
+                    self.marker_rms_px(bi, &pinhole, &f, &observed[a])
+                        .total_cmp(&self.marker_rms_px(bi, &pinhole, &f, &observed[b]))
+                });
+                let Some(worst) = worst else { break };
+                let (mi, _, _) = observed.remove(worst);
+                inconsistent_markers.push(self.bodies[bi].markers[mi].name.clone());
+                fit = self.body_pose(bi, &pinhole, &observed, prior.as_ref())?;
+            }
             let track = &mut self.bodies[bi];
             match fit {
                 Some((fit, ambiguity))
@@ -519,6 +568,8 @@ impl Tracker {
             bodies,
             missing,
             duplicate_markers: duplicates,
+            unrefined_markers,
+            inconsistent_markers,
             timings: VisionTimings {
                 detect_us,
                 refine_us,
@@ -533,14 +584,12 @@ impl Tracker {
         &self,
         pinhole: &Pinhole,
         time_ns: i64,
-        index: u64,
         hmd_from_camera: Option<&Isometry3<f64>>,
     ) -> Vec<(PixelRect, f64)> {
         let mut out = Vec::new();
         for (bi, b) in self.bodies.iter().enumerate() {
-            if !b.seen_in(index.wrapping_sub(1)) {
-                continue;
-            }
+            // A body seen within the prior's age is looked for where it should be, even if the
+            // last frame missed it (a hand passing over it, a marker left out as unfitted).
             let Some(pred) = self.prior(bi, time_ns, hmd_from_camera) else {
                 continue;
             };
@@ -681,6 +730,28 @@ impl Tracker {
             }
         }
         Ok(())
+    }
+
+    /// Reprojection RMS of one observed marker's corners under a body pose, px.
+    fn marker_rms_px(
+        &self,
+        bi: usize,
+        pinhole: &Pinhole,
+        fit: &PoseFit,
+        (mi, _, px): &(usize, &Located, [Point2<f64>; 4]),
+    ) -> f64 {
+        let m = &self.bodies[bi].markers[*mi];
+        let sum: f64 = pose::marker_object_points(m.edge_mm)
+            .iter()
+            .zip(px)
+            .map(|(o, p)| {
+                let in_camera = fit.camera_from_body * (m.body_from_marker * o);
+                pinhole
+                    .project(&in_camera)
+                    .map_or(f64::INFINITY, |q| (q - p).norm_squared())
+            })
+            .sum();
+        (sum / 4.0).sqrt()
     }
 
     /// One pose from all corners of the body's visible markers, ambiguity resolved.

@@ -383,22 +383,61 @@ fn a_body_lost_by_its_region_is_found_by_a_full_search_in_the_same_frame() {
 }
 
 #[test]
-fn a_configured_body_that_is_missing_makes_every_frame_a_full_search() {
+fn a_configured_body_that_is_missing_is_searched_for_in_full_every_interval_and_found_when_it_appears()
+ {
     let camera = crop_camera(480, 320);
     let bodies = [
         single_marker_body("seen", ARUCO, 2, 50.0),
         single_marker_body("absent", ARUCO, 4, 50.0),
     ];
+    let pose = marker_pose(500.0, -60.0, 0.0, 0.0, 0.0, 0.0);
+    let later = marker_pose(500.0, 60.0, 0.0, 0.0, 0.0, 0.0);
+    // With no interval every frame is a full search.
+    let mut every = Tracker::from_bodies(
+        &bodies,
+        TrackerOptions {
+            missing_body_search_interval_ms: 0.0,
+            ..TrackerOptions::default()
+        },
+    )
+    .unwrap();
     let mut tracker = Tracker::from_bodies(&bodies, TrackerOptions::default()).unwrap();
-    let pose = marker_pose(500.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for i in 0..3 {
-        let (data, _) = frame(&camera, &[scene(ARUCO, 2, 50.0, pose)], i);
-        let result = tracker
-            .process(&view(&camera, &data), &camera, i as i64 * FRAME_NS, None)
+    let interval_ms = TrackerOptions::default().missing_body_search_interval_ms;
+    let mut full_frames = Vec::new();
+    let mut found_at = None;
+    // The second body comes into view at frame 7 (233 ms).
+    for i in 0..12u64 {
+        let mut markers = vec![scene(ARUCO, 2, 50.0, pose)];
+        if i >= 7 {
+            markers.push(scene(ARUCO, 4, 50.0, later));
+        }
+        let (data, _) = frame(&camera, &markers, i);
+        let t = i as i64 * FRAME_NS;
+        let all = every
+            .process(&view(&camera, &data), &camera, t, None)
             .unwrap();
-        assert_eq!(result.search, Search::FullFrame, "frame {i}");
-        assert_eq!(result.missing, vec!["absent".to_owned()]);
+        assert_eq!(all.search, Search::FullFrame, "frame {i}");
+        let result = tracker
+            .process(&view(&camera, &data), &camera, t, None)
+            .unwrap();
+        if result.search == Search::FullFrame {
+            full_frames.push(i);
+        }
+        if found_at.is_none() && result.bodies.iter().any(|b| b.body == "absent") {
+            found_at = Some(i);
+        }
+        if i < 7 {
+            assert_eq!(result.missing, vec!["absent".to_owned()], "frame {i}");
+        }
     }
+    // 150 ms at 33.3 ms a frame: frames 0 and 5 search in full, those between their regions.
+    assert_eq!(full_frames[..2], [0, 5], "interval {interval_ms} ms");
+    let found_at = found_at.expect("the body that came into view was never found");
+    let delay_ms = (found_at - 7) as f64 * FRAME_NS as f64 / 1e6;
+    assert!(
+        delay_ms <= interval_ms,
+        "found {delay_ms} ms after it appeared"
+    );
 }
 
 #[test]
