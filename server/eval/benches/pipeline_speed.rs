@@ -48,9 +48,15 @@ struct Sequence {
 fn render(kind: ScenarioKind, preset: CameraPreset, count: usize, tool: &str) -> Sequence {
     let app = surgnav_eval::scenes::load_example("ventricular_catheter.toml").unwrap();
     let fps = 30.0;
+    // The scripted motion at a wearer's pace (landmarks: 2 s per divot); the frames are its
+    // first `count` at 30 fps.
+    let duration_s = match kind {
+        ScenarioKind::Landmarks => 2.0 * app.landmarks.len() as f64,
+        _ => count as f64 / fps,
+    };
     let settings = ScenarioSettings {
         seed: 11,
-        duration_s: count as f64 / fps,
+        duration_s,
         distance_mm: 550.0,
         tool: Some(tool.to_owned()),
         reference: Some(REFERENCE.to_owned()),

@@ -23,7 +23,9 @@ fn small() -> EvalParams {
     p.rib_repetitions = 1;
     p.threads = 1;
     p.calibrator_fps = 10.0 / p.calibrator_s;
-    p.marker_to_marker_fps = 10.0 / p.marker_to_marker_s;
+    // 12 frames: the averaging needs 10, and a frame where a marker's edges cannot be fitted
+    // is left out.
+    p.marker_to_marker_fps = 12.0 / p.marker_to_marker_s;
     p.pivot_fps = 26.0 / p.pivot_s;
     p.landmark_fps = 2.5;
     p.insertion_fps = 2.0;
@@ -159,24 +161,32 @@ fn registration_run(p: &EvalParams) -> tables::RegistrationRun {
     tables::run_registration(p, &pivot).unwrap()
 }
 
-/// Registration and the catheter chain on the head phantom. On this phantom the pointer's
-/// plate can hide the head reference while touching a tragus (see the eval notes): then the
-/// registration says which capture failed instead of returning figures.
+/// Registration and the catheter chain on the head phantom. The pointer's plate lies over the
+/// head reference's quiet zone (or the reference's over the pointer's) while it touches a
+/// tragus; the tracker leaves out what it cannot fit, so every capture is taken and ours meets
+/// issue #5's 1 mm TRE in simulation with every point set.
 #[test]
-fn registration_trial_meets_bounds_or_names_the_failed_capture_and_catheter_chain_runs() {
+fn registration_trial_meets_the_tre_target_with_every_point_set_and_catheter_chain_runs() {
     let p = small();
     let run = registration_run(&p);
     let trial = run.trials[0].as_ref().unwrap();
+    assert_eq!(trial.refused_captures[Tracking::Ours.index()], 0);
     for set in PointSet::ALL {
         for e in Estimators::ALL {
-            match trial.get(Tracking::Ours, TipSource::Truth, e, set) {
-                Ok(o) => {
-                    println!("{set:?} {e:?}: {o:?}");
-                    assert!(o.tre_mm < 5.0, "{set:?} TRE {}", o.tre_mm);
-                    assert!(o.trajectory_deg < 3.0);
-                    assert_eq!(o.predicted_tre_mm.is_some(), e == Estimators::Ours);
-                }
-                Err(why) => assert!(why.starts_with("capture of "), "{why}"),
+            let o = trial
+                .get(Tracking::Ours, TipSource::Truth, e, set)
+                .unwrap_or_else(|why| panic!("{set:?} {e:?}: {why}"));
+            println!("{set:?} {e:?}: {o:?}");
+            assert!(o.tre_mm < 5.0, "{set:?} {e:?} TRE {}", o.tre_mm);
+            assert!(o.trajectory_deg < 3.0);
+            assert_eq!(o.predicted_tre_mm.is_some(), e == Estimators::Ours);
+            if e == Estimators::Ours {
+                assert!(o.tre_mm < 1.0, "{set:?} TRE {} mm", o.tre_mm);
+                assert!(
+                    o.trajectory_mm < 1.0,
+                    "{set:?} trajectory {} mm",
+                    o.trajectory_mm
+                );
             }
         }
     }

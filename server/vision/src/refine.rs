@@ -4,8 +4,9 @@
 //! each sample the grey-level profile across the edge (bilinear, from `w` px inside to `w` px
 //! outside) locates the edge where the profile crosses midway between the local dark and light
 //! levels, measured as the area under the normalised profile (robust to noise, unbiased for a
-//! symmetric blur). A total-least-squares line is fitted to each edge's points with MAD outlier
-//! rejection, and the corners are the intersections of adjacent lines. Two passes, the second
+//! symmetric blur). A profile that falls back on its way out (a plate's dark edge lying in the
+//! quiet zone) is not used. A total-least-squares line is fitted to each edge's points with MAD
+//! outlier rejection, and the corners are the intersections of adjacent lines. Two passes, the second
 //! with a narrower window around the first pass's lines.
 //!
 //! Like the edge refinement of AprilTag 3 (`refine_edges`) and the line fitting of ArUco's
@@ -35,6 +36,13 @@ pub enum CornerRefinement {
 
 /// Minimum dark-to-light contrast (grey levels) of a profile used for fitting.
 const MIN_CONTRAST: f64 = 12.0;
+/// Largest fall of an edge profile on its way from dark to light, as a fraction of its
+/// contrast, before it counts as something in the quiet zone (noise at σ = 2 grey levels on a
+/// 150-level edge falls by about 0.05; on the real photos of the tests, 0.2 rejects good
+/// profiles of JPEG-ringing edges).
+const MAX_PROFILE_DIP: f64 = 0.25;
+/// ... and never less than this many grey levels (low-contrast edges are noisier).
+const MIN_DIP_GREY: f64 = 8.0;
 /// Profile sample spacing, px.
 const PROFILE_STEP_PX: f64 = 0.5;
 /// Fewest points on one edge to fit a line.
@@ -156,6 +164,18 @@ fn fit_edge(
         let light = profile[profile.len() - ends..].iter().sum::<f64>() / ends as f64;
         let contrast = light - dark;
         if contrast < MIN_CONTRAST {
+            continue;
+        }
+        // A blurred step rises monotonically (up to noise). A profile that falls back on its
+        // way out has something else in the quiet zone — the dark edge of a plate lying over
+        // it — which would pull the edge outwards: such profiles are not used.
+        let dip_limit = (MAX_PROFILE_DIP * contrast).max(MIN_DIP_GREY);
+        let mut highest = f64::MIN;
+        let falls_back = profile.iter().any(|&v| {
+            highest = highest.max(v);
+            highest - v > dip_limit
+        });
+        if falls_back {
             continue;
         }
         // Area under the normalised profile from -w to +w (midpoint rule over bins of one
