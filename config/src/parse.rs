@@ -458,6 +458,7 @@ impl Builder<'_> {
             let reference_node = table.optional("reference");
             let shaft_direction = table.optional("shaft_direction");
             let shaft_calibration = table.optional("shaft_calibration");
+            let tolerance_node = table.optional("verification_tolerance_mm");
             let (span, path) = (table.span(), table.path.clone());
             table.finish(sink);
 
@@ -577,18 +578,24 @@ impl Builder<'_> {
                     None
                 }
             };
+            // Absent: the server's default; present: must be a positive length.
+            let tolerance = match &tolerance_node {
+                None => Some(None),
+                Some(n) => n.positive(sink).map(Some),
+            };
             let unique = match (&name_node, name) {
                 (Some(node), Some(name)) => names.insert(sink, node, name),
                 _ => false,
             };
-            if let (true, Some(name), Some(body), Some(tip), Some(shaft)) =
-                (unique, name, body, tip, shaft)
+            if let (true, Some(name), Some(body), Some(tip), Some(shaft), Some(tolerance)) =
+                (unique, name, body, tip, shaft, tolerance)
             {
                 tools.push(Tool {
                     name: name.to_owned(),
                     body,
                     tip,
                     shaft,
+                    verification_tolerance_mm: tolerance,
                 });
             }
         });

@@ -180,6 +180,9 @@ pub struct Tool {
     pub tip: Tip,
     /// How the shaft direction is known.
     pub shaft: Shaft,
+    /// Largest tip error at a verification divot before the tool is flagged for
+    /// re-calibration, mm (`None`: the server's default).
+    pub verification_tolerance_mm: Option<f64>,
 }
 
 /// How a tool's tip offset is known.

@@ -182,6 +182,31 @@ fn rejects_negative_edge_length() {
 }
 
 #[test]
+fn a_tools_verification_tolerance_is_read_and_must_be_positive() {
+    let (_dir, origin) = fixture();
+    let text = replace(
+        "tip_mm = [0, -120, 0]",
+        "tip_mm = [0, -120, 0]\nverification_tolerance_mm = 1.5",
+    );
+    let app = parse_str(&text, &origin).unwrap();
+    assert_eq!(app.tools[0].verification_tolerance_mm, Some(1.5));
+    assert_eq!(
+        parse_str(VALID, &origin).unwrap().tools[0].verification_tolerance_mm,
+        None
+    );
+    let text = replace(
+        "tip_mm = [0, -120, 0]",
+        "tip_mm = [0, -120, 0]\nverification_tolerance_mm = -1.5",
+    );
+    check(
+        &text,
+        "-1.5",
+        "tools[0].verification_tolerance_mm",
+        "must be > 0, got -1.5",
+    );
+}
+
+#[test]
 fn rejects_marker_id_outside_dictionary() {
     let text = replace("id = 3", "id = 60");
     check(

@@ -673,7 +673,14 @@ impl NavigationSession {
                         }
                         let expected = self.expected_in_reference(landmark_id)?;
                         let error_mm = (record.position() - expected).norm();
-                        let tolerance_mm = self.config.verification_tolerance_mm;
+                        // The tool's own tolerance (application file) before the server's.
+                        let tolerance_mm = self
+                            .application
+                            .tools
+                            .iter()
+                            .find(|t| &t.name == tool_id)
+                            .and_then(|t| t.verification_tolerance_mm)
+                            .unwrap_or(self.config.verification_tolerance_mm);
                         Ok(Outcome::Verification(VerificationRecord {
                             landmark_id: landmark_id.clone(),
                             tool_id: tool_id.clone(),

@@ -570,6 +570,56 @@ fn verification_reports_the_tip_error_against_the_tolerance() {
 }
 
 #[test]
+fn a_tools_own_verification_tolerance_comes_before_the_servers() {
+    let mut app = (*application()).clone();
+    app.tools
+        .iter_mut()
+        .find(|t| t.name == "pointer_50")
+        .unwrap()
+        .verification_tolerance_mm = Some(4.0);
+    let mut s = NavigationSession::new("or-1", Arc::new(app), SessionConfig::default());
+    let patient = patient();
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id).unwrap();
+    let vertex = s
+        .application
+        .landmarks
+        .iter()
+        .find(|l| l.name == "vertex")
+        .unwrap()
+        .position_mm;
+    let step = s
+        .start(
+            StepKind::Verification {
+                landmark_id: "vertex".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(0.5),
+            None,
+            100 * S,
+        )
+        .unwrap();
+    for i in 0..20 {
+        let p = vertex + Vector3::new(0.0, 3.0, 0.0);
+        feed(
+            &mut s,
+            "hmd-a",
+            100 * S + i * FRAME_NS,
+            &[
+                ("pointer_50", touching(&patient, p, 5.0)),
+                ("head_reference", patient.hmd_from_reference),
+            ],
+        );
+    }
+    let Some(Outcome::Verification(v)) = s.status(&step.step_id).unwrap().outcome else {
+        panic!("no verification");
+    };
+    // 3 mm: over the server's 2 mm default, within the tool's 4 mm.
+    assert_eq!(v.tolerance_mm, 4.0);
+    assert!(v.within_tolerance, "{v:?}");
+}
+
+#[test]
 fn a_saved_record_restores_what_the_session_established() {
     let mut s = session();
     let patient = patient();
