@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use clap::Parser;
 use surgnav_eval::systematic::experiments::{self, Remedies};
+use surgnav_eval::systematic::{jitter, landmarks};
 
 #[derive(Parser, Debug)]
 #[command(about = "Systematic headset errors: each alone, and the remedies")]
@@ -25,11 +26,36 @@ struct Args {
     /// Skip the each-error-alone reproduction.
     #[arg(long)]
     skip_reproduce: bool,
+    /// Seeds of the jitter study (pivot under jitter alone from the truth, no rendering; 0
+    /// skips it).
+    #[arg(long, default_value_t = 40)]
+    jitter_seeds: u64,
+    /// Skip the time offset with one error at a time (renders the survey once more).
+    #[arg(long)]
+    skip_offset_diagnosis: bool,
+    /// Only the landmark session under the combined model, as reported: per-divot captures.
+    #[arg(long)]
+    landmarks_only: bool,
+}
+
+fn print_captures(o: &landmarks::RegistrationOutcome) {
+    for (name, n, refusal) in &o.captures {
+        match refusal {
+            None => println!("- {name}: {n} frames, captured"),
+            Some(r) => println!("- {name}: {n} frames, refused: {r}"),
+        }
+    }
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let start = Instant::now();
+    if args.landmarks_only {
+        let o = landmarks::landmarks_as_reported(args.seed, experiments::combined_error())?;
+        print_captures(&o);
+        println!("true tip: {:?}\npivot tip: {:?}", o.true_tip, o.pivot_tip);
+        return Ok(());
+    }
     if !args.skip_reproduce {
         println!(
             "## Each systematic error alone (pivot, 80 mm marker, 1920x1080, {} frames, surgnav tracker + surgnav pivot)\n",
@@ -41,6 +67,29 @@ fn main() -> anyhow::Result<()> {
             println!(
                 "| {} | {:.3} | {:.3} | {} |",
                 o.label, o.tip_error_mm, o.rms_residual_mm, o.frames_used
+            );
+        }
+        println!("\n({:.0} s so far)\n", start.elapsed().as_secs_f64());
+    }
+
+    if args.jitter_seeds > 0 {
+        println!(
+            "## Pivot under head-pose jitter alone: ideal tracking (the truth in the camera), {} seeds\n",
+            args.jitter_seeds
+        );
+        println!(
+            "| jitter | frames | mean tip error mm | RMS tip error mm | mean RMS residual mm | mean frames used |"
+        );
+        println!("|---|---|---|---|---|---|");
+        for r in jitter::jitter_study(args.jitter_seeds, &[60, 120, 240, 480])? {
+            println!(
+                "| {} | {} | {:.3} | {:.3} | {:.3} | {:.1} |",
+                r.label,
+                r.frames,
+                r.mean_tip_error_mm,
+                r.rms_tip_error_mm,
+                r.mean_residual_mm,
+                r.mean_frames_used
             );
         }
         println!("\n({:.0} s so far)\n", start.elapsed().as_secs_f64());
@@ -114,11 +163,34 @@ fn main() -> anyhow::Result<()> {
             t.samples_used
         );
     }
-    println!("\n### Tip and pointing errors, same frames\n");
+    if !args.skip_offset_diagnosis {
+        println!(
+            "\n### Time offset ({} ms) with one other error at a time, survey of {} frames\n",
+            errors.time_offset_ms,
+            captures.survey.len()
+        );
+        println!("| errors | offset ms | σ ms | error ms | scatter mm (0 → best) |");
+        println!("|---|---|---|---|---|");
+        for (label, e) in experiments::offset_one_error_at_a_time(&captures)? {
+            match e {
+                Ok(t) => println!(
+                    "| {label} | {:.2} | {:.2} | {:+.2} | {:.2} → {:.2} |",
+                    t.offset_ms,
+                    t.uncertainty_ms,
+                    t.offset_ms - errors.time_offset_ms,
+                    t.uncompensated_residual_rms_mm,
+                    t.residual_rms_mm
+                ),
+                Err(e) => println!("| {label} | refused: {e} | | | |"),
+            }
+        }
+        println!("\n({:.0} s so far)", start.elapsed().as_secs_f64());
+    }
+    println!("\n### Tip, pointing and registration errors, same frames\n");
     println!(
-        "| remedies | pivot tip error mm | pivot RMS residual mm | calibrator tip error mm | pointing error at divot B mm |"
+        "| remedies | pivot tip error mm | pivot RMS residual mm | calibrator tip error mm | pointing error at divot B mm | TRE mm (pivot tip) | target error mm (pivot tip) | FRE mm (pivot tip) | TRE mm (true tip) |"
     );
-    println!("|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let conditions = [
         Remedies::NONE,
         Remedies {
@@ -134,29 +206,48 @@ fn main() -> anyhow::Result<()> {
             ..Remedies::NONE
         },
         Remedies::ALL,
+        Remedies::ALL_RELATIVE,
     ];
     let mut none_tip = f64::NAN;
     let mut all_tip = f64::NAN;
+    let mut relative_tip = f64::NAN;
     for remedies in conditions {
         let (o, _) = experiments::run_condition(&captures, remedies, &all)?;
+        let fig = |r: &Result<landmarks::Figures, landmarks::RefusedRegistration>,
+                   f: fn(&landmarks::Figures) -> f64| match r {
+            Ok(x) => format!("{:.3}", f(x)),
+            Err(e) => format!("refused ({} captures)", e.refused_captures),
+        };
+        let reg = &o.registration;
         println!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} | {} | {} |",
             remedies.label(),
             o.pivot.tip_error_mm,
             o.pivot.rms_residual_mm,
             o.calibrator_tip_error_mm,
-            o.pointing_error_mm
+            o.pointing_error_mm,
+            fig(&reg.pivot_tip, |x| x.tre_mm),
+            fig(&reg.pivot_tip, |x| x.target_mm),
+            fig(&reg.pivot_tip, |x| x.fre_mm),
+            fig(&reg.true_tip, |x| x.tre_mm),
         );
         if remedies == Remedies::NONE {
+            println!("\nLandmark captures without remedy (true tip):\n");
+            print_captures(reg);
+            println!();
             none_tip = o.pivot.tip_error_mm;
         }
         if remedies == Remedies::ALL {
             all_tip = o.pivot.tip_error_mm;
         }
+        if remedies == Remedies::ALL_RELATIVE {
+            relative_tip = o.pivot.tip_error_mm;
+        }
     }
     println!(
-        "\nAll remedies cut the pivot tip error {:.1}x. Total {:.0} s.",
+        "\nThe three remedies cut the pivot tip error {:.1}x; with the reference-relative pivot as well {:.1}x. Total {:.0} s.",
         none_tip / all_tip,
+        none_tip / relative_tip,
         start.elapsed().as_secs_f64()
     );
     Ok(())

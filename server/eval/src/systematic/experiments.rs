@@ -164,6 +164,11 @@ pub struct Remedies {
     pub intrinsics: bool,
     pub print_scale: bool,
     pub time_offset: bool,
+    /// Not one of issue 8's remedies: the pivot solved on the pointer's pose relative to the
+    /// static reference seen in the same frame (`reference_from_pointer`), so that the head
+    /// pose — its jitter and its time offset — drops out; frames without the reference are
+    /// left out.
+    pub relative_pivot: bool,
 }
 
 impl Remedies {
@@ -171,11 +176,19 @@ impl Remedies {
         intrinsics: false,
         print_scale: false,
         time_offset: false,
+        relative_pivot: false,
     };
+    /// Issue 8's three remedies.
     pub const ALL: Self = Self {
         intrinsics: true,
         print_scale: true,
         time_offset: true,
+        relative_pivot: false,
+    };
+    /// The three and the reference-relative pivot.
+    pub const ALL_RELATIVE: Self = Self {
+        relative_pivot: true,
+        ..Self::ALL
     };
     pub fn label(&self) -> String {
         let mut parts = Vec::new();
@@ -187,6 +200,9 @@ impl Remedies {
         }
         if self.time_offset {
             parts.push("time offset");
+        }
+        if self.relative_pivot {
+            parts.push("reference-relative pivot");
         }
         if parts.is_empty() {
             "no remedy".into()
@@ -214,6 +230,8 @@ pub struct ConditionOutcome {
     /// Verification at divot B with the pivot-calibrated tip: distance of the measured tip from
     /// the divot in the reference's frame, mm.
     pub pointing_error_mm: f64,
+    /// Registration of the head phantom (landmark session).
+    pub registration: super::landmarks::RegistrationOutcome,
 }
 
 /// The renders of the measurement, all under one error model.
@@ -224,6 +242,7 @@ pub struct Captures {
     pub survey: Vec<SimFrame>,
     pub pivot: Vec<SimFrame>,
     pub touch: [Vec<SimFrame>; 2],
+    pub landmarks: super::landmarks::LandmarkCapture,
 }
 
 /// Renders every capture under `errors`.
@@ -271,6 +290,7 @@ pub fn render_captures(
             frames(Activity::TouchDivot(0), TOUCH_FRAMES)?,
             frames(Activity::TouchDivot(1), TOUCH_FRAMES)?,
         ],
+        landmarks: super::landmarks::render_landmarks(seed, errors.clone())?,
     })
 }
 
@@ -349,7 +369,7 @@ pub fn estimate_time_offset(
     intrinsics: &surgnav_core::camera::Intrinsics,
     bodies: &[surgnav_config::RigidBody],
 ) -> anyhow::Result<surgnav_core::systematic::time_offset::TimeOffsetEstimate> {
-    use surgnav_core::systematic::time_offset::{StaticBodySample, TimeOffsetConfig};
+    use surgnav_core::systematic::time_offset::StaticBodySample;
     let reported = reported_of(c, Activity::Survey, c.survey.len())?;
     let tracked = bench::track(&c.survey, intrinsics, &reported.hmd_from_camera, bodies)?;
     let samples: Vec<StaticBodySample> = tracked
@@ -365,7 +385,7 @@ pub fn estimate_time_offset(
     Ok(surgnav_core::systematic::time_offset::estimate_time_offset(
         &samples,
         &stream,
-        &TimeOffsetConfig::default(),
+        &bench_offset_config(),
     )?)
 }
 
@@ -382,19 +402,29 @@ fn stream_of(
     Ok(surgnav_core::systematic::pose_stream::PoseStream::from_samples(&samples, 100_000_000)?)
 }
 
-/// Head poses of a capture with the offset compensated (or as reported).
-fn head_poses(
+/// Head poses of a capture with the offset compensated (or as reported), read smoothed (one
+/// sample spacing) when `smoothing`.
+pub fn head_poses(
     r: &bench::Reported,
     offset: Option<&surgnav_core::systematic::time_offset::TimeOffsetEstimate>,
+    smoothing: bool,
 ) -> anyhow::Result<Vec<nalgebra::Isometry3<f64>>> {
-    let Some(offset) = offset else {
+    if offset.is_none() && !smoothing {
         return Ok(r.hmd_from_camera.clone());
-    };
+    }
     let stream = stream_of(r)?;
-    let c = offset.compensation();
+    let c = offset.map_or(
+        surgnav_core::systematic::pose_stream::TimeOffsetCompensation::NONE,
+        |o| o.compensation(),
+    );
+    let sigma_ns = if smoothing {
+        stream.median_spacing_ns().unwrap_or(0) as f64
+    } else {
+        0.0
+    };
     r.capture_time_ns
         .iter()
-        .map(|&t| Ok(c.hmd_from_camera(&stream, t)?))
+        .map(|&t| Ok(stream.smoothed(t - c.offset_ns, sigma_ns)?))
         .collect()
 }
 
@@ -444,7 +474,7 @@ pub fn run_condition(
         None => bench::configured_bodies(),
     };
     let offset = if remedies.time_offset {
-        Some(if remedies == Remedies::ALL {
+        Some(if remedies.intrinsics && remedies.print_scale {
             all.time_offset
                 .ok_or_else(|| anyhow::anyhow!("no time-offset estimate"))?
         } else {
@@ -459,10 +489,23 @@ pub fn run_condition(
     let tracked = bench::track(
         &c.pivot,
         &intrinsics,
-        &head_poses(&r, offset.as_ref())?,
+        &head_poses(&r, offset.as_ref(), false)?,
         &bodies,
     )?;
-    let pivot_poses = bench::hmd_from(&tracked, POINTER);
+    let pivot_poses = if remedies.relative_pivot {
+        let reference = tracked.get(bench::REFERENCE).cloned().unwrap_or_default();
+        tracked
+            .get(POINTER)
+            .into_iter()
+            .flatten()
+            .filter_map(|p| {
+                let r = reference.iter().find(|r| r.frame == p.frame)?;
+                Some(r.hmd_from_body.inverse() * p.hmd_from_body)
+            })
+            .collect()
+    } else {
+        bench::hmd_from(&tracked, POINTER)
+    };
     let pivot = pivot_outcome(&remedies.label(), &pivot_poses)?;
     let config = PivotConfig {
         max_rms_residual_mm: 5.0,
@@ -479,7 +522,7 @@ pub fn run_condition(
             let tracked = bench::track(
                 &c.touch[k],
                 &intrinsics,
-                &head_poses(&r, offset.as_ref())?,
+                &head_poses(&r, offset.as_ref(), false)?,
                 &bodies,
             )?;
             let pointer = tracked.get(POINTER).cloned().unwrap_or_default();
@@ -503,7 +546,7 @@ pub fn run_condition(
         let tracked = bench::track(
             &c.touch[0],
             &intrinsics,
-            &head_poses(&r, offset.as_ref())?,
+            &head_poses(&r, offset.as_ref(), false)?,
             &bodies,
         )?;
         let pointer = tracked.get(POINTER).cloned().unwrap_or_default();
@@ -548,12 +591,27 @@ pub fn run_condition(
         },
     )
     .map_or(f64::NAN, |v| v.tip_error_mm);
+
+    // Registration of the head phantom with this condition's camera, marker sizes, head poses
+    // and pivot tip.
+    let landmark_bodies = match &scale {
+        Some(s) => bench::scaled_bodies(&c.landmarks.app.bodies, s.scale),
+        None => c.landmarks.app.bodies.clone(),
+    };
+    let registration = super::landmarks::register_under(
+        &c.landmarks,
+        &intrinsics,
+        &head_poses(&c.landmarks.reported, offset.as_ref(), false)?,
+        &landmark_bodies,
+        &(tip - Vector3::from(TIP_IN_POINTER_MM)),
+    )?;
     Ok((
         ConditionOutcome {
             remedies,
             pivot,
             calibrator_tip_error_mm,
             pointing_error_mm,
+            registration,
         },
         Estimates {
             camera: remedies.intrinsics.then(|| all.camera.clone()).flatten(),
@@ -561,4 +619,79 @@ pub fn run_condition(
             time_offset: offset,
         },
     ))
+}
+
+/// The time-offset estimate on the survey with the 20 ms offset and one other error at a time
+/// (then all): which error moves it. The images depend only on the print scale, so the ideal
+/// survey is rendered once more and the combined captures' survey serves the print-scale rows.
+pub fn offset_one_error_at_a_time(
+    c: &Captures,
+) -> anyhow::Result<
+    Vec<(
+        &'static str,
+        Result<surgnav_core::systematic::time_offset::TimeOffsetEstimate, String>,
+    )>,
+> {
+    use surgnav_core::systematic::time_offset::StaticBodySample;
+    let n = c.survey.len();
+    let ideal = bench::render(&bench::simulator(
+        Activity::Survey,
+        c.seed,
+        n,
+        HeadsetErrors::default(),
+    )?);
+    let offset = c.errors.time_offset_ms;
+    let with = |e: HeadsetErrors| HeadsetErrors {
+        time_offset_ms: offset,
+        ..e
+    };
+    let cases: [(&'static str, HeadsetErrors, bool); 5] = [
+        ("offset alone", with(HeadsetErrors::default()), false),
+        ("offset + pose jitter", with(jitter_error()), false),
+        ("offset + intrinsics", with(intrinsics_error()), false),
+        ("offset + print scale", with(print_scale_error()), true),
+        ("all four (the combined model)", c.errors.clone(), true),
+    ];
+    let mut out = Vec::new();
+    for (label, errors, scaled) in cases {
+        let frames = if scaled { &c.survey } else { &ideal };
+        let r = bench::reported(Activity::Survey, c.seed, n, errors)?;
+        let tracked = bench::track(
+            frames,
+            &r.intrinsics,
+            &r.hmd_from_camera,
+            &bench::configured_bodies(),
+        )?;
+        let samples: Vec<StaticBodySample> = tracked
+            .get(bench::REFERENCE)
+            .into_iter()
+            .flatten()
+            .map(|s| StaticBodySample {
+                capture_time_ns: s.capture_time_ns,
+                camera_from_body: s.camera_from_body,
+            })
+            .collect();
+        let stream = stream_of(&r)?;
+        out.push((
+            label,
+            surgnav_core::systematic::time_offset::estimate_time_offset(
+                &samples,
+                &stream,
+                &bench_offset_config(),
+            )
+            .map_err(|e| e.to_string()),
+        ));
+    }
+    Ok(out)
+}
+
+/// The time-offset limits of the measurement: the defaults, with the accepted standard error
+/// raised from 3 to 10 ms so that conditions with uncalibrated intrinsics (σ ≈ 3 ms on this
+/// survey: their residual follows the head pose) still give an estimate to compare; the
+/// σ is printed beside it. The live server keeps the default refusal.
+pub fn bench_offset_config() -> surgnav_core::systematic::time_offset::TimeOffsetConfig {
+    surgnav_core::systematic::time_offset::TimeOffsetConfig {
+        max_uncertainty_ms: 10.0,
+        ..Default::default()
+    }
 }
