@@ -14,6 +14,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
 use surgnav_core::session::DevicePhase;
+use surgnav_hmd::HeadsetEvent;
 use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::source::CapturedFrame;
 use surgnav_proto::v1;
@@ -24,7 +25,7 @@ use surgnav_server::session::device_steps::DEFAULT_BOARD;
 use surgnav_server::session::devices::DeviceStore;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::operator::{authorised, start_control, start_with_sessions};
-use surgnav_tests::{WAIT, config, endpoint, next_update};
+use surgnav_tests::{WAIT, config, endpoint, next_matching, next_update};
 use surgnav_vision::camera_calibration::CollectorConfig;
 
 const DEVICE: &str = "hl2-a";
@@ -242,6 +243,31 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
         .await
         .unwrap_err();
     assert_eq!(again.code(), tonic::Code::FailedPrecondition, "{again:?}");
+
+    // The wearer starts a time-offset estimate of this headset from its own control stream.
+    assert!(headset.send_command(v1::HeadsetCommand {
+        command_id: 9,
+        command: Some(v1::headset_command::Command::StartTimeOffset(
+            v1::StartTimeOffset::default()
+        )),
+    }));
+    let result = match next_matching(
+        &mut headset,
+        |e| matches!(e, HeadsetEvent::CommandResult(r) if r.command_id == 9),
+    )
+    .await
+    {
+        HeadsetEvent::CommandResult(result) => *result,
+        other => panic!("not a command result: {other:?}"),
+    };
+    let Some(v1::command_result::Outcome::TimeOffset(offset)) = result.outcome else {
+        panic!("{result:?}");
+    };
+    assert_eq!(
+        (offset.device_id.as_str(), offset.body_id.as_str()),
+        (DEVICE, "reference")
+    );
+    assert_eq!(offset.phase(), v1::DeviceStepPhase::Collecting);
 
     headset.close("done").await;
     control.stop().await;
