@@ -58,6 +58,11 @@ pub struct PipelineOutput {
 
 pub struct Pipeline {
     tracker: Tracker,
+    /// What the tracker was built from (models left out), to rebuild it with corrected marker
+    /// edges, and the print scale per marker it was built with.
+    tracking: Application,
+    options: TrackerOptions,
+    marker_scale: std::collections::BTreeMap<String, f64>,
     bodies: Vec<(String, BodyTrack)>,
     /// Display smoothing per body (same order as `bodies`), when enabled.
     /// It changes what the headset draws only: `PipelineOutput::measurements`
@@ -93,7 +98,7 @@ pub fn body_from_tip(
 
 impl Pipeline {
     pub fn new(application: &Application, options: TrackerOptions) -> Result<Self, PipelineError> {
-        let tracker = Tracker::new(application, options)?;
+        let tracker = Tracker::new(application, options.clone())?;
         let bodies = application
             .bodies
             .iter()
@@ -123,6 +128,12 @@ impl Pipeline {
             .collect();
         Ok(Self {
             tracker,
+            tracking: Application {
+                models: Vec::new(),
+                ..application.clone()
+            },
+            options,
+            marker_scale: std::collections::BTreeMap::new(),
             bodies,
             smoothing: None,
             tools,
@@ -169,6 +180,33 @@ impl Pipeline {
                 .or(tool.design);
         }
         self.registration = navigation.registration.clone();
+        if navigation.marker_scale != self.marker_scale {
+            if let Err(e) = self.set_marker_scale(&navigation.marker_scale) {
+                tracing::error!("print-scale corrections not applied: {e}");
+            }
+        }
+    }
+
+    /// Tracks each marker with its configured edge times `scale` (print-scale correction; a
+    /// marker not named keeps its configured edge). Rebuilds the tracker; the bodies' tracking
+    /// state stays.
+    pub fn set_marker_scale(
+        &mut self,
+        marker_scale: &std::collections::BTreeMap<String, f64>,
+    ) -> Result<(), PipelineError> {
+        let mut scaled = self.tracking.clone();
+        let scale = |m: &mut surgnav_config::Marker| {
+            if let Some(s) = marker_scale.get(&m.name) {
+                m.edge_mm *= s;
+            }
+        };
+        scaled.markers.iter_mut().for_each(scale);
+        for body in &mut scaled.bodies {
+            body.markers.iter_mut().for_each(|b| scale(&mut b.marker));
+        }
+        self.tracker = Tracker::new(&scaled, self.options.clone())?;
+        self.marker_scale = marker_scale.clone();
+        Ok(())
     }
 
     /// Runs one frame. `intrinsics` are the ones that apply to this frame

@@ -103,6 +103,9 @@ pub struct Navigation {
     pub body_from_tip: BTreeMap<String, Isometry3<f64>>,
     /// `(reference body, reference_from_image)` once a registration is in force.
     pub registration: Option<(String, Isometry3<f64>)>,
+    /// Accepted print scale per marker (printed / configured size): the tracker uses the
+    /// configured edge times it.
+    pub marker_scale: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -304,6 +307,12 @@ impl NavigationSession {
             version: self.version,
             body_from_tip,
             registration,
+            marker_scale: self
+                .record
+                .print_scale
+                .iter()
+                .map(|(marker, r)| (marker.clone(), r.scale))
+                .collect(),
         }
     }
 
@@ -926,6 +935,32 @@ impl NavigationSession {
         self.next_id += 1;
         self.pending = Some(record.clone());
         Ok(record)
+    }
+
+    /// Puts print-scale corrections in force (per marker; a marker's earlier one is replaced).
+    pub fn accept_print_scale(
+        &mut self,
+        corrections: Vec<surgnav_core::session::PrintScaleRecord>,
+    ) -> Result<(), SessionError> {
+        for c in &corrections {
+            if self.application.marker(&c.marker).is_none() {
+                return Err(SessionError::Invalid(format!(
+                    "print scale for unknown marker {:?}",
+                    c.marker
+                )));
+            }
+            if !(c.scale.is_finite() && c.scale > 0.0) {
+                return Err(SessionError::Invalid(format!(
+                    "print scale {} of marker {:?} must be positive",
+                    c.scale, c.marker
+                )));
+            }
+        }
+        for c in corrections {
+            self.record.print_scale.insert(c.marker.clone(), c);
+        }
+        self.version += 1;
+        Ok(())
     }
 
     /// Puts the pending registration in force.

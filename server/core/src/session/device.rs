@@ -206,6 +206,34 @@ pub struct CameraCalibrationStatus {
     pub result: Option<CameraIntrinsicsRecord>,
 }
 
+/// A print-scale estimate from a multi-marker body's own geometry, waiting for the operator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrintScaleEstimateRecord {
+    pub body_id: String,
+    pub scale: f64,
+    pub uncertainty: f64,
+    pub samples_used: u32,
+    /// The markers it applies to (one body's markers share one print).
+    pub markers: Vec<String>,
+    /// `|scale − 1|` exceeds the warning threshold.
+    pub warning: bool,
+    pub warn_threshold_pct: f64,
+}
+
+/// Progress of a print-scale estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrintScaleStatus {
+    pub estimate_id: String,
+    pub device_id: String,
+    pub session_id: String,
+    pub body_id: String,
+    pub phase: DevicePhase,
+    /// Frames with at least two of the body's markers measured.
+    pub frames: u32,
+    pub frames_required: u32,
+    pub result: Option<PrintScaleEstimateRecord>,
+}
+
 /// Progress of a frame-to-pose time-offset estimate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimeOffsetStatus {

@@ -161,6 +161,25 @@ pub struct SessionRecord {
     pub registration: Option<ActiveRegistration>,
     /// Every verification, in order: the session's log of tool checks.
     pub verifications: Vec<VerificationRecord>,
+    /// Accepted marker print-scale corrections, per marker (files written before they
+    /// existed read as none).
+    #[serde(default)]
+    pub print_scale: BTreeMap<String, PrintScaleRecord>,
+}
+
+/// An accepted print-scale correction: the marker is tracked with its configured edge times
+/// `scale` (printed size / configured size).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrintScaleRecord {
+    pub marker: String,
+    /// The body whose geometry gave the estimate.
+    pub body_id: String,
+    pub scale: f64,
+    /// Standard error of the scale.
+    pub uncertainty: f64,
+    pub samples_used: u32,
+    pub device_id: String,
+    pub accepted_unix_ms: u64,
 }
 
 impl SessionRecord {
@@ -173,6 +192,7 @@ impl SessionRecord {
             landmarks: Vec::new(),
             registration: None,
             verifications: Vec::new(),
+            print_scale: BTreeMap::new(),
         }
     }
 }
