@@ -206,6 +206,10 @@ fn main() -> anyhow::Result<()> {
             ..Remedies::NONE
         },
         Remedies::ALL,
+        Remedies {
+            relative_pivot: true,
+            ..Remedies::NONE
+        },
         Remedies::ALL_RELATIVE,
     ];
     let mut none_tip = f64::NAN;
