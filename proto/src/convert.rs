@@ -793,7 +793,7 @@ pub use session::method as calibration_method;
 mod device {
     use surgnav_core::session::{
         CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, DeviceRecord,
-        TimeOffsetRecord, TimeOffsetStatus,
+        PrintScaleEstimateRecord, PrintScaleStatus, TimeOffsetRecord, TimeOffsetStatus,
     };
 
     use crate::v1;
@@ -896,6 +896,37 @@ mod device {
         }
     }
 
+    impl From<&PrintScaleEstimateRecord> for v1::PrintScaleEstimate {
+        fn from(r: &PrintScaleEstimateRecord) -> Self {
+            Self {
+                body_id: r.body_id.clone(),
+                scale: r.scale,
+                uncertainty: r.uncertainty,
+                samples_used: r.samples_used,
+                markers: r.markers.clone(),
+                warning: r.warning,
+                warn_threshold_pct: r.warn_threshold_pct,
+            }
+        }
+    }
+
+    impl From<&PrintScaleStatus> for v1::PrintScaleStatus {
+        fn from(s: &PrintScaleStatus) -> Self {
+            let (phase, failure) = phase(&s.phase);
+            Self {
+                estimate_id: s.estimate_id.clone(),
+                device_id: s.device_id.clone(),
+                session_id: s.session_id.clone(),
+                body_id: s.body_id.clone(),
+                phase: phase.into(),
+                failure,
+                frames: s.frames,
+                frames_required: s.frames_required,
+                result: s.result.as_ref().map(v1::PrintScaleEstimate::from),
+            }
+        }
+    }
+
     impl From<&DeviceRecord> for v1::DeviceRecord {
         /// The record alone: `file` and the steps are the server's to fill in.
         fn from(r: &DeviceRecord) -> Self {
@@ -921,6 +952,7 @@ mod device {
                 file: String::new(),
                 camera_calibration: None,
                 time_offset_estimate: None,
+                print_scale: None,
             }
         }
     }

@@ -544,6 +544,68 @@ impl Control for ControlService {
             .map(|s| Response::new(v1::TimeOffsetStatus::from(&s)))
             .map_err(status)
     }
+
+    async fn start_print_scale(
+        &self,
+        request: Request<v1::StartPrintScale>,
+    ) -> Result<Response<v1::PrintScaleStatus>, Status> {
+        let r = request.get_ref();
+        let frames = usize::try_from(r.frames).unwrap_or(usize::MAX);
+        self.sessions()?
+            .start_print_scale(
+                &r.session_id,
+                &r.device_id,
+                (!r.body_id.is_empty()).then_some(r.body_id.as_str()),
+                (frames != 0).then_some(frames),
+            )
+            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn watch_print_scale(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<BoxStream<v1::PrintScaleStatus>>, Status> {
+        let device_id = request.into_inner().device_id;
+        let hub = self.sessions()?.clone();
+        let id = device_id.clone();
+        self.watch_device_step(&device_id, move || {
+            hub.print_scale_status(&id).map(|s| {
+                let terminal = s.phase.is_terminal();
+                (v1::PrintScaleStatus::from(&s), terminal)
+            })
+        })
+    }
+
+    async fn cancel_print_scale(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::PrintScaleStatus>, Status> {
+        self.sessions()?
+            .cancel_print_scale(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn accept_print_scale(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::PrintScaleStatus>, Status> {
+        self.sessions()?
+            .accept_print_scale(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn reject_print_scale(
+        &self,
+        request: Request<v1::DeviceRef>,
+    ) -> Result<Response<v1::PrintScaleStatus>, Status> {
+        self.sessions()?
+            .reject_print_scale(&request.get_ref().device_id)
+            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
+            .map_err(status)
+    }
 }
 
 /// The device's record on the wire, with its file and latest steps.
@@ -562,6 +624,10 @@ fn wire_device(hub: &SessionHub, device_id: &str) -> Result<v1::DeviceRecord, St
         .time_offset
         .as_ref()
         .map(v1::TimeOffsetStatus::from);
+    wire.print_scale = snapshot
+        .print_scale
+        .as_ref()
+        .map(v1::PrintScaleStatus::from);
     Ok(wire)
 }
 

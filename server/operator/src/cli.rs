@@ -130,6 +130,55 @@ pub enum Command {
         #[command(subcommand)]
         action: TimeOffsetAction,
     },
+    /// Marker print scale from a multi-marker body's own geometry, seen by a headset (kept per
+    /// marker in the session; every headset's tracker uses the corrected edges).
+    PrintScale {
+        #[command(subcommand)]
+        action: PrintScaleAction,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PrintScaleAction {
+    /// Start measuring the body's markers one by one in the headset's frames.
+    Start {
+        #[arg(long)]
+        device: String,
+        /// A body with two markers or more (default: the application's first).
+        #[arg(long)]
+        body: Option<String>,
+        /// Frames to measure (default 30).
+        #[arg(long)]
+        frames: Option<u32>,
+        /// Follow it until it has a result or fails.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Follow it to its result or refusal.
+    Watch {
+        #[arg(long)]
+        device: String,
+    },
+    /// Stop; the print scale in force stays.
+    Cancel {
+        #[arg(long)]
+        device: String,
+    },
+    /// Put the pending scale in force for the body's markers (session record).
+    Accept {
+        #[arg(long)]
+        device: String,
+    },
+    /// Discard the pending scale.
+    Reject {
+        #[arg(long)]
+        device: String,
+    },
+    /// The latest estimate's status.
+    Show {
+        #[arg(long)]
+        device: String,
+    },
 }
 
 #[derive(Debug, Subcommand)]

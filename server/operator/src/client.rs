@@ -456,6 +456,63 @@ impl Client {
         Ok(self.inner.reject_time_offset(request).await?.into_inner())
     }
 
+    pub async fn start_print_scale(
+        &mut self,
+        message: v1::StartPrintScale,
+    ) -> Result<v1::PrintScaleStatus, ClientError> {
+        let request = self.request(message);
+        Ok(self.inner.start_print_scale(request).await?.into_inner())
+    }
+
+    /// Follows the device's print-scale estimate until it leaves collecting.
+    pub async fn follow_print_scale(
+        &mut self,
+        device_id: &str,
+        mut on_status: impl FnMut(&v1::PrintScaleStatus),
+    ) -> Result<v1::PrintScaleStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        let mut stream = self.inner.watch_print_scale(request).await?.into_inner();
+        let mut last = None;
+        while let Some(status) = stream.message().await? {
+            on_status(&status);
+            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
+            last = Some(status);
+            if ended {
+                break;
+            }
+        }
+        match last {
+            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
+            _ => Err(ClientError::WatchEnded {
+                calibration_id: format!("print-scale estimate of {device_id}"),
+            }),
+        }
+    }
+
+    pub async fn cancel_print_scale(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::PrintScaleStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.cancel_print_scale(request).await?.into_inner())
+    }
+
+    pub async fn accept_print_scale(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::PrintScaleStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.accept_print_scale(request).await?.into_inner())
+    }
+
+    pub async fn reject_print_scale(
+        &mut self,
+        device_id: &str,
+    ) -> Result<v1::PrintScaleStatus, ClientError> {
+        let request = self.request(device_ref(device_id));
+        Ok(self.inner.reject_print_scale(request).await?.into_inner())
+    }
+
     pub async fn get_session(
         &mut self,
         message: v1::GetSessionRequest,

@@ -377,6 +377,105 @@ impl TimeOffsetReport {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PrintScaleEstimateReport {
+    pub body_id: String,
+    pub scale: f64,
+    /// `(scale − 1) · 100`.
+    pub error_pct: f64,
+    pub uncertainty: f64,
+    pub samples_used: u32,
+    pub markers: Vec<String>,
+    pub warning: bool,
+    pub warn_threshold_pct: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PrintScaleReport {
+    pub estimate_id: String,
+    pub device_id: String,
+    pub session_id: String,
+    pub body_id: String,
+    pub phase: &'static str,
+    pub failure: Option<String>,
+    pub frames: u32,
+    pub frames_required: u32,
+    pub result: Option<PrintScaleEstimateReport>,
+}
+
+impl From<&v1::PrintScaleStatus> for PrintScaleReport {
+    fn from(s: &v1::PrintScaleStatus) -> Self {
+        Self {
+            estimate_id: s.estimate_id.clone(),
+            device_id: s.device_id.clone(),
+            session_id: s.session_id.clone(),
+            body_id: s.body_id.clone(),
+            phase: device_phase_name(s.phase()),
+            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            frames: s.frames,
+            frames_required: s.frames_required,
+            result: s.result.as_ref().map(|r| PrintScaleEstimateReport {
+                body_id: r.body_id.clone(),
+                scale: r.scale,
+                error_pct: (r.scale - 1.0) * 100.0,
+                uncertainty: r.uncertainty,
+                samples_used: r.samples_used,
+                markers: r.markers.clone(),
+                warning: r.warning,
+                warn_threshold_pct: r.warn_threshold_pct,
+            }),
+        }
+    }
+}
+
+impl PrintScaleReport {
+    pub fn to_line(&self) -> String {
+        format!(
+            "{} {} on {}: {}, {}/{} frames",
+            self.estimate_id,
+            self.device_id,
+            self.body_id,
+            self.phase,
+            self.frames,
+            self.frames_required
+        )
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut out = self.to_line();
+        out.push('\n');
+        if let Some(why) = &self.failure {
+            let _ = writeln!(out, "  failed: {why}");
+        }
+        if let Some(r) = &self.result {
+            let _ = writeln!(
+                out,
+                "  print scale {:.5} ({:+.2} % ± {:.2} %) from {} frames, markers {}",
+                r.scale,
+                r.error_pct,
+                r.uncertainty * 100.0,
+                r.samples_used,
+                r.markers.join(", ")
+            );
+            if r.warning {
+                let _ = writeln!(
+                    out,
+                    "  warning: printed {:+.2} % off its configured size (over {} %): accept to track it with the corrected edge, or reprint",
+                    r.error_pct, r.warn_threshold_pct
+                );
+            }
+            if self.phase == "pending" {
+                let _ = writeln!(
+                    out,
+                    "  pending: `surgnav print-scale accept --device {}` puts it in force",
+                    self.device_id
+                );
+            }
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SessionJoinView {
     pub session_id: String,
     pub first_joined_unix_ms: u64,
@@ -396,6 +495,7 @@ pub struct DeviceRecordReport {
     pub time_offset: Option<TimeOffsetEstimateReport>,
     pub camera_calibration: Option<CameraCalibrationReport>,
     pub time_offset_estimate: Option<TimeOffsetReport>,
+    pub print_scale: Option<PrintScaleReport>,
 }
 
 impl From<&v1::DeviceRecord> for DeviceRecordReport {
@@ -425,6 +525,7 @@ impl From<&v1::DeviceRecord> for DeviceRecordReport {
                 .as_ref()
                 .map(CameraCalibrationReport::from),
             time_offset_estimate: r.time_offset_estimate.as_ref().map(TimeOffsetReport::from),
+            print_scale: r.print_scale.as_ref().map(PrintScaleReport::from),
         }
     }
 }
@@ -478,6 +579,11 @@ impl DeviceRecordReport {
         if let Some(t) = &self.time_offset_estimate {
             out.push_str("latest time-offset estimate: ");
             out.push_str(&t.to_line());
+            out.push('\n');
+        }
+        if let Some(p) = &self.print_scale {
+            out.push_str("latest print-scale estimate: ");
+            out.push_str(&p.to_line());
             out.push('\n');
         }
         out

@@ -6,11 +6,12 @@ use std::process::ExitCode;
 
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
-    RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs, WatchArgs,
+    PrintScaleAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
+    WatchArgs,
 };
 use surgnav_operator::client::Client;
 use surgnav_operator::device_report::{
-    CameraCalibrationReport, DeviceRecordReport, TimeOffsetReport,
+    CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
 use surgnav_operator::report::{
     CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, RegistrationReport,
@@ -106,6 +107,9 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
             return camera_calibration(&mut client, action, json).await;
         }
         Command::TimeOffset { action } => return time_offset(&mut client, action, json).await,
+        Command::PrintScale { action } => {
+            return print_scale(&mut client, session_id, action, json).await;
+        }
         Command::Session { action } => {
             let snapshot = match action {
                 SessionAction::Show => {
@@ -662,4 +666,81 @@ async fn follow_offset(client: &mut Client, device: &str, json: bool) -> anyhow:
         ),
         _ => Ok(ExitCode::SUCCESS),
     }
+}
+
+async fn follow_scale(
+    client: &mut Client,
+    device: &str,
+    json: bool,
+) -> anyhow::Result<v1::PrintScaleStatus> {
+    let lines = Lines::new(json);
+    let last = client
+        .follow_print_scale(device, |s| {
+            let report = PrintScaleReport::from(s);
+            lines.show(&report, report.to_line());
+        })
+        .await;
+    lines.end();
+    Ok(last?)
+}
+
+async fn print_scale(
+    client: &mut Client,
+    session_id: String,
+    action: &PrintScaleAction,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use PrintScaleAction as A;
+    let status = match action {
+        A::Start {
+            device,
+            body,
+            frames,
+            wait,
+        } => {
+            let status = client
+                .start_print_scale(v1::StartPrintScale {
+                    session_id,
+                    device_id: device.clone(),
+                    body_id: body.clone().unwrap_or_default(),
+                    frames: frames.unwrap_or(0),
+                })
+                .await?;
+            if !*wait {
+                print(json, &PrintScaleReport::from(&status), |r| {
+                    format!(
+                        "{}keep the body in view; follow: surgnav print-scale watch --device {device}\n",
+                        r.to_text()
+                    )
+                });
+                return Ok(ExitCode::SUCCESS);
+            }
+            follow_scale(client, device, json).await?
+        }
+        A::Watch { device } => follow_scale(client, device, json).await?,
+        A::Cancel { device } => client.cancel_print_scale(device).await?,
+        A::Accept { device } => client.accept_print_scale(device).await?,
+        A::Reject { device } => client.reject_print_scale(device).await?,
+        A::Show { device } => {
+            let record = client.get_device_record(device).await?;
+            record.print_scale.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "device {device} has had no print-scale estimate since the server started"
+                )
+            })?
+        }
+    };
+    print(
+        json,
+        &PrintScaleReport::from(&status),
+        PrintScaleReport::to_text,
+    );
+    if status.phase() == v1::DeviceStepPhase::Failed {
+        anyhow::bail!(
+            "print-scale estimate {} failed: {}",
+            status.estimate_id,
+            status.failure
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

@@ -274,3 +274,38 @@ fn a_time_offset_estimated_and_accepted_shows_in_the_device_record_and_its_file(
         "{stderr}"
     );
 }
+
+#[test]
+fn a_print_scale_is_started_on_a_multi_marker_body_and_refused_on_a_single_marker_one() {
+    let server = Server::start();
+    server.hub.device("hl2-a");
+    let stderr = server.refused(&[
+        "print-scale",
+        "start",
+        "--device",
+        "hl2-a",
+        "--body",
+        "pointer_50",
+    ]);
+    assert!(
+        stderr.starts_with("error: INVALID_ARGUMENT: body \"pointer_50\" has 1 marker"),
+        "{stderr}"
+    );
+    // By default the application's first multi-marker body: the calibrator.
+    let started = server.json(&["print-scale", "start", "--device", "hl2-a"]);
+    assert_eq!(started["body_id"], "calibrator", "{started}");
+    assert_eq!(started["phase"], "collecting");
+    assert_eq!(started["session_id"], "default");
+    let stderr = server.refused(&["print-scale", "accept", "--device", "hl2-a"]);
+    assert!(
+        stderr.contains("is collecting: nothing to accept"),
+        "{stderr}"
+    );
+    let cancelled = server.json(&["print-scale", "cancel", "--device", "hl2-a"]);
+    assert_eq!(cancelled["phase"], "cancelled");
+    let shown = server.ok(&["device", "hl2-a"]);
+    assert!(
+        shown.contains("latest print-scale estimate: scale-"),
+        "{shown}"
+    );
+}

@@ -22,7 +22,9 @@ use tracing::{info, warn};
 use super::device_steps::{CameraRun, TimeOffsetRun};
 use super::devices::{DeviceRegistry, unix_ms_now};
 use super::hub::SessionHub;
+use super::print_scale_step::{DEFAULT_PRINT_SCALE_FRAMES, PrintScaleRun};
 use super::state::SessionError;
+use surgnav_core::session::{PrintScaleRecord, PrintScaleStatus};
 
 /// Stamped camera poses kept per device: 10 s at 60 Hz.
 const POSE_STREAM_CAPACITY: usize = 600;
@@ -88,6 +90,7 @@ pub struct DeviceCell {
     poses: Mutex<PoseStream>,
     camera: Mutex<Option<CameraRun>>,
     time_offset: Mutex<Option<TimeOffsetRun>>,
+    print_scale: Mutex<Option<PrintScaleRun>>,
     in_force: Mutex<InForce>,
     /// The intrinsics the headset announced per camera (from its frames).
     announced: Mutex<BTreeMap<u32, Intrinsics>>,
@@ -107,6 +110,7 @@ impl DeviceCell {
             poses: Mutex::new(PoseStream::new(POSE_STREAM_CAPACITY, POSE_STREAM_MARGIN_NS)),
             camera: Mutex::new(None),
             time_offset: Mutex::new(None),
+            print_scale: Mutex::new(None),
             in_force: Mutex::new(InForce::of(record)),
             announced: Mutex::new(BTreeMap::new()),
             compensation_misses: AtomicU64::new(0),
@@ -155,6 +159,26 @@ impl DeviceCell {
             })
             .copied()
             .unwrap_or(*announced);
+        let mut scale = lock(&self.print_scale);
+        if let Some(run) = scale.as_mut().filter(|r| r.is_collecting()) {
+            let measured = surgnav_vision::to_gray(&frame.image).ok().and_then(|gray| {
+                run.tracker()
+                    .process(
+                        &gray.view(),
+                        &intrinsics,
+                        frame.capture_time_ns,
+                        Some(&frame.hmd_from_camera),
+                    )
+                    .ok()
+            });
+            let changed = measured.is_some_and(|m| run.offer(&m));
+            drop(scale);
+            if changed {
+                self.changed();
+            }
+        } else {
+            drop(scale);
+        }
         let mut camera = lock(&self.camera);
         if let Some(run) = camera
             .as_mut()
@@ -295,6 +319,7 @@ pub struct DeviceSnapshot {
     /// Its latest steps since the server started.
     pub camera_calibration: Option<CameraCalibrationStatus>,
     pub time_offset: Option<TimeOffsetStatus>,
+    pub print_scale: Option<PrintScaleStatus>,
 }
 
 fn not_ready(m: String) -> SessionError {
@@ -585,6 +610,116 @@ impl SessionHub {
         self.write_device(device_id, move |r| r.time_offset = Some(record))
     }
 
+    /// Starts a print-scale estimate on a multi-marker body (`None`: the application's first)
+    /// seen by `device_id`; accepted, it is kept in `session_id`'s record.
+    pub fn start_print_scale(
+        &self,
+        session_id: &str,
+        device_id: &str,
+        body_id: Option<&str>,
+        frames: Option<usize>,
+    ) -> Result<PrintScaleStatus, SessionError> {
+        let devices = self.devices();
+        let cell = devices.existing(device_id)?;
+        let session = self.session(session_id)?;
+        let session_id = session.state().session_id().to_owned();
+        let app = self.application();
+        let body = match body_id {
+            Some(b) => app.bodies.iter().find(|x| x.name == b).ok_or_else(|| {
+                SessionError::Invalid(format!(
+                    "surgnav.v1.StartPrintScale.body_id: unknown body {b:?}; the application has {:?}",
+                    app.bodies.iter().map(|x| &x.name).collect::<Vec<_>>()
+                ))
+            })?,
+            None => app.bodies.iter().find(|x| x.markers.len() >= 2).ok_or_else(|| {
+                SessionError::Invalid(
+                    "this application has no body with two markers or more: a print scale from a body's geometry needs one".to_owned(),
+                )
+            })?,
+        };
+        let mut slot = lock(&cell.print_scale);
+        if let Some(r) = slot.as_ref().filter(|r| r.is_collecting()) {
+            return Err(not_ready(format!(
+                "print-scale estimate {} of device {device_id:?} is still collecting: cancel it first",
+                r.estimate_id()
+            )));
+        }
+        let run = PrintScaleRun::new(
+            devices.step_id("scale"),
+            device_id,
+            &session_id,
+            app,
+            body,
+            frames.unwrap_or(DEFAULT_PRINT_SCALE_FRAMES),
+            self.tracker_options().clone(),
+        )
+        .map_err(SessionError::Invalid)?;
+        info!(device = device_id, body = %body.name, estimate = run.estimate_id(), "print-scale estimate started: keep the body in view");
+        let status = run.status();
+        *slot = Some(run);
+        drop(slot);
+        cell.changed();
+        Ok(status)
+    }
+
+    fn scale_step<T>(
+        &self,
+        device_id: &str,
+        f: impl FnOnce(&mut PrintScaleRun) -> Result<T, String>,
+    ) -> Result<(T, PrintScaleStatus), SessionError> {
+        let cell = self.devices().existing(device_id)?;
+        let mut slot = lock(&cell.print_scale);
+        let run = slot.as_mut().ok_or_else(|| {
+            SessionError::NotFound(format!(
+                "device {device_id:?} has no print-scale estimate since the server started"
+            ))
+        })?;
+        let value = f(run).map_err(not_ready)?;
+        let status = run.status();
+        drop(slot);
+        cell.changed();
+        Ok((value, status))
+    }
+
+    pub fn print_scale_status(&self, device_id: &str) -> Result<PrintScaleStatus, SessionError> {
+        self.scale_step(device_id, |_| Ok(())).map(|(_, s)| s)
+    }
+
+    pub fn cancel_print_scale(&self, device_id: &str) -> Result<PrintScaleStatus, SessionError> {
+        self.scale_step(device_id, PrintScaleRun::cancel)
+            .map(|(_, s)| s)
+    }
+
+    pub fn reject_print_scale(&self, device_id: &str) -> Result<PrintScaleStatus, SessionError> {
+        self.scale_step(device_id, PrintScaleRun::reject)
+            .map(|(_, s)| s)
+    }
+
+    /// Puts the pending scale in force for every marker of the body, in the session the step
+    /// was started for (its record keeps it; every headset's pipeline applies it).
+    pub fn accept_print_scale(&self, device_id: &str) -> Result<PrintScaleStatus, SessionError> {
+        let ((estimate, session_id), status) =
+            self.scale_step(device_id, |r| Ok((r.accept()?, r.session_id().to_owned())))?;
+        let now = unix_ms_now();
+        let records = estimate
+            .markers
+            .iter()
+            .map(|marker| PrintScaleRecord {
+                marker: marker.clone(),
+                body_id: estimate.body_id.clone(),
+                scale: estimate.scale,
+                uncertainty: estimate.uncertainty,
+                samples_used: estimate.samples_used,
+                device_id: device_id.to_owned(),
+                accepted_unix_ms: now,
+            })
+            .collect();
+        self.change_session(&session_id, |s| s.accept_print_scale(records))?;
+        info!(device = device_id, body = %estimate.body_id, scale = estimate.scale,
+            "print scale accepted: the body's markers are tracked with corrected edges");
+        Ok(status)
+    }
+
     /// A receiver woken whenever one of the device's steps changes.
     pub fn watch_device(&self, device_id: &str) -> Result<watch::Receiver<u64>, SessionError> {
         Ok(self.devices().existing(device_id)?.progress.subscribe())
@@ -608,6 +743,9 @@ impl SessionHub {
         let offset = cell
             .as_ref()
             .and_then(|c| lock(&c.time_offset).as_ref().map(TimeOffsetRun::status));
+        let print_scale = cell
+            .as_ref()
+            .and_then(|c| lock(&c.print_scale).as_ref().map(PrintScaleRun::status));
         if let Some(c) = &cell {
             let misses = c.compensation_misses();
             if misses > 0 {
@@ -623,6 +761,7 @@ impl SessionHub {
             file: devices.registry.path(device_id),
             camera_calibration: camera,
             time_offset: offset,
+            print_scale,
         })
     }
 }

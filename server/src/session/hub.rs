@@ -67,7 +67,7 @@ pub struct SessionCell {
 }
 
 impl SessionCell {
-    fn state(&self) -> MutexGuard<'_, NavigationSession> {
+    pub(crate) fn state(&self) -> MutexGuard<'_, NavigationSession> {
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
@@ -228,6 +228,19 @@ impl SessionHub {
             None => error!("device step settings ignored: the session hub is already shared"),
         }
         self
+    }
+
+    pub(crate) fn tracker_options(&self) -> &TrackerOptions {
+        &self.inner.tracker_options
+    }
+
+    /// Applies a change to a session's state and saves it (for the device steps).
+    pub(crate) fn change_session<T>(
+        &self,
+        session_id: &str,
+        f: impl FnOnce(&mut NavigationSession) -> Result<T, SessionError>,
+    ) -> Result<T, SessionError> {
+        self.change(session_id, f)
     }
 
     pub(crate) fn devices(&self) -> &Devices {

@@ -14,6 +14,7 @@ pub mod device_hub;
 pub mod device_steps;
 pub mod devices;
 pub mod hub;
+pub mod print_scale_step;
 pub mod state;
 pub mod store;
 
