@@ -23,7 +23,9 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use surgnav_config::{Application, RigidBody};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
-use surgnav_sim::{HeadsetErrors, ScenarioKind, ScenarioSettings, SimFrame, SimSettings, Simulator};
+use surgnav_sim::{
+    HeadsetErrors, ScenarioKind, ScenarioSettings, SimFrame, SimSettings, Simulator,
+};
 
 use super::bench::{self, FPS, Reported};
 use crate::calibration::Estimators;
