@@ -295,6 +295,18 @@ fn simulator(
     seed: u64,
     extra: &[&str],
 ) -> anyhow::Result<Simulator> {
+    simulator_with(options, scenario, seconds, seed, extra, |_| {})
+}
+
+/// [`simulator`] with the scenario settings adjusted (the patient pinned to its reference).
+fn simulator_with(
+    options: &DemoOptions,
+    scenario: &str,
+    seconds: f64,
+    seed: u64,
+    extra: &[&str],
+    adjust: impl FnOnce(&mut surgnav_sim::ScenarioSettings),
+) -> anyhow::Result<Simulator> {
     #[derive(Parser)]
     struct Cli {
         #[command(flatten)]
@@ -319,7 +331,7 @@ fn simulator(
     }
     args.extend(extra.iter().map(|s| (*s).to_owned()));
     let cli = Cli::try_parse_from(&args).map_err(|e| anyhow!("simulator settings: {e}"))?;
-    cli.sim.simulator()
+    cli.sim.simulator_with(adjust)
 }
 
 fn body_index(sim: &Simulator, name: &str) -> anyhow::Result<usize> {
@@ -772,20 +784,37 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
 
     // 3. Landmarks and registration.
     info!("step 3: landmark capture and registration");
-    let landmarks = application.landmarks.len() as f64;
-    let sim = Arc::new(simulator(
-        options,
-        "landmarks",
-        options.landmark_dwell_s * landmarks,
-        options.seed + 2,
-        &["--tool", "pointer_50", "--distance-mm", "650"],
-    )?);
     let reference = application
         .bodies
         .iter()
         .find(|b| matches!(b.kind, surgnav_config::BodyKind::PatientReference))
         .map(|b| b.name.clone())
         .ok_or_else(|| anyhow!("the application has no patient reference"))?;
+    let landmarks = application.landmarks.len() as f64;
+    let sim = Arc::new(simulator(
+        options,
+        "landmarks",
+        options.landmark_dwell_s * landmarks,
+        options.seed + 2,
+        // The pointer and the head with its reference: the other instruments lie out of
+        // view while the landmarks are touched (on a ring around the head they would be
+        // hidden by the pointer half the time, and the capture would wait for them).
+        &[
+            "--tool",
+            LANDMARK_POINTER,
+            "--distance-mm",
+            "650",
+            "--bodies",
+            &format!("{LANDMARK_POINTER},{reference}"),
+        ],
+    )?);
+    // The patient as the simulator placed it: the same head on the same reference in every
+    // later scene.
+    let true_reference_from_image = sim
+        .true_hmd_from_body(body_index(&sim, &reference)?, 0)
+        .zip(sim.scene().hmd_from_image)
+        .map(|(hmd_from_reference, hmd_from_image)| hmd_from_reference.inverse() * hmd_from_image)
+        .ok_or_else(|| anyhow!("the simulator has no true registration"))?;
     let names: Vec<String> = application
         .landmarks
         .iter()
@@ -798,7 +827,11 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         )> = Vec::new();
         let mut current: Option<String> = None;
         let mut skipped: Vec<String> = Vec::new();
-        let capture_s = (options.landmark_dwell_s * 0.3).max(0.6);
+        // Long enough for the server's sample minimum at this frame rate, with a few frames
+        // to spare for those where a body is not measured.
+        let min_samples = surgnav_core::registration::capture::CaptureConfig::default().min_samples;
+        let capture_s =
+            (options.landmark_dwell_s * 0.3).max((min_samples + 4) as f64 / options.fps);
         let settle = Duration::from_secs_f64(options.landmark_dwell_s * 0.1);
         let control = system.control.clone();
         let token = format!("Bearer {}", system.operator_token);
@@ -899,14 +932,6 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                 .as_ref()
                 .ok_or_else(|| anyhow!("registration without a pose"))
                 .and_then(|t| Isometry3::try_from(t).map_err(|e| anyhow!("{e}")))?;
-            let ref_index = body_index(&sim, &reference)?;
-            let true_reference_from_image = sim
-                .true_hmd_from_body(ref_index, 0)
-                .zip(sim.scene().hmd_from_image)
-                .map(|(hmd_from_reference, hmd_from_image)| {
-                    hmd_from_reference.inverse() * hmd_from_image
-                })
-                .ok_or_else(|| anyhow!("the simulator has no true registration"))?;
             let target_points: Vec<Point3<f64>> = application
                 .trajectories
                 .iter()
@@ -937,12 +962,26 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     for trajectory in trajectories {
         let mut plays = Vec::new();
         for (i, mut headset) in std::mem::take(&mut headsets).into_iter().enumerate() {
-            let sim = Arc::new(simulator(
+            let sim = Arc::new(simulator_with(
                 options,
                 "insertion",
                 options.insertion_s,
                 options.seed + 10 + i as u64,
-                &["--trajectory", &trajectory.name],
+                // The catheter and the head with its reference, framed from 650 mm: the
+                // calibrator, the table reference and the pointers are put away, as they are
+                // while a catheter goes in (on a ring around the head they hide the stylet's
+                // marker).
+                &[
+                    "--trajectory",
+                    &trajectory.name,
+                    "--tool",
+                    "catheter",
+                    "--distance-mm",
+                    "650",
+                    "--bodies",
+                    &format!("catheter,{reference}"),
+                ],
+                |s| s.reference_from_image = Some(true_reference_from_image),
             )?);
             let hmd_from_image_true = sim
                 .scene()

@@ -65,6 +65,10 @@ pub struct SimArgs {
     /// The moving tool (a [[tools]] name).
     #[arg(long)]
     pub tool: Option<String>,
+    /// Only these bodies are in the scene (comma-separated; default: every body of the
+    /// configuration). The server still tracks every configured body.
+    #[arg(long, value_delimiter = ',')]
+    pub bodies: Option<Vec<String>>,
     /// The patient reference body.
     #[arg(long)]
     pub reference: Option<String>,
@@ -164,6 +168,7 @@ impl SimArgs {
             reference: self.reference.clone(),
             calibrator: self.calibrator.clone(),
             trajectory: self.trajectory.clone(),
+            reference_from_image: None,
         }
     }
 
@@ -210,9 +215,37 @@ impl SimArgs {
     /// The simulator these arguments describe (configuration, scenario,
     /// camera, settings), rendering nothing yet.
     pub fn simulator(&self) -> anyhow::Result<Simulator> {
-        let app = surgnav_config::load(&self.config)
+        self.simulator_with(|_| {})
+    }
+
+    /// [`Self::simulator`] with the scenario settings adjusted first (what no flag sets, such
+    /// as [`ScenarioSettings::reference_from_image`]).
+    pub fn simulator_with(
+        &self,
+        adjust: impl FnOnce(&mut ScenarioSettings),
+    ) -> anyhow::Result<Simulator> {
+        let mut app = surgnav_config::load(&self.config)
             .with_context(|| format!("loading {}", self.config.display()))?;
-        let scene = Scene::from_application(&app, self.scenario, &self.scenario_settings())?;
+        if let Some(keep) = &self.bodies {
+            for name in keep {
+                if !app.bodies.iter().any(|b| &b.name == name) {
+                    anyhow::bail!(
+                        "--bodies: {} has no body {name:?} (it has {})",
+                        self.config.display(),
+                        app.bodies
+                            .iter()
+                            .map(|b| b.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
+                }
+            }
+            app.bodies.retain(|b| keep.contains(&b.name));
+            app.tools.retain(|t| keep.contains(&t.body));
+        }
+        let mut settings = self.scenario_settings();
+        adjust(&mut settings);
+        let scene = Scene::from_application(&app, self.scenario, &settings)?;
         let mut intrinsics = self.camera.intrinsics()?;
         if let Some(d) = &self.distortion {
             let rt = RadialTangential::from_opencv(d).context("--distortion")?;

@@ -109,6 +109,11 @@ pub struct ScenarioSettings {
     pub calibrator: Option<String>,
     /// The trajectory (insertion); default: the first.
     pub trajectory: Option<String>,
+    /// Pins the patient to its reference: the image (preoperative model) placed at this pose in
+    /// the patient reference's frame (`reference`, default the first patient reference), as
+    /// in another scene of the same patient, instead of a seeded placement. Landmarks and
+    /// insertion only.
+    pub reference_from_image: Option<Isometry3<f64>>,
 }
 
 impl Default for ScenarioSettings {
@@ -123,6 +128,7 @@ impl Default for ScenarioSettings {
             reference: None,
             calibrator: None,
             trajectory: None,
+            reference_from_image: None,
         }
     }
 }
@@ -302,10 +308,30 @@ impl Scene {
             );
             let rotation = turn * UnitQuaternion::from_rotation_matrix(&lps_to_world);
             let at = centre.coords + Vector3::new(0.0, 0.0, 60.0);
-            Some(Isometry3::from_parts(
-                Translation3::from(at - rotation * centroid),
-                rotation,
-            ))
+            let seeded =
+                Isometry3::from_parts(Translation3::from(at - rotation * centroid), rotation);
+            match &settings.reference_from_image {
+                None => Some(seeded),
+                Some(reference_from_image) => {
+                    let reference = match &settings.reference {
+                        Some(name) => name.clone(),
+                        None => app
+                            .bodies
+                            .iter()
+                            .find(|b| matches!(b.kind, BodyKind::PatientReference))
+                            .map(|b| b.name.clone())
+                            .ok_or_else(|| {
+                                fail("the image is pinned to a patient reference, but the configuration has none".into())
+                            })?,
+                    };
+                    let hmd_from_reference = static_pose(&reference).ok_or_else(|| {
+                        fail(format!(
+                            "the image is pinned to {reference:?}, which is not a static body of this scene"
+                        ))
+                    })?;
+                    Some(hmd_from_reference * reference_from_image)
+                }
+            }
         } else {
             None
         };
