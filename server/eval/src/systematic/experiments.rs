@@ -621,17 +621,16 @@ pub fn run_condition(
     ))
 }
 
+/// One row of [`offset_one_error_at_a_time`]: the errors and the estimate (or the refusal).
+pub type OffsetRow = (
+    &'static str,
+    Result<surgnav_core::systematic::time_offset::TimeOffsetEstimate, String>,
+);
+
 /// The time-offset estimate on the survey with the 20 ms offset and one other error at a time
 /// (then all): which error moves it. The images depend only on the print scale, so the ideal
 /// survey is rendered once more and the combined captures' survey serves the print-scale rows.
-pub fn offset_one_error_at_a_time(
-    c: &Captures,
-) -> anyhow::Result<
-    Vec<(
-        &'static str,
-        Result<surgnav_core::systematic::time_offset::TimeOffsetEstimate, String>,
-    )>,
-> {
+pub fn offset_one_error_at_a_time(c: &Captures) -> anyhow::Result<Vec<OffsetRow>> {
     use surgnav_core::systematic::time_offset::StaticBodySample;
     let n = c.survey.len();
     let ideal = bench::render(&bench::simulator(

@@ -79,10 +79,13 @@ pub struct LandmarkCapture {
     pub true_tip: Vector3<f64>,
 }
 
+/// A hold of the pointer: landmark label, start and end, s.
+type HoldWindow = (String, f64, f64);
+
 fn scene_and_windows(
     app: &Application,
     seed: u64,
-) -> anyhow::Result<(surgnav_sim::Scene, f64, Vec<(String, f64, f64)>)> {
+) -> anyhow::Result<(surgnav_sim::Scene, f64, Vec<HoldWindow>)> {
     // Hold = 70 % of each landmark's slot (the scenario's split), 2 s capture + settling.
     let per = CAPTURE_S / 0.7 + 0.2;
     let duration_s = per * app.landmarks.len() as f64;
