@@ -793,7 +793,8 @@ pub use session::method as calibration_method;
 mod device {
     use surgnav_core::session::{
         CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, DeviceRecord,
-        PrintScaleEstimateRecord, PrintScaleStatus, TimeOffsetRecord, TimeOffsetStatus,
+        PrintScaleEstimateRecord, PrintScaleRecord, PrintScaleStatus, TimeOffsetRecord,
+        TimeOffsetStatus,
     };
 
     use crate::v1;
@@ -906,6 +907,20 @@ mod device {
                 markers: r.markers.clone(),
                 warning: r.warning,
                 warn_threshold_pct: r.warn_threshold_pct,
+            }
+        }
+    }
+
+    impl From<&PrintScaleRecord> for v1::PrintScaleCorrection {
+        fn from(r: &PrintScaleRecord) -> Self {
+            Self {
+                marker: r.marker.clone(),
+                body_id: r.body_id.clone(),
+                scale: r.scale,
+                uncertainty: r.uncertainty,
+                samples_used: r.samples_used,
+                device_id: r.device_id.clone(),
+                accepted_unix_ms: r.accepted_unix_ms,
             }
         }
     }

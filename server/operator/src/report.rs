@@ -871,6 +871,31 @@ pub struct SessionReport {
     pub pending_registration: Option<RegistrationReport>,
     pub verifications: Vec<VerificationReport>,
     pub active: Vec<ProgressReport>,
+    pub print_scale: Vec<PrintScaleLine>,
+}
+
+/// An accepted marker print-scale correction.
+#[derive(Debug, Serialize)]
+pub struct PrintScaleLine {
+    pub marker: String,
+    pub body_id: String,
+    pub scale: f64,
+    pub uncertainty: f64,
+    pub device_id: String,
+}
+
+impl PrintScaleLine {
+    fn to_line(&self) -> String {
+        format!(
+            "{}: scale {:.5} ({:+.2} % ± {:.2} %), body {}, seen by {}",
+            self.marker,
+            self.scale,
+            (self.scale - 1.0) * 100.0,
+            self.uncertainty * 100.0,
+            self.body_id,
+            self.device_id
+        )
+    }
 }
 
 impl From<&v1::SessionSnapshot> for SessionReport {
@@ -891,6 +916,17 @@ impl From<&v1::SessionSnapshot> for SessionReport {
                 .map(VerificationReport::from)
                 .collect(),
             active: s.active.iter().map(ProgressReport::from).collect(),
+            print_scale: s
+                .print_scale
+                .iter()
+                .map(|p| PrintScaleLine {
+                    marker: p.marker.clone(),
+                    body_id: p.body_id.clone(),
+                    scale: p.scale,
+                    uncertainty: p.uncertainty,
+                    device_id: p.device_id.clone(),
+                })
+                .collect(),
         }
     }
 }
@@ -903,6 +939,7 @@ impl SessionReport {
             && self.pending_registration.is_none()
             && self.verifications.is_empty()
             && self.active.is_empty()
+            && self.print_scale.is_empty()
     }
 
     pub fn to_text(&self) -> String {
@@ -948,6 +985,13 @@ impl SessionReport {
         section(
             "in progress",
             self.active.iter().map(ProgressReport::to_line).collect(),
+        );
+        section(
+            "print scale",
+            self.print_scale
+                .iter()
+                .map(PrintScaleLine::to_line)
+                .collect(),
         );
         for (title, registration) in [
             ("registration", &self.registration),
@@ -1180,6 +1224,29 @@ mod tests {
         assert!(!json.contains('\n'), "JSON lines are single lines");
         let value: serde_json::Value = serde_json::from_str(&json).unwrap();
         assert_eq!(value["tools"][0]["tip_in_hmd_mm"][2], 30.0);
+    }
+
+    #[test]
+    fn a_session_lists_its_print_scale_corrections() {
+        let snapshot = v1::SessionSnapshot {
+            session_id: "default".into(),
+            print_scale: vec![v1::PrintScaleCorrection {
+                marker: "calibrator_top".into(),
+                body_id: "calibrator".into(),
+                scale: 1.012,
+                uncertainty: 0.0005,
+                device_id: "hl2-a".into(),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let text = SessionReport::from(&snapshot).to_text();
+        assert!(
+            text.contains(
+                "calibrator_top: scale 1.01200 (+1.20 % ± 0.05 %), body calibrator, seen by hl2-a"
+            ),
+            "{text}"
+        );
     }
 
     #[test]

@@ -166,6 +166,12 @@ impl SessionHub {
                 .map(v1::Verification::from)
                 .collect(),
             pending_registration: snapshot.pending.as_ref().map(v1::RegistrationResult::from),
+            print_scale: snapshot
+                .record
+                .print_scale
+                .values()
+                .map(v1::PrintScaleCorrection::from)
+                .collect(),
             active: snapshot
                 .active
                 .iter()

@@ -668,3 +668,44 @@ fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
     assert!(error.contains("calibrations.scalpel"), "{error}");
     assert_eq!(s.navigation(), before);
 }
+
+#[test]
+fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines() {
+    let mut s = session();
+    let before = s.navigation().version;
+    let record = |marker: &str, scale: f64| surgnav_core::session::PrintScaleRecord {
+        marker: marker.to_owned(),
+        body_id: "calibrator".to_owned(),
+        scale,
+        uncertainty: 0.0005,
+        samples_used: 30,
+        device_id: "hmd-a".to_owned(),
+        accepted_unix_ms: 1,
+    };
+    let unknown = s
+        .accept_print_scale(vec![record("nope", 1.01)])
+        .unwrap_err();
+    assert!(
+        unknown.to_string().contains("unknown marker \"nope\""),
+        "{unknown}"
+    );
+    assert!(
+        s.accept_print_scale(vec![record("calibrator_top", 0.0)])
+            .is_err()
+    );
+    assert!(s.record().print_scale.is_empty());
+    s.accept_print_scale(vec![
+        record("calibrator_top", 1.01),
+        record("calibrator_front", 1.01),
+    ])
+    .unwrap();
+    let navigation = s.navigation();
+    assert!(navigation.version > before);
+    assert_eq!(navigation.marker_scale.get("calibrator_top"), Some(&1.01));
+    assert_eq!(navigation.marker_scale.len(), 2);
+    // Kept in the session file's record: a restored session applies it again.
+    let saved = s.record().clone();
+    let mut restored = session();
+    restored.restore(saved).unwrap();
+    assert_eq!(restored.navigation().marker_scale, navigation.marker_scale);
+}
