@@ -183,6 +183,7 @@ fn pointer_tool() -> Tool {
         shaft: Shaft::Design {
             direction_in_body: Vector3::y_axis(),
         },
+        verification_tolerance_mm: None,
     }
 }
 
