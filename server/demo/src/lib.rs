@@ -93,6 +93,45 @@ pub struct DemoOptions {
     pub noise_sigma: f64,
     /// Where PNG snapshots of the headsets' views go (`None`: none taken).
     pub snapshots: Option<PathBuf>,
+    /// The first headset's newest update and camera pose, for a live view (`--window`): stored
+    /// as each update arrives, its capture time re-based to the reader's clock.
+    pub live_view: Option<LiveView>,
+}
+
+/// Where the first headset's view is published for a display running beside the demo.
+#[derive(Clone)]
+pub struct LiveView {
+    pub inputs: Arc<surgnav_render::display::SharedInputs>,
+    /// The display's clock: the published update's capture time is moved onto it, keeping the
+    /// update's age.
+    pub clock: Arc<dyn surgnav_render::display::Clock + Send + Sync>,
+}
+
+impl std::fmt::Debug for LiveView {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LiveView").finish_non_exhaustive()
+    }
+}
+
+impl LiveView {
+    /// Publishes `update` (captured at `capture_time_ns` on a headset clock reading `now_ns`)
+    /// seen from `hmd_from_camera`.
+    fn publish(
+        &self,
+        update: &surgnav_core::update::TrackingUpdate,
+        hmd_from_camera: &Isometry3<f64>,
+        headset_now_ns: i64,
+    ) {
+        let age_ns = headset_now_ns.saturating_sub(update.capture_time_ns).max(0);
+        let captured_ns = self.clock.now_ns().saturating_sub(age_ns);
+        let mut update = update.clone();
+        update.capture_time_ns = captured_ns;
+        self.inputs.tracking.store(update);
+        self.inputs.head.store(surgnav_render::display::HeadPose {
+            time_ns: captured_ns,
+            hmd_from_head: *hmd_from_camera,
+        });
+    }
 }
 
 impl DemoOptions {
@@ -111,6 +150,7 @@ impl DemoOptions {
             insertion_s: 4.0,
             noise_sigma: 1.0,
             snapshots: None,
+            live_view: None,
         }
     }
 }
@@ -357,6 +397,8 @@ struct SimHeadset {
     sequence: u64,
     latencies_ns: Vec<i64>,
     last_view: Option<LastView>,
+    /// Where this headset's view is published live, if it is.
+    live: Option<LiveView>,
     /// Per body, updates in which it was tracked, since the last `take_tracking`.
     tracked: BTreeMap<String, usize>,
     updates: usize,
@@ -385,6 +427,7 @@ impl SimHeadset {
             sequence: 0,
             latencies_ns: Vec::new(),
             last_view: None,
+            live: None,
             tracked: BTreeMap::new(),
             updates: 0,
         })
@@ -470,6 +513,13 @@ impl SimHeadset {
                         truths.get(&update.update.frame_sequence)
                     {
                         on_update(&update.update, truth);
+                        if let Some(live) = &self.live {
+                            live.publish(
+                                &update.update,
+                                hmd_from_camera,
+                                self.headset.clock().now_ns(),
+                            );
+                        }
                         self.last_view = Some(LastView {
                             update: update.update.clone(),
                             hmd_from_camera: *hmd_from_camera,
@@ -652,7 +702,11 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     };
     let mut headsets = Vec::new();
     for i in 0..options.headsets {
-        headsets.push(SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera).await?);
+        let mut headset = SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera).await?;
+        if i == 0 {
+            headset.live = options.live_view.clone();
+        }
+        headsets.push(headset);
     }
     let mut snapshots = options
         .snapshots
@@ -1224,4 +1278,47 @@ pub fn write_report(report: &Report, out: &Path) -> anyhow::Result<()> {
         serde_json::to_string_pretty(report)?,
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod live_view_tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+    use super::*;
+    use surgnav_render::display::{Clock, SharedInputs};
+
+    struct Fixed(i64);
+    impl Clock for Fixed {
+        fn now_ns(&self) -> i64 {
+            self.0
+        }
+    }
+
+    #[test]
+    fn a_published_update_keeps_its_age_on_the_display_clock_and_the_camera_pose_is_the_eye() {
+        let live = LiveView {
+            inputs: SharedInputs::new(),
+            clock: Arc::new(Fixed(10_000_000_000)),
+        };
+        let update = surgnav_core::update::TrackingUpdate {
+            frame_sequence: 7,
+            capture_time_ns: 2_000_000,
+            bodies: Vec::new(),
+            tools: Vec::new(),
+            hmd_from_image: None,
+            timings: surgnav_core::update::StageTimings::default(),
+            frames_dropped: 0,
+            server_receive_ns: 0,
+            server_send_ns: 0,
+        };
+        let camera = Isometry3::translation(10.0, -20.0, 30.0);
+        // Captured 40 ms before the headset clock's now.
+        live.publish(&update, &camera, 42_000_000);
+        let shown = live.inputs.tracking.load().unwrap();
+        assert_eq!(shown.frame_sequence, 7);
+        assert_eq!(shown.capture_time_ns, 10_000_000_000 - 40_000_000);
+        let head = live.inputs.head.load().unwrap();
+        assert_eq!(head.hmd_from_head, camera);
+        assert_eq!(head.time_ns, shown.capture_time_ns);
+    }
 }

@@ -7,6 +7,8 @@ use std::process::ExitCode;
 use clap::Parser;
 use surgnav_demo::{DemoOptions, run, write_report};
 
+mod window;
+
 #[derive(Parser)]
 #[command(
     name = "surgnav-demo",
@@ -33,6 +35,10 @@ struct Cli {
     fps: f64,
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Open a window with the first headset's view, live (what its wearer sees drawn: the
+    /// registered model, trajectories, tools and the guidance overlay). Needs a display.
+    #[arg(long)]
+    window: bool,
 }
 
 fn main() -> ExitCode {
@@ -58,14 +64,31 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(run(&options)) {
+    let out = cli.out.clone();
+    if cli.window {
+        // The report is printed as soon as the demo ends; the window stays until closed.
+        match window::run_with_window(runtime, options, move |outcome| finish(outcome, &out)) {
+            Ok(code) => code,
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        }
+    } else {
+        finish(runtime.block_on(run(&options)), &out)
+    }
+}
+
+/// Prints and writes the report, or the error.
+fn finish(outcome: anyhow::Result<surgnav_demo::Report>, out: &std::path::Path) -> ExitCode {
+    match outcome {
         Ok(report) => {
             print!("{}", report.text());
-            if let Err(e) = write_report(&report, &cli.out) {
+            if let Err(e) = write_report(&report, out) {
                 eprintln!("error: writing the report: {e:#}");
                 return ExitCode::FAILURE;
             }
-            println!("report written to {}", cli.out.display());
+            println!("report written to {}", out.display());
             ExitCode::SUCCESS
         }
         Err(e) => {
