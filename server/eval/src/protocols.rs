@@ -148,8 +148,12 @@ impl PredictionStudy {
     }
 }
 
+/// Fewest captured divots of the 6-point set a prediction trial registers with.
+pub const MIN_PREDICTION_POINTS: usize = 4;
+
 /// Runs `trials` landmark sessions (our tracking, true tip) and compares FWM's predicted TRE
-/// at the held-out divots of the 6-point registration with the measured.
+/// at the held-out divots of the 6-point registration (the captured ones of its six, at least
+/// [`MIN_PREDICTION_POINTS`]) with the measured.
 ///
 /// Each capture lasts `landmark_s` at `landmark_fps` (the study's own rate: it renders the most
 /// frames), checked by [`registration::capture_config`].
@@ -198,12 +202,27 @@ pub fn prediction_study(
                         .map(|c| c.position_mm)
                 })
                 .collect();
+            // The 6-point set's divots that were captured (a divot whose capture was refused,
+            // e.g. where the pointer hides the reference, is held out with the rest: the
+            // measured error needs only the truth).
             let n = PointSet::Six.count();
             let mut model = Vec::new();
             let mut patient = Vec::new();
-            for (l, c) in input.app.landmarks.iter().zip(&captures).take(n) {
-                model.push(l.position_mm);
-                patient.push(c.ok_or_else(|| format!("capture of {} refused", l.name))?);
+            let mut held_out = Vec::new();
+            for (i, (l, c)) in input.app.landmarks.iter().zip(&captures).enumerate() {
+                match c {
+                    Some(c) if i < n => {
+                        model.push(l.position_mm);
+                        patient.push(*c);
+                    }
+                    _ => held_out.push(l.position_mm),
+                }
+            }
+            if model.len() < MIN_PREDICTION_POINTS {
+                return Err(format!(
+                    "only {} of the {n} registration divots captured",
+                    model.len()
+                ));
             }
             let r = surgnav_core::registration::paired_point::register_paired_points(
                 &model,
@@ -213,8 +232,7 @@ pub fn prediction_study(
             .map_err(|e| e.to_string())?;
             let mut measured = Vec::new();
             let mut predicted = Vec::new();
-            for l in input.app.landmarks.iter().skip(n) {
-                let p = l.position_mm;
+            for p in held_out {
                 measured
                     .push((r.reference_from_image * p - s.true_reference_from_image * p).norm());
                 predicted.push(r.predicted_tre_mm(&p));
@@ -296,7 +314,7 @@ pub fn registration_protocol_table(run: &tables::RegistrationRun) -> Table {
 pub fn prediction_table(study: &PredictionStudy) -> Table {
     let mut t = Table::new(
         "protocol_tre_prediction",
-        "Predicted (Fitzpatrick–West–Maurer) against measured TRE, 6-point registration, 4 held-out divots",
+        "Predicted (Fitzpatrick–West–Maurer) against measured TRE, 6-point registration (its captured divots, at least 4), every other divot held out",
         &[
             "trials",
             "measured TRE RMS mm",
