@@ -215,7 +215,7 @@ fn trial(
     let settings = surgnav_sim::ScenarioSettings {
         seed: seed ^ 1,
         duration_s: duration,
-        distance_mm: params.distance_mm,
+        distance_mm: params.insertion_distance_mm,
         head_motion_scale: params.head_motion,
         tilt_max_deg: params.tilt_max_deg,
         tool: Some(CATHETER.into()),

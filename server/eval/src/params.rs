@@ -46,6 +46,11 @@ pub struct EvalParams {
     /// Camera to work-area distance, mm (arm's length).
     #[arg(long, default_value_t = 500.0)]
     pub distance_mm: f64,
+    /// Camera to work-area distance during the catheter insertion, mm: the wearer stands back
+    /// to keep the stylet's marker, which rides about 250 mm above the tip, in view (at 500 mm
+    /// it leaves the top of a 16:9 image and the hand follows a stale tip).
+    #[arg(long, default_value_t = 650.0)]
+    pub insertion_distance_mm: f64,
     /// Scales the wearer's head sway, look-around and tremor (0: still head).
     #[arg(long, default_value_t = 1.0)]
     pub head_motion: f64,
@@ -250,11 +255,12 @@ impl EvalParams {
                 self.seed, self.repetitions, self.threads
             ),
             format!(
-                "cameras: HL2-like {:?}, ML2-like {:?}, resolution ×{}; work area at {} mm; head motion ×{}; static tilt ≤ {}°",
+                "cameras: HL2-like {:?}, ML2-like {:?}, resolution ×{}; work area at {} mm ({} mm during the insertion); head motion ×{}; static tilt ≤ {}°",
                 self.hl2_camera,
                 self.ml2_camera,
                 self.image_scale,
                 self.distance_mm,
+                self.insertion_distance_mm,
                 self.head_motion,
                 self.tilt_max_deg
             ),
