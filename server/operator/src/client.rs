@@ -329,26 +329,18 @@ impl Client {
         mut on_status: impl FnMut(&v1::CameraCalibrationStatus),
     ) -> Result<v1::CameraCalibrationStatus, ClientError> {
         let request = self.request(device_ref(device_id));
-        let mut stream = self
+        let stream = self
             .inner
             .watch_camera_calibration(request)
             .await?
             .into_inner();
-        let mut last = None;
-        while let Some(status) = stream.message().await? {
-            on_status(&status);
-            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
-            last = Some(status);
-            if ended {
-                break;
-            }
-        }
-        match last {
-            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
-            _ => Err(ClientError::WatchEnded {
-                calibration_id: format!("camera calibration of {device_id}"),
-            }),
-        }
+        follow_device_step(
+            stream,
+            v1::CameraCalibrationStatus::phase,
+            &mut on_status,
+            format!("camera calibration of {device_id}"),
+        )
+        .await
     }
 
     pub async fn finish_camera_calibration(
@@ -414,22 +406,14 @@ impl Client {
         mut on_status: impl FnMut(&v1::TimeOffsetStatus),
     ) -> Result<v1::TimeOffsetStatus, ClientError> {
         let request = self.request(device_ref(device_id));
-        let mut stream = self.inner.watch_time_offset(request).await?.into_inner();
-        let mut last = None;
-        while let Some(status) = stream.message().await? {
-            on_status(&status);
-            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
-            last = Some(status);
-            if ended {
-                break;
-            }
-        }
-        match last {
-            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
-            _ => Err(ClientError::WatchEnded {
-                calibration_id: format!("time-offset estimate of {device_id}"),
-            }),
-        }
+        let stream = self.inner.watch_time_offset(request).await?.into_inner();
+        follow_device_step(
+            stream,
+            v1::TimeOffsetStatus::phase,
+            &mut on_status,
+            format!("time-offset estimate of {device_id}"),
+        )
+        .await
     }
 
     pub async fn cancel_time_offset(
@@ -471,22 +455,14 @@ impl Client {
         mut on_status: impl FnMut(&v1::PrintScaleStatus),
     ) -> Result<v1::PrintScaleStatus, ClientError> {
         let request = self.request(device_ref(device_id));
-        let mut stream = self.inner.watch_print_scale(request).await?.into_inner();
-        let mut last = None;
-        while let Some(status) = stream.message().await? {
-            on_status(&status);
-            let ended = status.phase() != v1::DeviceStepPhase::Collecting;
-            last = Some(status);
-            if ended {
-                break;
-            }
-        }
-        match last {
-            Some(s) if s.phase() != v1::DeviceStepPhase::Collecting => Ok(s),
-            _ => Err(ClientError::WatchEnded {
-                calibration_id: format!("print-scale estimate of {device_id}"),
-            }),
-        }
+        let stream = self.inner.watch_print_scale(request).await?.into_inner();
+        follow_device_step(
+            stream,
+            v1::PrintScaleStatus::phase,
+            &mut on_status,
+            format!("print-scale estimate of {device_id}"),
+        )
+        .await
     }
 
     pub async fn cancel_print_scale(
@@ -546,6 +522,25 @@ pub fn is_terminal(phase: v1::CalibrationPhase) -> bool {
             | v1::CalibrationPhase::Capturing
             | v1::CalibrationPhase::Computing
     )
+}
+
+/// Reads a device step's status stream until the step leaves collecting, calling `on_status`
+/// with every status; the last one, or `WatchEnded` naming `what` if the stream ended first.
+async fn follow_device_step<S>(
+    mut stream: Streaming<S>,
+    phase: fn(&S) -> v1::DeviceStepPhase,
+    on_status: &mut impl FnMut(&S),
+    what: String,
+) -> Result<S, ClientError> {
+    while let Some(status) = stream.message().await? {
+        on_status(&status);
+        if phase(&status) != v1::DeviceStepPhase::Collecting {
+            return Ok(status);
+        }
+    }
+    Err(ClientError::WatchEnded {
+        calibration_id: what,
+    })
 }
 
 fn device_ref(device_id: &str) -> v1::DeviceRef {
