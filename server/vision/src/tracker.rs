@@ -507,10 +507,12 @@ impl Tracker {
                 && f.reprojection_rms_px > self.options.max_reprojection_rms_px
                 && observed.len() > 1
             {
-                let worst = (0..observed.len()).max_by(|&a, &b| {
-                    self.marker_rms_px(bi, &pinhole, &f, &observed[a])
-                        .total_cmp(&self.marker_rms_px(bi, &pinhole, &f, &observed[b]))
-                });
+                let worst = observed
+                    .iter()
+                    .map(|o| self.marker_rms_px(bi, &pinhole, &f, o))
+                    .enumerate()
+                    .max_by(|(_, a), (_, b)| a.total_cmp(b))
+                    .map(|(i, _)| i);
                 let Some(worst) = worst else { break };
                 let (mi, _, _) = observed.remove(worst);
                 inconsistent_markers.push(self.bodies[bi].markers[mi].name.clone());
