@@ -9,8 +9,11 @@
 //!   point's residual.
 //! - Leave-one-out error: for each point, register with the other N−1 and measure the error at
 //!   the held-out point, an empirical TRE at a fiducial (needs N ≥ 4).
-//! - Predicted TRE anywhere, from the configuration and the FLE estimated from FRE
-//!   ([`super::fle_tre`], Fitzpatrick, West & Maurer 1998).
+//! - Predicted TRE anywhere ([`super::fle_tre`]): by default from the configuration and the
+//!   FLE estimated from FRE (Fitzpatrick, West & Maurer 1998: isotropic, independent FLE);
+//!   with [`register_paired_points_with_fle`], from each capture's own FLE covariance and the
+//!   errors the captures share (Danilchenko & Fitzpatrick 2011, first order). Which one was
+//!   used is [`PairedPointRegistration::tre_model`].
 //! - Outlier flags. Rule: point i is flagged when its residual exceeds
 //!   `outlier_factor × median(residuals)`, or its leave-one-out error exceeds
 //!   `outlier_factor × median(leave-one-out errors)`, and in either case also exceeds the
@@ -23,7 +26,10 @@ use nalgebra::{Isometry3, Point3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::fle_tre::{FiducialConfiguration, fle_rms_from_fre_mm};
+use super::fle_tre::{
+    FiducialConfiguration, FleModel, FleModelError, TrePrediction, TrePredictionModel,
+    expected_fre_rms_mm, fle_rms_from_fre_mm, predict_tre_first_order,
+};
 use crate::geometry::{fit_rigid, point_is_finite, principal_axes};
 
 /// Thresholds for [`register_paired_points`].
@@ -79,15 +85,48 @@ pub struct PairedPointRegistration {
     pub singular_value_ratio: f64,
     /// The model landmarks' configuration, for TRE prediction (image frame).
     pub fiducials: FiducialConfiguration,
+    /// The model landmarks as registered (`reference_from_image · image_i`, reference frame),
+    /// where the first-order prediction linearises the fit.
+    pub registered_fiducials_mm: Vec<Point3<f64>>,
+    /// The captures' FLE model (reference frame), when given
+    /// ([`register_paired_points_with_fle`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fle_model: Option<FleModel>,
+    /// Expected RMS FRE under [`Self::fle_model`] (mm); compare with [`Self::fre_mm`]: far
+    /// above it, the model misses an error source.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected_fre_mm: Option<f64>,
+    /// The model [`Self::predicted_tre_mm`] uses.
+    pub tre_model: TrePredictionModel,
 }
 
 impl PairedPointRegistration {
-    /// Predicted RMS TRE (mm) at a target given in image (model) coordinates, from the fiducial
-    /// configuration and the estimated FLE (Fitzpatrick 1998).
+    /// Predicted RMS TRE (mm) at a target given in image (model) coordinates, with
+    /// [`Self::tre_model`]: the captures' FLE model when one was given, else the fiducial
+    /// configuration and the FLE estimated from FRE (Fitzpatrick 1998).
     #[must_use]
     pub fn predicted_tre_mm(&self, target_in_image_mm: &Point3<f64>) -> f64 {
+        match self.predicted_tre(target_in_image_mm) {
+            Some(p) => p.rms_mm,
+            None => self.predicted_tre_fwm_mm(target_in_image_mm),
+        }
+    }
+
+    /// Fitzpatrick, West & Maurer's prediction (FLE from FRE) whatever the model in force.
+    #[must_use]
+    pub fn predicted_tre_fwm_mm(&self, target_in_image_mm: &Point3<f64>) -> f64 {
         self.fiducials
             .predicted_tre_rms_mm(target_in_image_mm, self.estimated_fle_mm)
+    }
+
+    /// The first-order prediction with the captures' FLE model: the TRE's covariance (mm²,
+    /// patient-reference frame) and RMS at a target in image coordinates; `None` without an
+    /// FLE model.
+    #[must_use]
+    pub fn predicted_tre(&self, target_in_image_mm: &Point3<f64>) -> Option<TrePrediction> {
+        let fle = self.fle_model.as_ref()?;
+        let target = self.reference_from_image * target_in_image_mm;
+        predict_tre_first_order(&self.registered_fiducials_mm, fle, &target).ok()
     }
 }
 
@@ -130,10 +169,13 @@ pub enum RegistrationError {
         /// Limit from [`RegistrationConfig::min_singular_value_ratio`].
         min_ratio: f64,
     },
+    /// The FLE model given does not fit the points.
+    #[error("FLE model: {0}")]
+    FleModel(#[from] FleModelError),
 }
 
 /// Registers model landmarks (image space, mm) to captured landmarks (patient-reference frame,
-/// mm), pairwise by index.
+/// mm), pairwise by index. TRE is predicted with Fitzpatrick, West & Maurer (FLE from FRE).
 ///
 /// # Errors
 /// [`RegistrationError`] as documented on its variants.
@@ -141,6 +183,32 @@ pub fn register_paired_points(
     image_points_mm: &[Point3<f64>],
     reference_points_mm: &[Point3<f64>],
     config: &RegistrationConfig,
+) -> Result<PairedPointRegistration, RegistrationError> {
+    register(image_points_mm, reference_points_mm, config, None)
+}
+
+/// As [`register_paired_points`], with each capture's FLE model (patient-reference frame, one
+/// covariance per point pair in the same order, plus shared terms; see
+/// [`super::fle_model`] for where it comes from): TRE is predicted to first order from it
+/// (Danilchenko & Fitzpatrick 2011), [`PairedPointRegistration::expected_fre_mm`] is filled.
+///
+/// # Errors
+/// [`RegistrationError`]; [`RegistrationError::FleModel`] when the model does not fit the
+/// points (count, non-finite or non-PSD covariance).
+pub fn register_paired_points_with_fle(
+    image_points_mm: &[Point3<f64>],
+    reference_points_mm: &[Point3<f64>],
+    config: &RegistrationConfig,
+    fle: FleModel,
+) -> Result<PairedPointRegistration, RegistrationError> {
+    register(image_points_mm, reference_points_mm, config, Some(fle))
+}
+
+fn register(
+    image_points_mm: &[Point3<f64>],
+    reference_points_mm: &[Point3<f64>],
+    config: &RegistrationConfig,
+    fle: Option<FleModel>,
 ) -> Result<PairedPointRegistration, RegistrationError> {
     if image_points_mm.len() != reference_points_mm.len() {
         return Err(RegistrationError::MismatchedCounts {
@@ -183,6 +251,9 @@ pub fn register_paired_points(
         singular_value_ratio,
         min_ratio: config.min_singular_value_ratio,
     };
+    if let Some(fle) = &fle {
+        fle.validate(image_points_mm.len())?;
+    }
     let reference_from_image = fit_rigid(image_points_mm, reference_points_mm)
         .ok_or_else(|| degenerate(PointSet::Image, image_ratio))?;
     let fiducials = FiducialConfiguration::new(image_points_mm)
@@ -227,6 +298,19 @@ pub fn register_paired_points(
         })
         .collect();
 
+    let registered_fiducials_mm: Vec<Point3<f64>> = image_points_mm
+        .iter()
+        .map(|p| reference_from_image * p)
+        .collect();
+    let expected_fre_mm = match &fle {
+        Some(model) => Some(expected_fre_rms_mm(&registered_fiducials_mm, model)?),
+        None => None,
+    };
+    let tre_model = if fle.is_some() {
+        TrePredictionModel::DanilchenkoFitzpatrick2011
+    } else {
+        TrePredictionModel::FitzpatrickWestMaurer1998
+    };
     Ok(PairedPointRegistration {
         reference_from_image,
         fre_mm,
@@ -236,6 +320,10 @@ pub fn register_paired_points(
         estimated_fle_mm,
         singular_value_ratio: image_ratio.min(reference_ratio),
         fiducials,
+        registered_fiducials_mm,
+        fle_model: fle,
+        expected_fre_mm,
+        tre_model,
     })
 }
 
