@@ -305,10 +305,27 @@ impl MarkerDetector {
         rect: PixelRect,
         downscale: u32,
     ) -> Result<Vec<RawDetection>, DetectorError> {
+        self.detect_families(image, rect, downscale, None)
+    }
+
+    /// [`Self::detect`] with only the detectors of `families` (`None`: all); a family shares
+    /// its detector with every family of its code set. A region predicted for one ArUco
+    /// marker then skips AprilTag 3, which costs three times OpenCV's ArUco on a full
+    /// 1280x720 frame.
+    pub fn detect_families(
+        &mut self,
+        image: &GrayImageView<'_>,
+        rect: PixelRect,
+        downscale: u32,
+        families: Option<&[MarkerFamily]>,
+    ) -> Result<Vec<RawDetection>, DetectorError> {
+        let wanted = |family: MarkerFamily| {
+            families.is_none_or(|fs| fs.iter().any(|f| f.code_set() == family.code_set()))
+        };
         let mut out = Vec::new();
         let (ox, oy) = (f64::from(rect.x), f64::from(rect.y));
         let k = downscale.clamp(1, 8);
-        if !self.aruco.is_empty() {
+        if self.aruco.iter().any(|d| wanted(d.family)) {
             let full = image.copy_to_mat(rect)?;
             let (small_w, small_h) = ((rect.width / k).max(1), (rect.height / k).max(1));
             let mat = if k > 1 {
@@ -330,7 +347,7 @@ impl MarkerDetector {
             // refinement absorbs).
             let sx = f64::from(rect.width) / f64::from(small_w);
             let sy = f64::from(rect.height) / f64::from(small_h);
-            for dict in &self.aruco {
+            for dict in self.aruco.iter().filter(|d| wanted(d.family)) {
                 let mut corners = Vector::<Vector<Point2f>>::new();
                 let mut ids = Vector::<i32>::new();
                 let mut rejected = Vector::<Vector<Point2f>>::new();
@@ -366,7 +383,7 @@ impl MarkerDetector {
                 }
             }
         }
-        if !self.apriltag.is_empty() {
+        if self.apriltag.iter().any(|d| wanted(d.family)) {
             let mut buffer = apriltag::Image::zeros_with_stride(
                 rect.width as usize,
                 rect.height as usize,
@@ -383,7 +400,7 @@ impl MarkerDetector {
                 }
             }
             let decimate = k as f32;
-            for d in &self.apriltag {
+            for d in self.apriltag.iter().filter(|d| wanted(d.family)) {
                 let detections = with_apriltag_detector(d.family, d.hamming, |detector| {
                     detector.set_decimation(decimate.max(1.0));
                     // AprilTag's own edge refinement is for decimated quads; without decimation

@@ -4,9 +4,12 @@
 //! Temporal coherence: once a body is seen, the next frame searches only the regions where its
 //! markers are predicted (the previous pose, moved with the head if the frame's
 //! `hmd_from_camera` is given, else at its last velocity in the camera frame; projected, widened by
-//! a margin). A full-frame search runs every `full_search_interval_frames`, while a
-//! configured body was not seen in the previous frame (every `missing_body_search_interval_ms`),
-//! and at once in the same frame when a region search loses a body that was seen. Full frames
+//! a margin). A full-frame search runs every `full_search_interval_frames`; while a
+//! configured body was not seen in the previous frame, one for its families' detectors every
+//! `missing_body_search_interval_ms`; and at once in the same frame, for its families, when a
+//! region search loses a body that was seen. Regions of ArUco and of AprilTag markers are
+//! searched apart, each with its own detector (AprilTag 3 costs three times OpenCV's ArUco on
+//! a 1280x720 frame, so it runs only where AprilTags are expected). Full frames
 //! are searched at reduced resolution (half for 1280x720 and 1920x1080), regions at a reduction that keeps
 //! their smallest predicted marker above `region_marker_min_px`; corners are always refined at
 //! full resolution.
@@ -38,10 +41,15 @@ use crate::refine::{self, CornerRefinement};
 pub struct TrackerOptions {
     pub detector: DetectorOptions,
     pub refinement: CornerRefinement,
-    /// Full-frame search at least every this many frames (1 = every frame).
+    /// A full-frame search of every family at least every this many frames (1 = every frame).
+    /// Seen bodies are measured in their regions and unseen ones are looked for by the
+    /// missing-body search, so this is a safety net (it also counts duplicate prints of a
+    /// marker): every 150 frames (5 s at 30 fps) keeps its 15–20 ms at 1280x720 out of the
+    /// 99th latency percentile.
     pub full_search_interval_frames: u32,
-    /// While a configured body is unseen, a full-frame search at most this often, ms of frame
-    /// time (0: every frame). An application configures more bodies than are in view at once
+    /// While a configured body is unseen, a full-frame search for the unseen bodies' marker
+    /// families (seen bodies of other families keep their regions) at most this often, ms of
+    /// frame time (0: every frame). An application configures more bodies than are in view at once
     /// (both pointers, the calibrator, the table reference), so searching every frame makes
     /// every frame a full search; 150 ms finds a body that comes into view within 5 frames at
     /// 30 fps. A body seen within `prior_max_age_ns` is searched where it is predicted in
@@ -83,7 +91,7 @@ impl Default for TrackerOptions {
         Self {
             detector: DetectorOptions::default(),
             refinement: CornerRefinement::EdgeFit,
-            full_search_interval_frames: 30,
+            full_search_interval_frames: 150,
             missing_body_search_interval_ms: 150.0,
             full_frame_downscale: None,
             region_marker_min_px: 48.0,
@@ -202,10 +210,29 @@ pub struct BodyMeasurement {
 /// Where this frame was searched.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Search {
+    /// The whole frame, every configured family.
     FullFrame,
+    /// Only where seen bodies were predicted.
     Regions(Vec<PixelRect>),
-    /// Regions, then the full frame because a body seen before was lost.
+    /// The whole frame for the families of the bodies not seen in the last frame (the search
+    /// for missing bodies, every `missing_body_search_interval_ms`), and the regions of seen
+    /// bodies of the other families.
+    RegionsAndFullFrameFor {
+        regions: Vec<PixelRect>,
+        families: Vec<MarkerFamily>,
+    },
+    /// Regions, then the full frame for the families of a body seen before that its region
+    /// lost.
     RegionsThenFullFrame(Vec<PixelRect>),
+}
+
+/// Where to search for the markers predicted there.
+struct Region {
+    rect: PixelRect,
+    /// The smallest predicted marker's size, px.
+    smallest_marker_px: f64,
+    backend: crate::detect::DetectorBackend,
+    families: Vec<MarkerFamily>,
 }
 
 /// Stage times of one frame, µs.
@@ -266,6 +293,8 @@ pub struct Tracker {
     detector: MarkerDetector,
     bodies: Vec<BodyTrack>,
     options: TrackerOptions,
+    /// Every configured family, in configuration order.
+    families: Vec<MarkerFamily>,
     frame_index: u64,
     last_full_search: Option<u64>,
     /// Frame time of the last full search made while a body was unseen, ns.
@@ -360,9 +389,11 @@ impl Tracker {
             return Err(TrackerError::NoBodies);
         }
         let detector = MarkerDetector::new(&configured, options.detector.clone())?;
+        let families = families_of(tracks.iter());
         Ok(Self {
             detector,
             bodies: tracks,
+            families,
             options,
             frame_index: 0,
             last_full_search: None,
@@ -407,10 +438,12 @@ impl Tracker {
 
         // Where to search.
         let predictions = self.predict(&pinhole, frame_time_ns, hmd_from_camera);
-        let any_unseen = self
-            .bodies
-            .iter()
-            .any(|b| !b.seen_in(index.wrapping_sub(1)));
+        let unseen_families = families_of(
+            self.bodies
+                .iter()
+                .filter(|b| !b.seen_in(index.wrapping_sub(1))),
+        );
+        let any_unseen = !unseen_families.is_empty();
         let full_due = self.last_full_search.is_none_or(|f| {
             index - f >= u64::from(self.options.full_search_interval_frames.max(1))
         });
@@ -425,41 +458,97 @@ impl Tracker {
             .full_frame_downscale
             .unwrap_or((image.width() / 640).clamp(1, 2))
             .max(1);
-        let full = full_due || missing_due || regions.is_empty();
+        // The missing-body search looks for the unseen bodies' families only; when those are
+        // every configured family it is a full search.
+        let full = full_due
+            || regions.is_empty()
+            || (missing_due && covers(&unseen_families, &self.families));
 
         let t_detect = Instant::now();
         let mut detections = Vec::new();
         let mut search;
+        // Families searched over the whole frame in this frame.
+        let mut full_families: Vec<MarkerFamily> = Vec::new();
         if full {
             detections = self
                 .detector
                 .detect(image, image.full_rect(), full_downscale)?;
+            full_families.clone_from(&self.families);
             search = Search::FullFrame;
         } else {
-            for (r, smallest_px) in &regions {
-                let k = (smallest_px / self.options.region_marker_min_px).floor() as u32;
-                detections.extend(self.detector.detect(image, *r, k.clamp(1, 4))?);
+            if missing_due {
+                detections.extend(self.detector.detect_families(
+                    image,
+                    image.full_rect(),
+                    full_downscale,
+                    Some(&unseen_families),
+                )?);
+                full_families.clone_from(&unseen_families);
             }
-            search = Search::Regions(regions.iter().map(|(r, _)| *r).collect());
+            let mut searched = Vec::new();
+            for region in &regions {
+                let families: Vec<MarkerFamily> = region
+                    .families
+                    .iter()
+                    .copied()
+                    .filter(|f| !covers(&full_families, &[*f]))
+                    .collect();
+                if families.is_empty() {
+                    continue;
+                }
+                let k =
+                    (region.smallest_marker_px / self.options.region_marker_min_px).floor() as u32;
+                detections.extend(self.detector.detect_families(
+                    image,
+                    region.rect,
+                    k.clamp(1, 4),
+                    Some(&families),
+                )?);
+                searched.push(region.rect);
+            }
+            search = if missing_due {
+                Search::RegionsAndFullFrameFor {
+                    regions: searched,
+                    families: full_families.clone(),
+                }
+            } else {
+                Search::Regions(searched)
+            };
         }
         let mut located = self.locate(detections);
         if !full {
-            let lost = self.bodies.iter().enumerate().any(|(bi, b)| {
-                b.seen_in(index.wrapping_sub(1)) && !located.iter().any(|l| l.body == bi)
-            });
-            if lost {
-                let all = self
-                    .detector
-                    .detect(image, image.full_rect(), full_downscale)?;
-                located = self.locate(all);
-                search = Search::RegionsThenFullFrame(regions.iter().map(|(r, _)| *r).collect());
+            // A body seen in the last frame that its region lost is looked for in the whole
+            // frame at once, with its families' detectors.
+            let lost_families: Vec<MarkerFamily> =
+                families_of(self.bodies.iter().enumerate().filter_map(|(bi, b)| {
+                    (b.seen_in(index.wrapping_sub(1)) && !located.iter().any(|l| l.body == bi))
+                        .then_some(b)
+                }))
+                .into_iter()
+                .filter(|f| !covers(&full_families, &[*f]))
+                .collect();
+            if !lost_families.is_empty() {
+                let more = self.detector.detect_families(
+                    image,
+                    image.full_rect(),
+                    full_downscale,
+                    Some(&lost_families),
+                )?;
+                located.extend(self.locate(more));
+                let regions = match search {
+                    Search::Regions(r)
+                    | Search::RegionsAndFullFrameFor { regions: r, .. }
+                    | Search::RegionsThenFullFrame(r) => r,
+                    Search::FullFrame => Vec::new(),
+                };
+                search = Search::RegionsThenFullFrame(regions);
             }
         }
-        if matches!(search, Search::FullFrame | Search::RegionsThenFullFrame(_)) {
+        if full {
             self.last_full_search = Some(index);
-            if any_unseen {
-                self.last_missing_search_ns = Some(frame_time_ns);
-            }
+        }
+        if any_unseen && (full || missing_due) {
+            self.last_missing_search_ns = Some(frame_time_ns);
         }
         let detect_us = t_detect.elapsed().as_micros() as u64;
 
@@ -587,7 +676,7 @@ impl Tracker {
         pinhole: &Pinhole,
         time_ns: i64,
         hmd_from_camera: Option<&Isometry3<f64>>,
-    ) -> Vec<(PixelRect, f64)> {
+    ) -> Vec<Region> {
         let mut out = Vec::new();
         for (bi, b) in self.bodies.iter().enumerate() {
             // A body seen within the prior's age is looked for where it should be, even if the
@@ -622,7 +711,12 @@ impl Tracker {
                 );
                 out.extend(
                     rect.filter(|r| r.width >= 16 && r.height >= 16)
-                        .map(|r| (r, size)),
+                        .map(|rect| Region {
+                            rect,
+                            smallest_marker_px: size,
+                            backend: self.detector.options().backend_for(m.family),
+                            families: vec![m.family],
+                        }),
                 );
             }
         }
@@ -882,23 +976,53 @@ fn size(c: &[[f64; 2]; 4]) -> f64 {
         / 4.0
 }
 
-/// Merges overlapping regions until none overlap, keeping the smallest marker size of each.
-fn merge_regions(mut rects: Vec<(PixelRect, f64)>) -> Vec<(PixelRect, f64)> {
+/// The distinct marker families of `bodies`, in configuration order.
+fn families_of<'a>(bodies: impl Iterator<Item = &'a BodyTrack>) -> Vec<MarkerFamily> {
+    let mut out: Vec<MarkerFamily> = Vec::new();
+    for m in bodies.flat_map(|b| &b.markers) {
+        if !out.contains(&m.family) {
+            out.push(m.family);
+        }
+    }
+    out
+}
+
+/// Whether searching for `searched` finds every family of `wanted` (a family is found by the
+/// detector of its code set).
+fn covers(searched: &[MarkerFamily], wanted: &[MarkerFamily]) -> bool {
+    wanted
+        .iter()
+        .all(|w| searched.iter().any(|s| s.code_set() == w.code_set()))
+}
+
+/// Merges overlapping regions of the same detector backend until none overlap, keeping the
+/// smallest marker size of each and the families of all. Regions of different backends stay
+/// apart: a small AprilTag region overlapping a large ArUco one must not make AprilTag 3 run
+/// over both.
+fn merge_regions(mut regions: Vec<Region>) -> Vec<Region> {
     loop {
         let mut merged = false;
-        'outer: for i in 0..rects.len() {
-            for j in i + 1..rects.len() {
-                if rects[i].0.intersects(&rects[j].0) {
-                    let u = rects[i].0.union(&rects[j].0);
-                    rects[i] = (u, rects[i].1.min(rects[j].1));
-                    rects.swap_remove(j);
+        'outer: for i in 0..regions.len() {
+            for j in i + 1..regions.len() {
+                if regions[i].backend == regions[j].backend
+                    && regions[i].rect.intersects(&regions[j].rect)
+                {
+                    let other = regions.swap_remove(j);
+                    let r = &mut regions[i];
+                    r.rect = r.rect.union(&other.rect);
+                    r.smallest_marker_px = r.smallest_marker_px.min(other.smallest_marker_px);
+                    for f in other.families {
+                        if !r.families.contains(&f) {
+                            r.families.push(f);
+                        }
+                    }
                     merged = true;
                     break 'outer;
                 }
             }
         }
         if !merged {
-            return rects;
+            return regions;
         }
     }
 }

@@ -12,7 +12,7 @@ use surgnav_config::MarkerFamily;
 use surgnav_core::camera::Intrinsics;
 use surgnav_vision::{
     Ambiguity, CornerRefinement, DetectorBackend, DetectorOptions, GrayImageView, MarkerDetector,
-    Search, Tracker, TrackerOptions,
+    RawDetection, Search, Tracker, TrackerOptions,
 };
 
 /// Issue #3 target for corner RMS against ground truth.
@@ -349,6 +349,7 @@ fn regions_follow_a_tracked_marker_and_full_search_runs_at_the_interval() {
             Search::FullFrame => 'F',
             Search::Regions(_) => 'R',
             Search::RegionsThenFullFrame(_) => 'X',
+            Search::RegionsAndFullFrameFor { .. } => 'M',
         });
     }
     assert_eq!(kinds.iter().collect::<String>(), "FRRRFRRRF");
@@ -438,6 +439,105 @@ fn a_configured_body_that_is_missing_is_searched_for_in_full_every_interval_and_
         delay_ms <= interval_ms,
         "found {delay_ms} ms after it appeared"
     );
+}
+
+#[test]
+fn a_missing_body_is_searched_for_with_its_own_family_while_the_seen_one_keeps_its_region() {
+    let camera = crop_camera(640, 320);
+    let bodies = [
+        single_marker_body("aruco", ARUCO, 2, 50.0),
+        single_marker_body("tag", TAG36, 17, 50.0),
+    ];
+    let aruco_pose = marker_pose(500.0, 0.0, 0.0, 0.0, -55.0, 0.0);
+    let tag_pose = marker_pose(500.0, 0.0, 0.0, 0.0, 55.0, 0.0);
+    let mut tracker = Tracker::from_bodies(&bodies, TrackerOptions::default()).unwrap();
+    let mut searches = Vec::new();
+    let mut tag_found_at = None;
+    // The tag comes into view at frame 7.
+    for i in 0..12u64 {
+        let mut markers = vec![scene(ARUCO, 2, 50.0, aruco_pose)];
+        if i >= 7 {
+            markers.push(scene(TAG36, 17, 50.0, tag_pose));
+        }
+        let (data, _) = frame(&camera, &markers, 300 + i);
+        let result = tracker
+            .process(&view(&camera, &data), &camera, i as i64 * FRAME_NS, None)
+            .unwrap();
+        assert!(
+            result.bodies.iter().any(|b| b.body == "aruco"),
+            "frame {i}: the seen body was lost ({:?})",
+            result.search
+        );
+        if tag_found_at.is_none() && result.bodies.iter().any(|b| b.body == "tag") {
+            tag_found_at = Some(i);
+        }
+        searches.push(result.search);
+    }
+    // Frame 0 searches everything; frame 5 (150 ms later) the whole frame for AprilTags only,
+    // and the ArUco body where it is predicted.
+    assert_eq!(searches[0], Search::FullFrame);
+    match &searches[5] {
+        Search::RegionsAndFullFrameFor { regions, families } => {
+            assert_eq!(families, &vec![TAG36]);
+            assert_eq!(regions.len(), 1, "{regions:?}");
+        }
+        other => panic!("frame 5: {other:?}"),
+    }
+    assert!(
+        searches[1..5]
+            .iter()
+            .all(|s| matches!(s, Search::Regions(_))),
+        "{searches:?}"
+    );
+    let found = tag_found_at.expect("the tag that came into view was never found");
+    assert!(found <= 7 + 5, "found at frame {found}");
+}
+
+#[test]
+fn a_detector_limited_to_some_families_reports_only_those() {
+    let camera = crop_camera(640, 320);
+    let markers = [
+        scene(
+            ARUCO,
+            2,
+            50.0,
+            marker_pose(500.0, 0.0, 0.0, 0.0, -55.0, 0.0),
+        ),
+        scene(
+            TAG36,
+            17,
+            50.0,
+            marker_pose(500.0, 0.0, 0.0, 0.0, 55.0, 0.0),
+        ),
+    ];
+    let (data, _) = frame(&camera, &markers, 77);
+    let image = view(&camera, &data);
+    let mut detector =
+        MarkerDetector::new(&[(ARUCO, 2), (TAG36, 17)], DetectorOptions::default()).unwrap();
+    let families = |d: &[RawDetection]| d.iter().map(|d| d.family).collect::<Vec<_>>();
+    let all = detector.detect(&image, image.full_rect(), 1).unwrap();
+    assert_eq!(all.len(), 2, "{all:?}");
+    let aruco = detector
+        .detect_families(&image, image.full_rect(), 1, Some(&[ARUCO]))
+        .unwrap();
+    assert_eq!(families(&aruco), vec![ARUCO]);
+    let tags = detector
+        .detect_families(&image, image.full_rect(), 1, Some(&[TAG36]))
+        .unwrap();
+    assert_eq!(families(&tags), vec![TAG36]);
+    // DICT_4X4_1000 shares DICT_4X4_50's codes, so it finds the same marker.
+    let same_codes = detector
+        .detect_families(
+            &image,
+            image.full_rect(),
+            1,
+            Some(&[MarkerFamily::Aruco {
+                bits: 4,
+                count: 1000,
+            }]),
+        )
+        .unwrap();
+    assert_eq!(families(&same_codes), vec![ARUCO]);
 }
 
 #[test]
