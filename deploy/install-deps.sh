@@ -9,6 +9,8 @@ packages=(
   ca-certificates   # crates.io over TLS
   pkg-config        # -sys crates find their C libraries
   build-essential   # C toolchain for -sys crates
+  cmake             # surgnav-hmd: turbojpeg builds its bundled libjpeg-turbo
+  nasm              # surgnav-hmd: libjpeg-turbo's SIMD code
   libopencv-dev           # OpenCV 4.6: imgproc, calib3d (PnP), imgcodecs
   libopencv-contrib-dev   # OpenCV's contrib aruco module (ArUco, ChArUco)
   clang                   # the opencv crate generates its bindings with libclang
