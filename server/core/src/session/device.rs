@@ -270,4 +270,34 @@ mod tests {
             (10, 20, 2)
         );
     }
+
+    /// Accepted calibrations come back from the device file bit for bit (serde_json's
+    /// `float_roundtrip`: its default parser can be one ulp off).
+    #[test]
+    fn figures_read_back_from_json_exactly() {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            // Millisecond-scale figures with every mantissa bit used.
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 40.0 - 20.0
+        };
+        for _ in 0..2000 {
+            let record = TimeOffsetRecord {
+                offset_ms: next(),
+                uncertainty_ms: next(),
+                residual_rms_mm: next(),
+                uncompensated_residual_rms_mm: next(),
+                rms_speed_mm_per_s: next() * 1e3,
+                samples_used: 90,
+                body_id: "head_reference".to_owned(),
+                estimated_unix_ms: 1,
+                accepted_unix_ms: 2,
+            };
+            let json = serde_json::to_string(&record).unwrap();
+            let back: TimeOffsetRecord = serde_json::from_str(&json).unwrap();
+            assert_eq!(back, record, "{json}");
+        }
+    }
 }
