@@ -6,12 +6,15 @@
 //! Baseline in the same run: the tracker settings of session 2 (a full-frame search every
 //! frame while any configured body is unseen, full frames at full resolution below 1920 px, a
 //! marker whose edges cannot be fitted still used with the detector's corners, poses accepted
-//! up to 3 px reprojection RMS), then each change in turn up to the defaults (the second row
-//! also searches a recently seen body where it is predicted though the last frame missed it,
-//! which is not an option), on the same frames in the same process.
+//! up to 3 px reprojection RMS, every detector run on every search, a full search every 30
+//! frames), then each change in turn up to the defaults (the second row also searches a
+//! recently seen body where it is predicted though the last frame missed it, which is not an
+//! option), on the same frames in the same process. The fourth row is session 3's defaults;
+//! the last adds detectors per family (`TrackerOptions::search_per_family`) and a full search
+//! of every family every 150 frames.
 //!
 //! Per configuration: pipeline time per frame (p50, p95, p99 over every frame of 3 passes),
-//! the share of frames with a full-frame search, the head reference's pose error against
+//! the frames with a full-frame search of every family and of some (the missing bodies'), the head reference's pose error against
 //! ground truth in the camera frame (RMS, max, frames above 5 mm), and recall (body poses
 //! reported / bodies whose markers are all visible).
 //!
@@ -36,6 +39,18 @@ fn session_2_options(width_px: u32) -> TrackerOptions {
         full_frame_downscale: Some((width_px / 960).max(1)),
         drop_unrefined_markers: false,
         max_reprojection_rms_px: 3.0,
+        search_per_family: false,
+        full_search_interval_frames: 30,
+        ..TrackerOptions::default()
+    }
+}
+
+/// Session 3's defaults: every search runs every family's detector, a full search every 30
+/// frames.
+fn session_3_options() -> TrackerOptions {
+    TrackerOptions {
+        search_per_family: false,
+        full_search_interval_frames: 30,
         ..TrackerOptions::default()
     }
 }
@@ -84,6 +99,8 @@ fn render(kind: ScenarioKind, preset: CameraPreset, count: usize, tool: &str) ->
 struct Outcome {
     times_ms: Vec<f64>,
     full_searches: usize,
+    /// Missing-body searches of the full frame for some families only.
+    family_searches: usize,
     reference_errors_mm: Vec<f64>,
     reported: usize,
     visible: usize,
@@ -96,6 +113,7 @@ fn run(seq: &Sequence, options: &TrackerOptions, passes: usize) -> Outcome {
     let mut out = Outcome {
         times_ms: Vec::new(),
         full_searches: 0,
+        family_searches: 0,
         reference_errors_mm: Vec::new(),
         reported: 0,
         visible: 0,
@@ -127,8 +145,10 @@ fn run(seq: &Sequence, options: &TrackerOptions, passes: usize) -> Outcome {
                 continue;
             }
             let m = &output.measurements;
-            if !matches!(m.search, Search::Regions(_)) {
-                out.full_searches += 1;
+            match m.search {
+                Search::Regions(_) => {}
+                Search::RegionsAndFullFrameFor { .. } => out.family_searches += 1,
+                Search::FullFrame | Search::RegionsThenFullFrame(_) => out.full_searches += 1,
             }
             for truth in &f.truth.bodies {
                 let visible =
@@ -169,7 +189,7 @@ fn main() {
         "pipeline_speed: {count} frames per sequence, {passes} passes, ventricular_catheter.toml (all bodies)"
     );
     println!(
-        "| sequence | settings | p50 ms | p95 ms | p99 ms | full-frame searches | reference error RMS / max mm | frames > 5 mm | recall |"
+        "| sequence | settings | p50 ms | p95 ms | p99 ms | full-frame searches, all families / some | reference error RMS / max mm | frames > 5 mm | recall |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
     for preset in [CameraPreset::Hl2Pv1280x720, CameraPreset::Hl2Pv1920x1080] {
@@ -187,12 +207,22 @@ fn main() {
                 full_frame_downscale: None,
                 ..searches.clone()
             };
+            let dropped = TrackerOptions {
+                drop_unrefined_markers: true,
+                max_reprojection_rms_px: TrackerOptions::default().max_reprojection_rms_px,
+                ..downscale.clone()
+            };
+            assert_eq!(dropped, session_3_options());
             for (name, options) in [
                 ("session 2 (baseline)", baseline),
                 ("+ unseen-body search every 150 ms", searches),
                 ("+ full frames at half size from 1280 px", downscale),
                 (
-                    "+ unfitted or disagreeing markers dropped (default)",
+                    "+ unfitted or disagreeing markers dropped (session 3)",
+                    dropped,
+                ),
+                (
+                    "+ detectors per family, every family in full every 150 frames (default)",
                     TrackerOptions::default(),
                 ),
             ] {
@@ -204,12 +234,13 @@ fn main() {
                 let max = o.reference_errors_mm.iter().copied().fold(0.0, f64::max);
                 let above = o.reference_errors_mm.iter().filter(|&&e| e > 5.0).count();
                 println!(
-                    "| {} | {name} | {:.1} | {:.1} | {:.1} | {}/{} | {rms:.2} / {max:.2} | {above} | {:.3} |",
+                    "| {} | {name} | {:.1} | {:.1} | {:.1} | {} / {} of {} | {rms:.2} / {max:.2} | {above} | {:.3} |",
                     seq.name,
                     percentile(&o.times_ms, 0.5),
                     percentile(&o.times_ms, 0.95),
                     percentile(&o.times_ms, 0.99),
                     o.full_searches,
+                    o.family_searches,
                     seq.frames.len(),
                     o.reported as f64 / o.visible.max(1) as f64,
                 );

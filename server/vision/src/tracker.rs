@@ -84,6 +84,12 @@ pub struct TrackerOptions {
     /// by a third of a cell at every corner while still fitting a single-marker pose to 2 px
     /// (a plate covering one corner of an 80 mm reference moved its pose 47 mm / 12°).
     pub drop_unrefined_markers: bool,
+    /// Each search runs only the detectors of the families it looks for: a region those of
+    /// the markers predicted in it (ArUco and AprilTag regions are kept apart), the
+    /// missing-body search those of the unseen bodies, a lost body's search its own. `false`
+    /// (session 3): every search runs every configured family's detector. Kept for the
+    /// benchmark's baseline.
+    pub search_per_family: bool,
 }
 
 impl Default for TrackerOptions {
@@ -102,6 +108,7 @@ impl Default for TrackerOptions {
             max_reprojection_rms_px: 1.5,
             prior_max_age_ns: 500_000_000,
             drop_unrefined_markers: true,
+            search_per_family: true,
         }
     }
 }
@@ -231,7 +238,8 @@ struct Region {
     rect: PixelRect,
     /// The smallest predicted marker's size, px.
     smallest_marker_px: f64,
-    backend: crate::detect::DetectorBackend,
+    /// `None` without [`TrackerOptions::search_per_family`]: every region merges with any.
+    backend: Option<crate::detect::DetectorBackend>,
     families: Vec<MarkerFamily>,
 }
 
@@ -438,12 +446,15 @@ impl Tracker {
 
         // Where to search.
         let predictions = self.predict(&pinhole, frame_time_ns, hmd_from_camera);
-        let unseen_families = families_of(
+        let mut unseen_families = families_of(
             self.bodies
                 .iter()
                 .filter(|b| !b.seen_in(index.wrapping_sub(1))),
         );
         let any_unseen = !unseen_families.is_empty();
+        if any_unseen && !self.options.search_per_family {
+            unseen_families.clone_from(&self.families);
+        }
         let full_due = self.last_full_search.is_none_or(|f| {
             index - f >= u64::from(self.options.full_search_interval_frames.max(1))
         });
@@ -487,8 +498,12 @@ impl Tracker {
             }
             let mut searched = Vec::new();
             for region in &regions {
-                let families: Vec<MarkerFamily> = region
-                    .families
+                let wanted = if self.options.search_per_family {
+                    &region.families
+                } else {
+                    &self.families
+                };
+                let families: Vec<MarkerFamily> = wanted
                     .iter()
                     .copied()
                     .filter(|f| !covers(&full_families, &[*f]))
@@ -519,7 +534,7 @@ impl Tracker {
         if !full {
             // A body seen in the last frame that its region lost is looked for in the whole
             // frame at once, with its families' detectors.
-            let lost_families: Vec<MarkerFamily> =
+            let mut lost_families: Vec<MarkerFamily> =
                 families_of(self.bodies.iter().enumerate().filter_map(|(bi, b)| {
                     (b.seen_in(index.wrapping_sub(1)) && !located.iter().any(|l| l.body == bi))
                         .then_some(b)
@@ -527,6 +542,9 @@ impl Tracker {
                 .into_iter()
                 .filter(|f| !covers(&full_families, &[*f]))
                 .collect();
+            if !lost_families.is_empty() && !self.options.search_per_family {
+                lost_families.clone_from(&self.families);
+            }
             if !lost_families.is_empty() {
                 let more = self.detector.detect_families(
                     image,
@@ -714,7 +732,10 @@ impl Tracker {
                         .map(|rect| Region {
                             rect,
                             smallest_marker_px: size,
-                            backend: self.detector.options().backend_for(m.family),
+                            backend: self
+                                .options
+                                .search_per_family
+                                .then(|| self.detector.options().backend_for(m.family)),
                             families: vec![m.family],
                         }),
                 );
