@@ -228,12 +228,16 @@ fn scenario(
     let overhead_p99 = worst(&|r| r.overhead.map(|p| p.p99_us));
     let network_p50 = worst(&|r| r.network.map(|p| p.p50_us));
     let send_p50 = worst(&|r| r.capture_to_send.map(|p| p.p50_us));
-    let pipeline_p50 = statuses
-        .iter()
-        .filter_map(|h| h.stats.percentiles(Stage::Pipeline).map(|p| p.p50_us))
-        .max()
-        .unwrap_or(0) as f64
-        / 1e3;
+    let server_worst = |stage: Stage, f: fn(&surgnav_core::stream::stats::Percentiles) -> u64| {
+        statuses
+            .iter()
+            .filter_map(|h| h.stats.percentiles(stage).map(|p| f(&p)))
+            .max()
+            .unwrap_or(0) as f64
+            / 1e3
+    };
+    let pipeline_p50 = server_worst(Stage::Pipeline, |p| p.p50_us);
+    let pipeline_p99 = server_worst(Stage::Pipeline, |p| p.p99_us);
     let queue_p50 = statuses
         .iter()
         .filter_map(|h| h.stats.percentiles(Stage::Queue).map(|p| p.p50_us))
@@ -262,7 +266,7 @@ fn scenario(
     let last = rss.last().copied().unwrap_or(f64::NAN);
     let peak = rss.iter().copied().fold(f64::NAN, f64::max);
     let line = format!(
-        "| {processing_name} | {headsets} | {width}x{height} | {encoding_name} | {seconds:.0} | {sent} | {updates} | {p50:.2} | {p99:.2} | {pipeline_p50:.2} | {queue_p50:.2} | {overhead_p50:.2} / {overhead_p99:.2} | {send_p50:.2} | {network_p50:.2} | {dropped_here} / {dropped_server} | {mbit:.1} | {:.2} | {:.2} | {:.0}% | {first:.0} / {peak:.0} / {last:.0} |",
+        "| {processing_name} | {headsets} | {width}x{height} | {encoding_name} | {seconds:.0} | {sent} | {updates} | {p50:.2} | {p99:.2} | {pipeline_p50:.2} / {pipeline_p99:.2} | {queue_p50:.2} | {overhead_p50:.2} / {overhead_p99:.2} | {send_p50:.2} | {network_p50:.2} | {dropped_here} / {dropped_server} | {mbit:.1} | {:.2} | {:.2} | {:.0}% | {first:.0} / {peak:.0} / {last:.0} |",
         server_cpu * 1e3 / processed.max(1) as f64,
         cpu * 1e3 / updates.max(1) as f64,
         server_cpu / wall_s * 100.0,
@@ -303,7 +307,7 @@ fn main() {
         .unwrap();
     let application = surgnav_config::load(&application_path()).unwrap();
     println!(
-        "| processing | headsets | size | encoding | s | frames sent | updates | e2e p50 ms | e2e p99 ms | pipeline p50 ms | queue p50 ms | overhead p50 / p99 ms | capture→send p50 ms | network p50 ms | dropped headset / server | Mbit/s per headset | server CPU ms per frame | process CPU ms per update | server CPU % of one core | RSS MiB start / peak / end |"
+        "| processing | headsets | size | encoding | s | frames sent | updates | e2e p50 ms | e2e p99 ms | pipeline p50 / p99 ms | queue p50 ms | overhead p50 / p99 ms | capture→send p50 ms | network p50 ms | dropped headset / server | Mbit/s per headset | server CPU ms per frame | process CPU ms per update | server CPU % of one core | RSS MiB start / peak / end |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
