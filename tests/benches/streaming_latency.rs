@@ -11,6 +11,9 @@
 //! - `pipeline`: `surgnav_server::pipeline::processor_for` with that
 //!   application (decode, detect, pose, track), one per headset, as
 //!   `surgnav-server serve` runs it.
+//! - `pipeline, session 3 tracker` (`session3pipeline` in FILTER): the same
+//!   with session 3's tracker settings, the baseline of the per-family
+//!   searches (`TrackerOptions::search_per_family`).
 //!
 //! The server runs on a tokio runtime of its own (threads named `srv`,
 //! pipeline on its blocking pool), so its CPU time is read apart from the
@@ -38,6 +41,7 @@ use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, StreamReport, stream};
 use surgnav_server::stream::{FrameProcessor, NoPipeline, StreamServer};
 use surgnav_tests::{TOKEN, config};
+use surgnav_vision::TrackerOptions;
 
 /// Frames rendered per size; replayed in a loop.
 const SIM_FRAMES: usize = 30;
@@ -119,6 +123,18 @@ impl RssSampler {
 enum Processing {
     Transport,
     Pipeline,
+    /// The pipeline with session 3's tracker settings (every detector on every search, a
+    /// full search every 30 frames): the baseline of this session's change, same run.
+    Session3Pipeline,
+}
+
+/// Session 3's tracker settings.
+fn session_3_tracker() -> TrackerOptions {
+    TrackerOptions {
+        search_per_family: false,
+        full_search_interval_frames: 30,
+        ..TrackerOptions::default()
+    }
 }
 
 struct Row {
@@ -154,10 +170,14 @@ fn scenario(
         Processing::Transport => StreamServer::new(stream_config, |_: &str| {
             Box::new(NoPipeline) as Box<dyn FrameProcessor>
         }),
-        Processing::Pipeline => {
+        Processing::Pipeline | Processing::Session3Pipeline => {
             let application = application.clone();
+            let options = match processing {
+                Processing::Session3Pipeline => session_3_tracker(),
+                _ => TrackerOptions::default(),
+            };
             StreamServer::new(stream_config, move |_: &str| {
-                surgnav_server::pipeline::processor_for(&application, &Default::default(), false)
+                surgnav_server::pipeline::processor_for(&application, &options, false)
             })
         }
     };
@@ -261,6 +281,7 @@ fn scenario(
     let processing_name = match processing {
         Processing::Transport => "transport",
         Processing::Pipeline => "pipeline",
+        Processing::Session3Pipeline => "pipeline, session 3 tracker",
     };
     let first = rss.first().copied().unwrap_or(f64::NAN);
     let last = rss.last().copied().unwrap_or(f64::NAN);
@@ -318,11 +339,15 @@ fn main() {
                 .contains(&filter.to_lowercase())
         };
         let any = [1usize, 4].iter().any(|&h| {
-            [Processing::Transport, Processing::Pipeline]
-                .iter()
-                .any(|&p| {
-                    wanted(p, h, Encoding::RawGray) || wanted(p, h, Encoding::Jpeg { quality: 90 })
-                })
+            [
+                Processing::Transport,
+                Processing::Session3Pipeline,
+                Processing::Pipeline,
+            ]
+            .iter()
+            .any(|&p| {
+                wanted(p, h, Encoding::RawGray) || wanted(p, h, Encoding::Jpeg { quality: 90 })
+            })
         });
         if !any {
             continue;
@@ -334,7 +359,11 @@ fn main() {
         );
         for headsets in [1usize, 4] {
             for encoding in [Encoding::RawGray, Encoding::Jpeg { quality: 90 }] {
-                for processing in [Processing::Transport, Processing::Pipeline] {
+                for processing in [
+                    Processing::Transport,
+                    Processing::Session3Pipeline,
+                    Processing::Pipeline,
+                ] {
                     if wanted(processing, headsets, encoding) {
                         rows.push(scenario(
                             &server_runtime,
