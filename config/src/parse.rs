@@ -456,6 +456,7 @@ impl Builder<'_> {
             let tip_method_node = table.optional("tip_calibration");
             let calibrator_node = table.optional("calibrator");
             let reference_node = table.optional("reference");
+            let pivot_reference_node = table.optional("pivot_reference");
             let shaft_direction = table.optional("shaft_direction");
             let shaft_calibration = table.optional("shaft_calibration");
             let tolerance_node = table.optional("verification_tolerance_mm");
@@ -508,12 +509,39 @@ impl Builder<'_> {
                 "marker_to_marker",
                 "tip_calibration",
             );
+            let pivot_reference = kind_specific_value(
+                sink,
+                pivot_reference_node,
+                selector,
+                "pivot",
+                "tip_calibration",
+            );
             let tip = match (tip_mm, &tip_method_node) {
                 (Some(point), None) => point
                     .point3(sink)
                     .map(|tip_in_body_mm| Tip::Design { tip_in_body_mm }),
                 (None, Some(_)) => match tip_method {
-                    Some("pivot") => Some(Tip::Calibrate(TipCalibration::Pivot)),
+                    // The divot's body, when named: the pivot is solved relative to it.
+                    Some("pivot") => match pivot_reference {
+                        None => Some(Tip::Calibrate(TipCalibration::Pivot { reference: None })),
+                        Some(n) => n
+                            .name(sink)
+                            .and_then(|name| {
+                                find_body(
+                                    sink,
+                                    &n,
+                                    bodies,
+                                    invalid_bodies,
+                                    name,
+                                    &["static_reference", "patient_reference"],
+                                )
+                            })
+                            .map(|b| {
+                                Tip::Calibrate(TipCalibration::Pivot {
+                                    reference: Some(b.name.clone()),
+                                })
+                            }),
+                    },
                     Some("calibrator") => {
                         required_reference(sink, calibrator, &span, &path, "calibrator")
                             .and_then(|n| {

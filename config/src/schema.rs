@@ -201,7 +201,13 @@ pub enum Tip {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum TipCalibration {
     /// Pivot the tip in a divot.
-    Pivot,
+    Pivot {
+        /// The body the divot is on (a static or patient reference), when the file names it:
+        /// the pivot is then solved on the tool's pose relative to that body seen in the same
+        /// frame, where the headset's own pose errors cancel. `None`: any reference seen with
+        /// the tool, else the headset's world.
+        reference: Option<String>,
+    },
     /// Put the tip into a calibrator's holes.
     Calibrator {
         /// The calibrator body.

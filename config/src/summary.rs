@@ -78,7 +78,12 @@ impl Application {
                 Tip::Design { tip_in_body_mm: p } => {
                     format!("tip by design at [{:.1}, {:.1}, {:.1}] mm", p.x, p.y, p.z)
                 }
-                Tip::Calibrate(TipCalibration::Pivot) => "tip by pivot calibration".to_owned(),
+                Tip::Calibrate(TipCalibration::Pivot { reference: None }) => {
+                    "tip by pivot calibration".to_owned()
+                }
+                Tip::Calibrate(TipCalibration::Pivot {
+                    reference: Some(reference),
+                }) => format!("tip by pivot calibration in a divot on `{reference}`"),
                 Tip::Calibrate(TipCalibration::Calibrator { calibrator }) => {
                     format!("tip by calibrator `{calibrator}`")
                 }

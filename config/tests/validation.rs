@@ -182,6 +182,47 @@ fn rejects_negative_edge_length() {
 }
 
 #[test]
+fn a_pivots_reference_body_is_read_and_must_be_a_reference() {
+    let (_dir, origin) = fixture();
+    let text = replace(
+        "tip_mm = [0, -120, 0]",
+        "tip_calibration = \"pivot\"\npivot_reference = \"reference\"",
+    );
+    let app = parse_str(&text, &origin).unwrap();
+    assert_eq!(
+        app.tools[0].tip,
+        surgnav_config::Tip::Calibrate(surgnav_config::TipCalibration::Pivot {
+            reference: Some("reference".into())
+        })
+    );
+    let text = replace("tip_mm = [0, -120, 0]", "tip_calibration = \"pivot\"");
+    assert_eq!(
+        parse_str(&text, &origin).unwrap().tools[0].tip,
+        surgnav_config::Tip::Calibrate(surgnav_config::TipCalibration::Pivot { reference: None })
+    );
+    let text = replace(
+        "tip_mm = [0, -120, 0]",
+        "tip_calibration = \"pivot\"\npivot_reference = \"pointer\"",
+    );
+    check(
+        &text,
+        "\"pointer\"\n\n[[models]]",
+        "tools[0].pivot_reference",
+        "kind `pointer`, expected `static_reference` or `patient_reference`",
+    );
+    let text = replace(
+        "tip_mm = [0, -120, 0]",
+        "tip_mm = [0, -120, 0]\npivot_reference = \"reference\"",
+    );
+    check(
+        &text,
+        "\"reference\"\n\n[[models]]",
+        "tools[0].pivot_reference",
+        "only allowed with tip_calibration = \"pivot\"",
+    );
+}
+
+#[test]
 fn a_tools_verification_tolerance_is_read_and_must_be_positive() {
     let (_dir, origin) = fixture();
     let text = replace(

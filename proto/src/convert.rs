@@ -605,6 +605,32 @@ mod session {
                 rotation_range_deg: r.rotation_range_deg,
                 device_id: r.device_id.clone(),
                 completed_unix_ms: r.completed_unix_ms,
+                pivot_frame: r.pivot_frame.as_ref().map(v1::PivotFrame::from),
+            }
+        }
+    }
+
+    impl From<&surgnav_core::calibration::reference_pivot::PivotFrame> for v1::PivotFrame {
+        fn from(f: &surgnav_core::calibration::reference_pivot::PivotFrame) -> Self {
+            use surgnav_core::calibration::reference_pivot::PivotFrame;
+            let count = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+            match f {
+                PivotFrame::Reference {
+                    body,
+                    frames,
+                    tool_frames,
+                } => Self {
+                    reference_body: body.clone(),
+                    reference_frames: count(*frames),
+                    tool_frames: count(*tool_frames),
+                    world_reason: String::new(),
+                },
+                PivotFrame::World { reason } => Self {
+                    reference_body: String::new(),
+                    reference_frames: 0,
+                    tool_frames: 0,
+                    world_reason: reason.clone(),
+                },
             }
         }
     }

@@ -551,13 +551,41 @@ impl Control for ControlService {
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
         let r = request.get_ref();
         let frames = usize::try_from(r.frames).unwrap_or(usize::MAX);
-        self.sessions()?
-            .start_print_scale(
+        let hub = self.sessions()?;
+        let started = if r.divot_a.is_empty() && r.divot_b.is_empty() {
+            hub.start_print_scale(
                 &r.session_id,
                 &r.device_id,
                 (!r.body_id.is_empty()).then_some(r.body_id.as_str()),
                 (frames != 0).then_some(frames),
             )
+        } else {
+            let missing = [
+                ("divot_a", r.divot_a.is_empty()),
+                ("divot_b", r.divot_b.is_empty()),
+                ("body_id", r.body_id.is_empty()),
+                ("tool_id", r.tool_id.is_empty()),
+            ]
+            .iter()
+            .filter(|(_, empty)| *empty)
+            .map(|(name, _)| *name)
+            .collect::<Vec<_>>();
+            if !missing.is_empty() {
+                return Err(Status::invalid_argument(format!(
+                    "surgnav.v1.StartPrintScale: a print scale from two divots needs {}",
+                    missing.join(", ")
+                )));
+            }
+            hub.start_divot_print_scale(
+                &r.session_id,
+                &r.device_id,
+                &r.body_id,
+                &r.tool_id,
+                [&r.divot_a, &r.divot_b],
+                (frames != 0).then_some(frames),
+            )
+        };
+        started
             .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
             .map_err(status)
     }

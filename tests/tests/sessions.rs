@@ -171,6 +171,7 @@ fn calibrated_record() -> SessionRecord {
             rotation_range_deg: 55.0,
             device_id: "hl2-a".into(),
             completed_unix_ms: 1,
+            pivot_frame: None,
         },
     );
     record

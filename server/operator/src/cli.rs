@@ -140,16 +140,26 @@ pub enum Command {
 
 #[derive(Debug, Subcommand)]
 pub enum PrintScaleAction {
-    /// Start measuring the body's markers one by one in the headset's frames.
+    /// Start measuring the body's markers one by one in the headset's frames, or (with
+    /// `--divots A B --tool T`) the pointer touching two divots of known spacing on the body.
     Start {
         #[arg(long)]
         device: String,
-        /// A body with two markers or more (default: the application's first).
+        /// A body with two markers or more (default: the application's first); with
+        /// `--divots`, the body the divots are on (a calibrator, a static reference).
         #[arg(long)]
         body: Option<String>,
-        /// Frames to measure (default 30).
+        /// Frames to measure (default 30); with `--divots`, still samples per divot (30).
         #[arg(long)]
         frames: Option<u32>,
+        /// Two divots of the body (a calibrator's holes, a static reference's `divot`), touched
+        /// in turn with the pointer and held still: the scale of the pointer's and the body's
+        /// markers from their known spacing.
+        #[arg(long, num_args = 2, value_names = ["A", "B"], requires = "tool")]
+        divots: Option<Vec<String>>,
+        /// The pointer tool touching the divots (its tip calibrated in the session).
+        #[arg(long, requires = "divots")]
+        tool: Option<String>,
         /// Follow it until it has a result or fails.
         #[arg(long)]
         wait: bool,

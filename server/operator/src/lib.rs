@@ -33,7 +33,7 @@
 //! | `camera-calibration watch\|finish\|cancel\|accept\|reject\|show --device D` | WatchCameraCalibration / FinishCameraCalibration / CancelCameraCalibration / AcceptCameraCalibration / RejectCameraCalibration / GetDeviceRecord |
 //! | `time-offset start --device D [--body B] [--duration S] [--wait]` | StartTimeOffset (+ WatchTimeOffset) |
 //! | `time-offset watch\|cancel\|accept\|reject\|show --device D` | WatchTimeOffset / CancelTimeOffset / AcceptTimeOffset / RejectTimeOffset / GetDeviceRecord |
-//! | `print-scale start --device D [--body B] [--frames N] [--wait]` | StartPrintScale (+ WatchPrintScale) |
+//! | `print-scale start --device D [--body B] [--frames N] [--divots A B --tool T] [--wait]` | StartPrintScale (+ WatchPrintScale) |
 //! | `print-scale watch\|cancel\|accept\|reject\|show --device D` | WatchPrintScale / CancelPrintScale / AcceptPrintScale / RejectPrintScale / GetDeviceRecord |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |

@@ -696,20 +696,35 @@ async fn print_scale(
             device,
             body,
             frames,
+            divots,
+            tool,
             wait,
         } => {
+            let (divot_a, divot_b) = match divots.as_deref() {
+                Some([a, b]) => (a.clone(), b.clone()),
+                _ => (String::new(), String::new()),
+            };
+            let touching = !divot_a.is_empty();
             let status = client
                 .start_print_scale(v1::StartPrintScale {
                     session_id,
                     device_id: device.clone(),
                     body_id: body.clone().unwrap_or_default(),
                     frames: frames.unwrap_or(0),
+                    divot_a,
+                    divot_b,
+                    tool_id: tool.clone().unwrap_or_default(),
                 })
                 .await?;
             if !*wait {
                 print(json, &PrintScaleReport::from(&status), |r| {
+                    let what = if touching {
+                        "touch each divot with the pointer and hold it still (about a second each)"
+                    } else {
+                        "keep the body in view"
+                    };
                     format!(
-                        "{}keep the body in view; follow: surgnav print-scale watch --device {device}\n",
+                        "{}{what}; follow: surgnav print-scale watch --device {device}\n",
                         r.to_text()
                     )
                 });

@@ -441,6 +441,22 @@ pub struct CalibrationReport {
     pub rotation_range_deg: f64,
     pub device_id: String,
     pub completed_unix_ms: u64,
+    /// Pivot only: the frame it was solved in, `"reference <body> (n of m frames)"` or
+    /// `"world (why)"`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub solved_in: Option<String>,
+}
+
+/// A pivot's frame in words.
+fn pivot_frame_text(f: &v1::PivotFrame) -> String {
+    if f.reference_body.is_empty() {
+        format!("world ({})", f.world_reason)
+    } else {
+        format!(
+            "reference {} ({} of {} frames)",
+            f.reference_body, f.reference_frames, f.tool_frames
+        )
+    }
 }
 
 impl From<&v1::CalibrationResult> for CalibrationReport {
@@ -458,6 +474,7 @@ impl From<&v1::CalibrationResult> for CalibrationReport {
             rotation_range_deg: r.rotation_range_deg,
             device_id: r.device_id.clone(),
             completed_unix_ms: r.completed_unix_ms,
+            solved_in: r.pivot_frame.as_ref().map(pivot_frame_text),
         }
     }
 }
@@ -468,8 +485,13 @@ impl CalibrationReport {
             || "unknown (pivot alone; add a spin calibration)".to_owned(),
             |d| format!("[{:.4}, {:.4}, {:.4}]", d[0], d[1], d[2]),
         );
+        let solved_in = self
+            .solved_in
+            .as_ref()
+            .map(|s| format!("  solved in          {s}\n"))
+            .unwrap_or_default();
         format!(
-            "calibration {} of {} ({})\n  tip offset (tool)  {}\n  shaft (tool)       {shaft}\n  RMS residual       {:.3} mm\n  angular spread     {:.2}°\n  samples            {} used, {} rejected\n  rotation range     {:.1}°\n  headset            {}\n  completed          {}\n",
+            "calibration {} of {} ({})\n  tip offset (tool)  {}\n  shaft (tool)       {shaft}\n{solved_in}  RMS residual       {:.3} mm\n  angular spread     {:.2}°\n  samples            {} used, {} rejected\n  rotation range     {:.1}°\n  headset            {}\n  completed          {}\n",
             self.calibration_id,
             self.tool_id,
             self.method,
@@ -1079,6 +1101,12 @@ mod tests {
                     z: -150.25,
                 }),
                 rms_residual_mm: 0.31,
+                pivot_frame: Some(v1::PivotFrame {
+                    reference_body: "table_reference".into(),
+                    reference_frames: 110,
+                    tool_frames: 120,
+                    ..Default::default()
+                }),
                 ..Default::default()
             }),
             ..Default::default()
@@ -1088,6 +1116,10 @@ mod tests {
         assert!(text.contains("[0.00, 0.00, -150.25] mm"), "{text}");
         assert!(text.contains("unknown (pivot alone"), "{text}");
         assert!(text.contains("0.310 mm"), "{text}");
+        assert!(
+            text.contains("solved in          reference table_reference (110 of 120 frames)"),
+            "{text}"
+        );
     }
 
     #[test]

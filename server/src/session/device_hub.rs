@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Point3};
 use surgnav_config::BodyKind;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
@@ -22,7 +22,12 @@ use tracing::{info, warn};
 use super::device_steps::{CameraRun, TimeOffsetRun};
 use super::devices::{DeviceRegistry, unix_ms_now};
 use super::hub::SessionHub;
-use super::print_scale_step::{DEFAULT_PRINT_SCALE_FRAMES, PrintScaleRun};
+use super::print_scale_step::{
+    DEFAULT_PRINT_SCALE_FRAMES, DivotCaptureConfig, PrintScaleRun, divot_capture,
+};
+
+/// How long a two-divot print-scale estimate may take, s.
+pub const DIVOT_PRINT_SCALE_DURATION_S: f64 = 120.0;
 use super::state::SessionError;
 use surgnav_core::session::{PrintScaleRecord, PrintScaleStatus};
 
@@ -161,8 +166,9 @@ impl DeviceCell {
             .unwrap_or(*announced);
         let mut scale = lock(&self.print_scale);
         if let Some(run) = scale.as_mut().filter(|r| r.is_collecting()) {
-            let measured = surgnav_vision::to_gray(&frame.image).ok().and_then(|gray| {
-                run.tracker()
+            let measured = run.tracker().and_then(|tracker| {
+                let gray = surgnav_vision::to_gray(&frame.image).ok()?;
+                tracker
                     .process(
                         &gray.view(),
                         &intrinsics,
@@ -204,6 +210,12 @@ impl DeviceCell {
         camera_from_bodies: &[(String, Isometry3<f64>)],
         now_ns: i64,
     ) {
+        let scale_changed = lock(&self.print_scale)
+            .as_mut()
+            .is_some_and(|r| r.offer_poses(camera_from_bodies, now_ns));
+        if scale_changed {
+            self.changed();
+        }
         let poses = lock(&self.poses);
         let mut run = lock(&self.time_offset);
         let Some(run) = run.as_mut().filter(|r| r.is_collecting()) else {
@@ -226,6 +238,9 @@ impl DeviceCell {
 
     fn tick(&self, now_ns: i64) {
         let mut changed = lock(&self.camera).as_mut().is_some_and(|r| r.tick(now_ns));
+        changed |= lock(&self.print_scale)
+            .as_mut()
+            .is_some_and(|r| r.tick(now_ns));
         {
             let poses = lock(&self.poses);
             changed |= lock(&self.time_offset)
@@ -655,6 +670,66 @@ impl SessionHub {
         )
         .map_err(SessionError::Invalid)?;
         info!(device = device_id, body = %body.name, estimate = run.estimate_id(), "print-scale estimate started: keep the body in view");
+        let status = run.status();
+        *slot = Some(run);
+        drop(slot);
+        cell.changed();
+        Ok(status)
+    }
+
+    /// Starts a print-scale estimate from two divots of known spacing on `body_id`, touched
+    /// with `tool_id` (calibrated in `session_id`) and seen by `device_id`; accepted, the scale
+    /// is kept for every marker of the pointer and the body in `session_id`'s record.
+    pub fn start_divot_print_scale(
+        &self,
+        session_id: &str,
+        device_id: &str,
+        body_id: &str,
+        tool_id: &str,
+        divots: [&str; 2],
+        samples_per_divot: Option<usize>,
+    ) -> Result<PrintScaleStatus, SessionError> {
+        let devices = self.devices();
+        let cell = devices.existing(device_id)?;
+        let session = self.session(session_id)?;
+        let (session_id, tip) = {
+            let state = session.state();
+            let tip = state
+                .navigation()
+                .body_from_tip
+                .get(tool_id)
+                .map(|p| Point3::from(p.translation.vector));
+            (state.session_id().to_owned(), tip)
+        };
+        let app = self.application();
+        let mut config = DivotCaptureConfig {
+            wait_s: devices.config.wait_timeout_s,
+            duration_s: DIVOT_PRINT_SCALE_DURATION_S,
+            ..DivotCaptureConfig::default()
+        };
+        if let Some(n) = samples_per_divot.filter(|n| *n > 0) {
+            config.samples_per_divot = n.max(config.scale.min_samples);
+        }
+        let capture = divot_capture(app, body_id, tool_id, tip, divots, config)
+            .map_err(|e| SessionError::Invalid(format!("surgnav.v1.StartPrintScale: {e}")))?;
+        let mut slot = lock(&cell.print_scale);
+        if let Some(r) = slot.as_ref().filter(|r| r.is_collecting()) {
+            return Err(not_ready(format!(
+                "print-scale estimate {} of device {device_id:?} is still collecting: cancel it first",
+                r.estimate_id()
+            )));
+        }
+        let run = PrintScaleRun::with_divots(
+            devices.step_id("scale"),
+            device_id,
+            &session_id,
+            app,
+            capture,
+            self.now_ns(),
+        )
+        .map_err(SessionError::Invalid)?;
+        info!(device = device_id, body = body_id, divots = ?divots, estimate = run.estimate_id(),
+            "print-scale estimate started: touch each divot with the pointer and hold it still");
         let status = run.status();
         *slot = Some(run);
         drop(slot);

@@ -18,13 +18,16 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use nalgebra::{Isometry3, Point3, Unit, UnitQuaternion, Vector3};
-use surgnav_config::{Application, BodyKind, Shaft, Tip};
+use surgnav_config::{Application, BodyKind, Shaft, Tip, TipCalibration};
 use surgnav_core::calibration::averaging::{StillnessLimits, ToolTipCalibration};
 use surgnav_core::calibration::calibrator::{CalibratorSample, calibrate_with_calibrator};
 use surgnav_core::calibration::marker_to_marker::{
     MarkerToMarkerSample, calibrate_marker_to_marker,
 };
-use surgnav_core::calibration::pivot::{PivotConfig, calibrate_pivot};
+use surgnav_core::calibration::pivot::PivotConfig;
+use surgnav_core::calibration::reference_pivot::{
+    PivotCapture, ReferenceRule, calibrate_pivot_preferring_reference,
+};
 use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::{isometry_is_finite, rotation_angle_between_deg};
 use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
@@ -50,6 +53,9 @@ pub struct SessionConfig {
     /// A verified tool tip further than this from its landmark is flagged.
     pub verification_tolerance_mm: f64,
     pub pivot: PivotConfig,
+    /// When a pivot is solved relative to a reference body seen with the tool (its head-pose
+    /// errors cancel) rather than in the headset's world.
+    pub pivot_reference: ReferenceRule,
     pub spin: SpinConfig,
     pub stillness: StillnessLimits,
     pub capture: CaptureConfig,
@@ -62,6 +68,7 @@ impl Default for SessionConfig {
             wait_timeout_s: 30.0,
             verification_tolerance_mm: 2.0,
             pivot: PivotConfig::default(),
+            pivot_reference: ReferenceRule::default(),
             spin: SpinConfig::default(),
             stillness: StillnessLimits::default(),
             capture: CaptureConfig::default(),
@@ -112,6 +119,9 @@ pub struct Navigation {
 enum Samples {
     /// `hmd_from_tool`.
     Tool(Vec<Isometry3<f64>>),
+    /// A pivot: `hmd_from_tool`, and `reference_from_tool` per candidate reference seen in the
+    /// same frame.
+    Pivot(PivotCapture),
     /// `(hmd_from_tool, hmd_from_other)`: calibrator or static reference.
     ToolAndBody(Vec<(Isometry3<f64>, Isometry3<f64>)>),
     /// Tip in the reference body's frame (mm).
@@ -122,6 +132,7 @@ impl Samples {
     fn len(&self) -> usize {
         match self {
             Samples::Tool(v) => v.len(),
+            Samples::Pivot(c) => c.world_from_tool.len(),
             Samples::ToolAndBody(v) => v.len(),
             Samples::Tip(v) => v.len(),
         }
@@ -439,7 +450,13 @@ impl NavigationSession {
     ) -> Result<(f64, Option<String>, Samples), SessionError> {
         let capture = &self.application.capture;
         Ok(match method {
-            Method::Pivot => (capture.pivot_s, None, Samples::Tool(Vec::new())),
+            Method::Pivot => (
+                capture.pivot_s,
+                None,
+                Samples::Pivot(PivotCapture::with_candidates(
+                    self.pivot_references(tool_id),
+                )),
+            ),
             Method::Spin => {
                 if self.tip_and_shaft(tool_id).is_none() {
                     return Err(SessionError::NotReady(format!(
@@ -571,6 +588,13 @@ impl NavigationSession {
             };
             match (&mut step.samples, other) {
                 (Samples::Tool(v), _) => v.push(hmd_from_tool),
+                (Samples::Pivot(c), _) => c.push(hmd_from_tool, |body| {
+                    observation
+                        .bodies
+                        .iter()
+                        .find(|(b, pose)| b == body && isometry_is_finite(pose))
+                        .map(|(_, pose)| pose)
+                }),
                 (Samples::ToolAndBody(v), Some(other)) => v.push((hmd_from_tool, other)),
                 (Samples::Tip(v), Some(hmd_from_reference)) => {
                     v.push(hmd_from_reference.inverse() * (hmd_from_tool * step.tip_in_tool_mm));
@@ -756,6 +780,7 @@ impl NavigationSession {
             rotation_range_deg: 0.0,
             device_id: String::new(),
             completed_unix_ms: 0,
+            pivot_frame: None,
         };
         let averaged = |c: ToolTipCalibration| CalibrationRecord {
             rms_residual_mm: c.spread.translation_rms_mm,
@@ -764,10 +789,15 @@ impl NavigationSession {
             ..base(c.tip_offset_mm, Some(c.shaft_direction_in_tool))
         };
         match (method, samples) {
-            (Method::Pivot, Samples::Tool(poses)) => {
-                let pivot =
-                    calibrate_pivot(poses, &self.config.pivot).map_err(|e| e.to_string())?;
+            (Method::Pivot, Samples::Pivot(capture)) => {
+                let (pivot, frame) = calibrate_pivot_preferring_reference(
+                    capture,
+                    &self.config.pivot_reference,
+                    &self.config.pivot,
+                )
+                .map_err(|e| e.to_string())?;
                 Ok(CalibrationRecord {
+                    pivot_frame: Some(frame),
                     rms_residual_mm: pivot.rms_residual_mm,
                     samples_used: u32::try_from(pivot.samples_used).unwrap_or(u32::MAX),
                     samples_rejected: u32::try_from(pivot.samples_rejected).unwrap_or(u32::MAX),
@@ -1120,6 +1150,33 @@ impl NavigationSession {
             Tip::Design { tip_in_body_mm } => Some((tip_in_body_mm.coords, design_shaft)),
             Tip::Calibrate(_) => None,
         }
+    }
+
+    /// The bodies a pivot of `tool_id` may be solved against: the one its application names
+    /// (`pivot_reference`), else every static and patient reference but the tool's own body.
+    fn pivot_references(&self, tool_id: &str) -> Vec<String> {
+        let tool = self.tool(tool_id);
+        if let Some(surgnav_config::Tool {
+            tip:
+                Tip::Calibrate(TipCalibration::Pivot {
+                    reference: Some(reference),
+                }),
+            ..
+        }) = tool
+        {
+            return vec![reference.clone()];
+        }
+        self.application
+            .bodies
+            .iter()
+            .filter(|b| {
+                matches!(
+                    b.kind,
+                    BodyKind::StaticReference { .. } | BodyKind::PatientReference
+                ) && tool.is_none_or(|t| t.body != b.name)
+            })
+            .map(|b| b.name.clone())
+            .collect()
     }
 
     fn patient_reference(&self) -> Result<String, SessionError> {

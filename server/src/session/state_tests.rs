@@ -110,6 +110,141 @@ fn pivot_calibration_installs_the_tip_for_every_headset() {
     assert!((body_from_tip.translation.vector - tip).norm() < EXACT_MM);
 }
 
+/// The headset's error in frame `i`: what it reports for every body seen in that frame is
+/// off by the same rigid error (head-pose jitter, 0.5 mm / 0.1° in a fixed pattern).
+fn head_error(i: usize) -> Isometry3<f64> {
+    let s = |k: f64| ((i as f64 + 1.0) * k).sin();
+    pose(
+        [0.5 * s(1.3), 0.5 * s(2.7), 0.5 * s(0.9)],
+        [0.1 * s(3.1), 0.1 * s(1.7), 0.1 * s(2.3)],
+    )
+}
+
+/// Pivots `pointer_80` in the table reference's divot with head jitter on every reported pose;
+/// the reference is reported in the frames where `reference_seen` holds.
+fn run_jittered_pivot(
+    s: &mut NavigationSession,
+    tip: Vector3<f64>,
+    reference_seen: impl Fn(usize) -> bool,
+) -> StepStatus {
+    let started = s
+        .start(calibration("pointer_80", Method::Pivot), Some(2.0), None, 0)
+        .unwrap();
+    let hmd_from_reference = pose([-60.0, 30.0, 520.0], [180.0, 10.0, 0.0]);
+    let divot_in_reference = Point3::new(0.0, -90.0, 0.0);
+    for (i, reference_from_tool) in pivoting(tip, divot_in_reference, 70).iter().enumerate() {
+        let reported_reference = head_error(i) * hmd_from_reference;
+        let reported_tool = reported_reference * reference_from_tool;
+        let t = i as i64 * FRAME_NS;
+        if reference_seen(i) {
+            feed(
+                s,
+                "hmd-a",
+                t,
+                &[
+                    ("pointer_80", reported_tool),
+                    ("table_reference", reported_reference),
+                ],
+            );
+        } else {
+            feed(s, "hmd-a", t, &[("pointer_80", reported_tool)]);
+        }
+    }
+    s.status(&started.step_id).unwrap()
+}
+
+fn jitter_tolerant_session() -> NavigationSession {
+    let mut config = SessionConfig::default();
+    // The world-frame fallback's residual carries the head jitter.
+    config.pivot.max_rms_residual_mm = 5.0;
+    NavigationSession::new("or-1", application(), config)
+}
+
+fn pivot_record(status: &StepStatus) -> &surgnav_core::session::CalibrationRecord {
+    match &status.outcome {
+        Some(Outcome::Calibration(record)) => record,
+        _ => panic!("no calibration: {status:?}"),
+    }
+}
+
+#[test]
+fn a_pivot_relative_to_the_table_reference_cancels_head_jitter() {
+    use surgnav_core::calibration::reference_pivot::PivotFrame;
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    let mut relative = jitter_tolerant_session();
+    let status = run_jittered_pivot(&mut relative, tip, |_| true);
+    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    let record = pivot_record(&status);
+    assert_eq!(
+        record.pivot_frame,
+        Some(PivotFrame::Reference {
+            body: "table_reference".into(),
+            frames: 62,
+            tool_frames: 62,
+        })
+    );
+    // Exact: the head error is the same for both bodies of a frame.
+    assert!((record.tip_offset() - tip).norm() < EXACT_MM, "{record:?}");
+    assert!(record.rms_residual_mm < EXACT_MM, "{record:?}");
+
+    // The same frames without the reference: solved in the world, with the jitter in it.
+    let mut world = jitter_tolerant_session();
+    let status = run_jittered_pivot(&mut world, tip, |_| false);
+    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    let record = pivot_record(&status);
+    let Some(PivotFrame::World { reason }) = &record.pivot_frame else {
+        panic!("expected the world frame: {record:?}");
+    };
+    assert!(
+        reason.contains("no reference (table_reference) seen"),
+        "{reason}"
+    );
+    // 0.036 mm with this jitter pattern over 62 frames; relative to the reference, 1e-6.
+    assert!((record.tip_offset() - tip).norm() > 0.01, "{record:?}");
+    assert!(record.rms_residual_mm > 0.3, "{record:?}");
+}
+
+#[test]
+fn a_pivot_whose_reference_is_mostly_hidden_falls_back_to_the_world() {
+    use surgnav_core::calibration::reference_pivot::PivotFrame;
+    let mut s = jitter_tolerant_session();
+    // Seen in one frame of four (16 of 62 frames): under half, and under the 20 samples.
+    let status = run_jittered_pivot(&mut s, Vector3::new(0.0, -150.0, -5.0), |i| i % 4 == 0);
+    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    let record = pivot_record(&status);
+    let Some(PivotFrame::World { reason }) = &record.pivot_frame else {
+        panic!("expected the world frame: {record:?}");
+    };
+    assert!(
+        reason.contains("table_reference seen with the tool in 16 of 62 frames, 31 needed"),
+        "{reason}"
+    );
+    // Still in force: the fallback is a result, not a refusal.
+    assert!(s.navigation().body_from_tip.contains_key("pointer_80"));
+}
+
+#[test]
+fn a_pivot_uses_any_reference_seen_when_the_application_names_none() {
+    use surgnav_core::calibration::reference_pivot::PivotFrame;
+    let mut app = (*application()).clone();
+    for tool in &mut app.tools {
+        if tool.name == "pointer_80" {
+            tool.tip = Tip::Calibrate(TipCalibration::Pivot { reference: None });
+        }
+    }
+    let mut config = SessionConfig::default();
+    config.pivot.max_rms_residual_mm = 5.0;
+    let mut s = NavigationSession::new("or-1", Arc::new(app), config);
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    let status = run_jittered_pivot(&mut s, tip, |_| true);
+    let record = pivot_record(&status);
+    assert!(
+        matches!(&record.pivot_frame, Some(PivotFrame::Reference { body, .. }) if body == "table_reference"),
+        "{record:?}"
+    );
+    assert!((record.tip_offset() - tip).norm() < EXACT_MM, "{record:?}");
+}
+
 #[test]
 fn a_failed_calibration_keeps_the_one_in_force() {
     let mut s = session();

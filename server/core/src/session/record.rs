@@ -55,6 +55,10 @@ pub struct CalibrationRecord {
     /// The headset whose frames were used.
     pub device_id: String,
     pub completed_unix_ms: u64,
+    /// Pivot only: the frame it was solved in (a reference body's, or the headset's world and
+    /// why). Absent for the other methods and in files written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pivot_frame: Option<crate::calibration::reference_pivot::PivotFrame>,
 }
 
 impl CalibrationRecord {

@@ -4,12 +4,15 @@
 //!
 //! Run in release (a few minutes on 2 cores):
 //! `cargo run --release -p surgnav-eval --bin surgnav-systematic`
+//! Only the live pivot table (board, survey and pivot rendered; no divot touches, landmarks,
+//! reproduction or jitter study):
+//! `cargo run --release -p surgnav-eval --bin surgnav-systematic -- --pivot-only`
 
 use std::time::Instant;
 
 use clap::Parser;
 use surgnav_eval::systematic::experiments::{self, Remedies};
-use surgnav_eval::systematic::{jitter, landmarks};
+use surgnav_eval::systematic::{jitter, landmarks, live_pivot};
 
 #[derive(Parser, Debug)]
 #[command(about = "Systematic headset errors: each alone, and the remedies")]
@@ -36,6 +39,82 @@ struct Args {
     /// Only the landmark session under the combined model, as reported: per-divot captures.
     #[arg(long)]
     landmarks_only: bool,
+    /// Only the live pivot table (the server's session pivot step, world and
+    /// reference-relative, without and with each remedy); implies the skips above.
+    #[arg(long)]
+    pivot_only: bool,
+}
+
+fn live_cell(r: &Result<live_pivot::LivePivot, String>) -> String {
+    match r {
+        Ok(p) => format!(
+            "{:.3} | {:.3} | {} | {}",
+            p.tip_error_mm,
+            p.rms_residual_mm,
+            p.samples_used,
+            p.frame.describe()
+        ),
+        Err(e) => format!("refused: {e} | | |"),
+    }
+}
+
+/// The live pivot table: every condition's frames through the session's pivot step.
+fn print_live_pivot_table(
+    captures: &experiments::Captures,
+    all: &experiments::Estimates,
+) -> anyhow::Result<()> {
+    println!(
+        "\n### Live pivot (the server's session step), same frames: world vs reference-relative\n"
+    );
+    println!(
+        "| remedies | world tip error mm | world RMS residual mm | world samples | solved in | reference-relative tip error mm | RMS residual mm | samples | solved in |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut tips: Vec<(Remedies, f64, f64)> = Vec::new();
+    for remedies in [
+        Remedies::NONE,
+        Remedies {
+            intrinsics: true,
+            ..Remedies::NONE
+        },
+        Remedies {
+            print_scale: true,
+            ..Remedies::NONE
+        },
+        Remedies {
+            time_offset: true,
+            ..Remedies::NONE
+        },
+        Remedies::ALL,
+    ] {
+        let row = experiments::live_pivot_condition(captures, remedies, all)?;
+        println!(
+            "| {} | {} | {} |",
+            remedies.label(),
+            live_cell(&row.world),
+            live_cell(&row.relative)
+        );
+        let tip = |r: &Result<live_pivot::LivePivot, String>| {
+            r.as_ref().map_or(f64::NAN, |p| p.tip_error_mm)
+        };
+        tips.push((remedies, tip(&row.world), tip(&row.relative)));
+    }
+    let find = |r: Remedies| tips.iter().find(|t| t.0 == r).copied();
+    if let (Some(none), Some(all)) = (find(Remedies::NONE), find(Remedies::ALL)) {
+        println!(
+            "\nLive pivot under the combined model, no remedy (world frame: the system without the reference-relative pivot) {:.3} mm → all remedies with the reference-relative pivot {:.3} mm: {:.1}x. In the world frame alone: {:.3} → {:.3} mm ({:.1}x); reference-relative alone: {:.3} → {:.3} mm ({:.1}x).",
+            none.1,
+            all.2,
+            none.1 / all.2,
+            none.1,
+            all.1,
+            none.1 / all.1,
+            none.2,
+            all.2,
+            none.2 / all.2,
+        );
+    }
+    Ok(())
 }
 
 fn print_captures(o: &landmarks::RegistrationOutcome) {
@@ -54,6 +133,26 @@ fn main() -> anyhow::Result<()> {
         let o = landmarks::landmarks_as_reported(args.seed, experiments::combined_error())?;
         print_captures(&o);
         println!("true tip: {:?}\npivot tip: {:?}", o.true_tip, o.pivot_tip);
+        return Ok(());
+    }
+    if args.pivot_only {
+        let errors = experiments::combined_error();
+        let captures = experiments::render_pivot_captures(
+            args.seed,
+            errors,
+            args.survey_frames,
+            args.pivot_frames,
+        )?;
+        println!(
+            "Combined error model; {} board views, survey {} frames, pivot {} frames (rendered in {:.0} s)",
+            captures.board.len(),
+            captures.survey.len(),
+            captures.pivot.len(),
+            start.elapsed().as_secs_f64()
+        );
+        let all = experiments::estimate_all(&captures)?;
+        print_live_pivot_table(&captures, &all)?;
+        println!("\nTotal {:.0} s.", start.elapsed().as_secs_f64());
         return Ok(());
     }
     if !args.skip_reproduce {
@@ -116,7 +215,7 @@ fn main() -> anyhow::Result<()> {
         captures.board.len(),
         captures.survey.len(),
         captures.pivot.len(),
-        captures.touch[0].len(),
+        captures.touch.first().map_or(0, Vec::len),
         start.elapsed().as_secs_f64()
     );
     let all = experiments::estimate_all(&captures)?;
@@ -249,10 +348,11 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!(
-        "\nThe three remedies cut the pivot tip error {:.1}x; with the reference-relative pivot as well {:.1}x. Total {:.0} s.",
+        "\nThe three remedies cut the pivot tip error {:.1}x; with the reference-relative pivot as well {:.1}x.",
         none_tip / all_tip,
         none_tip / relative_tip,
-        start.elapsed().as_secs_f64()
     );
+    print_live_pivot_table(&captures, &all)?;
+    println!("\nTotal {:.0} s.", start.elapsed().as_secs_f64());
     Ok(())
 }

@@ -325,6 +325,9 @@ pub struct Seen {
     pub capture_time_ns: i64,
     pub camera_from_body: Isometry3<f64>,
     pub hmd_from_body: Isometry3<f64>,
+    /// The vision told the single-marker pose ambiguity apart (or there was none): what the
+    /// live server requires of a pose before a session step takes it.
+    pub resolved: bool,
 }
 
 /// Per body name, its measurement in every frame where it was found.
@@ -350,6 +353,7 @@ pub fn track(
                 capture_time_ns: frame.capture_time_ns,
                 camera_from_body: b.camera_from_body,
                 hmd_from_body: pose * b.camera_from_body,
+                resolved: b.ambiguity != surgnav_vision::Ambiguity::Unresolved,
             });
         }
     }

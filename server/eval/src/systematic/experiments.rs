@@ -241,8 +241,10 @@ pub struct Captures {
     pub board: Vec<surgnav_sim::board::BoardView>,
     pub survey: Vec<SimFrame>,
     pub pivot: Vec<SimFrame>,
-    pub touch: [Vec<SimFrame>; 2],
-    pub landmarks: super::landmarks::LandmarkCapture,
+    /// The two divot touches (A, B); empty when only the pivot was rendered.
+    pub touch: Vec<Vec<SimFrame>>,
+    /// The landmark session; `None` when only the pivot was rendered.
+    pub landmarks: Option<super::landmarks::LandmarkCapture>,
 }
 
 /// Renders every capture under `errors`.
@@ -251,6 +253,27 @@ pub fn render_captures(
     errors: HeadsetErrors,
     survey_frames: usize,
     pivot_frames: usize,
+) -> anyhow::Result<Captures> {
+    render(seed, errors, survey_frames, pivot_frames, false)
+}
+
+/// Renders what the pivot table needs under `errors`: the board views and the survey (the
+/// remedies' estimates) and the pivot; no divot touches, no landmark session.
+pub fn render_pivot_captures(
+    seed: u64,
+    errors: HeadsetErrors,
+    survey_frames: usize,
+    pivot_frames: usize,
+) -> anyhow::Result<Captures> {
+    render(seed, errors, survey_frames, pivot_frames, true)
+}
+
+fn render(
+    seed: u64,
+    errors: HeadsetErrors,
+    survey_frames: usize,
+    pivot_frames: usize,
+    pivot_only: bool,
 ) -> anyhow::Result<Captures> {
     let spec = board_spec();
     let renderer = surgnav_sim::board::BoardRenderer::new(spec)?;
@@ -286,11 +309,19 @@ pub fn render_captures(
         board,
         survey: frames(Activity::Survey, survey_frames)?,
         pivot: frames(Activity::Pivot, pivot_frames)?,
-        touch: [
-            frames(Activity::TouchDivot(0), TOUCH_FRAMES)?,
-            frames(Activity::TouchDivot(1), TOUCH_FRAMES)?,
-        ],
-        landmarks: super::landmarks::render_landmarks(seed, errors.clone())?,
+        touch: if pivot_only {
+            Vec::new()
+        } else {
+            vec![
+                frames(Activity::TouchDivot(0), TOUCH_FRAMES)?,
+                frames(Activity::TouchDivot(1), TOUCH_FRAMES)?,
+            ]
+        },
+        landmarks: if pivot_only {
+            None
+        } else {
+            Some(super::landmarks::render_landmarks(seed, errors.clone())?)
+        },
     })
 }
 
@@ -442,12 +473,18 @@ pub fn estimate_all(c: &Captures) -> anyhow::Result<Estimates> {
     })
 }
 
-/// The measurement of one condition on the shared captures.
-pub fn run_condition(
-    c: &Captures,
-    remedies: Remedies,
-    all: &Estimates,
-) -> anyhow::Result<(ConditionOutcome, Estimates)> {
+/// What a condition tracks with: the intrinsics, the print scale (and the bodies scaled by
+/// it) and the time offset its remedies give.
+pub struct Setup {
+    pub intrinsics: surgnav_core::camera::Intrinsics,
+    pub scale: Option<surgnav_core::systematic::print_scale::PrintScaleEstimate>,
+    pub bodies: Vec<surgnav_config::RigidBody>,
+    pub offset: Option<surgnav_core::systematic::time_offset::TimeOffsetEstimate>,
+}
+
+/// See [`Setup`]: each remedy alone is estimated with what that condition has (the others'
+/// defaults); with all, in the wearer's order.
+pub fn setup(c: &Captures, remedies: Remedies, all: &Estimates) -> anyhow::Result<Setup> {
     let reported_k = surgnav_sim::reported_intrinsics(&bench::true_intrinsics(), &c.errors)?;
     // Each remedy alone is estimated with what that condition has (the others' defaults).
     let intrinsics = if remedies.intrinsics {
@@ -483,37 +520,86 @@ pub fn run_condition(
     } else {
         None
     };
+    Ok(Setup {
+        intrinsics,
+        scale,
+        bodies,
+        offset,
+    })
+}
 
-    // Pivot.
+/// The pivot capture tracked under a condition.
+pub fn tracked_pivot(c: &Captures, setup: &Setup) -> anyhow::Result<bench::Tracked> {
     let r = reported_of(c, Activity::Pivot, c.pivot.len())?;
-    let tracked = bench::track(
+    bench::track(
         &c.pivot,
-        &intrinsics,
-        &head_poses(&r, offset.as_ref(), false)?,
-        &bodies,
+        &setup.intrinsics,
+        &head_poses(&r, setup.offset.as_ref(), false)?,
+        &setup.bodies,
+    )
+}
+
+/// One row of the live pivot table: the session's pivot step on a condition's frames, with the
+/// reference left out (world) and given (reference-relative).
+#[derive(Debug, Clone)]
+pub struct LivePivotRow {
+    pub remedies: Remedies,
+    pub world: Result<super::live_pivot::LivePivot, String>,
+    pub relative: Result<super::live_pivot::LivePivot, String>,
+}
+
+/// The live pivot of one condition; see [`LivePivotRow`].
+pub fn live_pivot_condition(
+    c: &Captures,
+    remedies: Remedies,
+    all: &Estimates,
+) -> anyhow::Result<LivePivotRow> {
+    let setup = setup(c, remedies, all)?;
+    let tracked = tracked_pivot(c, &setup)?;
+    Ok(LivePivotRow {
+        remedies,
+        world: super::live_pivot::live_pivot(&tracked, false).map_err(|e| e.to_string()),
+        relative: super::live_pivot::live_pivot(&tracked, true).map_err(|e| e.to_string()),
+    })
+}
+
+/// The measurement of one condition on the shared captures (renders of
+/// [`render_captures`]).
+pub fn run_condition(
+    c: &Captures,
+    remedies: Remedies,
+    all: &Estimates,
+) -> anyhow::Result<(ConditionOutcome, Estimates)> {
+    let (Some(landmarks), 2) = (c.landmarks.as_ref(), c.touch.len()) else {
+        anyhow::bail!("the captures hold only the pivot (render_pivot_captures)");
+    };
+    let Setup {
+        intrinsics,
+        scale,
+        bodies,
+        offset,
+    } = setup(c, remedies, all)?;
+
+    // Pivot: the live session's step, relative to the reference when `relative_pivot` (and the
+    // reference is seen with the pointer in enough frames), else in the world.
+    let tracked = tracked_pivot(
+        c,
+        &Setup {
+            intrinsics,
+            scale: scale.clone(),
+            bodies: bodies.clone(),
+            offset,
+        },
     )?;
-    let pivot_poses = if remedies.relative_pivot {
-        let reference = tracked.get(bench::REFERENCE).cloned().unwrap_or_default();
-        tracked
-            .get(POINTER)
-            .into_iter()
-            .flatten()
-            .filter_map(|p| {
-                let r = reference.iter().find(|r| r.frame == p.frame)?;
-                Some(r.hmd_from_body.inverse() * p.hmd_from_body)
-            })
-            .collect()
-    } else {
-        bench::hmd_from(&tracked, POINTER)
+    let live = super::live_pivot::live_pivot(&tracked, remedies.relative_pivot)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", remedies.label()))?;
+    let pivot = PivotOutcome {
+        label: remedies.label(),
+        tip_error_mm: live.tip_error_mm,
+        rms_residual_mm: live.rms_residual_mm,
+        frames_used: live.samples_used as usize,
     };
-    let pivot = pivot_outcome(&remedies.label(), &pivot_poses)?;
-    let config = PivotConfig {
-        max_rms_residual_mm: 5.0,
-        ..PivotConfig::default()
-    };
-    let tip = calibrate_pivot(&pivot_poses, &config)
-        .map_err(|e| anyhow::anyhow!("pivot refused: {e}"))?
-        .tip_offset_mm;
+    let tip = live.tip_offset_mm;
 
     // Tip in the reference's frame while touching each divot.
     let touch =
@@ -595,13 +681,13 @@ pub fn run_condition(
     // Registration of the head phantom with this condition's camera, marker sizes, head poses
     // and pivot tip.
     let landmark_bodies = match &scale {
-        Some(s) => bench::scaled_bodies(&c.landmarks.app.bodies, s.scale),
-        None => c.landmarks.app.bodies.clone(),
+        Some(s) => bench::scaled_bodies(&landmarks.app.bodies, s.scale),
+        None => landmarks.app.bodies.clone(),
     };
     let registration = super::landmarks::register_under(
-        &c.landmarks,
+        landmarks,
         &intrinsics,
-        &head_poses(&c.landmarks.reported, offset.as_ref(), false)?,
+        &head_poses(&landmarks.reported, offset.as_ref(), false)?,
         &landmark_bodies,
         &(tip - Vector3::from(TIP_IN_POINTER_MM)),
     )?;
