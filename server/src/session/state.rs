@@ -1152,21 +1152,24 @@ impl NavigationSession {
         }
     }
 
-    /// The bodies a pivot of `tool_id` may be solved against: the one its application names
-    /// (`pivot_reference`), else every static and patient reference but the tool's own body.
+    /// The bodies a pivot of `tool_id` may be solved against, in preference order: the one its
+    /// application names (`pivot_reference`), then every other static and patient reference
+    /// (the divot is fixed relative to any of them while they stand still; a moving one is
+    /// caught by the relative solve's residual).
     fn pivot_references(&self, tool_id: &str) -> Vec<String> {
         let tool = self.tool(tool_id);
-        if let Some(surgnav_config::Tool {
-            tip:
-                Tip::Calibrate(TipCalibration::Pivot {
-                    reference: Some(reference),
-                }),
-            ..
-        }) = tool
-        {
-            return vec![reference.clone()];
-        }
-        self.application
+        let named = match tool {
+            Some(surgnav_config::Tool {
+                tip:
+                    Tip::Calibrate(TipCalibration::Pivot {
+                        reference: Some(reference),
+                    }),
+                ..
+            }) => Some(reference.clone()),
+            _ => None,
+        };
+        let others: Vec<String> = self
+            .application
             .bodies
             .iter()
             .filter(|b| {
@@ -1174,9 +1177,11 @@ impl NavigationSession {
                     b.kind,
                     BodyKind::StaticReference { .. } | BodyKind::PatientReference
                 ) && tool.is_none_or(|t| t.body != b.name)
+                    && named.as_ref() != Some(&b.name)
             })
             .map(|b| b.name.clone())
-            .collect()
+            .collect();
+        named.into_iter().chain(others).collect()
     }
 
     fn patient_reference(&self) -> Result<String, SessionError> {

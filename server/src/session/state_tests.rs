@@ -127,6 +127,16 @@ fn run_jittered_pivot(
     tip: Vector3<f64>,
     reference_seen: impl Fn(usize) -> bool,
 ) -> StepStatus {
+    run_jittered_pivot_against(s, tip, "table_reference", reference_seen)
+}
+
+/// [`run_jittered_pivot`] with the divot on `reference`.
+fn run_jittered_pivot_against(
+    s: &mut NavigationSession,
+    tip: Vector3<f64>,
+    reference: &str,
+    reference_seen: impl Fn(usize) -> bool,
+) -> StepStatus {
     let started = s
         .start(calibration("pointer_80", Method::Pivot), Some(2.0), None, 0)
         .unwrap();
@@ -143,7 +153,7 @@ fn run_jittered_pivot(
                 t,
                 &[
                     ("pointer_80", reported_tool),
-                    ("table_reference", reported_reference),
+                    (reference, reported_reference),
                 ],
             );
         } else {
@@ -196,7 +206,7 @@ fn a_pivot_relative_to_the_table_reference_cancels_head_jitter() {
         panic!("expected the world frame: {record:?}");
     };
     assert!(
-        reason.contains("no reference (table_reference) seen"),
+        reason.contains("no reference (table_reference, head_reference) seen"),
         "{reason}"
     );
     // 0.036 mm with this jitter pattern over 62 frames; relative to the reference, 1e-6.
@@ -221,6 +231,22 @@ fn a_pivot_whose_reference_is_mostly_hidden_falls_back_to_the_world() {
     );
     // Still in force: the fallback is a result, not a refusal.
     assert!(s.navigation().body_from_tip.contains_key("pointer_80"));
+}
+
+#[test]
+fn a_pivot_whose_named_reference_is_hidden_uses_another_reference_seen_with_the_tool() {
+    use surgnav_core::calibration::reference_pivot::PivotFrame;
+    // The demo's case: the pointer's plate hides the table reference; the clamped head's
+    // reference is in view.
+    let mut s = jitter_tolerant_session();
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    let status = run_jittered_pivot_against(&mut s, tip, "head_reference", |_| true);
+    let record = pivot_record(&status);
+    assert!(
+        matches!(&record.pivot_frame, Some(PivotFrame::Reference { body, .. }) if body == "head_reference"),
+        "{record:?}"
+    );
+    assert!((record.tip_offset() - tip).norm() < EXACT_MM, "{record:?}");
 }
 
 #[test]

@@ -8,9 +8,10 @@
 //! optical navigation (a reference frame "DRB" seen with the tool); the solver is
 //! [`super::pivot::calibrate_pivot`], unchanged, on the relative poses.
 //!
-//! Choice of frame: the candidate reference seen with the tool in the most frames is used when it
-//! was seen in at least [`ReferenceRule::min_fraction`] of the tool's frames and in at least the
-//! solver's minimum sample count; otherwise, or when the relative solve is refused while the
+//! Choice of frame: a candidate reference qualifies when it was seen with the tool in at least
+//! [`ReferenceRule::min_fraction`] of the tool's frames and in at least the solver's minimum
+//! sample count; the first candidate (the application's choice) is used when it qualifies,
+//! else the candidate seen most, when it qualifies; otherwise, or when the relative solve is refused while the
 //! world one is accepted (the reference moved, the divot was not on it), the pivot is solved in
 //! the world and the reason is kept.
 //!
@@ -78,8 +79,8 @@ impl Default for ReferenceRule {
 pub struct PivotCapture {
     /// `world_from_tool`, every frame with the tool.
     pub world_from_tool: Vec<Isometry3<f64>>,
-    /// `(reference body, reference_from_tool samples)`, in order of preference (ties go to the
-    /// first).
+    /// `(reference body, reference_from_tool samples)`: the first is used when it qualifies
+    /// (the body the application names), else the one seen most (ties go to the first).
     pub reference_from_tool: Vec<(String, Vec<Isometry3<f64>>)>,
 }
 
@@ -124,19 +125,26 @@ pub fn calibrate_pivot_preferring_reference(
     let world = |reason: String| {
         calibrate_pivot(&capture.world_from_tool, config).map(|c| (c, PivotFrame::World { reason }))
     };
-    let best = capture.reference_from_tool.iter().fold(
+    let required = config
+        .min_samples
+        .max((rule.min_fraction * tool_frames as f64).ceil() as usize);
+    let most_seen = capture.reference_from_tool.iter().fold(
         None::<&(String, Vec<Isometry3<f64>>)>,
         |best, c| match best {
             Some(b) if b.1.len() >= c.1.len() => Some(b),
             _ => Some(c),
         },
     );
+    // The first candidate (the one the application names) when it qualifies, else the one
+    // seen most.
+    let best = capture
+        .reference_from_tool
+        .first()
+        .filter(|c| c.1.len() >= required)
+        .or(most_seen);
     let Some((body, relative)) = best else {
         return world("no reference body to pivot against".to_owned());
     };
-    let required = config
-        .min_samples
-        .max((rule.min_fraction * tool_frames as f64).ceil() as usize);
     if relative.len() < required {
         let names: Vec<&str> = capture
             .reference_from_tool
@@ -278,6 +286,25 @@ mod tests {
             calibrate_pivot_preferring_reference(&c, &ReferenceRule::default(), &loose()).unwrap();
         assert!(matches!(frame, PivotFrame::World { .. }));
         assert!((cal.tip_offset_mm - TIP).norm() < 1e-6);
+    }
+
+    #[test]
+    fn the_first_candidate_is_preferred_when_it_qualifies_else_the_one_seen_most() {
+        // "reference" (first) seen in 60 of 60 frames; "other" too: the first wins.
+        let mut c = capture(60, 0.0, |_| true);
+        let all = c.reference_from_tool[0].1.clone();
+        c.reference_from_tool.push(("other".into(), all.clone()));
+        let (_, frame) =
+            calibrate_pivot_preferring_reference(&c, &ReferenceRule::default(), &loose()).unwrap();
+        assert!(matches!(&frame, PivotFrame::Reference { body, .. } if body == "reference"));
+        // The first hidden: the other, seen in every frame, is used.
+        c.reference_from_tool[0].1.truncate(5);
+        let (_, frame) =
+            calibrate_pivot_preferring_reference(&c, &ReferenceRule::default(), &loose()).unwrap();
+        assert!(
+            matches!(&frame, PivotFrame::Reference { body, .. } if body == "other"),
+            "{frame:?}"
+        );
     }
 
     #[test]
