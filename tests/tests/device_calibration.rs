@@ -4,7 +4,8 @@
 //! operator over gRPC + TLS on the headset's own frames streamed over QUIC (ChArUco board
 //! views rendered by surgnav-sim), accepted, kept in the device file and in force for the
 //! device's frames after a restart; and a time offset put in force on the hub, re-stamping the
-//! device's frames from its pose stream, also after a restart.
+//! device's frames from its pose stream, also after a restart; and a print scale from two
+//! divots of known spacing estimated on the device's raw poses and accepted per marker.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -409,4 +410,106 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
         after_restart_mm < 1.0,
         "{after_restart_mm} mm after the restart"
     );
+}
+
+/// The pose of `pointer_50` (tip by design at [0, −130, −5] mm) with its tip in `divot` of the
+/// calibrator, as tracked when every marker is printed `scale` times its configured size and
+/// the tip scales with the rest (as for a tip pivot-calibrated with that print): the tip,
+/// measured in the calibrator's frame, lands at the divot over `scale`.
+fn touching_divot(
+    camera_from_calibrator: &Isometry3<f64>,
+    divot_in_calibrator: nalgebra::Point3<f64>,
+    scale: f64,
+    k: u32,
+) -> Vec<(String, Isometry3<f64>)> {
+    let tip = nalgebra::Vector3::new(0.0, -130.0, -5.0);
+    let a = f64::from(k) * 0.5;
+    let rotation = UnitQuaternion::from_euler_angles(0.3 + 0.01 * a.sin(), 0.1, 0.02 * a.cos());
+    let calibrator_from_tool = Isometry3::from_parts(
+        Translation3::from(divot_in_calibrator.coords / scale - rotation * tip),
+        rotation,
+    );
+    vec![
+        ("calibrator".to_owned(), *camera_from_calibrator),
+        (
+            "pointer_50".to_owned(),
+            camera_from_calibrator * calibrator_from_tool,
+        ),
+    ]
+}
+
+#[test]
+fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_per_marker() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/examples/ventricular_catheter.toml"
+    );
+    let app = surgnav_config::load(Path::new(path)).unwrap();
+    let hub = SessionHub::new(
+        Arc::new(app),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        None,
+        "default",
+    );
+    let device = hub.device(DEVICE);
+    const SCALE: f64 = 1.01;
+
+    // Refusals name what is wrong; nothing starts.
+    let refused = |divots: [&str; 2], tool: &str| {
+        hub.start_divot_print_scale("default", DEVICE, "calibrator", tool, divots, None)
+            .unwrap_err()
+            .to_string()
+    };
+    assert!(refused(["hole_2mm", "nope"], "pointer_50").contains("no divot \"nope\""));
+    assert!(refused(["hole_2mm", "hole_3mm"], "pointer_50").contains("too close"));
+    assert!(refused(["hole_2mm", "hole_5mm"], "pointer_80").contains("no tip yet"));
+
+    let status = hub
+        .start_divot_print_scale(
+            "default",
+            DEVICE,
+            "calibrator",
+            "pointer_50",
+            ["hole_2mm", "hole_5mm"],
+            None,
+        )
+        .unwrap();
+    assert_eq!(status.phase, DevicePhase::Collecting);
+    let camera_from_calibrator = Isometry3::from_parts(
+        Translation3::new(20.0, 10.0, 450.0),
+        UnitQuaternion::from_euler_angles(2.8, 0.15, 0.0),
+    );
+    let mut k = 0;
+    for (divot, x) in [("hole_2mm", -25.0), ("hole_5mm", 25.0)] {
+        let at = nalgebra::Point3::new(x, 45.0, -40.0);
+        for _ in 0..30 {
+            let t_ns = i64::from(k) * 33_333_333;
+            device.observe(
+                t_ns,
+                &touching_divot(&camera_from_calibrator, at, SCALE, k),
+                t_ns,
+            );
+            k += 1;
+        }
+        let status = hub.print_scale_status(DEVICE).unwrap();
+        assert!(status.frames >= 30, "{divot}: {status:?}");
+    }
+    let status = hub.print_scale_status(DEVICE).unwrap();
+    assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+    let result = status.result.clone().unwrap();
+    assert!((result.scale - SCALE).abs() < 1e-6, "{result:?}");
+    assert!(result.warning);
+
+    hub.accept_print_scale(DEVICE).unwrap();
+    let record = hub.snapshot("default").unwrap().record;
+    for marker in ["pointer_small", "calibrator_top", "calibrator_front"] {
+        let accepted = record
+            .print_scale
+            .get(marker)
+            .unwrap_or_else(|| panic!("{marker} not in {:?}", record.print_scale));
+        assert!((accepted.scale - SCALE).abs() < 1e-6);
+        assert_eq!(accepted.body_id, "calibrator");
+    }
 }
