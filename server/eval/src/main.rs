@@ -17,6 +17,9 @@ enum Suite {
     /// Issue #5's whole-pipeline measurements: calibration protocols, registration, TRE
     /// prediction.
     CalibrationProtocols,
+    /// Only issue #5's TRE prediction study (predicted against measured TRE over
+    /// `--prediction-trials` random landmark sessions).
+    RegistrationPrediction,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -49,8 +52,43 @@ struct Args {
     /// landmark captures.
     #[arg(long, default_value_t = 2.5)]
     prediction_landmark_fps: f64,
+    /// With the prediction study: standard uncertainty of the camera's focal length the
+    /// first-order prediction assumes, percent (the headset's factory calibration accuracy);
+    /// default: the size of the error model's `--focal-error-pct`, the factory error it
+    /// simulates.
+    #[arg(long)]
+    prediction_focal_sigma_pct: Option<f64>,
+    /// With the prediction study: standard uncertainty of each principal-point coordinate the
+    /// first-order prediction assumes, px; default: the size of `--principal-point-error-px`.
+    #[arg(long)]
+    prediction_principal_point_sigma_px: Option<f64>,
     #[command(flatten)]
     params: EvalParams,
+}
+
+fn prediction(args: &Args) -> anyhow::Result<Table> {
+    let focal_sigma_pct = args
+        .prediction_focal_sigma_pct
+        .unwrap_or(args.params.focal_error_pct.abs());
+    anyhow::ensure!(
+        focal_sigma_pct.is_finite() && focal_sigma_pct >= 0.0,
+        "--prediction-focal-sigma-pct must be a finite percentage ≥ 0, got {focal_sigma_pct}"
+    );
+    let principal_point_sigma_px = args
+        .prediction_principal_point_sigma_px
+        .unwrap_or(args.params.principal_point_error_px.abs());
+    anyhow::ensure!(
+        principal_point_sigma_px.is_finite() && principal_point_sigma_px >= 0.0,
+        "--prediction-principal-point-sigma-px must be finite and ≥ 0, got {principal_point_sigma_px}"
+    );
+    let study = protocols::prediction_study(
+        &args.params,
+        args.prediction_trials,
+        args.prediction_landmark_fps,
+        focal_sigma_pct / 100.0,
+        principal_point_sigma_px,
+    )?;
+    Ok(protocols::prediction_table(&study))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -116,13 +154,9 @@ fn main() -> anyhow::Result<()> {
                 &with_errors.pivot_tip_errors(surgnav_eval::scenes::Headset::Hl2),
             )?;
             out.push(protocols::registration_protocol_table(&registration));
-            let study = protocols::prediction_study(
-                p,
-                args.prediction_trials,
-                args.prediction_landmark_fps,
-            )?;
-            out.push(protocols::prediction_table(&study));
+            out.push(prediction(&args)?);
         }
+        Suite::RegistrationPrediction => out.push(prediction(&args)?),
     }
     let elapsed = start.elapsed().as_secs_f64();
 

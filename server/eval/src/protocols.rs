@@ -6,15 +6,20 @@
 //!   and without headset errors (target: calibrator tip ≤ 0.5 mm, shaft ≤ 0.5°);
 //! - registration with the head example's 10 divots using 10, 5 and 6 points (target TRE
 //!   ≤ 1 mm), from [`crate::tables::run_registration`];
-//! - predicted TRE (Fitzpatrick, West & Maurer 1998, `surgnav_core::registration::fle_tre`,
-//!   FLE estimated from each trial's FRE) against the measured TRE at the 4 held-out divots
-//!   of the 6-point registration, over many random trials (target: within 30 %).
+//! - predicted TRE against the measured TRE at the held-out divots of the 6-point
+//!   registration, over many random trials (target: within 30 %): Fitzpatrick, West &
+//!   Maurer 1998 (FLE from each trial's FRE) beside the first-order prediction from each
+//!   capture's FLE covariance (Danilchenko & Fitzpatrick 2011,
+//!   `surgnav_core::registration::{fle_tre, fle_model}`); `--suite registration-prediction`
+//!   runs this study alone.
 //!
 //! The PLUS toolkit's stylus case (tip 210 mm from the marker, ±60° about two axes, 100
 //! samples with 5 % gross outliers) is a test of `surgnav-core`
 //! (`tests/calibration.rs`, `plus_stylus_case_recovers_tip_and_shaft_and_rejects_outliers`).
 
 use std::time::Instant;
+
+use nalgebra::Vector3;
 
 use crate::calibration::{Cell, Estimators};
 use crate::measure::{Tracking, body_index, parallel};
@@ -130,30 +135,94 @@ pub fn protocol_table(id: &str, title: &str, params: &EvalParams, run: &Calibrat
     t
 }
 
-/// Predicted against measured TRE over `trials` random registration sessions.
+/// Predicted against measured TRE over `trials` random registration sessions, each
+/// prediction model side by side, with the FLE figures that explain them.
 #[derive(Debug, Clone)]
 pub struct PredictionStudy {
     pub trials: usize,
     pub frames_per_capture: usize,
-    pub measured_rms_mm: f64,
-    pub predicted_rms_mm: f64,
+    /// Trials that did not register (fewer than [`MIN_PREDICTION_POINTS`] captures).
     pub failed: usize,
+    /// Held-out target errors pooled.
+    pub targets: usize,
+    /// Measured TRE at the held-out divots, RMS (mm).
+    pub measured_rms_mm: f64,
+    /// Per prediction model ([`PredictionModel::ALL`]): the predicted RMS TRE (mm) and the
+    /// RMS FLE it assumed (mm).
+    pub predicted_rms_mm: [f64; 5],
+    pub model_fle_rms_mm: [f64; 5],
+    /// The shared error sources' standard uncertainties the first-order models assumed.
+    pub focal_sigma: f64,
+    pub principal_point_sigma_px: f64,
+    /// RMS over captures of the capture's true error (mm), along the camera's optical axis
+    /// and across it.
+    pub fle_true_rms_mm: f64,
+    pub fle_true_axial_rms_mm: f64,
+    pub fle_true_lateral_rms_mm: f64,
+    /// Observed FRE, RMS over trials (mm), and the model's expectation of it.
+    pub fre_rms_mm: f64,
+    pub expected_fre_rms_mm: f64,
     pub seconds: f64,
 }
 
+/// The TRE predictions the study compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PredictionModel {
+    /// Fitzpatrick, West & Maurer 1998, FLE from the trial's FRE (what the server reports
+    /// without an FLE model).
+    FitzpatrickWestMaurer,
+    /// First order (Danilchenko & Fitzpatrick 2011), each capture's covariance from the
+    /// tracker's per-frame pose covariances divided by the window's frames.
+    TrackerNoise,
+    /// … plus the intrinsics' uncertainty, shared by all captures: the model the study
+    /// registers with (`register_paired_points_with_fle`, its `predicted_tre_mm`).
+    WithIntrinsics,
+    /// … plus the reference pose's single-frame covariance as an error shared by the whole
+    /// session (not divided by the frames): a conservative bound for the reference's
+    /// systematic error, which the tracker's covariance does not measure.
+    WithReferenceBound,
+    /// Diagnostic: Fitzpatrick, West & Maurer fed the trial's true RMS FLE (an oracle).
+    OracleFwm,
+}
+
+impl PredictionModel {
+    pub const ALL: [PredictionModel; 5] = [
+        PredictionModel::FitzpatrickWestMaurer,
+        PredictionModel::TrackerNoise,
+        PredictionModel::WithIntrinsics,
+        PredictionModel::WithReferenceBound,
+        PredictionModel::OracleFwm,
+    ];
+}
+
 impl PredictionStudy {
-    /// `predicted / measured − 1`.
-    pub fn relative_error(&self) -> f64 {
-        self.predicted_rms_mm / self.measured_rms_mm - 1.0
+    /// `predicted / measured − 1` for a predicted RMS.
+    pub fn relative_error(&self, predicted_rms_mm: f64) -> f64 {
+        predicted_rms_mm / self.measured_rms_mm - 1.0
+    }
+    /// The relative error of the model the study registers with
+    /// ([`PredictionModel::WithIntrinsics`]).
+    pub fn model_relative_error(&self) -> f64 {
+        self.relative_error(self.predicted_rms_mm[2])
     }
 }
 
 /// Fewest captured divots of the 6-point set a prediction trial registers with.
 pub const MIN_PREDICTION_POINTS: usize = 4;
 
-/// Runs `trials` landmark sessions (our tracking, true tip) and compares FWM's predicted TRE
-/// at the held-out divots of the 6-point registration (the captured ones of its six, at least
-/// [`MIN_PREDICTION_POINTS`]) with the measured.
+/// One trial: per held-out target `[measured, predictions in PredictionModel::ALL order]`;
+/// per capture `[true error², model traces in the same order, axial², lateral²]`;
+/// `[FRE, expected FRE]`.
+type TrialFigures = (Vec<[f64; 6]>, Vec<[f64; 8]>, [f64; 2]);
+
+/// Runs `trials` landmark sessions (our tracking, true tip) and compares the predicted TRE at
+/// the held-out divots of the 6-point registration (the captured ones of its six, at least
+/// [`MIN_PREDICTION_POINTS`]) with the measured, for each [`PredictionModel`]. Each capture's
+/// FLE comes from `surgnav_core::registration::fle_model`: the tracker's per-frame pose
+/// covariances, the intrinsics sensitivities found by re-solving each pose with the
+/// intrinsics moved ([`registration::poses_with_intrinsics_moved`]) with standard
+/// uncertainties `focal_sigma` (relative) and `principal_point_sigma_px`, and the reference
+/// pose's covariance kept at its single-frame size.
 ///
 /// Each capture lasts `landmark_s` at `landmark_fps` (the study's own rate: it renders the most
 /// frames), checked by [`registration::capture_config`].
@@ -161,7 +230,18 @@ pub fn prediction_study(
     params: &EvalParams,
     trials: usize,
     landmark_fps: f64,
+    focal_sigma: f64,
+    principal_point_sigma_px: f64,
 ) -> Result<PredictionStudy, EvalError> {
+    use surgnav_core::registration::fle_model::{
+        IntrinsicsSensitivity, SharedErrorSources, TrackedPose, capture_fle,
+        reference_pose_covariance, session_fle_model, tip_frame_uncertainty, tip_sensitivity_mm,
+    };
+    use surgnav_core::registration::fle_tre::predict_tre_first_order;
+    use surgnav_core::registration::paired_point::{
+        RegistrationConfig, register_paired_points_with_fle,
+    };
+
     let start = Instant::now();
     let mut params = params.clone();
     params.landmark_fps = landmark_fps;
@@ -182,38 +262,70 @@ pub fn prediction_study(
     let results = parallel(
         trials,
         params.threads,
-        |k| -> Result<(Vec<f64>, Vec<f64>), String> {
+        |k| -> Result<TrialFigures, String> {
             let seed = derive_seed(params.seed, &[0xF1E, k as u64]);
-            let s = registration::session(&input, params, seed).map_err(|e| e.to_string())?;
-            let captures: Vec<_> = s
-                .windows
-                .iter()
-                .map(|(_, w)| {
-                    let tips = registration::window_tips(
-                        &s,
-                        w,
-                        Tracking::Ours,
-                        pointer,
-                        reference,
-                        &s.true_tip,
-                    );
-                    surgnav_core::registration::capture::capture_landmark(&tips, &capture)
-                        .ok()
-                        .map(|c| c.position_mm)
-                })
-                .collect();
+            let s =
+                registration::uncertain_session(&input, params, seed).map_err(|e| e.to_string())?;
+            let truth = s.true_reference_from_image;
             // The 6-point set's divots that were captured (a divot whose capture was refused,
             // e.g. where the pointer hides the reference, is held out with the rest: the
             // measured error needs only the truth).
             let n = PointSet::Six.count();
             let mut model = Vec::new();
             let mut patient = Vec::new();
+            let mut fles = Vec::new();
+            let mut axes = Vec::new();
+            let mut session_frames = Vec::new();
             let mut held_out = Vec::new();
-            for (i, (l, c)) in input.app.landmarks.iter().zip(&captures).enumerate() {
-                match c {
-                    Some(c) if i < n => {
+            for (i, (l, (_, window))) in input.app.landmarks.iter().zip(&s.windows).enumerate() {
+                let mut axis = Vector3::zeros();
+                let uncertain: Vec<_> = window
+                    .iter()
+                    .filter_map(|&f| {
+                        let poses = s.frames.get(f)?;
+                        let tool = poses.get(pointer).copied().flatten()?;
+                        let refr = poses.get(reference).copied().flatten()?;
+                        let (tm, rm) = (tool.with_intrinsics_moved?, refr.with_intrinsics_moved?);
+                        let g = |k: usize, step: f64| {
+                            tip_sensitivity_mm(
+                                (&tm[2 * k], &rm[2 * k]),
+                                (&tm[2 * k + 1], &rm[2 * k + 1]),
+                                &s.true_tip,
+                                step,
+                            )
+                        };
+                        let sensitivity = IntrinsicsSensitivity {
+                            focal_mm: g(0, registration::FOCAL_STEP),
+                            cx_mm_per_px: g(1, registration::PRINCIPAL_POINT_STEP_PX),
+                            cy_mm_per_px: g(2, registration::PRINCIPAL_POINT_STEP_PX),
+                        };
+                        axis += refr.camera_from_body.rotation.inverse() * Vector3::z();
+                        Some(tip_frame_uncertainty(
+                            &TrackedPose {
+                                camera_from_body: &tool.camera_from_body,
+                                covariance: &tool.covariance,
+                            },
+                            &TrackedPose {
+                                camera_from_body: &refr.camera_from_body,
+                                covariance: &refr.covariance,
+                            },
+                            &s.true_tip,
+                            sensitivity,
+                        ))
+                    })
+                    .collect();
+                let tips: Vec<_> = uncertain.iter().map(|u| u.tip_in_reference_mm).collect();
+                let captured =
+                    surgnav_core::registration::capture::capture_landmark(&tips, &capture)
+                        .ok()
+                        .zip(capture_fle(&uncertain));
+                match captured {
+                    Some((c, fle)) if i < n => {
                         model.push(l.position_mm);
-                        patient.push(*c);
+                        patient.push(c.position_mm);
+                        fles.push(fle);
+                        axes.push(axis.normalize());
+                        session_frames.extend(uncertain);
                     }
                     _ => held_out.push(l.position_mm),
                 }
@@ -224,41 +336,119 @@ pub fn prediction_study(
                     model.len()
                 ));
             }
-            let r = surgnav_core::registration::paired_point::register_paired_points(
+            let sources = |intrinsics: bool, reference: bool| SharedErrorSources {
+                focal_length_relative_sigma: if intrinsics { focal_sigma } else { 0.0 },
+                principal_point_sigma_px: if intrinsics {
+                    principal_point_sigma_px
+                } else {
+                    0.0
+                },
+                // The true tip: no tip-offset error.
+                tip_offset_covariance_mm2: None,
+                reference_pose_covariance: if reference {
+                    reference_pose_covariance(&session_frames)
+                } else {
+                    None
+                },
+            };
+            let noise = session_fle_model(&fles, &sources(false, false));
+            let intrinsics = session_fle_model(&fles, &sources(true, false));
+            let full = session_fle_model(&fles, &sources(true, true));
+            let r = register_paired_points_with_fle(
                 &model,
                 &patient,
-                &surgnav_core::registration::paired_point::RegistrationConfig::default(),
+                &RegistrationConfig::default(),
+                intrinsics.clone(),
             )
             .map_err(|e| e.to_string())?;
-            let mut measured = Vec::new();
-            let mut predicted = Vec::new();
-            for p in held_out {
-                measured
-                    .push((r.reference_from_image * p - s.true_reference_from_image * p).norm());
-                predicted.push(r.predicted_tre_mm(&p));
+            let mut per_capture = Vec::new();
+            let mut true_sq = 0.0;
+            for (i, (m, p)) in model.iter().zip(&patient).enumerate() {
+                let error = p - truth * m;
+                let axial = error.dot(&axes[i]);
+                let trace = |f: &surgnav_core::registration::fle_tre::FleModel| {
+                    f.total_covariance_mm2(i).map_or(f64::NAN, |c| c.trace())
+                };
+                true_sq += error.norm_squared();
+                per_capture.push([
+                    error.norm_squared(),
+                    r.estimated_fle_mm.powi(2),
+                    trace(&noise),
+                    trace(&intrinsics),
+                    trace(&full),
+                    f64::NAN,
+                    axial * axial,
+                    error.norm_squared() - axial * axial,
+                ]);
             }
-            Ok((measured, predicted))
+            let true_fle_rms = (true_sq / model.len() as f64).sqrt();
+            for c in &mut per_capture {
+                c[5] = true_fle_rms * true_fle_rms;
+            }
+            let mut per_target = Vec::new();
+            for p in held_out {
+                let target = r.reference_from_image * p;
+                let first = |f: &surgnav_core::registration::fle_tre::FleModel| {
+                    predict_tre_first_order(&r.registered_fiducials_mm, f, &target)
+                        .map(|t| t.rms_mm)
+                        .map_err(|e| e.to_string())
+                };
+                per_target.push([
+                    (r.reference_from_image * p - truth * p).norm(),
+                    r.predicted_tre_fwm_mm(&p),
+                    first(&noise)?,
+                    r.predicted_tre_mm(&p),
+                    first(&full)?,
+                    r.fiducials.predicted_tre_rms_mm(&p, true_fle_rms),
+                ]);
+            }
+            Ok((
+                per_target,
+                per_capture,
+                [r.fre_mm, r.expected_fre_mm.unwrap_or(f64::NAN)],
+            ))
         },
     );
-    let mut measured = Vec::new();
-    let mut predicted = Vec::new();
+    let mut targets: Vec<[f64; 6]> = Vec::new();
+    let mut captures: Vec<[f64; 8]> = Vec::new();
+    let mut trial_figures: Vec<[f64; 2]> = Vec::new();
     let mut failed = 0;
     for r in results {
         match r {
-            Ok((m, p)) => {
-                measured.extend(m);
-                predicted.extend(p);
+            Ok((t, c, f)) => {
+                targets.extend(t);
+                captures.extend(c);
+                trial_figures.push(f);
             }
             Err(_) => failed += 1,
         }
     }
+    let target_rms = |k: usize| rms(&targets.iter().map(|r| r[k]).collect::<Vec<_>>());
+    // The capture columns hold squares: mean, then root.
+    let capture_rms = |k: usize| {
+        if captures.is_empty() {
+            f64::NAN
+        } else {
+            (captures.iter().map(|r| r[k]).sum::<f64>() / captures.len() as f64).sqrt()
+        }
+    };
+    let trial_rms = |k: usize| rms(&trial_figures.iter().map(|f| f[k]).collect::<Vec<_>>());
     Ok(PredictionStudy {
         trials,
         frames_per_capture: crate::params::frame_count(params.landmark_s, landmark_fps),
-        measured_rms_mm: rms(&measured),
-        // Predicted values are RMS expectations per target: pool their squares.
-        predicted_rms_mm: rms(&predicted),
         failed,
+        targets: targets.len(),
+        // Predicted values are RMS expectations per target: pool their squares.
+        measured_rms_mm: target_rms(0),
+        predicted_rms_mm: [1, 2, 3, 4, 5].map(target_rms),
+        model_fle_rms_mm: [1, 2, 3, 4, 5].map(capture_rms),
+        focal_sigma,
+        principal_point_sigma_px,
+        fle_true_rms_mm: capture_rms(0),
+        fle_true_axial_rms_mm: capture_rms(6),
+        fle_true_lateral_rms_mm: capture_rms(7),
+        fre_rms_mm: trial_rms(0),
+        expected_fre_rms_mm: trial_rms(1),
         seconds: start.elapsed().as_secs_f64(),
     })
 }
@@ -310,34 +500,64 @@ pub fn registration_protocol_table(run: &tables::RegistrationRun) -> Table {
     t
 }
 
-/// The prediction study as a table.
+/// The prediction study as a table: each model's predicted RMS TRE against the measured.
 pub fn prediction_table(study: &PredictionStudy) -> Table {
     let mut t = Table::new(
         "protocol_tre_prediction",
-        "Predicted (Fitzpatrick–West–Maurer) against measured TRE, 6-point registration (its captured divots, at least 4), every other divot held out",
+        "Predicted against measured TRE, 6-point registration (its captured divots, at least 4), every other divot held out",
         &[
-            "trials",
+            "prediction model",
+            "FLE RMS mm (model)",
             "measured TRE RMS mm",
             "predicted TRE RMS mm",
             "predicted / measured − 1",
             "target (within 30 %)",
         ],
     );
-    let rel = study.relative_error();
-    t.push(vec![
-        format!("{} ({} failed)", study.trials, study.failed),
-        format!("{:.3}", study.measured_rms_mm),
-        format!("{:.3}", study.predicted_rms_mm),
-        format!("{:+.1} %", 100.0 * rel),
-        if rel.abs() <= PREDICTION_TOLERANCE {
-            "met".into()
-        } else {
-            "MISSED".into()
-        },
-    ]);
+    let names = [
+        "Fitzpatrick–West–Maurer 1998, FLE from FRE".to_owned(),
+        "first order (Danilchenko–Fitzpatrick 2011): tracker covariance, ÷ frames".to_owned(),
+        format!(
+            "first order, the model: + intrinsics shared (focal σ {:.2} %, principal point σ {} px)",
+            100.0 * study.focal_sigma,
+            study.principal_point_sigma_px
+        ),
+        "bound: + reference pose shared at its single-frame covariance (not ÷ frames)".to_owned(),
+        "diagnostic: Fitzpatrick–West–Maurer fed the true FLE RMS (oracle)".to_owned(),
+    ];
+    let rows: Vec<(String, f64, f64)> = names
+        .into_iter()
+        .zip(study.model_fle_rms_mm)
+        .zip(study.predicted_rms_mm)
+        .map(|((n, f), p)| (n, f, p))
+        .collect();
+    for (name, fle, predicted) in rows {
+        let rel = study.relative_error(predicted);
+        t.push(vec![
+            name,
+            format!("{fle:.3}"),
+            format!("{:.3}", study.measured_rms_mm),
+            format!("{predicted:.3}"),
+            format!("{:+.1} %", 100.0 * rel),
+            if rel.abs() <= PREDICTION_TOLERANCE {
+                "met".into()
+            } else {
+                "MISSED".into()
+            },
+        ]);
+    }
     t.note(format!(
-        "Each trial: a rendered landmark session (our tracking, true tip, {} frames per capture); FLE estimated from that trial's FRE. Run time {:.0} s.",
-        study.frames_per_capture, study.seconds
+        "{} trials ({} failed), {} held-out target errors pooled. Each trial: a rendered landmark session (our tracking, true tip, {} frames per capture).",
+        study.trials, study.failed, study.targets, study.frames_per_capture
+    ));
+    t.note(format!(
+        "True capture error (FLE) RMS {:.3} mm: {:.3} mm along the camera's optical axis, {:.3} mm across it. FRE RMS {:.3} mm; the model expects {:.3} mm. The model is what `register_paired_points_with_fle` reports as `predicted_tre_mm`. Run time {:.0} s.",
+        study.fle_true_rms_mm,
+        study.fle_true_axial_rms_mm,
+        study.fle_true_lateral_rms_mm,
+        study.fre_rms_mm,
+        study.expected_fre_rms_mm,
+        study.seconds
     ));
     t
 }

@@ -470,3 +470,169 @@ pub fn register(
         image_error: truth.inverse() * estimate,
     })
 }
+
+/// A body's pose in one frame as our pipeline measured it, with the tracker's covariance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeasuredPose {
+    pub camera_from_body: Isometry3<f64>,
+    /// `[δθ (rad); δt (mm)]`, camera frame, left perturbation (surgnav-vision's convention).
+    pub covariance: nalgebra::Matrix6<f64>,
+    /// The pose re-solved by the tracker's solver with the intrinsics moved, for the
+    /// sensitivities: `[f+, f−, cx+, cx−, cy+, cy−]` by [`FOCAL_STEP`] (relative) and
+    /// [`PRINCIPAL_POINT_STEP_PX`]; `None` when a re-solve failed.
+    pub with_intrinsics_moved: Option<[Isometry3<f64>; 6]>,
+}
+
+/// Relative focal step of the intrinsics sensitivities (central difference).
+pub const FOCAL_STEP: f64 = 1e-3;
+/// Principal-point step of the intrinsics sensitivities, px.
+pub const PRINCIPAL_POINT_STEP_PX: f64 = 0.5;
+
+/// The body's marker corners (body frame) and where `camera_from_body` puts them through
+/// `pinhole` (undistorted px): the noise-free image the measured pose explains.
+fn corners_seen(
+    body: &surgnav_config::RigidBody,
+    camera_from_body: &Isometry3<f64>,
+    pinhole: &surgnav_vision::pose::Pinhole,
+) -> Option<Vec<surgnav_vision::pose::Correspondence>> {
+    let mut out = Vec::new();
+    for m in &body.markers {
+        for corner in surgnav_vision::pose::marker_object_points(m.marker.edge_mm) {
+            let point_in_body = m.body_from_marker * corner;
+            let image_px = pinhole.project(&(camera_from_body * point_in_body))?;
+            out.push(surgnav_vision::pose::Correspondence {
+                point_in_body,
+                image_px,
+            });
+        }
+    }
+    Some(out)
+}
+
+/// Re-solves a measured pose with the tracker's solver (`surgnav_vision::pose::refine_pose`)
+/// on the corners it explains, with the intrinsics moved by ± each step: how the pose would
+/// change had the reported intrinsics been off by that much.
+pub fn poses_with_intrinsics_moved(
+    body: &surgnav_config::RigidBody,
+    camera_from_body: &Isometry3<f64>,
+    pinhole: &surgnav_vision::pose::Pinhole,
+) -> Option<[Isometry3<f64>; 6]> {
+    let seen = corners_seen(body, camera_from_body, pinhole)?;
+    let moved = |k: usize| {
+        let mut p = *pinhole;
+        let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+        match k / 2 {
+            0 => {
+                p.fx *= 1.0 + sign * FOCAL_STEP;
+                p.fy *= 1.0 + sign * FOCAL_STEP;
+            }
+            1 => p.cx += sign * PRINCIPAL_POINT_STEP_PX,
+            _ => p.cy += sign * PRINCIPAL_POINT_STEP_PX,
+        }
+        surgnav_vision::pose::refine_pose(&p, &seen, camera_from_body, 0.05)
+            .map(|fit| fit.camera_from_body)
+    };
+    Some([
+        moved(0)?,
+        moved(1)?,
+        moved(2)?,
+        moved(3)?,
+        moved(4)?,
+        moved(5)?,
+    ])
+}
+
+/// A landmark session measured by our pipeline only, keeping each frame's pose covariances
+/// (what the TRE prediction study needs; [`crate::measure::observe`] keeps poses only).
+pub struct UncertainSession {
+    /// Per rendered frame, per body of the application: our measurement.
+    pub frames: Vec<Vec<Option<MeasuredPose>>>,
+    pub windows: Vec<(String, Vec<usize>)>,
+    pub true_reference_from_image: Isometry3<f64>,
+    pub true_tip: Vector3<f64>,
+}
+
+/// Renders one landmark session and measures it with the server's pipeline (as
+/// [`crate::measure::observe`] does for [`Tracking::Ours`]), keeping the covariances.
+pub fn uncertain_session(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+) -> Result<UncertainSession, EvalError> {
+    use bytes::Bytes;
+    use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
+    let scene = landmark_scene(input, params, seed)?;
+    let mut indices = Vec::new();
+    let mut windows = Vec::new();
+    for (label, f) in scene.windows {
+        let first = indices.len();
+        indices.extend(f);
+        windows.push((label, (first..indices.len()).collect()));
+    }
+    let setup = |e: String| EvalError::Setup(e);
+    let tracked = scenes::tracker_app(&input.app);
+    let names: Vec<&str> = tracked.bodies.iter().map(|b| b.name.as_str()).collect();
+    let mut pipeline = surgnav_server::pipeline::Pipeline::new(
+        &tracked,
+        surgnav_vision::TrackerOptions::default(),
+    )
+    .map_err(|e| setup(e.to_string()))?;
+    let mut frames = Vec::with_capacity(indices.len());
+    for (sequence, &index) in indices.iter().enumerate() {
+        let frame = scene.sim.frame(index);
+        let (w, h) = (frame.image.width, frame.image.height);
+        let image = FrameImage::new(
+            PixelFormat::Gray8,
+            ImageEncoding::Raw { stride_bytes: w },
+            w,
+            h,
+            Bytes::from(frame.image.data.clone()),
+        )
+        .map_err(|e| setup(format!("frame {index}: {e}")))?;
+        let camera_frame = CameraFrame {
+            sequence: sequence as u64,
+            capture_time_ns: frame.capture_time_ns,
+            hmd_from_camera: frame.reported_hmd_from_camera,
+            camera_id: 0,
+            intrinsics_override: None,
+            image,
+        };
+        let output = pipeline
+            .process(&camera_frame, &frame.reported_intrinsics)
+            .map_err(|e| EvalError::Frame {
+                index,
+                message: e.to_string(),
+            })?;
+        let [fx, fy] = frame.reported_intrinsics.focal_px();
+        let [cx, cy] = frame.reported_intrinsics.principal_point_px();
+        let pinhole = surgnav_vision::pose::Pinhole {
+            fx,
+            fy,
+            cx,
+            cy,
+            width: w,
+            height: h,
+        };
+        let mut poses = vec![None; names.len()];
+        for b in output.measurements.bodies {
+            if let Some(k) = names.iter().position(|n| *n == b.body) {
+                poses[k] = Some(MeasuredPose {
+                    camera_from_body: b.camera_from_body,
+                    covariance: b.covariance,
+                    with_intrinsics_moved: poses_with_intrinsics_moved(
+                        &tracked.bodies[k],
+                        &b.camera_from_body,
+                        &pinhole,
+                    ),
+                });
+            }
+        }
+        frames.push(poses);
+    }
+    Ok(UncertainSession {
+        frames,
+        windows,
+        true_reference_from_image: scene.true_reference_from_image,
+        true_tip: scene.true_tip,
+    })
+}

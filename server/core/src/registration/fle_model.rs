@@ -11,16 +11,18 @@
 //!    perturbation, as `surgnav-vision` reports them) propagated to the tip in the reference
 //!    frame ([`tip_frame_uncertainty`]). The window's mean divides this part by the number of
 //!    frames (`Σ_k C_k / n²`): frames have independent sensor noise.
-//! 2. **The camera's focal length** (one relative error `ε` for the whole session, so shared
-//!    by every frame and every capture, never divided by the frame count): with reported
-//!    focal lengths `f(1+ε)`, the tracker's poses are those of the scene stretched by `1+ε`
-//!    along the optical axis (a rigid marker at depth `Z` seen with focal `f(1+ε)` fits best at
-//!    depth `Z(1+ε)` with the same lateral position and orientation, to first order). The tip
-//!    in the reference frame then moves by `ε · R_refᵀ ẑ (z_tool − z_ref)`, `z` the depths of
-//!    the two bodies' anchors (their markers' centre): along the optical axis, in proportion to
-//!    the depth difference between the pointer's marker and the reference's. Its standard
-//!    uncertainty `σ_ε` is the camera calibration's (the ChArUco calibration's std of `fx`
-//!    relative to `fx`) or, for announced intrinsics, the headset's stated factory accuracy.
+//! 2. **The camera's intrinsics** (focal length and principal point: one error for the whole
+//!    session, so shared by every frame and every capture, never divided by the frame count).
+//!    Their effect on a small marker's pose is not a rigid motion of the scene: a relative
+//!    focal error `ε` stretches depths by `1+ε`; a principal-point error shifts the rays and
+//!    tilts the single-marker pose estimate, which the tip offset's lever arm turns into tip
+//!    error. Rather than an approximate closed form, the caller gives each frame's
+//!    *sensitivities*: the tip's displacement (reference frame) per unit relative focal error,
+//!    per pixel of `cx` and per pixel of `cy`, found by re-solving both bodies' poses with the
+//!    same pose solver and the intrinsics moved (a central difference,
+//!    [`tip_sensitivity_mm`]). Their standard uncertainties are the camera calibration's (the
+//!    ChArUco calibration's std of `fx/fx`, `cx`, `cy`) or, for announced intrinsics, the
+//!    headset's stated factory accuracy.
 //! 3. **The tool's tip offset** (one error `δtip`, tool frame, shared by every capture made
 //!    with that tool's calibration): capture `i` moves by `R_i δtip`, `R_i` its mean
 //!    `reference_from_tool` rotation. Its covariance is the tip calibration's (zero for a
@@ -29,9 +31,6 @@
 //! Not modelled, with the reason:
 //! - The head pose (SLAM jitter, drift, time offset): pointer and reference are seen in the
 //!   same frame, so `reference_from_tool` does not contain the head pose.
-//! - A principal-point error: to first order it equals a rotation of the camera, which moves
-//!   both bodies alike and leaves `reference_from_tool` unchanged (the remainder is of order
-//!   `x²·δc/f`, hundredths of a mm at half a metre).
 //! - Marker print scale and plate flatness errors, and lens distortion errors: biases of the
 //!   marker's own pose that depend on the view; add them as shared terms if they are known.
 //! - A pointer that is not on the landmark (anatomical localisation): add it to the
@@ -47,12 +46,64 @@ use super::fle_tre::{FleModel, SharedFleTerm};
 pub struct TipFrameUncertainty {
     /// `reference_from_tool · tip_offset` (mm, reference frame).
     pub tip_in_reference_mm: Point3<f64>,
-    /// Covariance of that position from the two poses' image noise (mm², reference frame).
+    /// Covariance of that position from the two poses' image noise (mm², reference frame):
+    /// `tool_covariance_mm2` + the reference's share.
     pub covariance_mm2: Matrix3<f64>,
-    /// Displacement of the tip per unit relative focal-length error (mm, reference frame).
-    pub focal_sensitivity_mm: Vector3<f64>,
+    /// The tool pose's share of [`Self::covariance_mm2`] (mm², reference frame).
+    pub tool_covariance_mm2: Matrix3<f64>,
+    /// The reference's pose covariance in its own body frame (`[δθ; δt]`, right
+    /// perturbation `camera_from_reference · exp(δ)`), for [`reference_pose_covariance`].
+    pub reference_covariance_in_body: Matrix6<f64>,
+    /// Displacement of the tip (mm, reference frame) per unit relative focal error, per px of
+    /// `cx` and per px of `cy` ([`IntrinsicsSensitivity`]).
+    pub intrinsics_sensitivity_mm: IntrinsicsSensitivity,
     /// `reference_from_tool` rotation, for the tip-offset term.
     pub reference_from_tool_rotation: Matrix3<f64>,
+}
+
+/// The tip's displacement (mm, reference frame) per unit error of each camera parameter.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct IntrinsicsSensitivity {
+    /// Per unit relative focal error (`fx` and `fy` both × `(1+ε)`), mm.
+    pub focal_mm: Vector3<f64>,
+    /// Per px of principal point `cx`, mm/px.
+    pub cx_mm_per_px: Vector3<f64>,
+    /// Per px of principal point `cy`, mm/px.
+    pub cy_mm_per_px: Vector3<f64>,
+}
+
+impl IntrinsicsSensitivity {
+    fn scaled(&self, k: f64) -> Self {
+        Self {
+            focal_mm: self.focal_mm * k,
+            cx_mm_per_px: self.cx_mm_per_px * k,
+            cy_mm_per_px: self.cy_mm_per_px * k,
+        }
+    }
+    fn add(&self, o: &Self) -> Self {
+        Self {
+            focal_mm: self.focal_mm + o.focal_mm,
+            cx_mm_per_px: self.cx_mm_per_px + o.cx_mm_per_px,
+            cy_mm_per_px: self.cy_mm_per_px + o.cy_mm_per_px,
+        }
+    }
+}
+
+/// The tip's sensitivity (reference frame, per unit of the parameter) to one camera
+/// parameter, by central difference: both bodies' poses re-solved with the parameter at
+/// `+step` and at `−step`.
+#[must_use]
+pub fn tip_sensitivity_mm(
+    plus: (&Isometry3<f64>, &Isometry3<f64>),
+    minus: (&Isometry3<f64>, &Isometry3<f64>),
+    tip_offset_in_tool_mm: &Vector3<f64>,
+    step: f64,
+) -> Vector3<f64> {
+    let tip = Point3::from(*tip_offset_in_tool_mm);
+    let at = |(camera_from_tool, camera_from_reference): (&Isometry3<f64>, &Isometry3<f64>)| {
+        (camera_from_reference.inverse() * camera_from_tool) * tip
+    };
+    (at(plus) - at(minus)) / (2.0 * step)
 }
 
 /// A body's pose in one frame as the tracker reports it.
@@ -63,8 +114,6 @@ pub struct TrackedPose<'a> {
     /// Covariance of `[δθ (rad); δt (mm)]`, camera frame, left perturbation
     /// (`exp(δθ) R`, `t + δt`).
     pub covariance: &'a Matrix6<f64>,
-    /// Where the pose is anchored (body frame, mm): the centre of its markers.
-    pub anchor_in_body_mm: &'a Point3<f64>,
 }
 
 /// Propagates one frame's tool and reference pose covariances to the tip in the reference
@@ -73,11 +122,13 @@ pub struct TrackedPose<'a> {
 /// With `c` the tip in the camera frame: the tool's error moves `c` by
 /// `−[R_tool · tip]× δθ_tool + δt_tool`; the reference's error moves the tip in the reference
 /// frame by `R_refᵀ ([c − t_ref]× δθ_ref − δt_ref)`.
+/// `intrinsics_sensitivity_mm` comes from the caller's pose solver ([`tip_sensitivity_mm`]).
 #[must_use]
 pub fn tip_frame_uncertainty(
     tool: &TrackedPose<'_>,
     reference: &TrackedPose<'_>,
     tip_offset_in_tool_mm: &Vector3<f64>,
+    intrinsics_sensitivity_mm: IntrinsicsSensitivity,
 ) -> TipFrameUncertainty {
     let tool_rotated_tip = tool.camera_from_body.rotation * tip_offset_in_tool_mm;
     let tip_in_camera = tool.camera_from_body.translation.vector + tool_rotated_tip;
@@ -102,18 +153,29 @@ pub fn tip_frame_uncertainty(
     j_ref
         .fixed_view_mut::<3, 3>(0, 3)
         .copy_from(&(-Matrix3::identity()));
-    let in_camera = j_tool * tool.covariance * j_tool.transpose()
-        + j_ref * reference.covariance * j_ref.transpose();
+    let tool_in_camera = j_tool * tool.covariance * j_tool.transpose();
+    let in_camera = tool_in_camera + j_ref * reference.covariance * j_ref.transpose();
     let covariance_mm2 = r_ref.transpose() * in_camera * r_ref;
-
-    let depth = |pose: &TrackedPose<'_>| (pose.camera_from_body * pose.anchor_in_body_mm).z;
-    let focal_sensitivity_mm = r_ref.transpose() * Vector3::z() * (depth(tool) - depth(reference));
+    let tool_covariance_mm2 = r_ref.transpose() * tool_in_camera * r_ref;
+    // Left perturbation (δθ_c, δt_c) = (R δθ_b, R δt_b) for a right one in the body frame.
+    let mut to_body = Matrix6::zeros();
+    to_body
+        .fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&r_ref.transpose());
+    to_body
+        .fixed_view_mut::<3, 3>(3, 3)
+        .copy_from(&r_ref.transpose());
+    let reference_covariance_in_body = to_body * reference.covariance * to_body.transpose();
 
     let reference_from_tool = reference.camera_from_body.inverse() * tool.camera_from_body;
     TipFrameUncertainty {
         tip_in_reference_mm: reference_from_tool * Point3::from(*tip_offset_in_tool_mm),
         covariance_mm2: (covariance_mm2 + covariance_mm2.transpose()) * 0.5,
-        focal_sensitivity_mm,
+        tool_covariance_mm2: (tool_covariance_mm2 + tool_covariance_mm2.transpose()) * 0.5,
+        reference_covariance_in_body: (reference_covariance_in_body
+            + reference_covariance_in_body.transpose())
+            * 0.5,
+        intrinsics_sensitivity_mm,
         reference_from_tool_rotation: reference_from_tool
             .rotation
             .to_rotation_matrix()
@@ -128,8 +190,13 @@ pub struct CaptureFle {
     /// Covariance of the window mean's independent error, `Σ_k C_k / n²` (mm², reference
     /// frame).
     pub independent_covariance_mm2: Matrix3<f64>,
-    /// Mean over the window of the tip's displacement per unit relative focal error (mm).
-    pub focal_sensitivity_mm: Vector3<f64>,
+    /// The tool pose's share of it, `Σ_k C_tool,k / n²` (mm²): the independent part when the
+    /// reference's error is taken as shared ([`SharedErrorSources::reference_pose_covariance`]).
+    pub tool_covariance_mm2: Matrix3<f64>,
+    /// Mean tip position over the window (mm, reference frame).
+    pub tip_in_reference_mm: Point3<f64>,
+    /// Mean over the window of the frames' intrinsics sensitivities.
+    pub intrinsics_sensitivity_mm: IntrinsicsSensitivity,
     /// Mean `reference_from_tool` rotation matrix over the window (the capture moves by
     /// `R · δtip` for a tip-offset error `δtip`; the window's rotations differ by a few
     /// degrees, so their mean is used to first order).
@@ -159,16 +226,22 @@ pub fn capture_fle(frames: &[TipFrameUncertainty]) -> Option<CaptureFle> {
     }
     let n = frames.len() as f64;
     let mut covariance = Matrix3::zeros();
-    let mut focal = Vector3::zeros();
+    let mut tool = Matrix3::zeros();
+    let mut tip = Vector3::zeros();
+    let mut sensitivity = IntrinsicsSensitivity::default();
     let mut rotation = Matrix3::zeros();
     for f in frames {
         covariance += f.covariance_mm2;
-        focal += f.focal_sensitivity_mm;
+        tool += f.tool_covariance_mm2;
+        tip += f.tip_in_reference_mm.coords;
+        sensitivity = sensitivity.add(&f.intrinsics_sensitivity_mm);
         rotation += f.reference_from_tool_rotation;
     }
     Some(CaptureFle {
         independent_covariance_mm2: covariance / (n * n),
-        focal_sensitivity_mm: focal / n,
+        tool_covariance_mm2: tool / (n * n),
+        tip_in_reference_mm: Point3::from(tip / n),
+        intrinsics_sensitivity_mm: sensitivity.scaled(1.0 / n),
         reference_from_tool_rotation: rotation / n,
         frames: frames.len(),
     })
@@ -181,13 +254,39 @@ pub struct SharedErrorSources {
     /// camera calibration when the headset's intrinsics were calibrated, else the headset's
     /// stated factory accuracy. 0 leaves the term out.
     pub focal_length_relative_sigma: f64,
+    /// Standard uncertainty of each principal-point coordinate, px (same sources). 0 leaves
+    /// the terms out.
+    pub principal_point_sigma_px: f64,
     /// Covariance of the pointer's tip offset (tool frame, mm²); `None` for a tip known by
     /// design (or the truth).
     pub tip_offset_covariance_mm2: Option<Matrix3<f64>>,
+    /// Covariance of the patient reference's pose error shared by the whole session (its own
+    /// body frame, `[δθ (rad); δt (mm)]`, right perturbation). A static reference seen from a
+    /// slowly moving head repeats whatever is systematic in its pose (marker flatness and
+    /// print, the corner detector's bias at that view) in every frame and every capture, so
+    /// it is not averaged away by the window and moves all captures by the same rigid motion
+    /// (which FRE cannot see). `Some`: the reference's share leaves the independent part and
+    /// is carried as this shared term; see [`reference_pose_covariance`]. `None`: the
+    /// reference's errors are taken as independent frame to frame, like the tool's.
+    pub reference_pose_covariance: Option<Matrix6<f64>>,
+}
+
+/// The reference pose covariance for [`SharedErrorSources::reference_pose_covariance`]: the
+/// mean over the session's frames of the tracker's single-frame covariance (body frame),
+/// *not* divided by the number of frames: what one frame cannot tell apart from a
+/// systematic error is kept at its single-frame size. `None` for no frames.
+#[must_use]
+pub fn reference_pose_covariance(frames: &[TipFrameUncertainty]) -> Option<Matrix6<f64>> {
+    if frames.is_empty() {
+        return None;
+    }
+    let sum: Matrix6<f64> = frames.iter().map(|f| f.reference_covariance_in_body).sum();
+    Some(sum / frames.len() as f64)
 }
 
 /// The FLE model of a set of captures, in their order: their independent covariances, the
-/// focal-length term and the tip-offset terms (one per principal axis of its covariance).
+/// focal-length and principal-point terms, the tip-offset terms (one per principal axis of
+/// its covariance) and the reference-pose terms (one per principal axis).
 #[must_use]
 pub fn session_fle_model(captures: &[CaptureFle], sources: &SharedErrorSources) -> FleModel {
     let mut shared = Vec::new();
@@ -195,8 +294,33 @@ pub fn session_fle_model(captures: &[CaptureFle], sources: &SharedErrorSources) 
         shared.push(SharedFleTerm {
             name: "focal length".into(),
             sigma: sources.focal_length_relative_sigma,
-            sensitivity_mm: captures.iter().map(|c| c.focal_sensitivity_mm).collect(),
+            sensitivity_mm: captures
+                .iter()
+                .map(|c| c.intrinsics_sensitivity_mm.focal_mm)
+                .collect(),
         });
+    }
+    if sources.principal_point_sigma_px > 0.0 {
+        for (name, pick) in [
+            ("principal point cx", 0usize),
+            ("principal point cy", 1usize),
+        ] {
+            shared.push(SharedFleTerm {
+                name: name.into(),
+                sigma: sources.principal_point_sigma_px,
+                sensitivity_mm: captures
+                    .iter()
+                    .map(|c| {
+                        let s = &c.intrinsics_sensitivity_mm;
+                        if pick == 0 {
+                            s.cx_mm_per_px
+                        } else {
+                            s.cy_mm_per_px
+                        }
+                    })
+                    .collect(),
+            });
+        }
     }
     if let Some(tip) = sources.tip_offset_covariance_mm2 {
         let eigen = tip.symmetric_eigen();
@@ -215,10 +339,38 @@ pub fn session_fle_model(captures: &[CaptureFle], sources: &SharedErrorSources) 
             }
         }
     }
+    if let Some(reference) = sources.reference_pose_covariance {
+        // A body-frame pose error δ = [δθ; δt] moves the tip p (reference frame) by
+        // [p]× δθ − δt: the same rigid motion for every capture.
+        let eigen = reference.symmetric_eigen();
+        for k in 0..6 {
+            let variance = eigen.eigenvalues[k];
+            if variance > 0.0 {
+                let axis = eigen.eigenvectors.column(k).into_owned();
+                let rotation = Vector3::new(axis[0], axis[1], axis[2]);
+                let translation = Vector3::new(axis[3], axis[4], axis[5]);
+                shared.push(SharedFleTerm {
+                    name: format!("reference pose, axis {k}"),
+                    sigma: variance.sqrt(),
+                    sensitivity_mm: captures
+                        .iter()
+                        .map(|c| c.tip_in_reference_mm.coords.cross(&rotation) - translation)
+                        .collect(),
+                });
+            }
+        }
+    }
+    let reference_shared = sources.reference_pose_covariance.is_some();
     FleModel {
         independent_covariance_mm2: captures
             .iter()
-            .map(|c| c.independent_covariance_mm2)
+            .map(|c| {
+                if reference_shared {
+                    c.tool_covariance_mm2
+                } else {
+                    c.independent_covariance_mm2
+                }
+            })
             .collect(),
         shared,
     }
@@ -279,19 +431,17 @@ mod tests {
         );
         let tool_cov = pose_covariance(1e-3, [0.05, 0.05, 0.4]);
         let reference_cov = pose_covariance(6e-4, [0.04, 0.04, 0.3]);
-        let anchor = Point3::origin();
         let tip = Vector3::new(0.0, -130.0, -5.0);
         let tool = TrackedPose {
             camera_from_body: &camera_from_tool,
             covariance: &tool_cov,
-            anchor_in_body_mm: &anchor,
         };
         let reference = TrackedPose {
             camera_from_body: &camera_from_reference,
             covariance: &reference_cov,
-            anchor_in_body_mm: &anchor,
         };
-        let predicted = tip_frame_uncertainty(&tool, &reference, &tip);
+        let predicted =
+            tip_frame_uncertainty(&tool, &reference, &tip, IntrinsicsSensitivity::default());
         let lt = tool_cov.cholesky().unwrap().l();
         let lr = reference_cov.cholesky().unwrap().l();
         let mut rng = Normal(3);
@@ -313,44 +463,35 @@ mod tests {
     }
 
     #[test]
-    fn focal_error_moves_the_tip_along_the_optical_axis_by_the_depth_difference() {
-        // A focal error ε stretches the scene along the optical axis: both anchors' depths
-        // grow by (1+ε), rotations stay. Recompute the tip from the stretched poses.
+    fn central_difference_sensitivity_of_a_depth_stretch_is_along_the_axis() {
+        // A relative focal error ε seen as a depth stretch of both bodies (1+ε): the tip in
+        // the reference frame moves along the optical axis by ε (z_tool − z_ref).
         let camera_from_tool = Isometry3::from_parts(
-            Translation3::new(30.0, -10.0, 450.0),
+            Translation3::new(0.0, 0.0, 450.0),
             UnitQuaternion::from_euler_angles(0.5, -0.2, 0.1),
         );
         let camera_from_reference = Isometry3::from_parts(
-            Translation3::new(-50.0, 40.0, 560.0),
+            Translation3::new(0.0, 0.0, 560.0),
             UnitQuaternion::from_euler_angles(-0.3, 0.6, 0.2),
         );
-        let zero = Matrix6::zeros();
-        let anchor = Point3::origin();
         let tip = Vector3::new(0.0, -130.0, -5.0);
-        let frame = tip_frame_uncertainty(
-            &TrackedPose {
-                camera_from_body: &camera_from_tool,
-                covariance: &zero,
-                anchor_in_body_mm: &anchor,
-            },
-            &TrackedPose {
-                camera_from_body: &camera_from_reference,
-                covariance: &zero,
-                anchor_in_body_mm: &anchor,
-            },
-            &tip,
-        );
-        let epsilon = 0.003;
-        let stretch = |p: &Isometry3<f64>| {
+        let stretch = |p: &Isometry3<f64>, e: f64| {
             let mut q = *p;
-            q.translation.vector.z *= 1.0 + epsilon;
+            q.translation.vector.z *= 1.0 + e;
             q
         };
-        let moved = (stretch(&camera_from_reference).inverse() * stretch(&camera_from_tool))
-            * Point3::from(tip)
-            - frame.tip_in_reference_mm;
-        assert!((moved - frame.focal_sensitivity_mm * epsilon).norm() < 1e-9);
-        assert!((frame.focal_sensitivity_mm.norm() - 110.0).abs() < 1e-9);
+        let h = 1e-3;
+        let (tp, rp) = (
+            stretch(&camera_from_tool, h),
+            stretch(&camera_from_reference, h),
+        );
+        let (tm, rm) = (
+            stretch(&camera_from_tool, -h),
+            stretch(&camera_from_reference, -h),
+        );
+        let g = tip_sensitivity_mm((&tp, &rp), (&tm, &rm), &tip, h);
+        let axis_in_reference = camera_from_reference.rotation.inverse() * Vector3::z();
+        assert!((g - axis_in_reference * (450.0 - 560.0)).norm() < 1e-9);
     }
 
     #[test]
@@ -358,27 +499,95 @@ mod tests {
         let frame = TipFrameUncertainty {
             tip_in_reference_mm: Point3::new(1.0, 2.0, 3.0),
             covariance_mm2: Matrix3::from_diagonal(&Vector3::new(0.04, 0.01, 0.25)),
-            focal_sensitivity_mm: Vector3::new(0.0, 0.0, 80.0),
+            tool_covariance_mm2: Matrix3::from_diagonal(&Vector3::new(0.03, 0.01, 0.05)),
+            reference_covariance_in_body: Matrix6::identity() * 1e-6,
+            intrinsics_sensitivity_mm: IntrinsicsSensitivity {
+                focal_mm: Vector3::new(0.0, 0.0, 80.0),
+                cx_mm_per_px: Vector3::new(0.1, 0.0, 0.0),
+                cy_mm_per_px: Vector3::zeros(),
+            },
             reference_from_tool_rotation: Matrix3::identity(),
         };
         let capture = capture_fle(&[frame; 10]).unwrap();
         assert!((capture.independent_covariance_mm2 - frame.covariance_mm2 / 10.0).norm() < 1e-15);
-        assert_eq!(capture.focal_sensitivity_mm, frame.focal_sensitivity_mm);
+        let (c, f) = (
+            capture.intrinsics_sensitivity_mm,
+            frame.intrinsics_sensitivity_mm,
+        );
+        assert!(
+            (c.focal_mm - f.focal_mm).norm() + (c.cx_mm_per_px - f.cx_mm_per_px).norm() < 1e-12
+        );
         let model = session_fle_model(
             &[capture, capture],
             &SharedErrorSources {
                 focal_length_relative_sigma: 0.003,
+                principal_point_sigma_px: 1.0,
                 tip_offset_covariance_mm2: Some(Matrix3::identity() * 0.01),
+                reference_pose_covariance: None,
             },
         );
         assert_eq!(model.fiducial_count(), 2);
-        assert_eq!(model.shared.len(), 4);
-        // Shared terms add σ_ε² g gᵀ + Σ_tip to each capture.
+        assert_eq!(model.shared.len(), 6);
+        // Shared terms add σ_ε² g gᵀ + σ_c² g_c g_cᵀ + Σ_tip to each capture.
         let total = model.total_covariance_mm2(0).unwrap();
         let expected = frame.covariance_mm2 / 10.0
-            + Matrix3::from_diagonal(&Vector3::new(0.0, 0.0, (0.003f64 * 80.0).powi(2)))
+            + Matrix3::from_diagonal(&Vector3::new(0.01, 0.0, (0.003f64 * 80.0).powi(2)))
             + Matrix3::identity() * 0.01;
         assert!((total - expected).norm() < 1e-12);
         assert!(capture_fle(&[]).is_none());
+    }
+
+    #[test]
+    fn a_shared_reference_pose_error_moves_every_capture_rigidly_and_fre_cannot_see_it() {
+        use super::super::fle_tre::{expected_fre_rms_mm, predict_tre_first_order};
+        let tips = [
+            Point3::new(0.0, 95.0, 20.0),
+            Point3::new(0.0, 0.0, 110.0),
+            Point3::new(0.0, -100.0, 10.0),
+            Point3::new(75.0, 5.0, -5.0),
+            Point3::new(-75.0, 5.0, -5.0),
+        ];
+        let captures: Vec<CaptureFle> = tips
+            .iter()
+            .map(|p| CaptureFle {
+                independent_covariance_mm2: Matrix3::identity() * 0.01,
+                tool_covariance_mm2: Matrix3::zeros(),
+                tip_in_reference_mm: *p,
+                intrinsics_sensitivity_mm: IntrinsicsSensitivity::default(),
+                reference_from_tool_rotation: Matrix3::identity(),
+                frames: 10,
+            })
+            .collect();
+        let mut reference = Matrix6::zeros();
+        for k in 0..3 {
+            reference[(k, k)] = 1e-6; // (1 mrad)²
+            reference[(k + 3, k + 3)] = 0.04; // (0.2 mm)²
+        }
+        let model = session_fle_model(
+            &captures,
+            &SharedErrorSources {
+                focal_length_relative_sigma: 0.0,
+                principal_point_sigma_px: 0.0,
+                tip_offset_covariance_mm2: None,
+                reference_pose_covariance: Some(reference),
+            },
+        );
+        // The tool share (zero here) is what stays independent.
+        assert!(
+            model
+                .independent_covariance_mm2
+                .iter()
+                .all(|c| c.norm() == 0.0)
+        );
+        assert!(expected_fre_rms_mm(&tips, &model).unwrap() < 1e-9);
+        let target = Point3::new(30.0, -60.0, 150.0);
+        let predicted = predict_tre_first_order(&tips, &model, &target).unwrap();
+        let mut j = SMatrix::<f64, 3, 6>::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&target.coords.cross_matrix());
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(-Matrix3::identity()));
+        let expected = j * reference * j.transpose();
+        assert!((predicted.covariance_mm2 - expected).norm() < 1e-12);
     }
 }
