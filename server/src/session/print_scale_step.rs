@@ -457,7 +457,8 @@ pub struct DivotCapture {
     windows: [Vec<Point3<f64>>; 2],
 }
 
-/// Why a two-divot capture could not start.
+/// A two-divot capture of `body_id`'s divots touched with `tool_id`, or why it cannot start
+/// (unknown body, tool or divot, no tip, divots too close).
 pub fn divot_capture(
     application: &Application,
     body_id: &str,
