@@ -35,6 +35,17 @@
 //!   marker's own pose that depend on the view; add them as shared terms if they are known.
 //! - A pointer that is not on the landmark (anatomical localisation): add it to the
 //!   independent covariance ([`CaptureFle::with_anatomical_sigma_mm`]) when it is known.
+//!
+//! Optional, as a bound: the patient reference's pose error shared by the whole session at
+//! its single-frame size ([`SharedErrorSources::reference_pose_covariance`]). The tracker's
+//! covariance measures image noise, not the reference's systematic error, so this is a
+//! conservative stand-in, not an estimate.
+//!
+//! Measured in `surgnav-eval --suite registration-prediction` (simulated HL2 camera, default
+//! headset error model): the tracker's covariance (corner σ floored at 0.05 px) is about 2x
+//! the true per-frame noise, and a 0.2 mm plate bow, invisible to it, moves all captures
+//! alike by about 0.2 mm; the intrinsics terms are the largest and are predicted within
+//! about 10–20 % source by source.
 
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, SMatrix, Vector3};
 use serde::Serialize;

@@ -1,6 +1,8 @@
 //! Predicted target registration error (TRE) from the fiducial configuration.
 //!
-//! Method: Fitzpatrick, West & Maurer (1998), "Predicting error in rigid-body point-based
+//! Two methods; [`TrePredictionModel`] names the one a registration used.
+//!
+//! **Isotropic FLE** ([`FiducialConfiguration::predicted_tre_rms_mm`]). Method: Fitzpatrick, West & Maurer (1998), "Predicting error in rigid-body point-based
 //! registration", IEEE TMI 17(5), eq. 46:
 //! `⟨TRE²(r)⟩ ≈ (⟨FLE²⟩ / N) · (1 + (1/3) Σ_k d_k² / f_k²)`, where the k are the principal axes
 //! of the fiducial configuration, `d_k` is the target's distance from axis k and `f_k` the RMS
@@ -11,6 +13,15 @@
 //! compared with the configuration; the result is an expectation over many registrations, not
 //! a bound for one. All quantities in mm; the target is given in the same frame as the
 //! fiducials (distances are rigid-invariant, so either registration space works).
+//!
+//! **Per-fiducial, anisotropic and correlated FLE** ([`predict_tre_first_order`]). Method:
+//! Danilchenko & Fitzpatrick (2011), "General approach to first-order error prediction in
+//! rigid point registration", IEEE TMI 30(3):679–693, with error in the measured space only:
+//! each fiducial has its own 3x3 FLE covariance ([`FleModel`]), and errors shared by all
+//! fiducials (a camera's focal length, a tool's tip offset) are carried as
+//! [`SharedFleTerm`]s with per-fiducial sensitivities, so their correlation is kept. Returns
+//! the TRE's 3x3 covariance and RMS at a target, and the expected FRE (a check of the model
+//! against the observed FRE). It equals the isotropic formula for identical isotropic FLE.
 
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::Serialize;
