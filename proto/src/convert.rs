@@ -730,6 +730,8 @@ mod session {
                 accepted: r.accepted,
                 reference_body: r.reference_body.clone(),
                 nudges: 0,
+                tre_model: r.tre_model.clone(),
+                expected_fre_mm: r.expected_fre_mm.unwrap_or(f64::NAN),
             }
         }
     }

@@ -484,62 +484,23 @@ pub struct MeasuredPose {
 }
 
 /// Relative focal step of the intrinsics sensitivities (central difference).
-pub const FOCAL_STEP: f64 = 1e-3;
+pub use surgnav_vision::pose::FOCAL_STEP;
 /// Principal-point step of the intrinsics sensitivities, px.
-pub const PRINCIPAL_POINT_STEP_PX: f64 = 0.5;
+pub use surgnav_vision::pose::PRINCIPAL_POINT_STEP_PX;
 
-/// The body's marker corners (body frame) and where `camera_from_body` puts them through
-/// `pinhole` (undistorted px): the noise-free image the measured pose explains.
-fn corners_seen(
-    body: &surgnav_config::RigidBody,
-    camera_from_body: &Isometry3<f64>,
-    pinhole: &surgnav_vision::pose::Pinhole,
-) -> Option<Vec<surgnav_vision::pose::Correspondence>> {
-    let mut out = Vec::new();
-    for m in &body.markers {
-        for corner in surgnav_vision::pose::marker_object_points(m.marker.edge_mm) {
-            let point_in_body = m.body_from_marker * corner;
-            let image_px = pinhole.project(&(camera_from_body * point_in_body))?;
-            out.push(surgnav_vision::pose::Correspondence {
-                point_in_body,
-                image_px,
-            });
-        }
-    }
-    Some(out)
-}
-
-/// Re-solves a measured pose with the tracker's solver (`surgnav_vision::pose::refine_pose`)
-/// on the corners it explains, with the intrinsics moved by ± each step: how the pose would
-/// change had the reported intrinsics been off by that much.
+/// Re-solves a measured pose with the tracker's solver on the corners it explains, with the
+/// intrinsics moved by ± each step ([`surgnav_vision::pose::poses_with_intrinsics_moved`], what
+/// the live server uses for its landmark captures).
 pub fn poses_with_intrinsics_moved(
     body: &surgnav_config::RigidBody,
     camera_from_body: &Isometry3<f64>,
     pinhole: &surgnav_vision::pose::Pinhole,
 ) -> Option<[Isometry3<f64>; 6]> {
-    let seen = corners_seen(body, camera_from_body, pinhole)?;
-    let moved = |k: usize| {
-        let mut p = *pinhole;
-        let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
-        match k / 2 {
-            0 => {
-                p.fx *= 1.0 + sign * FOCAL_STEP;
-                p.fy *= 1.0 + sign * FOCAL_STEP;
-            }
-            1 => p.cx += sign * PRINCIPAL_POINT_STEP_PX,
-            _ => p.cy += sign * PRINCIPAL_POINT_STEP_PX,
-        }
-        surgnav_vision::pose::refine_pose(&p, &seen, camera_from_body, 0.05)
-            .map(|fit| fit.camera_from_body)
-    };
-    Some([
-        moved(0)?,
-        moved(1)?,
-        moved(2)?,
-        moved(3)?,
-        moved(4)?,
-        moved(5)?,
-    ])
+    surgnav_vision::pose::poses_with_intrinsics_moved(
+        &surgnav_vision::pose::body_corners_mm(body),
+        camera_from_body,
+        pinhole,
+    )
 }
 
 /// A landmark session measured by our pipeline only, keeping each frame's pose covariances

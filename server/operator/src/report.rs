@@ -677,6 +677,10 @@ pub struct RegistrationReport {
     pub reference_from_image: Option<Vec<f64>>,
     pub fre_mm: f64,
     pub estimated_fle_mm: f64,
+    /// How the targets' TRE was predicted.
+    pub tre_model: String,
+    /// The FRE the first-order model expects (absent with Fitzpatrick–West–Maurer).
+    pub expected_fre_mm: Option<f64>,
     pub nudges: u32,
     pub points: Vec<PointEntry>,
     pub targets: Vec<TargetEntry>,
@@ -694,7 +698,7 @@ pub struct PointEntry {
 #[derive(Debug, Serialize)]
 pub struct TargetEntry {
     pub target_id: String,
-    /// Fitzpatrick, West & Maurer (1998), from the estimated FLE.
+    /// By the registration's `tre_model`.
     pub predicted_tre_mm: f64,
     /// Where the target was touched (a held-out landmark).
     pub measured_error_mm: Option<f64>,
@@ -709,6 +713,14 @@ impl From<&v1::RegistrationResult> for RegistrationReport {
             reference_from_image: r.reference_from_image.as_ref().map(|t| t.row_major.clone()),
             fre_mm: r.fre_mm,
             estimated_fle_mm: r.estimated_fle_mm,
+            tre_model: if r.tre_model.is_empty() {
+                "Fitzpatrick-West-Maurer 1998 (isotropic FLE from FRE)".to_owned()
+            } else {
+                r.tre_model.clone()
+            },
+            // proto3 reads 0 from a server that does not send it.
+            expected_fre_mm: (r.expected_fre_mm.is_finite() && r.expected_fre_mm > 0.0)
+                .then_some(r.expected_fre_mm),
             nudges: r.nudges,
             points: r
                 .points
@@ -758,6 +770,10 @@ impl RegistrationReport {
             self.points.len(),
             self.estimated_fle_mm,
         );
+        let _ = writeln!(out, "  TRE predicted by  {}", self.tre_model);
+        if let Some(expected) = self.expected_fre_mm {
+            let _ = writeln!(out, "  expected FRE      {expected:.3} mm");
+        }
         if self.nudges > 0 {
             let _ = writeln!(out, "  manual nudges     {}", self.nudges);
         }
@@ -1190,6 +1206,23 @@ mod tests {
         assert!(json["points"][1]["leave_one_out_error_mm"].is_null());
         assert!(json["targets"][0]["measured_error_mm"].is_null());
         assert_eq!(json["targets"][1]["measured_error_mm"], 1.4);
+        // An older server sends no model: Fitzpatrick-West-Maurer, no expected FRE.
+        assert!(
+            text.contains("TRE predicted by  Fitzpatrick-West-Maurer 1998"),
+            "{text}"
+        );
+        assert!(!text.contains("expected FRE"), "{text}");
+        let first_order = RegistrationReport::from(&v1::RegistrationResult {
+            tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
+            expected_fre_mm: 0.21,
+            ..result.clone()
+        })
+        .to_text();
+        assert!(
+            first_order.contains("TRE predicted by  Danilchenko-Fitzpatrick 2011")
+                && first_order.contains("expected FRE      0.210 mm"),
+            "{first_order}"
+        );
     }
 
     #[test]

@@ -22,7 +22,9 @@ use tracing::{error, info, warn};
 
 use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
 use super::devices::DeviceRegistry;
-use super::state::{NavigationSession, Observation, SessionConfig, SessionError};
+use super::state::{
+    CameraObservation, NavigationSession, Observation, SessionConfig, SessionError,
+};
 use super::store::SessionStore;
 use crate::pipeline::{Pipeline, PipelineError};
 use crate::stream::{FrameError, FrameProcessor};
@@ -92,13 +94,20 @@ impl SessionCell {
         }
     }
 
-    fn observe(&self, device_id: &str, capture_time_ns: i64, bodies: &[(String, Isometry3<f64>)]) {
+    fn observe(
+        &self,
+        device_id: &str,
+        capture_time_ns: i64,
+        bodies: &[(String, Isometry3<f64>)],
+        camera: Option<CameraObservation<'_>>,
+    ) {
         let changed = {
             let mut state = self.state();
             let observation = Observation {
                 device_id,
                 capture_time_ns,
                 bodies,
+                camera,
             };
             state.observe(&observation, self.clock.now_ns())
         };
@@ -672,8 +681,16 @@ impl FrameProcessor for SessionProcessor {
             .filter(|m| m.ambiguity != surgnav_vision::Ambiguity::Unresolved)
             .filter_map(|m| m.hmd_from_body.map(|pose| (m.body.clone(), pose)))
             .collect();
-        self.cell
-            .observe(&self.device_id, frame.capture_time_ns, &measured);
+        let camera = CameraObservation {
+            pinhole: surgnav_vision::pose::Pinhole::from_intrinsics(&intrinsics),
+            bodies: &output.measurements.bodies,
+        };
+        self.cell.observe(
+            &self.device_id,
+            frame.capture_time_ns,
+            &measured,
+            Some(camera),
+        );
         let camera_from_bodies: Vec<(String, Isometry3<f64>)> = output
             .measurements
             .bodies

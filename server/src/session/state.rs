@@ -32,7 +32,12 @@ use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::{isometry_is_finite, rotation_angle_between_deg};
 use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
 use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
-use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
+use surgnav_core::registration::fle_model::{
+    CaptureFle, SharedErrorSources, TipFrameUncertainty, capture_fle, session_fle_model,
+};
+use surgnav_core::registration::paired_point::{
+    RegistrationConfig, register_paired_points, register_paired_points_with_fle,
+};
 
 use crate::pipeline::body_from_tip;
 use surgnav_core::session::{
@@ -60,6 +65,31 @@ pub struct SessionConfig {
     pub stillness: StillnessLimits,
     pub capture: CaptureConfig,
     pub registration: RegistrationConfig,
+    /// Standard uncertainty of the headset camera's intrinsics, shared by every frame of a
+    /// session: it moves all landmark captures alike, which FRE cannot see, so the predicted
+    /// TRE carries it (with each capture's own noise; `surgnav_core::registration::fle_model`).
+    pub intrinsics_uncertainty: IntrinsicsUncertainty,
+}
+
+/// See [`SessionConfig::intrinsics_uncertainty`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IntrinsicsUncertainty {
+    /// Of the focal length, relative (0.003 = 0.3 %).
+    pub focal_relative: f64,
+    /// Of each principal-point coordinate, px.
+    pub principal_point_px: f64,
+}
+
+impl Default for IntrinsicsUncertainty {
+    /// 0.3 % and 1 px: a factory or ChArUco calibration of a headset camera (the simulator's
+    /// factory-calibration error model; a ChArUco calibration through `surgnav
+    /// camera-calibration` reports its own, typically smaller).
+    fn default() -> Self {
+        Self {
+            focal_relative: 0.003,
+            principal_point_px: 1.0,
+        }
+    }
 }
 
 impl Default for SessionConfig {
@@ -73,6 +103,7 @@ impl Default for SessionConfig {
             stillness: StillnessLimits::default(),
             capture: CaptureConfig::default(),
             registration: RegistrationConfig::default(),
+            intrinsics_uncertainty: IntrinsicsUncertainty::default(),
         }
     }
 }
@@ -99,6 +130,19 @@ pub struct Observation<'a> {
     pub capture_time_ns: i64,
     /// Bodies measured in this frame: `(body, hmd_from_body)`, unsmoothed.
     pub bodies: &'a [(String, Isometry3<f64>)],
+    /// The same frame's camera-frame measurements with their covariances, and the pinhole
+    /// they were solved with: what a landmark capture's error model is made of. `None`: the
+    /// captures made from this frame have no error model (the TRE is then predicted from
+    /// FRE).
+    pub camera: Option<CameraObservation<'a>>,
+}
+
+/// See [`Observation::camera`].
+#[derive(Debug, Clone, Copy)]
+pub struct CameraObservation<'a> {
+    pub pinhole: surgnav_vision::pose::Pinhole,
+    /// Only bodies also in [`Observation::bodies`] are used.
+    pub bodies: &'a [surgnav_vision::BodyMeasurement],
 }
 
 /// What the headsets' pipelines apply: device-independent, versioned.
@@ -148,6 +192,9 @@ struct Step {
     /// For landmark steps: the tip on the tool body, fixed at the start.
     tip_in_tool_mm: Point3<f64>,
     samples: Samples,
+    /// For landmark steps: each frame's share of the capture's localisation error, from the
+    /// frames that came with [`Observation::camera`].
+    fle_frames: Vec<TipFrameUncertainty>,
     started_ns: i64,
     first_capture_ns: Option<i64>,
     last_sample_ns: i64,
@@ -431,6 +478,7 @@ impl NavigationSession {
                 other_body,
                 tip_in_tool_mm,
                 samples,
+                fle_frames: Vec::new(),
                 started_ns: now_ns,
                 first_capture_ns: None,
                 last_sample_ns: now_ns,
@@ -564,6 +612,7 @@ impl NavigationSession {
         };
         let mut finished = Vec::new();
         let mut changed = false;
+        let application = &self.application;
         for (id, step) in &mut self.steps {
             if step.status.phase.is_terminal() {
                 continue;
@@ -598,6 +647,17 @@ impl NavigationSession {
                 (Samples::ToolAndBody(v), Some(other)) => v.push((hmd_from_tool, other)),
                 (Samples::Tip(v), Some(hmd_from_reference)) => {
                     v.push(hmd_from_reference.inverse() * (hmd_from_tool * step.tip_in_tool_mm));
+                    if let (Some(camera), Some(reference_body)) =
+                        (&observation.camera, &step.other_body)
+                    {
+                        step.fle_frames.extend(tip_frame_uncertainty(
+                            application,
+                            camera,
+                            &step.tool_body,
+                            reference_body,
+                            &step.tip_in_tool_mm,
+                        ));
+                    }
                 }
                 _ => continue,
             }
@@ -700,6 +760,7 @@ impl NavigationSession {
                             spread_mm: capture.spread_rms_mm,
                             samples: u32::try_from(capture.sample_count).unwrap_or(u32::MAX),
                             device_id: device_id.clone(),
+                            fle: capture_fle(&step.fle_frames).map(Box::new),
                         };
                         if matches!(step.status.kind, StepKind::Landmark { .. }) {
                             return Ok(Outcome::Landmark(record));
@@ -900,6 +961,7 @@ impl NavigationSession {
         let mut image = Vec::new();
         let mut reference = Vec::new();
         let mut ids = Vec::new();
+        let mut fles = Vec::new();
         let mut held_out = Vec::new();
         for capture in &self.record.landmarks {
             let Some(landmark) = self.landmark(&capture.landmark_id) else {
@@ -909,12 +971,32 @@ impl NavigationSession {
                 image.push(landmark.position_mm);
                 reference.push(capture.position());
                 ids.push(capture.landmark_id.clone());
+                fles.push(capture.fle.as_deref().copied());
             } else {
                 held_out.push((landmark.position_mm, capture.position(), &landmark.name));
             }
         }
-        let result = register_paired_points(&image, &reference, &self.config.registration)
-            .map_err(|e| {
+        // The first-order prediction when every registration capture has its error model.
+        let fles: Option<Vec<CaptureFle>> = fles.into_iter().collect();
+        let result = match fles {
+            Some(fles) if !fles.is_empty() => {
+                let sources = SharedErrorSources {
+                    focal_length_relative_sigma: self.config.intrinsics_uncertainty.focal_relative,
+                    principal_point_sigma_px: self.config.intrinsics_uncertainty.principal_point_px,
+                    // Our calibrations report their residuals, not a tip covariance.
+                    tip_offset_covariance_mm2: None,
+                    reference_pose_covariance: None,
+                };
+                register_paired_points_with_fle(
+                    &image,
+                    &reference,
+                    &self.config.registration,
+                    session_fle_model(&fles, &sources),
+                )
+            }
+            _ => register_paired_points(&image, &reference, &self.config.registration),
+        }
+        .map_err(|e| {
                 SessionError::NotReady(format!(
                     "registration refused: {e} (captured registration landmarks: {ids:?}); what is in force stays"
                 ))
@@ -961,6 +1043,8 @@ impl NavigationSession {
             estimated_fle_mm: result.estimated_fle_mm,
             targets,
             accepted: false,
+            tre_model: result.tre_model.name().to_owned(),
+            expected_fre_mm: result.expected_fre_mm,
         };
         self.next_id += 1;
         self.pending = Some(record.clone());
@@ -1264,6 +1348,37 @@ fn next_free_id(record: &SessionRecord) -> u64 {
         .max()
         .unwrap_or(0)
         + 1
+}
+
+/// One frame's share of a landmark capture's localisation error: the pointer's and the
+/// reference's camera-frame measurements of this frame, with their markers' corners from the
+/// application. `None` when either is missing or a re-solve fails.
+fn tip_frame_uncertainty(
+    application: &Application,
+    camera: &CameraObservation<'_>,
+    tool_body: &str,
+    reference_body: &str,
+    tip_in_tool_mm: &Point3<f64>,
+) -> Option<TipFrameUncertainty> {
+    use surgnav_vision::pose::{MeasuredBody, body_corners_mm};
+    let measured = |name: &str| camera.bodies.iter().find(|m| m.body == name);
+    let corners = |name: &str| application.body(name).map(body_corners_mm);
+    let (tool, reference) = (measured(tool_body)?, measured(reference_body)?);
+    let (tool_corners, reference_corners) = (corners(tool_body)?, corners(reference_body)?);
+    surgnav_vision::pose::tip_frame_uncertainty(
+        &MeasuredBody {
+            camera_from_body: &tool.camera_from_body,
+            covariance: &tool.covariance,
+            corners_in_body_mm: &tool_corners,
+        },
+        &MeasuredBody {
+            camera_from_body: &reference.camera_from_body,
+            covariance: &reference.covariance,
+            corners_in_body_mm: &reference_corners,
+        },
+        &camera.pinhole,
+        &tip_in_tool_mm.coords,
+    )
 }
 
 #[cfg(test)]

@@ -44,6 +44,7 @@ fn feed(s: &mut NavigationSession, device: &str, t_ns: i64, bodies: &[(&str, Iso
             device_id: device,
             capture_time_ns: t_ns,
             bodies: &bodies,
+            camera: None,
         },
         t_ns,
     );
@@ -869,4 +870,132 @@ fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines(
     let mut restored = session();
     restored.restore(saved).unwrap();
     assert_eq!(restored.navigation().marker_scale, navigation.marker_scale);
+}
+
+/// Feeds one frame with its camera-frame measurements (camera at the headset's origin, each
+/// pose with the same small covariance), as the live pipeline does.
+fn feed_with_camera(s: &mut NavigationSession, t_ns: i64, bodies: &[(&str, Isometry3<f64>)]) {
+    let listed: Vec<(String, Isometry3<f64>)> =
+        bodies.iter().map(|(b, p)| ((*b).to_owned(), *p)).collect();
+    let covariance = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+        1e-7, 1e-7, 1e-7, 1e-3, 1e-3, 1e-2,
+    ));
+    let measured: Vec<surgnav_vision::BodyMeasurement> = bodies
+        .iter()
+        .map(|(b, p)| surgnav_vision::BodyMeasurement {
+            body: (*b).to_owned(),
+            camera_from_body: *p,
+            hmd_from_body: Some(*p),
+            quality: Default::default(),
+            covariance,
+            ambiguity: surgnav_vision::Ambiguity::ResolvedByFit,
+            markers: Vec::new(),
+        })
+        .collect();
+    s.observe(
+        &Observation {
+            device_id: "hmd-a",
+            capture_time_ns: t_ns,
+            bodies: &listed,
+            camera: Some(CameraObservation {
+                pinhole: surgnav_vision::pose::Pinhole {
+                    fx: 1000.0,
+                    fy: 1000.0,
+                    cx: 639.5,
+                    cy: 359.5,
+                    width: 1280,
+                    height: 720,
+                },
+                bodies: &measured,
+            }),
+        },
+        t_ns,
+    );
+}
+
+#[test]
+fn captures_with_their_error_model_predict_the_tre_to_first_order() {
+    let mut s = session();
+    let patient = patient();
+    let mut t = 0;
+    for landmark in [
+        "nasion",
+        "vertex",
+        "inion",
+        "tragus_left",
+        "tragus_right",
+        "frontal_left",
+    ] {
+        let position = s
+            .application
+            .landmarks
+            .iter()
+            .find(|l| l.name == landmark)
+            .unwrap()
+            .position_mm;
+        let step = s
+            .start(
+                StepKind::Landmark {
+                    landmark_id: landmark.to_owned(),
+                    tool_id: "pointer_50".to_owned(),
+                },
+                Some(0.5),
+                None,
+                t,
+            )
+            .unwrap();
+        for i in 0..20 {
+            feed_with_camera(
+                &mut s,
+                t + i * FRAME_NS,
+                &[
+                    ("pointer_50", touching(&patient, position, 0.0)),
+                    ("head_reference", patient.hmd_from_reference),
+                ],
+            );
+        }
+        assert_eq!(s.status(&step.step_id).unwrap().phase, Phase::Done);
+        t += S;
+    }
+    let fle = s.record().landmarks[0]
+        .fle
+        .clone()
+        .expect("capture error model kept");
+    assert!(fle.frames >= 15, "{} frames", fle.frames);
+    let pending = s.compute_registration().unwrap();
+    assert!(
+        pending.tre_model.contains("Danilchenko"),
+        "{}",
+        pending.tre_model
+    );
+    assert!(pending.expected_fre_mm.is_some_and(|f| f > 0.0));
+    // Exact captures: FRE is zero, so FLE-from-FRE would predict no error at all; the
+    // shared intrinsics uncertainty (0.3 %, 1 px) does not average away.
+    assert!(pending.fre_mm < EXACT_MM);
+    let entry = pending
+        .targets
+        .iter()
+        .find(|t| t.target_id == "kocher_standard.entry")
+        .unwrap();
+    assert!(
+        entry.predicted_tre_mm > 0.05 && entry.predicted_tre_mm < 5.0,
+        "{entry:?}"
+    );
+    // The kept model survives the session file.
+    let json = serde_json::to_string(s.record()).unwrap();
+    let back: surgnav_core::session::SessionRecord = serde_json::from_str(&json).unwrap();
+    assert_eq!(back.landmarks[0].fle, s.record().landmarks[0].fle);
+}
+
+#[test]
+fn captures_without_camera_measurements_fall_back_to_fitzpatrick_west_maurer() {
+    let mut s = session();
+    let pending = registered(&mut s, &patient());
+    assert!(s.record().landmarks.iter().all(|l| l.fle.is_none()));
+    assert!(
+        pending.tre_model.starts_with("Fitzpatrick"),
+        "{}",
+        pending.tre_model
+    );
+    assert_eq!(pending.expected_fre_mm, None);
 }

@@ -34,6 +34,20 @@ pub struct Pinhole {
 }
 
 impl Pinhole {
+    /// The undistorted pinhole of `intrinsics` (what the tracker solves poses with).
+    pub fn from_intrinsics(intrinsics: &surgnav_core::camera::Intrinsics) -> Self {
+        let [fx, fy] = intrinsics.focal_px();
+        let [cx, cy] = intrinsics.principal_point_px();
+        Self {
+            fx,
+            fy,
+            cx,
+            cy,
+            width: intrinsics.width_px(),
+            height: intrinsics.height_px(),
+        }
+    }
+
     /// Projects a camera-frame point; `None` behind or on the camera plane.
     pub fn project(&self, p: &Point3<f64>) -> Option<Point2<f64>> {
         if p.z.is_nan() || p.z <= 1e-9 {
@@ -178,6 +192,127 @@ impl PoseFit {
             .sqrt()
             .to_degrees()
     }
+}
+
+/// Relative focal-length step of [`poses_with_intrinsics_moved`] (central difference).
+pub const FOCAL_STEP: f64 = 1e-3;
+/// Principal-point step of [`poses_with_intrinsics_moved`], px.
+pub const PRINCIPAL_POINT_STEP_PX: f64 = 0.5;
+
+/// How a measured pose would change had the intrinsics been off: the body's marker corners
+/// (`corners_in_body_mm`) projected by `camera_from_body` through `pinhole` (the noise-free
+/// image the pose explains), re-solved with the tracker's solver after moving the intrinsics
+/// by ± each step. Returns `[f+, f−, cx+, cx−, cy+, cy−]` (both focal lengths scaled by
+/// `1 ± FOCAL_STEP`; the principal point moved by `± PRINCIPAL_POINT_STEP_PX`), or `None`
+/// when a corner falls behind the camera or a re-solve fails. Used to propagate an
+/// intrinsics uncertainty (shared by every frame of a session) to what is measured with
+/// the pose, as first-order sensitivities.
+pub fn poses_with_intrinsics_moved(
+    corners_in_body_mm: &[Point3<f64>],
+    camera_from_body: &Isometry3<f64>,
+    pinhole: &Pinhole,
+) -> Option<[Isometry3<f64>; 6]> {
+    let seen = corners_in_body_mm
+        .iter()
+        .map(|p| {
+            pinhole
+                .project(&(camera_from_body * p))
+                .map(|image_px| Correspondence {
+                    point_in_body: *p,
+                    image_px,
+                })
+        })
+        .collect::<Option<Vec<_>>>()?;
+    let moved = |k: usize| {
+        let mut p = *pinhole;
+        let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+        match k / 2 {
+            0 => {
+                p.fx *= 1.0 + sign * FOCAL_STEP;
+                p.fy *= 1.0 + sign * FOCAL_STEP;
+            }
+            1 => p.cx += sign * PRINCIPAL_POINT_STEP_PX,
+            _ => p.cy += sign * PRINCIPAL_POINT_STEP_PX,
+        }
+        refine_pose(&p, &seen, camera_from_body, 0.05).map(|fit| fit.camera_from_body)
+    };
+    Some([
+        moved(0)?,
+        moved(1)?,
+        moved(2)?,
+        moved(3)?,
+        moved(4)?,
+        moved(5)?,
+    ])
+}
+
+/// A body's pose as measured in one frame, for error propagation.
+#[derive(Debug, Clone, Copy)]
+pub struct MeasuredBody<'a> {
+    pub camera_from_body: &'a Isometry3<f64>,
+    /// `[δθ (rad); δt (mm)]`, camera frame, left perturbation (as the tracker reports it).
+    pub covariance: &'a Matrix6<f64>,
+    /// Its markers' corners, body frame (mm): [`body_corners_mm`].
+    pub corners_in_body_mm: &'a [Point3<f64>],
+}
+
+/// One frame's share of a pointer-tip capture's localisation error
+/// (`surgnav_core::registration::fle_model`): the tip in the reference's frame, its
+/// covariance from both poses' image noise, and its sensitivity to the camera intrinsics,
+/// from both poses re-solved with the intrinsics moved ([`poses_with_intrinsics_moved`],
+/// central differences). `None` when a re-solve fails.
+pub fn tip_frame_uncertainty(
+    tool: &MeasuredBody<'_>,
+    reference: &MeasuredBody<'_>,
+    pinhole: &Pinhole,
+    tip_in_tool_mm: &Vector3<f64>,
+) -> Option<surgnav_core::registration::fle_model::TipFrameUncertainty> {
+    use surgnav_core::registration::fle_model::{
+        IntrinsicsSensitivity, TrackedPose, tip_frame_uncertainty, tip_sensitivity_mm,
+    };
+    let tm = poses_with_intrinsics_moved(tool.corners_in_body_mm, tool.camera_from_body, pinhole)?;
+    let rm = poses_with_intrinsics_moved(
+        reference.corners_in_body_mm,
+        reference.camera_from_body,
+        pinhole,
+    )?;
+    let g = |k: usize, step: f64| {
+        tip_sensitivity_mm(
+            (&tm[2 * k], &rm[2 * k]),
+            (&tm[2 * k + 1], &rm[2 * k + 1]),
+            tip_in_tool_mm,
+            step,
+        )
+    };
+    let sensitivity = IntrinsicsSensitivity {
+        focal_mm: g(0, FOCAL_STEP),
+        cx_mm_per_px: g(1, PRINCIPAL_POINT_STEP_PX),
+        cy_mm_per_px: g(2, PRINCIPAL_POINT_STEP_PX),
+    };
+    Some(tip_frame_uncertainty(
+        &TrackedPose {
+            camera_from_body: tool.camera_from_body,
+            covariance: tool.covariance,
+        },
+        &TrackedPose {
+            camera_from_body: reference.camera_from_body,
+            covariance: reference.covariance,
+        },
+        tip_in_tool_mm,
+        sensitivity,
+    ))
+}
+
+/// The corners of every marker of `body`, body frame, mm.
+pub fn body_corners_mm(body: &surgnav_config::RigidBody) -> Vec<Point3<f64>> {
+    body.markers
+        .iter()
+        .flat_map(|m| {
+            marker_object_points(m.marker.edge_mm)
+                .into_iter()
+                .map(move |c| m.body_from_marker * c)
+        })
+        .collect()
 }
 
 const LM_MAX_ITERATIONS: usize = 30;
@@ -365,6 +500,27 @@ mod tests {
             UnitQuaternion::from_euler_angles(rx, ry, rz)
                 * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
         )
+    }
+
+    #[test]
+    fn a_longer_focal_length_pushes_a_face_on_marker_away_and_a_moved_principal_point_shifts_it() {
+        let corners = marker_object_points(80.0);
+        let pose = facing_pose(0.0, 0.0, 0.0, [0.0, 0.0, 500.0]);
+        let moved = poses_with_intrinsics_moved(&corners, &pose, &PINHOLE).unwrap();
+        let t = |k: usize| moved[k].translation.vector - pose.translation.vector;
+        // Same image with f·(1 ± ε): the marker is ε·Z farther or nearer, in line of sight.
+        approx::assert_relative_eq!(t(0).z, 500.0 * FOCAL_STEP, max_relative = 1e-3);
+        approx::assert_relative_eq!(t(1).z, -500.0 * FOCAL_STEP, max_relative = 1e-3);
+        assert!(t(0).xy().norm() < 1e-6, "{:?}", t(0));
+        // cx + δ: the image is δ px left of where the new centre projects it, so the marker
+        // moves by −δ·Z/fx along x.
+        let dx = -PRINCIPAL_POINT_STEP_PX * 500.0 / PINHOLE.fx;
+        approx::assert_relative_eq!(t(2).x, dx, max_relative = 1e-3);
+        approx::assert_relative_eq!(t(3).x, -dx, max_relative = 1e-3);
+        approx::assert_relative_eq!(t(4).y, dx, max_relative = 1e-3);
+        // A corner behind the camera: no sensitivities.
+        let behind = facing_pose(0.0, 0.0, 0.0, [0.0, 0.0, -500.0]);
+        assert!(poses_with_intrinsics_moved(&corners, &behind, &PINHOLE).is_none());
     }
 
     proptest! {

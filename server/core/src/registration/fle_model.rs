@@ -48,7 +48,7 @@
 //! about 10–20 % source by source.
 
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, SMatrix, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::fle_tre::{FleModel, SharedFleTerm};
 
@@ -73,7 +73,7 @@ pub struct TipFrameUncertainty {
 }
 
 /// The tip's displacement (mm, reference frame) per unit error of each camera parameter.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct IntrinsicsSensitivity {
     /// Per unit relative focal error (`fx` and `fy` both × `(1+ε)`), mm.
     pub focal_mm: Vector3<f64>,
@@ -196,7 +196,7 @@ pub fn tip_frame_uncertainty(
 
 /// One capture's FLE: the window's independent error and its sensitivities to the shared
 /// errors.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CaptureFle {
     /// Covariance of the window mean's independent error, `Σ_k C_k / n²` (mm², reference
     /// frame).

@@ -81,6 +81,11 @@ pub struct LandmarkRecord {
     pub spread_mm: f64,
     pub samples: u32,
     pub device_id: String,
+    /// The capture's localisation error model (the tracker's covariances and the intrinsics
+    /// sensitivities over its frames), for the first-order TRE prediction; absent in files
+    /// written before it was kept, and when no frame had both poses' covariances.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fle: Option<Box<crate::registration::fle_model::CaptureFle>>,
 }
 
 impl LandmarkRecord {
@@ -120,6 +125,15 @@ pub struct RegistrationRecord {
     pub estimated_fle_mm: f64,
     pub targets: Vec<TargetRecord>,
     pub accepted: bool,
+    /// How the targets' `predicted_tre_mm` were predicted
+    /// (`surgnav_core::registration::fle_tre::TrePredictionModel::name`); empty in files
+    /// written before it was kept (Fitzpatrick–West–Maurer then).
+    #[serde(default)]
+    pub tre_model: String,
+    /// The FRE (RMS, mm) the first-order model expects from its FLE; a measured FRE far above
+    /// it means an error source the model leaves out. `None` with Fitzpatrick–West–Maurer.
+    #[serde(default)]
+    pub expected_fre_mm: Option<f64>,
 }
 
 impl RegistrationRecord {

@@ -126,6 +126,7 @@ pub fn live_pivot(tracked: &Tracked, with_reference: bool) -> anyhow::Result<Liv
                 device_id: "bench-headset",
                 capture_time_ns: *t,
                 bodies,
+                camera: None,
             },
             *t,
         );
