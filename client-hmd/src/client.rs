@@ -235,7 +235,13 @@ impl Drop for Headset {
 
 /// A client endpoint bound to `bind` (e.g. 127.0.0.1:0 or 0.0.0.0:0).
 pub fn client_endpoint(bind: SocketAddr) -> std::io::Result<quinn::Endpoint> {
-    quinn::Endpoint::client(bind)
+    let (socket, _) = surgnav_proto::quic::udp_socket(bind)?;
+    quinn::Endpoint::new(
+        quinn::EndpointConfig::default(),
+        None,
+        socket,
+        Arc::new(quinn::TokioRuntime),
+    )
 }
 
 /// The quinn client configuration that pins `fingerprint` (TLS 1.3 only),

@@ -30,8 +30,8 @@ pub use family::{CodeSet, MarkerFamily};
 pub use mesh::Convention;
 pub use reader::pose_from_euler_deg;
 pub use schema::{
-    Application, BodyKind, BodyMarker, Capture, Colour, Cylinder, Hole, IncisionLine, Landmark,
-    Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
+    Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
+    Landmark, Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
     TrackingPolicy, Trajectory,
 };
 

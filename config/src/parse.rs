@@ -17,8 +17,8 @@ use crate::landmarks_file::{self, LandmarksFileError};
 use crate::mesh::{self, Convention};
 use crate::reader::{Node, Table};
 use crate::schema::{
-    Application, BodyKind, BodyMarker, Capture, Colour, Cylinder, Hole, IncisionLine, Landmark,
-    Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
+    Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
+    Landmark, Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
     TrackingPolicy, Trajectory,
 };
 
@@ -74,6 +74,7 @@ fn unreachable_application(origin: &Path) -> Application {
         trajectories: Vec::new(),
         incisions: Vec::new(),
         capture: Capture::default(),
+        camera_calibration_board: None,
     }
 }
 
@@ -184,6 +185,8 @@ impl Builder<'_> {
         application.trajectories = self.trajectories(root.optional("trajectories"));
         application.incisions = self.incisions(root.optional("incisions"));
         application.capture = self.capture(root.optional("capture"));
+        application.camera_calibration_board =
+            self.charuco_board(root.optional("camera_calibration_board"));
         root.finish(&mut self.sink);
         application
     }
@@ -967,6 +970,80 @@ impl Builder<'_> {
         }
         table.finish(sink);
         capture
+    }
+
+    /// `[camera_calibration_board]`: squares, their and the markers' edges, the dictionary.
+    fn charuco_board(&mut self, node: Option<Node<'_, '_>>) -> Option<CharucoBoard> {
+        let mut table = node.and_then(|n| n.table(&mut self.sink))?;
+        let sink = &mut self.sink;
+        let families: Vec<(String, MarkerFamily)> = MarkerFamily::all()
+            .into_iter()
+            .filter(|f| matches!(f, MarkerFamily::Aruco { .. } | MarkerFamily::ArucoOriginal))
+            .map(|f| (f.config_name(), f))
+            .collect();
+        let family_options: Vec<(&str, MarkerFamily)> =
+            families.iter().map(|(n, f)| (n.as_str(), *f)).collect();
+        let mut squares = |sink: &mut Sink<'_>, key: &'static str| {
+            let node = table.required(sink, key)?;
+            let value = node.integer(sink)?;
+            match u32::try_from(value) {
+                Ok(v) if (3..=64).contains(&v) => Some(v),
+                _ => {
+                    sink.error(
+                        &node.span(),
+                        &node.path,
+                        format!("must be a whole number of squares from 3 to 64, got {value}"),
+                    );
+                    None
+                }
+            }
+        };
+        let squares_x = squares(sink, "squares_x");
+        let squares_y = squares(sink, "squares_y");
+        let square_mm = table
+            .required(sink, "square_mm")
+            .and_then(|n| n.positive(sink));
+        let marker_node = table.required(sink, "marker_mm");
+        let marker_mm = marker_node.as_ref().and_then(|n| n.positive(sink));
+        let family_node = table.required(sink, "family");
+        let family = family_node
+            .as_ref()
+            .and_then(|n| n.one_of(sink, &family_options));
+        table.finish(sink);
+        let (squares_x, squares_y, square_mm, marker_mm, family) =
+            (squares_x?, squares_y?, square_mm?, marker_mm?, family?);
+        if marker_mm >= square_mm {
+            if let Some(node) = &marker_node {
+                sink.error(
+                    &node.span(),
+                    &node.path,
+                    format!("a marker must be smaller than its square ({square_mm} mm), got {marker_mm} mm"),
+                );
+            }
+            return None;
+        }
+        let markers = squares_x * squares_y / 2;
+        if markers > family.marker_count() {
+            if let Some(node) = &family_node {
+                sink.error(
+                    &node.span(),
+                    &node.path,
+                    format!(
+                        "a {squares_x}x{squares_y} board needs {markers} markers; {} has {}",
+                        family.config_name(),
+                        family.marker_count()
+                    ),
+                );
+            }
+            return None;
+        }
+        Some(CharucoBoard {
+            squares_x,
+            squares_y,
+            square_mm,
+            marker_mm,
+            family,
+        })
     }
 }
 

@@ -43,6 +43,24 @@ pub struct Application {
     pub incisions: Vec<IncisionLine>,
     /// Capture durations.
     pub capture: Capture,
+    /// The printed ChArUco board the headset cameras are calibrated on; `None`: the server's
+    /// default board.
+    pub camera_calibration_board: Option<CharucoBoard>,
+}
+
+/// A printed ChArUco board: a chessboard of `squares_x × squares_y` squares with a marker of
+/// an ArUco dictionary (ids from 0) in every white square.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CharucoBoard {
+    pub squares_x: u32,
+    pub squares_y: u32,
+    /// Square edge, mm.
+    pub square_mm: f64,
+    /// Marker edge, mm (smaller than the square).
+    pub marker_mm: f64,
+    /// The markers' dictionary (an ArUco family with at least `squares_x · squares_y / 2`
+    /// markers).
+    pub family: MarkerFamily,
 }
 
 impl Application {

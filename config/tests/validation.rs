@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use surgnav_config::mesh::{TriangleMesh, save_mesh};
-use surgnav_config::{ConfigError, Diagnostic, parse_str};
+use surgnav_config::{ConfigError, Diagnostic, MarkerFamily, parse_str};
 
 const VALID: &str = r##"schema = 1
 name = "Test"
@@ -626,4 +626,61 @@ fn errors_in_a_landmarks_file_are_located_in_that_file() {
     let d = &error.diagnostics()[0];
     assert_eq!(d.file, dir.path().join("points.csv"));
     assert_eq!((d.line, d.column), (3, 5));
+}
+
+const BOARD: &str = "\n[camera_calibration_board]\nsquares_x = 7\nsquares_y = 5\nsquare_mm = 30\nmarker_mm = 22.5\nfamily = \"aruco_4x4_50\"\n";
+
+#[test]
+fn a_camera_calibration_board_is_read() {
+    let (_dir, origin) = fixture();
+    assert_eq!(
+        parse_str(VALID, &origin).unwrap().camera_calibration_board,
+        None
+    );
+    let app = parse_str(&format!("{VALID}{BOARD}"), &origin).unwrap();
+    let board = app.camera_calibration_board.unwrap();
+    assert_eq!((board.squares_x, board.squares_y), (7, 5));
+    assert_eq!((board.square_mm, board.marker_mm), (30.0, 22.5));
+    assert_eq!(board.family, MarkerFamily::Aruco { bits: 4, count: 50 });
+}
+
+#[test]
+fn a_camera_calibration_board_that_cannot_be_printed_is_rejected_with_the_reason() {
+    let board = |from: &str, to: &str| format!("{VALID}{}", BOARD.replacen(from, to, 1));
+    let text = board("marker_mm = 22.5", "marker_mm = 30");
+    check(
+        &text,
+        "30\nfamily",
+        "camera_calibration_board.marker_mm",
+        "a marker must be smaller than its square (30 mm), got 30 mm",
+    );
+    let text = board("squares_x = 7", "squares_x = 2");
+    check(
+        &text,
+        "2\nsquares_y",
+        "camera_calibration_board.squares_x",
+        "from 3 to 64, got 2",
+    );
+    let text = board(
+        "squares_x = 7\nsquares_y = 5",
+        "squares_x = 12\nsquares_y = 10",
+    );
+    let last = |text: &str, at: &str| text.matches(at).count() - 1;
+    let at = "\"aruco_4x4_50\"";
+    check_nth(
+        &text,
+        at,
+        last(&text, at),
+        "camera_calibration_board.family",
+        "a 12x10 board needs 60 markers; aruco_4x4_50 has 50",
+    );
+    let text = board("\"aruco_4x4_50\"", "\"apriltag_36h11\"");
+    let at = "\"apriltag_36h11\"";
+    check_nth(
+        &text,
+        at,
+        last(&text, at),
+        "camera_calibration_board.family",
+        "",
+    );
 }

@@ -1,8 +1,8 @@
 //! The QUIC side of the wire protocol, shared by the server and the headset
 //! (feature `quic`): the ALPN both must speak, length-delimited protobuf
 //! messages on QUIC streams (a varint length, then the message: prost's
-//! `encode_length_delimited` format), and the certificate fingerprint a
-//! headset pins.
+//! `encode_length_delimited` format), the certificate fingerprint a
+//! headset pins, and the UDP socket both ends bind.
 
 use std::fmt;
 use std::str::FromStr;
@@ -13,6 +13,38 @@ use sha2::{Digest, Sha256};
 /// ALPN of the headset protocol; a peer speaking anything else fails the
 /// TLS handshake.
 pub const ALPN: &[u8] = b"surgnav/1";
+
+/// Socket buffer both ends ask for, bytes. A camera frame arrives as a burst
+/// of datagrams (a 1280x720 JPEG is about 70 packets; raw, 650): with the
+/// Linux default of 208 KiB, four headsets sending at once overflow the
+/// server's receive buffer, and each lost packet costs a QUIC loss recovery
+/// (tens of ms) on the frame it belonged to. 4 MiB holds a few frames of
+/// every headset. The kernel caps the request at `net.core.rmem_max` /
+/// `wmem_max` (the buffer granted is logged by the endpoint's owner).
+pub const UDP_BUFFER_BYTES: usize = 4 << 20;
+
+/// A UDP socket bound to `address` for a QUIC endpoint, with
+/// [`UDP_BUFFER_BYTES`] of receive and send buffer asked for. Returns the
+/// socket and the receive buffer the kernel granted (Linux reports twice
+/// what it books).
+pub fn udp_socket(address: std::net::SocketAddr) -> std::io::Result<(std::net::UdpSocket, usize)> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let socket = Socket::new(
+        Domain::for_address(address),
+        Type::DGRAM,
+        Some(Protocol::UDP),
+    )?;
+    if address.is_ipv6() {
+        // As std binds it: an IPv6 address serves IPv6 only unless the system says otherwise.
+        let _ = socket.set_only_v6(true);
+    }
+    // Best effort: a smaller buffer still works, only with more loss under bursts.
+    let _ = socket.set_recv_buffer_size(UDP_BUFFER_BYTES);
+    let _ = socket.set_send_buffer_size(UDP_BUFFER_BYTES);
+    socket.bind(&address.into())?;
+    let granted = socket.recv_buffer_size()?;
+    Ok((socket.into(), granted))
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum FramingError {
@@ -118,5 +150,29 @@ impl FromStr for Fingerprint {
             *byte = u8::from_str_radix(pair, 16).map_err(|_| bad())?;
         }
         Ok(Self(bytes))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_endpoint_socket_gets_the_large_buffer_the_kernel_allows() {
+        let (socket, granted) = udp_socket("127.0.0.1:0".parse().unwrap()).unwrap();
+        assert!(socket.local_addr().unwrap().port() != 0);
+        // Linux caps the request at net.core.rmem_max and reports twice what it books.
+        let cap = std::fs::read_to_string("/proc/sys/net/core/rmem_max")
+            .ok()
+            .and_then(|s| s.trim().parse::<usize>().ok());
+        if let Some(cap) = cap {
+            assert!(
+                granted >= UDP_BUFFER_BYTES.min(cap),
+                "granted {granted} bytes, asked {UDP_BUFFER_BYTES}, cap {cap}"
+            );
+        }
+        let plain = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let default = socket2::SockRef::from(&plain).recv_buffer_size().unwrap();
+        assert!(granted >= default, "{granted} < the default {default}");
     }
 }

@@ -150,6 +150,7 @@ fn application(name: &str, bodies: Vec<RigidBody>, tools: Vec<Tool>) -> Applicat
         trajectories: Vec::new(),
         incisions: Vec::new(),
         capture: Capture::default(),
+        camera_calibration_board: None,
     }
 }
 

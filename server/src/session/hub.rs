@@ -166,6 +166,13 @@ impl SessionHub {
         state_dir: Option<&std::path::Path>,
         default_session: &str,
     ) -> Self {
+        let device_steps = DeviceStepConfig {
+            board: application
+                .camera_calibration_board
+                .as_ref()
+                .map_or(super::device_steps::DEFAULT_BOARD, board_of),
+            ..DeviceStepConfig::default()
+        };
         let hub = Self {
             inner: Arc::new(Inner {
                 application,
@@ -179,7 +186,7 @@ impl SessionHub {
                 // Device records live beside the session files.
                 devices: Devices::new(
                     state_dir.map_or_else(DeviceRegistry::in_memory, DeviceRegistry::open),
-                    DeviceStepConfig::default(),
+                    device_steps,
                 ),
             }),
         };
@@ -711,6 +718,19 @@ impl FrameProcessor for SessionProcessor {
     }
 }
 
+/// The application's ChArUco board as the camera calibration reads it.
+fn board_of(
+    board: &surgnav_config::CharucoBoard,
+) -> surgnav_vision::camera_calibration::CharucoBoardConfig {
+    surgnav_vision::camera_calibration::CharucoBoardConfig {
+        squares_x: board.squares_x,
+        squares_y: board.squares_y,
+        square_mm: board.square_mm,
+        marker_mm: board.marker_mm,
+        family: board.family,
+    }
+}
+
 /// Answers every frame with why the headset's processor could not be made.
 struct Refusing(String);
 
@@ -742,5 +762,51 @@ impl crate::stream::ProcessorFactory for SessionHub {
 
     fn devices(&self) -> Option<DeviceRegistry> {
         Some(self.inner.devices.registry.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn application(board: Option<surgnav_config::CharucoBoard>) -> Arc<Application> {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/minimal.toml"
+        );
+        let mut app = surgnav_config::load(std::path::Path::new(path)).unwrap();
+        app.camera_calibration_board = board;
+        Arc::new(app)
+    }
+
+    fn hub(app: Arc<Application>) -> SessionHub {
+        SessionHub::new(
+            app,
+            SessionConfig::default(),
+            TrackerOptions::default(),
+            false,
+            None,
+            "default",
+        )
+    }
+
+    #[test]
+    fn the_camera_calibration_uses_the_applications_board_or_the_default() {
+        let board = surgnav_config::CharucoBoard {
+            squares_x: 9,
+            squares_y: 6,
+            square_mm: 25.0,
+            marker_mm: 18.0,
+            family: surgnav_config::MarkerFamily::Aruco {
+                bits: 5,
+                count: 100,
+            },
+        };
+        let described = hub(application(Some(board))).inner.devices.config.board;
+        assert_eq!(described, board_of(&board));
+        assert_eq!(
+            hub(application(None)).inner.devices.config.board,
+            super::super::device_steps::DEFAULT_BOARD
+        );
     }
 }

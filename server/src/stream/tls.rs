@@ -174,8 +174,24 @@ pub fn server_endpoint(
     limits: &StreamLimits,
 ) -> Result<quinn::Endpoint, IdentityError> {
     let config = identity.server_config(limits)?;
-    quinn::Endpoint::server(config, address)
-        .map_err(|source| IdentityError::Bind { address, source })
+    let bind = |source| IdentityError::Bind { address, source };
+    let (socket, granted) = surgnav_proto::quic::udp_socket(address).map_err(bind)?;
+    tracing::debug!(%address, receive_buffer_bytes = granted, "QUIC socket bound");
+    if granted < surgnav_proto::quic::UDP_BUFFER_BYTES {
+        tracing::info!(
+            %address,
+            receive_buffer_bytes = granted,
+            "the kernel granted a smaller UDP receive buffer than the {} bytes asked for (raise net.core.rmem_max): several headsets sending at once may lose packets",
+            surgnav_proto::quic::UDP_BUFFER_BYTES
+        );
+    }
+    quinn::Endpoint::new(
+        quinn::EndpointConfig::default(),
+        Some(config),
+        socket,
+        Arc::new(quinn::TokioRuntime),
+    )
+    .map_err(bind)
 }
 
 fn write_file(path: &Path, bytes: &[u8], private: bool) -> io::Result<()> {

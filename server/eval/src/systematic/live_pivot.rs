@@ -56,6 +56,7 @@ pub fn bench_application(bodies: &[surgnav_config::RigidBody]) -> Application {
         trajectories: Vec::new(),
         incisions: Vec::new(),
         capture: Capture::default(),
+        camera_calibration_board: None,
     }
 }
 
