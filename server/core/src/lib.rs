@@ -30,5 +30,7 @@ pub mod registration;
 pub mod session;
 pub mod stream;
 pub mod systematic;
+#[cfg(test)]
+mod test_noise;
 pub mod tracking;
 pub mod update;

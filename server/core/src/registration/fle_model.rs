@@ -390,22 +390,8 @@ pub fn session_fle_model(captures: &[CaptureFle], sources: &SharedErrorSources) 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_noise::Noise as Normal;
     use nalgebra::{Translation3, UnitQuaternion, Vector6};
-
-    struct Normal(u64);
-    impl Normal {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn draw(&mut self) -> f64 {
-            let u = self.uniform().max(1e-300);
-            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-        }
-    }
 
     /// Draws `[δθ; δt]` with covariance `L Lᵀ` and applies it as the tracker defines it.
     fn perturb(pose: &Isometry3<f64>, l: &Matrix6<f64>, rng: &mut Normal) -> Isometry3<f64> {

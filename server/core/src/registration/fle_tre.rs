@@ -427,27 +427,8 @@ impl FirstOrderMap {
 mod tests {
     use super::*;
     use crate::geometry::fit_rigid;
+    use crate::test_noise::Noise as Normal;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-
-    /// SplitMix64 with Box–Muller: seeded, dependency-free normal draws.
-    struct Normal(u64);
-    impl Normal {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn draw(&mut self) -> f64 {
-            let u = self.uniform().max(1e-300);
-            let v = self.uniform();
-            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-        }
-        fn vector(&mut self) -> Vector3<f64> {
-            Vector3::new(self.draw(), self.draw(), self.draw())
-        }
-    }
 
     fn head_like_fiducials() -> Vec<Point3<f64>> {
         vec![
@@ -544,7 +525,7 @@ mod tests {
             let noisy: Vec<Point3<f64>> = (0..n)
                 .map(|i| {
                     let depth = rays[i] * (rng.draw() * 0.6);
-                    let lateral = rng.vector() * 0.12;
+                    let lateral = rng.vector(1.0) * 0.12;
                     let lateral = lateral - rays[i] * rays[i].dot(&lateral);
                     measured[i] + depth + lateral + shared.sensitivity_mm[i] * theta
                 })
