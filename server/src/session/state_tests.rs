@@ -464,6 +464,20 @@ fn capture(
     t0: i64,
     offset_mm: Vector3<f64>,
 ) -> StepStatus {
+    capture_with(s, patient, landmark, t0, offset_mm, |s, t, bodies| {
+        feed(s, "hmd-a", t, bodies);
+    })
+}
+
+/// [`capture`], each frame fed by `frame`.
+fn capture_with(
+    s: &mut NavigationSession,
+    patient: &Patient,
+    landmark: &str,
+    t0: i64,
+    offset_mm: Vector3<f64>,
+    frame: impl Fn(&mut NavigationSession, i64, &[(&str, Isometry3<f64>)]),
+) -> StepStatus {
     let position = s
         .application
         .landmarks
@@ -484,9 +498,8 @@ fn capture(
         .unwrap();
     for i in 0..20 {
         let pointer = touching(patient, position + offset_mm, 0.0);
-        feed(
+        frame(
             s,
-            "hmd-a",
             t0 + i * FRAME_NS,
             &[
                 ("pointer_50", pointer),
@@ -926,35 +939,17 @@ fn captures_with_their_error_model_predict_the_tre_to_first_order() {
         "tragus_right",
         "frontal_left",
     ] {
-        let position = s
-            .application
-            .landmarks
-            .iter()
-            .find(|l| l.name == landmark)
-            .unwrap()
-            .position_mm;
-        let step = s
-            .start(
-                StepKind::Landmark {
-                    landmark_id: landmark.to_owned(),
-                    tool_id: "pointer_50".to_owned(),
-                },
-                Some(0.5),
-                None,
-                t,
-            )
-            .unwrap();
-        for i in 0..20 {
-            feed_with_camera(
-                &mut s,
-                t + i * FRAME_NS,
-                &[
-                    ("pointer_50", touching(&patient, position, 0.0)),
-                    ("head_reference", patient.hmd_from_reference),
-                ],
-            );
-        }
-        assert_eq!(s.status(&step.step_id).unwrap().phase, Phase::Done);
+        let status = capture_with(
+            &mut s,
+            &patient,
+            landmark,
+            t,
+            Vector3::zeros(),
+            |s, t, b| {
+                feed_with_camera(s, t, b);
+            },
+        );
+        assert_eq!(status.phase, Phase::Done);
         t += S;
     }
     let fle = s.record().landmarks[0]
