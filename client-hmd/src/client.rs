@@ -428,11 +428,12 @@ impl Headset {
     /// when the server's frames-in-flight or size limit would be exceeded.
     pub fn send_frame(&self, frame: &v1::CameraFrame) -> FrameSend {
         let limits = self.welcome.limits.unwrap_or_default();
-        let bytes = frame.encode_to_vec();
-        if bytes.len() > limits.max_frame_bytes as usize {
+        let mut chunks = surgnav_proto::quic::camera_frame_chunks(frame);
+        let bytes = chunks.iter().map(Bytes::len).sum::<usize>();
+        if bytes > limits.max_frame_bytes as usize {
             self.counters.frames_dropped.fetch_add(1, Ordering::Relaxed);
             return FrameSend::TooLarge {
-                bytes: bytes.len(),
+                bytes,
                 limit: limits.max_frame_bytes,
             };
         }
@@ -454,7 +455,8 @@ impl Headset {
         tokio::spawn(async move {
             let sent = async {
                 let mut stream = connection.open_uni().await.ok()?;
-                stream.write_all(&bytes).await.ok()?;
+                // Chunks, not a slice: QUIC keeps the pixels without copying them.
+                stream.write_all_chunks(&mut chunks).await.ok()?;
                 stream.finish().ok()?;
                 // In flight until the server has all of it.
                 stream.stopped().await.ok()?.is_none().then_some(())

@@ -9,6 +9,7 @@ pub mod client;
 pub mod encode;
 pub mod frames;
 pub mod framing;
+pub mod jpeg_strips;
 pub mod pairing;
 pub mod pin;
 pub mod runner;

@@ -81,6 +81,10 @@ struct Cli {
     encoding: EncodingArg,
     #[arg(long, default_value_t = 90)]
     jpeg_quality: u8,
+    /// Encode each JPEG frame in this many strips at once (1: one thread);
+    /// default: one per core, at most 4.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=64))]
+    jpeg_strips: Option<u8>,
     /// Stop after this many frames. With --sim, also the length of the
     /// scenario (default 60 frames; --loop repeats it).
     #[arg(long)]
@@ -160,8 +164,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     config.session_id = cli.session;
     let encoding = match cli.encoding {
         EncodingArg::Raw => Encoding::RawGray,
-        EncodingArg::Jpeg => Encoding::Jpeg {
-            quality: cli.jpeg_quality,
+        EncodingArg::Jpeg => match cli.jpeg_strips {
+            Some(strips) => Encoding::Jpeg {
+                quality: cli.jpeg_quality,
+                strips,
+            },
+            None => Encoding::jpeg(cli.jpeg_quality),
         },
     };
     let options = StreamOptions {

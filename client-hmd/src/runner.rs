@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tracing::{info, warn};
 
 use crate::client::{ConnectError, FrameSend, HeadsetClock, HeadsetConfig, HeadsetEvent, connect};
-use crate::encode::{Encoding, encode};
+use crate::encode::{Encoding, FrameEncoder};
 use crate::source::{CameraSource, CameraSpec};
 
 #[derive(Debug, Clone, Copy)]
@@ -229,6 +229,7 @@ fn capture_loop(
     dropped: &AtomicU64,
 ) -> u64 {
     let period = Duration::from_secs_f64(1.0 / options.fps.max(0.1));
+    let mut encoder = FrameEncoder::new(options.encoding);
     let start = Instant::now();
     let mut captured = 0u64;
     loop {
@@ -249,7 +250,7 @@ fn capture_loop(
             }
         };
         captured += 1;
-        match encode(&frame, camera_id, captured, options.encoding) {
+        match encoder.encode(&frame, camera_id, captured) {
             Ok(wire) => {
                 if frames.try_send(wire).is_err() {
                     dropped.fetch_add(1, Ordering::Relaxed);

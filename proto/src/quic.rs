@@ -108,6 +108,36 @@ pub async fn write_message<M: Message>(
     Ok(())
 }
 
+/// A camera frame as the two chunks of its frame stream: every field but
+/// `data`, then `data`'s key and length; and the pixels themselves, shared,
+/// not copied. Together they are byte for byte the message's protobuf
+/// encoding (`data`, field 11, is its last field), so the server reads one
+/// message; the headset hands the pixels to QUIC without a copy of the frame
+/// into a contiguous message (900 KB for a raw 1280x720 frame).
+pub fn camera_frame_chunks(frame: &crate::v1::CameraFrame) -> [bytes::Bytes; 2] {
+    use prost::encoding::{WireType, encode_key, encode_varint};
+    let data = frame.data.clone();
+    let fields = crate::v1::CameraFrame {
+        data: bytes::Bytes::new(),
+        ..frame.clone()
+    };
+    let mut head = Vec::with_capacity(fields.encoded_len() + 16);
+    // An empty `bytes` field is not written, so `fields` ends before field 11.
+    fields.encode_raw(&mut head);
+    if !data.is_empty() {
+        encode_key(
+            CAMERA_FRAME_DATA_FIELD,
+            WireType::LengthDelimited,
+            &mut head,
+        );
+        encode_varint(data.len() as u64, &mut head);
+    }
+    [bytes::Bytes::from(head), data]
+}
+
+/// `surgnav.v1.CameraFrame.data`'s field number.
+const CAMERA_FRAME_DATA_FIELD: u32 = 11;
+
 /// SHA-256 of a certificate's DER encoding, written as 64 hex digits
 /// (colons and upper case accepted when parsing).
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -156,6 +186,31 @@ impl FromStr for Fingerprint {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frame_s_two_chunks_are_its_protobuf_encoding() {
+        let mut frame = crate::v1::CameraFrame {
+            sequence: 300,
+            capture_time_ns: -5,
+            camera_id: 2,
+            width_px: 4,
+            height_px: 2,
+            stride_bytes: 4,
+            data: bytes::Bytes::from(vec![7u8; 8]),
+            ..Default::default()
+        };
+        for size in [8usize, 200, 900_000, 0] {
+            frame.data = bytes::Bytes::from((0..size).map(|i| i as u8).collect::<Vec<u8>>());
+            let [head, data] = camera_frame_chunks(&frame);
+            assert_eq!(data.as_ptr(), frame.data.as_ptr(), "the pixels were copied");
+            let joined = [head.as_ref(), data.as_ref()].concat();
+            assert_eq!(joined, frame.encode_to_vec(), "{size} bytes of pixels");
+            assert_eq!(
+                crate::v1::CameraFrame::decode(joined.as_slice()).unwrap(),
+                frame
+            );
+        }
+    }
 
     #[test]
     fn the_endpoint_socket_gets_the_large_buffer_the_kernel_allows() {

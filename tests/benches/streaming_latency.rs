@@ -204,6 +204,7 @@ fn scenario(
                 TOKEN,
                 format!("bench-{i}"),
             );
+
             headset_runtime.spawn(async move {
                 let endpoint =
                     surgnav_hmd::client_endpoint("127.0.0.1:0".parse().unwrap()).unwrap();
@@ -276,7 +277,8 @@ fn scenario(
         / headsets as f64;
     let encoding_name = match encoding {
         Encoding::RawGray => "raw".to_owned(),
-        Encoding::Jpeg { quality } => format!("JPEG q{quality}"),
+        Encoding::Jpeg { quality, strips: 1 } => format!("JPEG q{quality}, 1 strip"),
+        Encoding::Jpeg { quality, strips } => format!("JPEG q{quality}, {strips} strips"),
     };
     let processing_name = match processing {
         Processing::Transport => "transport",
@@ -332,6 +334,15 @@ fn main() {
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
+    // JPEG in one strip: session 4's encoder, the baseline of the strips.
+    let encodings = [
+        Encoding::RawGray,
+        Encoding::Jpeg {
+            quality: 90,
+            strips: 1,
+        },
+        Encoding::jpeg(90),
+    ];
     for (width, height) in [(1280, 720), (1920, 1080)] {
         let wanted = |processing: Processing, headsets: usize, encoding: Encoding| {
             format!("{processing:?}-{headsets}x{width}x{height}-{encoding:?}")
@@ -345,9 +356,7 @@ fn main() {
                 Processing::Pipeline,
             ]
             .iter()
-            .any(|&p| {
-                wanted(p, h, Encoding::RawGray) || wanted(p, h, Encoding::Jpeg { quality: 90 })
-            })
+            .any(|&p| encodings.iter().any(|&e| wanted(p, h, e)))
         });
         if !any {
             continue;
@@ -358,7 +367,7 @@ fn main() {
             SIM_FRAMES,
         );
         for headsets in [1usize, 4] {
-            for encoding in [Encoding::RawGray, Encoding::Jpeg { quality: 90 }] {
+            for encoding in encodings {
                 for processing in [
                     Processing::Transport,
                     Processing::Session3Pipeline,

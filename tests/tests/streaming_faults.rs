@@ -443,7 +443,10 @@ async fn server_restart_headset_reconnects_into_its_session() {
             Box::new(source),
             StreamOptions {
                 fps: 200.0,
-                encoding: Encoding::Jpeg { quality: 80 },
+                encoding: Encoding::Jpeg {
+                    quality: 80,
+                    strips: 2,
+                },
                 max_frames: None,
                 linger: Duration::from_millis(100),
             },

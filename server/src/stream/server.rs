@@ -971,14 +971,51 @@ async fn accept_frames(link: Arc<Link>) -> End {
     }
 }
 
+/// A stream's bytes to its end, at most `limit`: the chunks QUIC received,
+/// in order, joined once (a stream of one chunk is taken as it is). quinn's
+/// `read_to_end` zero-fills a buffer of the whole length first; for a raw
+/// 1280x720 frame that was a quarter of the server's copying.
+async fn read_stream_bytes(
+    recv: &mut quinn::RecvStream,
+    limit: usize,
+) -> Result<Bytes, ReadToEndError> {
+    let mut chunks = Vec::new();
+    let mut total = 0usize;
+    while let Some(chunk) = recv
+        .read_chunk(usize::MAX, true)
+        .await
+        .map_err(ReadToEndError::Read)?
+    {
+        total += chunk.bytes.len();
+        if total > limit {
+            return Err(ReadToEndError::TooLong);
+        }
+        chunks.push(chunk.bytes);
+    }
+    Ok(match chunks.len() {
+        0 => Bytes::new(),
+        1 => chunks.swap_remove(0),
+        _ => {
+            let mut joined = bytes::BytesMut::with_capacity(total);
+            for chunk in &chunks {
+                joined.extend_from_slice(chunk);
+            }
+            joined.freeze()
+        }
+    })
+}
+
 async fn read_frame(link: Arc<Link>, mut recv: quinn::RecvStream) {
     let config = &link.shared.config;
     let limit = config.limits.max_frame_bytes;
     let started = Instant::now();
-    let bytes = match tokio::time::timeout(config.frame_timeout, recv.read_to_end(limit as usize))
-        .await
+    let bytes = match tokio::time::timeout(
+        config.frame_timeout,
+        read_stream_bytes(&mut recv, limit as usize),
+    )
+    .await
     {
-        Ok(Ok(bytes)) => Bytes::from(bytes),
+        Ok(Ok(bytes)) => bytes,
         Ok(Err(ReadToEndError::TooLong)) => {
             let _ = recv.stop(VarInt::from_u32(close_code::FRAME_TOO_LARGE));
             return link.refuse_frame(0, LimitExceeded::FrameBytes { limit }.to_string());

@@ -153,11 +153,11 @@ pub fn run(config: &Path, frames: usize, sizes: &[(u32, u32)]) {
             .collect();
         for encoding in [
             Encoding::RawGray,
-            Encoding::Jpeg { quality: 95 },
-            Encoding::Jpeg { quality: 90 },
-            Encoding::Jpeg { quality: 80 },
-            Encoding::Jpeg { quality: 70 },
-            Encoding::Jpeg { quality: 50 },
+            Encoding::jpeg(95),
+            Encoding::jpeg(90),
+            Encoding::jpeg(80),
+            Encoding::jpeg(70),
+            Encoding::jpeg(50),
         ] {
             let (poses, bytes, times) = track(&app, &sequence, encoding);
             let (mut truth_mm, mut truth_deg, mut raw_mm, mut raw_deg) =
@@ -206,7 +206,7 @@ pub fn run(config: &Path, frames: usize, sizes: &[(u32, u32)]) {
             let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
             let name = match encoding {
                 Encoding::RawGray => "raw".to_owned(),
-                Encoding::Jpeg { quality } => format!("JPEG q{quality}"),
+                Encoding::Jpeg { quality, .. } => format!("JPEG q{quality}"),
             };
             println!(
                 "| {width}x{height} | {name} | {:.0} kB | {:.1} % | {:.1} / {:.1} / {:.1} | {:.1} | {tracked} (raw {raw_tracked}) | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |",
