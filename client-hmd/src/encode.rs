@@ -3,18 +3,19 @@
 //! 1280x720 frame at quality 90 it takes a third of the time of the pure-Rust
 //! `jpeg-encoder` (2.4 against 7.6 ms on the 2-core VM, same size), and the
 //! encoding is on every frame's path from capture to update, so a frame is
-//! encoded in horizontal strips at once, on the process's strip threads
-//! ([`FrameEncoder`]), and the strips joined into one
+//! encoded in horizontal strips at once, by the capturing thread and
+//! [`FrameEncoder`]'s own strip threads, and the strips joined into one
 //! standard JPEG with restart markers ([`crate::jpeg_strips`]); it decodes
 //! to the same pixels as one encoding.
 //!
-//! The strip threads are pinned, one per CPU, and woken by a channel for each
-//! strip: on the 2-core VM rayon's pool, idle between frames 33 ms apart,
+//! The strip threads are the encoder's own, woken by a channel for each
+//! frame: on the 2-core VM rayon's pool, idle between frames 33 ms apart,
 //! left the second strip to the thread that encoded the first (1.65 ms for
 //! two strips against 1.53 for one).
 
 use std::cell::RefCell;
-use std::sync::{OnceLock, mpsc};
+use std::sync::mpsc;
+use std::thread::JoinHandle;
 
 use bytes::Bytes;
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
@@ -75,68 +76,83 @@ pub fn encode(
 }
 
 /// Encodes frames one after another with one [`Encoding`]. A JPEG encoding
-/// of two or more strips hands them to the process's strip threads (one per
-/// CPU it may use, at most [`MAX_JPEG_STRIPS`], each pinned to its CPU on
-/// Linux, started on first use and shared by every encoder) and waits.
+/// of two or more strips keeps a thread of its own per strip (stopped and
+/// joined when it is dropped), each kept to one CPU of those this process
+/// may use (Linux), in turn; the thread that calls [`FrameEncoder::encode`]
+/// hands the strips out and waits.
 ///
 /// Why pinned: in a VM, Linux wakes a thread on the waker's own CPU rather
 /// than on one whose virtual CPU the host has descheduled while idle, so on
 /// the 2-core VM a strip thread woken after the 33 ms between frames ran
 /// after the capturing thread's strip instead of beside it (measured with a
-/// C probe: 0.34 ms of work each, 0.68 ms unpinned, 0.40 pinned). Why
-/// shared: each thread takes its jobs in order, so the strips of several
-/// encoders at once (the benchmark runs four headsets in one process) queue
-/// per CPU and frames finish one after another, instead of every frame's
-/// strips contending and all frames finishing late.
+/// C probe: 0.34 ms of work each, 0.68 ms unpinned, 0.40 pinned).
 pub struct FrameEncoder {
     encoding: Encoding,
+    workers: Vec<StripWorker>,
 }
 
 struct StripJob {
-    index: usize,
     rows: Bytes,
     width: usize,
     quality: u8,
-    done: mpsc::Sender<(usize, Result<Vec<u8>, EncodeError>)>,
 }
 
-/// The process's strip threads.
-struct StripPool {
-    threads: Vec<mpsc::Sender<StripJob>>,
+struct StripWorker {
+    /// `None` once dropping: the thread's `recv` fails and it ends.
+    jobs: Option<mpsc::Sender<StripJob>>,
+    strips: mpsc::Receiver<Result<Vec<u8>, EncodeError>>,
+    thread: Option<JoinHandle<()>>,
 }
 
-impl StripPool {
-    fn get() -> &'static StripPool {
-        static POOL: OnceLock<StripPool> = OnceLock::new();
-        POOL.get_or_init(|| {
-            let cpus = std::thread::available_parallelism().map_or(1, usize::from);
-            let threads = (0..cpus.clamp(1, usize::from(MAX_JPEG_STRIPS)))
-                .filter_map(|i| {
-                    let (jobs, queue) = mpsc::channel::<StripJob>();
-                    std::thread::Builder::new()
-                        .name(format!("jpeg-strip-{i}"))
-                        .spawn(move || {
-                            pin_to_cpu(i);
-                            for job in queue {
-                                let height = job.rows.len() / job.width.max(1);
-                                let strip = jpeg_gray(&job.rows, job.width, height, job.quality);
-                                // The encoder that asked may be gone; its strip with it.
-                                let _ = job.done.send((job.index, strip));
-                            }
-                        })
-                        .map_err(|e| tracing::warn!("JPEG strip thread {i} did not start: {e}"))
-                        .ok()
-                        .map(|_| jobs)
-                })
-                .collect();
-            StripPool { threads }
+impl StripWorker {
+    fn spawn(index: usize) -> std::io::Result<Self> {
+        let (jobs, job_rx) = mpsc::channel::<StripJob>();
+        let (strip_tx, strips) = mpsc::channel();
+        let thread = std::thread::Builder::new()
+            .name(format!("jpeg-strip-{index}"))
+            .spawn(move || {
+                pin_to_cpu(index);
+                for job in job_rx {
+                    let height = job.rows.len() / job.width.max(1);
+                    let strip = jpeg_gray(&job.rows, job.width, height, job.quality);
+                    if strip_tx.send(strip).is_err() {
+                        return;
+                    }
+                }
+            })?;
+        Ok(Self {
+            jobs: Some(jobs),
+            strips,
+            thread: Some(thread),
         })
     }
 }
 
+impl Drop for StripWorker {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 impl FrameEncoder {
+    /// Starts the strip threads `encoding` needs; one that cannot start
+    /// leaves its strips to the others (logged).
     pub fn new(encoding: Encoding) -> Self {
-        Self { encoding }
+        let threads = match encoding {
+            Encoding::Jpeg { strips, .. } if strips >= 2 => usize::from(strips),
+            _ => 0,
+        };
+        let workers = (0..threads)
+            .filter_map(|i| {
+                StripWorker::spawn(i)
+                    .map_err(|e| tracing::warn!("JPEG strip thread {i} did not start: {e}"))
+                    .ok()
+            })
+            .collect();
+        Self { encoding, workers }
     }
 
     pub fn encoding(&self) -> Encoding {
@@ -197,8 +213,8 @@ impl FrameEncoder {
     /// `gray` (`width × height`, rows packed, at most 65535 a side) as one
     /// baseline grey JPEG at `quality`, in the strips of [`strip_plan`],
     /// strip `i` encoded by strip thread `i mod threads` (by this thread
-    /// when that thread is gone). As one scan on this thread when one strip
-    /// is asked for or the frame is too small to cut.
+    /// when there are none, or that thread is gone). As one scan on this
+    /// thread when the frame is too small to cut.
     fn jpeg_in_strips(
         &mut self,
         gray: &Bytes,
@@ -213,26 +229,19 @@ impl FrameEncoder {
         check_pixels(gray, width, height)?;
         let strip_bytes = plan.rows_per_strip * width;
         let rows = |i: usize| gray.slice(i * strip_bytes..((i + 1) * strip_bytes).min(gray.len()));
-        let pool = StripPool::get();
-        let (done, finished) = mpsc::channel();
+        let worker = |i: usize| self.workers.get(i % self.workers.len().max(1));
         let handed: Vec<bool> = (0..plan.strips)
             .map(|i| {
-                pool.threads
-                    .get(i % pool.threads.len().max(1))
-                    .is_some_and(|thread| {
-                        thread
-                            .send(StripJob {
-                                index: i,
-                                rows: rows(i),
-                                width,
-                                quality,
-                                done: done.clone(),
-                            })
-                            .is_ok()
+                worker(i).and_then(|w| w.jobs.as_ref()).is_some_and(|jobs| {
+                    jobs.send(StripJob {
+                        rows: rows(i),
+                        width,
+                        quality,
                     })
+                    .is_ok()
+                })
             })
             .collect();
-        drop(done);
         let mut encoded: Vec<Option<Vec<u8>>> = vec![None; plan.strips];
         let mut failure = None;
         for (i, strip) in encoded.iter_mut().enumerate() {
@@ -244,15 +253,20 @@ impl FrameEncoder {
                 }
             }
         }
-        for _ in handed.iter().filter(|&&h| h) {
-            match finished.recv() {
-                Ok((i, Ok(jpeg))) => encoded[i] = Some(jpeg),
-                Ok((_, Err(e))) => failure = failure.or(Some(e)),
+        // Every handed-out strip's result is read, even after an error, so
+        // that none is left over for the next frame.
+        for (i, strip) in encoded.iter_mut().enumerate() {
+            let Some(worker) = worker(i).filter(|_| handed[i]) else {
+                continue;
+            };
+            match worker.strips.recv() {
+                Ok(Ok(jpeg)) => *strip = Some(jpeg),
+                Ok(Err(e)) => failure = failure.or(Some(e)),
                 Err(_) => {
-                    failure = failure.or(Some(EncodeError::Jpeg(
-                        "a JPEG strip thread stopped".to_owned(),
-                    )));
-                    break;
+                    failure = failure.or(Some(EncodeError::Jpeg(format!(
+                        "JPEG strip thread {} stopped",
+                        i % self.workers.len()
+                    ))))
                 }
             }
         }
