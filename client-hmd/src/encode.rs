@@ -3,15 +3,15 @@
 //! 1280x720 frame at quality 90 it takes a third of the time of the pure-Rust
 //! `jpeg-encoder` (2.4 against 7.6 ms on the 2-core VM, same size), and the
 //! encoding is on every frame's path from capture to update, so a frame is
-//! encoded in horizontal strips at once, by the capturing thread and
-//! [`FrameEncoder`]'s own strip threads, and the strips joined into one
-//! standard JPEG with restart markers ([`crate::jpeg_strips`]); it decodes
-//! to the same pixels as one encoding.
+//! encoded in horizontal strips at once, on [`FrameEncoder`]'s own strip
+//! threads, and the strips joined into one standard JPEG with restart
+//! markers ([`crate::jpeg_strips`]); it decodes to the same pixels as one
+//! encoding.
 //!
-//! The strip threads are the encoder's own, woken by a channel for each
-//! frame: on the 2-core VM rayon's pool, idle between frames 33 ms apart,
-//! left the second strip to the thread that encoded the first (1.65 ms for
-//! two strips against 1.53 for one).
+//! The strip threads are the encoder's own, pinned, and woken by a channel
+//! for each frame: on the 2-core VM rayon's pool, idle between frames 33 ms
+//! apart, left the second strip to the thread that encoded the first
+//! (1.65 ms for two strips against 1.53 for one).
 
 use std::cell::RefCell;
 use std::sync::mpsc;
@@ -47,8 +47,9 @@ impl Encoding {
     }
 }
 
-/// More strips than this gain nothing on a 1280x720 frame: each strip's
-/// fixed cost (its header, its tables) grows against its share of blocks.
+/// The most strips [`Encoding::jpeg`] picks: each strip has fixed costs (a
+/// compressor run with its own headers, a hand-off to its thread) while a
+/// 1280x720 frame has only 90 block rows. Measured up to 4 strips only.
 pub const MAX_JPEG_STRIPS: u8 = 4;
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
