@@ -443,6 +443,20 @@ mod tests {
         );
     }
 
+    /// `frame` as JPEG q90 in `strips` strips.
+    fn q90(frame: &CapturedFrame, strips: u8) -> v1::CameraFrame {
+        encode(
+            frame,
+            0,
+            1,
+            Encoding::Jpeg {
+                quality: 90,
+                strips,
+            },
+        )
+        .unwrap()
+    }
+
     /// A frame with edges and texture everywhere, its size not a multiple of 8.
     fn textured(width: u32, height: u32) -> CapturedFrame {
         let gray: Vec<u8> = (0..height)
@@ -479,28 +493,10 @@ mod tests {
     fn a_frame_encoded_in_strips_decodes_to_exactly_the_pixels_of_one_encoding() {
         for (width, height) in [(322u32, 245u32), (160, 16), (64, 47)] {
             let frame = textured(width, height);
-            let one = encode(
-                &frame,
-                0,
-                1,
-                Encoding::Jpeg {
-                    quality: 90,
-                    strips: 1,
-                },
-            )
-            .unwrap();
+            let one = q90(&frame, 1);
             let one_pixels = decoded(&one.data, width, height);
             for strips in [2u8, 3, 4] {
-                let cut = encode(
-                    &frame,
-                    0,
-                    1,
-                    Encoding::Jpeg {
-                        quality: 90,
-                        strips,
-                    },
-                )
-                .unwrap();
+                let cut = q90(&frame, strips);
                 assert_ne!(cut.data, one.data, "{width}x{height} in {strips}: not cut");
                 assert_eq!(
                     decoded(&cut.data, width, height),
@@ -530,26 +526,8 @@ mod tests {
     #[test]
     fn a_frame_too_small_to_cut_is_one_scan() {
         let frame = textured(64, 8);
-        let cut = encode(
-            &frame,
-            0,
-            1,
-            Encoding::Jpeg {
-                quality: 90,
-                strips: 4,
-            },
-        )
-        .unwrap();
-        let one = encode(
-            &frame,
-            0,
-            1,
-            Encoding::Jpeg {
-                quality: 90,
-                strips: 1,
-            },
-        )
-        .unwrap();
+        let cut = q90(&frame, 4);
+        let one = q90(&frame, 1);
         assert_eq!(cut.data, one.data);
     }
 
@@ -573,16 +551,7 @@ mod tests {
             let streamed = encoder.encode(&frame, 0, 1).unwrap();
             let once = encode(&frame, 0, 1, encoder.encoding()).unwrap();
             assert_eq!(streamed.data, once.data, "{width}x{height}");
-            let one = encode(
-                &frame,
-                0,
-                1,
-                Encoding::Jpeg {
-                    quality: 90,
-                    strips: 1,
-                },
-            )
-            .unwrap();
+            let one = q90(&frame, 1);
             assert_eq!(
                 decoded(&streamed.data, width, height),
                 decoded(&one.data, width, height)

@@ -61,6 +61,13 @@ struct Times {
     detect_ms: f64,
 }
 
+/// JPEG at `quality` in one strip, on the measuring thread: the CPU column
+/// (this thread's time) then holds the encoding, and strips would change no
+/// pixel (they decode to the same image).
+fn jpeg_one_strip(quality: u8) -> Encoding {
+    Encoding::Jpeg { quality, strips: 1 }
+}
+
 /// Tracks every frame in `encoding`; returns per frame the tracked bodies'
 /// poses, and the mean bytes per frame (encoded CameraFrame message).
 fn track(
@@ -153,11 +160,11 @@ pub fn run(config: &Path, frames: usize, sizes: &[(u32, u32)]) {
             .collect();
         for encoding in [
             Encoding::RawGray,
-            Encoding::jpeg(95),
-            Encoding::jpeg(90),
-            Encoding::jpeg(80),
-            Encoding::jpeg(70),
-            Encoding::jpeg(50),
+            jpeg_one_strip(95),
+            jpeg_one_strip(90),
+            jpeg_one_strip(80),
+            jpeg_one_strip(70),
+            jpeg_one_strip(50),
         ] {
             let (poses, bytes, times) = track(&app, &sequence, encoding);
             let (mut truth_mm, mut truth_deg, mut raw_mm, mut raw_deg) =
