@@ -10,5 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 bash deploy/install-deps.sh
-cargo build --release --locked -p surgnav-demo
-exec target/release/surgnav-demo --config config/examples/ventricular_catheter.toml "$@"
+# The dev profile (optimised, see Cargo.toml): the tests reuse every compiled
+# dependency, so run.sh then test.sh compiles OpenCV's bindings once.
+cargo build --locked -p surgnav-demo
+exec target/debug/surgnav-demo --config config/examples/ventricular_catheter.toml "$@"

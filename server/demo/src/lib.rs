@@ -13,7 +13,7 @@
 //!    headset; the registration done through the first headset applies to
 //!    the others, each in its own world.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -25,7 +25,9 @@ use clap::Parser;
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use surgnav_config::Application;
-use surgnav_hmd::client::{Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect};
+use surgnav_hmd::client::{
+    FrameSend, Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect,
+};
 use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::runner::camera_description;
 use surgnav_hmd::source::{CameraSpec, CapturedFrame};
@@ -82,6 +84,9 @@ pub struct DemoOptions {
     /// The synthetic camera (a `surgnav-server sim --camera` preset).
     pub camera: String,
     pub fps: f64,
+    /// Send no faster than `fps` (the binary); `false` sends each frame as soon as the previous
+    /// one is answered (tests): the results are the same, only the run is shorter.
+    pub real_time: bool,
     pub supersample: u32,
     pub seed: u64,
     /// Scripted durations, s.
@@ -135,6 +140,14 @@ impl LiveView {
 }
 
 impl DemoOptions {
+    fn pace(&self) -> Pace {
+        if self.real_time {
+            Pace::RealTime { fps: self.fps }
+        } else {
+            Pace::AsAnswered
+        }
+    }
+
     pub fn new(config: PathBuf) -> Self {
         Self {
             config,
@@ -142,6 +155,7 @@ impl DemoOptions {
             trajectories: None,
             camera: "hl2-760x428".to_owned(),
             fps: 15.0,
+            real_time: true,
             supersample: 2,
             seed: 7,
             pivot_s: 12.0,
@@ -390,11 +404,26 @@ struct LastView {
     gray: Bytes,
 }
 
+/// How long a simulated headset waits for the server's answer to one frame before the run fails.
+/// Far above any frame's processing time: it only ends a run whose server stopped answering.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(30);
+
 /// One simulated headset connected to the server.
+///
+/// It runs in lockstep with the server: each frame is sent only once the previous one has been
+/// answered, and frames are stamped on a simulated clock that advances one frame period per
+/// frame. So every frame reaches the pipeline (latest-wins never drops one) and every window
+/// measured on capture times (calibrations, captures) holds the same frames on any machine at
+/// any load; a slow machine only takes longer. Frames are never sent before their due time at
+/// the scene's rate, so the simulated clock never runs ahead of the real one.
 struct SimHeadset {
     device_id: String,
     headset: Headset,
     sequence: u64,
+    /// The simulated capture clock: the next frame's capture time (headset clock, ns).
+    next_capture_ns: i64,
+    frame_period_ns: i64,
+    /// Per update: from sending its frame to receiving the update (headset clock, ns).
     latencies_ns: Vec<i64>,
     last_view: Option<LastView>,
     /// Where this headset's view is published live, if it is.
@@ -404,11 +433,78 @@ struct SimHeadset {
     updates: usize,
 }
 
+/// How fast the simulated headsets send: either way each frame waits for the previous one's
+/// answer and carries the simulated clock's capture time, so the results are the same.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// No faster than the scene's frame rate, as a real headset (live views, latency figures).
+    RealTime { fps: f64 },
+    /// As fast as the server answers (tests).
+    AsAnswered,
+}
+
+impl Pace {
+    fn period(self) -> Option<Duration> {
+        match self {
+            Self::RealTime { fps } => Some(Duration::from_secs_f64(1.0 / fps)),
+            Self::AsAnswered => None,
+        }
+    }
+}
+
+/// A simulated scene played frame by frame, rendering one frame ahead of sending.
+struct Playback {
+    sim: Arc<Simulator>,
+    /// The frame period when paced at the scene's rate; `None` sends each frame as soon as the
+    /// previous one is answered.
+    period: Option<Duration>,
+    started: Instant,
+    index: usize,
+    next: Option<JoinHandle<surgnav_sim::SimFrame>>,
+}
+
+impl Playback {
+    fn new(sim: &Arc<Simulator>, pace: Pace) -> Self {
+        let mut playback = Self {
+            sim: Arc::clone(sim),
+            period: pace.period(),
+            started: Instant::now(),
+            index: 0,
+            next: None,
+        };
+        playback.next = playback.render(0);
+        playback
+    }
+
+    fn render(&self, index: usize) -> Option<JoinHandle<surgnav_sim::SimFrame>> {
+        (index < self.sim.frame_count()).then(|| {
+            let sim = Arc::clone(&self.sim);
+            tokio::task::spawn_blocking(move || sim.frame(index))
+        })
+    }
+
+    /// The next frame, not before its due time at the scene's rate; `None` after the last.
+    async fn next(&mut self) -> anyhow::Result<Option<surgnav_sim::SimFrame>> {
+        let Some(rendering) = self.next.take() else {
+            return Ok(None);
+        };
+        let frame = rendering.await.context("rendering a frame")?;
+        self.next = self.render(self.index + 1);
+        if let Some(period) = self.period {
+            tokio::time::sleep_until((self.started + period.mul_f64(self.index as f64)).into())
+                .await;
+        }
+        self.index += 1;
+        Ok(Some(frame))
+    }
+}
+
 impl SimHeadset {
     async fn connect(
         system: &System,
         device_id: &str,
         camera: &CameraSpec,
+        fps: f64,
     ) -> anyhow::Result<Self> {
         let endpoint = client_endpoint("127.0.0.1:0".parse()?)?;
         let mut config = HeadsetConfig::new(
@@ -423,6 +519,8 @@ impl SimHeadset {
             .with_context(|| format!("headset {device_id} joining"))?;
         Ok(Self {
             device_id: device_id.to_owned(),
+            next_capture_ns: headset.clock().now_ns(),
+            frame_period_ns: (1e9 / fps).round() as i64,
             headset,
             sequence: 0,
             latencies_ns: Vec::new(),
@@ -433,110 +531,103 @@ impl SimHeadset {
         })
     }
 
-    /// Streams every frame of `sim` at `fps` (as fast as rendering allows
-    /// when slower). `on_frame(frame index, truth)` runs as each frame is
-    /// sent; `on_update(update, truth of its frame)` as each update arrives.
-    async fn play(
+    /// Sends `frame` and waits for the server's answer to it: its update, which goes to
+    /// `on_update(update, truth of the frame)`, or an error report, which is logged.
+    async fn exchange(
         &mut self,
-        sim: &Arc<Simulator>,
-        fps: f64,
-        mut on_frame: impl FnMut(usize, &surgnav_sim::FrameTruth),
+        frame: surgnav_sim::SimFrame,
         mut on_update: impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
     ) -> anyhow::Result<()> {
-        let period = Duration::from_secs_f64(1.0 / fps);
-        let clock = self.headset.clock();
-        let mut truths: HashMap<u64, (surgnav_sim::FrameTruth, Isometry3<f64>, Bytes)> =
-            HashMap::new();
-        let started = Instant::now();
-        let count = sim.frame_count();
-        let render = |index: usize| {
-            let sim = Arc::clone(sim);
-            tokio::task::spawn_blocking(move || sim.frame(index))
+        self.sequence += 1;
+        let sequence = self.sequence;
+        let gray = Bytes::from(frame.image.data);
+        let captured = CapturedFrame {
+            capture_time_ns: self.next_capture_ns,
+            hmd_from_camera: frame.reported_hmd_from_camera,
+            width_px: frame.image.width,
+            height_px: frame.image.height,
+            gray: gray.clone(),
         };
-        // Rendering runs one frame ahead of sending.
-        let mut next = Some(render(0));
-        for index in 0..count {
-            let Some(rendering) = next.take() else {
-                break;
-            };
-            let frame = rendering.await.context("rendering a frame")?;
-            if index + 1 < count {
-                next = Some(render(index + 1));
+        self.next_capture_ns += self.frame_period_ns;
+        let wire = encode(&captured, 0, sequence, Encoding::RawGray)?;
+        let clock = self.headset.clock();
+        let sent_ns = clock.now_ns();
+        match self.headset.send_frame(&wire) {
+            FrameSend::Sent => {}
+            FrameSend::DroppedInFlight => {
+                bail!(
+                    "headset {}: frame {sequence} dropped in flight",
+                    self.device_id
+                )
             }
-            let due = started + period.mul_f64(index as f64);
-            self.pump_until(due, &truths, &mut on_update).await?;
-            self.sequence += 1;
-            let gray = Bytes::from(frame.image.data);
-            let captured = CapturedFrame {
-                capture_time_ns: clock.now_ns(),
-                hmd_from_camera: frame.reported_hmd_from_camera,
-                width_px: frame.image.width,
-                height_px: frame.image.height,
-                gray: gray.clone(),
-            };
-            let wire = encode(&captured, 0, self.sequence, Encoding::RawGray)?;
-            on_frame(index, &frame.truth);
-            truths.insert(
-                self.sequence,
-                (frame.truth, frame.reported_hmd_from_camera, gray),
-            );
-            truths.retain(|s, _| *s + 64 > self.sequence);
-            self.headset.send_frame(&wire);
+            FrameSend::TooLarge { bytes, limit } => bail!(
+                "headset {}: frame {sequence} is {bytes} bytes, over the server's {limit}",
+                self.device_id
+            ),
         }
-        // The last updates.
-        let linger = Instant::now() + Duration::from_millis(400);
-        self.pump_until(linger, &truths, &mut on_update).await
-    }
-
-    async fn pump_until(
-        &mut self,
-        until: Instant,
-        truths: &HashMap<u64, (surgnav_sim::FrameTruth, Isometry3<f64>, Bytes)>,
-        on_update: &mut impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
-    ) -> anyhow::Result<()> {
+        let deadline = Instant::now() + ANSWER_TIMEOUT;
         loop {
-            let now = Instant::now();
-            if now >= until {
-                return Ok(());
-            }
-            match tokio::time::timeout(until - now, self.headset.next_event()).await {
-                Err(_) => return Ok(()),
-                Ok(Some(HeadsetEvent::Update(update))) => {
-                    self.latencies_ns.push(update.end_to_end_ns());
+            let event = tokio::time::timeout_at(deadline.into(), self.headset.next_event())
+                .await
+                .map_err(|_| {
+                    anyhow!(
+                        "headset {}: no answer to frame {sequence} in {ANSWER_TIMEOUT:?}",
+                        self.device_id
+                    )
+                })?;
+            match event {
+                Some(HeadsetEvent::Update(update)) => {
+                    if update.update.frame_sequence != sequence {
+                        continue;
+                    }
+                    let round_trip_ns = update.received_ns - sent_ns;
+                    self.latencies_ns.push(round_trip_ns);
                     self.updates += 1;
                     for body in &update.update.bodies {
                         if body.state == surgnav_core::update::TrackingState::Tracked {
                             *self.tracked.entry(body.body_id.clone()).or_default() += 1;
                         }
                     }
-                    if let Some((truth, hmd_from_camera, gray)) =
-                        truths.get(&update.update.frame_sequence)
-                    {
-                        on_update(&update.update, truth);
-                        if let Some(live) = &self.live {
-                            live.publish(
-                                &update.update,
-                                hmd_from_camera,
-                                self.headset.clock().now_ns(),
-                            );
-                        }
-                        self.last_view = Some(LastView {
-                            update: update.update.clone(),
-                            hmd_from_camera: *hmd_from_camera,
-                            gray: gray.clone(),
-                        });
+                    on_update(&update.update, &frame.truth);
+                    if let Some(live) = &self.live {
+                        // The update's age on the simulated clock is its round trip.
+                        let now_ns = update.update.capture_time_ns + round_trip_ns;
+                        live.publish(&update.update, &frame.reported_hmd_from_camera, now_ns);
+                    }
+                    self.last_view = Some(LastView {
+                        update: update.update,
+                        hmd_from_camera: frame.reported_hmd_from_camera,
+                        gray,
+                    });
+                    return Ok(());
+                }
+                Some(HeadsetEvent::Error(e)) => {
+                    tracing::debug!(device = %self.device_id, "server: {}", e.message);
+                    if e.frame_sequence == sequence {
+                        return Ok(());
                     }
                 }
-                Ok(Some(HeadsetEvent::Closed(reason) | HeadsetEvent::Goodbye(reason))) => {
+                Some(HeadsetEvent::Closed(reason) | HeadsetEvent::Goodbye(reason)) => {
                     bail!("headset {}: disconnected: {reason}", self.device_id)
                 }
-                Ok(Some(HeadsetEvent::Error(e))) => {
-                    tracing::debug!(device = %self.device_id, "server: {}", e.message);
-                }
-                Ok(Some(_)) => {}
-                Ok(None) => bail!("headset {}: connection gone", self.device_id),
+                Some(_) => {}
+                None => bail!("headset {}: connection gone", self.device_id),
             }
         }
+    }
+
+    /// Streams every frame of `sim`, each answered before the next.
+    async fn play(
+        &mut self,
+        sim: &Arc<Simulator>,
+        pace: Pace,
+        mut on_update: impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
+    ) -> anyhow::Result<()> {
+        let mut playback = Playback::new(sim, pace);
+        while let Some(frame) = playback.next().await? {
+            self.exchange(frame, &mut on_update).await?;
+        }
+        Ok(())
     }
 }
 
@@ -587,68 +678,33 @@ async fn watch_to_end(
     last.ok_or_else(|| anyhow!("calibration {calibration_id}: no progress reported"))
 }
 
-/// Runs a calibration while `headset` plays `sim`; starts it when
-/// `start_when(truth)` first holds. Returns the finished progress.
+/// Runs a calibration while `headset` plays `sim`: the operator starts it before the first
+/// frame for which `start_when(truth)` holds is sent. Returns the finished progress and, per
+/// update that showed the tool's tip, its distance from the true tip.
 async fn calibrate_during(
     system: &System,
     headset: &mut SimHeadset,
     sim: Arc<Simulator>,
-    fps: f64,
+    pace: Pace,
     request: v1::StartCalibration,
     start_when: impl Fn(&surgnav_sim::FrameTruth) -> bool,
 ) -> anyhow::Result<(v1::CalibrationProgress, Vec<f64>)> {
     let tool_id = request.tool_id.clone();
     let mut tip_errors = Vec::new();
     let mut control = system.control.clone();
-    let (started_tx, started_rx) = tokio::sync::oneshot::channel::<()>();
-    let mut started_tx = Some(started_tx);
-    let operator = {
-        let mut control = control.clone();
-        let start = system.request(request);
-        let watch_request = |id: String| v1::CalibrationRef {
-            session_id: String::new(),
-            calibration_id: id,
-        };
-        let token = format!("Bearer {}", system.operator_token);
-        tokio::spawn(async move {
-            if started_rx.await.is_err() {
-                return Err(anyhow!(
-                    "the scenario ended before the calibration could start"
-                ));
-            }
+    let mut calibration_id = None;
+    let mut playback = Playback::new(&sim, pace);
+    while let Some(frame) = playback.next().await? {
+        if calibration_id.is_none() && start_when(&frame.truth) {
             let progress = control
-                .start_calibration(start)
+                .start_calibration(system.request(request.clone()))
                 .await
                 .map_err(grpc)?
                 .into_inner();
-            let mut watch = tonic::Request::new(watch_request(progress.calibration_id.clone()));
-            if let Ok(value) = token.parse() {
-                watch.metadata_mut().insert("authorization", value);
-            }
-            let mut stream = control
-                .watch_calibration(watch)
-                .await
-                .map_err(grpc)?
-                .into_inner();
-            let mut last = progress;
-            while let Some(p) = stream.message().await.map_err(grpc)? {
-                last = p;
-            }
-            Ok(last)
-        })
-    };
-    headset
-        .play(
-            &sim,
-            fps,
-            |_, truth| {
-                if start_when(truth) {
-                    if let Some(tx) = started_tx.take() {
-                        let _ = tx.send(());
-                    }
-                }
-            },
-            |update, truth| {
+            calibration_id = Some(progress.calibration_id);
+        }
+        headset
+            .exchange(frame, |update, truth| {
                 // Once calibrated, the tip the headset is shown against the true tip, both in
                 // the headset's world: what the calibration is worth, in any body frame.
                 let shown = update
@@ -659,19 +715,14 @@ async fn calibrate_during(
                 if let (Some(shown), Some(true_tip)) = (shown, tip_truth(truth, &tool_id)) {
                     tip_errors.push((Point3::from(shown.translation.vector) - true_tip).norm());
                 }
-            },
-        )
-        .await?;
-    drop(started_tx);
-    let progress = operator.await.context("operator task")??;
-    if matches!(
-        progress.phase(),
-        v1::CalibrationPhase::WaitingForTool | v1::CalibrationPhase::Capturing
-    ) {
-        // The scenario ended before the window did: wait for the verdict.
-        let progress = watch_to_end(&mut control, system, &progress.calibration_id).await?;
-        return Ok((progress, tip_errors));
+            })
+            .await?;
     }
+    let calibration_id = calibration_id.ok_or_else(|| {
+        anyhow!("calibration of {tool_id}: the scenario ended before it could start")
+    })?;
+    // Its window closed on one of the frames sent, or it waits for the verdict.
+    let progress = watch_to_end(&mut control, system, &calibration_id).await?;
     Ok((progress, tip_errors))
 }
 
@@ -684,6 +735,46 @@ fn calibration_result(progress: &v1::CalibrationProgress) -> anyhow::Result<v1::
             progress.failure
         )
     })
+}
+
+/// A landmark capture call in flight (it answers once the capture has finished).
+type CaptureTask = JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>;
+
+/// How long a capture whose window has closed may take to answer before the next landmark's
+/// capture counts it as still running.
+const CAPTURE_REPLY_GRACE: Duration = Duration::from_secs(5);
+
+/// Calls `CaptureLandmark` and returns once the server is collecting for it (or the call has
+/// already answered), so the capture sees the very next frame the headset sends.
+async fn start_capture(
+    system: &System,
+    request: tonic::Request<v1::CaptureLandmark>,
+) -> anyhow::Result<CaptureTask> {
+    let tool_id = request.get_ref().tool_id.clone();
+    let mut control = system.control.clone();
+    let task = tokio::spawn(async move {
+        control
+            .capture_landmark(request)
+            .await
+            .map(tonic::Response::into_inner)
+    });
+    let mut control = system.control.clone();
+    let deadline = Instant::now() + ANSWER_TIMEOUT;
+    while !task.is_finished() {
+        let session = control
+            .get_session(system.request(v1::GetSessionRequest::default()))
+            .await
+            .map_err(grpc)?
+            .into_inner();
+        if session.active.iter().any(|step| step.tool_id == tool_id) {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("the capture with {tool_id} did not start in {ANSWER_TIMEOUT:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    Ok(task)
 }
 
 /// Runs the whole procedure and measures it.
@@ -702,7 +793,8 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     };
     let mut headsets = Vec::new();
     for i in 0..options.headsets {
-        let mut headset = SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera).await?;
+        let mut headset =
+            SimHeadset::connect(&system, &format!("hmd-{}", i + 1), &camera, options.fps).await?;
         if i == 0 {
             headset.live = options.live_view.clone();
         }
@@ -761,7 +853,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         &system,
         &mut headsets[0],
         Arc::clone(&sim),
-        options.fps,
+        options.pace(),
         v1::StartCalibration {
             tool_id: "pointer_80".to_owned(),
             method: v1::CalibrationMethod::Pivot.into(),
@@ -809,7 +901,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         &system,
         &mut headsets[0],
         Arc::clone(&sim),
-        options.fps,
+        options.pace(),
         v1::StartCalibration {
             tool_id: "catheter".to_owned(),
             method: v1::CalibrationMethod::Calibrator.into(),
@@ -875,71 +967,59 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         .map(|l| l.name.clone())
         .collect();
     let captures = {
-        let mut tasks: Vec<(
-            String,
-            JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>,
-        )> = Vec::new();
-        let mut current: Option<String> = None;
-        let mut skipped: Vec<String> = Vec::new();
         // Long enough for the server's sample minimum at this frame rate, with a few frames
         // to spare for those where a body is not measured.
         let min_samples = surgnav_core::registration::capture::CaptureConfig::default().min_samples;
         let capture_s =
             (options.landmark_dwell_s * 0.3).max((min_samples + 4) as f64 / options.fps);
-        let settle = Duration::from_secs_f64(options.landmark_dwell_s * 0.1);
-        let control = system.control.clone();
-        let token = format!("Bearer {}", system.operator_token);
-        headsets[0]
-            .play(
-                &sim,
-                options.fps,
-                |_, truth| {
-                    let now = label(truth, LANDMARK_POINTER).filter(|l| names.contains(l));
-                    // One capture at a time, as an operator does: a landmark reached while the
-                    // previous capture still runs is skipped (and reported).
-                    let idle = tasks.last().is_none_or(|(_, t)| t.is_finished());
-                    if now.is_some() && now != current && !idle {
-                        skipped.push(now.clone().unwrap_or_default());
-                    }
-                    if now.is_some() && now != current && idle {
-                        let landmark = now.clone().unwrap_or_default();
-                        let mut control = control.clone();
-                        let mut request = tonic::Request::new(v1::CaptureLandmark {
-                            landmark_id: landmark.clone(),
-                            tool_id: LANDMARK_POINTER.to_owned(),
-                            device_id: "hmd-1".to_owned(),
-                            duration_s: capture_s,
-                            ..Default::default()
-                        });
-                        if let Ok(value) = token.parse() {
-                            request.metadata_mut().insert("authorization", value);
+        // The operator waits for the hand to settle on a landmark before capturing it.
+        let settle_frames = (options.landmark_dwell_s * 0.1 * options.fps).round() as usize;
+        let mut results: Vec<(String, Result<v1::LandmarkCapture, tonic::Status>)> = Vec::new();
+        let mut running: Option<(String, CaptureTask)> = None;
+        // The landmark the pointer is on, and the frame it arrived on, until it is captured.
+        let mut current: Option<String> = None;
+        let mut waiting: Option<(String, usize)> = None;
+        let mut playback = Playback::new(&sim, options.pace());
+        while let Some(frame) = playback.next().await? {
+            let now = label(&frame.truth, LANDMARK_POINTER).filter(|l| names.contains(l));
+            if now != current {
+                waiting = now.clone().map(|landmark| (landmark, frame.index));
+                current = now;
+            }
+            if let Some((landmark, _)) =
+                waiting.take_if(|(_, arrived)| frame.index >= *arrived + settle_frames)
+            {
+                // One capture at a time, as an operator does: a landmark reached while the
+                // previous capture still runs is skipped (and reported).
+                if let Some((previous, mut task)) = running.take() {
+                    match tokio::time::timeout(CAPTURE_REPLY_GRACE, &mut task).await {
+                        Ok(result) => results.push((previous, result.context("capture task")?)),
+                        Err(_) => {
+                            running = Some((previous, task));
+                            results.push((
+                                landmark.clone(),
+                                Err(tonic::Status::aborted(
+                                    "skipped: the previous capture was still running",
+                                )),
+                            ));
                         }
-                        tasks.push((
-                            landmark,
-                            tokio::spawn(async move {
-                                tokio::time::sleep(settle).await;
-                                control
-                                    .capture_landmark(request)
-                                    .await
-                                    .map(tonic::Response::into_inner)
-                            }),
-                        ));
                     }
-                    current = now;
-                },
-                |_, _| {},
-            )
-            .await?;
-        let mut results = Vec::new();
-        for landmark in skipped {
-            results.push((
-                landmark,
-                Err(tonic::Status::aborted(
-                    "skipped: the previous capture was still running",
-                )),
-            ));
+                }
+                if running.is_none() {
+                    let request = system.request(v1::CaptureLandmark {
+                        landmark_id: landmark.clone(),
+                        tool_id: LANDMARK_POINTER.to_owned(),
+                        device_id: headsets[0].device_id.clone(),
+                        duration_s: capture_s,
+                        ..Default::default()
+                    });
+                    let task = start_capture(&system, request).await?;
+                    running = Some((landmark, task));
+                }
+            }
+            headsets[0].exchange(frame, |_, _| {}).await?;
         }
-        for (landmark, task) in tasks {
+        if let Some((landmark, task)) = running {
             results.push((landmark, task.await.context("capture task")?));
         }
         results
@@ -1043,58 +1123,52 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                 .ok_or_else(|| anyhow!("the insertion scene has no image pose"))?;
             let entry = trajectory.entry_mm;
             let exit = trajectory.exit_mm;
-            let fps = options.fps;
+            let pace = options.pace();
             plays.push(tokio::spawn(async move {
                 let mut entry_errors = Vec::new();
                 let mut exit_errors = Vec::new();
                 let mut axis_errors = Vec::new();
                 let mut registered = 0usize;
                 let result = headset
-                    .play(
-                        &sim,
-                        fps,
-                        |_, _| {},
-                        |update, truth| {
-                            let Some(hmd_from_image) = update.hmd_from_image else {
-                                return;
-                            };
-                            registered += 1;
-                            let Some(tip) = update
-                                .tools
-                                .iter()
-                                .find(|t| t.tool_id == "catheter")
-                                .and_then(|t| t.hmd_from_tip)
-                            else {
-                                return;
-                            };
-                            let Some(true_tip) = tip_truth(truth, "catheter") else {
-                                return;
-                            };
-                            let shown_tip = Point3::from(tip.translation.vector);
-                            // What a hand that lines up the shown tip with the
-                            // shown target misses by: the relative display error.
-                            let miss = |target: &Point3<f64>| {
-                                ((shown_tip - hmd_from_image * target)
-                                    - (true_tip - hmd_from_image_true * target))
-                                    .norm()
-                            };
-                            entry_errors.push(miss(&entry));
-                            exit_errors.push(miss(&exit));
-                            let axis = |tip: &Point3<f64>, a: Point3<f64>, b: Point3<f64>| {
-                                let d = (b - a).normalize();
-                                let v = tip - a;
-                                (v - d * v.dot(&d)).norm()
-                            };
-                            let shown =
-                                axis(&shown_tip, hmd_from_image * entry, hmd_from_image * exit);
-                            let real = axis(
-                                &true_tip,
-                                hmd_from_image_true * entry,
-                                hmd_from_image_true * exit,
-                            );
-                            axis_errors.push((shown - real).abs());
-                        },
-                    )
+                    .play(&sim, pace, |update, truth| {
+                        let Some(hmd_from_image) = update.hmd_from_image else {
+                            return;
+                        };
+                        registered += 1;
+                        let Some(tip) = update
+                            .tools
+                            .iter()
+                            .find(|t| t.tool_id == "catheter")
+                            .and_then(|t| t.hmd_from_tip)
+                        else {
+                            return;
+                        };
+                        let Some(true_tip) = tip_truth(truth, "catheter") else {
+                            return;
+                        };
+                        let shown_tip = Point3::from(tip.translation.vector);
+                        // What a hand that lines up the shown tip with the
+                        // shown target misses by: the relative display error.
+                        let miss = |target: &Point3<f64>| {
+                            ((shown_tip - hmd_from_image * target)
+                                - (true_tip - hmd_from_image_true * target))
+                                .norm()
+                        };
+                        entry_errors.push(miss(&entry));
+                        exit_errors.push(miss(&exit));
+                        let axis = |tip: &Point3<f64>, a: Point3<f64>, b: Point3<f64>| {
+                            let d = (b - a).normalize();
+                            let v = tip - a;
+                            (v - d * v.dot(&d)).norm()
+                        };
+                        let shown = axis(&shown_tip, hmd_from_image * entry, hmd_from_image * exit);
+                        let real = axis(
+                            &true_tip,
+                            hmd_from_image_true * entry,
+                            hmd_from_image_true * exit,
+                        );
+                        axis_errors.push((shown - real).abs());
+                    })
                     .await;
                 (
                     headset,
@@ -1251,7 +1325,7 @@ impl Report {
         }
         let _ = writeln!(
             s,
-            "\nEnd-to-end latency (capture to update on the headset): p50 {:.1} ms, p99 {:.1} ms over {} updates",
+            "\nRound trip (frame sent to its update received, lockstep): p50 {:.1} ms, p99 {:.1} ms over {} updates",
             self.latency.p50_ms, self.latency.p99_ms, self.latency.updates
         );
         if !self.snapshots.is_empty() {

@@ -30,6 +30,8 @@ async fn two_headsets_through_the_network_calibrate_register_and_guide_an_insert
     options.headsets = 2;
     options.trajectories = Some(1);
     options.fps = 10.0;
+    // Lockstep on the simulated clock: as fast as the server answers, the same frames at any speed.
+    options.real_time = false;
     options.supersample = 2;
     options.pivot_s = 6.0;
     options.calibrator_s = 9.0;
