@@ -3,7 +3,10 @@
 #  - surgnav-core does no IO: no async runtime, network or RPC crate in its
 #    dependency tree;
 #  - only surgnav-proto knows protobuf: neither surgnav-core nor
-#    surgnav-config depends on prost or tonic.
+#    surgnav-config depends on prost or tonic;
+#  - the thin headset client, built with its default features, links no
+#    OpenCV and no simulator (the synthetic camera is its feature `sim`);
+#  - the frame-sequence format knows no simulator, no vision and no network.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -23,8 +26,10 @@ io_crates='tokio|mio|quinn|quinn-proto|tonic|hyper|h2|socket2|async-std|smol|req
 check surgnav-core "$io_crates|prost" "the navigation core does no IO and knows no wire format"
 check surgnav-config "$io_crates|prost" "configuration knows no network and no wire format"
 check surgnav-vision "$io_crates|prost" "detection and pose do no IO and know no wire format"
+check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
+check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config and surgnav-vision are free of IO runtimes and protobuf"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV"
 fi
 exit $status

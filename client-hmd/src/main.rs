@@ -1,8 +1,8 @@
 //! `surgnav-hmd`: the headset thin client, here as a headless streamer for
 //! tests, benchmarks and the demo. Its camera is a frame-sequence folder
-//! (`--replay DIR`, server/sim/FORMAT.md) or the synthetic headset camera
+//! (`--replay DIR`, proto/sequence/FORMAT.md) or the synthetic headset camera
 //! (`--sim SCENARIO --config APP.toml [-- SIMULATOR OPTIONS]`), rendered in
-//! memory by surgnav-sim.
+//! memory by surgnav-sim when built with the feature `sim`.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -10,14 +10,18 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{CommandFactory, FromArgMatches, Parser, ValueEnum};
+use clap::{Parser, ValueEnum};
 use surgnav_hmd::client::{HeadsetConfig, client_endpoint};
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, stream};
-use surgnav_hmd::source::{CameraSource, ReplaySource, SimSource};
+use surgnav_hmd::source::{CameraSource, ReplaySource};
 use surgnav_hmd::{Fingerprint, Pairing};
-use surgnav_sim::ScenarioKind;
-use surgnav_sim::cli::SimArgs;
+
+/// A `--sim` scenario: one the simulator knows, or without the simulator any name (refused).
+#[cfg(feature = "sim")]
+type Scenario = surgnav_hmd::source::surgnav_sim::ScenarioKind;
+#[cfg(not(feature = "sim"))]
+type Scenario = String;
 
 #[derive(Parser)]
 #[command(name = "surgnav-hmd", version, about = "surgnav headset thin client")]
@@ -41,7 +45,7 @@ struct Cli {
     #[arg(long, default_value = "")]
     session: String,
     /// Camera: a frame-sequence folder (frames.jsonl and PNG frames,
-    /// server/sim/FORMAT.md), each frame sent with its recorded pose.
+    /// proto/sequence/FORMAT.md), each frame sent with its recorded pose.
     #[arg(long, conflicts_with_all = ["sim", "webcam"])]
     replay: Option<PathBuf>,
     /// Camera: a V4L2 webcam (e.g. /dev/video0), for bench tests without a
@@ -60,8 +64,9 @@ struct Cli {
     /// --config), sending the pose and intrinsics the simulated headset
     /// reports. Frames are rendered on a thread, in order, at most two
     /// ahead; when rendering is slower than --fps the stream is too.
-    #[arg(long, value_enum, value_name = "SCENARIO", requires = "config")]
-    sim: Option<ScenarioKind>,
+    /// Needs a build with the feature `sim` (`cargo build -p surgnav-hmd --features sim`).
+    #[arg(long, value_name = "SCENARIO", requires = "config")]
+    sim: Option<Scenario>,
     /// Application configuration of the --sim scene (markers, bodies, tools).
     #[arg(long, requires = "sim")]
     config: Option<PathBuf>,
@@ -121,7 +126,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --pair, or --server with --fingerprint"),
     };
     let source: Box<dyn CameraSource> = match (cli.sim, &cli.config, &cli.replay) {
-        (Some(scenario), Some(config), _) => Box::new(sim_source(
+        #[cfg(feature = "sim")]
+        (Some(scenario), Some(config), _) => Box::new(sim::source(
             scenario,
             config,
             cli.frames,
@@ -129,6 +135,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             &cli.sim_options,
             cli.r#loop,
         )?),
+        #[cfg(not(feature = "sim"))]
+        (Some(_), Some(_), _) => anyhow::bail!(
+            "this surgnav-hmd was built without the simulated camera: build it with `cargo build -p surgnav-hmd --features sim` for --sim"
+        ),
         (_, _, Some(folder)) => Box::new(
             ReplaySource::open(folder, cli.r#loop)
                 .with_context(|| format!("opening the replay {}", folder.display()))?,
@@ -219,62 +229,70 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     })
 }
 
-/// The synthetic headset camera: `scenario` of `config`, with the simulator
-/// options `surgnav-server sim` takes (parsed by its own `SimArgs`, so names,
-/// defaults and checks are the same), `frames` long at `fps`.
-fn sim_source(
-    scenario: ScenarioKind,
-    config: &std::path::Path,
-    frames: Option<u64>,
-    fps: Option<f64>,
-    options: &[String],
-    looping: bool,
-) -> anyhow::Result<SimSource> {
-    #[derive(Parser)]
-    #[command(
-        name = "surgnav-hmd",
-        about = "Simulator options of surgnav-hmd --sim (those of surgnav-server sim)",
-        override_usage = "surgnav-hmd --sim SCENARIO --config APP.toml [OPTIONS] -- [SIMULATOR OPTIONS]"
-    )]
-    struct SimCommand {
-        #[command(flatten)]
-        args: SimArgs,
+#[cfg(feature = "sim")]
+mod sim {
+    use clap::{CommandFactory, FromArgMatches, Parser, ValueEnum};
+    use surgnav_hmd::source::SimSource;
+    use surgnav_hmd::source::surgnav_sim::ScenarioKind;
+    use surgnav_hmd::source::surgnav_sim::cli::SimArgs;
+
+    /// The synthetic headset camera: `scenario` of `config`, with the simulator
+    /// options `surgnav-server sim` takes (parsed by its own `SimArgs`, so names,
+    /// defaults and checks are the same), `frames` long at `fps`.
+    pub fn source(
+        scenario: ScenarioKind,
+        config: &std::path::Path,
+        frames: Option<u64>,
+        fps: Option<f64>,
+        options: &[String],
+        looping: bool,
+    ) -> anyhow::Result<SimSource> {
+        #[derive(Parser)]
+        #[command(
+            name = "surgnav-hmd",
+            about = "Simulator options of surgnav-hmd --sim (those of surgnav-server sim)",
+            override_usage = "surgnav-hmd --sim SCENARIO --config APP.toml [OPTIONS] -- [SIMULATOR OPTIONS]"
+        )]
+        struct SimCommand {
+            #[command(flatten)]
+            args: SimArgs,
+        }
+        // The scenario, configuration, length and rate are this command's;
+        // --out has no use (frames stay in memory).
+        let command = ["scenario", "config", "out", "frames", "fps"]
+            .into_iter()
+            .fold(SimCommand::command(), |command, id| {
+                command.mut_arg(id, |arg| arg.hide(true))
+            });
+        let mut argv: Vec<std::ffi::OsString> = vec![
+            "surgnav-hmd".into(),
+            scenario.name().into(),
+            "--config".into(),
+            config.into(),
+            "--out".into(),
+            "unused".into(),
+        ];
+        if let Some(frames) = frames {
+            argv.extend(["--frames".into(), frames.to_string().into()]);
+        }
+        if let Some(fps) = fps {
+            argv.extend(["--fps".into(), fps.to_string().into()]);
+        }
+        argv.extend(options.iter().map(Into::into));
+        let parsed = command
+            .try_get_matches_from(argv)
+            .and_then(|matches| SimArgs::from_arg_matches(&matches));
+        let args = match parsed {
+            Ok(args) => args,
+            Err(e) if !e.use_stderr() => e.exit(),
+            Err(e) => anyhow::bail!("simulator options: {e}"),
+        };
+        let simulator = args.simulator()?;
+        let camera = args
+            .camera
+            .to_possible_value()
+            .map_or_else(String::new, |v| v.get_name().to_owned());
+        let name = format!("sim {} {camera}", args.scenario.name());
+        Ok(SimSource::new(simulator, name, looping)?)
     }
-    // The scenario, configuration, length and rate are this command's;
-    // --out has no use (frames stay in memory).
-    let command = ["scenario", "config", "out", "frames", "fps"]
-        .into_iter()
-        .fold(SimCommand::command(), |command, id| {
-            command.mut_arg(id, |arg| arg.hide(true))
-        });
-    let mut argv: Vec<std::ffi::OsString> = vec![
-        "surgnav-hmd".into(),
-        scenario.name().into(),
-        "--config".into(),
-        config.into(),
-        "--out".into(),
-        "unused".into(),
-    ];
-    if let Some(frames) = frames {
-        argv.extend(["--frames".into(), frames.to_string().into()]);
-    }
-    if let Some(fps) = fps {
-        argv.extend(["--fps".into(), fps.to_string().into()]);
-    }
-    argv.extend(options.iter().map(Into::into));
-    let parsed = command
-        .try_get_matches_from(argv)
-        .and_then(|matches| SimArgs::from_arg_matches(&matches));
-    let args = match parsed {
-        Ok(args) => args,
-        Err(e) if !e.use_stderr() => e.exit(),
-        Err(e) => anyhow::bail!("simulator options: {e}"),
-    };
-    let simulator = args.simulator()?;
-    let camera = args
-        .camera
-        .to_possible_value()
-        .map_or_else(String::new, |v| v.get_name().to_owned());
-    let name = format!("sim {} {camera}", args.scenario.name());
-    Ok(SimSource::new(simulator, name, looping)?)
 }

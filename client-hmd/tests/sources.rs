@@ -7,10 +7,12 @@
 use std::path::{Path, PathBuf};
 
 use clap::Parser;
-use surgnav_hmd::source::{CameraSource, ReplaySource, SimSource};
+#[cfg(feature = "sim")]
+use surgnav_hmd::source::SimSource;
+use surgnav_hmd::source::{CameraSource, ReplaySource};
+use surgnav_sequence::records::FrameRecord;
+use surgnav_sequence::{load_gray, read_frames};
 use surgnav_sim::cli::SimArgs;
-use surgnav_sim::format::FrameRecord;
-use surgnav_sim::read::{load_gray, read_frames};
 use surgnav_sim::{Scene, Simulator};
 
 /// The simulator's frame rate by default (`surgnav-server sim --fps`).
@@ -58,6 +60,7 @@ fn write_sequence(out: &Path) {
     surgnav_sim::cli::run(&sim_args(out, 3)).unwrap();
 }
 
+#[cfg(feature = "sim")]
 fn simulator(frames: usize) -> Simulator {
     let args = sim_args(Path::new("unused"), frames);
     let app = surgnav_config::load(&args.config).unwrap();
@@ -186,6 +189,7 @@ fn a_missing_folder_names_frames_jsonl() {
     );
 }
 
+#[cfg(feature = "sim")] // the simulated camera source
 #[test]
 fn the_sim_source_sends_the_reported_pose_and_intrinsics_not_the_truth() {
     const FRAMES: usize = 2;
@@ -213,6 +217,7 @@ fn the_sim_source_sends_the_reported_pose_and_intrinsics_not_the_truth() {
     assert!(source.next_frame(0).unwrap().is_none());
 }
 
+#[cfg(feature = "sim")] // the simulated camera source
 #[test]
 fn a_looping_sim_source_starts_the_scenario_again() {
     let reference = simulator(1);

@@ -1,5 +1,5 @@
 //! The offline tracker, `surgnav-server track`: the live server's pipeline
-//! run over a recorded frame-sequence folder (server/sim/FORMAT.md), so a
+//! run over a recorded frame-sequence folder (proto/sequence/FORMAT.md), so a
 //! lab can track its own recordings and compare them with ground truth.
 //!
 //! Output: JSON lines, one per frame and configured body, in frame order:
@@ -18,8 +18,8 @@ use anyhow::Context;
 use serde_json::{Value, json};
 use surgnav_config::Application;
 use surgnav_core::update::TrackingState;
-use surgnav_sim::format::matrix_from_isometry;
-use surgnav_sim::read::{RecordedFrame, load_camera_frame, read_frames};
+use surgnav_sequence::records::matrix_from_isometry;
+use surgnav_sequence::{RecordedFrame, load_camera_frame, read_frames};
 use surgnav_vision::TrackerOptions;
 
 use crate::pipeline::{Pipeline, PipelineOutput};

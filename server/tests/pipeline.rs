@@ -6,9 +6,9 @@ use std::path::Path;
 
 use clap::Parser;
 use surgnav_core::frame::CameraFrame;
+use surgnav_sequence::{load_camera_frame, read_frames};
 use surgnav_server::pipeline::Pipeline;
 use surgnav_sim::cli::SimArgs;
-use surgnav_sim::read::{load_camera_frame, read_frames};
 use surgnav_vision::TrackerOptions;
 
 #[derive(Parser)]

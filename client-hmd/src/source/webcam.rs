@@ -5,7 +5,7 @@
 //!
 //! A webcam knows neither its intrinsics nor its pose:
 //! - intrinsics come from a calibration file (the `{"intrinsics": …,
-//!   "distortion": …}` object of `server/sim/FORMAT.md`, as in a sequence's
+//!   "distortion": …}` object of `proto/sequence/FORMAT.md`, as in a sequence's
 //!   `reported_intrinsics`) or, uncalibrated, from a horizontal field of
 //!   view (no distortion: fine for trying things out, not for accuracy);
 //!   with a file, the capture size is the calibration's;
@@ -28,7 +28,7 @@ use linuxvideo::{BufType, CapabilityFlags, Device, Fract};
 use nalgebra::Isometry3;
 use serde::Deserialize;
 use surgnav_core::camera::Intrinsics;
-use surgnav_sim::format::{DistortionRecord, IntrinsicsRecord, intrinsics_from_records};
+use surgnav_sequence::records::{DistortionRecord, IntrinsicsRecord, intrinsics_from_records};
 
 use super::convert::{CaptureFormat, ConvertError, to_gray};
 use super::{CameraSource, CameraSpec, CapturedFrame, SourceError};

@@ -20,7 +20,7 @@ use crate::scene::{ScenarioKind, ScenarioSettings, Scene};
 use crate::settings::{HeadsetErrors, RenderSettings, SimSettings};
 use crate::sim::Simulator;
 
-/// Writes a synthetic headset-camera frame sequence (see server/sim/FORMAT.md).
+/// Writes a synthetic headset-camera frame sequence (see proto/sequence/FORMAT.md).
 #[derive(Debug, Clone, clap::Args)]
 pub struct SimArgs {
     /// The scripted motion.

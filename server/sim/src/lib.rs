@@ -4,7 +4,7 @@
 //! wearer's head, a textured background) is rendered by a [`Simulator`] into [`SimFrame`]s: an
 //! 8-bit grey image, what the headset would report with it (`hmd_from_camera`, intrinsics), and
 //! the exact truth (the camera's and every body's pose, every marker's corners in pixels).
-//! [`format::write_sequence`] writes a frame-sequence folder (`FORMAT.md`); [`cli`] is the
+//! [`format::write_sequence`] writes a frame-sequence folder (`surgnav-sequence`); [`cli`] is the
 //! `surgnav-server sim` command.
 //!
 //! Conventions: lengths mm, times ns (`i64`) at the API and s (`f64`) inside motions, transforms
@@ -26,7 +26,6 @@ pub mod format;
 mod image;
 pub mod markers;
 pub mod motion;
-pub mod read;
 mod render;
 pub mod scene;
 mod settings;
@@ -56,7 +55,7 @@ pub fn sequence_details(
         ("true_intrinsics", sim.true_intrinsics()),
         ("reported_intrinsics", sim.reported_intrinsics()),
     ] {
-        let (i, d) = format::intrinsics_records(k);
+        let (i, d) = surgnav_sequence::records::intrinsics_records(k);
         details.insert(key.into(), json!({ "intrinsics": i, "distortion": d }));
     }
     let bodies: Vec<Value> = sim
@@ -76,7 +75,7 @@ pub fn sequence_details(
                         "id": marker.id,
                         "configured_edge_mm": marker.edge_mm,
                         "printed_edge_mm": sim.printed_edge_mm(b, m),
-                        "body_from_marker": format::matrix_from_isometry(&marker.body_from_marker),
+                        "body_from_marker": surgnav_sequence::records::matrix_from_isometry(&marker.body_from_marker),
                     })
                 })
                 .collect();
@@ -94,7 +93,7 @@ pub fn sequence_details(
             sim.scene()
                 .hmd_from_image
                 .as_ref()
-                .map(format::matrix_from_isometry)
+                .map(surgnav_sequence::records::matrix_from_isometry)
         ),
     );
     details.insert("scene".into(), serde_json::to_value(sim.scene())?);

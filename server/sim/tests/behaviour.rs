@@ -5,7 +5,9 @@ mod common;
 
 use common::*;
 use nalgebra::Point3;
-use surgnav_sim::format::{FrameRecord, GroundTruthRecord, SequenceRecord, isometry_from_matrix};
+use surgnav_sequence::records::{
+    FrameRecord, GroundTruthRecord, SequenceRecord, isometry_from_matrix,
+};
 use surgnav_sim::motion::Motion;
 use surgnav_sim::{HeadsetErrors, ScenarioKind, ScenarioSettings, Scene, SimSettings, Simulator};
 

@@ -3,8 +3,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests
 
 use clap::Parser;
+use surgnav_sequence::{load_gray, read_frames};
 use surgnav_sim::cli::{SimArgs, run};
-use surgnav_sim::read::{load_gray, read_frames};
 
 #[derive(Parser)]
 struct Command {

@@ -12,7 +12,7 @@ use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
 use surgnav_core::geometry::rigid_from_row_major;
 
-use crate::format::{FrameRecord, intrinsics_from_records};
+use crate::records::{FrameRecord, intrinsics_from_records};
 
 /// One frame as recorded: what the headset sent with it, and where its
 /// pixels are.
