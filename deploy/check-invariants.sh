@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Checks the architecture's dependency invariants (ARCHITECTURE.md):
-#  - surgnav-core does no IO: no async runtime, network or RPC crate in its
-#    dependency tree;
+#  - surgnav-core, surgnav-vision and surgnav-engine do no IO: no async
+#    runtime, network or RPC crate in their dependency trees; the evaluation
+#    drives the engine without the server;
 #  - only surgnav-proto knows protobuf: neither surgnav-core nor
 #    surgnav-config depends on prost or tonic;
 #  - the thin headset client, built with its default features, links no
@@ -26,10 +27,12 @@ io_crates='tokio|mio|quinn|quinn-proto|tonic|hyper|h2|socket2|async-std|smol|req
 check surgnav-core "$io_crates|prost" "the navigation core does no IO and knows no wire format"
 check surgnav-config "$io_crates|prost" "configuration knows no network and no wire format"
 check surgnav-vision "$io_crates|prost" "detection and pose do no IO and know no wire format"
+check surgnav-engine "$io_crates|prost|prost-types|surgnav-proto" "the navigation engine does no IO and knows no wire format"
+check surgnav-eval "$io_crates|prost|surgnav-server" "the evaluation drives the engine, not the server"
 check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
 check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV"
 fi
 exit $status

@@ -1,11 +1,10 @@
 //! The edge server's shells: the operator's gRPC control service and the
 //! QUIC headset endpoint. They move bytes and hold connections; every
-//! navigation decision is made in `surgnav-core` and `surgnav-vision`, and
-//! every frame goes through [`pipeline::Pipeline`] behind
-//! [`stream::FrameProcessor`].
+//! navigation decision is made in the IO-free `surgnav-engine` (over
+//! `surgnav-core` and `surgnav-vision`), and every frame goes through
+//! [`pipeline::Pipeline`] behind [`stream::FrameProcessor`].
 
 pub mod auth;
-pub mod calibration_views;
 pub mod control;
 pub mod pipeline;
 pub mod session;

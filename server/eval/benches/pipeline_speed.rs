@@ -1,4 +1,4 @@
-//! Per-frame cost and accuracy of the server's frame pipeline (`surgnav_server::pipeline::Pipeline`,
+//! Per-frame cost and accuracy of the server's frame pipeline (`surgnav_engine::pipeline::Pipeline`,
 //! the code every headset's frames go through) on the ventricular-catheter application's whole
 //! configuration (7 bodies, 7 markers), on `surgnav-sim` frames of two procedures (landmark
 //! capture with the 50 mm pointer, catheter insertion), at 1280x720 and 1920x1080.
@@ -26,7 +26,7 @@ use std::time::Instant;
 
 use bytes::Bytes;
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
-use surgnav_server::pipeline::Pipeline;
+use surgnav_engine::pipeline::Pipeline;
 use surgnav_sim::camera::CameraPreset;
 use surgnav_sim::{ScenarioKind, ScenarioSettings, Scene, SimFrame, SimSettings};
 use surgnav_vision::{Search, TrackerOptions};

@@ -1,5 +1,5 @@
 //! Renders frames and measures every body in them with each tracking variant, on the same
-//! frames: ours through the server's own pipeline (`surgnav_server::pipeline::Pipeline`, raw
+//! frames: ours through the server's own pipeline (`surgnav_engine::pipeline::Pipeline`, raw
 //! unsmoothed measurements), an ablation of ours without the prior that resolves the planar
 //! ambiguity, and the published tracker ([`crate::published`]).
 
@@ -7,7 +7,7 @@ use bytes::Bytes;
 use nalgebra::Isometry3;
 use surgnav_config::Application;
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
-use surgnav_server::pipeline::Pipeline;
+use surgnav_engine::pipeline::Pipeline;
 use surgnav_sim::{FrameTruth, Simulator};
 use surgnav_vision::{GrayImageView, Tracker, TrackerOptions};
 

@@ -533,7 +533,7 @@ pub fn uncertain_session(
     let setup = |e: String| EvalError::Setup(e);
     let tracked = scenes::tracker_app(&input.app);
     let names: Vec<&str> = tracked.bodies.iter().map(|b| b.name.as_str()).collect();
-    let mut pipeline = surgnav_server::pipeline::Pipeline::new(
+    let mut pipeline = surgnav_engine::pipeline::Pipeline::new(
         &tracked,
         surgnav_vision::TrackerOptions::default(),
     )

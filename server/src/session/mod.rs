@@ -2,7 +2,8 @@
 //! (tool calibrations, landmark captures, the registration), shared by every
 //! headset of a session and kept across restarts.
 //!
-//! - [`state`]: the pure session state machine, fed with raw measurements.
+//! - [`state`]: the pure session state machine, fed with raw measurements
+//!   (`surgnav_engine::session`; the device steps are the engine's too).
 //! - [`store`]: session files, written atomically.
 //! - [`devices`]: device files (sessions joined, accepted intrinsics and time offset), written
 //!   atomically, and the registry the stream server and the hub share.
@@ -11,12 +12,12 @@
 
 mod commands;
 pub mod device_hub;
-pub mod device_steps;
 pub mod devices;
 pub mod hub;
-pub mod print_scale_step;
-pub mod state;
 pub mod store;
+
+pub use surgnav_engine::session as state;
+pub use surgnav_engine::{device_steps, print_scale_step};
 
 pub use hub::{SessionHub, SessionProcessor};
 pub use state::{NavigationSession, SessionConfig, SessionError};

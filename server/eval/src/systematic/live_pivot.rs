@@ -1,5 +1,5 @@
 //! The live server's pivot step on the bench's frames: the tracked poses of each condition are
-//! fed, frame by frame, to a `surgnav_server::session::NavigationSession` (the session state the
+//! fed, frame by frame, to a `surgnav_engine::session::NavigationSession` (the session state the
 //! server runs), which collects them and solves the pivot as it does live: relative to the
 //! static reference when it is seen with the pointer in enough frames, else in the headset's
 //! world. The world rows are the same frames with the reference left out of what the session is
@@ -19,8 +19,8 @@ use nalgebra::{Isometry3, Vector3};
 use surgnav_config::{Application, Capture, Shaft, Tip, TipCalibration, Tool};
 use surgnav_core::calibration::reference_pivot::PivotFrame;
 use surgnav_core::session::{Method, Outcome, Phase, StepKind};
-use surgnav_server::session::state::Observation;
-use surgnav_server::session::{NavigationSession, SessionConfig};
+use surgnav_engine::session::Observation;
+use surgnav_engine::session::{NavigationSession, SessionConfig};
 
 use super::bench::{self, POINTER, REFERENCE, TIP_IN_POINTER_MM, Tracked};
 

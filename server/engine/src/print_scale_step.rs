@@ -1,7 +1,7 @@
 //! The print-scale device step: a multi-marker body's markers measured one by one (per-marker
 //! PnP with the configured edge, by a tracker that sees each marker as a body of its own)
 //! frame after frame, then `surgnav-core::systematic::print_scale::scale_from_body`. The
-//! estimate is reported with a warning above the threshold (issue 8: 0.5 %); accepted, it
+//! estimate is reported with a warning above the threshold (0.5 % by default); accepted, it
 //! becomes one correction per marker of the body in the session record.
 //!
 //! Or from a known distance ([`DivotCapture`]): the pointer touches two divots of known spacing
@@ -651,7 +651,7 @@ mod tests {
     fn application() -> Application {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../config/examples/ventricular_catheter.toml"
+            "/../../config/examples/ventricular_catheter.toml"
         );
         surgnav_config::load(std::path::Path::new(path)).unwrap()
     }

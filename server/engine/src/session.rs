@@ -39,7 +39,7 @@ use surgnav_core::registration::paired_point::{
     RegistrationConfig, register_paired_points, register_paired_points_with_fle,
 };
 
-use crate::pipeline::body_from_tip;
+use crate::tip::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
     PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
@@ -1382,5 +1382,5 @@ fn tip_frame_uncertainty(
 }
 
 #[cfg(test)]
-#[path = "state_tests.rs"]
+#[path = "session_tests.rs"]
 mod tests;

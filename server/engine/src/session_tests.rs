@@ -15,7 +15,7 @@ const EXACT_MM: f64 = 1e-6;
 fn application() -> Arc<Application> {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../config/examples/ventricular_catheter.toml"
+        "/../../config/examples/ventricular_catheter.toml"
     );
     Arc::new(surgnav_config::load(std::path::Path::new(path)).unwrap())
 }
