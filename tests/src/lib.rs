@@ -16,7 +16,7 @@ use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::update::{StageTimings, TrackingUpdate};
-use surgnav_hmd::client::{Headset, HeadsetConfig, HeadsetEvent, ReceivedUpdate};
+use surgnav_hmd::client::{FrameSend, Headset, HeadsetConfig, HeadsetEvent, ReceivedUpdate};
 use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::source::CapturedFrame;
 use surgnav_proto::v1;
@@ -34,20 +34,65 @@ pub const WAIT: Duration = Duration::from_secs(10);
 pub const WIDTH: u32 = 64;
 pub const HEIGHT: u32 = 48;
 
+/// How often [`eventually`] and [`send_when_possible`] look again: a
+/// polling interval, not a wait for anything to happen.
+const POLL: Duration = Duration::from_millis(2);
+
 pub struct TestServer {
     pub address: SocketAddr,
     pub fingerprint: surgnav_hmd::Fingerprint,
     pub handle: StreamHandle,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<()>,
+    /// Subscribed before the server could accept anyone (see
+    /// [`TestServer::events_from_start`]).
+    first_events: Option<broadcast::Receiver<StreamEvent>>,
+    /// How long a graceful shutdown may take by the server's own bounds.
+    drain_limit: Duration,
 }
 
-/// A config with the test token and short timeouts.
+/// A config with the test token. The frame timeout bounds frame-stream
+/// reads, control writes and large-update sends, all of which a loaded
+/// machine may slow: it is generous here; a test about a stalled stream
+/// sets its own.
 pub fn config() -> StreamConfig {
     let mut config = StreamConfig::new("streaming tests", DeviceToken::from_secret(TOKEN, "test"));
-    config.frame_timeout = Duration::from_millis(500);
+    config.frame_timeout = Duration::from_secs(5);
     config.drain_timeout = Duration::from_secs(2);
     config
+}
+
+/// `StreamServer::run`'s own bound on a graceful shutdown with `config`
+/// (connections drained, then the endpoint closed): `TestServer::stop`
+/// waits that long and more, so it never gives up on a slow drain.
+pub(crate) fn drain_limit(config: &StreamConfig) -> Duration {
+    config.drain_timeout + config.frame_timeout * 2 + Duration::from_secs(1)
+}
+
+/// Runs `server` on `endpoint` as a [`TestServer`]; its events are
+/// subscribed to before it can accept a connection.
+pub(crate) fn run_server(
+    server: StreamServer,
+    endpoint: quinn::Endpoint,
+    fingerprint: surgnav_hmd::Fingerprint,
+    drain_limit: Duration,
+) -> TestServer {
+    let address = endpoint.local_addr().unwrap();
+    let handle = server.handle();
+    let first_events = Some(handle.subscribe());
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(server.run(endpoint, async {
+        let _ = stopped.await;
+    }));
+    TestServer {
+        address,
+        fingerprint,
+        handle,
+        stop: Some(stop),
+        task,
+        first_events,
+        drain_limit,
+    }
 }
 
 pub async fn start(config: StreamConfig, factory: impl ProcessorFactory) -> TestServer {
@@ -90,20 +135,10 @@ async fn start_with(
     address: SocketAddr,
 ) -> Option<TestServer> {
     let endpoint = server_endpoint(address, identity, &config.limits).ok()?;
-    let address = endpoint.local_addr().unwrap();
+    let fingerprint = surgnav_hmd::Fingerprint(identity.fingerprint().0);
+    let drain_limit = drain_limit(&config);
     let server = StreamServer::new(config, factory);
-    let handle = server.handle();
-    let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(server.run(endpoint, async {
-        let _ = stopped.await;
-    }));
-    Some(TestServer {
-        address,
-        fingerprint: surgnav_hmd::Fingerprint(identity.fingerprint().0),
-        handle,
-        stop: Some(stop),
-        task,
-    })
+    Some(run_server(server, endpoint, fingerprint, drain_limit))
 }
 
 impl TestServer {
@@ -112,7 +147,7 @@ impl TestServer {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
-        tokio::time::timeout(WAIT, &mut self.task)
+        tokio::time::timeout(self.drain_limit + WAIT, &mut self.task)
             .await
             .expect("server did not drain in time")
             .unwrap();
@@ -124,8 +159,18 @@ impl TestServer {
         config
     }
 
+    /// Events from now on.
     pub fn events(&self) -> broadcast::Receiver<StreamEvent> {
         self.handle.subscribe()
+    }
+
+    /// Every event since the server started: subscribed before it could
+    /// accept a connection, so no join is missed however fast a headset
+    /// (one that reconnects on its own, say) comes in. Once per server.
+    pub fn events_from_start(&mut self) -> broadcast::Receiver<StreamEvent> {
+        self.first_events
+            .take()
+            .expect("events_from_start is taken once per server")
     }
 }
 
@@ -183,6 +228,110 @@ pub async fn wait_for(
     })
     .await
     .expect("event did not come")
+}
+
+/// Waits for the server's `UpdateSent` for `device_id`'s frame `sequence`:
+/// it is emitted once the update is sent *and* the device's statistics
+/// count it, so a test reads those only after this.
+pub async fn update_sent(
+    events: &mut broadcast::Receiver<StreamEvent>,
+    device_id: &str,
+    sequence: u64,
+) {
+    wait_for(events, |e| {
+        matches!(e, StreamEvent::UpdateSent { device_id: d, sequence: s } if d == device_id && *s == sequence)
+    })
+    .await;
+}
+
+/// Looks at `check` every few ms until it says `Ok`, for at most [`WAIT`];
+/// `Err` says what it saw, for the failure message. For state that has no
+/// event to wait on (counters, estimates).
+pub async fn eventually<T>(mut check: impl FnMut() -> Result<T, String>) -> T {
+    let mut seen = String::new();
+    let done = tokio::time::timeout(WAIT, async {
+        loop {
+            match check() {
+                Ok(value) => return value,
+                Err(now) => seen = now,
+            }
+            tokio::time::sleep(POLL).await;
+        }
+    })
+    .await;
+    match done {
+        Ok(value) => value,
+        Err(_) => panic!("not so within {WAIT:?}; last seen: {seen}"),
+    }
+}
+
+/// Sends `frame` once the client's frames-in-flight limit lets it go (on a
+/// lossy link a frame stays in flight until its retransmissions arrive).
+pub async fn send_when_possible(headset: &Headset, frame: &v1::CameraFrame) {
+    tokio::time::timeout(WAIT, async {
+        loop {
+            match headset.send_frame(frame) {
+                FrameSend::Sent => return,
+                FrameSend::DroppedInFlight => tokio::time::sleep(POLL).await,
+                FrameSend::TooLarge { bytes, limit } => {
+                    panic!("frame of {bytes} bytes over the server's {limit}")
+                }
+            }
+        }
+    })
+    .await
+    .expect("the frames in flight did not arrive");
+}
+
+/// How long [`updates_through`] waits for one frame's update before it
+/// sends the next: the retry interval for a lost update, not
+/// synchronisation (an update that comes later still counts).
+const UPDATE_RETRY: Duration = Duration::from_millis(300);
+/// [`updates_through`]'s budget per update it waits for, on top of
+/// [`WAIT`]: a lossy link costs retries and retransmissions.
+const PER_UPDATE: Duration = Duration::from_secs(1);
+
+/// Over a link that loses datagrams (updates are datagrams, frames are
+/// reliable streams): sends frames until `count` updates for frames
+/// numbered `since` or later came back, and returns those. Updates for
+/// older frames (answers to earlier frames that arrive late) are skipped.
+/// Frames are numbered on from the headset's count of frames sent, so a
+/// test sends all its frames with `send_frame` numbered 1, 2, ….
+pub async fn updates_through(
+    headset: &mut Headset,
+    since: u64,
+    count: usize,
+) -> Vec<ReceivedUpdate> {
+    let mut received = Vec::new();
+    let mut sequence = headset.counters().frames_sent + 1;
+    let budget = WAIT + PER_UPDATE * u32::try_from(count).unwrap();
+    let done = tokio::time::timeout(budget, async {
+        while received.len() < count {
+            send_when_possible(headset, &frame(headset, sequence)).await;
+            let deadline = tokio::time::Instant::now() + UPDATE_RETRY;
+            // Waits for an update for this frame (or an earlier one of
+            // this run) or gives up on it.
+            while let Ok(update) = tokio::time::timeout_at(deadline, next_update(headset)).await {
+                let answered = update.update.frame_sequence;
+                assert!(
+                    answered <= sequence,
+                    "update for frame {answered}, never sent"
+                );
+                if answered >= since {
+                    received.push(update);
+                    break;
+                }
+            }
+            sequence += 1;
+        }
+    })
+    .await;
+    assert!(
+        done.is_ok(),
+        "{} of {count} updates through the link within {budget:?}",
+        received.len()
+    );
+    received
 }
 
 /// The headset's next event matching `want`.

@@ -83,19 +83,13 @@ pub async fn start_with_sessions(
         &config.limits,
     )
     .unwrap();
-    let address = endpoint.local_addr().unwrap();
+    let drain_limit = crate::drain_limit(&config);
     let server = surgnav_server::stream::StreamServer::new(config, hub.clone())
         .with_commands(std::sync::Arc::new(hub));
-    let handle = server.handle();
-    let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(server.run(endpoint, async {
-        let _ = stopped.await;
-    }));
-    crate::TestServer {
-        address,
-        fingerprint: surgnav_hmd::Fingerprint(identity.fingerprint().0),
-        handle,
-        stop: Some(stop),
-        task,
-    }
+    crate::run_server(
+        server,
+        endpoint,
+        surgnav_hmd::Fingerprint(identity.fingerprint().0),
+        drain_limit,
+    )
 }

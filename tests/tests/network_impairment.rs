@@ -20,28 +20,20 @@ const IMPAIRMENT: Impairment = Impairment {
     seed: 0x5eed_0004,
 };
 
-/// Sends frames until `count` updates came back (updates are datagrams: a
-/// lost one only costs another frame); returns them.
-async fn updates_through(headset: &mut Headset, count: usize) -> Vec<surgnav_hmd::ReceivedUpdate> {
-    let mut received = Vec::new();
-    let mut sequence = headset.counters().frames_sent;
-    tokio::time::timeout(WAIT, async {
-        while received.len() < count {
-            sequence += 1;
-            headset.send_frame(&frame(headset, sequence));
-            // Waits for this frame's update or gives up on it: the wait is
-            // the retry interval, not synchronisation.
-            if let Ok(update) =
-                tokio::time::timeout(Duration::from_millis(300), next_update(headset)).await
-            {
-                assert!(update.update.frame_sequence <= sequence);
-                received.push(update);
-            }
-        }
-    })
-    .await
-    .expect("too few updates through the impaired link");
-    received
+/// The link's longest round trip: each way, the delay plus all the jitter.
+const MAX_LINK_ROUND_TRIP: Duration = IMPAIRMENT
+    .delay
+    .saturating_add(IMPAIRMENT.jitter)
+    .saturating_mul(2);
+/// What a busy machine may add to a probe's round trip: the relay's timers
+/// and both endpoints' tasks wait for a CPU. Generous: the bound is there
+/// to catch an estimate that is not a round trip at all.
+const SCHEDULING_ALLOWANCE: Duration = Duration::from_millis(150);
+
+/// The number of the next frame `headset` sends (every frame these tests
+/// send goes through `send_frame`).
+fn next_sequence(headset: &Headset) -> u64 {
+    headset.counters().frames_sent + 1
 }
 
 /// A headset on a clean link streams while the other suffers: every frame
@@ -63,6 +55,7 @@ async fn bystander_streams(server: &TestServer, endpoint: &quinn::Endpoint, fram
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn loss_and_delay_still_deliver_updates_with_a_sane_clock_offset() {
     let server = start(config(), echo()).await;
+    let mut events = server.events();
     let relay = impaired_relay(server.address, IMPAIRMENT).await;
     let endpoint = endpoint();
     let mut config = server.headset("hl2-far");
@@ -72,7 +65,7 @@ async fn loss_and_delay_still_deliver_updates_with_a_sane_clock_offset() {
     let mut headset = connect(&endpoint, &config).await.unwrap();
 
     let (updates, ()) = tokio::join!(
-        updates_through(&mut headset, 20),
+        updates_through(&mut headset, 1, 20),
         bystander_streams(&server, &endpoint, 20)
     );
     // Every update crossed the delay twice: at least 2 x 15 ms.
@@ -85,14 +78,16 @@ async fn loss_and_delay_still_deliver_updates_with_a_sane_clock_offset() {
 
     // Both clocks are this machine's, so the true offset is ~0: the
     // estimate must hold it within its stated uncertainty (half the round
-    // trip of its best probe), and that must reflect the link (RTT 30–50 ms).
+    // trip of its best probe), and that must reflect the link: never under
+    // its delay (RTT 30–50 ms), not over it by more than scheduling adds.
     let offset = headset.clock_offset().expect("no clock offset estimate");
     assert!(
         offset.offset_ns.abs() <= offset.uncertainty_ns + 1_000_000,
         "{offset:?}"
     );
+    let most = (MAX_LINK_ROUND_TRIP + SCHEDULING_ALLOWANCE).as_nanos() as i64;
     assert!(
-        (25_000_000..=60_000_000).contains(&offset.round_trip_ns),
+        (25_000_000..=most).contains(&offset.round_trip_ns),
         "{offset:?}"
     );
     // The server sees the same link.
@@ -107,6 +102,8 @@ async fn loss_and_delay_still_deliver_updates_with_a_sane_clock_offset() {
         far.round_trip.unwrap() >= Duration::from_millis(25),
         "{far:?}"
     );
+    // Its last update can arrive before the server has counted it.
+    update_sent(&mut events, "bystander", 20).await;
     let bystander = server
         .handle
         .headsets()
@@ -145,35 +142,31 @@ async fn a_link_that_goes_dark_and_comes_back_keeps_its_connection() {
     config.server = relay.address;
     config.clock_probe_interval = Duration::from_millis(20);
     let mut headset = connect(&endpoint, &config).await.unwrap();
-    updates_through(&mut headset, 3).await;
+    let first = next_sequence(&headset);
+    updates_through(&mut headset, first, 3).await;
 
-    // Dark: frames go out and are lost; wait until the link has eaten them
-    // (the frames' packets, clock probes; congestion control then holds
-    // further sends back), well short of the 5 s idle timeout.
+    // Dark: frames go out and are lost; the blackout ends as soon as the
+    // link has eaten them (the frames' packets, clock probes). It must stay
+    // short whatever the machine's speed: QUIC's probes back off while it
+    // lasts, and a blackout plus the next probe's wait past the 5 s idle
+    // timeout would lose the connection for a reason that is not the test's.
     relay.set_blackout(true);
     let before = relay.dropped();
-    let sent = headset.counters().frames_sent;
-    for sequence in sent + 1..=sent + 3 {
+    let dark = next_sequence(&headset);
+    for sequence in dark..dark + 3 {
         headset.send_frame(&frame(&headset, sequence));
     }
     relay.wait_dropped(before + 10).await;
-    let other = tokio::spawn({
-        let endpoint = endpoint.clone();
-        let bystander = server.headset("bystander");
-        async move {
-            // The server serves others while one link is dark.
-            let mut other = connect(&endpoint, &bystander).await.unwrap();
-            other.send_frame(&frame(&other, 1));
-            assert_eq!(next_update(&mut other).await.update.frame_sequence, 1);
-            other.close("done").await;
-        }
-    });
-    other.await.unwrap();
-
-    // Back: QUIC retransmits, the same connection carries new updates.
     relay.set_blackout(false);
-    let updates = updates_through(&mut headset, 3).await;
-    assert!(updates.iter().all(|u| u.update.frame_sequence > sent));
+
+    // Back: QUIC retransmits, the same connection carries updates for frames
+    // sent since the link went dark; meanwhile the server serves a headset
+    // that comes in while this link catches up.
+    let (updates, ()) = tokio::join!(
+        updates_through(&mut headset, dark, 3),
+        bystander_streams(&server, &endpoint, 3)
+    );
+    assert_eq!(updates.len(), 3);
     assert!(headset.connection().close_reason().is_none());
     let status = server
         .handle

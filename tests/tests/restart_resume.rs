@@ -19,6 +19,10 @@ use surgnav_tests::*;
 use tokio::sync::broadcast;
 
 const DEVICES: [&str; 3] = ["hl2-a", "hl2-b", "ml2-c"];
+/// Updates each server must have sent each device before the test goes on:
+/// many more than the few that may be lost in the air at each stop (a
+/// headset has at most four frames in flight).
+const UPDATES_PER_SERVER: usize = 20;
 
 fn replay() -> ReplaySource {
     ReplaySource::from_frames(
@@ -93,7 +97,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             .await
         }));
     }
-    every_device_served(&mut events, 3).await;
+    every_device_served(&mut events, UPDATES_PER_SERVER).await;
     assert_eq!(
         first.handle.sessions(),
         [(
@@ -105,17 +109,20 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
 
     // Same state directory and address: same certificate, so the pinned
     // fingerprint holds. The port may take a moment to come free.
-    let second = tokio::time::timeout(WAIT, async {
+    let mut second = tokio::time::timeout(WAIT, async {
         loop {
             match try_start_in(config_in(state.path()), echo(), state.path(), address).await {
                 Some(server) => return server,
-                None => tokio::task::yield_now().await,
+                // Looks again shortly (a polling interval).
+                None => tokio::time::sleep(Duration::from_millis(5)).await,
             }
         }
     })
     .await
     .expect("the port did not come free");
-    let mut events = second.events();
+    // The headsets reconnect on their own, maybe before this line: events
+    // from the server's start, so no join is missed.
+    let mut events = second.events_from_start();
     let mut joined = BTreeSet::new();
     while joined.len() < DEVICES.len() {
         if let StreamEvent::Joined {
@@ -131,7 +138,7 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             joined.insert(device_id);
         }
     }
-    every_device_served(&mut events, 3).await;
+    every_device_served(&mut events, UPDATES_PER_SERVER).await;
     for stop in stops {
         stop.send(()).unwrap();
     }
@@ -142,8 +149,9 @@ async fn every_headset_comes_back_into_its_session_after_a_server_restart() {
             .unwrap()
             .unwrap();
         assert!(report.reconnects >= 1, "{report:?}");
-        // Updates are datagrams: one may be lost, not most of six.
-        assert!(report.updates >= 3, "{report:?}");
+        // Updates are datagrams: those in the air when a server or the
+        // headset stops may be lost, not most of the ones sent.
+        assert!(report.updates >= UPDATES_PER_SERVER as u64, "{report:?}");
         assert!(report.resumed, "{report:?}");
     }
     assert!(

@@ -60,7 +60,7 @@ async fn latest_frame_wins_when_the_server_is_busy() {
     for sequence in 2..=4 {
         let frame = frame(&headset, sequence);
         // Sequentially, so that arrival order is known.
-        wait_until_sent(&mut headset, &frame).await;
+        send_when_possible(&headset, &frame).await;
         wait_for(
             &mut events,
             |e| matches!(e, StreamEvent::FrameQueued { sequence: s, .. } if *s == sequence),
@@ -81,6 +81,8 @@ async fn latest_frame_wins_when_the_server_is_busy() {
         second.update.frames_dropped, 2,
         "frames 2 and 3 dropped, never processed"
     );
+    // The update can arrive before the server has counted it.
+    update_sent(&mut events, "hl2-a", 4).await;
     let status = server.handle.headsets();
     let stats = &status[0].stats;
     assert_eq!(
@@ -95,17 +97,6 @@ async fn latest_frame_wins_when_the_server_is_busy() {
     server.stop().await;
 }
 
-/// Sends `frame`, retrying while the client's in-flight limit says no.
-async fn wait_until_sent(headset: &mut surgnav_hmd::Headset, frame: &v1::CameraFrame) {
-    tokio::time::timeout(WAIT, async {
-        while headset.send_frame(frame) != FrameSend::Sent {
-            tokio::task::yield_now().await;
-        }
-    })
-    .await
-    .unwrap();
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clock_offset_is_estimated_over_datagrams() {
     let server = start(config(), echo()).await;
@@ -113,22 +104,19 @@ async fn clock_offset_is_estimated_over_datagrams() {
     let mut config = server.headset("hl2-a");
     config.clock_probe_interval = std::time::Duration::from_millis(5);
     let headset = connect(&endpoint, &config).await.unwrap();
-    let estimate = tokio::time::timeout(WAIT, async {
-        loop {
-            if let Some(estimate) = headset.clock_offset() {
-                return estimate;
-            }
-            tokio::task::yield_now().await;
-        }
+    // The estimate keeps the least delayed probe of its window: one probe
+    // held up on a busy machine gives a loose first estimate, so wait (at
+    // most WAIT) for a probe that makes it tight.
+    let estimate = eventually(|| match headset.clock_offset() {
+        Some(estimate) if estimate.uncertainty_ns < 50_000_000 => Ok(estimate),
+        other => Err(format!("{other:?}")),
     })
-    .await
-    .unwrap();
+    .await;
     // Both clocks read the same machine's clock, started ms apart: the
     // offset is what separates their bases, within the probe's bound plus
     // the difference between the two clocks' starts (tests start both
     // within WAIT, far less in practice).
     assert!(estimate.round_trip_ns >= 0);
-    assert!(estimate.uncertainty_ns < 50_000_000, "{estimate:?}");
     assert!(estimate.offset_ns.abs() < 1_000_000_000, "{estimate:?}");
     headset.close("done").await;
     server.stop().await;
@@ -179,6 +167,7 @@ async fn a_headset_that_reconnects_resumes_with_its_counters() {
     wait_for(&mut events, |e| matches!(e, StreamEvent::Left { .. })).await;
     second.send_frame(&frame(&second, 2));
     assert_eq!(next_update(&mut second).await.update.frame_sequence, 2);
+    update_sent(&mut events, "hl2-a", 2).await;
     let status = server.handle.headsets();
     assert_eq!(status.len(), 1);
     assert!(
@@ -201,24 +190,42 @@ async fn graceful_shutdown_answers_the_frame_in_the_pipeline_then_says_goodbye()
     let stopping = tokio::spawn(server.stop());
     // Release only once the server is draining: the frame must still be answered.
     gate.release();
-    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 7);
-    let goodbye = next_matching(&mut headset, |e| matches!(e, HeadsetEvent::Goodbye(_))).await;
-    assert_eq!(
-        goodbye,
-        HeadsetEvent::Goodbye("server shutting down".to_owned())
-    );
+    // The update may go as a datagram (the frame finished before the drain
+    // began) and the Goodbye on the control stream: either can reach the
+    // headset first, and both must.
+    let (mut answered, mut goodbye) = (None, None);
+    tokio::time::timeout(WAIT, async {
+        while answered.is_none() || goodbye.is_none() {
+            match headset.next_event().await {
+                Some(HeadsetEvent::Update(update)) => {
+                    answered.get_or_insert(update.update.frame_sequence);
+                }
+                Some(HeadsetEvent::Goodbye(reason)) => goodbye = Some(reason),
+                Some(_) => {}
+                None => {
+                    panic!("the connection ended with update {answered:?} and goodbye {goodbye:?}")
+                }
+            }
+        }
+    })
+    .await
+    .expect("no update and Goodbye");
+    assert_eq!(answered, Some(7));
+    assert_eq!(goodbye.as_deref(), Some("server shutting down"));
     tokio::time::timeout(WAIT, stopping).await.unwrap().unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_reports_counts_and_stage_percentiles() {
     let server = start(config(), echo()).await;
+    let mut events = server.events();
     let endpoint = endpoint();
     let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
     for sequence in 1..=20 {
         headset.send_frame(&frame(&headset, sequence));
         next_update(&mut headset).await;
     }
+    update_sent(&mut events, "hl2-a", 20).await;
     let status = server.handle.headsets();
     let s = &status[0].stats;
     assert_eq!(
@@ -290,12 +297,14 @@ async fn operator_status_call_lists_devices_with_counts_and_latencies() {
     use surgnav_tests::operator::{authorised, start_control};
 
     let server = start(config(), echo()).await;
+    let mut events = server.events();
     let endpoint = endpoint();
     let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
     for sequence in 1..=3 {
         headset.send_frame(&frame(&headset, sequence));
         next_update(&mut headset).await;
     }
+    update_sent(&mut events, "hl2-a", 3).await;
     let service = ControlService::new("streaming tests")
         .with_streaming(server.handle.clone(), Fingerprint(server.fingerprint.0));
     let mut control = start_control(service).await;

@@ -228,7 +228,12 @@ async fn malformed_control_message_is_reported_and_the_headset_stays() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frame_stream_that_stops_midway_is_reported_and_the_next_frame_is_served() {
-    let server = start(config(), echo()).await;
+    // A stall is a frame stream that does not complete within the frame
+    // timeout: short here so the test need not wait long for one, long
+    // enough for this test's small frames and reports on a busy machine.
+    let mut config = config();
+    config.frame_timeout = Duration::from_secs(1);
+    let server = start(config, echo()).await;
     let endpoint = endpoint();
     let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
     let bytes = frame(&headset, 1).encode_to_vec();
@@ -307,7 +312,9 @@ async fn datagram_flood_is_counted_and_other_headsets_are_unaffected() {
         }
         sent
     });
-    other_headset_is_fine(&server, &endpoint).await;
+    // On its own socket, as another device is: the flood and its
+    // acknowledgements do not share its buffers.
+    other_headset_is_fine(&server, &surgnav_tests::endpoint()).await;
     assert!(flood.await.unwrap() > 0);
     let report = next_error(&mut flooder).await;
     assert!(
@@ -315,6 +322,8 @@ async fn datagram_flood_is_counted_and_other_headsets_are_unaffected() {
         "{}",
         report.message
     );
+    // The server counts a bad datagram before it reports it: the count is
+    // there by now.
     let malformed = server
         .handle
         .headsets()
@@ -456,23 +465,26 @@ async fn server_restart_headset_reconnects_into_its_session() {
         )
         .await
     });
-    for _ in 0..3 {
+    for _ in 0..UPDATES_PER_SERVER {
         wait_for(&mut events, |e| matches!(e, StreamEvent::UpdateSent { .. })).await;
     }
     first.stop().await;
     // Same state directory, same address: same certificate, so the pinned
     // fingerprint still holds. The port may take a moment to be free.
-    let second = tokio::time::timeout(WAIT, async {
+    let mut second = tokio::time::timeout(WAIT, async {
         loop {
             match try_start_in(config(), echo(), state.path(), address).await {
                 Some(server) => return server,
-                None => tokio::task::yield_now().await,
+                // Looks again shortly (a polling interval).
+                None => tokio::time::sleep(Duration::from_millis(5)).await,
             }
         }
     })
     .await
     .expect("the port did not come free");
-    let mut events = second.events();
+    // The headset reconnects on its own, maybe before this line: events
+    // from the server's start, so its join is not missed.
+    let mut events = second.events_from_start();
     let joined = wait_for(&mut events, |e| matches!(e, StreamEvent::Joined { .. })).await;
     // Back in the same (default) session. The restarted server does not
     // remember the device (sessions are not persisted yet), so not "resumed".
@@ -484,7 +496,7 @@ async fn server_restart_headset_reconnects_into_its_session() {
             resumed: false
         }
     );
-    for _ in 0..3 {
+    for _ in 0..UPDATES_PER_SERVER {
         wait_for(&mut events, |e| matches!(e, StreamEvent::UpdateSent { .. })).await;
     }
     stop_headset.send(()).unwrap();
@@ -494,10 +506,16 @@ async fn server_restart_headset_reconnects_into_its_session() {
         .unwrap()
         .unwrap();
     assert!(report.reconnects >= 1, "{report:?}");
-    // Updates are datagrams: one may be lost, not most.
-    assert!(report.updates >= 4, "{report:?}");
+    // Updates are datagrams: those in the air when a server stops, or when
+    // the headset stops, may be lost (a few: the headset has at most four
+    // frames in flight), not most of the ones the servers sent.
+    assert!(report.updates >= UPDATES_PER_SERVER as u64, "{report:?}");
     second.stop().await;
 }
+
+/// Updates the restart tests wait for each server to send before going on:
+/// many more than the few that may be lost in the air at each stop.
+const UPDATES_PER_SERVER: usize = 20;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lossy_link_still_joins_and_delivers_updates() {
@@ -510,22 +528,8 @@ async fn a_lossy_link_still_joins_and_delivers_updates() {
     let mut headset = connect(&endpoint, &config).await.unwrap();
     // Frames travel on reliable streams; updates are datagrams, so some are
     // lost: send until ten have come back (a lost update only costs a retry).
-    let mut received = 0;
-    let mut sequence = 0;
-    tokio::time::timeout(WAIT, async {
-        while received < 10 {
-            sequence += 1;
-            headset.send_frame(&frame(&headset, sequence));
-            let got =
-                tokio::time::timeout(Duration::from_millis(300), next_update(&mut headset)).await;
-            if let Ok(update) = got {
-                assert!(update.update.frame_sequence <= sequence);
-                received += 1;
-            }
-        }
-    })
-    .await
-    .expect("too few updates over the lossy link");
+    let updates = updates_through(&mut headset, 1, 10).await;
+    assert_eq!(updates.len(), 10);
     other_headset_is_fine(&server, &endpoint).await;
     headset.close("done").await;
     server.stop().await;

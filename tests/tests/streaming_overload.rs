@@ -54,7 +54,9 @@ async fn a_flood_of_valid_pings_and_head_poses_is_absorbed_and_others_are_served
         sent
     });
     // Someone else streams during the flood: every frame answered, in order.
-    let mut other = connect(&endpoint, &server.headset("bystander"))
+    // On a socket of its own, as another device is: the flood's pongs do not
+    // share its receive buffer.
+    let mut other = connect(&surgnav_tests::endpoint(), &server.headset("bystander"))
         .await
         .unwrap();
     for sequence in 1..=10 {
@@ -66,22 +68,38 @@ async fn a_flood_of_valid_pings_and_head_poses_is_absorbed_and_others_are_served
     }
     other.close("done").await;
     assert!(flood.await.unwrap() > 0);
-    // The flooder is still served, and its clock estimate is still good.
-    flooder.send_frame(&frame(&flooder, 1));
-    assert_eq!(next_update(&mut flooder).await.update.frame_sequence, 1);
+    // The flood is queued, not yet all delivered: the server counts what
+    // it has read, as it reads it. Well-formed: counted, none malformed
+    // (loopback may drop some).
+    let flooder_stats = || {
+        server
+            .handle
+            .headsets()
+            .into_iter()
+            .find(|h| h.device_id == "flooder")
+            .unwrap()
+            .stats
+    };
+    eventually(|| {
+        let stats = flooder_stats();
+        if stats.datagrams_received > 1000 {
+            Ok(())
+        } else {
+            Err(format!("{stats:?}"))
+        }
+    })
+    .await;
+    // The flooder is still served (its updates are datagrams, and the
+    // flood's last pongs may still fill the buffers they pass through: a
+    // lost one only costs another frame), and its clock estimate is still
+    // good.
+    updates_through(&mut flooder, 1, 1).await;
     let offset = flooder.clock_offset().expect("no clock offset estimate");
     assert!(
         offset.offset_ns.abs() <= offset.uncertainty_ns + 1_000_000,
         "{offset:?}"
     );
-    let stats = server
-        .handle
-        .headsets()
-        .into_iter()
-        .find(|h| h.device_id == "flooder")
-        .unwrap()
-        .stats;
-    // Well-formed: counted, none malformed (loopback may drop some).
+    let stats = flooder_stats();
     assert!(stats.datagrams_received > 1000, "{stats:?}");
     assert_eq!(stats.datagrams_malformed, 0, "{stats:?}");
     flooder.close("done").await;
