@@ -4,6 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# Property tests draw their cases from this seed here, so a CI run is reproducible; run
+# `cargo nextest run` yourself (or set another seed) to explore other cases.
+export PROPTEST_RNG_SEED="${PROPTEST_RNG_SEED:-20261217}"
+
 suite_started=$SECONDS
 phase() {
   local name=$1

@@ -11,8 +11,9 @@
 //! - `pipeline`: `surgnav_server::pipeline::processor_for` with that
 //!   application (decode, detect, pose, track), one per headset, as
 //!   `surgnav-server serve` runs it.
-//! - `pipeline, session 3 tracker` (`session3pipeline` in FILTER): the same
-//!   with session 3's tracker settings, the baseline of the per-family
+//! - `pipeline, every detector on every search` (`session3pipeline` in
+//!   FILTER): the same with per-family searches off (every detector on every
+//!   search, a full search every 30 frames), the baseline of the per-family
 //!   searches (`TrackerOptions::search_per_family`).
 //!
 //! The server runs on a tokio runtime of its own (threads named `srv`,
@@ -123,12 +124,13 @@ impl RssSampler {
 enum Processing {
     Transport,
     Pipeline,
-    /// The pipeline with session 3's tracker settings (every detector on every search, a
-    /// full search every 30 frames): the baseline of this session's change, same run.
+    /// The pipeline with per-family searches off (every detector on every search, a full
+    /// search every 30 frames): the baseline of the per-family searches, same run.
     Session3Pipeline,
 }
 
-/// Session 3's tracker settings.
+/// The tracker with per-family searches off: every detector on every search, a full search
+/// every 30 frames.
 fn session_3_tracker() -> TrackerOptions {
     TrackerOptions {
         search_per_family: false,
@@ -283,7 +285,7 @@ fn scenario(
     let processing_name = match processing {
         Processing::Transport => "transport",
         Processing::Pipeline => "pipeline",
-        Processing::Session3Pipeline => "pipeline, session 3 tracker",
+        Processing::Session3Pipeline => "pipeline, every detector on every search",
     };
     let first = rss.first().copied().unwrap_or(f64::NAN);
     let last = rss.last().copied().unwrap_or(f64::NAN);
@@ -334,7 +336,7 @@ fn main() {
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    // JPEG in one strip: session 4's encoder, the baseline of the strips.
+    // JPEG in one strip (one scan on the capturing thread): the baseline of the strips.
     let encodings = [
         Encoding::RawGray,
         Encoding::Jpeg {

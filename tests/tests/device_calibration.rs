@@ -1,11 +1,12 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
-//! Issue 8's device remedies through the live server: a headset camera calibration run by the
-//! operator over gRPC + TLS on the headset's own frames streamed over QUIC (ChArUco board
-//! views rendered by surgnav-sim), accepted, kept in the device file and in force for the
-//! device's frames after a restart; and a time offset put in force on the hub, re-stamping the
-//! device's frames from its pose stream, also after a restart; and a print scale from two
-//! divots of known spacing estimated on the device's raw poses and accepted per marker.
+//! The remedies for systematic headset errors, per device, through the live server: a headset
+//! camera calibration run by the operator over gRPC + TLS on the headset's own frames streamed
+//! over QUIC (ChArUco board views rendered by surgnav-sim), accepted, kept in the device file
+//! and in force for the device's frames after a restart; and a time offset put in force on the
+//! hub, re-stamping the device's frames from its pose stream, also after a restart; and a print
+//! scale from two divots of known spacing estimated on the device's raw poses and accepted per
+//! marker.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -32,7 +33,7 @@ use surgnav_vision::camera_calibration::CollectorConfig;
 const DEVICE: &str = "hl2-a";
 /// Board views streamed; the collector is set to need 10.
 const VIEWS: usize = 14;
-/// Issue 8's 0.3 % on the focal length, with slack for 10-14 views at 640x360.
+/// The focal-length target, 0.3 % of the truth, with slack for 10-14 views at 640x360.
 const FOCAL_TOLERANCE: f64 = 0.004;
 
 fn application() -> surgnav_config::Application {

@@ -12,7 +12,7 @@ use surgnav_render::scene::{Appearance, SceneState};
 /// Rasterisation puts a pixel inside when its centre is: an edge is found to half a pixel, and
 /// the tube's end cap, seen nearly edge-on, adds a tenth.
 const ENDPOINT_TOLERANCE_PX: f64 = 1.0;
-/// The bar for an exact pose.
+/// Silhouette overlap (IoU) against the independent rasterisation required for an exact pose.
 const MIN_SILHOUETTE_IOU: f64 = 0.98;
 
 const MAGENTA: Colour = Colour {

@@ -14,9 +14,9 @@ use surgnav_core::calibration::pivot::{PivotConfig, PivotError, calibrate_pivot}
 use surgnav_core::calibration::spin::{SpinConfig, SpinError, calibrate_spin};
 use surgnav_core::geometry::markley_average;
 
-/// Issue #5 acceptance: tip within 0.5 mm of truth (half the ~1 mm SurgNavAR reports).
+/// Acceptance: tip within 0.5 mm of truth (half the ~1 mm SurgNavAR reports).
 const PLUS_TIP_TOLERANCE_MM: f64 = 0.5;
-/// Issue #5 acceptance: shaft within 0.5° of truth.
+/// Acceptance: shaft within 0.5° of truth.
 const PLUS_SHAFT_TOLERANCE_DEG: f64 = 0.5;
 /// Stylus tip distance from the marker origin in PLUS's fake-tracker pivot case (mm).
 const PLUS_STYLUS_LENGTH_MM: f64 = 210.0;
@@ -275,12 +275,15 @@ proptest! {
     #[test]
     fn markley_average_of_symmetric_perturbations_is_the_centre(
         cx in -3.0..3.0f64, cy in -3.0..3.0f64, cz in -3.0..3.0f64,
-        perturbations in prop::collection::vec((-1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64), 1..8),
+        perturbations in prop::collection::vec((-0.9..0.9f64, -0.9..0.9f64, -0.9..0.9f64), 1..8),
     ) {
         let centre = UnitQuaternion::from_scaled_axis(Vector3::new(cx, cy, cz));
         let mut rotations = Vec::new();
         for (a, b, c) in perturbations {
-            // |w| < √3 rad < 180°: each ± pair is symmetric about the centre.
+            // Each ± pair is symmetric about the centre, and also about the centre turned half
+            // a turn about w; the centre is the nearer of the two (the chordal mean) only while
+            // |w| < 90°: here |w| ≤ 0.9·√3 rad = 89.3°. (At |w| = 96° the half turn is the
+            // correct average, 84° from both rotations.)
             let w = Vector3::new(a, b, c);
             rotations.push(centre * UnitQuaternion::from_scaled_axis(w));
             rotations.push(centre * UnitQuaternion::from_scaled_axis(-w));

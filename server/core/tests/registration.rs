@@ -14,8 +14,8 @@ use surgnav_core::registration::paired_point::{
 
 /// Noise-free registration of ~100 mm coordinates is exact to floating point.
 const EXACT_TOLERANCE_MM: f64 = 1e-6;
-/// Fitzpatrick's formula is first order and its FLE comes from a 10-point FRE: issue #5 asks the
-/// mean prediction to land within 30 % of the measured mean.
+/// Fitzpatrick's formula is first order and its FLE comes from a 10-point FRE: the target is a
+/// mean prediction within 30 % of the measured mean.
 const FITZPATRICK_RELATIVE_TOLERANCE: f64 = 0.3;
 
 /// Six landmarks spread like skull fiducials (mm, image space).

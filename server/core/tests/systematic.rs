@@ -37,11 +37,11 @@ impl Noise {
     }
 }
 
-/// The target of issue 8 for the time offset, ms.
+/// The target for the estimated time offset, ms.
 const OFFSET_TARGET_MS: f64 = 2.0;
 /// Linear interpolation over 33 ms of this head motion (peak 160 mm/s²): a·dt²/8 ≈ 0.02 mm.
 const LERP_TOLERANCE_MM: f64 = 0.05;
-/// The target of issue 8 for the print scale (0.2 %).
+/// The target for the estimated print scale (0.2 %).
 const SCALE_TARGET: f64 = 0.002;
 
 fn head(t_s: f64, amplitude: f64) -> Isometry3<f64> {

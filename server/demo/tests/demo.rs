@@ -13,8 +13,8 @@ use surgnav_demo::{DemoOptions, run};
 /// Tip shown against the true tip after calibration, in the headset's world, for a short
 /// low-resolution run (760x428, a few seconds per step); the full runs do better.
 const TIP_MM: f64 = 1.0;
-/// Registration error (FRE, and the true error at the trajectories' entries and exits): issue
-/// #5's simulation target.
+/// Registration error (FRE, and the true error at the trajectories' entries and exits): the
+/// simulation target of 1 mm.
 const REGISTRATION_MM: f64 = 1.0;
 /// Targeting error at entry and exit, per headset: the relative display error a hand lining the
 /// shown tip up with the shown target would make (the paper's headset figure is under 5 mm).

@@ -510,7 +510,7 @@ mod tests {
 
     /// Views rendered; the collector below needs 10.
     const VIEWS: usize = 14;
-    /// Issue 8's target for the focal length, 0.3 %, with slack for 10-14 views at 640x360.
+    /// The focal-length target, 0.3 % of the truth, with slack for 10-14 views at 640x360.
     const FOCAL_TOLERANCE: f64 = 0.004;
 
     fn truth() -> Intrinsics {
@@ -711,7 +711,7 @@ mod tests {
         // 5 s at 30 Hz: the step ended at frame 151.
         assert_eq!(status.samples, 151);
         let result = status.result.unwrap();
-        // Issue 8's target: within 2 ms.
+        // The time-offset target: within 2 ms.
         assert!((result.offset_ms - 20.0).abs() < 2.0, "{result:?}");
         assert!(result.residual_rms_mm < result.uncompensated_residual_rms_mm);
         assert_eq!(result.body_id, "reference");

@@ -917,7 +917,7 @@ mod tests {
         use surgnav_sim::motion::{HeadMotion, Motion};
         use surgnav_sim::{RenderSettings, Scene, SceneBody, SceneMarker, SimSettings, Simulator};
         const PRINT_SCALE: f64 = 1.01;
-        /// Issue 8's target for the estimated scale.
+        /// The target for the estimated scale: within 0.2 % of the truth.
         const TARGET: f64 = 0.002;
         let plate = plate();
         let app = Application {

@@ -3,15 +3,16 @@
 //! configuration (7 bodies, 7 markers), on `surgnav-sim` frames of two procedures (landmark
 //! capture with the 50 mm pointer, catheter insertion), at 1280x720 and 1920x1080.
 //!
-//! Baseline in the same run: the tracker settings of session 2 (a full-frame search every
-//! frame while any configured body is unseen, full frames at full resolution below 1920 px, a
-//! marker whose edges cannot be fitted still used with the detector's corners, poses accepted
-//! up to 3 px reprojection RMS, every detector run on every search, a full search every 30
-//! frames), then each change in turn up to the defaults (the second row also searches a
-//! recently seen body where it is predicted though the last frame missed it, which is not an
-//! option), on the same frames in the same process. The fourth row is session 3's defaults;
-//! the last adds detectors per family (`TrackerOptions::search_per_family`) and a full search
-//! of every family every 150 frames.
+//! Baseline in the same run: a tracker with a full-frame search every frame while any
+//! configured body is unseen, full frames at full resolution below 1920 px, a marker whose
+//! edges cannot be fitted still used with the detector's corners, poses accepted up to 3 px
+//! reprojection RMS, every detector run on every search and a full search every 30 frames;
+//! then each change in turn up to the defaults (the second row also searches a recently seen
+//! body where it is predicted though the last frame missed it, which is not an option), on the
+//! same frames in the same process. The fourth row is the defaults with every detector on every
+//! search (per-family searches off) and a full search every 30 frames, the tracker that
+//! `streaming_latency` measures as its baseline; the last adds detectors per family
+//! (`TrackerOptions::search_per_family`) and a full search of every family every 150 frames.
 //!
 //! Per configuration: pipeline time per frame (p50, p95, p99 over every frame of 3 passes),
 //! the frames with a full-frame search of every family and of some (the missing bodies'), the head reference's pose error against
@@ -45,8 +46,8 @@ fn session_2_options(width_px: u32) -> TrackerOptions {
     }
 }
 
-/// Session 3's defaults: every search runs every family's detector, a full search every 30
-/// frames.
+/// The defaults with per-family searches off: every search runs every family's detector, a
+/// full search every 30 frames (the fourth row).
 fn session_3_options() -> TrackerOptions {
     TrackerOptions {
         search_per_family: false,
@@ -214,11 +215,14 @@ fn main() {
             };
             assert_eq!(dropped, session_3_options());
             for (name, options) in [
-                ("session 2 (baseline)", baseline),
+                (
+                    "baseline: full search every frame a body is unseen, unfitted markers kept",
+                    baseline,
+                ),
                 ("+ unseen-body search every 150 ms", searches),
                 ("+ full frames at half size from 1280 px", downscale),
                 (
-                    "+ unfitted or disagreeing markers dropped (session 3)",
+                    "+ unfitted or disagreeing markers dropped (every detector on every search)",
                     dropped,
                 ),
                 (

@@ -10,7 +10,8 @@
 //! - [`scenes`]: applications, scenes and frame instants of each experiment.
 //! - [`measure`]: renders frames and measures them with each tracking variant.
 //! - [`calibration`], [`registration`], [`catheter`], [`rib`]: the experiments.
-//! - [`protocols`]: issue #5's whole-pipeline measurements.
+//! - [`protocols`]: whole-pipeline measurements (calibration protocols, registration, TRE
+//!   prediction) against their targets.
 //! - [`tables`]: runs the experiments and lays out the tables; [`report`]: summaries, CSV.
 //! - [`systematic`]: systematic headset errors with and without each remedy.
 

@@ -14,10 +14,10 @@ use surgnav_eval::{catheter, paper, protocols, rib, tables};
 enum Suite {
     /// The paper's tables: calibration, registration, catheter placement, rib incisions.
     Paper,
-    /// Issue #5's whole-pipeline measurements: calibration protocols, registration, TRE
-    /// prediction.
+    /// Whole-pipeline measurements against their targets: calibration protocols,
+    /// registration, TRE prediction.
     CalibrationProtocols,
-    /// Only issue #5's TRE prediction study (predicted against measured TRE over
+    /// Only the TRE prediction study (predicted against measured TRE over
     /// `--prediction-trials` random landmark sessions).
     RegistrationPrediction,
 }

@@ -18,8 +18,7 @@ pub struct PaperFigure {
 }
 
 const ABSTRACT: &str = "SurgNavAR, arXiv:2603.29990v1, abstract";
-const ISSUE_5: &str =
-    "SurgNavAR results as quoted in surgnav issue #5 (best headset calibration; NDI reference)";
+const ISSUE_5: &str = "SurgNavAR results as quoted second-hand, not read in the paper (best headset calibration; NDI reference)";
 
 /// Every published figure the tables refer to.
 pub const PAPER_FIGURES: &[PaperFigure] = &[

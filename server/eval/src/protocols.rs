@@ -1,4 +1,5 @@
-//! Issue #5's whole-pipeline measurements (`surgnav-eval --suite calibration-protocols`):
+//! Whole-pipeline measurements against their accuracy targets (`surgnav-eval --suite
+//! calibration-protocols`):
 //!
 //! - the paper's calibration protocols — pivot 40 s, calibrator 6 s, marker-to-marker 6 s —
 //!   with 50 and 80 mm pointer markers, through the server's pipeline (raw, unsmoothed
@@ -30,13 +31,13 @@ use crate::scenes::{Family, Headset, Method};
 use crate::tables::{self, CalibrationRun};
 use crate::{EvalError, derive_seed};
 
-/// Issue #5: calibrator tip error target, mm.
+/// Calibrator tip error target, mm.
 pub const CALIBRATOR_TIP_TARGET_MM: f64 = 0.5;
-/// Issue #5: calibrator shaft angle target, degrees.
+/// Calibrator shaft angle target, degrees.
 pub const CALIBRATOR_SHAFT_TARGET_DEG: f64 = 0.5;
-/// Issue #5: registration TRE target, mm.
+/// Registration TRE target in simulation, mm.
 pub const TRE_TARGET_MM: f64 = 1.0;
-/// Issue #5: predicted TRE within this fraction of the measured.
+/// Target for the TRE prediction: predicted TRE within this fraction of the measured.
 pub const PREDICTION_TOLERANCE: f64 = 0.30;
 
 /// The protocol cells: each method with 50 and 80 mm pointers, HL2-like camera, ArUco, the
@@ -453,7 +454,8 @@ pub fn prediction_study(
     })
 }
 
-/// The registration summary for issue #5: ours, pivot and true tip, 10/5/6 points.
+/// The registration summary of the calibration-protocols suite: ours, pivot and true tip,
+/// 10/5/6 points.
 pub fn registration_protocol_table(run: &tables::RegistrationRun) -> Table {
     let mut t = Table::new(
         "protocol_registration",

@@ -164,7 +164,7 @@ fn registration_run(p: &EvalParams) -> tables::RegistrationRun {
 /// Registration and the catheter chain on the head phantom. The pointer's plate lies over the
 /// head reference's quiet zone (or the reference's over the pointer's) while it touches a
 /// tragus; the tracker leaves out what it cannot fit, so every capture is taken and ours meets
-/// issue #5's 1 mm TRE in simulation with every point set.
+/// the 1 mm TRE target in simulation with every point set.
 #[test]
 fn registration_trial_meets_the_tre_target_with_every_point_set_and_catheter_chain_runs() {
     let p = small();
@@ -218,7 +218,7 @@ fn rib_trial_delineates_within_bounds() {
     println!("rib {:?}", t.results);
     let ours = t.results[1].as_ref().unwrap();
     assert!(ours[3] < 5.0, "delineation {}", ours[3]);
-    // The rib registration (8 fiducials) meets issue #5's 1 mm TRE here.
+    // The rib registration (8 fiducials) meets the 1 mm TRE target here.
     let tre = t.tre_mm[1].unwrap();
     assert!(tre < 1.0, "TRE {tre}");
     // The delineation error is at least the pure registration part's order.

@@ -12,7 +12,8 @@ use surgnav_eval::registration::{self, TrialInput};
 use surgnav_eval::scenes::{self, Headset};
 use surgnav_vision::{GrayImageView, Tracker, TrackerOptions};
 
-/// The raw seed and window where session 2's demo runs met it (`registration::session` seed 7).
+/// The raw seed (as `registration::session` takes it) and the capture window in which the
+/// pointer's plate hides the reference's corner.
 const SEED: u64 = 7;
 const WINDOW: &str = "tragus_right";
 
@@ -79,8 +80,8 @@ fn worst_reference_error_mm(options: TrackerOptions) -> (f64, usize, usize) {
 #[test]
 fn a_reference_marker_half_hidden_by_the_pointer_plate_is_left_out_not_posed_from_its_merged_outline()
  {
-    // The case is still in the scene: session 2's settings (unfitted markers kept, poses
-    // accepted up to 3 px) reproduce the jump.
+    // The case is still in the scene: with unfitted markers kept and poses accepted up to
+    // 3 px reprojection RMS, the jump comes back.
     let (kept_worst, _, _) = worst_reference_error_mm(TrackerOptions {
         drop_unrefined_markers: false,
         max_reprojection_rms_px: 3.0,

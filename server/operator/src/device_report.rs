@@ -6,8 +6,8 @@ use std::fmt::Write as _;
 use serde::Serialize;
 use surgnav_proto::v1;
 
-/// An announced focal length off by more than this is worth a warning, percent (as issue 8
-/// warns for print scale).
+/// An announced focal length off by more than this is worth a warning, percent (the same
+/// 0.5 % above which a print-scale error is warned about).
 const FOCAL_WARN_PCT: f64 = 0.5;
 
 pub fn device_phase_name(phase: v1::DeviceStepPhase) -> &'static str {

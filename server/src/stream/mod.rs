@@ -1,4 +1,4 @@
-//! The QUIC headset endpoint (issue 4): TLS identity and pinning material,
+//! The QUIC headset endpoint: TLS identity and pinning material,
 //! stream framing, the pipeline seam and the server itself.
 
 pub mod framing;

@@ -86,9 +86,9 @@ pub struct TrackerOptions {
     pub drop_unrefined_markers: bool,
     /// Each search runs only the detectors of the families it looks for: a region those of
     /// the markers predicted in it (ArUco and AprilTag regions are kept apart), the
-    /// missing-body search those of the unseen bodies, a lost body's search its own. `false`
-    /// (session 3): every search runs every configured family's detector. Kept for the
-    /// benchmark's baseline.
+    /// missing-body search those of the unseen bodies, a lost body's search its own. `false`:
+    /// every search runs every configured family's detector. Kept as the baseline of the
+    /// benchmarks (`pipeline_speed`, `streaming_latency`).
     pub search_per_family: bool,
 }
 

@@ -13,7 +13,7 @@ use surgnav_vision::camera_calibration::{
     ViewCollector,
 };
 
-/// Issue 8's target for the estimated intrinsics: within 0.3 % (focal) of the truth.
+/// Target for the estimated intrinsics: focal length within 0.3 % of the truth.
 const FOCAL_TARGET: f64 = 0.003;
 /// Principal point: about 3σ of OpenCV's own standard deviation (≈1.4 px) with 15 views at
 /// 640x360 (plus the half-pixel ChArUco offset).

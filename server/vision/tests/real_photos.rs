@@ -14,7 +14,7 @@ use surgnav_vision::refine::edge_fit;
 use surgnav_vision::{DetectorBackend, DetectorOptions, GrayImage, MarkerDetector, to_gray};
 
 /// The reference corners come from another detector (AprilTag 3 without edge refinement), not
-/// a survey; the issue asks for agreement within a pixel.
+/// a survey, so only agreement within a pixel is asked for.
 const CORNER_TOLERANCE_PX: f64 = 1.0;
 /// A detection belongs to a reference tag if their centres are this close, px.
 const SAME_TAG_PX: f64 = 6.0;

@@ -9,9 +9,9 @@ use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_sim::{RenderSettings, ScenarioKind, ScenarioSettings, Scene, SimSettings, Simulator};
 use surgnav_vision::{GrayImageView, Tracker, TrackerOptions};
 
-/// Issue #3 target for corner RMS.
+/// Target for corner RMS against ground truth, px.
 const CORNER_RMS_TARGET_PX: f64 = 0.1;
-/// Issue #3 rotation target for a single marker at 0.5 m.
+/// Rotation target for a single marker at 0.5 m, degrees.
 const ROTATION_TARGET_DEG: f64 = 0.5;
 /// Single markers at 0.5 m: depth is their weakest direction; well under the clinical 2 mm.
 const TRANSLATION_BOUND_MM: f64 = 0.5;

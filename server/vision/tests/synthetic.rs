@@ -15,11 +15,11 @@ use surgnav_vision::{
     RawDetection, Search, Tracker, TrackerOptions,
 };
 
-/// Issue #3 target for corner RMS against ground truth.
+/// Target for corner RMS against ground truth, px.
 const CORNER_RMS_TARGET_PX: f64 = 0.1;
-/// Issue #3 target: single 80 mm marker at 0.5 m.
+/// Rotation RMS target for a single 80 mm marker at 0.5 m, degrees.
 const SINGLE_MARKER_ROTATION_RMS_TARGET_DEG: f64 = 0.5;
-/// Issue #3 target: 3-marker body.
+/// Translation RMS target for a 3-marker body, mm.
 const BODY_TRANSLATION_RMS_TARGET_MM: f64 = 0.3;
 /// AprilTag 3's own corners (no refinement) are within this of the truth when the corner order
 /// and pixel convention are right; a half-pixel convention error alone gives 0.71 px.

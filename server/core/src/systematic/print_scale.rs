@@ -20,7 +20,8 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// Scale error above which the wearer is warned, percent (issue 8: 0.5 %).
+/// Scale error above which the wearer is warned, percent (0.5 %, the default warning
+/// threshold; the operator's focal-length warning uses the same).
 pub const DEFAULT_WARN_THRESHOLD_PCT: f64 = 0.5;
 
 /// One marker's centre in one frame.

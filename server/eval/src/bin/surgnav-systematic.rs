@@ -1,4 +1,4 @@
-//! `surgnav-systematic`: issue 8's measurements of systematic headset errors on the synthetic
+//! `surgnav-systematic`: measurements of systematic headset errors on the synthetic
 //! camera: each error alone (the reproduction), then the combined error model without and with
 //! each remedy and with all, on the same frames.
 //!

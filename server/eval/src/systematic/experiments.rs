@@ -1,5 +1,6 @@
-//! The measurements of issue 8 on the [`super::bench`]: each systematic error alone (the
-//! reproduction), then the combined error model with and without each remedy.
+//! The systematic-error measurements on the [`super::bench`]: each systematic error alone on
+//! the published pivot set-up (the reproduction), then the combined error model with and
+//! without each remedy.
 //!
 //! Tip error of a pivot calibration is `|tip_offset − true tip|` in the pointer's frame, with
 //! surgnav's tracker (`surgnav_vision::Tracker`) and surgnav's pivot solver
@@ -14,7 +15,8 @@ use super::bench::{self, Activity, POINTER, TIP_IN_POINTER_MM};
 /// Frames of the pivot capture (the published set-up: 120 frames).
 pub const PIVOT_FRAMES: usize = 120;
 
-/// The errors of the issue, one at a time.
+/// The four headset errors studied, one at a time: intrinsics, print scale, pose jitter, time
+/// offset.
 pub fn intrinsics_error() -> HeadsetErrors {
     HeadsetErrors {
         focal_error_pct: 1.5,
@@ -106,7 +108,7 @@ pub fn pivot_outcome(
     })
 }
 
-/// Each error alone, with ideal frames otherwise (issue 8's reproduction).
+/// Each error alone, with ideal frames otherwise (the reproduction).
 pub fn reproduce(seed: u64, frames: usize) -> anyhow::Result<Vec<PivotOutcome>> {
     let ideal_sim = bench::simulator(Activity::Pivot, seed, frames, HeadsetErrors::default())?;
     let ideal = bench::render(&ideal_sim);
@@ -164,7 +166,7 @@ pub struct Remedies {
     pub intrinsics: bool,
     pub print_scale: bool,
     pub time_offset: bool,
-    /// Not one of issue 8's remedies: the pivot solved on the pointer's pose relative to the
+    /// Not one of the three remedies: the pivot solved on the pointer's pose relative to the
     /// static reference seen in the same frame (`reference_from_pointer`), so that the head
     /// pose — its jitter and its time offset — drops out; frames without the reference are
     /// left out.
@@ -178,7 +180,7 @@ impl Remedies {
         time_offset: false,
         relative_pivot: false,
     };
-    /// Issue 8's three remedies.
+    /// The three remedies: estimated intrinsics, print scale and time offset.
     pub const ALL: Self = Self {
         intrinsics: true,
         print_scale: true,
