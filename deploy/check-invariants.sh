@@ -7,7 +7,8 @@
 #    surgnav-config depends on prost or tonic;
 #  - the thin headset client, built with its default features, links no
 #    OpenCV and no simulator (the synthetic camera is its feature `sim`);
-#  - the frame-sequence format knows no simulator, no vision and no network.
+#  - the frame-sequence format knows no simulator, no vision and no network;
+#  - no two modules of a crate depend on each other (deploy/module-cycles.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -32,7 +33,20 @@ check surgnav-eval "$io_crates|prost|surgnav-server" "the evaluation drives the 
 check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
 check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
 
+# Module cycles, in every crate of the workspace.
+crate_sources=$(cargo metadata --locked --no-deps --format-version 1 |
+  python3 -c 'import json, sys, os
+for p in json.load(sys.stdin)["packages"]:
+    src = os.path.join(os.path.dirname(p["manifest_path"]), "src")
+    if os.path.isdir(src):
+        print(src)')
+# shellcheck disable=SC2086 # one argument per crate
+if ! python3 deploy/module-cycles.py $crate_sources; then
+  echo "invariant broken: module cycles (above)" >&2
+  status=1
+fi
+
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV; no module cycles"
 fi
 exit $status

@@ -7,6 +7,7 @@ set -euo pipefail
 # Keep one package per line, with the reason.
 packages=(
   ca-certificates   # crates.io over TLS
+  python3           # deploy/module-cycles.py (the invariant check)
   pkg-config        # -sys crates find their C libraries
   build-essential   # C toolchain for -sys crates
   cmake             # surgnav-hmd: turbojpeg builds its bundled libjpeg-turbo

@@ -6,6 +6,7 @@
 
 pub mod auth;
 pub mod control;
+pub mod devices;
 pub mod pipeline;
 pub mod session;
 pub mod stream;

@@ -13,7 +13,7 @@ use bytes::Bytes;
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, StreamReport, stream};
 use surgnav_hmd::source::{CameraSpec, ReplayFrame, ReplayPixels, ReplaySource};
-use surgnav_server::session::devices::DeviceRegistry;
+use surgnav_server::devices::DeviceRegistry;
 use surgnav_server::stream::{StreamConfig, StreamEvent};
 use surgnav_tests::*;
 use tokio::sync::broadcast;

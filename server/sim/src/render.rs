@@ -23,7 +23,7 @@ use rand_distr::{Distribution, Normal};
 
 use crate::camera::project;
 use crate::image::GrayImage;
-use crate::sim::{Occluder, Plate, STREAM_NOISE, Simulator, rng_for, seconds};
+use crate::sim::{Occluder, Plate, STREAM_NOISE, SimFrame, Simulator, rng_for, seconds};
 
 /// Grey level of the printed black (toner on paper is not 0).
 pub const INK: f32 = 22.0;
@@ -37,34 +37,6 @@ pub const PLATE_BACK: f32 = 70.0;
 pub const OCCLUDER: f32 = 168.0;
 /// Background without texture, or where the ray misses the background plane.
 pub const BACKGROUND: f32 = 110.0;
-
-/// Hit of `ray` (camera frame, `z = 1`) on `plate`: (depth along camera z, x, y in the marker
-/// frame), `None` if it misses the plate.
-pub(crate) fn intersect(
-    plate: &Plate,
-    plate_from_camera: &Isometry3<f64>,
-    ray: &Vector3<f64>,
-) -> Option<(f64, f64, f64)> {
-    let o = plate_from_camera.translation.vector;
-    let d = plate_from_camera.rotation * ray;
-    if d.z.abs() < 1e-15 {
-        return None;
-    }
-    let mut t = -o.z / d.z;
-    if plate.bow_mm != 0.0 {
-        for _ in 0..8 {
-            t = (plate.bow_z(o.x + t * d.x) - o.z) / d.z;
-        }
-    }
-    if t.is_nan() || t <= 0.0 {
-        return None;
-    }
-    let (x, y) = (o.x + t * d.x, o.y + t * d.y);
-    if x.abs() > plate.plate_half_mm || y.abs() > plate.plate_half_mm {
-        return None;
-    }
-    Some((t, x, y))
-}
 
 /// Grey level at `(x, y)` of the plate (marker frame), and a rank that breaks depth ties
 /// between coplanar plates in favour of the printed area.
@@ -181,7 +153,7 @@ impl Renderer<'_> {
         for &i in plates {
             let plate = &self.sim.plates[i];
             let pfc = &slice.plate_from_camera[i];
-            if let Some((depth, x, y)) = intersect(plate, pfc, ray) {
+            if let Some((depth, x, y)) = plate.intersect(pfc, ray) {
                 let (value, rank) = shade(plate, x, y, pfc.translation.vector.z > 0.0);
                 let better = match best {
                     None => true,
@@ -207,7 +179,7 @@ impl Renderer<'_> {
     fn region(&self, ray: &Vector3<f64>, slice: &Slice, i: usize) -> Option<(u8, u32)> {
         let plate = &self.sim.plates[i];
         let pfc = &slice.plate_from_camera[i];
-        let (_, x, y) = intersect(plate, pfc, ray)?;
+        let (_, x, y) = plate.intersect(pfc, ray)?;
         if pfc.translation.vector.z <= 0.0 {
             return Some((3, 0));
         }
@@ -596,5 +568,29 @@ fn gaussian_blur(img: &mut [f32], w: usize, h: usize, sigma: f64) {
             }
             img[y * w + x] = acc;
         }
+    }
+}
+
+impl Simulator {
+    /// Renders frame `index`.
+    pub fn frame(&self, index: usize) -> SimFrame {
+        let t = self.timestamp_ns(index);
+        let truth = self.frame_truth(index);
+        let image = render(self, index, t, &truth.occluders);
+        SimFrame {
+            index,
+            image,
+            capture_time_ns: t,
+            reported_hmd_from_camera: self.reported_hmd_from_camera(index),
+            true_hmd_from_camera: self.true_hmd_from_camera(t),
+            reported_intrinsics: *self.reported_intrinsics(),
+            true_intrinsics: *self.true_intrinsics(),
+            truth,
+        }
+    }
+
+    /// All frames in order.
+    pub fn frames(&self) -> impl Iterator<Item = SimFrame> + '_ {
+        (0..self.frame_count()).map(|i| self.frame(i))
     }
 }

@@ -110,6 +110,34 @@ pub(crate) struct Plate {
 }
 
 impl Plate {
+    /// Hit of `ray` (camera frame, `z = 1`) on the plate: (depth along camera z, x, y in the marker
+    /// frame), `None` if it misses the plate.
+    pub(crate) fn intersect(
+        &self,
+        plate_from_camera: &Isometry3<f64>,
+        ray: &Vector3<f64>,
+    ) -> Option<(f64, f64, f64)> {
+        let o = plate_from_camera.translation.vector;
+        let d = plate_from_camera.rotation * ray;
+        if d.z.abs() < 1e-15 {
+            return None;
+        }
+        let mut t = -o.z / d.z;
+        if self.bow_mm != 0.0 {
+            for _ in 0..8 {
+                t = (self.bow_z(o.x + t * d.x) - o.z) / d.z;
+            }
+        }
+        if t.is_nan() || t <= 0.0 {
+            return None;
+        }
+        let (x, y) = (o.x + t * d.x, o.y + t * d.y);
+        if x.abs() > self.plate_half_mm || y.abs() > self.plate_half_mm {
+            return None;
+        }
+        Some((t, x, y))
+    }
+
     /// Surface height over the marker plane at `x`, mm.
     pub(crate) fn bow_z(&self, x: f64) -> f64 {
         if self.bow_mm == 0.0 {
@@ -440,7 +468,8 @@ impl Simulator {
                     let ray = c.coords / c.z;
                     let hidden_by_plate = self.plates.iter().enumerate().any(|(o, other)| {
                         o != i
-                            && crate::render::intersect(other, &plate_from_camera[o], &ray)
+                            && other
+                                .intersect(&plate_from_camera[o], &ray)
                                 .is_some_and(|(depth, _, _)| depth < c.z * (1.0 - 1e-9))
                     });
                     let hidden_by_occluder = occluders.iter().any(|oc| {
@@ -504,28 +533,6 @@ impl Simulator {
             center_px: center,
             radius_px: r.occluder_radius * edge,
         }]
-    }
-
-    /// Renders frame `index`.
-    pub fn frame(&self, index: usize) -> SimFrame {
-        let t = self.timestamp_ns(index);
-        let truth = self.frame_truth(index);
-        let image = crate::render::render(self, index, t, &truth.occluders);
-        SimFrame {
-            index,
-            image,
-            capture_time_ns: t,
-            reported_hmd_from_camera: self.reported_hmd_from_camera(index),
-            true_hmd_from_camera: self.true_hmd_from_camera(t),
-            reported_intrinsics: self.reported_intrinsics,
-            true_intrinsics: self.true_intrinsics,
-            truth,
-        }
-    }
-
-    /// All frames in order.
-    pub fn frames(&self) -> impl Iterator<Item = SimFrame> + '_ {
-        (0..self.frame_count()).map(|i| self.frame(i))
     }
 }
 

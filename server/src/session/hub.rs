@@ -21,11 +21,11 @@ use tokio::sync::{broadcast, watch};
 use tracing::{error, info, warn};
 
 use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
-use super::devices::DeviceRegistry;
 use super::state::{
     CameraObservation, NavigationSession, Observation, SessionConfig, SessionError,
 };
 use super::store::SessionStore;
+use crate::devices::DeviceRegistry;
 use crate::pipeline::{Pipeline, PipelineError};
 use crate::stream::{FrameError, FrameProcessor};
 

@@ -5,14 +5,12 @@
 //! - [`state`]: the pure session state machine, fed with raw measurements
 //!   (`surgnav_engine::session`; the device steps are the engine's too).
 //! - [`store`]: session files, written atomically.
-//! - [`devices`]: device files (sessions joined, accepted intrinsics and time offset), written
-//!   atomically, and the registry the stream server and the hub share.
 //! - [`hub`]: the shell: sessions behind locks, the per-headset processor
 //!   that feeds them, watchers, persistence, headset commands.
 
 mod commands;
+mod device_calls;
 pub mod device_hub;
-pub mod devices;
 pub mod hub;
 pub mod store;
 

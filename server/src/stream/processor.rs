@@ -50,7 +50,7 @@ pub trait ProcessorFactory: Send + Sync + 'static {
 
     /// The device records this factory keeps, if any: the stream server notes joins in them
     /// when its config names none, so a device resumes across restarts.
-    fn devices(&self) -> Option<crate::session::devices::DeviceRegistry> {
+    fn devices(&self) -> Option<crate::devices::DeviceRegistry> {
         None
     }
 }

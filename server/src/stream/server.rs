@@ -83,7 +83,7 @@ pub struct StreamConfig {
     /// The device records (state directory): a device that joined a session in an earlier
     /// run of the server resumes there and its Welcome says `resumed`. `None`: joins are
     /// remembered for this run only.
-    pub devices: Option<crate::session::devices::DeviceRegistry>,
+    pub devices: Option<crate::devices::DeviceRegistry>,
 }
 
 impl StreamConfig {
