@@ -74,6 +74,51 @@ impl Application {
         self.bodies.iter().find(|b| b.name == name)
     }
 
+    /// The tool with this name.
+    pub fn tool(&self, name: &str) -> Option<&Tool> {
+        self.tools.iter().find(|t| t.name == name)
+    }
+
+    /// The tool carried by this body, if the body is a tool's.
+    pub fn tool_on_body(&self, body: &str) -> Option<&Tool> {
+        self.tools.iter().find(|t| t.body == body)
+    }
+
+    /// The landmark with this name.
+    pub fn landmark(&self, name: &str) -> Option<&Landmark> {
+        self.landmarks.iter().find(|l| l.name == name)
+    }
+
+    /// The planned trajectory with this name.
+    pub fn trajectory(&self, name: &str) -> Option<&Trajectory> {
+        self.trajectories.iter().find(|t| t.name == name)
+    }
+
+    /// The patient reference body (the first in file order).
+    pub fn patient_reference(&self) -> Option<&RigidBody> {
+        self.bodies
+            .iter()
+            .find(|b| matches!(b.kind, BodyKind::PatientReference))
+    }
+
+    /// The calibrator body and its holes (the first calibrator in file order).
+    pub fn calibrator(&self) -> Option<(&RigidBody, &[Hole])> {
+        self.bodies.iter().find_map(|b| match &b.kind {
+            BodyKind::Calibrator { holes } => Some((b, holes.as_slice())),
+            _ => None,
+        })
+    }
+
+    /// The cylinder of the first static reference that has one.
+    pub fn reference_cylinder(&self) -> Option<&Cylinder> {
+        self.bodies.iter().find_map(|b| match &b.kind {
+            BodyKind::StaticReference {
+                cylinder: Some(c), ..
+            } => Some(c),
+            _ => None,
+        })
+    }
+
     /// The landmarks used for registration, in file order.
     pub fn registration_landmarks(&self) -> impl Iterator<Item = &Landmark> {
         self.landmarks.iter().filter(|l| l.register)

@@ -131,13 +131,9 @@ fn head_divots_lie_on_the_skin_and_six_register() {
         );
     }
     // The file is RAS; in LPS the nasion is anterior (-y) and the left tragus at +x.
-    let nasion = app.landmarks.iter().find(|l| l.name == "nasion").unwrap();
+    let nasion = app.landmark("nasion").unwrap();
     assert!(nasion.position_mm.y < -90.0);
-    let tragus = app
-        .landmarks
-        .iter()
-        .find(|l| l.name == "tragus_left")
-        .unwrap();
+    let tragus = app.landmark("tragus_left").unwrap();
     assert!(tragus.position_mm.x > 70.0);
 }
 
@@ -213,16 +209,53 @@ fn head_example_describes_calibration_hardware() {
     for edge in [50.0, 80.0, 120.0] {
         assert!(edges.contains(&edge));
     }
-    let pointer = app.tools.iter().find(|t| t.name == "pointer_50").unwrap();
+    let pointer = app.tool("pointer_50").unwrap();
     assert!(matches!(pointer.tip, Tip::Design { .. }));
     assert!(matches!(pointer.shaft, Shaft::Design { .. }));
-    let catheter = app.tools.iter().find(|t| t.name == "catheter").unwrap();
+    let catheter = app.tool("catheter").unwrap();
     assert_eq!(
         catheter.tip,
         Tip::Calibrate(TipCalibration::Calibrator {
             calibrator: "calibrator".to_owned()
         })
     );
+}
+
+#[test]
+fn lookups_find_each_named_item_and_the_bodies_of_each_role() {
+    let app = load_example("ventricular_catheter.toml");
+    for tool in &app.tools {
+        assert!(app.tool(&tool.name).is_some_and(|t| std::ptr::eq(t, tool)));
+        assert_eq!(
+            app.tool_on_body(&tool.body).map(|t| &t.body),
+            Some(&tool.body)
+        );
+    }
+    for landmark in &app.landmarks {
+        assert!(
+            app.landmark(&landmark.name)
+                .is_some_and(|l| std::ptr::eq(l, landmark))
+        );
+    }
+    for trajectory in &app.trajectories {
+        assert!(
+            app.trajectory(&trajectory.name)
+                .is_some_and(|t| std::ptr::eq(t, trajectory))
+        );
+    }
+    assert!(app.tool("no_such_tool").is_none());
+    assert!(app.landmark("no_such_landmark").is_none());
+    assert!(app.trajectory("no_such_trajectory").is_none());
+    let reference = app.patient_reference().unwrap();
+    assert!(matches!(reference.kind, BodyKind::PatientReference));
+    let (calibrator, holes) = app.calibrator().unwrap();
+    assert!(matches!(calibrator.kind, BodyKind::Calibrator { .. }));
+    assert!(!holes.is_empty());
+    assert!(app.reference_cylinder().is_some());
+    // The rib application has neither a calibrator nor a cylinder.
+    let ribs = load_example("rib_fracture.toml");
+    assert!(ribs.calibrator().is_none());
+    assert!(ribs.reference_cylinder().is_none());
 }
 
 #[test]

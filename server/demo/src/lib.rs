@@ -889,12 +889,9 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         &["--tool", "catheter"],
     )?);
     let hole = application
-        .bodies
-        .iter()
-        .find_map(|b| match &b.kind {
-            surgnav_config::BodyKind::Calibrator { holes } => holes.first().map(|h| h.name.clone()),
-            _ => None,
-        })
+        .calibrator()
+        .and_then(|(_, holes)| holes.first())
+        .map(|h| h.name.clone())
         .ok_or_else(|| anyhow!("the application has no calibrator hole"))?;
     let hole_label = hole.clone();
     let (progress, tip_errors) = calibrate_during(
@@ -931,9 +928,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     // 3. Landmarks and registration.
     info!("step 3: landmark capture and registration");
     let reference = application
-        .bodies
-        .iter()
-        .find(|b| matches!(b.kind, surgnav_config::BodyKind::PatientReference))
+        .patient_reference()
         .map(|b| b.name.clone())
         .ok_or_else(|| anyhow!("the application has no patient reference"))?;
     let landmarks = application.landmarks.len() as f64;

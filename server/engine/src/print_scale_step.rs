@@ -478,9 +478,7 @@ pub fn divot_capture(
         )
     })?;
     let tool = application
-        .tools
-        .iter()
-        .find(|t| t.name == tool_id)
+        .tool(tool_id)
         .ok_or_else(|| format!("unknown tool {tool_id:?}"))?;
     let tool_body = application
         .body(&tool.body)

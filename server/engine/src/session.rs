@@ -516,12 +516,8 @@ impl NavigationSession {
             Method::Calibrator => {
                 let (calibrator, holes) = self
                     .application
-                    .bodies
-                    .iter()
-                    .find_map(|b| match &b.kind {
-                        BodyKind::Calibrator { holes } => Some((b.name.clone(), holes)),
-                        _ => None,
-                    })
+                    .calibrator()
+                    .map(|(body, holes)| (body.name.clone(), holes))
                     .ok_or_else(|| {
                         SessionError::Invalid("this application has no calibrator body".to_owned())
                     })?;
@@ -770,9 +766,7 @@ impl NavigationSession {
                         // The tool's own tolerance (application file) before the server's.
                         let tolerance_mm = self
                             .application
-                            .tools
-                            .iter()
-                            .find(|t| &t.name == tool_id)
+                            .tool(tool_id)
                             .and_then(|t| t.verification_tolerance_mm)
                             .unwrap_or(self.config.verification_tolerance_mm);
                         Ok(Outcome::Verification(VerificationRecord {
@@ -882,15 +876,9 @@ impl NavigationSession {
             (Method::Calibrator, Samples::ToolAndBody(pairs)) => {
                 let body_from_hole = self
                     .application
-                    .bodies
-                    .iter()
-                    .find_map(|b| match &b.kind {
-                        BodyKind::Calibrator { holes } => holes
-                            .iter()
-                            .find(|h| Some(h.name.as_str()) == hole)
-                            .map(|h| h.body_from_hole),
-                        _ => None,
-                    })
+                    .calibrator()
+                    .and_then(|(_, holes)| holes.iter().find(|h| Some(h.name.as_str()) == hole))
+                    .map(|h| h.body_from_hole)
                     .ok_or_else(|| format!("calibrator hole {hole:?} vanished"))?;
                 let samples: Vec<CalibratorSample> = pairs
                     .iter()
@@ -906,14 +894,8 @@ impl NavigationSession {
             (Method::MarkerToMarker, Samples::ToolAndBody(pairs)) => {
                 let reference_from_cylinder = self
                     .application
-                    .bodies
-                    .iter()
-                    .find_map(|b| match &b.kind {
-                        BodyKind::StaticReference {
-                            cylinder: Some(c), ..
-                        } => Some(c.body_from_cylinder),
-                        _ => None,
-                    })
+                    .reference_cylinder()
+                    .map(|c| c.body_from_cylinder)
                     .ok_or_else(|| "the static reference's cylinder vanished".to_owned())?;
                 let samples: Vec<MarkerToMarkerSample> = pairs
                     .iter()
@@ -1270,9 +1252,7 @@ impl NavigationSession {
 
     fn patient_reference(&self) -> Result<String, SessionError> {
         self.application
-            .bodies
-            .iter()
-            .find(|b| matches!(b.kind, BodyKind::PatientReference))
+            .patient_reference()
             .map(|b| b.name.clone())
             .ok_or_else(|| {
                 SessionError::Invalid(
@@ -1282,18 +1262,15 @@ impl NavigationSession {
     }
 
     fn tool(&self, tool_id: &str) -> Option<&surgnav_config::Tool> {
-        self.application.tools.iter().find(|t| t.name == tool_id)
+        self.application.tool(tool_id)
     }
 
     fn body(&self, body_id: &str) -> Option<&surgnav_config::RigidBody> {
-        self.application.bodies.iter().find(|b| b.name == body_id)
+        self.application.body(body_id)
     }
 
     fn landmark(&self, landmark_id: &str) -> Option<&surgnav_config::Landmark> {
-        self.application
-            .landmarks
-            .iter()
-            .find(|l| l.name == landmark_id)
+        self.application.landmark(landmark_id)
     }
 
     fn forget_old_steps(&mut self) {

@@ -178,7 +178,7 @@ fn first_marker_up(body: &RigidBody) -> Vector3<f64> {
 }
 
 fn tip_of(app: &Application, body: &str) -> Option<(Vector3<f64>, Unit<Vector3<f64>>)> {
-    let tool = app.tools.iter().find(|t| t.body == body)?;
+    let tool = app.tool_on_body(body)?;
     let tip = match &tool.tip {
         Tip::Design { tip_in_body_mm } => tip_in_body_mm.coords,
         Tip::Calibrate(_) => Vector3::from(DEFAULT_TIP_IN_BODY_MM),
@@ -227,9 +227,7 @@ impl Scene {
         let tool_name = |pred: &dyn Fn(&BodyKind) -> bool| -> Result<String, SimError> {
             if let Some(name) = &settings.tool {
                 let tool = app
-                    .tools
-                    .iter()
-                    .find(|t| &t.name == name)
+                    .tool(name)
                     .ok_or_else(|| fail(format!("no tool named {name:?}")))?;
                 return Ok(tool.body.clone());
             }
@@ -316,9 +314,7 @@ impl Scene {
                     let reference = match &settings.reference {
                         Some(name) => name.clone(),
                         None => app
-                            .bodies
-                            .iter()
-                            .find(|b| matches!(b.kind, BodyKind::PatientReference))
+                            .patient_reference()
                             .map(|b| b.name.clone())
                             .ok_or_else(|| {
                                 fail("the image is pinned to a patient reference, but the configuration has none".into())
@@ -390,10 +386,7 @@ impl Scene {
                     ScenarioKind::Calibrator => {
                         let cal = match &settings.calibrator {
                             Some(name) => app.body(name),
-                            None => app
-                                .bodies
-                                .iter()
-                                .find(|b| matches!(b.kind, BodyKind::Calibrator { .. })),
+                            None => app.calibrator().map(|(body, _)| body),
                         }
                         .ok_or_else(|| fail("no calibrator body".into()))?;
                         let BodyKind::Calibrator { holes } = &cal.kind else {
