@@ -12,7 +12,7 @@
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use bytes::Bytes;
 use prost::Message;
@@ -115,37 +115,8 @@ impl ConnectError {
     }
 }
 
-/// A monotonic clock in ns that reads like Unix time (the headset's clock,
-/// in which capture times are given).
-#[derive(Debug, Clone, Copy)]
-pub struct HeadsetClock {
-    base: Instant,
-    base_ns: i64,
-}
-
-impl HeadsetClock {
-    pub fn new() -> Self {
-        let base_ns = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
-            .unwrap_or(0);
-        Self {
-            base: Instant::now(),
-            base_ns,
-        }
-    }
-
-    pub fn now_ns(&self) -> i64 {
-        let elapsed = i64::try_from(self.base.elapsed().as_nanos()).unwrap_or(i64::MAX);
-        self.base_ns.saturating_add(elapsed)
-    }
-}
-
-impl Default for HeadsetClock {
-    fn default() -> Self {
-        Self::new()
-    }
-}
+/// The headset's clock, in which capture times are given (the protocol's time base).
+pub type HeadsetClock = surgnav_proto::clock::UnixClock;
 
 /// An update as the headset received it.
 #[derive(Debug, Clone, PartialEq)]

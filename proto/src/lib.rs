@@ -4,6 +4,7 @@
 //! service; [`convert`] holds every conversion between them and domain
 //! types. **Invariant:** no other crate converts wire types by hand.
 
+pub mod clock;
 pub mod control_client;
 pub mod convert;
 #[cfg(feature = "quic")]

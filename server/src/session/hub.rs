@@ -5,7 +5,9 @@
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
+
+use surgnav_proto::clock::UnixClock;
 
 use nalgebra::Isometry3;
 use surgnav_config::Application;
@@ -32,30 +34,6 @@ use crate::stream::{FrameError, FrameProcessor};
 /// Tracking updates kept for a slow watcher before it lags.
 const UPDATE_QUEUE: usize = 256;
 
-/// A monotonic clock that reads like Unix time (ns).
-#[derive(Debug, Clone, Copy)]
-struct Clock {
-    base: Instant,
-    base_ns: i64,
-}
-
-impl Clock {
-    fn new() -> Self {
-        let base_ns = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
-            .unwrap_or(0);
-        Self {
-            base: Instant::now(),
-            base_ns,
-        }
-    }
-    fn now_ns(&self) -> i64 {
-        let elapsed = i64::try_from(self.base.elapsed().as_nanos()).unwrap_or(i64::MAX);
-        self.base_ns.saturating_add(elapsed)
-    }
-}
-
 /// One session: its state, its watchers, its file.
 pub struct SessionCell {
     state: Mutex<NavigationSession>,
@@ -65,7 +43,7 @@ pub struct SessionCell {
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
-    clock: Clock,
+    clock: UnixClock,
 }
 
 impl SessionCell {
@@ -126,7 +104,7 @@ struct Inner {
     store: Option<SessionStore>,
     default_session: String,
     sessions: Mutex<BTreeMap<String, Arc<SessionCell>>>,
-    clock: Clock,
+    clock: UnixClock,
     devices: Devices,
 }
 
@@ -182,7 +160,7 @@ impl SessionHub {
                 store: state_dir.map(SessionStore::new),
                 default_session: default_session.to_owned(),
                 sessions: Mutex::new(BTreeMap::new()),
-                clock: Clock::new(),
+                clock: UnixClock::new(),
                 // Device records live beside the session files.
                 devices: Devices::new(
                     state_dir.map_or_else(DeviceRegistry::in_memory, DeviceRegistry::open),
@@ -265,6 +243,12 @@ impl SessionHub {
 
     pub(crate) fn now_ns(&self) -> i64 {
         self.inner.clock.now_ns()
+    }
+
+    /// The clock every session of this hub reads: give it to the stream server
+    /// (`StreamConfig::clock`) so capture, receive and step times share one base.
+    pub fn clock(&self) -> UnixClock {
+        self.inner.clock
     }
 
     pub fn default_session(&self) -> &str {
@@ -762,6 +746,10 @@ impl crate::stream::ProcessorFactory for SessionHub {
 
     fn devices(&self) -> Option<DeviceRegistry> {
         Some(self.inner.devices.registry.clone())
+    }
+
+    fn clock(&self) -> Option<UnixClock> {
+        Some(self.inner.clock)
     }
 }
 

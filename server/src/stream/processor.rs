@@ -53,6 +53,12 @@ pub trait ProcessorFactory: Send + Sync + 'static {
     fn devices(&self) -> Option<crate::devices::DeviceRegistry> {
         None
     }
+
+    /// The clock this factory's processors read, if it has one: the stream server then stamps
+    /// on it too, so a process has one time base. By default none.
+    fn clock(&self) -> Option<surgnav_proto::clock::UnixClock> {
+        None
+    }
 }
 
 /// Answers a headset's commands (calibrations, captures, registration).

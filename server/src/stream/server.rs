@@ -22,7 +22,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use prost::Message;
@@ -33,6 +33,7 @@ use surgnav_core::stream::latest::{LatestSlot, Offer};
 use surgnav_core::stream::limits::{LimitExceeded, StreamLimits};
 use surgnav_core::stream::sessions::{ConnectionId, JoinError, Sessions};
 use surgnav_core::stream::stats::{FrameTimes, HeadsetStats, Stage};
+use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
 use surgnav_proto::v1::control_message::Message as Control;
 use surgnav_proto::v1::datagram::Payload;
@@ -84,6 +85,9 @@ pub struct StreamConfig {
     /// run of the server resumes there and its Welcome says `resumed`. `None`: joins are
     /// remembered for this run only.
     pub devices: Option<crate::devices::DeviceRegistry>,
+    /// The clock receive and send times are stamped on, unless the processor factory has
+    /// its own (`ProcessorFactory::clock`: the session hub's), which is then used.
+    pub clock: UnixClock,
 }
 
 impl StreamConfig {
@@ -98,6 +102,7 @@ impl StreamConfig {
             drain_timeout: Duration::from_secs(3),
             stats_interval: Duration::from_secs(10),
             devices: None,
+            clock: UnixClock::new(),
         }
     }
 }
@@ -151,31 +156,6 @@ pub struct HeadsetStatus {
     pub stats: HeadsetStats,
 }
 
-/// A monotonic clock in ns, started at the wall-clock time of the server's
-/// start (so it reads like Unix time but never jumps).
-#[derive(Debug, Clone, Copy)]
-struct Clock {
-    base: Instant,
-    base_ns: i64,
-}
-
-impl Clock {
-    fn new() -> Self {
-        let base_ns = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
-            .unwrap_or(0);
-        Self {
-            base: Instant::now(),
-            base_ns,
-        }
-    }
-    fn now_ns(&self) -> i64 {
-        let elapsed = i64::try_from(self.base.elapsed().as_nanos()).unwrap_or(i64::MAX);
-        self.base_ns.saturating_add(elapsed)
-    }
-}
-
 struct Headset {
     kind: v1::DeviceKind,
     session_id: String,
@@ -195,7 +175,7 @@ struct Shared {
     commands: Option<Arc<dyn CommandHandler>>,
     state: Mutex<State>,
     events: broadcast::Sender<StreamEvent>,
-    clock: Clock,
+    clock: UnixClock,
 }
 
 impl Shared {
@@ -233,6 +213,8 @@ impl StreamServer {
         if config.devices.is_none() {
             config.devices = factory.devices();
         }
+        // A factory with a clock of its own (the session hub) stamps on the same one.
+        let clock = factory.clock().unwrap_or(config.clock);
         let (events, _) = broadcast::channel(EVENT_QUEUE);
         let mut sessions = Sessions::new(config.default_session.clone());
         if let Some(devices) = &config.devices {
@@ -250,7 +232,7 @@ impl StreamServer {
                     headsets: BTreeMap::new(),
                 }),
                 events,
-                clock: Clock::new(),
+                clock,
             }),
         }
     }
