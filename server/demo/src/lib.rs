@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 use bytes::Bytes;
-use clap::Parser;
+use clap::ValueEnum;
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use surgnav_config::Application;
@@ -37,8 +37,9 @@ use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{ServerIdentity, StreamConfig, StreamServer, server_endpoint};
-use surgnav_sim::Simulator;
+use surgnav_sim::camera::CameraPreset;
 use surgnav_sim::cli::SimArgs;
+use surgnav_sim::{ScenarioKind, Simulator};
 use tokio::task::JoinHandle;
 use tokio_util_free::Stop;
 use tonic::transport::Channel;
@@ -341,51 +342,38 @@ fn grpc(status: tonic::Status) -> anyhow::Error {
     anyhow!("{:?}: {}", status.code(), status.message())
 }
 
-/// The simulator of one scripted scenario.
+/// The simulator of one scripted scenario: `seconds` of it at the demo's rate, with the demo's
+/// camera and image settings; `set` adjusts the scenario's own options.
 fn simulator(
     options: &DemoOptions,
-    scenario: &str,
+    scenario: ScenarioKind,
     seconds: f64,
     seed: u64,
-    extra: &[&str],
+    set: impl FnOnce(&mut SimArgs),
 ) -> anyhow::Result<Simulator> {
-    simulator_with(options, scenario, seconds, seed, extra, |_| {})
+    simulator_with(options, scenario, seconds, seed, set, |_| {})
 }
 
 /// [`simulator`] with the scenario settings adjusted (the patient pinned to its reference).
 fn simulator_with(
     options: &DemoOptions,
-    scenario: &str,
+    scenario: ScenarioKind,
     seconds: f64,
     seed: u64,
-    extra: &[&str],
+    set: impl FnOnce(&mut SimArgs),
     adjust: impl FnOnce(&mut surgnav_sim::ScenarioSettings),
 ) -> anyhow::Result<Simulator> {
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        sim: SimArgs,
-    }
-    let frames = (seconds * options.fps).round().max(1.0) as usize;
-    let mut args: Vec<String> = ["sim", scenario, "--out", "unused", "--config"]
-        .iter()
-        .map(|s| (*s).to_owned())
-        .collect();
-    args.push(options.config.display().to_string());
-    for (flag, value) in [
-        ("--frames", frames.to_string()),
-        ("--fps", options.fps.to_string()),
-        ("--seed", seed.to_string()),
-        ("--camera", options.camera.clone()),
-        ("--supersample", options.supersample.to_string()),
-        ("--noise-sigma", options.noise_sigma.to_string()),
-    ] {
-        args.push(flag.to_owned());
-        args.push(value);
-    }
-    args.extend(extra.iter().map(|s| (*s).to_owned()));
-    let cli = Cli::try_parse_from(&args).map_err(|e| anyhow!("simulator settings: {e}"))?;
-    cli.sim.simulator_with(adjust)
+    let mut args =
+        SimArgs::new(scenario, &options.config).map_err(|e| anyhow!("simulator settings: {e}"))?;
+    args.frames = (seconds * options.fps).round().max(1.0) as usize;
+    args.fps = options.fps;
+    args.seed = seed;
+    args.camera = CameraPreset::from_str(&options.camera, false)
+        .map_err(|e| anyhow!("camera {:?}: {e}", options.camera))?;
+    args.supersample = options.supersample;
+    args.noise_sigma = options.noise_sigma;
+    set(&mut args);
+    args.simulator_with(adjust)
 }
 
 fn body_index(sim: &Simulator, name: &str) -> anyhow::Result<usize> {
@@ -408,14 +396,16 @@ struct LastView {
 /// Far above any frame's processing time: it only ends a run whose server stopped answering.
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(30);
 
+/// Simulated time between two scenes of the procedure (one step ends, the next begins).
+const SCENE_GAP: Duration = Duration::from_secs(5);
+
 /// One simulated headset connected to the server.
 ///
 /// It runs in lockstep with the server: each frame is sent only once the previous one has been
 /// answered, and frames are stamped on a simulated clock that advances one frame period per
 /// frame. So every frame reaches the pipeline (latest-wins never drops one) and every window
 /// measured on capture times (calibrations, captures) holds the same frames on any machine at
-/// any load; a slow machine only takes longer. Frames are never sent before their due time at
-/// the scene's rate, so the simulated clock never runs ahead of the real one.
+/// any load; a slow machine only takes longer. Each scene starts [`SCENE_GAP`] after the last.
 struct SimHeadset {
     device_id: String,
     headset: Headset,
@@ -531,6 +521,14 @@ impl SimHeadset {
         })
     }
 
+    /// Starts playing a new scene. The simulated clock first moves on by [`SCENE_GAP`], as a
+    /// real procedure's clock does between steps: the server's tracker must not take the last
+    /// scene's poses for priors of this one, as it would one frame period later.
+    fn playback(&mut self, sim: &Arc<Simulator>, pace: Pace) -> Playback {
+        self.next_capture_ns += i64::try_from(SCENE_GAP.as_nanos()).unwrap_or(i64::MAX);
+        Playback::new(sim, pace)
+    }
+
     /// Sends `frame` and waits for the server's answer to it: its update, which goes to
     /// `on_update(update, truth of the frame)`, or an error report, which is logged.
     async fn exchange(
@@ -623,7 +621,7 @@ impl SimHeadset {
         pace: Pace,
         mut on_update: impl FnMut(&surgnav_core::update::TrackingUpdate, &surgnav_sim::FrameTruth),
     ) -> anyhow::Result<()> {
-        let mut playback = Playback::new(sim, pace);
+        let mut playback = self.playback(sim, pace);
         while let Some(frame) = playback.next().await? {
             self.exchange(frame, &mut on_update).await?;
         }
@@ -693,7 +691,7 @@ async fn calibrate_during(
     let mut tip_errors = Vec::new();
     let mut control = system.control.clone();
     let mut calibration_id = None;
-    let mut playback = Playback::new(&sim, pace);
+    let mut playback = headset.playback(&sim, pace);
     while let Some(frame) = playback.next().await? {
         if calibration_id.is_none() && start_when(&frame.truth) {
             let progress = control
@@ -785,7 +783,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     }
     let application = surgnav_config::load(&options.config).map_err(|e| anyhow!("{e}"))?;
     let system = start_system(&application).await?;
-    let camera_sim = simulator(options, "head-motion", 0.1, options.seed, &[])?;
+    let camera_sim = simulator(options, ScenarioKind::HeadMotion, 0.1, options.seed, |_| {})?;
     let camera = CameraSpec {
         camera_id: 0,
         name: options.camera.clone(),
@@ -844,10 +842,10 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     info!("step 1: pivot calibration of pointer_80");
     let sim = Arc::new(simulator(
         options,
-        "pivot",
+        ScenarioKind::Pivot,
         options.pivot_s,
         options.seed,
-        &["--tool", "pointer_80"],
+        |a| a.tool = Some("pointer_80".to_owned()),
     )?);
     let (progress, tip_errors) = calibrate_during(
         &system,
@@ -883,10 +881,10 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     info!("step 2: calibrator calibration of the catheter");
     let sim = Arc::new(simulator(
         options,
-        "calibrator",
+        ScenarioKind::Calibrator,
         options.calibrator_s,
         options.seed + 1,
-        &["--tool", "catheter"],
+        |a| a.tool = Some("catheter".to_owned()),
     )?);
     let hole = application
         .calibrator()
@@ -934,20 +932,17 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     let landmarks = application.landmarks.len() as f64;
     let sim = Arc::new(simulator(
         options,
-        "landmarks",
+        ScenarioKind::Landmarks,
         options.landmark_dwell_s * landmarks,
         options.seed + 2,
         // The pointer and the head with its reference: the other instruments lie out of
         // view while the landmarks are touched (on a ring around the head they would be
         // hidden by the pointer half the time, and the capture would wait for them).
-        &[
-            "--tool",
-            LANDMARK_POINTER,
-            "--distance-mm",
-            "650",
-            "--bodies",
-            &format!("{LANDMARK_POINTER},{reference}"),
-        ],
+        |a| {
+            a.tool = Some(LANDMARK_POINTER.to_owned());
+            a.distance_mm = 650.0;
+            a.bodies = Some(vec![LANDMARK_POINTER.to_owned(), reference.clone()]);
+        },
     )?);
     // The patient as the simulator placed it: the same head on the same reference in every
     // later scene.
@@ -974,7 +969,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         // The landmark the pointer is on, and the frame it arrived on, until it is captured.
         let mut current: Option<String> = None;
         let mut waiting: Option<(String, usize)> = None;
-        let mut playback = Playback::new(&sim, options.pace());
+        let mut playback = headsets[0].playback(&sim, options.pace());
         while let Some(frame) = playback.next().await? {
             let now = label(&frame.truth, LANDMARK_POINTER).filter(|l| names.contains(l));
             if now != current {
@@ -1093,23 +1088,19 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         for (i, mut headset) in std::mem::take(&mut headsets).into_iter().enumerate() {
             let sim = Arc::new(simulator_with(
                 options,
-                "insertion",
+                ScenarioKind::Insertion,
                 options.insertion_s,
                 options.seed + 10 + i as u64,
                 // The catheter and the head with its reference, framed from 650 mm: the
                 // calibrator, the table reference and the pointers are put away, as they are
                 // while a catheter goes in (on a ring around the head they hide the stylet's
                 // marker).
-                &[
-                    "--trajectory",
-                    &trajectory.name,
-                    "--tool",
-                    "catheter",
-                    "--distance-mm",
-                    "650",
-                    "--bodies",
-                    &format!("catheter,{reference}"),
-                ],
+                |a| {
+                    a.trajectory = Some(trajectory.name.clone());
+                    a.tool = Some("catheter".to_owned());
+                    a.distance_mm = 650.0;
+                    a.bodies = Some(vec!["catheter".to_owned(), reference.clone()]);
+                },
                 |s| s.reference_from_image = Some(true_reference_from_image),
             )?);
             let hmd_from_image_true = sim

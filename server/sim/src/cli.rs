@@ -157,6 +157,28 @@ fn array<const N: usize>(flag: &str, v: &Option<Vec<f64>>) -> anyhow::Result<[f6
 }
 
 impl SimArgs {
+    /// What `surgnav-server sim SCENARIO --config CONFIG` runs with, every other option at its
+    /// command-line default: the typed way for code to build a simulator (set the fields, then
+    /// [`SimArgs::simulator`]). The defaults are the command's own, read from its definition;
+    /// `out` (where `run` writes a sequence) is the current folder.
+    pub fn new(scenario: ScenarioKind, config: impl Into<PathBuf>) -> Result<Self, clap::Error> {
+        #[derive(clap::Parser)]
+        struct Command {
+            #[command(flatten)]
+            args: SimArgs,
+        }
+        let config: PathBuf = config.into();
+        let argv: [std::ffi::OsString; 6] = [
+            "sim".into(),
+            scenario.name().into(),
+            "--config".into(),
+            config.into(),
+            "--out".into(),
+            ".".into(),
+        ];
+        <Command as clap::Parser>::try_parse_from(argv).map(|command| command.args)
+    }
+
     pub fn scenario_settings(&self) -> ScenarioSettings {
         ScenarioSettings {
             seed: self.seed,
@@ -280,4 +302,34 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)] // tests may panic
+
+    use super::*;
+
+    fn minimal() -> PathBuf {
+        PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/examples/minimal.toml"
+        ))
+    }
+
+    #[test]
+    fn typed_arguments_start_from_the_command_line_defaults_and_build_that_simulator() {
+        let mut args = SimArgs::new(ScenarioKind::Pivot, minimal()).unwrap();
+        assert_eq!(args.scenario, ScenarioKind::Pivot);
+        assert_eq!(args.config, minimal());
+        // The command's documented defaults.
+        assert_eq!((args.frames, args.fps, args.seed), (60, 30.0, 0));
+        assert_eq!(args.camera, CameraPreset::Hl2Pv1280x720);
+        assert_eq!(args.supersample, 4);
+        args.frames = 3;
+        args.supersample = 1;
+        let sim = args.simulator().unwrap();
+        assert_eq!(sim.frame_count(), 3);
+        assert_eq!(sim.reported_intrinsics().width_px(), 1280);
+    }
 }
