@@ -10,7 +10,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 bash deploy/install-deps.sh
-# The dev profile (optimised, see Cargo.toml): the tests reuse every compiled
-# dependency, so run.sh then test.sh compiles OpenCV's bindings once.
-cargo build --locked -p surgnav-demo
+# Built as the tests build it (the dev profile and feature set of deploy/test.sh, which
+# runs the same command), so the test suite afterwards compiles nothing again; the demo's
+# binary is one of its products.
+cargo test --workspace --locked --features surgnav-render/openxr --no-run
 exec target/debug/surgnav-demo --config config/examples/ventricular_catheter.toml "$@"

@@ -20,12 +20,14 @@ phase() {
 
 phase "install-deps" bash deploy/install-deps.sh
 phase "fmt" cargo fmt --all --check
-phase "clippy" cargo clippy --workspace --all-targets --locked -- -D warnings
-# The OpenXR backend is behind a feature: built and linted too.
-phase "clippy (openxr)" cargo clippy -p surgnav-render --features openxr --all-targets --locked -- -D warnings
+# One feature set for the whole workspace, optional backends on (OpenXR), shared by
+# deploy/run.sh's build, the lints, the tests and the doctests: every unit compiles once.
+features=(--features surgnav-render/openxr)
+phase "clippy" cargo clippy --workspace --all-targets --locked "${features[@]}" -- -D warnings
+# The thin headset client as shipped (default features: no simulator, no OpenCV).
+phase "clippy (surgnav-hmd, default features)" cargo clippy -p surgnav-hmd --locked -- -D warnings
 phase "invariants" bash deploy/check-invariants.sh
-phase "test build" cargo nextest run --workspace --locked --no-run
-phase "tests" cargo nextest run --workspace --locked --no-fail-fast
-phase "tests (openxr)" cargo nextest run -p surgnav-render --features openxr --locked -E 'binary(openxr)'
-phase "doctests" cargo test --workspace --locked --doc
+phase "test build" cargo nextest run --workspace --locked "${features[@]}" --no-run
+phase "tests" cargo nextest run --workspace --locked "${features[@]}" --no-fail-fast
+phase "doctests" cargo test --workspace --locked "${features[@]}" --doc
 echo "== test.sh: all phases took $((SECONDS - suite_started)) s" >&2
