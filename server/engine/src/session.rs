@@ -272,7 +272,7 @@ impl NavigationSession {
             )));
         }
         for (tool_id, calibration) in &record.calibrations {
-            if self.tool(tool_id).is_none() || calibration.tool_id != *tool_id {
+            if self.application.tool(tool_id).is_none() || calibration.tool_id != *tool_id {
                 return Err(invalid(format!(
                     "calibrations.{tool_id}: no such tool in this application"
                 )));
@@ -288,7 +288,7 @@ impl NavigationSession {
             }
         }
         for (i, landmark) in record.landmarks.iter().enumerate() {
-            if self.landmark(&landmark.landmark_id).is_none() {
+            if self.application.landmark(&landmark.landmark_id).is_none() {
                 return Err(invalid(format!(
                     "landmarks[{i}]: no landmark {:?} in this application",
                     landmark.landmark_id
@@ -301,7 +301,11 @@ impl NavigationSession {
         let manual = match &record.registration {
             None => None,
             Some(active) => {
-                if self.body(&active.registration.reference_body).is_none() {
+                if self
+                    .application
+                    .body(&active.registration.reference_body)
+                    .is_none()
+                {
                     return Err(invalid(format!(
                         "registration: no reference body {:?} in this application",
                         active.registration.reference_body
@@ -388,7 +392,7 @@ impl NavigationSession {
         now_ns: i64,
     ) -> Result<StepStatus, SessionError> {
         let tool_id = kind.tool_id().to_owned();
-        let tool = self.tool(&tool_id).ok_or_else(|| {
+        let tool = self.application.tool(&tool_id).ok_or_else(|| {
             SessionError::Invalid(format!(
                 "unknown tool {tool_id:?}; this application has {:?}",
                 self.application
@@ -425,7 +429,7 @@ impl NavigationSession {
                 (default_s, other, samples, Point3::origin(), "cal")
             }
             StepKind::Landmark { landmark_id, .. } | StepKind::Verification { landmark_id, .. } => {
-                if self.landmark(landmark_id).is_none() {
+                if self.application.landmark(landmark_id).is_none() {
                     return Err(SessionError::Invalid(format!(
                         "unknown landmark {landmark_id:?}; this application has {:?}",
                         self.application
@@ -946,7 +950,7 @@ impl NavigationSession {
         let mut fles = Vec::new();
         let mut held_out = Vec::new();
         for capture in &self.record.landmarks {
-            let Some(landmark) = self.landmark(&capture.landmark_id) else {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
                 continue;
             };
             if landmark.register {
@@ -1190,6 +1194,7 @@ impl NavigationSession {
 
     fn expected_in_reference(&self, landmark_id: &str) -> Result<Point3<f64>, String> {
         let landmark = self
+            .application
             .landmark(landmark_id)
             .ok_or_else(|| format!("unknown landmark {landmark_id:?}"))?;
         let manual = self
@@ -1201,7 +1206,7 @@ impl NavigationSession {
 
     /// The tip (tool body frame, mm) and shaft of a tool: calibrated, else by design.
     fn tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Shaft3>)> {
-        let tool = self.tool(tool_id)?;
+        let tool = self.application.tool(tool_id)?;
         let design_shaft = match &tool.shaft {
             Shaft::Design { direction_in_body } => Some(*direction_in_body),
             _ => None,
@@ -1223,7 +1228,7 @@ impl NavigationSession {
     /// (the divot is fixed relative to any of them while they stand still; a moving one is
     /// caught by the relative solve's residual).
     fn pivot_references(&self, tool_id: &str) -> Vec<String> {
-        let tool = self.tool(tool_id);
+        let tool = self.application.tool(tool_id);
         let named = match tool {
             Some(surgnav_config::Tool {
                 tip:
@@ -1259,18 +1264,6 @@ impl NavigationSession {
                     "this application has no patient reference body to register to".to_owned(),
                 )
             })
-    }
-
-    fn tool(&self, tool_id: &str) -> Option<&surgnav_config::Tool> {
-        self.application.tool(tool_id)
-    }
-
-    fn body(&self, body_id: &str) -> Option<&surgnav_config::RigidBody> {
-        self.application.body(body_id)
-    }
-
-    fn landmark(&self, landmark_id: &str) -> Option<&surgnav_config::Landmark> {
-        self.application.landmark(landmark_id)
     }
 
     fn forget_old_steps(&mut self) {
