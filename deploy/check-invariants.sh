@@ -8,6 +8,9 @@
 #  - the thin headset client, built with its default features, links no
 #    OpenCV and no simulator (the synthetic camera is its feature `sim`);
 #  - the frame-sequence format knows no simulator, no vision and no network;
+#  - protobuf (`surgnav_proto::v1`) is used only in surgnav-proto and the named
+#    adapters that convert wire <-> domain at a transport (list below), and in
+#    the tests of the wire protocol;
 #  - no two modules of a crate depend on each other (deploy/module-cycles.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -33,6 +36,16 @@ check surgnav-eval "$io_crates|prost|surgnav-server" "the evaluation drives the 
 check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
 check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
 
+# Protobuf only in surgnav-proto and the adapters at a transport: the operator's gRPC
+# service and the session adapter it shares with the headset commands, the QUIC stream
+# server, the headset's stream client and frame encoder, and the operator's gRPC client.
+wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client\.rs)'
+wire_users=$(git ls-files '*.rs' | grep -vE "$wire_adapters" | xargs grep -lE 'v1::|surgnav_proto::v1' || true)
+if [ -n "$wire_users" ]; then
+  echo "invariant broken: protobuf used outside surgnav-proto and the named adapters: $(echo "$wire_users" | tr '\n' ' ')(convert at the adapter with surgnav-proto's TryFrom/From)" >&2
+  status=1
+fi
+
 # Module cycles, in every crate of the workspace.
 crate_sources=$(cargo metadata --locked --no-deps --format-version 1 |
   python3 -c 'import json, sys, os
@@ -47,6 +60,6 @@ if ! python3 deploy/module-cycles.py $crate_sources; then
 fi
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; surgnav-hmd links no OpenCV; no module cycles"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; protobuf only in surgnav-proto and the named adapters; surgnav-hmd links no OpenCV; no module cycles"
 fi
 exit $status

@@ -9,6 +9,7 @@ pub mod control_client;
 pub mod convert;
 #[cfg(feature = "quic")]
 pub mod quic;
+pub mod requests;
 
 /// Generated from `proto/surgnav/v1/*.proto`.
 #[allow(clippy::all, clippy::pedantic, missing_docs)] // generated code

@@ -21,10 +21,14 @@ use surgnav_core::stream::stats::Stage;
 use tonic::codegen::BoxStream;
 
 use crate::auth::OperatorToken;
+use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
+use crate::session::state::ErrorClass;
+use crate::session::wire::{self, CameraCalibrationWire, PrintScaleWire, TimeOffsetWire, WireStep};
 use crate::session::{SessionError, SessionHub};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;
 use crate::stream::{Fingerprint, HeadsetStatus, StreamHandle};
+use surgnav_core::session::StartPrintScale;
 
 #[derive(Clone)]
 pub struct ControlService {
@@ -41,11 +45,14 @@ pub struct ControlService {
 /// Messages queued for a slow watcher before the oldest are skipped.
 const WATCH_QUEUE: usize = 64;
 
+/// The one place a refusal becomes a gRPC code; the message is the refusal's text.
 fn status(e: SessionError) -> Status {
-    match e {
-        SessionError::Invalid(m) => Status::invalid_argument(m),
-        SessionError::NotReady(m) => Status::failed_precondition(m),
-        SessionError::NotFound(m) => Status::not_found(m),
+    let message = e.to_string();
+    match e.class() {
+        ErrorClass::InvalidArgument => Status::invalid_argument(message),
+        ErrorClass::NotFound => Status::not_found(message),
+        ErrorClass::FailedPrecondition => Status::failed_precondition(message),
+        ErrorClass::Unavailable => Status::unavailable(message),
     }
 }
 
@@ -239,8 +246,7 @@ impl Control for ControlService {
         &self,
         request: Request<v1::StartCalibration>,
     ) -> Result<Response<v1::CalibrationProgress>, Status> {
-        self.sessions()?
-            .start_calibration(request.get_ref(), None)
+        wire::start_calibration(self.sessions()?, request.get_ref(), None)
             .map(Response::new)
             .map_err(status)
     }
@@ -251,54 +257,21 @@ impl Control for ControlService {
     ) -> Result<Response<BoxStream<v1::CalibrationProgress>>, Status> {
         let hub = self.sessions()?.clone();
         let request = request.into_inner();
-        let mut progress = hub.watch_steps(&request.session_id).map_err(status)?;
-        // Refuse an unknown calibration now rather than in the stream.
-        hub.calibration_progress(&request).map_err(status)?;
-        let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
-        let shutdown = self.shutdown.clone();
-        tokio::spawn(async move {
-            let mut last = None;
-            loop {
-                let current = hub.calibration_progress(&request).map_err(status);
-                let terminal = current.as_ref().map_or(true, |p| {
-                    !matches!(
-                        p.phase(),
-                        v1::CalibrationPhase::WaitingForTool | v1::CalibrationPhase::Capturing
-                    )
-                });
-                let fresh = match (&last, &current) {
-                    (Some(previous), Ok(now)) => previous != now,
-                    _ => true,
-                };
-                if fresh {
-                    if let Ok(now) = &current {
-                        last = Some(now.clone());
-                    }
-                    if send.send(current).await.is_err() {
-                        return;
-                    }
-                }
-                if terminal {
-                    return;
-                }
-                tokio::select! {
-                    changed = progress.changed() => if changed.is_err() { return },
-                    () = shutdown.cancelled() => return,
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(receive),
-        )))
+        let progress = hub.watch_steps(&request.session_id).map_err(status)?;
+        self.watch(progress, move || {
+            hub.step_status(&request.session_id, &request.calibration_id)
+                .map(|s| (v1::CalibrationProgress::from(&s), s.phase.is_terminal()))
+        })
     }
 
     async fn cancel_calibration(
         &self,
         request: Request<v1::CalibrationRef>,
     ) -> Result<Response<v1::CalibrationProgress>, Status> {
+        let r = request.get_ref();
         self.sessions()?
-            .cancel_calibration(request.get_ref())
-            .map(Response::new)
+            .cancel_step(&r.session_id, &r.calibration_id)
+            .map(|s| Response::new(v1::CalibrationProgress::from(&s)))
             .map_err(status)
     }
 
@@ -306,9 +279,10 @@ impl Control for ControlService {
         &self,
         request: Request<v1::CalibrationRef>,
     ) -> Result<Response<v1::CalibrationResult>, Status> {
+        let r = request.get_ref();
         self.sessions()?
-            .calibration_result(request.get_ref())
-            .map(Response::new)
+            .calibration_result(&r.session_id, &r.calibration_id)
+            .map(|c| Response::new(v1::CalibrationResult::from(&c)))
             .map_err(status)
     }
 
@@ -316,8 +290,7 @@ impl Control for ControlService {
         &self,
         request: Request<v1::CaptureLandmark>,
     ) -> Result<Response<v1::LandmarkCapture>, Status> {
-        self.sessions()?
-            .capture_landmark_command(request.get_ref(), None)
+        wire::capture_landmark(self.sessions()?, request.get_ref(), None)
             .await
             .map(Response::new)
             .map_err(status)
@@ -371,8 +344,7 @@ impl Control for ControlService {
         &self,
         request: Request<v1::NudgeRegistration>,
     ) -> Result<Response<v1::RegistrationResult>, Status> {
-        self.sessions()?
-            .nudge_command(request.get_ref())
+        wire::nudge(self.sessions()?, request.get_ref())
             .map(Response::new)
             .map_err(status)
     }
@@ -381,8 +353,7 @@ impl Control for ControlService {
         &self,
         request: Request<v1::VerifyLandmark>,
     ) -> Result<Response<v1::Verification>, Status> {
-        self.sessions()?
-            .verify_landmark_command(request.get_ref(), None)
+        wire::verify_landmark(self.sessions()?, request.get_ref(), None)
             .await
             .map(Response::new)
             .map_err(status)
@@ -394,7 +365,7 @@ impl Control for ControlService {
     ) -> Result<Response<v1::SessionSnapshot>, Status> {
         self.sessions()?
             .snapshot(&request.get_ref().session_id)
-            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map(|s| Response::new(wire::session_snapshot(&s)))
             .map_err(status)
     }
 
@@ -404,7 +375,7 @@ impl Control for ControlService {
     ) -> Result<Response<v1::SessionSnapshot>, Status> {
         self.sessions()?
             .save(&request.get_ref().session_id)
-            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map(|s| Response::new(wire::session_snapshot(&s)))
             .map_err(status)
     }
 
@@ -414,7 +385,7 @@ impl Control for ControlService {
     ) -> Result<Response<v1::SessionSnapshot>, Status> {
         self.sessions()?
             .load(&request.get_ref().session_id)
-            .map(|s| Response::new(SessionHub::wire_snapshot(&s)))
+            .map(|s| Response::new(wire::session_snapshot(&s)))
             .map_err(status)
     }
 
@@ -422,15 +393,14 @@ impl Control for ControlService {
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::DeviceRecord>, Status> {
-        wire_device(self.sessions()?, &request.get_ref().device_id).map(Response::new)
+        self.device_record(&request.get_ref().device_id)
     }
 
     async fn start_camera_calibration(
         &self,
         request: Request<v1::StartCameraCalibration>,
     ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
-        self.sessions()?
-            .start_camera_calibration_command(request.get_ref(), None)
+        wire::start_camera_calibration(self.sessions()?, request.get_ref(), None)
             .map(Response::new)
             .map_err(status)
     }
@@ -439,63 +409,43 @@ impl Control for ControlService {
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<BoxStream<v1::CameraCalibrationStatus>>, Status> {
-        let device_id = request.into_inner().device_id;
-        let hub = self.sessions()?.clone();
-        let id = device_id.clone();
-        self.watch_device_step(&device_id, move || {
-            hub.camera_calibration_status(&id).map(|s| {
-                let terminal = s.phase.is_terminal();
-                (v1::CameraCalibrationStatus::from(&s), terminal)
-            })
-        })
+        self.watch_device_step::<CameraCalibrationWire>(request.into_inner().device_id)
     }
 
     async fn finish_camera_calibration(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
-        self.sessions()?
-            .finish_camera_calibration(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<CameraCalibrationWire>(request.get_ref(), SessionHub::finish_device_step)
     }
 
     async fn cancel_camera_calibration(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
-        self.sessions()?
-            .cancel_camera_calibration(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<CameraCalibrationWire>(request.get_ref(), SessionHub::cancel_device_step)
     }
 
     async fn accept_camera_calibration(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::DeviceRecord>, Status> {
-        let hub = self.sessions()?;
-        let device_id = &request.get_ref().device_id;
-        hub.accept_camera_calibration(device_id).map_err(status)?;
-        wire_device(hub, device_id).map(Response::new)
+        self.accept_device_step::<CameraCalibrationWire>(request.get_ref())?;
+        self.device_record(&request.get_ref().device_id)
     }
 
     async fn reject_camera_calibration(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::CameraCalibrationStatus>, Status> {
-        self.sessions()?
-            .reject_camera_calibration(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::CameraCalibrationStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<CameraCalibrationWire>(request.get_ref(), SessionHub::reject_device_step)
     }
 
     async fn start_time_offset(
         &self,
         request: Request<v1::StartTimeOffset>,
     ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
-        self.sessions()?
-            .start_time_offset_command(request.get_ref(), None)
+        wire::start_time_offset(self.sessions()?, request.get_ref(), None)
             .map(Response::new)
             .map_err(status)
     }
@@ -504,89 +454,41 @@ impl Control for ControlService {
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<BoxStream<v1::TimeOffsetStatus>>, Status> {
-        let device_id = request.into_inner().device_id;
-        let hub = self.sessions()?.clone();
-        let id = device_id.clone();
-        self.watch_device_step(&device_id, move || {
-            hub.time_offset_status(&id).map(|s| {
-                let terminal = s.phase.is_terminal();
-                (v1::TimeOffsetStatus::from(&s), terminal)
-            })
-        })
+        self.watch_device_step::<TimeOffsetWire>(request.into_inner().device_id)
     }
 
     async fn cancel_time_offset(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
-        self.sessions()?
-            .cancel_time_offset(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::TimeOffsetStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<TimeOffsetWire>(request.get_ref(), SessionHub::cancel_device_step)
     }
 
     async fn accept_time_offset(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::DeviceRecord>, Status> {
-        let hub = self.sessions()?;
-        let device_id = &request.get_ref().device_id;
-        hub.accept_time_offset(device_id).map_err(status)?;
-        wire_device(hub, device_id).map(Response::new)
+        self.accept_device_step::<TimeOffsetWire>(request.get_ref())?;
+        self.device_record(&request.get_ref().device_id)
     }
 
     async fn reject_time_offset(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::TimeOffsetStatus>, Status> {
-        self.sessions()?
-            .reject_time_offset(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::TimeOffsetStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<TimeOffsetWire>(request.get_ref(), SessionHub::reject_device_step)
     }
 
     async fn start_print_scale(
         &self,
         request: Request<v1::StartPrintScale>,
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
-        let r = request.get_ref();
-        let frames = usize::try_from(r.frames).unwrap_or(usize::MAX);
-        let hub = self.sessions()?;
-        let started = if r.divot_a.is_empty() && r.divot_b.is_empty() {
-            hub.start_print_scale(
-                &r.session_id,
-                &r.device_id,
-                (!r.body_id.is_empty()).then_some(r.body_id.as_str()),
-                (frames != 0).then_some(frames),
-            )
-        } else {
-            let missing = [
-                ("divot_a", r.divot_a.is_empty()),
-                ("divot_b", r.divot_b.is_empty()),
-                ("body_id", r.body_id.is_empty()),
-                ("tool_id", r.tool_id.is_empty()),
-            ]
-            .iter()
-            .filter(|(_, empty)| *empty)
-            .map(|(name, _)| *name)
-            .collect::<Vec<_>>();
-            if !missing.is_empty() {
-                return Err(Status::invalid_argument(format!(
-                    "surgnav.v1.StartPrintScale: a print scale from two divots needs {}",
-                    missing.join(", ")
-                )));
-            }
-            hub.start_divot_print_scale(
-                &r.session_id,
-                &r.device_id,
-                &r.body_id,
-                &r.tool_id,
-                [&r.divot_a, &r.divot_b],
-                (frames != 0).then_some(frames),
-            )
-        };
-        started
-            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
+        let request =
+            StartPrintScale::try_from(request.get_ref()).map_err(|e| status(wire::malformed(e)))?;
+        self.sessions()?
+            .start_print_scale(&request)
+            .and_then(|s| wire::step_status::<PrintScaleWire>(&s))
+            .map(Response::new)
             .map_err(status)
     }
 
@@ -594,81 +496,81 @@ impl Control for ControlService {
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<BoxStream<v1::PrintScaleStatus>>, Status> {
-        let device_id = request.into_inner().device_id;
-        let hub = self.sessions()?.clone();
-        let id = device_id.clone();
-        self.watch_device_step(&device_id, move || {
-            hub.print_scale_status(&id).map(|s| {
-                let terminal = s.phase.is_terminal();
-                (v1::PrintScaleStatus::from(&s), terminal)
-            })
-        })
+        self.watch_device_step::<PrintScaleWire>(request.into_inner().device_id)
     }
 
     async fn cancel_print_scale(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
-        self.sessions()?
-            .cancel_print_scale(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<PrintScaleWire>(request.get_ref(), SessionHub::cancel_device_step)
     }
 
     async fn accept_print_scale(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
-        self.sessions()?
-            .accept_print_scale(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
-            .map_err(status)
+        self.accept_device_step::<PrintScaleWire>(request.get_ref())
+            .map(Response::new)
     }
 
     async fn reject_print_scale(
         &self,
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
-        self.sessions()?
-            .reject_print_scale(&request.get_ref().device_id)
-            .map(|s| Response::new(v1::PrintScaleStatus::from(&s)))
-            .map_err(status)
+        self.device_step::<PrintScaleWire>(request.get_ref(), SessionHub::reject_device_step)
     }
 }
 
-/// The device's record on the wire, with its file and latest steps.
-fn wire_device(hub: &SessionHub, device_id: &str) -> Result<v1::DeviceRecord, Status> {
-    let snapshot = hub.device_snapshot(device_id).map_err(status)?;
-    let mut wire = v1::DeviceRecord::from(&snapshot.record);
-    wire.file = snapshot
-        .file
-        .map(|f| f.display().to_string())
-        .unwrap_or_default();
-    wire.camera_calibration = snapshot
-        .camera_calibration
-        .as_ref()
-        .map(v1::CameraCalibrationStatus::from);
-    wire.time_offset_estimate = snapshot
-        .time_offset
-        .as_ref()
-        .map(v1::TimeOffsetStatus::from);
-    wire.print_scale = snapshot
-        .print_scale
-        .as_ref()
-        .map(v1::PrintScaleStatus::from);
-    Ok(wire)
-}
+/// A device-step call of the hub (status, finish, cancel, reject).
+type StepCall = fn(&SessionHub, &str, DeviceStepKind) -> Result<DeviceStepStatus, SessionError>;
 
 impl ControlService {
-    /// Streams a device step's status on every change until it ends (the last message is
-    /// the terminal status). `current` gives (status, terminal).
-    fn watch_device_step<T: Clone + PartialEq + Send + 'static>(
+    fn device_record(&self, device_id: &str) -> Result<Response<v1::DeviceRecord>, Status> {
+        self.sessions()?
+            .device_snapshot(device_id)
+            .map(|s| Response::new(wire::device_record(&s)))
+            .map_err(status)
+    }
+
+    fn device_step<W: WireStep>(
         &self,
-        device_id: &str,
+        device: &v1::DeviceRef,
+        call: StepCall,
+    ) -> Result<Response<W::Status>, Status> {
+        call(self.sessions()?, &device.device_id, W::KIND)
+            .and_then(|s| wire::step_status::<W>(&s))
+            .map(Response::new)
+            .map_err(status)
+    }
+
+    fn accept_device_step<W: WireStep>(&self, device: &v1::DeviceRef) -> Result<W::Status, Status> {
+        self.sessions()?
+            .accept_device_step(&device.device_id, W::KIND)
+            .and_then(|s| wire::step_status::<W>(&s))
+            .map_err(status)
+    }
+
+    fn watch_device_step<W: WireStep>(
+        &self,
+        device_id: String,
+    ) -> Result<Response<BoxStream<W::Status>>, Status> {
+        let hub = self.sessions()?.clone();
+        let progress = hub.watch_device(&device_id).map_err(status)?;
+        self.watch(progress, move || {
+            let now = hub.device_step_status(&device_id, W::KIND)?;
+            Ok((wire::step_status::<W>(&now)?, now.phase().is_terminal()))
+        })
+    }
+
+    /// Streams `current` on every change signalled by `progress` until it is terminal (the
+    /// last message is the terminal status); a refusal now is the call's error, one later is
+    /// the stream's last item. `current` gives (status, terminal).
+    fn watch<T: Clone + PartialEq + Send + 'static>(
+        &self,
+        mut progress: tokio::sync::watch::Receiver<u64>,
         current: impl Fn() -> Result<(T, bool), SessionError> + Send + 'static,
     ) -> Result<Response<BoxStream<T>>, Status> {
-        let mut progress = self.sessions()?.watch_device(device_id).map_err(status)?;
-        // Refuse a device without a step now rather than in the stream.
         current().map_err(status)?;
         let (send, receive) = tokio::sync::mpsc::channel(WATCH_QUEUE);
         let shutdown = self.shutdown.clone();

@@ -1,6 +1,6 @@
 //! Device files: `<state-dir>/devices/<device>.json`, one [`DeviceRecord`] per headset (the
 //! sessions it joined, its cameras' accepted intrinsics, its accepted time offset), written
-//! atomically like the session files (temporary file, fsync, rename). A file that cannot be
+//! atomically like the session files ([`crate::json_dir`]). A file that cannot be
 //! read is set aside (`.unreadable-<unix ms>`), never overwritten, and logged.
 //!
 //! A device id names its file escaped: every byte other than ASCII letters, digits, `-` and
@@ -11,8 +11,6 @@
 //! it, the session hub the accepted calibrations.
 
 use std::collections::BTreeMap;
-use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -20,6 +18,8 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::session::{DEVICE_FILE_SCHEMA, DeviceRecord};
 use tracing::{error, info};
+
+use crate::json_dir::{FileError, JsonDir};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceStoreError {
@@ -53,63 +53,56 @@ pub fn file_stem(device_id: &str) -> Result<String, DeviceStoreError> {
 /// The device files under a state directory.
 #[derive(Debug, Clone)]
 pub struct DeviceStore {
-    dir: PathBuf,
+    files: JsonDir,
+}
+
+impl From<FileError> for DeviceStoreError {
+    fn from(e: FileError) -> Self {
+        DeviceStoreError::Io {
+            path: e.path,
+            source: e.source,
+        }
+    }
 }
 
 impl DeviceStore {
     pub fn new(state_dir: &Path) -> Self {
         Self {
-            dir: state_dir.join("devices"),
+            files: JsonDir::new(state_dir.join("devices")),
         }
     }
 
     pub fn path(&self, device_id: &str) -> Result<PathBuf, DeviceStoreError> {
-        Ok(self.dir.join(format!("{}.json", file_stem(device_id)?)))
+        Ok(self.files.file(&file_stem(device_id)?))
     }
 
     /// The saved record, or `None` when the device has none. A record is checked: its device
     /// id must be the file's, its intrinsics valid.
     pub fn load(&self, device_id: &str) -> Result<Option<DeviceRecord>, DeviceStoreError> {
         let path = self.path(device_id)?;
-        let text = match fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(DeviceStoreError::Io { path, source }),
-        };
-        parse(&path, &text, Some(device_id)).map(Some)
+        match self.files.read(&path)? {
+            Some(text) => parse(&path, &text, Some(device_id)).map(Some),
+            None => Ok(None),
+        }
     }
 
     /// Every readable record; unreadable files are returned with their error.
     pub fn load_all(&self) -> (Vec<DeviceRecord>, Vec<(PathBuf, DeviceStoreError)>) {
         let mut records = Vec::new();
         let mut unreadable = Vec::new();
-        let entries = match fs::read_dir(&self.dir) {
-            Ok(entries) => entries,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return (records, unreadable),
-            Err(source) => {
-                unreadable.push((
-                    self.dir.clone(),
-                    DeviceStoreError::Io {
-                        path: self.dir.clone(),
-                        source,
-                    },
-                ));
+        let paths = match self.files.files() {
+            Ok(paths) => paths,
+            Err(e) => {
+                unreadable.push((e.path.clone(), e.into()));
                 return (records, unreadable);
             }
         };
-        let mut paths: Vec<PathBuf> = entries
-            .filter_map(Result::ok)
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|e| e == "json"))
-            .collect();
-        paths.sort();
         for path in paths {
-            let result = fs::read_to_string(&path)
-                .map_err(|source| DeviceStoreError::Io {
-                    path: path.clone(),
-                    source,
-                })
-                .and_then(|text| parse(&path, &text, None));
+            let result = self
+                .files
+                .read(&path)
+                .map_err(DeviceStoreError::from)
+                .and_then(|text| parse(&path, text.as_deref().unwrap_or(""), None));
             match result {
                 Ok(record) => records.push(record),
                 Err(e) => unreadable.push((path, e)),
@@ -120,33 +113,12 @@ impl DeviceStore {
 
     /// Moves an unreadable file aside, so the next save does not destroy it.
     pub fn set_aside(&self, path: &Path, unix_ms: u64) -> Result<PathBuf, DeviceStoreError> {
-        let aside = path.with_extension(format!("json.unreadable-{unix_ms}"));
-        fs::rename(path, &aside).map_err(|source| DeviceStoreError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
-        Ok(aside)
+        Ok(self.files.set_aside(path, unix_ms)?)
     }
 
     pub fn save(&self, record: &DeviceRecord) -> Result<PathBuf, DeviceStoreError> {
         let path = self.path(&record.device_id)?;
-        let io = |path: &Path| {
-            let path = path.to_owned();
-            move |source| DeviceStoreError::Io { path, source }
-        };
-        fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
-        let text = serde_json::to_string_pretty(record).map_err(|e| DeviceStoreError::Parse {
-            path: path.clone(),
-            reason: e.to_string(),
-        })?;
-        let temporary = path.with_extension("json.tmp");
-        {
-            let mut file = fs::File::create(&temporary).map_err(io(&temporary))?;
-            file.write_all(text.as_bytes()).map_err(io(&temporary))?;
-            file.write_all(b"\n").map_err(io(&temporary))?;
-            file.sync_all().map_err(io(&temporary))?;
-        }
-        fs::rename(&temporary, &path).map_err(io(&path))?;
+        self.files.write(&path, record)?;
         Ok(path)
     }
 }
@@ -346,6 +318,8 @@ impl DeviceRegistry {
 
 #[cfg(test)]
 mod tests {
+    use std::fs;
+
     use super::*;
     use surgnav_core::camera::Distortion;
     use surgnav_core::session::{CameraIntrinsicsRecord, IntrinsicsMethod, TimeOffsetRecord};

@@ -7,6 +7,7 @@
 pub mod auth;
 pub mod control;
 pub mod devices;
+pub mod json_dir;
 pub mod pipeline;
 pub mod session;
 pub mod stream;

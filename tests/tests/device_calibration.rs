@@ -15,7 +15,10 @@ use bytes::Bytes;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
-use surgnav_core::session::DevicePhase;
+use surgnav_core::session::{
+    DevicePhase, PrintScaleSource, StartPrintScale, StartTimeOffset, TimeOffsetRecord,
+    TimeOffsetStatus,
+};
 use surgnav_engine::calibration_views::charuco_views;
 use surgnav_hmd::HeadsetEvent;
 use surgnav_hmd::encode::{Encoding, encode};
@@ -23,7 +26,12 @@ use surgnav_hmd::source::CapturedFrame;
 use surgnav_proto::v1;
 use surgnav_server::control::ControlService;
 use surgnav_server::devices::DeviceStore;
+use surgnav_server::session::SessionError;
 use surgnav_server::session::device_hub::DeviceStepConfig;
+use surgnav_server::session::device_step::{
+    Accepted, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus, Lifecycle,
+    TransitionRefused,
+};
 use surgnav_server::session::device_steps::DEFAULT_BOARD;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::operator::{authorised, start_control, start_with_sessions};
@@ -346,12 +354,23 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
     const OFFSET_S: f64 = 0.025;
     let hmd_from_body = Isometry3::translation(30.0, -20.0, 500.0);
     let status = hub
-        .start_time_offset(DEVICE, Some("reference"), Some(5.0))
+        .start_time_offset(&StartTimeOffset {
+            device_id: Some(DEVICE.to_owned()),
+            body_id: Some("reference".to_owned()),
+            duration_s: Some(5.0),
+        })
         .unwrap();
+    let DeviceStepStatus::TimeOffset(status) = status else {
+        panic!("{status:?}")
+    };
     assert_eq!(status.body_id, "reference");
+    let time_offset = || match hub.device_step_status(DEVICE, DeviceStepKind::TimeOffset) {
+        Ok(DeviceStepStatus::TimeOffset(s)) => s,
+        other => panic!("{other:?}"),
+    };
     // Frames at 30 Hz stamped with the pose 25 ms late; the static reference in view.
     let mut k = 0;
-    while hub.time_offset_status(DEVICE).unwrap().phase == DevicePhase::Collecting {
+    while time_offset().phase == DevicePhase::Collecting {
         let t_s = f64::from(k) / 30.0;
         let t_ns = (t_s * 1e9) as i64;
         device.frame_received(&domain_frame(t_ns, head_pose(t_s + OFFSET_S)));
@@ -366,10 +385,12 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
         k += 1;
         assert!(k < 400, "the estimate never finished");
     }
-    let status = hub.time_offset_status(DEVICE).unwrap();
+    let status = time_offset();
     let estimate = status.result.clone().expect("an estimate");
     assert!((estimate.offset_ms - 25.0).abs() < 2.0, "{status:?}");
-    let record = hub.accept_time_offset(DEVICE).unwrap();
+    hub.accept_device_step(DEVICE, DeviceStepKind::TimeOffset)
+        .unwrap();
+    let record = hub.device_snapshot(DEVICE).unwrap().record;
     assert_eq!(
         record.time_offset.as_ref().unwrap().offset_ms,
         estimate.offset_ms
@@ -458,26 +479,33 @@ fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_
     const SCALE: f64 = 1.01;
 
     // Refusals name what is wrong; nothing starts.
-    let refused = |divots: [&str; 2], tool: &str| {
-        hub.start_divot_print_scale("default", DEVICE, "calibrator", tool, divots, None)
+    let divots = |divots: [&str; 2], tool: &str| StartPrintScale {
+        session_id: "default".to_owned(),
+        device_id: DEVICE.to_owned(),
+        source: PrintScaleSource::Divots {
+            body_id: "calibrator".to_owned(),
+            tool_id: tool.to_owned(),
+            divots: divots.map(str::to_owned),
+            samples_per_divot: None,
+        },
+    };
+    let refused = |d: [&str; 2], tool: &str| {
+        hub.start_print_scale(&divots(d, tool))
             .unwrap_err()
             .to_string()
+    };
+    let print_scale = || match hub.device_step_status(DEVICE, DeviceStepKind::PrintScale) {
+        Ok(DeviceStepStatus::PrintScale(s)) => s,
+        other => panic!("{other:?}"),
     };
     assert!(refused(["hole_2mm", "nope"], "pointer_50").contains("no divot \"nope\""));
     assert!(refused(["hole_2mm", "hole_3mm"], "pointer_50").contains("too close"));
     assert!(refused(["hole_2mm", "hole_5mm"], "pointer_80").contains("no tip yet"));
 
     let status = hub
-        .start_divot_print_scale(
-            "default",
-            DEVICE,
-            "calibrator",
-            "pointer_50",
-            ["hole_2mm", "hole_5mm"],
-            None,
-        )
+        .start_print_scale(&divots(["hole_2mm", "hole_5mm"], "pointer_50"))
         .unwrap();
-    assert_eq!(status.phase, DevicePhase::Collecting);
+    assert_eq!(*status.phase(), DevicePhase::Collecting);
     let camera_from_calibrator = Isometry3::from_parts(
         Translation3::new(20.0, 10.0, 450.0),
         UnitQuaternion::from_euler_angles(2.8, 0.15, 0.0),
@@ -494,16 +522,17 @@ fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_
             );
             k += 1;
         }
-        let status = hub.print_scale_status(DEVICE).unwrap();
+        let status = print_scale();
         assert!(status.frames >= 30, "{divot}: {status:?}");
     }
-    let status = hub.print_scale_status(DEVICE).unwrap();
+    let status = print_scale();
     assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
     let result = status.result.clone().unwrap();
     assert!((result.scale - SCALE).abs() < 1e-6, "{result:?}");
     assert!(result.warning);
 
-    hub.accept_print_scale(DEVICE).unwrap();
+    hub.accept_device_step(DEVICE, DeviceStepKind::PrintScale)
+        .unwrap();
     let record = hub.snapshot("default").unwrap().record;
     for marker in ["pointer_small", "calibrator_top", "calibrator_front"] {
         let accepted = record
@@ -513,4 +542,143 @@ fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_
         assert!((accepted.scale - SCALE).abs() < 1e-6);
         assert_eq!(accepted.body_id, "calibrator");
     }
+}
+
+/// A device step written only here, to show what a new step needs: a type implementing
+/// `DeviceStep` (its lifecycle from the engine's `Lifecycle`), started through the hub's
+/// generic call. This one takes an offset the operator measured elsewhere and completes
+/// once its static body has been seen in `frames_required` frames of the device, so it
+/// cannot be accepted for a headset that is not streaming.
+#[derive(Debug)]
+struct EnteredOffset {
+    life: Lifecycle<TimeOffsetRecord>,
+    device_id: String,
+    body_id: String,
+    offset_ms: f64,
+    frames_seen: u32,
+    frames_required: u32,
+}
+
+impl DeviceStep for EnteredOffset {
+    fn kind(&self) -> DeviceStepKind {
+        DeviceStepKind::TimeOffset
+    }
+    fn step_id(&self) -> &str {
+        self.life.step_id()
+    }
+    fn phase(&self) -> &DevicePhase {
+        self.life.phase()
+    }
+    fn offer_poses(&mut self, poses: &DevicePoses<'_>) -> bool {
+        if !poses
+            .camera_from_bodies
+            .iter()
+            .any(|(b, _)| *b == self.body_id)
+        {
+            return false;
+        }
+        self.frames_seen += 1;
+        if self.frames_seen >= self.frames_required {
+            self.life.complete(TimeOffsetRecord {
+                offset_ms: self.offset_ms,
+                uncertainty_ms: 0.0,
+                residual_rms_mm: 0.0,
+                uncompensated_residual_rms_mm: 0.0,
+                rms_speed_mm_per_s: 0.0,
+                samples_used: self.frames_seen,
+                body_id: self.body_id.clone(),
+                estimated_unix_ms: 0,
+                accepted_unix_ms: 0,
+            });
+        }
+        true
+    }
+    fn finish(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        Err(self.life.refuse_finish())
+    }
+    fn cancel(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        self.life.cancel()
+    }
+    fn reject(&mut self) -> Result<(), TransitionRefused> {
+        self.life.reject()
+    }
+    fn accept(&mut self, now_unix_ms: u64) -> Result<Accepted, TransitionRefused> {
+        let record = self.life.accept()?;
+        record.accepted_unix_ms = now_unix_ms;
+        Ok(Accepted::TimeOffset(record.clone()))
+    }
+    fn status(&self, _now_ns: i64) -> DeviceStepStatus {
+        DeviceStepStatus::TimeOffset(TimeOffsetStatus {
+            estimate_id: self.life.step_id().to_owned(),
+            device_id: self.device_id.clone(),
+            body_id: self.body_id.clone(),
+            phase: self.life.phase().clone(),
+            samples: self.frames_seen,
+            samples_required: self.frames_required,
+            elapsed_s: 0.0,
+            duration_s: 0.0,
+            result: self.life.result().cloned(),
+        })
+    }
+}
+
+#[test]
+fn a_new_device_step_runs_through_the_hubs_generic_lifecycle_and_its_result_goes_in_force() {
+    let state = tempfile::tempdir().unwrap();
+    let hub = hub(state.path());
+    let device = hub.device(DEVICE);
+    let start = || {
+        hub.start_device_step(DEVICE, DeviceStepKind::TimeOffset, |step_id, _| {
+            Ok(Box::new(EnteredOffset {
+                life: Lifecycle::new(DeviceStepKind::TimeOffset, step_id),
+                device_id: DEVICE.to_owned(),
+                body_id: "reference".to_owned(),
+                offset_ms: 12.5,
+                frames_seen: 0,
+                frames_required: 3,
+            }))
+        })
+    };
+    let first = start().unwrap();
+    assert_eq!(*first.phase(), DevicePhase::Collecting);
+    // One step of a kind per device: a second is refused while the first collects.
+    assert!(matches!(
+        start(),
+        Err(SessionError::StillCollecting {
+            kind: DeviceStepKind::TimeOffset,
+            ..
+        })
+    ));
+    // Nothing to accept yet, and it cannot be finished early.
+    assert!(matches!(
+        hub.accept_device_step(DEVICE, DeviceStepKind::TimeOffset),
+        Err(SessionError::Transition(_))
+    ));
+    assert!(
+        hub.finish_device_step(DEVICE, DeviceStepKind::TimeOffset)
+            .is_err()
+    );
+
+    let reference = Isometry3::translation(0.0, 0.0, 400.0);
+    for k in 0..3 {
+        device.observe(k * 33_000_000, &[("reference".to_owned(), reference)], 0);
+    }
+    let status = hub
+        .device_step_status(DEVICE, DeviceStepKind::TimeOffset)
+        .unwrap();
+    assert_eq!(*status.phase(), DevicePhase::Pending, "{status:?}");
+    hub.accept_device_step(DEVICE, DeviceStepKind::TimeOffset)
+        .unwrap();
+    let record = hub.device_snapshot(DEVICE).unwrap().record;
+    assert_eq!(record.time_offset.as_ref().map(|t| t.offset_ms), Some(12.5));
+    // Kept: a new hub on the same state directory has it.
+    let again = self::hub(state.path());
+    assert_eq!(
+        again
+            .device_registry()
+            .get(DEVICE)
+            .and_then(|r| r.time_offset)
+            .map(|t| t.offset_ms),
+        Some(12.5)
+    );
 }

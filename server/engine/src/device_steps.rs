@@ -13,6 +13,11 @@
 
 use std::collections::VecDeque;
 
+use crate::device_step::{
+    Accepted, DeviceFrame, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus, Lifecycle,
+    TransitionRefused,
+};
+
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::session::{
@@ -70,7 +75,7 @@ fn seconds(from_ns: i64, to_ns: i64) -> f64 {
 
 /// A headset camera calibration in progress or finished.
 pub struct CameraRun {
-    calibration_id: String,
+    life: Lifecycle<CameraIntrinsicsRecord>,
     device_id: String,
     camera_id: u32,
     board: CharucoBoardConfig,
@@ -78,21 +83,19 @@ pub struct CameraRun {
     collector: ViewCollector,
     min_coverage: f64,
     announced: Intrinsics,
-    phase: DevicePhase,
     frames_seen: u64,
     views_refused: u32,
     recent_refusals: VecDeque<RefusedView>,
     started_ns: i64,
     ended_ns: Option<i64>,
     duration_s: f64,
-    result: Option<CameraIntrinsicsRecord>,
 }
 
 impl std::fmt::Debug for CameraRun {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("CameraRun")
-            .field("calibration_id", &self.calibration_id)
-            .field("phase", &self.phase)
+            .field("calibration_id", &self.life.step_id())
+            .field("phase", self.life.phase())
             .finish_non_exhaustive()
     }
 }
@@ -112,7 +115,7 @@ impl CameraRun {
         now_ns: i64,
     ) -> Result<Self, CameraCalibrationError> {
         Ok(Self {
-            calibration_id,
+            life: Lifecycle::new(DeviceStepKind::CameraCalibration, calibration_id),
             device_id: device_id.to_owned(),
             camera_id,
             board,
@@ -120,19 +123,17 @@ impl CameraRun {
             collector: ViewCollector::new(board, announced, collector),
             min_coverage: collector.min_coverage,
             announced,
-            phase: DevicePhase::Collecting,
             frames_seen: 0,
             views_refused: 0,
             recent_refusals: VecDeque::new(),
             started_ns: now_ns,
             ended_ns: None,
             duration_s,
-            result: None,
         })
     }
 
     pub fn calibration_id(&self) -> &str {
-        &self.calibration_id
+        self.life.step_id()
     }
 
     pub fn camera_id(&self) -> u32 {
@@ -140,11 +141,11 @@ impl CameraRun {
     }
 
     pub fn phase(&self) -> &DevicePhase {
-        &self.phase
+        self.life.phase()
     }
 
     pub fn is_collecting(&self) -> bool {
-        self.phase == DevicePhase::Collecting
+        self.life.is_collecting()
     }
 
     /// Offers one frame of the camera; returns whether the status changed. Frames after the
@@ -182,15 +183,16 @@ impl CameraRun {
         self.ended_ns = Some(now_ns);
         match self.collector.calibrate() {
             Ok(calibration) => {
-                self.result = Some(self.record_of(&calibration, now_ns));
-                self.phase = DevicePhase::Pending;
+                let record = self.record_of(&calibration, now_ns);
+                self.life.complete(record);
             }
             Err(e) => {
-                self.phase = DevicePhase::Failed(format!(
+                let reason = format!(
                     "{e}; the intrinsics in force stay (after {} frames, {} views kept)",
                     self.frames_seen,
                     self.collector.len()
-                ));
+                );
+                self.life.fail(reason);
             }
         }
     }
@@ -225,70 +227,39 @@ impl CameraRun {
 
     /// Calibrates now with the views so far, before the collector would (the operator
     /// decided the views are enough): refused with what is missing if they are not.
-    pub fn finish(&mut self, now_ns: i64) -> Result<(), String> {
-        if !self.is_collecting() {
-            return Err(format!(
-                "camera calibration {} is {}, not collecting",
-                self.calibration_id,
-                self.phase.name()
-            ));
-        }
+    pub fn finish(&mut self, now_ns: i64) -> Result<(), TransitionRefused> {
+        self.life.check_finish()?;
         self.calibrate(now_ns);
         Ok(())
     }
 
-    pub fn cancel(&mut self, now_ns: i64) -> Result<(), String> {
-        if !self.phase.is_open() {
-            return Err(format!(
-                "camera calibration {} is already {}",
-                self.calibration_id,
-                self.phase.name()
-            ));
-        }
+    pub fn cancel(&mut self, now_ns: i64) -> Result<(), TransitionRefused> {
+        self.life.cancel()?;
         self.ended_ns.get_or_insert(now_ns);
-        self.phase = DevicePhase::Cancelled;
         Ok(())
     }
 
     /// The pending result, to be put in force; the step is then accepted.
-    pub fn accept(&mut self, now_unix_ms: u64) -> Result<CameraIntrinsicsRecord, String> {
-        match (&self.phase, &mut self.result) {
-            (DevicePhase::Pending, Some(result)) => {
-                result.accepted_unix_ms = now_unix_ms;
-                self.phase = DevicePhase::Accepted;
-                Ok(result.clone())
-            }
-            (phase, _) => Err(format!(
-                "camera calibration {} is {}: nothing to accept{}",
-                self.calibration_id,
-                phase.name(),
-                match phase {
-                    DevicePhase::Failed(why) => format!(" ({why})"),
-                    _ => String::new(),
-                }
-            )),
-        }
+    pub fn accept(
+        &mut self,
+        now_unix_ms: u64,
+    ) -> Result<CameraIntrinsicsRecord, TransitionRefused> {
+        let result = self.life.accept()?;
+        result.accepted_unix_ms = now_unix_ms;
+        Ok(result.clone())
     }
 
-    pub fn reject(&mut self) -> Result<(), String> {
-        if self.phase != DevicePhase::Pending {
-            return Err(format!(
-                "camera calibration {} is {}: nothing to reject",
-                self.calibration_id,
-                self.phase.name()
-            ));
-        }
-        self.phase = DevicePhase::Rejected;
-        Ok(())
+    pub fn reject(&mut self) -> Result<(), TransitionRefused> {
+        self.life.reject()
     }
 
     pub fn status(&self, now_ns: i64) -> CameraCalibrationStatus {
         let guidance = self.collector.guidance();
         CameraCalibrationStatus {
-            calibration_id: self.calibration_id.clone(),
+            calibration_id: self.life.step_id().to_owned(),
             device_id: self.device_id.clone(),
             camera_id: self.camera_id,
-            phase: self.phase.clone(),
+            phase: self.life.phase().clone(),
             frames_seen: self.frames_seen,
             views_accepted: u32::try_from(guidance.views).unwrap_or(u32::MAX),
             views_required: u32::try_from(guidance.views_required).unwrap_or(u32::MAX),
@@ -306,25 +277,59 @@ impl CameraRun {
                 .collect(),
             elapsed_s: seconds(self.started_ns, self.ended_ns.unwrap_or(now_ns)),
             duration_s: self.duration_s,
-            result: self.result.clone(),
+            result: self.life.result().cloned(),
         }
+    }
+}
+
+impl DeviceStep for CameraRun {
+    fn kind(&self) -> DeviceStepKind {
+        DeviceStepKind::CameraCalibration
+    }
+    fn step_id(&self) -> &str {
+        self.life.step_id()
+    }
+    fn phase(&self) -> &DevicePhase {
+        self.life.phase()
+    }
+    fn wants_images(&self, camera_id: u32) -> bool {
+        self.is_collecting() && camera_id == self.camera_id
+    }
+    fn offer_frame(&mut self, frame: &DeviceFrame<'_>) -> bool {
+        frame.camera_id == self.camera_id && self.offer(frame.sequence, frame.image, frame.now_ns)
+    }
+    fn tick(&mut self, now_ns: i64, _stream: &PoseStream) -> bool {
+        CameraRun::tick(self, now_ns)
+    }
+    fn finish(&mut self, now_ns: i64) -> Result<(), TransitionRefused> {
+        CameraRun::finish(self, now_ns)
+    }
+    fn cancel(&mut self, now_ns: i64) -> Result<(), TransitionRefused> {
+        CameraRun::cancel(self, now_ns)
+    }
+    fn reject(&mut self) -> Result<(), TransitionRefused> {
+        CameraRun::reject(self)
+    }
+    fn accept(&mut self, now_unix_ms: u64) -> Result<Accepted, TransitionRefused> {
+        CameraRun::accept(self, now_unix_ms).map(|r| Accepted::Intrinsics(Box::new(r)))
+    }
+    fn status(&self, now_ns: i64) -> DeviceStepStatus {
+        DeviceStepStatus::CameraCalibration(Box::new(CameraRun::status(self, now_ns)))
     }
 }
 
 /// A frame-to-pose time-offset estimate in progress or finished.
 #[derive(Debug)]
 pub struct TimeOffsetRun {
-    estimate_id: String,
+    life: Lifecycle<TimeOffsetRecord>,
     device_id: String,
     body_id: String,
     config: TimeOffsetConfig,
     samples: Vec<StaticBodySample>,
-    phase: DevicePhase,
     last_sample_ns: i64,
     duration_s: f64,
     /// Wall time without a sample after which the step fails, s.
     wait_s: f64,
-    result: Option<TimeOffsetRecord>,
 }
 
 impl TimeOffsetRun {
@@ -338,21 +343,19 @@ impl TimeOffsetRun {
         now_ns: i64,
     ) -> Self {
         Self {
-            estimate_id,
+            life: Lifecycle::new(DeviceStepKind::TimeOffset, estimate_id),
             device_id: device_id.to_owned(),
             body_id: body_id.to_owned(),
             config,
             samples: Vec::new(),
-            phase: DevicePhase::Collecting,
             last_sample_ns: now_ns,
             duration_s,
             wait_s,
-            result: None,
         }
     }
 
     pub fn estimate_id(&self) -> &str {
-        &self.estimate_id
+        self.life.step_id()
     }
 
     pub fn body_id(&self) -> &str {
@@ -360,11 +363,11 @@ impl TimeOffsetRun {
     }
 
     pub fn phase(&self) -> &DevicePhase {
-        &self.phase
+        self.life.phase()
     }
 
     pub fn is_collecting(&self) -> bool {
-        self.phase == DevicePhase::Collecting
+        self.life.is_collecting()
     }
 
     /// Captured span of the samples in the headset's time, s.
@@ -400,7 +403,7 @@ impl TimeOffsetRun {
     fn estimate(&mut self, stream: &PoseStream, now_ns: i64) {
         match estimate_time_offset(&self.samples, stream, &self.config) {
             Ok(e) => {
-                self.result = Some(TimeOffsetRecord {
+                self.life.complete(TimeOffsetRecord {
                     offset_ms: e.offset_ms,
                     uncertainty_ms: e.uncertainty_ms,
                     residual_rms_mm: e.residual_rms_mm,
@@ -411,15 +414,15 @@ impl TimeOffsetRun {
                     estimated_unix_ms: u64::try_from(now_ns / 1_000_000).unwrap_or(0),
                     accepted_unix_ms: 0,
                 });
-                self.phase = DevicePhase::Pending;
             }
             Err(e) => {
-                self.phase = DevicePhase::Failed(format!(
+                let reason = format!(
                     "{e}; the time offset in force stays ({} frames of {} over {:.1} s)",
                     self.samples.len(),
                     self.body_id,
                     self.span_s()
-                ));
+                );
+                self.life.fail(reason);
             }
         }
     }
@@ -430,7 +433,7 @@ impl TimeOffsetRun {
             if self.samples.len() >= self.config.min_samples {
                 self.estimate(stream, now_ns);
             } else {
-                self.phase = DevicePhase::Failed(format!(
+                self.life.fail(format!(
                     "body {} not tracked: no unambiguous pose of it for {:.0} s ({} frames in all, {} required); the time offset in force stays",
                     self.body_id,
                     self.wait_s,
@@ -443,62 +446,78 @@ impl TimeOffsetRun {
         false
     }
 
-    pub fn cancel(&mut self) -> Result<(), String> {
-        if !self.phase.is_open() {
-            return Err(format!(
-                "time-offset estimate {} is already {}",
-                self.estimate_id,
-                self.phase.name()
-            ));
-        }
-        self.phase = DevicePhase::Cancelled;
-        Ok(())
+    pub fn cancel(&mut self) -> Result<(), TransitionRefused> {
+        self.life.cancel()
     }
 
-    pub fn accept(&mut self, now_unix_ms: u64) -> Result<TimeOffsetRecord, String> {
-        match (&self.phase, &mut self.result) {
-            (DevicePhase::Pending, Some(result)) => {
-                result.accepted_unix_ms = now_unix_ms;
-                self.phase = DevicePhase::Accepted;
-                Ok(result.clone())
-            }
-            (phase, _) => Err(format!(
-                "time-offset estimate {} is {}: nothing to accept{}",
-                self.estimate_id,
-                phase.name(),
-                match phase {
-                    DevicePhase::Failed(why) => format!(" ({why})"),
-                    _ => String::new(),
-                }
-            )),
-        }
+    pub fn accept(&mut self, now_unix_ms: u64) -> Result<TimeOffsetRecord, TransitionRefused> {
+        let result = self.life.accept()?;
+        result.accepted_unix_ms = now_unix_ms;
+        Ok(result.clone())
     }
 
-    pub fn reject(&mut self) -> Result<(), String> {
-        if self.phase != DevicePhase::Pending {
-            return Err(format!(
-                "time-offset estimate {} is {}: nothing to reject",
-                self.estimate_id,
-                self.phase.name()
-            ));
-        }
-        self.phase = DevicePhase::Rejected;
-        Ok(())
+    pub fn reject(&mut self) -> Result<(), TransitionRefused> {
+        self.life.reject()
     }
 
     pub fn status(&self) -> TimeOffsetStatus {
         TimeOffsetStatus {
-            estimate_id: self.estimate_id.clone(),
+            estimate_id: self.life.step_id().to_owned(),
             device_id: self.device_id.clone(),
             body_id: self.body_id.clone(),
-            phase: self.phase.clone(),
+            phase: self.life.phase().clone(),
             samples: u32::try_from(self.samples.len()).unwrap_or(u32::MAX),
             samples_required: u32::try_from(self.config.min_samples).unwrap_or(u32::MAX),
             // In the headset's capture time, as the duration is.
             elapsed_s: self.span_s(),
             duration_s: self.duration_s,
-            result: self.result.clone(),
+            result: self.life.result().cloned(),
         }
+    }
+}
+
+impl DeviceStep for TimeOffsetRun {
+    fn kind(&self) -> DeviceStepKind {
+        DeviceStepKind::TimeOffset
+    }
+    fn step_id(&self) -> &str {
+        self.life.step_id()
+    }
+    fn phase(&self) -> &DevicePhase {
+        self.life.phase()
+    }
+    fn offer_poses(&mut self, poses: &DevicePoses<'_>) -> bool {
+        let Some((_, camera_from_body)) = poses
+            .camera_from_bodies
+            .iter()
+            .find(|(b, _)| *b == self.body_id)
+        else {
+            return false;
+        };
+        let sample = StaticBodySample {
+            capture_time_ns: poses.capture_time_ns,
+            camera_from_body: *camera_from_body,
+        };
+        self.offer(sample, poses.stream, poses.now_ns)
+    }
+    fn tick(&mut self, now_ns: i64, stream: &PoseStream) -> bool {
+        TimeOffsetRun::tick(self, stream, now_ns)
+    }
+    fn finish(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        // The estimate needs its whole span of head motion: it ends by itself.
+        Err(self.life.refuse_finish())
+    }
+    fn cancel(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        TimeOffsetRun::cancel(self)
+    }
+    fn reject(&mut self) -> Result<(), TransitionRefused> {
+        TimeOffsetRun::reject(self)
+    }
+    fn accept(&mut self, now_unix_ms: u64) -> Result<Accepted, TransitionRefused> {
+        TimeOffsetRun::accept(self, now_unix_ms).map(Accepted::TimeOffset)
+    }
+    fn status(&self, _now_ns: i64) -> DeviceStepStatus {
+        DeviceStepStatus::TimeOffset(TimeOffsetRun::status(self))
     }
 }
 
@@ -621,7 +640,7 @@ mod tests {
         };
         assert!(why.contains("not flat"), "{why}");
         assert!(status.result.is_none());
-        assert!(run.accept(1).unwrap_err().contains("failed"));
+        assert!(run.accept(1).unwrap_err().to_string().contains("failed"));
     }
 
     #[test]

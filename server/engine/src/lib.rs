@@ -14,7 +14,9 @@
 
 #[cfg(any(test, feature = "test-support"))]
 pub mod calibration_views;
+pub mod device_step;
 pub mod device_steps;
+pub mod error;
 pub mod pipeline;
 pub mod print_scale_step;
 pub mod session;

@@ -11,10 +11,16 @@
 use nalgebra::Point3;
 use surgnav_config::{Application, BodyKind, RigidBody, TrackingPolicy};
 use surgnav_core::session::{DevicePhase, PrintScaleEstimateRecord, PrintScaleStatus};
+use surgnav_core::systematic::pose_stream::PoseStream;
 use surgnav_core::systematic::print_scale::{
     DEFAULT_WARN_THRESHOLD_PCT, MarkerCentre, PrintScaleConfig, scale_from_body,
 };
 use surgnav_vision::{FrameResult, Tracker, TrackerOptions};
+
+use crate::device_step::{
+    Accepted, DeviceFrame, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus, Lifecycle,
+    TransitionRefused,
+};
 
 /// Frames with two or more of the body's markers measured, by default.
 pub const DEFAULT_PRINT_SCALE_FRAMES: usize = 30;
@@ -50,7 +56,7 @@ pub fn split_application(application: &Application, body: &RigidBody) -> Applica
 /// A print-scale estimate in progress or finished: from a body's geometry (its own split
 /// tracker on the device's frames) or from two divots (the device's raw poses).
 pub struct PrintScaleRun {
-    estimate_id: String,
+    life: Lifecycle<PrintScaleEstimateRecord>,
     device_id: String,
     session_id: String,
     body: RigidBody,
@@ -61,15 +67,13 @@ pub struct PrintScaleRun {
     config: PrintScaleConfig,
     frames: Vec<Vec<MarkerCentre>>,
     frames_required: usize,
-    phase: DevicePhase,
-    result: Option<PrintScaleEstimateRecord>,
 }
 
 impl std::fmt::Debug for PrintScaleRun {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("PrintScaleRun")
-            .field("estimate_id", &self.estimate_id)
-            .field("phase", &self.phase)
+            .field("estimate_id", &self.life.step_id())
+            .field("phase", self.life.phase())
             .finish_non_exhaustive()
     }
 }
@@ -101,7 +105,7 @@ impl PrintScaleRun {
             })?;
         let config = PrintScaleConfig::default();
         Ok(Self {
-            estimate_id,
+            life: Lifecycle::new(DeviceStepKind::PrintScale, estimate_id),
             device_id: device_id.to_owned(),
             session_id: session_id.to_owned(),
             body: body.clone(),
@@ -110,13 +114,11 @@ impl PrintScaleRun {
             frames_required: frames_required.max(config.min_samples),
             config,
             frames: Vec::new(),
-            phase: DevicePhase::Collecting,
-            result: None,
         })
     }
 
     pub fn estimate_id(&self) -> &str {
-        &self.estimate_id
+        self.life.step_id()
     }
 
     pub fn session_id(&self) -> &str {
@@ -124,7 +126,7 @@ impl PrintScaleRun {
     }
 
     pub fn is_collecting(&self) -> bool {
-        self.phase == DevicePhase::Collecting
+        self.life.is_collecting()
     }
 
     /// A run on two divots (see [`DivotCapture`]): it fails when the pointer and the body are
@@ -144,7 +146,7 @@ impl PrintScaleRun {
             .ok_or_else(|| format!("unknown body {:?}", capture.body))?
             .clone();
         Ok(Self {
-            estimate_id,
+            life: Lifecycle::new(DeviceStepKind::PrintScale, estimate_id),
             device_id: device_id.to_owned(),
             session_id: session_id.to_owned(),
             body,
@@ -160,8 +162,6 @@ impl PrintScaleRun {
             config: PrintScaleConfig::default(),
             frames: Vec::new(),
             frames_required: 0,
-            phase: DevicePhase::Collecting,
-            result: None,
         })
     }
 
@@ -225,7 +225,8 @@ impl PrintScaleRun {
         } else {
             return false;
         };
-        self.phase = DevicePhase::Failed(format!("{reason}; the print scale in force stays"));
+        self.life
+            .fail(format!("{reason}; the print scale in force stays"));
         true
     }
 
@@ -235,7 +236,7 @@ impl PrintScaleRun {
     ) {
         match estimate {
             Ok(e) => {
-                self.result = Some(PrintScaleEstimateRecord {
+                self.life.complete(PrintScaleEstimateRecord {
                     body_id: self.body.name.clone(),
                     scale: e.scale,
                     uncertainty: e.uncertainty,
@@ -244,10 +245,10 @@ impl PrintScaleRun {
                     warning: e.warrants_warning(DEFAULT_WARN_THRESHOLD_PCT),
                     warn_threshold_pct: DEFAULT_WARN_THRESHOLD_PCT,
                 });
-                self.phase = DevicePhase::Pending;
             }
             Err(e) => {
-                self.phase = DevicePhase::Failed(format!("{e}; the print scale in force stays"));
+                self.life
+                    .fail(format!("{e}; the print scale in force stays"));
             }
         }
     }
@@ -284,7 +285,7 @@ impl PrintScaleRun {
         if self.frames.len() >= self.frames_required {
             match scale_from_body(&self.body.name, &self.frames, &self.config) {
                 Ok(e) => {
-                    self.result = Some(PrintScaleEstimateRecord {
+                    self.life.complete(PrintScaleEstimateRecord {
                         body_id: self.body.name.clone(),
                         scale: e.scale,
                         uncertainty: e.uncertainty,
@@ -293,10 +294,9 @@ impl PrintScaleRun {
                         warning: e.warrants_warning(DEFAULT_WARN_THRESHOLD_PCT),
                         warn_threshold_pct: DEFAULT_WARN_THRESHOLD_PCT,
                     });
-                    self.phase = DevicePhase::Pending;
                 }
                 Err(e) => {
-                    self.phase = DevicePhase::Failed(format!(
+                    self.life.fail(format!(
                         "{e}; the print scale in force stays ({} frames)",
                         self.frames.len()
                     ));
@@ -306,42 +306,16 @@ impl PrintScaleRun {
         true
     }
 
-    pub fn cancel(&mut self) -> Result<(), String> {
-        if !self.phase.is_open() {
-            return Err(format!(
-                "print-scale estimate {} is already {}",
-                self.estimate_id,
-                self.phase.name()
-            ));
-        }
-        self.phase = DevicePhase::Cancelled;
-        Ok(())
+    pub fn cancel(&mut self) -> Result<(), TransitionRefused> {
+        self.life.cancel()
     }
 
-    pub fn accept(&mut self) -> Result<PrintScaleEstimateRecord, String> {
-        match (&self.phase, &self.result) {
-            (DevicePhase::Pending, Some(result)) => {
-                self.phase = DevicePhase::Accepted;
-                Ok(result.clone())
-            }
-            (phase, _) => Err(format!(
-                "print-scale estimate {} is {}: nothing to accept",
-                self.estimate_id,
-                phase.name()
-            )),
-        }
+    pub fn accept(&mut self) -> Result<PrintScaleEstimateRecord, TransitionRefused> {
+        self.life.accept().map(|r| r.clone())
     }
 
-    pub fn reject(&mut self) -> Result<(), String> {
-        if self.phase != DevicePhase::Pending {
-            return Err(format!(
-                "print-scale estimate {} is {}: nothing to reject",
-                self.estimate_id,
-                self.phase.name()
-            ));
-        }
-        self.phase = DevicePhase::Rejected;
-        Ok(())
+    pub fn reject(&mut self) -> Result<(), TransitionRefused> {
+        self.life.reject()
     }
 
     /// For a two-divot run, frames are the samples in both divots' windows.
@@ -354,15 +328,73 @@ impl PrintScaleRun {
             None => (self.frames.len(), self.frames_required),
         };
         PrintScaleStatus {
-            estimate_id: self.estimate_id.clone(),
+            estimate_id: self.life.step_id().to_owned(),
             device_id: self.device_id.clone(),
             session_id: self.session_id.clone(),
             body_id: self.body.name.clone(),
-            phase: self.phase.clone(),
+            phase: self.life.phase().clone(),
             frames: u32::try_from(frames).unwrap_or(u32::MAX),
             frames_required: u32::try_from(required).unwrap_or(u32::MAX),
-            result: self.result.clone(),
+            result: self.life.result().cloned(),
         }
+    }
+}
+
+impl DeviceStep for PrintScaleRun {
+    fn kind(&self) -> DeviceStepKind {
+        DeviceStepKind::PrintScale
+    }
+    fn step_id(&self) -> &str {
+        self.life.step_id()
+    }
+    fn phase(&self) -> &DevicePhase {
+        self.life.phase()
+    }
+    fn wants_images(&self, _camera_id: u32) -> bool {
+        self.is_collecting() && self.tracker.is_some()
+    }
+    /// Body geometry: the split tracker measures each marker of the body on its own.
+    fn offer_frame(&mut self, frame: &DeviceFrame<'_>) -> bool {
+        if !self.is_collecting() {
+            return false;
+        }
+        let Some(tracker) = self.tracker.as_mut() else {
+            return false;
+        };
+        match tracker.process(
+            frame.image,
+            frame.intrinsics,
+            frame.capture_time_ns,
+            Some(frame.hmd_from_camera),
+        ) {
+            Ok(measured) => self.offer(&measured),
+            Err(_) => false,
+        }
+    }
+    fn offer_poses(&mut self, poses: &DevicePoses<'_>) -> bool {
+        PrintScaleRun::offer_poses(self, poses.camera_from_bodies, poses.now_ns)
+    }
+    fn tick(&mut self, now_ns: i64, _stream: &PoseStream) -> bool {
+        PrintScaleRun::tick(self, now_ns)
+    }
+    fn finish(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        Err(self.life.refuse_finish())
+    }
+    fn cancel(&mut self, _now_ns: i64) -> Result<(), TransitionRefused> {
+        PrintScaleRun::cancel(self)
+    }
+    fn reject(&mut self) -> Result<(), TransitionRefused> {
+        PrintScaleRun::reject(self)
+    }
+    fn accept(&mut self, _now_unix_ms: u64) -> Result<Accepted, TransitionRefused> {
+        let estimate = PrintScaleRun::accept(self)?;
+        Ok(Accepted::PrintScale {
+            session_id: self.session_id.clone(),
+            estimate,
+        })
+    }
+    fn status(&self, _now_ns: i64) -> DeviceStepStatus {
+        DeviceStepStatus::PrintScale(PrintScaleRun::status(self))
     }
 }
 

@@ -108,19 +108,7 @@ impl Default for SessionConfig {
     }
 }
 
-/// Why a request was refused. The message names what was wrong.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum SessionError {
-    /// The request names something this application does not have, or
-    /// cannot serve that request.
-    #[error("{0}")]
-    Invalid(String),
-    /// The request is valid but the session is not ready for it.
-    #[error("{0}")]
-    NotReady(String),
-    #[error("{0}")]
-    NotFound(String),
-}
+pub use crate::error::{ErrorClass, Named, SessionError};
 
 /// One headset frame's raw measurements.
 #[derive(Debug, Clone, Copy)]
@@ -258,7 +246,7 @@ impl NavigationSession {
     /// Replaces what the session keeps with a saved record, after checking
     /// it against this application. On error nothing changes.
     pub fn restore(&mut self, record: SessionRecord) -> Result<(), SessionError> {
-        let invalid = |what: String| SessionError::Invalid(format!("session file: {what}"));
+        let invalid = |reason: String| SessionError::BadSessionFile { reason };
         if record.schema != SESSION_FILE_SCHEMA {
             return Err(invalid(format!(
                 "schema {} is not supported (this server reads schema {SESSION_FILE_SCHEMA})",
@@ -393,14 +381,11 @@ impl NavigationSession {
     ) -> Result<StepStatus, SessionError> {
         let tool_id = kind.tool_id().to_owned();
         let tool = self.application.tool(&tool_id).ok_or_else(|| {
-            SessionError::Invalid(format!(
-                "unknown tool {tool_id:?}; this application has {:?}",
-                self.application
-                    .tools
-                    .iter()
-                    .map(|t| &t.name)
-                    .collect::<Vec<_>>()
-            ))
+            SessionError::unknown(
+                Named::Tool,
+                &tool_id,
+                self.application.tools.iter().map(|t| &t.name),
+            )
         })?;
         let tool_body = tool.body.clone();
         if let Some(busy) = self
@@ -408,17 +393,18 @@ impl NavigationSession {
             .values()
             .find(|s| !s.status.phase.is_terminal() && s.status.kind.tool_id() == tool_id)
         {
-            return Err(SessionError::NotReady(format!(
-                "tool {tool_id:?} is busy with step {} ({}); cancel it or wait",
-                busy.status.step_id,
-                describe(&busy.status.kind)
-            )));
+            return Err(SessionError::ToolBusy {
+                tool_id,
+                step_id: busy.status.step_id.clone(),
+                what: describe(&busy.status.kind),
+            });
         }
         if let Some(d) = duration_s {
             if !(d.is_finite() && d > 0.0 && d <= 600.0) {
-                return Err(SessionError::Invalid(format!(
-                    "duration_s {d} must be between 0 and 600 s (0 uses the application's)"
-                )));
+                return Err(SessionError::field(
+                    "duration_s",
+                    format!("{d} must be between 0 and 600 s (0 uses the application's)"),
+                ));
             }
         }
         let capture = &self.application.capture;
@@ -430,27 +416,23 @@ impl NavigationSession {
             }
             StepKind::Landmark { landmark_id, .. } | StepKind::Verification { landmark_id, .. } => {
                 if self.application.landmark(landmark_id).is_none() {
-                    return Err(SessionError::Invalid(format!(
-                        "unknown landmark {landmark_id:?}; this application has {:?}",
-                        self.application
-                            .landmarks
-                            .iter()
-                            .map(|l| &l.name)
-                            .collect::<Vec<_>>()
-                    )));
+                    return Err(SessionError::unknown(
+                        Named::Landmark,
+                        landmark_id,
+                        self.application.landmarks.iter().map(|l| &l.name),
+                    ));
                 }
                 let verification = matches!(kind, StepKind::Verification { .. });
                 if verification && self.record.registration.is_none() {
-                    return Err(SessionError::NotReady(
-                        "no registration is in force: register (and accept) before verifying"
-                            .to_owned(),
-                    ));
+                    return Err(SessionError::NoRegistration {
+                        to: "to verify against: register (and accept) first",
+                    });
                 }
-                let (tip, _) = self.tip_and_shaft(&tool_id).ok_or_else(|| {
-                    SessionError::NotReady(format!(
-                        "tool {tool_id:?} has no tip yet: calibrate it first"
-                    ))
-                })?;
+                let (tip, _) =
+                    self.tip_and_shaft(&tool_id)
+                        .ok_or_else(|| SessionError::NotCalibrated {
+                            tool_id: tool_id.clone(),
+                        })?;
                 let reference = self.patient_reference()?;
                 (
                     capture.landmark_s,
@@ -511,9 +493,9 @@ impl NavigationSession {
             ),
             Method::Spin => {
                 if self.tip_and_shaft(tool_id).is_none() {
-                    return Err(SessionError::NotReady(format!(
-                        "spin calibration orients the shaft through the tip: pivot-calibrate {tool_id:?} first"
-                    )));
+                    return Err(SessionError::NeedsPivot {
+                        tool_id: tool_id.to_owned(),
+                    });
                 }
                 (capture.spin_s, None, Samples::Tool(Vec::new()))
             }
@@ -522,21 +504,23 @@ impl NavigationSession {
                     .application
                     .calibrator()
                     .map(|(body, holes)| (body.name.clone(), holes))
-                    .ok_or_else(|| {
-                        SessionError::Invalid("this application has no calibrator body".to_owned())
-                    })?;
+                    .ok_or_else(|| SessionError::lacks("calibrator body"))?;
                 let names: Vec<&String> = holes.iter().map(|h| &h.name).collect();
                 match hole {
                     Some(h) if holes.iter().any(|x| &x.name == h) => {}
                     Some(h) => {
-                        return Err(SessionError::Invalid(format!(
-                            "calibrator {calibrator:?} has no hole {h:?}; it has {names:?}"
-                        )));
+                        return Err(SessionError::field(
+                            "calibrator_hole_id",
+                            format!(
+                                "calibrator {calibrator:?} has no hole {h:?}; it has {names:?}"
+                            ),
+                        ));
                     }
                     None => {
-                        return Err(SessionError::Invalid(format!(
-                            "a calibrator calibration names its hole: one of {names:?}"
-                        )));
+                        return Err(SessionError::field(
+                            "calibrator_hole_id",
+                            format!("a calibrator calibration names its hole: one of {names:?}"),
+                        ));
                     }
                 }
                 (
@@ -560,9 +544,8 @@ impl NavigationSession {
                         )
                     })
                     .ok_or_else(|| {
-                        SessionError::Invalid(
-                            "marker-to-marker calibration needs a static reference body with a cylinder; this application has none"
-                                .to_owned(),
+                        SessionError::lacks(
+                            "static reference body with a cylinder (marker-to-marker calibration needs one)",
                         )
                     })?;
                 (
@@ -578,7 +561,9 @@ impl NavigationSession {
         self.steps
             .get(step_id)
             .map(|s| s.status.clone())
-            .ok_or_else(|| SessionError::NotFound(format!("no step {step_id:?} in this session")))
+            .ok_or_else(|| SessionError::UnknownStep {
+                step_id: step_id.to_owned(),
+            })
     }
 
     /// Steps not yet finished.
@@ -591,9 +576,12 @@ impl NavigationSession {
     }
 
     pub fn cancel(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
-        let step = self.steps.get_mut(step_id).ok_or_else(|| {
-            SessionError::NotFound(format!("no step {step_id:?} in this session"))
-        })?;
+        let step = self
+            .steps
+            .get_mut(step_id)
+            .ok_or_else(|| SessionError::UnknownStep {
+                step_id: step_id.to_owned(),
+            })?;
         if !step.status.phase.is_terminal() {
             step.status.phase = Phase::Cancelled;
         }
@@ -930,11 +918,8 @@ impl NavigationSession {
                 .iter()
                 .position(|l| l.landmark_id == id),
         }
-        .ok_or_else(|| {
-            SessionError::NotFound(match landmark_id {
-                None => "no landmark has been captured".to_owned(),
-                Some(id) => format!("landmark {id:?} has not been captured"),
-            })
+        .ok_or_else(|| SessionError::NotCaptured {
+            landmark_id: landmark_id.map(str::to_owned),
         })?;
         Ok(self.record.landmarks.remove(index).landmark_id)
     }
@@ -982,11 +967,12 @@ impl NavigationSession {
             }
             _ => register_paired_points(&image, &reference, &self.config.registration),
         }
-        .map_err(|e| {
-                SessionError::NotReady(format!(
-                    "registration refused: {e} (captured registration landmarks: {ids:?}); what is in force stays"
-                ))
-            })?;
+        .map_err(|e| SessionError::Refused {
+            what: "registration",
+            reason: format!(
+                "{e} (captured registration landmarks: {ids:?}); what is in force stays"
+            ),
+        })?;
         let points = ids
             .iter()
             .enumerate()
@@ -1044,16 +1030,20 @@ impl NavigationSession {
     ) -> Result<(), SessionError> {
         for c in &corrections {
             if self.application.marker(&c.marker).is_none() {
-                return Err(SessionError::Invalid(format!(
-                    "print scale for unknown marker {:?}",
-                    c.marker
-                )));
+                return Err(SessionError::unknown(
+                    Named::Marker,
+                    &c.marker,
+                    self.application
+                        .bodies
+                        .iter()
+                        .flat_map(|b| b.markers.iter().map(|m| &m.marker.name)),
+                ));
             }
             if !(c.scale.is_finite() && c.scale > 0.0) {
-                return Err(SessionError::Invalid(format!(
-                    "print scale {} of marker {:?} must be positive",
-                    c.scale, c.marker
-                )));
+                return Err(SessionError::field(
+                    format!("print_scale.{}", c.marker),
+                    format!("scale {} must be positive", c.scale),
+                ));
             }
         }
         for c in corrections {
@@ -1069,7 +1059,10 @@ impl NavigationSession {
         registration_id: &str,
     ) -> Result<RegistrationRecord, SessionError> {
         let pending = self.take_pending(registration_id)?;
-        let pose = pending.pose().map_err(SessionError::Invalid)?;
+        let pose = pending.pose().map_err(|reason| SessionError::Refused {
+            what: "registration",
+            reason,
+        })?;
         let mut record = pending;
         record.accepted = true;
         self.record.registration = Some(ActiveRegistration {
@@ -1104,29 +1097,25 @@ impl NavigationSession {
             self.version += 1;
             return Ok(());
         }
-        Err(SessionError::NotFound(format!(
-            "no registration {registration_id:?} is pending or in force"
-        )))
+        Err(SessionError::UnknownRegistration {
+            registration_id: registration_id.to_owned(),
+        })
     }
 
     fn take_pending(&mut self, registration_id: &str) -> Result<RegistrationRecord, SessionError> {
         match &self.pending {
             Some(p) if p.registration_id == registration_id => {}
-            Some(p) => {
-                return Err(SessionError::NotFound(format!(
-                    "registration {registration_id:?} is not pending (pending: {:?})",
-                    p.registration_id
-                )));
-            }
-            None => {
-                return Err(SessionError::NotFound(format!(
-                    "registration {registration_id:?} is not pending: compute one first"
-                )));
+            other => {
+                return Err(SessionError::NotPending {
+                    registration_id: registration_id.to_owned(),
+                    pending: other.as_ref().map(|p| p.registration_id.clone()),
+                });
             }
         }
-        self.pending
-            .take()
-            .ok_or_else(|| SessionError::NotFound("no pending registration".to_owned()))
+        self.pending.take().ok_or_else(|| SessionError::NotPending {
+            registration_id: registration_id.to_owned(),
+            pending: None,
+        })
     }
 
     /// Adjusts the registration in force by hand (or undoes the last nudge).
@@ -1135,14 +1124,12 @@ impl NavigationSession {
         let (Some(manual), Some(active)) =
             (self.manual.as_mut(), self.record.registration.as_mut())
         else {
-            return Err(SessionError::NotReady(
-                "no registration is in force to nudge".to_owned(),
-            ));
+            return Err(SessionError::NoRegistration { to: "to nudge" });
         };
         let adjustment = match nudge {
             Nudge::Undo => {
                 if !manual.undo() {
-                    return Err(SessionError::NotReady("no nudge to undo".to_owned()));
+                    return Err(SessionError::NothingToUndo);
                 }
                 None
             }
@@ -1165,7 +1152,7 @@ impl NavigationSession {
         if let Some(adjustment) = adjustment {
             manual
                 .apply(&adjustment)
-                .map_err(|e| SessionError::Invalid(format!("nudge refused: {e}")))?;
+                .map_err(|e| SessionError::field("nudge", format!("refused: {e}")))?;
         }
         let previous = active.reference_from_image;
         let current = pose_to_row_major(&manual.reference_from_image());
@@ -1259,11 +1246,7 @@ impl NavigationSession {
         self.application
             .patient_reference()
             .map(|b| b.name.clone())
-            .ok_or_else(|| {
-                SessionError::Invalid(
-                    "this application has no patient reference body to register to".to_owned(),
-                )
-            })
+            .ok_or_else(|| SessionError::lacks("patient reference body to register to"))
     }
 
     fn forget_old_steps(&mut self) {

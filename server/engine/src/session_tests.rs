@@ -351,23 +351,31 @@ fn a_step_whose_tool_is_never_seen_fails_after_the_timeout() {
 #[test]
 fn requests_naming_what_the_application_lacks_are_refused() {
     let mut s = session();
-    let check = |result: Result<StepStatus, SessionError>, expected: &str| {
-        let error = result.unwrap_err().to_string();
+    // Each refusal is the variant that names what was wrong, and its text says so.
+    let check = |result: Result<StepStatus, SessionError>,
+                 is: fn(&SessionError) -> bool,
+                 expected: &str| {
+        let error = result.unwrap_err();
+        assert!(is(&error), "{error:?}");
+        let text = error.to_string();
         assert!(
-            error.contains(expected),
-            "{error:?} should mention {expected:?}"
+            text.contains(expected),
+            "{text:?} should mention {expected:?}"
         );
     };
     check(
         s.start(calibration("scalpel", Method::Pivot), None, None, 0),
+        |e| matches!(e, SessionError::Unknown { what: Named::Tool, name, .. } if name == "scalpel"),
         "unknown tool \"scalpel\"",
     );
     check(
         s.start(calibration("pointer_80", Method::Spin), None, None, 0),
+        |e| matches!(e, SessionError::NeedsPivot { tool_id } if tool_id == "pointer_80"),
         "pivot-calibrate",
     );
     check(
         s.start(calibration("catheter", Method::Calibrator), None, None, 0),
+        |e| matches!(e, SessionError::InvalidField { field, .. } if field == "calibrator_hole_id"),
         "names its hole",
     );
     check(
@@ -381,6 +389,7 @@ fn requests_naming_what_the_application_lacks_are_refused() {
             None,
             0,
         ),
+        |e| matches!(e, SessionError::InvalidField { field, .. } if field == "calibrator_hole_id"),
         "no hole \"hole_9mm\"",
     );
     check(
@@ -393,6 +402,7 @@ fn requests_naming_what_the_application_lacks_are_refused() {
             None,
             0,
         ),
+        |e| matches!(e, SessionError::Unknown { what: Named::Landmark, name, .. } if name == "chin"),
         "unknown landmark \"chin\"",
     );
     check(
@@ -405,6 +415,7 @@ fn requests_naming_what_the_application_lacks_are_refused() {
             None,
             0,
         ),
+        |e| matches!(e, SessionError::NotCalibrated { tool_id } if tool_id == "pointer_80"),
         "no tip yet",
     );
     check(
@@ -417,6 +428,7 @@ fn requests_naming_what_the_application_lacks_are_refused() {
             None,
             0,
         ),
+        |e| matches!(e, SessionError::NoRegistration { .. }),
         "no registration",
     );
     check(
@@ -426,12 +438,14 @@ fn requests_naming_what_the_application_lacks_are_refused() {
             None,
             0,
         ),
+        |e| matches!(e, SessionError::InvalidField { field, .. } if field == "duration_s"),
         "duration_s",
     );
     s.start(calibration("pointer_80", Method::Pivot), None, None, 0)
         .unwrap();
     check(
         s.start(calibration("pointer_80", Method::Pivot), None, None, 0),
+        |e| matches!(e, SessionError::ToolBusy { tool_id, .. } if tool_id == "pointer_80"),
         "busy",
     );
 }
@@ -647,8 +661,11 @@ fn too_few_landmarks_refuse_registration_and_keep_the_one_in_force() {
     for _ in 0..5 {
         s.undo_landmark(None).unwrap();
     }
-    let error = s.compute_registration().unwrap_err().to_string();
-    assert!(error.contains("too few point pairs"), "{error}");
+    let error = s.compute_registration().unwrap_err();
+    assert!(
+        matches!(&error, SessionError::Refused { what: "registration", reason } if reason.contains("too few point pairs")),
+        "{error:?}"
+    );
     assert_eq!(s.navigation(), before);
     assert!(s.undo_landmark(Some("vertex")).is_err());
 }
@@ -839,8 +856,11 @@ fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
     record
         .calibrations
         .insert("scalpel".to_owned(), calibration);
-    let error = s.restore(record).unwrap_err().to_string();
-    assert!(error.contains("calibrations.scalpel"), "{error}");
+    let error = s.restore(record).unwrap_err();
+    assert!(
+        matches!(&error, SessionError::BadSessionFile { reason } if reason.contains("calibrations.scalpel")),
+        "{error:?}"
+    );
     assert_eq!(s.navigation(), before);
 }
 
@@ -861,8 +881,8 @@ fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines(
         .accept_print_scale(vec![record("nope", 1.01)])
         .unwrap_err();
     assert!(
-        unknown.to_string().contains("unknown marker \"nope\""),
-        "{unknown}"
+        matches!(&unknown, SessionError::Unknown { what: Named::Marker, name, .. } if name == "nope"),
+        "{unknown:?}"
     );
     assert!(
         s.accept_print_scale(vec![record("calibrator_top", 0.0)])

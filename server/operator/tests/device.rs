@@ -205,9 +205,7 @@ fn device_steps_are_refused_with_the_reason_before_the_headset_streams() {
         "nope",
     ]);
     assert!(
-        stderr.starts_with(
-            "error: INVALID_ARGUMENT: surgnav.v1.StartTimeOffset.body_id: unknown body \"nope\""
-        ),
+        stderr.starts_with("error: INVALID_ARGUMENT: unknown body \"nope\"; this application has"),
         "{stderr}"
     );
     let shown = server.ok(&["device", "hl2-a"]);
@@ -288,7 +286,7 @@ fn a_print_scale_is_started_on_a_multi_marker_body_and_refused_on_a_single_marke
         "pointer_50",
     ]);
     assert!(
-        stderr.starts_with("error: INVALID_ARGUMENT: body \"pointer_50\" has 1 marker"),
+        stderr.starts_with("error: INVALID_ARGUMENT: body_id: body \"pointer_50\" has 1 marker"),
         "{stderr}"
     );
     // By default the application's first multi-marker body: the calibrator.

@@ -11,21 +11,19 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
-use surgnav_core::session::{CameraCalibrationStatus, DeviceRecord, TimeOffsetStatus};
+use surgnav_core::session::DeviceRecord;
 use surgnav_core::systematic::pose_stream::{PoseStream, TimeOffsetCompensation};
-use surgnav_core::systematic::time_offset::{StaticBodySample, TimeOffsetConfig};
+use surgnav_core::systematic::time_offset::TimeOffsetConfig;
 use surgnav_vision::camera_calibration::{CharucoBoardConfig, CollectorConfig};
 use tokio::sync::watch;
 use tracing::info;
 
-use super::device_steps::{CameraRun, TimeOffsetRun};
-use super::print_scale_step::PrintScaleRun;
+use super::device_step::{DeviceFrame, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus};
 use crate::devices::DeviceRegistry;
 
 /// How long a two-divot print-scale estimate may take, s.
 pub const DIVOT_PRINT_SCALE_DURATION_S: f64 = 120.0;
 use super::state::SessionError;
-use surgnav_core::session::PrintScaleStatus;
 
 /// Stamped camera poses kept per device: 10 s at 60 Hz.
 const POSE_STREAM_CAPACITY: usize = 600;
@@ -85,13 +83,12 @@ impl InForce {
     }
 }
 
-/// One device's live state. Locks are taken in field order (poses before time offset).
+/// One device's live state. Locks are taken in field order (poses before steps).
 pub struct DeviceCell {
     device_id: String,
     poses: Mutex<PoseStream>,
-    pub(super) camera: Mutex<Option<CameraRun>>,
-    pub(super) time_offset: Mutex<Option<TimeOffsetRun>>,
-    pub(super) print_scale: Mutex<Option<PrintScaleRun>>,
+    /// The latest step of each kind (running or finished), since the server started.
+    pub(super) steps: Mutex<BTreeMap<DeviceStepKind, Box<dyn DeviceStep>>>,
     pub(super) in_force: Mutex<InForce>,
     /// The intrinsics the headset announced per camera (from its frames).
     pub(super) announced: Mutex<BTreeMap<u32, Intrinsics>>,
@@ -109,9 +106,7 @@ impl DeviceCell {
         Self {
             device_id: device_id.to_owned(),
             poses: Mutex::new(PoseStream::new(POSE_STREAM_CAPACITY, POSE_STREAM_MARGIN_NS)),
-            camera: Mutex::new(None),
-            time_offset: Mutex::new(None),
-            print_scale: Mutex::new(None),
+            steps: Mutex::new(BTreeMap::new()),
             in_force: Mutex::new(InForce::of(record)),
             announced: Mutex::new(BTreeMap::new()),
             compensation_misses: AtomicU64::new(0),
@@ -134,8 +129,9 @@ impl DeviceCell {
 
     /// Readies a frame for the pipeline: the device's accepted intrinsics for its camera
     /// (when they are for the frame's image size), its pose re-stamped with the accepted
-    /// time offset; and offers it to a running camera calibration. `announced` are the
-    /// intrinsics the headset gave for the frame.
+    /// time offset; and offers it to the device's running steps (its grey image made once,
+    /// only when one of them looks at images). `announced` are the intrinsics the headset
+    /// gave for the frame.
     pub fn prepare(
         &self,
         frame: &mut CameraFrame,
@@ -160,37 +156,28 @@ impl DeviceCell {
             })
             .copied()
             .unwrap_or(*announced);
-        let mut scale = lock(&self.print_scale);
-        if let Some(run) = scale.as_mut().filter(|r| r.is_collecting()) {
-            let measured = run.tracker().and_then(|tracker| {
-                let gray = surgnav_vision::to_gray(&frame.image).ok()?;
-                tracker
-                    .process(
-                        &gray.view(),
-                        &intrinsics,
-                        frame.capture_time_ns,
-                        Some(&frame.hmd_from_camera),
-                    )
-                    .ok()
-            });
-            let changed = measured.is_some_and(|m| run.offer(&m));
-            drop(scale);
-            if changed {
-                self.changed();
-            }
-        } else {
-            drop(scale);
-        }
-        let mut camera = lock(&self.camera);
-        if let Some(run) = camera
-            .as_mut()
-            .filter(|r| r.is_collecting() && r.camera_id() == frame.camera_id)
-        {
+        let mut steps = lock(&self.steps);
+        if steps.values().any(|s| s.wants_images(frame.camera_id)) {
             let changed = match surgnav_vision::to_gray(&frame.image) {
-                Ok(gray) => run.offer(frame.sequence, &gray.view(), now_ns),
+                Ok(gray) => {
+                    let image = gray.view();
+                    let device_frame = DeviceFrame {
+                        camera_id: frame.camera_id,
+                        sequence: frame.sequence,
+                        capture_time_ns: frame.capture_time_ns,
+                        image: &image,
+                        intrinsics: &intrinsics,
+                        hmd_from_camera: &frame.hmd_from_camera,
+                        now_ns,
+                    };
+                    steps
+                        .values_mut()
+                        .filter(|s| s.wants_images(frame.camera_id))
+                        .fold(false, |changed, s| s.offer_frame(&device_frame) | changed)
+                }
                 Err(_) => false,
             };
-            drop(camera);
+            drop(steps);
             if changed {
                 self.changed();
             }
@@ -198,51 +185,36 @@ impl DeviceCell {
         intrinsics
     }
 
-    /// Offers a frame's raw, unambiguous body poses (camera frame) to a running time-offset
-    /// estimate.
+    /// Offers a frame's raw, unambiguous body poses (camera frame) to the running steps.
     pub fn observe(
         &self,
         capture_time_ns: i64,
         camera_from_bodies: &[(String, Isometry3<f64>)],
         now_ns: i64,
     ) {
-        let scale_changed = lock(&self.print_scale)
-            .as_mut()
-            .is_some_and(|r| r.offer_poses(camera_from_bodies, now_ns));
-        if scale_changed {
-            self.changed();
-        }
-        let poses = lock(&self.poses);
-        let mut run = lock(&self.time_offset);
-        let Some(run) = run.as_mut().filter(|r| r.is_collecting()) else {
-            return;
-        };
-        let Some((_, camera_from_body)) =
-            camera_from_bodies.iter().find(|(b, _)| b == run.body_id())
-        else {
-            return;
-        };
-        let sample = StaticBodySample {
+        let stream = lock(&self.poses);
+        let poses = DevicePoses {
             capture_time_ns,
-            camera_from_body: *camera_from_body,
+            camera_from_bodies,
+            stream: &stream,
+            now_ns,
         };
-        if run.offer(sample, &poses, now_ns) {
-            drop(poses);
+        let changed = lock(&self.steps)
+            .values_mut()
+            .filter(|s| s.is_collecting())
+            .fold(false, |changed, s| s.offer_poses(&poses) | changed);
+        drop(stream);
+        if changed {
             self.changed();
         }
     }
 
     fn tick(&self, now_ns: i64) {
-        let mut changed = lock(&self.camera).as_mut().is_some_and(|r| r.tick(now_ns));
-        changed |= lock(&self.print_scale)
-            .as_mut()
-            .is_some_and(|r| r.tick(now_ns));
-        {
-            let poses = lock(&self.poses);
-            changed |= lock(&self.time_offset)
-                .as_mut()
-                .is_some_and(|r| r.tick(&poses, now_ns));
-        }
+        let stream = lock(&self.poses);
+        let changed = lock(&self.steps)
+            .values_mut()
+            .fold(false, |changed, s| s.tick(now_ns, &stream) | changed);
+        drop(stream);
         if changed {
             self.changed();
         }
@@ -292,17 +264,19 @@ impl Devices {
 
     pub(super) fn existing(&self, device_id: &str) -> Result<Arc<DeviceCell>, SessionError> {
         if device_id.is_empty() {
-            return Err(SessionError::Invalid(
-                "surgnav.v1.DeviceRef.device_id: missing (name the headset)".to_owned(),
+            return Err(SessionError::field(
+                "device_id",
+                "missing (name the headset)",
             ));
         }
         let cells = lock(&self.cells);
-        cells.get(device_id).cloned().ok_or_else(|| {
-            SessionError::NotFound(format!(
-                "device {device_id:?} has not connected since the server started; connected or seen: {:?}",
-                cells.keys().collect::<Vec<_>>()
-            ))
-        })
+        cells
+            .get(device_id)
+            .cloned()
+            .ok_or_else(|| SessionError::DeviceNotSeen {
+                device_id: device_id.to_owned(),
+                seen: cells.keys().cloned().collect(),
+            })
     }
 
     pub fn tick(&self, now_ns: i64) {
@@ -312,9 +286,11 @@ impl Devices {
         }
     }
 
-    pub(super) fn step_id(&self, prefix: &str) -> String {
+    /// A new step id of `kind`, unique in this run.
+    pub(super) fn step_id(&self, kind: DeviceStepKind) -> String {
         format!(
-            "{prefix}-{}",
+            "{}-{}",
+            kind.id_prefix(),
             self.next_step.fetch_add(1, Ordering::Relaxed)
         )
     }
@@ -327,8 +303,6 @@ pub struct DeviceSnapshot {
     pub record: DeviceRecord,
     /// Its file, when the server keeps a state directory.
     pub file: Option<std::path::PathBuf>,
-    /// Its latest steps since the server started.
-    pub camera_calibration: Option<CameraCalibrationStatus>,
-    pub time_offset: Option<TimeOffsetStatus>,
-    pub print_scale: Option<PrintScaleStatus>,
+    /// Its latest step of each kind since the server started.
+    pub steps: Vec<DeviceStepStatus>,
 }

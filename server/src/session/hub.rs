@@ -14,8 +14,9 @@ use surgnav_config::Application;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::session::{
-    ActiveRegistration, LandmarkRecord, Nudge, Outcome, Phase, RegistrationRecord, SessionRecord,
-    StepKind, StepStatus, VerificationRecord,
+    ActiveRegistration, CalibrationRecord, CaptureLandmark, LandmarkRecord, Method, Nudge, Outcome,
+    Phase, RegistrationRecord, SessionRecord, StartCalibration, StepKind, StepStatus,
+    VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
 use surgnav_vision::TrackerOptions;
@@ -289,12 +290,13 @@ impl SessionHub {
             .sessions
             .lock()
             .unwrap_or_else(PoisonError::into_inner);
-        sessions.get(id).cloned().ok_or_else(|| {
-            SessionError::NotFound(format!(
-                "unknown session {id:?}; this server has {:?}",
-                sessions.keys().collect::<Vec<_>>()
-            ))
-        })
+        sessions
+            .get(id)
+            .cloned()
+            .ok_or_else(|| SessionError::UnknownSession {
+                session_id: id.to_owned(),
+                known: sessions.keys().cloned().collect(),
+            })
     }
 
     /// The frame processor of a headset in `session_id`: the tracking
@@ -374,6 +376,52 @@ impl SessionHub {
         Ok(status)
     }
 
+    /// Starts a tool calibration; it captures from the first headset that sees the tool (or
+    /// only from the request's headset).
+    pub fn start_calibration(
+        &self,
+        request: &StartCalibration,
+    ) -> Result<StepStatus, SessionError> {
+        if request.method != Method::Calibrator && request.hole.is_some() {
+            return Err(SessionError::field(
+                "calibrator_hole_id",
+                "only a calibrator calibration names a hole",
+            ));
+        }
+        let kind = StepKind::Calibration {
+            tool_id: request.tool_id.clone(),
+            method: request.method,
+            hole: request.hole.clone(),
+        };
+        self.start_step(
+            &request.session_id,
+            kind,
+            request.duration_s,
+            request.device_id.as_deref(),
+        )
+    }
+
+    /// The result of a finished calibration; refused while it runs or when it failed.
+    pub fn calibration_result(
+        &self,
+        session_id: &str,
+        step_id: &str,
+    ) -> Result<CalibrationRecord, SessionError> {
+        let status = self.step_status(session_id, step_id)?;
+        match (status.phase, status.outcome) {
+            (_, Some(Outcome::Calibration(record))) => Ok(record),
+            (Phase::Failed(reason), _) => Err(SessionError::StepFailed {
+                step_id: status.step_id,
+                reason: format!("calibration {step_id} failed: {reason}"),
+            }),
+            (phase, _) => Err(SessionError::NoResult {
+                what: "calibration",
+                step_id: status.step_id,
+                phase: format!("{phase:?}"),
+            }),
+        }
+    }
+
     pub fn step_status(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
         self.session(session_id)?.state().status(step_id)
     }
@@ -403,7 +451,10 @@ impl SessionHub {
                 return Ok(status);
             }
             if progress.changed().await.is_err() {
-                return Err(SessionError::NotFound("the session closed".to_owned()));
+                return Err(SessionError::UnknownSession {
+                    session_id: session_id.to_owned(),
+                    known: Vec::new(),
+                });
             }
         }
     }
@@ -423,14 +474,25 @@ impl SessionHub {
                 self.session(session_id)?.persist();
                 Ok(outcome)
             }
-            (Phase::Failed(reason), _) => Err(SessionError::NotReady(reason)),
-            (Phase::Cancelled, _) => Err(SessionError::NotReady(format!(
-                "step {} was cancelled; nothing changed",
-                status.step_id
-            ))),
-            _ => Err(SessionError::NotReady(
-                "the step ended without a result".to_owned(),
-            )),
+            (Phase::Failed(reason), _) => Err(SessionError::StepFailed {
+                step_id: status.step_id,
+                reason,
+            }),
+            (Phase::Cancelled, _) => Err(SessionError::StepCancelled {
+                step_id: status.step_id,
+            }),
+            (phase, _) => Err(SessionError::NoResult {
+                what: "step",
+                step_id: status.step_id,
+                phase: format!("{phase:?}"),
+            }),
+        }
+    }
+
+    fn tool_or_pointer(&self, request: &CaptureLandmark) -> Result<String, SessionError> {
+        match &request.tool_id {
+            Some(t) => Ok(t.clone()),
+            None => self.default_pointer(),
         }
     }
 
@@ -445,58 +507,55 @@ impl SessionHub {
                 })
             })
             .map(|t| t.name.clone())
-            .ok_or_else(|| {
-                SessionError::Invalid(
-                    "this application has no pointer tool: name the tool".to_owned(),
-                )
-            })
+            .ok_or_else(|| SessionError::lacks("pointer tool: name the tool"))
     }
 
+    /// Captures a landmark with a tool's tip (the application's pointer by default), to its
+    /// end; the session keeps it.
     pub async fn capture_landmark(
         &self,
-        session_id: &str,
-        landmark_id: &str,
-        tool_id: Option<&str>,
-        duration_s: Option<f64>,
-        device_id: Option<&str>,
+        request: &CaptureLandmark,
     ) -> Result<LandmarkRecord, SessionError> {
-        let tool_id = match tool_id {
-            Some(t) => t.to_owned(),
-            None => self.default_pointer()?,
-        };
+        let landmark_id = &request.landmark_id;
         let kind = StepKind::Landmark {
-            landmark_id: landmark_id.to_owned(),
-            tool_id,
+            landmark_id: landmark_id.clone(),
+            tool_id: self.tool_or_pointer(request)?,
         };
         match self
-            .run_capture(session_id, kind, duration_s, device_id)
+            .run_capture(
+                &request.session_id,
+                kind,
+                request.duration_s,
+                request.device_id.as_deref(),
+            )
             .await?
         {
             Outcome::Landmark(record) => Ok(record),
-            _ => Err(SessionError::NotReady(
-                "the capture gave no landmark".to_owned(),
-            )),
+            _ => Err(SessionError::NoResult {
+                what: "landmark capture",
+                step_id: landmark_id.to_owned(),
+                phase: "done without a landmark".to_owned(),
+            }),
         }
     }
 
+    /// Verifies a calibrated tool on a landmark against the registration in force.
     pub async fn verify_landmark(
         &self,
-        session_id: &str,
-        landmark_id: &str,
-        tool_id: Option<&str>,
-        duration_s: Option<f64>,
-        device_id: Option<&str>,
+        request: &CaptureLandmark,
     ) -> Result<VerificationRecord, SessionError> {
-        let tool_id = match tool_id {
-            Some(t) => t.to_owned(),
-            None => self.default_pointer()?,
-        };
+        let landmark_id = &request.landmark_id;
         let kind = StepKind::Verification {
-            landmark_id: landmark_id.to_owned(),
-            tool_id,
+            landmark_id: landmark_id.clone(),
+            tool_id: self.tool_or_pointer(request)?,
         };
         match self
-            .run_capture(session_id, kind, duration_s, device_id)
+            .run_capture(
+                &request.session_id,
+                kind,
+                request.duration_s,
+                request.device_id.as_deref(),
+            )
             .await?
         {
             Outcome::Verification(record) => {
@@ -506,9 +565,11 @@ impl SessionHub {
                 }
                 Ok(record)
             }
-            _ => Err(SessionError::NotReady(
-                "the verification gave no result".to_owned(),
-            )),
+            _ => Err(SessionError::NoResult {
+                what: "verification",
+                step_id: landmark_id.to_owned(),
+                phase: "done without a verification".to_owned(),
+            }),
         }
     }
 
@@ -581,13 +642,12 @@ impl SessionHub {
     /// Writes the session file now.
     pub fn save(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
-        let store = cell.store.as_ref().ok_or_else(|| {
-            SessionError::NotReady("this server keeps no state directory".to_owned())
-        })?;
+        let store = cell.store.as_ref().ok_or(SessionError::NoStateDirectory)?;
         let record = cell.state().record().clone();
-        store
-            .save(&record)
-            .map_err(|e| SessionError::NotReady(format!("session not saved: {e}")))?;
+        store.save(&record).map_err(|e| SessionError::NotKept {
+            what: "session not saved",
+            reason: e.to_string(),
+        })?;
         *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
         self.snapshot(session_id)
     }
@@ -596,14 +656,14 @@ impl SessionHub {
     /// or mismatched file is refused and the state stays as it was.
     pub fn load(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
-        let store = cell.store.as_ref().ok_or_else(|| {
-            SessionError::NotReady("this server keeps no state directory".to_owned())
-        })?;
+        let store = cell.store.as_ref().ok_or(SessionError::NoStateDirectory)?;
         let id = cell.state().session_id().to_owned();
         let record = store
             .load(&id)
-            .map_err(|e| SessionError::Invalid(e.to_string()))?
-            .ok_or_else(|| SessionError::NotFound(format!("session {id:?} has no saved file")))?;
+            .map_err(|e| SessionError::BadSessionFile {
+                reason: e.to_string(),
+            })?
+            .ok_or(SessionError::NoSavedFile { session_id: id })?;
         cell.state().restore(record.clone())?;
         *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
         cell.changed();

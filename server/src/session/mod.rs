@@ -8,14 +8,14 @@
 //! - [`hub`]: the shell: sessions behind locks, the per-headset processor
 //!   that feeds them, watchers, persistence, headset commands.
 
-mod commands;
 mod device_calls;
 pub mod device_hub;
 pub mod hub;
 pub mod store;
+pub mod wire;
 
 pub use surgnav_engine::session as state;
-pub use surgnav_engine::{device_steps, print_scale_step};
+pub use surgnav_engine::{device_step, device_steps, print_scale_step};
 
 pub use hub::{SessionHub, SessionProcessor};
 pub use state::{NavigationSession, SessionConfig, SessionError};

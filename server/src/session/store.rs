@@ -1,13 +1,12 @@
 //! Session files: `<state-dir>/sessions/<session>.json`, written atomically
-//! (temporary file, fsync, rename) so a crash mid-write never loses the
-//! previous file. A file that cannot be read is kept aside, never
-//! overwritten.
+//! ([`crate::json_dir`]) so a crash mid-write never loses the previous file. A
+//! file that cannot be read is kept aside, never overwritten.
 
-use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use surgnav_core::session::SessionRecord;
+
+use crate::json_dir::{FileError, JsonDir};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -29,14 +28,23 @@ pub enum StoreError {
 
 #[derive(Debug, Clone)]
 pub struct SessionStore {
-    dir: PathBuf,
+    files: JsonDir,
+}
+
+impl From<FileError> for StoreError {
+    fn from(e: FileError) -> Self {
+        StoreError::Io {
+            path: e.path,
+            source: e.source,
+        }
+    }
 }
 
 impl SessionStore {
     /// Session files under `state_dir/sessions` (created on first save).
     pub fn new(state_dir: &Path) -> Self {
         Self {
-            dir: state_dir.join("sessions"),
+            files: JsonDir::new(state_dir.join("sessions")),
         }
     }
 
@@ -49,16 +57,14 @@ impl SessionStore {
         if !safe {
             return Err(StoreError::BadSessionId(session_id.to_owned()));
         }
-        Ok(self.dir.join(format!("{session_id}.json")))
+        Ok(self.files.file(session_id))
     }
 
     /// The saved record, or `None` when the session was never saved.
     pub fn load(&self, session_id: &str) -> Result<Option<SessionRecord>, StoreError> {
         let path = self.path(session_id)?;
-        let text = match fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(StoreError::Io { path, source }),
+        let Some(text) = self.files.read(&path)? else {
+            return Ok(None);
         };
         serde_json::from_str(&text)
             .map(Some)
@@ -69,39 +75,20 @@ impl SessionStore {
     /// so the next save does not destroy what an operator may recover.
     pub fn set_aside(&self, session_id: &str, unix_ms: u64) -> Result<PathBuf, StoreError> {
         let path = self.path(session_id)?;
-        let aside = path.with_extension(format!("json.unreadable-{unix_ms}"));
-        fs::rename(&path, &aside).map_err(|source| StoreError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        Ok(aside)
+        Ok(self.files.set_aside(&path, unix_ms)?)
     }
 
     pub fn save(&self, record: &SessionRecord) -> Result<PathBuf, StoreError> {
         let path = self.path(&record.session_id)?;
-        let io = |path: &Path| {
-            let path = path.to_owned();
-            move |source| StoreError::Io { path, source }
-        };
-        fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
-        let text = serde_json::to_string_pretty(record).map_err(|source| StoreError::Parse {
-            path: path.clone(),
-            source,
-        })?;
-        let temporary = path.with_extension("json.tmp");
-        {
-            let mut file = fs::File::create(&temporary).map_err(io(&temporary))?;
-            file.write_all(text.as_bytes()).map_err(io(&temporary))?;
-            file.write_all(b"\n").map_err(io(&temporary))?;
-            file.sync_all().map_err(io(&temporary))?;
-        }
-        fs::rename(&temporary, &path).map_err(io(&path))?;
+        self.files.write(&path, record)?;
         Ok(path)
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use std::fs;
+
     use super::*;
 
     #[test]

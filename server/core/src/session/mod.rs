@@ -4,8 +4,10 @@
 
 mod device;
 mod record;
+mod request;
 mod step;
 
 pub use device::*;
 pub use record::*;
+pub use request::*;
 pub use step::*;
