@@ -51,6 +51,11 @@ pub enum Fault {
     UnknownEnum { value: i32 },
     #[error("must be set (UNSPECIFIED is not a value)")]
     Unspecified,
+    #[error("unknown name {name:?}: expected {expected}")]
+    UnknownName {
+        name: String,
+        expected: &'static str,
+    },
     #[error("{0}")]
     Intrinsics(#[from] IntrinsicsError),
     #[error("{0}")]
@@ -560,10 +565,12 @@ impl From<&TrackingUpdate> for v1::TrackingUpdate {
 
 mod session {
     use nalgebra::Isometry3;
+    use surgnav_core::calibration::reference_pivot::PivotFrame;
     use surgnav_core::manual::Axis;
     use surgnav_core::session::{
         ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
-        RegistrationRecord, StepKind, StepStatus, VerificationRecord,
+        PointResidualRecord, RegistrationRecord, StepKind, StepStatus, TargetRecord,
+        VerificationRecord,
     };
 
     use super::{At, ConversionError, Fault, rigid};
@@ -813,18 +820,302 @@ mod session {
             }
         }
     }
+
+    // -- wire → domain (the operator's side of the session calls) --------------------------
+    //
+    // Each message's fields are converted by a function with paths relative to the message;
+    // the `TryFrom` impls prefix the message's name, so a nested result reads
+    // `surgnav.v1.CalibrationProgress.result.tip_offset_mm`.
+
+    const CALIBRATION_RESULT: &str = "surgnav.v1.CalibrationResult";
+    const CALIBRATION_PROGRESS: &str = "surgnav.v1.CalibrationProgress";
+    const LANDMARK_CAPTURE: &str = "surgnav.v1.LandmarkCapture";
+    const VERIFICATION: &str = "surgnav.v1.Verification";
+    const REGISTRATION_RESULT: &str = "surgnav.v1.RegistrationResult";
+
+    /// Largest |‖d‖ − 1| accepted for a shaft direction: the server sends a normalised f64
+    /// vector, a few ulps off; anything further is not a direction.
+    pub const UNIT_TOLERANCE: f64 = 1e-6;
+
+    fn vec3(value: &Option<v1::Vec3>, field: &str) -> Result<[f64; 3], ConversionError> {
+        let v = super::required(value, field)?;
+        super::finite(&[v.x, v.y, v.z]).at(field)?;
+        Ok([v.x, v.y, v.z])
+    }
+
+    fn unit_vec3(v: &v1::Vec3, field: &str) -> Result<[f64; 3], ConversionError> {
+        super::finite(&[v.x, v.y, v.z]).at(field)?;
+        let norm = (v.x * v.x + v.y * v.y + v.z * v.z).sqrt();
+        if (norm - 1.0).abs() > UNIT_TOLERANCE {
+            return Err(Fault::OutOfRange {
+                value: norm,
+                expected: "a unit vector (norm 1)",
+            })
+            .at(field);
+        }
+        Ok([v.x, v.y, v.z])
+    }
+
+    fn non_empty(value: &str) -> Option<String> {
+        (!value.is_empty()).then(|| value.to_owned())
+    }
+
+    fn count(value: u32) -> usize {
+        usize::try_from(value).unwrap_or(usize::MAX)
+    }
+
+    fn pivot_frame(w: &v1::PivotFrame) -> PivotFrame {
+        if w.reference_body.is_empty() {
+            PivotFrame::World {
+                reason: w.world_reason.clone(),
+            }
+        } else {
+            PivotFrame::Reference {
+                body: w.reference_body.clone(),
+                frames: count(w.reference_frames),
+                tool_frames: count(w.tool_frames),
+            }
+        }
+    }
+
+    fn calibration(w: &v1::CalibrationResult) -> Result<CalibrationRecord, ConversionError> {
+        Ok(CalibrationRecord {
+            calibration_id: w.calibration_id.clone(),
+            tool_id: w.tool_id.clone(),
+            method: method(w.method).at("method")?,
+            tip_offset_mm: vec3(&w.tip_offset_mm, "tip_offset_mm")?,
+            shaft_direction: w
+                .shaft_direction
+                .as_ref()
+                .map(|d| unit_vec3(d, "shaft_direction"))
+                .transpose()?,
+            rms_residual_mm: w.rms_residual_mm,
+            angular_spread_deg: w.angular_spread_deg,
+            samples_used: w.samples_used,
+            samples_rejected: w.samples_rejected,
+            rotation_range_deg: w.rotation_range_deg,
+            device_id: w.device_id.clone(),
+            completed_unix_ms: w.completed_unix_ms,
+            pivot_frame: w.pivot_frame.as_ref().map(pivot_frame),
+        })
+    }
+
+    impl TryFrom<&v1::CalibrationResult> for CalibrationRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::CalibrationResult) -> Result<Self, ConversionError> {
+            calibration(w).map_err(|e| e.within(CALIBRATION_RESULT))
+        }
+    }
+
+    /// `surgnav.v1.CalibrationPhase` with the failure it carries (an enum field's raw value).
+    /// `COMPUTING` has no [`Phase`]: the session computes within the step that captured, and
+    /// the server never sends it.
+    pub fn calibration_phase(value: i32, failure: &str) -> Result<Phase, Fault> {
+        use v1::CalibrationPhase as W;
+        match W::try_from(value) {
+            Ok(W::WaitingForTool) => Ok(Phase::WaitingForTool),
+            Ok(W::Capturing) => Ok(Phase::Capturing),
+            Ok(W::Done) => Ok(Phase::Done),
+            Ok(W::Failed) => Ok(Phase::Failed(failure.to_owned())),
+            Ok(W::Cancelled) => Ok(Phase::Cancelled),
+            Ok(W::Computing) => Err(Fault::OutOfRange {
+                value: f64::from(value),
+                expected: "a phase a session step has (COMPUTING is not one)",
+            }),
+            Ok(W::Unspecified) => Err(Fault::Unspecified),
+            Err(_) => Err(Fault::UnknownEnum { value }),
+        }
+    }
+
+    /// A calibration's progress. Landmark captures and verifications in progress travel as
+    /// `CalibrationProgress` too, with no method and without their landmark: no [`StepKind`]
+    /// can be made of them, so they fail here on `method` (UNSPECIFIED).
+    impl TryFrom<&v1::CalibrationProgress> for StepStatus {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::CalibrationProgress) -> Result<Self, ConversionError> {
+            let convert = || -> Result<Self, ConversionError> {
+                Ok(StepStatus {
+                    step_id: w.calibration_id.clone(),
+                    kind: StepKind::Calibration {
+                        tool_id: w.tool_id.clone(),
+                        method: method(w.method).at("method")?,
+                        // Not on the wire.
+                        hole: None,
+                    },
+                    phase: calibration_phase(w.phase, &w.failure).at("phase")?,
+                    samples: w.samples,
+                    elapsed_s: w.elapsed_s,
+                    duration_s: w.duration_s,
+                    rotation_range_deg: w.rotation_range_deg,
+                    device_id: non_empty(&w.device_id),
+                    outcome: w
+                        .result
+                        .as_ref()
+                        .map(|r| calibration(r).at("result").map(Outcome::Calibration))
+                        .transpose()?,
+                })
+            };
+            convert().map_err(|e| e.within(CALIBRATION_PROGRESS))
+        }
+    }
+
+    impl TryFrom<&v1::LandmarkCapture> for LandmarkRecord {
+        type Error = ConversionError;
+
+        /// `fle` stays `None`: the capture's error model is not on the wire.
+        fn try_from(w: &v1::LandmarkCapture) -> Result<Self, ConversionError> {
+            let convert = || -> Result<Self, ConversionError> {
+                Ok(LandmarkRecord {
+                    landmark_id: w.landmark_id.clone(),
+                    tool_id: w.tool_id.clone(),
+                    tip_in_reference_mm: vec3(&w.tip_in_reference_mm, "tip_in_reference_mm")?,
+                    spread_mm: w.spread_mm,
+                    samples: w.samples,
+                    device_id: w.device_id.clone(),
+                    fle: None,
+                })
+            };
+            convert().map_err(|e| e.within(LANDMARK_CAPTURE))
+        }
+    }
+
+    impl TryFrom<&v1::Verification> for VerificationRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::Verification) -> Result<Self, ConversionError> {
+            if !w.error_mm.is_finite() {
+                return Err(ConversionError::new(
+                    format!("{VERIFICATION}.error_mm"),
+                    Fault::NotFinite { index: 0 },
+                ));
+            }
+            Ok(VerificationRecord {
+                landmark_id: w.landmark_id.clone(),
+                tool_id: w.tool_id.clone(),
+                error_mm: w.error_mm,
+                tolerance_mm: w.tolerance_mm,
+                within_tolerance: w.within_tolerance,
+                device_id: w.device_id.clone(),
+                completed_unix_ms: w.completed_unix_ms,
+            })
+        }
+    }
+
+    /// A `surgnav.v1.RegistrationResult` as it arrives where it may hold manual nudges (the
+    /// answer to accepting or nudging one, a session's registration in force). The wire sends
+    /// the pose with the nudges in it and how many there were, but neither the pose as
+    /// computed nor the undo stack, so this is less than an [`ActiveRegistration`]; without
+    /// nudges it is all of one.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct ReceivedRegistration {
+        /// The registration's figures, its `reference_from_image` the pose **in force**: the
+        /// pose as computed only while `nudges` is 0.
+        pub registration: RegistrationRecord,
+        /// Manual nudges applied since it was computed.
+        pub nudges: u32,
+    }
+
+    fn registration(w: &v1::RegistrationResult) -> Result<RegistrationRecord, ConversionError> {
+        let pose = super::required(&w.reference_from_image, "reference_from_image")?;
+        // Checked rigid, kept as sent: the numbers the server computed, bit for bit.
+        rigid(&pose.row_major).at("reference_from_image.row_major")?;
+        let reference_from_image: [f64; 16] =
+            pose.row_major.as_slice().try_into().map_err(|_| {
+                ConversionError::new(
+                    "reference_from_image.row_major",
+                    Fault::WrongLength {
+                        expected: 16,
+                        actual: pose.row_major.len(),
+                    },
+                )
+            })?;
+        // NaN says "none"; proto3 reads 0 from a server that does not send it.
+        let expected_fre_mm = match w.expected_fre_mm {
+            v if v.is_nan() || v == 0.0 => None,
+            v if v.is_finite() && v > 0.0 => Some(v),
+            value => {
+                return Err(Fault::OutOfRange {
+                    value,
+                    expected: "a positive number of mm (NaN or 0 for none)",
+                })
+                .at("expected_fre_mm");
+            }
+        };
+        Ok(RegistrationRecord {
+            registration_id: w.registration_id.clone(),
+            reference_body: w.reference_body.clone(),
+            reference_from_image,
+            fre_mm: w.fre_mm,
+            points: super::indexed(&w.points, "points", |p| {
+                Ok(PointResidualRecord {
+                    landmark_id: p.landmark_id.clone(),
+                    residual_mm: p.residual_mm,
+                    leave_one_out_error_mm: (!p.leave_one_out_error_mm.is_nan())
+                        .then_some(p.leave_one_out_error_mm),
+                    outlier: p.outlier,
+                })
+            })?,
+            estimated_fle_mm: w.estimated_fle_mm,
+            targets: super::indexed(&w.predicted_tre, "predicted_tre", |t| {
+                Ok(TargetRecord {
+                    target_id: t.target_id.clone(),
+                    predicted_tre_mm: t.predicted_tre_mm,
+                    measured_error_mm: t.measured.then_some(t.measured_error_mm),
+                })
+            })?,
+            accepted: w.accepted,
+            tre_model: w.tre_model.clone(),
+            expected_fre_mm,
+        })
+    }
+
+    /// A registration as computed (pending, or in force and never nudged). One with nudges is
+    /// refused on `nudges`: its pose is not the computed one (see [`ReceivedRegistration`]).
+    impl TryFrom<&v1::RegistrationResult> for RegistrationRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::RegistrationResult) -> Result<Self, ConversionError> {
+            let convert = || -> Result<Self, ConversionError> {
+                if w.nudges != 0 {
+                    return Err(Fault::OutOfRange {
+                        value: f64::from(w.nudges),
+                        expected: "0 (a nudged registration's computed pose is not on the wire)",
+                    })
+                    .at("nudges");
+                }
+                registration(w)
+            };
+            convert().map_err(|e| e.within(REGISTRATION_RESULT))
+        }
+    }
+
+    impl TryFrom<&v1::RegistrationResult> for ReceivedRegistration {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::RegistrationResult) -> Result<Self, ConversionError> {
+            Ok(ReceivedRegistration {
+                registration: registration(w).map_err(|e| e.within(REGISTRATION_RESULT))?,
+                nudges: w.nudges,
+            })
+        }
+    }
 }
 
 pub use session::method as calibration_method;
+pub use session::{ReceivedRegistration, UNIT_TOLERANCE, calibration_phase};
 
 /// A device's record and calibration steps (surgnav.v1 device.proto): server → operator only.
 mod device {
+    use surgnav_core::camera::Intrinsics;
     use surgnav_core::session::{
-        CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, DeviceRecord,
-        PrintScaleEstimateRecord, PrintScaleRecord, PrintScaleStatus, TimeOffsetRecord,
-        TimeOffsetStatus,
+        CameraCalibrationStatus, CameraIntrinsicsRecord, DEVICE_FILE_SCHEMA, DevicePhase,
+        DeviceRecord, IntrinsicsMethod, PrintScaleEstimateRecord, PrintScaleRecord,
+        PrintScaleStatus, RefusedView, SessionJoin, TimeOffsetRecord, TimeOffsetStatus,
     };
 
+    use super::{At, ConversionError, Fault};
     use crate::v1;
 
     fn phase(p: &DevicePhase) -> (v1::DeviceStepPhase, String) {
@@ -999,4 +1290,297 @@ mod device {
             }
         }
     }
+
+    // -- wire → domain (the operator's side of the device calls) ---------------------------
+
+    const CAMERA_INTRINSICS_ESTIMATE: &str = "surgnav.v1.CameraIntrinsicsEstimate";
+    const TIME_OFFSET_ESTIMATE: &str = "surgnav.v1.TimeOffsetEstimate";
+    const CAMERA_CALIBRATION_STATUS: &str = "surgnav.v1.CameraCalibrationStatus";
+    const TIME_OFFSET_STATUS: &str = "surgnav.v1.TimeOffsetStatus";
+    const PRINT_SCALE_ESTIMATE: &str = "surgnav.v1.PrintScaleEstimate";
+    const PRINT_SCALE_STATUS: &str = "surgnav.v1.PrintScaleStatus";
+    const PRINT_SCALE_CORRECTION: &str = "surgnav.v1.PrintScaleCorrection";
+    const DEVICE_RECORD: &str = "surgnav.v1.DeviceRecord";
+
+    /// `surgnav.v1.DeviceStepPhase` with the failure it carries (an enum field's raw value).
+    pub fn device_phase(value: i32, failure: &str) -> Result<DevicePhase, Fault> {
+        use v1::DeviceStepPhase as W;
+        match W::try_from(value) {
+            Ok(W::Collecting) => Ok(DevicePhase::Collecting),
+            Ok(W::Pending) => Ok(DevicePhase::Pending),
+            Ok(W::Accepted) => Ok(DevicePhase::Accepted),
+            Ok(W::Rejected) => Ok(DevicePhase::Rejected),
+            Ok(W::Failed) => Ok(DevicePhase::Failed(failure.to_owned())),
+            Ok(W::Cancelled) => Ok(DevicePhase::Cancelled),
+            Ok(W::Unspecified) => Err(Fault::Unspecified),
+            Err(_) => Err(Fault::UnknownEnum { value }),
+        }
+    }
+
+    /// Exactly `N` finite values.
+    fn fixed<const N: usize>(values: &[f64]) -> Result<[f64; N], Fault> {
+        let array: [f64; N] = values.try_into().map_err(|_| Fault::WrongLength {
+            expected: N,
+            actual: values.len(),
+        })?;
+        super::finite(&array)?;
+        Ok(array)
+    }
+
+    fn intrinsics_method(name: &str) -> Result<IntrinsicsMethod, Fault> {
+        match name {
+            n if n == IntrinsicsMethod::Charuco.name() => Ok(IntrinsicsMethod::Charuco),
+            _ => Err(Fault::UnknownName {
+                name: name.to_owned(),
+                expected: "charuco",
+            }),
+        }
+    }
+
+    fn intrinsics(
+        value: &Option<v1::CameraIntrinsics>,
+        field: &str,
+    ) -> Result<Intrinsics, ConversionError> {
+        Intrinsics::try_from(super::required(value, field)?).at(field)
+    }
+
+    fn intrinsics_estimate(
+        w: &v1::CameraIntrinsicsEstimate,
+    ) -> Result<CameraIntrinsicsRecord, ConversionError> {
+        Ok(CameraIntrinsicsRecord {
+            camera_id: w.camera_id,
+            intrinsics: intrinsics(&w.intrinsics, "intrinsics")?,
+            method: intrinsics_method(&w.method).at("method")?,
+            board: w.board.clone(),
+            reprojection_rms_px: w.reprojection_rms_px,
+            views_used: w.views_used,
+            intrinsics_std_px: fixed(&w.intrinsics_std_px).at("intrinsics_std_px")?,
+            announced: intrinsics(&w.announced, "announced")?,
+            announced_focal_error_pct: fixed(&w.announced_focal_error_pct)
+                .at("announced_focal_error_pct")?,
+            announced_principal_point_error_px: fixed(&w.announced_principal_point_error_px)
+                .at("announced_principal_point_error_px")?,
+            estimated_unix_ms: w.estimated_unix_ms,
+            accepted_unix_ms: w.accepted_unix_ms,
+        })
+    }
+
+    impl TryFrom<&v1::CameraIntrinsicsEstimate> for CameraIntrinsicsRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::CameraIntrinsicsEstimate) -> Result<Self, ConversionError> {
+            intrinsics_estimate(w).map_err(|e| e.within(CAMERA_INTRINSICS_ESTIMATE))
+        }
+    }
+
+    fn time_offset_estimate(
+        w: &v1::TimeOffsetEstimate,
+    ) -> Result<TimeOffsetRecord, ConversionError> {
+        super::finite(&[w.offset_ms, w.uncertainty_ms]).at("offset_ms")?;
+        Ok(TimeOffsetRecord {
+            offset_ms: w.offset_ms,
+            uncertainty_ms: w.uncertainty_ms,
+            residual_rms_mm: w.residual_rms_mm,
+            uncompensated_residual_rms_mm: w.uncompensated_residual_rms_mm,
+            rms_speed_mm_per_s: w.rms_speed_mm_per_s,
+            samples_used: w.samples_used,
+            body_id: w.body_id.clone(),
+            estimated_unix_ms: w.estimated_unix_ms,
+            accepted_unix_ms: w.accepted_unix_ms,
+        })
+    }
+
+    impl TryFrom<&v1::TimeOffsetEstimate> for TimeOffsetRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::TimeOffsetEstimate) -> Result<Self, ConversionError> {
+            time_offset_estimate(w).map_err(|e| e.within(TIME_OFFSET_ESTIMATE))
+        }
+    }
+
+    fn camera_calibration(
+        w: &v1::CameraCalibrationStatus,
+    ) -> Result<CameraCalibrationStatus, ConversionError> {
+        Ok(CameraCalibrationStatus {
+            calibration_id: w.calibration_id.clone(),
+            device_id: w.device_id.clone(),
+            camera_id: w.camera_id,
+            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            frames_seen: w.frames_seen,
+            views_accepted: w.views_accepted,
+            views_required: w.views_required,
+            views_refused: w.views_refused,
+            recent_refusals: w
+                .recent_refusals
+                .iter()
+                .map(|r| RefusedView {
+                    frame_sequence: r.frame_sequence,
+                    reason: r.reason.clone(),
+                })
+                .collect(),
+            covered_cells: w.covered_cells.clone(),
+            grid_cols: w.grid_cols,
+            grid_rows: w.grid_rows,
+            coverage: w.coverage,
+            required_coverage: w.required_coverage,
+            missing_tilts: w.missing_tilts.clone(),
+            elapsed_s: w.elapsed_s,
+            duration_s: w.duration_s,
+            result: w
+                .result
+                .as_ref()
+                .map(|r| intrinsics_estimate(r).at("result"))
+                .transpose()?,
+        })
+    }
+
+    impl TryFrom<&v1::CameraCalibrationStatus> for CameraCalibrationStatus {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::CameraCalibrationStatus) -> Result<Self, ConversionError> {
+            camera_calibration(w).map_err(|e| e.within(CAMERA_CALIBRATION_STATUS))
+        }
+    }
+
+    fn time_offset(w: &v1::TimeOffsetStatus) -> Result<TimeOffsetStatus, ConversionError> {
+        Ok(TimeOffsetStatus {
+            estimate_id: w.estimate_id.clone(),
+            device_id: w.device_id.clone(),
+            body_id: w.body_id.clone(),
+            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            samples: w.samples,
+            samples_required: w.samples_required,
+            elapsed_s: w.elapsed_s,
+            duration_s: w.duration_s,
+            result: w
+                .result
+                .as_ref()
+                .map(|r| time_offset_estimate(r).at("result"))
+                .transpose()?,
+        })
+    }
+
+    impl TryFrom<&v1::TimeOffsetStatus> for TimeOffsetStatus {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::TimeOffsetStatus) -> Result<Self, ConversionError> {
+            time_offset(w).map_err(|e| e.within(TIME_OFFSET_STATUS))
+        }
+    }
+
+    fn positive_scale(scale: f64) -> Result<f64, Fault> {
+        if scale.is_finite() && scale > 0.0 {
+            Ok(scale)
+        } else {
+            Err(Fault::OutOfRange {
+                value: scale,
+                expected: "a positive scale",
+            })
+        }
+    }
+
+    fn print_scale_estimate(
+        w: &v1::PrintScaleEstimate,
+    ) -> Result<PrintScaleEstimateRecord, ConversionError> {
+        Ok(PrintScaleEstimateRecord {
+            body_id: w.body_id.clone(),
+            scale: positive_scale(w.scale).at("scale")?,
+            uncertainty: w.uncertainty,
+            samples_used: w.samples_used,
+            markers: w.markers.clone(),
+            warning: w.warning,
+            warn_threshold_pct: w.warn_threshold_pct,
+        })
+    }
+
+    impl TryFrom<&v1::PrintScaleEstimate> for PrintScaleEstimateRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::PrintScaleEstimate) -> Result<Self, ConversionError> {
+            print_scale_estimate(w).map_err(|e| e.within(PRINT_SCALE_ESTIMATE))
+        }
+    }
+
+    fn print_scale(w: &v1::PrintScaleStatus) -> Result<PrintScaleStatus, ConversionError> {
+        Ok(PrintScaleStatus {
+            estimate_id: w.estimate_id.clone(),
+            device_id: w.device_id.clone(),
+            session_id: w.session_id.clone(),
+            body_id: w.body_id.clone(),
+            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            frames: w.frames,
+            frames_required: w.frames_required,
+            result: w
+                .result
+                .as_ref()
+                .map(|r| print_scale_estimate(r).at("result"))
+                .transpose()?,
+        })
+    }
+
+    impl TryFrom<&v1::PrintScaleStatus> for PrintScaleStatus {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::PrintScaleStatus) -> Result<Self, ConversionError> {
+            print_scale(w).map_err(|e| e.within(PRINT_SCALE_STATUS))
+        }
+    }
+
+    impl TryFrom<&v1::PrintScaleCorrection> for PrintScaleRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::PrintScaleCorrection) -> Result<Self, ConversionError> {
+            Ok(PrintScaleRecord {
+                marker: w.marker.clone(),
+                body_id: w.body_id.clone(),
+                scale: positive_scale(w.scale)
+                    .at("scale")
+                    .map_err(|e| e.within(PRINT_SCALE_CORRECTION))?,
+                uncertainty: w.uncertainty,
+                samples_used: w.samples_used,
+                device_id: w.device_id.clone(),
+                accepted_unix_ms: w.accepted_unix_ms,
+            })
+        }
+    }
+
+    /// The record alone: `file` and the latest steps (`camera_calibration`,
+    /// `time_offset_estimate`, `print_scale`) are not part of a [`DeviceRecord`]; convert
+    /// them with their own `TryFrom`s.
+    impl TryFrom<&v1::DeviceRecord> for DeviceRecord {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::DeviceRecord) -> Result<Self, ConversionError> {
+            let convert = || -> Result<Self, ConversionError> {
+                let cameras = super::indexed(&w.cameras, "cameras", intrinsics_estimate)?;
+                Ok(DeviceRecord {
+                    schema: DEVICE_FILE_SCHEMA,
+                    device_id: w.device_id.clone(),
+                    sessions: w
+                        .sessions
+                        .iter()
+                        .map(|j| {
+                            let join = SessionJoin {
+                                session_id: j.session_id.clone(),
+                                first_joined_unix_ms: j.first_joined_unix_ms,
+                                last_joined_unix_ms: j.last_joined_unix_ms,
+                                joins: j.joins,
+                            };
+                            (j.session_id.clone(), join)
+                        })
+                        .collect(),
+                    last_session: (!w.last_session.is_empty()).then(|| w.last_session.clone()),
+                    cameras: cameras.into_iter().map(|c| (c.camera_id, c)).collect(),
+                    time_offset: w
+                        .time_offset
+                        .as_ref()
+                        .map(|t| time_offset_estimate(t).at("time_offset"))
+                        .transpose()?,
+                })
+            };
+            convert().map_err(|e| e.within(DEVICE_RECORD))
+        }
+    }
 }
+
+pub use device::device_phase;

@@ -484,3 +484,578 @@ proptest! {
         assert_pose_eq(&back, &p);
     }
 }
+
+// ---------------------------------------------------------------------------
+// Session and device results: what the operator reads back
+
+use std::collections::BTreeMap;
+use surgnav_core::calibration::reference_pivot::PivotFrame;
+use surgnav_core::geometry::rigid_to_row_major;
+use surgnav_core::session::{
+    ActiveRegistration, CalibrationRecord, CameraCalibrationStatus, CameraIntrinsicsRecord,
+    DEVICE_FILE_SCHEMA, DevicePhase, DeviceRecord, IntrinsicsMethod, LandmarkRecord, Method,
+    Outcome, Phase, PointResidualRecord, PrintScaleEstimateRecord, PrintScaleRecord,
+    PrintScaleStatus, RefusedView, RegistrationRecord, SessionJoin, StepKind, StepStatus,
+    TargetRecord, TimeOffsetRecord, TimeOffsetStatus, VerificationRecord,
+};
+use surgnav_proto::convert::ReceivedRegistration;
+
+/// Domain → wire → bytes → wire → domain gives the value back exactly.
+fn round_trip<D, W>(domain: &D) -> D
+where
+    D: std::fmt::Debug + PartialEq,
+    W: Message + Default + for<'a> From<&'a D>,
+    for<'a> D: TryFrom<&'a W, Error = ConversionError>,
+{
+    let back = D::try_from(&through_bytes(&W::from(domain))).unwrap();
+    assert_eq!(&back, domain);
+    back
+}
+
+fn pivot_record() -> CalibrationRecord {
+    CalibrationRecord {
+        calibration_id: "cal-1".into(),
+        tool_id: "pointer_80".into(),
+        method: Method::Pivot,
+        tip_offset_mm: [0.25, -1.5, -150.125],
+        shaft_direction: None,
+        rms_residual_mm: 0.31,
+        angular_spread_deg: 41.5,
+        samples_used: 118,
+        samples_rejected: 2,
+        rotation_range_deg: 62.0,
+        device_id: "hmd-1".into(),
+        completed_unix_ms: 1_797_275_045_000,
+        pivot_frame: Some(PivotFrame::Reference {
+            body: "table_reference".into(),
+            frames: 110,
+            tool_frames: 120,
+        }),
+    }
+}
+
+fn spin_record() -> CalibrationRecord {
+    CalibrationRecord {
+        calibration_id: "cal-2".into(),
+        method: Method::Spin,
+        // Exactly unit, so that the wire's normalisation keeps every bit.
+        shaft_direction: Some([0.0, 0.0, 1.0]),
+        pivot_frame: None,
+        ..pivot_record()
+    }
+}
+
+fn registration_record() -> RegistrationRecord {
+    RegistrationRecord {
+        registration_id: "reg-2".into(),
+        reference_body: "head_reference".into(),
+        reference_from_image: rigid_to_row_major(&pose([0.3, -0.2, 0.9], 23.0, [5.0, -7.5, 60.0])),
+        fre_mm: 0.8,
+        points: vec![
+            PointResidualRecord {
+                landmark_id: "nasion".into(),
+                residual_mm: 0.5,
+                leave_one_out_error_mm: Some(0.75),
+                outlier: false,
+            },
+            PointResidualRecord {
+                landmark_id: "tragus_left".into(),
+                residual_mm: 2.5,
+                leave_one_out_error_mm: None,
+                outlier: true,
+            },
+        ],
+        estimated_fle_mm: 0.9,
+        targets: vec![
+            TargetRecord {
+                target_id: "kocher.entry".into(),
+                predicted_tre_mm: 1.1,
+                measured_error_mm: None,
+            },
+            TargetRecord {
+                target_id: "check_point".into(),
+                predicted_tre_mm: 1.2,
+                measured_error_mm: Some(1.4),
+            },
+        ],
+        accepted: false,
+        tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
+        expected_fre_mm: Some(0.21),
+    }
+}
+
+fn intrinsics_record() -> CameraIntrinsicsRecord {
+    CameraIntrinsicsRecord {
+        camera_id: 0,
+        intrinsics: hololens_intrinsics(),
+        method: IntrinsicsMethod::Charuco,
+        board: "7x5 squares of 30 mm, ArUco 4x4_50".into(),
+        reprojection_rms_px: 0.12,
+        views_used: 14,
+        intrinsics_std_px: [0.5, 0.6, 0.25, 0.3],
+        announced: Intrinsics::new(
+            1280,
+            720,
+            [1000.0, 1000.0],
+            [640.0, 360.0],
+            Distortion::None,
+        )
+        .unwrap(),
+        announced_focal_error_pct: [-1.04, -1.11],
+        announced_principal_point_error_px: [-0.2, 0.3],
+        estimated_unix_ms: 1_797_275_000_000,
+        accepted_unix_ms: 0,
+    }
+}
+
+fn time_offset_record() -> TimeOffsetRecord {
+    TimeOffsetRecord {
+        offset_ms: 16.625,
+        uncertainty_ms: 0.75,
+        residual_rms_mm: 0.4,
+        uncompensated_residual_rms_mm: 2.25,
+        rms_speed_mm_per_s: 310.0,
+        samples_used: 90,
+        body_id: "head_reference".into(),
+        estimated_unix_ms: 10,
+        accepted_unix_ms: 20,
+    }
+}
+
+fn camera_calibration_status() -> CameraCalibrationStatus {
+    CameraCalibrationStatus {
+        calibration_id: "camera-1".into(),
+        device_id: "hmd-1".into(),
+        camera_id: 0,
+        phase: DevicePhase::Pending,
+        frames_seen: 400,
+        views_accepted: 14,
+        views_required: 12,
+        views_refused: 3,
+        recent_refusals: vec![RefusedView {
+            frame_sequence: 7,
+            reason: "only 4 board corners found".into(),
+        }],
+        covered_cells: vec![true, false, true, true, true, true],
+        grid_cols: 3,
+        grid_rows: 2,
+        coverage: 5.0 / 6.0,
+        required_coverage: 0.75,
+        missing_tilts: vec!["left".into()],
+        elapsed_s: 42.5,
+        duration_s: 120.0,
+        result: Some(intrinsics_record()),
+    }
+}
+
+fn device_record() -> DeviceRecord {
+    let mut record = DeviceRecord::empty("hmd-1");
+    record.join("default", 10);
+    record.join("or-2", 30);
+    record.join("default", 40);
+    record.cameras.insert(0, intrinsics_record());
+    record.time_offset = Some(time_offset_record());
+    record
+}
+
+#[test]
+fn session_results_round_trip_through_bytes() {
+    round_trip::<CalibrationRecord, v1::CalibrationResult>(&pivot_record());
+    round_trip::<CalibrationRecord, v1::CalibrationResult>(&spin_record());
+    round_trip::<CalibrationRecord, v1::CalibrationResult>(&CalibrationRecord {
+        pivot_frame: Some(PivotFrame::World {
+            reason: "table_reference seen in 3 of 120 frames".into(),
+        }),
+        ..pivot_record()
+    });
+    round_trip::<LandmarkRecord, v1::LandmarkCapture>(&LandmarkRecord {
+        landmark_id: "nasion".into(),
+        tool_id: "pointer_80".into(),
+        tip_in_reference_mm: [12.5, -80.25, 33.0],
+        spread_mm: 0.35,
+        samples: 31,
+        device_id: "hmd-1".into(),
+        // The capture's error model stays on the server.
+        fle: None,
+    });
+    round_trip::<VerificationRecord, v1::Verification>(&VerificationRecord {
+        landmark_id: "divot_3".into(),
+        tool_id: "pointer_80".into(),
+        error_mm: 0.84,
+        tolerance_mm: 2.0,
+        within_tolerance: true,
+        device_id: "hmd-1".into(),
+        completed_unix_ms: 1_797_275_045_000,
+    });
+    round_trip::<RegistrationRecord, v1::RegistrationResult>(&registration_record());
+    // Fitzpatrick-West-Maurer: no model name, no expected FRE.
+    round_trip::<RegistrationRecord, v1::RegistrationResult>(&RegistrationRecord {
+        tre_model: String::new(),
+        expected_fre_mm: None,
+        accepted: true,
+        ..registration_record()
+    });
+    round_trip::<PrintScaleRecord, v1::PrintScaleCorrection>(&PrintScaleRecord {
+        marker: "calibrator_top".into(),
+        body_id: "calibrator".into(),
+        scale: 1.012,
+        uncertainty: 0.0005,
+        samples_used: 30,
+        device_id: "hmd-1".into(),
+        accepted_unix_ms: 1_797_275_045_000,
+    });
+}
+
+#[test]
+fn calibration_progress_round_trips_in_every_phase() {
+    let status = |phase: Phase, outcome: Option<Outcome>| StepStatus {
+        step_id: "cal-3".into(),
+        kind: StepKind::Calibration {
+            tool_id: "pointer_80".into(),
+            method: Method::Pivot,
+            hole: None,
+        },
+        phase,
+        samples: 12,
+        elapsed_s: 2.5,
+        duration_s: 40.0,
+        rotation_range_deg: 9.0,
+        device_id: Some("hmd-1".into()),
+        outcome,
+    };
+    for phase in [
+        Phase::WaitingForTool,
+        Phase::Capturing,
+        Phase::Failed("too little rotation: 9° of 30°".into()),
+        Phase::Cancelled,
+    ] {
+        round_trip::<StepStatus, v1::CalibrationProgress>(&status(phase, None));
+    }
+    round_trip::<StepStatus, v1::CalibrationProgress>(&status(
+        Phase::Done,
+        Some(Outcome::Calibration(pivot_record())),
+    ));
+    round_trip::<StepStatus, v1::CalibrationProgress>(&StepStatus {
+        device_id: None,
+        ..status(Phase::WaitingForTool, None)
+    });
+}
+
+#[test]
+fn a_nudged_registration_arrives_with_its_pose_in_force_and_its_nudge_count() {
+    let computed = registration_record();
+    let nudged = pose([0.0, 0.0, 1.0], 2.0, [6.0, -7.5, 60.0]) * computed.pose().unwrap();
+    let active = ActiveRegistration {
+        registration: RegistrationRecord {
+            accepted: true,
+            ..computed.clone()
+        },
+        reference_from_image: rigid_to_row_major(&nudged),
+        undo: vec![computed.reference_from_image; 2],
+    };
+    let wire = through_bytes(&v1::RegistrationResult::from(&active));
+    let received = ReceivedRegistration::try_from(&wire).unwrap();
+    assert_eq!(received.nudges, 2);
+    assert_eq!(
+        received.registration,
+        RegistrationRecord {
+            reference_from_image: active.reference_from_image,
+            ..active.registration.clone()
+        }
+    );
+    // Not the computed pose, so not a RegistrationRecord.
+    let fault = expect_error(
+        RegistrationRecord::try_from(&wire),
+        "surgnav.v1.RegistrationResult.nudges",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { value, .. } if value == 2.0));
+    // Without nudges it is the registration as computed.
+    let fresh = ActiveRegistration {
+        undo: Vec::new(),
+        reference_from_image: computed.reference_from_image,
+        ..active
+    };
+    let received = ReceivedRegistration::try_from(&v1::RegistrationResult::from(&fresh)).unwrap();
+    assert_eq!(received.nudges, 0);
+    assert_eq!(received.registration, fresh.registration);
+}
+
+#[test]
+fn device_results_round_trip_through_bytes() {
+    round_trip::<CameraIntrinsicsRecord, v1::CameraIntrinsicsEstimate>(&intrinsics_record());
+    round_trip::<TimeOffsetRecord, v1::TimeOffsetEstimate>(&time_offset_record());
+    round_trip::<CameraCalibrationStatus, v1::CameraCalibrationStatus>(&camera_calibration_status());
+    round_trip::<CameraCalibrationStatus, v1::CameraCalibrationStatus>(&CameraCalibrationStatus {
+        phase: DevicePhase::Failed("only 5 views of 12".into()),
+        result: None,
+        ..camera_calibration_status()
+    });
+    for phase in [
+        DevicePhase::Collecting,
+        DevicePhase::Pending,
+        DevicePhase::Accepted,
+        DevicePhase::Rejected,
+        DevicePhase::Failed("the body moved".into()),
+        DevicePhase::Cancelled,
+    ] {
+        round_trip::<TimeOffsetStatus, v1::TimeOffsetStatus>(&TimeOffsetStatus {
+            estimate_id: "offset-1".into(),
+            device_id: "hmd-1".into(),
+            body_id: "head_reference".into(),
+            phase,
+            samples: 90,
+            samples_required: 60,
+            elapsed_s: 6.0,
+            duration_s: 6.0,
+            result: Some(time_offset_record()),
+        });
+    }
+    round_trip::<PrintScaleStatus, v1::PrintScaleStatus>(&PrintScaleStatus {
+        estimate_id: "scale-1".into(),
+        device_id: "hmd-1".into(),
+        session_id: "default".into(),
+        body_id: "calibrator".into(),
+        phase: DevicePhase::Pending,
+        frames: 30,
+        frames_required: 30,
+        result: Some(PrintScaleEstimateRecord {
+            body_id: "calibrator".into(),
+            scale: 1.012,
+            uncertainty: 0.0005,
+            samples_used: 30,
+            markers: vec!["calibrator_top".into(), "calibrator_side".into()],
+            warning: true,
+            warn_threshold_pct: 0.5,
+        }),
+    });
+    let record = round_trip::<DeviceRecord, v1::DeviceRecord>(&device_record());
+    assert_eq!(record.schema, DEVICE_FILE_SCHEMA);
+    assert_eq!(record.sessions["default"].joins, 2);
+    let empty = round_trip::<DeviceRecord, v1::DeviceRecord>(&DeviceRecord::empty("hmd-2"));
+    assert_eq!(empty.sessions, BTreeMap::<String, SessionJoin>::new());
+}
+
+#[test]
+fn malformed_session_results_name_their_field() {
+    let calibration = v1::CalibrationResult::from(&pivot_record());
+    let fault = expect_error(
+        CalibrationRecord::try_from(&v1::CalibrationResult {
+            tip_offset_mm: None,
+            ..calibration.clone()
+        }),
+        "surgnav.v1.CalibrationResult.tip_offset_mm",
+    );
+    assert_eq!(fault, Fault::Missing);
+    let fault = expect_error(
+        CalibrationRecord::try_from(&v1::CalibrationResult {
+            method: 99,
+            ..calibration.clone()
+        }),
+        "surgnav.v1.CalibrationResult.method",
+    );
+    assert_eq!(fault, Fault::UnknownEnum { value: 99 });
+    let fault = expect_error(
+        CalibrationRecord::try_from(&v1::CalibrationResult {
+            shaft_direction: Some(v1::Vec3 {
+                x: 0.0,
+                y: 0.0,
+                z: 2.0,
+            }),
+            ..calibration.clone()
+        }),
+        "surgnav.v1.CalibrationResult.shaft_direction",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { value, .. } if value == 2.0));
+
+    let progress = v1::CalibrationProgress {
+        result: Some(v1::CalibrationResult {
+            tip_offset_mm: Some(v1::Vec3 {
+                x: f64::NAN,
+                y: 0.0,
+                z: 0.0,
+            }),
+            ..calibration
+        }),
+        ..v1::CalibrationProgress {
+            calibration_id: "cal-1".into(),
+            phase: v1::CalibrationPhase::Done.into(),
+            method: v1::CalibrationMethod::Pivot.into(),
+            ..Default::default()
+        }
+    };
+    let fault = expect_error(
+        StepStatus::try_from(&progress),
+        "surgnav.v1.CalibrationProgress.result.tip_offset_mm",
+    );
+    assert_eq!(fault, Fault::NotFinite { index: 0 });
+    let fault = expect_error(
+        StepStatus::try_from(&v1::CalibrationProgress {
+            phase: 42,
+            ..progress.clone()
+        }),
+        "surgnav.v1.CalibrationProgress.phase",
+    );
+    assert_eq!(fault, Fault::UnknownEnum { value: 42 });
+    // The session has no COMPUTING phase.
+    let fault = expect_error(
+        StepStatus::try_from(&v1::CalibrationProgress {
+            phase: v1::CalibrationPhase::Computing.into(),
+            ..progress.clone()
+        }),
+        "surgnav.v1.CalibrationProgress.phase",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { .. }));
+    // A landmark capture in progress has no method: not a calibration step.
+    let fault = expect_error(
+        StepStatus::try_from(&v1::CalibrationProgress {
+            method: v1::CalibrationMethod::Unspecified.into(),
+            result: None,
+            ..progress
+        }),
+        "surgnav.v1.CalibrationProgress.method",
+    );
+    assert_eq!(fault, Fault::Unspecified);
+
+    let fault = expect_error(
+        LandmarkRecord::try_from(&v1::LandmarkCapture {
+            landmark_id: "nasion".into(),
+            ..Default::default()
+        }),
+        "surgnav.v1.LandmarkCapture.tip_in_reference_mm",
+    );
+    assert_eq!(fault, Fault::Missing);
+
+    let registration = v1::RegistrationResult::from(&registration_record());
+    let mut skewed = registration.clone();
+    if let Some(p) = skewed.reference_from_image.as_mut() {
+        p.row_major[1] += 0.2;
+    }
+    let fault = expect_error(
+        RegistrationRecord::try_from(&skewed),
+        "surgnav.v1.RegistrationResult.reference_from_image.row_major",
+    );
+    assert!(matches!(fault, Fault::NotOrthonormal { .. }));
+    let fault = expect_error(
+        ReceivedRegistration::try_from(&v1::RegistrationResult {
+            reference_from_image: None,
+            ..registration.clone()
+        }),
+        "surgnav.v1.RegistrationResult.reference_from_image",
+    );
+    assert_eq!(fault, Fault::Missing);
+    let fault = expect_error(
+        RegistrationRecord::try_from(&v1::RegistrationResult {
+            expected_fre_mm: -1.0,
+            ..registration
+        }),
+        "surgnav.v1.RegistrationResult.expected_fre_mm",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { .. }));
+
+    let fault = expect_error(
+        PrintScaleRecord::try_from(&v1::PrintScaleCorrection {
+            marker: "calibrator_top".into(),
+            scale: 0.0,
+            ..Default::default()
+        }),
+        "surgnav.v1.PrintScaleCorrection.scale",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { .. }));
+}
+
+#[test]
+fn an_older_server_without_an_expected_fre_reads_as_none() {
+    let wire = v1::RegistrationResult {
+        expected_fre_mm: 0.0,
+        tre_model: String::new(),
+        ..v1::RegistrationResult::from(&registration_record())
+    };
+    let record = RegistrationRecord::try_from(&wire).unwrap();
+    assert_eq!(record.expected_fre_mm, None);
+}
+
+#[test]
+fn malformed_device_results_name_their_field() {
+    let record = v1::DeviceRecord::from(&device_record());
+    let mut no_intrinsics = record.clone();
+    no_intrinsics.cameras[0].intrinsics = None;
+    let fault = expect_error(
+        DeviceRecord::try_from(&no_intrinsics),
+        "surgnav.v1.DeviceRecord.cameras[0].intrinsics",
+    );
+    assert_eq!(fault, Fault::Missing);
+    let mut wrong_method = record.clone();
+    wrong_method.cameras[0].method = "zhang".into();
+    let fault = expect_error(
+        DeviceRecord::try_from(&wrong_method),
+        "surgnav.v1.DeviceRecord.cameras[0].method",
+    );
+    assert_eq!(
+        fault,
+        Fault::UnknownName {
+            name: "zhang".into(),
+            expected: "charuco"
+        }
+    );
+    let mut short_std = record.clone();
+    short_std.cameras[0].intrinsics_std_px.truncate(3);
+    let fault = expect_error(
+        DeviceRecord::try_from(&short_std),
+        "surgnav.v1.DeviceRecord.cameras[0].intrinsics_std_px",
+    );
+    assert_eq!(
+        fault,
+        Fault::WrongLength {
+            expected: 4,
+            actual: 3
+        }
+    );
+    let mut bad_focal = record;
+    if let Some(k) = bad_focal.cameras[0].announced.as_mut() {
+        k.fx_px = -1.0;
+    }
+    let fault = expect_error(
+        DeviceRecord::try_from(&bad_focal),
+        "surgnav.v1.DeviceRecord.cameras[0].announced",
+    );
+    assert!(fault.to_string().contains("focal length"), "{fault}");
+
+    let status = v1::CameraCalibrationStatus::from(&camera_calibration_status());
+    let fault = expect_error(
+        CameraCalibrationStatus::try_from(&v1::CameraCalibrationStatus {
+            phase: 0,
+            ..status.clone()
+        }),
+        "surgnav.v1.CameraCalibrationStatus.phase",
+    );
+    assert_eq!(fault, Fault::Unspecified);
+    let mut no_result_intrinsics = status;
+    if let Some(r) = no_result_intrinsics.result.as_mut() {
+        r.intrinsics = None;
+    }
+    let fault = expect_error(
+        CameraCalibrationStatus::try_from(&no_result_intrinsics),
+        "surgnav.v1.CameraCalibrationStatus.result.intrinsics",
+    );
+    assert_eq!(fault, Fault::Missing);
+    let fault = expect_error(
+        TimeOffsetStatus::try_from(&v1::TimeOffsetStatus {
+            phase: 17,
+            ..Default::default()
+        }),
+        "surgnav.v1.TimeOffsetStatus.phase",
+    );
+    assert_eq!(fault, Fault::UnknownEnum { value: 17 });
+    let fault = expect_error(
+        PrintScaleStatus::try_from(&v1::PrintScaleStatus {
+            phase: v1::DeviceStepPhase::Pending.into(),
+            result: Some(v1::PrintScaleEstimate {
+                scale: f64::NAN,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }),
+        "surgnav.v1.PrintScaleStatus.result.scale",
+    );
+    assert!(matches!(fault, Fault::OutOfRange { .. }));
+}
