@@ -776,6 +776,36 @@ mod session {
         Ok(value)
     }
 
+    fn wire_axis(axis: Axis) -> v1::NudgeAxis {
+        match axis {
+            Axis::X => v1::NudgeAxis::X,
+            Axis::Y => v1::NudgeAxis::Y,
+            Axis::Z => v1::NudgeAxis::Z,
+        }
+    }
+
+    /// The operator's side of `NudgeRegistration`: the session is the request's.
+    impl From<&Nudge> for v1::nudge_registration::Adjustment {
+        fn from(nudge: &Nudge) -> Self {
+            use v1::nudge_registration::Adjustment;
+            use v1::single_axis::Amount;
+            let single = |axis: Axis, amount: Amount| {
+                Adjustment::SingleAxis(v1::SingleAxis {
+                    axis: wire_axis(axis).into(),
+                    amount: Some(amount),
+                })
+            };
+            match *nudge {
+                Nudge::SixDof(delta) => Adjustment::DeltaImageFromImage((&delta).into()),
+                Nudge::Translate { axis, distance_mm } => {
+                    single(axis, Amount::TranslateMm(distance_mm))
+                }
+                Nudge::Rotate { axis, angle_deg } => single(axis, Amount::RotateDeg(angle_deg)),
+                Nudge::Undo => Adjustment::Undo(true),
+            }
+        }
+    }
+
     impl TryFrom<&v1::NudgeRegistration> for Nudge {
         type Error = ConversionError;
 

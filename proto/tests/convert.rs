@@ -1059,3 +1059,35 @@ fn malformed_device_results_name_their_field() {
     );
     assert!(matches!(fault, Fault::OutOfRange { .. }));
 }
+
+#[test]
+fn nudges_round_trip_through_bytes() {
+    use surgnav_core::manual::Axis;
+    use surgnav_core::session::Nudge;
+    for nudge in [
+        Nudge::Translate {
+            axis: Axis::Z,
+            distance_mm: -0.5,
+        },
+        Nudge::Rotate {
+            axis: Axis::X,
+            angle_deg: 2.0,
+        },
+        Nudge::Undo,
+    ] {
+        let wire = v1::NudgeRegistration {
+            session_id: "or-2".into(),
+            adjustment: Some((&nudge).into()),
+        };
+        assert_eq!(Nudge::try_from(&through_bytes(&wire)).unwrap(), nudge);
+    }
+    let delta = pose([0.0, 1.0, 0.0], 1.5, [0.5, 0.0, -1.0]);
+    let wire = v1::NudgeRegistration {
+        session_id: String::new(),
+        adjustment: Some((&Nudge::SixDof(delta)).into()),
+    };
+    match Nudge::try_from(&through_bytes(&wire)).unwrap() {
+        Nudge::SixDof(back) => assert_pose_eq(&back, &delta),
+        other => panic!("not a 6-DoF nudge: {other:?}"),
+    }
+}
