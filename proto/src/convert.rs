@@ -585,6 +585,12 @@ mod session {
         }
     }
 
+    impl From<Method> for v1::CalibrationMethod {
+        fn from(method: Method) -> Self {
+            wire_method(method)
+        }
+    }
+
     /// `surgnav.v1.CalibrationMethod` (an enum field's raw value).
     pub fn method(value: i32) -> Result<Method, Fault> {
         match v1::CalibrationMethod::try_from(value) {
@@ -1406,7 +1412,8 @@ mod device {
     fn time_offset_estimate(
         w: &v1::TimeOffsetEstimate,
     ) -> Result<TimeOffsetRecord, ConversionError> {
-        super::finite(&[w.offset_ms, w.uncertainty_ms]).at("offset_ms")?;
+        // Frames are re-stamped with it.
+        super::finite(&[w.offset_ms]).at("offset_ms")?;
         Ok(TimeOffsetRecord {
             offset_ms: w.offset_ms,
             uncertainty_ms: w.uncertainty_ms,

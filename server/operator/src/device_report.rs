@@ -1,24 +1,26 @@
-//! Views of a headset's device record and device steps (camera calibration, time offset):
-//! wire messages → JSON-serialisable reports and text. Pure, unit-tested.
+//! Views of a headset's device record and device steps (camera calibration, time offset,
+//! print scale): domain values → JSON-serialisable reports and text. Pure, unit-tested.
 
 use std::fmt::Write as _;
 
 use serde::Serialize;
-use surgnav_proto::v1;
+use surgnav_core::camera::{Distortion, Intrinsics};
+use surgnav_core::session::{
+    CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, PrintScaleStatus,
+    TimeOffsetRecord, TimeOffsetStatus,
+};
+
+use crate::client::DeviceSnapshot;
 
 /// An announced focal length off by more than this is worth a warning, percent (the same
 /// 0.5 % above which a print-scale error is warned about).
 const FOCAL_WARN_PCT: f64 = 0.5;
 
-pub fn device_phase_name(phase: v1::DeviceStepPhase) -> &'static str {
+/// Why a step failed, when it did and the server said why.
+fn failure(phase: &DevicePhase) -> Option<String> {
     match phase {
-        v1::DeviceStepPhase::Unspecified => "unspecified",
-        v1::DeviceStepPhase::Collecting => "collecting",
-        v1::DeviceStepPhase::Pending => "pending",
-        v1::DeviceStepPhase::Accepted => "accepted",
-        v1::DeviceStepPhase::Rejected => "rejected",
-        v1::DeviceStepPhase::Failed => "failed",
-        v1::DeviceStepPhase::Cancelled => "cancelled",
+        DevicePhase::Failed(why) if !why.is_empty() => Some(why.clone()),
+        _ => None,
     }
 }
 
@@ -33,20 +35,22 @@ pub struct IntrinsicsView {
     pub distortion: Vec<f64>,
 }
 
-impl From<&v1::CameraIntrinsics> for IntrinsicsView {
-    fn from(k: &v1::CameraIntrinsics) -> Self {
+impl From<&Intrinsics> for IntrinsicsView {
+    fn from(k: &Intrinsics) -> Self {
+        let [fx_px, fy_px] = k.focal_px();
+        let [cx_px, cy_px] = k.principal_point_px();
         Self {
-            width_px: k.width_px,
-            height_px: k.height_px,
-            fx_px: k.fx_px,
-            fy_px: k.fy_px,
-            cx_px: k.cx_px,
-            cy_px: k.cy_px,
-            distortion: k
-                .distortion
-                .as_ref()
-                .map(|d| d.coefficients.clone())
-                .unwrap_or_default(),
+            width_px: k.width_px(),
+            height_px: k.height_px(),
+            fx_px,
+            fy_px,
+            cx_px,
+            cy_px,
+            // OpenCV's order (k1 k2 p1 p2 k3 …), as the wire sends them.
+            distortion: match k.distortion() {
+                Distortion::None => Vec::new(),
+                Distortion::RadialTangential(rt) => rt.to_opencv(),
+            },
         }
     }
 }
@@ -81,19 +85,19 @@ pub struct IntrinsicsEstimateReport {
     pub accepted_unix_ms: Option<u64>,
 }
 
-impl From<&v1::CameraIntrinsicsEstimate> for IntrinsicsEstimateReport {
-    fn from(e: &v1::CameraIntrinsicsEstimate) -> Self {
+impl From<&CameraIntrinsicsRecord> for IntrinsicsEstimateReport {
+    fn from(e: &CameraIntrinsicsRecord) -> Self {
         Self {
             camera_id: e.camera_id,
-            intrinsics: e.intrinsics.as_ref().map(IntrinsicsView::from),
-            announced: e.announced.as_ref().map(IntrinsicsView::from),
-            method: e.method.clone(),
+            intrinsics: Some(IntrinsicsView::from(&e.intrinsics)),
+            announced: Some(IntrinsicsView::from(&e.announced)),
+            method: e.method.name().to_owned(),
             board: e.board.clone(),
             reprojection_rms_px: e.reprojection_rms_px,
             views_used: e.views_used,
-            intrinsics_std_px: e.intrinsics_std_px.clone(),
-            announced_focal_error_pct: e.announced_focal_error_pct.clone(),
-            announced_principal_point_error_px: e.announced_principal_point_error_px.clone(),
+            intrinsics_std_px: e.intrinsics_std_px.to_vec(),
+            announced_focal_error_pct: e.announced_focal_error_pct.to_vec(),
+            announced_principal_point_error_px: e.announced_principal_point_error_px.to_vec(),
             estimated_unix_ms: e.estimated_unix_ms,
             accepted_unix_ms: (e.accepted_unix_ms != 0).then_some(e.accepted_unix_ms),
         }
@@ -169,8 +173,8 @@ pub struct CameraCalibrationReport {
     pub result: Option<IntrinsicsEstimateReport>,
 }
 
-impl From<&v1::CameraCalibrationStatus> for CameraCalibrationReport {
-    fn from(s: &v1::CameraCalibrationStatus) -> Self {
+impl From<&CameraCalibrationStatus> for CameraCalibrationReport {
+    fn from(s: &CameraCalibrationStatus) -> Self {
         let cols = s.grid_cols.max(1) as usize;
         let coverage_grid = s
             .covered_cells
@@ -181,8 +185,8 @@ impl From<&v1::CameraCalibrationStatus> for CameraCalibrationReport {
             calibration_id: s.calibration_id.clone(),
             device_id: s.device_id.clone(),
             camera_id: s.camera_id,
-            phase: device_phase_name(s.phase()),
-            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            phase: s.phase.name(),
+            failure: failure(&s.phase),
             frames_seen: s.frames_seen,
             views_accepted: s.views_accepted,
             views_required: s.views_required,
@@ -278,8 +282,8 @@ pub struct TimeOffsetEstimateReport {
     pub accepted_unix_ms: Option<u64>,
 }
 
-impl From<&v1::TimeOffsetEstimate> for TimeOffsetEstimateReport {
-    fn from(e: &v1::TimeOffsetEstimate) -> Self {
+impl From<&TimeOffsetRecord> for TimeOffsetEstimateReport {
+    fn from(e: &TimeOffsetRecord) -> Self {
         Self {
             offset_ms: e.offset_ms,
             uncertainty_ms: e.uncertainty_ms,
@@ -323,14 +327,14 @@ pub struct TimeOffsetReport {
     pub result: Option<TimeOffsetEstimateReport>,
 }
 
-impl From<&v1::TimeOffsetStatus> for TimeOffsetReport {
-    fn from(s: &v1::TimeOffsetStatus) -> Self {
+impl From<&TimeOffsetStatus> for TimeOffsetReport {
+    fn from(s: &TimeOffsetStatus) -> Self {
         Self {
             estimate_id: s.estimate_id.clone(),
             device_id: s.device_id.clone(),
             body_id: s.body_id.clone(),
-            phase: device_phase_name(s.phase()),
-            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            phase: s.phase.name(),
+            failure: failure(&s.phase),
             samples: s.samples,
             samples_required: s.samples_required,
             elapsed_s: s.elapsed_s,
@@ -402,15 +406,15 @@ pub struct PrintScaleReport {
     pub result: Option<PrintScaleEstimateReport>,
 }
 
-impl From<&v1::PrintScaleStatus> for PrintScaleReport {
-    fn from(s: &v1::PrintScaleStatus) -> Self {
+impl From<&PrintScaleStatus> for PrintScaleReport {
+    fn from(s: &PrintScaleStatus) -> Self {
         Self {
             estimate_id: s.estimate_id.clone(),
             device_id: s.device_id.clone(),
             session_id: s.session_id.clone(),
             body_id: s.body_id.clone(),
-            phase: device_phase_name(s.phase()),
-            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            phase: s.phase.name(),
+            failure: failure(&s.phase),
             frames: s.frames,
             frames_required: s.frames_required,
             result: s.result.as_ref().map(|r| PrintScaleEstimateReport {
@@ -498,15 +502,16 @@ pub struct DeviceRecordReport {
     pub print_scale: Option<PrintScaleReport>,
 }
 
-impl From<&v1::DeviceRecord> for DeviceRecordReport {
-    fn from(r: &v1::DeviceRecord) -> Self {
+impl From<&DeviceSnapshot> for DeviceRecordReport {
+    fn from(d: &DeviceSnapshot) -> Self {
+        let r = &d.record;
         Self {
             device_id: r.device_id.clone(),
-            file: (!r.file.is_empty()).then(|| r.file.clone()),
-            last_session: (!r.last_session.is_empty()).then(|| r.last_session.clone()),
+            file: d.file.clone(),
+            last_session: r.last_session.clone(),
             sessions: r
                 .sessions
-                .iter()
+                .values()
                 .map(|j| SessionJoinView {
                     session_id: j.session_id.clone(),
                     first_joined_unix_ms: j.first_joined_unix_ms,
@@ -516,16 +521,16 @@ impl From<&v1::DeviceRecord> for DeviceRecordReport {
                 .collect(),
             cameras: r
                 .cameras
-                .iter()
+                .values()
                 .map(IntrinsicsEstimateReport::from)
                 .collect(),
             time_offset: r.time_offset.as_ref().map(TimeOffsetEstimateReport::from),
-            camera_calibration: r
+            camera_calibration: d
                 .camera_calibration
                 .as_ref()
                 .map(CameraCalibrationReport::from),
-            time_offset_estimate: r.time_offset_estimate.as_ref().map(TimeOffsetReport::from),
-            print_scale: r.print_scale.as_ref().map(PrintScaleReport::from),
+            time_offset_estimate: d.time_offset_estimate.as_ref().map(TimeOffsetReport::from),
+            print_scale: d.print_scale.as_ref().map(PrintScaleReport::from),
         }
     }
 }
@@ -593,17 +598,19 @@ impl DeviceRecordReport {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use surgnav_core::session::{DeviceRecord, IntrinsicsMethod, RefusedView};
 
-    fn status() -> v1::CameraCalibrationStatus {
-        v1::CameraCalibrationStatus {
+    fn status() -> CameraCalibrationStatus {
+        CameraCalibrationStatus {
             calibration_id: "camera-1".to_owned(),
             device_id: "hl2-a".to_owned(),
             camera_id: 0,
-            phase: v1::DeviceStepPhase::Collecting.into(),
+            phase: DevicePhase::Collecting,
+            frames_seen: 0,
             views_accepted: 3,
             views_required: 12,
             views_refused: 2,
-            recent_refusals: vec![v1::RefusedView {
+            recent_refusals: vec![RefusedView {
                 frame_sequence: 7,
                 reason: "only 4 board corners found".to_owned(),
             }],
@@ -613,9 +620,14 @@ mod tests {
             coverage: 4.0 / 6.0,
             required_coverage: 0.75,
             missing_tilts: vec!["left".to_owned(), "up".to_owned()],
+            elapsed_s: 0.0,
             duration_s: 120.0,
-            ..Default::default()
+            result: None,
         }
+    }
+
+    fn intrinsics(f_px: f64) -> Intrinsics {
+        Intrinsics::new(1280, 720, [f_px, f_px], [640.0, 360.0], Distortion::None).unwrap()
     }
 
     #[test]
@@ -633,15 +645,20 @@ mod tests {
     #[test]
     fn a_pending_result_says_how_far_the_headset_was_off_and_how_to_accept() {
         let mut s = status();
-        s.phase = v1::DeviceStepPhase::Pending.into();
-        s.result = Some(v1::CameraIntrinsicsEstimate {
+        s.phase = DevicePhase::Pending;
+        s.result = Some(CameraIntrinsicsRecord {
             camera_id: 0,
+            intrinsics: intrinsics(1000.0),
+            method: IntrinsicsMethod::Charuco,
+            board: String::new(),
             reprojection_rms_px: 0.12,
             views_used: 12,
-            announced_focal_error_pct: vec![1.5, 1.4],
-            announced_principal_point_error_px: vec![5.0, -5.0],
-            method: "charuco".to_owned(),
-            ..Default::default()
+            intrinsics_std_px: [0.0; 4],
+            announced: intrinsics(1015.0),
+            announced_focal_error_pct: [1.5, 1.4],
+            announced_principal_point_error_px: [5.0, -5.0],
+            estimated_unix_ms: 0,
+            accepted_unix_ms: 0,
         });
         let text = CameraCalibrationReport::from(&s).to_text();
         assert!(text.contains("focal (+1.50, +1.40) %"), "{text}");
@@ -657,15 +674,15 @@ mod tests {
 
     #[test]
     fn a_device_without_anything_accepted_says_so() {
-        let record = v1::DeviceRecord {
-            device_id: "hl2-a".to_owned(),
-            sessions: vec![v1::SessionJoin {
-                session_id: "default".to_owned(),
-                joins: 2,
-                ..Default::default()
-            }],
-            last_session: "default".to_owned(),
-            ..Default::default()
+        let mut record = DeviceRecord::empty("hl2-a");
+        record.join("default", 0);
+        record.join("default", 0);
+        let record = DeviceSnapshot {
+            record,
+            file: None,
+            camera_calibration: None,
+            time_offset_estimate: None,
+            print_scale: None,
         };
         let text = DeviceRecordReport::from(&record).to_text();
         assert!(

@@ -46,8 +46,9 @@
 //! # Modules
 //!
 //! - [`cli`]: the clap definitions.
-//! - [`client`]: all gRPC plumbing (connect, token, status → error).
-//! - [`report`], [`device_report`]: wire messages → JSON views and text, pure and unit-tested.
+//! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
+//!   `surgnav.v1` messages: it converts them to domain values.
+//! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
 //! - [`offline`], [`pose_file`]: the offline commands.
 
 pub mod cli;

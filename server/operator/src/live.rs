@@ -1,15 +1,21 @@
-//! The server commands: build the wire request from the arguments, make
-//! the call through [`Client`], print the [`report`] view.
+//! The server commands: turn the arguments into a call of [`Client`] and
+//! print the [`report`] view of its answer.
 
 use std::io::{IsTerminal, Write};
 use std::process::ExitCode;
 
+use surgnav_core::manual::Axis as NudgeAxis;
+use surgnav_core::session::{
+    DevicePhase, Method as CalibrationMethod, Nudge, Phase, PrintScaleStatus,
+};
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
     PrintScaleAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
     WatchArgs,
 };
-use surgnav_operator::client::Client;
+use surgnav_operator::client::{
+    Client, ClientError, StartCalibration, StartPrintScale, StillCapture,
+};
 use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
@@ -18,7 +24,6 @@ use surgnav_operator::report::{
     RejectReport, ServerInfoReport, SessionReport, SessionsReport, TrackingLine, UndoReport,
     VerificationReport,
 };
-use surgnav_proto::v1;
 
 /// Exit status of a verification that completed but exceeded its tolerance.
 const EXIT_FLAGGED: u8 = 3;
@@ -42,17 +47,12 @@ fn print_json_line<T: serde::Serialize>(report: &T) {
     }
 }
 
-fn seconds(duration_s: Option<f64>) -> f64 {
-    // 0 on the wire asks for the application's duration.
-    duration_s.unwrap_or(0.0)
-}
-
-fn method(method: Method) -> v1::CalibrationMethod {
+fn method(method: Method) -> CalibrationMethod {
     match method {
-        Method::Pivot => v1::CalibrationMethod::Pivot,
-        Method::Spin => v1::CalibrationMethod::Spin,
-        Method::Calibrator => v1::CalibrationMethod::Calibrator,
-        Method::MarkerToMarker => v1::CalibrationMethod::MarkerToMarker,
+        Method::Pivot => CalibrationMethod::Pivot,
+        Method::Spin => CalibrationMethod::Spin,
+        Method::Calibrator => CalibrationMethod::Calibrator,
+        Method::MarkerToMarker => CalibrationMethod::MarkerToMarker,
     }
 }
 
@@ -76,15 +76,17 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
             let sessions = client.list_sessions().await?;
             print(
                 json,
-                &SessionsReport::from(&sessions),
+                &SessionsReport::from(&sessions[..]),
                 SessionsReport::to_text,
             );
         }
         Command::Devices => {
-            let devices = client
-                .list_devices(v1::ListDevicesRequest { session_id })
-                .await?;
-            print(json, &DevicesReport::from(&devices), DevicesReport::to_text);
+            let devices = client.list_devices(&session_id).await?;
+            print(
+                json,
+                &DevicesReport::from(&devices[..]),
+                DevicesReport::to_text,
+            );
         }
         Command::Watch(args) => watch(&mut client, session_id, args, json).await?,
         Command::Calibration { action } => {
@@ -112,21 +114,9 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
         }
         Command::Session { action } => {
             let snapshot = match action {
-                SessionAction::Show => {
-                    client
-                        .get_session(v1::GetSessionRequest { session_id })
-                        .await?
-                }
-                SessionAction::Save => {
-                    client
-                        .save_session(v1::SaveSessionRequest { session_id })
-                        .await?
-                }
-                SessionAction::Load => {
-                    client
-                        .load_session(v1::LoadSessionRequest { session_id })
-                        .await?
-                }
+                SessionAction::Show => client.get_session(&session_id).await?,
+                SessionAction::Save => client.save_session(&session_id).await?,
+                SessionAction::Load => client.load_session(&session_id).await?,
             };
             let report = SessionReport::from(&snapshot);
             let file = report.file.clone().unwrap_or_default();
@@ -155,21 +145,13 @@ async fn watch(
         return Ok(());
     }
     let mut stream = client
-        .watch_tracking(v1::WatchTrackingRequest {
-            session_id,
-            device_id: args.device.clone().unwrap_or_default(),
-            max_rate_hz: args.rate,
-        })
+        .watch_tracking(&session_id, args.device.as_deref(), args.rate)
         .await?;
     if std::io::stderr().is_terminal() {
         eprintln!("watching tracking; Ctrl-C stops");
     }
     let mut received = 0u64;
-    while let Some(event) = stream
-        .message()
-        .await
-        .map_err(surgnav_operator::client::ClientError::from)?
-    {
+    while let Some(event) = stream.next().await? {
         let line = TrackingLine::from(&event);
         if json {
             print_json_line(&line);
@@ -190,10 +172,6 @@ async fn calibration(
     action: &CalibrationAction,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    let reference = |id: &str| v1::CalibrationRef {
-        session_id: session_id.clone(),
-        calibration_id: id.to_owned(),
-    };
     match action {
         CalibrationAction::Start {
             tool,
@@ -203,18 +181,16 @@ async fn calibration(
             device,
             wait,
         } => {
-            let progress = client
-                .start_calibration(v1::StartCalibration {
-                    session_id: session_id.clone(),
-                    tool_id: tool.clone(),
-                    method: method(*m).into(),
-                    duration_s: seconds(*duration),
-                    calibrator_hole_id: hole.clone().unwrap_or_default(),
-                    device_id: device.clone().unwrap_or_default(),
-                })
-                .await?;
+            let start = StartCalibration {
+                tool_id: tool.clone(),
+                method: method(*m),
+                hole: hole.clone(),
+                duration_s: *duration,
+                device_id: device.clone(),
+            };
+            let progress = client.start_calibration(&session_id, &start).await?;
             if *wait {
-                return follow(client, reference(&progress.calibration_id), json).await;
+                return follow(client, &session_id, &progress.step_id, json).await;
             }
             let report = ProgressReport::from(&progress);
             print(json, &report, |r| {
@@ -225,9 +201,9 @@ async fn calibration(
                 )
             });
         }
-        CalibrationAction::Watch { id } => return follow(client, reference(id), json).await,
+        CalibrationAction::Watch { id } => return follow(client, &session_id, id, json).await,
         CalibrationAction::Cancel { id } => {
-            let progress = client.cancel_calibration(reference(id)).await?;
+            let progress = client.cancel_calibration(&session_id, id).await?;
             print(
                 json,
                 &ProgressReport::from(&progress),
@@ -235,7 +211,7 @@ async fn calibration(
             );
         }
         CalibrationAction::Result { id } => {
-            let result = client.calibration_result(reference(id)).await?;
+            let result = client.calibration_result(&session_id, id).await?;
             print(
                 json,
                 &CalibrationReport::from(&result),
@@ -251,13 +227,13 @@ async fn calibration(
 /// error naming why it failed.
 async fn follow(
     client: &mut Client,
-    reference: v1::CalibrationRef,
+    session_id: &str,
+    id: &str,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    let id = reference.calibration_id.clone();
     let in_place = !json && std::io::stdout().is_terminal();
     let last = client
-        .follow_calibration(reference, |progress| {
+        .follow_calibration(session_id, id, |progress| {
             let report = ProgressReport::from(progress);
             if json {
                 print_json_line(&report);
@@ -274,20 +250,19 @@ async fn follow(
         println!();
     }
     let last = last?;
-    match last.phase() {
-        v1::CalibrationPhase::Done => {
+    match &last.phase {
+        Phase::Done => {
             if !json {
-                if let Some(result) = &last.result {
-                    print!("{}", CalibrationReport::from(result).to_text());
+                if let Some(result) = &ProgressReport::from(&last).result {
+                    print!("{}", result.to_text());
                 }
             }
             Ok(ExitCode::SUCCESS)
         }
-        v1::CalibrationPhase::Failed => anyhow::bail!(
-            "calibration {id} failed: {}; the calibration in force (if any) stays",
-            last.failure
-        ),
-        v1::CalibrationPhase::Cancelled => {
+        Phase::Failed(why) => {
+            anyhow::bail!("calibration {id} failed: {why}; the calibration in force (if any) stays")
+        }
+        Phase::Cancelled => {
             anyhow::bail!("calibration {id} was cancelled; the calibration in force (if any) stays")
         }
         phase => anyhow::bail!("calibration {id} ended in phase {phase:?}"),
@@ -311,13 +286,15 @@ async fn landmark(
                 eprintln!("capturing {name}: hold the pointer tip still on it");
             }
             let capture = client
-                .capture_landmark(v1::CaptureLandmark {
-                    session_id,
-                    landmark_id: name.clone(),
-                    tool_id: tool.clone().unwrap_or_default(),
-                    device_id: device.clone().unwrap_or_default(),
-                    duration_s: seconds(*duration),
-                })
+                .capture_landmark(
+                    &session_id,
+                    &StillCapture {
+                        landmark_id: name.clone(),
+                        tool_id: tool.clone(),
+                        device_id: device.clone(),
+                        duration_s: *duration,
+                    },
+                )
                 .await?;
             print(
                 json,
@@ -326,12 +303,7 @@ async fn landmark(
             );
         }
         LandmarkAction::Undo { name } => {
-            client
-                .undo_landmark(v1::UndoLandmark {
-                    session_id,
-                    landmark_id: name.clone().unwrap_or_default(),
-                })
-                .await?;
+            client.undo_landmark(&session_id, name.as_deref()).await?;
             let report = UndoReport {
                 landmark_id: name.clone(),
                 undone: true,
@@ -348,21 +320,15 @@ async fn registration(
     action: &RegistrationAction,
     json: bool,
 ) -> anyhow::Result<()> {
-    let reference = |id: &str| v1::RegistrationRef {
-        session_id: session_id.clone(),
-        registration_id: id.to_owned(),
-    };
-    let result = match action {
+    let report = match action {
         RegistrationAction::Compute => {
-            client
-                .compute_registration(v1::ComputeRegistration {
-                    session_id: session_id.clone(),
-                })
-                .await?
+            RegistrationReport::from(&client.compute_registration(&session_id).await?)
         }
-        RegistrationAction::Accept { id } => client.accept_registration(reference(id)).await?,
+        RegistrationAction::Accept { id } => {
+            RegistrationReport::from(&client.accept_registration(&session_id, id).await?)
+        }
         RegistrationAction::Reject { id } => {
-            client.reject_registration(reference(id)).await?;
+            client.reject_registration(&session_id, id).await?;
             let report = RejectReport {
                 registration_id: id.clone(),
                 rejected: true,
@@ -370,30 +336,21 @@ async fn registration(
             print(json, &report, RejectReport::to_text);
             return Ok(());
         }
-        RegistrationAction::Nudge(args) => {
-            client
-                .nudge_registration(v1::NudgeRegistration {
-                    session_id: session_id.clone(),
-                    adjustment: Some(adjustment(args)?),
-                })
-                .await?
-        }
+        RegistrationAction::Nudge(args) => RegistrationReport::from(
+            &client
+                .nudge_registration(&session_id, &nudge(args)?)
+                .await?,
+        ),
     };
-    print(
-        json,
-        &RegistrationReport::from(&result),
-        RegistrationReport::to_text,
-    );
+    print(json, &report, RegistrationReport::to_text);
     Ok(())
 }
 
-/// The wire adjustment of `surgnav registration nudge`; the server checks
-/// the amounts and the matrix.
-fn adjustment(args: &NudgeArgs) -> anyhow::Result<v1::nudge_registration::Adjustment> {
-    use v1::nudge_registration::Adjustment;
-    use v1::single_axis::Amount;
+/// The adjustment of `surgnav registration nudge`. The delta must be rigid; the server checks
+/// the amounts.
+fn nudge(args: &NudgeArgs) -> anyhow::Result<Nudge> {
     if args.undo {
-        return Ok(Adjustment::Undo(true));
+        return Ok(Nudge::Undo);
     }
     if let Some(delta) = &args.delta {
         if delta.len() != 16 {
@@ -402,25 +359,21 @@ fn adjustment(args: &NudgeArgs) -> anyhow::Result<v1::nudge_registration::Adjust
                 delta.len()
             );
         }
-        return Ok(Adjustment::DeltaImageFromImage(v1::RigidTransform {
-            row_major: delta.clone(),
-        }));
+        let delta = surgnav_core::geometry::rigid_from_row_major(delta)
+            .map_err(|e| anyhow::anyhow!("--delta: {e}"))?;
+        return Ok(Nudge::SixDof(delta));
     }
     let axis = match args.axis {
-        Some(Axis::X) => v1::NudgeAxis::X,
-        Some(Axis::Y) => v1::NudgeAxis::Y,
-        Some(Axis::Z) => v1::NudgeAxis::Z,
+        Some(Axis::X) => NudgeAxis::X,
+        Some(Axis::Y) => NudgeAxis::Y,
+        Some(Axis::Z) => NudgeAxis::Z,
         None => anyhow::bail!("--axis: name the axis of the adjustment (x, y or z)"),
     };
-    let amount = match (args.translate_mm, args.rotate_deg) {
-        (Some(mm), None) => Amount::TranslateMm(mm),
-        (None, Some(deg)) => Amount::RotateDeg(deg),
+    match (args.translate_mm, args.rotate_deg) {
+        (Some(distance_mm), None) => Ok(Nudge::Translate { axis, distance_mm }),
+        (None, Some(angle_deg)) => Ok(Nudge::Rotate { axis, angle_deg }),
         _ => anyhow::bail!("give exactly one of --translate-mm and --rotate-deg"),
-    };
-    Ok(Adjustment::SingleAxis(v1::SingleAxis {
-        axis: axis.into(),
-        amount: Some(amount),
-    }))
+    }
 }
 
 async fn verify(
@@ -433,13 +386,15 @@ async fn verify(
         eprintln!("verifying at {}: hold the tip still on it", args.name);
     }
     let verification = client
-        .verify_landmark(v1::VerifyLandmark {
-            session_id,
-            landmark_id: args.name.clone(),
-            tool_id: args.tool.clone().unwrap_or_default(),
-            device_id: args.device.clone().unwrap_or_default(),
-            duration_s: seconds(args.duration),
-        })
+        .verify_landmark(
+            &session_id,
+            &StillCapture {
+                landmark_id: args.name.clone(),
+                tool_id: args.tool.clone(),
+                device_id: args.device.clone(),
+                duration_s: args.duration,
+            },
+        )
         .await?;
     let report = VerificationReport::from(&verification);
     print(json, &report, VerificationReport::to_text);
@@ -495,11 +450,7 @@ async fn camera_calibration(
             wait,
         } => {
             let status = client
-                .start_camera_calibration(v1::StartCameraCalibration {
-                    device_id: device.clone(),
-                    camera_id: *camera,
-                    duration_s: seconds(*duration),
-                })
+                .start_camera_calibration(device, *camera, *duration)
                 .await?;
             if !*wait {
                 print(json, &CameraCalibrationReport::from(&status), |r| {
@@ -560,13 +511,11 @@ async fn follow_camera(client: &mut Client, device: &str, json: bool) -> anyhow:
     if !json {
         print!("{}", report.to_text());
     }
-    match last.phase() {
-        v1::DeviceStepPhase::Failed => anyhow::bail!(
-            "camera calibration {} failed: {}",
-            last.calibration_id,
-            last.failure
-        ),
-        v1::DeviceStepPhase::Cancelled => anyhow::bail!(
+    match &last.phase {
+        DevicePhase::Failed(why) => {
+            anyhow::bail!("camera calibration {} failed: {why}", last.calibration_id)
+        }
+        DevicePhase::Cancelled => anyhow::bail!(
             "camera calibration {} was cancelled; the intrinsics in force stay",
             last.calibration_id
         ),
@@ -588,11 +537,7 @@ async fn time_offset(
             wait,
         } => {
             let status = client
-                .start_time_offset(v1::StartTimeOffset {
-                    device_id: device.clone(),
-                    body_id: body.clone().unwrap_or_default(),
-                    duration_s: seconds(*duration),
-                })
+                .start_time_offset(device, body.as_deref(), *duration)
                 .await?;
             if !*wait {
                 print(json, &TimeOffsetReport::from(&status), |r| {
@@ -654,13 +599,11 @@ async fn follow_offset(client: &mut Client, device: &str, json: bool) -> anyhow:
     if !json {
         print!("{}", TimeOffsetReport::from(&last).to_text());
     }
-    match last.phase() {
-        v1::DeviceStepPhase::Failed => anyhow::bail!(
-            "time-offset estimate {} failed: {}",
-            last.estimate_id,
-            last.failure
-        ),
-        v1::DeviceStepPhase::Cancelled => anyhow::bail!(
+    match &last.phase {
+        DevicePhase::Failed(why) => {
+            anyhow::bail!("time-offset estimate {} failed: {why}", last.estimate_id)
+        }
+        DevicePhase::Cancelled => anyhow::bail!(
             "time-offset estimate {} was cancelled; the offset in force stays",
             last.estimate_id
         ),
@@ -672,7 +615,7 @@ async fn follow_scale(
     client: &mut Client,
     device: &str,
     json: bool,
-) -> anyhow::Result<v1::PrintScaleStatus> {
+) -> Result<PrintScaleStatus, ClientError> {
     let lines = Lines::new(json);
     let last = client
         .follow_print_scale(device, |s| {
@@ -681,7 +624,7 @@ async fn follow_scale(
         })
         .await;
     lines.end();
-    Ok(last?)
+    last
 }
 
 async fn print_scale(
@@ -700,22 +643,19 @@ async fn print_scale(
             tool,
             wait,
         } => {
-            let (divot_a, divot_b) = match divots.as_deref() {
-                Some([a, b]) => (a.clone(), b.clone()),
-                _ => (String::new(), String::new()),
+            let divots = match divots.as_deref() {
+                Some([a, b]) => Some([a.clone(), b.clone()]),
+                _ => None,
             };
-            let touching = !divot_a.is_empty();
-            let status = client
-                .start_print_scale(v1::StartPrintScale {
-                    session_id,
-                    device_id: device.clone(),
-                    body_id: body.clone().unwrap_or_default(),
-                    frames: frames.unwrap_or(0),
-                    divot_a,
-                    divot_b,
-                    tool_id: tool.clone().unwrap_or_default(),
-                })
-                .await?;
+            let touching = divots.as_ref().is_some_and(|[a, _]| !a.is_empty());
+            let start = StartPrintScale {
+                device_id: device.clone(),
+                body_id: body.clone(),
+                frames: *frames,
+                divots,
+                tool_id: tool.clone(),
+            };
+            let status = client.start_print_scale(&session_id, &start).await?;
             if !*wait {
                 print(json, &PrintScaleReport::from(&status), |r| {
                     let what = if touching {
@@ -750,12 +690,8 @@ async fn print_scale(
         &PrintScaleReport::from(&status),
         PrintScaleReport::to_text,
     );
-    if status.phase() == v1::DeviceStepPhase::Failed {
-        anyhow::bail!(
-            "print-scale estimate {} failed: {}",
-            status.estimate_id,
-            status.failure
-        );
+    if let DevicePhase::Failed(why) = &status.phase {
+        anyhow::bail!("print-scale estimate {} failed: {why}", status.estimate_id);
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,7 +1,7 @@
-//! What the server commands print: a serialisable view of each wire
-//! message (the `--json` output, with frames and units in the field
-//! names) and its text form. Pure: no calls, no IO, so every format is
-//! unit-tested here.
+//! What the server commands print: a serialisable view of each answer
+//! (the domain values and plain structs [`crate::client`] returns; the
+//! `--json` output, with frames and units in the field names) and its text
+//! form. Pure: no calls, no IO, so every format is unit-tested here.
 //!
 //! Conventions: lengths in mm, angles in degrees, transforms row-major
 //! 4x4 named for what they map (`reference_from_image`), times since the
@@ -9,17 +9,24 @@
 
 use std::fmt::Write as _;
 
+use nalgebra::Isometry3;
 use serde::Serialize;
-use surgnav_proto::v1;
+use surgnav_core::calibration::reference_pivot::PivotFrame;
+use surgnav_core::session::{
+    CalibrationRecord, LandmarkRecord, Outcome, Phase, PrintScaleRecord, RegistrationRecord,
+    StepKind, StepStatus, VerificationRecord,
+};
+use surgnav_core::update::TrackingState;
+use surgnav_proto::convert::ReceivedRegistration;
 
-fn vec3(v: Option<&v1::Vec3>) -> Option<[f64; 3]> {
-    v.map(|v| [v.x, v.y, v.z])
-}
+use crate::client::{
+    ActiveStep, CaptureProgress, DeviceInfo, ServerInfo, SessionInfo, SessionSnapshot,
+    TrackingEvent,
+};
 
-/// The translation of a row-major rigid transform (None when absent or malformed).
-fn translation(t: Option<&v1::RigidTransform>) -> Option<[f64; 3]> {
-    let m = &t?.row_major;
-    (m.len() == 16).then(|| [m[3], m[7], m[11]])
+/// The translation of a rigid transform, mm.
+fn translation(pose: Option<&Isometry3<f64>>) -> Option<[f64; 3]> {
+    pose.map(|p| p.translation.vector.into())
 }
 
 fn mm3(v: &[f64; 3]) -> String {
@@ -56,45 +63,31 @@ pub fn utc(unix_ms: u64) -> String {
     )
 }
 
-pub fn method_name(method: v1::CalibrationMethod) -> &'static str {
-    match method {
-        v1::CalibrationMethod::Unspecified => "unspecified",
-        v1::CalibrationMethod::Pivot => "pivot",
-        v1::CalibrationMethod::Spin => "spin",
-        v1::CalibrationMethod::Calibrator => "calibrator",
-        v1::CalibrationMethod::MarkerToMarker => "marker-to-marker",
-    }
-}
-
 /// Phases as JSON names them; text shows them upper-case (`WAITING_FOR_TOOL`).
-pub fn phase_name(phase: v1::CalibrationPhase) -> &'static str {
+pub fn phase_name(phase: &Phase) -> &'static str {
     match phase {
-        v1::CalibrationPhase::Unspecified => "unspecified",
-        v1::CalibrationPhase::WaitingForTool => "waiting_for_tool",
-        v1::CalibrationPhase::Capturing => "capturing",
-        v1::CalibrationPhase::Computing => "computing",
-        v1::CalibrationPhase::Done => "done",
-        v1::CalibrationPhase::Failed => "failed",
-        v1::CalibrationPhase::Cancelled => "cancelled",
+        Phase::WaitingForTool => "waiting_for_tool",
+        Phase::Capturing => "capturing",
+        Phase::Done => "done",
+        Phase::Failed(_) => "failed",
+        Phase::Cancelled => "cancelled",
     }
 }
 
-fn tracking_name(state: v1::TrackingState) -> &'static str {
+/// Why a step failed, when it did and the server said why.
+fn failure(phase: &Phase) -> Option<String> {
+    match phase {
+        Phase::Failed(why) if !why.is_empty() => Some(why.clone()),
+        _ => None,
+    }
+}
+
+/// A tracking state's name and its age (0 while tracked).
+fn tracking(state: TrackingState) -> (&'static str, f64) {
     match state {
-        v1::TrackingState::Unspecified => "unspecified",
-        v1::TrackingState::Tracked => "tracked",
-        v1::TrackingState::Extended => "extended",
-        v1::TrackingState::Lost => "lost",
-    }
-}
-
-fn device_kind_name(kind: v1::DeviceKind) -> &'static str {
-    match kind {
-        v1::DeviceKind::Unspecified => "unspecified",
-        v1::DeviceKind::Hololens2 => "hololens2",
-        v1::DeviceKind::MagicLeap2 => "magic_leap2",
-        v1::DeviceKind::Simulated => "simulated",
-        v1::DeviceKind::Webcam => "webcam",
+        TrackingState::Tracked => ("tracked", 0.0),
+        TrackingState::Extended { age_s } => ("extended", age_s),
+        TrackingState::Lost { age_s } => ("lost", age_s),
     }
 }
 
@@ -109,8 +102,8 @@ pub struct ServerInfoReport {
     pub certificate_sha256: String,
 }
 
-impl From<&v1::ServerInfo> for ServerInfoReport {
-    fn from(i: &v1::ServerInfo) -> Self {
+impl From<&ServerInfo> for ServerInfoReport {
+    fn from(i: &ServerInfo) -> Self {
         Self {
             server_version: i.server_version.clone(),
             protocol_version: i.protocol_version,
@@ -148,11 +141,10 @@ pub struct SessionEntry {
     pub device_ids: Vec<String>,
 }
 
-impl From<&v1::ListSessionsResponse> for SessionsReport {
-    fn from(r: &v1::ListSessionsResponse) -> Self {
+impl From<&[SessionInfo]> for SessionsReport {
+    fn from(sessions: &[SessionInfo]) -> Self {
         Self {
-            sessions: r
-                .sessions
+            sessions: sessions
                 .iter()
                 .map(|s| SessionEntry {
                     session_id: s.session_id.clone(),
@@ -215,15 +207,14 @@ pub struct LatencyEntry {
     pub samples: u64,
 }
 
-impl From<&v1::ListDevicesResponse> for DevicesReport {
-    fn from(r: &v1::ListDevicesResponse) -> Self {
+impl From<&[DeviceInfo]> for DevicesReport {
+    fn from(devices: &[DeviceInfo]) -> Self {
         Self {
-            devices: r
-                .devices
+            devices: devices
                 .iter()
                 .map(|d| DeviceEntry {
                     device_id: d.device_id.clone(),
-                    kind: device_kind_name(d.kind()),
+                    kind: d.kind.name(),
                     session_id: d.session_id.clone(),
                     connected: d.connected,
                     frames_received: d.frames_received,
@@ -348,10 +339,9 @@ pub struct ToolEntry {
     pub tip_in_hmd_mm: Option<[f64; 3]>,
 }
 
-impl From<&v1::TrackingEvent> for TrackingLine {
-    fn from(event: &v1::TrackingEvent) -> Self {
-        let default = v1::TrackingUpdate::default();
-        let u = event.update.as_ref().unwrap_or(&default);
+impl From<&TrackingEvent> for TrackingLine {
+    fn from(event: &TrackingEvent) -> Self {
+        let u = &event.update;
         let server_ns = u.server_send_ns.saturating_sub(u.server_receive_ns);
         Self {
             device_id: event.device_id.clone(),
@@ -360,29 +350,35 @@ impl From<&v1::TrackingEvent> for TrackingLine {
             bodies: u
                 .bodies
                 .iter()
-                .map(|b| BodyEntry {
-                    body_id: b.body_id.clone(),
-                    state: tracking_name(b.state()),
-                    age_s: b.age_s,
-                    origin_in_hmd_mm: translation(b.hmd_from_body.as_ref()),
-                    position_sigma_mm: b.quality.as_ref().map(|q| q.position_sigma_mm),
+                .map(|b| {
+                    let (state, age_s) = tracking(b.state);
+                    BodyEntry {
+                        body_id: b.body_id.clone(),
+                        state,
+                        age_s,
+                        origin_in_hmd_mm: translation(b.hmd_from_body.as_ref()),
+                        position_sigma_mm: Some(b.quality.position_sigma_mm),
+                    }
                 })
                 .collect(),
             tools: u
                 .tools
                 .iter()
-                .map(|t| ToolEntry {
-                    tool_id: t.tool_id.clone(),
-                    state: tracking_name(t.state()),
-                    age_s: t.age_s,
-                    tip_in_hmd_mm: translation(t.hmd_from_tip.as_ref()),
+                .map(|t| {
+                    let (state, age_s) = tracking(t.state);
+                    ToolEntry {
+                        tool_id: t.tool_id.clone(),
+                        state,
+                        age_s,
+                        tip_in_hmd_mm: translation(t.hmd_from_tip.as_ref()),
+                    }
                 })
                 .collect(),
             registered: u.hmd_from_image.is_some(),
             frames_dropped: u.frames_dropped,
             server_latency_ms: (u.server_send_ns > 0 && u.server_receive_ns > 0 && server_ns >= 0)
                 .then(|| server_ns as f64 / 1e6),
-            pipeline_ms: u.timings.as_ref().map(|t| t.total_us as f64 / 1e3),
+            pipeline_ms: Some(u.timings.total_us as f64 / 1e3),
         }
     }
 }
@@ -448,25 +444,25 @@ pub struct CalibrationReport {
 }
 
 /// A pivot's frame in words.
-fn pivot_frame_text(f: &v1::PivotFrame) -> String {
-    if f.reference_body.is_empty() {
-        format!("world ({})", f.world_reason)
-    } else {
-        format!(
-            "reference {} ({} of {} frames)",
-            f.reference_body, f.reference_frames, f.tool_frames
-        )
+fn pivot_frame_text(f: &PivotFrame) -> String {
+    match f {
+        PivotFrame::World { reason } => format!("world ({reason})"),
+        PivotFrame::Reference {
+            body,
+            frames,
+            tool_frames,
+        } => format!("reference {body} ({frames} of {tool_frames} frames)"),
     }
 }
 
-impl From<&v1::CalibrationResult> for CalibrationReport {
-    fn from(r: &v1::CalibrationResult) -> Self {
+impl From<&CalibrationRecord> for CalibrationReport {
+    fn from(r: &CalibrationRecord) -> Self {
         Self {
             calibration_id: r.calibration_id.clone(),
             tool_id: r.tool_id.clone(),
-            method: method_name(r.method()),
-            tip_offset_in_tool_mm: vec3(r.tip_offset_mm.as_ref()),
-            shaft_direction_in_tool: vec3(r.shaft_direction.as_ref()),
+            method: r.method.name(),
+            tip_offset_in_tool_mm: Some(r.tip_offset_mm),
+            shaft_direction_in_tool: r.shaft_direction,
             rms_residual_mm: r.rms_residual_mm,
             angular_spread_deg: r.angular_spread_deg,
             samples_used: r.samples_used,
@@ -544,20 +540,54 @@ pub struct ProgressReport {
     pub result: Option<CalibrationReport>,
 }
 
-impl From<&v1::CalibrationProgress> for ProgressReport {
-    fn from(p: &v1::CalibrationProgress) -> Self {
+impl From<&StepStatus> for ProgressReport {
+    fn from(p: &StepStatus) -> Self {
         Self {
-            calibration_id: p.calibration_id.clone(),
-            tool_id: p.tool_id.clone(),
-            method: method_name(p.method()),
-            phase: phase_name(p.phase()),
+            calibration_id: p.step_id.clone(),
+            tool_id: p.kind.tool_id().to_owned(),
+            method: match &p.kind {
+                StepKind::Calibration { method, .. } => method.name(),
+                StepKind::Landmark { .. } | StepKind::Verification { .. } => "unspecified",
+            },
+            phase: phase_name(&p.phase),
             samples: p.samples,
             elapsed_s: p.elapsed_s,
             duration_s: p.duration_s,
             rotation_range_deg: p.rotation_range_deg,
-            device_id: p.device_id.clone(),
-            failure: (!p.failure.is_empty()).then(|| p.failure.clone()),
-            result: p.result.as_ref().map(CalibrationReport::from),
+            device_id: p.device_id.clone().unwrap_or_default(),
+            failure: failure(&p.phase),
+            result: match &p.outcome {
+                Some(Outcome::Calibration(record)) => Some(CalibrationReport::from(record)),
+                _ => None,
+            },
+        }
+    }
+}
+
+/// A capture in progress has no method: shown as `unspecified`, as the wire names it.
+impl From<&CaptureProgress> for ProgressReport {
+    fn from(c: &CaptureProgress) -> Self {
+        Self {
+            calibration_id: c.step_id.clone(),
+            tool_id: c.tool_id.clone(),
+            method: "unspecified",
+            phase: phase_name(&c.phase),
+            samples: c.samples,
+            elapsed_s: c.elapsed_s,
+            duration_s: c.duration_s,
+            rotation_range_deg: c.rotation_range_deg,
+            device_id: c.device_id.clone().unwrap_or_default(),
+            failure: failure(&c.phase),
+            result: None,
+        }
+    }
+}
+
+impl From<&ActiveStep> for ProgressReport {
+    fn from(step: &ActiveStep) -> Self {
+        match step {
+            ActiveStep::Calibration(status) => Self::from(status.as_ref()),
+            ActiveStep::Capture(capture) => Self::from(capture),
         }
     }
 }
@@ -614,11 +644,11 @@ pub struct LandmarkReport {
     pub device_id: String,
 }
 
-impl From<&v1::LandmarkCapture> for LandmarkReport {
-    fn from(c: &v1::LandmarkCapture) -> Self {
+impl From<&LandmarkRecord> for LandmarkReport {
+    fn from(c: &LandmarkRecord) -> Self {
         Self {
             landmark_id: c.landmark_id.clone(),
-            tip_in_reference_mm: vec3(c.tip_in_reference_mm.as_ref()),
+            tip_in_reference_mm: Some(c.tip_in_reference_mm),
             spread_mm: c.spread_mm,
             samples: c.samples,
             tool_id: c.tool_id.clone(),
@@ -704,13 +734,27 @@ pub struct TargetEntry {
     pub measured_error_mm: Option<f64>,
 }
 
-impl From<&v1::RegistrationResult> for RegistrationReport {
-    fn from(r: &v1::RegistrationResult) -> Self {
+/// A registration as computed (no nudges).
+impl From<&RegistrationRecord> for RegistrationReport {
+    fn from(r: &RegistrationRecord) -> Self {
+        Self::new(r, 0)
+    }
+}
+
+/// The registration in force: its pose includes the nudges.
+impl From<&ReceivedRegistration> for RegistrationReport {
+    fn from(r: &ReceivedRegistration) -> Self {
+        Self::new(&r.registration, r.nudges)
+    }
+}
+
+impl RegistrationReport {
+    fn new(r: &RegistrationRecord, nudges: u32) -> Self {
         Self {
             registration_id: r.registration_id.clone(),
             accepted: r.accepted,
             reference_body: r.reference_body.clone(),
-            reference_from_image: r.reference_from_image.as_ref().map(|t| t.row_major.clone()),
+            reference_from_image: Some(r.reference_from_image.to_vec()),
             fre_mm: r.fre_mm,
             estimated_fle_mm: r.estimated_fle_mm,
             tre_model: if r.tre_model.is_empty() {
@@ -718,37 +762,30 @@ impl From<&v1::RegistrationResult> for RegistrationReport {
             } else {
                 r.tre_model.clone()
             },
-            // proto3 reads 0 from a server that does not send it.
-            expected_fre_mm: (r.expected_fre_mm.is_finite() && r.expected_fre_mm > 0.0)
-                .then_some(r.expected_fre_mm),
-            nudges: r.nudges,
+            expected_fre_mm: r.expected_fre_mm,
+            nudges,
             points: r
                 .points
                 .iter()
                 .map(|p| PointEntry {
                     landmark_id: p.landmark_id.clone(),
                     residual_mm: p.residual_mm,
-                    leave_one_out_error_mm: p
-                        .leave_one_out_error_mm
-                        .is_finite()
-                        .then_some(p.leave_one_out_error_mm),
+                    leave_one_out_error_mm: p.leave_one_out_error_mm.filter(|e| e.is_finite()),
                     outlier: p.outlier,
                 })
                 .collect(),
             targets: r
-                .predicted_tre
+                .targets
                 .iter()
                 .map(|t| TargetEntry {
                     target_id: t.target_id.clone(),
                     predicted_tre_mm: t.predicted_tre_mm,
-                    measured_error_mm: t.measured.then_some(t.measured_error_mm),
+                    measured_error_mm: t.measured_error_mm,
                 })
                 .collect(),
         }
     }
-}
 
-impl RegistrationReport {
     pub fn to_text(&self) -> String {
         let state = if self.accepted {
             "in force".to_owned()
@@ -850,8 +887,8 @@ pub struct VerificationReport {
     pub completed_unix_ms: u64,
 }
 
-impl From<&v1::Verification> for VerificationReport {
-    fn from(v: &v1::Verification) -> Self {
+impl From<&VerificationRecord> for VerificationReport {
+    fn from(v: &VerificationRecord) -> Self {
         Self {
             landmark_id: v.landmark_id.clone(),
             error_mm: v.error_mm,
@@ -936,11 +973,23 @@ impl PrintScaleLine {
     }
 }
 
-impl From<&v1::SessionSnapshot> for SessionReport {
-    fn from(s: &v1::SessionSnapshot) -> Self {
+impl From<&PrintScaleRecord> for PrintScaleLine {
+    fn from(p: &PrintScaleRecord) -> Self {
+        Self {
+            marker: p.marker.clone(),
+            body_id: p.body_id.clone(),
+            scale: p.scale,
+            uncertainty: p.uncertainty,
+            device_id: p.device_id.clone(),
+        }
+    }
+}
+
+impl From<&SessionSnapshot> for SessionReport {
+    fn from(s: &SessionSnapshot) -> Self {
         Self {
             session_id: s.session_id.clone(),
-            file: (!s.file.is_empty()).then(|| s.file.clone()),
+            file: s.file.clone(),
             calibrations: s.calibrations.iter().map(CalibrationReport::from).collect(),
             landmarks: s.landmarks.iter().map(LandmarkReport::from).collect(),
             registration: s.registration.as_ref().map(RegistrationReport::from),
@@ -954,17 +1003,7 @@ impl From<&v1::SessionSnapshot> for SessionReport {
                 .map(VerificationReport::from)
                 .collect(),
             active: s.active.iter().map(ProgressReport::from).collect(),
-            print_scale: s
-                .print_scale
-                .iter()
-                .map(|p| PrintScaleLine {
-                    marker: p.marker.clone(),
-                    body_id: p.body_id.clone(),
-                    scale: p.scale,
-                    uncertainty: p.uncertainty,
-                    device_id: p.device_id.clone(),
-                })
-                .collect(),
+            print_scale: s.print_scale.iter().map(PrintScaleLine::from).collect(),
         }
     }
 }
@@ -1054,12 +1093,64 @@ impl SessionReport {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Translation3;
+    use surgnav_core::session::{Method, PointResidualRecord, TargetRecord};
+    use surgnav_core::update::{BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingUpdate};
 
-    fn identity() -> v1::RigidTransform {
-        v1::RigidTransform {
-            row_major: vec![
-                1.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 20.0, 0.0, 0.0, 1.0, 30.0, 0.0, 0.0, 0.0, 1.0,
-            ],
+    use crate::client::{DeviceKind, StageLatency};
+
+    /// No rotation, 10, 20, 30 mm.
+    fn shifted() -> Isometry3<f64> {
+        Isometry3::from_parts(Translation3::new(10.0, 20.0, 30.0), Default::default())
+    }
+
+    fn calibration_step(phase: Phase, outcome: Option<Outcome>) -> StepStatus {
+        StepStatus {
+            step_id: "cal-3".into(),
+            kind: StepKind::Calibration {
+                tool_id: "pointer_50".into(),
+                method: Method::Pivot,
+                hole: None,
+            },
+            phase,
+            samples: 0,
+            elapsed_s: 0.0,
+            duration_s: 0.0,
+            rotation_range_deg: 0.0,
+            device_id: None,
+            outcome,
+        }
+    }
+
+    fn calibration(method: Method) -> CalibrationRecord {
+        CalibrationRecord {
+            calibration_id: "cal-1".into(),
+            tool_id: "pointer_50".into(),
+            method,
+            tip_offset_mm: [0.0; 3],
+            shaft_direction: None,
+            rms_residual_mm: 0.0,
+            angular_spread_deg: 0.0,
+            samples_used: 0,
+            samples_rejected: 0,
+            rotation_range_deg: 0.0,
+            device_id: String::new(),
+            completed_unix_ms: 0,
+            pivot_frame: None,
+        }
+    }
+
+    fn empty_session(session_id: &str) -> SessionSnapshot {
+        SessionSnapshot {
+            session_id: session_id.into(),
+            file: None,
+            calibrations: Vec::new(),
+            landmarks: Vec::new(),
+            registration: None,
+            pending_registration: None,
+            verifications: Vec::new(),
+            active: Vec::new(),
+            print_scale: Vec::new(),
         }
     }
 
@@ -1077,17 +1168,12 @@ mod tests {
 
     #[test]
     fn progress_shows_phase_time_and_failure_on_one_line() {
-        let progress = v1::CalibrationProgress {
-            calibration_id: "cal-3".into(),
-            phase: v1::CalibrationPhase::Failed.into(),
+        let progress = StepStatus {
             samples: 12,
             elapsed_s: 2.5,
             duration_s: 40.0,
             rotation_range_deg: 9.0,
-            failure: "too little rotation: 9° of 30°".into(),
-            tool_id: "pointer_50".into(),
-            method: v1::CalibrationMethod::Pivot.into(),
-            ..Default::default()
+            ..calibration_step(Phase::Failed("too little rotation: 9° of 30°".into()), None)
         };
         let report = ProgressReport::from(&progress);
         let line = report.to_line();
@@ -1103,29 +1189,21 @@ mod tests {
 
     #[test]
     fn a_done_calibration_prints_its_result() {
-        let progress = v1::CalibrationProgress {
-            calibration_id: "cal-1".into(),
-            phase: v1::CalibrationPhase::Done.into(),
-            method: v1::CalibrationMethod::Pivot.into(),
-            result: Some(v1::CalibrationResult {
-                calibration_id: "cal-1".into(),
-                tool_id: "pointer_50".into(),
-                method: v1::CalibrationMethod::Pivot.into(),
-                tip_offset_mm: Some(v1::Vec3 {
-                    x: 0.0,
-                    y: 0.0,
-                    z: -150.25,
-                }),
-                rms_residual_mm: 0.31,
-                pivot_frame: Some(v1::PivotFrame {
-                    reference_body: "table_reference".into(),
-                    reference_frames: 110,
-                    tool_frames: 120,
-                    ..Default::default()
-                }),
-                ..Default::default()
-            }),
-            ..Default::default()
+        let progress = StepStatus {
+            step_id: "cal-1".into(),
+            ..calibration_step(
+                Phase::Done,
+                Some(Outcome::Calibration(CalibrationRecord {
+                    tip_offset_mm: [0.0, 0.0, -150.25],
+                    rms_residual_mm: 0.31,
+                    pivot_frame: Some(PivotFrame::Reference {
+                        body: "table_reference".into(),
+                        frames: 110,
+                        tool_frames: 120,
+                    }),
+                    ..calibration(Method::Pivot)
+                })),
+            )
         };
         let text = ProgressReport::from(&progress).to_text();
         assert!(text.contains("DONE"), "{text}");
@@ -1140,41 +1218,41 @@ mod tests {
 
     #[test]
     fn registration_table_flags_outliers_and_shows_measured_targets() {
-        let result = v1::RegistrationResult {
+        let result = RegistrationRecord {
             registration_id: "reg-2".into(),
-            reference_from_image: Some(identity()),
+            reference_from_image: surgnav_core::geometry::rigid_to_row_major(&shifted()),
             fre_mm: 0.8,
             estimated_fle_mm: 0.9,
             reference_body: "head_reference".into(),
             points: vec![
-                v1::PointResidual {
+                PointResidualRecord {
                     landmark_id: "nasion".into(),
                     residual_mm: 0.5,
-                    leave_one_out_error_mm: 0.75,
+                    leave_one_out_error_mm: Some(0.75),
                     outlier: false,
                 },
-                v1::PointResidual {
+                PointResidualRecord {
                     landmark_id: "tragus_left".into(),
                     residual_mm: 2.5,
-                    leave_one_out_error_mm: f64::NAN,
+                    leave_one_out_error_mm: None,
                     outlier: true,
                 },
             ],
-            predicted_tre: vec![
-                v1::TargetPrediction {
+            targets: vec![
+                TargetRecord {
                     target_id: "kocher.entry".into(),
                     predicted_tre_mm: 1.1,
-                    measured: false,
-                    measured_error_mm: 0.0,
+                    measured_error_mm: None,
                 },
-                v1::TargetPrediction {
+                TargetRecord {
                     target_id: "check_point".into(),
                     predicted_tre_mm: 1.2,
-                    measured: true,
-                    measured_error_mm: 1.4,
+                    measured_error_mm: Some(1.4),
                 },
             ],
-            ..Default::default()
+            accepted: false,
+            tre_model: String::new(),
+            expected_fre_mm: None,
         };
         let report = RegistrationReport::from(&result);
         let text = report.to_text();
@@ -1212,9 +1290,9 @@ mod tests {
             "{text}"
         );
         assert!(!text.contains("expected FRE"), "{text}");
-        let first_order = RegistrationReport::from(&v1::RegistrationResult {
+        let first_order = RegistrationReport::from(&RegistrationRecord {
             tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
-            expected_fre_mm: 0.21,
+            expected_fre_mm: Some(0.21),
             ..result.clone()
         })
         .to_text();
@@ -1227,13 +1305,14 @@ mod tests {
 
     #[test]
     fn verification_says_pass_or_flagged() {
-        let mut v = v1::Verification {
+        let mut v = VerificationRecord {
             landmark_id: "divot_3".into(),
             error_mm: 0.84,
             tolerance_mm: 2.0,
             within_tolerance: true,
             tool_id: "pointer_50".into(),
-            ..Default::default()
+            device_id: String::new(),
+            completed_unix_ms: 0,
         };
         let pass = VerificationReport::from(&v).to_text();
         assert!(pass.starts_with("PASS    divot_3"), "{pass}");
@@ -1247,38 +1326,40 @@ mod tests {
 
     #[test]
     fn tracking_line_shows_states_tips_and_latency() {
-        let event = v1::TrackingEvent {
+        let event = TrackingEvent {
             device_id: "hl2-a".into(),
-            update: Some(v1::TrackingUpdate {
+            update: TrackingUpdate {
                 frame_sequence: 812,
+                capture_time_ns: 0,
                 bodies: vec![
-                    v1::BodyState {
+                    BodyUpdate {
                         body_id: "head_reference".into(),
-                        state: v1::TrackingState::Tracked.into(),
-                        hmd_from_body: Some(identity()),
-                        ..Default::default()
+                        state: TrackingState::Tracked,
+                        hmd_from_body: Some(shifted()),
+                        quality: PoseQuality::default(),
                     },
-                    v1::BodyState {
+                    BodyUpdate {
                         body_id: "pointer_50".into(),
-                        state: v1::TrackingState::Extended.into(),
-                        age_s: 0.3,
-                        ..Default::default()
+                        state: TrackingState::Extended { age_s: 0.3 },
+                        hmd_from_body: Some(shifted()),
+                        quality: PoseQuality::default(),
                     },
                 ],
-                tools: vec![v1::ToolState {
+                tools: vec![ToolUpdate {
                     tool_id: "pointer_50".into(),
-                    state: v1::TrackingState::Tracked.into(),
-                    hmd_from_tip: Some(identity()),
-                    ..Default::default()
+                    body_id: "pointer_50".into(),
+                    state: TrackingState::Tracked,
+                    hmd_from_tip: Some(shifted()),
                 }],
-                timings: Some(v1::StageTimings {
+                hmd_from_image: None,
+                timings: StageTimings {
                     total_us: 8_100,
                     ..Default::default()
-                }),
+                },
+                frames_dropped: 0,
                 server_receive_ns: 1_000_000_000,
                 server_send_ns: 1_012_300_000,
-                ..Default::default()
-            }),
+            },
         };
         let line = TrackingLine::from(&event);
         assert_eq!(
@@ -1293,17 +1374,17 @@ mod tests {
 
     #[test]
     fn a_session_lists_its_print_scale_corrections() {
-        let snapshot = v1::SessionSnapshot {
-            session_id: "default".into(),
-            print_scale: vec![v1::PrintScaleCorrection {
+        let snapshot = SessionSnapshot {
+            print_scale: vec![PrintScaleRecord {
                 marker: "calibrator_top".into(),
                 body_id: "calibrator".into(),
                 scale: 1.012,
                 uncertainty: 0.0005,
+                samples_used: 0,
                 device_id: "hl2-a".into(),
-                ..Default::default()
+                accepted_unix_ms: 0,
             }],
-            ..Default::default()
+            ..empty_session("default")
         };
         let text = SessionReport::from(&snapshot).to_text();
         assert!(
@@ -1316,10 +1397,9 @@ mod tests {
 
     #[test]
     fn an_empty_session_says_so_and_names_its_file() {
-        let snapshot = v1::SessionSnapshot {
-            session_id: "default".into(),
-            file: "/var/lib/surgnav/sessions/default.json".into(),
-            ..Default::default()
+        let snapshot = SessionSnapshot {
+            file: Some("/var/lib/surgnav/sessions/default.json".into()),
+            ..empty_session("default")
         };
         let text = SessionReport::from(&snapshot).to_text();
         assert!(text.contains("empty"), "{text}");
@@ -1331,21 +1411,18 @@ mod tests {
 
     #[test]
     fn a_session_lists_what_it_holds() {
-        let snapshot = v1::SessionSnapshot {
-            session_id: "or-2".into(),
-            calibrations: vec![v1::CalibrationResult {
-                calibration_id: "cal-1".into(),
-                tool_id: "pointer_50".into(),
-                method: v1::CalibrationMethod::Calibrator.into(),
-                tip_offset_mm: Some(v1::Vec3::default()),
-                ..Default::default()
-            }],
-            landmarks: vec![v1::LandmarkCapture {
+        let snapshot = SessionSnapshot {
+            calibrations: vec![calibration(Method::Calibrator)],
+            landmarks: vec![LandmarkRecord {
                 landmark_id: "nasion".into(),
-                tip_in_reference_mm: Some(v1::Vec3::default()),
-                ..Default::default()
+                tool_id: String::new(),
+                tip_in_reference_mm: [0.0; 3],
+                spread_mm: 0.0,
+                samples: 0,
+                device_id: String::new(),
+                fle: None,
             }],
-            ..Default::default()
+            ..empty_session("or-2")
         };
         let text = SessionReport::from(&snapshot).to_text();
         assert!(text.contains("pointer_50     calibrator"), "{text}");
@@ -1355,26 +1432,26 @@ mod tests {
 
     #[test]
     fn devices_table_shows_counters_and_server_latency() {
-        let response = v1::ListDevicesResponse {
-            devices: vec![v1::DeviceInfo {
-                device_id: "hl2-a".into(),
-                kind: v1::DeviceKind::Hololens2.into(),
-                session_id: "default".into(),
-                connected: true,
-                frames_received: 300,
-                frames_processed: 298,
-                round_trip_ms: 4.25,
-                latencies: vec![v1::StageLatency {
-                    stage: "server".into(),
-                    p50_us: 9_000,
-                    p95_us: 14_000,
-                    p99_us: 20_500,
-                    ..Default::default()
-                }],
-                ..Default::default()
+        let devices = [DeviceInfo {
+            device_id: "hl2-a".into(),
+            kind: DeviceKind::HoloLens2,
+            session_id: "default".into(),
+            connected: true,
+            frames_received: 300,
+            frames_processed: 298,
+            frames_dropped: 0,
+            frames_refused: 0,
+            round_trip_ms: 4.25,
+            latencies: vec![StageLatency {
+                stage: "server".into(),
+                p50_us: 9_000,
+                p95_us: 14_000,
+                p99_us: 20_500,
+                max_us: 0,
+                samples: 0,
             }],
-        };
-        let text = DevicesReport::from(&response).to_text();
+        }];
+        let text = DevicesReport::from(&devices[..]).to_text();
         let row = text.lines().nth(1).unwrap();
         assert!(row.starts_with("hl2-a"), "{row}");
         assert!(

@@ -1,0 +1,314 @@
+//! The control service's answers that have no domain type in `surgnav-core` (the server's
+//! identity, its session and device listings, a session or device snapshot, a tracking
+//! event), as plain values, and how they are read from the wire. Everything inside them
+//! that has a domain type is converted by `surgnav-proto`'s `TryFrom`s; only the fields that
+//! are these structs' own are read here.
+
+use surgnav_core::session::{
+    CalibrationRecord, CameraCalibrationStatus, DeviceRecord, LandmarkRecord, Phase,
+    PrintScaleRecord, PrintScaleStatus, RegistrationRecord, StepStatus, TimeOffsetStatus,
+    VerificationRecord,
+};
+use surgnav_core::update::TrackingUpdate;
+use surgnav_proto::convert::{ReceivedRegistration, calibration_phase};
+use surgnav_proto::{ConversionError, Fault, v1};
+
+/// Who the server is (`GetServerInfo`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServerInfo {
+    pub server_version: String,
+    pub protocol_version: u32,
+    pub application_name: String,
+    /// SHA-256 of the server's QUIC certificate, hex; empty when it runs no headset endpoint.
+    pub certificate_sha256: String,
+}
+
+impl From<&v1::ServerInfo> for ServerInfo {
+    fn from(w: &v1::ServerInfo) -> Self {
+        Self {
+            server_version: w.server_version.clone(),
+            protocol_version: w.protocol_version,
+            application_name: w.application_name.clone(),
+            certificate_sha256: w.certificate_sha256.clone(),
+        }
+    }
+}
+
+/// One session the server holds (`ListSessions`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SessionInfo {
+    pub session_id: String,
+    pub application_name: String,
+    /// The headsets in it now.
+    pub device_ids: Vec<String>,
+}
+
+impl From<&v1::SessionInfo> for SessionInfo {
+    fn from(w: &v1::SessionInfo) -> Self {
+        Self {
+            session_id: w.session_id.clone(),
+            application_name: w.application_name.clone(),
+            device_ids: w.device_ids.clone(),
+        }
+    }
+}
+
+/// What a headset says it is. A value this client does not know reads as `Unknown` (a
+/// listing shows it rather than failing).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceKind {
+    Unknown,
+    HoloLens2,
+    MagicLeap2,
+    Simulated,
+    Webcam,
+}
+
+impl DeviceKind {
+    /// As the JSON output names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceKind::Unknown => "unspecified",
+            DeviceKind::HoloLens2 => "hololens2",
+            DeviceKind::MagicLeap2 => "magic_leap2",
+            DeviceKind::Simulated => "simulated",
+            DeviceKind::Webcam => "webcam",
+        }
+    }
+
+    fn from_wire(value: i32) -> Self {
+        match v1::DeviceKind::try_from(value) {
+            Ok(v1::DeviceKind::Hololens2) => DeviceKind::HoloLens2,
+            Ok(v1::DeviceKind::MagicLeap2) => DeviceKind::MagicLeap2,
+            Ok(v1::DeviceKind::Simulated) => DeviceKind::Simulated,
+            Ok(v1::DeviceKind::Webcam) => DeviceKind::Webcam,
+            Ok(v1::DeviceKind::Unspecified) | Err(_) => DeviceKind::Unknown,
+        }
+    }
+}
+
+/// Latency of one server stage over recent frames (nearest-rank percentiles).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageLatency {
+    /// `receive`, `queue`, `pipeline`, `reply`, `server` (= queue + pipeline + reply).
+    pub stage: String,
+    pub p50_us: u64,
+    pub p95_us: u64,
+    pub p99_us: u64,
+    pub max_us: u64,
+    pub samples: u64,
+}
+
+/// One headset the server knows (`ListDevices`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceInfo {
+    pub device_id: String,
+    pub kind: DeviceKind,
+    pub session_id: String,
+    pub connected: bool,
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub frames_dropped: u64,
+    /// Over the size limit, malformed, aborted or stalled.
+    pub frames_refused: u64,
+    pub round_trip_ms: f64,
+    pub latencies: Vec<StageLatency>,
+}
+
+impl From<&v1::DeviceInfo> for DeviceInfo {
+    fn from(w: &v1::DeviceInfo) -> Self {
+        Self {
+            device_id: w.device_id.clone(),
+            kind: DeviceKind::from_wire(w.kind),
+            session_id: w.session_id.clone(),
+            connected: w.connected,
+            frames_received: w.frames_received,
+            frames_processed: w.frames_processed,
+            frames_dropped: w.frames_dropped,
+            frames_refused: w.frames_refused,
+            round_trip_ms: w.round_trip_ms,
+            latencies: w
+                .latencies
+                .iter()
+                .map(|l| StageLatency {
+                    stage: l.stage.clone(),
+                    p50_us: l.p50_us,
+                    p95_us: l.p95_us,
+                    p99_us: l.p99_us,
+                    max_us: l.max_us,
+                    samples: l.samples,
+                })
+                .collect(),
+        }
+    }
+}
+
+/// One headset's tracking update (`WatchTracking`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackingEvent {
+    pub device_id: String,
+    pub update: TrackingUpdate,
+}
+
+impl TryFrom<&v1::TrackingEvent> for TrackingEvent {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::TrackingEvent) -> Result<Self, ConversionError> {
+        let update = w.update.as_ref().ok_or_else(|| ConversionError {
+            field: "surgnav.v1.TrackingEvent.update".to_owned(),
+            fault: Fault::Missing,
+        })?;
+        Ok(Self {
+            device_id: w.device_id.clone(),
+            update: TrackingUpdate::try_from(update)?,
+        })
+    }
+}
+
+/// A landmark capture or a verification in progress. The wire sends it as a
+/// `CalibrationProgress` without a method, and without its landmark or which of the two it
+/// is, so it makes no [`StepStatus`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CaptureProgress {
+    pub step_id: String,
+    pub tool_id: String,
+    pub phase: Phase,
+    pub samples: u32,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub rotation_range_deg: f64,
+    pub device_id: Option<String>,
+}
+
+/// A step of a session in progress.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActiveStep {
+    /// Boxed: a step with its result is three times a capture's size.
+    Calibration(Box<StepStatus>),
+    Capture(CaptureProgress),
+}
+
+impl ActiveStep {
+    /// The tool the step follows.
+    pub fn tool_id(&self) -> &str {
+        match self {
+            ActiveStep::Calibration(status) => status.kind.tool_id(),
+            ActiveStep::Capture(capture) => &capture.tool_id,
+        }
+    }
+}
+
+impl TryFrom<&v1::CalibrationProgress> for ActiveStep {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::CalibrationProgress) -> Result<Self, ConversionError> {
+        if w.method != i32::from(v1::CalibrationMethod::Unspecified) {
+            return StepStatus::try_from(w).map(|s| ActiveStep::Calibration(Box::new(s)));
+        }
+        let phase = calibration_phase(w.phase, &w.failure).map_err(|fault| ConversionError {
+            field: "surgnav.v1.CalibrationProgress.phase".to_owned(),
+            fault,
+        })?;
+        Ok(ActiveStep::Capture(CaptureProgress {
+            step_id: w.calibration_id.clone(),
+            tool_id: w.tool_id.clone(),
+            phase,
+            samples: w.samples,
+            elapsed_s: w.elapsed_s,
+            duration_s: w.duration_s,
+            rotation_range_deg: w.rotation_range_deg,
+            device_id: (!w.device_id.is_empty()).then(|| w.device_id.clone()),
+        }))
+    }
+}
+
+/// What a session holds (`GetSession`, `SaveSession`, `LoadSession`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSnapshot {
+    pub session_id: String,
+    /// The session file on the server; `None` without a state directory.
+    pub file: Option<String>,
+    pub calibrations: Vec<CalibrationRecord>,
+    pub landmarks: Vec<LandmarkRecord>,
+    /// The registration in force, nudges included.
+    pub registration: Option<ReceivedRegistration>,
+    /// Computed, waiting to be accepted or rejected.
+    pub pending_registration: Option<RegistrationRecord>,
+    /// Every verification, in order.
+    pub verifications: Vec<VerificationRecord>,
+    /// Calibrations and captures in progress.
+    pub active: Vec<ActiveStep>,
+    /// Accepted marker print-scale corrections.
+    pub print_scale: Vec<PrintScaleRecord>,
+}
+
+fn all<'a, W: 'a, D>(items: &'a [W]) -> Result<Vec<D>, ConversionError>
+where
+    D: TryFrom<&'a W, Error = ConversionError>,
+{
+    items.iter().map(D::try_from).collect()
+}
+
+impl TryFrom<&v1::SessionSnapshot> for SessionSnapshot {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::SessionSnapshot) -> Result<Self, ConversionError> {
+        Ok(Self {
+            session_id: w.session_id.clone(),
+            file: (!w.file.is_empty()).then(|| w.file.clone()),
+            calibrations: all(&w.calibrations)?,
+            landmarks: all(&w.landmarks)?,
+            registration: w
+                .registration
+                .as_ref()
+                .map(ReceivedRegistration::try_from)
+                .transpose()?,
+            pending_registration: w
+                .pending_registration
+                .as_ref()
+                .map(RegistrationRecord::try_from)
+                .transpose()?,
+            verifications: all(&w.verifications)?,
+            active: all(&w.active)?,
+            print_scale: all(&w.print_scale)?,
+        })
+    }
+}
+
+/// A device's record with what the server adds to it (`GetDeviceRecord`, and accepting a
+/// device step): where it is kept and the device's latest steps since the server started.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceSnapshot {
+    pub record: DeviceRecord,
+    /// The device file; `None` without a state directory.
+    pub file: Option<String>,
+    pub camera_calibration: Option<CameraCalibrationStatus>,
+    pub time_offset_estimate: Option<TimeOffsetStatus>,
+    pub print_scale: Option<PrintScaleStatus>,
+}
+
+impl TryFrom<&v1::DeviceRecord> for DeviceSnapshot {
+    type Error = ConversionError;
+
+    fn try_from(w: &v1::DeviceRecord) -> Result<Self, ConversionError> {
+        Ok(Self {
+            record: DeviceRecord::try_from(w)?,
+            file: (!w.file.is_empty()).then(|| w.file.clone()),
+            camera_calibration: w
+                .camera_calibration
+                .as_ref()
+                .map(CameraCalibrationStatus::try_from)
+                .transpose()?,
+            time_offset_estimate: w
+                .time_offset_estimate
+                .as_ref()
+                .map(TimeOffsetStatus::try_from)
+                .transpose()?,
+            print_scale: w
+                .print_scale
+                .as_ref()
+                .map(PrintScaleStatus::try_from)
+                .transpose()?,
+        })
+    }
+}
