@@ -1,9 +1,10 @@
 //! The end-to-end demo: the edge server, simulated headsets and a scripted
 //! operator on one machine, through the real paths — QUIC with TLS and a
 //! pinned certificate for the headsets, gRPC with TLS and the operator token
-//! for the operator. Nothing is shortcut: frames are rendered by the
-//! synthetic camera, tracked by the server's pipeline, and every figure in
-//! the report is measured against the simulator's ground truth in this run.
+//! for the operator, through `surgnav`'s own client
+//! (`surgnav_operator::client`). Nothing is shortcut: frames are rendered by
+//! the synthetic camera, tracked by the server's pipeline, and every figure
+//! in the report is measured against the simulator's ground truth in this run.
 //!
 //! The procedure (ventricular catheter application):
 //! 1. pivot-calibrate the pointer (`pointer_80`) in a divot;
@@ -25,14 +26,16 @@ use clap::ValueEnum;
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use surgnav_config::Application;
+use surgnav_core::session::{
+    CalibrationRecord, LandmarkRecord, Method, Outcome, Phase, StepStatus,
+};
 use surgnav_hmd::client::{
     FrameSend, Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect,
 };
 use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::runner::camera_description;
 use surgnav_hmd::source::{CameraSpec, CapturedFrame};
-use surgnav_proto::v1;
-use surgnav_proto::v1::control_client::ControlClient;
+use surgnav_operator::client::{Client, ClientError, StartCalibration, StillCapture};
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::session::{SessionConfig, SessionHub};
@@ -42,7 +45,6 @@ use surgnav_sim::cli::SimArgs;
 use surgnav_sim::{ScenarioKind, Simulator};
 use tokio::task::JoinHandle;
 use tokio_util_free::Stop;
-use tonic::transport::Channel;
 use tracing::info;
 
 mod snapshot;
@@ -249,11 +251,11 @@ pub struct Report {
 }
 
 struct System {
-    control: ControlClient<Channel>,
+    /// The operator's client, as `surgnav` uses it (TLS, operator token).
+    control: Client,
     quic: SocketAddr,
     fingerprint: surgnav_proto::quic::Fingerprint,
     device_token: String,
-    operator_token: String,
     stop: Stop,
     tasks: Vec<JoinHandle<()>>,
     _state: tempfile::TempDir,
@@ -303,9 +305,10 @@ async fn start_system(application: &Application) -> anyhow::Result<System> {
             tracing::error!("control service: {e}");
         }
     }));
-    let control = surgnav_proto::control_client::connect(
+    let control = Client::connect_in_memory(
         &control_address.to_string(),
         identity.certificate().as_ref(),
+        &operator_token,
     )
     .await
     .context("connecting the operator to the control service")?;
@@ -314,7 +317,6 @@ async fn start_system(application: &Application) -> anyhow::Result<System> {
         quic,
         fingerprint,
         device_token,
-        operator_token,
         stop,
         tasks,
         _state: state,
@@ -322,24 +324,12 @@ async fn start_system(application: &Application) -> anyhow::Result<System> {
 }
 
 impl System {
-    fn request<T>(&self, message: T) -> tonic::Request<T> {
-        let mut request = tonic::Request::new(message);
-        if let Ok(value) = format!("Bearer {}", self.operator_token).parse() {
-            request.metadata_mut().insert("authorization", value);
-        }
-        request
-    }
-
     async fn shutdown(self) {
         self.stop.stop();
         for task in self.tasks {
             let _ = task.await;
         }
     }
-}
-
-fn grpc(status: tonic::Status) -> anyhow::Error {
-    anyhow!("{:?}: {}", status.code(), status.message())
 }
 
 /// The simulator of one scripted scenario: `seconds` of it at the demo's rate, with the demo's
@@ -656,24 +646,11 @@ fn label(truth: &surgnav_sim::FrameTruth, body: &str) -> Option<String> {
     truth.bodies.iter().find(|b| b.name == body)?.label.clone()
 }
 
-async fn watch_to_end(
-    control: &mut ControlClient<Channel>,
-    system: &System,
-    calibration_id: &str,
-) -> anyhow::Result<v1::CalibrationProgress> {
-    let mut stream = control
-        .watch_calibration(system.request(v1::CalibrationRef {
-            session_id: String::new(),
-            calibration_id: calibration_id.to_owned(),
-        }))
-        .await
-        .map_err(grpc)?
-        .into_inner();
-    let mut last = None;
-    while let Some(progress) = stream.message().await.map_err(grpc)? {
-        last = Some(progress);
-    }
-    last.ok_or_else(|| anyhow!("calibration {calibration_id}: no progress reported"))
+/// The default session's calibration `calibration_id` once it is done, failed or cancelled.
+async fn watch_to_end(control: &mut Client, calibration_id: &str) -> anyhow::Result<StepStatus> {
+    Ok(control
+        .follow_calibration("", calibration_id, |_| {})
+        .await?)
 }
 
 /// Runs a calibration while `headset` plays `sim`: the operator starts it before the first
@@ -684,9 +661,9 @@ async fn calibrate_during(
     headset: &mut SimHeadset,
     sim: Arc<Simulator>,
     pace: Pace,
-    request: v1::StartCalibration,
+    request: StartCalibration,
     start_when: impl Fn(&surgnav_sim::FrameTruth) -> bool,
-) -> anyhow::Result<(v1::CalibrationProgress, Vec<f64>)> {
+) -> anyhow::Result<(StepStatus, Vec<f64>)> {
     let tool_id = request.tool_id.clone();
     let mut tip_errors = Vec::new();
     let mut control = system.control.clone();
@@ -694,12 +671,8 @@ async fn calibrate_during(
     let mut playback = headset.playback(&sim, pace);
     while let Some(frame) = playback.next().await? {
         if calibration_id.is_none() && start_when(&frame.truth) {
-            let progress = control
-                .start_calibration(system.request(request.clone()))
-                .await
-                .map_err(grpc)?
-                .into_inner();
-            calibration_id = Some(progress.calibration_id);
+            let progress = control.start_calibration("", &request).await?;
+            calibration_id = Some(progress.step_id);
         }
         headset
             .exchange(frame, |update, truth| {
@@ -720,23 +693,27 @@ async fn calibrate_during(
         anyhow!("calibration of {tool_id}: the scenario ended before it could start")
     })?;
     // Its window closed on one of the frames sent, or it waits for the verdict.
-    let progress = watch_to_end(&mut control, system, &calibration_id).await?;
+    let progress = watch_to_end(&mut control, &calibration_id).await?;
     Ok((progress, tip_errors))
 }
 
-fn calibration_result(progress: &v1::CalibrationProgress) -> anyhow::Result<v1::CalibrationResult> {
-    progress.result.clone().ok_or_else(|| {
-        anyhow!(
+fn calibration_result(progress: &StepStatus) -> anyhow::Result<CalibrationRecord> {
+    match (&progress.outcome, &progress.phase) {
+        (Some(Outcome::Calibration(record)), _) => Ok(record.clone()),
+        (_, phase) => Err(anyhow!(
             "calibration {} of {} failed: {}",
-            progress.calibration_id,
-            progress.tool_id,
-            progress.failure
-        )
-    })
+            progress.step_id,
+            progress.kind.tool_id(),
+            match phase {
+                Phase::Failed(why) => why.as_str(),
+                _ => "",
+            }
+        )),
+    }
 }
 
 /// A landmark capture call in flight (it answers once the capture has finished).
-type CaptureTask = JoinHandle<Result<v1::LandmarkCapture, tonic::Status>>;
+type CaptureTask = JoinHandle<Result<LandmarkRecord, ClientError>>;
 
 /// How long a capture whose window has closed may take to answer before the next landmark's
 /// capture counts it as still running.
@@ -744,27 +721,15 @@ const CAPTURE_REPLY_GRACE: Duration = Duration::from_secs(5);
 
 /// Calls `CaptureLandmark` and returns once the server is collecting for it (or the call has
 /// already answered), so the capture sees the very next frame the headset sends.
-async fn start_capture(
-    system: &System,
-    request: tonic::Request<v1::CaptureLandmark>,
-) -> anyhow::Result<CaptureTask> {
-    let tool_id = request.get_ref().tool_id.clone();
+async fn start_capture(system: &System, capture: StillCapture) -> anyhow::Result<CaptureTask> {
+    let tool_id = capture.tool_id.clone().unwrap_or_default();
     let mut control = system.control.clone();
-    let task = tokio::spawn(async move {
-        control
-            .capture_landmark(request)
-            .await
-            .map(tonic::Response::into_inner)
-    });
+    let task = tokio::spawn(async move { control.capture_landmark("", &capture).await });
     let mut control = system.control.clone();
     let deadline = Instant::now() + ANSWER_TIMEOUT;
     while !task.is_finished() {
-        let session = control
-            .get_session(system.request(v1::GetSessionRequest::default()))
-            .await
-            .map_err(grpc)?
-            .into_inner();
-        if session.active.iter().any(|step| step.tool_id == tool_id) {
+        let session = control.get_session("").await?;
+        if session.active.iter().any(|step| step.tool_id() == tool_id) {
             break;
         }
         if Instant::now() > deadline {
@@ -852,11 +817,12 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         &mut headsets[0],
         Arc::clone(&sim),
         options.pace(),
-        v1::StartCalibration {
+        StartCalibration {
             tool_id: "pointer_80".to_owned(),
-            method: v1::CalibrationMethod::Pivot.into(),
-            duration_s: options.pivot_s * 0.8,
-            ..Default::default()
+            method: Method::Pivot,
+            hole: None,
+            duration_s: Some(options.pivot_s * 0.8),
+            device_id: None,
         },
         |_| true,
     )
@@ -897,12 +863,12 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
         &mut headsets[0],
         Arc::clone(&sim),
         options.pace(),
-        v1::StartCalibration {
+        StartCalibration {
             tool_id: "catheter".to_owned(),
-            method: v1::CalibrationMethod::Calibrator.into(),
-            calibrator_hole_id: hole.clone(),
-            duration_s: (options.calibrator_s / 3.0 * 0.35).max(0.8),
-            ..Default::default()
+            method: Method::Calibrator,
+            hole: Some(hole.clone()),
+            duration_s: Some((options.calibrator_s / 3.0 * 0.35).max(0.8)),
+            device_id: None,
         },
         move |truth| label(truth, "catheter").as_deref() == Some(hole_label.as_str()),
     )
@@ -964,7 +930,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
             (options.landmark_dwell_s * 0.3).max((min_samples + 4) as f64 / options.fps);
         // The operator waits for the hand to settle on a landmark before capturing it.
         let settle_frames = (options.landmark_dwell_s * 0.1 * options.fps).round() as usize;
-        let mut results: Vec<(String, Result<v1::LandmarkCapture, tonic::Status>)> = Vec::new();
+        let mut results: Vec<(String, Result<LandmarkRecord, ClientError>)> = Vec::new();
         let mut running: Option<(String, CaptureTask)> = None;
         // The landmark the pointer is on, and the frame it arrived on, until it is captured.
         let mut current: Option<String> = None;
@@ -988,22 +954,23 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
                             running = Some((previous, task));
                             results.push((
                                 landmark.clone(),
-                                Err(tonic::Status::aborted(
-                                    "skipped: the previous capture was still running",
-                                )),
+                                Err(ClientError::Status {
+                                    code: tonic::Code::Aborted,
+                                    message: "skipped: the previous capture was still running"
+                                        .to_owned(),
+                                }),
                             ));
                         }
                     }
                 }
                 if running.is_none() {
-                    let request = system.request(v1::CaptureLandmark {
+                    let capture = StillCapture {
                         landmark_id: landmark.clone(),
-                        tool_id: LANDMARK_POINTER.to_owned(),
-                        device_id: headsets[0].device_id.clone(),
-                        duration_s: capture_s,
-                        ..Default::default()
-                    });
-                    let task = start_capture(&system, request).await?;
+                        tool_id: Some(LANDMARK_POINTER.to_owned()),
+                        device_id: Some(headsets[0].device_id.clone()),
+                        duration_s: Some(capture_s),
+                    };
+                    let task = start_capture(&system, capture).await?;
                     running = Some((landmark, task));
                 }
             }
@@ -1017,45 +984,34 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
     for (landmark, result) in captures {
         match result {
             Ok(_) => report.landmarks_captured.push(landmark),
-            Err(status) => report
+            Err(error) => report
                 .landmarks_refused
-                .push((landmark, status.message().to_owned())),
+                .push((landmark, error.server_message())),
         }
     }
     let mut control = system.control.clone();
-    let computed = control
-        .compute_registration(system.request(v1::ComputeRegistration::default()))
-        .await;
+    let computed = control.compute_registration("").await;
     match computed {
-        Err(status) => report.registration_refused = Some(status.message().to_owned()),
+        Err(error) => report.registration_refused = Some(error.server_message()),
         Ok(registration) => {
-            let registration = registration.into_inner();
             control
-                .accept_registration(system.request(v1::RegistrationRef {
-                    session_id: String::new(),
-                    registration_id: registration.registration_id.clone(),
-                }))
-                .await
-                .map_err(grpc)?;
+                .accept_registration("", &registration.registration_id)
+                .await?;
             report.fre_mm = registration.fre_mm;
             report.held_out_tre_mm = registration
-                .predicted_tre
+                .targets
                 .iter()
-                .filter(|t| t.measured)
-                .map(|t| (t.target_id.clone(), t.measured_error_mm))
+                .filter_map(|t| Some((t.target_id.clone(), t.measured_error_mm?)))
                 .collect();
             report.predicted_tre_mm = Stat::of(
                 &registration
-                    .predicted_tre
+                    .targets
                     .iter()
                     .map(|t| t.predicted_tre_mm)
                     .collect::<Vec<_>>(),
             );
-            let reference_from_image: Isometry3<f64> = registration
-                .reference_from_image
-                .as_ref()
-                .ok_or_else(|| anyhow!("registration without a pose"))
-                .and_then(|t| Isometry3::try_from(t).map_err(|e| anyhow!("{e}")))?;
+            let reference_from_image: Isometry3<f64> =
+                registration.pose().map_err(|e| anyhow!("{e}"))?;
             let target_points: Vec<Point3<f64>> = application
                 .trajectories
                 .iter()
