@@ -39,7 +39,7 @@ check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a f
 # Protobuf only in surgnav-proto and the adapters at a transport: the operator's gRPC
 # service and the session adapter it shares with the headset commands, the QUIC stream
 # server, the headset's stream client and frame encoder, and the operator's gRPC client.
-wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client\.rs)'
+wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client(\.rs|/))'
 wire_users=$(git ls-files '*.rs' | grep -vE "$wire_adapters" | xargs grep -lE 'v1::|surgnav_proto::v1' || true)
 if [ -n "$wire_users" ]; then
   echo "invariant broken: protobuf used outside surgnav-proto and the named adapters: $(echo "$wire_users" | tr '\n' ' ')(convert at the adapter with surgnav-proto's TryFrom/From)" >&2
