@@ -19,7 +19,7 @@ use crate::reader::{Node, Table};
 use crate::schema::{
     Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
     Landmark, Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
-    TrackingPolicy, Trajectory,
+    TrackingPolicy, Trajectory, WearerPermissions, NudgeLimits,
 };
 
 /// Registration landmarks whose RMS distance from their best-fit line is below this are
@@ -75,6 +75,8 @@ fn unreachable_application(origin: &Path) -> Application {
         incisions: Vec::new(),
         capture: Capture::default(),
         camera_calibration_board: None,
+        wearer: WearerPermissions::default(),
+        nudge_limits: NudgeLimits::default(),
     }
 }
 
@@ -185,6 +187,8 @@ impl Builder<'_> {
         application.trajectories = self.trajectories(root.optional("trajectories"));
         application.incisions = self.incisions(root.optional("incisions"));
         application.capture = self.capture(root.optional("capture"));
+        application.wearer = self.wearer(root.optional("wearer"));
+        application.nudge_limits = self.nudge_limits(root.optional("nudge"));
         application.camera_calibration_board =
             self.charuco_board(root.optional("camera_calibration_board"));
         root.finish(&mut self.sink);
@@ -949,6 +953,50 @@ impl Builder<'_> {
             }
         });
         incisions
+    }
+
+    /// `[wearer]`: what a headset's wearer may command (each key true or false).
+    fn wearer(&mut self, node: Option<Node<'_, '_>>) -> WearerPermissions {
+        let mut wearer = WearerPermissions::default();
+        let Some(mut table) = node.and_then(|n| n.table(&mut self.sink)) else {
+            return wearer;
+        };
+        let sink = &mut self.sink;
+        for (key, slot) in [
+            ("calibrate", &mut wearer.calibrate),
+            ("capture", &mut wearer.capture),
+            ("device_steps", &mut wearer.device_steps),
+            ("undo_landmark", &mut wearer.undo_landmark),
+            ("compute_registration", &mut wearer.compute_registration),
+            ("decide_registration", &mut wearer.decide_registration),
+        ] {
+            if let Some(v) = table.optional(key).and_then(|n| n.boolean(sink)) {
+                *slot = v;
+            }
+        }
+        table.finish(sink);
+        wearer
+    }
+
+    /// `[nudge]`: bounds on manual positioning (positive numbers).
+    fn nudge_limits(&mut self, node: Option<Node<'_, '_>>) -> NudgeLimits {
+        let mut limits = NudgeLimits::default();
+        let Some(mut table) = node.and_then(|n| n.table(&mut self.sink)) else {
+            return limits;
+        };
+        let sink = &mut self.sink;
+        for (key, slot) in [
+            ("step_mm", &mut limits.step_mm),
+            ("step_deg", &mut limits.step_deg),
+            ("total_mm", &mut limits.total_mm),
+            ("total_deg", &mut limits.total_deg),
+        ] {
+            if let Some(v) = table.optional(key).and_then(|n| n.positive(sink)) {
+                *slot = v;
+            }
+        }
+        table.finish(sink);
+        limits
     }
 
     fn capture(&mut self, node: Option<Node<'_, '_>>) -> Capture {

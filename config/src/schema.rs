@@ -46,6 +46,60 @@ pub struct Application {
     /// The printed ChArUco board the headset cameras are calibrated on; `None`: the server's
     /// default board.
     pub camera_calibration_board: Option<CharucoBoard>,
+    /// What a headset's wearer may do from the headset (`[wearer]`).
+    pub wearer: WearerPermissions,
+    /// How far a manual nudge may move the registration (`[nudge]`).
+    pub nudge_limits: NudgeLimits,
+}
+
+/// What the wearer may command from a headset; the operator may do everything. By default
+/// only capture-type steps: the decisions on the registration stay with the operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WearerPermissions {
+    /// Tool calibrations (start and cancel).
+    pub calibrate: bool,
+    /// Landmark captures and tool verifications.
+    pub capture: bool,
+    /// Camera calibration and time offset of the wearer's own headset.
+    pub device_steps: bool,
+    pub undo_landmark: bool,
+    pub compute_registration: bool,
+    /// Accept, reject and nudge the registration.
+    pub decide_registration: bool,
+}
+
+impl Default for WearerPermissions {
+    fn default() -> Self {
+        Self {
+            calibrate: true,
+            capture: true,
+            device_steps: true,
+            undo_landmark: false,
+            compute_registration: false,
+            decide_registration: false,
+        }
+    }
+}
+
+/// Bounds on manual positioning: per nudge, and in all from the computed registration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NudgeLimits {
+    pub step_mm: f64,
+    pub step_deg: f64,
+    pub total_mm: f64,
+    pub total_deg: f64,
+}
+
+impl Default for NudgeLimits {
+    /// A nudge corrects a registration by a few millimetres; more is a new registration.
+    fn default() -> Self {
+        Self {
+            step_mm: 5.0,
+            step_deg: 5.0,
+            total_mm: 10.0,
+            total_deg: 10.0,
+        }
+    }
 }
 
 /// A printed ChArUco board: a chessboard of `squares_x × squares_y` squares with a marker of

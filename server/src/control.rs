@@ -24,6 +24,7 @@ use crate::auth::OperatorToken;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
 use crate::session::state::ErrorClass;
 use crate::session::wire::{self, CameraCalibrationWire, PrintScaleWire, TimeOffsetWire, WireStep};
+use crate::session::audit::Actor;
 use crate::session::{SessionError, SessionHub};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;
@@ -53,6 +54,7 @@ fn status(e: SessionError) -> Status {
         ErrorClass::NotFound => Status::not_found(message),
         ErrorClass::FailedPrecondition => Status::failed_precondition(message),
         ErrorClass::Unavailable => Status::unavailable(message),
+        ErrorClass::PermissionDenied => Status::permission_denied(message),
     }
 }
 
@@ -77,9 +79,9 @@ impl ControlService {
         }
     }
 
-    /// Serves the session calls from `hub`.
+    /// Serves the session calls from `hub`; every change is audited as the operator's.
     pub fn with_sessions(mut self, hub: SessionHub) -> Self {
-        self.sessions = Some(hub);
+        self.sessions = Some(hub.acting(Actor::Operator));
         self
     }
 
@@ -387,6 +389,41 @@ impl Control for ControlService {
             .load(&request.get_ref().session_id)
             .map(|s| Response::new(wire::session_snapshot(&s)))
             .map_err(status)
+    }
+
+    async fn start_case(
+        &self,
+        request: Request<v1::StartCaseRequest>,
+    ) -> Result<Response<v1::SessionSnapshot>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .start_case(&r.session_id, &r.case_id)
+            .map(|s| Response::new(wire::session_snapshot(&s)))
+            .map_err(status)
+    }
+
+    async fn resume_session(
+        &self,
+        request: Request<v1::ResumeSessionRequest>,
+    ) -> Result<Response<v1::SessionSnapshot>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .resume(&r.session_id, &r.case_id)
+            .map(|(s, _)| Response::new(wire::session_snapshot(&s)))
+            .map_err(status)
+    }
+
+    async fn get_audit(
+        &self,
+        request: Request<v1::GetAuditRequest>,
+    ) -> Result<Response<v1::AuditTrail>, Status> {
+        let entries = self
+            .sessions()?
+            .audit(&request.get_ref().session_id)
+            .map_err(status)?;
+        Ok(Response::new(v1::AuditTrail {
+            entries: entries.iter().map(wire::audit_entry).collect(),
+        }))
     }
 
     async fn get_device_record(

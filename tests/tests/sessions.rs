@@ -67,7 +67,40 @@ async fn a_wearers_commands_act_in_the_session_the_operator_sees() {
     let Some(v1::command_result::Outcome::Error(reason)) = result.outcome else {
         panic!("expected a refusal: {result:?}");
     };
-    assert!(reason.contains("too few point pairs"), "{reason}");
+    // The registration's decisions stay with the operator (the application's [wearer] table).
+    assert!(reason.contains("may not compute the registration"), "{reason}");
+    for (id, command) in [
+        (
+            10,
+            v1::headset_command::Command::NudgeRegistration(v1::NudgeRegistration::default()),
+        ),
+        (
+            11,
+            v1::headset_command::Command::AcceptRegistration(v1::RegistrationRef::default()),
+        ),
+        (
+            12,
+            v1::headset_command::Command::StartCalibration(v1::StartCalibration {
+                tool_id: "pointer_80".into(),
+                method: v1::CalibrationMethod::Pivot.into(),
+                device_id: "hl2-b".into(),
+                ..Default::default()
+            }),
+        ),
+    ] {
+        assert!(headset.send_command(v1::HeadsetCommand {
+            command_id: id,
+            command: Some(command),
+        }));
+        let result = command_result(&mut headset, id).await;
+        let Some(v1::command_result::Outcome::Error(reason)) = result.outcome else {
+            panic!("expected a refusal: {result:?}");
+        };
+        assert!(
+            reason.contains("may not") && (id != 12 || reason.contains("acts only on itself")),
+            "{reason}"
+        );
+    }
 
     // A calibration the wearer starts captures from the wearer's headset.
     assert!(headset.send_command(v1::HeadsetCommand {

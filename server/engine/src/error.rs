@@ -15,6 +15,8 @@ pub enum ErrorClass {
     FailedPrecondition,
     /// It took effect, or would, but could not be kept (storage).
     Unavailable,
+    /// The caller may not do this.
+    PermissionDenied,
 }
 
 /// What the application has, named in refusals of unknown names.
@@ -154,6 +156,45 @@ pub enum SessionError {
     #[error("{0}")]
     NotServed(&'static str),
 
+    /// The session was restored from its file and is not in force until resumed.
+    #[error("{}", match case_id {
+        Some(c) => format!("the session was restored from its file (case {c:?}) and is not in force: resume case {c:?} (surgnav session resume --case {c}) or start a new case"),
+        None => "the session was restored from a file without a case id and is not in force: start a new case (surgnav session start-case --case ID)".to_owned(),
+    })]
+    NotResumed { case_id: Option<String> },
+    #[error("{}", match kept {
+        Some(k) => format!("the restored session belongs to case {k:?}, not {given:?}: nothing was resumed"),
+        None => format!("the restored session has no case id, so it cannot be resumed as case {given:?}: start a new case"),
+    })]
+    WrongCase { kept: Option<String>, given: String },
+    #[error("the session is not held: there is nothing to resume")]
+    NothingToResume,
+    #[error("{}", if *accepted_unix_ms == 0 {
+        "the restored registration has no accept time (an older server wrote it): register again in a new case".to_owned()
+    } else {
+        format!("the restored registration (accepted at {accepted_unix_ms} unix ms) is older than the expiry of {:.1} h: register again in a new case", expiry_s / 3600.0)
+    })]
+    RegistrationExpired { accepted_unix_ms: u64, expiry_s: f64 },
+    #[error("{} would move the registration {moved_mm:.1} mm and turn it {turned_deg:.1}°, over the limit of {limit_mm} mm and {limit_deg}°{}; nothing changed",
+        if *in_all { "in all, this nudge" } else { "this nudge" },
+        if *in_all { " from the computed registration (register again instead)" } else { " per nudge" })]
+    NudgeTooLarge {
+        moved_mm: f64,
+        turned_deg: f64,
+        limit_mm: f64,
+        limit_deg: f64,
+        /// Over the limit in all (from the computed registration) rather than per nudge.
+        in_all: bool,
+    },
+    /// The wearer may not do this from a headset (the application's `[wearer]` table).
+    #[error("a headset's wearer may not {action}: the operator does it (the application's [wearer] table allows it per action)")]
+    WearerNotAllowed { action: &'static str },
+    /// A headset acts only on itself.
+    #[error("headset {sender:?} may not act on headset {named:?}: a headset acts only on itself")]
+    OtherDevice { sender: String, named: String },
+    #[error("steps {step_ids:?} are running: cancel them or wait")]
+    StepsRunning { step_ids: Vec<String> },
+
     #[error("this server keeps no state directory")]
     NoStateDirectory,
     /// `what` took effect for this run but was not kept.
@@ -179,6 +220,8 @@ impl SessionError {
             | E::UnknownDevice { .. }
             | E::NoDeviceStep { .. }
             | E::NoSavedFile { .. } => ErrorClass::NotFound,
+            E::WrongCase { .. } => ErrorClass::InvalidArgument,
+            E::WearerNotAllowed { .. } | E::OtherDevice { .. } => ErrorClass::PermissionDenied,
             E::ToolBusy { .. }
             | E::NotCalibrated { .. }
             | E::NeedsPivot { .. }
@@ -192,6 +235,11 @@ impl SessionError {
             | E::Transition(_)
             | E::Refused { .. }
             | E::NotServed(_)
+            | E::NotResumed { .. }
+            | E::NudgeTooLarge { .. }
+            | E::NothingToResume
+            | E::RegistrationExpired { .. }
+            | E::StepsRunning { .. }
             | E::NoStateDirectory => ErrorClass::FailedPrecondition,
             E::NotKept { .. } => ErrorClass::Unavailable,
         }

@@ -41,7 +41,7 @@ use surgnav_core::registration::paired_point::{
 
 use crate::tip::body_from_tip;
 use surgnav_core::session::{
-    ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
+    ActiveRegistration, CalibrationRecord, CaseRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
     PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
     StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
 };
@@ -69,7 +69,12 @@ pub struct SessionConfig {
     /// session: it moves all landmark captures alike, which FRE cannot see, so the predicted
     /// TRE carries it (with each capture's own noise; `surgnav_core::registration::fle_model`).
     pub intrinsics_uncertainty: IntrinsicsUncertainty,
+    /// A restored registration older than this is not resumed, s (`None`: no limit).
+    pub registration_expiry_s: Option<f64>,
 }
+
+/// A registration kept a day is not resumed by default: register again.
+pub const DEFAULT_REGISTRATION_EXPIRY_S: f64 = 24.0 * 3600.0;
 
 /// See [`SessionConfig::intrinsics_uncertainty`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -104,6 +109,7 @@ impl Default for SessionConfig {
             capture: CaptureConfig::default(),
             registration: RegistrationConfig::default(),
             intrinsics_uncertainty: IntrinsicsUncertainty::default(),
+            registration_expiry_s: Some(DEFAULT_REGISTRATION_EXPIRY_S),
         }
     }
 }
@@ -203,6 +209,34 @@ pub struct NavigationSession {
     step_order: Vec<String>,
     next_id: u64,
     version: u64,
+    /// Restored from its file and not yet resumed by the operator: nothing of the record is in
+    /// force (no calibrated tips, no registration, no print scale) and nothing changes.
+    held: bool,
+}
+
+/// What the operator resumed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resumed {
+    pub case_id: String,
+    /// When the registration now in force was accepted (`None`: none is).
+    pub registration_accepted_unix_ms: Option<u64>,
+    pub calibrations: usize,
+    pub landmarks: usize,
+}
+
+impl std::fmt::Display for Resumed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "resumed case {:?}", self.case_id)?;
+        match self.registration_accepted_unix_ms {
+            Some(ms) => write!(f, ", registration accepted at {ms} (unix ms)")?,
+            None => write!(f, ", no registration")?,
+        }
+        write!(
+            f,
+            ", {} tool calibrations, {} landmark captures",
+            self.calibrations, self.landmarks
+        )
+    }
 }
 
 /// Finished steps kept for their results.
@@ -222,7 +256,83 @@ impl NavigationSession {
             step_order: Vec::new(),
             next_id: 1,
             version: 1,
+            held: false,
         }
+    }
+
+    /// Whether the session was restored from its file and waits for the operator to resume it.
+    pub fn is_held(&self) -> bool {
+        self.held
+    }
+
+    /// The case the session belongs to.
+    pub fn case(&self) -> Option<&CaseRecord> {
+        self.record.case.as_ref()
+    }
+
+    /// Refuses a change while the session is held.
+    fn in_force(&self) -> Result<(), SessionError> {
+        if self.held {
+            return Err(SessionError::NotResumed {
+                case_id: self.record.case.as_ref().map(|c| c.case_id.clone()),
+            });
+        }
+        Ok(())
+    }
+
+    /// Starts a new case: what the session held or had in force is dropped (returned, for the
+    /// caller to archive) and the session starts empty for `case`. Refused while a step runs.
+    pub fn start_case(&mut self, case: CaseRecord) -> Result<SessionRecord, SessionError> {
+        if case.case_id.trim().is_empty() {
+            return Err(SessionError::field("case_id", "missing (name the case)"));
+        }
+        let running: Vec<String> = self.active_steps().into_iter().map(|s| s.step_id).collect();
+        if !running.is_empty() {
+            return Err(SessionError::StepsRunning { step_ids: running });
+        }
+        let mut record = SessionRecord::empty(&self.session_id, &self.application.name);
+        record.case = Some(case);
+        let previous = std::mem::replace(&mut self.record, record);
+        self.pending = None;
+        self.manual = None;
+        self.held = false;
+        self.version += 1;
+        Ok(previous)
+    }
+
+    /// Puts a held session back in force for the case it belongs to: refused for another case,
+    /// and when its registration is older than the configured expiry (or of unknown age).
+    pub fn resume(&mut self, case_id: &str, now_unix_ms: u64) -> Result<Resumed, SessionError> {
+        if !self.held {
+            return Err(SessionError::NothingToResume);
+        }
+        let kept = self.record.case.as_ref().map(|c| c.case_id.clone());
+        if kept.as_deref() != Some(case_id) {
+            return Err(SessionError::WrongCase {
+                kept,
+                given: case_id.to_owned(),
+            });
+        }
+        let accepted = self.record.registration.as_ref().map(|a| a.accepted_unix_ms);
+        if let (Some(accepted_unix_ms), Some(expiry_s)) =
+            (accepted, self.config.registration_expiry_s)
+        {
+            let age_s = now_unix_ms.saturating_sub(accepted_unix_ms) as f64 / 1000.0;
+            if accepted_unix_ms == 0 || age_s > expiry_s {
+                return Err(SessionError::RegistrationExpired {
+                    accepted_unix_ms,
+                    expiry_s,
+                });
+            }
+        }
+        self.held = false;
+        self.version += 1;
+        Ok(Resumed {
+            case_id: case_id.to_owned(),
+            registration_accepted_unix_ms: accepted,
+            calibrations: self.record.calibrations.len(),
+            landmarks: self.record.landmarks.len(),
+        })
     }
 
     pub fn session_id(&self) -> &str {
@@ -243,9 +353,16 @@ impl NavigationSession {
         self.pending.as_ref()
     }
 
-    /// Replaces what the session keeps with a saved record, after checking
-    /// it against this application. On error nothing changes.
-    pub fn restore(&mut self, record: SessionRecord) -> Result<(), SessionError> {
+    /// Replaces what the session keeps with a saved record, after checking it against this
+    /// application (`application_digest`: the digest of its files now; a record of a case
+    /// started with other files is refused, naming what changed). The restored session is
+    /// held, not in force, until the operator resumes it for its case. On error nothing
+    /// changes.
+    pub fn restore(
+        &mut self,
+        record: SessionRecord,
+        application_digest: &BTreeMap<String, String>,
+    ) -> Result<(), SessionError> {
         let invalid = |reason: String| SessionError::BadSessionFile { reason };
         if record.schema != SESSION_FILE_SCHEMA {
             return Err(invalid(format!(
@@ -258,6 +375,16 @@ impl NavigationSession {
                 "it belongs to application {:?}, this server runs {:?}",
                 record.application_name, self.application.name
             )));
+        }
+        if let Some(case) = &record.case {
+            let changes = case.changes(application_digest);
+            if !changes.is_empty() {
+                return Err(invalid(format!(
+                    "the application changed since case {:?} started ({}); what the case established does not apply to it",
+                    case.case_id,
+                    changes.join("; ")
+                )));
+            }
         }
         for (tool_id, calibration) in &record.calibrations {
             if self.application.tool(tool_id).is_none() || calibration.tool_id != *tool_id {
@@ -327,12 +454,30 @@ impl NavigationSession {
         };
         self.manual = manual;
         self.pending = None;
+        self.held = true;
         self.version += 1;
         Ok(())
     }
 
-    /// What the headsets' pipelines apply.
+    /// What the headsets' pipelines apply: while the session is held, only what the
+    /// application itself defines (design tips), no registration and no print scale.
     pub fn navigation(&self) -> Navigation {
+        if self.held {
+            return Navigation {
+                version: self.version,
+                body_from_tip: self
+                    .application
+                    .tools
+                    .iter()
+                    .filter_map(|tool| {
+                        let (tip, shaft) = self.design_tip_and_shaft(&tool.name)?;
+                        Some((tool.name.clone(), body_from_tip(tip, shaft.as_ref())))
+                    })
+                    .collect(),
+                registration: None,
+                marker_scale: BTreeMap::new(),
+            };
+        }
         let body_from_tip = self
             .application
             .tools
@@ -379,6 +524,7 @@ impl NavigationSession {
         device_id: Option<&str>,
         now_ns: i64,
     ) -> Result<StepStatus, SessionError> {
+        self.in_force()?;
         let tool_id = kind.tool_id().to_owned();
         let tool = self.application.tool(&tool_id).ok_or_else(|| {
             SessionError::unknown(
@@ -910,6 +1056,7 @@ impl NavigationSession {
 
     /// Drops a landmark capture (the last one when `landmark_id` is `None`).
     pub fn undo_landmark(&mut self, landmark_id: Option<&str>) -> Result<String, SessionError> {
+        self.in_force()?;
         let index = match landmark_id {
             None => self.record.landmarks.len().checked_sub(1),
             Some(id) => self
@@ -928,6 +1075,7 @@ impl NavigationSession {
     /// other captured landmarks measure the error at held-out points. The
     /// result is pending until accepted; what is in force stays.
     pub fn compute_registration(&mut self) -> Result<RegistrationRecord, SessionError> {
+        self.in_force()?;
         let reference_body = self.patient_reference()?;
         let mut image = Vec::new();
         let mut reference = Vec::new();
@@ -1028,6 +1176,7 @@ impl NavigationSession {
         &mut self,
         corrections: Vec<surgnav_core::session::PrintScaleRecord>,
     ) -> Result<(), SessionError> {
+        self.in_force()?;
         for c in &corrections {
             if self.application.marker(&c.marker).is_none() {
                 return Err(SessionError::unknown(
@@ -1053,11 +1202,13 @@ impl NavigationSession {
         Ok(())
     }
 
-    /// Puts the pending registration in force.
+    /// Puts the pending registration in force, accepted at `now_unix_ms`.
     pub fn accept_registration(
         &mut self,
         registration_id: &str,
+        now_unix_ms: u64,
     ) -> Result<RegistrationRecord, SessionError> {
+        self.in_force()?;
         let pending = self.take_pending(registration_id)?;
         let pose = pending.pose().map_err(|reason| SessionError::Refused {
             what: "registration",
@@ -1069,6 +1220,7 @@ impl NavigationSession {
             registration: record.clone(),
             reference_from_image: pose_to_row_major(&pose),
             undo: Vec::new(),
+            accepted_unix_ms: now_unix_ms,
         });
         self.manual = Some(ManualPositioning::new(pose));
         self.version += 1;
@@ -1078,6 +1230,7 @@ impl NavigationSession {
     /// Discards the pending registration, or, when `registration_id` names
     /// the one in force, withdraws it (the model is no longer shown).
     pub fn reject_registration(&mut self, registration_id: &str) -> Result<(), SessionError> {
+        self.in_force()?;
         if self
             .pending
             .as_ref()
@@ -1120,6 +1273,7 @@ impl NavigationSession {
 
     /// Adjusts the registration in force by hand (or undoes the last nudge).
     pub fn nudge(&mut self, nudge: Nudge) -> Result<ActiveRegistration, SessionError> {
+        self.in_force()?;
         let centre_mm = self.registration_centre();
         let (Some(manual), Some(active)) =
             (self.manual.as_mut(), self.record.registration.as_mut())
@@ -1149,10 +1303,50 @@ impl NavigationSession {
                 frame: AdjustmentFrame::Model,
             }),
         };
+        let limits = self.application.nudge_limits;
         if let Some(adjustment) = adjustment {
+            let (step_mm, step_deg) = match nudge {
+                Nudge::SixDof(delta) => (
+                    delta.translation.vector.norm(),
+                    delta.rotation.angle().to_degrees(),
+                ),
+                Nudge::Translate { distance_mm, .. } => (distance_mm.abs(), 0.0),
+                Nudge::Rotate { angle_deg, .. } => (0.0, angle_deg.abs()),
+                Nudge::Undo => (0.0, 0.0),
+            };
+            if !(step_mm <= limits.step_mm && step_deg <= limits.step_deg) {
+                return Err(SessionError::NudgeTooLarge {
+                    moved_mm: step_mm,
+                    turned_deg: step_deg,
+                    limit_mm: limits.step_mm,
+                    limit_deg: limits.step_deg,
+                    in_all: false,
+                });
+            }
             manual
                 .apply(&adjustment)
                 .map_err(|e| SessionError::field("nudge", format!("refused: {e}")))?;
+            // In all, measured at the registration landmarks' centre against the computed pose.
+            let computed = active
+                .registration
+                .pose()
+                .map_err(|reason| SessionError::Refused {
+                    what: "nudge",
+                    reason,
+                })?;
+            let now = manual.reference_from_image();
+            let moved_mm = (now * centre_mm - computed * centre_mm).norm();
+            let turned_deg = computed.rotation.angle_to(&now.rotation).to_degrees();
+            if !(moved_mm <= limits.total_mm && turned_deg <= limits.total_deg) {
+                manual.undo();
+                return Err(SessionError::NudgeTooLarge {
+                    moved_mm,
+                    turned_deg,
+                    limit_mm: limits.total_mm,
+                    limit_deg: limits.total_deg,
+                    in_all: true,
+                });
+            }
         }
         let previous = active.reference_from_image;
         let current = pose_to_row_major(&manual.reference_from_image());
@@ -1193,19 +1387,28 @@ impl NavigationSession {
 
     /// The tip (tool body frame, mm) and shaft of a tool: calibrated, else by design.
     fn tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Shaft3>)> {
-        let tool = self.application.tool(tool_id)?;
-        let design_shaft = match &tool.shaft {
-            Shaft::Design { direction_in_body } => Some(*direction_in_body),
-            _ => None,
-        };
         if let Some(calibration) = self.record.calibrations.get(tool_id) {
             return Some((
                 calibration.tip_offset(),
-                calibration.shaft().or(design_shaft),
+                calibration.shaft().or(self.design_shaft(tool_id)),
             ));
         }
-        match &tool.tip {
-            Tip::Design { tip_in_body_mm } => Some((tip_in_body_mm.coords, design_shaft)),
+        self.design_tip_and_shaft(tool_id)
+    }
+
+    fn design_shaft(&self, tool_id: &str) -> Option<Shaft3> {
+        match &self.application.tool(tool_id)?.shaft {
+            Shaft::Design { direction_in_body } => Some(*direction_in_body),
+            _ => None,
+        }
+    }
+
+    /// The tip and shaft the application gives a tool (`None` for a tip to calibrate).
+    fn design_tip_and_shaft(&self, tool_id: &str) -> Option<(Vector3<f64>, Option<Shaft3>)> {
+        match &self.application.tool(tool_id)?.tip {
+            Tip::Design { tip_in_body_mm } => {
+                Some((tip_in_body_mm.coords, self.design_shaft(tool_id)))
+            }
             Tip::Calibrate(_) => None,
         }
     }

@@ -1,8 +1,9 @@
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use surgnav_core::manual::Axis;
-use surgnav_core::session::{Method, Nudge, Outcome, Phase, StepKind};
+use surgnav_core::session::{CaseRecord, Method, Nudge, Outcome, Phase, SessionRecord, StepKind};
 
 use super::*;
 
@@ -574,7 +575,7 @@ fn registration_from_captured_landmarks_recovers_the_patient_pose() {
     );
     // Pending: nothing is shown until it is accepted.
     assert!(s.navigation().registration.is_none());
-    let accepted = s.accept_registration(&pending.registration_id).unwrap();
+    let accepted = s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
     assert!(accepted.accepted);
     let (body, reference_from_image) = s.navigation().registration.unwrap();
     assert_eq!(body, "head_reference");
@@ -656,7 +657,7 @@ fn too_few_landmarks_refuse_registration_and_keep_the_one_in_force() {
     let mut s = session();
     let patient = patient();
     let first = registered(&mut s, &patient);
-    s.accept_registration(&first.registration_id).unwrap();
+    s.accept_registration(&first.registration_id, ACCEPTED_MS).unwrap();
     let before = s.navigation();
     for _ in 0..5 {
         s.undo_landmark(None).unwrap();
@@ -675,7 +676,7 @@ fn nudges_move_the_registration_and_undo_restores_it() {
     let mut s = session();
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
     let (_, before) = s.navigation().registration.unwrap();
     let active = s
         .nudge(Nudge::Translate {
@@ -705,10 +706,10 @@ fn rejecting_a_pending_registration_keeps_the_one_in_force() {
     let mut s = session();
     let patient = patient();
     let first = registered(&mut s, &patient);
-    s.accept_registration(&first.registration_id).unwrap();
+    s.accept_registration(&first.registration_id, ACCEPTED_MS).unwrap();
     let before = s.navigation();
     let second = s.compute_registration().unwrap();
-    assert!(s.accept_registration("reg-999").is_err());
+    assert!(s.accept_registration("reg-999", ACCEPTED_MS).is_err());
     s.reject_registration(&second.registration_id).unwrap();
     assert_eq!(s.navigation(), before);
     assert!(s.pending_registration().is_none());
@@ -719,7 +720,7 @@ fn verification_reports_the_tip_error_against_the_tolerance() {
     let mut s = session();
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
     let vertex = s
         .application
         .landmarks
@@ -772,7 +773,7 @@ fn a_tools_own_verification_tolerance_comes_before_the_servers() {
     let mut s = NavigationSession::new("or-1", Arc::new(app), SessionConfig::default());
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
     let vertex = s
         .application
         .landmarks
@@ -814,10 +815,11 @@ fn a_tools_own_verification_tolerance_comes_before_the_servers() {
 #[test]
 fn a_saved_record_restores_what_the_session_established() {
     let mut s = session();
+    s.start_case(case("case-1")).unwrap();
     let patient = patient();
     run_pivot(&mut s, "hmd-a", Vector3::new(0.0, -150.0, -5.0), 0);
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
     s.nudge(Nudge::Translate {
         axis: Axis::Y,
         distance_mm: 1.0,
@@ -828,8 +830,24 @@ fn a_saved_record_restores_what_the_session_established() {
 
     let mut restarted = session();
     restarted
-        .restore(serde_json::from_str(&text).unwrap())
+        .restore(serde_json::from_str(&text).unwrap(), &digest())
         .unwrap();
+    // Restored, not in force: no registration, no calibrated tip, and nothing changes.
+    assert!(restarted.is_held());
+    let held = restarted.navigation();
+    assert!(held.registration.is_none());
+    assert!(!held.body_from_tip.contains_key("pointer_80"), "{:?}", held.body_from_tip.keys());
+    assert!(matches!(
+        restarted.compute_registration(),
+        Err(SessionError::NotResumed { case_id: Some(c) }) if c == "case-1"
+    ));
+    assert!(matches!(
+        restarted.resume("case-2", ACCEPTED_MS + 1_000),
+        Err(SessionError::WrongCase { .. })
+    ));
+    let resumed = restarted.resume("case-1", ACCEPTED_MS + 1_000).unwrap();
+    assert_eq!(resumed.registration_accepted_unix_ms, Some(ACCEPTED_MS));
+    assert!(resumed.to_string().contains("resumed case \"case-1\""), "{resumed}");
     let (a, b) = (s.navigation(), restarted.navigation());
     assert_eq!(
         a.body_from_tip.keys().collect::<Vec<_>>(),
@@ -856,7 +874,7 @@ fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
     record
         .calibrations
         .insert("scalpel".to_owned(), calibration);
-    let error = s.restore(record).unwrap_err();
+    let error = s.restore(record, &digest()).unwrap_err();
     assert!(
         matches!(&error, SessionError::BadSessionFile { reason } if reason.contains("calibrations.scalpel")),
         "{error:?}"
@@ -899,9 +917,12 @@ fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines(
     assert_eq!(navigation.marker_scale.get("calibrator_top"), Some(&1.01));
     assert_eq!(navigation.marker_scale.len(), 2);
     // Kept in the session file's record: a restored session applies it again.
-    let saved = s.record().clone();
+    let mut saved = s.record().clone();
+    saved.case = Some(case("case-1"));
     let mut restored = session();
-    restored.restore(saved).unwrap();
+    restored.restore(saved, &digest()).unwrap();
+    assert!(restored.navigation().marker_scale.is_empty(), "held: not in force");
+    restored.resume("case-1", ACCEPTED_MS).unwrap();
     assert_eq!(restored.navigation().marker_scale, navigation.marker_scale);
 }
 
@@ -1013,4 +1034,129 @@ fn captures_without_camera_measurements_fall_back_to_fitzpatrick_west_maurer() {
         pending.tre_model
     );
     assert_eq!(pending.expected_fre_mm, None);
+}
+
+/// When the session's registrations are accepted in these tests, unix ms.
+const ACCEPTED_MS: u64 = 1_800_000_000_000;
+
+fn digest() -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("application app.toml".to_owned(), "aa".to_owned()),
+        ("landmarks".to_owned(), "bb".to_owned()),
+    ])
+}
+
+fn case(case_id: &str) -> CaseRecord {
+    CaseRecord {
+        case_id: case_id.to_owned(),
+        started_unix_ms: ACCEPTED_MS,
+        application_digest: digest(),
+    }
+}
+
+/// A registered case, saved: its record.
+fn saved_case(case_id: &str) -> SessionRecord {
+    let mut s = session();
+    s.start_case(case(case_id)).unwrap();
+    let pending = registered(&mut s, &patient());
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
+    s.record().clone()
+}
+
+#[test]
+fn a_case_whose_application_files_changed_is_not_restored_and_says_which() {
+    let record = saved_case("case-7");
+    let mut changed = digest();
+    changed.insert("landmarks".to_owned(), "cc".to_owned());
+    let mut s = session();
+    let before = s.navigation();
+    let error = s.restore(record, &changed).unwrap_err();
+    assert!(
+        matches!(&error, SessionError::BadSessionFile { reason } if reason.contains("landmarks changed") && reason.contains("case-7")),
+        "{error:?}"
+    );
+    assert!(!s.is_held());
+    assert_eq!(s.navigation(), before);
+}
+
+#[test]
+fn an_expired_or_undated_registration_is_not_resumed() {
+    let record = saved_case("case-8");
+    let mut s = session();
+    s.restore(record.clone(), &digest()).unwrap();
+    let a_day_later = ACCEPTED_MS + 25 * 3600 * 1000;
+    assert!(matches!(
+        s.resume("case-8", a_day_later),
+        Err(SessionError::RegistrationExpired { accepted_unix_ms: ACCEPTED_MS, .. })
+    ));
+    assert!(s.is_held() && s.navigation().registration.is_none());
+    let mut undated = record;
+    if let Some(active) = undated.registration.as_mut() {
+        active.accepted_unix_ms = 0;
+    }
+    let mut s = session();
+    s.restore(undated, &digest()).unwrap();
+    assert!(matches!(
+        s.resume("case-8", ACCEPTED_MS),
+        Err(SessionError::RegistrationExpired { accepted_unix_ms: 0, .. })
+    ));
+}
+
+#[test]
+fn a_new_case_starts_empty_and_returns_what_the_old_one_had() {
+    let record = saved_case("case-9");
+    let mut s = session();
+    s.restore(record.clone(), &digest()).unwrap();
+    let previous = s.start_case(case("case-10")).unwrap();
+    assert_eq!(previous.registration, record.registration);
+    assert!(!s.is_held());
+    assert!(s.record().registration.is_none() && s.record().landmarks.is_empty());
+    assert_eq!(s.case().map(|c| c.case_id.as_str()), Some("case-10"));
+    assert!(matches!(s.resume("case-10", ACCEPTED_MS), Err(SessionError::NothingToResume)));
+    assert!(matches!(
+        s.start_case(case(" ")),
+        Err(SessionError::InvalidField { field, .. }) if field == "case_id"
+    ));
+}
+
+#[test]
+fn nudges_are_bounded_per_call_and_in_all_and_a_refused_one_changes_nothing() {
+    let mut s = session();
+    let pending = registered(&mut s, &patient());
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
+    let before = s.navigation();
+    let metre = s.nudge(Nudge::Translate {
+        axis: Axis::X,
+        distance_mm: 1000.0,
+    });
+    assert!(
+        matches!(metre, Err(SessionError::NudgeTooLarge { in_all: false, .. })),
+        "{metre:?}"
+    );
+    assert_eq!(s.navigation(), before);
+    // 4 mm steps are allowed one by one until they add up past the 10 mm in all.
+    for _ in 0..2 {
+        s.nudge(Nudge::Translate {
+            axis: Axis::X,
+            distance_mm: 4.0,
+        })
+        .unwrap();
+    }
+    let third = s.nudge(Nudge::Translate {
+        axis: Axis::X,
+        distance_mm: 4.0,
+    });
+    assert!(
+        matches!(third, Err(SessionError::NudgeTooLarge { in_all: true, moved_mm, .. }) if (moved_mm - 12.0).abs() < 1e-6),
+        "{third:?}"
+    );
+    assert_eq!(s.record().registration.as_ref().unwrap().undo.len(), 2);
+    // Back the other way is fine.
+    s.nudge(Nudge::Translate {
+        axis: Axis::X,
+        distance_mm: -4.0,
+    })
+    .unwrap();
 }

@@ -151,6 +151,8 @@ fn application(name: &str, bodies: Vec<RigidBody>, tools: Vec<Tool>) -> Applicat
         incisions: Vec::new(),
         capture: Capture::default(),
         camera_calibration_board: None,
+        wearer: surgnav_config::WearerPermissions::default(),
+        nudge_limits: surgnav_config::NudgeLimits::default(),
     }
 }
 

@@ -188,7 +188,11 @@ impl SessionHub {
                         accepted_unix_ms: now,
                     })
                     .collect();
-                self.change_session(&session_id, |s| s.accept_print_scale(records))?;
+                let action = format!(
+                    "accept print scale {} of body {} (device {device_id})",
+                    estimate.scale, estimate.body_id
+                );
+                self.change_session(&session_id, action, |s| s.accept_print_scale(records))?;
                 info!(device = device_id, body = %estimate.body_id, scale = estimate.scale,
                     "print scale accepted: the body's markers are tracked with corrected edges");
                 Ok(())

@@ -14,7 +14,7 @@ use surgnav_config::Application;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::session::{
-    ActiveRegistration, CalibrationRecord, CaptureLandmark, LandmarkRecord, Method, Nudge, Outcome,
+    ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method, Nudge, Outcome,
     Phase, RegistrationRecord, SessionRecord, StartCalibration, StepKind, StepStatus,
     VerificationRecord,
 };
@@ -25,8 +25,9 @@ use tracing::{error, info, warn};
 
 use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
 use super::state::{
-    CameraObservation, NavigationSession, Observation, SessionConfig, SessionError,
+    CameraObservation, NavigationSession, Observation, Resumed, SessionConfig, SessionError,
 };
+use super::audit::{Actor, AuditEntry, AuditLog, record_digest};
 use super::store::SessionStore;
 use crate::devices::DeviceRegistry;
 use crate::pipeline::{Pipeline, PipelineError};
@@ -44,6 +45,8 @@ pub struct SessionCell {
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
+    /// Who changed what ([`super::audit`]).
+    audit: Mutex<AuditLog>,
     clock: UnixClock,
 }
 
@@ -52,24 +55,62 @@ impl SessionCell {
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
+    fn saved_digest(&self) -> Option<String> {
+        self.saved
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .as_ref()
+            .map(record_digest)
+    }
+
+    /// Appends to the audit trail; a trail that cannot be written is logged loudly (the
+    /// change itself is already in force and saved).
+    fn audit(&self, actor: Actor, action: String, before: String, after: String) {
+        let unix_ms = u64::try_from(self.clock.now_ns() / 1_000_000).unwrap_or(0);
+        let mut audit = self.audit.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Err(e) = audit.append(unix_ms, actor, action, before, after) {
+            error!("audit trail not written: {e}");
+        }
+    }
+
+    /// The audit trail so far.
+    pub fn audit_entries(&self) -> Vec<AuditEntry> {
+        self.audit
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .entries()
+            .to_vec()
+    }
+
     fn changed(&self) {
         self.progress.send_modify(|n| *n += 1);
     }
 
     /// Writes the session file when what the session keeps changed.
     /// A failed write is logged; the state in memory stays in force.
-    fn persist(&self) {
+    /// Writes the session file when the record changed. A failed write is an error for the
+    /// caller to report: the change is in force for this run but not kept.
+    fn persist(&self) -> Result<(), SessionError> {
         let Some(store) = &self.store else {
-            return;
+            return Ok(());
         };
         let record = self.state().record().clone();
         let mut saved = self.saved.lock().unwrap_or_else(PoisonError::into_inner);
         if saved.as_ref() == Some(&record) {
-            return;
+            return Ok(());
         }
         match store.save(&record) {
-            Ok(_) => *saved = Some(record),
-            Err(e) => error!(session = %record.session_id, "session not saved: {e}"),
+            Ok(_) => {
+                *saved = Some(record);
+                Ok(())
+            }
+            Err(e) => {
+                error!(session = %record.session_id, "session not saved: {e}");
+                Err(SessionError::NotKept {
+                    what: "in force for this run, but the session file was not written",
+                    reason: e.to_string(),
+                })
+            }
         }
     }
 
@@ -91,7 +132,19 @@ impl SessionCell {
             state.observe(&observation, self.clock.now_ns())
         };
         if changed {
-            self.persist();
+            let before = self.saved_digest();
+            // A failed write is logged by persist; the step's result stays in force and the
+            // next change retries the write.
+            let _ = self.persist();
+            let after = record_digest(self.state().record());
+            if before.as_deref() != Some(after.as_str()) {
+                self.audit(
+                    Actor::Server,
+                    "a step's result was kept".to_owned(),
+                    before.unwrap_or_default(),
+                    after,
+                );
+            }
             self.changed();
         }
     }
@@ -103,6 +156,8 @@ struct Inner {
     tracker_options: TrackerOptions,
     display_smoothing: bool,
     store: Option<SessionStore>,
+    /// The application's files as loaded, kept with each case ([`super::case`]).
+    application_digest: BTreeMap<String, String>,
     default_session: String,
     sessions: Mutex<BTreeMap<String, Arc<SessionCell>>>,
     clock: UnixClock,
@@ -113,6 +168,8 @@ struct Inner {
 #[derive(Clone)]
 pub struct SessionHub {
     inner: Arc<Inner>,
+    /// Whom changes made through this handle are audited as ([`SessionHub::acting`]).
+    actor: Actor,
 }
 
 impl std::fmt::Debug for SessionHub {
@@ -127,6 +184,8 @@ impl std::fmt::Debug for SessionHub {
 /// The state of one session as the operator sees it.
 #[derive(Debug, Clone)]
 pub struct Snapshot {
+    /// Restored from its file and not in force until the operator resumes its case.
+    pub held: bool,
     pub record: SessionRecord,
     pub pending: Option<RegistrationRecord>,
     pub active: Vec<StepStatus>,
@@ -152,9 +211,16 @@ impl SessionHub {
                 .map_or(super::device_steps::DEFAULT_BOARD, board_of),
             ..DeviceStepConfig::default()
         };
+        let application_digest = super::case::application_digest(&application).unwrap_or_else(|e| {
+            // Without the files' digest no case can be matched to them: none is restored.
+            error!("cannot digest the application's files ({e}): no saved case will be restored");
+            BTreeMap::new()
+        });
         let hub = Self {
+            actor: Actor::Server,
             inner: Arc::new(Inner {
                 application,
+                application_digest,
                 config,
                 tracker_options,
                 display_smoothing,
@@ -174,17 +240,27 @@ impl SessionHub {
             match store.load(default_session) {
                 Ok(None) => {}
                 Ok(Some(record)) => {
-                    let restored = cell.state().restore(record.clone());
+                    let restored = cell
+                        .state()
+                        .restore(record.clone(), &hub.inner.application_digest);
                     match restored {
                         Ok(()) => {
                             *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) =
                                 Some(record.clone());
-                            info!(
+                            let digest = record_digest(&record);
+                            cell.audit(
+                                Actor::Server,
+                                "restored from the session file at start, not in force until resumed".to_owned(),
+                                String::new(),
+                                digest,
+                            );
+                            warn!(
                                 session = default_session,
+                                case = ?record.case.as_ref().map(|c| &c.case_id),
                                 calibrations = record.calibrations.len(),
                                 landmarks = record.landmarks.len(),
                                 registration = record.registration.is_some(),
-                                "session resumed from its file"
+                                "session restored from its file, NOT in force: the operator resumes its case (surgnav session resume --case ID) or starts a new one"
                             );
                         }
                         Err(e) => hub.set_aside(store, default_session, &e.to_string()),
@@ -233,9 +309,10 @@ impl SessionHub {
     pub(crate) fn change_session<T>(
         &self,
         session_id: &str,
+        action: String,
         f: impl FnOnce(&mut NavigationSession) -> Result<T, SessionError>,
     ) -> Result<T, SessionError> {
-        self.change(session_id, f)
+        self.change(session_id, action, f)
     }
 
     pub(crate) fn devices(&self) -> &Devices {
@@ -273,9 +350,35 @@ impl SessionHub {
                 updates: broadcast::channel(UPDATE_QUEUE).0,
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
+                audit: Mutex::new(self.open_audit(session_id)),
                 clock: self.inner.clock,
             })
         }))
+    }
+
+    fn open_audit(&self, session_id: &str) -> AuditLog {
+        let path = self
+            .inner
+            .store
+            .as_ref()
+            .and_then(|s| s.path(session_id).ok())
+            .map(|p| p.with_extension("audit.jsonl"));
+        AuditLog::open(path.clone()).unwrap_or_else(|e| {
+            // The unreadable trail is left untouched; new entries go to a file beside it.
+            let beside = path.map(|p| {
+                p.with_extension(format!("audit.{}.jsonl", self.now_unix_ms()))
+            });
+            error!(session = session_id, "audit trail unreadable ({e}): left as it is, new entries go to {beside:?}");
+            AuditLog::open(beside).unwrap_or_else(|_| AuditLog::in_memory())
+        })
+    }
+
+    /// The hub acting for `actor`: every change it makes is audited as theirs.
+    pub fn acting(&self, actor: Actor) -> SessionHub {
+        SessionHub {
+            inner: Arc::clone(&self.inner),
+            actor,
+        }
     }
 
     /// The named session (empty: the default one).
@@ -353,7 +456,11 @@ impl SessionHub {
             loop {
                 interval.tick().await;
                 match weak.upgrade() {
-                    Some(inner) => SessionHub { inner }.tick(),
+                    Some(inner) => SessionHub {
+                        inner,
+                        actor: Actor::Server,
+                    }
+                    .tick(),
                     None => return,
                 }
             }
@@ -368,10 +475,19 @@ impl SessionHub {
         device_id: Option<&str>,
     ) -> Result<StepStatus, SessionError> {
         let cell = self.session(session_id)?;
-        let status = cell
-            .state()
-            .start(kind, duration_s, device_id, self.inner.clock.now_ns())?;
-        info!(session = %cell.state().session_id(), step = %status.step_id, "{}", super::state::describe(&status.kind));
+        let (status, digest) = {
+            let mut state = cell.state();
+            let status = state.start(kind, duration_s, device_id, self.inner.clock.now_ns())?;
+            (status, record_digest(state.record()))
+        };
+        let what = super::state::describe(&status.kind);
+        info!(session = %session_id, step = %status.step_id, "{what}");
+        cell.audit(
+            self.actor.clone(),
+            format!("start {what} ({})", status.step_id),
+            digest.clone(),
+            digest,
+        );
         cell.changed();
         Ok(status)
     }
@@ -428,7 +544,17 @@ impl SessionHub {
 
     pub fn cancel_step(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
         let cell = self.session(session_id)?;
-        let status = cell.state().cancel(step_id)?;
+        let (status, digest) = {
+            let mut state = cell.state();
+            let status = state.cancel(step_id)?;
+            (status, record_digest(state.record()))
+        };
+        cell.audit(
+            self.actor.clone(),
+            format!("cancel step {step_id}"),
+            digest.clone(),
+            digest,
+        );
         cell.changed();
         Ok(status)
     }
@@ -471,7 +597,7 @@ impl SessionHub {
         let status = self.finished(session_id, &status.step_id).await?;
         match (status.phase, status.outcome) {
             (Phase::Done, Some(outcome)) => {
-                self.session(session_id)?.persist();
+                self.session(session_id)?.persist()?;
                 Ok(outcome)
             }
             (Phase::Failed(reason), _) => Err(SessionError::StepFailed {
@@ -577,12 +703,24 @@ impl SessionHub {
     fn change<T>(
         &self,
         session_id: &str,
+        action: String,
         f: impl FnOnce(&mut NavigationSession) -> Result<T, SessionError>,
     ) -> Result<T, SessionError> {
         let cell = self.session(session_id)?;
-        let result = f(&mut cell.state())?;
-        cell.persist();
+        let (result, before, after) = {
+            let mut state = cell.state();
+            let before = record_digest(state.record());
+            let result = f(&mut state)?;
+            (result, before, record_digest(state.record()))
+        };
         cell.changed();
+        let saved = cell.persist();
+        let action = match &saved {
+            Ok(()) => action,
+            Err(_) => format!("{action} (NOT SAVED)"),
+        };
+        cell.audit(self.actor.clone(), action, before, after);
+        saved?;
         Ok(result)
     }
 
@@ -591,14 +729,19 @@ impl SessionHub {
         session_id: &str,
         landmark_id: Option<&str>,
     ) -> Result<String, SessionError> {
-        self.change(session_id, |s| s.undo_landmark(landmark_id))
+        let action = format!("undo landmark capture {}", landmark_id.unwrap_or("(the last)"));
+        self.change(session_id, action, |s| s.undo_landmark(landmark_id))
     }
 
     pub fn compute_registration(
         &self,
         session_id: &str,
     ) -> Result<RegistrationRecord, SessionError> {
-        self.change(session_id, NavigationSession::compute_registration)
+        self.change(
+            session_id,
+            "compute registration".to_owned(),
+            NavigationSession::compute_registration,
+        )
     }
 
     pub fn accept_registration(
@@ -606,7 +749,11 @@ impl SessionHub {
         session_id: &str,
         registration_id: &str,
     ) -> Result<RegistrationRecord, SessionError> {
-        self.change(session_id, |s| s.accept_registration(registration_id))
+        let now_unix_ms = self.now_unix_ms();
+        let action = format!("accept registration {registration_id}");
+        self.change(session_id, action, |s| {
+            s.accept_registration(registration_id, now_unix_ms)
+        })
     }
 
     pub fn reject_registration(
@@ -614,7 +761,8 @@ impl SessionHub {
         session_id: &str,
         registration_id: &str,
     ) -> Result<(), SessionError> {
-        self.change(session_id, |s| s.reject_registration(registration_id))
+        let action = format!("reject registration {registration_id}");
+        self.change(session_id, action, |s| s.reject_registration(registration_id))
     }
 
     pub fn nudge(
@@ -622,13 +770,71 @@ impl SessionHub {
         session_id: &str,
         nudge: Nudge,
     ) -> Result<ActiveRegistration, SessionError> {
-        self.change(session_id, |s| s.nudge(nudge))
+        let action = format!("nudge registration {nudge:?}");
+        self.change(session_id, action, |s| s.nudge(nudge))
+    }
+
+    /// Starts a new case in the session: what it held or had in force is archived beside
+    /// its file (`<session>.json.case-<old case>-<unix ms>`), never deleted, and the session
+    /// starts empty for `case_id`.
+    pub fn start_case(&self, session_id: &str, case_id: &str) -> Result<Snapshot, SessionError> {
+        let cell = self.session(session_id)?;
+        let now_unix_ms = self.now_unix_ms();
+        let case = CaseRecord {
+            case_id: case_id.trim().to_owned(),
+            started_unix_ms: now_unix_ms,
+            application_digest: self.inner.application_digest.clone(),
+        };
+        if let Some(store) = &cell.store {
+            // A copy first: if anything below fails, the previous case is still on disk twice.
+            let previous = cell.state().record().clone();
+            store
+                .archive(&previous, now_unix_ms)
+                .map_err(|e| SessionError::NotKept {
+                    what: "the previous case was not archived, so no new case started",
+                    reason: e.to_string(),
+                })?;
+        }
+        let before = record_digest(cell.state().record());
+        cell.state().start_case(case)?;
+        let after = record_digest(cell.state().record());
+        cell.audit(
+            self.actor.clone(),
+            format!("start case {case_id}"),
+            before,
+            after,
+        );
+        warn!(session = session_id, case = case_id, "new case started: the session is empty");
+        cell.changed();
+        cell.persist()?;
+        self.snapshot(session_id)
+    }
+
+    /// Puts a restored session back in force for its case.
+    pub fn resume(&self, session_id: &str, case_id: &str) -> Result<(Snapshot, Resumed), SessionError> {
+        let cell = self.session(session_id)?;
+        let resumed = cell.state().resume(case_id, self.now_unix_ms())?;
+        warn!(session = session_id, "{resumed}");
+        let digest = record_digest(cell.state().record());
+        cell.audit(self.actor.clone(), resumed.to_string(), digest.clone(), digest);
+        cell.changed();
+        Ok((self.snapshot(session_id)?, resumed))
+    }
+
+    /// The session's audit trail, oldest first.
+    pub fn audit(&self, session_id: &str) -> Result<Vec<AuditEntry>, SessionError> {
+        Ok(self.session(session_id)?.audit_entries())
+    }
+
+    fn now_unix_ms(&self) -> u64 {
+        u64::try_from(self.inner.clock.now_ns() / 1_000_000).unwrap_or(0)
     }
 
     pub fn snapshot(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
         let state = cell.state();
         Ok(Snapshot {
+            held: state.is_held(),
             record: state.record().clone(),
             pending: state.pending_registration().cloned(),
             active: state.active_steps(),
@@ -664,7 +870,15 @@ impl SessionHub {
                 reason: e.to_string(),
             })?
             .ok_or(SessionError::NoSavedFile { session_id: id })?;
-        cell.state().restore(record.clone())?;
+        let before = record_digest(cell.state().record());
+        cell.state()
+            .restore(record.clone(), &self.inner.application_digest)?;
+        cell.audit(
+            self.actor.clone(),
+            "load the session file (restored, not in force until resumed)".to_owned(),
+            before,
+            record_digest(&record),
+        );
         *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
         cell.changed();
         self.snapshot(session_id)

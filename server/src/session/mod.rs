@@ -8,6 +8,8 @@
 //! - [`hub`]: the shell: sessions behind locks, the per-headset processor
 //!   that feeds them, watchers, persistence, headset commands.
 
+pub mod audit;
+mod case;
 mod device_calls;
 pub mod device_hub;
 pub mod hub;

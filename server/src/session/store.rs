@@ -78,6 +78,22 @@ impl SessionStore {
         Ok(self.files.set_aside(&path, unix_ms)?)
     }
 
+    /// Keeps a copy of a session's record as it was when its case ended:
+    /// `<session>.json.case-<case id or "none">-<unix ms>`, beside its file.
+    pub fn archive(&self, record: &SessionRecord, unix_ms: u64) -> Result<PathBuf, StoreError> {
+        let path = self.path(&record.session_id)?;
+        let case: String = record
+            .case
+            .as_ref()
+            .map_or("none", |c| c.case_id.as_str())
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+            .collect();
+        let archived = path.with_extension(format!("json.case-{case}-{unix_ms}"));
+        self.files.write(&archived, record)?;
+        Ok(archived)
+    }
+
     pub fn save(&self, record: &SessionRecord) -> Result<PathBuf, StoreError> {
         let path = self.path(&record.session_id)?;
         self.files.write(&path, record)?;

@@ -13,6 +13,7 @@ use surgnav_core::session::{
 use surgnav_proto::ConversionError;
 use surgnav_proto::v1;
 
+use super::audit::{Actor, AuditEntry};
 use super::device_hub::DeviceSnapshot;
 use super::device_step::{DeviceStepKind, DeviceStepStatus};
 use super::hub::{SessionHub, Snapshot};
@@ -120,6 +121,16 @@ pub fn session_snapshot(snapshot: &Snapshot) -> v1::SessionSnapshot {
             .as_ref()
             .map(|p| p.display().to_string())
             .unwrap_or_default(),
+        case_id: record
+            .case
+            .as_ref()
+            .map(|c| c.case_id.clone())
+            .unwrap_or_default(),
+        restored_not_in_force: snapshot.held,
+        registration_accepted_unix_ms: record
+            .registration
+            .as_ref()
+            .map_or(0, |a| a.accepted_unix_ms),
     }
 }
 
@@ -141,6 +152,24 @@ pub fn device_record(snapshot: &DeviceSnapshot) -> v1::DeviceRecord {
         }
     }
     wire
+}
+
+/// One audit entry on the wire.
+pub fn audit_entry(e: &AuditEntry) -> v1::AuditEntry {
+    let (actor, device_id) = match &e.actor {
+        Actor::Operator => ("operator", String::new()),
+        Actor::Device(id) => ("device", id.clone()),
+        Actor::Server => ("server", String::new()),
+    };
+    v1::AuditEntry {
+        seq: e.seq,
+        unix_ms: e.unix_ms,
+        actor: actor.to_owned(),
+        device_id,
+        action: e.action.clone(),
+        before_sha256: e.before_sha256.clone(),
+        after_sha256: e.after_sha256.clone(),
+    }
 }
 
 /// The request's headset, else the one sending the command.
@@ -212,9 +241,31 @@ pub fn start_time_offset(
     step_status::<TimeOffsetWire>(&hub.start_time_offset(&request)?)
 }
 
+/// A wearer's command is allowed by the application's `[wearer]` table.
+fn wearer_may(allowed: bool, action: &'static str) -> Result<(), SessionError> {
+    if allowed {
+        Ok(())
+    } else {
+        Err(SessionError::WearerNotAllowed { action })
+    }
+}
+
+/// A headset acts only on itself: a command naming another headset is refused.
+fn on_itself(sender: &str, named: &str) -> Result<(), SessionError> {
+    if named.is_empty() || named == sender {
+        Ok(())
+    } else {
+        Err(SessionError::OtherDevice {
+            sender: sender.to_owned(),
+            named: named.to_owned(),
+        })
+    }
+}
+
 /// One headset command, answered as the wearer's headset shows it. A headset acts in its
-/// own session, whatever the message says, and captures from itself unless the command
-/// names another headset.
+/// own session and only on itself, whatever the message says, and only as far as the
+/// application's `[wearer]` table allows (by default: calibrations, captures, verifications
+/// and its own device steps; the registration's decisions stay with the operator).
 pub async fn headset_command(
     hub: &SessionHub,
     device_id: &str,
@@ -225,55 +276,77 @@ pub async fn headset_command(
     use v1::headset_command::Command as C;
     let session = session_id.to_owned();
     let sender = Some(device_id);
-    let outcome: Result<Out, SessionError> = match command.command {
-        None => Err(SessionError::field(
-            "surgnav.v1.HeadsetCommand.command",
-            "missing",
-        )),
-        Some(C::StartCalibration(mut r)) => {
-            r.session_id = session;
-            start_calibration(hub, &r, sender).map(Out::Calibration)
+    let may = hub.application().wearer;
+    let outcome: Result<Out, SessionError> = async {
+        match command.command {
+            None => Err(SessionError::field(
+                "surgnav.v1.HeadsetCommand.command",
+                "missing",
+            )),
+            Some(C::StartCalibration(mut r)) => {
+                wearer_may(may.calibrate, "calibrate a tool")?;
+                on_itself(device_id, &r.device_id)?;
+                r.session_id = session;
+                start_calibration(hub, &r, sender).map(Out::Calibration)
+            }
+            Some(C::CancelCalibration(r)) => {
+                wearer_may(may.calibrate, "cancel a calibration")?;
+                hub.cancel_step(&session, &r.calibration_id)
+                    .map(|s| Out::Calibration(v1::CalibrationProgress::from(&s)))
+            }
+            Some(C::CaptureLandmark(mut r)) => {
+                wearer_may(may.capture, "capture a landmark")?;
+                on_itself(device_id, &r.device_id)?;
+                r.session_id = session;
+                capture_landmark(hub, &r, sender).await.map(Out::Landmark)
+            }
+            Some(C::UndoLandmark(r)) => {
+                wearer_may(may.undo_landmark, "undo a landmark capture")?;
+                hub.undo_landmark(&session, (!r.landmark_id.is_empty()).then_some(&*r.landmark_id))
+                    .map(|_| Out::Ok(true))
+            }
+            Some(C::ComputeRegistration(_)) => {
+                wearer_may(may.compute_registration, "compute the registration")?;
+                hub.compute_registration(&session)
+                    .map(|r| Out::Registration(v1::RegistrationResult::from(&r)))
+            }
+            Some(C::AcceptRegistration(r)) => {
+                wearer_may(may.decide_registration, "accept the registration")?;
+                hub.accept_registration(&session, &r.registration_id)
+                    .map(|r| Out::Registration(v1::RegistrationResult::from(&r)))
+            }
+            Some(C::RejectRegistration(r)) => {
+                wearer_may(may.decide_registration, "reject the registration")?;
+                hub.reject_registration(&session, &r.registration_id)
+                    .map(|()| Out::Ok(true))
+            }
+            Some(C::NudgeRegistration(mut r)) => {
+                wearer_may(may.decide_registration, "nudge the registration")?;
+                r.session_id = session;
+                nudge(hub, &r).map(Out::Registration)
+            }
+            Some(C::VerifyLandmark(mut r)) => {
+                wearer_may(may.capture, "verify a tool")?;
+                on_itself(device_id, &r.device_id)?;
+                r.session_id = session;
+                verify_landmark(hub, &r, sender).await.map(Out::Verification)
+            }
+            Some(C::StartCameraCalibration(r)) => {
+                wearer_may(may.device_steps, "calibrate the headset's camera")?;
+                on_itself(device_id, &r.device_id)?;
+                start_camera_calibration(hub, &r, sender).map(Out::CameraCalibration)
+            }
+            Some(C::StartTimeOffset(r)) => {
+                wearer_may(may.device_steps, "estimate the headset's time offset")?;
+                on_itself(device_id, &r.device_id)?;
+                start_time_offset(hub, &r, sender).map(Out::TimeOffset)
+            }
+            Some(C::SetAppearance(_)) => Err(SessionError::NotServed(
+                "appearance changes are applied on the headset itself; the server does not relay them to other headsets",
+            )),
         }
-        Some(C::CancelCalibration(r)) => hub
-            .cancel_step(&session, &r.calibration_id)
-            .map(|s| Out::Calibration(v1::CalibrationProgress::from(&s))),
-        Some(C::CaptureLandmark(mut r)) => {
-            r.session_id = session;
-            capture_landmark(hub, &r, sender).await.map(Out::Landmark)
-        }
-        Some(C::UndoLandmark(r)) => hub
-            .undo_landmark(
-                &session,
-                (!r.landmark_id.is_empty()).then_some(&*r.landmark_id),
-            )
-            .map(|_| Out::Ok(true)),
-        Some(C::ComputeRegistration(_)) => hub
-            .compute_registration(&session)
-            .map(|r| Out::Registration(v1::RegistrationResult::from(&r))),
-        Some(C::AcceptRegistration(r)) => hub
-            .accept_registration(&session, &r.registration_id)
-            .map(|r| Out::Registration(v1::RegistrationResult::from(&r))),
-        Some(C::RejectRegistration(r)) => hub
-            .reject_registration(&session, &r.registration_id)
-            .map(|()| Out::Ok(true)),
-        Some(C::NudgeRegistration(mut r)) => {
-            r.session_id = session;
-            nudge(hub, &r).map(Out::Registration)
-        }
-        Some(C::VerifyLandmark(mut r)) => {
-            r.session_id = session;
-            verify_landmark(hub, &r, sender)
-                .await
-                .map(Out::Verification)
-        }
-        Some(C::StartCameraCalibration(r)) => {
-            start_camera_calibration(hub, &r, sender).map(Out::CameraCalibration)
-        }
-        Some(C::StartTimeOffset(r)) => start_time_offset(hub, &r, sender).map(Out::TimeOffset),
-        Some(C::SetAppearance(_)) => Err(SessionError::NotServed(
-            "appearance changes are applied on the headset itself; the server does not relay them to other headsets",
-        )),
-    };
+    }
+    .await;
     v1::CommandResult {
         command_id: command.command_id,
         outcome: Some(outcome.unwrap_or_else(|e| Out::Error(e.to_string()))),
@@ -287,7 +360,7 @@ impl CommandHandler for SessionHub {
         session_id: &str,
         command: v1::HeadsetCommand,
     ) -> Pin<Box<dyn Future<Output = v1::CommandResult> + Send>> {
-        let hub = self.clone();
+        let hub = self.acting(Actor::Device(device_id.to_owned()));
         let device_id = device_id.to_owned();
         let session_id = session_id.to_owned();
         Box::pin(async move { headset_command(&hub, &device_id, &session_id, command).await })

@@ -152,6 +152,9 @@ pub struct ActiveRegistration {
     pub reference_from_image: [f64; 16],
     /// Earlier poses, oldest first, for undo.
     pub undo: Vec<[f64; 16]>,
+    /// When the operator accepted it (0 in files written before it was kept).
+    #[serde(default)]
+    pub accepted_unix_ms: u64,
 }
 
 /// The tool's tip touched to a known landmark after registration.
@@ -183,6 +186,41 @@ pub struct SessionRecord {
     /// existed read as none).
     #[serde(default)]
     pub print_scale: BTreeMap<String, PrintScaleRecord>,
+    /// The case the session belongs to (none in files written before cases existed).
+    #[serde(default)]
+    pub case: Option<CaseRecord>,
+}
+
+/// The case a session's state belongs to, set by the operator when the case starts, with the
+/// application it was established with: a restored session is put back in force only for the
+/// same case and the same application files.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CaseRecord {
+    pub case_id: String,
+    pub started_unix_ms: u64,
+    /// SHA-256 (hex) of each file the application was read from, and of what it loaded, by
+    /// name (`application <path>`, `mesh <path>`, `landmarks`).
+    pub application_digest: BTreeMap<String, String>,
+}
+
+impl CaseRecord {
+    /// What differs between the digest kept and `current`, in words (empty: nothing).
+    pub fn changes(&self, current: &BTreeMap<String, String>) -> Vec<String> {
+        let mut changes = Vec::new();
+        for (name, kept) in &self.application_digest {
+            match current.get(name) {
+                None => changes.push(format!("{name} is no longer part of the application")),
+                Some(now) if now != kept => changes.push(format!("{name} changed")),
+                Some(_) => {}
+            }
+        }
+        for name in current.keys() {
+            if !self.application_digest.contains_key(name) {
+                changes.push(format!("{name} is new"));
+            }
+        }
+        changes
+    }
 }
 
 /// An accepted print-scale correction: the marker is tracked with its configured edge times
@@ -211,6 +249,7 @@ impl SessionRecord {
             registration: None,
             verifications: Vec::new(),
             print_scale: BTreeMap::new(),
+            case: None,
         }
     }
 }

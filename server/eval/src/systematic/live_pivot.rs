@@ -57,6 +57,8 @@ pub fn bench_application(bodies: &[surgnav_config::RigidBody]) -> Application {
         incisions: Vec::new(),
         capture: Capture::default(),
         camera_calibration_board: None,
+        wearer: surgnav_config::WearerPermissions::default(),
+        nudge_limits: surgnav_config::NudgeLimits::default(),
     }
 }
 
