@@ -7,10 +7,13 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use surgnav_core::session::{CalibrationRecord, Method, SessionRecord};
+use std::collections::BTreeMap;
+
+use surgnav_core::session::{CalibrationRecord, CaseRecord, Method, SessionRecord};
 use surgnav_hmd::HeadsetEvent;
 use surgnav_proto::v1;
 use surgnav_server::control::ControlService;
+use surgnav_server::session::case::application_digest;
 use surgnav_server::session::store::SessionStore;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::operator::{authorised, start_control, start_with_sessions};
@@ -210,29 +213,132 @@ fn calibrated_record() -> SessionRecord {
     record
 }
 
+fn case(case_id: &str, application_digest: BTreeMap<String, String>) -> CaseRecord {
+    CaseRecord {
+        case_id: case_id.to_owned(),
+        started_unix_ms: 1,
+        application_digest,
+    }
+}
+
 #[tokio::test]
-async fn a_restarted_server_resumes_the_session_from_its_file() {
+async fn a_restarted_server_holds_the_case_until_the_operator_resumes_it() {
     let dir = tempfile::tempdir().unwrap();
-    SessionStore::new(dir.path())
-        .save(&calibrated_record())
-        .unwrap();
+    let mut record = calibrated_record();
+    record.case = Some(case("case-1", application_digest(&application()).unwrap()));
+    SessionStore::new(dir.path()).save(&record).unwrap();
     let restarted = hub(Some(dir.path()));
     let snapshot = restarted.snapshot("").unwrap();
+    assert!(snapshot.held, "restored, not in force");
     assert_eq!(
         snapshot.record.calibrations["pointer_80"].calibration_id,
         "cal-7"
     );
-    // Through the operator's call too, and a reload keeps it.
     let mut control = start_control(ControlService::new("test").with_sessions(restarted)).await;
-    let loaded = control
+    let session = control
         .client
-        .load_session(authorised(v1::LoadSessionRequest::default()))
+        .get_session(authorised(v1::GetSessionRequest::default()))
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(loaded.calibrations.len(), 1);
-    assert!(loaded.file.ends_with("default.json"), "{}", loaded.file);
+    assert!(session.restored_not_in_force);
+    assert_eq!(session.case_id, "case-1");
+    // Nothing changes before the operator resumes the case.
+    let refused = control
+        .client
+        .compute_registration(authorised(v1::ComputeRegistration::default()))
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition);
+    assert!(refused.message().contains("resume case \"case-1\""), "{refused:?}");
+    let wrong = control
+        .client
+        .resume_session(authorised(v1::ResumeSessionRequest {
+            session_id: String::new(),
+            case_id: "case-2".into(),
+        }))
+        .await
+        .unwrap_err();
+    assert_eq!(wrong.code(), tonic::Code::InvalidArgument, "{wrong:?}");
+    let resumed = control
+        .client
+        .resume_session(authorised(v1::ResumeSessionRequest {
+            session_id: String::new(),
+            case_id: "case-1".into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!resumed.restored_not_in_force);
+    assert_eq!(resumed.calibrations.len(), 1);
+    // A new case archives this one beside its file and starts empty.
+    let fresh = control
+        .client
+        .start_case(authorised(v1::StartCaseRequest {
+            session_id: String::new(),
+            case_id: "case-2".into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(fresh.calibrations.is_empty());
+    assert_eq!(fresh.case_id, "case-2");
+    let archived: Vec<String> = std::fs::read_dir(dir.path().join("sessions"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains(".case-case-1-"))
+        .collect();
+    assert_eq!(archived.len(), 1, "{archived:?}");
+    // Every change is in the trail, in order, with its actor; and it survives a restart.
+    let trail = control
+        .client
+        .get_audit(authorised(v1::GetAuditRequest::default()))
+        .await
+        .unwrap()
+        .into_inner()
+        .entries;
+    let summary: Vec<(&str, &str)> = trail
+        .iter()
+        .map(|e| (e.actor.as_str(), e.action.as_str()))
+        .collect();
+    assert_eq!(summary.len(), 3, "{summary:?}");
+    assert_eq!(summary[0].0, "server");
+    assert!(summary[0].1.contains("restored"), "{summary:?}");
+    assert_eq!(summary[1].0, "operator");
+    assert!(summary[1].1.starts_with("resumed case \"case-1\""), "{summary:?}");
+    assert_eq!(summary[2], ("operator", "start case case-2"));
+    assert!(trail.windows(2).all(|w| w[0].seq + 1 == w[1].seq));
+    assert_eq!(trail[2].before_sha256, trail[1].after_sha256);
     control.stop().await;
+    let again = hub(Some(dir.path()));
+    assert_eq!(again.audit("").unwrap().len(), 4, "the restart is one more entry");
+}
+
+#[tokio::test]
+async fn a_case_whose_application_changed_is_not_restored() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut digest = application_digest(&application()).unwrap();
+    let mesh = digest.keys().find(|k| k.starts_with("mesh ")).unwrap().clone();
+    digest.insert(mesh.clone(), "0".repeat(64));
+    let mut record = calibrated_record();
+    record.case = Some(case("case-3", digest));
+    let store = SessionStore::new(dir.path());
+    store.save(&record).unwrap();
+    let restarted = hub(Some(dir.path()));
+    let snapshot = restarted.snapshot("").unwrap();
+    assert!(!snapshot.held && snapshot.record.calibrations.is_empty());
+    // The file is kept aside, with what changed in the log; nothing of it is in force.
+    let aside: Vec<_> = std::fs::read_dir(dir.path().join("sessions"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains("unreadable"))
+        .collect();
+    assert_eq!(aside.len(), 1, "{aside:?}");
+    let error = restarted.load("").unwrap_err();
+    assert!(matches!(error, surgnav_server::session::SessionError::NoSavedFile { .. }), "{error:?}");
+    store.save(&record).unwrap();
+    let error = restarted.load("").unwrap_err().to_string();
+    assert!(error.contains(&format!("{mesh} changed")), "{error}");
 }
 
 #[tokio::test]

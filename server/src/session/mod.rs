@@ -9,7 +9,7 @@
 //!   that feeds them, watchers, persistence, headset commands.
 
 pub mod audit;
-mod case;
+pub mod case;
 mod device_calls;
 pub mod device_hub;
 pub mod hub;
