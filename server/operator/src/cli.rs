@@ -113,6 +113,8 @@ pub enum Command {
         #[command(subcommand)]
         action: SessionAction,
     },
+    /// The session's audit trail: every change, who made it and when, oldest first.
+    Audit,
     /// What the server keeps for a headset across sessions and restarts: sessions joined,
     /// accepted camera intrinsics and time offset, its latest device steps.
     Device {
@@ -454,14 +456,27 @@ pub struct VerifyArgs {
     pub duration: Option<f64>,
 }
 
-#[derive(Debug, Clone, Copy, Subcommand)]
+#[derive(Debug, Clone, Subcommand)]
 pub enum SessionAction {
     /// What the session holds, and where its file is.
     Show,
     /// Write the session file now.
     Save,
-    /// Replace the session's state with its file (refused if missing or unreadable).
+    /// Replace the session's state with its file (refused if missing or unreadable); it comes
+    /// back restored, not in force, until resumed.
     Load,
+    /// Start a new case: the session's state is archived beside its file and it starts empty.
+    StartCase {
+        /// The case id (as the hospital names the case).
+        #[arg(long = "case")]
+        case_id: String,
+    },
+    /// Put a session restored from its file back in force for its case (refused for another
+    /// case, a changed application, or an expired registration).
+    Resume {
+        #[arg(long = "case")]
+        case_id: String,
+    },
 }
 
 #[cfg(test)]

@@ -29,7 +29,8 @@ use tonic::{Code, Request, Status, Streaming};
 pub mod answers;
 
 pub use answers::{
-    ActiveStep, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ServerInfo, SessionInfo,
+    ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ServerInfo,
+    SessionInfo,
     SessionSnapshot, StageLatency, TrackingEvent,
 };
 
@@ -737,6 +738,43 @@ impl Client {
         });
         let snapshot = self.inner.save_session(request).await?.into_inner();
         read("SaveSession", &snapshot)
+    }
+
+    /// Starts a new case: the session's state is archived on the server and it starts empty.
+    pub async fn start_case(
+        &mut self,
+        session_id: &str,
+        case_id: &str,
+    ) -> Result<SessionSnapshot, ClientError> {
+        let request = self.request(v1::StartCaseRequest {
+            session_id: session_id.to_owned(),
+            case_id: case_id.to_owned(),
+        });
+        let snapshot = self.inner.start_case(request).await?.into_inner();
+        read("StartCase", &snapshot)
+    }
+
+    /// Puts a session restored from its file back in force for its case.
+    pub async fn resume_session(
+        &mut self,
+        session_id: &str,
+        case_id: &str,
+    ) -> Result<SessionSnapshot, ClientError> {
+        let request = self.request(v1::ResumeSessionRequest {
+            session_id: session_id.to_owned(),
+            case_id: case_id.to_owned(),
+        });
+        let snapshot = self.inner.resume_session(request).await?.into_inner();
+        read("ResumeSession", &snapshot)
+    }
+
+    /// The session's audit trail, oldest first.
+    pub async fn audit(&mut self, session_id: &str) -> Result<Vec<AuditEntry>, ClientError> {
+        let request = self.request(v1::GetAuditRequest {
+            session_id: session_id.to_owned(),
+        });
+        let trail = self.inner.get_audit(request).await?.into_inner();
+        Ok(trail.entries.iter().map(AuditEntry::from).collect())
     }
 
     pub async fn load_session(&mut self, session_id: &str) -> Result<SessionSnapshot, ClientError> {

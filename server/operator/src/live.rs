@@ -20,6 +20,7 @@ use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
 use surgnav_operator::report::{
+    AuditReport,
     CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, RegistrationReport,
     RejectReport, ServerInfoReport, SessionReport, SessionsReport, TrackingLine, UndoReport,
     VerificationReport,
@@ -97,6 +98,10 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
             registration(&mut client, session_id, action, json).await?;
         }
         Command::Verify(args) => return verify(&mut client, session_id, args, json).await,
+        Command::Audit => {
+            let entries = client.audit(&session_id).await?;
+            print(json, &AuditReport::from(&entries[..]), AuditReport::to_text);
+        }
         Command::Device { device } => {
             let record = client.get_device_record(device).await?;
             print(
@@ -113,10 +118,16 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
             return print_scale(&mut client, session_id, action, json).await;
         }
         Command::Session { action } => {
-            let snapshot = match action {
+            let snapshot = match &action {
                 SessionAction::Show => client.get_session(&session_id).await?,
                 SessionAction::Save => client.save_session(&session_id).await?,
                 SessionAction::Load => client.load_session(&session_id).await?,
+                SessionAction::StartCase { case_id } => {
+                    client.start_case(&session_id, case_id).await?
+                }
+                SessionAction::Resume { case_id } => {
+                    client.resume_session(&session_id, case_id).await?
+                }
             };
             let report = SessionReport::from(&snapshot);
             let file = report.file.clone().unwrap_or_default();
@@ -126,6 +137,12 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
                     SessionAction::Save => format!("saved session {} to {file}\n", r.session_id),
                     SessionAction::Load => {
                         format!("loaded session {} from {file}\n", r.session_id)
+                    }
+                    SessionAction::StartCase { case_id } => {
+                        format!("started case {case_id} in session {}\n", r.session_id)
+                    }
+                    SessionAction::Resume { case_id } => {
+                        format!("resumed case {case_id} in session {}\n", r.session_id)
                     }
                 };
                 heading + &r.to_text()

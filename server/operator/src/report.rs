@@ -938,6 +938,11 @@ impl VerificationReport {
 #[derive(Debug, Serialize)]
 pub struct SessionReport {
     pub session_id: String,
+    /// The case the session belongs to; absent before a case is started.
+    pub case_id: Option<String>,
+    /// Restored from its file and NOT in force until resumed.
+    pub restored_not_in_force: bool,
+    pub registration_accepted_unix_ms: Option<u64>,
     /// Where the session is kept on the server; absent without a state directory.
     pub file: Option<String>,
     pub calibrations: Vec<CalibrationReport>,
@@ -989,6 +994,9 @@ impl From<&SessionSnapshot> for SessionReport {
     fn from(s: &SessionSnapshot) -> Self {
         Self {
             session_id: s.session_id.clone(),
+            case_id: s.case_id.clone(),
+            restored_not_in_force: s.restored_not_in_force,
+            registration_accepted_unix_ms: s.registration_accepted_unix_ms,
             file: s.file.clone(),
             calibrations: s.calibrations.iter().map(CalibrationReport::from).collect(),
             landmarks: s.landmarks.iter().map(LandmarkReport::from).collect(),
@@ -1027,6 +1035,17 @@ impl SessionReport {
                 .as_deref()
                 .unwrap_or("none (the server keeps no state directory)")
         );
+        let _ = writeln!(
+            out,
+            "  case            {}",
+            self.case_id.as_deref().unwrap_or("none started")
+        );
+        if self.restored_not_in_force {
+            out.push_str("  NOT IN FORCE    restored from its file: resume its case (surgnav session resume --case ID) or start a new one\n");
+        }
+        if let Some(ms) = self.registration_accepted_unix_ms {
+            let _ = writeln!(out, "  accepted        {}", utc(ms));
+        }
         if self.is_empty() {
             out.push_str("  empty: no calibrations, landmarks, registration or verifications\n");
             return out;
@@ -1459,5 +1478,97 @@ mod tests {
             "{row}"
         );
         assert!(row.contains("9.0/14.0/20.5 ms"), "{row}");
+    }
+}
+
+// ---------------------------------------------------------------- audit
+
+/// A session's audit trail, oldest first.
+#[derive(Debug, Serialize)]
+pub struct AuditReport {
+    pub entries: Vec<AuditLine>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct AuditLine {
+    pub seq: u64,
+    pub unix_ms: u64,
+    /// `operator`, `device` (with `device_id`) or `server`.
+    pub actor: String,
+    pub device_id: Option<String>,
+    pub action: String,
+    pub before_sha256: String,
+    pub after_sha256: String,
+}
+
+impl From<&[crate::client::AuditEntry]> for AuditReport {
+    fn from(entries: &[crate::client::AuditEntry]) -> Self {
+        Self {
+            entries: entries
+                .iter()
+                .map(|e| AuditLine {
+                    seq: e.seq,
+                    unix_ms: e.unix_ms,
+                    actor: e.actor.clone(),
+                    device_id: e.device_id.clone(),
+                    action: e.action.clone(),
+                    before_sha256: e.before_sha256.clone(),
+                    after_sha256: e.after_sha256.clone(),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl AuditReport {
+    pub fn to_text(&self) -> String {
+        if self.entries.is_empty() {
+            return "no changes recorded\n".to_owned();
+        }
+        let mut out = String::new();
+        for e in &self.entries {
+            let actor = match &e.device_id {
+                Some(d) => format!("{} {d}", e.actor),
+                None => e.actor.clone(),
+            };
+            let _ = writeln!(
+                out,
+                "{:>4}  {}  {:<16}  {}  ({} → {})",
+                e.seq,
+                utc(e.unix_ms),
+                actor,
+                e.action,
+                short(&e.before_sha256),
+                short(&e.after_sha256)
+            );
+        }
+        out
+    }
+}
+
+fn short(sha256: &str) -> &str {
+    sha256.get(..8).unwrap_or(sha256)
+}
+
+#[cfg(test)]
+mod audit_tests {
+    use super::*;
+
+    #[test]
+    fn the_trail_prints_one_line_per_change_with_its_actor() {
+        let entries = [crate::client::AuditEntry {
+            seq: 1,
+            unix_ms: 1_797_000_000_000,
+            actor: "device".to_owned(),
+            device_id: Some("hl2-a".to_owned()),
+            action: "start pivot calibration of pointer (cal-1)".to_owned(),
+            before_sha256: "0123456789abcdef".to_owned(),
+            after_sha256: "0123456789abcdef".to_owned(),
+        }];
+        let text = AuditReport::from(&entries[..]).to_text();
+        assert!(text.contains("device hl2-a"), "{text}");
+        assert!(text.contains("start pivot calibration of pointer (cal-1)"), "{text}");
+        assert!(text.contains("(01234567 → 01234567)"), "{text}");
+        assert_eq!(AuditReport::from(&[][..]).to_text(), "no changes recorded\n");
     }
 }

@@ -240,6 +240,40 @@ pub struct SessionSnapshot {
     pub active: Vec<ActiveStep>,
     /// Accepted marker print-scale corrections.
     pub print_scale: Vec<PrintScaleRecord>,
+    /// The case the session belongs to; `None`: no case started.
+    pub case_id: Option<String>,
+    /// Restored from its file and not in force until the operator resumes its case.
+    pub restored_not_in_force: bool,
+    /// When the registration was accepted, unix ms; `None`: none, or unknown.
+    pub registration_accepted_unix_ms: Option<u64>,
+}
+
+/// One entry of a session's audit trail.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AuditEntry {
+    pub seq: u64,
+    pub unix_ms: u64,
+    /// `operator`, `device` or `server`.
+    pub actor: String,
+    /// The headset, for `device`.
+    pub device_id: Option<String>,
+    pub action: String,
+    pub before_sha256: String,
+    pub after_sha256: String,
+}
+
+impl From<&v1::AuditEntry> for AuditEntry {
+    fn from(w: &v1::AuditEntry) -> Self {
+        Self {
+            seq: w.seq,
+            unix_ms: w.unix_ms,
+            actor: w.actor.clone(),
+            device_id: (!w.device_id.is_empty()).then(|| w.device_id.clone()),
+            action: w.action.clone(),
+            before_sha256: w.before_sha256.clone(),
+            after_sha256: w.after_sha256.clone(),
+        }
+    }
 }
 
 fn all<'a, W: 'a, D>(items: &'a [W]) -> Result<Vec<D>, ConversionError>
@@ -271,6 +305,10 @@ impl TryFrom<&v1::SessionSnapshot> for SessionSnapshot {
             verifications: all(&w.verifications)?,
             active: all(&w.active)?,
             print_scale: all(&w.print_scale)?,
+            case_id: (!w.case_id.is_empty()).then(|| w.case_id.clone()),
+            restored_not_in_force: w.restored_not_in_force,
+            registration_accepted_unix_ms: (w.registration_accepted_unix_ms != 0)
+                .then_some(w.registration_accepted_unix_ms),
         })
     }
 }
