@@ -18,8 +18,8 @@ use crate::mesh::{self, Convention};
 use crate::reader::{Node, Table};
 use crate::schema::{
     Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
-    Landmark, Marker, Material, Model, RigidBody, SCHEMA_VERSION, Shaft, Tip, TipCalibration, Tool,
-    TrackingPolicy, Trajectory, WearerPermissions, NudgeLimits,
+    Landmark, Marker, Material, Model, NudgeLimits, RigidBody, SCHEMA_VERSION, Shaft, Tip,
+    TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
 };
 
 /// Registration landmarks whose RMS distance from their best-fit line is below this are

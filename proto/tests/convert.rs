@@ -752,6 +752,7 @@ fn a_nudged_registration_arrives_with_its_pose_in_force_and_its_nudge_count() {
         },
         reference_from_image: rigid_to_row_major(&nudged),
         undo: vec![computed.reference_from_image; 2],
+        accepted_unix_ms: 5,
     };
     let wire = through_bytes(&v1::RegistrationResult::from(&active));
     let received = ReceivedRegistration::try_from(&wire).unwrap();

@@ -21,10 +21,10 @@ use surgnav_core::stream::stats::Stage;
 use tonic::codegen::BoxStream;
 
 use crate::auth::OperatorToken;
+use crate::session::audit::Actor;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
 use crate::session::state::ErrorClass;
 use crate::session::wire::{self, CameraCalibrationWire, PrintScaleWire, TimeOffsetWire, WireStep};
-use crate::session::audit::Actor;
 use crate::session::{SessionError, SessionHub};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;

@@ -71,7 +71,10 @@ async fn a_wearers_commands_act_in_the_session_the_operator_sees() {
         panic!("expected a refusal: {result:?}");
     };
     // The registration's decisions stay with the operator (the application's [wearer] table).
-    assert!(reason.contains("may not compute the registration"), "{reason}");
+    assert!(
+        reason.contains("may not compute the registration"),
+        "{reason}"
+    );
     for (id, command) in [
         (
             10,
@@ -250,7 +253,10 @@ async fn a_restarted_server_holds_the_case_until_the_operator_resumes_it() {
         .await
         .unwrap_err();
     assert_eq!(refused.code(), tonic::Code::FailedPrecondition);
-    assert!(refused.message().contains("resume case \"case-1\""), "{refused:?}");
+    assert!(
+        refused.message().contains("resume case \"case-1\""),
+        "{refused:?}"
+    );
     let wrong = control
         .client
         .resume_session(authorised(v1::ResumeSessionRequest {
@@ -305,20 +311,31 @@ async fn a_restarted_server_holds_the_case_until_the_operator_resumes_it() {
     assert_eq!(summary[0].0, "server");
     assert!(summary[0].1.contains("restored"), "{summary:?}");
     assert_eq!(summary[1].0, "operator");
-    assert!(summary[1].1.starts_with("resumed case \"case-1\""), "{summary:?}");
+    assert!(
+        summary[1].1.starts_with("resumed case \"case-1\""),
+        "{summary:?}"
+    );
     assert_eq!(summary[2], ("operator", "start case case-2"));
     assert!(trail.windows(2).all(|w| w[0].seq + 1 == w[1].seq));
     assert_eq!(trail[2].before_sha256, trail[1].after_sha256);
     control.stop().await;
     let again = hub(Some(dir.path()));
-    assert_eq!(again.audit("").unwrap().len(), 4, "the restart is one more entry");
+    assert_eq!(
+        again.audit("").unwrap().len(),
+        4,
+        "the restart is one more entry"
+    );
 }
 
 #[tokio::test]
 async fn a_case_whose_application_changed_is_not_restored() {
     let dir = tempfile::tempdir().unwrap();
     let mut digest = application_digest(&application()).unwrap();
-    let mesh = digest.keys().find(|k| k.starts_with("mesh ")).unwrap().clone();
+    let mesh = digest
+        .keys()
+        .find(|k| k.starts_with("mesh "))
+        .unwrap()
+        .clone();
     digest.insert(mesh.clone(), "0".repeat(64));
     let mut record = calibrated_record();
     record.case = Some(case("case-3", digest));
@@ -335,7 +352,13 @@ async fn a_case_whose_application_changed_is_not_restored() {
         .collect();
     assert_eq!(aside.len(), 1, "{aside:?}");
     let error = restarted.load("").unwrap_err();
-    assert!(matches!(error, surgnav_server::session::SessionError::NoSavedFile { .. }), "{error:?}");
+    assert!(
+        matches!(
+            error,
+            surgnav_server::session::SessionError::NoSavedFile { .. }
+        ),
+        "{error:?}"
+    );
     store.save(&record).unwrap();
     let error = restarted.load("").unwrap_err().to_string();
     assert!(error.contains(&format!("{mesh} changed")), "{error}");

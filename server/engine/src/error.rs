@@ -174,7 +174,10 @@ pub enum SessionError {
     } else {
         format!("the restored registration (accepted at {accepted_unix_ms} unix ms) is older than the expiry of {:.1} h: register again in a new case", expiry_s / 3600.0)
     })]
-    RegistrationExpired { accepted_unix_ms: u64, expiry_s: f64 },
+    RegistrationExpired {
+        accepted_unix_ms: u64,
+        expiry_s: f64,
+    },
     #[error("{} would move the registration {moved_mm:.1} mm and turn it {turned_deg:.1}°, over the limit of {limit_mm} mm and {limit_deg}°{}; nothing changed",
         if *in_all { "in all, this nudge" } else { "this nudge" },
         if *in_all { " from the computed registration (register again instead)" } else { " per nudge" })]
@@ -187,7 +190,9 @@ pub enum SessionError {
         in_all: bool,
     },
     /// The wearer may not do this from a headset (the application's `[wearer]` table).
-    #[error("a headset's wearer may not {action}: the operator does it (the application's [wearer] table allows it per action)")]
+    #[error(
+        "a headset's wearer may not {action}: the operator does it (the application's [wearer] table allows it per action)"
+    )]
     WearerNotAllowed { action: &'static str },
     /// A headset acts only on itself.
     #[error("headset {sender:?} may not act on headset {named:?}: a headset acts only on itself")]

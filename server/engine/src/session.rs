@@ -41,8 +41,8 @@ use surgnav_core::registration::paired_point::{
 
 use crate::tip::body_from_tip;
 use surgnav_core::session::{
-    ActiveRegistration, CalibrationRecord, CaseRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
-    PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
+    ActiveRegistration, CalibrationRecord, CaseRecord, LandmarkRecord, Method, Nudge, Outcome,
+    Phase, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
     StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
@@ -313,7 +313,11 @@ impl NavigationSession {
                 given: case_id.to_owned(),
             });
         }
-        let accepted = self.record.registration.as_ref().map(|a| a.accepted_unix_ms);
+        let accepted = self
+            .record
+            .registration
+            .as_ref()
+            .map(|a| a.accepted_unix_ms);
         if let (Some(accepted_unix_ms), Some(expiry_s)) =
             (accepted, self.config.registration_expiry_s)
         {

@@ -575,7 +575,9 @@ fn registration_from_captured_landmarks_recovers_the_patient_pose() {
     );
     // Pending: nothing is shown until it is accepted.
     assert!(s.navigation().registration.is_none());
-    let accepted = s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
+    let accepted = s
+        .accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
     assert!(accepted.accepted);
     let (body, reference_from_image) = s.navigation().registration.unwrap();
     assert_eq!(body, "head_reference");
@@ -657,7 +659,8 @@ fn too_few_landmarks_refuse_registration_and_keep_the_one_in_force() {
     let mut s = session();
     let patient = patient();
     let first = registered(&mut s, &patient);
-    s.accept_registration(&first.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&first.registration_id, ACCEPTED_MS)
+        .unwrap();
     let before = s.navigation();
     for _ in 0..5 {
         s.undo_landmark(None).unwrap();
@@ -676,7 +679,8 @@ fn nudges_move_the_registration_and_undo_restores_it() {
     let mut s = session();
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
     let (_, before) = s.navigation().registration.unwrap();
     let active = s
         .nudge(Nudge::Translate {
@@ -706,7 +710,8 @@ fn rejecting_a_pending_registration_keeps_the_one_in_force() {
     let mut s = session();
     let patient = patient();
     let first = registered(&mut s, &patient);
-    s.accept_registration(&first.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&first.registration_id, ACCEPTED_MS)
+        .unwrap();
     let before = s.navigation();
     let second = s.compute_registration().unwrap();
     assert!(s.accept_registration("reg-999", ACCEPTED_MS).is_err());
@@ -720,7 +725,8 @@ fn verification_reports_the_tip_error_against_the_tolerance() {
     let mut s = session();
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
     let vertex = s
         .application
         .landmarks
@@ -773,7 +779,8 @@ fn a_tools_own_verification_tolerance_comes_before_the_servers() {
     let mut s = NavigationSession::new("or-1", Arc::new(app), SessionConfig::default());
     let patient = patient();
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
     let vertex = s
         .application
         .landmarks
@@ -819,7 +826,8 @@ fn a_saved_record_restores_what_the_session_established() {
     let patient = patient();
     run_pivot(&mut s, "hmd-a", Vector3::new(0.0, -150.0, -5.0), 0);
     let pending = registered(&mut s, &patient);
-    s.accept_registration(&pending.registration_id, ACCEPTED_MS).unwrap();
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
     s.nudge(Nudge::Translate {
         axis: Axis::Y,
         distance_mm: 1.0,
@@ -836,7 +844,11 @@ fn a_saved_record_restores_what_the_session_established() {
     assert!(restarted.is_held());
     let held = restarted.navigation();
     assert!(held.registration.is_none());
-    assert!(!held.body_from_tip.contains_key("pointer_80"), "{:?}", held.body_from_tip.keys());
+    assert!(
+        !held.body_from_tip.contains_key("pointer_80"),
+        "{:?}",
+        held.body_from_tip.keys()
+    );
     assert!(matches!(
         restarted.compute_registration(),
         Err(SessionError::NotResumed { case_id: Some(c) }) if c == "case-1"
@@ -847,7 +859,10 @@ fn a_saved_record_restores_what_the_session_established() {
     ));
     let resumed = restarted.resume("case-1", ACCEPTED_MS + 1_000).unwrap();
     assert_eq!(resumed.registration_accepted_unix_ms, Some(ACCEPTED_MS));
-    assert!(resumed.to_string().contains("resumed case \"case-1\""), "{resumed}");
+    assert!(
+        resumed.to_string().contains("resumed case \"case-1\""),
+        "{resumed}"
+    );
     let (a, b) = (s.navigation(), restarted.navigation());
     assert_eq!(
         a.body_from_tip.keys().collect::<Vec<_>>(),
@@ -921,7 +936,10 @@ fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines(
     saved.case = Some(case("case-1"));
     let mut restored = session();
     restored.restore(saved, &digest()).unwrap();
-    assert!(restored.navigation().marker_scale.is_empty(), "held: not in force");
+    assert!(
+        restored.navigation().marker_scale.is_empty(),
+        "held: not in force"
+    );
     restored.resume("case-1", ACCEPTED_MS).unwrap();
     assert_eq!(restored.navigation().marker_scale, navigation.marker_scale);
 }
@@ -1088,7 +1106,10 @@ fn an_expired_or_undated_registration_is_not_resumed() {
     let a_day_later = ACCEPTED_MS + 25 * 3600 * 1000;
     assert!(matches!(
         s.resume("case-8", a_day_later),
-        Err(SessionError::RegistrationExpired { accepted_unix_ms: ACCEPTED_MS, .. })
+        Err(SessionError::RegistrationExpired {
+            accepted_unix_ms: ACCEPTED_MS,
+            ..
+        })
     ));
     assert!(s.is_held() && s.navigation().registration.is_none());
     let mut undated = record;
@@ -1099,7 +1120,10 @@ fn an_expired_or_undated_registration_is_not_resumed() {
     s.restore(undated, &digest()).unwrap();
     assert!(matches!(
         s.resume("case-8", ACCEPTED_MS),
-        Err(SessionError::RegistrationExpired { accepted_unix_ms: 0, .. })
+        Err(SessionError::RegistrationExpired {
+            accepted_unix_ms: 0,
+            ..
+        })
     ));
 }
 
@@ -1113,7 +1137,10 @@ fn a_new_case_starts_empty_and_returns_what_the_old_one_had() {
     assert!(!s.is_held());
     assert!(s.record().registration.is_none() && s.record().landmarks.is_empty());
     assert_eq!(s.case().map(|c| c.case_id.as_str()), Some("case-10"));
-    assert!(matches!(s.resume("case-10", ACCEPTED_MS), Err(SessionError::NothingToResume)));
+    assert!(matches!(
+        s.resume("case-10", ACCEPTED_MS),
+        Err(SessionError::NothingToResume)
+    ));
     assert!(matches!(
         s.start_case(case(" ")),
         Err(SessionError::InvalidField { field, .. }) if field == "case_id"
@@ -1132,7 +1159,10 @@ fn nudges_are_bounded_per_call_and_in_all_and_a_refused_one_changes_nothing() {
         distance_mm: 1000.0,
     });
     assert!(
-        matches!(metre, Err(SessionError::NudgeTooLarge { in_all: false, .. })),
+        matches!(
+            metre,
+            Err(SessionError::NudgeTooLarge { in_all: false, .. })
+        ),
         "{metre:?}"
     );
     assert_eq!(s.navigation(), before);

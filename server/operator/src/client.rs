@@ -30,8 +30,7 @@ pub mod answers;
 
 pub use answers::{
     ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ServerInfo,
-    SessionInfo,
-    SessionSnapshot, StageLatency, TrackingEvent,
+    SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
 };
 
 /// Where the server is and how to prove we are its operator.

@@ -20,10 +20,9 @@ use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
 use surgnav_operator::report::{
-    AuditReport,
-    CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, RegistrationReport,
-    RejectReport, ServerInfoReport, SessionReport, SessionsReport, TrackingLine, UndoReport,
-    VerificationReport,
+    AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport,
+    RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
+    TrackingLine, UndoReport, VerificationReport,
 };
 
 /// Exit status of a verification that completed but exceeded its tolerance.

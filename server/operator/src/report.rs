@@ -1170,6 +1170,9 @@ mod tests {
             verifications: Vec::new(),
             active: Vec::new(),
             print_scale: Vec::new(),
+            case_id: None,
+            restored_not_in_force: false,
+            registration_accepted_unix_ms: None,
         }
     }
 
@@ -1567,8 +1570,14 @@ mod audit_tests {
         }];
         let text = AuditReport::from(&entries[..]).to_text();
         assert!(text.contains("device hl2-a"), "{text}");
-        assert!(text.contains("start pivot calibration of pointer (cal-1)"), "{text}");
+        assert!(
+            text.contains("start pivot calibration of pointer (cal-1)"),
+            "{text}"
+        );
         assert!(text.contains("(01234567 → 01234567)"), "{text}");
-        assert_eq!(AuditReport::from(&[][..]).to_text(), "no changes recorded\n");
+        assert_eq!(
+            AuditReport::from(&[][..]).to_text(),
+            "no changes recorded\n"
+        );
     }
 }

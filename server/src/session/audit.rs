@@ -183,10 +183,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("s.audit.jsonl");
         let mut log = AuditLog::open(Some(path.clone())).unwrap();
-        log.append(1, Actor::Operator, "accept registration reg-3".into(), "a".into(), "b".into())
-            .unwrap();
-        log.append(2, Actor::Device("hl2-a".into()), "capture nasion".into(), "b".into(), "c".into())
-            .unwrap();
+        log.append(
+            1,
+            Actor::Operator,
+            "accept registration reg-3".into(),
+            "a".into(),
+            "b".into(),
+        )
+        .unwrap();
+        log.append(
+            2,
+            Actor::Device("hl2-a".into()),
+            "capture nasion".into(),
+            "b".into(),
+            "c".into(),
+        )
+        .unwrap();
         // A crash mid-append leaves a torn line: it is skipped, the rest reads.
         std::fs::OpenOptions::new()
             .append(true)

@@ -29,7 +29,9 @@ fn file_digest(path: &std::path::Path) -> Result<String, FileError> {
 }
 
 /// The digest of `application`'s files and loaded landmarks, by name.
-pub fn application_digest(application: &Application) -> Result<BTreeMap<String, String>, FileError> {
+pub fn application_digest(
+    application: &Application,
+) -> Result<BTreeMap<String, String>, FileError> {
     let mut digest = BTreeMap::new();
     digest.insert(
         format!("application {}", application.source.display()),
@@ -61,7 +63,10 @@ mod tests {
     use super::*;
 
     fn example() -> Application {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/ventricular_catheter.toml");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/ventricular_catheter.toml"
+        );
         surgnav_config::load(std::path::Path::new(path)).unwrap()
     }
 

@@ -14,20 +14,20 @@ use surgnav_config::Application;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::session::{
-    ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method, Nudge, Outcome,
-    Phase, RegistrationRecord, SessionRecord, StartCalibration, StepKind, StepStatus,
-    VerificationRecord,
+    ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method,
+    Nudge, Outcome, Phase, RegistrationRecord, SessionRecord, StartCalibration, StepKind,
+    StepStatus, VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
 use surgnav_vision::TrackerOptions;
 use tokio::sync::{broadcast, watch};
 use tracing::{error, info, warn};
 
+use super::audit::{Actor, AuditEntry, AuditLog, record_digest};
 use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
 use super::state::{
     CameraObservation, NavigationSession, Observation, Resumed, SessionConfig, SessionError,
 };
-use super::audit::{Actor, AuditEntry, AuditLog, record_digest};
 use super::store::SessionStore;
 use crate::devices::DeviceRegistry;
 use crate::pipeline::{Pipeline, PipelineError};
@@ -211,11 +211,14 @@ impl SessionHub {
                 .map_or(super::device_steps::DEFAULT_BOARD, board_of),
             ..DeviceStepConfig::default()
         };
-        let application_digest = super::case::application_digest(&application).unwrap_or_else(|e| {
-            // Without the files' digest no case can be matched to them: none is restored.
-            error!("cannot digest the application's files ({e}): no saved case will be restored");
-            BTreeMap::new()
-        });
+        let application_digest =
+            super::case::application_digest(&application).unwrap_or_else(|e| {
+                // Without the files' digest no case can be matched to them: none is restored.
+                error!(
+                    "cannot digest the application's files ({e}): no saved case will be restored"
+                );
+                BTreeMap::new()
+            });
         let hub = Self {
             actor: Actor::Server,
             inner: Arc::new(Inner {
@@ -365,10 +368,12 @@ impl SessionHub {
             .map(|p| p.with_extension("audit.jsonl"));
         AuditLog::open(path.clone()).unwrap_or_else(|e| {
             // The unreadable trail is left untouched; new entries go to a file beside it.
-            let beside = path.map(|p| {
-                p.with_extension(format!("audit.{}.jsonl", self.now_unix_ms()))
-            });
-            error!(session = session_id, "audit trail unreadable ({e}): left as it is, new entries go to {beside:?}");
+            let beside =
+                path.map(|p| p.with_extension(format!("audit.{}.jsonl", self.now_unix_ms())));
+            error!(
+                session = session_id,
+                "audit trail unreadable ({e}): left as it is, new entries go to {beside:?}"
+            );
             AuditLog::open(beside).unwrap_or_else(|_| AuditLog::in_memory())
         })
     }
@@ -729,7 +734,10 @@ impl SessionHub {
         session_id: &str,
         landmark_id: Option<&str>,
     ) -> Result<String, SessionError> {
-        let action = format!("undo landmark capture {}", landmark_id.unwrap_or("(the last)"));
+        let action = format!(
+            "undo landmark capture {}",
+            landmark_id.unwrap_or("(the last)")
+        );
         self.change(session_id, action, |s| s.undo_landmark(landmark_id))
     }
 
@@ -762,7 +770,9 @@ impl SessionHub {
         registration_id: &str,
     ) -> Result<(), SessionError> {
         let action = format!("reject registration {registration_id}");
-        self.change(session_id, action, |s| s.reject_registration(registration_id))
+        self.change(session_id, action, |s| {
+            s.reject_registration(registration_id)
+        })
     }
 
     pub fn nudge(
@@ -804,19 +814,32 @@ impl SessionHub {
             before,
             after,
         );
-        warn!(session = session_id, case = case_id, "new case started: the session is empty");
+        warn!(
+            session = session_id,
+            case = case_id,
+            "new case started: the session is empty"
+        );
         cell.changed();
         cell.persist()?;
         self.snapshot(session_id)
     }
 
     /// Puts a restored session back in force for its case.
-    pub fn resume(&self, session_id: &str, case_id: &str) -> Result<(Snapshot, Resumed), SessionError> {
+    pub fn resume(
+        &self,
+        session_id: &str,
+        case_id: &str,
+    ) -> Result<(Snapshot, Resumed), SessionError> {
         let cell = self.session(session_id)?;
         let resumed = cell.state().resume(case_id, self.now_unix_ms())?;
         warn!(session = session_id, "{resumed}");
         let digest = record_digest(cell.state().record());
-        cell.audit(self.actor.clone(), resumed.to_string(), digest.clone(), digest);
+        cell.audit(
+            self.actor.clone(),
+            resumed.to_string(),
+            digest.clone(),
+            digest,
+        );
         cell.changed();
         Ok((self.snapshot(session_id)?, resumed))
     }

@@ -87,7 +87,13 @@ impl SessionStore {
             .as_ref()
             .map_or("none", |c| c.case_id.as_str())
             .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
             .collect();
         let archived = path.with_extension(format!("json.case-{case}-{unix_ms}"));
         self.files.write(&archived, record)?;
