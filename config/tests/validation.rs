@@ -684,3 +684,37 @@ fn a_camera_calibration_board_that_cannot_be_printed_is_rejected_with_the_reason
         "",
     );
 }
+
+#[test]
+fn wearer_permissions_and_nudge_bounds_default_to_the_safe_side_and_can_be_set() {
+    let (_dir, origin) = fixture();
+    let app = parse_str(VALID, &origin).unwrap();
+    assert!(app.wearer.capture && !app.wearer.decide_registration);
+    assert_eq!(app.nudge_limits.total_mm, 10.0);
+    let text = format!(
+        "{VALID}\n[wearer]\ndecide_registration = true\ncapture = false\n\n[nudge]\nstep_mm = 2\ntotal_deg = 4\n"
+    );
+    let app = parse_str(&text, &origin).unwrap();
+    assert!(app.wearer.decide_registration && !app.wearer.capture);
+    assert_eq!(
+        (app.nudge_limits.step_mm, app.nudge_limits.total_deg),
+        (2.0, 4.0)
+    );
+    assert_eq!(app.nudge_limits.step_deg, 5.0);
+}
+
+#[test]
+fn rejects_a_wearer_permission_that_is_not_a_boolean_and_an_unknown_one() {
+    let text = format!("{VALID}\n[wearer]\ncapture = \"yes\"\n");
+    check(&text, "\"yes\"", "wearer.capture", "true or false");
+    let text = format!("{VALID}\n[wearer]\nregister = true\n");
+    check(
+        &text,
+        "register = true",
+        "wearer.register",
+        "unknown key `register`",
+    );
+    let text = format!("{VALID}\n[nudge]\nstep_mm = -1\n");
+    let last = text.matches("-1").count() - 1;
+    check_nth(&text, "-1", last, "nudge.step_mm", "must be > 0");
+}
