@@ -693,6 +693,7 @@ mod session {
                 samples: r.samples,
                 tool_id: r.tool_id.clone(),
                 device_id: r.device_id.clone(),
+                tip_calibration_id: r.tip_calibration_id.clone().unwrap_or_default(),
             }
         }
     }
@@ -1011,6 +1012,8 @@ mod session {
                     samples: w.samples,
                     device_id: w.device_id.clone(),
                     fle: None,
+                    tip_calibration_id: (!w.tip_calibration_id.is_empty())
+                        .then(|| w.tip_calibration_id.clone()),
                 })
             };
             convert().map_err(|e| e.within(LANDMARK_CAPTURE))

@@ -677,6 +677,7 @@ fn session_results_round_trip_through_bytes() {
         device_id: "hmd-1".into(),
         // The capture's error model stays on the server.
         fle: None,
+        tip_calibration_id: Some("cal-4".into()),
     });
     round_trip::<VerificationRecord, v1::Verification>(&VerificationRecord {
         landmark_id: "divot_3".into(),

@@ -197,6 +197,10 @@ pub enum SessionError {
     /// A headset acts only on itself.
     #[error("headset {sender:?} may not act on headset {named:?}: a headset acts only on itself")]
     OtherDevice { sender: String, named: String },
+    #[error(
+        "landmarks {landmarks:?} were captured with a tip calibration since replaced: capture them again before registering"
+    )]
+    StaleCaptures { landmarks: Vec<String> },
     #[error("steps {step_ids:?} are running: cancel them or wait")]
     StepsRunning { step_ids: Vec<String> },
 
@@ -242,6 +246,7 @@ impl SessionError {
             | E::NotServed(_)
             | E::NotResumed { .. }
             | E::NudgeTooLarge { .. }
+            | E::StaleCaptures { .. }
             | E::NothingToResume
             | E::RegistrationExpired { .. }
             | E::StepsRunning { .. }

@@ -183,8 +183,10 @@ struct Step {
     tool_body: String,
     /// The second body the step needs in the same frame, if any.
     other_body: Option<String>,
-    /// For landmark steps: the tip on the tool body, fixed at the start.
+    /// For landmark steps: the tip on the tool body, fixed at the start, and the calibration
+    /// it came from (`None`: the design tip).
     tip_in_tool_mm: Point3<f64>,
+    tip_calibration_id: Option<String>,
     samples: Samples,
     /// For landmark steps: each frame's share of the capture's localisation error, from the
     /// frames that came with [`Observation::camera`].
@@ -593,6 +595,7 @@ impl NavigationSession {
                 )
             }
         };
+        let tip_calibration_id = self.calibration_id(&tool_id);
         let step_id = format!("{prefix}-{}", self.next_id);
         self.next_id += 1;
         let status = StepStatus {
@@ -613,6 +616,7 @@ impl NavigationSession {
                 tool_body,
                 other_body,
                 tip_in_tool_mm,
+                tip_calibration_id,
                 samples,
                 fle_frames: Vec::new(),
                 started_ns: now_ns,
@@ -899,6 +903,7 @@ impl NavigationSession {
                             samples: u32::try_from(capture.sample_count).unwrap_or(u32::MAX),
                             device_id: device_id.clone(),
                             fle: capture_fle(&step.fle_frames).map(Box::new),
+                            tip_calibration_id: step.tip_calibration_id.clone(),
                         };
                         if matches!(step.status.kind, StepKind::Landmark { .. }) {
                             return Ok(Outcome::Landmark(record));
@@ -1080,6 +1085,14 @@ impl NavigationSession {
     /// result is pending until accepted; what is in force stays.
     pub fn compute_registration(&mut self) -> Result<RegistrationRecord, SessionError> {
         self.in_force()?;
+        let stale: Vec<String> = self
+            .stale_landmarks()
+            .into_iter()
+            .filter(|id| self.application.landmark(id).is_some_and(|l| l.register))
+            .collect();
+        if !stale.is_empty() {
+            return Err(SessionError::StaleCaptures { landmarks: stale });
+        }
         let reference_body = self.patient_reference()?;
         let mut image = Vec::new();
         let mut reference = Vec::new();
@@ -1398,6 +1411,26 @@ impl NavigationSession {
             ));
         }
         self.design_tip_and_shaft(tool_id)
+    }
+
+    /// The id of the tool's tip calibration in force (`None`: none, the design tip).
+    fn calibration_id(&self, tool_id: &str) -> Option<String> {
+        self.record
+            .calibrations
+            .get(tool_id)
+            .map(|c| c.calibration_id.clone())
+    }
+
+    /// Captured landmarks whose tool's tip calibration has been replaced since (or that were
+    /// captured with the design tip of a tool since calibrated): their positions came from a
+    /// tip no longer in force.
+    pub fn stale_landmarks(&self) -> Vec<String> {
+        self.record
+            .landmarks
+            .iter()
+            .filter(|l| l.tip_calibration_id != self.calibration_id(&l.tool_id))
+            .map(|l| l.landmark_id.clone())
+            .collect()
     }
 
     fn design_shaft(&self, tool_id: &str) -> Option<Shaft3> {

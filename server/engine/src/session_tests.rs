@@ -1190,3 +1190,62 @@ fn nudges_are_bounded_per_call_and_in_all_and_a_refused_one_changes_nothing() {
     })
     .unwrap();
 }
+
+#[test]
+fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_again() {
+    let mut s = session();
+    let patient = patient();
+    let first = registered(&mut s, &patient);
+    s.accept_registration(&first.registration_id, ACCEPTED_MS)
+        .unwrap();
+    assert!(s.stale_landmarks().is_empty());
+    // The captures used pointer_50's design tip; now it is pivot-calibrated.
+    let t0 = 100 * S;
+    let started = s
+        .start(
+            calibration("pointer_50", Method::Pivot),
+            Some(2.0),
+            None,
+            t0,
+        )
+        .unwrap();
+    for (i, p) in pivoting(
+        Vector3::new(0.0, -130.0, -5.0),
+        Point3::new(10.0, -20.0, 450.0),
+        70,
+    )
+    .iter()
+    .enumerate()
+    {
+        feed(
+            &mut s,
+            "hmd-a",
+            t0 + i as i64 * FRAME_NS,
+            &[("pointer_50", *p)],
+        );
+    }
+    assert_eq!(s.status(&started.step_id).unwrap().phase, Phase::Done);
+    let stale = s.stale_landmarks();
+    assert_eq!(stale.len(), 6, "{stale:?}");
+    let refused = s.compute_registration().unwrap_err();
+    assert!(
+        matches!(&refused, SessionError::StaleCaptures { landmarks } if landmarks.len() == 6),
+        "{refused:?}"
+    );
+    // Captured again with the new tip, each is current; registering works again.
+    let mut t = 200 * S;
+    for landmark in [
+        "nasion",
+        "vertex",
+        "inion",
+        "tragus_left",
+        "tragus_right",
+        "frontal_left",
+    ] {
+        let status = capture(&mut s, &patient, landmark, t, Vector3::zeros());
+        assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
+        t += S;
+    }
+    assert!(s.stale_landmarks().is_empty());
+    s.compute_registration().unwrap();
+}

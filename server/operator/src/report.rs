@@ -943,6 +943,8 @@ pub struct SessionReport {
     /// Restored from its file and NOT in force until resumed.
     pub restored_not_in_force: bool,
     pub registration_accepted_unix_ms: Option<u64>,
+    /// Captured landmarks whose tool's tip calibration has since been replaced.
+    pub stale_landmarks: Vec<String>,
     /// Where the session is kept on the server; absent without a state directory.
     pub file: Option<String>,
     pub calibrations: Vec<CalibrationReport>,
@@ -997,6 +999,7 @@ impl From<&SessionSnapshot> for SessionReport {
             case_id: s.case_id.clone(),
             restored_not_in_force: s.restored_not_in_force,
             registration_accepted_unix_ms: s.registration_accepted_unix_ms,
+            stale_landmarks: s.stale_landmarks.clone(),
             file: s.file.clone(),
             calibrations: s.calibrations.iter().map(CalibrationReport::from).collect(),
             landmarks: s.landmarks.iter().map(LandmarkReport::from).collect(),
@@ -1045,6 +1048,13 @@ impl SessionReport {
         }
         if let Some(ms) = self.registration_accepted_unix_ms {
             let _ = writeln!(out, "  accepted        {}", utc(ms));
+        }
+        if !self.stale_landmarks.is_empty() {
+            let _ = writeln!(
+                out,
+                "  STALE CAPTURES  {}: captured with a tip calibration since replaced; capture again, then register",
+                self.stale_landmarks.join(", ")
+            );
         }
         if self.is_empty() {
             out.push_str("  empty: no calibrations, landmarks, registration or verifications\n");
@@ -1173,6 +1183,7 @@ mod tests {
             case_id: None,
             restored_not_in_force: false,
             registration_accepted_unix_ms: None,
+            stale_landmarks: Vec::new(),
         }
     }
 
@@ -1443,6 +1454,7 @@ mod tests {
                 samples: 0,
                 device_id: String::new(),
                 fle: None,
+                tip_calibration_id: None,
             }],
             ..empty_session("or-2")
         };

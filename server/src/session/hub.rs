@@ -186,6 +186,8 @@ impl std::fmt::Debug for SessionHub {
 pub struct Snapshot {
     /// Restored from its file and not in force until the operator resumes its case.
     pub held: bool,
+    /// Captured landmarks whose tool's tip calibration has since been replaced.
+    pub stale_landmarks: Vec<String>,
     pub record: SessionRecord,
     pub pending: Option<RegistrationRecord>,
     pub active: Vec<StepStatus>,
@@ -858,6 +860,7 @@ impl SessionHub {
         let state = cell.state();
         Ok(Snapshot {
             held: state.is_held(),
+            stale_landmarks: state.stale_landmarks(),
             record: state.record().clone(),
             pending: state.pending_registration().cloned(),
             active: state.active_steps(),

@@ -86,6 +86,11 @@ pub struct LandmarkRecord {
     /// written before it was kept, and when no frame had both poses' covariances.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fle: Option<Box<crate::registration::fle_model::CaptureFle>>,
+    /// The tool's tip calibration in force when the capture started (`None`: the design tip,
+    /// or a file written before it was kept); a capture whose calibration has since been
+    /// replaced is stale and must be taken again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tip_calibration_id: Option<String>,
 }
 
 impl LandmarkRecord {

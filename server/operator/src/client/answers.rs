@@ -246,6 +246,8 @@ pub struct SessionSnapshot {
     pub restored_not_in_force: bool,
     /// When the registration was accepted, unix ms; `None`: none, or unknown.
     pub registration_accepted_unix_ms: Option<u64>,
+    /// Captured landmarks whose tool's tip calibration has since been replaced.
+    pub stale_landmarks: Vec<String>,
 }
 
 /// One entry of a session's audit trail.
@@ -309,6 +311,7 @@ impl TryFrom<&v1::SessionSnapshot> for SessionSnapshot {
             restored_not_in_force: w.restored_not_in_force,
             registration_accepted_unix_ms: (w.registration_accepted_unix_ms != 0)
                 .then_some(w.registration_accepted_unix_ms),
+            stale_landmarks: w.stale_landmarks.clone(),
         })
     }
 }
