@@ -29,6 +29,11 @@ const NS_PER_S: f64 = 1e9;
 /// reported tracked are shown as extended.
 pub const DEFAULT_STALE_AFTER_S: f64 = 0.1;
 
+/// Longest the headset draws from one update without a newer one, s. Past it every body is
+/// lost, whatever its policy, and the view shows why: a held pose is the server's judgement
+/// while it answers; with no answers nothing is known about the patient or the tools.
+pub const DEFAULT_SILENCE_CAP_S: f64 = 1.0;
+
 /// A latest-value cell: writers replace, readers take the newest, nobody waits.
 #[derive(Debug)]
 pub struct Latest<T> {
@@ -201,13 +206,25 @@ fn aged_state(
 /// `update` as it stands at `now_ns` (see the module documentation): states aged under each
 /// body's policy (`Hold` for bodies not in `policies`), poses dropped where a body turned lost,
 /// tools following their body, and the registration dropped when `image_body` turned lost.
+/// An update older than `silence_cap_s` leaves everything lost, whatever the policies.
 pub fn age_update(
     update: &TrackingUpdate,
     now_ns: i64,
     policies: &BTreeMap<String, TrackingPolicy>,
     image_body: Option<&str>,
     stale_after_s: f64,
+    silence_cap_s: f64,
 ) -> TrackingUpdate {
+    let silent = update_age_s(update, now_ns) > silence_cap_s;
+    let policies = if silent {
+        &policies
+            .keys()
+            .chain(update.bodies.iter().map(|b| &b.body_id))
+            .map(|b| (b.clone(), TrackingPolicy::Drop))
+            .collect()
+    } else {
+        policies
+    };
     let mut aged = update.clone();
     let mut states: BTreeMap<&str, TrackingState> = BTreeMap::new();
     for body in &mut aged.bodies {
@@ -258,6 +275,11 @@ pub fn age_update(
     aged
 }
 
+/// How long ago, s, the update's frame was captured (headset clock).
+pub fn update_age_s(update: &TrackingUpdate, now_ns: i64) -> f64 {
+    (now_ns.saturating_sub(update.capture_time_ns)).max(0) as f64 / NS_PER_S
+}
+
 /// What one frame used.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameInputs {
@@ -282,6 +304,8 @@ pub struct FrameLoop {
     image_body: Option<String>,
     /// Freshness of an update (s); see [`DEFAULT_STALE_AFTER_S`].
     pub stale_after_s: f64,
+    /// See [`DEFAULT_SILENCE_CAP_S`].
+    pub silence_cap_s: f64,
 }
 
 impl std::fmt::Debug for FrameLoop {
@@ -307,6 +331,7 @@ impl FrameLoop {
             policies,
             image_body,
             stale_after_s: DEFAULT_STALE_AFTER_S,
+            silence_cap_s: DEFAULT_SILENCE_CAP_S,
         }
     }
 
@@ -337,9 +362,18 @@ impl FrameLoop {
                 &self.policies,
                 self.image_body.as_deref(),
                 self.stale_after_s,
+                self.silence_cap_s,
             );
             self.scene.apply_update(&aged);
         }
+        let age_s = update.as_ref().map(|u| update_age_s(u, now_ns));
+        self.scene.set_alarm(match age_s {
+            None => Some("NO SERVER ANSWER YET: nothing is tracked".to_owned()),
+            Some(a) if a > self.silence_cap_s => {
+                Some(format!("NO SERVER ANSWER FOR {a:.1} s: overlay withdrawn"))
+            }
+            Some(_) => None,
+        });
         let changes = self.inputs.try_take_changes();
         let changes_applied = changes.len();
         for change in changes {
@@ -460,5 +494,50 @@ mod tests {
             TrackingPolicy::Hold,
             TrackingState::Lost { age_s: 1.01 },
         );
+    }
+
+    #[test]
+    fn a_held_body_is_lost_once_the_server_is_silent_past_the_cap() {
+        use surgnav_core::update::{BodyUpdate, PoseQuality};
+        let update = TrackingUpdate {
+            frame_sequence: 1,
+            capture_time_ns: 1_000 * MS,
+            hmd_from_image: Some(Isometry3::identity()),
+            bodies: vec![BodyUpdate {
+                body_id: "reference".to_owned(),
+                state: TrackingState::Extended { age_s: 0.2 },
+                hmd_from_body: Some(Isometry3::identity()),
+                quality: PoseQuality::default(),
+            }],
+            tools: Vec::new(),
+            timings: Default::default(),
+            frames_dropped: 0,
+            server_receive_ns: 0,
+            server_send_ns: 0,
+        };
+        let policies = BTreeMap::from([("reference".to_owned(), TrackingPolicy::Hold)]);
+        let at = |since_ms: i64| {
+            age_update(
+                &update,
+                (1_000 + since_ms) * MS,
+                &policies,
+                Some("reference"),
+                0.1,
+                1.0,
+            )
+        };
+        let within = at(900);
+        assert!(matches!(
+            within.bodies[0].state,
+            TrackingState::Extended { .. }
+        ));
+        assert!(within.hmd_from_image.is_some());
+        let past = at(1_100);
+        assert!(
+            matches!(past.bodies[0].state, TrackingState::Lost { .. }),
+            "{past:?}"
+        );
+        assert!(past.bodies[0].hmd_from_body.is_none());
+        assert!(past.hmd_from_image.is_none(), "no model without a server");
     }
 }

@@ -221,7 +221,12 @@ pub fn build_overlay(
         .into_iter()
         .collect();
     let mut top = margin;
-    if !held.is_empty() {
+    let warning = match (scene.alarm(), held.is_empty()) {
+        (Some(alarm), _) => Some(alarm.to_owned()),
+        (None, false) => Some(format!("HELD POSE: {}", held.join(", "))),
+        (None, true) => None,
+    };
+    if let Some(warning) = warning {
         let red = linear_rgba(colours::RED, 1.0);
         let border = (text_px as f32 / 3.0).max(3.0).round();
         b.rect([0.0, 0.0], [w, border], red);
@@ -230,7 +235,6 @@ pub fn build_overlay(
         b.rect([w - border, 0.0], [w, h], red);
         let banner = line + margin;
         b.rect([0.0, 0.0], [w, banner], red);
-        let warning = format!("HELD POSE: {}", held.join(", "));
         b.text(&warning, colours::WHITE, [margin, margin / 2.0 + ascent]);
         b.overlay.warning = Some(warning);
         top = banner + margin;

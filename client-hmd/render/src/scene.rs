@@ -322,6 +322,8 @@ pub struct SceneState {
     active_trajectory: Option<ItemId>,
     rejected: Vec<Arc<SceneError>>,
     revision: u64,
+    /// Why the view cannot be trusted as a whole (no server answer), shown above everything.
+    alarm: Option<String>,
 }
 
 fn finite_point(p: &Point3<f64>) -> bool {
@@ -416,6 +418,19 @@ impl SceneState {
     }
 
     /// Items that could not be built by [`SceneState::from_application`], with the reason.
+    /// Sets or clears the view-wide alarm.
+    pub fn set_alarm(&mut self, alarm: Option<String>) {
+        if self.alarm != alarm {
+            self.alarm = alarm;
+            self.revision += 1;
+        }
+    }
+
+    /// The view-wide alarm, if any.
+    pub fn alarm(&self) -> Option<&str> {
+        self.alarm.as_deref()
+    }
+
     pub fn rejected(&self) -> &[Arc<SceneError>] {
         &self.rejected
     }

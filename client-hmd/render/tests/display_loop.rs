@@ -1,5 +1,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
-//! The display loop keeps its rate when the network stalls; states turn extended, then lost.
+//! The display loop keeps its rate when the network stalls; states turn extended, then lost,
+//! and past the silence cap everything is lost and the rendered view says why.
 
 mod common;
 
@@ -10,7 +11,9 @@ use common::*;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use surgnav_config::{Colour, TrackingPolicy};
 use surgnav_core::update::TrackingState;
-use surgnav_render::display::{Clock, FrameLoop, HeadPose, SceneChange, SharedInputs};
+use surgnav_render::display::{
+    Clock, DEFAULT_SILENCE_CAP_S, FrameLoop, HeadPose, SceneChange, SharedInputs,
+};
 use surgnav_render::scene::{Appearance, ItemKind, SceneState};
 use surgnav_render::{HeadlessRenderer, StereoView};
 
@@ -135,18 +138,27 @@ fn a_stalled_network_keeps_the_frame_rate_and_turns_states_extended_then_lost() 
         );
         // Rendering every frame keeps the test honest but slow on lavapipe; every tenth frame
         // and every frame around the transitions is drawn.
-        if frame % 10 == 0 || (STALL_AT_FRAME..STALL_AT_FRAME + 20).contains(&frame) {
+        let silence_cap_frame = STALL_AT_FRAME + (DEFAULT_SILENCE_CAP_S * DISPLAY_HZ as f64) as i64;
+        let warning = if frame % 10 == 0
+            || (STALL_AT_FRAME..STALL_AT_FRAME + 20).contains(&frame)
+            || (silence_cap_frame - 4..silence_cap_frame + 4).contains(&frame)
+        {
             renderer
                 .render_only(frame_loop.scene(), &stereo.views())
                 .unwrap();
             frames_rendered += 1;
-        }
+            Some(renderer.last_report().warning.clone())
+        } else {
+            None
+        };
         let scene = frame_loop.scene();
         states.push((
             frame,
             scene.body("catheter").unwrap().state,
             scene.body("reference").unwrap().state,
             scene.guidance().first().map(|g| !g.held.is_empty()),
+            scene.hmd_from_image().is_some(),
+            warning,
         ));
     }
     release_tx.send(()).unwrap();
@@ -155,8 +167,30 @@ fn a_stalled_network_keeps_the_frame_rate_and_turns_states_extended_then_lost() 
     assert_eq!(states.len() as i64, FRAMES, "one step per display tick");
     assert!(frames_rendered > 20);
     let last_update_ns = (STALL_AT_FRAME - CAMERA_EVERY_FRAMES) * NS_PER_FRAME;
-    for (frame, catheter, reference, held) in states {
+    let mut silent_frames_drawn = 0;
+    for (frame, catheter, reference, held, registered, warning) in states {
         let since = (frame * NS_PER_FRAME - last_update_ns) as f64 / 1e9;
+        if since > DEFAULT_SILENCE_CAP_S + 1e-9 {
+            // No server answer past the cap: nothing is drawn as known, even the held reference.
+            assert!(
+                matches!(reference, TrackingState::Lost { .. }),
+                "frame {frame}: {reference:?}"
+            );
+            assert!(matches!(catheter, TrackingState::Lost { .. }));
+            assert!(!registered, "frame {frame}: the model must not be drawn");
+            if let Some(warning) = warning {
+                let warning = warning.unwrap_or_default();
+                assert!(
+                    warning.starts_with("NO SERVER ANSWER FOR"),
+                    "frame {frame}: {warning:?}"
+                );
+                silent_frames_drawn += 1;
+            }
+            continue;
+        }
+        if let Some(Some(w)) = &warning {
+            assert!(!w.starts_with("NO SERVER"), "frame {frame}: {w}");
+        }
         if frame < STALL_AT_FRAME || since <= 0.1 {
             assert_eq!(catheter, TrackingState::Tracked, "frame {frame}");
             assert_eq!(held, Some(false));
@@ -177,13 +211,15 @@ fn a_stalled_network_keeps_the_frame_rate_and_turns_states_extended_then_lost() 
                 "frame {frame}: {catheter:?}"
             );
             assert_eq!(held, None, "no guidance from a lost tool");
-            // The clamped reference is held indefinitely.
+            // The reference is held while the silence is shorter than the cap.
             let TrackingState::Extended { age_s } = reference else {
                 panic!("frame {frame}: reference {reference:?}");
             };
             assert!((age_s - since).abs() < 1e-6);
+            assert!(registered);
         }
     }
+    assert!(silent_frames_drawn > 3, "{silent_frames_drawn}");
 }
 
 #[test]
