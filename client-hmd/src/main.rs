@@ -38,8 +38,10 @@ struct Cli {
     /// File holding the device token (the server's device.token).
     #[arg(long)]
     token_file: PathBuf,
-    /// Stable id of this device (used to resume its place).
-    #[arg(long, default_value = "surgnav-hmd")]
+    /// Stable id of this device, unique among the server's headsets (its record, accepted
+    /// intrinsics and time offset are kept under it). No default: two headsets that both used
+    /// one would share a record and apply each other's calibrations.
+    #[arg(long)]
     device_id: String,
     /// Session to join; empty: the server's default.
     #[arg(long, default_value = "")]

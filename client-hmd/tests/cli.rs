@@ -15,6 +15,8 @@ fn hmd(args: &[&str]) -> (bool, String) {
             FINGERPRINT,
             "--token-file",
             "/nonexistent/token",
+            "--device-id",
+            "hl2-test",
         ])
         .args(args)
         .output()
@@ -42,6 +44,26 @@ fn a_webcam_without_intrinsics_is_refused_with_what_to_give() {
         stderr.contains("--intrinsics") && stderr.contains("--hfov-deg"),
         "{stderr}"
     );
+}
+
+#[test]
+fn a_headset_without_a_device_id_is_refused_naming_it() {
+    let output = Command::new(env!("CARGO_BIN_EXE_surgnav-hmd"))
+        .args([
+            "--server",
+            "127.0.0.1:9",
+            "--fingerprint",
+            FINGERPRINT,
+            "--token-file",
+            "/nonexistent/token",
+            "--replay",
+            "/nonexistent/sequence",
+        ])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--device-id"), "{stderr}");
 }
 
 #[test]
