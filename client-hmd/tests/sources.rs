@@ -13,6 +13,7 @@ use surgnav_hmd::source::{CameraSource, ReplaySource};
 use surgnav_sequence::records::FrameRecord;
 use surgnav_sequence::{load_gray, read_frames};
 use surgnav_sim::cli::SimArgs;
+#[cfg(feature = "sim")]
 use surgnav_sim::{Scene, Simulator};
 
 /// The simulator's frame rate by default (`surgnav-server sim --fps`).
