@@ -791,6 +791,9 @@ impl SessionHub {
     /// starts empty for `case_id`.
     pub fn start_case(&self, session_id: &str, case_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
+        if case_id.trim().is_empty() {
+            return Err(SessionError::field("case_id", "missing (name the case)"));
+        }
         let now_unix_ms = self.now_unix_ms();
         let case = CaseRecord {
             case_id: case_id.trim().to_owned(),
