@@ -10,7 +10,8 @@ use opencv::core::Vector;
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::{Distortion, Intrinsics};
-use surgnav_core::frame::{FrameImage, ImageEncoding, PixelFormat};
+use surgnav_core::frame::header::HeaderError;
+use surgnav_core::frame::{FrameImage, ImageEncoding, ImageError as FrameImageError, PixelFormat};
 use surgnav_vision::{
     FrameError, GrayImageView, ImageError, Tracker, TrackerError, TrackerOptions, to_gray,
 };
@@ -154,38 +155,38 @@ fn corrupt_or_mislabelled_encoded_images_give_clear_errors() {
 
     let decoded = to_gray(&frame(ImageEncoding::Png, 320, 240, png.clone())).unwrap();
     assert_eq!(decoded.view().data(), &data[..], "PNG is lossless");
+    // A header that declares another size, or bytes of another format, are refused when the
+    // frame is built, before any decoder sees them.
+    let built = |encoding, w, h, bytes: Vec<u8>| {
+        FrameImage::new(PixelFormat::Gray8, encoding, w, h, Bytes::from(bytes))
+    };
     assert_eq!(
-        to_gray(&frame(ImageEncoding::Png, 640, 480, png.clone())),
-        Err(ImageError::DecodedSizeMismatch {
+        built(ImageEncoding::Png, 640, 480, png.clone()),
+        Err(FrameImageError::HeaderSizeMismatch {
             encoding: "PNG",
-            decoded_width: 320,
-            decoded_height: 240,
+            declared_width: 320,
+            declared_height: 240,
             width_px: 640,
             height_px: 480,
         })
     );
+    assert!(matches!(
+        built(ImageEncoding::Jpeg, 320, 240, png.clone()),
+        Err(FrameImageError::Header(HeaderError::Signature("JPEG")))
+    ));
+    assert!(matches!(
+        built(ImageEncoding::Jpeg, 320, 240, vec![0xff, 0xd8, 1, 2, 3]),
+        Err(FrameImageError::Header(_))
+    ));
+    assert!(matches!(
+        built(ImageEncoding::Jpeg, 320, 240, b"not an image".to_vec()),
+        Err(FrameImageError::Header(HeaderError::Signature("JPEG")))
+    ));
+    // A header that is right over a body that is not is the decoder's to refuse.
     let truncated = png[..png.len() / 3].to_vec();
     assert!(matches!(
         to_gray(&frame(ImageEncoding::Png, 320, 240, truncated)),
         Err(ImageError::Corrupt { encoding: "PNG" })
-    ));
-    assert!(matches!(
-        to_gray(&frame(
-            ImageEncoding::Jpeg,
-            320,
-            240,
-            vec![0xff, 0xd8, 1, 2, 3]
-        )),
-        Err(ImageError::Corrupt { encoding: "JPEG" })
-    ));
-    assert!(matches!(
-        to_gray(&frame(
-            ImageEncoding::Jpeg,
-            320,
-            240,
-            b"not an image".to_vec()
-        )),
-        Err(ImageError::Corrupt { .. })
     ));
     // Empty payloads and inconsistent raw layouts are refused when the frame is built.
     assert!(

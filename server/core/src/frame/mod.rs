@@ -6,6 +6,8 @@ use nalgebra::Isometry3;
 
 use crate::camera::Intrinsics;
 
+pub mod header;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PixelFormat {
     Gray8,
@@ -57,6 +59,18 @@ pub enum ImageError {
     PayloadSize { expected: u64, actual: u64 },
     #[error("encoded image has an empty payload")]
     EmptyPayload,
+    #[error("{0}")]
+    Header(#[from] header::HeaderError),
+    #[error(
+        "the {encoding} declares {declared_width}x{declared_height} px, the frame {width_px}x{height_px}"
+    )]
+    HeaderSizeMismatch {
+        encoding: &'static str,
+        declared_width: u32,
+        declared_height: u32,
+        width_px: u32,
+        height_px: u32,
+    },
 }
 
 impl FrameImage {
@@ -103,6 +117,22 @@ impl FrameImage {
             ImageEncoding::Png | ImageEncoding::Jpeg => {
                 if data.is_empty() {
                     return Err(ImageError::EmptyPayload);
+                }
+                // Before any decoder: the bytes are of the declared format and size.
+                if let Some((w, h)) = header::declared_size(encoding, &data)? {
+                    if (w, h) != (width_px, height_px) {
+                        return Err(ImageError::HeaderSizeMismatch {
+                            encoding: if encoding == ImageEncoding::Png {
+                                "PNG"
+                            } else {
+                                "JPEG"
+                            },
+                            declared_width: w,
+                            declared_height: h,
+                            width_px,
+                            height_px,
+                        });
+                    }
                 }
             }
         }
