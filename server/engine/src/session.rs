@@ -214,6 +214,8 @@ pub struct NavigationSession {
     /// Restored from its file and not yet resumed by the operator: nothing of the record is in
     /// force (no calibrated tips, no registration, no print scale) and nothing changes.
     held: bool,
+    /// Step results kept so far (see [`NavigationSession::results_kept`]).
+    results_kept: u64,
 }
 
 /// What the operator resumed.
@@ -259,6 +261,7 @@ impl NavigationSession {
             next_id: 1,
             version: 1,
             held: false,
+            results_kept: 0,
         }
     }
 
@@ -942,7 +945,15 @@ impl NavigationSession {
         }
     }
 
+    /// How many step results (calibrations, captures, verifications) the session has kept: it
+    /// changes exactly when a running step changed the record, so callers need not compare
+    /// records to know.
+    pub fn results_kept(&self) -> u64 {
+        self.results_kept
+    }
+
     fn install(&mut self, outcome: Outcome) {
+        self.results_kept += 1;
         match outcome {
             Outcome::Calibration(record) => {
                 self.record

@@ -87,6 +87,15 @@ impl AuditLog {
         }
     }
 
+    /// The record digest after the last entry (empty before the first): every change of the
+    /// record is an entry, so it is the digest before the next.
+    pub fn last_digest(&self) -> String {
+        self.entries
+            .last()
+            .map(|e| e.after_sha256.clone())
+            .unwrap_or_default()
+    }
+
     pub fn entries(&self) -> &[AuditEntry] {
         &self.entries
     }

@@ -55,14 +55,6 @@ impl SessionCell {
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
-    fn saved_digest(&self) -> Option<String> {
-        self.saved
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .as_ref()
-            .map(record_digest)
-    }
-
     /// Appends to the audit trail; a trail that cannot be written is logged loudly (the
     /// change itself is already in force and saved).
     fn audit(&self, actor: Actor, action: String, before: String, after: String) {
@@ -121,7 +113,7 @@ impl SessionCell {
         bodies: &[(String, Isometry3<f64>)],
         camera: Option<CameraObservation<'_>>,
     ) {
-        let changed = {
+        let (changed, kept) = {
             let mut state = self.state();
             let observation = Observation {
                 device_id,
@@ -129,19 +121,25 @@ impl SessionCell {
                 bodies,
                 camera,
             };
-            state.observe(&observation, self.clock.now_ns())
+            let kept = state.results_kept();
+            let changed = state.observe(&observation, self.clock.now_ns());
+            (changed, state.results_kept() != kept)
         };
         if changed {
-            let before = self.saved_digest();
             // A failed write is logged by persist; the step's result stays in force and the
             // next change retries the write.
             let _ = self.persist();
-            let after = record_digest(self.state().record());
-            if before.as_deref() != Some(after.as_str()) {
+            if kept {
+                let after = record_digest(self.state().record());
+                let before = self
+                    .audit
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .last_digest();
                 self.audit(
                     Actor::Server,
                     "a step's result was kept".to_owned(),
-                    before.unwrap_or_default(),
+                    before,
                     after,
                 );
             }
