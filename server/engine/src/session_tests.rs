@@ -525,16 +525,19 @@ fn capture_with(
     s.status(&step.step_id).unwrap()
 }
 
+/// The landmarks [`registered`] captures.
+const REGISTERED: [&str; 6] = [
+    "nasion",
+    "vertex",
+    "inion",
+    "tragus_left",
+    "tragus_right",
+    "frontal_left",
+];
+
 fn registered(s: &mut NavigationSession, patient: &Patient) -> RegistrationRecord {
     let mut t = 0;
-    for landmark in [
-        "nasion",
-        "vertex",
-        "inion",
-        "tragus_left",
-        "tragus_right",
-        "frontal_left",
-    ] {
+    for landmark in REGISTERED {
         let status = capture(s, patient, landmark, t, Vector3::zeros());
         assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
         t += S;
@@ -990,14 +993,7 @@ fn captures_with_their_error_model_predict_the_tre_to_first_order() {
     let mut s = session();
     let patient = patient();
     let mut t = 0;
-    for landmark in [
-        "nasion",
-        "vertex",
-        "inion",
-        "tragus_left",
-        "tragus_right",
-        "frontal_left",
-    ] {
+    for landmark in REGISTERED {
         let status = capture_with(
             &mut s,
             &patient,
@@ -1234,14 +1230,7 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
     );
     // Captured again with the new tip, each is current; registering works again.
     let mut t = 200 * S;
-    for landmark in [
-        "nasion",
-        "vertex",
-        "inion",
-        "tragus_left",
-        "tragus_right",
-        "frontal_left",
-    ] {
+    for landmark in REGISTERED {
         let status = capture(&mut s, &patient, landmark, t, Vector3::zeros());
         assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
         t += S;
