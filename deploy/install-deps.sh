@@ -8,6 +8,7 @@ set -euo pipefail
 packages=(
   ca-certificates   # crates.io over TLS
   python3           # deploy/module-cycles.py (the invariant check)
+  python3-venv      # deploy/python-peers.sh: the venv of independent protocol peers the tests drive
   pkg-config        # -sys crates find their C libraries
   build-essential   # C toolchain for -sys crates
   cmake             # surgnav-hmd: turbojpeg builds its bundled libjpeg-turbo

@@ -27,6 +27,9 @@ phase "clippy" cargo clippy --workspace --all-targets --locked "${features[@]}" 
 # The thin headset client as shipped (default features: no simulator, no OpenCV).
 phase "clippy (surgnav-hmd, default features)" cargo clippy -p surgnav-hmd --locked -- -D warnings
 phase "invariants" bash deploy/check-invariants.sh
+phase "python peers" bash deploy/python-peers.sh >/dev/null
+SURGNAV_PEERS_PYTHON="$(bash deploy/python-peers.sh)"
+export SURGNAV_PEERS_PYTHON
 phase "test build" cargo nextest run --workspace --locked "${features[@]}" --no-run
 phase "tests" cargo nextest run --workspace --locked "${features[@]}" --no-fail-fast
 phase "doctests" cargo test --workspace --locked "${features[@]}" --doc

@@ -741,3 +741,4 @@ pub async fn impaired_relay(server: SocketAddr, impairment: Impairment) -> Impai
 }
 
 pub mod operator;
+pub mod peers;
