@@ -8,6 +8,7 @@ const PROTOS: &[&str] = &[
     "surgnav/v1/camera.proto",
     "surgnav/v1/scene.proto",
     "surgnav/v1/tracking.proto",
+    "surgnav/v1/step.proto",
     "surgnav/v1/commands.proto",
     "surgnav/v1/device.proto",
     "surgnav/v1/headset.proto",

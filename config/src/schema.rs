@@ -165,10 +165,15 @@ impl Application {
 
     /// The cylinder of the first static reference that has one.
     pub fn reference_cylinder(&self) -> Option<&Cylinder> {
+        self.reference_with_cylinder().map(|(_, c)| c)
+    }
+
+    /// The first static reference with a cylinder (marker-to-marker calibration), and it.
+    pub fn reference_with_cylinder(&self) -> Option<(&RigidBody, &Cylinder)> {
         self.bodies.iter().find_map(|b| match &b.kind {
             BodyKind::StaticReference {
                 cylinder: Some(c), ..
-            } => Some(c),
+            } => Some((b, c)),
             _ => None,
         })
     }

@@ -561,6 +561,65 @@ impl From<&TrackingUpdate> for v1::TrackingUpdate {
 }
 
 // ---------------------------------------------------------------------------
+// Steps: why one ended without a result
+
+mod step {
+    use surgnav_core::session::{FailureCause, StepFailure};
+
+    use super::Fault;
+    use crate::v1;
+
+    impl From<&StepFailure> for v1::StepFailure {
+        fn from(f: &StepFailure) -> Self {
+            let cause = match f.cause {
+                FailureCause::NotSeen => v1::StepFailureCause::NotSeen,
+                FailureCause::Lost => v1::StepFailureCause::Lost,
+                FailureCause::Incomplete => v1::StepFailureCause::Incomplete,
+                FailureCause::Refused => v1::StepFailureCause::Refused,
+            };
+            Self {
+                cause: cause.into(),
+                bodies: f.bodies.clone(),
+                detail: f.detail.clone(),
+            }
+        }
+    }
+
+    /// The failure a FAILED step carries: its `failed` message; from a peer that sends only
+    /// the `failure` text, that text as a refusal.
+    pub fn failure(failed: Option<&v1::StepFailure>, text: &str) -> Result<StepFailure, Fault> {
+        let Some(w) = failed else {
+            return Ok(StepFailure::new(FailureCause::Refused, text));
+        };
+        let cause = match v1::StepFailureCause::try_from(w.cause) {
+            Ok(v1::StepFailureCause::NotSeen) => FailureCause::NotSeen,
+            Ok(v1::StepFailureCause::Lost) => FailureCause::Lost,
+            Ok(v1::StepFailureCause::Incomplete) => FailureCause::Incomplete,
+            Ok(v1::StepFailureCause::Refused) => FailureCause::Refused,
+            Ok(v1::StepFailureCause::Unspecified) => return Err(Fault::Unspecified),
+            Err(_) => return Err(Fault::UnknownEnum { value: w.cause }),
+        };
+        Ok(StepFailure::tracking(
+            cause,
+            w.bodies.clone(),
+            w.detail.clone(),
+        ))
+    }
+
+    /// The wire's `failure` text and `failed` message of a phase.
+    pub fn wire_failure(
+        phase: &surgnav_core::session::StepPhase,
+    ) -> (String, Option<v1::StepFailure>) {
+        match phase {
+            surgnav_core::session::StepPhase::Failed(f) => {
+                (f.detail.clone(), Some(v1::StepFailure::from(f)))
+            }
+            _ => (String::new(), None),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
 // Session: calibrations, captures, registration, verification
 
 mod session {
@@ -568,11 +627,12 @@ mod session {
     use surgnav_core::calibration::reference_pivot::PivotFrame;
     use surgnav_core::manual::Axis;
     use surgnav_core::session::{
-        ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome, Phase,
-        PointResidualRecord, RegistrationRecord, StepKind, StepStatus, TargetRecord,
+        ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome,
+        PointResidualRecord, RegistrationRecord, StepKind, StepPhase, StepStatus, TargetRecord,
         VerificationRecord,
     };
 
+    use super::step::{failure, wire_failure};
     use super::{At, ConversionError, Fault, rigid};
     use crate::v1;
 
@@ -651,12 +711,15 @@ mod session {
     impl From<&StepStatus> for v1::CalibrationProgress {
         fn from(s: &StepStatus) -> Self {
             let phase = match s.phase {
-                Phase::WaitingForTool => v1::CalibrationPhase::WaitingForTool,
-                Phase::Capturing => v1::CalibrationPhase::Capturing,
-                Phase::Done => v1::CalibrationPhase::Done,
-                Phase::Failed(_) => v1::CalibrationPhase::Failed,
-                Phase::Cancelled => v1::CalibrationPhase::Cancelled,
+                StepPhase::Collecting if s.samples == 0 => v1::CalibrationPhase::WaitingForTool,
+                StepPhase::Collecting => v1::CalibrationPhase::Capturing,
+                StepPhase::Pending => v1::CalibrationPhase::Pending,
+                StepPhase::Accepted => v1::CalibrationPhase::Done,
+                StepPhase::Rejected => v1::CalibrationPhase::Rejected,
+                StepPhase::Failed(_) => v1::CalibrationPhase::Failed,
+                StepPhase::Cancelled => v1::CalibrationPhase::Cancelled,
             };
+            let (failure, failed) = wire_failure(&s.phase);
             let method = match &s.kind {
                 StepKind::Calibration { method, .. } => wire_method(*method),
                 _ => v1::CalibrationMethod::Unspecified,
@@ -671,15 +734,14 @@ mod session {
                 samples: s.samples,
                 elapsed_s: s.elapsed_s,
                 rotation_range_deg: s.rotation_range_deg,
-                failure: match &s.phase {
-                    Phase::Failed(reason) => reason.clone(),
-                    _ => String::new(),
-                },
+                failure,
                 tool_id: s.kind.tool_id().to_owned(),
                 method: method.into(),
                 device_id: s.device_id.clone().unwrap_or_default(),
                 duration_s: s.duration_s,
                 result,
+                failed,
+                review: s.review,
             }
         }
     }
@@ -945,17 +1007,23 @@ mod session {
         }
     }
 
-    /// `surgnav.v1.CalibrationPhase` with the failure it carries (an enum field's raw value).
-    /// `COMPUTING` has no [`Phase`]: the session computes within the step that captured, and
-    /// the server never sends it.
-    pub fn calibration_phase(value: i32, failure: &str) -> Result<Phase, Fault> {
+    /// `surgnav.v1.CalibrationPhase` (an enum field's raw value) with the failure it carries
+    /// (`failed`, `failure`). `WAITING_FOR_TOOL` and `CAPTURING` are both collecting (with and
+    /// without samples); `DONE` is accepted. `COMPUTING` has no [`StepPhase`]: the session
+    /// computes within the step that captured, and the server never sends it.
+    pub fn calibration_phase(
+        value: i32,
+        failed: Option<&v1::StepFailure>,
+        text: &str,
+    ) -> Result<StepPhase, Fault> {
         use v1::CalibrationPhase as W;
         match W::try_from(value) {
-            Ok(W::WaitingForTool) => Ok(Phase::WaitingForTool),
-            Ok(W::Capturing) => Ok(Phase::Capturing),
-            Ok(W::Done) => Ok(Phase::Done),
-            Ok(W::Failed) => Ok(Phase::Failed(failure.to_owned())),
-            Ok(W::Cancelled) => Ok(Phase::Cancelled),
+            Ok(W::WaitingForTool | W::Capturing) => Ok(StepPhase::Collecting),
+            Ok(W::Pending) => Ok(StepPhase::Pending),
+            Ok(W::Done) => Ok(StepPhase::Accepted),
+            Ok(W::Rejected) => Ok(StepPhase::Rejected),
+            Ok(W::Failed) => Ok(StepPhase::Failed(failure(failed, text)?)),
+            Ok(W::Cancelled) => Ok(StepPhase::Cancelled),
             Ok(W::Computing) => Err(Fault::OutOfRange {
                 value: f64::from(value),
                 expected: "a phase a session step has (COMPUTING is not one)",
@@ -981,7 +1049,8 @@ mod session {
                         // Not on the wire.
                         hole: None,
                     },
-                    phase: calibration_phase(w.phase, &w.failure).at("phase")?,
+                    phase: calibration_phase(w.phase, w.failed.as_ref(), &w.failure).at("phase")?,
+                    review: w.review,
                     samples: w.samples,
                     elapsed_s: w.elapsed_s,
                     duration_s: w.duration_s,
@@ -1149,23 +1218,27 @@ pub use session::{ReceivedRegistration, UNIT_TOLERANCE, calibration_phase};
 mod device {
     use surgnav_core::camera::Intrinsics;
     use surgnav_core::session::{
-        CameraCalibrationStatus, CameraIntrinsicsRecord, DEVICE_FILE_SCHEMA, DevicePhase,
-        DeviceRecord, IntrinsicsMethod, PrintScaleEstimateRecord, PrintScaleRecord,
-        PrintScaleStatus, RefusedView, SessionJoin, TimeOffsetRecord, TimeOffsetStatus,
+        CameraCalibrationStatus, CameraIntrinsicsRecord, DEVICE_FILE_SCHEMA, DeviceRecord,
+        IntrinsicsMethod, PrintScaleEstimateRecord, PrintScaleRecord, PrintScaleStatus,
+        RefusedView, SessionJoin, StepPhase, TimeOffsetRecord, TimeOffsetStatus,
     };
 
+    use super::step::{failure, wire_failure};
     use super::{At, ConversionError, Fault};
     use crate::v1;
 
-    fn phase(p: &DevicePhase) -> (v1::DeviceStepPhase, String) {
-        match p {
-            DevicePhase::Collecting => (v1::DeviceStepPhase::Collecting, String::new()),
-            DevicePhase::Pending => (v1::DeviceStepPhase::Pending, String::new()),
-            DevicePhase::Accepted => (v1::DeviceStepPhase::Accepted, String::new()),
-            DevicePhase::Rejected => (v1::DeviceStepPhase::Rejected, String::new()),
-            DevicePhase::Failed(why) => (v1::DeviceStepPhase::Failed, why.clone()),
-            DevicePhase::Cancelled => (v1::DeviceStepPhase::Cancelled, String::new()),
-        }
+    /// A device step's wire phase, with its failure text and message.
+    fn phase(p: &StepPhase) -> (v1::DeviceStepPhase, String, Option<v1::StepFailure>) {
+        let wire = match p {
+            StepPhase::Collecting => v1::DeviceStepPhase::Collecting,
+            StepPhase::Pending => v1::DeviceStepPhase::Pending,
+            StepPhase::Accepted => v1::DeviceStepPhase::Accepted,
+            StepPhase::Rejected => v1::DeviceStepPhase::Rejected,
+            StepPhase::Failed(_) => v1::DeviceStepPhase::Failed,
+            StepPhase::Cancelled => v1::DeviceStepPhase::Cancelled,
+        };
+        let (text, failed) = wire_failure(p);
+        (wire, text, failed)
     }
 
     impl From<&CameraIntrinsicsRecord> for v1::CameraIntrinsicsEstimate {
@@ -1205,13 +1278,14 @@ mod device {
 
     impl From<&CameraCalibrationStatus> for v1::CameraCalibrationStatus {
         fn from(s: &CameraCalibrationStatus) -> Self {
-            let (phase, failure) = phase(&s.phase);
+            let (phase, failure, failed) = phase(&s.phase);
             Self {
                 calibration_id: s.calibration_id.clone(),
                 device_id: s.device_id.clone(),
                 camera_id: s.camera_id,
                 phase: phase.into(),
                 failure,
+                failed,
                 frames_seen: s.frames_seen,
                 views_accepted: s.views_accepted,
                 views_required: s.views_required,
@@ -1239,13 +1313,14 @@ mod device {
 
     impl From<&TimeOffsetStatus> for v1::TimeOffsetStatus {
         fn from(s: &TimeOffsetStatus) -> Self {
-            let (phase, failure) = phase(&s.phase);
+            let (phase, failure, failed) = phase(&s.phase);
             Self {
                 estimate_id: s.estimate_id.clone(),
                 device_id: s.device_id.clone(),
                 body_id: s.body_id.clone(),
                 phase: phase.into(),
                 failure,
+                failed,
                 samples: s.samples,
                 samples_required: s.samples_required,
                 elapsed_s: s.elapsed_s,
@@ -1285,7 +1360,7 @@ mod device {
 
     impl From<&PrintScaleStatus> for v1::PrintScaleStatus {
         fn from(s: &PrintScaleStatus) -> Self {
-            let (phase, failure) = phase(&s.phase);
+            let (phase, failure, failed) = phase(&s.phase);
             Self {
                 estimate_id: s.estimate_id.clone(),
                 device_id: s.device_id.clone(),
@@ -1293,6 +1368,7 @@ mod device {
                 body_id: s.body_id.clone(),
                 phase: phase.into(),
                 failure,
+                failed,
                 frames: s.frames,
                 frames_required: s.frames_required,
                 result: s.result.as_ref().map(v1::PrintScaleEstimate::from),
@@ -1341,16 +1417,21 @@ mod device {
     const PRINT_SCALE_CORRECTION: &str = "surgnav.v1.PrintScaleCorrection";
     const DEVICE_RECORD: &str = "surgnav.v1.DeviceRecord";
 
-    /// `surgnav.v1.DeviceStepPhase` with the failure it carries (an enum field's raw value).
-    pub fn device_phase(value: i32, failure: &str) -> Result<DevicePhase, Fault> {
+    /// `surgnav.v1.DeviceStepPhase` (an enum field's raw value) with the failure it carries
+    /// (`failed`, `failure`).
+    pub fn device_phase(
+        value: i32,
+        failed: Option<&v1::StepFailure>,
+        text: &str,
+    ) -> Result<StepPhase, Fault> {
         use v1::DeviceStepPhase as W;
         match W::try_from(value) {
-            Ok(W::Collecting) => Ok(DevicePhase::Collecting),
-            Ok(W::Pending) => Ok(DevicePhase::Pending),
-            Ok(W::Accepted) => Ok(DevicePhase::Accepted),
-            Ok(W::Rejected) => Ok(DevicePhase::Rejected),
-            Ok(W::Failed) => Ok(DevicePhase::Failed(failure.to_owned())),
-            Ok(W::Cancelled) => Ok(DevicePhase::Cancelled),
+            Ok(W::Collecting) => Ok(StepPhase::Collecting),
+            Ok(W::Pending) => Ok(StepPhase::Pending),
+            Ok(W::Accepted) => Ok(StepPhase::Accepted),
+            Ok(W::Rejected) => Ok(StepPhase::Rejected),
+            Ok(W::Failed) => Ok(StepPhase::Failed(failure(failed, text)?)),
+            Ok(W::Cancelled) => Ok(StepPhase::Cancelled),
             Ok(W::Unspecified) => Err(Fault::Unspecified),
             Err(_) => Err(Fault::UnknownEnum { value }),
         }
@@ -1445,7 +1526,7 @@ mod device {
             calibration_id: w.calibration_id.clone(),
             device_id: w.device_id.clone(),
             camera_id: w.camera_id,
-            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            phase: device_phase(w.phase, w.failed.as_ref(), &w.failure).at("phase")?,
             frames_seen: w.frames_seen,
             views_accepted: w.views_accepted,
             views_required: w.views_required,
@@ -1487,7 +1568,7 @@ mod device {
             estimate_id: w.estimate_id.clone(),
             device_id: w.device_id.clone(),
             body_id: w.body_id.clone(),
-            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            phase: device_phase(w.phase, w.failed.as_ref(), &w.failure).at("phase")?,
             samples: w.samples,
             samples_required: w.samples_required,
             elapsed_s: w.elapsed_s,
@@ -1547,7 +1628,7 @@ mod device {
             device_id: w.device_id.clone(),
             session_id: w.session_id.clone(),
             body_id: w.body_id.clone(),
-            phase: device_phase(w.phase, &w.failure).at("phase")?,
+            phase: device_phase(w.phase, w.failed.as_ref(), &w.failure).at("phase")?,
             frames: w.frames,
             frames_required: w.frames_required,
             result: w

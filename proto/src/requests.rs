@@ -47,6 +47,7 @@ impl TryFrom<&v1::StartCalibration> for StartCalibration {
             hole: given(&w.calibrator_hole_id),
             duration_s: duration(w.duration_s),
             device_id: given(&w.device_id),
+            review: w.review,
         })
     }
 }

@@ -493,9 +493,9 @@ use surgnav_core::calibration::reference_pivot::PivotFrame;
 use surgnav_core::geometry::rigid_to_row_major;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CameraCalibrationStatus, CameraIntrinsicsRecord,
-    DEVICE_FILE_SCHEMA, DevicePhase, DeviceRecord, IntrinsicsMethod, LandmarkRecord, Method,
-    Outcome, Phase, PointResidualRecord, PrintScaleEstimateRecord, PrintScaleRecord,
-    PrintScaleStatus, RefusedView, RegistrationRecord, SessionJoin, StepKind, StepStatus,
+    DEVICE_FILE_SCHEMA, DeviceRecord, FailureCause, IntrinsicsMethod, LandmarkRecord, Method,
+    Outcome, PointResidualRecord, PrintScaleEstimateRecord, PrintScaleRecord, PrintScaleStatus,
+    RefusedView, RegistrationRecord, SessionJoin, StepFailure, StepKind, StepPhase, StepStatus,
     TargetRecord, TimeOffsetRecord, TimeOffsetStatus, VerificationRecord,
 };
 use surgnav_proto::convert::ReceivedRegistration;
@@ -627,7 +627,7 @@ fn camera_calibration_status() -> CameraCalibrationStatus {
         calibration_id: "camera-1".into(),
         device_id: "hmd-1".into(),
         camera_id: 0,
-        phase: DevicePhase::Pending,
+        phase: StepPhase::Pending,
         frames_seen: 400,
         views_accepted: 14,
         views_required: 12,
@@ -709,7 +709,7 @@ fn session_results_round_trip_through_bytes() {
 
 #[test]
 fn calibration_progress_round_trips_in_every_phase() {
-    let status = |phase: Phase, outcome: Option<Outcome>| StepStatus {
+    let status = |phase: StepPhase, outcome: Option<Outcome>| StepStatus {
         step_id: "cal-3".into(),
         kind: StepKind::Calibration {
             tool_id: "pointer_80".into(),
@@ -717,6 +717,7 @@ fn calibration_progress_round_trips_in_every_phase() {
             hole: None,
         },
         phase,
+        review: true,
         samples: 12,
         elapsed_s: 2.5,
         duration_s: 40.0,
@@ -725,20 +726,31 @@ fn calibration_progress_round_trips_in_every_phase() {
         outcome,
     };
     for phase in [
-        Phase::WaitingForTool,
-        Phase::Capturing,
-        Phase::Failed("too little rotation: 9° of 30°".into()),
-        Phase::Cancelled,
+        StepPhase::Collecting,
+        StepPhase::Failed(StepFailure::new(
+            FailureCause::Refused,
+            "too little rotation: 9° of 30°",
+        )),
+        StepPhase::Failed(StepFailure::tracking(
+            FailureCause::NotSeen,
+            vec!["pointer_80".into()],
+            "body \"pointer_80\" was not seen by any headset of the session for 30 s",
+        )),
+        StepPhase::Cancelled,
     ] {
         round_trip::<StepStatus, v1::CalibrationProgress>(&status(phase, None));
     }
-    round_trip::<StepStatus, v1::CalibrationProgress>(&status(
-        Phase::Done,
-        Some(Outcome::Calibration(pivot_record())),
-    ));
+    for phase in [StepPhase::Pending, StepPhase::Accepted, StepPhase::Rejected] {
+        round_trip::<StepStatus, v1::CalibrationProgress>(&status(
+            phase,
+            Some(Outcome::Calibration(pivot_record())),
+        ));
+    }
     round_trip::<StepStatus, v1::CalibrationProgress>(&StepStatus {
         device_id: None,
-        ..status(Phase::WaitingForTool, None)
+        samples: 0,
+        review: false,
+        ..status(StepPhase::Collecting, None)
     });
 }
 
@@ -788,17 +800,24 @@ fn device_results_round_trip_through_bytes() {
     round_trip::<TimeOffsetRecord, v1::TimeOffsetEstimate>(&time_offset_record());
     round_trip::<CameraCalibrationStatus, v1::CameraCalibrationStatus>(&camera_calibration_status());
     round_trip::<CameraCalibrationStatus, v1::CameraCalibrationStatus>(&CameraCalibrationStatus {
-        phase: DevicePhase::Failed("only 5 views of 12".into()),
+        phase: StepPhase::Failed(StepFailure::new(
+            FailureCause::Refused,
+            "only 5 views of 12",
+        )),
         result: None,
         ..camera_calibration_status()
     });
     for phase in [
-        DevicePhase::Collecting,
-        DevicePhase::Pending,
-        DevicePhase::Accepted,
-        DevicePhase::Rejected,
-        DevicePhase::Failed("the body moved".into()),
-        DevicePhase::Cancelled,
+        StepPhase::Collecting,
+        StepPhase::Pending,
+        StepPhase::Accepted,
+        StepPhase::Rejected,
+        StepPhase::Failed(StepFailure::tracking(
+            FailureCause::Lost,
+            vec!["reference".into()],
+            "the body moved",
+        )),
+        StepPhase::Cancelled,
     ] {
         round_trip::<TimeOffsetStatus, v1::TimeOffsetStatus>(&TimeOffsetStatus {
             estimate_id: "offset-1".into(),
@@ -817,7 +836,7 @@ fn device_results_round_trip_through_bytes() {
         device_id: "hmd-1".into(),
         session_id: "default".into(),
         body_id: "calibrator".into(),
-        phase: DevicePhase::Pending,
+        phase: StepPhase::Pending,
         frames: 30,
         frames_required: 30,
         result: Some(PrintScaleEstimateRecord {

@@ -277,6 +277,28 @@ impl Control for ControlService {
             .map_err(status)
     }
 
+    async fn accept_calibration(
+        &self,
+        request: Request<v1::CalibrationRef>,
+    ) -> Result<Response<v1::CalibrationProgress>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .accept_step(&r.session_id, &r.calibration_id)
+            .map(|s| Response::new(v1::CalibrationProgress::from(&s)))
+            .map_err(status)
+    }
+
+    async fn reject_calibration(
+        &self,
+        request: Request<v1::CalibrationRef>,
+    ) -> Result<Response<v1::CalibrationProgress>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .reject_step(&r.session_id, &r.calibration_id)
+            .map(|s| Response::new(v1::CalibrationProgress::from(&s)))
+            .map_err(status)
+    }
+
     async fn get_calibration_result(
         &self,
         request: Request<v1::CalibrationRef>,

@@ -16,7 +16,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
 use surgnav_core::session::{
-    DevicePhase, PrintScaleSource, StartPrintScale, StartTimeOffset, TimeOffsetRecord,
+    PrintScaleSource, StartPrintScale, StartTimeOffset, StepPhase, TimeOffsetRecord,
     TimeOffsetStatus,
 };
 use surgnav_engine::calibration_views::charuco_views;
@@ -370,7 +370,7 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
     };
     // Frames at 30 Hz stamped with the pose 25 ms late; the static reference in view.
     let mut k = 0;
-    while time_offset().phase == DevicePhase::Collecting {
+    while time_offset().phase == StepPhase::Collecting {
         let t_s = f64::from(k) / 30.0;
         let t_ns = (t_s * 1e9) as i64;
         device.frame_received(&domain_frame(t_ns, head_pose(t_s + OFFSET_S)));
@@ -505,7 +505,7 @@ fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_
     let status = hub
         .start_print_scale(&divots(["hole_2mm", "hole_5mm"], "pointer_50"))
         .unwrap();
-    assert_eq!(*status.phase(), DevicePhase::Collecting);
+    assert_eq!(*status.phase(), StepPhase::Collecting);
     let camera_from_calibrator = Isometry3::from_parts(
         Translation3::new(20.0, 10.0, 450.0),
         UnitQuaternion::from_euler_angles(2.8, 0.15, 0.0),
@@ -526,7 +526,7 @@ fn a_print_scale_from_two_divots_is_estimated_on_the_devices_poses_and_accepted_
         assert!(status.frames >= 30, "{divot}: {status:?}");
     }
     let status = print_scale();
-    assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+    assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
     let result = status.result.clone().unwrap();
     assert!((result.scale - SCALE).abs() < 1e-6, "{result:?}");
     assert!(result.warning);
@@ -566,7 +566,7 @@ impl DeviceStep for EnteredOffset {
     fn step_id(&self) -> &str {
         self.life.step_id()
     }
-    fn phase(&self) -> &DevicePhase {
+    fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
     fn offer_poses(&mut self, poses: &DevicePoses<'_>) -> bool {
@@ -630,7 +630,7 @@ fn a_new_device_step_runs_through_the_hubs_generic_lifecycle_and_its_result_goes
     let start = || {
         hub.start_device_step(DEVICE, DeviceStepKind::TimeOffset, |step_id, _| {
             Ok(Box::new(EnteredOffset {
-                life: Lifecycle::new(DeviceStepKind::TimeOffset, step_id),
+                life: Lifecycle::new(DeviceStepKind::TimeOffset.name(), step_id),
                 device_id: DEVICE.to_owned(),
                 body_id: "reference".to_owned(),
                 offset_ms: 12.5,
@@ -640,7 +640,7 @@ fn a_new_device_step_runs_through_the_hubs_generic_lifecycle_and_its_result_goes
         })
     };
     let first = start().unwrap();
-    assert_eq!(*first.phase(), DevicePhase::Collecting);
+    assert_eq!(*first.phase(), StepPhase::Collecting);
     // One step of a kind per device: a second is refused while the first collects.
     assert!(matches!(
         start(),
@@ -666,7 +666,7 @@ fn a_new_device_step_runs_through_the_hubs_generic_lifecycle_and_its_result_goes
     let status = hub
         .device_step_status(DEVICE, DeviceStepKind::TimeOffset)
         .unwrap();
-    assert_eq!(*status.phase(), DevicePhase::Pending, "{status:?}");
+    assert_eq!(*status.phase(), StepPhase::Pending, "{status:?}");
     hub.accept_device_step(DEVICE, DeviceStepKind::TimeOffset)
         .unwrap();
     let record = hub.device_snapshot(DEVICE).unwrap().record;

@@ -145,6 +145,28 @@ async fn a_wearers_commands_act_in_the_session_the_operator_sees() {
         .unwrap()
         .into_inner();
     assert_eq!(cancelled.phase(), v1::CalibrationPhase::Cancelled);
+    // A cancelled step has nothing to accept or reject: the lifecycle refuses, naming why.
+    let reference = v1::CalibrationRef {
+        session_id: String::new(),
+        calibration_id: progress.calibration_id.clone(),
+    };
+    let accepted = control
+        .client
+        .accept_calibration(authorised(reference.clone()))
+        .await
+        .unwrap_err();
+    assert_eq!(accepted.code(), tonic::Code::FailedPrecondition);
+    assert!(
+        accepted.message().contains("cancelled: nothing to accept"),
+        "{}",
+        accepted.message()
+    );
+    let rejected = control
+        .client
+        .reject_calibration(authorised(reference))
+        .await
+        .unwrap_err();
+    assert_eq!(rejected.code(), tonic::Code::FailedPrecondition);
     let missing = control
         .client
         .get_calibration_result(authorised(v1::CalibrationRef {

@@ -27,7 +27,7 @@ use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use surgnav_config::Application;
 use surgnav_core::session::{
-    CalibrationRecord, LandmarkRecord, Method, Outcome, Phase, StepStatus,
+    CalibrationRecord, LandmarkRecord, Method, Outcome, StepPhase, StepStatus,
 };
 use surgnav_hmd::client::{
     FrameSend, Headset, HeadsetConfig, HeadsetEvent, client_endpoint, connect,
@@ -705,7 +705,7 @@ fn calibration_result(progress: &StepStatus) -> anyhow::Result<CalibrationRecord
             progress.step_id,
             progress.kind.tool_id(),
             match phase {
-                Phase::Failed(why) => why.as_str(),
+                StepPhase::Failed(why) => why.detail.as_str(),
                 _ => "",
             }
         )),
@@ -823,6 +823,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
             hole: None,
             duration_s: Some(options.pivot_s * 0.8),
             device_id: None,
+            review: false,
         },
         |_| true,
     )
@@ -869,6 +870,7 @@ pub async fn run(options: &DemoOptions) -> anyhow::Result<Report> {
             hole: Some(hole.clone()),
             duration_s: Some((options.calibrator_s / 3.0 * 0.35).max(0.8)),
             device_id: None,
+            review: false,
         },
         move |truth| label(truth, "catheter").as_deref() == Some(hole_label.as_str()),
     )

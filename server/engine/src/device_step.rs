@@ -21,11 +21,13 @@ use std::fmt;
 use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::session::{
-    CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, PrintScaleEstimateRecord,
-    PrintScaleStatus, TimeOffsetRecord, TimeOffsetStatus,
+    CameraCalibrationStatus, CameraIntrinsicsRecord, PrintScaleEstimateRecord, PrintScaleStatus,
+    StepPhase, TimeOffsetRecord, TimeOffsetStatus,
 };
 use surgnav_core::systematic::pose_stream::PoseStream;
 use surgnav_vision::GrayImageView;
+
+pub use crate::lifecycle::{Lifecycle, Transition, TransitionRefused};
 
 /// Which step; a device runs at most one step of each kind at a time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -64,157 +66,6 @@ impl DeviceStepKind {
 impl fmt::Display for DeviceStepKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
-    }
-}
-
-/// A lifecycle transition the operator asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Transition {
-    /// End collecting early and compute with what was collected.
-    Finish,
-    Cancel,
-    Accept,
-    Reject,
-}
-
-/// A transition the step's phase does not allow.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{}", refusal_text(self))]
-pub struct TransitionRefused {
-    pub kind: DeviceStepKind,
-    pub step_id: String,
-    pub phase: DevicePhase,
-    pub transition: Transition,
-}
-
-fn refusal_text(r: &TransitionRefused) -> String {
-    let head = format!("{} {} is", r.kind, r.step_id);
-    let phase = r.phase.name();
-    match r.transition {
-        Transition::Finish if r.phase == DevicePhase::Collecting => {
-            format!("{head} collecting: it ends by itself and cannot be finished early")
-        }
-        Transition::Finish => format!("{head} {phase}, not collecting"),
-        Transition::Cancel => format!("{head} already {phase}"),
-        Transition::Accept => match &r.phase {
-            DevicePhase::Failed(why) => format!("{head} {phase}: nothing to accept ({why})"),
-            _ => format!("{head} {phase}: nothing to accept"),
-        },
-        Transition::Reject => format!("{head} {phase}: nothing to reject"),
-    }
-}
-
-/// A step's identity, phase and result, with the transitions every step shares.
-#[derive(Debug, Clone)]
-pub struct Lifecycle<R> {
-    kind: DeviceStepKind,
-    step_id: String,
-    phase: DevicePhase,
-    result: Option<R>,
-}
-
-impl<R: Clone> Lifecycle<R> {
-    /// A step that starts collecting.
-    pub fn new(kind: DeviceStepKind, step_id: String) -> Self {
-        Self {
-            kind,
-            step_id,
-            phase: DevicePhase::Collecting,
-            result: None,
-        }
-    }
-
-    pub fn kind(&self) -> DeviceStepKind {
-        self.kind
-    }
-
-    pub fn step_id(&self) -> &str {
-        &self.step_id
-    }
-
-    pub fn phase(&self) -> &DevicePhase {
-        &self.phase
-    }
-
-    pub fn is_collecting(&self) -> bool {
-        self.phase == DevicePhase::Collecting
-    }
-
-    /// The computed result (pending, or accepted).
-    pub fn result(&self) -> Option<&R> {
-        self.result.as_ref()
-    }
-
-    fn refuse(&self, transition: Transition) -> TransitionRefused {
-        TransitionRefused {
-            kind: self.kind,
-            step_id: self.step_id.clone(),
-            phase: self.phase.clone(),
-            transition,
-        }
-    }
-
-    /// Collecting ended with a result for the operator to decide on.
-    pub fn complete(&mut self, result: R) {
-        self.result = Some(result);
-        self.phase = DevicePhase::Pending;
-    }
-
-    /// Collecting ended without a result; `reason` says what was missing.
-    pub fn fail(&mut self, reason: String) {
-        self.phase = DevicePhase::Failed(reason);
-    }
-
-    /// Checks that the step may be finished early (it is collecting).
-    pub fn check_finish(&self) -> Result<(), TransitionRefused> {
-        if self.is_collecting() {
-            Ok(())
-        } else {
-            Err(self.refuse(Transition::Finish))
-        }
-    }
-
-    /// A refusal to finish early, for steps that end only by themselves.
-    pub fn refuse_finish(&self) -> TransitionRefused {
-        self.refuse(Transition::Finish)
-    }
-
-    /// Collecting or pending → cancelled.
-    pub fn cancel(&mut self) -> Result<(), TransitionRefused> {
-        if !self.phase.is_open() {
-            return Err(self.refuse(Transition::Cancel));
-        }
-        self.phase = DevicePhase::Cancelled;
-        Ok(())
-    }
-
-    /// Pending → accepted: the result, for the caller to put in force.
-    pub fn accept(&mut self) -> Result<&mut R, TransitionRefused> {
-        if self.phase != DevicePhase::Pending || self.result.is_none() {
-            return Err(self.refuse(Transition::Accept));
-        }
-        self.phase = DevicePhase::Accepted;
-        self.result
-            .as_mut()
-            .ok_or_else(|| unreachable_refusal(self.kind, &self.step_id))
-    }
-
-    /// Pending → rejected: the result is dropped from consideration.
-    pub fn reject(&mut self) -> Result<(), TransitionRefused> {
-        if self.phase != DevicePhase::Pending {
-            return Err(self.refuse(Transition::Reject));
-        }
-        self.phase = DevicePhase::Rejected;
-        Ok(())
-    }
-}
-
-fn unreachable_refusal(kind: DeviceStepKind, step_id: &str) -> TransitionRefused {
-    TransitionRefused {
-        kind,
-        step_id: step_id.to_owned(),
-        phase: DevicePhase::Pending,
-        transition: Transition::Accept,
     }
 }
 
@@ -265,7 +116,7 @@ pub enum DeviceStepStatus {
 }
 
 impl DeviceStepStatus {
-    pub fn phase(&self) -> &DevicePhase {
+    pub fn phase(&self) -> &StepPhase {
         match self {
             DeviceStepStatus::CameraCalibration(s) => &s.phase,
             DeviceStepStatus::TimeOffset(s) => &s.phase,
@@ -281,10 +132,10 @@ pub trait DeviceStep: Send + fmt::Debug {
 
     fn step_id(&self) -> &str;
 
-    fn phase(&self) -> &DevicePhase;
+    fn phase(&self) -> &StepPhase;
 
     fn is_collecting(&self) -> bool {
-        *self.phase() == DevicePhase::Collecting
+        *self.phase() == StepPhase::Collecting
     }
 
     /// Whether the step looks at the images of `camera_id` (the server makes the grey image
@@ -319,61 +170,4 @@ pub trait DeviceStep: Send + fmt::Debug {
     fn accept(&mut self, now_unix_ms: u64) -> Result<Accepted, TransitionRefused>;
 
     fn status(&self, now_ns: i64) -> DeviceStepStatus;
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn life() -> Lifecycle<u32> {
-        Lifecycle::new(DeviceStepKind::TimeOffset, "offset-1".to_owned())
-    }
-
-    #[test]
-    fn a_pending_result_is_accepted_once() {
-        let mut l = life();
-        l.complete(7);
-        assert_eq!(*l.accept().unwrap(), 7);
-        assert_eq!(*l.phase(), DevicePhase::Accepted);
-        let again = l.accept().unwrap_err();
-        assert_eq!(again.transition, Transition::Accept);
-        assert_eq!(
-            again.to_string(),
-            "time-offset estimate offset-1 is accepted: nothing to accept"
-        );
-    }
-
-    #[test]
-    fn nothing_is_accepted_or_rejected_while_collecting() {
-        let mut l = life();
-        assert!(l.accept().is_err());
-        assert!(l.reject().is_err());
-        assert!(l.is_collecting());
-        l.check_finish().unwrap();
-    }
-
-    #[test]
-    fn a_failed_step_says_why_it_has_nothing_to_accept() {
-        let mut l = life();
-        l.fail("body not tracked".to_owned());
-        assert_eq!(
-            l.accept().unwrap_err().to_string(),
-            "time-offset estimate offset-1 is failed: nothing to accept (body not tracked)"
-        );
-        assert!(l.cancel().is_err(), "a failed step is not open");
-        assert!(l.check_finish().is_err());
-    }
-
-    #[test]
-    fn a_pending_result_may_be_cancelled_or_rejected_but_not_both() {
-        let mut l = life();
-        l.complete(1);
-        l.reject().unwrap();
-        assert!(l.cancel().is_err());
-        let mut l = life();
-        l.complete(1);
-        l.cancel().unwrap();
-        assert_eq!(*l.phase(), DevicePhase::Cancelled);
-        assert!(l.reject().is_err());
-    }
 }

@@ -21,8 +21,8 @@ use crate::device_step::{
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::session::{
-    CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, IntrinsicsMethod, RefusedView,
-    TimeOffsetRecord, TimeOffsetStatus,
+    CameraCalibrationStatus, CameraIntrinsicsRecord, FailureCause, IntrinsicsMethod, RefusedView,
+    StepFailure, StepPhase, TimeOffsetRecord, TimeOffsetStatus,
 };
 use surgnav_core::systematic::pose_stream::PoseStream;
 use surgnav_core::systematic::time_offset::{
@@ -115,7 +115,7 @@ impl CameraRun {
         now_ns: i64,
     ) -> Result<Self, CameraCalibrationError> {
         Ok(Self {
-            life: Lifecycle::new(DeviceStepKind::CameraCalibration, calibration_id),
+            life: Lifecycle::new(DeviceStepKind::CameraCalibration.name(), calibration_id),
             device_id: device_id.to_owned(),
             camera_id,
             board,
@@ -140,7 +140,7 @@ impl CameraRun {
         self.camera_id
     }
 
-    pub fn phase(&self) -> &DevicePhase {
+    pub fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
 
@@ -192,7 +192,8 @@ impl CameraRun {
                     self.frames_seen,
                     self.collector.len()
                 );
-                self.life.fail(reason);
+                self.life
+                    .fail(StepFailure::new(FailureCause::Refused, reason));
             }
         }
     }
@@ -289,7 +290,7 @@ impl DeviceStep for CameraRun {
     fn step_id(&self) -> &str {
         self.life.step_id()
     }
-    fn phase(&self) -> &DevicePhase {
+    fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
     fn wants_images(&self, camera_id: u32) -> bool {
@@ -343,7 +344,7 @@ impl TimeOffsetRun {
         now_ns: i64,
     ) -> Self {
         Self {
-            life: Lifecycle::new(DeviceStepKind::TimeOffset, estimate_id),
+            life: Lifecycle::new(DeviceStepKind::TimeOffset.name(), estimate_id),
             device_id: device_id.to_owned(),
             body_id: body_id.to_owned(),
             config,
@@ -362,7 +363,7 @@ impl TimeOffsetRun {
         &self.body_id
     }
 
-    pub fn phase(&self) -> &DevicePhase {
+    pub fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
 
@@ -422,7 +423,8 @@ impl TimeOffsetRun {
                     self.body_id,
                     self.span_s()
                 );
-                self.life.fail(reason);
+                self.life
+                    .fail(StepFailure::new(FailureCause::Refused, reason));
             }
         }
     }
@@ -433,12 +435,21 @@ impl TimeOffsetRun {
             if self.samples.len() >= self.config.min_samples {
                 self.estimate(stream, now_ns);
             } else {
-                self.life.fail(format!(
-                    "body {} not tracked: no unambiguous pose of it for {:.0} s ({} frames in all, {} required); the time offset in force stays",
-                    self.body_id,
-                    self.wait_s,
-                    self.samples.len(),
-                    self.config.min_samples
+                let cause = if self.samples.is_empty() {
+                    FailureCause::NotSeen
+                } else {
+                    FailureCause::Lost
+                };
+                self.life.fail(StepFailure::tracking(
+                    cause,
+                    vec![self.body_id.clone()],
+                    format!(
+                        "body {} not tracked: no unambiguous pose of it for {:.0} s ({} frames in all, {} required); the time offset in force stays",
+                        self.body_id,
+                        self.wait_s,
+                        self.samples.len(),
+                        self.config.min_samples
+                    ),
                 ));
             }
             return true;
@@ -483,7 +494,7 @@ impl DeviceStep for TimeOffsetRun {
     fn step_id(&self) -> &str {
         self.life.step_id()
     }
-    fn phase(&self) -> &DevicePhase {
+    fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
     fn offer_poses(&mut self, poses: &DevicePoses<'_>) -> bool {
@@ -607,7 +618,7 @@ mod tests {
         let mut run = run(120.0);
         offer_all(&mut run, &frames(0.0));
         let status = run.status(0);
-        assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+        assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
         let result = status.result.unwrap();
         for axis in 0..2 {
             let f = result.intrinsics.focal_px()[axis];
@@ -625,7 +636,7 @@ mod tests {
         // Accepting hands over the record once; it cannot be rejected afterwards.
         let accepted = run.accept(7).unwrap();
         assert_eq!(accepted.accepted_unix_ms, 7);
-        assert_eq!(run.phase(), &DevicePhase::Accepted);
+        assert_eq!(run.phase(), &StepPhase::Accepted);
         assert!(run.reject().is_err());
         assert!(run.accept(8).is_err());
     }
@@ -635,10 +646,11 @@ mod tests {
         let mut run = run(120.0);
         offer_all(&mut run, &frames(6.0));
         let status = run.status(0);
-        let DevicePhase::Failed(why) = &status.phase else {
+        let StepPhase::Failed(why) = &status.phase else {
             panic!("{status:?}");
         };
-        assert!(why.contains("not flat"), "{why}");
+        assert_eq!(why.cause, FailureCause::Refused);
+        assert!(why.detail.contains("not flat"), "{why}");
         assert!(status.result.is_none());
         assert!(run.accept(1).unwrap_err().to_string().contains("failed"));
     }
@@ -658,10 +670,13 @@ mod tests {
         );
         assert!(!run.tick(500_000_000));
         assert!(run.tick(1_000_000_000));
-        let DevicePhase::Failed(why) = run.phase() else {
+        let StepPhase::Failed(why) = run.phase() else {
             panic!("{:?}", run.phase());
         };
-        assert!(why.contains("0 views collected, 10 required"), "{why}");
+        assert!(
+            why.detail.contains("0 views collected, 10 required"),
+            "{why}"
+        );
         // A frame after the end changes nothing.
         assert!(!run.offer(6, &view, 2_000_000_000));
     }
@@ -726,7 +741,7 @@ mod tests {
             run.offer(s, &stream, 0);
         }
         let status = run.status();
-        assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+        assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
         // 5 s at 30 Hz: the step ended at frame 151.
         assert_eq!(status.samples, 151);
         let result = status.result.unwrap();
@@ -744,18 +759,21 @@ mod tests {
         for s in samples {
             run.offer(s, &stream, 0);
         }
-        let DevicePhase::Failed(why) = run.phase() else {
+        let StepPhase::Failed(why) = run.phase() else {
             panic!("{:?}", run.phase());
         };
-        assert!(why.contains("no head motion"), "{why}");
+        assert_eq!(why.cause, FailureCause::Refused);
+        assert!(why.detail.contains("no head motion"), "{why}");
         assert!(run.accept(1).is_err());
 
         let mut unseen = offset_run(3.0);
         assert!(!unseen.tick(&stream, 9_000_000_000));
         assert!(unseen.tick(&stream, 10_000_000_000));
-        let DevicePhase::Failed(why) = unseen.phase() else {
+        let StepPhase::Failed(why) = unseen.phase() else {
             panic!("{:?}", unseen.phase());
         };
-        assert!(why.contains("reference not tracked"), "{why}");
+        assert_eq!(why.cause, FailureCause::NotSeen);
+        assert_eq!(why.bodies, ["reference"]);
+        assert!(why.detail.contains("reference not tracked"), "{why}");
     }
 }

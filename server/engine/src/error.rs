@@ -136,9 +136,12 @@ pub enum SessionError {
         camera_id: Option<u32>,
         streamed: Vec<u32>,
     },
-    /// A step ended without its result: `reason` says why.
-    #[error("{reason}")]
-    StepFailed { step_id: String, reason: String },
+    /// A step ended without its result: `failure` says why.
+    #[error("step {step_id} failed: {failure}")]
+    StepFailed {
+        step_id: String,
+        failure: surgnav_core::session::StepFailure,
+    },
     #[error("step {step_id} was cancelled; nothing changed")]
     StepCancelled { step_id: String },
     #[error("{what} {step_id} has no result (it is {phase})")]

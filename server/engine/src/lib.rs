@@ -17,6 +17,7 @@ pub mod calibration_views;
 pub mod device_step;
 pub mod device_steps;
 pub mod error;
+pub mod lifecycle;
 pub mod pipeline;
 pub mod print_scale_step;
 pub mod session;

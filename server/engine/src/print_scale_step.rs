@@ -10,7 +10,9 @@
 
 use nalgebra::Point3;
 use surgnav_config::{Application, BodyKind, RigidBody, TrackingPolicy};
-use surgnav_core::session::{DevicePhase, PrintScaleEstimateRecord, PrintScaleStatus};
+use surgnav_core::session::{
+    FailureCause, PrintScaleEstimateRecord, PrintScaleStatus, StepFailure, StepPhase,
+};
 use surgnav_core::systematic::pose_stream::PoseStream;
 use surgnav_core::systematic::print_scale::{
     DEFAULT_WARN_THRESHOLD_PCT, MarkerCentre, PrintScaleConfig, scale_from_body,
@@ -105,7 +107,7 @@ impl PrintScaleRun {
             })?;
         let config = PrintScaleConfig::default();
         Ok(Self {
-            life: Lifecycle::new(DeviceStepKind::PrintScale, estimate_id),
+            life: Lifecycle::new(DeviceStepKind::PrintScale.name(), estimate_id),
             device_id: device_id.to_owned(),
             session_id: session_id.to_owned(),
             body: body.clone(),
@@ -146,7 +148,7 @@ impl PrintScaleRun {
             .ok_or_else(|| format!("unknown body {:?}", capture.body))?
             .clone();
         Ok(Self {
-            life: Lifecycle::new(DeviceStepKind::PrintScale, estimate_id),
+            life: Lifecycle::new(DeviceStepKind::PrintScale.name(), estimate_id),
             device_id: device_id.to_owned(),
             session_id: session_id.to_owned(),
             body,
@@ -208,25 +210,31 @@ impl PrintScaleRun {
             return false;
         };
         let since = |t: i64| now_ns.saturating_sub(t) as f64 * 1e-9;
-        let reason = if since(run.last_seen_ns) >= run.wait_s {
-            format!(
+        let (cause, reason) = if since(run.last_seen_ns) >= run.wait_s {
+            let detail = format!(
                 "pointer {:?} and body {:?} not tracked together for {:.0} s ({})",
                 run.capture.tool_body,
                 run.capture.body,
                 run.wait_s,
                 run.capture.missing()
-            )
+            );
+            (FailureCause::Lost, detail)
         } else if since(run.started_ns) >= run.duration_s {
-            format!(
+            let detail = format!(
                 "not done within {:.0} s: {}",
                 run.duration_s,
                 run.capture.missing()
-            )
+            );
+            (FailureCause::Incomplete, detail)
         } else {
             return false;
         };
-        self.life
-            .fail(format!("{reason}; the print scale in force stays"));
+        let bodies = vec![run.capture.tool_body.clone(), run.capture.body.clone()];
+        let detail = format!("{reason}; the print scale in force stays");
+        self.life.fail(match cause {
+            FailureCause::Lost => StepFailure::tracking(cause, bodies, detail),
+            _ => StepFailure::new(cause, detail),
+        });
         true
     }
 
@@ -247,8 +255,10 @@ impl PrintScaleRun {
                 });
             }
             Err(e) => {
-                self.life
-                    .fail(format!("{e}; the print scale in force stays"));
+                self.life.fail(StepFailure::new(
+                    FailureCause::Refused,
+                    format!("{e}; the print scale in force stays"),
+                ));
             }
         }
     }
@@ -296,9 +306,12 @@ impl PrintScaleRun {
                     });
                 }
                 Err(e) => {
-                    self.life.fail(format!(
-                        "{e}; the print scale in force stays ({} frames)",
-                        self.frames.len()
+                    self.life.fail(StepFailure::new(
+                        FailureCause::Refused,
+                        format!(
+                            "{e}; the print scale in force stays ({} frames)",
+                            self.frames.len()
+                        ),
                     ));
                 }
             }
@@ -347,7 +360,7 @@ impl DeviceStep for PrintScaleRun {
     fn step_id(&self) -> &str {
         self.life.step_id()
     }
-    fn phase(&self) -> &DevicePhase {
+    fn phase(&self) -> &StepPhase {
         self.life.phase()
     }
     fn wants_images(&self, _camera_id: u32) -> bool {
@@ -739,7 +752,7 @@ mod tests {
             assert!(run.offer_centres(centres(&body, 1.01, &pose)));
         }
         let status = run.status();
-        assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+        assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
         let result = status.result.unwrap();
         assert!((result.scale - 1.01).abs() < 1e-6, "{result:?}");
         assert!(result.warning);
@@ -853,7 +866,7 @@ mod tests {
             t += S / 30;
             assert!(run.offer_poses(&touching(&app, "hole_2mm", scale, &true_tip, i), t));
         }
-        assert_eq!(run.status().phase, DevicePhase::Collecting);
+        assert_eq!(run.status().phase, StepPhase::Collecting);
         assert_eq!(run.status().frames, 30);
         assert_eq!(run.status().frames_required, 60);
         for i in 0..30 {
@@ -861,7 +874,7 @@ mod tests {
             run.offer_poses(&touching(&app, "hole_5mm", scale, &true_tip, i), t);
         }
         let status = run.status();
-        assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+        assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
         let result = status.result.unwrap();
         assert!((result.scale - scale).abs() < 1e-9, "{result:?}");
         assert!(result.warning, "1 % is above the 0.5 % threshold");
@@ -898,13 +911,18 @@ mod tests {
             poses[1].1.translation.vector.x += if i % 2 == 0 { 1.0 } else { -1.0 };
             run.offer_poses(&poses, i as i64 * S / 30);
         }
-        assert_eq!(run.status().phase, DevicePhase::Collecting);
+        assert_eq!(run.status().phase, StepPhase::Collecting);
         assert!(run.tick(61 * S));
-        let DevicePhase::Failed(reason) = run.status().phase else {
+        let StepPhase::Failed(reason) = run.status().phase else {
             panic!("expected a refusal");
         };
-        assert!(reason.contains("pointer moved"), "{reason}");
-        assert!(reason.contains("\"hole_5mm\": 0 of 30 samples"), "{reason}");
+        // Its last still frames are older than the wait: lost, with what was missing.
+        assert_eq!(reason.cause, FailureCause::Lost);
+        assert!(reason.detail.contains("pointer moved"), "{reason}");
+        assert!(
+            reason.detail.contains("\"hole_5mm\": 0 of 30 samples"),
+            "{reason}"
+        );
 
         // Nothing seen together: refused after the wait.
         let mut run = divot_run(&app, tip, ["hole_2mm", "hole_5mm"]).unwrap();
@@ -912,10 +930,11 @@ mod tests {
         assert!(!run.offer_poses(&only_body, S));
         assert!(!run.tick(9 * S));
         assert!(run.tick(11 * S));
-        let DevicePhase::Failed(reason) = run.status().phase else {
+        let StepPhase::Failed(reason) = run.status().phase else {
             panic!("expected a refusal");
         };
-        assert!(reason.contains("not tracked together"), "{reason}");
+        assert_eq!(reason.cause, FailureCause::Lost);
+        assert!(reason.detail.contains("not tracked together"), "{reason}");
     }
 
     /// A flat plate of three 40 mm markers 70 mm apart, as a static reference of its own.
@@ -1048,7 +1067,7 @@ mod tests {
             run.offer(&measured);
         }
         let status = run.status();
-        assert_eq!(status.phase, DevicePhase::Pending, "{status:?}");
+        assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
         let result = status.result.unwrap();
         assert!(
             (result.scale / PRINT_SCALE - 1.0).abs() < TARGET,

@@ -39,11 +39,13 @@ use surgnav_core::registration::paired_point::{
     RegistrationConfig, register_paired_points, register_paired_points_with_fle,
 };
 
+use crate::lifecycle::Lifecycle;
 use crate::tip::body_from_tip;
 use surgnav_core::session::{
-    ActiveRegistration, CalibrationRecord, CaseRecord, LandmarkRecord, Method, Nudge, Outcome,
-    Phase, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord, StepKind,
-    StepStatus, TargetRecord, VerificationRecord, pose_to_row_major, vector_to_array,
+    ActiveRegistration, CalibrationRecord, CaseRecord, FailureCause, LandmarkRecord, Method, Nudge,
+    Outcome, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord,
+    StepFailure, StepKind, StepStatus, TargetRecord, VerificationRecord, pose_to_row_major,
+    vector_to_array,
 };
 
 /// A unit shaft direction (tool body frame).
@@ -153,48 +155,139 @@ pub struct Navigation {
     pub marker_scale: BTreeMap<String, f64>,
 }
 
+/// What a step collects, with what its computation needs fixed at the start: a tool
+/// calibration's samples are of its own method's kind by construction, and every result is
+/// computed from its collection alone.
 #[derive(Debug, Clone)]
-enum Samples {
-    /// `hmd_from_tool`.
-    Tool(Vec<Isometry3<f64>>),
+enum Collection {
+    Tool(ToolSamples),
+    Tip(TipSamples),
+}
+
+/// A tool calibration's samples, one variant per method.
+#[derive(Debug, Clone)]
+enum ToolSamples {
     /// A pivot: `hmd_from_tool`, and `reference_from_tool` per candidate reference seen in the
     /// same frame.
     Pivot(PivotCapture),
-    /// `(hmd_from_tool, hmd_from_other)`: calibrator or static reference.
-    ToolAndBody(Vec<(Isometry3<f64>, Isometry3<f64>)>),
-    /// Tip in the reference body's frame (mm).
-    Tip(Vec<Point3<f64>>),
+    /// A spin about the tip in force: `hmd_from_tool`.
+    Spin {
+        tip_in_tool_mm: Vector3<f64>,
+        hmd_from_tool: Vec<Isometry3<f64>>,
+    },
+    /// The tip held in a calibrator hole: `(hmd_from_tool, hmd_from_calibrator)`.
+    Calibrator {
+        calibrator_body: String,
+        calibrator_from_hole: Isometry3<f64>,
+        pairs: Vec<(Isometry3<f64>, Isometry3<f64>)>,
+    },
+    /// The tool's cylinder in the static reference's: `(hmd_from_tool, hmd_from_reference)`.
+    MarkerToMarker {
+        reference_body: String,
+        reference_from_cylinder: Isometry3<f64>,
+        pairs: Vec<(Isometry3<f64>, Isometry3<f64>)>,
+    },
 }
 
-impl Samples {
+impl ToolSamples {
+    fn method(&self) -> Method {
+        match self {
+            ToolSamples::Pivot(_) => Method::Pivot,
+            ToolSamples::Spin { .. } => Method::Spin,
+            ToolSamples::Calibrator { .. } => Method::Calibrator,
+            ToolSamples::MarkerToMarker { .. } => Method::MarkerToMarker,
+        }
+    }
+}
+
+/// A landmark capture's or a verification's samples: the tip in the patient reference's frame.
+#[derive(Debug, Clone)]
+struct TipSamples {
+    landmark_id: String,
+    /// A verification against the registration in force, not a capture for one.
+    verification: bool,
+    reference_body: String,
+    /// The tip on the tool body, fixed at the start, and the calibration it came from (`None`:
+    /// the design tip).
+    tip_in_tool_mm: Point3<f64>,
+    tip_calibration_id: Option<String>,
+    tip_in_reference_mm: Vec<Point3<f64>>,
+    /// Each frame's share of the capture's localisation error, from the frames that came with
+    /// [`Observation::camera`].
+    fle_frames: Vec<TipFrameUncertainty>,
+}
+
+impl Collection {
     fn len(&self) -> usize {
         match self {
-            Samples::Tool(v) => v.len(),
-            Samples::Pivot(c) => c.world_from_tool.len(),
-            Samples::ToolAndBody(v) => v.len(),
-            Samples::Tip(v) => v.len(),
+            Collection::Tool(ToolSamples::Pivot(c)) => c.world_from_tool.len(),
+            Collection::Tool(ToolSamples::Spin { hmd_from_tool, .. }) => hmd_from_tool.len(),
+            Collection::Tool(
+                ToolSamples::Calibrator { pairs, .. } | ToolSamples::MarkerToMarker { pairs, .. },
+            ) => pairs.len(),
+            Collection::Tip(tip) => tip.tip_in_reference_mm.len(),
+        }
+    }
+
+    /// The second body the step needs in the same frame as the tool, if any.
+    fn other_body(&self) -> Option<&str> {
+        match self {
+            Collection::Tool(ToolSamples::Pivot(_) | ToolSamples::Spin { .. }) => None,
+            Collection::Tool(
+                ToolSamples::Calibrator {
+                    calibrator_body: body,
+                    ..
+                }
+                | ToolSamples::MarkerToMarker {
+                    reference_body: body,
+                    ..
+                },
+            )
+            | Collection::Tip(TipSamples {
+                reference_body: body,
+                ..
+            }) => Some(body),
         }
     }
 }
 
 #[derive(Debug, Clone)]
 struct Step {
-    status: StepStatus,
+    life: Lifecycle<Outcome>,
+    /// Progress as reported; its phase and outcome are the lifecycle's.
+    progress: StepStatus,
     tool_body: String,
-    /// The second body the step needs in the same frame, if any.
-    other_body: Option<String>,
-    /// For landmark steps: the tip on the tool body, fixed at the start, and the calibration
-    /// it came from (`None`: the design tip).
-    tip_in_tool_mm: Point3<f64>,
-    tip_calibration_id: Option<String>,
-    samples: Samples,
-    /// For landmark steps: each frame's share of the capture's localisation error, from the
-    /// frames that came with [`Observation::camera`].
-    fle_frames: Vec<TipFrameUncertainty>,
+    collection: Collection,
     started_ns: i64,
     first_capture_ns: Option<i64>,
     last_sample_ns: i64,
     first_rotation: Option<UnitQuaternion<f64>>,
+}
+
+impl Step {
+    fn status(&self) -> StepStatus {
+        StepStatus {
+            phase: self.life.phase().clone(),
+            outcome: self.life.result().cloned(),
+            ..self.progress.clone()
+        }
+    }
+
+    fn is_open(&self) -> bool {
+        self.life.phase().is_open()
+    }
+}
+
+/// How a step is run.
+#[derive(Debug, Clone, Default)]
+pub struct StepOptions {
+    /// Collecting window; `None` uses the application's.
+    pub duration_s: Option<f64>,
+    /// Collect only from this headset; `None`: from the first that sees what the step needs.
+    pub device_id: Option<String>,
+    /// Hold the result in `Pending` for an accept; otherwise it is accepted as soon as it
+    /// passed its checks.
+    pub review: bool,
 }
 
 /// A session's state; see the module documentation.
@@ -524,13 +617,28 @@ impl NavigationSession {
         self.version
     }
 
-    /// Starts a step; it captures from the first headset that sees what it
-    /// needs (or only from `device_id`, when given).
+    /// Starts a step whose result is accepted as soon as it passed its checks; it captures
+    /// from the first headset that sees what it needs (or only from `device_id`, when given).
     pub fn start(
         &mut self,
         kind: StepKind,
         duration_s: Option<f64>,
         device_id: Option<&str>,
+        now_ns: i64,
+    ) -> Result<StepStatus, SessionError> {
+        let options = StepOptions {
+            duration_s,
+            device_id: device_id.map(str::to_owned),
+            review: false,
+        };
+        self.start_with(kind, options, now_ns)
+    }
+
+    /// Starts a step (see [`StepOptions`]).
+    pub fn start_with(
+        &mut self,
+        kind: StepKind,
+        options: StepOptions,
         now_ns: i64,
     ) -> Result<StepStatus, SessionError> {
         self.in_force()?;
@@ -546,15 +654,15 @@ impl NavigationSession {
         if let Some(busy) = self
             .steps
             .values()
-            .find(|s| !s.status.phase.is_terminal() && s.status.kind.tool_id() == tool_id)
+            .find(|s| s.is_open() && s.progress.kind.tool_id() == tool_id)
         {
             return Err(SessionError::ToolBusy {
                 tool_id,
-                step_id: busy.status.step_id.clone(),
-                what: describe(&busy.status.kind),
+                step_id: busy.progress.step_id.clone(),
+                what: describe(&busy.progress.kind),
             });
         }
-        if let Some(d) = duration_s {
+        if let Some(d) = options.duration_s {
             if !(d.is_finite() && d > 0.0 && d <= 600.0) {
                 return Err(SessionError::field(
                     "duration_s",
@@ -563,11 +671,10 @@ impl NavigationSession {
             }
         }
         let capture = &self.application.capture;
-        let (default_s, other_body, samples, tip_in_tool_mm, prefix) = match &kind {
+        let (default_s, collection, prefix) = match &kind {
             StepKind::Calibration { method, hole, .. } => {
-                let (default_s, other, samples) =
-                    self.calibration_needs(&tool_id, *method, hole)?;
-                (default_s, other, samples, Point3::origin(), "cal")
+                let (default_s, samples) = self.calibration_needs(&tool_id, *method, hole)?;
+                (default_s, Collection::Tool(samples), "cal")
             }
             StepKind::Landmark { landmark_id, .. } | StepKind::Verification { landmark_id, .. } => {
                 if self.application.landmark(landmark_id).is_none() {
@@ -588,46 +695,46 @@ impl NavigationSession {
                         .ok_or_else(|| SessionError::NotCalibrated {
                             tool_id: tool_id.clone(),
                         })?;
-                let reference = self.patient_reference()?;
-                (
-                    capture.landmark_s,
-                    Some(reference),
-                    Samples::Tip(Vec::new()),
-                    Point3::from(tip),
-                    if verification { "ver" } else { "cap" },
-                )
+                let collection = Collection::Tip(TipSamples {
+                    landmark_id: landmark_id.clone(),
+                    verification,
+                    reference_body: self.patient_reference()?,
+                    tip_in_tool_mm: Point3::from(tip),
+                    tip_calibration_id: self.calibration_id(&tool_id),
+                    tip_in_reference_mm: Vec::new(),
+                    fle_frames: Vec::new(),
+                });
+                let prefix = if verification { "ver" } else { "cap" };
+                (capture.landmark_s, collection, prefix)
             }
         };
-        let tip_calibration_id = self.calibration_id(&tool_id);
         let step_id = format!("{prefix}-{}", self.next_id);
         self.next_id += 1;
-        let status = StepStatus {
+        let life = Lifecycle::new(describe(&kind), step_id.clone());
+        let progress = StepStatus {
             step_id: step_id.clone(),
             kind,
-            phase: Phase::WaitingForTool,
+            phase: life.phase().clone(),
+            review: options.review,
             samples: 0,
             elapsed_s: 0.0,
-            duration_s: duration_s.unwrap_or(default_s),
+            duration_s: options.duration_s.unwrap_or(default_s),
             rotation_range_deg: 0.0,
-            device_id: device_id.map(str::to_owned),
+            device_id: options.device_id,
             outcome: None,
         };
-        self.steps.insert(
-            step_id.clone(),
-            Step {
-                status: status.clone(),
-                tool_body,
-                other_body,
-                tip_in_tool_mm,
-                tip_calibration_id,
-                samples,
-                fle_frames: Vec::new(),
-                started_ns: now_ns,
-                first_capture_ns: None,
-                last_sample_ns: now_ns,
-                first_rotation: None,
-            },
-        );
+        let step = Step {
+            life,
+            progress,
+            tool_body,
+            collection,
+            started_ns: now_ns,
+            first_capture_ns: None,
+            last_sample_ns: now_ns,
+            first_rotation: None,
+        };
+        let status = step.status();
+        self.steps.insert(step_id.clone(), step);
         self.step_order.push(step_id);
         self.forget_old_steps();
         Ok(status)
@@ -638,111 +745,135 @@ impl NavigationSession {
         tool_id: &str,
         method: Method,
         hole: &Option<String>,
-    ) -> Result<(f64, Option<String>, Samples), SessionError> {
+    ) -> Result<(f64, ToolSamples), SessionError> {
         let capture = &self.application.capture;
         Ok(match method {
             Method::Pivot => (
                 capture.pivot_s,
-                None,
-                Samples::Pivot(PivotCapture::with_candidates(
+                ToolSamples::Pivot(PivotCapture::with_candidates(
                     self.pivot_references(tool_id),
                 )),
             ),
             Method::Spin => {
-                if self.tip_and_shaft(tool_id).is_none() {
-                    return Err(SessionError::NeedsPivot {
-                        tool_id: tool_id.to_owned(),
-                    });
-                }
-                (capture.spin_s, None, Samples::Tool(Vec::new()))
+                let (tip_in_tool_mm, _) =
+                    self.tip_and_shaft(tool_id)
+                        .ok_or_else(|| SessionError::NeedsPivot {
+                            tool_id: tool_id.to_owned(),
+                        })?;
+                (
+                    capture.spin_s,
+                    ToolSamples::Spin {
+                        tip_in_tool_mm,
+                        hmd_from_tool: Vec::new(),
+                    },
+                )
             }
             Method::Calibrator => {
                 let (calibrator, holes) = self
                     .application
                     .calibrator()
-                    .map(|(body, holes)| (body.name.clone(), holes))
                     .ok_or_else(|| SessionError::lacks("calibrator body"))?;
                 let names: Vec<&String> = holes.iter().map(|h| &h.name).collect();
-                match hole {
-                    Some(h) if holes.iter().any(|x| &x.name == h) => {}
-                    Some(h) => {
-                        return Err(SessionError::field(
-                            "calibrator_hole_id",
-                            format!(
-                                "calibrator {calibrator:?} has no hole {h:?}; it has {names:?}"
-                            ),
-                        ));
-                    }
+                let calibrator_from_hole = match hole {
+                    Some(h) => match holes.iter().find(|x| &x.name == h) {
+                        Some(found) => found.body_from_hole,
+                        None => {
+                            return Err(SessionError::field(
+                                "calibrator_hole_id",
+                                format!(
+                                    "calibrator {:?} has no hole {h:?}; it has {names:?}",
+                                    calibrator.name
+                                ),
+                            ));
+                        }
+                    },
                     None => {
                         return Err(SessionError::field(
                             "calibrator_hole_id",
                             format!("a calibrator calibration names its hole: one of {names:?}"),
                         ));
                     }
-                }
+                };
                 (
                     capture.calibrator_s,
-                    Some(calibrator),
-                    Samples::ToolAndBody(Vec::new()),
+                    ToolSamples::Calibrator {
+                        calibrator_body: calibrator.name.clone(),
+                        calibrator_from_hole,
+                        pairs: Vec::new(),
+                    },
                 )
             }
             Method::MarkerToMarker => {
-                let reference = self
-                    .application
-                    .bodies
-                    .iter()
-                    .find(|b| {
-                        matches!(
-                            &b.kind,
-                            BodyKind::StaticReference {
-                                cylinder: Some(_),
-                                ..
-                            }
-                        )
-                    })
-                    .ok_or_else(|| {
+                let (reference, cylinder) =
+                    self.application.reference_with_cylinder().ok_or_else(|| {
                         SessionError::lacks(
                             "static reference body with a cylinder (marker-to-marker calibration needs one)",
                         )
                     })?;
                 (
                     capture.marker_to_marker_s,
-                    Some(reference.name.clone()),
-                    Samples::ToolAndBody(Vec::new()),
+                    ToolSamples::MarkerToMarker {
+                        reference_body: reference.name.clone(),
+                        reference_from_cylinder: cylinder.body_from_cylinder,
+                        pairs: Vec::new(),
+                    },
                 )
             }
         })
     }
 
     pub fn status(&self, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.step(step_id).map(Step::status)
+    }
+
+    fn step(&self, step_id: &str) -> Result<&Step, SessionError> {
         self.steps
             .get(step_id)
-            .map(|s| s.status.clone())
             .ok_or_else(|| SessionError::UnknownStep {
                 step_id: step_id.to_owned(),
             })
     }
 
-    /// Steps not yet finished.
-    pub fn active_steps(&self) -> Vec<StepStatus> {
+    fn step_mut(&mut self, step_id: &str) -> Result<&mut Step, SessionError> {
         self.steps
-            .values()
-            .filter(|s| !s.status.phase.is_terminal())
-            .map(|s| s.status.clone())
-            .collect()
-    }
-
-    pub fn cancel(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
-        let step = self
-            .steps
             .get_mut(step_id)
             .ok_or_else(|| SessionError::UnknownStep {
                 step_id: step_id.to_owned(),
-            })?;
-        if !step.status.phase.is_terminal() {
-            step.status.phase = Phase::Cancelled;
-        }
-        Ok(step.status.clone())
+            })
+    }
+
+    /// Steps still collecting or waiting for a decision.
+    pub fn active_steps(&self) -> Vec<StepStatus> {
+        self.steps
+            .values()
+            .filter(|s| s.is_open())
+            .map(Step::status)
+            .collect()
+    }
+
+    /// Collecting or pending → cancelled; nothing of it goes in force.
+    pub fn cancel(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
+        let step = self.step_mut(step_id)?;
+        step.life.cancel()?;
+        Ok(step.status())
+    }
+
+    /// Pending → accepted: the step's result goes in force (a calibration replaces the tool's
+    /// tip, a capture its landmark's, a verification is kept).
+    pub fn accept_step(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.in_force()?;
+        let step = self.step_mut(step_id)?;
+        let outcome = step.life.accept()?.clone();
+        let status = step.status();
+        self.install(outcome);
+        Ok(status)
+    }
+
+    /// Pending → rejected: the result is kept in the step's status, never put in force.
+    pub fn reject_step(&mut self, step_id: &str) -> Result<StepStatus, SessionError> {
+        let step = self.step_mut(step_id)?;
+        step.life.reject()?;
+        Ok(step.status())
     }
 
     /// Feeds one frame's raw measurements. Returns whether any step
@@ -759,11 +890,11 @@ impl NavigationSession {
         let mut changed = false;
         let application = &self.application;
         for (id, step) in &mut self.steps {
-            if step.status.phase.is_terminal() {
+            if !step.life.is_collecting() {
                 continue;
             }
             if step
-                .status
+                .progress
                 .device_id
                 .as_deref()
                 .is_some_and(|d| d != observation.device_id)
@@ -773,38 +904,58 @@ impl NavigationSession {
             let Some(hmd_from_tool) = find(&step.tool_body) else {
                 continue;
             };
-            let other = match &step.other_body {
+            let other = match step.collection.other_body() {
                 Some(body) => match find(body) {
                     Some(pose) => Some(pose),
                     None => continue,
                 },
                 None => None,
             };
-            match (&mut step.samples, other) {
-                (Samples::Tool(v), _) => v.push(hmd_from_tool),
-                (Samples::Pivot(c), _) => c.push(hmd_from_tool, |body| {
+            match (&mut step.collection, other) {
+                (Collection::Tool(ToolSamples::Pivot(c)), _) => c.push(hmd_from_tool, |body| {
                     observation
                         .bodies
                         .iter()
                         .find(|(b, pose)| b == body && isometry_is_finite(pose))
                         .map(|(_, pose)| pose)
                 }),
-                (Samples::ToolAndBody(v), Some(other)) => v.push((hmd_from_tool, other)),
-                (Samples::Tip(v), Some(hmd_from_reference)) => {
-                    v.push(hmd_from_reference.inverse() * (hmd_from_tool * step.tip_in_tool_mm));
-                    if let (Some(camera), Some(reference_body)) =
-                        (&observation.camera, &step.other_body)
-                    {
-                        step.fle_frames.extend(tip_frame_uncertainty(
+                (
+                    Collection::Tool(ToolSamples::Spin {
+                        hmd_from_tool: v, ..
+                    }),
+                    _,
+                ) => v.push(hmd_from_tool),
+                (
+                    Collection::Tool(
+                        ToolSamples::Calibrator { pairs, .. }
+                        | ToolSamples::MarkerToMarker { pairs, .. },
+                    ),
+                    Some(other),
+                ) => pairs.push((hmd_from_tool, other)),
+                (
+                    Collection::Tip(TipSamples {
+                        reference_body,
+                        tip_in_tool_mm,
+                        tip_in_reference_mm,
+                        fle_frames,
+                        ..
+                    }),
+                    Some(hmd_from_reference),
+                ) => {
+                    tip_in_reference_mm
+                        .push(hmd_from_reference.inverse() * (hmd_from_tool * *tip_in_tool_mm));
+                    if let Some(camera) = &observation.camera {
+                        fle_frames.extend(tip_frame_uncertainty(
                             application,
                             camera,
                             &step.tool_body,
                             reference_body,
-                            &step.tip_in_tool_mm,
+                            tip_in_tool_mm,
                         ));
                     }
                 }
-                _ => continue,
+                // A step with a second body found it above.
+                (_, None) => continue,
             }
             changed = true;
             step.last_sample_ns = now_ns;
@@ -812,16 +963,14 @@ impl NavigationSession {
                 .first_capture_ns
                 .get_or_insert(observation.capture_time_ns);
             let first_rotation = *step.first_rotation.get_or_insert(hmd_from_tool.rotation);
-            let status = &mut step.status;
-            status.device_id = Some(observation.device_id.to_owned());
-            status.phase = Phase::Capturing;
-            status.samples = u32::try_from(step.samples.len()).unwrap_or(u32::MAX);
-            status.elapsed_s = (observation.capture_time_ns - first) as f64 * 1e-9;
-            status.rotation_range_deg = status.rotation_range_deg.max(rotation_angle_between_deg(
-                &first_rotation,
-                &hmd_from_tool.rotation,
-            ));
-            if status.elapsed_s >= status.duration_s {
+            let progress = &mut step.progress;
+            progress.device_id = Some(observation.device_id.to_owned());
+            progress.samples = u32::try_from(step.collection.len()).unwrap_or(u32::MAX);
+            progress.elapsed_s = (observation.capture_time_ns - first) as f64 * 1e-9;
+            progress.rotation_range_deg = progress.rotation_range_deg.max(
+                rotation_angle_between_deg(&first_rotation, &hmd_from_tool.rotation),
+            );
+            if progress.elapsed_s >= progress.duration_s {
                 finished.push(id.clone());
             }
         }
@@ -835,9 +984,10 @@ impl NavigationSession {
     /// Returns whether any step changed.
     pub fn tick(&mut self, now_ns: i64) -> bool {
         let timeout_ns = (self.config.wait_timeout_s * 1e9) as i64;
+        let wait_s = self.config.wait_timeout_s;
         let mut changed = false;
         for step in self.steps.values_mut() {
-            if step.status.phase.is_terminal() {
+            if !step.life.is_collecting() {
                 continue;
             }
             let since = if step.first_capture_ns.is_some() {
@@ -846,18 +996,27 @@ impl NavigationSession {
                 step.started_ns
             };
             if now_ns.saturating_sub(since) > timeout_ns {
-                let bodies = match &step.other_body {
-                    Some(other) => format!("bodies {:?} and {other:?}", step.tool_body),
-                    None => format!("body {:?}", step.tool_body),
+                let mut bodies = vec![step.tool_body.clone()];
+                bodies.extend(step.collection.other_body().map(str::to_owned));
+                let named = match &bodies[..] {
+                    [tool, other] => format!("bodies {tool:?} and {other:?}"),
+                    _ => format!("body {:?}", step.tool_body),
                 };
-                let when = if step.first_capture_ns.is_some() {
-                    "stopped being tracked during the capture"
+                let (cause, when) = if step.first_capture_ns.is_some() {
+                    (
+                        FailureCause::Lost,
+                        "stopped being tracked during the capture",
+                    )
                 } else {
-                    "was not seen by any headset of the session"
+                    (
+                        FailureCause::NotSeen,
+                        "was not seen by any headset of the session",
+                    )
                 };
-                step.status.phase = Phase::Failed(format!(
-                    "{bodies} {when} for {:.0} s: nothing changed",
-                    self.config.wait_timeout_s
+                step.life.fail(StepFailure::tracking(
+                    cause,
+                    bodies,
+                    format!("{named} {when} for {wait_s:.0} s: nothing changed"),
                 ));
                 changed = true;
             }
@@ -865,53 +1024,46 @@ impl NavigationSession {
         changed
     }
 
+    /// Collecting ended: computes the result from what was collected; a step started without
+    /// review is accepted at once when it passed its checks.
     fn finish(&mut self, step_id: &str, now_ns: i64) {
-        let Some(step) = self.steps.get(step_id).cloned() else {
+        let Some(step) = self.steps.get(step_id) else {
             return;
         };
-        let device_id = step.status.device_id.clone().unwrap_or_default();
+        let device_id = step.progress.device_id.clone().unwrap_or_default();
         let completed_unix_ms = u64::try_from(now_ns / 1_000_000).unwrap_or(0);
-        let result = match &step.status.kind {
-            StepKind::Calibration {
-                tool_id,
-                method,
-                hole,
-            } => self
-                .compute_calibration(tool_id, *method, hole.as_deref(), &step.samples)
-                .map(|mut record| {
-                    record.calibration_id = step.status.step_id.clone();
-                    record.device_id = device_id.clone();
-                    record.completed_unix_ms = completed_unix_ms;
-                    record.rotation_range_deg = record
-                        .rotation_range_deg
-                        .max(step.status.rotation_range_deg);
-                    Outcome::Calibration(record)
-                }),
-            StepKind::Landmark {
-                landmark_id,
-                tool_id,
+        let tool_id = step.progress.kind.tool_id();
+        let result = match &step.collection {
+            Collection::Tool(samples) => {
+                self.compute_calibration(tool_id, samples)
+                    .map(|mut record| {
+                        record.calibration_id = step_id.to_owned();
+                        record.device_id = device_id.clone();
+                        record.completed_unix_ms = completed_unix_ms;
+                        record.rotation_range_deg = record
+                            .rotation_range_deg
+                            .max(step.progress.rotation_range_deg);
+                        Outcome::Calibration(record)
+                    })
             }
-            | StepKind::Verification {
-                landmark_id,
-                tool_id,
-            } => match &step.samples {
-                Samples::Tip(tips) => capture_landmark(tips, &self.config.capture)
-                    .map_err(|e| e.to_string())
+            Collection::Tip(tip) => {
+                capture_landmark(&tip.tip_in_reference_mm, &self.config.capture)
+                    .map_err(|e| StepFailure::new(FailureCause::Refused, e.to_string()))
                     .and_then(|capture| {
                         let record = LandmarkRecord {
-                            landmark_id: landmark_id.clone(),
-                            tool_id: tool_id.clone(),
+                            landmark_id: tip.landmark_id.clone(),
+                            tool_id: tool_id.to_owned(),
                             tip_in_reference_mm: vector_to_array(&capture.position_mm.coords),
                             spread_mm: capture.spread_rms_mm,
                             samples: u32::try_from(capture.sample_count).unwrap_or(u32::MAX),
                             device_id: device_id.clone(),
-                            fle: capture_fle(&step.fle_frames).map(Box::new),
-                            tip_calibration_id: step.tip_calibration_id.clone(),
+                            fle: capture_fle(&tip.fle_frames).map(Box::new),
+                            tip_calibration_id: tip.tip_calibration_id.clone(),
                         };
-                        if matches!(step.status.kind, StepKind::Landmark { .. }) {
+                        if !tip.verification {
                             return Ok(Outcome::Landmark(record));
                         }
-                        let expected = self.expected_in_reference(landmark_id)?;
+                        let expected = self.expected_in_reference(&tip.landmark_id)?;
                         let error_mm = (record.position() - expected).norm();
                         // The tool's own tolerance (application file) before the server's.
                         let tolerance_mm = self
@@ -920,34 +1072,44 @@ impl NavigationSession {
                             .and_then(|t| t.verification_tolerance_mm)
                             .unwrap_or(self.config.verification_tolerance_mm);
                         Ok(Outcome::Verification(VerificationRecord {
-                            landmark_id: landmark_id.clone(),
-                            tool_id: tool_id.clone(),
+                            landmark_id: tip.landmark_id.clone(),
+                            tool_id: tool_id.to_owned(),
                             error_mm,
                             tolerance_mm,
                             within_tolerance: error_mm <= tolerance_mm,
                             device_id: device_id.clone(),
                             completed_unix_ms,
                         }))
-                    }),
-                _ => Err("internal: landmark step without tip samples".to_owned()),
-            },
-        };
-        let phase = match &result {
-            Ok(outcome) => {
-                self.install(outcome.clone());
-                Phase::Done
+                    })
             }
-            Err(reason) => Phase::Failed(format!("{reason}; nothing changed")),
         };
-        if let Some(step) = self.steps.get_mut(step_id) {
-            step.status.phase = phase;
-            step.status.outcome = result.ok();
+        let review = step.progress.review;
+        let accepted = match self.steps.get_mut(step_id) {
+            Some(step) => match result {
+                Ok(outcome) => {
+                    step.life.complete(outcome);
+                    if review {
+                        None
+                    } else {
+                        step.life.accept().ok().map(|outcome| outcome.clone())
+                    }
+                }
+                Err(mut failure) => {
+                    failure.detail.push_str("; nothing changed");
+                    step.life.fail(failure);
+                    None
+                }
+            },
+            None => None,
+        };
+        if let Some(outcome) = accepted {
+            self.install(outcome);
         }
     }
 
     /// How many step results (calibrations, captures, verifications) the session has kept: it
-    /// changes exactly when a running step changed the record, so callers need not compare
-    /// records to know.
+    /// changes exactly when a step changed the record, so callers need not compare records to
+    /// know.
     pub fn results_kept(&self) -> u64 {
         self.results_kept
     }
@@ -975,10 +1137,11 @@ impl NavigationSession {
     fn compute_calibration(
         &self,
         tool_id: &str,
-        method: Method,
-        hole: Option<&str>,
-        samples: &Samples,
-    ) -> Result<CalibrationRecord, String> {
+        samples: &ToolSamples,
+    ) -> Result<CalibrationRecord, StepFailure> {
+        let method = samples.method();
+        let refused =
+            |e: &dyn std::fmt::Display| StepFailure::new(FailureCause::Refused, e.to_string());
         let known_shaft = self.tip_and_shaft(tool_id).and_then(|(_, shaft)| shaft);
         let base = |tip: Vector3<f64>, shaft: Option<Unit<Vector3<f64>>>| CalibrationRecord {
             calibration_id: String::new(),
@@ -1001,14 +1164,14 @@ impl NavigationSession {
             samples_used: u32::try_from(c.spread.sample_count).unwrap_or(u32::MAX),
             ..base(c.tip_offset_mm, Some(c.shaft_direction_in_tool))
         };
-        match (method, samples) {
-            (Method::Pivot, Samples::Pivot(capture)) => {
+        match samples {
+            ToolSamples::Pivot(capture) => {
                 let (pivot, frame) = calibrate_pivot_preferring_reference(
                     capture,
                     &self.config.pivot_reference,
                     &self.config.pivot,
                 )
-                .map_err(|e| e.to_string())?;
+                .map_err(|e| refused(&e))?;
                 Ok(CalibrationRecord {
                     pivot_frame: Some(frame),
                     rms_residual_mm: pivot.rms_residual_mm,
@@ -1018,43 +1181,40 @@ impl NavigationSession {
                     ..base(pivot.tip_offset_mm, known_shaft)
                 })
             }
-            (Method::Spin, Samples::Tool(poses)) => {
-                let (tip, _) = self
-                    .tip_and_shaft(tool_id)
-                    .ok_or_else(|| "the tool has no tip to spin about".to_owned())?;
-                let spin =
-                    calibrate_spin(poses, &tip, &self.config.spin).map_err(|e| e.to_string())?;
+            ToolSamples::Spin {
+                tip_in_tool_mm,
+                hmd_from_tool,
+            } => {
+                let spin = calibrate_spin(hmd_from_tool, tip_in_tool_mm, &self.config.spin)
+                    .map_err(|e| refused(&e))?;
                 Ok(CalibrationRecord {
                     angular_spread_deg: spin.off_axis_rms_deg,
                     samples_used: u32::try_from(spin.sample_count).unwrap_or(u32::MAX),
                     rotation_range_deg: spin.spin_range_deg,
-                    ..base(tip, Some(spin.shaft_direction_in_tool))
+                    ..base(*tip_in_tool_mm, Some(spin.shaft_direction_in_tool))
                 })
             }
-            (Method::Calibrator, Samples::ToolAndBody(pairs)) => {
-                let body_from_hole = self
-                    .application
-                    .calibrator()
-                    .and_then(|(_, holes)| holes.iter().find(|h| Some(h.name.as_str()) == hole))
-                    .map(|h| h.body_from_hole)
-                    .ok_or_else(|| format!("calibrator hole {hole:?} vanished"))?;
+            ToolSamples::Calibrator {
+                calibrator_from_hole,
+                pairs,
+                ..
+            } => {
                 let samples: Vec<CalibratorSample> = pairs
                     .iter()
                     .map(|(hmd_from_tool, hmd_from_calibrator)| CalibratorSample {
                         world_from_tool: *hmd_from_tool,
-                        world_from_hole: hmd_from_calibrator * body_from_hole,
+                        world_from_hole: hmd_from_calibrator * calibrator_from_hole,
                     })
                     .collect();
                 calibrate_with_calibrator(&samples, &self.config.stillness)
                     .map(averaged)
-                    .map_err(|e| e.to_string())
+                    .map_err(|e| refused(&e))
             }
-            (Method::MarkerToMarker, Samples::ToolAndBody(pairs)) => {
-                let reference_from_cylinder = self
-                    .application
-                    .reference_cylinder()
-                    .map(|c| c.body_from_cylinder)
-                    .ok_or_else(|| "the static reference's cylinder vanished".to_owned())?;
+            ToolSamples::MarkerToMarker {
+                reference_from_cylinder,
+                pairs,
+                ..
+            } => {
                 let samples: Vec<MarkerToMarkerSample> = pairs
                     .iter()
                     .map(|(tool, reference)| MarkerToMarkerSample {
@@ -1064,13 +1224,12 @@ impl NavigationSession {
                     .collect();
                 calibrate_marker_to_marker(
                     &samples,
-                    &reference_from_cylinder,
+                    reference_from_cylinder,
                     &self.config.stillness,
                 )
                 .map(averaged)
-                .map_err(|e| e.to_string())
+                .map_err(|e| refused(&e))
             }
-            _ => Err("internal: calibration samples of the wrong kind".to_owned()),
         }
     }
 
@@ -1401,15 +1560,19 @@ impl NavigationSession {
         surgnav_core::geometry::centroid(&points).unwrap_or_else(Point3::origin)
     }
 
-    fn expected_in_reference(&self, landmark_id: &str) -> Result<Point3<f64>, String> {
-        let landmark = self
-            .application
-            .landmark(landmark_id)
-            .ok_or_else(|| format!("unknown landmark {landmark_id:?}"))?;
-        let manual = self
-            .manual
-            .as_ref()
-            .ok_or_else(|| "the registration was withdrawn during the capture".to_owned())?;
+    fn expected_in_reference(&self, landmark_id: &str) -> Result<Point3<f64>, StepFailure> {
+        let landmark = self.application.landmark(landmark_id).ok_or_else(|| {
+            StepFailure::new(
+                FailureCause::Refused,
+                format!("unknown landmark {landmark_id:?}"),
+            )
+        })?;
+        let manual = self.manual.as_ref().ok_or_else(|| {
+            StepFailure::new(
+                FailureCause::Refused,
+                "the registration was withdrawn during the capture",
+            )
+        })?;
         Ok(manual.reference_from_image() * landmark.position_mm)
     }
 
@@ -1502,11 +1665,11 @@ impl NavigationSession {
 
     fn forget_old_steps(&mut self) {
         while self.step_order.len() > FINISHED_STEPS_KEPT {
-            let Some(position) = self.step_order.iter().position(|id| {
-                self.steps
-                    .get(id)
-                    .is_none_or(|s| s.status.phase.is_terminal())
-            }) else {
+            let Some(position) = self
+                .step_order
+                .iter()
+                .position(|id| self.steps.get(id).is_none_or(|s| !s.is_open()))
+            else {
                 break;
             };
             let id = self.step_order.remove(position);

@@ -3,7 +3,9 @@ use std::sync::Arc;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use surgnav_core::manual::Axis;
-use surgnav_core::session::{CaseRecord, Method, Nudge, Outcome, Phase, SessionRecord, StepKind};
+use surgnav_core::session::{
+    CaseRecord, FailureCause, Method, Nudge, Outcome, SessionRecord, StepKind, StepPhase,
+};
 
 use super::*;
 
@@ -92,6 +94,104 @@ fn run_pivot(s: &mut NavigationSession, device: &str, tip: Vector3<f64>, t0: i64
     s.status(&started.step_id).unwrap()
 }
 
+/// A pivot started for review: collected like any other, then held.
+fn pivot_for_review(s: &mut NavigationSession, tip: Vector3<f64>) -> StepStatus {
+    let options = StepOptions {
+        duration_s: Some(2.0),
+        device_id: None,
+        review: true,
+    };
+    let started = s
+        .start_with(calibration("pointer_80", Method::Pivot), options, 0)
+        .unwrap();
+    assert!(started.review);
+    for (i, p) in pivoting(tip, Point3::new(10.0, -20.0, 450.0), 70)
+        .iter()
+        .enumerate()
+    {
+        feed(s, "hmd-a", i as i64 * FRAME_NS, &[("pointer_80", *p)]);
+    }
+    s.status(&started.step_id).unwrap()
+}
+
+#[test]
+fn a_calibration_for_review_waits_pending_and_goes_in_force_only_when_accepted() {
+    let mut s = session();
+    let before = s.navigation();
+    let kept = s.results_kept();
+    let tip = Vector3::new(0.0, -150.0, -5.0);
+    let status = pivot_for_review(&mut s, tip);
+    assert_eq!(status.phase, StepPhase::Pending, "{status:?}");
+    let Some(Outcome::Calibration(record)) = &status.outcome else {
+        panic!("a pending step shows its result: {status:?}");
+    };
+    assert!((record.tip_offset() - tip).norm() < EXACT_MM);
+    assert_eq!(s.navigation(), before, "nothing in force while pending");
+    assert_eq!(s.results_kept(), kept);
+    // The tool stays busy until the operator decides.
+    assert!(matches!(
+        s.start(calibration("pointer_80", Method::Pivot), None, None, 0),
+        Err(SessionError::ToolBusy { .. })
+    ));
+
+    let accepted = s.accept_step(&status.step_id).unwrap();
+    assert_eq!(accepted.phase, StepPhase::Accepted);
+    assert!(s.navigation().body_from_tip.contains_key("pointer_80"));
+    assert_eq!(s.results_kept(), kept + 1);
+    assert!(matches!(
+        s.accept_step(&status.step_id),
+        Err(SessionError::Transition(_))
+    ));
+}
+
+#[test]
+fn a_rejected_calibration_changes_nothing_and_frees_the_tool() {
+    let mut s = session();
+    let before = s.navigation();
+    let status = pivot_for_review(&mut s, Vector3::new(0.0, -150.0, -5.0));
+    let rejected = s.reject_step(&status.step_id).unwrap();
+    assert_eq!(rejected.phase, StepPhase::Rejected);
+    assert!(
+        rejected.outcome.is_some(),
+        "the rejected result stays visible"
+    );
+    assert_eq!(s.navigation(), before);
+    assert!(s.record().calibrations.is_empty());
+    assert!(matches!(
+        s.accept_step(&status.step_id),
+        Err(SessionError::Transition(_))
+    ));
+    s.start(calibration("pointer_80", Method::Pivot), None, None, 0)
+        .unwrap();
+}
+
+#[test]
+fn a_collecting_step_cannot_be_accepted_and_a_pending_one_can_be_cancelled() {
+    let mut s = session();
+    let options = StepOptions {
+        review: true,
+        ..StepOptions::default()
+    };
+    let collecting = s
+        .start_with(calibration("pointer_80", Method::Pivot), options, 0)
+        .unwrap();
+    assert!(matches!(
+        s.accept_step(&collecting.step_id),
+        Err(SessionError::Transition(_))
+    ));
+    s.cancel(&collecting.step_id).unwrap();
+    let pending = pivot_for_review(&mut s, Vector3::new(0.0, -150.0, -5.0));
+    assert_eq!(
+        s.cancel(&pending.step_id).unwrap().phase,
+        StepPhase::Cancelled
+    );
+    assert!(s.record().calibrations.is_empty());
+    assert!(
+        s.cancel(&pending.step_id).is_err(),
+        "a cancelled step is not open"
+    );
+}
+
 #[test]
 fn pivot_calibration_installs_the_tip_for_every_headset() {
     let mut s = session();
@@ -99,7 +199,7 @@ fn pivot_calibration_installs_the_tip_for_every_headset() {
     let version = s.version();
     let tip = Vector3::new(0.0, -150.0, -5.0);
     let status = run_pivot(&mut s, "hmd-a", tip, 0);
-    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
     assert_eq!(status.device_id.as_deref(), Some("hmd-a"));
     let Some(Outcome::Calibration(record)) = &status.outcome else {
         panic!("no calibration: {status:?}");
@@ -185,7 +285,7 @@ fn a_pivot_relative_to_the_table_reference_cancels_head_jitter() {
     let tip = Vector3::new(0.0, -150.0, -5.0);
     let mut relative = jitter_tolerant_session();
     let status = run_jittered_pivot(&mut relative, tip, |_| true);
-    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
     let record = pivot_record(&status);
     assert_eq!(
         record.pivot_frame,
@@ -202,7 +302,7 @@ fn a_pivot_relative_to_the_table_reference_cancels_head_jitter() {
     // The same frames without the reference: solved in the world, with the jitter in it.
     let mut world = jitter_tolerant_session();
     let status = run_jittered_pivot(&mut world, tip, |_| false);
-    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
     let record = pivot_record(&status);
     let Some(PivotFrame::World { reason }) = &record.pivot_frame else {
         panic!("expected the world frame: {record:?}");
@@ -222,7 +322,7 @@ fn a_pivot_whose_reference_is_mostly_hidden_falls_back_to_the_world() {
     let mut s = jitter_tolerant_session();
     // Seen in one frame of four (16 of 62 frames): under half, and under the 20 samples.
     let status = run_jittered_pivot(&mut s, Vector3::new(0.0, -150.0, -5.0), |i| i % 4 == 0);
-    assert_eq!(status.phase, Phase::Done, "{status:?}");
+    assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
     let record = pivot_record(&status);
     let Some(PivotFrame::World { reason }) = &record.pivot_frame else {
         panic!("expected the world frame: {record:?}");
@@ -298,11 +398,12 @@ fn a_failed_calibration_keeps_the_one_in_force() {
         );
     }
     let status = s.status(&step.step_id).unwrap();
-    let Phase::Failed(reason) = &status.phase else {
+    let StepPhase::Failed(reason) = &status.phase else {
         panic!("expected a refusal: {status:?}");
     };
-    assert!(reason.contains("rotation"), "{reason}");
-    assert!(reason.contains("nothing changed"), "{reason}");
+    assert_eq!(reason.cause, FailureCause::Refused);
+    assert!(reason.detail.contains("rotation"), "{reason}");
+    assert!(reason.detail.contains("nothing changed"), "{reason}");
     assert_eq!(s.navigation(), before);
 }
 
@@ -328,7 +429,7 @@ fn a_step_for_one_headset_ignores_the_others() {
         feed(&mut s, "hmd-a", i as i64 * FRAME_NS, &[("pointer_80", *p)]);
     }
     let status = s.status(&step.step_id).unwrap();
-    assert_eq!(status.phase, Phase::WaitingForTool);
+    assert_eq!(status.phase, StepPhase::Collecting);
     assert_eq!(status.samples, 0);
 }
 
@@ -340,11 +441,13 @@ fn a_step_whose_tool_is_never_seen_fails_after_the_timeout() {
         .unwrap();
     assert!(!s.tick(29 * S));
     assert!(s.tick(31 * S));
-    let Phase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
+    let StepPhase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
         panic!("expected a failure");
     };
+    assert_eq!(reason.cause, FailureCause::NotSeen);
+    assert_eq!(reason.bodies, ["pointer_80"]);
     assert!(
-        reason.contains("pointer_80") && reason.contains("not seen"),
+        reason.detail.contains("pointer_80") && reason.detail.contains("not seen"),
         "{reason}"
     );
 }
@@ -539,7 +642,7 @@ fn registered(s: &mut NavigationSession, patient: &Patient) -> RegistrationRecor
     let mut t = 0;
     for landmark in REGISTERED {
         let status = capture(s, patient, landmark, t, Vector3::zeros());
-        assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
+        assert_eq!(status.phase, StepPhase::Accepted, "{landmark}: {status:?}");
         t += S;
     }
     s.compute_registration().unwrap()
@@ -559,7 +662,7 @@ fn registration_from_captured_landmarks_recovers_the_patient_pose() {
         .name
         .clone();
     let status = capture(&mut s, &patient, &held_out, 0, Vector3::new(1.0, 0.0, 0.0));
-    assert_eq!(status.phase, Phase::Done);
+    assert_eq!(status.phase, StepPhase::Accepted);
     let pending = registered(&mut s, &patient);
     assert!(pending.fre_mm < EXACT_MM, "FRE {}", pending.fre_mm);
     assert_eq!(pending.points.len(), 6);
@@ -620,10 +723,11 @@ fn a_capture_while_the_pointer_moves_is_refused_and_not_kept() {
             ],
         );
     }
-    let Phase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
+    let StepPhase::Failed(reason) = s.status(&step.step_id).unwrap().phase else {
         panic!("expected a refusal");
     };
-    assert!(reason.contains("moved"), "{reason}");
+    assert_eq!(reason.cause, FailureCause::Refused);
+    assert!(reason.detail.contains("moved"), "{reason}");
     assert!(s.record().landmarks.is_empty());
 }
 
@@ -653,7 +757,7 @@ fn a_capture_needs_the_patient_reference_in_the_same_frame() {
     }
     assert_eq!(
         s.status(&step.step_id).unwrap().phase,
-        Phase::WaitingForTool
+        StepPhase::Collecting
     );
 }
 
@@ -1004,7 +1108,7 @@ fn captures_with_their_error_model_predict_the_tre_to_first_order() {
                 feed_with_camera(s, t, b);
             },
         );
-        assert_eq!(status.phase, Phase::Done);
+        assert_eq!(status.phase, StepPhase::Accepted);
         t += S;
     }
     let fle = s.record().landmarks[0]
@@ -1220,7 +1324,10 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
             &[("pointer_50", *p)],
         );
     }
-    assert_eq!(s.status(&started.step_id).unwrap().phase, Phase::Done);
+    assert_eq!(
+        s.status(&started.step_id).unwrap().phase,
+        StepPhase::Accepted
+    );
     let stale = s.stale_landmarks();
     assert_eq!(stale.len(), 6, "{stale:?}");
     let refused = s.compute_registration().unwrap_err();
@@ -1232,7 +1339,7 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
     let mut t = 200 * S;
     for landmark in REGISTERED {
         let status = capture(&mut s, &patient, landmark, t, Vector3::zeros());
-        assert_eq!(status.phase, Phase::Done, "{landmark}: {status:?}");
+        assert_eq!(status.phase, StepPhase::Accepted, "{landmark}: {status:?}");
         t += S;
     }
     assert!(s.stale_landmarks().is_empty());

@@ -367,11 +367,19 @@ pub enum CalibrationAction {
         /// Follow the calibration to its end and print the result or the failure.
         #[arg(long)]
         wait: bool,
+        /// Hold the result pending until `surgnav calibration accept|reject ID` (otherwise it
+        /// goes in force as soon as it passed its checks).
+        #[arg(long)]
+        review: bool,
     },
     /// Follow a calibration to its end.
     Watch { id: String },
-    /// Cancel a calibration in progress; what was in force stays.
+    /// Cancel a calibration in progress or pending; what was in force stays.
     Cancel { id: String },
+    /// Put a pending calibration (started with --review) in force.
+    Accept { id: String },
+    /// Reject a pending calibration: it never goes in force.
+    Reject { id: String },
     /// The result of a finished calibration.
     Result { id: String },
 }

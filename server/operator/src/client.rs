@@ -15,8 +15,8 @@
 use std::path::{Path, PathBuf};
 
 use surgnav_core::session::{
-    CalibrationRecord, CameraCalibrationStatus, DevicePhase, LandmarkRecord, Method, Nudge,
-    PrintScaleStatus, RegistrationRecord, StepStatus, TimeOffsetStatus, VerificationRecord,
+    CalibrationRecord, CameraCalibrationStatus, LandmarkRecord, Method, Nudge, PrintScaleStatus,
+    RegistrationRecord, StepPhase, StepStatus, TimeOffsetStatus, VerificationRecord,
 };
 use surgnav_proto::ConversionError;
 use surgnav_proto::convert::ReceivedRegistration;
@@ -179,6 +179,9 @@ pub struct StartCalibration {
     pub duration_s: Option<f64>,
     /// Capture only from this headset; `None`: the first that sees what it needs.
     pub device_id: Option<String>,
+    /// Hold the result pending for [`Client::accept_calibration`] or
+    /// [`Client::reject_calibration`].
+    pub review: bool,
 }
 
 /// A landmark capture or verification to run (the pointer held still on a landmark).
@@ -348,6 +351,7 @@ impl Client {
             duration_s: seconds(start.duration_s),
             calibrator_hole_id: optional(start.hole.as_deref()),
             device_id: optional(start.device_id.as_deref()),
+            review: start.review,
         });
         let progress = self.inner.start_calibration(request).await?.into_inner();
         read("StartCalibration", &progress)
@@ -383,6 +387,28 @@ impl Client {
         let request = self.request(calibration_ref(session_id, calibration_id));
         let progress = self.inner.cancel_calibration(request).await?.into_inner();
         read("CancelCalibration", &progress)
+    }
+
+    /// Puts a pending calibration in force.
+    pub async fn accept_calibration(
+        &mut self,
+        session_id: &str,
+        calibration_id: &str,
+    ) -> Result<StepStatus, ClientError> {
+        let request = self.request(calibration_ref(session_id, calibration_id));
+        let progress = self.inner.accept_calibration(request).await?.into_inner();
+        read("AcceptCalibration", &progress)
+    }
+
+    /// Rejects a pending calibration.
+    pub async fn reject_calibration(
+        &mut self,
+        session_id: &str,
+        calibration_id: &str,
+    ) -> Result<StepStatus, ClientError> {
+        let request = self.request(calibration_ref(session_id, calibration_id));
+        let progress = self.inner.reject_calibration(request).await?.into_inner();
+        read("RejectCalibration", &progress)
     }
 
     pub async fn calibration_result(
@@ -790,7 +816,7 @@ impl Client {
 async fn follow_device_step<W, D>(
     mut stream: Streaming<W>,
     call: &'static str,
-    phase: fn(&D) -> &DevicePhase,
+    phase: fn(&D) -> &StepPhase,
     on_status: &mut impl FnMut(&D),
     what: String,
 ) -> Result<D, ClientError>
@@ -800,7 +826,7 @@ where
     while let Some(status) = stream.message().await? {
         let status: D = read(call, &status)?;
         on_status(&status);
-        if *phase(&status) != DevicePhase::Collecting {
+        if *phase(&status) != StepPhase::Collecting {
             return Ok(status);
         }
     }
@@ -882,7 +908,7 @@ mod tests {
         assert!(matches!(
             step,
             ActiveStep::Capture(CaptureProgress {
-                phase: surgnav_core::session::Phase::Capturing,
+                phase: StepPhase::Collecting,
                 samples: 9,
                 ..
             })

@@ -6,23 +6,16 @@ use std::fmt::Write as _;
 use serde::Serialize;
 use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_core::session::{
-    CameraCalibrationStatus, CameraIntrinsicsRecord, DevicePhase, PrintScaleStatus,
-    TimeOffsetRecord, TimeOffsetStatus,
+    CameraCalibrationStatus, CameraIntrinsicsRecord, PrintScaleStatus, TimeOffsetRecord,
+    TimeOffsetStatus,
 };
 
 use crate::client::DeviceSnapshot;
+use crate::report::failure;
 
 /// An announced focal length off by more than this is worth a warning, percent (the same
 /// 0.5 % above which a print-scale error is warned about).
 const FOCAL_WARN_PCT: f64 = 0.5;
-
-/// Why a step failed, when it did and the server said why.
-fn failure(phase: &DevicePhase) -> Option<String> {
-    match phase {
-        DevicePhase::Failed(why) if !why.is_empty() => Some(why.clone()),
-        _ => None,
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IntrinsicsView {
@@ -598,6 +591,7 @@ impl DeviceRecordReport {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use surgnav_core::session::StepPhase;
     use surgnav_core::session::{DeviceRecord, IntrinsicsMethod, RefusedView};
 
     fn status() -> CameraCalibrationStatus {
@@ -605,7 +599,7 @@ mod tests {
             calibration_id: "camera-1".to_owned(),
             device_id: "hl2-a".to_owned(),
             camera_id: 0,
-            phase: DevicePhase::Collecting,
+            phase: StepPhase::Collecting,
             frames_seen: 0,
             views_accepted: 3,
             views_required: 12,
@@ -645,7 +639,7 @@ mod tests {
     #[test]
     fn a_pending_result_says_how_far_the_headset_was_off_and_how_to_accept() {
         let mut s = status();
-        s.phase = DevicePhase::Pending;
+        s.phase = StepPhase::Pending;
         s.result = Some(CameraIntrinsicsRecord {
             camera_id: 0,
             intrinsics: intrinsics(1000.0),

@@ -5,9 +5,7 @@ use std::io::{IsTerminal, Write};
 use std::process::ExitCode;
 
 use surgnav_core::manual::Axis as NudgeAxis;
-use surgnav_core::session::{
-    DevicePhase, Method as CalibrationMethod, Nudge, Phase, PrintScaleStatus,
-};
+use surgnav_core::session::{Method as CalibrationMethod, Nudge, PrintScaleStatus, StepPhase};
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
     PrintScaleAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
@@ -196,6 +194,7 @@ async fn calibration(
             duration,
             device,
             wait,
+            review,
         } => {
             let start = StartCalibration {
                 tool_id: tool.clone(),
@@ -203,6 +202,7 @@ async fn calibration(
                 hole: hole.clone(),
                 duration_s: *duration,
                 device_id: device.clone(),
+                review: *review,
             };
             let progress = client.start_calibration(&session_id, &start).await?;
             if *wait {
@@ -220,6 +220,22 @@ async fn calibration(
         CalibrationAction::Watch { id } => return follow(client, &session_id, id, json).await,
         CalibrationAction::Cancel { id } => {
             let progress = client.cancel_calibration(&session_id, id).await?;
+            print(
+                json,
+                &ProgressReport::from(&progress),
+                ProgressReport::to_text,
+            );
+        }
+        CalibrationAction::Accept { id } => {
+            let progress = client.accept_calibration(&session_id, id).await?;
+            print(
+                json,
+                &ProgressReport::from(&progress),
+                ProgressReport::to_text,
+            );
+        }
+        CalibrationAction::Reject { id } => {
+            let progress = client.reject_calibration(&session_id, id).await?;
             print(
                 json,
                 &ProgressReport::from(&progress),
@@ -267,7 +283,7 @@ async fn follow(
     }
     let last = last?;
     match &last.phase {
-        Phase::Done => {
+        StepPhase::Accepted => {
             if !json {
                 if let Some(result) = &ProgressReport::from(&last).result {
                     print!("{}", result.to_text());
@@ -275,13 +291,24 @@ async fn follow(
             }
             Ok(ExitCode::SUCCESS)
         }
-        Phase::Failed(why) => {
+        StepPhase::Pending => {
+            if !json {
+                if let Some(result) = &ProgressReport::from(&last).result {
+                    print!("{}", result.to_text());
+                }
+                println!(
+                    "pending: not in force until `surgnav calibration accept {id}` (or reject {id})"
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        StepPhase::Failed(why) => {
             anyhow::bail!("calibration {id} failed: {why}; the calibration in force (if any) stays")
         }
-        Phase::Cancelled => {
+        StepPhase::Cancelled => {
             anyhow::bail!("calibration {id} was cancelled; the calibration in force (if any) stays")
         }
-        phase => anyhow::bail!("calibration {id} ended in phase {phase:?}"),
+        phase => anyhow::bail!("calibration {id} ended {}", phase.name()),
     }
 }
 
@@ -528,10 +555,10 @@ async fn follow_camera(client: &mut Client, device: &str, json: bool) -> anyhow:
         print!("{}", report.to_text());
     }
     match &last.phase {
-        DevicePhase::Failed(why) => {
+        StepPhase::Failed(why) => {
             anyhow::bail!("camera calibration {} failed: {why}", last.calibration_id)
         }
-        DevicePhase::Cancelled => anyhow::bail!(
+        StepPhase::Cancelled => anyhow::bail!(
             "camera calibration {} was cancelled; the intrinsics in force stay",
             last.calibration_id
         ),
@@ -616,10 +643,10 @@ async fn follow_offset(client: &mut Client, device: &str, json: bool) -> anyhow:
         print!("{}", TimeOffsetReport::from(&last).to_text());
     }
     match &last.phase {
-        DevicePhase::Failed(why) => {
+        StepPhase::Failed(why) => {
             anyhow::bail!("time-offset estimate {} failed: {why}", last.estimate_id)
         }
-        DevicePhase::Cancelled => anyhow::bail!(
+        StepPhase::Cancelled => anyhow::bail!(
             "time-offset estimate {} was cancelled; the offset in force stays",
             last.estimate_id
         ),
@@ -706,7 +733,7 @@ async fn print_scale(
         &PrintScaleReport::from(&status),
         PrintScaleReport::to_text,
     );
-    if let DevicePhase::Failed(why) = &status.phase {
+    if let StepPhase::Failed(why) = &status.phase {
         anyhow::bail!("print-scale estimate {} failed: {why}", status.estimate_id);
     }
     Ok(ExitCode::SUCCESS)

@@ -13,8 +13,8 @@ use nalgebra::Isometry3;
 use serde::Serialize;
 use surgnav_core::calibration::reference_pivot::PivotFrame;
 use surgnav_core::session::{
-    CalibrationRecord, LandmarkRecord, Outcome, Phase, PrintScaleRecord, RegistrationRecord,
-    StepKind, StepStatus, VerificationRecord,
+    CalibrationRecord, LandmarkRecord, Outcome, PrintScaleRecord, RegistrationRecord, StepKind,
+    StepPhase, StepStatus, VerificationRecord,
 };
 use surgnav_core::update::TrackingState;
 use surgnav_proto::convert::ReceivedRegistration;
@@ -63,21 +63,22 @@ pub fn utc(unix_ms: u64) -> String {
     )
 }
 
-/// Phases as JSON names them; text shows them upper-case (`WAITING_FOR_TOOL`).
-pub fn phase_name(phase: &Phase) -> &'static str {
+/// A tool step's phase as JSON names it (text shows it upper-case, `WAITING_FOR_TOOL`):
+/// collecting is `waiting_for_tool` until the first sample, then `capturing`; accepted is
+/// `done`.
+pub fn phase_name(phase: &StepPhase, samples: u32) -> &'static str {
     match phase {
-        Phase::WaitingForTool => "waiting_for_tool",
-        Phase::Capturing => "capturing",
-        Phase::Done => "done",
-        Phase::Failed(_) => "failed",
-        Phase::Cancelled => "cancelled",
+        StepPhase::Collecting if samples == 0 => "waiting_for_tool",
+        StepPhase::Collecting => "capturing",
+        StepPhase::Accepted => "done",
+        other => other.name(),
     }
 }
 
 /// Why a step failed, when it did and the server said why.
-fn failure(phase: &Phase) -> Option<String> {
+pub fn failure(phase: &StepPhase) -> Option<String> {
     match phase {
-        Phase::Failed(why) if !why.is_empty() => Some(why.clone()),
+        StepPhase::Failed(why) if !why.detail.is_empty() => Some(why.detail.clone()),
         _ => None,
     }
 }
@@ -549,7 +550,7 @@ impl From<&StepStatus> for ProgressReport {
                 StepKind::Calibration { method, .. } => method.name(),
                 StepKind::Landmark { .. } | StepKind::Verification { .. } => "unspecified",
             },
-            phase: phase_name(&p.phase),
+            phase: phase_name(&p.phase, p.samples),
             samples: p.samples,
             elapsed_s: p.elapsed_s,
             duration_s: p.duration_s,
@@ -571,7 +572,7 @@ impl From<&CaptureProgress> for ProgressReport {
             calibration_id: c.step_id.clone(),
             tool_id: c.tool_id.clone(),
             method: "unspecified",
-            phase: phase_name(&c.phase),
+            phase: phase_name(&c.phase, c.samples),
             samples: c.samples,
             elapsed_s: c.elapsed_s,
             duration_s: c.duration_s,
@@ -1123,7 +1124,9 @@ impl SessionReport {
 mod tests {
     use super::*;
     use nalgebra::Translation3;
-    use surgnav_core::session::{Method, PointResidualRecord, TargetRecord};
+    use surgnav_core::session::{
+        FailureCause, Method, PointResidualRecord, StepFailure, TargetRecord,
+    };
     use surgnav_core::update::{BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingUpdate};
 
     use crate::client::{DeviceKind, StageLatency};
@@ -1133,7 +1136,7 @@ mod tests {
         Isometry3::from_parts(Translation3::new(10.0, 20.0, 30.0), Default::default())
     }
 
-    fn calibration_step(phase: Phase, outcome: Option<Outcome>) -> StepStatus {
+    fn calibration_step(phase: StepPhase, outcome: Option<Outcome>) -> StepStatus {
         StepStatus {
             step_id: "cal-3".into(),
             kind: StepKind::Calibration {
@@ -1142,6 +1145,7 @@ mod tests {
                 hole: None,
             },
             phase,
+            review: false,
             samples: 0,
             elapsed_s: 0.0,
             duration_s: 0.0,
@@ -1206,7 +1210,13 @@ mod tests {
             elapsed_s: 2.5,
             duration_s: 40.0,
             rotation_range_deg: 9.0,
-            ..calibration_step(Phase::Failed("too little rotation: 9° of 30°".into()), None)
+            ..calibration_step(
+                StepPhase::Failed(StepFailure::new(
+                    FailureCause::Refused,
+                    "too little rotation: 9° of 30°",
+                )),
+                None,
+            )
         };
         let report = ProgressReport::from(&progress);
         let line = report.to_line();
@@ -1225,7 +1235,7 @@ mod tests {
         let progress = StepStatus {
             step_id: "cal-1".into(),
             ..calibration_step(
-                Phase::Done,
+                StepPhase::Accepted,
                 Some(Outcome::Calibration(CalibrationRecord {
                     tip_offset_mm: [0.0, 0.0, -150.25],
                     rms_residual_mm: 0.31,

@@ -15,7 +15,7 @@ use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method,
-    Nudge, Outcome, Phase, RegistrationRecord, SessionRecord, StartCalibration, StepKind,
+    Nudge, Outcome, RegistrationRecord, SessionRecord, StartCalibration, StepKind, StepPhase,
     StepStatus, VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
@@ -27,6 +27,7 @@ use super::audit::{Actor, AuditEntry, AuditLog, record_digest};
 use super::device_hub::{DeviceCell, DeviceStepConfig, Devices};
 use super::state::{
     CameraObservation, NavigationSession, Observation, Resumed, SessionConfig, SessionError,
+    StepOptions,
 };
 use super::store::SessionStore;
 use crate::devices::DeviceRegistry;
@@ -476,13 +477,12 @@ impl SessionHub {
         &self,
         session_id: &str,
         kind: StepKind,
-        duration_s: Option<f64>,
-        device_id: Option<&str>,
+        options: StepOptions,
     ) -> Result<StepStatus, SessionError> {
         let cell = self.session(session_id)?;
         let (status, digest) = {
             let mut state = cell.state();
-            let status = state.start(kind, duration_s, device_id, self.inner.clock.now_ns())?;
+            let status = state.start_with(kind, options, self.inner.clock.now_ns())?;
             (status, record_digest(state.record()))
         };
         let what = super::state::describe(&status.kind);
@@ -514,15 +514,16 @@ impl SessionHub {
             method: request.method,
             hole: request.hole.clone(),
         };
-        self.start_step(
-            &request.session_id,
-            kind,
-            request.duration_s,
-            request.device_id.as_deref(),
-        )
+        let options = StepOptions {
+            duration_s: request.duration_s,
+            device_id: request.device_id.clone(),
+            review: request.review,
+        };
+        self.start_step(&request.session_id, kind, options)
     }
 
-    /// The result of a finished calibration; refused while it runs or when it failed.
+    /// The result of a calibration in force; refused while it runs or waits for a decision,
+    /// and when it failed, was rejected or cancelled.
     pub fn calibration_result(
         &self,
         session_id: &str,
@@ -530,15 +531,15 @@ impl SessionHub {
     ) -> Result<CalibrationRecord, SessionError> {
         let status = self.step_status(session_id, step_id)?;
         match (status.phase, status.outcome) {
-            (_, Some(Outcome::Calibration(record))) => Ok(record),
-            (Phase::Failed(reason), _) => Err(SessionError::StepFailed {
+            (StepPhase::Accepted, Some(Outcome::Calibration(record))) => Ok(record),
+            (StepPhase::Failed(failure), _) => Err(SessionError::StepFailed {
                 step_id: status.step_id,
-                reason: format!("calibration {step_id} failed: {reason}"),
+                failure,
             }),
             (phase, _) => Err(SessionError::NoResult {
                 what: "calibration",
                 step_id: status.step_id,
-                phase: format!("{phase:?}"),
+                phase: phase.name().to_owned(),
             }),
         }
     }
@@ -562,6 +563,20 @@ impl SessionHub {
         );
         cell.changed();
         Ok(status)
+    }
+
+    /// Accepts a step's pending result: it goes in force (and is saved).
+    pub fn accept_step(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.change(session_id, format!("accept step {step_id}"), |state| {
+            state.accept_step(step_id)
+        })
+    }
+
+    /// Rejects a step's pending result: it never goes in force.
+    pub fn reject_step(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        self.change(session_id, format!("reject step {step_id}"), |state| {
+            state.reject_step(step_id)
+        })
     }
 
     /// A receiver woken whenever a step of the session changes.
@@ -598,24 +613,29 @@ impl SessionHub {
         duration_s: Option<f64>,
         device_id: Option<&str>,
     ) -> Result<Outcome, SessionError> {
-        let status = self.start_step(session_id, kind, duration_s, device_id)?;
+        let options = StepOptions {
+            duration_s,
+            device_id: device_id.map(str::to_owned),
+            review: false,
+        };
+        let status = self.start_step(session_id, kind, options)?;
         let status = self.finished(session_id, &status.step_id).await?;
         match (status.phase, status.outcome) {
-            (Phase::Done, Some(outcome)) => {
+            (StepPhase::Accepted, Some(outcome)) => {
                 self.session(session_id)?.persist()?;
                 Ok(outcome)
             }
-            (Phase::Failed(reason), _) => Err(SessionError::StepFailed {
+            (StepPhase::Failed(failure), _) => Err(SessionError::StepFailed {
                 step_id: status.step_id,
-                reason,
+                failure,
             }),
-            (Phase::Cancelled, _) => Err(SessionError::StepCancelled {
+            (StepPhase::Cancelled, _) => Err(SessionError::StepCancelled {
                 step_id: status.step_id,
             }),
             (phase, _) => Err(SessionError::NoResult {
                 what: "step",
                 step_id: status.step_id,
-                phase: format!("{phase:?}"),
+                phase: phase.name().to_owned(),
             }),
         }
     }

@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use super::step::StepPhase;
 use crate::camera::Intrinsics;
 
 /// Version of the device file format.
@@ -136,40 +137,6 @@ impl DeviceRecord {
     }
 }
 
-/// Where a device calibration step is.
-#[derive(Debug, Clone, PartialEq)]
-pub enum DevicePhase {
-    /// Collecting views or samples from the device's frames.
-    Collecting,
-    /// Finished with a result the operator has not decided on yet.
-    Pending,
-    Accepted,
-    Rejected,
-    /// Refused, with what is missing; what was in force stays.
-    Failed(String),
-    Cancelled,
-}
-
-impl DevicePhase {
-    pub fn is_terminal(&self) -> bool {
-        !matches!(self, DevicePhase::Collecting)
-    }
-    /// The step produced nothing more to decide on.
-    pub fn is_open(&self) -> bool {
-        matches!(self, DevicePhase::Collecting | DevicePhase::Pending)
-    }
-    pub fn name(&self) -> &'static str {
-        match self {
-            DevicePhase::Collecting => "collecting",
-            DevicePhase::Pending => "pending",
-            DevicePhase::Accepted => "accepted",
-            DevicePhase::Rejected => "rejected",
-            DevicePhase::Failed(_) => "failed",
-            DevicePhase::Cancelled => "cancelled",
-        }
-    }
-}
-
 /// A view the collector refused and why.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefusedView {
@@ -183,7 +150,7 @@ pub struct CameraCalibrationStatus {
     pub calibration_id: String,
     pub device_id: String,
     pub camera_id: u32,
-    pub phase: DevicePhase,
+    pub phase: StepPhase,
     pub frames_seen: u64,
     /// Frames in which the board was found with enough corners.
     pub views_accepted: u32,
@@ -227,7 +194,7 @@ pub struct PrintScaleStatus {
     pub device_id: String,
     pub session_id: String,
     pub body_id: String,
-    pub phase: DevicePhase,
+    pub phase: StepPhase,
     /// Frames with at least two of the body's markers measured.
     pub frames: u32,
     pub frames_required: u32,
@@ -240,7 +207,7 @@ pub struct TimeOffsetStatus {
     pub estimate_id: String,
     pub device_id: String,
     pub body_id: String,
-    pub phase: DevicePhase,
+    pub phase: StepPhase,
     pub samples: u32,
     pub samples_required: u32,
     pub elapsed_s: f64,

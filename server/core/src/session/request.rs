@@ -17,6 +17,8 @@ pub struct StartCalibration {
     pub duration_s: Option<f64>,
     /// Capture only from this headset.
     pub device_id: Option<String>,
+    /// Hold the result pending until the operator accepts or rejects it.
+    pub review: bool,
 }
 
 /// Capture a landmark with a tool's tip, or verify a calibrated tool on one.

@@ -18,7 +18,7 @@ use std::sync::Arc;
 use nalgebra::{Isometry3, Vector3};
 use surgnav_config::{Application, Capture, Shaft, Tip, TipCalibration, Tool};
 use surgnav_core::calibration::reference_pivot::PivotFrame;
-use surgnav_core::session::{Method, Outcome, Phase, StepKind};
+use surgnav_core::session::{Method, Outcome, StepKind, StepPhase};
 use surgnav_engine::session::Observation;
 use surgnav_engine::session::{NavigationSession, SessionConfig};
 
@@ -138,7 +138,7 @@ pub fn live_pivot(tracked: &Tracked, with_reference: bool) -> anyhow::Result<Liv
         .status(&step.step_id)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     match (&status.phase, &status.outcome) {
-        (Phase::Done, Some(Outcome::Calibration(record))) => Ok(LivePivot {
+        (StepPhase::Accepted, Some(Outcome::Calibration(record))) => Ok(LivePivot {
             tip_offset_mm: record.tip_offset(),
             tip_error_mm: (record.tip_offset() - Vector3::from(TIP_IN_POINTER_MM)).norm(),
             rms_residual_mm: record.rms_residual_mm,
@@ -148,7 +148,9 @@ pub fn live_pivot(tracked: &Tracked, with_reference: bool) -> anyhow::Result<Liv
                 .clone()
                 .ok_or_else(|| anyhow::anyhow!("a pivot result without its frame"))?,
         }),
-        (Phase::Failed(reason), _) => anyhow::bail!("the session's pivot step failed: {reason}"),
-        (phase, _) => anyhow::bail!("the session's pivot step did not finish: {phase:?}"),
+        (StepPhase::Failed(reason), _) => {
+            anyhow::bail!("the session's pivot step failed: {reason}")
+        }
+        (phase, _) => anyhow::bail!("the session's pivot step did not finish: {}", phase.name()),
     }
 }

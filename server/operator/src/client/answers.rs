@@ -5,8 +5,8 @@
 //! are these structs' own are read here.
 
 use surgnav_core::session::{
-    CalibrationRecord, CameraCalibrationStatus, DeviceRecord, LandmarkRecord, Phase,
-    PrintScaleRecord, PrintScaleStatus, RegistrationRecord, StepStatus, TimeOffsetStatus,
+    CalibrationRecord, CameraCalibrationStatus, DeviceRecord, LandmarkRecord, PrintScaleRecord,
+    PrintScaleStatus, RegistrationRecord, StepPhase, StepStatus, TimeOffsetStatus,
     VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
@@ -172,7 +172,7 @@ impl TryFrom<&v1::TrackingEvent> for TrackingEvent {
 pub struct CaptureProgress {
     pub step_id: String,
     pub tool_id: String,
-    pub phase: Phase,
+    pub phase: StepPhase,
     pub samples: u32,
     pub elapsed_s: f64,
     pub duration_s: f64,
@@ -205,9 +205,11 @@ impl TryFrom<&v1::CalibrationProgress> for ActiveStep {
         if w.method != i32::from(v1::CalibrationMethod::Unspecified) {
             return StepStatus::try_from(w).map(|s| ActiveStep::Calibration(Box::new(s)));
         }
-        let phase = calibration_phase(w.phase, &w.failure).map_err(|fault| ConversionError {
-            field: "surgnav.v1.CalibrationProgress.phase".to_owned(),
-            fault,
+        let phase = calibration_phase(w.phase, w.failed.as_ref(), &w.failure).map_err(|fault| {
+            ConversionError {
+                field: "surgnav.v1.CalibrationProgress.phase".to_owned(),
+                fault,
+            }
         })?;
         Ok(ActiveStep::Capture(CaptureProgress {
             step_id: w.calibration_id.clone(),
