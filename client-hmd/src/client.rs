@@ -106,9 +106,13 @@ impl ConnectError {
     pub fn is_permanent(&self) -> bool {
         match self {
             ConnectError::WrongFingerprint { .. } | ConnectError::Tls(_) => true,
+            // An id in use frees itself once the server sees the old connection gone (a
+            // restarted app whose old connection has not timed out yet).
             ConnectError::Refused { reason, .. } => !matches!(
                 reason,
-                v1::RefusalReason::ServerFull | v1::RefusalReason::ShuttingDown
+                v1::RefusalReason::ServerFull
+                    | v1::RefusalReason::ShuttingDown
+                    | v1::RefusalReason::DeviceIdInUse
             ),
             _ => false,
         }

@@ -6,6 +6,7 @@
 
 pub mod auth;
 pub mod control;
+pub mod credentials;
 pub mod devices;
 pub mod json_dir;
 pub mod pipeline;

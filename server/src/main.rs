@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
+use surgnav_server::credentials::DeviceCredentials;
 use surgnav_server::pipeline::Pipeline;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
@@ -75,6 +76,26 @@ enum Command {
         /// seen for this long (s).
         #[arg(long, default_value_t = SessionConfig::default().wait_timeout_s)]
         step_timeout_s: f64,
+        /// Admit paired headsets only (`surgnav-server pair`): the shared device token
+        /// then admits no one.
+        #[arg(long)]
+        require_paired: bool,
+    },
+    /// Pair a headset: a token of its own, bound to its device id (the server keeps its
+    /// SHA-256 in the state directory). Prints the token once: put it in the headset's
+    /// token file (`surgnav-hmd --token-file`). Pairing an id again replaces its token.
+    Pair {
+        /// The headset's device id (`surgnav-hmd --device-id`).
+        #[arg(long)]
+        device_id: String,
+        #[arg(long, default_value = "surgnav-state")]
+        state_dir: PathBuf,
+        /// Write the token to this file (mode 0600) instead of printing it.
+        #[arg(long)]
+        token_out: Option<PathBuf>,
+        /// Remove the pairing instead: the id's token stops working.
+        #[arg(long)]
+        remove: bool,
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
     Sim(Box<surgnav_sim::cli::SimArgs>),
@@ -158,6 +179,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             display_smoothing,
             verification_tolerance_mm,
             step_timeout_s,
+            require_paired,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -175,6 +197,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 device_token_file,
                 limits,
                 display_smoothing,
+                require_paired,
                 session: SessionConfig {
                     verification_tolerance_mm,
                     wait_timeout_s: step_timeout_s,
@@ -183,7 +206,59 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })
             .map(|()| ExitCode::SUCCESS)
         }
+        Command::Pair {
+            device_id,
+            state_dir,
+            token_out,
+            remove,
+        } => pair(&device_id, state_dir, token_out.as_deref(), remove),
     }
+}
+
+fn pair(
+    device_id: &str,
+    state_dir: PathBuf,
+    token_out: Option<&std::path::Path>,
+    remove: bool,
+) -> anyhow::Result<ExitCode> {
+    let credentials = DeviceCredentials::new(state_dir, false);
+    if remove {
+        let removed = credentials.unpair(device_id)?;
+        println!(
+            "{device_id}: {}",
+            if removed {
+                "unpaired; its token no longer admits it"
+            } else {
+                "was not paired"
+            }
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    let now_unix_ms =
+        u64::try_from(surgnav_proto::clock::UnixClock::new().now_ns() / 1_000_000).unwrap_or(0);
+    let issued = credentials.pair(device_id, now_unix_ms)?;
+    if issued.replaced {
+        eprintln!("{device_id}: paired again; its earlier token no longer admits it");
+    }
+    match token_out {
+        Some(path) => {
+            let mut options = std::fs::OpenOptions::new();
+            options.write(true).create(true).truncate(true);
+            #[cfg(unix)]
+            std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+            let mut file = options
+                .open(path)
+                .with_context(|| format!("writing the token to {}", path.display()))?;
+            std::io::Write::write_all(&mut file, format!("{}\n", issued.token).as_bytes())
+                .with_context(|| format!("writing the token to {}", path.display()))?;
+            println!(
+                "{device_id}: paired; its token is in {} (give it to the headset: surgnav-hmd --device-id {device_id} --token-file FILE)",
+                path.display()
+            );
+        }
+        None => println!("{}", issued.token),
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn config_check(file: &std::path::Path) -> ExitCode {
@@ -208,6 +283,7 @@ struct Serve {
     device_token_file: PathBuf,
     limits: StreamLimits,
     display_smoothing: bool,
+    require_paired: bool,
     session: SessionConfig,
 }
 
@@ -230,6 +306,10 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let quic_address = endpoint.local_addr()?;
         let mut stream_config = StreamConfig::new(application.name.clone(), device_token.clone());
         stream_config.limits = args.limits;
+        stream_config.credentials = Some(std::sync::Arc::new(DeviceCredentials::new(
+            args.state_dir.clone(),
+            args.require_paired,
+        )));
         // Sessions keep their calibrations and registration in the state
         // directory; the default session resumes from its file.
         let hub = SessionHub::new(

@@ -146,17 +146,31 @@ async fn several_headsets_share_a_session_and_each_gets_its_own_updates() {
     server.stop().await;
 }
 
+/// A server whose headsets may be paired, with "hl2-a" paired: its own token.
+fn paired_config(state_dir: &std::path::Path) -> (surgnav_server::stream::StreamConfig, String) {
+    let credentials =
+        surgnav_server::credentials::DeviceCredentials::new(state_dir.to_owned(), false);
+    let issued = credentials.pair("hl2-a", 1).unwrap();
+    let mut config = config();
+    config.credentials = Some(std::sync::Arc::new(credentials));
+    (config, issued.token)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_headset_that_reconnects_resumes_with_its_counters() {
-    let server = start(config(), echo()).await;
+async fn a_paired_headset_that_reconnects_replaces_its_connection_and_resumes_with_its_counters() {
+    let state = tempfile::tempdir().unwrap();
+    let (config, token) = paired_config(state.path());
+    let server = start(config, echo()).await;
     let mut events = server.events();
     let endpoint = endpoint();
-    let mut first = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let mut headset = server.headset("hl2-a");
+    headset.token = token;
+    let mut first = connect(&endpoint, &headset).await.unwrap();
     first.send_frame(&frame(&first, 1));
     next_update(&mut first).await;
-    // The app restarts without a goodbye: the new connection replaces the
-    // old one at once, without waiting for it to time out.
-    let mut second = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    // The app restarts without a goodbye: proven by its own token, the new connection
+    // replaces the old one at once, without waiting for it to time out.
+    let mut second = connect(&endpoint, &headset).await.unwrap();
     assert!(second.welcome().resumed);
     assert_eq!(second.welcome().session_id, "default");
     next_matching(
@@ -176,6 +190,62 @@ async fn a_headset_that_reconnects_resumes_with_its_counters() {
     );
     assert_eq!(status[0].stats.frames_processed, 2);
     second.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_headset_claiming_a_connected_id_is_refused_and_the_first_keeps_streaming() {
+    let state = tempfile::tempdir().unwrap();
+    let (config, token) = paired_config(state.path());
+    let server = start(config, echo()).await;
+    let endpoint = endpoint();
+    // Unpaired, on the shared token: a second live claim of "webcam" is refused, naming why.
+    let mut first = connect(&endpoint, &server.headset("webcam")).await.unwrap();
+    let mut intruder = raw_connect(&server, &endpoint, hello("webcam")).await;
+    let refused = intruder.refused().await;
+    assert_eq!(refused.reason(), v1::RefusalReason::DeviceIdInUse);
+    assert!(
+        refused.message.contains("\"webcam\" is connected already"),
+        "{}",
+        refused.message
+    );
+    first.send_frame(&frame(&first, 3));
+    assert_eq!(next_update(&mut first).await.update.frame_sequence, 3);
+
+    // A paired id admits only its own token: not the shared one, even when it is offline.
+    let mut shared = raw_connect(&server, &endpoint, hello("hl2-a")).await;
+    let refused = shared.refused().await;
+    assert_eq!(refused.reason(), v1::RefusalReason::BadToken);
+    assert!(
+        refused.message.contains("joins with its own token"),
+        "{}",
+        refused.message
+    );
+    let mut own = hello("hl2-a");
+    own.auth_token = token;
+    let mut paired = raw_connect(&server, &endpoint, own).await;
+    paired.welcome().await;
+    assert_eq!(
+        server
+            .handle
+            .headsets()
+            .iter()
+            .filter(|h| h.connected)
+            .count(),
+        2
+    );
+    first.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hello_without_a_device_id_is_refused() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut anonymous = raw_connect(&server, &endpoint, hello("")).await;
+    let refused = anonymous.refused().await;
+    assert_eq!(refused.reason(), v1::RefusalReason::BadHello);
+    assert!(refused.message.contains("device_id"), "{}", refused.message);
     server.stop().await;
 }
 

@@ -45,6 +45,7 @@ use tracing::{debug, error, info, warn};
 use super::framing::{FramingError, read_message, write_message};
 use super::processor::{CommandHandler, FrameProcessor, ProcessorFactory};
 use crate::auth::DeviceToken;
+use crate::credentials::Presented;
 
 /// QUIC application close codes (the reason travels with them as text).
 pub mod close_code {
@@ -88,6 +89,9 @@ pub struct StreamConfig {
     /// The clock receive and send times are stamped on, unless the processor factory has
     /// its own (`ProcessorFactory::clock`: the session hub's), which is then used.
     pub clock: UnixClock,
+    /// Per-device credentials (state directory): a paired device must present its own token.
+    /// `None`: every headset joins with the shared device token.
+    pub credentials: Option<std::sync::Arc<crate::credentials::DeviceCredentials>>,
 }
 
 impl StreamConfig {
@@ -103,6 +107,7 @@ impl StreamConfig {
             stats_interval: Duration::from_secs(10),
             devices: None,
             clock: UnixClock::new(),
+            credentials: None,
         }
     }
 }
@@ -562,13 +567,29 @@ fn check_hello(
             ),
         ));
     }
-    if !shared.config.device_token.matches(&hello.auth_token) {
+    if hello.device_id.is_empty() {
         return Err((
-            v1::RefusalReason::BadToken,
-            "wrong or missing device token (the server keeps it in its state directory, device.token)"
-                .to_owned(),
+            v1::RefusalReason::BadHello,
+            "surgnav.v1.Hello.device_id: missing (each headset names itself)".to_owned(),
         ));
     }
+    let presented = match &shared.config.credentials {
+        Some(credentials) => credentials
+            .check(
+                &hello.device_id,
+                &hello.auth_token,
+                &shared.config.device_token,
+            )
+            .map_err(|refusal| (v1::RefusalReason::BadToken, refusal.to_string()))?,
+        None if shared.config.device_token.matches(&hello.auth_token) => Presented::Shared,
+        None => {
+            return Err((
+                v1::RefusalReason::BadToken,
+                "wrong or missing device token (the server keeps it in its state directory, device.token)"
+                    .to_owned(),
+            ));
+        }
+    };
     let mut cameras = HashMap::new();
     for (i, camera) in hello.cameras.iter().enumerate() {
         let field = format!("surgnav.v1.Hello.cameras[{i}].intrinsics");
@@ -582,6 +603,25 @@ fn check_hello(
     }
     let kind = v1::DeviceKind::try_from(hello.kind).unwrap_or(v1::DeviceKind::Unspecified);
     let mut state = shared.state();
+    // A second live connection claiming an id is the same device only when it proved it with
+    // its own credential (a restarted app); on the shared token anyone could claim it.
+    if presented == Presented::Shared {
+        if let Some(live) = state
+            .headsets
+            .get(&hello.device_id)
+            .and_then(|h| h.connection.as_ref())
+            .filter(|c| c.close_reason().is_none())
+        {
+            return Err((
+                v1::RefusalReason::DeviceIdInUse,
+                format!(
+                    "device id {:?} is connected already (from {}): give each headset its own --device-id, or pair it (surgnav-server pair --device-id ID) so that it may replace its own connection",
+                    hello.device_id,
+                    live.remote_address()
+                ),
+            ));
+        }
+    }
     let joined = state
         .sessions
         .join(&hello.device_id, &hello.session_id, &shared.config.limits)
