@@ -25,6 +25,7 @@ use surgnav_proto::v1::control_message::Message as Control;
 use surgnav_proto::v1::datagram::Payload;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
+use tracing::warn;
 
 use crate::framing::{read_message, write_message};
 use crate::pin::{ALPN, Fingerprint, PinnedServer};
@@ -152,6 +153,9 @@ pub enum HeadsetEvent {
     Goodbye(String),
     /// The connection ended, with why.
     Closed(String),
+    /// Something every headset of the session is told as it happens (a failed verification:
+    /// the tool's tip is not to be trusted).
+    Notice(v1::SessionNotice),
 }
 
 /// What [`Headset::send_frame`] did.
@@ -586,6 +590,15 @@ async fn read_control(
                 }
                 Control::Scene(scene) => sink.event(HeadsetEvent::Scene(scene)),
                 Control::Tracking(update) => sink.update(&update, true),
+                Control::Notice(notice) => {
+                    if let Some(v1::session_notice::Notice::VerificationFailed(v)) = &notice.notice
+                    {
+                        warn!(tool = %v.tool_id, landmark = %v.landmark_id, error_mm = v.error_mm,
+                            tolerance_mm = v.tolerance_mm,
+                            "the session's verification of a tool failed: do not trust its tip until it is calibrated again");
+                    }
+                    sink.event(HeadsetEvent::Notice(notice));
+                }
                 Control::Goodbye(goodbye) => {
                     sink.event(HeadsetEvent::Goodbye(goodbye.reason.clone()));
                     // The datagram reader takes the updates already here,

@@ -215,9 +215,10 @@ impl Builder<'_> {
                 .and_then(|n| n.one_of(sink, &family_options));
             let id_node = table.required(sink, "id");
             let id = id_node.as_ref().and_then(|n| n.integer(sink));
-            let edge_mm = table
-                .required(sink, "edge_mm")
-                .and_then(|n| n.positive(sink));
+            let edge_mm = table.required(sink, "edge_mm").and_then(|n| {
+                n.positive(sink)
+                    .and_then(|v| plausible_edge_mm(sink, &n, v))
+            });
             table.finish(sink);
             let unique = match (&name_node, name) {
                 (Some(node), Some(name)) => names.insert(sink, node, name),
@@ -671,7 +672,7 @@ impl Builder<'_> {
                 .and_then(|n| Some(base_dir.join(n.name(sink)?)));
             let mesh = match (&file_node, &file) {
                 (Some(node), Some(file)) => match mesh::load_mesh(file) {
-                    Ok(mesh) => Some(mesh),
+                    Ok(mesh) => plausible_extent(sink, node, mesh),
                     Err(error) => {
                         sink.error(
                             &node.span(),
@@ -1336,4 +1337,53 @@ fn off_line_spread_mm(points: &[Point3<f64>]) -> f64 {
     let mut eigenvalues: Vec<f64> = covariance.symmetric_eigenvalues().iter().copied().collect();
     eigenvalues.sort_by(f64::total_cmp);
     eigenvalues.get(1).copied().unwrap_or(0.0).max(0.0).sqrt()
+}
+
+/// A printed marker's edge: below 2 mm nothing can be printed and detected, above a metre it is
+/// no marker on a patient or a tool. An edge in metres (0.05) falls below the floor, and would
+/// otherwise scale every pose of its body by a thousand.
+pub const MARKER_EDGE_MM: (f64, f64) = (2.0, 1000.0);
+
+/// A model's bounding-box diagonal: below 5 mm no anatomy worth navigating, above 5 m no
+/// patient. A mesh in metres (a head 0.25 across) falls below, one in micrometres above.
+pub const MODEL_EXTENT_MM: (f64, f64) = (5.0, 5000.0);
+
+fn plausible_edge_mm(sink: &mut Sink<'_>, node: &Node<'_, '_>, edge_mm: f64) -> Option<f64> {
+    let (min_mm, max_mm) = MARKER_EDGE_MM;
+    if (min_mm..=max_mm).contains(&edge_mm) {
+        return Some(edge_mm);
+    }
+    sink.error(
+        &node.span(),
+        &node.path,
+        format!(
+            "{edge_mm} mm is no printed marker's edge (expected {min_mm}..{max_mm} mm): is it in metres?"
+        ),
+    );
+    None
+}
+
+fn plausible_extent(
+    sink: &mut Sink<'_>,
+    node: &Node<'_, '_>,
+    mesh: mesh::TriangleMesh,
+) -> Option<mesh::TriangleMesh> {
+    let (min_mm, max_mm) = MODEL_EXTENT_MM;
+    // A mesh without vertices draws nothing: its loader has its own say.
+    let Some((lo, hi)) = mesh.bounds_mm() else {
+        return Some(mesh);
+    };
+    let extent_mm = (hi - lo).norm();
+    if (min_mm..=max_mm).contains(&extent_mm) {
+        return Some(mesh);
+    }
+    sink.error(
+        &node.span(),
+        &node.path,
+        format!(
+            "the mesh is {extent_mm:.4} mm across (bounding-box diagonal), no anatomy is \
+             (expected {min_mm}..{max_mm} mm): is it in metres or micrometres?"
+        ),
+    );
+    None
 }

@@ -77,12 +77,18 @@ fn fixture() -> (tempfile::TempDir, PathBuf) {
     let mesh = TriangleMesh {
         positions_mm: vec![
             [0.0, 0.0, 0.0].into(),
-            [1.0, 0.0, 0.0].into(),
-            [0.0, 1.0, 0.0].into(),
+            [10.0, 0.0, 0.0].into(),
+            [0.0, 10.0, 0.0].into(),
         ],
         triangles: vec![[0, 1, 2]],
     };
     save_mesh(&dir.path().join("mesh.stl"), &mesh).unwrap();
+    // The same triangle in metres.
+    let in_metres = TriangleMesh {
+        positions_mm: mesh.positions_mm.iter().map(|p| p / 1000.0).collect(),
+        ..mesh
+    };
+    save_mesh(&dir.path().join("mesh_in_metres.stl"), &in_metres).unwrap();
     let origin = dir.path().join("app.toml");
     (dir, origin)
 }
@@ -179,6 +185,30 @@ fn rejects_wrong_unit_suffix() {
 fn rejects_negative_edge_length() {
     let text = replace("edge_mm = 50", "edge_mm = -50");
     check(&text, "-50", "markers[0].edge_mm", "must be > 0, got -50");
+}
+
+#[test]
+fn a_marker_edge_in_metres_is_refused_as_implausible() {
+    let text = replace("edge_mm = 50", "edge_mm = 0.05");
+    check(&text, "0.05", "markers[0].edge_mm", "is it in metres?");
+    let text = replace("edge_mm = 50", "edge_mm = 50000");
+    check(
+        &text,
+        "50000",
+        "markers[0].edge_mm",
+        "no printed marker's edge",
+    );
+}
+
+#[test]
+fn a_mesh_in_metres_is_refused_as_implausible() {
+    let text = replace("file = \"mesh.stl\"", "file = \"mesh_in_metres.stl\"");
+    check(
+        &text,
+        "\"mesh_in_metres.stl\"",
+        "models[0].file",
+        "is it in metres or micrometres?",
+    );
 }
 
 #[test]

@@ -12,6 +12,7 @@ use surgnav_core::camera::{Distortion, Intrinsics, IntrinsicsError, RadialTangen
 use surgnav_core::frame::{
     CameraFrame, FrameImage, HeadPose, ImageEncoding, ImageError, PixelFormat,
 };
+use surgnav_core::plausible::{self, Implausible};
 use surgnav_core::update::{
     BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
 };
@@ -60,6 +61,8 @@ pub enum Fault {
     Intrinsics(#[from] IntrinsicsError),
     #[error("{0}")]
     Image(#[from] ImageError),
+    #[error("implausible: {0}")]
+    Implausible(#[from] Implausible),
 }
 
 impl ConversionError {
@@ -201,7 +204,7 @@ impl TryFrom<&v1::CameraIntrinsics> for Intrinsics {
             None => Distortion::None,
             Some(d) => distortion(d).at("distortion")?,
         };
-        Intrinsics::new(
+        let intrinsics = Intrinsics::new(
             w.width_px,
             w.height_px,
             [w.fx_px, w.fy_px],
@@ -209,7 +212,11 @@ impl TryFrom<&v1::CameraIntrinsics> for Intrinsics {
             distortion,
         )
         .map_err(Fault::from)
-        .at("")
+        .at("")?;
+        plausible::intrinsics(&intrinsics)
+            .map_err(Fault::from)
+            .at("")?;
+        Ok(intrinsics)
     }
 }
 
@@ -308,6 +315,10 @@ impl TryFrom<v1::CameraFrame> for CameraFrame {
         let in_frame = |e: ConversionError| e.within(CAMERA_FRAME);
         let hmd_from_camera =
             pose_field(&w.hmd_from_camera, "hmd_from_camera").map_err(in_frame)?;
+        plausible::hmd_from_camera(&hmd_from_camera)
+            .map_err(Fault::from)
+            .at("hmd_from_camera")
+            .map_err(in_frame)?;
         let intrinsics_override = w
             .intrinsics_override
             .as_ref()
@@ -360,10 +371,15 @@ impl TryFrom<&v1::HeadPose> for HeadPose {
     type Error = ConversionError;
 
     fn try_from(w: &v1::HeadPose) -> Result<Self, ConversionError> {
+        let in_pose = |e: ConversionError| e.within("surgnav.v1.HeadPose");
+        let hmd_from_head = pose_field(&w.hmd_from_head, "hmd_from_head").map_err(in_pose)?;
+        plausible::hmd_from_camera(&hmd_from_head)
+            .map_err(Fault::from)
+            .at("hmd_from_head")
+            .map_err(in_pose)?;
         Ok(Self {
             timestamp_ns: w.timestamp_ns,
-            hmd_from_head: pose_field(&w.hmd_from_head, "hmd_from_head")
-                .map_err(|e| e.within("surgnav.v1.HeadPose"))?,
+            hmd_from_head,
         })
     }
 }
@@ -628,8 +644,8 @@ mod session {
     use surgnav_core::manual::Axis;
     use surgnav_core::session::{
         ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome,
-        PointResidualRecord, RegistrationRecord, StepKind, StepPhase, StepStatus, TargetRecord,
-        VerificationRecord,
+        PointResidualRecord, RegistrationRecord, SessionNotice, StepKind, StepPhase, StepStatus,
+        TargetRecord, VerificationRecord,
     };
 
     use super::step::{failure, wire_failure};
@@ -1086,6 +1102,36 @@ mod session {
                 })
             };
             convert().map_err(|e| e.within(LANDMARK_CAPTURE))
+        }
+    }
+
+    impl From<&SessionNotice> for v1::SessionNotice {
+        fn from(notice: &SessionNotice) -> Self {
+            use v1::session_notice::Notice;
+            Self {
+                notice: Some(match notice {
+                    SessionNotice::VerificationFailed(record) => {
+                        Notice::VerificationFailed(record.into())
+                    }
+                }),
+            }
+        }
+    }
+
+    impl TryFrom<&v1::SessionNotice> for SessionNotice {
+        type Error = ConversionError;
+
+        fn try_from(w: &v1::SessionNotice) -> Result<Self, ConversionError> {
+            use v1::session_notice::Notice;
+            match &w.notice {
+                Some(Notice::VerificationFailed(v)) => {
+                    VerificationRecord::try_from(v).map(SessionNotice::VerificationFailed)
+                }
+                None => Err(ConversionError::new(
+                    "surgnav.v1.SessionNotice.notice",
+                    Fault::Missing,
+                )),
+            }
         }
     }
 

@@ -46,6 +46,9 @@ pub fn udp_socket(address: std::net::SocketAddr) -> std::io::Result<(std::net::U
     Ok((socket.into(), granted))
 }
 
+/// What a message's buffer starts with, before its bytes arrive.
+const FIRST_READ_BYTES: usize = 64 * 1024;
+
 #[derive(Debug, thiserror::Error)]
 pub enum FramingError {
     #[error("stream closed")]
@@ -90,8 +93,19 @@ pub async fn read_message<M: Message + Default>(
                     limit,
                 });
             }
-            let mut body = vec![0u8; length as usize];
-            recv.read_exact(&mut body).await?;
+            // Grown as bytes arrive, not allocated at the claimed length: a peer that claims
+            // the limit and sends nothing holds no memory for it.
+            let length = length as usize;
+            let mut body = Vec::with_capacity(length.min(FIRST_READ_BYTES));
+            while body.len() < length {
+                match recv.read_chunk(length - body.len(), true).await {
+                    Ok(Some(chunk)) => body.extend_from_slice(&chunk.bytes),
+                    Ok(None) => {
+                        return Err(quinn::ReadExactError::FinishedEarly(body.len()).into());
+                    }
+                    Err(e) => return Err(quinn::ReadExactError::ReadError(e).into()),
+                }
+            }
             return M::decode(body.as_slice())
                 .map_err(|source| FramingError::Decode { what, source });
         }

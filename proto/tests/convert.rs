@@ -432,6 +432,53 @@ fn intrinsics_errors_name_their_field() {
 }
 
 #[test]
+fn intrinsics_in_the_wrong_unit_are_refused_as_implausible() {
+    let check = |edit: fn(&mut v1::CameraIntrinsics), needle: &str| {
+        let mut wire = v1::CameraFrame::from(&gray_frame());
+        if let Some(k) = wire.intrinsics_override.as_mut() {
+            edit(k);
+        }
+        let fault = expect_error(
+            CameraFrame::try_from(wire),
+            "surgnav.v1.CameraFrame.intrinsics_override",
+        );
+        assert!(matches!(fault, Fault::Implausible(_)), "{fault}");
+        assert!(fault.to_string().contains(needle), "{fault}");
+    };
+    // A 4 mm lens's focal length in mm, not pixels.
+    check(
+        |k| {
+            k.fx_px = 4.0;
+            k.fy_px = 4.0;
+        },
+        "horizontal field of view",
+    );
+    // fy for another resolution.
+    check(|k| k.fy_px = k.fx_px * 3.0, "different resolutions");
+}
+
+#[test]
+fn a_camera_pose_in_another_scale_is_refused_as_implausible() {
+    let mut frame = gray_frame();
+    // Micrometres: 1.5 m reads as 1.5 km.
+    frame.hmd_from_camera = pose([0.0, 1.0, 0.0], 10.0, [0.0, 1.5e6, -3.0e5]);
+    let fault = expect_error(
+        CameraFrame::try_from(v1::CameraFrame::from(&frame)),
+        "surgnav.v1.CameraFrame.hmd_from_camera",
+    );
+    assert!(fault.to_string().contains("not in millimetres"), "{fault}");
+    let pose_in_micrometres = v1::HeadPose::from(&HeadPose {
+        timestamp_ns: 1,
+        hmd_from_head: frame.hmd_from_camera,
+    });
+    let fault = expect_error(
+        HeadPose::try_from(&pose_in_micrometres),
+        "surgnav.v1.HeadPose.hmd_from_head",
+    );
+    assert!(matches!(fault, Fault::Implausible(_)), "{fault}");
+}
+
+#[test]
 fn tracking_update_error_names_body_index() {
     let mut wire = v1::TrackingUpdate::from(&tracking_update());
     wire.bodies[1].hmd_from_body = None;

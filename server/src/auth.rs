@@ -2,11 +2,13 @@
 //! source on first start and kept in a file only the server's user can read.
 
 use std::fs;
-use std::io::{self, Write};
+use std::io;
 use std::path::{Path, PathBuf};
 
 use subtle::ConstantTimeEq;
 use tonic::{Request, Status};
+
+use crate::state_dir::{Access, SecretError, read_secret, write_atomic};
 
 /// Bytes of entropy in a generated token (hex-encoded to twice as many chars).
 const TOKEN_BYTES: usize = 32;
@@ -40,6 +42,8 @@ pub enum TokenError {
     Weak { path: PathBuf, length: usize },
     #[error("the OS random source failed: {0}")]
     Random(String),
+    #[error("{0}")]
+    Secret(#[from] SecretError),
 }
 
 impl OperatorToken {
@@ -58,9 +62,9 @@ impl OperatorToken {
             path: path.to_owned(),
             source,
         };
-        match fs::read_to_string(path) {
-            Ok(text) => {
-                let secret = text.trim().to_owned();
+        match read_secret(path) {
+            Ok(Some(bytes)) => {
+                let secret = String::from_utf8_lossy(&bytes).trim().to_owned();
                 let well_formed = secret
                     .chars()
                     .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
@@ -72,15 +76,16 @@ impl OperatorToken {
                 }
                 Ok(Self::from_secret(secret, path.display().to_string()))
             }
-            Err(e) if e.kind() == io::ErrorKind::NotFound => {
+            Ok(None) => {
                 let secret = generate()?;
                 if let Some(dir) = path.parent() {
                     fs::create_dir_all(dir).map_err(io_error)?;
                 }
-                write_private(path, &secret).map_err(io_error)?;
+                write_atomic(path, format!("{secret}\n").as_bytes(), Access::Private)
+                    .map_err(io_error)?;
                 Ok(Self::from_secret(secret, path.display().to_string()))
             }
-            Err(e) => Err(io_error(e)),
+            Err(e) => Err(TokenError::Secret(e)),
         }
     }
 
@@ -120,15 +125,6 @@ fn generate() -> Result<String, TokenError> {
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-fn write_private(path: &Path, secret: &str) -> io::Result<()> {
-    let mut options = fs::OpenOptions::new();
-    options.write(true).create_new(true);
-    #[cfg(unix)]
-    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
-    let mut file = options.open(path)?;
-    writeln!(file, "{secret}")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,7 +149,7 @@ mod tests {
     fn refuses_a_weak_token_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("operator.token");
-        fs::write(&path, "1234\n").unwrap();
+        write_atomic(&path, b"1234\n", Access::Private).unwrap();
         let error = OperatorToken::load_or_create(&path).unwrap_err();
         assert!(
             matches!(error, TokenError::Weak { length: 4, .. }),

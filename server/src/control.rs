@@ -8,12 +8,12 @@
 //! NOT_FOUND.
 
 use std::future::Future;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use surgnav_proto::v1;
 use surgnav_proto::v1::control_server::{Control, ControlServer};
 use tokio::net::TcpListener;
-use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status};
 
 use surgnav_core::stream::stats::Stage;
@@ -21,6 +21,7 @@ use surgnav_core::stream::stats::Stage;
 use tonic::codegen::BoxStream;
 
 use crate::auth::OperatorToken;
+use crate::control_listener::{self, ListenerLimits};
 use crate::session::audit::Actor;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
 use crate::session::state::ErrorClass;
@@ -666,15 +667,41 @@ impl ControlService {
     }
 }
 
-/// Serves the control service on `listener` over TLS with `identity` (the
-/// server's certificate: [`ServerIdentity::tonic_identity`]) until
-/// `shutdown` resolves, then drains in-flight calls. Every call must carry
-/// the operator token.
+/// How long one unary call may take: the longest waits on a step to its end (a capture, a
+/// verification: seconds); streaming calls (watches) are not cut by it.
+pub const CALL_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Serves the control service on `listener` over TLS 1.3 with `tls`
+/// ([`ServerIdentity::control_tls_config`]: the server's certificate) until
+/// `shutdown` resolves, then drains in-flight calls. Every call must carry the operator token.
+/// The listener's limits ([`crate::control_listener`]) hold before any byte of a request is
+/// read; each connection is kept alive by HTTP/2 pings and closed when its peer stops
+/// answering them.
 pub async fn serve(
     listener: TcpListener,
     service: ControlService,
     token: OperatorToken,
-    identity: tonic::transport::Identity,
+    tls: Arc<rustls::ServerConfig>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), tonic::transport::Error> {
+    serve_with(
+        listener,
+        service,
+        token,
+        tls,
+        ListenerLimits::default(),
+        shutdown,
+    )
+    .await
+}
+
+/// [`serve`] with the listener's limits given.
+pub async fn serve_with(
+    listener: TcpListener,
+    service: ControlService,
+    token: OperatorToken,
+    tls: Arc<rustls::ServerConfig>,
+    limits: ListenerLimits,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), tonic::transport::Error> {
     let stop = service.shutdown.clone();
@@ -684,9 +711,16 @@ pub async fn serve(
         shutdown.await;
         stop.cancel();
     };
+    let connections = tokio_stream::wrappers::ReceiverStream::new(control_listener::accept(
+        listener, tls, limits,
+    ));
     tonic::transport::Server::builder()
-        .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?
+        .timeout(CALL_TIMEOUT)
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        .concurrency_limit_per_connection(32)
+        .max_concurrent_streams(Some(64))
         .add_service(authenticated)
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener), shutdown)
+        .serve_with_incoming_shutdown(connections, shutdown)
         .await
 }

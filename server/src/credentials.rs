@@ -146,10 +146,8 @@ impl DeviceCredentials {
 
     /// Pairs `device_id`: a new token for it (replacing an earlier one), kept as its digest.
     pub fn pair(&self, device_id: &str, now_unix_ms: u64) -> Result<IssuedToken, PairError> {
-        if device_id.is_empty() || device_id.len() > 128 || device_id.chars().any(char::is_control)
-        {
-            return Err(PairError::BadDeviceId(device_id.to_owned()));
-        }
+        surgnav_core::session::check_device_id(device_id)
+            .map_err(|e| PairError::BadDeviceId(e.to_string()))?;
         let mut bytes = [0u8; TOKEN_BYTES];
         getrandom::fill(&mut bytes).map_err(|e| PairError::Random(e.to_string()))?;
         let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
@@ -223,7 +221,7 @@ impl DeviceCredentials {
 
 #[derive(Debug, thiserror::Error)]
 pub enum PairError {
-    #[error("device id {0:?}: give 1 to 128 printable characters")]
+    #[error("device id: {0}")]
     BadDeviceId(String),
     #[error("the OS random source failed: {0}")]
     Random(String),

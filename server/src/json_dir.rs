@@ -1,14 +1,17 @@
 //! One folder of JSON records, the server's only way to keep state on disk (session files,
-//! device files). A write is atomic: a temporary file beside the target, fsync, rename, so a
-//! crash mid-write leaves the previous file whole. A file that cannot be read is set aside
+//! device files). A write is atomic ([`crate::state_dir::write_atomic`]: a uniquely named
+//! temporary beside the target, fsync, rename, fsync of the folder), so a crash mid-write
+//! leaves the previous file whole, and readable by the server's user only. A file that cannot be read is set aside
 //! under a new name (`<file>.unreadable-<unix ms>`), never overwritten. What a record must
 //! hold is the caller's to check.
 
 use std::fs;
-use std::io::{self, Write};
+use std::io;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
+
+use crate::state_dir::{Access, write_atomic};
 
 /// A file operation that failed, with the file.
 #[derive(Debug, thiserror::Error)]
@@ -81,19 +84,8 @@ impl JsonDir {
             path: path.to_owned(),
             source: io::Error::new(io::ErrorKind::InvalidData, e),
         })?;
-        let temporary = path.with_extension("json.tmp");
-        {
-            let mut file = fs::File::create(&temporary).map_err(at(&temporary))?;
-            file.write_all(text.as_bytes()).map_err(at(&temporary))?;
-            file.write_all(b"\n").map_err(at(&temporary))?;
-            file.sync_all().map_err(at(&temporary))?;
-        }
-        fs::rename(&temporary, path).map_err(at(path))?;
-        // The rename is durable once the folder's entry is.
-        if let Ok(dir) = fs::File::open(&self.dir) {
-            let _ = dir.sync_all();
-        }
-        Ok(())
+        // Records hold clinical data (case ids, landmarks, calibrations): the server's only.
+        write_atomic(path, format!("{text}\n").as_bytes(), Access::Private).map_err(at(path))
     }
 
     /// Moves an unreadable file aside, so the next write does not destroy what an operator
@@ -119,8 +111,9 @@ mod tests {
         records.write(&path, &vec![3]).unwrap();
         let text = records.read(&path).unwrap().unwrap();
         assert_eq!(serde_json::from_str::<Vec<i32>>(&text).unwrap(), vec![3]);
-        assert!(!path.with_extension("json.tmp").exists());
-        assert_eq!(records.files().unwrap(), vec![path]);
+        assert_eq!(records.files().unwrap(), vec![path.clone()]);
+        let names = fs::read_dir(path.parent().unwrap()).unwrap().count();
+        assert_eq!(names, 1, "no temporary left");
     }
 
     #[test]

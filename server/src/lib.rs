@@ -6,10 +6,12 @@
 
 pub mod auth;
 pub mod control;
+pub mod control_listener;
 pub mod credentials;
 pub mod devices;
 pub mod json_dir;
 pub mod pipeline;
 pub mod session;
+pub mod state_dir;
 pub mod stream;
 pub mod track;

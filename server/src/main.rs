@@ -242,15 +242,12 @@ fn pair(
     }
     match token_out {
         Some(path) => {
-            let mut options = std::fs::OpenOptions::new();
-            options.write(true).create(true).truncate(true);
-            #[cfg(unix)]
-            std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
-            let mut file = options
-                .open(path)
-                .with_context(|| format!("writing the token to {}", path.display()))?;
-            std::io::Write::write_all(&mut file, format!("{}\n", issued.token).as_bytes())
-                .with_context(|| format!("writing the token to {}", path.display()))?;
+            surgnav_server::state_dir::write_atomic(
+                path,
+                format!("{}\n", issued.token).as_bytes(),
+                surgnav_server::state_dir::Access::Private,
+            )
+            .with_context(|| format!("writing the token to {}", path.display()))?;
             println!(
                 "{device_id}: paired; its token is in {} (give it to the headset: surgnav-hmd --device-id {device_id} --token-file FILE)",
                 path.display()
@@ -292,6 +289,8 @@ fn serve(args: Serve) -> anyhow::Result<()> {
     let tracker_options = TrackerOptions::default();
     // Fail at start-up, not per headset, if the application cannot be tracked.
     Pipeline::new(&application, tracker_options.clone())?;
+    // Held until the process ends: one server per state directory.
+    let _state = surgnav_server::state_dir::StateLock::acquire(&args.state_dir)?;
     let token = OperatorToken::load_or_create(&args.state_dir.join("operator.token"))?;
     let device_token = DeviceToken::load_or_create(&args.device_token_file)?;
     let identity = ServerIdentity::load_or_create(&args.state_dir)?;
@@ -348,7 +347,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             listener,
             service,
             token,
-            identity.tonic_identity(),
+            identity.control_tls_config()?,
             stop.clone().cancelled_owned(),
         )
         .await;

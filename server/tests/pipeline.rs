@@ -93,3 +93,60 @@ fn display_smoothing_changes_drawn_poses_but_not_raw_measurements() {
         "smoothing had no effect on a moving head's frames"
     );
 }
+
+#[test]
+fn a_headset_whose_camera_poses_are_in_metres_has_its_frames_refused() {
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/examples/minimal.toml");
+    let application = surgnav_config::load(&config).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let frames = frames(dir.path(), &config);
+    let (first, intrinsics) = &frames[0];
+    let mut pipeline = Pipeline::new(&application, TrackerOptions::default()).unwrap();
+    // A head turning 40° about the neck in 1.3 s, its camera 80 mm in front of the axis, with
+    // every pose's translation in metres.
+    let in_metres = |yaw_deg: f64| {
+        let neck = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(0.0, 1.6, 0.0),
+            nalgebra::UnitQuaternion::from_axis_angle(
+                &nalgebra::Vector3::y_axis(),
+                yaw_deg.to_radians(),
+            ),
+        );
+        neck * nalgebra::Isometry3::translation(0.0, 0.0, -0.08)
+    };
+    let mut refusal = None;
+    for i in 0..=40u32 {
+        let frame = CameraFrame {
+            sequence: u64::from(i),
+            capture_time_ns: i64::from(i) * 33_000_000,
+            hmd_from_camera: in_metres(f64::from(i)),
+            ..first.clone()
+        };
+        if let Err(e) = pipeline.process(&frame, intrinsics) {
+            refusal = Some((i, e));
+            break;
+        }
+    }
+    let (at, error) = refusal.expect("a stream in metres is refused");
+    assert!(
+        at >= 30,
+        "refused only once the head turned 30°, at frame {at}"
+    );
+    assert!(
+        error.to_string().contains("in metres, not millimetres"),
+        "{error}"
+    );
+    // The same frames in millimetres pass.
+    let mut pipeline = Pipeline::new(&application, TrackerOptions::default()).unwrap();
+    for i in 0..=40u32 {
+        let mut pose = in_metres(f64::from(i));
+        pose.translation.vector *= 1000.0;
+        let frame = CameraFrame {
+            sequence: u64::from(i),
+            capture_time_ns: i64::from(i) * 33_000_000,
+            hmd_from_camera: pose,
+            ..first.clone()
+        };
+        pipeline.process(&frame, intrinsics).unwrap();
+    }
+}

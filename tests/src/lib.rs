@@ -128,6 +128,21 @@ pub async fn try_start_in(
     start_with(config, factory, &identity, address).await
 }
 
+/// A server whose headset commands (and session notices) go to `commands`.
+pub async fn start_with_commands(
+    config: StreamConfig,
+    factory: impl ProcessorFactory,
+    commands: std::sync::Arc<dyn surgnav_server::stream::CommandHandler>,
+) -> TestServer {
+    let identity = ServerIdentity::generate().unwrap();
+    let endpoint =
+        server_endpoint("127.0.0.1:0".parse().unwrap(), &identity, &config.limits).unwrap();
+    let fingerprint = surgnav_hmd::Fingerprint(identity.fingerprint().0);
+    let drain_limit = drain_limit(&config);
+    let server = StreamServer::new(config, factory).with_commands(commands);
+    run_server(server, endpoint, fingerprint, drain_limit)
+}
+
 async fn start_with(
     config: StreamConfig,
     factory: impl ProcessorFactory,

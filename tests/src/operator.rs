@@ -32,7 +32,7 @@ pub async fn start_control(service: ControlService) -> RunningControl {
         listener,
         service,
         OperatorToken::from_secret(OPERATOR_SECRET, "test"),
-        identity.tonic_identity(),
+        identity.control_tls_config().unwrap(),
         async {
             let _ = stopped.await;
         },

@@ -239,13 +239,25 @@ async fn a_second_headset_claiming_a_connected_id_is_refused_and_the_first_keeps
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_hello_without_a_device_id_is_refused() {
+async fn a_hello_without_a_device_id_or_with_an_unsafe_one_is_refused() {
     let server = start(config(), echo()).await;
     let endpoint = endpoint();
     let mut anonymous = raw_connect(&server, &endpoint, hello("")).await;
     let refused = anonymous.refused().await;
     assert_eq!(refused.reason(), v1::RefusalReason::BadHello);
     assert!(refused.message.contains("device_id"), "{}", refused.message);
+    // An id must be a file name on every filesystem and bounded: no path, no escapes.
+    let long = "x".repeat(65);
+    for (id, why) in [
+        ("../devices/hl2-a", "'.'"),
+        ("hl2 a", "' '"),
+        (long.as_str(), "more than 64"),
+    ] {
+        let mut claimed = raw_connect(&server, &endpoint, hello(id)).await;
+        let refused = claimed.refused().await;
+        assert_eq!(refused.reason(), v1::RefusalReason::BadHello, "{id}");
+        assert!(refused.message.contains(why), "{id}: {}", refused.message);
+    }
     server.stop().await;
 }
 
@@ -419,6 +431,130 @@ async fn operator_status_call_lists_devices_with_counts_and_latencies() {
             .all(|l| l.samples == 3 && l.p50_us <= l.p99_us)
     );
     control.stop().await;
+    headset.close("done").await;
+    server.stop().await;
+}
+
+/// The stream server's side of session notices, without a session behind it: notices of the
+/// default session only.
+struct NoticeBoard(tokio::sync::broadcast::Sender<surgnav_core::session::SessionNotice>);
+
+impl surgnav_server::stream::CommandHandler for NoticeBoard {
+    fn handle(
+        &self,
+        _device_id: &str,
+        _session_id: &str,
+        command: v1::HeadsetCommand,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = v1::CommandResult> + Send>> {
+        Box::pin(async move {
+            v1::CommandResult {
+                command_id: command.command_id,
+                outcome: Some(v1::command_result::Outcome::Ok(true)),
+            }
+        })
+    }
+
+    fn notices(
+        &self,
+        session_id: &str,
+    ) -> Option<tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>> {
+        (session_id == "default").then(|| self.0.subscribe())
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_verification_reaches_every_headset_of_the_session() {
+    let board = tokio::sync::broadcast::channel(8).0;
+    let server = start_with_commands(
+        config(),
+        echo(),
+        std::sync::Arc::new(NoticeBoard(board.clone())),
+    )
+    .await;
+    let endpoint = endpoint();
+    let mut asker = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    let mut other_wearer = connect(&endpoint, &server.headset("hl2-b")).await.unwrap();
+    // Both are in, and subscribed, once they have been answered.
+    for headset in [&asker, &other_wearer] {
+        headset.send_frame(&frame(headset, 1));
+    }
+    for headset in [&mut asker, &mut other_wearer] {
+        next_update(headset).await;
+    }
+    let failed = surgnav_core::session::VerificationRecord {
+        landmark_id: "nasion".into(),
+        tool_id: "pointer".into(),
+        error_mm: 4.2,
+        tolerance_mm: 2.0,
+        within_tolerance: false,
+        device_id: "hl2-a".into(),
+        completed_unix_ms: 1,
+    };
+    board
+        .send(surgnav_core::session::SessionNotice::VerificationFailed(
+            failed.clone(),
+        ))
+        .unwrap();
+    for headset in [&mut asker, &mut other_wearer] {
+        let HeadsetEvent::Notice(notice) =
+            next_matching(headset, |e| matches!(e, HeadsetEvent::Notice(_))).await
+        else {
+            unreachable!()
+        };
+        assert_eq!(
+            surgnav_core::session::SessionNotice::try_from(&notice).unwrap(),
+            surgnav_core::session::SessionNotice::VerificationFailed(failed.clone())
+        );
+    }
+    for headset in [asker, other_wearer] {
+        headset.close("done").await;
+    }
+    server.stop().await;
+}
+
+/// Commands that never finish: each holds its place until the headset leaves.
+struct NeverAnswers;
+
+impl surgnav_server::stream::CommandHandler for NeverAnswers {
+    fn handle(
+        &self,
+        _device_id: &str,
+        _session_id: &str,
+        _command: v1::HeadsetCommand,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = v1::CommandResult> + Send>> {
+        Box::pin(std::future::pending())
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_headset_cannot_make_the_server_hold_unbounded_commands() {
+    let server = start_with_commands(config(), echo(), std::sync::Arc::new(NeverAnswers)).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    // Eight run (and never answer); the ninth is refused at once, saying why.
+    for command_id in 1..=9 {
+        assert!(headset.send_command(v1::HeadsetCommand {
+            command_id,
+            command: Some(v1::headset_command::Command::ComputeRegistration(
+                v1::ComputeRegistration::default()
+            )),
+        }));
+    }
+    let HeadsetEvent::CommandResult(result) = next_matching(&mut headset, |e| {
+        matches!(e, HeadsetEvent::CommandResult(_))
+    })
+    .await
+    else {
+        unreachable!()
+    };
+    assert_eq!(result.command_id, 9);
+    let Some(v1::command_result::Outcome::Error(reason)) = result.outcome else {
+        panic!("expected a refusal: {result:?}");
+    };
+    assert!(reason.contains("still running"), "{reason}");
+    // The headset still streams.
+    headset.send_frame(&frame(&headset, 1));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 1);
     headset.close("done").await;
     server.stop().await;
 }

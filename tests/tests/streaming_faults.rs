@@ -181,6 +181,38 @@ async fn malformed_frame_protobuf_is_reported_and_the_stream_goes_on() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_capture_time_that_cannot_be_true_is_refused_and_the_stream_goes_on() {
+    let server = start(config(), echo()).await;
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 1);
+    for (sequence, capture_time_ns, why) in [
+        (2, i64::MAX, "clock jumped by"),
+        (3, 0, "not a time"),
+        (4, i64::MIN, "not a time"),
+    ] {
+        let mut bad = frame(&headset, sequence);
+        bad.capture_time_ns = capture_time_ns;
+        headset.send_frame(&bad);
+        let report = next_error(&mut headset).await;
+        assert_eq!(report.frame_sequence, sequence);
+        assert!(report.message.contains(why), "{}", report.message);
+    }
+    // Honest stamps after them are answered, in order.
+    for sequence in 5..=6 {
+        headset.send_frame(&frame(&headset, sequence));
+        assert_eq!(
+            next_update(&mut headset).await.update.frame_sequence,
+            sequence
+        );
+    }
+    other_headset_is_fine(&server, &endpoint).await;
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_control_message_is_reported_and_the_headset_stays() {
     let server = start(config(), echo()).await;
     let endpoint = endpoint();
@@ -531,6 +563,50 @@ async fn a_lossy_link_still_joins_and_delivers_updates() {
     let updates = updates_through(&mut headset, 1, 10).await;
     assert_eq!(updates.len(), 10);
     other_headset_is_fine(&server, &endpoint).await;
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn peers_that_never_say_hello_cannot_lock_a_reconnecting_headset_out() {
+    let mut config = config();
+    config.pre_hello = surgnav_core::stream::admission::PreHelloLimits {
+        max_total: 6,
+        max_per_address: 3,
+        validate_above: 2,
+    };
+    config.hello_timeout = Duration::from_secs(1);
+    let server = start(config, echo()).await;
+    // The flood: handshakes from another address that never send a Hello.
+    let flood = surgnav_hmd::client_endpoint("127.0.0.2:0".parse().unwrap()).unwrap();
+    let client_config = surgnav_hmd::client::pinned_client_config(server.fingerprint).unwrap();
+    let silent_peer = || async {
+        flood
+            .connect_with(client_config.clone(), server.address, "surgnav-server")
+            .unwrap()
+            .await
+    };
+    let mut silent = Vec::new();
+    for _ in 0..3 {
+        silent.push(silent_peer().await.unwrap());
+    }
+    // One address may hold no more places.
+    assert!(
+        silent_peer().await.is_err(),
+        "a fourth silent peer from one address was taken"
+    );
+    // A headset from elsewhere joins (proving its address first, under this load) and streams.
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 1);
+    // The silent peers are closed at the Hello deadline, and give their places back.
+    for peer in silent {
+        tokio::time::timeout(WAIT, peer.closed())
+            .await
+            .expect("a peer without a Hello was kept past the deadline");
+    }
+    silent_peer().await.unwrap();
     headset.close("done").await;
     server.stop().await;
 }

@@ -17,6 +17,8 @@
 //! - [`session`]: what a navigation session keeps (calibrations, captures, registration) and
 //!   its steps' progress, as plain data.
 //! - [`guidance`]: trajectory and incision-line figures.
+//! - [`plausible`]: physical bounds on what crosses a boundary (camera poses, intrinsics,
+//!   marker edges, model extents), to catch a wrong unit.
 //! - [`camera`], [`frame`], [`update`]: camera model, decoded frames and per-frame updates
 //!   (owned by the tracking work).
 
@@ -26,6 +28,7 @@ pub mod frame;
 pub mod geometry;
 pub mod guidance;
 pub mod manual;
+pub mod plausible;
 pub mod registration;
 pub mod session;
 pub mod stream;

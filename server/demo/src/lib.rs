@@ -297,7 +297,7 @@ async fn start_system(application: &Application) -> anyhow::Result<System> {
         streaming.run(endpoint, stop.clone().stopped()),
     ));
     let token = OperatorToken::from_secret(&operator_token, "demo");
-    let tls = identity.tonic_identity();
+    let tls = identity.control_tls_config()?;
     let control_stop = stop.clone();
     tasks.push(tokio::spawn(async move {
         if let Err(e) = control::serve(listener, service, token, tls, control_stop.stopped()).await

@@ -12,6 +12,7 @@ use nalgebra::Isometry3;
 use surgnav_config::{Application, Shaft, Tip, TrackingPolicy};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::{CameraFrame, ImageEncoding, PixelFormat};
+use surgnav_core::plausible::UnitsWatch;
 use surgnav_core::tracking::one_euro::OneEuroPoseFilter;
 use surgnav_core::tracking::state::{BodyTrack, ExtendedTrackingPolicy};
 use surgnav_core::update::{BodyUpdate, StageTimings, ToolUpdate, TrackingState, TrackingUpdate};
@@ -33,6 +34,11 @@ pub enum PipelineError {
     },
     #[error("unknown tool `{0}`")]
     UnknownTool(String),
+    #[error("frame {sequence}: hmd_from_camera refused: {source}")]
+    Implausible {
+        sequence: u64,
+        source: surgnav_core::plausible::Implausible,
+    },
 }
 
 /// A tool's tip on its body, once known (by design or by calibration).
@@ -70,6 +76,9 @@ pub struct Pipeline {
     tools: Vec<ToolTip>,
     /// The patient reference body and `reference_from_image`, once registered.
     registration: Option<(String, Isometry3<f64>)>,
+    /// Whether the headset's camera poses are in millimetres (a stream in metres would draw
+    /// every world pose off by a thousand, so its frames are refused).
+    units: UnitsWatch,
 }
 
 fn policy(tracking: &TrackingPolicy) -> ExtendedTrackingPolicy {
@@ -122,6 +131,7 @@ impl Pipeline {
             smoothing: None,
             tools,
             registration: None,
+            units: UnitsWatch::new(),
         })
     }
 
@@ -202,6 +212,9 @@ impl Pipeline {
     ) -> Result<PipelineOutput, PipelineError> {
         let start = Instant::now();
         let sequence = frame.sequence;
+        self.units
+            .observe(frame.capture_time_ns, &frame.hmd_from_camera)
+            .map_err(|source| PipelineError::Implausible { sequence, source })?;
         let image = &frame.image;
         // Grey raw frames are read in place; anything else is converted.
         let converted;

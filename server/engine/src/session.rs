@@ -966,7 +966,7 @@ impl NavigationSession {
             let progress = &mut step.progress;
             progress.device_id = Some(observation.device_id.to_owned());
             progress.samples = u32::try_from(step.collection.len()).unwrap_or(u32::MAX);
-            progress.elapsed_s = (observation.capture_time_ns - first) as f64 * 1e-9;
+            progress.elapsed_s = observation.capture_time_ns.saturating_sub(first) as f64 * 1e-9;
             progress.rotation_range_deg = progress.rotation_range_deg.max(
                 rotation_angle_between_deg(&first_rotation, &hmd_from_tool.rotation),
             );

@@ -15,8 +15,8 @@ use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method,
-    Nudge, Outcome, RegistrationRecord, SessionRecord, StartCalibration, StepKind, StepPhase,
-    StepStatus, VerificationRecord,
+    Nudge, Outcome, RegistrationRecord, SessionNotice, SessionRecord, StartCalibration, StepKind,
+    StepPhase, StepStatus, VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
 use surgnav_vision::TrackerOptions;
@@ -37,12 +37,17 @@ use crate::stream::{FrameError, FrameProcessor};
 /// Tracking updates kept for a slow watcher before it lags.
 const UPDATE_QUEUE: usize = 256;
 
+/// Notices kept for a headset that has not taken them yet (they are rare: a few per case).
+const NOTICE_QUEUE: usize = 32;
+
 /// One session: its state, its watchers, its file.
 pub struct SessionCell {
     state: Mutex<NavigationSession>,
     /// Bumped whenever a step progresses or something is established.
     progress: watch::Sender<u64>,
     updates: broadcast::Sender<(String, TrackingUpdate)>,
+    /// What the session's headsets are told unasked.
+    notices: broadcast::Sender<SessionNotice>,
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
@@ -87,8 +92,10 @@ impl SessionCell {
         let Some(store) = &self.store else {
             return Ok(());
         };
-        let record = self.state().record().clone();
+        // The writer's lock before the copy: two changes saved at once are written in the order
+        // they were made, never an older copy over a newer one.
         let mut saved = self.saved.lock().unwrap_or_else(PoisonError::into_inner);
+        let record = self.state().record().clone();
         if saved.as_ref() == Some(&record) {
             return Ok(());
         }
@@ -352,6 +359,7 @@ impl SessionHub {
                 )),
                 progress: watch::channel(0).0,
                 updates: broadcast::channel(UPDATE_QUEUE).0,
+                notices: broadcast::channel(NOTICE_QUEUE).0,
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
                 audit: Mutex::new(self.open_audit(session_id)),
@@ -584,6 +592,14 @@ impl SessionHub {
         Ok(self.session(session_id)?.progress.subscribe())
     }
 
+    /// A receiver of the notices every headset of the session is given.
+    pub fn watch_notices(
+        &self,
+        session_id: &str,
+    ) -> Result<broadcast::Receiver<SessionNotice>, SessionError> {
+        Ok(self.session(session_id)?.notices.subscribe())
+    }
+
     /// Waits for a step to finish (done, failed or cancelled).
     pub async fn finished(
         &self,
@@ -713,6 +729,13 @@ impl SessionHub {
                 if !record.within_tolerance {
                     warn!(tool = %record.tool_id, landmark = %record.landmark_id, error_mm = record.error_mm,
                         tolerance_mm = record.tolerance_mm, "tool verification failed: re-calibrate the tool");
+                    // Every headset of the session is told, not only the one that asked: a
+                    // tool nobody should trust is everybody's concern. No headset listening
+                    // is no error: the record is kept and the asker answered either way.
+                    let _ = self
+                        .session(&request.session_id)?
+                        .notices
+                        .send(SessionNotice::VerificationFailed(record.clone()));
                 }
                 Ok(record)
             }
@@ -896,12 +919,16 @@ impl SessionHub {
     pub fn save(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
         let store = cell.store.as_ref().ok_or(SessionError::NoStateDirectory)?;
-        let record = cell.state().record().clone();
-        store.save(&record).map_err(|e| SessionError::NotKept {
-            what: "session not saved",
-            reason: e.to_string(),
-        })?;
-        *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
+        {
+            // One writer per file, as `persist`: lock, then copy, then write.
+            let mut saved = cell.saved.lock().unwrap_or_else(PoisonError::into_inner);
+            let record = cell.state().record().clone();
+            store.save(&record).map_err(|e| SessionError::NotKept {
+                what: "session not saved",
+                reason: e.to_string(),
+            })?;
+            *saved = Some(record);
+        }
         self.snapshot(session_id)
     }
 

@@ -366,4 +366,11 @@ impl CommandHandler for SessionHub {
         let session_id = session_id.to_owned();
         Box::pin(async move { headset_command(&hub, &device_id, &session_id, command).await })
     }
+
+    fn notices(
+        &self,
+        session_id: &str,
+    ) -> Option<tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>> {
+        self.watch_notices(session_id).ok()
+    }
 }

@@ -70,6 +70,15 @@ pub trait CommandHandler: Send + Sync + 'static {
         session_id: &str,
         command: surgnav_proto::v1::HeadsetCommand,
     ) -> std::pin::Pin<Box<dyn std::future::Future<Output = surgnav_proto::v1::CommandResult> + Send>>;
+
+    /// The notices every headset of `session_id` is to be given as they happen (a failed
+    /// verification), subscribed when the headset joins. By default none.
+    fn notices(
+        &self,
+        _session_id: &str,
+    ) -> Option<tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>> {
+        None
+    }
 }
 
 impl<F> ProcessorFactory for F

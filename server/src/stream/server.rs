@@ -29,6 +29,8 @@ use prost::Message;
 use quinn::{ConnectionError, ReadError, ReadToEndError, VarInt};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::{CameraFrame, HeadPose};
+use surgnav_core::stream::admission::{Admission, PreHelloBudget, PreHelloLimits};
+use surgnav_core::stream::capture_clock::CaptureClock;
 use surgnav_core::stream::latest::{LatestSlot, Offer};
 use surgnav_core::stream::limits::{LimitExceeded, StreamLimits};
 use surgnav_core::stream::sessions::{ConnectionId, JoinError, Sessions};
@@ -37,7 +39,7 @@ use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
 use surgnav_proto::v1::control_message::Message as Control;
 use surgnav_proto::v1::datagram::Payload;
-use tokio::sync::{Notify, broadcast, mpsc};
+use tokio::sync::{Notify, Semaphore, broadcast, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, error, info, warn};
@@ -62,6 +64,10 @@ pub mod close_code {
 
 /// Control messages queued for a headset before further ones are dropped.
 const CONTROL_QUEUE: usize = 64;
+
+/// Commands of one headset running at once (a wearer starts one step at a time; a few more
+/// for a quick status or cancel while one runs).
+const COMMANDS_IN_FLIGHT: usize = 8;
 /// Stream events kept for a slow subscriber before it lags.
 const EVENT_QUEUE: usize = 4096;
 
@@ -74,6 +80,8 @@ pub struct StreamConfig {
     pub default_session: String,
     /// A connection must send its Hello within this.
     pub hello_timeout: Duration,
+    /// Peers taken before their Hello (see `surgnav_core::stream::admission`).
+    pub pre_hello: PreHelloLimits,
     /// A frame stream must complete within this of its first byte; a
     /// control write must complete within it (else the headset is not
     /// reading and is closed).
@@ -101,7 +109,10 @@ impl StreamConfig {
             device_token,
             limits: StreamLimits::DEFAULT,
             default_session: "default".to_owned(),
-            hello_timeout: Duration::from_secs(5),
+            // A Hello is one small message right after the handshake: seconds are plenty
+            // even on a lossy link, and a silent peer gives its place back soon.
+            hello_timeout: Duration::from_secs(3),
+            pre_hello: PreHelloLimits::default(),
             frame_timeout: Duration::from_secs(2),
             drain_timeout: Duration::from_secs(3),
             stats_interval: Duration::from_secs(10),
@@ -181,6 +192,24 @@ struct Shared {
     state: Mutex<State>,
     events: broadcast::Sender<StreamEvent>,
     clock: UnixClock,
+    /// Peers in their handshake or before their Hello.
+    pre_hello: Mutex<PreHelloBudget>,
+}
+
+/// A peer's place in the pre-Hello budget, given back when it is admitted or gone.
+struct PreHelloPlace {
+    shared: Arc<Shared>,
+    address: std::net::IpAddr,
+}
+
+impl Drop for PreHelloPlace {
+    fn drop(&mut self) {
+        self.shared
+            .pre_hello
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .release(self.address);
+    }
 }
 
 impl Shared {
@@ -221,6 +250,7 @@ impl StreamServer {
         // A factory with a clock of its own (the session hub) stamps on the same one.
         let clock = factory.clock().unwrap_or(config.clock);
         let (events, _) = broadcast::channel(EVENT_QUEUE);
+        let pre_hello = config.pre_hello;
         let mut sessions = Sessions::new(config.default_session.clone());
         if let Some(devices) = &config.devices {
             for (device_id, session_id) in devices.last_sessions() {
@@ -238,6 +268,7 @@ impl StreamServer {
                 }),
                 events,
                 clock,
+                pre_hello: Mutex::new(PreHelloBudget::new(pre_hello)),
             }),
         }
     }
@@ -266,7 +297,8 @@ impl StreamServer {
         let mut connections = JoinSet::new();
         // Connections being set up or served; beyond this, refused at the
         // QUIC layer before any TLS work.
-        let cap = (shared.config.limits.max_headsets as usize).saturating_mul(2) + 4;
+        let cap = (shared.config.limits.max_headsets as usize)
+            .saturating_add(shared.config.pre_hello.max_total);
         let mut ticker = tokio::time::interval(shared.config.stats_interval);
         ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         ticker.tick().await;
@@ -280,11 +312,33 @@ impl StreamServer {
                         incoming.refuse();
                     }
                     Some(incoming) => {
-                        connections.spawn(serve_connection(
-                            Arc::clone(&shared),
-                            incoming,
-                            stop.child_token(),
-                        ));
+                        let address = incoming.remote_address().ip();
+                        let admission = shared
+                            .pre_hello
+                            .lock()
+                            .unwrap_or_else(PoisonError::into_inner)
+                            .admit(address, incoming.remote_address_validated());
+                        match admission {
+                            Admission::Admit => {
+                                let place = PreHelloPlace { shared: Arc::clone(&shared), address };
+                                connections.spawn(serve_connection(
+                                    Arc::clone(&shared),
+                                    incoming,
+                                    place,
+                                    stop.child_token(),
+                                ));
+                            }
+                            Admission::Validate => {
+                                debug!(%address, "under load: asking the peer to prove its address (Retry)");
+                                if let Err(e) = incoming.retry() {
+                                    e.into_incoming().refuse();
+                                }
+                            }
+                            Admission::Refuse(why) => {
+                                warn!(%address, "connection refused before its handshake: {why}");
+                                incoming.refuse();
+                            }
+                        }
                     }
                     None => break,
                 },
@@ -436,7 +490,12 @@ struct Admitted {
     recv: quinn::RecvStream,
 }
 
-async fn serve_connection(shared: Arc<Shared>, incoming: quinn::Incoming, stop: CancellationToken) {
+async fn serve_connection(
+    shared: Arc<Shared>,
+    incoming: quinn::Incoming,
+    place: PreHelloPlace,
+    stop: CancellationToken,
+) {
     let remote = incoming.remote_address();
     let connection = match incoming.await {
         Ok(connection) => connection,
@@ -454,6 +513,8 @@ async fn serve_connection(shared: Arc<Shared>, incoming: quinn::Incoming, stop: 
             return;
         }
     };
+    // Admitted, refused or silent: the place before the Hello is free again.
+    drop(place);
     match admitted {
         Ok(Some(admitted)) => serve_headset(shared, connection, admitted, stop).await,
         // Refused: already logged and closed.
@@ -504,6 +565,9 @@ async fn admit(shared: &Shared, connection: &quinn::Connection) -> Option<Admitt
                         server_time_ns: shared.clock.now_ns(),
                     })),
                 };
+                // Until now the peer could open no frame stream and send little: open them
+                // before the Welcome, so its first frame finds them.
+                open_windows(shared, connection);
                 if let Err(e) = write_message(&mut send, &welcome).await {
                     info!(%remote, device = %hello.device_id, "headset left before its Welcome: {e}");
                     leave(
@@ -547,6 +611,16 @@ async fn admit(shared: &Shared, connection: &quinn::Connection) -> Option<Admitt
     None
 }
 
+/// The frame streams and receive window of an admitted headset (see `tls::transport_config`
+/// for what a peer gets before its Hello).
+fn open_windows(shared: &Shared, connection: &quinn::Connection) {
+    let limits = &shared.config.limits;
+    let in_flight = u64::from(limits.max_frames_in_flight.max(1));
+    let window = u64::from(limits.max_frame_bytes).saturating_mul(in_flight);
+    connection.set_max_concurrent_uni_streams(VarInt::from_u64(in_flight).unwrap_or(VarInt::MAX));
+    connection.set_receive_window(VarInt::from_u64(window).unwrap_or(VarInt::MAX));
+}
+
 type Refusal = (v1::RefusalReason, String);
 
 /// Checks a Hello and joins its headset: ((session, connection, resumed),
@@ -567,10 +641,10 @@ fn check_hello(
             ),
         ));
     }
-    if hello.device_id.is_empty() {
+    if let Err(e) = surgnav_core::session::check_device_id(&hello.device_id) {
         return Err((
             v1::RefusalReason::BadHello,
-            "surgnav.v1.Hello.device_id: missing (each headset names itself)".to_owned(),
+            format!("surgnav.v1.Hello.device_id: {e}"),
         ));
     }
     let presented = match &shared.config.credentials {
@@ -729,6 +803,10 @@ struct Link {
     slot: Mutex<LatestSlot<Pending>>,
     wake: Notify,
     head_pose: Mutex<Option<HeadPose>>,
+    /// This connection's time base, to refuse capture stamps that cannot be true.
+    capture_clock: Mutex<CaptureClock>,
+    /// Places for this headset's commands that have not been answered yet.
+    commands_in_flight: Arc<Semaphore>,
     large_update_in_flight: AtomicBool,
     reported_malformed_datagram: AtomicBool,
 }
@@ -812,6 +890,8 @@ async fn serve_headset(
         slot: Mutex::new(LatestSlot::new()),
         wake: Notify::new(),
         head_pose: Mutex::new(None),
+        capture_clock: Mutex::new(CaptureClock::new()),
+        commands_in_flight: Arc::new(Semaphore::new(COMMANDS_IN_FLIGHT)),
         large_update_in_flight: AtomicBool::new(false),
         reported_malformed_datagram: AtomicBool::new(false),
     });
@@ -819,6 +899,13 @@ async fn serve_headset(
     readers.spawn(read_control(Arc::clone(&link), recv));
     readers.spawn(accept_frames(Arc::clone(&link)));
     readers.spawn(read_datagrams(Arc::clone(&link)));
+    if let Some(notices) = shared
+        .commands
+        .as_ref()
+        .and_then(|handler| handler.notices(&session_id))
+    {
+        readers.spawn(forward_notices(Arc::clone(&link), notices));
+    }
     let processor = shared.factory.create_in_session(&device_id, &session_id);
     let draining = CancellationToken::new();
     let mut dispatcher = tokio::spawn(dispatch(Arc::clone(&link), processor, draining.clone()));
@@ -888,6 +975,24 @@ async fn serve_headset(
     leave(&shared, &device_id, connection_id, &reason);
 }
 
+/// Gives the headset every notice of its session, on its control stream. Never ends the
+/// connection: a session without notices any more leaves the headset connected.
+async fn forward_notices(
+    link: Arc<Link>,
+    mut notices: tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>,
+) -> End {
+    use tokio::sync::broadcast::error::RecvError;
+    loop {
+        match notices.recv().await {
+            Ok(notice) => link.send_control(Control::Notice((&notice).into())),
+            Err(RecvError::Lagged(missed)) => {
+                warn!(device = %link.device_id, missed, "headset missed session notices: its control queue was full");
+            }
+            Err(RecvError::Closed) => return std::future::pending().await,
+        }
+    }
+}
+
 /// The control stream's only writer. Returns an error when the headset does
 /// not take a message within the frame timeout (it is not reading).
 async fn write_control(
@@ -937,11 +1042,23 @@ async fn read_control(link: Arc<Link>, mut recv: quinn::RecvStream) -> End {
                 message: Some(Control::Command(command)),
             }) => match &link.shared.commands {
                 Some(handler) => {
-                    // A capture takes seconds: answer from its own task.
+                    // A capture takes seconds: answer from its own task, a bounded number of
+                    // them per headset (a headset cannot make the server hold unbounded work).
+                    let Ok(permit) = Arc::clone(&link.commands_in_flight).try_acquire_owned()
+                    else {
+                        link.send_control(Control::Result(v1::CommandResult {
+                            command_id: command.command_id,
+                            outcome: Some(v1::command_result::Outcome::Error(format!(
+                                "{COMMANDS_IN_FLIGHT} commands of this headset are still running: wait for an answer before sending more"
+                            ))),
+                        }));
+                        continue;
+                    };
                     let answer = handler.handle(&link.device_id, &link.session_id, command);
                     let link = Arc::clone(&link);
                     tokio::spawn(async move {
                         let result = answer.await;
+                        drop(permit);
                         link.send_control(Control::Result(result));
                     });
                 }
@@ -1073,6 +1190,16 @@ async fn read_frame(link: Arc<Link>, mut recv: quinn::RecvStream) {
         Ok(frame) => frame,
         Err(e) => return link.refuse_frame(sequence, format!("frame {sequence}: {e}")),
     };
+    // Before the pose stream sees it: one false stamp would refuse every true one after it.
+    let stamped = link
+        .capture_clock
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .check(frame.capture_time_ns, received_ns);
+    if let Err(e) = stamped {
+        warn!(device = %link.device_id, "frame {sequence}: {e}");
+        return link.refuse_frame(sequence, format!("frame {sequence}: {e}"));
+    }
     // Every frame's stamped pose, dropped or not, feeds the device's pose stream.
     link.shared.factory.frame_received(&link.device_id, &frame);
     let intrinsics = match frame

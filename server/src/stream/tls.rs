@@ -4,7 +4,7 @@
 
 use std::fmt;
 use std::fs;
-use std::io::{self, Write};
+use std::io;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -12,6 +12,8 @@ use std::time::Duration;
 
 use rustls::pki_types::{CertificateDer, PrivateKeyDer, PrivatePkcs8KeyDer};
 use surgnav_core::stream::limits::StreamLimits;
+
+use crate::state_dir::{Access, read_secret, write_atomic};
 
 pub use surgnav_proto::quic::{ALPN, Fingerprint};
 
@@ -34,6 +36,8 @@ pub enum IdentityError {
     Io { path: PathBuf, source: io::Error },
     #[error("generating the server certificate: {0}")]
     Generate(#[from] rcgen::Error),
+    #[error("the server's key: {0}")]
+    Secret(#[from] crate::state_dir::SecretError),
     #[error("TLS configuration: {0}")]
     Tls(#[from] rustls::Error),
     #[error("QUIC configuration: {0}")]
@@ -78,21 +82,27 @@ impl ServerIdentity {
             let path = path.to_owned();
             move |source| IdentityError::Io { path, source }
         };
-        match (fs::read(&cert_path), fs::read(&key_path)) {
-            (Ok(cert), Ok(key)) => Ok(Self {
+        let key = read_secret(&key_path)?;
+        match (fs::read(&cert_path), key) {
+            (Ok(cert), Some(key)) => Ok(Self {
                 certificate: CertificateDer::from(cert),
                 key: PrivatePkcs8KeyDer::from(key),
             }),
             (Err(e), _) if e.kind() != io::ErrorKind::NotFound => Err(io_error(&cert_path)(e)),
-            (_, Err(e)) if e.kind() != io::ErrorKind::NotFound => Err(io_error(&key_path)(e)),
-            (Ok(_), Err(e)) => Err(io_error(&key_path)(e)),
-            (Err(e), Ok(_)) => Err(io_error(&cert_path)(e)),
-            (Err(_), Err(_)) => {
+            // The certificate was handed out (headsets pin it) and its key is gone: making a
+            // new pair silently would lock every paired headset out with a pinning error.
+            (Ok(_), None) => Err(io_error(&key_path)(io::Error::new(
+                io::ErrorKind::NotFound,
+                "the key of the certificate beside it is missing: restore it, or delete the certificate to make a new identity (and pair the headsets again)",
+            ))),
+            // Nothing, or a key whose certificate was never written (a crash between the two
+            // writes: the key is written first, and its fingerprint was never shown): new pair.
+            (Err(_), _) => {
                 let identity = Self::generate()?;
                 fs::create_dir_all(state_dir).map_err(io_error(state_dir))?;
-                write_file(&key_path, identity.key.secret_pkcs8_der(), true)
+                write_atomic(&key_path, identity.key.secret_pkcs8_der(), Access::Private)
                     .map_err(io_error(&key_path))?;
-                write_file(&cert_path, identity.certificate.as_ref(), false)
+                write_atomic(&cert_path, identity.certificate.as_ref(), Access::Readable)
                     .map_err(io_error(&cert_path))?;
                 Ok(identity)
             }
@@ -107,15 +117,19 @@ impl ServerIdentity {
         &self.certificate
     }
 
-    /// The same identity for the operator's gRPC service (TLS through
-    /// tonic, which takes PEM).
-    pub fn tonic_identity(&self) -> tonic::transport::Identity {
-        let cert = pem::encode(&pem::Pem::new("CERTIFICATE", self.certificate.to_vec()));
-        let key = pem::encode(&pem::Pem::new(
-            "PRIVATE KEY",
-            self.key.secret_pkcs8_der().to_vec(),
-        ));
-        tonic::transport::Identity::from_pem(cert, key)
+    /// The TLS configuration of the operator's gRPC service: the same certificate as the
+    /// headsets', TLS 1.3 only (ring), ALPN h2.
+    pub fn control_tls_config(&self) -> Result<Arc<rustls::ServerConfig>, IdentityError> {
+        let provider = Arc::new(crypto_provider());
+        let mut tls = rustls::ServerConfig::builder_with_provider(provider)
+            .with_protocol_versions(&[&rustls::version::TLS13])?
+            .with_no_client_auth()
+            .with_single_cert(
+                vec![self.certificate.clone()],
+                PrivateKeyDer::Pkcs8(self.key.clone_key()),
+            )?;
+        tls.alpn_protocols = vec![b"h2".to_vec()];
+        Ok(Arc::new(tls))
     }
 
     /// The quinn server configuration: TLS 1.3 only (ring), ALPN
@@ -149,12 +163,15 @@ fn transport_config(limits: &StreamLimits) -> Result<quinn::TransportConfig, Ide
     let var = |v: u64| quinn::VarInt::from_u64(v).map_err(|e| IdentityError::Quic(e.to_string()));
     let mut transport = quinn::TransportConfig::default();
     let frame = u64::from(limits.max_frame_bytes);
-    let in_flight = u64::from(limits.max_frames_in_flight.max(1));
+    // Before its Hello a peer gets its control stream only, and a connection window just
+    // large enough for the Hello: an unknown peer can make the server buffer no more than that.
+    // Admitted, a headset's frame streams and full window are opened (`open_windows`).
+    let pre_hello_window = u64::from(limits.max_control_message_bytes).saturating_add(64 * 1024);
     transport
         .max_concurrent_bidi_streams(var(1)?)
-        .max_concurrent_uni_streams(var(in_flight)?)
+        .max_concurrent_uni_streams(var(0)?)
         .stream_receive_window(var(frame)?)
-        .receive_window(var(frame.saturating_mul(in_flight))?)
+        .receive_window(var(pre_hello_window)?)
         // Head poses and clock probes: small; a flood beyond this is dropped
         // by quinn, not queued.
         .datagram_receive_buffer_size(Some(256 * 1024))
@@ -194,19 +211,6 @@ pub fn server_endpoint(
     .map_err(bind)
 }
 
-fn write_file(path: &Path, bytes: &[u8], private: bool) -> io::Result<()> {
-    let mut options = fs::OpenOptions::new();
-    options.write(true).create_new(true);
-    #[cfg(unix)]
-    if private {
-        std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
-    }
-    #[cfg(not(unix))]
-    let _ = private;
-    let mut file = options.open(path)?;
-    file.write_all(bytes)
-}
-
 /// rustls with ring. ring has no post-quantum key exchange (hence rustls's
 /// deprecation note); aws-lc-rs has, but needs cmake and a C toolchain the
 /// deployment does not carry. Revisit when ring or rustls offers one.
@@ -235,6 +239,32 @@ mod tests {
                 .mode();
             assert_eq!(mode & 0o777, 0o600);
         }
+    }
+
+    #[test]
+    fn a_key_without_its_certificate_is_replaced_and_a_certificate_without_its_key_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = ServerIdentity::load_or_create(dir.path()).unwrap();
+        // A crash between the key's write and the certificate's: the fingerprint was never
+        // shown, so a new pair is made.
+        fs::remove_file(dir.path().join(CERT_FILE)).unwrap();
+        let second = ServerIdentity::load_or_create(dir.path()).unwrap();
+        assert_ne!(first.fingerprint(), second.fingerprint());
+        assert_eq!(
+            ServerIdentity::load_or_create(dir.path())
+                .unwrap()
+                .fingerprint(),
+            second.fingerprint()
+        );
+        // The certificate headsets pinned without its key: refused, saying what to do.
+        fs::remove_file(dir.path().join(KEY_FILE)).unwrap();
+        let refused = ServerIdentity::load_or_create(dir.path()).unwrap_err();
+        assert!(
+            refused
+                .to_string()
+                .contains("key of the certificate beside it is missing"),
+            "{refused}"
+        );
     }
 
     #[test]

@@ -15,6 +15,45 @@ use crate::camera::Intrinsics;
 /// Version of the device file format.
 pub const DEVICE_FILE_SCHEMA: u32 = 1;
 
+/// Longest device id, in bytes.
+pub const MAX_DEVICE_ID_BYTES: usize = 64;
+
+/// A device id that cannot name a device.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceIdError {
+    #[error("missing (each headset names itself)")]
+    Empty,
+    #[error("{bytes} bytes long, more than {MAX_DEVICE_ID_BYTES}")]
+    TooLong { bytes: usize },
+    #[error("{id:?} holds {found:?}: use letters, digits, '-' and '_' only")]
+    Character { id: String, found: char },
+}
+
+/// Checks a device id: 1 to [`MAX_DEVICE_ID_BYTES`] of `[A-Za-z0-9_-]`.
+///
+/// An id names the device's file (`devices/<id>.json`), its audit entries and its log lines,
+/// and every id a peer invents adds a record: a bounded alphabet and length keep each file
+/// name valid on every filesystem, with nothing to escape, and bound what a peer can make the
+/// server keep.
+pub fn check_device_id(id: &str) -> Result<(), DeviceIdError> {
+    if id.is_empty() {
+        return Err(DeviceIdError::Empty);
+    }
+    if id.len() > MAX_DEVICE_ID_BYTES {
+        return Err(DeviceIdError::TooLong { bytes: id.len() });
+    }
+    match id
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_'))
+    {
+        Some(found) => Err(DeviceIdError::Character {
+            id: id.to_owned(),
+            found,
+        }),
+        None => Ok(()),
+    }
+}
+
 /// One session a device joined.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SessionJoin {
@@ -265,6 +304,35 @@ mod tests {
             let json = serde_json::to_string(&record).unwrap();
             let back: TimeOffsetRecord = serde_json::from_str(&json).unwrap();
             assert_eq!(back, record, "{json}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod device_id_tests {
+    use super::*;
+
+    #[test]
+    fn device_ids_are_short_and_of_a_safe_alphabet() {
+        for good in ["hl2-a", "ML2_03", "sim-0", &"x".repeat(MAX_DEVICE_ID_BYTES)] {
+            assert_eq!(check_device_id(good), Ok(()), "{good}");
+        }
+        assert_eq!(check_device_id(""), Err(DeviceIdError::Empty));
+        assert_eq!(
+            check_device_id(&"x".repeat(MAX_DEVICE_ID_BYTES + 1)),
+            Err(DeviceIdError::TooLong { bytes: 65 })
+        );
+        for (bad, found) in [
+            ("../etc", '.'),
+            ("hl2 a", ' '),
+            ("hl2/a", '/'),
+            ("hé", 'é'),
+            ("a\n", '\n'),
+        ] {
+            assert!(
+                matches!(check_device_id(bad), Err(DeviceIdError::Character { found: f, .. }) if f == found),
+                "{bad:?}"
+            );
         }
     }
 }

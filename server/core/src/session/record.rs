@@ -174,6 +174,14 @@ pub struct VerificationRecord {
     pub completed_unix_ms: u64,
 }
 
+/// What every headset of a session is told unasked, as it happens.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SessionNotice {
+    /// A tool's tip missed a known landmark by more than the tolerance: nobody should trust
+    /// that tool's tip (or the registration it checked) until it is calibrated again.
+    VerificationFailed(VerificationRecord),
+}
+
 /// Everything a session keeps; the session file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionRecord {

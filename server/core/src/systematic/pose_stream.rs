@@ -14,6 +14,10 @@ use thiserror::Error;
 
 use crate::geometry::isometry_is_finite;
 
+/// A sample this far behind the newest one comes from a headset clock that restarted: frames
+/// on one clock arrive out of order by milliseconds, never by this much.
+pub const CLOCK_RESTART_NS: i64 = 10_000_000_000;
+
 /// Why a pose could not be given for a time.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum PoseStreamError {
@@ -67,7 +71,8 @@ impl PoseStream {
         Ok(s)
     }
 
-    /// Appends the newest sample; the oldest is dropped beyond the capacity.
+    /// Appends the newest sample; the oldest is dropped beyond the capacity. A sample more
+    /// than [`CLOCK_RESTART_NS`] behind the newest starts the stream afresh.
     ///
     /// # Errors
     /// [`PoseStreamError::BadSample`] if `time_ns` is not after the newest sample or the pose
@@ -83,11 +88,17 @@ impl PoseStream {
                 reason: "pose not finite",
             });
         }
-        if self.samples.back().is_some_and(|(t, _)| *t >= time_ns) {
-            return Err(PoseStreamError::BadSample {
-                time_ns,
-                reason: "not after the newest sample",
-            });
+        if let Some(&(newest_ns, _)) = self.samples.back() {
+            // Far behind the newest: the headset's clock restarted, and its old samples are on
+            // a time base that no longer exists. Keeping them would refuse every new one.
+            if time_ns < newest_ns.saturating_sub(CLOCK_RESTART_NS) {
+                self.samples.clear();
+            } else if newest_ns >= time_ns {
+                return Err(PoseStreamError::BadSample {
+                    time_ns,
+                    reason: "not after the newest sample",
+                });
+            }
         }
         if self.samples.len() == self.capacity {
             self.samples.pop_front();
@@ -280,6 +291,22 @@ mod tests {
         let truth = pose(0.15);
         assert!((p.translation.vector - truth.translation.vector).norm() < 1e-12);
         assert!(p.rotation.angle_to(&truth.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn a_clock_that_restarts_lower_starts_the_stream_afresh() {
+        let mut s = PoseStream::new(16, 0);
+        let second = 1_000_000_000;
+        s.push(5_000 * second, pose(0.0)).unwrap();
+        s.push(5_000 * second + 33_000_000, pose(0.1)).unwrap();
+        // Out of order by milliseconds: refused, the stream keeps its samples.
+        assert!(s.push(5_000 * second + 20_000_000, pose(0.2)).is_err());
+        assert_eq!(s.len(), 2);
+        // The headset restarted: its clock reads 2 s. Taken, the old time base dropped.
+        s.push(2 * second, pose(0.3)).unwrap();
+        s.push(2 * second + 33_000_000, pose(0.4)).unwrap();
+        assert_eq!(s.len(), 2);
+        assert!(s.interpolate(2 * second + 10_000_000).is_ok());
     }
 
     #[test]
