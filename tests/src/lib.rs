@@ -757,3 +757,4 @@ pub async fn impaired_relay(server: SocketAddr, impairment: Impairment) -> Impai
 
 pub mod operator;
 pub mod peers;
+pub mod untrusted;
