@@ -8,6 +8,7 @@
 #  - the thin headset client, built with its default features, links no
 #    OpenCV and no simulator (the synthetic camera is its feature `sim`);
 #  - the frame-sequence format knows no simulator, no vision and no network;
+#  - the OpenIGTLink codec (surgnav-igtl) does no IO;
 #  - protobuf (`surgnav_proto::v1`) is used only in surgnav-proto and the named
 #    adapters that convert wire <-> domain at a transport (list below), and in
 #    the tests of the wire protocol;
@@ -35,6 +36,7 @@ check surgnav-engine "$io_crates|prost|prost-types|surgnav-proto" "the navigatio
 check surgnav-eval "$io_crates|prost|surgnav-server" "the evaluation drives the engine, not the server"
 check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
 check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
+check surgnav-igtl "$io_crates|prost|surgnav-proto" "the OpenIGTLink codec is IO-free: bytes in, messages out"
 
 # Protobuf only in surgnav-proto and the adapters at a transport: the operator's gRPC
 # service and the session adapter it shares with the headset commands, the QUIC stream
@@ -60,6 +62,6 @@ if ! python3 deploy/module-cycles.py $crate_sources; then
 fi
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; protobuf only in surgnav-proto and the named adapters; surgnav-hmd links no OpenCV; no module cycles"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval, surgnav-sequence and surgnav-igtl are free of IO runtimes and protobuf; protobuf only in surgnav-proto and the named adapters; surgnav-hmd links no OpenCV; no module cycles"
 fi
 exit $status
