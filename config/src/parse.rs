@@ -18,7 +18,7 @@ use crate::mesh::{self, Convention};
 use crate::reader::{Node, Table};
 use crate::schema::{
     Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
-    Landmark, Marker, Material, Model, NudgeLimits, RigidBody, SCHEMA_VERSION, Shaft, Tip,
+    Landmark, Marker, Material, Model, NudgeLimits, OpenIgtlink, RigidBody, SCHEMA_VERSION, Shaft, Tip,
     TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
 };
 
@@ -77,6 +77,7 @@ fn unreachable_application(origin: &Path) -> Application {
         camera_calibration_board: None,
         wearer: WearerPermissions::default(),
         nudge_limits: NudgeLimits::default(),
+        openigtlink: OpenIgtlink::default(),
     }
 }
 
@@ -189,6 +190,11 @@ impl Builder<'_> {
         application.capture = self.capture(root.optional("capture"));
         application.wearer = self.wearer(root.optional("wearer"));
         application.nudge_limits = self.nudge_limits(root.optional("nudge"));
+        application.openigtlink = self.openigtlink(
+            root.optional("openigtlink"),
+            &application.bodies,
+            &application.tools,
+        );
         application.camera_calibration_board =
             self.charuco_board(root.optional("camera_calibration_board"));
         root.finish(&mut self.sink);
@@ -976,6 +982,91 @@ impl Builder<'_> {
         }
         table.finish(sink);
         wearer
+    }
+
+    /// `[openigtlink]`: what OpenIGTLink peers get and may propose. Ids must name a body or
+    /// tool of the file; frame names are ASCII letters and digits without "To" (PLUS reads
+    /// `AToB`).
+    fn openigtlink(
+        &mut self,
+        node: Option<Node<'_, '_>>,
+        bodies: &[RigidBody],
+        tools: &[Tool],
+    ) -> OpenIgtlink {
+        let mut out = OpenIgtlink::default();
+        let Some(mut table) = node.and_then(|n| n.table(&mut self.sink)) else {
+            return out;
+        };
+        let sink = &mut self.sink;
+        let is_body = |id: &str| bodies.iter().any(|b| b.name == id);
+        let is_tool = |id: &str| tools.iter().any(|t| t.name == id);
+        let frame = |sink: &mut Sink<'_>, node: &Node<'_, '_>| -> Option<String> {
+            let name = node.name(sink)?;
+            let problem = if !name.chars().all(|c| c.is_ascii_alphanumeric()) {
+                Some("a frame name is ASCII letters and digits")
+            } else if name.contains("To") {
+                Some("a frame name must not contain \"To\" (PLUS reads transform names as AToB)")
+            } else {
+                None
+            };
+            match problem {
+                Some(problem) => {
+                    sink.error(&node.span(), &node.path, problem);
+                    None
+                }
+                None => Some(name.to_owned()),
+            }
+        };
+        if let Some(v) = table.optional("accept_proposals").and_then(|n| n.boolean(sink)) {
+            out.accept_proposals = v;
+        }
+        if let Some(ids) = table.optional("publish").and_then(|n| n.array(sink)) {
+            let mut publish = Vec::new();
+            for id in &ids {
+                let Some(name) = id.name(sink) else { continue };
+                if is_body(name) || is_tool(name) {
+                    publish.push(name.to_owned());
+                } else {
+                    sink.error(&id.span(), &id.path, format!("no body or tool `{name}` in this file"));
+                }
+            }
+            out.publish = Some(publish);
+        }
+        for (key, id_key, known, slot) in [
+            ("body_frames", "body", &is_body as &dyn Fn(&str) -> bool, &mut out.body_frames),
+            ("tip_frames", "tool", &is_tool, &mut out.tip_frames),
+        ] {
+            let Some(entries) = table.optional(key).and_then(|n| n.array(sink)) else {
+                continue;
+            };
+            for entry in &entries {
+                let Some(mut t) = entry.table(sink) else { continue };
+                let id = t.required(sink, id_key);
+                let name = t.required(sink, "frame");
+                t.finish(sink);
+                let id = id.and_then(|n| {
+                    let v = n.name(sink)?;
+                    if known(v) {
+                        Some(v.to_owned())
+                    } else {
+                        sink.error(&n.span(), &n.path, format!("no {id_key} `{v}` in this file"));
+                        None
+                    }
+                });
+                let name = name.and_then(|n| frame(sink, &n));
+                if let (Some(id), Some(name)) = (id, name) {
+                    slot.push((id, name));
+                }
+            }
+        }
+        if let Some(n) = table.optional("image_frame") {
+            out.image_frame = frame(sink, &n);
+        }
+        if let Some(n) = table.optional("headset_frame") {
+            out.headset_frame = frame(sink, &n);
+        }
+        table.finish(sink);
+        out
     }
 
     /// `[nudge]`: bounds on manual positioning (positive numbers).

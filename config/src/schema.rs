@@ -50,6 +50,30 @@ pub struct Application {
     pub wearer: WearerPermissions,
     /// How far a manual nudge may move the registration (`[nudge]`).
     pub nudge_limits: NudgeLimits,
+    /// What OpenIGTLink peers (3D Slicer) get and may propose (`[openigtlink]`).
+    pub openigtlink: OpenIgtlink,
+}
+
+/// `[openigtlink]`: which bodies and tools are published to OpenIGTLink peers, under which
+/// frame names (PLUS's `AToB` transform names are made of them), and whether what a peer
+/// sends back (POINT lists, a registration) is kept as a proposal for the operator. Where
+/// the server listens or dials is the server's command line, not the application's.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct OpenIgtlink {
+    /// Keep what peers send as proposals (never in force until the operator accepts).
+    /// `false` by default: proposals are dropped with a log line.
+    pub accept_proposals: bool,
+    /// Ids of the bodies and tools published; `None`: all of them.
+    pub publish: Option<Vec<String>>,
+    /// Body id → frame name, replacing the default (`Reference` for the patient reference,
+    /// the id in CamelCase otherwise).
+    pub body_frames: Vec<(String, String)>,
+    /// Tool id → frame name of its tip (default: the id in CamelCase + `Tip`).
+    pub tip_frames: Vec<(String, String)>,
+    /// Frame name of the model's image space (default `Image`).
+    pub image_frame: Option<String>,
+    /// Prefix of the headsets' frames (default `Hmd`: `Hmd1`, `Hmd2`...).
+    pub headset_frame: Option<String>,
 }
 
 /// What the wearer may command from a headset; the operator may do everything. By default

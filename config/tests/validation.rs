@@ -718,3 +718,28 @@ fn rejects_a_wearer_permission_that_is_not_a_boolean_and_an_unknown_one() {
     let last = text.matches("-1").count() - 1;
     check_nth(&text, "-1", last, "nudge.step_mm", "must be > 0");
 }
+
+#[test]
+fn openigtlink_publishes_everything_and_accepts_no_proposals_by_default_and_can_be_set() {
+    let (_dir, origin) = fixture();
+    let app = parse_str(VALID, &origin).unwrap();
+    assert_eq!(app.openigtlink, surgnav_config::OpenIgtlink::default());
+    assert!(!app.openigtlink.accept_proposals && app.openigtlink.publish.is_none());
+    let text = format!(
+        "{VALID}\n[openigtlink]\naccept_proposals = true\npublish = [\"pointer\"]\nbody_frames = [{{ body = \"pointer\", frame = \"Stylus\" }}]\nimage_frame = \"Ct\"\n"
+    );
+    let app = parse_str(&text, &origin).unwrap();
+    assert!(app.openigtlink.accept_proposals);
+    assert_eq!(app.openigtlink.publish, Some(vec!["pointer".to_owned()]));
+    assert_eq!(app.openigtlink.body_frames, [("pointer".to_owned(), "Stylus".to_owned())]);
+    assert_eq!(app.openigtlink.image_frame.as_deref(), Some("Ct"));
+}
+
+#[test]
+fn rejects_openigtlink_frames_with_to_and_ids_that_name_nothing() {
+    let text = format!(
+        "{VALID}\n[openigtlink]\npublish = [\"scalpel\"]\nbody_frames = [{{ body = \"pointer\", frame = \"ToolTop\" }}]\n"
+    );
+    check(&text, "\"scalpel\"", "openigtlink.publish[0]", "no body or tool `scalpel`");
+    check(&text, "\"ToolTop\"", "openigtlink.body_frames[0].frame", "must not contain \"To\"");
+}

@@ -25,6 +25,7 @@ use crate::session::audit::Actor;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
 use crate::session::state::ErrorClass;
 use crate::session::wire::{self, CameraCalibrationWire, PrintScaleWire, TimeOffsetWire, WireStep};
+use crate::session::proposals::{Decision, Proposal, ProposalBook, ProposalContent, ProposalError};
 use crate::session::{SessionError, SessionHub};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;
@@ -38,6 +39,8 @@ pub struct ControlService {
     certificate_sha256: String,
     streaming: Option<StreamHandle>,
     sessions: Option<SessionHub>,
+    /// Proposals from planning peers (OpenIGTLink), decided by the operator.
+    proposals: Option<std::sync::Arc<ProposalBook>>,
     /// Cancelled when the service shuts down: ends the watch streams, so
     /// a watching operator never holds up a graceful shutdown.
     shutdown: tokio_util::sync::CancellationToken,
@@ -45,6 +48,46 @@ pub struct ControlService {
 
 /// Messages queued for a slow watcher before the oldest are skipped.
 const WATCH_QUEUE: usize = 64;
+
+/// A proposal as the operator sees it.
+fn proposal_wire(p: &Proposal) -> v1::Proposal {
+    let (decision, decided_unix_ms) = match p.decision {
+        Decision::Pending => ("pending", 0),
+        Decision::Accepted { unix_ms } => ("accepted", unix_ms),
+        Decision::Rejected { unix_ms } => ("rejected", unix_ms),
+    };
+    v1::Proposal {
+        proposal_id: p.proposal_id.clone(),
+        session_id: p.session_id.clone(),
+        source: p.source.clone(),
+        device_name: p.device_name.clone(),
+        received_unix_ms: p.received_unix_ms,
+        content: Some(match &p.content {
+            ProposalContent::Points(points) => {
+                v1::proposal::Content::Points(v1::ProposedPoints {
+                    points: points
+                        .iter()
+                        .map(|q| v1::ProposedPoint {
+                            name: q.name.clone(),
+                            group: q.group.clone(),
+                            position_mm: Some(v1::Vec3 {
+                                x: q.position_mm[0],
+                                y: q.position_mm[1],
+                                z: q.position_mm[2],
+                            }),
+                            owner: q.owner.clone(),
+                        })
+                        .collect(),
+                })
+            }
+            ProposalContent::Registration { reference_from_image } => {
+                v1::proposal::Content::ReferenceFromImage(reference_from_image.into())
+            }
+        }),
+        decision: decision.to_owned(),
+        decided_unix_ms,
+    }
+}
 
 /// The one place a refusal becomes a gRPC code; the message is the refusal's text.
 fn status(e: SessionError) -> Status {
@@ -75,6 +118,7 @@ impl ControlService {
             certificate_sha256: String::new(),
             streaming: None,
             sessions: None,
+            proposals: None,
             shutdown: tokio_util::sync::CancellationToken::new(),
         }
     }
@@ -83,6 +127,34 @@ impl ControlService {
     pub fn with_sessions(mut self, hub: SessionHub) -> Self {
         self.sessions = Some(hub.acting(Actor::Operator));
         self
+    }
+
+    /// Serves the proposals of `book` (filled by the OpenIGTLink shell).
+    pub fn with_proposals(mut self, book: std::sync::Arc<ProposalBook>) -> Self {
+        self.proposals = Some(book);
+        self
+    }
+
+    fn proposals(&self) -> Result<&ProposalBook, Status> {
+        self.proposals
+            .as_deref()
+            .ok_or_else(|| Status::unavailable("this server takes no proposals (no OpenIGTLink peer is served)"))
+    }
+
+    fn decide_proposal(&self, request: &v1::ProposalRef, accept: bool) -> Result<Response<v1::Proposal>, Status> {
+        let hub = self.sessions()?;
+        let session_id = if request.session_id.is_empty() {
+            hub.default_session().to_owned()
+        } else {
+            request.session_id.clone()
+        };
+        let now_unix_ms = u64::try_from(hub.clock().now_ns() / 1_000_000).unwrap_or(0);
+        match self.proposals()?.decide(hub, &session_id, &request.proposal_id, accept, now_unix_ms) {
+            Ok(p) => Ok(Response::new(proposal_wire(&p))),
+            Err(e @ ProposalError::Unknown { .. }) => Err(Status::not_found(e.to_string())),
+            Err(e @ ProposalError::Decided { .. }) => Err(Status::failed_precondition(e.to_string())),
+            Err(ProposalError::Session(e)) => Err(status(e)),
+        }
     }
 
     fn sessions(&self) -> Result<&SessionHub, Status> {
@@ -424,6 +496,34 @@ impl Control for ControlService {
         Ok(Response::new(v1::AuditTrail {
             entries: entries.iter().map(wire::audit_entry).collect(),
         }))
+    }
+
+    async fn list_proposals(
+        &self,
+        request: Request<v1::ListProposalsRequest>,
+    ) -> Result<Response<v1::ListProposalsResponse>, Status> {
+        let hub = self.sessions()?;
+        let session_id = match request.get_ref().session_id.as_str() {
+            "" => hub.default_session().to_owned(),
+            id => id.to_owned(),
+        };
+        Ok(Response::new(v1::ListProposalsResponse {
+            proposals: self.proposals()?.list(&session_id).iter().map(proposal_wire).collect(),
+        }))
+    }
+
+    async fn accept_proposal(
+        &self,
+        request: Request<v1::ProposalRef>,
+    ) -> Result<Response<v1::Proposal>, Status> {
+        self.decide_proposal(request.get_ref(), true)
+    }
+
+    async fn reject_proposal(
+        &self,
+        request: Request<v1::ProposalRef>,
+    ) -> Result<Response<v1::Proposal>, Status> {
+        self.decide_proposal(request.get_ref(), false)
     }
 
     async fn get_device_record(

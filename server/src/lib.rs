@@ -1,5 +1,6 @@
-//! The edge server's shells: the operator's gRPC control service and the
-//! QUIC headset endpoint. They move bytes and hold connections; every
+//! The edge server's shells: the operator's gRPC control service, the
+//! QUIC headset endpoint and OpenIGTLink for 3D Slicer ([`igtl`]). They
+//! move bytes and hold connections; every
 //! navigation decision is made in the IO-free `surgnav-engine` (over
 //! `surgnav-core` and `surgnav-vision`), and every frame goes through
 //! [`pipeline::Pipeline`] behind [`stream::FrameProcessor`].
@@ -7,6 +8,7 @@
 pub mod auth;
 pub mod control;
 pub mod devices;
+pub mod igtl;
 pub mod json_dir;
 pub mod pipeline;
 pub mod session;

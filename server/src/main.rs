@@ -9,6 +9,8 @@ use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
+use surgnav_server::igtl;
+use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::pipeline::Pipeline;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
@@ -75,6 +77,17 @@ enum Command {
         /// seen for this long (s).
         #[arg(long, default_value_t = SessionConfig::default().wait_timeout_s)]
         step_timeout_s: f64,
+        /// Serve OpenIGTLink (3D Slicer's OpenIGTLinkIF, PLUS clients) on this TCP address,
+        /// e.g. 127.0.0.1:18944 (the port Slicer dials by default). Off unless given.
+        #[arg(long)]
+        igtl_listen: Option<SocketAddr>,
+        /// Dial an OpenIGTLink server (a Slicer connector in server mode), HOST:PORT, and
+        /// dial again whenever the connection drops. Off unless given.
+        #[arg(long)]
+        igtl_connect: Option<String>,
+        /// Most OpenIGTLink transform sends per second to each peer.
+        #[arg(long, default_value_t = 60.0)]
+        igtl_rate_hz: f64,
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
     Sim(Box<surgnav_sim::cli::SimArgs>),
@@ -158,6 +171,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             display_smoothing,
             verification_tolerance_mm,
             step_timeout_s,
+            igtl_listen,
+            igtl_connect,
+            igtl_rate_hz,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -180,6 +196,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     wait_timeout_s: step_timeout_s,
                     ..SessionConfig::default()
                 },
+                igtl_listen,
+                igtl_connect,
+                igtl_rate_hz,
             })
             .map(|()| ExitCode::SUCCESS)
         }
@@ -209,6 +228,9 @@ struct Serve {
     limits: StreamLimits,
     display_smoothing: bool,
     session: SessionConfig,
+    igtl_listen: Option<SocketAddr>,
+    igtl_connect: Option<String>,
+    igtl_rate_hz: f64,
 }
 
 fn serve(args: Serve) -> anyhow::Result<()> {
@@ -241,11 +263,15 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             &stream_config.default_session,
         );
         hub.spawn_ticker(std::time::Duration::from_millis(250));
+        let stop = CancellationToken::new();
+        let proposals = std::sync::Arc::new(ProposalBook::new());
+        let igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
         let streaming = StreamServer::new(stream_config, hub.clone())
             .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
-            .with_sessions(hub);
+            .with_sessions(hub)
+            .with_proposals(proposals);
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
@@ -256,7 +282,6 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             device_token = %device_token.origin(),
             "surgnav-server ready; stop with Ctrl-C"
         );
-        let stop = CancellationToken::new();
         let signal = stop.clone();
         tokio::spawn(async move {
             stop_requested().await;
@@ -274,8 +299,61 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         .await;
         stop.cancel();
         headsets.await.context("headset endpoint")?;
+        for task in igtl {
+            task.await.context("OpenIGTLink")?;
+        }
         control.context("control service")
     })
+}
+
+/// The OpenIGTLink listener and outgoing connection the command line asks for (none by
+/// default), publishing the default session.
+async fn start_igtl(
+    args: &Serve,
+    hub: &SessionHub,
+    proposals: &std::sync::Arc<ProposalBook>,
+    stop: &CancellationToken,
+) -> anyhow::Result<Vec<tokio::task::JoinHandle<()>>> {
+    let mut tasks = Vec::new();
+    if args.igtl_listen.is_none() && args.igtl_connect.is_none() {
+        return Ok(tasks);
+    }
+    let options = igtl::IgtlOptions {
+        rate_hz: args.igtl_rate_hz,
+        ..igtl::IgtlOptions::default()
+    };
+    if let Some(address) = args.igtl_listen {
+        let listener = tokio::net::TcpListener::bind(address)
+            .await
+            .with_context(|| format!("binding the OpenIGTLink listener to {address}"))?;
+        let context = igtl::session_context(hub, proposals.clone(), &options, stop.clone())?;
+        info!(
+            address = %listener.local_addr()?,
+            transforms = ?igtl::application_names(hub.application())?.all(),
+            proposals = context.proposals.is_some(),
+            "OpenIGTLink server ready (3D Slicer: OpenIGTLinkIF, client connector to this port)"
+        );
+        tasks.push(tokio::spawn(igtl::serve(
+            listener,
+            context,
+            igtl::DEFAULT_MAX_CLIENTS,
+            stop.clone(),
+        )));
+    }
+    if let Some(address) = args.igtl_connect.clone() {
+        let options = igtl::IgtlOptions {
+            initial_version: 2,
+            ..options
+        };
+        let context = igtl::session_context(hub, proposals.clone(), &options, stop.clone())?;
+        tasks.push(tokio::spawn(igtl::connect(
+            address,
+            context,
+            std::time::Duration::from_secs(1),
+            stop.clone(),
+        )));
+    }
+    Ok(tasks)
 }
 
 /// Ctrl-C, or SIGTERM (how systemd stops the service). If no handler can be

@@ -115,6 +115,12 @@ pub enum Command {
     },
     /// The session's audit trail: every change, who made it and when, oldest first.
     Audit,
+    /// What planning peers (3D Slicer over OpenIGTLink) proposed: POINT lists and
+    /// registrations, never in force until decided here (each decision is audited).
+    Proposals {
+        #[command(subcommand)]
+        action: ProposalAction,
+    },
     /// What the server keeps for a headset across sessions and restarts: sessions joined,
     /// accepted camera intrinsics and time offset, its latest device steps.
     Device {
@@ -401,6 +407,16 @@ pub enum Axis {
     X,
     Y,
     Z,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ProposalAction {
+    /// Every proposal of the session, oldest first, with its decision.
+    List,
+    /// Accept a pending proposal.
+    Accept { id: String },
+    /// Reject a pending proposal.
+    Reject { id: String },
 }
 
 #[derive(Debug, Subcommand)]

@@ -29,7 +29,8 @@ use tonic::{Code, Request, Status, Streaming};
 pub mod answers;
 
 pub use answers::{
-    ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ServerInfo,
+    ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ProposalInfo,
+    ServerInfo,
     SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
 };
 
@@ -774,6 +775,34 @@ impl Client {
         });
         let trail = self.inner.get_audit(request).await?.into_inner();
         Ok(trail.entries.iter().map(AuditEntry::from).collect())
+    }
+
+    /// Proposals from planning peers (OpenIGTLink), oldest first.
+    pub async fn list_proposals(&mut self, session_id: &str) -> Result<Vec<ProposalInfo>, ClientError> {
+        let request = self.request(v1::ListProposalsRequest {
+            session_id: session_id.to_owned(),
+        });
+        let list = self.inner.list_proposals(request).await?.into_inner();
+        Ok(list.proposals.iter().map(ProposalInfo::from).collect())
+    }
+
+    /// Accepts (`accept`) or rejects a pending proposal; the server audits the decision.
+    pub async fn decide_proposal(
+        &mut self,
+        session_id: &str,
+        proposal_id: &str,
+        accept: bool,
+    ) -> Result<ProposalInfo, ClientError> {
+        let request = self.request(v1::ProposalRef {
+            session_id: session_id.to_owned(),
+            proposal_id: proposal_id.to_owned(),
+        });
+        let proposal = if accept {
+            self.inner.accept_proposal(request).await?
+        } else {
+            self.inner.reject_proposal(request).await?
+        };
+        Ok(ProposalInfo::from(&proposal.into_inner()))
     }
 
     pub async fn load_session(&mut self, session_id: &str) -> Result<SessionSnapshot, ClientError> {

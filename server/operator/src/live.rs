@@ -10,7 +10,7 @@ use surgnav_core::session::{
 };
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
-    PrintScaleAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
+    PrintScaleAction, ProposalAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
     WatchArgs,
 };
 use surgnav_operator::client::{
@@ -20,7 +20,7 @@ use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
 use surgnav_operator::report::{
-    AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport,
+    AuditReport, CalibrationReport, ProposalsReport, DevicesReport, LandmarkReport, ProgressReport,
     RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
     TrackingLine, UndoReport, VerificationReport,
 };
@@ -100,6 +100,19 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
         Command::Audit => {
             let entries = client.audit(&session_id).await?;
             print(json, &AuditReport::from(&entries[..]), AuditReport::to_text);
+        }
+        Command::Proposals { action } => {
+            let proposals = match action {
+                ProposalAction::List => client.list_proposals(&session_id).await?,
+                ProposalAction::Accept { id } => {
+                    vec![client.decide_proposal(&session_id, id, true).await?]
+                }
+                ProposalAction::Reject { id } => {
+                    vec![client.decide_proposal(&session_id, id, false).await?]
+                }
+            };
+            let report = ProposalsReport::from(&proposals[..]);
+            print(json, &report, ProposalsReport::to_text);
         }
         Command::Device { device } => {
             let record = client.get_device_record(device).await?;

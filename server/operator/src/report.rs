@@ -1496,6 +1496,77 @@ mod tests {
     }
 }
 
+// ---------------------------------------------------------------- proposals
+
+/// Proposals from planning peers, oldest first.
+#[derive(Debug, Serialize)]
+pub struct ProposalsReport {
+    pub proposals: Vec<ProposalLine>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ProposalLine {
+    pub proposal_id: String,
+    pub decision: String,
+    pub kind: String,
+    pub source: String,
+    pub device_name: String,
+    pub received_unix_ms: u64,
+    pub points: Vec<(String, [f64; 3])>,
+    pub reference_from_image: Option<Vec<f64>>,
+}
+
+impl From<&[crate::client::ProposalInfo]> for ProposalsReport {
+    fn from(proposals: &[crate::client::ProposalInfo]) -> Self {
+        Self {
+            proposals: proposals
+                .iter()
+                .map(|p| ProposalLine {
+                    proposal_id: p.proposal_id.clone(),
+                    decision: p.decision.clone(),
+                    kind: p.kind.clone(),
+                    source: p.source.clone(),
+                    device_name: p.device_name.clone(),
+                    received_unix_ms: p.received_unix_ms,
+                    points: p.points.clone(),
+                    reference_from_image: p.reference_from_image.clone(),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl ProposalsReport {
+    pub fn to_text(&self) -> String {
+        if self.proposals.is_empty() {
+            return "no proposals\n".to_owned();
+        }
+        let mut out = String::new();
+        for p in &self.proposals {
+            let _ = writeln!(
+                out,
+                "{}  {:<8}  {} {:?} from {}, {}",
+                p.proposal_id,
+                p.decision,
+                p.kind,
+                p.device_name,
+                p.source,
+                utc(p.received_unix_ms)
+            );
+            for (name, [x, y, z]) in &p.points {
+                let _ = writeln!(out, "    {name:<24} {x:9.2} {y:9.2} {z:9.2} mm");
+            }
+            if let Some(m) = &p.reference_from_image {
+                for row in m.chunks(4) {
+                    let cells: Vec<String> = row.iter().map(|v| format!("{v:10.4}")).collect();
+                    let _ = writeln!(out, "    {}", cells.join(" "));
+                }
+            }
+        }
+        out
+    }
+}
+
 // ---------------------------------------------------------------- audit
 
 /// A session's audit trail, oldest first.

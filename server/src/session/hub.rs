@@ -918,6 +918,15 @@ impl SessionHub {
     ) -> Result<broadcast::Receiver<(String, TrackingUpdate)>, SessionError> {
         Ok(self.session(session_id)?.updates.subscribe())
     }
+
+    /// Records a decision taken outside the session's state (a proposal from a planning
+    /// peer accepted or rejected) in the session's audit trail, as this handle's actor.
+    pub fn audit_decision(&self, session_id: &str, action: String) -> Result<(), SessionError> {
+        let cell = self.session(session_id)?;
+        let digest = record_digest(cell.state().record());
+        cell.audit(self.actor.clone(), action, digest.clone(), digest);
+        Ok(())
+    }
 }
 
 /// A headset's processor: the pipeline, kept in step with the session.

@@ -13,6 +13,7 @@ pub mod case;
 mod device_calls;
 pub mod device_hub;
 pub mod hub;
+pub mod proposals;
 pub mod store;
 pub mod wire;
 

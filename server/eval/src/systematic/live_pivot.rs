@@ -59,6 +59,7 @@ pub fn bench_application(bodies: &[surgnav_config::RigidBody]) -> Application {
         camera_calibration_board: None,
         wearer: surgnav_config::WearerPermissions::default(),
         nudge_limits: surgnav_config::NudgeLimits::default(),
+        openigtlink: surgnav_config::OpenIgtlink::default(),
     }
 }
 

@@ -278,6 +278,55 @@ impl From<&v1::AuditEntry> for AuditEntry {
     }
 }
 
+/// A proposal from a planning peer, as the operator lists it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProposalInfo {
+    pub proposal_id: String,
+    pub source: String,
+    pub device_name: String,
+    pub received_unix_ms: u64,
+    /// `points` or `registration`.
+    pub kind: String,
+    /// (name, position mm) of a point list.
+    pub points: Vec<(String, [f64; 3])>,
+    /// Row-major 4x4 of a proposed registration (`reference_from_image`).
+    pub reference_from_image: Option<Vec<f64>>,
+    /// `pending`, `accepted` or `rejected`.
+    pub decision: String,
+}
+
+impl From<&v1::Proposal> for ProposalInfo {
+    fn from(w: &v1::Proposal) -> Self {
+        let (kind, points, reference_from_image) = match &w.content {
+            Some(v1::proposal::Content::Points(list)) => (
+                "points",
+                list.points
+                    .iter()
+                    .map(|p| {
+                        let v = p.position_mm.clone().unwrap_or_default();
+                        (p.name.clone(), [v.x, v.y, v.z])
+                    })
+                    .collect(),
+                None,
+            ),
+            Some(v1::proposal::Content::ReferenceFromImage(t)) => {
+                ("registration", Vec::new(), Some(t.row_major.clone()))
+            }
+            None => ("empty", Vec::new(), None),
+        };
+        Self {
+            proposal_id: w.proposal_id.clone(),
+            source: w.source.clone(),
+            device_name: w.device_name.clone(),
+            received_unix_ms: w.received_unix_ms,
+            kind: kind.to_owned(),
+            points,
+            reference_from_image,
+            decision: w.decision.clone(),
+        }
+    }
+}
+
 fn all<'a, W: 'a, D>(items: &'a [W]) -> Result<Vec<D>, ConversionError>
 where
     D: TryFrom<&'a W, Error = ConversionError>,
