@@ -327,9 +327,16 @@ async fn start_igtl(
             .await
             .with_context(|| format!("binding the OpenIGTLink listener to {address}"))?;
         let context = igtl::session_context(hub, proposals.clone(), &options, stop.clone())?;
+        let names = igtl::application_names(hub.application())?;
+        if !names.left_out.is_empty() {
+            tracing::warn!(
+                left_out = ?names.left_out,
+                "OpenIGTLink: these default names do not fit 20 bytes and are not published; name their frames in the application's [openigtlink] table"
+            );
+        }
         info!(
             address = %listener.local_addr()?,
-            transforms = ?igtl::application_names(hub.application())?.all(),
+            transforms = ?names.all(),
             proposals = context.proposals.is_some(),
             "OpenIGTLink server ready (3D Slicer: OpenIGTLinkIF, client connector to this port)"
         );

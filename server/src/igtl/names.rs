@@ -72,6 +72,10 @@ pub struct Names {
     pub image_to_reference: String,
     /// Prefix of the headsets' frames (`Hmd` → `ReferenceToHmd1`).
     pub headset_prefix: String,
+    /// Transforms left out because their default name does not fit 20 bytes (rename their
+    /// frames in `[openigtlink]` to publish them); a configured name that does not fit is
+    /// an error instead.
+    pub left_out: Vec<String>,
 }
 
 /// `pointer_80` → `Pointer80`, `patient-ref` → `PatientRef`.
@@ -135,6 +139,7 @@ impl Names {
         check_frame(&format!("body {}", reference.name), &reference_frame)?;
         let mut body_frames = BTreeMap::new();
         let mut bodies = Vec::new();
+        let mut left_out = Vec::new();
         for body in &application.bodies {
             if body.name == reference.name {
                 continue;
@@ -143,11 +148,16 @@ impl Names {
             check_frame(&format!("body {}", body.name), &frame)?;
             body_frames.insert(body.name.clone(), frame.clone());
             if published(&body.name) {
-                bodies.push(BodyName {
-                    body_id: body.name.clone(),
-                    to_reference: transform_name(&frame, &reference_frame)?,
-                    frame,
-                });
+                let configured = frames.bodies.contains_key(&body.name);
+                match transform_name(&frame, &reference_frame) {
+                    Ok(to_reference) => bodies.push(BodyName {
+                        body_id: body.name.clone(),
+                        to_reference,
+                        frame,
+                    }),
+                    Err(NameError::TooLong { name, .. }) if !configured => left_out.push(name),
+                    Err(e) => return Err(e),
+                }
             }
         }
         let mut tools = Vec::new();
@@ -165,12 +175,25 @@ impl Names {
                 .get(&tool.body)
                 .cloned()
                 .unwrap_or_else(|| reference_frame.clone());
-            tools.push(ToolName {
-                tool_id: tool.name.clone(),
-                body_id: tool.body.clone(),
-                tip_to_reference: transform_name(&tip, &reference_frame)?,
-                tip_to_body: transform_name(&tip, &body_frame)?,
-            });
+            let configured = frames.tips.contains_key(&tool.name)
+                || frames.bodies.contains_key(&tool.body);
+            match (
+                transform_name(&tip, &reference_frame),
+                transform_name(&tip, &body_frame),
+            ) {
+                (Ok(tip_to_reference), Ok(tip_to_body)) => tools.push(ToolName {
+                    tool_id: tool.name.clone(),
+                    body_id: tool.body.clone(),
+                    tip_to_reference,
+                    tip_to_body,
+                }),
+                (Err(NameError::TooLong { name, .. }), _) | (_, Err(NameError::TooLong { name, .. }))
+                    if !configured =>
+                {
+                    left_out.push(name);
+                }
+                (Err(e), _) | (_, Err(e)) => return Err(e),
+            }
         }
         let image = frames.image.clone().unwrap_or_else(|| "Image".to_owned());
         check_frame("the model's image space", &image)?;
@@ -185,6 +208,7 @@ impl Names {
             bodies,
             tools,
             headset_prefix,
+            left_out,
         })
     }
 
@@ -261,6 +285,16 @@ mod tests {
             Err(NameError::TooLong { .. })
         ));
         assert!(matches!(renamed("pointer", "Stylus"), Ok(n) if n.tools[0].tip_to_body == "PointerTipToStylus"));
+    }
+
+    #[test]
+    fn default_names_over_20_bytes_are_left_out_and_named() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/ventricular_catheter.toml");
+        let app = surgnav_config::load(std::path::Path::new(path)).unwrap();
+        let names = Names::new(&app, &FrameNames::default(), None).unwrap();
+        assert!(names.left_out.contains(&"TableReferenceToReference".to_owned()), "{:?}", names.left_out);
+        assert!(names.all().contains(&"Pointer80ToReference".to_owned()));
+        assert!(names.all().iter().all(|n| n.len() <= 20));
     }
 
     #[test]
