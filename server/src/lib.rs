@@ -7,6 +7,7 @@
 
 pub mod auth;
 pub mod control;
+pub mod credentials;
 pub mod devices;
 pub mod igtl;
 pub mod json_dir;
