@@ -78,9 +78,11 @@ enum Command {
         /// seen for this long (s).
         #[arg(long, default_value_t = SessionConfig::default().wait_timeout_s)]
         step_timeout_s: f64,
-        /// Serve OpenIGTLink (3D Slicer's OpenIGTLinkIF, PLUS clients) on this TCP address,
-        /// e.g. 127.0.0.1:18944 (the port Slicer dials by default). Off unless given.
-        #[arg(long)]
+        /// Serve OpenIGTLink (3D Slicer's OpenIGTLinkIF, PLUS clients) on this TCP address;
+        /// `--igtl-listen` alone: 127.0.0.1:18944 (the port Slicer dials by default). Off
+        /// unless given. What is published, under which names, and whether proposals are
+        /// kept is the application file's `[openigtlink]` table.
+        #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:18944")]
         igtl_listen: Option<SocketAddr>,
         /// Dial an OpenIGTLink server (a Slicer connector in server mode), HOST:PORT, and
         /// dial again whenever the connection drops. Off unless given.
@@ -89,6 +91,17 @@ enum Command {
         /// Most OpenIGTLink transform sends per second to each peer.
         #[arg(long, default_value_t = 60.0)]
         igtl_rate_hz: f64,
+        /// Serve one headset's camera frames as OpenIGTLink IMAGE (grey, 8 bit) on this TCP
+        /// address; `--igtl-image-listen` alone: 127.0.0.1:18945 (PLUS's video port). Needs
+        /// `--igtl-image-device`. Off unless given.
+        #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:18945", requires = "igtl_image_device")]
+        igtl_image_listen: Option<SocketAddr>,
+        /// The headset (device id) whose camera frames `--igtl-image-listen` serves.
+        #[arg(long)]
+        igtl_image_device: Option<String>,
+        /// Most IMAGE messages per second to each peer.
+        #[arg(long, default_value_t = 10.0)]
+        igtl_image_rate_hz: f64,
         /// Admit paired headsets only (`surgnav-server pair`): the shared device token
         /// then admits no one.
         #[arg(long)]
@@ -195,6 +208,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             igtl_listen,
             igtl_connect,
             igtl_rate_hz,
+            igtl_image_listen,
+            igtl_image_device,
+            igtl_image_rate_hz,
             require_paired,
         } => {
             let limits = StreamLimits {
@@ -222,6 +238,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 igtl_listen,
                 igtl_connect,
                 igtl_rate_hz,
+                igtl_image: igtl_image_listen.zip(igtl_image_device),
+                igtl_image_rate_hz,
             })
             .map(|()| ExitCode::SUCCESS)
         }
@@ -307,6 +325,9 @@ struct Serve {
     igtl_listen: Option<SocketAddr>,
     igtl_connect: Option<String>,
     igtl_rate_hz: f64,
+    /// Where to serve IMAGE, and of which headset.
+    igtl_image: Option<(SocketAddr, String)>,
+    igtl_image_rate_hz: f64,
 }
 
 fn serve(args: Serve) -> anyhow::Result<()> {
@@ -345,9 +366,16 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         hub.spawn_ticker(std::time::Duration::from_millis(250));
         let stop = CancellationToken::new();
         let proposals = std::sync::Arc::new(ProposalBook::new());
-        let igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
-        let streaming = StreamServer::new(stream_config, hub.clone())
-            .with_commands(std::sync::Arc::new(hub.clone()));
+        let mut igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
+        let streaming = match &args.igtl_image {
+            Some((address, device_id)) => {
+                let (tap, frames) = igtl::image::ImageTap::new(hub.clone(), device_id.clone());
+                igtl.push(start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?);
+                StreamServer::new(stream_config, tap)
+            }
+            None => StreamServer::new(stream_config, hub.clone()),
+        }
+        .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
             .with_sessions(hub)
@@ -441,6 +469,57 @@ async fn start_igtl(
         )));
     }
     Ok(tasks)
+}
+
+/// The OpenIGTLink IMAGE listener: `device_id`'s camera frames, at most
+/// `--igtl-image-rate-hz` to each client.
+async fn start_igtl_images(
+    address: SocketAddr,
+    device_id: &str,
+    frames: tokio::sync::watch::Receiver<Option<surgnav_core::frame::CameraFrame>>,
+    args: &Serve,
+    hub: &SessionHub,
+    stop: &CancellationToken,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let rate_hz = args.igtl_image_rate_hz;
+    anyhow::ensure!(
+        rate_hz.is_finite() && rate_hz > 0.0,
+        "--igtl-image-rate-hz {rate_hz}: must be a positive number"
+    );
+    let min_interval = std::time::Duration::from_secs_f64(1.0 / rate_hz);
+    let listener = tokio::net::TcpListener::bind(address)
+        .await
+        .with_context(|| format!("binding the OpenIGTLink image listener to {address}"))?;
+    let published = igtl::image::spawn_image_publisher(
+        frames,
+        igtl::image::DEVICE_NAME.to_owned(),
+        min_interval,
+        stop.clone(),
+    );
+    let context = std::sync::Arc::new(igtl::PeerContext {
+        session_id: hub.default_session().to_owned(),
+        published,
+        proposals: None,
+        registration_name: String::new(),
+        min_interval,
+        write_timeout: igtl::DEFAULT_WRITE_TIMEOUT,
+        max_body_bytes: igtl::DEFAULT_MAX_BODY_BYTES,
+        initial_version: 1,
+        clock: hub.clock(),
+    });
+    info!(
+        address = %listener.local_addr()?,
+        headset = device_id,
+        image = igtl::image::DEVICE_NAME,
+        rate_hz,
+        "OpenIGTLink image server ready"
+    );
+    Ok(tokio::spawn(igtl::serve(
+        listener,
+        context,
+        igtl::DEFAULT_MAX_CLIENTS,
+        stop.clone(),
+    )))
 }
 
 /// Ctrl-C, or SIGTERM (how systemd stops the service). If no handler can be

@@ -11,6 +11,7 @@
 //!   diameter f32, owner char[20].
 //! - IMAGE: a 72-byte image header (version, components, scalar type, endianness, RAS/LPS,
 //!   size u16[3], matrix f32[12], sub-volume offset and size u16[3]) and the pixels.
+//! - COMMAND and RTS_COMMAND: id u32, name char[32], encoding u16, length u32, the text.
 //! - Queries: `GET_`, `STT_`, `STP_` and the reply `RTS_`, followed by a type name the
 //!   12-byte field may shorten (`GET_TRANS` for TRANSFORM); bodies are type-specific
 //!   (mostly empty; an `RTS_` a u8 status) and kept as bytes.
@@ -309,6 +310,54 @@ impl Text {
         let len = reader.u16("length")?;
         let text = reader.take(usize::from(len), "string")?;
         Ok(Self {
+            encoding,
+            text: String::from_utf8_lossy(text).into_owned(),
+        })
+    }
+}
+
+/// A COMMAND (protocol v3; its reply is `RTS_COMMAND` with the same id and name): id u32,
+/// name char[32], encoding u16, length u32, then the command, an XML element for PLUS
+/// (`<Command Name="GetTransform" …/>`). `igtl_command.h`: `IGTL_COMMAND_HEADER_SIZE 42`
+/// (its `IGTL_COMMAND_NAME_SIZE 128` is not the field's size; the struct's 32 is).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Command {
+    pub command_id: u32,
+    /// At most 32 bytes.
+    pub name: String,
+    pub encoding: u16,
+    pub text: String,
+}
+
+impl Command {
+    const NAME_SIZE: usize = 32;
+
+    pub(crate) fn write(&self, out: &mut Vec<u8>) -> Result<(), EncodeError> {
+        let bytes = self.text.as_bytes();
+        let len = u32::try_from(bytes.len()).map_err(|_| EncodeError::TooLong {
+            field: "command",
+            value: self.text.chars().take(40).collect(),
+            len: bytes.len(),
+            max: u32::MAX as usize,
+        })?;
+        out.extend_from_slice(&self.command_id.to_be_bytes());
+        name_field(out, Self::NAME_SIZE, "command name", &self.name)?;
+        out.extend_from_slice(&self.encoding.to_be_bytes());
+        out.extend_from_slice(&len.to_be_bytes());
+        out.extend_from_slice(bytes);
+        Ok(())
+    }
+
+    pub(crate) fn read(body: &[u8]) -> Result<Self, BodyFault> {
+        let mut reader = Reader::new(body);
+        let command_id = reader.u32("command id")?;
+        let name = get_name(reader.take(Self::NAME_SIZE, "command name")?);
+        let encoding = reader.u16("command encoding")?;
+        let len = reader.u32("command length")?;
+        let text = reader.take(len as usize, "command")?;
+        Ok(Self {
+            command_id,
+            name,
             encoding,
             text: String::from_utf8_lossy(text).into_owned(),
         })

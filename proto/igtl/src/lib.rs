@@ -6,7 +6,7 @@
 //! - [`crc`]: CRC-64 ECMA-182 over the body.
 //! - [`message`]: v2's extended header and metadata, and [`Message::encode`] /
 //!   [`Message::decode`].
-//! - [`content`]: TRANSFORM, STATUS, STRING, POINT, IMAGE and the query forms; any other
+//! - [`content`]: TRANSFORM, STATUS, STRING, POINT, IMAGE, COMMAND and the query forms; any other
 //!   type is kept as [`Content::Unknown`], skipped by its body size.
 //! - [`decoder`]: a streaming [`Decoder`] with a body-size limit.
 //!
@@ -24,7 +24,7 @@ pub mod error;
 pub mod header;
 pub mod message;
 
-pub use content::{Image, NotRigid, Point, QueryKind, Status, Text, Transform};
+pub use content::{Command, Image, NotRigid, Point, QueryKind, Status, Text, Transform};
 pub use decoder::{DEFAULT_MAX_BODY_BYTES, Decoder};
 pub use error::{DecodeError, EncodeError};
 pub use header::{DEVICE_NAME_SIZE, HEADER_SIZE, Header, Timestamp};

@@ -10,7 +10,7 @@
 //! keeps them sorted by key, as the C++ library's `std::map` writes them.
 
 use crate::content::{
-    BodyFault, ENCODING_US_ASCII, Image, Point, QueryKind, Reader, Status, Text, Transform,
+    BodyFault, Command, ENCODING_US_ASCII, Image, Point, QueryKind, Reader, Status, Text, Transform,
 };
 use crate::crc::crc64;
 use crate::error::{DecodeError, EncodeError};
@@ -36,6 +36,10 @@ pub enum Content {
     String(Text),
     Point(Vec<Point>),
     Image(Image),
+    /// A COMMAND (PLUS's commands in protocol v3).
+    Command(Command),
+    /// `RTS_COMMAND`: the reply to a COMMAND, same id and name.
+    CommandReply(Command),
     /// `GET_`, `STT_`, `STP_` or `RTS_` of `of` (as written: `TRANS` for TRANSFORM); the
     /// body is type-specific and kept as it came.
     Query {
@@ -43,7 +47,7 @@ pub enum Content {
         of: String,
         body: Vec<u8>,
     },
-    /// A type this codec does not read (PLUS's `CLIENTINFO`, `POSITION`, `COMMAND`...): its
+    /// A type this codec does not read (PLUS's `CLIENTINFO`, `POSITION`...): its
     /// body, skipped by its size.
     Unknown {
         type_name: String,
@@ -60,6 +64,8 @@ impl Content {
             Self::String(_) => "STRING".into(),
             Self::Point(_) => "POINT".into(),
             Self::Image(_) => "IMAGE".into(),
+            Self::Command(_) => "COMMAND".into(),
+            Self::CommandReply(_) => "RTS_COMMAND".into(),
             Self::Query { kind, of, .. } => format!("{}{of}", kind.prefix()),
             Self::Unknown { type_name, .. } => type_name.clone(),
         }
@@ -76,6 +82,7 @@ impl Content {
                 }
             }
             Self::Image(image) => image.write(out, device_name)?,
+            Self::Command(c) | Self::CommandReply(c) => c.write(out)?,
             Self::Query { body, .. } | Self::Unknown { body, .. } => out.extend_from_slice(body),
         }
         Ok(())
@@ -88,6 +95,8 @@ impl Content {
             "STRING" => Self::String(Text::read(body)?),
             "POINT" => Self::Point(Point::read_list(body)?),
             "IMAGE" => Self::Image(Image::read(body)?),
+            "COMMAND" => Self::Command(Command::read(body)?),
+            "RTS_COMMAND" => Self::CommandReply(Command::read(body)?),
             other => match QueryKind::parse(other) {
                 Some((kind, of)) => Self::Query {
                     kind,

@@ -6,7 +6,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use surgnav_igtl::content::{scalar_type, status_code};
 use surgnav_igtl::{
-    Content, DecodeError, Decoder, HEADER_SIZE, Image, Message, Point, QueryKind, Status, Text,
+    Command, Content, DecodeError, Decoder, HEADER_SIZE, Image, Message, Point, QueryKind, Status, Text,
     Timestamp, Transform,
 };
 
@@ -76,7 +76,47 @@ fn examples() -> Vec<Content> {
             type_name: "CLIENTINFO".into(),
             body: b"<ClientInfo/>".to_vec(),
         },
+        Content::Command(Command {
+            command_id: 7,
+            name: "GetTransform".into(),
+            encoding: 3,
+            text: r#"<Command Name="GetTransform" TransformName="StylusTipToStylus"/>"#.into(),
+        }),
+        Content::CommandReply(Command {
+            command_id: 7,
+            name: "GetTransform".into(),
+            encoding: 106,
+            text: r#"<CommandReply Status="SUCCESS" Message="1 0 0 0"/>"#.into(),
+        }),
     ]
+}
+
+#[test]
+fn a_command_is_laid_out_as_the_reference_librarys_42_byte_command_header() {
+    let command = Command {
+        command_id: 0x0102_0304,
+        name: "Start".into(),
+        encoding: 3,
+        text: "<x/>".into(),
+    };
+    let bytes = Message::new("CMD", Content::Command(command)).encode().unwrap();
+    let body = &bytes[HEADER_SIZE..];
+    assert_eq!(body.len(), 42 + 4);
+    assert_eq!(&bytes[2..9], b"COMMAND");
+    assert_eq!(&body[..4], [1, 2, 3, 4]);
+    assert_eq!(&body[4..9], b"Start");
+    assert!(body[9..36].iter().all(|&b| b == 0), "name padded to 32 bytes");
+    assert_eq!(&body[36..42], [0, 3, 0, 0, 0, 4]);
+    assert_eq!(&body[42..], b"<x/>");
+    let reply = Message::new("CMD", Content::CommandReply(Command {
+        command_id: 1,
+        name: String::new(),
+        encoding: 3,
+        text: String::new(),
+    }))
+    .encode()
+    .unwrap();
+    assert_eq!(&reply[2..13], b"RTS_COMMAND");
 }
 
 fn messages() -> Vec<Message> {

@@ -1,9 +1,13 @@
-//! PLUS's legacy command channel over STRING: a STRING named `CMD_<uid>` carries
-//! `<Command Name="…" …/>`; the reply is a STRING named `ACK_<uid>` carrying
-//! `<CommandReply Status="SUCCESS|FAIL" Message="…"/>` (PLUS `docs/PlusServerCommands.md`).
+//! PLUS's command channel: the legacy form, a STRING named `CMD_<uid>` carrying
+//! `<Command Name="…" …/>` answered by a STRING named `ACK_<uid>` carrying
+//! `<CommandReply Status="SUCCESS|FAIL" Message="…"/>`, and protocol v3's COMMAND answered
+//! by an RTS_COMMAND with the same id and name and the same reply text (PLUS
+//! `docs/PlusServerCommands.md`).
 //! The commands surgnav answers: `RequestChannelIds`, `RequestDeviceIds` (the transform
 //! names published) and `GetTransform` (`TransformName`; the reply's `Message` holds the
 //! 16 numbers of the 4×4 matrix, row by row, as PLUS's `UpdateTransform` takes them).
+//! Any other command (PLUS's `StartRecording`, `StopRecording`, `UpdateTransform`...) is
+//! answered `FAIL` with the reason: recording and writing transforms are not served here.
 //! Pure: the caller gives it the current transforms.
 
 use super::table::Entry;

@@ -5,6 +5,7 @@
 //!   default) where every client gets the session's transforms.
 //! - Client mode ([`connect`]): surgnav dials a Slicer whose connector runs as a server, and
 //!   dials again when the connection drops.
+//! - Images ([`image`]): one headset's camera frames as IMAGE, on a listener of their own.
 //!
 //! Both send the same TRANSFORMs, named PLUS's way ([`names`]): `PointerToReference`,
 //! `PointerTipToReference`, `PointerTipToPointer` (the tip calibration), `ImageToReference`
@@ -16,6 +17,7 @@
 //! ([`commands`]). The bytes are the IO-free codec `surgnav-igtl`'s.
 
 pub mod commands;
+pub mod image;
 pub mod names;
 pub mod peer;
 pub mod publish;

@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU16, Ordering};
 use std::time::Duration;
 
-use surgnav_igtl::content::{queried_type, status_code};
-use surgnav_igtl::{Content, DecodeError, Decoder, Message, QueryKind, Status, Text};
+use surgnav_igtl::content::{ENCODING_UTF8, queried_type, status_code};
+use surgnav_igtl::{Command, Content, DecodeError, Decoder, Message, QueryKind, Status, Text};
 use surgnav_proto::clock::UnixClock;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -246,6 +246,24 @@ fn handle(
                 Vec::new()
             }
         },
+        Content::Command(command) => {
+            let published = Arc::clone(&context.published.borrow());
+            let answer = commands::answer(&command.text, &published.entries);
+            info!(peer = label, command = %command.text, "COMMAND answered: {answer}");
+            vec![Message::new(
+                device,
+                Content::CommandReply(Command {
+                    command_id: command.command_id,
+                    name: command.name,
+                    encoding: ENCODING_UTF8,
+                    text: answer,
+                }),
+            )]
+        }
+        Content::CommandReply(reply) => {
+            debug!(peer = label, id = reply.command_id, "RTS_COMMAND from the peer ignored: surgnav sends no commands");
+            Vec::new()
+        }
         Content::Point(points) => {
             let content = ProposalContent::Points(
                 points
