@@ -18,7 +18,7 @@ use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::source::CapturedFrame;
 use surgnav_hmd::source::surgnav_sim::camera::CameraPreset;
 use surgnav_hmd::source::surgnav_sim::{ScenarioKind, ScenarioSettings, SimSettings, Simulator};
-use surgnav_igtl::{Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind};
+use surgnav_igtl::{Command, Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind};
 use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
 use surgnav_server::control::ControlService;
@@ -29,7 +29,7 @@ use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::operator::{authorised, start_control, start_with_sessions};
 use surgnav_tests::peers::peers_python;
-use surgnav_tests::{WAIT, config, endpoint};
+use surgnav_tests::{WAIT, config, echo, endpoint, send_when_possible, start};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{broadcast, watch};
@@ -395,20 +395,24 @@ async fn pyigtl_clients_receive_the_transforms_the_grpc_api_reports_and_propose_
     v2.tell("points");
     let (mut v2, sent) = v2.next_line().await;
     assert_eq!(sent, "sent");
-    let listed = loop {
-        let listed = control
-            .client
-            .list_proposals(authorised(v1::ListProposalsRequest::default()))
-            .await
-            .unwrap()
-            .into_inner()
-            .proposals;
-        if !listed.is_empty() {
-            break listed;
+    let listed = tokio::time::timeout(WAIT, async {
+        loop {
+            let listed = control
+                .client
+                .list_proposals(authorised(v1::ListProposalsRequest::default()))
+                .await
+                .unwrap()
+                .into_inner()
+                .proposals;
+            if !listed.is_empty() {
+                break listed;
+            }
+            // A polling interval (the API has no watch of proposals), under a deadline.
+            tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        // A polling interval, not a wait for anything.
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    };
+    })
+    .await
+    .expect("the POINT list never arrived as a proposal");
     assert_eq!(listed.len(), 1);
     let proposal = &listed[0];
     assert_eq!(proposal.decision, "pending");
@@ -800,4 +804,206 @@ async fn client_mode_sends_to_a_pyigtl_server_and_dials_again_when_it_restarts()
     }
     feed.stop.cancel();
     tokio::time::timeout(WAIT, dialing).await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn commands_get_the_published_transform_as_string_and_as_command() {
+    let mut feed = feed(Duration::ZERO, Duration::from_secs(2), 1);
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+    let _end = accept_one(&listener, feed.context.clone(), feed.stop.clone()).await;
+    let reference_from_stylus = pose(12.0, 0.3);
+    feed.push(1, reference_from_stylus).await;
+    let numbers_in = |reply: &str| -> Matrix4<f64> {
+        assert!(reply.contains(r#"Status="SUCCESS""#), "{reply}");
+        let message = reply.split("Message=\"").nth(1).unwrap().split('"').next().unwrap();
+        let numbers: Vec<f64> = message.split(' ').map(|n| n.parse().unwrap()).collect();
+        Matrix4::from_row_slice(&numbers)
+    };
+    let text = r#"<Command Name="GetTransform" TransformName="StylusToReference"/>"#;
+
+    // PLUS's legacy form: STRING CMD_<uid>, answered by STRING ACK_<uid> (header v1).
+    let legacy = Message::new("CMD_17", Content::String(surgnav_igtl::Text::utf8(text)));
+    client.write_all(&legacy.encode().unwrap()).await.unwrap();
+    let mut decoder = Decoder::default();
+    let ack = read_until(&mut client, &mut decoder, |m| m.device_name == "ACK_17").await;
+    assert_eq!(ack.version, 1);
+    let Content::String(reply) = &ack.content else {
+        panic!("{ack:?}")
+    };
+    close(&numbers_in(&reply.text), &reference_from_stylus.to_homogeneous()).unwrap();
+
+    // Protocol v3: COMMAND, answered by RTS_COMMAND with its id and name, in header v2 now
+    // that the client has sent v2.
+    let mut command = Message::new(
+        "Slicer",
+        Content::Command(Command {
+            command_id: 9,
+            name: "GetTransform".into(),
+            encoding: 3,
+            text: text.into(),
+        }),
+    );
+    command.version = 2;
+    client.write_all(&command.encode().unwrap()).await.unwrap();
+    let answer = read_until(&mut client, &mut decoder, |m| {
+        matches!(m.content, Content::CommandReply(_))
+    })
+    .await;
+    assert_eq!(answer.version, 2);
+    let Content::CommandReply(reply) = &answer.content else {
+        unreachable!()
+    };
+    assert_eq!((reply.command_id, reply.name.as_str()), (9, "GetTransform"));
+    close(&numbers_in(&reply.text), &reference_from_stylus.to_homogeneous()).unwrap();
+
+    // Recording is not served: the reply says so.
+    let mut start = command.clone();
+    start.content = Content::Command(Command {
+        command_id: 10,
+        name: "StartRecording".into(),
+        encoding: 3,
+        text: r#"<Command Name="StartRecording" OutputFilename="x.mha"/>"#.into(),
+    });
+    client.write_all(&start.encode().unwrap()).await.unwrap();
+    let refused = read_until(&mut client, &mut decoder, |m| {
+        matches!(&m.content, Content::CommandReply(c) if c.command_id == 10)
+    })
+    .await;
+    let Content::CommandReply(reply) = &refused.content else {
+        unreachable!()
+    };
+    assert!(
+        reply.text.contains(r#"Status="FAIL""#) && reply.text.contains("not supported"),
+        "{}",
+        reply.text
+    );
+    feed.stop.cancel();
+}
+
+/// A pyigtl client: `ready`, then one JSON line with the first `HmdCamera` IMAGE.
+const IMAGE_CLIENT: &str = r#"
+import json, sys
+import pyigtl
+client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=int(sys.argv[1]))
+print("ready")
+m = client.wait_for_message("HmdCamera", timeout=30)
+print(json.dumps(None if m is None else {"shape": list(m.image.shape), "pixels": [int(v) for v in m.image.flatten()]}))
+client.stop()
+"#;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_chosen_headsets_camera_frames_reach_pyigtl_and_our_decoder_as_image() {
+    use surgnav_server::igtl::image::{DEVICE_NAME, ImageTap, spawn_image_publisher};
+    let (tap, frames) = ImageTap::new(echo(), "hl2-a".to_owned());
+    let server = start(config(), tap).await;
+    let stop = CancellationToken::new();
+    let published =
+        spawn_image_publisher(frames, DEVICE_NAME.to_owned(), Duration::from_millis(10), stop.clone());
+    let context = Arc::new(PeerContext {
+        session_id: "default".into(),
+        published,
+        proposals: None,
+        registration_name: String::new(),
+        min_interval: Duration::from_millis(10),
+        write_timeout: Duration::from_secs(2),
+        max_body_bytes: 1 << 20,
+        initial_version: 1,
+        clock: UnixClock::new(),
+    });
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let serving = tokio::spawn(igtl::serve(listener, context, 4, stop.clone()));
+    let peer = Peer::start(IMAGE_CLIENT, &[address.port().to_string()]);
+    let (peer, ready) = peer.next_line().await;
+    assert_eq!(ready, "ready");
+    let mut ours = TcpStream::connect(address).await.unwrap();
+
+    let endpoint = endpoint();
+    let headset = surgnav_hmd::connect(&endpoint, &server.headset("hl2-a"))
+        .await
+        .unwrap();
+    send_when_possible(&headset, &surgnav_tests::frame(&headset, 1)).await;
+    // The test frame's pixel (x, y) is (y * width + x) % 251.
+    let (width, height) = (surgnav_tests::WIDTH, surgnav_tests::HEIGHT);
+    let expected: Vec<u8> = (0..width * height).map(|i| (i % 251) as u8).collect();
+
+    let (_peer, line) = peer.next_line().await;
+    let m: serde_json::Value = serde_json::from_str(&line).unwrap();
+    assert!(m.is_object(), "pyigtl received no image");
+    let pixels: Vec<u8> = m["pixels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| u8::try_from(v.as_u64().unwrap()).unwrap())
+        .collect();
+    assert_eq!(pixels, expected, "pyigtl's image, shape {}", m["shape"]);
+
+    // Our decoder checks the CRC pyigtl does not.
+    let mut decoder = Decoder::default();
+    let image = read_until(&mut ours, &mut decoder, |m| m.device_name == DEVICE_NAME).await;
+    let Content::Image(image) = image.content else {
+        panic!("not an IMAGE")
+    };
+    assert_eq!(image.size, [width as u16, height as u16, 1]);
+    assert_eq!((image.components, image.pixels), (1, expected));
+
+    stop.cancel();
+    serving.await.unwrap();
+    headset.close("done").await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rigid_one_is_refused()
+{
+    let feed = feed(Duration::ZERO, Duration::from_secs(2), 1);
+    let book = Arc::new(ProposalBook::new());
+    let context = Arc::new(PeerContext {
+        proposals: Some(book.clone()),
+        ..(*feed.context).clone()
+    });
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+    let end = accept_one(&listener, context, feed.stop.clone()).await;
+
+    let mut sheared = surgnav_igtl::Transform::IDENTITY;
+    sheared.rows[0][1] = 0.5;
+    let reference_from_image_ras = pose(40.0, 0.9);
+    let mut bytes = Message::new("ImageToReference", Content::Transform(sheared))
+        .encode()
+        .unwrap();
+    bytes.extend(
+        Message::new(
+            "ImageToReference",
+            Content::Transform(surgnav_igtl::Transform::from_isometry(&reference_from_image_ras)),
+        )
+        .encode()
+        .unwrap(),
+    );
+    client.write_all(&bytes).await.unwrap();
+    let listed = tokio::time::timeout(WAIT, async {
+        loop {
+            let listed = book.list("default");
+            if !listed.is_empty() {
+                break listed;
+            }
+            // The book has no watch: a polling interval, under a deadline.
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+    .expect("no proposal");
+    assert_eq!(listed.len(), 1, "the sheared matrix is not proposed: {listed:?}");
+    let proposal = &listed[0];
+    assert_eq!(proposal.decision, surgnav_server::session::proposals::Decision::Pending);
+    let surgnav_server::session::proposals::ProposalContent::Registration { reference_from_image } =
+        &proposal.content
+    else {
+        panic!("not a registration: {proposal:?}")
+    };
+    let expected = reference_from_image_ras * surgnav_server::igtl::table::lps_from_ras();
+    close(&reference_from_image.to_homogeneous(), &expected.to_homogeneous()).unwrap();
+    assert!(!end.is_finished(), "a refused proposal does not close the connection");
+    feed.stop.cancel();
 }

@@ -153,6 +153,7 @@ fn application(name: &str, bodies: Vec<RigidBody>, tools: Vec<Tool>) -> Applicat
         camera_calibration_board: None,
         wearer: surgnav_config::WearerPermissions::default(),
         nudge_limits: surgnav_config::NudgeLimits::default(),
+        openigtlink: surgnav_config::OpenIgtlink::default(),
     }
 }
 

@@ -185,3 +185,67 @@ pub fn spawn_image_publisher(
     });
     receiver
 }
+
+#[cfg(test)]
+mod tests {
+    use bytes::Bytes;
+    use nalgebra::Isometry3;
+    use surgnav_core::frame::{FrameImage, ImageEncoding, PixelFormat};
+    use surgnav_igtl::Decoder;
+
+    use super::*;
+    use crate::stream::NoPipeline;
+
+    /// A 4×2 grey frame whose pixel (x, y) is 10·y + x.
+    fn frame(sequence: u64) -> CameraFrame {
+        let pixels = Bytes::from(vec![0, 1, 2, 3, 10, 11, 12, 13]);
+        CameraFrame {
+            sequence,
+            capture_time_ns: 1_766_000_000_000_000_000,
+            hmd_from_camera: Isometry3::identity(),
+            camera_id: 0,
+            intrinsics_override: None,
+            image: FrameImage::new(
+                PixelFormat::Gray8,
+                ImageEncoding::Raw { stride_bytes: 4 },
+                4,
+                2,
+                pixels,
+            )
+            .unwrap(),
+        }
+    }
+
+    #[test]
+    fn the_tap_keeps_only_the_chosen_headsets_newest_frame() {
+        let factory = |_: &str| Box::new(NoPipeline) as Box<dyn FrameProcessor>;
+        let (tap, mut frames) = ImageTap::new(factory, "hl2-a".to_owned());
+        tap.frame_received("hl2-b", &frame(1));
+        assert!(!frames.has_changed().unwrap());
+        tap.frame_received("hl2-a", &frame(2));
+        tap.frame_received("hl2-a", &frame(3));
+        let newest = frames.borrow_and_update().as_ref().map(|f| f.sequence);
+        assert_eq!(newest, Some(3));
+    }
+
+    #[test]
+    fn a_frame_is_a_grey_image_of_its_size_in_both_header_versions() {
+        let (v1, v2) = image_messages(&frame(4), DEVICE_NAME).unwrap();
+        let mut decoder = Decoder::default();
+        decoder.push(&v1);
+        decoder.push(&v2);
+        for version in [1, 2] {
+            let message = decoder.next_message().unwrap().unwrap();
+            assert_eq!((message.version, message.device_name.as_str()), (version, DEVICE_NAME));
+            assert_eq!(message.timestamp.unix_ns() / 1000, 1_766_000_000_000_000);
+            let Content::Image(image) = &message.content else {
+                panic!("not an IMAGE: {message:?}")
+            };
+            assert_eq!((image.components, image.size), (1, [4, 2, 1]));
+            assert_eq!(image.pixels, [0, 1, 2, 3, 10, 11, 12, 13]);
+            if version == 2 {
+                assert_eq!(message.meta("FrameSequence"), Some("4"));
+            }
+        }
+    }
+}

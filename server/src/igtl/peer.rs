@@ -24,6 +24,7 @@ use tracing::{debug, info, warn};
 
 use super::commands;
 use super::publish::{Published, transform_message};
+use super::table::lps_from_ras;
 use crate::session::proposals::{ProposalBook, ProposalContent, ProposedPoint};
 
 /// Replies queued for the writer before the connection counts as overflowing.
@@ -281,11 +282,14 @@ fn handle(
         }
         Content::Transform(t) if device == context.registration_name => {
             match t.to_isometry(RIGID_TOLERANCE) {
-                Ok(reference_from_image) => propose(
+                // Published and read back the same way: from the image's RAS (table.rs).
+                Ok(reference_from_image_ras) => propose(
                     context,
                     label,
                     &device,
-                    ProposalContent::Registration { reference_from_image },
+                    ProposalContent::Registration {
+                        reference_from_image: reference_from_image_ras * lps_from_ras(),
+                    },
                 ),
                 Err(e) => warn!(peer = label, device = %device, "proposed registration refused: {e}"),
             }

@@ -8,6 +8,11 @@
 //! over MISSING), then the freshest. The tip calibration (`PointerTipToPointer`) is the
 //! pipeline's own `hmd_from_body⁻¹ · hmd_from_tip`, so it is exactly the tip drawn.
 //!
+//! `ImageToReference` maps the image's RAS coordinates (what 3D Slicer shows for a model it
+//! loaded) to the reference: surgnav's image space is LPS, so the published matrix is
+//! `reference_from_image_lps · lps_from_ras` ([`lps_from_ras`]); a model loaded in Slicer and
+//! put under it lands where the headsets draw it.
+//!
 //! Status, as PLUS names it: both frames tracked in the frame → `OK`; one held from an
 //! earlier frame (extended tracking) → `OUT_OF_VIEW`, with the held pose; one lost, or no
 //! update for [`STALE_NS`] → `MISSING`, with the last value known (identity if none).
@@ -22,6 +27,15 @@ use super::names::Names;
 
 /// A transform not refreshed for this long is MISSING: the headsets' silence cap.
 pub const STALE_NS: i64 = 1_000_000_000;
+
+/// The change of coordinates between the image's RAS and LPS, a half turn about z
+/// (`diag(−1, −1, 1)`, its own inverse), exact in every entry.
+pub fn lps_from_ras() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        nalgebra::Translation3::identity(),
+        nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(0.0, 0.0, 0.0, 1.0)),
+    )
+}
 
 /// PLUS's `TransformStatus`, the subset surgnav's tracking states map to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -204,7 +218,9 @@ impl TransformTable {
         out.push(Entry {
             name: self.names.image_to_reference.clone(),
             transform: Transform::from_isometry(
-                &self.reference_from_image.unwrap_or_else(Isometry3::identity),
+                &self
+                    .reference_from_image
+                    .map_or_else(Isometry3::identity, |r| r * lps_from_ras()),
             ),
             status: if self.reference_from_image.is_some() {
                 TransformStatus::Ok
@@ -362,6 +378,10 @@ mod tests {
         table.set_registration(Some(reference_from_image));
         let image = entry(&table.current(1), "ImageToReference").clone();
         assert_eq!(image.status, TransformStatus::Ok);
-        assert!(close(&image.transform, &reference_from_image));
+        assert!(close(&image.transform, &(reference_from_image * lps_from_ras())));
+        // A point at RAS (1, 2, 3) is LPS (−1, −2, 3).
+        let ras = nalgebra::Point3::new(1.0, 2.0, 3.0);
+        let lps = lps_from_ras() * ras;
+        assert!((lps.coords - nalgebra::Vector3::new(-1.0, -2.0, 3.0)).norm() < 1e-15);
     }
 }

@@ -27,7 +27,8 @@ pub struct ProposedPoint {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ProposalContent {
     Points(Vec<ProposedPoint>),
-    /// A registration computed by the peer: image space to the patient reference.
+    /// A registration computed by the peer: image space (LPS, as everywhere in surgnav) to
+    /// the patient reference.
     Registration { reference_from_image: Isometry3<f64> },
 }
 
@@ -72,7 +73,7 @@ impl Proposal {
 }
 
 /// A proposal that cannot be decided.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProposalError {
     #[error("no proposal {proposal_id:?} in session {session_id:?} (known: {known:?})")]
     Unknown {

@@ -305,7 +305,7 @@ impl From<&v1::Proposal> for ProposalInfo {
                 list.points
                     .iter()
                     .map(|p| {
-                        let v = p.position_mm.clone().unwrap_or_default();
+                        let v = p.position_mm.unwrap_or_default();
                         (p.name.clone(), [v.x, v.y, v.z])
                     })
                     .collect(),
