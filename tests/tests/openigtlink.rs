@@ -18,7 +18,7 @@ use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::source::CapturedFrame;
 use surgnav_hmd::source::surgnav_sim::camera::CameraPreset;
 use surgnav_hmd::source::surgnav_sim::{ScenarioKind, ScenarioSettings, SimSettings, Simulator};
-use surgnav_igtl::{Command, Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind};
+use surgnav_igtl::{Command as IgtlCommand, Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind};
 use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
 use surgnav_server::control::ControlService;
@@ -41,13 +41,18 @@ const WIRE_TRANSLATION_MM: f64 = 1e-3;
 const WIRE_ROTATION: f64 = 1e-5;
 
 /// The ventricular-catheter application with the pointer published under PLUS's stylus
-/// names and proposals accepted.
+/// names and proposals accepted; the pointer's tip known by design (as if calibrated), so
+/// its tip is tracked from the first frame.
 fn application() -> surgnav_config::Application {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../config/examples/ventricular_catheter.toml"
     );
     let mut app = surgnav_config::load(Path::new(path)).unwrap();
+    let pointer = app.tools.iter_mut().find(|t| t.name == "pointer_80").unwrap();
+    pointer.tip = surgnav_config::Tip::Design {
+        tip_in_body_mm: nalgebra::Point3::new(0.0, -150.0, -5.0),
+    };
     app.openigtlink = surgnav_config::OpenIgtlink {
         accept_proposals: true,
         publish: Some(vec!["pointer_80".into()]),
@@ -226,8 +231,8 @@ fn frame_with_pointer_and_reference(
                 CapturedFrame {
                     capture_time_ns: 0,
                     hmd_from_camera: frame.reported_hmd_from_camera,
-                    width_px: intrinsics.width_px,
-                    height_px: intrinsics.height_px,
+                    width_px: intrinsics.width_px(),
+                    height_px: intrinsics.height_px(),
                     gray: bytes::Bytes::from(frame.image.data),
                 },
             );
@@ -724,7 +729,7 @@ async fn a_client_that_never_reads_is_closed_and_tracking_and_the_others_go_on()
 
     // The good client reads everything while updates pour in until the silent one is closed.
     let mut good_decoder = Decoder::default();
-    let mut sequence = 0;
+    let mut sequence: u32 = 0;
     while !silent_end.is_finished() {
         sequence += 1;
         assert!(sequence < 100_000, "the silent client was never closed");
@@ -837,7 +842,7 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
     // that the client has sent v2.
     let mut command = Message::new(
         "Slicer",
-        Content::Command(Command {
+        Content::Command(IgtlCommand {
             command_id: 9,
             name: "GetTransform".into(),
             encoding: 3,
@@ -859,7 +864,7 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
 
     // Recording is not served: the reply says so.
     let mut start = command.clone();
-    start.content = Content::Command(Command {
+    start.content = Content::Command(IgtlCommand {
         command_id: 10,
         name: "StartRecording".into(),
         encoding: 3,
