@@ -49,7 +49,8 @@ fn cpu_seconds(prefix: &str) -> f64 {
         .sum()
 }
 
-/// Six transforms: the stylus (3), a second pointer, the image, the headset.
+/// Six transforms: the stylus (3), a second pointer (its tip is not in the updates), the
+/// image, the headset.
 fn application() -> surgnav_config::Application {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -130,7 +131,6 @@ fn main() {
     let start = Instant::now();
     let now_s = move || start.elapsed().as_secs_f64();
     let names = igtl::application_names(&application()).unwrap();
-    let transforms = names.all().len();
     let (updates, receiver) = broadcast::channel(64);
     let (_registration, registration_rx) = watch::channel(None);
     let stop = CancellationToken::new();
@@ -164,13 +164,16 @@ fn main() {
     let sent_at: Arc<Vec<std::sync::atomic::AtomicU64>> =
         Arc::new((0..=total).map(|_| std::sync::atomic::AtomicU64::new(0)).collect());
     let (latency_tx, latency_rx) = std::sync::mpsc::channel::<f64>();
+    let (connected_tx, connected_rx) = std::sync::mpsc::channel::<()>();
     let readers: Vec<_> = (0..clients)
         .map(|_| {
             let sent_at = Arc::clone(&sent_at);
             let latency_tx = latency_tx.clone();
+            let connected_tx = connected_tx.clone();
             client_runtime.spawn(async move {
                 let mut stream = tokio::net::TcpStream::connect(address).await.unwrap();
                 stream.set_nodelay(true).unwrap();
+                let _ = connected_tx.send(());
                 let mut decoder = Decoder::default();
                 let mut buffer = vec![0u8; 64 * 1024];
                 let mut messages = 0u64;
@@ -197,8 +200,12 @@ fn main() {
         })
         .collect();
     drop(latency_tx);
-    // Wait until every client is connected (the publisher's first frame reaches them).
-    std::thread::sleep(Duration::from_millis(300));
+    // Every client connected before the first update.
+    for _ in 0..clients {
+        connected_rx
+            .recv_timeout(Duration::from_secs(10))
+            .expect("a client did not connect");
+    }
     let cpu_before = cpu_seconds(SERVER_THREAD);
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let mut next = Instant::now();
@@ -213,7 +220,10 @@ fn main() {
     // The last updates drain (a pacing pause, not synchronisation).
     std::thread::sleep(Duration::from_millis(200));
     let cpu_s = cpu_seconds(SERVER_THREAD) - cpu_before;
-    let publishes = published.borrow().sequence;
+    let (publishes, transforms) = {
+        let last = published.borrow();
+        (last.sequence, last.entries.len())
+    };
     stop.cancel();
     let messages: u64 = readers
         .into_iter()

@@ -7,8 +7,8 @@
 //!   dials again when the connection drops.
 //! - Images ([`image`]): one headset's camera frames as IMAGE, on a listener of their own.
 //!
-//! Both send the same TRANSFORMs, named PLUS's way ([`names`]): `PointerToReference`,
-//! `PointerTipToReference`, `PointerTipToPointer` (the tip calibration), `ImageToReference`
+//! Both send the same TRANSFORMs, named PLUS's way ([`names`]): `StylusToReference`,
+//! `StylusTipToReference`, `StylusTipToStylus` (the tip calibration), `ImageToReference`
 //! (the registration in force), `ReferenceToHmd1`..., in mm, computed from the session's
 //! tracking updates ([`table`]), with PLUS's `TransformStatus` metadata for peers that speak
 //! header version 2. What a peer sends back (POINT lists, a TRANSFORM named

@@ -244,19 +244,52 @@ mod tests {
         surgnav_config::load(std::path::Path::new(path)).unwrap()
     }
 
+    /// The application's own `[openigtlink]` frame names.
+    fn configured(app: &Application) -> FrameNames {
+        FrameNames {
+            bodies: app.openigtlink.body_frames.iter().cloned().collect(),
+            tips: app.openigtlink.tip_frames.iter().cloned().collect(),
+            ..FrameNames::default()
+        }
+    }
+
     #[test]
     fn minimal_application_publishes_plus_style_names() {
-        let names = Names::new(&minimal(), &FrameNames::default(), None).unwrap();
+        let app = minimal();
+        let names = Names::new(&app, &configured(&app), None).unwrap();
         assert_eq!(
             names.all(),
             [
                 "PointerToReference",
-                "PointerTipToReference",
-                "PointerTipToPointer",
+                "StylusTipToReference",
+                "StylusTipToPointer",
                 "ImageToReference",
                 "ReferenceToHmd1"
             ]
         );
+        assert!(names.left_out.is_empty());
+    }
+
+    #[test]
+    fn a_default_tip_name_one_byte_too_long_leaves_the_tool_out_and_says_so() {
+        let names = Names::new(&minimal(), &FrameNames::default(), None).unwrap();
+        assert_eq!(names.left_out, ["PointerTipToReference"]);
+        assert!(names.tools.is_empty());
+        assert_eq!(names.all(), ["PointerToReference", "ImageToReference", "ReferenceToHmd1"]);
+    }
+
+    #[test]
+    fn every_example_application_publishes_every_body_and_tool_under_names_that_fit() {
+        for file in ["minimal.toml", "rib_fracture.toml", "ventricular_catheter.toml"] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../config/examples")
+                .join(file);
+            let app = surgnav_config::load(&path).unwrap();
+            let names = Names::new(&app, &configured(&app), None).unwrap();
+            assert!(names.left_out.is_empty(), "{file}: {:?}", names.left_out);
+            assert_eq!(names.bodies.len() + 1, app.bodies.len(), "{file}");
+            assert_eq!(names.tools.len(), app.tools.len(), "{file}");
+        }
     }
 
     #[test]
@@ -284,7 +317,20 @@ mod tests {
             renamed("pointer", "VeryLongStylusName"),
             Err(NameError::TooLong { .. })
         ));
-        assert!(matches!(renamed("pointer", "Stylus"), Ok(n) if n.tools[0].tip_to_body == "PointerTipToStylus"));
+        // A configured frame makes a name that does not fit an error, not a silent omission:
+        // the pointer renamed Stylus keeps its default tip PointerTip, 21 bytes to Reference.
+        assert!(matches!(
+            renamed("pointer", "Stylus"),
+            Err(NameError::TooLong { name, len: 21 }) if name == "PointerTipToReference"
+        ));
+        let frames = FrameNames {
+            bodies: BTreeMap::from([("pointer".to_owned(), "Stylus".to_owned())]),
+            tips: BTreeMap::from([("pointer".to_owned(), "StylusTip".to_owned())]),
+            ..FrameNames::default()
+        };
+        let names = Names::new(&app, &frames, None).unwrap();
+        assert_eq!(names.tools[0].tip_to_body, "StylusTipToStylus");
+        assert_eq!(names.bodies[0].to_reference, "StylusToReference");
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! its own world; the reference-relative transform it measures is
 //! `reference_from_body = hmd_from_reference⁻¹ · hmd_from_body`, the same in every world.
 //! When several headsets measure one transform, the best status wins (OK over OUT_OF_VIEW
-//! over MISSING), then the freshest. The tip calibration (`PointerTipToPointer`) is the
+//! over MISSING), then the freshest. The tip calibration (`StylusTipToStylus`) is the
 //! pipeline's own `hmd_from_body⁻¹ · hmd_from_tip`, so it is exactly the tip drawn.
 //!
 //! `ImageToReference` maps the image's RAS coordinates (what 3D Slicer shows for a model it
@@ -244,7 +244,12 @@ mod tests {
     fn names() -> Names {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/minimal.toml");
         let app = surgnav_config::load(std::path::Path::new(path)).unwrap();
-        Names::new(&app, &FrameNames::default(), None).unwrap()
+        let frames = FrameNames {
+            bodies: [("pointer".to_owned(), "Stylus".to_owned())].into(),
+            tips: [("pointer".to_owned(), "StylusTip".to_owned())].into(),
+            ..FrameNames::default()
+        };
+        Names::new(&app, &frames, None).unwrap()
     }
 
     fn pose(x: f64, yaw: f64) -> Isometry3<f64> {
@@ -308,17 +313,18 @@ mod tests {
                 10,
             );
             let now = table.current(10);
-            assert!(close(&entry(&now, "PointerToReference").transform, &reference_from_pointer));
+            assert!(close(&entry(&now, "StylusToReference").transform, &reference_from_pointer));
             assert!(close(
-                &entry(&now, "PointerTipToReference").transform,
+                &entry(&now, "StylusTipToReference").transform,
                 &(reference_from_pointer * pointer_from_tip)
             ));
-            assert!(close(&entry(&now, "PointerTipToPointer").transform, &pointer_from_tip));
-            assert_eq!(entry(&now, "PointerToReference").status, TransformStatus::Ok);
-            assert_eq!(entry(&now, "PointerToReference").capture_time_ns, 5_000);
+            assert!(close(&entry(&now, "StylusTipToStylus").transform, &pointer_from_tip));
+            assert_eq!(entry(&now, "StylusToReference").status, TransformStatus::Ok);
+            assert_eq!(entry(&now, "StylusToReference").capture_time_ns, 5_000);
         }
         let now = table.current(10);
-        assert!(close(&entry(&now, "ReferenceToHmd1").transform, &hmd_from_reference));
+        // Each headset's own world: `world · hmd_from_reference`.
+        assert!(close(&entry(&now, "ReferenceToHmd1").transform, &(pose(0.0, 0.0) * hmd_from_reference)));
         assert!(close(&entry(&now, "ReferenceToHmd2").transform, &(pose(500.0, 2.5) * hmd_from_reference)));
         assert_eq!(table.headsets(), ["a", "b"]);
     }
@@ -336,7 +342,7 @@ mod tests {
             ),
             0,
         );
-        assert_eq!(entry(&table.current(0), "PointerToReference").status, TransformStatus::OutOfView);
+        assert_eq!(entry(&table.current(0), "StylusToReference").status, TransformStatus::OutOfView);
         table.apply(
             "a",
             &update(
@@ -347,7 +353,7 @@ mod tests {
             1,
         );
         let now = table.current(1);
-        let lost = entry(&now, "PointerToReference");
+        let lost = entry(&now, "StylusToReference");
         assert_eq!(lost.status, TransformStatus::Missing);
         // The last value is kept.
         assert!(close(&lost.transform, &Isometry3::identity()));
@@ -372,7 +378,7 @@ mod tests {
             &update(body("reference", TrackingState::Tracked, seen), body("pointer", TrackingState::Lost { age_s: 9.0 }, None), None),
             1,
         );
-        assert_eq!(entry(&table.current(1), "PointerToReference").status, TransformStatus::Ok);
+        assert_eq!(entry(&table.current(1), "StylusToReference").status, TransformStatus::Ok);
         assert_eq!(entry(&table.current(1), "ImageToReference").status, TransformStatus::Missing);
         let reference_from_image = pose(3.0, 0.7);
         table.set_registration(Some(reference_from_image));
