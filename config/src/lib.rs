@@ -31,8 +31,8 @@ pub use mesh::Convention;
 pub use reader::pose_from_euler_deg;
 pub use schema::{
     Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
-    Landmark, Marker, Material, Model, NudgeLimits, OpenIgtlink, RigidBody, SCHEMA_VERSION, Shaft, Tip,
-    TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
+    Landmark, Marker, Material, Model, NudgeLimits, OpenIgtlink, RigidBody, SCHEMA_VERSION, Shaft,
+    Tip, TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
 };
 
 /// Reads, parses strictly, validates and loads (meshes, landmarks file) the configuration at

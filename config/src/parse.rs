@@ -18,8 +18,8 @@ use crate::mesh::{self, Convention};
 use crate::reader::{Node, Table};
 use crate::schema::{
     Application, BodyKind, BodyMarker, Capture, CharucoBoard, Colour, Cylinder, Hole, IncisionLine,
-    Landmark, Marker, Material, Model, NudgeLimits, OpenIgtlink, RigidBody, SCHEMA_VERSION, Shaft, Tip,
-    TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
+    Landmark, Marker, Material, Model, NudgeLimits, OpenIgtlink, RigidBody, SCHEMA_VERSION, Shaft,
+    Tip, TipCalibration, Tool, TrackingPolicy, Trajectory, WearerPermissions,
 };
 
 /// Registration landmarks whose RMS distance from their best-fit line is below this are
@@ -1017,7 +1017,10 @@ impl Builder<'_> {
                 None => Some(name.to_owned()),
             }
         };
-        if let Some(v) = table.optional("accept_proposals").and_then(|n| n.boolean(sink)) {
+        if let Some(v) = table
+            .optional("accept_proposals")
+            .and_then(|n| n.boolean(sink))
+        {
             out.accept_proposals = v;
         }
         if let Some(ids) = table.optional("publish").and_then(|n| n.array(sink)) {
@@ -1027,20 +1030,31 @@ impl Builder<'_> {
                 if is_body(name) || is_tool(name) {
                     publish.push(name.to_owned());
                 } else {
-                    sink.error(&id.span(), &id.path, format!("no body or tool `{name}` in this file"));
+                    sink.error(
+                        &id.span(),
+                        &id.path,
+                        format!("no body or tool `{name}` in this file"),
+                    );
                 }
             }
             out.publish = Some(publish);
         }
         for (key, id_key, known, slot) in [
-            ("body_frames", "body", &is_body as &dyn Fn(&str) -> bool, &mut out.body_frames),
+            (
+                "body_frames",
+                "body",
+                &is_body as &dyn Fn(&str) -> bool,
+                &mut out.body_frames,
+            ),
             ("tip_frames", "tool", &is_tool, &mut out.tip_frames),
         ] {
             let Some(entries) = table.optional(key).and_then(|n| n.array(sink)) else {
                 continue;
             };
             for entry in &entries {
-                let Some(mut t) = entry.table(sink) else { continue };
+                let Some(mut t) = entry.table(sink) else {
+                    continue;
+                };
                 let id = t.required(sink, id_key);
                 let name = t.required(sink, "frame");
                 t.finish(sink);
@@ -1049,7 +1063,11 @@ impl Builder<'_> {
                     if known(v) {
                         Some(v.to_owned())
                     } else {
-                        sink.error(&n.span(), &n.path, format!("no {id_key} `{v}` in this file"));
+                        sink.error(
+                            &n.span(),
+                            &n.path,
+                            format!("no {id_key} `{v}` in this file"),
+                        );
                         None
                     }
                 });

@@ -731,7 +731,10 @@ fn openigtlink_publishes_everything_and_accepts_no_proposals_by_default_and_can_
     let app = parse_str(&text, &origin).unwrap();
     assert!(app.openigtlink.accept_proposals);
     assert_eq!(app.openigtlink.publish, Some(vec!["pointer".to_owned()]));
-    assert_eq!(app.openigtlink.body_frames, [("pointer".to_owned(), "Stylus".to_owned())]);
+    assert_eq!(
+        app.openigtlink.body_frames,
+        [("pointer".to_owned(), "Stylus".to_owned())]
+    );
     assert_eq!(app.openigtlink.image_frame.as_deref(), Some("Ct"));
 }
 
@@ -740,6 +743,16 @@ fn rejects_openigtlink_frames_with_to_and_ids_that_name_nothing() {
     let text = format!(
         "{VALID}\n[openigtlink]\npublish = [\"scalpel\"]\nbody_frames = [{{ body = \"pointer\", frame = \"ToolTop\" }}]\n"
     );
-    check(&text, "\"scalpel\"", "openigtlink.publish[0]", "no body or tool `scalpel`");
-    check(&text, "\"ToolTop\"", "openigtlink.body_frames[0].frame", "must not contain \"To\"");
+    check(
+        &text,
+        "\"scalpel\"",
+        "openigtlink.publish[0]",
+        "no body or tool `scalpel`",
+    );
+    check(
+        &text,
+        "\"ToolTop\"",
+        "openigtlink.body_frames[0].frame",
+        "must not contain \"To\"",
+    );
 }

@@ -23,9 +23,9 @@ use tonic::codegen::BoxStream;
 use crate::auth::OperatorToken;
 use crate::session::audit::Actor;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
+use crate::session::proposals::{Decision, Proposal, ProposalBook, ProposalContent, ProposalError};
 use crate::session::state::ErrorClass;
 use crate::session::wire::{self, CameraCalibrationWire, PrintScaleWire, TimeOffsetWire, WireStep};
-use crate::session::proposals::{Decision, Proposal, ProposalBook, ProposalContent, ProposalError};
 use crate::session::{SessionError, SessionHub};
 #[allow(unused_imports)] // named in the docs
 use crate::stream::ServerIdentity;
@@ -63,26 +63,24 @@ fn proposal_wire(p: &Proposal) -> v1::Proposal {
         device_name: p.device_name.clone(),
         received_unix_ms: p.received_unix_ms,
         content: Some(match &p.content {
-            ProposalContent::Points(points) => {
-                v1::proposal::Content::Points(v1::ProposedPoints {
-                    points: points
-                        .iter()
-                        .map(|q| v1::ProposedPoint {
-                            name: q.name.clone(),
-                            group: q.group.clone(),
-                            position_mm: Some(v1::Vec3 {
-                                x: q.position_mm[0],
-                                y: q.position_mm[1],
-                                z: q.position_mm[2],
-                            }),
-                            owner: q.owner.clone(),
-                        })
-                        .collect(),
-                })
-            }
-            ProposalContent::Registration { reference_from_image } => {
-                v1::proposal::Content::ReferenceFromImage(reference_from_image.into())
-            }
+            ProposalContent::Points(points) => v1::proposal::Content::Points(v1::ProposedPoints {
+                points: points
+                    .iter()
+                    .map(|q| v1::ProposedPoint {
+                        name: q.name.clone(),
+                        group: q.group.clone(),
+                        position_mm: Some(v1::Vec3 {
+                            x: q.position_mm[0],
+                            y: q.position_mm[1],
+                            z: q.position_mm[2],
+                        }),
+                        owner: q.owner.clone(),
+                    })
+                    .collect(),
+            }),
+            ProposalContent::Registration {
+                reference_from_image,
+            } => v1::proposal::Content::ReferenceFromImage(reference_from_image.into()),
         }),
         decision: decision.to_owned(),
         decided_unix_ms,
@@ -136,12 +134,16 @@ impl ControlService {
     }
 
     fn proposals(&self) -> Result<&ProposalBook, Status> {
-        self.proposals
-            .as_deref()
-            .ok_or_else(|| Status::unavailable("this server takes no proposals (no OpenIGTLink peer is served)"))
+        self.proposals.as_deref().ok_or_else(|| {
+            Status::unavailable("this server takes no proposals (no OpenIGTLink peer is served)")
+        })
     }
 
-    fn decide_proposal(&self, request: &v1::ProposalRef, accept: bool) -> Result<Response<v1::Proposal>, Status> {
+    fn decide_proposal(
+        &self,
+        request: &v1::ProposalRef,
+        accept: bool,
+    ) -> Result<Response<v1::Proposal>, Status> {
         let hub = self.sessions()?;
         let session_id = if request.session_id.is_empty() {
             hub.default_session().to_owned()
@@ -149,10 +151,15 @@ impl ControlService {
             request.session_id.clone()
         };
         let now_unix_ms = u64::try_from(hub.clock().now_ns() / 1_000_000).unwrap_or(0);
-        match self.proposals()?.decide(hub, &session_id, &request.proposal_id, accept, now_unix_ms) {
+        match self
+            .proposals()?
+            .decide(hub, &session_id, &request.proposal_id, accept, now_unix_ms)
+        {
             Ok(p) => Ok(Response::new(proposal_wire(&p))),
             Err(e @ ProposalError::Unknown { .. }) => Err(Status::not_found(e.to_string())),
-            Err(e @ ProposalError::Decided { .. }) => Err(Status::failed_precondition(e.to_string())),
+            Err(e @ ProposalError::Decided { .. }) => {
+                Err(Status::failed_precondition(e.to_string()))
+            }
             Err(ProposalError::Session(e)) => Err(status(e)),
         }
     }
@@ -530,7 +537,12 @@ impl Control for ControlService {
             id => id.to_owned(),
         };
         Ok(Response::new(v1::ListProposalsResponse {
-            proposals: self.proposals()?.list(&session_id).iter().map(proposal_wire).collect(),
+            proposals: self
+                .proposals()?
+                .list(&session_id)
+                .iter()
+                .map(proposal_wire)
+                .collect(),
         }))
     }
 

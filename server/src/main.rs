@@ -9,10 +9,10 @@ use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
-use surgnav_server::igtl;
-use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::credentials::DeviceCredentials;
+use surgnav_server::igtl;
 use surgnav_server::pipeline::Pipeline;
+use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
@@ -29,6 +29,8 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+// Parsed once at start: the size of `Serve`'s options costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
 enum Command {
     /// Application configuration files.
     Config {
@@ -370,7 +372,9 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let streaming = match &args.igtl_image {
             Some((address, device_id)) => {
                 let (tap, frames) = igtl::image::ImageTap::new(hub.clone(), device_id.clone());
-                igtl.push(start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?);
+                igtl.push(
+                    start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?,
+                );
                 StreamServer::new(stream_config, tap)
             }
             None => StreamServer::new(stream_config, hub.clone()),

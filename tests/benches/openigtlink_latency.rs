@@ -112,7 +112,10 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
     let seconds: f64 = args.first().and_then(|s| s.parse().ok()).unwrap_or(10.0);
     let clients: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(4);
     let rate_hz: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(60.0);
@@ -161,8 +164,11 @@ fn main() {
     });
     // Send time of each update, by sequence (index).
     let total = (seconds * rate_hz).ceil() as usize;
-    let sent_at: Arc<Vec<std::sync::atomic::AtomicU64>> =
-        Arc::new((0..=total).map(|_| std::sync::atomic::AtomicU64::new(0)).collect());
+    let sent_at: Arc<Vec<std::sync::atomic::AtomicU64>> = Arc::new(
+        (0..=total)
+            .map(|_| std::sync::atomic::AtomicU64::new(0))
+            .collect(),
+    );
     let (latency_tx, latency_rx) = std::sync::mpsc::channel::<f64>();
     let (connected_tx, connected_rx) = std::sync::mpsc::channel::<()>();
     let readers: Vec<_> = (0..clients)
@@ -185,10 +191,13 @@ fn main() {
                     decoder.push(&buffer[..n]);
                     while let Ok(Some(m)) = decoder.next_message() {
                         messages += 1;
-                        if m.device_name == "StylusToReference" && matches!(m.content, Content::Transform(_)) {
+                        if m.device_name == "StylusToReference"
+                            && matches!(m.content, Content::Transform(_))
+                        {
                             let sequence = ((m.timestamp.unix_ns() + 500_000) / 1_000_000) as usize;
                             if let Some(at) = sent_at.get(sequence) {
-                                let sent = f64::from_bits(at.load(std::sync::atomic::Ordering::Acquire));
+                                let sent =
+                                    f64::from_bits(at.load(std::sync::atomic::Ordering::Acquire));
                                 if sent > 0.0 {
                                     let _ = latency_tx.send(now_s() - sent);
                                 }

@@ -18,7 +18,9 @@ use surgnav_hmd::encode::{Encoding, encode};
 use surgnav_hmd::source::CapturedFrame;
 use surgnav_hmd::source::surgnav_sim::camera::CameraPreset;
 use surgnav_hmd::source::surgnav_sim::{ScenarioKind, ScenarioSettings, SimSettings, Simulator};
-use surgnav_igtl::{Command as IgtlCommand, Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind};
+use surgnav_igtl::{
+    Command as IgtlCommand, Content, DecodeError, Decoder, HEADER_SIZE, Message, QueryKind,
+};
 use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
 use surgnav_server::control::ControlService;
@@ -49,7 +51,11 @@ fn application() -> surgnav_config::Application {
         "/../config/examples/ventricular_catheter.toml"
     );
     let mut app = surgnav_config::load(Path::new(path)).unwrap();
-    let pointer = app.tools.iter_mut().find(|t| t.name == "pointer_80").unwrap();
+    let pointer = app
+        .tools
+        .iter_mut()
+        .find(|t| t.name == "pointer_80")
+        .unwrap();
     pointer.tip = surgnav_config::Tip::Design {
         tip_in_body_mm: nalgebra::Point3::new(0.0, -150.0, -5.0),
     };
@@ -78,7 +84,11 @@ fn matrix_of(t: &v1::RigidTransform) -> Matrix4<f64> {
 fn close(received: &Matrix4<f64>, expected: &Matrix4<f64>) -> Result<(), String> {
     for r in 0..4 {
         for c in 0..4 {
-            let tolerance = if c == 3 { WIRE_TRANSLATION_MM } else { WIRE_ROTATION };
+            let tolerance = if c == 3 {
+                WIRE_TRANSLATION_MM
+            } else {
+                WIRE_ROTATION
+            };
             let d = (received[(r, c)] - expected[(r, c)]).abs();
             if d > tolerance {
                 return Err(format!("({r},{c}) differs by {d}:\n{received}\n{expected}"));
@@ -282,7 +292,10 @@ async fn pyigtl_clients_receive_the_transforms_the_grpc_api_reports_and_propose_
     let names = NAMES.join(",");
     let mut peers = Vec::new();
     for version in [1, 2] {
-        let peer = Peer::start(CLIENT, &[port.to_string(), version.to_string(), names.clone()]);
+        let peer = Peer::start(
+            CLIENT,
+            &[port.to_string(), version.to_string(), names.clone()],
+        );
         let (peer, ack) = peer.next_line().await;
         let ack: serde_json::Value = serde_json::from_str(&ack).unwrap();
         assert_eq!(
@@ -389,7 +402,11 @@ async fn pyigtl_clients_receive_the_transforms_the_grpc_api_reports_and_propose_
                 assert_eq!(m["metadata"]["TransformStatus"], "OK", "{name}");
                 assert_eq!(m["metadata"]["TransformValid"], "true", "{name}");
             } else {
-                assert_eq!(m["metadata"], serde_json::json!({}), "v1 carries no metadata");
+                assert_eq!(
+                    m["metadata"],
+                    serde_json::json!({}),
+                    "v1 carries no metadata"
+                );
             }
         }
         received.push(peer);
@@ -427,7 +444,7 @@ async fn pyigtl_clients_receive_the_transforms_the_grpc_api_reports_and_propose_
     };
     let names: Vec<&str> = points.points.iter().map(|p| p.name.as_str()).collect();
     assert_eq!(names, ["Entry", "Target"]);
-    let entry = points.points[0].position_mm.clone().unwrap();
+    let entry = points.points[0].position_mm.unwrap();
     assert_eq!((entry.x, entry.y, entry.z), (10.5, -20.0, 30.25));
     let accepted = control
         .client
@@ -456,7 +473,8 @@ async fn pyigtl_clients_receive_the_transforms_the_grpc_api_reports_and_propose_
         .into_inner();
     assert!(
         audit.entries.iter().any(|e| e.actor == "operator"
-            && e.action.starts_with(&format!("accept {}", proposal.proposal_id))),
+            && e.action
+                .starts_with(&format!("accept {}", proposal.proposal_id))),
         "{:?}",
         audit.entries
     );
@@ -641,23 +659,47 @@ async fn bad_input_closes_only_its_connection_and_a_good_client_keeps_receiving(
     )
     .encode()
     .unwrap();
-    let mut wrong_crc = Message::new("Probe", Content::Transform(surgnav_igtl::Transform::IDENTITY))
-        .encode()
-        .unwrap();
+    let mut wrong_crc = Message::new(
+        "Probe",
+        Content::Transform(surgnav_igtl::Transform::IDENTITY),
+    )
+    .encode()
+    .unwrap();
     wrong_crc[HEADER_SIZE + 1] ^= 0xff;
-    let cases: Vec<(&str, Vec<u8>, fn(&PeerEnd) -> bool)> = vec![
-        ("wrong CRC", wrong_crc, |e| {
-            matches!(e, PeerEnd::Invalid(DecodeError::Crc { type_name, .. }) if type_name == "TRANSFORM")
-        }),
-        ("a body of 4 GB", header("IMAGE", 4 << 30, 0), |e| {
-            matches!(e, PeerEnd::Invalid(DecodeError::BodyTooLarge { body_size, .. }) if *body_size == 4 << 30)
-        }),
+    type Case = (&'static str, Vec<u8>, fn(&PeerEnd) -> bool);
+    let cases: Vec<Case> = vec![
+        (
+            "wrong CRC",
+            wrong_crc,
+            |e| matches!(e, PeerEnd::Invalid(DecodeError::Crc { type_name, .. }) if type_name == "TRANSFORM"),
+        ),
+        (
+            "a body of 4 GB",
+            header("IMAGE", 4 << 30, 0),
+            |e| matches!(e, PeerEnd::Invalid(DecodeError::BodyTooLarge { body_size, .. }) if *body_size == 4 << 30),
+        ),
         ("a truncated header", valid[..30].to_vec(), |e| {
-            matches!(e, PeerEnd::Invalid(DecodeError::Truncated { part: "header", have: 30, .. }))
+            matches!(
+                e,
+                PeerEnd::Invalid(DecodeError::Truncated {
+                    part: "header",
+                    have: 30,
+                    ..
+                })
+            )
         }),
-        ("not OpenIGTLink", b"GET / HTTP/1.1\r\nHost: x\r\n\r\n".repeat(3), |e| {
-            matches!(e, PeerEnd::Invalid(DecodeError::UnsupportedVersion { .. } | DecodeError::BadTypeName { .. }))
-        }),
+        (
+            "not OpenIGTLink",
+            b"GET / HTTP/1.1\r\nHost: x\r\n\r\n".repeat(3),
+            |e| {
+                matches!(
+                    e,
+                    PeerEnd::Invalid(
+                        DecodeError::UnsupportedVersion { .. } | DecodeError::BadTypeName { .. }
+                    )
+                )
+            },
+        ),
     ];
     for (what, bytes, expected) in cases {
         let mut bad = TcpStream::connect(address).await.unwrap();
@@ -673,7 +715,9 @@ async fn bad_input_closes_only_its_connection_and_a_good_client_keeps_receiving(
         assert!(expected(&end), "{what}: ended as {end:?}");
         // Closed on the server's side: the peer reads end of stream (or a reset).
         let mut rest = Vec::new();
-        let _ = tokio::time::timeout(WAIT, bad.read_to_end(&mut rest)).await.unwrap();
+        let _ = tokio::time::timeout(WAIT, bad.read_to_end(&mut rest))
+            .await
+            .unwrap();
     }
 
     // An unknown type (PLUS's CLIENTINFO) is skipped by its size; the connection stays.
@@ -776,7 +820,9 @@ async fn client_mode_sends_to_a_pyigtl_server_and_dials_again_when_it_restarts()
         Duration::from_millis(50),
         feed.stop.clone(),
     ));
-    for (round, reference_from_pointer) in [pose(5.0, 0.2), pose(-60.0, 2.2)].into_iter().enumerate() {
+    for (round, reference_from_pointer) in
+        [pose(5.0, 0.2), pose(-60.0, 2.2)].into_iter().enumerate()
+    {
         let server = Peer::start(SERVER, &[port.to_string()]);
         let (server, ready) = server.next_line().await;
         assert_eq!(ready, "ready");
@@ -801,8 +847,11 @@ async fn client_mode_sends_to_a_pyigtl_server_and_dials_again_when_it_restarts()
             .iter()
             .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
             .collect();
-        close(&Matrix4::from_row_slice(&rows), &reference_from_pointer.to_homogeneous())
-            .unwrap_or_else(|e| panic!("round {round}: {e}"));
+        close(
+            &Matrix4::from_row_slice(&rows),
+            &reference_from_pointer.to_homogeneous(),
+        )
+        .unwrap_or_else(|e| panic!("round {round}: {e}"));
         assert_eq!(m["version"], 2);
         assert_eq!(m["metadata"]["TransformStatus"], "OK");
         drop(server);
@@ -815,13 +864,21 @@ async fn client_mode_sends_to_a_pyigtl_server_and_dials_again_when_it_restarts()
 async fn commands_get_the_published_transform_as_string_and_as_command() {
     let mut feed = feed(Duration::ZERO, Duration::from_secs(2), 1);
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let mut client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap())
+        .await
+        .unwrap();
     let _end = accept_one(&listener, feed.context.clone(), feed.stop.clone()).await;
     let reference_from_stylus = pose(12.0, 0.3);
     feed.push(1, reference_from_stylus).await;
     let numbers_in = |reply: &str| -> Matrix4<f64> {
         assert!(reply.contains(r#"Status="SUCCESS""#), "{reply}");
-        let message = reply.split("Message=\"").nth(1).unwrap().split('"').next().unwrap();
+        let message = reply
+            .split("Message=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap();
         let numbers: Vec<f64> = message.split(' ').map(|n| n.parse().unwrap()).collect();
         Matrix4::from_row_slice(&numbers)
     };
@@ -836,7 +893,11 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
     let Content::String(reply) = &ack.content else {
         panic!("{ack:?}")
     };
-    close(&numbers_in(&reply.text), &reference_from_stylus.to_homogeneous()).unwrap();
+    close(
+        &numbers_in(&reply.text),
+        &reference_from_stylus.to_homogeneous(),
+    )
+    .unwrap();
 
     // Protocol v3: COMMAND, answered by RTS_COMMAND with its id and name, in header v2 now
     // that the client has sent v2.
@@ -860,7 +921,11 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
         unreachable!()
     };
     assert_eq!((reply.command_id, reply.name.as_str()), (9, "GetTransform"));
-    close(&numbers_in(&reply.text), &reference_from_stylus.to_homogeneous()).unwrap();
+    close(
+        &numbers_in(&reply.text),
+        &reference_from_stylus.to_homogeneous(),
+    )
+    .unwrap();
 
     // Recording is not served: the reply says so.
     let mut start = command.clone();
@@ -871,9 +936,11 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
         text: r#"<Command Name="StartRecording" OutputFilename="x.mha"/>"#.into(),
     });
     client.write_all(&start.encode().unwrap()).await.unwrap();
-    let refused = read_until(&mut client, &mut decoder, |m| {
-        matches!(&m.content, Content::CommandReply(c) if c.command_id == 10)
-    })
+    let refused = read_until(
+        &mut client,
+        &mut decoder,
+        |m| matches!(&m.content, Content::CommandReply(c) if c.command_id == 10),
+    )
     .await;
     let Content::CommandReply(reply) = &refused.content else {
         unreachable!()
@@ -903,8 +970,12 @@ async fn the_chosen_headsets_camera_frames_reach_pyigtl_and_our_decoder_as_image
     let (tap, frames) = ImageTap::new(echo(), "hl2-a".to_owned());
     let server = start(config(), tap).await;
     let stop = CancellationToken::new();
-    let published =
-        spawn_image_publisher(frames, DEVICE_NAME.to_owned(), Duration::from_millis(10), stop.clone());
+    let published = spawn_image_publisher(
+        frames,
+        DEVICE_NAME.to_owned(),
+        Duration::from_millis(10),
+        stop.clone(),
+    );
     let context = Arc::new(PeerContext {
         session_id: "default".into(),
         published,
@@ -969,7 +1040,9 @@ async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rig
         ..(*feed.context).clone()
     });
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let mut client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap())
+        .await
+        .unwrap();
     let end = accept_one(&listener, context, feed.stop.clone()).await;
 
     let mut sheared = surgnav_igtl::Transform::IDENTITY;
@@ -981,7 +1054,9 @@ async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rig
     bytes.extend(
         Message::new(
             "ImageToReference",
-            Content::Transform(surgnav_igtl::Transform::from_isometry(&reference_from_image_ras)),
+            Content::Transform(surgnav_igtl::Transform::from_isometry(
+                &reference_from_image_ras,
+            )),
         )
         .encode()
         .unwrap(),
@@ -999,16 +1074,31 @@ async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rig
     })
     .await
     .expect("no proposal");
-    assert_eq!(listed.len(), 1, "the sheared matrix is not proposed: {listed:?}");
+    assert_eq!(
+        listed.len(),
+        1,
+        "the sheared matrix is not proposed: {listed:?}"
+    );
     let proposal = &listed[0];
-    assert_eq!(proposal.decision, surgnav_server::session::proposals::Decision::Pending);
-    let surgnav_server::session::proposals::ProposalContent::Registration { reference_from_image } =
-        &proposal.content
+    assert_eq!(
+        proposal.decision,
+        surgnav_server::session::proposals::Decision::Pending
+    );
+    let surgnav_server::session::proposals::ProposalContent::Registration {
+        reference_from_image,
+    } = &proposal.content
     else {
         panic!("not a registration: {proposal:?}")
     };
     let expected = reference_from_image_ras * surgnav_server::igtl::table::lps_from_ras();
-    close(&reference_from_image.to_homogeneous(), &expected.to_homogeneous()).unwrap();
-    assert!(!end.is_finished(), "a refused proposal does not close the connection");
+    close(
+        &reference_from_image.to_homogeneous(),
+        &expected.to_homogeneous(),
+    )
+    .unwrap();
+    assert!(
+        !end.is_finished(),
+        "a refused proposal does not close the connection"
+    );
     feed.stop.cancel();
 }

@@ -6,8 +6,8 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use surgnav_igtl::content::{scalar_type, status_code};
 use surgnav_igtl::{
-    Command, Content, DecodeError, Decoder, HEADER_SIZE, Image, Message, Point, QueryKind, Status, Text,
-    Timestamp, Transform,
+    Command, Content, DecodeError, Decoder, HEADER_SIZE, Image, Message, Point, QueryKind, Status,
+    Text, Timestamp, Transform,
 };
 
 fn examples() -> Vec<Content> {
@@ -99,21 +99,29 @@ fn a_command_is_laid_out_as_the_reference_librarys_42_byte_command_header() {
         encoding: 3,
         text: "<x/>".into(),
     };
-    let bytes = Message::new("CMD", Content::Command(command)).encode().unwrap();
+    let bytes = Message::new("CMD", Content::Command(command))
+        .encode()
+        .unwrap();
     let body = &bytes[HEADER_SIZE..];
     assert_eq!(body.len(), 42 + 4);
     assert_eq!(&bytes[2..9], b"COMMAND");
     assert_eq!(&body[..4], [1, 2, 3, 4]);
     assert_eq!(&body[4..9], b"Start");
-    assert!(body[9..36].iter().all(|&b| b == 0), "name padded to 32 bytes");
+    assert!(
+        body[9..36].iter().all(|&b| b == 0),
+        "name padded to 32 bytes"
+    );
     assert_eq!(&body[36..42], [0, 3, 0, 0, 0, 4]);
     assert_eq!(&body[42..], b"<x/>");
-    let reply = Message::new("CMD", Content::CommandReply(Command {
-        command_id: 1,
-        name: String::new(),
-        encoding: 3,
-        text: String::new(),
-    }))
+    let reply = Message::new(
+        "CMD",
+        Content::CommandReply(Command {
+            command_id: 1,
+            name: String::new(),
+            encoding: 3,
+            text: String::new(),
+        }),
+    )
     .encode()
     .unwrap();
     assert_eq!(&reply[2..13], b"RTS_COMMAND");

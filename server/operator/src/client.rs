@@ -30,8 +30,7 @@ pub mod answers;
 
 pub use answers::{
     ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ProposalInfo,
-    ServerInfo,
-    SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
+    ServerInfo, SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
 };
 
 /// Where the server is and how to prove we are its operator.
@@ -804,7 +803,10 @@ impl Client {
     }
 
     /// Proposals from planning peers (OpenIGTLink), oldest first.
-    pub async fn list_proposals(&mut self, session_id: &str) -> Result<Vec<ProposalInfo>, ClientError> {
+    pub async fn list_proposals(
+        &mut self,
+        session_id: &str,
+    ) -> Result<Vec<ProposalInfo>, ClientError> {
         let request = self.request(v1::ListProposalsRequest {
             session_id: session_id.to_owned(),
         });

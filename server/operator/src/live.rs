@@ -8,8 +8,8 @@ use surgnav_core::manual::Axis as NudgeAxis;
 use surgnav_core::session::{Method as CalibrationMethod, Nudge, PrintScaleStatus, StepPhase};
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
-    PrintScaleAction, ProposalAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
-    WatchArgs,
+    PrintScaleAction, ProposalAction, RegistrationAction, ServerArgs, SessionAction,
+    TimeOffsetAction, VerifyArgs, WatchArgs,
 };
 use surgnav_operator::client::{
     Client, ClientError, StartCalibration, StartPrintScale, StillCapture,
@@ -18,7 +18,7 @@ use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
 use surgnav_operator::report::{
-    AuditReport, CalibrationReport, ProposalsReport, DevicesReport, LandmarkReport, ProgressReport,
+    AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, ProposalsReport,
     RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
     TrackingLine, UndoReport, VerificationReport,
 };

@@ -29,7 +29,11 @@ pub fn parse(text: &str) -> Result<Command, String> {
     let body = body
         .trim_end()
         .strip_suffix("/>")
-        .or_else(|| body.trim_end().strip_suffix("</Command>").and_then(|b| b.trim_end().strip_suffix('>')))
+        .or_else(|| {
+            body.trim_end()
+                .strip_suffix("</Command>")
+                .and_then(|b| b.trim_end().strip_suffix('>'))
+        })
         .ok_or_else(|| "the <Command> element is not closed".to_owned())?;
     let mut attributes = Vec::new();
     let mut rest = body.trim_start();
@@ -119,7 +123,10 @@ pub fn answer(text: &str, transforms: &[Entry]) -> String {
                 None => reply(false, &format!("no transform {name} is published")),
             }
         }
-        other => reply(false, &format!("command {other} is not supported by surgnav")),
+        other => reply(
+            false,
+            &format!("command {other} is not supported by surgnav"),
+        ),
     }
 }
 
@@ -142,7 +149,10 @@ mod tests {
 
     #[test]
     fn get_transform_answers_the_published_matrix_row_by_row() {
-        let text = answer(r#"<Command Name="GetTransform" TransformName="PointerToReference" />"#, &entries());
+        let text = answer(
+            r#"<Command Name="GetTransform" TransformName="PointerToReference" />"#,
+            &entries(),
+        );
         assert_eq!(
             text,
             r#"<CommandReply Status="SUCCESS" Message="1 0 0 12.5 0 1 0 0 0 0 1 0 0 0 0 1"/>"#
@@ -151,10 +161,19 @@ mod tests {
 
     #[test]
     fn unknown_and_malformed_commands_fail_with_the_reason() {
-        assert!(answer(r#"<Command Name="StartRecording"/>"#, &[]).contains("Status=\"FAIL\" Message=\"command StartRecording is not supported"));
+        assert!(
+            answer(r#"<Command Name="StartRecording"/>"#, &[])
+                .contains("Status=\"FAIL\" Message=\"command StartRecording is not supported")
+        );
         assert!(answer("hello", &[]).contains("not a &lt;Command&gt; element"));
         assert!(answer(r#"<Command Name="GetTransform" TransformName="X/>"#, &[]).contains("FAIL"));
-        assert!(answer(r#"<Command Name="GetTransform" TransformName="Nope"/>"#, &entries()).contains("no transform Nope"));
+        assert!(
+            answer(
+                r#"<Command Name="GetTransform" TransformName="Nope"/>"#,
+                &entries()
+            )
+            .contains("no transform Nope")
+        );
     }
 
     #[test]

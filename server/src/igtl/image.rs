@@ -161,8 +161,7 @@ pub fn spawn_image_publisher(
                 continue;
             };
             let name = device_name.clone();
-            let encoded =
-                tokio::task::spawn_blocking(move || image_messages(&frame, &name)).await;
+            let encoded = tokio::task::spawn_blocking(move || image_messages(&frame, &name)).await;
             match encoded {
                 Ok(Ok((v1, v2))) => {
                     sequence += 1;
@@ -236,7 +235,10 @@ mod tests {
         decoder.push(&v2);
         for version in [1, 2] {
             let message = decoder.next_message().unwrap().unwrap();
-            assert_eq!((message.version, message.device_name.as_str()), (version, DEVICE_NAME));
+            assert_eq!(
+                (message.version, message.device_name.as_str()),
+                (version, DEVICE_NAME)
+            );
             assert_eq!(message.timestamp.unix_ns() / 1000, 1_766_000_000_000_000);
             let Content::Image(image) = &message.content else {
                 panic!("not an IMAGE: {message:?}")

@@ -25,7 +25,9 @@ pub enum NameError {
     },
     #[error("OpenIGTLink transform {name:?}: {len} bytes, a device name holds at most 20")]
     TooLong { name: String, len: usize },
-    #[error("the application has no patient reference body: nothing can be published relative to it")]
+    #[error(
+        "the application has no patient reference body: nothing can be published relative to it"
+    )]
     NoReference,
 }
 
@@ -104,7 +106,9 @@ fn check_frame(what: &str, frame: &str) -> Result<(), NameError> {
         return Err(bad("only ASCII letters and digits are allowed"));
     }
     if frame.contains("To") {
-        return Err(bad("contains \"To\", which PLUS and Slicer read as the separator of AToB"));
+        return Err(bad(
+            "contains \"To\", which PLUS and Slicer read as the separator of AToB",
+        ));
     }
     Ok(())
 }
@@ -128,7 +132,8 @@ impl Names {
         frames: &FrameNames,
         publish: Option<&[String]>,
     ) -> Result<Self, NameError> {
-        let frame_of = |id: &str, default: String| frames.bodies.get(id).cloned().unwrap_or(default);
+        let frame_of =
+            |id: &str, default: String| frames.bodies.get(id).cloned().unwrap_or(default);
         let published = |id: &str| publish.is_none_or(|ids| ids.iter().any(|p| p == id));
         let reference = application
             .bodies
@@ -175,8 +180,8 @@ impl Names {
                 .get(&tool.body)
                 .cloned()
                 .unwrap_or_else(|| reference_frame.clone());
-            let configured = frames.tips.contains_key(&tool.name)
-                || frames.bodies.contains_key(&tool.body);
+            let configured =
+                frames.tips.contains_key(&tool.name) || frames.bodies.contains_key(&tool.body);
             match (
                 transform_name(&tip, &reference_frame),
                 transform_name(&tip, &body_frame),
@@ -187,7 +192,8 @@ impl Names {
                     tip_to_reference,
                     tip_to_body,
                 }),
-                (Err(NameError::TooLong { name, .. }), _) | (_, Err(NameError::TooLong { name, .. }))
+                (Err(NameError::TooLong { name, .. }), _)
+                | (_, Err(NameError::TooLong { name, .. }))
                     if !configured =>
                 {
                     left_out.push(name);
@@ -240,7 +246,10 @@ mod tests {
     use super::*;
 
     fn minimal() -> Application {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/minimal.toml");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/minimal.toml"
+        );
         surgnav_config::load(std::path::Path::new(path)).unwrap()
     }
 
@@ -275,12 +284,19 @@ mod tests {
         let names = Names::new(&minimal(), &FrameNames::default(), None).unwrap();
         assert_eq!(names.left_out, ["PointerTipToReference"]);
         assert!(names.tools.is_empty());
-        assert_eq!(names.all(), ["PointerToReference", "ImageToReference", "ReferenceToHmd1"]);
+        assert_eq!(
+            names.all(),
+            ["PointerToReference", "ImageToReference", "ReferenceToHmd1"]
+        );
     }
 
     #[test]
     fn every_example_application_publishes_every_body_and_tool_under_names_that_fit() {
-        for file in ["minimal.toml", "rib_fracture.toml", "ventricular_catheter.toml"] {
+        for file in [
+            "minimal.toml",
+            "rib_fracture.toml",
+            "ventricular_catheter.toml",
+        ] {
             let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("../config/examples")
                 .join(file);
@@ -335,17 +351,31 @@ mod tests {
 
     #[test]
     fn default_names_over_20_bytes_are_left_out_and_named() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/ventricular_catheter.toml");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/ventricular_catheter.toml"
+        );
         let app = surgnav_config::load(std::path::Path::new(path)).unwrap();
         let names = Names::new(&app, &FrameNames::default(), None).unwrap();
-        assert!(names.left_out.contains(&"TableReferenceToReference".to_owned()), "{:?}", names.left_out);
+        assert!(
+            names
+                .left_out
+                .contains(&"TableReferenceToReference".to_owned()),
+            "{:?}",
+            names.left_out
+        );
         assert!(names.all().contains(&"Pointer80ToReference".to_owned()));
         assert!(names.all().iter().all(|n| n.len() <= 20));
     }
 
     #[test]
     fn publish_limits_bodies_and_tools() {
-        let names = Names::new(&minimal(), &FrameNames::default(), Some(&["pointer".to_owned()][..])).unwrap();
+        let names = Names::new(
+            &minimal(),
+            &FrameNames::default(),
+            Some(&["pointer".to_owned()][..]),
+        )
+        .unwrap();
         assert_eq!(names.bodies.len(), 1);
         let none = Names::new(&minimal(), &FrameNames::default(), Some(&[][..])).unwrap();
         assert!(none.bodies.is_empty() && none.tools.is_empty());

@@ -159,7 +159,9 @@ pub async fn run_peer(
     match &end {
         PeerEnd::Closed => info!(peer = %label, "OpenIGTLink peer disconnected"),
         PeerEnd::Shutdown => debug!(peer = %label, "OpenIGTLink connection closed: shutting down"),
-        PeerEnd::Invalid(e) => warn!(peer = %label, "OpenIGTLink connection closed: invalid message: {e}"),
+        PeerEnd::Invalid(e) => {
+            warn!(peer = %label, "OpenIGTLink connection closed: invalid message: {e}")
+        }
         PeerEnd::Stalled => warn!(
             peer = %label,
             timeout_s = context.write_timeout.as_secs_f64(),
@@ -196,7 +198,13 @@ fn handle(
     let device = message.device_name.clone();
     match message.content {
         Content::Status(s) => {
-            debug!(peer = label, code = s.code, version = message.version, "STATUS from the peer: {}", s.message);
+            debug!(
+                peer = label,
+                code = s.code,
+                version = message.version,
+                "STATUS from the peer: {}",
+                s.message
+            );
             Vec::new()
         }
         Content::Query { kind, of, .. } => {
@@ -214,17 +222,33 @@ fn handle(
                         .map(|e| transform_message(e, 2))
                         .collect();
                     if out.is_empty() {
-                        vec![status(&device, status_code::NOT_FOUND, format!("no transform {device} is published"))]
+                        vec![status(
+                            &device,
+                            status_code::NOT_FOUND,
+                            format!("no transform {device} is published"),
+                        )]
                     } else {
                         out
                     }
                 }
                 (QueryKind::Start | QueryKind::Stop, "TRANSFORM" | "TDATA") => {
                     streaming.store(kind == QueryKind::Start, Ordering::Relaxed);
-                    info!(peer = label, "streaming {}", if kind == QueryKind::Start { "started" } else { "stopped" });
+                    info!(
+                        peer = label,
+                        "streaming {}",
+                        if kind == QueryKind::Start {
+                            "started"
+                        } else {
+                            "stopped"
+                        }
+                    );
                     vec![Message::new(
                         device,
-                        Content::Query { kind: QueryKind::Reply, of, body: vec![0] },
+                        Content::Query {
+                            kind: QueryKind::Reply,
+                            of,
+                            body: vec![0],
+                        },
                     )]
                 }
                 (QueryKind::Reply, _) => Vec::new(),
@@ -240,7 +264,10 @@ fn handle(
                 let published = Arc::clone(&context.published.borrow());
                 let answer = commands::answer(&text.text, &published.entries);
                 info!(peer = label, command = %text.text, "command answered: {answer}");
-                vec![Message::new(format!("ACK_{uid}"), Content::String(Text::utf8(answer)))]
+                vec![Message::new(
+                    format!("ACK_{uid}"),
+                    Content::String(Text::utf8(answer)),
+                )]
             }
             None => {
                 info!(peer = label, device = %device, "STRING from the peer: {}", text.text);
@@ -262,7 +289,11 @@ fn handle(
             )]
         }
         Content::CommandReply(reply) => {
-            debug!(peer = label, id = reply.command_id, "RTS_COMMAND from the peer ignored: surgnav sends no commands");
+            debug!(
+                peer = label,
+                id = reply.command_id,
+                "RTS_COMMAND from the peer ignored: surgnav sends no commands"
+            );
             Vec::new()
         }
         Content::Point(points) => {
@@ -291,7 +322,9 @@ fn handle(
                         reference_from_image: reference_from_image_ras * lps_from_ras(),
                     },
                 ),
-                Err(e) => warn!(peer = label, device = %device, "proposed registration refused: {e}"),
+                Err(e) => {
+                    warn!(peer = label, device = %device, "proposed registration refused: {e}")
+                }
             }
             Vec::new()
         }
@@ -312,7 +345,11 @@ fn handle(
 
 fn propose(context: &PeerContext, label: &str, device: &str, content: ProposalContent) {
     let Some(book) = &context.proposals else {
-        warn!(peer = label, device, "proposal from the peer dropped: the application accepts no OpenIGTLink proposals ([openigtlink] accept_proposals)");
+        warn!(
+            peer = label,
+            device,
+            "proposal from the peer dropped: the application accepts no OpenIGTLink proposals ([openigtlink] accept_proposals)"
+        );
         return;
     };
     let received_unix_ms = u64::try_from(context.clock.now_ns() / 1_000_000).unwrap_or(0);

@@ -87,11 +87,8 @@ pub fn spawn_publisher(
     shutdown: CancellationToken,
 ) -> watch::Receiver<Arc<Published>> {
     table.set_registration(*registration.borrow_and_update());
-    let (sender, receiver) = watch::channel(Arc::new(published(
-        table.current(clock.now_ns()),
-        0,
-        0,
-    )));
+    let (sender, receiver) =
+        watch::channel(Arc::new(published(table.current(clock.now_ns()), 0, 0)));
     tokio::spawn(async move {
         let mut sequence = 0u64;
         let mut check = tokio::time::interval(STALENESS_CHECK);

@@ -157,13 +157,26 @@ impl TransformTable {
         };
         let reference_status = TransformStatus::of(&reference.state);
         let hmd_from_reference = reference.hmd_from_body;
-        let index = self.headsets.iter().position(|h| h == device_id).unwrap_or(0);
+        let index = self
+            .headsets
+            .iter()
+            .position(|h| h == device_id)
+            .unwrap_or(0);
         let headset_name = self.names.reference_to_headset(index);
-        self.put(&headset_name, device_id, hmd_from_reference, reference_status, time, now_ns);
+        self.put(
+            &headset_name,
+            device_id,
+            hmd_from_reference,
+            reference_status,
+            time,
+            now_ns,
+        );
         let reference_from_hmd = hmd_from_reference.map(|p| p.inverse());
         let bodies = self.names.bodies.clone();
         for named in &bodies {
-            let Some(b) = body(&named.body_id) else { continue };
+            let Some(b) = body(&named.body_id) else {
+                continue;
+            };
             let status = reference_status.min(TransformStatus::of(&b.state));
             let pose = reference_from_hmd.zip(b.hmd_from_body).map(|(r, b)| r * b);
             self.put(&named.to_reference, device_id, pose, status, time, now_ns);
@@ -175,8 +188,17 @@ impl TransformTable {
             };
             let tool_status = TransformStatus::of(&tool.state);
             let status = reference_status.min(tool_status);
-            let pose = reference_from_hmd.zip(tool.hmd_from_tip).map(|(r, t)| r * t);
-            self.put(&named.tip_to_reference, device_id, pose, status, time, now_ns);
+            let pose = reference_from_hmd
+                .zip(tool.hmd_from_tip)
+                .map(|(r, t)| r * t);
+            self.put(
+                &named.tip_to_reference,
+                device_id,
+                pose,
+                status,
+                time,
+                now_ns,
+            );
             let body_from_tip = body(&named.body_id)
                 .and_then(|b| b.hmd_from_body)
                 .zip(tool.hmd_from_tip)
@@ -187,7 +209,14 @@ impl TransformTable {
             } else {
                 TransformStatus::Missing
             };
-            self.put(&named.tip_to_body, device_id, body_from_tip, calibration_status, time, now_ns);
+            self.put(
+                &named.tip_to_body,
+                device_id,
+                body_from_tip,
+                calibration_status,
+                time,
+                now_ns,
+            );
         }
     }
 
@@ -242,7 +271,10 @@ mod tests {
     use crate::igtl::names::FrameNames;
 
     fn names() -> Names {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/examples/minimal.toml");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/minimal.toml"
+        );
         let app = surgnav_config::load(std::path::Path::new(path)).unwrap();
         let frames = FrameNames {
             bodies: [("pointer".to_owned(), "Stylus".to_owned())].into(),
@@ -268,7 +300,11 @@ mod tests {
         }
     }
 
-    fn update(reference: BodyUpdate, pointer: BodyUpdate, tip: Option<Isometry3<f64>>) -> TrackingUpdate {
+    fn update(
+        reference: BodyUpdate,
+        pointer: BodyUpdate,
+        tip: Option<Isometry3<f64>>,
+    ) -> TrackingUpdate {
         TrackingUpdate {
             frame_sequence: 1,
             capture_time_ns: 5_000,
@@ -306,26 +342,42 @@ mod tests {
             table.apply(
                 device,
                 &update(
-                    body("reference", TrackingState::Tracked, Some(world * hmd_from_reference)),
+                    body(
+                        "reference",
+                        TrackingState::Tracked,
+                        Some(world * hmd_from_reference),
+                    ),
                     body("pointer", TrackingState::Tracked, Some(hmd_from_pointer)),
                     Some(hmd_from_pointer * pointer_from_tip),
                 ),
                 10,
             );
             let now = table.current(10);
-            assert!(close(&entry(&now, "StylusToReference").transform, &reference_from_pointer));
+            assert!(close(
+                &entry(&now, "StylusToReference").transform,
+                &reference_from_pointer
+            ));
             assert!(close(
                 &entry(&now, "StylusTipToReference").transform,
                 &(reference_from_pointer * pointer_from_tip)
             ));
-            assert!(close(&entry(&now, "StylusTipToStylus").transform, &pointer_from_tip));
+            assert!(close(
+                &entry(&now, "StylusTipToStylus").transform,
+                &pointer_from_tip
+            ));
             assert_eq!(entry(&now, "StylusToReference").status, TransformStatus::Ok);
             assert_eq!(entry(&now, "StylusToReference").capture_time_ns, 5_000);
         }
         let now = table.current(10);
         // Each headset's own world: `world · hmd_from_reference`.
-        assert!(close(&entry(&now, "ReferenceToHmd1").transform, &(pose(0.0, 0.0) * hmd_from_reference)));
-        assert!(close(&entry(&now, "ReferenceToHmd2").transform, &(pose(500.0, 2.5) * hmd_from_reference)));
+        assert!(close(
+            &entry(&now, "ReferenceToHmd1").transform,
+            &(pose(0.0, 0.0) * hmd_from_reference)
+        ));
+        assert!(close(
+            &entry(&now, "ReferenceToHmd2").transform,
+            &(pose(500.0, 2.5) * hmd_from_reference)
+        ));
         assert_eq!(table.headsets(), ["a", "b"]);
     }
 
@@ -342,7 +394,10 @@ mod tests {
             ),
             0,
         );
-        assert_eq!(entry(&table.current(0), "StylusToReference").status, TransformStatus::OutOfView);
+        assert_eq!(
+            entry(&table.current(0), "StylusToReference").status,
+            TransformStatus::OutOfView
+        );
         table.apply(
             "a",
             &update(
@@ -370,21 +425,38 @@ mod tests {
         let seen = Some(pose(1.0, 0.0));
         table.apply(
             "a",
-            &update(body("reference", TrackingState::Tracked, seen), body("pointer", TrackingState::Tracked, seen), seen),
+            &update(
+                body("reference", TrackingState::Tracked, seen),
+                body("pointer", TrackingState::Tracked, seen),
+                seen,
+            ),
             0,
         );
         table.apply(
             "b",
-            &update(body("reference", TrackingState::Tracked, seen), body("pointer", TrackingState::Lost { age_s: 9.0 }, None), None),
+            &update(
+                body("reference", TrackingState::Tracked, seen),
+                body("pointer", TrackingState::Lost { age_s: 9.0 }, None),
+                None,
+            ),
             1,
         );
-        assert_eq!(entry(&table.current(1), "StylusToReference").status, TransformStatus::Ok);
-        assert_eq!(entry(&table.current(1), "ImageToReference").status, TransformStatus::Missing);
+        assert_eq!(
+            entry(&table.current(1), "StylusToReference").status,
+            TransformStatus::Ok
+        );
+        assert_eq!(
+            entry(&table.current(1), "ImageToReference").status,
+            TransformStatus::Missing
+        );
         let reference_from_image = pose(3.0, 0.7);
         table.set_registration(Some(reference_from_image));
         let image = entry(&table.current(1), "ImageToReference").clone();
         assert_eq!(image.status, TransformStatus::Ok);
-        assert!(close(&image.transform, &(reference_from_image * lps_from_ras())));
+        assert!(close(
+            &image.transform,
+            &(reference_from_image * lps_from_ras())
+        ));
         // A point at RAS (1, 2, 3) is LPS (−1, −2, 3).
         let ras = nalgebra::Point3::new(1.0, 2.0, 3.0);
         let lps = lps_from_ras() * ras;

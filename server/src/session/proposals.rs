@@ -29,7 +29,9 @@ pub enum ProposalContent {
     Points(Vec<ProposedPoint>),
     /// A registration computed by the peer: image space (LPS, as everywhere in surgnav) to
     /// the patient reference.
-    Registration { reference_from_image: Isometry3<f64> },
+    Registration {
+        reference_from_image: Isometry3<f64>,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -62,7 +64,9 @@ impl Proposal {
                 self.source,
                 self.device_name
             ),
-            ProposalContent::Registration { reference_from_image } => format!(
+            ProposalContent::Registration {
+                reference_from_image,
+            } => format!(
                 "registration (translation {:.1?} mm) from {} ({})",
                 reference_from_image.translation.vector.as_slice(),
                 self.source,
