@@ -154,7 +154,9 @@ fn main() {
             min_interval: Duration::ZERO,
             write_timeout: Duration::from_secs(2),
             max_body_bytes: 1 << 20,
-            initial_version: 1,
+            // Header v2, as Slicer speaks: all six transforms with their TransformStatus (v1
+            // leaves out the MISSING ImageToReference of a session without a registration).
+            initial_version: 2,
             clock: UnixClock::new(),
         });
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
