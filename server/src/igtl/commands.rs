@@ -3,9 +3,10 @@
 //! `<CommandReply Status="SUCCESS|FAIL" Message="…"/>`, and protocol v3's COMMAND answered
 //! by an RTS_COMMAND with the same id and name and the same reply text (PLUS
 //! `docs/PlusServerCommands.md`).
-//! The commands surgnav answers: `RequestChannelIds`, `RequestDeviceIds` (the transform
-//! names published) and `GetTransform` (`TransformName`; the reply's `Message` holds the
-//! 16 numbers of the 4×4 matrix, row by row, as PLUS's `UpdateTransform` takes them).
+//! The commands surgnav answers: `RequestChannelIds`, `RequestDeviceIds` (every transform
+//! name published, measured yet or not) and `GetTransform` (`TransformName`; the reply's
+//! `Message` holds the 16 numbers of the 4×4 matrix, row by row, as PLUS's
+//! `UpdateTransform` takes them).
 //! Any other command (PLUS's `StartRecording`, `StopRecording`, `UpdateTransform`...) is
 //! answered `FAIL` with the reason: recording and writing transforms are not served here.
 //! Pure: the caller gives it the current transforms.
@@ -89,7 +90,7 @@ fn reply(success: bool, message: &str) -> String {
 }
 
 /// The reply text to `text`, given the transforms published now.
-pub fn answer(text: &str, transforms: &[Entry]) -> String {
+pub fn answer(text: &str, transforms: &[Entry], names: &[String]) -> String {
     let command = match parse(text) {
         Ok(command) => command,
         Err(problem) => return reply(false, &problem),
@@ -103,10 +104,7 @@ pub fn answer(text: &str, transforms: &[Entry]) -> String {
     };
     match command.name.as_str() {
         "RequestChannelIds" => reply(true, "surgnav"),
-        "RequestDeviceIds" => {
-            let names: Vec<&str> = transforms.iter().map(|e| e.name.as_str()).collect();
-            reply(true, &names.join(","))
-        }
+        "RequestDeviceIds" => reply(true, &names.join(",")),
         "GetTransform" => {
             let Some(name) = attribute("TransformName") else {
                 return reply(false, "GetTransform needs a TransformName");
@@ -152,6 +150,7 @@ mod tests {
         let text = answer(
             r#"<Command Name="GetTransform" TransformName="PointerToReference" />"#,
             &entries(),
+            &[],
         );
         assert_eq!(
             text,
@@ -162,23 +161,42 @@ mod tests {
     #[test]
     fn unknown_and_malformed_commands_fail_with_the_reason() {
         assert!(
-            answer(r#"<Command Name="StartRecording"/>"#, &[])
+            answer(r#"<Command Name="StartRecording"/>"#, &[], &[])
                 .contains("Status=\"FAIL\" Message=\"command StartRecording is not supported")
         );
-        assert!(answer("hello", &[]).contains("not a &lt;Command&gt; element"));
-        assert!(answer(r#"<Command Name="GetTransform" TransformName="X/>"#, &[]).contains("FAIL"));
+        assert!(answer("hello", &[], &[]).contains("not a &lt;Command&gt; element"));
+        assert!(
+            answer(
+                r#"<Command Name="GetTransform" TransformName="X/>"#,
+                &[],
+                &[]
+            )
+            .contains("FAIL")
+        );
         assert!(
             answer(
                 r#"<Command Name="GetTransform" TransformName="Nope"/>"#,
-                &entries()
+                &entries(),
+                &[]
             )
             .contains("no transform Nope")
         );
     }
 
     #[test]
-    fn device_ids_list_the_published_names() {
-        let text = answer(r#"<Command Name="RequestDeviceIds"></Command>"#, &entries());
-        assert!(text.contains("Message=\"PointerToReference\""), "{text}");
+    fn device_ids_list_every_name_published_even_before_it_is_measured() {
+        let names = [
+            "PointerToReference".to_owned(),
+            "ImageToReference".to_owned(),
+        ];
+        let text = answer(
+            r#"<Command Name="RequestDeviceIds"></Command>"#,
+            &[],
+            &names,
+        );
+        assert!(
+            text.contains("Message=\"PointerToReference,ImageToReference\""),
+            "{text}"
+        );
     }
 }

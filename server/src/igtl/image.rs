@@ -168,6 +168,7 @@ pub fn spawn_image_publisher(
                     sender.send_replace(Arc::new(Published {
                         sequence,
                         entries: Vec::new(),
+                        names: vec![device_name.clone()],
                         v1,
                         v2,
                         update_received_ns: 0,

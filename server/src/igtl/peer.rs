@@ -262,7 +262,7 @@ fn handle(
         Content::String(text) => match device.strip_prefix("CMD_") {
             Some(uid) => {
                 let published = Arc::clone(&context.published.borrow());
-                let answer = commands::answer(&text.text, &published.entries);
+                let answer = commands::answer(&text.text, &published.entries, &published.names);
                 info!(peer = label, command = %text.text, "command answered: {answer}");
                 vec![Message::new(
                     format!("ACK_{uid}"),
@@ -276,7 +276,7 @@ fn handle(
         },
         Content::Command(command) => {
             let published = Arc::clone(&context.published.borrow());
-            let answer = commands::answer(&command.text, &published.entries);
+            let answer = commands::answer(&command.text, &published.entries, &published.names);
             info!(peer = label, command = %command.text, "COMMAND answered: {answer}");
             vec![Message::new(
                 device,

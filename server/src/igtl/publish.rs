@@ -26,6 +26,9 @@ pub struct Published {
     /// Bumped on every change.
     pub sequence: u64,
     pub entries: Vec<Entry>,
+    /// Every name published once measured (PLUS's `RequestDeviceIds`), a superset of the
+    /// entries' names.
+    pub names: Vec<String>,
     /// Header v1 TRANSFORMs of the transforms with a valid pose (v1 carries no status).
     pub v1: Vec<u8>,
     /// Header v2 TRANSFORMs of every transform, with `TransformStatus` and `TransformValid`.
@@ -68,8 +71,14 @@ fn encode(entries: &[Entry], version: u16) -> Vec<u8> {
     out
 }
 
-fn published(entries: Vec<Entry>, sequence: u64, update_received_ns: i64) -> Published {
+fn published(
+    entries: Vec<Entry>,
+    names: Vec<String>,
+    sequence: u64,
+    update_received_ns: i64,
+) -> Published {
     Published {
+        names,
         sequence,
         v1: encode(&entries, 1),
         v2: encode(&entries, 2),
@@ -87,8 +96,12 @@ pub fn spawn_publisher(
     shutdown: CancellationToken,
 ) -> watch::Receiver<Arc<Published>> {
     table.set_registration(*registration.borrow_and_update());
-    let (sender, receiver) =
-        watch::channel(Arc::new(published(table.current(clock.now_ns()), 0, 0)));
+    let (sender, receiver) = watch::channel(Arc::new(published(
+        table.current(clock.now_ns()),
+        table.publishable(),
+        0,
+        0,
+    )));
     tokio::spawn(async move {
         let mut sequence = 0u64;
         let mut check = tokio::time::interval(STALENESS_CHECK);
@@ -134,7 +147,12 @@ pub fn spawn_publisher(
             };
             sequence += 1;
             let entries = table.current(clock.now_ns());
-            sender.send_replace(Arc::new(published(entries, sequence, received_ns)));
+            sender.send_replace(Arc::new(published(
+                entries,
+                table.publishable(),
+                sequence,
+                received_ns,
+            )));
         }
     });
     receiver

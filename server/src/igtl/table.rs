@@ -220,6 +220,26 @@ impl TransformTable {
         }
     }
 
+    /// Every name this table publishes once measured: the bodies', the tools', the
+    /// registration's, and one per headset seen (the first before any is).
+    pub fn publishable(&self) -> Vec<String> {
+        let mut out: Vec<String> = self
+            .names
+            .bodies
+            .iter()
+            .map(|b| b.to_reference.clone())
+            .collect();
+        for tool in &self.names.tools {
+            out.push(tool.tip_to_reference.clone());
+            out.push(tool.tip_to_body.clone());
+        }
+        out.push(self.names.image_to_reference.clone());
+        for index in 0..self.headsets.len().max(1) {
+            out.push(self.names.reference_to_headset(index));
+        }
+        out
+    }
+
     /// Every transform's current value, in a stable order.
     pub fn current(&self, now_ns: i64) -> Vec<Entry> {
         let mut out = Vec::with_capacity(self.slots.len() + 1);
@@ -379,6 +399,17 @@ mod tests {
             &(pose(500.0, 2.5) * hmd_from_reference)
         ));
         assert_eq!(table.headsets(), ["a", "b"]);
+        assert_eq!(
+            table.publishable(),
+            [
+                "StylusToReference",
+                "StylusTipToReference",
+                "StylusTipToStylus",
+                "ImageToReference",
+                "ReferenceToHmd1",
+                "ReferenceToHmd2"
+            ]
+        );
     }
 
     #[test]
