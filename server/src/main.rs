@@ -10,7 +10,9 @@ use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::credentials::DeviceCredentials;
+use surgnav_server::igtl;
 use surgnav_server::pipeline::Pipeline;
+use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
@@ -27,6 +29,8 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+// Parsed once at start: the size of `Serve`'s options costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
 enum Command {
     /// Application configuration files.
     Config {
@@ -76,6 +80,30 @@ enum Command {
         /// seen for this long (s).
         #[arg(long, default_value_t = SessionConfig::default().wait_timeout_s)]
         step_timeout_s: f64,
+        /// Serve OpenIGTLink (3D Slicer's OpenIGTLinkIF, PLUS clients) on this TCP address;
+        /// `--igtl-listen` alone: 127.0.0.1:18944 (the port Slicer dials by default). Off
+        /// unless given. What is published, under which names, and whether proposals are
+        /// kept is the application file's `[openigtlink]` table.
+        #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:18944")]
+        igtl_listen: Option<SocketAddr>,
+        /// Dial an OpenIGTLink server (a Slicer connector in server mode), HOST:PORT, and
+        /// dial again whenever the connection drops. Off unless given.
+        #[arg(long)]
+        igtl_connect: Option<String>,
+        /// Most OpenIGTLink transform sends per second to each peer.
+        #[arg(long, default_value_t = 60.0)]
+        igtl_rate_hz: f64,
+        /// Serve one headset's camera frames as OpenIGTLink IMAGE (grey, 8 bit) on this TCP
+        /// address; `--igtl-image-listen` alone: 127.0.0.1:18945 (PLUS's video port). Needs
+        /// `--igtl-image-device`. Off unless given.
+        #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:18945", requires = "igtl_image_device")]
+        igtl_image_listen: Option<SocketAddr>,
+        /// The headset (device id) whose camera frames `--igtl-image-listen` serves.
+        #[arg(long)]
+        igtl_image_device: Option<String>,
+        /// Most IMAGE messages per second to each peer.
+        #[arg(long, default_value_t = 10.0)]
+        igtl_image_rate_hz: f64,
         /// Admit paired headsets only (`surgnav-server pair`): the shared device token
         /// then admits no one.
         #[arg(long)]
@@ -179,6 +207,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             display_smoothing,
             verification_tolerance_mm,
             step_timeout_s,
+            igtl_listen,
+            igtl_connect,
+            igtl_rate_hz,
+            igtl_image_listen,
+            igtl_image_device,
+            igtl_image_rate_hz,
             require_paired,
         } => {
             let limits = StreamLimits {
@@ -203,6 +237,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     wait_timeout_s: step_timeout_s,
                     ..SessionConfig::default()
                 },
+                igtl_listen,
+                igtl_connect,
+                igtl_rate_hz,
+                igtl_image: igtl_image_listen.zip(igtl_image_device),
+                igtl_image_rate_hz,
             })
             .map(|()| ExitCode::SUCCESS)
         }
@@ -282,6 +321,12 @@ struct Serve {
     display_smoothing: bool,
     require_paired: bool,
     session: SessionConfig,
+    igtl_listen: Option<SocketAddr>,
+    igtl_connect: Option<String>,
+    igtl_rate_hz: f64,
+    /// Where to serve IMAGE, and of which headset.
+    igtl_image: Option<(SocketAddr, String)>,
+    igtl_image_rate_hz: f64,
 }
 
 fn serve(args: Serve) -> anyhow::Result<()> {
@@ -320,11 +365,24 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             &stream_config.default_session,
         );
         hub.spawn_ticker(std::time::Duration::from_millis(250));
-        let streaming = StreamServer::new(stream_config, hub.clone())
-            .with_commands(std::sync::Arc::new(hub.clone()));
+        let stop = CancellationToken::new();
+        let proposals = std::sync::Arc::new(ProposalBook::new());
+        let mut igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
+        let streaming = match &args.igtl_image {
+            Some((address, device_id)) => {
+                let (tap, frames) = igtl::image::ImageTap::new(hub.clone(), device_id.clone());
+                igtl.push(
+                    start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?,
+                );
+                StreamServer::new(stream_config, tap)
+            }
+            None => StreamServer::new(stream_config, hub.clone()),
+        }
+        .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
-            .with_sessions(hub);
+            .with_sessions(hub)
+            .with_proposals(proposals);
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
@@ -335,7 +393,6 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             device_token = %device_token.origin(),
             "surgnav-server ready; stop with Ctrl-C"
         );
-        let stop = CancellationToken::new();
         let signal = stop.clone();
         tokio::spawn(async move {
             stop_requested().await;
@@ -353,8 +410,119 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         .await;
         stop.cancel();
         headsets.await.context("headset endpoint")?;
+        for task in igtl {
+            task.await.context("OpenIGTLink")?;
+        }
         control.context("control service")
     })
+}
+
+/// The OpenIGTLink listener and outgoing connection the command line asks for (none by
+/// default), publishing the default session.
+async fn start_igtl(
+    args: &Serve,
+    hub: &SessionHub,
+    proposals: &std::sync::Arc<ProposalBook>,
+    stop: &CancellationToken,
+) -> anyhow::Result<Vec<tokio::task::JoinHandle<()>>> {
+    let mut tasks = Vec::new();
+    if args.igtl_listen.is_none() && args.igtl_connect.is_none() {
+        return Ok(tasks);
+    }
+    let options = igtl::IgtlOptions {
+        rate_hz: args.igtl_rate_hz,
+        ..igtl::IgtlOptions::default()
+    };
+    if let Some(address) = args.igtl_listen {
+        let listener = tokio::net::TcpListener::bind(address)
+            .await
+            .with_context(|| format!("binding the OpenIGTLink listener to {address}"))?;
+        let context = igtl::session_context(hub, proposals.clone(), &options, stop.clone())?;
+        let names = igtl::application_names(hub.application())?;
+        if !names.left_out.is_empty() {
+            tracing::warn!(
+                left_out = ?names.left_out,
+                "OpenIGTLink: these default names do not fit 20 bytes and are not published; name their frames in the application's [openigtlink] table"
+            );
+        }
+        info!(
+            address = %listener.local_addr()?,
+            transforms = ?names.all(),
+            proposals = context.proposals.is_some(),
+            "OpenIGTLink server ready (3D Slicer: OpenIGTLinkIF, client connector to this port)"
+        );
+        tasks.push(tokio::spawn(igtl::serve(
+            listener,
+            context,
+            igtl::DEFAULT_MAX_CLIENTS,
+            stop.clone(),
+        )));
+    }
+    if let Some(address) = args.igtl_connect.clone() {
+        let options = igtl::IgtlOptions {
+            initial_version: 2,
+            ..options
+        };
+        let context = igtl::session_context(hub, proposals.clone(), &options, stop.clone())?;
+        tasks.push(tokio::spawn(igtl::connect(
+            address,
+            context,
+            std::time::Duration::from_secs(1),
+            stop.clone(),
+        )));
+    }
+    Ok(tasks)
+}
+
+/// The OpenIGTLink IMAGE listener: `device_id`'s camera frames, at most
+/// `--igtl-image-rate-hz` to each client.
+async fn start_igtl_images(
+    address: SocketAddr,
+    device_id: &str,
+    frames: tokio::sync::watch::Receiver<Option<surgnav_core::frame::CameraFrame>>,
+    args: &Serve,
+    hub: &SessionHub,
+    stop: &CancellationToken,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let rate_hz = args.igtl_image_rate_hz;
+    anyhow::ensure!(
+        rate_hz.is_finite() && rate_hz > 0.0,
+        "--igtl-image-rate-hz {rate_hz}: must be a positive number"
+    );
+    let min_interval = std::time::Duration::from_secs_f64(1.0 / rate_hz);
+    let listener = tokio::net::TcpListener::bind(address)
+        .await
+        .with_context(|| format!("binding the OpenIGTLink image listener to {address}"))?;
+    let published = igtl::image::spawn_image_publisher(
+        frames,
+        igtl::image::DEVICE_NAME.to_owned(),
+        min_interval,
+        stop.clone(),
+    );
+    let context = std::sync::Arc::new(igtl::PeerContext {
+        session_id: hub.default_session().to_owned(),
+        published,
+        proposals: None,
+        registration_name: String::new(),
+        min_interval,
+        write_timeout: igtl::DEFAULT_WRITE_TIMEOUT,
+        max_body_bytes: igtl::DEFAULT_MAX_BODY_BYTES,
+        initial_version: 1,
+        clock: hub.clock(),
+    });
+    info!(
+        address = %listener.local_addr()?,
+        headset = device_id,
+        image = igtl::image::DEVICE_NAME,
+        rate_hz,
+        "OpenIGTLink image server ready"
+    );
+    Ok(tokio::spawn(igtl::serve(
+        listener,
+        context,
+        igtl::DEFAULT_MAX_CLIENTS,
+        stop.clone(),
+    )))
 }
 
 /// Ctrl-C, or SIGTERM (how systemd stops the service). If no handler can be
