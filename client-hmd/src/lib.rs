@@ -1,6 +1,7 @@
 //! Headset thin client: camera sources, frame encodings and the QUIC
 //! streaming client; [`frames`] holds the one conversion between platform
-//! and surgnav frames. See ARCHITECTURE.md.
+//! and surgnav frames; [`see_through`] pairs camera frames, updates and
+//! predicted poses ([`predict`]) for the display. See ARCHITECTURE.md.
 //!
 //! **Invariant:** nothing here waits on the network on the render path:
 //! sends return at once, the newest update is read from a `watch`.
@@ -12,7 +13,9 @@ pub mod framing;
 pub mod jpeg_strips;
 pub mod pairing;
 pub mod pin;
+pub mod predict;
 pub mod runner;
+pub mod see_through;
 pub mod source;
 
 pub use client::{

@@ -1,21 +1,44 @@
-//! `surgnav-hmd`: the headset thin client, here as a headless streamer for
-//! tests, benchmarks and the demo. Its camera is a frame-sequence folder
-//! (`--replay DIR`, proto/sequence/FORMAT.md) or the synthetic headset camera
-//! (`--sim SCENARIO --config APP.toml [-- SIMULATOR OPTIONS]`), rendered in
-//! memory by surgnav-sim when built with the feature `sim`.
+//! `surgnav-hmd`: the headset app. It captures (a frame-sequence folder
+//! `--replay DIR`, proto/sequence/FORMAT.md; a V4L2 `--webcam`; or the
+//! synthetic headset camera `--sim SCENARIO --config APP.toml [-- SIMULATOR
+//! OPTIONS]` with the feature `sim`), streams to the edge server, and shows
+//! the overlay at display rate:
+//! - `--display none`: a headless streamer (tests, benchmarks, the demo);
+//! - `--display window`: video see-through on a desktop, the camera image
+//!   undistorted behind the overlay, in the `--timing` mode chosen
+//!   (`synchronised` or `low-latency`, see `surgnav_hmd::see_through`);
+//! - `--display openxr` (feature `openxr`): the stereo path on an OpenXR
+//!   runtime, fed by the same client.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use std::sync::Arc;
+
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use surgnav_hmd::client::{HeadsetConfig, client_endpoint};
 use surgnav_hmd::encode::Encoding;
-use surgnav_hmd::runner::{StreamOptions, stream};
+use surgnav_hmd::runner::{
+    NoObserver, StreamObserver, StreamOptions, StreamReport, stream_observed,
+};
+use surgnav_hmd::see_through::{DisplayClock, SeeThrough, SeeThroughView, TimingMode};
 use surgnav_hmd::source::{CameraSource, ReplaySource};
 use surgnav_hmd::{Fingerprint, Pairing};
+use surgnav_render::display::{FrameLoop, SharedInputs};
+use surgnav_render::overlay::colours;
+use surgnav_render::scene::SceneState;
+use surgnav_render::window::{WindowOptions, run_window_with};
+
+/// What to tell a person whose webcam has no calibration yet.
+const FIRST_RUN_CALIBRATION: &str = "a webcam needs its intrinsics for the overlay to land on the markers: \
+calibrate it once with the live ChArUco step (`surgnav camera-calibration start --device ID --wait` \
+while you show the board, then `surgnav camera-calibration accept --device ID`; the server then uses \
+them for this device) and give the same intrinsics to this app with --intrinsics FILE \
+({\"intrinsics\": {\"width_px\", \"height_px\", \"fx_px\", \"fy_px\", \"cx_px\", \"cy_px\"}, \"distortion\": …}); \
+to try it uncalibrated, give --hfov-deg DEG (the camera's horizontal field of view, about 60 for a laptop camera)";
 
 /// A `--sim` scenario: one the simulator knows, or without the simulator any name (refused).
 #[cfg(feature = "sim")]
@@ -55,7 +78,8 @@ struct Cli {
     /// hmd_from_camera. Give its intrinsics with --intrinsics or --hfov-deg.
     #[arg(long, conflicts_with = "sim")]
     webcam: Option<PathBuf>,
-    /// The webcam's calibration file (`{"intrinsics": …, "distortion": …}`).
+    /// The webcam's calibration file (`{"intrinsics": …, "distortion": …}`, as `surgnav
+    /// calibrate camera` writes it).
     #[arg(long, requires = "webcam", conflicts_with = "hfov_deg")]
     intrinsics: Option<PathBuf>,
     /// Uncalibrated webcam: a centred pinhole of this horizontal field of
@@ -69,9 +93,29 @@ struct Cli {
     /// Needs a build with the feature `sim` (`cargo build -p surgnav-hmd --features sim`).
     #[arg(long, value_name = "SCENARIO", requires = "config")]
     sim: Option<Scenario>,
-    /// Application configuration of the --sim scene (markers, bodies, tools).
-    #[arg(long, requires = "sim")]
+    /// Application configuration (APP.toml): the --sim scene (markers, bodies, tools) and
+    /// what the display draws (models, landmarks, trajectories, tools).
+    #[arg(long)]
     config: Option<PathBuf>,
+    /// Where the overlay is shown: none (a headless streamer), window (video see-through on a
+    /// desktop) or openxr (a headset's OpenXR runtime; build with the feature `openxr`).
+    #[arg(long, value_enum, default_value_t = DisplayArg::None)]
+    display: DisplayArg,
+    /// How --display window pairs camera frames and updates: synchronised (each frame with
+    /// the update that answered it, from its pose: no swimming, one pipeline latency behind)
+    /// or low-latency (newest frame, newest update, pose predicted to the display time).
+    #[arg(long, value_enum, default_value_t = TimingArg::Synchronised)]
+    timing: TimingArg,
+    /// The window's size, WIDTHxHEIGHT px; default: the camera's.
+    #[arg(long, value_parser = parse_size)]
+    window_size: Option<(u32, u32)>,
+    /// Folder for screenshots (key `s`, or --screenshot-every-s): PNG and a JSON sidecar of
+    /// what the frame showed.
+    #[arg(long, default_value = ".")]
+    screenshots: PathBuf,
+    /// Also take a screenshot every this many seconds.
+    #[arg(long)]
+    screenshot_every_s: Option<f64>,
     /// Simulator options after `--`, as `surgnav-server sim` takes them
     /// (e.g. `-- --camera hl2-760x428 --seed 3 --slam-jitter-mm 0.5`; see
     /// `-- --help`). --frames and --fps go on either side of `--`, not both.
@@ -96,6 +140,29 @@ struct Cli {
     /// scenario (default 60 frames; --loop repeats it).
     #[arg(long)]
     frames: Option<u64>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum DisplayArg {
+    None,
+    Window,
+    Openxr,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TimingArg {
+    Synchronised,
+    LowLatency,
+}
+
+fn parse_size(text: &str) -> Result<(u32, u32), String> {
+    let invalid = || format!("{text:?}: give WIDTHxHEIGHT in pixels, e.g. 1280x720");
+    let (w, h) = text.split_once('x').ok_or_else(invalid)?;
+    let (w, h): (u32, u32) = (w.parse().map_err(|_| invalid())?, h.parse().map_err(|_| invalid())?);
+    if w == 0 || h == 0 {
+        return Err(invalid());
+    }
+    Ok((w, h))
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -141,6 +208,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         (Some(_), Some(_), _) => anyhow::bail!(
             "this surgnav-hmd was built without the simulated camera: build it with `cargo build -p surgnav-hmd --features sim` for --sim"
         ),
+        (Some(_), None, _) => anyhow::bail!("--sim needs --config APP.toml (the simulated scene)"),
         (_, _, Some(folder)) => Box::new(
             ReplaySource::open(folder, cli.r#loop)
                 .with_context(|| format!("opening the replay {}", folder.display()))?,
@@ -153,7 +221,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 (Some(file), _) => WebcamIntrinsics::File(file.clone()),
                 (None, Some(deg)) => WebcamIntrinsics::HorizontalFovDeg(deg),
                 (None, None) => anyhow::bail!(
-                    "a webcam has no intrinsics of its own: give --intrinsics FILE or --hfov-deg DEG"
+                    "a webcam has no intrinsics of its own: give --intrinsics FILE or --hfov-deg DEG. {FIRST_RUN_CALIBRATION}"
                 ),
             };
             let mut options = WebcamOptions::new(&device, intrinsics);
@@ -167,6 +235,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             "give a camera: --replay FOLDER (frames.jsonl and PNG frames), --sim SCENARIO --config APP.toml, or --webcam /dev/videoN"
         ),
     };
+    let uncalibrated = cli.webcam.is_some() && cli.intrinsics.is_none();
+    if uncalibrated {
+        tracing::warn!("uncalibrated webcam: {FIRST_RUN_CALIBRATION}");
+    }
     let fps = cli.fps.or(source.frame_rate_hz()).unwrap_or(30.0);
     let token = std::fs::read_to_string(&cli.token_file)
         .with_context(|| format!("reading the device token {}", cli.token_file.display()))?
@@ -190,45 +262,222 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         max_frames: cli.frames,
         linger: Duration::from_millis(500),
     };
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    runtime.block_on(async {
-        let bind: SocketAddr = if server.is_ipv6() {
-            "[::]:0".parse()?
-        } else {
-            "0.0.0.0:0".parse()?
-        };
-        let endpoint = client_endpoint(bind).context("opening the QUIC endpoint")?;
-        let shutdown = async {
-            if tokio::signal::ctrl_c().await.is_err() {
-                std::future::pending::<()>().await;
+    let streaming = Streaming {
+        server,
+        config,
+        source,
+        options,
+    };
+    match cli.display {
+        DisplayArg::None => {
+            let report = streaming.run(Arc::new(NoObserver), ctrl_c())?;
+            print_report(&report);
+            Ok(())
+        }
+        DisplayArg::Window | DisplayArg::Openxr => {
+            let display = Display {
+                display: cli.display,
+                timing: match cli.timing {
+                    TimingArg::Synchronised => TimingMode::Synchronised,
+                    TimingArg::LowLatency => TimingMode::LowLatency,
+                },
+                application: cli.config.clone(),
+                window_size: cli.window_size,
+                screenshots: cli.screenshots.clone(),
+                screenshot_every_s: cli.screenshot_every_s,
+                uncalibrated,
+            };
+            display.run(streaming)
+        }
+    }
+}
+
+/// Resolves on Ctrl-C (never, where no handler can be installed).
+async fn ctrl_c() {
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
+/// The streaming half of the app: source → server → updates.
+struct Streaming {
+    server: SocketAddr,
+    config: HeadsetConfig,
+    source: Box<dyn CameraSource>,
+    options: StreamOptions,
+}
+
+impl Streaming {
+    /// Streams until the source ends, a permanent refusal, or `shutdown`; on its own runtime.
+    fn run(
+        self,
+        observer: Arc<dyn StreamObserver>,
+        shutdown: impl std::future::Future<Output = ()>,
+    ) -> anyhow::Result<StreamReport> {
+        let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+        runtime.block_on(async {
+            let bind: SocketAddr = if self.server.is_ipv6() {
+                "[::]:0".parse()?
+            } else {
+                "0.0.0.0:0".parse()?
+            };
+            let endpoint = client_endpoint(bind).context("opening the QUIC endpoint")?;
+            let report = stream_observed(
+                &endpoint,
+                self.config,
+                self.source,
+                self.options,
+                observer,
+                shutdown,
+            )
+            .await?;
+            endpoint.wait_idle().await;
+            Ok(report)
+        })
+    }
+}
+
+fn print_report(report: &StreamReport) {
+    let ms = |p: Option<surgnav_core::stream::stats::Percentiles>| {
+        p.map(|p| {
+            format!(
+                "p50 {:.2} ms, p95 {:.2} ms, p99 {:.2} ms",
+                p.p50_us as f64 / 1e3,
+                p.p95_us as f64 / 1e3,
+                p.p99_us as f64 / 1e3
+            )
+        })
+        .unwrap_or_else(|| "no updates".to_owned())
+    };
+    println!(
+        "frames captured {}, sent {}, dropped here {}, dropped by the server {}, updates {}, reconnects {}",
+        report.frames_captured,
+        report.frames_sent,
+        report.frames_dropped,
+        report.frames_dropped_by_server,
+        report.updates,
+        report.reconnects
+    );
+    println!("capture → update received: {}", ms(report.end_to_end));
+    println!("server share: {}", ms(report.server));
+}
+
+/// The display half: the scene of the application, the display loop on the main thread, the
+/// streaming on a thread of its own feeding it through latest-value cells.
+struct Display {
+    display: DisplayArg,
+    timing: TimingMode,
+    application: Option<PathBuf>,
+    window_size: Option<(u32, u32)>,
+    screenshots: PathBuf,
+    screenshot_every_s: Option<f64>,
+    uncalibrated: bool,
+}
+
+impl Display {
+    fn run(self, streaming: Streaming) -> anyhow::Result<()> {
+        if self.display == DisplayArg::Openxr && !cfg!(feature = "openxr") {
+            // Said before anything connects.
+            run_openxr_unavailable()?;
+        }
+        let mut notes = Vec::new();
+        let scene = match &self.application {
+            Some(path) => {
+                let application = surgnav_config::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+                let scene = SceneState::from_application(&application);
+                for rejected in scene.rejected() {
+                    tracing::warn!("not shown: {rejected}");
+                }
+                scene
+            }
+            None => {
+                notes.push((
+                    "no application (--config APP.toml): nothing to draw".to_owned(),
+                    colours::AMBER,
+                ));
+                SceneState::new()
             }
         };
-        let report = stream(&endpoint, config, source, options, shutdown).await?;
-        let ms = |p: Option<surgnav_core::stream::stats::Percentiles>| {
-            p.map(|p| {
-                format!(
-                    "p50 {:.2} ms, p95 {:.2} ms, p99 {:.2} ms",
-                    p.p50_us as f64 / 1e3,
-                    p.p95_us as f64 / 1e3,
-                    p.p99_us as f64 / 1e3
-                )
+        if self.uncalibrated {
+            notes.push((
+                "uncalibrated camera (--hfov-deg): calibrate, then --intrinsics FILE".to_owned(),
+                colours::AMBER,
+            ));
+        }
+        let camera = streaming.source.camera().clone();
+        let clock = streaming.config.clock;
+        let inputs = SharedInputs::new();
+        let shared = SeeThrough::new(camera.intrinsics, Arc::clone(&inputs));
+        let frame_loop = FrameLoop::new(scene, inputs, Box::new(DisplayClock(clock)));
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let observer: Arc<dyn StreamObserver> = shared.clone();
+        let network = std::thread::Builder::new()
+            .name("surgnav-stream".into())
+            .spawn(move || {
+                streaming.run(observer, async {
+                    tokio::select! {
+                        _ = stopped => {}
+                        () = ctrl_c() => {}
+                    }
+                })
             })
-            .unwrap_or_else(|| "no updates".to_owned())
+            .context("starting the streaming thread")?;
+        let shown = match self.display {
+            DisplayArg::Openxr => run_openxr(frame_loop),
+            _ => {
+                let mut view = SeeThroughView::new(shared, self.timing);
+                view.notes = notes;
+                let size_px = self.window_size.unwrap_or((
+                    camera.intrinsics.width_px(),
+                    camera.intrinsics.height_px(),
+                ));
+                let options = WindowOptions {
+                    title: format!("surgnav: {} ({})", camera.name, self.timing.name()),
+                    size_px,
+                    screenshot_dir: self.screenshots.clone(),
+                    screenshot_every_s: self.screenshot_every_s,
+                    ..WindowOptions::default()
+                };
+                run_window_with(frame_loop, options, Box::new(view))
+                    .map_err(|e| anyhow::anyhow!("the window: {e}"))
+            }
         };
-        println!(
-            "frames captured {}, sent {}, dropped here {}, dropped by the server {}, updates {}, reconnects {}",
-            report.frames_captured,
-            report.frames_sent,
-            report.frames_dropped,
-            report.frames_dropped_by_server,
-            report.updates,
-            report.reconnects
-        );
-        println!("capture → update received: {}", ms(report.end_to_end));
-        println!("server share: {}", ms(report.server));
-        endpoint.wait_idle().await;
+        // The display is gone: stop streaming (a send to a finished stream does nothing).
+        let _ = stop.send(());
+        let report = network
+            .join()
+            .map_err(|_| anyhow::anyhow!("the streaming thread panicked"))??;
+        let frames = shown?;
+        println!("frames shown {frames}");
+        print_report(&report);
         Ok(())
-    })
+    }
+}
+
+/// The OpenXR display: the renderer's stereo path on the system's runtime, eyes converted from
+/// OpenXR's convention by `surgnav_hmd::frames`.
+#[cfg(feature = "openxr")]
+fn run_openxr(frame_loop: FrameLoop) -> anyhow::Result<u64> {
+    surgnav_render::xr::run_openxr(
+        frame_loop,
+        surgnav_hmd::frames::hmd_from_opencv_camera_mm,
+        surgnav_render::xr::XrOptions::default(),
+    )
+    .map_err(|e| anyhow::anyhow!("--display openxr: {e}"))
+}
+
+#[cfg(not(feature = "openxr"))]
+fn run_openxr(_frame_loop: FrameLoop) -> anyhow::Result<u64> {
+    run_openxr_unavailable().map(|()| 0)
+}
+
+fn run_openxr_unavailable() -> anyhow::Result<()> {
+    if cfg!(feature = "openxr") {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "this surgnav-hmd was built without OpenXR: build it with `cargo build -p surgnav-hmd --features openxr` for --display openxr"
+    )
 }
 
 #[cfg(feature = "sim")]

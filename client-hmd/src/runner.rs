@@ -2,7 +2,8 @@
 //! own, send each frame as it comes (dropping, never queueing, when the
 //! server is behind or unreachable), record every update's end-to-end
 //! latency, and reconnect, resuming the same session, when the connection
-//! drops.
+//! drops. A [`StreamObserver`] sees every frame captured, every update received and the
+//! connection's state as they happen (the display side of the headset app).
 
 use std::future::Future;
 use std::sync::Arc;
@@ -14,9 +15,58 @@ use surgnav_proto::v1;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
 
-use crate::client::{ConnectError, FrameSend, HeadsetClock, HeadsetConfig, HeadsetEvent, connect};
+use crate::client::{
+    ConnectError, FrameSend, HeadsetClock, HeadsetConfig, HeadsetEvent, ReceivedUpdate, connect,
+};
 use crate::encode::{Encoding, FrameEncoder};
-use crate::source::{CameraSource, CameraSpec};
+use crate::source::{CameraSource, CameraSpec, CapturedFrame};
+
+/// Where the streaming loop stands with the server.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ConnectionState {
+    /// Joining (first attempt, or again after `attempt − 1` failures).
+    Connecting {
+        /// Attempts so far, this one included.
+        attempt: u32,
+    },
+    /// Joined a session.
+    Connected {
+        /// The session joined.
+        session_id: String,
+        /// The server resumed this device's session.
+        resumed: bool,
+    },
+    /// The connection dropped; the loop is reconnecting.
+    Disconnected {
+        /// Why it dropped.
+        reason: String,
+    },
+    /// The server refused this headset for good (token, fingerprint, version, session).
+    Refused {
+        /// What the refusal said.
+        reason: String,
+    },
+    /// The loop has stopped (source ended or shutdown).
+    Stopped,
+}
+
+/// Told what the streaming loop does, as it does it: frames on the capture thread, updates and
+/// connection changes on the network task. Implementations must return at once (store into a
+/// latest-value cell); the default methods do nothing.
+pub trait StreamObserver: Send + Sync {
+    /// A frame was captured and is about to be encoded and sent as `sequence`.
+    fn frame_captured(&self, _sequence: u64, _frame: &CapturedFrame) {}
+    /// An update arrived.
+    fn update_received(&self, _update: &ReceivedUpdate) {}
+    /// The connection changed.
+    fn connection(&self, _state: ConnectionState) {}
+}
+
+/// Observes nothing.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoObserver;
+
+impl StreamObserver for NoObserver {}
 
 #[derive(Debug, Clone, Copy)]
 pub struct StreamOptions {
@@ -73,9 +123,47 @@ pub fn camera_description(camera: &CameraSpec) -> v1::CameraDescription {
 /// token, fingerprint, protocol version or session).
 pub async fn stream(
     endpoint: &quinn::Endpoint,
+    config: HeadsetConfig,
+    source: Box<dyn CameraSource>,
+    options: StreamOptions,
+    shutdown: impl Future<Output = ()>,
+) -> Result<StreamReport, ConnectError> {
+    stream_observed(
+        endpoint,
+        config,
+        source,
+        options,
+        Arc::new(NoObserver),
+        shutdown,
+    )
+    .await
+}
+
+/// [`stream`], telling `observer` every frame, update and connection change.
+pub async fn stream_observed(
+    endpoint: &quinn::Endpoint,
     mut config: HeadsetConfig,
     source: Box<dyn CameraSource>,
     options: StreamOptions,
+    observer: Arc<dyn StreamObserver>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<StreamReport, ConnectError> {
+    let result = stream_inner(endpoint, &mut config, source, options, &observer, shutdown).await;
+    match &result {
+        Ok(_) => observer.connection(ConnectionState::Stopped),
+        Err(e) => observer.connection(ConnectionState::Refused {
+            reason: e.to_string(),
+        }),
+    }
+    result
+}
+
+async fn stream_inner(
+    endpoint: &quinn::Endpoint,
+    config: &mut HeadsetConfig,
+    source: Box<dyn CameraSource>,
+    options: StreamOptions,
+    observer: &Arc<dyn StreamObserver>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<StreamReport, ConnectError> {
     let camera = source.camera().clone();
@@ -87,6 +175,7 @@ pub async fn stream(
     let (frames_tx, mut frames) = mpsc::channel::<v1::CameraFrame>(1);
     let capture = std::thread::spawn({
         let dropped = Arc::clone(&dropped_at_capture);
+        let observer = Arc::clone(observer);
         move || {
             capture_loop(
                 source,
@@ -95,6 +184,7 @@ pub async fn stream(
                 clock,
                 &frames_tx,
                 &dropped,
+                observer.as_ref(),
             )
         }
     });
@@ -110,10 +200,13 @@ pub async fn stream(
     let us = |ns: i64| u64::try_from(ns / 1000).unwrap_or(0);
     let mut backoff = Duration::from_millis(50);
     let mut source_done = false;
+    let mut attempt = 0u32;
     tokio::pin!(shutdown);
     'connections: loop {
+        attempt += 1;
+        observer.connection(ConnectionState::Connecting { attempt });
         let connected = tokio::select! {
-            connected = connect(endpoint, &config) => connected,
+            connected = connect(endpoint, config) => connected,
             () = &mut shutdown => break 'connections,
         };
         let mut headset = match connected {
@@ -130,8 +223,13 @@ pub async fn stream(
             }
         };
         backoff = Duration::from_millis(50);
+        attempt = 0;
         let welcome = headset.welcome().clone();
         info!(session = %welcome.session_id, resumed = welcome.resumed, "joined");
+        observer.connection(ConnectionState::Connected {
+            session_id: welcome.session_id.clone(),
+            resumed: welcome.resumed,
+        });
         report.resumed |= welcome.resumed;
         // Reconnect into the same session.
         config.session_id = welcome.session_id.clone();
@@ -165,6 +263,7 @@ pub async fn stream(
                 },
                 event = headset.next_event() => match event {
                     Some(HeadsetEvent::Update(update)) => {
+                        observer.update_received(&update);
                         report.updates += 1;
                         report.frames_dropped_by_server += update.update.frames_dropped;
                         let e2e_us = us(update.end_to_end_ns());
@@ -181,11 +280,15 @@ pub async fn stream(
                     Some(HeadsetEvent::Error(error)) => warn!("server: {}", error.message),
                     Some(HeadsetEvent::Closed(reason)) | Some(HeadsetEvent::Goodbye(reason)) => {
                         warn!("disconnected: {reason}; reconnecting");
+                        observer.connection(ConnectionState::Disconnected { reason });
                         report.reconnects += 1;
                         continue 'connections;
                     }
                     Some(_) => {}
                     None => {
+                        observer.connection(ConnectionState::Disconnected {
+                            reason: "connection ended".to_owned(),
+                        });
                         report.reconnects += 1;
                         continue 'connections;
                     }
@@ -227,6 +330,7 @@ fn capture_loop(
     clock: HeadsetClock,
     frames: &mpsc::Sender<v1::CameraFrame>,
     dropped: &AtomicU64,
+    observer: &dyn StreamObserver,
 ) -> u64 {
     let period = Duration::from_secs_f64(1.0 / options.fps.max(0.1));
     let mut encoder = FrameEncoder::new(options.encoding);
@@ -250,6 +354,7 @@ fn capture_loop(
             }
         };
         captured += 1;
+        observer.frame_captured(captured, &frame);
         match encoder.encode(&frame, camera_id, captured) {
             Ok(wire) => {
                 if frames.try_send(wire).is_err() {

@@ -4,6 +4,8 @@
 //!   incision lines, tool extensions), their appearance, every body's tracking state and the
 //!   guidance figures, built from a [`surgnav_config::Application`] and updated with
 //!   [`surgnav_core::update::TrackingUpdate`]s.
+//! - [`background`]: video see-through, the camera image behind the scene, undistorted on the
+//!   GPU to the pinhole the overlay is drawn with.
 //! - [`camera`]: [`View`]s (OpenCV eye frame, mm) with off-axis [`Projection`]s; [`StereoView`].
 //! - [`renderer`]: [`SceneRenderer`], drawing a scene for one or more views into colour targets.
 //! - [`headless`]: [`HeadlessRenderer`], offscreen to images and PNG (Mesa's lavapipe works).
@@ -13,8 +15,9 @@
 //! - [`display`]: the display-rate loop: [`SharedInputs`] (latest-value cells the network side
 //!   and the head tracker write, never waited on), [`FrameLoop`] (newest inputs per frame, server
 //!   answers aged on the headset: tracked → extended → lost by each body's policy).
-//! - [`window`]: a desktop window (winit) showing a (simulated) headset's view; [`sim`]: the
-//!   simulated world for it. `xr` (feature `openxr`): the OpenXR backend.
+//! - [`window`]: a desktop window (winit) showing a (simulated) headset's view, or a headset
+//!   client's video see-through view (its [`ViewSource`] gives each frame's eye and camera
+//!   image), with screenshots; [`sim`]: the simulated world for it. `xr` (feature `openxr`): the OpenXR backend.
 //!
 //! Frames and units: millimetres; eyes in the OpenCV frame (`hmd_from_eye`); models, landmarks,
 //! trajectories and incision lines in image space (LPS), placed by `hmd_from_image`; tool
@@ -38,6 +41,7 @@
 //! # }
 //! ```
 
+pub mod background;
 pub mod camera;
 pub mod display;
 pub mod headless;
@@ -49,12 +53,13 @@ pub mod sim;
 pub mod text;
 pub mod window;
 
+pub use background::{BackgroundError, BackgroundImage};
 pub use camera::{Projection, StereoView, View, ViewError};
 pub use display::{FrameLoop, HeadPose, Latest, SceneChange, SharedInputs};
 pub use headless::{HeadlessRenderer, save_png};
 pub use renderer::{FrameReport, Gpu, RenderError, SceneRenderer, Target};
 pub use scene::{Appearance, ItemId, ItemKind, SceneError, SceneState};
-pub use window::{WindowOptions, run_window};
+pub use window::{FrameView, HeadView, ViewSource, WindowOptions, run_window, run_window_with};
 
 #[cfg(feature = "openxr")]
 pub mod xr;

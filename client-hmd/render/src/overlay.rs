@@ -260,6 +260,10 @@ pub fn build_overlay(
             );
             top += line;
         }
+        for (text, colour) in scene.status_lines() {
+            b.text(text, *colour, [margin, top + ascent]);
+            top += line;
+        }
     }
 
     if options.guidance {

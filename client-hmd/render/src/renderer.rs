@@ -22,6 +22,7 @@ use nalgebra::Matrix4;
 use surgnav_config::Material;
 use wgpu::util::DeviceExt;
 
+use crate::background::{BackgroundError, BackgroundImage, BackgroundPass};
 use crate::camera::View;
 use crate::mesh::RenderMesh;
 use crate::overlay::{OverlayOptions, OverlayVertex, build_overlay, linear_rgba};
@@ -242,6 +243,8 @@ pub struct SceneRenderer {
     samples: u32,
     text: TextAtlas,
     frame: u64,
+    /// The camera image behind the scene (video see-through), when one is set.
+    background_image: BackgroundPass,
     /// Background (linear RGBA). Black is see-through on an optical see-through display.
     pub background: [f64; 4],
     /// What the overlay shows.
@@ -491,6 +494,13 @@ impl SceneRenderer {
             &atlas_view,
             &atlas_sampler,
         );
+        let background_image = BackgroundPass::new(
+            device,
+            colour_format,
+            DEPTH_FORMAT,
+            multisample,
+            uniform_stride,
+        );
         Ok(Self {
             device: device.clone(),
             queue: queue.clone(),
@@ -519,9 +529,23 @@ impl SceneRenderer {
             samples,
             text,
             frame: 0,
+            background_image,
             background: [0.0, 0.0, 0.0, 1.0],
             overlay_options: OverlayOptions::default(),
         })
+    }
+
+    /// Shows `image` behind the scene in every target from the next frame on, undistorted to the
+    /// pinhole of its intrinsics (see [`crate::background`]); `None` shows the background colour.
+    /// Views should use [`crate::Projection::from_intrinsics`] of the same intrinsics.
+    ///
+    /// # Errors
+    /// [`BackgroundError::Size`] when the pixels do not match the intrinsics (nothing changes).
+    pub fn set_background_image(
+        &mut self,
+        image: Option<&BackgroundImage>,
+    ) -> Result<(), BackgroundError> {
+        self.background_image.set(&self.device, &self.queue, image)
     }
 
     /// The colour format the pipelines write.
@@ -768,6 +792,9 @@ impl SceneRenderer {
         }
 
         self.write_uniforms(&uniforms, targets);
+        let sizes: Vec<(u32, u32)> = targets.iter().map(|t| t.size_px).collect();
+        self.background_image
+            .prepare(&self.device, &self.queue, &sizes);
         let overlay_ranges = self.write_overlays(&overlays);
         if self.text.take_dirty() {
             self.queue.write_texture(
@@ -839,6 +866,9 @@ impl SceneRenderer {
                     occlusion_query_set: None,
                     multiview_mask: None,
                 });
+                if layer_index == 0 {
+                    self.background_image.draw(&mut pass, index);
+                }
                 for draw in draws {
                     let Some(mesh) = self.meshes.get(&draw.mesh_id) else {
                         continue;
@@ -879,7 +909,6 @@ impl SceneRenderer {
         }
         let submission = self.queue.submit([encoder.finish()]);
         // Buffers of sizes no target has now (a resized window) are let go.
-        let sizes: Vec<(u32, u32)> = targets.iter().map(|t| t.size_px).collect();
         self.depth.retain(|size, _| sizes.contains(size));
         self.msaa.retain(|size, _| sizes.contains(size));
         (report, submission)

@@ -324,6 +324,8 @@ pub struct SceneState {
     revision: u64,
     /// Why the view cannot be trusted as a whole (no server answer), shown above everything.
     alarm: Option<String>,
+    /// The client's own status (connection, registration, latency), shown with the states.
+    status_lines: Vec<(String, Colour)>,
 }
 
 fn finite_point(p: &Point3<f64>) -> bool {
@@ -417,7 +419,6 @@ impl SceneState {
         scene
     }
 
-    /// Items that could not be built by [`SceneState::from_application`], with the reason.
     /// Sets or clears the view-wide alarm.
     pub fn set_alarm(&mut self, alarm: Option<String>) {
         if self.alarm != alarm {
@@ -431,6 +432,21 @@ impl SceneState {
         self.alarm.as_deref()
     }
 
+    /// Sets the client's status lines (connection, registration, latency), shown under the
+    /// body states, each in its colour.
+    pub fn set_status_lines(&mut self, lines: Vec<(String, Colour)>) {
+        if self.status_lines != lines {
+            self.status_lines = lines;
+            self.revision += 1;
+        }
+    }
+
+    /// The client's status lines.
+    pub fn status_lines(&self) -> &[(String, Colour)] {
+        &self.status_lines
+    }
+
+    /// Items that could not be built by [`SceneState::from_application`], with the reason.
     pub fn rejected(&self) -> &[Arc<SceneError>] {
         &self.rejected
     }

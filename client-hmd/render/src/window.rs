@@ -1,9 +1,14 @@
-//! A desktop window (winit) showing one eye of a (simulated) headset: each redraw takes the
-//! newest head pose and tracking from the [`FrameLoop`]'s shared inputs and draws the scene
-//! with its overlay. Presentation is FIFO (vsync), so the loop runs at the display's rate and
-//! never waits for anything but the display. Keys: `m` models on/off, `o` model opacity,
-//! `n` next trajectory, `a` nearest trajectory, Esc closes.
+//! A desktop window (winit) showing one eye of a headset: each redraw takes the newest inputs
+//! from the [`FrameLoop`]'s shared cells, asks its [`ViewSource`] for the eye (and, for video
+//! see-through, the camera image behind the scene) and draws the scene with its overlay.
+//! Presentation is FIFO (vsync), so the loop runs at the display's rate and never waits for
+//! anything but the display.
+//!
+//! Keys: `m` models on/off, `o` model opacity, `t` trajectories on/off, `l` landmarks on/off,
+//! `g` numeric guidance on/off, `n` next trajectory, `a` nearest trajectory, `s` screenshot
+//! (PNG, with a JSON sidecar of what the frame showed), `q` or Esc closes.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use winit::application::ApplicationHandler;
@@ -12,10 +17,74 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::keyboard::{Key, NamedKey};
 use winit::window::{Window, WindowId};
 
+use crate::background::BackgroundImage;
 use crate::camera::{DEFAULT_FAR_MM, DEFAULT_NEAR_MM, Projection, View};
-use crate::display::FrameLoop;
-use crate::renderer::{Gpu, RenderError, SceneRenderer, Target};
-use crate::scene::{ItemId, ItemKind};
+use crate::display::{FrameInputs, FrameLoop};
+use crate::renderer::{FrameReport, Gpu, RenderError, SceneRenderer, Target};
+use crate::scene::{ItemId, ItemKind, SceneState};
+
+/// The eye one window frame is drawn for, and what is behind the scene.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameView {
+    /// The eye (pose in the headset's world, projection).
+    pub view: View,
+    /// The camera image behind the scene (video see-through), or the background colour.
+    pub background: Option<Arc<BackgroundImage>>,
+    /// Facts about the frame for screenshot sidecars (`name`, JSON value), e.g. which camera
+    /// frame and which update it shows.
+    pub facts: Vec<(String, serde_json::Value)>,
+}
+
+/// Decides each window frame's eye: the simulated headset's head pose
+/// ([`HeadView`]), or a headset client's camera with its image (video see-through).
+pub trait ViewSource {
+    /// Called once per frame, after [`FrameLoop::step`] and before drawing; may change the scene
+    /// (status lines). `size_px` is the window's drawable size.
+    ///
+    /// # Errors
+    /// A message when no view can be made (shown in the log; the frame is skipped).
+    fn frame_view(
+        &mut self,
+        inputs: &FrameInputs,
+        scene: &mut SceneState,
+        size_px: (u32, u32),
+    ) -> Result<FrameView, String>;
+}
+
+/// The newest head pose seen through a symmetric frustum (a simulated optical see-through eye).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeadView {
+    /// Horizontal field of view, degrees.
+    pub horizontal_fov_deg: f64,
+}
+
+impl ViewSource for HeadView {
+    fn frame_view(
+        &mut self,
+        inputs: &FrameInputs,
+        _scene: &mut SceneState,
+        (width, height): (u32, u32),
+    ) -> Result<FrameView, String> {
+        let hmd_from_eye = inputs
+            .head
+            .map_or_else(nalgebra::Isometry3::identity, |h| h.hmd_from_head);
+        let projection = Projection::symmetric(
+            self.horizontal_fov_deg,
+            f64::from(width) / f64::from(height),
+            DEFAULT_NEAR_MM,
+            DEFAULT_FAR_MM,
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(FrameView {
+            view: View {
+                hmd_from_eye,
+                projection,
+            },
+            background: None,
+            facts: Vec::new(),
+        })
+    }
+}
 
 /// How the window looks.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,6 +100,10 @@ pub struct WindowOptions {
     pub max_frames: Option<u64>,
     /// Background (linear RGBA): dark grey on a desktop, where black is not see-through.
     pub background: [f64; 4],
+    /// Where screenshots go (`s`, or `screenshot_every_s`).
+    pub screenshot_dir: PathBuf,
+    /// Also take a screenshot every this many seconds (tests watch the screen this way).
+    pub screenshot_every_s: Option<f64>,
 }
 
 impl Default for WindowOptions {
@@ -41,6 +114,8 @@ impl Default for WindowOptions {
             horizontal_fov_deg: 60.0,
             max_frames: None,
             background: [0.02, 0.02, 0.025, 1.0],
+            screenshot_dir: PathBuf::from("."),
+            screenshot_every_s: None,
         }
     }
 }
@@ -55,7 +130,11 @@ struct Running {
 
 struct App {
     frame_loop: FrameLoop,
+    source: Box<dyn ViewSource>,
     options: WindowOptions,
+    screenshot_requested: bool,
+    screenshots_taken: u64,
+    last_screenshot: Option<std::time::Instant>,
     running: Option<Running>,
     error: Option<RenderError>,
     frames: u64,
@@ -87,8 +166,14 @@ impl App {
             .or_else(|| caps.formats.first().copied())
             .ok_or_else(|| RenderError::Surface("the surface supports no format".into()))?;
         let size = window.inner_size();
+        // Screenshots copy the presented image itself where the surface allows it.
+        let usage = if caps.usages.contains(wgpu::TextureUsages::COPY_SRC) {
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC
+        } else {
+            wgpu::TextureUsages::RENDER_ATTACHMENT
+        };
         let config = wgpu::SurfaceConfiguration {
-            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+            usage,
             format,
             width: size.width.max(1),
             height: size.height.max(1),
@@ -143,27 +228,57 @@ impl App {
         // The newest head pose and tracking, read after the (possibly waiting) acquire, as late
         // as possible before drawing.
         let inputs = self.frame_loop.step();
-        let hmd_from_eye = inputs
-            .head
-            .map_or_else(nalgebra::Isometry3::identity, |h| h.hmd_from_head);
         let (width, height) = (running.config.width, running.config.height);
-        let projection = Projection::symmetric(
-            self.options.horizontal_fov_deg,
-            f64::from(width) / f64::from(height),
-            DEFAULT_NEAR_MM,
-            DEFAULT_FAR_MM,
-        )
-        .map_err(|e| RenderError::Surface(e.to_string()))?;
+        let frame_view = match self.source.frame_view(
+            &inputs,
+            self.frame_loop.scene_mut(),
+            (width, height),
+        ) {
+            Ok(view) => view,
+            Err(reason) => {
+                tracing::warn!(reason, "no view for this frame");
+                running.window.request_redraw();
+                return Ok(());
+            }
+        };
+        if let Err(error) = running
+            .renderer
+            .set_background_image(frame_view.background.as_deref())
+        {
+            tracing::warn!(%error, "camera image not shown");
+            let _ = running.renderer.set_background_image(None);
+        }
         let colour = frame.texture.create_view(&Default::default());
         let target = Target {
-            view: View {
-                hmd_from_eye,
-                projection,
-            },
+            view: frame_view.view,
             colour: &colour,
             size_px: (width, height),
         };
-        running.renderer.render(self.frame_loop.scene(), &[target]);
+        let (report, _) = running.renderer.render(self.frame_loop.scene(), &[target]);
+        let periodic = self.options.screenshot_every_s.is_some_and(|every_s| {
+            self.last_screenshot
+                .is_none_or(|t| t.elapsed().as_secs_f64() >= every_s)
+        });
+        if self.screenshot_requested || periodic {
+            self.screenshot_requested = false;
+            self.last_screenshot = Some(std::time::Instant::now());
+            self.screenshots_taken += 1;
+            let stem = self
+                .options
+                .screenshot_dir
+                .join(format!("surgnav-{:05}", self.screenshots_taken));
+            let facts = Facts {
+                window_frame: self.frames,
+                now_ns: inputs.now_ns,
+                report: &report,
+                view: &frame_view,
+                scene: self.frame_loop.scene(),
+            };
+            match screenshot(&running.gpu, &frame.texture, running.config.format, &stem, &facts) {
+                Ok(path) => tracing::info!(path = %path.display(), "screenshot"),
+                Err(error) => tracing::warn!(%error, "screenshot failed"),
+            }
+        }
         running.window.pre_present_notify();
         frame.present();
         self.frames += 1;
@@ -179,24 +294,46 @@ impl App {
         Ok(())
     }
 
-    /// The wearer's controls: `m` shows or hides the models, `o` cycles their opacity,
-    /// `n` guides to the next trajectory, `a` back to the nearest one.
-    fn key(&mut self, key: &str) {
+    /// The wearer's controls (see the module documentation).
+    fn key(&mut self, event_loop: &ActiveEventLoop, key: &str) {
+        match key {
+            "q" => return event_loop.exit(),
+            "s" => {
+                self.screenshot_requested = true;
+                return;
+            }
+            "g" => {
+                if let Some(running) = &mut self.running {
+                    let options = &mut running.renderer.overlay_options;
+                    options.guidance = !options.guidance;
+                }
+                return;
+            }
+            _ => {}
+        }
         let scene = self.frame_loop.scene_mut();
-        let models: Vec<ItemId> = scene
-            .items()
-            .filter(|(_, item)| item.kind == ItemKind::Model)
-            .map(|(id, _)| id)
-            .collect();
-        let trajectories: Vec<ItemId> = scene
-            .items()
-            .filter(|(_, item)| item.kind == ItemKind::Trajectory)
-            .map(|(id, _)| id)
-            .collect();
-        let result = match key {
-            "m" => models
+        let of_kind = |kind: ItemKind| -> Vec<ItemId> {
+            scene
+                .items()
+                .filter(|(_, item)| item.kind == kind)
+                .map(|(id, _)| id)
+                .collect()
+        };
+        let models = of_kind(ItemKind::Model);
+        let trajectories = of_kind(ItemKind::Trajectory);
+        let landmarks = of_kind(ItemKind::Landmark);
+        let toggle = |scene: &mut SceneState, ids: &[ItemId]| {
+            // All shown when any was hidden, else all hidden.
+            let show = ids
                 .iter()
-                .try_for_each(|&id| scene.update_appearance(id, |a| a.visible = !a.visible)),
+                .any(|&id| scene.item(id).is_some_and(|i| !i.appearance.visible));
+            ids.iter()
+                .try_for_each(|&id| scene.update_appearance(id, |a| a.visible = show))
+        };
+        let result = match key {
+            "m" => toggle(scene, &models),
+            "t" => toggle(scene, &trajectories),
+            "l" => toggle(scene, &landmarks),
             "o" => models.iter().try_for_each(|&id| {
                 scene.update_appearance(id, |a| {
                     a.opacity = match a.opacity {
@@ -258,7 +395,7 @@ impl ApplicationHandler for App {
                         ..
                     },
                 ..
-            } => self.key(key.as_str()),
+            } => self.key(event_loop, key.as_str()),
             WindowEvent::Resized(size) => {
                 if let Some(running) = &mut self.running {
                     running.config.width = size.width.max(1);
@@ -287,11 +424,31 @@ impl ApplicationHandler for App {
 /// [`RenderError::Surface`] when no window can be opened (no display), or any error of
 /// [`Gpu::new`] and [`SceneRenderer::new`].
 pub fn run_window(frame_loop: FrameLoop, options: WindowOptions) -> Result<u64, RenderError> {
+    let source = HeadView {
+        horizontal_fov_deg: options.horizontal_fov_deg,
+    };
+    run_window_with(frame_loop, options, Box::new(source))
+}
+
+/// Like [`run_window`], with each frame's eye and background decided by `source` (a headset
+/// client's video see-through).
+///
+/// # Errors
+/// As [`run_window`].
+pub fn run_window_with(
+    frame_loop: FrameLoop,
+    options: WindowOptions,
+    source: Box<dyn ViewSource>,
+) -> Result<u64, RenderError> {
     let event_loop = EventLoop::new().map_err(|e| RenderError::Surface(e.to_string()))?;
     event_loop.set_control_flow(ControlFlow::Poll);
     let mut app = App {
         frame_loop,
+        source,
         options,
+        screenshot_requested: false,
+        screenshots_taken: 0,
+        last_screenshot: None,
         running: None,
         error: None,
         frames: 0,
@@ -304,4 +461,161 @@ pub fn run_window(frame_loop: FrameLoop, options: WindowOptions) -> Result<u64, 
         Some(error) => Err(error),
         None => Ok(app.frames),
     }
+}
+
+/// What a screenshot's sidecar records.
+struct Facts<'a> {
+    window_frame: u64,
+    now_ns: i64,
+    report: &'a FrameReport,
+    view: &'a FrameView,
+    scene: &'a SceneState,
+}
+
+impl Facts<'_> {
+    fn to_json(&self) -> serde_json::Value {
+        let m = self.view.view.hmd_from_eye.to_homogeneous();
+        let rows: Vec<Vec<f64>> = (0..4)
+            .map(|r| (0..4).map(|c| m[(r, c)]).collect())
+            .collect();
+        let mut object = serde_json::Map::new();
+        object.insert("window_frame".into(), self.window_frame.into());
+        object.insert("now_ns".into(), self.now_ns.into());
+        object.insert("hmd_from_eye".into(), rows.into());
+        object.insert("tangents".into(), self.view.view.projection.tangents().to_vec().into());
+        object.insert("texts".into(), self.report.texts.clone().into());
+        object.insert(
+            "warning".into(),
+            self.report.warning.clone().map_or(serde_json::Value::Null, Into::into),
+        );
+        object.insert(
+            "alarm".into(),
+            self.scene
+                .alarm()
+                .map_or(serde_json::Value::Null, |a| a.to_owned().into()),
+        );
+        object.insert(
+            "registration_shown".into(),
+            self.scene.hmd_from_image().is_some().into(),
+        );
+        for (name, value) in &self.view.facts {
+            object.insert(name.clone(), value.clone());
+        }
+        serde_json::Value::Object(object)
+    }
+}
+
+/// Copies the presented image to `STEM.png` (and the frame's facts to `STEM.json`); returns the
+/// PNG's path. Waits for the GPU: a screenshot costs the display loop one frame.
+fn screenshot(
+    gpu: &Gpu,
+    texture: &wgpu::Texture,
+    format: wgpu::TextureFormat,
+    stem: &Path,
+    facts: &Facts<'_>,
+) -> Result<PathBuf, RenderError> {
+    if !texture.usage().contains(wgpu::TextureUsages::COPY_SRC) {
+        return Err(RenderError::Readback(
+            "this window's surface cannot be copied (no COPY_SRC)".into(),
+        ));
+    }
+    let swap_red_blue = match format {
+        wgpu::TextureFormat::Bgra8Unorm | wgpu::TextureFormat::Bgra8UnormSrgb => true,
+        wgpu::TextureFormat::Rgba8Unorm | wgpu::TextureFormat::Rgba8UnormSrgb => false,
+        other => {
+            return Err(RenderError::Readback(format!(
+                "screenshots of a {other:?} surface are not supported"
+            )));
+        }
+    };
+    let (width, height) = (texture.width(), texture.height());
+    let row = width * 4;
+    let padded = row.div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+    let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("screenshot"),
+        size: u64::from(padded) * u64::from(height),
+        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+        mapped_at_creation: false,
+    });
+    let mut encoder = gpu
+        .device
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("screenshot"),
+        });
+    encoder.copy_texture_to_buffer(
+        wgpu::TexelCopyTextureInfo {
+            texture,
+            mip_level: 0,
+            origin: wgpu::Origin3d::ZERO,
+            aspect: wgpu::TextureAspect::All,
+        },
+        wgpu::TexelCopyBufferInfo {
+            buffer: &buffer,
+            layout: wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(padded),
+                rows_per_image: Some(height),
+            },
+        },
+        wgpu::Extent3d {
+            width,
+            height,
+            depth_or_array_layers: 1,
+        },
+    );
+    let submission = gpu.queue.submit([encoder.finish()]);
+    let slice = buffer.slice(..);
+    let (sender, receiver) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |result| {
+        let _ = sender.send(result);
+    });
+    gpu.device
+        .poll(wgpu::PollType::Wait {
+            submission_index: Some(submission),
+            timeout: None,
+        })
+        .map_err(|e| RenderError::Readback(e.to_string()))?;
+    receiver
+        .recv()
+        .map_err(|e| RenderError::Readback(e.to_string()))?
+        .map_err(|e| RenderError::Readback(e.to_string()))?;
+    let mut pixels = Vec::with_capacity(row as usize * height as usize);
+    {
+        let data = slice.get_mapped_range();
+        for y in 0..height as usize {
+            let start = y * padded as usize;
+            let bytes = data
+                .get(start..start + row as usize)
+                .ok_or_else(|| RenderError::Readback("mapped range too short".into()))?;
+            pixels.extend_from_slice(bytes);
+        }
+    }
+    buffer.unmap();
+    if swap_red_blue {
+        for pixel in pixels.chunks_exact_mut(4) {
+            pixel.swap(0, 2);
+        }
+    }
+    // The presented image is opaque whatever alpha the shaders left.
+    for pixel in pixels.chunks_exact_mut(4) {
+        pixel[3] = 255;
+    }
+    let image = image::RgbaImage::from_raw(width, height, pixels)
+        .ok_or_else(|| RenderError::Readback("image size mismatch".into()))?;
+    let png = stem.with_extension("png");
+    let json = stem.with_extension("json");
+    let write_err = |path: &Path, e: &dyn std::fmt::Display| RenderError::Image {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    // Each file is written whole under a temporary name, then renamed; the sidecar last, so a
+    // reader that finds it finds the complete PNG beside it.
+    let png_partial = stem.with_extension("partial.png");
+    crate::headless::save_png(&image, &png_partial)?;
+    std::fs::rename(&png_partial, &png).map_err(|e| write_err(&png, &e))?;
+    let text = serde_json::to_string_pretty(&facts.to_json()).map_err(|e| write_err(&json, &e))?;
+    let json_partial = stem.with_extension("partial.json");
+    std::fs::write(&json_partial, text).map_err(|e| write_err(&json, &e))?;
+    std::fs::rename(&json_partial, &json).map_err(|e| write_err(&json, &e))?;
+    Ok(png)
 }

@@ -1,0 +1,505 @@
+//! Video see-through on a desktop: the camera image as the background, the overlay drawn over it
+//! from the camera's pose with the camera's pinhole (the image is undistorted on the GPU to
+//! match, see `surgnav_render::background`).
+//!
+//! [`SeeThrough`] is the streaming loop's [`StreamObserver`]: the capture thread hands it each
+//! frame (kept in a short ring of recent frames), the network task each update and connection
+//! change. It only stores into latest-value cells, so neither side waits on the other, and the
+//! window's [`SeeThroughView`] reads those cells once per display frame without locking.
+//!
+//! Two timing modes:
+//! - [`TimingMode::Synchronised`]: each background frame is shown with the update that
+//!   answered it, from that frame's camera pose. Overlay and image agree exactly (no swimming);
+//!   the whole view is one pipeline latency (capture → update received) behind the world.
+//! - [`TimingMode::LowLatency`]: the newest frame, the newest update, and the overlay drawn from
+//!   the camera pose *predicted to the display time* from the head pose stream (each frame's
+//!   reported `hmd_from_camera`, extrapolated by [`crate::predict`]). World-anchored items are
+//!   then where the world is now, which an optical see-through display needs; over a video
+//!   background they lead the image by the capture-to-display delay while the head moves.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, PoisonError};
+
+use nalgebra::Isometry3;
+use surgnav_config::Colour;
+use surgnav_core::camera::Intrinsics;
+use surgnav_render::camera::{DEFAULT_FAR_MM, Projection, View};
+use surgnav_render::display::{Clock, FrameInputs, Latest, SharedInputs, update_age_s};
+use surgnav_render::overlay::colours;
+use surgnav_render::scene::SceneState;
+use surgnav_render::window::{FrameView, ViewSource};
+use surgnav_render::{BackgroundImage, HeadPose};
+
+use crate::client::{HeadsetClock, ReceivedUpdate};
+use crate::predict::{DEFAULT_MAX_HORIZON_S, PoseSample, extrapolate};
+use crate::runner::{ConnectionState, StreamObserver};
+use crate::source::CapturedFrame;
+
+/// Recent frames kept for the synchronised mode: about two seconds at 30 Hz, longer than any
+/// pipeline latency the display accepts (the silence cap is 1 s).
+pub const RECENT_FRAMES: usize = 64;
+
+/// Near clip plane of a see-through view, mm: a webcam may be a hand's width from a marker.
+pub const SEE_THROUGH_NEAR_MM: f64 = 20.0;
+
+/// How the background frame, the update and the view pose are paired (see the module
+/// documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimingMode {
+    /// Each frame with the update that answered it, from that frame's pose.
+    Synchronised,
+    /// Newest frame, newest update, pose predicted to the display time.
+    LowLatency,
+}
+
+impl TimingMode {
+    /// Its name on the command line and on screen.
+    pub fn name(self) -> &'static str {
+        match self {
+            TimingMode::Synchronised => "synchronised",
+            TimingMode::LowLatency => "low-latency",
+        }
+    }
+}
+
+/// A captured frame as the display keeps it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShownFrame {
+    /// The sequence it was sent as (the update answering it carries it).
+    pub sequence: u64,
+    /// Headset clock, ns.
+    pub capture_time_ns: i64,
+    /// The camera in the headset's world at capture (OpenCV camera frame, mm).
+    pub hmd_from_camera: Isometry3<f64>,
+    /// Its pixels, for the background.
+    pub image: Arc<BackgroundImage>,
+}
+
+/// The headset clock as the display loop's clock (one clock per process).
+#[derive(Debug, Clone, Copy)]
+pub struct DisplayClock(pub HeadsetClock);
+
+impl Clock for DisplayClock {
+    fn now_ns(&self) -> i64 {
+        self.0.now_ns()
+    }
+}
+
+/// What the streaming loop tells the display, in latest-value cells (see the module docs).
+#[derive(Debug)]
+pub struct SeeThrough {
+    intrinsics: Intrinsics,
+    inputs: Arc<SharedInputs>,
+    /// Written by the capture thread only (the lock is never contended).
+    ring: Mutex<VecDeque<Arc<ShownFrame>>>,
+    /// Snapshot of the ring for the display.
+    frames: Latest<VecDeque<Arc<ShownFrame>>>,
+    connection: Latest<ConnectionState>,
+    /// Capture → update received of the newest update, ns.
+    end_to_end_ns: Latest<i64>,
+}
+
+impl SeeThrough {
+    /// A display side for a camera of `intrinsics`, feeding `inputs` (the display loop's).
+    pub fn new(intrinsics: Intrinsics, inputs: Arc<SharedInputs>) -> Arc<Self> {
+        Arc::new(Self {
+            intrinsics,
+            inputs,
+            ring: Mutex::new(VecDeque::with_capacity(RECENT_FRAMES)),
+            frames: Latest::default(),
+            connection: Latest::default(),
+            end_to_end_ns: Latest::default(),
+        })
+    }
+
+    /// The recent frames, oldest first.
+    pub fn recent_frames(&self) -> Option<Arc<VecDeque<Arc<ShownFrame>>>> {
+        self.frames.load()
+    }
+
+    /// The connection's newest state.
+    pub fn connection_state(&self) -> Option<Arc<ConnectionState>> {
+        self.connection.load()
+    }
+}
+
+impl StreamObserver for SeeThrough {
+    fn frame_captured(&self, sequence: u64, frame: &CapturedFrame) {
+        let shown = Arc::new(ShownFrame {
+            sequence,
+            capture_time_ns: frame.capture_time_ns,
+            hmd_from_camera: frame.hmd_from_camera,
+            image: Arc::new(BackgroundImage {
+                frame_id: sequence,
+                intrinsics: self.intrinsics,
+                gray: Arc::from(&frame.gray[..]),
+            }),
+        });
+        self.inputs.head.store(HeadPose {
+            time_ns: frame.capture_time_ns,
+            hmd_from_head: frame.hmd_from_camera,
+        });
+        let snapshot = {
+            let mut ring = self.ring.lock().unwrap_or_else(PoisonError::into_inner);
+            if ring.len() == RECENT_FRAMES {
+                ring.pop_front();
+            }
+            ring.push_back(shown);
+            ring.clone()
+        };
+        self.frames.store(snapshot);
+    }
+
+    fn update_received(&self, update: &ReceivedUpdate) {
+        self.end_to_end_ns.store(update.end_to_end_ns());
+        self.inputs.tracking.store(update.update.clone());
+    }
+
+    fn connection(&self, state: ConnectionState) {
+        self.connection.store(state);
+    }
+}
+
+/// The window's view of a [`SeeThrough`]: per display frame, the background frame and the eye
+/// pose for the timing mode, and the status lines.
+#[derive(Debug)]
+pub struct SeeThroughView {
+    shared: Arc<SeeThrough>,
+    mode: TimingMode,
+    /// Longest prediction in the low-latency mode, s.
+    pub max_horizon_s: f64,
+    /// Extra lines shown under the status (e.g. an uncalibrated camera).
+    pub notes: Vec<(String, Colour)>,
+}
+
+/// Which frame a display frame shows, from which pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chosen {
+    /// The background frame (`None` before the first capture).
+    pub frame: Option<Arc<ShownFrame>>,
+    /// The eye pose drawn from.
+    pub hmd_from_eye: Isometry3<f64>,
+    /// Low-latency: how far ahead of the frame's capture the pose was predicted, s.
+    pub predicted_ahead_s: Option<f64>,
+    /// Synchronised: the frame the update answered is no longer held (the newest is shown).
+    pub unmatched: bool,
+}
+
+impl SeeThroughView {
+    /// A view in `mode`.
+    pub fn new(shared: Arc<SeeThrough>, mode: TimingMode) -> Self {
+        Self {
+            shared,
+            mode,
+            max_horizon_s: DEFAULT_MAX_HORIZON_S,
+            notes: Vec::new(),
+        }
+    }
+
+    /// The frame and pose for a display frame at `now_ns` that draws update `update_sequence`.
+    pub fn choose(&self, now_ns: i64, update_sequence: Option<u64>) -> Chosen {
+        let frames = self.shared.frames.load();
+        let newest = frames.as_ref().and_then(|f| f.back().cloned());
+        let Some(newest) = newest else {
+            return Chosen {
+                frame: None,
+                hmd_from_eye: Isometry3::identity(),
+                predicted_ahead_s: None,
+                unmatched: false,
+            };
+        };
+        match self.mode {
+            TimingMode::Synchronised => {
+                let answered = update_sequence.and_then(|sequence| {
+                    frames
+                        .as_ref()
+                        .and_then(|f| f.iter().rev().find(|f| f.sequence == sequence).cloned())
+                });
+                let unmatched = update_sequence.is_some() && answered.is_none();
+                let frame = answered.unwrap_or(newest);
+                Chosen {
+                    hmd_from_eye: frame.hmd_from_camera,
+                    frame: Some(frame),
+                    predicted_ahead_s: None,
+                    unmatched,
+                }
+            }
+            TimingMode::LowLatency => {
+                let earlier = frames
+                    .as_ref()
+                    .and_then(|f| f.len().checked_sub(2).and_then(|i| f.get(i)).cloned())
+                    .unwrap_or_else(|| Arc::clone(&newest));
+                let sample = |f: &ShownFrame| PoseSample {
+                    time_ns: f.capture_time_ns,
+                    hmd_from_tracked: f.hmd_from_camera,
+                };
+                let hmd_from_eye = extrapolate(
+                    &sample(&earlier),
+                    &sample(&newest),
+                    now_ns,
+                    self.max_horizon_s,
+                );
+                let ahead_s = ((now_ns - newest.capture_time_ns).max(0) as f64 / 1e9)
+                    .min(self.max_horizon_s);
+                Chosen {
+                    frame: Some(newest),
+                    hmd_from_eye,
+                    predicted_ahead_s: Some(ahead_s),
+                    unmatched: false,
+                }
+            }
+        }
+    }
+
+    /// The status lines for the scene as it stands (connection, registration, latency, mode).
+    pub fn status_lines(
+        &self,
+        scene: &SceneState,
+        now_ns: i64,
+        chosen: &Chosen,
+    ) -> Vec<(String, Colour)> {
+        let mut lines = Vec::new();
+        let connection = self.shared.connection.load();
+        lines.push(match connection.as_deref() {
+            None => ("server: not started".to_owned(), colours::AMBER),
+            Some(ConnectionState::Connecting { attempt }) if *attempt <= 1 => {
+                ("server: connecting".to_owned(), colours::AMBER)
+            }
+            Some(ConnectionState::Connecting { attempt }) => (
+                format!("server: unreachable, attempt {attempt}"),
+                colours::RED,
+            ),
+            Some(ConnectionState::Connected {
+                session_id,
+                resumed,
+            }) => (
+                format!(
+                    "server: connected, session {session_id}{}",
+                    if *resumed { " (resumed)" } else { "" }
+                ),
+                colours::GREEN,
+            ),
+            Some(ConnectionState::Disconnected { reason }) => {
+                (format!("server: disconnected: {reason}"), colours::RED)
+            }
+            Some(ConnectionState::Refused { reason }) => {
+                (format!("server: refused: {reason}"), colours::RED)
+            }
+            Some(ConnectionState::Stopped) => ("server: stream stopped".to_owned(), colours::RED),
+        });
+        lines.push(if scene.hmd_from_image().is_some() {
+            ("registration: in force, shown".to_owned(), colours::GREEN)
+        } else {
+            (
+                "registration: none shown (none in force, or reference lost)".to_owned(),
+                colours::AMBER,
+            )
+        });
+        let tracking = self.shared.inputs.tracking.load();
+        lines.push(match (tracking, self.shared.end_to_end_ns.load()) {
+            (Some(update), Some(e2e)) => (
+                format!(
+                    "latency: answer {:.0} ms after capture, drawn {:.0} ms after",
+                    *e2e as f64 / 1e6,
+                    update_age_s(&update, now_ns) * 1e3
+                ),
+                colours::WHITE,
+            ),
+            _ => ("latency: no answer yet".to_owned(), colours::AMBER),
+        });
+        let frame = chosen
+            .frame
+            .as_ref()
+            .map_or_else(|| "no frame yet".to_owned(), |f| format!("frame {}", f.sequence));
+        lines.push(match (self.mode, chosen.predicted_ahead_s) {
+            (TimingMode::LowLatency, Some(ahead_s)) => (
+                format!("display: low-latency, {frame}, pose +{:.0} ms", ahead_s * 1e3),
+                colours::WHITE,
+            ),
+            _ if chosen.unmatched => (
+                format!("display: synchronised, {frame} (answered frame no longer held)"),
+                colours::AMBER,
+            ),
+            _ => (
+                format!("display: {}, {frame}", self.mode.name()),
+                colours::WHITE,
+            ),
+        });
+        lines.extend(self.notes.iter().cloned());
+        lines
+    }
+}
+
+impl ViewSource for SeeThroughView {
+    fn frame_view(
+        &mut self,
+        inputs: &FrameInputs,
+        scene: &mut SceneState,
+        _size_px: (u32, u32),
+    ) -> Result<FrameView, String> {
+        let chosen = self.choose(inputs.now_ns, inputs.update_sequence);
+        let lines = self.status_lines(scene, inputs.now_ns, &chosen);
+        scene.set_status_lines(lines);
+        let projection =
+            Projection::from_intrinsics(&self.shared.intrinsics, SEE_THROUGH_NEAR_MM, DEFAULT_FAR_MM)
+                .map_err(|e| e.to_string())?;
+        let mut facts = vec![
+            ("timing".to_owned(), self.mode.name().into()),
+            (
+                "update_sequence".to_owned(),
+                inputs
+                    .update_sequence
+                    .map_or(serde_json::Value::Null, Into::into),
+            ),
+        ];
+        if let Some(frame) = &chosen.frame {
+            facts.push(("frame_sequence".to_owned(), frame.sequence.into()));
+            facts.push((
+                "frame_capture_time_ns".to_owned(),
+                frame.capture_time_ns.into(),
+            ));
+        }
+        if let Some(update) = self.shared.inputs.tracking.load() {
+            facts.push((
+                "update_capture_time_ns".to_owned(),
+                update.capture_time_ns.into(),
+            ));
+        }
+        Ok(FrameView {
+            view: View {
+                hmd_from_eye: chosen.hmd_from_eye,
+                projection,
+            },
+            background: chosen.frame.map(|f| Arc::clone(&f.image)),
+            facts,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bytes::Bytes;
+    use nalgebra::Translation3;
+    use surgnav_core::camera::Distortion;
+    use surgnav_core::update::TrackingUpdate;
+
+    const MS: i64 = 1_000_000;
+
+    fn intrinsics() -> Intrinsics {
+        Intrinsics::new(8, 6, [10.0, 10.0], [3.5, 2.5], Distortion::None).unwrap()
+    }
+
+    fn pose_at(t_ns: i64) -> Isometry3<f64> {
+        // Walking along +x at 1 m/s.
+        Isometry3::from_parts(
+            Translation3::new(t_ns as f64 / 1e6, 0.0, 0.0),
+            Default::default(),
+        )
+    }
+
+    fn frame(t_ns: i64) -> CapturedFrame {
+        CapturedFrame {
+            capture_time_ns: t_ns,
+            hmd_from_camera: pose_at(t_ns),
+            width_px: 8,
+            height_px: 6,
+            gray: Bytes::from(vec![0u8; 48]),
+        }
+    }
+
+    fn update(sequence: u64, capture_time_ns: i64) -> ReceivedUpdate {
+        ReceivedUpdate {
+            update: TrackingUpdate {
+                frame_sequence: sequence,
+                capture_time_ns,
+                hmd_from_image: None,
+                bodies: Vec::new(),
+                tools: Vec::new(),
+                timings: Default::default(),
+                frames_dropped: 0,
+                server_receive_ns: 0,
+                server_send_ns: 0,
+            },
+            timings: Default::default(),
+            received_ns: capture_time_ns + 80 * MS,
+            via_stream: false,
+        }
+    }
+
+    /// Frames 1..=5 at 30 Hz; the server has answered frame 2.
+    fn fed() -> Arc<SeeThrough> {
+        let shared = SeeThrough::new(intrinsics(), SharedInputs::new());
+        for sequence in 1..=5u64 {
+            shared.frame_captured(sequence, &frame(sequence as i64 * 33 * MS));
+        }
+        shared.update_received(&update(2, 66 * MS));
+        shared
+    }
+
+    #[test]
+    fn synchronised_shows_the_frame_the_update_answered_from_its_pose() {
+        let view = SeeThroughView::new(fed(), TimingMode::Synchronised);
+        let chosen = view.choose(200 * MS, Some(2));
+        let frame = chosen.frame.unwrap();
+        assert_eq!(frame.sequence, 2);
+        assert_eq!(chosen.hmd_from_eye, pose_at(66 * MS));
+        assert!(!chosen.unmatched);
+    }
+
+    #[test]
+    fn synchronised_says_so_when_the_answered_frame_is_gone() {
+        let shared = fed();
+        for sequence in 6..(6 + RECENT_FRAMES as u64) {
+            shared.frame_captured(sequence, &frame(sequence as i64 * 33 * MS));
+        }
+        let view = SeeThroughView::new(shared, TimingMode::Synchronised);
+        let chosen = view.choose(10_000 * MS, Some(2));
+        assert!(chosen.unmatched);
+        let scene = SceneState::new();
+        let lines = view.status_lines(&scene, 10_000 * MS, &chosen);
+        assert!(
+            lines.iter().any(|(l, _)| l.contains("no longer held")),
+            "{lines:?}"
+        );
+    }
+
+    #[test]
+    fn low_latency_shows_the_newest_frame_from_the_pose_predicted_to_now() {
+        let view = SeeThroughView::new(fed(), TimingMode::LowLatency);
+        let now = 165 * MS + 20 * MS;
+        let chosen = view.choose(now, Some(2));
+        assert_eq!(chosen.frame.unwrap().sequence, 5);
+        let error = (chosen.hmd_from_eye.translation.vector - pose_at(now).translation.vector)
+            .norm();
+        assert!(error < 1e-6, "{error}");
+        assert!((chosen.predicted_ahead_s.unwrap() - 0.020).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_status_names_connection_registration_latency_and_mode() {
+        let shared = fed();
+        shared.connection(ConnectionState::Connected {
+            session_id: "or-1".to_owned(),
+            resumed: false,
+        });
+        let view = SeeThroughView::new(Arc::clone(&shared), TimingMode::Synchronised);
+        let chosen = view.choose(200 * MS, Some(2));
+        let scene = SceneState::new();
+        let lines: Vec<String> = view
+            .status_lines(&scene, 200 * MS, &chosen)
+            .into_iter()
+            .map(|(l, _)| l)
+            .collect();
+        assert_eq!(lines[0], "server: connected, session or-1");
+        assert!(lines[1].starts_with("registration: none shown"), "{lines:?}");
+        assert_eq!(
+            lines[2],
+            "latency: answer 80 ms after capture, drawn 134 ms after"
+        );
+        assert_eq!(lines[3], "display: synchronised, frame 2");
+        shared.connection(ConnectionState::Connecting { attempt: 3 });
+        let lines = view.status_lines(&scene, 200 * MS, &chosen);
+        assert_eq!(lines[0].0, "server: unreachable, attempt 3");
+    }
+}
