@@ -158,7 +158,10 @@ enum TimingArg {
 fn parse_size(text: &str) -> Result<(u32, u32), String> {
     let invalid = || format!("{text:?}: give WIDTHxHEIGHT in pixels, e.g. 1280x720");
     let (w, h) = text.split_once('x').ok_or_else(invalid)?;
-    let (w, h): (u32, u32) = (w.parse().map_err(|_| invalid())?, h.parse().map_err(|_| invalid())?);
+    let (w, h): (u32, u32) = (
+        w.parse().map_err(|_| invalid())?,
+        h.parse().map_err(|_| invalid())?,
+    );
     if w == 0 || h == 0 {
         return Err(invalid());
     }
@@ -427,10 +430,9 @@ impl Display {
             _ => {
                 let mut view = SeeThroughView::new(shared, self.timing);
                 view.notes = notes;
-                let size_px = self.window_size.unwrap_or((
-                    camera.intrinsics.width_px(),
-                    camera.intrinsics.height_px(),
-                ));
+                let size_px = self
+                    .window_size
+                    .unwrap_or((camera.intrinsics.width_px(), camera.intrinsics.height_px()));
                 let options = WindowOptions {
                     title: format!("surgnav: {} ({})", camera.name, self.timing.name()),
                     size_px,

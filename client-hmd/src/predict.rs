@@ -42,7 +42,8 @@ pub fn extrapolate(
     }
     let ahead_s = (ahead_ns as f64 / 1e9).min(max_horizon_s.max(0.0));
     let s = ahead_s / (interval_ns as f64 / 1e9);
-    let rotation_step = later.hmd_from_tracked.rotation * earlier.hmd_from_tracked.rotation.inverse();
+    let rotation_step =
+        later.hmd_from_tracked.rotation * earlier.hmd_from_tracked.rotation.inverse();
     let rotation = rotation_step.powf(s) * later.hmd_from_tracked.rotation;
     let velocity_step =
         later.hmd_from_tracked.translation.vector - earlier.hmd_from_tracked.translation.vector;

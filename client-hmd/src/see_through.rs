@@ -239,8 +239,8 @@ impl SeeThroughView {
                     now_ns,
                     self.max_horizon_s,
                 );
-                let ahead_s = ((now_ns - newest.capture_time_ns).max(0) as f64 / 1e9)
-                    .min(self.max_horizon_s);
+                let ahead_s =
+                    ((now_ns - newest.capture_time_ns).max(0) as f64 / 1e9).min(self.max_horizon_s);
                 Chosen {
                     frame: Some(newest),
                     hmd_from_eye,
@@ -307,13 +307,16 @@ impl SeeThroughView {
             ),
             _ => ("latency: no answer yet".to_owned(), colours::AMBER),
         });
-        let frame = chosen
-            .frame
-            .as_ref()
-            .map_or_else(|| "no frame yet".to_owned(), |f| format!("frame {}", f.sequence));
+        let frame = chosen.frame.as_ref().map_or_else(
+            || "no frame yet".to_owned(),
+            |f| format!("frame {}", f.sequence),
+        );
         lines.push(match (self.mode, chosen.predicted_ahead_s) {
             (TimingMode::LowLatency, Some(ahead_s)) => (
-                format!("display: low-latency, {frame}, pose +{:.0} ms", ahead_s * 1e3),
+                format!(
+                    "display: low-latency, {frame}, pose +{:.0} ms",
+                    ahead_s * 1e3
+                ),
                 colours::WHITE,
             ),
             _ if chosen.unmatched => (
@@ -340,9 +343,12 @@ impl ViewSource for SeeThroughView {
         let chosen = self.choose(inputs.now_ns, inputs.update_sequence);
         let lines = self.status_lines(scene, inputs.now_ns, &chosen);
         scene.set_status_lines(lines);
-        let projection =
-            Projection::from_intrinsics(&self.shared.intrinsics, SEE_THROUGH_NEAR_MM, DEFAULT_FAR_MM)
-                .map_err(|e| e.to_string())?;
+        let projection = Projection::from_intrinsics(
+            &self.shared.intrinsics,
+            SEE_THROUGH_NEAR_MM,
+            DEFAULT_FAR_MM,
+        )
+        .map_err(|e| e.to_string())?;
         let mut facts = vec![
             ("timing".to_owned(), self.mode.name().into()),
             (
@@ -470,8 +476,8 @@ mod tests {
         let now = 165 * MS + 20 * MS;
         let chosen = view.choose(now, Some(2));
         assert_eq!(chosen.frame.unwrap().sequence, 5);
-        let error = (chosen.hmd_from_eye.translation.vector - pose_at(now).translation.vector)
-            .norm();
+        let error =
+            (chosen.hmd_from_eye.translation.vector - pose_at(now).translation.vector).norm();
         assert!(error < 1e-6, "{error}");
         assert!((chosen.predicted_ahead_s.unwrap() - 0.020).abs() < 1e-9);
     }
@@ -492,7 +498,10 @@ mod tests {
             .map(|(l, _)| l)
             .collect();
         assert_eq!(lines[0], "server: connected, session or-1");
-        assert!(lines[1].starts_with("registration: none shown"), "{lines:?}");
+        assert!(
+            lines[1].starts_with("registration: none shown"),
+            "{lines:?}"
+        );
         assert_eq!(
             lines[2],
             "latency: answer 80 ms after capture, drawn 134 ms after"

@@ -25,10 +25,10 @@ use surgnav_hmd::client::ReceivedUpdate;
 use surgnav_hmd::runner::{ConnectionState, StreamObserver};
 use surgnav_hmd::see_through::{SeeThrough, SeeThroughView, TimingMode};
 use surgnav_hmd::source::{CameraSource, ReplaySource};
+use surgnav_render::HeadlessRenderer;
 use surgnav_render::display::{Clock, FrameLoop, SharedInputs};
 use surgnav_render::scene::{Appearance, ItemKind, SceneState};
 use surgnav_render::window::ViewSource;
-use surgnav_render::HeadlessRenderer;
 use surgnav_sequence::records::{GroundTruthRecord, isometry_from_matrix};
 use surgnav_sim::cli::SimArgs;
 
@@ -128,8 +128,9 @@ fn cpu_silhouette(
         .iter()
         .map(|p| pinhole_px(intrinsics, p))
         .collect();
-    let edge =
-        |p: [f64; 2], q: [f64; 2], r: [f64; 2]| (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]);
+    let edge = |p: [f64; 2], q: [f64; 2], r: [f64; 2]| {
+        (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+    };
     for t in triangles {
         let [a, b, c] = t.map(|i| projected[i as usize]);
         let area = edge(a, b, c);
@@ -252,9 +253,17 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
     scene.set_image_body(Some("reference"));
     let cube_path = example("meshes/cube.stl");
     scene
-        .add_model_file("cube", &cube_path, Convention::Lps, Appearance::unlit(MAGENTA))
+        .add_model_file(
+            "cube",
+            &cube_path,
+            Convention::Lps,
+            Appearance::unlit(MAGENTA),
+        )
         .unwrap();
-    let (entry_image, exit_image) = (Point3::new(-40.0, 90.0, 60.0), Point3::new(80.0, 30.0, -30.0));
+    let (entry_image, exit_image) = (
+        Point3::new(-40.0, 90.0, 60.0),
+        Point3::new(80.0, 30.0, -30.0),
+    );
     scene
         .add_trajectory("t", entry_image, exit_image, &[], Appearance::unlit(GREEN))
         .unwrap();
@@ -275,7 +284,11 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
             .map(|(_, v)| v.clone())
             .unwrap()
     };
-    assert_eq!(fact("frame_sequence"), ANSWERED, "the answered frame is shown");
+    assert_eq!(
+        fact("frame_sequence"),
+        ANSWERED,
+        "the answered frame is shown"
+    );
     assert_eq!(frame_view.view.hmd_from_eye, reported[index]);
     let background = frame_view.background.clone().unwrap();
     assert_eq!(background.frame_id, ANSWERED);
@@ -286,7 +299,9 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         .set_background_image(Some(&background))
         .unwrap();
     // The status as the wearer sees it.
-    renderer.render(frame_loop.scene(), &frame_view.view).unwrap();
+    renderer
+        .render(frame_loop.scene(), &frame_view.view)
+        .unwrap();
     let texts = renderer.last_report().texts.clone();
     for expected in [
         "reference TRACKED",
@@ -295,7 +310,10 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         "latency: answer 45 ms after capture, drawn 60 ms after",
         "display: synchronised, frame 4",
     ] {
-        assert!(texts.iter().any(|t| t == expected), "{expected:?} not in {texts:?}");
+        assert!(
+            texts.iter().any(|t| t == expected),
+            "{expected:?} not in {texts:?}"
+        );
     }
 
     // Geometry, without the text panels over it.
@@ -309,7 +327,9 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         .scene_mut()
         .update_appearance(trajectory, |a| a.visible = false)
         .unwrap();
-    let image = renderer.render(frame_loop.scene(), &frame_view.view).unwrap();
+    let image = renderer
+        .render(frame_loop.scene(), &frame_view.view)
+        .unwrap();
     let drawn = mask_of(&image, [255, 0, 255]);
     let mesh = load_mesh(&cube_path).unwrap().to_lps(Convention::Lps);
     let positions_eye: Vec<Point3<f64>> = mesh
@@ -330,7 +350,10 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         .zip(&drawn)
         .filter(|(p, m)| !**m && p.0[0] == p.0[1] && p.0[1] == p.0[2] && p.0[0] > 20)
         .count();
-    assert!(grey > (width * height) as usize / 2, "no camera image behind: {grey} px");
+    assert!(
+        grey > (width * height) as usize / 2,
+        "no camera image behind: {grey} px"
+    );
 
     frame_loop
         .scene_mut()
@@ -340,7 +363,9 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         .scene_mut()
         .update_appearance(cube, |a| a.visible = false)
         .unwrap();
-    let image = renderer.render(frame_loop.scene(), &frame_view.view).unwrap();
+    let image = renderer
+        .render(frame_loop.scene(), &frame_view.view)
+        .unwrap();
     let drawn = mask_of(&image, [0, 255, 0]);
     let [eu, ev] = pinhole_px(&intrinsics, &(true_eye_from_image * entry_image));
     let [xu, xv] = pinhole_px(&intrinsics, &(true_eye_from_image * exit_image));

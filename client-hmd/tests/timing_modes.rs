@@ -35,7 +35,14 @@ const DURATION_NS: i64 = 20_000 * MS;
 
 fn camera() -> Intrinsics {
     // HoloLens 2 PV camera at 1280x720, about 64° across.
-    Intrinsics::new(1280, 720, [1000.0, 1000.0], [639.5, 359.5], Distortion::None).unwrap()
+    Intrinsics::new(
+        1280,
+        720,
+        [1000.0, 1000.0],
+        [639.5, 359.5],
+        Distortion::None,
+    )
+    .unwrap()
 }
 
 fn head() -> HeadMotion {
@@ -158,7 +165,9 @@ fn measure(mode: TimingMode, pipeline_ns: i64) -> Errors {
 
 #[test]
 fn low_latency_overlay_error_is_smaller_than_synchronised_for_a_moving_head() {
-    println!("| pipeline latency | synchronised mean / p95 / max px | low-latency mean / p95 / max px |");
+    println!(
+        "| pipeline latency | synchronised mean / p95 / max px | low-latency mean / p95 / max px |"
+    );
     println!("|---|---|---|");
     for pipeline_ms in [40, 80, 150] {
         let sync = measure(TimingMode::Synchronised, pipeline_ms * MS);

@@ -126,8 +126,7 @@ fn new_shots(dir: &Path, seen: &mut usize) -> Vec<(PathBuf, serde_json::Value)> 
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            p.extension().is_some_and(|x| x == "json")
-                && !p.to_string_lossy().contains(".partial.")
+            p.extension().is_some_and(|x| x == "json") && !p.to_string_lossy().contains(".partial.")
         })
         .collect();
     names.sort();
@@ -227,7 +226,8 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
     );
     assert!(t.iter().any(|l| l.starts_with("latency: answer ")), "{t:?}");
     assert!(
-        t.iter().any(|l| l.starts_with("display: synchronised, frame ")),
+        t.iter()
+            .any(|l| l.starts_with("display: synchronised, frame ")),
         "{t:?}"
     );
     assert_eq!(connected["timing"], "synchronised");
@@ -243,7 +243,11 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
         .filter(|p| p.0[0] == p.0[1] && p.0[1] == p.0[2])
         .map(|p| p.0[0])
         .collect();
-    assert!(levels.len() > 50, "no camera image: {} grey levels", levels.len());
+    assert!(
+        levels.len() > 50,
+        "no camera image: {} grey levels",
+        levels.len()
+    );
 
     // Kill the server: no Goodbye, no more answers.
     server.0.kill().unwrap();
@@ -279,5 +283,8 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
     // The red banner across the top of the screenshot itself.
     let image = image::open(&png).unwrap().to_rgba8();
     let banner = image.get_pixel(image.width() - 3, 2).0;
-    assert!(banner[0] > 200 && banner[1] < 80 && banner[2] < 120, "{banner:?}");
+    assert!(
+        banner[0] > 200 && banner[1] < 80 && banner[2] < 120,
+        "{banner:?}"
+    );
 }

@@ -45,7 +45,9 @@ fn frames(count: usize) -> Vec<Arc<[u8]>> {
         .map(|shift| {
             (0..SIZE.1)
                 .flat_map(|y| {
-                    (0..SIZE.0).map(move |x| (((x as usize + shift) / 8 + y as usize / 8) % 2 * 160 + 40) as u8)
+                    (0..SIZE.0).map(move |x| {
+                        (((x as usize + shift) / 8 + y as usize / 8) % 2 * 160 + 40) as u8
+                    })
                 })
                 .collect::<Vec<u8>>()
                 .into()
@@ -137,7 +139,9 @@ fn run(
             renderer.renderer_mut().set_background_image(Some(&image))?;
         }
         let view = View {
-            hmd_from_eye: used.head.map_or_else(Isometry3::identity, |h| h.hmd_from_head),
+            hmd_from_eye: used
+                .head
+                .map_or_else(Isometry3::identity, |h| h.hmd_from_head),
             projection,
         };
         renderer.render_only(frame_loop.scene(), &[view])?;
@@ -191,7 +195,10 @@ fn main() -> anyhow::Result<()> {
         Some((&k, &images)),
         duration,
     )?;
-    println!("{}", row("camera image only (new frame, undistorted)", &video));
+    println!(
+        "{}",
+        row("camera image only (new frame, undistorted)", &video)
+    );
     for config in &configs {
         let (scene, update) = scene_of(config)?;
         let name = config

@@ -30,7 +30,9 @@ pub struct BackgroundImage {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum BackgroundError {
     /// The pixel buffer does not match the intrinsics' size.
-    #[error("background frame {frame_id}: {actual} bytes, a {width}x{height} grey image has {expected}")]
+    #[error(
+        "background frame {frame_id}: {actual} bytes, a {width}x{height} grey image has {expected}"
+    )]
     Size {
         /// The frame.
         frame_id: u64,
@@ -252,9 +254,10 @@ impl BackgroundPass {
             self.shown = true;
             return Ok(());
         }
-        let same_size = self.uploaded.as_ref().is_some_and(|u| {
-            u.texture.width() == width && u.texture.height() == height
-        });
+        let same_size = self
+            .uploaded
+            .as_ref()
+            .is_some_and(|u| u.texture.width() == width && u.texture.height() == height);
         if !same_size {
             let texture = device.create_texture(&wgpu::TextureDescriptor {
                 label: Some("camera image"),
@@ -392,8 +395,7 @@ mod tests {
 
     #[test]
     fn a_frame_of_the_wrong_size_is_refused_naming_both_sizes() {
-        let intrinsics =
-            Intrinsics::new(4, 3, [10.0, 10.0], [1.5, 1.0], Distortion::None).unwrap();
+        let intrinsics = Intrinsics::new(4, 3, [10.0, 10.0], [1.5, 1.0], Distortion::None).unwrap();
         let image = BackgroundImage {
             frame_id: 7,
             intrinsics,

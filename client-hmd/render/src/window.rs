@@ -229,18 +229,18 @@ impl App {
         // as possible before drawing.
         let inputs = self.frame_loop.step();
         let (width, height) = (running.config.width, running.config.height);
-        let frame_view = match self.source.frame_view(
-            &inputs,
-            self.frame_loop.scene_mut(),
-            (width, height),
-        ) {
-            Ok(view) => view,
-            Err(reason) => {
-                tracing::warn!(reason, "no view for this frame");
-                running.window.request_redraw();
-                return Ok(());
-            }
-        };
+        let frame_view =
+            match self
+                .source
+                .frame_view(&inputs, self.frame_loop.scene_mut(), (width, height))
+            {
+                Ok(view) => view,
+                Err(reason) => {
+                    tracing::warn!(reason, "no view for this frame");
+                    running.window.request_redraw();
+                    return Ok(());
+                }
+            };
         if let Err(error) = running
             .renderer
             .set_background_image(frame_view.background.as_deref())
@@ -274,7 +274,13 @@ impl App {
                 view: &frame_view,
                 scene: self.frame_loop.scene(),
             };
-            match screenshot(&running.gpu, &frame.texture, running.config.format, &stem, &facts) {
+            match screenshot(
+                &running.gpu,
+                &frame.texture,
+                running.config.format,
+                &stem,
+                &facts,
+            ) {
                 Ok(path) => tracing::info!(path = %path.display(), "screenshot"),
                 Err(error) => tracing::warn!(%error, "screenshot failed"),
             }
@@ -482,11 +488,17 @@ impl Facts<'_> {
         object.insert("window_frame".into(), self.window_frame.into());
         object.insert("now_ns".into(), self.now_ns.into());
         object.insert("hmd_from_eye".into(), rows.into());
-        object.insert("tangents".into(), self.view.view.projection.tangents().to_vec().into());
+        object.insert(
+            "tangents".into(),
+            self.view.view.projection.tangents().to_vec().into(),
+        );
         object.insert("texts".into(), self.report.texts.clone().into());
         object.insert(
             "warning".into(),
-            self.report.warning.clone().map_or(serde_json::Value::Null, Into::into),
+            self.report
+                .warning
+                .clone()
+                .map_or(serde_json::Value::Null, Into::into),
         );
         object.insert(
             "alarm".into(),
@@ -530,7 +542,8 @@ fn screenshot(
     };
     let (width, height) = (texture.width(), texture.height());
     let row = width * 4;
-    let padded = row.div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+    let padded =
+        row.div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
     let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("screenshot"),
         size: u64::from(padded) * u64::from(height),

@@ -20,9 +20,10 @@ const GREY_TOLERANCE: f64 = 3.0;
 /// hundredth of a pixel moves the value a lot).
 const OUTLIER_SHARE: f64 = 0.01;
 
-/// A camera with strong barrel distortion (a wide webcam's order of magnitude).
-fn distorted_intrinsics() -> Intrinsics {
-    let rt = RadialTangential::from_opencv(&[-0.28, 0.09, 0.0012, -0.0008, -0.01]).unwrap();
+/// A camera with strong radial distortion of this `k1` (negative: barrel, a wide webcam's order
+/// of magnitude; positive: pincushion), slightly off-centre and with tangential terms.
+fn distorted_intrinsics(k1: f64) -> Intrinsics {
+    let rt = RadialTangential::from_opencv(&[k1, 0.09, 0.0012, -0.0008, -0.01]).unwrap();
     Intrinsics::new(
         WIDTH,
         HEIGHT,
@@ -39,7 +40,9 @@ fn pattern() -> Vec<u8> {
         .flat_map(|y| {
             (0..WIDTH).map(move |x| {
                 let (x, y) = (f64::from(x), f64::from(y));
-                let v = 128.0 + 60.0 * (x / 9.0).sin() * (y / 13.0).cos() + 50.0 * ((x + y) / 31.0).sin();
+                let v = 128.0
+                    + 60.0 * (x / 9.0).sin() * (y / 13.0).cos()
+                    + 50.0 * ((x + y) / 31.0).sin();
                 v.clamp(0.0, 255.0) as u8
             })
         })
@@ -103,13 +106,14 @@ fn render_background(intrinsics: &Intrinsics, gray: Vec<u8>, size: (u32, u32)) -
     r.render(&SceneState::new(), &view).unwrap()
 }
 
-#[test]
-fn the_background_is_the_camera_image_undistorted_to_the_overlay_pinhole() {
-    let intrinsics = distorted_intrinsics();
+/// Renders the pattern seen through `intrinsics` and compares it with the CPU undistortion;
+/// returns how many target pixels saw nothing (their source lies outside the image); each of
+/// them must be black.
+fn check_undistortion(intrinsics: &Intrinsics) -> usize {
     let gray = pattern();
-    let expected = cpu_undistort(&intrinsics, &gray);
-    let image = render_background(&intrinsics, gray, (WIDTH, HEIGHT));
-    let (mut compared, mut outliers, mut black_outside) = (0usize, 0usize, 0usize);
+    let expected = cpu_undistort(intrinsics, &gray);
+    let image = render_background(intrinsics, gray, (WIDTH, HEIGHT));
+    let (mut compared, mut outliers, mut outside) = (0usize, 0usize, 0usize);
     for (pixel, expected) in image.pixels().zip(&expected) {
         let [r, g, b, _] = pixel.0;
         assert!(r == g && g == b, "the background is grey: {:?}", pixel.0);
@@ -120,7 +124,11 @@ fn the_background_is_the_camera_image_undistorted_to_the_overlay_pinhole() {
                     outliers += 1;
                 }
             }
-            None => black_outside += usize::from(r == 0),
+            None => {
+                // Black, but for the odd pixel at the image's edge where f32 and f64 differ.
+                outside += 1;
+                outliers += usize::from(r != 0);
+            }
         }
     }
     assert!(compared > (WIDTH * HEIGHT) as usize / 2, "{compared}");
@@ -128,8 +136,18 @@ fn the_background_is_the_camera_image_undistorted_to_the_overlay_pinhole() {
         (outliers as f64) < OUTLIER_SHARE * compared as f64,
         "{outliers} of {compared} pixels differ from the CPU undistortion"
     );
-    // Barrel distortion undistorted: the corners of the ideal view saw nothing.
-    assert!(black_outside > 0, "no pixel outside the distorted image");
+    outside
+}
+
+#[test]
+fn the_background_is_the_camera_image_undistorted_to_the_overlay_pinhole() {
+    // Barrel: the undistorted view is a crop of the image, every pixel saw something.
+    assert_eq!(check_undistortion(&distorted_intrinsics(-0.28)), 0);
+    // Pincushion: the corners of the ideal view lie outside the image and are black.
+    assert!(
+        check_undistortion(&distorted_intrinsics(0.28)) > 0,
+        "no pixel outside the distorted image"
+    );
 }
 
 #[test]
@@ -146,7 +164,10 @@ fn without_distortion_the_background_is_the_image_itself_at_any_window_size() {
     let centre = f64::from(image.get_pixel(2 * x, 2 * y).0[0]) / 2.0
         + f64::from(image.get_pixel(2 * x + 1, 2 * y + 1).0[0]) / 2.0;
     let value = f64::from(gray[(y * WIDTH + x) as usize]);
-    assert!((centre - value).abs() <= GREY_TOLERANCE, "{centre} vs {value}");
+    assert!(
+        (centre - value).abs() <= GREY_TOLERANCE,
+        "{centre} vs {value}"
+    );
 }
 
 #[test]
@@ -201,5 +222,12 @@ fn a_frame_that_does_not_match_its_intrinsics_is_refused() {
         .renderer_mut()
         .set_background_image(Some(&image))
         .unwrap_err();
-    assert!(matches!(error, BackgroundError::Size { frame_id: 3, actual: 100, .. }));
+    assert!(matches!(
+        error,
+        BackgroundError::Size {
+            frame_id: 3,
+            actual: 100,
+            ..
+        }
+    ));
 }
