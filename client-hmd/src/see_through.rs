@@ -23,8 +23,9 @@ use std::sync::{Arc, Mutex, PoisonError};
 use nalgebra::Isometry3;
 use surgnav_config::Colour;
 use surgnav_core::camera::Intrinsics;
+use surgnav_core::update::TrackingUpdate;
 use surgnav_render::camera::{DEFAULT_FAR_MM, Projection, View};
-use surgnav_render::display::{Clock, FrameInputs, Latest, SharedInputs, update_age_s};
+use surgnav_render::display::{Clock, FrameInputs, Latest, ServerLink, SharedInputs, update_age_s};
 use surgnav_render::overlay::colours;
 use surgnav_render::scene::SceneState;
 use surgnav_render::window::{FrameView, ViewSource};
@@ -95,6 +96,8 @@ pub struct SeeThrough {
     /// Snapshot of the ring for the display.
     frames: Latest<VecDeque<Arc<ShownFrame>>>,
     connection: Latest<ConnectionState>,
+    /// Why the link last went down, until it is up again (the network task's only).
+    last_down: Mutex<Option<String>>,
     /// Capture → update received of the newest update, ns.
     end_to_end_ns: Latest<i64>,
 }
@@ -108,6 +111,7 @@ impl SeeThrough {
             ring: Mutex::new(VecDeque::with_capacity(RECENT_FRAMES)),
             frames: Latest::default(),
             connection: Latest::default(),
+            last_down: Mutex::new(None),
             end_to_end_ns: Latest::default(),
         })
     }
@@ -156,7 +160,86 @@ impl StreamObserver for SeeThrough {
     }
 
     fn connection(&self, state: ConnectionState) {
+        let link = {
+            let mut last_down = self
+                .last_down
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            let link = server_link(&state, last_down.as_deref());
+            *last_down = match (&state, link.clone()) {
+                (ConnectionState::Connected { .. }, _) => None,
+                (ConnectionState::Connecting { .. }, _) => last_down.take(),
+                (_, ServerLink::Down { reason }) => Some(reason),
+                (_, _) => None,
+            };
+            link
+        };
+        self.inputs.link.store(link);
         self.connection.store(state);
+    }
+}
+
+/// The display's view of the link (the banner's `NO SERVER: …`) from the stream's newest state
+/// and why the link last went down: a reconnecting stream stays down, with its first reason,
+/// until it has joined again.
+pub fn server_link(state: &ConnectionState, last_down: Option<&str>) -> ServerLink {
+    match state {
+        ConnectionState::Connected { .. } => ServerLink::Connected,
+        ConnectionState::Connecting { attempt } => match last_down {
+            Some(reason) => ServerLink::Down {
+                reason: format!("{reason}; reconnecting (attempt {attempt})"),
+            },
+            None if *attempt <= 1 => ServerLink::Connecting,
+            None => ServerLink::Down {
+                reason: format!("unreachable (attempt {attempt})"),
+            },
+        },
+        ConnectionState::Disconnected { reason } => ServerLink::Down {
+            reason: format!("connection lost: {reason}"),
+        },
+        ConnectionState::Refused { reason } => ServerLink::Down {
+            reason: format!("refused: {reason}"),
+        },
+        ConnectionState::Stopped => ServerLink::Down {
+            reason: "stream stopped".to_owned(),
+        },
+    }
+}
+
+/// The status line of the registration: whether one is in force (the server's answer carries
+/// `hmd_from_image`) and whether it is shown now (aged on the headset).
+pub fn registration_line(
+    scene: &SceneState,
+    update: Option<&TrackingUpdate>,
+    image_body: Option<&str>,
+) -> (String, Colour) {
+    let reference_posed = |update: &TrackingUpdate| {
+        image_body.is_some_and(|body| {
+            update
+                .bodies
+                .iter()
+                .any(|b| b.body_id == body && b.hmd_from_body.is_some())
+        })
+    };
+    match update {
+        _ if scene.hmd_from_image().is_some() => {
+            ("registration: in force, shown".to_owned(), colours::GREEN)
+        }
+        None => (
+            "registration: unknown (no answer yet)".to_owned(),
+            colours::AMBER,
+        ),
+        Some(update) if update.hmd_from_image.is_some() => (
+            "registration: in force, withdrawn (reference or server lost)".to_owned(),
+            colours::RED,
+        ),
+        Some(update) if reference_posed(update) => {
+            ("registration: not in force".to_owned(), colours::AMBER)
+        }
+        Some(_) => (
+            "registration: unknown (reference not seen)".to_owned(),
+            colours::AMBER,
+        ),
     }
 }
 
@@ -260,41 +343,32 @@ impl SeeThroughView {
     ) -> Vec<(String, Colour)> {
         let mut lines = Vec::new();
         let connection = self.shared.connection.load();
-        lines.push(match connection.as_deref() {
-            None => ("server: not started".to_owned(), colours::AMBER),
-            Some(ConnectionState::Connecting { attempt }) if *attempt <= 1 => {
-                ("server: connecting".to_owned(), colours::AMBER)
-            }
-            Some(ConnectionState::Connecting { attempt }) => (
-                format!("server: unreachable, attempt {attempt}"),
-                colours::RED,
-            ),
-            Some(ConnectionState::Connected {
-                session_id,
-                resumed,
-            }) => (
+        let link = self.shared.inputs.link.load();
+        lines.push(match (connection.as_deref(), link.as_deref()) {
+            (None, _) | (_, None) => ("server: not started".to_owned(), colours::AMBER),
+            (_, Some(ServerLink::Connecting)) => ("server: connecting".to_owned(), colours::AMBER),
+            (
+                Some(ConnectionState::Connected {
+                    session_id,
+                    resumed,
+                }),
+                Some(ServerLink::Connected),
+            ) => (
                 format!(
                     "server: connected, session {session_id}{}",
                     if *resumed { " (resumed)" } else { "" }
                 ),
                 colours::GREEN,
             ),
-            Some(ConnectionState::Disconnected { reason }) => {
-                (format!("server: disconnected: {reason}"), colours::RED)
-            }
-            Some(ConnectionState::Refused { reason }) => {
-                (format!("server: refused: {reason}"), colours::RED)
-            }
-            Some(ConnectionState::Stopped) => ("server: stream stopped".to_owned(), colours::RED),
+            (_, Some(ServerLink::Connected)) => ("server: connected".to_owned(), colours::GREEN),
+            (_, Some(ServerLink::Down { reason })) => (format!("server: {reason}"), colours::RED),
         });
-        lines.push(if scene.hmd_from_image().is_some() {
-            ("registration: in force, shown".to_owned(), colours::GREEN)
-        } else {
-            (
-                "registration: none shown (none in force, or reference lost)".to_owned(),
-                colours::AMBER,
-            )
-        });
+        let update = self.shared.inputs.tracking.load();
+        lines.push(registration_line(
+            scene,
+            update.as_deref(),
+            scene.image_body(),
+        ));
         let tracking = self.shared.inputs.tracking.load();
         lines.push(match (tracking, self.shared.end_to_end_ns.load()) {
             (Some(update), Some(e2e)) => (
@@ -388,7 +462,6 @@ mod tests {
     use bytes::Bytes;
     use nalgebra::Translation3;
     use surgnav_core::camera::Distortion;
-    use surgnav_core::update::TrackingUpdate;
 
     const MS: i64 = 1_000_000;
 
@@ -498,17 +571,65 @@ mod tests {
             .map(|(l, _)| l)
             .collect();
         assert_eq!(lines[0], "server: connected, session or-1");
-        assert!(
-            lines[1].starts_with("registration: none shown"),
-            "{lines:?}"
-        );
+        assert_eq!(lines[1], "registration: unknown (reference not seen)");
         assert_eq!(
             lines[2],
             "latency: answer 80 ms after capture, drawn 134 ms after"
         );
         assert_eq!(lines[3], "display: synchronised, frame 2");
-        shared.connection(ConnectionState::Connecting { attempt: 3 });
+        shared.connection(ConnectionState::Disconnected {
+            reason: "timed out".to_owned(),
+        });
         let lines = view.status_lines(&scene, 200 * MS, &chosen);
-        assert_eq!(lines[0].0, "server: unreachable, attempt 3");
+        assert_eq!(lines[0].0, "server: connection lost: timed out");
+    }
+
+    #[test]
+    fn a_dropped_link_stays_down_with_its_reason_until_joined_again() {
+        let shared = fed();
+        let link = |state: ConnectionState| {
+            shared.connection(state);
+            shared.inputs.link.load().map(|l| (*l).clone())
+        };
+        let down = |reason: &str| {
+            Some(ServerLink::Down {
+                reason: reason.to_owned(),
+            })
+        };
+        assert_eq!(
+            link(ConnectionState::Connecting { attempt: 1 }),
+            Some(ServerLink::Connecting)
+        );
+        assert_eq!(
+            link(ConnectionState::Connecting { attempt: 2 }),
+            down("unreachable (attempt 2)")
+        );
+        let joined = ConnectionState::Connected {
+            session_id: "or-1".to_owned(),
+            resumed: false,
+        };
+        assert_eq!(link(joined.clone()), Some(ServerLink::Connected));
+        let lost = ConnectionState::Disconnected {
+            reason: "timed out".to_owned(),
+        };
+        assert_eq!(link(lost), down("connection lost: timed out"));
+        assert_eq!(
+            link(ConnectionState::Connecting { attempt: 1 }),
+            down("connection lost: timed out; reconnecting (attempt 1)")
+        );
+        assert_eq!(
+            link(ConnectionState::Connecting { attempt: 2 }),
+            down("connection lost: timed out; reconnecting (attempt 2)")
+        );
+        assert_eq!(link(joined), Some(ServerLink::Connected));
+        assert_eq!(
+            link(ConnectionState::Connecting { attempt: 1 }),
+            Some(ServerLink::Connecting),
+            "joined again: the old reason is gone"
+        );
+        let refused = ConnectionState::Refused {
+            reason: "wrong token".to_owned(),
+        };
+        assert_eq!(link(refused), down("refused: wrong token"));
     }
 }

@@ -3,8 +3,9 @@
 //! serve` started here, `surgnav-hmd --replay` of a simulated sequence with `--display window`,
 //! screenshots taken by the app (`--screenshot-every-s`, PNG with a JSON sidecar of what the
 //! frame showed). The screen shows the camera image, the connection, the reference tracked and
-//! no registration; once the server is killed, every frame drawn from an answer older than the
-//! silence cap shows the degraded state (red banner, bodies lost, overlay withdrawn).
+//! the banner saying no registration is in force; once the server is killed, every frame drawn
+//! from an answer older than the silence cap shows the degraded state (red banner, bodies lost,
+//! overlay withdrawn).
 //!
 //! Needs `surgnav-server` built beside `surgnav-hmd` (`cargo build -p surgnav-server`; the
 //! workspace build does it), Xvfb and a Vulkan driver; fails, naming them, without.
@@ -151,7 +152,8 @@ fn texts(shot: &serde_json::Value) -> Vec<String> {
         .collect()
 }
 
-/// Waits until a screenshot satisfies `accept`; checks `each` on every one seen meanwhile.
+/// Waits until a screenshot satisfies `accept` (returns its PNG and sidecar); checks `each` on
+/// every one seen meanwhile.
 fn wait_for_shot(
     dir: &Path,
     seen: &mut usize,
@@ -164,7 +166,7 @@ fn wait_for_shot(
         for (path, shot) in new_shots(dir, seen) {
             each(&shot);
             if accept(&shot) {
-                return (path, shot);
+                return (path.with_extension("png"), shot);
             }
         }
         if let Some(status) = app.0.try_wait().unwrap() {
@@ -219,11 +221,20 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
         },
     );
     let t = texts(&connected);
-    assert!(connected["alarm"].is_null(), "{connected}");
+    // The minimal application has no registration: the banner says so, and only that (or,
+    // the reference held for the answer's age on a loaded machine, that it is hidden).
+    let alarms: Vec<&str> = connected["alarms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a.as_str().unwrap())
+        .collect();
     assert!(
-        t.iter().any(|l| l.starts_with("registration: none shown")),
-        "{t:?}"
+        alarms == ["REGISTRATION NOT IN FORCE: no model shown"]
+            || (alarms.len() == 1 && alarms[0].starts_with("REFERENCE reference HIDDEN")),
+        "{connected}"
     );
+    assert!(t.iter().any(|l| l == "registration: not in force"), "{t:?}");
     assert!(t.iter().any(|l| l.starts_with("latency: answer ")), "{t:?}");
     assert!(
         t.iter()
@@ -273,10 +284,17 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
                         .is_some_and(|a| a.starts_with("NO SERVER ANSWER FOR")),
                     "{shot}"
                 );
-                assert!(texts(shot).iter().any(|l| l == "reference LOST"), "{shot}");
+                assert!(
+                    texts(shot).iter().any(|l| l.starts_with("reference LOST")),
+                    "{shot}"
+                );
             }
         },
-        |shot| !shot["alarm"].is_null(),
+        |shot| {
+            shot["alarm"]
+                .as_str()
+                .is_some_and(|a| a.starts_with("NO SERVER ANSWER FOR"))
+        },
     );
     assert!(checked >= 1);
     assert_eq!(degraded["registration_shown"], false);

@@ -12,6 +12,15 @@
 //! since it was last seen, and is dropped to lost as its configured policy says. So a network
 //! stall shows as extended, then lost, exactly as a hidden marker would, while head motion (the
 //! newest head pose) keeps the world-fixed overlay in place.
+//!
+//! Each frame also says why the view as a whole cannot be trusted ([`Degraded`], the red banner,
+//! one line per reason), from what the headset itself knows: no answer from the server (none
+//! yet, or none within the silence cap), the link to the server down ([`ServerLink`], written by
+//! the client), the headset's world tracking lost ([`WorldTracking`], written by the platform,
+//! or no head pose within [`DEFAULT_HEAD_SILENCE_CAP_S`]), the patient reference hidden (its
+//! aged state), and no registration in force (the reference has a pose but the answer carries
+//! no `hmd_from_image`). Without an answer within the cap or without world tracking, every body
+//! is lost and nothing is drawn as known.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -33,6 +42,11 @@ pub const DEFAULT_STALE_AFTER_S: f64 = 0.1;
 /// lost, whatever its policy, and the view shows why: a held pose is the server's judgement
 /// while it answers; with no answers nothing is known about the patient or the tools.
 pub const DEFAULT_SILENCE_CAP_S: f64 = 1.0;
+
+/// Longest the headset draws without a newer head pose, s: past it the world-locked overlay
+/// cannot be placed (the head tracker, or the camera that carries the pose, has stopped) and
+/// everything is withdrawn as when the headset says its world tracking is lost.
+pub const DEFAULT_HEAD_SILENCE_CAP_S: f64 = 0.5;
 
 /// A latest-value cell: writers replace, readers take the newest, nobody waits.
 #[derive(Debug)]
@@ -97,6 +111,104 @@ pub enum SceneChange {
     Tolerance(GuidanceTolerance),
 }
 
+/// The client's link to the server, as the network side last saw it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ServerLink {
+    /// Joining for the first time.
+    Connecting,
+    /// Joined: answers may come.
+    Connected,
+    /// No link (dropped, unreachable, refused, stopped): no answer will come until it is back.
+    Down {
+        /// Why, in words (shown on the banner).
+        reason: String,
+    },
+}
+
+/// What the headset's own world tracking (its SLAM) says, written by the platform that knows
+/// (OpenXR's view state flags; a headset app's tracking callback).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorldTracking {
+    /// The head's pose in the world is known.
+    Tracked,
+    /// The headset lost its world: head poses (and everything placed in its world) are wrong.
+    Lost,
+}
+
+/// Why the view as a whole cannot be trusted, most severe first (see the module
+/// documentation). Each is one line of the red banner.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Degraded {
+    /// No update has arrived: nothing is tracked.
+    NoServerAnswerYet,
+    /// The newest update is older than the silence cap: the overlay is withdrawn.
+    ServerSilent {
+        /// Since the newest update's capture, s.
+        age_s: f64,
+    },
+    /// The client has no link to the server.
+    ServerDown {
+        /// Why.
+        reason: String,
+    },
+    /// The headset says it lost its world tracking: the overlay is withdrawn.
+    WorldTrackingLost,
+    /// No head pose within the head silence cap: the overlay is withdrawn.
+    NoHeadPose {
+        /// Since the newest head pose, s.
+        age_s: f64,
+    },
+    /// The patient reference is not seen: the model is held (extended) or withdrawn (lost).
+    ReferenceHidden {
+        /// The reference body.
+        body: String,
+        /// Its state now.
+        state: TrackingState,
+    },
+    /// The reference is seen but no registration is in force: no model, landmark or trajectory.
+    RegistrationNotInForce,
+}
+
+impl Degraded {
+    /// Whether this reason alone withdraws the whole overlay (every body lost).
+    pub fn withdraws_overlay(&self) -> bool {
+        matches!(
+            self,
+            Degraded::NoServerAnswerYet
+                | Degraded::ServerSilent { .. }
+                | Degraded::WorldTrackingLost
+                | Degraded::NoHeadPose { .. }
+        )
+    }
+}
+
+impl std::fmt::Display for Degraded {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Degraded::NoServerAnswerYet => write!(f, "NO SERVER ANSWER YET: nothing is tracked"),
+            Degraded::ServerSilent { age_s } => {
+                write!(f, "NO SERVER ANSWER FOR {age_s:.1} s: overlay withdrawn")
+            }
+            Degraded::ServerDown { reason } => write!(f, "NO SERVER: {reason}"),
+            Degraded::WorldTrackingLost => {
+                write!(f, "HEADSET LOST ITS WORLD TRACKING: overlay withdrawn")
+            }
+            Degraded::NoHeadPose { age_s } => {
+                write!(f, "NO HEAD POSE FOR {age_s:.1} s: overlay withdrawn")
+            }
+            Degraded::ReferenceHidden { body, state } => match state {
+                TrackingState::Extended { age_s } => {
+                    write!(f, "REFERENCE {body} HIDDEN {age_s:.1} s: model held")
+                }
+                _ => write!(f, "REFERENCE {body} HIDDEN: model withdrawn"),
+            },
+            Degraded::RegistrationNotInForce => {
+                write!(f, "REGISTRATION NOT IN FORCE: no model shown")
+            }
+        }
+    }
+}
+
 /// What the render loop reads each frame; shared (`Arc`) with the network side, the head tracker
 /// and the operator.
 #[derive(Debug, Default)]
@@ -105,6 +217,10 @@ pub struct SharedInputs {
     pub head: Latest<HeadPose>,
     /// The newest tracking update from the server.
     pub tracking: Latest<TrackingUpdate>,
+    /// The client's link to the server (unset: not known, judged by the answers alone).
+    pub link: Latest<ServerLink>,
+    /// The headset's world tracking (unset: tracked, unless head poses stop).
+    pub world: Latest<WorldTracking>,
     changes: Mutex<Vec<SceneChange>>,
 }
 
@@ -216,7 +332,19 @@ pub fn age_update(
     silence_cap_s: f64,
 ) -> TrackingUpdate {
     let silent = update_age_s(update, now_ns) > silence_cap_s;
-    let policies = if silent {
+    aged_update(update, now_ns, policies, image_body, stale_after_s, silent)
+}
+
+/// [`age_update`] with the withdrawal decided by the caller: `withdraw` leaves everything lost.
+fn aged_update(
+    update: &TrackingUpdate,
+    now_ns: i64,
+    policies: &BTreeMap<String, TrackingPolicy>,
+    image_body: Option<&str>,
+    stale_after_s: f64,
+    withdraw: bool,
+) -> TrackingUpdate {
+    let policies = if withdraw {
         &policies
             .keys()
             .chain(update.bodies.iter().map(|b| &b.body_id))
@@ -225,7 +353,16 @@ pub fn age_update(
     } else {
         policies
     };
+    // Withdrawn: even a fresh answer counts as unseen (and so, under `Drop`, lost).
+    let stale_after_s = if withdraw {
+        f64::NEG_INFINITY
+    } else {
+        stale_after_s
+    };
     let mut aged = update.clone();
+    if withdraw {
+        aged.hmd_from_image = None;
+    }
     let mut states: BTreeMap<&str, TrackingState> = BTreeMap::new();
     for body in &mut aged.bodies {
         let policy = policies
@@ -291,6 +428,9 @@ pub struct FrameInputs {
     pub update_sequence: Option<u64>,
     /// Changes applied this frame.
     pub changes_applied: usize,
+    /// Why the view cannot be trusted this frame, most severe first (empty: nothing known is
+    /// wrong).
+    pub degraded: Vec<Degraded>,
 }
 
 /// The per-frame step of the display loop: reads the newest inputs, ages the tracking, applies
@@ -306,6 +446,8 @@ pub struct FrameLoop {
     pub stale_after_s: f64,
     /// See [`DEFAULT_SILENCE_CAP_S`].
     pub silence_cap_s: f64,
+    /// See [`DEFAULT_HEAD_SILENCE_CAP_S`].
+    pub head_silence_cap_s: f64,
 }
 
 impl std::fmt::Debug for FrameLoop {
@@ -332,6 +474,7 @@ impl FrameLoop {
             image_body,
             stale_after_s: DEFAULT_STALE_AFTER_S,
             silence_cap_s: DEFAULT_SILENCE_CAP_S,
+            head_silence_cap_s: DEFAULT_HEAD_SILENCE_CAP_S,
         }
     }
 
@@ -350,30 +493,53 @@ impl FrameLoop {
         &mut self.scene
     }
 
-    /// Starts a frame: newest head pose and update, aged to now; queued changes applied.
+    /// Starts a frame: newest head pose and update, aged to now (withdrawn when the server is
+    /// silent or the world is lost); why the view is degraded; queued changes applied.
     pub fn step(&mut self) -> FrameInputs {
         let now_ns = self.clock.now_ns();
         let head = self.inputs.head.load().map(|h| *h);
         let update = self.inputs.tracking.load();
+        let mut degraded = Vec::new();
+        let age_s = update.as_ref().map(|u| update_age_s(u, now_ns));
+        match age_s {
+            None => degraded.push(Degraded::NoServerAnswerYet),
+            Some(age_s) if age_s > self.silence_cap_s => {
+                degraded.push(Degraded::ServerSilent { age_s });
+            }
+            Some(_) => {}
+        }
+        if let Some(ServerLink::Down { reason }) = self.inputs.link.load().as_deref() {
+            degraded.push(Degraded::ServerDown {
+                reason: reason.clone(),
+            });
+        }
+        if self.inputs.world.load().as_deref() == Some(&WorldTracking::Lost) {
+            degraded.push(Degraded::WorldTrackingLost);
+        } else if let Some(head) = &head {
+            let age_s = (now_ns.saturating_sub(head.time_ns)).max(0) as f64 / NS_PER_S;
+            if age_s > self.head_silence_cap_s {
+                degraded.push(Degraded::NoHeadPose { age_s });
+            }
+        }
+        let withdraw = degraded.iter().any(Degraded::withdraws_overlay);
         if let Some(update) = &update {
-            let aged = age_update(
+            let aged = aged_update(
                 update,
                 now_ns,
                 &self.policies,
                 self.image_body.as_deref(),
                 self.stale_after_s,
-                self.silence_cap_s,
+                withdraw,
             );
+            // The patient's state, judged only while answers come and the world is known
+            // (otherwise it follows from the reasons above).
+            if !withdraw {
+                degraded.extend(self.patient_degraded(update, &aged));
+            }
             self.scene.apply_update(&aged);
         }
-        let age_s = update.as_ref().map(|u| update_age_s(u, now_ns));
-        self.scene.set_alarm(match age_s {
-            None => Some("NO SERVER ANSWER YET: nothing is tracked".to_owned()),
-            Some(a) if a > self.silence_cap_s => {
-                Some(format!("NO SERVER ANSWER FOR {a:.1} s: overlay withdrawn"))
-            }
-            Some(_) => None,
-        });
+        self.scene
+            .set_alarms(degraded.iter().map(ToString::to_string).collect());
         let changes = self.inputs.try_take_changes();
         let changes_applied = changes.len();
         for change in changes {
@@ -384,7 +550,37 @@ impl FrameLoop {
             head,
             update_sequence: update.map(|u| u.frame_sequence),
             changes_applied,
+            degraded,
         }
+    }
+
+    /// The reference hidden, or seen without a registration in force (`update` as received,
+    /// `aged` as it stands now).
+    fn patient_degraded(&self, update: &TrackingUpdate, aged: &TrackingUpdate) -> Option<Degraded> {
+        let image_body = self.image_body.as_deref()?;
+        let now = aged.bodies.iter().find(|b| b.body_id == image_body);
+        match now.map(|b| b.state) {
+            Some(TrackingState::Tracked) => {}
+            Some(state) => {
+                return Some(Degraded::ReferenceHidden {
+                    body: image_body.to_owned(),
+                    state,
+                });
+            }
+            // Not reported: the server does not know it, nothing is seen of the patient.
+            None => {
+                return Some(Degraded::ReferenceHidden {
+                    body: image_body.to_owned(),
+                    state: TrackingState::Lost { age_s: 0.0 },
+                });
+            }
+        }
+        let reference_posed = update
+            .bodies
+            .iter()
+            .any(|b| b.body_id == image_body && b.hmd_from_body.is_some());
+        (reference_posed && update.hmd_from_image.is_none())
+            .then_some(Degraded::RegistrationNotInForce)
     }
 
     fn apply_change(&mut self, change: SceneChange) {

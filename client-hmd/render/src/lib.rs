@@ -55,7 +55,9 @@ pub mod window;
 
 pub use background::{BackgroundError, BackgroundImage};
 pub use camera::{Projection, StereoView, View, ViewError};
-pub use display::{FrameLoop, HeadPose, Latest, SceneChange, SharedInputs};
+pub use display::{
+    Degraded, FrameLoop, HeadPose, Latest, SceneChange, ServerLink, SharedInputs, WorldTracking,
+};
 pub use headless::{HeadlessRenderer, save_png};
 pub use renderer::{FrameReport, Gpu, RenderError, SceneRenderer, Target};
 pub use scene::{Appearance, ItemId, ItemKind, SceneError, SceneState};

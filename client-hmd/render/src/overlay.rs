@@ -1,5 +1,6 @@
-//! The 2D layer drawn over each view: every body's tracking state, numeric guidance beside each
-//! tool's tip, the held-pose warning, and items the scene refused. Built on the CPU as coloured
+//! The 2D layer drawn over each view: the red banner (the scene's alarms, why the view cannot be
+//! trusted, and the held-pose warning, one line each), every body's tracking state, the
+//! client's status lines, numeric guidance beside each tool's tip, and items the scene refused. Built on the CPU as coloured
 //! and textured quads in target pixels (origin at the target's top-left corner, +y down); the
 //! renderer draws them without depth, after the scene.
 
@@ -63,7 +64,8 @@ pub struct Overlay {
     pub vertices: Vec<OverlayVertex>,
     /// The text shown, in drawing order.
     pub texts: Vec<OverlayText>,
-    /// The held-pose warning, when shown.
+    /// The banner, when shown: every alarm and the held-pose warning, most severe first,
+    /// joined with ` | ` (each is a line on screen).
     pub warning: Option<String>,
 }
 
@@ -126,11 +128,15 @@ fn verdict_colour(verdict: Option<Verdict>) -> Colour {
     }
 }
 
-/// The label and colour of a tracking state.
+/// The label and colour of a tracking state, with its age (since the body was last seen) when
+/// held or lost.
 pub fn state_label(state: &TrackingState) -> (String, Colour) {
     match *state {
         TrackingState::Tracked => ("TRACKED".to_owned(), colours::GREEN),
         TrackingState::Extended { age_s } => (format!("EXTENDED {age_s:.1} s"), colours::AMBER),
+        TrackingState::Lost { age_s } if age_s > 0.0 && age_s.is_finite() => {
+            (format!("LOST {age_s:.1} s"), colours::RED)
+        }
         TrackingState::Lost { .. } => ("LOST".to_owned(), colours::RED),
     }
 }
@@ -221,22 +227,27 @@ pub fn build_overlay(
         .into_iter()
         .collect();
     let mut top = margin;
-    let warning = match (scene.alarm(), held.is_empty()) {
-        (Some(alarm), _) => Some(alarm.to_owned()),
-        (None, false) => Some(format!("HELD POSE: {}", held.join(", "))),
-        (None, true) => None,
-    };
-    if let Some(warning) = warning {
+    let mut warnings: Vec<String> = scene.alarms().to_vec();
+    if !held.is_empty() {
+        warnings.push(format!("HELD POSE: {}", held.join(", ")));
+    }
+    if !warnings.is_empty() {
         let red = linear_rgba(colours::RED, 1.0);
         let border = (text_px as f32 / 3.0).max(3.0).round();
         b.rect([0.0, 0.0], [w, border], red);
         b.rect([0.0, h - border], [w, h], red);
         b.rect([0.0, 0.0], [border, h], red);
         b.rect([w - border, 0.0], [w, h], red);
-        let banner = line + margin;
+        let banner = line * warnings.len() as f32 + margin;
         b.rect([0.0, 0.0], [w, banner], red);
-        b.text(&warning, colours::WHITE, [margin, margin / 2.0 + ascent]);
-        b.overlay.warning = Some(warning);
+        for (i, warning) in warnings.iter().enumerate() {
+            b.text(
+                warning,
+                colours::WHITE,
+                [margin, margin / 2.0 + ascent + line * i as f32],
+            );
+        }
+        b.overlay.warning = Some(warnings.join(" | "));
         top = banner + margin;
     }
 

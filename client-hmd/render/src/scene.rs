@@ -322,8 +322,9 @@ pub struct SceneState {
     active_trajectory: Option<ItemId>,
     rejected: Vec<Arc<SceneError>>,
     revision: u64,
-    /// Why the view cannot be trusted as a whole (no server answer), shown above everything.
-    alarm: Option<String>,
+    /// Why the view cannot be trusted as a whole (no server answer, no world, no reference, no
+    /// registration), most severe first, shown above everything.
+    alarms: Vec<String>,
     /// The client's own status (connection, registration, latency), shown with the states.
     status_lines: Vec<(String, Colour)>,
 }
@@ -419,17 +420,27 @@ impl SceneState {
         scene
     }
 
-    /// Sets or clears the view-wide alarm.
+    /// Sets or clears the view-wide alarm (one reason).
     pub fn set_alarm(&mut self, alarm: Option<String>) {
-        if self.alarm != alarm {
-            self.alarm = alarm;
+        self.set_alarms(alarm.into_iter().collect());
+    }
+
+    /// Sets the view-wide alarms, most severe first (empty: none).
+    pub fn set_alarms(&mut self, alarms: Vec<String>) {
+        if self.alarms != alarms {
+            self.alarms = alarms;
             self.revision += 1;
         }
     }
 
-    /// The view-wide alarm, if any.
+    /// The most severe view-wide alarm, if any.
     pub fn alarm(&self) -> Option<&str> {
-        self.alarm.as_deref()
+        self.alarms.first().map(String::as_str)
+    }
+
+    /// Every view-wide alarm, most severe first.
+    pub fn alarms(&self) -> &[String] {
+        &self.alarms
     }
 
     /// Sets the client's status lines (connection, registration, latency), shown under the
@@ -866,6 +877,11 @@ impl SceneState {
     /// The registration, if any.
     pub fn hmd_from_image(&self) -> Option<Isometry3<f64>> {
         self.hmd_from_image
+    }
+
+    /// The body the registration is held to (the patient reference), if the scene has one.
+    pub fn image_body(&self) -> Option<&str> {
+        self.image_body.as_deref()
     }
 
     /// Every body's status, by name.

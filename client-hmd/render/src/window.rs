@@ -506,6 +506,7 @@ impl Facts<'_> {
                 .alarm()
                 .map_or(serde_json::Value::Null, |a| a.to_owned().into()),
         );
+        object.insert("alarms".into(), self.scene.alarms().to_vec().into());
         object.insert(
             "registration_shown".into(),
             self.scene.hmd_from_image().is_some().into(),

@@ -23,7 +23,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use openxr as xr;
 
 use crate::camera::{DEFAULT_FAR_MM, DEFAULT_NEAR_MM, Projection, View};
-use crate::display::FrameLoop;
+use crate::display::{FrameLoop, WorldTracking};
 use crate::renderer::{Gpu, RenderError, SceneRenderer, Target};
 
 /// Vulkan's `VK_FORMAT_R8G8B8A8_SRGB`.
@@ -393,10 +393,20 @@ pub fn run_openxr(
                 .map_err(call("xrEndFrame"))?;
             continue;
         }
-        frame_loop.step();
-        let (_, located) = session
+        let (view_flags, located) = session
             .locate_views(VIEW_TYPE, state.predicted_display_time, &space)
             .map_err(call("xrLocateViews"))?;
+        // The runtime says whether it tracks the head in its world (a pose only inferred, as
+        // after losing the map, is not tracked); without it nothing placed in that world can be
+        // drawn (the frame loop withdraws the overlay and says why).
+        let world_known = view_flags.contains(xr::ViewStateFlags::POSITION_TRACKED)
+            && view_flags.contains(xr::ViewStateFlags::ORIENTATION_TRACKED);
+        frame_loop.inputs().world.store(if world_known {
+            WorldTracking::Tracked
+        } else {
+            WorldTracking::Lost
+        });
+        frame_loop.step();
         let mut image_indices = Vec::with_capacity(2);
         for eye in &mut eyes {
             let index = eye

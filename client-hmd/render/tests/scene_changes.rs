@@ -313,7 +313,7 @@ fn tracking_state_changes_show_and_held_guidance_warns() {
     ));
     r.render(&scene, &view()).unwrap();
     let report = r.last_report().clone();
-    assert!(report.texts.contains(&"catheter LOST".to_owned()));
+    assert!(report.texts.contains(&"catheter LOST 0.3 s".to_owned()));
     assert!(report.warning.is_none());
     assert_eq!(report.items_drawn[0], extension_drawn - 1, "extension gone");
     assert!(!report.texts.iter().any(|t| t.starts_with("axis")));
