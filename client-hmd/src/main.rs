@@ -192,6 +192,10 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    if cli.display == DisplayArg::Openxr {
+        // Said before any camera is opened or anything connects.
+        openxr_available()?;
+    }
     let (server, fingerprint) = match (cli.pair, cli.server, cli.fingerprint) {
         (Some(pairing), _, _) => (pairing.server, pairing.fingerprint),
         (None, Some(server), Some(fingerprint)) => (server, fingerprint),
@@ -379,10 +383,6 @@ struct Display {
 
 impl Display {
     fn run(self, streaming: Streaming) -> anyhow::Result<()> {
-        if self.display == DisplayArg::Openxr && !cfg!(feature = "openxr") {
-            // Said before anything connects.
-            run_openxr_unavailable()?;
-        }
         let mut notes = Vec::new();
         let scene = match &self.application {
             Some(path) => {
@@ -470,13 +470,20 @@ fn run_openxr(frame_loop: FrameLoop) -> anyhow::Result<u64> {
 
 #[cfg(not(feature = "openxr"))]
 fn run_openxr(_frame_loop: FrameLoop) -> anyhow::Result<u64> {
-    run_openxr_unavailable().map(|()| 0)
+    openxr_available().map(|()| 0)
 }
 
-fn run_openxr_unavailable() -> anyhow::Result<()> {
-    if cfg!(feature = "openxr") {
-        return Ok(());
-    }
+/// Whether `--display openxr` can run: this build has OpenXR, and the system has a loader and
+/// a runtime (an instance can be created); otherwise the error says which is missing.
+#[cfg(feature = "openxr")]
+fn openxr_available() -> anyhow::Result<()> {
+    surgnav_render::xr::create_instance()
+        .map(drop)
+        .map_err(|e| anyhow::anyhow!("--display openxr: {e}"))
+}
+
+#[cfg(not(feature = "openxr"))]
+fn openxr_available() -> anyhow::Result<()> {
     anyhow::bail!(
         "this surgnav-hmd was built without OpenXR: build it with `cargo build -p surgnav-hmd --features openxr` for --display openxr"
     )

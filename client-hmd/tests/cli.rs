@@ -1,6 +1,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
-//! `surgnav-hmd` refuses a camera it cannot open with a message naming it, before it connects.
+//! `surgnav-hmd` refuses a camera it cannot open, or a display it cannot show, with a message
+//! naming it, before it connects.
 
 use std::process::Command;
 
@@ -74,4 +75,16 @@ fn no_camera_is_refused_with_the_choices() {
         stderr.contains("--replay") && stderr.contains("--webcam"),
         "{stderr}"
     );
+}
+
+#[test]
+fn openxr_without_the_feature_or_a_runtime_is_refused_before_anything_opens() {
+    // The replay does not exist: the refusal must come first, naming OpenXR.
+    let (ok, stderr) = hmd(&["--display", "openxr", "--replay", "/nonexistent/sequence"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("built without OpenXR") || stderr.contains("no OpenXR runtime found"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("/nonexistent/sequence"), "{stderr}");
 }

@@ -24,6 +24,8 @@ const SILENCE_CAP_S: f64 = surgnav_render::display::DEFAULT_SILENCE_CAP_S;
 /// Safety net for each wait (never slept on unless something is broken): a loaded 2-core
 /// machine renders this window in software.
 const WAIT: Duration = Duration::from_secs(120);
+/// Frames in the replayed sequence (played in a loop).
+const FRAMES: usize = 20;
 /// How often the test looks for new screenshots (polling a folder, not a wait for anything).
 const POLL: Duration = Duration::from_millis(100);
 
@@ -111,7 +113,7 @@ fn write_sequence(out: &Path) {
         "--out",
         out.to_str().unwrap(),
         "--frames",
-        "20",
+        &FRAMES.to_string(),
         "--camera",
         "hl2-760x428",
         "--supersample",
@@ -119,6 +121,14 @@ fn write_sequence(out: &Path) {
     ])
     .args;
     surgnav_sim::cli::run(&args).unwrap();
+}
+
+/// The `index`th frame's reported `hmd_from_camera` (row-major 4x4) in `frames.jsonl`.
+fn reported_pose(sequence: &Path, index: usize) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(sequence.join("frames.jsonl")).unwrap();
+    let line = text.lines().nth(index).unwrap();
+    let record: serde_json::Value = serde_json::from_str(line).unwrap();
+    serde_json::from_value(record["hmd_from_camera"].clone()).unwrap()
 }
 
 /// Screenshot sidecars in `dir` not yet seen, in order.
@@ -246,6 +256,18 @@ fn the_window_shows_the_camera_and_tracking_then_the_degraded_state_when_the_ser
         connected["frame_sequence"], connected["update_sequence"],
         "synchronised: the frame shown is the one answered"
     );
+    // ... drawn from that frame's reported camera pose (the replay loops over the sequence).
+    let sequence_number = connected["frame_sequence"].as_u64().unwrap();
+    let reported = reported_pose(&sequence, (sequence_number - 1) as usize % FRAMES);
+    let drawn: Vec<Vec<f64>> = serde_json::from_value(connected["hmd_from_eye"].clone()).unwrap();
+    for (r, row) in drawn.iter().enumerate() {
+        for (c, value) in row.iter().enumerate() {
+            assert!(
+                (value - reported[r][c]).abs() < 1e-9,
+                "hmd_from_eye {drawn:?} is not frame {sequence_number}'s pose {reported:?}"
+            );
+        }
+    }
     // The camera image is on screen: grey pixels of many levels, not the clear colour.
     let image = image::open(&png).unwrap().to_rgba8();
     assert_eq!(image.dimensions(), (760, 428));

@@ -5,7 +5,7 @@
 //! only, no camera image).
 //!
 //! ```sh
-//! CARGO_TARGET_DIR=/work/target-render cargo bench -p surgnav-render --bench see_through --profile test
+//! SURGNAV_BENCH_SECONDS=8 cargo bench -p surgnav-render --bench see_through --profile test
 //! # shorter runs: SURGNAV_BENCH_SECONDS=2 …
 //! ```
 
