@@ -879,6 +879,11 @@ impl SceneState {
         self.hmd_from_image
     }
 
+    /// The trajectory guidance is given to (`None`: the visible one nearest each tool).
+    pub fn active_trajectory(&self) -> Option<ItemId> {
+        self.active_trajectory
+    }
+
     /// The body the registration is held to (the patient reference), if the scene has one.
     pub fn image_body(&self) -> Option<&str> {
         self.image_body.as_deref()

@@ -21,7 +21,7 @@ use crate::background::BackgroundImage;
 use crate::camera::{DEFAULT_FAR_MM, DEFAULT_NEAR_MM, Projection, View};
 use crate::display::{FrameInputs, FrameLoop};
 use crate::renderer::{FrameReport, Gpu, RenderError, SceneRenderer, Target};
-use crate::scene::{ItemId, ItemKind, SceneState};
+use crate::scene::{ItemId, ItemKind, SceneError, SceneState};
 
 /// The eye one window frame is drawn for, and what is behind the scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -138,7 +138,7 @@ struct App {
     running: Option<Running>,
     error: Option<RenderError>,
     frames: u64,
-    active_trajectory: usize,
+    active_trajectory: Option<usize>,
 }
 
 impl App {
@@ -317,46 +317,11 @@ impl App {
             }
             _ => {}
         }
-        let scene = self.frame_loop.scene_mut();
-        let of_kind = |kind: ItemKind| -> Vec<ItemId> {
-            scene
-                .items()
-                .filter(|(_, item)| item.kind == kind)
-                .map(|(id, _)| id)
-                .collect()
-        };
-        let models = of_kind(ItemKind::Model);
-        let trajectories = of_kind(ItemKind::Trajectory);
-        let landmarks = of_kind(ItemKind::Landmark);
-        let toggle = |scene: &mut SceneState, ids: &[ItemId]| {
-            // All shown when any was hidden, else all hidden.
-            let show = ids
-                .iter()
-                .any(|&id| scene.item(id).is_some_and(|i| !i.appearance.visible));
-            ids.iter()
-                .try_for_each(|&id| scene.update_appearance(id, |a| a.visible = show))
-        };
-        let result = match key {
-            "m" => toggle(scene, &models),
-            "t" => toggle(scene, &trajectories),
-            "l" => toggle(scene, &landmarks),
-            "o" => models.iter().try_for_each(|&id| {
-                scene.update_appearance(id, |a| {
-                    a.opacity = match a.opacity {
-                        o if o > 0.75 => 0.5,
-                        o if o > 0.35 => 0.2,
-                        _ => 1.0,
-                    };
-                })
-            }),
-            "n" if !trajectories.is_empty() => {
-                self.active_trajectory = (self.active_trajectory + 1) % trajectories.len();
-                scene.set_active_trajectory(trajectories.get(self.active_trajectory).copied())
-            }
-            "a" => scene.set_active_trajectory(None),
-            _ => Ok(()),
-        };
-        if let Err(error) = result {
+        if let Err(error) = scene_key(
+            self.frame_loop.scene_mut(),
+            key,
+            &mut self.active_trajectory,
+        ) {
             tracing::warn!(%error, key, "key refused");
         }
     }
@@ -422,6 +387,61 @@ impl ApplicationHandler for App {
     }
 }
 
+/// The wearer's keys that change the scene (see the module documentation): `m`, `t`, `l`
+/// toggle models, trajectories, landmarks (all shown when any was hidden, else all hidden), `o`
+/// steps the models' opacity, `n` guides to the next trajectory (the first on the first press;
+/// `active` is the one guided to), `a` to the nearest. Other keys change nothing.
+///
+/// # Errors
+/// A [`SceneError`] the scene gave (the change is not made).
+pub fn scene_key(
+    scene: &mut SceneState,
+    key: &str,
+    active: &mut Option<usize>,
+) -> Result<(), SceneError> {
+    let of_kind = |kind: ItemKind| -> Vec<ItemId> {
+        scene
+            .items()
+            .filter(|(_, item)| item.kind == kind)
+            .map(|(id, _)| id)
+            .collect()
+    };
+    let models = of_kind(ItemKind::Model);
+    let trajectories = of_kind(ItemKind::Trajectory);
+    let landmarks = of_kind(ItemKind::Landmark);
+    let toggle = |scene: &mut SceneState, ids: &[ItemId]| {
+        let show = ids
+            .iter()
+            .any(|&id| scene.item(id).is_some_and(|i| !i.appearance.visible));
+        ids.iter()
+            .try_for_each(|&id| scene.update_appearance(id, |a| a.visible = show))
+    };
+    match key {
+        "m" => toggle(scene, &models),
+        "t" => toggle(scene, &trajectories),
+        "l" => toggle(scene, &landmarks),
+        "o" => models.iter().try_for_each(|&id| {
+            scene.update_appearance(id, |a| {
+                a.opacity = match a.opacity {
+                    o if o > 0.75 => 0.5,
+                    o if o > 0.35 => 0.2,
+                    _ => 1.0,
+                };
+            })
+        }),
+        "n" if !trajectories.is_empty() => {
+            let next = active.map_or(0, |i| (i + 1) % trajectories.len());
+            *active = Some(next);
+            scene.set_active_trajectory(trajectories.get(next).copied())
+        }
+        "a" => {
+            *active = None;
+            scene.set_active_trajectory(None)
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Opens the window and runs the display loop until it is closed (or `max_frames` is reached).
 /// Must be called on the main thread (a platform rule); the network side writes into
 /// `frame_loop.inputs()` from other threads.
@@ -458,7 +478,7 @@ pub fn run_window_with(
         running: None,
         error: None,
         frames: 0,
-        active_trajectory: 0,
+        active_trajectory: None,
     };
     event_loop
         .run_app(&mut app)
@@ -632,4 +652,74 @@ fn screenshot(
     std::fs::write(&json_partial, text).map_err(|e| write_err(&json, &e))?;
     std::fs::rename(&json_partial, &json).map_err(|e| write_err(&json, &e))?;
     Ok(png)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::Appearance;
+    use nalgebra::Point3;
+    use surgnav_config::Colour;
+
+    fn scene() -> SceneState {
+        let mut scene = SceneState::new();
+        let grey = Appearance::opaque(Colour {
+            r: 128,
+            g: 128,
+            b: 128,
+        });
+        for name in ["one", "two"] {
+            scene
+                .add_trajectory(
+                    name,
+                    Point3::origin(),
+                    Point3::new(0.0, 0.0, 100.0),
+                    &[],
+                    grey,
+                )
+                .unwrap();
+        }
+        scene
+            .add_landmark("nasion", Point3::origin(), 3.0, grey)
+            .unwrap();
+        scene
+    }
+
+    fn visible(scene: &SceneState, kind: ItemKind, name: &str) -> bool {
+        let id = scene.find(kind, name).unwrap();
+        scene.item(id).unwrap().appearance.visible
+    }
+
+    #[test]
+    fn layer_keys_hide_then_show_their_kind_only() {
+        let mut scene = scene();
+        let mut active = None;
+        scene_key(&mut scene, "t", &mut active).unwrap();
+        assert!(!visible(&scene, ItemKind::Trajectory, "one"));
+        assert!(!visible(&scene, ItemKind::Trajectory, "two"));
+        assert!(visible(&scene, ItemKind::Landmark, "nasion"));
+        scene_key(&mut scene, "t", &mut active).unwrap();
+        assert!(visible(&scene, ItemKind::Trajectory, "one"));
+        scene_key(&mut scene, "l", &mut active).unwrap();
+        assert!(!visible(&scene, ItemKind::Landmark, "nasion"));
+        assert!(visible(&scene, ItemKind::Trajectory, "two"));
+    }
+
+    #[test]
+    fn next_trajectory_starts_at_the_first_and_cycles_and_a_returns_to_the_nearest() {
+        let mut scene = scene();
+        let mut active = None;
+        let one = scene.find(ItemKind::Trajectory, "one");
+        let two = scene.find(ItemKind::Trajectory, "two");
+        let guided = |scene: &SceneState| scene.active_trajectory();
+        scene_key(&mut scene, "n", &mut active).unwrap();
+        assert_eq!(guided(&scene), one);
+        scene_key(&mut scene, "n", &mut active).unwrap();
+        assert_eq!(guided(&scene), two);
+        scene_key(&mut scene, "n", &mut active).unwrap();
+        assert_eq!(guided(&scene), one);
+        scene_key(&mut scene, "a", &mut active).unwrap();
+        assert_eq!(guided(&scene), None);
+        assert_eq!(active, None);
+    }
 }
