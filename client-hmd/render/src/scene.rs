@@ -322,8 +322,11 @@ pub struct SceneState {
     active_trajectory: Option<ItemId>,
     rejected: Vec<Arc<SceneError>>,
     revision: u64,
-    /// Why the view cannot be trusted as a whole (no server answer), shown above everything.
-    alarm: Option<String>,
+    /// Why the view cannot be trusted as a whole (no server answer, no world, no reference, no
+    /// registration), most severe first, shown above everything.
+    alarms: Vec<String>,
+    /// The client's own status (connection, registration, latency), shown with the states.
+    status_lines: Vec<(String, Colour)>,
 }
 
 fn finite_point(p: &Point3<f64>) -> bool {
@@ -417,20 +420,44 @@ impl SceneState {
         scene
     }
 
-    /// Items that could not be built by [`SceneState::from_application`], with the reason.
-    /// Sets or clears the view-wide alarm.
+    /// Sets or clears the view-wide alarm (one reason).
     pub fn set_alarm(&mut self, alarm: Option<String>) {
-        if self.alarm != alarm {
-            self.alarm = alarm;
+        self.set_alarms(alarm.into_iter().collect());
+    }
+
+    /// Sets the view-wide alarms, most severe first (empty: none).
+    pub fn set_alarms(&mut self, alarms: Vec<String>) {
+        if self.alarms != alarms {
+            self.alarms = alarms;
             self.revision += 1;
         }
     }
 
-    /// The view-wide alarm, if any.
+    /// The most severe view-wide alarm, if any.
     pub fn alarm(&self) -> Option<&str> {
-        self.alarm.as_deref()
+        self.alarms.first().map(String::as_str)
     }
 
+    /// Every view-wide alarm, most severe first.
+    pub fn alarms(&self) -> &[String] {
+        &self.alarms
+    }
+
+    /// Sets the client's status lines (connection, registration, latency), shown under the
+    /// body states, each in its colour.
+    pub fn set_status_lines(&mut self, lines: Vec<(String, Colour)>) {
+        if self.status_lines != lines {
+            self.status_lines = lines;
+            self.revision += 1;
+        }
+    }
+
+    /// The client's status lines.
+    pub fn status_lines(&self) -> &[(String, Colour)] {
+        &self.status_lines
+    }
+
+    /// Items that could not be built by [`SceneState::from_application`], with the reason.
     pub fn rejected(&self) -> &[Arc<SceneError>] {
         &self.rejected
     }
@@ -850,6 +877,16 @@ impl SceneState {
     /// The registration, if any.
     pub fn hmd_from_image(&self) -> Option<Isometry3<f64>> {
         self.hmd_from_image
+    }
+
+    /// The trajectory guidance is given to (`None`: the visible one nearest each tool).
+    pub fn active_trajectory(&self) -> Option<ItemId> {
+        self.active_trajectory
+    }
+
+    /// The body the registration is held to (the patient reference), if the scene has one.
+    pub fn image_body(&self) -> Option<&str> {
+        self.image_body.as_deref()
     }
 
     /// Every body's status, by name.
