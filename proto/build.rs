@@ -1,5 +1,6 @@
 //! Compiles proto/surgnav/v1/*.proto with protox (pure Rust: no protoc, no
-//! network) and generates prost messages and tonic services from it.
+//! network), generates prost messages and tonic services from it, and writes
+//! its descriptor set (with imports) for recordings to embed.
 
 use std::error::Error;
 
@@ -16,7 +17,17 @@ const PROTOS: &[&str] = &[
 
 fn main() -> Result<(), Box<dyn Error>> {
     println!("cargo:rerun-if-changed=proto");
-    let descriptors = protox::compile(PROTOS, ["proto"])?;
+    let mut compiler = protox::Compiler::new(["proto"])?;
+    compiler.include_source_info(true).include_imports(true);
+    compiler.open_files(PROTOS)?;
+    // The descriptor set, embedded in recordings so that any reader decodes their
+    // surgnav.v1 messages without our code.
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(
+        out.join("surgnav_v1_descriptors.bin"),
+        compiler.encode_file_descriptor_set(),
+    )?;
+    let descriptors = compiler.file_descriptor_set();
     tonic_prost_build::configure()
         // Frame pixels are shared, not copied, when decoded from a `Bytes` buffer.
         .bytes(".surgnav.v1.CameraFrame.data")

@@ -17,6 +17,12 @@ pub mod v1 {
     include!(concat!(env!("OUT_DIR"), "/surgnav.v1.rs"));
 }
 
+/// The `FileDescriptorSet` of `proto/surgnav/v1/*.proto`, imports included, as `protoc
+/// --include_imports` writes it: what a recording embeds as the schema of the `surgnav.v1`
+/// messages it holds.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/surgnav_v1_descriptors.bin"));
+
 /// The protocol version a Hello must carry. Bumped on any change a peer of
 /// the previous version would misread.
 pub const PROTOCOL_VERSION: u32 = 1;
