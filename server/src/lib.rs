@@ -9,6 +9,7 @@ pub mod control;
 pub mod devices;
 pub mod json_dir;
 pub mod pipeline;
+pub mod recording;
 pub mod session;
 pub mod stream;
 pub mod track;
