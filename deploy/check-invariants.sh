@@ -35,11 +35,14 @@ check surgnav-engine "$io_crates|prost|prost-types|surgnav-proto" "the navigatio
 check surgnav-eval "$io_crates|prost|surgnav-server" "the evaluation drives the engine, not the server"
 check surgnav-hmd "opencv|opencv-sys|apriltag|surgnav-sim|surgnav-vision" "the headset client is thin: detection runs on the server, the simulator is its feature sim"
 check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a file format: no simulator, vision or network"
+check surgnav-recording "$io_crates|surgnav-proto|opencv|surgnav-vision" "a file format: no IO runtime, no vision; the wire protocol's messages come encoded from the caller"
 
 # Protobuf only in surgnav-proto and the adapters at a transport: the operator's gRPC
 # service and the session adapter it shares with the headset commands, the QUIC stream
-# server, the headset's stream client and frame encoder, and the operator's gRPC client.
-wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client(\.rs|/))'
+# server, the headset's stream client and frame encoder, and the operator's gRPC client;
+# and the server's recorder, which writes (and reads back for replay) the wire protocol's
+# TrackingUpdate and HeadPose as recorded messages, with the protocol's own schema.
+wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|server/src/recording\.rs|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client(\.rs|/))'
 wire_users=$(git ls-files '*.rs' | grep -vE "$wire_adapters" | xargs grep -lE 'v1::|surgnav_proto::v1' || true)
 if [ -n "$wire_users" ]; then
   echo "invariant broken: protobuf used outside surgnav-proto and the named adapters: $(echo "$wire_users" | tr '\n' ' ')(convert at the adapter with surgnav-proto's TryFrom/From)" >&2

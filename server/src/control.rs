@@ -21,6 +21,7 @@ use surgnav_core::stream::stats::Stage;
 use tonic::codegen::BoxStream;
 
 use crate::auth::OperatorToken;
+use crate::recording::{Recorder, RecorderError, RecorderStatus};
 use crate::session::audit::Actor;
 use crate::session::device_step::{DeviceStepKind, DeviceStepStatus};
 use crate::session::state::ErrorClass;
@@ -38,6 +39,7 @@ pub struct ControlService {
     certificate_sha256: String,
     streaming: Option<StreamHandle>,
     sessions: Option<SessionHub>,
+    recorder: Option<Recorder>,
     /// Cancelled when the service shuts down: ends the watch streams, so
     /// a watching operator never holds up a graceful shutdown.
     shutdown: tokio_util::sync::CancellationToken,
@@ -75,6 +77,7 @@ impl ControlService {
             certificate_sha256: String::new(),
             streaming: None,
             sessions: None,
+            recorder: None,
             shutdown: tokio_util::sync::CancellationToken::new(),
         }
     }
@@ -98,10 +101,56 @@ impl ControlService {
         self
     }
 
+    /// Answers the recording calls with `recorder`.
+    pub fn with_recorder(mut self, recorder: Recorder) -> Self {
+        self.recorder = Some(recorder);
+        self
+    }
+
+    fn recorder(&self) -> Result<&Recorder, Status> {
+        self.recorder
+            .as_ref()
+            .ok_or_else(|| Status::unavailable("this server has no recorder"))
+    }
+
     fn streaming(&self) -> Result<&StreamHandle, Status> {
         self.streaming
             .as_ref()
             .ok_or_else(|| Status::unavailable("this server runs no headset endpoint"))
+    }
+}
+
+fn recorder_status(e: RecorderError) -> Status {
+    match e {
+        RecorderError::AlreadyRecording { .. } | RecorderError::NotRecording => {
+            Status::failed_precondition(e.to_string())
+        }
+        RecorderError::Io { .. } | RecorderError::Recording { .. } => {
+            Status::unavailable(e.to_string())
+        }
+        RecorderError::WriterPanicked => Status::internal(e.to_string()),
+    }
+}
+
+fn recording_status(s: &RecorderStatus) -> v1::RecordingStatus {
+    v1::RecordingStatus {
+        recording: s.recording,
+        path: s
+            .path
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default(),
+        frames: s.frames,
+        updates: s.updates,
+        records_dropped: s.records_dropped,
+        frames_dropped: s.frames_dropped,
+        bytes_written: s.bytes_written,
+        stopped: s
+            .stopped
+            .as_ref()
+            .map(ToString::to_string)
+            .unwrap_or_default(),
+        alarm: s.stopped.as_ref().is_some_and(|r| r.is_alarm()),
     }
 }
 
@@ -578,6 +627,42 @@ impl Control for ControlService {
         request: Request<v1::DeviceRef>,
     ) -> Result<Response<v1::PrintScaleStatus>, Status> {
         self.device_step::<PrintScaleWire>(request.get_ref(), SessionHub::reject_device_step)
+    }
+
+    async fn start_recording(
+        &self,
+        _request: Request<v1::StartRecordingRequest>,
+    ) -> Result<Response<v1::RecordingStatus>, Status> {
+        let recorder = self.recorder()?.clone();
+        // Creating the file and its header touches the disk: off the async threads.
+        let status = tokio::task::spawn_blocking(move || {
+            recorder.start()?;
+            Ok::<_, RecorderError>(recorder.status())
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(recorder_status)?;
+        Ok(Response::new(recording_status(&status)))
+    }
+
+    async fn stop_recording(
+        &self,
+        _request: Request<v1::StopRecordingRequest>,
+    ) -> Result<Response<v1::RecordingStatus>, Status> {
+        let recorder = self.recorder()?.clone();
+        // Stopping waits for the writer to write what is queued and the file's summary.
+        let status = tokio::task::spawn_blocking(move || recorder.stop())
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(recorder_status)?;
+        Ok(Response::new(recording_status(&status)))
+    }
+
+    async fn get_recording_status(
+        &self,
+        _request: Request<v1::GetRecordingStatusRequest>,
+    ) -> Result<Response<v1::RecordingStatus>, Status> {
+        Ok(Response::new(recording_status(&self.recorder()?.status())))
     }
 }
 

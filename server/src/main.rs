@@ -11,6 +11,7 @@ use surgnav_server::auth::{DeviceToken, OperatorToken};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::credentials::DeviceCredentials;
 use surgnav_server::pipeline::Pipeline;
+use surgnav_server::recording::{self, Recorder, RecorderConfig, RecordingFactory};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
@@ -80,6 +81,17 @@ enum Command {
         /// then admits no one.
         #[arg(long)]
         require_paired: bool,
+        /// Record from start to MCAP in this folder (one file per recording; the operator's
+        /// `surgnav record start|stop` use it too). Without it, the operator's recordings go
+        /// to `<state-dir>/recordings`.
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
+        /// A recording stops, with an alarm, when its file reaches this size (MiB).
+        #[arg(long, value_name = "MIB")]
+        record_budget_mib: Option<u64>,
+        /// A recording stops, with an alarm, when the disk has less free space (MiB).
+        #[arg(long, value_name = "MIB", default_value_t = 1024)]
+        record_free_floor_mib: u64,
     },
     /// Pair a headset: a token of its own, bound to its device id (the server keeps its
     /// SHA-256 in the state directory). Prints the token once: put it in the headset's
@@ -99,14 +111,26 @@ enum Command {
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
     Sim(Box<surgnav_sim::cli::SimArgs>),
-    /// Run the live pipeline over a recorded frame-sequence folder.
+    /// Run the live pipeline over a recorded frame-sequence folder or an MCAP recording.
     Track {
         /// The application's configuration (TOML).
         #[arg(long)]
         config: PathBuf,
         /// The frame-sequence folder (frames.jsonl and its PNG frames).
+        #[arg(
+            long,
+            required_unless_present = "recording",
+            conflicts_with = "recording"
+        )]
+        frames: Option<PathBuf>,
+        /// An MCAP recording (`serve --record`, `surgnav record start`): its frames go through
+        /// the pipeline as they were received, and the updates are compared with the recorded
+        /// ones (a summary of the pose differences per body).
         #[arg(long)]
-        frames: PathBuf,
+        recording: Option<PathBuf>,
+        /// The recorded headset to track (needed when the recording holds several).
+        #[arg(long, requires = "recording")]
+        device: Option<String>,
         /// Where to write the poses, one JSON line per frame and body.
         #[arg(long)]
         out: PathBuf,
@@ -145,10 +169,25 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Track {
             config,
             frames,
+            recording,
+            device,
             out,
         } => {
             let application = surgnav_config::load(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
-            let summary = surgnav_server::track::track(&application, &frames, &out)?;
+            let summary = match (&frames, &recording) {
+                (Some(frames), _) => surgnav_server::track::track(&application, frames, &out)?,
+                (None, Some(recording)) => {
+                    let replay = surgnav_server::track::track_recording(
+                        &application,
+                        recording,
+                        device.as_deref(),
+                        &out,
+                    )?;
+                    print!("{}", replay.comparison.to_text());
+                    replay.summary
+                }
+                (None, None) => anyhow::bail!("give --frames or --recording"),
+            };
             println!(
                 "{}: {} frames, {} failed",
                 out.display(),
@@ -180,6 +219,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             verification_tolerance_mm,
             step_timeout_s,
             require_paired,
+            record,
+            record_budget_mib,
+            record_free_floor_mib,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -189,7 +231,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             let device_token_file =
                 device_token_file.unwrap_or_else(|| state_dir.join("device.token"));
+            const MIB: u64 = 1024 * 1024;
+            let record_from_start = record.is_some();
+            let mut recorder =
+                RecorderConfig::new(record.unwrap_or_else(|| state_dir.join("recordings")));
+            recorder.budget_bytes = record_budget_mib.map(|m| m.saturating_mul(MIB));
+            recorder.free_space_floor_bytes = record_free_floor_mib.saturating_mul(MIB);
             serve(Serve {
+                recorder,
+                record_from_start,
                 config,
                 control_listen,
                 state_dir,
@@ -276,6 +326,8 @@ fn config_check(file: &std::path::Path) -> ExitCode {
 }
 
 struct Serve {
+    recorder: RecorderConfig,
+    record_from_start: bool,
     config: PathBuf,
     control_listen: SocketAddr,
     state_dir: PathBuf,
@@ -321,11 +373,23 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             &stream_config.default_session,
         );
         hub.spawn_ticker(std::time::Duration::from_millis(250));
-        let streaming = StreamServer::new(stream_config, hub.clone())
-            .with_commands(std::sync::Arc::new(hub.clone()));
+        let mut recorder_config = args.recorder;
+        recorder_config.meta.application =
+            Some(recording::application_record(hub.application_digest()));
+        let recorder = Recorder::new(recorder_config, hub.clock()).with_sessions(hub.clone());
+        if args.record_from_start {
+            let path = recorder.start()?;
+            println!("recording: {}", path.display());
+        }
+        let streaming = StreamServer::new(
+            stream_config,
+            RecordingFactory::new(hub.clone(), recorder.clone()),
+        )
+        .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
-            .with_sessions(hub);
+            .with_sessions(hub)
+            .with_recorder(recorder.clone());
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
@@ -354,6 +418,12 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         .await;
         stop.cancel();
         headsets.await.context("headset endpoint")?;
+        if recorder.is_recording() {
+            let status = recorder.stop()?;
+            if let Some(path) = &status.path {
+                info!(path = %path.display(), frames = status.frames, "recording finished");
+            }
+        }
         control.context("control service")
     })
 }

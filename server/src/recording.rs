@@ -10,20 +10,30 @@
 //! its status, when the file reaches the disk budget or the disk's free space falls below the
 //! floor; the pipeline goes on unaffected.
 //!
-//! A wire adapter: it encodes the `surgnav.v1` messages it records (`TrackingUpdate`), with the
-//! protocol's descriptor set as their schema.
+//! Head poses come through [`ProcessorFactory::head_pose_received`]. The sessions' records
+//! (calibrations, captures, registration, verifications, print scales, the case, the devices'
+//! accepted steps) and their audit trails are read from the [`SessionHub`] by the writer thread
+//! every [`SESSION_POLL`], and each change is written to `/session` ([`SessionWatch`]): a
+//! recording starts with what is in force, then every change, without a hook in the session
+//! code and without a lock held across a write.
+//!
+//! A wire adapter: it encodes the `surgnav.v1` messages it records (`TrackingUpdate`,
+//! `HeadPose`), with the protocol's descriptor set as their schema.
 
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use prost::Message;
 use surgnav_core::camera::Intrinsics;
-use surgnav_core::frame::CameraFrame;
+use surgnav_core::frame::{CameraFrame, HeadPose};
+use surgnav_core::session::{DeviceRecord, SessionRecord};
 use surgnav_core::update::TrackingUpdate;
 use surgnav_proto::clock::UnixClock;
 use surgnav_proto::v1;
@@ -32,6 +42,8 @@ use surgnav_recording::{
     ApplicationRecord, RecordingMeta, RecordingWriter, WireMessage, WireSchema, WriterOptions,
 };
 
+use crate::session::SessionHub;
+use crate::session::audit::AuditEntry;
 use crate::stream::{FrameError, FrameProcessor, ProcessorFactory};
 
 /// The schema of the recorded updates: the wire protocol's own.
@@ -40,8 +52,21 @@ pub const TRACKING_UPDATE_SCHEMA: WireSchema = WireSchema {
     descriptor_set: surgnav_proto::FILE_DESCRIPTOR_SET,
 };
 
+/// The schema of the recorded head poses: the wire protocol's own.
+pub const HEAD_POSE_SCHEMA: WireSchema = WireSchema {
+    name: "surgnav.v1.HeadPose",
+    descriptor_set: surgnav_proto::FILE_DESCRIPTOR_SET,
+};
+
 /// How often (records written) the writer checks the disk's free space.
 const FREE_SPACE_CHECK_EVERY: u64 = 64;
+
+/// How often the writer reads the sessions' records and audit trails for changes.
+pub const SESSION_POLL: Duration = Duration::from_millis(250);
+
+/// The writer closes its open chunk and hands it to the OS at least this often, busy or idle:
+/// what a crash or a kill can lose.
+pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
 
 /// Where and within what a recorder writes.
 #[derive(Debug, Clone)]
@@ -90,7 +115,10 @@ impl std::fmt::Display for StopReason {
         match self {
             Self::Operator => write!(f, "stopped by the operator"),
             Self::DiskBudget { budget_bytes } => {
-                write!(f, "ALARM: the recording reached its disk budget of {budget_bytes} B")
+                write!(
+                    f,
+                    "ALARM: the recording reached its disk budget of {budget_bytes} B"
+                )
             }
             Self::FreeSpaceFloor {
                 free_bytes,
@@ -101,6 +129,13 @@ impl std::fmt::Display for StopReason {
             ),
             Self::WriteFailed { message } => write!(f, "ALARM: writing failed: {message}"),
         }
+    }
+}
+
+impl StopReason {
+    /// Whether the recording stopped by itself (an alarm for the operator).
+    pub fn is_alarm(&self) -> bool {
+        !matches!(self, Self::Operator)
     }
 }
 
@@ -151,6 +186,10 @@ enum Record {
         device: String,
         update: TrackingUpdate,
     },
+    HeadPose {
+        device: String,
+        pose: HeadPose,
+    },
     Session {
         time_ns: i64,
         kind: String,
@@ -186,18 +225,24 @@ pub struct Recorder {
     config: Arc<RecorderConfig>,
     clock: UnixClock,
     state: Arc<Mutex<State>>,
+    /// Whose session records and audit trails are recorded, and whose case is named.
+    sessions: Option<SessionHub>,
 }
 
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Recorder").field("dir", &self.config.dir).finish()
+        f.debug_struct("Recorder")
+            .field("dir", &self.config.dir)
+            .finish()
     }
 }
 
 fn lock(state: &Mutex<State>) -> MutexGuard<'_, State> {
     // A writer thread never holds this lock, so a poisoned one only means a panicking
     // caller; the state is still consistent (every update is a single assignment).
-    state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    state
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// A file that counts what is written to it (its size, for the budget).
@@ -241,7 +286,15 @@ impl Recorder {
                 active: None,
                 last: RecorderStatus::default(),
             })),
+            sessions: None,
         }
+    }
+
+    /// Records `hub`'s session records and audit trails, and names the default session's case
+    /// in each recording's metadata.
+    pub fn with_sessions(mut self, hub: SessionHub) -> Self {
+        self.sessions = Some(hub);
+        self
     }
 
     /// Starts a new recording file. Refused while one runs.
@@ -273,6 +326,12 @@ impl Recorder {
         };
         let mut meta = self.config.meta.clone();
         meta.started_ns = started_ns;
+        if let Some(hub) = &self.sessions
+            && let Ok(snapshot) = hub.snapshot("")
+            && let Some(case) = snapshot.record.case
+        {
+            meta.case_id = Some(case.case_id);
+        }
         let writer = RecordingWriter::new(out, &meta, self.config.writer).map_err(|source| {
             RecorderError::Recording {
                 path: path.clone(),
@@ -288,6 +347,8 @@ impl Recorder {
             config: Arc::clone(&self.config),
             clock: self.clock,
             path: path.clone(),
+            sessions: self.sessions.clone(),
+            watch: SessionWatch::default(),
         };
         let thread = std::thread::Builder::new()
             .name("surgnav-recorder".into())
@@ -323,10 +384,8 @@ impl Recorder {
         };
         // Closing the queue ends the writer once it has written what was queued.
         drop(active.sender);
-        let reason = match active.thread.join() {
-            Ok(StopReason::Operator) => StopReason::Operator,
-            Ok(other) => other,
-            Err(_) => return Err(RecorderError::WriterPanicked),
+        let Ok(reason) = active.thread.join() else {
+            return Err(RecorderError::WriterPanicked);
         };
         let status = Self::status_of(&active.path, &active.counters, false, Some(reason));
         lock(&self.state).last = status.clone();
@@ -391,9 +450,15 @@ impl Recorder {
         match active.sender.try_send(record) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                active.counters.records_dropped.fetch_add(1, Ordering::Relaxed);
+                active
+                    .counters
+                    .records_dropped
+                    .fetch_add(1, Ordering::Relaxed);
                 if is_frame {
-                    active.counters.frames_dropped.fetch_add(1, Ordering::Relaxed);
+                    active
+                        .counters
+                        .frames_dropped
+                        .fetch_add(1, Ordering::Relaxed);
                 }
             }
             // The writer stopped by itself; `status` reports why.
@@ -402,7 +467,7 @@ impl Recorder {
     }
 
     /// A session record (calibration, registration, audit entry ...) for the `/session`
-    /// channel.
+    /// channel, at the recorder's time.
     pub fn session_record(&self, kind: &str, session_id: Option<&str>, record: serde_json::Value) {
         self.offer(Record::Session {
             time_ns: self.clock.now_ns(),
@@ -412,8 +477,12 @@ impl Recorder {
         });
     }
 
+    /// Whether a recording runs (one that stopped by itself does not).
     pub fn is_recording(&self) -> bool {
-        lock(&self.state).active.is_some()
+        lock(&self.state)
+            .active
+            .as_ref()
+            .is_some_and(|a| !a.thread.is_finished())
     }
 }
 
@@ -425,6 +494,8 @@ struct WriterJob {
     config: Arc<RecorderConfig>,
     clock: UnixClock,
     path: PathBuf,
+    sessions: Option<SessionHub>,
+    watch: SessionWatch,
 }
 
 impl WriterJob {
@@ -440,13 +511,20 @@ impl WriterJob {
         if reason != StopReason::Operator {
             tracing::error!(path = %self.path.display(), "recording stopped: {reason}");
         }
-        match self.writer.finish() {
+        let Self {
+            writer,
+            counters,
+            size,
+            ..
+        } = self;
+        match writer.finish() {
             Ok((mut out, stats)) => {
                 let flushed = out.flush();
-                self.note(stats);
-                self.counters
+                counters.frames.store(stats.frames, Ordering::Relaxed);
+                counters.updates.store(stats.updates, Ordering::Relaxed);
+                counters
                     .bytes_written
-                    .store(self.size.load(Ordering::Relaxed), Ordering::Relaxed);
+                    .store(size.load(Ordering::Relaxed), Ordering::Relaxed);
                 match flushed {
                     Ok(()) => reason,
                     Err(e) => StopReason::WriteFailed {
@@ -462,16 +540,87 @@ impl WriterJob {
 
     fn note(&self, stats: WriterStats) {
         self.counters.frames.store(stats.frames, Ordering::Relaxed);
-        self.counters.updates.store(stats.updates, Ordering::Relaxed);
+        self.counters
+            .updates
+            .store(stats.updates, Ordering::Relaxed);
         self.counters
             .bytes_written
             .store(self.size.load(Ordering::Relaxed), Ordering::Relaxed);
     }
 
+    /// The session records that changed since the last poll, at the recorder's time.
+    fn session_changes(&mut self) -> Vec<Record> {
+        let Some(hub) = &self.sessions else {
+            return Vec::new();
+        };
+        let time_ns = self.clock.now_ns();
+        let mut changes = Vec::new();
+        for id in hub.session_ids() {
+            let (Ok(snapshot), Ok(audit)) = (hub.snapshot(&id), hub.audit(&id)) else {
+                continue;
+            };
+            changes.extend(self.watch.session(&snapshot.record, &audit));
+        }
+        for device in self.watch.devices_seen() {
+            if let Ok(snapshot) = hub.device_snapshot(&device) {
+                changes.extend(self.watch.device(&snapshot.record));
+            }
+        }
+        changes
+            .into_iter()
+            .map(|c| Record::Session {
+                time_ns,
+                kind: c.kind.to_string(),
+                session_id: c.session_id,
+                record: c.record,
+            })
+            .collect()
+    }
+
     fn write_all(&mut self) -> StopReason {
         let mut noted_dropped = (0u64, 0u64);
         let mut written = 0u64;
-        while let Ok(record) = self.receiver.recv() {
+        let mut next_poll = Instant::now();
+        let mut next_flush = Instant::now() + FLUSH_EVERY;
+        let mut backlog: Vec<Record> = Vec::new();
+        loop {
+            let now = Instant::now();
+            if now >= next_poll {
+                next_poll = now + SESSION_POLL;
+                // Oldest first: `backlog` is taken from its end.
+                let mut changes = self.session_changes();
+                changes.reverse();
+                changes.append(&mut backlog);
+                backlog = changes;
+            }
+            if now >= next_flush {
+                next_flush = now + FLUSH_EVERY;
+                if let Err(e) = self.writer.flush() {
+                    return StopReason::WriteFailed {
+                        message: e.to_string(),
+                    };
+                }
+                self.note(self.writer.stats());
+            }
+            let record = match backlog.pop() {
+                Some(record) => record,
+                None => match self.receiver.recv_timeout(SESSION_POLL) {
+                    Ok(record) => record,
+                    Err(RecvTimeoutError::Timeout) => continue,
+                    Err(RecvTimeoutError::Disconnected) => {
+                        // What changed since the last poll goes in before the file is closed.
+                        backlog = self.session_changes();
+                        backlog.reverse();
+                        match backlog.pop() {
+                            Some(record) => record,
+                            None => break,
+                        }
+                    }
+                },
+            };
+            if let Record::Frame { device, .. } = &record {
+                self.watch.saw_device(device);
+            }
             let dropped = (
                 self.counters.records_dropped.load(Ordering::Relaxed),
                 self.counters.frames_dropped.load(Ordering::Relaxed),
@@ -496,6 +645,17 @@ impl WriterJob {
                     frame,
                     intrinsics,
                 } => self.writer.camera_frame(&device, &frame, &intrinsics),
+                Record::HeadPose { device, pose } => {
+                    let wire = v1::HeadPose::from(&pose).encode_to_vec();
+                    self.writer.head_pose(
+                        &device,
+                        &pose,
+                        WireMessage {
+                            schema: HEAD_POSE_SCHEMA,
+                            bytes: &wire,
+                        },
+                    )
+                }
                 Record::Update { device, update } => {
                     let wire = v1::TrackingUpdate::from(&update).encode_to_vec();
                     self.writer.tracking_update(
@@ -623,6 +783,16 @@ impl<F: ProcessorFactory> ProcessorFactory for RecordingFactory<F> {
         self.inner.frame_received(device_id, frame);
     }
 
+    fn head_pose_received(&self, device_id: &str, pose: &HeadPose) {
+        self.inner.head_pose_received(device_id, pose);
+        if self.recorder.is_recording() {
+            self.recorder.offer(Record::HeadPose {
+                device: device_id.to_string(),
+                pose: *pose,
+            });
+        }
+    }
+
     fn devices(&self) -> Option<crate::devices::DeviceRegistry> {
         self.inner.devices()
     }
@@ -632,22 +802,231 @@ impl<F: ProcessorFactory> ProcessorFactory for RecordingFactory<F> {
     }
 }
 
-/// The application file and its meshes, by SHA-256, for a recording's metadata.
-pub fn application_record(config_path: &Path, meshes: &[PathBuf]) -> std::io::Result<ApplicationRecord> {
-    use sha2::{Digest, Sha256};
-    let digest = |path: &Path| -> std::io::Result<String> {
-        let bytes = std::fs::read(path)?;
-        Ok(Sha256::digest(&bytes)
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect())
-    };
-    Ok(ApplicationRecord {
-        path: config_path.display().to_string(),
-        sha256: digest(config_path)?,
-        meshes: meshes
-            .iter()
-            .map(|m| Ok((m.display().to_string(), digest(m)?)))
-            .collect::<std::io::Result<_>>()?,
-    })
+/// A recorded `surgnav.v1.TrackingUpdate` read back, or why it cannot be.
+pub fn decode_update(wire: &[u8]) -> Result<TrackingUpdate, String> {
+    let message = v1::TrackingUpdate::decode(wire)
+        .map_err(|e| format!("malformed surgnav.v1.TrackingUpdate: {e}"))?;
+    TrackingUpdate::try_from(&message).map_err(|e| e.to_string())
+}
+
+/// `update` as a headset (and a recording) receives it: through the wire's encoding, so a
+/// replayed update compares exactly with a recorded one.
+pub fn as_received(update: &TrackingUpdate) -> Result<TrackingUpdate, String> {
+    TrackingUpdate::try_from(&v1::TrackingUpdate::from(update)).map_err(|e| e.to_string())
+}
+
+/// The application's digest as the session hub keeps it (`application <path>`, `mesh <path>`,
+/// `landmarks`, by SHA-256), as a recording's metadata.
+pub fn application_record(digest: &BTreeMap<String, String>) -> ApplicationRecord {
+    let mut record = ApplicationRecord::default();
+    for (name, sha256) in digest {
+        if let Some(path) = name.strip_prefix("application ") {
+            record.path = path.to_string();
+            record.sha256 = sha256.clone();
+        } else if let Some(path) = name.strip_prefix("mesh ") {
+            record.meshes.push((path.to_string(), sha256.clone()));
+        } else {
+            record.meshes.push((name.clone(), sha256.clone()));
+        }
+    }
+    record
+}
+
+/// One change of a session or device record, for the `/session` channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionChange {
+    /// `calibration`, `capture`, `registration`, `verification`, `print_scale`, `case`,
+    /// `device` or `audit`.
+    pub kind: &'static str,
+    pub session_id: Option<String>,
+    pub record: serde_json::Value,
+}
+
+#[derive(Debug, Default)]
+struct SeenSession {
+    audit_entries: usize,
+    calibrations: BTreeMap<String, serde_json::Value>,
+    landmarks: Option<serde_json::Value>,
+    registration: Option<serde_json::Value>,
+    verifications: usize,
+    print_scale: Option<serde_json::Value>,
+    case: Option<serde_json::Value>,
+}
+
+/// What the recording has of each session and device record, so that each poll writes only
+/// what changed: the first poll writes everything in force, later ones each new calibration,
+/// the landmark list when it changes (an undo shortens it), the registration, each new
+/// verification and audit entry, and a device's record when a step of it was accepted.
+#[derive(Debug, Default)]
+pub struct SessionWatch {
+    sessions: BTreeMap<String, SeenSession>,
+    devices: BTreeMap<String, Option<serde_json::Value>>,
+}
+
+fn json<T: serde::Serialize>(value: &T) -> serde_json::Value {
+    // The session and device records are plain data (the state directory's files).
+    serde_json::to_value(value).unwrap_or(serde_json::Value::Null)
+}
+
+impl SessionWatch {
+    /// The changes of one session since the last call.
+    pub fn session(&mut self, record: &SessionRecord, audit: &[AuditEntry]) -> Vec<SessionChange> {
+        let id = record.session_id.clone();
+        let seen = self.sessions.entry(id.clone()).or_default();
+        let mut changes = Vec::new();
+        let mut change = |kind: &'static str, record: serde_json::Value| {
+            changes.push(SessionChange {
+                kind,
+                session_id: Some(id.clone()),
+                record,
+            });
+        };
+        for (tool, calibration) in &record.calibrations {
+            let now = json(calibration);
+            if seen.calibrations.get(tool) != Some(&now) {
+                change(
+                    "calibration",
+                    serde_json::json!({"tool": tool, "calibration": now}),
+                );
+                seen.calibrations.insert(tool.clone(), now);
+            }
+        }
+        seen.calibrations
+            .retain(|tool, _| record.calibrations.contains_key(tool));
+        let mut whole =
+            |kind: &'static str, slot: &mut Option<serde_json::Value>, now: serde_json::Value| {
+                if slot.as_ref() != Some(&now) {
+                    change(kind, now.clone());
+                    *slot = Some(now);
+                }
+            };
+        whole("capture", &mut seen.landmarks, json(&record.landmarks));
+        whole(
+            "registration",
+            &mut seen.registration,
+            json(&record.registration),
+        );
+        whole(
+            "print_scale",
+            &mut seen.print_scale,
+            json(&record.print_scale),
+        );
+        whole("case", &mut seen.case, json(&record.case));
+        // Verifications and the audit trail only grow.
+        for verification in record.verifications.iter().skip(seen.verifications) {
+            change("verification", json(verification));
+        }
+        seen.verifications = record.verifications.len();
+        for entry in audit.iter().skip(seen.audit_entries) {
+            change("audit", json(entry));
+        }
+        seen.audit_entries = audit.len();
+        changes
+    }
+
+    /// Notes a device whose frames are recorded: its record is watched from then on.
+    pub fn saw_device(&mut self, device_id: &str) {
+        if !self.devices.contains_key(device_id) {
+            self.devices.insert(device_id.to_string(), None);
+        }
+    }
+
+    pub fn devices_seen(&self) -> Vec<String> {
+        self.devices.keys().cloned().collect()
+    }
+
+    /// The device's record, when it changed since the last call (an accepted camera
+    /// calibration or time offset, a session joined).
+    pub fn device(&mut self, record: &DeviceRecord) -> Option<SessionChange> {
+        let now = json(record);
+        let slot = self.devices.entry(record.device_id.clone()).or_default();
+        if slot.as_ref() == Some(&now) {
+            return None;
+        }
+        *slot = Some(now.clone());
+        Some(SessionChange {
+            kind: "device",
+            session_id: None,
+            record: now,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session::audit::Actor;
+
+    fn entry(seq: u64, action: &str) -> AuditEntry {
+        AuditEntry {
+            seq,
+            unix_ms: 1000 + seq,
+            actor: Actor::Operator,
+            action: action.into(),
+            before_sha256: String::new(),
+            after_sha256: String::new(),
+        }
+    }
+
+    fn kinds(changes: &[SessionChange]) -> Vec<&'static str> {
+        changes.iter().map(|c| c.kind).collect()
+    }
+
+    fn record() -> SessionRecord {
+        serde_json::from_value(serde_json::json!({
+            "schema": 1, "session_id": "s", "application_name": "app",
+            "calibrations": {}, "landmarks": [], "registration": null, "verifications": []
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn a_watch_writes_what_is_in_force_first_then_only_changes() {
+        let mut watch = SessionWatch::default();
+        let first = watch.session(&record(), &[entry(1, "start case")]);
+        assert_eq!(
+            kinds(&first),
+            ["capture", "registration", "print_scale", "case", "audit"]
+        );
+        assert!(
+            watch
+                .session(&record(), &[entry(1, "start case")])
+                .is_empty()
+        );
+        let trail = [entry(1, "start case"), entry(2, "capture")];
+        let later = watch.session(&record(), &trail);
+        assert_eq!(kinds(&later), ["audit"]);
+        assert_eq!(later[0].record["action"], "capture");
+        assert_eq!(later[0].session_id.as_deref(), Some("s"));
+    }
+
+    #[test]
+    fn a_device_record_is_written_when_it_changes() {
+        let mut watch = SessionWatch::default();
+        watch.saw_device("hl2");
+        assert_eq!(watch.devices_seen(), ["hl2"]);
+        let mut record = DeviceRecord::empty("hl2");
+        assert!(watch.device(&record).is_some());
+        assert!(watch.device(&record).is_none());
+        record.last_session = Some("s".into());
+        assert_eq!(watch.device(&record).map(|c| c.kind), Some("device"));
+    }
+
+    #[test]
+    fn the_application_digest_names_the_file_and_its_meshes() {
+        let digest = BTreeMap::from([
+            ("application /a/app.toml".to_string(), "aa".to_string()),
+            ("mesh /a/skull.stl".to_string(), "bb".to_string()),
+            ("landmarks".to_string(), "cc".to_string()),
+        ]);
+        let record = application_record(&digest);
+        assert_eq!(record.path, "/a/app.toml");
+        assert_eq!(record.sha256, "aa");
+        assert!(
+            record
+                .meshes
+                .contains(&("/a/skull.stl".into(), "bb".into()))
+        );
+        assert!(record.meshes.contains(&("landmarks".into(), "cc".into())));
+    }
 }

@@ -9,15 +9,25 @@
 //! seen; `markers` lists each detected marker with its refined corners (px,
 //! OpenCV order). A frame that cannot be processed gives one line
 //! `{"frame", "timestamp_ns", "error"}` and the next frame goes on.
+//!
+//! Over an MCAP recording ([`track_recording`]) the same lines come from one headset's
+//! recorded frames (`frame` is the frame's sequence number), each with the intrinsics the server
+//! applied to it live, and the new updates are compared with the recorded ones
+//! ([`Comparison`]): the same version gives identical updates; a newer one, the pose
+//! differences per body that a lab reviews.
 
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufReader, BufWriter, Write};
 use std::path::Path;
 
 use anyhow::Context;
 use serde_json::{Value, json};
 use surgnav_config::Application;
-use surgnav_core::update::TrackingState;
+use surgnav_core::update::{TrackingState, TrackingUpdate};
+use surgnav_recording::schema::ChannelKind;
+use surgnav_recording::{Entry, RecordingReader};
 use surgnav_sequence::records::matrix_from_isometry;
 use surgnav_sequence::{RecordedFrame, load_camera_frame, read_frames};
 use surgnav_vision::TrackerOptions;
@@ -55,15 +65,8 @@ pub fn track(
         summary.frames += 1;
         let lines = match process(&mut pipeline, recorded) {
             Ok(output) => {
-                for body in &output.update.bodies {
-                    if body.state == TrackingState::Tracked
-                        && let Some((_, count)) =
-                            summary.tracked.iter_mut().find(|(n, _)| n == &body.body_id)
-                    {
-                        *count += 1;
-                    }
-                }
-                body_lines(recorded, &output)
+                count_tracked(&mut summary, &output.update);
+                body_lines(recorded.index as u64, recorded.timestamp_ns, &output)
             }
             Err(error) => {
                 summary.frames_failed += 1;
@@ -90,7 +93,241 @@ fn process(pipeline: &mut Pipeline, recorded: &RecordedFrame) -> anyhow::Result<
     Ok(pipeline.process(&frame, &recorded.intrinsics)?)
 }
 
-fn body_lines(recorded: &RecordedFrame, output: &PipelineOutput) -> Vec<Value> {
+fn count_tracked(summary: &mut TrackSummary, update: &TrackingUpdate) {
+    for body in &update.bodies {
+        if body.state == TrackingState::Tracked
+            && let Some((_, count)) = summary.tracked.iter_mut().find(|(n, _)| n == &body.body_id)
+        {
+            *count += 1;
+        }
+    }
+}
+
+/// How the replayed updates differ from the recorded ones. Stage times, server stamps and
+/// drop counts are not compared (they measure the machine, not the result).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Comparison {
+    /// Frames whose recorded update was found and compared.
+    pub compared: usize,
+    /// Of which every body, tool tip and the registered image are identical.
+    pub identical: usize,
+    /// Frames replayed without a recorded update (the recorder dropped it, or the live
+    /// pipeline refused the frame).
+    pub without_recorded: usize,
+    pub bodies: BTreeMap<String, BodyDifference>,
+}
+
+/// One body's differences over the compared frames.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct BodyDifference {
+    /// Frames in which its state (tracked, extended, lost) differs.
+    pub state_changed: usize,
+    /// Largest differences where both have a pose.
+    pub max_translation_mm: f64,
+    pub max_rotation_deg: f64,
+}
+
+impl Comparison {
+    fn note(&mut self, recorded: &TrackingUpdate, replayed: &TrackingUpdate) {
+        self.compared += 1;
+        let same = recorded.bodies == replayed.bodies
+            && recorded.tools == replayed.tools
+            && recorded.hmd_from_image == replayed.hmd_from_image;
+        self.identical += usize::from(same);
+        for body in &replayed.bodies {
+            let difference = self.bodies.entry(body.body_id.clone()).or_default();
+            let Some(before) = recorded.bodies.iter().find(|b| b.body_id == body.body_id) else {
+                difference.state_changed += 1;
+                continue;
+            };
+            if std::mem::discriminant(&before.state) != std::mem::discriminant(&body.state) {
+                difference.state_changed += 1;
+            }
+            if let (Some(a), Some(b)) = (&before.hmd_from_body, &body.hmd_from_body) {
+                let delta = a.inverse() * b;
+                difference.max_translation_mm = difference
+                    .max_translation_mm
+                    .max(delta.translation.vector.norm());
+                difference.max_rotation_deg = difference
+                    .max_rotation_deg
+                    .max(delta.rotation.angle().to_degrees());
+            }
+        }
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut text = format!(
+            "compared with the recording: {} of {} updates identical",
+            self.identical, self.compared
+        );
+        if self.without_recorded > 0 {
+            let _ = write!(
+                text,
+                ", {} frames without a recorded update",
+                self.without_recorded
+            );
+        }
+        text.push('\n');
+        for (body, d) in &self.bodies {
+            let _ = writeln!(
+                text,
+                "  {body}: state differs in {} frames; pose differs by up to {:.6} mm, {:.6} deg",
+                d.state_changed, d.max_translation_mm, d.max_rotation_deg
+            );
+        }
+        text
+    }
+}
+
+/// What [`track_recording`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingReplay {
+    pub device: String,
+    pub summary: TrackSummary,
+    pub comparison: Comparison,
+    /// The replayed updates, as a headset would receive them, in frame order.
+    pub updates: Vec<TrackingUpdate>,
+}
+
+/// The headsets whose camera frames a recording holds.
+pub fn recorded_devices(recording: &Path) -> anyhow::Result<Vec<String>> {
+    let file = File::open(recording).with_context(|| format!("opening {}", recording.display()))?;
+    let summary = surgnav_recording::read::summarise(BufReader::new(file));
+    if let Some(e) = summary.ended_with
+        && summary.frames == 0
+    {
+        return Err(anyhow::anyhow!("{}: {e}", recording.display()));
+    }
+    let mut devices: Vec<String> = summary
+        .channels
+        .iter()
+        .filter(|c| {
+            matches!(
+                c.kind,
+                Some(ChannelKind::CompressedImage | ChannelKind::RawImage)
+            )
+        })
+        .filter_map(|c| c.device.clone())
+        .collect();
+    devices.sort();
+    devices.dedup();
+    Ok(devices)
+}
+
+/// Tracks headset `device`'s frames of an MCAP recording (the only headset when `None`),
+/// writes the same JSON lines as [`track`] to `out`, and compares the updates with the
+/// recorded ones. A recording cut short is tracked up to the cut, and then the error is
+/// returned.
+pub fn track_recording(
+    application: &Application,
+    recording: &Path,
+    device: Option<&str>,
+    out: &Path,
+) -> anyhow::Result<RecordingReplay> {
+    let devices = recorded_devices(recording)?;
+    let device = match (device, devices.as_slice()) {
+        (Some(d), _) if devices.iter().any(|x| x == d) => d.to_string(),
+        (Some(d), _) => anyhow::bail!(
+            "{}: no frames of headset {d:?} (it has: {})",
+            recording.display(),
+            devices.join(", ")
+        ),
+        (None, [only]) => only.clone(),
+        (None, []) => anyhow::bail!(
+            "{}: the recording holds no camera frames",
+            recording.display()
+        ),
+        (None, _) => anyhow::bail!(
+            "{}: the recording holds several headsets ({}); choose one with --device",
+            recording.display(),
+            devices.join(", ")
+        ),
+    };
+    let mut pipeline = Pipeline::new(application, TrackerOptions::default())?;
+    let file = File::open(recording).with_context(|| format!("opening {}", recording.display()))?;
+    let output = File::create(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut writer = BufWriter::new(output);
+    let mut summary = TrackSummary {
+        tracked: application
+            .bodies
+            .iter()
+            .map(|b| (b.name.clone(), 0))
+            .collect(),
+        ..TrackSummary::default()
+    };
+    let mut recorded: BTreeMap<u64, TrackingUpdate> = BTreeMap::new();
+    let mut replayed: Vec<TrackingUpdate> = Vec::new();
+    let mut cut = None;
+    for entry in RecordingReader::new(BufReader::new(file)) {
+        let lines = match entry {
+            Ok(Entry::Frame(frame)) if frame.device == device => {
+                summary.frames += 1;
+                let (sequence, time_ns) = (frame.frame.sequence, frame.frame.capture_time_ns);
+                match pipeline.process(&frame.frame, &frame.intrinsics) {
+                    Ok(output) => {
+                        count_tracked(&mut summary, &output.update);
+                        let lines = body_lines(sequence, time_ns, &output);
+                        replayed.push(
+                            crate::recording::as_received(&output.update)
+                                .map_err(|e| anyhow::anyhow!("frame {sequence}: {e}"))?,
+                        );
+                        lines
+                    }
+                    Err(error) => {
+                        summary.frames_failed += 1;
+                        vec![json!({
+                            "frame": sequence,
+                            "timestamp_ns": time_ns,
+                            "error": format!("{error:#}"),
+                        })]
+                    }
+                }
+            }
+            Ok(Entry::Update {
+                device: d, wire, ..
+            }) if d == device => {
+                let update = crate::recording::decode_update(&wire)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", recording.display()))?;
+                recorded.insert(update.frame_sequence, update);
+                Vec::new()
+            }
+            Ok(_) => Vec::new(),
+            Err(e) => {
+                cut = Some(e);
+                break;
+            }
+        };
+        for line in lines {
+            serde_json::to_writer(&mut writer, &line)?;
+            writer.write_all(b"\n")?;
+        }
+    }
+    writer
+        .flush()
+        .with_context(|| format!("writing {}", out.display()))?;
+    let mut comparison = Comparison::default();
+    for update in &replayed {
+        match recorded.get(&update.frame_sequence) {
+            Some(before) => comparison.note(before, update),
+            None => comparison.without_recorded += 1,
+        }
+    }
+    if let Some(e) = cut {
+        return Err(anyhow::anyhow!(
+            "{}: read up to a damaged or missing part ({} frames tracked): {e}",
+            recording.display(),
+            summary.frames
+        ));
+    }
+    Ok(RecordingReplay {
+        device,
+        summary,
+        comparison,
+        updates: replayed,
+    })
+}
+
+fn body_lines(frame: u64, timestamp_ns: i64, output: &PipelineOutput) -> Vec<Value> {
     output
         .update
         .bodies
@@ -111,8 +348,8 @@ fn body_lines(recorded: &RecordedFrame, output: &PipelineOutput) -> Vec<Value> {
                 .collect();
             let q = &body.quality;
             json!({
-                "frame": recorded.index,
-                "timestamp_ns": recorded.timestamp_ns,
+                "frame": frame,
+                "timestamp_ns": timestamp_ns,
                 "body": body.body_id,
                 "state": state,
                 "age_s": age_s,

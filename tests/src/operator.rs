@@ -76,6 +76,16 @@ pub async fn start_with_sessions(
     config: surgnav_server::stream::StreamConfig,
     hub: surgnav_server::session::SessionHub,
 ) -> crate::TestServer {
+    start_with_factory(config, hub.clone(), hub).await
+}
+
+/// A streaming server whose headsets' frames go through `factory` (the hub's processors,
+/// possibly wrapped, as the recorder wraps them) and whose headset commands `hub` answers.
+pub async fn start_with_factory(
+    config: surgnav_server::stream::StreamConfig,
+    hub: surgnav_server::session::SessionHub,
+    factory: impl surgnav_server::stream::ProcessorFactory,
+) -> crate::TestServer {
     let identity = ServerIdentity::generate().unwrap();
     let endpoint = surgnav_server::stream::server_endpoint(
         "127.0.0.1:0".parse().unwrap(),
@@ -84,7 +94,7 @@ pub async fn start_with_sessions(
     )
     .unwrap();
     let drain_limit = crate::drain_limit(&config);
-    let server = surgnav_server::stream::StreamServer::new(config, hub.clone())
+    let server = surgnav_server::stream::StreamServer::new(config, factory)
         .with_commands(std::sync::Arc::new(hub));
     crate::run_server(
         server,

@@ -138,6 +138,55 @@ pub enum Command {
         #[command(subcommand)]
         action: PrintScaleAction,
     },
+    /// The server's recorder (MCAP, viewable in Foxglove): every headset's frames, poses and
+    /// updates and the sessions' records, one file per recording in the server's folder.
+    Record {
+        #[command(subcommand)]
+        action: RecordAction,
+    },
+    /// [offline] MCAP recordings: what one holds, and conversion to and from frame-sequence
+    /// folders.
+    Recording {
+        #[command(subcommand)]
+        action: RecordingAction,
+    },
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum RecordAction {
+    /// Start a new recording (refused while one runs).
+    Start,
+    /// Stop it and finish its file (indexes and summary).
+    Stop,
+    /// Whether it records, where, how much, what it dropped, and why the last one stopped.
+    Status,
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum RecordingAction {
+    /// Channels (topic, schema, messages), metadata, attachments, time span; how the file
+    /// ends (a recording cut by a crash reads up to its last complete chunk).
+    Info { file: PathBuf },
+    /// One headset's frames as a new frame-sequence folder (image files exactly as recorded).
+    Export {
+        file: PathBuf,
+        /// The headset (needed when the recording holds several).
+        #[arg(long)]
+        device: Option<String>,
+        /// The folder to write (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// A frame-sequence folder as a recording of one headset.
+    Import {
+        folder: PathBuf,
+        /// The headset's name in the recording.
+        #[arg(long, default_value = "replay")]
+        device: String,
+        /// The MCAP file to write (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, Subcommand)]

@@ -29,8 +29,8 @@ use tonic::{Code, Request, Status, Streaming};
 pub mod answers;
 
 pub use answers::{
-    ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ServerInfo,
-    SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
+    ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot,
+    RecordingStatus, ServerInfo, SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
 };
 
 /// Where the server is and how to prove we are its operator.
@@ -305,6 +305,24 @@ impl Client {
         let request = self.request(v1::GetServerInfoRequest {});
         let info = self.inner.get_server_info(request).await?.into_inner();
         Ok(ServerInfo::from(&info))
+    }
+
+    pub async fn start_recording(&mut self) -> Result<RecordingStatus, ClientError> {
+        let request = self.request(v1::StartRecordingRequest {});
+        let status = self.inner.start_recording(request).await?.into_inner();
+        Ok(RecordingStatus::from(&status))
+    }
+
+    pub async fn stop_recording(&mut self) -> Result<RecordingStatus, ClientError> {
+        let request = self.request(v1::StopRecordingRequest {});
+        let status = self.inner.stop_recording(request).await?.into_inner();
+        Ok(RecordingStatus::from(&status))
+    }
+
+    pub async fn recording_status(&mut self) -> Result<RecordingStatus, ClientError> {
+        let request = self.request(v1::GetRecordingStatusRequest {});
+        let status = self.inner.get_recording_status(request).await?.into_inner();
+        Ok(RecordingStatus::from(&status))
     }
 
     pub async fn list_sessions(&mut self) -> Result<Vec<SessionInfo>, ClientError> {

@@ -35,6 +35,9 @@
 //! | `time-offset watch\|cancel\|accept\|reject\|show --device D` | WatchTimeOffset / CancelTimeOffset / AcceptTimeOffset / RejectTimeOffset / GetDeviceRecord |
 //! | `print-scale start --device D [--body B] [--frames N] [--divots A B --tool T] [--wait]` | StartPrintScale (+ WatchPrintScale) |
 //! | `print-scale watch\|cancel\|accept\|reject\|show --device D` | WatchPrintScale / CancelPrintScale / AcceptPrintScale / RejectPrintScale / GetDeviceRecord |
+//! | `record start\|stop\|status` | StartRecording / StopRecording / GetRecordingStatus |
+//! | `recording info FILE` | offline |
+//! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
 //!
@@ -49,11 +52,13 @@
 //! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
-//! - [`offline`], [`pose_file`]: the offline commands.
+//! - [`offline`], [`pose_file`]: the offline commands; [`recording`]: the recorder's status
+//!   and the offline `recording` commands.
 
 pub mod cli;
 pub mod client;
 pub mod device_report;
 pub mod offline;
 pub mod pose_file;
+pub mod recording;
 pub mod report;

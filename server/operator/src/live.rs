@@ -8,8 +8,8 @@ use surgnav_core::manual::Axis as NudgeAxis;
 use surgnav_core::session::{Method as CalibrationMethod, Nudge, PrintScaleStatus, StepPhase};
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
-    PrintScaleAction, RegistrationAction, ServerArgs, SessionAction, TimeOffsetAction, VerifyArgs,
-    WatchArgs,
+    PrintScaleAction, RecordAction, RegistrationAction, ServerArgs, SessionAction,
+    TimeOffsetAction, VerifyArgs, WatchArgs,
 };
 use surgnav_operator::client::{
     Client, ClientError, StartCalibration, StartPrintScale, StillCapture,
@@ -17,6 +17,7 @@ use surgnav_operator::client::{
 use surgnav_operator::device_report::{
     CameraCalibrationReport, DeviceRecordReport, PrintScaleReport, TimeOffsetReport,
 };
+use surgnav_operator::recording::RecordingStatusReport;
 use surgnav_operator::report::{
     AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport,
     RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
@@ -59,8 +60,22 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
     let mut client = Client::connect(&server.target()).await?;
     let session_id = server.session.clone();
     match command {
-        Command::Calibrate { .. } | Command::Register(_) => {
-            anyhow::bail!("`calibrate` and `register` are offline commands; they call no server")
+        Command::Calibrate { .. } | Command::Register(_) | Command::Recording { .. } => {
+            anyhow::bail!(
+                "`calibrate`, `register` and `recording` are offline commands; they call no server"
+            )
+        }
+        Command::Record { action } => {
+            let status = match action {
+                RecordAction::Start => client.start_recording().await?,
+                RecordAction::Stop => client.stop_recording().await?,
+                RecordAction::Status => client.recording_status().await?,
+            };
+            let report = RecordingStatusReport::from(&status);
+            print(json, &report, RecordingStatusReport::to_text);
+            if status.alarm && !status.recording {
+                return Ok(ExitCode::FAILURE);
+            }
         }
         Command::ServerInfo => {
             let info = client.server_info().await?;

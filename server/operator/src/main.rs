@@ -7,8 +7,10 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 use surgnav_config::Convention;
-use surgnav_operator::cli::{CalibrateMethod, Cli, Command, CsvConvention, RegisterArgs};
-use surgnav_operator::{offline, pose_file};
+use surgnav_operator::cli::{
+    CalibrateMethod, Cli, Command, CsvConvention, RecordingAction, RegisterArgs,
+};
+use surgnav_operator::{offline, pose_file, recording};
 
 mod live;
 
@@ -71,6 +73,27 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
             let report = offline::register(&read(model)?, &read(patient)?, &targets)?;
             print(cli.json, &report, offline::RegistrationReport::to_text)?;
         }
+        Command::Recording { action } => match action {
+            RecordingAction::Info { file } => {
+                let report = recording::info(file)?;
+                print(cli.json, &report, recording::RecordingInfoReport::to_text)?;
+                if report.damaged.is_some() {
+                    return Ok(ExitCode::FAILURE);
+                }
+            }
+            RecordingAction::Export { file, device, out } => {
+                let (device, frames) = recording::export(file, device.as_deref(), out)?;
+                println!("{}: {frames} frames of headset {device}", out.display());
+            }
+            RecordingAction::Import {
+                folder,
+                device,
+                out,
+            } => {
+                let frames = recording::import(folder, device, out)?;
+                println!("{}: {frames} frames as headset {device}", out.display());
+            }
+        },
         server_command => {
             let runtime = tokio::runtime::Builder::new_current_thread()
                 .enable_all()

@@ -387,6 +387,23 @@ impl SessionHub {
         }
     }
 
+    /// The ids of the sessions the hub holds, in order.
+    pub fn session_ids(&self) -> Vec<String> {
+        self.inner
+            .sessions
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .keys()
+            .cloned()
+            .collect()
+    }
+
+    /// SHA-256 of the application's files and landmarks as loaded, by name
+    /// (`application <path>`, `mesh <path>`, `landmarks`): what a case is tied to.
+    pub fn application_digest(&self) -> &BTreeMap<String, String> {
+        &self.inner.application_digest
+    }
+
     /// The named session (empty: the default one).
     pub fn session(&self, session_id: &str) -> Result<Arc<SessionCell>, SessionError> {
         let id = if session_id.is_empty() {

@@ -48,6 +48,10 @@ pub trait ProcessorFactory: Send + Sync + 'static {
     /// quick: it runs on the frame's receiving task. By default nothing.
     fn frame_received(&self, _device_id: &str, _frame: &CameraFrame) {}
 
+    /// Sees every head pose a headset sends (the recorder keeps them). Must be quick: it runs
+    /// on the datagram's receiving task. By default nothing.
+    fn head_pose_received(&self, _device_id: &str, _pose: &surgnav_core::frame::HeadPose) {}
+
     /// The device records this factory keeps, if any: the stream server notes joins in them
     /// when its config names none, so a device resumes across restarts.
     fn devices(&self) -> Option<crate::devices::DeviceRegistry> {

@@ -1155,6 +1155,9 @@ async fn read_datagrams(link: Arc<Link>) -> End {
                 payload: Some(Payload::HeadPose(pose)),
             }) => match HeadPose::try_from(&pose) {
                 Ok(pose) => {
+                    link.shared
+                        .factory
+                        .head_pose_received(&link.device_id, &pose);
                     // Kept for the pipeline's motion prediction (not used yet).
                     *link
                         .head_pose

@@ -34,6 +34,41 @@ impl From<&v1::ServerInfo> for ServerInfo {
     }
 }
 
+/// What the server's recorder is doing (`StartRecording`, `StopRecording`,
+/// `GetRecordingStatus`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordingStatus {
+    pub recording: bool,
+    /// The current or last recording's file; `None` before the first.
+    pub path: Option<String>,
+    pub frames: u64,
+    pub updates: u64,
+    pub records_dropped: u64,
+    pub frames_dropped: u64,
+    pub bytes_written: u64,
+    /// Why the last recording stopped; `None` while one runs or before the first.
+    pub stopped: Option<String>,
+    /// The last recording stopped by itself (disk budget, free-space floor, failed write).
+    pub alarm: bool,
+}
+
+impl From<&v1::RecordingStatus> for RecordingStatus {
+    fn from(w: &v1::RecordingStatus) -> Self {
+        let non_empty = |s: &str| (!s.is_empty()).then(|| s.to_owned());
+        Self {
+            recording: w.recording,
+            path: non_empty(&w.path),
+            frames: w.frames,
+            updates: w.updates,
+            records_dropped: w.records_dropped,
+            frames_dropped: w.frames_dropped,
+            bytes_written: w.bytes_written,
+            stopped: non_empty(&w.stopped),
+            alarm: w.alarm,
+        }
+    }
+}
+
 /// One session the server holds (`ListSessions`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SessionInfo {
