@@ -50,6 +50,9 @@ pub struct RecordedFrame {
 }
 
 /// One thing a recording holds, in file order.
+// Frames are most of a recording's entries and each is moved once to its reader: boxing the
+// largest variant would add an allocation per frame to save a copy of a few hundred bytes.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Entry {
     Frame(RecordedFrame),

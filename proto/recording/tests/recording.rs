@@ -2,6 +2,7 @@
 //! exactly; a file cut anywhere gives its complete chunks and then says it is cut; a foreign,
 //! corrupt or wrongly typed file is refused with an error that names the problem, never a
 //! panic; a frame-sequence folder goes through a recording and back with identical images.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
 use std::io::Cursor;
 
