@@ -139,7 +139,10 @@ fn run_headsets(
             })
         })
         .collect();
-    threads.into_iter().flat_map(|t| t.join().unwrap()).collect()
+    threads
+        .into_iter()
+        .flat_map(|t| t.join().unwrap())
+        .collect()
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {

@@ -29,6 +29,12 @@ const DEVICES: [&str; 2] = ["hl2-a", "hl2-b"];
 const FRAMES: u64 = 6;
 const WIDTH_PX: u64 = 760;
 const HEIGHT_PX: u64 = 428;
+/// Slow enough for the pipeline of two headsets on a loaded 2-core machine, so that most
+/// frames are answered (latest wins drops the others, which are then not recorded either).
+const FPS: f64 = 10.0;
+/// How long a headset waits for the answers to its last frames (a first frame builds the
+/// detectors).
+const LINGER: Duration = Duration::from_secs(3);
 /// Python writes each double as its shortest round-trip text and serde_json reads it back;
 /// 1 pm allows a last-digit difference in that round trip, nothing a pose could differ by.
 const TEXT_ROUND_TRIP_TOLERANCE_M: f64 = 1e-12;
@@ -97,26 +103,28 @@ async fn an_independent_reader_decodes_every_channel_of_a_live_recording() {
     .await;
     let mut headsets = Vec::new();
     for (seed, device) in DEVICES.iter().enumerate() {
-        let config = server.headset(device);
+        let mut config = server.headset(device);
+        // The simulated camera announces itself (the test config's camera is 64x48).
+        config.cameras.clear();
         headsets.push(tokio::spawn(async move {
             stream(
                 &endpoint(),
                 config,
                 Box::new(simulator(seed as u64)),
                 StreamOptions {
-                    fps: 30.0,
+                    fps: FPS,
                     encoding: Encoding::jpeg(90),
                     max_frames: Some(FRAMES),
-                    linger: Duration::from_millis(500),
+                    linger: LINGER,
                 },
                 std::future::pending::<()>(),
             )
             .await
         }));
     }
+    let mut reports = Vec::new();
     for headset in headsets {
-        let report = headset.await.unwrap().unwrap();
-        assert!(report.updates > 0, "{report:?}");
+        reports.push(headset.await.unwrap().unwrap());
     }
     server.stop().await;
     let mut sent: BTreeMap<String, Vec<TrackingUpdate>> = BTreeMap::new();
@@ -171,7 +179,14 @@ async fn an_independent_reader_decodes_every_channel_of_a_live_recording() {
             ("tracking", "surgnav.v1.TrackingUpdate"),
             ("timings", "surgnav.recording.v1.StageTimings"),
         ] {
-            let channel = &channels[&format!("/{device}/{topic}")];
+            let channel = channels
+                .get(&format!("/{device}/{topic}"))
+                .unwrap_or_else(|| {
+                    panic!(
+                        "/{device}/{topic} missing; channels: {:?}; headsets: {reports:?}",
+                        channels.keys().collect::<Vec<_>>()
+                    )
+                });
             assert_eq!(channel["schema"], schema, "/{device}/{topic}");
             assert_eq!(channel["schema_encoding"], "protobuf");
         }
@@ -193,8 +208,11 @@ async fn an_independent_reader_decodes_every_channel_of_a_live_recording() {
     let tracking = read["tracking"].as_array().unwrap();
     let mut bodies_checked = 0;
     for device in DEVICES {
-        let device_updates = &sent[device];
-        assert!(!device_updates.is_empty());
+        let device_updates = sent.get(device).map(Vec::as_slice).unwrap_or_default();
+        assert!(
+            !device_updates.is_empty(),
+            "{device}: no update: {reports:?}"
+        );
         let recorded: Vec<&Value> = tracking
             .iter()
             .filter(|t| t["topic"] == format!("/{device}/tracking"))
@@ -271,4 +289,68 @@ async fn an_independent_reader_decodes_every_channel_of_a_live_recording() {
             replay.comparison.to_text()
         );
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_operator_starts_stops_and_reads_a_recording_over_grpc() {
+    use surgnav_proto::v1;
+    use surgnav_server::control::ControlService;
+    use surgnav_tests::operator::{authorised, start_control};
+    use tonic::Code;
+
+    let state = tempfile::tempdir().unwrap();
+    let mut config = RecorderConfig::new(state.path().join("recordings"));
+    config.free_space_floor_bytes = 0;
+    let recorder = Recorder::new(config, surgnav_proto::clock::UnixClock::new());
+    let mut control = start_control(ControlService::new("test").with_recorder(recorder)).await;
+    let client = &mut control.client;
+
+    let before = client
+        .get_recording_status(authorised(v1::GetRecordingStatusRequest {}))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!before.recording && before.path.is_empty() && !before.alarm);
+
+    let started = client
+        .start_recording(authorised(v1::StartRecordingRequest {}))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(started.recording);
+    assert!(Path::new(&started.path).exists(), "{started:?}");
+    let again = client
+        .start_recording(authorised(v1::StartRecordingRequest {}))
+        .await
+        .unwrap_err();
+    assert_eq!(again.code(), Code::FailedPrecondition);
+    assert!(again.message().contains(&started.path), "{again:?}");
+
+    let stopped = client
+        .stop_recording(authorised(v1::StopRecordingRequest {}))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!stopped.recording && !stopped.alarm);
+    assert_eq!(stopped.path, started.path);
+    assert_eq!(stopped.stopped, "stopped by the operator");
+    let not_recording = client
+        .stop_recording(authorised(v1::StopRecordingRequest {}))
+        .await
+        .unwrap_err();
+    assert_eq!(not_recording.code(), Code::FailedPrecondition);
+    // The file is finished: an independent reader finds its summary.
+    let summary = surgnav_server::track::recorded_devices(Path::new(&stopped.path)).unwrap();
+    assert!(summary.is_empty());
+    control.stop().await;
+
+    // A server without a recorder says so.
+    let mut bare = start_control(ControlService::new("test")).await;
+    let refused = bare
+        .client
+        .get_recording_status(authorised(v1::GetRecordingStatusRequest {}))
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::Unavailable);
+    bare.stop().await;
 }
