@@ -7,10 +7,14 @@
 //!    without recording and then with it, in the same run: what the recorder adds to a frame.
 //!
 //! Frames are simulated markers (config/examples/minimal.toml) rendered once and encoded as
-//! grey JPEG, quality 90, as a headset sends them. Each headset thread paces itself at 30 fps;
+//! grey JPEG, quality 90, as a headset sends them: 6 renders, each in 8 variants with its own
+//! ±2 grey levels of noise, so that no two frames in a chunk are the same bytes (zstd would
+//! otherwise find the repeats and the file size would mean nothing); each headset starts at
+//! its own place in that pool. Each headset thread paces itself at 30 fps;
 //! a pipeline slower than that processes fewer frames (the live server drops the others:
-//! latest wins), and the rate reached is printed. CPU times are the kernel's (Linux
-//! `/proc/self/task/<tid>/stat`, 10 ms ticks).
+//! latest wins), and the rate reached is printed. The pipeline runs in alternating phases,
+//! not recording and recording, three of each, so that both see the same machine load. CPU
+//! times are the kernel's (Linux `/proc/self/task/<tid>/stat`, 10 ms ticks).
 //!
 //! `cargo run --release -p surgnav-server --example recording_bench [SECONDS_PER_PHASE]`
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a benchmark: a failed setup ends it
@@ -29,6 +33,8 @@ use surgnav_server::stream::{FrameProcessor, NoPipeline, ProcessorFactory};
 const HEADSETS: usize = 4;
 const FPS: f64 = 30.0;
 const RENDERED_FRAMES: usize = 6;
+const NOISE_VARIANTS: usize = 8;
+const ROUNDS: usize = 3;
 const JPEG_QUALITY: u8 = 90;
 
 struct Frames {
@@ -43,29 +49,44 @@ fn render() -> Frames {
     args.frames = RENDERED_FRAMES;
     args.camera = surgnav_sim::camera::CameraPreset::Hl2Pv1280x720;
     let sim = args.simulator().unwrap();
-    let jpegs = (0..RENDERED_FRAMES)
-        .map(|i| {
-            let frame = sim.frame(i);
+    let rendered: Vec<_> = (0..RENDERED_FRAMES).map(|i| sim.frame(i)).collect();
+    let mut jpegs = Vec::new();
+    for variant in 0..NOISE_VARIANTS {
+        for frame in &rendered {
+            let mut state = 0x9E37_79B9_7F4A_7C15u64 ^ variant as u64;
+            let noisy: Vec<u8> = frame
+                .image
+                .data
+                .iter()
+                .map(|&p| {
+                    state = state
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1_442_695_040_888_963_407);
+                    let noise = (state >> 61) as i16 - 2; // -2..=5, mostly small
+                    (i16::from(p) + noise.clamp(-2, 2)).clamp(0, 255) as u8
+                })
+                .collect();
             let mut out = Vec::new();
             jpeg_encoder::Encoder::new(&mut out, JPEG_QUALITY)
                 .encode(
-                    &frame.image.data,
+                    &noisy,
                     u16::try_from(frame.image.width).unwrap(),
                     u16::try_from(frame.image.height).unwrap(),
                     jpeg_encoder::ColorType::Luma,
                 )
                 .unwrap();
-            (Bytes::from(out), frame.reported_hmd_from_camera)
-        })
-        .collect();
+            jpegs.push((Bytes::from(out), frame.reported_hmd_from_camera));
+        }
+    }
     Frames {
         jpegs,
         intrinsics: *sim.reported_intrinsics(),
     }
 }
 
-fn camera_frame(frames: &Frames, sequence: u64, capture_time_ns: i64) -> CameraFrame {
-    let (jpeg, pose) = &frames.jpegs[sequence as usize % frames.jpegs.len()];
+fn camera_frame(frames: &Frames, headset: usize, sequence: u64, capture_time_ns: i64) -> CameraFrame {
+    let pool = frames.jpegs.len();
+    let (jpeg, pose) = &frames.jpegs[(sequence as usize + headset * pool / HEADSETS) % pool];
     CameraFrame {
         sequence,
         capture_time_ns,
@@ -88,7 +109,8 @@ fn thread_cpu_s(name: &str) -> Option<f64> {
     let ticks_per_s = 100.0; // USER_HZ on Linux
     for task in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
         let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
-        if comm.trim() != name {
+        // The kernel keeps 15 bytes of a thread's name.
+        if comm.trim() != &name[..name.len().min(15)] {
             continue;
         }
         let stat = std::fs::read_to_string(task.path().join("stat")).ok()?;
@@ -130,7 +152,7 @@ fn run_headsets(
                         sequence += 1;
                     }
                     let time_ns = first_time_ns + (sequence as f64 * 1e9 / FPS) as i64;
-                    let frame = camera_frame(&frames, sequence, time_ns);
+                    let frame = camera_frame(&frames, h, sequence, time_ns);
                     let t = Instant::now();
                     let _ = processor.process(frame, &frames.intrinsics);
                     times_us.push(t.elapsed().as_secs_f64() * 1e6);
@@ -190,6 +212,7 @@ fn main() {
     let started = Instant::now();
     let cpu_before = thread_cpu_s("surgnav-recorder").unwrap_or(0.0);
     run_headsets(&frames, &nothing, seconds, clock.now_ns());
+    // Read before stopping: the thread ends with the recording (its queue is short).
     let cpu_s = thread_cpu_s("surgnav-recorder").unwrap_or(f64::NAN) - cpu_before;
     let status = recorder.stop().unwrap();
     let elapsed_s = started.elapsed().as_secs_f64();
@@ -213,19 +236,25 @@ fn main() {
         move |_: &str| surgnav_server::pipeline::processor_for(&application, &options, false),
         recorder.clone(),
     ));
-    let without = run_headsets(&frames, &pipeline, seconds, clock.now_ns());
-    report("pipeline, not recording", without, seconds);
-    let path = recorder.start().unwrap();
-    let started = Instant::now();
-    let with = run_headsets(&frames, &pipeline, seconds, clock.now_ns());
-    let status = recorder.stop().unwrap();
-    let elapsed_s = started.elapsed().as_secs_f64();
-    report("pipeline, recording    ", with, seconds);
-    let size = std::fs::metadata(&path).unwrap().len() as f64;
+    let phase_s = seconds / 2.0;
+    let (mut without, mut with) = (Vec::new(), Vec::new());
+    let (mut recorded, mut dropped, mut bytes, mut recording_s) = (0, 0, 0.0, 0.0);
+    for _ in 0..ROUNDS {
+        without.extend(run_headsets(&frames, &pipeline, phase_s, clock.now_ns()));
+        let path = recorder.start().unwrap();
+        let started = Instant::now();
+        with.extend(run_headsets(&frames, &pipeline, phase_s, clock.now_ns()));
+        let status = recorder.stop().unwrap();
+        recording_s += started.elapsed().as_secs_f64();
+        recorded += status.frames;
+        dropped += status.frames_dropped;
+        bytes += std::fs::metadata(&path).unwrap().len() as f64;
+    }
+    let total_s = phase_s * ROUNDS as f64;
+    report("pipeline, not recording", without, total_s);
+    report("pipeline, recording    ", with, total_s);
     println!(
-        "  recorded {} frames ({} dropped), file {:.0} MiB per minute at that rate",
-        status.frames,
-        status.frames_dropped,
-        size / elapsed_s * 60.0 / (1024.0 * 1024.0)
+        "  recorded {recorded} frames ({dropped} dropped), file {:.0} MiB per minute at that rate",
+        bytes / recording_s * 60.0 / (1024.0 * 1024.0)
     );
 }
