@@ -84,7 +84,12 @@ fn render() -> Frames {
     }
 }
 
-fn camera_frame(frames: &Frames, headset: usize, sequence: u64, capture_time_ns: i64) -> CameraFrame {
+fn camera_frame(
+    frames: &Frames,
+    headset: usize,
+    sequence: u64,
+    capture_time_ns: i64,
+) -> CameraFrame {
     let pool = frames.jpegs.len();
     let (jpeg, pose) = &frames.jpegs[(sequence as usize + headset * pool / HEADSETS) % pool];
     CameraFrame {
