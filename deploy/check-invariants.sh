@@ -63,6 +63,6 @@ if ! python3 deploy/module-cycles.py $crate_sources; then
 fi
 
 if [ $status -eq 0 ]; then
-  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf; protobuf only in surgnav-proto and the named adapters; surgnav-hmd links no OpenCV; no module cycles"
+  echo "invariants hold: surgnav-core, surgnav-config, surgnav-vision, surgnav-engine, surgnav-eval and surgnav-sequence are free of IO runtimes and protobuf, surgnav-recording of IO runtimes; protobuf only in surgnav-proto and the named adapters; surgnav-hmd links no OpenCV; no module cycles"
 fi
 exit $status
