@@ -1,7 +1,8 @@
 //! The recorder on its own and through the binaries a lab uses: a recording that reaches its
 //! disk budget stops with an alarm while the pipeline goes on; one killed mid-write reads
 //! back to its last complete chunk; and `surgnav-server track --recording` over a recording
-//! gives the recorded updates exactly and the same lines as over the frame folder.
+//! gives the recorded updates exactly and the same lines as over the frame folder; `serve
+//! --record` records from start and finishes its file when the server is stopped.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: setup failures fail the test
 
 use std::fs::File;
@@ -355,4 +356,67 @@ fn a_recording_that_is_not_mcap_is_refused_with_its_name() {
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("not.mcap"), "{stderr}");
+}
+
+#[test]
+fn serve_with_record_records_from_start_and_finishes_the_file_when_stopped() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/examples/minimal.toml");
+    let recordings = dir.path().join("recordings");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_surgnav-server"))
+        .args(["serve", "--config"])
+        .arg(&config)
+        .arg("--state-dir")
+        .arg(dir.path().join("state"))
+        .arg("--record")
+        .arg(&recordings)
+        .args([
+            "--control-listen",
+            "127.0.0.1:0",
+            "--quic-listen",
+            "127.0.0.1:0",
+            "--record-free-floor-mib",
+            "0",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut recording = None;
+    for line in std::io::BufReader::new(stdout).lines() {
+        let line = line.unwrap();
+        if let Some(path) = line.strip_prefix("recording: ") {
+            recording = Some(PathBuf::from(path));
+        }
+        // Printed once the endpoints are bound: the server is up.
+        if line.starts_with("pairing: ") {
+            break;
+        }
+    }
+    let recording = recording.expect("serve --record names its file");
+    assert!(
+        recording.starts_with(&recordings),
+        "{}",
+        recording.display()
+    );
+    // SIGTERM, as systemd stops the service: the recording is stopped and finished.
+    let killed = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    assert!(child.wait().unwrap().success());
+    let summary = summarise(BufReader::new(File::open(&recording).unwrap()));
+    assert!(summary.ended_with.is_none(), "{:?}", summary.ended_with);
+    let meta = &summary
+        .metadata
+        .iter()
+        .find(|(name, _)| name == "surgnav")
+        .unwrap()
+        .1;
+    assert!(meta["writer"].starts_with("surgnav-server "));
+    assert!(meta["application_path"].ends_with("minimal.toml"));
+    assert_eq!(meta["application_sha256"].len(), 64);
 }
