@@ -577,6 +577,27 @@ impl WriterJob {
             .collect()
     }
 
+    /// Writes a `/recorder/dropped` message when records were dropped since the last one.
+    fn note_drops(
+        &mut self,
+        noted: &mut (u64, u64),
+    ) -> Result<(), surgnav_recording::RecordingError> {
+        let dropped = (
+            self.counters.records_dropped.load(Ordering::Relaxed),
+            self.counters.frames_dropped.load(Ordering::Relaxed),
+        );
+        if dropped != *noted {
+            self.writer.dropped(
+                self.clock.now_ns(),
+                dropped.0 - noted.0,
+                dropped.1 - noted.1,
+                dropped.0,
+            )?;
+            *noted = dropped;
+        }
+        Ok(())
+    }
+
     fn write_all(&mut self) -> StopReason {
         let mut noted_dropped = (0u64, 0u64);
         let mut written = 0u64;
@@ -621,23 +642,10 @@ impl WriterJob {
             if let Record::Frame { device, .. } = &record {
                 self.watch.saw_device(device);
             }
-            let dropped = (
-                self.counters.records_dropped.load(Ordering::Relaxed),
-                self.counters.frames_dropped.load(Ordering::Relaxed),
-            );
-            if dropped != noted_dropped {
-                let result = self.writer.dropped(
-                    self.clock.now_ns(),
-                    dropped.0 - noted_dropped.0,
-                    dropped.1 - noted_dropped.1,
-                    dropped.0,
-                );
-                if let Err(e) = result {
-                    return StopReason::WriteFailed {
-                        message: e.to_string(),
-                    };
-                }
-                noted_dropped = dropped;
+            if let Err(e) = self.note_drops(&mut noted_dropped) {
+                return StopReason::WriteFailed {
+                    message: e.to_string(),
+                };
             }
             let result = match record {
                 Record::Frame {
@@ -711,6 +719,12 @@ impl WriterJob {
                     }
                 }
             }
+        }
+        // Drops since the last record written are in the file too.
+        if let Err(e) = self.note_drops(&mut noted_dropped) {
+            return StopReason::WriteFailed {
+                message: e.to_string(),
+            };
         }
         StopReason::Operator
     }

@@ -420,3 +420,45 @@ fn serve_with_record_records_from_start_and_finishes_the_file_when_stopped() {
     assert!(meta["application_path"].ends_with("minimal.toml"));
     assert_eq!(meta["application_sha256"].len(), 64);
 }
+
+#[test]
+fn records_the_writer_cannot_keep_up_with_are_dropped_counted_and_noted_in_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = RecorderConfig::new(dir.path().to_path_buf());
+    config.free_space_floor_bytes = 0;
+    // A queue of one record: a headset offering 1 MB frames back to back outruns zstd.
+    config.queue_records = 1;
+    let recorder = Recorder::new(config, UnixClock::new());
+    let path = recorder.start().unwrap();
+    let factory = RecordingFactory::new(
+        |_: &str| Box::new(NoPipeline) as Box<dyn FrameProcessor>,
+        recorder.clone(),
+    );
+    let mut processor = factory.create("hl2");
+    let started = Instant::now();
+    let mut sequence = 0;
+    // The pixels made once and shared, so that offering a frame costs microseconds.
+    let template = raw_frame(0, 1280, 800);
+    // Never waits: every frame is answered at once, whatever the writer does.
+    while recorder.status().records_dropped == 0 {
+        assert!(started.elapsed() < DEADLINE, "nothing was ever dropped");
+        let frame = CameraFrame {
+            sequence,
+            capture_time_ns: template.capture_time_ns + sequence as i64 * 33_333_333,
+            ..template.clone()
+        };
+        let update = processor.process(frame, &intrinsics(1280, 800));
+        assert!(update.is_ok());
+        sequence += 1;
+    }
+    let status = recorder.stop().unwrap();
+    assert!(status.records_dropped > 0 && status.frames_dropped > 0);
+    assert_eq!(status.frames + status.frames_dropped, sequence);
+    let mut noted_total = 0;
+    for entry in RecordingReader::new(BufReader::new(File::open(&path).unwrap())) {
+        if let Entry::Dropped { records_total, .. } = entry.unwrap() {
+            noted_total = records_total;
+        }
+    }
+    assert_eq!(noted_total, status.records_dropped);
+}
