@@ -5,8 +5,8 @@
 //! processor takes, with the intrinsics applied to it, and the update it answers are offered to
 //! the [`Recorder`]. Offering never waits: records go through a bounded queue to one writer
 //! thread, and a full queue drops the record, counts it, and the writer notes the drops in the
-//! file (`/recorder/dropped`). The writer closes a zstd chunk at least once a second of log
-//! time, so a crash loses at most that. It stops by itself, with an error log and the reason in
+//! file (`/recorder/dropped`). The writer closes its zstd chunk and hands it to the OS at least
+//! every [`FLUSH_EVERY`], busy or idle, so a crash or a kill loses at most that. It stops by itself, with an error log and the reason in
 //! its status, when the file reaches the disk budget or the disk's free space falls below the
 //! floor; the pipeline goes on unaffected.
 //!
@@ -816,17 +816,25 @@ impl<F: ProcessorFactory> ProcessorFactory for RecordingFactory<F> {
     }
 }
 
-/// A recorded `surgnav.v1.TrackingUpdate` read back, or why it cannot be.
-pub fn decode_update(wire: &[u8]) -> Result<TrackingUpdate, String> {
-    let message = v1::TrackingUpdate::decode(wire)
-        .map_err(|e| format!("malformed surgnav.v1.TrackingUpdate: {e}"))?;
-    TrackingUpdate::try_from(&message).map_err(|e| e.to_string())
+/// Why a recorded update cannot be read back.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordedUpdateError {
+    #[error("malformed surgnav.v1.TrackingUpdate: {0}")]
+    Malformed(#[from] prost::DecodeError),
+    #[error(transparent)]
+    Invalid(#[from] surgnav_proto::ConversionError),
+}
+
+/// A recorded `surgnav.v1.TrackingUpdate` read back.
+pub fn decode_update(wire: &[u8]) -> Result<TrackingUpdate, RecordedUpdateError> {
+    let message = v1::TrackingUpdate::decode(wire)?;
+    Ok(TrackingUpdate::try_from(&message)?)
 }
 
 /// `update` as a headset (and a recording) receives it: through the wire's encoding, so a
 /// replayed update compares exactly with a recorded one.
-pub fn as_received(update: &TrackingUpdate) -> Result<TrackingUpdate, String> {
-    TrackingUpdate::try_from(&v1::TrackingUpdate::from(update)).map_err(|e| e.to_string())
+pub fn as_received(update: &TrackingUpdate) -> Result<TrackingUpdate, RecordedUpdateError> {
+    Ok(TrackingUpdate::try_from(&v1::TrackingUpdate::from(update))?)
 }
 
 /// The application's digest as the session hub keeps it (`application <path>`, `mesh <path>`,
