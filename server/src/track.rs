@@ -366,3 +366,81 @@ fn body_lines(frame: u64, timestamp_ns: i64, output: &PipelineOutput) -> Vec<Val
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    use surgnav_core::update::{BodyUpdate, PoseQuality, StageTimings};
+
+    fn update(bodies: Vec<(&str, Option<Isometry3<f64>>)>) -> TrackingUpdate {
+        TrackingUpdate {
+            frame_sequence: 7,
+            capture_time_ns: 1,
+            bodies: bodies
+                .into_iter()
+                .map(|(id, pose)| BodyUpdate {
+                    body_id: id.into(),
+                    state: if pose.is_some() {
+                        TrackingState::Tracked
+                    } else {
+                        TrackingState::Lost { age_s: 0.5 }
+                    },
+                    hmd_from_body: pose,
+                    quality: PoseQuality::default(),
+                })
+                .collect(),
+            tools: Vec::new(),
+            hmd_from_image: None,
+            timings: StageTimings::default(),
+            frames_dropped: 0,
+            server_receive_ns: 0,
+            server_send_ns: 0,
+        }
+    }
+
+    #[test]
+    fn identical_updates_count_as_identical_whatever_their_stage_times() {
+        let pose = Isometry3::translation(10.0, 20.0, 300.0);
+        let recorded = update(vec![("pointer", Some(pose))]);
+        let mut replayed = recorded.clone();
+        replayed.timings.total_us = 12_345;
+        let mut comparison = Comparison::default();
+        comparison.note(&recorded, &replayed);
+        assert_eq!((comparison.compared, comparison.identical), (1, 1));
+        assert!(
+            comparison
+                .to_text()
+                .starts_with("compared with the recording: 1 of 1")
+        );
+    }
+
+    #[test]
+    fn a_newer_pipelines_differences_are_summarised_per_body() {
+        let before = Isometry3::translation(10.0, 20.0, 300.0);
+        let after = Isometry3::from_parts(
+            Translation3::new(10.0, 21.0, 300.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2f64.to_radians()),
+        );
+        let mut comparison = Comparison::default();
+        comparison.note(
+            &update(vec![("pointer", Some(before)), ("reference", Some(before))]),
+            &update(vec![("pointer", Some(after)), ("reference", None)]),
+        );
+        assert_eq!((comparison.compared, comparison.identical), (1, 0));
+        let pointer = &comparison.bodies["pointer"];
+        assert_eq!(pointer.state_changed, 0);
+        assert!(
+            (pointer.max_translation_mm - 1.0).abs() < 1e-9,
+            "{pointer:?}"
+        );
+        assert!((pointer.max_rotation_deg - 2.0).abs() < 1e-9, "{pointer:?}");
+        assert_eq!(comparison.bodies["reference"].state_changed, 1);
+        let text = comparison.to_text();
+        assert!(text.contains("pointer: state differs in 0 frames; pose differs by up to 1.000000 mm, 2.000000 deg"), "{text}");
+        assert!(
+            text.contains("reference: state differs in 1 frames"),
+            "{text}"
+        );
+    }
+}
