@@ -6,11 +6,13 @@
 
 pub mod auth;
 pub mod control;
+pub mod control_listener;
 pub mod credentials;
 pub mod devices;
 pub mod json_dir;
 pub mod pipeline;
 pub mod recording;
 pub mod session;
+pub mod state_dir;
 pub mod stream;
 pub mod track;

@@ -272,9 +272,19 @@ impl Seek for CountingFile {
 }
 
 /// Free bytes for an unprivileged writer on the file system holding `path`.
+#[cfg(unix)]
 fn free_bytes(path: &Path) -> std::io::Result<u64> {
     let stat = rustix::fs::statvfs(path)?;
     Ok(stat.f_bavail.saturating_mul(stat.f_frsize))
+}
+
+/// No free-space check off Unix: the writer warns, and only the disk budget applies.
+#[cfg(not(unix))]
+fn free_bytes(_path: &Path) -> std::io::Result<u64> {
+    Err(std::io::Error::new(
+        std::io::ErrorKind::Unsupported,
+        "no free-space check on this platform",
+    ))
 }
 
 impl Recorder {
