@@ -1,7 +1,7 @@
 //! Every decoder of bytes that reach the server from outside, as a function of the bytes
 //! alone: what a headset sends (control messages, datagrams, camera frames and their images),
 //! what the server reads back from disk (session and device records), and what an operator
-//! gives it (application files, meshes, landmark files).
+//! gives it (application files, meshes, landmark files, MCAP recordings to replay).
 //!
 //! Each target must answer any input with a value or an error: never a panic, never a hang.
 //! `tests/tests/untrusted_input.rs` runs every target over valid seeds and thousands of
@@ -39,10 +39,13 @@ pub enum Target {
     SessionRecord,
     /// A device file read back at start.
     DeviceRecord,
+    /// An MCAP recording read whole, as replay and `surgnav recording` read one, with every
+    /// recorded update decoded.
+    Recording,
 }
 
 impl Target {
-    pub const ALL: [Target; 13] = [
+    pub const ALL: [Target; 14] = [
         Target::HeadsetControl,
         Target::Datagram,
         Target::CameraFrame,
@@ -56,6 +59,7 @@ impl Target {
         Target::Points("mrk.json"),
         Target::SessionRecord,
         Target::DeviceRecord,
+        Target::Recording,
     ];
 
     /// Decodes `bytes` as this target does; `scratch` is a folder for the targets that read
@@ -71,6 +75,7 @@ impl Target {
             Target::Points(extension) => points(bytes, scratch, extension),
             Target::SessionRecord => session_record(bytes, scratch),
             Target::DeviceRecord => device_record(bytes, scratch),
+            Target::Recording => recording(bytes),
         }
     }
 }
@@ -202,6 +207,21 @@ fn session_record(bytes: &[u8], scratch: &Path) -> bool {
     session
         .restore(record, &std::collections::BTreeMap::new())
         .is_ok()
+}
+
+fn recording(bytes: &[u8]) -> bool {
+    use surgnav_recording::{Entry, RecordingReader};
+    let mut accepted = true;
+    for entry in RecordingReader::new(bytes) {
+        match entry {
+            Ok(Entry::Update { wire, .. }) => {
+                accepted &= surgnav_server::recording::decode_update(&wire).is_ok();
+            }
+            Ok(_) => {}
+            Err(_) => accepted = false,
+        }
+    }
+    accepted
 }
 
 fn device_record(bytes: &[u8], scratch: &Path) -> bool {

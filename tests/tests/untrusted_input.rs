@@ -242,7 +242,29 @@ fn seeds(target: Target) -> Vec<Vec<u8>> {
         Target::DeviceRecord => vec![
             serde_json::to_vec_pretty(&surgnav_core::session::DeviceRecord::empty("hl2-a")).unwrap(),
         ],
+        Target::Recording => vec![recording()],
     }
+}
+
+/// A small recording as the server writes one: a JPEG frame of a headset and its update.
+fn recording() -> Vec<u8> {
+    use surgnav_server::recording::{Recorder, RecorderConfig, RecordingFactory};
+    use surgnav_server::stream::{FrameProcessor, NoPipeline, ProcessorFactory};
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = RecorderConfig::new(dir.path().to_path_buf());
+    config.free_space_floor_bytes = 0;
+    let recorder = Recorder::new(config, surgnav_proto::clock::UnixClock::new());
+    let path = recorder.start().unwrap();
+    let factory = RecordingFactory::new(
+        |_: &str| Box::new(NoPipeline) as Box<dyn FrameProcessor>,
+        recorder.clone(),
+    );
+    let wire = jpeg_frame();
+    let frame = surgnav_core::frame::CameraFrame::try_from(wire).unwrap();
+    let intrinsics = surgnav_tests::intrinsics();
+    factory.create("hl2-a").process(frame, &intrinsics).unwrap();
+    recorder.stop().unwrap();
+    std::fs::read(path).unwrap()
 }
 
 #[test]
