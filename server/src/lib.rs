@@ -13,6 +13,7 @@ pub mod devices;
 pub mod igtl;
 pub mod json_dir;
 pub mod pipeline;
+pub mod recording;
 pub mod session;
 pub mod state_dir;
 pub mod stream;

@@ -13,6 +13,7 @@ use surgnav_server::credentials::DeviceCredentials;
 use surgnav_server::igtl;
 use surgnav_server::pipeline::Pipeline;
 use surgnav_server::session::proposals::ProposalBook;
+use surgnav_server::recording::{self, Recorder, RecorderConfig, RecordingFactory};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,
@@ -108,6 +109,17 @@ enum Command {
         /// then admits no one.
         #[arg(long)]
         require_paired: bool,
+        /// Record from start to MCAP in this folder (one file per recording; the operator's
+        /// `surgnav record start|stop` use it too). Without it, the operator's recordings go
+        /// to `<state-dir>/recordings`.
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
+        /// A recording stops, with an alarm, when its file reaches this size (MiB).
+        #[arg(long, value_name = "MIB")]
+        record_budget_mib: Option<u64>,
+        /// A recording stops, with an alarm, when the disk has less free space (MiB).
+        #[arg(long, value_name = "MIB", default_value_t = 1024)]
+        record_free_floor_mib: u64,
     },
     /// Pair a headset: a token of its own, bound to its device id (the server keeps its
     /// SHA-256 in the state directory). Prints the token once: put it in the headset's
@@ -127,14 +139,26 @@ enum Command {
     },
     /// Write a synthetic headset camera sequence (frame-sequence folder).
     Sim(Box<surgnav_sim::cli::SimArgs>),
-    /// Run the live pipeline over a recorded frame-sequence folder.
+    /// Run the live pipeline over a recorded frame-sequence folder or an MCAP recording.
     Track {
         /// The application's configuration (TOML).
         #[arg(long)]
         config: PathBuf,
         /// The frame-sequence folder (frames.jsonl and its PNG frames).
+        #[arg(
+            long,
+            required_unless_present = "recording",
+            conflicts_with = "recording"
+        )]
+        frames: Option<PathBuf>,
+        /// An MCAP recording (`serve --record`, `surgnav record start`): its frames go through
+        /// the pipeline as they were received, and the updates are compared with the recorded
+        /// ones (a summary of the pose differences per body).
         #[arg(long)]
-        frames: PathBuf,
+        recording: Option<PathBuf>,
+        /// The recorded headset to track (needed when the recording holds several).
+        #[arg(long, requires = "recording")]
+        device: Option<String>,
         /// Where to write the poses, one JSON line per frame and body.
         #[arg(long)]
         out: PathBuf,
@@ -173,10 +197,25 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Track {
             config,
             frames,
+            recording,
+            device,
             out,
         } => {
             let application = surgnav_config::load(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
-            let summary = surgnav_server::track::track(&application, &frames, &out)?;
+            let summary = match (&frames, &recording) {
+                (Some(frames), _) => surgnav_server::track::track(&application, frames, &out)?,
+                (None, Some(recording)) => {
+                    let replay = surgnav_server::track::track_recording(
+                        &application,
+                        recording,
+                        device.as_deref(),
+                        &out,
+                    )?;
+                    print!("{}", replay.comparison.to_text());
+                    replay.summary
+                }
+                (None, None) => anyhow::bail!("give --frames or --recording"),
+            };
             println!(
                 "{}: {} frames, {} failed",
                 out.display(),
@@ -214,6 +253,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             igtl_image_device,
             igtl_image_rate_hz,
             require_paired,
+            record,
+            record_budget_mib,
+            record_free_floor_mib,
         } => {
             let limits = StreamLimits {
                 max_headsets,
@@ -223,7 +265,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             let device_token_file =
                 device_token_file.unwrap_or_else(|| state_dir.join("device.token"));
+            const MIB: u64 = 1024 * 1024;
+            let record_from_start = record.is_some();
+            let mut recorder =
+                RecorderConfig::new(record.unwrap_or_else(|| state_dir.join("recordings")));
+            recorder.budget_bytes = record_budget_mib.map(|m| m.saturating_mul(MIB));
+            recorder.free_space_floor_bytes = record_free_floor_mib.saturating_mul(MIB);
             serve(Serve {
+                recorder,
+                record_from_start,
                 config,
                 control_listen,
                 state_dir,
@@ -312,6 +362,8 @@ fn config_check(file: &std::path::Path) -> ExitCode {
 }
 
 struct Serve {
+    recorder: RecorderConfig,
+    record_from_start: bool,
     config: PathBuf,
     control_listen: SocketAddr,
     state_dir: PathBuf,
@@ -368,21 +420,34 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let stop = CancellationToken::new();
         let proposals = std::sync::Arc::new(ProposalBook::new());
         let mut igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
+        let mut recorder_config = args.recorder;
+        recorder_config.meta.application =
+            Some(recording::application_record(hub.application_digest()));
+        let recorder = Recorder::new(recorder_config, hub.clock()).with_sessions(hub.clone());
+        if args.record_from_start {
+            let path = recorder.start()?;
+            println!("recording: {}", path.display());
+        }
+        // The recorder sees every frame the pipeline takes, the image tap those it publishes.
         let streaming = match &args.igtl_image {
             Some((address, device_id)) => {
                 let (tap, frames) = igtl::image::ImageTap::new(hub.clone(), device_id.clone());
                 igtl.push(
                     start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?,
                 );
-                StreamServer::new(stream_config, tap)
+                StreamServer::new(stream_config, RecordingFactory::new(tap, recorder.clone()))
             }
-            None => StreamServer::new(stream_config, hub.clone()),
+            None => StreamServer::new(
+                stream_config,
+                RecordingFactory::new(hub.clone(), recorder.clone()),
+            ),
         }
         .with_commands(std::sync::Arc::new(hub.clone()));
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
             .with_sessions(hub)
-            .with_proposals(proposals);
+            .with_proposals(proposals)
+            .with_recorder(recorder.clone());
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
@@ -412,6 +477,12 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         headsets.await.context("headset endpoint")?;
         for task in igtl {
             task.await.context("OpenIGTLink")?;
+        }
+        if recorder.is_recording() {
+            let status = recorder.stop()?;
+            if let Some(path) = &status.path {
+                info!(path = %path.display(), frames = status.frames, "recording finished");
+            }
         }
         control.context("control service")
     })

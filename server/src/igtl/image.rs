@@ -66,6 +66,10 @@ impl<F: ProcessorFactory> ProcessorFactory for ImageTap<F> {
         }
     }
 
+    fn head_pose_received(&self, device_id: &str, pose: &surgnav_core::frame::HeadPose) {
+        self.inner.head_pose_received(device_id, pose);
+    }
+
     fn devices(&self) -> Option<DeviceRegistry> {
         self.inner.devices()
     }
