@@ -420,7 +420,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let stop = CancellationToken::new();
         let proposals = std::sync::Arc::new(ProposalBook::new());
         let mut igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
-        let mut recorder_config = args.recorder;
+        let mut recorder_config = args.recorder.clone();
         recorder_config.meta.application =
             Some(recording::application_record(hub.application_digest()));
         let recorder = Recorder::new(recorder_config, hub.clock()).with_sessions(hub.clone());
