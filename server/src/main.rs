@@ -12,8 +12,8 @@ use surgnav_server::control::{self, ControlService};
 use surgnav_server::credentials::DeviceCredentials;
 use surgnav_server::igtl;
 use surgnav_server::pipeline::Pipeline;
-use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::recording::{self, Recorder, RecorderConfig, RecordingFactory};
+use surgnav_server::session::proposals::ProposalBook;
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::{
     ServerIdentity, StreamConfig, StreamServer, pairing_string, server_endpoint,

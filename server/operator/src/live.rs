@@ -8,8 +8,7 @@ use surgnav_core::manual::Axis as NudgeAxis;
 use surgnav_core::session::{Method as CalibrationMethod, Nudge, PrintScaleStatus, StepPhase};
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
-    PrintScaleAction, ProposalAction, RecordAction, RegistrationAction, ServerArgs,
-    SessionAction,
+    PrintScaleAction, ProposalAction, RecordAction, RegistrationAction, ServerArgs, SessionAction,
     TimeOffsetAction, VerifyArgs, WatchArgs,
 };
 use surgnav_operator::client::{
