@@ -439,8 +439,9 @@ fn records_the_writer_cannot_keep_up_with_are_dropped_counted_and_noted_in_the_f
     let mut sequence = 0;
     // The pixels made once and shared, so that offering a frame costs microseconds.
     let template = raw_frame(0, 1280, 800);
-    // Never waits: every frame is answered at once, whatever the writer does.
-    while recorder.status().records_dropped == 0 {
+    // Never waits: every frame is answered at once, whatever the writer does. Until a frame
+    // is dropped (the first record dropped may be an update).
+    while recorder.status().frames_dropped == 0 {
         assert!(started.elapsed() < DEADLINE, "nothing was ever dropped");
         let frame = CameraFrame {
             sequence,
