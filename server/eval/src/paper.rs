@@ -18,7 +18,7 @@ pub struct PaperFigure {
 }
 
 const ABSTRACT: &str = "SurgNavAR, arXiv:2603.29990v1, abstract";
-const ISSUE_5: &str = "SurgNavAR results as quoted second-hand, not read in the paper (best headset calibration; NDI reference)";
+const QUOTED_SECOND_HAND: &str = "SurgNavAR results as quoted second-hand, not read in the paper (best headset calibration; NDI reference)";
 
 /// Every published figure the tables refer to.
 pub const PAPER_FIGURES: &[PaperFigure] = &[
@@ -30,12 +30,12 @@ pub const PAPER_FIGURES: &[PaperFigure] = &[
     PaperFigure {
         key: "calibration.calibrator.best",
         value: Some("1.0 mm / 0.9° (best on a headset)"),
-        source: ISSUE_5,
+        source: QUOTED_SECOND_HAND,
     },
     PaperFigure {
         key: "calibration.ndi",
         value: Some("0.58 mm (NDI optical tracker)"),
-        source: ISSUE_5,
+        source: QUOTED_SECOND_HAND,
     },
     PaperFigure {
         key: "calibration.pivot",
