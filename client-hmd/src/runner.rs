@@ -60,6 +60,8 @@ pub trait StreamObserver: Send + Sync {
     fn update_received(&self, _update: &ReceivedUpdate) {}
     /// The connection changed.
     fn connection(&self, _state: ConnectionState) {}
+    /// The session told every headset something (a tool's verification failed or passed).
+    fn notice(&self, _notice: &surgnav_core::session::SessionNotice) {}
 }
 
 /// Observes nothing.
@@ -278,6 +280,12 @@ async fn stream_inner(
                         }
                     }
                     Some(HeadsetEvent::Error(error)) => warn!("server: {}", error.message),
+                    Some(HeadsetEvent::Notice(notice)) => {
+                        match surgnav_core::session::SessionNotice::try_from(&notice) {
+                            Ok(notice) => observer.notice(&notice),
+                            Err(e) => warn!("server sent a notice that is not one: {e}"),
+                        }
+                    }
                     Some(HeadsetEvent::Closed(reason)) | Some(HeadsetEvent::Goodbye(reason)) => {
                         warn!("disconnected: {reason}; reconnecting");
                         observer.connection(ConnectionState::Disconnected { reason });

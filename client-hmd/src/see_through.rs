@@ -23,9 +23,12 @@ use std::sync::{Arc, Mutex, PoisonError};
 use nalgebra::Isometry3;
 use surgnav_config::Colour;
 use surgnav_core::camera::Intrinsics;
+use surgnav_core::session::SessionNotice;
 use surgnav_core::update::TrackingUpdate;
 use surgnav_render::camera::{DEFAULT_FAR_MM, Projection, View};
-use surgnav_render::display::{Clock, FrameInputs, Latest, ServerLink, SharedInputs, update_age_s};
+use surgnav_render::display::{
+    Clock, FrameInputs, Latest, ServerLink, SharedInputs, UntrustedTool, update_age_s,
+};
 use surgnav_render::overlay::colours;
 use surgnav_render::scene::SceneState;
 use surgnav_render::window::{FrameView, ViewSource};
@@ -100,6 +103,8 @@ pub struct SeeThrough {
     last_down: Mutex<Option<String>>,
     /// Capture → update received of the newest update, ns.
     end_to_end_ns: Latest<i64>,
+    /// Tools whose last verification failed, by id (the network task's only).
+    untrusted: Mutex<std::collections::BTreeMap<String, UntrustedTool>>,
 }
 
 impl SeeThrough {
@@ -112,6 +117,7 @@ impl SeeThrough {
             frames: Latest::default(),
             connection: Latest::default(),
             last_down: Mutex::new(None),
+            untrusted: Mutex::new(std::collections::BTreeMap::new()),
             end_to_end_ns: Latest::default(),
         })
     }
@@ -157,6 +163,33 @@ impl StreamObserver for SeeThrough {
     fn update_received(&self, update: &ReceivedUpdate) {
         self.end_to_end_ns.store(update.end_to_end_ns());
         self.inputs.tracking.store(update.update.clone());
+    }
+
+    fn notice(&self, notice: &SessionNotice) {
+        let tools = {
+            let mut untrusted = self
+                .untrusted
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            match notice {
+                SessionNotice::VerificationFailed(v) => {
+                    untrusted.insert(
+                        v.tool_id.clone(),
+                        UntrustedTool {
+                            tool_id: v.tool_id.clone(),
+                            landmark_id: v.landmark_id.clone(),
+                            error_mm: v.error_mm,
+                            tolerance_mm: v.tolerance_mm,
+                        },
+                    );
+                }
+                SessionNotice::VerificationPassed(v) => {
+                    untrusted.remove(&v.tool_id);
+                }
+            }
+            untrusted.values().cloned().collect()
+        };
+        self.inputs.untrusted_tools.store(tools);
     }
 
     fn connection(&self, state: ConnectionState) {
@@ -631,5 +664,37 @@ mod tests {
             reason: "wrong token".to_owned(),
         };
         assert_eq!(link(refused), down("refused: wrong token"));
+    }
+
+    #[test]
+    fn a_failed_verification_marks_its_tool_until_the_tool_passes_again() {
+        let inputs = SharedInputs::new();
+        let shared = SeeThrough::new(intrinsics(), inputs.clone());
+        let record = |tool: &str, within: bool| surgnav_core::session::VerificationRecord {
+            landmark_id: "nasion".into(),
+            tool_id: tool.into(),
+            error_mm: if within { 0.8 } else { 4.2 },
+            tolerance_mm: 2.0,
+            within_tolerance: within,
+            device_id: "hl2-b".into(),
+            completed_unix_ms: 1,
+        };
+        let untrusted = || -> Vec<String> {
+            inputs
+                .untrusted_tools
+                .load()
+                .map(|tools| tools.iter().map(|t| t.tool_id.clone()).collect())
+                .unwrap_or_default()
+        };
+        shared.notice(&SessionNotice::VerificationFailed(record("pointer", false)));
+        shared.notice(&SessionNotice::VerificationFailed(record(
+            "catheter", false,
+        )));
+        assert_eq!(untrusted(), ["catheter", "pointer"]);
+        // Another tool passing changes nothing for the pointer.
+        shared.notice(&SessionNotice::VerificationPassed(record("catheter", true)));
+        assert_eq!(untrusted(), ["pointer"]);
+        shared.notice(&SessionNotice::VerificationPassed(record("pointer", true)));
+        assert!(untrusted().is_empty());
     }
 }

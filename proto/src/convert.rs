@@ -1113,6 +1113,9 @@ mod session {
                     SessionNotice::VerificationFailed(record) => {
                         Notice::VerificationFailed(record.into())
                     }
+                    SessionNotice::VerificationPassed(record) => {
+                        Notice::VerificationPassed(record.into())
+                    }
                 }),
             }
         }
@@ -1126,6 +1129,9 @@ mod session {
             match &w.notice {
                 Some(Notice::VerificationFailed(v)) => {
                     VerificationRecord::try_from(v).map(SessionNotice::VerificationFailed)
+                }
+                Some(Notice::VerificationPassed(v)) => {
+                    VerificationRecord::try_from(v).map(SessionNotice::VerificationPassed)
                 }
                 None => Err(ConversionError::new(
                     "surgnav.v1.SessionNotice.notice",

@@ -167,6 +167,17 @@ pub enum Degraded {
     },
     /// The reference is seen but no registration is in force: no model, landmark or trajectory.
     RegistrationNotInForce,
+    /// A tool failed its verification: its tip is not to be trusted until it passes again.
+    ToolFailedVerification(UntrustedTool),
+}
+
+/// A tool whose last verification failed, as the session told every headset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UntrustedTool {
+    pub tool_id: String,
+    pub landmark_id: String,
+    pub error_mm: f64,
+    pub tolerance_mm: f64,
 }
 
 impl Degraded {
@@ -205,6 +216,11 @@ impl std::fmt::Display for Degraded {
             Degraded::RegistrationNotInForce => {
                 write!(f, "REGISTRATION NOT IN FORCE: no model shown")
             }
+            Degraded::ToolFailedVerification(tool) => write!(
+                f,
+                "TOOL {} FAILED VERIFICATION ({:.1} mm > {:.1} mm at {}): do not trust its tip",
+                tool.tool_id, tool.error_mm, tool.tolerance_mm, tool.landmark_id
+            ),
         }
     }
 }
@@ -221,6 +237,8 @@ pub struct SharedInputs {
     pub link: Latest<ServerLink>,
     /// The headset's world tracking (unset: tracked, unless head poses stop).
     pub world: Latest<WorldTracking>,
+    /// Tools whose last verification failed (unset or empty: none).
+    pub untrusted_tools: Latest<Vec<UntrustedTool>>,
     changes: Mutex<Vec<SceneChange>>,
 }
 
@@ -520,6 +538,9 @@ impl FrameLoop {
             if age_s > self.head_silence_cap_s {
                 degraded.push(Degraded::NoHeadPose { age_s });
             }
+        }
+        if let Some(tools) = self.inputs.untrusted_tools.load() {
+            degraded.extend(tools.iter().cloned().map(Degraded::ToolFailedVerification));
         }
         let withdraw = degraded.iter().any(Degraded::withdraws_overlay);
         if let Some(update) = &update {

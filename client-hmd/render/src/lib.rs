@@ -56,7 +56,8 @@ pub mod window;
 pub use background::{BackgroundError, BackgroundImage};
 pub use camera::{Projection, StereoView, View, ViewError};
 pub use display::{
-    Degraded, FrameLoop, HeadPose, Latest, SceneChange, ServerLink, SharedInputs, WorldTracking,
+    Degraded, FrameLoop, HeadPose, Latest, SceneChange, ServerLink, SharedInputs, UntrustedTool,
+    WorldTracking,
 };
 pub use headless::{HeadlessRenderer, save_png};
 pub use renderer::{FrameReport, Gpu, RenderError, SceneRenderer, Target};

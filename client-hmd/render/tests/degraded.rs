@@ -16,7 +16,7 @@ use surgnav_config::{Colour, TrackingPolicy};
 use surgnav_core::update::TrackingState;
 use surgnav_render::display::{
     Clock, DEFAULT_HEAD_SILENCE_CAP_S, DEFAULT_SILENCE_CAP_S, FrameLoop, HeadPose, ServerLink,
-    SharedInputs, WorldTracking,
+    SharedInputs, UntrustedTool, WorldTracking,
 };
 use surgnav_render::scene::{Appearance, SceneState};
 
@@ -50,6 +50,8 @@ struct Known {
     world: Option<WorldTracking>,
     /// Since the newest head pose, ms.
     head_age_ms: i64,
+    /// Tools whose last verification failed.
+    untrusted: Vec<UntrustedTool>,
 }
 
 impl Default for Known {
@@ -61,6 +63,7 @@ impl Default for Known {
             link: Some(ServerLink::Connected),
             world: Some(WorldTracking::Tracked),
             head_age_ms: 10,
+            untrusted: Vec::new(),
         }
     }
 }
@@ -101,6 +104,9 @@ fn draw(known: &Known) -> (Vec<String>, bool) {
     }
     if let Some(world) = known.world {
         inputs.world.store(world);
+    }
+    if !known.untrusted.is_empty() {
+        inputs.untrusted_tools.store(known.untrusted.clone());
     }
     inputs.head.store(HeadPose {
         time_ns: NOW_NS - known.head_age_ms * MS,
@@ -252,5 +258,22 @@ fn the_banner_says_no_registration_is_in_force_when_the_reference_is_seen_withou
         },
         &["REGISTRATION NOT IN FORCE: no model shown"],
         false,
+    );
+}
+
+#[test]
+fn the_banner_names_a_tool_that_failed_its_verification_and_the_model_stays() {
+    check(
+        Known {
+            untrusted: vec![UntrustedTool {
+                tool_id: "pointer".into(),
+                landmark_id: "nasion".into(),
+                error_mm: 4.2,
+                tolerance_mm: 2.0,
+            }],
+            ..Known::default()
+        },
+        &["TOOL pointer FAILED VERIFICATION (4.2 mm > 2.0 mm at nasion): do not trust its tip"],
+        true,
     );
 }

@@ -743,17 +743,17 @@ impl SessionHub {
             .await?
         {
             Outcome::Verification(record) => {
-                if !record.within_tolerance {
+                // Every headset of the session is told, not only the one that asked: a tool
+                // nobody should trust is everybody's concern, and so is its passing again. No
+                // headset listening is no error: the record is kept and the asker answered.
+                let notice = if record.within_tolerance {
+                    SessionNotice::VerificationPassed(record.clone())
+                } else {
                     warn!(tool = %record.tool_id, landmark = %record.landmark_id, error_mm = record.error_mm,
                         tolerance_mm = record.tolerance_mm, "tool verification failed: re-calibrate the tool");
-                    // Every headset of the session is told, not only the one that asked: a
-                    // tool nobody should trust is everybody's concern. No headset listening
-                    // is no error: the record is kept and the asker answered either way.
-                    let _ = self
-                        .session(&request.session_id)?
-                        .notices
-                        .send(SessionNotice::VerificationFailed(record.clone()));
-                }
+                    SessionNotice::VerificationFailed(record.clone())
+                };
+                let _ = self.session(&request.session_id)?.notices.send(notice);
                 Ok(record)
             }
             _ => Err(SessionError::NoResult {

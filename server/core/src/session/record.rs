@@ -180,6 +180,9 @@ pub enum SessionNotice {
     /// A tool's tip missed a known landmark by more than the tolerance: nobody should trust
     /// that tool's tip (or the registration it checked) until it is calibrated again.
     VerificationFailed(VerificationRecord),
+    /// A tool's tip met its landmark within the tolerance: a failure of that tool before it is
+    /// over (it was calibrated again and checked).
+    VerificationPassed(VerificationRecord),
 }
 
 /// Everything a session keeps; the session file.
