@@ -14,7 +14,6 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use clap::Parser;
 use image::RgbaImage;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use surgnav_config::mesh::load_mesh;
@@ -30,6 +29,8 @@ use surgnav_render::display::{Clock, FrameLoop, SharedInputs};
 use surgnav_render::scene::{Appearance, ItemKind, SceneState};
 use surgnav_render::window::ViewSource;
 use surgnav_sequence::records::{GroundTruthRecord, isometry_from_matrix};
+use surgnav_sim::ScenarioKind;
+use surgnav_sim::camera::CameraPreset;
 use surgnav_sim::cli::SimArgs;
 
 /// The brief's bound: overlay within 2 px of the true projection.
@@ -46,12 +47,6 @@ const MAGENTA: Colour = Colour {
 };
 const GREEN: Colour = Colour { r: 0, g: 255, b: 0 };
 
-#[derive(Parser)]
-struct Command {
-    #[command(flatten)]
-    args: SimArgs,
-}
-
 fn example(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../config/examples")
@@ -62,27 +57,14 @@ fn example(name: &str) -> PathBuf {
 /// reported pose is not the truth).
 fn write_sequence(out: &Path) {
     let config = example("minimal.toml");
-    let args = Command::parse_from([
-        "sim",
-        "head-motion",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--frames",
-        &FRAMES.to_string(),
-        "--camera",
-        "hl2-760x428",
-        "--supersample",
-        "1",
-        "--distortion",
-        "-0.12,0.05,0.001,-0.0005",
-        "--head-motion",
-        "3",
-        "--slam-jitter-mm",
-        "2",
-    ])
-    .args;
+    let mut args = SimArgs::new(ScenarioKind::HeadMotion, config).unwrap();
+    args.out = out.to_owned();
+    args.frames = FRAMES as usize;
+    args.camera = CameraPreset::Hl2Pv760x428;
+    args.supersample = 1;
+    args.distortion = Some(vec![-0.12, 0.05, 0.001, -0.0005]);
+    args.head_motion = 3.0;
+    args.slam_jitter_mm = 2.0;
     surgnav_sim::cli::run(&args).unwrap();
 }
 

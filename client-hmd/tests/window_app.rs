@@ -16,7 +16,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use clap::Parser;
+use surgnav_sim::ScenarioKind;
+use surgnav_sim::camera::CameraPreset;
 use surgnav_sim::cli::SimArgs;
 
 /// The display loop's silence cap (`surgnav_render::display::DEFAULT_SILENCE_CAP_S`).
@@ -28,12 +29,6 @@ const WAIT: Duration = Duration::from_secs(120);
 const FRAMES: usize = 20;
 /// How often the test looks for new screenshots (polling a folder, not a wait for anything).
 const POLL: Duration = Duration::from_millis(100);
-
-#[derive(Parser)]
-struct SimCommand {
-    #[command(flatten)]
-    args: SimArgs,
-}
 
 fn example(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -105,21 +100,11 @@ fn server(state: &Path) -> (Running, String) {
 
 fn write_sequence(out: &Path) {
     let config = example("minimal.toml");
-    let args = SimCommand::parse_from([
-        "sim",
-        "head-motion",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--frames",
-        &FRAMES.to_string(),
-        "--camera",
-        "hl2-760x428",
-        "--supersample",
-        "1",
-    ])
-    .args;
+    let mut args = SimArgs::new(ScenarioKind::HeadMotion, config).unwrap();
+    args.out = out.to_owned();
+    args.frames = FRAMES;
+    args.camera = CameraPreset::Hl2Pv760x428;
+    args.supersample = 1;
     surgnav_sim::cli::run(&args).unwrap();
 }
 

@@ -17,13 +17,14 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use clap::Parser;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use surgnav_config::Convention;
 use surgnav_config::mesh::load_mesh;
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::CameraFrame;
 use surgnav_core::update::{BodyUpdate, PoseQuality, TrackingState, TrackingUpdate};
+use surgnav_hmd::source::surgnav_sim::ScenarioKind;
+use surgnav_hmd::source::surgnav_sim::camera::CameraPreset;
 use surgnav_hmd::source::surgnav_sim::cli::SimArgs;
 use surgnav_sequence::records::{GroundTruthRecord, isometry_from_matrix};
 use surgnav_server::stream::{FrameError, FrameProcessor};
@@ -42,12 +43,6 @@ const SHOTS: usize = 3;
 const WAIT: Duration = Duration::from_secs(120);
 /// How often the test looks for new screenshots (polling a folder, not a wait for anything).
 const POLL: Duration = Duration::from_millis(100);
-
-#[derive(Parser)]
-struct SimCommand {
-    #[command(flatten)]
-    args: SimArgs,
-}
 
 fn example(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -99,27 +94,14 @@ fn hmd_binary() -> PathBuf {
 
 fn write_sequence(out: &Path) {
     let config = example("minimal.toml");
-    let args = SimCommand::parse_from([
-        "sim",
-        "head-motion",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--frames",
-        &FRAMES.to_string(),
-        "--camera",
-        "hl2-760x428",
-        "--supersample",
-        "1",
-        "--distortion",
-        "-0.12,0.05,0.001,-0.0005",
-        "--head-motion",
-        "3",
-        "--slam-jitter-mm",
-        "2",
-    ])
-    .args;
+    let mut args = SimArgs::new(ScenarioKind::HeadMotion, config).unwrap();
+    args.out = out.to_owned();
+    args.frames = FRAMES;
+    args.camera = CameraPreset::Hl2Pv760x428;
+    args.supersample = 1;
+    args.distortion = Some(vec![-0.12, 0.05, 0.001, -0.0005]);
+    args.head_motion = 3.0;
+    args.slam_jitter_mm = 2.0;
     surgnav_hmd::source::surgnav_sim::cli::run(&args).unwrap();
 }
 
