@@ -1,5 +1,6 @@
 //! `surgnav-hmd`: the headset app. It captures (a frame-sequence folder
-//! `--replay DIR`, proto/sequence/FORMAT.md; a V4L2 `--webcam`; or the
+//! `--replay DIR`, proto/sequence/FORMAT.md; an MCAP recording `--replay FILE.mcap`; a
+//! V4L2 `--webcam`; or the
 //! synthetic headset camera `--sim SCENARIO --config APP.toml [-- SIMULATOR
 //! OPTIONS]` with the feature `sim`), streams to the edge server, and shows
 //! the overlay at display rate:
@@ -25,7 +26,7 @@ use surgnav_hmd::runner::{
     NoObserver, StreamObserver, StreamOptions, StreamReport, stream_observed,
 };
 use surgnav_hmd::see_through::{DisplayClock, SeeThrough, SeeThroughView, TimingMode};
-use surgnav_hmd::source::{CameraSource, ReplaySource};
+use surgnav_hmd::source::{CameraSource, RecordingSource, ReplaySource};
 use surgnav_hmd::{Fingerprint, Pairing};
 use surgnav_render::display::{FrameLoop, SharedInputs};
 use surgnav_render::overlay::colours;
@@ -70,9 +71,13 @@ struct Cli {
     #[arg(long, default_value = "")]
     session: String,
     /// Camera: a frame-sequence folder (frames.jsonl and PNG frames,
-    /// proto/sequence/FORMAT.md), each frame sent with its recorded pose.
+    /// proto/sequence/FORMAT.md) or an MCAP recording (`surgnav record`, a file), each frame
+    /// sent with its recorded pose.
     #[arg(long, conflicts_with_all = ["sim", "webcam"])]
     replay: Option<PathBuf>,
+    /// Which headset of a recording with several to replay (its device id).
+    #[arg(long, requires = "replay")]
+    replay_device: Option<String>,
     /// Camera: a V4L2 webcam (e.g. /dev/video0), for bench tests without a
     /// headset. A webcam has no pose: frames go out with identity
     /// hmd_from_camera. Give its intrinsics with --intrinsics or --hfov-deg.
@@ -216,6 +221,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             "this surgnav-hmd was built without the simulated camera: build it with `cargo build -p surgnav-hmd --features sim` for --sim"
         ),
         (Some(_), None, _) => anyhow::bail!("--sim needs --config APP.toml (the simulated scene)"),
+        (_, _, Some(file)) if file.is_file() => Box::new(
+            RecordingSource::open(file, cli.replay_device.as_deref(), cli.r#loop)
+                .with_context(|| format!("opening the recording {}", file.display()))?,
+        ),
         (_, _, Some(folder)) => Box::new(
             ReplaySource::open(folder, cli.r#loop)
                 .with_context(|| format!("opening the replay {}", folder.display()))?,
@@ -239,7 +248,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )
         }
         _ => anyhow::bail!(
-            "give a camera: --replay FOLDER (frames.jsonl and PNG frames), --sim SCENARIO --config APP.toml, or --webcam /dev/videoN"
+            "give a camera: --replay FOLDER (frames.jsonl and PNG frames) or --replay FILE.mcap, --sim SCENARIO --config APP.toml, or --webcam /dev/videoN"
         ),
     };
     let uncalibrated = cli.webcam.is_some() && cli.intrinsics.is_none();

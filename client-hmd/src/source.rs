@@ -3,6 +3,8 @@
 //! - [`ReplaySource`]: a frame-sequence folder (`proto/sequence/FORMAT.md`:
 //!   `frames.jsonl` and 8-bit grey PNGs, read by `surgnav_sequence`), or
 //!   frames already in memory; loops if asked.
+//! - [`RecordingSource`]: one headset of an MCAP recording (`surgnav record`), streamed
+//!   from the file as if live; loops if asked.
 //! - [`SimSource`]: the synthetic headset camera, rendered in memory by
 //!   `surgnav_sim` on a thread of its own.
 //! - [`WebcamSource`] (Linux): a V4L2 webcam, GREY, YUYV, UYVY, NV12,
@@ -25,12 +27,14 @@ use surgnav_core::camera::Intrinsics;
 use surgnav_sequence::{RecordedFrame, SequenceError, load_gray, read_frames};
 
 pub mod convert;
+mod recording;
 #[cfg(feature = "sim")]
 mod sim;
 #[cfg(target_os = "linux")]
 pub mod webcam;
 
 pub use convert::{CaptureFormat, ConvertError};
+pub use recording::{RecordingSource, gray_pixels};
 #[cfg(feature = "sim")]
 pub use sim::{SIM_RENDER_AHEAD_FRAMES, SimSource, surgnav_sim};
 #[cfg(target_os = "linux")]

@@ -18,7 +18,7 @@ use serde_json::Value;
 use surgnav_core::update::TrackingUpdate;
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::runner::{StreamOptions, stream};
-use surgnav_hmd::source::{SimSource, surgnav_sim};
+use surgnav_hmd::source::{CameraSource, RecordingSource, SimSource, surgnav_sim};
 use surgnav_server::recording::{Recorder, RecorderConfig, RecordingFactory, application_record};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::operator::start_with_factory;
@@ -39,6 +39,9 @@ const LINGER: Duration = Duration::from_secs(3);
 /// 1 pm allows a last-digit difference in that round trip, nothing a pose could differ by.
 const TEXT_ROUND_TRIP_TOLERANCE_M: f64 = 1e-12;
 const TEXT_ROUND_TRIP_TOLERANCE: f64 = 1e-12;
+/// A body replayed from the recording lies this close to where the live server found it in
+/// the same frame: the grey images differ only by JPEG decoders' rounding.
+const REPLAY_TOLERANCE_MM: f64 = 0.1;
 
 fn application_path() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/examples/minimal.toml")
@@ -289,6 +292,69 @@ async fn an_independent_reader_decodes_every_channel_of_a_live_recording() {
             replay.comparison.to_text()
         );
     }
+
+    // Streamed again by the headset app (`surgnav-hmd --replay FILE.mcap`) to a fresh server,
+    // headset hl2-a's frames go out with their recorded poses: its bodies are found where the
+    // live server found them. (The grey pixels go as raw grey, decoded from the recorded JPEG
+    // by the headset rather than by the server, hence a tolerance instead of equality.)
+    let replayed_hub = SessionHub::new(
+        Arc::clone(&application),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        None,
+        "default",
+    );
+    let mut replayed_updates = replayed_hub.watch_tracking("").unwrap();
+    let replay_server =
+        start_with_factory(config(), replayed_hub.clone(), replayed_hub.clone()).await;
+    let mut replay_config = replay_server.headset("replayed");
+    replay_config.cameras.clear();
+    let source = RecordingSource::open(&path, Some(DEVICES[0]), false).unwrap();
+    assert_eq!(source.camera().intrinsics.width_px() as u64, WIDTH_PX);
+    let replay_report = stream(
+        &endpoint(),
+        replay_config,
+        Box::new(source),
+        StreamOptions {
+            fps: FPS,
+            encoding: Encoding::RawGray,
+            max_frames: None,
+            linger: LINGER,
+        },
+        std::future::pending::<()>(),
+    )
+    .await
+    .unwrap();
+    replay_server.stop().await;
+    let live: Vec<(String, nalgebra::Isometry3<f64>)> = sent[DEVICES[0]]
+        .iter()
+        .flat_map(|u| u.bodies.iter())
+        .filter_map(|b| Some((b.body_id.clone(), b.hmd_from_body?)))
+        .collect();
+    let mut replayed_bodies = 0;
+    while let Ok((_, update)) = replayed_updates.try_recv() {
+        for body in update.bodies {
+            let Some(pose) = body.hmd_from_body else {
+                continue;
+            };
+            let nearest_mm = live
+                .iter()
+                .filter(|(id, _)| *id == body.body_id)
+                .map(|(_, p)| (p.translation.vector - pose.translation.vector).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                nearest_mm < REPLAY_TOLERANCE_MM,
+                "{}: replayed at {pose}, {nearest_mm} mm from every live pose",
+                body.body_id
+            );
+            replayed_bodies += 1;
+        }
+    }
+    assert!(
+        replayed_bodies > 0,
+        "nothing tracked in the replay: {replay_report:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
