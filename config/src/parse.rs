@@ -1024,6 +1024,12 @@ impl Builder<'_> {
         {
             out.accept_proposals = v;
         }
+        if let Some(v) = table
+            .optional("recording_commands")
+            .and_then(|n| n.boolean(sink))
+        {
+            out.recording_commands = v;
+        }
         if let Some(ids) = table.optional("publish").and_then(|n| n.array(sink)) {
             let mut publish = Vec::new();
             for id in &ids {

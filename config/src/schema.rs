@@ -63,6 +63,10 @@ pub struct OpenIgtlink {
     /// Keep what peers send as proposals (never in force until the operator accepts).
     /// `false` by default: proposals are dropped with a log line.
     pub accept_proposals: bool,
+    /// Let peers start and stop the server's recording (PLUS's `StartRecording`,
+    /// `StopRecording`; `GetRecordingStatus`). `false` by default: an OpenIGTLink peer is not
+    /// authenticated, so only a lab that trusts its network turns this on.
+    pub recording_commands: bool,
     /// Ids of the bodies and tools published; `None`: all of them.
     pub publish: Option<Vec<String>>,
     /// Body id → frame name, replacing the default (`Reference` for the patient reference,

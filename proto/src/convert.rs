@@ -824,6 +824,7 @@ mod session {
                 nudges: 0,
                 tre_model: r.tre_model.clone(),
                 expected_fre_mm: r.expected_fre_mm.unwrap_or(f64::NAN),
+                proposed_by: r.proposed_by.clone().unwrap_or_default(),
             }
         }
     }
@@ -1228,6 +1229,7 @@ mod session {
             accepted: w.accepted,
             tre_model: w.tre_model.clone(),
             expected_fre_mm,
+            proposed_by: (!w.proposed_by.is_empty()).then(|| w.proposed_by.clone()),
         })
     }
 

@@ -628,6 +628,7 @@ fn registration_record() -> RegistrationRecord {
         accepted: false,
         tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
         expected_fre_mm: Some(0.21),
+        proposed_by: None,
     }
 }
 
@@ -740,6 +741,7 @@ fn session_results_round_trip_through_bytes() {
     round_trip::<RegistrationRecord, v1::RegistrationResult>(&RegistrationRecord {
         tre_model: String::new(),
         expected_fre_mm: None,
+        proposed_by: None,
         accepted: true,
         ..registration_record()
     });

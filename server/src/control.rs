@@ -54,10 +54,13 @@ const WATCH_QUEUE: usize = 64;
 
 /// A proposal as the operator sees it.
 fn proposal_wire(p: &Proposal) -> v1::Proposal {
-    let (decision, decided_unix_ms) = match p.decision {
-        Decision::Pending => ("pending", 0),
-        Decision::Accepted { unix_ms } => ("accepted", unix_ms),
-        Decision::Rejected { unix_ms } => ("rejected", unix_ms),
+    let (decision, decided_unix_ms, registration_id) = match &p.decision {
+        Decision::Pending => ("pending", 0, None),
+        Decision::Accepted {
+            unix_ms,
+            registration_id,
+        } => ("accepted", *unix_ms, registration_id.clone()),
+        Decision::Rejected { unix_ms } => ("rejected", *unix_ms, None),
     };
     v1::Proposal {
         proposal_id: p.proposal_id.clone(),
@@ -87,6 +90,7 @@ fn proposal_wire(p: &Proposal) -> v1::Proposal {
         }),
         decision: decision.to_owned(),
         decided_unix_ms,
+        registration_id: registration_id.unwrap_or_default(),
     }
 }
 

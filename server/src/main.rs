@@ -419,7 +419,6 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         hub.spawn_ticker(std::time::Duration::from_millis(250));
         let stop = CancellationToken::new();
         let proposals = std::sync::Arc::new(ProposalBook::new());
-        let mut igtl = start_igtl(&args, &hub, &proposals, &stop).await?;
         let mut recorder_config = args.recorder.clone();
         recorder_config.meta.application =
             Some(recording::application_record(hub.application_digest()));
@@ -428,6 +427,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             let path = recorder.start()?;
             println!("recording: {}", path.display());
         }
+        let mut igtl = start_igtl(&args, &hub, &proposals, &recorder, &stop).await?;
         // The recorder sees every frame the pipeline takes, the image tap those it publishes.
         let streaming = match &args.igtl_image {
             Some((address, device_id)) => {
@@ -494,6 +494,7 @@ async fn start_igtl(
     args: &Serve,
     hub: &SessionHub,
     proposals: &std::sync::Arc<ProposalBook>,
+    recorder: &Recorder,
     stop: &CancellationToken,
 ) -> anyhow::Result<Vec<tokio::task::JoinHandle<()>>> {
     let mut tasks = Vec::new();
@@ -502,6 +503,7 @@ async fn start_igtl(
     }
     let options = igtl::IgtlOptions {
         rate_hz: args.igtl_rate_hz,
+        recorder: Some(recorder.clone()),
         ..igtl::IgtlOptions::default()
     };
     if let Some(address) = args.igtl_listen {
@@ -580,6 +582,7 @@ async fn start_igtl_images(
         max_body_bytes: igtl::DEFAULT_MAX_BODY_BYTES,
         initial_version: 1,
         clock: hub.clock(),
+        recorder: None,
     });
     info!(
         address = %listener.local_addr()?,

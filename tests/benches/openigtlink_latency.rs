@@ -158,6 +158,7 @@ fn main() {
             // leaves out the MISSING ImageToReference of a session without a registration).
             initial_version: 2,
             clock: UnixClock::new(),
+            recorder: None,
         });
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let address = listener.local_addr().unwrap();

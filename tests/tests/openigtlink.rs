@@ -61,6 +61,7 @@ fn application() -> surgnav_config::Application {
     };
     app.openigtlink = surgnav_config::OpenIgtlink {
         accept_proposals: true,
+        recording_commands: false,
         publish: Some(vec!["pointer_80".into()]),
         body_frames: vec![("pointer_80".into(), "Stylus".into())],
         tip_frames: vec![("pointer_80".into(), "StylusTip".into())],
@@ -560,6 +561,7 @@ fn feed(min_interval: Duration, write_timeout: Duration, initial_version: u16) -
         max_body_bytes: 1 << 20,
         initial_version,
         clock: UnixClock::new(),
+        recorder: None,
     });
     Feed {
         updates,
@@ -946,9 +948,75 @@ async fn commands_get_the_published_transform_as_string_and_as_command() {
         unreachable!()
     };
     assert!(
-        reply.text.contains(r#"Status="FAIL""#) && reply.text.contains("not supported"),
+        reply.text.contains(r#"Status="FAIL""#) && reply.text.contains("recording_commands is off"),
         "{}",
         reply.text
+    );
+    feed.stop.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_peer_allowed_to_starts_and_stops_the_servers_recording() {
+    use surgnav_server::recording::{Recorder, RecorderConfig};
+    let feed = feed(Duration::ZERO, Duration::from_secs(2), 1);
+    let state = tempfile::tempdir().unwrap();
+    let mut config = RecorderConfig::new(state.path().join("recordings"));
+    config.free_space_floor_bytes = 0;
+    let recorder = Recorder::new(config, UnixClock::new());
+    let context = Arc::new(PeerContext {
+        recorder: Some(recorder.clone()),
+        ..(*feed.context).clone()
+    });
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap())
+        .await
+        .unwrap();
+    let _end = accept_one(&listener, context, feed.stop.clone()).await;
+    let mut decoder = Decoder::default();
+    let mut ask = async |uid: u32, name: &str| -> String {
+        let text = format!(r#"<Command Name="{name}"/>"#);
+        let legacy = Message::new(
+            format!("CMD_{uid}"),
+            Content::String(surgnav_igtl::Text::utf8(text)),
+        );
+        client.write_all(&legacy.encode().unwrap()).await.unwrap();
+        let ack = read_until(&mut client, &mut decoder, |m| {
+            m.device_name == format!("ACK_{uid}")
+        })
+        .await;
+        let Content::String(reply) = ack.content else {
+            panic!("{ack:?}")
+        };
+        reply.text
+    };
+
+    let started = ask(1, "StartRecording").await;
+    assert!(started.contains(r#"Status="SUCCESS""#), "{started}");
+    assert!(recorder.is_recording());
+    let path = recorder.status().path.unwrap();
+    assert!(started.contains(&path.display().to_string()), "{started}");
+    let again = ask(2, "StartRecording").await;
+    assert!(
+        again.contains(r#"Status="FAIL""#),
+        "a second start: {again}"
+    );
+    let status = ask(3, "GetRecordingStatus").await;
+    assert!(
+        status.contains(r#"Status="SUCCESS" Message="recording "#),
+        "{status}"
+    );
+    let stopped = ask(4, "StopRecording").await;
+    assert!(
+        stopped.contains(r#"Status="SUCCESS" Message="not recording; last "#),
+        "{stopped}"
+    );
+    assert!(!recorder.is_recording());
+    // The file is finished: it has its summary.
+    assert!(surgnav_server::track::recorded_devices(&path).is_ok());
+    let not_recording = ask(5, "StopRecording").await;
+    assert!(
+        not_recording.contains(r#"Status="FAIL""#),
+        "{not_recording}"
     );
     feed.stop.cancel();
 }
@@ -986,6 +1054,7 @@ async fn the_chosen_headsets_camera_frames_reach_pyigtl_and_our_decoder_as_image
         max_body_bytes: 1 << 20,
         initial_version: 1,
         clock: UnixClock::new(),
+        recorder: None,
     });
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
@@ -1101,4 +1170,66 @@ async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rig
         "a refused proposal does not close the connection"
     );
     feed.stop.cancel();
+
+    // The operator accepts it: it becomes the session's pending registration, named for
+    // the peer, and goes in force only when the operator accepts that too.
+    let hub = SessionHub::new(
+        Arc::new(application()),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        None,
+        "default",
+    );
+    let decided = book
+        .decide(&hub, "default", &proposal.proposal_id, true, 7)
+        .unwrap();
+    let surgnav_server::session::proposals::Decision::Accepted {
+        registration_id: Some(registration_id),
+        ..
+    } = &decided.decision
+    else {
+        panic!("no registration made of it: {decided:?}")
+    };
+    let snapshot = hub.snapshot("default").unwrap();
+    let pending = snapshot.pending.expect("no pending registration");
+    assert_eq!(&pending.registration_id, registration_id);
+    assert!(
+        pending
+            .proposed_by
+            .as_deref()
+            .is_some_and(|p| p.contains("ImageToReference")),
+        "{pending:?}"
+    );
+    assert!(
+        snapshot.record.registration.is_none(),
+        "in force before the operator accepted it"
+    );
+    hub.accept_registration("default", registration_id).unwrap();
+    let in_force = hub
+        .snapshot("default")
+        .unwrap()
+        .record
+        .registration
+        .unwrap();
+    let pose =
+        surgnav_core::geometry::rigid_from_row_major(&in_force.reference_from_image).unwrap();
+    close(&pose.to_homogeneous(), &expected.to_homogeneous()).unwrap();
+    let audit: Vec<String> = hub
+        .audit("default")
+        .unwrap()
+        .into_iter()
+        .map(|e| e.action)
+        .collect();
+    assert!(
+        audit
+            .iter()
+            .any(|a| a.contains(&format!("now pending as registration {registration_id}"))),
+        "{audit:?}"
+    );
+    assert!(
+        book.decide(&hub, "default", &proposal.proposal_id, false, 8)
+            .is_err(),
+        "decided twice"
+    );
 }

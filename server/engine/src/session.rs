@@ -1352,6 +1352,77 @@ impl NavigationSession {
             accepted: false,
             tre_model: result.tre_model.name().to_owned(),
             expected_fre_mm: result.expected_fre_mm,
+            proposed_by: None,
+        };
+        self.next_id += 1;
+        self.pending = Some(record.clone());
+        Ok(record)
+    }
+
+    /// Makes a registration computed elsewhere (a planning peer's, `proposed_by` says whose)
+    /// the pending one, as if computed here, for the operator to accept or reject like any
+    /// other: nothing is in force until then. It is measured against what was captured
+    /// here: the residual at each captured registration landmark (outliers flagged by the
+    /// paired-point rule: over `outlier_factor` times the median and the floor), `fre_mm`
+    /// their RMS, 0 with no capture. It predicts no TRE (the peer's error model is unknown):
+    /// a verification at a held-out landmark measures it. Captures from a tip no longer in
+    /// force are left out. Refused when the pose is not rigid.
+    pub fn adopt_registration(
+        &mut self,
+        reference_from_image: &Isometry3<f64>,
+        proposed_by: &str,
+    ) -> Result<RegistrationRecord, SessionError> {
+        self.in_force()?;
+        let reference_body = self.patient_reference()?;
+        let row_major = pose_to_row_major(reference_from_image);
+        surgnav_core::geometry::rigid_from_row_major(&row_major).map_err(|e| {
+            SessionError::Refused {
+                what: "registration",
+                reason: format!("the registration proposed by {proposed_by}: {e}"),
+            }
+        })?;
+        let stale = self.stale_landmarks();
+        let mut points = Vec::new();
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if !landmark.register || stale.contains(&capture.landmark_id) {
+                continue;
+            }
+            points.push(PointResidualRecord {
+                landmark_id: capture.landmark_id.clone(),
+                residual_mm: (reference_from_image * landmark.position_mm - capture.position())
+                    .norm(),
+                leave_one_out_error_mm: None,
+                outlier: false,
+            });
+        }
+        let mut residuals: Vec<f64> = points.iter().map(|p| p.residual_mm).collect();
+        residuals.sort_by(f64::total_cmp);
+        let median_mm = residuals.get(residuals.len() / 2).copied().unwrap_or(0.0);
+        let outlier_above_mm = (self.config.registration.outlier_factor * median_mm)
+            .max(self.config.registration.min_outlier_error_mm);
+        for point in &mut points {
+            point.outlier = point.residual_mm > outlier_above_mm;
+        }
+        let fre_mm = if points.is_empty() {
+            0.0
+        } else {
+            (residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64).sqrt()
+        };
+        let record = RegistrationRecord {
+            registration_id: format!("reg-{}", self.next_id),
+            reference_body,
+            reference_from_image: row_major,
+            fre_mm,
+            points,
+            estimated_fle_mm: 0.0,
+            targets: Vec::new(),
+            accepted: false,
+            tre_model: String::new(),
+            expected_fre_mm: None,
+            proposed_by: Some(proposed_by.to_owned()),
         };
         self.next_id += 1;
         self.pending = Some(record.clone());

@@ -1345,3 +1345,67 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
     assert!(s.stale_landmarks().is_empty());
     s.compute_registration().unwrap();
 }
+
+#[test]
+fn an_adopted_registration_is_measured_at_the_captures_and_in_force_only_once_accepted() {
+    let mut s = session();
+    let patient = patient();
+    let mut t = 0;
+    for landmark in REGISTERED {
+        // One capture touched 6 mm off: an outlier against a good registration.
+        let offset = if landmark == "inion" {
+            Vector3::new(0.0, 6.0, 0.0)
+        } else {
+            Vector3::zeros()
+        };
+        assert_eq!(
+            capture(&mut s, &patient, landmark, t, offset).phase,
+            StepPhase::Accepted
+        );
+        t += S;
+    }
+    // The peer's registration: the truth, shifted by 1 mm along x of the image.
+    let proposed = patient.reference_from_image * Isometry3::translation(1.0, 0.0, 0.0);
+    let adopted = s
+        .adopt_registration(&proposed, "openigtlink 127.0.0.1:5 (ImageToReference)")
+        .unwrap();
+    assert_eq!(
+        adopted.proposed_by.as_deref(),
+        Some("openigtlink 127.0.0.1:5 (ImageToReference)")
+    );
+    assert!(
+        !adopted.accepted && adopted.targets.is_empty(),
+        "{adopted:?}"
+    );
+    assert_eq!(adopted.points.len(), REGISTERED.len());
+    for point in &adopted.points {
+        if point.landmark_id == "inion" {
+            assert!(point.outlier && point.residual_mm > 5.0, "{point:?}");
+        } else {
+            assert!(
+                !point.outlier && (point.residual_mm - 1.0).abs() < 1e-3,
+                "{point:?}"
+            );
+        }
+    }
+    let rms = (adopted
+        .points
+        .iter()
+        .map(|p| p.residual_mm.powi(2))
+        .sum::<f64>()
+        / adopted.points.len() as f64)
+        .sqrt();
+    assert!((adopted.fre_mm - rms).abs() < 1e-12);
+    // Pending like a computed one: nothing shown until the operator accepts it.
+    assert!(s.navigation().registration.is_none());
+    assert_eq!(s.pending_registration(), Some(&adopted));
+    s.accept_registration(&adopted.registration_id, ACCEPTED_MS)
+        .unwrap();
+    let (_, in_force) = s.navigation().registration.unwrap();
+    assert!((in_force.translation.vector - proposed.translation.vector).norm() < EXACT_MM);
+    // A pose that is not a number is refused, and what is in force stays.
+    let mut broken = proposed;
+    broken.translation.vector.x = f64::NAN;
+    assert!(s.adopt_registration(&broken, "peer").is_err());
+    assert!(s.navigation().registration.is_some());
+}

@@ -712,6 +712,8 @@ pub struct RegistrationReport {
     pub tre_model: String,
     /// The FRE the first-order model expects (absent with Fitzpatrick–West–Maurer).
     pub expected_fre_mm: Option<f64>,
+    /// Who computed it when not the server (a planning peer's registration, adopted).
+    pub proposed_by: Option<String>,
     pub nudges: u32,
     pub points: Vec<PointEntry>,
     pub targets: Vec<TargetEntry>,
@@ -764,6 +766,7 @@ impl RegistrationReport {
                 r.tre_model.clone()
             },
             expected_fre_mm: r.expected_fre_mm,
+            proposed_by: r.proposed_by.clone(),
             nudges,
             points: r
                 .points
@@ -808,7 +811,17 @@ impl RegistrationReport {
             self.points.len(),
             self.estimated_fle_mm,
         );
-        let _ = writeln!(out, "  TRE predicted by  {}", self.tre_model);
+        match &self.proposed_by {
+            Some(peer) => {
+                let _ = writeln!(
+                    out,
+                    "  computed by       {peer} (residuals at the landmarks captured here; no TRE prediction)"
+                );
+            }
+            None => {
+                let _ = writeln!(out, "  TRE predicted by  {}", self.tre_model);
+            }
+        }
         if let Some(expected) = self.expected_fre_mm {
             let _ = writeln!(out, "  expected FRE      {expected:.3} mm");
         }
@@ -1296,6 +1309,7 @@ mod tests {
             accepted: false,
             tre_model: String::new(),
             expected_fre_mm: None,
+            proposed_by: None,
         };
         let report = RegistrationReport::from(&result);
         let text = report.to_text();
@@ -1336,6 +1350,7 @@ mod tests {
         let first_order = RegistrationReport::from(&RegistrationRecord {
             tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
             expected_fre_mm: Some(0.21),
+            proposed_by: None,
             ..result.clone()
         })
         .to_text();
@@ -1524,6 +1539,8 @@ pub struct ProposalLine {
     pub received_unix_ms: u64,
     pub points: Vec<(String, [f64; 3])>,
     pub reference_from_image: Option<Vec<f64>>,
+    /// An accepted registration proposal: the pending registration it became.
+    pub registration_id: Option<String>,
 }
 
 impl From<&[crate::client::ProposalInfo]> for ProposalsReport {
@@ -1540,6 +1557,7 @@ impl From<&[crate::client::ProposalInfo]> for ProposalsReport {
                     received_unix_ms: p.received_unix_ms,
                     points: p.points.clone(),
                     reference_from_image: p.reference_from_image.clone(),
+                    registration_id: p.registration_id.clone(),
                 })
                 .collect(),
         }
@@ -1571,6 +1589,12 @@ impl ProposalsReport {
                     let cells: Vec<String> = row.iter().map(|v| format!("{v:10.4}")).collect();
                     let _ = writeln!(out, "    {}", cells.join(" "));
                 }
+            }
+            if let Some(id) = &p.registration_id {
+                let _ = writeln!(
+                    out,
+                    "    now the pending registration {id}: check its residuals (`surgnav session show`), then `surgnav registration accept {id}` or `reject {id}`"
+                );
             }
         }
         out

@@ -7,8 +7,10 @@
 //! name published, measured yet or not) and `GetTransform` (`TransformName`; the reply's
 //! `Message` holds the 16 numbers of the 4×4 matrix, row by row, as PLUS's
 //! `UpdateTransform` takes them).
-//! Any other command (PLUS's `StartRecording`, `StopRecording`, `UpdateTransform`...) is
-//! answered `FAIL` with the reason: recording and writing transforms are not served here.
+//! `StartRecording`, `StopRecording` and `GetRecordingStatus` drive the server's recorder
+//! where the application allows it ([`recording_command`] tells them apart; the peer runs
+//! them off the async threads, as they touch the disk, and answers with [`reply`]).
+//! Any other command (PLUS's `UpdateTransform`...) is answered `FAIL` with the reason.
 //! Pure: the caller gives it the current transforms.
 
 use super::table::Entry;
@@ -81,7 +83,26 @@ fn escape(value: &str) -> String {
         .replace('>', "&gt;")
 }
 
-fn reply(success: bool, message: &str) -> String {
+/// A command on the server's recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordingCommand {
+    Start,
+    Stop,
+    Status,
+}
+
+/// The recording command `text` is, if it is one.
+pub fn recording_command(text: &str) -> Option<RecordingCommand> {
+    match parse(text).ok()?.name.as_str() {
+        "StartRecording" => Some(RecordingCommand::Start),
+        "StopRecording" => Some(RecordingCommand::Stop),
+        "GetRecordingStatus" => Some(RecordingCommand::Status),
+        _ => None,
+    }
+}
+
+/// A `<CommandReply>` saying whether the command succeeded, and `message`.
+pub fn reply(success: bool, message: &str) -> String {
     format!(
         "<CommandReply Status=\"{}\" Message=\"{}\"/>",
         if success { "SUCCESS" } else { "FAIL" },
@@ -121,6 +142,13 @@ pub fn answer(text: &str, transforms: &[Entry], names: &[String]) -> String {
                 None => reply(false, &format!("no transform {name} is published")),
             }
         }
+        "StartRecording" | "StopRecording" | "GetRecordingStatus" => reply(
+            false,
+            &format!(
+                "{} is not allowed: the application's [openigtlink] recording_commands is off (or the server has no recorder)",
+                command.name
+            ),
+        ),
         other => reply(
             false,
             &format!("command {other} is not supported by surgnav"),
@@ -161,9 +189,21 @@ mod tests {
     #[test]
     fn unknown_and_malformed_commands_fail_with_the_reason() {
         assert!(
-            answer(r#"<Command Name="StartRecording"/>"#, &[], &[])
-                .contains("Status=\"FAIL\" Message=\"command StartRecording is not supported")
+            answer(r#"<Command Name="UpdateTransform"/>"#, &[], &[])
+                .contains("Status=\"FAIL\" Message=\"command UpdateTransform is not supported")
         );
+        // Served by the peer when allowed; refused with the reason here.
+        let refused = answer(r#"<Command Name="StartRecording"/>"#, &[], &[]);
+        assert!(
+            refused.contains("Status=\"FAIL\"") && refused.contains("recording_commands is off"),
+            "{refused}"
+        );
+        assert_eq!(
+            recording_command(r#"<Command Name="StopRecording" />"#),
+            Some(RecordingCommand::Stop)
+        );
+        assert_eq!(recording_command(r#"<Command Name="GetTransform"/>"#), None);
+        assert_eq!(recording_command("not xml"), None);
         assert!(answer("hello", &[], &[]).contains("not a &lt;Command&gt; element"));
         assert!(
             answer(

@@ -143,6 +143,9 @@ pub struct IgtlOptions {
     /// Header version used with a peer until it sends a higher one: 1 for accepted clients
     /// (PLUS's rule: Slicer announces v2 with its first STATUS), 2 when surgnav dials.
     pub initial_version: u16,
+    /// The server's recorder, for PLUS's `StartRecording` and `StopRecording` commands when
+    /// the application allows them (`[openigtlink] recording_commands`).
+    pub recorder: Option<crate::recording::Recorder>,
 }
 
 impl Default for IgtlOptions {
@@ -153,6 +156,7 @@ impl Default for IgtlOptions {
             write_timeout: DEFAULT_WRITE_TIMEOUT,
             max_body_bytes: DEFAULT_MAX_BODY_BYTES,
             initial_version: 1,
+            recorder: None,
         }
     }
 }
@@ -223,5 +227,9 @@ pub fn session_context(
         max_body_bytes: options.max_body_bytes,
         initial_version: options.initial_version,
         clock: hub.clock(),
+        recorder: options
+            .recorder
+            .clone()
+            .filter(|_| hub.application().openigtlink.recording_commands),
     }))
 }

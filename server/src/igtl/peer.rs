@@ -51,6 +51,8 @@ pub struct PeerContext {
     /// Header version used until the peer sends a higher one.
     pub initial_version: u16,
     pub clock: UnixClock,
+    /// The server's recorder, when peers may start and stop it.
+    pub recorder: Option<crate::recording::Recorder>,
 }
 
 /// Why a connection ended.
@@ -99,7 +101,11 @@ pub async fn run_peer(
                 match decoder.next_message() {
                     Ok(Some(message)) => {
                         version.fetch_max(message.version, Ordering::Relaxed);
-                        for reply in handle(&context, &label, &streaming, message) {
+                        let replies_to = match recording(&context, &label, message).await {
+                            Ok(replies) => replies,
+                            Err(message) => handle(&context, &label, &streaming, message),
+                        };
+                        for reply in replies_to {
                             if replies.try_send(reply).is_err() {
                                 return PeerEnd::Overflow;
                             }
@@ -185,6 +191,88 @@ fn status(device_name: &str, code: u16, message: String) -> Message {
             error_name: String::new(),
             message,
         }),
+    )
+}
+
+/// Runs a recording command (a `CMD_<uid>` STRING or a COMMAND) on the server's recorder when
+/// peers may, off the async threads (starting and stopping a recording touch the disk), and
+/// returns its reply; any other message comes back for [`handle`].
+async fn recording(
+    context: &PeerContext,
+    label: &str,
+    message: Message,
+) -> Result<Vec<Message>, Message> {
+    let Some(recorder) = &context.recorder else {
+        return Err(message);
+    };
+    let text = match &message.content {
+        Content::String(text) if message.device_name.starts_with("CMD_") => &text.text,
+        Content::Command(command) => &command.text,
+        _ => return Err(message),
+    };
+    let Some(command) = commands::recording_command(text) else {
+        return Err(message);
+    };
+    let recorder = recorder.clone();
+    let outcome = tokio::task::spawn_blocking(move || match command {
+        commands::RecordingCommand::Start => recorder
+            .start()
+            .map(|path| format!("recording to {}", path.display()))
+            .map_err(|e| e.to_string()),
+        commands::RecordingCommand::Stop => recorder
+            .stop()
+            .map(|status| recording_summary(&status))
+            .map_err(|e| e.to_string()),
+        commands::RecordingCommand::Status => Ok(recording_summary(&recorder.status())),
+    })
+    .await
+    .unwrap_or_else(|e| Err(format!("the recording command did not finish: {e}")));
+    let answer = match &outcome {
+        Ok(message) => commands::reply(true, message),
+        Err(problem) => commands::reply(false, problem),
+    };
+    warn!(
+        peer = label,
+        ?command,
+        "recording command from an OpenIGTLink peer: {answer}"
+    );
+    let device = message.device_name.clone();
+    Ok(match message.content {
+        Content::Command(command) => vec![Message::new(
+            device,
+            Content::CommandReply(Command {
+                command_id: command.command_id,
+                name: command.name,
+                encoding: ENCODING_UTF8,
+                text: answer,
+            }),
+        )],
+        _ => {
+            let uid = device.strip_prefix("CMD_").unwrap_or_default();
+            vec![Message::new(
+                format!("ACK_{uid}"),
+                Content::String(Text::utf8(answer)),
+            )]
+        }
+    })
+}
+
+/// The recorder's state in one line, for a command's reply.
+fn recording_summary(status: &crate::recording::RecorderStatus) -> String {
+    let path = status
+        .path
+        .as_ref()
+        .map_or_else(|| "no file".to_owned(), |p| p.display().to_string());
+    format!(
+        "{} {path}: {} frames, {} updates, {} records dropped",
+        if status.recording {
+            "recording"
+        } else {
+            "not recording; last"
+        },
+        status.frames,
+        status.updates,
+        status.records_dropped
     )
 }
 

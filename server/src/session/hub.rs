@@ -824,6 +824,20 @@ impl SessionHub {
         })
     }
 
+    /// Makes a registration computed by a planning peer the session's pending one (see
+    /// `NavigationSession::adopt_registration`); the operator accepts or rejects it as usual.
+    pub fn adopt_registration(
+        &self,
+        session_id: &str,
+        reference_from_image: &nalgebra::Isometry3<f64>,
+        proposed_by: &str,
+    ) -> Result<RegistrationRecord, SessionError> {
+        let action = format!("adopt the registration proposed by {proposed_by} as pending");
+        self.change(session_id, action, |s| {
+            s.adopt_registration(reference_from_image, proposed_by)
+        })
+    }
+
     pub fn reject_registration(
         &self,
         session_id: &str,

@@ -2,7 +2,10 @@
 //! POINT list (planned entry and target points, landmarks) or a registration computed
 //! there, kept here for the operator to accept or reject. A proposal is never in force by
 //! itself: it is a record until an operator decides, and the decision is audited in the
-//! session's trail as the operator's.
+//! session's trail as the operator's. Accepting a proposed registration makes it the
+//! session's pending registration (residuals at the landmarks captured here), which the
+//! operator then puts in force, or rejects, as one computed here: the same checks, the same
+//! audit. Accepting a point list keeps it as the operator's decision on record.
 
 use std::sync::{Mutex, PoisonError};
 
@@ -37,8 +40,14 @@ pub enum ProposalContent {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Decision {
     Pending,
-    Accepted { unix_ms: u64 },
-    Rejected { unix_ms: u64 },
+    Accepted {
+        unix_ms: u64,
+        /// A proposed registration: the pending registration it became.
+        registration_id: Option<String>,
+    },
+    Rejected {
+        unix_ms: u64,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -200,14 +209,37 @@ impl ProposalBook {
                 });
             }
         }
+        // A registration is adopted first: if the session refuses it (held, no reference, not
+        // rigid), the proposal stays pending and nothing is audited as decided.
+        let registration_id = match (&proposal.content, accept) {
+            (
+                ProposalContent::Registration {
+                    reference_from_image,
+                },
+                true,
+            ) => {
+                let proposed_by = format!("{} ({})", proposal.source, proposal.device_name);
+                let record =
+                    hub.adopt_registration(session_id, reference_from_image, &proposed_by)?;
+                Some(record.registration_id)
+            }
+            _ => None,
+        };
         let verb = if accept { "accept" } else { "reject" };
+        let outcome = registration_id
+            .as_ref()
+            .map(|id| format!(" (now pending as registration {id})"))
+            .unwrap_or_default();
         hub.audit_decision(
             session_id,
-            format!("{verb} {proposal_id}: {}", proposal.summary()),
+            format!("{verb} {proposal_id}: {}{outcome}", proposal.summary()),
         )?;
         let proposal = &mut book.proposals[index];
         proposal.decision = if accept {
-            Decision::Accepted { unix_ms }
+            Decision::Accepted {
+                unix_ms,
+                registration_id,
+            }
         } else {
             Decision::Rejected { unix_ms }
         };

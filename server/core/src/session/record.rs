@@ -139,6 +139,12 @@ pub struct RegistrationRecord {
     /// it means an error source the model leaves out. `None` with Fitzpatrick–West–Maurer.
     #[serde(default)]
     pub expected_fre_mm: Option<f64>,
+    /// Who computed it, when not this server: a planning peer's registration (3D Slicer over
+    /// OpenIGTLink) adopted by the operator. Its `points` are then the residuals at the
+    /// landmarks captured here, `fre_mm` their RMS (0 with no capture), and it has no
+    /// `targets`: the error model of the peer's computation is not known here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proposed_by: Option<String>,
 }
 
 impl RegistrationRecord {

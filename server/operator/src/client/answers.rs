@@ -330,6 +330,8 @@ pub struct ProposalInfo {
     pub reference_from_image: Option<Vec<f64>>,
     /// `pending`, `accepted` or `rejected`.
     pub decision: String,
+    /// An accepted registration proposal: the pending registration it became.
+    pub registration_id: Option<String>,
 }
 
 impl From<&v1::Proposal> for ProposalInfo {
@@ -360,6 +362,7 @@ impl From<&v1::Proposal> for ProposalInfo {
             points,
             reference_from_image,
             decision: w.decision.clone(),
+            registration_id: (!w.registration_id.is_empty()).then(|| w.registration_id.clone()),
         }
     }
 }
