@@ -34,6 +34,14 @@ pub enum DeviceStoreError {
     Parse { path: PathBuf, reason: String },
 }
 
+impl DeviceStoreError {
+    /// The file could not be read at all (permissions, a failing disk, a directory in its
+    /// place), as opposed to read and found not to be a device record.
+    pub fn is_io(&self) -> bool {
+        matches!(self, DeviceStoreError::Io { source, .. } if source.kind() != std::io::ErrorKind::InvalidData)
+    }
+}
+
 /// `device_id` as a file stem: see the module docs.
 pub fn file_stem(device_id: &str) -> Result<String, DeviceStoreError> {
     if device_id.is_empty() {
@@ -190,6 +198,8 @@ pub(crate) fn unix_ms_now() -> u64 {
 struct RegistryInner {
     store: Option<DeviceStore>,
     records: Mutex<BTreeMap<String, DeviceRecord>>,
+    /// What went wrong reading the records at start, one line each, for the operator.
+    startup_alarms: Vec<String>,
 }
 
 /// Every device's record, in memory and in its file; cheap to clone, shared by the stream
@@ -214,6 +224,7 @@ impl DeviceRegistry {
             inner: Arc::new(RegistryInner {
                 store: None,
                 records: Mutex::new(BTreeMap::new()),
+                startup_alarms: Vec::new(),
             }),
         }
     }
@@ -223,14 +234,17 @@ impl DeviceRegistry {
     pub fn open(state_dir: &Path) -> Self {
         let store = DeviceStore::new(state_dir);
         let (records, unreadable) = store.load_all();
+        let mut startup_alarms = Vec::new();
         for (path, e) in unreadable {
-            match store.set_aside(&path, unix_ms_now()) {
-                Ok(aside) => error!(
+            let alarm = match store.set_aside(&path, unix_ms_now()) {
+                Ok(aside) => format!(
                     "{e}: the file is kept as {} and that device starts without a record (no intrinsics, no time offset)",
                     aside.display()
                 ),
-                Err(moved) => error!("{e}; and it could not be set aside: {moved}"),
-            }
+                Err(moved) => format!("{e}; and it could not be set aside: {moved}"),
+            };
+            error!("{alarm}");
+            startup_alarms.push(alarm);
         }
         let mut map = BTreeMap::new();
         for record in records {
@@ -245,7 +259,25 @@ impl DeviceRegistry {
             inner: Arc::new(RegistryInner {
                 store: Some(store),
                 records: Mutex::new(map),
+                startup_alarms,
             }),
+        }
+    }
+
+    /// Device files that could not be read at start (each set aside): they stay alarms for
+    /// the server's lifetime, so an operator who looks later still sees them.
+    pub fn startup_alarms(&self) -> &[String] {
+        &self.inner.startup_alarms
+    }
+
+    /// Whether every device file under `state_dir` can be read from the disk (an I/O error,
+    /// not a bad record, is refused): checked before the server starts, so that a transient
+    /// error does not make it set good records aside and start without them.
+    pub fn check_readable(state_dir: &Path) -> Result<(), DeviceStoreError> {
+        let (_, unreadable) = DeviceStore::new(state_dir).load_all();
+        match unreadable.into_iter().find(|(_, e)| e.is_io()) {
+            Some((_, e)) => Err(e),
+            None => Ok(()),
         }
     }
 

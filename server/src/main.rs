@@ -407,7 +407,14 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             args.require_paired,
         )));
         // Sessions keep their calibrations and registration in the state
-        // directory; the default session resumes from its file.
+        // directory; the default session resumes from its file. A file the disk will not
+        // give back (a permission, an I/O error) stops the start here: starting empty would
+        // hide what it holds from the operator.
+        surgnav_server::session::store::SessionStore::new(&args.state_dir)
+            .check_readable(&stream_config.default_session)
+            .context("refusing to start: the session file cannot be read (nothing was changed; fix the cause and start again)")?;
+        surgnav_server::devices::DeviceRegistry::check_readable(&args.state_dir)
+            .context("refusing to start: a device file cannot be read (nothing was changed; fix the cause and start again)")?;
         let hub = SessionHub::new(
             std::sync::Arc::new(application.clone()),
             args.session,
@@ -417,6 +424,9 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             &stream_config.default_session,
         );
         hub.spawn_ticker(std::time::Duration::from_millis(250));
+        for alarm in hub.startup_alarms() {
+            eprintln!("ALARM: {alarm}");
+        }
         let stop = CancellationToken::new();
         let proposals = std::sync::Arc::new(ProposalBook::new());
         let mut recorder_config = args.recorder.clone();

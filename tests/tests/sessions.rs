@@ -402,6 +402,16 @@ async fn an_unreadable_session_file_is_set_aside_and_a_bad_load_changes_nothing(
         .filter(|n| n.contains("unreadable"))
         .collect();
     assert_eq!(aside.len(), 1, "{aside:?}");
+    // An alarm in every snapshot for the server's lifetime, naming where the file went.
+    let alarms = hub.snapshot("").unwrap().alarms;
+    assert_eq!(alarms.len(), 1, "{alarms:?}");
+    assert!(
+        alarms[0].contains("NOT restored") && alarms[0].contains(&aside[0]),
+        "{alarms:?}"
+    );
+    // A file that reads but is not a record is no reason to refuse the start.
+    std::fs::write(&path, "{ truncated").unwrap();
+    store.check_readable("default").unwrap();
 
     // A good state, then a file naming a tool this application lacks.
     store.save(&calibrated_record()).unwrap();
@@ -414,4 +424,32 @@ async fn an_unreadable_session_file_is_set_aside_and_a_bad_load_changes_nothing(
     let error = hub.load("").unwrap_err().to_string();
     assert!(error.contains("scalpel"), "{error}");
     assert_eq!(hub.snapshot("").unwrap().record.calibrations.len(), 1);
+}
+
+#[test]
+fn a_state_file_the_disk_will_not_give_back_refuses_the_start_and_is_left_in_place() {
+    // A directory where the file should be: reading it is an I/O error (as a permission or
+    // a failing disk would be; permissions do not stop root, who runs the tests in CI).
+    let dir = tempfile::tempdir().unwrap();
+    let store = SessionStore::new(dir.path());
+    let path = store.path("default").unwrap();
+    std::fs::create_dir_all(&path).unwrap();
+    let error = store.check_readable("default").unwrap_err();
+    assert!(error.is_io(), "{error:?}");
+    assert!(
+        error.to_string().contains(&path.display().to_string()),
+        "{error}"
+    );
+    assert!(path.is_dir(), "left in place");
+    // No file at all is a first start.
+    store.check_readable("other").unwrap();
+
+    let devices = dir.path().join("devices");
+    std::fs::create_dir_all(devices.join("hl2-a.json")).unwrap();
+    let error = surgnav_server::devices::DeviceRegistry::check_readable(dir.path()).unwrap_err();
+    assert!(
+        error.is_io() && error.to_string().contains("hl2-a.json"),
+        "{error}"
+    );
+    assert!(devices.join("hl2-a.json").is_dir(), "left in place");
 }

@@ -959,6 +959,8 @@ pub struct SessionReport {
     pub registration_accepted_unix_ms: Option<u64>,
     /// Captured landmarks whose tool's tip calibration has since been replaced.
     pub stale_landmarks: Vec<String>,
+    /// The server's start-up alarms (state files it could not restore).
+    pub alarms: Vec<String>,
     /// Where the session is kept on the server; absent without a state directory.
     pub file: Option<String>,
     pub calibrations: Vec<CalibrationReport>,
@@ -1014,6 +1016,7 @@ impl From<&SessionSnapshot> for SessionReport {
             restored_not_in_force: s.restored_not_in_force,
             registration_accepted_unix_ms: s.registration_accepted_unix_ms,
             stale_landmarks: s.stale_landmarks.clone(),
+            alarms: s.alarms.clone(),
             file: s.file.clone(),
             calibrations: s.calibrations.iter().map(CalibrationReport::from).collect(),
             landmarks: s.landmarks.iter().map(LandmarkReport::from).collect(),
@@ -1045,7 +1048,12 @@ impl SessionReport {
     }
 
     pub fn to_text(&self) -> String {
-        let mut out = format!(
+        let mut out = String::new();
+        for alarm in &self.alarms {
+            let _ = writeln!(out, "ALARM: {alarm}");
+        }
+        let _ = write!(
+            out,
             "session {}\n  file            {}\n",
             self.session_id,
             self.file
@@ -1201,6 +1209,7 @@ mod tests {
             restored_not_in_force: false,
             registration_accepted_unix_ms: None,
             stale_landmarks: Vec::new(),
+            alarms: Vec::new(),
         }
     }
 

@@ -168,6 +168,9 @@ struct Inner {
     sessions: Mutex<BTreeMap<String, Arc<SessionCell>>>,
     clock: UnixClock,
     devices: Devices,
+    /// Session files that could not be restored at start (each set aside), one line each:
+    /// alarms for the server's lifetime.
+    startup_alarms: Mutex<Vec<String>>,
 }
 
 /// All sessions of the server; cheap to clone.
@@ -192,6 +195,8 @@ impl std::fmt::Debug for SessionHub {
 pub struct Snapshot {
     /// Restored from its file and not in force until the operator resumes its case.
     pub held: bool,
+    /// The server's start-up alarms ([`SessionHub::startup_alarms`]).
+    pub alarms: Vec<String>,
     /// Captured landmarks whose tool's tip calibration has since been replaced.
     pub stale_landmarks: Vec<String>,
     pub record: SessionRecord,
@@ -244,6 +249,7 @@ impl SessionHub {
                     state_dir.map_or_else(DeviceRegistry::in_memory, DeviceRegistry::open),
                     device_steps,
                 ),
+                startup_alarms: Mutex::new(Vec::new()),
             }),
         };
         let cell = hub.open(default_session);
@@ -285,17 +291,35 @@ impl SessionHub {
 
     fn set_aside(&self, store: &SessionStore, session_id: &str, why: &str) {
         let unix_ms = u64::try_from(self.inner.clock.now_ns() / 1_000_000).unwrap_or(0);
-        match store.set_aside(session_id, unix_ms) {
-            Ok(aside) => error!(
-                session = session_id,
-                "{why}: the file is kept as {} and the session starts empty",
+        let alarm = match store.set_aside(session_id, unix_ms) {
+            Ok(aside) => format!(
+                "session {session_id:?} NOT restored: {why}: the file is kept as {} and the session started empty",
                 aside.display()
             ),
-            Err(e) => error!(
-                session = session_id,
-                "{why}; and it could not be set aside: {e}"
+            Err(e) => format!(
+                "session {session_id:?} NOT restored: {why}; and it could not be set aside: {e}"
             ),
-        }
+        };
+        error!(session = session_id, "{alarm}");
+        self.inner
+            .startup_alarms
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(alarm);
+    }
+
+    /// What went wrong reading the state directory at start (session and device files set
+    /// aside), oldest first: kept for the server's lifetime and shown in every session's
+    /// snapshot, so it cannot scroll away in a log.
+    pub fn startup_alarms(&self) -> Vec<String> {
+        let mut alarms = self
+            .inner
+            .startup_alarms
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone();
+        alarms.extend(self.inner.devices.registry.startup_alarms().iter().cloned());
+        alarms
     }
 
     pub fn application(&self) -> &Application {
@@ -934,6 +958,7 @@ impl SessionHub {
         let cell = self.session(session_id)?;
         let state = cell.state();
         Ok(Snapshot {
+            alarms: self.startup_alarms(),
             held: state.is_held(),
             stale_landmarks: state.stale_landmarks(),
             record: state.record().clone(),

@@ -40,6 +40,14 @@ impl From<FileError> for StoreError {
     }
 }
 
+impl StoreError {
+    /// The file could not be read at all (permissions, a failing disk, a directory in its
+    /// place), as opposed to read and found not to be a session record.
+    pub fn is_io(&self) -> bool {
+        matches!(self, StoreError::Io { source, .. } if source.kind() != std::io::ErrorKind::InvalidData)
+    }
+}
+
 impl SessionStore {
     /// Session files under `state_dir/sessions` (created on first save).
     pub fn new(state_dir: &Path) -> Self {
@@ -69,6 +77,17 @@ impl SessionStore {
         serde_json::from_str(&text)
             .map(Some)
             .map_err(|source| StoreError::Parse { path, source })
+    }
+
+    /// Whether the session's file, if there is one, can be read from the disk (an I/O error
+    /// is refused; a file that reads but is not a session record is not: it is set aside at
+    /// start, with an alarm). Checked before the server starts, so that a transient error
+    /// (a permission, a failing disk) never makes it set a good file aside and start empty.
+    pub fn check_readable(&self, session_id: &str) -> Result<(), StoreError> {
+        match self.load(session_id) {
+            Err(e) if e.is_io() => Err(e),
+            _ => Ok(()),
+        }
     }
 
     /// Moves an unreadable session file aside (`.unreadable-<unix ms>`),

@@ -128,6 +128,7 @@ pub fn session_snapshot(snapshot: &Snapshot) -> v1::SessionSnapshot {
             .unwrap_or_default(),
         restored_not_in_force: snapshot.held,
         stale_landmarks: snapshot.stale_landmarks.clone(),
+        alarms: snapshot.alarms.clone(),
         registration_accepted_unix_ms: record
             .registration
             .as_ref()

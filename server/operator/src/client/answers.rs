@@ -285,6 +285,8 @@ pub struct SessionSnapshot {
     pub registration_accepted_unix_ms: Option<u64>,
     /// Captured landmarks whose tool's tip calibration has since been replaced.
     pub stale_landmarks: Vec<String>,
+    /// The server's start-up alarms (state files it could not restore).
+    pub alarms: Vec<String>,
 }
 
 /// One entry of a session's audit trail.
@@ -401,6 +403,7 @@ impl TryFrom<&v1::SessionSnapshot> for SessionSnapshot {
             registration_accepted_unix_ms: (w.registration_accepted_unix_ms != 0)
                 .then_some(w.registration_accepted_unix_ms),
             stale_landmarks: w.stale_landmarks.clone(),
+            alarms: w.alarms.clone(),
         })
     }
 }
