@@ -125,6 +125,15 @@ impl DeviceStepStatus {
     }
 }
 
+/// Long, pure work a step hands to the server (a camera calibration over its views takes
+/// seconds): the server runs it off the async threads and outside every lock, so neither the
+/// headset's tracking nor a call on the device waits for it, and gives what it returns back
+/// to the step with [`DeviceStep::complete_work`].
+pub type StepWork = Box<dyn FnOnce() -> WorkDone + Send>;
+
+/// What a [`StepWork`] returned, for the step that handed it out (which alone knows its type).
+pub struct WorkDone(pub Box<dyn std::any::Any + Send>);
+
 /// A device step: fed with the device's frames, body poses and the passing time, decided by
 /// the operator. Every method is pure: the server holds the lock, the clock and the records.
 pub trait DeviceStep: Send + fmt::Debug {
@@ -170,4 +179,27 @@ pub trait DeviceStep: Send + fmt::Debug {
     fn accept(&mut self, now_unix_ms: u64) -> Result<Accepted, TransitionRefused>;
 
     fn status(&self, now_ns: i64) -> DeviceStepStatus;
+
+    /// Work the step waits for, taken once (see [`StepWork`]).
+    fn take_work(&mut self) -> Option<StepWork> {
+        None
+    }
+
+    /// The result of the step's work, at `now_ns`; returns whether the status changed. A
+    /// step cancelled while its work ran drops the result.
+    fn complete_work(&mut self, _done: WorkDone, _now_ns: i64) -> bool {
+        false
+    }
+
+    /// Runs the step's work, if any, here and now (for callers with no other thread: tests,
+    /// offline tools). Returns whether the status changed.
+    fn run_work_inline(&mut self, now_ns: i64) -> bool {
+        match self.take_work() {
+            Some(work) => {
+                let done = work();
+                self.complete_work(done, now_ns)
+            }
+            None => false,
+        }
+    }
 }

@@ -7,7 +7,9 @@
 //!
 //! A step ends by itself: the camera calibration as soon as the collector is ready (then it
 //! calibrates; a refusal, such as a high reprojection error from a bowed or foreign board,
-//! fails it), or at its duration with what is still missing; the time offset once its frames
+//! fails it), or at its duration with what is still missing. The calibration itself (seconds
+//! of OpenCV) is handed to the server as [`StepWork`]: the step stops collecting and stays
+//! collecting in phase until the result comes back; the time offset once its frames
 //! span the duration in the headset's own capture time (so a replayed or simulated stream
 //! finishes the same at any speed), or when no frame came for a while.
 
@@ -15,7 +17,7 @@ use std::collections::VecDeque;
 
 use crate::device_step::{
     Accepted, DeviceFrame, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus, Lifecycle,
-    TransitionRefused,
+    StepWork, TransitionRefused, WorkDone,
 };
 
 use surgnav_config::MarkerFamily;
@@ -89,7 +91,14 @@ pub struct CameraRun {
     started_ns: i64,
     ended_ns: Option<i64>,
     duration_s: f64,
+    /// The calibration over the views, handed out once collecting ended.
+    work: Option<StepWork>,
+    /// Collecting has ended and the calibration runs (or waits to be taken).
+    calibrating: bool,
 }
+
+/// What the calibration work returns.
+type CalibrationOutcome = Result<CameraCalibration, CameraCalibrationError>;
 
 impl std::fmt::Debug for CameraRun {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -129,6 +138,8 @@ impl CameraRun {
             started_ns: now_ns,
             ended_ns: None,
             duration_s,
+            work: None,
+            calibrating: false,
         })
     }
 
@@ -145,7 +156,7 @@ impl CameraRun {
     }
 
     pub fn is_collecting(&self) -> bool {
-        self.life.is_collecting()
+        self.life.is_collecting() && !self.calibrating
     }
 
     /// Offers one frame of the camera; returns whether the status changed. Frames after the
@@ -179,9 +190,19 @@ impl CameraRun {
         true
     }
 
+    /// Ends collecting and hands the calibration over the views out as work.
     fn calibrate(&mut self, now_ns: i64) {
         self.ended_ns = Some(now_ns);
-        match self.collector.calibrate() {
+        self.calibrating = true;
+        let collector = self.collector.clone();
+        self.work = Some(Box::new(move || {
+            let outcome: CalibrationOutcome = collector.calibrate();
+            WorkDone(Box::new(outcome))
+        }));
+    }
+
+    fn calibrated(&mut self, outcome: CalibrationOutcome, now_ns: i64) {
+        match outcome {
             Ok(calibration) => {
                 let record = self.record_of(&calibration, now_ns);
                 self.life.complete(record);
@@ -230,7 +251,10 @@ impl CameraRun {
     /// decided the views are enough): refused with what is missing if they are not.
     pub fn finish(&mut self, now_ns: i64) -> Result<(), TransitionRefused> {
         self.life.check_finish()?;
-        self.calibrate(now_ns);
+        // Already calibrating: the result is on its way.
+        if !self.calibrating {
+            self.calibrate(now_ns);
+        }
         Ok(())
     }
 
@@ -316,6 +340,25 @@ impl DeviceStep for CameraRun {
     }
     fn status(&self, now_ns: i64) -> DeviceStepStatus {
         DeviceStepStatus::CameraCalibration(Box::new(CameraRun::status(self, now_ns)))
+    }
+    fn is_collecting(&self) -> bool {
+        CameraRun::is_collecting(self)
+    }
+    fn take_work(&mut self) -> Option<StepWork> {
+        self.work.take()
+    }
+    fn complete_work(&mut self, done: WorkDone, now_ns: i64) -> bool {
+        let Ok(outcome) = done.0.downcast::<CalibrationOutcome>() else {
+            return false;
+        };
+        // Cancelled (or otherwise ended) while the calibration ran: the result is dropped.
+        if !(self.calibrating && self.life.is_collecting()) {
+            return false;
+        }
+        self.calibrating = false;
+        // Stamped when collecting ended, whenever the work finished.
+        self.calibrated(*outcome, self.ended_ns.unwrap_or(now_ns));
+        true
     }
 }
 
@@ -611,6 +654,8 @@ mod tests {
             let view = GrayImageView::new(f.width, f.height, f.width as usize, &f.data).unwrap();
             run.offer(i as u64, &view, i as i64 * 100_000_000);
         }
+        // The calibration is handed out as work; run it here, as the server does on a thread.
+        run.run_work_inline(0);
     }
 
     #[test]
@@ -670,6 +715,9 @@ mod tests {
         );
         assert!(!run.tick(500_000_000));
         assert!(run.tick(1_000_000_000));
+        // Collecting ended; frames are no longer looked at while the calibration runs.
+        assert!(!run.wants_images(0));
+        assert!(run.run_work_inline(1_000_000_000));
         let StepPhase::Failed(why) = run.phase() else {
             panic!("{:?}", run.phase());
         };
@@ -775,5 +823,46 @@ mod tests {
         assert_eq!(why.cause, FailureCause::NotSeen);
         assert_eq!(why.bodies, ["reference"]);
         assert!(why.detail.contains("reference not tracked"), "{why}");
+    }
+}
+
+#[cfg(test)]
+mod work_tests {
+    use super::*;
+
+    fn announced() -> Intrinsics {
+        Intrinsics::new(
+            640,
+            360,
+            [500.0, 500.0],
+            [320.0, 180.0],
+            surgnav_core::camera::Distortion::None,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_step_cancelled_while_its_calibration_runs_drops_the_result() {
+        let mut run = CameraRun::new(
+            "camera-1".to_owned(),
+            "hl2-a",
+            0,
+            DEFAULT_BOARD,
+            CollectorConfig::default(),
+            announced(),
+            60.0,
+            0,
+        )
+        .unwrap();
+        run.finish(1).unwrap();
+        // Finishing twice while it calibrates changes nothing.
+        run.finish(2).unwrap();
+        let work = run.take_work().expect("the calibration is handed out");
+        assert!(run.take_work().is_none(), "taken once");
+        run.cancel(3).unwrap();
+        let done = work();
+        assert!(!run.complete_work(done, 4));
+        assert_eq!(run.phase(), &StepPhase::Cancelled);
+        assert!(run.status(5).result.is_none());
     }
 }

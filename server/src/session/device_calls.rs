@@ -88,6 +88,7 @@ impl SessionHub {
         let value = f(step.as_mut(), now_ns)?;
         let status = step.status(now_ns);
         drop(steps);
+        cell.start_work(now_ns);
         cell.changed();
         Ok((value, status))
     }

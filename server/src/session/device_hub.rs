@@ -16,7 +16,7 @@ use surgnav_core::systematic::pose_stream::{PoseStream, TimeOffsetCompensation};
 use surgnav_core::systematic::time_offset::TimeOffsetConfig;
 use surgnav_vision::camera_calibration::{CharucoBoardConfig, CollectorConfig};
 use tokio::sync::watch;
-use tracing::info;
+use tracing::{error, info};
 
 use super::device_step::{DeviceFrame, DevicePoses, DeviceStep, DeviceStepKind, DeviceStepStatus};
 use crate::devices::DeviceRegistry;
@@ -116,6 +116,38 @@ impl DeviceCell {
 
     pub fn device_id(&self) -> &str {
         &self.device_id
+    }
+
+    /// Starts the work the device's steps handed out (a camera calibration over its views),
+    /// each on a thread of its own, outside every lock: the device's tracking and the calls on
+    /// it go on meanwhile. The result goes back to the step that is still the same one
+    /// (`step_id`); watchers hear of it.
+    pub(super) fn start_work(self: &Arc<Self>, now_ns: i64) {
+        let work: Vec<_> = lock(&self.steps)
+            .iter_mut()
+            .filter_map(|(kind, step)| Some((*kind, step.step_id().to_owned(), step.take_work()?)))
+            .collect();
+        for (kind, step_id, work) in work {
+            let cell = Arc::clone(self);
+            let spawned = std::thread::Builder::new()
+                .name(format!("{}-work", kind.name()))
+                .spawn(move || {
+                    let done = work();
+                    let changed = lock(&cell.steps)
+                        .get_mut(&kind)
+                        .filter(|step| step.step_id() == step_id)
+                        .is_some_and(|step| step.complete_work(done, now_ns));
+                    if changed {
+                        cell.changed();
+                    }
+                });
+            if let Err(e) = spawned {
+                error!(
+                    step = kind.name(),
+                    "the step's work could not start ({e}): cancel the step and start it again"
+                );
+            }
+        }
     }
 
     pub(super) fn changed(&self) {
@@ -283,6 +315,7 @@ impl Devices {
         let cells: Vec<_> = lock(&self.cells).values().cloned().collect();
         for cell in cells {
             cell.tick(now_ns);
+            cell.start_work(now_ns);
         }
     }
 

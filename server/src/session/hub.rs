@@ -1068,6 +1068,7 @@ impl FrameProcessor for SessionProcessor {
         // (tests, the offline tracker) gives it here (a repeated stamp is left out).
         self.device.frame_received(&frame);
         let intrinsics = self.device.prepare(&mut frame, announced, now_ns);
+        self.device.start_work(now_ns);
         let output = self
             .pipeline
             .process(&frame, &intrinsics)
