@@ -162,6 +162,10 @@ enum Command {
         /// Where to write the poses, one JSON line per frame and body.
         #[arg(long)]
         out: PathBuf,
+        /// Also print where the time went: per stage (file load, decode, detect, pose,
+        /// track, the pipeline's total) its p50, p90, p99, maximum and mean, ms.
+        #[arg(long)]
+        timings: bool,
     },
 }
 
@@ -200,6 +204,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             recording,
             device,
             out,
+            timings,
         } => {
             let application = surgnav_config::load(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
             let summary = match (&frames, &recording) {
@@ -227,6 +232,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     "  {body}: tracked in {tracked} of {} frames",
                     summary.frames
                 );
+            }
+            if timings {
+                print!("{}", summary.timings_table());
             }
             Ok(if summary.frames_failed == 0 {
                 ExitCode::SUCCESS

@@ -25,7 +25,7 @@ use std::path::Path;
 use anyhow::Context;
 use serde_json::{Value, json};
 use surgnav_config::Application;
-use surgnav_core::update::{TrackingState, TrackingUpdate};
+use surgnav_core::update::{StageTimings, TrackingState, TrackingUpdate};
 use surgnav_recording::schema::ChannelKind;
 use surgnav_recording::{Entry, RecordingReader};
 use surgnav_sequence::records::matrix_from_isometry;
@@ -41,6 +41,65 @@ pub struct TrackSummary {
     pub frames_failed: usize,
     /// Per configured body: frames in which it was tracked.
     pub tracked: Vec<(String, usize)>,
+    /// Each tracked frame's stage times, in order.
+    pub times: Vec<FrameTimes>,
+}
+
+/// Where one frame's time went, µs: `load` is reading and decoding its file (a folder's PNG;
+/// 0 for a recording, whose frames come decoded from the file's chunks), the rest the
+/// pipeline's own stages as it reports them in every update.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct FrameTimes {
+    pub load_us: u64,
+    pub timings: StageTimings,
+}
+
+impl TrackSummary {
+    /// The stage times as a table: per stage its median, 90th and 99th percentile, maximum
+    /// and mean over the frames, ms (nearest-rank percentiles).
+    pub fn timings_table(&self) -> String {
+        let stages: [(&str, fn(&FrameTimes) -> u64); 6] = [
+            ("load (file)", |t| t.load_us),
+            ("decode", |t| t.timings.decode_us),
+            ("detect", |t| t.timings.detect_us),
+            ("pose", |t| t.timings.pose_us),
+            ("track", |t| t.timings.track_us),
+            ("pipeline total", |t| t.timings.total_us),
+        ];
+        let mut out = format!(
+            "stage times over {} frames, ms\n  {:<16} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+            self.times.len(),
+            "stage",
+            "p50",
+            "p90",
+            "p99",
+            "max",
+            "mean"
+        );
+        if self.times.is_empty() {
+            return out;
+        }
+        for (name, of) in stages {
+            let mut values: Vec<u64> = self.times.iter().map(of).collect();
+            values.sort_unstable();
+            let rank = |q: f64| {
+                let index = ((q * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1;
+                values[index] as f64 / 1000.0
+            };
+            let mean = values.iter().sum::<u64>() as f64 / values.len() as f64 / 1000.0;
+            let _ = std::fmt::Write::write_fmt(
+                &mut out,
+                format_args!(
+                    "  {name:<16} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {mean:>8.2}\n",
+                    rank(0.5),
+                    rank(0.9),
+                    rank(0.99),
+                    rank(1.0),
+                ),
+            );
+        }
+        out
+    }
 }
 
 /// Tracks every frame of `frames_dir` and writes the JSON lines to `out`.
@@ -64,8 +123,12 @@ pub fn track(
     for recorded in &frames {
         summary.frames += 1;
         let lines = match process(&mut pipeline, recorded) {
-            Ok(output) => {
+            Ok((output, load_us)) => {
                 count_tracked(&mut summary, &output.update);
+                summary.times.push(FrameTimes {
+                    load_us,
+                    timings: output.update.timings,
+                });
                 body_lines(recorded.index as u64, recorded.timestamp_ns, &output)
             }
             Err(error) => {
@@ -88,9 +151,15 @@ pub fn track(
     Ok(summary)
 }
 
-fn process(pipeline: &mut Pipeline, recorded: &RecordedFrame) -> anyhow::Result<PipelineOutput> {
+/// The frame's output, and how long loading its file took (µs).
+fn process(
+    pipeline: &mut Pipeline,
+    recorded: &RecordedFrame,
+) -> anyhow::Result<(PipelineOutput, u64)> {
+    let started = std::time::Instant::now();
     let frame = load_camera_frame(recorded)?;
-    Ok(pipeline.process(&frame, &recorded.intrinsics)?)
+    let load_us = u64::try_from(started.elapsed().as_micros()).unwrap_or(u64::MAX);
+    Ok((pipeline.process(&frame, &recorded.intrinsics)?, load_us))
 }
 
 fn count_tracked(summary: &mut TrackSummary, update: &TrackingUpdate) {
@@ -266,6 +335,10 @@ pub fn track_recording(
                 match pipeline.process(&frame.frame, &frame.intrinsics) {
                     Ok(output) => {
                         count_tracked(&mut summary, &output.update);
+                        summary.times.push(FrameTimes {
+                            load_us: 0,
+                            timings: output.update.timings,
+                        });
                         let lines = body_lines(sequence, time_ns, &output);
                         replayed.push(
                             crate::recording::as_received(&output.update)
@@ -371,7 +444,7 @@ fn body_lines(frame: u64, timestamp_ns: i64, output: &PipelineOutput) -> Vec<Val
 mod tests {
     use super::*;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-    use surgnav_core::update::{BodyUpdate, PoseQuality, StageTimings};
+    use surgnav_core::update::{BodyUpdate, PoseQuality};
 
     fn update(bodies: Vec<(&str, Option<Isometry3<f64>>)>) -> TrackingUpdate {
         TrackingUpdate {
@@ -441,6 +514,47 @@ mod tests {
         assert!(
             text.contains("reference: state differs in 1 frames"),
             "{text}"
+        );
+    }
+
+    #[test]
+    fn the_timings_table_gives_each_stages_percentiles_over_the_frames() {
+        // Detect times 1..=100 ms: p50 50, p90 90, p99 99, max 100, mean 50.5.
+        let summary = TrackSummary {
+            times: (1..=100u64)
+                .map(|i| FrameTimes {
+                    load_us: 2_000,
+                    timings: StageTimings {
+                        detect_us: i * 1000,
+                        total_us: i * 1000 + 500,
+                        ..StageTimings::default()
+                    },
+                })
+                .collect(),
+            ..TrackSummary::default()
+        };
+        let table = summary.timings_table();
+        assert!(
+            table.starts_with("stage times over 100 frames, ms"),
+            "{table}"
+        );
+        let row = |stage: &str| -> Vec<f64> {
+            let line = table
+                .lines()
+                .find(|l| l.trim_start().starts_with(stage))
+                .unwrap();
+            line[line.find(stage).unwrap() + stage.len()..]
+                .split_whitespace()
+                .map(|v| v.parse().unwrap())
+                .collect()
+        };
+        assert_eq!(row("detect"), [50.0, 90.0, 99.0, 100.0, 50.5]);
+        assert_eq!(row("load (file)"), [2.0, 2.0, 2.0, 2.0, 2.0]);
+        assert_eq!(row("pipeline total"), [50.5, 90.5, 99.5, 100.5, 51.0]);
+        assert!(
+            TrackSummary::default()
+                .timings_table()
+                .contains("over 0 frames")
         );
     }
 }
