@@ -103,3 +103,26 @@ pub async fn start_with_factory(
         drain_limit,
     )
 }
+
+/// [`start_with_sessions`] with the TLS identity of `state_dir` (the same certificate on every
+/// start, so pinned headsets come back after a restart) on `address`; `None` when `address`
+/// cannot be bound (yet).
+pub async fn try_start_with_sessions_in(
+    config: surgnav_server::stream::StreamConfig,
+    hub: surgnav_server::session::SessionHub,
+    state_dir: &std::path::Path,
+    address: std::net::SocketAddr,
+) -> Option<crate::TestServer> {
+    let identity = ServerIdentity::load_or_create(state_dir).unwrap();
+    let endpoint =
+        surgnav_server::stream::server_endpoint(address, &identity, &config.limits).ok()?;
+    let drain_limit = crate::drain_limit(&config);
+    let server = surgnav_server::stream::StreamServer::new(config, hub.clone())
+        .with_commands(std::sync::Arc::new(hub));
+    Some(crate::run_server(
+        server,
+        endpoint,
+        surgnav_hmd::Fingerprint(identity.fingerprint().0),
+        drain_limit,
+    ))
+}
