@@ -58,7 +58,8 @@ impl TrackSummary {
     /// The stage times as a table: per stage its median, 90th and 99th percentile, maximum
     /// and mean over the frames, ms (nearest-rank percentiles).
     pub fn timings_table(&self) -> String {
-        let stages: [(&str, fn(&FrameTimes) -> u64); 6] = [
+        type Stage = (&'static str, fn(&FrameTimes) -> u64);
+        let stages: [Stage; 6] = [
             ("load (file)", |t| t.load_us),
             ("decode", |t| t.timings.decode_us),
             ("detect", |t| t.timings.detect_us),
