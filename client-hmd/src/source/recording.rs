@@ -7,8 +7,9 @@
 //! recording) plays up to its last complete chunk.
 //!
 //! Each frame goes out with its recorded `hmd_from_camera`, its pixels decoded to grey. A
-//! JPEG's size is read from its header and checked against the camera before it is decoded,
-//! so a damaged file cannot make the headset allocate more than one frame of the camera.
+//! JPEG's or PNG's size is read from its header when the frame is read and checked against
+//! the camera before it is decoded, so a damaged file cannot make the headset allocate more
+//! than one frame of the camera.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -17,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use bytes::Bytes;
 use surgnav_core::camera::Intrinsics;
-use surgnav_core::frame::{FrameImage, ImageEncoding, PixelFormat};
+use surgnav_core::frame::FrameImage;
 use surgnav_recording::{Entry, RecordedFrame, RecordingError, RecordingReader};
 
 use super::{CameraSource, CameraSpec, CapturedFrame, SourceError};
@@ -220,9 +221,8 @@ fn recording_error(path: &Path, error: RecordingError) -> SourceError {
     SourceError::Invalid(format!("{}: {error}", path.display()))
 }
 
-/// A recorded image as 8-bit grey, row-major without padding, `width_px` × `height_px`:
-/// JPEG and PNG decoded, raw grey copied without its row padding, the luma plane of NV12
-/// taken as is and colour converted with the Rec. 601 weights (what JPEG's own grey uses).
+/// A recorded image as 8-bit grey for a camera of `width_px` × `height_px`
+/// ([`surgnav_sequence::gray_pixels`], after checking the size).
 pub fn gray_pixels(image: &FrameImage, width_px: u32, height_px: u32) -> Result<Vec<u8>, String> {
     if (image.width_px(), image.height_px()) != (width_px, height_px) {
         return Err(format!(
@@ -231,86 +231,7 @@ pub fn gray_pixels(image: &FrameImage, width_px: u32, height_px: u32) -> Result<
             image.height_px()
         ));
     }
-    let (w, h) = (width_px as usize, height_px as usize);
-    match image.encoding() {
-        ImageEncoding::Jpeg => decode_jpeg(image.data(), w, h),
-        ImageEncoding::Png => {
-            let decoded =
-                image::load_from_memory_with_format(image.data(), image::ImageFormat::Png)
-                    .map_err(|e| format!("PNG does not decode: {e}"))?
-                    .into_luma8();
-            if decoded.dimensions() != (width_px, height_px) {
-                return Err(format!(
-                    "PNG is {}x{}, its header says {width_px}x{height_px}",
-                    decoded.width(),
-                    decoded.height()
-                ));
-            }
-            Ok(decoded.into_raw())
-        }
-        ImageEncoding::Raw { stride_bytes } => {
-            let bpp = image.format().bytes_per_pixel() as usize;
-            let stride = stride_bytes as usize;
-            let data = image.data();
-            let mut gray = Vec::with_capacity(w * h);
-            for row in 0..h {
-                // FrameImage::new checked that every row lies inside the data.
-                let Some(pixels) = data.get(row * stride..row * stride + w * bpp) else {
-                    return Err(format!(
-                        "row {row} lies outside the frame's {} bytes",
-                        data.len()
-                    ));
-                };
-                match image.format() {
-                    PixelFormat::Gray8 | PixelFormat::Nv12 => gray.extend_from_slice(pixels),
-                    PixelFormat::Rgb8 => {
-                        gray.extend(pixels.chunks_exact(3).map(|p| luma(p[0], p[1], p[2])))
-                    }
-                    PixelFormat::Bgr8 => {
-                        gray.extend(pixels.chunks_exact(3).map(|p| luma(p[2], p[1], p[0])))
-                    }
-                    PixelFormat::Rgba8 => {
-                        gray.extend(pixels.chunks_exact(4).map(|p| luma(p[0], p[1], p[2])))
-                    }
-                    PixelFormat::Bgra8 => {
-                        gray.extend(pixels.chunks_exact(4).map(|p| luma(p[2], p[1], p[0])))
-                    }
-                }
-            }
-            Ok(gray)
-        }
-    }
-}
-
-fn luma(r: u8, g: u8, b: u8) -> u8 {
-    let y = 0.299 * f32::from(r) + 0.587 * f32::from(g) + 0.114 * f32::from(b);
-    y.round().clamp(0.0, 255.0) as u8
-}
-
-fn decode_jpeg(data: &[u8], width: usize, height: usize) -> Result<Vec<u8>, String> {
-    let mut decompressor =
-        turbojpeg::Decompressor::new().map_err(|e| format!("JPEG decoder: {e}"))?;
-    let header = decompressor
-        .read_header(data)
-        .map_err(|e| format!("JPEG header does not decode: {e}"))?;
-    if (header.width, header.height) != (width, height) {
-        return Err(format!(
-            "JPEG is {}x{}, the frame says {width}x{height}",
-            header.width, header.height
-        ));
-    }
-    let mut gray = vec![0u8; width * height];
-    let output = turbojpeg::Image {
-        pixels: gray.as_mut_slice(),
-        width,
-        pitch: width,
-        height,
-        format: turbojpeg::PixelFormat::GRAY,
-    };
-    decompressor
-        .decompress(data, output)
-        .map_err(|e| format!("JPEG does not decode: {e}"))?;
-    Ok(gray)
+    surgnav_sequence::gray_pixels(image)
 }
 
 #[cfg(test)]
@@ -319,7 +240,7 @@ mod tests {
 
     use nalgebra::{Isometry3, Vector3};
     use surgnav_core::camera::Distortion;
-    use surgnav_core::frame::CameraFrame;
+    use surgnav_core::frame::{CameraFrame, ImageEncoding, PixelFormat};
     use surgnav_recording::{RecordingMeta, RecordingWriter, WriterOptions};
 
     use super::*;

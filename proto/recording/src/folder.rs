@@ -35,6 +35,8 @@ pub enum FolderError {
     },
     #[error("{}: {message}", path.display())]
     Image { path: PathBuf, message: String },
+    #[error("frame {sequence}: {message}")]
+    Frame { sequence: u64, message: String },
     #[error("the recording has no frames of headset {device:?} (it has: {found})")]
     NoFrames { device: String, found: String },
     #[error("{}: already exists; export writes a new folder", path.display())]
@@ -122,14 +124,16 @@ pub fn export_folder<R: Read>(source: R, device: &str, out: &Path) -> Result<usi
                     continue;
                 }
                 let frame = &recorded.frame;
-                let extension = match frame.image.encoding() {
-                    ImageEncoding::Png => "png",
-                    ImageEncoding::Jpeg => "jpg",
-                    ImageEncoding::Raw { .. } => "raw",
+                // JPEG and PNG as received (no re-encoding); raw pixels as a lossless grey PNG,
+                // the folder's format having no raw frames.
+                let (extension, bytes) = match frame.image.encoding() {
+                    ImageEncoding::Png => ("png", frame.image.data().to_vec()),
+                    ImageEncoding::Jpeg => ("jpg", frame.image.data().to_vec()),
+                    ImageEncoding::Raw { .. } => ("png", grey_png(&frame.image, frame.sequence)?),
                 };
                 let file = format!("frames/{:06}.{extension}", frame.sequence);
                 let path = out.join(&file);
-                fs::write(&path, frame.image.data()).map_err(io(&path))?;
+                fs::write(&path, bytes).map_err(io(&path))?;
                 let (intrinsics, distortion) = intrinsics_records(&recorded.intrinsics);
                 let record = FrameRecord {
                     index: frame.sequence as usize,
@@ -179,4 +183,20 @@ pub fn export_folder<R: Read>(source: R, device: &str, out: &Path) -> Result<usi
         Some(e) => Err(e.into()),
         None => Ok(count),
     }
+}
+
+/// A raw frame as an 8-bit grey PNG.
+fn grey_png(
+    image: &surgnav_core::frame::FrameImage,
+    sequence: u64,
+) -> Result<Vec<u8>, FolderError> {
+    let invalid = |message: String| FolderError::Frame { sequence, message };
+    let gray = surgnav_sequence::gray_pixels(image).map_err(invalid)?;
+    let buffer = image::GrayImage::from_raw(image.width_px(), image.height_px(), gray)
+        .ok_or_else(|| invalid("the grey pixels do not fill the frame".to_owned()))?;
+    let mut png = Vec::new();
+    buffer
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| invalid(format!("PNG encoding: {e}")))?;
+    Ok(png)
 }

@@ -627,3 +627,69 @@ fn a_folder_goes_through_a_recording_and_back_with_identical_images() {
         "{error:?}"
     );
 }
+
+#[test]
+fn a_live_recordings_jpeg_and_raw_frames_export_to_a_folder_that_reads_back() {
+    // What headsets send: JPEG frames (kept as they came, `.jpg`) and raw grey ones (written
+    // as lossless PNG, the folder having no raw frames).
+    let tmp = tempfile::tempdir().unwrap();
+    let (w, h) = (64u32, 48u32);
+    let k = intrinsics(w, h);
+    let mut writer =
+        RecordingWriter::new(Cursor::new(Vec::new()), &meta(), WriterOptions::default()).unwrap();
+    let sent_jpeg = jpeg(w as u16, h as u16);
+    writer
+        .camera_frame(
+            "Hmd1",
+            &frame(0, sent_jpeg.clone(), ImageEncoding::Jpeg, w, h),
+            &k,
+        )
+        .unwrap();
+    // Raw grey with 3 bytes of padding per row.
+    let stride = w + 3;
+    let padded: Vec<u8> = (0..stride * h)
+        .map(|i| {
+            if i % stride < w {
+                (i % 200) as u8
+            } else {
+                0xEE
+            }
+        })
+        .collect();
+    writer
+        .camera_frame(
+            "Hmd1",
+            &frame(
+                1,
+                padded.clone(),
+                ImageEncoding::Raw {
+                    stride_bytes: stride,
+                },
+                w,
+                h,
+            ),
+            &k,
+        )
+        .unwrap();
+    let bytes = writer.finish().unwrap().0.into_inner();
+    let back = tmp.path().join("back");
+    assert_eq!(export_folder(bytes.as_slice(), "Hmd1", &back).unwrap(), 2);
+    assert_eq!(
+        std::fs::read(back.join("frames/000100.jpg")).unwrap(),
+        sent_jpeg
+    );
+    let frames = surgnav_sequence::read_frames(&back).unwrap();
+    assert_eq!(frames.len(), 2);
+    let (_, _, from_jpeg) = surgnav_sequence::load_gray(&frames[0]).unwrap();
+    let decoded = image::load_from_memory(&sent_jpeg)
+        .unwrap()
+        .into_luma8()
+        .into_raw();
+    assert_eq!(from_jpeg, decoded);
+    let (_, _, from_raw) = surgnav_sequence::load_gray(&frames[1]).unwrap();
+    let unpadded: Vec<u8> = padded
+        .chunks(stride as usize)
+        .flat_map(|row| row[..w as usize].to_vec())
+        .collect();
+    assert_eq!(from_raw, unpadded, "raw pixels are kept exactly");
+}

@@ -7,7 +7,9 @@
 //! A file format, not the simulator: the thin headset client replays sequences with this crate
 //! alone, without linking the simulator's renderer or OpenCV.
 
+pub mod gray;
 pub mod read;
 pub mod records;
 
+pub use gray::gray_pixels;
 pub use read::{RecordedFrame, SequenceError, load_camera_frame, load_gray, read_frames};
