@@ -1228,6 +1228,8 @@ mod session {
             accepted: w.accepted,
             tre_model: w.tre_model.clone(),
             expected_fre_mm,
+            // Not on the wire yet: a surface fit's figures are read from the session record.
+            surface: None,
         })
     }
 

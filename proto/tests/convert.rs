@@ -628,6 +628,7 @@ fn registration_record() -> RegistrationRecord {
         accepted: false,
         tre_model: "Danilchenko-Fitzpatrick 2011 (first order)".into(),
         expected_fre_mm: Some(0.21),
+        surface: None,
     }
 }
 

@@ -38,14 +38,15 @@ use surgnav_core::registration::fle_model::{
 use surgnav_core::registration::paired_point::{
     RegistrationConfig, register_paired_points, register_paired_points_with_fle,
 };
+use surgnav_core::registration::surface::{SurfaceConfig, SurfaceMesh, register_surface};
 
 use crate::lifecycle::Lifecycle;
 use crate::tip::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaseRecord, FailureCause, LandmarkRecord, Method, Nudge,
     Outcome, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord,
-    StepFailure, StepKind, StepStatus, TargetRecord, VerificationRecord, pose_to_row_major,
-    vector_to_array,
+    StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord,
+    TraceRefusals, VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
 /// A unit shaft direction (tool body frame).
@@ -73,6 +74,43 @@ pub struct SessionConfig {
     pub intrinsics_uncertainty: IntrinsicsUncertainty,
     /// A restored registration older than this is not resumed, s (`None`: no limit).
     pub registration_expiry_s: Option<f64>,
+    /// What a skin trace takes as a point.
+    pub trace: TraceConfig,
+    /// The surface match's thresholds.
+    pub surface: SurfaceConfig,
+}
+
+/// The gates a skin trace puts on each frame (see [`StepKind::Trace`]). No stillness is asked:
+/// the tip glides, and each frame's tip position is a point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceConfig {
+    /// A point closer than this to the last one taken is skipped (mm). Default 2 mm: spreads
+    /// the points over the skin instead of piling them where the tip lingers.
+    pub min_spacing_mm: f64,
+    /// A frame whose tip moved faster than this since the previous frame is skipped (mm/s).
+    /// Default 250 mm/s: a hand tracing skin moves 20–100 mm/s; faster is a jump, a lift or a
+    /// blurred frame, and the tool and reference are then seen at a time-skewed pose.
+    pub max_speed_mm_s: f64,
+    /// A frame whose tip position uncertainty (RMS from the two poses' covariances, when the
+    /// frame carries them) exceeds this is skipped (mm). Default 1.0 mm: a grazing or distant
+    /// view of either marker.
+    pub max_tip_sigma_mm: f64,
+    /// Fewest points a trace must take to succeed. Default 30 (the surface match's minimum).
+    pub min_points: usize,
+    /// A trace ends after this long unless finished earlier (s). Default 60 s.
+    pub default_duration_s: f64,
+}
+
+impl Default for TraceConfig {
+    fn default() -> Self {
+        Self {
+            min_spacing_mm: 2.0,
+            max_speed_mm_s: 250.0,
+            max_tip_sigma_mm: 1.0,
+            min_points: 30,
+            default_duration_s: 60.0,
+        }
+    }
 }
 
 /// A registration kept a day is not resumed by default: register again.
@@ -112,6 +150,8 @@ impl Default for SessionConfig {
             registration: RegistrationConfig::default(),
             intrinsics_uncertainty: IntrinsicsUncertainty::default(),
             registration_expiry_s: Some(DEFAULT_REGISTRATION_EXPIRY_S),
+            trace: TraceConfig::default(),
+            surface: SurfaceConfig::default(),
         }
     }
 }
@@ -162,6 +202,53 @@ pub struct Navigation {
 enum Collection {
     Tool(ToolSamples),
     Tip(TipSamples),
+    Trace(TraceSamples),
+}
+
+/// A skin trace's points: the tip in the patient reference's frame, one per frame that passed
+/// the gates of [`TraceConfig`].
+#[derive(Debug, Clone)]
+struct TraceSamples {
+    reference_body: String,
+    tip_in_tool_mm: Point3<f64>,
+    tip_calibration_id: Option<String>,
+    points_mm: Vec<Point3<f64>>,
+    /// The previous frame's tip and capture time (for the speed gate), taken or not.
+    previous: Option<(Point3<f64>, i64)>,
+    refused: TraceRefusals,
+}
+
+impl TraceSamples {
+    /// Takes the frame's tip as a point when it passes the gates; counts the reason otherwise.
+    fn offer(
+        &mut self,
+        tip_mm: Point3<f64>,
+        capture_time_ns: i64,
+        tip_sigma_mm: Option<f64>,
+        config: &TraceConfig,
+    ) {
+        let previous = self.previous.replace((tip_mm, capture_time_ns));
+        if let Some((before, t_ns)) = previous {
+            let dt_s = capture_time_ns.saturating_sub(t_ns) as f64 * 1e-9;
+            if dt_s > 0.0 && (tip_mm - before).norm() / dt_s > config.max_speed_mm_s {
+                self.refused.too_fast += 1;
+                return;
+            }
+        }
+        if tip_sigma_mm.is_some_and(|s| s.is_nan() || s > config.max_tip_sigma_mm) {
+            self.refused.uncertain += 1;
+            return;
+        }
+        if self
+            .points_mm
+            .last()
+            .is_some_and(|last| (tip_mm - last).norm() < config.min_spacing_mm)
+        {
+            self.refused.too_close += 1;
+            return;
+        }
+        self.points_mm.push(tip_mm);
+    }
 }
 
 /// A tool calibration's samples, one variant per method.
@@ -226,6 +313,7 @@ impl Collection {
                 ToolSamples::Calibrator { pairs, .. } | ToolSamples::MarkerToMarker { pairs, .. },
             ) => pairs.len(),
             Collection::Tip(tip) => tip.tip_in_reference_mm.len(),
+            Collection::Trace(trace) => trace.points_mm.len(),
         }
     }
 
@@ -244,6 +332,10 @@ impl Collection {
                 },
             )
             | Collection::Tip(TipSamples {
+                reference_body: body,
+                ..
+            })
+            | Collection::Trace(TraceSamples {
                 reference_body: body,
                 ..
             }) => Some(body),
@@ -707,6 +799,22 @@ impl NavigationSession {
                 let prefix = if verification { "ver" } else { "cap" };
                 (capture.landmark_s, collection, prefix)
             }
+            StepKind::Trace { .. } => {
+                let (tip, _) =
+                    self.tip_and_shaft(&tool_id)
+                        .ok_or_else(|| SessionError::NotCalibrated {
+                            tool_id: tool_id.clone(),
+                        })?;
+                let collection = Collection::Trace(TraceSamples {
+                    reference_body: self.patient_reference()?,
+                    tip_in_tool_mm: Point3::from(tip),
+                    tip_calibration_id: self.calibration_id(&tool_id),
+                    points_mm: Vec::new(),
+                    previous: None,
+                    refused: TraceRefusals::default(),
+                });
+                (self.config.trace.default_duration_s, collection, "trace")
+            }
         };
         let step_id = format!("{prefix}-{}", self.next_id);
         self.next_id += 1;
@@ -889,6 +997,7 @@ impl NavigationSession {
         let mut finished = Vec::new();
         let mut changed = false;
         let application = &self.application;
+        let trace_config = self.config.trace;
         for (id, step) in &mut self.steps {
             if !step.life.is_collecting() {
                 continue;
@@ -953,6 +1062,20 @@ impl NavigationSession {
                             tip_in_tool_mm,
                         ));
                     }
+                }
+                (Collection::Trace(trace), Some(hmd_from_reference)) => {
+                    let tip = hmd_from_reference.inverse() * (hmd_from_tool * trace.tip_in_tool_mm);
+                    let sigma_mm = observation.camera.as_ref().and_then(|camera| {
+                        tip_frame_uncertainty(
+                            application,
+                            camera,
+                            &step.tool_body,
+                            &trace.reference_body,
+                            &trace.tip_in_tool_mm,
+                        )
+                        .map(|u| u.covariance_mm2.trace().max(0.0).sqrt())
+                    });
+                    trace.offer(tip, observation.capture_time_ns, sigma_mm, &trace_config);
                 }
                 // A step with a second body found it above.
                 (_, None) => continue,
@@ -1082,6 +1205,36 @@ impl NavigationSession {
                         }))
                     })
             }
+            Collection::Trace(trace) => {
+                let min_points = self.config.trace.min_points;
+                if trace.points_mm.len() < min_points {
+                    let r = trace.refused;
+                    Err(StepFailure::new(
+                        FailureCause::Incomplete,
+                        format!(
+                            "{} points traced, {min_points} required (frames skipped: {} too close to the last point, {} too fast, {} too uncertain); glide the tip over more of the skin",
+                            trace.points_mm.len(),
+                            r.too_close,
+                            r.too_fast,
+                            r.uncertain
+                        ),
+                    ))
+                } else {
+                    Ok(Outcome::Trace(TraceRecord {
+                        trace_id: step_id.to_owned(),
+                        tool_id: tool_id.to_owned(),
+                        device_id: device_id.clone(),
+                        points_in_reference_mm: trace
+                            .points_mm
+                            .iter()
+                            .map(|p| vector_to_array(&p.coords))
+                            .collect(),
+                        refused: trace.refused,
+                        tip_calibration_id: trace.tip_calibration_id.clone(),
+                        completed_unix_ms,
+                    }))
+                }
+            }
         };
         let review = step.progress.review;
         let accepted = match self.steps.get_mut(step_id) {
@@ -1131,6 +1284,7 @@ impl NavigationSession {
                 self.record.landmarks.push(record);
             }
             Outcome::Verification(record) => self.record.verifications.push(record),
+            Outcome::Trace(record) => self.record.surface_trace = Some(record),
         }
     }
 
@@ -1352,6 +1506,7 @@ impl NavigationSession {
             accepted: false,
             tre_model: result.tre_model.name().to_owned(),
             expected_fre_mm: result.expected_fre_mm,
+            surface: None,
         };
         self.next_id += 1;
         self.pending = Some(record.clone());
@@ -1691,6 +1846,7 @@ pub fn describe(kind: &StepKind) -> String {
             landmark_id,
             tool_id,
         } => format!("verification of {tool_id} at landmark {landmark_id}"),
+        StepKind::Trace { tool_id } => format!("skin trace with {tool_id}"),
     }
 }
 

@@ -80,7 +80,8 @@ pub enum Command {
         #[command(subcommand)]
         method: CalibrateMethod,
     },
-    /// [offline] Paired-point registration from two point files (matched by name).
+    /// [offline] Paired-point registration from two point files (matched by name), or surface
+    /// registration of traced points to a mesh (`--surface`).
     Register(RegisterArgs),
     /// Who the server is: version, protocol, application, certificate.
     ServerInfo,
@@ -355,23 +356,62 @@ pub enum CalibrateMethod {
         /// For .jsonl objects that name a body: use only this body's lines.
         #[arg(long)]
         body: Option<String>,
+        /// Overrides of the live step's gates, for lab data (the estimate is printed with a
+        /// warning naming each override).
+        #[command(flatten)]
+        overrides: PivotOverrides,
     },
+}
+
+/// Offline overrides of the pivot and spin gates the live steps keep.
+#[derive(Debug, Clone, Copy, Default, Args)]
+pub struct PivotOverrides {
+    /// Fewest pivot samples (live gate 20; at least 4).
+    #[arg(long)]
+    pub min_samples: Option<usize>,
+    /// Largest RMS residual of the pivot fit, mm (live gate 1.0).
+    #[arg(long)]
+    pub max_residual_mm: Option<f64>,
+    /// Smallest rotation range, degrees (live gate 30).
+    #[arg(long)]
+    pub min_rotation_deg: Option<f64>,
+    /// Largest condition number (live gate 100).
+    #[arg(long)]
+    pub max_condition: Option<f64>,
+    /// Largest fraction of samples rejected as outliers (live gate 0.25).
+    #[arg(long)]
+    pub max_rejected_fraction: Option<f64>,
+    /// Fewest spin samples (live gate 10; at least 3).
+    #[arg(long)]
+    pub min_spin_samples: Option<usize>,
 }
 
 #[derive(Debug, Args)]
 pub struct RegisterArgs {
     /// Model landmarks in image space (.mrk.json, .fcsv, or .csv `name,x_mm,y_mm,z_mm`).
-    #[arg(long)]
-    pub model: PathBuf,
+    /// With `--surface`: the paired-point start, or, with `--initial`, landmarks held out.
+    #[arg(long, required_unless_present = "surface", requires = "patient")]
+    pub model: Option<PathBuf>,
     /// The same landmarks as touched on the patient (same formats).
-    #[arg(long)]
-    pub patient: PathBuf,
+    #[arg(long, required_unless_present = "surface", requires = "model")]
+    pub patient: Option<PathBuf>,
     /// Targets in image space for predicted TRE (same formats).
     #[arg(long)]
     pub targets: Option<PathBuf>,
-    /// Convention of coordinates in plain .csv point files.
+    /// Convention of coordinates in plain .csv point files and in the mesh.
     #[arg(long, value_enum, default_value = "lps")]
     pub csv_coordinates: CsvConvention,
+    /// Points traced on the patient's skin (reference frame, mm): .csv, `x,y,z` a line.
+    #[arg(long, requires = "mesh")]
+    pub surface: Option<PathBuf>,
+    /// The model's skin surface in image space (.stl, .obj, .ply).
+    #[arg(long, requires = "surface")]
+    pub mesh: Option<PathBuf>,
+    /// The start: a JSON file with `reference_from_image` (16 numbers, row-major), such as
+    /// `surgnav register --json` writes. Without it, the paired-point registration of
+    /// `--model`/`--patient` (three coarse landmarks are enough).
+    #[arg(long, requires = "surface")]
+    pub initial: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]

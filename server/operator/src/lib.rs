@@ -38,8 +38,9 @@
 //! | `record start\|stop\|status` | StartRecording / StopRecording / GetRecordingStatus |
 //! | `recording info FILE` | offline |
 //! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
-//! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
+//! | `calibrate pivot --poses F [--spin-poses F] [--body B] [--min-samples N] [--max-residual-mm V] [--min-rotation-deg V] [--max-condition V] [--max-rejected-fraction V] [--min-spin-samples N]` | offline (overrides print a warning naming each) |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
+//! | `register --surface TRACED.csv --mesh MODEL.stl [--initial REG.json] [--model F --patient F] [--targets F]` | offline |
 //!
 //! Global options: `--server HOST:PORT` (default `127.0.0.1:7100`),
 //! `--token-file F` (default `surgnav-state/operator.token`),
@@ -52,7 +53,7 @@
 //! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
-//! - [`offline`], [`pose_file`]: the offline commands; [`recording`]: the recorder's status
+//! - [`offline`], [`pose_file`], [`surface_file`]: the offline commands; [`recording`]: the recorder's status
 //!   and the offline `recording` commands.
 
 pub mod cli;
@@ -62,3 +63,4 @@ pub mod offline;
 pub mod pose_file;
 pub mod recording;
 pub mod report;
+pub mod surface_file;

@@ -10,7 +10,7 @@ use surgnav_config::Convention;
 use surgnav_operator::cli::{
     CalibrateMethod, Cli, Command, CsvConvention, RecordingAction, RegisterArgs,
 };
-use surgnav_operator::{offline, pose_file, recording};
+use surgnav_operator::{offline, pose_file, recording, surface_file};
 
 mod live;
 
@@ -46,6 +46,7 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                     poses,
                     spin_poses,
                     body,
+                    overrides,
                 },
         } => {
             let pivot_poses = pose_file::read_poses(poses, body.as_deref())?;
@@ -53,7 +54,11 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                 .as_ref()
                 .map(|p| pose_file::read_poses(p, body.as_deref()))
                 .transpose()?;
-            let report = offline::pivot(&pivot_poses, spin.as_deref())?;
+            let report = offline::pivot(&pivot_poses, spin.as_deref(), overrides)?;
+            if cli.json {
+                // The text report carries the banner itself; JSON readers get it on stderr too.
+                eprint!("{}", offline::overrides_banner(&report.overridden_gates));
+            }
             print(cli.json, &report, offline::PivotReport::to_text)?;
         }
         Command::Register(RegisterArgs {
@@ -61,6 +66,9 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
             patient,
             targets,
             csv_coordinates,
+            surface,
+            mesh,
+            initial,
         }) => {
             let convention = match csv_coordinates {
                 CsvConvention::Lps => Convention::Lps,
@@ -70,8 +78,38 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                 surgnav_config::read_points(path, convention).map_err(|e| anyhow::anyhow!("{e}"))
             };
             let targets = targets.as_ref().map(read).transpose()?.unwrap_or_default();
-            let report = offline::register(&read(model)?, &read(patient)?, &targets)?;
-            print(cli.json, &report, offline::RegistrationReport::to_text)?;
+            let landmarks = match (model, patient) {
+                (Some(m), Some(p)) => Some((read(m)?, read(p)?)),
+                _ => None,
+            };
+            match (surface, mesh) {
+                (Some(surface), Some(mesh)) => {
+                    let traced = surface_file::read_traced_points(surface)?;
+                    let mesh = surgnav_config::mesh::load_mesh(mesh)
+                        .map_err(|e| anyhow::anyhow!("{e}"))?
+                        .to_lps(convention);
+                    let initial = initial
+                        .as_ref()
+                        .map(|p| surface_file::read_initial(p))
+                        .transpose()?;
+                    let report = offline::register_to_surface(
+                        &mesh.positions_mm,
+                        &mesh.triangles,
+                        &traced,
+                        initial,
+                        landmarks.as_ref().map(|(m, p)| (m.as_slice(), p.as_slice())),
+                        &targets,
+                    )?;
+                    print(cli.json, &report, offline::SurfaceReport::to_text)?;
+                }
+                _ => {
+                    let Some((model, patient)) = landmarks else {
+                        anyhow::bail!("register needs --model and --patient, or --surface and --mesh");
+                    };
+                    let report = offline::register(&model, &patient, &targets)?;
+                    print(cli.json, &report, offline::RegistrationReport::to_text)?;
+                }
+            }
         }
         Command::Recording { action } => match action {
             RecordingAction::Info { file } => {

@@ -9,6 +9,11 @@ use surgnav_core::calibration::pivot::{PivotCalibration, PivotConfig, calibrate_
 use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::rigid_to_row_major;
 use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
+use surgnav_core::registration::surface::{
+    SurfaceConfig, SurfaceError, SurfaceMesh, register_surface,
+};
+
+use crate::cli::PivotOverrides;
 
 /// What `surgnav calibrate pivot` reports. Frames: tool = the tracked body
 /// the poses describe; world = the frame the poses are given in.
@@ -25,6 +30,64 @@ pub struct PivotReport {
     pub condition_number: f64,
     /// Present when spin samples were given.
     pub spin: Option<SpinReport>,
+    /// The live gates this estimate was allowed past (`--min-samples 12 (live 20)`, …); empty
+    /// when every live gate held.
+    pub overridden_gates: Vec<String>,
+}
+
+/// The pivot and spin configurations with the offline overrides applied, and a line per
+/// override naming it and the live gate.
+///
+/// # Errors
+/// An override outside what the algorithms can run with (fewer than 4 pivot or 3 spin
+/// samples, a non-positive or non-finite limit).
+pub fn pivot_configs(
+    overrides: &PivotOverrides,
+) -> anyhow::Result<(PivotConfig, SpinConfig, Vec<String>)> {
+    let mut pivot = PivotConfig::default();
+    let mut spin = SpinConfig::default();
+    let mut notes = Vec::new();
+    let positive = |name: &str, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(anyhow::anyhow!("{name} {v}: must be a positive number"))
+        }
+    };
+    if let Some(n) = overrides.min_samples {
+        anyhow::ensure!(n >= 4, "--min-samples {n}: at least 4 samples are needed to estimate a pivot and its residual");
+        notes.push(format!("--min-samples {n} (live {})", pivot.min_samples));
+        pivot.min_samples = n;
+    }
+    if let Some(v) = overrides.max_residual_mm {
+        let v = positive("--max-residual-mm", v)?;
+        notes.push(format!("--max-residual-mm {v} (live {} mm)", pivot.max_rms_residual_mm));
+        pivot.max_rms_residual_mm = v;
+    }
+    if let Some(v) = overrides.min_rotation_deg {
+        let v = positive("--min-rotation-deg", v)?;
+        notes.push(format!("--min-rotation-deg {v} (live {}°)", pivot.min_rotation_range_deg));
+        pivot.min_rotation_range_deg = v;
+    }
+    if let Some(v) = overrides.max_condition {
+        let v = positive("--max-condition", v)?;
+        notes.push(format!("--max-condition {v} (live {})", pivot.max_condition_number));
+        pivot.max_condition_number = v;
+    }
+    if let Some(v) = overrides.max_rejected_fraction {
+        anyhow::ensure!(
+            v.is_finite() && (0.0..=1.0).contains(&v),
+            "--max-rejected-fraction {v}: must lie in 0–1"
+        );
+        notes.push(format!("--max-rejected-fraction {v} (live {})", pivot.max_rejected_fraction));
+        pivot.max_rejected_fraction = v;
+    }
+    if let Some(n) = overrides.min_spin_samples {
+        anyhow::ensure!(n >= 3, "--min-spin-samples {n}: at least 3 samples are needed to fit a spin axis");
+        notes.push(format!("--min-spin-samples {n} (live {})", spin.min_samples));
+        spin.min_samples = n;
+    }
+    Ok((pivot, spin, notes))
 }
 
 #[derive(Debug, Serialize)]
@@ -40,7 +103,9 @@ pub struct SpinReport {
 pub fn pivot(
     pivot_poses: &[Isometry3<f64>],
     spin_poses: Option<&[Isometry3<f64>]>,
+    overrides: &PivotOverrides,
 ) -> anyhow::Result<PivotReport> {
+    let (pivot_config, spin_config, overridden_gates) = pivot_configs(overrides)?;
     let PivotCalibration {
         tip_offset_mm,
         pivot_mm,
@@ -50,11 +115,11 @@ pub fn pivot(
         rotation_coverage,
         condition_number,
         ..
-    } = calibrate_pivot(pivot_poses, &PivotConfig::default())
+    } = calibrate_pivot(pivot_poses, &pivot_config)
         .map_err(|e| anyhow::anyhow!("pivot calibration refused: {e}"))?;
     let spin = spin_poses
         .map(|poses| {
-            calibrate_spin(poses, &tip_offset_mm, &SpinConfig::default())
+            calibrate_spin(poses, &tip_offset_mm, &spin_config)
                 .map_err(|e| anyhow::anyhow!("spin calibration refused: {e}"))
         })
         .transpose()?
@@ -75,6 +140,7 @@ pub fn pivot(
         secondary_axis_rms_deg: rotation_coverage.secondary_axis_rms_deg,
         condition_number,
         spin,
+        overridden_gates,
     })
 }
 
@@ -82,7 +148,9 @@ impl PivotReport {
     pub fn to_text(&self) -> String {
         let [x, y, z] = self.tip_offset_in_tool_mm;
         let [px, py, pz] = self.pivot_in_world_mm;
-        let mut out = format!(
+        let mut out = overrides_banner(&self.overridden_gates);
+        let _ = write!(
+            out,
             "pivot calibration\n  tip offset (tool)   [{x:.3}, {y:.3}, {z:.3}] mm\n  pivot point (world) [{px:.3}, {py:.3}, {pz:.3}] mm\n  RMS residual        {:.3} mm\n  samples             {} used, {} rejected\n  rotation            {:.1}° range; {:.1}° / {:.1}° RMS about the two main axes\n  condition number    {:.1}\n",
             self.rms_residual_mm,
             self.samples_used,
@@ -222,6 +290,244 @@ impl RegistrationReport {
             let _ = writeln!(
                 out,
                 "  target {:<16} predicted TRE {:.3} mm",
+                t.name, t.predicted_tre_mm
+            );
+        }
+        out
+    }
+}
+
+/// The banner that heads an estimate made past the live gates: what was overridden, and that
+/// the estimate must not be used where the live gates apply.
+pub fn overrides_banner(overridden: &[String]) -> String {
+    if overridden.is_empty() {
+        return String::new();
+    }
+    let mut out = String::from(
+        "!!! WARNING: live gates overridden; this estimate would be refused in the OR !!!\n",
+    );
+    for o in overridden {
+        let _ = writeln!(out, "!!!   {o}");
+    }
+    out
+}
+
+/// Where the surface registration started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SurfaceStart {
+    /// A `reference_from_image` read from a file.
+    File,
+    /// The paired-point registration of the given landmarks.
+    PairedPoint,
+}
+
+/// What `surgnav register --surface` reports. Frames: image = the mesh's space (LPS, mm);
+/// reference = the traced points' space.
+#[derive(Debug, Serialize)]
+pub struct SurfaceReport {
+    /// Row-major 4x4, mm.
+    pub reference_from_image: [f64; 16],
+    /// Row-major 4x4, mm: the start.
+    pub initial_reference_from_image: [f64; 16],
+    pub start: SurfaceStart,
+    /// The paired-point start's FRE, when it was one (mm).
+    pub start_fre_mm: Option<f64>,
+    pub traced_points: usize,
+    pub used_points: usize,
+    pub used_fraction: f64,
+    /// RMS distance of the used points to the surface (mm).
+    pub rms_distance_mm: f64,
+    /// Smallest over largest eigenvalue of the fit's normal matrix (0–1).
+    pub conditioning: f64,
+    /// The pose change the surface fixes least (reference frame).
+    pub weakest_translation_direction: [f64; 3],
+    pub weakest_rotation_axis: [f64; 3],
+    pub weakest_translation_share: f64,
+    pub iterations: usize,
+    pub converged: bool,
+    pub change_translation_mm: f64,
+    pub change_rotation_deg: f64,
+    /// Landmarks given with `--initial`: not used by the fit, so their errors measure it.
+    /// With a paired-point start they were used for the start only.
+    pub landmarks: Vec<LandmarkCheck>,
+    pub landmarks_held_out: bool,
+    pub targets: Vec<SurfaceTargetReport>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct LandmarkCheck {
+    pub name: String,
+    /// Distance between the registered model landmark and its capture (mm).
+    pub error_mm: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SurfaceTargetReport {
+    pub name: String,
+    /// First order from the surface fit's residuals and conditioning (a lower bound).
+    pub predicted_tre_mm: f64,
+    pub target_in_reference_mm: [f64; 3],
+}
+
+/// Registers traced points (reference frame) to a mesh (image frame), from `initial` or from
+/// the paired-point registration of `landmarks` (model, patient), and checks the landmarks.
+///
+/// # Errors
+/// No start, a refused paired-point start, or a refused surface match (its reason, with the
+/// direction an ill-conditioned trace cannot fix).
+pub fn register_to_surface(
+    positions_mm: &[Point3<f64>],
+    triangles: &[[u32; 3]],
+    traced_mm: &[Point3<f64>],
+    initial: Option<Isometry3<f64>>,
+    landmarks: Option<(&[Named], &[Named])>,
+    targets: &[Named],
+) -> anyhow::Result<SurfaceReport> {
+    let paired = landmarks.map(|(m, p)| pair(m, p)).transpose()?;
+    let (start, start_kind, start_fre_mm) = match (initial, &paired) {
+        (Some(i), _) => (i, SurfaceStart::File, None),
+        (None, Some((_, image, reference))) => {
+            let r = register_paired_points(image, reference, &RegistrationConfig::default())
+                .map_err(|e| anyhow::anyhow!("paired-point start refused: {e}"))?;
+            (r.reference_from_image, SurfaceStart::PairedPoint, Some(r.fre_mm))
+        }
+        (None, None) => anyhow::bail!(
+            "surface registration needs a start: --initial reg.json, or --model and --patient (three coarse landmarks are enough)"
+        ),
+    };
+    let mesh = SurfaceMesh::new(positions_mm, triangles)
+        .map_err(|e| anyhow::anyhow!("mesh refused: {e}"))?;
+    let registration = register_surface(&mesh, traced_mm, &start, &SurfaceConfig::default())
+        .map_err(|e| match e {
+            SurfaceError::IllConditioned { .. } => {
+                anyhow::anyhow!("surface registration refused (ill-conditioned): {e}")
+            }
+            other => anyhow::anyhow!("surface registration refused: {other}"),
+        })?;
+    let landmarks = paired
+        .map(|(names, image, reference)| {
+            names
+                .into_iter()
+                .zip(image.iter().zip(&reference))
+                .map(|(name, (i, r))| LandmarkCheck {
+                    name,
+                    error_mm: (registration.reference_from_image * i - r).norm(),
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let weakest = registration.conditioning.weakest;
+    Ok(SurfaceReport {
+        reference_from_image: rigid_to_row_major(&registration.reference_from_image),
+        initial_reference_from_image: rigid_to_row_major(&start),
+        start: start_kind,
+        start_fre_mm,
+        traced_points: traced_mm.len(),
+        used_points: registration.used_points,
+        used_fraction: registration.used_fraction,
+        rms_distance_mm: registration.rms_distance_mm,
+        conditioning: registration.conditioning.conditioning,
+        weakest_translation_direction: weakest.translation_direction.into(),
+        weakest_rotation_axis: weakest.rotation_axis.into(),
+        weakest_translation_share: weakest.translation_share,
+        iterations: registration.iterations,
+        converged: registration.converged,
+        change_translation_mm: registration.change_translation_mm,
+        change_rotation_deg: registration.change_rotation_deg,
+        landmarks,
+        landmarks_held_out: start_kind == SurfaceStart::File,
+        targets: targets
+            .iter()
+            .map(|(name, target)| SurfaceTargetReport {
+                name: name.clone(),
+                predicted_tre_mm: registration.predicted_tre_mm(target),
+                target_in_reference_mm: (registration.reference_from_image * target).coords.into(),
+            })
+            .collect(),
+    })
+}
+
+/// Model and patient landmarks paired by name (model order).
+fn pair(
+    model: &[Named],
+    patient: &[Named],
+) -> anyhow::Result<(Vec<String>, Vec<Point3<f64>>, Vec<Point3<f64>>)> {
+    let mut names = Vec::new();
+    let mut image = Vec::new();
+    let mut reference = Vec::new();
+    let mut missing = Vec::new();
+    for (name, p) in model {
+        match patient.iter().find(|(n, _)| n == name) {
+            Some((_, r)) => {
+                names.push(name.clone());
+                image.push(*p);
+                reference.push(*r);
+            }
+            None => missing.push(name.as_str()),
+        }
+    }
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "model points without a patient point of the same name: {}",
+            missing.join(", ")
+        );
+    }
+    Ok((names, image, reference))
+}
+
+impl SurfaceReport {
+    pub fn to_text(&self) -> String {
+        let start = match (self.start, self.start_fre_mm) {
+            (SurfaceStart::PairedPoint, Some(fre)) => {
+                format!("paired-point registration (FRE {fre:.3} mm)")
+            }
+            _ => "the --initial transform".to_owned(),
+        };
+        let mut out = format!(
+            "surface registration ({} traced points, from {start})\n  RMS distance to surface  {:.3} mm\n  points used              {} ({:.0} %)\n  conditioning             {:.4} (smallest/largest eigenvalue)\n  weakest direction        slide ({:.2}, {:.2}, {:.2}), turn about ({:.2}, {:.2}, {:.2}); {:.0} % translation\n  change from start        {:.3} mm, {:.3}°\n  iterations               {}{}\n  reference_from_image (row-major, mm):\n",
+            self.traced_points,
+            self.rms_distance_mm,
+            self.used_points,
+            self.used_fraction * 100.0,
+            self.conditioning,
+            self.weakest_translation_direction[0],
+            self.weakest_translation_direction[1],
+            self.weakest_translation_direction[2],
+            self.weakest_rotation_axis[0],
+            self.weakest_rotation_axis[1],
+            self.weakest_rotation_axis[2],
+            self.weakest_translation_share * 100.0,
+            self.change_translation_mm,
+            self.change_rotation_deg,
+            self.iterations,
+            if self.converged { "" } else { " (NOT converged)" },
+        );
+        for row in self.reference_from_image.chunks(4) {
+            let _ = writeln!(
+                out,
+                "    {:>10.4} {:>10.4} {:>10.4} {:>10.3}",
+                row[0], row[1], row[2], row[3]
+            );
+        }
+        if !self.landmarks.is_empty() {
+            let _ = writeln!(
+                out,
+                "  landmarks ({})",
+                if self.landmarks_held_out {
+                    "held out of the fit: measured error"
+                } else {
+                    "used for the start only"
+                }
+            );
+            for l in &self.landmarks {
+                let _ = writeln!(out, "    {:<16} {:>7.3} mm", l.name, l.error_mm);
+            }
+        }
+        for t in &self.targets {
+            let _ = writeln!(
+                out,
+                "  target {:<16} predicted TRE {:.3} mm (first order, a lower bound)",
                 t.name, t.predicted_tre_mm
             );
         }

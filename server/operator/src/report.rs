@@ -548,7 +548,9 @@ impl From<&StepStatus> for ProgressReport {
             tool_id: p.kind.tool_id().to_owned(),
             method: match &p.kind {
                 StepKind::Calibration { method, .. } => method.name(),
-                StepKind::Landmark { .. } | StepKind::Verification { .. } => "unspecified",
+                StepKind::Landmark { .. }
+                | StepKind::Verification { .. }
+                | StepKind::Trace { .. } => "unspecified",
             },
             phase: phase_name(&p.phase, p.samples),
             samples: p.samples,
@@ -1296,6 +1298,7 @@ mod tests {
             accepted: false,
             tre_model: String::new(),
             expected_fre_mm: None,
+            surface: None,
         };
         let report = RegistrationReport::from(&result);
         let text = report.to_text();

@@ -139,6 +139,74 @@ pub struct RegistrationRecord {
     /// it means an error source the model leaves out. `None` with Fitzpatrick–West–Maurer.
     #[serde(default)]
     pub expected_fre_mm: Option<f64>,
+    /// Present when the registration matched a traced surface (the paired-point figures above
+    /// then describe its start, with residuals at the pose the surface gave).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface: Option<SurfaceFitRecord>,
+}
+
+/// How a surface registration fitted the traced skin
+/// (`crate::registration::surface::SurfaceRegistration`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceFitRecord {
+    /// The trace step the points came from.
+    pub trace_id: String,
+    /// The model (mesh) matched.
+    pub model_id: String,
+    /// What the match started from: a registration id, or `landmarks` (the captures).
+    pub start: String,
+    pub traced_points: u32,
+    pub used_points: u32,
+    pub used_fraction: f64,
+    /// RMS distance of the used points to the surface (mm).
+    pub rms_distance_mm: f64,
+    /// Smallest over largest eigenvalue of the fit's normal matrix (0–1).
+    pub conditioning: f64,
+    /// The motion the surface fixes least (reference frame): its translation direction, its
+    /// rotation axis (through the traced centroid), and its share in translation (0–1).
+    pub weakest_translation_direction: [f64; 3],
+    pub weakest_rotation_axis: [f64; 3],
+    pub weakest_translation_share: f64,
+    /// From the start to the result, at the traced centroid.
+    pub change_translation_mm: f64,
+    pub change_rotation_deg: f64,
+    pub converged: bool,
+}
+
+/// Points traced on the skin with the pointer, in the patient reference's frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TraceRecord {
+    pub trace_id: String,
+    pub tool_id: String,
+    pub device_id: String,
+    /// Patient reference body's frame (mm), in tracing order.
+    pub points_in_reference_mm: Vec<[f64; 3]>,
+    /// Frames the quality gates refused, by reason.
+    pub refused: TraceRefusals,
+    /// The tip calibration in force when tracing started (`None`: the design tip).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tip_calibration_id: Option<String>,
+    pub completed_unix_ms: u64,
+}
+
+impl TraceRecord {
+    pub fn points(&self) -> Vec<Point3<f64>> {
+        self.points_in_reference_mm
+            .iter()
+            .map(|p| Point3::from(*p))
+            .collect()
+    }
+}
+
+/// Frames a trace did not take a point from, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TraceRefusals {
+    /// Closer than the minimum spacing to the last point taken (not a fault: the tip lingered).
+    pub too_close: u32,
+    /// The tip moved faster than the speed limit since the previous frame (blur, a jump).
+    pub too_fast: u32,
+    /// The tip's position uncertainty from the pose covariances exceeded its limit.
+    pub uncertain: u32,
 }
 
 impl RegistrationRecord {
@@ -205,6 +273,9 @@ pub struct SessionRecord {
     /// The case the session belongs to (none in files written before cases existed).
     #[serde(default)]
     pub case: Option<CaseRecord>,
+    /// The accepted skin trace, for surface registration (a new trace replaces it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface_trace: Option<TraceRecord>,
 }
 
 /// The case a session's state belongs to, set by the operator when the case starts, with the
@@ -266,6 +337,7 @@ impl SessionRecord {
             verifications: Vec::new(),
             print_scale: BTreeMap::new(),
             case: None,
+            surface_trace: None,
         }
     }
 }

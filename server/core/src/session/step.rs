@@ -3,7 +3,7 @@
 
 use nalgebra::Isometry3;
 
-use super::record::{CalibrationRecord, LandmarkRecord, Method, VerificationRecord};
+use super::record::{CalibrationRecord, LandmarkRecord, Method, TraceRecord, VerificationRecord};
 use crate::manual::Axis;
 
 /// A step the session runs over a window of frames.
@@ -23,6 +23,10 @@ pub enum StepKind {
         landmark_id: String,
         tool_id: String,
     },
+    /// The tool's tip glides over the patient's skin; points are taken while it moves.
+    Trace {
+        tool_id: String,
+    },
 }
 
 impl StepKind {
@@ -30,7 +34,8 @@ impl StepKind {
         match self {
             StepKind::Calibration { tool_id, .. }
             | StepKind::Landmark { tool_id, .. }
-            | StepKind::Verification { tool_id, .. } => tool_id,
+            | StepKind::Verification { tool_id, .. }
+            | StepKind::Trace { tool_id } => tool_id,
         }
     }
 }
@@ -135,6 +140,7 @@ pub enum Outcome {
     Calibration(CalibrationRecord),
     Landmark(LandmarkRecord),
     Verification(VerificationRecord),
+    Trace(TraceRecord),
 }
 
 /// A step's progress, as the operator and the wearer see it.
