@@ -645,7 +645,7 @@ mod session {
     use surgnav_core::session::{
         ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome,
         PointResidualRecord, RegistrationRecord, SessionNotice, StepKind, StepPhase, StepStatus,
-        TargetRecord, VerificationRecord,
+        SurfaceFitRecord, TargetRecord, VerificationRecord,
     };
 
     use super::step::{failure, wire_failure};
@@ -824,6 +824,116 @@ mod session {
                 nudges: 0,
                 tre_model: r.tre_model.clone(),
                 expected_fre_mm: r.expected_fre_mm.unwrap_or(f64::NAN),
+                surface: r.surface.as_ref().map(v1::SurfaceFit::from),
+            }
+        }
+    }
+
+    impl From<&SurfaceFitRecord> for v1::SurfaceFit {
+        fn from(f: &SurfaceFitRecord) -> Self {
+            let v = |a: [f64; 3]| v1::Vec3 {
+                x: a[0],
+                y: a[1],
+                z: a[2],
+            };
+            Self {
+                trace_id: f.trace_id.clone(),
+                model_id: f.model_id.clone(),
+                start: f.start.clone(),
+                traced_points: f.traced_points,
+                used_points: f.used_points,
+                used_fraction: f.used_fraction,
+                rms_distance_mm: f.rms_distance_mm,
+                conditioning: f.conditioning,
+                weakest_translation_direction: Some(v(f.weakest_translation_direction)),
+                weakest_rotation_axis: Some(v(f.weakest_rotation_axis)),
+                weakest_translation_share: f.weakest_translation_share,
+                change_translation_mm: f.change_translation_mm,
+                change_rotation_deg: f.change_rotation_deg,
+                converged: f.converged,
+            }
+        }
+    }
+
+    fn surface_fit(w: &v1::SurfaceFit) -> Result<SurfaceFitRecord, ConversionError> {
+        for (value, field) in [
+            (w.used_fraction, "used_fraction"),
+            (w.conditioning, "conditioning"),
+            (w.weakest_translation_share, "weakest_translation_share"),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(Fault::OutOfRange {
+                    value,
+                    expected: "a fraction in 0-1",
+                })
+                .at(field);
+            }
+        }
+        for (value, field) in [
+            (w.rms_distance_mm, "rms_distance_mm"),
+            (w.change_translation_mm, "change_translation_mm"),
+            (w.change_rotation_deg, "change_rotation_deg"),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(Fault::OutOfRange {
+                    value,
+                    expected: "a finite, non-negative number",
+                })
+                .at(field);
+            }
+        }
+        Ok(SurfaceFitRecord {
+            trace_id: w.trace_id.clone(),
+            model_id: w.model_id.clone(),
+            start: w.start.clone(),
+            traced_points: w.traced_points,
+            used_points: w.used_points,
+            used_fraction: w.used_fraction,
+            rms_distance_mm: w.rms_distance_mm,
+            conditioning: w.conditioning,
+            weakest_translation_direction: vec3(
+                &w.weakest_translation_direction,
+                "weakest_translation_direction",
+            )?,
+            weakest_rotation_axis: vec3(&w.weakest_rotation_axis, "weakest_rotation_axis")?,
+            weakest_translation_share: w.weakest_translation_share,
+            change_translation_mm: w.change_translation_mm,
+            change_rotation_deg: w.change_rotation_deg,
+            converged: w.converged,
+        })
+    }
+
+    /// A skin trace's progress (a [`StepKind::Trace`] step); its skipped-frame counts once
+    /// done.
+    impl From<&StepStatus> for v1::SurfaceTraceStatus {
+        fn from(s: &StepStatus) -> Self {
+            let phase = match s.phase {
+                StepPhase::Collecting if s.samples == 0 => v1::CalibrationPhase::WaitingForTool,
+                StepPhase::Collecting => v1::CalibrationPhase::Capturing,
+                StepPhase::Pending => v1::CalibrationPhase::Pending,
+                StepPhase::Accepted => v1::CalibrationPhase::Done,
+                StepPhase::Rejected => v1::CalibrationPhase::Rejected,
+                StepPhase::Failed(_) => v1::CalibrationPhase::Failed,
+                StepPhase::Cancelled => v1::CalibrationPhase::Cancelled,
+            };
+            let (failure, failed) = wire_failure(&s.phase);
+            let refused = match &s.outcome {
+                Some(Outcome::Trace(t)) => t.refused,
+                _ => surgnav_core::session::TraceRefusals::default(),
+            };
+            Self {
+                trace_id: s.step_id.clone(),
+                phase: phase.into(),
+                points: s.samples,
+                elapsed_s: s.elapsed_s,
+                duration_s: s.duration_s,
+                tool_id: s.kind.tool_id().to_owned(),
+                device_id: s.device_id.clone().unwrap_or_default(),
+                failure,
+                failed,
+                skipped_too_close: refused.too_close,
+                skipped_too_fast: refused.too_fast,
+                skipped_uncertain: refused.uncertain,
             }
         }
     }
@@ -1228,8 +1338,11 @@ mod session {
             accepted: w.accepted,
             tre_model: w.tre_model.clone(),
             expected_fre_mm,
-            // Not on the wire yet: a surface fit's figures are read from the session record.
-            surface: None,
+            surface: w
+                .surface
+                .as_ref()
+                .map(|f| surface_fit(f).at("surface"))
+                .transpose()?,
         })
     }
 

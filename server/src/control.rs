@@ -512,6 +512,71 @@ impl Control for ControlService {
             .map_err(status)
     }
 
+    async fn start_surface_trace(
+        &self,
+        request: Request<v1::StartSurfaceTrace>,
+    ) -> Result<Response<v1::SurfaceTraceStatus>, Status> {
+        let r = request.get_ref();
+        let text = |s: &str| (!s.is_empty()).then(|| s.to_owned());
+        let duration_s = (r.duration_s != 0.0).then_some(r.duration_s);
+        self.sessions()?
+            .start_trace(
+                &r.session_id,
+                text(&r.tool_id).as_deref(),
+                duration_s,
+                text(&r.device_id).as_deref(),
+            )
+            .map(|s| Response::new(v1::SurfaceTraceStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn watch_surface_trace(
+        &self,
+        request: Request<v1::SurfaceTraceRef>,
+    ) -> Result<Response<BoxStream<v1::SurfaceTraceStatus>>, Status> {
+        let hub = self.sessions()?.clone();
+        let request = request.into_inner();
+        let progress = hub.watch_steps(&request.session_id).map_err(status)?;
+        self.watch(progress, move || {
+            hub.step_status(&request.session_id, &request.trace_id)
+                .map(|s| (v1::SurfaceTraceStatus::from(&s), s.phase.is_terminal()))
+        })
+    }
+
+    async fn finish_surface_trace(
+        &self,
+        request: Request<v1::SurfaceTraceRef>,
+    ) -> Result<Response<v1::SurfaceTraceStatus>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .finish_trace(&r.session_id, &r.trace_id)
+            .map(|s| Response::new(v1::SurfaceTraceStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn cancel_surface_trace(
+        &self,
+        request: Request<v1::SurfaceTraceRef>,
+    ) -> Result<Response<v1::SurfaceTraceStatus>, Status> {
+        let r = request.get_ref();
+        self.sessions()?
+            .cancel_step(&r.session_id, &r.trace_id)
+            .map(|s| Response::new(v1::SurfaceTraceStatus::from(&s)))
+            .map_err(status)
+    }
+
+    async fn compute_surface_registration(
+        &self,
+        request: Request<v1::ComputeSurfaceRegistration>,
+    ) -> Result<Response<v1::RegistrationResult>, Status> {
+        let r = request.get_ref();
+        let model = (!r.model_id.is_empty()).then_some(r.model_id.as_str());
+        self.sessions()?
+            .compute_surface_registration(&r.session_id, model)
+            .map(|r| Response::new(v1::RegistrationResult::from(&r)))
+            .map_err(status)
+    }
+
     async fn get_session(
         &self,
         request: Request<v1::GetSessionRequest>,

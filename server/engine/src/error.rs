@@ -26,6 +26,7 @@ pub enum Named {
     Landmark,
     Body,
     Marker,
+    Model,
 }
 
 impl Named {
@@ -35,6 +36,7 @@ impl Named {
             Named::Landmark => "landmark",
             Named::Body => "body",
             Named::Marker => "marker",
+            Named::Model => "model",
         }
     }
 }

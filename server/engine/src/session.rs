@@ -113,6 +113,11 @@ impl Default for TraceConfig {
     }
 }
 
+/// [`RegistrationRecord::tre_model`] of a surface registration: first-order propagation of the
+/// surface fit's residuals through its conditioning, a lower bound (see
+/// `surgnav_core::registration::surface`).
+pub const SURFACE_TRE_MODEL: &str = "surface fit, first order (lower bound)";
+
 /// A registration kept a day is not resumed by default: register again.
 pub const DEFAULT_REGISTRATION_EXPIRY_S: f64 = 24.0 * 3600.0;
 
@@ -1511,6 +1516,165 @@ impl NavigationSession {
         self.next_id += 1;
         self.pending = Some(record.clone());
         Ok(record)
+    }
+
+    /// Matches the accepted skin trace to a model's surface (`model_id`; `None`: the first
+    /// model, the skin), starting from the pending registration, else the one in force, else the
+    /// paired-point registration of the captured landmarks (three coarse ones are enough). The
+    /// result is pending until accepted, like a paired-point one; what is in force stays.
+    ///
+    /// Refused when there is no trace, its tip calibration was replaced since, no start can be
+    /// had, or the match is refused (too few points on the surface, or a surface that does not
+    /// fix all six degrees of freedom: the refusal names the direction it cannot fix).
+    pub fn compute_surface_registration(
+        &mut self,
+        model_id: Option<&str>,
+    ) -> Result<RegistrationRecord, SessionError> {
+        self.in_force()?;
+        let refused = |reason: String| SessionError::Refused {
+            what: "surface registration",
+            reason: format!("{reason}; what is in force stays"),
+        };
+        let trace = self
+            .record
+            .surface_trace
+            .clone()
+            .ok_or_else(|| refused("no skin trace: trace the skin with the pointer first".into()))?;
+        if trace.tip_calibration_id != self.calibration_id(&trace.tool_id) {
+            return Err(refused(format!(
+                "trace {} was made with a tip calibration of {} that has since been replaced: trace again",
+                trace.trace_id, trace.tool_id
+            )));
+        }
+        let model = match model_id {
+            Some(id) => self.application.models.iter().find(|m| m.name == id),
+            None => self.application.models.first(),
+        }
+        .ok_or_else(|| {
+            SessionError::unknown(
+                Named::Model,
+                model_id.unwrap_or("(the first model)"),
+                self.application.models.iter().map(|m| &m.name),
+            )
+        })?;
+        let mesh = SurfaceMesh::new(&model.mesh.positions_mm, &model.mesh.triangles)
+            .map_err(|e| refused(format!("model {:?}: {e}", model.name)))?;
+        let model_name = model.name.clone();
+        let (start_record, start_name) = match (&self.pending, &self.record.registration) {
+            (Some(pending), _) => (pending.clone(), pending.registration_id.clone()),
+            (None, Some(active)) => (
+                RegistrationRecord {
+                    reference_from_image: active.reference_from_image,
+                    ..active.registration.clone()
+                },
+                active.registration.registration_id.clone(),
+            ),
+            (None, None) => {
+                let record = self.compute_registration().map_err(|e| {
+                    refused(format!(
+                        "no registration to start from, and the captured landmarks do not give one: {e}"
+                    ))
+                })?;
+                (record, "landmarks".to_owned())
+            }
+        };
+        let start = start_record.pose().map_err(refused)?;
+        let traced = trace.points();
+        let fit = register_surface(&mesh, &traced, &start, &self.config.surface)
+            .map_err(|e| refused(format!("trace {} on model {model_name:?}: {e}", trace.trace_id)))?;
+        let pose = fit.reference_from_image;
+
+        // The captured landmarks at the surface pose: registration ones as residuals, held-out
+        // ones as measured errors.
+        let mut points = Vec::new();
+        let mut sum_sq = 0.0;
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if landmark.register {
+                let residual_mm = (pose * landmark.position_mm - capture.position()).norm();
+                sum_sq += residual_mm * residual_mm;
+                points.push(PointResidualRecord {
+                    landmark_id: capture.landmark_id.clone(),
+                    residual_mm,
+                    leave_one_out_error_mm: None,
+                    outlier: false,
+                });
+            }
+        }
+        let fre_mm = if points.is_empty() {
+            0.0
+        } else {
+            (sum_sq / points.len() as f64).sqrt()
+        };
+        let mut targets = Vec::new();
+        for landmark in self.application.landmarks.iter().filter(|l| !l.register) {
+            let measured = self
+                .record
+                .landmarks
+                .iter()
+                .find(|c| c.landmark_id == landmark.name)
+                .map(|c| (pose * landmark.position_mm - c.position()).norm());
+            targets.push(TargetRecord {
+                target_id: landmark.name.clone(),
+                predicted_tre_mm: fit.predicted_tre_mm(&landmark.position_mm),
+                measured_error_mm: measured,
+            });
+        }
+        for trajectory in &self.application.trajectories {
+            for (end, point) in [("entry", trajectory.entry_mm), ("exit", trajectory.exit_mm)] {
+                targets.push(TargetRecord {
+                    target_id: format!("{}.{end}", trajectory.name),
+                    predicted_tre_mm: fit.predicted_tre_mm(&point),
+                    measured_error_mm: None,
+                });
+            }
+        }
+        let weakest = fit.conditioning.weakest;
+        let record = RegistrationRecord {
+            registration_id: format!("reg-{}", self.next_id),
+            reference_body: start_record.reference_body.clone(),
+            reference_from_image: pose_to_row_major(&pose),
+            fre_mm,
+            points,
+            estimated_fle_mm: start_record.estimated_fle_mm,
+            targets,
+            accepted: false,
+            tre_model: SURFACE_TRE_MODEL.to_owned(),
+            expected_fre_mm: None,
+            surface: Some(SurfaceFitRecord {
+                trace_id: trace.trace_id.clone(),
+                model_id: model_name,
+                start: start_name,
+                traced_points: u32::try_from(traced.len()).unwrap_or(u32::MAX),
+                used_points: u32::try_from(fit.used_points).unwrap_or(u32::MAX),
+                used_fraction: fit.used_fraction,
+                rms_distance_mm: fit.rms_distance_mm,
+                conditioning: fit.conditioning.conditioning,
+                weakest_translation_direction: vector_to_array(&weakest.translation_direction),
+                weakest_rotation_axis: vector_to_array(&weakest.rotation_axis),
+                weakest_translation_share: weakest.translation_share,
+                change_translation_mm: fit.change_translation_mm,
+                change_rotation_deg: fit.change_rotation_deg,
+                converged: fit.converged,
+            }),
+        };
+        self.next_id += 1;
+        self.pending = Some(record.clone());
+        Ok(record)
+    }
+
+    /// Ends a skin trace now and computes with the points taken (a trace is the one step the
+    /// operator or wearer ends by hand; the others end by themselves).
+    pub fn finish_step(&mut self, step_id: &str, now_ns: i64) -> Result<StepStatus, SessionError> {
+        let step = self.step(step_id)?;
+        if !matches!(step.collection, Collection::Trace(_)) {
+            return Err(step.life.refuse_finish().into());
+        }
+        step.life.check_finish()?;
+        self.finish(step_id, now_ns);
+        self.status(step_id)
     }
 
     /// Puts print-scale corrections in force (per marker; a marker's earlier one is replaced).

@@ -1345,3 +1345,239 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
     assert!(s.stale_landmarks().is_empty());
     s.compute_registration().unwrap();
 }
+
+/// Skin vertices of the head model on its upper, accessible half, in a raster order a hand
+/// could glide along: every `step`-th such vertex.
+fn skin_path(s: &NavigationSession, step: usize) -> Vec<Point3<f64>> {
+    let skin = &s.application.models[0].mesh.positions_mm;
+    let (lo, hi) = s.application.models[0].mesh.bounds_mm().unwrap();
+    let mid_z = (lo.z + hi.z) / 2.0;
+    let mut upper: Vec<Point3<f64>> = skin.iter().filter(|p| p.z > mid_z).copied().collect();
+    // Raster: bands of z, each band ordered by azimuth.
+    upper.sort_by(|a, b| {
+        let band = |p: &Point3<f64>| ((p.z - mid_z) / 10.0).floor() as i64;
+        band(a)
+            .cmp(&band(b))
+            .then(a.y.atan2(a.x).total_cmp(&b.y.atan2(b.x)))
+    });
+    upper.into_iter().step_by(step).collect()
+}
+
+/// Starts a trace with `pointer_50` and feeds the tip along `path` (image frame) at about
+/// `speed_mm_s`; returns the step and the time after the last frame.
+fn trace_along(
+    s: &mut NavigationSession,
+    patient: &Patient,
+    path: &[Point3<f64>],
+    speed_mm_s: f64,
+    t0: i64,
+) -> (StepStatus, i64) {
+    let step = s
+        .start(
+            StepKind::Trace {
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(600.0),
+            None,
+            t0,
+        )
+        .unwrap();
+    let mut t = t0;
+    let mut previous: Option<Point3<f64>> = None;
+    for p in path {
+        let dt_ns = previous.map_or(FRAME_NS, |q| {
+            (((p - q).norm() / speed_mm_s) * 1e9).max(FRAME_NS as f64) as i64
+        });
+        t += dt_ns;
+        previous = Some(*p);
+        let pointer = touching(patient, *p, 0.0);
+        feed(
+            s,
+            "hmd-a",
+            t,
+            &[
+                ("pointer_50", pointer),
+                ("head_reference", patient.hmd_from_reference),
+            ],
+        );
+    }
+    (step, t)
+}
+
+#[test]
+fn a_skin_trace_takes_spaced_points_while_the_tip_glides_and_skips_jumps() {
+    let mut s = session();
+    let patient = patient();
+    let mut path = skin_path(&s, 40);
+    // The tip lingers: the same point five times (one is taken).
+    let linger = path[10];
+    path.splice(10..10, std::iter::repeat_n(linger, 4));
+    let (step, _) = trace_along(&mut s, &patient, &path, 60.0, 0);
+    // A jump of 200 mm in one frame: skipped as too fast.
+    let far = touching(&patient, path[0] + Vector3::new(0.0, 0.0, 200.0), 0.0);
+    let t = 1000 * S;
+    feed(
+        &mut s,
+        "hmd-a",
+        t,
+        &[
+            ("pointer_50", touching(&patient, path[0], 0.0)),
+            ("head_reference", patient.hmd_from_reference),
+        ],
+    );
+    feed(
+        &mut s,
+        "hmd-a",
+        t + FRAME_NS,
+        &[("pointer_50", far), ("head_reference", patient.hmd_from_reference)],
+    );
+    let status = s.status(&step.step_id).unwrap();
+    assert_eq!(status.phase, StepPhase::Collecting, "a trace runs until finished");
+    let done = s.finish_step(&step.step_id, t + 2 * FRAME_NS).unwrap();
+    assert_eq!(done.phase, StepPhase::Accepted, "{done:?}");
+    let trace = s.record().surface_trace.clone().unwrap();
+    assert!(trace.refused.too_close >= 4, "{:?}", trace.refused);
+    assert_eq!(trace.refused.too_fast, 1, "{:?}", trace.refused);
+    let points = trace.points();
+    assert!(points.len() + 5 >= path.len(), "{} of {}", points.len(), path.len());
+    assert!(
+        points
+            .windows(2)
+            .all(|w| (w[1] - w[0]).norm() >= TraceConfig::default().min_spacing_mm)
+    );
+    // The points are the skin in the reference frame.
+    let on_skin = patient.reference_from_image * path[0];
+    assert!((points[0] - on_skin).norm() < EXACT_MM);
+}
+
+#[test]
+fn a_trace_with_too_few_points_fails_and_keeps_the_earlier_trace() {
+    let mut s = session();
+    let patient = patient();
+    let path = skin_path(&s, 40);
+    let (first, t) = trace_along(&mut s, &patient, &path, 60.0, 0);
+    s.finish_step(&first.step_id, t).unwrap();
+    let kept = s.record().surface_trace.clone().unwrap();
+    let (second, t) = trace_along(&mut s, &patient, &path[..10], 60.0, t + S);
+    let failed = s.finish_step(&second.step_id, t).unwrap();
+    let StepPhase::Failed(failure) = &failed.phase else {
+        panic!("{failed:?}");
+    };
+    assert_eq!(failure.cause, FailureCause::Incomplete);
+    assert!(failure.detail.contains("10 points traced, 30 required"), "{failure:?}");
+    assert_eq!(s.record().surface_trace.as_ref(), Some(&kept));
+}
+
+#[test]
+fn only_a_trace_is_finished_by_hand() {
+    let mut s = session();
+    let step = s
+        .start(
+            StepKind::Landmark {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            None,
+            None,
+            0,
+        )
+        .unwrap();
+    assert!(matches!(
+        s.finish_step(&step.step_id, S),
+        Err(SessionError::Transition(_))
+    ));
+    assert_eq!(s.status(&step.step_id).unwrap().phase, StepPhase::Collecting);
+}
+
+#[test]
+fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
+    let mut s = session();
+    let patient = patient();
+    // Three landmarks touched 2–3 mm off: a coarse start.
+    let mut t = 0;
+    for (landmark, off) in [
+        ("nasion", Vector3::new(2.0, -1.0, 1.0)),
+        ("vertex", Vector3::new(-1.5, 2.0, 0.0)),
+        ("tragus_left", Vector3::new(0.0, 1.5, -2.5)),
+    ] {
+        let status = capture(&mut s, &patient, landmark, t, off);
+        assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
+        t += S;
+    }
+    let (trace, t) = trace_along(&mut s, &patient, &skin_path(&s, 12), 60.0, t);
+    s.finish_step(&trace.step_id, t).unwrap();
+    let points = s.record().surface_trace.as_ref().unwrap().points_in_reference_mm.len();
+    assert!(points >= 150, "{points} traced");
+
+    let pending = s.compute_surface_registration(None).unwrap();
+    let fit = pending.surface.clone().unwrap();
+    assert_eq!(fit.start, "landmarks");
+    assert_eq!(fit.model_id, "skin");
+    assert_eq!(pending.tre_model, SURFACE_TRE_MODEL);
+    assert!(fit.rms_distance_mm < 0.2, "{fit:?}");
+    assert!(fit.conditioning > 0.01, "{fit:?}");
+    // The skin fixes the pose far better than the three coarse landmarks did.
+    let error_at = |pose: &Isometry3<f64>| {
+        s.application
+            .trajectories
+            .iter()
+            .map(|tr| (pose * tr.exit_mm - patient.reference_from_image * tr.exit_mm).norm())
+            .fold(0.0, f64::max)
+    };
+    let surface_error = error_at(&pending.pose().unwrap());
+    assert!(surface_error < 0.3, "surface {surface_error} mm");
+    assert!(fit.change_translation_mm > 0.5, "{fit:?}");
+
+    // Pending like a paired-point registration: nothing in force until accepted.
+    assert!(s.navigation().registration.is_none());
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
+    let (_, in_force) = s.navigation().registration.unwrap();
+    assert!(error_at(&in_force) < 0.3);
+    assert!(s.record().registration.as_ref().unwrap().registration.surface.is_some());
+}
+
+#[test]
+fn surface_registration_without_a_trace_is_refused_and_nothing_changes() {
+    let mut s = session();
+    let patient = patient();
+    let pending = registered(&mut s, &patient);
+    assert!(matches!(
+        s.compute_surface_registration(None),
+        Err(SessionError::Refused { what: "surface registration", reason }) if reason.contains("no skin trace")
+    ));
+    assert_eq!(s.pending_registration(), Some(&pending));
+    assert!(matches!(
+        s.compute_surface_registration(Some("bone")),
+        Err(SessionError::Refused { .. } | SessionError::Unknown { .. })
+    ));
+}
+
+#[test]
+fn a_trace_on_a_ridge_alone_is_refused_as_ill_conditioned() {
+    let mut s = session();
+    let patient = patient();
+    let _ = registered(&mut s, &patient);
+    // Points along one narrow band over the top of the head (a curve, not a surface): the
+    // match cannot fix the motion along the band.
+    let skin = &s.application.models[0].mesh.positions_mm;
+    let (lo, hi) = s.application.models[0].mesh.bounds_mm().unwrap();
+    let mid_x = (lo.x + hi.x) / 2.0;
+    let mut band: Vec<Point3<f64>> = skin
+        .iter()
+        .filter(|p| (p.x - mid_x).abs() < 1.0 && p.z > (lo.z + hi.z) / 2.0)
+        .copied()
+        .collect();
+    band.sort_by(|a, b| a.y.total_cmp(&b.y));
+    let (trace, t) = trace_along(&mut s, &patient, &band, 60.0, 100 * S);
+    let done = s.finish_step(&trace.step_id, t).unwrap();
+    if done.phase != StepPhase::Accepted {
+        // Too few vertices on the band for a trace: nothing to check here.
+        panic!("band trace not accepted ({} vertices): {done:?}", band.len());
+    }
+    let error = s.compute_surface_registration(None).unwrap_err();
+    assert!(
+        matches!(&error, SessionError::Refused { reason, .. } if reason.contains("does not constrain")),
+        "{error}"
+    );
+}

@@ -812,6 +812,46 @@ impl SessionHub {
         )
     }
 
+    /// Starts a skin trace with a tool's tip (the application's pointer by default); it runs
+    /// until finished ([`Self::finish_trace`]) or its duration ends.
+    pub fn start_trace(
+        &self,
+        session_id: &str,
+        tool_id: Option<&str>,
+        duration_s: Option<f64>,
+        device_id: Option<&str>,
+    ) -> Result<StepStatus, SessionError> {
+        let tool_id = match tool_id {
+            Some(t) => t.to_owned(),
+            None => self.default_pointer()?,
+        };
+        let options = StepOptions {
+            duration_s,
+            device_id: device_id.map(str::to_owned),
+            review: false,
+        };
+        self.start_step(session_id, StepKind::Trace { tool_id }, options)
+    }
+
+    /// Ends a skin trace now; an accepted trace is kept (and saved).
+    pub fn finish_trace(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+        let now_ns = self.inner.clock.now_ns();
+        self.change(session_id, format!("finish trace {step_id}"), |s| {
+            s.finish_step(step_id, now_ns)
+        })
+    }
+
+    /// Matches the kept skin trace to a model's surface; pending until accepted.
+    pub fn compute_surface_registration(
+        &self,
+        session_id: &str,
+        model_id: Option<&str>,
+    ) -> Result<RegistrationRecord, SessionError> {
+        self.change(session_id, "compute surface registration".to_owned(), |s| {
+            s.compute_surface_registration(model_id)
+        })
+    }
+
     pub fn accept_registration(
         &self,
         session_id: &str,
