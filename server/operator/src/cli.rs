@@ -518,15 +518,53 @@ pub enum ProposalAction {
 
 #[derive(Debug, Subcommand)]
 pub enum RegistrationAction {
-    /// Register the captured landmarks: FRE, residuals, leave-one-out, predicted TRE.
-    /// The result is pending until accepted.
-    Compute,
+    /// Register the captured landmarks: FRE, residuals, leave-one-out, predicted TRE; with
+    /// `--surface`, match the kept skin trace to the model instead (from the pending or
+    /// in-force registration, or the captured landmarks). The result is pending until accepted.
+    Compute {
+        /// Match the skin trace (`registration trace start`) to the model's surface.
+        #[arg(long)]
+        surface: bool,
+        /// With `--surface`: the model to match (default: the application's first, the skin).
+        #[arg(long, requires = "surface")]
+        model: Option<String>,
+    },
+    /// Trace the skin with the pointer for surface registration.
+    Trace {
+        #[command(subcommand)]
+        action: TraceAction,
+    },
     /// Put a computed registration in force.
     Accept { id: String },
     /// Discard a computed registration; what is in force stays.
     Reject { id: String },
     /// Adjust the registration in force by hand (image space), or undo the last adjustment.
     Nudge(NudgeArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TraceAction {
+    /// Start tracing: glide the tip over the skin; prints the trace id (with `--wait`, follows
+    /// it until it ends).
+    Start {
+        /// The tool (default: the application's pointer).
+        #[arg(long)]
+        tool: Option<String>,
+        /// Trace only from this headset.
+        #[arg(long)]
+        device: Option<String>,
+        /// End after this many seconds (default 60).
+        #[arg(long)]
+        duration: Option<f64>,
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Follow a trace until it ends.
+    Watch { id: String },
+    /// End a trace now and keep its points.
+    Finish { id: String },
+    /// Drop a trace; nothing of it is kept.
+    Cancel { id: String },
 }
 
 #[derive(Debug, Args)]

@@ -31,6 +31,7 @@ pub mod answers;
 pub use answers::{
     ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ProposalInfo,
     RecordingStatus, ServerInfo, SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
+    TraceProgress,
 };
 
 /// Where the server is and how to prove we are its operator.
@@ -484,6 +485,85 @@ impl Client {
         });
         let result = self.inner.compute_registration(request).await?.into_inner();
         read("ComputeRegistration", &result)
+    }
+
+    /// Matches the kept skin trace to a model (the first by default); pending until accepted.
+    pub async fn compute_surface_registration(
+        &mut self,
+        session_id: &str,
+        model_id: Option<&str>,
+    ) -> Result<RegistrationRecord, ClientError> {
+        let request = self.request(v1::ComputeSurfaceRegistration {
+            session_id: session_id.to_owned(),
+            model_id: optional(model_id),
+        });
+        let result = self
+            .inner
+            .compute_surface_registration(request)
+            .await?
+            .into_inner();
+        read("ComputeSurfaceRegistration", &result)
+    }
+
+    /// Starts a skin trace.
+    pub async fn start_surface_trace(
+        &mut self,
+        session_id: &str,
+        tool_id: Option<&str>,
+        device_id: Option<&str>,
+        duration_s: Option<f64>,
+    ) -> Result<TraceProgress, ClientError> {
+        let request = self.request(v1::StartSurfaceTrace {
+            session_id: session_id.to_owned(),
+            tool_id: optional(tool_id),
+            device_id: optional(device_id),
+            duration_s: seconds(duration_s),
+        });
+        let status = self.inner.start_surface_trace(request).await?.into_inner();
+        Ok(TraceProgress::from(&status))
+    }
+
+    /// Ends a skin trace now (`finish`) or drops it (`cancel`).
+    pub async fn end_surface_trace(
+        &mut self,
+        session_id: &str,
+        trace_id: &str,
+        cancel: bool,
+    ) -> Result<TraceProgress, ClientError> {
+        let r = v1::SurfaceTraceRef {
+            session_id: session_id.to_owned(),
+            trace_id: trace_id.to_owned(),
+        };
+        let status = if cancel {
+            self.inner.cancel_surface_trace(self.request(r)).await?
+        } else {
+            self.inner.finish_surface_trace(self.request(r)).await?
+        };
+        Ok(TraceProgress::from(&status.into_inner()))
+    }
+
+    /// Follows a trace until it ends, calling `on_progress` with every change.
+    pub async fn follow_surface_trace(
+        &mut self,
+        session_id: &str,
+        trace_id: &str,
+        mut on_progress: impl FnMut(&TraceProgress),
+    ) -> Result<TraceProgress, ClientError> {
+        let request = self.request(v1::SurfaceTraceRef {
+            session_id: session_id.to_owned(),
+            trace_id: trace_id.to_owned(),
+        });
+        let mut stream = self.inner.watch_surface_trace(request).await?.into_inner();
+        while let Some(status) = stream.message().await? {
+            let report = TraceProgress::from(&status);
+            on_progress(&report);
+            if report.is_terminal() {
+                return Ok(report);
+            }
+        }
+        Err(ClientError::WatchEnded {
+            calibration_id: trace_id.to_owned(),
+        })
     }
 
     pub async fn accept_registration(

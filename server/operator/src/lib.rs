@@ -24,6 +24,9 @@
 //! | `landmark capture NAME [--tool T] [--device D] [--duration S]` | CaptureLandmark |
 //! | `landmark undo [NAME]` | UndoLandmark |
 //! | `registration compute` | ComputeRegistration |
+//! | `registration compute --surface [--model M]` | ComputeSurfaceRegistration |
+//! | `registration trace start [--tool T] [--device D] [--duration S] [--wait]` | StartSurfaceTrace (+ WatchSurfaceTrace with `--wait`) |
+//! | `registration trace watch\|finish\|cancel ID` | WatchSurfaceTrace / FinishSurfaceTrace / CancelSurfaceTrace |
 //! | `registration accept ID` / `reject ID` | AcceptRegistration / RejectRegistration |
 //! | `registration nudge --axis x\|y\|z (--translate-mm V \| --rotate-deg V)`, `--delta M00,…,M33`, `--undo` | NudgeRegistration |
 //! | `verify NAME [--tool T] [--device D] [--duration S]` | VerifyLandmark |

@@ -9,7 +9,7 @@ use surgnav_core::session::{Method as CalibrationMethod, Nudge, PrintScaleStatus
 use surgnav_operator::cli::{
     Axis, CalibrationAction, CameraCalibrationAction, Command, LandmarkAction, Method, NudgeArgs,
     PrintScaleAction, ProposalAction, RecordAction, RegistrationAction, ServerArgs, SessionAction,
-    TimeOffsetAction, VerifyArgs, WatchArgs,
+    TimeOffsetAction, TraceAction, VerifyArgs, WatchArgs,
 };
 use surgnav_operator::client::{
     Client, ClientError, StartCalibration, StartPrintScale, StillCapture,
@@ -21,7 +21,7 @@ use surgnav_operator::recording::RecordingStatusReport;
 use surgnav_operator::report::{
     AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, ProposalsReport,
     RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
-    TrackingLine, UndoReport, VerificationReport,
+    TraceReport, TrackingLine, UndoReport, VerificationReport,
 };
 
 /// Exit status of a verification that completed but exceeded its tolerance.
@@ -392,8 +392,62 @@ async fn registration(
     json: bool,
 ) -> anyhow::Result<()> {
     let report = match action {
-        RegistrationAction::Compute => {
-            RegistrationReport::from(&client.compute_registration(&session_id).await?)
+        RegistrationAction::Compute {
+            surface: false,
+            ..
+        } => RegistrationReport::from(&client.compute_registration(&session_id).await?),
+        RegistrationAction::Compute {
+            surface: true,
+            model,
+        } => RegistrationReport::from(
+            &client
+                .compute_surface_registration(&session_id, model.as_deref())
+                .await?,
+        ),
+        RegistrationAction::Trace { action } => {
+            let progress = match action {
+                TraceAction::Start {
+                    tool,
+                    device,
+                    duration,
+                    wait,
+                } => {
+                    let started = client
+                        .start_surface_trace(
+                            &session_id,
+                            tool.as_deref(),
+                            device.as_deref(),
+                            *duration,
+                        )
+                        .await?;
+                    if *wait {
+                        client
+                            .follow_surface_trace(&session_id, &started.trace_id, |p| {
+                                if !json {
+                                    eprint!("{}", TraceReport::from(p).to_text());
+                                }
+                            })
+                            .await?
+                    } else {
+                        started
+                    }
+                }
+                TraceAction::Watch { id } => {
+                    client
+                        .follow_surface_trace(&session_id, id, |p| {
+                            if !json {
+                                eprint!("{}", TraceReport::from(p).to_text());
+                            }
+                        })
+                        .await?
+                }
+                TraceAction::Finish { id } => {
+                    client.end_surface_trace(&session_id, id, false).await?
+                }
+                TraceAction::Cancel { id } => client.end_surface_trace(&session_id, id, true).await?,
+            };
+            print(json, &TraceReport::from(&progress), TraceReport::to_text);
+            return Ok(());
         }
         RegistrationAction::Accept { id } => {
             RegistrationReport::from(&client.accept_registration(&session_id, id).await?)

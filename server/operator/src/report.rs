@@ -21,7 +21,7 @@ use surgnav_proto::convert::ReceivedRegistration;
 
 use crate::client::{
     ActiveStep, CaptureProgress, DeviceInfo, ServerInfo, SessionInfo, SessionSnapshot,
-    TrackingEvent,
+    TraceProgress, TrackingEvent,
 };
 
 /// The translation of a rigid transform, mm.
@@ -717,6 +717,9 @@ pub struct RegistrationReport {
     pub nudges: u32,
     pub points: Vec<PointEntry>,
     pub targets: Vec<TargetEntry>,
+    /// How a surface registration fitted the traced skin (absent for paired-point ones).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub surface: Option<surgnav_core::session::SurfaceFitRecord>,
 }
 
 #[derive(Debug, Serialize)]
@@ -786,6 +789,7 @@ impl RegistrationReport {
                     measured_error_mm: t.measured_error_mm,
                 })
                 .collect(),
+            surface: r.surface.clone(),
         }
     }
 
@@ -810,6 +814,25 @@ impl RegistrationReport {
             self.points.len(),
             self.estimated_fle_mm,
         );
+        if let Some(f) = &self.surface {
+            let [tx, ty, tz] = f.weakest_translation_direction;
+            let [rx, ry, rz] = f.weakest_rotation_axis;
+            let _ = write!(
+                out,
+                "  surface match     trace {} on model {}, from {}\n    RMS distance    {:.3} mm, {} of {} points used ({:.0} %)\n    conditioning    {:.4}; weakest: slide ({tx:.2}, {ty:.2}, {tz:.2}), turn about ({rx:.2}, {ry:.2}, {rz:.2})\n    change          {:.3} mm, {:.3}° from the start{}\n  (FRE and residuals: the registration landmarks at the surface pose)\n",
+                f.trace_id,
+                f.model_id,
+                f.start,
+                f.rms_distance_mm,
+                f.used_points,
+                f.traced_points,
+                f.used_fraction * 100.0,
+                f.conditioning,
+                f.change_translation_mm,
+                f.change_rotation_deg,
+                if f.converged { "" } else { " (NOT converged)" },
+            );
+        }
         let _ = writeln!(out, "  TRE predicted by  {}", self.tre_model);
         if let Some(expected) = self.expected_fre_mm {
             let _ = writeln!(out, "  expected FRE      {expected:.3} mm");
@@ -855,6 +878,69 @@ impl RegistrationReport {
                     t.target_id, t.predicted_tre_mm, measured
                 );
             }
+        }
+        out
+    }
+}
+
+/// A skin trace's progress, as `surgnav registration trace …` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TraceReport {
+    pub trace_id: String,
+    /// `waiting`, `tracing`, `done`, `failed`, `cancelled`.
+    pub phase: String,
+    pub points: u32,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub tool_id: String,
+    pub device_id: String,
+    /// Why it failed.
+    pub failure: Option<String>,
+    /// Once done: frames skipped because the tip lingered, jumped, or was uncertain.
+    pub skipped_too_close: u32,
+    pub skipped_too_fast: u32,
+    pub skipped_uncertain: u32,
+}
+
+impl From<&TraceProgress> for TraceReport {
+    fn from(p: &TraceProgress) -> Self {
+        Self {
+            trace_id: p.trace_id.clone(),
+            phase: p.phase.to_owned(),
+            points: p.points,
+            elapsed_s: p.elapsed_s,
+            duration_s: p.duration_s,
+            tool_id: p.tool_id.clone(),
+            device_id: p.device_id.clone(),
+            failure: p.failure.clone(),
+            skipped_too_close: p.skipped_too_close,
+            skipped_too_fast: p.skipped_too_fast,
+            skipped_uncertain: p.skipped_uncertain,
+        }
+    }
+}
+
+impl TraceReport {
+    pub fn to_text(&self) -> String {
+        let mut out = format!(
+            "trace {} ({}): {} points, {:.1} of {:.0} s, tool {}, headset {}\n",
+            self.trace_id,
+            self.phase,
+            self.points,
+            self.elapsed_s,
+            self.duration_s,
+            self.tool_id,
+            if self.device_id.is_empty() { "-" } else { &self.device_id },
+        );
+        if self.phase == "done" {
+            let _ = writeln!(
+                out,
+                "  skipped frames: {} too close to the last point, {} too fast, {} too uncertain\n  next: `surgnav registration compute --surface`",
+                self.skipped_too_close, self.skipped_too_fast, self.skipped_uncertain
+            );
+        }
+        if let Some(f) = &self.failure {
+            let _ = writeln!(out, "  failed: {f}");
         }
         out
     }

@@ -439,3 +439,54 @@ impl TryFrom<&v1::DeviceRecord> for DeviceSnapshot {
         })
     }
 }
+
+/// A skin trace's progress (`StartSurfaceTrace`, `WatchSurfaceTrace`, …).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TraceProgress {
+    pub trace_id: String,
+    /// `waiting`, `tracing`, `done`, `failed`, `cancelled`.
+    pub phase: &'static str,
+    pub points: u32,
+    pub elapsed_s: f64,
+    pub duration_s: f64,
+    pub tool_id: String,
+    pub device_id: String,
+    pub failure: Option<String>,
+    pub skipped_too_close: u32,
+    pub skipped_too_fast: u32,
+    pub skipped_uncertain: u32,
+}
+
+impl TraceProgress {
+    pub fn is_terminal(&self) -> bool {
+        matches!(self.phase, "done" | "failed" | "cancelled" | "rejected")
+    }
+}
+
+impl From<&v1::SurfaceTraceStatus> for TraceProgress {
+    fn from(s: &v1::SurfaceTraceStatus) -> Self {
+        let phase = match v1::CalibrationPhase::try_from(s.phase) {
+            Ok(v1::CalibrationPhase::WaitingForTool) => "waiting",
+            Ok(v1::CalibrationPhase::Capturing | v1::CalibrationPhase::Computing) => "tracing",
+            Ok(v1::CalibrationPhase::Pending) => "pending",
+            Ok(v1::CalibrationPhase::Done) => "done",
+            Ok(v1::CalibrationPhase::Failed) => "failed",
+            Ok(v1::CalibrationPhase::Cancelled) => "cancelled",
+            Ok(v1::CalibrationPhase::Rejected) => "rejected",
+            Ok(v1::CalibrationPhase::Unspecified) | Err(_) => "unknown",
+        };
+        Self {
+            trace_id: s.trace_id.clone(),
+            phase,
+            points: s.points,
+            elapsed_s: s.elapsed_s,
+            duration_s: s.duration_s,
+            tool_id: s.tool_id.clone(),
+            device_id: s.device_id.clone(),
+            failure: (!s.failure.is_empty()).then(|| s.failure.clone()),
+            skipped_too_close: s.skipped_too_close,
+            skipped_too_fast: s.skipped_too_fast,
+            skipped_uncertain: s.skipped_uncertain,
+        }
+    }
+}
