@@ -794,13 +794,28 @@ mod tests {
     }
 
     #[test]
-    fn mesh_index_finds_the_exact_closest_surface_point() {
-        let mesh = face_mesh();
-        // A point straight above a flat-ish corner of the patch, 3 mm off it.
-        let on = Point3::new(50.0, -50.0, face(50.0, -50.0));
-        let c = mesh.closest_point(&(on + Vector3::new(0.0, 0.0, 3.0))).unwrap();
-        assert!(c.distance_mm < 3.0 && c.distance_mm > 2.5, "{c:?}");
-        assert!(c.normal.z > 0.9, "normal {:?}", c.normal);
+    fn mesh_index_finds_the_closest_point_a_brute_force_search_finds() {
+        let (v, t) = height_field(60.0, 30, &face);
+        let mesh = SurfaceMesh::new(&v, &t).unwrap();
+        let mut rng = Lcg(11);
+        for _ in 0..200 {
+            let q = Point3::new(rng.next() * 70.0, rng.next() * 70.0, rng.next() * 40.0);
+            let brute = t
+                .iter()
+                .map(|[a, b, c]| {
+                    let p = closest_point_on_triangle(
+                        &q,
+                        &v[*a as usize],
+                        &v[*b as usize],
+                        &v[*c as usize],
+                    );
+                    (p - q).norm()
+                })
+                .fold(f64::INFINITY, f64::min);
+            let found = mesh.closest_point(&q).unwrap();
+            assert!((found.distance_mm - brute).abs() < 1e-9, "{q}: {found:?} vs {brute}");
+            assert!((found.normal.norm() - 1.0).abs() < 1e-12);
+        }
     }
 
     #[test]
