@@ -1408,14 +1408,14 @@ fn trace_along(
 fn a_skin_trace_takes_spaced_points_while_the_tip_glides_and_skips_jumps() {
     let mut s = session();
     let patient = patient();
-    let mut path = skin_path(&s, 40);
+    let mut path = skin_path(&s, 15);
     // The tip lingers: the same point five times (one is taken).
     let linger = path[10];
     path.splice(10..10, std::iter::repeat_n(linger, 4));
-    let (step, _) = trace_along(&mut s, &patient, &path, 60.0, 0);
+    let (step, t) = trace_along(&mut s, &patient, &path, 60.0, 0);
     // A jump of 200 mm in one frame: skipped as too fast.
     let far = touching(&patient, path[0] + Vector3::new(0.0, 0.0, 200.0), 0.0);
-    let t = 1000 * S;
+    let t = t + S;
     feed(
         &mut s,
         "hmd-a",
@@ -1454,7 +1454,7 @@ fn a_skin_trace_takes_spaced_points_while_the_tip_glides_and_skips_jumps() {
 fn a_trace_with_too_few_points_fails_and_keeps_the_earlier_trace() {
     let mut s = session();
     let patient = patient();
-    let path = skin_path(&s, 40);
+    let path = skin_path(&s, 15);
     let (first, t) = trace_along(&mut s, &patient, &path, 60.0, 0);
     s.finish_step(&first.step_id, t).unwrap();
     let kept = s.record().surface_trace.clone().unwrap();
@@ -1504,7 +1504,8 @@ fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
         assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
         t += S;
     }
-    let (trace, t) = trace_along(&mut s, &patient, &skin_path(&s, 12), 60.0, t);
+    let path = skin_path(&s, 5);
+    let (trace, t) = trace_along(&mut s, &patient, &path, 60.0, t);
     s.finish_step(&trace.step_id, t).unwrap();
     let points = s.record().surface_trace.as_ref().unwrap().points_in_reference_mm.len();
     assert!(points >= 150, "{points} traced");
@@ -1517,8 +1518,9 @@ fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
     assert!(fit.rms_distance_mm < 0.2, "{fit:?}");
     assert!(fit.conditioning > 0.01, "{fit:?}");
     // The skin fixes the pose far better than the three coarse landmarks did.
+    let application = s.application.clone();
     let error_at = |pose: &Isometry3<f64>| {
-        s.application
+        application
             .trajectories
             .iter()
             .map(|tr| (pose * tr.exit_mm - patient.reference_from_image * tr.exit_mm).norm())

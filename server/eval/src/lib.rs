@@ -26,6 +26,7 @@ pub mod registration;
 pub mod report;
 pub mod rib;
 pub mod scenes;
+pub mod surface;
 pub mod systematic;
 pub mod tables;
 

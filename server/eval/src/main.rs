@@ -20,6 +20,9 @@ enum Suite {
     /// Only the TRE prediction study (predicted against measured TRE over
     /// `--prediction-trials` random landmark sessions).
     RegistrationPrediction,
+    /// 6-point paired-point registration against the same refined by `--traced-points`
+    /// traced skin points (surface registration), same frames.
+    RegistrationSurface,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -62,6 +65,9 @@ struct Args {
     /// first-order prediction assumes, px; default: the size of `--principal-point-error-px`.
     #[arg(long)]
     prediction_principal_point_sigma_px: Option<f64>,
+    /// With `--suite registration-surface`: skin points traced per repetition.
+    #[arg(long, default_value_t = 200)]
+    traced_points: usize,
     #[command(flatten)]
     params: EvalParams,
 }
@@ -157,6 +163,10 @@ fn main() -> anyhow::Result<()> {
             out.push(prediction(&args)?);
         }
         Suite::RegistrationPrediction => out.push(prediction(&args)?),
+        Suite::RegistrationSurface => out.push(surgnav_eval::surface::surface_table(
+            p,
+            args.traced_points,
+        )?),
     }
     let elapsed = start.elapsed().as_secs_f64();
 

@@ -199,6 +199,8 @@ pub struct Session {
 /// and the truths a registration is judged by.
 pub struct LandmarkScene {
     pub sim: surgnav_sim::Simulator,
+    /// Where the image lies in the headset's world.
+    pub true_hmd_from_image: Isometry3<f64>,
     pub windows: Vec<(String, Vec<usize>)>,
     pub true_reference_from_image: Isometry3<f64>,
     pub true_tip: Vector3<f64>,
@@ -210,6 +212,17 @@ pub fn landmark_scene(
     input: &TrialInput,
     params: &EvalParams,
     seed: u64,
+) -> Result<LandmarkScene, EvalError> {
+    landmark_scene_pinned(input, params, seed, None)
+}
+
+/// [`landmark_scene`], with the image pinned to the patient reference by
+/// `reference_from_image` when given (a second session of the same patient).
+pub fn landmark_scene_pinned(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+    reference_from_image: Option<Isometry3<f64>>,
 ) -> Result<LandmarkScene, EvalError> {
     let app = &input.app;
     let n = app.landmarks.len();
@@ -224,6 +237,7 @@ pub fn landmark_scene(
         tilt_max_deg: params.tilt_max_deg,
         tool: Some(input.pointer.clone()),
         reference: Some(input.reference.clone()),
+        reference_from_image,
         ..surgnav_sim::ScenarioSettings::default()
     };
     let mut scene =
@@ -251,6 +265,7 @@ pub fn landmark_scene(
     let sim = scenes::simulator(scene, intrinsics, params, seed, duration)?;
     Ok(LandmarkScene {
         sim,
+        true_hmd_from_image: hmd_from_image,
         windows,
         true_reference_from_image: hmd_from_reference.inverse() * hmd_from_image,
         true_tip,

@@ -1,0 +1,341 @@
+//! Surface registration on the head phantom: the paper table's 6-point paired-point
+//! registration, and the same registration refined by matching traced skin points to the skin
+//! model (`surgnav_core::registration::surface`), judged by the same truths.
+//!
+//! Frames. The 6-point row uses the landmark session of the registration experiment's trial
+//! (same seed, same rendered frames, our tracker, our capture check, the true tip). The trace
+//! is a second rendered session of the same repetition: the pointer's tip is placed on
+//! `traced_points` skin vertices of the hemisphere that faces the headset, one rendered frame
+//! each, with the image pinned to the first session's `reference_from_image` (so both sessions
+//! see the same patient). The tip in the reference frame of each such frame is one traced
+//! point, as the session's trace step takes it: no averaging, no stillness.
+//!
+//! Figures, as in the registration table: TRE = RMS error at the held-out divots (7–10, true
+//! positions), trajectory = mean over the 10 planned trajectories of the target's error and of
+//! the direction's angle.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use surgnav_config::Application;
+use surgnav_core::registration::capture::capture_landmark;
+use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
+use surgnav_core::registration::surface::{SurfaceConfig, SurfaceMesh, register_surface};
+
+use crate::measure::{Tracking, body_index, observe};
+use crate::params::EvalParams;
+use crate::registration::{
+    PointSet, Session, TrialInput, capture_config, landmark_scene_pinned, session, window_tips,
+};
+use crate::measure::parallel;
+use crate::report::{Summary, Table, rms};
+use crate::{EvalError, derive_seed};
+
+/// Figures of one registration against the truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Figures {
+    /// RMS at the held-out divots (mm).
+    pub tre_mm: f64,
+    /// Mean target error over the trajectories (mm).
+    pub trajectory_mm: f64,
+    /// Mean direction error over the trajectories (degrees).
+    pub trajectory_deg: f64,
+}
+
+/// One repetition: the 6-point registration and its surface refinement.
+#[derive(Debug, Clone)]
+pub struct SurfaceTrial {
+    /// `Err`: a capture was refused, or the registration failed.
+    pub paired: Result<Figures, String>,
+    /// `Err`: no start (paired failed), or the match was refused (its reason).
+    pub surface: Result<SurfaceFigures, String>,
+}
+
+/// The surface row's figures with the fit's own report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceFigures {
+    pub figures: Figures,
+    pub traced_points: usize,
+    pub used_fraction: f64,
+    pub rms_distance_mm: f64,
+    pub conditioning: f64,
+}
+
+/// The figures of `estimate` (image → reference) against `truth`.
+pub fn figures(app: &Application, truth: &Isometry3<f64>, estimate: &Isometry3<f64>) -> Figures {
+    let n = PointSet::Six.count();
+    let deviation = |p: &Point3<f64>| (estimate * p - truth * p).norm();
+    let held_out: Vec<f64> = app
+        .landmarks
+        .iter()
+        .skip(n)
+        .map(|l| deviation(&l.position_mm))
+        .collect();
+    let mut mm = Vec::new();
+    let mut deg = Vec::new();
+    for tr in &app.trajectories {
+        mm.push(deviation(&tr.exit_mm));
+        let d_est = estimate * (tr.exit_mm - tr.entry_mm);
+        let d_true = truth * (tr.exit_mm - tr.entry_mm);
+        deg.push(d_est.angle(&d_true).to_degrees());
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    Figures {
+        tre_mm: rms(&held_out),
+        trajectory_mm: mean(&mm),
+        trajectory_deg: mean(&deg),
+    }
+}
+
+/// About `count` skin vertices (image frame) on the hemisphere that faces the headset
+/// (`hmd_from_image`: the headset at the world's origin), spread by taking every k-th.
+pub fn traced_vertices(
+    app: &Application,
+    hmd_from_image: &Isometry3<f64>,
+    count: usize,
+) -> Vec<Point3<f64>> {
+    let Some(model) = app.models.first() else {
+        return Vec::new();
+    };
+    let v = &model.mesh.positions_mm;
+    let Some(centroid) = surgnav_core::geometry::centroid(v) else {
+        return Vec::new();
+    };
+    let headset_in_image = hmd_from_image.inverse() * Point3::origin();
+    let toward: Vector3<f64> = (headset_in_image - centroid).normalize();
+    let facing: Vec<Point3<f64>> = v
+        .iter()
+        .filter(|p| {
+            let d = *p - centroid;
+            d.norm() > 1e-9 && d.normalize().dot(&toward) > 0.3
+        })
+        .copied()
+        .collect();
+    let step = (facing.len() / count.max(1)).max(1);
+    facing.into_iter().step_by(step).take(count).collect()
+}
+
+/// Runs one repetition with `traced_points` traced skin points.
+pub fn run_surface_trial(
+    input: &TrialInput,
+    params: &EvalParams,
+    repetition: usize,
+    traced_points: usize,
+) -> Result<SurfaceTrial, EvalError> {
+    // The registration experiment's seed: the same landmark session, frame for frame.
+    let seed = derive_seed(params.seed, &[0x4E6, repetition as u64]);
+    let s: Session = session(input, params, seed)?;
+    let app = &input.app;
+    let pointer = body_index(app, &input.pointer)?;
+    let reference = body_index(app, &input.reference)?;
+    let t = Tracking::Ours;
+    let truth = s.true_reference_from_image;
+    let capture = capture_config(params);
+
+    let n = PointSet::Six.count();
+    let mut model = Vec::new();
+    let mut patient = Vec::new();
+    let mut refused = None;
+    for (l, (_, w)) in app.landmarks.iter().zip(&s.windows).take(n) {
+        let tips = window_tips(&s, w, t, pointer, reference, &s.true_tip);
+        match capture_landmark(&tips, &capture) {
+            Ok(c) => {
+                model.push(l.position_mm);
+                patient.push(c.position_mm);
+            }
+            Err(e) => {
+                refused.get_or_insert(format!("capture of {} refused: {e}", l.name));
+            }
+        }
+    }
+    let paired = match refused {
+        Some(why) => Err(why),
+        None => register_paired_points(&model, &patient, &RegistrationConfig::default())
+            .map(|r| r.reference_from_image)
+            .map_err(|e| e.to_string()),
+    };
+    let paired_figures = paired.as_ref().map(|e| figures(app, &truth, e)).cloned();
+
+    let surface = match &paired {
+        Err(e) => Err(format!("no start: {e}")),
+        Ok(start) => trace_and_match(input, params, seed, &truth, start, traced_points),
+    };
+    Ok(SurfaceTrial {
+        paired: paired_figures,
+        surface,
+    })
+}
+
+fn trace_and_match(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+    truth: &Isometry3<f64>,
+    start: &Isometry3<f64>,
+    traced_points: usize,
+) -> Result<SurfaceFigures, String> {
+    let app = &input.app;
+    // The trace's session: its "landmarks" are the skin vertices, one frame each. The image
+    // is pinned to the reference, so with the same seed (the same static bodies) it lies
+    // where it lay in the landmark session.
+    let first =
+        landmark_scene_pinned(input, params, seed, Some(*truth)).map_err(|e| e.to_string())?;
+    let hmd_from_image = first.true_hmd_from_image;
+    drop(first);
+    let vertices = traced_vertices(app, &hmd_from_image, traced_points);
+    let mut trace_app = app.clone();
+    trace_app.landmarks = vertices
+        .iter()
+        .enumerate()
+        .map(|(i, p)| surgnav_config::Landmark {
+            name: format!("skin_{i}"),
+            position_mm: *p,
+            register: true,
+            ..app.landmarks[0].clone()
+        })
+        .collect();
+    let trace_input = TrialInput {
+        app: trace_app,
+        ..input.clone()
+    };
+    let mut trace_params = params.clone();
+    trace_params.landmark_s = 1.0 / params.landmark_fps;
+    let scene = landmark_scene_pinned(&trace_input, &trace_params, seed, Some(*truth))
+        .map_err(|e| e.to_string())?;
+    let frames: Vec<usize> = scene
+        .windows
+        .iter()
+        .filter_map(|(_, f)| f.first().copied())
+        .collect();
+    let observations = observe(
+        &scene.sim,
+        &trace_input.app,
+        &frames,
+        &trace_params,
+        &[Tracking::Ours],
+    )
+    .map_err(|e| e.to_string())?;
+    let pointer = body_index(&trace_input.app, &input.pointer).map_err(|e| e.to_string())?;
+    let reference = body_index(&trace_input.app, &input.reference).map_err(|e| e.to_string())?;
+    let traced: Vec<Point3<f64>> = observations
+        .iter()
+        .filter_map(|o| {
+            Some(o.relative(Tracking::Ours, reference, pointer)? * Point3::from(scene.true_tip))
+        })
+        .collect();
+    let skin = app.models.first().ok_or("no skin model")?;
+    let mesh = SurfaceMesh::new(&skin.mesh.positions_mm, &skin.mesh.triangles)
+        .map_err(|e| e.to_string())?;
+    let fit = register_surface(&mesh, &traced, start, &SurfaceConfig::default())
+        .map_err(|e| e.to_string())?;
+    Ok(SurfaceFigures {
+        figures: figures(app, truth, &fit.reference_from_image),
+        traced_points: traced.len(),
+        used_fraction: fit.used_fraction,
+        rms_distance_mm: fit.rms_distance_mm,
+        conditioning: fit.conditioning.conditioning,
+    })
+}
+
+/// The head example's input for the surface study (our tracker only).
+pub fn surface_input() -> Result<TrialInput, EvalError> {
+    Ok(TrialInput {
+        app: crate::registration::head_app()?,
+        pointer: crate::registration::POINTER.into(),
+        reference: crate::registration::REFERENCE.into(),
+        headset: crate::scenes::Headset::Hl2,
+        pivot_tip_error: [None; 3],
+        trackings: vec![Tracking::Ours],
+        surface_points: Vec::new(),
+    })
+}
+
+/// Runs `params.repetitions` repetitions and lays out the table: the 6-point row and the
+/// surface row, over the repetitions where each succeeded.
+pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table, EvalError> {
+    let input = surface_input()?;
+    let trials = parallel(params.repetitions, params.threads, |r| {
+        let t0 = std::time::Instant::now();
+        let trial = run_surface_trial(&input, params, r, traced_points);
+        eprintln!(
+            "[surgnav-eval] surface repetition {} in {:.1} s",
+            r + 1,
+            t0.elapsed().as_secs_f64()
+        );
+        trial
+    });
+    let trials: Vec<SurfaceTrial> = trials.into_iter().collect::<Result<_, _>>()?;
+    let mut table = Table::new(
+        "registration_surface",
+        "Surface registration, head phantom: 6-point paired-point and the same refined by the traced skin (true tip, our tracker, default headset error model)",
+        &[
+            "registration",
+            "n",
+            "TRE held-out divots (mm)",
+            "trajectory target (mm)",
+            "trajectory angle (°)",
+            "surface RMS (mm)",
+            "points used",
+            "conditioning",
+            "refused",
+        ],
+    );
+    let paired: Vec<Figures> = trials.iter().filter_map(|t| t.paired.clone().ok()).collect();
+    let surface: Vec<SurfaceFigures> = trials.iter().filter_map(|t| t.surface.ok()).collect();
+    let cells = |f: &[Figures]| {
+        [
+            Summary::of(&f.iter().map(|x| x.tre_mm).collect::<Vec<_>>()).cell(3),
+            Summary::of(&f.iter().map(|x| x.trajectory_mm).collect::<Vec<_>>()).cell(3),
+            Summary::of(&f.iter().map(|x| x.trajectory_deg).collect::<Vec<_>>()).cell(3),
+        ]
+    };
+    let [a, b, c] = cells(&paired);
+    table.push(vec![
+        "paired-point, 6 landmarks".into(),
+        paired.len().to_string(),
+        a,
+        b,
+        c,
+        "–".into(),
+        "–".into(),
+        "–".into(),
+        format!("{}/{}", trials.len() - paired.len(), trials.len()),
+    ]);
+    let figures: Vec<Figures> = surface.iter().map(|s| s.figures).collect();
+    let [a, b, c] = cells(&figures);
+    let traced = surface.first().map_or(traced_points, |s| s.traced_points);
+    table.push(vec![
+        format!("paired-point 6 + surface ({traced} traced)"),
+        surface.len().to_string(),
+        a,
+        b,
+        c,
+        Summary::of(&surface.iter().map(|s| s.rms_distance_mm).collect::<Vec<_>>()).cell(3),
+        Summary::of(&surface.iter().map(|s| s.used_fraction).collect::<Vec<_>>()).cell(3),
+        Summary::of(&surface.iter().map(|s| s.conditioning).collect::<Vec<_>>()).cell(4),
+        format!("{}/{}", trials.len() - surface.len(), trials.len()),
+    ]);
+    for (r, t) in trials.iter().enumerate() {
+        if let Err(e) = &t.paired {
+            table.note(format!("repetition {}: 6-point: {e}", r + 1));
+        } else if let Err(e) = &t.surface {
+            table.note(format!("repetition {}: surface: {e}", r + 1));
+        }
+    }
+    // The pairs where both rows succeeded, for a like-for-like ratio.
+    let pairs: Vec<(f64, f64)> = trials
+        .iter()
+        .filter_map(|t| Some((t.paired.clone().ok()?.tre_mm, t.surface.ok()?.figures.tre_mm)))
+        .collect();
+    if !pairs.is_empty() {
+        let mean = |f: &dyn Fn(&(f64, f64)) -> f64| {
+            pairs.iter().map(f).sum::<f64>() / pairs.len() as f64
+        };
+        table.note(format!(
+            "same repetitions ({}): TRE 6-point {:.3} mm, with surface {:.3} mm (ratio {:.2})",
+            pairs.len(),
+            mean(&|p| p.0),
+            mean(&|p| p.1),
+            mean(&|p| p.1) / mean(&|p| p.0)
+        ));
+    }
+    Ok(table)
+}
