@@ -848,6 +848,7 @@ mod session {
                 weakest_translation_direction: Some(v(f.weakest_translation_direction)),
                 weakest_rotation_axis: Some(v(f.weakest_rotation_axis)),
                 weakest_translation_share: f.weakest_translation_share,
+                weak_motion_mm: f.weak_motion_mm,
                 change_translation_mm: f.change_translation_mm,
                 change_rotation_deg: f.change_rotation_deg,
                 converged: f.converged,
@@ -873,6 +874,7 @@ mod session {
             (w.rms_distance_mm, "rms_distance_mm"),
             (w.change_translation_mm, "change_translation_mm"),
             (w.change_rotation_deg, "change_rotation_deg"),
+            (w.weak_motion_mm, "weak_motion_mm"),
         ] {
             if !(value.is_finite() && value >= 0.0) {
                 return Err(Fault::OutOfRange {
@@ -897,6 +899,7 @@ mod session {
             )?,
             weakest_rotation_axis: vec3(&w.weakest_rotation_axis, "weakest_rotation_axis")?,
             weakest_translation_share: w.weakest_translation_share,
+            weak_motion_mm: w.weak_motion_mm,
             change_translation_mm: w.change_translation_mm,
             change_rotation_deg: w.change_rotation_deg,
             converged: w.converged,

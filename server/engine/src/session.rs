@@ -1655,6 +1655,7 @@ impl NavigationSession {
                 weakest_translation_direction: vector_to_array(&weakest.translation_direction),
                 weakest_rotation_axis: vector_to_array(&weakest.rotation_axis),
                 weakest_translation_share: weakest.translation_share,
+                weak_motion_mm: fit.conditioning.weak_motion_mm,
                 change_translation_mm: fit.change_translation_mm,
                 change_rotation_deg: fit.change_rotation_deg,
                 converged: fit.converged,

@@ -1346,13 +1346,17 @@ fn recalibrating_the_pointer_makes_its_earlier_captures_stale_until_captured_aga
     s.compute_registration().unwrap();
 }
 
-/// Skin vertices of the head model on its upper, accessible half, in a raster order a hand
+/// Skin vertices of the head model above 30 mm below its equator, in a raster order a hand
 /// could glide along: every `step`-th such vertex.
 fn skin_path(s: &NavigationSession, step: usize) -> Vec<Point3<f64>> {
     let skin = &s.application.models[0].mesh.positions_mm;
     let (lo, hi) = s.application.models[0].mesh.bounds_mm().unwrap();
     let mid_z = (lo.z + hi.z) / 2.0;
-    let mut upper: Vec<Point3<f64>> = skin.iter().filter(|p| p.z > mid_z).copied().collect();
+    let mut upper: Vec<Point3<f64>> = skin
+        .iter()
+        .filter(|p| p.z > mid_z - 30.0)
+        .copied()
+        .collect();
     // Raster: bands of z, each band ordered by azimuth.
     upper.sort_by(|a, b| {
         let band = |p: &Point3<f64>| ((p.z - mid_z) / 10.0).floor() as i64;
@@ -1516,7 +1520,7 @@ fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
     assert_eq!(fit.model_id, "skin");
     assert_eq!(pending.tre_model, SURFACE_TRE_MODEL);
     assert!(fit.rms_distance_mm < 0.2, "{fit:?}");
-    assert!(fit.conditioning > 0.01, "{fit:?}");
+    assert!(fit.weak_motion_mm < 1.0, "{fit:?}");
     // The skin fixes the pose far better than the three coarse landmarks did.
     let application = s.application.clone();
     let error_at = |pose: &Isometry3<f64>| {

@@ -57,6 +57,8 @@ pub struct SurfaceFigures {
     pub used_fraction: f64,
     pub rms_distance_mm: f64,
     pub conditioning: f64,
+    /// 1σ motion along the weakest direction (mm).
+    pub weak_motion_mm: f64,
 }
 
 /// The figures of `estimate` (image → reference) against `truth`.
@@ -232,6 +234,7 @@ fn trace_and_match(
         used_fraction: fit.used_fraction,
         rms_distance_mm: fit.rms_distance_mm,
         conditioning: fit.conditioning.conditioning,
+        weak_motion_mm: fit.conditioning.weak_motion_mm,
     })
 }
 
@@ -274,7 +277,7 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
             "trajectory angle (°)",
             "surface RMS (mm)",
             "points used",
-            "conditioning",
+            "weakest motion 1σ (mm)",
             "refused",
         ],
     );
@@ -310,7 +313,7 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
         c,
         Summary::of(&surface.iter().map(|s| s.rms_distance_mm).collect::<Vec<_>>()).cell(3),
         Summary::of(&surface.iter().map(|s| s.used_fraction).collect::<Vec<_>>()).cell(3),
-        Summary::of(&surface.iter().map(|s| s.conditioning).collect::<Vec<_>>()).cell(4),
+        Summary::of(&surface.iter().map(|s| s.weak_motion_mm).collect::<Vec<_>>()).cell(3),
         format!("{}/{}", trials.len() - surface.len(), trials.len()),
     ]);
     for (r, t) in trials.iter().enumerate() {

@@ -233,3 +233,21 @@ fn sampled_polylines_keep_their_ends() {
     assert_eq!(s[0], line[0]);
     assert_eq!(*s.last().unwrap(), line[1]);
 }
+
+/// Surface registration on rendered trace frames: the 6-point registration of the trial's
+/// landmark session is refined by skin points traced in a second rendered session of the
+/// same patient; the match uses nearly every traced point and keeps the TRE small.
+#[test]
+fn surface_refinement_of_the_six_point_registration_runs_on_rendered_trace_frames() {
+    let p = small();
+    let input = surgnav_eval::surface::surface_input().unwrap();
+    let trial = surgnav_eval::surface::run_surface_trial(&input, &p, 0, 60).unwrap();
+    let paired = trial.paired.clone().unwrap();
+    let surface = trial.surface.unwrap();
+    println!("paired {paired:?}\nsurface {surface:?}");
+    assert!(surface.traced_points >= 50, "{surface:?}");
+    assert!(surface.used_fraction > 0.8, "{surface:?}");
+    assert!(surface.rms_distance_mm < 0.5, "{surface:?}");
+    assert!(surface.figures.tre_mm < 0.5, "{surface:?}");
+    assert!(surface.figures.trajectory_mm < 0.5, "{surface:?}");
+}

@@ -344,6 +344,8 @@ pub struct SurfaceReport {
     pub weakest_translation_direction: [f64; 3],
     pub weakest_rotation_axis: [f64; 3],
     pub weakest_translation_share: f64,
+    /// Standard deviation of the motion along the weakest direction (mm, 1σ).
+    pub weak_motion_mm: f64,
     pub iterations: usize,
     pub converged: bool,
     pub change_translation_mm: f64,
@@ -431,6 +433,7 @@ pub fn register_to_surface(
         weakest_translation_direction: weakest.translation_direction.into(),
         weakest_rotation_axis: weakest.rotation_axis.into(),
         weakest_translation_share: weakest.translation_share,
+        weak_motion_mm: registration.conditioning.weak_motion_mm,
         iterations: registration.iterations,
         converged: registration.converged,
         change_translation_mm: registration.change_translation_mm,
@@ -485,7 +488,7 @@ impl SurfaceReport {
             _ => "the --initial transform".to_owned(),
         };
         let mut out = format!(
-            "surface registration ({} traced points, from {start})\n  RMS distance to surface  {:.3} mm\n  points used              {} ({:.0} %)\n  conditioning             {:.4} (smallest/largest eigenvalue)\n  weakest direction        slide ({:.2}, {:.2}, {:.2}), turn about ({:.2}, {:.2}, {:.2}); {:.0} % translation\n  change from start        {:.3} mm, {:.3}°\n  iterations               {}{}\n  reference_from_image (row-major, mm):\n",
+            "surface registration ({} traced points, from {start})\n  RMS distance to surface  {:.3} mm\n  points used              {} ({:.0} %)\n  conditioning             {:.2e} (smallest/largest eigenvalue)\n  weakest direction        slide ({:.2}, {:.2}, {:.2}), turn about ({:.2}, {:.2}, {:.2}); {:.0} % translation; {:.2} mm (1σ)\n  change from start        {:.3} mm, {:.3}°\n  iterations               {}{}\n  reference_from_image (row-major, mm):\n",
             self.traced_points,
             self.rms_distance_mm,
             self.used_points,
@@ -498,6 +501,7 @@ impl SurfaceReport {
             self.weakest_rotation_axis[1],
             self.weakest_rotation_axis[2],
             self.weakest_translation_share * 100.0,
+            self.weak_motion_mm,
             self.change_translation_mm,
             self.change_rotation_deg,
             self.iterations,

@@ -819,7 +819,7 @@ impl RegistrationReport {
             let [rx, ry, rz] = f.weakest_rotation_axis;
             let _ = write!(
                 out,
-                "  surface match     trace {} on model {}, from {}\n    RMS distance    {:.3} mm, {} of {} points used ({:.0} %)\n    conditioning    {:.4}; weakest: slide ({tx:.2}, {ty:.2}, {tz:.2}), turn about ({rx:.2}, {ry:.2}, {rz:.2})\n    change          {:.3} mm, {:.3}° from the start{}\n  (FRE and residuals: the registration landmarks at the surface pose)\n",
+                "  surface match     trace {} on model {}, from {}\n    RMS distance    {:.3} mm, {} of {} points used ({:.0} %)\n    conditioning    {:.2e}; weakest: slide ({tx:.2}, {ty:.2}, {tz:.2}), turn about ({rx:.2}, {ry:.2}, {rz:.2}), {:.2} mm (1σ)\n    change          {:.3} mm, {:.3}° from the start{}\n  (FRE and residuals: the registration landmarks at the surface pose)\n",
                 f.trace_id,
                 f.model_id,
                 f.start,
@@ -828,6 +828,7 @@ impl RegistrationReport {
                 f.traced_points,
                 f.used_fraction * 100.0,
                 f.conditioning,
+                f.weak_motion_mm,
                 f.change_translation_mm,
                 f.change_rotation_deg,
                 if f.converged { "" } else { " (NOT converged)" },

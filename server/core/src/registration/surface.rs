@@ -18,8 +18,9 @@
 //!   scaled by the points' RMS radius, so the six eigenvalues are comparable. A flat patch
 //!   slides in its plane and turns about its normal, a cylinder-like patch slides along and
 //!   turns about its axis: their smallest eigenvalues vanish. The weakest direction is reported
-//!   as a translation direction and a rotation axis; below
-//!   [`SurfaceConfig::min_conditioning`] the match is refused
+//!   as a translation direction and a rotation axis, with the standard deviation of the motion
+//!   along it (`σ / √(N λ_min)`, mm at the RMS radius); above
+//!   [`SurfaceConfig::max_weak_motion_mm`] the match is refused
 //!   ([`SurfaceError::IllConditioned`]) naming that direction.
 //! - Predicted TRE at a target: first-order propagation of the pose covariance
 //!   `σ² (Σ wᵢ Jᵢ Jᵢᵀ)⁻¹`, σ the weighted RMS point-to-plane residual. It assumes independent
@@ -53,10 +54,19 @@ pub struct SurfaceConfig {
     /// mostly off the skin and the match cannot be trusted.
     pub min_used_fraction: f64,
     /// Smallest accepted ratio of the normal matrix's smallest to largest eigenvalue
-    /// (dimensionless, rotations scaled by the RMS radius). Default 0.01: a flat or
-    /// cylinder-like patch falls far below (≈ 0), a patch over the nose, brow and cheeks is
-    /// above 0.02.
+    /// (dimensionless, rotations scaled by the RMS radius). Default 1e-4: a guard against a
+    /// numerically singular problem (a flat or cylinder-like patch gives ≈ 1e-15); the
+    /// physical test is [`Self::max_weak_motion_mm`].
     pub min_conditioning: f64,
+    /// Largest accepted standard deviation of the motion along the weakest direction (mm, at
+    /// the traced points' RMS radius): `σ / √(N λ_min)`, σ the residual scale or
+    /// [`Self::nominal_noise_mm`], whichever is larger. Default 1.0 mm: a match that may slide
+    /// more than that is no better than the paired-point registration it refines.
+    pub max_weak_motion_mm: f64,
+    /// The point noise assumed at least, for [`Self::max_weak_motion_mm`] (mm). Default
+    /// 0.3 mm, about a tracked tip's noise: a noise-free trace must not make a sliding surface
+    /// look fixed.
+    pub nominal_noise_mm: f64,
     /// Iteration limit. Default 60.
     pub max_iterations: usize,
     /// Converged when a step moves every point by less than this (mm). Default 1e-4 mm.
@@ -71,7 +81,9 @@ impl Default for SurfaceConfig {
             tukey_c: 4.685,
             min_scale_mm: 0.25,
             min_used_fraction: 0.5,
-            min_conditioning: 0.01,
+            min_conditioning: 1e-4,
+            max_weak_motion_mm: 1.0,
+            nominal_noise_mm: 0.3,
             max_iterations: 60,
             convergence_mm: 1e-4,
         }
@@ -120,15 +132,18 @@ pub enum SurfaceError {
     },
     /// The traced surface does not constrain all six degrees of freedom.
     #[error(
-        "the traced surface does not constrain the pose: conditioning {conditioning:.4} < {min_conditioning}; it can slide along ({:.2}, {:.2}, {:.2}) and turn about ({:.2}, {:.2}, {:.2}) (reference frame); trace a more curved region (nose, brow, cheeks)",
+        "the traced surface does not constrain the pose: it can slide along ({:.2}, {:.2}, {:.2}) and turn about ({:.2}, {:.2}, {:.2}) (reference frame) by {weak_motion_mm:.2} mm (1σ; limit {max_weak_motion_mm} mm; conditioning {conditioning:.2e}); trace a more curved region as well (nose, brow, cheeks, ears)",
         weakest.translation_direction.x, weakest.translation_direction.y, weakest.translation_direction.z,
         weakest.rotation_axis.x, weakest.rotation_axis.y, weakest.rotation_axis.z
     )]
     IllConditioned {
         /// Smallest over largest eigenvalue.
         conditioning: f64,
-        /// [`SurfaceConfig::min_conditioning`].
-        min_conditioning: f64,
+        /// Standard deviation of the motion along the weakest direction (mm; infinite when
+        /// nothing fixes it).
+        weak_motion_mm: f64,
+        /// [`SurfaceConfig::max_weak_motion_mm`].
+        max_weak_motion_mm: f64,
         /// The direction the surface fixes least.
         weakest: WeakDirection,
     },
@@ -159,6 +174,9 @@ pub struct SurfaceConditioning {
     /// The RMS radius of the traced points about their centroid (mm), the length that makes
     /// rotations comparable with translations.
     pub scale_mm: f64,
+    /// Standard deviation of the motion along the weakest direction (mm at [`Self::scale_mm`]),
+    /// see [`SurfaceConfig::max_weak_motion_mm`].
+    pub weak_motion_mm: f64,
 }
 
 /// Result of [`register_surface`].
@@ -488,11 +506,16 @@ pub fn register_surface(
         });
     }
 
-    let conditioning = conditioning(&last.normal_matrix, used_points, scale_mm);
-    if conditioning.conditioning.is_nan() || conditioning.conditioning < config.min_conditioning {
+    let noise_mm = last.weighted_rms_mm.max(config.nominal_noise_mm);
+    let conditioning = conditioning(&last.normal_matrix, used_points, scale_mm, noise_mm);
+    if conditioning.conditioning.is_nan()
+        || conditioning.conditioning < config.min_conditioning
+        || !(conditioning.weak_motion_mm <= config.max_weak_motion_mm)
+    {
         return Err(SurfaceError::IllConditioned {
             conditioning: conditioning.conditioning,
-            min_conditioning: config.min_conditioning,
+            weak_motion_mm: conditioning.weak_motion_mm,
+            max_weak_motion_mm: config.max_weak_motion_mm,
             weakest: conditioning.weakest,
         });
     }
@@ -632,8 +655,14 @@ fn iterate(
     }
 }
 
-/// The conditioning of the normal matrix of `used` points (see the module doc).
-fn conditioning(normal_matrix: &Matrix6<f64>, used: usize, scale_mm: f64) -> SurfaceConditioning {
+/// The conditioning of the normal matrix of `used` points with point noise `noise_mm` (see
+/// the module doc).
+fn conditioning(
+    normal_matrix: &Matrix6<f64>,
+    used: usize,
+    scale_mm: f64,
+    noise_mm: f64,
+) -> SurfaceConditioning {
     let per_point = normal_matrix / (used.max(1) as f64);
     let eigen = per_point.symmetric_eigen();
     let mut order: Vec<usize> = (0..6).collect();
@@ -652,8 +681,16 @@ fn conditioning(normal_matrix: &Matrix6<f64>, used: usize, scale_mm: f64) -> Sur
         let norm = x.norm();
         if norm > 1e-9 { x / norm } else { Vector3::zeros() }
     };
+    // A unit step in the scaled parameters moves the points by about 1 mm at the RMS radius.
+    let information = used as f64 * eigenvalues[0];
+    let weak_motion_mm = if information > 0.0 {
+        noise_mm / information.sqrt()
+    } else {
+        f64::INFINITY
+    };
     SurfaceConditioning {
         conditioning,
+        weak_motion_mm,
         eigenvalues,
         weakest: WeakDirection {
             translation_direction: unit(trans),
@@ -908,12 +945,16 @@ mod tests {
         let err = register_surface(&mesh, &traced, &perturbed(0.5, 0.5), &SurfaceConfig::default())
             .unwrap_err();
         let SurfaceError::IllConditioned {
-            weakest, conditioning, ..
+            weakest,
+            conditioning,
+            weak_motion_mm,
+            ..
         } = err
         else {
             panic!("expected IllConditioned, got {err:?}");
         };
         assert!(conditioning < 1e-6, "{conditioning}");
+        assert!(weak_motion_mm > 10.0, "{weak_motion_mm}");
         let axis = truth() * Vector3::new(0.0, 1.0, 0.0);
         // The weakest motion is a slide along, or a turn about, the axis (a mix of both when
         // their eigenvalues coincide): its non-zero parts point along the axis.

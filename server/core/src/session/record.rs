@@ -167,6 +167,9 @@ pub struct SurfaceFitRecord {
     pub weakest_translation_direction: [f64; 3],
     pub weakest_rotation_axis: [f64; 3],
     pub weakest_translation_share: f64,
+    /// Standard deviation of the motion along that direction (mm, 1σ at the traced points'
+    /// RMS radius).
+    pub weak_motion_mm: f64,
     /// From the start to the result, at the traced centroid.
     pub change_translation_mm: f64,
     pub change_rotation_deg: f64,
