@@ -246,3 +246,235 @@ fn register_prints_a_readable_table() {
     assert!(stdout.contains("FRE (RMS)"), "{stdout}");
     assert!(stdout.contains("divot_6"), "{stdout}");
 }
+
+/// A lab's 12-frame pose file with tracker noise (± `noise_mm` on every translation).
+fn noisy_short_pivot(noise_mm: f64) -> Vec<Isometry3<f64>> {
+    pivot_poses()
+        .into_iter()
+        .step_by(5)
+        .enumerate()
+        .map(|(i, p)| {
+            let n = ((i as f64) * 2.1).sin() * noise_mm;
+            Isometry3::from_parts(
+                Translation3::from(p.translation.vector + Vector3::new(n, -n, 0.5 * n)),
+                p.rotation,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn pivot_below_the_live_sample_gate_is_refused_unless_overridden_and_then_warned() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lab.csv");
+    let poses = noisy_short_pivot(0.0);
+    assert_eq!(poses.len(), 12);
+    write_csv(&path, &poses);
+    let refused = surgnav(&["calibrate", "pivot", "--poses", path.to_str().unwrap()]);
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("12 given, 20 required"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
+
+    let text = surgnav(&[
+        "calibrate",
+        "pivot",
+        "--poses",
+        path.to_str().unwrap(),
+        "--min-samples",
+        "10",
+    ]);
+    assert!(text.status.success(), "{}", String::from_utf8_lossy(&text.stderr));
+    let stdout = String::from_utf8_lossy(&text.stdout);
+    assert!(stdout.starts_with("!!! WARNING: live gates overridden"), "{stdout}");
+    assert!(stdout.contains("--min-samples 10 (live 20)"), "{stdout}");
+
+    let output = surgnav(&[
+        "calibrate",
+        "pivot",
+        "--poses",
+        path.to_str().unwrap(),
+        "--min-samples",
+        "10",
+        "--json",
+    ]);
+    let report = json(&output);
+    assert_eq!(report["overridden_gates"][0], "--min-samples 10 (live 20)");
+    assert!(String::from_utf8_lossy(&output.stderr).contains("WARNING"));
+    let tip_error = (vec3(&report["tip_offset_in_tool_mm"]) - Vector3::from(TIP_IN_TOOL_MM)).norm();
+    assert!(tip_error < EXACT_MM, "tip error {tip_error} mm");
+}
+
+#[test]
+fn a_noisy_tracker_passes_with_a_residual_override_and_nonsense_overrides_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("em.csv");
+    let mut poses = noisy_short_pivot(2.5);
+    poses.extend(noisy_short_pivot(-2.5));
+    write_csv(&path, &poses);
+    let p = path.to_str().unwrap();
+    let refused = surgnav(&["calibrate", "pivot", "--poses", p, "--min-samples", "10"]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("pivot calibration refused"), "{stderr}");
+    let report = json(&surgnav(&[
+        "calibrate",
+        "pivot",
+        "--poses",
+        p,
+        "--min-samples",
+        "10",
+        "--max-residual-mm",
+        "5",
+        "--max-rejected-fraction",
+        "0.5",
+        "--json",
+    ]));
+    assert!(report["rms_residual_mm"].as_f64().unwrap() > 1.0);
+    assert_eq!(report["overridden_gates"].as_array().unwrap().len(), 3);
+    for bad in [
+        ["--min-samples", "2"],
+        ["--max-residual-mm", "-1"],
+        ["--max-rejected-fraction", "1.5"],
+    ] {
+        let output = surgnav(&["calibrate", "pivot", "--poses", p, bad[0], bad[1]]);
+        assert!(!output.status.success(), "{bad:?}");
+        assert!(
+            String::from_utf8_lossy(&output.stderr).contains(bad[0]),
+            "{bad:?}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+}
+
+/// The head phantom's skin (an ellipsoid, 75 × 95 × 110 mm) as an STL, and `count` points on
+/// its upper, facing part mapped by `reference_from_image`.
+fn write_skin_and_trace(
+    dir: &Path,
+    reference_from_image: &Isometry3<f64>,
+    count: usize,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (a, b, c) = (75.0, 95.0, 110.0);
+    let (segments, rings) = (96u32, 48u32);
+    let point = |i: u32, j: u32| {
+        let theta = std::f64::consts::PI * j as f64 / rings as f64;
+        let phi = std::f64::consts::TAU * i as f64 / segments as f64;
+        Point3::new(
+            a * theta.sin() * phi.cos(),
+            b * theta.sin() * phi.sin(),
+            c * theta.cos(),
+        )
+    };
+    let mut positions = Vec::new();
+    for j in 0..=rings {
+        for i in 0..segments {
+            positions.push(point(i, j));
+        }
+    }
+    let index = |i: u32, j: u32| j * segments + (i % segments);
+    let mut triangles = Vec::new();
+    for j in 0..rings {
+        for i in 0..segments {
+            triangles.push([index(i, j), index(i, j + 1), index(i + 1, j + 1)]);
+            triangles.push([index(i, j), index(i + 1, j + 1), index(i + 1, j)]);
+        }
+    }
+    let mesh = surgnav_config::mesh::TriangleMesh {
+        positions_mm: positions,
+        triangles,
+    };
+    let stl = dir.join("skin.stl");
+    surgnav_config::mesh::save_mesh(&stl, &mesh).unwrap();
+    // Traced points: over the front and top (θ < 100°, φ in the front half), exact on the
+    // ellipsoid (between the mesh's vertices, so the faceting shows).
+    let mut text = String::from("x_mm,y_mm,z_mm\n");
+    for k in 0..count {
+        let theta = (10.0 + 90.0 * ((k * 37) % count) as f64 / count as f64).to_radians();
+        let phi = (-170.0 + 160.0 * ((k * 61) % count) as f64 / count as f64).to_radians();
+        let p = Point3::new(
+            a * theta.sin() * phi.cos(),
+            b * theta.sin() * phi.sin(),
+            c * theta.cos(),
+        );
+        let q = reference_from_image * p;
+        text.push_str(&format!("{},{},{}\n", q.x, q.y, q.z));
+    }
+    let traced = dir.join("traced.csv");
+    std::fs::write(&traced, text).unwrap();
+    (stl, traced)
+}
+
+#[test]
+fn register_surface_refines_a_start_from_a_file_and_reports_its_conditioning() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = Isometry3::from_parts(
+        Translation3::new(30.0, -20.0, 400.0),
+        UnitQuaternion::from_euler_angles(0.4, -0.2, 1.0),
+    );
+    let (stl, traced) = write_skin_and_trace(dir.path(), &truth, 300);
+    let start = Isometry3::from_parts(
+        Translation3::new(2.0, -1.5, 1.0),
+        UnitQuaternion::from_euler_angles(0.02, 0.01, -0.015),
+    ) * truth;
+    let initial = dir.path().join("reg.json");
+    let matrix: Vec<String> = rigid_to_row_major(&start)
+        .iter()
+        .map(|v| format!("{v:e}"))
+        .collect();
+    std::fs::write(
+        &initial,
+        format!("{{\"reference_from_image\": [{}]}}", matrix.join(",")),
+    )
+    .unwrap();
+    let report = json(&surgnav(&[
+        "register",
+        "--surface",
+        traced.to_str().unwrap(),
+        "--mesh",
+        stl.to_str().unwrap(),
+        "--initial",
+        initial.to_str().unwrap(),
+        "--json",
+    ]));
+    let m: Vec<f64> = serde_json::from_value(report["reference_from_image"].clone()).unwrap();
+    let estimate = surgnav_core::geometry::rigid_from_row_major(&m).unwrap();
+    // The mesh's faceting (96 × 48 on a 75–110 mm ellipsoid: chords ≤ 0.3 mm off the true
+    // surface) bounds how exactly exact points are matched.
+    let error = (estimate * Point3::new(0.0, 0.0, 30.0) - truth * Point3::new(0.0, 0.0, 30.0)).norm();
+    assert!(error < 0.3, "error {error} mm: {report}");
+    assert_eq!(report["start"], "file");
+    assert_eq!(report["traced_points"], 300);
+    assert!(report["used_fraction"].as_f64().unwrap() > 0.95, "{report}");
+    assert!(report["rms_distance_mm"].as_f64().unwrap() < 0.3, "{report}");
+    assert!(report["weak_motion_mm"].as_f64().unwrap() < 1.0, "{report}");
+}
+
+#[test]
+fn register_surface_needs_a_start_and_names_a_bad_trace_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let (stl, traced) = write_skin_and_trace(dir.path(), &Isometry3::identity(), 50);
+    let output = surgnav(&[
+        "register",
+        "--surface",
+        traced.to_str().unwrap(),
+        "--mesh",
+        stl.to_str().unwrap(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("needs a start"), "{stderr}");
+
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(&bad, "x,y,z\n1,2,3\n4,oops,6\n").unwrap();
+    let output = surgnav(&[
+        "register",
+        "--surface",
+        bad.to_str().unwrap(),
+        "--mesh",
+        stl.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("bad.csv:3: not a list of numbers"), "{stderr}");
+}
