@@ -772,6 +772,7 @@ mod session {
                 tool_id: r.tool_id.clone(),
                 device_id: r.device_id.clone(),
                 tip_calibration_id: r.tip_calibration_id.clone().unwrap_or_default(),
+                selection: r.selection.clone().unwrap_or_default(),
             }
         }
     }
@@ -1212,6 +1213,7 @@ mod session {
                     fle: None,
                     tip_calibration_id: (!w.tip_calibration_id.is_empty())
                         .then(|| w.tip_calibration_id.clone()),
+                    selection: (!w.selection.is_empty()).then(|| w.selection.clone()),
                 })
             };
             convert().map_err(|e| e.within(LANDMARK_CAPTURE))

@@ -726,6 +726,7 @@ fn session_results_round_trip_through_bytes() {
         // The capture's error model stays on the server.
         fle: None,
         tip_calibration_id: Some("cal-4".into()),
+        selection: Some("1 outlier frame(s) left out".into()),
     });
     round_trip::<VerificationRecord, v1::Verification>(&VerificationRecord {
         landmark_id: "divot_3".into(),

@@ -5,7 +5,9 @@ mod common;
 use common::TestRng;
 use nalgebra::{Isometry3, Point3, Vector3};
 use proptest::prelude::*;
-use surgnav_core::registration::capture::{CaptureConfig, CaptureError, capture_landmark};
+use surgnav_core::registration::capture::{
+    CaptureConfig, CaptureError, CaptureSelection, capture_landmark,
+};
 use surgnav_core::registration::fle_tre::{FiducialConfiguration, fle_rms_from_fre_mm};
 use surgnav_core::registration::paired_point::{
     PairedPointRegistration, PointSet, RegistrationConfig, RegistrationError,
@@ -358,16 +360,40 @@ fn capture_rejects_moving_pointer() {
 }
 
 #[test]
-fn capture_rejects_a_brief_slip_the_rms_would_hide() {
+fn a_brief_slip_is_left_out_as_an_outlier_frame_and_said() {
     let mut rng = TestRng::new(33);
     let mut samples = still_window(&mut rng, 60, 0.05);
     samples[30].z += 3.0;
-    let error = capture_landmark(&samples, &CaptureConfig::default()).unwrap_err();
-    assert!(
-        matches!(error, CaptureError::PointerMoved { spread_rms_mm, max_deviation_mm, .. }
-            if spread_rms_mm < 0.5 && max_deviation_mm > 1.5),
-        "{error:?}"
-    );
+    let capture = capture_landmark(&samples, &CaptureConfig::default()).unwrap();
+    assert_eq!(capture.selection, CaptureSelection::OutliersLeftOut { left_out: 1 });
+    assert_eq!(capture.sample_count, 59);
+    assert!((capture.position_mm - Point3::new(12.0, -40.0, 85.0)).norm() < 0.05);
+    assert!(capture.max_deviation_mm < 0.5);
+}
+
+#[test]
+fn a_hand_that_settles_late_is_captured_from_its_stillest_run() {
+    let mut rng = TestRng::new(35);
+    let mut samples = still_window(&mut rng, 30, 0.05);
+    // The first 14 samples (too many to be outliers) approach the divot from 4.2 mm away.
+    for (i, p) in samples.iter_mut().take(14).enumerate() {
+        p.x += 0.3 * (14 - i) as f64;
+    }
+    let capture = capture_landmark(&samples, &CaptureConfig::default()).unwrap();
+    let CaptureSelection::StillestRun { first, count } = capture.selection else {
+        panic!("{capture:?}");
+    };
+    assert_eq!(count, 18);
+    assert!(first >= 11, "{first}");
+    assert!((capture.position_mm - Point3::new(12.0, -40.0, 85.0)).norm() < 0.1);
+}
+
+#[test]
+fn a_still_window_is_taken_whole() {
+    let mut rng = TestRng::new(36);
+    let capture =
+        capture_landmark(&still_window(&mut rng, 30, 0.1), &CaptureConfig::default()).unwrap();
+    assert_eq!(capture.selection, CaptureSelection::WholeWindow);
 }
 
 #[test]

@@ -31,7 +31,7 @@ use surgnav_core::calibration::reference_pivot::{
 use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::{isometry_is_finite, rotation_angle_between_deg};
 use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
-use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
+use surgnav_core::registration::capture::{CaptureConfig, CaptureSelection, capture_landmark};
 use surgnav_core::registration::fle_model::{
     CaptureFle, SharedErrorSources, TipFrameUncertainty, capture_fle, session_fle_model,
 };
@@ -1187,6 +1187,8 @@ impl NavigationSession {
                             device_id: device_id.clone(),
                             fle: capture_fle(&tip.fle_frames).map(Box::new),
                             tip_calibration_id: tip.tip_calibration_id.clone(),
+                            selection: (capture.selection != CaptureSelection::WholeWindow)
+                                .then(|| capture.selection.to_string()),
                         };
                         if !tip.verification {
                             return Ok(Outcome::Landmark(record));

@@ -104,8 +104,51 @@ pub type Outcomes = Vec<Vec<Vec<Vec<Result<Outcome, String>>>>>;
 pub struct Trial {
     pub outcomes: Outcomes,
     pub frames: usize,
-    /// Per tracking, captures refused by our capture check (pointer moved).
+    /// Per tracking, captures refused by our capture check even after the retries (pointer
+    /// moved).
     pub refused_captures: [usize; 3],
+    /// Per tracking, captures our check refused at the first try and that were retried (a new
+    /// hold of the same divot), and the captures tried in all (true tip).
+    pub retried_captures: [usize; 3],
+    pub captures: [usize; 3],
+}
+
+/// Retries of a refused capture before it counts as refused: a person touches the divot
+/// again, at most twice.
+pub const CAPTURE_RETRIES: usize = 2;
+
+/// One retry of a refused capture: a new rendered hold of divot `landmark` (a fresh seed for
+/// the hand and the headset, the patient pinned to the first session's `reference_from_image`),
+/// its window's tips in the reference frame.
+pub fn retry_window(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+    landmark: usize,
+    tracking: Tracking,
+    tip: &Vector3<f64>,
+    true_reference_from_image: &Isometry3<f64>,
+) -> Result<Vec<Point3<f64>>, EvalError> {
+    let mut app = input.app.clone();
+    let Some(l) = app.landmarks.get(landmark).cloned() else {
+        return Ok(Vec::new());
+    };
+    app.landmarks = vec![l];
+    let retry_input = TrialInput {
+        app,
+        trackings: vec![tracking],
+        ..input.clone()
+    };
+    let scene =
+        landmark_scene_pinned(&retry_input, params, seed, Some(*true_reference_from_image))?;
+    let frames: Vec<usize> = scene.windows.iter().flat_map(|(_, f)| f.clone()).collect();
+    let observations = observe(&scene.sim, &retry_input.app, &frames, params, &[tracking])?;
+    let pointer = body_index(&retry_input.app, &input.pointer)?;
+    let reference = body_index(&retry_input.app, &input.reference)?;
+    Ok(observations
+        .iter()
+        .filter_map(|o| Some(o.relative(tracking, reference, pointer)? * Point3::from(*tip)))
+        .collect())
 }
 
 impl Trial {
@@ -322,6 +365,8 @@ pub fn run_trial(
     let reference = body_index(app, &input.reference)?;
     let capture_config = capture_config(params);
     let mut refused = [0usize; 3];
+    let mut retried = [0usize; 3];
+    let mut tried = [0usize; 3];
     let mut outcomes: Outcomes =
         vec![
             vec![
@@ -349,19 +394,45 @@ pub fn run_trial(
                 let captures: Vec<Option<Point3<f64>>> = s
                     .windows
                     .iter()
-                    .map(|(_, w)| {
+                    .enumerate()
+                    .map(|(k, (_, w))| {
                         let tips = window_tips(&s, w, t, pointer, reference, &tip);
                         match e {
                             Estimators::Plain => mean_point(&tips),
-                            Estimators::Ours => match capture_landmark(&tips, &capture_config) {
-                                Ok(c) => Some(c.position_mm),
-                                Err(_) => {
-                                    if tip_source == TipSource::Truth {
-                                        refused[t.index()] += 1;
-                                    }
-                                    None
+                            Estimators::Ours => {
+                                let count = tip_source == TipSource::Truth;
+                                if count {
+                                    tried[t.index()] += 1;
                                 }
-                            },
+                                if let Ok(c) = capture_landmark(&tips, &capture_config) {
+                                    return Some(c.position_mm);
+                                }
+                                if count {
+                                    retried[t.index()] += 1;
+                                }
+                                // As a person would: touch the divot again.
+                                for attempt in 0..CAPTURE_RETRIES {
+                                    let retry_seed =
+                                        derive_seed(seed, &[0xAE7, k as u64, attempt as u64]);
+                                    let tips = retry_window(
+                                        input,
+                                        params,
+                                        retry_seed,
+                                        k,
+                                        t,
+                                        &tip,
+                                        &s.true_reference_from_image,
+                                    )
+                                    .unwrap_or_default();
+                                    if let Ok(c) = capture_landmark(&tips, &capture_config) {
+                                        return Some(c.position_mm);
+                                    }
+                                }
+                                if count {
+                                    refused[t.index()] += 1;
+                                }
+                                None
+                            }
                         }
                     })
                     .collect();
@@ -376,6 +447,8 @@ pub fn run_trial(
         outcomes,
         frames: s.observations.len(),
         refused_captures: refused,
+        retried_captures: retried,
+        captures: tried,
     })
 }
 

@@ -484,5 +484,15 @@ pub fn registration_tables(params: &EvalParams, run: &RegistrationRun) -> Vec<Ta
         ]);
     }
     ablation.note("The pivot tip of each row comes from the pivot calibration with the same tracking (published tracking: plain pivot; ours: robust pivot).");
+    for t in [Tracking::OursWithoutPrior, Tracking::Ours] {
+        let ok = || run.trials.iter().filter_map(|tr| tr.as_ref().ok());
+        let retried: usize = ok().map(|tr| tr.retried_captures[t.index()]).sum();
+        let tried: usize = ok().map(|tr| tr.captures[t.index()]).sum();
+        let refused: usize = ok().map(|tr| tr.refused_captures[t.index()]).sum();
+        ablation.note(format!(
+            "{t:?}: {retried} of {tried} captures (true tip) were refused at the first try and retried (a new hold of the divot, at most {}); {refused} still refused after the retries.",
+            registration::CAPTURE_RETRIES
+        ));
+    }
     vec![main, ablation]
 }

@@ -645,6 +645,9 @@ pub struct LandmarkReport {
     pub samples: u32,
     pub tool_id: String,
     pub device_id: String,
+    /// Which samples were averaged when not the whole window.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub selection: Option<String>,
 }
 
 impl From<&LandmarkRecord> for LandmarkReport {
@@ -656,6 +659,7 @@ impl From<&LandmarkRecord> for LandmarkReport {
             samples: c.samples,
             tool_id: c.tool_id.clone(),
             device_id: c.device_id.clone(),
+            selection: c.selection.clone(),
         }
     }
 }
@@ -663,7 +667,7 @@ impl From<&LandmarkRecord> for LandmarkReport {
 impl LandmarkReport {
     fn to_line(&self) -> String {
         format!(
-            "{:<18} {} mm (reference)  spread {:.2} mm  {} samples  {} via {}",
+            "{:<18} {} mm (reference)  spread {:.2} mm  {} samples  {} via {}{}",
             self.landmark_id,
             or_dash(self.tip_in_reference_mm.map(|p| mm3(&p))),
             self.spread_mm,
@@ -674,6 +678,10 @@ impl LandmarkReport {
             } else {
                 &self.device_id
             },
+            self.selection
+                .as_ref()
+                .map(|s| format!("  ({s})"))
+                .unwrap_or_default(),
         )
     }
 
@@ -1555,6 +1563,7 @@ mod tests {
                 device_id: String::new(),
                 fle: None,
                 tip_calibration_id: None,
+                selection: None,
             }],
             ..empty_session("or-2")
         };

@@ -91,6 +91,10 @@ pub struct LandmarkRecord {
     /// replaced is stale and must be taken again.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tip_calibration_id: Option<String>,
+    /// When not the whole window was averaged: which samples were, in words (`2 outlier
+    /// frame(s) left out`, `the stillest 18 samples (from sample 7)`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<String>,
 }
 
 impl LandmarkRecord {
