@@ -510,7 +510,8 @@ pub fn register_surface(
     let conditioning = conditioning(&last.normal_matrix, used_points, scale_mm, noise_mm);
     if conditioning.conditioning.is_nan()
         || conditioning.conditioning < config.min_conditioning
-        || !(conditioning.weak_motion_mm <= config.max_weak_motion_mm)
+        || conditioning.weak_motion_mm.is_nan()
+        || conditioning.weak_motion_mm > config.max_weak_motion_mm
     {
         return Err(SurfaceError::IllConditioned {
             conditioning: conditioning.conditioning,
