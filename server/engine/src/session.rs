@@ -38,7 +38,9 @@ use surgnav_core::registration::fle_model::{
 use surgnav_core::registration::paired_point::{
     RegistrationConfig, register_paired_points, register_paired_points_with_fle,
 };
-use surgnav_core::registration::surface::{SurfaceConfig, SurfaceMesh, register_surface};
+use surgnav_core::registration::surface::{
+    LandmarkPairs, SurfaceConfig, SurfaceMesh, register_surface_with_landmarks,
+};
 
 use crate::lifecycle::Lifecycle;
 use crate::tip::body_from_tip;
@@ -117,6 +119,18 @@ impl Default for TraceConfig {
 /// surface fit's residuals through its conditioning, a lower bound (see
 /// `surgnav_core::registration::surface`).
 pub const SURFACE_TRE_MODEL: &str = "surface fit, first order (lower bound)";
+
+/// The per-axis error of a landmark capture for fitting it with a surface: the paired-point
+/// estimated FLE (RMS in 3D) over √3, not below 0.15 mm (a sub-noise FRE from few points must
+/// not let the landmarks outweigh the skin).
+pub fn landmark_sigma_mm(estimated_fle_mm: f64) -> f64 {
+    let per_axis = estimated_fle_mm / 3f64.sqrt();
+    if per_axis.is_finite() {
+        per_axis.max(0.15)
+    } else {
+        0.15
+    }
+}
 
 /// A registration kept a day is not resumed by default: register again.
 pub const DEFAULT_REGISTRATION_EXPIRY_S: f64 = 24.0 * 3600.0;
@@ -1582,8 +1596,33 @@ impl NavigationSession {
         };
         let start = start_record.pose().map_err(refused)?;
         let traced = trace.points();
-        let fit = register_surface(&mesh, &traced, &start, &self.config.surface)
-            .map_err(|e| refused(format!("trace {} on model {model_name:?}: {e}", trace.trace_id)))?;
+        // The registration landmarks captured with the tip in force are fitted with the
+        // surface: they fix what a smooth skin leaves loose.
+        let (mut fitted_image, mut fitted_reference) = (Vec::new(), Vec::new());
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if landmark.register
+                && capture.tip_calibration_id == self.calibration_id(&capture.tool_id)
+            {
+                fitted_image.push(landmark.position_mm);
+                fitted_reference.push(capture.position());
+            }
+        }
+        let landmarks = LandmarkPairs {
+            image_mm: &fitted_image,
+            reference_mm: &fitted_reference,
+            sigma_mm: landmark_sigma_mm(start_record.estimated_fle_mm),
+        };
+        let fit = register_surface_with_landmarks(
+            &mesh,
+            &traced,
+            &start,
+            Some(landmarks),
+            &self.config.surface,
+        )
+        .map_err(|e| refused(format!("trace {} on model {model_name:?}: {e}", trace.trace_id)))?;
         let pose = fit.reference_from_image;
 
         // The captured landmarks at the surface pose: registration ones as residuals, held-out
@@ -1658,6 +1697,7 @@ impl NavigationSession {
                 weakest_rotation_axis: vector_to_array(&weakest.rotation_axis),
                 weakest_translation_share: weakest.translation_share,
                 weak_motion_mm: fit.conditioning.weak_motion_mm,
+                landmarks_fitted: u32::try_from(fitted_image.len()).unwrap_or(u32::MAX),
                 change_translation_mm: fit.change_translation_mm,
                 change_rotation_deg: fit.change_rotation_deg,
                 converged: fit.converged,

@@ -1,6 +1,10 @@
 //! Surface registration on the head phantom: the paper table's 6-point paired-point
 //! registration, and the same registration refined by matching traced skin points to the skin
-//! model (`surgnav_core::registration::surface`), judged by the same truths.
+//! model with the 6 landmarks fitted together with them
+//! (`surgnav_core::registration::surface::register_surface_with_landmarks`, as the session's
+//! `compute_surface_registration` does), judged by the same truths. The phantom's skin is an
+//! ellipsoid: smooth, so the surface alone fixes its turn about the long axis only weakly, and
+//! the landmarks fix it.
 //!
 //! Frames. The 6-point row uses the landmark session of the registration experiment's trial
 //! (same seed, same rendered frames, our tracker, our capture check, the true tip). The trace
@@ -18,7 +22,9 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use surgnav_config::Application;
 use surgnav_core::registration::capture::capture_landmark;
 use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
-use surgnav_core::registration::surface::{SurfaceConfig, SurfaceMesh, register_surface};
+use surgnav_core::registration::surface::{
+    LandmarkPairs, SurfaceConfig, SurfaceMesh, register_surface_with_landmarks,
+};
 
 use crate::measure::{Tracking, body_index, observe};
 use crate::params::EvalParams;
@@ -151,14 +157,24 @@ pub fn run_surface_trial(
     let paired = match refused {
         Some(why) => Err(why),
         None => register_paired_points(&model, &patient, &RegistrationConfig::default())
-            .map(|r| r.reference_from_image)
+            .map(|r| (r.reference_from_image, r.estimated_fle_mm))
             .map_err(|e| e.to_string()),
     };
-    let paired_figures = paired.as_ref().map(|e| figures(app, &truth, e)).cloned();
+    let paired_figures = paired
+        .as_ref()
+        .map(|(e, _)| figures(app, &truth, e))
+        .map_err(String::clone);
 
     let surface = match &paired {
         Err(e) => Err(format!("no start: {e}")),
-        Ok(start) => trace_and_match(input, params, seed, &truth, start, traced_points),
+        Ok((start, fle_mm)) => {
+            let landmarks = LandmarkPairs {
+                image_mm: &model,
+                reference_mm: &patient,
+                sigma_mm: surgnav_engine::session::landmark_sigma_mm(*fle_mm),
+            };
+            trace_and_match(input, params, seed, &truth, start, landmarks, traced_points)
+        }
     };
     Ok(SurfaceTrial {
         paired: paired_figures,
@@ -172,6 +188,7 @@ fn trace_and_match(
     seed: u64,
     truth: &Isometry3<f64>,
     start: &Isometry3<f64>,
+    landmarks: LandmarkPairs<'_>,
     traced_points: usize,
 ) -> Result<SurfaceFigures, String> {
     let app = &input.app;
@@ -226,8 +243,14 @@ fn trace_and_match(
     let skin = app.models.first().ok_or("no skin model")?;
     let mesh = SurfaceMesh::new(&skin.mesh.positions_mm, &skin.mesh.triangles)
         .map_err(|e| e.to_string())?;
-    let fit = register_surface(&mesh, &traced, start, &SurfaceConfig::default())
-        .map_err(|e| e.to_string())?;
+    let fit = register_surface_with_landmarks(
+        &mesh,
+        &traced,
+        start,
+        Some(landmarks),
+        &SurfaceConfig::default(),
+    )
+    .map_err(|e| e.to_string())?;
     Ok(SurfaceFigures {
         figures: figures(app, truth, &fit.reference_from_image),
         traced_points: traced.len(),
@@ -282,7 +305,7 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
         ],
     );
     let paired: Vec<Figures> = trials.iter().filter_map(|t| t.paired.clone().ok()).collect();
-    let surface: Vec<SurfaceFigures> = trials.iter().filter_map(|t| t.surface.ok()).collect();
+    let surface: Vec<SurfaceFigures> = trials.iter().filter_map(|t| t.surface.as_ref().ok().copied()).collect();
     let cells = |f: &[Figures]| {
         [
             Summary::of(&f.iter().map(|x| x.tre_mm).collect::<Vec<_>>()).cell(3),
@@ -306,7 +329,7 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
     let [a, b, c] = cells(&figures);
     let traced = surface.first().map_or(traced_points, |s| s.traced_points);
     table.push(vec![
-        format!("paired-point 6 + surface ({traced} traced)"),
+        format!("paired-point 6 + surface ({traced} traced), fitted together"),
         surface.len().to_string(),
         a,
         b,
@@ -326,7 +349,7 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
     // The pairs where both rows succeeded, for a like-for-like ratio.
     let pairs: Vec<(f64, f64)> = trials
         .iter()
-        .filter_map(|t| Some((t.paired.clone().ok()?.tre_mm, t.surface.ok()?.figures.tre_mm)))
+        .filter_map(|t| Some((t.paired.clone().ok()?.tre_mm, t.surface.as_ref().ok()?.figures.tre_mm)))
         .collect();
     if !pairs.is_empty() {
         let mean = |f: &dyn Fn(&(f64, f64)) -> f64| {

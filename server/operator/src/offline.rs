@@ -10,7 +10,7 @@ use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::rigid_to_row_major;
 use surgnav_core::registration::paired_point::{RegistrationConfig, register_paired_points};
 use surgnav_core::registration::surface::{
-    SurfaceConfig, SurfaceError, SurfaceMesh, register_surface,
+    LandmarkPairs, SurfaceConfig, SurfaceError, SurfaceMesh, register_surface_with_landmarks,
 };
 
 use crate::cli::PivotOverrides;
@@ -354,6 +354,8 @@ pub struct SurfaceReport {
     /// With a paired-point start they were used for the start only.
     pub landmarks: Vec<LandmarkCheck>,
     pub landmarks_held_out: bool,
+    /// Landmarks fitted together with the surface (0 with `--initial`).
+    pub landmarks_fitted: usize,
     pub targets: Vec<SurfaceTargetReport>,
 }
 
@@ -387,12 +389,17 @@ pub fn register_to_surface(
     targets: &[Named],
 ) -> anyhow::Result<SurfaceReport> {
     let paired = landmarks.map(|(m, p)| pair(m, p)).transpose()?;
-    let (start, start_kind, start_fre_mm) = match (initial, &paired) {
-        (Some(i), _) => (i, SurfaceStart::File, None),
+    let (start, start_kind, start_fre_mm, fle_mm) = match (initial, &paired) {
+        (Some(i), _) => (i, SurfaceStart::File, None, None),
         (None, Some((_, image, reference))) => {
             let r = register_paired_points(image, reference, &RegistrationConfig::default())
                 .map_err(|e| anyhow::anyhow!("paired-point start refused: {e}"))?;
-            (r.reference_from_image, SurfaceStart::PairedPoint, Some(r.fre_mm))
+            (
+                r.reference_from_image,
+                SurfaceStart::PairedPoint,
+                Some(r.fre_mm),
+                Some(r.estimated_fle_mm),
+            )
         }
         (None, None) => anyhow::bail!(
             "surface registration needs a start: --initial reg.json, or --model and --patient (three coarse landmarks are enough)"
@@ -400,8 +407,25 @@ pub fn register_to_surface(
     };
     let mesh = SurfaceMesh::new(positions_mm, triangles)
         .map_err(|e| anyhow::anyhow!("mesh refused: {e}"))?;
-    let registration = register_surface(&mesh, traced_mm, &start, &SurfaceConfig::default())
-        .map_err(|e| match e {
+    // With a paired-point start the landmarks are fitted with the surface (they fix what a
+    // smooth skin leaves loose); with `--initial` they are held out and measure the result.
+    let fitted = match (&paired, fle_mm) {
+        (Some((_, image, reference)), Some(fle)) => Some(LandmarkPairs {
+            image_mm: image,
+            reference_mm: reference,
+            sigma_mm: (fle / 3f64.sqrt()).max(0.15),
+        }),
+        _ => None,
+    };
+    let landmarks_fitted = fitted.map_or(0, |l| l.image_mm.len());
+    let registration = register_surface_with_landmarks(
+        &mesh,
+        traced_mm,
+        &start,
+        fitted,
+        &SurfaceConfig::default(),
+    )
+    .map_err(|e| match e {
             SurfaceError::IllConditioned { .. } => {
                 anyhow::anyhow!("surface registration refused (ill-conditioned): {e}")
             }
@@ -440,6 +464,7 @@ pub fn register_to_surface(
         change_rotation_deg: registration.change_rotation_deg,
         landmarks,
         landmarks_held_out: start_kind == SurfaceStart::File,
+        landmarks_fitted,
         targets: targets
             .iter()
             .map(|(name, target)| SurfaceTargetReport {
@@ -521,7 +546,7 @@ impl SurfaceReport {
                 if self.landmarks_held_out {
                     "held out of the fit: measured error"
                 } else {
-                    "used for the start only"
+                    "fitted with the surface: residuals"
                 }
             );
             for l in &self.landmarks {

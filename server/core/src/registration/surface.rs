@@ -409,6 +409,19 @@ impl SurfaceMesh {
     }
 }
 
+/// Landmark pairs fitted together with the surface: their point-to-point residuals join the
+/// problem with weight `(σ_surface / sigma_mm)²`, so they fix what a smooth surface leaves
+/// loose (a dome turns about its axis) and the surface fixes the rest.
+#[derive(Debug, Clone, Copy)]
+pub struct LandmarkPairs<'a> {
+    /// Model landmarks (image frame, mm).
+    pub image_mm: &'a [Point3<f64>],
+    /// Their captures (reference frame, mm), pairwise by index.
+    pub reference_mm: &'a [Point3<f64>],
+    /// Standard deviation of a capture's error along each axis (mm).
+    pub sigma_mm: f64,
+}
+
 /// Refines `initial_reference_from_image` so the traced points (patient-reference frame, mm)
 /// lie on the model's surface (`mesh`, image frame).
 ///
@@ -420,6 +433,35 @@ pub fn register_surface(
     initial_reference_from_image: &Isometry3<f64>,
     config: &SurfaceConfig,
 ) -> Result<SurfaceRegistration, SurfaceError> {
+    register_surface_with_landmarks(
+        mesh,
+        traced_in_reference_mm,
+        initial_reference_from_image,
+        None,
+        config,
+    )
+}
+
+/// [`register_surface`], with landmark pairs fitted together with the surface (a hybrid
+/// surface and paired-point registration; see [`LandmarkPairs`]). The conditioning is then of
+/// the combined problem.
+///
+/// # Errors
+/// [`SurfaceError`] as documented on its variants.
+pub fn register_surface_with_landmarks(
+    mesh: &SurfaceMesh,
+    traced_in_reference_mm: &[Point3<f64>],
+    initial_reference_from_image: &Isometry3<f64>,
+    landmarks: Option<LandmarkPairs<'_>>,
+    config: &SurfaceConfig,
+) -> Result<SurfaceRegistration, SurfaceError> {
+    let landmarks = landmarks.filter(|l| {
+        !l.image_mm.is_empty()
+            && l.image_mm.len() == l.reference_mm.len()
+            && l.sigma_mm.is_finite()
+            && l.sigma_mm > 0.0
+            && l.image_mm.iter().chain(l.reference_mm).all(point_is_finite)
+    });
     let total = traced_in_reference_mm.len();
     if total < config.min_points.max(6) {
         return Err(SurfaceError::TooFewPoints {
@@ -463,6 +505,7 @@ pub fn register_surface(
             &reference_from_image,
             &centroid,
             scale_mm,
+            landmarks.as_ref(),
             config,
             &mut weights,
         );
@@ -491,6 +534,7 @@ pub fn register_surface(
         &reference_from_image,
         &centroid,
         scale_mm,
+        landmarks.as_ref(),
         config,
         &mut weights,
     );
@@ -588,6 +632,7 @@ fn iterate(
     reference_from_image: &Isometry3<f64>,
     centroid: &Point3<f64>,
     scale_mm: f64,
+    landmarks: Option<&LandmarkPairs<'_>>,
     config: &SurfaceConfig,
     weights: &mut [f64],
 ) -> Iteration {
@@ -642,6 +687,25 @@ fn iterate(
         g += j * (w * *r);
         weighted_sq += w * r * r;
         weight_sum += w;
+    }
+    if let Some(l) = landmarks {
+        // Point-to-point rows: e = c − T·m changes by −(ω × arm + t) = −A x with
+        // A = [−[arm]× / scale, I], weighted against the surface rows' scale.
+        let w = (robust_scale_mm / l.sigma_mm).powi(2);
+        for (m, c) in l.image_mm.iter().zip(l.reference_mm) {
+            let q = reference_from_image * m;
+            let e = c - q;
+            let skew = (q - centroid).cross_matrix() / scale_mm;
+            let mut a = nalgebra::Matrix3x6::<f64>::zeros();
+            for r in 0..3 {
+                for k in 0..3 {
+                    a[(r, k)] = -skew[(r, k)];
+                }
+                a[(r, 3 + r)] = 1.0;
+            }
+            h += a.transpose() * a * w;
+            g += a.transpose() * e * w;
+        }
     }
     let step = h.cholesky().map(|c| c.solve(&g));
     Iteration {
@@ -991,6 +1055,42 @@ mod tests {
             register_surface(&mesh, &traced, &far, &SurfaceConfig::default()),
             Err(SurfaceError::TooFewOnSurface { .. })
         ));
+    }
+
+    #[test]
+    fn a_sphere_cap_slides_alone_and_is_fixed_by_three_landmarks_fitted_with_it() {
+        let cap = |x: f64, y: f64| (90.0f64 * 90.0 - x * x - y * y).sqrt() - 90.0;
+        let (v, t) = height_field(45.0, 60, &cap);
+        let mesh = SurfaceMesh::new(&v, &t).unwrap();
+        let traced = trace(&cap, 40.0, 200, &truth(), 0.1, 12);
+        let start = perturbed(1.5, 1.5);
+        let alone = register_surface(&mesh, &traced, &start, &SurfaceConfig::default());
+        assert!(
+            matches!(alone, Err(SurfaceError::IllConditioned { .. })),
+            "a sphere turns freely about its centre: {alone:?}"
+        );
+        let image = [
+            Point3::new(30.0, 0.0, cap(30.0, 0.0)),
+            Point3::new(-20.0, 25.0, cap(-20.0, 25.0)),
+            Point3::new(-10.0, -30.0, cap(-10.0, -30.0)),
+        ];
+        let captured: Vec<Point3<f64>> = image.iter().map(|p| truth() * p).collect();
+        let landmarks = LandmarkPairs {
+            image_mm: &image,
+            reference_mm: &captured,
+            sigma_mm: 0.3,
+        };
+        let fit = register_surface_with_landmarks(
+            &mesh,
+            &traced,
+            &start,
+            Some(landmarks),
+            &SurfaceConfig::default(),
+        )
+        .unwrap();
+        let error = max_error_mm(&fit.reference_from_image, 40.0);
+        assert!(error < 0.1, "error {error} mm");
+        assert!(fit.conditioning.weak_motion_mm < 1.0, "{:?}", fit.conditioning);
     }
 
     #[test]

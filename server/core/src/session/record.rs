@@ -174,6 +174,10 @@ pub struct SurfaceFitRecord {
     /// Standard deviation of the motion along that direction (mm, 1σ at the traced points'
     /// RMS radius).
     pub weak_motion_mm: f64,
+    /// Captured registration landmarks fitted together with the surface (point-to-point rows
+    /// weighted by their estimated FLE); 0: the surface alone.
+    #[serde(default)]
+    pub landmarks_fitted: u32,
     /// From the start to the result, at the traced centroid.
     pub change_translation_mm: f64,
     pub change_rotation_deg: f64,
