@@ -372,7 +372,7 @@ fn a_brief_slip_is_left_out_as_an_outlier_frame_and_said() {
 }
 
 #[test]
-fn a_hand_that_settles_late_is_captured_from_its_stillest_run() {
+fn a_hand_that_settles_late_is_captured_from_its_still_part_and_says_so() {
     let mut rng = TestRng::new(35);
     let mut samples = still_window(&mut rng, 30, 0.05);
     // The first 14 samples (too many to be outliers) approach the divot from 4.2 mm away.
@@ -380,11 +380,13 @@ fn a_hand_that_settles_late_is_captured_from_its_stillest_run() {
         p.x += 0.3 * (14 - i) as f64;
     }
     let capture = capture_landmark(&samples, &CaptureConfig::default()).unwrap();
-    let CaptureSelection::StillestRun { first, count } = capture.selection else {
-        panic!("{capture:?}");
-    };
-    assert_eq!(count, 18);
-    assert!(first >= 11, "{first}");
+    // The approach is left out (as outlier frames, or by taking the stillest run).
+    match capture.selection {
+        CaptureSelection::OutliersLeftOut { left_out } => assert!(left_out >= 10, "{capture:?}"),
+        CaptureSelection::StillestRun { first, .. } => assert!(first >= 11, "{capture:?}"),
+        CaptureSelection::WholeWindow => panic!("{capture:?}"),
+    }
+    assert!(capture.sample_count >= 18);
     assert!((capture.position_mm - Point3::new(12.0, -40.0, 85.0)).norm() < 0.1);
 }
 

@@ -1563,7 +1563,13 @@ fn surface_registration_without_a_trace_is_refused_and_nothing_changes() {
 fn a_trace_on_a_ridge_alone_is_refused_as_ill_conditioned() {
     let mut s = session();
     let patient = patient();
-    let _ = registered(&mut s, &patient);
+    // A registration in force, its landmark captures undone: the trace stands alone (captured
+    // landmarks would be fitted with it and fix what it leaves loose).
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
+    while s.undo_landmark(None).is_ok() {}
+    assert!(s.record().landmarks.is_empty());
     // Points along one narrow band over the top of the head (a curve, not a surface): the
     // match cannot fix the motion along the band.
     let skin = &s.application.models[0].mesh.positions_mm;
