@@ -365,7 +365,10 @@ fn a_brief_slip_is_left_out_as_an_outlier_frame_and_said() {
     let mut samples = still_window(&mut rng, 60, 0.05);
     samples[30].z += 3.0;
     let capture = capture_landmark(&samples, &CaptureConfig::default()).unwrap();
-    assert_eq!(capture.selection, CaptureSelection::OutliersLeftOut { left_out: 1 });
+    assert_eq!(
+        capture.selection,
+        CaptureSelection::OutliersLeftOut { left_out: 1 }
+    );
     assert_eq!(capture.sample_count, 59);
     assert!((capture.position_mm - Point3::new(12.0, -40.0, 85.0)).norm() < 0.05);
     assert!(capture.max_deviation_mm < 0.5);

@@ -47,8 +47,8 @@ use crate::tip::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaseRecord, FailureCause, LandmarkRecord, Method, Nudge,
     Outcome, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord,
-    StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord,
-    TraceRefusals, VerificationRecord, pose_to_row_major, vector_to_array,
+    StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord, TraceRefusals,
+    VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
 /// A unit shaft direction (tool body frame).
@@ -1551,11 +1551,9 @@ impl NavigationSession {
             what: "surface registration",
             reason: format!("{reason}; what is in force stays"),
         };
-        let trace = self
-            .record
-            .surface_trace
-            .clone()
-            .ok_or_else(|| refused("no skin trace: trace the skin with the pointer first".into()))?;
+        let trace = self.record.surface_trace.clone().ok_or_else(|| {
+            refused("no skin trace: trace the skin with the pointer first".into())
+        })?;
         if trace.tip_calibration_id != self.calibration_id(&trace.tool_id) {
             return Err(refused(format!(
                 "trace {} was made with a tip calibration of {} that has since been replaced: trace again",
@@ -1622,7 +1620,12 @@ impl NavigationSession {
             Some(landmarks),
             &self.config.surface,
         )
-        .map_err(|e| refused(format!("trace {} on model {model_name:?}: {e}", trace.trace_id)))?;
+        .map_err(|e| {
+            refused(format!(
+                "trace {} on model {model_name:?}: {e}",
+                trace.trace_id
+            ))
+        })?;
         let pose = fit.reference_from_image;
 
         // The captured landmarks at the surface pose: registration ones as residuals, held-out

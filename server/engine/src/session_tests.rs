@@ -1433,17 +1433,29 @@ fn a_skin_trace_takes_spaced_points_while_the_tip_glides_and_skips_jumps() {
         &mut s,
         "hmd-a",
         t + FRAME_NS,
-        &[("pointer_50", far), ("head_reference", patient.hmd_from_reference)],
+        &[
+            ("pointer_50", far),
+            ("head_reference", patient.hmd_from_reference),
+        ],
     );
     let status = s.status(&step.step_id).unwrap();
-    assert_eq!(status.phase, StepPhase::Collecting, "a trace runs until finished");
+    assert_eq!(
+        status.phase,
+        StepPhase::Collecting,
+        "a trace runs until finished"
+    );
     let done = s.finish_step(&step.step_id, t + 2 * FRAME_NS).unwrap();
     assert_eq!(done.phase, StepPhase::Accepted, "{done:?}");
     let trace = s.record().surface_trace.clone().unwrap();
     assert!(trace.refused.too_close >= 4, "{:?}", trace.refused);
     assert_eq!(trace.refused.too_fast, 1, "{:?}", trace.refused);
     let points = trace.points();
-    assert!(points.len() + 5 >= path.len(), "{} of {}", points.len(), path.len());
+    assert!(
+        points.len() + 5 >= path.len(),
+        "{} of {}",
+        points.len(),
+        path.len()
+    );
     assert!(
         points
             .windows(2)
@@ -1468,7 +1480,10 @@ fn a_trace_with_too_few_points_fails_and_keeps_the_earlier_trace() {
         panic!("{failed:?}");
     };
     assert_eq!(failure.cause, FailureCause::Incomplete);
-    assert!(failure.detail.contains("10 points traced, 30 required"), "{failure:?}");
+    assert!(
+        failure.detail.contains("10 points traced, 30 required"),
+        "{failure:?}"
+    );
     assert_eq!(s.record().surface_trace.as_ref(), Some(&kept));
 }
 
@@ -1490,7 +1505,10 @@ fn only_a_trace_is_finished_by_hand() {
         s.finish_step(&step.step_id, S),
         Err(SessionError::Transition(_))
     ));
-    assert_eq!(s.status(&step.step_id).unwrap().phase, StepPhase::Collecting);
+    assert_eq!(
+        s.status(&step.step_id).unwrap().phase,
+        StepPhase::Collecting
+    );
 }
 
 #[test]
@@ -1511,7 +1529,13 @@ fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
     let path = skin_path(&s, 5);
     let (trace, t) = trace_along(&mut s, &patient, &path, 60.0, t);
     s.finish_step(&trace.step_id, t).unwrap();
-    let points = s.record().surface_trace.as_ref().unwrap().points_in_reference_mm.len();
+    let points = s
+        .record()
+        .surface_trace
+        .as_ref()
+        .unwrap()
+        .points_in_reference_mm
+        .len();
     assert!(points >= 150, "{points} traced");
 
     let pending = s.compute_surface_registration(None).unwrap();
@@ -1540,7 +1564,15 @@ fn surface_registration_refines_three_coarse_landmarks_to_the_skin() {
         .unwrap();
     let (_, in_force) = s.navigation().registration.unwrap();
     assert!(error_at(&in_force) < 0.3);
-    assert!(s.record().registration.as_ref().unwrap().registration.surface.is_some());
+    assert!(
+        s.record()
+            .registration
+            .as_ref()
+            .unwrap()
+            .registration
+            .surface
+            .is_some()
+    );
 }
 
 #[test]
@@ -1585,7 +1617,10 @@ fn a_trace_on_a_ridge_alone_is_refused_as_ill_conditioned() {
     let done = s.finish_step(&trace.step_id, t).unwrap();
     if done.phase != StepPhase::Accepted {
         // Too few vertices on the band for a trace: nothing to check here.
-        panic!("band trace not accepted ({} vertices): {done:?}", band.len());
+        panic!(
+            "band trace not accepted ({} vertices): {done:?}",
+            band.len()
+        );
     }
     let error = s.compute_surface_registration(None).unwrap_err();
     assert!(

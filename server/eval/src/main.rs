@@ -163,10 +163,9 @@ fn main() -> anyhow::Result<()> {
             out.push(prediction(&args)?);
         }
         Suite::RegistrationPrediction => out.push(prediction(&args)?),
-        Suite::RegistrationSurface => out.push(surgnav_eval::surface::surface_table(
-            p,
-            args.traced_points,
-        )?),
+        Suite::RegistrationSurface => {
+            out.push(surgnav_eval::surface::surface_table(p, args.traced_points)?)
+        }
     }
     let elapsed = start.elapsed().as_secs_f64();
 

@@ -26,12 +26,12 @@ use surgnav_core::registration::surface::{
     LandmarkPairs, SurfaceConfig, SurfaceMesh, register_surface_with_landmarks,
 };
 
+use crate::measure::parallel;
 use crate::measure::{Tracking, body_index, observe};
 use crate::params::EvalParams;
 use crate::registration::{
     PointSet, Session, TrialInput, capture_config, landmark_scene_pinned, session, window_tips,
 };
-use crate::measure::parallel;
 use crate::report::{Summary, Table, rms};
 use crate::{EvalError, derive_seed};
 
@@ -304,8 +304,14 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
             "refused",
         ],
     );
-    let paired: Vec<Figures> = trials.iter().filter_map(|t| t.paired.clone().ok()).collect();
-    let surface: Vec<SurfaceFigures> = trials.iter().filter_map(|t| t.surface.as_ref().ok().copied()).collect();
+    let paired: Vec<Figures> = trials
+        .iter()
+        .filter_map(|t| t.paired.clone().ok())
+        .collect();
+    let surface: Vec<SurfaceFigures> = trials
+        .iter()
+        .filter_map(|t| t.surface.as_ref().ok().copied())
+        .collect();
     let cells = |f: &[Figures]| {
         [
             Summary::of(&f.iter().map(|x| x.tre_mm).collect::<Vec<_>>()).cell(3),
@@ -334,7 +340,13 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
         a,
         b,
         c,
-        Summary::of(&surface.iter().map(|s| s.rms_distance_mm).collect::<Vec<_>>()).cell(3),
+        Summary::of(
+            &surface
+                .iter()
+                .map(|s| s.rms_distance_mm)
+                .collect::<Vec<_>>(),
+        )
+        .cell(3),
         Summary::of(&surface.iter().map(|s| s.used_fraction).collect::<Vec<_>>()).cell(3),
         Summary::of(&surface.iter().map(|s| s.weak_motion_mm).collect::<Vec<_>>()).cell(3),
         format!("{}/{}", trials.len() - surface.len(), trials.len()),
@@ -349,12 +361,16 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
     // The pairs where both rows succeeded, for a like-for-like ratio.
     let pairs: Vec<(f64, f64)> = trials
         .iter()
-        .filter_map(|t| Some((t.paired.clone().ok()?.tre_mm, t.surface.as_ref().ok()?.figures.tre_mm)))
+        .filter_map(|t| {
+            Some((
+                t.paired.clone().ok()?.tre_mm,
+                t.surface.as_ref().ok()?.figures.tre_mm,
+            ))
+        })
         .collect();
     if !pairs.is_empty() {
-        let mean = |f: &dyn Fn(&(f64, f64)) -> f64| {
-            pairs.iter().map(f).sum::<f64>() / pairs.len() as f64
-        };
+        let mean =
+            |f: &dyn Fn(&(f64, f64)) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
         table.note(format!(
             "same repetitions ({}): TRE 6-point {:.3} mm, with surface {:.3} mm (ratio {:.2})",
             pairs.len(),

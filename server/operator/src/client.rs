@@ -30,8 +30,8 @@ pub mod answers;
 
 pub use answers::{
     ActiveStep, AuditEntry, CaptureProgress, DeviceInfo, DeviceKind, DeviceSnapshot, ProposalInfo,
-    RecordingStatus, ServerInfo, SessionInfo, SessionSnapshot, StageLatency, TrackingEvent,
-    TraceProgress,
+    RecordingStatus, ServerInfo, SessionInfo, SessionSnapshot, StageLatency, TraceProgress,
+    TrackingEvent,
 };
 
 /// Where the server is and how to prove we are its operator.

@@ -20,8 +20,8 @@ use surgnav_operator::device_report::{
 use surgnav_operator::recording::RecordingStatusReport;
 use surgnav_operator::report::{
     AuditReport, CalibrationReport, DevicesReport, LandmarkReport, ProgressReport, ProposalsReport,
-    RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport,
-    TraceReport, TrackingLine, UndoReport, VerificationReport,
+    RegistrationReport, RejectReport, ServerInfoReport, SessionReport, SessionsReport, TraceReport,
+    TrackingLine, UndoReport, VerificationReport,
 };
 
 /// Exit status of a verification that completed but exceeded its tolerance.
@@ -392,10 +392,9 @@ async fn registration(
     json: bool,
 ) -> anyhow::Result<()> {
     let report = match action {
-        RegistrationAction::Compute {
-            surface: false,
-            ..
-        } => RegistrationReport::from(&client.compute_registration(&session_id).await?),
+        RegistrationAction::Compute { surface: false, .. } => {
+            RegistrationReport::from(&client.compute_registration(&session_id).await?)
+        }
         RegistrationAction::Compute {
             surface: true,
             model,
@@ -444,7 +443,9 @@ async fn registration(
                 TraceAction::Finish { id } => {
                     client.end_surface_trace(&session_id, id, false).await?
                 }
-                TraceAction::Cancel { id } => client.end_surface_trace(&session_id, id, true).await?,
+                TraceAction::Cancel { id } => {
+                    client.end_surface_trace(&session_id, id, true).await?
+                }
             };
             print(json, &TraceReport::from(&progress), TraceReport::to_text);
             return Ok(());

@@ -97,14 +97,18 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                         &mesh.triangles,
                         &traced,
                         initial,
-                        landmarks.as_ref().map(|(m, p)| (m.as_slice(), p.as_slice())),
+                        landmarks
+                            .as_ref()
+                            .map(|(m, p)| (m.as_slice(), p.as_slice())),
                         &targets,
                     )?;
                     print(cli.json, &report, offline::SurfaceReport::to_text)?;
                 }
                 _ => {
                     let Some((model, patient)) = landmarks else {
-                        anyhow::bail!("register needs --model and --patient, or --surface and --mesh");
+                        anyhow::bail!(
+                            "register needs --model and --patient, or --surface and --mesh"
+                        );
                     };
                     let report = offline::register(&model, &patient, &targets)?;
                     print(cli.json, &report, offline::RegistrationReport::to_text)?;

@@ -55,23 +55,35 @@ pub fn pivot_configs(
         }
     };
     if let Some(n) = overrides.min_samples {
-        anyhow::ensure!(n >= 4, "--min-samples {n}: at least 4 samples are needed to estimate a pivot and its residual");
+        anyhow::ensure!(
+            n >= 4,
+            "--min-samples {n}: at least 4 samples are needed to estimate a pivot and its residual"
+        );
         notes.push(format!("--min-samples {n} (live {})", pivot.min_samples));
         pivot.min_samples = n;
     }
     if let Some(v) = overrides.max_residual_mm {
         let v = positive("--max-residual-mm", v)?;
-        notes.push(format!("--max-residual-mm {v} (live {} mm)", pivot.max_rms_residual_mm));
+        notes.push(format!(
+            "--max-residual-mm {v} (live {} mm)",
+            pivot.max_rms_residual_mm
+        ));
         pivot.max_rms_residual_mm = v;
     }
     if let Some(v) = overrides.min_rotation_deg {
         let v = positive("--min-rotation-deg", v)?;
-        notes.push(format!("--min-rotation-deg {v} (live {}°)", pivot.min_rotation_range_deg));
+        notes.push(format!(
+            "--min-rotation-deg {v} (live {}°)",
+            pivot.min_rotation_range_deg
+        ));
         pivot.min_rotation_range_deg = v;
     }
     if let Some(v) = overrides.max_condition {
         let v = positive("--max-condition", v)?;
-        notes.push(format!("--max-condition {v} (live {})", pivot.max_condition_number));
+        notes.push(format!(
+            "--max-condition {v} (live {})",
+            pivot.max_condition_number
+        ));
         pivot.max_condition_number = v;
     }
     if let Some(v) = overrides.max_rejected_fraction {
@@ -79,12 +91,21 @@ pub fn pivot_configs(
             v.is_finite() && (0.0..=1.0).contains(&v),
             "--max-rejected-fraction {v}: must lie in 0–1"
         );
-        notes.push(format!("--max-rejected-fraction {v} (live {})", pivot.max_rejected_fraction));
+        notes.push(format!(
+            "--max-rejected-fraction {v} (live {})",
+            pivot.max_rejected_fraction
+        ));
         pivot.max_rejected_fraction = v;
     }
     if let Some(n) = overrides.min_spin_samples {
-        anyhow::ensure!(n >= 3, "--min-spin-samples {n}: at least 3 samples are needed to fit a spin axis");
-        notes.push(format!("--min-spin-samples {n} (live {})", spin.min_samples));
+        anyhow::ensure!(
+            n >= 3,
+            "--min-spin-samples {n}: at least 3 samples are needed to fit a spin axis"
+        );
+        notes.push(format!(
+            "--min-spin-samples {n} (live {})",
+            spin.min_samples
+        ));
         spin.min_samples = n;
     }
     Ok((pivot, spin, notes))
@@ -426,11 +447,11 @@ pub fn register_to_surface(
         &SurfaceConfig::default(),
     )
     .map_err(|e| match e {
-            SurfaceError::IllConditioned { .. } => {
-                anyhow::anyhow!("surface registration refused (ill-conditioned): {e}")
-            }
-            other => anyhow::anyhow!("surface registration refused: {other}"),
-        })?;
+        SurfaceError::IllConditioned { .. } => {
+            anyhow::anyhow!("surface registration refused (ill-conditioned): {e}")
+        }
+        other => anyhow::anyhow!("surface registration refused: {other}"),
+    })?;
     let landmarks = paired
         .map(|(names, image, reference)| {
             names
@@ -530,7 +551,11 @@ impl SurfaceReport {
             self.change_translation_mm,
             self.change_rotation_deg,
             self.iterations,
-            if self.converged { "" } else { " (NOT converged)" },
+            if self.converged {
+                ""
+            } else {
+                " (NOT converged)"
+            },
         );
         for row in self.reference_from_image.chunks(4) {
             let _ = writeln!(

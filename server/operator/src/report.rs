@@ -939,7 +939,11 @@ impl TraceReport {
             self.elapsed_s,
             self.duration_s,
             self.tool_id,
-            if self.device_id.is_empty() { "-" } else { &self.device_id },
+            if self.device_id.is_empty() {
+                "-"
+            } else {
+                &self.device_id
+            },
         );
         if self.phase == "done" {
             let _ = writeln!(

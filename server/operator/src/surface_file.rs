@@ -156,11 +156,20 @@ mod tests {
     #[test]
     fn traced_points_name_the_bad_line() {
         let err = parse_traced_points(&path(), "1,2,3\n4,five,6\n").unwrap_err();
-        assert_eq!(err.to_string(), "traced.csv:2: not a list of numbers: `4,five,6`");
+        assert_eq!(
+            err.to_string(),
+            "traced.csv:2: not a list of numbers: `4,five,6`"
+        );
         let err = parse_traced_points(&path(), "1,2\n").unwrap_err();
-        assert_eq!(err.to_string(), "traced.csv:1: 2 numbers, expected x,y,z (mm)");
+        assert_eq!(
+            err.to_string(),
+            "traced.csv:1: 2 numbers, expected x,y,z (mm)"
+        );
         let err = parse_traced_points(&path(), "1,2,NaN\n").unwrap_err();
-        assert!(err.to_string().contains(":1: a coordinate is not finite"), "{err}");
+        assert!(
+            err.to_string().contains(":1: a coordinate is not finite"),
+            "{err}"
+        );
         assert!(matches!(
             parse_traced_points(&path(), "x,y,z\n"),
             Err(SurfaceFileError::Empty { .. })
@@ -169,9 +178,13 @@ mod tests {
 
     #[test]
     fn initial_reads_a_register_report_and_refuses_a_non_rigid_matrix() {
-        let ok = r#"{"fre_mm": 0.4, "reference_from_image": [1,0,0,10, 0,1,0,20, 0,0,1,30, 0,0,0,1]}"#;
+        let ok =
+            r#"{"fre_mm": 0.4, "reference_from_image": [1,0,0,10, 0,1,0,20, 0,0,1,30, 0,0,0,1]}"#;
         let pose = parse_initial(&PathBuf::from("reg.json"), ok).unwrap();
-        assert_eq!(pose.translation.vector, nalgebra::Vector3::new(10.0, 20.0, 30.0));
+        assert_eq!(
+            pose.translation.vector,
+            nalgebra::Vector3::new(10.0, 20.0, 30.0)
+        );
         let scaled = r#"{"reference_from_image": [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}"#;
         assert!(matches!(
             parse_initial(&PathBuf::from("reg.json"), scaled),

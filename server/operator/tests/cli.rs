@@ -286,9 +286,16 @@ fn pivot_below_the_live_sample_gate_is_refused_unless_overridden_and_then_warned
         "--min-samples",
         "10",
     ]);
-    assert!(text.status.success(), "{}", String::from_utf8_lossy(&text.stderr));
+    assert!(
+        text.status.success(),
+        "{}",
+        String::from_utf8_lossy(&text.stderr)
+    );
     let stdout = String::from_utf8_lossy(&text.stdout);
-    assert!(stdout.starts_with("!!! WARNING: live gates overridden"), "{stdout}");
+    assert!(
+        stdout.starts_with("!!! WARNING: live gates overridden"),
+        "{stdout}"
+    );
     assert!(stdout.contains("--min-samples 10 (live 20)"), "{stdout}");
 
     let output = surgnav(&[
@@ -442,12 +449,16 @@ fn register_surface_refines_a_start_from_a_file_and_reports_its_conditioning() {
     let estimate = surgnav_core::geometry::rigid_from_row_major(&m).unwrap();
     // The mesh's faceting (96 × 48 on a 75–110 mm ellipsoid: chords ≤ 0.3 mm off the true
     // surface) bounds how exactly exact points are matched.
-    let error = (estimate * Point3::new(0.0, 0.0, 30.0) - truth * Point3::new(0.0, 0.0, 30.0)).norm();
+    let error =
+        (estimate * Point3::new(0.0, 0.0, 30.0) - truth * Point3::new(0.0, 0.0, 30.0)).norm();
     assert!(error < 0.3, "error {error} mm: {report}");
     assert_eq!(report["start"], "file");
     assert_eq!(report["traced_points"], 300);
     assert!(report["used_fraction"].as_f64().unwrap() > 0.95, "{report}");
-    assert!(report["rms_distance_mm"].as_f64().unwrap() < 0.3, "{report}");
+    assert!(
+        report["rms_distance_mm"].as_f64().unwrap() < 0.3,
+        "{report}"
+    );
     assert!(report["weak_motion_mm"].as_f64().unwrap() < 1.0, "{report}");
 }
 
@@ -476,5 +487,8 @@ fn register_surface_needs_a_start_and_names_a_bad_trace_line() {
         stl.to_str().unwrap(),
     ]);
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("bad.csv:3: not a list of numbers"), "{stderr}");
+    assert!(
+        stderr.contains("bad.csv:3: not a list of numbers"),
+        "{stderr}"
+    );
 }

@@ -834,7 +834,11 @@ impl SessionHub {
     }
 
     /// Ends a skin trace now; an accepted trace is kept (and saved).
-    pub fn finish_trace(&self, session_id: &str, step_id: &str) -> Result<StepStatus, SessionError> {
+    pub fn finish_trace(
+        &self,
+        session_id: &str,
+        step_id: &str,
+    ) -> Result<StepStatus, SessionError> {
         let now_ns = self.inner.clock.now_ns();
         self.change(session_id, format!("finish trace {step_id}"), |s| {
             s.finish_step(step_id, now_ns)

@@ -483,8 +483,13 @@ pub fn register_surface_with_landmarks(
     // well scaled: the surface (its closest points and normals) is mapped into the reference
     // frame by the current estimate.
     let n = total as f64;
-    let centroid =
-        Point3::from(traced_in_reference_mm.iter().map(|p| p.coords).sum::<Vector3<f64>>() / n);
+    let centroid = Point3::from(
+        traced_in_reference_mm
+            .iter()
+            .map(|p| p.coords)
+            .sum::<Vector3<f64>>()
+            / n,
+    );
     let scale_mm = (traced_in_reference_mm
         .iter()
         .map(|p| (p - centroid).norm_squared())
@@ -744,7 +749,11 @@ fn conditioning(
     let trans = Vector3::new(v[3], v[4], v[5]);
     let unit = |x: Vector3<f64>| {
         let norm = x.norm();
-        if norm > 1e-9 { x / norm } else { Vector3::zeros() }
+        if norm > 1e-9 {
+            x / norm
+        } else {
+            Vector3::zeros()
+        }
     };
     // A unit step in the scaled parameters moves the points by about 1 mm at the RMS radius.
     let information = used as f64 * eigenvalues[0];
@@ -844,7 +853,10 @@ mod tests {
     }
 
     fn truth() -> Isometry3<f64> {
-        Isometry3::new(Vector3::new(120.0, -40.0, 300.0), Vector3::new(0.3, -0.5, 1.1))
+        Isometry3::new(
+            Vector3::new(120.0, -40.0, 300.0),
+            Vector3::new(0.3, -0.5, 1.1),
+        )
     }
 
     /// The truth perturbed by `mm` and `deg` (a coarse start).
@@ -884,7 +896,10 @@ mod tests {
         let c = Point3::new(0.0, 10.0, 0.0);
         let check = |p: Point3<f64>, expected: Point3<f64>| {
             let got = closest_point_on_triangle(&p, &a, &b, &c);
-            assert!((got - expected).norm() < 1e-12, "{p} → {got}, expected {expected}");
+            assert!(
+                (got - expected).norm() < 1e-12,
+                "{p} → {got}, expected {expected}"
+            );
         };
         check(Point3::new(2.0, 3.0, 5.0), Point3::new(2.0, 3.0, 0.0)); // face
         check(Point3::new(-3.0, -4.0, 1.0), a); // vertex a
@@ -915,14 +930,21 @@ mod tests {
                 })
                 .fold(f64::INFINITY, f64::min);
             let found = mesh.closest_point(&q).unwrap();
-            assert!((found.distance_mm - brute).abs() < 1e-9, "{q}: {found:?} vs {brute}");
+            assert!(
+                (found.distance_mm - brute).abs() < 1e-9,
+                "{q}: {found:?} vs {brute}"
+            );
             assert!((found.normal.norm() - 1.0).abs() < 1e-12);
         }
     }
 
     #[test]
     fn mesh_without_usable_triangles_is_refused() {
-        let v = vec![Point3::origin(), Point3::new(1.0, 0.0, 0.0), Point3::new(2.0, 0.0, 0.0)];
+        let v = vec![
+            Point3::origin(),
+            Point3::new(1.0, 0.0, 0.0),
+            Point3::new(2.0, 0.0, 0.0),
+        ];
         assert!(matches!(
             SurfaceMesh::new(&v, &[[0, 1, 2], [0, 1, 7]]),
             Err(SurfaceError::EmptyMesh { triangles: 2 })
@@ -933,8 +955,13 @@ mod tests {
     fn surface_match_recovers_the_pose_from_a_coarse_start() {
         let mesh = face_mesh();
         let traced = trace(&face, 50.0, 200, &truth(), 0.0, 1);
-        let reg = register_surface(&mesh, &traced, &perturbed(4.0, 4.0), &SurfaceConfig::default())
-            .unwrap();
+        let reg = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(4.0, 4.0),
+            &SurfaceConfig::default(),
+        )
+        .unwrap();
         let error = max_error_mm(&reg.reference_from_image, 50.0);
         assert!(error < EXACT_TOLERANCE_MM, "error {error} mm, {reg:?}");
         assert!(reg.converged);
@@ -948,14 +975,22 @@ mod tests {
         let mesh = face_mesh();
         let noise_mm = 0.5;
         let traced = trace(&face, 50.0, 200, &truth(), noise_mm, 2);
-        let reg = register_surface(&mesh, &traced, &perturbed(2.0, 2.0), &SurfaceConfig::default())
-            .unwrap();
+        let reg = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(2.0, 2.0),
+            &SurfaceConfig::default(),
+        )
+        .unwrap();
         let target_image = Point3::new(0.0, 0.0, -60.0); // deep below the patch, like a ventricle
         let error = (reg.reference_from_image * target_image - truth() * target_image).norm();
         let predicted = reg.predicted_tre_mm(&target_image);
         // Uniform noise of ±0.5 mm per axis has σ ≈ 0.29 mm; 200 points average it down.
         assert!(error < 0.5, "error {error} mm");
-        assert!(predicted > 0.01 && predicted < 1.0, "predicted {predicted} mm");
+        assert!(
+            predicted > 0.01 && predicted < 1.0,
+            "predicted {predicted} mm"
+        );
         assert!(
             (reg.rms_distance_mm - 0.29).abs() < 0.15,
             "rms {}",
@@ -972,12 +1007,25 @@ mod tests {
         for (k, p) in traced.iter_mut().take(30).enumerate() {
             *p += lift * (4.0 + (k % 5) as f64);
         }
-        let reg = register_surface(&mesh, &traced, &perturbed(2.0, 2.0), &SurfaceConfig::default())
-            .unwrap();
+        let reg = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(2.0, 2.0),
+            &SurfaceConfig::default(),
+        )
+        .unwrap();
         let error = max_error_mm(&reg.reference_from_image, 50.0);
         assert!(error < 0.3, "error {error} mm with outliers");
-        assert!(reg.weights[..30].iter().all(|w| *w == 0.0), "{:?}", &reg.weights[..30]);
-        assert!((reg.used_fraction - 170.0 / 200.0).abs() < 0.03, "{}", reg.used_fraction);
+        assert!(
+            reg.weights[..30].iter().all(|w| *w == 0.0),
+            "{:?}",
+            &reg.weights[..30]
+        );
+        assert!(
+            (reg.used_fraction - 170.0 / 200.0).abs() < 0.03,
+            "{}",
+            reg.used_fraction
+        );
     }
 
     #[test]
@@ -986,8 +1034,13 @@ mod tests {
         let (v, t) = height_field(60.0, 10, &flat);
         let mesh = SurfaceMesh::new(&v, &t).unwrap();
         let traced = trace(&flat, 50.0, 100, &truth(), 0.0, 4);
-        let err = register_surface(&mesh, &traced, &perturbed(1.0, 1.0), &SurfaceConfig::default())
-            .unwrap_err();
+        let err = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(1.0, 1.0),
+            &SurfaceConfig::default(),
+        )
+        .unwrap_err();
         let SurfaceError::IllConditioned { weakest, .. } = err else {
             panic!("expected IllConditioned, got {err:?}");
         };
@@ -1007,8 +1060,13 @@ mod tests {
         let (v, t) = height_field(50.0, 60, &cylinder);
         let mesh = SurfaceMesh::new(&v, &t).unwrap();
         let traced = trace(&cylinder, 45.0, 150, &truth(), 0.0, 5);
-        let err = register_surface(&mesh, &traced, &perturbed(0.5, 0.5), &SurfaceConfig::default())
-            .unwrap_err();
+        let err = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(0.5, 0.5),
+            &SurfaceConfig::default(),
+        )
+        .unwrap_err();
         let SurfaceError::IllConditioned {
             weakest,
             conditioning,
@@ -1036,7 +1094,10 @@ mod tests {
         let traced = trace(&face, 50.0, 10, &truth(), 0.0, 6);
         assert!(matches!(
             register_surface(&mesh, &traced, &truth(), &SurfaceConfig::default()),
-            Err(SurfaceError::TooFewPoints { required: 30, actual: 10 })
+            Err(SurfaceError::TooFewPoints {
+                required: 30,
+                actual: 10
+            })
         ));
         let mut traced = trace(&face, 50.0, 40, &truth(), 0.0, 6);
         traced[7].x = f64::NAN;
@@ -1090,7 +1151,11 @@ mod tests {
         .unwrap();
         let error = max_error_mm(&fit.reference_from_image, 40.0);
         assert!(error < 0.1, "error {error} mm");
-        assert!(fit.conditioning.weak_motion_mm < 1.0, "{:?}", fit.conditioning);
+        assert!(
+            fit.conditioning.weak_motion_mm < 1.0,
+            "{:?}",
+            fit.conditioning
+        );
     }
 
     #[test]
@@ -1099,9 +1164,14 @@ mod tests {
         let traced = trace(&face, 50.0, 100, &truth(), 0.0, 8);
         let image = vec![Point3::new(0.0, 0.0, 18.0), Point3::new(30.0, 25.0, 0.0)];
         let captured: Vec<_> = image.iter().map(|p| truth() * p).collect();
-        let reg = register_surface(&mesh, &traced, &perturbed(2.0, 2.0), &SurfaceConfig::default())
-            .unwrap()
-            .with_held_out(&image, &captured);
+        let reg = register_surface(
+            &mesh,
+            &traced,
+            &perturbed(2.0, 2.0),
+            &SurfaceConfig::default(),
+        )
+        .unwrap()
+        .with_held_out(&image, &captured);
         assert_eq!(reg.held_out_errors_mm.len(), 2);
         assert!(reg.held_out_rms_mm().unwrap() < EXACT_TOLERANCE_MM);
     }

@@ -24,9 +24,7 @@ pub enum StepKind {
         tool_id: String,
     },
     /// The tool's tip glides over the patient's skin; points are taken while it moves.
-    Trace {
-        tool_id: String,
-    },
+    Trace { tool_id: String },
 }
 
 impl StepKind {
