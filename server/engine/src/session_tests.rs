@@ -1628,3 +1628,47 @@ fn a_trace_on_a_ridge_alone_is_refused_as_ill_conditioned() {
         "{error}"
     );
 }
+
+#[test]
+fn a_capture_with_one_glitch_frame_is_taken_without_it_and_says_so() {
+    let mut s = session();
+    let patient = patient();
+    let position = s.application.landmark("nasion").unwrap().position_mm;
+    let step = s
+        .start(
+            StepKind::Landmark {
+                landmark_id: "nasion".to_owned(),
+                tool_id: "pointer_50".to_owned(),
+            },
+            Some(0.5),
+            None,
+            0,
+        )
+        .unwrap();
+    for i in 0..20 {
+        // Frame 7: a bad pose 3 mm off (a half-hidden marker), the rest still.
+        let glitch = if i == 7 {
+            Vector3::new(0.0, 0.0, 3.0)
+        } else {
+            Vector3::zeros()
+        };
+        feed(
+            &mut s,
+            "hmd-a",
+            i * FRAME_NS,
+            &[
+                ("pointer_50", touching(&patient, position + glitch, 0.0)),
+                ("head_reference", patient.hmd_from_reference),
+            ],
+        );
+    }
+    let status = s.status(&step.step_id).unwrap();
+    assert_eq!(status.phase, StepPhase::Accepted, "{status:?}");
+    let capture = s.record().landmarks.last().unwrap();
+    assert_eq!(
+        capture.selection.as_deref(),
+        Some("1 outlier frame(s) left out")
+    );
+    let expected = patient.reference_from_image * position;
+    assert!((capture.position() - expected).norm() < EXACT_MM);
+}
