@@ -370,16 +370,16 @@ pub struct PivotOverrides {
     #[arg(long)]
     pub min_samples: Option<usize>,
     /// Largest RMS residual of the pivot fit, mm (live gate 1.0).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub max_residual_mm: Option<f64>,
     /// Smallest rotation range, degrees (live gate 30).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub min_rotation_deg: Option<f64>,
     /// Largest condition number (live gate 100).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub max_condition: Option<f64>,
     /// Largest fraction of samples rejected as outliers (live gate 0.25).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub max_rejected_fraction: Option<f64>,
     /// Fewest spin samples (live gate 10; at least 3).
     #[arg(long)]

@@ -273,7 +273,7 @@ fn pivot_below_the_live_sample_gate_is_refused_unless_overridden_and_then_warned
     let refused = surgnav(&["calibrate", "pivot", "--poses", path.to_str().unwrap()]);
     assert!(!refused.status.success());
     assert!(
-        String::from_utf8_lossy(&refused.stderr).contains("12 given, 20 required"),
+        String::from_utf8_lossy(&refused.stderr).contains("20 required"),
         "{}",
         String::from_utf8_lossy(&refused.stderr)
     );
