@@ -498,22 +498,21 @@ pub fn register_surface_with_landmarks(
         .sqrt()
         .max(1e-6);
 
+    let problem = Problem {
+        mesh,
+        traced: traced_in_reference_mm,
+        centroid,
+        scale_mm,
+        landmarks,
+        config,
+    };
     let mut reference_from_image = *initial_reference_from_image;
     let mut weights = vec![0.0; total];
     let mut converged = false;
     let mut iterations = 0;
     for _ in 0..config.max_iterations {
         iterations += 1;
-        let last = iterate(
-            mesh,
-            traced_in_reference_mm,
-            &reference_from_image,
-            &centroid,
-            scale_mm,
-            landmarks.as_ref(),
-            config,
-            &mut weights,
-        );
+        let last = iterate(&problem, &reference_from_image, &mut weights);
         let Some(step) = last.step else {
             break;
         };
@@ -533,16 +532,7 @@ pub fn register_surface_with_landmarks(
         }
     }
     // The final correspondences and weights at the result.
-    let last = iterate(
-        mesh,
-        traced_in_reference_mm,
-        &reference_from_image,
-        &centroid,
-        scale_mm,
-        landmarks.as_ref(),
-        config,
-        &mut weights,
-    );
+    let last = iterate(&problem, &reference_from_image, &mut weights);
 
     let used_points = weights.iter().filter(|w| **w > 0.0).count();
     let used_fraction = used_points as f64 / n;
@@ -630,20 +620,34 @@ struct Iteration {
     weighted_rms_mm: f64,
 }
 
+/// What every iteration of one match shares.
+struct Problem<'a> {
+    mesh: &'a SurfaceMesh,
+    traced: &'a [Point3<f64>],
+    centroid: Point3<f64>,
+    scale_mm: f64,
+    landmarks: Option<LandmarkPairs<'a>>,
+    config: &'a SurfaceConfig,
+}
+
 /// One IRLS Gauss–Newton iteration at `reference_from_image`; fills `weights`.
 fn iterate(
-    mesh: &SurfaceMesh,
-    traced: &[Point3<f64>],
+    problem: &Problem<'_>,
     reference_from_image: &Isometry3<f64>,
-    centroid: &Point3<f64>,
-    scale_mm: f64,
-    landmarks: Option<&LandmarkPairs<'_>>,
-    config: &SurfaceConfig,
     weights: &mut [f64],
 ) -> Iteration {
+    let Problem {
+        mesh,
+        traced,
+        centroid,
+        scale_mm,
+        landmarks,
+        config,
+    } = problem;
+    let scale_mm = *scale_mm;
     // Correspondences in the reference frame: (residual along the normal, normal, arm).
     let mut rows: Vec<Option<(f64, Vector3<f64>, Vector3<f64>)>> = Vec::with_capacity(traced.len());
-    for p in traced {
+    for p in traced.iter() {
         let in_image = reference_from_image.inverse_transform_point(p);
         let row = mesh.closest_point(&in_image).and_then(|c| {
             (c.distance_mm <= config.max_correspondence_mm).then(|| {
@@ -693,7 +697,7 @@ fn iterate(
         weighted_sq += w * r * r;
         weight_sum += w;
     }
-    if let Some(l) = landmarks {
+    if let Some(l) = landmarks.as_ref() {
         // Point-to-point rows: e = c − T·m changes by −(ω × arm + t) = −A x with
         // A = [−[arm]× / scale, I], weighted against the surface rows' scale.
         let w = (robust_scale_mm / l.sigma_mm).powi(2);
@@ -822,7 +826,7 @@ mod tests {
     /// Deterministic pseudo-random numbers in [−1, 1] (a small LCG; tests need no rand crate).
     struct Lcg(u64);
     impl Lcg {
-        fn next(&mut self) -> f64 {
+        fn uniform(&mut self) -> f64 {
             self.0 = self
                 .0
                 .wrapping_mul(6_364_136_223_846_793_005)
@@ -844,9 +848,9 @@ mod tests {
         let mut rng = Lcg(seed);
         (0..count)
             .map(|_| {
-                let x = rng.next() * half_extent_mm;
-                let y = rng.next() * half_extent_mm;
-                let noise = Vector3::new(rng.next(), rng.next(), rng.next()) * noise_mm;
+                let x = rng.uniform() * half_extent_mm;
+                let y = rng.uniform() * half_extent_mm;
+                let noise = Vector3::new(rng.uniform(), rng.uniform(), rng.uniform()) * noise_mm;
                 reference_from_image * Point3::new(x, y, f(x, y)) + noise
             })
             .collect()
@@ -916,7 +920,11 @@ mod tests {
         let mesh = SurfaceMesh::new(&v, &t).unwrap();
         let mut rng = Lcg(11);
         for _ in 0..200 {
-            let q = Point3::new(rng.next() * 70.0, rng.next() * 70.0, rng.next() * 40.0);
+            let q = Point3::new(
+                rng.uniform() * 70.0,
+                rng.uniform() * 70.0,
+                rng.uniform() * 40.0,
+            );
             let brute = t
                 .iter()
                 .map(|[a, b, c]| {
