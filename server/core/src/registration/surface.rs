@@ -620,6 +620,9 @@ struct Iteration {
     weighted_rms_mm: f64,
 }
 
+/// One correspondence: residual along the normal (mm), the normal, the arm from the centroid.
+type Row = (f64, Vector3<f64>, Vector3<f64>);
+
 /// What every iteration of one match shares.
 struct Problem<'a> {
     mesh: &'a SurfaceMesh,
@@ -646,7 +649,7 @@ fn iterate(
     } = problem;
     let scale_mm = *scale_mm;
     // Correspondences in the reference frame: (residual along the normal, normal, arm).
-    let mut rows: Vec<Option<(f64, Vector3<f64>, Vector3<f64>)>> = Vec::with_capacity(traced.len());
+    let mut rows: Vec<Option<Row>> = Vec::with_capacity(traced.len());
     for p in traced.iter() {
         let in_image = reference_from_image.inverse_transform_point(p);
         let row = mesh.closest_point(&in_image).and_then(|c| {
