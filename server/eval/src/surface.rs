@@ -208,7 +208,6 @@ fn trace_and_match(
             name: format!("skin_{i}"),
             position_mm: *p,
             register: true,
-            ..app.landmarks[0].clone()
         })
         .collect();
     let trace_input = TrialInput {
