@@ -497,11 +497,11 @@ pub fn register_to_surface(
     })
 }
 
+/// Landmark names with their model (image) and patient (reference) positions, pairwise.
+type Pairs = (Vec<String>, Vec<Point3<f64>>, Vec<Point3<f64>>);
+
 /// Model and patient landmarks paired by name (model order).
-fn pair(
-    model: &[Named],
-    patient: &[Named],
-) -> anyhow::Result<(Vec<String>, Vec<Point3<f64>>, Vec<Point3<f64>>)> {
+fn pair(model: &[Named], patient: &[Named]) -> anyhow::Result<Pairs> {
     let mut names = Vec::new();
     let mut image = Vec::new();
     let mut reference = Vec::new();
