@@ -31,12 +31,15 @@ use surgnav_core::calibration::reference_pivot::{
 use surgnav_core::calibration::spin::{SpinConfig, calibrate_spin};
 use surgnav_core::geometry::{isometry_is_finite, rotation_angle_between_deg};
 use surgnav_core::manual::{Adjustment, AdjustmentFrame, ManualPositioning};
-use surgnav_core::registration::capture::{CaptureConfig, capture_landmark};
+use surgnav_core::registration::capture::{CaptureConfig, CaptureSelection, capture_landmark};
 use surgnav_core::registration::fle_model::{
     CaptureFle, SharedErrorSources, TipFrameUncertainty, capture_fle, session_fle_model,
 };
 use surgnav_core::registration::paired_point::{
     RegistrationConfig, register_paired_points, register_paired_points_with_fle,
+};
+use surgnav_core::registration::surface::{
+    LandmarkPairs, SurfaceConfig, SurfaceMesh, register_surface_with_landmarks,
 };
 
 use crate::lifecycle::Lifecycle;
@@ -44,8 +47,8 @@ use crate::tip::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaseRecord, FailureCause, LandmarkRecord, Method, Nudge,
     Outcome, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord,
-    StepFailure, StepKind, StepStatus, TargetRecord, VerificationRecord, pose_to_row_major,
-    vector_to_array,
+    StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord, TraceRefusals,
+    VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
 /// A unit shaft direction (tool body frame).
@@ -73,6 +76,60 @@ pub struct SessionConfig {
     pub intrinsics_uncertainty: IntrinsicsUncertainty,
     /// A restored registration older than this is not resumed, s (`None`: no limit).
     pub registration_expiry_s: Option<f64>,
+    /// What a skin trace takes as a point.
+    pub trace: TraceConfig,
+    /// The surface match's thresholds.
+    pub surface: SurfaceConfig,
+}
+
+/// The gates a skin trace puts on each frame (see [`StepKind::Trace`]). No stillness is asked:
+/// the tip glides, and each frame's tip position is a point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceConfig {
+    /// A point closer than this to the last one taken is skipped (mm). Default 2 mm: spreads
+    /// the points over the skin instead of piling them where the tip lingers.
+    pub min_spacing_mm: f64,
+    /// A frame whose tip moved faster than this since the previous frame is skipped (mm/s).
+    /// Default 250 mm/s: a hand tracing skin moves 20–100 mm/s; faster is a jump, a lift or a
+    /// blurred frame, and the tool and reference are then seen at a time-skewed pose.
+    pub max_speed_mm_s: f64,
+    /// A frame whose tip position uncertainty (RMS from the two poses' covariances, when the
+    /// frame carries them) exceeds this is skipped (mm). Default 1.0 mm: a grazing or distant
+    /// view of either marker.
+    pub max_tip_sigma_mm: f64,
+    /// Fewest points a trace must take to succeed. Default 30 (the surface match's minimum).
+    pub min_points: usize,
+    /// A trace ends after this long unless finished earlier (s). Default 60 s.
+    pub default_duration_s: f64,
+}
+
+impl Default for TraceConfig {
+    fn default() -> Self {
+        Self {
+            min_spacing_mm: 2.0,
+            max_speed_mm_s: 250.0,
+            max_tip_sigma_mm: 1.0,
+            min_points: 30,
+            default_duration_s: 60.0,
+        }
+    }
+}
+
+/// [`RegistrationRecord::tre_model`] of a surface registration: first-order propagation of the
+/// surface fit's residuals through its conditioning, a lower bound (see
+/// `surgnav_core::registration::surface`).
+pub const SURFACE_TRE_MODEL: &str = "surface fit, first order (lower bound)";
+
+/// The per-axis error of a landmark capture for fitting it with a surface: the paired-point
+/// estimated FLE (RMS in 3D) over √3, not below 0.15 mm (a sub-noise FRE from few points must
+/// not let the landmarks outweigh the skin).
+pub fn landmark_sigma_mm(estimated_fle_mm: f64) -> f64 {
+    let per_axis = estimated_fle_mm / 3f64.sqrt();
+    if per_axis.is_finite() {
+        per_axis.max(0.15)
+    } else {
+        0.15
+    }
 }
 
 /// A registration kept a day is not resumed by default: register again.
@@ -112,6 +169,8 @@ impl Default for SessionConfig {
             registration: RegistrationConfig::default(),
             intrinsics_uncertainty: IntrinsicsUncertainty::default(),
             registration_expiry_s: Some(DEFAULT_REGISTRATION_EXPIRY_S),
+            trace: TraceConfig::default(),
+            surface: SurfaceConfig::default(),
         }
     }
 }
@@ -162,6 +221,53 @@ pub struct Navigation {
 enum Collection {
     Tool(ToolSamples),
     Tip(TipSamples),
+    Trace(TraceSamples),
+}
+
+/// A skin trace's points: the tip in the patient reference's frame, one per frame that passed
+/// the gates of [`TraceConfig`].
+#[derive(Debug, Clone)]
+struct TraceSamples {
+    reference_body: String,
+    tip_in_tool_mm: Point3<f64>,
+    tip_calibration_id: Option<String>,
+    points_mm: Vec<Point3<f64>>,
+    /// The previous frame's tip and capture time (for the speed gate), taken or not.
+    previous: Option<(Point3<f64>, i64)>,
+    refused: TraceRefusals,
+}
+
+impl TraceSamples {
+    /// Takes the frame's tip as a point when it passes the gates; counts the reason otherwise.
+    fn offer(
+        &mut self,
+        tip_mm: Point3<f64>,
+        capture_time_ns: i64,
+        tip_sigma_mm: Option<f64>,
+        config: &TraceConfig,
+    ) {
+        let previous = self.previous.replace((tip_mm, capture_time_ns));
+        if let Some((before, t_ns)) = previous {
+            let dt_s = capture_time_ns.saturating_sub(t_ns) as f64 * 1e-9;
+            if dt_s > 0.0 && (tip_mm - before).norm() / dt_s > config.max_speed_mm_s {
+                self.refused.too_fast += 1;
+                return;
+            }
+        }
+        if tip_sigma_mm.is_some_and(|s| s.is_nan() || s > config.max_tip_sigma_mm) {
+            self.refused.uncertain += 1;
+            return;
+        }
+        if self
+            .points_mm
+            .last()
+            .is_some_and(|last| (tip_mm - last).norm() < config.min_spacing_mm)
+        {
+            self.refused.too_close += 1;
+            return;
+        }
+        self.points_mm.push(tip_mm);
+    }
 }
 
 /// A tool calibration's samples, one variant per method.
@@ -226,6 +332,7 @@ impl Collection {
                 ToolSamples::Calibrator { pairs, .. } | ToolSamples::MarkerToMarker { pairs, .. },
             ) => pairs.len(),
             Collection::Tip(tip) => tip.tip_in_reference_mm.len(),
+            Collection::Trace(trace) => trace.points_mm.len(),
         }
     }
 
@@ -244,6 +351,10 @@ impl Collection {
                 },
             )
             | Collection::Tip(TipSamples {
+                reference_body: body,
+                ..
+            })
+            | Collection::Trace(TraceSamples {
                 reference_body: body,
                 ..
             }) => Some(body),
@@ -707,6 +818,22 @@ impl NavigationSession {
                 let prefix = if verification { "ver" } else { "cap" };
                 (capture.landmark_s, collection, prefix)
             }
+            StepKind::Trace { .. } => {
+                let (tip, _) =
+                    self.tip_and_shaft(&tool_id)
+                        .ok_or_else(|| SessionError::NotCalibrated {
+                            tool_id: tool_id.clone(),
+                        })?;
+                let collection = Collection::Trace(TraceSamples {
+                    reference_body: self.patient_reference()?,
+                    tip_in_tool_mm: Point3::from(tip),
+                    tip_calibration_id: self.calibration_id(&tool_id),
+                    points_mm: Vec::new(),
+                    previous: None,
+                    refused: TraceRefusals::default(),
+                });
+                (self.config.trace.default_duration_s, collection, "trace")
+            }
         };
         let step_id = format!("{prefix}-{}", self.next_id);
         self.next_id += 1;
@@ -889,6 +1016,7 @@ impl NavigationSession {
         let mut finished = Vec::new();
         let mut changed = false;
         let application = &self.application;
+        let trace_config = self.config.trace;
         for (id, step) in &mut self.steps {
             if !step.life.is_collecting() {
                 continue;
@@ -953,6 +1081,20 @@ impl NavigationSession {
                             tip_in_tool_mm,
                         ));
                     }
+                }
+                (Collection::Trace(trace), Some(hmd_from_reference)) => {
+                    let tip = hmd_from_reference.inverse() * (hmd_from_tool * trace.tip_in_tool_mm);
+                    let sigma_mm = observation.camera.as_ref().and_then(|camera| {
+                        tip_frame_uncertainty(
+                            application,
+                            camera,
+                            &step.tool_body,
+                            &trace.reference_body,
+                            &trace.tip_in_tool_mm,
+                        )
+                        .map(|u| u.covariance_mm2.trace().max(0.0).sqrt())
+                    });
+                    trace.offer(tip, observation.capture_time_ns, sigma_mm, &trace_config);
                 }
                 // A step with a second body found it above.
                 (_, None) => continue,
@@ -1059,6 +1201,8 @@ impl NavigationSession {
                             device_id: device_id.clone(),
                             fle: capture_fle(&tip.fle_frames).map(Box::new),
                             tip_calibration_id: tip.tip_calibration_id.clone(),
+                            selection: (capture.selection != CaptureSelection::WholeWindow)
+                                .then(|| capture.selection.to_string()),
                         };
                         if !tip.verification {
                             return Ok(Outcome::Landmark(record));
@@ -1081,6 +1225,36 @@ impl NavigationSession {
                             completed_unix_ms,
                         }))
                     })
+            }
+            Collection::Trace(trace) => {
+                let min_points = self.config.trace.min_points;
+                if trace.points_mm.len() < min_points {
+                    let r = trace.refused;
+                    Err(StepFailure::new(
+                        FailureCause::Incomplete,
+                        format!(
+                            "{} points traced, {min_points} required (frames skipped: {} too close to the last point, {} too fast, {} too uncertain); glide the tip over more of the skin",
+                            trace.points_mm.len(),
+                            r.too_close,
+                            r.too_fast,
+                            r.uncertain
+                        ),
+                    ))
+                } else {
+                    Ok(Outcome::Trace(TraceRecord {
+                        trace_id: step_id.to_owned(),
+                        tool_id: tool_id.to_owned(),
+                        device_id: device_id.clone(),
+                        points_in_reference_mm: trace
+                            .points_mm
+                            .iter()
+                            .map(|p| vector_to_array(&p.coords))
+                            .collect(),
+                        refused: trace.refused,
+                        tip_calibration_id: trace.tip_calibration_id.clone(),
+                        completed_unix_ms,
+                    }))
+                }
             }
         };
         let review = step.progress.review;
@@ -1131,6 +1305,7 @@ impl NavigationSession {
                 self.record.landmarks.push(record);
             }
             Outcome::Verification(record) => self.record.verifications.push(record),
+            Outcome::Trace(record) => self.record.surface_trace = Some(record),
         }
     }
 
@@ -1353,6 +1528,7 @@ impl NavigationSession {
             tre_model: result.tre_model.name().to_owned(),
             expected_fre_mm: result.expected_fre_mm,
             proposed_by: None,
+            surface: None,
         };
         self.next_id += 1;
         self.pending = Some(record.clone());
@@ -1423,10 +1599,202 @@ impl NavigationSession {
             tre_model: String::new(),
             expected_fre_mm: None,
             proposed_by: Some(proposed_by.to_owned()),
+            surface: None,
         };
         self.next_id += 1;
         self.pending = Some(record.clone());
         Ok(record)
+    }
+
+    /// Matches the accepted skin trace to a model's surface (`model_id`; `None`: the first
+    /// model, the skin), starting from the pending registration, else the one in force, else the
+    /// paired-point registration of the captured landmarks (three coarse ones are enough). The
+    /// result is pending until accepted, like a paired-point one; what is in force stays.
+    ///
+    /// Refused when there is no trace, its tip calibration was replaced since, no start can be
+    /// had, or the match is refused (too few points on the surface, or a surface that does not
+    /// fix all six degrees of freedom: the refusal names the direction it cannot fix).
+    pub fn compute_surface_registration(
+        &mut self,
+        model_id: Option<&str>,
+    ) -> Result<RegistrationRecord, SessionError> {
+        self.in_force()?;
+        let refused = |reason: String| SessionError::Refused {
+            what: "surface registration",
+            reason: format!("{reason}; what is in force stays"),
+        };
+        let trace = self.record.surface_trace.clone().ok_or_else(|| {
+            refused("no skin trace: trace the skin with the pointer first".into())
+        })?;
+        if trace.tip_calibration_id != self.calibration_id(&trace.tool_id) {
+            return Err(refused(format!(
+                "trace {} was made with a tip calibration of {} that has since been replaced: trace again",
+                trace.trace_id, trace.tool_id
+            )));
+        }
+        let model = match model_id {
+            Some(id) => self.application.models.iter().find(|m| m.name == id),
+            None => self.application.models.first(),
+        }
+        .ok_or_else(|| {
+            SessionError::unknown(
+                Named::Model,
+                model_id.unwrap_or("(the first model)"),
+                self.application.models.iter().map(|m| &m.name),
+            )
+        })?;
+        let mesh = SurfaceMesh::new(&model.mesh.positions_mm, &model.mesh.triangles)
+            .map_err(|e| refused(format!("model {:?}: {e}", model.name)))?;
+        let model_name = model.name.clone();
+        let (start_record, start_name) = match (&self.pending, &self.record.registration) {
+            (Some(pending), _) => (pending.clone(), pending.registration_id.clone()),
+            (None, Some(active)) => (
+                RegistrationRecord {
+                    reference_from_image: active.reference_from_image,
+                    ..active.registration.clone()
+                },
+                active.registration.registration_id.clone(),
+            ),
+            (None, None) => {
+                let record = self.compute_registration().map_err(|e| {
+                    refused(format!(
+                        "no registration to start from, and the captured landmarks do not give one: {e}"
+                    ))
+                })?;
+                (record, "landmarks".to_owned())
+            }
+        };
+        let start = start_record.pose().map_err(refused)?;
+        let traced = trace.points();
+        // The registration landmarks captured with the tip in force are fitted with the
+        // surface: they fix what a smooth skin leaves loose.
+        let (mut fitted_image, mut fitted_reference) = (Vec::new(), Vec::new());
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if landmark.register
+                && capture.tip_calibration_id == self.calibration_id(&capture.tool_id)
+            {
+                fitted_image.push(landmark.position_mm);
+                fitted_reference.push(capture.position());
+            }
+        }
+        let landmarks = LandmarkPairs {
+            image_mm: &fitted_image,
+            reference_mm: &fitted_reference,
+            sigma_mm: landmark_sigma_mm(start_record.estimated_fle_mm),
+        };
+        let fit = register_surface_with_landmarks(
+            &mesh,
+            &traced,
+            &start,
+            Some(landmarks),
+            &self.config.surface,
+        )
+        .map_err(|e| {
+            refused(format!(
+                "trace {} on model {model_name:?}: {e}",
+                trace.trace_id
+            ))
+        })?;
+        let pose = fit.reference_from_image;
+
+        // The captured landmarks at the surface pose: registration ones as residuals, held-out
+        // ones as measured errors.
+        let mut points = Vec::new();
+        let mut sum_sq = 0.0;
+        for capture in &self.record.landmarks {
+            let Some(landmark) = self.application.landmark(&capture.landmark_id) else {
+                continue;
+            };
+            if landmark.register {
+                let residual_mm = (pose * landmark.position_mm - capture.position()).norm();
+                sum_sq += residual_mm * residual_mm;
+                points.push(PointResidualRecord {
+                    landmark_id: capture.landmark_id.clone(),
+                    residual_mm,
+                    leave_one_out_error_mm: None,
+                    outlier: false,
+                });
+            }
+        }
+        let fre_mm = if points.is_empty() {
+            0.0
+        } else {
+            (sum_sq / points.len() as f64).sqrt()
+        };
+        let mut targets = Vec::new();
+        for landmark in self.application.landmarks.iter().filter(|l| !l.register) {
+            let measured = self
+                .record
+                .landmarks
+                .iter()
+                .find(|c| c.landmark_id == landmark.name)
+                .map(|c| (pose * landmark.position_mm - c.position()).norm());
+            targets.push(TargetRecord {
+                target_id: landmark.name.clone(),
+                predicted_tre_mm: fit.predicted_tre_mm(&landmark.position_mm),
+                measured_error_mm: measured,
+            });
+        }
+        for trajectory in &self.application.trajectories {
+            for (end, point) in [("entry", trajectory.entry_mm), ("exit", trajectory.exit_mm)] {
+                targets.push(TargetRecord {
+                    target_id: format!("{}.{end}", trajectory.name),
+                    predicted_tre_mm: fit.predicted_tre_mm(&point),
+                    measured_error_mm: None,
+                });
+            }
+        }
+        let weakest = fit.conditioning.weakest;
+        let record = RegistrationRecord {
+            registration_id: format!("reg-{}", self.next_id),
+            reference_body: start_record.reference_body.clone(),
+            reference_from_image: pose_to_row_major(&pose),
+            fre_mm,
+            points,
+            estimated_fle_mm: start_record.estimated_fle_mm,
+            targets,
+            accepted: false,
+            tre_model: SURFACE_TRE_MODEL.to_owned(),
+            expected_fre_mm: None,
+            // Computed here, whoever computed its start.
+            proposed_by: None,
+            surface: Some(SurfaceFitRecord {
+                trace_id: trace.trace_id.clone(),
+                model_id: model_name,
+                start: start_name,
+                traced_points: u32::try_from(traced.len()).unwrap_or(u32::MAX),
+                used_points: u32::try_from(fit.used_points).unwrap_or(u32::MAX),
+                used_fraction: fit.used_fraction,
+                rms_distance_mm: fit.rms_distance_mm,
+                conditioning: fit.conditioning.conditioning,
+                weakest_translation_direction: vector_to_array(&weakest.translation_direction),
+                weakest_rotation_axis: vector_to_array(&weakest.rotation_axis),
+                weakest_translation_share: weakest.translation_share,
+                weak_motion_mm: fit.conditioning.weak_motion_mm,
+                landmarks_fitted: u32::try_from(fitted_image.len()).unwrap_or(u32::MAX),
+                change_translation_mm: fit.change_translation_mm,
+                change_rotation_deg: fit.change_rotation_deg,
+                converged: fit.converged,
+            }),
+        };
+        self.next_id += 1;
+        self.pending = Some(record.clone());
+        Ok(record)
+    }
+
+    /// Ends a skin trace now and computes with the points taken (a trace is the one step the
+    /// operator or wearer ends by hand; the others end by themselves).
+    pub fn finish_step(&mut self, step_id: &str, now_ns: i64) -> Result<StepStatus, SessionError> {
+        let step = self.step(step_id)?;
+        if !matches!(step.collection, Collection::Trace(_)) {
+            return Err(step.life.refuse_finish().into());
+        }
+        step.life.check_finish()?;
+        self.finish(step_id, now_ns);
+        self.status(step_id)
     }
 
     /// Puts print-scale corrections in force (per marker; a marker's earlier one is replaced).
@@ -1762,6 +2130,7 @@ pub fn describe(kind: &StepKind) -> String {
             landmark_id,
             tool_id,
         } => format!("verification of {tool_id} at landmark {landmark_id}"),
+        StepKind::Trace { tool_id } => format!("skin trace with {tool_id}"),
     }
 }
 

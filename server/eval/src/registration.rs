@@ -104,8 +104,51 @@ pub type Outcomes = Vec<Vec<Vec<Vec<Result<Outcome, String>>>>>;
 pub struct Trial {
     pub outcomes: Outcomes,
     pub frames: usize,
-    /// Per tracking, captures refused by our capture check (pointer moved).
+    /// Per tracking, captures refused by our capture check even after the retries (pointer
+    /// moved).
     pub refused_captures: [usize; 3],
+    /// Per tracking, captures our check refused at the first try and that were retried (a new
+    /// hold of the same divot), and the captures tried in all (true tip).
+    pub retried_captures: [usize; 3],
+    pub captures: [usize; 3],
+}
+
+/// Retries of a refused capture before it counts as refused: a person touches the divot
+/// again, at most twice.
+pub const CAPTURE_RETRIES: usize = 2;
+
+/// One retry of a refused capture: a new rendered hold of divot `landmark` (a fresh seed for
+/// the hand and the headset, the patient pinned to the first session's `reference_from_image`),
+/// its window's tips in the reference frame.
+pub fn retry_window(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+    landmark: usize,
+    tracking: Tracking,
+    tip: &Vector3<f64>,
+    true_reference_from_image: &Isometry3<f64>,
+) -> Result<Vec<Point3<f64>>, EvalError> {
+    let mut app = input.app.clone();
+    let Some(l) = app.landmarks.get(landmark).cloned() else {
+        return Ok(Vec::new());
+    };
+    app.landmarks = vec![l];
+    let retry_input = TrialInput {
+        app,
+        trackings: vec![tracking],
+        ..input.clone()
+    };
+    let scene =
+        landmark_scene_pinned(&retry_input, params, seed, Some(*true_reference_from_image))?;
+    let frames: Vec<usize> = scene.windows.iter().flat_map(|(_, f)| f.clone()).collect();
+    let observations = observe(&scene.sim, &retry_input.app, &frames, params, &[tracking])?;
+    let pointer = body_index(&retry_input.app, &input.pointer)?;
+    let reference = body_index(&retry_input.app, &input.reference)?;
+    Ok(observations
+        .iter()
+        .filter_map(|o| Some(o.relative(tracking, reference, pointer)? * Point3::from(*tip)))
+        .collect())
 }
 
 impl Trial {
@@ -199,6 +242,8 @@ pub struct Session {
 /// and the truths a registration is judged by.
 pub struct LandmarkScene {
     pub sim: surgnav_sim::Simulator,
+    /// Where the image lies in the headset's world.
+    pub true_hmd_from_image: Isometry3<f64>,
     pub windows: Vec<(String, Vec<usize>)>,
     pub true_reference_from_image: Isometry3<f64>,
     pub true_tip: Vector3<f64>,
@@ -210,6 +255,17 @@ pub fn landmark_scene(
     input: &TrialInput,
     params: &EvalParams,
     seed: u64,
+) -> Result<LandmarkScene, EvalError> {
+    landmark_scene_pinned(input, params, seed, None)
+}
+
+/// [`landmark_scene`], with the image pinned to the patient reference by
+/// `reference_from_image` when given (a second session of the same patient).
+pub fn landmark_scene_pinned(
+    input: &TrialInput,
+    params: &EvalParams,
+    seed: u64,
+    reference_from_image: Option<Isometry3<f64>>,
 ) -> Result<LandmarkScene, EvalError> {
     let app = &input.app;
     let n = app.landmarks.len();
@@ -224,6 +280,7 @@ pub fn landmark_scene(
         tilt_max_deg: params.tilt_max_deg,
         tool: Some(input.pointer.clone()),
         reference: Some(input.reference.clone()),
+        reference_from_image,
         ..surgnav_sim::ScenarioSettings::default()
     };
     let mut scene =
@@ -251,6 +308,7 @@ pub fn landmark_scene(
     let sim = scenes::simulator(scene, intrinsics, params, seed, duration)?;
     Ok(LandmarkScene {
         sim,
+        true_hmd_from_image: hmd_from_image,
         windows,
         true_reference_from_image: hmd_from_reference.inverse() * hmd_from_image,
         true_tip,
@@ -307,6 +365,8 @@ pub fn run_trial(
     let reference = body_index(app, &input.reference)?;
     let capture_config = capture_config(params);
     let mut refused = [0usize; 3];
+    let mut retried = [0usize; 3];
+    let mut tried = [0usize; 3];
     let mut outcomes: Outcomes =
         vec![
             vec![
@@ -334,19 +394,45 @@ pub fn run_trial(
                 let captures: Vec<Option<Point3<f64>>> = s
                     .windows
                     .iter()
-                    .map(|(_, w)| {
+                    .enumerate()
+                    .map(|(k, (_, w))| {
                         let tips = window_tips(&s, w, t, pointer, reference, &tip);
                         match e {
                             Estimators::Plain => mean_point(&tips),
-                            Estimators::Ours => match capture_landmark(&tips, &capture_config) {
-                                Ok(c) => Some(c.position_mm),
-                                Err(_) => {
-                                    if tip_source == TipSource::Truth {
-                                        refused[t.index()] += 1;
-                                    }
-                                    None
+                            Estimators::Ours => {
+                                let count = tip_source == TipSource::Truth;
+                                if count {
+                                    tried[t.index()] += 1;
                                 }
-                            },
+                                if let Ok(c) = capture_landmark(&tips, &capture_config) {
+                                    return Some(c.position_mm);
+                                }
+                                if count {
+                                    retried[t.index()] += 1;
+                                }
+                                // As a person would: touch the divot again.
+                                for attempt in 0..CAPTURE_RETRIES {
+                                    let retry_seed =
+                                        derive_seed(seed, &[0xAE7, k as u64, attempt as u64]);
+                                    let tips = retry_window(
+                                        input,
+                                        params,
+                                        retry_seed,
+                                        k,
+                                        t,
+                                        &tip,
+                                        &s.true_reference_from_image,
+                                    )
+                                    .unwrap_or_default();
+                                    if let Ok(c) = capture_landmark(&tips, &capture_config) {
+                                        return Some(c.position_mm);
+                                    }
+                                }
+                                if count {
+                                    refused[t.index()] += 1;
+                                }
+                                None
+                            }
                         }
                     })
                     .collect();
@@ -361,6 +447,8 @@ pub fn run_trial(
         outcomes,
         frames: s.observations.len(),
         refused_captures: refused,
+        retried_captures: retried,
+        captures: tried,
     })
 }
 

@@ -24,6 +24,9 @@
 //! | `landmark capture NAME [--tool T] [--device D] [--duration S]` | CaptureLandmark |
 //! | `landmark undo [NAME]` | UndoLandmark |
 //! | `registration compute` | ComputeRegistration |
+//! | `registration compute --surface [--model M]` | ComputeSurfaceRegistration |
+//! | `registration trace start [--tool T] [--device D] [--duration S] [--wait]` | StartSurfaceTrace (+ WatchSurfaceTrace with `--wait`) |
+//! | `registration trace watch\|finish\|cancel ID` | WatchSurfaceTrace / FinishSurfaceTrace / CancelSurfaceTrace |
 //! | `registration accept ID` / `reject ID` | AcceptRegistration / RejectRegistration |
 //! | `registration nudge --axis x\|y\|z (--translate-mm V \| --rotate-deg V)`, `--delta M00,…,M33`, `--undo` | NudgeRegistration |
 //! | `verify NAME [--tool T] [--device D] [--duration S]` | VerifyLandmark |
@@ -38,8 +41,9 @@
 //! | `record start\|stop\|status` | StartRecording / StopRecording / GetRecordingStatus |
 //! | `recording info FILE` | offline |
 //! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
-//! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
+//! | `calibrate pivot --poses F [--spin-poses F] [--body B] [--min-samples N] [--max-residual-mm V] [--min-rotation-deg V] [--max-condition V] [--max-rejected-fraction V] [--min-spin-samples N]` | offline (overrides print a warning naming each) |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
+//! | `register --surface TRACED.csv --mesh MODEL.stl [--initial REG.json] [--model F --patient F] [--targets F]` | offline |
 //!
 //! Global options: `--server HOST:PORT` (default `127.0.0.1:7100`),
 //! `--token-file F` (default `surgnav-state/operator.token`),
@@ -52,7 +56,7 @@
 //! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
-//! - [`offline`], [`pose_file`]: the offline commands; [`recording`]: the recorder's status
+//! - [`offline`], [`pose_file`], [`surface_file`]: the offline commands; [`recording`]: the recorder's status
 //!   and the offline `recording` commands.
 
 pub mod cli;
@@ -62,3 +66,4 @@ pub mod offline;
 pub mod pose_file;
 pub mod recording;
 pub mod report;
+pub mod surface_file;
