@@ -30,6 +30,19 @@ use thiserror::Error;
 use crate::detect::opencv_dictionary;
 use crate::image::GrayImageView;
 
+/// What OpenCV 4's ChArUco corner interpolation adds to every corner, px: its corners come
+/// out half a pixel right of and below the pixel-centre-at-integer convention (OpenCV 5
+/// fixed it in `charuco_detector.cpp`; measured here on OpenCV's own ChArUco photos against
+/// OpenCV 5.1's corners: +0.50 px in x and y, spread 0.02 px, see
+/// `tests/real_calibration.rs`). Subtracted so corners follow the project's convention.
+fn charuco_corner_offset_px() -> f64 {
+    if opencv::core::get_version_major() >= 5 {
+        0.0
+    } else {
+        0.5
+    }
+}
+
 /// The ChArUco board the application prints.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CharucoBoardConfig {
@@ -124,6 +137,13 @@ pub enum CameraCalibrationError {
         max_px: f64,
         worst_views: Vec<usize>,
     },
+    #[error(
+        "the board is tilted at most {max_tilt_deg:.1}° from face-on in every view, {required_deg}° required in one at least: face-on views leave the focal length unconstrained; photograph it turned left, right, up and down"
+    )]
+    NoTiltedView {
+        max_tilt_deg: f64,
+        required_deg: f64,
+    },
     #[error("calibration gave invalid intrinsics: {0}")]
     Intrinsics(#[from] IntrinsicsError),
 }
@@ -152,6 +172,8 @@ pub struct CharucoView {
 pub struct CharucoDetector {
     config: CharucoBoardConfig,
     board: Ptr<opencv::aruco::CharucoBoard>,
+    /// The same board as OpenCV's base class, for `refineDetectedMarkers`.
+    board_base: Ptr<opencv::aruco::Board>,
     dictionary: Ptr<opencv::aruco::Dictionary>,
     parameters: Ptr<opencv::aruco::DetectorParameters>,
 }
@@ -209,11 +231,21 @@ impl CharucoDetector {
             &dictionary,
         )
         .map_err(cv("creating the ChArUco board"))?;
+        let board_base = opencv::aruco::CharucoBoard::create(
+            config.squares_x as i32,
+            config.squares_y as i32,
+            config.square_mm as f32,
+            config.marker_mm as f32,
+            &dictionary,
+        )
+        .map_err(cv("creating the ChArUco board"))?
+        .into();
         let parameters =
             opencv::aruco::DetectorParameters::create().map_err(cv("creating parameters"))?;
         Ok(Self {
             config,
             board,
+            board_base,
             dictionary,
             parameters,
         })
@@ -245,6 +277,24 @@ impl CharucoDetector {
             &mut rejected,
         )
         .map_err(cv("detecting markers"))?;
+        // Board-aware recovery of markers the plain detection missed (OpenCV's
+        // `refineDetectedMarkers`: projects the board from the markers found and re-reads the
+        // candidates near each missing marker's predicted place).
+        opencv::aruco::refine_detected_markers(
+            &mat,
+            &self.board_base,
+            &mut corners,
+            &mut ids,
+            &mut rejected,
+            &opencv::core::no_array(),
+            &opencv::core::no_array(),
+            10.0,
+            3.0,
+            true,
+            &mut opencv::core::no_array(),
+            &self.parameters,
+        )
+        .map_err(cv("recovering board markers"))?;
         let count = self.config.marker_count();
         let mut board_corners = Vector::<Vector<Point2f>>::new();
         let mut board_ids = Vector::<i32>::new();
@@ -287,10 +337,19 @@ impl CharucoDetector {
             2,
         )
         .map_err(cv("interpolating ChArUco corners"))?;
+        let offset = charuco_corner_offset_px();
         let mut pairs: Vec<(u32, [f64; 2])> = charuco_ids
             .iter()
             .zip(charuco_corners.iter())
-            .filter_map(|(id, p)| Some((u32::try_from(id).ok()?, [f64::from(p.x), f64::from(p.y)])))
+            .filter_map(|(id, p)| {
+                Some((
+                    u32::try_from(id).ok()?,
+                    [
+                        f64::from(p.x) - offset,
+                        f64::from(p.y) - offset,
+                    ],
+                ))
+            })
             .collect();
         pairs.sort_by_key(|(id, _)| *id);
         if pairs.is_empty() {

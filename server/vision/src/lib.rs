@@ -8,11 +8,14 @@
 //! - [`detect`]: OpenCV ArUco and AprilTag 3 detectors behind one interface, configured ids only.
 //! - [`refine`]: sub-pixel corners by edge fitting; [`lens`]: the distortion model it fits through.
 //! - [`pose`]: IPPE-square candidates, Levenberg–Marquardt body pose, covariance.
+//! - [`camera_calibration`]: the live ChArUco step; [`image_calibration`]: calibration from
+//!   still images of a chessboard or ChArUco board, with per-view errors, poses and coverage.
 //! - [`tracker`]: the per-frame pipeline with search regions and ambiguity resolution.
 
 pub mod camera_calibration;
 pub mod detect;
 pub mod image;
+pub mod image_calibration;
 pub mod lens;
 pub mod pose;
 pub mod refine;
