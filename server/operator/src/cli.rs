@@ -356,6 +356,50 @@ pub enum CalibrateMethod {
         #[arg(long)]
         body: Option<String>,
     },
+    /// Camera intrinsics from a folder of photos of a chessboard or ChArUco board, with
+    /// per-view errors and poses, refused images and coverage; writes the calibration file
+    /// `surgnav-hmd --intrinsics FILE` reads.
+    Camera(CalibrateCameraArgs),
+}
+
+/// The lens model `calibrate camera` fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LensModelArg {
+    /// No distortion (an already rectified stream).
+    Pinhole,
+    /// k1 k2 p1 p2 (k3 fixed at 0): few views or a narrow lens.
+    Radtan4,
+    /// k1 k2 p1 p2 k3: OpenCV's default.
+    Radtan5,
+    /// k1 k2 p1 p2 k3 k4 k5 k6: wide lenses, many views.
+    Rational,
+}
+
+#[derive(Debug, Args)]
+pub struct CalibrateCameraArgs {
+    /// Folder of photos of the board (jpg, png, bmp, tif, pgm, ppm, webp; every one is offered,
+    /// in name order).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// The board: `charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT` (squares; DICT as
+    /// DICT_6X6_250 or aruco_6x6_250) or `chessboard:COLSxROWS:SQUARE_MM` (inner corners).
+    #[arg(long)]
+    pub board: String,
+    #[arg(long, value_enum, default_value = "radtan5")]
+    pub model: LensModelArg,
+    /// Square pixels: fit one focal length (fx = fy).
+    #[arg(long)]
+    pub fix_aspect_ratio: bool,
+    /// Refuse a calibration whose reprojection RMS exceeds this, px.
+    #[arg(long, default_value_t = 0.6)]
+    pub max_rms_px: f64,
+    /// Where to write the calibration file for `surgnav-hmd --intrinsics` (nothing is written
+    /// without it, or for a refused calibration).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace an existing --out file.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]

@@ -39,6 +39,7 @@
 //! | `recording info FILE` | offline |
 //! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
+//! | `calibrate camera --images DIR --board charuco:…\|chessboard:… [--model pinhole\|radtan4\|radtan5\|rational] [--fix-aspect-ratio] [--max-rms-px PX] [--out FILE [--force]]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
 //!
 //! Global options: `--server HOST:PORT` (default `127.0.0.1:7100`),
@@ -52,9 +53,11 @@
 //! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
-//! - [`offline`], [`pose_file`]: the offline commands; [`recording`]: the recorder's status
+//! - [`offline`], [`pose_file`]: the offline commands; [`camera_images`]: `calibrate camera`
+//!   from a folder of board photos; [`recording`]: the recorder's status
 //!   and the offline `recording` commands.
 
+pub mod camera_images;
 pub mod cli;
 pub mod client;
 pub mod device_report;

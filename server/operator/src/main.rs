@@ -8,9 +8,11 @@ use anyhow::Context;
 use clap::Parser;
 use surgnav_config::Convention;
 use surgnav_operator::cli::{
-    CalibrateMethod, Cli, Command, CsvConvention, RecordingAction, RegisterArgs,
+    CalibrateCameraArgs, CalibrateMethod, Cli, Command, CsvConvention, LensModelArg,
+    RecordingAction, RegisterArgs,
 };
-use surgnav_operator::{offline, pose_file, recording};
+use surgnav_operator::{camera_images, offline, pose_file, recording};
+use surgnav_vision::image_calibration::{ImageCalibrationOptions, LensModel};
 
 mod live;
 
@@ -56,6 +58,9 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
             let report = offline::pivot(&pivot_poses, spin.as_deref())?;
             print(cli.json, &report, offline::PivotReport::to_text)?;
         }
+        Command::Calibrate {
+            method: CalibrateMethod::Camera(args),
+        } => calibrate_camera(args, cli.json)?,
         Command::Register(RegisterArgs {
             model,
             patient,
@@ -103,4 +108,24 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn calibrate_camera(args: &CalibrateCameraArgs, json: bool) -> anyhow::Result<()> {
+    let options = ImageCalibrationOptions {
+        model: match args.model {
+            LensModelArg::Pinhole => LensModel::Pinhole,
+            LensModelArg::Radtan4 => LensModel::RadialTangential4,
+            LensModelArg::Radtan5 => LensModel::RadialTangential5,
+            LensModelArg::Rational => LensModel::Rational,
+        },
+        fix_aspect_ratio: args.fix_aspect_ratio,
+        max_rms_px: args.max_rms_px,
+        ..ImageCalibrationOptions::default()
+    };
+    let mut report = camera_images::calibrate_folder(&args.images, &args.board, &options)?;
+    if let Some(out) = &args.out {
+        camera_images::write_intrinsics_file(out, &report, args.force)?;
+        report.written = Some(out.clone());
+    }
+    print(json, &report, camera_images::CameraCalibrationReport::to_text)
 }
