@@ -237,13 +237,22 @@ pub fn write_intrinsics_file(
     };
     let mut text = serde_json::to_string_pretty(&file)?;
     text.push('\n');
+    write_atomically(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder (fsync, rename, folder
+/// fsync): a reader sees the old file or the new one, never half of one.
+///
+/// # Errors
+/// The folder cannot be written.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .with_context(|| format!("{}: not a file name", path.display()))?;
+    let name = path.file_name().ok_or_else(|| {
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name")
+    })?;
     let temporary = dir.join(format!(
         ".{}.tmp-{}",
         name.to_string_lossy(),
@@ -251,7 +260,7 @@ pub fn write_intrinsics_file(
     ));
     let result = (|| -> std::io::Result<()> {
         let mut f = std::fs::File::create(&temporary)?;
-        f.write_all(text.as_bytes())?;
+        f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&temporary, path)?;
         if let Ok(d) = std::fs::File::open(dir) {
@@ -263,7 +272,7 @@ pub fn write_intrinsics_file(
     if result.is_err() {
         let _ = std::fs::remove_file(&temporary);
     }
-    result.with_context(|| format!("writing {}", path.display()))
+    result
 }
 
 impl CameraCalibrationReport {

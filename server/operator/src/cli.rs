@@ -80,6 +80,12 @@ pub enum Command {
         #[command(subcommand)]
         method: CalibrateMethod,
     },
+    /// [offline] Printable sheets: the application's markers at their true size, its ChArUco
+    /// board, a scale bar to check the print.
+    Print {
+        #[command(subcommand)]
+        what: PrintWhat,
+    },
     /// [offline] Paired-point registration from two point files (matched by name).
     Register(RegisterArgs),
     /// Who the server is: version, protocol, application, certificate.
@@ -360,6 +366,33 @@ pub enum CalibrateMethod {
     /// per-view errors and poses, refused images and coverage; writes the calibration file
     /// `surgnav-hmd --intrinsics FILE` reads.
     Camera(CalibrateCameraArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PrintWhat {
+    /// Every configured marker at its true size with its name and id, the ChArUco board (own
+    /// page), a 100 mm scale bar on every page.
+    Markers {
+        /// The application file.
+        #[arg(long)]
+        config: PathBuf,
+        /// `SHEET.pdf` (one page each) or `SHEET.svg` (one file per page: SHEET.svg,
+        /// SHEET-2.svg, …).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "a4")]
+        paper: PaperArg,
+        /// Replace existing files.
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PaperArg {
+    A4,
+    A3,
+    Letter,
 }
 
 /// The lens model `calibrate camera` fits.

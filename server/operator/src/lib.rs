@@ -40,6 +40,7 @@
 //! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B]` | offline |
 //! | `calibrate camera --images DIR --board charuco:…\|chessboard:… [--model pinhole\|radtan4\|radtan5\|rational] [--fix-aspect-ratio] [--max-rms-px PX] [--out FILE [--force]]` | offline |
+//! | `print markers --config APP.toml --out SHEET.pdf\|SHEET.svg [--paper a4\|a3\|letter] [--force]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
 //!
 //! Global options: `--server HOST:PORT` (default `127.0.0.1:7100`),
@@ -54,7 +55,7 @@
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
 //! - [`offline`], [`pose_file`]: the offline commands; [`camera_images`]: `calibrate camera`
-//!   from a folder of board photos; [`recording`]: the recorder's status
+//!   from a folder of board photos; [`print_sheet`]: `print markers`; [`recording`]: the recorder's status
 //!   and the offline `recording` commands.
 
 pub mod camera_images;
@@ -63,5 +64,6 @@ pub mod client;
 pub mod device_report;
 pub mod offline;
 pub mod pose_file;
+pub mod print_sheet;
 pub mod recording;
 pub mod report;

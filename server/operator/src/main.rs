@@ -8,10 +8,10 @@ use anyhow::Context;
 use clap::Parser;
 use surgnav_config::Convention;
 use surgnav_operator::cli::{
-    CalibrateCameraArgs, CalibrateMethod, Cli, Command, CsvConvention, LensModelArg,
-    RecordingAction, RegisterArgs,
+    CalibrateCameraArgs, CalibrateMethod, Cli, Command, CsvConvention, LensModelArg, PaperArg,
+    PrintWhat, RecordingAction, RegisterArgs,
 };
-use surgnav_operator::{camera_images, offline, pose_file, recording};
+use surgnav_operator::{camera_images, offline, pose_file, print_sheet, recording};
 use surgnav_vision::image_calibration::{ImageCalibrationOptions, LensModel};
 
 mod live;
@@ -61,6 +61,38 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
         Command::Calibrate {
             method: CalibrateMethod::Camera(args),
         } => calibrate_camera(args, cli.json)?,
+        Command::Print {
+            what:
+                PrintWhat::Markers {
+                    config,
+                    out,
+                    paper,
+                    force,
+                },
+        } => {
+            print_sheet::format_of(out)?;
+            let app = surgnav_config::load(config).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let paper = match paper {
+                PaperArg::A4 => print_sheet::Paper::A4,
+                PaperArg::A3 => print_sheet::Paper::A3,
+                PaperArg::Letter => print_sheet::Paper::Letter,
+            };
+            let sheet = print_sheet::layout(&app, paper)?;
+            let written = print_sheet::write(&sheet, out, *force)?;
+            for path in &written {
+                println!("wrote {}", path.display());
+            }
+            println!(
+                "{} markers and {} on {} page(s): print at 100 % (actual size) and check the 100 mm scale bar with a ruler",
+                app.markers.len(),
+                if app.camera_calibration_board.is_some() {
+                    "the ChArUco board"
+                } else {
+                    "no ChArUco board"
+                },
+                sheet.pages.len()
+            );
+        }
         Command::Register(RegisterArgs {
             model,
             patient,

@@ -1,0 +1,494 @@
+//! `surgnav print markers`: the application's markers and ChArUco board as a sheet to print,
+//! every marker at its configured size.
+//!
+//! Each configured marker is drawn with its black square exactly `edge_mm` on a side (border
+//! included, as the detectors and the simulator measure it), cell by cell from the patterns the
+//! simulator renders (`surgnav_sim::markers::MarkerPattern`: OpenCV's own ArUco drawing, the
+//! AprilTag 3 library's tables in the official orientation), a white quiet zone of one cell
+//! around it and its name, family, id and edge under it. The ChArUco board, when configured,
+//! has a page of its own (OpenCV 4.6's layout: the top-left square black, markers in the white
+//! squares, ids row by row) with the `--board` text for `surgnav calibrate camera`. Every page
+//! carries a 100 mm scale bar: a print that is not at 100 % shows at once, and the tracker's
+//! accuracy depends on it (a 2 % scale error is a 2 % depth error).
+//!
+//! The layout is computed once in millimetres ([`Sheet`]) and written as SVG (one file per
+//! page, user units mm) or PDF (one page each, points; PDF's standard Helvetica font, so
+//! nothing is embedded). Black cells of a row are merged into one rectangle.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use pdf_writer::{Content, Finish, Name, Pdf, Rect, Ref, Str};
+use surgnav_config::{Application, CharucoBoard, MarkerFamily};
+use surgnav_sim::markers::MarkerPattern;
+
+/// Page sizes, mm (portrait).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Paper {
+    A4,
+    A3,
+    Letter,
+}
+
+impl Paper {
+    pub fn size_mm(self) -> (f64, f64) {
+        match self {
+            Paper::A4 => (210.0, 297.0),
+            Paper::A3 => (297.0, 420.0),
+            Paper::Letter => (215.9, 279.4),
+        }
+    }
+}
+
+/// Margin kept free on every side: most printers cannot print the outer 5 mm.
+pub const MARGIN_MM: f64 = 12.0;
+/// The scale bar's length.
+pub const SCALE_BAR_MM: f64 = 100.0;
+/// Height of a label line.
+const LABEL_MM: f64 = 4.0;
+/// Space between items.
+const GAP_MM: f64 = 6.0;
+/// White cells around a marker (the detectors need one).
+const QUIET_CELLS: f64 = 1.0;
+/// Space at the bottom of each page for the scale bar and its note.
+const FOOTER_MM: f64 = 16.0;
+
+/// A filled black rectangle, mm from the page's top-left corner.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Block {
+    pub x_mm: f64,
+    pub y_mm: f64,
+    pub w_mm: f64,
+    pub h_mm: f64,
+}
+
+/// One item on a page: a marker, the ChArUco board or the scale bar.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Item {
+    /// `marker:NAME`, `charuco-board` or `scale-bar`.
+    pub id: String,
+    /// Its black rectangles.
+    pub blocks: Vec<Block>,
+    /// Text lines `(x_mm, baseline y_mm, size_mm, text)`.
+    pub labels: Vec<(f64, f64, f64, String)>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Page {
+    pub width_mm: f64,
+    pub height_mm: f64,
+    pub items: Vec<Item>,
+}
+
+/// The whole print.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sheet {
+    pub pages: Vec<Page>,
+}
+
+/// A marker's black square, cell by cell, at `(x, y)` with `edge_mm`.
+fn pattern_blocks(pattern: &MarkerPattern, x_mm: f64, y_mm: f64, edge_mm: f64) -> Vec<Block> {
+    let cells = pattern.cells();
+    let cell = edge_mm / cells as f64;
+    let mut blocks = Vec::new();
+    for row in 0..cells {
+        let mut col = 0;
+        while col < cells {
+            if pattern.is_white(row, col) {
+                col += 1;
+                continue;
+            }
+            let start = col;
+            while col < cells && !pattern.is_white(row, col) {
+                col += 1;
+            }
+            blocks.push(Block {
+                x_mm: x_mm + start as f64 * cell,
+                y_mm: y_mm + row as f64 * cell,
+                w_mm: (col - start) as f64 * cell,
+                h_mm: cell,
+            });
+        }
+    }
+    blocks
+}
+
+fn pattern(family: MarkerFamily, id: u32) -> anyhow::Result<MarkerPattern> {
+    MarkerPattern::new(family, id)
+        .map_err(|e| anyhow::anyhow!("drawing {} id {id}: {e}", family.config_name()))
+}
+
+/// The `--board` text of `surgnav calibrate camera` for a board.
+pub fn board_spec(b: &CharucoBoard) -> String {
+    format!(
+        "charuco:{}x{}:{}:{}:{}",
+        b.squares_x,
+        b.squares_y,
+        b.square_mm,
+        b.marker_mm,
+        b.family.opencv_name()
+    )
+}
+
+fn charuco_item(b: &CharucoBoard, x_mm: f64, y_mm: f64) -> anyhow::Result<Item> {
+    let mut blocks = Vec::new();
+    let mut next_id = 0u32;
+    let inset = (b.square_mm - b.marker_mm) / 2.0;
+    for sy in 0..b.squares_y {
+        for sx in 0..b.squares_x {
+            let (x, y) = (
+                x_mm + f64::from(sx) * b.square_mm,
+                y_mm + f64::from(sy) * b.square_mm,
+            );
+            if (sx + sy) % 2 == 0 {
+                blocks.push(Block {
+                    x_mm: x,
+                    y_mm: y,
+                    w_mm: b.square_mm,
+                    h_mm: b.square_mm,
+                });
+            } else {
+                let p = pattern(b.family, next_id)?;
+                blocks.extend(pattern_blocks(&p, x + inset, y + inset, b.marker_mm));
+                next_id += 1;
+            }
+        }
+    }
+    let below = y_mm + f64::from(b.squares_y) * b.square_mm + LABEL_MM + 1.0;
+    Ok(Item {
+        id: "charuco-board".to_owned(),
+        blocks,
+        labels: vec![
+            (
+                x_mm,
+                below,
+                3.5,
+                format!(
+                    "ChArUco board {}x{} squares of {} mm, markers {} mm, {} (ids 0-{})",
+                    b.squares_x,
+                    b.squares_y,
+                    b.square_mm,
+                    b.marker_mm,
+                    b.family.opencv_name(),
+                    next_id.saturating_sub(1)
+                ),
+            ),
+            (
+                x_mm,
+                below + LABEL_MM + 1.0,
+                3.5,
+                format!(
+                    "surgnav calibrate camera --images DIR --board {}  (glue it flat on card)",
+                    board_spec(b)
+                ),
+            ),
+        ],
+    })
+}
+
+fn scale_bar(page_h: f64) -> Item {
+    let (x, y) = (MARGIN_MM, page_h - MARGIN_MM - 6.0);
+    let mut blocks = vec![Block {
+        x_mm: x,
+        y_mm: y,
+        w_mm: SCALE_BAR_MM,
+        h_mm: 0.5,
+    }];
+    for i in 0..=10 {
+        let h = if i % 5 == 0 { 4.0 } else { 2.5 };
+        blocks.push(Block {
+            x_mm: x + f64::from(i) * 10.0 - 0.15,
+            y_mm: y - h,
+            w_mm: 0.3,
+            h_mm: h,
+        });
+    }
+    Item {
+        id: "scale-bar".to_owned(),
+        blocks,
+        labels: vec![(
+            x,
+            y + 5.0,
+            3.0,
+            format!(
+                "{SCALE_BAR_MM} mm: check it with a ruler. Print at 100 % (\"actual size\", no fit to page); a wrong scale is a wrong distance."
+            ),
+        )],
+    }
+}
+
+/// Lays out every marker of `app` (and its ChArUco board) on pages of `paper`.
+///
+/// # Errors
+/// A marker or the board larger than the printable area (the message says which, and which
+/// paper would take it), or a pattern that cannot be drawn.
+pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
+    let (pw, ph) = paper.size_mm();
+    let usable_w = pw - 2.0 * MARGIN_MM;
+    let usable_h = ph - 2.0 * MARGIN_MM - FOOTER_MM;
+    let mut pages: Vec<Page> = Vec::new();
+    let new_page = |w: f64, h: f64| Page {
+        width_mm: w,
+        height_mm: h,
+        items: vec![scale_bar(h)],
+    };
+    let mut page = new_page(pw, ph);
+    let (mut x, mut y, mut shelf) = (MARGIN_MM, MARGIN_MM, 0.0_f64);
+    for m in &app.markers {
+        let p = pattern(m.family, m.id)?;
+        let quiet = QUIET_CELLS * m.edge_mm / p.cells() as f64;
+        let w = m.edge_mm + 2.0 * quiet;
+        let h = w + 2.0 * LABEL_MM + 2.0;
+        let label_w = 2.0 * LABEL_MM * 0.5 * 30.0; // room for the label's ~30 characters
+        let cell_w = w.max(label_w.min(usable_w));
+        if w > usable_w || h > usable_h {
+            anyhow::bail!(
+                "marker {:?} ({} mm with its quiet zone) does not fit on {paper:?} paper ({usable_w:.0} x {usable_h:.0} mm printable): use --paper a3 or a smaller edge_mm",
+                m.name,
+                w.ceil()
+            );
+        }
+        if x + cell_w > MARGIN_MM + usable_w + 1e-9 {
+            x = MARGIN_MM;
+            y += shelf + GAP_MM;
+            shelf = 0.0;
+        }
+        if y + h > MARGIN_MM + usable_h + 1e-9 {
+            pages.push(std::mem::replace(&mut page, new_page(pw, ph)));
+            x = MARGIN_MM;
+            y = MARGIN_MM;
+            shelf = 0.0;
+        }
+        let (mx, my) = (x + quiet, y + quiet);
+        page.items.push(Item {
+            id: format!("marker:{}", m.name),
+            blocks: pattern_blocks(&p, mx, my, m.edge_mm),
+            labels: vec![
+                (x, y + w + LABEL_MM, 3.5, m.name.clone()),
+                (
+                    x,
+                    y + w + 2.0 * LABEL_MM + 0.5,
+                    2.8,
+                    format!("{} id {}, {} mm", m.family.config_name(), m.id, m.edge_mm),
+                ),
+            ],
+        });
+        x += cell_w + GAP_MM;
+        shelf = shelf.max(h);
+    }
+    if page.items.len() > 1 {
+        pages.push(page);
+    }
+    if let Some(b) = &app.camera_calibration_board {
+        let bw = f64::from(b.squares_x) * b.square_mm;
+        let bh = f64::from(b.squares_y) * b.square_mm + 3.0 * LABEL_MM;
+        // Portrait or landscape, whichever takes the board.
+        let (w, h) = if bw <= usable_w && bh <= usable_h {
+            (pw, ph)
+        } else {
+            (ph, pw)
+        };
+        if bw > w - 2.0 * MARGIN_MM || bh > h - 2.0 * MARGIN_MM - FOOTER_MM {
+            anyhow::bail!(
+                "the ChArUco board ({bw:.0} x {bh:.0} mm) does not fit on {paper:?} paper in either orientation: use --paper a3"
+            );
+        }
+        let mut board_page = new_page(w, h);
+        board_page
+            .items
+            .push(charuco_item(b, MARGIN_MM, MARGIN_MM)?);
+        pages.push(board_page);
+    }
+    if pages.is_empty() {
+        anyhow::bail!("{}: no markers and no camera_calibration_board to print", app.source.display());
+    }
+    Ok(Sheet { pages })
+}
+
+fn escape(text: &str) -> String {
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// One SVG document per page (user units mm, so a viewer's "actual size" is the true size).
+pub fn to_svg(sheet: &Sheet) -> Vec<String> {
+    sheet
+        .pages
+        .iter()
+        .map(|page| {
+            let mut s = String::new();
+            let _ = writeln!(
+                s,
+                r#"<?xml version="1.0" encoding="UTF-8"?>
+<svg xmlns="http://www.w3.org/2000/svg" width="{w}mm" height="{h}mm" viewBox="0 0 {w} {h}">
+<rect x="0" y="0" width="{w}" height="{h}" fill="white"/>"#,
+                w = page.width_mm,
+                h = page.height_mm
+            );
+            for item in &page.items {
+                let _ = writeln!(s, r#"<g id="{}" fill="black">"#, escape(&item.id));
+                for b in &item.blocks {
+                    let _ = writeln!(
+                        s,
+                        r#"<rect x="{:.4}" y="{:.4}" width="{:.4}" height="{:.4}"/>"#,
+                        b.x_mm, b.y_mm, b.w_mm, b.h_mm
+                    );
+                }
+                for (x, y, size, text) in &item.labels {
+                    let _ = writeln!(
+                        s,
+                        r#"<text x="{x:.3}" y="{y:.3}" font-family="Helvetica, Arial, sans-serif" font-size="{size}">{}</text>"#,
+                        escape(text)
+                    );
+                }
+                s.push_str("</g>\n");
+            }
+            s.push_str("</svg>\n");
+            s
+        })
+        .collect()
+}
+
+const PT_PER_MM: f64 = 72.0 / 25.4;
+
+/// Text as PDF's WinAnsi bytes (the standard fonts' encoding): non-Latin-1 characters as `?`.
+fn win_ansi(text: &str) -> Vec<u8> {
+    text.chars()
+        .map(|c| u8::try_from(u32::from(c)).unwrap_or(b'?'))
+        .collect()
+}
+
+/// A PDF with one page per sheet page; each item in a marked-content sequence tagged with its
+/// index on the page (`/Item0`, `/Item1`, …) so a reader can tell the markers apart.
+pub fn to_pdf(sheet: &Sheet) -> Vec<u8> {
+    let mut pdf = Pdf::new();
+    let catalog = Ref::new(1);
+    let tree = Ref::new(2);
+    let font = Ref::new(3);
+    let mut next = 4;
+    let mut page_refs = Vec::new();
+    let font_name = Name(b"F1");
+    for page in &sheet.pages {
+        let (page_ref, content_ref) = (Ref::new(next), Ref::new(next + 1));
+        next += 2;
+        page_refs.push(page_ref);
+        let (w, h) = (
+            (page.width_mm * PT_PER_MM) as f32,
+            (page.height_mm * PT_PER_MM) as f32,
+        );
+        let mut content = Content::new();
+        // Millimetres from the top-left corner: scale, then flip y.
+        let s = PT_PER_MM as f32;
+        content.transform([s, 0.0, 0.0, -s, 0.0, h]);
+        for (i, item) in page.items.iter().enumerate() {
+            let tag = format!("Item{i}");
+            content.begin_marked_content(Name(tag.as_bytes()));
+            content.set_fill_gray(0.0);
+            for b in &item.blocks {
+                content.rect(
+                    b.x_mm as f32,
+                    b.y_mm as f32,
+                    b.w_mm as f32,
+                    b.h_mm as f32,
+                );
+            }
+            if !item.blocks.is_empty() {
+                content.fill_nonzero();
+            }
+            for (x, y, size, text) in &item.labels {
+                content.begin_text();
+                // Undo the flip for glyphs.
+                content.set_text_matrix([1.0, 0.0, 0.0, -1.0, *x as f32, *y as f32]);
+                content.set_font(font_name, *size as f32);
+                content.show(Str(&win_ansi(text)));
+                content.end_text();
+            }
+            content.end_marked_content();
+        }
+        let mut p = pdf.page(page_ref);
+        p.media_box(Rect::new(0.0, 0.0, w, h));
+        p.parent(tree);
+        p.contents(content_ref);
+        p.resources().fonts().pair(font_name, font);
+        p.finish();
+        pdf.stream(content_ref, &content.finish());
+    }
+    pdf.catalog(catalog).pages(tree);
+    pdf.pages(tree)
+        .kids(page_refs.iter().copied())
+        .count(page_refs.len() as i32);
+    pdf.type1_font(font)
+        .base_font(Name(b"Helvetica"))
+        .encoding_predefined(Name(b"WinAnsiEncoding"));
+    pdf.finish()
+}
+
+/// What a sheet is written as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Svg,
+    Pdf,
+}
+
+/// The format `out`'s extension asks for.
+///
+/// # Errors
+/// Neither `.svg` nor `.pdf`.
+pub fn format_of(out: &Path) -> anyhow::Result<Format> {
+    match out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
+        Some("pdf") => Ok(Format::Pdf),
+        Some("svg") => Ok(Format::Svg),
+        _ => anyhow::bail!("{}: give a file ending in .svg or .pdf", out.display()),
+    }
+}
+
+/// Writes `sheet` to `out` (`.svg`: one file per page, `NAME-2.svg`… after the first; `.pdf`:
+/// one file), each atomically; existing files are replaced only with `force`. Returns the
+/// files written.
+///
+/// # Errors
+/// Another extension, an existing file without `force`, or a failed write.
+pub fn write(sheet: &Sheet, out: &Path, force: bool) -> anyhow::Result<Vec<PathBuf>> {
+    let files: Vec<(PathBuf, Vec<u8>)> = match format_of(out)? {
+        Format::Pdf => vec![(out.to_owned(), to_pdf(sheet))],
+        Format::Svg => {
+            let stem = out
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            to_svg(sheet)
+                .into_iter()
+                .enumerate()
+                .map(|(i, text)| {
+                    let path = if i == 0 {
+                        out.to_owned()
+                    } else {
+                        out.with_file_name(format!("{stem}-{}.svg", i + 1))
+                    };
+                    (path, text.into_bytes())
+                })
+                .collect()
+        }
+    };
+    if !force {
+        if let Some((p, _)) = files.iter().find(|(p, _)| p.exists()) {
+            anyhow::bail!(
+                "{} exists: not replaced (give --force to replace it, or another --out)",
+                p.display()
+            );
+        }
+    }
+    for (path, bytes) in &files {
+        crate::camera_images::write_atomically(path, bytes)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(files.into_iter().map(|(p, _)| p).collect())
+}
