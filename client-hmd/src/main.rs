@@ -33,12 +33,15 @@ use surgnav_render::scene::SceneState;
 use surgnav_render::window::{WindowOptions, run_window_with};
 
 /// What to tell a person whose webcam has no calibration yet.
-const FIRST_RUN_CALIBRATION: &str = "a webcam needs its intrinsics for the overlay to land on the markers: \
-calibrate it once with the live ChArUco step (`surgnav camera-calibration start --device ID --wait` \
-while you show the board, then `surgnav camera-calibration accept --device ID`; the server then uses \
-them for this device) and give the same intrinsics to this app with --intrinsics FILE \
-({\"intrinsics\": {\"width_px\", \"height_px\", \"fx_px\", \"fy_px\", \"cx_px\", \"cy_px\"}, \"distortion\": …}); \
-to try it uncalibrated, give --hfov-deg DEG (the camera's horizontal field of view, about 60 for a laptop camera)";
+const FIRST_RUN_CALIBRATION: &str = "a webcam needs its intrinsics for the overlay to land on the markers. \
+Calibrate it once: print the ChArUco board (`surgnav print markers --config APP.toml --out sheet.pdf`, \
+its last page), take 15-20 photos of it flat on a table at the size this app captures (near the edges and \
+corners of the image, turned left, right, up and down), then \
+`surgnav calibrate camera --images DIR --board charuco:7x5:30:22.5:DICT_4X4_50 --out webcam.json` \
+(the board text is printed under the board) and start this app with --intrinsics webcam.json. \
+The live alternative: `surgnav camera-calibration start --device ID --wait` while you show the board, \
+then `surgnav camera-calibration accept --device ID`. \
+To try it uncalibrated, give --hfov-deg DEG (the camera's horizontal field of view, about 60 for a laptop camera)";
 
 /// A `--sim` scenario: one the simulator knows, or without the simulator any name (refused).
 #[cfg(feature = "sim")]

@@ -60,7 +60,10 @@ pub async fn run(command: &Command, server: &ServerArgs, json: bool) -> anyhow::
     let mut client = Client::connect(&server.target()).await?;
     let session_id = server.session.clone();
     match command {
-        Command::Calibrate { .. } | Command::Print { .. } | Command::Register(_) | Command::Recording { .. } => {
+        Command::Calibrate { .. }
+        | Command::Print { .. }
+        | Command::Register(_)
+        | Command::Recording { .. } => {
             anyhow::bail!(
                 "`calibrate`, `register` and `recording` are offline commands; they call no server"
             )

@@ -83,12 +83,12 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                 println!("wrote {}", path.display());
             }
             println!(
-                "{} markers and {} on {} page(s): print at 100 % (actual size) and check the 100 mm scale bar with a ruler",
+                "{} markers and the ChArUco board{} on {} page(s): print at 100 % (actual size) and check the 100 mm scale bar with a ruler",
                 app.markers.len(),
                 if app.camera_calibration_board.is_some() {
-                    "the ChArUco board"
+                    ""
                 } else {
-                    "no ChArUco board"
+                    " (the server's default: none is configured)"
                 },
                 sheet.pages.len()
             );
@@ -159,5 +159,9 @@ fn calibrate_camera(args: &CalibrateCameraArgs, json: bool) -> anyhow::Result<()
         camera_images::write_intrinsics_file(out, &report, args.force)?;
         report.written = Some(out.clone());
     }
-    print(json, &report, camera_images::CameraCalibrationReport::to_text)
+    print(
+        json,
+        &report,
+        camera_images::CameraCalibrationReport::to_text,
+    )
 }

@@ -7,7 +7,8 @@
 //! AprilTag 3 library's tables in the official orientation), a white quiet zone of one cell
 //! around it and its name, family, id and edge under it. The ChArUco board, when configured,
 //! has a page of its own (OpenCV 4.6's layout: the top-left square black, markers in the white
-//! squares, ids row by row) with the `--board` text for `surgnav calibrate camera`. Every page
+//! squares, ids row by row; the server's default board when none is configured) with the
+//! `--board` text for `surgnav calibrate camera`. Every page
 //! carries a 100 mm scale bar: a print that is not at 100 % shows at once, and the tracker's
 //! accuracy depends on it (a 2 % scale error is a 2 % depth error).
 //!
@@ -118,6 +119,16 @@ fn pattern(family: MarkerFamily, id: u32) -> anyhow::Result<MarkerPattern> {
     MarkerPattern::new(family, id)
         .map_err(|e| anyhow::anyhow!("drawing {} id {id}: {e}", family.config_name()))
 }
+
+/// The board the server's live camera calibration uses when the application configures none
+/// (`surgnav_engine::device_steps::DEFAULT_BOARD`; a test keeps the two equal).
+pub const SERVER_DEFAULT_BOARD: CharucoBoard = CharucoBoard {
+    squares_x: 7,
+    squares_y: 5,
+    square_mm: 30.0,
+    marker_mm: 22.5,
+    family: MarkerFamily::Aruco { bits: 4, count: 50 },
+};
 
 /// The `--board` text of `surgnav calibrate camera` for a board.
 pub fn board_spec(b: &CharucoBoard) -> String {
@@ -280,7 +291,11 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
     if page.items.len() > 1 {
         pages.push(page);
     }
-    if let Some(b) = &app.camera_calibration_board {
+    {
+        let b = app
+            .camera_calibration_board
+            .as_ref()
+            .unwrap_or(&SERVER_DEFAULT_BOARD);
         let bw = f64::from(b.squares_x) * b.square_mm;
         let bh = f64::from(b.squares_y) * b.square_mm + 3.0 * LABEL_MM;
         // Portrait or landscape, whichever takes the board.
@@ -299,9 +314,6 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
             .items
             .push(charuco_item(b, MARGIN_MM, MARGIN_MM)?);
         pages.push(board_page);
-    }
-    if pages.is_empty() {
-        anyhow::bail!("{}: no markers and no camera_calibration_board to print", app.source.display());
     }
     Ok(Sheet { pages })
 }
@@ -388,12 +400,7 @@ pub fn to_pdf(sheet: &Sheet) -> Vec<u8> {
             content.begin_marked_content(Name(tag.as_bytes()));
             content.set_fill_gray(0.0);
             for b in &item.blocks {
-                content.rect(
-                    b.x_mm as f32,
-                    b.y_mm as f32,
-                    b.w_mm as f32,
-                    b.h_mm as f32,
-                );
+                content.rect(b.x_mm as f32, b.y_mm as f32, b.w_mm as f32, b.h_mm as f32);
             }
             if !item.blocks.is_empty() {
                 content.fill_nonzero();
@@ -491,4 +498,19 @@ pub fn write(sheet: &Sheet, out: &Path, force: bool) -> anyhow::Result<Vec<PathB
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(files.into_iter().map(|(p, _)| p).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_board_is_the_one_the_server_calibrates_with() {
+        let d = surgnav_engine::device_steps::DEFAULT_BOARD;
+        let b = SERVER_DEFAULT_BOARD;
+        assert_eq!(
+            (d.squares_x, d.squares_y, d.square_mm, d.marker_mm, d.family),
+            (b.squares_x, b.squares_y, b.square_mm, b.marker_mm, b.family)
+        );
+    }
 }

@@ -64,21 +64,35 @@ fn chessboard_photos_give_the_published_intrinsics_and_a_file_the_headset_reads(
         out.to_str().unwrap(),
         "--json",
     ]);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     let fx = report["intrinsics"]["fx_px"].as_f64().unwrap();
-    assert!((fx - PUBLISHED_F_PX).abs() / PUBLISHED_F_PX <= FOCAL_TOLERANCE, "{fx}");
+    assert!(
+        (fx - PUBLISHED_F_PX).abs() / PUBLISHED_F_PX <= FOCAL_TOLERANCE,
+        "{fx}"
+    );
     assert_eq!(report["views"].as_array().unwrap().len(), 13);
     assert_eq!(report["refused"].as_array().unwrap().len(), 0);
     let rms = report["rms_px"].as_f64().unwrap();
     assert!((0.35..=0.45).contains(&rms), "{rms}");
-    assert!(report["views"][0]["camera_from_board_translation_mm"][2].as_f64().unwrap() > 300.0);
+    assert!(
+        report["views"][0]["camera_from_board_translation_mm"][2]
+            .as_f64()
+            .unwrap()
+            > 300.0
+    );
     let file: HeadsetCalibrationFile =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     let k = intrinsics_from_records(&file.intrinsics, &file.distortion).unwrap();
     assert_eq!((k.width_px(), k.height_px()), (640, 480));
     assert_eq!(k.focal_px()[0], fx);
-    assert!(matches!(file.distortion, DistortionRecord::RadialTangential { ref coefficients } if coefficients.len() == 5));
+    assert!(
+        matches!(file.distortion, DistortionRecord::RadialTangential { ref coefficients } if coefficients.len() == 5)
+    );
 }
 
 #[test]
@@ -91,7 +105,11 @@ fn the_text_report_shows_per_view_errors_coverage_and_the_outlier_view() {
         "--board",
         "chessboard:9x6:25",
     ]);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let text = String::from_utf8(run.stdout).unwrap();
     assert!(text.contains("13 images used, 0 refused"), "{text}");
     assert!(text.contains("left14.jpg"), "{text}");
@@ -130,7 +148,11 @@ fn an_existing_calibration_file_is_kept_without_force() {
     let mut a = args(true);
     a[3] = images.to_str().unwrap().to_owned();
     let run = surgnav(&a.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let file: HeadsetCalibrationFile =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert!((445.0..=470.0).contains(&file.intrinsics.fx_px));
@@ -157,7 +179,10 @@ fn a_refused_calibration_names_the_unusable_images_and_writes_nothing() {
     assert!(!run.status.success());
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(stderr.contains("3 views collected, 4 required"), "{stderr}");
-    assert!(stderr.contains("broken.jpg: OpenCV failed decoding the image"), "{stderr}");
+    assert!(
+        stderr.contains("broken.jpg: OpenCV failed decoding the image"),
+        "{stderr}"
+    );
     assert!(!out.exists());
     let run = surgnav(&[
         "calibrate",
@@ -168,5 +193,8 @@ fn a_refused_calibration_names_the_unusable_images_and_writes_nothing() {
         "chessboard:9x6",
     ]);
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && stderr.contains("board \"chessboard:9x6\""), "{stderr}");
+    assert!(
+        !run.status.success() && stderr.contains("board \"chessboard:9x6\""),
+        "{stderr}"
+    );
 }

@@ -18,7 +18,8 @@ const PX_PER_MM: f64 = 6.0;
 const CORNER_TOLERANCE_PX: f64 = 1.5;
 
 fn example() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/ventricular_catheter.toml")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../config/examples/ventricular_catheter.toml")
 }
 
 fn surgnav(args: &[&str]) -> Output {
@@ -37,7 +38,11 @@ fn print(out: &Path) {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
 }
 
 /// `(id, [x, y, w, h] rects)` of each `<g id=…>` group of an SVG page, and the page size.
@@ -73,8 +78,14 @@ fn svg_groups(text: &str) -> ((f64, f64), Vec<(String, Vec<[f64; 4]>)>) {
 fn bbox(rects: &[[f64; 4]]) -> [f64; 4] {
     let x0 = rects.iter().map(|r| r[0]).fold(f64::INFINITY, f64::min);
     let y0 = rects.iter().map(|r| r[1]).fold(f64::INFINITY, f64::min);
-    let x1 = rects.iter().map(|r| r[0] + r[2]).fold(f64::NEG_INFINITY, f64::max);
-    let y1 = rects.iter().map(|r| r[1] + r[3]).fold(f64::NEG_INFINITY, f64::max);
+    let x1 = rects
+        .iter()
+        .map(|r| r[0] + r[2])
+        .fold(f64::NEG_INFINITY, f64::max);
+    let y1 = rects
+        .iter()
+        .map(|r| r[1] + r[3])
+        .fold(f64::NEG_INFINITY, f64::max);
     [x0, y0, x1 - x0, y1 - y0]
 }
 
@@ -91,11 +102,14 @@ fn check_page(app: &Application, image: &GrayImage, groups: &[(String, Vec<[f64;
     let found = detector.detect(&view, view.full_rect(), 1).unwrap();
     let mut checked = 0;
     for (id, rects) in groups {
-        let Some(name) = id.strip_prefix("marker:") else { continue };
+        let Some(name) = id.strip_prefix("marker:") else {
+            continue;
+        };
         let m = app.markers.iter().find(|m| m.name == name).unwrap();
         let b = bbox(rects);
         assert!(
-            (b[2] - m.edge_mm).abs() < EDGE_TOLERANCE_MM && (b[3] - m.edge_mm).abs() < EDGE_TOLERANCE_MM,
+            (b[2] - m.edge_mm).abs() < EDGE_TOLERANCE_MM
+                && (b[3] - m.edge_mm).abs() < EDGE_TOLERANCE_MM,
             "{name}: printed {:.4} x {:.4} mm, configured {} mm",
             b[2],
             b[3],
@@ -104,7 +118,13 @@ fn check_page(app: &Application, image: &GrayImage, groups: &[(String, Vec<[f64;
         let d = found
             .iter()
             .find(|d| d.family == m.family && d.id == m.id)
-            .unwrap_or_else(|| panic!("{name} ({} id {}) not decoded", m.family.config_name(), m.id));
+            .unwrap_or_else(|| {
+                panic!(
+                    "{name} ({} id {}) not decoded",
+                    m.family.config_name(),
+                    m.id
+                )
+            });
         // Printed corners, top-left first, clockwise as printed; pixel centres at integers.
         let px = |x: f64, y: f64| [x * PX_PER_MM - 0.5, y * PX_PER_MM - 0.5];
         let expected = [
@@ -115,14 +135,20 @@ fn check_page(app: &Application, image: &GrayImage, groups: &[(String, Vec<[f64;
         ];
         for (got, want) in d.corners_px.iter().zip(expected) {
             let e = (got[0] - want[0]).hypot(got[1] - want[1]);
-            assert!(e < CORNER_TOLERANCE_PX, "{name}: corner {got:?}, printed at {want:?}");
+            assert!(
+                e < CORNER_TOLERANCE_PX,
+                "{name}: corner {got:?}, printed at {want:?}"
+            );
         }
         checked += 1;
     }
     // Nothing else decodes as a configured marker (the board's page has the board's markers,
     // whose ids the configured markers may share).
     if !groups.iter().any(|(id, _)| id == "charuco-board") {
-        let on_page = groups.iter().filter(|(id, _)| id.starts_with("marker:")).count();
+        let on_page = groups
+            .iter()
+            .filter(|(id, _)| id.starts_with("marker:"))
+            .count();
         assert_eq!(found.len(), on_page, "{found:?}");
     }
     checked
@@ -154,7 +180,10 @@ fn check_board(app: &Application, image: &GrayImage) {
         marker_mm: b.marker_mm,
         family: b.family,
     };
-    let view = CharucoDetector::new(config).unwrap().detect(&image.view()).unwrap();
+    let view = CharucoDetector::new(config)
+        .unwrap()
+        .detect(&image.view())
+        .unwrap();
     assert_eq!(view.markers_found as u32, config.marker_count());
     assert_eq!(view.corner_ids.len() as u32, config.corner_count());
 }
@@ -179,9 +208,15 @@ fn the_svg_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
         }
         let text = std::fs::read_to_string(&path).unwrap();
         let (size, groups) = svg_groups(&text);
-        assert!(groups.iter().any(|(id, _)| id == "scale-bar"), "page {page}");
+        assert!(
+            groups.iter().any(|(id, _)| id == "scale-bar"),
+            "page {page}"
+        );
         let bar = bbox(&groups.iter().find(|(id, _)| id == "scale-bar").unwrap().1);
-        assert!((bar[2] - 100.3).abs() < EDGE_TOLERANCE_MM, "scale bar {bar:?}"); // 100 mm + tick width
+        assert!(
+            (bar[2] - 100.3).abs() < EDGE_TOLERANCE_MM,
+            "scale bar {bar:?}"
+        ); // 100 mm + tick width
         let image = rasterise_svg(&text, size);
         checked += check_page(&app, &image, &groups);
         if groups.iter().any(|(id, _)| id == "charuco-board") {
@@ -227,7 +262,12 @@ fn pdf_pages(bytes: &[u8]) -> Vec<((f64, f64), Vec<Vec<[f64; 4]>>)> {
                 "BMC" => items.push(Vec::new()),
                 "re" => {
                     let n = stack.len();
-                    items.last_mut().unwrap().push([stack[n - 4], stack[n - 3], stack[n - 2], stack[n - 1]]);
+                    items.last_mut().unwrap().push([
+                        stack[n - 4],
+                        stack[n - 3],
+                        stack[n - 2],
+                        stack[n - 1],
+                    ]);
                 }
                 _ => {}
             }
@@ -253,7 +293,10 @@ fn the_pdf_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
     let mut checked = 0;
     let mut board = false;
     for (size, items) in pdf_pages(&bytes) {
-        assert!((size.0 - 210.0).abs() < 0.01 || (size.0 - 297.0).abs() < 0.01, "{size:?}");
+        assert!(
+            (size.0 - 210.0).abs() < 0.01 || (size.0 - 297.0).abs() < 0.01,
+            "{size:?}"
+        );
         // Item order on a page: the scale bar, then markers in configuration order or the board.
         let mut groups = vec![("scale-bar".to_owned(), items[0].clone())];
         let big = items.iter().skip(1).any(|r| r.len() > 100);
@@ -262,16 +305,28 @@ fn the_pdf_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
         } else {
             let before: usize = checked;
             for (k, rects) in items.iter().skip(1).enumerate() {
-                groups.push((format!("marker:{}", app.markers[before + k].name), rects.clone()));
+                groups.push((
+                    format!("marker:{}", app.markers[before + k].name),
+                    rects.clone(),
+                ));
             }
         }
         // Rasterise the parsed rectangles: a pixel is black when its centre is in one.
-        let (w, h) = ((size.0 * PX_PER_MM).round() as u32, (size.1 * PX_PER_MM).round() as u32);
+        let (w, h) = (
+            (size.0 * PX_PER_MM).round() as u32,
+            (size.1 * PX_PER_MM).round() as u32,
+        );
         let mut grey = vec![255u8; (w * h) as usize];
         for (_, rects) in &groups {
             for r in rects {
-                let (x0, y0) = ((r[0] * PX_PER_MM - 0.5).ceil().max(0.0) as u32, (r[1] * PX_PER_MM - 0.5).ceil().max(0.0) as u32);
-                let (x1, y1) = (((r[0] + r[2]) * PX_PER_MM - 0.5).ceil() as u32, ((r[1] + r[3]) * PX_PER_MM - 0.5).ceil() as u32);
+                let (x0, y0) = (
+                    (r[0] * PX_PER_MM - 0.5).ceil().max(0.0) as u32,
+                    (r[1] * PX_PER_MM - 0.5).ceil().max(0.0) as u32,
+                );
+                let (x1, y1) = (
+                    ((r[0] + r[2]) * PX_PER_MM - 0.5).ceil() as u32,
+                    ((r[1] + r[3]) * PX_PER_MM - 0.5).ceil() as u32,
+                );
                 for y in y0..y1.min(h) {
                     for x in x0..x1.min(w) {
                         grey[(y * w + x) as usize] = 0;
@@ -300,10 +355,29 @@ fn a_marker_too_big_for_the_paper_is_refused_with_its_name() {
     )
     .unwrap();
     let out = dir.path().join("sheet.pdf");
-    let run = surgnav(&["print", "markers", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let run = surgnav(&[
+        "print",
+        "markers",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && stderr.contains("marker \"wall\"") && stderr.contains("does not fit"), "{stderr}");
+    assert!(
+        !run.status.success()
+            && stderr.contains("marker \"wall\"")
+            && stderr.contains("does not fit"),
+        "{stderr}"
+    );
     assert!(!out.exists());
-    let run = surgnav(&["print", "markers", "--config", example().to_str().unwrap(), "--out", dir.path().join("sheet.png").to_str().unwrap()]);
+    let run = surgnav(&[
+        "print",
+        "markers",
+        "--config",
+        example().to_str().unwrap(),
+        "--out",
+        dir.path().join("sheet.png").to_str().unwrap(),
+    ]);
     assert!(String::from_utf8_lossy(&run.stderr).contains(".svg or .pdf"));
 }

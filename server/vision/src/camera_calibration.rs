@@ -344,10 +344,7 @@ impl CharucoDetector {
             .filter_map(|(id, p)| {
                 Some((
                     u32::try_from(id).ok()?,
-                    [
-                        f64::from(p.x) - offset,
-                        f64::from(p.y) - offset,
-                    ],
+                    [f64::from(p.x) - offset, f64::from(p.y) - offset],
                 ))
             })
             .collect();

@@ -79,7 +79,9 @@ impl CalibrationTarget {
 
 /// Why a board description was not understood.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("board {spec:?}: {reason} (expected charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT or chessboard:COLSxROWS:SQUARE_MM)")]
+#[error(
+    "board {spec:?}: {reason} (expected charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT or chessboard:COLSxROWS:SQUARE_MM)"
+)]
 pub struct TargetSpecError {
     pub spec: String,
     pub reason: String,
@@ -772,7 +774,11 @@ fn run_opencv(
     )?;
     let mut per_view_rms = Vec::new();
     for i in 0..per_view.total() as i32 {
-        per_view_rms.push(*per_view.at::<f64>(i).map_err(cv("reading per-view errors"))?);
+        per_view_rms.push(
+            *per_view
+                .at::<f64>(i)
+                .map_err(cv("reading per-view errors"))?,
+        );
     }
     let mut poses = Vec::new();
     for (r, t) in rvecs.iter().zip(tvecs.iter()) {
@@ -786,6 +792,10 @@ fn run_opencv(
     let mut std = [0.0; 4];
     for (i, s) in std.iter_mut().enumerate() {
         *s = std_in.at::<f64>(i as i32).copied().unwrap_or(f64::NAN);
+    }
+    if options.fix_aspect_ratio {
+        // fx is fy times the fixed ratio: OpenCV reports 0 for the parameter it did not fit.
+        std[0] = std[1];
     }
     Ok(Fit {
         rms,

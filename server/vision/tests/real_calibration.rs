@@ -10,8 +10,8 @@ use opencv::prelude::*;
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 use surgnav_vision::camera_calibration::CameraCalibrationError;
 use surgnav_vision::image_calibration::{
-    CalibrationTarget, CalibrationWarning, ImageCalibrationOptions, LensModel, NamedDetection, TargetDetector,
-    TargetView, calibrate_images, decode_gray,
+    CalibrationTarget, CalibrationWarning, ImageCalibrationOptions, LensModel, NamedDetection,
+    TargetDetector, TargetView, calibrate_images, decode_gray,
 };
 
 fn data(folder: &str) -> PathBuf {
@@ -146,9 +146,8 @@ fn chessboard_photos_calibrate_to_opencvs_published_intrinsics_and_poses() {
     for (view, expected) in c.views.iter().zip(&published) {
         let delta = expected.inverse() * view.camera_from_board;
         let angle_deg = delta.rotation.angle().to_degrees();
-        let offset_mm = (view.camera_from_board.translation.vector
-            - expected.translation.vector)
-            .norm();
+        let offset_mm =
+            (view.camera_from_board.translation.vector - expected.translation.vector).norm();
         assert!(
             angle_deg <= POSE_TOLERANCE_DEG && offset_mm <= POSE_TOLERANCE_MM,
             "{}: pose {angle_deg:.3}° and {offset_mm:.3} mm from the published one",
@@ -204,8 +203,15 @@ fn charuco_photos_give_all_corners_and_calibrate_within_the_published_spread() {
     assert!(c.rms_px < 0.3, "RMS {:.3}", c.rms_px);
     assert_eq!(c.views.len(), 4);
     // Four views whose planes are nearly parallel: said, not hidden.
-    assert!(c.warnings.iter().any(|w| matches!(w, CalibrationWarning::NearlyParallelViews { .. })));
-    assert!(c.warnings.contains(&CalibrationWarning::FewViews { views: 4 }));
+    assert!(
+        c.warnings
+            .iter()
+            .any(|w| matches!(w, CalibrationWarning::NearlyParallelViews { .. }))
+    );
+    assert!(
+        c.warnings
+            .contains(&CalibrationWarning::FewViews { views: 4 })
+    );
 }
 
 /// A view projected through a known camera: `camera_from_board` for each view.
@@ -277,13 +283,22 @@ fn exact_projections_calibrate_back_to_the_camera_that_made_them() {
         pose(10.0, 15.0, [-40.0, -20.0, 380.0]),
         pose(-15.0, -10.0, [-180.0, -100.0, 520.0]),
     ];
-    let c = calibrate_images(projected_views(&k, &poses), &ImageCalibrationOptions::default())
-        .unwrap();
+    let c = calibrate_images(
+        projected_views(&k, &poses),
+        &ImageCalibrationOptions::default(),
+    )
+    .unwrap();
     let [fx, fy] = c.intrinsics.focal_px();
     let [cx, cy] = c.intrinsics.principal_point_px();
     // Corners pass through f32 in OpenCV: a few thousandths of a pixel.
-    assert!((fx - 600.0).abs() < 0.05 && (fy - 605.0).abs() < 0.05, "{fx} {fy}");
-    assert!((cx - 321.0).abs() < 0.05 && (cy - 242.0).abs() < 0.05, "{cx} {cy}");
+    assert!(
+        (fx - 600.0).abs() < 0.05 && (fy - 605.0).abs() < 0.05,
+        "{fx} {fy}"
+    );
+    assert!(
+        (cx - 321.0).abs() < 0.05 && (cy - 242.0).abs() < 0.05,
+        "{cx} {cy}"
+    );
     assert!(c.rms_px < 0.01, "{}", c.rms_px);
     for (view, truth) in c.views.iter().zip(&poses) {
         let delta = truth.inverse() * view.camera_from_board;
@@ -298,9 +313,11 @@ fn face_on_views_only_are_refused_as_parallel() {
     let poses: Vec<Isometry3<f64>> = (0..5)
         .map(|i| pose(2.0, 0.0, [-150.0 + 20.0 * f64::from(i), -60.0, 450.0]))
         .collect();
-    let error =
-        calibrate_images(projected_views(&k, &poses), &ImageCalibrationOptions::default())
-            .unwrap_err();
+    let error = calibrate_images(
+        projected_views(&k, &poses),
+        &ImageCalibrationOptions::default(),
+    )
+    .unwrap_err();
     assert!(
         matches!(error, CameraCalibrationError::NoTiltedView { max_tilt_deg, .. } if max_tilt_deg < 10.0)
             || matches!(error, CameraCalibrationError::OpenCv { .. }),
@@ -333,7 +350,10 @@ fn unusable_images_are_refused_with_their_reason_and_the_rest_calibrate() {
         refused.as_slice(),
         [
             ("blank", CameraCalibrationError::NoBoard { .. }),
-            ("small", CameraCalibrationError::ImageSize { width: 320, .. }),
+            (
+                "small",
+                CameraCalibrationError::ImageSize { width: 320, .. }
+            ),
             ("garbage", CameraCalibrationError::OpenCv { .. }),
         ]
     ));
