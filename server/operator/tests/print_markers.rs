@@ -46,13 +46,18 @@ fn print(out: &Path) {
 }
 
 /// `(id, [x, y, w, h] rects)` of each `<g id=…>` group of an SVG page, and the page size.
-fn svg_groups(text: &str) -> ((f64, f64), Vec<(String, Vec<[f64; 4]>)>) {
+/// Each item's id and its rectangles `[x, y, w, h]`, mm.
+type Groups = Vec<(String, Vec<[f64; 4]>)>;
+/// A PDF page's size (mm) and each item's rectangles.
+type PdfPage = ((f64, f64), Vec<Vec<[f64; 4]>>);
+
+fn svg_groups(text: &str) -> ((f64, f64), Groups) {
     let attr = |tag: &str, name: &str| -> Option<String> {
         let start = tag.find(&format!(" {name}=\""))? + name.len() + 3;
         let end = tag[start..].find('"')? + start;
         Some(tag[start..end].to_owned())
     };
-    let mut groups: Vec<(String, Vec<[f64; 4]>)> = Vec::new();
+    let mut groups: Groups = Vec::new();
     let mut size = (0.0, 0.0);
     for tag in text.split('<').skip(1) {
         if tag.starts_with("svg ") {
@@ -231,7 +236,7 @@ fn the_svg_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
 
 /// A minimal reader of the PDF this crate writes (uncompressed content streams of `re`
 /// rectangles in marked-content sequences after one `cm`): the rectangles of each item, mm.
-fn pdf_pages(bytes: &[u8]) -> Vec<((f64, f64), Vec<Vec<[f64; 4]>>)> {
+fn pdf_pages(bytes: &[u8]) -> Vec<PdfPage> {
     let text = String::from_utf8_lossy(bytes);
     let mut pages = Vec::new();
     let mut rest = &text[..];

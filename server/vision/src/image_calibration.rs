@@ -196,7 +196,11 @@ impl TargetDetector {
         let charuco = match target {
             CalibrationTarget::Charuco(c) => Some(CharucoDetector::new(c)?),
             CalibrationTarget::Chessboard(c) => {
-                if c.inner_cols < 2 || c.inner_rows < 2 || !(c.square_mm > 0.0) {
+                if c.inner_cols < 2
+                    || c.inner_rows < 2
+                    || c.square_mm.is_nan()
+                    || c.square_mm <= 0.0
+                {
                     return Err(CameraCalibrationError::BadBoard {
                         reason: format!(
                             "chessboard {}x{} inner corners, square {} mm",

@@ -143,6 +143,7 @@ fn chessboard_photos_calibrate_to_opencvs_published_intrinsics_and_poses() {
     assert!(worst.rms_px > 0.9, "{:.3}", worst.rms_px);
     let published = published_chessboard_poses();
     assert_eq!(published.len(), c.views.len());
+    let (mut worst_deg, mut worst_mm) = (0.0_f64, 0.0_f64);
     for (view, expected) in c.views.iter().zip(&published) {
         let delta = expected.inverse() * view.camera_from_board;
         let angle_deg = delta.rotation.angle().to_degrees();
@@ -153,7 +154,13 @@ fn chessboard_photos_calibrate_to_opencvs_published_intrinsics_and_poses() {
             "{}: pose {angle_deg:.3}° and {offset_mm:.3} mm from the published one",
             view.name
         );
+        worst_deg = worst_deg.max(angle_deg);
+        worst_mm = worst_mm.max(offset_mm);
     }
+    eprintln!(
+        "chessboard: fx = fy {fx:.3} px (published {PUBLISHED_CHESSBOARD_F_PX:.3}), c ({cx:.3}, {cy:.3}) px, RMS {:.4} px; poses within {worst_deg:.3} deg and {worst_mm:.3} mm of the published ones",
+        c.rms_px
+    );
     assert!(c.coverage.fraction >= 0.75, "{:?}", c.coverage);
     assert!(c.coverage.tilt_spread_deg > 30.0, "{:?}", c.coverage);
     assert!(
@@ -202,6 +209,10 @@ fn charuco_photos_give_all_corners_and_calibrate_within_the_published_spread() {
     assert!((270.0..=284.0).contains(&cy), "cy {cy:.2}");
     assert!(c.rms_px < 0.3, "RMS {:.3}", c.rms_px);
     assert_eq!(c.views.len(), 4);
+    eprintln!(
+        "charuco: fx {fx:.3} fy {fy:.3} cx {cx:.3} cy {cy:.3} px, RMS {:.4} px",
+        c.rms_px
+    );
     // Four views whose planes are nearly parallel: said, not hidden.
     assert!(
         c.warnings

@@ -1,0 +1,161 @@
+//! Detection on OpenCV's own ArUco tutorial photographs (tests/data/real-photos/
+//! opencv-aruco-tutorial, see its README) against the values OpenCV's regression test asserts:
+//! the project's detector and plain OpenCV on the same photos.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use opencv::core::{Point2f, Vector};
+use opencv::prelude::*;
+use surgnav_config::MarkerFamily;
+use surgnav_vision::detect::opencv_dictionary;
+use surgnav_vision::image_calibration::decode_gray;
+use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector};
+
+/// OpenCV's test asserts every corner within 1 px of its gold values (integer-rounded
+/// detector output); the reference here is OpenCV 5.1's full-precision output.
+const CORNER_TOLERANCE_PX: f64 = 1.0;
+
+const DICT_6X6_250: MarkerFamily = MarkerFamily::Aruco {
+    bits: 6,
+    count: 250,
+};
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/real-photos/opencv-aruco-tutorial")
+}
+
+fn photo(name: &str) -> GrayImage {
+    decode_gray(&std::fs::read(dir().join(name)).unwrap()).unwrap()
+}
+
+/// OpenCV 5.1's markers on a photo: id → corners (TL, TR, BR, BL; pixel centres at integers).
+fn reference(name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir().join("reference_opencv.json")).unwrap(),
+    )
+    .unwrap();
+    json["images"][name]["markers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let c = |i: usize| {
+                [
+                    m["corners"][i][0].as_f64().unwrap(),
+                    m["corners"][i][1].as_f64().unwrap(),
+                ]
+            };
+            (m["id"].as_u64().unwrap() as u32, [c(0), c(1), c(2), c(3)])
+        })
+        .collect()
+}
+
+/// Every marker of DICT_6X6_250, as the project's detector sees them.
+fn project_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
+    let all: Vec<(MarkerFamily, u32)> = (0..250).map(|id| (DICT_6X6_250, id)).collect();
+    let mut detector = MarkerDetector::new(&all, DetectorOptions::default()).unwrap();
+    let view = image.view();
+    detector
+        .detect(&view, view.full_rect(), 1)
+        .unwrap()
+        .into_iter()
+        .map(|d| (d.id, d.corners_px))
+        .collect()
+}
+
+/// Plain OpenCV 4.6 `detectMarkers` with default parameters, the baseline.
+fn opencv_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
+    let mat = opencv::core::Mat::new_rows_cols_with_data(
+        image.height() as i32,
+        image.width() as i32,
+        image.view().data(),
+    )
+    .unwrap()
+    .try_clone()
+    .unwrap();
+    let dictionary =
+        opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(DICT_6X6_250)).unwrap();
+    let parameters = opencv::aruco::DetectorParameters::create().unwrap();
+    let mut corners = Vector::<Vector<Point2f>>::new();
+    let mut ids = Vector::<i32>::new();
+    let mut rejected = Vector::<Vector<Point2f>>::new();
+    opencv::aruco::detect_markers(
+        &mat,
+        &dictionary,
+        &mut corners,
+        &mut ids,
+        &parameters,
+        &mut rejected,
+    )
+    .unwrap();
+    ids.iter()
+        .zip(corners.iter())
+        .map(|(id, q)| {
+            let p = |i: usize| {
+                let v = q.get(i).unwrap();
+                [f64::from(v.x), f64::from(v.y)]
+            };
+            (id as u32, [p(0), p(1), p(2), p(3)])
+        })
+        .collect()
+}
+
+/// Checks a detector's output on `name` against the reference: exactly the expected ids, each
+/// corner within tolerance. Returns the largest corner deviation.
+fn check(who: &str, name: &str, found: &[(u32, [[f64; 2]; 4])], expected: &BTreeSet<u32>) -> f64 {
+    let ids: BTreeSet<u32> = found.iter().map(|(id, _)| *id).collect();
+    assert_eq!(&ids, expected, "{who} on {name}: ids");
+    assert_eq!(found.len(), expected.len(), "{who} on {name}: duplicates");
+    let reference = reference(name);
+    let mut worst = 0.0_f64;
+    for (id, corners) in found {
+        let (_, want) = reference.iter().find(|(r, _)| r == id).unwrap();
+        for (got, want) in corners.iter().zip(want) {
+            worst = worst.max((got[0] - want[0]).hypot(got[1] - want[1]));
+        }
+    }
+    assert!(
+        worst <= CORNER_TOLERANCE_PX,
+        "{who} on {name}: a corner {worst:.3} px from OpenCV's"
+    );
+    eprintln!(
+        "{who} on {name}: {} of {} markers, 0 false, corners within {worst:.3} px of OpenCV 5.1",
+        found.len(),
+        expected.len()
+    );
+    worst
+}
+
+fn both(name: &str, expected: &[u32]) {
+    let expected: BTreeSet<u32> = expected.iter().copied().collect();
+    let image = photo(name);
+    check("surgnav", name, &project_detections(&image), &expected);
+    check(
+        "plain OpenCV 4.6",
+        name,
+        &opencv_detections(&image),
+        &expected,
+    );
+}
+
+#[test]
+fn the_single_markers_photo_gives_exactly_opencvs_six_ids_and_corners() {
+    // Ids 62 and 124 are printed turned: their corners come in the marker's own order.
+    both("singlemarkersoriginal.jpg", &[23, 40, 62, 98, 124, 203]);
+}
+
+#[test]
+fn the_charuco_photo_gives_every_board_marker() {
+    both("choriginal.jpg", &(0..17).collect::<Vec<u32>>());
+}
+
+#[test]
+fn the_occluded_charuco_photo_gives_exactly_the_markers_the_hand_leaves_visible() {
+    both(
+        "chocclusion_original.jpg",
+        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 12, 15],
+    );
+}
