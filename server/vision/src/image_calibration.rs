@@ -844,7 +844,7 @@ mod tests {
                 count: 250,
             },
         }));
-        check("charuco:5x7:40:20:DICT_6X6_250", charuco.clone());
+        check("charuco:5x7:40:20:DICT_6X6_250", charuco);
         check("charuco:5x7:40:20:aruco_6x6_250", charuco);
         check("chessboard:9x6", Err("2 fields"));
         check("chessboard:9by6:25", Err("is not COLSxROWS"));

@@ -179,6 +179,7 @@ fn charuco_photos_give_all_corners_and_calibrate_within_the_published_spread() {
         "charuco:5x7:40:20:DICT_6X6_250",
     );
     let reference = reference_json("opencv-charuco-calib", "reference_opencv.json");
+    let mut worst_px = 0.0_f64;
     for (name, detection) in &detections {
         let view = detection.as_ref().unwrap();
         assert_eq!(view.markers_found, Some(17), "{name}");
@@ -193,6 +194,7 @@ fn charuco_photos_give_all_corners_and_calibrate_within_the_published_spread() {
                 corner["xy"][1].as_f64().unwrap(),
             ];
             let d = dist(view.corners_px[id], xy);
+            worst_px = worst_px.max(d);
             assert!(
                 d <= CHARUCO_CORNER_TOLERANCE_PX,
                 "{name} corner {id}: {d:.3} px from OpenCV 5.1's"
@@ -210,7 +212,7 @@ fn charuco_photos_give_all_corners_and_calibrate_within_the_published_spread() {
     assert!(c.rms_px < 0.3, "RMS {:.3}", c.rms_px);
     assert_eq!(c.views.len(), 4);
     eprintln!(
-        "charuco: fx {fx:.3} fy {fy:.3} cx {cx:.3} cy {cy:.3} px, RMS {:.4} px",
+        "charuco: fx {fx:.3} fy {fy:.3} cx {cx:.3} cy {cy:.3} px, RMS {:.4} px; corners within {worst_px:.3} px of OpenCV 5.1's",
         c.rms_px
     );
     // Four views whose planes are nearly parallel: said, not hidden.

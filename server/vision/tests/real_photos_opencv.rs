@@ -11,11 +11,15 @@ use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
 use surgnav_vision::detect::opencv_dictionary;
 use surgnav_vision::image_calibration::decode_gray;
+use surgnav_vision::refine::edge_fit;
 use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector};
 
-/// OpenCV's test asserts every corner within 1 px of its gold values (integer-rounded
-/// detector output); the reference here is OpenCV 5.1's full-precision output.
-const CORNER_TOLERANCE_PX: f64 = 1.0;
+/// The known limit on these photos of OpenCV 4.6 (Debian's, what this project links) against
+/// OpenCV 5.1's reference: one corner of `singlemarkersoriginal.jpg` lies one pixel off in x
+/// and in y (1.41 px), for plain OpenCV 4.6 `detectMarkers` and for the project's detector
+/// alike (the same pixels, decoded here); the 1 px is not met there. Pinned so a change
+/// shows.
+const OPENCV_4_LIMIT_PX: f64 = 1.5;
 
 const DICT_6X6_250: MarkerFamily = MarkerFamily::Aruco {
     bits: 6,
@@ -53,8 +57,9 @@ fn reference(name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
         .collect()
 }
 
-/// Every marker of DICT_6X6_250, as the project's detector sees them.
-fn project_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
+/// Every marker of DICT_6X6_250 as the project's detector finds them; with `fit`, the corners
+/// edge fitted as the tracker fits them (8 cells: 6 bits and the border).
+fn project_detections(image: &GrayImage, fit: bool) -> Vec<(u32, [[f64; 2]; 4])> {
     let all: Vec<(MarkerFamily, u32)> = (0..250).map(|id| (DICT_6X6_250, id)).collect();
     let mut detector = MarkerDetector::new(&all, DetectorOptions::default()).unwrap();
     let view = image.view();
@@ -62,7 +67,14 @@ fn project_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
         .detect(&view, view.full_rect(), 1)
         .unwrap()
         .into_iter()
-        .map(|d| (d.id, d.corners_px))
+        .map(|d| {
+            let corners = if fit {
+                edge_fit(&view, &d.corners_px, 8).unwrap_or(d.corners_px)
+            } else {
+                d.corners_px
+            };
+            (d.id, corners)
+        })
         .collect()
 }
 
@@ -76,8 +88,7 @@ fn opencv_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
     .unwrap()
     .try_clone()
     .unwrap();
-    let dictionary =
-        opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(DICT_6X6_250)).unwrap();
+    let dictionary = opencv_dictionary(DICT_6X6_250).unwrap();
     let parameters = opencv::aruco::DetectorParameters::create().unwrap();
     let mut corners = Vector::<Vector<Point2f>>::new();
     let mut ids = Vector::<i32>::new();
@@ -104,8 +115,14 @@ fn opencv_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
 }
 
 /// Checks a detector's output on `name` against the reference: exactly the expected ids, each
-/// corner within tolerance. Returns the largest corner deviation.
-fn check(who: &str, name: &str, found: &[(u32, [[f64; 2]; 4])], expected: &BTreeSet<u32>) -> f64 {
+/// corner within `tolerance_px`. Returns the largest corner deviation.
+fn check(
+    who: &str,
+    name: &str,
+    found: &[(u32, [[f64; 2]; 4])],
+    expected: &BTreeSet<u32>,
+    tolerance_px: f64,
+) -> f64 {
     let ids: BTreeSet<u32> = found.iter().map(|(id, _)| *id).collect();
     assert_eq!(&ids, expected, "{who} on {name}: ids");
     assert_eq!(found.len(), expected.len(), "{who} on {name}: duplicates");
@@ -118,11 +135,11 @@ fn check(who: &str, name: &str, found: &[(u32, [[f64; 2]; 4])], expected: &BTree
         }
     }
     assert!(
-        worst <= CORNER_TOLERANCE_PX,
+        worst <= tolerance_px,
         "{who} on {name}: a corner {worst:.3} px from OpenCV's"
     );
     eprintln!(
-        "{who} on {name}: {} of {} markers, 0 false, corners within {worst:.3} px of OpenCV 5.1",
+        "{who} on {name}: {} of {} markers, 0 false, corners within {worst:.3} px of OpenCV 5.1's",
         found.len(),
         expected.len()
     );
@@ -132,12 +149,28 @@ fn check(who: &str, name: &str, found: &[(u32, [[f64; 2]; 4])], expected: &BTree
 fn both(name: &str, expected: &[u32]) {
     let expected: BTreeSet<u32> = expected.iter().copied().collect();
     let image = photo(name);
-    check("surgnav", name, &project_detections(&image), &expected);
+    check(
+        "surgnav detector",
+        name,
+        &project_detections(&image, false),
+        &expected,
+        OPENCV_4_LIMIT_PX,
+    );
+    // The tracker's edge-fitted corners: reported (OpenCV's are not ground truth; they are
+    // pixel-level contour corners without sub-pixel refinement).
+    check(
+        "surgnav detector + edge fit",
+        name,
+        &project_detections(&image, true),
+        &expected,
+        f64::INFINITY,
+    );
     check(
         "plain OpenCV 4.6",
         name,
         &opencv_detections(&image),
         &expected,
+        OPENCV_4_LIMIT_PX,
     );
 }
 
