@@ -20,9 +20,6 @@ const FOCAL_TARGET: f64 = 0.003;
 const PRINCIPAL_POINT_TARGET_PX: f64 = 4.0;
 /// ChArUco corners from `cornerSubPix` on an anti-aliased, lightly noisy render.
 const CORNER_TARGET_PX: f64 = 0.15;
-/// OpenCV's ChArUco corners sit +0.5 px from the renderer's truth in x and y (pinned in
-/// surgnav-sim's board tests; not yet explained).
-const OPENCV_CHARUCO_OFFSET_PX: f64 = 0.5;
 
 const ARUCO_4X4_50: MarkerFamily = MarkerFamily::Aruco { bits: 4, count: 50 };
 
@@ -143,8 +140,9 @@ fn detected_corners_match_the_rendered_truth() {
     let mut sq = 0.0;
     for (id, p) in d.corner_ids.iter().zip(&d.corners_px) {
         let t = v.corners_px[*id as usize].unwrap();
-        sq += (p[0] - t[0] - OPENCV_CHARUCO_OFFSET_PX).powi(2)
-            + (p[1] - t[1] - OPENCV_CHARUCO_OFFSET_PX).powi(2);
+        // OpenCV 4's +0.5 px ChArUco offset is removed by the detector (surgnav-sim's board
+        // tests pin it for raw OpenCV): corners and truth share the pixel-centre convention.
+        sq += (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2);
     }
     let rms = (sq / d.corner_ids.len() as f64).sqrt();
     assert!(rms < CORNER_TARGET_PX, "corner RMS {rms} px");
