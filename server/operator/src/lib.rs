@@ -42,6 +42,8 @@
 //! | `recording info FILE` | offline |
 //! | `recording export FILE [--device D] --out DIR`, `recording import DIR [--device D] --out FILE` | offline |
 //! | `calibrate pivot --poses F [--spin-poses F] [--body B] [--min-samples N] [--max-residual-mm V] [--min-rotation-deg V] [--max-condition V] [--max-rejected-fraction V] [--min-spin-samples N]` | offline (overrides print a warning naming each) |
+//! | `calibrate camera --images DIR --board charuco:…\|chessboard:… [--model pinhole\|radtan4\|radtan5\|rational] [--fix-aspect-ratio] [--max-rms-px PX] [--out FILE [--force]]` | offline |
+//! | `print markers --config APP.toml --out SHEET.pdf\|SHEET.svg [--paper a4\|a3\|letter] [--force]` | offline |
 //! | `register --model F --patient F [--targets F] [--csv-coordinates lps\|ras]` | offline |
 //! | `register --surface TRACED.csv --mesh MODEL.stl [--initial REG.json] [--model F --patient F] [--targets F]` | offline |
 //!
@@ -56,14 +58,18 @@
 //! - [`client`]: all gRPC plumbing (connect, token, status → error) and the only code that sees
 //!   `surgnav.v1` messages: it converts them to domain values.
 //! - [`report`], [`device_report`]: answers (domain values) → JSON views and text, pure and unit-tested.
-//! - [`offline`], [`pose_file`], [`surface_file`]: the offline commands; [`recording`]: the recorder's status
+//! - [`offline`], [`pose_file`], [`surface_file`]: the offline commands; [`camera_images`]:
+//!   `calibrate camera` from a folder of board photos; [`print_sheet`]: `print markers`;
+//!   [`recording`]: the recorder's status
 //!   and the offline `recording` commands.
 
+pub mod camera_images;
 pub mod cli;
 pub mod client;
 pub mod device_report;
 pub mod offline;
 pub mod pose_file;
+pub mod print_sheet;
 pub mod recording;
 pub mod report;
 pub mod surface_file;

@@ -8,9 +8,11 @@ use anyhow::Context;
 use clap::Parser;
 use surgnav_config::Convention;
 use surgnav_operator::cli::{
-    CalibrateMethod, Cli, Command, CsvConvention, RecordingAction, RegisterArgs,
+    CalibrateCameraArgs, CalibrateMethod, Cli, Command, CsvConvention, LensModelArg, PaperArg,
+    PrintWhat, RecordingAction, RegisterArgs,
 };
-use surgnav_operator::{offline, pose_file, recording, surface_file};
+use surgnav_operator::{camera_images, offline, pose_file, print_sheet, recording, surface_file};
+use surgnav_vision::image_calibration::{ImageCalibrationOptions, LensModel};
 
 mod live;
 
@@ -60,6 +62,41 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                 eprint!("{}", offline::overrides_banner(&report.overridden_gates));
             }
             print(cli.json, &report, offline::PivotReport::to_text)?;
+        }
+        Command::Calibrate {
+            method: CalibrateMethod::Camera(args),
+        } => calibrate_camera(args, cli.json)?,
+        Command::Print {
+            what:
+                PrintWhat::Markers {
+                    config,
+                    out,
+                    paper,
+                    force,
+                },
+        } => {
+            print_sheet::format_of(out)?;
+            let app = surgnav_config::load(config).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let paper = match paper {
+                PaperArg::A4 => print_sheet::Paper::A4,
+                PaperArg::A3 => print_sheet::Paper::A3,
+                PaperArg::Letter => print_sheet::Paper::Letter,
+            };
+            let sheet = print_sheet::layout(&app, paper)?;
+            let written = print_sheet::write(&sheet, out, *force)?;
+            for path in &written {
+                println!("wrote {}", path.display());
+            }
+            println!(
+                "{} markers and the ChArUco board{} on {} page(s): print at 100 % (actual size) and check the 100 mm scale bar with a ruler",
+                app.markers.len(),
+                if app.camera_calibration_board.is_some() {
+                    ""
+                } else {
+                    " (the server's default: none is configured)"
+                },
+                sheet.pages.len()
+            );
         }
         Command::Register(RegisterArgs {
             model,
@@ -145,4 +182,28 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn calibrate_camera(args: &CalibrateCameraArgs, json: bool) -> anyhow::Result<()> {
+    let options = ImageCalibrationOptions {
+        model: match args.model {
+            LensModelArg::Pinhole => LensModel::Pinhole,
+            LensModelArg::Radtan4 => LensModel::RadialTangential4,
+            LensModelArg::Radtan5 => LensModel::RadialTangential5,
+            LensModelArg::Rational => LensModel::Rational,
+        },
+        fix_aspect_ratio: args.fix_aspect_ratio,
+        max_rms_px: args.max_rms_px,
+        ..ImageCalibrationOptions::default()
+    };
+    let mut report = camera_images::calibrate_folder(&args.images, &args.board, &options)?;
+    if let Some(out) = &args.out {
+        camera_images::write_intrinsics_file(out, &report, args.force)?;
+        report.written = Some(out.clone());
+    }
+    print(
+        json,
+        &report,
+        camera_images::CameraCalibrationReport::to_text,
+    )
 }
