@@ -10,6 +10,7 @@ pub mod client;
 pub mod encode;
 pub mod frames;
 pub mod framing;
+pub mod hl2ss;
 pub mod jpeg_strips;
 pub mod pairing;
 pub mod pin;
