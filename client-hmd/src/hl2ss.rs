@@ -7,8 +7,11 @@
 //! hl2ss is BSD-3 with the Commons Clause: this is an implementation of its documented
 //! protocol, with none of its code.
 
+pub mod display;
+pub mod holograms;
 pub mod source;
 pub mod umq;
 pub mod wire;
 
+pub use display::{Hl2ssDisplayOptions, run_hl2ss_display};
 pub use source::{Hl2ssError, Hl2ssOptions, Hl2ssSource, Hl2ssStatus, WorldPose};

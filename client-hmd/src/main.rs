@@ -78,6 +78,18 @@ struct Cli {
     /// hmd_from_camera. Give its intrinsics with --intrinsics or --hfov-deg.
     #[arg(long, conflicts_with = "sim")]
     webcam: Option<PathBuf>,
+    /// Camera: a HoloLens 2 running hl2ss (its Unity sample, or the standalone app) at this
+    /// host: the PV camera with its pose, H264, realtime acquisition (README: "A HoloLens 2
+    /// through hl2ss").
+    #[arg(long, value_name = "HOST", conflicts_with_all = ["sim", "webcam", "replay"])]
+    hl2ss: Option<String>,
+    /// The PV format asked of hl2ss, WIDTHxHEIGHT@FPS (1920x1080, 1280x720, 760x428, … at 30,
+    /// 15 or 5 fps).
+    #[arg(long, default_value = "1280x720@30", requires = "hl2ss")]
+    hl2ss_format: surgnav_hmd::hl2ss::wire::PvFormat,
+    /// hl2ss's ports: remote configuration, PV, Unity message queue.
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [3809u16, 3810, 3816])]
+    hl2ss_ports: Vec<u16>,
     /// The webcam's calibration file (`{"intrinsics": …, "distortion": …}`, as `surgnav
     /// calibrate camera` writes it).
     #[arg(long, requires = "webcam", conflicts_with = "hfov_deg")]
@@ -98,7 +110,8 @@ struct Cli {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Where the overlay is shown: none (a headless streamer), window (video see-through on a
-    /// desktop) or openxr (a headset's OpenXR runtime; build with the feature `openxr`).
+    /// desktop), openxr (a headset's OpenXR runtime; build with the feature `openxr`) or hl2ss
+    /// (hl2ss's Unity sample on the HoloLens given by --hl2ss, through its port 3816).
     #[arg(long, value_enum, default_value_t = DisplayArg::None)]
     display: DisplayArg,
     /// How --display window pairs camera frames and updates: synchronised (each frame with
@@ -147,6 +160,7 @@ enum DisplayArg {
     None,
     Window,
     Openxr,
+    Hl2ss,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -201,7 +215,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         (None, Some(server), Some(fingerprint)) => (server, fingerprint),
         _ => anyhow::bail!("give --pair, or --server with --fingerprint"),
     };
+    if cli.display == DisplayArg::Hl2ss && cli.hl2ss.is_none() {
+        anyhow::bail!("--display hl2ss needs --hl2ss HOST (the HoloLens running hl2ss's Unity sample)");
+    }
+    let hmd_clock = surgnav_hmd::HeadsetClock::new();
+    let mut hl2ss_status = None;
     let source: Box<dyn CameraSource> = match (cli.sim, &cli.config, &cli.replay) {
+        _ if cli.hl2ss.is_some() => {
+            let host = cli.hl2ss.clone().unwrap_or_default();
+            let mut options = surgnav_hmd::hl2ss::Hl2ssOptions::new(&host, cli.hl2ss_format);
+            options.rc_port = cli.hl2ss_ports[0];
+            options.pv_port = cli.hl2ss_ports[1];
+            let source = surgnav_hmd::hl2ss::Hl2ssSource::open(options, hmd_clock)
+                .with_context(|| format!("opening hl2ss at {host}"))?;
+            hl2ss_status = Some(source.status());
+            Box::new(source)
+        }
         #[cfg(feature = "sim")]
         (Some(scenario), Some(config), _) => Box::new(sim::source(
             scenario,
@@ -252,6 +281,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         .trim()
         .to_owned();
     let mut config = HeadsetConfig::new(server, fingerprint, token, cli.device_id);
+    // The clock hl2ss's capture times were mapped onto.
+    config.clock = hmd_clock;
     config.session_id = cli.session;
     let encoding = match cli.encoding {
         EncodingArg::Raw => Encoding::RawGray,
@@ -280,6 +311,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let report = streaming.run(Arc::new(NoObserver), ctrl_c())?;
             print_report(&report);
             Ok(())
+        }
+        DisplayArg::Hl2ss => {
+            let host = cli.hl2ss.clone().unwrap_or_default();
+            let address = std::net::ToSocketAddrs::to_socket_addrs(&(host.as_str(), cli.hl2ss_ports[2]))
+                .with_context(|| format!("resolving {host}"))?
+                .next()
+                .with_context(|| format!("{host} has no address"))?;
+            let application = match &cli.config {
+                Some(path) => surgnav_config::load(path).map_err(|e| anyhow::anyhow!("{e}"))?,
+                None => anyhow::bail!("--display hl2ss needs --config APP.toml (what to draw)"),
+            };
+            run_hl2ss(streaming, application, hl2ss_status, address)
         }
         DisplayArg::Window | DisplayArg::Openxr => {
             let display = Display {
@@ -454,6 +497,57 @@ impl Display {
         print_report(&report);
         Ok(())
     }
+}
+
+/// `--display hl2ss`: the display loop on this thread drawing through hl2ss's Unity sample, the
+/// streaming on a thread of its own; the display stops (removing its holograms) when the
+/// streaming does.
+fn run_hl2ss(
+    streaming: Streaming,
+    application: surgnav_config::Application,
+    world: Option<Arc<surgnav_hmd::hl2ss::Hl2ssStatus>>,
+    address: SocketAddr,
+) -> anyhow::Result<()> {
+    let scene = SceneState::from_application(&application);
+    let camera = streaming.source.camera().clone();
+    let clock = streaming.config.clock;
+    let inputs = SharedInputs::new();
+    let shared = SeeThrough::new(camera.intrinsics, Arc::clone(&inputs));
+    let frame_loop = FrameLoop::new(scene, inputs, Box::new(DisplayClock(clock)));
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let observer: Arc<dyn StreamObserver> = shared;
+    let (display_gone, gone) = tokio::sync::oneshot::channel::<()>();
+    let network = std::thread::Builder::new()
+        .name("surgnav-stream".into())
+        .spawn({
+            let stop = Arc::clone(&stop);
+            move || {
+                let report = streaming.run(observer, async {
+                    tokio::select! {
+                        _ = gone => {}
+                        () = ctrl_c() => {}
+                    }
+                });
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                report
+            }
+        })
+        .context("starting the streaming thread")?;
+    let options = surgnav_hmd::hl2ss::Hl2ssDisplayOptions::new(address);
+    let shown =
+        surgnav_hmd::hl2ss::run_hl2ss_display(frame_loop, &application, world, &options, &stop);
+    // The display is gone (or never came): stop streaming.
+    let _ = display_gone.send(());
+    let report = network
+        .join()
+        .map_err(|_| anyhow::anyhow!("the streaming thread panicked"))??;
+    let shown = shown?;
+    println!(
+        "display lists sent {}, commands {}, reconnects {}",
+        shown.display_lists, shown.commands, shown.reconnects
+    );
+    print_report(&report);
+    Ok(())
 }
 
 /// The OpenXR display: the renderer's stereo path on the system's runtime, eyes converted from
