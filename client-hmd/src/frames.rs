@@ -199,7 +199,11 @@ mod tests {
         };
         // 2 m along world −x and 0.1 m higher: ahead and above the camera.
         let point_in_camera = hmd_from_camera.inverse() * Point3::new(-2000.0, 1700.0, 0.0);
-        assert_relative_eq!(point_in_camera, Point3::new(0.0, -100.0, 2000.0), epsilon = 1e-3);
+        assert_relative_eq!(
+            point_in_camera,
+            Point3::new(0.0, -100.0, 2000.0),
+            epsilon = 1e-3
+        );
         // And back.
         let again = hl2ss_camera_pose(&hmd_from_camera);
         for (a, b) in again.iter().zip(&pose) {
@@ -209,7 +213,10 @@ mod tests {
 
     #[test]
     fn an_all_zero_pose_is_lost_tracking() {
-        assert_eq!(hmd_from_hl2ss_camera_mm(&[0.0; 16]), Ok(Hl2ssCameraPose::Lost));
+        assert_eq!(
+            hmd_from_hl2ss_camera_mm(&[0.0; 16]),
+            Ok(Hl2ssCameraPose::Lost)
+        );
     }
 
     #[test]
@@ -260,7 +267,11 @@ mod tests {
             epsilon = 1e-6
         );
         let back = hmd_pose_from_unity_mm(position, rotation);
-        assert_relative_eq!(back.translation.vector, hmd_from_object.translation.vector, epsilon = 1e-3);
+        assert_relative_eq!(
+            back.translation.vector,
+            hmd_from_object.translation.vector,
+            epsilon = 1e-3
+        );
         assert!(back.rotation.angle_to(&hmd_from_object.rotation) < 1e-6);
     }
 }

@@ -88,7 +88,7 @@ struct Cli {
     #[arg(long, default_value = "1280x720@30", requires = "hl2ss")]
     hl2ss_format: surgnav_hmd::hl2ss::wire::PvFormat,
     /// hl2ss's ports: remote configuration, PV, Unity message queue.
-    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [3809u16, 3810, 3816])]
+    #[arg(long, value_delimiter = ',', default_values_t = [3809u16, 3810, 3816])]
     hl2ss_ports: Vec<u16>,
     /// The webcam's calibration file (`{"intrinsics": …, "distortion": …}`, as `surgnav
     /// calibrate camera` writes it).
@@ -216,8 +216,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --pair, or --server with --fingerprint"),
     };
     if cli.display == DisplayArg::Hl2ss && cli.hl2ss.is_none() {
-        anyhow::bail!("--display hl2ss needs --hl2ss HOST (the HoloLens running hl2ss's Unity sample)");
+        anyhow::bail!(
+            "--display hl2ss needs --hl2ss HOST (the HoloLens running hl2ss's Unity sample)"
+        );
     }
+    let [_, _, _] = cli.hl2ss_ports[..] else {
+        anyhow::bail!(
+            "--hl2ss-ports takes three ports, RC,PV,UMQ (e.g. 3809,3810,3816), got {:?}",
+            cli.hl2ss_ports
+        );
+    };
     let hmd_clock = surgnav_hmd::HeadsetClock::new();
     let mut hl2ss_status = None;
     let source: Box<dyn CameraSource> = match (cli.sim, &cli.config, &cli.replay) {
@@ -314,10 +322,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         DisplayArg::Hl2ss => {
             let host = cli.hl2ss.clone().unwrap_or_default();
-            let address = std::net::ToSocketAddrs::to_socket_addrs(&(host.as_str(), cli.hl2ss_ports[2]))
-                .with_context(|| format!("resolving {host}"))?
-                .next()
-                .with_context(|| format!("{host} has no address"))?;
+            let address =
+                std::net::ToSocketAddrs::to_socket_addrs(&(host.as_str(), cli.hl2ss_ports[2]))
+                    .with_context(|| format!("resolving {host}"))?
+                    .next()
+                    .with_context(|| format!("{host} has no address"))?;
             let application = match &cli.config {
                 Some(path) => surgnav_config::load(path).map_err(|e| anyhow::anyhow!("{e}"))?,
                 None => anyhow::bail!("--display hl2ss needs --config APP.toml (what to draw)"),

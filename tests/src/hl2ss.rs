@@ -100,10 +100,10 @@ pub struct UnityScene {
 impl UnityScene {
     /// Applies one message; returns the sample's answer.
     fn apply(&mut self, command: Command) -> u32 {
-        let answer = self.answer(&command);
         if !self.in_display_list && !matches!(command, Command::BeginDisplayList) {
             self.outside_display_lists += 1;
         }
+        let answer = self.answer(&command);
         self.messages.push(command);
         answer
     }
@@ -377,7 +377,10 @@ fn serve_pv(
                     continue;
                 }
                 let mut bytes = header.to_vec();
-                bytes.resize(PV_CONFIG_HEADER_LEN + PvStreamConfig::options_len(&header), 0);
+                bytes.resize(
+                    PV_CONFIG_HEADER_LEN + PvStreamConfig::options_len(&header),
+                    0,
+                );
                 if stream
                     .read_exact(&mut bytes[PV_CONFIG_HEADER_LEN..])
                     .is_err()
@@ -389,7 +392,10 @@ fn serve_pv(
                     continue;
                 };
                 record(recorded, |r| r.configs.push(stream_config.clone()));
-                let script = scripts.next().cloned().unwrap_or_else(|| vec![FakePacket::Stall]);
+                let script = scripts
+                    .next()
+                    .cloned()
+                    .unwrap_or_else(|| vec![FakePacket::Stall]);
                 play(
                     &mut stream,
                     &stream_config,
@@ -493,15 +499,20 @@ fn play(
     let delay_ticks = (FakeHl2ss::CAPTURE_DELAY.as_nanos() / 100) as u64;
     for (index, packet) in script.iter().enumerate() {
         // The camera's frame clock.
-        if let Some(wait) = (start + period * index as u32).checked_duration_since(Instant::now())
-        {
+        if let Some(wait) = (start + period * index as u32).checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
+        // Encoded first, then stamped: the delay between the stamp and the send is the
+        // device's alone (`CAPTURE_DELAY`), not this machine's encoder.
+        let encoded = match packet {
+            FakePacket::Frame { gray, .. } => Some(encode_gray(&mut encoder, gray, width, height)),
+            _ => None,
+        };
         let timestamp_ticks = clock.now() - delay_ticks;
         let mut bytes = Vec::new();
         match packet {
-            FakePacket::Frame { gray, pose } => {
-                let mut payload = encode_gray(&mut encoder, gray, width, height);
+            FakePacket::Frame { pose, .. } => {
+                let mut payload = encoded.unwrap_or_default();
                 payload.extend_from_slice(&metadata(&config.intrinsics).to_bytes());
                 let header = PacketHeader {
                     timestamp_ticks,

@@ -16,11 +16,11 @@ use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::hl2ss::wire::{PvFormat, VideoProfile, option};
 use surgnav_hmd::hl2ss::{Hl2ssOptions, Hl2ssSource, WorldPose};
 use surgnav_hmd::runner::{StreamObserver, StreamOptions, stream_observed};
-use surgnav_hmd::source::{CameraSource, CapturedFrame};
 use surgnav_hmd::source::surgnav_sim::camera::CameraPreset;
 use surgnav_hmd::source::surgnav_sim::{
     ScenarioKind, ScenarioSettings, SimFrame, SimSettings, Simulator,
 };
+use surgnav_hmd::source::{CameraSource, CapturedFrame};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_tests::hl2ss::{FakeHl2ss, FakeHl2ssConfig, FakePacket, FakePose};
 use surgnav_tests::operator::start_with_sessions;
@@ -51,10 +51,16 @@ fn application() -> surgnav_config::Application {
         .find(|t| t.name == "pointer_80")
         .unwrap();
     pointer.tip = surgnav_config::Tip::Design {
-        tip_in_body_mm: nalgebra::Point3::new(0.0, -150.0, -5.0),
+        tip_in_body_mm: TIP_IN_BODY_MM,
+    };
+    pointer.shaft = surgnav_config::Shaft::Design {
+        direction_in_body: nalgebra::Vector3::y_axis(),
     };
     app
 }
+
+/// `pointer_80`'s tip by design, and its shaft: towards the handle along the body's +y.
+const TIP_IN_BODY_MM: nalgebra::Point3<f64> = nalgebra::Point3::new(0.0, -150.0, -5.0);
 
 /// `count` head-motion frames of `app` from the HoloLens 2 PV preset at 760x428, a format
 /// hl2ss streams.
@@ -106,12 +112,38 @@ fn options(fake: &FakeHl2ss) -> Hl2ssOptions {
     options
 }
 
+/// Holograms against the truth (the bound): 1 mm, 0.5°; against the update they were
+/// made from, f32 metres in Unity's frame and back.
+const HOLOGRAM_MM: f64 = 1.0;
+const HOLOGRAM_DEG: f64 = 0.5;
+const HOLOGRAM_VS_UPDATE_MM: f64 = 1e-2;
+
 /// What the streaming loop saw.
 #[derive(Default)]
 struct Seen {
     frames: Mutex<Vec<(u64, CapturedFrame)>>,
     updates: Mutex<Vec<ReceivedUpdate>>,
     changed: tokio::sync::Notify,
+}
+
+/// Tells two observers (the test's and the display's).
+struct Both(Arc<Seen>, Arc<dyn StreamObserver>);
+
+impl StreamObserver for Both {
+    fn frame_captured(&self, sequence: u64, frame: &CapturedFrame) {
+        self.0.frame_captured(sequence, frame);
+        self.1.frame_captured(sequence, frame);
+    }
+    fn update_received(&self, update: &ReceivedUpdate) {
+        self.0.update_received(update);
+        self.1.update_received(update);
+    }
+    fn connection(&self, state: surgnav_hmd::runner::ConnectionState) {
+        self.1.connection(state);
+    }
+    fn notice(&self, notice: &surgnav_core::session::SessionNotice) {
+        self.1.notice(notice);
+    }
 }
 
 impl StreamObserver for Seen {
@@ -225,7 +257,10 @@ async fn bodies_seen_through_hl2ss_come_back_at_the_simulator_s_truth() {
     // What the fake was asked for: realtime acquisition, H264, mode 1, no B-frames, a GOP.
     fake.with_recorded(|r| {
         assert_eq!(r.starts.len(), 1, "one start-subsystem message");
-        assert_eq!(r.calibration_requests, vec![[2, 0xf8, 0x02, 0xac, 0x01, 30]]);
+        assert_eq!(
+            r.calibration_requests,
+            vec![[2, 0xf8, 0x02, 0xac, 0x01, 30]]
+        );
         let config = &r.configs[0];
         assert_eq!(config.profile, VideoProfile::H264Base);
         assert!(config.options.contains(&(option::ACQUISITION_MODE, 0)));
@@ -315,10 +350,267 @@ async fn frames_without_a_world_pose_are_not_placed_in_the_world_and_the_status_
     }
     assert!(tracked_frames >= 1, "the tracked frames came through");
     assert_eq!(
-        source.counters().tracking_lost.load(std::sync::atomic::Ordering::Relaxed),
+        source
+            .counters()
+            .tracking_lost
+            .load(std::sync::atomic::Ordering::Relaxed),
         6
     );
     let (pose, since) = status.world_pose();
     assert_eq!(pose, WorldPose::Lost);
     assert!(since.is_some());
+}
+
+/// Fake hl2ss → `Hl2ssSource` → the server's pipeline → the display loop → `--display hl2ss`
+/// → the fake's Unity scene, for `script`; returns the fake (its scene), what the stream saw,
+/// and the display's report, after the stream ended and the display stopped.
+async fn round_trip(
+    app: surgnav_config::Application,
+    frames: &[SimFrame],
+    script: Vec<FakePacket>,
+    check_before_stop: impl Fn(&FakeHl2ss, &Seen) + Send + 'static,
+) -> (
+    FakeHl2ss,
+    Arc<Seen>,
+    surgnav_hmd::hl2ss::display::Hl2ssDisplayReport,
+) {
+    let tracked = script
+        .iter()
+        .filter(|p| {
+            matches!(
+                p,
+                FakePacket::Frame {
+                    pose: FakePose::Camera(_),
+                    ..
+                }
+            )
+        })
+        .count();
+    let fake = Arc::new(FakeHl2ss::start(FakeHl2ssConfig {
+        intrinsics: frames[0].reported_intrinsics,
+        scripts: vec![script],
+        fps: 10.0,
+        boot_ticks: 36_000_000_000,
+    }));
+    let server = start_with_sessions(config(), hub(app.clone())).await;
+    let mut headset_config = server.headset("hl2-a");
+    headset_config.cameras.clear();
+    let clock = headset_config.clock;
+    let source = tokio::task::spawn_blocking({
+        let options = options(&fake);
+        move || Hl2ssSource::open(options, clock)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    let status = source.status();
+    // The display as `surgnav-hmd --display hl2ss` builds it.
+    let inputs = surgnav_render::display::SharedInputs::new();
+    let see_through =
+        surgnav_hmd::see_through::SeeThrough::new(source.camera().intrinsics, inputs.clone());
+    let frame_loop = surgnav_render::display::FrameLoop::new(
+        surgnav_render::scene::SceneState::from_application(&app),
+        inputs,
+        Box::new(surgnav_hmd::see_through::DisplayClock(clock)),
+    );
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let display = std::thread::spawn({
+        let stop = Arc::clone(&stop);
+        let address = format!("127.0.0.1:{}", fake.umq_port).parse().unwrap();
+        let app = app.clone();
+        move || {
+            let options = surgnav_hmd::hl2ss::Hl2ssDisplayOptions::new(address);
+            surgnav_hmd::hl2ss::run_hl2ss_display(frame_loop, &app, Some(status), &options, &stop)
+                .unwrap()
+        }
+    });
+    let seen = Arc::new(Seen::default());
+    let endpoint = endpoint();
+    let observer = Arc::new(Both(seen.clone(), see_through));
+    // Until the last tracked frame's update is back (frames are numbered as captured; a
+    // frame replaced before capture is skipped, so wait for the fake's last frame to be
+    // captured, then its update).
+    let waiting = seen.clone();
+    let fake_sent = Arc::clone(&fake);
+    // The check runs while the stream is still up (its end withdraws the overlay).
+    stream_observed(
+        &endpoint,
+        headset_config,
+        Box::new(source),
+        stream_options(),
+        observer,
+        async move {
+            let _ = tokio::time::timeout(WAIT * 3, async {
+                loop {
+                    let notified = waiting.changed.notified();
+                    let all_sent = fake_sent.with_recorded(|r| r.frames_sent.len()) >= tracked;
+                    let newest = waiting.frames.lock().unwrap().last().map(|(s, _)| *s);
+                    let answered = waiting
+                        .updates
+                        .lock()
+                        .unwrap()
+                        .iter()
+                        .any(|u| Some(u.update.frame_sequence) == newest);
+                    if all_sent && answered && newest.is_some() {
+                        return;
+                    }
+                    tokio::select! {
+                        () = notified => {}
+                        () = tokio::time::sleep(Duration::from_millis(50)) => {}
+                    }
+                }
+            })
+            .await;
+            tokio::task::spawn_blocking(move || check_before_stop(&fake_sent, &waiting))
+                .await
+                .unwrap();
+        },
+    )
+    .await
+    .unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let report = tokio::task::spawn_blocking(move || display.join().unwrap())
+        .await
+        .unwrap();
+    server.stop().await;
+    let fake = Arc::try_unwrap(fake).ok().unwrap();
+    (fake, seen, report)
+}
+
+/// The fake's active world-placed objects of `primitive` whose first scale is `scale_m`, as
+/// poses in the headset's world (mm).
+fn placed(
+    scene: &surgnav_tests::hl2ss::UnityScene,
+    primitive: surgnav_hmd::hl2ss::umq::Primitive,
+    scale_y_m: f32,
+) -> Vec<Isometry3<f64>> {
+    scene
+        .objects
+        .values()
+        .filter(|o| o.active && o.primitive == Some(primitive))
+        .filter_map(|o| o.transform.filter(|(_, head_locked)| !head_locked))
+        .filter(|(t, _)| (t.scale[1] - scale_y_m).abs() < 1e-6)
+        .map(|(t, _)| surgnav_hmd::frames::hmd_pose_from_unity_mm(t.position_m, t.rotation_xyzw))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn holograms_in_the_unity_scene_stand_where_the_truth_is_and_go_when_the_display_stops() {
+    use surgnav_hmd::hl2ss::holograms::TIP_RADIUS_MM;
+    use surgnav_hmd::hl2ss::umq::Primitive;
+    let app = application();
+    let (_simulator, frames) = sim_frames(&app, 16);
+    let script = frames.iter().map(tracked).collect();
+    let truth = frames.last().unwrap().clone();
+    let (fake, seen, report) = round_trip(app, &frames, script, move |fake, seen| {
+        // The last update: the last frame's (the fake then sends nothing, so it is not
+        // replaced), with the pointer tracked.
+        let update = seen.updates.lock().unwrap().last().cloned().unwrap();
+        let tool = update
+            .update
+            .tools
+            .iter()
+            .find(|t| t.tool_id == "pointer_80")
+            .cloned()
+            .unwrap();
+        let hmd_from_tip = tool.hmd_from_tip.expect("the pointer's tip is tracked");
+        let true_body = truth
+            .truth
+            .bodies
+            .iter()
+            .find(|b| b.name == "pointer_80")
+            .unwrap();
+        let true_tip = true_body.hmd_from_body * TIP_IN_BODY_MM;
+        let true_extension = true_body.hmd_from_body.rotation * -nalgebra::Vector3::y();
+        let tip_scale = (2.0 * TIP_RADIUS_MM / 1000.0) as f32;
+        // The display sends what changed as it arrives: wait for the scene to show this update.
+        fake.wait_for(WAIT, |r| {
+            let tips = placed(&r.scene, Primitive::Sphere, tip_scale);
+            tips.iter()
+                .any(|t| {
+                    (t.translation.vector - hmd_from_tip.translation.vector).norm()
+                        < HOLOGRAM_VS_UPDATE_MM
+                })
+                .then_some(())
+        })
+        .unwrap();
+        fake.with_recorded(|r| {
+            let tips = placed(&r.scene, Primitive::Sphere, tip_scale);
+            let tip = tips
+                .iter()
+                .find(|t| {
+                    (t.translation.vector - hmd_from_tip.translation.vector).norm()
+                        < HOLOGRAM_VS_UPDATE_MM
+                })
+                .unwrap();
+            let tip_error = (tip.translation.vector - true_tip.coords).norm();
+            assert!(
+                tip_error < HOLOGRAM_MM,
+                "tip {tip_error:.3} mm from the truth"
+            );
+            // The extension: a cylinder 150 mm long (scale y 0.075 m) along the shaft, beyond
+            // the tip.
+            let expected_centre = true_tip.coords + true_extension * 75.0;
+            // pointer_50 has one too: take the one beyond this tip.
+            let extension = placed(&r.scene, Primitive::Cylinder, 0.075)
+                .into_iter()
+                .min_by(|a, b| {
+                    let d = |e: &Isometry3<f64>| (e.translation.vector - expected_centre).norm();
+                    d(a).total_cmp(&d(b))
+                })
+                .expect("the pointer's extension is shown");
+            let direction = extension.rotation * nalgebra::Vector3::y();
+            let angle = direction.angle(&true_extension).to_degrees();
+            assert!(
+                angle < HOLOGRAM_DEG || (180.0 - angle) < HOLOGRAM_DEG,
+                "extension {angle:.3}° off the truth"
+            );
+            let centre = extension.translation.vector;
+            assert!(
+                (centre - expected_centre).norm() < 2.0 * HOLOGRAM_MM,
+                "extension centre {centre} against {expected_centre}"
+            );
+            // Every batch went in a display list (the sample applies each in one frame).
+            assert_eq!(r.scene.outside_display_lists, 0);
+            assert!(r.scene.display_lists >= 2);
+        });
+    })
+    .await;
+    assert!(report.display_lists >= 2, "{report:?}");
+    assert!(!seen.updates.lock().unwrap().is_empty());
+    // Stopped: everything it made is gone.
+    fake.wait_for(WAIT, |r| {
+        (r.scene.objects.is_empty() && r.scene.disconnects >= 1).then_some(())
+    })
+    .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lost_world_tracking_withdraws_the_holograms_and_shows_the_banner_head_locked() {
+    let app = application();
+    let (_simulator, frames) = sim_frames(&app, 12);
+    let mut script: Vec<FakePacket> = frames[..8].iter().map(tracked).collect();
+    script.extend(frames[8..].iter().map(|f| packet(f, FakePose::Lost)));
+    let (_fake, _seen, _report) = round_trip(app, &frames, script, |fake, _| {
+        fake.wait_for(WAIT, |r| {
+            let banner = r.scene.objects.values().find(|o| {
+                o.active
+                    && o.transform.is_some_and(|(_, head_locked)| head_locked)
+                    && o.text
+                        .as_deref()
+                        .is_some_and(|t| t.contains("LOST ITS WORLD TRACKING"))
+            })?;
+            // Red, and nothing world-placed left showing.
+            let world_placed = r
+                .scene
+                .objects
+                .values()
+                .filter(|o| o.active && o.transform.is_some_and(|(_, head_locked)| !head_locked))
+                .count();
+            (banner.rgba == Some(surgnav_hmd::hl2ss::holograms::BANNER_RGBA) && world_placed == 0)
+                .then_some(())
+        })
+        .unwrap();
+    })
+    .await;
 }

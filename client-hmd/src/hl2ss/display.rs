@@ -97,12 +97,12 @@ pub fn run_hl2ss_display(
     options: &Hl2ssDisplayOptions,
     stop: &AtomicBool,
 ) -> Result<Hl2ssDisplayReport, Hl2ssDisplayError> {
-    let mut queue = Some(Queue::connect(options).map_err(|source| {
-        Hl2ssDisplayError::Connect {
+    let mut queue = Some(
+        Queue::connect(options).map_err(|source| Hl2ssDisplayError::Connect {
             address: options.address,
             source,
-        }
-    })?);
+        })?,
+    );
     info!(address = %options.address, "hl2ss display: connected");
     let mut report = Hl2ssDisplayReport::default();
     let mut sync = SceneSync::new();
@@ -141,8 +141,7 @@ pub fn run_hl2ss_display(
         let batch = sync.diff(&desired);
         if fresh {
             // The sample keeps objects across connections: start from an empty scene.
-            let mut cleared = CommandBuffer::new();
-            cleared.push(Command::RemoveAll);
+            let cleared = CommandBuffer::display_list([Command::RemoveAll]);
             if let Err(e) = connected.send(&cleared) {
                 warn!("hl2ss display: {e}; reconnecting");
                 queue = None;

@@ -48,8 +48,14 @@ pub enum Placement {
 pub enum Shape {
     /// A Unity primitive scaled by `scale` (its local units: a sphere is 1 across, a cylinder
     /// 1 across and 2 long along its local y).
-    Primitive { primitive: Primitive, scale: [f32; 3] },
-    Text { text: String, font_size: f32 },
+    Primitive {
+        primitive: Primitive,
+        scale: [f32; 3],
+    },
+    Text {
+        text: String,
+        font_size: f32,
+    },
 }
 
 /// One object that should be seen.
@@ -105,12 +111,17 @@ fn segment(a: Point3<f64>, b: Point3<f64>, diameter_mm: f64) -> Option<(Isometry
     if !(length_mm > 1e-9) {
         return None;
     }
-    let rotation = UnitQuaternion::rotation_between(&Vector3::y(), &axis)
-        .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let rotation = UnitQuaternion::rotation_between(&Vector3::y(), &axis).unwrap_or_else(|| {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+    });
     let centre = a + axis / 2.0;
     Some((
         Isometry3::from_parts(Translation3::from(centre.coords), rotation),
-        [mm_to_m(diameter_mm), mm_to_m(length_mm / 2.0), mm_to_m(diameter_mm)],
+        [
+            mm_to_m(diameter_mm),
+            mm_to_m(length_mm / 2.0),
+            mm_to_m(diameter_mm),
+        ],
     ))
 }
 
@@ -542,7 +553,10 @@ mod tests {
         assert_eq!(commands.last(), Some(&Command::EndDisplayList));
         assert_eq!(commands[1], Command::CreatePrimitive(Primitive::Sphere));
         assert_eq!(commands[2], Command::SetTargetMode(TargetMode::UseLast));
-        assert!(matches!(commands[3], Command::SetWorldTransform { key: 0, .. }));
+        assert!(matches!(
+            commands[3],
+            Command::SetWorldTransform { key: 0, .. }
+        ));
         assert_eq!(commands[6], Command::SetTargetMode(TargetMode::UseId));
         let mut sync = sync;
         let answers = answers(&batch, 40);
@@ -609,13 +623,19 @@ mod tests {
 
     #[test]
     fn a_segment_s_cylinder_spans_its_ends() {
-        let (a, b) = (Point3::new(10.0, 20.0, 30.0), Point3::new(10.0, 20.0, 130.0));
+        let (a, b) = (
+            Point3::new(10.0, 20.0, 30.0),
+            Point3::new(10.0, 20.0, 130.0),
+        );
         let (pose, scale) = segment(a, b, 2.0).unwrap();
         // Unity's cylinder: local y from −1 to +1, scaled by half the length (m).
         let half_mm = f64::from(scale[1]) * 1000.0;
         let top = pose * Point3::new(0.0, half_mm, 0.0);
         let bottom = pose * Point3::new(0.0, -half_mm, 0.0);
-        assert!((top - b).norm() < 1e-3 && (bottom - a).norm() < 1e-3, "{top} {bottom}");
+        assert!(
+            (top - b).norm() < 1e-3 && (bottom - a).norm() < 1e-3,
+            "{top} {bottom}"
+        );
         assert!((scale[0] - 0.002).abs() < 1e-7);
     }
 }

@@ -179,7 +179,8 @@ impl Hl2ssStatus {
             WorldPose::Refused => 2,
         };
         if pose == WorldPose::Tracked {
-            self.last_tracked_ns.store(capture_time_ns, Ordering::Relaxed);
+            self.last_tracked_ns
+                .store(capture_time_ns, Ordering::Relaxed);
             self.untracked_since_ns.store(0, Ordering::Relaxed);
         } else if self.newest.load(Ordering::Relaxed) == 0 {
             self.untracked_since_ns
@@ -196,7 +197,10 @@ impl Hl2ssStatus {
             _ => WorldPose::Refused,
         };
         let since = self.untracked_since_ns.load(Ordering::Relaxed);
-        (pose, (pose != WorldPose::Tracked && since != 0).then_some(since))
+        (
+            pose,
+            (pose != WorldPose::Tracked && since != 0).then_some(since),
+        )
     }
 }
 
@@ -395,13 +399,14 @@ impl Port {
         address: SocketAddr,
         options: &Hl2ssOptions,
     ) -> Result<Self, Hl2ssError> {
-        let stream = TcpStream::connect_timeout(&address, options.connect_timeout).map_err(
-            |source| Hl2ssError::Connect {
-                what,
-                address,
-                source,
-            },
-        )?;
+        let stream =
+            TcpStream::connect_timeout(&address, options.connect_timeout).map_err(|source| {
+                Hl2ssError::Connect {
+                    what,
+                    address,
+                    source,
+                }
+            })?;
         let io = |source| Hl2ssError::Io {
             what,
             address,
@@ -480,11 +485,7 @@ struct RemoteConfiguration {
 }
 
 impl RemoteConfiguration {
-    fn open(
-        peer: &Peer,
-        options: &Hl2ssOptions,
-        clock: HeadsetClock,
-    ) -> Result<Self, Hl2ssError> {
+    fn open(peer: &Peer, options: &Hl2ssOptions, clock: HeadsetClock) -> Result<Self, Hl2ssError> {
         let mut port = Port::connect("remote configuration", peer.rc, options)?;
         port.send(&RC_GET_UTC_OFFSET)?;
         let utc_offset = port.read_u64(true)?;
@@ -555,8 +556,7 @@ impl Connection {
                 calibration.send(&wire::pv_calibration_request(options.format))?;
                 let mut bytes = [0u8; PV_CALIBRATION_LEN];
                 calibration.read(&mut bytes, true)?;
-                let calibration =
-                    PvCalibration::parse(&bytes).map_err(|e| calibration.wire(e))?;
+                let calibration = PvCalibration::parse(&bytes).map_err(|e| calibration.wire(e))?;
                 intrinsics_of(&calibration, options.format)?
             }
         };
@@ -668,8 +668,8 @@ pub struct FrameDecoder {
 
 impl FrameDecoder {
     pub fn new(format: PvFormat, distortion: Distortion) -> Result<Self, Hl2ssError> {
-        let decoder = openh264::decoder::Decoder::new()
-            .map_err(|e| Hl2ssError::Decoder(e.to_string()))?;
+        let decoder =
+            openh264::decoder::Decoder::new().map_err(|e| Hl2ssError::Decoder(e.to_string()))?;
         Ok(Self {
             decoder,
             format,
@@ -719,9 +719,8 @@ impl FrameDecoder {
         let Some(gray) = self.decode_gray(&packet.access_unit)? else {
             return Ok(None);
         };
-        let device_time_ns = wire::ticks_to_ns(packet.timestamp_ticks).map_err(|source| {
-            Hl2ssError::Decoder(format!("packet timestamp: {source}"))
-        })?;
+        let device_time_ns = wire::ticks_to_ns(packet.timestamp_ticks)
+            .map_err(|source| Hl2ssError::Decoder(format!("packet timestamp: {source}")))?;
         let capture_time_ns = offset.map_or(device_time_ns, |o| o.client_time_ns(device_time_ns));
         let pose = packet
             .pose
@@ -835,7 +834,9 @@ fn stream_connection(
                 WorldPose::Refused
             }
         };
-        shared.status.set_world_pose(world_pose, frame.frame.capture_time_ns);
+        shared
+            .status
+            .set_world_pose(world_pose, frame.frame.capture_time_ns);
         if world_pose != WorldPose::Tracked {
             // Not streamed: the wire has no way yet to say "this frame has no world pose",
             // and a frame placed at identity would put every body in the wrong place.

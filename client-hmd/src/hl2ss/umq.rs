@@ -276,13 +276,12 @@ impl Command {
             7 => {
                 at_least("set_text", 24)?;
                 let f = floats(&params[4..24]);
-                let text = String::from_utf8(params[24..].to_vec()).map_err(|_| {
-                    WireError::Field {
+                let text =
+                    String::from_utf8(params[24..].to_vec()).map_err(|_| WireError::Field {
                         field: "set_text text",
                         value: format!("{} bytes", params.len() - 24),
                         reason: "not UTF-8",
-                    }
-                })?;
+                    })?;
                 Self::SetText {
                     key: u32_at(0),
                     font_size: f[0],
@@ -402,9 +401,7 @@ mod tests {
             "11000000 00000000".to_owned(),
             "00000000 04000000 03000000".to_owned(),
             "14000000 04000000 01000000".to_owned(),
-            format!(
-                "02000000 2c000000 00000000 {z} {z} {one} {z} {z} {z} {one} {p2} {p2} {p2}"
-            ),
+            format!("02000000 2c000000 00000000 {z} {z} {one} {z} {z} {z} {one} {p2} {p2} {p2}"),
             format!("04000000 14000000 00000000 {one} {z} {z} {one}"),
             "01000000 08000000 00000000 01000000".to_owned(),
             "14000000 04000000 00000000".to_owned(),

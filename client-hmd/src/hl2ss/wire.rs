@@ -601,8 +601,7 @@ impl PacketLimits {
     pub fn pv(format: PvFormat) -> Self {
         let stride = (usize::from(format.width_px) + 63) & !63;
         Self {
-            max_payload_bytes: 4 * stride * usize::from(format.height_px) * 3 / 2
-                + PV_METADATA_LEN,
+            max_payload_bytes: 4 * stride * usize::from(format.height_px) * 3 / 2 + PV_METADATA_LEN,
         }
     }
 }
@@ -884,10 +883,8 @@ mod tests {
 
     #[test]
     fn surgnav_asks_for_realtime_acquisition_no_b_frames_and_a_half_second_gop() {
-        let config = PvStreamConfig::surgnav(
-            PvFormat::new(640, 360, 30).unwrap(),
-            VideoProfile::H264Main,
-        );
+        let config =
+            PvStreamConfig::surgnav(PvFormat::new(640, 360, 30).unwrap(), VideoProfile::H264Main);
         let bytes = config.to_bytes().unwrap();
         assert_eq!(bytes.len(), 14 + 3 * 16);
         // Header: mode 1, 640x360@30, divisor 1, Main, default level, 1 105 920 bit/s, 3 options.
@@ -930,7 +927,12 @@ mod tests {
                 }
             );
         }
-        for (w, h, fps) in [(1280, 720, 30), (760, 428, 15), (1920, 1080, 5), (1504, 846, 60)] {
+        for (w, h, fps) in [
+            (1280, 720, 30),
+            (760, 428, 15),
+            (1920, 1080, 5),
+            (1504, 846, 60),
+        ] {
             assert!(PvFormat::new(w, h, fps).is_ok(), "{w}x{h}@{fps}");
         }
         assert!("1280x720@30".parse::<PvFormat>().is_ok());
@@ -1042,7 +1044,13 @@ mod tests {
         nan.focal_length_px[1] = f32::NAN;
         let error = PvMetadata::parse(&nan.to_bytes(), format).unwrap_err();
         assert!(
-            matches!(error, WireError::Field { field: "PV metadata focal_length_px", .. }),
+            matches!(
+                error,
+                WireError::Field {
+                    field: "PV metadata focal_length_px",
+                    ..
+                }
+            ),
             "{error}"
         );
         let mut other = metadata(format);
@@ -1070,7 +1078,11 @@ mod tests {
         assert!(PvCalibration::parse(&bad.to_bytes()).is_err());
         assert!(matches!(
             PvCalibration::parse(&[0; 200]),
-            Err(WireError::Length { expected: 208, actual: 200, .. })
+            Err(WireError::Length {
+                expected: 208,
+                actual: 200,
+                ..
+            })
         ));
     }
 
@@ -1081,7 +1093,10 @@ mod tests {
         bytes[7] = 7;
         assert!(matches!(
             PvStreamConfig::parse(&bytes),
-            Err(WireError::Field { field: "PV profile", .. })
+            Err(WireError::Field {
+                field: "PV profile",
+                ..
+            })
         ));
         let bytes = config.to_bytes().unwrap();
         assert!(matches!(
