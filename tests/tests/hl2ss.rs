@@ -614,3 +614,65 @@ async fn lost_world_tracking_withdraws_the_holograms_and_shows_the_banner_head_l
     })
     .await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn truncated_oversized_stalled_and_bad_pose_streams_reconnect_without_a_panic() {
+    let app = application();
+    let (_simulator, frames) = sim_frames(&app, 6);
+    let mut nan = surgnav_hmd::frames::hl2ss_camera_pose(&frames[2].reported_hmd_from_camera);
+    nan[13] = f32::NAN;
+    let mut scaled = surgnav_hmd::frames::hl2ss_camera_pose(&frames[2].reported_hmd_from_camera);
+    scaled[0] *= 1.05;
+    let scripts = vec![
+        // Cut in the middle of a packet.
+        vec![
+            tracked(&frames[0]),
+            FakePacket::Truncated {
+                payload_bytes: 1000,
+            },
+        ],
+        // A payload far over any frame of the format.
+        vec![
+            tracked(&frames[1]),
+            FakePacket::Truncated {
+                payload_bytes: u32::MAX,
+            },
+        ],
+        // A NaN pose and a scaled one (refused, not streamed), then a server that stops.
+        vec![
+            packet(&frames[2], FakePose::Raw(nan)),
+            packet(&frames[2], FakePose::Raw(scaled)),
+            tracked(&frames[3]),
+            FakePacket::Stall,
+        ],
+        vec![tracked(&frames[4]), tracked(&frames[5])],
+    ];
+    let fake = FakeHl2ss::start(FakeHl2ssConfig {
+        intrinsics: frames[0].reported_intrinsics,
+        scripts,
+        fps: 10.0,
+        boot_ticks: 36_000_000_000,
+    });
+    let mut options = options(&fake);
+    options.read_timeout = Duration::from_millis(500);
+    let clock = surgnav_hmd::HeadsetClock::new();
+    let mut source = Hl2ssSource::open(options, clock).unwrap();
+    let mut received = Vec::new();
+    while let Some(frame) = source.next_hl2ss_frame(Duration::from_secs(5)) {
+        received.push(nearest(&frames, &frame.frame.hmd_from_camera).index);
+        if received.last() == Some(&5) {
+            break;
+        }
+    }
+    // Every connection's good frames arrived, in order, after each fault.
+    assert_eq!(received, vec![0, 1, 3, 4, 5]);
+    let counters = source.counters();
+    let load = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(load(&counters.bad_poses), 2);
+    assert!(
+        load(&counters.reconnects) >= 3,
+        "{}",
+        load(&counters.reconnects)
+    );
+    assert_eq!(fake.with_recorded(|r| r.configs.len()), 4);
+}

@@ -755,38 +755,41 @@ impl FrameDecoder {
 }
 
 fn receive_loop(
-    mut connection: Connection,
+    connection: Connection,
     peer: &Peer,
     options: &Hl2ssOptions,
     clock: HeadsetClock,
     shared: &Shared,
 ) {
     let intrinsics = connection.intrinsics;
+    let mut connection = Some(connection);
     let mut backoff = Duration::from_millis(100);
     loop {
-        if let Err(e) = stream_connection(&mut connection, options, clock, shared) {
-            warn!("hl2ss: {e}; reconnecting");
+        if let Some(mut current) = connection.take() {
+            if let Err(e) = stream_connection(&mut current, options, clock, shared) {
+                warn!("hl2ss: {e}; reconnecting");
+            }
+            // Closed before the next connection: hl2ss serves one client per port, so a
+            // connection still open would hold the new one off.
+            drop(current);
         }
         if shared.stop.load(Ordering::Relaxed) {
             Connection::stop(peer, options);
             return;
         }
-        loop {
-            std::thread::sleep(backoff);
-            if shared.stop.load(Ordering::Relaxed) {
-                return;
+        std::thread::sleep(backoff);
+        if shared.stop.load(Ordering::Relaxed) {
+            return;
+        }
+        shared.counters.reconnects.fetch_add(1, Ordering::Relaxed);
+        match Connection::open(peer, options, clock, Some(intrinsics)) {
+            Ok(next) => {
+                connection = Some(next);
+                backoff = Duration::from_millis(100);
             }
-            shared.counters.reconnects.fetch_add(1, Ordering::Relaxed);
-            match Connection::open(peer, options, clock, Some(intrinsics)) {
-                Ok(next) => {
-                    connection = next;
-                    backoff = Duration::from_millis(100);
-                    break;
-                }
-                Err(e) => {
-                    warn!("hl2ss: reconnecting: {e}; again in {backoff:?}");
-                    backoff = (backoff * 2).min(Duration::from_secs(2));
-                }
+            Err(e) => {
+                warn!("hl2ss: reconnecting: {e}; again in {backoff:?}");
+                backoff = (backoff * 2).min(Duration::from_secs(2));
             }
         }
     }
