@@ -108,7 +108,7 @@ fn mm_to_m(mm: f64) -> f32 {
 fn segment(a: Point3<f64>, b: Point3<f64>, diameter_mm: f64) -> Option<(Isometry3<f64>, [f32; 3])> {
     let axis = b - a;
     let length_mm = axis.norm();
-    if !(length_mm > 1e-9) {
+    if length_mm.is_nan() || length_mm <= 1e-9 {
         return None;
     }
     let rotation = UnitQuaternion::rotation_between(&Vector3::y(), &axis).unwrap_or_else(|| {
