@@ -1,5 +1,6 @@
 //! `surgnav-hmd`: the headset app. It captures (a frame-sequence folder
-//! `--replay DIR`, proto/sequence/FORMAT.md; a V4L2 `--webcam`; or the
+//! `--replay DIR`, proto/sequence/FORMAT.md; a V4L2 `--webcam`; a HoloLens 2 running hl2ss,
+//! `--hl2ss HOST`; or the
 //! synthetic headset camera `--sim SCENARIO --config APP.toml [-- SIMULATOR
 //! OPTIONS]` with the feature `sim`), streams to the edge server, and shows
 //! the overlay at display rate:
@@ -8,7 +9,8 @@
 //!   undistorted behind the overlay, in the `--timing` mode chosen
 //!   (`synchronised` or `low-latency`, see `surgnav_hmd::see_through`);
 //! - `--display openxr` (feature `openxr`): the stereo path on an OpenXR
-//!   runtime, fed by the same client.
+//!   runtime, fed by the same client;
+//! - `--display hl2ss`: holograms drawn by hl2ss's Unity sample on the HoloLens (`--hl2ss`).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -208,7 +208,8 @@ impl Hl2ssStatus {
 #[derive(Debug, Clone)]
 pub struct Hl2ssFrame {
     pub frame: CapturedFrame,
-    /// `None`: the pose was lost or refused (the frame carries identity).
+    /// What the pose said: tracked, lost (all zero) or refused (not finite, not rigid); a
+    /// frame without a tracked pose carries identity and is not streamed.
     pub pose: Result<Hl2ssCameraPose, PoseFault>,
     /// The frame's own intrinsics (they follow the autofocus).
     pub intrinsics: Intrinsics,
