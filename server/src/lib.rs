@@ -6,6 +6,7 @@
 //! [`pipeline::Pipeline`] behind [`stream::FrameProcessor`].
 
 pub mod auth;
+pub mod console;
 pub mod control;
 pub mod control_listener;
 pub mod credentials;

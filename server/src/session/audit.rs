@@ -23,6 +23,9 @@ pub enum Actor {
     Operator,
     /// A headset, by its device id (its wearer's command).
     Device(String),
+    /// An operator at the browser console, by the name they logged in with (with the
+    /// operator token).
+    Console(String),
     /// The server itself: a running step's result, a restore at start.
     Server,
 }
@@ -32,6 +35,7 @@ impl std::fmt::Display for Actor {
         match self {
             Actor::Operator => f.write_str("operator"),
             Actor::Device(id) => write!(f, "headset {id}"),
+            Actor::Console(name) => write!(f, "operator {name} (console)"),
             Actor::Server => f.write_str("server"),
         }
     }

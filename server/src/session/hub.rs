@@ -949,6 +949,28 @@ impl SessionHub {
         self.snapshot(session_id)
     }
 
+    /// Whether what the session keeps differs from what its file holds: a write failed, or
+    /// the server keeps no state directory (nothing survives a restart).
+    pub fn unsaved(&self, session_id: &str) -> Result<bool, SessionError> {
+        let cell = self.session(session_id)?;
+        if cell.store.is_none() {
+            return Ok(true);
+        }
+        let saved = cell.saved.lock().unwrap_or_else(PoisonError::into_inner);
+        let record = cell.state().record().clone();
+        Ok(match saved.as_ref() {
+            Some(saved) => *saved != record,
+            // Never written: unsaved once it holds anything worth keeping.
+            None => {
+                !(record.calibrations.is_empty()
+                    && record.landmarks.is_empty()
+                    && record.registration.is_none()
+                    && record.verifications.is_empty()
+                    && record.print_scale.is_empty())
+            }
+        })
+    }
+
     /// Replaces the session's state with its file. A missing, unreadable
     /// or mismatched file is refused and the state stays as it was.
     pub fn load(&self, session_id: &str) -> Result<Snapshot, SessionError> {

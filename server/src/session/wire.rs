@@ -160,6 +160,8 @@ pub fn audit_entry(e: &AuditEntry) -> v1::AuditEntry {
     let (actor, device_id) = match &e.actor {
         Actor::Operator => ("operator", String::new()),
         Actor::Device(id) => ("device", id.clone()),
+        // The console operator's name travels where a device id would.
+        Actor::Console(name) => ("console", name.clone()),
         Actor::Server => ("server", String::new()),
     };
     v1::AuditEntry {

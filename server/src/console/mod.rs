@@ -1,0 +1,19 @@
+//! The operator's console in the browser, served by the server itself over HTTPS (TLS 1.3,
+//! the server's certificate) on its own address, loopback unless configured otherwise.
+//!
+//! - [`login`]: operator logins (name and operator token), the session cookie, CSRF and
+//!   same-origin checks; pure.
+//! - [`view`]: the overview every page shows (sessions, headsets, bodies, the registration in
+//!   force, alarms) made from the hub's domain values; pure.
+//! - [`http`]: the shell: routes, the embedded page, live pushes as server-sent events, and
+//!   the operator's actions, each a call of the [`crate::session::SessionHub`] the gRPC
+//!   service makes too, audited under the operator's name.
+//!
+//! The page (`assets/`: one HTML file, one script, one stylesheet, no framework) is compiled
+//! into the binary: the console needs nothing but the server.
+
+pub mod http;
+pub mod login;
+pub mod view;
+
+pub use http::{CONTENT_SECURITY_POLICY, Console, ConsoleConfig, serve};
