@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
+use surgnav_server::console::{Console, ConsoleConfig};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::credentials::DeviceCredentials;
 use surgnav_server::igtl;
@@ -47,6 +48,10 @@ enum Command {
         /// default: the server listens only where it is told to.
         #[arg(long, default_value = "127.0.0.1:7100")]
         control_listen: SocketAddr,
+        /// Address of the operator's console in the browser (HTTPS with the server's
+        /// certificate; log in with your name and the operator token). Loopback by default.
+        #[arg(long, default_value = "127.0.0.1:7300")]
+        console_listen: SocketAddr,
         /// Where the server keeps its state (operator and device tokens,
         /// the QUIC certificate, and each session's calibrations and
         /// registration in `sessions/<session>.json`).
@@ -237,6 +242,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Serve {
             config,
             control_listen,
+            console_listen,
             state_dir,
             quic_listen,
             device_token_file,
@@ -276,6 +282,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 record_from_start,
                 config,
                 control_listen,
+                console_listen,
                 state_dir,
                 quic_listen,
                 device_token_file,
@@ -366,6 +373,7 @@ struct Serve {
     record_from_start: bool,
     config: PathBuf,
     control_listen: SocketAddr,
+    console_listen: SocketAddr,
     state_dir: PathBuf,
     quic_listen: SocketAddr,
     device_token_file: PathBuf,
@@ -443,6 +451,14 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             ),
         }
         .with_commands(std::sync::Arc::new(hub.clone()));
+        let console = start_console(
+            &args,
+            Console::new(hub.clone(), token.clone(), ConsoleConfig::default())
+                .with_streaming(streaming.handle()),
+            &identity,
+            &stop,
+        )
+        .await?;
         let service = ControlService::new(application.name.clone())
             .with_streaming(streaming.handle(), fingerprint)
             .with_sessions(hub)
@@ -475,6 +491,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         .await;
         stop.cancel();
         headsets.await.context("headset endpoint")?;
+        console.await.context("console")?;
         for task in igtl {
             task.await.context("OpenIGTLink")?;
         }
@@ -486,6 +503,31 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         }
         control.context("control service")
     })
+}
+
+/// The operator's console in the browser, on `--console-listen`, until `stop`.
+async fn start_console(
+    args: &Serve,
+    console: Console,
+    identity: &ServerIdentity,
+    stop: &CancellationToken,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let listener = tokio::net::TcpListener::bind(args.console_listen)
+        .await
+        .with_context(|| format!("binding the console to {}", args.console_listen))?;
+    info!(
+        console = %format!("https://{}/", listener.local_addr()?),
+        "operator console ready (the browser trusts the certificate by its sha256, printed as `certificate sha256:`)"
+    );
+    let tls = identity.control_tls_config()?;
+    let stop = stop.clone();
+    Ok(tokio::spawn(async move {
+        if let Err(e) =
+            surgnav_server::console::serve(listener, console, &tls, stop.cancelled_owned()).await
+        {
+            tracing::error!("console: {e}");
+        }
+    }))
 }
 
 /// The OpenIGTLink listener and outgoing connection the command line asks for (none by

@@ -755,6 +755,7 @@ pub async fn impaired_relay(server: SocketAddr, impairment: Impairment) -> Impai
     }
 }
 
+pub mod console;
 pub mod operator;
 pub mod peers;
 pub mod untrusted;

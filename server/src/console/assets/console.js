@@ -1,0 +1,404 @@
+// The surgnav operator's console: logs in, follows the server's overview (server-sent events),
+// and sends the operator's actions. It decides nothing: every rule is the server's. Data is
+// put in the page as text only (never as HTML).
+'use strict';
+
+const state = { csrf: null, overview: null, events: null, lastMessageMs: 0, connected: false };
+// The server pushes at least every 0.5 s; silence for longer than this is a lost connection.
+const SILENCE_MS = 1500;
+
+const $ = (id) => document.getElementById(id);
+
+function el(tag, attrs, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === 'class') node.className = v;
+    else if (k.startsWith('on')) node.addEventListener(k.slice(2), v);
+    else node.setAttribute(k, v === true ? '' : v);
+  }
+  for (const c of children.flat()) {
+    if (c === undefined || c === null) continue;
+    node.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return node;
+}
+
+const mm = (v, digits = 2) => (v === undefined || v === null ? '—' : Number(v).toFixed(digits));
+const vec = (v) => (v ? v.map((x) => Number(x).toFixed(2)).join(', ') : '—');
+const time = (unixMs) => (unixMs ? new Date(unixMs).toLocaleTimeString() : '—');
+
+function fill(tableId, rows) {
+  const body = $(tableId).tBodies[0];
+  body.replaceChildren(...rows);
+}
+
+async function call(method, path, body) {
+  const headers = { 'content-type': 'application/json' };
+  if (method !== 'GET' && state.csrf) headers['x-csrf-token'] = state.csrf;
+  const response = await fetch(path, {
+    method, headers, credentials: 'same-origin',
+    body: body === undefined ? undefined : JSON.stringify(body),
+  });
+  let data = null;
+  try { data = await response.json(); } catch (_) { data = null; }
+  if (response.status === 401) showLogin();
+  if (!response.ok) throw new Error((data && data.error) || `${response.status} ${response.statusText}`);
+  return data;
+}
+
+async function act(name, body) {
+  $('action-error').textContent = '';
+  try {
+    return await call('POST', `/api/action/${name}`, body || {});
+  } catch (e) {
+    $('action-error').textContent = `${name.replaceAll('_', ' ')}: ${e.message}`;
+    return null;
+  }
+}
+
+function showLogin() {
+  if (state.events) { state.events.close(); state.events = null; }
+  state.csrf = null;
+  $('console').hidden = true;
+  $('logout').hidden = true;
+  $('operator').textContent = '';
+  $('login-panel').hidden = false;
+  setConnection('logged out', 'unknown');
+}
+
+function setConnection(text, cls) {
+  const c = $('connection');
+  c.textContent = text;
+  c.className = `connection ${cls}`;
+}
+
+async function start() {
+  try {
+    const me = await call('GET', '/api/me');
+    loggedIn(me);
+  } catch (_) {
+    showLogin();
+  }
+}
+
+function loggedIn(me) {
+  state.csrf = me.csrf;
+  $('operator').textContent = me.operator;
+  $('logout').hidden = false;
+  $('login-panel').hidden = true;
+  $('console').hidden = false;
+  follow();
+  refreshAudit();
+}
+
+function follow() {
+  if (state.events) state.events.close();
+  const events = new EventSource('/api/events');
+  state.events = events;
+  events.addEventListener('overview', (e) => {
+    state.lastMessageMs = Date.now();
+    if (!state.connected) { state.connected = true; setConnection('LIVE', 'live'); }
+    const overview = JSON.parse(e.data);
+    state.overview = overview;
+    render(overview);
+    document.body.dataset.serverUnixMs = String(overview.server_unix_ms);
+  });
+  events.addEventListener('error', () => {
+    lost();
+    // The browser retries by itself unless the server refused the stream (a lost login).
+    if (events.readyState === EventSource.CLOSED) setTimeout(reconnect, 1000);
+  });
+}
+
+async function reconnect() {
+  try {
+    await call('GET', '/api/me');
+    follow();
+  } catch (_) {
+    setTimeout(reconnect, 1000);
+  }
+}
+
+function lost() {
+  if (state.connected || $('connection').classList.contains('unknown')) {
+    state.connected = false;
+    setConnection('CONNECTION TO THE SERVER LOST — reconnecting; what is shown is not live', 'lost');
+    document.body.classList.add('stale');
+  }
+}
+
+setInterval(() => {
+  if (state.events && state.connected && Date.now() - state.lastMessageMs > SILENCE_MS) {
+    lost();
+    // A silent stream may be half-open: start a new one.
+    follow();
+  }
+  if (state.connected) document.body.classList.remove('stale');
+}, 250);
+
+function options(select, values, keepFirst) {
+  const current = select.value;
+  const fixed = keepFirst ? [select.options[0]].filter(Boolean).map((o) => o.cloneNode(true)) : [];
+  const wanted = values.join('\u0000');
+  if (select.dataset.values === wanted) return;
+  select.dataset.values = wanted;
+  select.replaceChildren(...fixed, ...values.map((v) => el('option', { value: v }, v)));
+  if ([...select.options].some((o) => o.value === current)) select.value = current;
+}
+
+function render(o) {
+  $('application').textContent = o.application;
+  renderAlarms(o.alarms);
+  renderSession(o.session);
+  renderHeadsets(o.headsets);
+  fill('bodies', o.bodies.map((b) => el('tr', { class: `state-${b.state}`, 'data-body': `${b.device_id}/${b.body_id}` },
+    el('td', {}, b.device_id), el('td', {}, b.body_id), el('td', {}, b.state),
+    el('td', {}, b.age_s === null ? 'never' : mm(b.age_s, 1)), el('td', {}, mm(b.update_age_s, 1)),
+    el('td', {}, mm(b.reprojection_rms_px)), el('td', {}, mm(b.position_sigma_mm)), el('td', {}, b.markers_used))));
+  const s = o.session;
+  options($('cal-tool'), s.tool_ids, false);
+  options($('lm-tool'), s.tool_ids, true);
+  options($('ver-tool'), s.tool_ids, true);
+  options($('lm-landmark'), s.landmark_ids, false);
+  options($('ver-landmark'), s.landmark_ids, false);
+  const devices = o.headsets.map((h) => h.device_id);
+  options($('cal-device'), devices, true);
+  options($('lm-device'), devices, true);
+  options($('dev-device'), devices, false);
+  renderSteps(s.active);
+  renderCalibrations(s.calibrations);
+  renderLandmarks(s);
+  renderRegistration(s);
+  renderVerifications(s.verifications);
+  fill('device-steps', o.headsets.flatMap((h) => h.device_steps.map((d) => el('tr', {},
+    el('td', {}, h.device_id), el('td', {}, d.kind), el('td', {}, d.phase), el('td', { class: 'detail' }, d.detail)))));
+}
+
+function renderAlarms(alarms) {
+  const box = $('alarms');
+  box.replaceChildren(...alarms.map((a) => el('div', { class: `alarm ${a.severity}`, 'data-alarm': a.key, role: 'alert' },
+    el('strong', {}, a.severity === 'critical' ? 'ALARM ' : 'Warning '), a.text)));
+  box.classList.toggle('has-critical', alarms.some((a) => a.severity === 'critical'));
+}
+
+function renderSession(s) {
+  const reg = s.registration;
+  const facts = [
+    ['Session', s.session_id], ['Case', s.case_id || '(none started)'],
+    ['In force', s.restored_not_in_force ? 'NO — restored, resume the case' : 'yes'],
+    ['Saved', s.unsaved ? 'NO — unsaved changes' : 'yes'], ['File', s.file || '(no state directory)'],
+    ['Registration', reg ? `${reg.registration.registration_id}, FRE ${mm(reg.registration.fre_mm)} mm, accepted ${time(reg.accepted_unix_ms)}` : 'none in force'],
+  ];
+  $('session-facts').replaceChildren(...facts.flatMap(([k, v]) => [el('dt', {}, k), el('dd', { 'data-fact': k.toLowerCase().replace(' ', '-') }, v)]));
+}
+
+function renderHeadsets(headsets) {
+  fill('headsets', headsets.map((h) => el('tr', { 'data-device': h.device_id, class: h.connected ? '' : 'disconnected' },
+    el('td', {}, h.device_id), el('td', {}, h.kind), el('td', {}, h.session_id), el('td', {}, h.connected ? 'connected' : 'DISCONNECTED'),
+    el('td', {}, mm(h.frame_rate_hz, 1)), el('td', {}, `${mm(h.latency_p50_ms, 1)} / ${mm(h.latency_p99_ms, 1)}`),
+    el('td', {}, h.frames_received), el('td', {}, h.frames_dropped), el('td', {}, h.frames_refused), el('td', {}, mm(h.round_trip_ms, 1)),
+    el('td', {}, mm(h.capture_to_server_ms, 1)),
+    el('td', {}, h.intrinsics.length ? h.intrinsics.map((c) => `cam ${c.camera_id}: f ${mm(c.fx_px, 1)}/${mm(c.fy_px, 1)} c ${mm(c.cx_px, 1)}/${mm(c.cy_px, 1)} (RMS ${mm(c.reprojection_rms_px)} px)`).join('; ') : 'announced'),
+    el('td', {}, h.time_offset_ms === null ? 'none' : mm(h.time_offset_ms, 1)), el('td', {}, h.compensation_misses))));
+}
+
+function stepWhat(step) {
+  if (step.kind === 'calibration') return `${step.method} calibration of ${step.tool_id}`;
+  return `${step.kind} of ${step.landmark_id} with ${step.tool_id}`;
+}
+
+function stepResult(step) {
+  if (step.failure) return step.failure;
+  const c = step.calibration;
+  if (c) return `tip ${vec(c.tip_offset_mm)} mm, residual ${mm(c.rms_residual_mm)} mm, spread ${mm(c.angular_spread_deg, 1)}°`;
+  if (step.landmark) return `spread ${mm(step.landmark.spread_mm)} mm`;
+  if (step.verification) return `${mm(step.verification.error_mm)} mm`;
+  return '';
+}
+
+function renderSteps(steps) {
+  fill('steps', steps.map((st) => el('tr', { 'data-step': st.step_id, 'data-phase': st.phase },
+    el('td', {}, st.step_id), el('td', {}, stepWhat(st)), el('td', { class: `phase-${st.phase}` }, st.phase),
+    el('td', {}, st.samples), el('td', {}, mm(st.rotation_range_deg, 1)), el('td', {}, `${mm(st.elapsed_s, 1)} / ${mm(st.duration_s, 1)}`),
+    el('td', { 'data-result': st.step_id }, stepResult(st)),
+    el('td', {},
+      st.phase === 'pending' ? el('button', { onclick: () => act('accept_step', { step_id: st.step_id }), 'data-accept': st.step_id }, 'Accept') : null,
+      st.phase === 'pending' ? el('button', { onclick: () => act('reject_step', { step_id: st.step_id }), 'data-reject': st.step_id }, 'Reject') : null,
+      el('button', { onclick: () => act('cancel_step', { step_id: st.step_id }) }, 'Cancel')))));
+}
+
+function renderCalibrations(calibrations) {
+  fill('calibrations', calibrations.map((c) => el('tr', { 'data-tool': c.tool_id },
+    el('td', {}, c.tool_id), el('td', {}, c.method), el('td', { 'data-tip': c.tool_id }, vec(c.tip_offset_mm)),
+    el('td', { 'data-residual': c.tool_id }, mm(c.rms_residual_mm, 3)), el('td', {}, mm(c.angular_spread_deg, 1)),
+    el('td', {}, `${c.samples_used} / ${c.samples_rejected}`), el('td', {}, c.device_id))));
+}
+
+function residualsOf(s) {
+  const reg = s.pending_registration || (s.registration && s.registration.registration);
+  const byId = {};
+  for (const p of (reg ? reg.points : [])) byId[p.landmark_id] = p;
+  return { reg, byId };
+}
+
+function renderLandmarks(s) {
+  const { byId } = residualsOf(s);
+  fill('captures', s.landmarks.map((l) => {
+    const p = byId[l.landmark_id];
+    const stale = s.stale_landmarks.includes(l.landmark_id);
+    return el('tr', { 'data-landmark': l.landmark_id, class: (p && p.outlier) || stale ? 'flagged' : '' },
+      el('td', {}, l.landmark_id), el('td', {}, l.tool_id), el('td', {}, vec(l.tip_in_reference_mm)), el('td', {}, mm(l.spread_mm)),
+      el('td', {}, l.samples), el('td', {}, p ? mm(p.residual_mm) : '—'), el('td', {}, p ? mm(p.leave_one_out_error_mm) : '—'),
+      el('td', {}, stale ? 'STALE (tip recalibrated)' : p && p.outlier ? 'OUTLIER' : ''));
+  }));
+}
+
+function renderRegistration(s) {
+  const pending = s.pending_registration;
+  const { reg } = residualsOf(s);
+  $('reg-accept').disabled = !pending;
+  $('reg-reject').disabled = !pending;
+  const facts = reg ? [
+    ['Registration', `${reg.registration_id} ${pending ? '(PENDING — accept or reject)' : '(in force)'}`],
+    ['FRE (mm)', mm(reg.fre_mm, 3)], ['Expected FRE (mm)', mm(reg.expected_fre_mm, 3)],
+    ['Estimated FLE (mm)', mm(reg.estimated_fle_mm, 3)], ['TRE model', reg.tre_model || 'Fitzpatrick–West–Maurer'],
+    ['Reference body', reg.reference_body],
+  ] : [['Registration', 'none computed']];
+  $('reg-facts').replaceChildren(...facts.flatMap(([k, v]) => [el('dt', {}, k), el('dd', { 'data-fact': k }, v)]));
+  const points = reg ? reg.points : [];
+  fill('reg-points', points.map((p) => el('tr', { 'data-point': p.landmark_id, class: p.outlier ? 'flagged' : '' },
+    el('td', {}, p.landmark_id), el('td', {}, mm(p.residual_mm, 3)), el('td', {}, mm(p.leave_one_out_error_mm, 3)), el('td', {}, p.outlier ? 'OUTLIER' : ''))));
+  fill('reg-targets', (reg ? reg.targets : []).map((t) => el('tr', { 'data-target': t.target_id },
+    el('td', {}, t.target_id), el('td', {}, mm(t.predicted_tre_mm, 3)), el('td', {}, mm(t.measured_error_mm, 3)))));
+  plotResiduals(points);
+}
+
+function plotResiduals(points) {
+  const canvas = $('reg-plot');
+  const g = canvas.getContext('2d');
+  g.clearRect(0, 0, canvas.width, canvas.height);
+  if (!points.length) return;
+  const top = Math.max(1, ...points.map((p) => Math.max(p.residual_mm, p.leave_one_out_error_mm || 0)));
+  const left = 40, bottom = canvas.height - 40, height = bottom - 10;
+  const w = (canvas.width - left - 10) / points.length;
+  g.font = '11px sans-serif';
+  g.fillStyle = '#333';
+  g.fillText(`${top.toFixed(1)} mm`, 2, 14);
+  g.fillText('0', 28, bottom);
+  points.forEach((p, i) => {
+    const x = left + i * w;
+    const h = (p.residual_mm / top) * height;
+    g.fillStyle = p.outlier ? '#c62828' : '#1565c0';
+    g.fillRect(x + w * 0.15, bottom - h, w * 0.35, h);
+    if (p.leave_one_out_error_mm !== null && p.leave_one_out_error_mm !== undefined) {
+      const hl = (p.leave_one_out_error_mm / top) * height;
+      g.fillStyle = '#9e9e9e';
+      g.fillRect(x + w * 0.5, bottom - hl, w * 0.35, hl);
+    }
+    g.save();
+    g.translate(x + w * 0.5, bottom + 4);
+    g.rotate(Math.PI / 6);
+    g.fillStyle = '#333';
+    g.fillText(p.landmark_id, 0, 8);
+    g.restore();
+  });
+  g.fillStyle = '#1565c0'; g.fillRect(canvas.width - 150, 4, 10, 10);
+  g.fillStyle = '#333'; g.fillText('residual', canvas.width - 136, 13);
+  g.fillStyle = '#9e9e9e'; g.fillRect(canvas.width - 80, 4, 10, 10);
+  g.fillStyle = '#333'; g.fillText('leave-one-out', canvas.width - 66, 13);
+}
+
+function renderVerifications(verifications) {
+  fill('verifications', verifications.map((v, i) => el('tr', { 'data-verification': i, class: v.within_tolerance ? 'pass' : 'flagged' },
+    el('td', {}, v.tool_id), el('td', {}, v.landmark_id), el('td', { 'data-error': i }, mm(v.error_mm, 3)), el('td', {}, mm(v.tolerance_mm)),
+    el('td', {}, v.within_tolerance ? 'PASS' : 'FLAGGED: recalibrate'), el('td', {}, v.device_id))));
+}
+
+async function refreshAudit() {
+  try {
+    const entries = await call('GET', '/api/audit');
+    fill('audit-log', entries.slice().reverse().map((e) => el('tr', {},
+      el('td', {}, e.seq), el('td', {}, time(e.unix_ms)), el('td', {}, e.actor), el('td', {}, e.action))));
+  } catch (e) {
+    $('action-error').textContent = `audit log: ${e.message}`;
+  }
+}
+
+function formValues(form) {
+  const values = {};
+  for (const [k, v] of new FormData(form).entries()) if (v !== '') values[k] = v;
+  return values;
+}
+
+function numbers(values, keys) {
+  for (const k of keys) if (k in values) values[k] = Number(values[k]);
+  return values;
+}
+
+document.addEventListener('DOMContentLoaded', () => {
+  $('login-form').addEventListener('submit', async (e) => {
+    e.preventDefault();
+    $('login-error').textContent = '';
+    try {
+      const me = await call('POST', '/login', { name: $('login-name').value, token: $('login-token').value });
+      $('login-token').value = '';
+      loggedIn(me);
+    } catch (err) {
+      $('login-error').textContent = err.message;
+    }
+  });
+  $('logout').addEventListener('click', async () => {
+    try { await call('POST', '/logout'); } catch (_) { /* logged out either way */ }
+    showLogin();
+  });
+  $('calibration-form').addEventListener('submit', (e) => {
+    e.preventDefault();
+    const v = numbers(formValues(e.target), ['duration_s']);
+    v.review = $('cal-review').checked;
+    act('start_calibration', v);
+  });
+  $('landmark-form').addEventListener('submit', async (e) => {
+    e.preventDefault();
+    await act('capture_landmark', numbers(formValues(e.target), ['duration_s']));
+    refreshAudit();
+  });
+  $('lm-undo').addEventListener('click', () => act('undo_landmark', {}));
+  $('reg-compute').addEventListener('click', () => act('compute_registration', {}));
+  const pendingId = () => state.overview && state.overview.session.pending_registration && state.overview.session.pending_registration.registration_id;
+  $('reg-accept').addEventListener('click', async () => { await act('accept_registration', { registration_id: pendingId() }); refreshAudit(); });
+  $('reg-reject').addEventListener('click', () => act('reject_registration', { registration_id: pendingId() }));
+  $('nudge-form').addEventListener('submit', (e) => {
+    e.preventDefault();
+    act('nudge', numbers(formValues(e.target), ['distance_mm', 'angle_deg']));
+  });
+  $('verify-form').addEventListener('submit', async (e) => {
+    e.preventDefault();
+    await act('verify_landmark', formValues(e.target));
+    refreshAudit();
+  });
+  for (const button of document.querySelectorAll('[data-device]')) {
+    button.addEventListener('click', () => {
+      const v = numbers(formValues($('device-form')), ['duration_s']);
+      const what = button.dataset.device;
+      if (what === 'start') {
+        const kind = v.kind;
+        delete v.kind;
+        act(`start_${kind}`, v);
+      } else {
+        delete v.duration_s;
+        act(`${what}_device_step`, v);
+      }
+    });
+  }
+  for (const button of document.querySelectorAll('[data-case]')) {
+    button.addEventListener('click', async () => {
+      const v = formValues($('case-form'));
+      const body = button.dataset.case === 'start_case' || button.dataset.case === 'resume_session' ? v : {};
+      await act(button.dataset.case, body);
+      refreshAudit();
+    });
+  }
+  $('audit-refresh').addEventListener('click', refreshAudit);
+  start();
+});

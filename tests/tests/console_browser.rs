@@ -1,0 +1,41 @@
+#![allow(clippy::unwrap_used)] // test code: a failed setup should fail the test loudly
+
+//! The operator's console in a real browser (Debian's headless Chromium, driven by
+//! playwright-core from `tests/console/`) against a server with two simulated headsets: login
+//! is needed for every page and action; a wrong token, a missing or wrong CSRF token and
+//! cross-site requests are refused; the cookie's flags hold; an action is audited under the
+//! operator's name; a refusal reads as the gRPC service's; a stopped server shows on the page
+//! within 2 s and the page recovers when it returns. Screenshots of each step are kept in
+//! `<target>/tmp/console-screenshots/`.
+
+use surgnav_server::session::audit::Actor;
+use surgnav_tests::console::ConsoleRig;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_survives_a_server_stop()
+ {
+    let mut rig = ConsoleRig::start().await;
+    let artefacts = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("console-screenshots");
+    let outcome = rig.drive_browser("test", &artefacts, &[]).await;
+    let audit = rig.hub.audit("").unwrap();
+    rig.stop().await;
+    let output = outcome.unwrap_or_else(|failure| panic!("the browser test failed:\n{failure}"));
+    assert!(output.contains("checks passed"), "{output}");
+    // The case the console started is the operator's, by name, in the session's trail.
+    let started = audit
+        .iter()
+        .find(|e| e.action.contains("case-42"))
+        .unwrap_or_else(|| panic!("no audit entry for the console's case: {audit:?}"));
+    assert_eq!(started.actor, Actor::Console("alice".to_owned()));
+    // Nothing the refused requests asked for happened.
+    assert!(
+        audit.iter().all(|e| !e.action.contains("forged") && !e.action.contains("anon")),
+        "{audit:?}"
+    );
+    for step in ["02-overview", "03-case-and-refusal", "04-server-stopped", "05-recovered"] {
+        assert!(
+            artefacts.join(format!("{step}.png")).is_file(),
+            "screenshot {step} missing"
+        );
+    }
+}
