@@ -183,6 +183,32 @@ try {
     check(shown === `compute registration: ${grpc}`, `a refused registration reads as the gRPC refusal ("${shown}" vs "${grpc}")`);
     await shot('03-case-and-refusal');
 
+    // Pivot calibration of the pointer, clicked through, while hl2-a watches it pivot.
+    await page.waitForSelector('#bodies tr.state-tracked[data-body="hl2-a/pointer_80"]', { timeout: 60000 });
+    check(true, 'the pivoting pointer shows tracked by hl2-a');
+    await page.selectOption('#cal-tool', 'pointer_80');
+    await page.selectOption('#cal-method', 'pivot');
+    await page.fill('#cal-duration', '4');
+    await page.selectOption('#cal-device', 'hl2-a');
+    await page.check('#cal-review');
+    await page.click('#cal-start');
+    await page.waitForSelector('#steps tr[data-phase="collecting"]', { timeout: 30000 });
+    await page.waitForFunction(() => Number((document.querySelector('#steps tr[data-phase="collecting"] td:nth-child(4)') || {}).textContent) > 0, null, { timeout: 60000 });
+    await shot('06-pivot-collecting');
+    await page.waitForSelector('#steps tr[data-phase="pending"], #steps tr[data-phase="failed"]', { timeout: 240000 });
+    const failed = await page.$('#steps tr[data-phase="failed"]');
+    if (failed) throw new Error(`the pivot calibration failed: ${await failed.textContent()}`);
+    await shot('07-pivot-result');
+    check((await page.textContent('#steps tr[data-phase="pending"]')).includes('residual'), 'the pending pivot result shows its tip and residual for review');
+    await page.click('#steps tr[data-phase="pending"] button[data-accept]');
+    await page.waitForSelector('#calibrations tr[data-tool="pointer_80"]');
+    const tipShown = (await page.textContent('[data-tip="pointer_80"]')).split(',').map(Number);
+    const residualShown = Number(await page.textContent('[data-residual="pointer_80"]'));
+    const [x, y, z, rms] = (await ask('grpc-tip pointer_80')).split(' ').map(Number);
+    const same = [x, y, z].every((v, i) => Math.abs(v - tipShown[i]) <= 0.005) && Math.abs(rms - residualShown) <= 0.0005;
+    check(same, `the accepted tip and residual on the page are the gRPC API's (page ${tipShown} / ${residualShown}, gRPC ${x}, ${y}, ${z} / ${rms})`);
+    await shot('08-pivot-accepted');
+
     // The server goes away: the page says so within 2 s; it recovers when the server returns.
     const before = Number(await page.evaluate(() => document.body.dataset.serverUnixMs));
     await ask('stop');

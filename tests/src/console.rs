@@ -28,7 +28,55 @@ use crate::{TestServer, config, endpoint, frame, send_when_possible};
 pub const HEADSETS: [&str; 2] = ["hl2-a", "hl2-b"];
 
 /// How often each simulated headset sends a frame.
-const FRAME_PERIOD: Duration = Duration::from_millis(100);
+const FRAME_PERIOD: Duration = Duration::from_millis(40);
+
+/// The simulated scenes' frame rate (their capture clock advances one period per frame).
+const SCENE_FPS: f64 = 15.0;
+
+/// A simulated scene rendered once and played in a loop: its frames and the camera it was
+/// rendered with.
+struct Scene {
+    camera: surgnav_hmd::source::CameraSpec,
+    frames: Vec<(nalgebra::Isometry3<f64>, u32, u32, bytes::Bytes)>,
+}
+
+/// `seconds` of `scenario` (the pointer_80 for a pivot), rendered off the async threads.
+async fn scene(scenario: surgnav_sim::ScenarioKind, seconds: f64, seed: u64) -> Scene {
+    tokio::task::spawn_blocking(move || {
+        let mut args = surgnav_sim::cli::SimArgs::new(
+            scenario,
+            repository().join("config/examples/ventricular_catheter.toml"),
+        )
+        .unwrap();
+        args.frames = (seconds * SCENE_FPS).round() as usize;
+        args.fps = SCENE_FPS;
+        args.seed = seed;
+        args.supersample = 1;
+        if scenario == surgnav_sim::ScenarioKind::Pivot {
+            args.tool = Some("pointer_80".to_owned());
+        }
+        let sim = args.simulator().unwrap();
+        let camera = surgnav_hmd::source::CameraSpec {
+            camera_id: 0,
+            name: "simulated".to_owned(),
+            intrinsics: *sim.reported_intrinsics(),
+        };
+        let frames = (0..sim.frame_count())
+            .map(|i| {
+                let f = sim.frame(i);
+                (
+                    f.reported_hmd_from_camera,
+                    f.image.width,
+                    f.image.height,
+                    bytes::Bytes::from(f.image.data),
+                )
+            })
+            .collect();
+        Scene { camera, frames }
+    })
+    .await
+    .unwrap()
+}
 
 /// The repository's root.
 pub fn repository() -> PathBuf {
@@ -97,12 +145,22 @@ impl ConsoleRig {
             _state: state,
         };
         rig.serve_console(listener);
-        for device_id in HEADSETS {
-            let headset = connect(&endpoint(), &rig.stream.headset(device_id))
-                .await
-                .unwrap();
-            rig.headsets
-                .push(tokio::spawn(stream_frames(headset, rig.headsets_running.clone())));
+        // The first headset watches a pointer pivoting in its divot, the second the still
+        // scene from its moving head.
+        let scenes = [
+            (HEADSETS[0], surgnav_sim::ScenarioKind::Pivot),
+            (HEADSETS[1], surgnav_sim::ScenarioKind::HeadMotion),
+        ];
+        for (device_id, scenario) in scenes {
+            let scene = scene(scenario, 6.0, 7).await;
+            let mut config = rig.stream.headset(device_id);
+            config.cameras = vec![surgnav_hmd::runner::camera_description(&scene.camera)];
+            let headset = connect(&endpoint(), &config).await.unwrap();
+            rig.headsets.push(tokio::spawn(stream_scene(
+                headset,
+                scene,
+                rig.headsets_running.clone(),
+            )));
         }
         rig
     }
@@ -219,6 +277,25 @@ impl ConsoleRig {
                         .unwrap();
                     format!("ok {changed_ms:.3}")
                 }
+                "grpc-tip" => {
+                    let session = self
+                        .control
+                        .client
+                        .get_session(authorised(v1::GetSessionRequest {
+                            session_id: String::new(),
+                        }))
+                        .await
+                        .unwrap()
+                        .into_inner();
+                    session
+                        .calibrations
+                        .iter()
+                        .find(|c| c.tool_id == argument)
+                        .and_then(|c| c.tip_offset_mm.as_ref().map(|t| (t, c.rms_residual_mm)))
+                        .map_or("none".to_owned(), |(t, rms)| {
+                            format!("{} {} {} {}", t.x, t.y, t.z, rms)
+                        })
+                }
                 "grpc-compute" => match self
                     .control
                     .client
@@ -254,12 +331,33 @@ impl ConsoleRig {
     }
 }
 
-/// Streams a frame every [`FRAME_PERIOD`], each answered (or given up on) before the next.
-async fn stream_frames(mut headset: Headset, running: Arc<AtomicBool>) {
+/// Plays `scene` in a loop, a frame every [`FRAME_PERIOD`] at most, each answered (or given up
+/// on) before the next, stamped on a capture clock that advances one scene period per frame.
+async fn stream_scene(mut headset: Headset, scene: Scene, running: Arc<AtomicBool>) {
     let mut sequence = 0;
+    let period_ns = (1e9 / SCENE_FPS) as i64;
+    let mut capture_time_ns = headset.clock().now_ns();
+    let _ = frame;
     while running.load(Ordering::Relaxed) {
+        let (hmd_from_camera, width_px, height_px, gray) =
+            scene.frames[sequence as usize % scene.frames.len()].clone();
         sequence += 1;
-        send_when_possible(&headset, &frame(&headset, sequence)).await;
+        capture_time_ns += period_ns;
+        let captured = surgnav_hmd::source::CapturedFrame {
+            capture_time_ns,
+            hmd_from_camera,
+            width_px,
+            height_px,
+            gray,
+        };
+        let wire = surgnav_hmd::encode::encode(
+            &captured,
+            0,
+            sequence,
+            surgnav_hmd::encode::Encoding::RawGray,
+        )
+        .unwrap();
+        send_when_possible(&headset, &wire).await;
         let _ = tokio::time::timeout(Duration::from_secs(2), async {
             loop {
                 match headset.next_event().await {
