@@ -21,6 +21,10 @@ packages=(
   libvulkan1              # surgnav-render: the Vulkan loader wgpu opens at run time
   libopenxr-loader1       # surgnav-render (feature openxr): the OpenXR loader, loaded at run time
   xvfb                    # surgnav-render: a virtual X display for the window smoke test
+  chromium                # the operator console's browser tests (headless, driven by playwright-core)
+  chromium-driver         # WebDriver for the same Chromium (for clients that drive it by WebDriver)
+  nodejs                  # runs the console's browser tests (tests/console/)
+  npm                     # installs their pinned playwright-core from tests/console/package-lock.json
 )
 
 missing=()

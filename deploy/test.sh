@@ -28,6 +28,9 @@ phase "clippy" cargo clippy --workspace --all-targets --locked "${features[@]}" 
 phase "clippy (surgnav-hmd, default features)" cargo clippy -p surgnav-hmd --locked -- -D warnings
 phase "invariants" bash deploy/check-invariants.sh
 phase "python peers" bash deploy/python-peers.sh >/dev/null
+# The console's browser tests: playwright-core as pinned by its lockfile (it drives Debian's
+# chromium; no browser is downloaded).
+phase "console test client" npm ci --prefix tests/console --no-audit --no-fund
 SURGNAV_PEERS_PYTHON="$(bash deploy/python-peers.sh)"
 export SURGNAV_PEERS_PYTHON
 phase "test build" cargo nextest run --workspace --locked "${features[@]}" --no-run

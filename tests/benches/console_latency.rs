@@ -1,0 +1,81 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // benchmark: a failed setup should fail loudly
+
+//! The operator's console, measured in Debian's headless Chromium against a server with two
+//! simulated headsets (`surgnav_tests::console::ConsoleRig`):
+//! - how long a state change takes to show on the page: a case started through the gRPC
+//!   service (wall clock when the call is made) until the page's DOM shows its id (wall clock
+//!   in the page, a MutationObserver), over N changes;
+//! - the pipeline's per-frame time (`TrackingUpdate::timings.total_us`: decode, detect, pose,
+//!   track) of both headsets, with no console page open (baseline) and, in the same run, with
+//!   one page open receiving the pushes.
+//!
+//! `cargo bench -p surgnav-tests --bench console_latency -- [changes] [baseline_seconds]`
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use surgnav_tests::console::ConsoleRig;
+
+fn percentile(sorted: &[u64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((p * sorted.len() as f64) as usize).min(sorted.len() - 1)] as f64 / 1e3
+}
+
+fn summary(what: &str, mut samples: Vec<u64>) {
+    samples.sort_unstable();
+    println!(
+        "{what}: frames {} p50_ms {:.2} p99_ms {:.2}",
+        samples.len(),
+        percentile(&samples, 0.5),
+        percentile(&samples, 0.99)
+    );
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let changes: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(100);
+    let baseline_s: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let mut rig = ConsoleRig::start().await;
+        let frame_times: Arc<Mutex<Vec<(Instant, u64)>>> = Arc::default();
+        let mut updates = rig.hub.watch_tracking("").unwrap();
+        let kept = frame_times.clone();
+        let collector = tokio::spawn(async move {
+            while let Ok((_, update)) = updates.recv().await {
+                kept.lock()
+                    .unwrap()
+                    .push((Instant::now(), update.timings.total_us));
+            }
+        });
+        // Warm up (the trackers' first frames search the whole image), then the baseline.
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        let baseline_from = Instant::now();
+        tokio::time::sleep(Duration::from_secs(baseline_s)).await;
+        let open_from = Instant::now();
+        let artefacts = std::env::temp_dir().join("surgnav-console-bench");
+        let output = rig
+            .drive_browser("bench", &artefacts, &[("LATENCY_SAMPLES", changes.to_string())])
+            .await
+            .unwrap_or_else(|e| panic!("the browser run failed: {e}"));
+        let open_until = Instant::now();
+        collector.abort();
+        rig.stop().await;
+        let times = frame_times.lock().unwrap().clone();
+        let during = |from: Instant, until: Instant| {
+            times
+                .iter()
+                .filter(|(t, _)| *t >= from && *t < until)
+                .map(|(_, us)| *us)
+                .collect::<Vec<_>>()
+        };
+        println!("machine: {} cores", std::thread::available_parallelism().map_or(0, |n| n.get()));
+        for line in output.lines().filter(|l| l.starts_with("console-latency")) {
+            println!("{line}");
+        }
+        summary("pipeline, no console page open", during(baseline_from, open_from));
+        summary("pipeline, console page open", during(open_from, open_until));
+    });
+}
