@@ -23,8 +23,7 @@ packages=(
   xvfb                    # surgnav-render: a virtual X display for the window smoke test
   chromium                # the operator console's browser tests (headless, driven by playwright-core)
   chromium-driver         # WebDriver for the same Chromium (for clients that drive it by WebDriver)
-  nodejs                  # runs the console's browser tests (tests/console/)
-  npm                     # installs their pinned playwright-core from tests/console/package-lock.json
+  nodejs                  # runs the console's browser tests (tests/console/); npm comes with it or below
 )
 
 missing=()
@@ -40,6 +39,15 @@ if ((${#missing[@]})); then
   echo "install-deps: installing ${missing[*]}"
   $sudo apt-get update -q
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q --no-install-recommends "${missing[@]}"
+fi
+
+# npm installs the console tests' pinned playwright-core (tests/console/package-lock.json). It
+# ships with NodeSource's nodejs; Debian's nodejs needs Debian's npm (the two npm packages
+# conflict, so it is installed only when missing).
+if ! command -v npm >/dev/null; then
+  sudo=""
+  if [ "$(id -u)" -ne 0 ]; then sudo="sudo"; fi
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q --no-install-recommends npm
 fi
 
 # The Rust toolchain comes with the machine (rustup); make sure the
