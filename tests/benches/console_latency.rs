@@ -34,7 +34,10 @@ fn summary(what: &str, mut samples: Vec<u64>) {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
     let changes: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(100);
     let baseline_s: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20);
     let runtime = tokio::runtime::Runtime::new().unwrap();
@@ -57,7 +60,11 @@ fn main() {
         let open_from = Instant::now();
         let artefacts = std::env::temp_dir().join("surgnav-console-bench");
         let output = rig
-            .drive_browser("bench", &artefacts, &[("LATENCY_SAMPLES", changes.to_string())])
+            .drive_browser(
+                "bench",
+                &artefacts,
+                &[("LATENCY_SAMPLES", changes.to_string())],
+            )
             .await
             .unwrap_or_else(|e| panic!("the browser run failed: {e}"));
         let open_until = Instant::now();
@@ -71,11 +78,17 @@ fn main() {
                 .map(|(_, us)| *us)
                 .collect::<Vec<_>>()
         };
-        println!("machine: {} cores", std::thread::available_parallelism().map_or(0, |n| n.get()));
+        println!(
+            "machine: {} cores",
+            std::thread::available_parallelism().map_or(0, |n| n.get())
+        );
         for line in output.lines().filter(|l| l.starts_with("console-latency")) {
             println!("{line}");
         }
-        summary("pipeline, no console page open", during(baseline_from, open_from));
+        summary(
+            "pipeline, no console page open",
+            during(baseline_from, open_from),
+        );
         summary("pipeline, console page open", during(open_from, open_until));
     });
 }

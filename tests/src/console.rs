@@ -21,7 +21,9 @@ use surgnav_server::stream::ServerIdentity;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 
-use crate::operator::{OPERATOR_SECRET, RunningControl, authorised, start_control, start_with_sessions};
+use crate::operator::{
+    OPERATOR_SECRET, RunningControl, authorised, start_control, start_with_sessions,
+};
 use crate::{TestServer, config, endpoint, frame, send_when_possible};
 
 /// The simulated headsets' ids.
@@ -224,9 +226,7 @@ impl ConsoleRig {
         for (key, value) in extra_env {
             command.env(key, value);
         }
-        let mut child = command
-            .spawn()
-            .map_err(|e| format!("starting node: {e}"))?;
+        let mut child = command.spawn().map_err(|e| format!("starting node: {e}"))?;
         let mut stdin = child.stdin.take().unwrap();
         let stdout = child.stdout.take().unwrap();
         let stderr = child.stderr.take().unwrap();
@@ -385,7 +385,11 @@ fn base64(bytes: &[u8]) -> String {
     const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
     let mut out = String::new();
     for chunk in bytes.chunks(3) {
-        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
+        let b = [
+            chunk[0],
+            *chunk.get(1).unwrap_or(&0),
+            *chunk.get(2).unwrap_or(&0),
+        ];
         let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
         for i in 0..4 {
             if i <= chunk.len() {

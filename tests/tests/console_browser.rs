@@ -29,10 +29,17 @@ async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_sur
     assert_eq!(started.actor, Actor::Console("alice".to_owned()));
     // Nothing the refused requests asked for happened.
     assert!(
-        audit.iter().all(|e| !e.action.contains("forged") && !e.action.contains("anon")),
+        audit
+            .iter()
+            .all(|e| !e.action.contains("forged") && !e.action.contains("anon")),
         "{audit:?}"
     );
-    for step in ["02-overview", "03-case-and-refusal", "04-server-stopped", "05-recovered"] {
+    for step in [
+        "02-overview",
+        "03-case-and-refusal",
+        "04-server-stopped",
+        "05-recovered",
+    ] {
         assert!(
             artefacts.join(format!("{step}.png")).is_file(),
             "screenshot {step} missing"

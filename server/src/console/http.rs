@@ -195,7 +195,11 @@ impl Console {
             .collect();
         let sessions = match &inner.streaming {
             Some(s) => s.sessions(),
-            None => hub.session_ids().into_iter().map(|s| (s, Vec::new())).collect(),
+            None => hub
+                .session_ids()
+                .into_iter()
+                .map(|s| (s, Vec::new()))
+                .collect(),
         };
         let application = hub.application();
         view::overview(&view::Inputs {
@@ -207,7 +211,11 @@ impl Console {
             headsets: &headsets,
             devices: &devices,
             latest: &latest,
-            landmark_ids: application.landmarks.iter().map(|l| l.name.clone()).collect(),
+            landmark_ids: application
+                .landmarks
+                .iter()
+                .map(|l| l.name.clone())
+                .collect(),
             tool_ids: application.tools.iter().map(|t| t.name.clone()).collect(),
         })
     }
@@ -469,8 +477,9 @@ async fn log_out(State(console): State<Console>, headers: HeaderMap, uri: Uri) -
 
 async fn me(State(console): State<Console>, headers: HeaderMap, uri: Uri) -> Response {
     match console.authorise(&headers, &uri, false) {
-        Ok(login) => axum::Json(json!({ "operator": login.operator, "csrf": login.csrf }))
-            .into_response(),
+        Ok(login) => {
+            axum::Json(json!({ "operator": login.operator, "csrf": login.csrf })).into_response()
+        }
         Err(response) => response,
     }
 }
@@ -611,7 +620,10 @@ fn axis(name: &str) -> Result<Axis, SessionError> {
         "x" => Ok(Axis::X),
         "y" => Ok(Axis::Y),
         "z" => Ok(Axis::Z),
-        other => Err(SessionError::field("axis", format!("{other:?}: not x, y or z"))),
+        other => Err(SessionError::field(
+            "axis",
+            format!("{other:?}: not x, y or z"),
+        )),
     }
 }
 
@@ -656,10 +668,9 @@ async fn action(
             console.inner.changed.send_modify(|n| *n += 1);
             axum::Json(value).into_response()
         }
-        Err(ActionError::Unknown) => error(
-            StatusCode::NOT_FOUND,
-            format!("no console action {name:?}"),
-        ),
+        Err(ActionError::Unknown) => {
+            error(StatusCode::NOT_FOUND, format!("no console action {name:?}"))
+        }
         Err(ActionError::Session(e)) => session_refused(e),
     }
 }
@@ -733,7 +744,9 @@ async fn run_action(hub: &SessionHub, name: &str, r: ActionRequest) -> Result<Va
             to_json(&hub.nudge(session, nudge)?)
         }
         "verify_landmark" => to_json(&hub.verify_landmark(&capture(&r)?).await?),
-        "save_session" => json!({ "saved": hub.save(session)?.file.map(|f| f.display().to_string()) }),
+        "save_session" => {
+            json!({ "saved": hub.save(session)?.file.map(|f| f.display().to_string()) })
+        }
         "load_session" => {
             hub.load(session)?;
             json!({})
@@ -790,7 +803,10 @@ async fn run_action(hub: &SessionHub, name: &str, r: ActionRequest) -> Result<Va
 }
 
 /// Accepted connections, as axum takes them.
-struct Connections(tokio::sync::mpsc::Receiver<std::io::Result<OperatorConnection>>, SocketAddr);
+struct Connections(
+    tokio::sync::mpsc::Receiver<std::io::Result<OperatorConnection>>,
+    SocketAddr,
+);
 
 impl axum::serve::Listener for Connections {
     type Io = OperatorConnection;
@@ -800,10 +816,7 @@ impl axum::serve::Listener for Connections {
         loop {
             match self.0.recv().await {
                 Some(Ok(connection)) => {
-                    let peer = connection
-                        .connect_info()
-                        .remote_addr()
-                        .unwrap_or(self.1);
+                    let peer = connection.connect_info().remote_addr().unwrap_or(self.1);
                     return (connection, peer);
                 }
                 Some(Err(e)) => warn!("console: a connection failed: {e}"),
@@ -831,11 +844,8 @@ pub async fn serve(
     let address = listener.local_addr()?;
     let mut tls = tls.clone();
     tls.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
-    let connections = control_listener::accept(
-        listener,
-        Arc::new(tls),
-        console.inner.config.listener,
-    );
+    let connections =
+        control_listener::accept(listener, Arc::new(tls), console.inner.config.listener);
     // A console served again (after a stop) pushes again.
     let stop = CancellationToken::new();
     *console

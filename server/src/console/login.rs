@@ -207,9 +207,7 @@ impl Logins {
 pub fn cookie(login_id: Option<&str>) -> String {
     match login_id {
         Some(id) => format!("{COOKIE_NAME}={id}; Path=/; Secure; HttpOnly; SameSite=Strict"),
-        None => format!(
-            "{COOKIE_NAME}=; Path=/; Secure; HttpOnly; SameSite=Strict; Max-Age=0"
-        ),
+        None => format!("{COOKIE_NAME}=; Path=/; Secure; HttpOnly; SameSite=Strict; Max-Age=0"),
     }
 }
 
@@ -280,7 +278,9 @@ mod tests {
             LoginError::BadName { .. }
         ));
         assert!(matches!(
-            logins.log_in(&"x".repeat(MAX_NAME_CHARS + 1), true, 0).unwrap_err(),
+            logins
+                .log_in(&"x".repeat(MAX_NAME_CHARS + 1), true, 0)
+                .unwrap_err(),
             LoginError::BadName { .. }
         ));
     }
@@ -296,7 +296,9 @@ mod tests {
         );
         let (_, other) = logins.log_in("bob", true, 0).unwrap();
         assert_eq!(
-            logins.check(&facts(&id, Some(&other.csrf)), true, 1).unwrap_err(),
+            logins
+                .check(&facts(&id, Some(&other.csrf)), true, 1)
+                .unwrap_err(),
             Refusal::WrongCsrf
         );
         assert_eq!(
@@ -349,8 +351,12 @@ mod tests {
         };
         let logins = Logins::new(policy);
         let (id, _) = logins.log_in("alice", true, 0).unwrap();
-        logins.check(&facts(&id, None), false, 9 * SECOND_NS).unwrap();
-        logins.check(&facts(&id, None), false, 18 * SECOND_NS).unwrap();
+        logins
+            .check(&facts(&id, None), false, 9 * SECOND_NS)
+            .unwrap();
+        logins
+            .check(&facts(&id, None), false, 18 * SECOND_NS)
+            .unwrap();
         assert_eq!(
             logins
                 .check(&facts(&id, None), false, 28 * SECOND_NS)

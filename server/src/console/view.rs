@@ -264,9 +264,8 @@ fn headset_view(h: &HeadsetStatus, inputs: &Inputs<'_>) -> HeadsetView {
         frames_dropped: h.stats.frames_dropped,
         frames_refused: h.stats.frames_refused,
         round_trip_ms: h.round_trip.map(|r| r.as_secs_f64() * 1e3),
-        capture_to_server_ms: latest.map(|l| {
-            (l.update.server_receive_ns - l.update.capture_time_ns) as f64 / 1e6
-        }),
+        capture_to_server_ms: latest
+            .map(|l| (l.update.server_receive_ns - l.update.capture_time_ns) as f64 / 1e6),
         intrinsics: record
             .map(|r| {
                 r.cameras
