@@ -82,6 +82,8 @@ fn server(state: &Path) -> (Running, String) {
         .args([
             "--quic-listen",
             "127.0.0.1:0",
+            "--console-listen",
+            "127.0.0.1:0",
             "--control-listen",
             "127.0.0.1:0",
         ])

@@ -372,6 +372,8 @@ fn serve_with_record_records_from_start_and_finishes_the_file_when_stopped() {
         .arg("--record")
         .arg(&recordings)
         .args([
+            "--console-listen",
+            "127.0.0.1:0",
             "--control-listen",
             "127.0.0.1:0",
             "--quic-listen",
