@@ -20,7 +20,7 @@
 //!
 //! Nothing here mutates a calibration in force: results are returned, refusals are errors.
 
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::{Rotation3, Vector3};
 use opencv::core::{Mat, Point2f, Point3f, Ptr, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
@@ -148,11 +148,57 @@ pub enum CameraCalibrationError {
     Intrinsics(#[from] IntrinsicsError),
 }
 
-fn cv(what: &'static str) -> impl Fn(opencv::Error) -> CameraCalibrationError {
+pub(crate) fn cv(what: &'static str) -> impl Fn(opencv::Error) -> CameraCalibrationError {
     move |e| CameraCalibrationError::OpenCv {
         what,
         message: e.to_string(),
     }
+}
+
+/// The camera an OpenCV calibration returned.
+pub(crate) struct CalibratedCamera {
+    pub focal_px: [f64; 2],
+    pub principal_point_px: [f64; 2],
+    /// In OpenCV's order.
+    pub coefficients: Vec<f64>,
+}
+
+/// Reads focal lengths and principal point from the camera matrix `k` (px), and the first
+/// `max_coefficients` distortion coefficients of `d`, padded with zeros to that many.
+pub(crate) fn read_camera(
+    k: &Mat,
+    d: &Mat,
+    max_coefficients: usize,
+) -> Result<CalibratedCamera, CameraCalibrationError> {
+    let at = |r: i32, c: i32| -> Result<f64, CameraCalibrationError> {
+        k.at_2d::<f64>(r, c)
+            .copied()
+            .map_err(cv("reading the camera matrix"))
+    };
+    let focal_px = [at(0, 0)?, at(1, 1)?];
+    let principal_point_px = [at(0, 2)?, at(1, 2)?];
+    let mut coefficients = Vec::new();
+    for i in 0..(d.total()).min(max_coefficients) {
+        coefficients.push(*d.at::<f64>(i as i32).map_err(cv("reading distortion"))?);
+    }
+    coefficients.resize(max_coefficients, 0.0);
+    Ok(CalibratedCamera {
+        focal_px,
+        principal_point_px,
+        coefficients,
+    })
+}
+
+/// The per-view reprojection errors an OpenCV calibration returned (px).
+pub(crate) fn read_per_view(per_view: &Mat) -> Result<Vec<f64>, CameraCalibrationError> {
+    (0..per_view.total() as i32)
+        .map(|i| {
+            per_view
+                .at::<f64>(i)
+                .copied()
+                .map_err(cv("reading per-view errors"))
+        })
+        .collect()
 }
 
 /// Board corners found in one frame.
@@ -747,44 +793,17 @@ impl ViewCollector {
             criteria,
         )
         .map_err(cv("calibrating"))?;
-        let at = |m: &Mat, r: i32, c: i32| -> Result<f64, CameraCalibrationError> {
-            m.at_2d::<f64>(r, c)
-                .copied()
-                .map_err(cv("reading a result"))
-        };
-        let km = Matrix3::new(
-            at(&k, 0, 0)?,
-            0.0,
-            at(&k, 0, 2)?,
-            0.0,
-            at(&k, 1, 1)?,
-            at(&k, 1, 2)?,
-            0.0,
-            0.0,
-            1.0,
-        );
-        let mut coefficients = Vec::new();
-        for i in 0..(d.total() as i32).min(5) {
-            coefficients.push(*d.at::<f64>(i).map_err(cv("reading distortion"))?);
-        }
-        coefficients.resize(5, 0.0);
+        let camera = read_camera(&k, &d, 5)?;
         let distortion =
-            Distortion::RadialTangential(RadialTangential::from_opencv(&coefficients)?);
+            Distortion::RadialTangential(RadialTangential::from_opencv(&camera.coefficients)?);
         let intrinsics = Intrinsics::new(
             self.reported.width_px(),
             self.reported.height_px(),
-            [km[(0, 0)], km[(1, 1)]],
-            [km[(0, 2)], km[(1, 2)]],
+            camera.focal_px,
+            camera.principal_point_px,
             distortion,
         )?;
-        let mut errors = Vec::new();
-        for i in 0..per_view.total() as i32 {
-            errors.push(
-                *per_view
-                    .at::<f64>(i)
-                    .map_err(cv("reading per-view errors"))?,
-            );
-        }
+        let errors = read_per_view(&per_view)?;
         let mut std = [0.0; 4];
         for (i, s) in std.iter_mut().enumerate() {
             *s = std_in.at::<f64>(i as i32).copied().unwrap_or(f64::NAN);

@@ -29,13 +29,15 @@
 
 use std::str::FromStr;
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
 
-use crate::camera_calibration::{CameraCalibrationError, CharucoBoardConfig, CharucoDetector};
+use crate::camera_calibration::{
+    CameraCalibrationError, CharucoBoardConfig, CharucoDetector, cv, read_camera, read_per_view,
+};
 use crate::image::{GrayImage, GrayImageView};
 
 /// A printed chessboard, counted by its inner corners (OpenCV's pattern size).
@@ -180,13 +182,6 @@ pub struct TargetView {
 pub struct TargetDetector {
     target: CalibrationTarget,
     charuco: Option<CharucoDetector>,
-}
-
-fn cv(what: &'static str) -> impl Fn(opencv::Error) -> CameraCalibrationError {
-    move |e| CameraCalibrationError::OpenCv {
-        what,
-        message: e.to_string(),
-    }
 }
 
 impl TargetDetector {
@@ -738,52 +733,23 @@ fn run_opencv(
         criteria,
     )
     .map_err(cv("calibrating"))?;
-    let at = |m: &Mat, r: i32, c: i32| -> Result<f64, CameraCalibrationError> {
-        m.at_2d::<f64>(r, c)
-            .copied()
-            .map_err(cv("reading the camera matrix"))
+    let coefficients = match options.model {
+        LensModel::Rational => 8,
+        _ => 5,
     };
-    let km = Matrix3::new(
-        at(&k, 0, 0)?,
-        0.0,
-        at(&k, 0, 2)?,
-        0.0,
-        at(&k, 1, 1)?,
-        at(&k, 1, 2)?,
-        0.0,
-        0.0,
-        1.0,
-    );
-    let mut values = Vec::new();
-    for i in 0..(d.total() as i32).min(8) {
-        values.push(*d.at::<f64>(i).map_err(cv("reading distortion"))?);
-    }
+    let camera = read_camera(&k, &d, coefficients)?;
     let distortion = match options.model {
         LensModel::Pinhole => Distortion::None,
-        LensModel::Rational => {
-            values.resize(8, 0.0);
-            Distortion::RadialTangential(RadialTangential::from_opencv(&values)?)
-        }
-        _ => {
-            values.resize(5, 0.0);
-            Distortion::RadialTangential(RadialTangential::from_opencv(&values)?)
-        }
+        _ => Distortion::RadialTangential(RadialTangential::from_opencv(&camera.coefficients)?),
     };
     let intrinsics = Intrinsics::new(
         width,
         height,
-        [km[(0, 0)], km[(1, 1)]],
-        [km[(0, 2)], km[(1, 2)]],
+        camera.focal_px,
+        camera.principal_point_px,
         distortion,
     )?;
-    let mut per_view_rms = Vec::new();
-    for i in 0..per_view.total() as i32 {
-        per_view_rms.push(
-            *per_view
-                .at::<f64>(i)
-                .map_err(cv("reading per-view errors"))?,
-        );
-    }
+    let per_view_rms = read_per_view(&per_view)?;
     let mut poses = Vec::new();
     for (r, t) in rvecs.iter().zip(tvecs.iter()) {
         let v = |m: &Mat, i: i32| m.at::<f64>(i).copied().map_err(cv("reading a pose"));
