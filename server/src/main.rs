@@ -482,6 +482,8 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             .with_sessions(hub)
             .with_proposals(proposals)
             .with_recorder(recorder.clone());
+        // Installed before the server says it is ready (see `stop_requested`).
+        let stop_signal = stop_requested();
         println!("certificate sha256: {fingerprint}");
         println!("pairing: {}", pairing_string(quic_address, fingerprint));
         info!(
@@ -494,7 +496,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         );
         let signal = stop.clone();
         tokio::spawn(async move {
-            stop_requested().await;
+            stop_signal.await;
             info!("shutting down: draining headsets and control calls");
             signal.cancel();
         });
@@ -659,27 +661,44 @@ async fn start_igtl_images(
     )))
 }
 
-/// Ctrl-C, or SIGTERM (how systemd stops the service). If no handler can be
+/// Ctrl-C, or SIGTERM (how systemd stops the service). The handlers are installed when this
+/// is called, not when the future is first polled, so a signal that comes the moment the
+/// server says it is ready stops it cleanly instead of killing it. If no handler can be
 /// installed, never: the server then runs until killed.
-async fn stop_requested() {
+fn stop_requested() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut stream) => {
-                stream.recv().await;
+    let mut terminate =
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    #[cfg(unix)]
+    let mut interrupt =
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).ok();
+    async move {
+        #[cfg(unix)]
+        {
+            let terminate = async {
+                match terminate.as_mut() {
+                    Some(stream) => {
+                        stream.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            };
+            let interrupt = async {
+                match interrupt.as_mut() {
+                    Some(stream) => {
+                        stream.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            };
+            tokio::select! {
+                () = interrupt => {}
+                () = terminate => {}
             }
-            Err(_) => std::future::pending::<()>().await,
         }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    let interrupt = async {
+        #[cfg(not(unix))]
         if tokio::signal::ctrl_c().await.is_err() {
             std::future::pending::<()>().await;
         }
-    };
-    tokio::select! {
-        () = interrupt => {}
-        () = terminate => {}
     }
 }
