@@ -433,7 +433,8 @@ mod tests {
         let mut record = full_record();
         store.save(&record).unwrap();
         let path = store.path("hl2/a b").unwrap();
-        let text = fs::read_to_string(&path).unwrap();
+        // A file without the checksum envelope is read as written (and then checked).
+        let text = serde_json::to_string_pretty(&record).unwrap();
         fs::write(&path, text.replace("\"fx_px\": 50.0", "\"fx_px\": -50.0")).unwrap();
         let error = store.load("hl2/a b").unwrap_err().to_string();
         assert!(error.contains("cameras.3.intrinsics"), "{error}");

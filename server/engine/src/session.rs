@@ -548,6 +548,139 @@ impl NavigationSession {
         })
     }
 
+    /// The gates a calibration of its method passed when it was accepted, on the figures the
+    /// record keeps: samples, residual, rotation range or spin, spread.
+    fn recheck_calibration(&self, c: &CalibrationRecord) -> Result<(), String> {
+        let figures = [
+            c.rms_residual_mm,
+            c.angular_spread_deg,
+            c.rotation_range_deg,
+        ];
+        if !figures.iter().all(|v| v.is_finite() && *v >= 0.0) {
+            return Err(
+                "its residual, spread or rotation range is not a finite, non-negative number"
+                    .into(),
+            );
+        }
+        let samples = c.samples_used as usize;
+        let (min_samples, checks): (usize, Vec<(bool, String)>) = match c.method {
+            Method::Pivot => {
+                let g = &self.config.pivot;
+                (
+                    g.min_samples,
+                    vec![
+                        (
+                            c.rms_residual_mm <= g.max_rms_residual_mm,
+                            format!(
+                                "RMS residual {:.3} mm > {} mm",
+                                c.rms_residual_mm, g.max_rms_residual_mm
+                            ),
+                        ),
+                        (
+                            c.rotation_range_deg >= g.min_rotation_range_deg,
+                            format!(
+                                "rotation range {:.1}° < {}°",
+                                c.rotation_range_deg, g.min_rotation_range_deg
+                            ),
+                        ),
+                    ],
+                )
+            }
+            Method::Spin => {
+                let g = &self.config.spin;
+                (
+                    g.min_samples,
+                    vec![
+                        (
+                            c.rotation_range_deg >= g.min_spin_range_deg,
+                            format!(
+                                "spin range {:.1}° < {}°",
+                                c.rotation_range_deg, g.min_spin_range_deg
+                            ),
+                        ),
+                        (
+                            c.angular_spread_deg <= g.max_off_axis_rms_deg,
+                            format!(
+                                "off-axis RMS {:.2}° > {}°",
+                                c.angular_spread_deg, g.max_off_axis_rms_deg
+                            ),
+                        ),
+                    ],
+                )
+            }
+            Method::Calibrator | Method::MarkerToMarker => {
+                let g = &self.config.stillness;
+                (
+                    g.min_samples,
+                    vec![
+                        (
+                            c.rms_residual_mm <= g.max_translation_rms_mm,
+                            format!(
+                                "spread {:.3} mm > {} mm",
+                                c.rms_residual_mm, g.max_translation_rms_mm
+                            ),
+                        ),
+                        (
+                            c.angular_spread_deg <= g.max_angular_rms_deg,
+                            format!(
+                                "angular spread {:.2}° > {}°",
+                                c.angular_spread_deg, g.max_angular_rms_deg
+                            ),
+                        ),
+                    ],
+                )
+            }
+        };
+        let mut failed: Vec<String> = checks
+            .into_iter()
+            .filter(|(ok, _)| !ok)
+            .map(|(_, why)| why)
+            .collect();
+        if samples < min_samples {
+            failed.insert(0, format!("{samples} samples < {min_samples}"));
+        }
+        if failed.is_empty() {
+            Ok(())
+        } else {
+            Err(format!(
+                "the {} calibration {} fails the gates it must pass to be accepted: {}",
+                c.method.name(),
+                c.calibration_id,
+                failed.join("; ")
+            ))
+        }
+    }
+
+    /// The capture gates on the figures a landmark record keeps: enough samples kept (the
+    /// window's minimum, or the fraction of it an outlier-trimmed capture may keep) and a
+    /// spread within the limit.
+    fn recheck_landmark(&self, l: &LandmarkRecord) -> Result<(), String> {
+        let g = &self.config.capture;
+        let min_kept = ((g.min_samples as f64) * g.min_kept_fraction.clamp(0.0, 1.0)).ceil() as u32;
+        let min_samples = if l.selection.is_some() {
+            min_kept
+        } else {
+            g.min_samples as u32
+        };
+        if !(l.spread_mm.is_finite() && l.spread_mm >= 0.0) {
+            return Err("its spread is not a finite, non-negative number".into());
+        }
+        if l.samples < min_samples.max(1) {
+            return Err(format!(
+                "{} samples < {}, the capture gate",
+                l.samples,
+                min_samples.max(1)
+            ));
+        }
+        if l.spread_mm > g.max_spread_rms_mm {
+            return Err(format!(
+                "spread {:.3} mm > {} mm, the capture gate",
+                l.spread_mm, g.max_spread_rms_mm
+            ));
+        }
+        Ok(())
+    }
+
     pub fn session_id(&self) -> &str {
         &self.session_id
     }
@@ -614,6 +747,28 @@ impl NavigationSession {
                     "calibrations.{tool_id}: tip or shaft is not a finite vector"
                 )));
             }
+        }
+        // What was accepted must still pass the gates it passed when accepted (a file edited by
+        // hand, or a server whose gates were tightened since, must not put it in force).
+        for (tool_id, calibration) in &record.calibrations {
+            self.recheck_calibration(calibration)
+                .map_err(|reason| invalid(format!("calibrations.{tool_id}: {reason}")))?;
+        }
+        for (i, landmark) in record.landmarks.iter().enumerate() {
+            self.recheck_landmark(landmark).map_err(|reason| {
+                invalid(format!(
+                    "landmarks[{i}] ({}): {reason}",
+                    landmark.landmark_id
+                ))
+            })?;
+        }
+        for (i, verification) in record.verifications.iter().enumerate() {
+            recheck_verification(verification)
+                .map_err(|reason| invalid(format!("verifications[{i}]: {reason}")))?;
+        }
+        if let Some(active) = &record.registration {
+            recheck_registration(&active.registration)
+                .map_err(|reason| invalid(format!("registration: {reason}")))?;
         }
         for (i, landmark) in record.landmarks.iter().enumerate() {
             if self.application.landmark(&landmark.landmark_id).is_none() {
@@ -2132,6 +2287,58 @@ pub fn describe(kind: &StepKind) -> String {
         } => format!("verification of {tool_id} at landmark {landmark_id}"),
         StepKind::Trace { tool_id } => format!("skin trace with {tool_id}"),
     }
+}
+
+/// A verification's verdict must be what its error and tolerance say.
+fn recheck_verification(v: &VerificationRecord) -> Result<(), String> {
+    if !(v.error_mm.is_finite() && v.error_mm >= 0.0 && v.tolerance_mm.is_finite()) {
+        return Err(format!(
+            "{}: error or tolerance is not a finite number",
+            v.landmark_id
+        ));
+    }
+    if v.within_tolerance != (v.error_mm <= v.tolerance_mm) {
+        return Err(format!(
+            "{}: marked {} but its error {:.3} mm against its tolerance {} mm says otherwise",
+            v.landmark_id,
+            if v.within_tolerance {
+                "within tolerance"
+            } else {
+                "out of tolerance"
+            },
+            v.error_mm,
+            v.tolerance_mm
+        ));
+    }
+    Ok(())
+}
+
+/// The registration in force must be one that was accepted, with finite error figures, from
+/// at least three paired points unless it was matched to a surface or proposed by a peer.
+fn recheck_registration(r: &RegistrationRecord) -> Result<(), String> {
+    if !r.accepted {
+        return Err(format!(
+            "{} is in force but not marked accepted",
+            r.registration_id
+        ));
+    }
+    let figures = std::iter::once(r.fre_mm)
+        .chain(std::iter::once(r.estimated_fle_mm))
+        .chain(r.points.iter().map(|p| p.residual_mm));
+    if !figures.into_iter().all(|v| v.is_finite() && v >= 0.0) {
+        return Err(format!(
+            "{}: its FRE or a residual is not a finite, non-negative number",
+            r.registration_id
+        ));
+    }
+    if r.surface.is_none() && r.proposed_by.is_none() && r.points.len() < 3 {
+        return Err(format!(
+            "{}: a paired-point registration needs at least 3 points, it has {}",
+            r.registration_id,
+            r.points.len()
+        ));
+    }
+    Ok(())
 }
 
 /// The first id number not used by a saved record's steps.

@@ -1005,6 +1005,81 @@ fn a_record_naming_an_unknown_tool_is_refused_and_changes_nothing() {
 }
 
 #[test]
+fn a_record_that_no_longer_passes_its_accept_gates_is_refused_naming_the_gate() {
+    let mut s = session();
+    s.start_case(case("case-1")).unwrap();
+    let patient = patient();
+    run_pivot(&mut s, "hmd-a", Vector3::new(0.0, -150.0, -5.0), 0);
+    let pending = registered(&mut s, &patient);
+    s.accept_registration(&pending.registration_id, ACCEPTED_MS)
+        .unwrap();
+    let good = s.record().clone();
+    session().restore(good.clone(), &digest()).unwrap();
+
+    let refused = |record: SessionRecord| {
+        let mut fresh = session();
+        let before = fresh.navigation();
+        let error = fresh.restore(record, &digest()).unwrap_err();
+        assert_eq!(fresh.navigation(), before, "nothing changes on a refusal");
+        match error {
+            SessionError::BadSessionFile { reason } => reason,
+            other => panic!("{other:?}"),
+        }
+    };
+    let limit = SessionConfig::default().pivot.max_rms_residual_mm;
+    let mut slid = good.clone();
+    slid.calibrations
+        .get_mut("pointer_80")
+        .unwrap()
+        .rms_residual_mm = limit * 1.5;
+    let reason = refused(slid);
+    assert!(
+        reason.contains("calibrations.pointer_80") && reason.contains("RMS residual"),
+        "{reason}"
+    );
+    let mut few = good.clone();
+    few.calibrations.get_mut("pointer_80").unwrap().samples_used = 3;
+    assert!(refused(few).contains("3 samples <"));
+
+    let mut shaky = good.clone();
+    shaky.landmarks[0].spread_mm = 5.0;
+    let reason = refused(shaky);
+    assert!(
+        reason.contains("landmarks[0]") && reason.contains("spread 5.000 mm"),
+        "{reason}"
+    );
+
+    let mut unaccepted = good.clone();
+    unaccepted
+        .registration
+        .as_mut()
+        .unwrap()
+        .registration
+        .accepted = false;
+    assert!(refused(unaccepted).contains("not marked accepted"));
+    let mut two = good.clone();
+    two.registration
+        .as_mut()
+        .unwrap()
+        .registration
+        .points
+        .truncate(2);
+    assert!(refused(two).contains("at least 3 points"));
+
+    let mut verified = good;
+    verified.verifications.push(VerificationRecord {
+        landmark_id: "nasion".into(),
+        tool_id: "pointer_80".into(),
+        error_mm: 6.0,
+        tolerance_mm: 2.0,
+        within_tolerance: true,
+        device_id: "hmd-a".into(),
+        completed_unix_ms: 1,
+    });
+    assert!(refused(verified).contains("says otherwise"));
+}
+
+#[test]
 fn accepted_print_scale_corrections_are_kept_per_marker_and_reach_the_pipelines() {
     let mut s = session();
     let before = s.navigation().version;
