@@ -190,7 +190,10 @@ mod tests {
         let records = JsonDir::new(dir.path().to_owned());
         let path = records.file("calibration");
         records
-            .write(&path, &serde_json::json!({ "tip_offset_mm": [1.25, -80.5, 3.0] }))
+            .write(
+                &path,
+                &serde_json::json!({ "tip_offset_mm": [1.25, -80.5, 3.0] }),
+            )
             .unwrap();
         let text = fs::read_to_string(&path).unwrap();
         assert!(text.contains("\"sha256\""), "{text}");
@@ -207,7 +210,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let records = JsonDir::new(dir.path().to_owned());
         let path = records.file("r");
-        records.write(&path, &serde_json::json!({ "a": [1, 2.5], "b": null })).unwrap();
+        records
+            .write(&path, &serde_json::json!({ "a": [1, 2.5], "b": null }))
+            .unwrap();
         let compact: Value = serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
         fs::write(&path, serde_json::to_string(&compact).unwrap()).unwrap();
         let text = records.read(&path).unwrap().unwrap();
@@ -217,7 +222,11 @@ mod tests {
         );
         fs::write(&path, r#"{"a": 3}"#).unwrap();
         assert_eq!(records.read(&path).unwrap().unwrap(), r#"{"a": 3}"#);
-        for bad in [r#"{"sha256": "00", "a": 1}"#, r#"{"sha256": 5, "record": {}}"#, r#"{"record": {}}"#] {
+        for bad in [
+            r#"{"sha256": "00", "a": 1}"#,
+            r#"{"sha256": 5, "record": {}}"#,
+            r#"{"record": {}}"#,
+        ] {
             fs::write(&path, bad).unwrap();
             let error = records.read(&path).unwrap_err().to_string();
             assert!(error.contains("not a record envelope"), "{bad}: {error}");

@@ -6,6 +6,13 @@
 //!   leaves the old file or the new one; two writers never share a temporary.
 //! - [`read_secret`]: a key or token is refused when it is a symbolic link or readable by the
 //!   group or others, so a secret that leaked through its mode is not used as if it had not.
+//! - Crash points: with `SURGNAV_CRASH_AT=<point>:<file name>` in its environment the process
+//!   aborts (no destructor, no flush: what `kill -9` leaves) at that point of the next write of
+//!   that file, where `<point>` is `temporary-half` (half the bytes in the temporary),
+//!   `temporary-synced` (the temporary whole and synced, not renamed) or `renamed` (renamed,
+//!   the folder not synced). The crash tests use it to show every state a crash can leave reads
+//!   back as the old file or the new one; nothing else sets it. `enospc:<file name>` does not
+//!   crash: every write of that file fails as on a full disk (after half the bytes).
 //! - [`StateLock`]: an exclusive lock on `<dir>/server.lock` for as long as the server runs; a
 //!   second server on the same directory is refused, naming it, instead of both rewriting the
 //!   same session files.
@@ -59,16 +66,47 @@ pub fn write_atomic(path: &Path, bytes: &[u8], access: Access) -> io::Result<()>
         #[cfg(not(unix))]
         let _ = access;
         let mut file = options.open(&temporary)?;
+        if crash_point("enospc", path) {
+            let _ = file.write_all(&bytes[..bytes.len() / 2]);
+            return Err(io::Error::from_raw_os_error(28));
+        }
+        if crash_point("temporary-half", path) {
+            let _ = file.write_all(&bytes[..bytes.len() / 2]);
+            std::process::abort();
+        }
         file.write_all(bytes)?;
         file.sync_all()?;
+        crash_here("temporary-synced", path);
         fs::rename(&temporary, path)
     })();
     if written.is_err() {
         let _ = fs::remove_file(&temporary);
     }
     written?;
+    crash_here("renamed", path);
     // The rename is durable once the folder's entry is.
     fs::File::open(dir)?.sync_all()
+}
+
+/// Whether `SURGNAV_CRASH_AT` names `point` of a write of `path` (see the module doc).
+fn crash_point(point: &str, path: &Path) -> bool {
+    static CRASH_AT: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+    let Some(wanted) = CRASH_AT.get_or_init(|| std::env::var("SURGNAV_CRASH_AT").ok()) else {
+        return false;
+    };
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy())
+        .unwrap_or_default();
+    wanted
+        .split_once(':')
+        .is_some_and(|(at, file)| at == point && file == name)
+}
+
+fn crash_here(point: &str, path: &Path) {
+    if crash_point(point, path) {
+        std::process::abort();
+    }
 }
 
 /// Why a secret was not read.

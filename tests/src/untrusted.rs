@@ -1,7 +1,8 @@
 //! Every decoder of bytes that reach the server from outside, as a function of the bytes
 //! alone: what a headset sends (control messages, datagrams, camera frames and their images),
-//! what the server reads back from disk (session and device records), and what an operator
-//! gives it (application files, meshes, landmark files, MCAP recordings to replay).
+//! what the server reads back from disk (session and device records), what an OpenIGTLink
+//! peer sends, and what an operator gives it (application files, meshes, landmark files,
+//! pose files, MCAP recordings to replay).
 //!
 //! Each target must answer any input with a value or an error: never a panic, never a hang.
 //! `tests/tests/untrusted_input.rs` runs every target over valid seeds and thousands of
@@ -42,10 +43,14 @@ pub enum Target {
     /// An MCAP recording read whole, as replay and `surgnav recording` read one, with every
     /// recorded update decoded.
     Recording,
+    /// What an OpenIGTLink peer sends, as the server's stream decoder takes it.
+    OpenIgtLink,
+    /// A tracked pose file given to the offline calibrations, by extension.
+    Poses(&'static str),
 }
 
 impl Target {
-    pub const ALL: [Target; 14] = [
+    pub const ALL: [Target; 17] = [
         Target::HeadsetControl,
         Target::Datagram,
         Target::CameraFrame,
@@ -60,7 +65,28 @@ impl Target {
         Target::SessionRecord,
         Target::DeviceRecord,
         Target::Recording,
+        Target::OpenIgtLink,
+        Target::Poses("csv"),
+        Target::Poses("jsonl"),
     ];
+
+    /// The target's name, as its fuzz target (`fuzz/fuzz_targets/<name>.rs`) is called.
+    pub fn name(self) -> String {
+        match self {
+            Target::HeadsetControl => "headset_control".into(),
+            Target::Datagram => "datagram".into(),
+            Target::CameraFrame => "camera_frame".into(),
+            Target::FrameImage => "frame_image".into(),
+            Target::Application => "application".into(),
+            Target::Mesh(extension) => format!("mesh_{extension}"),
+            Target::Points(extension) => format!("points_{}", extension.replace('.', "_")),
+            Target::SessionRecord => "session_record".into(),
+            Target::DeviceRecord => "device_record".into(),
+            Target::Recording => "recording".into(),
+            Target::OpenIgtLink => "openigtlink".into(),
+            Target::Poses(extension) => format!("poses_{extension}"),
+        }
+    }
 
     /// Decodes `bytes` as this target does; `scratch` is a folder for the targets that read
     /// files. Returns whether the input was accepted (for the corpus test's counts).
@@ -76,6 +102,8 @@ impl Target {
             Target::SessionRecord => session_record(bytes, scratch),
             Target::DeviceRecord => device_record(bytes, scratch),
             Target::Recording => recording(bytes),
+            Target::OpenIgtLink => open_igt_link(bytes),
+            Target::Poses(extension) => poses(bytes, scratch, extension),
         }
     }
 }
@@ -198,7 +226,11 @@ fn session_record(bytes: &[u8], scratch: &Path) -> bool {
         return false;
     };
     // What a restart does with it: every check of the restore.
-    let application = std::sync::Arc::new(minimal_application());
+    static APPLICATION: std::sync::OnceLock<std::sync::Arc<surgnav_config::Application>> =
+        std::sync::OnceLock::new();
+    let application = APPLICATION
+        .get_or_init(|| std::sync::Arc::new(minimal_application()))
+        .clone();
     let mut session = surgnav_engine::session::NavigationSession::new(
         "default",
         application,
@@ -222,6 +254,24 @@ fn recording(bytes: &[u8]) -> bool {
         }
     }
     accepted
+}
+
+fn open_igt_link(bytes: &[u8]) -> bool {
+    let mut decoder = surgnav_igtl::Decoder::new(surgnav_igtl::DEFAULT_MAX_BODY_BYTES);
+    decoder.push(bytes);
+    loop {
+        match decoder.next_message() {
+            Ok(Some(_)) => {}
+            Ok(None) => return decoder.finish().is_ok(),
+            Err(_) => return false,
+        }
+    }
+}
+
+fn poses(bytes: &[u8], scratch: &Path, extension: &str) -> bool {
+    let path = scratch.join(format!("poses.{extension}"));
+    write(&path, bytes);
+    surgnav_operator::pose_file::read_poses(&path, None).is_ok()
 }
 
 fn device_record(bytes: &[u8], scratch: &Path) -> bool {

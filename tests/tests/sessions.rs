@@ -426,6 +426,61 @@ async fn an_unreadable_session_file_is_set_aside_and_a_bad_load_changes_nothing(
     assert_eq!(hub.snapshot("").unwrap().record.calibrations.len(), 1);
 }
 
+#[tokio::test]
+async fn a_failed_save_is_an_alarm_until_the_server_retries_it_successfully() {
+    let dir = tempfile::tempdir().unwrap();
+    let hub = hub(Some(dir.path()));
+    // A file where the sessions folder should be: every write fails.
+    let sessions = dir.path().join("sessions");
+    std::fs::write(&sessions, "in the way").unwrap();
+    let error = hub.save("").unwrap_err().to_string();
+    assert!(error.contains("sessions"), "{error}");
+    let alarms = hub.snapshot("").unwrap().alarms;
+    assert!(
+        alarms.len() == 1 && alarms[0].contains("is NOT saved") && alarms[0].contains("retries"),
+        "{alarms:?}"
+    );
+    // The cause goes away; the next retry writes the file and the alarm clears.
+    std::fs::remove_file(&sessions).unwrap();
+    hub.tick();
+    assert_eq!(hub.snapshot("").unwrap().alarms.len(), 1, "not retried before its time");
+    tokio::time::sleep(std::time::Duration::from_millis(2100)).await;
+    hub.tick();
+    assert!(hub.snapshot("").unwrap().alarms.is_empty());
+    assert!(sessions.join("default.json").exists());
+}
+
+#[tokio::test]
+async fn a_session_file_changed_on_disk_is_not_restored_but_set_aside_with_an_alarm() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = SessionStore::new(dir.path());
+    let path = store.save(&calibrated_record()).unwrap();
+    // One digit of the tip offset changed after the server wrote the file: still a valid
+    // record, a different tip; the checksum tells.
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("-150.0"), "{text}");
+    std::fs::write(&path, text.replacen("-150.0", "-151.0", 1)).unwrap();
+    store.check_readable("default").unwrap();
+    let hub = hub(Some(dir.path()));
+    let snapshot = hub.snapshot("").unwrap();
+    assert!(snapshot.record.calibrations.is_empty() && !snapshot.held);
+    let alarms = snapshot.alarms;
+    assert_eq!(alarms.len(), 1, "{alarms:?}");
+    assert!(alarms[0].contains("checksum"), "{alarms:?}");
+    let aside: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().contains("unreadable"))
+        .collect();
+    assert_eq!(aside.len(), 1, "{aside:?}");
+    assert!(
+        std::fs::read_to_string(&aside[0])
+            .unwrap()
+            .contains("-151.0"),
+        "kept as found"
+    );
+}
+
 #[test]
 fn a_state_file_the_disk_will_not_give_back_refuses_the_start_and_is_left_in_place() {
     // A directory where the file should be: reading it is an I/O error (as a permission or

@@ -610,3 +610,108 @@ async fn peers_that_never_say_hello_cannot_lock_a_reconnecting_headset_out() {
     headset.close("done").await;
     server.stop().await;
 }
+
+/// A QUIC Initial as a real headset sends its first one, to `server`, each with its own
+/// connection id: taken by pointing a headset's endpoint at a socket that never answers.
+async fn initials(server: &TestServer, n: usize) -> Vec<Vec<u8>> {
+    let capture = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let to = capture.local_addr().unwrap();
+    let client = surgnav_hmd::client_endpoint("127.0.0.1:0".parse().unwrap()).unwrap();
+    let client_config = surgnav_hmd::client::pinned_client_config(server.fingerprint).unwrap();
+    let mut seen = std::collections::HashSet::new();
+    let mut initials = Vec::new();
+    let mut buffer = [0u8; 2048];
+    while initials.len() < n {
+        let connecting = client
+            .connect_with(client_config.clone(), to, "surgnav-server")
+            .unwrap();
+        // Long header, type Initial; the destination id (after version and its length byte)
+        // tells a retransmission from a new connection.
+        let (len, _) = tokio::time::timeout(WAIT, capture.recv_from(&mut buffer))
+            .await
+            .expect("the headset sent no Initial")
+            .unwrap();
+        let packet = &buffer[..len];
+        if packet[0] & 0xb0 == 0x80 && len > 6 {
+            let id_len = usize::from(packet[5]);
+            if seen.insert(packet[6..(6 + id_len).min(len)].to_vec()) {
+                initials.push(packet.to_vec());
+            }
+        }
+        drop(connecting);
+    }
+    client.close(0u32.into(), b"captured");
+    initials
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_through_them() {
+    let limits = surgnav_core::stream::admission::PreHelloLimits {
+        max_total: 16,
+        max_per_address: 4,
+        validate_above: 4,
+    };
+    let mut config = config();
+    config.pre_hello = limits;
+    let server = start(config, echo()).await;
+    // Forged sources: addresses that will never finish a handshake (here, sockets that only
+    // listen, so the test sees what the server sends them).
+    const ADDRESSES: u8 = 40;
+    const PER_ADDRESS: usize = 5;
+    let initials = initials(&server, usize::from(ADDRESSES) * PER_ADDRESS).await;
+    let mut spoofers = Vec::new();
+    for (i, batch) in initials.chunks(PER_ADDRESS).enumerate() {
+        let source = std::net::Ipv4Addr::new(127, 0, 1, 1 + i as u8);
+        let socket = tokio::net::UdpSocket::bind((source, 0)).await.unwrap();
+        for initial in batch {
+            socket.send_to(initial, server.address).await.unwrap();
+        }
+        spoofers.push(socket);
+    }
+    // What the server answered each forged Initial: a Retry (stateless) or the start of a
+    // handshake (a place held until it times out).
+    let (mut retries, mut handshakes) = (0usize, 0usize);
+    for socket in &spoofers {
+        let mut buffer = [0u8; 2048];
+        let mut answered = std::collections::HashSet::new();
+        while let Ok(Ok((len, _))) =
+            tokio::time::timeout(Duration::from_millis(300), socket.recv_from(&mut buffer)).await
+        {
+            let packet = &buffer[..len];
+            // Long-header packets of QUIC v1 only (not version negotiation).
+            if packet[0] & 0x80 == 0 || len < 7 || packet[1..5] == [0, 0, 0, 0] {
+                continue;
+            }
+            // Each answer is addressed to the forged connection's own id (its Initial's
+            // source id): counted once per connection and packet type, not per retransmission.
+            let kind = (packet[0] >> 4) & 0x3;
+            let id_len = usize::from(packet[5]);
+            let id = packet[6..(6 + id_len).min(len)].to_vec();
+            if answered.insert((kind, id)) {
+                match kind {
+                    3 => retries += 1,
+                    0 => handshakes += 1,
+                    _ => {}
+                }
+            }
+        }
+    }
+    assert!(
+        handshakes <= limits.validate_above,
+        "{handshakes} forged Initials were given a handshake, more than the {} taken before \
+         addresses must be proved",
+        limits.validate_above
+    );
+    assert!(
+        retries + handshakes >= initials.len() * 9 / 10,
+        "only {retries} Retries and {handshakes} handshakes for {} forged Initials",
+        initials.len()
+    );
+    // A real headset proves its address (one more round trip) and joins, under the flood.
+    let endpoint = endpoint();
+    let mut headset = connect(&endpoint, &server.headset("hl2-a")).await.unwrap();
+    headset.send_frame(&frame(&headset, 1));
+    assert_eq!(next_update(&mut headset).await.update.frame_sequence, 1);
+    headset.close("done").await;
+    server.stop().await;
+}

@@ -233,16 +233,41 @@ fn seeds(target: Target) -> Vec<Vec<u8>> {
         Target::Points(_) => vec![
             br#"{"markups":[{"type":"Fiducial","coordinateSystem":"LPS","coordinateUnits":"mm","controlPoints":[{"label":"nasion","position":[0.0,90.0,10.0]}]}]}"#.to_vec(),
         ],
-        Target::SessionRecord => vec![
-            serde_json::to_vec_pretty(&surgnav_core::session::SessionRecord::empty(
-                "default", "Minimal",
-            ))
-            .unwrap(),
-        ],
-        Target::DeviceRecord => vec![
-            serde_json::to_vec_pretty(&surgnav_core::session::DeviceRecord::empty("hl2-a")).unwrap(),
-        ],
+        // A file as the server writes it (in its checksum envelope), and one written before
+        // records carried a checksum.
+        Target::SessionRecord => {
+            let record = surgnav_core::session::SessionRecord::empty("default", "Minimal");
+            let dir = tempfile::tempdir().unwrap();
+            let store = surgnav_server::session::store::SessionStore::new(dir.path());
+            let written = std::fs::read(store.save(&record).unwrap()).unwrap();
+            vec![written, serde_json::to_vec_pretty(&record).unwrap()]
+        }
+        Target::DeviceRecord => {
+            let record = surgnav_core::session::DeviceRecord::empty("hl2-a");
+            let dir = tempfile::tempdir().unwrap();
+            let store = surgnav_server::devices::DeviceStore::new(dir.path());
+            let written = std::fs::read(store.save(&record).unwrap()).unwrap();
+            vec![written, serde_json::to_vec_pretty(&record).unwrap()]
+        }
         Target::Recording => vec![recording()],
+        // The reference library's golden messages, alone and as one stream.
+        Target::OpenIgtLink => {
+            let golden: Vec<Vec<u8>> = ["transform", "position", "status", "image"]
+                .iter()
+                .map(|name| example(&format!("../proto/igtl/tests/data/test_{name}_message.bin")))
+                .collect();
+            let mut seeds = golden.clone();
+            seeds.push(golden.concat());
+            seeds
+        }
+        Target::Poses("csv") => vec![
+            b"# tool poses\nr00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz,a,b,c,d\n1,0,0,10,0,1,0,-20.5,0,0,1,300,0,0,0,1\n0,-1,0,0,1,0,0,0,0,0,1,250,0,0,0,1\n".to_vec(),
+        ],
+        Target::Poses(_) => vec![
+            br#"{"body":"pointer","hmd_from_body":[1,0,0,10,0,1,0,0,0,0,1,300,0,0,0,1]}
+[[1,0,0,0],[0,1,0,0],[0,0,1,250],[0,0,0,1]]
+"#.to_vec(),
+        ],
     }
 }
 
@@ -271,8 +296,17 @@ fn recording() -> Vec<u8> {
 fn every_decoder_of_outside_bytes_answers_mutated_and_random_input_without_panicking() {
     let scratch = tempfile::tempdir().unwrap();
     let mut rng = Rng(0x5eed_2026_1217);
+    // `fuzz/run.sh` takes the seeds as the fuzzers' first corpus.
+    let export = std::env::var_os("SURGNAV_UNTRUSTED_SEEDS").map(std::path::PathBuf::from);
     for target in Target::ALL {
         let seeds = seeds(target);
+        if let Some(dir) = &export {
+            let dir = dir.join(target.name());
+            std::fs::create_dir_all(&dir).unwrap();
+            for (index, seed) in seeds.iter().enumerate() {
+                std::fs::write(dir.join(format!("seed-{index}")), seed).unwrap();
+            }
+        }
         // The seeds are what a well-behaved peer sends: each is accepted, so the mutants
         // start from inside the decoder.
         for (index, seed) in seeds.iter().enumerate() {

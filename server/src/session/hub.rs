@@ -40,6 +40,9 @@ const UPDATE_QUEUE: usize = 256;
 /// Notices kept for a headset that has not taken them yet (they are rare: a few per case).
 const NOTICE_QUEUE: usize = 32;
 
+/// How often a session file whose write failed is written again.
+const SAVE_RETRY: Duration = Duration::from_secs(2);
+
 /// One session: its state, its watchers, its file.
 pub struct SessionCell {
     state: Mutex<NavigationSession>,
@@ -51,6 +54,9 @@ pub struct SessionCell {
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
+    /// Why the last write of the session file failed, and when (clock ns): an alarm in every
+    /// snapshot, and retried by the ticker, until a write succeeds.
+    save_failure: Mutex<Option<(String, i64)>>,
     /// Who changed what ([`super::audit`]).
     audit: Mutex<AuditLog>,
     clock: UnixClock,
@@ -84,10 +90,9 @@ impl SessionCell {
         self.progress.send_modify(|n| *n += 1);
     }
 
-    /// Writes the session file when what the session keeps changed.
-    /// A failed write is logged; the state in memory stays in force.
     /// Writes the session file when the record changed. A failed write is an error for the
-    /// caller to report: the change is in force for this run but not kept.
+    /// caller to report: the change is in force for this run but not kept; the session is
+    /// marked unsaved (an alarm) and the ticker retries.
     fn persist(&self) -> Result<(), SessionError> {
         let Some(store) = &self.store else {
             return Ok(());
@@ -99,7 +104,9 @@ impl SessionCell {
         if saved.as_ref() == Some(&record) {
             return Ok(());
         }
-        match store.save(&record) {
+        let written = store.save(&record);
+        self.note_save(written.as_ref().map(|_| ()).map_err(ToString::to_string));
+        match written {
             Ok(_) => {
                 *saved = Some(record);
                 Ok(())
@@ -111,6 +118,44 @@ impl SessionCell {
                     reason: e.to_string(),
                 })
             }
+        }
+    }
+
+    fn note_save(&self, written: Result<(), String>) {
+        let mut failure = self
+            .save_failure
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        *failure = written.err().map(|reason| (reason, self.clock.now_ns()));
+    }
+
+    /// The unsaved-state alarm, while the last write failed.
+    fn save_alarm(&self, session_id: &str) -> Option<String> {
+        let failure = self
+            .save_failure
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        failure.as_ref().map(|(reason, _)| {
+            format!(
+                "session {session_id:?} is NOT saved: {reason}; what is in force is in memory only \
+                 (lost if the server stops) and the server retries every {} s",
+                SAVE_RETRY.as_secs()
+            )
+        })
+    }
+
+    /// Writes again when the last write failed and `SAVE_RETRY` has passed since.
+    fn retry_save(&self, now_ns: i64) {
+        let due = self
+            .save_failure
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .as_ref()
+            .is_some_and(|(_, at_ns)| {
+                now_ns.saturating_sub(*at_ns) >= SAVE_RETRY.as_nanos() as i64
+            });
+        if due && self.persist().is_ok() {
+            self.changed();
         }
     }
 
@@ -386,6 +431,7 @@ impl SessionHub {
                 notices: broadcast::channel(NOTICE_QUEUE).0,
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
+                save_failure: Mutex::new(None),
                 audit: Mutex::new(self.open_audit(session_id)),
                 clock: self.inner.clock,
             })
@@ -499,6 +545,7 @@ impl SessionHub {
             if cell.state().tick(now_ns) {
                 cell.changed();
             }
+            cell.retry_save(now_ns);
         }
         self.inner.devices.tick(now_ns);
     }
@@ -1000,9 +1047,11 @@ impl SessionHub {
 
     pub fn snapshot(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
+        let mut alarms = self.startup_alarms();
+        alarms.extend(cell.save_alarm(session_id));
         let state = cell.state();
         Ok(Snapshot {
-            alarms: self.startup_alarms(),
+            alarms,
             held: state.is_held(),
             stale_landmarks: state.stale_landmarks(),
             record: state.record().clone(),
@@ -1023,7 +1072,9 @@ impl SessionHub {
             // One writer per file, as `persist`: lock, then copy, then write.
             let mut saved = cell.saved.lock().unwrap_or_else(PoisonError::into_inner);
             let record = cell.state().record().clone();
-            store.save(&record).map_err(|e| SessionError::NotKept {
+            let written = store.save(&record);
+            cell.note_save(written.as_ref().map(|_| ()).map_err(ToString::to_string));
+            written.map_err(|e| SessionError::NotKept {
                 what: "session not saved",
                 reason: e.to_string(),
             })?;

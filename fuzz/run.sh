@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Runs every fuzz target for SECONDS (default 600) each, JOBS at a time (default 2), from the
+# test suite's valid seeds; one line per target in fuzz-results.txt. See README.md.
+set -euo pipefail
+cd "$(dirname "$0")"
+seconds=${1:-600}
+jobs=${JOBS:-2}
+seeds=$(mktemp -d)
+trap 'rm -rf "$seeds"' EXIT
+# The seeds, written by the suite's own test of the same targets (stable toolchain).
+(cd .. && SURGNAV_UNTRUSTED_SEEDS="$seeds" cargo nextest run -p surgnav-tests \
+    -p surgnav-render --features surgnav-render/openxr \
+    -E 'test(every_decoder_of_outside_bytes)' >/dev/null)
+cargo +nightly fuzz build -O
+: > fuzz-results.txt
+run_one() {
+    local target=$1
+    mkdir -p "corpus/$target" "artifacts/$target"
+    cp -n "$seeds/$target"/* "corpus/$target/" 2>/dev/null || true
+    local log="artifacts/$target/fuzz.log"
+    local status=ok
+    cargo +nightly fuzz run -O "$target" "corpus/$target" -- \
+        -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=65536 \
+        -print_final_stats=1 >"$log" 2>&1 || status="FAILED (see $log)"
+    local runs cov
+    runs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$log" | grep -o '[0-9]*$' || echo 0)
+    cov=$(grep -o 'cov: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*' || echo ?)
+    echo "$target: ${seconds} s, $runs runs, coverage $cov, $status" >> fuzz-results.txt
+}
+export -f run_one
+export seconds seeds
+cargo +nightly fuzz list | xargs -P "$jobs" -I{} bash -c 'run_one {}'
+sort -o fuzz-results.txt fuzz-results.txt
+cat fuzz-results.txt
