@@ -443,7 +443,11 @@ async fn a_failed_save_is_an_alarm_until_the_server_retries_it_successfully() {
     // The cause goes away; the next retry writes the file and the alarm clears.
     std::fs::remove_file(&sessions).unwrap();
     hub.tick();
-    assert_eq!(hub.snapshot("").unwrap().alarms.len(), 1, "not retried before its time");
+    assert_eq!(
+        hub.snapshot("").unwrap().alarms.len(),
+        1,
+        "not retried before its time"
+    );
     tokio::time::sleep(std::time::Duration::from_millis(2100)).await;
     hub.tick();
     assert!(hub.snapshot("").unwrap().alarms.is_empty());

@@ -668,9 +668,10 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
         }
         spoofers.push(socket);
     }
-    // What the server answered each forged Initial: a Retry (stateless) or the start of a
-    // handshake (a place held until it times out).
-    let (mut retries, mut handshakes) = (0usize, 0usize);
+    // What the server answered each forged Initial: a Retry (stateless), a refusal (a short
+    // Initial closing the connection, stateless too) or the start of a handshake (an Initial
+    // carrying the server's certificate, a place held until it times out).
+    let (mut retries, mut refusals, mut handshakes) = (0usize, 0usize, 0usize);
     for socket in &spoofers {
         let mut buffer = [0u8; 2048];
         let mut answered = std::collections::HashSet::new();
@@ -690,7 +691,8 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
             if answered.insert((kind, id)) {
                 match kind {
                     3 => retries += 1,
-                    0 => handshakes += 1,
+                    0 if len >= 600 => handshakes += 1,
+                    0 => refusals += 1,
                     _ => {}
                 }
             }
@@ -703,8 +705,9 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
         limits.validate_above
     );
     assert!(
-        retries + handshakes >= initials.len() * 9 / 10,
-        "only {retries} Retries and {handshakes} handshakes for {} forged Initials",
+        retries >= initials.len() * 8 / 10
+            && retries + refusals + handshakes >= initials.len() * 9 / 10,
+        "{retries} Retries, {refusals} refusals and {handshakes} handshakes for {} forged Initials",
         initials.len()
     );
     // A real headset proves its address (one more round trip) and joins, under the flood.
