@@ -297,6 +297,16 @@ impl DeviceRegistry {
         self.records().get(device_id).cloned()
     }
 
+    /// How many devices have a record.
+    pub fn len(&self) -> usize {
+        self.records().len()
+    }
+
+    /// Whether no device has a record.
+    pub fn is_empty(&self) -> bool {
+        self.records().is_empty()
+    }
+
     pub fn all(&self) -> Vec<DeviceRecord> {
         self.records().values().cloned().collect()
     }

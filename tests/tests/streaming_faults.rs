@@ -718,3 +718,53 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
     headset.close("done").await;
     server.stop().await;
 }
+
+/// The process's resident memory, KiB (Linux).
+fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn distinct_device_ids_past_the_bound_are_refused_and_known_ones_still_join() {
+    // `SURGNAV_DISTINCT_IDS=10000` for the measured run in BENCHMARKS.md.
+    let ids: usize = std::env::var("SURGNAV_DISTINCT_IDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(40);
+    const BOUND: usize = 3;
+    let mut config = config();
+    config.max_shared_token_devices = BOUND;
+    let server = start(config, echo()).await;
+    let endpoint = endpoint();
+    let before_kib = rss_kib();
+    let mut refused = 0;
+    for i in 0..ids {
+        match connect(&endpoint, &server.headset(&format!("hl2-{i}"))).await {
+            Ok(headset) => {
+                assert!(i < BOUND, "id {i} past the bound of {BOUND} joined");
+                headset.close("next").await;
+            }
+            Err(ConnectError::Refused { reason, message }) => {
+                assert!(i >= BOUND, "id {i} within the bound was refused: {message}");
+                assert_eq!(reason, v1::RefusalReason::ServerFull);
+                assert!(message.contains("pair this headset"), "{message}");
+                refused += 1;
+            }
+            Err(other) => panic!("id {i}: {other}"),
+        }
+    }
+    assert_eq!(refused, ids - BOUND);
+    let after_kib = rss_kib();
+    println!("{ids} distinct device ids: {refused} refused, RSS {before_kib} -> {after_kib} KiB");
+    // A device the server knows is not counted against the bound: it joins again.
+    let mut again = connect(&endpoint, &server.headset("hl2-0")).await.unwrap();
+    again.send_frame(&frame(&again, 1));
+    assert_eq!(next_update(&mut again).await.update.frame_sequence, 1);
+    again.close("done").await;
+    server.stop().await;
+}

@@ -100,6 +100,12 @@ pub struct StreamConfig {
     /// Per-device credentials (state directory): a paired device must present its own token.
     /// `None`: every headset joins with the shared device token.
     pub credentials: Option<std::sync::Arc<crate::credentials::DeviceCredentials>>,
+    /// Most device ids the server remembers for headsets on the shared token (each keeps a
+    /// record, a file and statistics for the server's lifetime): a new id past it is refused,
+    /// so that a peer holding the shared token cannot grow the server without bound by
+    /// inventing ids. Paired devices (their own token) are not counted against it: the
+    /// operator enrolled each.
+    pub max_shared_token_devices: usize,
 }
 
 impl StreamConfig {
@@ -119,6 +125,8 @@ impl StreamConfig {
             devices: None,
             clock: UnixClock::new(),
             credentials: None,
+            // A busy lab's fleet, several times over.
+            max_shared_token_devices: 256,
         }
     }
 }
@@ -692,6 +700,24 @@ fn check_hello(
                     "device id {:?} is connected already (from {}): give each headset its own --device-id, or pair it (surgnav-server pair --device-id ID) so that it may replace its own connection",
                     hello.device_id,
                     live.remote_address()
+                ),
+            ));
+        }
+    }
+    if presented == Presented::Shared {
+        let known_here = state.headsets.contains_key(&hello.device_id);
+        let registry = shared.config.devices.as_ref();
+        let known_before = registry.is_some_and(|d| d.get(&hello.device_id).is_some());
+        let known = state
+            .headsets
+            .len()
+            .max(registry.map_or(0, crate::devices::DeviceRegistry::len));
+        if !known_here && !known_before && known >= shared.config.max_shared_token_devices {
+            return Err((
+                v1::RefusalReason::ServerFull,
+                format!(
+                    "the server knows {known} devices already, the most it takes on the shared device token; pair this headset (surgnav-server pair --device-id {}) so it joins with its own token",
+                    hello.device_id
                 ),
             ));
         }
