@@ -39,12 +39,13 @@ check surgnav-sequence "$io_crates|prost|opencv|surgnav-sim|surgnav-vision" "a f
 check surgnav-igtl "$io_crates|prost|surgnav-proto" "the OpenIGTLink codec is IO-free: bytes in, messages out"
 check surgnav-recording "$io_crates|surgnav-proto|opencv|surgnav-vision" "a file format: no IO runtime, no vision; the wire protocol's messages come encoded from the caller"
 
-# Protobuf only in surgnav-proto and the adapters at a transport: the operator's gRPC
+# Protobuf only in surgnav-proto, the tests that act as peers over the wire, and the adapters
+# at a transport: the operator's gRPC
 # service and the session adapter it shares with the headset commands, the QUIC stream
 # server, the headset's stream client and frame encoder, and the operator's gRPC client;
 # and the server's recorder, which writes (and reads back for replay) the wire protocol's
 # TrackingUpdate and HeadPose as recorded messages, with the protocol's own schema.
-wire_adapters='^(proto/|tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|server/src/recording\.rs|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client(\.rs|/))'
+wire_adapters='^(proto/|tests/|server/tests/|server/src/control\.rs|server/src/session/wire\.rs|server/src/stream/|server/src/recording\.rs|client-hmd/src/(client|encode|runner)\.rs|server/operator/src/client(\.rs|/))'
 wire_users=$(git ls-files '*.rs' | grep -vE "$wire_adapters" | xargs grep -lE 'v1::|surgnav_proto::v1' || true)
 if [ -n "$wire_users" ]; then
   echo "invariant broken: protobuf used outside surgnav-proto and the named adapters: $(echo "$wire_users" | tr '\n' ' ')(convert at the adapter with surgnav-proto's TryFrom/From)" >&2
