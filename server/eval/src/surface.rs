@@ -65,6 +65,30 @@ pub struct SurfaceFigures {
     pub conditioning: f64,
     /// 1σ motion along the weakest direction (mm).
     pub weak_motion_mm: f64,
+    /// Where the traced points lie against the true skin (see [`TraceOffsets`]).
+    pub offsets: TraceOffsets,
+}
+
+/// The traced points against the truth, in the image frame through the true
+/// `reference_from_image`: how far the traced surface is displaced from the true one, and by
+/// what (the simulated tip itself, or the tracking of pointer and reference).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceOffsets {
+    /// Mean signed distance of the measured traced points to the true skin, outward positive
+    /// (mm).
+    pub measured_normal_mean_mm: f64,
+    /// Standard deviation of that signed distance (mm).
+    pub measured_normal_sd_mm: f64,
+    /// Mean signed distance of the simulated (true) tip to the true skin (mm): zero when the
+    /// simulation puts the tip on the skin.
+    pub true_tip_normal_mean_mm: f64,
+    /// Length of the mean error vector measured − true tip (mm): an error common to every
+    /// traced point.
+    pub common_error_mm: f64,
+    /// RMS of the error measured − true tip (mm).
+    pub rms_error_mm: f64,
+    /// Length of the mean error vector capture − true landmark of the 6 landmark captures (mm).
+    pub landmark_common_error_mm: f64,
 }
 
 /// The figures of `estimate` (image → reference) against `truth`.
@@ -165,6 +189,12 @@ pub fn run_surface_trial(
         .map(|(e, _)| figures(app, &truth, e))
         .map_err(String::clone);
 
+    let landmark_errors: Vec<Vector3<f64>> = model
+        .iter()
+        .zip(&patient)
+        .map(|(m, c)| c - truth * m)
+        .collect();
+    let landmark_common_error_mm = mean_vector(&landmark_errors).norm();
     let surface = match &paired {
         Err(e) => Err(format!("no start: {e}")),
         Ok((start, fle_mm)) => {
@@ -173,7 +203,12 @@ pub fn run_surface_trial(
                 reference_mm: &patient,
                 sigma_mm: surgnav_engine::session::landmark_sigma_mm(*fle_mm),
             };
-            trace_and_match(input, params, seed, &truth, start, landmarks, traced_points)
+            trace_and_match(input, params, seed, &truth, start, landmarks, traced_points).map(
+                |mut f| {
+                    f.offsets.landmark_common_error_mm = landmark_common_error_mm;
+                    f
+                },
+            )
         }
     };
     Ok(SurfaceTrial {
@@ -233,15 +268,22 @@ fn trace_and_match(
     .map_err(|e| e.to_string())?;
     let pointer = body_index(&trace_input.app, &input.pointer).map_err(|e| e.to_string())?;
     let reference = body_index(&trace_input.app, &input.reference).map_err(|e| e.to_string())?;
-    let traced: Vec<Point3<f64>> = observations
+    let tip = Point3::from(scene.true_tip);
+    // (measured, true) tip in the reference frame, for every frame where both bodies were seen.
+    let pairs: Vec<(Point3<f64>, Point3<f64>)> = observations
         .iter()
         .filter_map(|o| {
-            Some(o.relative(Tracking::Ours, reference, pointer)? * Point3::from(scene.true_tip))
+            let measured = o.relative(Tracking::Ours, reference, pointer)? * tip;
+            let true_reference = o.true_pose(&input.reference)?;
+            let true_pointer = o.true_pose(&input.pointer)?;
+            Some((measured, true_reference.inverse() * true_pointer * tip))
         })
         .collect();
+    let traced: Vec<Point3<f64>> = pairs.iter().map(|(m, _)| *m).collect();
     let skin = app.models.first().ok_or("no skin model")?;
     let mesh = SurfaceMesh::new(&skin.mesh.positions_mm, &skin.mesh.triangles)
         .map_err(|e| e.to_string())?;
+    let offsets = trace_offsets(&mesh, &skin.mesh.positions_mm, truth, &pairs);
     let fit = register_surface_with_landmarks(
         &mesh,
         &traced,
@@ -257,7 +299,65 @@ fn trace_and_match(
         rms_distance_mm: fit.rms_distance_mm,
         conditioning: fit.conditioning.conditioning,
         weak_motion_mm: fit.conditioning.weak_motion_mm,
+        offsets,
     })
+}
+
+/// Signed distance of `point_in_image_mm` to the mesh, outward (away from the mesh's
+/// centroid) positive.
+fn signed_distance_mm(
+    mesh: &SurfaceMesh,
+    centroid: &Point3<f64>,
+    point_in_image_mm: &Point3<f64>,
+) -> Option<f64> {
+    let c = mesh.closest_point(point_in_image_mm)?;
+    let outward = if (c.point_mm - centroid).dot(&c.normal) >= 0.0 {
+        c.normal
+    } else {
+        -c.normal
+    };
+    Some((point_in_image_mm - c.point_mm).dot(&outward))
+}
+
+/// [`TraceOffsets`] of `(measured, true)` tips in the reference frame; the landmark figure is
+/// filled by the caller.
+fn trace_offsets(
+    mesh: &SurfaceMesh,
+    skin_mm: &[Point3<f64>],
+    reference_from_image: &Isometry3<f64>,
+    pairs: &[(Point3<f64>, Point3<f64>)],
+) -> TraceOffsets {
+    let centroid = surgnav_core::geometry::centroid(skin_mm).unwrap_or_else(Point3::origin);
+    let image = |p: &Point3<f64>| reference_from_image.inverse_transform_point(p);
+    let measured: Vec<f64> = pairs
+        .iter()
+        .filter_map(|(m, _)| signed_distance_mm(mesh, &centroid, &image(m)))
+        .collect();
+    let true_tip: Vec<f64> = pairs
+        .iter()
+        .filter_map(|(_, t)| signed_distance_mm(mesh, &centroid, &image(t)))
+        .collect();
+    let errors: Vec<Vector3<f64>> = pairs.iter().map(|(m, t)| m - t).collect();
+    let (mean, sd) = mean_sd(&measured);
+    TraceOffsets {
+        measured_normal_mean_mm: mean,
+        measured_normal_sd_mm: sd,
+        true_tip_normal_mean_mm: mean_sd(&true_tip).0,
+        common_error_mm: mean_vector(&errors).norm(),
+        rms_error_mm: rms(&errors.iter().map(Vector3::norm).collect::<Vec<_>>()),
+        landmark_common_error_mm: f64::NAN,
+    }
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, var.sqrt())
+}
+
+fn mean_vector(v: &[Vector3<f64>]) -> Vector3<f64> {
+    v.iter().sum::<Vector3<f64>>() / v.len().max(1) as f64
 }
 
 /// The head example's input for the surface study (our tracker only).
@@ -350,6 +450,20 @@ pub fn surface_table(params: &EvalParams, traced_points: usize) -> Result<Table,
         Summary::of(&surface.iter().map(|s| s.weak_motion_mm).collect::<Vec<_>>()).cell(3),
         format!("{}/{}", trials.len() - surface.len(), trials.len()),
     ]);
+    if !surface.is_empty() {
+        let summary = |f: &dyn Fn(&TraceOffsets) -> f64| {
+            Summary::of(&surface.iter().map(|s| f(&s.offsets)).collect::<Vec<_>>()).cell(3)
+        };
+        table.note(format!(
+            "traced points against the true skin (mm, mean (sd) over repetitions): signed distance of the measured points {} (its sd within a trace {}), of the simulated tip {}; error measured − true tip: common to the trace {}, RMS {}; common error of the 6 landmark captures {}",
+            summary(&|o| o.measured_normal_mean_mm),
+            summary(&|o| o.measured_normal_sd_mm),
+            summary(&|o| o.true_tip_normal_mean_mm),
+            summary(&|o| o.common_error_mm),
+            summary(&|o| o.rms_error_mm),
+            summary(&|o| o.landmark_common_error_mm),
+        ));
+    }
     for (r, t) in trials.iter().enumerate() {
         if let Err(e) = &t.paired {
             table.note(format!("repetition {}: 6-point: {e}", r + 1));
