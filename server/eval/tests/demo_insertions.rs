@@ -1,3 +1,5 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
 //! The demo's guided insertions (`bash deploy/run.sh`: the ventricular catheter example, its
 //! default seed, both headsets) through the server's pipeline without sockets: the catheter's
 //! displayed tip against the displayed plan, as the demo's report measures it, on every
