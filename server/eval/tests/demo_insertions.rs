@@ -33,7 +33,7 @@ fn config() -> PathBuf {
 }
 
 fn args(scenario: ScenarioKind, seconds: f64, seed: u64) -> SimArgs {
-    let mut a = SimArgs::new(scenario, &config()).unwrap();
+    let mut a = SimArgs::new(scenario, config()).unwrap();
     a.frames = (seconds * FPS).round().max(1.0) as usize;
     a.fps = FPS;
     a.seed = seed;
