@@ -225,7 +225,7 @@ fn the_demos_kocher_standard_insertion_is_shown_within_target_on_both_headsets()
 /// Known limit, pinned (issue 21 part 5, not met): on Keen's posterior trajectory both
 /// headsets see the catheter's single 50 mm tag within a few degrees of face-on from 650 mm.
 /// Its tilt is then barely observable: the per-frame pose falls in either of the two mirror
-/// minima of the planar ambiguity and the rotation error (1–10°) lies beyond 3σ of the
+/// minima of the planar ambiguity and the rotation error (0.9–10.6°) lies beyond 3σ of the
 /// tracker's own covariance in many frames, which the 120 mm lever to the tip turns into the
 /// demo's 7.7 mm (hmd-1) and 5.2 mm (hmd-2). The target is 1.5 mm; this test holds the figure
 /// under a regression bound and the diagnosis (face-on, covariance exceeded) so that a fix shows
@@ -240,8 +240,8 @@ fn the_demos_keen_posterior_insertion_is_seen_face_on_and_its_tilt_is_underdeter
             "hmd-{}: {i:?}",
             h + 1
         );
-        // hmd-1's frames were examined frame by frame (view 2–6°, rotation errors of 1–10°
-        // against a reported σ of 1–3° on the tilt axes); hmd-2's figure is printed.
+        // hmd-1's frames were examined frame by frame (view 2.2–5.9°, rotation errors of
+        // 0.9–10.6° against a reported σ of 0.8–3.8° on the tilt axes); hmd-2's is printed.
         if h == 0 && i.entry_mm > TARGET_MM {
             // Still the known limit: it must still be the face-on tag whose rotation the
             // covariance understates, or something else broke.
