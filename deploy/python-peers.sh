@@ -3,10 +3,12 @@
 # drive (pyigtl for OpenIGTLink, mcap for recordings), from deploy/python-peers.txt.
 # Idempotent: a venv whose stamp matches the requirements is kept. Prints the venv's python.
 # Tests find it through SURGNAV_PEERS_PYTHON (deploy/test.sh exports it).
+# Benchmarks name another requirements file and venv: `SURGNAV_PEERS_REQUIREMENTS=deploy/bench-peers.txt
+# SURGNAV_PEERS_VENV=target/bench-peers bash deploy/python-peers.sh` (OpenCV 5.1, the tracking baseline).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv="${SURGNAV_PEERS_VENV:-target/python-peers}"
-requirements=deploy/python-peers.txt
+requirements="${SURGNAV_PEERS_REQUIREMENTS:-deploy/python-peers.txt}"
 stamp="$venv/requirements.sha256"
 mkdir -p "$(dirname "$venv")"
 # Tests run in parallel processes: one makes the venv, the others wait for it.

@@ -2,7 +2,8 @@
 //!
 //! - [`ReplaySource`]: a frame-sequence folder (`proto/sequence/FORMAT.md`:
 //!   `frames.jsonl` and 8-bit grey PNGs, read by `surgnav_sequence`), or
-//!   frames already in memory; loops if asked.
+//!   frames already in memory; loops if asked, and then decodes every frame
+//!   once, at open (up to [`REPLAY_DECODED_BUDGET_BYTES`]).
 //! - [`RecordingSource`]: one headset of an MCAP recording (`surgnav record`), streamed
 //!   from the file as if live; loops if asked.
 //! - [`SimSource`]: the synthetic headset camera, rendered in memory by
@@ -113,6 +114,10 @@ pub enum ReplayPixels {
     Recorded(Box<RecordedFrame>),
 }
 
+/// The most grey pixels a looping folder replay keeps decoded in memory, bytes (a 60-frame
+/// 1280x720 sequence takes 55 MiB); a longer one decodes each frame when its turn comes.
+pub const REPLAY_DECODED_BUDGET_BYTES: u64 = 512 << 20;
+
 /// Replays a fixed sequence of frames.
 #[derive(Debug)]
 pub struct ReplaySource {
@@ -182,13 +187,27 @@ impl ReplaySource {
             name,
             intrinsics,
         };
+        // A looping replay decodes every frame once, here, when the grey frames fit in
+        // REPLAY_DECODED_BUDGET_BYTES: decoding a 1280x720 PNG costs several ms, on the same
+        // CPUs as everything else, every time the loop comes round to it.
+        let decoded_bytes = recorded.len() as u64
+            * u64::from(intrinsics.width_px())
+            * u64::from(intrinsics.height_px());
+        let decode_now = looping && decoded_bytes <= REPLAY_DECODED_BUDGET_BYTES;
         let frames = recorded
             .into_iter()
-            .map(|frame| ReplayFrame {
-                hmd_from_camera: frame.hmd_from_camera,
-                pixels: ReplayPixels::Recorded(Box::new(frame)),
+            .map(|frame| {
+                let pixels = if decode_now {
+                    ReplayPixels::InMemory(Bytes::from(load_gray(&frame)?.2))
+                } else {
+                    ReplayPixels::Recorded(Box::new(frame))
+                };
+                Ok(ReplayFrame {
+                    hmd_from_camera: frame.hmd_from_camera,
+                    pixels,
+                })
             })
-            .collect();
+            .collect::<Result<Vec<_>, SourceError>>()?;
         let mut source = Self::from_frames(camera, frames, looping)?;
         source.frame_rate_hz = frame_rate_hz;
         Ok(source)

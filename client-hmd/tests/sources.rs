@@ -180,6 +180,34 @@ fn a_missing_image_is_reported_with_its_path_when_its_turn_comes() {
 }
 
 #[test]
+fn a_looping_replay_decodes_its_frames_once_at_open_and_sends_them_every_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sequence(dir.path());
+    let recorded = read_frames(dir.path()).unwrap();
+    let pixels: Vec<Vec<u8>> = recorded.iter().map(|f| load_gray(f).unwrap().2).collect();
+    let mut source = ReplaySource::open(dir.path(), true).unwrap();
+    // Decoded at open: the files are no longer read.
+    std::fs::remove_dir_all(dir.path().join("frames")).unwrap();
+    for k in 0..2 * recorded.len() {
+        let sent = source.next_frame(k as i64).unwrap().unwrap();
+        let i = k % recorded.len();
+        assert_eq!(sent.gray.as_ref(), pixels[i].as_slice(), "frame {k}");
+        assert_eq!(sent.hmd_from_camera, recorded[i].hmd_from_camera, "frame {k}");
+    }
+}
+
+#[test]
+fn a_looping_replay_with_a_missing_image_is_refused_at_open_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sequence(dir.path());
+    std::fs::remove_file(dir.path().join("frames/000002.png")).unwrap();
+    let error = ReplaySource::open(dir.path(), true)
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("frames/000002.png"), "{error}");
+}
+
+#[test]
 fn a_missing_folder_names_frames_jsonl() {
     let error = ReplaySource::open(Path::new("/nonexistent/sequence"), false)
         .unwrap_err()

@@ -19,6 +19,16 @@ use surgnav_config::MarkerFamily;
 
 use crate::image::{GrayImageView, PixelRect};
 
+/// Smallest marker, in reduced pixels, that [`MarkerDetector::detect_in_region`] is for.
+pub const REGION_MIN_MARKER_PX: f64 = 24.0;
+
+/// What a search looks for: markers of any size, or only large ones (a predicted region).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Search {
+    Any,
+    LargeMarkers,
+}
+
 /// Which detector finds markers of a family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DetectorBackend {
@@ -152,6 +162,8 @@ fn with_apriltag_detector<R>(
 pub struct MarkerDetector {
     aruco: Vec<ArucoDictionary>,
     aruco_parameters: Ptr<opencv::aruco::DetectorParameters>,
+    /// For [`MarkerDetector::detect_in_region`].
+    region_parameters: Ptr<opencv::aruco::DetectorParameters>,
     apriltag: Vec<AprilTagDetector>,
     options: DetectorOptions,
 }
@@ -283,9 +295,15 @@ impl MarkerDetector {
         }
         let mut aruco_parameters = opencv::aruco::DetectorParameters::create()?;
         aruco_parameters.set_corner_refinement_method(options.opencv_corner_refinement);
+        let mut region_parameters = opencv::aruco::DetectorParameters::create()?;
+        region_parameters.set_corner_refinement_method(options.opencv_corner_refinement);
+        region_parameters.set_adaptive_thresh_win_size_min(13);
+        region_parameters.set_adaptive_thresh_win_size_max(23);
+        region_parameters.set_adaptive_thresh_win_size_step(10);
         Ok(Self {
             aruco,
             aruco_parameters,
+            region_parameters,
             apriltag,
             options,
         })
@@ -319,6 +337,37 @@ impl MarkerDetector {
         downscale: u32,
         families: Option<&[MarkerFamily]>,
     ) -> Result<Vec<RawDetection>, DetectorError> {
+        self.detect_with(image, rect, downscale, families, Search::Any)
+    }
+
+    /// [`Self::detect_families`] in a region predicted around markers that span at least
+    /// [`REGION_MIN_MARKER_PX`] reduced pixels (the tracker's search regions, reduced by
+    /// `downscale` accordingly): OpenCV thresholds with windows of 13 and 23 px only, not
+    /// also 3 px, the window for markers of a few pixels a cell, which on a region of large
+    /// markers thresholds only noise and texture into contours to follow. A third less
+    /// thresholding and contour following per region; AprilTag 3 is unchanged.
+    pub fn detect_in_region(
+        &mut self,
+        image: &GrayImageView<'_>,
+        rect: PixelRect,
+        downscale: u32,
+        families: Option<&[MarkerFamily]>,
+    ) -> Result<Vec<RawDetection>, DetectorError> {
+        self.detect_with(image, rect, downscale, families, Search::LargeMarkers)
+    }
+
+    fn detect_with(
+        &mut self,
+        image: &GrayImageView<'_>,
+        rect: PixelRect,
+        downscale: u32,
+        families: Option<&[MarkerFamily]>,
+        search: Search,
+    ) -> Result<Vec<RawDetection>, DetectorError> {
+        let parameters = match search {
+            Search::Any => &self.aruco_parameters,
+            Search::LargeMarkers => &self.region_parameters,
+        };
         let wanted = |family: MarkerFamily| {
             families.is_none_or(|fs| fs.iter().any(|f| f.code_set() == family.code_set()))
         };
@@ -356,7 +405,7 @@ impl MarkerDetector {
                     &dict.dictionary,
                     &mut corners,
                     &mut ids,
-                    &self.aruco_parameters,
+                    parameters,
                     &mut rejected,
                 )?;
                 for (quad, id) in corners.iter().zip(ids.iter()) {

@@ -125,13 +125,14 @@ impl<'a> GrayImageView<'a> {
         if !(x >= 0.0 && y >= 0.0) {
             return None;
         }
-        let x0 = x.floor();
-        let y0 = y.floor();
-        let (xi, yi) = (x0 as usize, y0 as usize);
-        if xi + 1 >= self.width as usize || yi + 1 >= self.height as usize {
+        // Truncation is the floor for x, y ≥ 0 (and saturates for huge values, which the
+        // bounds check then refuses); it compiles to one instruction where `floor` is a call.
+        let (xi, yi) = (x as usize, y as usize);
+        if xi.saturating_add(1) >= self.width as usize || yi.saturating_add(1) >= self.height as usize
+        {
             return None;
         }
-        let (ax, ay) = (x - x0, y - y0);
+        let (ax, ay) = (x - xi as f64, y - yi as f64);
         let i = yi * self.stride + xi;
         let p = |k: usize| f64::from(self.data[k]);
         let top = p(i) * (1.0 - ax) + p(i + 1) * ax;

@@ -7,7 +7,8 @@
 //! symmetric blur). A profile that falls back on its way out (a plate's dark edge lying in the
 //! quiet zone) is not used. A total-least-squares line is fitted to each edge's points with MAD
 //! outlier rejection, and the corners are the intersections of adjacent lines. Two passes, the second
-//! with a narrower window around the first pass's lines.
+//! with a narrower window around the first pass's lines; the first, which only places that
+//! window, samples each edge at most 24 times, the second up to 96.
 //!
 //! Like the edge refinement of AprilTag 3 (`refine_edges`) and the line fitting of ArUco's
 //! `CORNER_REFINE_CONTOUR`, it uses the whole edge rather than a window at the corner, which is
@@ -50,6 +51,11 @@ const MIN_EDGE_POINTS: usize = 4;
 /// Most profiles per edge: one per pixel of edge up to this (more buys little: the line error
 /// falls as 1/√n and is already far below the corner target).
 const MAX_EDGE_POINTS: usize = 96;
+/// Most profiles per edge in the first, wide pass, which only places the second pass's narrow
+/// window (±1.5–3 px) on the edge, so a line within a fraction of a pixel is enough; its
+/// profiles are the long ones (up to 33 samples against 13), so with 96 it took two thirds of
+/// the refinement's time.
+const COARSE_EDGE_POINTS: usize = 24;
 
 /// Refines the four corners (image px, OpenCV order: clockwise in the image) of a dark square
 /// whose data cells are `edge_cells` (= bits + 2) per side. Returns `None` if an edge lacks
@@ -84,11 +90,14 @@ pub fn edge_fit_ideal(
         return None;
     }
     let mut current = [c[0], c[1], c[2], c[3]];
-    let passes = [(0.45 * cell).clamp(1.5, 8.0), (0.3 * cell).clamp(1.5, 3.0)];
-    for half_width in passes {
+    let passes = [
+        ((0.45 * cell).clamp(1.5, 8.0), COARSE_EDGE_POINTS),
+        ((0.3 * cell).clamp(1.5, 3.0), MAX_EDGE_POINTS),
+    ];
+    for (half_width, max_points) in passes {
         let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
         for (i, line) in lines.iter_mut().enumerate() {
-            *line = fit_edge(image, lens, &current, i, half_width)?;
+            *line = fit_edge(image, lens, &current, i, half_width, max_points)?;
         }
         let mut next = current;
         for (i, corner) in next.iter_mut().enumerate() {
@@ -113,6 +122,7 @@ fn fit_edge(
     corners: &[Vector2<f64>; 4],
     i: usize,
     half_width: f64,
+    max_points: usize,
 ) -> Option<(Vector2<f64>, Vector2<f64>)> {
     let a = corners[i];
     let b = corners[(i + 1) % 4];
@@ -128,7 +138,7 @@ fn fit_edge(
     if skip >= 0.4 {
         return None;
     }
-    let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, MAX_EDGE_POINTS);
+    let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, max_points);
     let steps = (half_width / PROFILE_STEP_PX).round() as i32;
     let ends = 2.min(steps as usize);
     let mut points = Vec::with_capacity(samples);

@@ -511,14 +511,21 @@ impl Tracker {
                 if families.is_empty() {
                     continue;
                 }
-                let k =
-                    (region.smallest_marker_px / self.options.region_marker_min_px).floor() as u32;
-                detections.extend(self.detector.detect_families(
-                    image,
-                    region.rect,
-                    k.clamp(1, 4),
-                    Some(&families),
-                )?);
+                let k = ((region.smallest_marker_px / self.options.region_marker_min_px).floor()
+                    as u32)
+                    .clamp(1, 4);
+                // A region of markers that stay large once reduced skips the thresholds meant
+                // for tiny ones.
+                let found = if region.smallest_marker_px / f64::from(k)
+                    >= crate::detect::REGION_MIN_MARKER_PX
+                {
+                    self.detector
+                        .detect_in_region(image, region.rect, k, Some(&families))?
+                } else {
+                    self.detector
+                        .detect_families(image, region.rect, k, Some(&families))?
+                };
+                detections.extend(found);
                 searched.push(region.rect);
             }
             search = if missing_due {
@@ -1016,17 +1023,23 @@ fn covers(searched: &[MarkerFamily], wanted: &[MarkerFamily]) -> bool {
         .all(|w| searched.iter().any(|s| s.code_set() == w.code_set()))
 }
 
-/// Merges overlapping regions of the same detector backend until none overlap, keeping the
-/// smallest marker size of each and the families of all. Regions of different backends stay
-/// apart: a small AprilTag region overlapping a large ArUco one must not make AprilTag 3 run
-/// over both.
+/// Merges overlapping regions of the same detector backend, while the merged rectangle is no
+/// larger than the two apart, keeping the smallest marker size of each and the families of all.
+/// Regions of different backends stay apart: a small AprilTag region overlapping a large ArUco
+/// one must not make AprilTag 3 run over both. Two regions whose bounding rectangle is larger
+/// than both together (diagonal neighbours; a chain of bodies across the view) stay apart too:
+/// merged, they can grow into most of the frame, searched at the reduction of its smallest
+/// marker; apart, only their overlap is searched twice, and a marker found in both is one
+/// detection ([`dedupe`]).
 fn merge_regions(mut regions: Vec<Region>) -> Vec<Region> {
     loop {
         let mut merged = false;
         'outer: for i in 0..regions.len() {
             for j in i + 1..regions.len() {
+                let (a, b) = (&regions[i].rect, &regions[j].rect);
                 if regions[i].backend == regions[j].backend
-                    && regions[i].rect.intersects(&regions[j].rect)
+                    && a.intersects(b)
+                    && a.union(b).area() <= a.area() + b.area()
                 {
                     let other = regions.swap_remove(j);
                     let r = &mut regions[i];
