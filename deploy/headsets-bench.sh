@@ -4,7 +4,8 @@
 # (1280x720, JPEG, the example's head-motion sequence from `surgnav-server sim`), every process
 # on this machine's CPUs. After SECONDS it reads `surgnav devices --json` (the server's counters
 # and latencies per headset), then stops the headsets, which print their own capture → update
-# latencies, and the server. The server's resident memory is sampled every 5 s.
+# latencies, and the server. The server's resident memory is sampled every 5 s; each process's
+# CPU time is read before it is stopped.
 #
 #   bash deploy/headsets-bench.sh BIN_DIR N [SECONDS]      e.g. target/release 8 30
 #
@@ -56,6 +57,12 @@ done
 "$bin/surgnav" --server "127.0.0.1:$base" --token-file "$work/state/operator.token" \
   devices --json >"$work/devices.json"
 load_end=$(cut -d' ' -f1-3 /proc/loadavg)
+# CPU seconds (user + system) of each process so far: fields 14 and 15 of /proc/PID/stat, in
+# clock ticks.
+ticks=$(getconf CLK_TCK)
+cpu() { awk -v t="$ticks" '{printf "%.1f", ($14 + $15) / t}' "/proc/$1/stat"; }
+server_cpu=$(cpu "$server")
+for i in "${!hmds[@]}"; do cpu "${hmds[$i]}" >"$work/hmd-$((i + 1)).cpu"; done
 for pid in "${hmds[@]}"; do kill -INT "$pid" 2>/dev/null || true; done
 for pid in "${hmds[@]}"; do wait "$pid" 2>/dev/null || true; done
 kill -INT "$server" 2>/dev/null || true
@@ -67,19 +74,20 @@ python3 - "$work" "$n" <<'EOF'
 import json, re, sys
 work, n = sys.argv[1], int(sys.argv[2])
 devices = {d["device_id"]: d for d in json.load(open(f"{work}/devices.json"))["devices"]}
-print("| headset | frames received / processed / dropped by the server | server p50 / p99 ms | pipeline p50 / p99 ms | capture → update p50 / p99 ms (headset) |")
-print("|---|---|---|---|---|")
+print("| headset | frames received / processed / dropped by the server | server p50 / p99 ms | pipeline p50 / p99 ms | capture → update p50 / p99 ms (headset) | headset CPU s |")
+print("|---|---|---|---|---|---|")
 for i in range(1, n + 1):
     d = devices.get(f"hmd-{i}")
     out = open(f"{work}/hmd-{i}.out").read()
     m = re.search(r"capture → update received: p50 ([\d.]+) ms, p95 [\d.]+ ms, p99 ([\d.]+) ms", out)
     e2e = f"{m.group(1)} / {m.group(2)}" if m else "no report"
+    cpu = open(f"{work}/hmd-{i}.cpu").read().strip()
     if d is None:
-        print(f"| hmd-{i} | not connected | | | {e2e} |")
+        print(f"| hmd-{i} | not connected | | | {e2e} | {cpu} |")
         continue
     lat = {l["stage"]: l for l in d["latencies"]}
     ms = lambda s: f"{lat[s]['p50_us'] / 1e3:.1f} / {lat[s]['p99_us'] / 1e3:.1f}" if s in lat else "-"
-    print(f"| hmd-{i} | {d['frames_received']} / {d['frames_processed']} / {d['frames_dropped']} | {ms('server')} | {ms('pipeline')} | {e2e} |")
+    print(f"| hmd-{i} | {d['frames_received']} / {d['frames_processed']} / {d['frames_dropped']} | {ms('server')} | {ms('pipeline')} | {e2e} | {cpu} |")
 EOF
 echo
-echo "server RSS every 5 s, MiB: ${rss[*]}"
+echo "server RSS every 5 s, MiB: ${rss[*]}; server CPU ${server_cpu} s in ${seconds} s"

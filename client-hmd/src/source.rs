@@ -197,13 +197,14 @@ impl ReplaySource {
         let frames = recorded
             .into_iter()
             .map(|frame| {
+                let hmd_from_camera = frame.hmd_from_camera;
                 let pixels = if decode_now {
                     ReplayPixels::InMemory(Bytes::from(load_gray(&frame)?.2))
                 } else {
                     ReplayPixels::Recorded(Box::new(frame))
                 };
                 Ok(ReplayFrame {
-                    hmd_from_camera: frame.hmd_from_camera,
+                    hmd_from_camera,
                     pixels,
                 })
             })

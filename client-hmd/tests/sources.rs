@@ -192,7 +192,10 @@ fn a_looping_replay_decodes_its_frames_once_at_open_and_sends_them_every_loop() 
         let sent = source.next_frame(k as i64).unwrap().unwrap();
         let i = k % recorded.len();
         assert_eq!(sent.gray.as_ref(), pixels[i].as_slice(), "frame {k}");
-        assert_eq!(sent.hmd_from_camera, recorded[i].hmd_from_camera, "frame {k}");
+        assert_eq!(
+            sent.hmd_from_camera, recorded[i].hmd_from_camera,
+            "frame {k}"
+        );
     }
 }
 

@@ -145,7 +145,11 @@ fn offset(x: f64, y: f64) -> Isometry3<f64> {
 }
 
 /// (body name, markers (id, edge mm, body_from_marker), hmd_from_body).
-type BodyLayout = (&'static str, Vec<(u32, f64, Isometry3<f64>)>, Isometry3<f64>);
+type BodyLayout = (
+    &'static str,
+    Vec<(u32, f64, Isometry3<f64>)>,
+    Isometry3<f64>,
+);
 
 fn layout_bodies(layout: Layout) -> Vec<BodyLayout> {
     let pointer = (
@@ -354,8 +358,8 @@ fn render_scene(spec: &SceneSpec, frames: usize, root: &Path) -> RenderedScene {
     std::fs::create_dir_all(&dir).unwrap();
     let started = Instant::now();
     let with_all = simulator(spec, frames, None);
-    let without_pointer = (spec.sequence == Sequence::LostAndFound)
-        .then(|| simulator(spec, frames, Some("pointer")));
+    let without_pointer =
+        (spec.sequence == Sequence::LostAndFound).then(|| simulator(spec, frames, Some("pointer")));
     let mut out = Vec::new();
     let mut truth_frames = Vec::new();
     for i in 0..frames {
@@ -569,7 +573,8 @@ fn args() -> Args {
 
 fn main() {
     let args = args();
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/bench-frames/against_opencv5");
+    let root =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/bench-frames/against_opencv5");
     let mut peer = args.baseline.then(|| Peer::start(&python()));
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
@@ -581,7 +586,10 @@ fn main() {
         )),
         args.frames,
         args.repeat,
-        load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
     );
     println!(
         "| scene | tracker median / p99 / max ms | OpenCV 5.1 median / p99 / max ms | median ratio (≤ 0.333) | tracker p99 / OpenCV median (≤ 0.667) | full-frame searches: all families / missing bodies' / lost bodies' | tracker detect / refine / pose median ms | recall tracker / OpenCV | false tracker / OpenCV | corner RMS px tracker / OpenCV |"
@@ -623,13 +631,9 @@ fn main() {
             let mut tracker = Tracker::from_bodies(&bodies, TrackerOptions::default()).unwrap();
             for (i, frame) in rendered.frames.iter().enumerate() {
                 visible += frame.visible.len();
-                let view = GrayImageView::new(
-                    spec.width,
-                    spec.height,
-                    spec.width as usize,
-                    &images[i],
-                )
-                .unwrap();
+                let view =
+                    GrayImageView::new(spec.width, spec.height, spec.width as usize, &images[i])
+                        .unwrap();
                 let t = Instant::now();
                 let result = tracker
                     .process(
@@ -687,7 +691,11 @@ fn main() {
                 }
             }
         }
-        let (om, op, ox) = (ours.percentile(0.5), ours.percentile(0.99), ours.percentile(1.0));
+        let (om, op, ox) = (
+            ours.percentile(0.5),
+            ours.percentile(0.99),
+            ours.percentile(1.0),
+        );
         let (tm, tp, tx) = (
             theirs.percentile(0.5),
             theirs.percentile(0.99),

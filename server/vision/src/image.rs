@@ -128,7 +128,8 @@ impl<'a> GrayImageView<'a> {
         // Truncation is the floor for x, y ≥ 0 (and saturates for huge values, which the
         // bounds check then refuses); it compiles to one instruction where `floor` is a call.
         let (xi, yi) = (x as usize, y as usize);
-        if xi.saturating_add(1) >= self.width as usize || yi.saturating_add(1) >= self.height as usize
+        if xi.saturating_add(1) >= self.width as usize
+            || yi.saturating_add(1) >= self.height as usize
         {
             return None;
         }
