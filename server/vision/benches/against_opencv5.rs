@@ -22,9 +22,11 @@
 //!   (configured markers found / fully visible), false detections, and corner RMS against truth.
 //!
 //! Run: `cargo bench -p surgnav-vision --bench against_opencv5 -- [--frames N] [--only TEXT]
-//! [--no-baseline] [--repeat R]`. `--no-baseline` runs the tracker alone (for `perf record`).
-//! The first run makes the Python venv (`target/bench-peers`, needs PyPI) and renders the frames
-//! into `target/bench-frames/against_opencv5/` (reused while the scene is unchanged).
+//! [--no-baseline] [--repeat R] [--keep-frames]`. `--no-baseline` runs the tracker alone (for
+//! `perf record`). The first run makes the Python venv (`target/bench-peers`, needs PyPI). Each
+//! scene is rendered into `target/bench-frames/against_opencv5/` as raw grey files (the peer
+//! reads them) and removed after the scene; `--keep-frames` keeps them for the next run (all 28
+//! scenes at 150 frames take 6 GB).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // bench
 
 use std::io::{BufRead, BufReader, Write};
@@ -548,6 +550,7 @@ struct Args {
     only: Vec<String>,
     baseline: bool,
     repeat: usize,
+    keep_frames: bool,
 }
 
 fn args() -> Args {
@@ -556,6 +559,7 @@ fn args() -> Args {
         only: Vec::new(),
         baseline: true,
         repeat: 1,
+        keep_frames: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
@@ -564,6 +568,7 @@ fn args() -> Args {
             "--only" => a.only.push(it.next().expect("--only TEXT")),
             "--repeat" => a.repeat = it.next().and_then(|v| v.parse().ok()).expect("--repeat R"),
             "--no-baseline" => a.baseline = false,
+            "--keep-frames" => a.keep_frames = true,
             "--bench" => {} // cargo bench passes it
             other => panic!("unknown argument {other:?}"),
         }
@@ -690,6 +695,9 @@ fn main() {
                     theirs.score(frame, &found);
                 }
             }
+        }
+        if !args.keep_frames {
+            std::fs::remove_dir_all(&rendered.dir).unwrap();
         }
         let (om, op, ox) = (
             ours.percentile(0.5),
