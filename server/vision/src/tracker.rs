@@ -11,8 +11,10 @@
 //! searched apart, each with its own detector (AprilTag 3 costs three times OpenCV's ArUco on
 //! a 1280x720 frame, so it runs only where AprilTags are expected). Full frames
 //! are searched at reduced resolution (half for 1280x720 and 1920x1080), regions at a reduction that keeps
-//! their smallest predicted marker above `region_marker_min_px`; corners are always refined at
-//! full resolution.
+//! their smallest predicted marker above `region_marker_min_px` (and, when it stays at least
+//! 24 reduced px, without OpenCV's 3 px threshold window); overlapping regions merge only when
+//! the merged rectangle is no larger than the two. Corners are always refined at full
+//! resolution.
 //!
 //! Tracking state over time (tracked/extended/lost) is not kept here: the tracker returns
 //! measurements; `surgnav-core` decides what to show. The only state is what prediction and
