@@ -1119,3 +1119,57 @@ fn undistort(located: &[Located], lens: &Lens) -> Vec<[Point2<f64>; 4]> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::detect::DetectorBackend;
+
+    fn region(x: u32, y: u32, width: u32, height: u32) -> Region {
+        Region {
+            rect: PixelRect {
+                x,
+                y,
+                width,
+                height,
+            },
+            smallest_marker_px: f64::from(width.min(height)) / 2.0,
+            backend: Some(DetectorBackend::OpenCvAruco),
+            families: vec![MarkerFamily::Aruco { bits: 4, count: 50 }],
+        }
+    }
+
+    fn rects(regions: Vec<Region>) -> Vec<(u32, u32, u32, u32)> {
+        let mut out: Vec<_> = regions
+            .iter()
+            .map(|r| (r.rect.x, r.rect.y, r.rect.width, r.rect.height))
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
+    #[test]
+    fn regions_that_mostly_overlap_merge_into_one() {
+        let merged = merge_regions(vec![region(100, 100, 200, 200), region(150, 120, 200, 200)]);
+        assert_eq!(rects(merged), [(100, 100, 250, 220)]);
+    }
+
+    #[test]
+    fn diagonal_neighbours_whose_bounding_box_is_larger_than_both_stay_apart() {
+        // Touching at one corner: merged they would search 400x400 = 160000 px instead of
+        // 2 x 40000.
+        let apart = merge_regions(vec![region(0, 0, 200, 200), region(190, 190, 200, 200)]);
+        assert_eq!(rects(apart), [(0, 0, 200, 200), (190, 190, 200, 200)]);
+    }
+
+    #[test]
+    fn a_chain_of_regions_does_not_grow_into_the_whole_frame() {
+        let chain: Vec<Region> = (0..6).map(|i| region(i * 180, i * 100, 200, 120)).collect();
+        let merged = merge_regions(chain);
+        let searched: u64 = merged.iter().map(|r| r.rect.area()).sum();
+        assert!(
+            searched <= 6 * 200 * 120,
+            "{searched} px searched for 6 regions of 24000 px"
+        );
+    }
+}
