@@ -11,8 +11,10 @@
 //! searched apart, each with its own detector (AprilTag 3 costs three times OpenCV's ArUco on
 //! a 1280x720 frame, so it runs only where AprilTags are expected). Full frames
 //! are searched at reduced resolution (half for 1280x720 and 1920x1080), regions at a reduction that keeps
-//! their smallest predicted marker above `region_marker_min_px`; corners are always refined at
-//! full resolution.
+//! their smallest predicted marker above `region_marker_min_px` (and, when it stays at least
+//! 24 reduced px, without OpenCV's 3 px threshold window); overlapping regions merge only when
+//! the merged rectangle is no larger than the two. Corners are always refined at full
+//! resolution.
 //!
 //! Tracking state over time (tracked/extended/lost) is not kept here: the tracker returns
 //! measurements; `surgnav-core` decides what to show. The only state is what prediction and
@@ -511,14 +513,21 @@ impl Tracker {
                 if families.is_empty() {
                     continue;
                 }
-                let k =
-                    (region.smallest_marker_px / self.options.region_marker_min_px).floor() as u32;
-                detections.extend(self.detector.detect_families(
-                    image,
-                    region.rect,
-                    k.clamp(1, 4),
-                    Some(&families),
-                )?);
+                let k = ((region.smallest_marker_px / self.options.region_marker_min_px).floor()
+                    as u32)
+                    .clamp(1, 4);
+                // A region of markers that stay large once reduced skips the thresholds meant
+                // for tiny ones.
+                let found = if region.smallest_marker_px / f64::from(k)
+                    >= crate::detect::REGION_MIN_MARKER_PX
+                {
+                    self.detector
+                        .detect_in_region(image, region.rect, k, Some(&families))?
+                } else {
+                    self.detector
+                        .detect_families(image, region.rect, k, Some(&families))?
+                };
+                detections.extend(found);
                 searched.push(region.rect);
             }
             search = if missing_due {
@@ -1016,17 +1025,23 @@ fn covers(searched: &[MarkerFamily], wanted: &[MarkerFamily]) -> bool {
         .all(|w| searched.iter().any(|s| s.code_set() == w.code_set()))
 }
 
-/// Merges overlapping regions of the same detector backend until none overlap, keeping the
-/// smallest marker size of each and the families of all. Regions of different backends stay
-/// apart: a small AprilTag region overlapping a large ArUco one must not make AprilTag 3 run
-/// over both.
+/// Merges overlapping regions of the same detector backend, while the merged rectangle is no
+/// larger than the two apart, keeping the smallest marker size of each and the families of all.
+/// Regions of different backends stay apart: a small AprilTag region overlapping a large ArUco
+/// one must not make AprilTag 3 run over both. Two regions whose bounding rectangle is larger
+/// than both together (diagonal neighbours; a chain of bodies across the view) stay apart too:
+/// merged, they can grow into most of the frame, searched at the reduction of its smallest
+/// marker; apart, only their overlap is searched twice, and a marker found in both is one
+/// detection ([`dedupe`]).
 fn merge_regions(mut regions: Vec<Region>) -> Vec<Region> {
     loop {
         let mut merged = false;
         'outer: for i in 0..regions.len() {
             for j in i + 1..regions.len() {
+                let (a, b) = (&regions[i].rect, &regions[j].rect);
                 if regions[i].backend == regions[j].backend
-                    && regions[i].rect.intersects(&regions[j].rect)
+                    && a.intersects(b)
+                    && a.union(b).area() <= a.area() + b.area()
                 {
                     let other = regions.swap_remove(j);
                     let r = &mut regions[i];
@@ -1103,4 +1118,58 @@ fn undistort(located: &[Located], lens: &Lens) -> Vec<[Point2<f64>; 4]> {
             ideal.map(|p| Point2::new(p[0], p[1]))
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::detect::DetectorBackend;
+
+    fn region(x: u32, y: u32, width: u32, height: u32) -> Region {
+        Region {
+            rect: PixelRect {
+                x,
+                y,
+                width,
+                height,
+            },
+            smallest_marker_px: f64::from(width.min(height)) / 2.0,
+            backend: Some(DetectorBackend::OpenCvAruco),
+            families: vec![MarkerFamily::Aruco { bits: 4, count: 50 }],
+        }
+    }
+
+    fn rects(regions: Vec<Region>) -> Vec<(u32, u32, u32, u32)> {
+        let mut out: Vec<_> = regions
+            .iter()
+            .map(|r| (r.rect.x, r.rect.y, r.rect.width, r.rect.height))
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
+    #[test]
+    fn regions_that_mostly_overlap_merge_into_one() {
+        let merged = merge_regions(vec![region(100, 100, 200, 200), region(150, 120, 200, 200)]);
+        assert_eq!(rects(merged), [(100, 100, 250, 220)]);
+    }
+
+    #[test]
+    fn diagonal_neighbours_whose_bounding_box_is_larger_than_both_stay_apart() {
+        // Touching at one corner: merged they would search 400x400 = 160000 px instead of
+        // 2 x 40000.
+        let apart = merge_regions(vec![region(0, 0, 200, 200), region(190, 190, 200, 200)]);
+        assert_eq!(rects(apart), [(0, 0, 200, 200), (190, 190, 200, 200)]);
+    }
+
+    #[test]
+    fn a_chain_of_regions_does_not_grow_into_the_whole_frame() {
+        let chain: Vec<Region> = (0..6).map(|i| region(i * 180, i * 100, 200, 120)).collect();
+        let merged = merge_regions(chain);
+        let searched: u64 = merged.iter().map(|r| r.rect.area()).sum();
+        assert!(
+            searched <= 6 * 200 * 120,
+            "{searched} px searched for 6 regions of 24000 px"
+        );
+    }
 }
