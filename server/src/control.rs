@@ -816,9 +816,13 @@ impl Control for ControlService {
         _request: Request<v1::StartRecordingRequest>,
     ) -> Result<Response<v1::RecordingStatus>, Status> {
         let recorder = self.recorder()?.clone();
+        let sessions = self.sessions.clone();
         // Creating the file and its header touches the disk: off the async threads.
         let status = tokio::task::spawn_blocking(move || {
-            recorder.start()?;
+            match &sessions {
+                Some(hub) => recorder.start_audited(hub)?,
+                None => recorder.start()?,
+            };
             Ok::<_, RecorderError>(recorder.status())
         })
         .await
@@ -832,8 +836,12 @@ impl Control for ControlService {
         _request: Request<v1::StopRecordingRequest>,
     ) -> Result<Response<v1::RecordingStatus>, Status> {
         let recorder = self.recorder()?.clone();
+        let sessions = self.sessions.clone();
         // Stopping waits for the writer to write what is queued and the file's summary.
-        let status = tokio::task::spawn_blocking(move || recorder.stop())
+        let status = tokio::task::spawn_blocking(move || match &sessions {
+            Some(hub) => recorder.stop_audited(hub),
+            None => recorder.stop(),
+        })
             .await
             .map_err(|e| Status::internal(e.to_string()))?
             .map_err(recorder_status)?;

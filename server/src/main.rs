@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use surgnav_core::stream::limits::StreamLimits;
 use surgnav_server::auth::{DeviceToken, OperatorToken};
+use surgnav_server::console::camera::{CameraTap, CameraViews};
 use surgnav_server::console::{Console, ConsoleConfig};
 use surgnav_server::control::{self, ControlService};
 use surgnav_server::credentials::DeviceCredentials;
@@ -454,25 +455,38 @@ fn serve(args: Serve) -> anyhow::Result<()> {
             println!("recording: {}", path.display());
         }
         let mut igtl = start_igtl(&args, &hub, &proposals, &recorder, &stop).await?;
-        // The recorder sees every frame the pipeline takes, the image tap those it publishes.
+        // The recorder sees every frame the pipeline takes, the image tap those it publishes;
+        // the console's camera view keeps one when a viewer asks.
+        let camera_views = CameraViews::new();
         let streaming = match &args.igtl_image {
             Some((address, device_id)) => {
                 let (tap, frames) = igtl::image::ImageTap::new(hub.clone(), device_id.clone());
                 igtl.push(
                     start_igtl_images(*address, device_id, frames, &args, &hub, &stop).await?,
                 );
-                StreamServer::new(stream_config, RecordingFactory::new(tap, recorder.clone()))
+                StreamServer::new(
+                    stream_config,
+                    CameraTap::new(
+                        RecordingFactory::new(tap, recorder.clone()),
+                        camera_views.clone(),
+                    ),
+                )
             }
             None => StreamServer::new(
                 stream_config,
-                RecordingFactory::new(hub.clone(), recorder.clone()),
+                CameraTap::new(
+                    RecordingFactory::new(hub.clone(), recorder.clone()),
+                    camera_views.clone(),
+                ),
             ),
         }
         .with_commands(std::sync::Arc::new(hub.clone()));
         let console = start_console(
             &args,
             Console::new(hub.clone(), token.clone(), ConsoleConfig::default())
-                .with_streaming(streaming.handle()),
+                .with_streaming(streaming.handle())
+                .with_recorder(recorder.clone())
+                .with_camera_views(camera_views),
             &identity,
             &stop,
         )

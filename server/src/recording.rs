@@ -287,6 +287,14 @@ fn free_bytes(_path: &Path) -> std::io::Result<u64> {
     ))
 }
 
+/// An operator's recording command in the default session's trail; the command has happened,
+/// so a trail that cannot take it is logged, not an error.
+fn audit(hub: &SessionHub, action: String) {
+    if let Err(e) = hub.audit_decision("", action) {
+        tracing::warn!("recording command not audited: {e}");
+    }
+}
+
 impl Recorder {
     pub fn new(config: RecorderConfig, clock: UnixClock) -> Self {
         Self {
@@ -380,6 +388,34 @@ impl Recorder {
             ..RecorderStatus::default()
         };
         Ok(path)
+    }
+
+    /// [`Self::start`] on an operator's command, written in the default session's audit trail
+    /// as `hub`'s actor (the control service's operator, a console operator by name).
+    pub fn start_audited(&self, hub: &SessionHub) -> Result<PathBuf, RecorderError> {
+        let path = self.start()?;
+        audit(hub, format!("recording started: {}", path.display()));
+        Ok(path)
+    }
+
+    /// [`Self::stop`] on an operator's command, audited as [`Self::start_audited`] is.
+    pub fn stop_audited(&self, hub: &SessionHub) -> Result<RecorderStatus, RecorderError> {
+        let status = self.stop()?;
+        audit(
+            hub,
+            format!(
+                "recording stopped: {} ({} frames, {} updates, {} records dropped, {} B)",
+                status
+                    .path
+                    .as_ref()
+                    .map_or_else(String::new, |p| p.display().to_string()),
+                status.frames,
+                status.updates,
+                status.records_dropped,
+                status.bytes_written
+            ),
+        );
+        Ok(status)
     }
 
     /// Stops the recording and finishes its file (summary and indexes); returns its status.

@@ -6,7 +6,11 @@
 //   @@grpc-compute     compute the registration through the gRPC service; answers its refusal
 // Environment: CONSOLE_URL, OPERATOR_TOKEN, CERTIFICATE_DER_BASE64 (the server's certificate:
 // the browser trusts it by its public key's SHA-256, nothing else), ARTEFACTS (screenshots),
-// MODE (`test`, or `bench` for the page latency measurement, LATENCY_SAMPLES changes).
+// MODE (`test`; `procedure`, a procedure clicked through, each value compared with gRPC's;
+// or `bench` for the page latency measurement, LATENCY_SAMPLES changes).
+//   @@scene D hole|landmark NAME   headset D plays the catheter in hole NAME, or the pointer_50 on
+//                                  landmark NAME, from its next frame; answers `ok <frames>`
+//   @@grpc-session / @@grpc-recording / @@grpc-camera-calibration D   what gRPC reports, as JSON
 import { chromium } from 'playwright-core';
 import crypto from 'node:crypto';
 import fs from 'node:fs';
@@ -81,6 +85,278 @@ async function logIn(name, secret) {
   await page.fill('#login-name', name);
   await page.fill('#login-token', secret);
   await page.click('#login-submit');
+}
+
+// --- The clicked-through procedure (MODE=procedure) ------------------------------------------
+const A = 'hl2-a';
+const B = 'hl2-b';
+// The page shows lengths with 3 decimals (2 in the capture list): equal to within the rounding.
+const SHOWN_3 = 0.0005 + 1e-9;
+const SHOWN_2 = 0.005 + 1e-9;
+
+async function grpc(command) { return JSON.parse(await ask(command)); }
+async function play(device, what, name) {
+  const answer = await ask(`scene ${device} ${what} ${name}`);
+  if (!answer.startsWith('ok')) throw new Error(`scene ${what} ${name}: ${answer}`);
+}
+async function text(selector) { return ((await page.textContent(selector)) || '').trim(); }
+// A number as the page shows it ('—' for none).
+const shown = (t) => (t === '—' || t === '' ? null : Number(t));
+const same = (page, grpcValue, tolerance) => (page === null || grpcValue === null ? page === grpcValue : Math.abs(page - grpcValue) <= tolerance);
+async function refusedNothing(what) {
+  const error = await text('#action-error');
+  if (error) throw new Error(`${what}: the console says ${error}`);
+}
+async function tracked(device, body) {
+  await page.waitForSelector(`#bodies tr.state-tracked[data-body="${device}/${body}"]`, { timeout: 60000 });
+}
+
+// Every value of the registration table, plot rows and targets equals gRPC's.
+async function registrationMatches(reg, what) {
+  check(same(shown(await text('#reg-facts dd[data-fact="FRE (mm)"]')), reg.fre_mm, SHOWN_3), `${what}: the FRE on the page is gRPC's (${reg.fre_mm})`);
+  check(same(shown(await text('#reg-facts dd[data-fact="Expected FRE (mm)"]')), reg.expected_fre_mm, SHOWN_3), `${what}: the expected FRE is gRPC's`);
+  check(same(shown(await text('#reg-facts dd[data-fact="Estimated FLE (mm)"]')), reg.estimated_fle_mm, SHOWN_3), `${what}: the estimated FLE is gRPC's`);
+  check((await page.$$('#reg-points tbody tr')).length === reg.points.length, `${what}: one row per registered point (${reg.points.length})`);
+  for (const p of reg.points) {
+    const row = `#reg-points tr[data-point="${p.landmark_id}"]`;
+    const residual = shown(await text(`${row} td:nth-child(2)`));
+    const loo = shown(await text(`${row} td:nth-child(3)`));
+    const outlier = (await text(`${row} td:nth-child(4)`)) === 'OUTLIER';
+    check(same(residual, p.residual_mm, SHOWN_3) && same(loo, p.leave_one_out_error_mm, SHOWN_3) && outlier === p.outlier,
+      `${what}: ${p.landmark_id} residual ${residual}, leave-one-out ${loo}, outlier ${outlier} as gRPC (${p.residual_mm}, ${p.leave_one_out_error_mm}, ${p.outlier})`);
+    const listed = `#captures tr[data-landmark="${p.landmark_id}"]`;
+    check(same(shown(await text(`${listed} td:nth-child(6)`)), p.residual_mm, SHOWN_2) && same(shown(await text(`${listed} td:nth-child(7)`)), p.leave_one_out_error_mm, SHOWN_2)
+      && ((await text(`${listed} td:nth-child(8)`)) === 'OUTLIER') === p.outlier,
+      `${what}: the capture list shows ${p.landmark_id}'s residual, leave-one-out error and flag`);
+  }
+  check((await page.$$('#reg-targets tbody tr')).length === reg.targets.length && reg.targets.length > 0, `${what}: one predicted-TRE row per target (${reg.targets.length})`);
+  for (const t of reg.targets) {
+    const row = `#reg-targets tr[data-target="${t.target_id}"]`;
+    check(same(shown(await text(`${row} td:nth-child(2)`)), t.predicted_tre_mm, SHOWN_3) && same(shown(await text(`${row} td:nth-child(3)`)), t.measured_error_mm, SHOWN_3),
+      `${what}: target ${t.target_id}: predicted TRE ${t.predicted_tre_mm}, measured ${t.measured_error_mm} as gRPC`);
+  }
+}
+
+// Pixels of the residual plot in a colour: the bars of normal points (blue) and outliers (red).
+async function plotted(rgb) {
+  return page.evaluate((want) => {
+    const c = document.getElementById('reg-plot');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4) if (d[i] === want[0] && d[i + 1] === want[1] && d[i + 2] === want[2]) n += 1;
+    return n;
+  }, rgb);
+}
+const RED = [0xc6, 0x28, 0x28];
+const BLUE = [0x15, 0x65, 0xc0];
+
+async function capture(landmark, touched) {
+  await play(A, 'landmark', touched);
+  await tracked(A, 'pointer_50');
+  await tracked(A, 'head_reference');
+  await page.selectOption('#lm-landmark', landmark);
+  const before = (await page.$$('#captures tbody tr')).length;
+  await page.click('#lm-capture');
+  await page.waitForFunction((n) => document.getElementById('action-error').textContent.length > 0
+    || document.querySelectorAll('#captures tbody tr').length > n, before, { timeout: 60000 });
+  await refusedNothing(`capture of ${landmark}`);
+}
+
+async function verify(landmark) {
+  const before = (await page.$$('#verifications tbody tr')).length;
+  await page.selectOption('#ver-landmark', landmark);
+  await page.click('#ver-start');
+  await page.waitForFunction((n) => document.getElementById('action-error').textContent.length > 0
+    || document.querySelectorAll('#verifications tbody tr').length > n, before, { timeout: 60000 });
+  await refusedNothing(`verification at ${landmark}`);
+  return before;
+}
+
+async function procedure() {
+  // 1. The catheter calibrated in the calibrator's 2 mm hole, seen by hl2-a.
+  await play(A, 'hole', 'hole_2mm');
+  await tracked(A, 'catheter');
+  await tracked(A, 'calibrator');
+  await page.selectOption('#cal-tool', 'catheter');
+  await page.selectOption('#cal-method', 'calibrator');
+  await page.fill('#cal-hole', 'hole_2mm');
+  await page.fill('#cal-duration', '1.5');
+  await page.selectOption('#cal-device', A);
+  await page.check('#cal-review');
+  await page.click('#cal-start');
+  await refusedNothing('catheter calibration');
+  await page.waitForSelector('#steps tr[data-phase="pending"], #steps tr[data-phase="failed"]', { timeout: 120000 });
+  const failed = await page.$('#steps tr[data-phase="failed"]');
+  if (failed) throw new Error(`the catheter calibration failed: ${await failed.textContent()}`);
+  await shot('10-catheter-result');
+  check((await text('#steps tr[data-phase="pending"]')).includes('residual'), 'the pending catheter calibration shows its tip and residual for review');
+  await page.click('#steps tr[data-phase="pending"] button[data-accept]');
+  await page.waitForSelector('#calibrations tr[data-tool="catheter"]');
+  const tipShown = (await text('[data-tip="catheter"]')).split(',').map(Number);
+  const residualShown = Number(await text('[data-residual="catheter"]'));
+  const [x, y, z, rms] = (await ask('grpc-tip catheter')).split(' ').map(Number);
+  check([x, y, z].every((v, i) => Math.abs(v - tipShown[i]) <= 0.005) && Math.abs(rms - residualShown) <= 0.0005,
+    `the catheter's accepted tip and residual on the page are gRPC's (page ${tipShown} / ${residualShown}, gRPC ${x}, ${y}, ${z} / ${rms})`);
+
+  // 2. Landmarks with the pointer_50 as hl2-a sees it; the last one touched at the wrong place.
+  await page.selectOption('#lm-tool', 'pointer_50');
+  await page.selectOption('#lm-device', A);
+  const good = ['nasion', 'vertex', 'inion', 'tragus_left', 'tragus_right'];
+  for (const landmark of good) await capture(landmark, landmark);
+  await capture('frontal_left', 'nasion');
+  let g = await grpc('grpc-session');
+  check(g.landmarks.length === 6 && (await page.$$('#captures tbody tr')).length === 6, 'six captures listed, as gRPC lists them');
+  for (const l of g.landmarks) {
+    const row = `#captures tr[data-landmark="${l.landmark_id}"]`;
+    check(same(shown(await text(`${row} td:nth-child(4)`)), l.spread_mm, SHOWN_2) && Number(await text(`${row} td:nth-child(5)`)) === l.samples,
+      `capture ${l.landmark_id}: spread ${l.spread_mm} mm over ${l.samples} samples, as gRPC`);
+  }
+  await shot('11-landmarks-captured');
+
+  // 3. A registration with the mislabelled capture: computed, flagged, rejected, undone.
+  await page.click('#reg-compute');
+  await page.waitForSelector('#reg-points tr[data-point="frontal_left"]', { timeout: 30000 });
+  await refusedNothing('compute registration');
+  g = await grpc('grpc-session');
+  check(g.pending && !g.registration, 'the computed registration is pending, not in force');
+  await registrationMatches(g.pending, 'with the mislabelled capture');
+  check(g.pending.points.find((p) => p.landmark_id === 'frontal_left').outlier, 'the landmark touched at the wrong place is an outlier');
+  check(await page.isVisible('#captures tr.flagged[data-landmark="frontal_left"]'), 'the outlier is flagged in the capture list');
+  check((await plotted(RED)) > 0 && (await plotted(BLUE)) > 0, 'the residual plot draws the outlier in red beside the others in blue');
+  check(await page.isEnabled('#reg-accept') && await page.isEnabled('#reg-reject'), 'a pending registration can be accepted or rejected');
+  await shot('12-registration-outlier');
+  await page.click('#reg-reject');
+  await page.waitForFunction(() => document.querySelector('#reg-facts dd[data-fact="Registration"]').textContent === 'none computed');
+  g = await grpc('grpc-session');
+  check(!g.pending && !g.registration, 'the rejected registration is gone, nothing in force (as gRPC says)');
+  await page.click('#lm-undo');
+  await page.waitForFunction(() => !document.querySelector('#captures tr[data-landmark="frontal_left"]'));
+  g = await grpc('grpc-session');
+  check(g.landmarks.length === 5 && !g.landmarks.some((l) => l.landmark_id === 'frontal_left'), 'undo removed the last capture (as gRPC lists them)');
+
+  // 4. Captured again where it is; computed and accepted.
+  await capture('frontal_left', 'frontal_left');
+  await page.click('#reg-compute');
+  await page.waitForFunction(() => document.querySelectorAll('#reg-points tbody tr').length === 6
+    && document.querySelector('#reg-facts dd[data-fact="Registration"]').textContent.includes('PENDING'), null, { timeout: 30000 });
+  await refusedNothing('compute registration');
+  g = await grpc('grpc-session');
+  await registrationMatches(g.pending, 'the registration');
+  check(g.pending.points.every((p) => !p.outlier) && (await plotted(RED)) === 0, 'no outlier once the landmark is captured where it is');
+  check(g.pending.fre_mm < 2, `the FRE is that of a good registration (${g.pending.fre_mm} mm)`);
+  const id = g.pending.registration_id;
+  await page.click('#reg-accept');
+  await page.waitForFunction(() => !document.querySelector('#alarms [data-alarm="no_registration"]'));
+  await page.waitForFunction((want) => (document.querySelector('[data-fact="registration"]') || {}).textContent.startsWith(want), id);
+  g = await grpc('grpc-session');
+  check(g.registration && g.registration.registration_id === id && !g.pending, `registration ${id} is in force, as gRPC says`);
+  await registrationMatches(g.registration, 'in force');
+  await shot('13-registration-accepted');
+
+  // 5. Verification with the pointer on the nasion: there (pass), then claimed at the vertex (flag).
+  await play(A, 'landmark', 'nasion');
+  await tracked(A, 'pointer_50');
+  // The live camera view of hl2-a: the markers outlined where the simulator drew them.
+  await page.selectOption('#cam-device', A);
+  await page.check('#cam-on');
+  await page.waitForFunction(() => Number(document.getElementById('cam-view').dataset.sequence) > 0, null, { timeout: 30000 });
+  const seen = await page.evaluate(async () => {
+    const r = await fetch('/api/camera/hl2-a');
+    const buffer = await r.arrayBuffer();
+    const length = new DataView(buffer).getUint32(0, true);
+    return { overlay: JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 4, length))), pixels: buffer.byteLength - 4 - length };
+  });
+  const o = seen.overlay;
+  check(o.device_id === A && o.encoding === 'gray8' && seen.pixels === o.width_px * o.height_px,
+    `the camera view sends hl2-a's frame ${o.sequence} (${o.width_px}x${o.height_px} grey)`);
+  const truth = JSON.parse(await ask(`truth ${A} ${o.sequence}`));
+  check(Array.isArray(truth), `the rig knows frame ${o.sequence}`);
+  const matched = o.markers.map((m) => {
+    const t = truth.find((x) => x.id === m.id);
+    return t ? Math.max(...m.corners_px.map(([u, v], i) => Math.hypot(u - t.corners_px[i][0], v - t.corners_px[i][1]))) : null;
+  }).filter((d) => d !== null);
+  // The outline is the pose estimate's projection: within a few pixels of the true corners.
+  check(matched.length >= 2 && matched.every((d) => d <= 3), `the outlined markers lie on the true corners (${matched.map((d) => d.toFixed(2)).join(', ')} px off)`);
+  check(o.tips.some((t) => t.tool_id === 'pointer_50') && o.axes.some((a) => a.body_id === 'head_reference'), 'the pointer\'s tip and the reference\'s axes are drawn');
+  const green = await page.evaluate(() => {
+    const c = document.getElementById('cam-view');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4) if (d[i] === 0x00 && d[i + 1] === 0xe6 && d[i + 2] === 0x76) n += 1;
+    return n;
+  });
+  check(green > 0, `the page draws the outlines over the frame (${green} px)`);
+  await shot('17-camera-view');
+  await page.uncheck('#cam-on');
+  await page.waitForSelector('#cam-view', { state: 'hidden' });
+
+  await page.selectOption('#ver-tool', 'pointer_50');
+  await page.selectOption('#ver-device', A);
+  const first = await verify('nasion');
+  g = await grpc('grpc-session');
+  let v = g.verifications[first];
+  check(v.within_tolerance && (await text(`#verifications tr[data-verification="${first}"] td:nth-child(5)`)) === 'PASS'
+    && same(shown(await text(`[data-error="${first}"]`)), v.error_mm, SHOWN_3), `verification at the nasion passes, ${v.error_mm} mm, as gRPC`);
+  const second = await verify('vertex');
+  g = await grpc('grpc-session');
+  v = g.verifications[second];
+  check(!v.within_tolerance && (await text(`#verifications tr[data-verification="${second}"] td:nth-child(5)`)).startsWith('FLAGGED')
+    && same(shown(await text(`[data-error="${second}"]`)), v.error_mm, SHOWN_3), `the tip off the vertex is flagged, ${v.error_mm} mm, as gRPC`);
+  await page.waitForSelector('#alarms .alarm.critical[data-alarm="verification_failed:pointer_50"]');
+  check(true, 'a failed verification is a critical alarm at the top');
+  await shot('14-verification-flagged');
+  await verify('nasion');
+  await page.waitForFunction(() => !document.querySelector('#alarms [data-alarm="verification_failed:pointer_50"]'));
+  check(true, 'a newer passing verification clears the alarm');
+
+  // 6. Recording, started and stopped with the buttons; what the page shows is gRPC's status.
+  await page.waitForSelector('#rec-start:not([disabled])');
+  await page.click('#rec-start');
+  await page.waitForFunction(() => document.querySelector('#rec-facts dd[data-rec="state"]').textContent === 'RECORDING');
+  await page.waitForFunction(() => Number(document.querySelector('#rec-facts dd[data-rec="frames"]').textContent) > 0, null, { timeout: 30000 });
+  g = await grpc('grpc-recording');
+  check(g.recording && g.path === (await text('#rec-facts dd[data-rec="file"]')), `the recording runs, to the file gRPC names (${g.path})`);
+  await shot('15-recording');
+  await page.click('#rec-stop');
+  await page.waitForFunction(() => document.querySelector('#rec-facts dd[data-rec="state"]').textContent === 'not recording');
+  g = await grpc('grpc-recording');
+  const rec = async (key) => text(`#rec-facts dd[data-rec="${key}"]`);
+  check(!g.recording && g.frames > 0 && Number(await rec('frames')) === g.frames && Number(await rec('updates')) === g.updates
+    && Number(await rec('written')) === g.bytes_written && (await rec('stopped')) === g.stopped,
+    `the stopped recording's frames, updates, bytes and reason on the page are gRPC's (${g.frames} frames, ${g.bytes_written} B, ${g.stopped})`);
+  const again = await page.evaluate(async () => {
+    const csrf = (await (await fetch('/api/me')).json()).csrf;
+    const r = await fetch('/api/action/stop_recording', { method: 'POST', headers: { 'content-type': 'application/json', 'x-csrf-token': csrf }, body: '{}' });
+    return { status: r.status, body: await r.text() };
+  });
+  check(again.status === 409 && again.body.includes('not recording'), `stopping a stopped recorder is refused with the reason (${again.status} ${again.body})`);
+  await page.click('#audit-refresh');
+  await page.waitForFunction(() => ['recording started', 'recording stopped'].every((what) => [...document.querySelectorAll('#audit-log tr')]
+    .some((tr) => tr.children[2] && tr.children[2].textContent === 'operator alice (console)' && tr.children[3].textContent.startsWith(what))));
+  check(true, 'starting and stopping the recording are in the audit log under the operator');
+
+  // 7. A camera calibration of hl2-b: its coverage grid, missing tilts and progress are gRPC's.
+  await page.selectOption('#dev-device', B);
+  await page.selectOption('#dev-kind', 'camera_calibration');
+  await page.fill('#device-form input[name="duration_s"]', '120');
+  await page.click('[data-device="start"]');
+  await refusedNothing('camera calibration');
+  const stepRow = `#device-steps tr[data-device-step="${B}/camera_calibration"][data-phase="collecting"]`;
+  await page.waitForSelector(stepRow);
+  g = await grpc(`grpc-camera-calibration ${B}`);
+  const grid = await page.$eval(`${stepRow} table.coverage-grid`, (t) => ({
+    shape: t.dataset.grid, cells: t.querySelectorAll('td').length, covered: t.querySelectorAll('td.covered').length,
+  }));
+  check(grid.shape === `${g.grid_rows}x${g.grid_cols}` && grid.cells === g.grid_rows * g.grid_cols && grid.cells > 0
+    && grid.covered === g.covered_cells.filter(Boolean).length,
+    `the coverage grid is gRPC's: ${grid.shape}, ${grid.covered} of ${grid.cells} cells covered`);
+  check((await text(`${stepRow} td[data-missing-tilts]`)) === (g.missing_tilts.join(', ') || 'none') && g.missing_tilts.length > 0,
+    `the missing tilts are gRPC's (${g.missing_tilts.join(', ')})`);
+  check((await text(`${stepRow} td[data-progress]`)) === `${g.views_accepted} / ${g.views_required} views`, `the progress is gRPC's (${g.views_accepted} / ${g.views_required} views)`);
+  await shot('16-camera-calibration');
+  await page.click('[data-device="cancel"]');
+  await page.waitForSelector(`#device-steps tr[data-device-step="${B}/camera_calibration"][data-phase="cancelled"]`);
+  check(true, 'the camera calibration is cancelled with its button');
 }
 
 try {
@@ -222,6 +498,8 @@ try {
     await shot('05-recovered');
     const caseAfter = await page.textContent('[data-fact="case"]');
     check(caseAfter === 'case-42', 'after recovery the page shows the live session again');
+  } else if (mode === 'procedure') {
+    await procedure();
   } else {
     // From a state change made through the gRPC service to the page showing it.
     const samples = Number(process.env.LATENCY_SAMPLES || 50);

@@ -14,15 +14,17 @@ use std::time::Duration;
 use surgnav_hmd::client::{Headset, HeadsetEvent, connect};
 use surgnav_proto::v1;
 use surgnav_server::auth::OperatorToken;
+use surgnav_server::console::camera::{CameraTap, CameraViews};
 use surgnav_server::console::{self, Console, ConsoleConfig};
 use surgnav_server::control::ControlService;
+use surgnav_server::recording::{Recorder, RecorderConfig, RecordingFactory};
 use surgnav_server::session::{SessionConfig, SessionHub};
 use surgnav_server::stream::ServerIdentity;
 use tokio::net::TcpListener;
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, watch};
 
 use crate::operator::{
-    OPERATOR_SECRET, RunningControl, authorised, start_control, start_with_sessions,
+    OPERATOR_SECRET, RunningControl, authorised, start_control, start_with_factory,
 };
 use crate::{TestServer, config, endpoint, frame, send_when_possible};
 
@@ -37,47 +39,123 @@ const SCENE_FPS: f64 = 15.0;
 
 /// A simulated scene rendered once and played in a loop: its frames and the camera it was
 /// rendered with.
-struct Scene {
+pub struct Scene {
     camera: surgnav_hmd::source::CameraSpec,
     frames: Vec<(nalgebra::Isometry3<f64>, u32, u32, bytes::Bytes)>,
+    /// Per frame: every marker's id and true corners, px.
+    truth: Vec<Vec<(u32, [[f64; 2]; 4])>>,
 }
 
-/// `seconds` of `scenario` (the pointer_80 for a pivot), rendered off the async threads.
-async fn scene(scenario: surgnav_sim::ScenarioKind, seconds: f64, seed: u64) -> Scene {
+/// Frames sent, newest last: sequence, the scene and the frame's index in it.
+type Sent = Arc<std::sync::Mutex<std::collections::VecDeque<(u64, Arc<Scene>, usize)>>>;
+
+/// Frames remembered per headset for the truth of a frame the console shows.
+const SENT_KEPT: usize = 256;
+
+/// Which part of a scenario a headset plays.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SceneChoice {
+    /// All of `seconds` of a scenario (the pointer_80 for a pivot).
+    Whole(surgnav_sim::ScenarioKind),
+    /// The catheter held in a calibrator hole (the hold only, in a loop).
+    CatheterInHole(String),
+    /// The pointer_50 resting on a registration landmark (the hold only, in a loop).
+    PointerOnLandmark(String),
+}
+
+/// The seed of every scene: one layout of the room, one reported camera.
+const SEED: u64 = 7;
+
+/// The part of a scenario `choice` names, rendered off the async threads. A hold is played
+/// without its first and last fifth (the hand arriving and leaving).
+pub async fn scene(choice: SceneChoice) -> Result<Scene, String> {
     tokio::task::spawn_blocking(move || {
+        use surgnav_sim::ScenarioKind;
+        let (scenario, seconds) = match &choice {
+            SceneChoice::Whole(kind) => (*kind, 6.0),
+            SceneChoice::CatheterInHole(_) => (ScenarioKind::Calibrator, 12.0),
+            SceneChoice::PointerOnLandmark(_) => (ScenarioKind::Landmarks, 18.0),
+        };
         let mut args = surgnav_sim::cli::SimArgs::new(
             scenario,
             repository().join("config/examples/ventricular_catheter.toml"),
         )
-        .unwrap();
+        .map_err(|e| e.to_string())?;
         args.frames = (seconds * SCENE_FPS).round() as usize;
         args.fps = SCENE_FPS;
-        args.seed = seed;
+        args.seed = SEED;
         args.supersample = 1;
-        if scenario == surgnav_sim::ScenarioKind::Pivot {
-            args.tool = Some("pointer_80".to_owned());
+        let held = match &choice {
+            SceneChoice::Whole(kind) => {
+                if *kind == ScenarioKind::Pivot {
+                    args.tool = Some("pointer_80".to_owned());
+                }
+                None
+            }
+            SceneChoice::CatheterInHole(hole) => {
+                args.tool = Some("catheter".to_owned());
+                Some(("catheter", hole.clone()))
+            }
+            SceneChoice::PointerOnLandmark(landmark) => {
+                // As the demo frames it: the pointer and the head with its reference, the other
+                // instruments put away.
+                args.tool = Some("pointer_50".to_owned());
+                args.distance_mm = 650.0;
+                args.bodies = Some(vec!["pointer_50".to_owned(), "head_reference".to_owned()]);
+                Some(("pointer_50", landmark.clone()))
+            }
+        };
+        let sim = args.simulator().map_err(|e| e.to_string())?;
+        let mut indices: Vec<usize> = (0..sim.frame_count()).collect();
+        if let Some((body, label)) = &held {
+            indices.retain(|&i| {
+                sim.frame_truth(i)
+                    .bodies
+                    .iter()
+                    .any(|b| b.name == *body && b.label.as_deref() == Some(label.as_str()))
+            });
+            let trim = indices.len() / 5;
+            indices = indices[trim..indices.len() - trim].to_vec();
         }
-        let sim = args.simulator().unwrap();
+        if indices.is_empty() {
+            return Err(format!("the simulator has no frames for {choice:?}"));
+        }
         let camera = surgnav_hmd::source::CameraSpec {
             camera_id: 0,
             name: "simulated".to_owned(),
             intrinsics: *sim.reported_intrinsics(),
         };
-        let frames = (0..sim.frame_count())
+        let (frames, truth) = indices
+            .into_iter()
             .map(|i| {
                 let f = sim.frame(i);
+                let truth = f
+                    .truth
+                    .bodies
+                    .iter()
+                    .flat_map(|b| b.markers.iter())
+                    .filter(|m| m.fully_visible())
+                    .map(|m| (m.id, m.corners_px))
+                    .collect();
                 (
-                    f.reported_hmd_from_camera,
-                    f.image.width,
-                    f.image.height,
-                    bytes::Bytes::from(f.image.data),
+                    (
+                        f.reported_hmd_from_camera,
+                        f.image.width,
+                        f.image.height,
+                        bytes::Bytes::from(f.image.data),
+                    ),
+                    truth,
                 )
             })
-            .collect();
-        Scene { camera, frames }
+            .unzip();
+        Ok(Scene {
+            camera,
+            frames,
+            truth,
+        })
     })
     .await
-    .unwrap()
+    .map_err(|e| e.to_string())?
 }
 
 /// The repository's root.
@@ -96,8 +174,13 @@ pub struct ConsoleRig {
     pub console: Console,
     pub address: SocketAddr,
     pub identity: ServerIdentity,
+    pub recorder: Recorder,
     stop_console: Option<(oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
     headsets_running: Arc<AtomicBool>,
+    /// What each headset plays (a generation and the scene), by its index in [`HEADSETS`],
+    /// and the generation whose first frame it has had answered.
+    scenes: Vec<(watch::Sender<(u64, Arc<Scene>)>, watch::Receiver<u64>, Sent)>,
+    rendered: Vec<(SceneChoice, Arc<Scene>)>,
     headsets: Vec<tokio::task::JoinHandle<()>>,
     _state: tempfile::TempDir,
 }
@@ -114,14 +197,31 @@ impl ConsoleRig {
             Some(state.path()),
             "default",
         );
-        let stream = start_with_sessions(config(), hub.clone()).await;
+        // The server's recorder, as `serve` wires it: around the hub's processors.
+        let recorder = Recorder::new(
+            RecorderConfig::new(state.path().join("recordings")),
+            hub.clock(),
+        )
+        .with_sessions(hub.clone());
+        // And the console's camera view around both, as `serve` wires it.
+        let camera_views = CameraViews::new();
+        let stream = start_with_factory(
+            config(),
+            hub.clone(),
+            CameraTap::new(
+                RecordingFactory::new(hub.clone(), recorder.clone()),
+                camera_views.clone(),
+            ),
+        )
+        .await;
         let control = start_control(
             ControlService::new(application.name.clone())
                 .with_streaming(
                     stream.handle.clone(),
                     surgnav_server::stream::Fingerprint([0; 32]),
                 )
-                .with_sessions(hub.clone()),
+                .with_sessions(hub.clone())
+                .with_recorder(recorder.clone()),
         )
         .await;
         let console = Console::new(
@@ -129,7 +229,9 @@ impl ConsoleRig {
             OperatorToken::from_secret(OPERATOR_SECRET, "test"),
             ConsoleConfig::default(),
         )
-        .with_streaming(stream.handle.clone());
+        .with_streaming(stream.handle.clone())
+        .with_recorder(recorder.clone())
+        .with_camera_views(camera_views);
         let identity = ServerIdentity::generate().unwrap();
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let address = listener.local_addr().unwrap();
@@ -141,8 +243,11 @@ impl ConsoleRig {
             console,
             address,
             identity,
+            recorder,
             stop_console: None,
             headsets_running,
+            scenes: Vec::new(),
+            rendered: Vec::new(),
             headsets: Vec::new(),
             _state: state,
         };
@@ -154,17 +259,161 @@ impl ConsoleRig {
             (HEADSETS[1], surgnav_sim::ScenarioKind::HeadMotion),
         ];
         for (device_id, scenario) in scenes {
-            let scene = scene(scenario, 6.0, 7).await;
+            let scene = rig.rendered(SceneChoice::Whole(scenario)).await.unwrap();
             let mut config = rig.stream.headset(device_id);
             config.cameras = vec![surgnav_hmd::runner::camera_description(&scene.camera)];
             let headset = connect(&endpoint(), &config).await.unwrap();
+            let (playing, scenes) = watch::channel((0, scene));
+            let (answered, first_answered) = watch::channel(0);
+            let sent = Sent::default();
+            rig.scenes.push((playing, first_answered, Arc::clone(&sent)));
             rig.headsets.push(tokio::spawn(stream_scene(
                 headset,
-                scene,
+                scenes,
+                answered,
+                sent,
                 rig.headsets_running.clone(),
             )));
         }
         rig
+    }
+
+    /// `choice`, rendered once.
+    async fn rendered(&mut self, choice: SceneChoice) -> Result<Arc<Scene>, String> {
+        if let Some((_, scene)) = self.rendered.iter().find(|(c, _)| *c == choice) {
+            return Ok(Arc::clone(scene));
+        }
+        let rendered = Arc::new(scene(choice.clone()).await?);
+        self.rendered.push((choice, Arc::clone(&rendered)));
+        Ok(rendered)
+    }
+
+    /// Makes headset `device_id` play `choice` (every scene has the camera it announced: one
+    /// seed, one reported camera); returns once the server has answered its first frame, so
+    /// that every frame after holds the new scene.
+    pub async fn play(&mut self, device_id: &str, choice: SceneChoice) -> Result<usize, String> {
+        let index = HEADSETS
+            .iter()
+            .position(|h| *h == device_id)
+            .ok_or_else(|| format!("no simulated headset {device_id}"))?;
+        let scene = self.rendered(choice).await?;
+        let frames = scene.frames.len();
+        let (playing, answered, _) = &mut self.scenes[index];
+        let generation = playing.borrow().0 + 1;
+        playing.send_replace((generation, scene));
+        answered
+            .wait_for(|g| *g >= generation)
+            .await
+            .map_err(|_| format!("headset {device_id} stopped"))?;
+        Ok(frames)
+    }
+
+    /// The true corners of every fully visible marker in frame `sequence` of `device_id`, as
+    /// JSON `[{"id", "corners_px"}]` (null: not among the frames remembered).
+    fn truth(&self, device_id: &str, sequence: u64) -> serde_json::Value {
+        let Some(index) = HEADSETS.iter().position(|h| *h == device_id) else {
+            return serde_json::Value::Null;
+        };
+        let sent = self.scenes[index].2.lock().unwrap();
+        let Some((_, scene, frame)) = sent.iter().find(|(s, _, _)| *s == sequence) else {
+            return serde_json::Value::Null;
+        };
+        serde_json::Value::Array(
+            scene.truth[*frame]
+                .iter()
+                .map(|(id, corners)| serde_json::json!({ "id": id, "corners_px": corners }))
+                .collect(),
+        )
+    }
+
+    /// The session as the gRPC service reports it, in the terms the browser script compares.
+    async fn grpc_session(&mut self) -> serde_json::Value {
+        use serde_json::json;
+        let session = self
+            .control
+            .client
+            .get_session(authorised(v1::GetSessionRequest {
+                session_id: String::new(),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        // NaN (not computable) reads as null, as the console's JSON has it.
+        let number = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
+        let registration = |r: &v1::RegistrationResult| {
+            json!({
+                "registration_id": r.registration_id,
+                "fre_mm": r.fre_mm,
+                "expected_fre_mm": number(r.expected_fre_mm),
+                "estimated_fle_mm": number(r.estimated_fle_mm),
+                "points": r.points.iter().map(|p| json!({
+                    "landmark_id": p.landmark_id,
+                    "residual_mm": p.residual_mm,
+                    "leave_one_out_error_mm": number(p.leave_one_out_error_mm),
+                    "outlier": p.outlier,
+                })).collect::<Vec<_>>(),
+                "targets": r.predicted_tre.iter().map(|t| json!({
+                    "target_id": t.target_id,
+                    "predicted_tre_mm": t.predicted_tre_mm,
+                    "measured_error_mm": if t.measured { number(t.measured_error_mm) } else { json!(null) },
+                })).collect::<Vec<_>>(),
+            })
+        };
+        json!({
+            "landmarks": session.landmarks.iter().map(|l| json!({
+                "landmark_id": l.landmark_id,
+                "tool_id": l.tool_id,
+                "spread_mm": l.spread_mm,
+                "samples": l.samples,
+            })).collect::<Vec<_>>(),
+            "pending": session.pending_registration.as_ref().map(registration),
+            "registration": session.registration.as_ref().map(registration),
+            "verifications": session.verifications.iter().map(|v| json!({
+                "landmark_id": v.landmark_id,
+                "tool_id": v.tool_id,
+                "error_mm": v.error_mm,
+                "tolerance_mm": v.tolerance_mm,
+                "within_tolerance": v.within_tolerance,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    /// The recorder's status as `surgnav record status` gets it.
+    async fn grpc_recording(&mut self) -> serde_json::Value {
+        let s = self
+            .control
+            .client
+            .get_recording_status(authorised(v1::GetRecordingStatusRequest {}))
+            .await
+            .unwrap()
+            .into_inner();
+        serde_json::json!({
+            "recording": s.recording, "path": s.path, "frames": s.frames, "updates": s.updates,
+            "records_dropped": s.records_dropped, "frames_dropped": s.frames_dropped,
+            "bytes_written": s.bytes_written, "stopped": s.stopped,
+        })
+    }
+
+    /// A headset's camera calibration as `surgnav camera-calibration watch` gets it first.
+    async fn grpc_camera_calibration(&mut self, device_id: &str) -> serde_json::Value {
+        let mut watch = self
+            .control
+            .client
+            .watch_camera_calibration(authorised(v1::DeviceRef {
+                device_id: device_id.to_owned(),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        let Ok(Some(s)) = watch.message().await else {
+            return serde_json::Value::Null;
+        };
+        serde_json::json!({
+            "calibration_id": s.calibration_id, "views_accepted": s.views_accepted,
+            "views_required": s.views_required, "grid_cols": s.grid_cols, "grid_rows": s.grid_rows,
+            "covered_cells": s.covered_cells, "coverage": s.coverage,
+            "required_coverage": s.required_coverage, "missing_tilts": s.missing_tilts,
+        })
     }
 
     fn serve_console(&mut self, listener: TcpListener) {
@@ -296,6 +545,37 @@ impl ConsoleRig {
                             format!("{} {} {} {}", t.x, t.y, t.z, rms)
                         })
                 }
+                "scene" => {
+                    // `scene DEVICE hole|landmark NAME`
+                    let mut words = argument.split(' ');
+                    let (device, what, name) = (
+                        words.next().unwrap_or_default(),
+                        words.next().unwrap_or_default(),
+                        words.next().unwrap_or_default().to_owned(),
+                    );
+                    let choice = match what {
+                        "hole" => Ok(SceneChoice::CatheterInHole(name)),
+                        "landmark" => Ok(SceneChoice::PointerOnLandmark(name)),
+                        other => Err(format!("no scene {other}")),
+                    };
+                    match choice {
+                        Ok(choice) => match self.play(device, choice).await {
+                            Ok(frames) => format!("ok {frames}"),
+                            Err(e) => format!("error {e}"),
+                        },
+                        Err(e) => format!("error {e}"),
+                    }
+                }
+                "truth" => {
+                    // `truth DEVICE SEQUENCE`
+                    let (device, sequence) = argument.split_once(' ').unwrap_or((argument, ""));
+                    self.truth(device, sequence.parse().unwrap_or(0)).to_string()
+                }
+                "grpc-session" => self.grpc_session().await.to_string(),
+                "grpc-recording" => self.grpc_recording().await.to_string(),
+                "grpc-camera-calibration" => {
+                    self.grpc_camera_calibration(argument).await.to_string()
+                }
                 "grpc-compute" => match self
                     .control
                     .client
@@ -333,15 +613,36 @@ impl ConsoleRig {
 
 /// Plays `scene` in a loop, a frame every [`FRAME_PERIOD`] at most, each answered (or given up
 /// on) before the next, stamped on a capture clock that advances one scene period per frame.
-async fn stream_scene(mut headset: Headset, scene: Scene, running: Arc<AtomicBool>) {
+async fn stream_scene(
+    mut headset: Headset,
+    mut scenes: watch::Receiver<(u64, Arc<Scene>)>,
+    answered: watch::Sender<u64>,
+    sent: Sent,
+    running: Arc<AtomicBool>,
+) {
     let mut sequence = 0;
+    let (mut generation, mut scene) = scenes.borrow_and_update().clone();
+    // Frames into the scene playing: a new scene starts at its first frame.
+    let mut played = 0usize;
     let period_ns = (1e9 / SCENE_FPS) as i64;
     let mut capture_time_ns = headset.clock().now_ns();
     let _ = frame;
     while running.load(Ordering::Relaxed) {
-        let (hmd_from_camera, width_px, height_px, gray) =
-            scene.frames[sequence as usize % scene.frames.len()].clone();
+        if scenes.has_changed().unwrap_or(false) {
+            (generation, scene) = scenes.borrow_and_update().clone();
+            played = 0;
+        }
+        let index = played % scene.frames.len();
+        let (hmd_from_camera, width_px, height_px, gray) = scene.frames[index].clone();
+        played += 1;
         sequence += 1;
+        {
+            let mut sent = sent.lock().unwrap();
+            sent.push_back((sequence, Arc::clone(&scene), index));
+            while sent.len() > SENT_KEPT {
+                sent.pop_front();
+            }
+        }
         capture_time_ns += period_ns;
         let captured = surgnav_hmd::source::CapturedFrame {
             capture_time_ns,
@@ -370,6 +671,9 @@ async fn stream_scene(mut headset: Headset, scene: Scene, running: Arc<AtomicBoo
             }
         })
         .await;
+        if played == 1 {
+            answered.send_replace(generation);
+        }
         tokio::time::sleep(FRAME_PERIOD).await;
     }
     headset.close("test over").await;

@@ -46,3 +46,67 @@ async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_sur
         );
     }
 }
+
+/// The rest of a procedure clicked through the console while hl2-a watches it: the catheter
+/// calibrated in the calibrator, six landmarks captured (one touched at the wrong place:
+/// flagged as an outlier in the list, the table and the plot, the registration rejected and
+/// the capture undone and taken again), the registration computed and accepted, verification
+/// passing at the nasion and flagged at the vertex, a recording started and stopped, and a
+/// camera calibration's coverage grid; every value on the page equals the gRPC service's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_reports() {
+    let mut rig = ConsoleRig::start().await;
+    let artefacts = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("console-procedure");
+    let outcome = rig.drive_browser("procedure", &artefacts, &[]).await;
+    let audit = rig.hub.audit("").unwrap();
+    let recording = rig.recorder.status();
+    rig.stop().await;
+    let output = outcome.unwrap_or_else(|failure| panic!("the browser test failed:\n{failure}"));
+    assert!(output.contains("checks passed"), "{output}");
+    // Each decision is the console operator's, by name, in the session's trail.
+    let console = Actor::Console("alice".to_owned());
+    for what in [
+        "calibration",
+        "landmark",
+        "registration",
+        "verif",
+        "recording started",
+        "recording stopped",
+    ] {
+        assert!(
+            audit
+                .iter()
+                .any(|e| e.actor == console && e.action.to_lowercase().contains(what)),
+            "no audit entry by the console's operator for {what}: {audit:#?}"
+        );
+    }
+    // The recording the buttons made is a whole file holding what the page counted.
+    let path = recording.path.expect("the recording's file");
+    let summary = surgnav_recording::read::summarise(std::fs::File::open(&path).unwrap());
+    assert!(
+        summary.ended_with.is_none(),
+        "{}: {:?}",
+        path.display(),
+        summary.ended_with
+    );
+    assert_eq!(
+        (summary.frames, summary.updates),
+        (recording.frames, recording.updates),
+        "{}",
+        path.display()
+    );
+    for step in [
+        "10-catheter-result",
+        "12-registration-outlier",
+        "13-registration-accepted",
+        "14-verification-flagged",
+        "15-recording",
+        "16-camera-calibration",
+        "17-camera-view",
+    ] {
+        assert!(
+            artefacts.join(format!("{step}.png")).is_file(),
+            "screenshot {step} missing"
+        );
+    }
+}

@@ -31,10 +31,12 @@ use tokio_util::sync::CancellationToken;
 use tonic::transport::server::Connected;
 use tracing::{info, warn};
 
+use super::camera::{self, CameraViews};
 use super::login::{self, LoginPolicy, Logins, Refusal, RequestFacts};
 use super::view::{self, LatestUpdate};
 use crate::auth::OperatorToken;
 use crate::control_listener::{self, ListenerLimits, OperatorConnection};
+use crate::recording::{Recorder, RecorderError};
 use crate::session::audit::Actor;
 use crate::session::device_step::DeviceStepKind;
 use crate::session::state::ErrorClass;
@@ -86,6 +88,10 @@ pub struct Console {
 struct Inner {
     hub: SessionHub,
     streaming: Option<StreamHandle>,
+    /// The server's MCAP recorder, for the recording buttons.
+    recorder: Option<Recorder>,
+    /// The headsets' newest frames, for the live camera view.
+    camera: Option<CameraViews>,
     token: OperatorToken,
     logins: Logins,
     config: ConsoleConfig,
@@ -110,6 +116,8 @@ impl Console {
             inner: Arc::new(Inner {
                 hub,
                 streaming: None,
+                recorder: None,
+                camera: None,
                 token,
                 logins: Logins::new(config.login),
                 config,
@@ -126,6 +134,28 @@ impl Console {
             inner.streaming = Some(handle);
         } else {
             warn!("console: headset endpoint not shown (the console is already shared)");
+        }
+        self
+    }
+
+    /// Starts and stops `recorder` (the one `surgnav record` drives) and shows its state.
+    /// Call before [`serve`].
+    pub fn with_recorder(mut self, recorder: Recorder) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.recorder = Some(recorder);
+        } else {
+            warn!("console: recorder not shown (the console is already shared)");
+        }
+        self
+    }
+
+    /// Shows the headsets' frames kept by the [`super::camera::CameraTap`] around the
+    /// server's processors (the live camera view). Call before [`serve`].
+    pub fn with_camera_views(mut self, views: CameraViews) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.camera = Some(views);
+        } else {
+            warn!("console: camera view not shown (the console is already shared)");
         }
         self
     }
@@ -164,6 +194,7 @@ impl Console {
                     },
                     headsets: Vec::new(),
                     bodies: Vec::new(),
+                    recording: None,
                     alarms: vec![view::Alarm {
                         severity: view::Severity::Critical,
                         key: "no_session".to_owned(),
@@ -202,6 +233,7 @@ impl Console {
                 .collect(),
         };
         let application = hub.application();
+        let recording = inner.recorder.as_ref().map(Recorder::status);
         view::overview(&view::Inputs {
             application: &application.name,
             now_ns,
@@ -217,6 +249,7 @@ impl Console {
                 .map(|l| l.name.clone())
                 .collect(),
             tool_ids: application.tools.iter().map(|t| t.name.clone()).collect(),
+            recording: recording.as_ref(),
         })
     }
 
@@ -403,6 +436,7 @@ fn router(console: Console) -> Router {
         .route("/api/events", get(events))
         .route("/api/audit", get(audit))
         .route("/api/action/{name}", post(action))
+        .route("/api/camera/{device_id}", get(camera_view))
         .layer(axum::middleware::map_response(secure_headers))
         .with_state(console)
 }
@@ -488,6 +522,53 @@ async fn overview(State(console): State<Console>, headers: HeaderMap, uri: Uri) 
     match console.authorise(&headers, &uri, false) {
         Ok(_) => axum::Json(console.overview()).into_response(),
         Err(response) => response,
+    }
+}
+
+/// How long the camera view waits for a headset's next frame before it shows the last one.
+const CAMERA_WAIT: Duration = Duration::from_secs(1);
+
+/// A headset's newest frame with its overlay (see [`camera::encode_view`]); the page asks again
+/// for each frame it shows, so a closed view costs the pipeline nothing.
+async fn camera_view(
+    State(console): State<Console>,
+    Path(device_id): Path<String>,
+    headers: HeaderMap,
+    uri: Uri,
+) -> Response {
+    if let Err(response) = console.authorise(&headers, &uri, false) {
+        return response;
+    }
+    let Some(views) = console.inner.camera.clone() else {
+        return error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "this server keeps no camera frames for the console",
+        );
+    };
+    let Some(viewed) = views.newest(&device_id, CAMERA_WAIT).await else {
+        return error(
+            StatusCode::NOT_FOUND,
+            format!("no frame from headset {device_id:?} yet"),
+        );
+    };
+    // Decoding or converting a frame to grey: off the async threads.
+    let frame = Arc::clone(&viewed);
+    let pixels = tokio::task::spawn_blocking(move || camera::pixels(&frame.frame)).await;
+    let encoded = match pixels {
+        Ok(Ok((encoding, pixels))) => {
+            let overlay = camera::overlay(console.inner.hub.application(), &viewed, encoding);
+            Ok(camera::encode_view(&overlay, &pixels).map_err(|e| e.to_string()))
+        }
+        Ok(Err(message)) => Ok(Err(message)),
+        Err(e) => Err(e),
+    };
+    match encoded {
+        Ok(Ok(body)) => ([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response(),
+        Ok(Err(message)) => error(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            format!("headset {device_id}'s frame cannot be shown: {message}"),
+        ),
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
     }
 }
 
@@ -663,7 +744,14 @@ async fn action(
         }
     };
     let hub = console.inner.hub.acting(Actor::Console(login.operator));
-    match run_action(&hub, &name, request).await {
+    let outcome = match name.as_str() {
+        "start_recording" | "stop_recording" => {
+            recording_action(console.inner.recorder.clone(), hub, name == "start_recording")
+                .await
+        }
+        _ => run_action(&hub, &name, request).await,
+    };
+    match outcome {
         Ok(value) => {
             console.inner.changed.send_modify(|n| *n += 1);
             axum::Json(value).into_response()
@@ -672,12 +760,57 @@ async fn action(
             error(StatusCode::NOT_FOUND, format!("no console action {name:?}"))
         }
         Err(ActionError::Session(e)) => session_refused(e),
+        Err(ActionError::Recorder(e)) => recorder_refused(&e),
+        Err(ActionError::Internal(message)) => error(StatusCode::INTERNAL_SERVER_ERROR, message),
+        Err(ActionError::NoRecorder) => error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "this server has no recorder",
+        ),
     }
 }
 
 enum ActionError {
     Unknown,
     Session(SessionError),
+    Recorder(RecorderError),
+    NoRecorder,
+    Internal(String),
+}
+
+/// The one place a recorder refusal becomes an HTTP status (as `control.rs` maps it to gRPC).
+fn recorder_refused(e: &RecorderError) -> Response {
+    let status = match e {
+        RecorderError::AlreadyRecording { .. } | RecorderError::NotRecording => {
+            StatusCode::CONFLICT
+        }
+        RecorderError::Io { .. } | RecorderError::Recording { .. } => {
+            StatusCode::SERVICE_UNAVAILABLE
+        }
+        RecorderError::WriterPanicked => StatusCode::INTERNAL_SERVER_ERROR,
+    };
+    error(status, e.to_string())
+}
+
+/// Starts or stops the recorder as `surgnav record start|stop` does, audited as `hub`'s
+/// actor; off the async threads (creating a file and finishing one touch the disk).
+async fn recording_action(
+    recorder: Option<Recorder>,
+    hub: SessionHub,
+    start: bool,
+) -> Result<Value, ActionError> {
+    let recorder = recorder.ok_or(ActionError::NoRecorder)?;
+    let status = tokio::task::spawn_blocking(move || {
+        if start {
+            recorder.start_audited(&hub)?;
+            Ok(recorder.status())
+        } else {
+            recorder.stop_audited(&hub)
+        }
+    })
+    .await
+    .map_err(|e| ActionError::Internal(format!("the recording command did not finish: {e}")))?
+    .map_err(ActionError::Recorder)?;
+    Ok(to_json(&view::recording_view(&status)))
 }
 
 impl From<SessionError> for ActionError {

@@ -5,6 +5,9 @@
 //!   same-origin checks; pure.
 //! - [`view`]: the overview every page shows (sessions, headsets, bodies, the registration in
 //!   force, alarms) made from the hub's domain values; pure.
+//! - [`camera`]: the live camera view: a tap on each headset's processor that keeps a frame
+//!   only when a viewer asks (pixels shared, never copied), and the overlay of markers, axes
+//!   and tips projected into it (pure).
 //! - [`http`]: the shell: routes, the embedded page, live pushes as server-sent events, and
 //!   the operator's actions, each a call of the [`crate::session::SessionHub`] the gRPC
 //!   service makes too, audited under the operator's name.
@@ -12,6 +15,7 @@
 //! The page (`assets/`: one HTML file, one script, one stylesheet, no framework) is compiled
 //! into the binary: the console needs nothing but the server.
 
+pub mod camera;
 pub mod http;
 pub mod login;
 pub mod view;

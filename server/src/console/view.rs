@@ -14,6 +14,7 @@ use surgnav_core::session::{
 use surgnav_core::stream::stats::Stage;
 use surgnav_core::update::{TrackingState, TrackingUpdate};
 
+use crate::recording::{RecorderStatus, StopReason};
 use crate::session::device_hub::DeviceSnapshot;
 use crate::session::device_step::DeviceStepStatus;
 use crate::session::hub::Snapshot;
@@ -77,11 +78,61 @@ pub struct IntrinsicsView {
     pub views_used: u32,
 }
 
+/// One device step (camera calibration, time offset, print scale) with its progress, from the
+/// step's own status: the one the gRPC service reports and the CLI prints.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DeviceStepView {
+    /// In words: `camera calibration`, `time offset`, `print scale`.
     pub kind: &'static str,
+    /// As the console's actions name it: `camera_calibration`, `time_offset`, `print_scale`.
+    pub kind_id: &'static str,
+    pub step_id: String,
     pub phase: &'static str,
-    pub detail: String,
+    pub failure: Option<String>,
+    /// What it counts (`views`, `samples`, `frames`), how many it has and how many it needs.
+    pub counts: &'static str,
+    pub collected: u64,
+    pub required: u64,
+    pub elapsed_s: Option<f64>,
+    pub duration_s: Option<f64>,
+    /// A camera calibration's board coverage.
+    pub coverage: Option<CoverageView>,
+    /// The estimate in words, once computed.
+    pub result: Option<String>,
+}
+
+/// Where in the image a camera calibration's board has been, and which tilts it still needs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CoverageView {
+    pub grid_cols: u32,
+    pub grid_rows: u32,
+    /// Row-major `grid_rows x grid_cols`: whether the board has covered the cell.
+    pub covered_cells: Vec<bool>,
+    /// Fraction of the image covered, against the fraction required.
+    pub coverage: f64,
+    pub required_coverage: f64,
+    /// By name: `left`, `right`, `up`, `down`, `frontal`.
+    pub missing_tilts: Vec<String>,
+    pub views_refused: u32,
+    /// The newest refusals: `frame N: reason`.
+    pub recent_refusals: Vec<String>,
+}
+
+/// The recorder's state (MCAP), as `surgnav record status` reports it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RecordingView {
+    pub recording: bool,
+    /// The current or last recording's file.
+    pub path: Option<String>,
+    pub frames: u64,
+    pub updates: u64,
+    pub records_dropped: u64,
+    pub frames_dropped: u64,
+    pub bytes_written: u64,
+    /// Why the last recording stopped; `None` while one runs or before the first.
+    pub stopped: Option<String>,
+    /// It stopped by itself (disk budget, free-space floor, a failed write).
+    pub stopped_by_alarm: bool,
 }
 
 /// One body as one headset tracks it.
@@ -155,6 +206,8 @@ pub struct Overview {
     pub session: SessionView,
     pub headsets: Vec<HeadsetView>,
     pub bodies: Vec<BodyView>,
+    /// `None`: this server has no recorder.
+    pub recording: Option<RecordingView>,
     /// Most severe first.
     pub alarms: Vec<Alarm>,
 }
@@ -181,6 +234,7 @@ pub struct Inputs<'a> {
     pub latest: &'a BTreeMap<String, LatestUpdate>,
     pub landmark_ids: Vec<String>,
     pub tool_ids: Vec<String>,
+    pub recording: Option<&'a RecorderStatus>,
 }
 
 const NS_PER_S: f64 = 1e9;
@@ -234,7 +288,8 @@ pub fn overview(inputs: &Inputs<'_>) -> Overview {
             })
         })
         .collect();
-    let alarms = alarms(&session, &headsets);
+    let recording = inputs.recording.map(recording_view);
+    let alarms = alarms(&session, &headsets, recording.as_ref());
     Overview {
         application: inputs.application.to_owned(),
         server_unix_ms: u64::try_from(inputs.now_ns / 1_000_000).unwrap_or(0),
@@ -242,7 +297,22 @@ pub fn overview(inputs: &Inputs<'_>) -> Overview {
         session,
         headsets,
         bodies,
+        recording,
         alarms,
+    }
+}
+
+pub fn recording_view(s: &RecorderStatus) -> RecordingView {
+    RecordingView {
+        recording: s.recording,
+        path: s.path.as_ref().map(|p| p.display().to_string()),
+        frames: s.frames,
+        updates: s.updates,
+        records_dropped: s.records_dropped,
+        frames_dropped: s.frames_dropped,
+        bytes_written: s.bytes_written,
+        stopped: s.stopped.as_ref().map(ToString::to_string),
+        stopped_by_alarm: s.stopped.as_ref().is_some_and(StopReason::is_alarm),
     }
 }
 
@@ -290,16 +360,94 @@ fn headset_view(h: &HeadsetStatus, inputs: &Inputs<'_>) -> HeadsetView {
     }
 }
 
-fn device_step_view(status: &DeviceStepStatus) -> DeviceStepView {
-    let (kind, detail) = match status {
-        DeviceStepStatus::CameraCalibration(s) => ("camera calibration", format!("{s:?}")),
-        DeviceStepStatus::TimeOffset(s) => ("time offset", format!("{s:?}")),
-        DeviceStepStatus::PrintScale(s) => ("print scale", format!("{s:?}")),
-    };
-    DeviceStepView {
+fn failure(phase: &StepPhase) -> Option<String> {
+    match phase {
+        StepPhase::Failed(f) => Some(f.detail.clone()),
+        _ => None,
+    }
+}
+
+pub fn device_step_view(status: &DeviceStepStatus) -> DeviceStepView {
+    let phase = status.phase();
+    let base = |kind, kind_id, step_id: &str| DeviceStepView {
         kind,
-        phase: status.phase().name(),
-        detail,
+        kind_id,
+        step_id: step_id.to_owned(),
+        phase: phase.name(),
+        failure: failure(phase),
+        counts: "",
+        collected: 0,
+        required: 0,
+        elapsed_s: None,
+        duration_s: None,
+        coverage: None,
+        result: None,
+    };
+    match status {
+        DeviceStepStatus::CameraCalibration(s) => DeviceStepView {
+            counts: "views",
+            collected: u64::from(s.views_accepted),
+            required: u64::from(s.views_required),
+            elapsed_s: Some(s.elapsed_s),
+            duration_s: Some(s.duration_s),
+            coverage: Some(CoverageView {
+                grid_cols: s.grid_cols,
+                grid_rows: s.grid_rows,
+                covered_cells: s.covered_cells.clone(),
+                coverage: s.coverage,
+                required_coverage: s.required_coverage,
+                missing_tilts: s.missing_tilts.clone(),
+                views_refused: s.views_refused,
+                recent_refusals: s
+                    .recent_refusals
+                    .iter()
+                    .map(|r| format!("frame {}: {}", r.frame_sequence, r.reason))
+                    .collect(),
+            }),
+            result: s.result.as_ref().map(|r| {
+                let [fx, fy] = r.intrinsics.focal_px();
+                let [cx, cy] = r.intrinsics.principal_point_px();
+                format!(
+                    "camera {}: fx {fx:.1} fy {fy:.1} cx {cx:.1} cy {cy:.1} px, RMS {:.3} px over {} views",
+                    r.camera_id, r.reprojection_rms_px, r.views_used
+                )
+            }),
+            ..base("camera calibration", "camera_calibration", &s.calibration_id)
+        },
+        DeviceStepStatus::TimeOffset(s) => DeviceStepView {
+            counts: "samples",
+            collected: u64::from(s.samples),
+            required: u64::from(s.samples_required),
+            elapsed_s: Some(s.elapsed_s),
+            duration_s: Some(s.duration_s),
+            result: s.result.as_ref().map(|r| {
+                format!(
+                    "offset {:.1} ± {:.1} ms on {}: residual {:.3} mm (uncompensated {:.3} mm)",
+                    r.offset_ms,
+                    r.uncertainty_ms,
+                    r.body_id,
+                    r.residual_rms_mm,
+                    r.uncompensated_residual_rms_mm
+                )
+            }),
+            ..base("time offset", "time_offset", &s.estimate_id)
+        },
+        DeviceStepStatus::PrintScale(s) => DeviceStepView {
+            counts: "frames",
+            collected: u64::from(s.frames),
+            required: u64::from(s.frames_required),
+            result: s.result.as_ref().map(|r| {
+                format!(
+                    "scale {:.4} ± {:.4} on {} ({}){}",
+                    r.scale,
+                    r.uncertainty,
+                    r.body_id,
+                    r.markers.join(", "),
+                    if r.warning { ": WARNING, reprint the markers or accept the correction" } else { "" }
+                )
+            }),
+            ..base("print scale", "print_scale", &s.estimate_id)
+        },
     }
 }
 
@@ -327,10 +475,7 @@ pub fn step_view(s: &StepStatus) -> StepView {
         method,
         landmark_id,
         phase: s.phase.name(),
-        failure: match &s.phase {
-            StepPhase::Failed(f) => Some(f.detail.clone()),
-            _ => None,
-        },
+        failure: failure(&s.phase),
         review: s.review,
         samples: s.samples,
         elapsed_s: s.elapsed_s,
@@ -344,7 +489,11 @@ pub fn step_view(s: &StepStatus) -> StepView {
 }
 
 /// Every alarm of the session and its headsets, most severe first.
-pub fn alarms(session: &SessionView, headsets: &[HeadsetView]) -> Vec<Alarm> {
+pub fn alarms(
+    session: &SessionView,
+    headsets: &[HeadsetView],
+    recording: Option<&RecordingView>,
+) -> Vec<Alarm> {
     let mut alarms = Vec::new();
     let mut alarm = |severity, key: String, text: String| {
         alarms.push(Alarm {
@@ -425,6 +574,17 @@ pub fn alarms(session: &SessionView, headsets: &[HeadsetView]) -> Vec<Alarm> {
             );
         }
     }
+    if let Some(r) = recording.filter(|r| r.stopped_by_alarm) {
+        alarm(
+            Severity::Critical,
+            "recording_stopped".to_owned(),
+            format!(
+                "The recording {} stopped by itself ({}): nothing is being recorded",
+                r.path.as_deref().unwrap_or("(none)"),
+                r.stopped.as_deref().unwrap_or("no reason given")
+            ),
+        );
+    }
     alarms.sort_by_key(|a| a.severity);
     alarms
 }
@@ -475,7 +635,7 @@ mod tests {
         s.restored_not_in_force = true;
         s.unsaved = true;
         s.stale_landmarks = vec!["nasion".to_owned()];
-        let alarms = alarms(&s, &[]);
+        let alarms = alarms(&s, &[], None);
         assert_eq!(
             keys(&alarms),
             ["restored_not_in_force", "unsaved", "stale_landmarks"]
@@ -494,11 +654,84 @@ mod tests {
             verification("catheter", 0.4),
             verification("catheter", 3.1),
         ];
-        let alarms = alarms(&s, &[]);
+        let alarms = alarms(&s, &[], None);
         assert_eq!(
             keys(&alarms),
             ["verification_failed:catheter", "no_registration"]
         );
         assert!(alarms[0].text.contains("3.10 mm"), "{}", alarms[0].text);
+    }
+
+    fn recording(stopped: Option<StopReason>) -> RecorderStatus {
+        RecorderStatus {
+            recording: stopped.is_none(),
+            path: Some("rec/surgnav-1.mcap".into()),
+            frames: 30,
+            updates: 30,
+            records_dropped: 0,
+            frames_dropped: 0,
+            bytes_written: 4096,
+            stopped,
+        }
+    }
+
+    #[test]
+    fn a_recording_that_stopped_by_itself_is_a_critical_alarm_and_an_operators_stop_is_not() {
+        let budget = recording_view(&recording(Some(StopReason::DiskBudget {
+            budget_bytes: 1000,
+        })));
+        let raised = alarms(&session(), &[], Some(&budget));
+        assert_eq!(keys(&raised), ["recording_stopped", "no_registration"]);
+        assert_eq!(raised[0].severity, Severity::Critical);
+        assert!(
+            raised[0].text.contains("rec/surgnav-1.mcap") && raised[0].text.contains("1000 B"),
+            "{}",
+            raised[0].text
+        );
+        for quiet in [recording(None), recording(Some(StopReason::Operator))] {
+            let view = recording_view(&quiet);
+            assert_eq!(keys(&alarms(&session(), &[], Some(&view))), ["no_registration"]);
+        }
+    }
+
+    #[test]
+    fn a_camera_calibrations_view_carries_its_coverage_grid_and_missing_tilts() {
+        let status = surgnav_core::session::CameraCalibrationStatus {
+            calibration_id: "cam-1".to_owned(),
+            device_id: "hl2-a".to_owned(),
+            camera_id: 0,
+            phase: StepPhase::Collecting,
+            frames_seen: 40,
+            views_accepted: 3,
+            views_required: 12,
+            views_refused: 2,
+            recent_refusals: vec![surgnav_core::session::RefusedView {
+                frame_sequence: 17,
+                reason: "too like view 2".to_owned(),
+            }],
+            covered_cells: vec![true, false, false, true, false, false],
+            grid_cols: 3,
+            grid_rows: 2,
+            coverage: 2.0 / 6.0,
+            required_coverage: 0.6,
+            missing_tilts: vec!["left".to_owned(), "up".to_owned()],
+            elapsed_s: 4.5,
+            duration_s: 60.0,
+            result: None,
+        };
+        let view = device_step_view(&DeviceStepStatus::CameraCalibration(Box::new(status)));
+        assert_eq!(
+            (view.kind_id, view.phase, view.counts, view.collected, view.required),
+            ("camera_calibration", "collecting", "views", 3, 12)
+        );
+        let coverage = view.coverage.unwrap();
+        assert_eq!((coverage.grid_cols, coverage.grid_rows), (3, 2));
+        assert_eq!(
+            coverage.covered_cells,
+            [true, false, false, true, false, false]
+        );
+        assert_eq!(coverage.missing_tilts, ["left", "up"]);
+        assert_eq!(coverage.recent_refusals, ["frame 17: too like view 2"]);
+        assert_eq!(view.result, None);
     }
 }

@@ -165,14 +165,133 @@ function render(o) {
   const devices = o.headsets.map((h) => h.device_id);
   options($('cal-device'), devices, true);
   options($('lm-device'), devices, true);
+  options($('ver-device'), devices, true);
   options($('dev-device'), devices, false);
+  options($('cam-device'), devices, false);
   renderSteps(s.active);
   renderCalibrations(s.calibrations);
   renderLandmarks(s);
   renderRegistration(s);
   renderVerifications(s.verifications);
-  fill('device-steps', o.headsets.flatMap((h) => h.device_steps.map((d) => el('tr', {},
-    el('td', {}, h.device_id), el('td', {}, d.kind), el('td', {}, d.phase), el('td', { class: 'detail' }, d.detail)))));
+  renderDeviceSteps(o.headsets);
+  renderRecording(o.recording);
+}
+
+// The live camera view: one frame at a time, asked for only while the box is ticked, at most
+// CAMERA_HZ a second. An answer is the overlay's JSON length (4 bytes, little-endian), the
+// overlay, then the pixels (JPEG or PNG as the headset sent them, or 8-bit grey).
+const CAMERA_HZ = 4;
+const camera = { running: false, overlay: null };
+
+async function cameraLoop() {
+  if (camera.running) return;
+  camera.running = true;
+  const canvas = $('cam-view');
+  canvas.hidden = false;
+  while ($('cam-on').checked && state.csrf) {
+    const started = Date.now();
+    const device = $('cam-device').value;
+    try {
+      const response = await fetch(`/api/camera/${encodeURIComponent(device)}`, { credentials: 'same-origin' });
+      if (!response.ok) {
+        let message = `${response.status}`;
+        try { message = (await response.json()).error; } catch (_) { /* not JSON */ }
+        $('cam-status').textContent = message;
+      } else {
+        const buffer = await response.arrayBuffer();
+        const length = new DataView(buffer).getUint32(0, true);
+        const overlay = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 4, length)));
+        await drawFrame(canvas, overlay, new Uint8Array(buffer, 4 + length));
+        camera.overlay = overlay;
+        canvas.dataset.sequence = String(overlay.sequence);
+        canvas.dataset.device = overlay.device_id;
+        $('cam-status').textContent = `${overlay.device_id} frame ${overlay.sequence}: ${overlay.markers.length} markers outlined, ${overlay.tips.length} tips`;
+      }
+    } catch (e) {
+      $('cam-status').textContent = `camera view: ${e.message}`;
+    }
+    await new Promise((r) => setTimeout(r, Math.max(0, 1000 / CAMERA_HZ - (Date.now() - started))));
+  }
+  canvas.hidden = true;
+  camera.running = false;
+}
+
+async function drawFrame(canvas, o, pixels) {
+  if (canvas.width !== o.width_px || canvas.height !== o.height_px) { canvas.width = o.width_px; canvas.height = o.height_px; }
+  const g = canvas.getContext('2d');
+  if (o.encoding === 'gray8') {
+    const image = g.createImageData(o.width_px, o.height_px);
+    for (let i = 0; i < pixels.length; i += 1) {
+      const v = pixels[i];
+      image.data[4 * i] = v; image.data[4 * i + 1] = v; image.data[4 * i + 2] = v; image.data[4 * i + 3] = 255;
+    }
+    g.putImageData(image, 0, 0);
+  } else {
+    const bitmap = await createImageBitmap(new Blob([pixels], { type: `image/${o.encoding}` }));
+    g.drawImage(bitmap, 0, 0);
+    bitmap.close();
+  }
+  const line = (points, colour, width, close) => {
+    g.strokeStyle = colour; g.lineWidth = width; g.beginPath();
+    points.forEach(([u, v], i) => (i ? g.lineTo(u, v) : g.moveTo(u, v)));
+    if (close) g.closePath();
+    g.stroke();
+  };
+  g.font = 'bold 16px sans-serif';
+  for (const m of o.markers) {
+    line(m.corners_px, '#00e676', 2, true);
+    const [u, v] = m.corners_px[0];
+    g.fillStyle = '#00e676';
+    g.fillText(`${m.id}`, u, v - 4);
+  }
+  for (const a of o.axes) {
+    [[a.x_px, '#ff1744'], [a.y_px, '#00c853'], [a.z_px, '#2979ff']].forEach(([end, colour]) => { if (end) line([a.origin_px, end], colour, 3, false); });
+    g.fillStyle = '#ffffff';
+    g.fillText(a.body_id, a.origin_px[0] + 6, a.origin_px[1] + 18);
+  }
+  for (const t of o.tips) {
+    g.strokeStyle = '#ffd600'; g.lineWidth = 3; g.beginPath();
+    g.arc(t.tip_px[0], t.tip_px[1], 7, 0, 2 * Math.PI); g.stroke();
+    g.fillStyle = '#ffd600';
+    g.fillText(`${t.tool_id} tip`, t.tip_px[0] + 10, t.tip_px[1] - 8);
+  }
+}
+
+// The coverage grid of a camera calibration: one cell per image region, filled where the
+// board has been seen.
+function coverageGrid(c) {
+  const rows = [];
+  for (let r = 0; r < c.grid_rows; r += 1) {
+    rows.push(el('tr', {}, ...Array.from({ length: c.grid_cols }, (_, col) => {
+      const covered = c.covered_cells[r * c.grid_cols + col];
+      return el('td', { class: covered ? 'covered' : 'uncovered', 'data-cell': `${r},${col}`, title: covered ? 'covered' : 'not yet covered' });
+    })));
+  }
+  return el('div', {},
+    el('table', { class: 'coverage-grid', 'data-grid': `${c.grid_rows}x${c.grid_cols}` }, el('tbody', {}, rows)),
+    el('span', { 'data-coverage': '' }, `${mm(100 * c.coverage, 0)} % of ${mm(100 * c.required_coverage, 0)} %`),
+    c.views_refused ? el('div', { class: 'detail' }, `${c.views_refused} views refused${c.recent_refusals.length ? `: ${c.recent_refusals.join('; ')}` : ''}`) : null);
+}
+
+function renderDeviceSteps(headsets) {
+  fill('device-steps', headsets.flatMap((h) => h.device_steps.map((d) => el('tr', { 'data-device-step': `${h.device_id}/${d.kind_id}`, 'data-phase': d.phase },
+    el('td', {}, h.device_id), el('td', {}, d.kind), el('td', { class: `phase-${d.phase}` }, d.phase),
+    el('td', { 'data-progress': '' }, `${d.collected} / ${d.required} ${d.counts}`),
+    el('td', {}, d.elapsed_s === null ? '—' : `${mm(d.elapsed_s, 1)} / ${mm(d.duration_s, 1)}`),
+    el('td', {}, d.coverage ? coverageGrid(d.coverage) : '—'),
+    el('td', { 'data-missing-tilts': '' }, d.coverage ? (d.coverage.missing_tilts.join(', ') || 'none') : '—'),
+    el('td', { class: 'detail' }, d.failure || d.result || '')))));
+}
+
+function renderRecording(r) {
+  $('rec-start').disabled = !r || r.recording;
+  $('rec-stop').disabled = !r || !r.recording;
+  const facts = r ? [
+    ['State', r.recording ? 'RECORDING' : 'not recording'], ['File', r.path || '—'],
+    ['Frames', r.frames], ['Updates', r.updates], ['Dropped (records / frames)', `${r.records_dropped} / ${r.frames_dropped}`],
+    ['Written (bytes)', r.bytes_written], ['Stopped', r.stopped || '—'],
+  ] : [['State', 'this server has no recorder']];
+  $('rec-facts').replaceChildren(...facts.flatMap(([k, v]) => [el('dt', {}, k), el('dd', { 'data-rec': k.split(' ')[0].toLowerCase() }, v)]));
 }
 
 function renderAlarms(alarms) {
@@ -399,6 +518,9 @@ document.addEventListener('DOMContentLoaded', () => {
       refreshAudit();
     });
   }
+  $('cam-on').addEventListener('change', () => { if ($('cam-on').checked) cameraLoop(); });
+  $('rec-start').addEventListener('click', async () => { await act('start_recording', {}); refreshAudit(); });
+  $('rec-stop').addEventListener('click', async () => { await act('stop_recording', {}); refreshAudit(); });
   $('audit-refresh').addEventListener('click', refreshAudit);
   start();
 });
