@@ -9,7 +9,11 @@
 //!   track) of both headsets, with no console page open (baseline) and, in the same run, with
 //!   one page open receiving the pushes.
 //!
-//! `cargo bench -p surgnav-tests --bench console_latency -- [changes] [baseline_seconds]`
+//! - and, in the same run, with the live camera view closed and then open on hl2-a (a frame
+//!   fetched, drawn and overlaid at 4 Hz), `camera_seconds` each.
+//!
+//! `cargo bench -p surgnav-tests --bench console_latency -- [changes] [baseline_seconds]
+//! [camera_seconds]`
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -40,6 +44,8 @@ fn main() {
         .collect();
     let changes: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(100);
     let baseline_s: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20);
+    // Seconds with the page open and the camera view closed, then as long with it open.
+    let camera_s: u64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(20);
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let mut rig = ConsoleRig::start().await;
@@ -63,11 +69,23 @@ fn main() {
             .drive_browser(
                 "bench",
                 &artefacts,
-                &[("LATENCY_SAMPLES", changes.to_string())],
+                &[
+                    ("LATENCY_SAMPLES", changes.to_string()),
+                    ("CAMERA_S", camera_s.to_string()),
+                ],
             )
             .await
             .unwrap_or_else(|e| panic!("the browser run failed: {e}"));
         let open_until = Instant::now();
+        let mark = |name: &str| {
+            rig.marks
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, t)| *t)
+                .unwrap_or_else(|| panic!("the browser script never marked {name}"))
+        };
+        let (view_closed, view_open, view_done) =
+            (mark("view-closed"), mark("view-open"), mark("view-done"));
         collector.abort();
         rig.stop().await;
         let times = frame_times.lock().unwrap().clone();
@@ -82,13 +100,28 @@ fn main() {
             "machine: {} cores",
             std::thread::available_parallelism().map_or(0, |n| n.get())
         );
-        for line in output.lines().filter(|l| l.starts_with("console-latency")) {
+        for line in output
+            .lines()
+            .filter(|l| l.starts_with("console-latency") || l.starts_with("camera-view"))
+        {
             println!("{line}");
         }
         summary(
             "pipeline, no console page open",
             during(baseline_from, open_from),
         );
-        summary("pipeline, console page open", during(open_from, open_until));
+        summary(
+            "pipeline, console page open (pushes and latency probes)",
+            during(open_from, view_closed),
+        );
+        summary(
+            "pipeline, console page open, camera view closed",
+            during(view_closed, view_open),
+        );
+        summary(
+            "pipeline, console page open, camera view open (4 Hz)",
+            during(view_open, view_done),
+        );
+        summary("pipeline, console page open, whole run", during(open_from, open_until));
     });
 }

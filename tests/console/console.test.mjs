@@ -519,6 +519,24 @@ try {
     latencies.sort((a, b) => a - b);
     const q = (p) => latencies[Math.min(latencies.length - 1, Math.floor(p * latencies.length))];
     console.log(`console-latency: samples ${latencies.length} p50_ms ${q(0.5).toFixed(1)} p99_ms ${q(0.99).toFixed(1)} max_ms ${latencies[latencies.length - 1].toFixed(1)}`);
+    // The pipeline with the page open and the live camera view closed, then open, as long each.
+    const cameraS = Number(process.env.CAMERA_S || 0);
+    if (cameraS > 0) {
+      await ask('mark view-closed');
+      await new Promise((r) => setTimeout(r, cameraS * 1000));
+      await page.selectOption('#cam-device', 'hl2-a');
+      await ask('mark view-open');
+      await page.check('#cam-on');
+      const shown = new Set();
+      const until = Date.now() + cameraS * 1000;
+      while (Date.now() < until) {
+        shown.add(await page.evaluate(() => document.getElementById('cam-view').dataset.sequence));
+        await new Promise((r) => setTimeout(r, 50));
+      }
+      await ask('mark view-done');
+      await page.uncheck('#cam-on');
+      console.log(`camera-view: frames_shown ${[...shown].filter(Boolean).length} seconds ${cameraS}`);
+    }
   }
   console.log(`console-test: ${checks} checks passed`);
   await browser.close();

@@ -84,7 +84,11 @@ pub async fn scene(choice: SceneChoice) -> Result<Scene, String> {
         args.frames = (seconds * SCENE_FPS).round() as usize;
         args.fps = SCENE_FPS;
         args.seed = SEED;
-        args.supersample = 1;
+        // The demo's camera and rendering: a landmark capture's tip, 130 mm from a 50 mm
+        // marker seen from 650 mm, holds still within the capture's 0.5 mm spread limit.
+        args.camera = surgnav_sim::camera::CameraPreset::Hl2Pv760x428;
+        args.supersample = 2;
+        args.noise_sigma = 1.0;
         let held = match &choice {
             SceneChoice::Whole(kind) => {
                 if *kind == ScenarioKind::Pivot {
@@ -175,6 +179,8 @@ pub struct ConsoleRig {
     pub address: SocketAddr,
     pub identity: ServerIdentity,
     pub recorder: Recorder,
+    /// When the browser script said `@@mark NAME` (the benchmark's phases).
+    pub marks: Vec<(String, std::time::Instant)>,
     stop_console: Option<(oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
     headsets_running: Arc<AtomicBool>,
     /// What each headset plays (a generation and the scene), by its index in [`HEADSETS`],
@@ -244,6 +250,7 @@ impl ConsoleRig {
             address,
             identity,
             recorder,
+            marks: Vec::new(),
             stop_console: None,
             headsets_running,
             scenes: Vec::new(),
@@ -570,6 +577,10 @@ impl ConsoleRig {
                     // `truth DEVICE SEQUENCE`
                     let (device, sequence) = argument.split_once(' ').unwrap_or((argument, ""));
                     self.truth(device, sequence.parse().unwrap_or(0)).to_string()
+                }
+                "mark" => {
+                    self.marks.push((argument.to_owned(), std::time::Instant::now()));
+                    "ok".to_owned()
                 }
                 "grpc-session" => self.grpc_session().await.to_string(),
                 "grpc-recording" => self.grpc_recording().await.to_string(),
