@@ -201,6 +201,9 @@ async function procedure() {
   // 2. Landmarks with the pointer_50 as hl2-a sees it; the last one touched at the wrong place.
   await page.selectOption('#lm-tool', 'pointer_50');
   await page.selectOption('#lm-device', A);
+  // As the demo captures: about a second of the hand at rest.
+  await page.fill('#lm-duration', '1');
+  await page.fill('#ver-duration', '1');
   const good = ['nasion', 'vertex', 'inion', 'tragus_left', 'tragus_right'];
   for (const landmark of good) await capture(landmark, landmark);
   await capture('frontal_left', 'nasion');

@@ -106,6 +106,8 @@ pub async fn scene(choice: SceneChoice) -> Result<Scene, String> {
                 args.tool = Some("pointer_50".to_owned());
                 args.distance_mm = 650.0;
                 args.bodies = Some(vec!["pointer_50".to_owned(), "head_reference".to_owned()]);
+                // The simulator's own anti-aliasing: the tip's lever arm magnifies pose noise.
+                args.supersample = 4;
                 Some(("pointer_50", landmark.clone()))
             }
         };

@@ -493,7 +493,7 @@ document.addEventListener('DOMContentLoaded', () => {
   });
   $('verify-form').addEventListener('submit', async (e) => {
     e.preventDefault();
-    await act('verify_landmark', formValues(e.target));
+    await act('verify_landmark', numbers(formValues(e.target), ['duration_s']));
     refreshAudit();
   });
   for (const button of document.querySelectorAll('[data-device]')) {
