@@ -60,6 +60,10 @@ async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_rep
     let outcome = rig.drive_browser("procedure", &artefacts, &[]).await;
     let audit = rig.hub.audit("").unwrap();
     let recording = rig.recorder.status();
+    // Read before the rig goes (its state directory with it).
+    let summary = recording.path.as_ref().map(|path| {
+        surgnav_recording::read::summarise(std::fs::File::open(path).unwrap())
+    });
     rig.stop().await;
     let output = outcome.unwrap_or_else(|failure| panic!("the browser test failed:\n{failure}"));
     assert!(output.contains("checks passed"), "{output}");
@@ -82,7 +86,7 @@ async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_rep
     }
     // The recording the buttons made is a whole file holding what the page counted.
     let path = recording.path.expect("the recording's file");
-    let summary = surgnav_recording::read::summarise(std::fs::File::open(&path).unwrap());
+    let summary = summary.expect("the recording's summary");
     assert!(
         summary.ended_with.is_none(),
         "{}: {:?}",
