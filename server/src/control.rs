@@ -842,9 +842,9 @@ impl Control for ControlService {
             Some(hub) => recorder.stop_audited(hub),
             None => recorder.stop(),
         })
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?
-            .map_err(recorder_status)?;
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(recorder_status)?;
         Ok(Response::new(recording_status(&status)))
     }
 

@@ -122,6 +122,9 @@ fn main() {
             "pipeline, console page open, camera view open (4 Hz)",
             during(view_open, view_done),
         );
-        summary("pipeline, console page open, whole run", during(open_from, open_until));
+        summary(
+            "pipeline, console page open, whole run",
+            during(open_from, open_until),
+        );
     });
 }

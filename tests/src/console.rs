@@ -275,7 +275,8 @@ impl ConsoleRig {
             let (playing, scenes) = watch::channel((0, scene));
             let (answered, first_answered) = watch::channel(0);
             let sent = Sent::default();
-            rig.scenes.push((playing, first_answered, Arc::clone(&sent)));
+            rig.scenes
+                .push((playing, first_answered, Arc::clone(&sent)));
             rig.headsets.push(tokio::spawn(stream_scene(
                 headset,
                 scenes,
@@ -578,10 +579,12 @@ impl ConsoleRig {
                 "truth" => {
                     // `truth DEVICE SEQUENCE`
                     let (device, sequence) = argument.split_once(' ').unwrap_or((argument, ""));
-                    self.truth(device, sequence.parse().unwrap_or(0)).to_string()
+                    self.truth(device, sequence.parse().unwrap_or(0))
+                        .to_string()
                 }
                 "mark" => {
-                    self.marks.push((argument.to_owned(), std::time::Instant::now()));
+                    self.marks
+                        .push((argument.to_owned(), std::time::Instant::now()));
                     "ok".to_owned()
                 }
                 "grpc-session" => self.grpc_session().await.to_string(),

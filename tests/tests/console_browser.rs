@@ -61,9 +61,10 @@ async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_rep
     let audit = rig.hub.audit("").unwrap();
     let recording = rig.recorder.status();
     // Read before the rig goes (its state directory with it).
-    let summary = recording.path.as_ref().map(|path| {
-        surgnav_recording::read::summarise(std::fs::File::open(path).unwrap())
-    });
+    let summary = recording
+        .path
+        .as_ref()
+        .map(|path| surgnav_recording::read::summarise(std::fs::File::open(path).unwrap()));
     rig.stop().await;
     let output = outcome.unwrap_or_else(|failure| panic!("the browser test failed:\n{failure}"));
     assert!(output.contains("checks passed"), "{output}");

@@ -142,7 +142,10 @@ impl<F: ProcessorFactory> ProcessorFactory for CameraTap<F> {
     }
 
     fn create_in_session(&self, device_id: &str, session_id: &str) -> Box<dyn FrameProcessor> {
-        self.tap(device_id, self.inner.create_in_session(device_id, session_id))
+        self.tap(
+            device_id,
+            self.inner.create_in_session(device_id, session_id),
+        )
     }
 
     fn frame_received(&self, device_id: &str, frame: &CameraFrame) {
@@ -244,13 +247,12 @@ pub fn overlay(
         if let Some(config) = application.body(&body.body_id) {
             for m in &config.markers {
                 let h = m.marker.edge_mm / 2.0;
-                let corners: Option<Vec<[f64; 2]>> =
-                    [[-h, h], [h, h], [h, -h], [-h, -h]]
-                        .iter()
-                        .map(|[x, y]| {
-                            project(camera_from_body * (m.body_from_marker * Point3::new(*x, *y, 0.0)))
-                        })
-                        .collect();
+                let corners: Option<Vec<[f64; 2]>> = [[-h, h], [h, h], [h, -h], [-h, -h]]
+                    .iter()
+                    .map(|[x, y]| {
+                        project(camera_from_body * (m.body_from_marker * Point3::new(*x, *y, 0.0)))
+                    })
+                    .collect();
                 if let Some(corners_px) = corners {
                     markers.push(MarkerOutline {
                         body_id: body.body_id.clone(),
@@ -477,22 +479,30 @@ mod tests {
         let config = application.body("pointer_50").unwrap();
         assert_eq!(overlay.markers.len(), config.markers.len());
         for (outline, m) in overlay.markers.iter().zip(&config.markers) {
-            assert_eq!((outline.body_id.as_str(), outline.id), ("pointer_50", m.marker.id));
+            assert_eq!(
+                (outline.body_id.as_str(), outline.id),
+                ("pointer_50", m.marker.id)
+            );
             let h = m.marker.edge_mm / 2.0;
-            let expected = [[-h, h], [h, h], [h, -h], [-h, -h]]
-                .map(|[x, y]| pinhole(camera_from_body * m.body_from_marker * Point3::new(x, y, 0.0)));
+            let expected = [[-h, h], [h, h], [h, -h], [-h, -h]].map(|[x, y]| {
+                pinhole(camera_from_body * m.body_from_marker * Point3::new(x, y, 0.0))
+            });
             for (shown, want) in outline.corners_px.iter().zip(expected) {
                 assert!(near(*shown, want), "{shown:?} vs {want:?}");
             }
         }
         assert_eq!(overlay.axes.len(), 1);
         let axes = &overlay.axes[0];
-        assert!(near(axes.origin_px, pinhole(camera_from_body * Point3::origin())));
+        assert!(near(
+            axes.origin_px,
+            pinhole(camera_from_body * Point3::origin())
+        ));
         assert!(near(
             axes.x_px.unwrap(),
             pinhole(camera_from_body * Point3::new(AXIS_LENGTH_MM, 0.0, 0.0))
         ));
-        let tip = pinhole(Isometry3::translation(-10.0, 0.0, 0.0) * hmd_from_tip * Point3::origin());
+        let tip =
+            pinhole(Isometry3::translation(-10.0, 0.0, 0.0) * hmd_from_tip * Point3::origin());
         assert_eq!(overlay.tips.len(), 1);
         assert!(near(overlay.tips[0].tip_px, tip));
         assert_eq!(
@@ -510,9 +520,14 @@ mod tests {
             p2: -0.002,
             ..Default::default()
         };
-        let distorted =
-            Intrinsics::new(640, 480, [500.0, 500.0], [320.0, 240.0], Distortion::RadialTangential(d))
-                .unwrap();
+        let distorted = Intrinsics::new(
+            640,
+            480,
+            [500.0, 500.0],
+            [320.0, 240.0],
+            Distortion::RadialTangential(d),
+        )
+        .unwrap();
         // x = 0.4, y = -0.2 on the normalised plane; OpenCV's formula written out.
         let (x, y) = (0.4, -0.2);
         let r2: f64 = x * x + y * y;
@@ -520,7 +535,10 @@ mod tests {
         let xd = x * g + 2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * x * x);
         let yd = y * g + d.p1 * (r2 + 2.0 * y * y) + 2.0 * d.p2 * x * y;
         let shown = project_px(&distorted, &Point3::new(x * 300.0, y * 300.0, 300.0)).unwrap();
-        assert!(near(shown, [500.0 * xd + 320.0, 500.0 * yd + 240.0]), "{shown:?}");
+        assert!(
+            near(shown, [500.0 * xd + 320.0, 500.0 * yd + 240.0]),
+            "{shown:?}"
+        );
         assert_eq!(project_px(&distorted, &Point3::new(0.0, 0.0, -1.0)), None);
     }
 
@@ -570,12 +588,22 @@ mod tests {
         let pixels = sent.image.data().as_ptr();
         processor.process(sent, &intrinsics()).unwrap();
         let viewed = asking.await.unwrap().unwrap();
-        assert_eq!((viewed.frame.sequence, viewed.update.frame_sequence), (4, 4));
-        assert_eq!(viewed.frame.image.data().as_ptr(), pixels, "the pixels were copied");
+        assert_eq!(
+            (viewed.frame.sequence, viewed.update.frame_sequence),
+            (4, 4)
+        );
+        assert_eq!(
+            viewed.frame.image.data().as_ptr(),
+            pixels,
+            "the pixels were copied"
+        );
         // One frame per request: the next is not kept until a viewer asks again.
         processor.process(frame(5), &intrinsics()).unwrap();
         assert!(!views.slot("hl2-a").wanted.load(Ordering::Acquire));
-        let last = views.newest("hl2-a", Duration::from_millis(1)).await.unwrap();
+        let last = views
+            .newest("hl2-a", Duration::from_millis(1))
+            .await
+            .unwrap();
         assert_eq!(last.frame.sequence, 4);
     }
 }

@@ -563,7 +563,9 @@ async fn camera_view(
         Err(e) => Err(e),
     };
     match encoded {
-        Ok(Ok(body)) => ([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response(),
+        Ok(Ok(body)) => {
+            ([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response()
+        }
         Ok(Err(message)) => error(
             StatusCode::UNPROCESSABLE_ENTITY,
             format!("headset {device_id}'s frame cannot be shown: {message}"),
@@ -746,8 +748,12 @@ async fn action(
     let hub = console.inner.hub.acting(Actor::Console(login.operator));
     let outcome = match name.as_str() {
         "start_recording" | "stop_recording" => {
-            recording_action(console.inner.recorder.clone(), hub, name == "start_recording")
-                .await
+            recording_action(
+                console.inner.recorder.clone(),
+                hub,
+                name == "start_recording",
+            )
+            .await
         }
         _ => run_action(&hub, &name, request).await,
     };

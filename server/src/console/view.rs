@@ -690,7 +690,10 @@ mod tests {
         );
         for quiet in [recording(None), recording(Some(StopReason::Operator))] {
             let view = recording_view(&quiet);
-            assert_eq!(keys(&alarms(&session(), &[], Some(&view))), ["no_registration"]);
+            assert_eq!(
+                keys(&alarms(&session(), &[], Some(&view))),
+                ["no_registration"]
+            );
         }
     }
 
@@ -721,7 +724,13 @@ mod tests {
         };
         let view = device_step_view(&DeviceStepStatus::CameraCalibration(Box::new(status)));
         assert_eq!(
-            (view.kind_id, view.phase, view.counts, view.collected, view.required),
+            (
+                view.kind_id,
+                view.phase,
+                view.counts,
+                view.collected,
+                view.required
+            ),
             ("camera_calibration", "collecting", "views", 3, 12)
         );
         let coverage = view.coverage.unwrap();
