@@ -49,6 +49,10 @@ pub struct Scene {
 /// Frames sent, newest last: sequence, the scene and the frame's index in it.
 type Sent = Arc<std::sync::Mutex<std::collections::VecDeque<(u64, Arc<Scene>, usize)>>>;
 
+/// One headset's player: the scene to play (a generation and the scene), the generation whose
+/// first frame has been answered, and the frames sent.
+type Playing = (watch::Sender<(u64, Arc<Scene>)>, watch::Receiver<u64>, Sent);
+
 /// Frames remembered per headset for the truth of a frame the console shows.
 const SENT_KEPT: usize = 256;
 
@@ -187,7 +191,7 @@ pub struct ConsoleRig {
     headsets_running: Arc<AtomicBool>,
     /// What each headset plays (a generation and the scene), by its index in [`HEADSETS`],
     /// and the generation whose first frame it has had answered.
-    scenes: Vec<(watch::Sender<(u64, Arc<Scene>)>, watch::Receiver<u64>, Sent)>,
+    scenes: Vec<Playing>,
     rendered: Vec<(SceneChoice, Arc<Scene>)>,
     headsets: Vec<tokio::task::JoinHandle<()>>,
     _state: tempfile::TempDir,
