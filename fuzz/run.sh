@@ -11,6 +11,8 @@ trap 'rm -rf "$seeds"' EXIT
 (cd .. && SURGNAV_UNTRUSTED_SEEDS="$seeds" cargo nextest run -p surgnav-tests \
     -p surgnav-render --features surgnav-render/openxr \
     -E 'test(every_decoder_of_outside_bytes)' >/dev/null)
+# The fuzz build keeps its own target folder (nightly, sanitizers): never the project's.
+unset CARGO_TARGET_DIR
 cargo +nightly fuzz build -O
 : > fuzz-results.txt
 run_one() {
