@@ -205,8 +205,9 @@ impl FrameEncoder {
             capture_time_ns: captured.capture_time_ns,
             hmd_from_camera: captured.hmd_from_camera,
             camera_id,
-            intrinsics_override: None,
+            intrinsics_override: captured.intrinsics,
             image,
+            world_tracking: captured.world_tracking,
         };
         Ok(v1::CameraFrame::from(&frame))
     }
@@ -374,6 +375,8 @@ mod tests {
             width_px: 64,
             height_px: 48,
             gray: Bytes::from(gray),
+            world_tracking: Default::default(),
+            intrinsics: None,
         }
     }
 

@@ -18,16 +18,19 @@
 //!   background they lead the image by the capture-to-display delay while the head moves.
 
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use nalgebra::Isometry3;
 use surgnav_config::Colour;
 use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::WorldTracking as FrameWorldTracking;
 use surgnav_core::session::SessionNotice;
 use surgnav_core::update::TrackingUpdate;
 use surgnav_render::camera::{DEFAULT_FAR_MM, Projection, View};
 use surgnav_render::display::{
-    Clock, FrameInputs, Latest, ServerLink, SharedInputs, UntrustedTool, update_age_s,
+    Clock, FrameInputs, Latest, ServerLink, SharedInputs, UntrustedTool, WorldTracking,
+    update_age_s,
 };
 use surgnav_render::overlay::colours;
 use surgnav_render::scene::SceneState;
@@ -105,6 +108,8 @@ pub struct SeeThrough {
     end_to_end_ns: Latest<i64>,
     /// Tools whose last verification failed, by id (the network task's only).
     untrusted: Mutex<std::collections::BTreeMap<String, UntrustedTool>>,
+    /// Whether the newest frame came without a world pose (the capture thread's only).
+    frames_world_lost: AtomicBool,
 }
 
 impl SeeThrough {
@@ -118,6 +123,7 @@ impl SeeThrough {
             connection: Latest::default(),
             last_down: Mutex::new(None),
             untrusted: Mutex::new(std::collections::BTreeMap::new()),
+            frames_world_lost: AtomicBool::new(false),
             end_to_end_ns: Latest::default(),
         })
     }
@@ -135,6 +141,21 @@ impl SeeThrough {
 
 impl StreamObserver for SeeThrough {
     fn frame_captured(&self, sequence: u64, frame: &CapturedFrame) {
+        let lost = frame.world_tracking == FrameWorldTracking::Lost;
+        // Said only when it changes: a platform that knows its world (OpenXR) writes the cell
+        // too, and a tracked frame must not overwrite its judgement every frame.
+        if self.frames_world_lost.swap(lost, Ordering::Relaxed) != lost {
+            self.inputs.world.store(if lost {
+                WorldTracking::Lost
+            } else {
+                WorldTracking::Tracked
+            });
+        }
+        if lost {
+            // No pose to draw from or to predict with: the background stays the last placed
+            // frame, and the overlay is withdrawn by the lost world.
+            return;
+        }
         let shown = Arc::new(ShownFrame {
             sequence,
             capture_time_ns: frame.capture_time_ns,
@@ -185,6 +206,14 @@ impl StreamObserver for SeeThrough {
                 }
                 SessionNotice::VerificationPassed(v) => {
                     untrusted.remove(&v.tool_id);
+                }
+                SessionNotice::ServerAlarms(alarms) => {
+                    self.inputs.server_alarms.store(alarms.clone());
+                    return;
+                }
+                SessionNotice::AcceptedPoints(lists) => {
+                    self.inputs.planned_points.store(lists.clone());
+                    return;
                 }
             }
             untrusted.values().cloned().collect()
@@ -517,6 +546,8 @@ mod tests {
             width_px: 8,
             height_px: 6,
             gray: Bytes::from(vec![0u8; 48]),
+            world_tracking: Default::default(),
+            intrinsics: None,
         }
     }
 
@@ -532,6 +563,7 @@ mod tests {
                 frames_dropped: 0,
                 server_receive_ns: 0,
                 server_send_ns: 0,
+                camera_world_pose: Default::default(),
             },
             timings: Default::default(),
             received_ns: capture_time_ns + 80 * MS,
@@ -696,5 +728,48 @@ mod tests {
         assert_eq!(untrusted(), ["pointer"]);
         shared.notice(&SessionNotice::VerificationPassed(record("pointer", true)));
         assert!(untrusted().is_empty());
+    }
+
+    #[test]
+    fn the_server_s_alarms_are_replaced_by_its_newest_list() {
+        let inputs = SharedInputs::new();
+        let shared = SeeThrough::new(intrinsics(), inputs.clone());
+        let alarms = || inputs.server_alarms.load().map(|a| (*a).clone());
+        assert_eq!(alarms(), None);
+        shared.notice(&SessionNotice::ServerAlarms(vec![
+            "session NOT restored".into(),
+            "device NOT restored".into(),
+        ]));
+        assert_eq!(
+            alarms().unwrap(),
+            ["session NOT restored", "device NOT restored"]
+        );
+        // A restarted server without them: they are over.
+        shared.notice(&SessionNotice::ServerAlarms(Vec::new()));
+        assert_eq!(alarms().unwrap(), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_frame_without_a_world_pose_says_the_world_is_lost_and_moves_no_head_pose() {
+        let inputs = SharedInputs::new();
+        let shared = SeeThrough::new(intrinsics(), inputs.clone());
+        shared.frame_captured(1, &frame(10 * MS));
+        assert_eq!(inputs.world.load().as_deref(), None, "tracked: not said");
+        let head = inputs.head.load().unwrap();
+        let lost = CapturedFrame {
+            hmd_from_camera: Isometry3::identity(),
+            world_tracking: FrameWorldTracking::Lost,
+            ..frame(20 * MS)
+        };
+        shared.frame_captured(2, &lost);
+        assert_eq!(inputs.world.load().as_deref(), Some(&WorldTracking::Lost));
+        assert_eq!(*inputs.head.load().unwrap(), *head, "the head pose stays");
+        assert_eq!(shared.recent_frames().unwrap().len(), 1);
+        shared.frame_captured(3, &frame(30 * MS));
+        assert_eq!(
+            inputs.world.load().as_deref(),
+            Some(&WorldTracking::Tracked)
+        );
+        assert_eq!(inputs.head.load().unwrap().time_ns, 30 * MS);
     }
 }

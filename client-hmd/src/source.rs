@@ -59,6 +59,13 @@ pub struct CapturedFrame {
     pub width_px: u32,
     pub height_px: u32,
     pub gray: Bytes,
+    /// Whether the headset knew the camera's pose (`Lost`: `hmd_from_camera` is the
+    /// identity and the frame goes out flagged, without a pose).
+    pub world_tracking: surgnav_core::frame::WorldTracking,
+    /// The frame's own intrinsics, when the source reports them per frame and they differ
+    /// from the camera's announced ones (an autofocus camera): sent as the frame's
+    /// `intrinsics_override`.
+    pub intrinsics: Option<surgnav_core::camera::Intrinsics>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -236,6 +243,8 @@ impl CameraSource for ReplaySource {
             width_px,
             height_px,
             gray,
+            world_tracking: Default::default(),
+            intrinsics: None,
         }))
     }
 }

@@ -220,6 +220,7 @@ fn synchronised_overlay_lands_on_the_true_projection_over_the_undistorted_frame(
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     };
     shared.update_received(&ReceivedUpdate {
         update,

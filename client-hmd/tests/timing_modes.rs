@@ -114,6 +114,8 @@ fn measure(mode: TimingMode, pipeline_ns: i64) -> Errors {
                     width_px: k.width_px(),
                     height_px: k.height_px(),
                     gray: gray.clone(),
+                    world_tracking: Default::default(),
+                    intrinsics: None,
                 },
             );
             next_frame += 1;
@@ -135,6 +137,7 @@ fn measure(mode: TimingMode, pipeline_ns: i64) -> Errors {
                     frames_dropped: 0,
                     server_receive_ns: 0,
                     server_send_ns: 0,
+                    camera_world_pose: Default::default(),
                 },
                 timings: Default::default(),
                 received_ns: capture + pipeline_ns,

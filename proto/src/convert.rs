@@ -10,11 +10,12 @@ use bytes::Bytes;
 use nalgebra::{Isometry3, Point3, Vector3};
 use surgnav_core::camera::{Distortion, Intrinsics, IntrinsicsError, RadialTangential};
 use surgnav_core::frame::{
-    CameraFrame, FrameImage, HeadPose, ImageEncoding, ImageError, PixelFormat,
+    CameraFrame, FrameImage, HeadPose, ImageEncoding, ImageError, PixelFormat, WorldTracking,
 };
 use surgnav_core::plausible::{self, Implausible};
 use surgnav_core::update::{
-    BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
+    BodyUpdate, CameraWorldPose, PoseQuality, StageTimings, ToolUpdate, TrackingState,
+    TrackingUpdate,
 };
 
 use crate::v1;
@@ -63,6 +64,11 @@ pub enum Fault {
     Image(#[from] ImageError),
     #[error("implausible: {0}")]
     Implausible(#[from] Implausible),
+    #[error("present though {flag} is set: {why}")]
+    Contradicts {
+        flag: &'static str,
+        why: &'static str,
+    },
 }
 
 impl ConversionError {
@@ -313,12 +319,27 @@ impl TryFrom<v1::CameraFrame> for CameraFrame {
     /// By value, so the pixel payload moves instead of being copied.
     fn try_from(w: v1::CameraFrame) -> Result<Self, ConversionError> {
         let in_frame = |e: ConversionError| e.within(CAMERA_FRAME);
-        let hmd_from_camera =
-            pose_field(&w.hmd_from_camera, "hmd_from_camera").map_err(in_frame)?;
-        plausible::hmd_from_camera(&hmd_from_camera)
-            .map_err(Fault::from)
-            .at("hmd_from_camera")
-            .map_err(in_frame)?;
+        let (hmd_from_camera, world_tracking) = if w.world_tracking_lost {
+            if w.hmd_from_camera.is_some() {
+                return Err(ConversionError::new(
+                    "hmd_from_camera",
+                    Fault::Contradicts {
+                        flag: "world_tracking_lost",
+                        why: "a headset that lost its world tracking has no camera pose to send",
+                    },
+                ))
+                .map_err(in_frame);
+            }
+            (Isometry3::identity(), WorldTracking::Lost)
+        } else {
+            let hmd_from_camera =
+                pose_field(&w.hmd_from_camera, "hmd_from_camera").map_err(in_frame)?;
+            plausible::hmd_from_camera(&hmd_from_camera)
+                .map_err(Fault::from)
+                .at("hmd_from_camera")
+                .map_err(in_frame)?;
+            (hmd_from_camera, WorldTracking::Tracked)
+        };
         let intrinsics_override = w
             .intrinsics_override
             .as_ref()
@@ -340,6 +361,7 @@ impl TryFrom<v1::CameraFrame> for CameraFrame {
             camera_id: w.camera_id,
             intrinsics_override,
             image,
+            world_tracking,
         })
     }
 }
@@ -354,7 +376,7 @@ impl From<&CameraFrame> for v1::CameraFrame {
         Self {
             sequence: f.sequence,
             capture_time_ns: f.capture_time_ns,
-            hmd_from_camera: Some((&f.hmd_from_camera).into()),
+            hmd_from_camera: f.known_hmd_from_camera().map(Into::into),
             camera_id: f.camera_id,
             intrinsics_override: f.intrinsics_override.as_ref().map(Into::into),
             pixel_format: wire_pixel_format(f.image.format()).into(),
@@ -363,6 +385,7 @@ impl From<&CameraFrame> for v1::CameraFrame {
             height_px: f.image.height_px(),
             stride_bytes,
             data: Bytes::clone(f.image.data()),
+            world_tracking_lost: f.world_tracking == WorldTracking::Lost,
         }
     }
 }
@@ -511,6 +534,13 @@ impl TryFrom<&v1::TrackingUpdate> for TrackingUpdate {
                 frames_dropped: w.frames_dropped,
                 server_receive_ns: w.server_receive_ns,
                 server_send_ns: w.server_send_ns,
+                camera_world_pose: if w.world_tracking_lost {
+                    CameraWorldPose::Lost {
+                        bodies_seen: w.bodies_seen_without_world_pose.clone(),
+                    }
+                } else {
+                    CameraWorldPose::Known
+                },
             })
         };
         convert().map_err(|e| e.within("surgnav.v1.TrackingUpdate"))
@@ -572,6 +602,11 @@ impl From<&TrackingUpdate> for v1::TrackingUpdate {
             frames_dropped: u.frames_dropped,
             server_receive_ns: u.server_receive_ns,
             server_send_ns: u.server_send_ns,
+            world_tracking_lost: u.camera_world_pose != CameraWorldPose::Known,
+            bodies_seen_without_world_pose: match &u.camera_world_pose {
+                CameraWorldPose::Known => Vec::new(),
+                CameraWorldPose::Lost { bodies_seen } => bodies_seen.clone(),
+            },
         }
     }
 }
@@ -644,12 +679,13 @@ mod session {
     use surgnav_core::manual::Axis;
     use surgnav_core::session::{
         ActiveRegistration, CalibrationRecord, LandmarkRecord, Method, Nudge, Outcome,
-        PointResidualRecord, RegistrationRecord, SessionNotice, StepKind, StepPhase, StepStatus,
-        SurfaceFitRecord, TargetRecord, VerificationRecord,
+        PlannedPoint, PlannedPointList, PointResidualRecord, RegistrationRecord, SessionNotice,
+        StepKind, StepPhase, StepStatus, SurfaceFitRecord, TargetRecord, VerificationRecord,
     };
 
     use super::step::{failure, wire_failure};
-    use super::{At, ConversionError, Fault, rigid};
+    use super::{At, ConversionError, Fault, indexed, rigid};
+    use nalgebra::Point3;
     use crate::v1;
 
     fn wire_method(method: Method) -> v1::CalibrationMethod {
@@ -1234,6 +1270,16 @@ mod session {
                     SessionNotice::VerificationPassed(record) => {
                         Notice::VerificationPassed(record.into())
                     }
+                    SessionNotice::ServerAlarms(alarms) => {
+                        Notice::ServerAlarms(v1::ServerAlarms {
+                            alarms: alarms.clone(),
+                        })
+                    }
+                    SessionNotice::AcceptedPoints(lists) => {
+                        Notice::AcceptedPoints(v1::AcceptedPointLists {
+                            lists: lists.iter().map(wire_point_list).collect(),
+                        })
+                    }
                 }),
             }
         }
@@ -1251,12 +1297,51 @@ mod session {
                 Some(Notice::VerificationPassed(v)) => {
                     VerificationRecord::try_from(v).map(SessionNotice::VerificationPassed)
                 }
+                Some(Notice::ServerAlarms(a)) => Ok(SessionNotice::ServerAlarms(a.alarms.clone())),
+                Some(Notice::AcceptedPoints(a)) => indexed(&a.lists, "lists", point_list)
+                    .map(SessionNotice::AcceptedPoints)
+                    .map_err(|e| e.within("surgnav.v1.SessionNotice.accepted_points")),
                 None => Err(ConversionError::new(
                     "surgnav.v1.SessionNotice.notice",
                     Fault::Missing,
                 )),
             }
         }
+    }
+
+    fn wire_point_list(list: &PlannedPointList) -> v1::PlannedPointList {
+        v1::PlannedPointList {
+            proposal_id: list.proposal_id.clone(),
+            proposed_by: list.proposed_by.clone(),
+            points: list
+                .points
+                .iter()
+                .map(|p| v1::PlannedPoint {
+                    name: p.name.clone(),
+                    group: p.group.clone(),
+                    position_image_mm: Some(v1::Vec3::from(&p.position_image_mm)),
+                })
+                .collect(),
+        }
+    }
+
+    fn point_list(w: &v1::PlannedPointList) -> Result<PlannedPointList, ConversionError> {
+        let point = |p: &v1::PlannedPoint| -> Result<PlannedPoint, ConversionError> {
+            let position = p
+                .position_image_mm
+                .as_ref()
+                .ok_or_else(|| ConversionError::new("position_image_mm", Fault::Missing))?;
+            Ok(PlannedPoint {
+                name: p.name.clone(),
+                group: p.group.clone(),
+                position_image_mm: Point3::try_from(position).at("position_image_mm")?,
+            })
+        };
+        Ok(PlannedPointList {
+            proposal_id: w.proposal_id.clone(),
+            proposed_by: w.proposed_by.clone(),
+            points: indexed(&w.points, "points", point)?,
+        })
     }
 
     impl TryFrom<&v1::Verification> for VerificationRecord {

@@ -6,9 +6,12 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use prost::Message;
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
-use surgnav_core::frame::{CameraFrame, FrameImage, HeadPose, ImageEncoding, PixelFormat};
+use surgnav_core::frame::{
+    CameraFrame, FrameImage, HeadPose, ImageEncoding, PixelFormat, WorldTracking,
+};
 use surgnav_core::update::{
-    BodyUpdate, PoseQuality, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
+    BodyUpdate, CameraWorldPose, PoseQuality, StageTimings, ToolUpdate, TrackingState,
+    TrackingUpdate,
 };
 use surgnav_proto::v1;
 use surgnav_proto::{ConversionError, Fault};
@@ -60,6 +63,7 @@ fn gray_frame() -> CameraFrame {
             Bytes::from(data),
         )
         .unwrap(),
+        world_tracking: Default::default(),
     }
 }
 
@@ -151,6 +155,7 @@ fn tracking_update() -> TrackingUpdate {
         frames_dropped: 2,
         server_receive_ns: 1_000,
         server_send_ns: 2_000,
+        camera_world_pose: Default::default(),
     }
 }
 
@@ -1162,4 +1167,113 @@ fn nudges_round_trip_through_bytes() {
         Nudge::SixDof(back) => assert_pose_eq(&back, &delta),
         other => panic!("not a 6-DoF nudge: {other:?}"),
     }
+}
+
+#[test]
+fn a_frame_without_a_world_pose_travels_flagged_and_without_a_pose() {
+    let frame = CameraFrame {
+        hmd_from_camera: Isometry3::identity(),
+        world_tracking: WorldTracking::Lost,
+        ..gray_frame()
+    };
+    let wire = through_bytes(&v1::CameraFrame::from(&frame));
+    assert!(wire.world_tracking_lost);
+    assert_eq!(wire.hmd_from_camera, None, "no pose is sent for a lost world");
+    let back = CameraFrame::try_from(wire).unwrap();
+    assert_eq!(back.world_tracking, WorldTracking::Lost);
+    assert_eq!(back.known_hmd_from_camera(), None);
+    assert_eq!(back.image, frame.image);
+    // A tracked frame says it is (the default an older headset sends).
+    let tracked = through_bytes(&v1::CameraFrame::from(&gray_frame()));
+    assert!(!tracked.world_tracking_lost);
+    let back = CameraFrame::try_from(tracked).unwrap();
+    assert_eq!(back.world_tracking, WorldTracking::Tracked);
+    assert!(back.known_hmd_from_camera().is_some());
+}
+
+#[test]
+fn a_frame_flagged_lost_that_still_carries_a_pose_is_refused_naming_the_field() {
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.world_tracking_lost = true;
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.hmd_from_camera",
+    );
+    assert!(
+        matches!(
+            fault,
+            Fault::Contradicts {
+                flag: "world_tracking_lost",
+                ..
+            }
+        ),
+        "{fault:?}"
+    );
+    // And a tracked frame without a pose is refused as before.
+    let mut wire = v1::CameraFrame::from(&gray_frame());
+    wire.hmd_from_camera = None;
+    let fault = expect_error(
+        CameraFrame::try_from(wire),
+        "surgnav.v1.CameraFrame.hmd_from_camera",
+    );
+    assert_eq!(fault, Fault::Missing);
+}
+
+#[test]
+fn an_update_for_a_frame_without_a_world_pose_names_the_bodies_seen() {
+    let update = TrackingUpdate {
+        camera_world_pose: CameraWorldPose::Lost {
+            bodies_seen: vec!["pointer".into(), "reference".into()],
+        },
+        ..tracking_update()
+    };
+    let wire = through_bytes(&v1::TrackingUpdate::from(&update));
+    assert!(wire.world_tracking_lost);
+    assert_eq!(wire.bodies_seen_without_world_pose, ["pointer", "reference"]);
+    let back = TrackingUpdate::try_from(&wire).unwrap();
+    assert_eq!(back.camera_world_pose, update.camera_world_pose);
+    let known = through_bytes(&v1::TrackingUpdate::from(&tracking_update()));
+    assert!(!known.world_tracking_lost);
+    assert_eq!(
+        TrackingUpdate::try_from(&known).unwrap().camera_world_pose,
+        CameraWorldPose::Known
+    );
+}
+
+#[test]
+fn server_alarms_and_accepted_point_lists_round_trip_as_notices() {
+    use surgnav_core::session::{PlannedPoint, PlannedPointList, SessionNotice};
+    let notices = [
+        SessionNotice::ServerAlarms(vec!["session \"default\" NOT restored".into()]),
+        SessionNotice::ServerAlarms(Vec::new()),
+        SessionNotice::AcceptedPoints(vec![PlannedPointList {
+            proposal_id: "proposal-3".into(),
+            proposed_by: "openigtlink 127.0.0.1:50312 (Slicer)".into(),
+            points: vec![PlannedPoint {
+                name: "entry".into(),
+                group: "plan".into(),
+                position_image_mm: Point3::new(-12.5, 40.0, 7.25),
+            }],
+        }]),
+    ];
+    for notice in notices {
+        let wire = through_bytes(&v1::SessionNotice::from(&notice));
+        assert_eq!(SessionNotice::try_from(&wire).unwrap(), notice);
+    }
+    // A point without its position is refused, naming it.
+    let wire = v1::SessionNotice {
+        notice: Some(v1::session_notice::Notice::AcceptedPoints(
+            v1::AcceptedPointLists {
+                lists: vec![v1::PlannedPointList {
+                    points: vec![v1::PlannedPoint::default()],
+                    ..Default::default()
+                }],
+            },
+        )),
+    };
+    let error = SessionNotice::try_from(&wire).unwrap_err();
+    assert_eq!(
+        error.field,
+        "surgnav.v1.SessionNotice.accepted_points.lists[0].points[0].position_image_mm"
+    );
 }

@@ -106,6 +106,7 @@ fn camera_frame(
             jpeg.clone(),
         )
         .unwrap(),
+        world_tracking: Default::default(),
     }
 }
 

@@ -17,7 +17,21 @@ impl FrameProcessor for Pipeline {
         frame: CameraFrame,
         intrinsics: &Intrinsics,
     ) -> Result<TrackingUpdate, FrameError> {
-        Pipeline::process(self, &frame, intrinsics)
+        // A frame's own intrinsics, bounded as the session's processor bounds them.
+        let intrinsics = match &frame.intrinsics_override {
+            Some(reported) => surgnav_core::frame_intrinsics::frame_intrinsics(
+                intrinsics,
+                intrinsics,
+                reported,
+                &surgnav_core::frame_intrinsics::DEFAULT_DRIFT_BOUND,
+            )
+            .map_err(|e| FrameError {
+                sequence: frame.sequence,
+                message: e.to_string(),
+            })?,
+            None => *intrinsics,
+        };
+        Pipeline::process(self, &frame, &intrinsics)
             .map(|output| output.update)
             .map_err(|e| FrameError {
                 sequence: frame.sequence,

@@ -470,6 +470,7 @@ mod tests {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: Default::default(),
         }
     }
 

@@ -64,6 +64,7 @@ fn raw_frame(sequence: u64, width_px: u32, height_px: u32) -> CameraFrame {
             Bytes::from(pixels),
         )
         .unwrap(),
+        world_tracking: Default::default(),
     }
 }
 

@@ -80,7 +80,7 @@ fn main() {
         .iter()
         .map(|f| encode_gray(&mut h264, &f.image.data, 1280, 720))
         .collect();
-    let mut decoder = FrameDecoder::new(format, intrinsics.distortion()).unwrap();
+    let mut decoder = FrameDecoder::new(format, intrinsics).unwrap();
     let (mut decode_ms, mut jpeg_ms) = (Vec::new(), Vec::new());
     for (au, frame) in access_units.iter().zip(&frames) {
         let start = Instant::now();
@@ -93,6 +93,8 @@ fn main() {
             width_px: 1280,
             height_px: 720,
             gray: bytes::Bytes::from(frame.image.data.clone()),
+            world_tracking: Default::default(),
+            intrinsics: None,
         };
         let wire = encode(
             &captured,
@@ -123,6 +125,7 @@ fn main() {
         .map(|f| FakePacket::Frame {
             gray: Arc::new(f.image.data.clone()),
             pose: FakePose::Camera(f.reported_hmd_from_camera),
+            intrinsics: None,
         })
         .collect();
     let fake = FakeHl2ss::start(FakeHl2ssConfig {

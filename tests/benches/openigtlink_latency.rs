@@ -100,6 +100,7 @@ fn update(sequence: u64) -> TrackingUpdate {
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     }
 }
 

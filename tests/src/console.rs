@@ -349,6 +349,8 @@ async fn stream_scene(mut headset: Headset, scene: Scene, running: Arc<AtomicBoo
             width_px,
             height_px,
             gray,
+            world_tracking: Default::default(),
+            intrinsics: None,
         };
         let wire = surgnav_hmd::encode::encode(
             &captured,

@@ -40,8 +40,13 @@ pub enum FakePose {
 /// What the fake sends on a stream connection, in order.
 #[derive(Debug, Clone)]
 pub enum FakePacket {
-    /// A grey frame of the stream's size.
-    Frame { gray: Arc<Vec<u8>>, pose: FakePose },
+    /// A grey frame of the stream's size; its metadata reports `intrinsics` (an autofocus
+    /// change) or, when `None`, the configured ones.
+    Frame {
+        gray: Arc<Vec<u8>>,
+        pose: FakePose,
+        intrinsics: Option<Intrinsics>,
+    },
     /// A packet whose payload is the 80 bytes of metadata alone.
     Empty,
     /// A header announcing this many payload bytes, then nothing more: the connection closes.
@@ -511,9 +516,12 @@ fn play(
         let timestamp_ticks = clock.now() - delay_ticks;
         let mut bytes = Vec::new();
         match packet {
-            FakePacket::Frame { pose, .. } => {
+            FakePacket::Frame {
+                pose, intrinsics, ..
+            } => {
                 let mut payload = encoded.unwrap_or_default();
-                payload.extend_from_slice(&metadata(&config.intrinsics).to_bytes());
+                let reported = intrinsics.as_ref().unwrap_or(&config.intrinsics);
+                payload.extend_from_slice(&metadata(reported).to_bytes());
                 let header = PacketHeader {
                     timestamp_ticks,
                     payload_bytes: payload.len() as u32,

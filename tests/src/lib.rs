@@ -223,6 +223,8 @@ pub fn sized_frame(
         width_px,
         height_px,
         gray: Bytes::from(gray),
+        world_tracking: Default::default(),
+        intrinsics: None,
     };
     encode(&captured, 0, sequence, Encoding::RawGray).unwrap()
 }
@@ -392,6 +394,7 @@ fn empty_update(frame: &CameraFrame) -> TrackingUpdate {
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     }
 }
 

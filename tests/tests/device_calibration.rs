@@ -105,6 +105,8 @@ fn wire_frame(headset: &surgnav_hmd::Headset, sequence: u64, gray: &[u8]) -> v1:
         width_px: 640,
         height_px: 360,
         gray: Bytes::copy_from_slice(gray),
+        world_tracking: Default::default(),
+        intrinsics: None,
     };
     encode(&captured, 0, sequence, Encoding::RawGray).unwrap()
 }
@@ -125,6 +127,7 @@ fn domain_frame(capture_time_ns: i64, hmd_from_camera: Isometry3<f64>) -> Camera
         )
         .unwrap(),
         intrinsics_override: None,
+        world_tracking: Default::default(),
     }
 }
 
@@ -220,7 +223,7 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
     // Nothing is in force before the operator accepts.
     let mut probe = domain_frame(0, Isometry3::identity());
     assert_eq!(
-        hub.device(DEVICE).prepare(&mut probe, &announced(), 0),
+        hub.device(DEVICE).prepare(&mut probe, &announced(), 0).unwrap(),
         announced()
     );
     let record = control
@@ -241,7 +244,7 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
         .unwrap();
     assert!((accepted.focal_px()[0] / truth().focal_px()[0] - 1.0).abs() < FOCAL_TOLERANCE);
     assert_eq!(
-        hub.device(DEVICE).prepare(&mut probe, &announced(), 0),
+        hub.device(DEVICE).prepare(&mut probe, &announced(), 0).unwrap(),
         accepted
     );
     // A second accept has nothing pending.
@@ -296,7 +299,8 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
     assert_same(
         &restarted
             .device(DEVICE)
-            .prepare(&mut probe, &announced(), 0),
+            .prepare(&mut probe, &announced(), 0)
+            .unwrap(),
         &accepted,
     );
     // Frames of another size keep what the headset announces for them.
@@ -311,7 +315,7 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
     )
     .unwrap();
     assert_eq!(
-        restarted.device(DEVICE).prepare(&mut small, &other, 0),
+        restarted.device(DEVICE).prepare(&mut small, &other, 0).unwrap(),
         other
     );
 }
@@ -402,7 +406,7 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
     let t_ns = (t_s * 1e9) as i64;
     let mut frame = domain_frame(t_ns, head_pose(t_s + OFFSET_S));
     device.frame_received(&frame);
-    device.prepare(&mut frame, &announced(), 0);
+    device.prepare(&mut frame, &announced(), 0).unwrap();
     let error_mm =
         (frame.hmd_from_camera.translation.vector - head_pose(t_s).translation.vector).norm();
     // Linear interpolation over 33 ms of sway and a ±2 ms estimate.
@@ -425,7 +429,7 @@ fn an_accepted_time_offset_restamps_the_devices_frames_and_survives_a_restart() 
             head_pose(tj_s + OFFSET_S),
         ));
     }
-    device.prepare(&mut frame, &announced(), 0);
+    device.prepare(&mut frame, &announced(), 0).unwrap();
     let after_restart_mm =
         (frame.hmd_from_camera.translation.vector - head_pose(t_s).translation.vector).norm();
     assert!(

@@ -10,7 +10,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use nalgebra::Isometry3;
-use surgnav_core::update::TrackingState;
+use surgnav_core::camera::Intrinsics;
+use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat, WorldTracking};
+use surgnav_core::update::{CameraWorldPose, TrackingState, TrackingUpdate};
 use surgnav_hmd::client::ReceivedUpdate;
 use surgnav_hmd::encode::Encoding;
 use surgnav_hmd::hl2ss::wire::{PvFormat, VideoProfile, option};
@@ -92,6 +94,7 @@ fn packet(frame: &SimFrame, pose: FakePose) -> FakePacket {
     FakePacket::Frame {
         gray: Arc::new(frame.image.data.clone()),
         pose,
+        intrinsics: None,
     }
 }
 
@@ -326,7 +329,7 @@ async fn bodies_seen_through_hl2ss_come_back_at_the_simulator_s_truth() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn frames_without_a_world_pose_are_not_placed_in_the_world_and_the_status_says_lost() {
+async fn frames_without_a_world_pose_come_through_flagged_and_the_status_says_lost() {
     let app = application();
     let (_simulator, frames) = sim_frames(&app, 10);
     let mut script: Vec<FakePacket> = frames[..4].iter().map(tracked).collect();
@@ -340,15 +343,25 @@ async fn frames_without_a_world_pose_are_not_placed_in_the_world_and_the_status_
     let clock = surgnav_hmd::HeadsetClock::new();
     let mut source = Hl2ssSource::open(options(&fake), clock).unwrap();
     let status = source.status();
-    let mut tracked_frames = 0;
+    let (mut tracked_frames, mut lost_frames) = (0, 0);
     while let Some(frame) = source.next_hl2ss_frame(Duration::from_secs(2)) {
-        assert_eq!(
-            frame.pose.unwrap(),
-            surgnav_hmd::frames::Hl2ssCameraPose::Tracked(frame.frame.hmd_from_camera)
-        );
-        tracked_frames += 1;
+        match frame.pose.unwrap() {
+            surgnav_hmd::frames::Hl2ssCameraPose::Tracked(pose) => {
+                assert_eq!(pose, frame.frame.hmd_from_camera);
+                assert_eq!(frame.frame.world_tracking, WorldTracking::Tracked);
+                assert!(lost_frames == 0, "a tracked frame after the world was lost");
+                tracked_frames += 1;
+            }
+            surgnav_hmd::frames::Hl2ssCameraPose::Lost => {
+                // Sent flagged, never placed at a made-up pose.
+                assert_eq!(frame.frame.world_tracking, WorldTracking::Lost);
+                assert_eq!(frame.frame.hmd_from_camera, Isometry3::identity());
+                lost_frames += 1;
+            }
+        }
     }
     assert!(tracked_frames >= 1, "the tracked frames came through");
+    assert!(lost_frames >= 1, "the frames without a world pose came through");
     assert_eq!(
         source
             .counters()
@@ -359,6 +372,251 @@ async fn frames_without_a_world_pose_are_not_placed_in_the_world_and_the_status_
     let (pose, since) = status.world_pose();
     assert_eq!(pose, WorldPose::Lost);
     assert!(since.is_some());
+}
+
+/// Streams `script` from a fake hl2ss announcing `announced` through the real session
+/// pipeline until `count` updates came back; returns what the stream saw.
+async fn stream_script(
+    app: surgnav_config::Application,
+    announced: Intrinsics,
+    script: Vec<FakePacket>,
+    count: usize,
+) -> Arc<Seen> {
+    let fake = FakeHl2ss::start(FakeHl2ssConfig {
+        intrinsics: announced,
+        scripts: vec![script],
+        fps: 10.0,
+        boot_ticks: 36_000_000_000,
+    });
+    let server = start_with_sessions(config(), hub(app)).await;
+    let mut headset_config = server.headset("hl2-a");
+    headset_config.cameras.clear();
+    let clock = headset_config.clock;
+    let source = tokio::task::spawn_blocking({
+        let options = options(&fake);
+        move || Hl2ssSource::open(options, clock)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    let seen = Arc::new(Seen::default());
+    stream_observed(
+        &endpoint(),
+        headset_config,
+        Box::new(source),
+        stream_options(),
+        seen.clone(),
+        seen.until(move |updates| updates.len() >= count),
+    )
+    .await
+    .unwrap();
+    server.stop().await;
+    seen
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frames_without_a_world_pose_are_detected_but_place_nothing_in_the_world() {
+    let app = application();
+    let (_simulator, frames) = sim_frames(&app, 16);
+    let mut script: Vec<FakePacket> = frames[..8].iter().map(tracked).collect();
+    script.extend(frames[8..].iter().map(|f| packet(f, FakePose::Lost)));
+    let seen = stream_script(app, frames[0].reported_intrinsics, script, 12).await;
+    let updates = seen.updates.lock().unwrap().clone();
+    let captured = seen.frames.lock().unwrap().clone();
+    let mut answered_lost = 0;
+    let mut last_known: Option<&ReceivedUpdate> = None;
+    for update in &updates {
+        let Some((_, frame)) = captured
+            .iter()
+            .find(|(s, _)| *s == update.update.frame_sequence)
+        else {
+            continue;
+        };
+        match (&update.update.camera_world_pose, frame.world_tracking) {
+            (CameraWorldPose::Known, WorldTracking::Tracked) => last_known = Some(update),
+            (CameraWorldPose::Lost { bodies_seen }, WorldTracking::Lost) => {
+                answered_lost += 1;
+                // The markers were still found in the camera image.
+                assert!(
+                    bodies_seen.iter().any(|b| b == "reference"),
+                    "{bodies_seen:?}"
+                );
+                for body in &update.update.bodies {
+                    // Nothing was measured in the world from it: each body ages as unseen,
+                    // holding the pose of the last frame that had a world pose (or none).
+                    assert_ne!(body.state, TrackingState::Tracked, "{}", body.body_id);
+                    let held = last_known
+                        .and_then(|u| u.update.bodies.iter().find(|b| b.body_id == body.body_id))
+                        .and_then(|b| b.hmd_from_body);
+                    assert!(
+                        body.hmd_from_body.is_none() || body.hmd_from_body == held,
+                        "{} moved",
+                        body.body_id
+                    );
+                }
+            }
+            (said, flagged) => panic!("update says {said:?} for a frame {flagged:?}"),
+        }
+    }
+    assert!(last_known.is_some(), "the tracked frames were answered");
+    assert!(answered_lost >= 2, "only {answered_lost} lost frames answered");
+}
+
+/// The HoloLens 2 PV preset at 760x428 with its focal lengths scaled by `scale`, as an
+/// autofocus change leaves it.
+fn focused(scale: f64) -> Intrinsics {
+    let k = CameraPreset::Hl2Pv760x428.intrinsics().unwrap();
+    Intrinsics::new(
+        k.width_px(),
+        k.height_px(),
+        k.focal_px().map(|f| f * scale),
+        k.principal_point_px(),
+        k.distortion(),
+    )
+    .unwrap()
+}
+
+/// `count` frames of `app`'s head-motion scenario rendered through `intrinsics`.
+fn sim_frames_through(
+    app: &surgnav_config::Application,
+    intrinsics: Intrinsics,
+    count: usize,
+) -> Vec<SimFrame> {
+    let scene = surgnav_hmd::source::surgnav_sim::Scene::from_application(
+        app,
+        ScenarioKind::HeadMotion,
+        &ScenarioSettings {
+            duration_s: count as f64 / 30.0,
+            ..ScenarioSettings::default()
+        },
+    )
+    .unwrap();
+    let simulator = Simulator::new(
+        scene,
+        intrinsics,
+        SimSettings {
+            frames: count,
+            fps: 30.0,
+            ..SimSettings::default()
+        },
+    )
+    .unwrap();
+    (0..count).map(|i| simulator.frame(i)).collect()
+}
+
+/// A 3 % longer focal length than announced: inside the bound, and 3 % of the depth (15 mm
+/// at half a metre) off when ignored.
+const FOCUS_SCALE: f64 = 1.03;
+
+/// The largest position error of the tracked bodies of `update` against `truth`, mm.
+fn worst_body_error_mm(update: &TrackingUpdate, truth: &SimFrame) -> Option<f64> {
+    update
+        .bodies
+        .iter()
+        .filter(|b| b.state == TrackingState::Tracked)
+        .filter_map(|b| {
+            let true_body = truth.truth.bodies.iter().find(|t| t.name == b.body_id)?;
+            let error = b.hmd_from_body?.inverse() * true_body.hmd_from_body;
+            Some(error.translation.vector.norm())
+        })
+        .reduce(f64::max)
+}
+
+/// A simulator frame as the server receives it: raw grey, with `intrinsics_override`.
+fn server_frame(frame: &SimFrame, sequence: u64, intrinsics_override: Option<Intrinsics>) -> CameraFrame {
+    CameraFrame {
+        sequence,
+        capture_time_ns: frame.capture_time_ns,
+        hmd_from_camera: frame.reported_hmd_from_camera,
+        camera_id: 0,
+        intrinsics_override,
+        image: FrameImage::new(
+            PixelFormat::Gray8,
+            ImageEncoding::Raw {
+                stride_bytes: frame.image.width,
+            },
+            frame.image.width,
+            frame.image.height,
+            bytes::Bytes::from(frame.image.data.clone()),
+        )
+        .unwrap(),
+        world_tracking: WorldTracking::Tracked,
+    }
+}
+
+#[test]
+fn a_frame_s_own_intrinsics_give_its_pose_and_a_report_past_the_bound_is_refused() {
+    let app = application();
+    let announced = focused(1.0);
+    let refocused = sim_frames_through(&app, focused(FOCUS_SCALE), 6);
+    let hub = hub(app);
+    let worst = |device: &str, reported: Option<Intrinsics>| -> f64 {
+        let mut processor = hub.processor(device, "");
+        let mut worst: f64 = 0.0;
+        for (i, frame) in refocused.iter().enumerate() {
+            let update = processor
+                .process(server_frame(frame, i as u64 + 1, reported), &announced)
+                .unwrap();
+            worst = worst.max(worst_body_error_mm(&update, frame).unwrap_or(0.0));
+        }
+        worst
+    };
+    // With the frame's own intrinsics the bodies are where the truth is; with the announced
+    // ones they are off along the viewing ray.
+    let with_own = worst("hl2-own", Some(focused(FOCUS_SCALE)));
+    let with_announced = worst("hl2-announced", None);
+    assert!(with_own < BODY_TRANSLATION_MM, "{with_own:.2} mm");
+    assert!(
+        with_announced > 4.0 * BODY_TRANSLATION_MM,
+        "ignoring the focus change costs only {with_announced:.2} mm: the test shows nothing"
+    );
+    // A focal length 20 % off is not a focus change: refused, saying what and by how much.
+    let mut processor = hub.processor("hl2-wild", "");
+    let error = processor
+        .process(server_frame(&refocused[0], 1, Some(focused(1.2))), &announced)
+        .unwrap_err();
+    assert!(
+        error.message.contains("intrinsics_override fx")
+            && error.message.contains("20.0 %")
+            && error.message.contains("frame refused"),
+        "{error}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_autofocus_change_reported_by_hl2ss_reaches_the_server_and_gives_the_true_pose() {
+    let app = application();
+    let refocused = sim_frames_through(&app, focused(FOCUS_SCALE), 16);
+    let script: Vec<FakePacket> = refocused
+        .iter()
+        .map(|f| FakePacket::Frame {
+            gray: Arc::new(f.image.data.clone()),
+            pose: FakePose::Camera(f.reported_hmd_from_camera),
+            intrinsics: Some(focused(FOCUS_SCALE)),
+        })
+        .collect();
+    // The calibration hl2ss announces is the unfocused one.
+    let seen = stream_script(app, focused(1.0), script, 10).await;
+    let captured = seen.frames.lock().unwrap().clone();
+    let updates = seen.updates.lock().unwrap().clone();
+    let mut compared = 0;
+    for update in &updates {
+        let Some((_, frame)) = captured
+            .iter()
+            .find(|(s, _)| *s == update.update.frame_sequence)
+        else {
+            continue;
+        };
+        // The frame carried the metadata's intrinsics (f32 on hl2ss's wire).
+        let own = frame.intrinsics.expect("the frame's own intrinsics were sent");
+        assert!((own.focal_px()[0] / focused(FOCUS_SCALE).focal_px()[0] - 1.0).abs() < 1e-6);
+        let truth = nearest(&refocused, &frame.hmd_from_camera);
+        if let Some(error_mm) = worst_body_error_mm(&update.update, truth) {
+            assert!(error_mm < BODY_TRANSLATION_MM, "{error_mm:.2} mm from the truth");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 5, "only {compared} updates compared");
 }
 
 /// Fake hl2ss → `Hl2ssSource` → the server's pipeline → the display loop → `--display hl2ss`

@@ -245,6 +245,8 @@ fn frame_with_pointer_and_reference(
                     width_px: intrinsics.width_px(),
                     height_px: intrinsics.height_px(),
                     gray: bytes::Bytes::from(frame.image.data),
+                    world_tracking: Default::default(),
+                    intrinsics: None,
                 },
             );
         }
@@ -527,6 +529,7 @@ fn update(sequence: u64, reference_from_pointer: Isometry3<f64>) -> TrackingUpda
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     }
 }
 
@@ -1232,4 +1235,175 @@ async fn a_registration_from_the_peer_is_a_pending_proposal_in_lps_and_a_non_rig
             .is_err(),
         "decided twice"
     );
+}
+
+/// The next notice a headset is given that `matches`.
+async fn next_notice(
+    headset: &mut surgnav_hmd::Headset,
+    matches: impl Fn(&surgnav_core::session::SessionNotice) -> bool,
+) -> surgnav_core::session::SessionNotice {
+    tokio::time::timeout(WAIT, async {
+        loop {
+            match headset.next_event().await {
+                Some(surgnav_hmd::HeadsetEvent::Notice(notice)) => {
+                    let notice = surgnav_core::session::SessionNotice::try_from(&notice).unwrap();
+                    if matches(&notice) {
+                        return notice;
+                    }
+                }
+                Some(_) => {}
+                None => panic!("the headset's connection ended"),
+            }
+        }
+    })
+    .await
+    .expect("no such notice")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_accepted_point_list_reaches_every_headset_in_image_space_and_is_drawn_there() {
+    use surgnav_core::session::{PlannedPointList, SessionNotice};
+    use surgnav_hmd::runner::StreamObserver;
+    let feed = feed(Duration::ZERO, Duration::from_secs(2), 1);
+    let book = Arc::new(ProposalBook::new());
+    let context = Arc::new(PeerContext {
+        proposals: Some(book.clone()),
+        ..(*feed.context).clone()
+    });
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut client = TcpStream::connect(listener.local_addr().unwrap())
+        .await
+        .unwrap();
+    let _end = accept_one(&listener, context, feed.stop.clone()).await;
+    // Two markups in Slicer's world (the image's RAS), and one owned by another image.
+    let point = |name: &str, ras: [f32; 3], owner: &str| surgnav_igtl::Point {
+        name: name.into(),
+        group: "Fiducial".into(),
+        rgba: [255, 0, 0, 255],
+        position_mm: ras,
+        diameter_mm: 2.0,
+        owner: owner.into(),
+    };
+    let bytes = Message::new(
+        "Plan",
+        Content::Point(vec![
+            point("entry", [10.0, 20.0, 30.0], ""),
+            point("target", [-5.0, 0.5, 12.0], ""),
+            point("elsewhere", [1.0, 1.0, 1.0], "OtherImage"),
+        ]),
+    )
+    .encode()
+    .unwrap();
+    client.write_all(&bytes).await.unwrap();
+    let proposal = tokio::time::timeout(WAIT, async {
+        loop {
+            if let Some(p) = book.list("default").into_iter().next() {
+                break p;
+            }
+            // The book has no watch: a polling interval, under a deadline.
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+    .expect("no proposal");
+    feed.stop.cancel();
+
+    let hub = SessionHub::new(
+        Arc::new(application()),
+        SessionConfig::default(),
+        surgnav_vision::TrackerOptions::default(),
+        false,
+        None,
+        "default",
+    );
+    let server = start_with_sessions(config(), hub.clone()).await;
+    let endpoint = endpoint();
+    let mut before = surgnav_hmd::client::connect(&endpoint, &server.headset("hl2-a"))
+        .await
+        .unwrap();
+    // Joined: told the standing state (no alarms, no points yet).
+    assert_eq!(
+        next_notice(&mut before, |_| true).await,
+        SessionNotice::ServerAlarms(Vec::new())
+    );
+    book.decide(&hub, "default", &proposal.proposal_id, true, 7)
+        .unwrap();
+    let is_points = |n: &SessionNotice| matches!(n, SessionNotice::AcceptedPoints(_));
+    let told = next_notice(&mut before, is_points).await;
+    // A headset joining later is told too.
+    let mut after = surgnav_hmd::client::connect(&endpoint, &server.headset("hl2-b"))
+        .await
+        .unwrap();
+    assert_eq!(next_notice(&mut after, is_points).await, told);
+    let SessionNotice::AcceptedPoints(lists) = &told else {
+        unreachable!()
+    };
+    let expected: Vec<(&str, nalgebra::Point3<f64>)> = vec![
+        ("entry", nalgebra::Point3::new(-10.0, -20.0, 30.0)),
+        ("target", nalgebra::Point3::new(5.0, -0.5, 12.0)),
+    ];
+    let [PlannedPointList {
+        proposal_id,
+        proposed_by,
+        points,
+    }] = lists.as_slice()
+    else {
+        panic!("{lists:?}")
+    };
+    assert_eq!(proposal_id, &proposal.proposal_id);
+    assert!(proposed_by.contains("Plan"), "{proposed_by}");
+    // In image space (LPS); the point owned by another image is not drawn.
+    assert_eq!(points.len(), expected.len(), "{points:?}");
+    for (point, (name, lps)) in points.iter().zip(&expected) {
+        assert_eq!(point.name, *name);
+        assert!((point.position_image_mm - lps).norm() < WIRE_TRANSLATION_MM, "{point:?}");
+    }
+
+    // The headset app draws them where the registration places image space.
+    let inputs = surgnav_render::display::SharedInputs::new();
+    let see_through = surgnav_hmd::see_through::SeeThrough::new(
+        surgnav_core::camera::Intrinsics::from_horizontal_fov(640, 480, 60.0).unwrap(),
+        inputs.clone(),
+    );
+    see_through.notice(&told);
+    let clock = surgnav_hmd::HeadsetClock::new();
+    let mut scene = surgnav_render::scene::SceneState::new();
+    scene.add_body(
+        "head_reference",
+        "patient_reference",
+        surgnav_config::TrackingPolicy::Hold,
+    );
+    scene.set_image_body(Some("head_reference"));
+    let mut frame_loop = surgnav_render::display::FrameLoop::new(
+        scene,
+        inputs.clone(),
+        Box::new(surgnav_hmd::see_through::DisplayClock(clock)),
+    );
+    let hmd_from_image = pose(-50.0, 0.2);
+    let mut answer = update(1, Isometry3::identity());
+    answer.capture_time_ns = clock.now_ns();
+    answer.hmd_from_image = Some(hmd_from_image);
+    inputs.tracking.store(answer);
+    inputs.head.store(surgnav_render::HeadPose {
+        time_ns: clock.now_ns(),
+        hmd_from_head: Isometry3::identity(),
+    });
+    frame_loop.step();
+    let scene = frame_loop.scene();
+    let placed = scene
+        .hmd_from_anchor(&surgnav_render::scene::Anchor::Image)
+        .expect("image space placed");
+    assert_eq!(scene.planned_points().len(), expected.len());
+    for ((name, drawn), (expected_name, lps)) in scene.planned_points().iter().zip(&expected) {
+        assert!(name.ends_with(expected_name), "{name}");
+        let in_world = placed * drawn;
+        assert!(
+            (in_world - hmd_from_image * lps).norm() < WIRE_TRANSLATION_MM,
+            "{name} drawn at {in_world}"
+        );
+    }
+    for headset in [before, after] {
+        headset.close("done").await;
+    }
+    server.stop().await;
 }

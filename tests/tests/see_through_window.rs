@@ -162,6 +162,7 @@ impl FrameProcessor for ExactTracker {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: Default::default(),
         })
     }
 }

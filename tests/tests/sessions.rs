@@ -453,3 +453,67 @@ fn a_state_file_the_disk_will_not_give_back_refuses_the_start_and_is_left_in_pla
     );
     assert!(devices.join("hl2-a.json").is_dir(), "left in place");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_state_file_set_aside_at_start_is_on_every_headset_s_banner() {
+    use surgnav_hmd::runner::StreamObserver;
+    use surgnav_render::display::{FrameLoop, SharedInputs};
+    let dir = tempfile::tempdir().unwrap();
+    let store = SessionStore::new(dir.path());
+    let path = store.path("default").unwrap();
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, "{ truncated").unwrap();
+    let hub = hub(Some(dir.path()));
+    let alarms = hub.startup_alarms();
+    assert_eq!(alarms.len(), 1, "{alarms:?}");
+    let server = start_with_sessions(config(), hub).await;
+    let endpoint = endpoint();
+    // Both headsets in at once: each is told as it joins, unasked.
+    let mut headsets = Vec::new();
+    for device in ["hl2-a", "hl2-b"] {
+        headsets.push(
+            surgnav_hmd::client::connect(&endpoint, &server.headset(device))
+                .await
+                .unwrap(),
+        );
+    }
+    for headset in &mut headsets {
+        let HeadsetEvent::Notice(notice) =
+            next_matching(headset, |e| matches!(e, HeadsetEvent::Notice(_))).await
+        else {
+            unreachable!()
+        };
+        let notice = surgnav_core::session::SessionNotice::try_from(&notice).unwrap();
+        assert_eq!(
+            notice,
+            surgnav_core::session::SessionNotice::ServerAlarms(alarms.clone())
+        );
+        // The wearer's banner, as the headset app's display loop makes it from the notice.
+        let inputs = SharedInputs::new();
+        let intrinsics = surgnav_core::camera::Intrinsics::from_horizontal_fov(640, 480, 60.0)
+            .unwrap();
+        let see_through = surgnav_hmd::see_through::SeeThrough::new(intrinsics, inputs.clone());
+        see_through.notice(&notice);
+        let mut frame_loop = FrameLoop::new(
+            surgnav_render::scene::SceneState::new(),
+            inputs,
+            Box::new(surgnav_hmd::see_through::DisplayClock(
+                surgnav_hmd::HeadsetClock::new(),
+            )),
+        );
+        let degraded = frame_loop.step().degraded;
+        let banner = frame_loop.scene().alarms();
+        let line = format!("SERVER ALARM: {}", alarms[0]);
+        assert!(banner.contains(&line), "{banner:?}");
+        assert!(line.contains("NOT restored") && line.contains(".unreadable"), "{line}");
+        assert!(
+            degraded
+                .iter()
+                .any(|d| matches!(d, surgnav_render::display::Degraded::ServerAlarm(_)))
+        );
+    }
+    for headset in headsets {
+        headset.close("done").await;
+    }
+    server.stop().await;
+}

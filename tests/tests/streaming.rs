@@ -355,6 +355,7 @@ async fn updates_too_large_for_a_datagram_come_on_a_stream() {
                 frames_dropped: 0,
                 server_receive_ns: 0,
                 server_send_ns: 0,
+                camera_world_pose: Default::default(),
             })
         }
     }

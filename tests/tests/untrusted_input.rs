@@ -105,6 +105,8 @@ fn jpeg_frame() -> v1::CameraFrame {
         width_px,
         height_px,
         gray: Bytes::from(gray),
+        world_tracking: Default::default(),
+        intrinsics: None,
     };
     encode(
         &captured,
@@ -164,6 +166,7 @@ fn tracking_update() -> v1::TrackingUpdate {
         frames_dropped: 0,
         server_receive_ns: 6,
         server_send_ns: 7,
+        camera_world_pose: Default::default(),
     };
     (&update).into()
 }

@@ -115,6 +115,7 @@ fn application_inputs(path: &Path) -> anyhow::Result<(SceneState, TrackingUpdate
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     };
     let triangles = scene.items().map(|(_, i)| i.mesh.triangle_count()).sum();
     Ok((scene, update, triangles))

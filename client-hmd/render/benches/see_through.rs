@@ -87,6 +87,7 @@ fn scene_of(path: &Path) -> anyhow::Result<(SceneState, TrackingUpdate)> {
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     };
     Ok((scene, update))
 }

@@ -83,6 +83,7 @@ fn main() -> anyhow::Result<()> {
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     };
     scene.apply_update(&make_update(TrackingState::Tracked));
     let mut renderer = HeadlessRenderer::new_multisampled(width, height)?;

@@ -17,7 +17,8 @@
 //! one line per reason), from what the headset itself knows: no answer from the server (none
 //! yet, or none within the silence cap), the link to the server down ([`ServerLink`], written by
 //! the client), the headset's world tracking lost ([`WorldTracking`], written by the platform,
-//! or no head pose within [`DEFAULT_HEAD_SILENCE_CAP_S`]), the patient reference hidden (its
+//! or no head pose within [`DEFAULT_HEAD_SILENCE_CAP_S`]), the server's standing alarms (as the
+//! server last listed them to the headset), the patient reference hidden (its
 //! aged state), and no registration in force (the reference has a pose but the answer carries
 //! no `hmd_from_image`). Without an answer within the cap or without world tracking, every body
 //! is lost and nothing is drawn as known.
@@ -28,6 +29,7 @@ use std::sync::{Arc, Mutex};
 use arc_swap::ArcSwapOption;
 use nalgebra::Isometry3;
 use surgnav_config::TrackingPolicy;
+use surgnav_core::session::PlannedPointList;
 use surgnav_core::update::{TrackingState, TrackingUpdate};
 
 use crate::scene::{Appearance, GuidanceTolerance, ItemKind, SceneState};
@@ -167,6 +169,9 @@ pub enum Degraded {
     },
     /// The reference is seen but no registration is in force: no model, landmark or trajectory.
     RegistrationNotInForce,
+    /// An alarm the server raised and keeps (a state file it set aside at start): the operator
+    /// must act on it; shown on every headset until the server no longer lists it.
+    ServerAlarm(String),
     /// A tool failed its verification: its tip is not to be trusted until it passes again.
     ToolFailedVerification(UntrustedTool),
 }
@@ -216,6 +221,7 @@ impl std::fmt::Display for Degraded {
             Degraded::RegistrationNotInForce => {
                 write!(f, "REGISTRATION NOT IN FORCE: no model shown")
             }
+            Degraded::ServerAlarm(alarm) => write!(f, "SERVER ALARM: {alarm}"),
             Degraded::ToolFailedVerification(tool) => write!(
                 f,
                 "TOOL {} FAILED VERIFICATION ({:.1} mm > {:.1} mm at {}): do not trust its tip",
@@ -239,6 +245,11 @@ pub struct SharedInputs {
     pub world: Latest<WorldTracking>,
     /// Tools whose last verification failed (unset or empty: none).
     pub untrusted_tools: Latest<Vec<UntrustedTool>>,
+    /// The server's standing alarms, as it last listed them (unset or empty: none).
+    pub server_alarms: Latest<Vec<String>>,
+    /// The point lists the operator accepted from a planning peer, as the server last listed
+    /// them (unset: none yet); drawn in image space.
+    pub planned_points: Latest<Vec<PlannedPointList>>,
     changes: Mutex<Vec<SceneChange>>,
 }
 
@@ -466,6 +477,8 @@ pub struct FrameLoop {
     pub silence_cap_s: f64,
     /// See [`DEFAULT_HEAD_SILENCE_CAP_S`].
     pub head_silence_cap_s: f64,
+    /// The planned points the scene holds (to rebuild them only when new ones come).
+    planned_points: Option<Arc<Vec<PlannedPointList>>>,
 }
 
 impl std::fmt::Debug for FrameLoop {
@@ -493,6 +506,7 @@ impl FrameLoop {
             stale_after_s: DEFAULT_STALE_AFTER_S,
             silence_cap_s: DEFAULT_SILENCE_CAP_S,
             head_silence_cap_s: DEFAULT_HEAD_SILENCE_CAP_S,
+            planned_points: None,
         }
     }
 
@@ -539,6 +553,11 @@ impl FrameLoop {
                 degraded.push(Degraded::NoHeadPose { age_s });
             }
         }
+        // The server's alarms come before the patient's and the tools' states: each is a
+        // problem nobody at the headset can fix, and the operator must hear of it.
+        if let Some(alarms) = self.inputs.server_alarms.load() {
+            degraded.extend(alarms.iter().cloned().map(Degraded::ServerAlarm));
+        }
         if let Some(tools) = self.inputs.untrusted_tools.load() {
             degraded.extend(tools.iter().cloned().map(Degraded::ToolFailedVerification));
         }
@@ -561,6 +580,18 @@ impl FrameLoop {
         }
         self.scene
             .set_alarms(degraded.iter().map(ToString::to_string).collect());
+        if let Some(points) = self.inputs.planned_points.load() {
+            if !self
+                .planned_points
+                .as_ref()
+                .is_some_and(|shown| Arc::ptr_eq(shown, &points))
+            {
+                for error in self.scene.set_planned_points(&points) {
+                    tracing::warn!("planned point not shown: {error}");
+                }
+                self.planned_points = Some(points);
+            }
+        }
         let changes = self.inputs.try_take_changes();
         let changes_applied = changes.len();
         for change in changes {
@@ -731,6 +762,7 @@ mod tests {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: Default::default(),
         };
         let policies = BTreeMap::from([("reference".to_owned(), TrackingPolicy::Hold)]);
         let at = |since_ms: i64| {

@@ -22,6 +22,7 @@ use surgnav_config::{Application, BodyKind, Colour, Convention, Material, Shaft,
 use surgnav_core::guidance::{
     self, PolylineDistance, Trajectory as GuidanceTrajectory, TrajectoryGuidance,
 };
+use surgnav_core::session::PlannedPointList;
 use surgnav_core::update::{TrackingState, TrackingUpdate};
 
 use crate::mesh::{MeshBuilder, RenderMesh};
@@ -40,6 +41,17 @@ pub const INCISION_RADIUS_MM: f64 = 0.8;
 pub const EXTENSION_RADIUS_MM: f64 = 0.6;
 /// Default length of a tool's virtual extension beyond its tip (mm).
 pub const DEFAULT_EXTENSION_LENGTH_MM: f64 = 150.0;
+
+/// Radius of a planned point's sphere (mm): the size of an application landmark's.
+pub const PLANNED_POINT_RADIUS_MM: f64 = 2.5;
+
+/// The colour of planned points from a planning peer (magenta: told apart from the
+/// application's landmarks at a glance).
+pub const PLANNED_POINT_COLOUR: Colour = Colour {
+    r: 230,
+    g: 40,
+    b: 230,
+};
 
 /// The colour of a tool extension while its tool's pose is held (the overlay's amber).
 pub const HELD_COLOUR: Colour = Colour {
@@ -67,6 +79,8 @@ pub enum ItemKind {
     ToolExtension,
     /// Part of a simulated world (phantom, tool bodies, markers) shown by simulated headsets.
     World,
+    /// A planned point a planning peer (3D Slicer) proposed and the operator accepted.
+    PlannedPoint,
 }
 
 /// The frame an item's geometry is given in.
@@ -327,6 +341,8 @@ pub struct SceneState {
     alarms: Vec<String>,
     /// The client's own status (connection, registration, latency), shown with the states.
     status_lines: Vec<(String, Colour)>,
+    /// The planned points drawn, by item name, in image space (mm).
+    planned_points: Vec<(String, Point3<f64>)>,
 }
 
 fn finite_point(p: &Point3<f64>) -> bool {
@@ -655,6 +671,51 @@ impl SceneState {
             trajectory: None,
             polyline_mm: None,
         }))
+    }
+
+    /// Replaces the planned points (every earlier one removed) with a sphere per point of
+    /// `lists`, in image space (placed by the registration like the landmarks), named
+    /// `PROPOSAL/POINT`. A point that cannot be drawn (not finite) is left out and its error
+    /// returned; the others are drawn.
+    pub fn set_planned_points(&mut self, lists: &[PlannedPointList]) -> Vec<SceneError> {
+        let kept: Vec<bool> = self
+            .items
+            .iter()
+            .map(|item| item.kind != ItemKind::PlannedPoint)
+            .collect();
+        let mut keep = kept.iter();
+        self.ids.retain(|_| keep.next().copied().unwrap_or(true));
+        let mut keep = kept.iter();
+        self.items.retain(|_| keep.next().copied().unwrap_or(true));
+        self.planned_points.clear();
+        self.revision += 1;
+        let mut errors = Vec::new();
+        for list in lists {
+            for point in &list.points {
+                let name = format!("{}/{}", list.proposal_id, point.name);
+                let added = self.add_landmark(
+                    &name,
+                    point.position_image_mm,
+                    PLANNED_POINT_RADIUS_MM,
+                    Appearance::unlit(PLANNED_POINT_COLOUR),
+                );
+                match added {
+                    Ok(id) => {
+                        if let Some(index) = self.ids.iter().position(|i| *i == id) {
+                            self.items[index].kind = ItemKind::PlannedPoint;
+                        }
+                        self.planned_points.push((name, point.position_image_mm));
+                    }
+                    Err(e) => errors.push(e),
+                }
+            }
+        }
+        errors
+    }
+
+    /// The planned points drawn (item name, position in image space, mm), in list order.
+    pub fn planned_points(&self) -> &[(String, Point3<f64>)] {
+        &self.planned_points
     }
 
     /// Adds a planned trajectory in image space: a tube from entry to exit and a guide disk

@@ -277,6 +277,7 @@ impl SimulatedWorld {
             frames_dropped: 0,
             server_receive_ns: time_ns,
             server_send_ns: time_ns,
+            camera_world_pose: Default::default(),
         }
     }
 }

@@ -52,6 +52,8 @@ struct Known {
     head_age_ms: i64,
     /// Tools whose last verification failed.
     untrusted: Vec<UntrustedTool>,
+    /// The server's standing alarms.
+    server_alarms: Vec<String>,
 }
 
 impl Default for Known {
@@ -64,6 +66,7 @@ impl Default for Known {
             world: Some(WorldTracking::Tracked),
             head_age_ms: 10,
             untrusted: Vec::new(),
+            server_alarms: Vec::new(),
         }
     }
 }
@@ -107,6 +110,9 @@ fn draw(known: &Known) -> (Vec<String>, bool) {
     }
     if !known.untrusted.is_empty() {
         inputs.untrusted_tools.store(known.untrusted.clone());
+    }
+    if !known.server_alarms.is_empty() {
+        inputs.server_alarms.store(known.server_alarms.clone());
     }
     inputs.head.store(HeadPose {
         time_ns: NOW_NS - known.head_age_ms * MS,
@@ -274,6 +280,30 @@ fn the_banner_names_a_tool_that_failed_its_verification_and_the_model_stays() {
             ..Known::default()
         },
         &["TOOL pointer FAILED VERIFICATION (4.2 mm > 2.0 mm at nasion): do not trust its tip"],
+        true,
+    );
+}
+
+#[test]
+fn the_banner_shows_every_server_alarm_before_the_tools_and_the_model_stays() {
+    let set_aside = "session NOT restored: kept as default.json.unreadable-1";
+    let first = format!("SERVER ALARM: {set_aside}");
+    check(
+        Known {
+            server_alarms: vec![set_aside.into(), "device file hl2-a.json NOT restored".into()],
+            untrusted: vec![UntrustedTool {
+                tool_id: "pointer".into(),
+                landmark_id: "nasion".into(),
+                error_mm: 4.2,
+                tolerance_mm: 2.0,
+            }],
+            ..Known::default()
+        },
+        &[
+            first.as_str(),
+            "SERVER ALARM: device file hl2-a.json NOT restored",
+            "TOOL pointer FAILED VERIFICATION (4.2 mm > 2.0 mm at nasion): do not trust its tip",
+        ],
         true,
     );
 }

@@ -182,6 +182,18 @@ pub fn holograms(
                 );
             }
         }
+        for (name, position_image_mm) in scene.planned_points() {
+            if let Some(appearance) = visible(ItemKind::PlannedPoint, name) {
+                out.insert(
+                    format!("planned:{name}"),
+                    sphere(
+                        hmd_from_image * *position_image_mm,
+                        surgnav_render::scene::PLANNED_POINT_RADIUS_MM,
+                        rgba(&appearance),
+                    ),
+                );
+            }
+        }
         for trajectory in &application.trajectories {
             let Some(appearance) = visible(ItemKind::Trajectory, &trajectory.name) else {
                 continue;

@@ -9,7 +9,9 @@
 //!    then stream in mode 1 (frames with poses) in H264, realtime acquisition, keyframes every
 //!    half second ([`PvStreamConfig::surgnav`]);
 //! 3. each access unit decoded by OpenH264 to grey (its Y plane), its capture time mapped from
-//!    QPC ticks to this app's clock, its pose converted by `frames::hmd_from_hl2ss_camera_mm`.
+//!    QPC ticks to this app's clock, its pose converted by `frames::hmd_from_hl2ss_camera_mm`,
+//!    and its own fx, fy, cx, cy (the PV camera's autofocus moves them) carried as the
+//!    frame's intrinsics when they differ from the announced calibration.
 //!
 //! A receiver thread does this and keeps only the newest frame (the streaming loop takes one
 //! per capture period: latest wins, as on a headset's own camera). When a connection drops
@@ -17,9 +19,11 @@
 //! an error of [`Hl2ssSource::open`] that says what is wrong (host unreachable, port held by
 //! another client, format refused).
 //!
-//! A frame whose pose is all zero (world tracking lost) or not rigid cannot be placed in the
-//! world: it is counted, reported through [`Hl2ssStatus`] (the display's banner) and not
-//! streamed (the wire cannot yet flag a frame as having no world pose).
+//! A frame whose pose is all zero (world tracking lost) cannot be placed in the world: it is
+//! counted, reported through [`Hl2ssStatus`] (the display's banner) and streamed flagged
+//! `WorldTracking::Lost`, without a pose (the server detects its markers and places nothing
+//! from it). A pose that is not rigid or not finite is a device fault: counted, reported,
+//! and the frame not streamed.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -30,6 +34,7 @@ use std::time::{Duration, Instant};
 use bytes::Bytes;
 use nalgebra::Isometry3;
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
+use surgnav_core::frame::WorldTracking;
 use surgnav_core::stream::clock::{ClockOffsetEstimator, ClockProbe, OffsetEstimate};
 use tracing::{info, warn};
 
@@ -208,8 +213,9 @@ impl Hl2ssStatus {
 #[derive(Debug, Clone)]
 pub struct Hl2ssFrame {
     pub frame: CapturedFrame,
-    /// What the pose said: tracked, lost (all zero) or refused (not finite, not rigid); a
-    /// frame without a tracked pose carries identity and is not streamed.
+    /// What the pose said: tracked, lost (all zero) or refused (not finite, not rigid). A
+    /// lost one's frame carries the identity, is flagged `WorldTracking::Lost` and streamed
+    /// (sent without a pose); a refused one's is not streamed.
     pub pose: Result<Hl2ssCameraPose, PoseFault>,
     /// The frame's own intrinsics (they follow the autofocus).
     pub intrinsics: Intrinsics,
@@ -660,21 +666,28 @@ fn intrinsics_of(calibration: &PvCalibration, format: PvFormat) -> Result<Intrin
     .map_err(Hl2ssError::Calibration)
 }
 
+/// A frame's reported intrinsics differ from the announced ones when fx, fy, cx or cy moved by
+/// more than this, px: both are f32 on the wire, so equal values read back equal; a focus
+/// change moves fx by pixels.
+const INTRINSICS_CHANGE_PX: f64 = 1e-3;
+
 /// Turns decoded packets into frames: the decoder of one connection.
 pub struct FrameDecoder {
     decoder: openh264::decoder::Decoder,
     format: PvFormat,
-    distortion: Distortion,
+    /// The camera as announced (the calibration of the first connection): its distortion
+    /// applies to every frame, and a frame whose metadata differs carries its own.
+    announced: Intrinsics,
 }
 
 impl FrameDecoder {
-    pub fn new(format: PvFormat, distortion: Distortion) -> Result<Self, Hl2ssError> {
+    pub fn new(format: PvFormat, announced: Intrinsics) -> Result<Self, Hl2ssError> {
         let decoder =
             openh264::decoder::Decoder::new().map_err(|e| Hl2ssError::Decoder(e.to_string()))?;
         Ok(Self {
             decoder,
             format,
-            distortion,
+            announced,
         })
     }
 
@@ -727,9 +740,9 @@ impl FrameDecoder {
             .pose
             .as_ref()
             .map_or(Ok(Hl2ssCameraPose::Lost), hmd_from_hl2ss_camera_mm);
-        let hmd_from_camera = match pose {
-            Ok(Hl2ssCameraPose::Tracked(pose)) => pose,
-            _ => Isometry3::identity(),
+        let (hmd_from_camera, world_tracking) = match pose {
+            Ok(Hl2ssCameraPose::Tracked(pose)) => (pose, WorldTracking::Tracked),
+            _ => (Isometry3::identity(), WorldTracking::Lost),
         };
         let m = &packet.metadata;
         let intrinsics = Intrinsics::new(
@@ -737,9 +750,16 @@ impl FrameDecoder {
             u32::from(self.format.height_px()),
             m.focal_length_px.map(f64::from),
             m.principal_point_px.map(f64::from),
-            self.distortion,
+            self.announced.distortion(),
         )
         .map_err(Hl2ssError::Calibration)?;
+        let announced = &self.announced;
+        let moved = intrinsics
+            .focal_px()
+            .iter()
+            .chain(&intrinsics.principal_point_px())
+            .zip(announced.focal_px().iter().chain(&announced.principal_point_px()))
+            .any(|(a, b)| (a - b).abs() > INTRINSICS_CHANGE_PX);
         Ok(Some(Hl2ssFrame {
             frame: CapturedFrame {
                 capture_time_ns,
@@ -747,6 +767,8 @@ impl FrameDecoder {
                 width_px: u32::from(self.format.width_px()),
                 height_px: u32::from(self.format.height_px()),
                 gray: Bytes::from(gray),
+                world_tracking,
+                intrinsics: moved.then_some(intrinsics),
             },
             pose,
             intrinsics,
@@ -803,8 +825,7 @@ fn stream_connection(
     clock: HeadsetClock,
     shared: &Shared,
 ) -> Result<(), Hl2ssError> {
-    let distortion = connection.intrinsics.distortion();
-    let mut decoder = FrameDecoder::new(options.format, distortion)?;
+    let mut decoder = FrameDecoder::new(options.format, connection.intrinsics)?;
     let counters = &shared.counters;
     while !shared.stop.load(Ordering::Relaxed) {
         if connection.rc.last_sync.elapsed() >= CLOCK_RESYNC {
@@ -841,9 +862,10 @@ fn stream_connection(
         shared
             .status
             .set_world_pose(world_pose, frame.frame.capture_time_ns);
-        if world_pose != WorldPose::Tracked {
-            // Not streamed: the wire has no way yet to say "this frame has no world pose",
-            // and a frame placed at identity would put every body in the wrong place.
+        if world_pose == WorldPose::Refused {
+            // Not streamed: a pose that is not one is a fault of the device, not a lost world.
+            // A lost world's frame goes out flagged, without a pose: the server still detects
+            // its markers but places nothing in the world from it.
             continue;
         }
         let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());

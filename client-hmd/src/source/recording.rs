@@ -207,6 +207,8 @@ impl CameraSource for RecordingSource {
             width_px,
             height_px,
             gray: Bytes::from(gray),
+            world_tracking: Default::default(),
+            intrinsics: None,
         }))
     }
 }
@@ -291,6 +293,7 @@ mod tests {
             camera_id: 0,
             intrinsics_override: None,
             image,
+            world_tracking: Default::default(),
         }
     }
 

@@ -127,6 +127,8 @@ impl CameraSource for SimSource {
             width_px: frame.width_px,
             height_px: frame.height_px,
             gray: Bytes::from(frame.gray),
+            world_tracking: Default::default(),
+            intrinsics: None,
         }))
     }
 }

@@ -498,6 +498,8 @@ impl CameraSource for WebcamSource {
             width_px,
             height_px,
             gray: Bytes::from(gray),
+            world_tracking: Default::default(),
+            intrinsics: None,
         }))
     }
 }

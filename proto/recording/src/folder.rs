@@ -92,6 +92,7 @@ pub fn import_folder<W: Write + Seek>(
             camera_id: 0,
             intrinsics_override: Some(recorded.intrinsics),
             image,
+            world_tracking: Default::default(),
         };
         writer.camera_frame(device, &frame, &recorded.intrinsics)?;
     }

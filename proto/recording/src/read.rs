@@ -12,7 +12,7 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use prost::Message;
 use surgnav_core::camera::{Distortion, Intrinsics, RadialTangential};
-use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat};
+use surgnav_core::frame::{CameraFrame, FrameImage, ImageEncoding, PixelFormat, WorldTracking};
 
 use crate::RecordingError;
 use crate::schema::{ChannelKind, foxglove, records};
@@ -404,11 +404,11 @@ fn frame_from_info(
     info: records::FrameInfo,
     image: PendingImage,
 ) -> Result<(CameraFrame, Intrinsics), String> {
-    let pose = info
-        .hmd_from_camera
-        .as_ref()
-        .ok_or("frame info has no hmd_from_camera")?;
-    let hmd_from_camera = isometry_from_record(pose)?;
+    // No pose: the headset had lost its world tracking for this frame.
+    let (hmd_from_camera, world_tracking) = match info.hmd_from_camera.as_ref() {
+        Some(pose) => (isometry_from_record(pose)?, WorldTracking::Tracked),
+        None => (Isometry3::identity(), WorldTracking::Lost),
+    };
     let intrinsics = intrinsics_from_record(
         info.intrinsics
             .as_ref()
@@ -440,6 +440,7 @@ fn frame_from_info(
         camera_id: info.camera_id,
         intrinsics_override: info.intrinsics_from_frame.then_some(intrinsics),
         image,
+        world_tracking,
     };
     Ok((frame, intrinsics))
 }

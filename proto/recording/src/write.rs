@@ -421,7 +421,8 @@ impl<W: Write + Seek> RecordingWriter<W> {
             sequence: frame.sequence,
             capture_time_ns: frame.capture_time_ns,
             camera_id: frame.camera_id,
-            hmd_from_camera: Some(pose_record(&frame.hmd_from_camera)),
+            // None for a frame without a world pose (its headset had lost world tracking).
+            hmd_from_camera: frame.known_hmd_from_camera().map(pose_record),
             intrinsics: Some(intrinsics_record(intrinsics)),
             intrinsics_from_frame: frame.intrinsics_override.is_some(),
             pixel_format: pixel_format_name(image.format()).into(),
@@ -463,11 +464,13 @@ impl<W: Write + Seek> RecordingWriter<W> {
         let channel = self.channel(Some(device), ChannelKind::Calibration, None)?;
         self.write(channel, time_ns, &calibration.encode_to_vec())?;
 
-        let tf = foxglove::FrameTransforms {
-            transforms: vec![transform(time_ns, device, camera, &frame.hmd_from_camera)],
-        };
-        let channel = self.channel(Some(device), ChannelKind::Transforms, None)?;
-        self.write(channel, time_ns, &tf.encode_to_vec())?;
+        if let Some(hmd_from_camera) = frame.known_hmd_from_camera() {
+            let tf = foxglove::FrameTransforms {
+                transforms: vec![transform(time_ns, device, camera, hmd_from_camera)],
+            };
+            let channel = self.channel(Some(device), ChannelKind::Transforms, None)?;
+            self.write(channel, time_ns, &tf.encode_to_vec())?;
+        }
         self.stats.frames += 1;
         Ok(())
     }

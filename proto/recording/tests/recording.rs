@@ -87,6 +87,7 @@ fn frame(i: usize, data: Vec<u8>, encoding: ImageEncoding, w: u32, h: u32) -> Ca
         camera_id: 0,
         intrinsics_override: None,
         image: FrameImage::new(PixelFormat::Gray8, encoding, w, h, Bytes::from(data)).unwrap(),
+        world_tracking: Default::default(),
     }
 }
 
@@ -130,6 +131,7 @@ fn update(i: usize) -> TrackingUpdate {
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     }
 }
 

@@ -141,5 +141,6 @@ pub fn load_camera_frame(frame: &RecordedFrame) -> Result<CameraFrame, SequenceE
         camera_id: 0,
         intrinsics_override: None,
         image,
+        world_tracking: Default::default(),
     })
 }

@@ -20,11 +20,13 @@
 //! - [`plausible`]: physical bounds on what crosses a boundary (camera poses, intrinsics,
 //!   marker edges, model extents), to catch a wrong unit.
 //! - [`camera`], [`frame`], [`update`]: camera model, decoded frames and per-frame updates
-//!   (owned by the tracking work).
+//!   (owned by the tracking work); [`frame_intrinsics`], a frame's own intrinsics (autofocus)
+//!   applied to those in force, within a bound.
 
 pub mod calibration;
 pub mod camera;
 pub mod frame;
+pub mod frame_intrinsics;
 pub mod geometry;
 pub mod guidance;
 pub mod manual;

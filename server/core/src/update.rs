@@ -52,6 +52,18 @@ pub struct StageTimings {
     pub total_us: u64,
 }
 
+/// Whether the answered frame had its camera's pose in the headset's world.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize)]
+pub enum CameraWorldPose {
+    /// It had: the bodies seen in it were placed in the world.
+    #[default]
+    Known,
+    /// The headset had lost its world tracking: the frame's markers were detected (these
+    /// bodies seen in the camera), but no world pose was measured from it and every body's
+    /// state aged as if unseen; no capture or calibration used it.
+    Lost { bodies_seen: Vec<String> },
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrackingUpdate {
     pub frame_sequence: u64,
@@ -63,4 +75,5 @@ pub struct TrackingUpdate {
     pub frames_dropped: u64,
     pub server_receive_ns: i64,
     pub server_send_ns: i64,
+    pub camera_world_pose: CameraWorldPose,
 }

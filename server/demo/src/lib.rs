@@ -535,6 +535,8 @@ impl SimHeadset {
             width_px: frame.image.width,
             height_px: frame.image.height,
             gray: gray.clone(),
+            world_tracking: Default::default(),
+            intrinsics: None,
         };
         self.next_capture_ns += self.frame_period_ns;
         let wire = encode(&captured, 0, sequence, Encoding::RawGray)?;
@@ -1328,6 +1330,7 @@ mod live_view_tests {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: Default::default(),
         };
         let camera = Isometry3::translation(10.0, -20.0, 30.0);
         // Captured 40 ms before the headset clock's now.

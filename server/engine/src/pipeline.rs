@@ -15,7 +15,9 @@ use surgnav_core::frame::{CameraFrame, ImageEncoding, PixelFormat};
 use surgnav_core::plausible::UnitsWatch;
 use surgnav_core::tracking::one_euro::OneEuroPoseFilter;
 use surgnav_core::tracking::state::{BodyTrack, ExtendedTrackingPolicy};
-use surgnav_core::update::{BodyUpdate, StageTimings, ToolUpdate, TrackingState, TrackingUpdate};
+use surgnav_core::update::{
+    BodyUpdate, CameraWorldPose, StageTimings, ToolUpdate, TrackingState, TrackingUpdate,
+};
 use surgnav_vision::{FrameResult, GrayImageView, Tracker, TrackerOptions};
 
 #[derive(Debug, thiserror::Error)]
@@ -212,9 +214,14 @@ impl Pipeline {
     ) -> Result<PipelineOutput, PipelineError> {
         let start = Instant::now();
         let sequence = frame.sequence;
-        self.units
-            .observe(frame.capture_time_ns, &frame.hmd_from_camera)
-            .map_err(|source| PipelineError::Implausible { sequence, source })?;
+        // A frame without a world pose is detected in the camera alone: nothing measured
+        // from it is placed in the world, and every body ages as unseen.
+        let hmd_from_camera = frame.known_hmd_from_camera();
+        if let Some(hmd_from_camera) = hmd_from_camera {
+            self.units
+                .observe(frame.capture_time_ns, hmd_from_camera)
+                .map_err(|source| PipelineError::Implausible { sequence, source })?;
+        }
         let image = &frame.image;
         // Grey raw frames are read in place; anything else is converted.
         let converted;
@@ -245,7 +252,7 @@ impl Pipeline {
                 &view,
                 intrinsics,
                 frame.capture_time_ns,
-                Some(&frame.hmd_from_camera),
+                hmd_from_camera,
             )
             .map_err(|source| PipelineError::Frame { sequence, source })?;
 
@@ -255,6 +262,7 @@ impl Pipeline {
             .bodies
             .iter_mut()
             .map(|(name, track)| {
+                // `hmd_from_body` is `None` for every body of a frame without a world pose.
                 let observed = measurements
                     .bodies
                     .iter()
@@ -330,6 +338,12 @@ impl Pipeline {
                 frames_dropped: 0,
                 server_receive_ns: 0,
                 server_send_ns: 0,
+                camera_world_pose: match hmd_from_camera {
+                    Some(_) => CameraWorldPose::Known,
+                    None => CameraWorldPose::Lost {
+                        bodies_seen: measurements.bodies.iter().map(|m| m.body.clone()).collect(),
+                    },
+                },
             },
             measurements,
         })

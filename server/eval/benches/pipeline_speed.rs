@@ -138,6 +138,7 @@ fn run(seq: &Sequence, options: &TrackerOptions, passes: usize) -> Outcome {
                 camera_id: 0,
                 intrinsics_override: None,
                 image,
+                world_tracking: Default::default(),
             };
             let start = Instant::now();
             let output = pipeline.process(&frame, &f.reported_intrinsics).unwrap();

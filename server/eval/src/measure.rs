@@ -193,6 +193,7 @@ pub fn observe(
                 camera_id: 0,
                 intrinsics_override: None,
                 image,
+                world_tracking: Default::default(),
             };
             let output =
                 pipeline

@@ -645,6 +645,7 @@ pub fn uncertain_session(
             camera_id: 0,
             intrinsics_override: None,
             image,
+            world_tracking: Default::default(),
         };
         let output = pipeline
             .process(&camera_frame, &frame.reported_intrinsics)

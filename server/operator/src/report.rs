@@ -1528,6 +1528,7 @@ mod tests {
                 frames_dropped: 0,
                 server_receive_ns: 1_000_000_000,
                 server_send_ns: 1_012_300_000,
+                camera_world_pose: Default::default(),
             },
         };
         let line = TrackingLine::from(&event);

@@ -161,6 +161,7 @@ fn frame(capture_time_ns: i64, hmd_from_camera: Isometry3<f64>) -> CameraFrame {
         )
         .unwrap(),
         intrinsics_override: None,
+        world_tracking: Default::default(),
     }
 }
 

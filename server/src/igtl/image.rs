@@ -217,6 +217,7 @@ mod tests {
                 pixels,
             )
             .unwrap(),
+            world_tracking: Default::default(),
         }
     }
 

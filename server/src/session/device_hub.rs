@@ -10,7 +10,8 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
 use nalgebra::Isometry3;
 use surgnav_core::camera::Intrinsics;
-use surgnav_core::frame::CameraFrame;
+use surgnav_core::frame::{CameraFrame, WorldTracking};
+use surgnav_core::frame_intrinsics::{DEFAULT_DRIFT_BOUND, IntrinsicsDrift, frame_intrinsics};
 use surgnav_core::session::DeviceRecord;
 use surgnav_core::systematic::pose_stream::{PoseStream, TimeOffsetCompensation};
 use surgnav_core::systematic::time_offset::TimeOffsetConfig;
@@ -154,25 +155,38 @@ impl DeviceCell {
         self.progress.send_modify(|n| *n += 1);
     }
 
-    /// A received frame's stamped pose joins the stream (out-of-order frames are left out).
+    /// A received frame's stamped pose joins the stream (out-of-order frames, and frames
+    /// without a world pose, are left out).
     pub fn frame_received(&self, frame: &CameraFrame) {
-        let _ = lock(&self.poses).push(frame.capture_time_ns, frame.hmd_from_camera);
+        if let Some(hmd_from_camera) = frame.known_hmd_from_camera() {
+            let _ = lock(&self.poses).push(frame.capture_time_ns, *hmd_from_camera);
+        }
     }
 
     /// Readies a frame for the pipeline: the device's accepted intrinsics for its camera
-    /// (when they are for the frame's image size), its pose re-stamped with the accepted
-    /// time offset; and offers it to the device's running steps (its grey image made once,
-    /// only when one of them looks at images). `announced` are the intrinsics the headset
-    /// gave for the frame.
+    /// (when they are for the frame's image size), moved as the frame's own reported
+    /// intrinsics (`intrinsics_override`, an autofocus change) say, within
+    /// [`DEFAULT_DRIFT_BOUND`]; its pose re-stamped with the accepted time offset; and offers
+    /// it to the device's running steps (its grey image made once, only when one of them
+    /// looks at images). A frame without a world pose is offered to no step and not
+    /// re-stamped. `announced` are the intrinsics the headset announced for the frame's
+    /// camera (the frame's own when the camera was not announced).
+    ///
+    /// Refused (nothing offered to the steps) when the frame's reported intrinsics moved
+    /// further than a focus change can move them.
     pub fn prepare(
         &self,
         frame: &mut CameraFrame,
         announced: &Intrinsics,
         now_ns: i64,
-    ) -> Intrinsics {
+    ) -> Result<Intrinsics, IntrinsicsDrift> {
         lock(&self.announced).insert(frame.camera_id, *announced);
         let in_force = lock(&self.in_force).clone();
-        if let Some(c) = in_force.compensation.filter(|c| c.offset_ns != 0) {
+        let world_known = frame.world_tracking == WorldTracking::Tracked;
+        if let Some(c) = in_force
+            .compensation
+            .filter(|c| c.offset_ns != 0 && world_known)
+        {
             match c.hmd_from_camera(&lock(&self.poses), frame.capture_time_ns) {
                 Ok(pose) => frame.hmd_from_camera = pose,
                 Err(_) => {
@@ -188,8 +202,14 @@ impl DeviceCell {
             })
             .copied()
             .unwrap_or(*announced);
+        let intrinsics = match &frame.intrinsics_override {
+            Some(reported) => {
+                frame_intrinsics(&intrinsics, announced, reported, &DEFAULT_DRIFT_BOUND)?
+            }
+            None => intrinsics,
+        };
         let mut steps = lock(&self.steps);
-        if steps.values().any(|s| s.wants_images(frame.camera_id)) {
+        if world_known && steps.values().any(|s| s.wants_images(frame.camera_id)) {
             let changed = match surgnav_vision::to_gray(&frame.image) {
                 Ok(gray) => {
                     let image = gray.view();
@@ -214,7 +234,7 @@ impl DeviceCell {
                 self.changed();
             }
         }
-        intrinsics
+        Ok(intrinsics)
     }
 
     /// Offers a frame's raw, unambiguous body poses (camera frame) to the running steps.

@@ -12,11 +12,11 @@ use surgnav_proto::clock::UnixClock;
 use nalgebra::Isometry3;
 use surgnav_config::Application;
 use surgnav_core::camera::Intrinsics;
-use surgnav_core::frame::CameraFrame;
+use surgnav_core::frame::{CameraFrame, WorldTracking};
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaptureLandmark, CaseRecord, LandmarkRecord, Method,
-    Nudge, Outcome, RegistrationRecord, SessionNotice, SessionRecord, StartCalibration, StepKind,
-    StepPhase, StepStatus, VerificationRecord,
+    Nudge, Outcome, PlannedPointList, RegistrationRecord, SessionNotice, SessionRecord,
+    StartCalibration, StepKind, StepPhase, StepStatus, VerificationRecord,
 };
 use surgnav_core::update::TrackingUpdate;
 use surgnav_vision::TrackerOptions;
@@ -48,6 +48,9 @@ pub struct SessionCell {
     updates: broadcast::Sender<(String, TrackingUpdate)>,
     /// What the session's headsets are told unasked.
     notices: broadcast::Sender<SessionNotice>,
+    /// Point lists the operator accepted from a planning peer, in acceptance order (for this
+    /// server's run, like the proposals they were).
+    accepted_points: Mutex<Vec<PlannedPointList>>,
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
@@ -322,6 +325,56 @@ impl SessionHub {
         alarms
     }
 
+    /// What a headset of `session_id` is told as it joins, before any notice that follows: the
+    /// server's alarms (the whole list, empty included, so a headset back from a restarted
+    /// server drops alarms that are over) and the accepted point lists, when there are some.
+    pub fn standing_notices(&self, session_id: &str) -> Vec<SessionNotice> {
+        let mut notices = vec![SessionNotice::ServerAlarms(self.startup_alarms())];
+        if let Ok(cell) = self.session(session_id) {
+            let points = cell
+                .accepted_points
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .clone();
+            if !points.is_empty() {
+                notices.push(SessionNotice::AcceptedPoints(points));
+            }
+        }
+        notices
+    }
+
+    /// Keeps a point list the operator accepted from a planning peer and tells every headset
+    /// of the session (each is sent all the lists accepted so far, and draws them).
+    pub fn accept_points(
+        &self,
+        session_id: &str,
+        list: PlannedPointList,
+    ) -> Result<(), SessionError> {
+        let cell = self.session(session_id)?;
+        let all = {
+            let mut points = cell
+                .accepted_points
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            points.retain(|l| l.proposal_id != list.proposal_id);
+            points.push(list);
+            points.clone()
+        };
+        // No headset listening is not an error: each is told as it joins.
+        let _ = cell.notices.send(SessionNotice::AcceptedPoints(all));
+        Ok(())
+    }
+
+    /// The point lists accepted in `session_id`, in acceptance order.
+    pub fn accepted_points(&self, session_id: &str) -> Result<Vec<PlannedPointList>, SessionError> {
+        Ok(self
+            .session(session_id)?
+            .accepted_points
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone())
+    }
+
     pub fn application(&self) -> &Application {
         &self.inner.application
     }
@@ -384,6 +437,7 @@ impl SessionHub {
                 progress: watch::channel(0).0,
                 updates: broadcast::channel(UPDATE_QUEUE).0,
                 notices: broadcast::channel(NOTICE_QUEUE).0,
+                accepted_points: Mutex::new(Vec::new()),
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
                 audit: Mutex::new(self.open_audit(session_id)),
@@ -1133,7 +1187,13 @@ impl FrameProcessor for SessionProcessor {
         // The stream server already gave it the frame's pose; a processor driven directly
         // (tests, the offline tracker) gives it here (a repeated stamp is left out).
         self.device.frame_received(&frame);
-        let intrinsics = self.device.prepare(&mut frame, announced, now_ns);
+        let intrinsics = self
+            .device
+            .prepare(&mut frame, announced, now_ns)
+            .map_err(|e| FrameError {
+                sequence: frame.sequence,
+                message: e.to_string(),
+            })?;
         self.device.start_work(now_ns);
         let output = self
             .pipeline
@@ -1142,6 +1202,17 @@ impl FrameProcessor for SessionProcessor {
                 sequence: frame.sequence,
                 message: e.to_string(),
             })?;
+        if frame.world_tracking == WorldTracking::Lost {
+            // Detected in the camera only: no capture, calibration or device step gets it
+            // (each needs the camera's world pose, or the poses stream it feeds).
+            if self.cell.updates.receiver_count() > 0 {
+                let _ = self
+                    .cell
+                    .updates
+                    .send((self.device_id.clone(), output.update.clone()));
+            }
+            return Ok(output.update);
+        }
         // Calibrations and captures take raw poses, and only those the vision is sure of: a
         // single marker seen face-on has two poses that fit equally (IPPE's ambiguity); when no
         // prior told them apart, the pose may be the wrong one and is left out.

@@ -5,11 +5,15 @@
 //! session's trail as the operator's. Accepting a proposed registration makes it the
 //! session's pending registration (residuals at the landmarks captured here), which the
 //! operator then puts in force, or rejects, as one computed here: the same checks, the same
-//! audit. Accepting a point list keeps it as the operator's decision on record.
+//! audit. Accepting a point list keeps it as the operator's decision on record and hands it
+//! to the session ([`SessionHub::accept_points`]), which sends it to every headset to draw in
+//! image space.
 
 use std::sync::{Mutex, PoisonError};
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Point3};
+use surgnav_core::session::{PlannedPoint, PlannedPointList};
+use tracing::warn;
 
 use super::SessionHub;
 use super::state::SessionError;
@@ -83,6 +87,30 @@ impl Proposal {
             ),
         }
     }
+}
+
+/// An accepted point list as the headsets draw it: the points in the peer's world (no owner),
+/// which for 3D Slicer is the image's RAS, converted to surgnav's image space (LPS: x and y
+/// negated, as `ImageToReference` is published); and the names of the points left out (an
+/// owner's frame surgnav does not know).
+fn planned_list(proposal: &Proposal, points: &[ProposedPoint]) -> (PlannedPointList, Vec<String>) {
+    let (drawn, skipped): (Vec<_>, Vec<_>) = points.iter().partition(|p| p.owner.is_empty());
+    let list = PlannedPointList {
+        proposal_id: proposal.proposal_id.clone(),
+        proposed_by: format!("{} ({})", proposal.source, proposal.device_name),
+        points: drawn
+            .into_iter()
+            .map(|p| {
+                let [r, a, s] = p.position_mm;
+                PlannedPoint {
+                    name: p.name.clone(),
+                    group: p.group.clone(),
+                    position_image_mm: Point3::new(-r, -a, s),
+                }
+            })
+            .collect(),
+    };
+    (list, skipped.into_iter().map(|p| p.name.clone()).collect())
 }
 
 /// A proposal that cannot be decided.
@@ -234,6 +262,13 @@ impl ProposalBook {
             session_id,
             format!("{verb} {proposal_id}: {}{outcome}", proposal.summary()),
         )?;
+        if let (ProposalContent::Points(points), true) = (&proposal.content, accept) {
+            let (list, skipped) = planned_list(proposal, points);
+            for name in skipped {
+                warn!(proposal = proposal_id, point = %name, "accepted point not drawn on the headsets: it is in the frame of another owner than the peer's world (only points of its world, the image's RAS, are placed)");
+            }
+            hub.accept_points(session_id, list)?;
+        }
         let proposal = &mut book.proposals[index];
         proposal.decision = if accept {
             Decision::Accepted {

@@ -376,4 +376,8 @@ impl CommandHandler for SessionHub {
     ) -> Option<tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>> {
         self.watch_notices(session_id).ok()
     }
+
+    fn standing_notices(&self, session_id: &str) -> Vec<surgnav_core::session::SessionNotice> {
+        SessionHub::standing_notices(self, session_id)
+    }
 }

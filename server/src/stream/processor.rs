@@ -13,9 +13,10 @@ use surgnav_core::update::{StageTimings, TrackingUpdate};
 /// Turns one headset's frames into updates in that headset's world.
 ///
 /// Called with the headset's newest frame only (latest wins) and the
-/// intrinsics that apply to it (the frame's override, else those of its
-/// camera in the Hello). `Err` answers the frame with an error report; the
-/// headset's stream goes on.
+/// intrinsics its camera announced in the Hello (the frame's override for a
+/// camera the Hello did not announce); a frame that reports its own
+/// intrinsics carries them in `intrinsics_override`. `Err` answers the frame
+/// with an error report; the headset's stream goes on.
 pub trait FrameProcessor: Send + 'static {
     fn process(
         &mut self,
@@ -83,6 +84,12 @@ pub trait CommandHandler: Send + Sync + 'static {
     ) -> Option<tokio::sync::broadcast::Receiver<surgnav_core::session::SessionNotice>> {
         None
     }
+
+    /// What a headset of `session_id` is told as it joins, before the notices that follow (the
+    /// standing state: the server's alarms, the accepted point lists). By default nothing.
+    fn standing_notices(&self, _session_id: &str) -> Vec<surgnav_core::session::SessionNotice> {
+        Vec::new()
+    }
 }
 
 impl<F> ProcessorFactory for F
@@ -117,6 +124,7 @@ impl FrameProcessor for NoPipeline {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: Default::default(),
         })
     }
 }

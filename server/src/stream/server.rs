@@ -899,12 +899,16 @@ async fn serve_headset(
     readers.spawn(read_control(Arc::clone(&link), recv));
     readers.spawn(accept_frames(Arc::clone(&link)));
     readers.spawn(read_datagrams(Arc::clone(&link)));
-    if let Some(notices) = shared
-        .commands
-        .as_ref()
-        .and_then(|handler| handler.notices(&session_id))
-    {
-        readers.spawn(forward_notices(Arc::clone(&link), notices));
+    if let Some(handler) = shared.commands.as_ref() {
+        // Subscribed before the standing state is sent: a change between the two reaches the
+        // headset after it (each notice carries its whole state, so a repeat is harmless).
+        let notices = handler.notices(&session_id);
+        for notice in handler.standing_notices(&session_id) {
+            link.send_control(Control::Notice((&notice).into()));
+        }
+        if let Some(notices) = notices {
+            readers.spawn(forward_notices(Arc::clone(&link), notices));
+        }
     }
     let processor = shared.factory.create_in_session(&device_id, &session_id);
     let draining = CancellationToken::new();
@@ -1202,9 +1206,14 @@ async fn read_frame(link: Arc<Link>, mut recv: quinn::RecvStream) {
     }
     // Every frame's stamped pose, dropped or not, feeds the device's pose stream.
     link.shared.factory.frame_received(&link.device_id, &frame);
-    let intrinsics = match frame
-        .intrinsics_override
-        .or_else(|| link.cameras.get(&frame.camera_id).copied())
+    // The camera's announced intrinsics; a frame's own (`intrinsics_override`) are applied as
+    // a change from them by the processor (within a bound), or stand alone for a camera the
+    // Hello did not announce.
+    let intrinsics = match link
+        .cameras
+        .get(&frame.camera_id)
+        .copied()
+        .or(frame.intrinsics_override)
     {
         Some(intrinsics) => intrinsics,
         None => {

@@ -91,6 +91,8 @@ fn track(
                 width_px: sequence.intrinsics.width_px(),
                 height_px: sequence.intrinsics.height_px(),
                 gray: frame.gray.clone(),
+                world_tracking: Default::default(),
+                intrinsics: None,
             };
             let wire = encode(&captured, 0, index as u64 + 1, encoding).unwrap();
             bytes += wire.encoded_len();

@@ -109,6 +109,7 @@ pub fn update(
         frames_dropped: 0,
         server_receive_ns: 0,
         server_send_ns: 0,
+        camera_world_pose: Default::default(),
     }
 }
 

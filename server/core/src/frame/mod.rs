@@ -162,16 +162,37 @@ impl FrameImage {
     }
 }
 
+/// Whether the headset knew where its camera was in its world when it captured a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WorldTracking {
+    /// It did: `hmd_from_camera` is the camera's pose.
+    #[default]
+    Tracked,
+    /// The headset had lost its world tracking (hl2ss sends an all-zero pose): the frame's
+    /// pixels are good, its camera pose is unknown.
+    Lost,
+}
+
 /// One camera frame with the camera's pose in the headset's world at capture
 /// time. Lengths in mm, times in ns of the headset's clock.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraFrame {
     pub sequence: u64,
     pub capture_time_ns: i64,
+    /// The identity, meaning nothing, when `world_tracking` is `Lost`: read it through
+    /// [`CameraFrame::known_hmd_from_camera`] wherever a world pose is made from it.
     pub hmd_from_camera: Isometry3<f64>,
     pub camera_id: u32,
     pub intrinsics_override: Option<Intrinsics>,
     pub image: FrameImage,
+    pub world_tracking: WorldTracking,
+}
+
+impl CameraFrame {
+    /// The camera's pose in the headset's world, when the headset knew it.
+    pub fn known_hmd_from_camera(&self) -> Option<&Isometry3<f64>> {
+        (self.world_tracking == WorldTracking::Tracked).then_some(&self.hmd_from_camera)
+    }
 }
 
 /// The wearer's head pose in the headset's world (mm, ns).

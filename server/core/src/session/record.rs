@@ -268,6 +268,29 @@ pub enum SessionNotice {
     /// A tool's tip met its landmark within the tolerance: a failure of that tool before it is
     /// over (it was calibrated again and checked).
     VerificationPassed(VerificationRecord),
+    /// The server's standing alarms, the whole list (empty: none), in words: each stays on
+    /// every wearer's banner until the list no longer has it.
+    ServerAlarms(Vec<String>),
+    /// Every point list a planning peer proposed and the operator accepted, replacing the
+    /// lists before: drawn where the registration places image space.
+    AcceptedPoints(Vec<PlannedPointList>),
+}
+
+/// One planned point, in image space (LPS, mm).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedPoint {
+    pub name: String,
+    pub group: String,
+    pub position_image_mm: Point3<f64>,
+}
+
+/// A point list a planning peer proposed, as the operator accepted it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedPointList {
+    pub proposal_id: String,
+    /// Who proposed it and under which device name (`openigtlink 127.0.0.1:50312 (Slicer)`).
+    pub proposed_by: String,
+    pub points: Vec<PlannedPoint>,
 }
 
 /// Everything a session keeps; the session file.
