@@ -770,11 +770,13 @@ impl FrameProcessor for RecordingProcessor {
         }
         // The pixels are shared (`Bytes`), not copied.
         let kept = frame.clone();
+        // The frame's own intrinsics when it reported some (replayed as its override).
+        let received = frame.intrinsics_override.unwrap_or(*intrinsics);
         let result = self.inner.process(frame, intrinsics);
         self.recorder.offer(Record::Frame {
             device: self.device.clone(),
             frame: kept,
-            intrinsics: *intrinsics,
+            intrinsics: received,
         });
         if let Ok(update) = &result {
             self.recorder.offer(Record::Update {

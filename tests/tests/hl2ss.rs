@@ -941,3 +941,44 @@ async fn truncated_oversized_stalled_and_bad_pose_streams_reconnect_without_a_pa
     );
     assert_eq!(fake.with_recorded(|r| r.configs.len()), 4);
 }
+
+#[test]
+fn a_calibration_takes_no_sample_from_a_frame_without_a_world_pose() {
+    let app = application();
+    let (_simulator, frames) = sim_frames(&app, 12);
+    let hub = hub(app);
+    let step = hub
+        .start_calibration(&surgnav_core::session::StartCalibration {
+            session_id: String::new(),
+            tool_id: "pointer_80".into(),
+            method: surgnav_core::session::Method::Pivot,
+            hole: None,
+            duration_s: Some(60.0),
+            device_id: None,
+            review: true,
+        })
+        .unwrap();
+    let samples = || hub.step_status("", &step.step_id).unwrap().samples;
+    let mut processor = hub.processor("hl2-a", "");
+    let announced = frames[0].reported_intrinsics;
+    let mut seen_without_world = 0;
+    for (i, frame) in frames[..6].iter().enumerate() {
+        let lost = CameraFrame {
+            hmd_from_camera: Isometry3::identity(),
+            world_tracking: WorldTracking::Lost,
+            ..server_frame(frame, i as u64 + 1, None)
+        };
+        let update = processor.process(lost, &announced).unwrap();
+        if let CameraWorldPose::Lost { bodies_seen } = &update.camera_world_pose {
+            seen_without_world += usize::from(bodies_seen.iter().any(|b| b == "pointer_80"));
+        }
+    }
+    assert!(seen_without_world >= 3, "the pointer was seen in the camera");
+    assert_eq!(samples(), 0, "a frame without a world pose gave a sample");
+    for (i, frame) in frames[6..].iter().enumerate() {
+        processor
+            .process(server_frame(frame, i as u64 + 7, None), &announced)
+            .unwrap();
+    }
+    assert!(samples() >= 3, "tracked frames give samples: {}", samples());
+}

@@ -3,7 +3,7 @@
 //!
 //! The sample draws primitives, 3-D text and head-locked objects, not arbitrary meshes, so:
 //! trajectories are thin cylinders with their guide disks (flat cylinders), landmarks spheres,
-//! each tool's tip a small sphere and its extension a thin cylinder, each tool's guidance
+//! the accepted planned points of a planning peer spheres of their own colour, each tool's tip a small sphere and its extension a thin cylinder, each tool's guidance
 //! figures a text beside its tip facing the camera, and why the view cannot be trusted a red
 //! head-locked banner. Models (meshes) are not shown; their landmarks are.
 //!
