@@ -597,6 +597,11 @@ async fn read_control(
                             tolerance_mm = v.tolerance_mm,
                             "the session's verification of a tool failed: do not trust its tip until it is calibrated again");
                     }
+                    if let Some(v1::session_notice::Notice::ServerAlarms(a)) = &notice.notice {
+                        for alarm in &a.alarms {
+                            warn!("SERVER ALARM: {alarm}");
+                        }
+                    }
                     sink.event(HeadsetEvent::Notice(notice));
                 }
                 Control::Goodbye(goodbye) => {

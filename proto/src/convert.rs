@@ -685,8 +685,8 @@ mod session {
 
     use super::step::{failure, wire_failure};
     use super::{At, ConversionError, Fault, indexed, rigid};
-    use nalgebra::Point3;
     use crate::v1;
+    use nalgebra::Point3;
 
     fn wire_method(method: Method) -> v1::CalibrationMethod {
         match method {
@@ -1270,11 +1270,9 @@ mod session {
                     SessionNotice::VerificationPassed(record) => {
                         Notice::VerificationPassed(record.into())
                     }
-                    SessionNotice::ServerAlarms(alarms) => {
-                        Notice::ServerAlarms(v1::ServerAlarms {
-                            alarms: alarms.clone(),
-                        })
-                    }
+                    SessionNotice::ServerAlarms(alarms) => Notice::ServerAlarms(v1::ServerAlarms {
+                        alarms: alarms.clone(),
+                    }),
                     SessionNotice::AcceptedPoints(lists) => {
                         Notice::AcceptedPoints(v1::AcceptedPointLists {
                             lists: lists.iter().map(wire_point_list).collect(),

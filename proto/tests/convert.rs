@@ -1178,7 +1178,10 @@ fn a_frame_without_a_world_pose_travels_flagged_and_without_a_pose() {
     };
     let wire = through_bytes(&v1::CameraFrame::from(&frame));
     assert!(wire.world_tracking_lost);
-    assert_eq!(wire.hmd_from_camera, None, "no pose is sent for a lost world");
+    assert_eq!(
+        wire.hmd_from_camera, None,
+        "no pose is sent for a lost world"
+    );
     let back = CameraFrame::try_from(wire).unwrap();
     assert_eq!(back.world_tracking, WorldTracking::Lost);
     assert_eq!(back.known_hmd_from_camera(), None);
@@ -1229,7 +1232,10 @@ fn an_update_for_a_frame_without_a_world_pose_names_the_bodies_seen() {
     };
     let wire = through_bytes(&v1::TrackingUpdate::from(&update));
     assert!(wire.world_tracking_lost);
-    assert_eq!(wire.bodies_seen_without_world_pose, ["pointer", "reference"]);
+    assert_eq!(
+        wire.bodies_seen_without_world_pose,
+        ["pointer", "reference"]
+    );
     let back = TrackingUpdate::try_from(&wire).unwrap();
     assert_eq!(back.camera_world_pose, update.camera_world_pose);
     let known = through_bytes(&v1::TrackingUpdate::from(&tracking_update()));

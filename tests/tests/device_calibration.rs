@@ -223,7 +223,9 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
     // Nothing is in force before the operator accepts.
     let mut probe = domain_frame(0, Isometry3::identity());
     assert_eq!(
-        hub.device(DEVICE).prepare(&mut probe, &announced(), 0).unwrap(),
+        hub.device(DEVICE)
+            .prepare(&mut probe, &announced(), 0)
+            .unwrap(),
         announced()
     );
     let record = control
@@ -244,7 +246,9 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
         .unwrap();
     assert!((accepted.focal_px()[0] / truth().focal_px()[0] - 1.0).abs() < FOCAL_TOLERANCE);
     assert_eq!(
-        hub.device(DEVICE).prepare(&mut probe, &announced(), 0).unwrap(),
+        hub.device(DEVICE)
+            .prepare(&mut probe, &announced(), 0)
+            .unwrap(),
         accepted
     );
     // A second accept has nothing pending.
@@ -315,7 +319,10 @@ async fn a_headset_camera_calibrated_by_the_operator_stays_in_force_after_a_rest
     )
     .unwrap();
     assert_eq!(
-        restarted.device(DEVICE).prepare(&mut small, &other, 0).unwrap(),
+        restarted
+            .device(DEVICE)
+            .prepare(&mut small, &other, 0)
+            .unwrap(),
         other
     );
 }

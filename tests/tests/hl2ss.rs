@@ -361,7 +361,10 @@ async fn frames_without_a_world_pose_come_through_flagged_and_the_status_says_lo
         }
     }
     assert!(tracked_frames >= 1, "the tracked frames came through");
-    assert!(lost_frames >= 1, "the frames without a world pose came through");
+    assert!(
+        lost_frames >= 1,
+        "the frames without a world pose came through"
+    );
     assert_eq!(
         source
             .counters()
@@ -438,7 +441,7 @@ async fn frames_without_a_world_pose_are_detected_but_place_nothing_in_the_world
                 answered_lost += 1;
                 // The markers were still found in the camera image.
                 assert!(
-                    bodies_seen.iter().any(|b| b == "reference"),
+                    bodies_seen.iter().any(|b| b == "head_reference"),
                     "{bodies_seen:?}"
                 );
                 for body in &update.update.bodies {
@@ -459,7 +462,10 @@ async fn frames_without_a_world_pose_are_detected_but_place_nothing_in_the_world
         }
     }
     assert!(last_known.is_some(), "the tracked frames were answered");
-    assert!(answered_lost >= 2, "only {answered_lost} lost frames answered");
+    assert!(
+        answered_lost >= 2,
+        "only {answered_lost} lost frames answered"
+    );
 }
 
 /// The HoloLens 2 PV preset at 760x428 with its focal lengths scaled by `scale`, as an
@@ -527,7 +533,11 @@ fn worst_body_error_mm(update: &TrackingUpdate, truth: &SimFrame) -> Option<(f64
 }
 
 /// A simulator frame as the server receives it: raw grey, with `intrinsics_override`.
-fn server_frame(frame: &SimFrame, sequence: u64, intrinsics_override: Option<Intrinsics>) -> CameraFrame {
+fn server_frame(
+    frame: &SimFrame,
+    sequence: u64,
+    intrinsics_override: Option<Intrinsics>,
+) -> CameraFrame {
     CameraFrame {
         sequence,
         capture_time_ns: frame.capture_time_ns,
@@ -577,7 +587,10 @@ fn a_frame_s_own_intrinsics_give_its_pose_and_a_report_past_the_bound_is_refused
     // A focal length 20 % off is not a focus change: refused, saying what and by how much.
     let mut processor = hub.processor("hl2-wild", "");
     let error = processor
-        .process(server_frame(&refocused[0], 1, Some(focused(1.2))), &announced)
+        .process(
+            server_frame(&refocused[0], 1, Some(focused(1.2))),
+            &announced,
+        )
         .unwrap_err();
     assert!(
         error.message.contains("intrinsics_override fx")
@@ -612,7 +625,9 @@ async fn an_autofocus_change_reported_by_hl2ss_reaches_the_server_and_gives_the_
             continue;
         };
         // The frame carried the metadata's intrinsics (f32 on hl2ss's wire).
-        let own = frame.intrinsics.expect("the frame's own intrinsics were sent");
+        let own = frame
+            .intrinsics
+            .expect("the frame's own intrinsics were sent");
         assert!((own.focal_px()[0] / focused(FOCUS_SCALE).focal_px()[0] - 1.0).abs() < 1e-6);
         let truth = nearest(&refocused, &frame.hmd_from_camera);
         if let Some((error_mm, body)) = worst_body_error_mm(&update.update, truth) {
@@ -973,7 +988,10 @@ fn a_calibration_takes_no_sample_from_a_frame_without_a_world_pose() {
             seen_without_world += usize::from(bodies_seen.iter().any(|b| b == "pointer_80"));
         }
     }
-    assert!(seen_without_world >= 3, "the pointer was seen in the camera");
+    assert!(
+        seen_without_world >= 3,
+        "the pointer was seen in the camera"
+    );
     assert_eq!(samples(), 0, "a frame without a world pose gave a sample");
     for (i, frame) in frames[6..].iter().enumerate() {
         processor

@@ -1342,11 +1342,13 @@ async fn an_accepted_point_list_reaches_every_headset_in_image_space_and_is_draw
         ("entry", nalgebra::Point3::new(-10.0, -20.0, 30.0)),
         ("target", nalgebra::Point3::new(5.0, -0.5, 12.0)),
     ];
-    let [PlannedPointList {
-        proposal_id,
-        proposed_by,
-        points,
-    }] = lists.as_slice()
+    let [
+        PlannedPointList {
+            proposal_id,
+            proposed_by,
+            points,
+        },
+    ] = lists.as_slice()
     else {
         panic!("{lists:?}")
     };
@@ -1356,7 +1358,10 @@ async fn an_accepted_point_list_reaches_every_headset_in_image_space_and_is_draw
     assert_eq!(points.len(), expected.len(), "{points:?}");
     for (point, (name, lps)) in points.iter().zip(&expected) {
         assert_eq!(point.name, *name);
-        assert!((point.position_image_mm - lps).norm() < WIRE_TRANSLATION_MM, "{point:?}");
+        assert!(
+            (point.position_image_mm - lps).norm() < WIRE_TRANSLATION_MM,
+            "{point:?}"
+        );
     }
 
     // The headset app draws them where the registration places image space.

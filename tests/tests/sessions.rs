@@ -490,8 +490,8 @@ async fn a_state_file_set_aside_at_start_is_on_every_headset_s_banner() {
         );
         // The wearer's banner, as the headset app's display loop makes it from the notice.
         let inputs = SharedInputs::new();
-        let intrinsics = surgnav_core::camera::Intrinsics::from_horizontal_fov(640, 480, 60.0)
-            .unwrap();
+        let intrinsics =
+            surgnav_core::camera::Intrinsics::from_horizontal_fov(640, 480, 60.0).unwrap();
         let see_through = surgnav_hmd::see_through::SeeThrough::new(intrinsics, inputs.clone());
         see_through.notice(&notice);
         let mut frame_loop = FrameLoop::new(
@@ -505,7 +505,10 @@ async fn a_state_file_set_aside_at_start_is_on_every_headset_s_banner() {
         let banner = frame_loop.scene().alarms();
         let line = format!("SERVER ALARM: {}", alarms[0]);
         assert!(banner.contains(&line), "{banner:?}");
-        assert!(line.contains("NOT restored") && line.contains(".unreadable"), "{line}");
+        assert!(
+            line.contains("NOT restored") && line.contains(".unreadable"),
+            "{line}"
+        );
         assert!(
             degraded
                 .iter()

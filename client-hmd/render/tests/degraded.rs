@@ -290,7 +290,10 @@ fn the_banner_shows_every_server_alarm_before_the_tools_and_the_model_stays() {
     let first = format!("SERVER ALARM: {set_aside}");
     check(
         Known {
-            server_alarms: vec![set_aside.into(), "device file hl2-a.json NOT restored".into()],
+            server_alarms: vec![
+                set_aside.into(),
+                "device file hl2-a.json NOT restored".into(),
+            ],
             untrusted: vec![UntrustedTool {
                 tool_id: "pointer".into(),
                 landmark_id: "nasion".into(),

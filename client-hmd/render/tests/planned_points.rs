@@ -108,7 +108,10 @@ fn accepted_points_are_drawn_where_the_registration_places_them() {
     let mask = draw(
         &hmd_from_image,
         true,
-        &[vec![list("proposal-1", &[("entry", entry), ("target", target)])]],
+        &[vec![list(
+            "proposal-1",
+            &[("entry", entry), ("target", target)],
+        )]],
     );
     for point in [entry, target] {
         let px = seen_at(&hmd_from_image, point);
@@ -129,7 +132,10 @@ fn accepted_points_are_drawn_where_the_registration_places_them() {
         (centroid[0] - entry_px[0]).hypot(centroid[1] - entry_px[1]) < CENTROID_PX,
         "entry drawn at {centroid:?}, projects to {entry_px:?}"
     );
-    assert!(count(&near_entry) < count(&mask), "the target is drawn apart");
+    assert!(
+        count(&near_entry) < count(&mask),
+        "the target is drawn apart"
+    );
 }
 
 #[test]
@@ -157,6 +163,9 @@ fn a_newer_set_of_accepted_lists_replaces_the_points_drawn_before() {
             vec![list("proposal-2", &[("b", second)])],
         ],
     );
-    assert!(!at(&mask, seen_at(&hmd_from_image, first)), "the old point stayed");
+    assert!(
+        !at(&mask, seen_at(&hmd_from_image, first)),
+        "the old point stayed"
+    );
     assert!(at(&mask, seen_at(&hmd_from_image, second)));
 }

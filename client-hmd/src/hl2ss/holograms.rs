@@ -557,6 +557,62 @@ mod tests {
     }
 
     #[test]
+    fn accepted_planned_points_are_spheres_where_the_registration_places_them() {
+        use surgnav_core::session::{PlannedPoint, PlannedPointList};
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/examples/ventricular_catheter.toml"
+        );
+        let app = surgnav_config::load(std::path::Path::new(path)).unwrap();
+        let mut scene = SceneState::from_application(&app);
+        let entry = Point3::new(12.0, -30.0, 45.0);
+        assert!(
+            scene
+                .set_planned_points(&[PlannedPointList {
+                    proposal_id: "proposal-1".into(),
+                    proposed_by: "openigtlink 127.0.0.1:50312 (Plan)".into(),
+                    points: vec![PlannedPoint {
+                        name: "entry".into(),
+                        group: "plan".into(),
+                        position_image_mm: entry,
+                    }],
+                }])
+                .is_empty()
+        );
+        let name = "planned:proposal-1/entry";
+        // Not registered: not shown.
+        assert!(!holograms(&app, &scene, None, &[]).contains_key(name));
+        let hmd_from_image = Isometry3::from_parts(
+            Translation3::new(30.0, -80.0, 450.0),
+            UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1),
+        );
+        scene.apply_update(&surgnav_core::update::TrackingUpdate {
+            frame_sequence: 1,
+            capture_time_ns: 0,
+            bodies: Vec::new(),
+            tools: Vec::new(),
+            hmd_from_image: Some(hmd_from_image),
+            timings: Default::default(),
+            frames_dropped: 0,
+            server_receive_ns: 0,
+            server_send_ns: 0,
+            camera_world_pose: Default::default(),
+        });
+        let shown = holograms(&app, &scene, None, &[]);
+        let sphere = shown.get(name).expect("the planned point is shown");
+        let Placement::World(pose) = &sphere.placement else {
+            panic!("{sphere:?}")
+        };
+        let expected = hmd_from_image * entry;
+        assert!((pose.translation.vector - expected.coords).norm() < 1e-9);
+        let c = surgnav_render::scene::PLANNED_POINT_COLOUR;
+        assert_eq!(
+            sphere.rgba[..3],
+            [c.r, c.g, c.b].map(|v| f32::from(v) / 255.0)
+        );
+    }
+
+    #[test]
     fn a_new_object_is_created_and_set_up_in_one_display_list() {
         let sync = SceneSync::new();
         let batch = sync.diff(&desired(&[("a", ball(0.0))]));

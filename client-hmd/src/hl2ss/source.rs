@@ -758,7 +758,12 @@ impl FrameDecoder {
             .focal_px()
             .iter()
             .chain(&intrinsics.principal_point_px())
-            .zip(announced.focal_px().iter().chain(&announced.principal_point_px()))
+            .zip(
+                announced
+                    .focal_px()
+                    .iter()
+                    .chain(&announced.principal_point_px()),
+            )
             .any(|(a, b)| (a - b).abs() > INTRINSICS_CHANGE_PX);
         Ok(Some(Hl2ssFrame {
             frame: CapturedFrame {

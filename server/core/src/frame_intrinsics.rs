@@ -106,8 +106,14 @@ pub fn frame_intrinsics(
     }
     let [cx_r, cy_r] = reported.principal_point_px();
     let [cx_a, cy_a] = announced.principal_point_px();
-    let sizes = [f64::from(announced.width_px()), f64::from(announced.height_px())];
-    for ((axis, r, a), size_px) in [('x', cx_r, cx_a), ('y', cy_r, cy_a)].into_iter().zip(sizes) {
+    let sizes = [
+        f64::from(announced.width_px()),
+        f64::from(announced.height_px()),
+    ];
+    for ((axis, r, a), size_px) in [('x', cx_r, cx_a), ('y', cy_r, cy_a)]
+        .into_iter()
+        .zip(sizes)
+    {
         let bound_px = bound.max_principal_point_shift * size_px;
         if (r - a).abs() > bound_px {
             return Err(IntrinsicsDrift::PrincipalPointMoved {
@@ -159,7 +165,8 @@ mod tests {
     fn without_a_calibration_the_frame_gets_what_the_device_reported() {
         let announced = k([1000.0, 1000.0], [640.0, 360.0]);
         let reported = k([1008.0, 1007.5], [641.0, 359.0]);
-        let got = frame_intrinsics(&announced, &announced, &reported, &DEFAULT_DRIFT_BOUND).unwrap();
+        let got =
+            frame_intrinsics(&announced, &announced, &reported, &DEFAULT_DRIFT_BOUND).unwrap();
         assert!(close(&got, &reported), "{got:?}");
     }
 
@@ -190,13 +197,28 @@ mod tests {
             assert!(e.contains(expected), "{e}");
         };
         // fx for a camera at twice the resolution.
-        check(k([2000.0, 1000.0], [640.0, 360.0]), "fx 2000.00 px is 100.0 %");
-        check(k([1000.0, 1060.0], [640.0, 360.0]), "(a focus change moves it 5.0 % at most)");
-        check(k([1000.0, 1000.0], [700.0, 360.0]), "cx 700.00 px is 60.0 px");
-        check(k([1000.0, 1000.0], [640.0, 400.0]), "at most): frame refused");
-        let other_size = Intrinsics::new(760, 428, [600.0, 600.0], [380.0, 214.0], Distortion::None)
-            .unwrap();
-        check(other_size, "760x428 px, the camera was announced at 1280x720");
+        check(
+            k([2000.0, 1000.0], [640.0, 360.0]),
+            "fx 2000.00 px is 100.0 %",
+        );
+        check(
+            k([1000.0, 1060.0], [640.0, 360.0]),
+            "(a focus change moves it 5.0 % at most)",
+        );
+        check(
+            k([1000.0, 1000.0], [700.0, 360.0]),
+            "cx 700.00 px is 60.0 px",
+        );
+        check(
+            k([1000.0, 1000.0], [640.0, 400.0]),
+            "at most): frame refused",
+        );
+        let other_size =
+            Intrinsics::new(760, 428, [600.0, 600.0], [380.0, 214.0], Distortion::None).unwrap();
+        check(
+            other_size,
+            "760x428 px, the camera was announced at 1280x720",
+        );
         // Just inside the bound is a focus change.
         assert!(
             frame_intrinsics(

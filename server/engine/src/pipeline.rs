@@ -248,12 +248,7 @@ impl Pipeline {
 
         let measurements = self
             .tracker
-            .process(
-                &view,
-                intrinsics,
-                frame.capture_time_ns,
-                hmd_from_camera,
-            )
+            .process(&view, intrinsics, frame.capture_time_ns, hmd_from_camera)
             .map_err(|source| PipelineError::Frame { sequence, source })?;
 
         let track_start = Instant::now();
