@@ -101,7 +101,8 @@ pub fn import_folder<W: Write + Seek>(
 
 /// Writes headset `device`'s frames of a recording as a new frame-sequence folder `out`.
 /// Returns the number of frames. A recording cut short is exported up to the cut, and the
-/// error is returned after the folder is complete for what was read.
+/// error is returned after the folder is complete for what was read. Frames without a camera
+/// pose (their headset had lost its world tracking) are left out: the folder's format needs one.
 pub fn export_folder<R: Read>(source: R, device: &str, out: &Path) -> Result<usize, FolderError> {
     if out.exists() {
         return Err(FolderError::Exists {
@@ -125,6 +126,12 @@ pub fn export_folder<R: Read>(source: R, device: &str, out: &Path) -> Result<usi
                     continue;
                 }
                 let frame = &recorded.frame;
+                // The folder's format has no frame without a camera pose: a frame whose
+                // headset had lost its world tracking is left out (a replay of the folder
+                // would otherwise place it at the identity).
+                let Some(hmd_from_camera) = frame.known_hmd_from_camera() else {
+                    continue;
+                };
                 // JPEG and PNG as received (no re-encoding); raw pixels as a lossless grey PNG,
                 // the folder's format having no raw frames.
                 let (extension, bytes) = match frame.image.encoding() {
@@ -142,7 +149,7 @@ pub fn export_folder<R: Read>(source: R, device: &str, out: &Path) -> Result<usi
                     timestamp_ns: frame.capture_time_ns,
                     intrinsics,
                     distortion,
-                    hmd_from_camera: matrix_from_isometry(&frame.hmd_from_camera),
+                    hmd_from_camera: matrix_from_isometry(hmd_from_camera),
                 };
                 let line = serde_json::to_string(&record).map_err(|e| FolderError::Io {
                     path: lines_path.clone(),
