@@ -321,14 +321,13 @@ impl TryFrom<v1::CameraFrame> for CameraFrame {
         let in_frame = |e: ConversionError| e.within(CAMERA_FRAME);
         let (hmd_from_camera, world_tracking) = if w.world_tracking_lost {
             if w.hmd_from_camera.is_some() {
-                return Err(ConversionError::new(
+                return Err(in_frame(ConversionError::new(
                     "hmd_from_camera",
                     Fault::Contradicts {
                         flag: "world_tracking_lost",
                         why: "a headset that lost its world tracking has no camera pose to send",
                     },
-                ))
-                .map_err(in_frame);
+                )));
             }
             (Isometry3::identity(), WorldTracking::Lost)
         } else {
