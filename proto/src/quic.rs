@@ -124,10 +124,12 @@ pub async fn write_message<M: Message>(
 
 /// A camera frame as the two chunks of its frame stream: every field but
 /// `data`, then `data`'s key and length; and the pixels themselves, shared,
-/// not copied. Together they are byte for byte the message's protobuf
-/// encoding (`data`, field 11, is its last field), so the server reads one
-/// message; the headset hands the pixels to QUIC without a copy of the frame
-/// into a contiguous message (900 KB for a raw 1280x720 frame).
+/// not copied. Together they are the message's protobuf encoding, so the
+/// server reads one message: byte for byte prost's own while `data`, field
+/// 11, is the last field set, and the same message otherwise (a decoder takes
+/// fields in any order; `world_tracking_lost`, field 12, comes before the
+/// pixels here); the headset hands the pixels to QUIC without a copy of the
+/// frame into a contiguous message (900 KB for a raw 1280x720 frame).
 pub fn camera_frame_chunks(frame: &crate::v1::CameraFrame) -> [bytes::Bytes; 2] {
     use prost::encoding::{WireType, encode_key, encode_varint};
     let data = frame.data.clone();
@@ -136,7 +138,7 @@ pub fn camera_frame_chunks(frame: &crate::v1::CameraFrame) -> [bytes::Bytes; 2] 
         ..frame.clone()
     };
     let mut head = Vec::with_capacity(fields.encoded_len() + 16);
-    // An empty `bytes` field is not written, so `fields` ends before field 11.
+    // An empty `bytes` field is not written, so `fields` holds every field but the pixels.
     fields.encode_raw(&mut head);
     if !data.is_empty() {
         encode_key(
@@ -224,6 +226,14 @@ mod tests {
                 frame
             );
         }
+        // With a field after `data` set: another field order, the same message.
+        frame.world_tracking_lost = true;
+        let [head, data] = camera_frame_chunks(&frame);
+        let joined = [head.as_ref(), data.as_ref()].concat();
+        assert_eq!(
+            crate::v1::CameraFrame::decode(joined.as_slice()).unwrap(),
+            frame
+        );
     }
 
     #[test]
