@@ -21,7 +21,9 @@ run_one() {
     cp -n "$seeds/$target"/* "corpus/$target/" 2>/dev/null || true
     local log="artifacts/$target/fuzz.log"
     local status=ok
-    cargo +nightly fuzz run -O "$target" "corpus/$target" -- \
+    # The binary itself (built above), so that parallel runs wait on no cargo lock.
+    "target/x86_64-unknown-linux-gnu/release/$target" "corpus/$target" \
+        -artifact_prefix="artifacts/$target/" \
         -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=65536 \
         -print_final_stats=1 >"$log" 2>&1 || status="FAILED (see $log)"
     local runs cov

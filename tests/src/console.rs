@@ -670,6 +670,8 @@ async fn stream_scene(
             width_px,
             height_px,
             gray,
+            world_tracking: Default::default(),
+            intrinsics: None,
         };
         let wire = surgnav_hmd::encode::encode(
             &captured,
