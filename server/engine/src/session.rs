@@ -46,9 +46,9 @@ use crate::lifecycle::Lifecycle;
 use crate::tip::body_from_tip;
 use surgnav_core::session::{
     ActiveRegistration, CalibrationRecord, CaseRecord, FailureCause, LandmarkRecord, Method, Nudge,
-    Outcome, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA, SessionRecord,
-    StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord, TraceRefusals,
-    VerificationRecord, pose_to_row_major, vector_to_array,
+    Outcome, PlannedPointList, PointResidualRecord, RegistrationRecord, SESSION_FILE_SCHEMA,
+    SessionRecord, StepFailure, StepKind, StepStatus, SurfaceFitRecord, TargetRecord, TraceRecord,
+    TraceRefusals, VerificationRecord, pose_to_row_major, vector_to_array,
 };
 
 /// A unit shaft direction (tool body frame).
@@ -761,6 +761,18 @@ impl NavigationSession {
                     landmark.landmark_id
                 ))
             })?;
+        }
+        for list in &record.planned_points {
+            if let Some(point) = list
+                .points
+                .iter()
+                .find(|p| !p.position_image_mm.iter().all(|v| v.is_finite()))
+            {
+                return Err(invalid(format!(
+                    "planned_points.{}: point {:?} is not a finite position",
+                    list.proposal_id, point.name
+                )));
+            }
         }
         for (i, verification) in record.verifications.iter().enumerate() {
             recheck_verification(verification)
@@ -2006,6 +2018,33 @@ impl NavigationSession {
         self.manual = Some(ManualPositioning::new(pose));
         self.version += 1;
         Ok(record)
+    }
+
+    /// Keeps a point list accepted from a planning peer (replacing one accepted earlier under
+    /// the same proposal id); returns every list kept, in acceptance order. Refused when a
+    /// point is not finite.
+    pub fn accept_points(
+        &mut self,
+        list: PlannedPointList,
+    ) -> Result<&[PlannedPointList], SessionError> {
+        if let Some(point) = list
+            .points
+            .iter()
+            .find(|p| !p.position_image_mm.iter().all(|v| v.is_finite()))
+        {
+            return Err(SessionError::Refused {
+                what: "point list",
+                reason: format!(
+                    "point {:?} of proposal {} is not a finite position",
+                    point.name, list.proposal_id
+                ),
+            });
+        }
+        let kept = &mut self.record.planned_points;
+        kept.retain(|l| l.proposal_id != list.proposal_id);
+        kept.push(list);
+        self.version += 1;
+        Ok(&self.record.planned_points)
     }
 
     /// Discards the pending registration, or, when `registration_id` names

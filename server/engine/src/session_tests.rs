@@ -1811,3 +1811,45 @@ fn a_capture_with_one_glitch_frame_is_taken_without_it_and_says_so() {
     let expected = patient.reference_from_image * position;
     assert!((capture.position() - expected).norm() < EXACT_MM);
 }
+
+#[test]
+fn accepted_point_lists_are_part_of_the_case_kept_across_a_restore_and_cleared_by_a_new_case() {
+    use surgnav_core::session::{PlannedPoint, PlannedPointList};
+    let list = |id: &str, x: f64| PlannedPointList {
+        proposal_id: id.to_owned(),
+        proposed_by: "openigtlink 127.0.0.1:5 (Slicer)".to_owned(),
+        points: vec![PlannedPoint {
+            name: "F-1".to_owned(),
+            group: "F".to_owned(),
+            position_image_mm: Point3::new(x, 2.0, 3.0),
+        }],
+    };
+    let mut s = session();
+    s.start_case(case("case-1")).unwrap();
+    s.accept_points(list("p-1", 1.0)).unwrap();
+    s.accept_points(list("p-2", 5.0)).unwrap();
+    // Accepted again under its id: replaces, and moves to the end.
+    let kept = s.accept_points(list("p-1", 9.0)).unwrap().to_vec();
+    assert_eq!(
+        kept.iter()
+            .map(|l| l.proposal_id.as_str())
+            .collect::<Vec<_>>(),
+        ["p-2", "p-1"]
+    );
+    assert_eq!(kept[1].points[0].position_image_mm.x, 9.0);
+    let error = s.accept_points(list("p-3", f64::NAN)).unwrap_err();
+    assert!(
+        error.to_string().contains("not a finite position"),
+        "{error}"
+    );
+
+    let text = serde_json::to_string(s.record()).unwrap();
+    let mut restarted = session();
+    restarted
+        .restore(serde_json::from_str(&text).unwrap(), &digest())
+        .unwrap();
+    assert_eq!(restarted.record().planned_points, kept);
+
+    s.start_case(case("case-2")).unwrap();
+    assert!(s.record().planned_points.is_empty());
+}

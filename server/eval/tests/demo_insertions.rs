@@ -119,6 +119,7 @@ fn insertion(trajectory: &str, headset: u64, reference_from_image: Isometry3<f64
             hmd_from_camera: frame.reported_hmd_from_camera,
             camera_id: 0,
             intrinsics_override: None,
+            world_tracking: surgnav_core::frame::WorldTracking::Tracked,
             image: FrameImage::new(
                 PixelFormat::Gray8,
                 ImageEncoding::Raw { stride_bytes: w },

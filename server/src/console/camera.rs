@@ -396,6 +396,7 @@ mod tests {
             hmd_from_camera: Isometry3::translation(10.0, 0.0, 0.0),
             camera_id: 0,
             intrinsics_override: None,
+            world_tracking: surgnav_core::frame::WorldTracking::Tracked,
             image: FrameImage::new(
                 PixelFormat::Gray8,
                 ImageEncoding::Raw { stride_bytes: 4 },
@@ -433,6 +434,7 @@ mod tests {
             frames_dropped: 0,
             server_receive_ns: 0,
             server_send_ns: 0,
+            camera_world_pose: surgnav_core::update::CameraWorldPose::Known,
         }
     }
 

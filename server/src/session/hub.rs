@@ -53,7 +53,6 @@ pub struct SessionCell {
     notices: broadcast::Sender<SessionNotice>,
     /// Point lists the operator accepted from a planning peer, in acceptance order (for this
     /// server's run, like the proposals they were).
-    accepted_points: Mutex<Vec<PlannedPointList>>,
     store: Option<SessionStore>,
     /// What was last written, to write only changes.
     saved: Mutex<Option<SessionRecord>>,
@@ -376,11 +375,7 @@ impl SessionHub {
     pub fn standing_notices(&self, session_id: &str) -> Vec<SessionNotice> {
         let mut notices = vec![SessionNotice::ServerAlarms(self.startup_alarms())];
         if let Ok(cell) = self.session(session_id) {
-            let points = cell
-                .accepted_points
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .clone();
+            let points = cell.state().record().planned_points.clone();
             if !points.is_empty() {
                 notices.push(SessionNotice::AcceptedPoints(points));
             }
@@ -388,7 +383,8 @@ impl SessionHub {
         notices
     }
 
-    /// Keeps a point list the operator accepted from a planning peer and tells every headset
+    /// Keeps a point list the operator accepted from a planning peer in the session's record
+    /// (saved, audited, part of the case: a new case starts without it) and tells every headset
     /// of the session (each is sent all the lists accepted so far, and draws them).
     pub fn accept_points(
         &self,
@@ -396,27 +392,35 @@ impl SessionHub {
         list: PlannedPointList,
     ) -> Result<(), SessionError> {
         let cell = self.session(session_id)?;
-        let all = {
-            let mut points = cell
-                .accepted_points
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner);
-            points.retain(|l| l.proposal_id != list.proposal_id);
-            points.push(list);
-            points.clone()
+        let (before, after, all) = {
+            let mut state = cell.state();
+            let before = record_digest(state.record());
+            let all = state.accept_points(list)?.to_vec();
+            (before, record_digest(state.record()), all)
         };
+        cell.audit(
+            self.actor.clone(),
+            format!(
+                "keep the accepted point list {} ({} lists in the case)",
+                all.last().map_or("", |l| l.proposal_id.as_str()),
+                all.len()
+            ),
+            before,
+            after,
+        );
         // No headset listening is not an error: each is told as it joins.
         let _ = cell.notices.send(SessionNotice::AcceptedPoints(all));
-        Ok(())
+        cell.changed();
+        cell.persist()
     }
 
     /// The point lists accepted in `session_id`, in acceptance order.
     pub fn accepted_points(&self, session_id: &str) -> Result<Vec<PlannedPointList>, SessionError> {
         Ok(self
             .session(session_id)?
-            .accepted_points
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
+            .state()
+            .record()
+            .planned_points
             .clone())
     }
 
@@ -482,7 +486,6 @@ impl SessionHub {
                 progress: watch::channel(0).0,
                 updates: broadcast::channel(UPDATE_QUEUE).0,
                 notices: broadcast::channel(NOTICE_QUEUE).0,
-                accepted_points: Mutex::new(Vec::new()),
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
                 save_failure: Mutex::new(None),
@@ -1065,6 +1068,8 @@ impl SessionHub {
             case = case_id,
             "new case started: the session is empty"
         );
+        // The new case has no planned points: headsets drop the old case's.
+        let _ = cell.notices.send(SessionNotice::AcceptedPoints(Vec::new()));
         cell.changed();
         cell.persist()?;
         self.snapshot(session_id)
@@ -1180,6 +1185,9 @@ impl SessionHub {
             before,
             record_digest(&record),
         );
+        let _ = cell
+            .notices
+            .send(SessionNotice::AcceptedPoints(record.planned_points.clone()));
         *cell.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some(record);
         cell.changed();
         self.snapshot(session_id)

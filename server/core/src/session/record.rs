@@ -277,7 +277,7 @@ pub enum SessionNotice {
 }
 
 /// One planned point, in image space (LPS, mm).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlannedPoint {
     pub name: String,
     pub group: String,
@@ -285,7 +285,7 @@ pub struct PlannedPoint {
 }
 
 /// A point list a planning peer proposed, as the operator accepted it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlannedPointList {
     pub proposal_id: String,
     /// Who proposed it and under which device name (`openigtlink 127.0.0.1:50312 (Slicer)`).
@@ -316,6 +316,11 @@ pub struct SessionRecord {
     /// The accepted skin trace, for surface registration (a new trace replaces it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface_trace: Option<TraceRecord>,
+    /// The point lists accepted from planning peers, in acceptance order (a list accepted
+    /// again under its proposal id replaces the earlier one); part of the case, so a new case
+    /// starts without them and a restart keeps them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub planned_points: Vec<PlannedPointList>,
 }
 
 /// The case a session's state belongs to, set by the operator when the case starts, with the
@@ -378,6 +383,7 @@ impl SessionRecord {
             print_scale: BTreeMap::new(),
             case: None,
             surface_trace: None,
+            planned_points: Vec::new(),
         }
     }
 }
