@@ -795,14 +795,23 @@ async fn a_client_that_never_reads_is_closed_and_tracking_and_the_others_go_on()
     feed.stop.cancel();
 }
 
-/// A pyigtl server on `port`: prints `ready` once listening, then one JSON line with the
-/// first StylusToReference it receives.
+/// A pyigtl server on `port`: prints `ready` once listening, then one JSON line with the first
+/// StylusToReference it receives whose x translation is `argv[2]` (what the client held from
+/// before, sent as it connects, may come first), or the last one it received within 30 s.
 const SERVER: &str = r#"
-import json, sys
+import json, sys, time
 import pyigtl
 server = pyigtl.OpenIGTLinkServer(port=int(sys.argv[1]), local_server=True)
 print("ready")
-m = server.wait_for_message("StylusToReference", timeout=30)
+wanted_x = float(sys.argv[2])
+deadline = time.monotonic() + 30
+m = None
+while time.monotonic() < deadline:
+    received = server.wait_for_message("StylusToReference", timeout=max(0.1, deadline - time.monotonic()))
+    if received is not None:
+        m = received
+        if abs(m.matrix[0][3] - wanted_x) < 1e-3:
+            break
 print(json.dumps({"matrix": m.matrix.tolist(), "metadata": dict(m.metadata), "version": m.header_version} if m else None))
 server.stop()
 "#;
@@ -828,7 +837,8 @@ async fn client_mode_sends_to_a_pyigtl_server_and_dials_again_when_it_restarts()
     for (round, reference_from_pointer) in
         [pose(5.0, 0.2), pose(-60.0, 2.2)].into_iter().enumerate()
     {
-        let server = Peer::start(SERVER, &[port.to_string()]);
+        let wanted_x = reference_from_pointer.translation.x.to_string();
+        let server = Peer::start(SERVER, &[port.to_string(), wanted_x]);
         let (server, ready) = server.next_line().await;
         assert_eq!(ready, "ready");
         feed.push(round as u64 + 1, reference_from_pointer).await;

@@ -28,9 +28,20 @@ const mm = (v, digits = 2) => (v === undefined || v === null ? '—' : Number(v)
 const vec = (v) => (v ? v.map((x) => Number(x).toFixed(2)).join(', ') : '—');
 const time = (unixMs) => (unixMs ? new Date(unixMs).toLocaleTimeString() : '—');
 
+// Puts `nodes` in `parent`, keeping each child that is already equal to its replacement, so a
+// push that changes one row leaves the others (and a button under the operator's pointer) in
+// place: a node replaced between press and release loses the click.
+function sync(parent, nodes) {
+  nodes.forEach((node, i) => {
+    const old = parent.children[i];
+    if (!old) parent.append(node);
+    else if (!old.isEqualNode(node)) old.replaceWith(node);
+  });
+  while (parent.children.length > nodes.length) parent.lastElementChild.remove();
+}
+
 function fill(tableId, rows) {
-  const body = $(tableId).tBodies[0];
-  body.replaceChildren(...rows);
+  sync($(tableId).tBodies[0], rows);
 }
 
 async function call(method, path, body) {
@@ -296,7 +307,7 @@ function renderRecording(r) {
 
 function renderAlarms(alarms) {
   const box = $('alarms');
-  box.replaceChildren(...alarms.map((a) => el('div', { class: `alarm ${a.severity}`, 'data-alarm': a.key, role: 'alert' },
+  sync(box, alarms.map((a) => el('div', { class: `alarm ${a.severity}`, 'data-alarm': a.key, role: 'alert' },
     el('strong', {}, a.severity === 'critical' ? 'ALARM ' : 'Warning '), a.text)));
   box.classList.toggle('has-critical', alarms.some((a) => a.severity === 'critical'));
 }
