@@ -15,7 +15,8 @@
 //!   crash: every write of that file fails as on a full disk (after half the bytes).
 //! - [`StateLock`]: an exclusive lock on `<dir>/server.lock` for as long as the server runs; a
 //!   second server on the same directory is refused, naming it, instead of both rewriting the
-//!   same session files.
+//!   same session files. Taking it sweeps the temporaries a crashed writer left behind
+//!   ([`sweep_temporaries`]), so crashes do not pile files up in the directory.
 
 use std::fs;
 use std::io::{self, Write};
@@ -212,11 +213,75 @@ impl StateLock {
         // Who holds it, for the next one to name.
         file.set_len(0).map_err(io_error(&path))?;
         writeln!(file, "{}", std::process::id()).map_err(io_error(&path))?;
+        for removed in sweep_temporaries(dir) {
+            tracing::info!(
+                "removed {}: the temporary of a write that did not finish (its file was kept as it was)",
+                removed.display()
+            );
+        }
         Ok(Self { _file: file, path })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+/// Removes the temporaries of [`write_atomic`] in `dir` and its folders (one level down:
+/// sessions, devices) whose writer process is gone, and returns their paths. A temporary is
+/// never the file it was meant to replace (that file is the old one, or the renamed new one), so
+/// removing it loses nothing. One of a process still running (another program of the server's
+/// writing, say `pair`) is left alone: its write may be in flight. Errors are skipped: a
+/// temporary that cannot be removed is only clutter.
+pub fn sweep_temporaries(dir: &Path) -> Vec<PathBuf> {
+    let mut folders = vec![dir.to_owned()];
+    folders.extend(
+        fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+            .map(|e| e.path()),
+    );
+    let mut removed = Vec::new();
+    for folder in folders {
+        for entry in fs::read_dir(&folder).into_iter().flatten().flatten() {
+            let is_file = entry.file_type().is_ok_and(|t| t.is_file());
+            let name = entry.file_name();
+            let Some(pid) = name.to_str().and_then(temporary_writer) else {
+                continue;
+            };
+            if is_file && !process_running(pid) && fs::remove_file(entry.path()).is_ok() {
+                removed.push(entry.path());
+            }
+        }
+    }
+    removed
+}
+
+/// The writer's process id when `name` is a temporary's name (`.<file>.tmp-<pid>-<n>`).
+fn temporary_writer(name: &str) -> Option<u32> {
+    let rest = name.strip_prefix('.')?;
+    let (file, suffix) = rest.rsplit_once(".tmp-")?;
+    let (pid, count) = suffix.split_once('-')?;
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    (!file.is_empty() && digits(count)).then_some(())?;
+    pid.parse().ok().filter(|_| digits(pid))
+}
+
+/// Whether process `pid` exists (this one included). Where that cannot be told, it is taken to
+/// exist, so nothing in flight is removed.
+fn process_running(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return true;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        Path::new("/proc").join(pid.to_string()).exists()
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        true
     }
 }
 
@@ -246,6 +311,37 @@ mod tests {
     fn mode(path: &Path) -> u32 {
         use std::os::unix::fs::PermissionsExt;
         fs::metadata(path).unwrap().permissions().mode() & 0o777
+    }
+
+    #[test]
+    fn taking_the_directory_removes_temporaries_of_writers_that_are_gone_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let sessions = dir.path().join("sessions");
+        fs::create_dir_all(&sessions).unwrap();
+        // No process has a pid this large (Linux caps them at 2^22).
+        let gone = 4_000_000_000u32;
+        let leftovers = [
+            sessions.join(format!(".default.json.tmp-{gone}-3")),
+            dir.path().join(format!(".operator.token.tmp-{gone}-0")),
+        ];
+        let kept = [
+            sessions.join("default.json"),
+            // This process is running: its write may be in flight.
+            sessions.join(format!(".other.json.tmp-{}-7", std::process::id())),
+            // Not a temporary's name.
+            sessions.join(format!(".notes.tmp-{gone}")),
+            sessions.join(format!("default.json.tmp-{gone}-1")),
+        ];
+        for path in leftovers.iter().chain(&kept) {
+            fs::write(path, b"x").unwrap();
+        }
+        let _lock = StateLock::acquire(dir.path()).unwrap();
+        for path in &leftovers {
+            assert!(!path.exists(), "{} left", path.display());
+        }
+        for path in &kept {
+            assert!(path.exists(), "{} removed", path.display());
+        }
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! A server killed in the middle of a save (`SURGNAV_CRASH_AT`: the process aborts at a point of
 //! the write, as `kill -9` would leave it) starts again with the old state or the new one, never
 //! a torn or missing one, and without setting anything aside: for the session file, the device
-//! credentials and the operator token, at each point of the write.
+//! credentials, the operator token and the server's key and certificate, at each point of the
+//! write; and it leaves no crashed write's temporary behind.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
 use std::io::BufRead;
@@ -136,7 +137,8 @@ fn stray_files(state: &Path) -> Vec<String> {
     for dir in [state.to_owned(), state.join("sessions")] {
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name.contains("unreadable") {
+            // Set aside, or a crashed write's temporary the next start did not sweep.
+            if name.contains("unreadable") || name.contains(".tmp-") {
                 found.push(name);
             }
         }
@@ -241,6 +243,39 @@ fn a_crash_while_the_first_start_writes_the_operator_token_leaves_none_or_a_whol
             assert_eq!(after, kept, "{point}");
         }
         drop(again);
+    }
+}
+
+#[test]
+fn a_crash_while_the_first_start_writes_the_key_or_certificate_leaves_an_identity_that_starts() {
+    for file in ["quic-key.der", "quic-cert.der"] {
+        for point in POINTS {
+            let dir = tempfile::tempdir().unwrap();
+            let state = dir.path().join("state");
+            let crashed = serve(&state, Some(&format!("{point}:{file}")));
+            let status = crashed.err().expect("the server crashed at start");
+            assert_eq!(status.signal(), Some(SIGABRT), "{file} {point}");
+            let certificate = std::fs::read(state.join("quic-cert.der")).ok();
+            assert_eq!(
+                certificate.is_some(),
+                file == "quic-cert.der" && point == "renamed",
+                "{file} {point}"
+            );
+            // The next start has a whole identity: the one whose certificate was written, or
+            // a new pair (no certificate was handed out without its key).
+            let again = serve(&state, None).unwrap();
+            let after = std::fs::read(state.join("quic-cert.der")).unwrap();
+            if let Some(certificate) = certificate {
+                assert_eq!(after, certificate, "{file} {point}: the identity was kept");
+            }
+            assert!(state.join("quic-key.der").exists(), "{file} {point}");
+            assert!(
+                stray_files(&state).is_empty(),
+                "{file} {point}: {:?}",
+                stray_files(&state)
+            );
+            drop(again);
+        }
     }
 }
 

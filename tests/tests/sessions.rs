@@ -454,6 +454,55 @@ async fn a_failed_save_is_an_alarm_until_the_server_retries_it_successfully() {
     assert!(sessions.join("default.json").exists());
 }
 
+/// The next list of the server's alarms the headset is told.
+async fn next_alarms(headset: &mut surgnav_hmd::Headset) -> Vec<String> {
+    loop {
+        let HeadsetEvent::Notice(notice) =
+            next_matching(headset, |e| matches!(e, HeadsetEvent::Notice(_))).await
+        else {
+            unreachable!()
+        };
+        if let surgnav_core::session::SessionNotice::ServerAlarms(alarms) =
+            surgnav_core::session::SessionNotice::try_from(&notice).unwrap()
+        {
+            return alarms;
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_save_failing_while_headsets_run_reaches_their_banners_and_clears_when_saved() {
+    let dir = tempfile::tempdir().unwrap();
+    let hub = hub(Some(dir.path()));
+    let server = start_with_sessions(config(), hub.clone()).await;
+    let endpoint = endpoint();
+    let mut headset = surgnav_hmd::connect(&endpoint, &server.headset("hl2-a"))
+        .await
+        .unwrap();
+    // As it joins: nothing is wrong.
+    assert_eq!(next_alarms(&mut headset).await, Vec::<String>::new());
+    // A file where the sessions folder should be: the operator's save fails while the
+    // headset runs, and the wearer is told without rejoining.
+    let sessions = dir.path().join("sessions");
+    std::fs::write(&sessions, "in the way").unwrap();
+    hub.save("").unwrap_err();
+    hub.tick();
+    let alarms = next_alarms(&mut headset).await;
+    assert!(
+        alarms.len() == 1 && alarms[0].contains("is NOT saved"),
+        "{alarms:?}"
+    );
+    assert_eq!(alarms, hub.snapshot("").unwrap().alarms, "the operator's list");
+    // Once a retry writes the file, the banner clears.
+    std::fs::remove_file(&sessions).unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(2100)).await;
+    hub.tick();
+    assert_eq!(next_alarms(&mut headset).await, Vec::<String>::new());
+    assert!(sessions.join("default.json").exists());
+    headset.close("done").await;
+    server.stop().await;
+}
+
 #[tokio::test]
 async fn a_session_file_changed_on_disk_is_not_restored_but_set_aside_with_an_alarm() {
     let dir = tempfile::tempdir().unwrap();

@@ -59,6 +59,9 @@ pub struct SessionCell {
     /// Why the last write of the session file failed, and when (clock ns): an alarm in every
     /// snapshot, and retried by the ticker, until a write succeeds.
     save_failure: Mutex<Option<(String, i64)>>,
+    /// The server's alarms the session's headsets were last told of, so that a change (a save
+    /// failing, or succeeding again) reaches their banners without a rejoin.
+    told_alarms: Mutex<Vec<String>>,
     /// Who changed what ([`super::audit`]).
     audit: Mutex<AuditLog>,
     clock: UnixClock,
@@ -373,14 +376,40 @@ impl SessionHub {
     /// server's alarms (the whole list, empty included, so a headset back from a restarted
     /// server drops alarms that are over) and the accepted point lists, when there are some.
     pub fn standing_notices(&self, session_id: &str) -> Vec<SessionNotice> {
-        let mut notices = vec![SessionNotice::ServerAlarms(self.startup_alarms())];
-        if let Ok(cell) = self.session(session_id) {
-            let points = cell.state().record().planned_points.clone();
-            if !points.is_empty() {
-                notices.push(SessionNotice::AcceptedPoints(points));
-            }
+        let Ok(cell) = self.session(session_id) else {
+            return vec![SessionNotice::ServerAlarms(self.startup_alarms())];
+        };
+        let mut notices = vec![SessionNotice::ServerAlarms(
+            self.session_alarms(&cell, session_id),
+        )];
+        let points = cell.state().record().planned_points.clone();
+        if !points.is_empty() {
+            notices.push(SessionNotice::AcceptedPoints(points));
         }
         notices
+    }
+
+    /// The server's alarms as a session sees them: the start's, then the session's own (its
+    /// file not saved).
+    fn session_alarms(&self, cell: &SessionCell, session_id: &str) -> Vec<String> {
+        let mut alarms = self.startup_alarms();
+        alarms.extend(cell.save_alarm(session_id));
+        alarms
+    }
+
+    /// Tells the session's headsets the server's alarms when they differ from what they were
+    /// last told (the whole list: an empty one clears their banners).
+    fn tell_alarms(&self, cell: &SessionCell, session_id: &str) {
+        let alarms = self.session_alarms(cell, session_id);
+        let mut told = cell
+            .told_alarms
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        if *told != alarms {
+            // No headset listening is not an error: each is told as it joins.
+            let _ = cell.notices.send(SessionNotice::ServerAlarms(alarms.clone()));
+            *told = alarms;
+        }
     }
 
     /// Keeps a point list the operator accepted from a planning peer in the session's record
@@ -489,6 +518,7 @@ impl SessionHub {
                 store: self.inner.store.clone(),
                 saved: Mutex::new(None),
                 save_failure: Mutex::new(None),
+                told_alarms: Mutex::new(Vec::new()),
                 audit: Mutex::new(self.open_audit(session_id)),
                 clock: self.inner.clock,
             })
@@ -587,22 +617,24 @@ impl SessionHub {
         }
     }
 
-    /// Fails steps that waited too long; call periodically.
+    /// Fails steps that waited too long, writes again a session whose save failed, and tells
+    /// headsets of a change in the server's alarms; call periodically.
     pub fn tick(&self) {
-        let cells: Vec<Arc<SessionCell>> = self
+        let cells: Vec<(String, Arc<SessionCell>)> = self
             .inner
             .sessions
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
-            .values()
-            .cloned()
+            .iter()
+            .map(|(id, cell)| (id.clone(), Arc::clone(cell)))
             .collect();
         let now_ns = self.inner.clock.now_ns();
-        for cell in cells {
+        for (session_id, cell) in cells {
             if cell.state().tick(now_ns) {
                 cell.changed();
             }
             cell.retry_save(now_ns);
+            self.tell_alarms(&cell, &session_id);
         }
         self.inner.devices.tick(now_ns);
     }
@@ -1106,8 +1138,7 @@ impl SessionHub {
 
     pub fn snapshot(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
-        let mut alarms = self.startup_alarms();
-        alarms.extend(cell.save_alarm(session_id));
+        let alarms = self.session_alarms(&cell, session_id);
         let state = cell.state();
         Ok(Snapshot {
             alarms,
