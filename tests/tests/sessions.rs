@@ -492,7 +492,11 @@ async fn a_save_failing_while_headsets_run_reaches_their_banners_and_clears_when
         alarms.len() == 1 && alarms[0].contains("is NOT saved"),
         "{alarms:?}"
     );
-    assert_eq!(alarms, hub.snapshot("").unwrap().alarms, "the operator's list");
+    assert_eq!(
+        alarms,
+        hub.snapshot("").unwrap().alarms,
+        "the operator's list"
+    );
     // Once a retry writes the file, the banner clears.
     std::fs::remove_file(&sessions).unwrap();
     tokio::time::sleep(std::time::Duration::from_millis(2100)).await;

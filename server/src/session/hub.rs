@@ -379,9 +379,7 @@ impl SessionHub {
         let Ok(cell) = self.session(session_id) else {
             return vec![SessionNotice::ServerAlarms(self.startup_alarms())];
         };
-        let mut notices = vec![SessionNotice::ServerAlarms(
-            self.session_alarms(&cell, session_id),
-        )];
+        let mut notices = vec![SessionNotice::ServerAlarms(self.session_alarms(&cell))];
         let points = cell.state().record().planned_points.clone();
         if !points.is_empty() {
             notices.push(SessionNotice::AcceptedPoints(points));
@@ -391,23 +389,27 @@ impl SessionHub {
 
     /// The server's alarms as a session sees them: the start's, then the session's own (its
     /// file not saved).
-    fn session_alarms(&self, cell: &SessionCell, session_id: &str) -> Vec<String> {
+    fn session_alarms(&self, cell: &SessionCell) -> Vec<String> {
         let mut alarms = self.startup_alarms();
-        alarms.extend(cell.save_alarm(session_id));
+        // Named by the session's own id, whatever name the caller reached it by ("" included).
+        let session_id = cell.state().session_id().to_owned();
+        alarms.extend(cell.save_alarm(&session_id));
         alarms
     }
 
     /// Tells the session's headsets the server's alarms when they differ from what they were
     /// last told (the whole list: an empty one clears their banners).
-    fn tell_alarms(&self, cell: &SessionCell, session_id: &str) {
-        let alarms = self.session_alarms(cell, session_id);
+    fn tell_alarms(&self, cell: &SessionCell) {
+        let alarms = self.session_alarms(cell);
         let mut told = cell
             .told_alarms
             .lock()
             .unwrap_or_else(PoisonError::into_inner);
         if *told != alarms {
             // No headset listening is not an error: each is told as it joins.
-            let _ = cell.notices.send(SessionNotice::ServerAlarms(alarms.clone()));
+            let _ = cell
+                .notices
+                .send(SessionNotice::ServerAlarms(alarms.clone()));
             *told = alarms;
         }
     }
@@ -620,21 +622,21 @@ impl SessionHub {
     /// Fails steps that waited too long, writes again a session whose save failed, and tells
     /// headsets of a change in the server's alarms; call periodically.
     pub fn tick(&self) {
-        let cells: Vec<(String, Arc<SessionCell>)> = self
+        let cells: Vec<Arc<SessionCell>> = self
             .inner
             .sessions
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
-            .iter()
-            .map(|(id, cell)| (id.clone(), Arc::clone(cell)))
+            .values()
+            .cloned()
             .collect();
         let now_ns = self.inner.clock.now_ns();
-        for (session_id, cell) in cells {
+        for cell in cells {
             if cell.state().tick(now_ns) {
                 cell.changed();
             }
             cell.retry_save(now_ns);
-            self.tell_alarms(&cell, &session_id);
+            self.tell_alarms(&cell);
         }
         self.inner.devices.tick(now_ns);
     }
@@ -1138,7 +1140,7 @@ impl SessionHub {
 
     pub fn snapshot(&self, session_id: &str) -> Result<Snapshot, SessionError> {
         let cell = self.session(session_id)?;
-        let alarms = self.session_alarms(&cell, session_id);
+        let alarms = self.session_alarms(&cell);
         let state = cell.state();
         Ok(Snapshot {
             alarms,
