@@ -57,9 +57,33 @@ const MAX_EDGE_POINTS: usize = 96;
 /// the refinement's time.
 const COARSE_EDGE_POINTS: usize = 24;
 
+/// What the edge fit made of a marker's corners.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EdgeFit {
+    /// The corners where the fitted edges meet.
+    Fitted([[f64; 2]; 4]),
+    /// The marker is too small, or seen too obliquely, for its edges to be fitted: a cell
+    /// spans under [`MIN_CELL_ACROSS_PX`] across some edge (the profile would reach past the
+    /// black border into the code), the cells average under [`MIN_MEAN_CELL_PX`], or an edge
+    /// is too short to sample clear of its corners. Nothing is known about the corners beyond
+    /// what the detector found.
+    BelowResolution,
+    /// The fit was attempted and did not hold: an edge without contrast or without enough
+    /// clean profiles, or corners that moved further than a third of a cell. An edge is then
+    /// hidden, or the detector's quad is not the marker's outline.
+    Failed,
+}
+
+/// Smallest cell, px, across an edge (measured towards the opposite edge) for that edge to be
+/// fitted: the narrowest profile window, 1.5 px, then still ends inside the black border.
+pub const MIN_CELL_ACROSS_PX: f64 = 1.5;
+/// Smallest mean cell, px (the mean edge over the cells per side).
+pub const MIN_MEAN_CELL_PX: f64 = 2.0;
+
 /// Refines the four corners (image px, OpenCV order: clockwise in the image) of a dark square
-/// whose data cells are `edge_cells` (= bits + 2) per side. Returns `None` if an edge lacks
-/// contrast or the result moved further than a third of a cell from the input.
+/// whose data cells are `edge_cells` (= bits + 2) per side. Returns `None` if the marker is too
+/// small to fit, an edge lacks contrast, or the result moved further than a third of a cell
+/// from the input ([`fit_marker_edges`] tells these apart).
 pub fn edge_fit(
     image: &GrayImageView<'_>,
     corners: &[[f64; 2]; 4],
@@ -76,6 +100,25 @@ pub fn edge_fit_ideal(
     corners: &[[f64; 2]; 4],
     edge_cells: u32,
 ) -> Option<[[f64; 2]; 4]> {
+    match fit_marker_edges(image, lens, corners, edge_cells) {
+        EdgeFit::Fitted(c) => Some(c),
+        EdgeFit::BelowResolution | EdgeFit::Failed => None,
+    }
+}
+
+/// [`edge_fit_ideal`] with the reason when there is no fit.
+///
+/// Each edge's profile window is sized by the cell across that edge (the marker's extent
+/// towards the opposite edge over the cells per side), not by the mean cell: seen 70–80° from
+/// its normal a tag is several times narrower one way than the other, and a window sized by
+/// the mean reaches past the black border into the code across the long edges, where a white
+/// cell makes the profile fall back and leaves too few points to fit.
+pub fn fit_marker_edges(
+    image: &GrayImageView<'_>,
+    lens: Option<&Lens>,
+    corners: &[[f64; 2]; 4],
+    edge_cells: u32,
+) -> EdgeFit {
     let lens = lens.filter(|l| !l.is_identity());
     let c: Vec<Vector2<f64>> = corners
         .iter()
@@ -84,24 +127,52 @@ pub fn edge_fit_ideal(
             lens.map_or(v, |l| l.undistort(v))
         })
         .collect();
+    let cells = f64::from(edge_cells.max(3));
     let mean_edge = (0..4).map(|i| (c[(i + 1) % 4] - c[i]).norm()).sum::<f64>() / 4.0;
-    let cell = mean_edge / f64::from(edge_cells.max(3));
-    if cell.is_nan() || cell < 2.0 {
-        return None;
+    let cell = mean_edge / cells;
+    if cell.is_nan() {
+        return EdgeFit::Failed;
+    }
+    if cell < MIN_MEAN_CELL_PX {
+        return EdgeFit::BelowResolution;
+    }
+    // The cell across each edge: the mean distance of the two opposite corners from its line.
+    let mut cell_across = [0.0; 4];
+    for (i, across) in cell_across.iter_mut().enumerate() {
+        let (a, b) = (c[i], c[(i + 1) % 4]);
+        let d = b - a;
+        let length = d.norm();
+        let n = Vector2::new(-d.y, d.x) / length;
+        let depth = ((c[(i + 2) % 4] - a).dot(&n).abs() + (c[(i + 3) % 4] - a).dot(&n).abs()) / 2.0;
+        *across = depth / cells;
+        if !(across.is_finite() && *across >= MIN_CELL_ACROSS_PX) {
+            return EdgeFit::BelowResolution;
+        }
+        // Every profile keeps clear of the corners, where the neighbouring edge's blur reaches.
+        if (coarse_half_width(*across) + 1.5) / length >= MAX_CORNER_SKIP {
+            return EdgeFit::BelowResolution;
+        }
     }
     let mut current = [c[0], c[1], c[2], c[3]];
-    let passes = [
-        ((0.45 * cell).clamp(1.5, 8.0), COARSE_EDGE_POINTS),
-        ((0.3 * cell).clamp(1.5, 3.0), MAX_EDGE_POINTS),
-    ];
-    for (half_width, max_points) in passes {
+    for pass in 0..2 {
         let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
         for (i, line) in lines.iter_mut().enumerate() {
-            *line = fit_edge(image, lens, &current, i, half_width, max_points)?;
+            let (half_width, max_points) = if pass == 0 {
+                (coarse_half_width(cell_across[i]), COARSE_EDGE_POINTS)
+            } else {
+                ((0.3 * cell_across[i]).clamp(1.5, 3.0), MAX_EDGE_POINTS)
+            };
+            match fit_edge(image, lens, &current, i, half_width, max_points) {
+                Some(l) => *line = l,
+                None => return EdgeFit::Failed,
+            }
         }
         let mut next = current;
         for (i, corner) in next.iter_mut().enumerate() {
-            *corner = intersect(lines[(i + 3) % 4], lines[i])?;
+            match intersect(lines[(i + 3) % 4], lines[i]) {
+                Some(p) => *corner = p,
+                None => return EdgeFit::Failed,
+            }
         }
         current = next;
     }
@@ -109,10 +180,18 @@ pub fn edge_fit_ideal(
         .map(|i| (current[i] - c[i]).norm())
         .fold(0.0, f64::max);
     if max_shift.is_nan() || max_shift > (cell / 3.0).max(1.5) {
-        return None;
+        return EdgeFit::Failed;
     }
-    Some(current.map(|p| [p.x, p.y]))
+    EdgeFit::Fitted(current.map(|p| [p.x, p.y]))
 }
+
+/// Half-width of the first pass's profiles across an edge with cells `cell_across` px wide.
+fn coarse_half_width(cell_across: f64) -> f64 {
+    (0.45 * cell_across).clamp(1.5, 8.0)
+}
+
+/// Profiles keep clear of this fraction of an edge at each end at most.
+const MAX_CORNER_SKIP: f64 = 0.4;
 
 /// Fits edge `i` (from corner `i` to corner `i + 1`, ideal px): returns a point on the line and
 /// its unit direction, ideal px.
@@ -135,7 +214,7 @@ fn fit_edge(
     }
     // Keep clear of the corners, where the neighbouring edge's blur reaches.
     let skip = (half_width + 1.5) / length;
-    if skip >= 0.4 {
+    if skip >= MAX_CORNER_SKIP {
         return None;
     }
     let samples = ((length * (1.0 - 2.0 * skip)) as usize).clamp(MIN_EDGE_POINTS, max_points);

@@ -85,6 +85,11 @@ pub struct TrackerOptions {
     /// detector's quad is then often the outline of the marker merged with what hides it, off
     /// by a third of a cell at every corner while still fitting a single-marker pose to 2 px
     /// (a plate covering one corner of an 80 mm reference moved its pose 47 mm / 12°).
+    /// A marker too small or too oblique for the fit to be tried
+    /// ([`refine::EdgeFit::BelowResolution`]: cells under 2 px, or under 1.5 px across an edge)
+    /// is kept with the detector's corners: dropping it lost a fifth of the tag36h11 tags that
+    /// AprilTag 3 decodes on real photos (10–18 px tags) and on renders seen 70–80° from their
+    /// normal.
     pub drop_unrefined_markers: bool,
     /// Each search runs only the detectors of the families it looks for: a region those of
     /// the markers predicted in it (ArUco and AprilTag regions are kept apart), the
@@ -337,6 +342,9 @@ struct Located {
     /// Ideal (undistorted) pinhole px, when the refinement produced them.
     ideal_px: Option<[[f64; 2]; 4]>,
     refined: bool,
+    /// Too small or too oblique for the edge fit ([`refine::EdgeFit::BelowResolution`]): the
+    /// detector's corners are used as they are.
+    below_resolution: bool,
 }
 
 impl Tracker {
@@ -590,10 +598,11 @@ impl Tracker {
             && self.options.refinement == CornerRefinement::EdgeFit
         {
             located.retain(|l| {
-                if !l.refined {
+                let keep = l.refined || l.below_resolution;
+                if !keep {
                     unrefined_markers.push(self.bodies[l.body].markers[l.marker].name.clone());
                 }
-                l.refined
+                keep
             });
         }
         let refine_us = t_refine.elapsed().as_micros() as u64;
@@ -796,6 +805,7 @@ impl Tracker {
                         corners_px: d.corners_px,
                         ideal_px: None,
                         refined: false,
+                        below_resolution: false,
                     });
                 }
             }
@@ -814,15 +824,17 @@ impl Tracker {
             CornerRefinement::EdgeFit => {
                 for l in located.iter_mut() {
                     let cells = u32::from(l.detection.family.bits_per_side()) + 2;
-                    if let Some(ideal) =
-                        refine::edge_fit_ideal(image, Some(lens), &l.corners_px, cells)
-                    {
-                        l.corners_px = ideal.map(|p| {
-                            let d = lens.distort(nalgebra::Vector2::new(p[0], p[1]));
-                            [d.x, d.y]
-                        });
-                        l.ideal_px = Some(ideal);
-                        l.refined = true;
+                    match refine::fit_marker_edges(image, Some(lens), &l.corners_px, cells) {
+                        refine::EdgeFit::Fitted(ideal) => {
+                            l.corners_px = ideal.map(|p| {
+                                let d = lens.distort(nalgebra::Vector2::new(p[0], p[1]));
+                                [d.x, d.y]
+                            });
+                            l.ideal_px = Some(ideal);
+                            l.refined = true;
+                        }
+                        refine::EdgeFit::BelowResolution => l.below_resolution = true,
+                        refine::EdgeFit::Failed => {}
                     }
                 }
             }

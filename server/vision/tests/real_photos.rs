@@ -2,16 +2,21 @@
 //! against the AprilTag library's reference corners.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests
 
+mod common;
+
 use std::path::PathBuf;
 
 use bytes::Bytes;
 use opencv::core::{Point2f, Vector};
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
+use surgnav_core::camera::Intrinsics;
 use surgnav_core::frame::{FrameImage, ImageEncoding, PixelFormat};
 use surgnav_vision::detect::opencv_dictionary;
 use surgnav_vision::refine::edge_fit;
-use surgnav_vision::{DetectorBackend, DetectorOptions, GrayImage, MarkerDetector, to_gray};
+use surgnav_vision::{
+    DetectorBackend, DetectorOptions, GrayImage, MarkerDetector, Tracker, TrackerOptions, to_gray,
+};
 
 /// The reference corners come from another detector (AprilTag 3 without edge refinement), not
 /// a survey, so only agreement within a pixel is asked for.
@@ -260,4 +265,115 @@ fn opencv_aruco_misses_or_invents_tags_that_apriltag3_finds() {
         opencv_total.missed + opencv_total.invented > 0,
         "{opencv_total:?}"
     );
+}
+
+/// `gray` with every reference tag but `keep` painted mid-grey (each tag's outline grown by a
+/// fifth about its centre, which covers its white border but not a neighbouring face's tag).
+fn with_only(gray: &GrayImage, references: &[[[f64; 2]; 4]], keep: usize) -> GrayImage {
+    let (w, h) = (gray.width(), gray.height());
+    let mut data = gray.clone().into_data();
+    for (i, r) in references.iter().enumerate() {
+        if i == keep {
+            continue;
+        }
+        let c = centre(r);
+        let grown = r.map(|p| [c[0] + 1.2 * (p[0] - c[0]), c[1] + 1.2 * (p[1] - c[1])]);
+        let (x0, x1) = grown
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p[0]), b.max(p[0])));
+        let (y0, y1) = grown
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p[1]), b.max(p[1])));
+        let inside = |x: f64, y: f64| {
+            // Same side of every edge (the quad is convex; either winding).
+            let sides: Vec<f64> = (0..4)
+                .map(|k| {
+                    let (a, b) = (grown[k], grown[(k + 1) % 4]);
+                    (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
+                })
+                .collect();
+            sides.iter().all(|s| *s >= 0.0) || sides.iter().all(|s| *s <= 0.0)
+        };
+        for y in (y0.max(0.0) as u32)..=(y1.min(f64::from(h - 1)) as u32) {
+            for x in (x0.max(0.0) as u32)..=(x1.min(f64::from(w - 1)) as u32) {
+                if inside(f64::from(x), f64::from(y)) {
+                    data[(y * w + x) as usize] = 128;
+                }
+            }
+        }
+    }
+    GrayImage::new(w, h, data).unwrap()
+}
+
+/// The live tracker, fresh (so a full-frame search), on one photo with one tag36h11 id 0 body.
+fn tracker_on(gray: &GrayImage) -> Vec<common::baselines::Tag> {
+    // The photos come without a calibration; the pose is not judged, only that the tracker
+    // reports the tag (its reprojection gate barely depends on the focal length).
+    let intrinsics = Intrinsics::from_horizontal_fov(gray.width(), gray.height(), 60.0).unwrap();
+    let body = common::single_marker_body("cube", MarkerFamily::AprilTag36h11, 0, 50.0);
+    let mut tracker = Tracker::from_bodies(&[body], TrackerOptions::default()).unwrap();
+    let result = tracker.process(&gray.view(), &intrinsics, 0, None).unwrap();
+    result
+        .bodies
+        .iter()
+        .flat_map(|b| &b.markers)
+        .map(|m| (m.id, m.corners_px))
+        .collect()
+}
+
+/// Every tag of these photos is id 0, and the tracker reports one instance of a configured
+/// marker per frame, so it is run once per tag, on the photo with the other tags painted out;
+/// plain AprilTag 3 (quad_decimate 1 and 2) and plain OpenCV 4.6 run on the same images.
+#[test]
+fn the_tracker_finds_every_photo_tag_that_plain_apriltag3_or_opencv_finds() {
+    use common::baselines::{Score, apriltag3, opencv_aruco};
+    let (mut tracker, mut d1, mut d2, mut opencv) = (
+        Score::default(),
+        Score::default(),
+        Score::default(),
+        Score::default(),
+    );
+    for (name, _) in PHOTOS {
+        let (gray, references) = load(name);
+        let mut per_photo = [Score::default(); 4];
+        for (i, r) in references.iter().enumerate() {
+            let alone = with_only(&gray, &references, i);
+            let truth = [(0, *r)];
+            let scores = [
+                Score::of(&truth, &tracker_on(&alone)),
+                Score::of(&truth, &apriltag3(&alone, 1.0)),
+                Score::of(&truth, &apriltag3(&alone, 2.0)),
+                Score::of(&truth, &opencv_aruco(&alone, MarkerFamily::AprilTag36h11)),
+            ];
+            if scores[0].found == 0 {
+                println!("{name}: the tracker misses tag {i} ({:?})", centre(r));
+            }
+            for (t, s) in per_photo.iter_mut().zip(scores) {
+                t.add(s);
+            }
+        }
+        println!(
+            "{name}:\n  tracker {}\n  AprilTag 3 decimate 1 {}\n  AprilTag 3 decimate 2 {}\n  OpenCV 4.6 {}",
+            per_photo[0], per_photo[1], per_photo[2], per_photo[3]
+        );
+        for (t, s) in [&mut tracker, &mut d1, &mut d2, &mut opencv]
+            .into_iter()
+            .zip(per_photo)
+        {
+            t.add(s);
+        }
+    }
+    println!(
+        "all photos:\n  tracker {tracker}\n  AprilTag 3 decimate 1 {d1}\n  AprilTag 3 decimate 2 {d2}\n  OpenCV 4.6 {opencv}"
+    );
+    assert!(
+        tracker.found >= d1.found,
+        "tracker {tracker}, AprilTag 3 {d1}"
+    );
+    assert!(
+        tracker.found >= opencv.found,
+        "tracker {tracker}, OpenCV {opencv}"
+    );
+    assert_eq!(tracker.invented, 0, "{tracker}");
+    assert!(tracker.worst_corner_px <= CORNER_TOLERANCE_PX, "{tracker}");
 }

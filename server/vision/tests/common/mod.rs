@@ -10,6 +10,8 @@
 //! Stand-in for `surgnav-sim` until it lands (it has no renderer yet).
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)] // test helper
 
+pub mod baselines;
+
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, Rect, Scalar, Size};
 use opencv::prelude::*;
