@@ -8,7 +8,11 @@
 //! quiet zone) is not used. A total-least-squares line is fitted to each edge's points with MAD
 //! outlier rejection, and the corners are the intersections of adjacent lines. Two passes, the second
 //! with a narrower window around the first pass's lines; the first, which only places that
-//! window, samples each edge at most 24 times, the second up to 96.
+//! window, samples each edge at most 24 times, the second up to 96. Each edge's profile window
+//! is sized by the cell across that edge (a tag seen 70–80° from its normal is several times
+//! narrower one way than the other), and a marker whose cells are too small for any window to
+//! stay inside its black border is reported as below the fit's resolution
+//! ([`EdgeFit::BelowResolution`]), apart from a fit that failed ([`EdgeFit::Failed`]).
 //!
 //! Like the edge refinement of AprilTag 3 (`refine_edges`) and the line fitting of ArUco's
 //! `CORNER_REFINE_CONTOUR`, it uses the whole edge rather than a window at the corner, which is

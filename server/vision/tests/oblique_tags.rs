@@ -209,13 +209,12 @@ fn measure(render: RenderSettings) -> Scores {
                         "not detected, or its pose refused"
                     };
                     println!(
-                        "scene {k} frame {}: tracker misses id {} at {}° / {} px: {why} (AprilTag 3 at decimate 1 finds it: {}; search {:?})",
+                        "scene {k} frame {}: tracker misses id {} at {}° / {} px: {why} (AprilTag 3 at decimate 1 finds it: {})",
                         frame.index,
                         c.id,
                         c.angle_deg,
                         c.size_px,
-                        d1.iter().any(|d| d.0 == c.id),
-                        result.search
+                        d1.iter().any(|d| d.0 == c.id)
                     );
                 }
             }

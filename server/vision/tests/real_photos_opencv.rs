@@ -3,16 +3,19 @@
 //! the project's detector and plain OpenCV on the same photos.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests
 
+mod common;
+
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
 use opencv::core::{Point2f, Vector};
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
+use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_vision::detect::opencv_dictionary;
 use surgnav_vision::image_calibration::decode_gray;
 use surgnav_vision::refine::edge_fit;
-use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector};
+use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector, Tracker, TrackerOptions};
 
 /// The known limit on these photos of OpenCV 4.6 (Debian's, what this project links) against
 /// OpenCV 5.1's reference: one corner of `singlemarkersoriginal.jpg` lies one pixel off in x
@@ -20,6 +23,10 @@ use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector};
 /// alike (the same pixels, decoded here); the 1 px is not met there. Pinned so a change
 /// shows.
 const OPENCV_4_LIMIT_PX: f64 = 1.5;
+
+/// Markers on the tutorial and ChArUco calibration photos that plain OpenCV 4.6 finds and the
+/// tracker leaves out because their edges do not fit (measured; pinned so a change shows).
+const TUTORIAL_MARKERS_LEFT_OUT: usize = 2;
 
 const DICT_6X6_250: MarkerFamily = MarkerFamily::Aruco {
     bits: 6,
@@ -31,16 +38,29 @@ fn dir() -> PathBuf {
         .join("../../tests/data/real-photos/opencv-aruco-tutorial")
 }
 
+/// The four photos of OpenCV's ChArUco calibration tutorial (the same board, DICT_6X6_250).
+fn charuco_calib_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/real-photos/opencv-charuco-calib")
+}
+
 fn photo(name: &str) -> GrayImage {
-    decode_gray(&std::fs::read(dir().join(name)).unwrap()).unwrap()
+    photo_in(&dir(), name)
+}
+
+fn photo_in(dir: &std::path::Path, name: &str) -> GrayImage {
+    decode_gray(&std::fs::read(dir.join(name)).unwrap()).unwrap()
 }
 
 /// OpenCV 5.1's markers on a photo: id → corners (TL, TR, BR, BL; pixel centres at integers).
 fn reference(name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
-    let json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir().join("reference_opencv.json")).unwrap(),
-    )
-    .unwrap();
+    reference_in(&dir(), name)
+}
+
+fn reference_in(dir: &std::path::Path, name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("reference_opencv.json")).unwrap())
+            .unwrap();
     json["images"][name]["markers"]
         .as_array()
         .unwrap()
@@ -191,4 +211,67 @@ fn the_occluded_charuco_photo_gives_exactly_the_markers_the_hand_leaves_visible(
         "chocclusion_original.jpg",
         &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 12, 15],
     );
+}
+
+/// The full live tracker (fresh, so its first frame is a full-frame search; one body per id of
+/// DICT_6X6_250) against plain OpenCV 4.6 on the same photos (the tutorial's, and the ChArUco
+/// calibration photos but img_01.jpg, which is choriginal.jpg), scored against OpenCV 5.1's
+/// markers: recall, false positives, and how far the tracker's edge-fitted corners lie from
+/// OpenCV's pixel-level ones (reported, not bounded: neither is ground truth).
+#[test]
+fn the_tracker_finds_every_tutorial_marker_that_plain_opencv_finds() {
+    use common::baselines::Score;
+    // The tutorial's camera (tutorial_camera_params.yml), its mild distortion left out: the
+    // pose is not judged, only that the tracker reports each marker.
+    let intrinsics = Intrinsics::new(
+        640,
+        480,
+        [628.158, 628.156],
+        [324.099, 260.908],
+        Distortion::None,
+    )
+    .unwrap();
+    let bodies: Vec<_> = (0..250)
+        .map(|id| common::single_marker_body(&format!("m{id}"), DICT_6X6_250, id, 50.0))
+        .collect();
+    let (mut tracker_total, mut opencv_total) = (Score::default(), Score::default());
+    let (tutorial, calib) = (dir(), charuco_calib_dir());
+    for (folder, name) in [
+        (&tutorial, "singlemarkersoriginal.jpg"),
+        (&tutorial, "choriginal.jpg"),
+        (&tutorial, "chocclusion_original.jpg"),
+        (&calib, "img_00.jpg"),
+        (&calib, "img_02.jpg"),
+        (&calib, "img_03.jpg"),
+    ] {
+        let image = photo_in(folder, name);
+        let truth = reference_in(folder, name);
+        let mut tracker = Tracker::from_bodies(&bodies, TrackerOptions::default()).unwrap();
+        let result = tracker
+            .process(&image.view(), &intrinsics, 0, None)
+            .unwrap();
+        let found: Vec<_> = result
+            .bodies
+            .iter()
+            .flat_map(|b| &b.markers)
+            .map(|m| (m.id, m.corners_px))
+            .collect();
+        let t = Score::of(&truth, &found);
+        let o = Score::of(&truth, &opencv_detections(&image));
+        println!(
+            "{name}:\n  tracker {t} (edges not fitted, left out: {:?})\n  plain OpenCV 4.6 {o}",
+            result.unrefined_markers
+        );
+        tracker_total.add(t);
+        opencv_total.add(o);
+    }
+    println!("all these photos:\n  tracker {tracker_total}\n  plain OpenCV 4.6 {opencv_total}");
+    // The known limit: the edge fit fails on 2 of these ChArUco markers (m8 on choriginal.jpg,
+    // m1 on img_02.jpg; a start half a pixel to one side fits them), and the tracker leaves a
+    // marker whose edges do not fit out, as it would a marker half hidden. OpenCV keeps them.
+    assert!(
+        tracker_total.found + TUTORIAL_MARKERS_LEFT_OUT >= opencv_total.found,
+        "tracker {tracker_total}, OpenCV {opencv_total}"
+    );
+    assert_eq!(tracker_total.invented, 0, "{tracker_total}");
 }
