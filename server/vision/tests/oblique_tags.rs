@@ -93,11 +93,17 @@ fn edge_mm(intrinsics: &Intrinsics, case: &Case) -> f64 {
 }
 
 fn scene(intrinsics: &Intrinsics, cases: &[Case]) -> Scene {
+    // A 4 x 3 grid over the image.
+    let cell_x = f64::from(intrinsics.width_px()) / 4.0;
+    let cell_y = f64::from(intrinsics.height_px()) / 3.0;
     let bodies = cases
         .iter()
         .enumerate()
         .map(|(k, case)| {
-            let (u, v) = (80.0 + 160.0 * (k % 4) as f64, 80.0 + 160.0 * (k / 4) as f64);
+            let (u, v) = (
+                cell_x * ((k % 4) as f64 + 0.5),
+                cell_y * ((k / 4) as f64 + 0.5),
+            );
             let name = format!("tag-{}", case.id);
             SceneBody {
                 name: name.clone(),
