@@ -484,6 +484,7 @@ fn serve(args: Serve) -> anyhow::Result<()> {
         let console = start_console(
             &args,
             Console::new(hub.clone(), token.clone(), ConsoleConfig::default())
+                .with_state_dir(&args.state_dir)
                 .with_streaming(streaming.handle())
                 .with_recorder(recorder.clone())
                 .with_camera_views(camera_views),

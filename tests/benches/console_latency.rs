@@ -10,10 +10,12 @@
 //!   one page open receiving the pushes.
 //!
 //! - and, in the same run, with the live camera view closed and then open on hl2-a (a frame
-//!   fetched, drawn and overlaid at 4 Hz), `camera_seconds` each.
+//!   fetched, drawn and overlaid at 4 Hz), `camera_seconds` each;
+//! - and then with the live 3D view closed and open (a registration adopted and accepted first,
+//!   so that the models are drawn; the scene pushed and redrawn), `view3d_seconds` each.
 //!
 //! `cargo bench -p surgnav-tests --bench console_latency -- [changes] [baseline_seconds]
-//! [camera_seconds]`
+//! [camera_seconds] [view3d_seconds]`
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -46,6 +48,8 @@ fn main() {
     let baseline_s: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20);
     // Seconds with the page open and the camera view closed, then as long with it open.
     let camera_s: u64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(20);
+    // And as long each with the 3D view closed, then open.
+    let view3d_s: u64 = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(20);
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let mut rig = ConsoleRig::start().await;
@@ -72,6 +76,7 @@ fn main() {
                 &[
                     ("LATENCY_SAMPLES", changes.to_string()),
                     ("CAMERA_S", camera_s.to_string()),
+                    ("VIEW3D_S", view3d_s.to_string()),
                 ],
             )
             .await
@@ -86,6 +91,11 @@ fn main() {
         };
         let (view_closed, view_open, view_done) =
             (mark("view-closed"), mark("view-open"), mark("view-done"));
+        let (view3d_closed, view3d_open, view3d_done) = (
+            mark("view3d-closed"),
+            mark("view3d-open"),
+            mark("view3d-done"),
+        );
         collector.abort();
         rig.stop().await;
         let times = frame_times.lock().unwrap().clone();
@@ -102,7 +112,11 @@ fn main() {
         );
         for line in output
             .lines()
-            .filter(|l| l.starts_with("console-latency") || l.starts_with("camera-view"))
+            .filter(|l| {
+                ["console-latency", "camera-view", "view3d"]
+                    .iter()
+                    .any(|p| l.starts_with(p))
+            })
         {
             println!("{line}");
         }
@@ -121,6 +135,14 @@ fn main() {
         summary(
             "pipeline, console page open, camera view open (4 Hz)",
             during(view_open, view_done),
+        );
+        summary(
+            "pipeline, console page open, registered, 3D view closed",
+            during(view3d_closed, view3d_open),
+        );
+        summary(
+            "pipeline, console page open, registered, 3D view open",
+            during(view3d_open, view3d_done),
         );
         summary(
             "pipeline, console page open, whole run",

@@ -2,6 +2,10 @@
 // `tests/tests/console_browser.rs`, which runs the server and answers this script's requests on
 // stdin (lines `@@<command> [argument]` on stdout, one answer line each):
 //   @@stop / @@start   stop the console's listener, serve it again on the same address
+//   @@restart          serve a new console (as a restarted server: only the state directory
+//                      kept) on the same address
+//   @@grpc-scene JSON  what the 3D view should draw for the drawn tools and headsets, from gRPC
+//   @@bench-registration  a registration adopted and accepted (the benchmark's 3D view phase)
 //   @@case <id>        start case <id> through the gRPC service; answers `ok <unix ms>`
 //   @@grpc-compute     compute the registration through the gRPC service; answers its refusal
 // Environment: CONSOLE_URL, OPERATOR_TOKEN, CERTIFICATE_DER_BASE64 (the server's certificate:
@@ -66,7 +70,8 @@ function raw(method, where, headers = {}, body = undefined) {
 const browser = await chromium.launch({
   executablePath: chromiumPath,
   // Trust the server's own certificate, by its key's fingerprint: what the operator does once.
-  args: [`--ignore-certificate-errors-spki-list=${spki}`, '--no-sandbox'],
+  // WebGL2 for the 3D view in software (SwiftShader), as a machine without a GPU draws it.
+  args: [`--ignore-certificate-errors-spki-list=${spki}`, '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'],
 });
 const context = await browser.newContext({ viewport: { width: 1400, height: 1000 } });
 const page = await context.newPage();
@@ -300,6 +305,83 @@ async function procedure() {
   let v = g.verifications[first];
   check(v.within_tolerance && (await text(`#verifications tr[data-verification="${first}"] td:nth-child(5)`)) === 'PASS'
     && same(shown(await text(`[data-error="${first}"]`)), v.error_mm, SHOWN_3), `verification at the nasion passes, ${v.error_mm} mm, as gRPC`);
+  // The live 3D view, with the pointer on the nasion: what the page drew (in the reference
+  // frame) is what gRPC reports, and the pixels at the drawn points are theirs.
+  await page.check('#view3d-on');
+  await page.waitForFunction(() => {
+    const d = window.surgnavView3d.drawn;
+    return d && d.models.length > 0 && d.scene.registration_id
+      && d.scene.tools.some((t) => t.device_id === 'hl2-a' && t.tool_id === 'pointer_50')
+      && d.scene.headsets.some((h) => h.device_id === 'hl2-a');
+  }, null, { timeout: 30000 });
+  await page.click('#view3d-fit-model');
+  const frameBefore = await page.evaluate(() => window.surgnavView3d.frame);
+  await page.waitForFunction((f) => window.surgnavView3d.frame > f + 2, frameBefore, { timeout: 10000 });
+  check(true, 'the 3D view is drawn live (pushed scenes redrawn)');
+  const seen3d = await page.evaluate(() => {
+    const v = window.surgnavView3d;
+    const d = v.drawn;
+    const { gl } = v;
+    const [w, h] = [gl.canvas.width, gl.canvas.height];
+    const all = new Uint8Array(w * h * 4);
+    gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, all);
+    let painted = 0;
+    for (let i = 0; i < all.length; i += 4) if (all[i] !== d.background[0] || all[i + 1] !== d.background[1] || all[i + 2] !== d.background[2]) painted += 1;
+    const inside = (px) => px && px[0] >= 0 && px[1] >= 0 && px[0] < w && px[1] < h;
+    return {
+      scene: d.scene, models: d.models, painted, pixels: w * h, size: d.point_size_px,
+      points: d.points.map((p) => ({ ...p, pixel: inside(p.px) ? v.pixel(p.px[0], p.px[1]) : null })),
+      centre: inside(d.model_centre_px) ? v.pixel(d.model_centre_px[0], d.model_centre_px[1]) : null, background: d.background,
+    };
+  });
+  const s3 = seen3d.scene;
+  check(seen3d.models.some((m) => m.name === 'skin' && m.triangles > 1000) && seen3d.models.some((m) => m.name === 'ventricles'),
+    `the 3D view draws the models (${seen3d.models.map((m) => `${m.name} ${m.triangles} triangles`).join(', ')})`);
+  check(seen3d.centre && seen3d.centre.slice(0, 3).some((c, i) => c !== seen3d.background[i]) && seen3d.painted > 0.05 * seen3d.pixels,
+    `the model covers the middle of the view (${seen3d.painted} of ${seen3d.pixels} px drawn)`);
+  const expected3d = await grpc(`grpc-scene ${JSON.stringify({
+    tools: s3.tools.map((t) => ({ device_id: t.device_id, tool_id: t.tool_id, frame_sequence: t.frame_sequence })),
+    headsets: s3.headsets.map((h) => ({ device_id: h.device_id, frame_sequence: h.frame_sequence, camera_frame_sequence: h.camera_frame_sequence })),
+  })}`);
+  // The page's numbers are the server's f64 as JSON; gRPC's pass through another conversion
+  // (a quaternion): equal to round-off.
+  const MM_3D = 1e-6;
+  const apart = (a, b) => Math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+  check(s3.registration_id === expected3d.registration_id && s3.reference_body === 'head_reference', `the 3D view is in ${s3.reference_body}'s frame, placed by registration ${s3.registration_id} (gRPC's)`);
+  check(s3.planned_landmarks.length === expected3d.planned_landmarks.length && expected3d.planned_landmarks.every((e) => {
+    const d = s3.planned_landmarks.find((l) => l.name === e.name);
+    return d && apart(d.position_mm, e.position_mm) < MM_3D;
+  }), `the ${s3.planned_landmarks.length} planned landmarks are drawn where gRPC's registration puts them`);
+  check(s3.captured_landmarks.length === 6 && expected3d.captured_landmarks.every((e) => {
+    const d = s3.captured_landmarks.find((l) => l.landmark_id === e.landmark_id);
+    return d && apart(d.position_mm, e.position_mm) < MM_3D;
+  }), 'the six captured landmarks are drawn where gRPC says they were captured');
+  const tipA = expected3d.tools.find((t) => t.device_id === A && t.tool_id === 'pointer_50');
+  const drawnTipA = s3.tools.find((t) => t.device_id === A && t.tool_id === 'pointer_50');
+  check(tipA && tipA.expected && apart(drawnTipA.tip_mm, tipA.expected.tip_mm) < MM_3D && apart(drawnTipA.handle_direction, tipA.expected.handle_direction) < 1e-9,
+    `hl2-a's pointer tip and axis in frame ${drawnTipA.frame_sequence} are gRPC's update's, in the reference frame (${drawnTipA.tip_mm.map((v) => v.toFixed(2))})`);
+  check(expected3d.tools.every((t) => t.expected === null || apart(s3.tools.find((d) => d.device_id === t.device_id && d.tool_id === t.tool_id).tip_mm, t.expected.tip_mm) < MM_3D),
+    `every tool tip drawn is gRPC's (${expected3d.tools.filter((t) => t.expected).length} of ${expected3d.tools.length} frames still streamed)`);
+  const nasion = s3.planned_landmarks.find((l) => l.name === 'nasion');
+  check(apart(drawnTipA.tip_mm, nasion.position_mm) < 5, `the pointer held on the nasion is drawn at the planned nasion (${apart(drawnTipA.tip_mm, nasion.position_mm).toFixed(2)} mm)`);
+  const headA = expected3d.headsets.find((h) => h.device_id === A);
+  const drawnHeadA = s3.headsets.find((h) => h.device_id === A);
+  check(headA && headA.expected && apart(drawnHeadA.position_mm, headA.expected.position_mm) < MM_3D && apart(drawnHeadA.forward, headA.expected.forward) < 1e-9,
+    `hl2-a's camera is drawn where its frame and gRPC's reference pose put it, ${Math.hypot(...drawnHeadA.position_mm).toFixed(0)} mm from the reference`);
+  // Each point's pixel is its colour, unless a point drawn after it lies over it.
+  const covered = (p) => seen3d.points.some((q) => q.order > p.order && q.px && Math.max(Math.abs(q.px[0] - p.px[0]), Math.abs(q.px[1] - p.px[1])) <= seen3d.size);
+  const onScreen = seen3d.points.filter((p) => p.pixel);
+  const exact = onScreen.filter((p) => p.colour.every((c, i) => c === p.pixel[i]));
+  check(onScreen.every((p) => exact.includes(p) || covered(p)) && exact.length >= 12,
+    `the pixels at the projected points are their colours (${exact.length} exact, ${onScreen.length - exact.length} under a later point, of ${onScreen.length} on screen)`);
+  await page.locator('#view3d').screenshot({ path: path.join(artefacts, '18-view3d.png') });
+  const before3d = await page.evaluate(() => window.surgnavView3d.frame);
+  await page.click('#view3d-fit-all');
+  await page.waitForFunction((f) => window.surgnavView3d.frame > f, before3d);
+  await page.locator('#view3d').screenshot({ path: path.join(artefacts, '19-view3d-all.png') });
+  await page.uncheck('#view3d-on');
+  await page.waitForSelector('#view3d', { state: 'hidden' });
+
   const second = await verify('vertex');
   g = await grpc('grpc-session');
   v = g.verifications[second];
@@ -488,19 +570,34 @@ try {
     check(same, `the accepted tip and residual on the page are the gRPC API's (page ${tipShown} / ${residualShown}, gRPC ${x}, ${y}, ${z} / ${rms})`);
     await shot('08-pivot-accepted');
 
-    // The server goes away: the page says so within 2 s; it recovers when the server returns.
+    // The server goes away: the page says so within 2 s. It comes back as a new console on the
+    // same state directory and address (nothing kept in memory): the page recovers by itself,
+    // with the login it had (no new login) and its CSRF token still good for a change.
     const before = Number(await page.evaluate(() => document.body.dataset.serverUnixMs));
+    const cookieBefore = (await context.cookies()).find((c) => c.name === '__Host-surgnav-console').value;
     await ask('stop');
     const shownAfterMs = await waitFor(() => page.isVisible('#connection.lost'), 2000, 'the lost connection to show');
     check(shownAfterMs <= 2000, `a stopped server shows on the page within 2 s (${shownAfterMs} ms after the stop)`);
     await shot('04-server-stopped');
-    await ask('start');
+    await ask('restart');
     await page.waitForSelector('#connection.live', { timeout: 15000 });
     await page.waitForFunction((b) => Number(document.body.dataset.serverUnixMs) > b + 1000, before, { timeout: 15000 });
-    check(await page.isHidden('#connection.lost'), 'the page recovers by itself when the server returns');
+    check(await page.isHidden('#connection.lost'), 'the page recovers by itself when the restarted server returns');
+    check(await page.isHidden('#login-panel') && await page.isVisible('#console') && (await page.textContent('#operator')) === 'alice',
+      'the restarted server knows the login: no new login asked for');
+    const cookieAfter = (await context.cookies()).find((c) => c.name === '__Host-surgnav-console').value;
+    check(cookieAfter === cookieBefore, 'the page goes on with the cookie it had');
     await shot('05-recovered');
     const caseAfter = await page.textContent('[data-fact="case"]');
     check(caseAfter === 'case-42', 'after recovery the page shows the live session again');
+    await page.fill('#case-id', 'case-43');
+    await page.click('[data-case="start_case"]');
+    await page.waitForFunction(() => (document.querySelector('[data-fact="case"]') || {}).textContent === 'case-43', null, { timeout: 10000 });
+    check((await text('#action-error')) === '', 'after the restart a change made at the page (its CSRF token) is taken');
+    await page.click('#audit-refresh');
+    await page.waitForFunction(() => [...document.querySelectorAll('#audit-log tr')]
+      .some((tr) => tr.children[2] && tr.children[2].textContent === 'operator alice (console)' && tr.children[3].textContent.includes('case-43')));
+    check(true, 'the change after the restart is audited under the operator who logged in before it');
   } else if (mode === 'procedure') {
     await procedure();
   } else {
@@ -539,6 +636,26 @@ try {
       await ask('mark view-done');
       await page.uncheck('#cam-on');
       console.log(`camera-view: frames_shown ${[...shown].filter(Boolean).length} seconds ${cameraS}`);
+    }
+    // Then the 3D view closed and open, as long each, with a registration in force so that the
+    // models are drawn.
+    const view3dS = Number(process.env.VIEW3D_S || 0);
+    if (view3dS > 0) {
+      const registered = await ask('bench-registration');
+      if (!registered.startsWith('ok')) throw new Error(`the benchmark's registration: ${registered}`);
+      await ask('mark view3d-closed');
+      await new Promise((r) => setTimeout(r, view3dS * 1000));
+      await ask('mark view3d-open');
+      await page.check('#view3d-on');
+      await page.waitForFunction(() => window.surgnavView3d.drawn && window.surgnavView3d.drawn.models.length > 0, null, { timeout: 30000 });
+      const first = await page.evaluate(() => window.surgnavView3d.frame);
+      const from = Date.now();
+      await new Promise((r) => setTimeout(r, view3dS * 1000));
+      const drawn = await page.evaluate(() => ({ frame: window.surgnavView3d.frame, triangles: window.surgnavView3d.drawn.models.reduce((n, m) => n + m.triangles, 0) }));
+      const seconds = (Date.now() - from) / 1000;
+      await ask('mark view3d-done');
+      await page.uncheck('#view3d-on');
+      console.log(`view3d: frames_drawn ${drawn.frame - first} seconds ${seconds.toFixed(1)} triangles ${drawn.triangles}`);
     }
   }
   console.log(`console-test: ${checks} checks passed`);

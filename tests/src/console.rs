@@ -56,6 +56,13 @@ type Playing = (watch::Sender<(u64, Arc<Scene>)>, watch::Receiver<u64>, Sent);
 /// Frames remembered per headset for the truth of a frame the console shows.
 const SENT_KEPT: usize = 256;
 
+/// Updates remembered, as the gRPC service's `WatchTracking` streamed them, by headset and
+/// frame.
+type Streamed = Arc<std::sync::Mutex<std::collections::VecDeque<(String, v1::TrackingUpdate)>>>;
+
+/// Updates remembered from `WatchTracking` (both headsets).
+const STREAMED_KEPT: usize = 1024;
+
 /// Which part of a scenario a headset plays.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SceneChoice {
@@ -185,6 +192,9 @@ pub struct ConsoleRig {
     pub address: SocketAddr,
     pub identity: ServerIdentity,
     pub recorder: Recorder,
+    camera_views: CameraViews,
+    /// Every update the gRPC service's `WatchTracking` streamed, newest last.
+    streamed: Streamed,
     /// When the browser script said `@@mark NAME` (the benchmark's phases).
     pub marks: Vec<(String, std::time::Instant)>,
     stop_console: Option<(oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
@@ -236,14 +246,36 @@ impl ConsoleRig {
                 .with_recorder(recorder.clone()),
         )
         .await;
-        let console = Console::new(
-            hub.clone(),
-            OperatorToken::from_secret(OPERATOR_SECRET, "test"),
-            ConsoleConfig::default(),
-        )
-        .with_streaming(stream.handle.clone())
-        .with_recorder(recorder.clone())
-        .with_camera_views(camera_views);
+        let console = new_console(
+            &hub,
+            &stream,
+            &recorder,
+            &camera_views,
+            state.path(),
+        );
+        let streamed = Streamed::default();
+        let mut tracking = control
+            .client
+            .clone()
+            .watch_tracking(authorised(v1::WatchTrackingRequest {
+                session_id: String::new(),
+                device_id: String::new(),
+                max_rate_hz: 0.0,
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        let kept = Arc::clone(&streamed);
+        tokio::spawn(async move {
+            while let Ok(Some(event)) = tracking.message().await {
+                let Some(update) = event.update else { continue };
+                let mut kept = kept.lock().unwrap();
+                kept.push_back((event.device_id, update));
+                while kept.len() > STREAMED_KEPT {
+                    kept.pop_front();
+                }
+            }
+        });
         let identity = ServerIdentity::generate().unwrap();
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let address = listener.local_addr().unwrap();
@@ -256,6 +288,8 @@ impl ConsoleRig {
             address,
             identity,
             recorder,
+            camera_views,
+            streamed,
             marks: Vec::new(),
             stop_console: None,
             headsets_running,
@@ -458,6 +492,158 @@ impl ConsoleRig {
         self.serve_console(listener);
     }
 
+    /// Serves a new console on the same address and state directory, as a restarted server
+    /// would: it knows nothing but what the state directory holds (its logins among it).
+    pub async fn replace_console(&mut self) {
+        self.stop_console().await;
+        self.console = new_console(
+            &self.hub,
+            &self.stream,
+            &self.recorder,
+            &self.camera_views,
+            self._state.path(),
+        );
+        self.restart_console().await;
+    }
+
+    /// What the 3D view should draw for the poses the page drew (`drawn`: `{"tools": [{device_id,
+    /// tool_id, frame_sequence}], "headsets": [{device_id, frame_sequence,
+    /// camera_frame_sequence}]}`), computed here from what the gRPC service reports (the
+    /// registration, the captures, the streamed updates of those frames) and the frames the
+    /// headsets sent, by nalgebra: a computation of its own, not the console's.
+    async fn grpc_scene(&mut self, drawn: &serde_json::Value) -> serde_json::Value {
+        use nalgebra::{Isometry3, Point3, Vector3};
+        use serde_json::json;
+        let session = self
+            .control
+            .client
+            .get_session(authorised(v1::GetSessionRequest {
+                session_id: String::new(),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        let isometry = |t: &Option<v1::RigidTransform>| -> Option<Isometry3<f64>> {
+            t.as_ref().and_then(|t| Isometry3::try_from(t).ok())
+        };
+        let registration = session.registration.as_ref();
+        let reference_body = registration.map_or("head_reference".to_owned(), |r| {
+            r.reference_body.clone()
+        });
+        let reference_from_image =
+            registration.and_then(|r| isometry(&r.reference_from_image));
+        let xyz = |p: Point3<f64>| json!([p.x, p.y, p.z]);
+        let planned: Vec<_> = match reference_from_image {
+            Some(m) => application()
+                .landmarks
+                .iter()
+                .map(|l| json!({ "name": l.name, "position_mm": xyz(m * l.position_mm) }))
+                .collect(),
+            None => Vec::new(),
+        };
+        let captured: Vec<_> = session
+            .landmarks
+            .iter()
+            .map(|l| {
+                let p = l.tip_in_reference_mm.clone().unwrap_or_default();
+                json!({ "landmark_id": l.landmark_id, "position_mm": [p.x, p.y, p.z] })
+            })
+            .collect();
+        let streamed = self.streamed.lock().unwrap().clone();
+        let update = |device: &str, sequence: u64| {
+            streamed
+                .iter()
+                .rev()
+                .find(|(d, u)| d == device && u.frame_sequence == sequence)
+                .map(|(_, u)| u.clone())
+        };
+        let reference_from_hmd = |u: &v1::TrackingUpdate| {
+            u.bodies
+                .iter()
+                .find(|b| b.body_id == reference_body)
+                .and_then(|b| isometry(&b.hmd_from_body))
+                .map(|p| p.inverse())
+        };
+        let field = |v: &serde_json::Value, key: &str| v[key].as_str().unwrap_or_default().to_owned();
+        let tools: Vec<_> = drawn["tools"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default()
+            .iter()
+            .map(|t| {
+                let (device, tool) = (field(t, "device_id"), field(t, "tool_id"));
+                let sequence = t["frame_sequence"].as_u64().unwrap_or(0);
+                let expected = update(&device, sequence).and_then(|u| {
+                    let hmd_from_tip = u
+                        .tools
+                        .iter()
+                        .find(|x| x.tool_id == tool)
+                        .and_then(|x| isometry(&x.hmd_from_tip))?;
+                    let reference_from_tip = reference_from_hmd(&u)? * hmd_from_tip;
+                    let handle = reference_from_tip.rotation * Vector3::z();
+                    Some(json!({
+                        "tip_mm": xyz(Point3::from(reference_from_tip.translation.vector)),
+                        "handle_direction": [handle.x, handle.y, handle.z],
+                    }))
+                });
+                json!({ "device_id": device, "tool_id": tool, "frame_sequence": sequence, "expected": expected })
+            })
+            .collect();
+        let headsets: Vec<_> = drawn["headsets"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default()
+            .iter()
+            .map(|h| {
+                let device = field(h, "device_id");
+                let sequence = h["frame_sequence"].as_u64().unwrap_or(0);
+                let camera_sequence = h["camera_frame_sequence"].as_u64().unwrap_or(0);
+                let hmd_from_camera = self.sent_hmd_from_camera(&device, camera_sequence);
+                let expected = update(&device, sequence)
+                    .and_then(|u| reference_from_hmd(&u))
+                    .zip(hmd_from_camera)
+                    .map(|(reference_from_hmd, hmd_from_camera)| {
+                        let reference_from_camera = reference_from_hmd * hmd_from_camera;
+                        let forward = reference_from_camera.rotation * Vector3::z();
+                        json!({
+                            "position_mm": xyz(Point3::from(reference_from_camera.translation.vector)),
+                            "forward": [forward.x, forward.y, forward.z],
+                        })
+                    });
+                json!({ "device_id": device, "frame_sequence": sequence, "expected": expected })
+            })
+            .collect();
+        json!({
+            "registration_id": registration.map(|r| r.registration_id.clone()),
+            "planned_landmarks": planned,
+            "captured_landmarks": captured,
+            "tools": tools,
+            "headsets": headsets,
+        })
+    }
+
+    /// A registration in force for the benchmark's 3D view: adopted as a planning peer's and
+    /// accepted (the image 150 mm in front of the reference marker; it has only to be drawn).
+    fn bench_registration(&self) -> String {
+        let reference_from_image = nalgebra::Isometry3::translation(0.0, 0.0, 150.0);
+        let adopted = self
+            .hub
+            .adopt_registration("", &reference_from_image, "the console benchmark")
+            .and_then(|r| self.hub.accept_registration("", &r.registration_id));
+        match adopted {
+            Ok(_) => "ok".to_owned(),
+            Err(e) => format!("error {e}"),
+        }
+    }
+
+    /// The camera pose headset `device_id` sent with frame `sequence` (if still remembered).
+    fn sent_hmd_from_camera(&self, device_id: &str, sequence: u64) -> Option<nalgebra::Isometry3<f64>> {
+        let index = HEADSETS.iter().position(|h| *h == device_id)?;
+        let sent = self.scenes[index].2.lock().unwrap();
+        let (_, scene, frame) = sent.iter().find(|(s, _, _)| *s == sequence)?;
+        Some(scene.frames[*frame].0)
+    }
+
     /// Runs the browser script in `mode` (`test` or `bench`), answering its requests; returns
     /// its output, or the output with the reason it failed.
     pub async fn drive_browser(
@@ -527,6 +713,15 @@ impl ConsoleRig {
                 "start" => {
                     self.restart_console().await;
                     "ok".to_owned()
+                }
+                "restart" => {
+                    self.replace_console().await;
+                    "ok".to_owned()
+                }
+                "bench-registration" => self.bench_registration(),
+                "grpc-scene" => {
+                    let drawn = serde_json::from_str(argument).unwrap_or_default();
+                    self.grpc_scene(&drawn).await.to_string()
                 }
                 "case" => {
                     let changed_ms = unix_ms();
@@ -699,6 +894,26 @@ async fn stream_scene(
         tokio::time::sleep(FRAME_PERIOD).await;
     }
     headset.close("test over").await;
+}
+
+/// The console as the server makes it, on the rig's hub, headsets, recorder, camera views and
+/// state directory.
+fn new_console(
+    hub: &SessionHub,
+    stream: &TestServer,
+    recorder: &Recorder,
+    camera_views: &CameraViews,
+    state_dir: &Path,
+) -> Console {
+    Console::new(
+        hub.clone(),
+        OperatorToken::from_secret(OPERATOR_SECRET, "test"),
+        ConsoleConfig::default(),
+    )
+    .with_state_dir(state_dir)
+    .with_streaming(stream.handle.clone())
+    .with_recorder(recorder.clone())
+    .with_camera_views(camera_views.clone())
 }
 
 fn unix_ms() -> f64 {

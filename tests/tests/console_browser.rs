@@ -5,14 +5,15 @@
 //! is needed for every page and action; a wrong token, a missing or wrong CSRF token and
 //! cross-site requests are refused; the cookie's flags hold; an action is audited under the
 //! operator's name; a refusal reads as the gRPC service's; a stopped server shows on the page
-//! within 2 s and the page recovers when it returns. Screenshots of each step are kept in
+//! within 2 s and the page recovers when a new console on the same state directory returns,
+//! with the login it had and its CSRF token still good. Screenshots of each step are kept in
 //! `<target>/tmp/console-screenshots/`.
 
 use surgnav_server::session::audit::Actor;
 use surgnav_tests::console::ConsoleRig;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_survives_a_server_stop()
+async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_survives_a_server_restart()
  {
     let mut rig = ConsoleRig::start().await;
     let artefacts = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("console-screenshots");
@@ -27,6 +28,12 @@ async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_sur
         .find(|e| e.action.contains("case-42"))
         .unwrap_or_else(|| panic!("no audit entry for the console's case: {audit:?}"));
     assert_eq!(started.actor, Actor::Console("alice".to_owned()));
+    // And the change made after the restart, with the login made before it.
+    let after_restart = audit
+        .iter()
+        .find(|e| e.action.contains("case-43"))
+        .unwrap_or_else(|| panic!("no audit entry for the case started after the restart: {audit:?}"));
+    assert_eq!(after_restart.actor, Actor::Console("alice".to_owned()));
     // Nothing the refused requests asked for happened.
     assert!(
         audit
@@ -51,8 +58,10 @@ async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_sur
 /// calibrated in the calibrator, six landmarks captured (one touched at the wrong place:
 /// flagged as an outlier in the list, the table and the plot, the registration rejected and
 /// the capture undone and taken again), the registration computed and accepted, verification
-/// passing at the nasion and flagged at the vertex, a recording started and stopped, and a
-/// camera calibration's coverage grid; every value on the page equals the gRPC service's.
+/// passing at the nasion and flagged at the vertex, the live 3D view (the models, the planned
+/// and captured landmarks, hl2-a's pointer and camera where gRPC's values put them, the pixels
+/// at the drawn points theirs), a recording started and stopped, and a camera calibration's
+/// coverage grid; every value on the page equals the gRPC service's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_reports() {
     let mut rig = ConsoleRig::start().await;
@@ -108,6 +117,8 @@ async fn a_procedure_clicked_through_the_console_shows_what_the_grpc_service_rep
         "15-recording",
         "16-camera-calibration",
         "17-camera-view",
+        "18-view3d",
+        "19-view3d-all",
     ] {
         assert!(
             artefacts.join(format!("{step}.png")).is_file(),

@@ -4,7 +4,9 @@
 //!   frame only when a viewer has asked for one since the last it kept: then it clones the
 //!   [`CameraFrame`] before the pipeline takes it (the pixels are shared `Bytes`, never copied)
 //!   and, once the pipeline has answered, publishes the frame with its update and intrinsics
-//!   in the headset's latest-value slot. With no viewer the hot path costs one atomic swap.
+//!   in the headset's latest-value slot. With no viewer the hot path costs one atomic swap and
+//!   the store of the frame's camera pose (`hmd_from_camera`, its sequence) under an
+//!   uncontended lock, which the live 3D view draws the headset at ([`CameraViews::camera_poses`]).
 //! - [`CameraViews::newest`] asks for the next frame of a headset and waits for it (or gives the
 //!   last one kept, when the headset is silent).
 //! - [`overlay`] (pure) projects what the update says into the frame's pixels: the outline of
@@ -23,6 +25,7 @@ use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_core::frame::{CameraFrame, ImageEncoding};
 use surgnav_core::update::{TrackingState, TrackingUpdate};
 
+use super::scene::CameraPose;
 use crate::stream::{FrameError, FrameProcessor, ProcessorFactory};
 
 /// Length of the axes drawn at each body's origin, mm.
@@ -41,6 +44,8 @@ struct Slot {
     /// A viewer waits for a frame: the processor keeps the next one.
     wanted: AtomicBool,
     latest: tokio::sync::watch::Sender<Option<Arc<ViewedFrame>>>,
+    /// The camera pose of the newest frame the pipeline took.
+    camera_pose: Mutex<Option<CameraPose>>,
 }
 
 impl Slot {
@@ -48,6 +53,7 @@ impl Slot {
         Self {
             wanted: AtomicBool::new(false),
             latest: tokio::sync::watch::channel(None).0,
+            camera_pose: Mutex::new(None),
         }
     }
 }
@@ -88,6 +94,21 @@ impl CameraViews {
         let _ = tokio::time::timeout(wait, latest.changed()).await;
         latest.borrow().clone()
     }
+
+    /// Each headset's camera pose in its world for the newest frame its pipeline took.
+    pub fn camera_poses(&self) -> BTreeMap<String, CameraPose> {
+        let slots = self.slots.lock().unwrap_or_else(PoisonError::into_inner);
+        slots
+            .iter()
+            .filter_map(|(device_id, slot)| {
+                let pose = *slot
+                    .camera_pose
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner);
+                Some((device_id.clone(), pose?))
+            })
+            .collect()
+    }
 }
 
 /// The server's processor factory with the camera view's taps.
@@ -114,6 +135,14 @@ impl FrameProcessor for Tapped {
         frame: CameraFrame,
         intrinsics: &Intrinsics,
     ) -> Result<TrackingUpdate, FrameError> {
+        *self
+            .slot
+            .camera_pose
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner) = Some(CameraPose {
+            frame_sequence: frame.sequence,
+            hmd_from_camera: frame.known_hmd_from_camera().copied(),
+        });
         if !self.slot.wanted.swap(false, Ordering::AcqRel) {
             return self.inner.process(frame, intrinsics);
         }

@@ -32,7 +32,9 @@ use tonic::transport::server::Connected;
 use tracing::{info, warn};
 
 use super::camera::{self, CameraViews};
+use super::scene;
 use super::login::{self, LoginPolicy, Logins, Refusal, RequestFacts};
+use super::login_store::LoginStore;
 use super::view::{self, LatestUpdate};
 use crate::auth::OperatorToken;
 use crate::control_listener::{self, ListenerLimits, OperatorConnection};
@@ -94,9 +96,13 @@ struct Inner {
     camera: Option<CameraViews>,
     token: OperatorToken,
     logins: Logins,
+    /// Where the logins are written down, so that a restart keeps them (`None`: in memory).
+    login_store: Option<LoginStore>,
     config: ConsoleConfig,
     /// The newest update of each headset of the default session, with recent arrival times.
     latest: Mutex<BTreeMap<String, (LatestUpdate, VecDeque<i64>)>>,
+    /// The application's models as the 3D view draws them (JSON), made on first request.
+    models: tokio::sync::OnceCell<Bytes>,
     /// Bumped by every change a page should see.
     changed: watch::Sender<u64>,
     /// Ends the pushes of the running [`serve`], so open pages never hold up its shutdown.
@@ -120,8 +126,10 @@ impl Console {
                 camera: None,
                 token,
                 logins: Logins::new(config.login),
+                login_store: None,
                 config,
                 latest: Mutex::new(BTreeMap::new()),
+                models: tokio::sync::OnceCell::new(),
                 changed: watch::channel(0).0,
                 shutdown: Mutex::new(CancellationToken::new()),
             }),
@@ -158,6 +166,40 @@ impl Console {
             warn!("console: camera view not shown (the console is already shared)");
         }
         self
+    }
+
+    /// Keeps the logins in `state_dir` (see [`super::login_store`]) and takes up those a
+    /// previous server left there that have not expired, so that open pages go on after a
+    /// restart without a new login. Call before [`serve`].
+    pub fn with_state_dir(mut self, state_dir: &std::path::Path) -> Self {
+        let now_ns = self.now_ns();
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            let store = LoginStore::new(state_dir);
+            let now_unix_ms = u64::try_from(now_ns / 1_000_000).unwrap_or(0);
+            inner.logins = store.load(inner.config.login, now_ns, now_unix_ms);
+            inner.login_store = Some(store);
+        } else {
+            warn!("console: logins not kept on disk (the console is already shared)");
+        }
+        self
+    }
+
+    /// Writes the logins down if they changed since last written, off the async threads; the
+    /// handle says when it is done. A write that fails is logged: the logins live on in
+    /// memory, and only a restart would lose them.
+    fn save_logins(&self) -> Option<tokio::task::JoinHandle<()>> {
+        let store = self.inner.login_store.as_ref()?;
+        if !store.due(&self.inner.logins) {
+            return None;
+        }
+        let console = self.clone();
+        Some(tokio::task::spawn_blocking(move || {
+            if let Some(store) = &console.inner.login_store
+                && let Err(e) = store.save(&console.inner.logins)
+            {
+                warn!("console: logins not written down (a restart would end them): {e}");
+            }
+        }))
     }
 
     /// The overview a page is sent now.
@@ -253,6 +295,39 @@ impl Console {
         })
     }
 
+    /// What the live 3D view draws now (see [`scene`]): the default session's registration and
+    /// captures, each headset's newest update and camera pose, in the reference frame.
+    pub fn scene(&self) -> scene::Scene {
+        let inner = &self.inner;
+        let hub = &inner.hub;
+        let application = hub.application();
+        let snapshot = hub.snapshot(hub.default_session()).ok();
+        let latest = inner
+            .latest
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .iter()
+            .map(|(id, (l, _))| (id.clone(), l.clone()))
+            .collect();
+        let cameras = inner
+            .camera
+            .as_ref()
+            .map(CameraViews::camera_poses)
+            .unwrap_or_default();
+        scene::scene(&scene::SceneInputs {
+            application,
+            registration: snapshot.as_ref().and_then(|s| s.record.registration.as_ref()),
+            registration_held: snapshot.as_ref().is_some_and(|s| s.held),
+            landmarks: snapshot
+                .as_ref()
+                .map(|s| s.record.landmarks.as_slice())
+                .unwrap_or_default(),
+            latest: &latest,
+            cameras: &cameras,
+            now_ns: hub.clock().now_ns(),
+        })
+    }
+
     /// Follows the default session: its steps' progress and its headsets' updates.
     fn follow(&self) {
         let hub = &self.inner.hub;
@@ -337,10 +412,14 @@ impl Console {
         changes_state: bool,
     ) -> Result<login::Login, Response> {
         let facts = facts(headers, uri);
-        self.inner
+        let checked = self
+            .inner
             .logins
             .check(&facts, changes_state, self.now_ns())
-            .map_err(refused)
+            .map_err(refused);
+        // A use worth writing down, or logins expired: written in the background.
+        let _ = self.save_logins();
+        checked
     }
 }
 
@@ -437,6 +516,8 @@ fn router(console: Console) -> Router {
         .route("/api/audit", get(audit))
         .route("/api/action/{name}", post(action))
         .route("/api/camera/{device_id}", get(camera_view))
+        .route("/api/scene/models", get(scene_models))
+        .route("/api/scene/events", get(scene_events))
         .layer(axum::middleware::map_response(secure_headers))
         .with_state(console)
 }
@@ -478,6 +559,10 @@ async fn log_in(
     {
         Ok((id, login)) => {
             info!(operator = %login.operator, "console: operator logged in");
+            // Written down before the page has its cookie: a restart from now on keeps it.
+            if let Some(saved) = console.save_logins() {
+                let _ = saved.await;
+            }
             (
                 [(header::SET_COOKIE, login::cookie(Some(&id)))],
                 axum::Json(json!({ "operator": login.operator, "csrf": login.csrf })),
@@ -501,6 +586,9 @@ async fn log_out(State(console): State<Console>, headers: HeaderMap, uri: Uri) -
     }
     if let Some(id) = header_str(&headers, "cookie").and_then(login::login_id_from_cookies) {
         console.inner.logins.log_out(id);
+        if let Some(saved) = console.save_logins() {
+            let _ = saved.await;
+        }
     }
     (
         [(header::SET_COOKIE, login::cookie(None))],
@@ -616,6 +704,25 @@ async fn events(State(console): State<Console>, headers: HeaderMap, uri: Uri) ->
     if let Err(response) = console.authorise(&headers, &uri, false) {
         return response;
     }
+    push(console, "overview", Console::overview)
+}
+
+/// What the live 3D view draws, pushed as the overview is (only to a page whose view is open:
+/// it opens this stream while it shows the view).
+async fn scene_events(State(console): State<Console>, headers: HeaderMap, uri: Uri) -> Response {
+    if let Err(response) = console.authorise(&headers, &uri, false) {
+        return response;
+    }
+    push(console, "scene", Console::scene)
+}
+
+/// Server-sent events named `name`, each `make`'s value as JSON, on every change (at most every
+/// `min_push_interval`) and at least every `max_push_interval`.
+fn push<T: serde::Serialize + 'static>(
+    console: Console,
+    name: &'static str,
+    make: fn(&Console) -> T,
+) -> Response {
     let (send, receive) = tokio::sync::mpsc::channel::<Result<Event, Infallible>>(4);
     let mut changed = console.inner.changed.subscribe();
     let shutdown = console.shutdown();
@@ -623,15 +730,15 @@ async fn events(State(console): State<Console>, headers: HeaderMap, uri: Uri) ->
     tokio::spawn(async move {
         loop {
             changed.mark_unchanged();
-            let data = match serde_json::to_string(&console.overview()) {
+            let data = match serde_json::to_string(&make(&console)) {
                 Ok(data) => data,
                 Err(e) => {
-                    warn!("console: overview not serialised: {e}");
+                    warn!("console: {name} not serialised: {e}");
                     return;
                 }
             };
             let event = Event::default()
-                .event("overview")
+                .event(name)
                 .retry(Duration::from_millis(500))
                 .data(data);
             if send.send(Ok(event)).await.is_err() {
@@ -651,6 +758,41 @@ async fn events(State(console): State<Console>, headers: HeaderMap, uri: Uri) ->
     Sse::new(tokio_stream::wrappers::ReceiverStream::new(receive))
         .keep_alive(KeepAlive::default())
         .into_response()
+}
+
+/// The application's models for the 3D view, in image space (see [`scene::model_meshes`]):
+/// made once, off the async threads, and sent as they are to every page that asks.
+async fn scene_models(State(console): State<Console>, headers: HeaderMap, uri: Uri) -> Response {
+    if let Err(response) = console.authorise(&headers, &uri, false) {
+        return response;
+    }
+    let maker = console.clone();
+    let made = console
+        .inner
+        .models
+        .get_or_try_init(|| async move {
+            tokio::task::spawn_blocking(move || {
+                let application = maker.inner.hub.application();
+                let models = scene::model_meshes(application, scene::MAX_MODEL_TRIANGLES);
+                #[derive(serde::Serialize)]
+                struct Models {
+                    models: Vec<scene::ModelMesh>,
+                }
+                serde_json::to_vec(&Models { models })
+                    .map(Bytes::from)
+                    .map_err(|e| e.to_string())
+            })
+            .await
+            .map_err(|e| e.to_string())?
+        })
+        .await;
+    match made {
+        Ok(body) => ([(header::CONTENT_TYPE, "application/json")], body.clone()).into_response(),
+        Err(message) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the models: {message}"),
+        ),
+    }
 }
 
 /// The body of an action: every field optional, each action reads what it needs.

@@ -7,11 +7,20 @@
 //! request another site starts (`SameSite=Strict`), under the `__Host-` prefix so no other host
 //! or path can set it. Every state change also carries the login's CSRF token in a header, and
 //! a request whose `Origin` or `Sec-Fetch-Site` says it came from another site is refused
-//! before its login is looked at. Time comes in as `now_ns`.
+//! before its login is looked at. Time comes in as `now_ns` (Unix time, so a login kept across
+//! a restart keeps its age).
+//!
+//! Logins are kept by the SHA-256 of their id, never by the id itself: what the console keeps
+//! in memory and what [`Logins::record`] gives to be written to disk (so that a restarted server
+//! knows its operators' logins, [`Logins::restore`]) log no one in without the cookie. The CSRF
+//! token is kept as it is: it is worth nothing without the login's cookie, and the page that
+//! holds it must keep working after a restart.
 
 use std::collections::HashMap;
 use std::sync::{Mutex, PoisonError};
 
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
 /// The cookie's name: `__Host-` makes the browser refuse it unless it is `Secure`, has
@@ -26,6 +35,11 @@ const SECRET_BYTES: usize = 32;
 
 /// Longest operator name, characters.
 pub const MAX_NAME_CHARS: usize = 64;
+
+/// A login's last use is worth writing down again once it is this much newer than the use last
+/// marked for saving: a restart may end a login up to this much before its idle timeout, and a
+/// page making requests all day writes its login at most once a minute.
+pub const LAST_USE_SAVED_EVERY_NS: i64 = 60 * 1_000_000_000;
 
 /// How the console keeps logins.
 #[derive(Debug, Clone, Copy)]
@@ -54,6 +68,37 @@ pub struct Login {
     /// What their state changes carry in [`CSRF_HEADER`].
     pub csrf: String,
     last_used_ns: i64,
+    /// The last use marked for saving (see [`LAST_USE_SAVED_EVERY_NS`]).
+    marked_used_ns: i64,
+}
+
+/// One login as written to disk: the SHA-256 of its id (never the id: the file alone logs no
+/// one in), its operator, its CSRF token and its last use (Unix ns).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StoredLogin {
+    pub id_sha256: String,
+    pub operator: String,
+    pub csrf: String,
+    pub last_used_unix_ns: i64,
+}
+
+/// Every login of a console, as written to disk.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoginsRecord {
+    pub logins: Vec<StoredLogin>,
+}
+
+/// Why a record of logins was not restored; the console then starts with none.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RestoreError {
+    #[error("login {index}: {field}: {reason}")]
+    Entry {
+        index: usize,
+        field: &'static str,
+        reason: String,
+    },
 }
 
 /// Why a login was refused.
@@ -116,19 +161,125 @@ pub fn same_origin(facts: &RequestFacts<'_>, changes_state: bool) -> Result<(), 
     }
 }
 
-/// The console's logins.
+/// The console's logins, by the SHA-256 of their ids.
 #[derive(Debug)]
 pub struct Logins {
     policy: LoginPolicy,
-    by_id: Mutex<HashMap<String, Login>>,
+    kept: Mutex<Kept>,
+}
+
+#[derive(Debug, Default)]
+struct Kept {
+    by_id_sha256: HashMap<String, Login>,
+    /// Bumped by every change a saved record should follow: a login in or out, expired or
+    /// evicted, or used [`LAST_USE_SAVED_EVERY_NS`] after the use last marked.
+    generation: u64,
+}
+
+/// The SHA-256 of a login id, hex: what the console keeps instead of the id.
+pub fn login_id_sha256(login_id: &str) -> String {
+    hex(&Sha256::digest(login_id.as_bytes()))
 }
 
 impl Logins {
     pub fn new(policy: LoginPolicy) -> Self {
         Self {
             policy,
-            by_id: Mutex::new(HashMap::new()),
+            kept: Mutex::new(Kept::default()),
         }
+    }
+
+    /// The logins of `record` that have not expired by `now_ns`, the most recently used
+    /// [`LoginPolicy::max_logins`] of them. Every entry is checked as a login made here would
+    /// be (a SHA-256 and a token of the right form, a valid operator name); one that is not
+    /// refuses the whole record.
+    pub fn restore(
+        policy: LoginPolicy,
+        record: LoginsRecord,
+        now_ns: i64,
+    ) -> Result<Self, RestoreError> {
+        let mut by_id_sha256 = HashMap::new();
+        let mut entries = record.logins;
+        for (index, stored) in entries.iter().enumerate() {
+            let bad = |field: &'static str, reason: &str| RestoreError::Entry {
+                index,
+                field,
+                reason: reason.to_owned(),
+            };
+            if !is_hex(&stored.id_sha256, 2 * 32) {
+                return Err(bad("id_sha256", "not a SHA-256 in hex"));
+            }
+            if !is_hex(&stored.csrf, 2 * SECRET_BYTES) {
+                return Err(bad("csrf", "not a token this console makes"));
+            }
+            match operator_name(&stored.operator) {
+                Ok(name) if name == stored.operator => {}
+                Ok(_) => return Err(bad("operator", "not trimmed")),
+                Err(e) => return Err(bad("operator", &e.to_string())),
+            }
+        }
+        // Newest first; a last use in the future (a clock set back) counts as now.
+        entries.sort_by_key(|l| std::cmp::Reverse(l.last_used_unix_ns));
+        for stored in entries {
+            let last_used_ns = stored.last_used_unix_ns.min(now_ns);
+            if now_ns.saturating_sub(last_used_ns) >= policy.idle_timeout_ns
+                || by_id_sha256.len() >= policy.max_logins.max(1)
+            {
+                continue;
+            }
+            by_id_sha256.entry(stored.id_sha256).or_insert(Login {
+                operator: stored.operator,
+                csrf: stored.csrf,
+                last_used_ns,
+                marked_used_ns: last_used_ns,
+            });
+        }
+        Ok(Self {
+            policy,
+            kept: Mutex::new(Kept {
+                by_id_sha256,
+                generation: 0,
+            }),
+        })
+    }
+
+    /// Every login as it is to be written down, with the generation it is of (compare with
+    /// [`Logins::generation`] to know whether a newer one is due).
+    pub fn record(&self) -> (u64, LoginsRecord) {
+        let kept = self.kept.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut logins: Vec<StoredLogin> = kept
+            .by_id_sha256
+            .iter()
+            .map(|(id_sha256, l)| StoredLogin {
+                id_sha256: id_sha256.clone(),
+                operator: l.operator.clone(),
+                csrf: l.csrf.clone(),
+                last_used_unix_ns: l.marked_used_ns,
+            })
+            .collect();
+        logins.sort_by(|a, b| a.id_sha256.cmp(&b.id_sha256));
+        (kept.generation, LoginsRecord { logins })
+    }
+
+    /// Bumped by every change the written record should follow.
+    pub fn generation(&self) -> u64 {
+        self.kept
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .generation
+    }
+
+    /// How many logins are kept.
+    pub fn len(&self) -> usize {
+        self.kept
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .by_id_sha256
+            .len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 
     /// Logs `name` in if `token_matches`: the new login's id (the cookie's value) and login.
@@ -146,10 +297,12 @@ impl Logins {
             operator,
             csrf: random_hex()?,
             last_used_ns: now_ns,
+            marked_used_ns: now_ns,
         };
         let id = random_hex()?;
-        let mut logins = self.by_id.lock().unwrap_or_else(PoisonError::into_inner);
-        self.expire(&mut logins, now_ns);
+        let mut kept = self.kept.lock().unwrap_or_else(PoisonError::into_inner);
+        self.expire(&mut kept, now_ns);
+        let logins = &mut kept.by_id_sha256;
         while logins.len() >= self.policy.max_logins.max(1) {
             let oldest = logins
                 .iter()
@@ -160,16 +313,21 @@ impl Logins {
                 None => break,
             };
         }
-        logins.insert(id.clone(), login.clone());
+        logins.insert(login_id_sha256(&id), login.clone());
+        kept.generation += 1;
         Ok((id, login))
     }
 
     /// Ends a login (log out); unknown ids are ignored.
     pub fn log_out(&self, login_id: &str) {
-        self.by_id
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .remove(login_id);
+        let mut kept = self.kept.lock().unwrap_or_else(PoisonError::into_inner);
+        if kept
+            .by_id_sha256
+            .remove(&login_id_sha256(login_id))
+            .is_some()
+        {
+            kept.generation += 1;
+        }
     }
 
     /// The login a request belongs to, checked for a state change (same origin, the login's
@@ -181,11 +339,11 @@ impl Logins {
         now_ns: i64,
     ) -> Result<Login, Refusal> {
         same_origin(facts, changes_state)?;
-        let mut logins = self.by_id.lock().unwrap_or_else(PoisonError::into_inner);
-        self.expire(&mut logins, now_ns);
+        let mut kept = self.kept.lock().unwrap_or_else(PoisonError::into_inner);
+        self.expire(&mut kept, now_ns);
         let login = facts
             .login_id
-            .and_then(|id| logins.get_mut(id))
+            .and_then(|id| kept.by_id_sha256.get_mut(&login_id_sha256(id)))
             .ok_or(Refusal::NotLoggedIn)?;
         if changes_state {
             let presented = facts.csrf.ok_or(Refusal::MissingCsrf)?;
@@ -194,12 +352,25 @@ impl Logins {
             }
         }
         login.last_used_ns = now_ns;
-        Ok(login.clone())
+        let marked = now_ns.saturating_sub(login.marked_used_ns) >= LAST_USE_SAVED_EVERY_NS;
+        if marked {
+            login.marked_used_ns = now_ns;
+        }
+        let login = login.clone();
+        if marked {
+            kept.generation += 1;
+        }
+        Ok(login)
     }
 
-    fn expire(&self, logins: &mut HashMap<String, Login>, now_ns: i64) {
+    fn expire(&self, kept: &mut Kept, now_ns: i64) {
         let timeout = self.policy.idle_timeout_ns;
-        logins.retain(|_, l| now_ns.saturating_sub(l.last_used_ns) < timeout);
+        let before = kept.by_id_sha256.len();
+        kept.by_id_sha256
+            .retain(|_, l| now_ns.saturating_sub(l.last_used_ns) < timeout);
+        if kept.by_id_sha256.len() != before {
+            kept.generation += 1;
+        }
     }
 }
 
@@ -243,7 +414,16 @@ fn operator_name(name: &str) -> Result<String, LoginError> {
 fn random_hex() -> Result<String, LoginError> {
     let mut bytes = [0u8; SECRET_BYTES];
     getrandom::fill(&mut bytes).map_err(|e| LoginError::Random(e.to_string()))?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    Ok(hex(&bytes))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Lower-case hex of exactly `chars` characters, as [`hex`] writes it.
+fn is_hex(text: &str, chars: usize) -> bool {
+    text.len() == chars && text.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
 }
 
 #[cfg(test)]
@@ -379,6 +559,98 @@ mod tests {
         logins.check(&facts(&second, None), false, 3).unwrap();
         logins.log_out(&third);
         assert!(logins.check(&facts(&third, None), false, 3).is_err());
+    }
+
+    #[test]
+    fn a_restored_record_keeps_a_live_login_with_its_token_and_drops_an_expired_one() {
+        let policy = LoginPolicy {
+            idle_timeout_ns: 100 * SECOND_NS,
+            max_logins: 4,
+        };
+        let logins = Logins::new(policy);
+        let (alice, alice_login) = logins.log_in("alice", true, 0).unwrap();
+        let (bob, _) = logins.log_in("bob", true, 0).unwrap();
+        let before = logins.generation();
+        // A use within a minute of the last one marked is not worth a write; a later one is.
+        logins.check(&facts(&alice, None), false, 30 * SECOND_NS).unwrap();
+        assert_eq!(logins.generation(), before);
+        logins.check(&facts(&alice, None), false, 70 * SECOND_NS).unwrap();
+        assert!(logins.generation() > before);
+        let (_, record) = logins.record();
+
+        let restored = Logins::restore(policy, record, 120 * SECOND_NS).unwrap();
+        assert_eq!(restored.len(), 1, "bob, unused for 120 s, expired");
+        let again = restored
+            .check(&facts(&alice, Some(&alice_login.csrf)), true, 121 * SECOND_NS)
+            .unwrap();
+        assert_eq!(again.operator, "alice");
+        assert_eq!(again.csrf, alice_login.csrf, "the page's CSRF token still holds");
+        assert_eq!(
+            restored
+                .check(&facts(&bob, None), false, 121 * SECOND_NS)
+                .unwrap_err(),
+            Refusal::NotLoggedIn
+        );
+        assert_eq!(
+            restored
+                .check(&facts(&alice, Some(&"0".repeat(64))), true, 122 * SECOND_NS)
+                .unwrap_err(),
+            Refusal::WrongCsrf
+        );
+    }
+
+    #[test]
+    fn the_record_holds_the_ids_hash_never_the_id() {
+        let logins = Logins::new(LoginPolicy::default());
+        let (id, _) = logins.log_in("alice", true, 0).unwrap();
+        let (_, record) = logins.record();
+        let text = serde_json::to_string(&record).unwrap();
+        assert!(!text.contains(&id), "{text}");
+        assert_eq!(record.logins[0].id_sha256, login_id_sha256(&id));
+        // A file's hash presented as a cookie logs no one in.
+        let restored = Logins::restore(LoginPolicy::default(), record.clone(), 1).unwrap();
+        assert_eq!(
+            restored
+                .check(&facts(&record.logins[0].id_sha256, None), false, 2)
+                .unwrap_err(),
+            Refusal::NotLoggedIn
+        );
+        restored.check(&facts(&id, None), false, 2).unwrap();
+    }
+
+    #[test]
+    fn restore_keeps_the_newest_within_the_bound_and_refuses_a_malformed_entry() {
+        let policy = LoginPolicy {
+            idle_timeout_ns: 100 * SECOND_NS,
+            max_logins: 2,
+        };
+        let stored = |n: u8, last_used_unix_ns| StoredLogin {
+            id_sha256: login_id_sha256(&n.to_string()),
+            operator: format!("op{n}"),
+            csrf: "ab".repeat(32),
+            last_used_unix_ns,
+        };
+        let record = LoginsRecord {
+            logins: vec![stored(1, 10), stored(2, 30), stored(3, 20)],
+        };
+        let restored = Logins::restore(policy, record.clone(), 40).unwrap();
+        let (_, kept) = restored.record();
+        let mut names: Vec<_> = kept.logins.iter().map(|l| l.operator.clone()).collect();
+        names.sort();
+        assert_eq!(names, ["op2", "op3"]);
+        for (field, change) in [
+            ("id_sha256", (|l: &mut StoredLogin| l.id_sha256.push('0')) as fn(&mut StoredLogin)),
+            ("csrf", |l| l.csrf = "XYZ".to_owned()),
+            ("operator", |l| l.operator = " op1".to_owned()),
+            ("operator", |l| l.operator = "a\u{7}".to_owned()),
+        ] {
+            let mut bad = record.clone();
+            change(&mut bad.logins[1]);
+            match Logins::restore(policy, bad, 40) {
+                Err(RestoreError::Entry { index: 1, field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{field}: {other:?}"),
+            }
+        }
     }
 
     #[test]

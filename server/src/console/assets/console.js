@@ -59,6 +59,8 @@ async function act(name, body) {
 
 function showLogin() {
   if (state.events) { state.events.close(); state.events = null; }
+  view3dStop();
+  $('view3d-on').checked = false;
   state.csrf = null;
   $('console').hidden = true;
   $('logout').hidden = true;
@@ -524,3 +526,368 @@ document.addEventListener('DOMContentLoaded', () => {
   $('audit-refresh').addEventListener('click', refreshAudit);
   start();
 });
+
+// --- The live 3D view ----------------------------------------------------------------------
+// WebGL2, in the patient reference body's frame (mm). The server sends the models once
+// (/api/scene/models, image space) and pushes the scene (/api/scene/events: every position
+// already in the reference frame, computed by the server); the page only projects and draws.
+// What it last drew is `window.surgnavView3d.drawn` (for the browser tests), pixels readable
+// with `window.surgnavView3d.pixel(x, y)`.
+const COLOURS = {
+  planned: [255, 0, 255], captured: [0, 255, 255], tip: [255, 214, 0], headset: [255, 255, 255],
+  x: [255, 23, 68], y: [0, 200, 83], z: [41, 121, 255], background: [38, 50, 56],
+};
+const POINT_SIZE_PX = 9;
+const FRUSTUM_DEPTH_MM = 60;
+const view3d = {
+  gl: null, programs: null, models: null, meshes: [], scene: null, events: null, frame: 0,
+  yaw: 0, pitch: 0.25, distance: 800, target: [0, 0, 0], fitted: false, drawn: null, pending: false,
+};
+window.surgnavView3d = view3d;
+
+const VERTEX_SHADER = `#version 300 es
+in vec3 position; in vec3 normal; in vec3 colour;
+uniform mat4 viewProjection; uniform mat4 model; uniform float pointSize; uniform int lit;
+uniform vec4 tint; uniform vec3 towardsEye;
+out vec4 shade;
+void main() {
+  gl_Position = viewProjection * model * vec4(position, 1.0);
+  gl_PointSize = pointSize;
+  if (lit == 1) {
+    vec3 n = normalize(mat3(model) * normal);
+    shade = vec4(tint.rgb * (0.35 + 0.65 * abs(dot(n, towardsEye))), tint.a);
+  } else {
+    shade = vec4(colour, 1.0);
+  }
+}`;
+const FRAGMENT_SHADER = `#version 300 es
+precision highp float;
+in vec4 shade; out vec4 colour;
+void main() { colour = shade; }`;
+
+// Column-major 4x4 matrices in Float64Array.
+const m4 = {
+  multiply(a, b) {
+    const o = new Float64Array(16);
+    for (let c = 0; c < 4; c += 1) for (let r = 0; r < 4; r += 1) {
+      let s = 0;
+      for (let k = 0; k < 4; k += 1) s += a[k * 4 + r] * b[c * 4 + k];
+      o[c * 4 + r] = s;
+    }
+    return o;
+  },
+  perspective(fovY, aspect, near, far) {
+    const f = 1 / Math.tan(fovY / 2);
+    const o = new Float64Array(16);
+    o[0] = f / aspect; o[5] = f; o[10] = (far + near) / (near - far); o[11] = -1; o[14] = (2 * far * near) / (near - far);
+    return o;
+  },
+  lookAt(eye, target, up) {
+    const z = norm(sub(eye, target));
+    const x = norm(cross(up, z));
+    const y = cross(z, x);
+    return Float64Array.from([x[0], y[0], z[0], 0, x[1], y[1], z[1], 0, x[2], y[2], z[2], 0,
+      -dot(x, eye), -dot(y, eye), -dot(z, eye), 1]);
+  },
+  // A row-major 4x4 (the server's) as column-major.
+  fromRowMajor(r) {
+    const o = new Float64Array(16);
+    for (let i = 0; i < 4; i += 1) for (let j = 0; j < 4; j += 1) o[j * 4 + i] = r[i * 4 + j];
+    return o;
+  },
+  apply(m, p) {
+    const v = [0, 1, 2, 3].map((r) => m[r] * p[0] + m[4 + r] * p[1] + m[8 + r] * p[2] + m[12 + r]);
+    return v;
+  },
+  identity: Float64Array.from([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]),
+};
+const sub = (a, b) => [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+const add = (a, b) => [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
+const scale = (a, s) => [a[0] * s, a[1] * s, a[2] * s];
+const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+const norm = (a) => scale(a, 1 / (Math.hypot(a[0], a[1], a[2]) || 1));
+const rgb = (hex) => [1, 3, 5].map((i) => parseInt(hex.slice(i, i + 2), 16));
+
+function compile(gl) {
+  const shader = (type, source) => {
+    const s = gl.createShader(type);
+    gl.shaderSource(s, source);
+    gl.compileShader(s);
+    if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s));
+    return s;
+  };
+  const program = gl.createProgram();
+  gl.attachShader(program, shader(gl.VERTEX_SHADER, VERTEX_SHADER));
+  gl.attachShader(program, shader(gl.FRAGMENT_SHADER, FRAGMENT_SHADER));
+  gl.bindAttribLocation(program, 0, 'position');
+  gl.bindAttribLocation(program, 1, 'normal');
+  gl.bindAttribLocation(program, 2, 'colour');
+  gl.linkProgram(program);
+  if (!gl.getProgramParameter(program, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(program));
+  const u = (name) => gl.getUniformLocation(program, name);
+  return {
+    program, viewProjection: u('viewProjection'), model: u('model'), pointSize: u('pointSize'),
+    lit: u('lit'), tint: u('tint'), towardsEye: u('towardsEye'),
+  };
+}
+
+// One model's buffers, with per-vertex normals (the mean of its triangles').
+function uploadMesh(gl, m) {
+  const p = m.positions_mm;
+  const normals = new Float32Array(p.length);
+  const t = m.triangles;
+  for (let i = 0; i < t.length; i += 3) {
+    const [a, b, c] = [t[i], t[i + 1], t[i + 2]].map((k) => [p[3 * k], p[3 * k + 1], p[3 * k + 2]]);
+    const n = cross(sub(b, a), sub(c, a));
+    for (const k of [t[i], t[i + 1], t[i + 2]]) for (let j = 0; j < 3; j += 1) normals[3 * k + j] += n[j];
+  }
+  const vao = gl.createVertexArray();
+  gl.bindVertexArray(vao);
+  const buffer = (data, attribute) => {
+    gl.bindBuffer(gl.ARRAY_BUFFER, gl.createBuffer());
+    gl.bufferData(gl.ARRAY_BUFFER, data, gl.STATIC_DRAW);
+    gl.enableVertexAttribArray(attribute);
+    gl.vertexAttribPointer(attribute, 3, gl.FLOAT, false, 0, 0);
+  };
+  buffer(new Float32Array(p), 0);
+  buffer(normals, 1);
+  gl.vertexAttrib3f(2, 1, 1, 1);
+  gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, gl.createBuffer());
+  gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, new Uint32Array(t), gl.STATIC_DRAW);
+  gl.bindVertexArray(null);
+  // Its centre and radius in image space, to frame it.
+  let low = [Infinity, Infinity, Infinity], high = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < p.length; i += 3) for (let j = 0; j < 3; j += 1) { low[j] = Math.min(low[j], p[i + j]); high[j] = Math.max(high[j], p[i + j]); }
+  return { ...m, vao, count: t.length, centre: scale(add(low, high), 0.5), radius: Math.hypot(...sub(high, low)) / 2 };
+}
+
+// Lines and points of `vertices` ([x, y, z, r, g, b] each, colours in 0..255), drawn unlit.
+function drawUnlit(gl, prog, vertices, mode) {
+  if (!vertices.length) return;
+  const data = new Float32Array(vertices.length * 6);
+  vertices.forEach((v, i) => { data.set([v[0], v[1], v[2], v[3] / 255, v[4] / 255, v[5] / 255], 6 * i); });
+  const vao = gl.createVertexArray();
+  gl.bindVertexArray(vao);
+  const buffer = gl.createBuffer();
+  gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
+  gl.bufferData(gl.ARRAY_BUFFER, data, gl.STREAM_DRAW);
+  gl.enableVertexAttribArray(0);
+  gl.vertexAttribPointer(0, 3, gl.FLOAT, false, 24, 0);
+  gl.disableVertexAttribArray(1);
+  gl.vertexAttrib3f(1, 0, 0, 1);
+  gl.enableVertexAttribArray(2);
+  gl.vertexAttribPointer(2, 3, gl.FLOAT, false, 24, 12);
+  gl.uniform1i(prog.lit, 0);
+  gl.uniformMatrix4fv(prog.model, false, new Float32Array(m4.identity));
+  gl.drawArrays(mode, 0, vertices.length);
+  gl.bindVertexArray(null);
+  gl.deleteBuffer(buffer);
+  gl.deleteVertexArray(vao);
+}
+
+// The reference frame's "up" and "front" for the default view: the image's superior (+z) and
+// anterior (-y, LPS) once registered, else the reference marker's +y and +z.
+function viewAxes(scene) {
+  if (!scene.reference_from_image) return { up: [0, 1, 0], front: [0, 0, 1] };
+  const r = scene.reference_from_image;
+  return { up: norm([r[2], r[6], r[10]]), front: norm([-r[1], -r[5], -r[9]]) };
+}
+
+function fit(what) {
+  const s = view3d.scene;
+  if (!s) return;
+  const points = [[0, 0, 0]];
+  const placed = s.reference_from_image && view3d.meshes.length;
+  if (placed) {
+    const m = m4.fromRowMajor(s.reference_from_image);
+    for (const mesh of view3d.meshes.filter((x) => x.visible)) {
+      const c = m4.apply(m, mesh.centre).slice(0, 3);
+      for (const d of [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]) points.push(add(c, scale(d, mesh.radius)));
+    }
+  }
+  if (what === 'all' || !placed) {
+    for (const t of s.tools) points.push(t.tip_mm);
+    for (const h of s.headsets) points.push(h.position_mm);
+    for (const l of s.captured_landmarks) points.push(l.position_mm);
+  }
+  let low = [Infinity, Infinity, Infinity], high = [-Infinity, -Infinity, -Infinity];
+  for (const p of points) for (let j = 0; j < 3; j += 1) { low[j] = Math.min(low[j], p[j]); high[j] = Math.max(high[j], p[j]); }
+  view3d.target = scale(add(low, high), 0.5);
+  const radius = Math.max(50, Math.hypot(...sub(high, low)) / 2);
+  view3d.distance = radius / Math.sin(Math.PI / 8) * 1.05;
+  view3d.yaw = 0;
+  view3d.pitch = 0.25;
+  view3d.fitted = true;
+  requestDraw();
+}
+
+function eyeOf(scene) {
+  const { up, front } = viewAxes(scene);
+  const side = norm(cross(up, front));
+  const around = add(scale(front, Math.cos(view3d.yaw)), scale(side, Math.sin(view3d.yaw)));
+  const direction = add(scale(around, Math.cos(view3d.pitch)), scale(up, Math.sin(view3d.pitch)));
+  return { eye: add(view3d.target, scale(direction, view3d.distance)), up };
+}
+
+function requestDraw() {
+  if (view3d.pending) return;
+  view3d.pending = true;
+  requestAnimationFrame(() => { view3d.pending = false; draw3d(); });
+}
+
+function draw3d() {
+  const { gl, programs: prog, scene: s } = view3d;
+  if (!gl || !s) return;
+  if (!view3d.fitted) fit('model');
+  const canvas = gl.canvas;
+  gl.viewport(0, 0, canvas.width, canvas.height);
+  const [br, bg, bb] = COLOURS.background;
+  gl.clearColor(br / 255, bg / 255, bb / 255, 1);
+  gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+  const { eye, up } = eyeOf(s);
+  const view = m4.lookAt(eye, view3d.target, up);
+  const projection = m4.perspective(Math.PI / 4, canvas.width / canvas.height, Math.max(1, view3d.distance / 100), view3d.distance * 10);
+  const viewProjection = m4.multiply(projection, view);
+  gl.useProgram(prog.program);
+  gl.uniformMatrix4fv(prog.viewProjection, false, new Float32Array(viewProjection));
+  gl.uniform1f(prog.pointSize, POINT_SIZE_PX);
+  gl.uniform3fv(prog.towardsEye, new Float32Array(norm(sub(eye, view3d.target))));
+  gl.enable(gl.DEPTH_TEST);
+  // Models: opaque first, then the transparent ones blended, without writing depth.
+  const drawnModels = [];
+  if (s.reference_from_image) {
+    const model = new Float32Array(m4.fromRowMajor(s.reference_from_image));
+    const meshes = view3d.meshes.filter((m) => m.visible);
+    for (const transparent of [false, true]) {
+      for (const m of meshes.filter((x) => x.transparent === transparent)) {
+        const [r, g, b] = rgb(m.colour);
+        gl.uniformMatrix4fv(prog.model, false, model);
+        gl.uniform1i(prog.lit, 1);
+        gl.uniform4f(prog.tint, r / 255, g / 255, b / 255, transparent ? m.opacity : 1);
+        if (transparent) { gl.enable(gl.BLEND); gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA); gl.depthMask(false); }
+        gl.bindVertexArray(m.vao);
+        gl.drawElements(gl.TRIANGLES, m.count, gl.UNSIGNED_INT, 0);
+        gl.bindVertexArray(null);
+        gl.disable(gl.BLEND); gl.depthMask(true);
+        drawnModels.push({ name: m.name, triangles: m.count / 3, source_triangles: m.source_triangles });
+      }
+    }
+  }
+  // Lines: trajectories, the reference's axes, tool axes, headset frustums.
+  const lines = [];
+  const line = (a, b, c) => { lines.push([...a, ...c], [...b, ...c]); };
+  for (const t of s.trajectories) line(t.entry_mm, t.target_mm, rgb(t.colour));
+  const axis = s.reference_axis_length_mm;
+  line([0, 0, 0], [axis, 0, 0], COLOURS.x);
+  line([0, 0, 0], [0, axis, 0], COLOURS.y);
+  line([0, 0, 0], [0, 0, axis], COLOURS.z);
+  for (const t of s.tools) line(t.tip_mm, add(t.tip_mm, scale(t.handle_direction, s.tool_axis_length_mm)), COLOURS.tip);
+  for (const h of s.headsets) {
+    const right = cross(h.down, h.forward);
+    const corner = (sx, sy) => add(add(h.position_mm, scale(h.forward, FRUSTUM_DEPTH_MM)), add(scale(right, sx * FRUSTUM_DEPTH_MM * 0.6), scale(h.down, sy * FRUSTUM_DEPTH_MM * 0.35)));
+    const corners = [corner(-1, -1), corner(1, -1), corner(1, 1), corner(-1, 1)];
+    corners.forEach((c, i) => { line(h.position_mm, c, COLOURS.headset); line(c, corners[(i + 1) % 4], COLOURS.headset); });
+    // The image's top edge, thicker in meaning: a second line just inside it.
+    line(corner(-0.8, -0.8), corner(0.8, -0.8), COLOURS.headset);
+  }
+  drawUnlit(gl, prog, lines, gl.LINES);
+  // Points on top of everything, in this order (a later one covers an earlier one).
+  const points = [
+    ...s.planned_landmarks.map((l) => ({ kind: 'planned', id: l.name, position_mm: l.position_mm, colour: COLOURS.planned })),
+    ...s.captured_landmarks.map((l) => ({ kind: 'captured', id: l.landmark_id, position_mm: l.position_mm, colour: COLOURS.captured })),
+    ...s.tools.map((t) => ({ kind: 'tip', id: t.tool_id, device_id: t.device_id, frame_sequence: t.frame_sequence, position_mm: t.tip_mm, colour: COLOURS.tip })),
+    ...s.headsets.map((h) => ({ kind: 'headset', id: h.device_id, frame_sequence: h.frame_sequence, position_mm: h.position_mm, colour: COLOURS.headset })),
+  ];
+  gl.disable(gl.DEPTH_TEST);
+  drawUnlit(gl, prog, points.map((p) => [...p.position_mm, ...p.colour]), gl.POINTS);
+  // Where each point fell, px from the canvas's top left.
+  const project = (p) => {
+    const c = m4.apply(viewProjection, p);
+    return c[3] > 0 ? [(c[0] / c[3] + 1) / 2 * canvas.width, (1 - c[1] / c[3]) / 2 * canvas.height] : null;
+  };
+  points.forEach((p, i) => { p.order = i; p.px = project(p.position_mm); });
+  let modelCentrePx = null;
+  if (s.reference_from_image && view3d.meshes.length) {
+    const skin = view3d.meshes.find((m) => m.visible) || view3d.meshes[0];
+    modelCentrePx = project(m4.apply(m4.fromRowMajor(s.reference_from_image), skin.centre).slice(0, 3));
+  }
+  view3d.frame += 1;
+  view3d.drawn = { scene: s, points, models: drawnModels, model_centre_px: modelCentrePx, point_size_px: POINT_SIZE_PX, background: COLOURS.background, frame: view3d.frame };
+  canvas.dataset.frames = String(view3d.frame);
+  const placed = s.reference_from_image
+    ? `models placed by registration ${s.registration_id}${s.registration_held ? ' (RESTORED, NOT IN FORCE)' : ''}`
+    : 'models not placed: no registration';
+  $('view3d-status').textContent = `${placed} · reference ${s.reference_body || 'none'} · ${s.planned_landmarks.length} planned, ${s.captured_landmarks.length} captured landmarks · ${s.tools.length} tool tips · ${s.headsets.length} headsets`;
+}
+
+// The pixel at (x, y) from the canvas's top left: [r, g, b, a].
+view3d.pixel = (x, y) => {
+  const gl = view3d.gl;
+  const out = new Uint8Array(4);
+  gl.readPixels(Math.round(x - 0.5), gl.canvas.height - 1 - Math.round(y - 0.5), 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, out);
+  return [...out];
+};
+
+async function view3dStart() {
+  const canvas = $('view3d');
+  canvas.hidden = false;
+  if (!view3d.gl) {
+    const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true });
+    if (!gl) { $('view3d-status').textContent = 'this browser has no WebGL2: the 3D view cannot be drawn'; return; }
+    view3d.gl = gl;
+    try {
+      view3d.programs = compile(gl);
+    } catch (e) {
+      $('view3d-status').textContent = `3D view: ${e.message}`;
+      view3d.gl = null;
+      return;
+    }
+  }
+  if (!view3d.models) {
+    try {
+      view3d.models = (await call('GET', '/api/scene/models')).models;
+      view3d.meshes = view3d.models.map((m) => uploadMesh(view3d.gl, m));
+    } catch (e) {
+      $('view3d-status').textContent = `3D view: the models: ${e.message}`;
+      view3d.models = null;
+    }
+  }
+  if (!$('view3d-on').checked) { view3dStop(); return; }
+  if (view3d.events) view3d.events.close();
+  const events = new EventSource('/api/scene/events');
+  view3d.events = events;
+  events.addEventListener('scene', (e) => {
+    view3d.scene = JSON.parse(e.data);
+    requestDraw();
+  });
+  events.addEventListener('error', () => { $('view3d-status').textContent = '3D view: connection lost, reconnecting; what is shown is not live'; });
+}
+
+function view3dStop() {
+  if (view3d.events) { view3d.events.close(); view3d.events = null; }
+  $('view3d').hidden = true;
+}
+
+function view3dControls() {
+  const canvas = $('view3d');
+  let dragging = null;
+  canvas.addEventListener('pointerdown', (e) => { dragging = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
+  canvas.addEventListener('pointerup', () => { dragging = null; });
+  canvas.addEventListener('pointermove', (e) => {
+    if (!dragging) return;
+    view3d.yaw -= (e.clientX - dragging[0]) * 0.01;
+    view3d.pitch = Math.max(-1.5, Math.min(1.5, view3d.pitch + (e.clientY - dragging[1]) * 0.01));
+    dragging = [e.clientX, e.clientY];
+    requestDraw();
+  });
+  canvas.addEventListener('wheel', (e) => {
+    e.preventDefault();
+    view3d.distance = Math.max(20, view3d.distance * Math.exp(e.deltaY * 0.001));
+    requestDraw();
+  }, { passive: false });
+  $('view3d-on').addEventListener('change', () => { if ($('view3d-on').checked) view3dStart(); else view3dStop(); });
+  $('view3d-fit-model').addEventListener('click', () => fit('model'));
+  $('view3d-fit-all').addEventListener('click', () => fit('all'));
+}
+document.addEventListener('DOMContentLoaded', view3dControls);
