@@ -28,9 +28,14 @@ const mm = (v, digits = 2) => (v === undefined || v === null ? '—' : Number(v)
 const vec = (v) => (v ? v.map((x) => Number(x).toFixed(2)).join(', ') : '—');
 const time = (unixMs) => (unixMs ? new Date(unixMs).toLocaleTimeString() : '—');
 
+// Rows the same as those shown are left in place: a button under the operator's pointer is not
+// replaced at every push (a click on a button replaced mid-click is lost).
 function fill(tableId, rows) {
   const body = $(tableId).tBodies[0];
+  const html = rows.map((r) => r.outerHTML).join('');
+  if (body.shownHtml === html) return;
   body.replaceChildren(...rows);
+  body.shownHtml = html;
 }
 
 async function call(method, path, body) {
@@ -541,7 +546,7 @@ const POINT_SIZE_PX = 9;
 const FRUSTUM_DEPTH_MM = 60;
 const view3d = {
   gl: null, programs: null, models: null, meshes: [], scene: null, events: null, frame: 0,
-  yaw: 0, pitch: 0.25, distance: 800, target: [0, 0, 0], fitted: false, drawn: null, pending: false,
+  yaw: 0.6, pitch: 0.3, distance: 800, target: [0, 0, 0], fitted: false, drawn: null, pending: false,
 };
 window.surgnavView3d = view3d;
 
@@ -697,8 +702,9 @@ function viewAxes(scene) {
 function fit(what) {
   const s = view3d.scene;
   if (!s) return;
-  const points = [[0, 0, 0]];
   const placed = s.reference_from_image && view3d.meshes.length;
+  // The reference's origin (its marker) belongs to everything, not to the model.
+  const points = what === 'all' || !placed ? [[0, 0, 0]] : [];
   if (placed) {
     const m = m4.fromRowMajor(s.reference_from_image);
     for (const mesh of view3d.meshes.filter((x) => x.visible)) {
@@ -714,10 +720,11 @@ function fit(what) {
   let low = [Infinity, Infinity, Infinity], high = [-Infinity, -Infinity, -Infinity];
   for (const p of points) for (let j = 0; j < 3; j += 1) { low[j] = Math.min(low[j], p[j]); high[j] = Math.max(high[j], p[j]); }
   view3d.target = scale(add(low, high), 0.5);
-  const radius = Math.max(50, Math.hypot(...sub(high, low)) / 2);
+  const radius = Math.max(50, ...points.map((p) => Math.hypot(...sub(p, view3d.target))));
   view3d.distance = radius / Math.sin(Math.PI / 8) * 1.05;
-  view3d.yaw = 0;
-  view3d.pitch = 0.25;
+  // From the front and a little to the side and above: depth reads better than face-on.
+  view3d.yaw = 0.6;
+  view3d.pitch = 0.3;
   view3d.fitted = true;
   requestDraw();
 }
