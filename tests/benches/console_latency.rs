@@ -110,14 +110,11 @@ fn main() {
             "machine: {} cores",
             std::thread::available_parallelism().map_or(0, |n| n.get())
         );
-        for line in output
-            .lines()
-            .filter(|l| {
-                ["console-latency", "camera-view", "view3d"]
-                    .iter()
-                    .any(|p| l.starts_with(p))
-            })
-        {
+        for line in output.lines().filter(|l| {
+            ["console-latency", "camera-view", "view3d"]
+                .iter()
+                .any(|p| l.starts_with(p))
+        }) {
             println!("{line}");
         }
         summary(

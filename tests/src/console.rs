@@ -246,13 +246,7 @@ impl ConsoleRig {
                 .with_recorder(recorder.clone()),
         )
         .await;
-        let console = new_console(
-            &hub,
-            &stream,
-            &recorder,
-            &camera_views,
-            state.path(),
-        );
+        let console = new_console(&hub, &stream, &recorder, &camera_views, state.path());
         let streamed = Streamed::default();
         let mut tracking = control
             .client
@@ -527,11 +521,9 @@ impl ConsoleRig {
             t.as_ref().and_then(|t| Isometry3::try_from(t).ok())
         };
         let registration = session.registration.as_ref();
-        let reference_body = registration.map_or("head_reference".to_owned(), |r| {
-            r.reference_body.clone()
-        });
-        let reference_from_image =
-            registration.and_then(|r| isometry(&r.reference_from_image));
+        let reference_body =
+            registration.map_or("head_reference".to_owned(), |r| r.reference_body.clone());
+        let reference_from_image = registration.and_then(|r| isometry(&r.reference_from_image));
         let xyz = |p: Point3<f64>| json!([p.x, p.y, p.z]);
         let planned: Vec<_> = match reference_from_image {
             Some(m) => application()
@@ -564,7 +556,8 @@ impl ConsoleRig {
                 .and_then(|b| isometry(&b.hmd_from_body))
                 .map(|p| p.inverse())
         };
-        let field = |v: &serde_json::Value, key: &str| v[key].as_str().unwrap_or_default().to_owned();
+        let field =
+            |v: &serde_json::Value, key: &str| v[key].as_str().unwrap_or_default().to_owned();
         let tools: Vec<_> = drawn["tools"]
             .as_array()
             .cloned()
@@ -637,7 +630,11 @@ impl ConsoleRig {
     }
 
     /// The camera pose headset `device_id` sent with frame `sequence` (if still remembered).
-    fn sent_hmd_from_camera(&self, device_id: &str, sequence: u64) -> Option<nalgebra::Isometry3<f64>> {
+    fn sent_hmd_from_camera(
+        &self,
+        device_id: &str,
+        sequence: u64,
+    ) -> Option<nalgebra::Isometry3<f64>> {
         let index = HEADSETS.iter().position(|h| *h == device_id)?;
         let sent = self.scenes[index].2.lock().unwrap();
         let (_, scene, frame) = sent.iter().find(|(s, _, _)| *s == sequence)?;

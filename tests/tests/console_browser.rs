@@ -32,7 +32,9 @@ async fn the_console_needs_a_login_refuses_forgeries_audits_the_operator_and_sur
     let after_restart = audit
         .iter()
         .find(|e| e.action.contains("case-43"))
-        .unwrap_or_else(|| panic!("no audit entry for the case started after the restart: {audit:?}"));
+        .unwrap_or_else(|| {
+            panic!("no audit entry for the case started after the restart: {audit:?}")
+        });
     assert_eq!(after_restart.actor, Actor::Console("alice".to_owned()));
     // Nothing the refused requests asked for happened.
     assert!(

@@ -32,9 +32,9 @@ use tonic::transport::server::Connected;
 use tracing::{info, warn};
 
 use super::camera::{self, CameraViews};
-use super::scene;
 use super::login::{self, LoginPolicy, Logins, Refusal, RequestFacts};
 use super::login_store::LoginStore;
+use super::scene;
 use super::view::{self, LatestUpdate};
 use crate::auth::OperatorToken;
 use crate::control_listener::{self, ListenerLimits, OperatorConnection};
@@ -316,7 +316,9 @@ impl Console {
             .unwrap_or_default();
         scene::scene(&scene::SceneInputs {
             application,
-            registration: snapshot.as_ref().and_then(|s| s.record.registration.as_ref()),
+            registration: snapshot
+                .as_ref()
+                .and_then(|s| s.record.registration.as_ref()),
             registration_held: snapshot.as_ref().is_some_and(|s| s.held),
             landmarks: snapshot
                 .as_ref()

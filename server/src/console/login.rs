@@ -572,19 +572,30 @@ mod tests {
         let (bob, _) = logins.log_in("bob", true, 0).unwrap();
         let before = logins.generation();
         // A use within a minute of the last one marked is not worth a write; a later one is.
-        logins.check(&facts(&alice, None), false, 30 * SECOND_NS).unwrap();
+        logins
+            .check(&facts(&alice, None), false, 30 * SECOND_NS)
+            .unwrap();
         assert_eq!(logins.generation(), before);
-        logins.check(&facts(&alice, None), false, 70 * SECOND_NS).unwrap();
+        logins
+            .check(&facts(&alice, None), false, 70 * SECOND_NS)
+            .unwrap();
         assert!(logins.generation() > before);
         let (_, record) = logins.record();
 
         let restored = Logins::restore(policy, record, 120 * SECOND_NS).unwrap();
         assert_eq!(restored.len(), 1, "bob, unused for 120 s, expired");
         let again = restored
-            .check(&facts(&alice, Some(&alice_login.csrf)), true, 121 * SECOND_NS)
+            .check(
+                &facts(&alice, Some(&alice_login.csrf)),
+                true,
+                121 * SECOND_NS,
+            )
             .unwrap();
         assert_eq!(again.operator, "alice");
-        assert_eq!(again.csrf, alice_login.csrf, "the page's CSRF token still holds");
+        assert_eq!(
+            again.csrf, alice_login.csrf,
+            "the page's CSRF token still holds"
+        );
         assert_eq!(
             restored
                 .check(&facts(&bob, None), false, 121 * SECOND_NS)
@@ -639,7 +650,10 @@ mod tests {
         names.sort();
         assert_eq!(names, ["op2", "op3"]);
         for (field, change) in [
-            ("id_sha256", (|l: &mut StoredLogin| l.id_sha256.push('0')) as fn(&mut StoredLogin)),
+            (
+                "id_sha256",
+                (|l: &mut StoredLogin| l.id_sha256.push('0')) as fn(&mut StoredLogin),
+            ),
             ("csrf", |l| l.csrf = "XYZ".to_owned()),
             ("operator", |l| l.operator = " op1".to_owned()),
             ("operator", |l| l.operator = "a\u{7}".to_owned()),
@@ -647,7 +661,9 @@ mod tests {
             let mut bad = record.clone();
             change(&mut bad.logins[1]);
             match Logins::restore(policy, bad, 40) {
-                Err(RestoreError::Entry { index: 1, field: f, .. }) => assert_eq!(f, field),
+                Err(RestoreError::Entry {
+                    index: 1, field: f, ..
+                }) => assert_eq!(f, field),
                 other => panic!("{field}: {other:?}"),
             }
         }

@@ -130,7 +130,9 @@ mod tests {
         let logins = Logins::new(policy());
         let (alice, login) = logins.log_in("alice", true, 0).unwrap();
         let (bob, _) = logins.log_in("bob", true, 0).unwrap();
-        logins.check(&facts(&alice, None), false, 80 * SECOND_NS).unwrap();
+        logins
+            .check(&facts(&alice, None), false, 80 * SECOND_NS)
+            .unwrap();
         assert!(store.due(&logins));
         store.save(&logins).unwrap();
         assert!(!store.due(&logins));
@@ -140,8 +142,15 @@ mod tests {
         let again = restarted
             .check(&facts(&alice, Some(&login.csrf)), true, 110 * SECOND_NS)
             .unwrap();
-        assert_eq!((again.operator.as_str(), again.csrf.as_str()), ("alice", login.csrf.as_str()));
-        assert!(restarted.check(&facts(&bob, None), false, 110 * SECOND_NS).is_err());
+        assert_eq!(
+            (again.operator.as_str(), again.csrf.as_str()),
+            ("alice", login.csrf.as_str())
+        );
+        assert!(
+            restarted
+                .check(&facts(&bob, None), false, 110 * SECOND_NS)
+                .is_err()
+        );
 
         let text = std::fs::read_to_string(store.path()).unwrap();
         assert!(!text.contains(&alice) && !text.contains(&bob), "{text}");
@@ -149,7 +158,10 @@ mod tests {
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
-            let mode = std::fs::metadata(store.path()).unwrap().permissions().mode();
+            let mode = std::fs::metadata(store.path())
+                .unwrap()
+                .permissions()
+                .mode();
             assert_eq!(mode & 0o777, 0o600, "{mode:o}");
         }
     }
@@ -166,17 +178,33 @@ mod tests {
         std::fs::write(store.path(), text.replace("\"alice\"", "\"mallory\"")).unwrap();
         let restarted = LoginStore::new(dir.path()).load(policy(), SECOND_NS, 7);
         assert!(restarted.is_empty());
-        assert!(restarted.check(&facts(&alice, None), false, SECOND_NS).is_err());
+        assert!(
+            restarted
+                .check(&facts(&alice, None), false, SECOND_NS)
+                .is_err()
+        );
         assert!(!store.path().exists(), "the tampered file is set aside");
-        assert!(dir.path().join("console/logins.json.unreadable-7").is_file());
+        assert!(
+            dir.path()
+                .join("console/logins.json.unreadable-7")
+                .is_file()
+        );
 
-        for bad in ["{ not json", "[1, 2]", r#"{"logins": [{"id_sha256": "00"}]}"#] {
+        for bad in [
+            "{ not json",
+            "[1, 2]",
+            r#"{"logins": [{"id_sha256": "00"}]}"#,
+        ] {
             std::fs::write(store.path(), bad).unwrap();
             let restarted = LoginStore::new(dir.path()).load(policy(), SECOND_NS, 8);
             assert!(restarted.is_empty(), "{bad}");
             assert!(!store.path().exists(), "{bad}: set aside");
         }
         // No file at all: no logins, nothing said.
-        assert!(LoginStore::new(dir.path()).load(policy(), SECOND_NS, 9).is_empty());
+        assert!(
+            LoginStore::new(dir.path())
+                .load(policy(), SECOND_NS, 9)
+                .is_empty()
+        );
     }
 }

@@ -499,7 +499,11 @@ mod tests {
             let device = format!("hl2-{i}");
             latest.insert(
                 device.clone(),
-                update(7, *hmd_from_reference, hmd_from_reference * reference_from_tip),
+                update(
+                    7,
+                    *hmd_from_reference,
+                    hmd_from_reference * reference_from_tip,
+                ),
             );
             cameras.insert(
                 device,
@@ -521,7 +525,10 @@ mod tests {
         assert_eq!(scene.reference_body.as_deref(), Some("head_reference"));
         assert_eq!(scene.planned_landmarks.len(), application.landmarks.len());
         for (drawn, planned) in scene.planned_landmarks.iter().zip(&application.landmarks) {
-            assert!(close(drawn.position_mm, reference_from_image * planned.position_mm));
+            assert!(close(
+                drawn.position_mm,
+                reference_from_image * planned.position_mm
+            ));
         }
         let kocher = &scene.trajectories[0];
         assert!(close(
@@ -531,8 +538,14 @@ mod tests {
         // Each headset's tool where the tool is; a lost tool is not drawn.
         assert_eq!(scene.tools.len(), 2);
         for tool in &scene.tools {
-            assert_eq!((tool.tool_id.as_str(), tool.state), ("pointer_50", "extended"));
-            assert!(close(tool.tip_mm, Point3::from(reference_from_tip.translation.vector)));
+            assert_eq!(
+                (tool.tool_id.as_str(), tool.state),
+                ("pointer_50", "extended")
+            );
+            assert!(close(
+                tool.tip_mm,
+                Point3::from(reference_from_tip.translation.vector)
+            ));
             let handle = reference_from_tip.rotation * Vector3::z();
             assert!(close(tool.handle_direction, Point3::from(handle)));
         }
@@ -618,13 +631,20 @@ mod tests {
         assert!(fine.triangles.len() > 150_000);
         let coarse = decimate(&fine, MAX_MODEL_TRIANGLES);
         assert!(coarse.triangles.len() <= MAX_MODEL_TRIANGLES);
-        assert!(coarse.triangles.len() > MAX_MODEL_TRIANGLES / 10, "{}", coarse.triangles.len());
+        assert!(
+            coarse.triangles.len() > MAX_MODEL_TRIANGLES / 10,
+            "{}",
+            coarse.triangles.len()
+        );
         coarse.validate().unwrap();
         // Every vertex within a cell's diagonal of the sphere (the finest grid that fits is
         // at most 2 * 200 mm / 90 ≈ 4.4 mm a cell).
         let cell_diagonal_mm = (2.0 * radius_mm / 90.0) * 3f64.sqrt();
         for p in &coarse.positions_mm {
-            assert!((p.coords.norm() - radius_mm).abs() < cell_diagonal_mm, "{p}");
+            assert!(
+                (p.coords.norm() - radius_mm).abs() < cell_diagonal_mm,
+                "{p}"
+            );
         }
         // The winding is kept: normals still point out.
         let outward = coarse
@@ -632,10 +652,16 @@ mod tests {
             .iter()
             .filter(|t| {
                 let [a, b, c] = t.map(|i| coarse.positions_mm[i as usize]);
-                (b - a).cross(&(c - a)).dot(&(a.coords + b.coords + c.coords)) > 0.0
+                (b - a)
+                    .cross(&(c - a))
+                    .dot(&(a.coords + b.coords + c.coords))
+                    > 0.0
             })
             .count();
-        assert!(outward as f64 > 0.99 * coarse.triangles.len() as f64, "{outward}");
+        assert!(
+            outward as f64 > 0.99 * coarse.triangles.len() as f64,
+            "{outward}"
+        );
         // A mesh within the limit is sent as it is.
         let small = sphere(radius_mm, 10, 10);
         assert_eq!(decimate(&small, MAX_MODEL_TRIANGLES), small);
