@@ -537,7 +537,7 @@ impl ConsoleRig {
             .landmarks
             .iter()
             .map(|l| {
-                let p = l.tip_in_reference_mm.clone().unwrap_or_default();
+                let p = l.tip_in_reference_mm.unwrap_or_default();
                 json!({ "landmark_id": l.landmark_id, "position_mm": [p.x, p.y, p.z] })
             })
             .collect();
