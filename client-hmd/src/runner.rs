@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use surgnav_core::stream::stats::{LatencyWindow, Percentiles};
+use surgnav_core::stream::stats::{LatencyHistogram, Percentiles};
 use surgnav_proto::v1;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
@@ -95,6 +95,8 @@ pub struct StreamReport {
     pub bytes_sent: u64,
     pub reconnects: u64,
     pub resumed: bool,
+    // The latencies below are over the whole run, in fixed memory (`LatencyHistogram`), so a
+    // headset streaming for hours keeps no growing list of samples.
     /// Capture to update received.
     pub end_to_end: Option<Percentiles>,
     /// Server time per frame (queue + pipeline + reply), as reported.
@@ -192,11 +194,11 @@ async fn stream_inner(
     });
     let started = Instant::now();
     let mut report = StreamReport::default();
-    let mut end_to_end = LatencyWindow::new(100_000);
-    let mut server = LatencyWindow::new(100_000);
-    let mut capture_to_send = LatencyWindow::new(100_000);
-    let mut network = LatencyWindow::new(100_000);
-    let mut overhead = LatencyWindow::new(100_000);
+    let mut end_to_end = LatencyHistogram::new();
+    let mut server = LatencyHistogram::new();
+    let mut capture_to_send = LatencyHistogram::new();
+    let mut network = LatencyHistogram::new();
+    let mut overhead = LatencyHistogram::new();
     // (sequence, headset clock when handed to QUIC) of recent frames.
     let mut sent_at: std::collections::VecDeque<(u64, i64)> = std::collections::VecDeque::new();
     let us = |ns: i64| u64::try_from(ns / 1000).unwrap_or(0);

@@ -74,6 +74,62 @@ impl Default for LatencyWindow {
     }
 }
 
+/// Latency over a whole run in fixed memory: an HDR histogram of 1 µs to one hour at three
+/// significant digits (about 30 KiB however long the run), so a headset streaming for hours
+/// reports its run's percentiles without keeping every sample. Below 2048 µs every value has its
+/// own bucket, so the percentiles equal [`LatencyWindow`]'s nearest rank; above it they are within
+/// 0.1% of it. The maximum is kept exactly; samples over an hour count as an hour.
+#[derive(Debug, Clone)]
+pub struct LatencyHistogram {
+    histogram: hdrhistogram::Histogram<u64>,
+    max_us: u64,
+}
+
+impl LatencyHistogram {
+    const HIGHEST_US: u64 = 3_600_000_000;
+
+    pub fn new() -> Self {
+        let histogram = hdrhistogram::Histogram::new_with_bounds(1, Self::HIGHEST_US, 3)
+            .expect("1 µs to one hour at three digits are valid bounds");
+        Self {
+            histogram,
+            max_us: 0,
+        }
+    }
+
+    pub fn record(&mut self, sample_us: u64) {
+        self.histogram
+            .saturating_record(sample_us.min(Self::HIGHEST_US));
+        self.max_us = self.max_us.max(sample_us);
+    }
+
+    /// Samples recorded.
+    pub fn total_samples(&self) -> u64 {
+        self.histogram.len()
+    }
+
+    /// `None` until a sample has been recorded.
+    pub fn percentiles(&self) -> Option<Percentiles> {
+        if self.histogram.is_empty() {
+            return None;
+        }
+        let at = |q: f64| self.histogram.value_at_quantile(q).min(self.max_us);
+        Some(Percentiles {
+            p50_us: at(0.50),
+            p95_us: at(0.95),
+            p99_us: at(0.99),
+            max_us: self.max_us,
+            samples: usize::try_from(self.histogram.len()).unwrap_or(usize::MAX),
+        })
+    }
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// The stages the server times for each frame of a headset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Stage {
@@ -200,6 +256,55 @@ mod tests {
         assert_eq!((p.max_us, p.samples), (4, 4));
         assert_eq!(window.total_samples(), 8);
         assert!(LatencyWindow::new(4).percentiles().is_none());
+    }
+
+    #[test]
+    fn the_histogram_agrees_with_the_window_to_a_tenth_of_a_percent() {
+        // A deterministic spread from 1 µs to ~2 s, heavy-tailed like a latency.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let samples: Vec<u64> = (0..20_000)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let unit = (state >> 11) as f64 / (1u64 << 53) as f64;
+                (2_000_000f64.powf(unit)) as u64
+            })
+            .collect();
+        let mut window = LatencyWindow::new(samples.len());
+        let mut histogram = LatencyHistogram::new();
+        for &s in &samples {
+            window.record(s);
+            histogram.record(s);
+        }
+        let (w, h) = (
+            window.percentiles().unwrap(),
+            histogram.percentiles().unwrap(),
+        );
+        for (exact, binned) in [
+            (w.p50_us, h.p50_us),
+            (w.p95_us, h.p95_us),
+            (w.p99_us, h.p99_us),
+        ] {
+            let error = exact.abs_diff(binned) as f64 / exact as f64;
+            assert!(error <= 0.001, "exact {exact} µs, histogram {binned} µs");
+        }
+        assert_eq!((h.max_us, h.samples), (w.max_us, samples.len()));
+    }
+
+    #[test]
+    fn small_latencies_in_the_histogram_are_exact_and_huge_ones_saturate() {
+        let mut histogram = LatencyHistogram::new();
+        (1..=1000).for_each(|s| histogram.record(s));
+        let p = histogram.percentiles().unwrap();
+        assert_eq!(
+            (p.p50_us, p.p95_us, p.p99_us, p.max_us),
+            (500, 950, 990, 1000)
+        );
+        histogram.record(u64::MAX);
+        assert_eq!(histogram.percentiles().unwrap().max_us, u64::MAX);
+        assert_eq!(histogram.total_samples(), 1001);
+        assert!(LatencyHistogram::new().percentiles().is_none());
     }
 
     #[test]
