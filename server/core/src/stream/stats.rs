@@ -81,7 +81,9 @@ impl Default for LatencyWindow {
 /// 0.1% of it. The maximum is kept exactly; samples over an hour count as an hour.
 #[derive(Debug, Clone)]
 pub struct LatencyHistogram {
-    histogram: hdrhistogram::Histogram<u64>,
+    /// `None` only if the crate refused the constant bounds below, which it does not; then the
+    /// histogram records nothing rather than panic.
+    histogram: Option<hdrhistogram::Histogram<u64>>,
     max_us: u64,
 }
 
@@ -89,37 +91,34 @@ impl LatencyHistogram {
     const HIGHEST_US: u64 = 3_600_000_000;
 
     pub fn new() -> Self {
-        let histogram = hdrhistogram::Histogram::new_with_bounds(1, Self::HIGHEST_US, 3)
-            .expect("1 µs to one hour at three digits are valid bounds");
         Self {
-            histogram,
+            histogram: hdrhistogram::Histogram::new_with_bounds(1, Self::HIGHEST_US, 3).ok(),
             max_us: 0,
         }
     }
 
     pub fn record(&mut self, sample_us: u64) {
-        self.histogram
-            .saturating_record(sample_us.min(Self::HIGHEST_US));
-        self.max_us = self.max_us.max(sample_us);
+        if let Some(histogram) = &mut self.histogram {
+            histogram.saturating_record(sample_us.min(Self::HIGHEST_US));
+            self.max_us = self.max_us.max(sample_us);
+        }
     }
 
     /// Samples recorded.
     pub fn total_samples(&self) -> u64 {
-        self.histogram.len()
+        self.histogram.as_ref().map_or(0, |h| h.len())
     }
 
     /// `None` until a sample has been recorded.
     pub fn percentiles(&self) -> Option<Percentiles> {
-        if self.histogram.is_empty() {
-            return None;
-        }
-        let at = |q: f64| self.histogram.value_at_quantile(q).min(self.max_us);
+        let histogram = self.histogram.as_ref().filter(|h| !h.is_empty())?;
+        let at = |q: f64| histogram.value_at_quantile(q).min(self.max_us);
         Some(Percentiles {
             p50_us: at(0.50),
             p95_us: at(0.95),
             p99_us: at(0.99),
             max_us: self.max_us,
-            samples: usize::try_from(self.histogram.len()).unwrap_or(usize::MAX),
+            samples: usize::try_from(histogram.len()).unwrap_or(usize::MAX),
         })
     }
 }
