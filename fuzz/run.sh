@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# Runs every fuzz target for SECONDS (default 600) each, JOBS at a time (default 2), from the
-# test suite's valid seeds; one line per target in fuzz-results.txt. See README.md.
+# Runs every fuzz target, or the TARGETs named, for SECONDS (default 600) each, JOBS at a time
+# (default 2), from the test suite's valid seeds; one line per target in fuzz-results.txt (a run
+# of every target starts the file afresh, a run of named targets adds to it). See README.md.
+# Usage: bash run.sh [SECONDS [TARGET...]]
 set -euo pipefail
 cd "$(dirname "$0")"
 seconds=${1:-600}
+shift || true
 jobs=${JOBS:-2}
 seeds=$(mktemp -d)
 trap 'rm -rf "$seeds"' EXIT
@@ -14,7 +17,9 @@ trap 'rm -rf "$seeds"' EXIT
 # The fuzz build keeps its own target folder (nightly, sanitizers): never the project's.
 unset CARGO_TARGET_DIR
 cargo +nightly fuzz build -O
-: > fuzz-results.txt
+if (($# == 0)); then
+    : > fuzz-results.txt
+fi
 run_one() {
     local target=$1
     mkdir -p "corpus/$target" "artifacts/$target"
@@ -33,6 +38,10 @@ run_one() {
 }
 export -f run_one
 export seconds seeds
-cargo +nightly fuzz list | xargs -P "$jobs" -I{} bash -c 'run_one {}'
+if (($# == 0)); then
+    cargo +nightly fuzz list
+else
+    printf '%s\n' "$@"
+fi | xargs -P "$jobs" -I{} bash -c 'run_one {}'
 sort -o fuzz-results.txt fuzz-results.txt
 cat fuzz-results.txt
