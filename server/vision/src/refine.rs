@@ -112,11 +112,15 @@ pub fn edge_fit_ideal(
 
 /// [`edge_fit_ideal`] with the reason when there is no fit.
 ///
-/// Each edge's profile window is sized by the cell across that edge (the marker's extent
-/// towards the opposite edge over the cells per side), not by the mean cell: seen 70–80° from
-/// its normal a tag is several times narrower one way than the other, and a window sized by
-/// the mean reaches past the black border into the code across the long edges, where a white
-/// cell makes the profile fall back and leaves too few points to fit.
+/// The profile windows are first sized by the marker's mean cell. Where that fit does not hold
+/// and the mean cell's window reaches past the black border across some edge, that edge's
+/// window is sized by the cell across it (the marker's extent towards the
+/// opposite edge over the cells per side) and the fit is tried again: seen 70–80° from its
+/// normal a tag is several times narrower one way than the other, and a window sized by the
+/// mean reaches past the black border into the code across the long edges, where a white cell
+/// makes the profile fall back and leaves too few points to fit. The mean-cell windows stay the
+/// first choice because they average more of each edge's blur profile where they fit inside the
+/// border (narrower ones moved a 50 mm marker's pose by 1 mm on simulated frames).
 pub fn fit_marker_edges(
     image: &GrayImageView<'_>,
     lens: Option<&Lens>,
@@ -131,6 +135,7 @@ pub fn fit_marker_edges(
             lens.map_or(v, |l| l.undistort(v))
         })
         .collect();
+    let c = [c[0], c[1], c[2], c[3]];
     let cells = f64::from(edge_cells.max(3));
     let mean_edge = (0..4).map(|i| (c[(i + 1) % 4] - c[i]).norm()).sum::<f64>() / 4.0;
     let cell = mean_edge / cells;
@@ -139,6 +144,9 @@ pub fn fit_marker_edges(
     }
     if cell < MIN_MEAN_CELL_PX {
         return EdgeFit::BelowResolution;
+    }
+    if let Some(fitted) = fit_with_windows(image, lens, &c, cell, &[cell; 4]) {
+        return EdgeFit::Fitted(fitted);
     }
     // The cell across each edge: the mean distance of the two opposite corners from its line.
     let mut cell_across = [0.0; 4];
@@ -157,36 +165,54 @@ pub fn fit_marker_edges(
             return EdgeFit::BelowResolution;
         }
     }
-    let mut current = [c[0], c[1], c[2], c[3]];
+    // Only the edges across which the mean cell's window reaches past the black border get the
+    // narrower window; if there is none, the mean-cell fit's failure stands (a narrower window
+    // elsewhere only holds fits that are off).
+    let reaches_past_border = |across: f64| coarse_half_width(cell) > across;
+    if !cell_across.iter().any(|&a| reaches_past_border(a)) {
+        return EdgeFit::Failed;
+    }
+    let windows = cell_across.map(|a| if reaches_past_border(a) { a } else { cell });
+    match fit_with_windows(image, lens, &c, cell, &windows) {
+        Some(fitted) => EdgeFit::Fitted(fitted),
+        None => EdgeFit::Failed,
+    }
+}
+
+/// The two passes of the edge fit from the corners `c` (ideal px), each edge's profile windows
+/// sized by `window_cell_px[i]`; `None` if an edge or an intersection fails, or a corner moved
+/// further than a third of the mean cell `cell_px`.
+fn fit_with_windows(
+    image: &GrayImageView<'_>,
+    lens: Option<&Lens>,
+    c: &[Vector2<f64>; 4],
+    cell_px: f64,
+    window_cell_px: &[f64; 4],
+) -> Option<[[f64; 2]; 4]> {
+    let mut current = *c;
     for pass in 0..2 {
         let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
         for (i, line) in lines.iter_mut().enumerate() {
             let (half_width, max_points) = if pass == 0 {
-                (coarse_half_width(cell_across[i]), COARSE_EDGE_POINTS)
+                (coarse_half_width(window_cell_px[i]), COARSE_EDGE_POINTS)
             } else {
-                ((0.3 * cell_across[i]).clamp(1.5, 3.0), MAX_EDGE_POINTS)
+                ((0.3 * window_cell_px[i]).clamp(1.5, 3.0), MAX_EDGE_POINTS)
             };
-            match fit_edge(image, lens, &current, i, half_width, max_points) {
-                Some(l) => *line = l,
-                None => return EdgeFit::Failed,
-            }
+            *line = fit_edge(image, lens, &current, i, half_width, max_points)?;
         }
         let mut next = current;
         for (i, corner) in next.iter_mut().enumerate() {
-            match intersect(lines[(i + 3) % 4], lines[i]) {
-                Some(p) => *corner = p,
-                None => return EdgeFit::Failed,
-            }
+            *corner = intersect(lines[(i + 3) % 4], lines[i])?;
         }
         current = next;
     }
     let max_shift = (0..4)
         .map(|i| (current[i] - c[i]).norm())
         .fold(0.0, f64::max);
-    if max_shift.is_nan() || max_shift > (cell / 3.0).max(1.5) {
-        return EdgeFit::Failed;
+    if max_shift.is_nan() || max_shift > (cell_px / 3.0).max(1.5) {
+        return None;
     }
-    EdgeFit::Fitted(current.map(|p| [p.x, p.y]))
+    Some(current.map(|p| [p.x, p.y]))
 }
 
 /// Half-width of the first pass's profiles across an edge with cells `cell_across` px wide.

@@ -87,9 +87,10 @@ pub struct TrackerOptions {
     /// (a plate covering one corner of an 80 mm reference moved its pose 47 mm / 12°).
     /// A marker too small or too oblique for the fit to be tried
     /// ([`refine::EdgeFit::BelowResolution`]: cells under 2 px, or under 1.5 px across an edge)
-    /// is kept with the detector's corners: dropping it lost a fifth of the tag36h11 tags that
-    /// AprilTag 3 decodes on real photos (10–18 px tags) and on renders seen 70–80° from their
-    /// normal.
+    /// is kept with the detector's corners when its body has no fitted marker: dropping it lost
+    /// a fifth of the tag36h11 tags that AprilTag 3 decodes on real photos (10–18 px tags) and
+    /// on renders seen 70–80° from their normal. Beside a fitted marker of the same body it is
+    /// left out, as its corners would only pull the fitted pose.
     pub drop_unrefined_markers: bool,
     /// Each search runs only the detectors of the families it looks for: a region those of
     /// the markers predicted in it (ArUco and AprilTag regions are kept apart), the
@@ -272,7 +273,8 @@ pub struct FrameResult {
     /// Extra instances of a configured marker that were dropped (one physical marker per id).
     pub duplicate_markers: u32,
     /// Configured markers detected but left out because their edges could not be fitted
-    /// ([`TrackerOptions::drop_unrefined_markers`]): hidden in part, or without contrast.
+    /// ([`TrackerOptions::drop_unrefined_markers`]): hidden in part, or without contrast; or
+    /// too small or oblique for the fit beside a fitted marker of the same body.
     pub unrefined_markers: Vec<String>,
     /// Markers left out of a multi-marker body's pose because their corners disagreed with the
     /// body's other markers beyond `max_reprojection_rms_px`.
@@ -597,8 +599,16 @@ impl Tracker {
         if self.options.drop_unrefined_markers
             && self.options.refinement == CornerRefinement::EdgeFit
         {
+            // The detector's corners are the fallback of a body with no fitted marker: beside a
+            // fitted one they only pull the pose (an oblique marker's 0.2–0.8 px corners moved
+            // a two-marker calibrator 2 mm).
+            let fitted_bodies: std::collections::BTreeSet<usize> = located
+                .iter()
+                .filter(|l| l.refined)
+                .map(|l| l.body)
+                .collect();
             located.retain(|l| {
-                let keep = l.refined || l.below_resolution;
+                let keep = l.refined || (l.below_resolution && !fitted_bodies.contains(&l.body));
                 if !keep {
                     unrefined_markers.push(self.bodies[l.body].markers[l.marker].name.clone());
                 }
