@@ -259,13 +259,7 @@ impl Console {
                 Some((h.device_id.clone(), (snapshot, misses)))
             })
             .collect();
-        let latest = inner
-            .latest
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .iter()
-            .map(|(id, (l, _))| (id.clone(), l.clone()))
-            .collect();
+        let latest = self.latest_updates();
         let sessions = match &inner.streaming {
             Some(s) => s.sessions(),
             None => hub
@@ -297,18 +291,23 @@ impl Console {
 
     /// What the live 3D view draws now (see [`scene`]): the default session's registration and
     /// captures, each headset's newest update and camera pose, in the reference frame.
-    pub fn scene(&self) -> scene::Scene {
-        let inner = &self.inner;
-        let hub = &inner.hub;
-        let application = hub.application();
-        let snapshot = hub.snapshot(hub.default_session()).ok();
-        let latest = inner
+    /// Each headset's newest update, copied out of the lock.
+    fn latest_updates(&self) -> BTreeMap<String, LatestUpdate> {
+        self.inner
             .latest
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .iter()
             .map(|(id, (l, _))| (id.clone(), l.clone()))
-            .collect();
+            .collect()
+    }
+
+    pub fn scene(&self) -> scene::Scene {
+        let inner = &self.inner;
+        let hub = &inner.hub;
+        let application = hub.application();
+        let snapshot = hub.snapshot(hub.default_session()).ok();
+        let latest = self.latest_updates();
         let cameras = inner
             .camera
             .as_ref()

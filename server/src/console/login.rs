@@ -427,12 +427,13 @@ fn is_hex(text: &str, chars: usize) -> bool {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     const SECOND_NS: i64 = 1_000_000_000;
 
-    fn facts<'a>(id: &'a str, csrf: Option<&'a str>) -> RequestFacts<'a> {
+    /// A same-origin request from the console's own page with login `id`.
+    pub(in crate::console) fn facts<'a>(id: &'a str, csrf: Option<&'a str>) -> RequestFacts<'a> {
         RequestFacts {
             host: Some("127.0.0.1:7300"),
             origin: Some("https://127.0.0.1:7300"),

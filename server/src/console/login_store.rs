@@ -101,20 +101,11 @@ impl LoginStore {
 
 #[cfg(test)]
 mod tests {
-    use super::super::login::{RequestFacts, login_id_sha256};
+    use super::super::login::login_id_sha256;
+    use super::super::login::tests::facts;
     use super::*;
 
     const SECOND_NS: i64 = 1_000_000_000;
-
-    fn facts<'a>(id: &'a str, csrf: Option<&'a str>) -> RequestFacts<'a> {
-        RequestFacts {
-            host: Some("127.0.0.1:7300"),
-            origin: Some("https://127.0.0.1:7300"),
-            sec_fetch_site: Some("same-origin"),
-            login_id: Some(id),
-            csrf,
-        }
-    }
 
     fn policy() -> LoginPolicy {
         LoginPolicy {
