@@ -3,6 +3,7 @@
 //! Faults and bad input on the headset endpoint. Each gives a clear error or
 //! recovers; never a panic; other headsets are unaffected.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
@@ -620,27 +621,36 @@ async fn initials(server: &TestServer, n: usize) -> Vec<Vec<u8>> {
     let client_config = surgnav_hmd::client::pinned_client_config(server.fingerprint).unwrap();
     let mut seen = std::collections::HashSet::new();
     let mut initials = Vec::new();
+    // Every connection is kept until the end: one dropped before its first packet would send
+    // an Initial that only closes it, and a forged copy of that is no connection attempt.
+    let mut attempts = Vec::new();
     let mut buffer = [0u8; 2048];
     while initials.len() < n {
-        let connecting = client
-            .connect_with(client_config.clone(), to, "surgnav-server")
-            .unwrap();
-        // Long header, type Initial; the destination id (after version and its length byte)
-        // tells a retransmission from a new connection.
-        let (len, _) = tokio::time::timeout(WAIT, capture.recv_from(&mut buffer))
-            .await
-            .expect("the headset sent no Initial")
-            .unwrap();
-        let packet = &buffer[..len];
-        if packet[0] & 0xb0 == 0x80 && len > 6 {
-            let id_len = usize::from(packet[5]);
-            if seen.insert(packet[6..(6 + id_len).min(len)].to_vec()) {
-                initials.push(packet.to_vec());
+        attempts.push(
+            client
+                .connect_with(client_config.clone(), to, "surgnav-server")
+                .unwrap(),
+        );
+        // The new attempt's Initial: long header, type Initial, with a destination id (after
+        // the version and its length byte) not seen before; older attempts' retransmissions
+        // carry ids already seen.
+        loop {
+            let (len, _) = tokio::time::timeout(WAIT, capture.recv_from(&mut buffer))
+                .await
+                .expect("the headset sent no Initial")
+                .unwrap();
+            let packet = &buffer[..len];
+            if packet[0] & 0xb0 == 0x80 && len > 6 {
+                let id_len = usize::from(packet[5]);
+                if seen.insert(packet[6..(6 + id_len).min(len)].to_vec()) {
+                    initials.push(packet.to_vec());
+                    break;
+                }
             }
         }
-        drop(connecting);
     }
     client.close(0u32.into(), b"captured");
+    drop(attempts);
     initials
 }
 
@@ -660,42 +670,48 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
     const PER_ADDRESS: usize = 5;
     let initials = initials(&server, usize::from(ADDRESSES) * PER_ADDRESS).await;
     let mut spoofers = Vec::new();
-    for (i, batch) in initials.chunks(PER_ADDRESS).enumerate() {
-        let source = std::net::Ipv4Addr::new(127, 0, 1, 1 + i as u8);
-        let socket = tokio::net::UdpSocket::bind((source, 0)).await.unwrap();
-        for initial in batch {
-            socket.send_to(initial, server.address).await.unwrap();
-        }
-        spoofers.push(socket);
+    for i in 0..ADDRESSES {
+        let source = std::net::Ipv4Addr::new(127, 0, 1, 1 + i);
+        spoofers.push(Arc::new(
+            tokio::net::UdpSocket::bind((source, 0)).await.unwrap(),
+        ));
     }
     // What the server answered each forged Initial: a Retry (stateless), a refusal (a short
     // Initial closing the connection, stateless too) or the start of a handshake (an Initial
-    // carrying the server's certificate, a place held until it times out).
-    let (mut retries, mut refusals, mut handshakes) = (0usize, 0usize, 0usize);
-    for socket in &spoofers {
-        let mut buffer = [0u8; 2048];
-        let mut answered = std::collections::HashSet::new();
-        while let Ok(Ok((len, _))) =
-            tokio::time::timeout(Duration::from_millis(300), socket.recv_from(&mut buffer)).await
-        {
-            let packet = &buffer[..len];
-            // Long-header packets of QUIC v1 only (not version negotiation).
-            if packet[0] & 0x80 == 0 || len < 7 || packet[1..5] == [0, 0, 0, 0] {
-                continue;
-            }
-            // Each answer is addressed to the forged connection's own id (its Initial's
-            // source id): counted once per connection and packet type, not per retransmission.
-            let kind = (packet[0] >> 4) & 0x3;
-            let id_len = usize::from(packet[5]);
-            let id = packet[6..(6 + id_len).min(len)].to_vec();
-            if answered.insert((kind, id)) {
-                match kind {
-                    3 => retries += 1,
-                    0 if len >= 600 => handshakes += 1,
-                    0 => refusals += 1,
-                    _ => {}
+    // carrying the server's certificate, a place held until it times out). Stateless answers
+    // are best-effort (a busy server drops them rather than queue them), so each forged peer
+    // sends an unanswered Initial again, as a real client would on its timer.
+    let mut answered = std::collections::HashMap::new();
+    for _ in 0..5 {
+        let mut unanswered = 0;
+        for (socket, batch) in spoofers.iter().zip(initials.chunks(PER_ADDRESS)) {
+            for initial in batch {
+                if !answered.keys().any(|(_, id)| *id == source_id(initial)) {
+                    socket.send_to(initial, server.address).await.unwrap();
+                    unanswered += 1;
                 }
             }
+        }
+        if unanswered == 0 {
+            break;
+        }
+        let listening: Vec<_> = spoofers
+            .iter()
+            .map(|socket| tokio::spawn(answers(Arc::clone(socket))))
+            .collect();
+        for listen in listening {
+            for (key, long) in listen.await.unwrap() {
+                answered.entry(key).or_insert(long);
+            }
+        }
+    }
+    let (mut retries, mut refusals, mut handshakes) = (0usize, 0usize, 0usize);
+    for (&(kind, _), &long) in &answered {
+        match (kind, long) {
+            (3, _) => retries += 1,
+            (0, true) => handshakes += 1,
+            (0, false) => refusals += 1,
+            _ => {}
         }
     }
     assert!(
@@ -705,8 +721,7 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
         limits.validate_above
     );
     assert!(
-        retries >= initials.len() * 8 / 10
-            && retries + refusals + handshakes >= initials.len() * 9 / 10,
+        retries >= initials.len() * 8 / 10 && retries + refusals + handshakes == initials.len(),
         "{retries} Retries, {refusals} refusals and {handshakes} handshakes for {} forged Initials",
         initials.len()
     );
@@ -717,6 +732,37 @@ async fn spoofed_initials_are_asked_to_prove_their_address_and_a_headset_joins_t
     assert_eq!(next_update(&mut headset).await.update.frame_sequence, 1);
     headset.close("done").await;
     server.stop().await;
+}
+
+/// The source connection id of a QUIC long-header packet: the id its answers are sent to.
+fn source_id(packet: &[u8]) -> &[u8] {
+    let destination_len = usize::from(packet[5]);
+    let at = 6 + destination_len;
+    let source_len = usize::from(packet[at]);
+    &packet[at + 1..at + 1 + source_len]
+}
+
+/// The QUIC v1 long-header answers `socket` receives until it has been quiet for half a
+/// second, keyed by packet type and the connection id they are addressed to (so that
+/// retransmissions count once), each with whether its first packet was a long one (600
+/// bytes or more: a handshake's certificate rather than a refusal).
+async fn answers(socket: Arc<tokio::net::UdpSocket>) -> Vec<((u8, Vec<u8>), bool)> {
+    let mut buffer = [0u8; 2048];
+    let mut answered = std::collections::HashMap::new();
+    while let Ok(Ok((len, _))) =
+        tokio::time::timeout(Duration::from_millis(500), socket.recv_from(&mut buffer)).await
+    {
+        let packet = &buffer[..len];
+        // Not version negotiation (version 0).
+        if packet[0] & 0x80 == 0 || len < 7 || packet[1..5] == [0, 0, 0, 0] {
+            continue;
+        }
+        let kind = (packet[0] >> 4) & 0x3;
+        let id_len = usize::from(packet[5]);
+        let id = packet[6..(6 + id_len).min(len)].to_vec();
+        answered.entry((kind, id)).or_insert(len >= 600);
+    }
+    answered.into_iter().collect()
 }
 
 /// The process's resident memory, KiB (Linux).
