@@ -36,6 +36,7 @@
 
 pub mod error;
 pub mod folder;
+mod lengths;
 pub mod read;
 pub mod schema;
 pub mod write;

@@ -488,6 +488,15 @@ impl<R: Read> Iterator for RecordingReader<R> {
                     self.offset += read as u64;
                 }
                 LinearReadEvent::Record { data, opcode } => {
+                    // Every length inside the record within the record, before the parser
+                    // reserves what a prefix claims.
+                    if let Err(message) = crate::lengths::check(opcode, data) {
+                        let error = RecordingError::Corrupt {
+                            offset: self.offset,
+                            message,
+                        };
+                        return self.fail(error);
+                    }
                     let parsed = mcap::parse_record(opcode, data).map(Record::into_owned);
                     let record = match parsed {
                         Ok(r) => r,

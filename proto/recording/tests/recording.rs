@@ -453,6 +453,34 @@ fn a_huge_record_length_is_an_error_not_an_allocation() {
 }
 
 #[test]
+fn a_string_length_past_its_record_is_refused_before_anything_is_reserved() {
+    // Found by libFuzzer: a 31-byte header record whose profile string claims 4,076,008,178
+    // bytes, which the MCAP crate's parser would reserve before reading.
+    let mut bytes = b"\x89MCAP0\r\n".to_vec();
+    bytes.push(0x01);
+    bytes.extend_from_slice(&31u64.to_le_bytes());
+    bytes.extend_from_slice(&[0xf2; 31]);
+    let (entries, error) = read_all(&bytes);
+    assert!(entries.is_empty());
+    match error {
+        Some(RecordingError::Corrupt { message, .. }) => assert!(
+            message.contains("header record's profile claims 4076008178 bytes"),
+            "{message}"
+        ),
+        other => panic!("{other:?}"),
+    }
+    // Every four bytes of a real recording's definitions (its start) and summary (its end) set
+    // to such a length in turn: an error or a reading, never a panic.
+    let good = record(2, WriterOptions::default(), true);
+    let end = good.len() - 4;
+    for at in (8..end.min(4096)).chain(end.saturating_sub(4096).max(4096)..end) {
+        let mut corrupt = good.clone();
+        corrupt[at..at + 4].copy_from_slice(&[0xf2; 4]);
+        let _ = read_all(&corrupt);
+    }
+}
+
+#[test]
 fn a_channel_with_the_wrong_schema_is_refused_naming_the_topic() {
     let mut out = Cursor::new(Vec::new());
     {
