@@ -26,6 +26,21 @@ pub enum MarkerFamily {
     AprilTag25h9,
     /// AprilTag 36h11: 587 markers of 6x6 bits.
     AprilTag36h11,
+    /// A lab's own dictionary, read from OpenCV's dictionary file (see [`crate::CustomDictionary`]).
+    Custom(CustomFamily),
+}
+
+/// What identifies a custom dictionary: its size and a fingerprint of its codes (two files with
+/// the same codes are one family). The codes are in the application's
+/// [`crate::Application::dictionaries`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct CustomFamily {
+    /// Data bits per side.
+    pub bits: u8,
+    /// Number of markers.
+    pub count: u16,
+    /// FNV-1a of the size and codes.
+    pub fingerprint: u32,
 }
 
 /// Identifies the list of printed patterns a family draws its ids from; see the module docs.
@@ -71,6 +86,7 @@ impl MarkerFamily {
             MarkerFamily::AprilTag16h5 => 30,
             MarkerFamily::AprilTag25h9 => 35,
             MarkerFamily::AprilTag36h11 => 587,
+            MarkerFamily::Custom(c) => c.count.into(),
         }
     }
 
@@ -81,6 +97,7 @@ impl MarkerFamily {
             MarkerFamily::ArucoOriginal | MarkerFamily::AprilTag25h9 => 5,
             MarkerFamily::AprilTag16h5 => 4,
             MarkerFamily::AprilTag36h11 => 6,
+            MarkerFamily::Custom(c) => c.bits,
         }
     }
 
@@ -102,7 +119,8 @@ impl MarkerFamily {
         }
     }
 
-    /// OpenCV's name for the dictionary, e.g. `DICT_4X4_50`, `DICT_APRILTAG_36h11`.
+    /// OpenCV's name for the dictionary, e.g. `DICT_4X4_50`, `DICT_APRILTAG_36h11` (a
+    /// description for a custom one).
     pub fn opencv_name(self) -> String {
         match self {
             MarkerFamily::Aruco { bits, count } => format!("DICT_{bits}X{bits}_{count}"),
@@ -110,10 +128,17 @@ impl MarkerFamily {
             MarkerFamily::AprilTag16h5 => "DICT_APRILTAG_16h5".to_owned(),
             MarkerFamily::AprilTag25h9 => "DICT_APRILTAG_25h9".to_owned(),
             MarkerFamily::AprilTag36h11 => "DICT_APRILTAG_36h11".to_owned(),
+            MarkerFamily::Custom(c) => {
+                format!(
+                    "custom {}x{} dictionary of {} markers",
+                    c.bits, c.bits, c.count
+                )
+            }
         }
     }
 
-    /// The name used in configuration files, e.g. `aruco_4x4_50`, `apriltag_36h11`.
+    /// The name used in configuration files, e.g. `aruco_4x4_50`, `apriltag_36h11`; for a custom
+    /// dictionary, its size and fingerprint (files name it by the name they give it).
     pub fn config_name(self) -> String {
         match self {
             MarkerFamily::Aruco { bits, count } => format!("aruco_{bits}x{bits}_{count}"),
@@ -121,10 +146,17 @@ impl MarkerFamily {
             MarkerFamily::AprilTag16h5 => "apriltag_16h5".to_owned(),
             MarkerFamily::AprilTag25h9 => "apriltag_25h9".to_owned(),
             MarkerFamily::AprilTag36h11 => "apriltag_36h11".to_owned(),
+            MarkerFamily::Custom(c) => {
+                format!(
+                    "custom_{}x{}_{}_{:08x}",
+                    c.bits, c.bits, c.count, c.fingerprint
+                )
+            }
         }
     }
 
-    /// Parses a configuration name (see [`MarkerFamily::config_name`]).
+    /// Parses a configuration name (see [`MarkerFamily::config_name`]) of a predefined family;
+    /// a custom dictionary is named by the application that defines it.
     pub fn from_config_name(name: &str) -> Option<MarkerFamily> {
         MarkerFamily::all()
             .into_iter()

@@ -13,6 +13,7 @@
 //! The file format is documented in `config/README.md`.
 
 mod diagnostic;
+mod dictionary;
 mod family;
 mod landmarks_file;
 pub mod mesh;
@@ -26,7 +27,8 @@ use std::path::Path;
 use nalgebra::Point3;
 
 pub use diagnostic::{ConfigError, Diagnostic};
-pub use family::{CodeSet, MarkerFamily};
+pub use dictionary::{CUSTOM_BITS, CUSTOM_MAX_MARKERS, CustomDictionary};
+pub use family::{CodeSet, CustomFamily, MarkerFamily};
 pub use mesh::Convention;
 pub use reader::pose_from_euler_deg;
 pub use schema::{

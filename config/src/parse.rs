@@ -8,10 +8,11 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, Point3};
+use nalgebra::{Isometry3, Matrix3, Point3};
 use toml::de::DeTable;
 
 use crate::diagnostic::{ConfigError, Sink};
+use crate::dictionary::CustomDictionary;
 use crate::family::MarkerFamily;
 use crate::landmarks_file::{self, LandmarksFileError};
 use crate::mesh::{self, Convention};
@@ -67,6 +68,7 @@ fn unreachable_application(origin: &Path) -> Application {
         description: None,
         coordinates: Convention::Lps,
         markers: Vec::new(),
+        dictionaries: Vec::new(),
         bodies: Vec::new(),
         tools: Vec::new(),
         models: Vec::new(),
@@ -173,14 +175,18 @@ impl Builder<'_> {
         }
         application.coordinates = self.coordinates;
 
-        let (markers, invalid_markers) = self.markers(root.optional("markers"));
+        application.dictionaries = self.dictionaries(root.optional("dictionaries"));
+        let (markers, invalid_markers) =
+            self.markers(root.optional("markers"), &application.dictionaries);
         application.markers = markers;
-        let (bodies, invalid_bodies) = self.bodies(
+        let (bodies, on_boards, invalid_bodies) = self.bodies(
             root.optional("bodies"),
             &application.markers,
             &invalid_markers,
+            &application.dictionaries,
         );
         application.bodies = bodies;
+        application.markers.extend(on_boards);
         application.tools =
             self.tools(root.optional("tools"), &application.bodies, &invalid_bodies);
         application.models = self.models(root.optional("models"));
@@ -201,16 +207,88 @@ impl Builder<'_> {
         application
     }
 
+    /// The custom dictionaries, each read from OpenCV's dictionary file (`file`, relative to
+    /// this file's directory) and named for the markers (`name`, not a predefined family's).
+    fn dictionaries(&mut self, node: Option<Node<'_, '_>>) -> Vec<CustomDictionary> {
+        let mut dictionaries: Vec<CustomDictionary> = Vec::new();
+        let mut names = Names::new("dictionary");
+        let base_dir = self.base_dir.clone();
+        for_each_table(&mut self.sink, node, |sink, mut table| {
+            let name_node = table.required(sink, "name");
+            let name = name_node.as_ref().and_then(|n| n.name(sink));
+            let file = table.required(sink, "file");
+            table.finish(sink);
+            let (Some(name_node), Some(name), Some(file)) = (name_node, name, file) else {
+                return;
+            };
+            if MarkerFamily::from_config_name(name).is_some() {
+                sink.error(
+                    &name_node.span(),
+                    &name_node.path,
+                    format!(
+                        "`{name}` is a predefined family; give the lab's dictionary its own name"
+                    ),
+                );
+                return;
+            }
+            if !names.insert(sink, &name_node, name) {
+                return;
+            }
+            let Some(relative) = file.name(sink) else {
+                return;
+            };
+            let resolved = base_dir.join(relative);
+            let text = match std::fs::read_to_string(&resolved) {
+                Ok(text) => text,
+                Err(e) => {
+                    sink.error(
+                        &file.span(),
+                        &file.path,
+                        format!("cannot read dictionary file {}: {e}", resolved.display()),
+                    );
+                    return;
+                }
+            };
+            match CustomDictionary::from_opencv_yaml(name, &text) {
+                Ok(dictionary) => {
+                    if let Some(twin) = dictionaries
+                        .iter()
+                        .find(|d| d.family() == dictionary.family())
+                    {
+                        sink.error(
+                            &file.span(),
+                            &file.path,
+                            format!(
+                                "{} has the same codes as dictionary `{}`",
+                                resolved.display(),
+                                twin.name
+                            ),
+                        );
+                        return;
+                    }
+                    dictionaries.push(dictionary);
+                }
+                Err(e) => sink.error(
+                    &file.span(),
+                    &file.path,
+                    format!("dictionary file {}: {e}", resolved.display()),
+                ),
+            }
+        });
+        dictionaries
+    }
+
     /// The valid markers, and the names of those that were rejected (references to them are not
     /// reported again).
-    fn markers(&mut self, node: Option<Node<'_, '_>>) -> (Vec<Marker>, Vec<String>) {
+    fn markers(
+        &mut self,
+        node: Option<Node<'_, '_>>,
+        dictionaries: &[CustomDictionary],
+    ) -> (Vec<Marker>, Vec<String>) {
         let mut markers: Vec<(Marker, Range<usize>)> = Vec::new();
         let mut invalid = Vec::new();
         let mut names = Names::new("marker");
-        let families: Vec<(String, MarkerFamily)> = MarkerFamily::all()
-            .into_iter()
-            .map(|f| (f.config_name(), f))
-            .collect();
+        let families = family_options(dictionaries);
         let family_options: Vec<(&str, MarkerFamily)> =
             families.iter().map(|(n, f)| (n.as_str(), *f)).collect();
         for_each_table(&mut self.sink, node, |sink, mut table| {
@@ -285,12 +363,15 @@ impl Builder<'_> {
     }
 
     /// The valid bodies, and the names of those that were rejected.
+    /// The valid bodies, the markers their boards add, and the names of the bodies that were
+    /// rejected.
     fn bodies(
         &mut self,
         node: Option<Node<'_, '_>>,
         markers: &[Marker],
         invalid_markers: &[String],
-    ) -> (Vec<RigidBody>, Vec<String>) {
+        dictionaries: &[CustomDictionary],
+    ) -> (Vec<RigidBody>, Vec<Marker>, Vec<String>) {
         const KINDS: [(&str, &str); 5] = [
             ("tool", "tool"),
             ("pointer", "pointer"),
@@ -301,6 +382,8 @@ impl Builder<'_> {
         let mut bodies = Vec::new();
         let mut invalid = Vec::new();
         let mut names = Names::new("body");
+        let mut on_boards: Vec<Marker> = Vec::new();
+        let families = family_options(dictionaries);
         // Which body each marker is on, with the span of the reference.
         let mut mounted: Vec<(String, String, Range<usize>)> = Vec::new();
         for_each_table(&mut self.sink, node, |sink, mut table| {
@@ -312,13 +395,31 @@ impl Builder<'_> {
             let tracking = table
                 .required(sink, "tracking")
                 .and_then(|n| tracking_policy(sink, &n));
-            let marker_nodes = table.required(sink, "markers").and_then(|n| {
-                let items = n.array(sink)?;
-                if items.is_empty() {
-                    sink.error(&n.span(), &n.path, "a body needs at least one marker");
+            let board = table.optional("board");
+            let marker_nodes = match (table.optional("markers"), &board) {
+                (Some(n), None) => n.array(sink).inspect(|items| {
+                    if items.is_empty() {
+                        sink.error(&n.span(), &n.path, "a body needs at least one marker");
+                    }
+                }),
+                (Some(n), Some(_)) => {
+                    sink.error(
+                        &n.span(),
+                        &n.path,
+                        "give either `markers` or `board`, not both",
+                    );
+                    None
                 }
-                Some(items)
-            });
+                (None, Some(_)) => None,
+                (None, None) => {
+                    sink.error(
+                        &table.span(),
+                        &table.path,
+                        "missing key `markers` (or a `board` that lays them out)",
+                    );
+                    None
+                }
+            };
             let holes = kind_specific(sink, table.optional("holes"), kind, "calibrator");
             let divot = kind_specific(
                 sink,
@@ -335,6 +436,31 @@ impl Builder<'_> {
             let body_name = name.unwrap_or_default();
             invalid.push(body_name.to_owned());
             let mut body_markers = Vec::new();
+            if let Some(board) = board {
+                for (marker, body_from_marker) in
+                    board_markers(sink, &board, body_name, &families).unwrap_or_default()
+                {
+                    let twin = markers.iter().chain(&on_boards).find(|m| {
+                        m.family.code_set() == marker.family.code_set() && m.id == marker.id
+                    });
+                    if let Some(twin) = twin {
+                        sink.error(
+                            &board.span(),
+                            &board.path,
+                            format!(
+                                "the board's id {} is the same printed marker as `{}`; every marker must be unique",
+                                marker.id, twin.name
+                            ),
+                        );
+                        break;
+                    }
+                    on_boards.push(marker.clone());
+                    body_markers.push(BodyMarker {
+                        marker,
+                        body_from_marker,
+                    });
+                }
+            }
             for item in marker_nodes.unwrap_or_default() {
                 let Some(mut entry) = item.table(sink) else {
                     continue;
@@ -445,7 +571,7 @@ impl Builder<'_> {
                 invalid.pop();
             }
         });
-        (bodies, invalid)
+        (bodies, on_boards, invalid)
     }
 
     fn tools(
@@ -1501,4 +1627,178 @@ fn plausible_extent(
         ),
     );
     None
+}
+
+/// The family names a marker or board may use: the predefined families and the application's
+/// own dictionaries.
+fn family_options(dictionaries: &[CustomDictionary]) -> Vec<(String, MarkerFamily)> {
+    MarkerFamily::all()
+        .into_iter()
+        .map(|f| (f.config_name(), f))
+        .chain(dictionaries.iter().map(|d| (d.name.clone(), d.family())))
+        .collect()
+}
+
+/// The markers a body's `board` lays out, each with its pose on the body, named
+/// `<body>/<id>`.
+///
+/// - `layout = "grid"`: OpenCV's `GridBoard`, `markers_x × markers_y` markers of `marker_mm`
+///   with `separation_mm` between them, ids from `first_id` along each row from the top-left.
+/// - `layout = "charuco_diamond"`: OpenCV's ChArUco diamond, a 3x3 chessboard of `square_mm`
+///   with the four `ids` (`marker_mm`) in its white squares: top, left, right, bottom.
+///
+/// The board frame is OpenCV's: origin at the board's bottom-left corner, x right, y up, z out
+/// of the printed face; `body_from_board` (default identity) places it on the body.
+fn board_markers(
+    sink: &mut Sink<'_>,
+    node: &Node<'_, '_>,
+    body: &str,
+    families: &[(String, MarkerFamily)],
+) -> Option<Vec<(Marker, Isometry3<f64>)>> {
+    const LAYOUTS: [(&str, &str); 2] = [("grid", "grid"), ("charuco_diamond", "charuco_diamond")];
+    let options: Vec<(&str, MarkerFamily)> =
+        families.iter().map(|(n, f)| (n.as_str(), *f)).collect();
+    let mut table = node.table(sink)?;
+    let layout = table
+        .required(sink, "layout")
+        .and_then(|n| n.one_of(sink, &LAYOUTS));
+    let family_node = table.required(sink, "family");
+    let family = family_node.as_ref().and_then(|n| n.one_of(sink, &options));
+    let marker_mm = table.required(sink, "marker_mm").and_then(|n| {
+        n.positive(sink)
+            .and_then(|v| plausible_edge_mm(sink, &n, v))
+    });
+    let body_from_board = match table.optional("body_from_board") {
+        Some(n) => Some(n.pose(sink)?),
+        None => Some(Isometry3::identity()),
+    };
+    // Each marker's centre on the board and its id.
+    let mut cells: Vec<([f64; 2], i64)> = Vec::new();
+    let mut id_nodes: Vec<Node<'_, '_>> = Vec::new();
+    match layout {
+        Some("grid") => {
+            let count = |sink: &mut Sink<'_>, n: Option<Node<'_, '_>>| {
+                let n = n?;
+                match n.integer(sink)? {
+                    v @ 1..=64 => Some(v as u32),
+                    v => {
+                        sink.error(
+                            &n.span(),
+                            &n.path,
+                            format!("{v} markers; a grid has 1 to 64 a side"),
+                        );
+                        None
+                    }
+                }
+            };
+            let markers_x = table.required(sink, "markers_x");
+            let markers_x = count(sink, markers_x);
+            let markers_y = table.required(sink, "markers_y");
+            let markers_y = count(sink, markers_y);
+            let separation_mm = table
+                .required(sink, "separation_mm")
+                .and_then(|n| n.positive(sink));
+            let first_id = match table.optional("first_id") {
+                Some(n) => n.integer(sink),
+                None => Some(0),
+            };
+            if let (Some(mx), Some(my), Some(separation), Some(first), Some(edge)) =
+                (markers_x, markers_y, separation_mm, first_id, marker_mm)
+            {
+                let pitch = edge + separation;
+                let height = f64::from(my) * edge + f64::from(my - 1) * separation;
+                for row in 0..my {
+                    for col in 0..mx {
+                        let centre = [
+                            f64::from(col) * pitch + edge / 2.0,
+                            height - f64::from(row) * pitch - edge / 2.0,
+                        ];
+                        cells.push((centre, first + i64::from(row * mx + col)));
+                    }
+                }
+            }
+        }
+        Some("charuco_diamond") => {
+            let square_mm = table
+                .required(sink, "square_mm")
+                .and_then(|n| n.positive(sink));
+            let ids = table.required(sink, "ids");
+            if let Some(ids) = &ids {
+                match ids.array(sink) {
+                    Some(items) if items.len() == 4 => id_nodes = items,
+                    Some(_) => sink.error(
+                        &ids.span(),
+                        &ids.path,
+                        "a diamond has 4 ids: top, left, right, bottom",
+                    ),
+                    None => {}
+                }
+            }
+            let read: Vec<Option<i64>> = id_nodes.iter().map(|n| n.integer(sink)).collect();
+            if let (Some(square), Some(edge)) = (square_mm, marker_mm) {
+                if edge >= square {
+                    sink.error(
+                        &node.span(),
+                        &node.path,
+                        format!("marker_mm {edge} must be smaller than square_mm {square}"),
+                    );
+                }
+                // White squares of the 3x3 chessboard, (column, row from the top), in OpenCV's
+                // order.
+                for (&(col, row), id) in [(1.0, 0.0), (0.0, 1.0), (2.0, 1.0), (1.0, 2.0)]
+                    .iter()
+                    .zip(&read)
+                {
+                    if let Some(id) = id {
+                        cells.push(([(col + 0.5) * square, (2.5 - row) * square], *id));
+                    }
+                }
+            }
+        }
+        _ => {}
+    }
+    table.finish(sink);
+    let (Some(family), Some(edge_mm), Some(body_from_board)) = (family, marker_mm, body_from_board)
+    else {
+        return None;
+    };
+    if cells.is_empty() {
+        return None;
+    }
+    let mut out = Vec::with_capacity(cells.len());
+    for ([x, y], id) in cells {
+        let Some(id) = u32::try_from(id).ok().filter(|_| family.contains(id)) else {
+            let name = family_node
+                .as_ref()
+                .and_then(|n| n.name(sink))
+                .unwrap_or("?");
+            sink.error(
+                &node.span(),
+                &node.path,
+                format!(
+                    "the board's id {id} is outside dictionary {name} (valid ids 0..={})",
+                    family.marker_count() - 1
+                ),
+            );
+            return None;
+        };
+        if out.iter().any(|(m, _): &(Marker, _)| m.id == id) {
+            sink.error(
+                &node.span(),
+                &node.path,
+                format!("the board has id {id} twice"),
+            );
+            return None;
+        }
+        out.push((
+            Marker {
+                name: format!("{body}/{id}"),
+                family,
+                id,
+                edge_mm,
+            },
+            body_from_board * Isometry3::translation(x, y, 0.0),
+        ));
+    }
+    Some(out)
 }

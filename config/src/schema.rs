@@ -10,6 +10,7 @@ use std::path::PathBuf;
 
 use nalgebra::{Isometry3, Point3, Unit, Vector3};
 
+use crate::dictionary::CustomDictionary;
 use crate::family::MarkerFamily;
 use crate::mesh::{Convention, TriangleMesh};
 
@@ -29,6 +30,8 @@ pub struct Application {
     pub coordinates: Convention,
     /// Printed markers.
     pub markers: Vec<Marker>,
+    /// The lab's own dictionaries the markers may be drawn from (`[[dictionaries]]`).
+    pub dictionaries: Vec<CustomDictionary>,
     /// Rigid bodies carrying markers.
     pub bodies: Vec<RigidBody>,
     /// Tools: which body, and how tip and shaft are known.

@@ -1009,6 +1009,7 @@ mod tests {
             background_z_mm: 900.0,
             background_seed: 3,
             hmd_from_image: None,
+            dictionaries: Vec::new(),
         };
         let intrinsics = surgnav_core::camera::Intrinsics::new(
             800,

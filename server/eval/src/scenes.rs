@@ -143,6 +143,7 @@ fn application(name: &str, bodies: Vec<RigidBody>, tools: Vec<Tool>) -> Applicat
         description: None,
         coordinates: Convention::Lps,
         markers,
+        dictionaries: Vec::new(),
         bodies,
         tools,
         models: Vec::new(),

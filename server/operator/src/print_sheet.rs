@@ -115,9 +115,21 @@ fn pattern_blocks(pattern: &MarkerPattern, x_mm: f64, y_mm: f64, edge_mm: f64) -
     blocks
 }
 
-fn pattern(family: MarkerFamily, id: u32) -> anyhow::Result<MarkerPattern> {
-    MarkerPattern::new(family, id)
-        .map_err(|e| anyhow::anyhow!("drawing {} id {id}: {e}", family.config_name()))
+/// The pattern of `id` of `family`, from its codes in `app`'s dictionaries if it is a custom one.
+fn pattern(app: &Application, family: MarkerFamily, id: u32) -> anyhow::Result<MarkerPattern> {
+    match app.dictionaries.iter().find(|d| d.family() == family) {
+        Some(dictionary) => MarkerPattern::custom(dictionary, id),
+        None => MarkerPattern::new(family, id),
+    }
+    .map_err(|e| anyhow::anyhow!("drawing {} id {id}: {e}", family_label(app, family)))
+}
+
+/// The family as the application's file names it (a custom dictionary by its own name).
+fn family_label(app: &Application, family: MarkerFamily) -> String {
+    app.dictionaries
+        .iter()
+        .find(|d| d.family() == family)
+        .map_or_else(|| family.config_name(), |d| d.name.clone())
 }
 
 /// The board the server's live camera calibration uses when the application configures none
@@ -160,7 +172,8 @@ fn charuco_item(b: &CharucoBoard, x_mm: f64, y_mm: f64) -> anyhow::Result<Item> 
                     h_mm: b.square_mm,
                 });
             } else {
-                let p = pattern(b.family, next_id)?;
+                let p = MarkerPattern::new(b.family, next_id)
+                    .map_err(|e| anyhow::anyhow!("drawing {} id {next_id}: {e}", b.family))?;
                 blocks.extend(pattern_blocks(&p, x + inset, y + inset, b.marker_mm));
                 next_id += 1;
             }
@@ -247,7 +260,7 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
     let mut page = new_page(pw, ph);
     let (mut x, mut y, mut shelf) = (MARGIN_MM, MARGIN_MM, 0.0_f64);
     for m in &app.markers {
-        let p = pattern(m.family, m.id)?;
+        let p = pattern(app, m.family, m.id)?;
         let quiet = QUIET_CELLS * m.edge_mm / p.cells() as f64;
         let w = m.edge_mm + 2.0 * quiet;
         let h = w + 2.0 * LABEL_MM + 2.0;
@@ -281,7 +294,12 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
                     x,
                     y + w + 2.0 * LABEL_MM + 0.5,
                     2.8,
-                    format!("{} id {}, {} mm", m.family.config_name(), m.id, m.edge_mm),
+                    format!(
+                        "{} id {}, {} mm",
+                        family_label(app, m.family),
+                        m.id,
+                        m.edge_mm
+                    ),
                 ),
             ],
         });

@@ -158,9 +158,11 @@ impl BoardRenderer {
             what: "drawing the ChArUco board".into(),
             message: e.to_string(),
         };
+        let predefined = opencv_dictionary(spec.family).ok_or_else(|| SimError::CustomFamily {
+            family: spec.family.opencv_name(),
+        })?;
         let dictionary =
-            opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(spec.family))
-                .map_err(opencv_err)?;
+            opencv::aruco::get_predefined_dictionary_i32(predefined).map_err(opencv_err)?;
         let mut board = opencv::aruco::CharucoBoard::create(
             spec.squares_x as i32,
             spec.squares_y as i32,

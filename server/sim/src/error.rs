@@ -5,6 +5,8 @@ use std::path::PathBuf;
 pub enum SimError {
     #[error("marker id {id} is not in dictionary {family}")]
     UnknownMarkerId { family: String, id: u32 },
+    #[error("the {family} is drawn from its codes (MarkerPattern::custom), not by family")]
+    CustomFamily { family: String },
     #[error("OpenCV failed {what}: {message}")]
     OpenCv { what: String, message: String },
     #[error("invalid intrinsics: {0}")]

@@ -59,6 +59,9 @@ pub struct Scene {
     /// Where image space (the preoperative model's LPS frame) lies in the world, for the
     /// scenarios that use landmarks or trajectories.
     pub hmd_from_image: Option<Isometry3<f64>>,
+    /// The codes of the custom dictionaries the markers may be drawn from.
+    #[serde(skip)]
+    pub dictionaries: Vec<surgnav_config::CustomDictionary>,
 }
 
 /// A scripted scenario.
@@ -523,6 +526,7 @@ impl Scene {
             background_z_mm: d + 700.0,
             background_seed: settings.seed,
             hmd_from_image,
+            dictionaries: app.dictionaries.clone(),
         })
     }
 }

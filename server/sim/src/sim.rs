@@ -275,7 +275,7 @@ impl Simulator {
         let mut plates = Vec::new();
         for (b, body) in scene.bodies.iter().enumerate() {
             for (m, marker) in body.markers.iter().enumerate() {
-                let pattern = cache.get(marker.family, marker.id)?;
+                let pattern = cache.get(marker.family, marker.id, &scene.dictionaries)?;
                 let edge = marker.edge_mm * e.print_scale;
                 let cell = edge / pattern.cells() as f64;
                 let quiet_half = edge / 2.0 + QUIET_ZONE_CELLS * cell;

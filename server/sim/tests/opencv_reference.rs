@@ -36,7 +36,7 @@ fn mat(image: &GrayImage) -> Mat {
 /// Detected markers of `family`: (id, corners).
 fn detect(image: &GrayImage, family: surgnav_config::MarkerFamily) -> Vec<(i32, [[f64; 2]; 4])> {
     let dictionary =
-        opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(family)).unwrap();
+        opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(family).unwrap()).unwrap();
     let mut params = opencv::aruco::DetectorParameters::create().unwrap();
     params.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_SUBPIX);
     params.set_corner_refinement_win_size(4);
@@ -74,7 +74,7 @@ fn opencv_corner_shift(family: surgnav_config::MarkerFamily) -> usize {
     use surgnav_config::MarkerFamily::*;
     match family {
         AprilTag16h5 | AprilTag25h9 | AprilTag36h11 => 2,
-        Aruco { .. } | ArucoOriginal => 0,
+        Aruco { .. } | ArucoOriginal | Custom(_) => 0,
     }
 }
 

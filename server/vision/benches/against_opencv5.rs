@@ -266,6 +266,7 @@ fn simulator(spec: &SceneSpec, frames: usize, without: Option<&str>) -> Simulato
         background_z_mm: 900.0,
         background_seed: 17,
         hmd_from_image: None,
+        dictionaries: Vec::new(),
     };
     let intrinsics = Intrinsics::from_horizontal_fov(spec.width, spec.height, 64.69).unwrap();
     let settings = SimSettings {

@@ -15,7 +15,7 @@ use std::collections::HashSet;
 
 use opencv::core::{Point2f, Ptr, Vector};
 use opencv::prelude::*;
-use surgnav_config::MarkerFamily;
+use surgnav_config::{CustomDictionary, MarkerFamily};
 
 use crate::image::{GrayImageView, PixelRect};
 
@@ -90,6 +90,8 @@ pub enum DetectorError {
         family: MarkerFamily,
         backend: DetectorBackend,
     },
+    #[error("markers of the {family} are configured without the dictionary's codes")]
+    MissingDictionary { family: MarkerFamily },
     #[error("OpenCV: {0}")]
     OpenCv(String),
     #[error("AprilTag 3: {0}")]
@@ -194,12 +196,19 @@ fn apriltag_family(family: MarkerFamily) -> Option<(apriltag::Family, u8)> {
     }
 }
 
-/// OpenCV's predefined dictionary for a family.
+/// OpenCV's predefined dictionary for a family (an error for a custom one: see
+/// [`opencv_custom_dictionary`]).
 pub fn opencv_dictionary(
     family: MarkerFamily,
 ) -> Result<Ptr<opencv::aruco::Dictionary>, opencv::Error> {
     use opencv::aruco::PREDEFINED_DICTIONARY_NAME as D;
     let name = match family {
+        MarkerFamily::Custom(_) => {
+            return Err(opencv::Error::new(
+                opencv::core::StsBadArg,
+                format!("the {} is built from its codes", family.opencv_name()),
+            ));
+        }
         MarkerFamily::ArucoOriginal => D::DICT_ARUCO_ORIGINAL,
         MarkerFamily::AprilTag16h5 => D::DICT_APRILTAG_16h5,
         MarkerFamily::AprilTag25h9 => D::DICT_APRILTAG_25h9,
@@ -217,6 +226,45 @@ pub fn opencv_dictionary(
         }
     };
     opencv::aruco::get_predefined_dictionary(name)
+}
+
+/// An OpenCV dictionary of a custom dictionary's codes (OpenCV's byte list, each code's four
+/// turns, built by OpenCV from the cells).
+pub fn opencv_custom_dictionary(
+    dictionary: &CustomDictionary,
+) -> Result<Ptr<opencv::aruco::Dictionary>, opencv::Error> {
+    let bits = i32::from(dictionary.bits);
+    let mut bytes_list = opencv::core::Mat::default();
+    for id in 0..dictionary.codes.len() {
+        let mut cells = opencv::core::Mat::new_rows_cols_with_default(
+            bits,
+            bits,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(0.0),
+        )?;
+        for row in 0..dictionary.bits {
+            for col in 0..dictionary.bits {
+                *cells.at_2d_mut::<u8>(i32::from(row), i32::from(col))? =
+                    u8::from(dictionary.is_white(id as u32, row, col));
+            }
+        }
+        let bytes = opencv::aruco::Dictionary::get_byte_list_from_bits(&cells)?;
+        if bytes_list.empty() {
+            bytes_list = bytes;
+        } else {
+            let mut joined = opencv::core::Mat::default();
+            let mut both = Vector::<opencv::core::Mat>::new();
+            both.push(bytes_list);
+            both.push(bytes);
+            opencv::core::vconcat(&both, &mut joined)?;
+            bytes_list = joined;
+        }
+    }
+    Ok(Ptr::new(opencv::aruco::Dictionary::new(
+        &bytes_list,
+        bits,
+        i32::from(dictionary.max_correction_bits),
+    )?))
 }
 
 /// AprilTag 3 corners to OpenCV's convention. AprilTag's `p[0..4]` are the printed tag's
@@ -244,11 +292,28 @@ pub fn opencv_to_printed_corners(family: MarkerFamily, c: [[f64; 2]; 4]) -> [[f6
 }
 
 impl MarkerDetector {
-    /// A detector for the given configured markers `(family, id)`.
+    /// A detector for the given configured markers `(family, id)` of predefined families.
     pub fn new(
         markers: &[(MarkerFamily, u32)],
         options: DetectorOptions,
     ) -> Result<Self, DetectorError> {
+        Self::with_dictionaries(markers, &[], options)
+    }
+
+    /// A detector for the given configured markers `(family, id)`, the codes of custom
+    /// families taken from `dictionaries`.
+    pub fn with_dictionaries(
+        markers: &[(MarkerFamily, u32)],
+        dictionaries: &[CustomDictionary],
+        options: DetectorOptions,
+    ) -> Result<Self, DetectorError> {
+        let dictionary_of = |family: MarkerFamily| match family {
+            MarkerFamily::Custom(_) => match dictionaries.iter().find(|d| d.family() == family) {
+                Some(d) => Ok(opencv_custom_dictionary(d)?),
+                None => Err(DetectorError::MissingDictionary { family }),
+            },
+            _ => Ok(opencv_dictionary(family)?),
+        };
         let mut aruco: Vec<ArucoDictionary> = Vec::new();
         let mut apriltag: Vec<AprilTagDetector> = Vec::new();
         for &(family, id) in markers {
@@ -260,13 +325,13 @@ impl MarkerDetector {
                     if let Some(d) = aruco.iter_mut().find(|d| d.family.code_set() == set) {
                         if family.marker_count() > d.family.marker_count() {
                             d.family = family;
-                            d.dictionary = opencv_dictionary(family)?;
+                            d.dictionary = dictionary_of(family)?;
                         }
                         d.ids.push((id, family));
                     } else {
                         aruco.push(ArucoDictionary {
                             family,
-                            dictionary: opencv_dictionary(family)?,
+                            dictionary: dictionary_of(family)?,
                             ids: vec![(id, family)],
                         });
                     }

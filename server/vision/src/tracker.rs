@@ -28,7 +28,7 @@ use std::time::Instant;
 
 use nalgebra::{Isometry3, Matrix6, Point2};
 use opencv::core::{Size, TermCriteria, Vector};
-use surgnav_config::{Application, MarkerFamily, RigidBody};
+use surgnav_config::{Application, CustomDictionary, MarkerFamily, RigidBody};
 use surgnav_core::camera::Intrinsics;
 use surgnav_core::update::PoseQuality;
 
@@ -352,12 +352,22 @@ struct Located {
 impl Tracker {
     /// A tracker for every body of the application.
     pub fn new(app: &Application, options: TrackerOptions) -> Result<Self, TrackerError> {
-        Self::from_bodies(&app.bodies, options)
+        Self::with_dictionaries(&app.bodies, &app.dictionaries, options)
     }
 
-    /// A tracker for the given bodies.
+    /// A tracker for the given bodies of predefined marker families.
     pub fn from_bodies(
         bodies: &[RigidBody],
+        options: TrackerOptions,
+    ) -> Result<Self, TrackerError> {
+        Self::with_dictionaries(bodies, &[], options)
+    }
+
+    /// A tracker for the given bodies, the codes of custom marker families taken from
+    /// `dictionaries`.
+    pub fn with_dictionaries(
+        bodies: &[RigidBody],
+        dictionaries: &[CustomDictionary],
         options: TrackerOptions,
     ) -> Result<Self, TrackerError> {
         let mut tracks: Vec<BodyTrack> = Vec::new();
@@ -408,7 +418,8 @@ impl Tracker {
         if tracks.is_empty() {
             return Err(TrackerError::NoBodies);
         }
-        let detector = MarkerDetector::new(&configured, options.detector.clone())?;
+        let detector =
+            MarkerDetector::with_dictionaries(&configured, dictionaries, options.detector.clone())?;
         let families = families_of(tracks.iter());
         Ok(Self {
             detector,

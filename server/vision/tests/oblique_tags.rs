@@ -133,6 +133,7 @@ fn scene(intrinsics: &Intrinsics, cases: &[Case]) -> Scene {
         background_z_mm: 1500.0,
         background_seed: 11,
         hmd_from_image: None,
+        dictionaries: Vec::new(),
     }
 }
 

@@ -253,6 +253,7 @@ pub fn scene(activity: Activity, seed: u64, duration_s: f64) -> Scene {
         background_z_mm: DISTANCE_MM + 700.0,
         background_seed: seed,
         hmd_from_image: None,
+        dictionaries: Vec::new(),
     }
 }
 

@@ -41,6 +41,7 @@ pub fn bench_application(bodies: &[surgnav_config::RigidBody]) -> Application {
         description: None,
         coordinates: surgnav_config::Convention::Lps,
         markers,
+        dictionaries: Vec::new(),
         bodies: bodies.to_vec(),
         tools: vec![Tool {
             name: POINTER.into(),

@@ -16,7 +16,7 @@ mod apriltag_codes;
 use std::sync::Arc;
 
 use opencv::core::{Mat, MatTraitConst};
-use surgnav_config::MarkerFamily;
+use surgnav_config::{CustomDictionary, MarkerFamily};
 
 use crate::SimError;
 
@@ -65,7 +65,31 @@ impl MarkerPattern {
             MarkerFamily::AprilTag25h9 => Ok(Self::apriltag(&apriltag_codes::TAG25H9, id)),
             MarkerFamily::AprilTag36h11 => Ok(Self::apriltag(&apriltag_codes::TAG36H11, id)),
             MarkerFamily::Aruco { .. } | MarkerFamily::ArucoOriginal => Self::aruco(family, id),
+            MarkerFamily::Custom(_) => Err(SimError::CustomFamily {
+                family: family.opencv_name(),
+            }),
         }
+    }
+
+    /// The pattern of marker `id` of a custom dictionary: its code's cells inside a one-cell
+    /// black border, as OpenCV draws it.
+    pub fn custom(dictionary: &CustomDictionary, id: u32) -> Result<Self, SimError> {
+        if !dictionary.family().contains(i64::from(id)) {
+            return Err(SimError::UnknownMarkerId {
+                family: dictionary.name.clone(),
+                id,
+            });
+        }
+        let bits = dictionary.bits;
+        let cells = usize::from(bits) + 2;
+        let mut white = vec![false; cells * cells];
+        for row in 0..bits {
+            for col in 0..bits {
+                white[(usize::from(row) + 1) * cells + usize::from(col) + 1] =
+                    dictionary.is_white(id, row, col);
+            }
+        }
+        Ok(Self { cells, white })
     }
 
     fn apriltag(table: &AprilTagFamilyTable, id: u32) -> Self {
@@ -89,8 +113,11 @@ impl MarkerPattern {
             what: format!("drawing {} id {id}", family.opencv_name()),
             message: e.to_string(),
         };
-        let dictionary = opencv::aruco::get_predefined_dictionary_i32(opencv_dictionary(family))
-            .map_err(opencv_err)?;
+        let predefined = opencv_dictionary(family).ok_or_else(|| SimError::CustomFamily {
+            family: family.opencv_name(),
+        })?;
+        let dictionary =
+            opencv::aruco::get_predefined_dictionary_i32(predefined).map_err(opencv_err)?;
         let cells = usize::from(family.bits_per_side()) + 2;
         let side = i32::try_from(cells).unwrap_or(i32::MAX);
         let mut img = Mat::default();
@@ -107,9 +134,9 @@ impl MarkerPattern {
     }
 }
 
-/// OpenCV's `PredefinedDictionaryType` value for a family.
-pub fn opencv_dictionary(family: MarkerFamily) -> i32 {
-    match family {
+/// OpenCV's `PredefinedDictionaryType` value for a family; `None` for a custom dictionary.
+pub fn opencv_dictionary(family: MarkerFamily) -> Option<i32> {
+    Some(match family {
         MarkerFamily::Aruco { bits, count } => {
             let size = i32::from(bits.clamp(4, 7)) - 4;
             let n = match count {
@@ -124,7 +151,8 @@ pub fn opencv_dictionary(family: MarkerFamily) -> i32 {
         MarkerFamily::AprilTag16h5 => 17,
         MarkerFamily::AprilTag25h9 => 18,
         MarkerFamily::AprilTag36h11 => 20,
-    }
+        MarkerFamily::Custom(_) => return None,
+    })
 }
 
 /// A cache of patterns, shared by every plate that prints the same marker.
@@ -134,15 +162,22 @@ pub(crate) struct PatternCache {
 }
 
 impl PatternCache {
+    /// The pattern of `id` of `family`, drawn from its codes in `dictionaries` if it is a
+    /// custom family.
     pub(crate) fn get(
         &mut self,
         family: MarkerFamily,
         id: u32,
+        dictionaries: &[CustomDictionary],
     ) -> Result<Arc<MarkerPattern>, SimError> {
         if let Some((_, p)) = self.entries.iter().find(|(k, _)| *k == (family, id)) {
             return Ok(p.clone());
         }
-        let p = Arc::new(MarkerPattern::new(family, id)?);
+        let pattern = match dictionaries.iter().find(|d| d.family() == family) {
+            Some(dictionary) => MarkerPattern::custom(dictionary, id)?,
+            None => MarkerPattern::new(family, id)?,
+        };
+        let p = Arc::new(pattern);
         self.entries.push(((family, id), p.clone()));
         Ok(p)
     }

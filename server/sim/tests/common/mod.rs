@@ -82,6 +82,7 @@ pub fn two_marker_scene() -> Scene {
         background_z_mm: 1200.0,
         background_seed: 7,
         hmd_from_image: None,
+        dictionaries: Vec::new(),
     }
 }
 
