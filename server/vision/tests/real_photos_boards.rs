@@ -240,14 +240,23 @@ fn the_tracker_measures_the_whole_board_in_one_pose() {
         board.quality.rotation_sigma_deg,
         board.camera_from_body.translation.vector.norm()
     );
-    // Every marker agrees with one pose of the configured layout: a layout a row or a column
-    // off, or with y down instead of up, leaves most markers out as inconsistent.
+    // Every marker agrees with one pose of the configured layout.
     assert_eq!(board.quality.markers_used, 35, "{:?}", board.quality);
     assert!(
         board.quality.reprojection_rms_px < 1.5,
         "{:?}",
         board.quality
     );
+    // A layout that is wrong leaves most markers out as inconsistent. (The print's own size is
+    // not documented: with this focal length an 8 mm separation fits as well, so the photo pins
+    // the layout to a couple of millimetres, not to the tutorial's figures.)
+    let mut wrong = Tracker::new(
+        &application_with_separation(12.0),
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let result = wrong.process(&image.view(), &intrinsics, 0, None).unwrap();
+    assert!(result.inconsistent_markers.len() > 17, "{result:?}");
     // The board faces the camera: its z axis points back towards it.
     let normal = board.camera_from_body.rotation * nalgebra::Vector3::z();
     assert!(normal.z < -0.5, "board normal {normal}");
