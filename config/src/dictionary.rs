@@ -55,7 +55,7 @@ impl CustomDictionary {
     pub fn from_opencv_yaml(name: &str, text: &str) -> Result<Self, String> {
         let mut count: Option<usize> = None;
         let mut bits: Option<u8> = None;
-        let mut max_correction_bits: u8 = 0;
+        let mut max_correction_bits: Option<u8> = None;
         let mut codes: Vec<Option<u64>> = Vec::new();
         for (number, line) in text.lines().enumerate() {
             let number = number + 1;
@@ -99,8 +99,10 @@ impl CustomDictionary {
                     }
                 }
                 "maxCorrectionBits" => {
-                    max_correction_bits = u8::try_from(integer("maxCorrectionBits")?)
-                        .map_err(|_| format!("line {number}: maxCorrectionBits is too large"))?;
+                    max_correction_bits =
+                        Some(u8::try_from(integer("maxCorrectionBits")?).map_err(|_| {
+                            format!("line {number}: maxCorrectionBits is too large")
+                        })?);
                 }
                 key if key.starts_with("marker_") => {
                     let (Some(count), Some(bits)) = (count, bits) else {
@@ -146,23 +148,41 @@ impl CustomDictionary {
         for (i, code) in codes.into_iter().enumerate() {
             read.push(code.ok_or_else(|| format!("marker_{i} is missing (nmarkers is {count})"))?);
         }
-        let dictionary = CustomDictionary {
+        let mut dictionary = CustomDictionary {
             name: name.to_owned(),
             bits,
-            max_correction_bits,
+            max_correction_bits: 0,
             codes: read,
         };
-        dictionary.check_distinct()?;
+        let distance = dictionary.minimum_distance()?;
+        // What the codes' distance allows: a marker read with this many bits wrong is still
+        // nearer its own code than any other, as OpenCV sets it for its own dictionaries.
+        let capacity = u8::try_from((distance.saturating_sub(1)) / 2).unwrap_or(u8::MAX);
+        dictionary.max_correction_bits = match max_correction_bits {
+            Some(given) if given > capacity => {
+                return Err(format!(
+                    "maxCorrectionBits is {given}, and the codes' smallest distance ({distance} bits) \
+                     lets at most {capacity} bits be corrected without reading one marker as another"
+                ));
+            }
+            Some(given) => given,
+            None => capacity,
+        };
         Ok(dictionary)
     }
 
-    /// Every code must differ from every other, in each of its four turns: a marker that reads
-    /// as another when turned would be reported under the wrong id.
-    fn check_distinct(&self) -> Result<(), String> {
+    /// The fewest bits in which any code differs from another code or from a turn of itself or
+    /// of another. Every code must differ from every other in each of its four turns: a marker
+    /// that reads as another when turned would be reported under the wrong id.
+    fn minimum_distance(&self) -> Result<u32, String> {
         let turns: Vec<[u64; 4]> = self.codes.iter().map(|&c| turns(self.bits, c)).collect();
+        let mut minimum = u32::from(self.bits).pow(2);
         for (i, a) in self.codes.iter().enumerate() {
             for (j, b) in turns.iter().enumerate().skip(i) {
                 let same = if i == j { &b[1..] } else { &b[..] };
+                for t in same {
+                    minimum = minimum.min((a ^ t).count_ones());
+                }
                 if let Some(turn) = same.iter().position(|t| t == a) {
                     let quarter = if i == j { turn + 1 } else { turn };
                     return Err(if i == j {
@@ -179,7 +199,7 @@ impl CustomDictionary {
                 }
             }
         }
-        Ok(())
+        Ok(minimum)
     }
 }
 
@@ -222,14 +242,14 @@ mod tests {
     use super::*;
 
     const SMALL: &str = "%YAML:1.0\nnmarkers: 2\nmarkersize: 3\nmaxCorrectionBits: 1\n\
-                         marker_0: \"110000000\"\nmarker_1: \"011001000\"\n";
+                         marker_0: \"110000000\"\nmarker_1: \"000001101\"\n";
 
     #[test]
     fn opencv_s_file_reads_with_its_cells_in_order() {
         let d = CustomDictionary::from_opencv_yaml("lab", SMALL).unwrap();
         assert_eq!((d.bits, d.max_correction_bits, d.codes.len()), (3, 1, 2));
         assert!(d.is_white(0, 0, 0) && d.is_white(0, 0, 1) && !d.is_white(0, 0, 2));
-        assert!(d.is_white(1, 1, 2) && !d.is_white(1, 2, 2));
+        assert!(d.is_white(1, 1, 2) && !d.is_white(1, 2, 1));
         let family = d.family();
         assert_eq!((family.bits_per_side(), family.marker_count()), (3, 2));
         assert!(family.contains(1) && !family.contains(2));
@@ -240,7 +260,7 @@ mod tests {
         let a = CustomDictionary::from_opencv_yaml("a", SMALL).unwrap();
         let b = CustomDictionary::from_opencv_yaml("b", SMALL).unwrap();
         assert_eq!(a.family(), b.family());
-        let other = SMALL.replace("011001000", "011001001");
+        let other = SMALL.replace("000001101", "000001110");
         let c = CustomDictionary::from_opencv_yaml("c", &other).unwrap();
         assert_ne!(a.family(), c.family());
     }
@@ -253,7 +273,7 @@ mod tests {
         );
         assert!(error(&SMALL.replace("marker_1", "marker_7")).contains("past nmarkers"));
         assert!(
-            error(&SMALL.replace("marker_1: \"011001000\"\n", "")).contains("marker_1 is missing")
+            error(&SMALL.replace("marker_1: \"000001101\"\n", "")).contains("marker_1 is missing")
         );
         assert!(
             error(&SMALL.replace("markersize: 3", "markersize: 12")).contains("markersize is 12")
@@ -263,15 +283,39 @@ mod tests {
     }
 
     #[test]
+    fn the_correction_defaults_to_what_the_codes_distance_allows_and_may_not_exceed_it() {
+        let tutorial = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/data/real-photos/opencv-aruco-tutorial/tutorial_dict.yml"
+        ))
+        .unwrap();
+        // OpenCV's tutorial dictionary: 35 codes at least 14 bits apart, turns included.
+        let d = CustomDictionary::from_opencv_yaml("tutorial", &tutorial).unwrap();
+        assert_eq!((d.codes.len(), d.max_correction_bits), (35, 6));
+        let given = tutorial.replace("markersize: 6", "markersize: 6\nmaxCorrectionBits: 2");
+        let d = CustomDictionary::from_opencv_yaml("tutorial", &given).unwrap();
+        assert_eq!(d.max_correction_bits, 2);
+        let e = CustomDictionary::from_opencv_yaml(
+            "tutorial",
+            &tutorial.replace("markersize: 6", "markersize: 6\nmaxCorrectionBits: 7"),
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("smallest distance (14 bits) lets at most 6"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn codes_that_are_turns_of_each_other_are_refused() {
         // 110/000/000 turned by 90 degrees clockwise is 001/001/000.
-        let turned = SMALL.replace("011001000", "001001000");
+        let turned = SMALL.replace("000001101", "001001000");
         let e = CustomDictionary::from_opencv_yaml("x", &turned).unwrap_err();
         assert!(
             e.contains("marker_0 is marker_1 turned by 270 degrees"),
             "{e}"
         );
-        let symmetric = SMALL.replace("011001000", "010111010");
+        let symmetric = SMALL.replace("000001101", "010111010");
         let e = CustomDictionary::from_opencv_yaml("x", &symmetric).unwrap_err();
         assert!(e.contains("marker_1 reads the same turned by 90"), "{e}");
     }

@@ -101,6 +101,7 @@ impl PublishedTracker {
                 PublishedCorners::None => 0,
                 PublishedCorners::Subpix => 1,
             },
+            ..DetectorOptions::default()
         };
         Ok(Self {
             detector: MarkerDetector::new(&configured, options)?,

@@ -35,7 +35,7 @@ use crate::image::GrayImageView;
 /// fixed it in `charuco_detector.cpp`; measured here on OpenCV's own ChArUco photos against
 /// OpenCV 5.1's corners: +0.50 px in x and y, spread 0.02 px, see
 /// `tests/real_calibration.rs`). Subtracted so corners follow the project's convention.
-fn charuco_corner_offset_px() -> f64 {
+pub(crate) fn charuco_corner_offset_px() -> f64 {
     if opencv::core::get_version_major() >= 5 {
         0.0
     } else {

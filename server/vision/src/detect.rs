@@ -60,6 +60,37 @@ pub struct DetectorOptions {
     /// OpenCV's own `cornerRefinementMethod` (`CORNER_REFINE_NONE` = 0, `_SUBPIX` = 1): used by
     /// the plain-OpenCV baseline; the tracker refines corners itself.
     pub opencv_corner_refinement: i32,
+    /// OpenCV detector parameters set for a print or a camera; each `None` keeps OpenCV's
+    /// default.
+    pub opencv_tuning: OpenCvTuning,
+}
+
+/// The OpenCV `DetectorParameters` that decide whether a quad is a marker and how its cells
+/// are read, for a lab matching a parameter file it already uses.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct OpenCvTuning {
+    /// `polygonalApproxAccuracyRate` (OpenCV: 0.03): how far a contour may stray from its quad.
+    pub polygonal_approx_accuracy_rate: Option<f64>,
+    /// `perspectiveRemovePixelPerCell` (OpenCV: 4): pixels per cell when the marker is
+    /// unwarped to read its bits.
+    pub perspective_remove_pixel_per_cell: Option<i32>,
+    /// `maxErroneousBitsInBorderRate` (OpenCV: 0.35): the share of the black border that may
+    /// read white.
+    pub max_erroneous_bits_in_border_rate: Option<f64>,
+}
+
+impl OpenCvTuning {
+    fn apply(&self, parameters: &mut Ptr<opencv::aruco::DetectorParameters>) {
+        if let Some(v) = self.polygonal_approx_accuracy_rate {
+            parameters.set_polygonal_approx_accuracy_rate(v);
+        }
+        if let Some(v) = self.perspective_remove_pixel_per_cell {
+            parameters.set_perspective_remove_pixel_per_cell(v);
+        }
+        if let Some(v) = self.max_erroneous_bits_in_border_rate {
+            parameters.set_max_erroneous_bits_in_border_rate(v);
+        }
+    }
 }
 
 impl DetectorOptions {
@@ -365,6 +396,8 @@ impl MarkerDetector {
         region_parameters.set_adaptive_thresh_win_size_min(13);
         region_parameters.set_adaptive_thresh_win_size_max(23);
         region_parameters.set_adaptive_thresh_win_size_step(10);
+        options.opencv_tuning.apply(&mut aruco_parameters);
+        options.opencv_tuning.apply(&mut region_parameters);
         Ok(Self {
             aruco,
             aruco_parameters,

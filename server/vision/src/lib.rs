@@ -14,6 +14,7 @@
 
 pub mod camera_calibration;
 pub mod detect;
+pub mod diamond;
 pub mod image;
 pub mod image_calibration;
 pub mod lens;
@@ -21,7 +22,7 @@ pub mod pose;
 pub mod refine;
 pub mod tracker;
 
-pub use detect::{DetectorBackend, DetectorOptions, MarkerDetector, RawDetection};
+pub use detect::{DetectorBackend, DetectorOptions, MarkerDetector, OpenCvTuning, RawDetection};
 pub use image::{GrayImage, GrayImageView, ImageError, PixelRect, to_gray};
 pub use refine::CornerRefinement;
 pub use tracker::{

@@ -14,7 +14,9 @@ use surgnav_config::Application;
 use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_vision::detect::opencv_custom_dictionary;
 use surgnav_vision::image_calibration::decode_gray;
-use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector, Tracker, TrackerOptions};
+use surgnav_vision::{
+    DetectorOptions, GrayImage, MarkerDetector, OpenCvTuning, Tracker, TrackerOptions,
+};
 
 /// Debian's OpenCV 4.6 against OpenCV 5.1's reference on these photos: corners a pixel off in
 /// x and in y at most (see `real_photos_opencv.rs`).
@@ -260,4 +262,76 @@ fn the_tracker_measures_the_whole_board_in_one_pose() {
     // The board faces the camera: its z axis points back towards it.
     let normal = board.camera_from_body.rotation * nalgebra::Vector3::z();
     assert!(normal.z < -0.5, "board normal {normal}");
+}
+
+/// OpenCV 5.1's diamonds on `diamondmarkers.png`: ids and inner corners.
+fn reference_diamonds() -> Vec<([u32; 4], [[f64; 2]; 4])> {
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir().join("reference_opencv.json")).unwrap(),
+    )
+    .unwrap();
+    json["images"]["diamondmarkers.png"]["diamonds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| {
+            let id = |i: usize| d["ids"][i].as_u64().unwrap() as u32;
+            let c = |i: usize| {
+                [
+                    d["corners"][i][0].as_f64().unwrap(),
+                    d["corners"][i][1].as_f64().unwrap(),
+                ]
+            };
+            ([id(0), id(1), id(2), id(3)], [c(0), c(1), c(2), c(3)])
+        })
+        .collect()
+}
+
+#[test]
+fn the_diamond_photo_gives_its_three_diamonds_within_half_a_pixel() {
+    let app = application();
+    let dictionary = &app.dictionaries[0];
+    let family = dictionary.family();
+    let image = photo("diamondmarkers.png");
+    let all: Vec<_> = (0..35).map(|id| (family, id)).collect();
+    // The parameter file OpenCV's test reads with this photo (detector_params.yml); OpenCV 4.6
+    // finds 10 of the 12 markers with its defaults.
+    let options = DetectorOptions {
+        opencv_tuning: OpenCvTuning {
+            polygonal_approx_accuracy_rate: Some(0.05),
+            perspective_remove_pixel_per_cell: Some(8),
+            max_erroneous_bits_in_border_rate: Some(0.04),
+        },
+        ..DetectorOptions::default()
+    };
+    let mut detector =
+        MarkerDetector::with_dictionaries(&all, std::slice::from_ref(dictionary), options).unwrap();
+    let view = image.view();
+    let markers = detector.detect(&view, view.full_rect(), 1).unwrap();
+    let mut ids: Vec<u32> = markers.iter().map(|m| m.id).collect();
+    ids.sort_unstable();
+    // The README's multiset: three diamonds share ids 10, 11 and 12.
+    assert_eq!(ids, [2, 3, 4, 10, 10, 10, 11, 11, 11, 12, 12, 12]);
+    // CharucoBoard(3x3, 0.4, 0.25): squares 1.6 times the marker.
+    let diamonds = surgnav_vision::diamond::detect_diamonds(
+        &view,
+        &markers,
+        opencv_custom_dictionary(dictionary).unwrap(),
+        0.4 / 0.25,
+    )
+    .unwrap();
+    let reference = reference_diamonds();
+    assert_eq!(diamonds.len(), reference.len(), "{diamonds:?}");
+    let mut worst = 0.0_f64;
+    for (ids, corners) in &reference {
+        let found = diamonds
+            .iter()
+            .find(|d| d.ids == *ids)
+            .unwrap_or_else(|| panic!("diamond {ids:?} not found in {diamonds:?}"));
+        for (got, want) in found.corners_px.iter().zip(corners) {
+            worst = worst.max((got[0] - want[0]).hypot(got[1] - want[1]));
+        }
+    }
+    println!("3 of 3 diamonds, corners within {worst:.3} px of OpenCV 5.1's");
+    assert!(worst <= 0.5, "a diamond corner {worst:.3} px from OpenCV's");
 }
