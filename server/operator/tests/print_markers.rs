@@ -30,11 +30,15 @@ fn surgnav(args: &[&str]) -> Output {
 }
 
 fn print(out: &Path) {
+    print_from(&example(), out);
+}
+
+fn print_from(config: &Path, out: &Path) {
     let run = surgnav(&[
         "print",
         "markers",
         "--config",
-        example().to_str().unwrap(),
+        config.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -102,7 +106,9 @@ fn app() -> Application {
 /// page's markers, with their corners on the printed square's corners.
 fn check_page(app: &Application, image: &GrayImage, groups: &[(String, Vec<[f64; 4]>)]) -> usize {
     let markers: Vec<(MarkerFamily, u32)> = app.markers.iter().map(|m| (m.family, m.id)).collect();
-    let mut detector = MarkerDetector::new(&markers, DetectorOptions::default()).unwrap();
+    let mut detector =
+        MarkerDetector::with_dictionaries(&markers, &app.dictionaries, DetectorOptions::default())
+            .unwrap();
     let view = image.view();
     let found = detector.detect(&view, view.full_rect(), 1).unwrap();
     let mut checked = 0;
@@ -177,7 +183,10 @@ fn rasterise_svg(text: &str, size_mm: (f64, f64)) -> GrayImage {
 }
 
 fn check_board(app: &Application, image: &GrayImage) {
-    let b = app.camera_calibration_board.as_ref().unwrap();
+    let b = app
+        .camera_calibration_board
+        .as_ref()
+        .unwrap_or(&surgnav_operator::print_sheet::SERVER_DEFAULT_BOARD);
     let config = CharucoBoardConfig {
         squares_x: b.squares_x,
         squares_y: b.squares_y,
@@ -198,15 +207,60 @@ fn the_svg_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sheet.svg");
     print(&out);
-    let app = app();
+    check_svg_sheet(&app(), dir.path(), &out);
+}
+
+#[test]
+fn a_board_of_a_lab_s_own_dictionary_prints_from_its_codes_and_decodes_back() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/data/real-photos/opencv-aruco-tutorial/tutorial_dict.yml"),
+        dir.path().join("tutorial_dict.yml"),
+    )
+    .unwrap();
+    let config = dir.path().join("lab.toml");
+    std::fs::write(
+        &config,
+        r#"schema = 1
+name = "lab"
+coordinates = "LPS"
+
+[[dictionaries]]
+name = "tutorial"
+file = "tutorial_dict.yml"
+
+[[bodies]]
+name = "board"
+kind = "patient_reference"
+tracking = "drop"
+board = { layout = "grid", family = "tutorial", markers_x = 2, markers_y = 2, marker_mm = 40, separation_mm = 8, first_id = 31 }
+"#,
+    )
+    .unwrap();
+    let out = dir.path().join("sheet.svg");
+    print_from(&config, &out);
+    let app = surgnav_config::load(&config).unwrap();
+    assert_eq!(app.markers.len(), 4);
+    check_svg_sheet(&app, dir.path(), &out);
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        text.contains("tutorial id 31, 40 mm"),
+        "the label names the dictionary"
+    );
+}
+
+/// Every page of the SVG sheet at `out`: its scale bar, each marker at its edge decoding to its
+/// id, and the ChArUco board.
+fn check_svg_sheet(app: &Application, dir: &Path, out: &Path) {
     let mut checked = 0;
     let mut board = false;
     let mut page = 1;
     loop {
         let path = if page == 1 {
-            out.clone()
+            out.to_owned()
         } else {
-            dir.path().join(format!("sheet-{page}.svg"))
+            dir.join(format!("sheet-{page}.svg"))
         };
         if !path.exists() {
             break;
@@ -223,9 +277,9 @@ fn the_svg_sheet_prints_every_marker_at_its_edge_and_decodes_back_to_its_id() {
             "scale bar {bar:?}"
         ); // 100 mm + tick width
         let image = rasterise_svg(&text, size);
-        checked += check_page(&app, &image, &groups);
+        checked += check_page(app, &image, &groups);
         if groups.iter().any(|(id, _)| id == "charuco-board") {
-            check_board(&app, &image);
+            check_board(app, &image);
             board = true;
         }
         page += 1;
