@@ -112,7 +112,9 @@ pub fn edge_fit_ideal(
 
 /// [`edge_fit_ideal`] with the reason when there is no fit.
 ///
-/// The profile windows are first sized by the marker's mean cell. Where that fit does not hold
+/// The fit starts from the detector's corners and, where that fails, from them grown by half a
+/// pixel (see [`START_GROWTH_PX`]). The profile windows are first sized by the marker's mean
+/// cell. Where that fit does not hold
 /// and the mean cell's window reaches past the black border across some edge, that edge's
 /// window is sized by the cell across it (the marker's extent towards the
 /// opposite edge over the cells per side) and the fit is tried again: seen 70–80° from its
@@ -145,8 +147,14 @@ pub fn fit_marker_edges(
     if cell < MIN_MEAN_CELL_PX {
         return EdgeFit::BelowResolution;
     }
-    if let Some(fitted) = fit_with_windows(image, lens, &c, cell, &[cell; 4]) {
-        return EdgeFit::Fitted(fitted);
+    // OpenCV's contour corners lie on the marker's boundary pixels, up to half a pixel inside
+    // its edges; where a small marker's profiles reach only 1.5 px either side, that can leave
+    // an edge at the end of its profiles. A start grown by half a pixel is the second try.
+    let starts = [c, grown(&c, START_GROWTH_PX)];
+    for start in &starts {
+        if let Some(fitted) = fit_with_windows(image, lens, start, cell, &[cell; 4]) {
+            return EdgeFit::Fitted(fitted);
+        }
     }
     // The cell across each edge: the mean distance of the two opposite corners from its line.
     let mut cell_across = [0.0; 4];
@@ -173,10 +181,28 @@ pub fn fit_marker_edges(
         return EdgeFit::Failed;
     }
     let windows = cell_across.map(|a| if reaches_past_border(a) { a } else { cell });
-    match fit_with_windows(image, lens, &c, cell, &windows) {
-        Some(fitted) => EdgeFit::Fitted(fitted),
-        None => EdgeFit::Failed,
-    }
+    starts
+        .iter()
+        .find_map(|start| fit_with_windows(image, lens, start, cell, &windows))
+        .map_or(EdgeFit::Failed, EdgeFit::Fitted)
+}
+
+/// How far the second start moves each edge of the detector's quad outwards, px.
+const START_GROWTH_PX: f64 = 0.5;
+
+/// The quad `c` with each corner moved away from the centre along its diagonal so that every
+/// edge of a square moves `px` outwards.
+fn grown(c: &[Vector2<f64>; 4], px: f64) -> [Vector2<f64>; 4] {
+    let centre = c.iter().sum::<Vector2<f64>>() / 4.0;
+    c.map(|p| {
+        let out = p - centre;
+        let length = out.norm();
+        if length > 0.0 {
+            p + out / length * (px * std::f64::consts::SQRT_2)
+        } else {
+            p
+        }
+    })
 }
 
 /// The two passes of the edge fit from the corners `c` (ideal px), each edge's profile windows

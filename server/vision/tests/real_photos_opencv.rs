@@ -24,10 +24,6 @@ use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector, Tracker, Tracke
 /// shows.
 const OPENCV_4_LIMIT_PX: f64 = 1.5;
 
-/// Markers on the tutorial and ChArUco calibration photos that plain OpenCV 4.6 finds and the
-/// tracker leaves out because their edges do not fit (measured; pinned so a change shows).
-const TUTORIAL_MARKERS_LEFT_OUT: usize = 2;
-
 const DICT_6X6_250: MarkerFamily = MarkerFamily::Aruco {
     bits: 6,
     count: 250,
@@ -266,11 +262,10 @@ fn the_tracker_finds_every_tutorial_marker_that_plain_opencv_finds() {
         opencv_total.add(o);
     }
     println!("all these photos:\n  tracker {tracker_total}\n  plain OpenCV 4.6 {opencv_total}");
-    // The known limit: the edge fit fails on 2 of these ChArUco markers (m8 on choriginal.jpg,
-    // m1 on img_02.jpg; a start half a pixel to one side fits them), and the tracker leaves a
-    // marker whose edges do not fit out, as it would a marker half hidden. OpenCV keeps them.
+    // Two of these ChArUco markers (m8 on choriginal.jpg, m1 on img_02.jpg, 3 px cells) fit
+    // only from a start grown by half a pixel: OpenCV's corners lie on the boundary pixels.
     assert!(
-        tracker_total.found + TUTORIAL_MARKERS_LEFT_OUT >= opencv_total.found,
+        tracker_total.found >= opencv_total.found,
         "tracker {tracker_total}, OpenCV {opencv_total}"
     );
     assert_eq!(tracker_total.invented, 0, "{tracker_total}");
