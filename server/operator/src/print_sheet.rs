@@ -5,7 +5,10 @@
 //! included, as the detectors and the simulator measure it), cell by cell from the patterns the
 //! simulator renders (`surgnav_sim::markers::MarkerPattern`: OpenCV's own ArUco drawing, the
 //! AprilTag 3 library's tables in the official orientation), a white quiet zone of one cell
-//! around it and its name, family, id and edge under it. The ChArUco board, when configured,
+//! around it and its name, family, id and edge under it. A body of two or more markers in one
+//! plane, facing one way (a grid board, a diamond's markers, a reference plate), is printed as
+//! one plate with each marker where the body has it, so that the print is the body. The ChArUco
+//! board, when configured,
 //! has a page of its own (OpenCV 4.6's layout: the top-left square black, markers in the white
 //! squares, ids row by row; the server's default board when none is configured) with the
 //! `--board` text for `surgnav calibrate camera`. Every page
@@ -242,6 +245,72 @@ fn scale_bar(page_h: f64) -> Item {
     }
 }
 
+/// A body whose markers lie in one plane, facing one way: printed as one piece, each marker
+/// where the body has it, so that the print is the body (a grid board, a diamond's markers, a
+/// reference plate).
+struct Plate<'a> {
+    body: String,
+    /// Each marker and its black square's top-left corner on the plate, mm (x right, y down).
+    markers: Vec<(&'a surgnav_config::Marker, [f64; 2])>,
+    width_mm: f64,
+    height_mm: f64,
+}
+
+/// The application's bodies of two or more markers that are coplanar and face one way
+/// (rotations within 10⁻⁶ rad, offsets along the face within 10⁻³ mm), with a quiet zone of
+/// one cell around each marker.
+fn plates(app: &Application) -> Vec<Plate<'_>> {
+    let mut plates = Vec::new();
+    for body in &app.bodies {
+        let Some(first) = body.markers.first() else {
+            continue;
+        };
+        if body.markers.len() < 2 {
+            continue;
+        }
+        let plane_from_body = first.body_from_marker.rotation.inverse();
+        let facing_one_way = body
+            .markers
+            .iter()
+            .all(|m| (plane_from_body * m.body_from_marker.rotation).angle() < 1e-6);
+        let in_plane: Vec<_> = body
+            .markers
+            .iter()
+            .map(|m| plane_from_body * m.body_from_marker.translation.vector)
+            .collect();
+        let one_plane = in_plane.iter().all(|p| (p.z - in_plane[0].z).abs() < 1e-3);
+        if !(facing_one_way && one_plane) {
+            continue;
+        }
+        let quiet = |m: &surgnav_config::Marker| {
+            QUIET_CELLS * m.edge_mm / (f64::from(m.family.bits_per_side()) + 2.0)
+        };
+        let (mut left, mut right, mut bottom, mut top) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for (m, p) in body.markers.iter().zip(&in_plane) {
+            let reach = m.marker.edge_mm / 2.0 + quiet(&m.marker);
+            left = left.min(p.x - reach);
+            right = right.max(p.x + reach);
+            bottom = bottom.min(p.y - reach);
+            top = top.max(p.y + reach);
+        }
+        plates.push(Plate {
+            body: body.name.clone(),
+            markers: body
+                .markers
+                .iter()
+                .zip(&in_plane)
+                .map(|(m, p)| {
+                    let h = m.marker.edge_mm / 2.0;
+                    (&m.marker, [p.x - h - left, top - (p.y + h)])
+                })
+                .collect(),
+            width_mm: right - left,
+            height_mm: top - bottom,
+        });
+    }
+    plates
+}
+
 /// Lays out every marker of `app` (and its ChArUco board) on pages of `paper`.
 ///
 /// # Errors
@@ -259,7 +328,72 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
     };
     let mut page = new_page(pw, ph);
     let (mut x, mut y, mut shelf) = (MARGIN_MM, MARGIN_MM, 0.0_f64);
-    for m in &app.markers {
+    let plates = plates(app);
+    let on_plates: Vec<&str> = plates
+        .iter()
+        .flat_map(|p| p.markers.iter().map(|(m, _)| m.name.as_str()))
+        .collect();
+    for plate in &plates {
+        let (w, h) = (plate.width_mm, plate.height_mm + 2.0 * LABEL_MM + 2.0);
+        if w > usable_w || h > usable_h {
+            anyhow::bail!(
+                "body {:?} is printed as one plate of {:.0} x {:.0} mm (its markers lie in one plane), which does not fit on {paper:?} paper ({usable_w:.0} x {usable_h:.0} mm printable): use --paper a3",
+                plate.body,
+                w.ceil(),
+                plate.height_mm.ceil()
+            );
+        }
+        if x + w > MARGIN_MM + usable_w + 1e-9 {
+            x = MARGIN_MM;
+            y += shelf + GAP_MM;
+            shelf = 0.0;
+        }
+        if y + h > MARGIN_MM + usable_h + 1e-9 {
+            pages.push(std::mem::replace(&mut page, new_page(pw, ph)));
+            x = MARGIN_MM;
+            y = MARGIN_MM;
+            shelf = 0.0;
+        }
+        for (m, [left, top]) in &plate.markers {
+            let p = pattern(app, m.family, m.id)?;
+            page.items.push(Item {
+                id: format!("marker:{}", m.name),
+                blocks: pattern_blocks(&p, x + left, y + top, m.edge_mm),
+                labels: Vec::new(),
+            });
+        }
+        let mut families: Vec<String> = Vec::new();
+        for (m, _) in &plate.markers {
+            let f = family_label(app, m.family);
+            if !families.contains(&f) {
+                families.push(f);
+            }
+        }
+        page.items.push(Item {
+            id: format!("plate:{}", plate.body),
+            blocks: Vec::new(),
+            labels: vec![
+                (x, y + plate.height_mm + LABEL_MM, 3.5, plate.body.clone()),
+                (
+                    x,
+                    y + plate.height_mm + 2.0 * LABEL_MM + 0.5,
+                    2.8,
+                    format!(
+                        "one plate: {} markers of {}, as laid out on the body; keep it flat",
+                        plate.markers.len(),
+                        families.join(", ")
+                    ),
+                ),
+            ],
+        });
+        x += w + GAP_MM;
+        shelf = shelf.max(h);
+    }
+    for m in app
+        .markers
+        .iter()
+        .filter(|m| !on_plates.contains(&m.name.as_str()))
+    {
         let p = pattern(app, m.family, m.id)?;
         let quiet = QUIET_CELLS * m.edge_mm / p.cells() as f64;
         let w = m.edge_mm + 2.0 * quiet;

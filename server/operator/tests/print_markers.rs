@@ -243,11 +243,36 @@ board = { layout = "grid", family = "tutorial", markers_x = 2, markers_y = 2, ma
     let app = surgnav_config::load(&config).unwrap();
     assert_eq!(app.markers.len(), 4);
     check_svg_sheet(&app, dir.path(), &out);
+    // The body's markers lie in one plane: printed as one plate, each where the board has it
+    // (x right, y down on the page: id 32 right of 31, 33 below it, 48 mm pitch).
     let text = std::fs::read_to_string(&out).unwrap();
     assert!(
-        text.contains("tutorial id 31, 40 mm"),
-        "the label names the dictionary"
+        text.contains("one plate: 4 markers of tutorial"),
+        "the plate's label names the dictionary"
     );
+    let (_, groups) = svg_groups(&text);
+    let centre = |id: u32| {
+        let rects = &groups
+            .iter()
+            .find(|(g, _)| *g == format!("marker:board/{id}"))
+            .unwrap()
+            .1;
+        let b = bbox(rects);
+        [b[0] + b[2] / 2.0, b[1] + b[3] / 2.0]
+    };
+    let (a, right, below) = (centre(31), centre(32), centre(33));
+    for (got, want) in [
+        (right[0] - a[0], 48.0),
+        (right[1] - a[1], 0.0),
+        (below[0] - a[0], 0.0),
+        (below[1] - a[1], 48.0),
+    ] {
+        // A marker's black cells' bounding box is its square (the border is whole).
+        assert!(
+            (got - want).abs() < EDGE_TOLERANCE_MM,
+            "{got} mm, want {want} mm"
+        );
+    }
 }
 
 /// Every page of the SVG sheet at `out`: its scale bar, each marker at its edge decoding to its
