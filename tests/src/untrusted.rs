@@ -47,10 +47,13 @@ pub enum Target {
     OpenIgtLink,
     /// A tracked pose file given to the offline calibrations, by extension.
     Poses(&'static str),
+    /// A lab's marker dictionary file (OpenCV's), as an application names it, through to the
+    /// detector's dictionary.
+    Dictionary,
 }
 
 impl Target {
-    pub const ALL: [Target; 17] = [
+    pub const ALL: [Target; 18] = [
         Target::HeadsetControl,
         Target::Datagram,
         Target::CameraFrame,
@@ -68,6 +71,7 @@ impl Target {
         Target::OpenIgtLink,
         Target::Poses("csv"),
         Target::Poses("jsonl"),
+        Target::Dictionary,
     ];
 
     /// The target's name, as its fuzz target (`fuzz/fuzz_targets/<name>.rs`) is called.
@@ -85,6 +89,7 @@ impl Target {
             Target::Recording => "recording".into(),
             Target::OpenIgtLink => "openigtlink".into(),
             Target::Poses(extension) => format!("poses_{extension}"),
+            Target::Dictionary => "dictionary".into(),
         }
     }
 
@@ -104,6 +109,7 @@ impl Target {
             Target::Recording => recording(bytes),
             Target::OpenIgtLink => open_igt_link(bytes),
             Target::Poses(extension) => poses(bytes, scratch, extension),
+            Target::Dictionary => dictionary(bytes),
         }
     }
 }
@@ -272,6 +278,16 @@ fn poses(bytes: &[u8], scratch: &Path, extension: &str) -> bool {
     let path = scratch.join(format!("poses.{extension}"));
     write(&path, bytes);
     surgnav_operator::pose_file::read_poses(&path, None).is_ok()
+}
+
+fn dictionary(bytes: &[u8]) -> bool {
+    let Ok(text) = std::str::from_utf8(bytes) else {
+        return false;
+    };
+    match surgnav_config::CustomDictionary::from_opencv_yaml("fuzzed", text) {
+        Ok(dictionary) => surgnav_vision::detect::opencv_custom_dictionary(&dictionary).is_ok(),
+        Err(_) => false,
+    }
 }
 
 fn device_record(bytes: &[u8], scratch: &Path) -> bool {

@@ -253,6 +253,9 @@ fn seeds(target: Target) -> Vec<Vec<u8>> {
             vec![written, serde_json::to_vec_pretty(&record).unwrap()]
         }
         Target::Recording => vec![recording()],
+        Target::Dictionary => vec![example(
+            "data/real-photos/opencv-aruco-tutorial/tutorial_dict.yml",
+        )],
         // The reference library's golden messages, alone and as one stream.
         Target::OpenIgtLink => {
             let golden: Vec<Vec<u8>> = ["transform", "position", "status", "image"]
