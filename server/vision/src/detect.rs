@@ -265,7 +265,7 @@ pub fn opencv_custom_dictionary(
     dictionary: &CustomDictionary,
 ) -> Result<Ptr<opencv::aruco::Dictionary>, opencv::Error> {
     let bits = i32::from(dictionary.bits);
-    let mut bytes_list = opencv::core::Mat::default();
+    let mut rows = Vector::<opencv::core::Mat>::new();
     for id in 0..dictionary.codes.len() {
         let mut cells = opencv::core::Mat::new_rows_cols_with_default(
             bits,
@@ -279,18 +279,10 @@ pub fn opencv_custom_dictionary(
                     u8::from(dictionary.is_white(id as u32, row, col));
             }
         }
-        let bytes = opencv::aruco::Dictionary::get_byte_list_from_bits(&cells)?;
-        if bytes_list.empty() {
-            bytes_list = bytes;
-        } else {
-            let mut joined = opencv::core::Mat::default();
-            let mut both = Vector::<opencv::core::Mat>::new();
-            both.push(bytes_list);
-            both.push(bytes);
-            opencv::core::vconcat(&both, &mut joined)?;
-            bytes_list = joined;
-        }
+        rows.push(opencv::aruco::Dictionary::get_byte_list_from_bits(&cells)?);
     }
+    let mut bytes_list = opencv::core::Mat::default();
+    opencv::core::vconcat(&rows, &mut bytes_list)?;
     Ok(Ptr::new(opencv::aruco::Dictionary::new(
         &bytes_list,
         bits,
