@@ -7,7 +7,8 @@
 //! AprilTag 3 library's tables in the official orientation), a white quiet zone of one cell
 //! around it and its name, family, id and edge under it. A body of two or more markers in one
 //! plane, facing one way (a grid board, a diamond's markers, a reference plate), is printed as
-//! one plate with each marker where the body has it, so that the print is the body. The ChArUco
+//! one plate with each marker where the body has it, so that the print is the body (marker by
+//! marker when the plate is larger than the paper). The ChArUco
 //! board, when configured,
 //! has a page of its own (OpenCV 4.6's layout: the top-left square black, markers in the white
 //! squares, ids row by row; the server's default board when none is configured) with the
@@ -328,21 +329,17 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
     };
     let mut page = new_page(pw, ph);
     let (mut x, mut y, mut shelf) = (MARGIN_MM, MARGIN_MM, 0.0_f64);
-    let plates = plates(app);
+    // A plate larger than the paper is printed marker by marker instead, as any other body.
+    let plates: Vec<Plate<'_>> = plates(app)
+        .into_iter()
+        .filter(|p| p.width_mm <= usable_w && p.height_mm + 2.0 * LABEL_MM + 2.0 <= usable_h)
+        .collect();
     let on_plates: Vec<&str> = plates
         .iter()
         .flat_map(|p| p.markers.iter().map(|(m, _)| m.name.as_str()))
         .collect();
     for plate in &plates {
         let (w, h) = (plate.width_mm, plate.height_mm + 2.0 * LABEL_MM + 2.0);
-        if w > usable_w || h > usable_h {
-            anyhow::bail!(
-                "body {:?} is printed as one plate of {:.0} x {:.0} mm (its markers lie in one plane), which does not fit on {paper:?} paper ({usable_w:.0} x {usable_h:.0} mm printable): use --paper a3",
-                plate.body,
-                w.ceil(),
-                plate.height_mm.ceil()
-            );
-        }
         if x + w > MARGIN_MM + usable_w + 1e-9 {
             x = MARGIN_MM;
             y += shelf + GAP_MM;
@@ -655,6 +652,68 @@ pub fn write(sheet: &Sheet, out: &Path, force: bool) -> anyhow::Result<Vec<PathB
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A patient reference of two 40 mm markers side by side, `gap_mm` apart.
+    fn two_marker_plate(gap_mm: f64) -> Application {
+        let text = format!(
+            r#"schema = 1
+name = "plate"
+coordinates = "LPS"
+
+[[markers]]
+name = "left"
+family = "aruco_4x4_50"
+id = 1
+edge_mm = 40
+
+[[markers]]
+name = "right"
+family = "aruco_4x4_50"
+id = 2
+edge_mm = 40
+
+[[bodies]]
+name = "reference"
+kind = "patient_reference"
+tracking = "drop"
+markers = [
+    {{ marker = "left", body_from_marker = {{}} }},
+    {{ marker = "right", body_from_marker = {{ translation_mm = [{gap_mm}, 0, 0] }} }},
+]
+"#
+        );
+        surgnav_config::parse_str(&text, Path::new("plate.toml")).unwrap()
+    }
+
+    fn first_page_items(app: &Application) -> Vec<String> {
+        layout(app, Paper::A4).unwrap().pages[0]
+            .items
+            .iter()
+            .map(|i| i.id.clone())
+            .collect()
+    }
+
+    #[test]
+    fn a_plate_that_fits_is_one_piece_and_one_that_does_not_prints_marker_by_marker() {
+        let items = first_page_items(&two_marker_plate(60.0));
+        assert!(items.contains(&"plate:reference".to_owned()), "{items:?}");
+        let sheet = layout(&two_marker_plate(60.0), Paper::A4).unwrap();
+        let block_x = |name: &str| {
+            let item = sheet.pages[0].items.iter().find(|i| i.id == name).unwrap();
+            item.blocks.iter().map(|b| b.x_mm).fold(f64::MAX, f64::min)
+        };
+        // The black squares' left edges are the markers' offset apart.
+        assert!((block_x("marker:right") - block_x("marker:left") - 60.0).abs() < 1e-9);
+        // A label-only item writes in both formats.
+        assert!(to_pdf(&sheet).starts_with(b"%PDF-"));
+        assert!(to_svg(&sheet)[0].contains("one plate: 2 markers of aruco_4x4_50"));
+        // 400 mm apart is wider than A4: two markers, each with its own label.
+        let items = first_page_items(&two_marker_plate(400.0));
+        assert!(!items.iter().any(|i| i.starts_with("plate:")), "{items:?}");
+        assert!(
+            items.contains(&"marker:left".to_owned()) && items.contains(&"marker:right".to_owned())
+        );
+    }
 
     #[test]
     fn the_default_board_is_the_one_the_server_calibrates_with() {
