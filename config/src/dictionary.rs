@@ -31,6 +31,17 @@ pub struct CustomDictionary {
 }
 
 impl CustomDictionary {
+    /// The dictionary of `family` among `dictionaries`, if it is a custom family they hold.
+    pub fn of(
+        dictionaries: &[CustomDictionary],
+        family: MarkerFamily,
+    ) -> Option<&CustomDictionary> {
+        match family {
+            MarkerFamily::Custom(_) => dictionaries.iter().find(|d| d.family() == family),
+            _ => None,
+        }
+    }
+
     /// The family its markers belong to.
     pub fn family(&self) -> MarkerFamily {
         MarkerFamily::Custom(CustomFamily {

@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use pdf_writer::{Content, Finish, Name, Pdf, Rect, Ref, Str};
-use surgnav_config::{Application, CharucoBoard, MarkerFamily};
+use surgnav_config::{Application, CharucoBoard, CustomDictionary, MarkerFamily};
 use surgnav_sim::markers::MarkerPattern;
 
 /// Page sizes, mm (portrait).
@@ -52,6 +52,8 @@ pub const MARGIN_MM: f64 = 12.0;
 pub const SCALE_BAR_MM: f64 = 100.0;
 /// Height of a label line.
 const LABEL_MM: f64 = 4.0;
+/// Room under an item for its two label lines.
+const LABELS_MM: f64 = 2.0 * LABEL_MM + 2.0;
 /// Space between items.
 const GAP_MM: f64 = 6.0;
 /// White cells around a marker (the detectors need one).
@@ -121,7 +123,7 @@ fn pattern_blocks(pattern: &MarkerPattern, x_mm: f64, y_mm: f64, edge_mm: f64) -
 
 /// The pattern of `id` of `family`, from its codes in `app`'s dictionaries if it is a custom one.
 fn pattern(app: &Application, family: MarkerFamily, id: u32) -> anyhow::Result<MarkerPattern> {
-    match app.dictionaries.iter().find(|d| d.family() == family) {
+    match CustomDictionary::of(&app.dictionaries, family) {
         Some(dictionary) => MarkerPattern::custom(dictionary, id),
         None => MarkerPattern::new(family, id),
     }
@@ -130,9 +132,7 @@ fn pattern(app: &Application, family: MarkerFamily, id: u32) -> anyhow::Result<M
 
 /// The family as the application's file names it (a custom dictionary by its own name).
 fn family_label(app: &Application, family: MarkerFamily) -> String {
-    app.dictionaries
-        .iter()
-        .find(|d| d.family() == family)
+    CustomDictionary::of(&app.dictionaries, family)
         .map_or_else(|| family.config_name(), |d| d.name.clone())
 }
 
@@ -246,6 +246,49 @@ fn scale_bar(page_h: f64) -> Item {
     }
 }
 
+/// Items placed left to right on shelves down the printable area of a page, a shelf as tall as
+/// its tallest item.
+struct Shelves {
+    usable_w: f64,
+    usable_h: f64,
+    x: f64,
+    y: f64,
+    shelf: f64,
+}
+
+impl Shelves {
+    fn new(usable_w: f64, usable_h: f64) -> Self {
+        Self {
+            usable_w,
+            usable_h,
+            x: MARGIN_MM,
+            y: MARGIN_MM,
+            shelf: 0.0,
+        }
+    }
+
+    /// Where the next item of `w` x `h` mm goes (its top-left corner), and whether it starts a
+    /// new page.
+    fn place(&mut self, w: f64, h: f64) -> ([f64; 2], bool) {
+        if self.x + w > MARGIN_MM + self.usable_w + 1e-9 {
+            self.x = MARGIN_MM;
+            self.y += self.shelf + GAP_MM;
+            self.shelf = 0.0;
+        }
+        let next_page = self.y + h > MARGIN_MM + self.usable_h + 1e-9;
+        if next_page {
+            *self = Self::new(self.usable_w, self.usable_h);
+        }
+        ([self.x, self.y], next_page)
+    }
+
+    /// Moves past the item just placed.
+    fn advance(&mut self, w: f64, h: f64) {
+        self.x += w + GAP_MM;
+        self.shelf = self.shelf.max(h);
+    }
+}
+
 /// A body whose markers lie in one plane, facing one way: printed as one piece, each marker
 /// where the body has it, so that the print is the body (a grid board, a diamond's markers, a
 /// reference plate).
@@ -328,28 +371,21 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
         items: vec![scale_bar(h)],
     };
     let mut page = new_page(pw, ph);
-    let (mut x, mut y, mut shelf) = (MARGIN_MM, MARGIN_MM, 0.0_f64);
+    let mut shelves = Shelves::new(usable_w, usable_h);
     // A plate larger than the paper is printed marker by marker instead, as any other body.
     let plates: Vec<Plate<'_>> = plates(app)
         .into_iter()
-        .filter(|p| p.width_mm <= usable_w && p.height_mm + 2.0 * LABEL_MM + 2.0 <= usable_h)
+        .filter(|p| p.width_mm <= usable_w && p.height_mm + LABELS_MM <= usable_h)
         .collect();
     let on_plates: Vec<&str> = plates
         .iter()
         .flat_map(|p| p.markers.iter().map(|(m, _)| m.name.as_str()))
         .collect();
     for plate in &plates {
-        let (w, h) = (plate.width_mm, plate.height_mm + 2.0 * LABEL_MM + 2.0);
-        if x + w > MARGIN_MM + usable_w + 1e-9 {
-            x = MARGIN_MM;
-            y += shelf + GAP_MM;
-            shelf = 0.0;
-        }
-        if y + h > MARGIN_MM + usable_h + 1e-9 {
+        let (w, h) = (plate.width_mm, plate.height_mm + LABELS_MM);
+        let ([x, y], next_page) = shelves.place(w, h);
+        if next_page {
             pages.push(std::mem::replace(&mut page, new_page(pw, ph)));
-            x = MARGIN_MM;
-            y = MARGIN_MM;
-            shelf = 0.0;
         }
         for (m, [left, top]) in &plate.markers {
             let p = pattern(app, m.family, m.id)?;
@@ -383,8 +419,7 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
                 ),
             ],
         });
-        x += w + GAP_MM;
-        shelf = shelf.max(h);
+        shelves.advance(w, h);
     }
     for m in app
         .markers
@@ -394,7 +429,7 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
         let p = pattern(app, m.family, m.id)?;
         let quiet = QUIET_CELLS * m.edge_mm / p.cells() as f64;
         let w = m.edge_mm + 2.0 * quiet;
-        let h = w + 2.0 * LABEL_MM + 2.0;
+        let h = w + LABELS_MM;
         let label_w = 2.0 * LABEL_MM * 0.5 * 30.0; // room for the label's ~30 characters
         let cell_w = w.max(label_w.min(usable_w));
         if w > usable_w || h > usable_h {
@@ -404,16 +439,9 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
                 w.ceil()
             );
         }
-        if x + cell_w > MARGIN_MM + usable_w + 1e-9 {
-            x = MARGIN_MM;
-            y += shelf + GAP_MM;
-            shelf = 0.0;
-        }
-        if y + h > MARGIN_MM + usable_h + 1e-9 {
+        let ([x, y], next_page) = shelves.place(cell_w, h);
+        if next_page {
             pages.push(std::mem::replace(&mut page, new_page(pw, ph)));
-            x = MARGIN_MM;
-            y = MARGIN_MM;
-            shelf = 0.0;
         }
         let (mx, my) = (x + quiet, y + quiet);
         page.items.push(Item {
@@ -434,8 +462,7 @@ pub fn layout(app: &Application, paper: Paper) -> anyhow::Result<Sheet> {
                 ),
             ],
         });
-        x += cell_w + GAP_MM;
-        shelf = shelf.max(h);
+        shelves.advance(cell_w, h);
     }
     if page.items.len() > 1 {
         pages.push(page);

@@ -331,7 +331,7 @@ impl MarkerDetector {
         options: DetectorOptions,
     ) -> Result<Self, DetectorError> {
         let dictionary_of = |family: MarkerFamily| match family {
-            MarkerFamily::Custom(_) => match dictionaries.iter().find(|d| d.family() == family) {
+            MarkerFamily::Custom(_) => match CustomDictionary::of(dictionaries, family) {
                 Some(d) => Ok(opencv_custom_dictionary(d)?),
                 None => Err(DetectorError::MissingDictionary { family }),
             },

@@ -150,11 +150,12 @@ pub fn fit_marker_edges(
     // OpenCV's contour corners lie on the marker's boundary pixels, up to half a pixel inside
     // its edges; where a small marker's profiles reach only 1.5 px either side, that can leave
     // an edge at the end of its profiles. A start grown by half a pixel is the second try.
+    if let Some(fitted) = fit_with_windows(image, lens, &c, cell, &[cell; 4]) {
+        return EdgeFit::Fitted(fitted);
+    }
     let starts = [c, grown(&c, START_GROWTH_PX)];
-    for start in &starts {
-        if let Some(fitted) = fit_with_windows(image, lens, start, cell, &[cell; 4]) {
-            return EdgeFit::Fitted(fitted);
-        }
+    if let Some(fitted) = fit_with_windows(image, lens, &starts[1], cell, &[cell; 4]) {
+        return EdgeFit::Fitted(fitted);
     }
     // The cell across each edge: the mean distance of the two opposite corners from its line.
     let mut cell_across = [0.0; 4];

@@ -7,7 +7,6 @@ use std::path::PathBuf;
 
 use surgnav_core::camera::Intrinsics;
 use surgnav_sim::{ScenarioKind, ScenarioSettings, Scene, SimSettings, Simulator};
-use surgnav_vision::image_calibration::decode_gray;
 use surgnav_vision::{GrayImage, Tracker, TrackerOptions};
 
 fn dir() -> PathBuf {
@@ -40,18 +39,9 @@ board = { layout = "charuco_diamond", family = "tutorial", square_mm = 40, marke
     surgnav_config::parse_str(text, &dir().join("boards.toml")).unwrap()
 }
 
-/// The simulator's image through a PNG round trip (what a headset may send), as the tracker
-/// takes it.
+/// The simulator's image as the tracker takes it.
 fn gray(image: &surgnav_sim::GrayImage) -> GrayImage {
-    let mat = opencv::core::Mat::new_rows_cols_with_data(
-        image.height as i32,
-        image.width as i32,
-        &image.data,
-    )
-    .unwrap();
-    let mut bytes = opencv::core::Vector::<u8>::new();
-    opencv::imgcodecs::imencode(".png", &mat, &mut bytes, &opencv::core::Vector::new()).unwrap();
-    decode_gray(bytes.as_slice()).unwrap()
+    GrayImage::new(image.width, image.height, image.data.clone()).unwrap()
 }
 
 #[test]

@@ -5,6 +5,8 @@
 //! tracker's pose of the whole board.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests
 
+mod common;
+
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
@@ -62,24 +64,7 @@ fn photo(name: &str) -> GrayImage {
 
 /// OpenCV 5.1's markers on a photo: id → corners (TL, TR, BR, BL; pixel centres at integers).
 fn reference(name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
-    let json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir().join("reference_opencv.json")).unwrap(),
-    )
-    .unwrap();
-    json["images"][name]["markers"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            let c = |i: usize| {
-                [
-                    m["corners"][i][0].as_f64().unwrap(),
-                    m["corners"][i][1].as_f64().unwrap(),
-                ]
-            };
-            (m["id"].as_u64().unwrap() as u32, [c(0), c(1), c(2), c(3)])
-        })
-        .collect()
+    common::baselines::opencv_reference(&dir(), name)
 }
 
 /// Exactly ids 0..=34, each corner within `tolerance_px` of OpenCV 5.1's; the largest
@@ -125,41 +110,9 @@ fn the_grid_board_photo_gives_ids_0_to_34_from_the_lab_s_own_dictionary() {
     check("surgnav detector", &found, OPENCV_4_LIMIT_PX);
 
     // Plain OpenCV 4.6 with the same dictionary, the baseline.
-    let mat = opencv::core::Mat::new_rows_cols_with_data(
-        image.height() as i32,
-        image.width() as i32,
-        image.view().data(),
-    )
-    .unwrap()
-    .try_clone()
-    .unwrap();
     let dictionary = opencv_custom_dictionary(&app.dictionaries[0]).unwrap();
-    let parameters = opencv::aruco::DetectorParameters::create().unwrap();
-    let (mut corners, mut ids, mut rejected) = (
-        Vector::<Vector<Point2f>>::new(),
-        Vector::<i32>::new(),
-        Vector::<Vector<Point2f>>::new(),
-    );
-    opencv::aruco::detect_markers(
-        &mat,
-        &dictionary,
-        &mut corners,
-        &mut ids,
-        &parameters,
-        &mut rejected,
-    )
-    .unwrap();
-    let plain: Vec<_> = ids
-        .iter()
-        .zip(corners.iter())
-        .map(|(id, q)| {
-            let p = |i: usize| {
-                let v = q.get(i).unwrap();
-                [f64::from(v.x), f64::from(v.y)]
-            };
-            (id as u32, [p(0), p(1), p(2), p(3)])
-        })
-        .collect();
+    let plain =
+        common::baselines::opencv_aruco_with(&image, &dictionary, app.dictionaries[0].family());
     check("plain OpenCV 4.6", &plain, OPENCV_4_LIMIT_PX);
 
     // A predefined dictionary of the same size finds none of these markers.

@@ -8,11 +8,8 @@ mod common;
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
-use opencv::core::{Point2f, Vector};
-use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::{Distortion, Intrinsics};
-use surgnav_vision::detect::opencv_dictionary;
 use surgnav_vision::image_calibration::decode_gray;
 use surgnav_vision::refine::edge_fit;
 use surgnav_vision::{DetectorOptions, GrayImage, MarkerDetector, Tracker, TrackerOptions};
@@ -54,23 +51,7 @@ fn reference(name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
 }
 
 fn reference_in(dir: &std::path::Path, name: &str) -> Vec<(u32, [[f64; 2]; 4])> {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("reference_opencv.json")).unwrap())
-            .unwrap();
-    json["images"][name]["markers"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            let c = |i: usize| {
-                [
-                    m["corners"][i][0].as_f64().unwrap(),
-                    m["corners"][i][1].as_f64().unwrap(),
-                ]
-            };
-            (m["id"].as_u64().unwrap() as u32, [c(0), c(1), c(2), c(3)])
-        })
-        .collect()
+    common::baselines::opencv_reference(dir, name)
 }
 
 /// Every marker of DICT_6X6_250 as the project's detector finds them; with `fit`, the corners
@@ -96,38 +77,7 @@ fn project_detections(image: &GrayImage, fit: bool) -> Vec<(u32, [[f64; 2]; 4])>
 
 /// Plain OpenCV 4.6 `detectMarkers` with default parameters, the baseline.
 fn opencv_detections(image: &GrayImage) -> Vec<(u32, [[f64; 2]; 4])> {
-    let mat = opencv::core::Mat::new_rows_cols_with_data(
-        image.height() as i32,
-        image.width() as i32,
-        image.view().data(),
-    )
-    .unwrap()
-    .try_clone()
-    .unwrap();
-    let dictionary = opencv_dictionary(DICT_6X6_250).unwrap();
-    let parameters = opencv::aruco::DetectorParameters::create().unwrap();
-    let mut corners = Vector::<Vector<Point2f>>::new();
-    let mut ids = Vector::<i32>::new();
-    let mut rejected = Vector::<Vector<Point2f>>::new();
-    opencv::aruco::detect_markers(
-        &mat,
-        &dictionary,
-        &mut corners,
-        &mut ids,
-        &parameters,
-        &mut rejected,
-    )
-    .unwrap();
-    ids.iter()
-        .zip(corners.iter())
-        .map(|(id, q)| {
-            let p = |i: usize| {
-                let v = q.get(i).unwrap();
-                [f64::from(v.x), f64::from(v.y)]
-            };
-            (id as u32, [p(0), p(1), p(2), p(3)])
-        })
-        .collect()
+    common::baselines::opencv_aruco(image, DICT_6X6_250)
 }
 
 /// Checks a detector's output on `name` against the reference: exactly the expected ids, each

@@ -173,7 +173,7 @@ impl PatternCache {
         if let Some((_, p)) = self.entries.iter().find(|(k, _)| *k == (family, id)) {
             return Ok(p.clone());
         }
-        let pattern = match dictionaries.iter().find(|d| d.family() == family) {
+        let pattern = match CustomDictionary::of(dictionaries, family) {
             Some(dictionary) => MarkerPattern::custom(dictionary, id)?,
             None => MarkerPattern::new(family, id)?,
         };

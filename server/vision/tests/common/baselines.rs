@@ -5,7 +5,7 @@
 //! of the family accepted. Both report corners in the project's convention (printed order,
 //! pixel centres at integers), so one scoring serves every detector.
 
-use opencv::core::{Mat, Point2f, Vector};
+use opencv::core::{Mat, Point2f, Ptr, Vector};
 use opencv::prelude::*;
 use surgnav_config::MarkerFamily;
 use surgnav_vision::GrayImage;
@@ -39,18 +39,26 @@ pub fn apriltag3(image: &GrayImage, quad_decimate: f32) -> Vec<Tag> {
 
 /// Plain OpenCV 4.6 `detectMarkers`, default parameters, with `family`'s predefined dictionary.
 pub fn opencv_aruco(image: &GrayImage, family: MarkerFamily) -> Vec<Tag> {
+    opencv_aruco_with(image, &opencv_dictionary(family).unwrap(), family)
+}
+
+/// [`opencv_aruco`] with the OpenCV dictionary of `family` given (a custom one).
+pub fn opencv_aruco_with(
+    image: &GrayImage,
+    dict: &Ptr<opencv::aruco::Dictionary>,
+    family: MarkerFamily,
+) -> Vec<Tag> {
     let mat = Mat::new_rows_cols_with_data(
         image.height() as i32,
         image.width() as i32,
         image.view().data(),
     )
     .unwrap();
-    let dict = opencv_dictionary(family).unwrap();
     let params = opencv::aruco::DetectorParameters::create().unwrap();
     let mut corners = Vector::<Vector<Point2f>>::new();
     let mut ids = Vector::<i32>::new();
     let mut rejected = Vector::<Vector<Point2f>>::new();
-    opencv::aruco::detect_markers(&mat, &dict, &mut corners, &mut ids, &params, &mut rejected)
+    opencv::aruco::detect_markers(&mat, dict, &mut corners, &mut ids, &params, &mut rejected)
         .unwrap();
     corners
         .iter()
@@ -59,6 +67,28 @@ pub fn opencv_aruco(image: &GrayImage, family: MarkerFamily) -> Vec<Tag> {
             let v: Vec<Point2f> = q.to_vec();
             let c = [0, 1, 2, 3].map(|k| [f64::from(v[k].x), f64::from(v[k].y)]);
             (id as u32, opencv_to_printed_corners(family, c))
+        })
+        .collect()
+}
+
+/// OpenCV 5.1's markers on a photo of a folder with a `reference_opencv.json` (the real-photo
+/// sets' READMEs): id and corners (TL, TR, BR, BL; pixel centres at integers).
+pub fn opencv_reference(dir: &std::path::Path, name: &str) -> Vec<Tag> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("reference_opencv.json")).unwrap())
+            .unwrap();
+    json["images"][name]["markers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let c = |i: usize| {
+                [
+                    m["corners"][i][0].as_f64().unwrap(),
+                    m["corners"][i][1].as_f64().unwrap(),
+                ]
+            };
+            (m["id"].as_u64().unwrap() as u32, [c(0), c(1), c(2), c(3)])
         })
         .collect()
 }
