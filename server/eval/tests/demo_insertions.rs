@@ -210,44 +210,56 @@ fn insertions(trajectory: &str) -> Vec<Insertion> {
         .collect()
 }
 
-/// Kocher's standard trajectory: the catheter's tag is seen obliquely and the demo's figure
-/// (0.36 / 0.53 mm) is within the target on both headsets.
+/// Every trajectory of one approach, both headsets, within the target at entry and exit.
+fn assert_within_target(trajectories: &[&str]) {
+    for trajectory in trajectories {
+        for (h, i) in insertions(trajectory).iter().enumerate() {
+            assert!(
+                i.entry_mm <= TARGET_MM && i.exit_mm <= TARGET_MM,
+                "hmd-{} {trajectory}: {i:?} (target {TARGET_MM} mm)",
+                h + 1
+            );
+        }
+    }
+}
+
 #[test]
-fn the_demos_kocher_standard_insertion_is_shown_within_target_on_both_headsets() {
-    for (h, i) in insertions("kocher_standard").iter().enumerate() {
+fn every_kocher_trajectory_of_the_demo_is_shown_within_target_on_both_headsets() {
+    assert_within_target(&[
+        "kocher_standard",
+        "kocher_anterior",
+        "kocher_posterior",
+        "kocher_medial",
+        "kocher_lateral",
+    ]);
+}
+
+#[test]
+fn every_keen_trajectory_of_the_demo_is_shown_within_target_on_both_headsets() {
+    assert_within_target(&[
+        "keen_standard",
+        "keen_anterior",
+        "keen_superior",
+        "keen_inferior",
+    ]);
+}
+
+/// Keen's posterior trajectory is the demo's hardest: both headsets see the catheter's single
+/// 50 mm tag 2–6° from face-on from 650 mm, with its edges turned about 45° in the image, and
+/// the 120 mm lever from the tag to the tip multiplies its tilt error. It was shown 7.7 mm
+/// (hmd-1) and 5.2 mm (hmd-2) off while the simulator point-sampled boundary pixels on a fixed
+/// 2 × 2 pattern, which put such edges 0.15 px off; a camera integrates over the pixel. The
+/// tilt must be within the target at the tip, and its error within the tracker's reported
+/// covariance: beyond 3σ in at most 5 % of the frames (0.27 % expected).
+#[test]
+fn the_demos_face_on_keen_posterior_insertion_is_within_target_and_its_covariance_holds() {
+    for (h, i) in insertions("keen_posterior").iter().enumerate() {
+        assert!(i.median_view_deg < 10.0, "hmd-{}: {i:?}", h + 1);
         assert!(
             i.entry_mm <= TARGET_MM && i.exit_mm <= TARGET_MM,
             "hmd-{}: {i:?} (target {TARGET_MM} mm)",
             h + 1
         );
-    }
-}
-
-/// Known limit, pinned (issue 21 part 5, not met): on Keen's posterior trajectory both
-/// headsets see the catheter's single 50 mm tag within a few degrees of face-on from 650 mm.
-/// Its tilt is then barely observable: the per-frame pose falls in either of the two mirror
-/// minima of the planar ambiguity and the rotation error (0.9–10.6°) lies beyond 3σ of the
-/// tracker's own covariance in many frames, which the 120 mm lever to the tip turns into the
-/// demo's 7.7 mm (hmd-1) and 5.2 mm (hmd-2). The target is 1.5 mm; this test holds the figure
-/// under a regression bound and the diagnosis (face-on, covariance exceeded) so that a fix shows
-/// here first.
-#[test]
-fn the_demos_keen_posterior_insertion_is_seen_face_on_and_its_tilt_is_underdetermined() {
-    /// The demo's worst figure with a margin: a regression bound, not the target.
-    const PINNED_BOUND_MM: f64 = 10.0;
-    for (h, i) in insertions("keen_posterior").iter().enumerate() {
-        assert!(
-            i.entry_mm <= PINNED_BOUND_MM && i.exit_mm <= PINNED_BOUND_MM,
-            "hmd-{}: {i:?}",
-            h + 1
-        );
-        // hmd-1's frames were examined frame by frame (view 2.2–5.9°, rotation errors of
-        // 0.9–10.6° against a reported σ of 0.8–3.8° on the tilt axes); hmd-2's is printed.
-        if h == 0 && i.entry_mm > TARGET_MM {
-            // Still the known limit: it must still be the face-on tag whose rotation the
-            // covariance understates, or something else broke.
-            assert!(i.median_view_deg < 10.0, "hmd-{}: {i:?}", h + 1);
-            assert!(i.beyond_3_sigma > 0.1, "hmd-{}: {i:?}", h + 1);
-        }
+        assert!(i.beyond_3_sigma <= 0.05, "hmd-{}: {i:?}", h + 1);
     }
 }

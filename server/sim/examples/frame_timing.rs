@@ -1,8 +1,10 @@
 //! Time to render one frame: `cargo run --release -p surgnav-sim --example frame_timing [CONFIG]`.
 //!
 //! Renders the head-motion scenario of the ventricular-catheter example (6 bodies, 7 markers) at
-//! 1920x1080 with the default anti-aliasing (4x4), once clean and once with every image error on,
-//! and prints the median of a few frames for 1 thread and for all threads.
+//! 1920x1080 with the default anti-aliasing (4x4), once clean, once clean with the pixels on
+//! marker boundaries point-sampled instead of integrated over their area (`boundary_depth` 0),
+//! and once with every image error on, and prints the median of a few frames for 1 thread and
+//! for all threads.
 
 use std::time::Instant;
 
@@ -24,6 +26,13 @@ fn main() -> anyhow::Result<()> {
     let frames = 5;
     for (label, render) in [
         ("clean", RenderSettings::default()),
+        (
+            "clean, boundaries point-sampled",
+            RenderSettings {
+                boundary_depth: 0,
+                ..RenderSettings::default()
+            },
+        ),
         (
             "noise+blur+gradient+exposure 8 ms+rolling shutter 20 ms",
             RenderSettings {

@@ -83,6 +83,10 @@ pub struct SimArgs {
     /// Anti-aliasing: samples per pixel side.
     #[arg(long, default_value_t = 4)]
     pub supersample: u32,
+    /// A still pixel on the boundaries of one plate is integrated over its area, halved into
+    /// quadrants at most this many times (0: sampled at supersample² points like the others).
+    #[arg(long, default_value_t = 4)]
+    pub boundary_depth: u32,
     /// Sensor noise σ, grey levels.
     #[arg(long, default_value_t = 0.0)]
     pub noise_sigma: f64,
@@ -213,6 +217,7 @@ impl SimArgs {
                 background_texture: !self.flat_background,
                 threads: self.threads,
                 adaptive: true,
+                boundary_depth: self.boundary_depth,
             },
             errors: HeadsetErrors {
                 slam_jitter_mm: self.slam_jitter_mm,

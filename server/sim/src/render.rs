@@ -93,6 +93,16 @@ fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
 }
 
 /// Poses for one instant.
+/// An axis-aligned square of the image, px, with the plate pieces at its corners (top-left,
+/// top-right, bottom-left, bottom-right; `None`: off the plate).
+#[derive(Clone, Copy)]
+struct Square {
+    u: f64,
+    v: f64,
+    side: f64,
+    pieces: [Option<(u8, u32)>; 4],
+}
+
 struct Slice {
     hmd_from_camera: Isometry3<f64>,
     plate_from_camera: Vec<Isometry3<f64>>,
@@ -207,6 +217,63 @@ impl Renderer<'_> {
         Some((kind, band))
     }
 
+    /// The mean grey level over `square`, where plate `i` is the only plate that can be seen
+    /// and nothing moves during the exposure: the square is split into quadrants until each lies
+    /// in one piece of the plate (a piece is convex and uniform, so a quadrant whose corners
+    /// fall in the same piece is inside it), down to `depth` halvings; a quadrant still
+    /// straddling a boundary then takes the value at its centre.
+    ///
+    /// This is the pixel-area integral a camera's sensor makes, to within the area of the last
+    /// quadrants along the boundaries (1/2^depth px wide). A fixed pattern of point samples
+    /// misplaces an edge by a different amount at each of its positions within a pixel, and
+    /// along an edge at 45° every pixel sees the same position: with the 2 × 2 rotated grid the
+    /// edges of a marker turned 45° in the image were 0.15 px off (0.02 px turned 8°), which no
+    /// fit along the edge averages out, and which tilted a face-on 50 mm tag at 650 mm by 4–10°.
+    #[allow(clippy::too_many_arguments)]
+    fn square_mean(
+        &self,
+        ray_at: &dyn Fn(f64, f64) -> Option<Vector3<f64>>,
+        slice: &Slice,
+        i: usize,
+        plates: &[usize],
+        background: &mut dyn FnMut() -> f32,
+        square: Square,
+        depth: u32,
+    ) -> f32 {
+        let Square { u, v, side, pieces } = square;
+        let h = side / 2.0;
+        let uniform = pieces[0].is_some() && pieces.iter().all(|p| *p == pieces[0]);
+        let off_plate = pieces.iter().all(Option::is_none);
+        if uniform || off_plate || depth == 0 {
+            return ray_at(u + h, v + h)
+                .and_then(|ray| self.hit_value(&ray, slice, plates))
+                .unwrap_or_else(background);
+        }
+        let piece = |pu: f64, pv: f64| ray_at(pu, pv).and_then(|r| self.region(&r, slice, i));
+        let [tl, tr, bl, br] = pieces;
+        let (top, left, centre) = (piece(u + h, v), piece(u, v + h), piece(u + h, v + h));
+        let (right, bottom) = (piece(u + side, v + h), piece(u + h, v + side));
+        let quadrants = [
+            (u, v, [tl, top, left, centre]),
+            (u + h, v, [top, tr, centre, right]),
+            (u, v + h, [left, centre, bl, bottom]),
+            (u + h, v + h, [centre, right, bottom, br]),
+        ];
+        quadrants
+            .into_iter()
+            .map(|(qu, qv, pieces)| {
+                let q = Square {
+                    u: qu,
+                    v: qv,
+                    side: h,
+                    pieces,
+                };
+                self.square_mean(ray_at, slice, i, plates, background, q, depth - 1)
+            })
+            .sum::<f32>()
+            / 4.0
+    }
+
     fn centre_ray(&self, x: u32, y: u32) -> Option<Vector3<f64>> {
         let k = &self.sim.true_intrinsics;
         if self.sim.ray_map.is_empty() {
@@ -316,6 +383,40 @@ impl Renderer<'_> {
                             continue;
                         }
                     }
+                }
+                let depth = self.sim.settings.render.boundary_depth;
+                let pieces = [left.0, right.0, left.1, right.1].map(|c| c.map(|(p, _)| p));
+                if depth > 0 && s > 1 && pieces.iter().any(Option::is_some) {
+                    let ray_at = |u: f64, v: f64| {
+                        if distorted {
+                            crate::camera::pixel_ray(k, [u, v])
+                        } else {
+                            Some(Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0))
+                        }
+                    };
+                    let mut background_value = None;
+                    let mut background = || {
+                        *background_value.get_or_insert_with(|| {
+                            self.centre_ray(x as u32, y)
+                                .map_or(0.0, |c| self.background(&c, &slices[0].hmd_from_camera))
+                        })
+                    };
+                    let square = Square {
+                        u: xf - 0.5,
+                        v: yf - 0.5,
+                        side: 1.0,
+                        pieces,
+                    };
+                    *px = self.square_mean(
+                        &ray_at,
+                        &slices[0],
+                        i,
+                        &plates,
+                        &mut background,
+                        square,
+                        depth,
+                    );
+                    continue;
                 }
             } else {
                 cached = None;

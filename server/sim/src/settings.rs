@@ -33,6 +33,12 @@ pub struct RenderSettings {
     /// Skip the samples of pixels that lie inside one printed cell (exact; `false` takes every
     /// sample of every pixel near a plate, as a reference).
     pub adaptive: bool,
+    /// With `adaptive` and `supersample` above 1: a still pixel that straddles the boundaries
+    /// of one plate is integrated over its area by halving it into quadrants until each lies in
+    /// one printed piece, at most this many times (1/2^n px along the boundaries); 0 samples it
+    /// at `supersample²` points like every other pixel. A fixed point pattern misplaces edges
+    /// turned 45° in the image by up to a tenth of a pixel.
+    pub boundary_depth: u32,
 }
 
 impl Default for RenderSettings {
@@ -50,6 +56,7 @@ impl Default for RenderSettings {
             background_texture: true,
             threads: 0,
             adaptive: true,
+            boundary_depth: 4,
         }
     }
 }

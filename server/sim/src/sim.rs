@@ -223,6 +223,12 @@ impl Simulator {
             "must be 1..=16",
         )?;
         setting(
+            "boundary_depth",
+            f64::from(r.boundary_depth),
+            r.boundary_depth <= 8,
+            "must be 0..=8",
+        )?;
+        setting(
             "noise_sigma",
             r.noise_sigma,
             r.noise_sigma >= 0.0,

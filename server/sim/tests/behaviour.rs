@@ -735,14 +735,18 @@ mod properties {
 
 #[test]
 fn skipping_uniform_pixels_changes_no_byte() {
+    // Boundary pixels are point-sampled here as in the reference, so that only the skipping of
+    // uniform pixels is compared.
     let mut settings = clean_settings(2);
     settings.render.background_texture = false;
+    settings.render.boundary_depth = 0;
     let fast = simulator(moving_scene(), settings.clone());
     settings.render.adaptive = false;
     let reference = simulator(moving_scene(), settings);
     assert_eq!(fast.frame(1).image, reference.frame(1).image);
     let mut settings = clean_settings(1);
     settings.render.background_texture = false;
+    settings.render.boundary_depth = 0;
     let distorted = surgnav_core::camera::Distortion::RadialTangential(
         surgnav_core::camera::RadialTangential {
             k1: -0.2,
@@ -755,4 +759,51 @@ fn skipping_uniform_pixels_changes_no_byte() {
     settings.render.adaptive = false;
     let reference = Simulator::new(two_marker_scene(), k, settings).unwrap();
     assert_eq!(fast.frame(0).image, reference.frame(0).image);
+}
+
+/// Pixels on the markers' boundaries take the mean over their area, as a camera's pixels do:
+/// against 16 × 16 point samples per pixel, 2 × 2 samples with area integration at the
+/// boundaries are within a grey level on average, point samples alone several times further.
+#[test]
+fn boundary_pixels_are_integrated_over_their_area() {
+    let mut settings = clean_settings(1);
+    settings.render.background_texture = false;
+    settings.render.supersample = 2;
+    let integrated = simulator(two_marker_scene(), settings.clone())
+        .frame(0)
+        .image;
+    settings.render.boundary_depth = 0;
+    let sampled = simulator(two_marker_scene(), settings.clone())
+        .frame(0)
+        .image;
+    settings.render.supersample = 16;
+    settings.render.adaptive = false;
+    let reference = simulator(two_marker_scene(), settings).frame(0).image;
+    let (w, h) = (reference.width as usize, reference.height as usize);
+    let at = |image: &surgnav_sim::GrayImage, x: usize, y: usize| f64::from(image.data[y * w + x]);
+    let (mut integrated_error, mut sampled_error, mut boundary) = (0.0, 0.0, 0usize);
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let r = at(&reference, x, y);
+            let on_boundary = [(x - 1, y), (x + 1, y), (x, y - 1), (x, y + 1)]
+                .iter()
+                .any(|&(nx, ny)| (at(&reference, nx, ny) - r).abs() > 10.0);
+            if on_boundary {
+                boundary += 1;
+                integrated_error += (at(&integrated, x, y) - r).abs();
+                sampled_error += (at(&sampled, x, y) - r).abs();
+            }
+        }
+    }
+    let (integrated_error, sampled_error) = (
+        integrated_error / boundary as f64,
+        sampled_error / boundary as f64,
+    );
+    println!(
+        "{boundary} boundary pixels: mean error {integrated_error:.2} grey levels integrated, \
+         {sampled_error:.2} point-sampled"
+    );
+    assert!(boundary > 1000, "{boundary}");
+    assert!(integrated_error <= 1.0, "{integrated_error:.2}");
+    assert!(sampled_error > 3.0 * integrated_error, "{sampled_error:.2}");
 }

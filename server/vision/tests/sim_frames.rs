@@ -3,10 +3,18 @@
 //! noise σ = 2 grey levels, no headset errors.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests
 
+mod common;
+
 use std::path::Path;
 
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
+use surgnav_config::MarkerFamily;
 use surgnav_core::camera::{Distortion, Intrinsics};
-use surgnav_sim::{RenderSettings, ScenarioKind, ScenarioSettings, Scene, SimSettings, Simulator};
+use surgnav_sim::motion::{HeadMotion, Motion};
+use surgnav_sim::{
+    RenderSettings, ScenarioKind, ScenarioSettings, Scene, SceneBody, SceneMarker, SimSettings,
+    Simulator,
+};
 use surgnav_vision::{GrayImageView, Tracker, TrackerOptions};
 
 /// Target for corner RMS against ground truth, px.
@@ -110,4 +118,102 @@ fn blur_and_an_illumination_gradient_keep_corners_within_target() {
     );
     assert_eq!(found, visible);
     assert!(rms <= CORNER_RMS_TARGET_PX, "{rms:.4} px");
+}
+
+/// Edge-fit corner RMS (px) of a 50 mm tag36h11 seen 3° from face-on at 650 mm (45 px across),
+/// turned `roll_deg` in the image, over sub-pixel positions, rendered at 2 × 2 supersampling.
+fn face_on_corner_rms(roll_deg: f64, boundary_depth: u32) -> f64 {
+    let intrinsics =
+        Intrinsics::new(320, 240, [600.0, 600.0], [159.5, 119.5], Distortion::None).unwrap();
+    let mut tracker = Tracker::from_bodies(
+        &[common::single_marker_body(
+            "tag",
+            MarkerFamily::AprilTag36h11,
+            17,
+            50.0,
+        )],
+        TrackerOptions::default(),
+    )
+    .unwrap();
+    let (mut sum, mut n) = (0.0, 0);
+    for k in 0..6 {
+        // Marker +z towards the camera, tilted 3° about y, turned about its normal.
+        let hmd_from_body = Isometry3::from_parts(
+            Translation3::new(0.37 * f64::from(k), -0.23 * f64::from(k), 650.0),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI, 3f64.to_radians(), 0.0)
+                * UnitQuaternion::from_euler_angles(0.0, 0.0, roll_deg.to_radians()),
+        );
+        let scene = Scene {
+            head: HeadMotion {
+                eye_mm: Point3::origin(),
+                target_mm: Point3::new(0.0, 0.0, 500.0),
+                sway_mm: 0.0,
+                look_deg: 0.0,
+                tremor_deg: 0.0,
+                phases: [0.0; 12],
+            },
+            bodies: vec![SceneBody {
+                name: "tag".into(),
+                markers: vec![SceneMarker {
+                    name: "tag".into(),
+                    family: MarkerFamily::AprilTag36h11,
+                    id: 17,
+                    edge_mm: 50.0,
+                    body_from_marker: Isometry3::identity(),
+                }],
+                motion: Motion::Static(hmd_from_body),
+                tip_in_body_mm: None,
+            }],
+            background_z_mm: 1500.0,
+            background_seed: 3 + k as u64,
+            hmd_from_image: None,
+            dictionaries: Vec::new(),
+        };
+        let settings = SimSettings {
+            frames: 1,
+            seed: 11 + k as u64,
+            render: RenderSettings {
+                supersample: 2,
+                noise_sigma: 1.0,
+                boundary_depth,
+                ..RenderSettings::default()
+            },
+            ..SimSettings::default()
+        };
+        let sim = Simulator::new(scene, intrinsics, settings).unwrap();
+        let frame = sim.frame(0);
+        let image = &frame.image;
+        let view = GrayImageView::new(image.width, image.height, image.width as usize, &image.data)
+            .unwrap();
+        let result = tracker
+            .process(&view, &frame.reported_intrinsics, 0, None)
+            .unwrap();
+        let measured = &result.bodies[0].markers[0];
+        assert!(measured.refined, "roll {roll_deg}° position {k}");
+        let truth = &frame.truth.bodies[0].markers[0].corners_px;
+        sum += common::corner_sq_error(&measured.corners_px, truth);
+        n += 4;
+    }
+    (sum / f64::from(n)).sqrt()
+}
+
+/// A camera integrates light over each pixel. A still pixel on a marker's boundaries is
+/// integrated over its area, so a marker's edges are where they are at any angle in the image;
+/// the 2 × 2 point pattern alone misplaced edges turned 45° (every pixel along such an edge
+/// sees the same position within its pattern), which tilted face-on tags by degrees.
+#[test]
+fn edges_turned_45_degrees_in_the_image_are_rendered_where_they_are() {
+    let integrated_45 = face_on_corner_rms(45.0, 4);
+    let integrated_8 = face_on_corner_rms(8.0, 4);
+    let sampled_45 = face_on_corner_rms(45.0, 0);
+    println!(
+        "face-on tag, corner RMS: turned 45° {integrated_45:.4} px integrated, \
+         {sampled_45:.4} px point-sampled; turned 8° {integrated_8:.4} px integrated"
+    );
+    assert!(integrated_45 <= 0.04, "{integrated_45:.4} px");
+    assert!(integrated_8 <= 0.04, "{integrated_8:.4} px");
+    assert!(
+        sampled_45 > 2.0 * integrated_45,
+        "{sampled_45:.4} vs {integrated_45:.4} px"
+    );
 }
