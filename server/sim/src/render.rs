@@ -229,13 +229,10 @@ impl Renderer<'_> {
     /// along an edge at 45° every pixel sees the same position: with the 2 × 2 rotated grid the
     /// edges of a marker turned 45° in the image were 0.15 px off (0.02 px turned 8°), which no
     /// fit along the edge averages out, and which tilted a face-on 50 mm tag at 650 mm by 4–10°.
-    #[allow(clippy::too_many_arguments)]
     fn square_mean(
         &self,
-        ray_at: &dyn Fn(f64, f64) -> Option<Vector3<f64>>,
         slice: &Slice,
         i: usize,
-        plates: &[usize],
         background: &mut dyn FnMut() -> f32,
         square: Square,
         depth: u32,
@@ -245,11 +242,12 @@ impl Renderer<'_> {
         let uniform = pieces[0].is_some() && pieces.iter().all(|p| *p == pieces[0]);
         let off_plate = pieces.iter().all(Option::is_none);
         if uniform || off_plate || depth == 0 {
-            return ray_at(u + h, v + h)
-                .and_then(|ray| self.hit_value(&ray, slice, plates))
+            return self
+                .ray(u + h, v + h)
+                .and_then(|ray| self.hit_value(&ray, slice, &[i]))
                 .unwrap_or_else(background);
         }
-        let piece = |pu: f64, pv: f64| ray_at(pu, pv).and_then(|r| self.region(&r, slice, i));
+        let piece = |pu: f64, pv: f64| self.ray(pu, pv).and_then(|r| self.region(&r, slice, i));
         let [tl, tr, bl, br] = pieces;
         let (top, left, centre) = (piece(u + h, v), piece(u, v + h), piece(u + h, v + h));
         let (right, bottom) = (piece(u + side, v + h), piece(u + h, v + side));
@@ -268,10 +266,23 @@ impl Renderer<'_> {
                     side: h,
                     pieces,
                 };
-                self.square_mean(ray_at, slice, i, plates, background, q, depth - 1)
+                self.square_mean(slice, i, background, q, depth - 1)
             })
             .sum::<f32>()
             / 4.0
+    }
+
+    /// The ray through image point `(u, v)` px of the true camera (`None` where the lens model
+    /// has no inverse).
+    fn ray(&self, u: f64, v: f64) -> Option<Vector3<f64>> {
+        let k = &self.sim.true_intrinsics;
+        if self.sim.ray_map.is_empty() {
+            let [fx, fy] = k.focal_px();
+            let [cx, cy] = k.principal_point_px();
+            Some(Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0))
+        } else {
+            crate::camera::pixel_ray(k, [u, v])
+        }
     }
 
     fn centre_ray(&self, x: u32, y: u32) -> Option<Vector3<f64>> {
@@ -293,7 +304,6 @@ impl Renderer<'_> {
     }
 
     fn render_row(&self, y: u32, out: &mut [f32]) {
-        let k = &self.sim.true_intrinsics;
         let s = self.sim.settings.render.supersample.max(1) as usize;
         let m = self.slices_per_group;
         let group = if self.rows_vary { y as usize } else { 0 };
@@ -316,9 +326,6 @@ impl Renderer<'_> {
         let mut cached: Option<(usize, usize, (Corner, Corner))> = None;
         let bowed = self.sim.settings.errors.flatness_mm != 0.0;
         let adaptive = self.sim.settings.render.adaptive;
-        let distorted = !self.sim.ray_map.is_empty();
-        let [fx, fy] = k.focal_px();
-        let [cx, cy] = k.principal_point_px();
         for (x, px) in out.iter_mut().enumerate() {
             let xi = x as i64;
             plates.clear();
@@ -360,11 +367,7 @@ impl Renderer<'_> {
             if adaptive && plates.len() == 1 && !near_occluder && m == 1 && !bowed {
                 let i = plates[0];
                 let corner = |cu: f64, cv: f64| {
-                    let ray = if distorted {
-                        crate::camera::pixel_ray(k, [cu, cv])
-                    } else {
-                        Some(Vector3::new((cu - cx) / fx, (cv - cy) / fy, 1.0))
-                    }?;
+                    let ray = self.ray(cu, cv)?;
                     self.region(&ray, &slices[0], i).map(|r| (r, ray))
                 };
                 let (xf, yf) = (x as f64, f64::from(y));
@@ -387,13 +390,6 @@ impl Renderer<'_> {
                 let depth = self.sim.settings.render.boundary_depth;
                 let pieces = [left.0, right.0, left.1, right.1].map(|c| c.map(|(p, _)| p));
                 if depth > 0 && s > 1 && pieces.iter().any(Option::is_some) {
-                    let ray_at = |u: f64, v: f64| {
-                        if distorted {
-                            crate::camera::pixel_ray(k, [u, v])
-                        } else {
-                            Some(Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0))
-                        }
-                    };
                     let mut background_value = None;
                     let mut background = || {
                         *background_value.get_or_insert_with(|| {
@@ -407,15 +403,7 @@ impl Renderer<'_> {
                         side: 1.0,
                         pieces,
                     };
-                    *px = self.square_mean(
-                        &ray_at,
-                        &slices[0],
-                        i,
-                        &plates,
-                        &mut background,
-                        square,
-                        depth,
-                    );
+                    *px = self.square_mean(&slices[0], i, &mut background, square, depth);
                     continue;
                 }
             } else {
@@ -439,12 +427,7 @@ impl Renderer<'_> {
                         sum += OCCLUDER;
                         continue;
                     }
-                    let ray = if distorted {
-                        crate::camera::pixel_ray(k, [u, v])
-                    } else {
-                        Some(Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0))
-                    };
-                    let Some(ray) = ray else { continue };
+                    let Some(ray) = self.ray(u, v) else { continue };
                     let q = sy * s + sx;
                     let j = (q * 5) % m;
                     sum += match self.hit_value(&ray, &slices[j], &plates) {
