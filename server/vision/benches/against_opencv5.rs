@@ -2,7 +2,7 @@
 //! marker set in the same run, scene by scene.
 //!
 //! - Frames: `surgnav-sim` (ray-cast markers with exact truth, sensor noise σ = 2 grey levels,
-//!   4x supersampling at edges), HoloLens 2 photo-video camera geometry (64.69° horizontal field
+//!   4x supersampling, boundary pixels integrated over their area), HoloLens 2 photo-video camera geometry (64.69° horizontal field
 //!   of view, no distortion) at 1280x720 and 1920x1080; flat grey or textured background; 1, 4 or
 //!   8 ArUco 4x4 markers on 1 to 4 bodies at 0.45–0.7 m; head still or moving (the simulator's
 //!   sway, look-around and tremor); and a lost-and-found sequence in which the pointer leaves the
@@ -45,7 +45,7 @@ use surgnav_vision::{GrayImageView, Search, Tracker, TrackerOptions};
 const ARUCO: MarkerFamily = MarkerFamily::Aruco { bits: 4, count: 50 };
 const OPENCV_DICTIONARY: &str = "DICT_4X4_50";
 /// Bumped whenever the rendering of a scene changes, so cached frames are rendered again.
-const FRAMES_VERSION: u32 = 1;
+const FRAMES_VERSION: u32 = 2;
 /// A detection whose centre is further than this from every visible marker of its id is false, px.
 const SAME_MARKER_PX: f64 = 10.0;
 
