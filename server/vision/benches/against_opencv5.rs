@@ -3,8 +3,9 @@
 //!
 //! - Frames: `surgnav-sim` (ray-cast markers with exact truth, sensor noise σ = 2 grey levels,
 //!   4x supersampling, boundary pixels integrated over their area), HoloLens 2 photo-video
-//!   camera geometry (64.69° horizontal field of view, no distortion) at 1280x720 and 1920x1080; flat grey or textured background; 1, 4 or
-//!   8 ArUco 4x4 markers on 1 to 4 bodies at 0.45–0.7 m; head still or moving (the simulator's
+//!   camera geometry (64.69° horizontal field of view, no distortion) at 1280x720 and 1920x1080;
+//!   flat grey or textured background; 1, 4 or 8 ArUco 4x4 markers on 1 to 4 bodies at
+//!   0.45–0.7 m; head still or moving (the simulator's
 //!   sway, look-around and tremor); and a lost-and-found sequence in which the pointer leaves the
 //!   view for the middle third and comes back.
 //! - Tracker: `Tracker::process` with the default options, fed each frame with the headset's
