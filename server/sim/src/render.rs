@@ -92,7 +92,6 @@ fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
     (a + (b - a) * u) * (1.0 - v) + (c + (d - c) * u) * v
 }
 
-/// Poses for one instant.
 /// An axis-aligned square of the image, px, with the plate pieces at its corners (top-left,
 /// top-right, bottom-left, bottom-right; `None`: off the plate).
 #[derive(Clone, Copy)]
@@ -103,6 +102,7 @@ struct Square {
     pieces: [Option<(u8, u32)>; 4],
 }
 
+/// Poses for one instant.
 struct Slice {
     hmd_from_camera: Isometry3<f64>,
     plate_from_camera: Vec<Isometry3<f64>>,
