@@ -43,6 +43,19 @@ impl HeadMotion {
         [(0.05, 0.3), (0.23, 0.2)],
     ];
 
+    /// A head that does not move: the camera at the world's origin, looking along +z at
+    /// `distance_mm` (the camera frame is the headset's world).
+    pub fn still(distance_mm: f64) -> Self {
+        Self {
+            eye_mm: Point3::origin(),
+            target_mm: Point3::new(0.0, 0.0, distance_mm),
+            sway_mm: 0.0,
+            look_deg: 0.0,
+            tremor_deg: 0.0,
+            phases: [0.0; 12],
+        }
+    }
+
     /// `hmd_from_camera` at `t_s`.
     pub fn hmd_from_camera(&self, t_s: f64) -> Isometry3<f64> {
         let p = &self.phases;

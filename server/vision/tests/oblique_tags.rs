@@ -9,7 +9,7 @@
 mod common;
 
 use common::baselines::{self, Score, Tag};
-use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, Unit, UnitQuaternion, Vector3};
 use opencv::core::Vector;
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::Intrinsics;
@@ -121,14 +121,7 @@ fn scene(intrinsics: &Intrinsics, cases: &[Case]) -> Scene {
         })
         .collect();
     Scene {
-        head: HeadMotion {
-            eye_mm: Point3::origin(),
-            target_mm: Point3::new(0.0, 0.0, DISTANCE_MM),
-            sway_mm: 0.0,
-            look_deg: 0.0,
-            tremor_deg: 0.0,
-            phases: [0.0; 12],
-        },
+        head: HeadMotion::still(DISTANCE_MM),
         bodies,
         background_z_mm: 1500.0,
         background_seed: 11,

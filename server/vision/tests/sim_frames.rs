@@ -7,7 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use surgnav_config::MarkerFamily;
 use surgnav_core::camera::{Distortion, Intrinsics};
 use surgnav_sim::motion::{HeadMotion, Motion};
@@ -144,14 +144,7 @@ fn face_on_corner_rms(roll_deg: f64, boundary_depth: u32) -> f64 {
                 * UnitQuaternion::from_euler_angles(0.0, 0.0, roll_deg.to_radians()),
         );
         let scene = Scene {
-            head: HeadMotion {
-                eye_mm: Point3::origin(),
-                target_mm: Point3::new(0.0, 0.0, 500.0),
-                sway_mm: 0.0,
-                look_deg: 0.0,
-                tremor_deg: 0.0,
-                phases: [0.0; 12],
-            },
+            head: HeadMotion::still(500.0),
             bodies: vec![SceneBody {
                 name: "tag".into(),
                 markers: vec![SceneMarker {

@@ -15,14 +15,7 @@ pub fn config_path(name: &str) -> std::path::PathBuf {
 }
 
 pub fn still_head() -> HeadMotion {
-    HeadMotion {
-        eye_mm: Point3::origin(),
-        target_mm: Point3::new(0.0, 0.0, 500.0),
-        sway_mm: 0.0,
-        look_deg: 0.0,
-        tremor_deg: 0.0,
-        phases: [0.0; 12],
-    }
+    HeadMotion::still(500.0)
 }
 
 pub fn pose(t: [f64; 3], euler_deg: [f64; 3]) -> Isometry3<f64> {
